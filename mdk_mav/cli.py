@@ -1,0 +1,73 @@
+"""`mdk-mav` entry point: one subcommand per module in mdk_mav/commands/.
+
+Each command module defines ``HELP``, ``add_arguments(parser)`` and ``run(args, cfg) -> int`` and keeps
+heavy imports (torch, matplotlib) inside ``run`` so that ``mdk-mav inspect`` starts fast.
+User errors (``MdkError``) are one line on stderr and exit code 2; nothing prints a traceback unless
+``--debug`` is given.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from mdk_mav import __version__
+from mdk_mav.errors import MdkError
+
+COMMANDS = ("inspect", "export-state", "simulate", "train", "replay", "run")
+
+
+def _module(name: str):
+    return importlib.import_module("mdk_mav.commands." + name.replace("-", "_"))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="mdk-mav", description="MAVLink digital twin (multi-layer deep Koopman)")
+    p.add_argument("--version", action="version", version=f"mdk-mav {__version__}")
+    p.add_argument("--config", "-c", help="YAML config (default: built-in defaults, see configs/default.yaml)")
+    p.add_argument("--debug", action="store_true", help="show tracebacks and debug logs")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMANDS:
+        try:
+            mod = _module(name)
+        except ImportError:  # a command whose module is not built yet is simply not offered
+            continue
+        sp = sub.add_parser(name, help=mod.HELP, description=mod.HELP)
+        sp.add_argument("--config", "-c", default=argparse.SUPPRESS, help="YAML config")
+        sp.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks")
+        mod.add_arguments(sp)
+        sp.set_defaults(_run=mod.run)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "_run", None):
+        parser.print_help()
+        return 2
+    debug = getattr(args, "debug", False)
+    try:
+        from mdk_mav import config, log
+
+        cfg = config.load(getattr(args, "config", None))
+        log.setup("debug" if debug else cfg.log.level, cfg.log.json)
+        return int(args._run(args, cfg) or 0)
+    except MdkError as e:
+        print(f"mdk-mav: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("mdk-mav: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 0
+    except Exception as e:  # a bug: still one line for the user, the traceback with --debug
+        if debug:
+            raise
+        print(f"mdk-mav: internal error: {type(e).__name__}: {e} (run with --debug for details)", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,268 @@
+"""The one config object.
+
+Built from YAML (configs/default.yaml documents every key), validated once at start. Each section is a
+dataclass; a value is checked against the field's type and, where given, its ``choices`` / ``min`` /
+``max`` metadata. Errors name the offending key as a dotted path (``credibility.alpha``).
+
+Sections own the keys of one module each (state assembly, model, training, credibility, evolution,
+live link, GCS output, persistence, logging); add a key by adding a field here and a commented line
+in configs/default.yaml.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from mdk_mav.errors import ConfigError
+
+
+def _f(default: Any, *, choices: tuple | None = None, min: float | None = None, max: float | None = None):
+    meta = {}
+    if choices is not None:
+        meta["choices"] = choices
+    if min is not None:
+        meta["min"] = min
+    if max is not None:
+        meta["max"] = max
+    if isinstance(default, (list, dict)):
+        return field(default_factory=lambda d=default: type(d)(d), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass
+class StateConfig:
+    # "auto" follows the data: the median rate of the slowest of the three streams, capped at max_rate_hz.
+    rate_hz: float | str = _f("auto")
+    max_rate_hz: float = _f(50.0, min=0.1, max=1000.0)
+    max_staleness_s: float = _f(0.5, min=0.0)
+    gap_s: float = _f(1.0, min=0.0)
+    motor_channels: list[int] = _f([1, 2, 3, 4])
+    pwm_min: float = _f(1000.0, min=0.0, max=3000.0)
+    pwm_max: float = _f(2000.0, min=0.0, max=3000.0)
+    position_source: str = _f("auto", choices=("auto", "local", "global"))
+    sysid: int = _f(0, min=0, max=255)  # 0 = first autopilot seen
+
+
+@dataclass
+class ModelConfig:
+    kind: str = _f("mdk", choices=("mdk", "koopman", "lstm", "gru", "bilstm", "bigru", "dmdc", "persistence",
+                                   "constvel"))
+    formulation: str = _f("relative", choices=("relative", "absolute"))
+    taus: list[int] = _f([1, 5, 20])
+    lengths: list[int] = _f([4, 4, 4])
+    latent: int = _f(64, min=1)
+    hidden: int = _f(64, min=1)
+    dropout: float = _f(0.2, min=0.0, max=0.95)
+    fusion: str = _f("softmax", choices=("softmax", "free", "concat"))
+    rnn_window: int = _f(20, min=1)
+
+
+@dataclass
+class TrainConfig:
+    epochs: int = _f(30, min=1)
+    batch_size: int = _f(32, min=1)
+    lr: float = _f(1e-3, min=0.0)
+    val_fraction: float = _f(0.15, min=0.0, max=0.9)
+    patience: int = _f(5, min=1)
+    seed: int = _f(0)
+    loss_weights: list[float] = _f([1 / 3, 1 / 3, 1 / 3])
+    threads: int = _f(0, min=0)  # 0 = torch default
+
+
+@dataclass
+class CredibilityConfig:
+    window: int = _f(80, min=2)
+    alpha: float = _f(0.5, min=0.0, max=1.0)
+    channels: str = _f("pose", choices=("pose", "all"))
+    error_scale: float | str = _f("model")  # "model" = the twin's validation error level stored with it
+    min_motion: float = _f(1e-3, min=0.0)
+
+
+@dataclass
+class EvolutionConfig:
+    enabled: bool = _f(True)
+    gamma: float = _f(0.9, min=0.0, max=1.0)
+    cooldown_s: float = _f(5.0, min=0.0)
+    lr0: float = _f(1e-3, min=0.0)
+    lr_cap: float = _f(1e-2, min=0.0)
+    eps: float = _f(1e-6, min=0.0)
+    smoothing: float = _f(0.7, min=0.0, max=1.0)
+    steps: int = _f(20, min=1)
+    holdout_fraction: float = _f(0.25, min=0.05, max=0.9)
+    background: bool = _f(True)
+
+
+@dataclass
+class LinkConfig:
+    connect: str = _f("udpin:0.0.0.0:14550")
+    sysid: int = _f(0, min=0, max=255)
+    compid: int = _f(191, min=1, max=255)
+    stream_hz: float = _f(50.0, min=0.1, max=500.0)
+    heartbeat_timeout_s: float = _f(30.0, min=0.1)
+    stale_s: float = _f(2.0, min=0.1)
+    retry_backoff_s: list[float] = _f([1.0, 30.0])
+
+
+@dataclass
+class GcsConfig:
+    send_hz: float = _f(5.0, min=0.1, max=100.0)
+    extra_output: str = _f("")
+    alert_threshold: float = _f(0.9, min=0.0, max=1.0)
+    alert_after_s: float = _f(2.0, min=0.0)
+    critical_after_failures: int = _f(3, min=1)
+    statustext_min_interval_s: float = _f(2.0, min=0.0)
+
+
+@dataclass
+class PersistConfig:
+    state_dir: str = _f("~/.local/state/mdk-mav")
+    save_every: int = _f(5, min=1)
+    keep: int = _f(3, min=1)
+
+
+@dataclass
+class LogConfig:
+    level: str = _f("info", choices=("debug", "info", "warning", "error"))
+    json: str = _f("auto", choices=("auto", "always", "never"))
+    stats_every_s: float = _f(30.0, min=0.0)
+
+
+@dataclass
+class Config:
+    state: StateConfig = field(default_factory=StateConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    credibility: CredibilityConfig = field(default_factory=CredibilityConfig)
+    evolution: EvolutionConfig = field(default_factory=EvolutionConfig)
+    link: LinkConfig = field(default_factory=LinkConfig)
+    gcs: GcsConfig = field(default_factory=GcsConfig)
+    persist: PersistConfig = field(default_factory=PersistConfig)
+    log: LogConfig = field(default_factory=LogConfig)
+
+    def replace(self, section: str, **changes: Any) -> Config:
+        """A copy with some keys of one section changed (validated like YAML input)."""
+        data = to_dict(self)
+        data[section].update(changes)
+        return from_dict(data)
+
+
+def _check_value(path: str, value: Any, tp: Any, meta: dict) -> Any:
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        errors = []
+        for alt in typing.get_args(tp):
+            try:
+                return _check_value(path, value, alt, meta)
+            except ConfigError as e:
+                errors.append(str(e))
+        raise ConfigError(errors[0] if errors else f"config: {path}: bad value {value!r}")
+    if origin is list:
+        (item_tp,) = typing.get_args(tp)
+        if not isinstance(value, list):
+            raise ConfigError(f"config: {path}: expected a list, got {value!r}")
+        return [_check_value(f"{path}[{i}]", v, item_tp, {}) for i, v in enumerate(value)]
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"config: {path}: expected true/false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"config: {path}: expected an integer, got {value!r}")
+    elif tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"config: {path}: expected a number, got {value!r}")
+        value = float(value)
+        if value != value or value in (float("inf"), float("-inf")):
+            raise ConfigError(f"config: {path}: expected a finite number, got {value!r}")
+    elif tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"config: {path}: expected a string, got {value!r}")
+    if "choices" in meta and value not in meta["choices"]:
+        raise ConfigError(f"config: {path}: {value!r} is not one of {', '.join(map(str, meta['choices']))}")
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        if "min" in meta and value < meta["min"]:
+            raise ConfigError(f"config: {path}: {value} is below the minimum {meta['min']}")
+        if "max" in meta and value > meta["max"]:
+            raise ConfigError(f"config: {path}: {value} is above the maximum {meta['max']}")
+    return value
+
+
+def _build_section(name: str, cls: type, data: Any) -> Any:
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"config: {name}: expected a mapping of keys, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ConfigError(f"config: {name}.{unknown[0]}: unknown key (known: {', '.join(fields)})")
+    kwargs = {k: _check_value(f"{name}.{k}", v, hints[k], dict(fields[k].metadata)) for k, v in data.items()}
+    obj = cls(**kwargs)
+    _cross_check(name, obj)
+    return obj
+
+
+def _cross_check(name: str, obj: Any) -> None:
+    if isinstance(obj, StateConfig):
+        if isinstance(obj.rate_hz, str) and obj.rate_hz != "auto":
+            raise ConfigError(f"config: {name}.rate_hz: expected a number or 'auto', got {obj.rate_hz!r}")
+        if isinstance(obj.rate_hz, float) and not (0.1 <= obj.rate_hz <= 1000):
+            raise ConfigError(f"config: {name}.rate_hz: {obj.rate_hz} is outside 0.1..1000 Hz")
+        if len(obj.motor_channels) != 4 or any(not 1 <= c <= 16 for c in obj.motor_channels):
+            raise ConfigError(f"config: {name}.motor_channels: need 4 servo channel numbers in 1..16")
+        if obj.pwm_max <= obj.pwm_min:
+            raise ConfigError(f"config: {name}.pwm_max: must be greater than pwm_min")
+    if isinstance(obj, ModelConfig):
+        if not obj.taus or len(obj.taus) != len(obj.lengths):
+            raise ConfigError(f"config: {name}.lengths: need one length per tau ({len(obj.taus)} taus)")
+        if any(t < 1 for t in obj.taus) or any(n < 1 for n in obj.lengths):
+            raise ConfigError(f"config: {name}.taus: delays and lengths must be >= 1")
+    if isinstance(obj, TrainConfig) and len(obj.loss_weights) != 3:
+        raise ConfigError(f"config: {name}.loss_weights: need 3 weights (reconstruction, linearity, prediction)")
+    if isinstance(obj, CredibilityConfig) and isinstance(obj.error_scale, str) and obj.error_scale != "model":
+        raise ConfigError(f"config: {name}.error_scale: expected a number or 'model', got {obj.error_scale!r}")
+    if isinstance(obj, LinkConfig) and len(obj.retry_backoff_s) != 2:
+        raise ConfigError(f"config: {name}.retry_backoff_s: need [first, max] seconds")
+
+
+def from_dict(data: Any) -> Config:
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError("config: top level must be a mapping of sections")
+    sections = {f.name: f for f in dataclasses.fields(Config)}
+    unknown = sorted(set(data) - set(sections))
+    if unknown:
+        raise ConfigError(f"config: {unknown[0]}: unknown section (known: {', '.join(sections)})")
+    hints = typing.get_type_hints(Config)
+    return Config(**{k: _build_section(k, hints[k], data.get(k)) for k in sections})
+
+
+def to_dict(cfg: Config) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def load(path: str | Path | None) -> Config:
+    """Load and validate a YAML config; ``None`` gives the defaults."""
+    if path is None:
+        return Config()
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as e:
+        raise ConfigError(f"config: cannot read {p}: {e.strerror or e}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" (line {mark.line + 1})" if mark is not None else ""
+        raise ConfigError(f"config: {p} is not valid YAML{where}") from None
+    return from_dict(data)
