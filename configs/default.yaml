@@ -1,0 +1,80 @@
+# mdk-mav configuration. Every key is optional; a missing key takes the value shown here.
+# Validated once at start: an unknown key or a bad value is a one-line error naming it.
+
+state:                      # state assembly: MAVLink messages -> 10-D samples on a fixed-rate grid
+  rate_hz: auto             # grid rate in Hz, or "auto" = median rate of the slowest of the three streams
+  max_rate_hz: 50.0         # cap for "auto"
+  max_staleness_s: 0.5      # a field older than this is stale; a grid point with a stale field is dropped
+  gap_s: 1.0                # no usable sample for this long -> new segment (never interpolated across)
+  motor_channels: [1, 2, 3, 4]   # SERVO_OUTPUT_RAW servoN_raw used as motors m1..m4
+  pwm_min: 1000.0           # PWM that maps to motor 0.0
+  pwm_max: 2000.0           # PWM that maps to motor 1.0
+  position_source: auto     # auto | local (LOCAL_POSITION_NED) | global (GLOBAL_POSITION_INT, flat-earth NED)
+  sysid: 0                  # vehicle to lock onto in a log; 0 = first autopilot seen
+
+model:                      # the twin's model (used by `train`; a checkpoint carries its own copy)
+  kind: mdk                 # mdk | koopman | lstm | gru | bilstm | bigru | dmdc | persistence | constvel
+  formulation: relative     # relative (increments, pose relative to the current sample) | absolute (paper)
+  taus: [1, 5, 20]          # delay tau_i of each embedding layer, in samples
+  lengths: [4, 4, 4]        # embedding length N_i of each layer
+  latent: 64                # Koopman latent size per layer
+  hidden: 64                # encoder/decoder hidden width
+  dropout: 0.2              # paper Table 1
+  fusion: softmax           # softmax (w_i >= 0, sum 1) | free (unconstrained w_i) | concat (192-wide decoder input)
+  rnn_window: 20            # past samples seen by the LSTM/GRU baselines
+
+train:
+  epochs: 30
+  batch_size: 32            # paper Table 1
+  lr: 0.001                 # paper Table 1 (Adam)
+  val_fraction: 0.15        # last fraction of each flight (by time) held out for validation
+  patience: 5               # early stopping on validation loss
+  seed: 0
+  loss_weights: [0.3333333, 0.3333333, 0.3333333]   # reconstruction, linearity, one-step prediction
+  threads: 0                # torch threads; 0 = torch default
+
+credibility:
+  window: 80                # N samples in the rolling window
+  alpha: 0.5                # C = alpha (1 - Error) + (1 - alpha) S
+  channels: pose            # pose (x y z roll pitch yaw) | all (10 channels)
+  error_scale: model        # Error is divided by this; "model" = the twin's validation error level
+  min_motion: 0.001         # floor on the window's mean ||dy|| (normalized) so S stays meaningful in hover
+
+evolution:
+  enabled: true
+  gamma: 0.9                # fine-tune when C < gamma
+  cooldown_s: 5.0           # at most one trigger per cooldown
+  lr0: 0.001                # eta = lr0 * gamma / (C + eps), capped at lr_cap
+  lr_cap: 0.01
+  eps: 0.000001
+  smoothing: 0.7            # lambda: theta = lambda theta_new + (1 - lambda) theta_old
+  steps: 20                 # Adam steps per fine-tune
+  holdout_fraction: 0.25    # newest part of the window held out to accept or roll back new weights
+  background: true          # fine-tune in a worker thread (live); replay may run it inline
+
+link:                       # live MAVLink link (`mdk-mav run`)
+  connect: "udpin:0.0.0.0:14550"   # pymavlink URL: udpin:, udpout:, tcp:, /dev/ttyX,baud
+  sysid: 0                  # vehicle sysid to follow; 0 = first autopilot heartbeat seen
+  compid: 191               # our component id (MAV_COMP_ID_ONBOARD_COMPUTER)
+  stream_hz: 50.0           # requested rate of ATTITUDE, LOCAL_POSITION_NED, SERVO_OUTPUT_RAW
+  heartbeat_timeout_s: 30.0 # wait this long for the autopilot heartbeat before retrying
+  stale_s: 2.0              # no telemetry for this long -> link 'stale'
+  retry_backoff_s: [1.0, 30.0]     # reconnect backoff: first, max seconds
+
+gcs:                        # what the GCS sees
+  send_hz: 5.0              # NAMED_VALUE_FLOAT rate
+  extra_output: ""          # optional second output, e.g. "udpout:127.0.0.1:14551"
+  alert_threshold: 0.9      # WARNING when C stays below this ...
+  alert_after_s: 2.0        # ... for this long
+  critical_after_failures: 3      # CRITICAL after this many evolutions in a row that fail to recover C
+  statustext_min_interval_s: 2.0  # at most one STATUSTEXT per kind per interval
+
+persist:
+  state_dir: "~/.local/state/mdk-mav"   # evolved checkpoints live here
+  save_every: 5             # save the evolved model every K accepted evolutions (and on SIGTERM)
+  keep: 3                   # evolved checkpoints kept
+
+log:
+  level: info               # debug | info | warning | error
+  json: auto                # auto (JSON when not a TTY) | always | never
+  stats_every_s: 30.0       # periodic stats line
