@@ -1,0 +1,13 @@
+#!/usr/bin/env bash
+# Fresh machine -> working .venv with mdk-mav and everything its tests need.
+# torch is pinned first on purpose: 2.13.0 is the CPU wheel; a looser request would pull a multi-GB CUDA build.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python3}
+if [ ! -x .venv/bin/python ]; then
+  "$PY" -m venv .venv
+fi
+.venv/bin/python -m pip install -q --upgrade pip >/dev/null 2>&1 || true
+.venv/bin/python -m pip install -q torch==2.13.0
+.venv/bin/python -m pip install -q -e '.[dev,sim,gcs]'
+.venv/bin/python -c "import mdk_mav, torch, pymavlink; print('mdk-mav ready: torch', torch.__version__)"
