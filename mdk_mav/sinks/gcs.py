@@ -1,0 +1,189 @@
+"""What the GCS sees: NAMED_VALUE_FLOAT telemetry of the twin and rate-limited STATUSTEXT alerts.
+
+``TwinMessages`` only builds pymavlink messages (no I/O) so the live daemon and the annotated-tlog writer
+share one encoding. ``AlertPolicy`` is a pure state machine over (time, C, evolution events) that returns
+``(severity, text)`` pairs; the caller turns them into STATUSTEXTs with ``TwinMessages.statustext``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+# Real MAV_SEVERITY values (common.xml), re-exported so callers need not import a dialect.
+EMERGENCY = mavlink2.MAV_SEVERITY_EMERGENCY
+ALERT = mavlink2.MAV_SEVERITY_ALERT
+CRITICAL = mavlink2.MAV_SEVERITY_CRITICAL
+ERROR = mavlink2.MAV_SEVERITY_ERROR
+WARNING = mavlink2.MAV_SEVERITY_WARNING
+NOTICE = mavlink2.MAV_SEVERITY_NOTICE
+INFO = mavlink2.MAV_SEVERITY_INFO
+DEBUG = mavlink2.MAV_SEVERITY_DEBUG
+
+PREFIX = "MDK: "
+STATUSTEXT_LEN = 50  # bytes in STATUSTEXT.text (MAVLink 1 and 2 without chunking)
+NAME_LEN = 10  # bytes in NAMED_VALUE_FLOAT.name
+
+# Names as they appear in the GCS (Mission Planner shows them as MAV_<name>).
+CRED = "MDK_CRED"
+ERR = "MDK_ERR"
+SEQ = "MDK_SEQ"
+EVO = "MDK_EVO"
+LAT = "MDK_LAT"
+NAMES = (CRED, ERR, SEQ, EVO, LAT)
+
+
+def clip_text(text: str, limit: int = STATUSTEXT_LEN) -> bytes:
+    """UTF-8 bytes of ``text`` cut to ``limit`` without splitting a multi-byte character."""
+    raw = text.encode("utf-8", errors="replace")
+    if len(raw) <= limit:
+        return raw
+    return raw[:limit].decode("utf-8", errors="ignore").encode("utf-8")
+
+
+def boot_ms(uptime_s: float) -> int:
+    """time_boot_ms field (uint32) from the daemon's uptime, wrapping like an autopilot clock would."""
+    return int(max(uptime_s, 0.0) * 1000.0) & 0xFFFFFFFF
+
+
+class TwinMessages:
+    """Builds the twin's MAVLink messages from (sysid, compid); the caller sends them."""
+
+    def __init__(self, mav, sysid: int, compid: int = 191):
+        # Packing uses the MAVLink instance's source ids, so they are set here once: every message
+        # the daemon emits must appear to come from the vehicle's system, component 191.
+        self.mav = mav
+        self.sysid = int(sysid)
+        self.compid = int(compid)
+        mav.srcSystem = self.sysid
+        mav.srcComponent = self.compid
+
+    def named_values(self, time_boot_ms: int, cred, err, seq, evo, lat_ms) -> list:
+        """One NAMED_VALUE_FLOAT per finite value; an undefined value (window not full yet) is left out
+        rather than sent as NaN, which several GCS charts cannot draw."""
+        out = []
+        for name, value in zip(NAMES, (cred, err, seq, evo, lat_ms), strict=True):
+            if value is None:
+                continue
+            v = float(value)
+            if not math.isfinite(v):
+                continue
+            out.append(self.mav.named_value_float_encode(int(time_boot_ms) & 0xFFFFFFFF, name.encode(), v))
+        return out
+
+    def statustext(self, severity: int, text: str):
+        return self.mav.statustext_encode(int(severity), clip_text(PREFIX + text))
+
+    def pack(self, msg) -> bytes:
+        """Wire bytes of ``msg`` with this sender's ids (the instance's sequence number advances)."""
+        return msg.pack(self.mav)
+
+
+@dataclass
+class _Kind:
+    last_sent: float = -math.inf
+
+
+@dataclass
+class AlertPolicy:
+    """Decides which STATUSTEXTs to send.
+
+    - NOTICE on start, when the link goes stale and when it recovers;
+    - WARNING once per episode in which C stays below ``alert_threshold`` for ``alert_after_s``;
+    - INFO when C comes back above the threshold after a WARNING (text says whether an accepted
+      evolution preceded it);
+    - CRITICAL once per episode when ``critical_after_failures`` evolutions in a row fail to bring C back:
+      a rolled-back evolution fails at once, an accepted one fails when another evolution event arrives
+      while C is still below.
+    Every kind is rate-limited to one per ``statustext_min_interval_s``; a WARNING/CRITICAL held back by
+    the limit is sent later if its condition still holds.
+    """
+
+    gcs_cfg: object
+    _kinds: dict = field(default_factory=dict)
+    _below_since: float | None = None
+    _warned: bool = False
+    _critical_sent: bool = False
+    _failures: int = 0
+    _pending_accepted: bool = False
+    _evolved_since_warning: bool = False
+
+    @property
+    def threshold(self) -> float:
+        return float(self.gcs_cfg.alert_threshold)
+
+    def _emit(self, kind: str, t: float, severity: int, text: str) -> list[tuple[int, str]]:
+        k = self._kinds.setdefault(kind, _Kind())
+        if t - k.last_sent < float(self.gcs_cfg.statustext_min_interval_s):
+            return []
+        k.last_sent = t
+        return [(severity, text)]
+
+    def on_start(self, t: float) -> list[tuple[int, str]]:
+        return self._emit("start", t, NOTICE, "twin started")
+
+    def on_link(self, t: float, state: str) -> list[tuple[int, str]]:
+        if state == "stale":
+            return self._emit("stale", t, NOTICE, "telemetry stale, twin paused")
+        if state == "recovered":
+            return self._emit("recovered", t, NOTICE, "telemetry back, twin resumed")
+        raise ValueError(f"unknown link state {state!r}")
+
+    @property
+    def failures(self) -> int:
+        return self._failures
+
+    def update(self, t: float, C, evolution_event: str | None = None) -> list[tuple[int, str]]:
+        out: list[tuple[int, str]] = []
+        below = C is not None and math.isfinite(float(C)) and float(C) < self.threshold
+        undefined = C is None or not math.isfinite(float(C))
+
+        if evolution_event is not None:
+            if evolution_event not in ("accepted", "rolled_back"):
+                raise ValueError(f"unknown evolution event {evolution_event!r}")
+            if below:
+                if self._pending_accepted:
+                    self._failures += 1  # the previous accepted evolution did not bring C back
+                    self._pending_accepted = False
+                if evolution_event == "rolled_back":
+                    self._failures += 1
+                else:
+                    self._pending_accepted = True
+            if evolution_event == "accepted":
+                self._evolved_since_warning = True
+
+        if undefined:
+            return out  # window not full (start, after a gap): no verdict either way
+
+        if below:
+            if self._below_since is None:
+                self._below_since = t
+            if not self._warned and t - self._below_since >= float(self.gcs_cfg.alert_after_s):
+                sent = self._emit("warning", t, WARNING, f"credibility low C={float(C):.2f}")
+                if sent:
+                    self._warned = True
+                    self._evolved_since_warning = False
+                    out += sent
+            if not self._critical_sent and self._failures >= int(self.gcs_cfg.critical_after_failures):
+                text = f"{self._failures} evolutions failed C={float(C):.2f}"
+                sent = self._emit("critical", t, CRITICAL, text)
+                if sent:
+                    self._critical_sent = True
+                    out += sent
+        else:
+            if self._warned:
+                how = "evolved, C back" if self._evolved_since_warning else "C back"
+                out += self._emit("info", t, INFO, f"{how} {float(C):.2f}")
+            self._below_since = None
+            self._warned = False
+            self._critical_sent = False
+            self._failures = 0
+            self._pending_accepted = False
+            self._evolved_since_warning = False
+        return out
+
+    def reset_episode(self) -> None:
+        """After a telemetry gap: the below-threshold clock restarts (a gap is not time below)."""
+        self._below_since = None
