@@ -83,6 +83,11 @@ class CredibilityConfig:
     channels: str = _f("pose", choices=("pose", "all"))
     error_scale: float | str = _f("model")  # "model" = the twin's validation error level stored with it
     min_motion: float = _f(1e-3, min=0.0)
+    error_k: float = _f(10.0, min=1e-6)  # error_scale "model" = error_k * mean validation ||y - y_hat||
+    seq_scale: float | str = _f("model")  # S = 1 - R / seq_scale; "model" = seq_k * validation R level
+    seq_k: float = _f(10.0, min=1e-6)
+    # dy_hat(t) = y_hat(t) - y(t-1) ("increment") or y_hat(t) - y_hat(t-1) ("trend")
+    seq_mode: str = _f("increment", choices=("increment", "trend"))
 
 
 @dataclass
@@ -229,6 +234,8 @@ def _cross_check(name: str, obj: Any) -> None:
         raise ConfigError(f"config: {name}.loss_weights: need 3 weights (reconstruction, linearity, prediction)")
     if isinstance(obj, CredibilityConfig) and isinstance(obj.error_scale, str) and obj.error_scale != "model":
         raise ConfigError(f"config: {name}.error_scale: expected a number or 'model', got {obj.error_scale!r}")
+    if isinstance(obj, CredibilityConfig) and isinstance(obj.seq_scale, str) and obj.seq_scale != "model":
+        raise ConfigError(f"config: {name}.seq_scale: expected a number or 'model', got {obj.seq_scale!r}")
     if isinstance(obj, LinkConfig) and len(obj.retry_backoff_s) != 2:
         raise ConfigError(f"config: {name}.retry_backoff_s: need [first, max] seconds")
 

@@ -1,0 +1,308 @@
+"""Model credibility C(t) (paper section 3.2): prediction error and sequence consistency over a window.
+
+All quantities are in the model's normalized units (z-scores): only differences of states enter
+(y - y_hat, y(t) - y(t-1)), so normalizing reduces to dividing each channel by its stored std.
+
+    Error(t) = 1/N  sum_{i<N}   ||y(t-i) - y_hat(t-i)||
+    R(t)     = sum_{i<N-1} ||dy(t-i) - dy_hat(t-i)||  /  max(sum_{i<N-1} ||dy(t-i)||, (N-1) * min_motion)
+    S(t)     = clip(1 - R(t) / seq_scale, 0, 1)
+    C(t)     = clip(alpha * (1 - min(1, Error(t) / error_scale)) + (1 - alpha) * S(t), 0, 1)
+
+with dy(t) = y(t) - y(t-1). The paper's dy_hat is ambiguous; the default ("increment") is the increment a
+one-step predictor actually claims, dy_hat(t) = y_hat(t) - y(t-1), so that R is the window's error
+relative to the motion (R = 1 for a persistence forecast, 0 for a perfect one). "trend" is the literal
+reading dy_hat(t) = y_hat(t) - y_hat(t-1), blind to a constant bias. A ratio of sums instead of the
+paper's mean of ratios keeps S finite and meaningful in hover (dy ~ 0 at single samples).
+
+Raw normalized errors of a good twin (0.05 - 0.6) would put C below any useful gamma all the time, so
+both terms are scaled by the twin's own error level on its validation flights (``scales_from_model``):
+error_scale = error_k * mean val ||y - y_hat|| and seq_scale = seq_k * (mean val ||y - y_hat|| / mean
+val ||dy||). docs/CREDIBILITY.md has the calibration.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from mdk_mav.errors import CheckpointError, ConfigError
+
+POSE_CHANNELS = (4, 5, 6, 7, 8, 9)
+ALL_CHANNELS = tuple(range(10))
+SEQ_MODES = ("increment", "trend")
+
+
+def channel_indices(channels: str) -> tuple[int, ...]:
+    if channels == "pose":
+        return POSE_CHANNELS
+    if channels == "all":
+        return ALL_CHANNELS
+    raise ConfigError(f"config: credibility.channels: {channels!r} is not one of pose, all")
+
+
+# ---------------------------------------------------------------------------------------------- pure maths
+
+
+def prediction_error(y: np.ndarray, y_hat: np.ndarray) -> float:
+    """Mean Euclidean norm of y - y_hat over the rows of a window (N, d), normalized units."""
+    y = np.atleast_2d(np.asarray(y, dtype=float))
+    y_hat = np.atleast_2d(np.asarray(y_hat, dtype=float))
+    return float(np.mean(np.linalg.norm(y - y_hat, axis=1)))
+
+
+def consistency_ratio(
+    y: np.ndarray, y_hat: np.ndarray, *, mode: str = "increment", min_motion: float = 1e-3
+) -> float:
+    """R = sum ||dy - dy_hat|| / max(sum ||dy||, (N-1) min_motion) over the N-1 increments of a window."""
+    y = np.atleast_2d(np.asarray(y, dtype=float))
+    y_hat = np.atleast_2d(np.asarray(y_hat, dtype=float))
+    if len(y) < 2:
+        raise ValueError("sequence consistency needs at least 2 samples")
+    dy = np.diff(y, axis=0)
+    if mode == "increment":
+        dy_hat = y_hat[1:] - y[:-1]
+    elif mode == "trend":
+        dy_hat = np.diff(y_hat, axis=0)
+    else:
+        raise ValueError(f"unknown consistency mode {mode!r}")
+    num = float(np.sum(np.linalg.norm(dy - dy_hat, axis=1)))
+    den = float(np.sum(np.linalg.norm(dy, axis=1)))
+    return num / max(den, (len(y) - 1) * min_motion, 1e-12)
+
+
+def sequence_consistency(
+    y: np.ndarray,
+    y_hat: np.ndarray,
+    *,
+    mode: str = "increment",
+    min_motion: float = 1e-3,
+    scale: float = 1.0,
+) -> float:
+    """S = clip(1 - R / scale, 0, 1); scale = 1 is the unscaled paper form (with the hover guard)."""
+    return seq_from_ratio(consistency_ratio(y, y_hat, mode=mode, min_motion=min_motion), scale)
+
+
+def seq_from_ratio(ratio: float, scale: float = 1.0) -> float:
+    return min(1.0, max(0.0, 1.0 - ratio / scale))
+
+
+def credibility(error: float, seq: float, alpha: float, error_scale: float = 1.0) -> float:
+    """C = alpha (1 - min(1, Error / error_scale)) + (1 - alpha) S, clipped to [0, 1]."""
+    e = min(1.0, max(0.0, error / error_scale))
+    s = min(1.0, max(0.0, seq))
+    return min(1.0, max(0.0, alpha * (1.0 - e) + (1.0 - alpha) * s))
+
+
+# --------------------------------------------------------------------------------------- model-derived scales
+
+
+def inverse_std(model: Any) -> np.ndarray:
+    """Per-channel 1/std of the model's z-scores, read back through ``model.normalize``.
+
+    The z-score is affine per channel, so normalize(1) - normalize(0) is 1/std; a third point checks that
+    the model's normalization really is affine (otherwise differences would not be meaningful).
+    """
+    z0 = np.asarray(model.normalize(np.zeros((1, 10))), dtype=float)[0]
+    z1 = np.asarray(model.normalize(np.ones((1, 10))), dtype=float)[0]
+    z3 = np.asarray(model.normalize(np.full((1, 10), 3.0)), dtype=float)[0]
+    inv = z1 - z0
+    if not (np.all(np.isfinite(inv)) and np.allclose(z3 - z0, 3 * inv, rtol=1e-5, atol=1e-9)):
+        raise CheckpointError(
+            "model: normalize() is not a per-channel affine z-score; cannot score credibility"
+        )
+    return inv
+
+
+def _level(meta: dict, key: str, channels: str) -> float | None:
+    """meta[key][channels]["mean"] as a positive float, or None."""
+    try:
+        v = float(meta[key][channels]["mean"])
+    except (KeyError, TypeError, ValueError):
+        return None
+    return v if math.isfinite(v) and v > 0 else None
+
+
+def error_levels(meta: dict, channels: str) -> tuple[float, float]:
+    """(mean val ||y - y_hat||, mean val ||dy||) in normalized units from a model's meta.
+
+    Accepts meta["val_error"][ch] with the ||dy|| statistics either under meta["val_error"]["dy"][ch] or
+    meta["val_dy"][ch] (both spellings of "the same for ||dy||").
+    """
+    err = _level(meta, "val_error", channels)
+    dy = _level(meta.get("val_error", {}) if isinstance(meta.get("val_error"), dict) else {}, "dy", channels)
+    if dy is None:
+        dy = _level(meta, "val_dy", channels)
+    if err is None or dy is None:
+        raise CheckpointError(
+            f"model: meta has no validation error level for channels {channels!r} "
+            "(meta['val_error']); set credibility.error_scale / seq_scale to numbers or retrain"
+        )
+    return err, dy
+
+
+def scales_from_model(model: Any, ccfg: Any) -> dict:
+    """Everything a CredibilityMeter needs from a model and the credibility config section."""
+    channels = channel_indices(ccfg.channels)
+    inv = inverse_std(model)[list(channels)]
+    need_model = ccfg.error_scale == "model" or ccfg.seq_scale == "model"
+    err_lvl = dy_lvl = None
+    if need_model:
+        err_lvl, dy_lvl = error_levels(getattr(model, "meta", {}) or {}, ccfg.channels)
+    if ccfg.error_scale == "model":
+        error_scale = ccfg.error_k * err_lvl
+    else:
+        error_scale = float(ccfg.error_scale)
+    if ccfg.seq_scale == "model":
+        ratio_lvl = err_lvl / max(dy_lvl, ccfg.min_motion, 1e-12)
+        seq_scale = ccfg.seq_k * ratio_lvl
+    else:
+        seq_scale = float(ccfg.seq_scale)
+    if not (error_scale > 0 and seq_scale > 0):
+        raise ConfigError("config: credibility.error_scale / seq_scale: must be positive")
+    return {
+        "window": ccfg.window,
+        "alpha": ccfg.alpha,
+        "error_scale": error_scale,
+        "seq_scale": seq_scale,
+        "channels": channels,
+        "inv_std": inv,
+        "min_motion": ccfg.min_motion,
+        "mode": ccfg.seq_mode,
+    }
+
+
+# ------------------------------------------------------------------------------------------ streaming meter
+
+
+class CredibilityMeter:
+    """Rolling-window credibility, O(1) per update (ring buffers + running sums).
+
+    ``update(y, y_hat)`` takes one sample and the prediction that was made for it, both (10,) in physical
+    units (or already channel-selected and normalized when ``channels=None, inv_std=None``). It returns
+    ``(C, Error, S)`` - Error raw in normalized units, S scaled - or ``None`` while the window holds fewer
+    than 2 samples (S needs one increment). Before the window is full the averages run over the samples
+    seen so far; ``full`` says whether N samples are in.
+    """
+
+    def __init__(
+        self,
+        window: int = 80,
+        alpha: float = 0.5,
+        error_scale: float = 1.0,
+        seq_scale: float = 1.0,
+        channels: tuple[int, ...] | None = POSE_CHANNELS,
+        inv_std: np.ndarray | None = None,
+        min_motion: float = 1e-3,
+        mode: str = "increment",
+    ) -> None:
+        if window < 2:
+            raise ValueError("credibility window must be >= 2")
+        if mode not in SEQ_MODES:
+            raise ValueError(f"unknown consistency mode {mode!r}")
+        self.window = int(window)
+        self.alpha = float(alpha)
+        self.error_scale = float(error_scale)
+        self.seq_scale = float(seq_scale)
+        self.channels = None if channels is None else np.asarray(channels, dtype=int)
+        self.inv_std = None if inv_std is None else np.asarray(inv_std, dtype=float)
+        self.min_motion = float(min_motion)
+        self.mode = mode
+        self._e = np.zeros(self.window)  # ||y - y_hat|| of the last N samples
+        self._num = np.zeros(self.window)  # ||dy - dy_hat|| of the increments (slot of the later sample)
+        self._den = np.zeros(self.window)  # ||dy||
+        self._has_pair = np.zeros(self.window, dtype=bool)
+        self.reset()
+
+    def reset(self) -> None:
+        self._e[:] = 0.0
+        self._num[:] = 0.0
+        self._den[:] = 0.0
+        self._has_pair[:] = False
+        self._i = 0  # next slot
+        self._count = 0  # samples in the window
+        self._pushes = 0
+        self._sum_e = self._sum_num = self._sum_den = 0.0
+        self._n_pairs = 0
+        self._prev_y: np.ndarray | None = None
+        self._prev_yh: np.ndarray | None = None
+        self.last: tuple[float, float, float] | None = None
+        self.last_ratio: float | None = None
+
+    @property
+    def count(self) -> int:
+        return self._count
+
+    @property
+    def full(self) -> bool:
+        return self._count >= self.window
+
+    def _prep(self, v: np.ndarray) -> np.ndarray:
+        v = np.asarray(v, dtype=float)
+        if self.channels is not None:
+            v = v[self.channels]
+        if self.inv_std is not None:
+            v = v * self.inv_std
+        return v
+
+    def update(self, y: np.ndarray, y_hat: np.ndarray) -> tuple[float, float, float] | None:
+        y = self._prep(y)
+        yh = self._prep(y_hat)
+        e = float(np.linalg.norm(y - yh))
+        slot = self._i
+        # the slot's old content leaves the window (only once the ring is full)
+        if self._count >= self.window:
+            self._sum_e -= self._e[slot]
+            if self._has_pair[slot]:
+                self._sum_num -= self._num[slot]
+                self._sum_den -= self._den[slot]
+                self._n_pairs -= 1
+        else:
+            self._count += 1
+        self._e[slot] = e
+        self._sum_e += e
+        if self._prev_y is not None:
+            dy = y - self._prev_y
+            if self.mode == "increment":
+                num = e  # dy - (y_hat - y_prev) = y - y_hat
+            else:
+                num = float(np.linalg.norm(dy - (yh - self._prev_yh)))
+            den = float(np.linalg.norm(dy))
+            self._num[slot], self._den[slot], self._has_pair[slot] = num, den, True
+            self._sum_num += num
+            self._sum_den += den
+            self._n_pairs += 1
+        else:
+            self._num[slot] = self._den[slot] = 0.0
+            self._has_pair[slot] = False
+        # The oldest sample's increment reaches outside the window: drop it so N samples give N-1 pairs.
+        if self._count >= self.window:
+            old = (slot + 1) % self.window
+            if self._has_pair[old]:
+                self._sum_num -= self._num[old]
+                self._sum_den -= self._den[old]
+                self._n_pairs -= 1
+                self._has_pair[old] = False
+                self._num[old] = self._den[old] = 0.0
+        self._prev_y, self._prev_yh = y, yh
+        self._i = (slot + 1) % self.window
+        self._pushes += 1
+        if self._pushes % self.window == 0:  # re-sum exactly now and then: running sums drift
+            self._sum_e = float(self._e[: self._count].sum())
+            self._sum_num = float(self._num[self._has_pair].sum())
+            self._sum_den = float(self._den[self._has_pair].sum())
+        if self._count < 2 or self._n_pairs < 1:
+            self.last = None
+            return None
+        err = max(0.0, self._sum_e) / self._count
+        ratio = max(0.0, self._sum_num) / max(self._sum_den, self._n_pairs * self.min_motion, 1e-12)
+        s = seq_from_ratio(ratio, self.seq_scale)
+        c = credibility(err, s, self.alpha, self.error_scale)
+        self.last_ratio = ratio
+        self.last = (c, err, s)
+        return self.last
+
+    @classmethod
+    def from_model(cls, model: Any, ccfg: Any) -> CredibilityMeter:
+        return cls(**scales_from_model(model, ccfg))
