@@ -1,0 +1,105 @@
+"""Pure feature transforms shared by every forecaster: delay embedding, yaw wrapping, heading frame.
+
+State layout (mdk_mav.STATE_FIELDS): 0..3 motors, 4..6 x y z (NED, m), 7 roll, 8 pitch, 9 yaw (rad).
+
+The "relative" formulation rests on a symmetry of multirotor flight: the dynamics do not depend on
+where the vehicle is (translation in x y z) nor on which way it faces (rotation about the down axis).
+So a window is re-expressed relative to its newest sample: positions minus the current position, the
+horizontal part rotated into the current heading frame, yaw minus the current yaw (wrapped, so a 2 pi
+jump in the telemetry never looks like a huge error). Roll, pitch and motors are already invariant.
+
+Heading frame: yaw psi is measured from north towards east about the down axis, so a displacement
+(dn, de) in NED becomes (forward, right) = (cos psi dn + sin psi de, -sin psi dn + cos psi de).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+X, Y, Z, ROLL, PITCH, YAW = 4, 5, 6, 7, 8, 9
+
+
+def history_for(taus: list[int], lengths: list[int]) -> int:
+    """Past samples a set of delay embeddings needs: the longest span (N-1) tau, plus the current one."""
+    return max((n - 1) * t for t, n in zip(taus, lengths, strict=True)) + 1
+
+
+def embed_lags(tau: int, n: int) -> list[int]:
+    """Lags (samples back from the current one) of a delay embedding, newest first: 0, tau, .., (N-1) tau."""
+    return [j * tau for j in range(n)]
+
+
+def delay_embed(X: np.ndarray, tau: int, n: int) -> np.ndarray:
+    """Time-delay embedding (paper eq. 1): row k = [x_k, x_{k-tau}, .., x_{k-(N-1)tau}] flattened.
+
+    X (T, d) -> (T, N*d); rows k < (N-1) tau lack their past and are NaN.
+    """
+    X = np.asarray(X, dtype=np.float64)
+    T, d = X.shape
+    out = np.full((T, n * d), np.nan)
+    span = (n - 1) * tau
+    for j, lag in enumerate(embed_lags(tau, n)):
+        out[span:, j * d : (j + 1) * d] = X[span - lag : T - lag]
+    return out
+
+
+def window_embed(W: torch.Tensor, tau: int, n: int) -> torch.Tensor:
+    """The same embedding taken from windows W (B, T, d) whose last row is the current sample -> (B, N*d)."""
+    T = W.shape[1]
+    idx = [T - 1 - lag for lag in embed_lags(tau, n)]
+    return W[:, idx, :].reshape(W.shape[0], -1)
+
+
+def wrap_angle(a):
+    """Angle(s) mapped to (-pi, pi]; works on floats, numpy arrays and tensors."""
+    if isinstance(a, torch.Tensor):
+        return torch.atan2(torch.sin(a), torch.cos(a))
+    return np.arctan2(np.sin(a), np.cos(a))
+
+
+def to_heading(dn: torch.Tensor, de: torch.Tensor, yaw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """NED horizontal displacement -> (forward, right) in the frame of heading ``yaw``."""
+    c, s = torch.cos(yaw), torch.sin(yaw)
+    return c * dn + s * de, -s * dn + c * de
+
+
+def from_heading(fwd: torch.Tensor, right: torch.Tensor, yaw: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """Inverse of :func:`to_heading`."""
+    c, s = torch.cos(yaw), torch.sin(yaw)
+    return c * fwd - s * right, s * fwd + c * right
+
+
+def relative_window(W: torch.Tensor, heading: bool = True) -> torch.Tensor:
+    """Window W (B, T, 10) re-expressed relative to its last row (see module docstring)."""
+    cur = W[:, -1:, :]
+    R = W.clone()
+    R[..., X : Z + 1] = W[..., X : Z + 1] - cur[..., X : Z + 1]
+    R[..., YAW] = wrap_angle(W[..., YAW] - cur[..., YAW])
+    if heading:
+        R[..., X], R[..., Y] = to_heading(R[..., X], R[..., Y], cur[..., YAW])
+    return R
+
+
+def increment(x_cur: torch.Tensor, x_next: torch.Tensor, heading: bool = True) -> torch.Tensor:
+    """Step x_cur -> x_next (B, 10) as an increment in the frame of x_cur (yaw change wrapped)."""
+    d = x_next - x_cur
+    d[..., YAW] = wrap_angle(d[..., YAW])
+    if heading:
+        d[..., X], d[..., Y] = to_heading(d[..., X], d[..., Y], x_cur[..., YAW])
+    return d
+
+
+def apply_increment(x_cur: torch.Tensor, d: torch.Tensor, heading: bool = True) -> torch.Tensor:
+    """Inverse of :func:`increment`: the next state from the current one and an increment in its frame."""
+    if heading:
+        dn, de = from_heading(d[..., X], d[..., Y], x_cur[..., YAW])
+        d = torch.cat([d[..., :X], dn[..., None], de[..., None], d[..., Y + 1 :]], dim=-1)
+    return x_cur + d
+
+
+def horizon_samples(seconds: float, rate_hz: float) -> int:
+    """Rollout horizon in samples for a duration at a grid rate (at least one step)."""
+    return max(1, int(math.floor(seconds * rate_hz + 0.5)))
