@@ -1,0 +1,321 @@
+"""Replay outputs that take plain arrays: one-step RMSE (twin and honest baselines), credibility.csv,
+summary.json, report.png and the console table.
+
+Everything here is a small pure function over numpy arrays, so it is tested on hand-built numbers and
+stays independent of how the twin produced them. Arrays follow the project conventions: time ``t`` (n,)
+seconds, states ``Y`` / predictions ``Y_hat`` (n, 10) in STATE_FIELDS order and physical units, with NaN
+rows where there is no prediction (the first ``history`` samples of each segment).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from mdk_mav import POSE, STATE_FIELDS
+
+YAW = STATE_FIELDS.index("yaw")
+POSE_FIELDS = STATE_FIELDS[POSE]
+
+
+# ---- errors and baselines -------------------------------------------------------------------------
+
+
+def residuals(Y_hat: np.ndarray, Y: np.ndarray) -> np.ndarray:
+    """Y_hat - Y, with the yaw residual wrapped to (-pi, pi]: a prediction of 179 deg for a true -179 deg
+    is 2 deg off, not 358 (yaw is unwrapped upstream, but a model may land on another branch)."""
+    R = np.asarray(Y_hat, dtype=np.float64) - np.asarray(Y, dtype=np.float64)
+    R[..., YAW] = np.arctan2(np.sin(R[..., YAW]), np.cos(R[..., YAW]))
+    return R
+
+
+def rmse_per_channel(Y_hat: np.ndarray, Y: np.ndarray, mask: np.ndarray | None = None,
+                     scale: np.ndarray | None = None) -> np.ndarray:
+    """Root mean square one-step error per channel over the rows in ``mask`` (default: rows where both
+    are finite). ``scale`` (10,) divides each channel first (normalized units). All-NaN if no row."""
+    R = residuals(Y_hat, Y)
+    if mask is None:
+        mask = np.isfinite(R).all(axis=1)
+    R = R[np.asarray(mask, dtype=bool)]
+    if scale is not None:
+        R = R / np.asarray(scale, dtype=np.float64)
+    if len(R) == 0:
+        return np.full(R.shape[1], np.nan)
+    return np.sqrt(np.mean(R**2, axis=0))
+
+
+def rmse_overall(per_channel: np.ndarray, channels: slice | Sequence[int] = slice(None)) -> float:
+    """One number from per-channel RMSEs: sqrt of the mean of the squared channel RMSEs (= the RMSE over
+    all scalar residuals of those channels, since every channel has the same rows)."""
+    v = np.asarray(per_channel, dtype=np.float64)[channels]
+    return float(np.sqrt(np.mean(v**2))) if len(v) else float("nan")
+
+
+def persistence_pred(X: np.ndarray) -> np.ndarray:
+    """One-step persistence forecast of one segment: Y[k] = X[k-1]; row 0 NaN."""
+    X = np.asarray(X, dtype=np.float64)
+    Y = np.full_like(X, np.nan)
+    Y[1:] = X[:-1]
+    return Y
+
+
+def constvel_pred(X: np.ndarray) -> np.ndarray:
+    """One-step constant-velocity forecast of one segment: Y[k] = 2 X[k-1] - X[k-2]; rows 0, 1 NaN."""
+    X = np.asarray(X, dtype=np.float64)
+    Y = np.full_like(X, np.nan)
+    Y[2:] = 2.0 * X[1:-1] - X[:-2]
+    return Y
+
+
+def per_segment(fn: Callable[[np.ndarray], np.ndarray], segments: Sequence[np.ndarray]) -> np.ndarray:
+    """Apply a one-segment forecaster to every segment and concatenate (never predicting across a gap)."""
+    if not segments:
+        return np.zeros((0, len(STATE_FIELDS)))
+    return np.concatenate([fn(X) for X in segments])
+
+
+def inverse_std(normalize: Callable[[np.ndarray], np.ndarray], d: int = len(STATE_FIELDS)) -> np.ndarray:
+    """1/std per channel of an affine z-score map, probed at 0 and 1 (the map is (x - mean) / std)."""
+    z0 = np.asarray(normalize(np.zeros((1, d))), dtype=np.float64)[0]
+    z1 = np.asarray(normalize(np.ones((1, d))), dtype=np.float64)[0]
+    return z1 - z0
+
+
+def rmse_block(Y_hat: np.ndarray, Y: np.ndarray, mask: np.ndarray, inv_std: np.ndarray | None) -> dict:
+    """RMSE of one forecaster as it goes into summary.json: physical and normalized, per channel, plus
+    overall normalized numbers for the pose (what credibility scores) and for all ten channels."""
+    phys = rmse_per_channel(Y_hat, Y, mask)
+    out: dict = {"physical": dict(zip(STATE_FIELDS, phys.tolist(), strict=True))}
+    if inv_std is not None:
+        norm = rmse_per_channel(Y_hat, Y, mask, scale=1.0 / np.asarray(inv_std))
+        out["normalized"] = dict(zip(STATE_FIELDS, norm.tolist(), strict=True))
+        out["normalized_pose"] = rmse_overall(norm, POSE)
+        out["normalized_all"] = rmse_overall(norm)
+    return out
+
+
+def common_mask(*preds: np.ndarray) -> np.ndarray:
+    """Rows where every forecaster has a finite prediction: comparisons are made on the same samples."""
+    m = None
+    for P in preds:
+        ok = np.isfinite(np.asarray(P)).all(axis=1)
+        m = ok if m is None else (m & ok)
+    return m
+
+
+# ---- credibility events -----------------------------------------------------------------------------
+
+
+def detection_latency(t: np.ndarray, C: np.ndarray, gamma: float, onset: float | None) -> float | None:
+    """Seconds from the fault onset to the first sample at or after it with C < gamma (None if the twin
+    never flags it, or no onset is known)."""
+    if onset is None:
+        return None
+    t = np.asarray(t, dtype=np.float64)
+    C = np.asarray(C, dtype=np.float64)
+    hit = np.flatnonzero((t >= onset) & np.isfinite(C) & (C < gamma))
+    return float(t[hit[0]] - onset) if len(hit) else None
+
+
+def time_below(t: np.ndarray, C: np.ndarray, gamma: float, dt: float) -> float:
+    """Seconds with C < gamma, each sample standing for one grid step ``dt``."""
+    C = np.asarray(C, dtype=np.float64)
+    return float(np.count_nonzero(np.isfinite(C) & (C < gamma)) * dt)
+
+
+# ---- files ------------------------------------------------------------------------------------------
+
+
+def csv_columns() -> list[str]:
+    cols = ["t", "C", "Error", "S", "triggered", "evolved"]
+    for name in STATE_FIELDS:
+        cols += [f"{name}_pred", f"{name}_true"]
+    return cols
+
+
+def _num(v: float) -> str:
+    # Empty for undefined (pandas and spreadsheets read it as missing); repr keeps full precision.
+    return "" if not math.isfinite(v) else repr(float(v))
+
+
+def write_csv(path: str | Path, t, C, error, seq, triggered, evolved, Y_hat, Y) -> Path:
+    """credibility.csv: one row per sample (time, C, Error, S, event flags, predicted and true state)."""
+    path = Path(path)
+    Y_hat = np.asarray(Y_hat, dtype=np.float64)
+    Y = np.asarray(Y, dtype=np.float64)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(csv_columns())
+        for k in range(len(t)):
+            row = [repr(float(t[k])), _num(C[k]), _num(error[k]), _num(seq[k]),
+                   int(bool(triggered[k])), int(bool(evolved[k]))]
+            for j in range(Y.shape[1]):
+                row += [_num(Y_hat[k, j]), _num(Y[k, j])]
+            w.writerow(row)
+    os.replace(tmp, path)
+    return path
+
+
+def jsonable(obj):
+    """Plain JSON types; non-finite floats become null (JSON has no NaN)."""
+    if isinstance(obj, dict):
+        return {str(k): jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return jsonable(obj.tolist())
+    if isinstance(obj, (np.bool_, bool)):
+        return bool(obj)
+    if isinstance(obj, (np.integer, int)):
+        return int(obj)
+    if isinstance(obj, (np.floating, float)):
+        v = float(obj)
+        return v if math.isfinite(v) else None
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def write_summary(path: str | Path, summary: dict) -> Path:
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(jsonable(summary), indent=2, allow_nan=False) + "\n")
+    os.replace(tmp, path)
+    return path
+
+
+# ---- plot -------------------------------------------------------------------------------------------
+
+
+def _break_gaps(t: np.ndarray, dt: float, *arrays: np.ndarray):
+    """Insert a NaN row where consecutive times are more than 1.5 grid steps apart, so lines are not
+    drawn across telemetry gaps."""
+    t = np.asarray(t, dtype=np.float64)
+    if len(t) < 2:
+        return (t, *arrays)
+    cut = np.flatnonzero(np.diff(t) > 1.5 * dt) + 1
+    out_t = np.insert(t, cut, np.nan)
+    out = [np.insert(np.asarray(a, dtype=np.float64), cut, np.nan, axis=0) for a in arrays]
+    return (out_t, *out)
+
+
+_UNITS = {"x": "m", "y": "m", "z": "m", "roll": "deg", "pitch": "deg", "yaw": "deg"}
+
+
+def plot_report(path: str | Path, t, Y, Y_hat, C, gamma: float, *, dt: float,
+                Y_frozen=None, accepted_t: Sequence[float] = (), rolled_back_t: Sequence[float] = (),
+                fault_onset: float | None = None, title: str = "") -> Path:
+    """report.png: truth vs one-step prediction for the six pose channels, and C(t) with the gamma line,
+    the evolution events (accepted / rolled back) and the fault onset if known. Time axis in seconds
+    from the first sample."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = np.asarray(t, dtype=np.float64)
+    t0 = float(t[0]) if len(t) else 0.0
+    Yp, Yhp = np.asarray(Y)[:, POSE].copy(), np.asarray(Y_hat)[:, POSE].copy()
+    Yfp = None if Y_frozen is None else np.asarray(Y_frozen)[:, POSE].copy()
+    for A in (Yp, Yhp, Yfp):
+        if A is not None:
+            A[:, 3:] = np.degrees(A[:, 3:])  # angles read better in degrees
+    ts, Yp, Yhp, Cs = _break_gaps(t - t0, dt, Yp, Yhp, np.asarray(C, dtype=np.float64))
+    if Yfp is not None:
+        _, Yfp = _break_gaps(t - t0, dt, Yfp)
+    onset = None if fault_onset is None else float(fault_onset) - t0
+
+    fig = plt.figure(figsize=(14, 9), dpi=100, constrained_layout=True)
+    gs = fig.add_gridspec(3, 3, height_ratios=[1, 1, 1.1])
+    for j, name in enumerate(POSE_FIELDS):
+        ax = fig.add_subplot(gs[j // 3, j % 3])
+        ax.plot(ts, Yp[:, j], color="black", lw=1.3, label="telemetry")
+        if Yfp is not None:
+            ax.plot(ts, Yfp[:, j], color="tab:orange", lw=0.9, ls="--", label="twin, frozen")
+        ax.plot(ts, Yhp[:, j], color="tab:blue", lw=0.9, label="twin" if Yfp is None else "twin, evolving")
+        if onset is not None:
+            ax.axvline(onset, color="tab:red", lw=1.0, ls=":")
+        ax.set_title(f"{name} [{_UNITS[name]}]", fontsize=10)
+        ax.grid(alpha=0.3)
+        ax.tick_params(labelsize=8)
+        if j == 0:
+            ax.legend(fontsize=8, loc="best")
+    axc = fig.add_subplot(gs[2, :])
+    axc.plot(ts, Cs, color="tab:blue", lw=1.0, label="credibility C(t)")
+    axc.axhline(gamma, color="tab:gray", ls="--", lw=1.0, label=f"gamma = {gamma:g}")
+    finite = Cs[np.isfinite(Cs)]
+    lo = min(0.0, float(finite.min())) if len(finite) else 0.0
+    if len(accepted_t):
+        a = np.asarray(accepted_t, dtype=np.float64) - t0
+        axc.scatter(a, np.interp(a, t - t0, np.nan_to_num(C, nan=1.0)), marker="^", s=40, color="tab:green",
+                    zorder=3, label=f"evolution accepted ({len(a)})")
+    if len(rolled_back_t):
+        r = np.asarray(rolled_back_t, dtype=np.float64) - t0
+        axc.scatter(r, np.interp(r, t - t0, np.nan_to_num(C, nan=1.0)), marker="x", s=40, color="tab:red",
+                    zorder=3, label=f"evolution rolled back ({len(r)})")
+    if onset is not None:
+        axc.axvline(onset, color="tab:red", lw=1.0, ls=":", label=f"fault onset (t = {onset:.1f} s)")
+    axc.set_ylim(lo - 0.02, 1.02)
+    axc.set_xlabel("time since first sample [s]")
+    axc.set_ylabel("C")
+    axc.grid(alpha=0.3)
+    axc.legend(fontsize=8, loc="lower left", ncol=3)
+    if title:
+        fig.suptitle(title, fontsize=11)
+    path = Path(path)
+    tmp = path.with_name(path.stem + ".tmp.png")
+    fig.savefig(tmp)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
+# ---- console ----------------------------------------------------------------------------------------
+
+
+def _fmt(v, spec: str = ".4f", none: str = "-") -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return none
+    return format(v, spec) if isinstance(v, float) else str(v)
+
+
+def format_table(summary: dict) -> str:
+    """The short console table: normalized RMSE of the twin (with / without evolution) against the
+    persistence and constant-velocity baselines on the same samples, then the evolution counters."""
+    r = summary["rmse"]
+    rows = [("forecaster", "RMSE pose (z)", "RMSE all (z)", "xyz [m]", "rpy [deg]")]
+    for key, label in (("with_evolution", "twin, evolving"), ("without_evolution", "twin, frozen"),
+                       ("persistence", "persistence"), ("constvel", "constant velocity")):
+        b = r.get(key)
+        if b is None:
+            continue
+        phys = b["physical"]
+        xyz = rmse_overall(np.array([phys[c] for c in ("x", "y", "z")], dtype=float))
+        rpy = math.degrees(rmse_overall(np.array([phys[c] for c in ("roll", "pitch", "yaw")], dtype=float)))
+        rows.append((label, _fmt(b.get("normalized_pose")), _fmt(b.get("normalized_all")),
+                     _fmt(xyz), _fmt(rpy, ".3f")))
+    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
+    lines = ["  ".join(c.ljust(w) if i == 0 else c.rjust(w)
+                       for i, (c, w) in enumerate(zip(row, widths, strict=True)))
+             for row in rows]
+    lines.insert(1, "-" * len(lines[0]))
+    e = summary["evolution"]
+    lat = summary.get("detection_latency_s")
+    fault = summary.get("fault")
+    lines += [
+        "",
+        f"samples {summary['samples']} ({summary['duration_s']:.1f} s), scored {summary['scored_samples']}",
+        f"gamma {e['gamma']:g}: triggers {e['triggers']}, accepted {e['accepted']}, "
+        f"rolled back {e['rolled_back']}, time below gamma {e['time_below_gamma_s']:.1f} s",
+    ]
+    if fault is not None:
+        lines.append("detection latency: " + (f"{lat:.2f} s after the fault onset" if lat is not None
+                                              else "not detected (C never fell below gamma after the onset)"))
+    return "\n".join(lines)
