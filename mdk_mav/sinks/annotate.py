@@ -91,9 +91,30 @@ def _record_end(buf: bytes, pos: int) -> int | None:
         return None
     if end == n:
         return end
-    if end + 9 > n:  # trailing bytes too short to be a record: the frame is fine, the tail is junk
+    if end + 9 <= n and buf[end + 8] in (MAGIC_V1, MAGIC_V2):
         return end
-    return end if buf[end + 8] in (MAGIC_V1, MAGIC_V2) else None
+    # Followed by damage (or a short tail): keep the frame only if its checksum proves it whole.
+    return end if crc_ok(buf, pos + 8) else None
+
+
+def crc_ok(buf: bytes, i: int) -> bool:
+    """The X.25 checksum (with the message's CRC_EXTRA) of the frame at buf[i] matches; an unknown
+    message id cannot be checked and counts as not ok."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+    from pymavlink.generator.mavcrc import x25crc
+
+    v1 = buf[i] == MAGIC_V1
+    hdr = 6 if v1 else 10
+    ln = buf[i + 1]
+    if i + hdr + ln + 2 > len(buf):
+        return False
+    msgid = buf[i + 5] if v1 else buf[i + 7] | (buf[i + 8] << 8) | (buf[i + 9] << 16)
+    cls = mavlink2.mavlink_map.get(msgid)
+    if cls is None:
+        return False
+    crc = x25crc(bytes(buf[i + 1 : i + hdr + ln]))
+    crc.accumulate(bytes([cls.crc_extra]))
+    return crc.crc == struct.unpack_from("<H", buf, i + hdr + ln)[0]
 
 
 def split_records(buf: bytes) -> Iterator[Record]:

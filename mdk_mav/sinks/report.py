@@ -66,10 +66,16 @@ def persistence_pred(X: np.ndarray) -> np.ndarray:
 
 
 def constvel_pred(X: np.ndarray) -> np.ndarray:
-    """One-step constant-velocity forecast of one segment: Y[k] = 2 X[k-1] - X[k-2]; rows 0, 1 NaN."""
+    """One-step constant-velocity forecast of one segment, the rule of twin.baselines.ConstVel: pose
+    Y[k] = X[k-1] + (X[k-1] - X[k-2]) with the yaw step wrapped, motors persist; rows 0, 1 NaN."""
     X = np.asarray(X, dtype=np.float64)
     Y = np.full_like(X, np.nan)
-    Y[2:] = 2.0 * X[1:-1] - X[:-2]
+    if len(X) < 3:
+        return Y
+    d = X[1:-1] - X[:-2]
+    d[:, YAW] = np.arctan2(np.sin(d[:, YAW]), np.cos(d[:, YAW]))
+    d[:, :4] = 0.0
+    Y[2:] = X[1:-1] + d
     return Y
 
 
