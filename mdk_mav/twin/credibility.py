@@ -115,10 +115,9 @@ def inverse_std(model: Any) -> np.ndarray:
     return inv
 
 
-def _level(meta: dict, key: str, channels: str) -> float | None:
-    """meta[key][channels]["mean"] as a positive float, or None."""
+def _mean(stats: Any) -> float | None:
     try:
-        v = float(meta[key][channels]["mean"])
+        v = float(stats["mean"])
     except (KeyError, TypeError, ValueError):
         return None
     return v if math.isfinite(v) and v > 0 else None
@@ -127,17 +126,16 @@ def _level(meta: dict, key: str, channels: str) -> float | None:
 def error_levels(meta: dict, channels: str) -> tuple[float, float]:
     """(mean val ||y - y_hat||, mean val ||dy||) in normalized units from a model's meta.
 
-    Accepts meta["val_error"][ch] with the ||dy|| statistics either under meta["val_error"]["dy"][ch] or
-    meta["val_dy"][ch] (both spellings of "the same for ||dy||").
+    Reads meta["val_error_level"] as Forecaster.fit writes it ({"pose": {...}, "dy_pose": {...}, ...});
+    meta["val_error"] is accepted as an alias.
     """
-    err = _level(meta, "val_error", channels)
-    dy = _level(meta.get("val_error", {}) if isinstance(meta.get("val_error"), dict) else {}, "dy", channels)
-    if dy is None:
-        dy = _level(meta, "val_dy", channels)
+    lv = meta.get("val_error_level") or meta.get("val_error") or {}
+    err = _mean(lv.get(channels)) if isinstance(lv, dict) else None
+    dy = _mean(lv.get("dy_" + channels)) if isinstance(lv, dict) else None
     if err is None or dy is None:
         raise CheckpointError(
             f"model: meta has no validation error level for channels {channels!r} "
-            "(meta['val_error']); set credibility.error_scale / seq_scale to numbers or retrain"
+            "(meta['val_error_level']); retrain it or set credibility.error_scale and seq_scale to numbers"
         )
     return err, dy
 

@@ -1,0 +1,286 @@
+"""Credibility-triggered self-evolution (paper section 3.3, Algorithm 1), with a rollback guard.
+
+When C(t) < gamma (and the cooldown has passed) a COPY of the twin is fine-tuned on the recent window:
+
+- learning rate  eta = min(lr_cap, lr0 * gamma / (C + eps))        (Algorithm 1, step E, capped)
+- Adam for ``steps`` steps on the copy's window one-step MSE (``f.window_loss``), steps D/F
+- smoothing      theta = lambda theta_new + (1 - lambda) theta_old   (step G), applied once after the
+  fine-tune against the weights the twin had at the trigger: applied after every Adam step against the
+  previous iterate it would only rescale the learning rate by lambda.
+- rollback guard (ours, not the paper's): the newest ``holdout_fraction`` of the window is held out; the
+  smoothed weights are kept only if they lower the one-step MSE on that slice and are all finite.
+
+The fine-tune runs the copy in eval mode (dropout off): on 80 samples dropout noise only hurts, and it
+keeps a replay deterministic. ``Evolver`` runs it inline or in one worker thread; the caller keeps
+predicting with the old model and swaps in the new one (one reference assignment) when ``poll()``
+returns it.
+"""
+
+from __future__ import annotations
+
+import copy
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from mdk_mav import log
+
+logger = log.get(__name__)
+
+
+# ---------------------------------------------------------------------------------------------- pure maths
+
+
+def adaptive_lr(lr0: float, gamma: float, c: float, eps: float, cap: float) -> float:
+    """eta = min(cap, lr0 * gamma / (C + eps)): lower credibility, bigger step, never above the cap."""
+    return min(cap, lr0 * gamma / (max(c, 0.0) + eps))
+
+
+def smooth_params(new: dict, old: dict, lam: float) -> dict:
+    """lam * new + (1 - lam) * old per floating-point tensor (others: taken from new)."""
+    out = {}
+    for k, v in new.items():
+        o = old[k]
+        if hasattr(v, "is_floating_point") and v.is_floating_point():
+            out[k] = lam * v + (1.0 - lam) * o
+        elif isinstance(v, np.ndarray) and np.issubdtype(v.dtype, np.floating):
+            out[k] = lam * v + (1.0 - lam) * o
+        else:
+            out[k] = v
+    return out
+
+
+def split_window(X: np.ndarray, history: int, holdout_fraction: float) -> tuple[np.ndarray, np.ndarray]:
+    """(older part to fine-tune on, newest held-out slice with its history context).
+
+    X holds n_targets = len(X) - history predicted samples; the last round(holdout_fraction * n_targets)
+    (at least 1) are held out. The held-out slice starts ``history`` rows earlier so that each of its
+    targets has its full input; those context rows are also targets of the older part, never the reverse.
+    """
+    n_targets = len(X) - history
+    if n_targets < 2:
+        raise ValueError(f"window of {len(X)} rows is too short for history {history}")
+    n_hold = min(n_targets - 1, max(1, int(round(holdout_fraction * n_targets))))
+    return X[: len(X) - n_hold], X[len(X) - n_hold - history :]
+
+
+def params_finite(model: Any) -> bool:
+    import torch
+
+    return all(bool(torch.isfinite(p).all()) for p in model.parameters())
+
+
+@dataclass
+class FinetuneResult:
+    outcome: str  # "accepted" | "rolled_back" | "nonfinite"
+    model: Any  # the new model when accepted, else None
+    lr: float
+    c: float
+    t: float
+    loss_before: float  # held-out one-step MSE (normalized) of the old weights
+    loss_after: float  # ... of the smoothed new weights (nan when non-finite)
+    train_first: float
+    train_last: float
+    duration_s: float
+
+    @property
+    def accepted(self) -> bool:
+        return self.outcome == "accepted"
+
+
+def finetune(
+    model: Any,
+    X: np.ndarray,
+    *,
+    lr: float,
+    steps: int,
+    smoothing: float,
+    holdout_fraction: float,
+    c: float = float("nan"),
+    t: float = float("nan"),
+) -> FinetuneResult:
+    """Fine-tune a deep copy of ``model`` on window X (history context + targets); ``model`` is untouched."""
+    import torch
+
+    t0 = time.perf_counter()
+    X_train, X_hold = split_window(np.asarray(X, dtype=float), model.history, holdout_fraction)
+    new = copy.deepcopy(model)
+    new.eval()
+    params = [p for p in new.parameters() if p.requires_grad]
+    old_state = {n: p.detach().clone() for n, p in new.named_parameters()}
+    with torch.no_grad():
+        loss_before = float(new.window_loss(X_hold))
+    if not params:  # a fixed rule (persistence, constant velocity): nothing to tune
+        return FinetuneResult("rolled_back", None, lr, c, t, loss_before, loss_before, float("nan"),
+                              float("nan"), time.perf_counter() - t0)
+    opt = torch.optim.Adam(params, lr=lr)
+    first = last = float("nan")
+    finite = True
+    for i in range(steps):
+        opt.zero_grad(set_to_none=True)
+        loss = new.window_loss(X_train)
+        if not torch.isfinite(loss):
+            finite = False
+            break
+        loss.backward()
+        opt.step()
+        v = float(loss.detach())
+        if i == 0:
+            first = v
+        last = v
+    loss_after = float("nan")
+    if finite:
+        with torch.no_grad():
+            cur = {n: p.detach() for n, p in new.named_parameters()}
+            sm = smooth_params(cur, old_state, smoothing)
+            for n, p in new.named_parameters():
+                p.copy_(sm[n])
+        finite = params_finite(new)
+    if finite:
+        with torch.no_grad():
+            loss_after = float(new.window_loss(X_hold))
+        finite = np.isfinite(loss_after)
+    if not finite:
+        outcome = "nonfinite"
+    elif np.isfinite(loss_before) and loss_after < loss_before:
+        outcome = "accepted"
+    else:
+        outcome = "rolled_back"
+    return FinetuneResult(
+        outcome=outcome,
+        model=new if outcome == "accepted" else None,
+        lr=lr,
+        c=c,
+        t=t,
+        loss_before=loss_before,
+        loss_after=loss_after,
+        train_first=first,
+        train_last=last,
+        duration_s=time.perf_counter() - t0,
+    )
+
+
+def limit_torch_threads() -> int:
+    """One intra-op thread per calling thread.
+
+    torch.set_num_threads is process-wide and each calling thread gets its own OpenMP team of that size,
+    so a worker fine-tune plus the main loop's predictions would oversubscribe a 2-core board and the
+    main loop's small forward passes would queue behind the fine-tune's. The twin's tensors are tiny:
+    one thread each is also the fastest setting for them.
+    """
+    import torch
+
+    if torch.get_num_threads() != 1:
+        torch.set_num_threads(1)
+    return torch.get_num_threads()
+
+
+# ------------------------------------------------------------------------------------------------ trigger
+
+
+class Evolver:
+    """Trigger (C < gamma, cooldown in sample time), fine-tune inline or in one worker thread, counters.
+
+    ``counters`` (shared with the runtime when passed in): triggers (every trigger, including skipped
+    ones), accepted, rolled_back, nonfinite, skipped_busy, last_lr. A trigger also restarts the cooldown
+    when it is skipped because a fine-tune is still running, so a busy worker costs one count per cooldown.
+    """
+
+    def __init__(self, ecfg: Any, counters: dict | None = None, background: bool | None = None) -> None:
+        self.cfg = ecfg
+        self.background = ecfg.background if background is None else background
+        self.counters = counters if counters is not None else {}
+        for k in ("triggers", "accepted", "rolled_back", "nonfinite", "skipped_busy"):
+            self.counters.setdefault(k, 0)
+        self.counters.setdefault("last_lr", None)
+        self._last_trigger_t: float | None = None
+        self._thread: threading.Thread | None = None
+        self._done: FinetuneResult | None = None
+        self._error: BaseException | None = None
+        self.last_result: FinetuneResult | None = None
+        if self.background:
+            limit_torch_threads()
+
+    @property
+    def busy(self) -> bool:
+        return self._thread is not None
+
+    def due(self, t: float, c: float | None) -> bool:
+        """C < gamma and the cooldown since the last trigger has passed."""
+        if c is None or not c < self.cfg.gamma:
+            return False
+        return self._last_trigger_t is None or t - self._last_trigger_t >= self.cfg.cooldown_s
+
+    def lr_for(self, c: float) -> float:
+        e = self.cfg
+        return adaptive_lr(e.lr0, e.gamma, c, e.eps, e.lr_cap)
+
+    def trigger(self, t: float, c: float, model: Any, X: np.ndarray, sync: bool = False):
+        """Start a fine-tune of ``model`` on window X. Inline (sync or not background): the FinetuneResult;
+        background: None (the result comes from ``poll``); also None when skipped because busy."""
+        self.counters["triggers"] += 1
+        self._last_trigger_t = t
+        if self.busy:
+            self.counters["skipped_busy"] += 1
+            logger.info("evolution_skipped", reason="busy", t=round(t, 3), C=round(c, 4))
+            return None
+        lr = self.lr_for(c)
+        self.counters["last_lr"] = lr
+        kw = dict(lr=lr, steps=self.cfg.steps, smoothing=self.cfg.smoothing,
+                  holdout_fraction=self.cfg.holdout_fraction, c=c, t=t)
+        if sync or not self.background:
+            return self._finish(finetune(model, X, **kw))
+        # The copy is made here, in the caller's thread, so the worker never reads the live model.
+        snapshot = copy.deepcopy(model)
+        Xc = np.array(X, dtype=float, copy=True)
+
+        def work() -> None:
+            try:
+                self._done = finetune(snapshot, Xc, **kw)
+            except BaseException as e:  # surfaced by poll() in the caller's thread
+                self._error = e
+
+        self._thread = threading.Thread(target=work, name="mdk-evolve", daemon=True)
+        self._thread.start()
+        return None
+
+    def poll(self) -> FinetuneResult | None:
+        """A finished background fine-tune's result (once), else None. Re-raises a worker exception."""
+        th = self._thread
+        if th is None or th.is_alive():
+            return None
+        th.join()
+        self._thread = None
+        if self._error is not None:
+            err, self._error = self._error, None
+            raise err
+        r, self._done = self._done, None
+        return None if r is None else self._finish(r)
+
+    def wait(self, timeout: float | None = None) -> FinetuneResult | None:
+        """Block until a running fine-tune ends; its result (as poll)."""
+        th = self._thread
+        if th is not None:
+            th.join(timeout)
+        return self.poll()
+
+    def _finish(self, r: FinetuneResult) -> FinetuneResult:
+        key = {"accepted": "accepted", "rolled_back": "rolled_back", "nonfinite": "nonfinite"}[r.outcome]
+        self.counters[key] += 1
+        self.last_result = r
+        logger.info(
+            "evolution",
+            outcome=r.outcome,
+            t=round(r.t, 3),
+            C=round(r.c, 4),
+            lr=r.lr,
+            holdout_before=r.loss_before,
+            holdout_after=r.loss_after,
+            train_first=r.train_first,
+            train_last=r.train_last,
+            duration_ms=round(r.duration_s * 1000, 1),
+        )
+        return r

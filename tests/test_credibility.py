@@ -1,0 +1,130 @@
+"""Credibility (paper 3.2): hand-checked Error / S / C, hover guard, streaming meter == batch formulas."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from mdk_mav.config import Config
+from mdk_mav.errors import CheckpointError
+from mdk_mav.twin.credibility import (
+    CredibilityMeter,
+    consistency_ratio,
+    credibility,
+    error_levels,
+    prediction_error,
+    scales_from_model,
+    sequence_consistency,
+)
+
+
+def ramp(n=10, d=2, v=0.5):
+    return np.outer(np.arange(n, dtype=float), np.full(d, v))  # every step moves (v, v): ||dy|| = v*sqrt(2)
+
+
+def test_equal_sequences_give_full_credibility():
+    y = ramp()
+    assert prediction_error(y, y) == 0.0
+    assert sequence_consistency(y, y) == 1.0
+    assert sequence_consistency(y, y, mode="trend") == 1.0
+    assert credibility(0.0, 1.0, 0.5) == 1.0
+
+
+def test_constant_offset_hand_numbers():
+    y = ramp(10, 2, 0.5)
+    y_hat = y + np.array([0.3, 0.4])  # ||offset|| = 0.5
+    assert prediction_error(y, y_hat) == pytest.approx(0.5)
+    # increment mode: dy - dy_hat = y - y_hat -> R = 9*0.5 / (9*0.5*sqrt 2) = 1/sqrt 2
+    r = consistency_ratio(y, y_hat)
+    assert r == pytest.approx(1 / math.sqrt(2))
+    assert sequence_consistency(y, y_hat) == pytest.approx(1 - 1 / math.sqrt(2))
+    # with a scale of 2: S = 1 - 0.7071/2
+    assert sequence_consistency(y, y_hat, scale=2.0) == pytest.approx(1 - 1 / (2 * math.sqrt(2)))
+    # trend mode is blind to a constant bias
+    assert sequence_consistency(y, y_hat, mode="trend") == pytest.approx(1.0)
+    # C = 0.5 (1 - 0.5) + 0.5 (1 - 0.7071) = 0.39645
+    s = sequence_consistency(y, y_hat)
+    assert credibility(0.5, s, 0.5) == pytest.approx(0.5 * 0.5 + 0.5 * (1 - 1 / math.sqrt(2)))
+    # scaled error: Error / 5 = 0.1 -> 0.5 * 0.9 + 0.5 * 1 = 0.95
+    assert credibility(0.5, 1.0, 0.5, error_scale=5.0) == pytest.approx(0.95)
+
+
+def test_clipping():
+    assert credibility(3.0, 0.0, 0.5) == 0.0  # error term clipped at 1
+    assert credibility(-1.0, 2.0, 0.5) == 1.0
+    y = ramp(5, 2, 0.1)
+    assert sequence_consistency(y, y + 10.0) == 0.0  # R >> 1 -> S = 0, not negative
+
+
+def test_hover_stays_finite():
+    y = np.zeros((20, 6))  # dy = 0 everywhere
+    y_hat = y + 0.01
+    for mode in ("increment", "trend"):
+        s = sequence_consistency(y, y_hat, mode=mode, min_motion=1e-3)
+        assert np.isfinite(s) and 0.0 <= s <= 1.0
+    # R = 19 * ||0.01 * ones(6)|| / (19 * 1e-3) = 0.0245 / 1e-3 -> S clipped at 0
+    assert consistency_ratio(y, y_hat, min_motion=1e-3) == pytest.approx(0.01 * math.sqrt(6) / 1e-3)
+    assert sequence_consistency(y, y, min_motion=0.0) == 1.0  # 0/0 guarded too
+    m = CredibilityMeter(window=5, channels=None, min_motion=0.0)
+    for _ in range(8):
+        c, e, s = m.update(np.zeros(6), np.zeros(6)) or (1.0, 0.0, 1.0)
+        assert all(np.isfinite(v) for v in (c, e, s))
+
+
+@pytest.mark.parametrize("mode", ["increment", "trend"])
+def test_meter_matches_batch_formulas(mode):
+    rng = np.random.default_rng(1)
+    n, N = 300, 40
+    y = np.cumsum(rng.standard_normal((n, 10)) * 0.1, axis=0)
+    y_hat = y + rng.standard_normal((n, 10)) * 0.05
+    chans = (4, 5, 6, 7, 8, 9)
+    inv = rng.uniform(0.5, 2.0, 6)
+    m = CredibilityMeter(window=N, alpha=0.3, error_scale=0.7, seq_scale=1.5, channels=chans, inv_std=inv,
+                         min_motion=1e-3, mode=mode)
+    assert m.update(y[0], y_hat[0]) is None  # one sample: no increment yet
+    for k in range(1, n):
+        c, e, s = m.update(y[k], y_hat[k])
+        a = max(0, k - N + 1)
+        yn, yhn = y[a : k + 1, 4:] * inv, y_hat[a : k + 1, 4:] * inv
+        e_ref = prediction_error(yn, yhn)
+        s_ref = sequence_consistency(yn, yhn, mode=mode, min_motion=1e-3, scale=1.5)
+        assert e == pytest.approx(e_ref, rel=1e-9, abs=1e-12)
+        assert s == pytest.approx(s_ref, rel=1e-9, abs=1e-12)
+        assert c == pytest.approx(credibility(e_ref, s_ref, 0.3, 0.7), rel=1e-9, abs=1e-12)
+        assert m.full == (k + 1 >= N)
+    m.reset()
+    assert m.count == 0 and m.update(y[0], y_hat[0]) is None
+
+
+def test_error_levels_from_meta_and_missing():
+    meta = {"val_error_level": {"pose": {"mean": 0.2, "p95": 0.5}, "dy_pose": {"mean": 0.4}}}
+    assert error_levels(meta, "pose") == (0.2, 0.4)
+    with pytest.raises(CheckpointError, match="val_error_level"):
+        error_levels({}, "pose")
+    with pytest.raises(CheckpointError):
+        error_levels(meta, "all")
+
+
+def _persistence_with_stats():
+    import torch
+
+    from mdk_mav.twin.baselines import Persistence
+
+    f = Persistence()
+    f.state_mean.copy_(torch.arange(10.0, dtype=torch.float64))
+    f.state_std.copy_(torch.linspace(0.5, 5.0, 10, dtype=torch.float64))
+    f.meta = {"val_error_level": {"pose": {"mean": 0.05}, "dy_pose": {"mean": 0.1}}}
+    return f
+
+
+def test_scales_from_model_default_config():
+    ccfg = Config().credibility
+    sc = scales_from_model(_persistence_with_stats(), ccfg)
+    assert np.allclose(sc["inv_std"], 1 / np.linspace(0.5, 5.0, 10)[4:])
+    assert sc["error_scale"] == pytest.approx(ccfg.error_k * 0.05)
+    assert sc["seq_scale"] == pytest.approx(ccfg.seq_k * 0.05 / 0.1)
+    fixed = Config().replace("credibility", error_scale=0.3, seq_scale=2.0)
+    sc2 = scales_from_model(_persistence_with_stats(), fixed.credibility)
+    assert sc2["error_scale"] == 0.3 and sc2["seq_scale"] == 2.0
