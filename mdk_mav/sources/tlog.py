@@ -66,6 +66,8 @@ class TlogStream:
         self.sources: Counter = Counter()  # (sysid, compid) -> frames, every system in the log
         self.heartbeats: dict[tuple[int, int], tuple[int, int]] = {}  # (sysid, compid) -> (type, autopilot)
         self.errors: list[str] = []
+        self.t_first: float | None = None  # tlog time span of every readable frame, all systems
+        self.t_last: float | None = None
         self._used = False
 
     @property
@@ -122,6 +124,10 @@ class TlogStream:
             self.bytes_good += len(msg.get_msgbuf()) + 8
             self.n_good += 1
             sources[src] += 1
+            ts = msg._timestamp
+            if self.t_first is None:
+                self.t_first = ts
+            self.t_last = ts
             if mtype == "HEARTBEAT":
                 heartbeats[src] = (msg.type, msg.autopilot)
                 if not self.sysid and is_autopilot_heartbeat(msg):

@@ -1,0 +1,64 @@
+"""`mdk-mav export-state FILE.tlog -o state.csv|state.npz`: the assembled 10-D state series."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from mdk_mav.errors import InputError
+
+HELP = "assemble the 10-D state of a .tlog on the fixed grid and write it as CSV or NPZ"
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("file", help="telemetry log (.tlog)")
+    parser.add_argument("-o", "--output", required=True, help="output file: .csv or .npz")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def write_csv(path: Path, series) -> None:
+    from mdk_mav import STATE_FIELDS
+
+    t, X, seg = series.concat()
+    with open(path, "w") as f:
+        f.write("t,segment," + ",".join(STATE_FIELDS) + "\n")
+        for ti, si, row in zip(t, seg, X, strict=True):
+            f.write(f"{ti:.6f},{si}," + ",".join(f"{v:.9g}" for v in row) + "\n")
+
+
+def write_npz(path: Path, series) -> None:
+    import numpy as np
+
+    from mdk_mav import STATE_FIELDS
+
+    t, X, seg = series.concat()
+    with open(path, "wb") as f:  # an open file keeps numpy from appending .npz to the name
+        np.savez(f, t=t, X=X, segment=seg, fields=np.array(STATE_FIELDS), rate_hz=np.float64(series.rate_hz),
+                 position_source=np.array(series.position_source))
+
+
+def run(args, cfg) -> int:
+    from mdk_mav.state.assembly import assemble_tlog
+
+    out = Path(args.output)
+    ext = out.suffix.lower()
+    if ext not in (".csv", ".npz"):
+        raise InputError(f"{out}: unknown output type {ext or '(none)'!r}; use .csv or .npz")
+    if out.is_dir():
+        raise InputError(f"{out}: is a directory")
+    if not out.parent.exists():
+        raise InputError(f"{out.parent}: no such directory")
+    progress = not args.no_progress and sys.stderr.isatty()
+    series = assemble_tlog(args.file, cfg.state, progress=progress)
+    for w in series.warnings:
+        print(f"mdk-mav: warning: {w}", file=sys.stderr)
+    tmp = out.with_name(out.name + ".part")
+    try:
+        (write_csv if ext == ".csv" else write_npz)(tmp, series)
+        tmp.replace(out)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise InputError(f"{out}: cannot write: {e.strerror or e}") from None
+    print(f"{out}: {series.n_samples} samples in {len(series.segments)} segment(s) at {series.rate_hz:g} Hz, "
+          f"position from {series.position_source}", file=sys.stderr)
+    return 0

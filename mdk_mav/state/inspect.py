@@ -1,0 +1,168 @@
+"""What is in a tlog, and what the state assembly would make of it (``mdk-mav inspect``).
+
+One decoding pass over the file for the locked vehicle (message counts, rates, heartbeats, gaps) plus the
+assembly's own headers-only pre-scan (:func:`mdk_mav.state.assembly.plan_tlog`), so the grid rate shown is
+exactly the one ``export-state`` and ``train`` will use: with ``state.rate_hz: auto`` it is the median rate
+of the slowest of the three streams (motors, position, attitude), capped at ``state.max_rate_hz``.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+
+from mdk_mav import STATE_FIELDS
+from mdk_mav.config import StateConfig
+from mdk_mav.sources.tlog import MAV_AUTOPILOT_INVALID, iter_tlog
+
+ARMED_FLAG = 128  # MAV_MODE_FLAG_SAFETY_ARMED
+_STREAMS = ("SERVO_OUTPUT_RAW", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT", "ATTITUDE")
+
+
+def _enum_name(enum: str, value: int | None) -> str:
+    from pymavlink import mavutil
+
+    if value is None:
+        return "unknown"
+    e = mavutil.mavlink.enums.get(enum, {}).get(value)
+    return e.name if e is not None else str(value)
+
+
+def armed_seconds(beats: list[tuple[float, bool]], max_interval_s: float = 5.0) -> float:
+    """Time armed from the vehicle's heartbeats ``(t, armed)``: each interval counts by its start's state,
+    up to ``max_interval_s`` so a link outage does not count as flight."""
+    total = 0.0
+    for (t0, a0), (t1, _) in zip(beats, beats[1:], strict=False):
+        if a0 and t1 > t0:
+            total += min(t1 - t0, max_interval_s)
+    return total
+
+
+def find_gaps(times: list[float], gap_s: float) -> list[tuple[float, float]]:
+    """``(start, length)`` of every silence longer than ``gap_s`` in a sorted time list."""
+    return [(a, b - a) for a, b in zip(times, times[1:], strict=False) if b - a > gap_s]
+
+
+def inspect_tlog(path: str | Path, cfg: StateConfig) -> dict:
+    """A JSON-able summary of one log (InputError when it has no MAVLink messages at all)."""
+    from mdk_mav.state.assembly import _missing_reason, plan_tlog
+
+    path = Path(path)
+    stream = iter_tlog(path, cfg.sysid)
+    counts: Counter = Counter()
+    first_t: float | None = None
+    stream_times: dict[str, list[float]] = {s: [] for s in _STREAMS}
+    beats: list[tuple[float, bool]] = []
+    vtype = autopilot = None
+    used_channels: set[int] = set()
+    for t, msg in stream:
+        mtype = msg.get_type()
+        counts[mtype] += 1
+        if first_t is None:
+            first_t = t
+        st = stream_times.get(mtype)
+        if st is not None:
+            st.append(t)
+            if mtype == "SERVO_OUTPUT_RAW" and msg.port == 0:
+                for c in cfg.motor_channels:
+                    if getattr(msg, f"servo{c}_raw", 0):
+                        used_channels.add(c)
+        elif mtype == "HEARTBEAT" and msg.autopilot != MAV_AUTOPILOT_INVALID:
+            if stream.compid is None or msg.get_srcComponent() == stream.compid:
+                vtype, autopilot = msg.type, msg.autopilot
+                beats.append((t, bool(msg.base_mode & ARMED_FLAG)))
+    stream.require_messages()
+    # The whole recording's span (GCS frames included), as a user would measure the log.
+    duration = (stream.t_last - stream.t_first) if stream.t_first is not None else 0.0
+    plan = plan_tlog(path, cfg)
+    reason = _missing_reason(path, plan) if plan["sysid"] else "no vehicle found"
+
+    pos_names = {"local": "LOCAL_POSITION_NED", "global": "GLOBAL_POSITION_INT"}
+    pos_msg = pos_names.get(plan["position_source"] or "")
+    fields = {}
+    for i, name in enumerate(STATE_FIELDS):
+        if i < 4:
+            ch = cfg.motor_channels[i]
+            ok = counts["SERVO_OUTPUT_RAW"] > 0
+            src = f"SERVO_OUTPUT_RAW.servo{ch}_raw" + ("" if ch in used_channels or not ok else " (always 0)")
+        elif i < 7:
+            ok = pos_msg is not None
+            src = f"{pos_msg}.{name}" if pos_msg == "LOCAL_POSITION_NED" else (
+                "GLOBAL_POSITION_INT (flat-earth NED)" if ok else "")
+        else:
+            ok = counts["ATTITUDE"] > 0
+            src = f"ATTITUDE.{name}" if ok else ""
+        fields[name] = {"available": ok, "source": src if ok else None}
+
+    gaps = {}
+    for s, ts in stream_times.items():
+        g = find_gaps(sorted(ts), cfg.gap_s)
+        if ts:
+            gaps[s] = {"count": len(g), "longest_s": round(max((x[1] for x in g), default=0.0), 3),
+                       "first_at_s": round(g[0][0] - first_t, 3) if g else None}
+    warnings = []
+    dmg = stream.damage_warning()
+    if dmg:
+        warnings.append(dmg)
+    warnings.extend(stream.errors)
+    if reason:
+        warnings.append(f"cannot assemble the state: {reason}")
+    srcs = []
+    for (s, c), n in sorted(stream.sources.items()):
+        hb = stream.heartbeats.get((s, c))
+        srcs.append({"sysid": s, "compid": c, "frames": n,
+                     "type": _enum_name("MAV_TYPE", hb[0]) if hb else None,
+                     "autopilot": _enum_name("MAV_AUTOPILOT", hb[1]) if hb else None})
+    rate = plan["rate_hz"]
+    return {
+        "file": str(path),
+        "bytes": stream.bytes_total,
+        "bytes_unreadable": stream.bytes_bad,
+        "duration_s": round(duration, 3),
+        "vehicle": {"sysid": stream.sysid, "compid": stream.compid, "type": _enum_name("MAV_TYPE", vtype),
+                    "autopilot": _enum_name("MAV_AUTOPILOT", autopilot)},
+        "armed_s": round(armed_seconds(beats), 3),
+        "sources": srcs,
+        "messages": {k: {"count": n, "rate_hz": round(n / duration, 3) if duration > 0 else None}
+                     for k, n in sorted(counts.items())},
+        "fields": fields,
+        "assembly": {
+            "position_source": plan["position_source"],
+            "stream_rates_hz": {k: (round(v, 3) if v else None) for k, v in plan["stream_rates"].items()},
+            "rate_hz": rate,
+            "rate_rule": (f"auto: median rate of the slowest of motors/position/attitude, capped at "
+                          f"{cfg.max_rate_hz:g} Hz") if cfg.rate_hz == "auto" else "fixed (state.rate_hz)",
+            "assemblable": reason is None,
+        },
+        "gaps": gaps,
+        "warnings": warnings,
+    }
+
+
+def format_report(r: dict) -> str:
+    """The terminal table."""
+    v = r["vehicle"]
+    lines = [
+        f"file        {r['file']}  ({r['bytes']} bytes, {r['bytes_unreadable']} unreadable)",
+        f"duration    {r['duration_s']:.1f} s   armed {r['armed_s']:.1f} s",
+        f"vehicle     sysid {v['sysid']} compid {v['compid']}  {v['type']}  autopilot {v['autopilot']}",
+        "systems     " + ", ".join(f"{s['sysid']}/{s['compid']}" + (f" {s['type']}" if s["type"] else "")
+                                   + f" ({s['frames']} frames)" for s in r["sources"]),
+        "",
+        f"{'message':<32}{'count':>8}{'rate Hz':>10}",
+    ]
+    for k, m in r["messages"].items():
+        rate = f"{m['rate_hz']:.2f}" if m["rate_hz"] is not None else "-"
+        lines.append(f"{k:<32}{m['count']:>8}{rate:>10}")
+    lines += ["", f"{'field':<8}{'available':<11}source"]
+    for k, f in r["fields"].items():
+        lines.append(f"{k:<8}{'yes' if f['available'] else 'NO':<11}{f['source'] or '-'}")
+    a = r["assembly"]
+    sr = ", ".join(f"{k} {v:.2f} Hz" if v else f"{k} -" for k, v in a["stream_rates_hz"].items())
+    lines += ["", f"assembly    position from {a['position_source'] or '-'}; streams: {sr}",
+              f"            grid {a['rate_hz'] if a['rate_hz'] is not None else '-'} Hz ({a['rate_rule']})"]
+    gl = [f"{k} {g['count']} (longest {g['longest_s']:.1f} s)" for k, g in r["gaps"].items() if g["count"]]
+    lines.append("gaps        " + ("; ".join(gl) if gl else "none"))
+    for w in r["warnings"]:
+        lines.append(f"warning     {w}")
+    return "\n".join(lines)
