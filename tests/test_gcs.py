@@ -111,8 +111,9 @@ def test_undefined_c_is_neither_above_nor_below():
 def test_info_when_an_evolution_brings_c_back():
     p = AlertPolicy(_cfg())
     seq = [(0.0, 0.5, None), (2.0, 0.5, None), (2.5, 0.6, "accepted"), (3.0, 0.93, None), (3.5, 0.95, None)]
+    seq += [(4.9, 0.95, None), (5.0, 0.95, None), (6.0, 0.95, None)]
     out = _run(p, seq)
-    assert [(t, s) for t, s, _ in out] == [(2.0, gcs.WARNING), (3.0, gcs.INFO)]
+    assert [(t, s) for t, s, _ in out] == [(2.0, gcs.WARNING), (5.0, gcs.INFO)]
     assert out[1][2].startswith("evolved")
 
 
@@ -130,15 +131,24 @@ def test_critical_after_n_failed_evolutions_once():
 
 def test_recovery_rearms_warning_and_resets_failures():
     p = AlertPolicy(_cfg(critical_after_failures=2))
-    seq = [(0.0, 0.5, None), (2.0, 0.5, None), (3.0, 0.5, "rolled_back"), (4.0, 0.95, None)]
-    seq += [(5.0, 0.5, None), (7.0, 0.5, None), (8.0, 0.5, "rolled_back")]
+    seq = [(0.0, 0.5, None), (2.0, 0.5, None), (3.0, 0.5, "rolled_back")]
+    seq += [(4.0, 0.95, None), (6.0, 0.95, None)]
+    seq += [(7.0, 0.5, None), (9.0, 0.5, None), (10.0, 0.5, "rolled_back")]
     out = _run(p, seq)
-    assert [(t, s) for t, s, _ in out] == [(2.0, gcs.WARNING), (4.0, gcs.INFO), (7.0, gcs.WARNING)]
+    assert [(t, s) for t, s, _ in out] == [(2.0, gcs.WARNING), (6.0, gcs.INFO), (9.0, gcs.WARNING)]
     assert p.failures == 1
 
 
 def test_warning_held_back_by_rate_limit_is_sent_later():
-    p = AlertPolicy(_cfg(alert_after_s=0.0, statustext_min_interval_s=10.0))
+    p = AlertPolicy(_cfg(alert_after_s=0.0, statustext_min_interval_s=10.0))  # no debounce here
     seq = [(0.0, 0.5, None), (1.0, 0.95, None), (2.0, 0.5, None), (11.0, 0.5, None), (12.0, 0.5, None)]
     out = _run(p, seq)
     assert [(t, s) for t, s, _ in out] == [(0.0, gcs.WARNING), (1.0, gcs.INFO), (11.0, gcs.WARNING)]
+
+
+def test_hovering_at_the_threshold_does_not_flap():
+    p = AlertPolicy(_cfg(statustext_min_interval_s=0.0))
+    seq = [(0.1 * k, 0.5, None) for k in range(25)]  # WARNING at 2.0
+    seq += [(2.5 + 0.1 * k, 0.95 if k % 10 < 5 else 0.85, None) for k in range(100)]  # 0.5 s up, 0.5 s down
+    out = _run(p, seq)
+    assert [s for _, s, _ in out] == [gcs.WARNING]

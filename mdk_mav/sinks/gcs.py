@@ -92,8 +92,8 @@ class AlertPolicy:
 
     - NOTICE on start, when the link goes stale and when it recovers;
     - WARNING once per episode in which C stays below ``alert_threshold`` for ``alert_after_s``;
-    - INFO when C comes back above the threshold after a WARNING (text says whether an accepted
-      evolution preceded it);
+    - INFO when C is back above the threshold (for ``alert_after_s`` too, so C hovering at the threshold
+      does not flap) after a WARNING; the text says whether an accepted evolution preceded it;
     - CRITICAL once per episode when ``critical_after_failures`` evolutions in a row fail to bring C back:
       a rolled-back evolution fails at once, an accepted one fails when another evolution event arrives
       while C is still below.
@@ -104,6 +104,7 @@ class AlertPolicy:
     gcs_cfg: object
     _kinds: dict = field(default_factory=dict)
     _below_since: float | None = None
+    _above_since: float | None = None
     _warned: bool = False
     _critical_sent: bool = False
     _failures: int = 0
@@ -158,6 +159,7 @@ class AlertPolicy:
             return out  # window not full (start, after a gap): no verdict either way
 
         if below:
+            self._above_since = None
             if self._below_since is None:
                 self._below_since = t
             if not self._warned and t - self._below_since >= float(self.gcs_cfg.alert_after_s):
@@ -173,6 +175,10 @@ class AlertPolicy:
                     self._critical_sent = True
                     out += sent
         else:
+            if self._above_since is None:
+                self._above_since = t
+            if self._warned and t - self._above_since < float(self.gcs_cfg.alert_after_s):
+                return out  # debounce: C hovering at the threshold must not flap WARNING/INFO
             if self._warned:
                 how = "evolved, C back" if self._evolved_since_warning else "C back"
                 out += self._emit("info", t, INFO, f"{how} {float(C):.2f}")
@@ -185,5 +191,6 @@ class AlertPolicy:
         return out
 
     def reset_episode(self) -> None:
-        """After a telemetry gap: the below-threshold clock restarts (a gap is not time below)."""
+        """After a telemetry gap: the below/above clocks restart (a gap is neither)."""
         self._below_since = None
+        self._above_since = None

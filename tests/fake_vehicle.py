@@ -1,0 +1,145 @@
+"""A real MAVLink peer that plays a tlog as the vehicle, for end-to-end tests of `mdk-mav run`.
+
+    python tests/fake_vehicle.py FLIGHT.tlog --connect udpout:127.0.0.1:14550 --speed 4 \
+        [--pause-at 10 --pause-for 5] [--no-ack] [--forward udpout:127.0.0.1:14560] [--sysid 1]
+
+* streams the vehicle's frames (original bytes: sysid, compid, sequence numbers as recorded) at ``speed``
+  times the recorded pace; other systems' frames (the recording GCS) are left out;
+* sends its own HEARTBEAT (quadrotor, ArduPilot) at 1 Hz wall time, also while paused, so a pause is a
+  telemetry drop, not a vanished vehicle;
+* answers COMMAND_LONG MAV_CMD_SET_MESSAGE_INTERVAL with COMMAND_ACK (ACCEPTED), unless ``--no-ack``
+  (an autopilot that ignores it; REQUEST_DATA_STREAM is then expected);
+* ``--forward URL`` plays mavlink-router: every frame it sends and every frame it receives from the
+  companion is copied to URL (where a GCS listens);
+* prints one JSON line per event on stdout (``started``, ``command``, ``request_data_stream``, ``paused``,
+  ``resumed``, ``done``) so a test can check what the companion asked for.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink import mavutil  # noqa: E402
+
+mavlink = mavutil.mavlink
+
+
+def emit(event: str, **kw) -> None:
+    print(json.dumps({"event": event, **kw}), flush=True)
+
+
+def load_frames(path: str, sysid: int) -> tuple[int, list[tuple[float, bytes]]]:
+    """(vehicle sysid, [(tlog time, frame bytes)]) for the vehicle's own frames."""
+    src = mavutil.mavlink_connection(path, dialect="ardupilotmega")
+    frames = []
+    while True:
+        m = src.recv_match()
+        if m is None:
+            break
+        if m.get_type() == "BAD_DATA":
+            continue
+        if sysid == 0 and m.get_type() == "HEARTBEAT" and m.autopilot != mavlink.MAV_AUTOPILOT_INVALID \
+                and m.type != mavlink.MAV_TYPE_GCS:
+            sysid = m.get_srcSystem()
+        if sysid and m.get_srcSystem() == sysid:
+            frames.append((m._timestamp, bytes(m.get_msgbuf())))
+    src.close()
+    if not frames:
+        raise SystemExit(f"fake_vehicle: no vehicle frames in {path}")
+    return sysid, frames
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser()
+    p.add_argument("tlog")
+    p.add_argument("--connect", required=True)
+    p.add_argument("--speed", type=float, default=1.0)
+    p.add_argument("--sysid", type=int, default=0)
+    p.add_argument("--pause-at", type=float, default=None, help="tlog seconds from start")
+    p.add_argument("--pause-for", type=float, default=0.0, help="wall seconds of silence")
+    p.add_argument("--no-ack", action="store_true")
+    p.add_argument("--forward", default="")
+    p.add_argument("--start-delay", type=float, default=0.0, help="heartbeats only, this long, first")
+    p.add_argument("--linger", type=float, default=0.0, help="keep heartbeats going this long after the end")
+    a = p.parse_args(argv)
+
+    sysid, frames = load_frames(a.tlog, a.sysid)
+    conn = mavutil.mavlink_connection(a.connect, source_system=sysid, source_component=1)
+    fwd = None
+    if a.forward:
+        fwd = mavutil.mavlink_connection(a.forward, source_system=sysid, source_component=1)
+    emit("started", sysid=sysid, frames=len(frames), duration_s=frames[-1][0] - frames[0][0])
+
+    def write(buf: bytes) -> None:
+        conn.write(buf)
+        if fwd is not None:
+            fwd.write(buf)
+
+    last_hb = [-1e9]
+
+    def service(now: float) -> None:
+        if now - last_hb[0] >= 1.0:
+            last_hb[0] = now
+            hb = conn.mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                           mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0,
+                                           mavlink.MAV_STATE_ACTIVE)
+            write(hb.pack(conn.mav))
+        while True:
+            m = conn.recv_match(blocking=False)
+            if m is None:
+                return
+            if m.get_type() == "BAD_DATA":
+                continue
+            if fwd is not None:
+                fwd.write(bytes(m.get_msgbuf()))
+            if m.get_type() == "COMMAND_LONG" and m.target_system == sysid:
+                emit("command", command=int(m.command), param1=m.param1, param2=m.param2,
+                     src=[m.get_srcSystem(), m.get_srcComponent()])
+                if not a.no_ack:
+                    ack = conn.mav.command_ack_encode(m.command, mavlink.MAV_RESULT_ACCEPTED, 0, 0,
+                                                      m.get_srcSystem(), m.get_srcComponent())
+                    write(ack.pack(conn.mav))
+            elif m.get_type() == "REQUEST_DATA_STREAM":
+                emit("request_data_stream", stream=int(m.req_stream_id), rate=int(m.req_message_rate))
+
+    def idle(seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            service(time.monotonic())
+            time.sleep(0.01)
+
+    if a.start_delay:
+        idle(a.start_delay)
+    t_first = frames[0][0]
+    wall0 = time.monotonic()
+    paused = False
+    for t, buf in frames:
+        rel = t - t_first
+        if a.pause_at is not None and not paused and rel >= a.pause_at:
+            paused = True
+            emit("paused", at_s=rel, for_s=a.pause_for)
+            idle(a.pause_for)
+            emit("resumed")
+            wall0 += a.pause_for
+        due = wall0 + rel / a.speed
+        while True:
+            now = time.monotonic()
+            service(now)
+            if now >= due:
+                break
+            time.sleep(min(0.005, due - now))
+        write(buf)
+    emit("done")
+    if a.linger:
+        idle(a.linger)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
