@@ -225,7 +225,7 @@ class Evolver:
         self._last_trigger_t = t
         if self.busy:
             self.counters["skipped_busy"] += 1
-            logger.info("evolution_skipped", reason="busy", t=round(t, 3), C=round(c, 4))
+            logger.info("evolution_skipped", reason="busy", t=round(float(t), 3), C=round(float(c), 4))
             return None
         lr = self.lr_for(c)
         self.counters["last_lr"] = lr
@@ -274,9 +274,9 @@ class Evolver:
         logger.info(
             "evolution",
             outcome=r.outcome,
-            t=round(r.t, 3),
-            C=round(r.c, 4),
-            lr=r.lr,
+            t=round(float(r.t), 3),
+            C=round(float(r.c), 4),
+            lr=float(r.lr),
             holdout_before=r.loss_before,
             holdout_after=r.loss_after,
             train_first=r.train_first,
