@@ -185,7 +185,8 @@ class Evolver:
     """Trigger (C < gamma, cooldown in sample time), fine-tune inline or in one worker thread, counters.
 
     ``counters`` (shared with the runtime when passed in): triggers (every trigger, including skipped
-    ones), accepted, rolled_back, nonfinite, skipped_busy, last_lr. A trigger also restarts the cooldown
+    ones), accepted, rolled_back (every reverted fine-tune, non-finite ones included), nonfinite,
+    skipped_busy, last_lr. A trigger also restarts the cooldown
     when it is skipped because a fine-tune is still running, so a busy worker costs one count per cooldown.
     """
 
@@ -268,8 +269,9 @@ class Evolver:
         return self.poll()
 
     def _finish(self, r: FinetuneResult) -> FinetuneResult:
-        key = {"accepted": "accepted", "rolled_back": "rolled_back", "nonfinite": "nonfinite"}[r.outcome]
-        self.counters[key] += 1
+        self.counters[r.outcome] += 1
+        if r.outcome == "nonfinite":  # reverted like a rollback; counted under both names
+            self.counters["rolled_back"] += 1
         self.last_result = r
         logger.info(
             "evolution",

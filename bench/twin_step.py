@@ -1,0 +1,100 @@
+"""Per-step latency of the live twin (Twin.step), without and with a background fine-tune running.
+
+    python3 bench/twin_step.py [--model PATH] [--steps 3000] [--threads N]
+
+Uses the bundled default model when it exists (else an MDK fitted for one epoch on a synthetic flight).
+Prints p50/p99/max of the whole step and of the model's single-sample prediction alone, then the same
+while fine-tunes run back to back in the evolver's worker thread.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def synth(n: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    k = np.arange(n) * 0.02
+    X = np.zeros((n, 10))
+    X[:, :4] = 0.47 + 0.03 * np.sin(k[:, None] * rng.uniform(0.5, 2, 4)) + 0.005 * rng.standard_normal((n, 4))
+    X[:, 4] = 5 * np.sin(0.2 * k)
+    X[:, 5] = 5 * np.cos(0.15 * k)
+    X[:, 6] = -10 + np.sin(0.3 * k)
+    X[:, 7:9] = 0.05 * np.sin(k[:, None] * np.array([0.9, 1.3]))
+    X[:, 9] = 0.1 * k
+    X[:, 4:] += 1e-3 * rng.standard_normal((n, 6))
+    return X
+
+
+def pct(a, q):
+    return float(np.percentile(np.asarray(a) * 1e3, q))
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--model")
+    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--threads", type=int, default=0, help="torch threads before the twin starts (0: keep)")
+    args = ap.parse_args()
+    import torch
+
+    from mdk_mav import log
+    from mdk_mav.config import Config, ModelConfig, TrainConfig
+    from mdk_mav.twin import checkpoint
+    from mdk_mav.twin.runtime import Twin
+
+    log.setup("warning")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    path = Path(args.model) if args.model else checkpoint.default_model_path()
+    if path.exists():
+        model = checkpoint.load(path)
+        src = str(path)
+    else:
+        model = checkpoint.build(ModelConfig())
+        model.fit([synth(3000)], None, TrainConfig(epochs=1), progress=False)
+        src = "MDK fitted 1 epoch on a synthetic flight"
+    X = synth(args.steps + 200, seed=1)
+    t = np.arange(len(X)) * 0.02
+    print(f"model: {model.kind} ({src}), history {model.history}, torch threads {torch.get_num_threads()}")
+
+    def run(cfg, busy: bool):
+        twin = Twin(model, cfg)
+        step_t, model_t = [], []
+        for k in range(len(X)):
+            if busy and twin.meter.full and not twin.evolver.busy:
+                twin.evolver.trigger(t[k], 0.5, twin.model, twin._window_rows())
+            a = time.perf_counter()
+            twin.step(t[k], X[k], new_segment=(k == 0))
+            b = time.perf_counter()
+            if k > 150:
+                step_t.append(b - a)
+                w = twin._rows.last(model.history)
+                a = time.perf_counter()
+                model.predict_one(w)
+                model_t.append(time.perf_counter() - a)
+        if busy:
+            twin.close(30)
+        return step_t, model_t, dict(twin.counters)
+
+    base = Config().replace("evolution", enabled=False)
+    s, m, _ = run(base, False)
+    print(f"no fine-tune : step p50 {pct(s, 50):.3f} ms  p99 {pct(s, 99):.3f} ms  max {pct(s, 100):.2f} ms | "
+          f"model p50 {pct(m, 50):.3f} ms  p99 {pct(m, 99):.3f} ms")
+    bg = Config().replace("evolution", background=True, cooldown_s=0.0)
+    s, m, c = run(bg, True)
+    print(f"fine-tunes running ({c['accepted'] + c['rolled_back']} done, torch threads "
+          f"{torch.get_num_threads()}): step p50 {pct(s, 50):.3f} ms  p99 {pct(s, 99):.3f} ms  "
+          f"max {pct(s, 100):.2f} ms | model p50 {pct(m, 50):.3f} ms  p99 {pct(m, 99):.3f} ms")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
