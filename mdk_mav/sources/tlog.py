@@ -212,12 +212,14 @@ def prescan(path: str | Path, sysid: int = 0) -> tuple[int, dict[int, list[int]]
         if end > n:
             break
         if msgid in _SCAN_IDS:
+            key = (src, msgid)
+            lst = times.get(key)
+            if lst is None:
+                lst = times[key] = []
             if ln >= 4:
-                key = (src, msgid)
-                lst = times.get(key)
-                if lst is None:
-                    lst = times[key] = []
                 lst.append(data[pay] | (data[pay + 1] << 8) | (data[pay + 2] << 16) | (data[pay + 3] << 24))
+            else:  # MAVLink 2 drops trailing zero bytes of the payload, even inside the time field
+                lst.append(int.from_bytes(data[pay:pay + ln], "little"))
             if msgid == ATTITUDE_ID and not first_att:
                 first_att = src
         elif msgid == 0 and not first_autopilot and ln >= 6:
