@@ -216,11 +216,13 @@ _UNITS = {"x": "m", "y": "m", "z": "m", "roll": "deg", "pitch": "deg", "yaw": "d
 
 
 def plot_report(path: str | Path, t, Y, Y_hat, C, gamma: float, *, dt: float,
-                Y_frozen=None, accepted_t: Sequence[float] = (), rolled_back_t: Sequence[float] = (),
-                fault_onset: float | None = None, title: str = "") -> Path:
+                Y_frozen=None, C_frozen=None, accepted_t: Sequence[float] = (),
+                rolled_back_t: Sequence[float] = (), fault_onset: float | None = None, title: str = "",
+                mask: np.ndarray | None = None) -> Path:
     """report.png: truth vs one-step prediction for the six pose channels, and C(t) with the gamma line,
     the evolution events (accepted / rolled back) and the fault onset if known. Time axis in seconds
-    from the first sample."""
+    from the first sample. ``mask`` selects the rows the RMSE in the panel titles is computed on (default:
+    rows with a prediction), so the titles can match summary.json."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -228,6 +230,13 @@ def plot_report(path: str | Path, t, Y, Y_hat, C, gamma: float, *, dt: float,
 
     t = np.asarray(t, dtype=np.float64)
     t0 = float(t[0]) if len(t) else 0.0
+    # One-step predictions sit on top of the truth at any usable rate, so each title states the error.
+    titles = []
+    for A, tag in ((Y_hat, "twin" if Y_frozen is None else "evolving"), (Y_frozen, "frozen")):
+        if A is not None:
+            r = rmse_per_channel(A, Y, mask)[POSE]
+            r[3:] = np.degrees(r[3:])
+            titles.append([f"{tag} {v:.3g}" for v in r])
     Yp, Yhp = np.asarray(Y)[:, POSE].copy(), np.asarray(Y_hat)[:, POSE].copy()
     Yfp = None if Y_frozen is None else np.asarray(Y_frozen)[:, POSE].copy()
     for A in (Yp, Yhp, Yfp):
@@ -248,16 +257,24 @@ def plot_report(path: str | Path, t, Y, Y_hat, C, gamma: float, *, dt: float,
         ax.plot(ts, Yhp[:, j], color="tab:blue", lw=0.9, label="twin" if Yfp is None else "twin, evolving")
         if onset is not None:
             ax.axvline(onset, color="tab:red", lw=1.0, ls=":")
-        ax.set_title(f"{name} [{_UNITS[name]}]", fontsize=10)
+        ax.set_title(f"{name} [{_UNITS[name]}]   RMSE " + " / ".join(rmse_txt[j] for rmse_txt in titles),
+                     fontsize=9)
         ax.grid(alpha=0.3)
         ax.tick_params(labelsize=8)
         if j == 0:
             ax.legend(fontsize=8, loc="best")
     axc = fig.add_subplot(gs[2, :])
+    if C_frozen is not None:
+        _, Cf = _break_gaps(t - t0, dt, np.asarray(C_frozen, dtype=np.float64))
+        axc.plot(ts, Cf, color="tab:orange", lw=0.8, alpha=0.8, label="C(t), frozen twin")
+        Cs_all = np.concatenate([Cs, Cf])
+    else:
+        Cs_all = Cs
     axc.plot(ts, Cs, color="tab:blue", lw=1.0, label="credibility C(t)")
     axc.axhline(gamma, color="tab:gray", ls="--", lw=1.0, label=f"gamma = {gamma:g}")
-    finite = Cs[np.isfinite(Cs)]
-    lo = min(0.0, float(finite.min())) if len(finite) else 0.0
+    finite = Cs_all[np.isfinite(Cs_all)]
+    # Zoom on the range that matters (C near gamma), never hiding the lowest C or the gamma line.
+    lo = max(0.0, min(float(finite.min()) if len(finite) else 0.0, gamma) - 0.05)
     if len(accepted_t):
         a = np.asarray(accepted_t, dtype=np.float64) - t0
         axc.scatter(a, np.interp(a, t - t0, np.nan_to_num(C, nan=1.0)), marker="^", s=40, color="tab:green",
@@ -268,7 +285,7 @@ def plot_report(path: str | Path, t, Y, Y_hat, C, gamma: float, *, dt: float,
                     zorder=3, label=f"evolution rolled back ({len(r)})")
     if onset is not None:
         axc.axvline(onset, color="tab:red", lw=1.0, ls=":", label=f"fault onset (t = {onset:.1f} s)")
-    axc.set_ylim(lo - 0.02, 1.02)
+    axc.set_ylim(lo, 1.01)
     axc.set_xlabel("time since first sample [s]")
     axc.set_ylabel("C")
     axc.grid(alpha=0.3)

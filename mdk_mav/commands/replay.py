@@ -1,0 +1,423 @@
+"""`mdk-mav replay FILE.tlog`: run a recorded flight through the twin offline and write what it saw.
+
+Outputs (in ``-o OUTDIR``, default ``./out/<tlog stem>/``):
+
+* ``credibility.csv`` - per grid sample: t, C, Error, S, triggered, evolved, predicted / true state;
+* ``summary.json``    - one-step RMSE of the twin with and without evolution next to the persistence and
+  constant-velocity baselines on the same samples (physical and normalized), evolution counters, time
+  below gamma, the fault ground truth of a sidecar ``<stem>.json`` and the detection latency, timings;
+* ``report.png``      - truth vs prediction (x y z roll pitch yaw) and C(t) with gamma and evolution events;
+* ``annotated.tlog``  - the input log with the twin's NAMED_VALUE_FLOAT / STATUSTEXT frames interleaved.
+
+The twin runs twice on the same samples: once evolving (inline fine-tunes, deterministic) and once
+frozen, so the effect of evolution is measured, not assumed. Predictions are batched between evolution
+events (``Twin.run_segment``), which keeps the model cost below the cost of parsing the log.
+
+The run is split into stages that a realtime mode can reuse: :func:`prepare` (config, model, assembly),
+:func:`run_twins`, :func:`twin_stream` (the annotated record stream, in time order - a streaming sender
+would pace it on ``Record.t_us`` and send each frame over UDP instead of writing it, see
+:mod:`mdk_mav.sinks.annotate`) and :func:`write_outputs`.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mdk_mav import log
+from mdk_mav.errors import InputError, MdkError
+
+HELP = "replay a .tlog through the twin offline (credibility.csv, summary.json, report.png, annotated.tlog)"
+
+logger = log.get(__name__)
+
+
+def add_arguments(p) -> None:
+    p.add_argument("tlog", help="telemetry log (.tlog)")
+    p.add_argument("--model", metavar="CKPT", help="model checkpoint (default: the bundled model)")
+    p.add_argument("--no-evolve", action="store_true", help="frozen twin only: no fine-tuning")
+    p.add_argument("--gamma", type=float, metavar="G", help="evolution threshold (evolution.gamma)")
+    p.add_argument("--window", type=int, metavar="N", help="credibility window, samples (credibility.window)")
+    p.add_argument("-o", "--outdir", metavar="OUTDIR", help="output directory (default: ./out/<tlog stem>/)")
+    p.add_argument("--no-plot", action="store_true", help="skip report.png")
+    p.add_argument("--quiet", "-q", action="store_true", help="no progress bars, no table")
+
+
+# ---------------------------------------------------------------------------------------------- stages
+
+
+@dataclass
+class Prepared:
+    path: Path
+    outdir: Path
+    cfg: Any  # the config actually used (overrides applied)
+    model: Any
+    model_path: Path
+    series: Any  # StateSeries
+    plan: dict
+    warnings: list[str] = field(default_factory=list)
+    timing: dict = field(default_factory=dict)
+
+
+def effective_config(cfg, gamma: float | None = None, window: int | None = None, no_evolve: bool = False):
+    """The config with the command-line overrides (validated like YAML: a bad value is a one-line
+    ConfigError naming the key). Replay evolves inline, never in a worker thread."""
+    evo: dict = {"background": False}
+    if gamma is not None:
+        evo["gamma"] = gamma
+    if no_evolve:
+        evo["enabled"] = False
+    cfg = cfg.replace("evolution", **evo)
+    if window is not None:
+        cfg = cfg.replace("credibility", window=window)
+    return cfg
+
+
+def check_outdir(outdir: Path) -> Path:
+    """Create OUTDIR and prove it is writable before any long work starts."""
+    try:
+        outdir.mkdir(parents=True, exist_ok=True)
+        probe = outdir / f".mdk-write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise MdkError(f"output directory {outdir}: not writable: {e.strerror or e}") from None
+    return outdir
+
+
+def model_rate(model) -> float | None:
+    try:
+        r = float((model.meta or {}).get("rate_hz"))
+    except (TypeError, ValueError):
+        return None
+    return r if math.isfinite(r) and r > 0 else None
+
+
+def choose_rate(plan_rate: float | None, trained_rate: float | None,
+                cfg_rate) -> tuple[float | None, str | None]:
+    """Grid rate for the replay and a warning, if any.
+
+    The model predicts one step of its training grid, so with ``rate_hz: auto`` the log is assembled at
+    the model's rate when the log's streams are at least that fast. A slower log stays at its own rate
+    (holding values to fake a faster grid would show the model frozen telemetry) with a warning.
+    An explicit ``state.rate_hz`` is the user's call and is kept.
+    """
+    if cfg_rate != "auto" or trained_rate is None or plan_rate is None:
+        return plan_rate, None
+    if abs(plan_rate - trained_rate) <= 0.01 * trained_rate:
+        return trained_rate, None
+    if plan_rate > trained_rate:
+        return trained_rate, None
+    return plan_rate, (f"log streams run at {plan_rate:g} Hz, below the model's {trained_rate:g} Hz grid: "
+                       "one-step predictions span a longer step than the model was trained for")
+
+
+def prepare(args, cfg, progress: bool) -> Prepared:
+    from mdk_mav.sources.tlog import check_file
+    from mdk_mav.state.assembly import assemble_tlog, plan_tlog
+    from mdk_mav.twin import checkpoint
+
+    path = check_file(args.tlog)
+    outdir = Path(args.outdir) if args.outdir else Path("out") / path.stem
+    cfg = effective_config(cfg, args.gamma, args.window, args.no_evolve)
+    check_outdir(outdir)
+    model_path = Path(args.model) if args.model else checkpoint.default_model_path()
+    if not args.model and not model_path.is_file():
+        raise MdkError(f"no bundled model at {model_path}; pass --model CKPT "
+                       "(train one with `mdk-mav train`)")
+    model = checkpoint.load(model_path)
+
+    t0 = time.perf_counter()
+    plan = plan_tlog(path, cfg.state)
+    warnings: list[str] = []
+    rate, warn = choose_rate(plan.get("rate_hz"), model_rate(model), cfg.state.rate_hz)
+    if warn:
+        warnings.append(warn)
+    if rate is not None and rate != plan.get("rate_hz"):
+        cfg = cfg.replace("state", rate_hz=float(rate))
+    try:
+        series = assemble_tlog(path, cfg.state, progress=progress)
+    except MdkError:
+        raise
+    except Exception as e:  # a decoder surprise on a damaged file is still the file's problem
+        raise InputError(f"{path}: cannot read as a MAVLink log ({type(e).__name__}: {e})") from None
+    t_parse = time.perf_counter() - t0
+    warnings = list(series.warnings) + warnings
+    short = [s for s in series.segments if len(s) <= model.history]
+    if len(short) == len(series.segments):
+        raise InputError(f"{path}: no segment longer than the model's history ({model.history} samples)")
+    return Prepared(path, outdir, cfg, model, model_path, series, plan, warnings, {"parse_assemble": t_parse})
+
+
+@dataclass
+class TwinRun:
+    t: Any
+    y_hat: Any
+    C: Any
+    error: Any
+    seq: Any
+    triggered: Any
+    evolved: Any
+    lat_ms: Any  # per sample: the segment's twin time / its samples (batched, so no per-sample figure)
+    counters: dict
+    seconds: float
+
+
+def run_twin(model, cfg, series, progress: bool, desc: str) -> TwinRun:
+    """One pass of a Twin (its own copy of the model) over every segment of the series."""
+    import numpy as np
+    from tqdm import tqdm
+
+    from mdk_mav.twin.runtime import Twin
+
+    twin = Twin(copy.deepcopy(model), cfg)
+    parts: list[dict] = []
+    lat: list[np.ndarray] = []
+    t0 = time.perf_counter()
+    with tqdm(total=series.n_samples, desc=desc, unit="sample", disable=not progress, leave=False) as bar:
+        for seg in series.segments:
+            s0 = time.perf_counter()
+            parts.append(twin.run_segment(seg.t, seg.X))
+            lat.append(np.full(len(seg), (time.perf_counter() - s0) * 1000.0 / max(len(seg), 1)))
+            bar.update(len(seg))
+    seconds = time.perf_counter() - t0
+    twin.close()
+
+    def cat(key):
+        return np.concatenate([p[key] for p in parts])
+
+    return TwinRun(cat("t"), cat("y_hat"), cat("C"), cat("error"), cat("seq"), cat("triggered"),
+                   cat("evolved"), np.concatenate(lat), dict(twin.counters), seconds)
+
+
+def run_twins(prep: Prepared, progress: bool) -> tuple[TwinRun, TwinRun]:
+    """(evolving, frozen). With evolution disabled both are the same frozen run."""
+    frozen_cfg = prep.cfg.replace("evolution", enabled=False)
+    frozen = run_twin(prep.model, frozen_cfg, prep.series, progress, "twin (frozen)")
+    if not prep.cfg.evolution.enabled:
+        return frozen, frozen
+    evolving = run_twin(prep.model, prep.cfg, prep.series, progress, "twin (evolving)")
+    return evolving, frozen
+
+
+def evolution_events(run: TwinRun) -> list:
+    """Per sample: None, "accepted" or "rolled_back" (inline evolution: a trigger either swaps in the
+    new weights at that sample or they are thrown away - a non-finite fine-tune counts as rolled back)."""
+    return [("accepted" if e else "rolled_back") if tr else None
+            for tr, e in zip(run.triggered.tolist(), run.evolved.tolist(), strict=True)]
+
+
+# ---- fault ground truth ------------------------------------------------------------------------------
+
+
+def read_sidecar(path: Path) -> dict | None:
+    """The fault ground truth next to the log (``<stem>.json``), or None. Unreadable -> a warning, not
+    an error: the replay itself does not need it."""
+    p = path.with_suffix(".json")
+    if not p.is_file():
+        return None
+    try:
+        data = json.loads(p.read_text())
+    except (OSError, ValueError) as e:
+        logger.warning("sidecar_unreadable", path=str(p), error=str(e))
+        return {"_error": f"{p.name}: unreadable ({e})"}
+    return data if isinstance(data, dict) else {"value": data}
+
+
+def _find_onset(d: Any) -> tuple[str, float] | None:
+    if isinstance(d, dict):
+        for k, v in d.items():
+            if "onset" in str(k).lower() and isinstance(v, (int, float)) and not isinstance(v, bool):
+                return str(k), float(v)
+        for v in d.values():
+            hit = _find_onset(v)
+            if hit:
+                return hit
+    if isinstance(d, list):
+        for v in d:
+            hit = _find_onset(v)
+            if hit:
+                return hit
+    return None
+
+
+def fault_onset(sidecar: dict | None, t_first_tlog: float) -> float | None:
+    """Fault onset on the tlog clock. A key naming the tlog clock (``onset_tlog*``) or an epoch-sized value
+    is taken as is; a small value is seconds since the first record of the log."""
+    if not sidecar:
+        return None
+    hit = _find_onset(sidecar)
+    if hit is None:
+        return None
+    key, v = hit
+    if "tlog" in key.lower() or "unix" in key.lower() or v > 1e8:
+        return v
+    return t_first_tlog + v
+
+
+# ---- outputs -----------------------------------------------------------------------------------------
+
+
+def twin_stream(prep: Prepared, run: TwinRun, frames=None):
+    """The annotated stream (input records with the twin's records interleaved, time order) and the
+    vehicle sysid. ``frames`` may be passed when already read."""
+    import numpy as np
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    from mdk_mav.sinks import annotate
+    from mdk_mav.sinks.gcs import AlertPolicy, TwinMessages
+
+    if frames is None:
+        frames = annotate.read_frames(prep.path)
+    sysid = int(prep.plan.get("sysid") or 0) or annotate.vehicle_sysid(frames, prep.cfg.state.sysid)
+    clock = annotate.BootClock.from_frames(frames, sysid)
+    messages = TwinMessages(mavlink2.MAVLink(None), sysid, annotate.COMPID_TWIN)
+    policy = AlertPolicy(prep.cfg.gcs)
+    new_seg = np.zeros(len(run.t), dtype=bool)
+    starts = np.cumsum([0] + [len(s) for s in prep.series.segments[:-1]])
+    new_seg[starts[starts < len(run.t)]] = True
+    evo_count = np.cumsum(run.evolved.astype(int))
+    twin = annotate.twin_records(run.t, run.C, run.error, run.seq, evo_count, run.lat_ms,
+                                 evolution_events(run), new_seg, messages, policy, prep.cfg.gcs.send_hz,
+                                 clock, mavlink1=annotate.uses_mavlink1_only(frames))
+    return annotate.annotated_stream(frames, twin), sysid
+
+
+def build_summary(prep: Prepared, evo: TwinRun, frozen: TwinRun, onset: float | None,
+                  sidecar: dict | None, sysid: int | None) -> dict:
+    import numpy as np
+
+    from mdk_mav import config as config_mod
+    from mdk_mav.sinks import report
+
+    series = prep.series
+    _, X, _ = series.concat()
+    P = report.per_segment(report.persistence_pred, [s.X for s in series.segments])
+    V = report.per_segment(report.constvel_pred, [s.X for s in series.segments])
+    mask = report.common_mask(evo.y_hat, frozen.y_hat, P, V)
+    try:
+        inv = report.inverse_std(prep.model.normalize)
+    except Exception:  # a model without z-scores: physical numbers only
+        inv = None
+    gamma = float(prep.cfg.evolution.gamma)
+    ec = evo.counters
+    events = evolution_events(evo)
+    t0 = float(evo.t[0]) if len(evo.t) else 0.0
+    C = evo.C[np.isfinite(evo.C)]
+    return {
+        "input": str(prep.path),
+        "vehicle_sysid": sysid,
+        "samples": int(series.n_samples),
+        "segments": len(series.segments),
+        "scored_samples": int(mask.sum()),
+        "duration_s": float(series.duration_s),
+        "rate_hz": float(series.rate_hz),
+        "position_source": series.position_source,
+        "model": {"path": str(prep.model_path), "kind": getattr(prep.model, "kind", None),
+                  "history": int(prep.model.history), "rate_hz": model_rate(prep.model)},
+        "rmse": {
+            "with_evolution": report.rmse_block(evo.y_hat, X, mask, inv),
+            "without_evolution": report.rmse_block(frozen.y_hat, X, mask, inv),
+            "persistence": report.rmse_block(P, X, mask, inv),
+            "constvel": report.rmse_block(V, X, mask, inv),
+        },
+        "evolution": {
+            "enabled": bool(prep.cfg.evolution.enabled),
+            "gamma": gamma,
+            "window": int(prep.cfg.credibility.window),
+            "triggers": int(ec.get("triggers", 0)),
+            "accepted": int(ec.get("accepted", 0)),
+            "rolled_back": int(ec.get("rolled_back", 0)) + int(ec.get("nonfinite", 0)),
+            "nonfinite": int(ec.get("nonfinite", 0)),
+            "time_below_gamma_s": float(ec.get("time_below_s", 0.0)),
+            "events": [{"t": float(evo.t[k]), "t_rel_s": float(evo.t[k]) - t0, "outcome": e}
+                       for k, e in enumerate(events) if e is not None],
+        },
+        "frozen": {"time_below_gamma_s": float(frozen.counters.get("time_below_s", 0.0)),
+                   "detection_latency_s": report.detection_latency(frozen.t, frozen.C, gamma, onset)},
+        "credibility": {"mean": float(C.mean()) if len(C) else None,
+                        "min": float(C.min()) if len(C) else None, "defined_samples": int(len(C))},
+        "fault": sidecar,
+        "fault_onset_t": onset,
+        "detection_latency_s": report.detection_latency(evo.t, evo.C, gamma, onset),
+        "config": config_mod.to_dict(prep.cfg),
+        "warnings": prep.warnings,
+        "timing_s": dict(prep.timing),
+    }
+
+
+def write_outputs(prep: Prepared, evo: TwinRun, frozen: TwinRun, plot: bool) -> dict:
+    from mdk_mav.sinks import annotate, report
+
+    out = prep.outdir
+    timing = prep.timing
+    sidecar = read_sidecar(prep.path)
+
+    t0 = time.perf_counter()
+    frames = annotate.read_frames(prep.path)
+    first = next((r.t_us for r in frames if r.kind == "orig"), 0) * 1e-6
+    onset = fault_onset(sidecar, first)
+    stream, sysid = twin_stream(prep, evo, frames)
+    counts = annotate.write_tlog(out / "annotated.tlog", stream)
+    timing["annotated_tlog"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    _, X, _ = prep.series.concat()
+    report.write_csv(out / "credibility.csv", evo.t, evo.C, evo.error, evo.seq, evo.triggered, evo.evolved,
+                     evo.y_hat, X)
+    timing["csv"] = time.perf_counter() - t0
+
+    summary = build_summary(prep, evo, frozen, onset, sidecar, sysid)
+    summary["annotated_frames"] = counts
+    if plot:
+        t0 = time.perf_counter()
+        events = evolution_events(evo)
+        acc = [float(evo.t[k]) for k, e in enumerate(events) if e == "accepted"]
+        rb = [float(evo.t[k]) for k, e in enumerate(events) if e == "rolled_back"]
+        title = (f"{prep.path.name}: {summary['model']['kind']} twin, {prep.series.rate_hz:g} Hz, "
+                 f"gamma {summary['evolution']['gamma']:g}, window {summary['evolution']['window']}")
+        report.plot_report(out / "report.png", evo.t, X, evo.y_hat, evo.C, summary["evolution"]["gamma"],
+                           dt=1.0 / prep.series.rate_hz,
+                           Y_frozen=frozen.y_hat if prep.cfg.evolution.enabled else None,
+                           C_frozen=frozen.C if prep.cfg.evolution.enabled else None,
+                           accepted_t=acc, rolled_back_t=rb, fault_onset=onset, title=title,
+                           mask=report.common_mask(evo.y_hat, frozen.y_hat, report.per_segment(
+                               report.constvel_pred, [s.X for s in prep.series.segments])))
+        timing["png"] = time.perf_counter() - t0
+    timing["outputs"] = timing["annotated_tlog"] + timing["csv"] + timing.get("png", 0.0)
+    summary["timing_s"] = dict(timing)
+    summary["outputs"] = {k: str(out / k) for k in ("credibility.csv", "summary.json", "annotated.tlog")}
+    if plot:
+        summary["outputs"]["report.png"] = str(out / "report.png")
+    report.write_summary(out / "summary.json", summary)
+    return summary
+
+
+def run(args, cfg) -> int:
+    progress = not args.quiet and sys.stderr.isatty()
+    try:
+        prep = prepare(args, cfg, progress)
+        evo, frozen = run_twins(prep, progress)
+        prep.timing["twin_evolving"] = evo.seconds if prep.cfg.evolution.enabled else 0.0
+        prep.timing["twin_frozen"] = frozen.seconds
+        summary = write_outputs(prep, evo, frozen, plot=not args.no_plot)
+    except OSError as e:  # e.g. the disk filled up while writing
+        raise MdkError(f"{getattr(e, 'filename', None) or 'output'}: {e.strerror or e}") from None
+    for w in prep.warnings:
+        logger.warning("replay_warning", message=w)
+    if not args.quiet:
+        from mdk_mav.sinks import report
+
+        tm = summary["timing_s"]
+        print(report.format_table(summary))
+        print(f"time: parse+assemble {tm['parse_assemble']:.2f} s, twin {tm['twin_evolving']:.2f} s evolving "
+              f"+ {tm['twin_frozen']:.2f} s frozen, outputs {tm['outputs']:.2f} s")
+        print(f"outputs in {prep.outdir}/")
+    return 0
