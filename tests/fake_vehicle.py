@@ -64,6 +64,8 @@ def main(argv=None) -> int:
     p.add_argument("--pause-at", type=float, default=None, help="tlog seconds from start")
     p.add_argument("--pause-for", type=float, default=0.0, help="wall seconds of silence")
     p.add_argument("--no-ack", action="store_true")
+    p.add_argument("--mark-at", type=float, default=None,
+                   help="print a 'mark' event with the wall time (time.time) when tlog second S is sent")
     p.add_argument("--forward", default="")
     p.add_argument("--start-delay", type=float, default=0.0, help="heartbeats only, this long, first")
     p.add_argument("--linger", type=float, default=0.0, help="keep heartbeats going this long after the end")
@@ -119,8 +121,12 @@ def main(argv=None) -> int:
     t_first = frames[0][0]
     wall0 = time.monotonic()
     paused = False
+    marked = False
     for t, buf in frames:
         rel = t - t_first
+        if a.mark_at is not None and not marked and rel >= a.mark_at:
+            marked = True
+            emit("mark", at_s=rel, wall=time.time())
         if a.pause_at is not None and not paused and rel >= a.pause_at:
             paused = True
             emit("paused", at_s=rel, for_s=a.pause_for)

@@ -1,0 +1,394 @@
+"""End-to-end: `python -m mdk_mav run` as a subprocess, tests/fake_vehicle.py as the vehicle (and as
+mavlink-router), a GCS listener on a real UDP socket, sd_notify on a real unix datagram socket."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink import mavutil  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+TLOGS = ROOT / "tlogs"
+sys.path.insert(0, str(HERE))
+import mavgen  # noqa: E402
+
+WARNING, NOTICE = mavutil.mavlink.MAV_SEVERITY_WARNING, mavutil.mavlink.MAV_SEVERITY_NOTICE
+
+
+def free_udp_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+class Gcs:
+    """A GCS-side listener: collects (wall time, message) from a udpin socket in a thread."""
+
+    def __init__(self, port: int):
+        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}")
+        self.msgs: list[tuple[float, object]] = []
+        self._stop = False
+        self._th = threading.Thread(target=self._run, daemon=True)
+        self._th.start()
+
+    def _run(self):
+        while not self._stop:
+            m = self.conn.recv_match(blocking=True, timeout=0.1)
+            if m is not None and m.get_type() in ("NAMED_VALUE_FLOAT", "STATUSTEXT", "HEARTBEAT"):
+                self.msgs.append((time.time(), m))
+
+    def close(self):
+        self._stop = True
+        self._th.join(2)
+        self.conn.close()
+
+    def named(self, name="MDK_CRED"):
+        return [(t, m) for t, m in self.msgs if m.get_type() == "NAMED_VALUE_FLOAT" and m.name == name]
+
+    def texts(self):
+        return [(t, m.severity, m.text) for t, m in self.msgs if m.get_type() == "STATUSTEXT"]
+
+
+class Proc:
+    """A subprocess whose stdout/stderr lines are collected by threads."""
+
+    def __init__(self, argv, env=None):
+        self.p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                  env=env, cwd=str(ROOT))
+        self.out: list[str] = []
+        self.err: list[str] = []
+        for stream, sink in ((self.p.stdout, self.out), (self.p.stderr, self.err)):
+            threading.Thread(target=self._pump, args=(stream, sink), daemon=True).start()
+
+    @staticmethod
+    def _pump(stream, sink):
+        for line in stream:
+            sink.append(line.rstrip("\n"))
+
+    def events(self, which="err") -> list[dict]:
+        out = []
+        for line in list(self.err if which == "err" else self.out):
+            try:
+                out.append(json.loads(line))
+            except ValueError:
+                pass
+        return out
+
+    def wait_event(self, name, timeout=20.0, which="err", **match) -> dict:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            for e in self.events(which):
+                if e.get("event") == name and all(e.get(k) == v for k, v in match.items()):
+                    return e
+            if self.p.poll() is not None and which == "err":
+                time.sleep(0.2)  # let the pump threads drain
+                for e in self.events(which):
+                    if e.get("event") == name:
+                        return e
+                break
+            time.sleep(0.05)
+        raise AssertionError(f"no {name} event; stderr tail: {self.err[-15:]}; stdout tail: {self.out[-5:]}")
+
+    def stop(self, sig=signal.SIGTERM, timeout=20.0) -> int:
+        if self.p.poll() is None:
+            self.p.send_signal(sig)
+        try:
+            return self.p.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.p.kill()
+            self.p.wait()
+            raise
+
+    def kill(self):
+        if self.p.poll() is None:
+            self.p.kill()
+            self.p.wait()
+
+
+def write_cfg(path: Path, state_dir: Path, **sections) -> Path:
+    import yaml
+
+    data = {
+        "link": {"stale_s": 1.0, "heartbeat_timeout_s": 10.0, "retry_backoff_s": [0.3, 1.0]},
+        "log": {"json": "always", "stats_every_s": 2.0},
+        "persist": {"state_dir": str(state_dir)},
+    }
+    for k, v in sections.items():
+        data.setdefault(k, {}).update(v)
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def daemon(cfg: Path, connect: str, model: Path | None = None, extra=(), env=None) -> Proc:
+    argv = [sys.executable, "-m", "mdk_mav", "run", "--config", str(cfg), "--connect", connect]
+    if model is not None:
+        argv += ["--model", str(model)]
+    e = dict(os.environ, PYTHONUNBUFFERED="1", MAVLINK20="1")
+    e.update(env or {})
+    return Proc(argv + list(extra), env=e)
+
+
+def vehicle(tlog: Path, connect: str, *args) -> Proc:
+    argv = [sys.executable, str(HERE / "fake_vehicle.py"), str(tlog), "--connect", connect, *map(str, args)]
+    return Proc(argv, env=dict(os.environ, PYTHONUNBUFFERED="1", MAVLINK20="1"))
+
+
+@pytest.fixture(scope="module")
+def synth(tmp_path_factory):
+    """A 40 s synthetic flight and a real (untrained-weights-free) constant-velocity twin fitted on it."""
+    from mdk_mav.config import Config
+    from mdk_mav.state.assembly import assemble_tlog
+    from mdk_mav.twin import baselines, checkpoint
+
+    d = tmp_path_factory.mktemp("synth")
+    tlog = mavgen.sample_flight(d / "flight.tlog", duration_s=40)
+    ser = assemble_tlog(tlog, Config().state)
+    f = baselines.ConstVel()
+    f.fit(ser.segments, ser.segments, Config().train, progress=False, rate_hz=ser.rate_hz)
+    ckpt = checkpoint.save(f, d / "constvel.pt")
+    return tlog, ckpt
+
+
+def test_link_drop_stale_recovered_sdnotify_and_sigterm(tmp_path, synth):
+    tlog, ckpt = synth
+    dport, gport, rport = free_udp_port(), free_udp_port(), free_udp_port()
+    sock_path = tmp_path / "notify.sock"
+    ns = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    ns.bind(str(sock_path))
+    ns.settimeout(0.1)
+    notes: list[str] = []
+
+    def collect():
+        while True:
+            try:
+                notes.append(ns.recv(4096).decode())
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+
+    threading.Thread(target=collect, daemon=True).start()
+    extra = {"extra_output": f"udpout:127.0.0.1:{gport}"}
+    cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state", gcs=extra, log={"stats_every_s": 0.5})
+    gcs_extra, gcs_router = Gcs(gport), Gcs(rport)
+    d = daemon(cfg, f"udpin:127.0.0.1:{dport}", ckpt,
+               env={"NOTIFY_SOCKET": str(sock_path), "WATCHDOG_USEC": "1000000"})
+    v = None
+    try:
+        d.wait_event("link_connecting", timeout=30)
+        # 40 s flight at 4x; telemetry stops 12 s into the flight for 5 s of wall time.
+        v = vehicle(tlog, f"udpout:127.0.0.1:{dport}", "--speed", 4, "--pause-at", 12, "--pause-for", 5,
+                    "--forward", f"udpout:127.0.0.1:{rport}", "--start-delay", 0.3)
+        d.wait_event("link_up", timeout=15)
+        d.wait_event("link_stale", timeout=20)
+        d.wait_event("link_recovered", timeout=15)
+        v.wait_event("done", which="out", timeout=30)
+        time.sleep(0.5)
+        rc = d.stop(signal.SIGTERM)
+    finally:
+        d.kill()
+        if v is not None:
+            v.kill()
+        gcs_extra.close()
+        gcs_router.close()
+        ns.close()
+    assert rc == 0, d.err[-10:]
+    d.wait_event("stopped", timeout=1)
+
+    for g in (gcs_extra, gcs_router):  # the second output and the path through the "router"
+        cred = g.named("MDK_CRED")
+        assert len(cred) > 20, f"only {len(cred)} MDK_CRED"
+        assert all(m.get_srcSystem() == 1 and m.get_srcComponent() == 191 for _, m in cred)
+        assert all(0.0 <= m.value <= 1.0 for _, m in cred)
+        for name in ("MDK_ERR", "MDK_SEQ", "MDK_EVO", "MDK_LAT"):
+            assert g.named(name), name
+        texts = [(sev, txt) for _, sev, txt in g.texts()]
+        assert (NOTICE, "MDK: twin started") in texts
+        stale = [i for i, (sev, txt) in enumerate(texts) if sev == NOTICE and "stale" in txt]
+        back = [i for i, (sev, txt) in enumerate(texts) if sev == NOTICE and "back" in txt]
+        assert stale and back and stale[0] < back[0], texts
+    # our HEARTBEAT reaches the GCS through the router as an onboard controller with the vehicle's sysid
+    hb = [m for _, m in gcs_router.msgs if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 191]
+    assert hb and hb[0].type == mavutil.mavlink.MAV_TYPE_ONBOARD_CONTROLLER and hb[0].get_srcSystem() == 1
+    # streams were asked for with SET_MESSAGE_INTERVAL, and the ACKs were accepted
+    cmds = [e for e in v.events("out") if e["event"] == "command"]
+    assert {c["param1"] for c in cmds} >= {30.0, 32.0, 36.0} and all(c["src"] == [1, 191] for c in cmds)
+    assert d.wait_event("streams_requested", timeout=1)["method"] == "SET_MESSAGE_INTERVAL"
+
+    assert any(n.startswith("READY=1") for n in notes), notes
+    assert sum(n == "WATCHDOG=1" for n in notes) >= 5
+    assert any("STATUS=" in n for n in notes)
+    assert any(n.startswith("STOPPING=1") for n in notes)
+    assert notes.index(next(n for n in notes if n.startswith("READY=1"))) < len(notes) - 1
+
+
+def test_port_in_use_retries_then_falls_back_to_request_data_stream(tmp_path, synth):
+    tlog, ckpt = synth
+    dport = free_udp_port()
+    blocker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    blocker.bind(("127.0.0.1", dport))
+    cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state")
+    d = daemon(cfg, f"udpin:127.0.0.1:{dport}", ckpt)
+    v = None
+    try:
+        err = d.wait_event("link_error", timeout=30)
+        assert "in use" in err["error"] and str(dport) in err["error"]
+        d.wait_event("link_retry", timeout=5)
+        assert d.p.poll() is None  # still running: retrying, not exiting
+        blocker.close()
+        v = vehicle(tlog, f"udpout:127.0.0.1:{dport}", "--speed", 4, "--no-ack", "--start-delay", 0.3)
+        d.wait_event("link_up", timeout=15)
+        e = d.wait_event("streams_requested", timeout=5)
+        assert e["method"] == "REQUEST_DATA_STREAM"
+        v.wait_event("request_data_stream", which="out", timeout=5)
+        assert d.stop() == 0
+    finally:
+        blocker.close()
+        d.kill()
+        if v is not None:
+            v.kill()
+
+
+def test_bad_config_and_missing_model_are_one_line_exit_2(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("link: {stale_s: -1}\n")
+    r = subprocess.run([sys.executable, "-m", "mdk_mav", "run", "--config", str(bad)], capture_output=True,
+                       text=True, timeout=60, cwd=str(ROOT))
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "link.stale_s" in r.stderr
+    cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state")
+    r = subprocess.run([sys.executable, "-m", "mdk_mav", "run", "--config", str(cfg), "--model",
+                        str(tmp_path / "nope.pt")], capture_output=True, text=True, timeout=60, cwd=str(ROOT))
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.strip().splitlines()[-1].startswith("mdk-mav: error:") and "nope.pt" in r.stderr
+
+
+# ------------------------------------------------------------------ the sample flights and bundled model
+
+
+def _sample_data():
+    from mdk_mav.twin.checkpoint import default_model_path
+
+    need = [TLOGS / "val_nominal.tlog", TLOGS / "fault_motor.tlog", TLOGS / "fault_motor.json",
+            default_model_path()]
+    missing = [str(p) for p in need if not p.exists()]
+    if missing:
+        pytest.skip(f"sample flights / bundled model not generated yet: {', '.join(missing)}")
+    return need
+
+
+def _onset_s(sidecar: Path) -> float:
+    meta = json.loads(sidecar.read_text())
+    for key in ("onset_s", "fault_onset_s", "onset_rel_s", "onset"):
+        if key in meta:
+            return float(meta[key])
+    fault = meta.get("fault") or {}
+    for key in ("onset_s", "onset", "t_onset_s"):
+        if key in fault:
+            return float(fault[key])
+    raise AssertionError(f"no fault onset in {sidecar}: keys {sorted(meta)}")
+
+
+SPEED = 4
+
+
+def test_warning_on_fault_flight_not_on_nominal_and_sigterm_saves(tmp_path):
+    nominal, fault, sidecar, model = _sample_data()
+    onset = _onset_s(sidecar)
+    runs = {}
+    try:
+        for name, tlog in (("nominal", nominal), ("fault", fault)):
+            dport, gport = free_udp_port(), free_udp_port()
+            sd = tmp_path / name
+            cfg = write_cfg(tmp_path / f"{name}.yaml", sd / "state", persist={"save_every": 1000},
+                            gcs={"extra_output": f"udpout:127.0.0.1:{gport}"})
+            g = Gcs(gport)
+            d = daemon(cfg, f"udpin:127.0.0.1:{dport}", None)
+            runs[name] = [d, None, g, sd / "state", tlog, dport]
+        for r in runs.values():
+            r[0].wait_event("link_connecting", timeout=40)
+            r[1] = vehicle(r[4], f"udpout:127.0.0.1:{r[5]}", "--speed", SPEED, "--start-delay", 0.3,
+                           "--mark-at", onset)
+        for r in runs.values():
+            r[1].wait_event("done", which="out", timeout=120)
+        time.sleep(0.5)
+        for r in runs.values():
+            assert r[0].stop() == 0, r[0].err[-10:]
+    finally:
+        for r in runs.values():
+            r[0].kill()
+            if r[1] is not None:
+                r[1].kill()
+            r[2].close()
+
+    nd, _, ng, _, _, _ = runs["nominal"]
+    fd, fv, fg, fstate, _, _ = runs["fault"]
+    assert ng.named() and fg.named()
+    assert all(0.0 <= m.value <= 1.0 for _, m in ng.named() + fg.named())
+    n_warn = [x for x in ng.texts() if x[1] == WARNING]
+    f_warn = [x for x in fg.texts() if x[1] == WARNING]
+    assert not n_warn, f"WARNING on the nominal flight: {n_warn}"
+    assert f_warn, f"no WARNING on the fault flight: {fg.texts()}"
+    mark = fv.wait_event("mark", which="out", timeout=1)["wall"]
+    assert f_warn[0][0] >= mark - 0.5, "WARNING before the fault onset"
+
+    # SIGTERM wrote the evolved twin; a restart loads it
+    stats = [e for e in fd.events() if e.get("event") == "stats"][-1]
+    assert stats["accepted"] > 0, f"no accepted evolution on the fault flight: {stats}"
+    saved = sorted(fstate.glob("evolved-*.pt"))
+    assert saved, "no checkpoint written on SIGTERM"
+    r = daemon(write_cfg(tmp_path / "again.yaml", fstate, link={"heartbeat_timeout_s": 0.5}),
+               f"udpin:127.0.0.1:{free_udp_port()}", None)
+    try:
+        e = r.wait_event("model_loaded", timeout=40)
+        assert e["evolved"] == str(saved[-1])
+    finally:
+        assert r.stop() == 0
+
+
+def test_mavproxy_as_the_gcs(tmp_path, synth):
+    pytest.importorskip("MAVProxy")
+    exe = shutil.which("mavproxy.py")
+    if exe is None:
+        pytest.skip("mavproxy.py not on PATH")
+    tlog, ckpt = synth
+    dport, mport = free_udp_port(), free_udp_port()
+    extra = {"extra_output": f"udpout:127.0.0.1:{mport}"}
+    cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state", gcs=extra, log={"stats_every_s": 0.5})
+    mp = Proc([sys.executable, exe, f"--master=udpin:127.0.0.1:{mport}", "--non-interactive",
+               "--nowait", f"--state-basedir={tmp_path}", "--default-modules=", "--show-errors"],
+              env=dict(os.environ, PYTHONUNBUFFERED="1", HOME=str(tmp_path)))
+    d = daemon(cfg, f"udpin:127.0.0.1:{dport}", ckpt)
+    v = None
+    try:
+        d.wait_event("link_connecting", timeout=30)
+        v = vehicle(tlog, f"udpout:127.0.0.1:{dport}", "--speed", 8, "--start-delay", 0.3)
+        v.wait_event("done", which="out", timeout=30)
+        time.sleep(1.0)
+        assert d.stop() == 0
+    finally:
+        d.kill()
+        if v is not None:
+            v.kill()
+        mp.p.terminate()
+        try:
+            mp.p.wait(5)
+        except subprocess.TimeoutExpired:
+            mp.kill()
+    text = "\n".join(mp.out + mp.err)
+    assert "MDK: twin started" in text, text[-2000:]
