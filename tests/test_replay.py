@@ -176,11 +176,24 @@ def test_annotated_tlog(evolved, flight):
                                                                         for m in ours)
 
 
-def test_no_evolve(flight, model, tmp_path, capsys):
-    rc, out, err = _replay(capsys, flight, "--model", model, "-o", tmp_path, "--no-evolve", "--no-plot", "-q")
+def test_no_evolve_with_fault_sidecar(flight, model, tmp_path, capsys):
+    log = tmp_path / "faulty.tlog"
+    log.write_bytes(flight.read_bytes())
+    side = {"fault": {"kind": "motor-degradation", "onset_s": 10.0}}
+    (tmp_path / "faulty.json").write_text(json.dumps(side))
+    out_dir = tmp_path / "out"
+    rc, out, err = _replay(capsys, log, "--model", model, "-o", out_dir, "--no-evolve", "--no-plot", "-q")
     assert rc == 0, err
     assert out == ""  # --quiet
-    s = json.loads((tmp_path / "summary.json").read_text())
+    s = json.loads((out_dir / "summary.json").read_text())
+    first = struct.unpack(">Q", log.read_bytes()[:8])[0] * 1e-6
+    assert s["fault"] == side and s["fault_onset_t"] == pytest.approx(first + 10.0)
+    rows = list(csv.DictReader(open(out_dir / "credibility.csv")))
+    t = np.array([float(r["t"]) for r in rows])
+    C = np.array([float(r["C"]) if r["C"] else np.nan for r in rows])
+    gamma = s["evolution"]["gamma"]
+    assert s["detection_latency_s"] == report.detection_latency(t, C, gamma, first + 10.0)
+    tmp_path = out_dir
     assert s["evolution"]["enabled"] is False
     assert s["evolution"]["triggers"] == 0 and s["evolution"]["accepted"] == 0
     assert s["rmse"]["with_evolution"] == s["rmse"]["without_evolution"]
@@ -224,3 +237,24 @@ def test_bad_inputs_exit_2_with_one_line(flight, model, tmp_path, capsys):
     blocker.write_text("x")
     assert "not writable" in _one_line_exit_2(capsys, flight, "--model", model, "-o", blocker / "sub")
     assert "gamma" in _one_line_exit_2(capsys, flight, "--model", model, "-o", tmp_path / "o", "--gamma", "2")
+
+
+def test_fault_onset_clock():
+    from mdk_mav.commands.replay import fault_onset
+
+    assert fault_onset(None, 100.0) is None
+    assert fault_onset({"fault": None}, 100.0) is None
+    assert fault_onset({"onset_s": 5.0}, 100.0) == 105.0
+    assert fault_onset({"onset_s": 5.0, "x": {"fault_onset_tlog_s": 1.7e9}}, 100.0) == 1.7e9
+    assert fault_onset({"faults": [{"onset": 1.7e9 + 3}]}, 100.0) == 1.7e9 + 3
+
+
+def test_choose_rate():
+    from mdk_mav.commands.replay import choose_rate
+
+    assert choose_rate(50.0, 20.0, "auto") == (20.0, None)  # the model's grid when the log is fast enough
+    assert choose_rate(50.0, 50.2, "auto") == (50.2, None)
+    rate, warn = choose_rate(4.0, 50.0, "auto")
+    assert rate == 4.0 and "below the model" in warn
+    assert choose_rate(10.0, 20.0, 10.0) == (10.0, None)  # an explicit state.rate_hz is kept
+    assert choose_rate(50.0, None, "auto") == (50.0, None)

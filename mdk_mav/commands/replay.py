@@ -231,33 +231,30 @@ def read_sidecar(path: Path) -> dict | None:
     return data if isinstance(data, dict) else {"value": data}
 
 
-def _find_onset(d: Any) -> tuple[str, float] | None:
+def _onset_keys(d: Any, out: list) -> list:
+    """Every (key, number) in a sidecar whose key mentions an onset, depth first, in file order."""
     if isinstance(d, dict):
         for k, v in d.items():
             if "onset" in str(k).lower() and isinstance(v, (int, float)) and not isinstance(v, bool):
-                return str(k), float(v)
-        for v in d.values():
-            hit = _find_onset(v)
-            if hit:
-                return hit
-    if isinstance(d, list):
+                out.append((str(k), float(v)))
+            else:
+                _onset_keys(v, out)
+    elif isinstance(d, list):
         for v in d:
-            hit = _find_onset(v)
-            if hit:
-                return hit
-    return None
+            _onset_keys(v, out)
+    return out
 
 
 def fault_onset(sidecar: dict | None, t_first_tlog: float) -> float | None:
-    """Fault onset on the tlog clock. A key naming the tlog clock (``onset_tlog*``) or an epoch-sized value
-    is taken as is; a small value is seconds since the first record of the log."""
+    """Fault onset on the tlog clock. A key naming the tlog clock (``fault_onset_tlog_s``) wins; otherwise
+    an epoch-sized value is taken as tlog seconds and a small one as seconds since the first record."""
     if not sidecar:
         return None
-    hit = _find_onset(sidecar)
-    if hit is None:
+    hits = _onset_keys(sidecar, [])
+    if not hits:
         return None
-    key, v = hit
-    if "tlog" in key.lower() or "unix" in key.lower() or v > 1e8:
+    key, v = next((h for h in hits if "tlog" in h[0].lower()), hits[0])
+    if "tlog" in key.lower() or v > 1e8:
         return v
     return t_first_tlog + v
 
