@@ -192,6 +192,8 @@ def prescan(path: str | Path, sysid: int = 0) -> tuple[int, dict[int, list[int]]
     while p + 16 <= n:
         magic = data[p + 8]
         if magic == 0xFD:
+            if p + 18 > n:
+                break
             ln = data[p + 9]
             src = data[p + 13]
             msgid = data[p + 15] | (data[p + 16] << 8) | (data[p + 17] << 16)
