@@ -93,13 +93,18 @@ def _std(x: np.ndarray, axis=0) -> np.ndarray:
 class Forecaster(nn.Module):
     kind = "base"
 
-    def __init__(self, mcfg: ModelConfig | None = None, history: int = 1):
+    def __init__(self, mcfg: ModelConfig | None = None, history: int = 1, lags: list[int] | None = None):
         super().__init__()
         self.mcfg = copy.deepcopy(mcfg) if mcfg is not None else ModelConfig()
         self.mcfg.kind = self.kind
         self.history = int(history)
         self.meta: dict = {}
-        H = self.history
+        # The lags (samples back) the network reads; the window rows it sees are these, oldest first.
+        # A sparse set (MDK: 0..3, 5, 10, 15, 20, 40, 60) keeps the cached training inputs small.
+        lags = sorted(set(range(self.history) if lags is None else lags) | {0}, reverse=True)
+        self.lags = lags
+        self._rows = torch.tensor([self.history - 1 - lag for lag in lags])
+        H = len(lags)
         self.register_buffer("state_mean", torch.zeros(10, dtype=torch.float64))
         self.register_buffer("state_std", torch.ones(10, dtype=torch.float64))
         self.register_buffer("in_mean", torch.zeros(H, 10, dtype=torch.float64))
@@ -112,10 +117,18 @@ class Forecaster(nn.Module):
     def relative(self) -> bool:
         return self.mcfg.formulation == "relative"
 
+    def row(self, lag: int) -> int:
+        """Index, in the network input F, of the sample ``lag`` steps back."""
+        return self.lags.index(lag)
+
+    def _present(self, W: torch.Tensor) -> torch.Tensor:
+        """Physical windows (B, history, 10) -> the rows the network reads, in the formulation's frame."""
+        W = W[:, self._rows]
+        return ft.relative_window(W) if self.relative else W
+
     def _prep(self, W: torch.Tensor) -> torch.Tensor:
-        """Physical float64 windows (B, T, 10) -> normalized float32 network input."""
-        R = ft.relative_window(W) if self.relative else W
-        return ((R - self.in_mean) / self.in_std).float()
+        """Physical float64 windows (B, history, 10) -> normalized float32 input (B, len(lags), 10)."""
+        return ((self._present(W) - self.in_mean) / self.in_std).float()
 
     def _u(self, x: torch.Tensor) -> torch.Tensor:
         """Current motors (B, 10) physical -> normalized control input (B, 4)."""
@@ -145,14 +158,25 @@ class Forecaster(nn.Module):
         """Physical windows -> physical one-step predictions (float64)."""
         return self._decode_q(self._predict_q(W), W[:, -1])
 
-    def _train_loss(self, S: torch.Tensor) -> tuple[torch.Tensor, dict]:
-        """Training loss on slices S (B, history + 2, 10) = samples k-history .. k+1 (physical, float64).
+    def _train_loss(self, b: dict) -> tuple[torch.Tensor, dict]:
+        """Training loss on a batch of cached inputs for samples k (see ``train_gradient``):
+        F0/F1 = network inputs at k and k+1, u0 = motors at k, q0/q1 = targets of the steps into k and k+1.
 
-        The default is the one-step prediction MSE in target units (the window is S[:, 1:-1]).
+        The default is the one-step prediction MSE in target units.
         """
-        W = S[:, 1:-1]
-        loss = torch.mean((self._predict_q(W) - self._target(W[:, -1], S[:, -1])) ** 2)
+        loss = torch.mean((self._core(b["F0"], b["u0"]) - b["q1"]) ** 2)
         return loss, {"pred": float(loss.detach())}
+
+    def reset_parameters(self) -> None:
+        """Fresh random weights (drawn from torch's seeded generator): ``fit`` always trains from scratch."""
+        def reset(mod: nn.Module) -> None:
+            for c in mod.children():  # the outermost module that knows how to reset itself does it
+                if hasattr(c, "reset_parameters"):
+                    c.reset_parameters()
+                else:
+                    reset(c)
+
+        reset(self)
 
     @property
     def trainable(self) -> bool:
@@ -259,7 +283,7 @@ class Forecaster(nn.Module):
         q = self._q_raw(W[:, -1], Xt[torch.as_tensor(ends + 1)]).numpy()
         self.q_mean.copy_(torch.from_numpy(q.mean(0)))
         self.q_std.copy_(torch.from_numpy(_std(q)))
-        R = (ft.relative_window(W) if self.relative else W).numpy()
+        R = self._present(W).numpy()
         self.in_mean.copy_(torch.from_numpy(R.mean(0)))
         self.in_std.copy_(torch.from_numpy(_std(R)))
 
@@ -285,6 +309,7 @@ class Forecaster(nn.Module):
         if not train:
             raise ValueError(f"no training segment is longer than the model history ({self.history} samples)")
         t0 = time.perf_counter()
+        self.reset_parameters()
         self.fit_normalization(train)
         info = self._fit_params(train, val, tcfg, progress)
         self.eval()
@@ -382,60 +407,91 @@ def seed_everything(seed: int, threads: int = 0) -> None:
         torch.set_num_threads(threads)
 
 
+def _cache(model: Forecaster, segs: list[np.ndarray]) -> tuple[dict, np.ndarray]:
+    """Network inputs/targets for every sample of the stacked segments, computed once per fit.
+
+    F[j] = input of the window ending at j, u[j] = motors at j, q[j] = target of the step j-1 -> j
+    (rows without enough in-segment past hold zeros and are never indexed). Returns the cache and the
+    training indices k: samples with a full window, a previous sample (q0) and a next one (q1).
+    """
+    H = model.history
+    Xs = np.concatenate(segs)
+    Xt = torch.from_numpy(Xs)
+    n = len(Xs)
+    F = torch.zeros(n, len(model.lags), 10)
+    U = torch.zeros(n, 4)
+    Q = torch.zeros(n, 10)
+    ks, off = [], 0
+    with torch.no_grad():
+        for X in segs:
+            ends = np.arange(off + H - 1, off + len(X))
+            for a in range(0, len(ends), 8192):
+                e = ends[a : a + 8192]
+                W = model._windows(Xt, e)
+                F[e] = model._prep(W)
+                U[e] = model._u(W[:, -1])
+            j = np.arange(off + 1, off + len(X))
+            Q[j] = model._target(Xt[j - 1], Xt[j])
+            ks.append(np.arange(off + H, off + len(X) - 1))
+            off += len(X)
+    return {"F": F, "u": U, "q": Q}, np.concatenate(ks)
+
+
+def _batch(c: dict, k: torch.Tensor) -> dict:
+    return {"F0": c["F"][k], "F1": c["F"][k + 1], "u0": c["u"][k], "q0": c["q"][k], "q1": c["q"][k + 1]}
+
+
 def train_gradient(model: Forecaster, train: list[np.ndarray], val: list[np.ndarray], tcfg: TrainConfig,
                    progress: bool) -> dict:
     """Adam on ``model._train_loss`` over shuffled mini-batches; early stopping on validation one-step MSE.
 
-    Training slices need one extra past sample (MDK's reconstruction target x[k] - x[k-1]) and one
-    future sample, all inside one segment.
+    Inputs and targets are computed once (they do not depend on the weights), so an epoch costs only
+    the network passes.
     """
     from tqdm import tqdm
 
-    H = model.history
-    Xs, ends = _slices(train, H + 1, extra=1)
-    Xt = torch.from_numpy(Xs)
-    offs = torch.arange(-H, 2)  # samples k-H .. k+1
+    cache, ks = _cache(model, train)
     if val:
-        Xv, vends = _slices(val, H, extra=1)
-        Xvt = torch.from_numpy(Xv)
+        vcache, vks = _cache(model, val)
+        vks = torch.from_numpy(vks - 1)  # validation may also use the first full window (no q0 needed)
     gen = torch.Generator().manual_seed(tcfg.seed)
     opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr)
+    # cosine decay to 5 % of lr over the epoch budget: the last epochs polish instead of jittering
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(tcfg.epochs, 1), eta_min=0.05 * tcfg.lr)
     best, best_state, bad, history = float("inf"), None, 0, []
     show = progress and sys.stderr.isatty()
     bar = tqdm(range(tcfg.epochs), desc=f"train {model.kind}", unit="epoch", disable=not show, leave=False)
-    ends_t = torch.from_numpy(ends)
+    ks_t = torch.from_numpy(ks)
     epochs_run = 0
     for epoch in bar:
         model.train()
         t0 = time.perf_counter()
-        perm = ends_t[torch.randperm(len(ends_t), generator=gen)]
+        perm = ks_t[torch.randperm(len(ks_t), generator=gen)]
         tot, nb = 0.0, 0
         for b in range(0, len(perm), tcfg.batch_size):
-            S = Xt[perm[b : b + tcfg.batch_size, None] + offs]
-            loss, _ = model._train_loss(S)
+            loss, _ = model._train_loss(_batch(cache, perm[b : b + tcfg.batch_size]))
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             tot += float(loss.detach())
             nb += 1
+        sched.step()
         model.eval()
         train_loss = tot / max(nb, 1)
-        if val:
+        if val and len(vks):
             with torch.no_grad():
-                vl = []
-                for a in range(0, len(vends), _CHUNK):
-                    e = vends[a : a + _CHUNK]
-                    W = model._windows(Xvt, e)
-                    err = model._predict_q(W) - model._target(W[:, -1], Xvt[e + 1])
-                    vl.append(torch.sum(err**2).item())
-                val_loss = sum(vl) / (len(vends) * 10)
+                sq = 0.0
+                for a in range(0, len(vks), _CHUNK):
+                    k = vks[a : a + _CHUNK]
+                    err = model._core(vcache["F"][k], vcache["u"][k]) - vcache["q"][k + 1]
+                    sq += torch.sum(err**2).item()
+                val_loss = sq / (len(vks) * 10)
         else:
             val_loss = train_loss
         epochs_run = epoch + 1
         history.append({"epoch": epochs_run, "train_loss": train_loss, "val_loss": val_loss,
                         "seconds": time.perf_counter() - t0})
         bar.set_postfix(train=f"{train_loss:.4g}", val=f"{val_loss:.4g}")
-        logger.debug("epoch", kind=model.kind, epoch=epochs_run, train_loss=train_loss, val_loss=val_loss)
         if val_loss < best - 1e-12:
             best, bad = val_loss, 0
             best_state = copy.deepcopy(model.state_dict())

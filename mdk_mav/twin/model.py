@@ -1,0 +1,217 @@
+"""The multi-layer deep Koopman (MDK) model, paper section 3.1 and Table 1, in one file.
+
+    layer i (i = 1..M, default M = 3, tau = 1, 5, 20, N = 4):
+        E_i[k] = [x_k, x_{k-tau_i}, .., x_{k-(N_i-1) tau_i}]            delay embedding (paper eq. 1)
+        z_i[k] = phi_i(E_i[k])            encoder MLP 10 N_i -> 64 -> 64 -> 64 (ReLU, dropout 0.2)
+        z_i[k+1] = K_x,i z_i[k] + K_u,i u_k                             linear Koopman step with control
+    fusion:   z[k] = sum_i w_i z_i[k]   (or the concatenation [z_1 .. z_M])
+    decoder:  q[k] = psi(z[k])          64 (or 192) -> 64 -> 10 (ReLU)
+    loss:     a1 L1 + a2 L2 + a3 L3, a = 1/3 each (TrainConfig.loss_weights)
+        L1 = ||q[k] - psi(z[k])||^2                               reconstruction
+        L2 = mean_i ||phi_i(E_i[k+1]) - (K_x,i z_i[k] + K_u,i u_k)||^2   linearity, per layer
+        L3 = ||q[k+1] - psi(fuse_i(K_x,i z_i[k] + K_u,i u_k))||^2        one-step prediction
+
+Choices where the paper is silent or ambiguous (each one is a line of code below):
+
+* What the encoder sees: the delay embedding of the full 10-D state *as the model's formulation presents
+  it* (Forecaster._prep: z-scored per lag and channel; for "relative", positions/yaw relative to the
+  current sample and the horizontal plane in the current heading frame). The motors m1..m4 are part of
+  the state (paper 4.1: inputs = attitude + the four motor controls), so the current motors reach the
+  model twice: inside E_i[k] and as the Koopman control u_k (DKAC, paper 3.1.3: phi_u(x, u) = u).
+  The linearity loss discourages the encoder from relying on u_k (phi_i(E_i[k+1]) would then carry the
+  unpredictable u_{k+1}), which is what makes K_u carry the control (tests/test_model.py checks that
+  zeroing K_u breaks a linear system with control).
+* u_k = the four motor commands at sample k, z-scored with the state statistics.
+* Encoder: Linear-ReLU-Dropout, Linear-ReLU-Dropout, Linear. The last layer is linear: Koopman
+  observables must be able to go negative. Dropout only in the encoder (Table 1 gives one rate).
+* Fusion weights w_i (ModelConfig.fusion): "softmax" (default) w = softmax(theta), so w_i >= 0 and
+  sum to 1: the layers stay on a common scale and a fine-tune cannot blow one layer up; "free" w_i
+  unconstrained (init 1/M); "concat" ignores w and feeds [z_1 .. z_M] (3 x 64 = 192) to the decoder,
+  as Table 1's "Decoder 192 -> 64 -> 10" reads. softmax is the default because eq. 2 is a weighted sum
+  ("combined linearly") into one 64-D observable, and the measured accuracy of the three is close
+  (docs/MODEL.md).
+* What the decoder reconstructs when the input is a delay embedding: the 10-D target quantity of the
+  *newest* sample in the embedding, q[k] (the Forecaster target: the z-scored state x_k for "absolute",
+  the z-scored increment x_k - x_{k-1} in the heading frame of x_{k-1} for "relative"), never the
+  whole embedding. L1 and L3 then train the same map: psi(z[k]) = q[k], psi(z[k+1]) = q[k+1].
+* L2 for the next embedding: E_i[k+1] is built exactly like E_i[k] but ending at k+1 (for "relative",
+  relative to sample k+1 - the relative embedding is a function of the symmetry-reduced state, whose
+  dynamics are autonomous, so a Koopman operator on it is well defined). The gradient flows through
+  both sides (no stop-gradient), averaged over layers and latent dimensions.
+* Multi-step rollout (``rollout``): encode once at the start, then z_i <- K_x,i z_i + K_u,i u for every
+  layer with the recorded motors, decoding each step. The delay layers are *not* re-embedded from
+  predicted states: the latent recursion is the Koopman model's own multi-step prediction. For
+  "relative", each decoded increment is applied in the heading frame of the previous predicted state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from mdk_mav.config import ModelConfig
+from mdk_mav.config import TrainConfig as _TrainConfig
+from mdk_mav.twin import features as ft
+from mdk_mav.twin.forecaster import Forecaster
+
+
+@dataclass
+class MDKConfig:
+    taus: list[int] = field(default_factory=lambda: [1, 5, 20])
+    lengths: list[int] = field(default_factory=lambda: [4, 4, 4])
+    latent: int = 64
+    hidden: int = 64
+    dropout: float = 0.2
+    fusion: str = "softmax"  # softmax | free | concat
+    loss_weights: tuple[float, float, float] = (1 / 3, 1 / 3, 1 / 3)
+
+    @classmethod
+    def from_model_config(cls, m: ModelConfig) -> MDKConfig:
+        return cls(taus=list(m.taus), lengths=list(m.lengths), latent=m.latent, hidden=m.hidden,
+                   dropout=m.dropout, fusion=m.fusion)
+
+
+class Encoder(nn.Module):
+    def __init__(self, n_in: int, hidden: int, latent: int, dropout: float):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(n_in, hidden), nn.ReLU(), nn.Dropout(dropout),
+            nn.Linear(hidden, hidden), nn.ReLU(), nn.Dropout(dropout),
+            nn.Linear(hidden, latent),
+        )
+
+    def forward(self, e: torch.Tensor) -> torch.Tensor:
+        return self.net(e)
+
+
+class KoopmanLayer(nn.Module):
+    """One embedding layer: its delay embedding, encoder phi_i and linear operators K_x,i, K_u,i."""
+
+    def __init__(self, tau: int, n: int, cfg: MDKConfig, rows: list[int]):
+        super().__init__()
+        self.tau, self.n = tau, n
+        self.rows = rows  # where x_k, x_{k-tau}, .. sit in the network input (Forecaster.row)
+        self.encoder = Encoder(10 * n, cfg.hidden, cfg.latent, cfg.dropout)
+        self.Kx = nn.Linear(cfg.latent, cfg.latent, bias=False)
+        self.Ku = nn.Linear(4, cfg.latent, bias=False)
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        for m in self.encoder.net:
+            if isinstance(m, nn.Linear):
+                m.reset_parameters()
+        self.Ku.reset_parameters()
+        n = self.Kx.weight.shape[0]
+        with torch.no_grad():  # start near the identity: the latent state persists unless driven
+            self.Kx.weight.copy_(torch.eye(n) + 0.01 * torch.randn(n, n))
+
+    def encode(self, F: torch.Tensor) -> torch.Tensor:
+        return self.encoder(F[:, self.rows].reshape(F.shape[0], -1))
+
+    def step(self, z: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        return self.Kx(z) + self.Ku(u)
+
+
+class MDK(Forecaster):
+    kind = "mdk"
+
+    def __init__(self, mcfg: ModelConfig | None = None):
+        mcfg = mcfg or ModelConfig()
+        cfg = self._config(mcfg)
+        lags = [lag for t, n in zip(cfg.taus, cfg.lengths, strict=True) for lag in ft.embed_lags(t, n)]
+        super().__init__(mcfg, history=ft.history_for(cfg.taus, cfg.lengths), lags=lags)
+        self.cfg = cfg
+        self.mcfg.taus, self.mcfg.lengths = list(cfg.taus), list(cfg.lengths)
+        pairs = zip(cfg.taus, cfg.lengths, strict=True)
+        self.layers = nn.ModuleList(
+            KoopmanLayer(t, n, cfg, [self.row(lag) for lag in ft.embed_lags(t, n)]) for t, n in pairs
+        )
+        M = len(self.layers)
+        if cfg.fusion == "softmax":
+            self.fusion_logits = nn.Parameter(torch.zeros(M))
+        elif cfg.fusion == "free":
+            self.fusion_w = nn.Parameter(torch.full((M,), 1.0 / M))
+        d_in = cfg.latent * (M if cfg.fusion == "concat" else 1)
+        self.decoder = nn.Sequential(nn.Linear(d_in, cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, 10))
+
+    def _config(self, mcfg: ModelConfig) -> MDKConfig:
+        return MDKConfig.from_model_config(mcfg)
+
+    def reset_parameters(self) -> None:
+        super().reset_parameters()
+        with torch.no_grad():
+            if self.cfg.fusion == "softmax":
+                self.fusion_logits.zero_()
+            elif self.cfg.fusion == "free":
+                self.fusion_w.fill_(1.0 / len(self.layers))
+
+    # --- the model, piece by piece
+    def encode(self, F: torch.Tensor) -> list[torch.Tensor]:
+        return [layer.encode(F) for layer in self.layers]
+
+    def advance(self, zs: list[torch.Tensor], u: torch.Tensor) -> list[torch.Tensor]:
+        return [layer.step(z, u) for layer, z in zip(self.layers, zs, strict=True)]
+
+    def weights(self) -> torch.Tensor | None:
+        if self.cfg.fusion == "softmax":
+            return torch.softmax(self.fusion_logits, dim=0)
+        if self.cfg.fusion == "free":
+            return self.fusion_w
+        return None
+
+    def fuse(self, zs: list[torch.Tensor]) -> torch.Tensor:
+        w = self.weights()
+        if w is None:
+            return torch.cat(zs, dim=-1)
+        return sum(w[i] * z for i, z in enumerate(zs))
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        return self.decoder(z)
+
+    def _core(self, F: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        return self.decode(self.fuse(self.advance(self.encode(F), u)))
+
+    # --- training: the three paper losses on slices S = samples k-H .. k+1
+    loss_weights: tuple[float, float, float] = tuple(_TrainConfig().loss_weights)
+
+    def _train_loss(self, b: dict) -> tuple[torch.Tensor, dict]:
+        zk = self.encode(b["F0"])
+        zk1 = self.encode(b["F1"])
+        zp = self.advance(zk, b["u0"])
+        l1 = torch.mean((self.decode(self.fuse(zk)) - b["q0"]) ** 2)
+        l2 = sum(torch.mean((a - c) ** 2) for a, c in zip(zk1, zp, strict=True)) / len(zp)
+        l3 = torch.mean((self.decode(self.fuse(zp)) - b["q1"]) ** 2)
+        a1, a2, a3 = self.loss_weights
+        loss = a1 * l1 + a2 * l2 + a3 * l3
+        return loss, {"L1": float(l1.detach()), "L2": float(l2.detach()), "L3": float(l3.detach())}
+
+    def _fit_params(self, train, val, tcfg, progress):
+        self.loss_weights = tuple(float(a) for a in tcfg.loss_weights)
+        return super()._fit_params(train, val, tcfg, progress)
+
+    # --- multi-step: latent recursion with the recorded motors
+    def _rollout_batch(self, Xt: torch.Tensor, s, H: int) -> torch.Tensor:
+        W = self._windows(Xt, s)
+        zs = self.encode(self._prep(W))
+        x = W[:, -1]
+        st = torch.as_tensor(s)
+        preds = []
+        for h in range(H):
+            u = ((Xt[st + h, :4] - self.state_mean[:4]) / self.state_std[:4]).float()
+            zs = self.advance(zs, u)
+            x = self._decode_q(self.decode(self.fuse(zs)), x)
+            preds.append(x)
+        return torch.stack(preds, dim=1)
+
+
+class KoopmanAE(MDK):
+    """The "traditional" single-layer deep Koopman autoencoder: MDK with one layer, tau = 1, N = 1."""
+
+    kind = "koopman"
+
+    def _config(self, mcfg: ModelConfig) -> MDKConfig:
+        cfg = MDKConfig.from_model_config(mcfg)
+        cfg.taus, cfg.lengths = [1], [1]
+        return cfg
