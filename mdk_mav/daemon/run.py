@@ -131,6 +131,10 @@ class Daemon:
 
         self.cfg = cfg
         self.env = os.environ if env is None else env
+        # The evolver's worker thread holds the GIL between torch ops; with CPython's default 5 ms switch
+        # interval each hand-back to this loop can cost up to 5 ms, several times per step. 0.2 ms keeps
+        # a step's wait for the GIL well under the 2 ms budget at a few percent of fine-tune speed.
+        sys.setswitchinterval(2e-4)
         self.t0 = time.monotonic()
         self.stop_requested = False
         self.stats = Stats()

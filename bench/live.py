@@ -1,0 +1,200 @@
+"""The live daemon's per-sample cost and memory, against the targets.
+
+    python3 bench/live.py [--model CKPT] [--seconds 40] [--speed 4]
+
+1. Step latency of the daemon's own per-sample path (``Daemon._step``: range guard, Twin.step,
+   alert policy, persistence check), on samples assembled from a real tlog by the StateAssembler:
+   once with evolution off, once with gamma=1 and no cooldown, so a fine-tune is running in the
+   evolver's worker thread back to back; steps are grouped by whether a fine-tune was running.
+   Targets: p99 <= 0.5 ms; a running fine-tune adds <= 2 ms to any step (max with - p99 without).
+2. Resident memory of a real `mdk-mav run` fed by tests/fake_vehicle.py over UDP (VmHWM, the peak), against
+   a bare `python -c "import torch"`. Target: <= +100 MB.
+
+Uses the bundled model when it exists, else an MDK fitted for one epoch on a synthetic flight.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))
+os.environ.setdefault("MAVLINK20", "1")
+
+P99_TARGET_MS = 0.5
+FINETUNE_ADD_TARGET_MS = 2.0
+RSS_TARGET_MB = 100.0
+
+
+def model_path(arg: str | None, workdir: Path, tlog: Path) -> tuple[Path, str]:
+    from mdk_mav.config import Config, ModelConfig, TrainConfig
+    from mdk_mav.state.assembly import assemble_tlog
+    from mdk_mav.twin import checkpoint
+
+    if arg:
+        return Path(arg), arg
+    p = checkpoint.default_model_path()
+    if p.exists():
+        return p, str(p)
+    ser = assemble_tlog(tlog, Config().state)
+    m = checkpoint.build(ModelConfig())
+    m.fit(ser.segments, None, TrainConfig(epochs=1), progress=False, rate_hz=ser.rate_hz)
+    out = checkpoint.save(m, workdir / "mdk_1epoch.pt")
+    return out, "MDK fitted 1 epoch on a synthetic flight (no bundled model yet)"
+
+
+def samples_of(tlog: Path, rate_hz: float):
+    from mdk_mav.config import Config
+    from mdk_mav.sources.tlog import iter_tlog
+    from mdk_mav.state.assembly import StateAssembler
+
+    asm = StateAssembler(Config().state, rate_hz)
+    out = []
+    for t, msg in iter_tlog(tlog):
+        out += asm.push(t, msg)
+    return out
+
+
+def step_latencies(cfg, ckpt: Path, samples, busy_mode: bool):
+    """(ms of steps without a fine-tune running, ms of steps with one running, counters)."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    from mdk_mav.daemon.run import Daemon
+    from mdk_mav.sinks.gcs import TwinMessages
+
+    if busy_mode:
+        cfg = cfg.replace("evolution", gamma=1.0, cooldown_s=0.0, enabled=True, background=True)
+    else:
+        cfg = cfg.replace("evolution", enabled=False)
+    d = Daemon(cfg, model_path=str(ckpt))
+    d.msgs = TwinMessages(mavlink2.MAVLink(None), 1)  # alerts are encoded; no link, so nothing is sent
+    idle, busy = [], []
+    warm = d.twin.h + 5
+    for k, s in enumerate(samples):
+        running = d.twin.evolver is not None and d.twin.evolver.busy
+        a = time.perf_counter()
+        d._step(s)
+        ms = (time.perf_counter() - a) * 1e3
+        if k >= warm:
+            (busy if running else idle).append(ms)
+    d.twin.close(timeout=30)
+    return np.array(idle), np.array(busy), dict(d.twin.counters)
+
+
+def vm(pid: int) -> dict:
+    out = {}
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith(("VmRSS:", "VmHWM:")):
+            k, v = line.split(":")
+            out[k] = float(v.split()[0]) / 1024.0
+    return out
+
+
+def free_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    p = s.getsockname()[1]
+    s.close()
+    return p
+
+
+def rss_daemon(ckpt: Path, tlog: Path, speed: float, workdir: Path) -> dict:
+    port = free_port()
+    cfg = workdir / "cfg.yaml"
+    cfg.write_text(f"persist: {{state_dir: {workdir / 'state'}}}\nlog: {{json: always, stats_every_s: 5}}\n")
+    env = dict(os.environ, MAVLINK20="1")
+    d = subprocess.Popen([sys.executable, "-m", "mdk_mav", "run", "--config", str(cfg), "--connect",
+                          f"udpin:127.0.0.1:{port}", "--model", str(ckpt)], cwd=str(ROOT), env=env,
+                         stdout=subprocess.DEVNULL, stderr=open(workdir / "daemon.log", "w"))
+    try:
+        time.sleep(4.0)  # imports + model load
+        v = subprocess.run([sys.executable, str(ROOT / "tests" / "fake_vehicle.py"), str(tlog), "--connect",
+                            f"udpout:127.0.0.1:{port}", "--speed", str(speed)], env=env,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=600)
+        if v.returncode != 0:
+            raise SystemExit("bench: fake vehicle failed")
+        m = vm(d.pid)
+    finally:
+        d.terminate()
+        d.wait(30)
+    log = (workdir / "daemon.log").read_text()
+    m["steps"] = log.count('"event": "stats"')
+    return m
+
+
+def rss_bare_torch() -> dict:
+    p = subprocess.Popen([sys.executable, "-c", "import torch, time; torch.zeros(1); time.sleep(30)"])
+    try:
+        time.sleep(6.0)
+        return vm(p.pid)
+    finally:
+        p.kill()
+        p.wait()
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--model")
+    ap.add_argument("--tlog", help="flight to stream (default: a 40 s synthetic flight from tests/mavgen.py)")
+    ap.add_argument("--seconds", type=float, default=40.0)
+    ap.add_argument("--speed", type=float, default=4.0)
+    a = ap.parse_args()
+
+    import mavgen
+    import torch
+
+    from mdk_mav import log
+    from mdk_mav.config import Config
+
+    log.setup("error", "never")
+    work = Path(tempfile.mkdtemp(prefix="mdk-bench-live-"))
+    tlog = Path(a.tlog) if a.tlog else mavgen.sample_flight(work / "flight.tlog", duration_s=a.seconds)
+    ckpt, src = model_path(a.model, work, tlog)
+    from mdk_mav.twin import checkpoint
+
+    rate = float(checkpoint.load(ckpt).meta.get("rate_hz") or 50.0)
+    samples = samples_of(tlog, rate)
+    cfg = Config().replace("persist", state_dir=str(work / "state"))
+    load = os.getloadavg()
+    print(f"machine: {os.cpu_count()} CPUs, load average {load[0]:.2f} (latency numbers are only meaningful "
+          f"on an otherwise idle machine)")
+    print(f"model: {src}; {len(samples)} samples at {rate:g} Hz from {tlog.name}; torch {torch.__version__}")
+
+    idle0, _, _ = step_latencies(cfg, ckpt, samples, busy_mode=False)
+    idle1, busy1, counters = step_latencies(cfg, ckpt, samples, busy_mode=True)
+    p50, p99 = np.percentile(idle0, [50, 99])
+    print(f"step, no fine-tune:        n={len(idle0)} p50={p50:.3f} ms p99={p99:.3f} ms "
+          f"max={idle0.max():.3f} ms  -> p99 / target {P99_TARGET_MS} ms = {p99 / P99_TARGET_MS:.2f}")
+    if len(busy1):
+        b50, b99 = np.percentile(busy1, [50, 99])
+        add = busy1.max() - p99
+        print(f"step, fine-tune running:   n={len(busy1)} p50={b50:.3f} ms p99={b99:.3f} ms "
+              f"max={busy1.max():.3f} ms  ({counters.get('triggers', 0)} triggers, "
+              f"{counters.get('accepted', 0)} accepted, {counters.get('rolled_back', 0)} rolled back)")
+        print(f"  added by a running fine-tune: max - p99(no fine-tune) = {add:.3f} ms, "
+              f"p99 - p99 = {b99 - p99:.3f} ms  -> max added / target {FINETUNE_ADD_TARGET_MS} ms = "
+              f"{add / FINETUNE_ADD_TARGET_MS:.2f}")
+    else:
+        print("step, fine-tune running:   no step ran while a fine-tune was running (nothing measured)")
+
+    d = rss_daemon(ckpt, tlog, a.speed, work)
+    b = rss_bare_torch()
+    extra = d["VmHWM"] - b["VmHWM"]
+    print(f"RSS: daemon peak {d['VmHWM']:.1f} MB (now {d['VmRSS']:.1f} MB), bare 'import torch' "
+          f"{b['VmHWM']:.1f} MB -> +{extra:.1f} MB; / target +{RSS_TARGET_MB:.0f} MB = "
+          f"{extra / RSS_TARGET_MB:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
