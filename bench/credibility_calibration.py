@@ -22,7 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 def onset_of(meta: dict) -> float | None:
     """Fault onset (tlog seconds) from a sidecar; None for a nominal flight."""
-    for key in ("fault_onset_tlog_s", "onset_tlog_s", "fault_onset_s", "onset_s", "onset"):
+    for key in ("onset_tlog", "fault_onset_tlog_s", "onset_tlog_s"):
         if key in meta and meta[key] is not None:
             return float(meta[key])
     f = meta.get("fault") or meta.get("faults")
@@ -108,6 +108,8 @@ def main() -> int:
         series = assemble_tlog(p, cfg.state)
         T, E, R, F = raw_series(model, series, ccfg)
         on = onset_of(meta)
+        if on is None and isinstance(meta.get("fault"), dict) and "onset_s" in meta["fault"]:
+            on = float(meta["fault"]["onset_s"]) + float(meta.get("time", {}).get("first_tlog", 0.0))
         flights[p.name] = (T, E, R, F, on)
         pre = T < on if on is not None else np.ones(len(T), bool)
         post = ~pre

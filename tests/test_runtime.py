@@ -130,3 +130,31 @@ def test_background_step_swaps_model(model):
     assert triggered_at is not None and swapped_at is not None and swapped_at > triggered_at
     assert twin.model is not model and twin.counters["accepted"] >= 1
     assert not torch.equal(twin.model.lin.weight, model.lin.weight)
+
+
+def test_real_mdk_twin_evolves_and_replays_like_stepping(tmp_path):
+    from mdk_mav.config import ModelConfig, TrainConfig
+    from mdk_mav.twin import checkpoint
+    from mdk_mav.twin.model import MDK
+
+    torch.manual_seed(0)
+    mdk = MDK(ModelConfig(taus=[1, 3], lengths=[2, 3], latent=8, hidden=16, dropout=0.0))
+    mdk.fit([synth_flight(600, seed=s) for s in range(3)], None,
+            TrainConfig(epochs=2, batch_size=64, lr=3e-3, threads=1), progress=False)
+    assert mdk.history == 7 and "val_error_level" in mdk.meta
+    t, X = drifting_flight(700, 300)
+    cfg = cfg_for(steps=5)
+    out = Twin(mdk, cfg).run_segment(t, X)
+    stepper = Twin(mdk, cfg)
+    rows = [stepper.step(t[k], X[k], new_segment=(k == 0)) for k in range(len(t))]
+    assert out["triggered"].sum() >= 1
+    assert np.array_equal(out["triggered"], [r.triggered for r in rows])
+    assert np.array_equal(out["evolved"], [r.evolved for r in rows])
+    C = np.array([np.nan if r.C is None else r.C for r in rows])
+    assert np.allclose(out["C"], C, rtol=1e-5, atol=1e-6, equal_nan=True)
+    assert np.isfinite(out["C"][7 + 2 :]).all()
+    # an evolved MDK is still a valid checkpoint
+    if stepper.counters["accepted"]:
+        p = checkpoint.save(stepper.model, tmp_path / "evolved.pt", stepper.model.meta)
+        back = checkpoint.load(p)
+        assert np.allclose(back.predict(X[:50]), stepper.model.predict(X[:50]), equal_nan=True)
