@@ -234,13 +234,13 @@ class Evolver:
                   holdout_fraction=self.cfg.holdout_fraction, c=c, t=t)
         if sync or not self.background:
             return self._finish(finetune(model, X, **kw))
-        # The copy is made here, in the caller's thread, so the worker never reads the live model.
-        snapshot = copy.deepcopy(model)
+        # finetune() deep-copies the model in the worker: the live model is only ever read (the runtime
+        # swaps references, it never writes weights), so the copy needs no lock and costs the loop nothing.
         Xc = np.array(X, dtype=float, copy=True)
 
         def work() -> None:
             try:
-                self._done = finetune(snapshot, Xc, **kw)
+                self._done = finetune(model, Xc, **kw)
             except BaseException as e:  # surfaced by poll() in the caller's thread
                 self._error = e
 
