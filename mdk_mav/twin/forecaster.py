@@ -400,9 +400,10 @@ def _slices(segs: list[np.ndarray], history: int, extra: int) -> tuple[np.ndarra
 
 
 def seed_everything(seed: int, threads: int = 0) -> None:
+    """Seed torch and numpy. The CPU kernels used here (Linear, LSTM/GRU, Adam) are deterministic for a
+    fixed thread count, so no torch.use_deterministic_algorithms (importing it costs ~5 s of inductor)."""
     torch.manual_seed(seed)
     np.random.seed(seed % (2**32))
-    torch.use_deterministic_algorithms(True, warn_only=True)
     if threads:
         torch.set_num_threads(threads)
 

@@ -1,0 +1,181 @@
+"""Offline training: telemetry logs -> assembled segments -> a fitted forecaster + a comparison report.
+
+``train_files`` is what ``mdk-mav train`` runs; ``train_segments`` is the same on arrays (tests, bench).
+The report compares the model with persistence and constant velocity on the *same* validation rows
+(every model starts predicting at the longest history among them) in the *same* units (the trained
+model's state z-scores), one step ahead and over a 0.5 s rollout.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from mdk_mav import __version__, log
+from mdk_mav.config import Config
+from mdk_mav.errors import InputError
+from mdk_mav.twin import checkpoint
+from mdk_mav.twin import features as ft
+from mdk_mav.twin.forecaster import POSE, Forecaster, _as_arrays, seed_everything, split_by_time
+
+logger = log.get(__name__)
+
+ROLLOUT_S = 0.5
+
+
+def build(cfg: Config, kind: str | None = None) -> Forecaster:
+    mcfg = dataclasses.replace(cfg.model, kind=kind or cfg.model.kind)
+    return checkpoint.build(mcfg)
+
+
+def compare(models: dict[str, Forecaster], segments, horizon: int, ref: Forecaster) -> dict:
+    """{name: {rmse_pose, rmse_all, roll_rmse_pose, roll_rmse_all, n, n_roll}} on common rows.
+
+    One-step rows: k >= max history; rollouts start at every s >= max history - 1 with s + horizon inside
+    the segment and are scored at their last step (X[s + horizon]). Units: ``ref.normalize``.
+    """
+    segs = _as_arrays(segments)
+    H0 = max(m.history for m in models.values())
+    out = {}
+    for name, m in models.items():
+        e1, eh = [], []
+        for X in segs:
+            if len(X) <= H0 + 1:
+                continue
+            Y = m.predict(X)[H0:]
+            e1.append(ref.normalize(X[H0:]) - ref.normalize(Y))
+            if len(X) > H0 + horizon:
+                starts = np.arange(H0 - 1, len(X) - horizon)
+                R = m.rollout(X, starts, horizon)[:, -1]
+                eh.append(ref.normalize(X[starts + horizon]) - ref.normalize(R))
+        r = {"n": int(sum(len(e) for e in e1)), "n_roll": int(sum(len(e) for e in eh)), "horizon": horizon}
+        if e1:
+            E = np.concatenate(e1)
+            r["rmse_pose"] = float(np.sqrt(np.mean(E[:, POSE] ** 2)))
+            r["rmse_all"] = float(np.sqrt(np.mean(E**2)))
+        if eh:
+            E = np.concatenate(eh)
+            r["roll_rmse_pose"] = float(np.sqrt(np.mean(E[:, POSE] ** 2)))
+            r["roll_rmse_all"] = float(np.sqrt(np.mean(E**2)))
+        out[name] = r
+    return out
+
+
+def baselines_like(model: Forecaster, train_segments) -> dict[str, Forecaster]:
+    """Persistence and constant velocity fitted (normalization only) on the same training data."""
+    from mdk_mav.twin.baselines import ConstVel, Persistence
+
+    out = {}
+    for cls in (Persistence, ConstVel):
+        b = cls(dataclasses.replace(model.mcfg, kind=cls.kind))
+        b.fit_normalization(_as_arrays(train_segments))
+        b.eval()
+        out[cls.kind] = b
+    return out
+
+
+def train_segments(model: Forecaster, train, val, cfg: Config, rate_hz: float, progress: bool = True) -> dict:
+    """Fit ``model`` on segments; returns the report (metrics + baseline comparison), also put in meta."""
+    tr = _as_arrays(train)
+    va = _as_arrays(val)
+    if not va:
+        tr, va = split_by_time(tr, cfg.train.val_fraction)
+    long_enough = [X for X in tr if len(X) > model.history + 1]
+    if not long_enough:
+        n = max((len(X) for X in tr), default=0)
+        raise InputError(
+            f"training data too short: the longest segment has {n} samples, "
+            f"the {model.kind} model needs more than {model.history + 1}"
+        )
+    metrics = model.fit(tr, va, cfg.train, progress=progress, rate_hz=rate_hz)
+    horizon = ft.horizon_samples(ROLLOUT_S, rate_hz)
+    eval_on = va if any(len(X) > model.history + 1 for X in va) else tr
+    table = compare({model.kind: model, **baselines_like(model, tr)}, eval_on, horizon, ref=model)
+    report = {
+        "kind": model.kind,
+        "formulation": model.mcfg.formulation,
+        "rate_hz": rate_hz,
+        "rollout_s": ROLLOUT_S,
+        "evaluated_on": "val" if eval_on is va else "train",
+        "comparison": table,
+        "train": metrics["train"],
+        "val": metrics["val"],
+        "epochs_run": metrics.get("epochs_run"),
+        "fit_seconds": metrics.get("fit_seconds"),
+    }
+    model.meta["comparison"] = table
+    model.meta["rate_hz"] = float(rate_hz)
+    return report
+
+
+def _assemble(paths, cfg: Config, rate_hz: float | None, progress: bool):
+    from mdk_mav.state.assembly import assemble_tlog
+
+    scfg = cfg.state if rate_hz is None else dataclasses.replace(cfg.state, rate_hz=float(rate_hz))
+    out = []
+    for p in paths:
+        s = assemble_tlog(p, scfg, progress=progress)
+        if not s.segments:
+            raise InputError(f"{p}: no usable state samples (see `mdk-mav inspect {p}`)")
+        out.append(s)
+    return out
+
+
+def train_files(paths: list[str], cfg: Config, kind: str | None = None, val_paths: list[str] | None = None,
+                progress: bool = True) -> tuple[Forecaster, dict]:
+    """Assemble the logs (all on the grid rate of the first), train, return (model, report).
+
+    Every file after the first is assembled at the first file's rate so that one model sees one grid.
+    """
+    for p in list(paths) + list(val_paths or []):
+        if not Path(p).is_file():
+            raise InputError(f"{p}: no such file")
+    first = _assemble(paths[:1], cfg, None, progress)[0]
+    rate = first.rate_hz
+    series = [first] + _assemble(paths[1:], cfg, rate, progress)
+    vseries = _assemble(val_paths or [], cfg, rate, progress)
+    seed_everything(cfg.train.seed, cfg.train.threads)
+    model = build(cfg, kind)
+    report = train_segments(
+        model, [s for x in series for s in x.segments], [s for x in vseries for s in x.segments], cfg, rate,
+        progress,
+    )
+    model.meta["data"] = {
+        "train": [{"file": Path(p).name, "sha256": checkpoint.sha256_file(p)} for p in paths],
+        "val": [{"file": Path(p).name, "sha256": checkpoint.sha256_file(p)} for p in (val_paths or [])],
+        "position_source": sorted({s.position_source for s in series}),
+        "warnings": [w for s in series + vseries for w in s.warnings][:20],
+    }
+    model.meta["mdk_mav_version"] = __version__
+    return model, report
+
+
+def format_report(report: dict) -> str:
+    """Human-readable summary: model vs persistence vs constant velocity, one step and 0.5 s."""
+    lines = []
+    nan = float("nan")
+    t, v = report.get("train") or {}, report.get("val") or {}
+    lines.append(
+        f"{report['kind']} ({report['formulation']}) at {report['rate_hz']:g} Hz, "
+        f"{report.get('epochs_run')} epochs, {report.get('fit_seconds', 0):.1f} s"
+    )
+    lines.append(
+        f"train RMSE (normalized): pose {t.get('rmse_pose', nan):.4f}  all {t.get('rmse_all', nan):.4f}"
+    )
+    if v:
+        lines.append(
+            f"val   RMSE (normalized): pose {v.get('rmse_pose', nan):.4f}  all {v.get('rmse_all', nan):.4f}"
+        )
+    h = next(iter(report["comparison"].values())).get("horizon")
+    lines.append(f"on {report['evaluated_on']} data, same rows, model z-scores "
+                 f"(1 step | {report['rollout_s']:g} s = {h} steps rollout):")
+    hdr = ("model", "pose 1-step", "all 1-step", "pose 0.5s", "all 0.5s")
+    lines.append(f"  {hdr[0]:12s} {hdr[1]:>12s} {hdr[2]:>11s} {hdr[3]:>10s} {hdr[4]:>9s}")
+    for name, r in report["comparison"].items():
+        lines.append(
+            f"  {name:12s} {r.get('rmse_pose', nan):12.4f} {r.get('rmse_all', nan):11.4f} "
+            f"{r.get('roll_rmse_pose', nan):10.4f} {r.get('roll_rmse_all', nan):9.4f}"
+        )
+    return "\n".join(lines)

@@ -1,0 +1,261 @@
+"""Model maths and contracts: delay embedding, frames, predict/rollout/window_loss, Koopman on linear data."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from mdk_mav.config import ModelConfig, TrainConfig
+from mdk_mav.twin import checkpoint
+from mdk_mav.twin import features as ft
+from mdk_mav.twin.baselines import ConstVel, DMDc, Persistence
+from mdk_mav.twin.model import MDK, KoopmanAE
+
+torch.set_num_threads(1)
+
+ALL_KINDS = ("mdk", "koopman", "lstm", "gru", "bilstm", "bigru", "dmdc", "persistence", "constvel")
+
+
+def flight(n=400, seed=0, dt=0.02):
+    """A smooth synthetic flight: circling, climbing, yawing past +-pi (unwrapped)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) * dt
+    X = np.zeros((n, 10))
+    X[:, :4] = 0.5 + 0.05 * np.sin(t[:, None] * np.array([1.0, 1.1, 1.2, 1.3]))
+    X[:, :4] += 0.01 * rng.normal(size=(n, 4))
+    X[:, 4], X[:, 5], X[:, 6] = 10 * np.cos(0.3 * t), 10 * np.sin(0.3 * t), -5 + np.sin(0.5 * t)
+    X[:, 7], X[:, 8] = 0.1 * np.sin(2 * t), 0.1 * np.cos(1.7 * t)
+    X[:, 9] = 2.5 + 1.5 * t
+    return X
+
+
+def fitted(kind, X, **mc):
+    torch.manual_seed(0)
+    f = checkpoint.build(ModelConfig(kind=kind, **mc))
+    f.fit_normalization([X])
+    f.eval()
+    return f
+
+
+# ----------------------------------------------------------------------------- pure features
+def test_delay_embed_hand_checked():
+    X = np.array([[0.0, 1], [10, 11], [20, 21], [30, 31], [40, 41], [50, 51]])
+    E = ft.delay_embed(X, tau=2, n=3)
+    assert E.shape == (6, 6)
+    assert np.isnan(E[:4]).all()
+    np.testing.assert_array_equal(E[4], [40, 41, 20, 21, 0, 1])
+    np.testing.assert_array_equal(E[5], [50, 51, 30, 31, 10, 11])
+    np.testing.assert_array_equal(ft.delay_embed(X, 1, 1), X)
+    assert ft.history_for([1, 5, 20], [4, 4, 4]) == 61
+    assert ft.embed_lags(5, 4) == [0, 5, 10, 15]
+
+
+def test_window_embed_matches_delay_embed():
+    X = np.random.default_rng(1).normal(size=(30, 10))
+    W = torch.from_numpy(X[None, 9:30])  # window ending at sample 29
+    np.testing.assert_allclose(ft.window_embed(W, 5, 4)[0].numpy(), ft.delay_embed(X, 5, 4)[29])
+
+
+def test_heading_frame_hand_checked():
+    T = lambda v: torch.tensor(v, dtype=torch.float64)  # noqa: E731
+    yaw = T(math.pi / 2)  # facing east
+    f, r = ft.to_heading(T(0.0), T(1.0), yaw)  # one metre east = straight ahead
+    assert abs(float(f) - 1) < 1e-12 and abs(float(r)) < 1e-12
+    f, r = ft.to_heading(T(1.0), T(0.0), yaw)  # north is on the left
+    assert abs(float(f)) < 1e-12 and abs(float(r) + 1) < 1e-12
+    n, e = ft.from_heading(T(0.3), T(-0.7), T(1.1))
+    f, r = ft.to_heading(n, e, T(1.1))
+    assert abs(float(f) - 0.3) < 1e-12 and abs(float(r) + 0.7) < 1e-12
+
+
+def test_relative_window_and_yaw_wrap():
+    W = torch.zeros(1, 2, 10, dtype=torch.float64)
+    W[0, 0, 4:7] = torch.tensor([1.0, 2.0, -3.0])
+    W[0, 1, 4:7] = torch.tensor([1.0, 3.0, -4.0])
+    W[0, 0, 9], W[0, 1, 9] = -3.1, 3.1  # a raw 2 pi jump between the samples
+    W[0, :, 7] = 0.2
+    R = ft.relative_window(W)
+    np.testing.assert_allclose(R[0, 1, 4:7].numpy(), 0.0, atol=1e-12)  # current sample at the origin
+    assert abs(float(R[0, 0, 9]) - (2 * math.pi - 6.2)) < 1e-9  # -6.2 wrapped, not a 6.2 rad "error"
+    # previous sample 1 m west (de = -1) and 1 m up (dz = +1 in NED) of the current one
+    fwd, right = ft.to_heading(*torch.tensor([0.0, -1.0, 3.1], dtype=torch.float64))
+    np.testing.assert_allclose(R[0, 0, 4:7].numpy(), [float(fwd), float(right), 1.0], atol=1e-12)
+    assert float(R[0, 0, 7]) == pytest.approx(0.2)  # roll untouched
+
+
+def test_increment_roundtrip_across_wrap():
+    a = torch.tensor([[0.5] * 4 + [1.0, 2.0, -3.0, 0.1, 0.0, 3.1]], dtype=torch.float64)
+    b = a.clone()
+    b[0, 4:7] += torch.tensor([0.2, -0.1, 0.05])
+    b[0, 9] = -3.1 + 2 * math.pi * 0  # telemetry wrapped: a small turn shows as a -6.2 rad jump
+    d = ft.increment(a, b)
+    assert abs(float(d[0, 9]) - (2 * math.pi - 6.2)) < 1e-9
+    back = ft.apply_increment(a, d)
+    np.testing.assert_allclose(back[0, :9].numpy(), b[0, :9].numpy(), atol=1e-12)
+    assert abs(float(ft.wrap_angle(back[0, 9] - b[0, 9]))) < 1e-9
+
+
+# ----------------------------------------------------------------------------- contracts
+@pytest.mark.parametrize("kind", ALL_KINDS)
+def test_predict_rollout_contract(kind):
+    X = flight(300)
+    f = fitted(kind, X)
+    Y = f.predict(X)
+    assert Y.shape == (300, 10)
+    assert np.isnan(Y[: f.history]).all() and not np.isnan(Y[f.history :]).any()
+    starts = [f.history - 1, 150, 300 - 5]
+    R = f.rollout(X, starts, 5)
+    assert R.shape == (3, 5, 10) and np.isfinite(R).all()
+    np.testing.assert_allclose(R[:, 0], Y[np.array(starts) + 1], rtol=1e-6, atol=1e-8)  # h=1 == predict
+    np.testing.assert_allclose(f.predict_one(X[150 - f.history + 1 : 151]), Y[151], rtol=1e-6, atol=1e-8)
+    with pytest.raises(ValueError):
+        f.rollout(X, [f.history - 2], 3)  # not enough past
+    with pytest.raises(ValueError):
+        f.rollout(X, [298], 3)  # recorded motors run out
+    assert np.isnan(f.predict(X[: f.history])).all()
+    with pytest.raises(ValueError):
+        f.predict(X[:, :9])
+
+
+@pytest.mark.parametrize("kind", ["mdk", "lstm", "bigru", "dmdc", "koopman"])
+def test_window_loss_differentiable(kind):
+    X = flight(200)
+    f = fitted(kind, X)
+    loss = f.window_loss(X[: f.history + 20])
+    assert loss.ndim == 0 and loss.requires_grad
+    loss.backward()
+    grads = [p.grad for p in f.parameters() if p.grad is not None]
+    assert grads and any(float(g.abs().sum()) > 0 for g in grads)
+    with pytest.raises(ValueError):
+        f.window_loss(X[: f.history])
+
+
+def test_persistence_and_constvel_hand_checked():
+    X = np.zeros((4, 10))
+    X[:, 4] = [0.0, 1.0, 3.0, 6.0]
+    X[:, 0] = [0.1, 0.2, 0.3, 0.4]
+    X[:, 9] = [3.0, 3.1, -3.1, -3.0]  # wrapped telemetry yaw: constvel must turn +0.083, not -6.2
+    p = Persistence()
+    p.fit_normalization([X])
+    np.testing.assert_array_equal(p.predict(X)[1:], X[:-1])
+    c = ConstVel()
+    c.fit_normalization([X])
+    Y = c.predict(X)
+    np.testing.assert_allclose(Y[2:, 4], [2.0, 5.0])
+    np.testing.assert_allclose(Y[2:, 0], [0.2, 0.3])  # motors persist
+    assert Y[3, 9] == pytest.approx(-3.1 + (2 * math.pi - 6.2))
+    R = c.rollout(X, [1], 2)  # 1 -> 2 -> 3: velocity 1 m/step continues
+    np.testing.assert_allclose(R[0, :, 4], [2.0, 3.0])
+
+
+def test_mdk_structure_and_loss_bookkeeping():
+    X = flight(300)
+    f = fitted("mdk", X, fusion="concat")
+    assert len(f.layers) == 3 and f.history == 61
+    assert f.layers[0].encoder.net[0].in_features == 40  # 10 * N
+    assert f.decoder[0].in_features == 192  # Table 1: decoder 192 -> 64 -> 10
+    assert f.decoder[-1].out_features == 10
+    f = fitted("mdk", X)
+    assert f.decoder[0].in_features == 64
+    assert float(f.weights().detach().sum()) == pytest.approx(1.0)
+    from mdk_mav.twin.forecaster import _batch, _cache
+
+    cache, ks = _cache(f, [X])
+    b = _batch(cache, torch.from_numpy(ks[:16]))
+    assert b["F0"].shape == (16, len(f.lags), 10) and b["u0"].shape == (16, 4)
+    # the cached inputs are exactly what predict computes from raw windows
+    W = f._windows(torch.from_numpy(X), ks[:16])
+    torch.testing.assert_close(b["F0"], f._prep(W))
+    _, parts = f._train_loss(b)
+    for w, key in (((1, 0, 0), "L1"), ((0, 1, 0), "L2"), ((0, 0, 1), "L3")):
+        f.loss_weights = w
+        loss, _ = f._train_loss(b)
+        assert float(loss) == pytest.approx(parts[key], rel=1e-5)
+    f.loss_weights = (1 / 3, 1 / 3, 1 / 3)
+    loss, _ = f._train_loss(b)
+    assert float(loss) == pytest.approx(sum(parts.values()) / 3, rel=1e-5)
+
+
+def test_relative_formulation_is_translation_and_yaw_equivariant():
+    """Same flight moved 100 m and turned 1 rad: the relative model's predictions move and turn with it."""
+    X = flight(200)
+    f = fitted("mdk", X)
+    psi = 1.0
+    X2 = X.copy()
+    c, s = math.cos(psi), math.sin(psi)
+    X2[:, 4], X2[:, 5] = c * X[:, 4] - s * X[:, 5] + 100, s * X[:, 4] + c * X[:, 5] - 50
+    X2[:, 6] += 7
+    X2[:, 9] += psi
+    Y, Y2 = f.predict(X), f.predict(X2)
+    k = slice(f.history, None)
+    np.testing.assert_allclose(Y2[k, 4], c * Y[k, 4] - s * Y[k, 5] + 100, atol=1e-5)
+    np.testing.assert_allclose(Y2[k, 5], s * Y[k, 4] + c * Y[k, 5] - 50, atol=1e-5)
+    np.testing.assert_allclose(Y2[k, 6], Y[k, 6] + 7, atol=1e-5)
+    np.testing.assert_allclose(Y2[k, 9], Y[k, 9] + psi, atol=1e-5)
+    np.testing.assert_allclose(Y2[k, :4], Y[k, :4], atol=1e-6)
+    # the absolute (paper) formulation has no such symmetry
+    g = fitted("mdk", X, formulation="absolute")
+    assert np.abs(g.predict(X2)[k, 4] - (c * g.predict(X)[k, 4] - s * g.predict(X)[k, 5] + 100)).max() > 1e-2
+
+
+# ----------------------------------------------------------------------------- Koopman on a linear system
+def linear_system(n, seed):
+    """x' = A x + B u on a 6-D pose; the first 4 state dims are u (i.i.d. motor commands in [0, 1])."""
+    rng = np.random.default_rng(0)  # the same A, B for every data set
+    Q, _ = np.linalg.qr(rng.normal(size=(6, 6)))
+    A = Q @ np.diag([0.95, 0.9, 0.85, 0.8, 0.7, 0.6]) @ Q.T
+    B = rng.normal(size=(6, 4)) * 0.5
+    urng = np.random.default_rng(seed)
+    X = np.zeros((n, 10))
+    y = np.zeros(6)
+    for k in range(n):
+        u = urng.uniform(0, 1, 4)
+        X[k, :4], X[k, 4:] = u, y
+        y = A @ y + B @ u
+    return X
+
+
+def pose_mse(f, X):
+    Y = f.predict(X)
+    ok = ~np.isnan(Y[:, 0])
+    return float(np.mean((f.normalize(X[ok]) - f.normalize(Y[ok]))[:, 4:] ** 2))
+
+
+def _zero_ku(f):
+    with torch.no_grad():
+        if isinstance(f, DMDc):
+            f.B.zero_()
+        else:
+            for layer in f.layers:
+                layer.Ku.weight.zero_()
+
+
+def test_dmdc_learns_linear_system_exactly():
+    X, Xv = linear_system(1500, 1), linear_system(500, 2)
+    f = DMDc(ModelConfig(kind="dmdc", formulation="absolute", taus=[1, 2], lengths=[2, 2]))
+    f.fit([X], None, TrainConfig(), progress=False)
+    assert pose_mse(f, Xv) < 1e-8
+    _zero_ku(f)
+    assert pose_mse(f, Xv) > 1e-3
+
+
+@pytest.mark.parametrize("cls", [MDK, KoopmanAE])
+def test_deep_koopman_learns_linear_system(cls):
+    """Pose prediction (normalized MSE) on fresh data. The i.i.d. motors in the target are pure noise
+    that the net also has to fit, which floors a 15-epoch run at ~5e-3 (docs/MODEL.md); the check is
+    that the Koopman structure is used: persistence is ~20x worse and zeroing K_u destroys the fit."""
+    X, Xv = linear_system(2500, 1), linear_system(500, 2)
+    mc = ModelConfig(kind=cls.kind, formulation="absolute", dropout=0.0, taus=[1, 2], lengths=[2, 2])
+    torch.manual_seed(0)
+    f = cls(mc)
+    f.fit([X], None, TrainConfig(epochs=15, lr=3e-3, patience=50), progress=False)
+    mse = pose_mse(f, Xv)
+    p = Persistence()
+    p.fit_normalization([X])
+    assert mse < 1.5e-2
+    assert pose_mse(p, Xv) > 20 * mse
+    _zero_ku(f)
+    assert pose_mse(f, Xv) > 10 * mse
