@@ -1,0 +1,68 @@
+"""`mdk-mav simulate`: fly a simulated quadrotor (rotorpy) and write a MAVLink 2 tlog plus a JSON sidecar."""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+from pathlib import Path
+
+from mdk_mav.errors import MdkError
+
+HELP = "simulate a flight (nominal or with a fault) with rotorpy and write a tlog + sidecar JSON"
+
+SCENARIOS = ("nominal", "motor-degradation", "battery-sag", "wind")  # mirrors mdk_mav.sim.faults
+TRAJECTORIES = ("mixed", "hover", "lissajous", "minsnap", "circle")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    # No argparse `choices`: a bad name must be one line (MdkError), not argparse's usage dump.
+    p.add_argument("--scenario", default="nominal", help=f"one of {', '.join(SCENARIOS)} (default nominal)")
+    p.add_argument("--duration", type=float, default=60.0, help="flight length in seconds (default 60)")
+    p.add_argument("--seed", type=int, default=0, help="random seed: plan, fault, noise (default 0)")
+    p.add_argument("-o", "--output", required=True, help="output .tlog; the sidecar goes next to it as .json")
+    p.add_argument("--trajectory", default="mixed",
+                   help=f"trajectory pieces: {', '.join(TRAJECTORIES)} (default mixed = all of them)")
+    p.add_argument("--physics-hz", type=float, default=100.0, help="physics and control rate (default 100)")
+    p.add_argument("--fault-onset", type=float, default=None,
+                   help="fault start, seconds since the log start (default: drawn from the seed, after 60 s)")
+    p.add_argument("--fault-magnitude", type=float, default=None,
+                   help="motor: thrust fraction lost; battery: reachable speed fraction lost; wind: mean m/s")
+    p.add_argument("--fault-rotor", type=int, default=None, help="motor-degradation: ArduPilot motor 1..4")
+    p.add_argument("--fault-profile", default=None, help="abrupt | gradual (default drawn from the seed)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace, cfg) -> int:
+    try:
+        import rotorpy  # noqa: F401
+        from rotorpy.trajectories import minsnap  # noqa: F401  (needs cvxopt)
+    except ImportError as e:
+        missing = e.name or "a module"
+        raise MdkError(f"simulate needs rotorpy ({missing} not found): pip install mdk-mav[sim]") from None
+    from mdk_mav.sim.scenario import SimRequest, sidecar_path, simulate
+
+    req = SimRequest(scenario=args.scenario, duration=args.duration, seed=args.seed, output=Path(args.output),
+                     trajectory=args.trajectory, physics_hz=args.physics_hz, fault_onset=args.fault_onset,
+                     fault_magnitude=args.fault_magnitude, fault_rotor=args.fault_rotor,
+                     fault_profile=args.fault_profile,
+                     progress=not args.no_progress and sys.stderr.isatty())
+    side = simulate(req)
+    # Record how the file was made, so it can be regenerated.
+    import json
+
+    argv = ["mdk-mav", "simulate", "--scenario", args.scenario, "--duration", f"{args.duration:g}",
+            "--seed", str(args.seed), "--trajectory", args.trajectory, "-o", args.output]
+    if args.physics_hz != 100.0:
+        argv += ["--physics-hz", f"{args.physics_hz:g}"]
+    for flag, val in (("--fault-onset", args.fault_onset), ("--fault-magnitude", args.fault_magnitude),
+                      ("--fault-rotor", args.fault_rotor), ("--fault-profile", args.fault_profile)):
+        if val is not None:
+            argv += [flag, str(val)]
+    side["command"] = shlex.join(argv)
+    sidecar_path(req.output).write_text(json.dumps(side, indent=1) + "\n")
+    f = side["fault"]
+    extra = f", fault {f['kind']} at {f['onset_s']:.1f} s" if f else ""
+    print(f"wrote {args.output} ({side['size_bytes'] / 1e6:.2f} MB, {args.duration:g} s{extra}) "
+          f"and {sidecar_path(req.output)}")
+    return 0

@@ -1,0 +1,168 @@
+"""Flight record -> a genuine MAVLink 2 telemetry log (.tlog), as a GCS would have recorded it.
+
+A tlog is a sequence of records: 8-byte big-endian microseconds since the Unix epoch (time of reception)
+followed by one raw MAVLink frame. Frames are packed by pymavlink's ardupilotmega v2 dialect
+(``pymavlink.dialects.v20``, so the frames are MAVLink 2 whatever ``MAVLINK20`` says; ``mavutil``'s
+default v1 parser reads them too).
+
+Timing model: the autopilot emits each stream on its own schedule (nominal period, random phase, up to
+1.5 ms scheduling jitter); ``time_boot_ms`` is the autopilot's uptime at the sample,
+``boot_offset_s + t_sim``. The GCS stamps each frame on reception, ``epoch0 + t_sim + latency`` with a
+latency of 1.5 ms plus an exponential tail (mean 1.2 ms, capped at 12 ms), so
+``tlog_time - time_boot_ms / 1000`` is constant to within a few ms. Records are written in reception
+order and packed in that order, so sequence numbers increase through the file.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mdk_mav.sim import frames
+from mdk_mav.sim.flight import FlightRecord
+
+STREAM_HZ = {"HEARTBEAT": 1.0, "SYS_STATUS": 1.0, "ATTITUDE": 50.0, "LOCAL_POSITION_NED": 30.0,
+             "SERVO_OUTPUT_RAW": 50.0}
+_ORDER = {k: i for i, k in enumerate(STREAM_HZ)}
+
+COPTER_MODE_GUIDED = 4
+
+
+@dataclass
+class SensorNoise:
+    """White noise added to what the autopilot reports (1 sigma)."""
+
+    pos_xy_m: float = 0.01
+    pos_z_m: float = 0.015
+    vel_mps: float = 0.02
+    att_rad: float = 0.002
+    yaw_rad: float = 0.003
+    rate_rad_s: float = 0.01
+
+
+@dataclass
+class Timing:
+    epoch0: float  # Unix seconds at sim t = 0
+    boot_offset_s: float  # autopilot uptime at sim t = 0
+    sched_jitter_s: float = 0.0015
+    latency_s: float = 0.0015
+    latency_tail_s: float = 0.0012
+    latency_max_s: float = 0.012
+
+
+def sample_times(duration: float, hz: float, rng: np.random.Generator, jitter: float) -> np.ndarray:
+    """Emission times of one stream: nominal grid with a random phase plus scheduling jitter."""
+    period = 1.0 / hz
+    phase = 0.0 if hz <= 1.0 else rng.uniform(0.0, period)
+    t = np.arange(phase, duration, period)
+    return np.clip(t + rng.uniform(0.0, jitter, size=len(t)), 0.0, duration)
+
+
+def _interp(t_phys: np.ndarray, values: np.ndarray, ts: np.ndarray) -> np.ndarray:
+    return np.stack([np.interp(ts, t_phys, values[:, j]) for j in range(values.shape[1])], axis=1)
+
+
+def _mav():
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    return mavlink2, mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+
+
+def write_tlog(rec: FlightRecord, path: str | Path, *, seed: int, timing: Timing,
+               noise: SensorNoise | None = None) -> dict:
+    """Write the tlog; returns message counts and the first/last record timestamps (Unix seconds)."""
+    noise = noise or SensorNoise()
+    rng = np.random.default_rng([seed, 11])
+    m, mav = _mav()
+    t_phys = rec.t
+    duration = float(t_phys[-1])
+
+    euler = frames.rotorpy_quat_to_ned_euler(rec.quat)
+    euler[:, 2] = np.unwrap(euler[:, 2])
+    pos_ned = frames.enu_to_ned(rec.pos)
+    vel_ned = frames.enu_to_ned(rec.vel)
+    rates_frd = frames.flu_to_frd(rec.rates)
+    pwm = frames.pwm_from_fraction(frames.rotorpy_to_ap_order(rec.u))
+
+    def zoh(ts):
+        return np.clip(np.searchsorted(t_phys, ts, side="right") - 1, 0, len(t_phys) - 1)
+
+    events: list[tuple[float, int, object]] = []  # (reception time since t=0, stream order, message)
+    sensors = (m.MAV_SYS_STATUS_SENSOR_3D_GYRO | m.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+               | m.MAV_SYS_STATUS_SENSOR_3D_MAG
+               | m.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE | m.MAV_SYS_STATUS_SENSOR_GPS
+               | m.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL | m.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+               | m.MAV_SYS_STATUS_SENSOR_YAW_POSITION | m.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+               | m.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | m.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+               | m.MAV_SYS_STATUS_AHRS | m.MAV_SYS_STATUS_SENSOR_BATTERY)
+
+    def boot_ms(ts):
+        return np.rint((timing.boot_offset_s + ts) * 1000.0).astype(np.int64)
+
+    for name, hz in STREAM_HZ.items():
+        ts = sample_times(duration, hz, rng, timing.sched_jitter_s)
+        if name == "HEARTBEAT":
+            ts[0] = 0.0  # the log opens on the autopilot's heartbeat
+        k = zoh(ts)
+        ms = boot_ms(ts)
+        n = len(ts)
+        if name == "HEARTBEAT":
+            msgs = []
+            for i in range(n):
+                armed = bool(rec.armed[k[i]])
+                base = (m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | m.MAV_MODE_FLAG_GUIDED_ENABLED
+                        | m.MAV_MODE_FLAG_STABILIZE_ENABLED | m.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+                        | (m.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0))
+                state = m.MAV_STATE_ACTIVE if armed else m.MAV_STATE_STANDBY
+                msgs.append(m.MAVLink_heartbeat_message(m.MAV_TYPE_QUADROTOR, m.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                                        base, COPTER_MODE_GUIDED, state, 3))
+        elif name == "SYS_STATUS":
+            volt = rec.voltage[k] + rng.normal(0.0, 0.01, n)
+            curr = rec.current[k] + rng.normal(0.0, 0.05, n)
+            load = 250 + rng.integers(0, 100, n)
+            mv = np.rint(volt * 1000).astype(int)
+            ca = np.rint(np.maximum(curr, 0.0) * 100).astype(int)
+            pct = np.rint(100 * np.clip(rec.soc[k], 0.0, 1.0)).astype(int)
+            msgs = [m.MAVLink_sys_status_message(sensors, sensors, sensors, int(load[i]), int(mv[i]),
+                                                 int(ca[i]), int(pct[i]), 0, 0, 0, 0, 0, 0)
+                    for i in range(n)]
+        elif name == "ATTITUDE":
+            e = _interp(t_phys, euler, ts) + rng.normal(0.0, 1.0, (n, 3)) * [noise.att_rad, noise.att_rad,
+                                                                              noise.yaw_rad]
+            e[:, 2] = frames.wrap_pi(e[:, 2])
+            r = _interp(t_phys, rates_frd, ts) + rng.normal(0.0, noise.rate_rad_s, (n, 3))
+            msgs = [m.MAVLink_attitude_message(int(ms[i]), *map(float, e[i]), *map(float, r[i]))
+                    for i in range(n)]
+        elif name == "LOCAL_POSITION_NED":
+            p = _interp(t_phys, pos_ned, ts) + rng.normal(0.0, 1.0, (n, 3)) * [noise.pos_xy_m, noise.pos_xy_m,
+                                                                                noise.pos_z_m]
+            v = _interp(t_phys, vel_ned, ts) + rng.normal(0.0, noise.vel_mps, (n, 3))
+            msgs = [m.MAVLink_local_position_ned_message(int(ms[i]), *map(float, p[i]), *map(float, v[i]))
+                    for i in range(n)]
+        else:  # SERVO_OUTPUT_RAW: the output command, held between control steps
+            us = (np.rint((timing.boot_offset_s + ts) * 1e6).astype(np.int64)) % (2**32)
+            msgs = [m.MAVLink_servo_output_raw_message(int(us[i]), 0, *map(int, pwm[k[i]]), 0, 0, 0, 0)
+                    for i in range(n)]
+        lat = np.minimum(timing.latency_s + rng.exponential(timing.latency_tail_s, n), timing.latency_max_s)
+        events.extend(zip((ts + lat).tolist(), [_ORDER[name]] * n, msgs, strict=True))
+
+    events.sort(key=lambda e: (e[0], e[1]))
+    counts = dict.fromkeys(STREAM_HZ, 0)
+    out = bytearray()
+    t0_us = int(round(timing.epoch0 * 1e6))
+    for t_rx, _, msg in events:
+        out += struct.pack(">Q", t0_us + int(round(t_rx * 1e6)))
+        out += msg.pack(mav)
+        mav.seq = (mav.seq + 1) % 256  # MAVLink.send() would do this; we pack without sending
+        counts[msg.get_type()] += 1
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".part")
+    tmp.write_bytes(bytes(out))
+    tmp.replace(path)
+    return {"counts": counts, "first_tlog": (t0_us + round(events[0][0] * 1e6)) / 1e6,
+            "last_tlog": (t0_us + round(events[-1][0] * 1e6)) / 1e6, "bytes": len(out),
+            "noise": asdict(noise), "timing": asdict(timing)}

@@ -1,0 +1,42 @@
+#!/usr/bin/env bash
+# Regenerate the simulated flights in tlogs/ (rotorpy + pymavlink; `pip install mdk-mav[sim]`).
+# Same commands, same seeds -> same bytes (on the same numpy/scipy/rotorpy versions).
+#   scripts/make_flights.sh            all flights, two at a time
+#   JOBS=1 scripts/make_flights.sh     one at a time
+#   scripts/make_flights.sh sample_short fault_wind    only these
+set -euo pipefail
+cd "$(dirname "$0")/.."
+OUT=${OUT:-tlogs}
+JOBS=${JOBS:-2}
+mkdir -p "$OUT"
+
+declare -A CMD=(
+  [train_nominal]="--scenario nominal --duration 660 --seed 101 --trajectory mixed"
+  [val_nominal]="--scenario nominal --duration 240 --seed 202 --trajectory mixed"
+  [fault_motor]="--scenario motor-degradation --duration 150 --seed 303 --trajectory mixed"
+  [fault_battery]="--scenario battery-sag --duration 150 --seed 404 --trajectory mixed"
+  [fault_wind]="--scenario wind --duration 150 --seed 505 --trajectory mixed"
+  [sample_short]="--scenario nominal --duration 60 --seed 606 --trajectory mixed"
+)
+ORDER=(train_nominal val_nominal fault_motor fault_battery fault_wind sample_short)
+[ $# -gt 0 ] && ORDER=("$@")
+
+start=$(date +%s)
+running=0
+fail=0
+for name in "${ORDER[@]}"; do
+  [ -n "${CMD[$name]:-}" ] || { echo "make_flights: unknown flight $name (known: ${!CMD[*]})" >&2; exit 2; }
+  (
+    t0=$(date +%s)
+    # shellcheck disable=SC2086
+    mdk-mav simulate ${CMD[$name]} -o "$OUT/$name.tlog" --no-progress 2>"$OUT/.$name.log" \
+      || { cat "$OUT/.$name.log" >&2; exit 1; }
+    rm -f "$OUT/.$name.log"
+    echo "$name: $(( $(date +%s) - t0 )) s wall"
+  ) &
+  running=$((running + 1))
+  if [ "$running" -ge "$JOBS" ]; then wait -n || fail=1; running=$((running - 1)); fi
+done
+while [ "$running" -gt 0 ]; do wait -n || fail=1; running=$((running - 1)); done
+echo "all flights: $(( $(date +%s) - start )) s wall"
+exit "$fail"
