@@ -31,6 +31,7 @@ from mdk_mav.daemon.persist import CheckpointStore, fingerprint  # noqa: E402
 from mdk_mav.daemon.sdnotify import Notifier  # noqa: E402
 from mdk_mav.errors import MdkError  # noqa: E402
 from mdk_mav.sinks import gcs  # noqa: E402
+from mdk_mav.sources.live import LinkError, LiveSource, parse_url  # noqa: E402
 
 logger = log.get("mdk_mav.daemon")
 
@@ -45,8 +46,6 @@ STREAM_IDS = {
 # LOCAL_POSITION_NED, RC_CHANNELS: SERVO_OUTPUT_RAW).
 LEGACY_STREAMS = (mavlink.MAV_DATA_STREAM_EXTRA1, mavlink.MAV_DATA_STREAM_POSITION,
                   mavlink.MAV_DATA_STREAM_RC_CHANNELS)
-NOT_A_VEHICLE = {mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_TYPE_GIMBAL,
-                 mavlink.MAV_TYPE_ADSB, mavlink.MAV_TYPE_CAMERA}
 ACK_WAIT_S = 1.0
 
 
@@ -88,24 +87,9 @@ class Backoff:
 
 
 def describe_link_error(url: str, e: BaseException) -> str:
-    """One line a user can act on (serial device missing, UDP port in use, ...)."""
+    """One line a user can act on, for failures outside LiveSource's own LinkError messages."""
     msg = getattr(e, "strerror", None) or str(e) or type(e).__name__
-    if url.startswith("udpin:") or url.startswith("udp:"):
-        return f"cannot listen on {url}: {msg}"
-    if url.startswith(("tcp:", "udpout:", "tcpin:")):
-        return f"cannot connect {url}: {msg}"
-    return f"cannot open serial {url}: {msg}"
-
-
-def open_connection(url: str, sysid: int, compid: int):
-    """A mavutil connection for a pymavlink URL; serial as '/dev/ttyX' or '/dev/ttyX,baud'."""
-    kw = dict(source_system=sysid, source_component=compid, autoreconnect=True)
-    if url.startswith(("udpin:", "udpout:", "udp:", "tcp:", "tcpin:", "udpbcast:")):
-        return mavutil.mavlink_connection(url, **kw)
-    dev, _, baud = url.partition(",")
-    if not os.path.exists(dev):
-        raise FileNotFoundError(2, "no such device")
-    return mavutil.mavlink_connection(dev, baud=int(baud or 115200), **kw)
+    return f"link: {url}: {msg}"
 
 
 def percentile_ms(values: list[float], q: float) -> float | None:
@@ -131,6 +115,9 @@ class Daemon:
 
         self.cfg = cfg
         self.env = os.environ if env is None else env
+        parse_url(cfg.link.connect)  # a malformed URL is a config error (exit 2), not a link to retry
+        if cfg.gcs.extra_output:
+            parse_url(cfg.gcs.extra_output)
         # The evolver's worker thread holds the GIL between torch ops; with CPython's default 5 ms switch
         # interval each hand-back to this loop can cost up to 5 ms, several times per step. 0.2 ms keeps
         # a step's wait for the GIL well under the 2 ms budget at a few percent of fine-tune speed.
@@ -155,6 +142,7 @@ class Daemon:
         self._saved_accepted = 0
 
         self.conn = None
+        self.src: LiveSource | None = None
         self.extra = None
         self.vsys: int | None = cfg.link.sysid or None
         self.vcomp = 1
@@ -250,12 +238,9 @@ class Daemon:
             time.sleep(min(0.1, max(0.0, end - time.monotonic())))
 
     def _close(self) -> None:
-        for c in (self.conn,):
-            if c is not None:
-                try:
-                    c.close()
-                except Exception:  # closing a dead link may fail in many ways; nothing to do about it
-                    pass
+        if self.src is not None:
+            self.src.close()
+        self.src = None
         self.conn = None
 
     def _open_extra(self) -> None:
@@ -275,12 +260,16 @@ class Daemon:
         logger.info("link_connecting", url=url)
         self.link_state = "connecting"
         try:
-            self.conn = open_connection(url, self.vsys or 1, self.cfg.link.compid)
-        except Exception as e:  # serial.SerialException, OSError (EADDRINUSE, ENOENT, ...)
+            self.src = LiveSource(url, sysid=self.vsys or 0,
+                                  heartbeat_timeout_s=self.cfg.link.heartbeat_timeout_s,
+                                  source_system=self.vsys or 1,
+                                  source_component=self.cfg.link.compid)
+        except LinkError as e:  # serial device missing, UDP port in use, host unreachable ...
             self._close()
-            logger.error("link_error", url=url, error=describe_link_error(url, e))
-            self.notifier.status(describe_link_error(url, e))
+            logger.error("link_error", url=url, error=str(e))
+            self.notifier.status(str(e))
             return False
+        self.conn = self.src.conn
         self._open_extra()
         self._set_ids(self.vsys or 1)
         self._reset_link_clocks()
@@ -288,11 +277,11 @@ class Daemon:
         if hb is None:
             self._close()
             return False
-        self.vsys, self.vcomp = hb.get_srcSystem(), hb.get_srcComponent()
+        self.vsys, self.vcomp = hb
         self._set_ids(self.vsys)
         self.link_state = "up"
         logger.info("link_up", url=url, sysid=self.vsys, compid=self.vcomp,
-                    autopilot=int(hb.autopilot), vehicle_type=int(hb.type))
+                    autopilot=self.src.autopilot, vehicle_type=self.src.vehicle_type)
         self._request_streams(time.monotonic())
         if not self.ready_sent:
             self.ready_sent = True
@@ -303,13 +292,6 @@ class Daemon:
         self._last_telemetry = time.monotonic()  # a fresh link gets stale_s to deliver telemetry
         return True
 
-    def _is_autopilot(self, m) -> bool:
-        if m.get_type() != "HEARTBEAT" or m.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
-            return False
-        if m.type in NOT_A_VEHICLE:
-            return False
-        return self.vsys is None or m.get_srcSystem() == self.vsys
-
     def _wait_heartbeat(self):
         self.link_state = "waiting_heartbeat"
         deadline = time.monotonic() + self.cfg.link.heartbeat_timeout_s
@@ -318,13 +300,11 @@ class Daemon:
             self._heartbeat(now)
             self.notifier.watchdog(now)
             try:
-                m = self.conn.recv_match(blocking=True, timeout=0.1)
-            except Exception as e:
-                logger.error("link_error", url=self.cfg.link.connect, error=describe_link_error(
-                    self.cfg.link.connect, e))
-                return None
-            if m is not None and self._is_autopilot(m):
-                return m
+                # Short slices: our heartbeat must go out while we wait (a udpout peer or mavlink-router
+                # only learns where we are from it), and the watchdog must be fed.
+                return self.src.wait_heartbeat(timeout=0.1)
+            except LinkError:
+                continue
         if not self.stop_requested:
             logger.warning("no_heartbeat", url=self.cfg.link.connect,
                            waited_s=self.cfg.link.heartbeat_timeout_s, sysid=self.vsys or "any")
@@ -472,14 +452,13 @@ class Daemon:
         self.notifier.watchdog(now)
         self._check_ack_deadline(now)
         try:
-            m = self.conn.recv_match(blocking=True, timeout=0.05)
-        except Exception as e:  # a serial device unplugged, a TCP peer gone
-            logger.error("link_error", url=self.cfg.link.connect,
-                         error=describe_link_error(self.cfg.link.connect, e))
+            r = self.src.recv(timeout=0.05)  # the locked vehicle's messages only
+        except LinkError as e:  # a serial device unplugged, a TCP peer gone
+            logger.error("link_error", url=self.cfg.link.connect, error=str(e))
             return False
         now = time.monotonic()
-        if m is not None and m.get_type() != "BAD_DATA":
-            self._handle(m, now)
+        if r is not None:
+            self._handle(r[1], now)
         self._check_stale(now)
         self._send_gcs(now)
         self._log_stats(now)
