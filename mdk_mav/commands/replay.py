@@ -398,7 +398,12 @@ def write_outputs(prep: Prepared, evo: TwinRun, frozen: TwinRun, plot: bool) -> 
 
 
 def run(args, cfg) -> int:
+    from mdk_mav.twin.evolution import limit_torch_threads
+
     progress = not args.quiet and sys.stderr.isatty()
+    # The twin's tensors are tiny (one window per fine-tune, batched one-step predictions): one thread is
+    # the fastest setting, and with more a fine-tune on a busy 2-core machine ran ~10x slower (measured).
+    limit_torch_threads()
     try:
         prep = prepare(args, cfg, progress)
         evo, frozen = run_twins(prep, progress)
