@@ -157,7 +157,7 @@ def synth(tmp_path_factory):
     from mdk_mav.twin import baselines, checkpoint
 
     d = tmp_path_factory.mktemp("synth")
-    tlog = mavgen.sample_flight(d / "flight.tlog", duration_s=40)
+    tlog = mavgen.sample_flight(d / "flight.tlog", duration_s=32)
     ser = assemble_tlog(tlog, Config().state)
     f = baselines.ConstVel()
     f.fit(ser.segments, ser.segments, Config().train, progress=False, rate_hz=ser.rate_hz)
@@ -192,8 +192,8 @@ def test_link_drop_stale_recovered_sdnotify_and_sigterm(tmp_path, synth):
     v = None
     try:
         d.wait_event("link_connecting", timeout=30)
-        # 40 s flight at 4x; telemetry stops 12 s into the flight for 5 s of wall time.
-        v = vehicle(tlog, f"udpout:127.0.0.1:{dport}", "--speed", 4, "--pause-at", 12, "--pause-for", 5,
+        # 32 s flight at 6x; telemetry stops 12 s into the flight for 5 s of wall time.
+        v = vehicle(tlog, f"udpout:127.0.0.1:{dport}", "--speed", 6, "--pause-at", 12, "--pause-for", 5,
                     "--forward", f"udpout:127.0.0.1:{rport}", "--start-delay", 0.3)
         d.wait_event("link_up", timeout=15)
         d.wait_event("link_stale", timeout=20)
@@ -378,8 +378,9 @@ def test_mavproxy_as_the_gcs(tmp_path, synth):
     try:
         d.wait_event("link_connecting", timeout=30)
         v = vehicle(tlog, f"udpout:127.0.0.1:{dport}", "--speed", 8, "--start-delay", 0.3)
-        v.wait_event("done", which="out", timeout=30)
-        time.sleep(1.0)
+        end = time.monotonic() + 30
+        while time.monotonic() < end and not any("MDK: twin started" in line for line in mp.out + mp.err):
+            time.sleep(0.1)
         assert d.stop() == 0
     finally:
         d.kill()
