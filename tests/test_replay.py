@@ -187,7 +187,7 @@ def test_no_evolve_with_fault_sidecar(flight, model, tmp_path, capsys):
     assert out == ""  # --quiet
     s = json.loads((out_dir / "summary.json").read_text())
     first = struct.unpack(">Q", log.read_bytes()[:8])[0] * 1e-6
-    assert s["fault"] == side and s["fault_onset_t"] == pytest.approx(first + 10.0)
+    assert s["fault"] == side["fault"] and s["fault_onset_t"] == pytest.approx(first + 10.0)
     rows = list(csv.DictReader(open(out_dir / "credibility.csv")))
     t = np.array([float(r["t"]) for r in rows])
     C = np.array([float(r["C"]) if r["C"] else np.nan for r in rows])
@@ -246,6 +246,10 @@ def test_fault_onset_clock():
     assert fault_onset({"fault": None}, 100.0) is None
     assert fault_onset({"onset_s": 5.0}, 100.0) == 105.0
     assert fault_onset({"onset_s": 5.0, "x": {"fault_onset_tlog_s": 1.7e9}}, 100.0) == 1.7e9
+    # the simulator's sidecar: only its "fault" entry counts, and null means a nominal flight
+    sim = {"fault": {"kind": "motor", "onset_s": 40.0, "onset_tlog": 1.7e9 + 40.1}, "time": {"onset_s": 1}}
+    assert fault_onset(sim, 1.7e9) == 1.7e9 + 40.1
+    assert fault_onset({"fault": None, "wind": None, "x": {"onset_s": 3.0}}, 100.0) is None
     assert fault_onset({"faults": [{"onset": 1.7e9 + 3}]}, 100.0) == 1.7e9 + 3
 
 

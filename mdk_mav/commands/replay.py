@@ -250,6 +250,8 @@ def fault_onset(sidecar: dict | None, t_first_tlog: float) -> float | None:
     an epoch-sized value is taken as tlog seconds and a small one as seconds since the first record."""
     if not sidecar:
         return None
+    if "fault" in sidecar:  # mdk-mav-sim sidecars: "fault": null on a nominal flight
+        sidecar = sidecar["fault"]
     hits = _onset_keys(sidecar, [])
     if not hits:
         return None
@@ -341,7 +343,8 @@ def build_summary(prep: Prepared, evo: TwinRun, frozen: TwinRun, onset: float | 
                    "detection_latency_s": report.detection_latency(frozen.t, frozen.C, gamma, onset)},
         "credibility": {"mean": float(C.mean()) if len(C) else None,
                         "min": float(C.min()) if len(C) else None, "defined_samples": int(len(C))},
-        "fault": sidecar,
+        "fault": sidecar.get("fault", sidecar) if isinstance(sidecar, dict) else None,
+        "sidecar": str(prep.path.with_suffix(".json")) if sidecar is not None else None,
         "fault_onset_t": onset,
         "detection_latency_s": report.detection_latency(evo.t, evo.C, gamma, onset),
         "config": config_mod.to_dict(prep.cfg),
