@@ -61,6 +61,8 @@ def main(argv=None) -> int:
     p.add_argument("--connect", required=True)
     p.add_argument("--speed", type=float, default=1.0)
     p.add_argument("--sysid", type=int, default=0)
+    p.add_argument("--start-at", type=float, default=0.0, help="play from this tlog second (from its start)")
+    p.add_argument("--end-at", type=float, default=None, help="stop at this tlog second")
     p.add_argument("--pause-at", type=float, default=None, help="tlog seconds from start")
     p.add_argument("--pause-for", type=float, default=0.0, help="wall seconds of silence")
     p.add_argument("--no-ack", action="store_true")
@@ -72,6 +74,11 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
 
     sysid, frames = load_frames(a.tlog, a.sysid)
+    t_log0 = frames[0][0]
+    end = float("inf") if a.end_at is None else a.end_at
+    frames = [(t, b) for t, b in frames if a.start_at <= t - t_log0 <= end]
+    if not frames:
+        raise SystemExit("fake_vehicle: nothing between --start-at and --end-at")
     conn = mavutil.mavlink_connection(a.connect, source_system=sysid, source_component=1)
     fwd = None
     if a.forward:
@@ -118,8 +125,8 @@ def main(argv=None) -> int:
 
     if a.start_delay:
         idle(a.start_delay)
-    t_first = frames[0][0]
-    wall0 = time.monotonic()
+    t_first = t_log0  # --pause-at / --mark-at count from the start of the log, like --start-at
+    wall0 = time.monotonic() - (frames[0][0] - t_first) / a.speed
     paused = False
     marked = False
     for t, buf in frames:

@@ -305,11 +305,16 @@ def _onset_s(sidecar: Path) -> float:
 
 
 SPEED = 4
+BEFORE_S, AFTER_S = 40.0, 40.0  # of each flight, stream this much around the fault onset (nominal: same span)
 
 
 def test_warning_on_fault_flight_not_on_nominal_and_sigterm_saves(tmp_path):
     nominal, fault, sidecar, model = _sample_data()
     onset = _onset_s(sidecar)
+    # Streaming whole 4-minute flights would take minutes; a window around the onset (and a same-length
+    # window of the nominal flight, from after take-off) keeps the test short.
+    start = max(0.0, onset - BEFORE_S)
+    spans = {"nominal": (20.0, 20.0 + BEFORE_S + AFTER_S), "fault": (start, onset + AFTER_S)}
     runs = {}
     try:
         for name, tlog in (("nominal", nominal), ("fault", fault)):
@@ -320,10 +325,11 @@ def test_warning_on_fault_flight_not_on_nominal_and_sigterm_saves(tmp_path):
             g = Gcs(gport)
             d = daemon(cfg, f"udpin:127.0.0.1:{dport}", None)
             runs[name] = [d, None, g, sd / "state", tlog, dport]
-        for r in runs.values():
+        for name, r in runs.items():
             r[0].wait_event("link_connecting", timeout=40)
+            a, b = spans[name]
             r[1] = vehicle(r[4], f"udpout:127.0.0.1:{r[5]}", "--speed", SPEED, "--start-delay", 0.3,
-                           "--mark-at", onset)
+                           "--mark-at", onset, "--start-at", a, "--end-at", b)
         for r in runs.values():
             r[1].wait_event("done", which="out", timeout=120)
         time.sleep(0.5)
