@@ -19,6 +19,7 @@ returns it.
 from __future__ import annotations
 
 import copy
+import os
 import threading
 import time
 from dataclasses import dataclass
@@ -178,6 +179,16 @@ def limit_torch_threads() -> int:
     return torch.get_num_threads()
 
 
+def _lower_thread_priority(increment: int = 10) -> None:
+    """Nice the calling thread only (Linux: setpriority on a thread id affects that thread), so that on a
+    loaded board the scheduler prefers the telemetry loop over the fine-tune. Best effort."""
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + increment))
+    except (AttributeError, OSError):
+        pass
+
+
 # ------------------------------------------------------------------------------------------------ trigger
 
 
@@ -239,6 +250,7 @@ class Evolver:
         Xc = np.array(X, dtype=float, copy=True)
 
         def work() -> None:
+            _lower_thread_priority()
             try:
                 self._done = finetune(model, Xc, **kw)
             except BaseException as e:  # surfaced by poll() in the caller's thread
