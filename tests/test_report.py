@@ -140,6 +140,12 @@ def test_plot_is_a_png(tmp_path):
     assert p.stat().st_size > 20_000
 
 
+def test_truth_limits():
+    assert report.truth_limits(np.array([0.0, 4.0, np.nan]), floor=0.5) == (-1.0, 5.0)
+    assert report.truth_limits(np.array([1.0, 1.0]), floor=0.5) == (0.5, 1.5)
+    assert report.truth_limits(np.array([np.nan]), floor=0.5) is None
+
+
 def test_format_table_mentions_every_number():
     blk = {"physical": dict.fromkeys(STATE_FIELDS, 0.1), "normalized_pose": 0.25, "normalized_all": 0.3}
     s = {"rmse": {"with_evolution": blk, "without_evolution": blk, "persistence": blk, "constvel": blk},

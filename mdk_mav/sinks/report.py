@@ -213,6 +213,22 @@ def _break_gaps(t: np.ndarray, dt: float, *arrays: np.ndarray):
 
 
 _UNITS = {"x": "m", "y": "m", "z": "m", "roll": "deg", "pitch": "deg", "yaw": "deg"}
+_FLOOR = {"m": 0.5, "deg": 2.0}  # smallest half-range a panel shows, so hover noise is not blown up
+
+
+def truth_limits(y: np.ndarray, floor: float, margin: float = 0.25) -> tuple[float, float] | None:
+    """y-limits around the finite values of ``y``: their range plus ``margin`` of it on each side, and at
+    least ``floor`` either side of the centre."""
+    y = np.asarray(y, dtype=np.float64)
+    y = y[np.isfinite(y)]
+    if len(y) == 0:
+        return None
+    lo, hi = float(y.min()), float(y.max())
+    pad = margin * (hi - lo)
+    lo, hi = lo - pad, hi + pad
+    mid = 0.5 * (lo + hi)
+    half = max(0.5 * (hi - lo), floor)
+    return mid - half, mid + half
 
 
 def plot_report(path: str | Path, t, Y, Y_hat, C, gamma: float, *, dt: float,
@@ -251,12 +267,21 @@ def plot_report(path: str | Path, t, Y, Y_hat, C, gamma: float, *, dt: float,
     gs = fig.add_gridspec(3, 3, height_ratios=[1, 1, 1.1])
     for j, name in enumerate(POSE_FIELDS):
         ax = fig.add_subplot(gs[j // 3, j % 3])
-        ax.plot(ts, Yp[:, j], color="black", lw=1.3, label="telemetry")
+        ax.plot(ts, Yp[:, j], color="black", lw=1.3, label="telemetry", zorder=3)  # on top: the reference
         if Yfp is not None:
             ax.plot(ts, Yfp[:, j], color="tab:orange", lw=0.9, ls="--", label="twin, frozen")
         ax.plot(ts, Yhp[:, j], color="tab:blue", lw=0.9, label="twin" if Yfp is None else "twin, evolving")
         if onset is not None:
             ax.axvline(onset, color="tab:red", lw=1.0, ls=":")
+        # Scale to the telemetry: a twin that has lost track would otherwise flatten the truth to a line.
+        lim = truth_limits(Yp[:, j], _FLOOR[_UNITS[name]])
+        if lim is not None:
+            ax.set_ylim(*lim)
+            preds = [A[:, j] for A in (Yhp, Yfp) if A is not None]
+            if any(np.any((P < lim[0]) | (P > lim[1])) for P in preds):
+                ax.text(0.99, 0.02, "predictions clipped", transform=ax.transAxes, ha="right", va="bottom",
+                        fontsize=7, color="dimgray", zorder=5,
+                        bbox={"facecolor": "white", "edgecolor": "none", "alpha": 0.8, "pad": 1.5})
         ax.set_title(f"{name} [{_UNITS[name]}]   RMSE " + " / ".join(rmse_txt[j] for rmse_txt in titles),
                      fontsize=9)
         ax.grid(alpha=0.3)
@@ -285,7 +310,7 @@ def plot_report(path: str | Path, t, Y, Y_hat, C, gamma: float, *, dt: float,
                     zorder=3, label=f"evolution rolled back ({len(r)})")
     if onset is not None:
         axc.axvline(onset, color="tab:red", lw=1.0, ls=":", label=f"fault onset (t = {onset:.1f} s)")
-    axc.set_ylim(lo, 1.01)
+    axc.set_ylim(lo - 0.02, 1.01)
     axc.set_xlabel("time since first sample [s]")
     axc.set_ylabel("C")
     axc.grid(alpha=0.3)
