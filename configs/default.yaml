@@ -32,6 +32,7 @@ train:
   seed: 0
   loss_weights: [0.3333333, 0.3333333, 0.3333333]   # reconstruction, linearity, one-step prediction
   threads: 0                # torch threads; 0 = torch default
+  rollout_steps: 15         # MDK/Koopman: L3 averaged over this many latent Koopman steps (1 = paper's one-step)
 
 credibility:
   window: 80                # N samples in the rolling window

@@ -74,6 +74,7 @@ class TrainConfig:
     seed: int = _f(0)
     loss_weights: list[float] = _f([1 / 3, 1 / 3, 1 / 3])
     threads: int = _f(0, min=0)  # 0 = torch default
+    rollout_steps: int = _f(15, min=1)  # MDK/Koopman: prediction loss over this many latent steps (1 = paper)
 
 
 @dataclass
