@@ -238,12 +238,32 @@ def test_link_drop_stale_recovered_sdnotify_and_sigterm(tmp_path, synth):
     assert notes.index(next(n for n in notes if n.startswith("READY=1"))) < len(notes) - 1
 
 
-def test_port_in_use_retries_then_falls_back_to_request_data_stream(tmp_path, synth):
-    tlog, ckpt = synth
-    dport = free_udp_port()
+def corrupted_flight(path: Path) -> Path:
+    """The synthetic flight with NaN attitudes, infinite and 1000 km positions and a roll of 10 rad."""
+    recs = mavgen.flight_records(duration_s=16)
+    out, k = [], 0
+    for t, m in recs:
+        if m.get_type() == "ATTITUDE":
+            k += 1
+            if k % 97 == 0:
+                m.roll = float("nan")
+            elif k % 89 == 0:
+                m.roll = 10.0
+        elif m.get_type() == "LOCAL_POSITION_NED" and k % 83 == 0:
+            m.x = float("inf") if k % 2 else 1e6
+        out.append((t, m))
+    return mavgen.write_tlog(path, out)
+
+
+def test_port_in_use_retries_then_falls_back_and_rejects_bad_samples(tmp_path, synth):
+    _, ckpt = synth
+    tlog = corrupted_flight(tmp_path / "bad.tlog")
+    dport, gport = free_udp_port(), free_udp_port()
     blocker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     blocker.bind(("127.0.0.1", dport))
-    cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state")
+    extra = {"extra_output": f"udpout:127.0.0.1:{gport}"}
+    cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state", gcs=extra, log={"stats_every_s": 0.5})
+    g = Gcs(gport)
     d = daemon(cfg, f"udpin:127.0.0.1:{dport}", ckpt)
     v = None
     try:
@@ -257,12 +277,39 @@ def test_port_in_use_retries_then_falls_back_to_request_data_stream(tmp_path, sy
         e = d.wait_event("streams_requested", timeout=5)
         assert e["method"] == "REQUEST_DATA_STREAM"
         v.wait_event("request_data_stream", which="out", timeout=5)
+        v.wait_event("done", which="out", timeout=20)
+        time.sleep(0.6)
         assert d.stop() == 0
     finally:
         blocker.close()
         d.kill()
         if v is not None:
             v.kill()
+        g.close()
+    stats = [e for e in d.events() if e.get("event") == "stats"][-1]
+    assert stats["nonfinite_msgs"] > 0, stats  # NaN/inf fields: dropped by the assembler
+    assert stats["rejected"] > 0, stats  # finite but impossible (1000 km, 10 rad): dropped here
+    assert stats["steps"] > 300
+    cred = g.named()
+    assert cred and all(0.0 <= m.value <= 1.0 for _, m in cred)
+
+
+def test_pure_helpers():
+    import numpy as np
+
+    from mdk_mav.daemon.run import Backoff, sample_problem
+
+    ok = np.array([0.5, 0.5, 0.5, 0.5, 1.0, 2.0, -3.0, 0.1, -0.1, 40.0])  # yaw unwrapped: any size
+    assert sample_problem(ok) is None
+    for i, v, why in ((0, np.nan, "non-finite"), (4, np.inf, "non-finite"), (2, 1.7, "motor"),
+                      (5, 2e5, "position"), (8, 3.3, "attitude")):
+        x = ok.copy()
+        x[i] = v
+        assert why in sample_problem(x)
+    b = Backoff(1.0, 5.0)
+    assert [b.next() for _ in range(5)] == [1.0, 2.0, 4.0, 5.0, 5.0]
+    b.reset()
+    assert b.next() == 1.0
 
 
 def test_bad_config_and_missing_model_are_one_line_exit_2(tmp_path):

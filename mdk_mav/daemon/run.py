@@ -170,10 +170,8 @@ class Daemon:
 
     def _reset_stream(self, why: str) -> None:
         """A gap or reboot: nothing on either side of it may share a credibility window."""
-        from mdk_mav.state.assembly import StateAssembler
-
         self.twin.reset()
-        self.asm = StateAssembler(self.cfg.state, self.rate_hz)
+        self.asm.reset()  # keeps its counters (nonfinite, out_of_order, ...) for the stats line
         self.policy.reset_episode()
         self._last_C = None
         logger.debug("stream_reset", reason=why)
@@ -341,6 +339,8 @@ class Daemon:
             return
         kind = m.get_type()
         if kind == "COMMAND_ACK":
+            if getattr(m, "target_component", 0) not in (0, self.cfg.link.compid):
+                return  # an ACK for another component's command (the GCS's, say)
             if m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL and m.result == mavlink.MAV_RESULT_ACCEPTED:
                 self._acks += 1  # the ACK does not say which message it was for: count them
             return
@@ -436,8 +436,11 @@ class Daemon:
         c = self.twin.counters
         lat = self.stats.lat_ms[-5000:]
         C = self._last_C
+        a = self.asm.counters
         logger.info("stats", link=self.link_state, steps=self.stats.steps, rejected=self.stats.rejected,
-                    twin_rejected=c.get("rejected", 0), C=None if C is None else round(float(C), 4),
+                    twin_rejected=c.get("rejected", 0), nonfinite_msgs=a.get("nonfinite", 0),
+                    out_of_order_msgs=a.get("out_of_order", 0), segments=a.get("segments", 0),
+                    C=None if C is None else round(float(C), 4),
                     triggers=c.get("triggers", 0), accepted=c.get("accepted", 0),
                     rolled_back=c.get("rolled_back", 0), stale_events=self.stats.stale_events,
                     saves=self.stats.saves, p50_ms=percentile_ms(lat, 50), p99_ms=percentile_ms(lat, 99),
