@@ -148,3 +148,25 @@ def test_atomic_write_failure_leaves_nothing(tmp_path):
     with pytest.raises(OSError):
         persist.atomic_write(tmp_path / "evolved-000001.pt", boom)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_with_real_forecaster_checkpoints(tmp_path):
+    """The store's default save/load are mdk_mav.twin.checkpoint's; meta survives the round trip."""
+    import numpy as np
+
+    from mdk_mav.config import Config
+    from mdk_mav.twin import baselines, checkpoint
+
+    X = np.cumsum(np.full((200, 10), 0.01), axis=0)
+    f = baselines.ConstVel()
+    f.fit([X], [X], Config().train, progress=False, rate_hz=50.0)
+    base_path = checkpoint.save(f, tmp_path / "base.pt")
+    st = CheckpointStore(tmp_path / "state", keep=2, base_fingerprint=persist.fingerprint(base_path))
+    base = checkpoint.load(base_path)
+    assert st.load_latest(base) == (base, None)
+    p = st.save(base, {"evolved_accepted": 5})
+    m, got = st.load_latest(base)
+    assert got == p and m.meta["evolved_accepted"] == 5 and m.meta["rate_hz"] == 50.0
+    # a different base model (other weights file) does not pick up these evolved checkpoints
+    other = CheckpointStore(tmp_path / "state", base_fingerprint="0" * 64)
+    assert other.load_latest(base) == (base, None)
