@@ -412,6 +412,15 @@ def test_warning_on_fault_flight_not_on_nominal_and_sigterm_saves(tmp_path):
         assert e["evolved"] == str(saved[-1])
     finally:
         assert r.stop() == 0
+    # --reset: back to the base model, the evolved checkpoints moved aside (not deleted)
+    r = daemon(write_cfg(tmp_path / "again.yaml", fstate, link={"heartbeat_timeout_s": 0.5}),
+               f"udpin:127.0.0.1:{free_udp_port()}", None, extra=["--reset"])
+    try:
+        e = r.wait_event("model_loaded", timeout=40)
+        assert e["evolved"] is None
+    finally:
+        assert r.stop() == 0
+    assert not list(fstate.glob("evolved-*.pt")) and list(fstate.glob("reset-*/evolved-*.pt"))
 
 
 def test_mavproxy_as_the_gcs(tmp_path, synth):
