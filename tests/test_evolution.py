@@ -179,3 +179,10 @@ def test_evolver_counts_and_last_lr(model):
     assert ev.counters["triggers"] == 1
     assert ev.counters["accepted"] + ev.counters["rolled_back"] + ev.counters["nonfinite"] == 1
     assert ev.counters["last_lr"] == pytest.approx(adaptive_lr(cfg.lr0, cfg.gamma, 0.45, cfg.eps, cfg.lr_cap))
+
+
+def test_worker_failure_is_counted_not_raised(model):
+    ev = Evolver(EvolutionConfig(background=True))
+    ev.trigger(0.0, 0.5, model, np.zeros((model.history + 1, 10)))  # too short to split: worker raises
+    assert ev.wait(30) is None
+    assert ev.counters["failed"] == 1 and ev.counters["accepted"] == 0 and not ev.busy

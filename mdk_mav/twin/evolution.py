@@ -213,8 +213,6 @@ class Evolver:
         self._done: FinetuneResult | None = None
         self._error: BaseException | None = None
         self.last_result: FinetuneResult | None = None
-        if self.background:
-            limit_torch_threads()
 
     @property
     def busy(self) -> bool:
@@ -248,6 +246,7 @@ class Evolver:
         # finetune() deep-copies the model in the worker: the live model is only ever read (the runtime
         # swaps references, it never writes weights), so the copy needs no lock and costs the loop nothing.
         Xc = np.array(X, dtype=float, copy=True)
+        limit_torch_threads()  # only once a worker really runs: a replay keeps its intra-op threads
 
         def work() -> None:
             _lower_thread_priority()
@@ -261,7 +260,10 @@ class Evolver:
         return None
 
     def poll(self) -> FinetuneResult | None:
-        """A finished background fine-tune's result (once), else None. Re-raises a worker exception."""
+        """A finished background fine-tune's result (once), else None.
+
+        A worker exception is logged and counted (``failed``), never raised into the live loop: the old
+        model simply stays."""
         th = self._thread
         if th is None or th.is_alive():
             return None
@@ -269,7 +271,9 @@ class Evolver:
         self._thread = None
         if self._error is not None:
             err, self._error = self._error, None
-            raise err
+            self.counters["failed"] = self.counters.get("failed", 0) + 1
+            logger.error("evolution_failed", error=f"{type(err).__name__}: {err}")
+            return None
         r, self._done = self._done, None
         return None if r is None else self._finish(r)
 
