@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -123,12 +124,16 @@ def rss_daemon(ckpt: Path, tlog: Path, speed: float, workdir: Path) -> dict:
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=600)
         if v.returncode != 0:
             raise SystemExit("bench: fake vehicle failed")
+        # The peak includes a finished fine-tune (torch.optim's first step imports a lot): wait for one.
+        end = time.monotonic() + 120
+        while '"event": "evolution"' not in (workdir / "daemon.log").read_text() and time.monotonic() < end:
+            time.sleep(0.5)
         m = vm(d.pid)
     finally:
         d.terminate()
         d.wait(30)
     log = (workdir / "daemon.log").read_text()
-    m["steps"] = log.count('"event": "stats"')
+    m["fine_tunes"] = log.count('"event": "evolution"')
     return m
 
 
@@ -190,9 +195,11 @@ def main() -> int:
     d = rss_daemon(ckpt, tlog, a.speed, work)
     b = rss_bare_torch()
     extra = d["VmHWM"] - b["VmHWM"]
-    print(f"RSS: daemon peak {d['VmHWM']:.1f} MB (now {d['VmRSS']:.1f} MB), bare 'import torch' "
+    print(f"RSS: daemon peak {d['VmHWM']:.1f} MB (now {d['VmRSS']:.1f} MB, after {d['fine_tunes']} "
+          f"fine-tunes), bare 'import torch' "
           f"{b['VmHWM']:.1f} MB -> +{extra:.1f} MB; / target +{RSS_TARGET_MB:.0f} MB = "
           f"{extra / RSS_TARGET_MB:.2f}")
+    shutil.rmtree(work, ignore_errors=True)
     return 0
 
 
