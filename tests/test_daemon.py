@@ -224,8 +224,10 @@ def test_link_drop_stale_recovered_sdnotify_and_sigterm(tmp_path, synth):
         back = [i for i, (sev, txt) in enumerate(texts) if sev == NOTICE and "back" in txt]
         assert stale and back and stale[0] < back[0], texts
     # our HEARTBEAT reaches the GCS through the router as an onboard controller with the vehicle's sysid
-    hb = [m for _, m in gcs_router.msgs if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 191]
-    assert hb and hb[0].type == mavutil.mavlink.MAV_TYPE_ONBOARD_CONTROLLER and hb[0].get_srcSystem() == 1
+    for g in (gcs_router, gcs_extra):
+        hb = [m for _, m in g.msgs if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 191]
+        assert hb and hb[-1].get_srcSystem() == 1
+        assert hb[-1].type == mavutil.mavlink.MAV_TYPE_ONBOARD_CONTROLLER
     # streams were asked for with SET_MESSAGE_INTERVAL, and the ACKs were accepted
     cmds = [e for e in v.events("out") if e["event"] == "command"]
     assert {c["param1"] for c in cmds} >= {30.0, 32.0, 36.0} and all(c["src"] == [1, 191] for c in cmds)

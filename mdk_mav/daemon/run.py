@@ -214,11 +214,10 @@ class Daemon:
         if now - self._last_hb_sent < 1.0 or self.conn is None:
             return
         self._last_hb_sent = now
-        try:
-            self.conn.mav.heartbeat_send(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,
-                                         0, 0, mavlink.MAV_STATE_ACTIVE)
-        except OSError as e:
-            logger.debug("heartbeat_failed", error=str(e))
+        # The second output gets it too: a GCS there sees component 191 alive even with no autopilot.
+        hb = self.conn.mav.heartbeat_encode(mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+                                            mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE)
+        self._send(hb)
 
     def _set_ids(self, sysid: int) -> None:
         compid = self.cfg.link.compid
