@@ -259,3 +259,22 @@ def test_deep_koopman_learns_linear_system(cls):
     assert pose_mse(p, Xv) > 20 * mse
     _zero_ku(f)
     assert pose_mse(f, Xv) > 10 * mse
+
+
+@pytest.mark.parametrize("kind", ["mdk", "dmdc"])
+def test_predict_one_fast_path_follows_weight_changes(kind):
+    """The numpy fast path caches weights; an in-place update (what a fine-tune does) must reach it."""
+    X = flight(200)
+    f = fitted(kind, X)
+    w = X[-f.history :]
+    before = f.predict_one(w)
+    with torch.no_grad():
+        list(f.parameters())[-1].add_(0.05)  # the output bias: must move the prediction
+    after = f.predict_one(w)
+    assert not np.allclose(before, after)
+    np.testing.assert_allclose(after, f.predict(np.vstack([w, w[-1:]]))[-1], rtol=1e-6, atol=1e-8)
+    g = fitted(kind, X)
+    g.load_state_dict(f.state_dict())
+    np.testing.assert_allclose(g.predict_one(w), after, rtol=1e-9, atol=1e-12)
+    with pytest.raises(ValueError):
+        f.predict_one(w[1:])

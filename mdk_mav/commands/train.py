@@ -20,6 +20,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--seed", type=int, default=None, help="default: config train.seed")
     parser.add_argument("--val", nargs="+", metavar="TLOG", default=None,
                         help="validation log(s); default: the last train.val_fraction of each flight")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: train.threads)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
 
@@ -36,6 +37,10 @@ def run(args, cfg) -> int:
         changes["epochs"] = args.epochs
     if args.seed is not None:
         changes["seed"] = args.seed
+    if args.threads is not None:
+        if args.threads < 0:
+            raise InputError(f"--threads: must be >= 0, got {args.threads}")
+        changes["threads"] = args.threads
     if changes:
         cfg = cfg.replace("train", **changes)
     if args.model or args.formulation:

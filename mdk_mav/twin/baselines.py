@@ -140,6 +140,14 @@ class DMDc(Forecaster):
     def _core(self, F, u):
         return self._phi(F) @ self.A.T + u @ self.B.T + self.c
 
+    def _core_np(self, F, u, c):
+        return c["A"] @ F[c["phi_rows"]].reshape(-1) + c["B"] @ u + c["c"]
+
+    def _np_cache(self):
+        c = super()._np_cache()
+        c.setdefault("phi_rows", self.phi_rows.numpy())
+        return c
+
     def _fit_params(self, train, val, tcfg, progress):
         from mdk_mav.twin.forecaster import _slices
 

@@ -129,12 +129,12 @@ def load(path: str | Path):
             f"checkpoint {path}: format version {blob.get('format_version')!r} is not supported "
             f"(this mdk-mav {__version__} reads version {FORMAT_VERSION})"
         )
+    if not isinstance(blob.get("model_config"), dict):
+        raise CheckpointError(f"checkpoint {path}: model config missing")
     try:
         mcfg = from_dict({"model": blob["model_config"]}).model
     except ConfigError as e:
         raise CheckpointError(f"checkpoint {path}: bad model config: {e}") from None
-    except (KeyError, TypeError):
-        raise CheckpointError(f"checkpoint {path}: model config missing") from None
     if blob.get("kind") != mcfg.kind:
         raise CheckpointError(
             f"checkpoint {path}: kind {blob.get('kind')!r} does not match its config {mcfg.kind!r}"

@@ -92,6 +92,7 @@ def _std(x: np.ndarray, axis=0) -> np.ndarray:
 
 class Forecaster(nn.Module):
     kind = "base"
+    multistep = False  # True: _train_loss uses the multi-step batch (U, Q) of train.rollout_steps
 
     def __init__(self, mcfg: ModelConfig | None = None, history: int = 1, lags: list[int] | None = None):
         super().__init__()
@@ -208,10 +209,48 @@ class Forecaster(nn.Module):
         return Y
 
     def predict_one(self, window: np.ndarray) -> np.ndarray:
-        """Prediction of the next sample from the last ``history`` samples (history, 10) -> (10,)."""
-        W = torch.from_numpy(np.asarray(window, dtype=np.float64)[None, -self.history :])
-        with torch.inference_mode():
-            return self._step(W)[0].numpy()
+        """Prediction of the next sample from the last ``history`` samples (history, 10) -> (10,).
+
+        The daemon's per-sample path. Models with a numpy ``_core_np`` (MDK, Koopman, DMDc) skip torch
+        entirely: one sample through a few 64-wide layers is dominated by torch's per-op dispatch
+        (~10 us/op), numpy float64 on cached weight copies is several times faster. The cache is keyed
+        on the parameters' in-place version counters, so an optimizer step or a load_state_dict (the
+        evolution fine-tune) invalidates it.
+        """
+        W = np.asarray(window, dtype=np.float64)[-self.history :]
+        if W.shape != (self.history, 10):
+            raise ValueError(f"predict_one needs the last {self.history} samples, got shape {W.shape}")
+        core = getattr(self, "_core_np", None)
+        if core is None:
+            with torch.inference_mode():
+                return self._step(torch.from_numpy(W[None]))[0].numpy()
+        c = self._np_cache()
+        R = W[c["rows"]].copy()
+        cur = W[-1]
+        if self.relative:
+            R[:, 4:7] -= cur[4:7]
+            R[:, 9] = np.arctan2(np.sin(R[:, 9] - cur[9]), np.cos(R[:, 9] - cur[9]))
+            co, si = np.cos(cur[9]), np.sin(cur[9])
+            R[:, 4], R[:, 5] = co * R[:, 4] + si * R[:, 5], -si * R[:, 4] + co * R[:, 5]
+        F = (R - c["in_mean"]) / c["in_std"]
+        u = (cur[:4] - c["state_mean"][:4]) / c["state_std"][:4]
+        raw = core(F, u, c) * c["q_std"] + c["q_mean"]
+        if not self.relative:
+            return raw
+        co, si = np.cos(cur[9]), np.sin(cur[9])
+        raw[4], raw[5] = co * raw[4] - si * raw[5], si * raw[4] + co * raw[5]
+        return cur + raw
+
+    def _np_cache(self) -> dict:
+        key = tuple((id(t), t._version) for t in list(self.parameters()) + list(self.buffers()))
+        c = getattr(self, "_np", None)
+        if c is None or c["key"] != key:
+            c = {name: t.detach().double().numpy().copy() for name, t in self.named_parameters()}
+            c.update({name: t.detach().double().numpy().copy() for name, t in self.named_buffers()})
+            c["rows"] = self._rows.numpy()
+            c["key"] = key
+            self._np = c
+        return c
 
     def _check_starts(self, X: np.ndarray, starts, H: int) -> np.ndarray:
         starts = np.asarray(starts, dtype=np.int64).reshape(-1)
@@ -408,12 +447,12 @@ def seed_everything(seed: int, threads: int = 0) -> None:
         torch.set_num_threads(threads)
 
 
-def _cache(model: Forecaster, segs: list[np.ndarray]) -> tuple[dict, np.ndarray]:
+def _cache(model: Forecaster, segs: list[np.ndarray], steps: int = 1) -> tuple[dict, np.ndarray]:
     """Network inputs/targets for every sample of the stacked segments, computed once per fit.
 
     F[j] = input of the window ending at j, u[j] = motors at j, q[j] = target of the step j-1 -> j
     (rows without enough in-segment past hold zeros and are never indexed). Returns the cache and the
-    training indices k: samples with a full window, a previous sample (q0) and a next one (q1).
+    training indices k: samples with a full window, a previous sample (q0) and ``steps`` next ones.
     """
     H = model.history
     Xs = np.concatenate(segs)
@@ -433,13 +472,17 @@ def _cache(model: Forecaster, segs: list[np.ndarray]) -> tuple[dict, np.ndarray]
                 U[e] = model._u(W[:, -1])
             j = np.arange(off + 1, off + len(X))
             Q[j] = model._target(Xt[j - 1], Xt[j])
-            ks.append(np.arange(off + H, off + len(X) - 1))
+            ks.append(np.arange(off + H, off + len(X) - steps))
             off += len(X)
     return {"F": F, "u": U, "q": Q}, np.concatenate(ks)
 
 
-def _batch(c: dict, k: torch.Tensor) -> dict:
-    return {"F0": c["F"][k], "F1": c["F"][k + 1], "u0": c["u"][k], "q0": c["q"][k], "q1": c["q"][k + 1]}
+def _batch(c: dict, k: torch.Tensor, steps: int = 1) -> dict:
+    b = {"F0": c["F"][k], "F1": c["F"][k + 1], "u0": c["u"][k], "q0": c["q"][k], "q1": c["q"][k + 1]}
+    if steps > 1:  # motors u[k .. k+S-1] and targets q[k+1 .. k+S] for a multi-step latent loss
+        j = k[:, None] + torch.arange(steps)[None, :]
+        b["U"], b["Q"] = c["u"][j], c["q"][j + 1]
+    return b
 
 
 def train_gradient(model: Forecaster, train: list[np.ndarray], val: list[np.ndarray], tcfg: TrainConfig,
@@ -451,7 +494,9 @@ def train_gradient(model: Forecaster, train: list[np.ndarray], val: list[np.ndar
     """
     from tqdm import tqdm
 
-    cache, ks = _cache(model, train)
+    steps = tcfg.rollout_steps if model.multistep else 1
+    steps = max(1, min(steps, max(len(X) for X in train) - model.history - 1))  # short flights: fewer steps
+    cache, ks = _cache(model, train, steps)
     if val:
         vcache, vks = _cache(model, val)
         vks = torch.from_numpy(vks - 1)  # validation may also use the first full window (no q0 needed)
@@ -470,7 +515,7 @@ def train_gradient(model: Forecaster, train: list[np.ndarray], val: list[np.ndar
         perm = ks_t[torch.randperm(len(ks_t), generator=gen)]
         tot, nb = 0.0, 0
         for b in range(0, len(perm), tcfg.batch_size):
-            loss, _ = model._train_loss(_batch(cache, perm[b : b + tcfg.batch_size]))
+            loss, _ = model._train_loss(_batch(cache, perm[b : b + tcfg.batch_size], steps))
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

@@ -48,6 +48,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -116,6 +117,7 @@ class KoopmanLayer(nn.Module):
 
 class MDK(Forecaster):
     kind = "mdk"
+    multistep = True
 
     def __init__(self, mcfg: ModelConfig | None = None):
         mcfg = mcfg or ModelConfig()
@@ -182,7 +184,14 @@ class MDK(Forecaster):
         zp = self.advance(zk, b["u0"])
         l1 = torch.mean((self.decode(self.fuse(zk)) - b["q0"]) ** 2)
         l2 = sum(torch.mean((a - c) ** 2) for a, c in zip(zk1, zp, strict=True)) / len(zp)
-        l3 = torch.mean((self.decode(self.fuse(zp)) - b["q1"]) ** 2)
+        if "Q" in b:  # L3 over S latent steps: z <- K_x z + K_u u_{k+j}, decoded against q[k+1+j]
+            z, preds = zk, []
+            for j in range(b["Q"].shape[1]):
+                z = self.advance(z, b["U"][:, j]) if j else zp
+                preds.append(self.fuse(z))
+            l3 = torch.mean((self.decode(torch.stack(preds, dim=1)) - b["Q"]) ** 2)
+        else:
+            l3 = torch.mean((self.decode(self.fuse(zp)) - b["q1"]) ** 2)
         a1, a2, a3 = self.loss_weights
         loss = a1 * l1 + a2 * l2 + a3 * l3
         return loss, {"L1": float(l1.detach()), "L2": float(l2.detach()), "L3": float(l3.detach())}
@@ -190,6 +199,28 @@ class MDK(Forecaster):
     def _fit_params(self, train, val, tcfg, progress):
         self.loss_weights = tuple(float(a) for a in tcfg.loss_weights)
         return super()._fit_params(train, val, tcfg, progress)
+
+    def _core_np(self, F, u, c):
+        """numpy float64 twin of ``_core`` for one sample (Forecaster.predict_one); eval mode (no dropout)."""
+        zs = []
+        for i, layer in enumerate(self.layers):
+            p = f"layers.{i}."
+            h = F[layer.rows].reshape(-1)
+            for j in (0, 3):
+                h = np.maximum(c[f"{p}encoder.net.{j}.weight"] @ h + c[f"{p}encoder.net.{j}.bias"], 0.0)
+            z = c[f"{p}encoder.net.6.weight"] @ h + c[f"{p}encoder.net.6.bias"]
+            zs.append(c[f"{p}Kx.weight"] @ z + c[f"{p}Ku.weight"] @ u)
+        if self.cfg.fusion == "concat":
+            z = np.concatenate(zs)
+        else:
+            if self.cfg.fusion == "softmax":
+                e = np.exp(c["fusion_logits"] - c["fusion_logits"].max())
+                w = e / e.sum()
+            else:
+                w = c["fusion_w"]
+            z = sum(w[i] * zi for i, zi in enumerate(zs))
+        h = np.maximum(c["decoder.0.weight"] @ z + c["decoder.0.bias"], 0.0)
+        return c["decoder.2.weight"] @ h + c["decoder.2.bias"]
 
     # --- multi-step: latent recursion with the recorded motors
     def _rollout_batch(self, Xt: torch.Tensor, s, H: int) -> torch.Tensor:

@@ -1,0 +1,133 @@
+"""Offline training: time split, determinism, early stopping, error levels in meta, the `train` command."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from mdk_mav import cli
+from mdk_mav.config import Config, ModelConfig, TrainConfig
+from mdk_mav.state.series import Segment
+from mdk_mav.twin import checkpoint
+from mdk_mav.twin.baselines import Persistence
+from mdk_mav.twin.forecaster import split_by_time
+from mdk_mav.twin.train import compare, train_segments
+
+torch.set_num_threads(1)
+SHARED = Path(__file__).resolve().parents[2] / "shared"
+REAL = SHARED / "tlogs" / "real" / "arducopter_sitl_esc.tlog"
+
+
+def flight(n=600, seed=0):
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) * 0.05
+    X = np.zeros((n, 10))
+    X[:, :4] = 0.5 + 0.05 * np.sin(t)[:, None] + 0.01 * rng.normal(size=(n, 4))
+    X[:, 4], X[:, 5], X[:, 6] = 5 * np.cos(0.3 * t), 5 * np.sin(0.3 * t), -3 + np.sin(0.4 * t)
+    X[:, 7], X[:, 8], X[:, 9] = 0.1 * np.sin(t), 0.1 * np.cos(t), 0.3 * t
+    return X
+
+
+def test_split_by_time_hand_checked():
+    a, b = np.zeros((100, 10)), np.ones((40, 10))
+    tr, va = split_by_time([a, b], 0.25)
+    assert [len(x) for x in tr] == [75, 30] and [len(x) for x in va] == [25, 10]
+    assert va[1][0, 0] == 1.0  # the *last* part of each segment, in order
+    tr, va = split_by_time([a], 0.0)
+    assert len(tr[0]) == 100 and va == []
+
+
+def _fit(kind="koopman", seed=3, epochs=2, **tc):
+    torch.manual_seed(123)  # fit must not depend on the generator state before it
+    f = checkpoint.build(ModelConfig(kind=kind, taus=[1, 3], lengths=[3, 3]))
+    m = f.fit([Segment(t=np.arange(600) * 0.05, X=flight())], None,
+              TrainConfig(epochs=epochs, seed=seed, **tc), progress=False, rate_hz=20.0)
+    return f, m
+
+
+@pytest.mark.parametrize("kind", ["mdk", "gru"])
+def test_training_is_deterministic_with_a_seed(kind):
+    f1, m1 = _fit(kind)
+    f2, m2 = _fit(kind)
+    X = flight(300, seed=5)
+    np.testing.assert_array_equal(f1.predict(X), f2.predict(X))
+    assert m1["loss_history"][-1]["train_loss"] == m2["loss_history"][-1]["train_loss"]
+    f3, _ = _fit(kind, seed=4)
+    assert not np.array_equal(f3.predict(X)[f3.history :], f1.predict(X)[f1.history :])
+
+
+def test_training_improves_and_early_stops():
+    f, m = _fit("mdk", epochs=6)
+    hist = m["loss_history"]
+    assert hist[-1]["train_loss"] < hist[0]["train_loss"]
+    assert m["val"]["n"] > 0 and m["val"]["rmse_pose"] > 0
+    _, m0 = _fit("mdk", epochs=10, lr=0.0, patience=2)  # nothing can improve: stop after patience
+    assert m0["epochs_run"] == 3
+
+
+def test_meta_error_levels():
+    f, _ = _fit("koopman")
+    lv = f.meta["val_error_level"]
+    for key in ("pose", "all", "dy_pose", "dy_all"):
+        assert 0 < lv[key]["mean"] <= lv[key]["p95"] <= lv[key]["p99"]
+    assert lv["all"]["mean"] >= lv["pose"]["mean"]
+    assert f.meta["rate_hz"] == 20.0 and f.meta["kind"] == "koopman"
+    # persistence predicts y(t-1): its error IS the motion ||dy||, sample for sample
+    p = Persistence()
+    p.fit([flight()], None, TrainConfig(), progress=False)
+    lv = p.meta["val_error_level"]
+    assert lv["pose"] == pytest.approx(lv["dy_pose"]) and lv["all"] == pytest.approx(lv["dy_all"])
+    _, va = split_by_time([flight()], 0.15)
+    d = np.linalg.norm(np.diff(p.normalize(va[0]), axis=0)[:, 4:], axis=1)
+    assert lv["pose"]["mean"] == pytest.approx(d.mean())
+    assert lv["pose"]["p99"] == pytest.approx(np.percentile(d, 99))
+
+
+def test_report_compares_with_baselines_on_same_rows():
+    cfg = Config().replace("model", kind="dmdc").replace("train", epochs=1)
+    f = checkpoint.build(cfg.model)
+    rep = train_segments(f, [flight()], [], cfg, rate_hz=20.0, progress=False)
+    table = rep["comparison"]
+    assert set(table) == {"dmdc", "persistence", "constvel"}
+    assert len({r["n"] for r in table.values()}) == 1 and table["dmdc"]["horizon"] == 10
+    # persistence, by hand, on the common rows (k >= the longest history)
+    va = split_by_time([flight()], 0.15)[1][0]
+    H = f.history
+    E = f.normalize(va[H:]) - f.normalize(va[H - 1 : -1])
+    assert table["persistence"]["rmse_pose"] == pytest.approx(np.sqrt(np.mean(E[:, 4:] ** 2)))
+    assert table["dmdc"]["rmse_pose"] < table["persistence"]["rmse_pose"]
+    again = compare({"p": Persistence()}, [va], 10, ref=f)  # unfitted model, fitted ref units
+    assert again["p"]["rmse_pose"] > 0
+
+
+def test_train_command_on_arrays_is_clean_about_short_data(capsys):
+    cfg = Config()
+    f = checkpoint.build(cfg.model)
+    from mdk_mav.errors import InputError
+
+    with pytest.raises(InputError, match="too short"):
+        train_segments(f, [flight(30)], [], cfg, rate_hz=20.0, progress=False)
+
+
+def test_train_command_bad_input(tmp_path, capsys):
+    rc = cli.main(["train", str(tmp_path / "nope.tlog"), "-o", str(tmp_path / "m.pt")])
+    assert rc == 2 and "nope.tlog: no such file" in capsys.readouterr().err
+    (tmp_path / "junk.tlog").write_bytes(b"\x01" * 1000)
+    rc = cli.main(["train", str(tmp_path / "junk.tlog"), "-o", str(tmp_path / "m.pt")])
+    assert rc == 2 and not (tmp_path / "m.pt").exists()
+
+
+@pytest.mark.skipif(not REAL.exists(), reason="needs ../shared/tlogs/real")
+def test_train_command_on_a_real_log(tmp_path, capsys):
+    out = tmp_path / "m.pt"
+    rc = cli.main(["train", str(REAL), "-o", str(out), "--model", "dmdc", "--seed", "1", "--no-progress"])
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    assert "persistence" in text and "constvel" in text and "saved" in text
+    f = checkpoint.load(out)
+    assert f.kind == "dmdc" and f.meta["rate_hz"] > 0
+    assert f.meta["data"]["train"][0]["sha256"] == checkpoint.sha256_file(REAL)
+    assert "val_error_level" in f.meta
