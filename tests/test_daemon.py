@@ -333,8 +333,9 @@ def test_bad_config_and_missing_model_are_one_line_exit_2(tmp_path):
 def _sample_data():
     from mdk_mav.twin.checkpoint import default_model_path
 
-    need = [TLOGS / "val_nominal.tlog", TLOGS / "fault_motor.tlog", TLOGS / "fault_motor.json",
-            default_model_path()]
+    # MDK_MAV_TEST_MODEL: run this test with another checkpoint than the bundled one
+    model = Path(os.environ.get("MDK_MAV_TEST_MODEL") or default_model_path())
+    need = [TLOGS / "val_nominal.tlog", TLOGS / "fault_motor.tlog", TLOGS / "fault_motor.json", model]
     missing = [str(p) for p in need if not p.exists()]
     if missing:
         pytest.skip(f"sample flights / bundled model not generated yet: {', '.join(missing)}")
@@ -372,7 +373,7 @@ def test_warning_on_fault_flight_not_on_nominal_and_sigterm_saves(tmp_path):
             cfg = write_cfg(tmp_path / f"{name}.yaml", sd / "state", persist={"save_every": 1000},
                             gcs={"extra_output": f"udpout:127.0.0.1:{gport}"})
             g = Gcs(gport)
-            d = daemon(cfg, f"udpin:127.0.0.1:{dport}", None)
+            d = daemon(cfg, f"udpin:127.0.0.1:{dport}", model)
             runs[name] = [d, None, g, sd / "state", tlog, dport]
         for name, r in runs.items():
             r[0].wait_event("link_connecting", timeout=40)
@@ -408,7 +409,7 @@ def test_warning_on_fault_flight_not_on_nominal_and_sigterm_saves(tmp_path):
     saved = sorted(fstate.glob("evolved-*.pt"))
     assert saved, "no checkpoint written on SIGTERM"
     r = daemon(write_cfg(tmp_path / "again.yaml", fstate, link={"heartbeat_timeout_s": 0.5}),
-               f"udpin:127.0.0.1:{free_udp_port()}", None)
+               f"udpin:127.0.0.1:{free_udp_port()}", model)
     try:
         e = r.wait_event("model_loaded", timeout=40)
         assert e["evolved"] == str(saved[-1])
@@ -416,7 +417,7 @@ def test_warning_on_fault_flight_not_on_nominal_and_sigterm_saves(tmp_path):
         assert r.stop() == 0
     # --reset: back to the base model, the evolved checkpoints moved aside (not deleted)
     r = daemon(write_cfg(tmp_path / "again.yaml", fstate, link={"heartbeat_timeout_s": 0.5}),
-               f"udpin:127.0.0.1:{free_udp_port()}", None, extra=["--reset"])
+               f"udpin:127.0.0.1:{free_udp_port()}", model, extra=["--reset"])
     try:
         e = r.wait_event("model_loaded", timeout=40)
         assert e["evolved"] is None
