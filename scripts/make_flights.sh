@@ -39,4 +39,30 @@ for name in "${ORDER[@]}"; do
 done
 while [ "$running" -gt 0 ]; do wait -n || fail=1; running=$((running - 1)); done
 echo "all flights: $(( $(date +%s) - start )) s wall"
-exit "$fail"
+[ "$fail" -eq 0 ] || exit "$fail"
+
+# tlogs/README.md: the table is rebuilt from the sidecars, so it always matches the files.
+python3 - "$OUT" <<'PY'
+import json, sys
+from pathlib import Path
+out = Path(sys.argv[1])
+rows = []
+for side in sorted(out.glob("*.json")):
+    d = json.loads(side.read_text())
+    if d.get("format") != "mdk-mav-sim/1":
+        continue
+    tlog = out / d["tlog"]
+    f = d.get("fault")
+    fault = "-" if not f else (f"{f['kind']} at {f['onset_s']:.1f} s, magnitude {f['magnitude']:.2f}, {f['profile']}"
+                               + (f", motor {f['rotor']['ardupilot_motor']}" if f.get("rotor") else ""))
+    rows.append(f"| `{tlog.name}` | {d['duration_s']:g} s | {tlog.stat().st_size / 1e6:.2f} MB | {fault} "
+                f"| `{d['command']}` |")
+text = (out / "README.md").read_text() if (out / "README.md").exists() else ""
+start, end = "<!-- flights:begin -->", "<!-- flights:end -->"
+table = "\n".join([start, "| file | duration | size | fault | command |", "|---|---|---|---|---|", *rows, end])
+if start in text and end in text:
+    text = text[: text.index(start)] + table + text[text.index(end) + len(end):]
+else:
+    text = text + "\n" + table + "\n"
+(out / "README.md").write_text(text)
+PY
