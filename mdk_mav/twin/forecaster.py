@@ -15,7 +15,8 @@ same way:
   The window z-scores are per (lag, channel), fitted on training windows. All geometry is done in float64,
   only the network runs in float32 (absolute positions of hundreds of metres would lose cm in float32).
 * buffers (saved in the checkpoint): ``state_mean/state_std`` (the z-scores of ``normalize``, used by
-  credibility), ``in_mean/in_std`` (history, 10) window z-scores, ``q_mean/q_std`` target z-scores.
+  credibility; yaw is scaled by its circular spread, not by the std of the unwrapped angle),
+  ``in_mean/in_std`` (len(lags), 10) window z-scores, ``q_mean/q_std`` target z-scores.
 * ``predict`` / ``rollout`` / ``window_loss`` / ``fit`` plumbing and validation metrics.
 
 A subclass implements ``_core(F, u) -> q`` (normalized window (B, T, 10) and normalized current motors
@@ -312,8 +313,13 @@ class Forecaster(nn.Module):
         if not segs:
             raise ValueError(f"no training segment is longer than the model history ({self.history} samples)")
         allX = np.concatenate(segs)
-        self.state_mean.copy_(torch.from_numpy(allX.mean(0)))
-        self.state_std.copy_(torch.from_numpy(_std(allX)))
+        mean, std = allX.mean(0), _std(allX)
+        # Unwrapped yaw drifts by whole turns over a flight (std of 30 rad on the sample flight), which
+        # would make any yaw error invisible in normalize(); scale yaw by its spread on the circle instead.
+        c = np.arctan2(np.mean(np.sin(allX[:, 9])), np.mean(np.cos(allX[:, 9])))
+        std[9] = _std(ft.wrap_angle(allX[:, 9] - c))
+        self.state_mean.copy_(torch.from_numpy(mean))
+        self.state_std.copy_(torch.from_numpy(std))
         Xs, ends = _slices(segs, self.history, extra=1)
         Xt = torch.from_numpy(Xs)
         if len(ends) > 20000:  # the statistics do not need every window
