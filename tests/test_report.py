@@ -206,6 +206,8 @@ def test_send_mask_and_boot_clock():
     t = np.arange(100) * 0.02  # 50 Hz grid
     m = annotate.send_mask(t, 5.0)
     assert np.flatnonzero(m).tolist() == list(range(0, 100, 10))
+    t30 = np.arange(3000) / 30.303  # the grid step does not divide the period: the mean rate still holds
+    assert np.count_nonzero(annotate.send_mask(t30, 5.0)) / (t30[-1] - t30[0]) == pytest.approx(5.0, rel=0.01)
     seg = np.zeros(100, bool)
     seg[55] = True
     assert annotate.send_mask(t, 5.0, seg)[55]

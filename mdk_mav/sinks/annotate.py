@@ -199,19 +199,20 @@ class BootClock:
 
 
 def send_mask(t: np.ndarray, send_hz: float, new_segment: np.ndarray | None = None) -> np.ndarray:
-    """Which grid samples carry NAMED_VALUE_FLOATs at ``send_hz``: the first sample, then the first sample
-    at least one period after the last one sent (tolerance of a microsecond for float grids); restarts at
-    every new segment."""
+    """Which grid samples carry NAMED_VALUE_FLOATs at ``send_hz``: the first sample at or after each due
+    time, due times one period apart (so the mean rate is ``send_hz`` even when the grid step does not
+    divide the period - 30.3 Hz samples sent "every >= 0.2 s" would give 4.3 Hz); a microsecond of
+    tolerance for float grids; the schedule restarts at every new segment and after falling behind."""
     t = np.asarray(t, dtype=np.float64)
     period = 1.0 / float(send_hz)
     out = np.zeros(len(t), dtype=bool)
-    last = -math.inf
+    due = -math.inf
     for k in range(len(t)):
         if new_segment is not None and new_segment[k]:
-            last = -math.inf
-        if t[k] - last >= period - 1e-6:
+            due = -math.inf
+        if t[k] >= due - 1e-6:
             out[k] = True
-            last = t[k]
+            due = t[k] + period if (due == -math.inf or due + period <= t[k]) else due + period
     return out
 
 
