@@ -106,6 +106,7 @@ class Stats:
     stale_events: int = 0
     reconnects: int = 0
     saves: int = 0
+    step_errors: int = 0
     lat_ms: list = field(default_factory=list)
 
 
@@ -364,7 +365,18 @@ class Daemon:
             logger.debug("sample_rejected", reason=why)
             return
         t0 = time.perf_counter()
-        r = self.twin.step(s.t, s.x, s.new_segment)
+        try:
+            r = self.twin.step(s.t, s.x, s.new_segment)
+        except Exception as e:  # e.g. a fine-tune that failed in the worker, re-raised here by poll()
+            # The twin starts over on the next sample; the link, the GCS output and earlier
+            # evolutions survive. Logged a few times, then counted only, so a persistent fault
+            # cannot flood the journal.
+            self.stats.step_errors += 1
+            if self.stats.step_errors <= 5:
+                logger.error("twin_step_failed", error=f"{type(e).__name__}: {e}",
+                             count=self.stats.step_errors)
+            self.twin.reset()
+            return
         lat = (time.perf_counter() - t0) * 1e3
         self.stats.steps += 1
         self.stats.lat_ms.append(lat)
@@ -442,7 +454,8 @@ class Daemon:
                     C=None if C is None else round(float(C), 4),
                     triggers=c.get("triggers", 0), accepted=c.get("accepted", 0),
                     rolled_back=c.get("rolled_back", 0), stale_events=self.stats.stale_events,
-                    saves=self.stats.saves, p50_ms=percentile_ms(lat, 50), p99_ms=percentile_ms(lat, 99),
+                    saves=self.stats.saves, step_errors=self.stats.step_errors,
+                    p50_ms=percentile_ms(lat, 50), p99_ms=percentile_ms(lat, 99),
                     uptime_s=round(self.uptime(), 1))
         if C is not None:
             self.notifier.status(f"{self.link_state}: C={float(C):.3f} evolutions={c.get('accepted', 0)}")
