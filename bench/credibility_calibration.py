@@ -114,10 +114,12 @@ def main() -> int:
         pre = T < on if on is not None else np.ones(len(T), bool)
         post = ~pre
         early = post & (T < (on if on is not None else 0.0) + 3.0)
-        post_txt = f", post(3 s) max {np.max(E[early]) / lvl_e:.2f}" if early.any() else ""
-        print(f"{p.name}: {series.rate_hz:g} Hz, {len(T)} scored samples, onset {on}; "
-              f"E/lvl median pre {np.median(E[pre]) / lvl_e:.2f}{post_txt}; "
-              f"R/lvl median pre {np.median(R[pre]) / lvl_r:.2f}")
+        post_txt = (f", after onset (3 s) max E/lvl {np.max(E[early]) / lvl_e:.2f} R/lvl "
+                    f"{np.max(R[early]) / lvl_r:.2f}" if early.any() else "")
+        q = [50, 95, 99]
+        print(f"{p.name}: {series.rate_hz:g} Hz, {len(T)} scored samples, onset {on}; E/lvl p50/95/99 "
+              f"{np.round(np.percentile(E[pre] / lvl_e, q), 2).tolist()}{post_txt}; R/lvl p50/95/99 "
+              f"{np.round(np.percentile(R[pre] / lvl_r, q), 2).tolist()}")
     es, ss = (ccfg.error_k * lvl_e, ccfg.seq_k * lvl_r)
     if ccfg.error_scale != "model":
         es = float(ccfg.error_scale)
@@ -127,13 +129,16 @@ def main() -> int:
     for name, f in figures(flights, ccfg.alpha, gamma, es, ss).items():
         print(f"  {name}: {f}")
     if args.sweep:
-        for ke in (2, 3, 4, 5, 6, 8, 10):
-            for ks in (2, 3, 4, 5, 6, 8, 10, 1e9):
+        print("sweep (nominal: fraction C >= gamma per nominal flight; pre: same before each fault's onset; "
+              "latency: s from onset to the first C < gamma)")
+        for ke in (6, 8, 10, 12, 15, 20):
+            for ks in (5, 10, 15, 20, 30, 50, 1e9):
                 fig = figures(flights, ccfg.alpha, gamma, ke * lvl_e, ks * lvl_r)
                 nom = [v["frac_C_ge_gamma"] for v in fig.values() if "frac_C_ge_gamma" in v]
+                pre = [v["pre_onset_frac_ge_gamma"] for v in fig.values() if "latency_s" in v]
                 lat = [v["latency_s"] for v in fig.values() if "latency_s" in v]
-                print(f"error_k {ke:>4} seq_k {ks:>6g}: nominal >= gamma {np.round(nom, 3).tolist()}, "
-                      f"latency {np.round(lat, 2).tolist()}")
+                print(f"error_k {ke:>4} seq_k {ks:>6g}: nominal {np.round(nom, 3).tolist()} "
+                      f"pre {np.round(pre, 3).tolist()} latency {np.round(lat, 2).tolist()}")
     return 0
 
 

@@ -66,33 +66,50 @@ def main() -> int:
     print(f"model: {model.kind} ({src}), history {model.history}, torch threads {torch.get_num_threads()}")
 
     def run(cfg, busy: bool):
+        """Step through X; with ``busy`` keep a fine-tune running back to back and time only the steps
+        taken while one runs (the sample order wraps around until enough are collected)."""
         twin = Twin(model, cfg)
-        step_t, model_t = [], []
-        for k in range(len(X)):
+        step_t, model_t, durations = [], [], []
+        k, n_done = 0, 0
+        while len(step_t) < args.steps:
+            j = k % len(X)
             if busy and twin.meter.full and not twin.evolver.busy:
-                twin.evolver.trigger(t[k], 0.5, twin.model, twin._window_rows())
+                twin.evolver.trigger(t[j], 0.5, twin.model, twin._window_rows())
+            running = busy and twin.evolver.busy
             a = time.perf_counter()
-            twin.step(t[k], X[k], new_segment=(k == 0))
+            twin.step(t[k % len(X)] + (k // len(X)) * t[-1], X[j], new_segment=(j == 0))
             b = time.perf_counter()
-            if k > 150:
+            if twin.evolver is not None and twin.evolver.last_result is not None and \
+                    twin.counters["accepted"] + twin.counters["rolled_back"] > n_done:
+                n_done += 1
+                durations.append(twin.evolver.last_result.duration_s)
+            if j > 150 and (running or not busy):
                 step_t.append(b - a)
                 w = twin._rows.last(model.history)
                 a = time.perf_counter()
                 model.predict_one(w)
                 model_t.append(time.perf_counter() - a)
+            k += 1
         if busy:
             twin.close(30)
-        return step_t, model_t, dict(twin.counters)
+        return step_t, model_t, dict(twin.counters), durations
 
     base = Config().replace("evolution", enabled=False)
-    s, m, _ = run(base, False)
+    s, m, _, _ = run(base, False)
     print(f"no fine-tune : step p50 {pct(s, 50):.3f} ms  p99 {pct(s, 99):.3f} ms  max {pct(s, 100):.2f} ms | "
           f"model p50 {pct(m, 50):.3f} ms  p99 {pct(m, 99):.3f} ms")
     bg = Config().replace("evolution", background=True, cooldown_s=0.0)
-    s, m, c = run(bg, True)
-    print(f"fine-tunes running ({c['accepted'] + c['rolled_back']} done, torch threads "
-          f"{torch.get_num_threads()}): step p50 {pct(s, 50):.3f} ms  p99 {pct(s, 99):.3f} ms  "
-          f"max {pct(s, 100):.2f} ms | model p50 {pct(m, 50):.3f} ms  p99 {pct(m, 99):.3f} ms")
+    from mdk_mav.twin.evolution import finetune
+
+    # The first fine-tune of a process pays torch's one-off optimizer/autograd start-up (~2-3 s): not a
+    # steady-state figure, so it runs here untimed.
+    w = X[: bg.credibility.window + model.history]
+    finetune(model, w, lr=1e-3, steps=2, smoothing=0.7, holdout_fraction=0.25)
+    s, m, c, d = run(bg, True)
+    print(f"fine-tune running ({len(d)} fine-tunes of {bg.evolution.steps} steps, median "
+          f"{np.median(d) * 1e3 if d else float('nan'):.0f} ms each; threads {torch.get_num_threads()}): "
+          f"step p50 {pct(s, 50):.3f} ms  p99 {pct(s, 99):.3f} ms  max {pct(s, 100):.2f} ms | "
+          f"model p50 {pct(m, 50):.3f} ms  p99 {pct(m, 99):.3f} ms")
     return 0
 
 
