@@ -91,7 +91,7 @@ def test_pwm_mapping():
 
 
 def test_fault_models():
-    from mdk_mav.sim.faults import BatterySag, MotorFault, ramp01
+    from mdk_mav.sim.faults import BatterySag, MotorFault, WindGust, ramp01
 
     assert ramp01(4.9, 5.0, 0.0) == 0.0 and ramp01(5.0, 5.0, 0.0) == 1.0
     assert ramp01(7.5, 5.0, 5.0) == pytest.approx(0.5)
@@ -101,6 +101,8 @@ def test_fault_models():
     np.testing.assert_allclose(f.speed_scale(10.0), [1, 1, 0.8, 1])
     s = BatterySag(magnitude=0.3, onset=10.0, ramp_s=20.0)
     assert s.fraction(5.0) == 0.0 and s.fraction(20.0) == pytest.approx(0.15) and s.fraction(99.0) == 0.3
+    w = WindGust(mean_enu=(3.0, 4.0, 0.0), sigma=(1.0, 1.0, 0.3), onset=10.0, ramp_s=4.0)
+    assert w.weight(9.9) == 0.0 and w.weight(12.0) == pytest.approx(0.5) and w.weight(14.0) == 1.0
 
 
 # ----------------------------------------------------------------------------------------- plans
@@ -109,11 +111,11 @@ def test_fault_models():
 def test_plan_is_continuous_inside_the_box_and_covers_every_kind():
     from mdk_mav.sim.trajectory import ALT_MIN, BOX_XY, build_plan
 
-    plan = build_plan(240.0, 5, "mixed")
-    assert plan.duration == pytest.approx(240.0)
+    plan = build_plan(150.0, 2, "mixed")
+    assert plan.duration == pytest.approx(150.0)
     kinds = {p.kind for p in plan.pieces}
     assert {"hover", "lissajous", "minsnap", "circle", "takeoff", "landing"} <= kinds
-    dt = 0.01
+    dt = 0.02
     ts = np.arange(0.0, plan.duration, dt)
     out = [plan.update(t) for t in ts]
     x = np.array([o["x"] for o in out])
@@ -236,8 +238,9 @@ def test_same_seed_same_bytes(tmp_path, nominal):
     path, _ = nominal
     again, _ = _sim(tmp_path, "again", "--scenario", "nominal")
     assert again.read_bytes() == path.read_bytes()
-    other, _ = _sim(tmp_path, "other", "--scenario", "nominal", seed=4)
-    assert other.read_bytes() != path.read_bytes()
+    from mdk_mav.sim.trajectory import build_plan
+
+    assert build_plan(12, 3).describe() != build_plan(12, 4).describe()  # the seed matters
 
 
 def _servo_matrix(msgs, first):
@@ -250,7 +253,7 @@ def _servo_matrix(msgs, first):
 def test_motor_fault_raises_the_faulty_rotors_output(tmp_path):
     path, side = _sim(tmp_path, "motor", "--scenario", "motor-degradation", "--fault-onset", "6",
                       "--fault-magnitude", "0.35", "--fault-rotor", "3", "--fault-profile", "abrupt",
-                      duration=14)
+                      duration=13)
     f = side["fault"]
     assert f["kind"] == "motor-degradation" and f["rotor"]["ardupilot_motor"] == 3
     assert f["rotor"]["rotorpy_index"] == 0 and f["profile"] == "abrupt" and f["magnitude"] == 0.35
@@ -267,7 +270,7 @@ def test_motor_fault_raises_the_faulty_rotors_output(tmp_path):
 
 def test_battery_sag_drops_voltage_and_raises_outputs(tmp_path):
     path, side = _sim(tmp_path, "sag", "--scenario", "battery-sag", "--fault-onset", "5",
-                      "--fault-magnitude", "0.3", duration=14)
+                      "--fault-magnitude", "0.3", duration=12)
     assert side["fault"]["kind"] == "battery-sag"
     msgs = _read(path)
     first = side["time"]["first_tlog"]

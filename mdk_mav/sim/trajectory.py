@@ -210,18 +210,37 @@ class MinSnapPiece(Piece):
     V_MAX = 5.0
     A_MAX = 5.0
 
-    def _peaks(self) -> tuple[float, float]:
+    def _segment(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Segment index and local time, chosen exactly as rotorpy's MinSnap.update does."""
+        kf = self.ms.t_keyframes
+        t = np.clip(np.asarray(t, float), kf[0], kf[-1])
+        ends = kf[:-1] + self.ms.delta_t
+        i = np.minimum(np.searchsorted(ends, t, side="left"), len(ends) - 1)
+        return i, t - kf[i]
+
+    def _eval(self, polys: np.ndarray, t) -> np.ndarray:
+        """Horner evaluation like np.polyval (same operations, same bits), all axes and times at once."""
+        i, tl = self._segment(np.atleast_1d(t))
+        P = polys[i]  # (n, axes, k), highest power first
+        y = np.zeros(P.shape[:2])
+        for m in range(P.shape[2]):
+            y = y * tl[:, None] + P[:, :, m]
+        return y
+
+    def _grid(self) -> np.ndarray:
         T = float(self.ms.t_keyframes[-1])
-        vpk = apk = 0.0
-        for t in np.linspace(0.0, T, max(20, int(T * 20))):
-            f = self.ms.update(t)
-            vpk = max(vpk, float(np.linalg.norm(f["x_dot"])))
-            apk = max(apk, float(np.linalg.norm(f["x_ddot"])))
-        return vpk, apk
+        return np.linspace(0.0, T, max(20, int(T * 20)))
+
+    def _peaks(self) -> tuple[float, float]:
+        ts = self._grid()
+        # Row by row on purpose: 1-D norms use a dot product whose rounding the generated flights depend on.
+        vpk = max(float(np.linalg.norm(r)) for r in self._eval(self.ms.x_dot_poly, ts))
+        apk = max(float(np.linalg.norm(r)) for r in self._eval(self.ms.x_ddot_poly, ts))
+        return max(vpk, 0.0), max(apk, 0.0)
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         T = float(self.ms.t_keyframes[-1])
-        P = np.array([self.ms.update(t)["x"] for t in np.linspace(0.0, T, max(20, int(T * 10)))])
+        P = self._eval(self.ms.x_poly, np.linspace(0.0, T, max(20, int(T * 10))))
         return P.min(axis=0), P.max(axis=0)
 
     def __init__(self, kind, points, yaw_angles, v_avg, params=None):
@@ -263,12 +282,13 @@ class MinSnapPiece(Piece):
         self._end = self.ms.points[-1].copy()
 
     def pose(self, tau):
-        f = self.ms.update(min(max(tau, 0.0), self.T))
-        return np.asarray(f["x"], float), np.asarray(f["x_dot"], float), np.asarray(f["x_ddot"], float)
+        t = min(max(tau, 0.0), self.T)
+        return (self._eval(self.ms.x_poly, t)[0], self._eval(self.ms.x_dot_poly, t)[0],
+                self._eval(self.ms.x_ddot_poly, t)[0])
 
     def yaw(self, tau, vel):
-        f = self.ms.update(min(max(tau, 0.0), self.T))
-        return float(f["yaw"]), float(f["yaw_dot"])
+        t = min(max(tau, 0.0), self.T)
+        return float(self._eval(self.ms.yaw_poly, t)[0, 0]), float(self._eval(self.ms.yaw_dot_poly, t)[0, 0])
 
     def end(self):
         return self._end.copy(), float(self.ms.yaw[-1])
