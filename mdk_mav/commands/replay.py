@@ -422,7 +422,8 @@ def run(args, cfg) -> int:
 
         tm = summary["timing_s"]
         print(report.format_table(summary))
-        print(f"time: parse+assemble {tm['parse_assemble']:.2f} s, twin {tm['twin_evolving']:.2f} s evolving "
-              f"+ {tm['twin_frozen']:.2f} s frozen, outputs {tm['outputs']:.2f} s")
+        twin_s = (f"twin {tm['twin_evolving']:.2f} s evolving + {tm['twin_frozen']:.2f} s frozen"
+                  if prep.cfg.evolution.enabled else f"twin {tm['twin_frozen']:.2f} s (frozen only)")
+        print(f"time: parse+assemble {tm['parse_assemble']:.2f} s, {twin_s}, outputs {tm['outputs']:.2f} s")
         print(f"outputs in {prep.outdir}/")
     return 0
