@@ -18,6 +18,7 @@ returns it.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import os
 import threading
@@ -104,6 +105,33 @@ def finetune(
     t: float = float("nan"),
 ) -> FinetuneResult:
     """Fine-tune a deep copy of ``model`` on window X (history context + targets); ``model`` is untouched."""
+    with _one_thread():
+        return _finetune(model, X, lr=lr, steps=steps, smoothing=smoothing, holdout_fraction=holdout_fraction,
+                         c=c, t=t)
+
+
+@contextlib.contextmanager
+def _one_thread():
+    """torch intra-op threads = 1 for the duration (restored after).
+
+    Measured on the 2-core board with the default model: 20 Adam steps on an 80-sample window take
+    0.25 s on one thread and 12-18 s on two when the other core is busy (OpenMP workers spin and get
+    descheduled); the tensors are far too small to gain from a second thread. In the background mode the
+    process is already at one thread (limit_torch_threads) and this is a no-op.
+    """
+    import torch
+
+    prev = torch.get_num_threads()
+    if prev != 1:
+        torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        if prev != 1:
+            torch.set_num_threads(prev)
+
+
+def _finetune(model, X, *, lr, steps, smoothing, holdout_fraction, c, t) -> FinetuneResult:
     import torch
 
     t0 = time.perf_counter()
