@@ -209,7 +209,9 @@ def test_gamma_and_window_flags_reach_the_config(flight, model, tmp_path, capsys
     s = json.loads((tmp_path / "summary.json").read_text())
     assert s["config"]["evolution"]["gamma"] == 0.0 and s["config"]["credibility"]["window"] == 20
     assert s["evolution"]["triggers"] == 0  # C is never below 0
-    assert s["credibility"]["defined_samples"] > s["samples"] - 40
+    # C is defined once the 20-sample window of scored predictions is full, in every segment
+    lag = s["model"]["history"] + 20 + 2
+    assert s["samples"] - s["segments"] * lag <= s["credibility"]["defined_samples"] < s["samples"]
 
 
 def _one_line_exit_2(capsys, *argv) -> str:
