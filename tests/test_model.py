@@ -278,3 +278,12 @@ def test_predict_one_fast_path_follows_weight_changes(kind):
     np.testing.assert_allclose(g.predict_one(w), after, rtol=1e-9, atol=1e-12)
     with pytest.raises(ValueError):
         f.predict_one(w[1:])
+
+
+def test_yaw_is_scaled_by_its_circular_spread():
+    X = flight(100)
+    X[:, 9] = np.where(np.arange(100) % 2 == 0, 0.1, -0.1) + 2 * math.pi * (np.arange(100) // 10)
+    f = Persistence()
+    f.fit_normalization([X])
+    assert float(f.state_std[9]) == pytest.approx(0.1)  # not the ~18 rad std of the unwrapped angle
+    assert float(f.state_std[4]) == pytest.approx(np.std(X[:, 4]))

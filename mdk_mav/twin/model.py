@@ -41,7 +41,9 @@ Choices where the paper is silent or ambiguous (each one is a line of code below
 * Multi-step rollout (``rollout``): encode once at the start, then z_i <- K_x,i z_i + K_u,i u for every
   layer with the recorded motors, decoding each step. The delay layers are *not* re-embedded from
   predicted states: the latent recursion is the Koopman model's own multi-step prediction. For
-  "relative", each decoded increment is applied in the heading frame of the previous predicted state.
+  "relative", each decoded increment is applied in the heading frame of the previous predicted state,
+  and the motor increment to the recorded motors of that sample (they are the known control input,
+  exactly as the window-feedback rollout of the other models does).
 """
 
 from __future__ import annotations
@@ -230,8 +232,11 @@ class MDK(Forecaster):
         st = torch.as_tensor(s)
         preds = []
         for h in range(H):
-            u = ((Xt[st + h, :4] - self.state_mean[:4]) / self.state_std[:4]).float()
+            m = Xt[st + h, :4]
+            u = ((m - self.state_mean[:4]) / self.state_std[:4]).float()
             zs = self.advance(zs, u)
+            if self.relative:  # the current motors are known (recorded): anchor the motor increment there
+                x = torch.cat([m, x[:, 4:]], dim=1)
             x = self._decode_q(self.decode(self.fuse(zs)), x)
             preds.append(x)
         return torch.stack(preds, dim=1)
