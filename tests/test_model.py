@@ -287,3 +287,14 @@ def test_yaw_is_scaled_by_its_circular_spread():
     f.fit_normalization([X])
     assert float(f.state_std[9]) == pytest.approx(0.1)  # not the ~18 rad std of the unwrapped angle
     assert float(f.state_std[4]) == pytest.approx(np.std(X[:, 4]))
+
+
+def test_mdk_rollout_anchors_motors_on_the_recorded_control():
+    X = flight(200)
+    f = fitted("mdk", X)
+    with torch.no_grad():  # decoder says "motor increment 0" whatever the latent
+        f.decoder[2].weight[:4] = 0.0
+        f.decoder[2].bias[:4] = (-f.q_mean[:4] / f.q_std[:4]).float()
+    s, H = 100, 6
+    R = f.rollout(X, [s], H)[0]
+    np.testing.assert_allclose(R[:, :4], X[s : s + H, :4], atol=1e-6)  # x_hat[s+h+1] motors = u[s+h]
