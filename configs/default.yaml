@@ -40,9 +40,9 @@ credibility:
   channels: pose            # pose (x y z roll pitch yaw) | all (10 channels)
   error_scale: model        # Error is divided by this; "model" = the twin's validation error level
   min_motion: 0.001         # floor on the window's mean ||dy|| (normalized) so S stays meaningful in hover
-  error_k: 10.0             # error_scale "model" = error_k * the twin's mean validation error
+  error_k: 12.0             # error_scale "model" = error_k * the twin's mean validation error (docs/CREDIBILITY.md)
   seq_scale: model          # S = 1 - R / seq_scale, R = sum||dy - dy_hat|| / sum||dy||; "model" = seq_k * validation R
-  seq_k: 10.0
+  seq_k: 15.0
   seq_mode: increment       # dy_hat: increment = y_hat(t) - y(t-1) (what a one-step twin claims) | trend = y_hat(t) - y_hat(t-1)
 
 evolution:

@@ -84,9 +84,10 @@ class CredibilityConfig:
     channels: str = _f("pose", choices=("pose", "all"))
     error_scale: float | str = _f("model")  # "model" = the twin's validation error level stored with it
     min_motion: float = _f(1e-3, min=0.0)
-    error_k: float = _f(10.0, min=1e-6)  # error_scale "model" = error_k * mean validation ||y - y_hat||
+    # calibrated on the simulated flights, docs/CREDIBILITY.md
+    error_k: float = _f(12.0, min=1e-6)  # error_scale "model" = error_k * mean validation ||y - y_hat||
     seq_scale: float | str = _f("model")  # S = 1 - R / seq_scale; "model" = seq_k * validation R level
-    seq_k: float = _f(10.0, min=1e-6)
+    seq_k: float = _f(15.0, min=1e-6)
     # dy_hat(t) = y_hat(t) - y(t-1) ("increment") or y_hat(t) - y_hat(t-1) ("trend")
     seq_mode: str = _f("increment", choices=("increment", "trend"))
 
