@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -128,3 +129,44 @@ def test_scales_from_model_default_config():
     fixed = Config().replace("credibility", error_scale=0.3, seq_scale=2.0)
     sc2 = scales_from_model(_persistence_with_stats(), fixed.credibility)
     assert sc2["error_scale"] == 0.3 and sc2["seq_scale"] == 2.0
+
+
+ROOT = Path(__file__).resolve().parents[1]
+TLOGS = ROOT / "tlogs"
+DEFAULT_MODEL = ROOT / "mdk_mav" / "data" / "default_model.pt"
+
+
+@pytest.mark.skipif(not (DEFAULT_MODEL.exists() and (TLOGS / "sample_short.tlog").exists()
+                         and (TLOGS / "fault_motor.tlog").exists()),
+                    reason="needs the bundled default model and the simulated sample flights")
+def test_default_calibration_on_sample_flights():
+    """The default scales (docs/CREDIBILITY.md): a nominal flight the model never saw stays credible, a
+    motor fault (thrust loss ramped over ~17 s) drops C below gamma within a few seconds of its onset."""
+    import json
+
+    from mdk_mav.state.assembly import assemble_tlog
+    from mdk_mav.twin import checkpoint
+    from mdk_mav.twin.runtime import Twin
+
+    cfg = Config().replace("evolution", enabled=False)
+    model = checkpoint.load(DEFAULT_MODEL)
+    gamma = cfg.evolution.gamma
+
+    def run(name):
+        s = assemble_tlog(TLOGS / f"{name}.tlog", cfg.state)
+        twin = Twin(model, cfg)
+        outs = [twin.run_segment(g.t, g.X) for g in s.segments]
+        t = np.concatenate([o["t"] for o in outs])
+        c = np.concatenate([o["C"] for o in outs])
+        return t, c, json.loads((TLOGS / f"{name}.json").read_text())
+
+    t, c, _ = run("sample_short")
+    ok = ~np.isnan(c)
+    assert np.mean(c[ok] >= gamma) >= 0.95
+    t, c, meta = run("fault_motor")
+    onset = meta["fault"]["onset_tlog"]
+    ok = ~np.isnan(c)
+    pre, post = ok & (t < onset), ok & (t >= onset)
+    assert np.mean(c[pre] >= gamma) >= 0.95
+    first = t[post & (c < gamma)]
+    assert len(first) and first[0] - onset < 8.0

@@ -119,7 +119,7 @@ class Twin:
         res = self.meter.update(x, y_hat) if y_hat is not None else None
         below = res is not None and res[0] < self.gamma
         if below and self._t_prev is not None:
-            self.counters["time_below_s"] += t - self._t_prev
+            self.counters["time_below_s"] += float(t - self._t_prev)
         self._t_prev = t
         return res, below
 
