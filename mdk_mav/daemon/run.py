@@ -116,6 +116,10 @@ class Daemon:
 
         self.cfg = cfg
         self.env = os.environ if env is None else env
+        self.stop_requested = False
+        # Installed first: a SIGTERM while the model loads must still end in a clean stop (exit 0).
+        signal.signal(signal.SIGTERM, self.request_stop)
+        signal.signal(signal.SIGINT, self.request_stop)
         parse_url(cfg.link.connect)  # a malformed URL is a config error (exit 2), not a link to retry
         if cfg.gcs.extra_output:
             parse_url(cfg.gcs.extra_output)
@@ -124,7 +128,6 @@ class Daemon:
         # a step's wait for the GIL well under the 2 ms budget at a few percent of fine-tune speed.
         sys.setswitchinterval(2e-4)
         self.t0 = time.monotonic()
-        self.stop_requested = False
         self.stats = Stats()
         self.notifier = Notifier(self.env)
         self.policy = gcs.AlertPolicy(cfg.gcs)
@@ -491,8 +494,6 @@ class Daemon:
         self.stop_requested = True
 
     def run(self) -> int:
-        signal.signal(signal.SIGTERM, self.request_stop)
-        signal.signal(signal.SIGINT, self.request_stop)
         back = Backoff(*self.cfg.link.retry_backoff_s)
         try:
             while not self.stop_requested:
