@@ -1038,7 +1038,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, help="training seeds for Table 3 (default 5; quick 2)")
     p.add_argument("--grid-seeds", type=int,
                    help="seeds for Table 2, Figs. 5/8, horizon (default min(seeds, 2))")
-    p.add_argument("--epochs", type=int, help="max training epochs (default 2, to fit ~40 min on 2 shared cores; quick 1)")
+    p.add_argument("--epochs", type=int,
+                   help="max training epochs (default 2, to fit ~40 min on 2 shared cores; quick 1)")
     p.add_argument("--kinds", help=f"comma list of models (default all: {','.join(ALL_KINDS)})")
     p.add_argument("--jobs", type=int, default=2, help="worker processes (default 2; 1 = in-process)")
     p.add_argument("--cache", default=str(Path(os.environ.get("XDG_CACHE_HOME", "~/.cache")) / "mdk-mav"
