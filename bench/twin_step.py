@@ -1,6 +1,6 @@
 """Per-step latency of the live twin (Twin.step), without and with a background fine-tune running.
 
-    python3 bench/twin_step.py [--model PATH] [--steps 3000] [--threads N]
+    python3 bench/twin_step.py [--model PATH] [--steps 3000] [--threads N] [--rate HZ]
 
 Uses the bundled default model when it exists (else an MDK fitted for one epoch on a synthetic flight).
 Prints p50/p99/max of the whole step and of the model's single-sample prediction alone, then the same
@@ -42,6 +42,8 @@ def main() -> int:
     ap.add_argument("--model")
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--threads", type=int, default=0, help="torch threads before the twin starts (0: keep)")
+    ap.add_argument("--rate", type=float, default=0.0,
+                    help="pace the loop at this many samples/s like a live link (0: as fast as possible)")
     args = ap.parse_args()
     import torch
 
@@ -71,7 +73,11 @@ def main() -> int:
         twin = Twin(model, cfg)
         step_t, model_t, durations = [], [], []
         k, n_done = 0, 0
+        tick = time.perf_counter()
         while len(step_t) < args.steps:
+            if args.rate > 0:
+                tick += 1.0 / args.rate
+                time.sleep(max(0.0, tick - time.perf_counter()))
             j = k % len(X)
             if busy and twin.meter.full and not twin.evolver.busy:
                 twin.evolver.trigger(t[j], 0.5, twin.model, twin._window_rows())
