@@ -7,7 +7,8 @@
    once with evolution off, once with gamma=1 and no cooldown, so a fine-tune is running in the
    evolver's worker thread back to back; steps are grouped by whether a fine-tune was running.
    Targets: p99 <= 0.5 ms; a running fine-tune adds <= 2 ms to any step (max with - p99 without).
-2. Resident memory of a real `mdk-mav run` fed by tests/fake_vehicle.py over UDP (VmHWM, the peak), against
+2. Resident memory of a real `mdk-mav run` (evolution forced with gamma=1) fed by tests/fake_vehicle.py over
+   UDP (VmHWM, the peak, after at least one finished fine-tune), against
    a bare `python -c "import torch"`. Target: <= +100 MB.
 
 Uses the bundled model when it exists, else an MDK fitted for one epoch on a synthetic flight.
@@ -112,7 +113,9 @@ def free_port() -> int:
 def rss_daemon(ckpt: Path, tlog: Path, speed: float, workdir: Path) -> dict:
     port = free_port()
     cfg = workdir / "cfg.yaml"
-    cfg.write_text(f"persist: {{state_dir: {workdir / 'state'}}}\nlog: {{json: always, stats_every_s: 5}}\n")
+    # gamma = 1: fine-tunes start at once and keep coming, so the peak is the worst case, not a lucky flight.
+    cfg.write_text(f"persist: {{state_dir: {workdir / 'state'}}}\nlog: {{json: always, stats_every_s: 5}}\n"
+                   "evolution: {gamma: 1.0, cooldown_s: 1.0}\n")
     env = dict(os.environ, MAVLINK20="1")
     d = subprocess.Popen([sys.executable, "-m", "mdk_mav", "run", "--config", str(cfg), "--connect",
                           f"udpin:127.0.0.1:{port}", "--model", str(ckpt)], cwd=str(ROOT), env=env,
