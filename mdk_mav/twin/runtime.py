@@ -98,7 +98,6 @@ class Twin:
         self.meter.reset()
         self._pred: np.ndarray | None = None
         self._t_prev: float | None = None
-        self._below_prev = False
 
     def close(self, timeout: float | None = None) -> None:
         """Wait for a background fine-tune (and swap it in) - for shutdown."""
