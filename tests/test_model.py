@@ -173,10 +173,10 @@ def test_mdk_structure_and_loss_bookkeeping():
     for w, key in (((1, 0, 0), "L1"), ((0, 1, 0), "L2"), ((0, 0, 1), "L3")):
         f.loss_weights = w
         loss, _ = f._train_loss(b)
-        assert float(loss) == pytest.approx(parts[key], rel=1e-5)
+        assert loss.item() == pytest.approx(parts[key], rel=1e-5)
     f.loss_weights = (1 / 3, 1 / 3, 1 / 3)
     loss, _ = f._train_loss(b)
-    assert float(loss) == pytest.approx(sum(parts.values()) / 3, rel=1e-5)
+    assert loss.item() == pytest.approx(sum(parts.values()) / 3, rel=1e-5)
 
 
 def test_relative_formulation_is_translation_and_yaw_equivariant():
