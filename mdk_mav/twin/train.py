@@ -9,6 +9,7 @@ model's state z-scores), one step ahead and over a 0.5 s rollout.
 from __future__ import annotations
 
 import dataclasses
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -114,6 +115,7 @@ def _assemble(paths, cfg: Config, rate_hz: float | None, progress: bool):
     from mdk_mav.state.assembly import assemble_tlog
 
     scfg = cfg.state if rate_hz is None else dataclasses.replace(cfg.state, rate_hz=float(rate_hz))
+    progress = progress and sys.stderr.isatty()  # no progress bars into logs or pipes
     out = []
     for p in paths:
         s = assemble_tlog(p, scfg, progress=progress)
