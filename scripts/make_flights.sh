@@ -16,9 +16,10 @@ declare -A CMD=(
   [fault_motor]="--scenario motor-degradation --duration 150 --seed 303 --trajectory mixed"
   [fault_battery]="--scenario battery-sag --duration 150 --seed 404 --trajectory mixed"
   [fault_wind]="--scenario wind --duration 150 --seed 505 --trajectory mixed"
+  [fault_motor_abrupt]="--scenario motor-degradation --duration 150 --seed 707 --trajectory mixed --fault-profile abrupt"
   [sample_short]="--scenario nominal --duration 60 --seed 606 --trajectory mixed"
 )
-ORDER=(train_nominal val_nominal fault_motor fault_battery fault_wind sample_short)
+ORDER=(train_nominal val_nominal fault_motor fault_battery fault_wind fault_motor_abrupt sample_short)
 [ $# -gt 0 ] && ORDER=("$@")
 
 start=$(date +%s)
