@@ -186,3 +186,24 @@ def test_worker_failure_is_counted_not_raised(model):
     ev.trigger(0.0, 0.5, model, np.zeros((model.history + 1, 10)))  # too short to split: worker raises
     assert ev.wait(30) is None
     assert ev.counters["failed"] == 1 and ev.counters["accepted"] == 0 and not ev.busy
+
+
+def test_own_adam_matches_torch_adam_step_for_step():
+    import torch
+
+    from mdk_mav.twin.evolution import Adam
+
+    torch.manual_seed(0)
+    w0 = torch.randn(5, 3)
+    data = torch.randn(32, 5)
+    target = torch.randn(32, 3)
+    a = w0.clone().requires_grad_(True)
+    b = w0.clone().requires_grad_(True)
+    mine, ref = Adam([a], lr=3e-2), torch.optim.Adam([b], lr=3e-2)
+    for _ in range(25):
+        for w, opt in ((a, mine), (b, ref)):
+            opt.zero_grad()
+            ((data @ w - target) ** 2).mean().backward()
+            opt.step()
+    assert torch.allclose(a, b, atol=1e-6)
+    assert not torch.allclose(a, w0, atol=1e-2)  # it did move

@@ -131,6 +131,45 @@ def _one_thread():
             torch.set_num_threads(prev)
 
 
+class Adam:
+    """Adam (Kingma & Ba), the same update as torch.optim.Adam with its defaults and no weight decay.
+
+    Why not torch.optim: creating the first torch.optim optimizer in a process imports ~800 modules
+    (+68 MB RSS measured with torch 2.13, and ~5 s on a loaded board) - the daemon would pay that at its
+    first evolution, for ten lines of arithmetic. tests/test_evolution.py checks it step for step
+    against torch.optim.Adam.
+    """
+
+    def __init__(self, params, lr: float, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8):
+        import torch
+
+        self.params = list(params)
+        self.lr, self.betas, self.eps = lr, betas, eps
+        self.m = [torch.zeros_like(p) for p in self.params]
+        self.v = [torch.zeros_like(p) for p in self.params]
+        self.k = 0
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        for p in self.params:
+            p.grad = None
+
+    def step(self) -> None:
+        import torch
+
+        self.k += 1
+        b1, b2 = self.betas
+        c1, c2 = 1 - b1**self.k, 1 - b2**self.k
+        with torch.no_grad():
+            for p, m, v in zip(self.params, self.m, self.v, strict=True):
+                if p.grad is None:
+                    continue
+                g = p.grad
+                m.mul_(b1).add_(g, alpha=1 - b1)
+                v.mul_(b2).addcmul_(g, g, value=1 - b2)
+                denom = (v / c2).sqrt_().add_(self.eps)
+                p.addcdiv_(m, denom, value=-self.lr / c1)
+
+
 def _finetune(model, X, *, lr, steps, smoothing, holdout_fraction, c, t) -> FinetuneResult:
     import torch
 
@@ -145,7 +184,7 @@ def _finetune(model, X, *, lr, steps, smoothing, holdout_fraction, c, t) -> Fine
     if not params:  # a fixed rule (persistence, constant velocity): nothing to tune
         return FinetuneResult("rolled_back", None, lr, c, t, loss_before, loss_before, float("nan"),
                               float("nan"), time.perf_counter() - t0)
-    opt = torch.optim.Adam(params, lr=lr)
+    opt = Adam(params, lr=lr)
     first = last = float("nan")
     finite = True
     for i in range(steps):
