@@ -7,7 +7,10 @@ PY=${PYTHON:-python3}
 if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
 fi
-.venv/bin/python -m pip install -q --upgrade pip >/dev/null 2>&1 || true
 .venv/bin/python -m pip install -q torch==2.13.0
-.venv/bin/python -m pip install -q -e '.[dev,sim,gcs]'
+.venv/bin/python -m pip install -q -e '.[dev,sim]'
+# MAVProxy is the real GCS the daemon test talks to. Its declared deps pull vtk and opencv (~650 MB) for
+# map/3-D modules the test never loads, so it is installed without them plus the few it needs to run.
+.venv/bin/python -m pip install -q --no-deps MAVProxy
+.venv/bin/python -m pip install -q pyserial defusedxml pynmeagps
 .venv/bin/python -c "import mdk_mav, torch, pymavlink; print('mdk-mav ready: torch', torch.__version__)"

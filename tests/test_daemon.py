@@ -428,7 +428,9 @@ def test_warning_on_fault_flight_not_on_nominal_and_sigterm_saves(tmp_path):
 
 def test_mavproxy_as_the_gcs(tmp_path, synth):
     pytest.importorskip("MAVProxy")
-    exe = shutil.which("mavproxy.py")
+    # the venv's bin/ is not on PATH when pytest runs as .venv/bin/python -m pytest
+    exe = shutil.which("mavproxy.py", path=os.pathsep.join([str(Path(sys.executable).parent),
+                                                            os.environ.get("PATH", "")]))
     if exe is None:
         pytest.skip("mavproxy.py not on PATH")
     tlog, ckpt = synth
