@@ -14,9 +14,16 @@ frozen, so the effect of evolution is measured, not assumed. Predictions are bat
 events (``Twin.run_segment``), which keeps the model cost below the cost of parsing the log.
 
 The run is split into stages that a realtime mode can reuse: :func:`prepare` (config, model, assembly),
-:func:`run_twins`, :func:`twin_stream` (the annotated record stream, in time order - a streaming sender
-would pace it on ``Record.t_us`` and send each frame over UDP instead of writing it, see
-:mod:`mdk_mav.sinks.annotate`) and :func:`write_outputs`.
+:func:`run_twins`, :func:`twin_stream` (the annotated record stream, in time order) and
+:func:`write_outputs`.
+
+``--realtime`` (a demo with no drone): after the same offline run, the annotated stream - every frame
+of the log plus the twin's NAMED_VALUE_FLOAT / STATUSTEXT - is sent to a GCS over a pymavlink link
+(``--gcs``, default ``udpout:127.0.0.1:14550``, where QGroundControl and MAVProxy listen), paced on the
+tlog timestamps (``--speed K`` = K times real time). The twin is precomputed, not run while streaming:
+the stream is then exactly ``annotated.tlog`` (deterministic, inline evolution) and the pacing never
+waits for a fine-tune. ``-o -`` streams without writing any file (and runs only the twin that is
+streamed, not the frozen comparison). Pacing is :func:`pace_offsets` (pure) + :func:`stream_records`.
 """
 
 from __future__ import annotations
@@ -34,9 +41,13 @@ from typing import Any
 from mdk_mav import log
 from mdk_mav.errors import InputError, MdkError
 
-HELP = "replay a .tlog through the twin offline (credibility.csv, summary.json, report.png, annotated.tlog)"
+HELP = ("replay a .tlog through the twin offline (credibility.csv, summary.json, report.png, "
+        "annotated.tlog); --realtime also streams the log + the twin's messages to a GCS at the log's pace")
 
 logger = log.get(__name__)
+
+DEFAULT_GCS = "udpout:127.0.0.1:14550"
+DEFAULT_MAX_GAP_S = 5.0  # a log with a pause between two flights should not make the demo sit idle
 
 
 def add_arguments(p) -> None:
@@ -45,9 +56,23 @@ def add_arguments(p) -> None:
     p.add_argument("--no-evolve", action="store_true", help="frozen twin only: no fine-tuning")
     p.add_argument("--gamma", type=float, metavar="G", help="evolution threshold (evolution.gamma)")
     p.add_argument("--window", type=int, metavar="N", help="credibility window, samples (credibility.window)")
-    p.add_argument("-o", "--outdir", metavar="OUTDIR", help="output directory (default: ./out/<tlog stem>/)")
+    p.add_argument("-o", "--outdir", metavar="OUTDIR",
+                   help="output directory (default: ./out/<tlog stem>/); with --realtime, '-' writes no "
+                        "files (streams only, and skips the frozen-twin comparison)")
     p.add_argument("--no-plot", action="store_true", help="skip report.png")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bars, no table")
+    g = p.add_argument_group("realtime (a demo with no drone)")
+    g.add_argument("--realtime", action="store_true",
+                   help="after the replay, send the log's frames and the twin's NAMED_VALUE_FLOAT/STATUSTEXT "
+                        "(exactly annotated.tlog; the twin is precomputed, deterministic) to a GCS, paced on "
+                        "the tlog timestamps; Ctrl-C stops it")
+    g.add_argument("--gcs", metavar="URL",
+                   help=f"with --realtime: pymavlink URL to send to (default {DEFAULT_GCS}; also udpin:, "
+                        "tcp:, tcpin:, /dev/ttyX,BAUD)")
+    g.add_argument("--speed", type=float, metavar="K", help="with --realtime: K times real time (default 1)")
+    g.add_argument("--max-gap", type=float, metavar="S",
+                   help=f"with --realtime: idle stretches of the log longer than S seconds are cut to S "
+                        f"(default {DEFAULT_MAX_GAP_S:g}; 0 = keep every gap)")
 
 
 # ---------------------------------------------------------------------------------------------- stages
@@ -56,7 +81,7 @@ def add_arguments(p) -> None:
 @dataclass
 class Prepared:
     path: Path
-    outdir: Path
+    outdir: Path | None  # None: write nothing (realtime with -o -)
     cfg: Any  # the config actually used (overrides applied)
     model: Any
     model_path: Path
@@ -125,9 +150,10 @@ def prepare(args, cfg, progress: bool) -> Prepared:
     from mdk_mav.twin import checkpoint
 
     path = check_file(args.tlog)
-    outdir = Path(args.outdir) if args.outdir else Path("out") / path.stem
+    outdir = None if args.outdir == "-" else Path(args.outdir) if args.outdir else Path("out") / path.stem
     cfg = effective_config(cfg, args.gamma, args.window, args.no_evolve)
-    check_outdir(outdir)
+    if outdir is not None:
+        check_outdir(outdir)
     model_path = Path(args.model) if args.model else checkpoint.default_model_path()
     if not args.model and not model_path.is_file():
         raise MdkError(f"no bundled model at {model_path}; pass --model CKPT "
@@ -353,7 +379,7 @@ def build_summary(prep: Prepared, evo: TwinRun, frozen: TwinRun, onset: float | 
     }
 
 
-def write_outputs(prep: Prepared, evo: TwinRun, frozen: TwinRun, plot: bool) -> dict:
+def write_outputs(prep: Prepared, evo: TwinRun, frozen: TwinRun, plot: bool, frames=None) -> dict:
     from mdk_mav.sinks import annotate, report
 
     out = prep.outdir
@@ -361,7 +387,8 @@ def write_outputs(prep: Prepared, evo: TwinRun, frozen: TwinRun, plot: bool) -> 
     sidecar = read_sidecar(prep.path)
 
     t0 = time.perf_counter()
-    frames = annotate.read_frames(prep.path)
+    if frames is None:
+        frames = annotate.read_frames(prep.path)
     first = next((r.t_us for r in frames if r.kind == "orig"), 0) * 1e-6
     onset = fault_onset(sidecar, first)
     stream, sysid = twin_stream(prep, evo, frames)
@@ -400,24 +427,161 @@ def write_outputs(prep: Prepared, evo: TwinRun, frozen: TwinRun, plot: bool) -> 
     return summary
 
 
+# ---- realtime: stream the annotated log to a GCS -------------------------------------------------------
+
+
+def check_realtime_args(args) -> tuple[float, float]:
+    """(speed, max_gap_s) from the command line; one-line MdkError for a bad value or a realtime-only
+    flag without --realtime."""
+    if not args.realtime:
+        used = [f for f, v in (("--gcs", args.gcs), ("--speed", args.speed), ("--max-gap", args.max_gap))
+                if v is not None]
+        if args.outdir == "-":
+            used.append("-o -")
+        if used:
+            raise MdkError(f"{', '.join(used)}: only with --realtime")
+        return 1.0, DEFAULT_MAX_GAP_S
+    speed = 1.0 if args.speed is None else args.speed
+    if not (math.isfinite(speed) and speed > 0):
+        raise MdkError(f"--speed: need a positive number, got {args.speed:g}")
+    gap = DEFAULT_MAX_GAP_S if args.max_gap is None else args.max_gap
+    if not (math.isfinite(gap) and gap >= 0):
+        raise MdkError(f"--max-gap: need a number of seconds >= 0, got {args.max_gap:g}")
+    return speed, gap
+
+
+def open_gcs(url: str):
+    """The pymavlink link to the GCS, opened before any long work so a bad URL or a busy port is a
+    one-line LinkError at once. A udpout host is resolved here: pymavlink would resolve it on every
+    write and swallow the failure, streaming into the void."""
+    import socket
+
+    from mdk_mav.sources.live import LinkError, open_link, parse_url
+
+    dev, baud = parse_url(url)
+    if baud is None and dev.startswith(("udpout:", "udpbcast:")):
+        host = dev.split(":", 1)[1].rpartition(":")[0]
+        try:
+            socket.gethostbyname(host)
+        except OSError:
+            raise LinkError(f"--gcs {url}: cannot resolve host {host!r}") from None
+    return open_link(url)
+
+
+def pace_offsets(t_us, speed: float = 1.0, max_gap_s: float = 0.0):
+    """Wall-clock send time of each record, seconds after the first, from tlog timestamps (microseconds).
+
+    Intervals are divided by ``speed``; an interval longer than ``max_gap_s`` (> 0) counts as ``max_gap_s``
+    and a backwards timestamp (a clock step in the log) as 0, so the schedule never runs backwards.
+    Accumulated in integer microseconds: a long log does not drift.
+    """
+    import numpy as np
+
+    t = np.asarray(t_us, dtype=np.int64)
+    if len(t) == 0:
+        return np.zeros(0)
+    dt = np.diff(t, prepend=t[:1]).clip(min=0)
+    if max_gap_s > 0:
+        dt = dt.clip(max=int(round(max_gap_s * 1e6)))
+    return np.cumsum(dt) * 1e-6 / float(speed)
+
+
+@dataclass
+class StreamStats:
+    sent: int = 0
+    twin: int = 0
+    total: int = 0
+    wall_s: float = 0.0
+    log_s: float = 0.0  # flight seconds streamed (gaps cut to --max-gap)
+    late_s: float = 0.0  # worst lateness of a frame against its schedule
+    interrupted: bool = False
+
+
+def stream_records(conn, records, speed: float = 1.0, max_gap_s: float = 0.0, progress: bool = False,
+                   clock=time.monotonic, sleep=time.sleep) -> StreamStats:
+    """Send every framed record (``"junk"`` bytes are skipped) with ``conn.write`` at its scheduled time.
+
+    Each frame's due time is the stream start + its :func:`pace_offsets` entry - absolute, not "sleep
+    the interval since the last frame", so send and sleep overheads do not add up; a late frame
+    (a loaded machine) goes out at once and the ones after it are on time again. Ctrl-C stops the stream
+    cleanly: the stats say how far it got.
+    """
+    from tqdm import tqdm
+
+    recs = [r for r in records if r.kind != "junk"]
+    off = pace_offsets([r.t_us for r in recs], speed, max_gap_s)
+    st = StreamStats(total=len(recs))
+    total_log = float(off[-1]) * speed if len(off) else 0.0
+    bar = tqdm(total=round(total_log, 1), desc="streaming", unit="s flight", disable=not progress,
+               leave=False, bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} s flight [{elapsed}<{remaining}]")
+    t0 = clock()
+    shown = 0.0
+    try:
+        for rec, o in zip(recs, off.tolist(), strict=True):
+            wait = t0 + o - clock()
+            if wait > 0:
+                sleep(wait)
+            else:
+                st.late_s = max(st.late_s, -wait)
+            conn.write(rec.frame)
+            st.sent += 1
+            st.twin += rec.kind == "twin"
+            st.log_s = o * speed
+            if st.log_s - shown >= 0.1:
+                bar.update(round(st.log_s - shown, 1))
+                shown += round(st.log_s - shown, 1)
+    except KeyboardInterrupt:
+        st.interrupted = True
+    finally:
+        bar.close()
+        st.wall_s = clock() - t0
+    return st
+
+
+def format_stream_line(st: StreamStats, url: str, speed: float) -> str:
+    head = (f"realtime: stopped by Ctrl-C after {st.sent} of {st.total} frames" if st.interrupted
+            else f"realtime: sent {st.sent} frames")
+    return (f"{head} ({st.twin} from the twin) to {url} in {st.wall_s:.1f} s wall "
+            f"({st.log_s:.1f} s of flight at x{speed:g})")
+
+
 def run(args, cfg) -> int:
     from mdk_mav.twin.evolution import limit_torch_threads
 
+    speed, max_gap = check_realtime_args(args)
     progress = not args.quiet and sys.stderr.isatty()
     # The twin's tensors are tiny (one window per fine-tune, batched one-step predictions): one thread is
     # the fastest setting, and with more a fine-tune on a busy 2-core machine ran ~10x slower (measured).
     limit_torch_threads()
+    url = args.gcs or DEFAULT_GCS
+    conn = open_gcs(url) if args.realtime else None
+    try:
+        return _run(args, cfg, progress, conn, url, speed, max_gap)
+    finally:
+        if conn is not None:
+            conn.close()
+
+
+def _run(args, cfg, progress, conn, url, speed, max_gap) -> int:
+    from mdk_mav.sinks import annotate
+
     try:
         prep = prepare(args, cfg, progress)
-        evo, frozen = run_twins(prep, progress)
-        prep.timing["twin_evolving"] = evo.seconds if prep.cfg.evolution.enabled else 0.0
-        prep.timing["twin_frozen"] = frozen.seconds
-        summary = write_outputs(prep, evo, frozen, plot=not args.no_plot)
+        summary = None
+        if prep.outdir is None:  # -o -: only the twin that is streamed
+            evo = run_twin(prep.model, prep.cfg, prep.series, progress, "twin")
+            frames = annotate.read_frames(prep.path)
+        else:
+            evo, frozen = run_twins(prep, progress)
+            prep.timing["twin_evolving"] = evo.seconds if prep.cfg.evolution.enabled else 0.0
+            prep.timing["twin_frozen"] = frozen.seconds
+            frames = annotate.read_frames(prep.path) if conn is not None else None
+            summary = write_outputs(prep, evo, frozen, plot=not args.no_plot, frames=frames)
     except OSError as e:  # e.g. the disk filled up while writing
         raise MdkError(f"{getattr(e, 'filename', None) or 'output'}: {e.strerror or e}") from None
     for w in prep.warnings:
         logger.warning("replay_warning", message=w)
-    if not args.quiet:
+    if not args.quiet and summary is not None:
         from mdk_mav.sinks import report
 
         tm = summary["timing_s"]
@@ -426,4 +590,14 @@ def run(args, cfg) -> int:
                   if prep.cfg.evolution.enabled else f"twin {tm['twin_frozen']:.2f} s (frozen only)")
         print(f"time: parse+assemble {tm['parse_assemble']:.2f} s, {twin_s}, outputs {tm['outputs']:.2f} s")
         print(f"outputs in {prep.outdir}/")
+    if conn is None:
+        return 0
+    stream, sysid = twin_stream(prep, evo, frames)
+    if not args.quiet:
+        print(f"realtime: streaming {prep.path.name} (vehicle sysid {sysid}, twin component "
+              f"{annotate.COMPID_TWIN}) to {url} at x{speed:g}; Ctrl-C stops", flush=True)
+    st = stream_records(conn, stream, speed, max_gap, progress)
+    logger.info("realtime_done", sent=st.sent, twin=st.twin, wall_s=round(st.wall_s, 3),
+                late_max_s=round(st.late_s, 4), interrupted=st.interrupted)
+    print(format_stream_line(st, url, speed), flush=True)
     return 0
