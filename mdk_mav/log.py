@@ -10,6 +10,23 @@ import structlog
 _LEVELS = {"debug": logging.DEBUG, "info": logging.INFO, "warning": logging.WARNING, "error": logging.ERROR}
 
 
+class _StderrLogger:
+    """Writes each line to whatever sys.stderr is *now*: a stream captured at setup time may be closed
+    later (pytest's capture, a redirected stderr in an embedding program), and logging must never raise."""
+
+    def msg(self, message: str) -> None:
+        try:
+            print(message, file=sys.stderr, flush=True)
+        except (ValueError, OSError):
+            pass
+
+    log = debug = info = warn = warning = error = err = critical = fatal = exception = msg
+
+
+def _factory(*_args) -> _StderrLogger:
+    return _StderrLogger()
+
+
 def setup(level: str = "info", json: str = "auto") -> None:
     as_json = json == "always" or (json == "auto" and not sys.stderr.isatty())
     renderer = structlog.processors.JSONRenderer() if as_json else structlog.dev.ConsoleRenderer(colors=False)
@@ -20,7 +37,7 @@ def setup(level: str = "info", json: str = "auto") -> None:
             renderer,
         ],
         wrapper_class=structlog.make_filtering_bound_logger(_LEVELS.get(level, logging.INFO)),
-        logger_factory=structlog.PrintLoggerFactory(file=sys.stderr),
+        logger_factory=_factory,
         cache_logger_on_first_use=False,
     )
 
