@@ -361,10 +361,10 @@ def make_plan(args) -> Plan:
     if args.quick:
         seeds, epochs, gammas, windows, stride = 2, 1, (0.9, 0.5), (40, 80), 10
     else:
-        seeds, epochs, gammas, windows, stride = 5, 2, GAMMAS, WINDOWS, 5
+        seeds, epochs, gammas, windows, stride = 5, 5, GAMMAS, WINDOWS, 5
     seeds = args.seeds or seeds
     epochs = args.epochs or epochs
-    grid = min(seeds, args.grid_seeds) if args.grid_seeds else (seeds if args.quick else min(seeds, 2))
+    grid = min(seeds, args.grid_seeds) if args.grid_seeds else (seeds if args.quick else min(seeds, 3))
     kinds = tuple(k.strip() for k in args.kinds.split(",")) if args.kinds else ALL_KINDS
     bad = [k for k in kinds if k not in ALL_KINDS]
     if bad:
@@ -781,12 +781,15 @@ def markdown(R: dict, A: dict, figs: dict, out_path: Path, argv: list[str]) -> s
     a("|---|---:|---:|---:|")
     w80 = w0 if w0 in plan.windows else plan.windows[-1]
     wo, wi = A["fig5_without"][w80], A["grid"][(plan.gammas[0], w80)]["rmse"]
-    a(f"| MDK without evolution, window {w80}, gamma {plan.gammas[0]} | {PAPER['fig5_w80']['without']:.4f} | "
+    a(f"| MDK without evolution, window {w80}, gamma {plan.gammas[0]} ({plan.grid_seeds} seeds) | "
+      f"{PAPER['fig5_w80']['without']:.4f} | "
       f"{fmt_ms(*wo[0])} | {fmt_ms(*wo[1])} |")
-    a(f"| MDK with evolution, window {w80}, gamma {plan.gammas[0]} | {PAPER['fig5_w80']['with']:.4f} | "
+    a(f"| MDK with evolution, window {w80}, gamma {plan.gammas[0]} ({plan.grid_seeds} seeds) | "
+      f"{PAPER['fig5_w80']['with']:.4f} | "
       f"{fmt_ms(*wi[0])} | {fmt_ms(*wi[1])} |")
     if "mdk" in t3:
-        a(f"| Table 3 MDK with evolution | 0.4275 ± 0.0115 | {fmt_ms(*t3['mdk']['with'][0])} | "
+        a(f"| Table 3 MDK with evolution ({plan.seeds} seeds) | 0.4275 ± 0.0115 | "
+          f"{fmt_ms(*t3['mdk']['with'][0])} | "
           f"{fmt_ms(*t3['mdk']['with'][1])} |")
     for k in ("koopman", "mdk"):
         if k in A["table2"]:
@@ -951,58 +954,67 @@ def args_jobs(R) -> int:
 
 
 def discussion(R: dict, A: dict) -> str:
-    """Facts drawn from the measured numbers; the interpretation is stated as such."""
-    t3, plan = A["table3"], R["plan"]
+    """Facts drawn from the measured numbers; the interpretation is stated as such ("our reading")."""
+    t3, plan, hz = A["table3"], R["plan"], A["horizon"]
     lines = []
 
     def pose(k, key="with"):
         return t3[k][key][0][0]
 
+    def say(*parts):
+        lines.append("- " + "".join(parts))
+
     if "persistence" in t3 and "mdk" in t3:
-        d = pose("mdk") - pose("persistence")
-        verb = "loses to" if d > 0 else "beats"
-        lines.append(
-            f"- One step ahead, MDK {verb} persistence ({fmt(pose('mdk'))} vs {fmt(pose('persistence'))} "
-            f"pose, with evolution; {fmt(pose('mdk', 'without'))} vs {fmt(pose('persistence', 'without'))} "
-            f"frozen). At {R['train'].rate_hz:g} Hz the pose moves very little in one step compared with its "
-            "spread over a flight, so holding the last value is already close to the noise floor of the "
-            "telemetry; a learned model can only win by predicting the small increment better than the "
-            "sensor noise.")
+        verb = "loses to" if pose("mdk") > pose("persistence") else "beats"
+        say(f"One step ahead on the fault flights, MDK {verb} persistence ({fmt(pose('mdk'))} vs ",
+            f"{fmt(pose('persistence'))} pose with evolution; {fmt(pose('mdk', 'without'))} vs ",
+            f"{fmt(pose('persistence', 'without'))} frozen). Our reading: at {R['train'].rate_hz:g} Hz the ",
+            "pose moves very little in one step compared with its spread over a flight, so holding the last ",
+            "value is already near the telemetry's noise floor; a learned model wins only by predicting the ",
+            "small increment better than the sensor noise.")
     ranked = sorted(plan.kinds, key=lambda k: pose(k))
-    lines.append("- Ranking by pose RMSE with evolution (lowest first): "
-                 + ", ".join(f"{LABEL[k]} {fmt(pose(k))}" for k in ranked) + ".")
+    say("Ranking by pose RMSE with evolution on the fault flights (lowest first): ",
+        ", ".join(f"{LABEL[k]} {fmt(pose(k))}" for k in ranked), ".")
     if "dmdc" in t3 and "mdk" in t3:
-        rel = "below" if pose("dmdc") < pose("mdk") else "above"
-        lines.append(f"- DMDc (linear, delay embedding, closed form) is {rel} MDK ({fmt(pose('dmdc'))} vs "
-                     f"{fmt(pose('mdk'))}): on increments of a well-controlled vehicle the one-step map is "
-                     "close to linear in the delay embedding, which least squares fits exactly, while the "
-                     "deep models reach it only approximately within the epoch budget.")
+        dn, mn = t3["dmdc"]["nominal_without"][0][0], t3["mdk"]["nominal_without"][0][0]
+        h05 = f", {fmt(hz['dmdc']['nominal'][0][0])} at 0.5 s" if "dmdc" in hz else ""
+        say(f"DMDc (linear map on the delay embedding, closed-form least squares): nominal flight {fmt(dn)} ",
+            f"vs MDK {fmt(mn)} one step{h05}; fault flights {fmt(pose('dmdc', 'without'))} frozen, ",
+            f"{fmt(pose('dmdc'))} evolving, vs MDK {fmt(pose('mdk'))}. Our reading: inside the nominal ",
+            "envelope the one-step map of increments is close to linear and least squares fits it exactly; ",
+            "once a fault drives motors and attitude outside the training range the unbounded linear map ",
+            "extrapolates badly (a deep net saturates instead), and a 60-sample fine-tune does not fix that.")
     if "koopman" in t3 and "mdk" in t3:
         rel = "lower" if pose("mdk") < pose("koopman") else "higher"
-        lines.append(f"- MDK's pose RMSE is {rel} than the single-layer Koopman autoencoder's "
-                     f"({fmt(pose('mdk'))} vs {fmt(pose('koopman'))}); the paper reports MDK lower at every "
-                     "gamma (Table 2).")
-    ev = {k: pose(k, "without") - pose(k) for k in plan.kinds}
-    helped = [k for k in plan.kinds if ev[k] > 0]
-    lines.append("- Evolution (with minus without, pose): "
-                 + ", ".join(f"{LABEL[k]} {-ev[k]:+.4f}" for k in plan.kinds)
-                 + f". It lowers the RMSE for {len(helped)} of {len(plan.kinds)} models. The rollback guard "
-                 "keeps a fine-tune only when it lowers the error on the newest quarter of the window, so "
-                 "evolution cannot make a window much worse, but 20 Adam steps on ~60 samples move the "
-                 "weights only a little; a fault that changes the dynamics persistently is what it can help "
-                 "with, sensor noise it cannot.")
-    hz = A["horizon"]
+        say(f"MDK's pose RMSE is {rel} than the single-layer Koopman autoencoder's ({fmt(pose('mdk'))} vs ",
+            f"{fmt(pose('koopman'))}, with evolution; {fmt(pose('mdk', 'without'))} vs ",
+            f"{fmt(pose('koopman', 'without'))} frozen); the paper reports MDK lower at every gamma ",
+            "(Table 2).")
+    trainable = [k for k in plan.kinds if k not in ("persistence", "constvel")]
+    gain = {k: pose(k, "without") - pose(k) for k in trainable}
+    up = [LABEL[k] for k in trainable if gain[k] > 0]
+    down = [LABEL[k] for k in trainable if gain[k] <= 0]
+    say("Evolution (with minus without, pose, fault flights): ",
+        ", ".join(f"{LABEL[k]} {-gain[k]:+.4f}" for k in trainable),
+        f". It helps {', '.join(up) or 'none'}; it does not help {', '.join(down) or 'none'}. ",
+        "Our reading: an accepted fine-tune only has to lower the one-step loss on the newest quarter of ",
+        "the window (~20 samples), and that loss is over all 10 target channels (motor increments ",
+        "included), while credibility and this RMSE look at the pose, so a fine-tune can pass the guard ",
+        "and still predict the next seconds' pose worse.")
     if "persistence" in hz and "mdk" in hz:
         m, p = hz["mdk"]["nominal"][0][0], hz["persistence"]["nominal"][0][0]
-        cv = hz.get("constvel", {}).get("nominal", ((float("nan"),),))[0][0]
-        lines.append(f"- At 0.5 s (nominal flight) MDK's latent rollout reaches {fmt(m)} pose vs persistence "
-                     f"{fmt(p)} and constant velocity {fmt(cv)}. Multi-step is where a dynamics model should "
-                     "beat the trivial baselines; where it does not, the Koopman latent recursion (trained "
-                     "on one-step losses only) drifts over the horizon.")
-    lines.append("- The paper's evolution gain (0.5250 -> 0.4225, -20 %) comes from a model trained days "
-                 "before the online data (battery, motor fatigue, flight modes changed). Our fault flights "
-                 "are the same vehicle and controller with one injected fault, and most of each flight is "
-                 "nominal, so there is less to adapt to.")
+        mf, pf = hz["mdk"]["faults"][0][0], hz["persistence"]["faults"][0][0]
+        cv = hz["constvel"]["nominal"][0][0] if "constvel" in hz else float("nan")
+        verb = "beats" if m < p else "does not beat"
+        say(f"At 0.5 s MDK's latent rollout {verb} persistence on the nominal flight ({fmt(m)} vs {fmt(p)}; ",
+            f"constant velocity {fmt(cv)}); on the fault flights {fmt(mf)} vs {fmt(pf)}. Our reading: the ",
+            "latent recursion z <- K_x z + K_u u is trained only through one-step losses (L2, L3), so ",
+            "nothing keeps it accurate over 15 steps, and after a fault the motor inputs leave the training ",
+            "range.")
+    say("The paper's evolution gain (0.5250 -> 0.4225, -20 %) comes from a model trained days before the ",
+        "online data (battery, motor fatigue, flight modes changed). Our fault flights are the same vehicle ",
+        "and controller with one injected fault, and about half of each flight is nominal, so there is less ",
+        "to adapt to.")
     return "\n".join(lines)
 
 
@@ -1037,9 +1049,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="YAML config (default: built-in defaults)")
     p.add_argument("--seeds", type=int, help="training seeds for Table 3 (default 5; quick 2)")
     p.add_argument("--grid-seeds", type=int,
-                   help="seeds for Table 2, Figs. 5/8, horizon (default min(seeds, 2))")
+                   help="seeds for Table 2, Figs. 5/8, horizon (default min(seeds, 3))")
     p.add_argument("--epochs", type=int,
-                   help="max training epochs (default 2, to fit ~40 min on 2 shared cores; quick 1)")
+                   help="max training epochs (default 5, sized for ~40 min on 2 shared cores; quick 1)")
     p.add_argument("--kinds", help=f"comma list of models (default all: {','.join(ALL_KINDS)})")
     p.add_argument("--jobs", type=int, default=2, help="worker processes (default 2; 1 = in-process)")
     p.add_argument("--cache", default=str(Path(os.environ.get("XDG_CACHE_HOME", "~/.cache")) / "mdk-mav"
