@@ -202,12 +202,16 @@ def test_relative_formulation_is_translation_and_yaw_equivariant():
 
 
 # ----------------------------------------------------------------------------- Koopman on a linear system
+def pose_dynamics():
+    """A (6x6, stable, eigenvalues 0.6..0.95) and B (6x4): the same for every data set."""
+    rng = np.random.default_rng(0)
+    Q, _ = np.linalg.qr(rng.normal(size=(6, 6)))
+    return Q @ np.diag([0.95, 0.9, 0.85, 0.8, 0.7, 0.6]) @ Q.T, rng.normal(size=(6, 4)) * 0.5
+
+
 def linear_system(n, seed):
     """x' = A x + B u on a 6-D pose; the first 4 state dims are u (i.i.d. motor commands in [0, 1])."""
-    rng = np.random.default_rng(0)  # the same A, B for every data set
-    Q, _ = np.linalg.qr(rng.normal(size=(6, 6)))
-    A = Q @ np.diag([0.95, 0.9, 0.85, 0.8, 0.7, 0.6]) @ Q.T
-    B = rng.normal(size=(6, 4)) * 0.5
+    A, B = pose_dynamics()
     urng = np.random.default_rng(seed)
     X = np.zeros((n, 10))
     y = np.zeros(6)
@@ -242,23 +246,58 @@ def test_dmdc_learns_linear_system_exactly():
     assert pose_mse(f, Xv) > 1e-3
 
 
-@pytest.mark.parametrize("cls", [MDK, KoopmanAE])
-def test_deep_koopman_learns_linear_system(cls):
-    """Pose prediction (normalized MSE) on fresh data. The i.i.d. motors in the target are pure noise
-    that the net also has to fit, which floors a 15-epoch run at ~5e-3 (docs/MODEL.md); the check is
-    that the Koopman structure is used: persistence is ~20x worse and zeroing K_u destroys the fit."""
-    X, Xv = linear_system(2500, 1), linear_system(500, 2)
+def oscillator_system(n_segments, length, seed):
+    """A fully linear 10-D system: the same x' = A x + B u pose as :func:`linear_system`, with the motors
+    driven by a deterministic linear oscillator instead of i.i.d. noise - (m1, m2) and (m3, m4) rotate
+    about 0.5 at two frequencies, u' - 0.5 = R (u - 0.5) - so the next 10-D state is an exact linear
+    function of the current one (Markov in one sample: the single-layer Koopman AE sees only x_k).
+    Many short flights from random poses and oscillator phases/amplitudes excite every direction of the
+    state (one long flight would settle onto the 4-D steady-state response and let wrong K_x/K_u fit)."""
+    A, B = pose_dynamics()
+    R = np.zeros((4, 4))
+    for i, w in enumerate((0.15, 0.4)):  # rad per sample
+        R[2 * i : 2 * i + 2, 2 * i : 2 * i + 2] = [[math.cos(w), -math.sin(w)], [math.sin(w), math.cos(w)]]
+    r = np.random.default_rng(seed)
+    segs = []
+    for _ in range(n_segments):
+        amp, ph = r.uniform(0.05, 0.35, 2), r.uniform(0, 2 * math.pi, 2)
+        v = np.array([amp[0] * math.cos(ph[0]), amp[0] * math.sin(ph[0]),
+                      amp[1] * math.cos(ph[1]), amp[1] * math.sin(ph[1])])  # motors stay in [0.15, 0.85]
+        y = r.normal(size=6)
+        X = np.zeros((length, 10))
+        for k in range(length):
+            X[k, :4], X[k, 4:] = 0.5 + v, y
+            y = A @ y + B @ (0.5 + v)
+            v = R @ v
+        segs.append(X)
+    return segs
+
+
+def segments_pose_mse(f, segs):
+    return float(np.mean([pose_mse(f, X) for X in segs]))  # equal-length segments: the pooled MSE
+
+
+@pytest.mark.parametrize(("cls", "flights"), [(MDK, 120), (KoopmanAE, 160)])
+def test_deep_koopman_learns_linear_system(cls, flights):
+    """Pose prediction (normalized MSE) on fresh flights of a fully linear system with control must be
+    < 1e-3, and the Koopman structure must carry it: persistence is > 20x worse and zeroing K_u
+    destroys the fit. One-step L3 (rollout_steps 1, the paper's loss): the metric is one-step error.
+    Measured (1 thread, these seeds): MDK 2.1e-4, Koopman AE 2.4e-4, persistence 4.1e-2, K_u zeroed
+    ~0.1; other seeds 1.6e-4..2.9e-4 and 3.7e-4..4.1e-4 (docs/MODEL.md). Data size matters more than
+    epochs - the gap is generalization to fresh initial states - and the single-layer AE is the one that
+    needs more flights (120: 4.4e-4..7.7e-4); MDK's epochs cost more, so it gets fewer to stay fast."""
+    train, fresh = oscillator_system(flights, 40, 1), oscillator_system(24, 40, 2)
     mc = ModelConfig(kind=cls.kind, formulation="absolute", dropout=0.0, taus=[1, 2], lengths=[2, 2])
     torch.manual_seed(0)
     f = cls(mc)
-    f.fit([X], None, TrainConfig(epochs=15, lr=3e-3, patience=50), progress=False)
-    mse = pose_mse(f, Xv)
+    f.fit(train, None, TrainConfig(epochs=30, lr=3e-3, patience=50, rollout_steps=1), progress=False)
+    mse = segments_pose_mse(f, fresh)
     p = Persistence()
-    p.fit_normalization([X])
-    assert mse < 1.5e-2
-    assert pose_mse(p, Xv) > 20 * mse
+    p.fit_normalization(train)
+    assert mse < 1e-3
+    assert segments_pose_mse(p, fresh) > 20 * mse
     _zero_ku(f)
-    assert pose_mse(f, Xv) > 10 * mse
+    assert segments_pose_mse(f, fresh) > 10 * mse
 
 
 @pytest.mark.parametrize("kind", ["mdk", "dmdc"])
