@@ -1,11 +1,18 @@
 """Calibrate / check the credibility scales on simulated flights with ground truth.
 
-    python3 bench/credibility_calibration.py [--model PATH] [--tlogs DIR] [--sweep]
+    python3 bench/credibility_calibration.py [--model PATH] [--tlogs DIR] [--extra TLOG ...] [--sweep]
+        [--horizon H [H ...]] [--step-cost] [--threads N]
 
 For every DIR/*.tlog (default /work/main/tlogs) with its .json sidecar: the frozen twin's C(t) with the
 configured credibility settings; for nominal flights the fraction of samples with C >= gamma, for fault
 flights the detection latency (first C < gamma at or after the onset) and the time below gamma before the
 onset (false alarms). ``--sweep`` prints the same figures over a grid of error_k / seq_k.
+
+``--horizon H ...`` (credibility.horizon, opt-in): the Error term from the H-step rollout prediction made at
+t-H, scaled by horizon_error_k * the model's H-step level on DIR/val_nominal.tlog (computed here with
+``credibility.horizon_error_level`` unless the model's meta has it); ``--sweep`` then sweeps
+horizon_error_k. ``--extra`` adds flights outside DIR (a sidecar next to them is optional).
+``--step-cost`` times ``Twin.step`` (evolution off) per H on val_nominal.
 """
 
 from __future__ import annotations
@@ -33,21 +40,31 @@ def onset_of(meta: dict) -> float | None:
     return None
 
 
-def raw_series(model, series, ccfg):
-    """Per sample: t, raw window Error, raw consistency ratio R (normalized units), window full flag."""
-    from mdk_mav.twin.credibility import CredibilityMeter, channel_indices, inverse_std
+def raw_series(model, series, ccfg, horizon: int = 1):
+    """Per sample: t, raw window Error, raw consistency ratio R (normalized units), window full flag.
+
+    horizon > 1: Error from the H-step predictions (Twin's scoring: only samples that have both)."""
+    from mdk_mav.twin.credibility import (
+        CredibilityMeter,
+        channel_indices,
+        horizon_error_channels,
+        horizon_predictions,
+        inverse_std,
+    )
 
     ch = channel_indices(ccfg.channels)
+    err_ch = horizon_error_channels(ccfg.channels, ccfg.horizon_channels) if horizon > 1 else None
     m = CredibilityMeter(ccfg.window, ccfg.alpha, 1.0, 1.0, ch, inverse_std(model)[list(ch)],
-                         ccfg.min_motion, ccfg.seq_mode)
+                         ccfg.min_motion, ccfg.seq_mode, err_ch)
     T, E, R, F = [], [], [], []
     for seg in series.segments:
         m.reset()
         Y = model.predict(seg.X)
+        Yh = horizon_predictions(model, seg.X, horizon) if horizon > 1 else None
         for k in range(len(seg.t)):
-            if np.isnan(Y[k, 0]):
+            if np.isnan(Y[k, 0]) or (Yh is not None and np.isnan(Yh[k, 0])):
                 continue
-            r = m.update(seg.X[k], Y[k])
+            r = m.update(seg.X[k], Y[k], None if Yh is None else Yh[k])
             if r is None:
                 continue
             T.append(seg.t[k])
@@ -79,18 +96,84 @@ def figures(flights, alpha, gamma, es, ss):
     return out
 
 
+def load_flights(model, cfg, paths, horizon):
+    from mdk_mav.state.assembly import assemble_tlog
+
+    flights = {}
+    for p in paths:
+        side = p.with_suffix(".json")
+        meta = json.loads(side.read_text()) if side.exists() else {}
+        series = assemble_tlog(p, cfg.state)
+        T, E, R, F = raw_series(model, series, cfg.credibility, horizon)
+        on = onset_of(meta)
+        if on is None and isinstance(meta.get("fault"), dict) and "onset_s" in meta["fault"]:
+            on = float(meta["fault"]["onset_s"]) + float(meta.get("time", {}).get("first_tlog", 0.0))
+        flights[p.name] = (T, E, R, F, on)
+    return flights
+
+
+def horizon_scale_level(model, cfg, val_path, horizon):
+    """(mean H-step val ||e||, where it came from): the model's meta if it has it, else val_path."""
+    from mdk_mav.errors import CheckpointError
+    from mdk_mav.state.assembly import assemble_tlog
+    from mdk_mav.twin.credibility import horizon_error_level, horizon_level
+
+    ccfg = cfg.credibility
+    key = "position" if ccfg.horizon_channels == "position" else ccfg.channels
+    try:
+        return horizon_level(model.meta, key, horizon), "model meta"
+    except CheckpointError:
+        lv = horizon_error_level(model, assemble_tlog(val_path, cfg.state).segments, horizon)
+        return lv[key]["mean"], f"{key}, computed on {val_path.name} (n={lv['n']})"
+
+
+def step_cost(model, cfg, val_path, horizon, n):
+    import time
+
+    from mdk_mav.state.assembly import assemble_tlog
+    from mdk_mav.twin.runtime import Twin
+
+    seg = max(assemble_tlog(val_path, cfg.state).segments, key=len)
+    c = cfg.replace("evolution", enabled=False).replace("credibility", horizon=horizon,
+                                                        horizon_error_scale=1.0)
+    twin = Twin(model, c)
+    dts = []
+    for k in range(min(n, len(seg.t))):
+        a = time.perf_counter()
+        twin.step(seg.t[k], seg.X[k], new_segment=(k == 0))
+        if k > model.history + horizon:
+            dts.append(time.perf_counter() - a)
+    d = np.asarray(dts) * 1e3
+    return float(np.percentile(d, 50)), float(np.percentile(d, 99)), float(d.max()), len(d)
+
+
+def report(flights, ccfg, gamma, es, ss, label):
+    print(label)
+    for name, f in figures(flights, ccfg.alpha, gamma, es, ss).items():
+        print(f"  {name}: {f}")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--model")
     ap.add_argument("--tlogs", default=str(Path(__file__).resolve().parents[1] / "tlogs"))
+    ap.add_argument("--extra", nargs="*", default=[], help="more flights (e.g. an unseen nominal flight)")
     ap.add_argument("--config")
     ap.add_argument("--sweep", action="store_true")
+    ap.add_argument("--horizon", type=int, nargs="+", default=None,
+                    help="credibility.horizon values to measure (default: the configured one)")
+    ap.add_argument("--step-cost", action="store_true", help="time Twin.step per horizon (evolution off)")
+    ap.add_argument("--steps", type=int, default=3000, help="samples timed by --step-cost")
+    ap.add_argument("--no-flights", action="store_true", help="only --step-cost, no credibility figures")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (the box is shared)")
     args = ap.parse_args()
+    import torch
+
     from mdk_mav import config, log
-    from mdk_mav.state.assembly import assemble_tlog
     from mdk_mav.twin import checkpoint
     from mdk_mav.twin.credibility import error_levels
 
+    torch.set_num_threads(max(1, args.threads))
     log.setup("warning")
     cfg = config.load(args.config)
     model = checkpoint.load(args.model or checkpoint.default_model_path())
@@ -99,46 +182,47 @@ def main() -> int:
     lvl_r = lvl_e / max(lvl_dy, ccfg.min_motion)
     print(f"model {model.kind}, history {model.history}; val level ||e|| {lvl_e:.4f}, ||dy|| {lvl_dy:.4f}, "
           f"R {lvl_r:.3f}; window {ccfg.window}, alpha {ccfg.alpha}, gamma {gamma}, mode {ccfg.seq_mode}")
-    flights = {}
-    for p in sorted(Path(args.tlogs).glob("*.tlog")):
-        side = p.with_suffix(".json")
-        meta = json.loads(side.read_text()) if side.exists() else {}
-        if p.name.startswith("train"):
-            continue
-        series = assemble_tlog(p, cfg.state)
-        T, E, R, F = raw_series(model, series, ccfg)
-        on = onset_of(meta)
-        if on is None and isinstance(meta.get("fault"), dict) and "onset_s" in meta["fault"]:
-            on = float(meta["fault"]["onset_s"]) + float(meta.get("time", {}).get("first_tlog", 0.0))
-        flights[p.name] = (T, E, R, F, on)
-        pre = T < on if on is not None else np.ones(len(T), bool)
-        post = ~pre
-        early = post & (T < (on if on is not None else 0.0) + 3.0)
-        post_txt = (f", after onset (3 s) max E/lvl {np.max(E[early]) / lvl_e:.2f} R/lvl "
-                    f"{np.max(R[early]) / lvl_r:.2f}" if early.any() else "")
-        q = [50, 95, 99]
-        print(f"{p.name}: {series.rate_hz:g} Hz, {len(T)} scored samples, onset {on}; E/lvl p50/95/99 "
-              f"{np.round(np.percentile(E[pre] / lvl_e, q), 2).tolist()}{post_txt}; R/lvl p50/95/99 "
-              f"{np.round(np.percentile(R[pre] / lvl_r, q), 2).tolist()}")
-    es, ss = (ccfg.error_k * lvl_e, ccfg.seq_k * lvl_r)
-    if ccfg.error_scale != "model":
-        es = float(ccfg.error_scale)
-    if ccfg.seq_scale != "model":
-        ss = float(ccfg.seq_scale)
-    print(f"configured: error_k {ccfg.error_k}, seq_k {ccfg.seq_k}")
-    for name, f in figures(flights, ccfg.alpha, gamma, es, ss).items():
-        print(f"  {name}: {f}")
-    if args.sweep:
-        print("sweep (nominal: fraction C >= gamma per nominal flight; pre: same before each fault's onset; "
-              "latency: s from onset to the first C < gamma)")
-        for ke in (6, 8, 10, 12, 15, 20):
-            for ks in (5, 10, 15, 20, 30, 50, 1e9):
-                fig = figures(flights, ccfg.alpha, gamma, ke * lvl_e, ks * lvl_r)
-                nom = [v["frac_C_ge_gamma"] for v in fig.values() if "frac_C_ge_gamma" in v]
-                pre = [v["pre_onset_frac_ge_gamma"] for v in fig.values() if "latency_s" in v]
-                lat = [v["latency_s"] for v in fig.values() if "latency_s" in v]
-                print(f"error_k {ke:>4} seq_k {ks:>6g}: nominal {np.round(nom, 3).tolist()} "
-                      f"pre {np.round(pre, 3).tolist()} latency {np.round(lat, 2).tolist()}")
+    paths = [p for p in sorted(Path(args.tlogs).glob("*.tlog")) if not p.name.startswith("train")]
+    paths += [Path(p) for p in args.extra]
+    val_path = Path(args.tlogs) / "val_nominal.tlog"
+    ss = ccfg.seq_k * lvl_r if ccfg.seq_scale == "model" else float(ccfg.seq_scale)
+    for H in [] if args.no_flights else args.horizon or [ccfg.horizon]:
+        flights = load_flights(model, cfg, paths, H)
+        if H == 1:
+            lvl = lvl_e
+            es = ccfg.error_k * lvl_e if ccfg.error_scale == "model" else float(ccfg.error_scale)
+            k_now, k_name, ks_sweep = ccfg.error_k, "error_k", (6, 8, 10, 12, 15, 20)
+        else:
+            lvl, src = horizon_scale_level(model, cfg, val_path, H)
+            es = (ccfg.horizon_error_k * lvl if ccfg.horizon_error_scale == "model"
+                  else float(ccfg.horizon_error_scale))
+            k_now, k_name = ccfg.horizon_error_k, "horizon_error_k"
+            ks_sweep = (3, 4, 6, 8, 10, 12, 15, 20, 25)
+            print(f"--- horizon {H}: H-step val level ||e_H|| {lvl:.4f} ({src}), {lvl / lvl_e:.2f}x 1-step")
+        for name, (T, E, _R, _F, on) in flights.items():
+            pre = T < on if on is not None else np.ones(len(T), bool)
+            early = ~pre & (T < (on if on is not None else 0.0) + 3.0)
+            post_txt = (f", after onset (3 s) max E/lvl {np.max(E[early]) / lvl:.2f}" if early.any() else "")
+            print(f"{name}: {len(T)} scored samples, onset {on}; E/lvl p50/95/99 "
+                  f"{np.round(np.percentile(E[pre] / lvl, [50, 95, 99]), 2).tolist()}{post_txt}")
+        report(flights, ccfg, gamma, es, ss, f"horizon {H}, configured: {k_name} {k_now} "
+               f"(error scale {es:.4f}), seq_k {ccfg.seq_k}")
+        if args.sweep:
+            print(f"sweep (nominal: fraction C >= gamma per nominal flight; pre: same before each fault's "
+                  f"onset; latency: s from onset to the first C < gamma); flights {list(flights)}")
+            for ke in ks_sweep:
+                for ks in ((5, 10, 15, 20, 30, 50, 1e9) if H == 1 else (15, 30, 1e9)):
+                    fig = figures(flights, ccfg.alpha, gamma, ke * lvl, ks * lvl_r)
+                    nom = [v["frac_C_ge_gamma"] for v in fig.values() if "frac_C_ge_gamma" in v]
+                    pre = [v["pre_onset_frac_ge_gamma"] for v in fig.values() if "latency_s" in v]
+                    lat = [v["latency_s"] for v in fig.values() if "latency_s" in v]
+                    print(f"{k_name} {ke:>4} seq_k {ks:>6g}: nominal {np.round(nom, 3).tolist()} "
+                          f"pre {np.round(pre, 3).tolist()} latency {np.round(lat, 2).tolist()}")
+    if args.step_cost:
+        for H in args.horizon or [ccfg.horizon]:
+            p50, p99, mx, n = step_cost(model, cfg, val_path, H, args.steps)
+            print(f"Twin.step cost, horizon {H} (threads {torch.get_num_threads()}, n={n}): "
+                  f"p50 {p50:.3f} ms  p99 {p99:.3f} ms  max {mx:.2f} ms")
     return 0
 
 

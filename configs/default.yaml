@@ -44,6 +44,10 @@ credibility:
   seq_scale: model          # S = 1 - R / seq_scale, R = sum||dy - dy_hat|| / sum||dy||; "model" = seq_k * validation R
   seq_k: 15.0
   seq_mode: increment       # dy_hat: increment = y_hat(t) - y(t-1) (what a one-step twin claims) | trend = y_hat(t) - y_hat(t-1)
+  # horizon: 1              # opt-in: Error from the H-step rollout made at t-H (1 = paper's one-step; docs/CREDIBILITY.md)
+  # horizon_channels: position    # H > 1: Error over x y z (position) | same = `channels`
+  # horizon_error_scale: model    # H > 1: "model" = horizon_error_k * meta's H-step val level, or a number
+  # horizon_error_k: 20.0
 
 evolution:
   enabled: true

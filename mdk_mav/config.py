@@ -90,6 +90,11 @@ class CredibilityConfig:
     seq_k: float = _f(15.0, min=1e-6)
     # dy_hat(t) = y_hat(t) - y(t-1) ("increment") or y_hat(t) - y_hat(t-1) ("trend")
     seq_mode: str = _f("increment", choices=("increment", "trend"))
+    # opt-in (docs/CREDIBILITY.md): Error from the H-step rollout prediction made at t-H; 1 = paper (one-step)
+    horizon: int = _f(1, min=1, max=1000)
+    horizon_error_scale: float | str = _f("model")  # "model" = horizon_error_k * meta's H-step val level
+    horizon_error_k: float = _f(20.0, min=1e-6)  # calibrated for horizon 15, position (docs/CREDIBILITY.md)
+    horizon_channels: str = _f("position", choices=("position", "same"))  # H-step Error over x y z | channels
 
 
 @dataclass
@@ -238,6 +243,10 @@ def _cross_check(name: str, obj: Any) -> None:
         raise ConfigError(f"config: {name}.error_scale: expected a number or 'model', got {obj.error_scale!r}")
     if isinstance(obj, CredibilityConfig) and isinstance(obj.seq_scale, str) and obj.seq_scale != "model":
         raise ConfigError(f"config: {name}.seq_scale: expected a number or 'model', got {obj.seq_scale!r}")
+    if (isinstance(obj, CredibilityConfig) and isinstance(obj.horizon_error_scale, str)
+            and obj.horizon_error_scale != "model"):
+        raise ConfigError(f"config: {name}.horizon_error_scale: expected a number or 'model', "
+                          f"got {obj.horizon_error_scale!r}")
     if isinstance(obj, LinkConfig) and len(obj.retry_backoff_s) != 2:
         raise ConfigError(f"config: {name}.retry_backoff_s: need [first, max] seconds")
 

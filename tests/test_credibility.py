@@ -170,3 +170,140 @@ def test_default_calibration_on_sample_flights():
     assert np.mean(c[pre] >= gamma) >= 0.95
     first = t[post & (c < gamma)]
     assert len(first) and first[0] - onset < 8.0
+
+
+# ------------------------------------------------------------------------------ horizon (opt-in, H > 1)
+
+
+def _ramp_flight(n=30, v=0.1):
+    """x moves by v per sample, everything else still: a persistence H-step prediction is H*v off in x."""
+    X = np.zeros((n, 10))
+    X[:, :4] = 0.5 + 0.01 * np.arange(n)[:, None]  # motors vary, so a wrong motor index would show
+    X[:, 4] = v * np.arange(n)
+    return X
+
+
+def test_horizon_predictions_alignment_hand_numbers():
+    from mdk_mav.twin.credibility import horizon_predictions
+
+    f = _persistence_with_stats()  # history 1: the prediction of X[k] made at k-H is X[k-H] (pose)
+    X = _ramp_flight()
+    H = 5
+    Y = horizon_predictions(f, X, H)
+    assert np.isnan(Y[:H]).all() and np.isfinite(Y[H:]).all()  # first target: history - 1 + H = 5
+    assert Y[7, 4] == pytest.approx(0.2)  # made at 7 - 5 = 2 from x = 0.2, not at 3 (0.3) or 7 (0.7)
+    assert np.allclose(Y[H:, 4:], X[:-H, 4:])
+    # nothing at or after k - H + 1 except the motors can change Y[k]: scramble those poses
+    k = 20
+    Z = X.copy()
+    Z[k - H + 1 :, 4:] += 100.0
+    assert np.array_equal(horizon_predictions(f, Z, H)[k], Y[k])
+    # first= leaves the earlier rows NaN; H = 1 is the one-step prediction
+    assert np.isnan(horizon_predictions(f, X, H, first=12)[:12]).all()
+    assert np.allclose(horizon_predictions(f, X, 1)[1:], f.predict(X)[1:])
+
+
+def test_horizon_error_level_hand_numbers_and_meta():
+    from mdk_mav.twin.credibility import (
+        HORIZON_META_KEY,
+        horizon_error_level,
+        horizon_level,
+        store_horizon_level,
+    )
+
+    f = _persistence_with_stats()
+    X = _ramp_flight(40, 0.1)
+    lv = horizon_error_level(f, [X], 4)
+    # every scored row is off by 4 * 0.1 in x; x's std is 0.5 + 4 * 0.5 = 2.5 (linspace(0.5, 5, 10)[4])
+    assert lv["n"] == 36
+    assert lv["pose"]["mean"] == pytest.approx(0.4 / 2.5)
+    assert lv["position"]["mean"] == pytest.approx(0.4 / 2.5)
+    stored = store_horizon_level(f, [X], 4)
+    assert f.meta[HORIZON_META_KEY]["4"] is stored
+    assert horizon_level(f.meta, "pose", 4) == pytest.approx(0.16)
+    with pytest.raises(CheckpointError, match="horizon_error_scale"):
+        horizon_level(f.meta, "pose", 8)
+    with pytest.raises(ValueError):
+        horizon_error_level(f, [X[:4]], 4)
+
+
+def test_meter_horizon_error_term_hand_numbers():
+    # S from y_hat (perfect: S = 1), Error from y_hat_err (off by (0.3, 0.4) -> 0.5)
+    y = ramp(6, 2, 0.5)
+    m = CredibilityMeter(window=4, alpha=0.5, error_scale=2.0, channels=None)
+    for k in range(6):
+        r = m.update(y[k], y[k], y[k] + np.array([0.3, 0.4]))
+    c, e, s = r
+    assert e == pytest.approx(0.5) and s == 1.0
+    assert c == pytest.approx(0.5 * (1 - 0.5 / 2.0) + 0.5)
+    # error_channels: the Error term over the first two positions only; S still over all three
+    m3 = CredibilityMeter(window=4, alpha=0.5, error_scale=2.0, channels=None, error_channels=(0, 1))
+    y3 = np.c_[y, np.zeros(6)]
+    for k in range(6):
+        r3 = m3.update(y3[k], y3[k], y3[k] + np.array([0.3, 0.4, 1.2]))
+    assert r3[1] == pytest.approx(0.5) and r3[2] == 1.0
+
+
+def test_scales_from_model_horizon():
+    from mdk_mav.config import ConfigError
+
+    f = _persistence_with_stats()
+    f.meta["val_horizon_error_level"] = {"8": {"pose": {"mean": 0.2}, "position": {"mean": 0.05}}}
+    cfg = Config().replace("credibility", horizon=8, horizon_error_k=10.0, horizon_channels="same")
+    sc = scales_from_model(f, cfg.credibility)
+    assert sc["error_scale"] == pytest.approx(10.0 * 0.2)
+    assert sc["seq_scale"] == pytest.approx(cfg.credibility.seq_k * 0.05 / 0.1)  # S stays one-step
+    assert "error_channels" not in sc
+    pos = scales_from_model(f, cfg.replace("credibility", horizon_channels="position").credibility)
+    assert pos["error_scale"] == pytest.approx(10.0 * 0.05) and pos["error_channels"] == (0, 1, 2)
+    fixed = scales_from_model(f, cfg.replace("credibility", horizon_error_scale=0.7).credibility)
+    assert fixed["error_scale"] == 0.7
+    with pytest.raises(CheckpointError, match="horizon_error_scale"):
+        scales_from_model(f, Config().replace("credibility", horizon=15).credibility)
+    with pytest.raises(ConfigError, match="horizon_error_scale"):
+        Config().replace("credibility", horizon_error_scale="big")
+    with pytest.raises(ConfigError, match="credibility.horizon"):
+        Config().replace("credibility", horizon=0)
+    # the default is the paper's one-step credibility
+    d = Config().credibility
+    sc1 = scales_from_model(f, d)
+    assert d.horizon == 1 and "error_channels" not in sc1  # horizon_channels only applies with H > 1
+    assert sc1["error_scale"] == pytest.approx(d.error_k * 0.05)  # the horizon keys do not apply
+
+
+@pytest.mark.skipif(not (DEFAULT_MODEL.exists() and all((TLOGS / f"{n}.tlog").exists() for n in
+                                                        ("sample_short", "fault_wind", "val_nominal"))),
+                    reason="needs the bundled default model and the simulated sample flights")
+def test_horizon_calibration_detects_wind():
+    """credibility.horizon 15 (position, horizon_error_k 20; docs/CREDIBILITY.md): the 4.5 m/s wind that
+    the one-step credibility never flags drops C below gamma within a few seconds, nominal stays credible."""
+    import json
+
+    import torch
+
+    from mdk_mav.state.assembly import assemble_tlog
+    from mdk_mav.twin import checkpoint
+    from mdk_mav.twin.credibility import store_horizon_level
+    from mdk_mav.twin.runtime import Twin
+
+    torch.set_num_threads(1)
+    cfg = Config().replace("evolution", enabled=False).replace("credibility", horizon=15)
+    model = checkpoint.load(DEFAULT_MODEL)
+    store_horizon_level(model, assemble_tlog(TLOGS / "val_nominal.tlog", cfg.state).segments, 15)
+    gamma = cfg.evolution.gamma
+
+    def run(name):
+        s = assemble_tlog(TLOGS / f"{name}.tlog", cfg.state)
+        outs = [Twin(model, cfg).run_segment(g.t, g.X) for g in s.segments]
+        t = np.concatenate([o["t"] for o in outs])
+        c = np.concatenate([o["C"] for o in outs])
+        ok = ~np.isnan(c)
+        return t[ok], c[ok]
+
+    t, c = run("sample_short")
+    assert np.mean(c >= gamma) >= 0.95
+    t, c = run("fault_wind")
+    onset = json.loads((TLOGS / "fault_wind.json").read_text())["fault"]["onset_tlog"]
+    assert np.mean(c[t < onset] >= gamma) >= 0.95
+    first = t[(t >= onset) & (c < gamma)]
+    assert len(first) and first[0] - onset < 8.0

@@ -153,8 +153,105 @@ def test_real_mdk_twin_evolves_and_replays_like_stepping(tmp_path):
     C = np.array([np.nan if r.C is None else r.C for r in rows])
     assert np.allclose(out["C"], C, rtol=1e-5, atol=1e-6, equal_nan=True)
     assert np.isfinite(out["C"][7 + 2 :]).all()
+    # horizon credibility through the MDK's latent rollout: batched replay == stepping
+    hcfg = cfg.replace("credibility", horizon=5, horizon_error_scale=0.5)
+    out_h = Twin(mdk, hcfg).run_segment(t, X)
+    hstep = Twin(mdk, hcfg)
+    hrows = [hstep.step(t[k], X[k], new_segment=(k == 0)) for k in range(len(t))]
+    assert np.array_equal(out_h["triggered"], [r.triggered for r in hrows])
+    C_h = np.array([np.nan if r.C is None else r.C for r in hrows])
+    assert np.allclose(out_h["C"], C_h, rtol=1e-5, atol=1e-6, equal_nan=True)
+    assert np.isfinite(out_h["C"][7 + 5 :]).all() and np.isnan(out_h["C"][: 7 + 5]).all()
     # an evolved MDK is still a valid checkpoint
     if stepper.counters["accepted"]:
         p = checkpoint.save(stepper.model, tmp_path / "evolved.pt", stepper.model.meta)
         back = checkpoint.load(p)
         assert np.allclose(back.predict(X[:50]), stepper.model.predict(X[:50]), equal_nan=True)
+
+
+# ------------------------------------------------------------------------------ horizon (opt-in, H > 1)
+
+
+def horizon_cfg(H, **evo):
+    return cfg_for(**evo).replace("credibility", horizon=H, horizon_error_scale=0.05)
+
+
+def test_default_is_one_step_bit_for_bit(model):
+    """credibility.horizon = 1 (default): C is exactly the meter fed with the one-step predictions."""
+    from mdk_mav.twin.credibility import CredibilityMeter
+
+    t, X = drifting_flight(300, 200)
+    cfg = cfg_for(enabled=False)
+    assert cfg.credibility.horizon == 1
+    out = Twin(model, cfg).run_segment(t, X)
+    assert "y_hat_h" not in out
+    m = CredibilityMeter.from_model(model, cfg.credibility)
+    Y = model.predict(X)
+    ref = np.full(len(t), np.nan)
+    for k in range(model.history, len(t)):
+        r = m.update(X[k], Y[k])
+        if r is not None:
+            ref[k] = r[0]
+    assert np.array_equal(out["C"], ref, equal_nan=True)
+    r = Twin(model, cfg).step(t[0], X[0], new_segment=True)
+    assert r.y_hat_h is None
+
+
+def test_step_horizon_alignment(model):
+    """The H-step prediction scored at step k was made from samples up to k - H (+ motors up to k - 1)."""
+    H, h = 4, model.history
+    t, X = drifting_flight(80, 60)
+    twin = Twin(model, horizon_cfg(H, enabled=False))
+    rows = [twin.step(t[k], X[k], new_segment=(k == 0)) for k in range(40)]
+    first = h - 1 + H  # first sample with a full history at k - H
+    assert all(r.y_hat_h is None for r in rows[:first]) and rows[first].y_hat_h is not None
+    assert all(r.C is None for r in rows[: first + 1]) and rows[first + 1].C is not None  # S needs 2
+    k = 30
+    ref = model.rollout(X[: k + 1], [k - H], H)[0, -1]
+    assert np.allclose(rows[k].y_hat_h, ref, rtol=1e-6, atol=1e-9)
+    # poses after k - H (the future of the prediction) do not change it; motors up to k - 1 do
+    Z = X.copy()
+    Z[k - H + 1 :, 4:] += 50.0
+    other = Twin(model, horizon_cfg(H, enabled=False))
+    zrows = [other.step(t[j], Z[j], new_segment=(j == 0)) for j in range(k + 1)]
+    assert np.array_equal(zrows[k].y_hat_h, rows[k].y_hat_h)
+    Z = X.copy()
+    Z[k - 1, :4] += 0.2
+    other = Twin(model, horizon_cfg(H, enabled=False))
+    zrows = [other.step(t[j], Z[j], new_segment=(j == 0)) for j in range(k + 1)]
+    assert not np.allclose(zrows[k].y_hat_h, rows[k].y_hat_h)
+    # the one-step path is untouched by the horizon
+    plain = Twin(model, cfg_for(enabled=False))
+    prow = [plain.step(t[j], X[j], new_segment=(j == 0)) for j in range(k + 1)]
+    assert np.array_equal(rows[k].y_hat, prow[k].y_hat)
+
+
+def test_run_segment_equals_stepping_horizon(model):
+    import copy
+
+    from mdk_mav.twin.credibility import store_horizon_level
+
+    H = 6
+    m = copy.deepcopy(model)
+    store_horizon_level(m, [synth_flight(800, seed=5)], H)  # the "model" scale path
+    t, X = drifting_flight()
+    cfg = cfg_for(steps=10).replace("credibility", horizon=H, horizon_error_k=3.0)
+    a = Twin(m, cfg)
+    out = a.run_segment(t, X)
+    assert out["triggered"].sum() >= 2 and out["evolved"].sum() >= 1
+    b = Twin(m, cfg)
+    rows = [b.step(t[k], X[k], new_segment=(k == 0)) for k in range(len(t))]
+    yhh = np.array([r.y_hat_h if r.y_hat_h is not None else np.full(10, np.nan) for r in rows])
+    C = np.array([np.nan if r.C is None else r.C for r in rows])
+    E = np.array([np.nan if r.error is None else r.error for r in rows])
+    assert np.array_equal(out["triggered"], [r.triggered for r in rows])
+    assert np.array_equal(out["evolved"], [r.evolved for r in rows])
+    assert np.allclose(out["y_hat_h"], yhh, rtol=1e-5, atol=1e-6, equal_nan=True)
+    assert np.allclose(out["C"], C, rtol=1e-5, atol=1e-6, equal_nan=True)
+    assert np.allclose(out["error"], E, rtol=1e-5, atol=1e-6, equal_nan=True)
+    assert np.isfinite(out["C"][m.history + H :]).all()
+    assert a.counters["accepted"] == b.counters["accepted"]
+    # the Error term really is the H-step one: larger than the one-step error of the same run
+    one = Twin(m, cfg_for(enabled=False)).run_segment(t, X)
+    assert np.nanmean(Twin(m, cfg.replace("evolution", enabled=False)).run_segment(t, X)["error"]) > \
+        1.5 * np.nanmean(one["error"])

@@ -18,6 +18,13 @@ Raw normalized errors of a good twin (0.05 - 0.6) would put C below any useful g
 both terms are scaled by the twin's own error level on its validation flights (``scales_from_model``):
 error_scale = error_k * mean val ||y - y_hat|| and seq_scale = seq_k * (mean val ||y - y_hat|| / mean
 val ||dy||). docs/CREDIBILITY.md has the calibration.
+
+Horizon (opt-in, ``credibility.horizon`` H > 1, not in the paper): the Error term compares y(t) with the
+H-step prediction made at t-H by ``model.rollout`` fed with the recorded motors up to t-1
+(``horizon_predictions``), scaled by the model's H-step validation error level (``horizon_error_level``,
+stored in meta by ``store_horizon_level``) or a configured number. S stays one-step. A one-step error is
+mostly sensor noise; over H steps a changed dynamics (wind, a weak rotor) accumulates while the twin's
+rollout stays close in nominal flight.
 """
 
 from __future__ import annotations
@@ -31,7 +38,22 @@ from mdk_mav.errors import CheckpointError, ConfigError
 
 POSE_CHANNELS = (4, 5, 6, 7, 8, 9)
 ALL_CHANNELS = tuple(range(10))
+POSITION_CHANNELS = (4, 5, 6)
+HORIZON_CHANNELS = ("same", "position")
 SEQ_MODES = ("increment", "trend")
+
+
+def horizon_error_channels(channels: str, horizon_channels: str) -> tuple[int, ...] | None:
+    """Positions, within the ``channels`` selection, of the channels the H-step Error is taken over
+    (None = all of them). "position": x y z only - wind shows as a position drift over H steps, while
+    the H-step attitude error of agile nominal flight is large and would hide it."""
+    if horizon_channels == "same":
+        return None
+    if horizon_channels == "position":
+        sel = channel_indices(channels)
+        return tuple(sel.index(c) for c in POSITION_CHANNELS)
+    raise ConfigError(f"config: credibility.horizon_channels: {horizon_channels!r} is not one of "
+                      f"{', '.join(HORIZON_CHANNELS)}")
 
 
 def channel_indices(channels: str) -> tuple[int, ...]:
@@ -140,15 +162,111 @@ def error_levels(meta: dict, channels: str) -> tuple[float, float]:
     return err, dy
 
 
+# ------------------------------------------------------------------------------- horizon (multi-step) error
+
+HORIZON_META_KEY = "val_horizon_error_level"
+_ROLLOUT_CHUNK = 2048  # rollout targets per call: bounds the (chunk, H, 10) array of a long flight
+
+
+def horizon_predictions(model: Any, X: np.ndarray, horizon: int, first: int = 0) -> np.ndarray:
+    """(n, 10): row k = the H-step prediction of X[k] made at k-H, i.e. ``model.rollout`` from start k-H
+    (history X[..k-H]) fed with the recorded motors X[k-H .. k-1]; nothing at or after k is used.
+
+    Rows before ``first`` and rows k < history - 1 + H (no full history at k-H) are NaN.
+    """
+    X = np.asarray(X, dtype=float)
+    H = int(horizon)
+    if H < 1:
+        raise ValueError(f"horizon must be >= 1, got {H}")
+    out = np.full((len(X), 10), np.nan)
+    targets = np.arange(max(int(model.history) - 1 + H, int(first)), len(X))
+    for a in range(0, len(targets), _ROLLOUT_CHUNK):
+        tg = targets[a : a + _ROLLOUT_CHUNK]
+        out[tg] = np.asarray(model.rollout(X, tg - H, H), dtype=float)[:, -1]
+    return out
+
+
+def horizon_error_level(model: Any, segments: Any, horizon: int) -> dict:
+    """The model's H-step error level on (validation) segments: mean/p95/p99 over samples of
+    ||normalize(y) - normalize(y_hat_H)|| (Euclidean, state z-scores) on the pose and on all channels,
+    y_hat_H from ``horizon_predictions`` - the counterpart of meta["val_error_level"] for credibility.horizon.
+
+    ``segments``: arrays (n, 10) or objects with ``.X`` (state Segments).
+    """
+    e_pose, e_all, e_pos = [], [], []
+    for seg in segments:
+        X = np.asarray(getattr(seg, "X", seg), dtype=float)
+        Y = horizon_predictions(model, X, horizon)
+        ok = np.all(np.isfinite(Y), axis=1)
+        if not ok.any():
+            continue
+        E = np.asarray(model.normalize(X[ok]), dtype=float) - np.asarray(model.normalize(Y[ok]), dtype=float)
+        e_pose.append(np.linalg.norm(E[:, list(POSE_CHANNELS)], axis=1))
+        e_all.append(np.linalg.norm(E, axis=1))
+        e_pos.append(np.linalg.norm(E[:, list(POSITION_CHANNELS)], axis=1))
+    if not e_all:
+        raise ValueError(f"no segment is longer than history + horizon ({model.history} + {horizon} samples)")
+
+    def stats(parts: list[np.ndarray]) -> dict:
+        v = np.concatenate(parts)
+        p95, p99 = np.percentile(v, [95, 99])
+        return {"mean": float(v.mean()), "p95": float(p95), "p99": float(p99)}
+
+    return {"pose": stats(e_pose), "all": stats(e_all), "position": stats(e_pos),
+            "n": int(sum(len(v) for v in e_all)),
+            "horizon": int(horizon), "units": "state z-score (Forecaster.normalize), Euclidean norm"}
+
+
+def store_horizon_level(model: Any, segments: Any, horizon: int) -> dict:
+    """Compute ``horizon_error_level`` and keep it in ``model.meta[HORIZON_META_KEY][str(H)]`` so that a
+    checkpoint saved afterwards carries it (``credibility.horizon_error_scale: model`` reads it)."""
+    lv = horizon_error_level(model, segments, horizon)
+    meta = getattr(model, "meta", None)
+    if meta is None:
+        meta = model.meta = {}
+    meta.setdefault(HORIZON_META_KEY, {})[str(int(horizon))] = lv
+    return lv
+
+
+def horizon_level(meta: dict, channels: str, horizon: int) -> float:
+    """Mean validation H-step ||y - y_hat_H|| (normalized units) stored by ``store_horizon_level``;
+    ``channels``: pose | all | position."""
+    lv = (meta.get(HORIZON_META_KEY) or {}) if isinstance(meta, dict) else {}
+    entry = lv.get(str(int(horizon))) if isinstance(lv, dict) else None
+    v = _mean(entry.get(channels)) if isinstance(entry, dict) else None
+    if v is None:
+        raise CheckpointError(
+            f"model: meta has no {horizon}-step validation error level for channels {channels!r} "
+            f"(meta['{HORIZON_META_KEY}']['{horizon}']); set credibility.horizon_error_scale to a number "
+            f"(bench/credibility_calibration.py --horizon {horizon} prints one) or store it with "
+            "mdk_mav.twin.credibility.store_horizon_level"
+        )
+    return v
+
+
+def _horizon_error_scale(model: Any, ccfg: Any) -> float:
+    if ccfg.horizon_error_scale == "model":
+        key = "position" if ccfg.horizon_channels == "position" else ccfg.channels
+        return ccfg.horizon_error_k * horizon_level(getattr(model, "meta", {}) or {}, key, ccfg.horizon)
+    return float(ccfg.horizon_error_scale)
+
+
 def scales_from_model(model: Any, ccfg: Any) -> dict:
-    """Everything a CredibilityMeter needs from a model and the credibility config section."""
+    """Everything a CredibilityMeter needs from a model and the credibility config section.
+
+    With ``ccfg.horizon`` > 1 the error scale is the H-step one (``horizon_error_scale`` /
+    ``horizon_error_k``); ``error_scale`` / ``error_k`` then do not apply. S keeps the one-step scale.
+    """
     channels = channel_indices(ccfg.channels)
     inv = inverse_std(model)[list(channels)]
-    need_model = ccfg.error_scale == "model" or ccfg.seq_scale == "model"
+    horizon = int(getattr(ccfg, "horizon", 1))
+    need_model = (ccfg.error_scale == "model" and horizon == 1) or ccfg.seq_scale == "model"
     err_lvl = dy_lvl = None
     if need_model:
         err_lvl, dy_lvl = error_levels(getattr(model, "meta", {}) or {}, ccfg.channels)
-    if ccfg.error_scale == "model":
+    if horizon > 1:
+        error_scale = _horizon_error_scale(model, ccfg)
+    elif ccfg.error_scale == "model":
         error_scale = ccfg.error_k * err_lvl
     else:
         error_scale = float(ccfg.error_scale)
@@ -159,7 +277,10 @@ def scales_from_model(model: Any, ccfg: Any) -> dict:
         seq_scale = float(ccfg.seq_scale)
     if not (error_scale > 0 and seq_scale > 0):
         raise ConfigError("config: credibility.error_scale / seq_scale: must be positive")
-    return {
+    extra = {}
+    if horizon > 1 and ccfg.horizon_channels != "same":
+        extra["error_channels"] = horizon_error_channels(ccfg.channels, ccfg.horizon_channels)
+    return {**extra,
         "window": ccfg.window,
         "alpha": ccfg.alpha,
         "error_scale": error_scale,
@@ -194,6 +315,7 @@ class CredibilityMeter:
         inv_std: np.ndarray | None = None,
         min_motion: float = 1e-3,
         mode: str = "increment",
+        error_channels: tuple[int, ...] | None = None,
     ) -> None:
         if window < 2:
             raise ValueError("credibility window must be >= 2")
@@ -207,6 +329,8 @@ class CredibilityMeter:
         self.inv_std = None if inv_std is None else np.asarray(inv_std, dtype=float)
         self.min_motion = float(min_motion)
         self.mode = mode
+        # positions (after channel selection) the Error term is taken over; None = all, S always uses all
+        self.error_channels = None if error_channels is None else np.asarray(error_channels, dtype=int)
         self._e = np.zeros(self.window)  # ||y - y_hat|| of the last N samples
         self._num = np.zeros(self.window)  # ||dy - dy_hat|| of the increments (slot of the later sample)
         self._den = np.zeros(self.window)  # ||dy||
@@ -244,10 +368,19 @@ class CredibilityMeter:
             v = v * self.inv_std
         return v
 
-    def update(self, y: np.ndarray, y_hat: np.ndarray) -> tuple[float, float, float] | None:
+    def update(
+        self, y: np.ndarray, y_hat: np.ndarray, y_hat_err: np.ndarray | None = None
+    ) -> tuple[float, float, float] | None:
+        """``y_hat_err``: a different prediction of y for the Error term only (credibility.horizon: the
+        H-step one); S always uses ``y_hat``. None = ``y_hat`` for both (the paper)."""
         y = self._prep(y)
         yh = self._prep(y_hat)
-        e = float(np.linalg.norm(y - yh))
+        e_seq = float(np.linalg.norm(y - yh))
+        if y_hat_err is None and self.error_channels is None:
+            e = e_seq
+        else:
+            d = y - (yh if y_hat_err is None else self._prep(y_hat_err))
+            e = float(np.linalg.norm(d if self.error_channels is None else d[self.error_channels]))
         slot = self._i
         # the slot's old content leaves the window (only once the ring is full)
         if self._count >= self.window:
@@ -263,7 +396,7 @@ class CredibilityMeter:
         if self._prev_y is not None:
             dy = y - self._prev_y
             if self.mode == "increment":
-                num = e  # dy - (y_hat - y_prev) = y - y_hat
+                num = e_seq  # dy - (y_hat - y_prev) = y - y_hat
             else:
                 num = float(np.linalg.norm(dy - (yh - self._prev_yh)))
             den = float(np.linalg.norm(dy))

@@ -10,6 +10,12 @@ Per step k (sample x_k at time t_k):
      the evolver fires on the last window + history samples (``triggered``; inline: ``evolved`` too
      when the new weights are accepted);
   4. the current model predicts x_{k+1} from the last ``history`` samples (``y_pred_next``).
+
+With ``credibility.horizon`` H > 1 (opt-in) step 4 also computes the H-step prediction of x_{k+1}: a
+``model.rollout`` from sample k+1-H over the recorded motors x_{k+1-H} .. x_k (everything it uses is in by
+step k; the model is the one current at step k). Step 2 then scores the Error term against it, S against
+the one-step prediction. One rollout per step, O(H) model steps: generic over every Forecaster, at the cost
+of re-running H latent steps a stateful in-flight buffer could share (docs/CREDIBILITY.md has the timing).
 """
 
 from __future__ import annotations
@@ -20,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from mdk_mav import log
-from mdk_mav.twin.credibility import CredibilityMeter
+from mdk_mav.twin.credibility import CredibilityMeter, horizon_predictions
 from mdk_mav.twin.evolution import Evolver, FinetuneResult
 
 logger = log.get(__name__)
@@ -37,6 +43,7 @@ class StepResult:
     triggered: bool
     evolved: bool  # a new model was swapped in at this step
     below: bool  # C < gamma
+    y_hat_h: np.ndarray | None = None  # credibility.horizon > 1: H-step prediction of this sample, from t-H
 
 
 class _Rows:
@@ -66,6 +73,14 @@ class _Rows:
         return self.buf[end - k : end]
 
 
+def _predict_next_h(model: Any, rows: np.ndarray, H: int) -> np.ndarray:
+    """H-step prediction of the sample after ``rows`` (the last history + H - 1 rows): rollout from the
+    row H - 1 before the last one, over the recorded motors of the last H rows."""
+    # rollout wants the target row to exist; it never reads it (motors up to start + H - 1 only).
+    X = np.vstack([rows, rows[-1:]])
+    return np.asarray(model.rollout(X, [len(rows) - H], H), dtype=float)[0, -1]
+
+
 def _predict_next(model: Any, hist: np.ndarray) -> np.ndarray:
     """Prediction of the sample after ``hist`` (the last ``model.history`` rows)."""
     fast = getattr(model, "predict_one", None)
@@ -85,10 +100,11 @@ class Twin:
         self.h = int(model.history)
         self.window = int(cfg.credibility.window)
         self.gamma = float(cfg.evolution.gamma)
+        self.H = int(getattr(cfg.credibility, "horizon", 1))
         self.meter = CredibilityMeter.from_model(model, cfg.credibility)
         self.counters: dict = {"steps": 0, "rejected": 0, "time_below_s": 0.0, "evolutions_swapped": 0}
         self.evolver = Evolver(cfg.evolution, self.counters) if cfg.evolution.enabled else None
-        self._rows = _Rows(self.window + self.h)
+        self._rows = _Rows(max(self.window + self.h, self.h + self.H - 1))
         self.reset()
 
     # ------------------------------------------------------------------------------------------ state
@@ -97,6 +113,7 @@ class Twin:
         self._rows.reset()
         self.meter.reset()
         self._pred: np.ndarray | None = None
+        self._pred_h: np.ndarray | None = None
         self._t_prev: float | None = None
 
     def close(self, timeout: float | None = None) -> None:
@@ -114,8 +131,11 @@ class Twin:
     def _window_rows(self) -> np.ndarray:
         return self._rows.last(self.window + self.h)
 
-    def _score(self, t: float, x: np.ndarray, y_hat: np.ndarray | None):
-        res = self.meter.update(x, y_hat) if y_hat is not None else None
+    def _score(self, t: float, x: np.ndarray, y_hat: np.ndarray | None, y_hat_h: np.ndarray | None = None):
+        if self.H == 1:
+            res = self.meter.update(x, y_hat) if y_hat is not None else None
+        else:  # scored once both predictions exist (the H-step one needs H - 1 more samples)
+            res = self.meter.update(x, y_hat, y_hat_h) if y_hat is not None and y_hat_h is not None else None
         below = res is not None and res[0] < self.gamma
         if below and self._t_prev is not None:
             self.counters["time_below_s"] += float(t - self._t_prev)
@@ -141,14 +161,18 @@ class Twin:
             self.reset()
             return StepResult(float(t), None, None, None, None, None, False, evolved, False)
         self.counters["steps"] += 1
-        y_hat = self._pred
-        res, below = self._score(t, x, y_hat)
+        y_hat, y_hat_h = self._pred, self._pred_h
+        res, below = self._score(t, x, y_hat, y_hat_h)
         self._rows.push(x)
         triggered, ev = self._maybe_trigger(t, res, sync=False)
         evolved = evolved or ev
         self._pred = _predict_next(self.model, self._rows.last(self.h)) if self._rows.n >= self.h else None
+        if self.H > 1:
+            need = self.h + self.H - 1
+            self._pred_h = (_predict_next_h(self.model, self._rows.last(need), self.H)
+                            if self._rows.n >= need else None)
         c, e, s = res if res is not None else (None, None, None)
-        return StepResult(float(t), y_hat, self._pred, c, e, s, triggered, evolved, below)
+        return StepResult(float(t), y_hat, self._pred, c, e, s, triggered, evolved, below, y_hat_h)
 
     # ------------------------------------------------------------------------------------------ replay
     def run_segment(self, t: np.ndarray, X: np.ndarray) -> dict:
@@ -169,6 +193,8 @@ class Twin:
             "triggered": np.zeros(n, dtype=bool),
             "evolved": np.zeros(n, dtype=bool),
         }
+        if self.H > 1:
+            out["y_hat_h"] = np.full((n, 10), np.nan)
         if self.evolver is not None:
             self._swap(self.evolver.wait())
         self.reset()
@@ -189,13 +215,19 @@ class Twin:
         return out
 
     def _run_block(self, t: np.ndarray, X: np.ndarray, a: int, b: int, out: dict) -> None:
-        h = self.h
+        h, H = self.h, self.H
         base = a
         Y = np.asarray(self.model.predict(X[a:b]), dtype=float)
+        # Yh[k - a]: H-step prediction of X[k] from start k - H (all starts of the block batched in rollout)
+        Yh = horizon_predictions(self.model, X[a:b], H) if H > 1 else None
         for k in range(a, b):
             self.counters["steps"] += 1
             y_hat = Y[k - base] if k - a >= h else None
-            res, _ = self._score(t[k], X[k], y_hat)
+            y_hat_h = None
+            if Yh is not None and k - a >= h + H - 1:
+                y_hat_h = Yh[k - a]
+                out["y_hat_h"][k] = y_hat_h
+            res, _ = self._score(t[k], X[k], y_hat, y_hat_h)
             self._rows.push(X[k])
             triggered, evolved = self._maybe_trigger(t[k], res, sync=True)
             if y_hat is not None:
@@ -207,3 +239,5 @@ class Twin:
             if evolved and k + 1 < b:
                 base = k + 1 - h
                 Y = np.asarray(self.model.predict(X[base:b]), dtype=float)
+                if Yh is not None:  # from k + 1 on the predictions are the new model's (as in step())
+                    Yh = horizon_predictions(self.model, X[a:b], H, first=k + 1 - a)
