@@ -527,9 +527,10 @@ def stream_records(conn, records, speed: float = 1.0, max_gap_s: float = 0.0, pr
             st.sent += 1
             st.twin += rec.kind == "twin"
             st.log_s = o * speed
-            if st.log_s - shown >= 0.1:
-                bar.update(round(st.log_s - shown, 1))
-                shown += round(st.log_s - shown, 1)
+            step = round(st.log_s - shown, 1)
+            if step >= 0.1:  # per frame would be ~300 tqdm calls per second of flight
+                bar.update(step)
+                shown += step
     except KeyboardInterrupt:
         st.interrupted = True
     finally:
