@@ -23,9 +23,10 @@ def _module(name: str):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="mdk-mav", description="MAVLink digital twin (multi-layer deep Koopman)")
+    p = argparse.ArgumentParser(prog="mdk-mav",
+                                description="MAVLink digital twin (multi-layer deep Koopman)")
     p.add_argument("--version", action="version", version=f"mdk-mav {__version__}")
-    p.add_argument("--config", "-c", help="YAML config (default: built-in defaults, see configs/default.yaml)")
+    p.add_argument("--config", "-c", help="YAML config (default: built-in defaults, as configs/default.yaml)")
     p.add_argument("--debug", action="store_true", help="show tracebacks and debug logs")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
@@ -65,7 +66,8 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:  # a bug: still one line for the user, the traceback with --debug
         if debug:
             raise
-        print(f"mdk-mav: internal error: {type(e).__name__}: {e} (run with --debug for details)", file=sys.stderr)
+        print(f"mdk-mav: internal error: {type(e).__name__}: {e} (run with --debug for details)",
+              file=sys.stderr)
         return 1
 
 

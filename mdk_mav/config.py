@@ -238,15 +238,13 @@ def _cross_check(name: str, obj: Any) -> None:
         if any(t < 1 for t in obj.taus) or any(n < 1 for n in obj.lengths):
             raise ConfigError(f"config: {name}.taus: delays and lengths must be >= 1")
     if isinstance(obj, TrainConfig) and len(obj.loss_weights) != 3:
-        raise ConfigError(f"config: {name}.loss_weights: need 3 weights (reconstruction, linearity, prediction)")
-    if isinstance(obj, CredibilityConfig) and isinstance(obj.error_scale, str) and obj.error_scale != "model":
-        raise ConfigError(f"config: {name}.error_scale: expected a number or 'model', got {obj.error_scale!r}")
-    if isinstance(obj, CredibilityConfig) and isinstance(obj.seq_scale, str) and obj.seq_scale != "model":
-        raise ConfigError(f"config: {name}.seq_scale: expected a number or 'model', got {obj.seq_scale!r}")
-    if (isinstance(obj, CredibilityConfig) and isinstance(obj.horizon_error_scale, str)
-            and obj.horizon_error_scale != "model"):
-        raise ConfigError(f"config: {name}.horizon_error_scale: expected a number or 'model', "
-                          f"got {obj.horizon_error_scale!r}")
+        raise ConfigError(f"config: {name}.loss_weights: need 3 weights "
+                          "(reconstruction, linearity, prediction)")
+    if isinstance(obj, CredibilityConfig):
+        for key in ("error_scale", "seq_scale", "horizon_error_scale"):
+            value = getattr(obj, key)
+            if isinstance(value, str) and value != "model":
+                raise ConfigError(f"config: {name}.{key}: expected a number or 'model', got {value!r}")
     if isinstance(obj, LinkConfig) and len(obj.retry_backoff_s) != 2:
         raise ConfigError(f"config: {name}.retry_backoff_s: need [first, max] seconds")
 
