@@ -21,7 +21,7 @@ The run is split into stages that a realtime mode can reuse: :func:`prepare` (co
 of the log plus the twin's NAMED_VALUE_FLOAT / STATUSTEXT - is sent to a GCS over a pymavlink link
 (``--gcs``, default ``udpout:127.0.0.1:14550``, where QGroundControl and MAVProxy listen), paced on the
 tlog timestamps (``--speed K`` = K times real time). The twin is precomputed, not run while streaming:
-the stream is then exactly ``annotated.tlog`` (deterministic, inline evolution) and the pacing never
+the stream is then the frames of ``annotated.tlog`` (deterministic, inline evolution) and the pacing never
 waits for a fine-tune. ``-o -`` streams without writing any file (and runs only the twin that is
 streamed, not the frozen comparison). Pacing is :func:`pace_offsets` (pure) + :func:`stream_records`.
 """
@@ -64,8 +64,8 @@ def add_arguments(p) -> None:
     g = p.add_argument_group("realtime (a demo with no drone)")
     g.add_argument("--realtime", action="store_true",
                    help="after the replay, send the log's frames and the twin's NAMED_VALUE_FLOAT/STATUSTEXT "
-                        "(exactly annotated.tlog; the twin is precomputed, deterministic) to a GCS, paced on "
-                        "the tlog timestamps; Ctrl-C stops it")
+                        "(the frames of annotated.tlog; twin precomputed, deterministic) to a GCS, paced "
+                        "on the tlog timestamps; Ctrl-C stops it")
     g.add_argument("--gcs", metavar="URL",
                    help=f"with --realtime: pymavlink URL to send to (default {DEFAULT_GCS}; also udpin:, "
                         "tcp:, tcpin:, /dev/ttyX,BAUD)")
