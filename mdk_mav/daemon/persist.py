@@ -10,7 +10,6 @@ checkpoints evolved from an older one.
 
 from __future__ import annotations
 
-import hashlib
 import os
 import re
 import shutil
@@ -34,11 +33,9 @@ PAUSE_ENV = "MDK_MAV_TEST_SAVE_PAUSE_S"
 
 def fingerprint(path: str | Path) -> str:
     """sha256 of a file (the base model's identity)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+    from mdk_mav.twin.checkpoint import sha256_file
+
+    return sha256_file(path)
 
 
 def seq_of(path: Path) -> int | None:
