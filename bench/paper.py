@@ -233,7 +233,7 @@ def stream_job(job: dict) -> dict:
     if cpath and job["use_cache"] and Path(cpath).is_file():
         try:
             with open(cpath, "rb") as fh:
-                return pickle.load(fh)
+                return {**pickle.load(fh), "cached": True}
         except Exception:
             pass
     torch.set_num_threads(max(1, job["threads"]))
@@ -627,7 +627,7 @@ def figures(R: dict, A: dict, figdir: Path) -> dict:
     for bars in (b1, b2):
         ax.bar_label(bars, fmt="%.4f", fontsize=7, padding=2)
     ax.set_xticks(x, [str(w) for w in plan.windows])
-    ax.set_xlabel("credibility / evolution window N (samples)")
+    ax.set_xlabel("credibility / evolution window N (samples)   [y axis does not start at 0]")
     ax.set_ylabel("one-step RMSE, pose, normalized")
     ax.set_title(f"MDK on the fault flights, gamma = {plan.gammas[0]} (mean ± std, {plan.grid_seeds} seeds)")
     lo = min(m for m, _, _ in wo + wi)
@@ -635,8 +635,6 @@ def figures(R: dict, A: dict, figdir: Path) -> dict:
     ax.set_ylim(max(0.0, lo - 0.25 * (hi - lo + 1e-9)), hi + 0.15 * (hi - lo + 1e-9))
     ax.set_ylim(ax.get_ylim()[0], ax.get_ylim()[1] + 0.2 * (hi - lo + 1e-9))
     ax.legend(loc="upper center", ncol=2, fontsize=8)
-    ax.text(0.99, 0.01, "y axis does not start at 0", transform=ax.transAxes, ha="right", va="bottom",
-            fontsize=7, color="#666666")
     fig.tight_layout()
     out["fig5"] = figdir / "fig5_evolution_windows.png"
     fig.savefig(out["fig5"], dpi=110)
@@ -644,7 +642,8 @@ def figures(R: dict, A: dict, figdir: Path) -> dict:
 
     # Fig. 8: triggers and RMSE over gamma x window
     fig, axs = plt.subplots(1, 2, figsize=(11, 4.2))
-    for ax, what, title, spec in ((axs[0], "trig", "evolution triggers (3 fault flights)", ".1f"),
+    trig_title = f"evolution triggers ({len(R['faults'])} fault flights)"
+    for ax, what, title, spec in ((axs[0], "trig", trig_title, ".1f"),
                                   (axs[1], "rmse", "RMSE with evolution, pose, normalized", ".4f")):
         M = np.array([[A["grid"][(g, w)][what][0][0] for w in plan.windows] for g in plan.gammas])
         im = ax.imshow(M, cmap="viridis", aspect="auto")
@@ -737,7 +736,14 @@ def markdown(R: dict, A: dict, figs: dict, out_path: Path, argv: list[str]) -> s
     a(f"- machine: {platform.machine()}, {os.cpu_count()} cores (nproc), Python {platform.python_version()}, "
       f"torch {torch.__version__}, git {git_rev()}; {args_jobs(R)} job(s) x {R['threads']} torch thread(s)")
     st = R["stage"]
-    a("- wall time per stage: " + ", ".join(f"{k} {v:.0f} s" for k, v in st.items()))
+    tm = list(R["trained"].values())
+    sm = list(R["streams"].values())
+    a("- wall time of this invocation per stage: " + ", ".join(f"{k} {v:.0f} s" for k, v in st.items())
+      + f" ({sum(bool(m.get('cached')) for m in tm)}/{len(tm)} models and "
+      f"{sum(bool(r.get('cached')) for r in sm)}/{len(sm)} twin runs taken from the cache)")
+    a(f"- compute behind these numbers (sum over jobs, whether cached or not): training "
+      f"{sum(m['metrics'].get('fit_seconds') or 0.0 for m in tm):.0f} s, twin runs "
+      f"{sum(r.get('seconds', 0.0) for r in sm):.0f} s")
     a(f"- seeds: {plan.seeds} training seeds (0..{plan.seeds - 1}) for Table 3 and the credibility figures; "
       f"{plan.grid_seeds} for Table 2, Figs. 4/5/8 and the horizon table. DMDc, persistence and constant "
       "velocity are deterministic (closed form / rules), so they run once (std 0).")
@@ -997,10 +1003,11 @@ def discussion(R: dict, A: dict) -> str:
     say("Evolution (with minus without, pose, fault flights): ",
         ", ".join(f"{LABEL[k]} {-gain[k]:+.4f}" for k in trainable),
         f". It helps {', '.join(up) or 'none'}; it does not help {', '.join(down) or 'none'}. ",
-        "Our reading: an accepted fine-tune only has to lower the one-step loss on the newest quarter of ",
-        "the window (~20 samples), and that loss is over all 10 target channels (motor increments ",
-        "included), while credibility and this RMSE look at the pose, so a fine-tune can pass the guard ",
-        "and still predict the next seconds' pose worse.")
+        "The gain is largest after the fault onset (post-onset columns of Table 3), where the frozen ",
+        "models drift from the changed dynamics. Our reading of the failures: an accepted fine-tune only ",
+        "has to lower the one-step loss on the newest quarter of the window (~20 samples), and that loss is ",
+        "over all 10 target channels (motor increments included) while credibility and this RMSE look at ",
+        "the pose, so a fine-tune can pass the guard and still predict the next seconds' pose worse.")
     if "persistence" in hz and "mdk" in hz:
         m, p = hz["mdk"]["nominal"][0][0], hz["persistence"]["nominal"][0][0]
         mf, pf = hz["mdk"]["faults"][0][0], hz["persistence"]["faults"][0][0]
