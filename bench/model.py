@@ -151,9 +151,11 @@ def _fmt(r):
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", default=str(checkpoint.default_model_path()))
-    p.add_argument("--train", help="tlog for the epoch timing / comparison training")
+    sample = Path(__file__).resolve().parents[1] / "tlogs" / "train_nominal.tlog"
+    p.add_argument("--train", default=str(sample),
+                   help="tlog for the epoch timing / comparison training (default: nominal sample flight)")
     p.add_argument("--val", help="validation tlog for --compare")
-    p.add_argument("--epochs", type=int, default=3)
+    p.add_argument("--epochs", type=int, default=2)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--n-latency", type=int, default=3000)
     p.add_argument("--compare", action="store_true")
