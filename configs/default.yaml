@@ -31,7 +31,7 @@ train:
   patience: 5               # early stopping on validation loss
   seed: 0
   loss_weights: [0.3333333, 0.3333333, 0.3333333]   # reconstruction, linearity, one-step prediction
-  threads: 0                # torch threads; 0 = torch default
+  threads: 1                # torch threads (1: small nets, no gain from more; 0 = torch default)
   rollout_steps: 15         # MDK/Koopman: L3 averaged over this many latent Koopman steps (1 = paper's one-step)
 
 credibility:

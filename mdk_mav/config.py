@@ -73,7 +73,9 @@ class TrainConfig:
     patience: int = _f(5, min=1)
     seed: int = _f(0)
     loss_weights: list[float] = _f([1 / 3, 1 / 3, 1 / 3])
-    threads: int = _f(0, min=0)  # 0 = torch default
+    # 1 by default: these nets are too small to gain from a 2nd thread, and on a busy 2-core board two
+    # OpenMP threads made training 28-50x slower (bench/paper.py runs); 0 = torch default
+    threads: int = _f(1, min=0)
     rollout_steps: int = _f(15, min=1)  # MDK/Koopman: prediction loss over this many latent steps (1 = paper)
 
 
