@@ -24,12 +24,12 @@ model:                      # the twin's model (used by `train`; a checkpoint ca
   rnn_window: 20            # past samples seen by the LSTM/GRU baselines
 
 train:
-  epochs: 30
+  epochs: 30                # maximum epochs (early stopping usually ends sooner)
   batch_size: 32            # paper Table 1
   lr: 0.001                 # paper Table 1 (Adam)
   val_fraction: 0.15        # last fraction of each flight (by time) held out for validation
   patience: 5               # early stopping on validation loss
-  seed: 0
+  seed: 0                   # torch/numpy seed: same data + seed -> same model
   loss_weights: [0.3333333, 0.3333333, 0.3333333]   # reconstruction, linearity, one-step prediction
   threads: 1                # torch threads (1: small nets, no gain from more; 0 = torch default)
   rollout_steps: 15         # MDK/Koopman: L3 averaged over this many latent Koopman steps (1 = paper's one-step)
@@ -42,20 +42,20 @@ credibility:
   min_motion: 0.001         # floor on the window's mean ||dy|| (normalized) so S stays meaningful in hover
   error_k: 12.0             # error_scale "model" = error_k * the twin's mean validation error (docs/CREDIBILITY.md)
   seq_scale: model          # S = 1 - R / seq_scale, R = sum||dy - dy_hat|| / sum||dy||; "model" = seq_k * validation R
-  seq_k: 15.0
+  seq_k: 15.0               # seq_scale "model" = seq_k * the twin's validation error-to-motion ratio
   seq_mode: increment       # dy_hat: increment = y_hat(t) - y(t-1) (what a one-step twin claims) | trend = y_hat(t) - y_hat(t-1)
-  # horizon: 1              # opt-in: Error from the H-step rollout made at t-H (1 = paper's one-step; docs/CREDIBILITY.md)
-  # horizon_channels: position    # H > 1: Error over x y z (position) | same = `channels`
-  # horizon_error_scale: model    # H > 1: "model" = horizon_error_k * meta's H-step val level, or a number
-  # horizon_error_k: 20.0
+  horizon: 1                # opt-in: Error from the H-step rollout made at t-H (1 = paper's one-step; docs/CREDIBILITY.md)
+  horizon_channels: position      # H > 1: Error over x y z (position) | same = `channels`
+  horizon_error_scale: model      # H > 1: "model" = horizon_error_k * meta's H-step val level, or a number
+  horizon_error_k: 20.0     # H > 1: multiple of the H-step validation error level
 
 evolution:
-  enabled: true
+  enabled: true             # false = a frozen twin (credibility still computed)
   gamma: 0.9                # fine-tune when C < gamma
   cooldown_s: 5.0           # at most one trigger per cooldown
   lr0: 0.001                # eta = lr0 * gamma / (C + eps), capped at lr_cap
-  lr_cap: 0.01
-  eps: 0.000001
+  lr_cap: 0.01              # upper bound on the adaptive learning rate
+  eps: 0.000001             # the epsilon in lr0 * gamma / (C + eps)
   smoothing: 0.7            # lambda: theta = lambda theta_new + (1 - lambda) theta_old
   steps: 20                 # Adam steps per fine-tune
   holdout_fraction: 0.25    # newest part of the window held out to accept or roll back new weights
