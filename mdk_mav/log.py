@@ -44,3 +44,9 @@ def setup(level: str = "info", json: str = "auto") -> None:
 
 def get(name: str = "mdk_mav"):
     return structlog.get_logger(name)
+
+
+# Library use (bench scripts, notebooks) gets the same renderer at info level instead of structlog's
+# print-everything default; the CLI calls setup() again with the configured level.
+if not structlog.is_configured():
+    setup()
