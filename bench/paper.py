@@ -1015,9 +1015,12 @@ def discussion(R: dict, A: dict) -> str:
         verb = "beats" if m < p else "does not beat"
         say(f"At 0.5 s MDK's latent rollout {verb} persistence on the nominal flight ({fmt(m)} vs {fmt(p)}; ",
             f"constant velocity {fmt(cv)}); on the fault flights {fmt(mf)} vs {fmt(pf)}. Our reading: the ",
-            "latent recursion z <- K_x z + K_u u is trained only through one-step losses (L2, L3), so ",
-            "nothing keeps it accurate over 15 steps, and after a fault the motor inputs leave the training ",
-            "range.")
+            "latent recursion z <- K_x z + K_u u is trained on the recorded (nominal) ",
+            "motor-to-motion map (L3 over train.rollout_steps latent steps), so after a fault it ",
+            "integrates the commands a healthy vehicle would answer with - the faulty rotor's raised PWM ",
+            "predicts a roll that the weakened rotor never produces, and the error grows with the horizon. ",
+            "The frozen twin's rollout diverging is the fault signal itself; evolution (one-step loss, as ",
+            "in the paper) does not retrain the rollout.")
     say("The paper's evolution gain (0.5250 -> 0.4225, -20 %) comes from a model trained days before the ",
         "online data (battery, motor fatigue, flight modes changed). Our fault flights are the same vehicle ",
         "and controller with one injected fault, and about half of each flight is nominal, so there is less ",
