@@ -361,7 +361,7 @@ def make_plan(args) -> Plan:
     if args.quick:
         seeds, epochs, gammas, windows, stride = 2, 1, (0.9, 0.5), (40, 80), 10
     else:
-        seeds, epochs, gammas, windows, stride = 5, 5, GAMMAS, WINDOWS, 5
+        seeds, epochs, gammas, windows, stride = 5, 15, GAMMAS, WINDOWS, 5  # ~20 min on 2 cores
     seeds = args.seeds or seeds
     epochs = args.epochs or epochs
     grid = min(seeds, args.grid_seeds) if args.grid_seeds else (seeds if args.quick else min(seeds, 3))
