@@ -15,6 +15,7 @@ message object until ``write_tlog`` / ``frame_bytes`` packs it. ``mavlink1=True`
 from __future__ import annotations
 
 import math
+import socket
 import struct
 from collections.abc import Iterable
 from pathlib import Path
@@ -163,3 +164,12 @@ def flight_records(duration_s: float = 20.0, rate_hz: float = 50.0, t0: float = 
 def sample_flight(path: str | Path, duration_s: float = 20.0, rate_hz: float = 50.0, **kw) -> Path:
     """Write ``flight_records(...)`` to ``path``."""
     return write_tlog(path, flight_records(duration_s, rate_hz, **kw))
+
+
+def free_udp_port() -> int:
+    """A UDP port on 127.0.0.1 that nothing is bound to right now (for live-link tests)."""
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port

@@ -25,16 +25,9 @@ ROOT = HERE.parent
 TLOGS = ROOT / "tlogs"
 sys.path.insert(0, str(HERE))
 import mavgen  # noqa: E402
+from mavgen import free_udp_port  # noqa: E402
 
 WARNING, NOTICE = mavutil.mavlink.MAV_SEVERITY_WARNING, mavutil.mavlink.MAV_SEVERITY_NOTICE
-
-
-def free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 class Gcs:

@@ -8,6 +8,7 @@ import time
 
 import mavgen
 import pytest
+from mavgen import free_udp_port
 
 from mdk_mav.errors import InputError, MdkError
 from mdk_mav.sources.live import LinkError, LiveSource, parse_url
@@ -89,14 +90,6 @@ def test_not_a_tlog(tmp_path):
 
 
 # ---- live link -------------------------------------------------------------------------------------
-
-def free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
-
 
 def sender(port, stop, first_sysid=1):
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
