@@ -173,3 +173,16 @@ def free_udp_port() -> int:
     port = s.getsockname()[1]
     s.close()
     return port
+
+
+def read_tlog(path) -> list:
+    """Every message of a tlog through pymavlink's own reader (independent of mdk_mav's parser);
+    each carries its tlog timestamp in ``._timestamp``."""
+    from pymavlink import mavutil
+
+    conn = mavutil.mavlink_connection(str(path), robust_parsing=True)
+    msgs = []
+    while (m := conn.recv_msg()) is not None:
+        msgs.append(m)
+    conn.close()
+    return msgs

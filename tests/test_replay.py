@@ -16,7 +16,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from pymavlink import mavutil
 
 from mdk_mav import cli
 from mdk_mav.sinks import report
@@ -75,27 +74,12 @@ def evolved(flight, model, tmp_path_factory):
 
 def _tlog_messages(path: Path) -> list:
     """Independent reader: pymavlink's own tlog parser."""
-    conn = mavutil.mavlink_connection(str(path), robust_parsing=True)
-    msgs = []
-    while True:
-        m = conn.recv_msg()
-        if m is None:
-            break
-        msgs.append(m)
-    conn.close()
-    return msgs
+    return mavgen.read_tlog(path)
 
 
 def _tlog_timestamps(path: Path) -> list[int]:
     data = path.read_bytes()
-    conn = mavutil.mavlink_connection(str(path), robust_parsing=True)
-    ts = []
-    while True:
-        m = conn.recv_msg()
-        if m is None:
-            break
-        ts.append(int(round(m._timestamp * 1e6)))
-    conn.close()
+    ts = [int(round(m._timestamp * 1e6)) for m in mavgen.read_tlog(path)]
     assert struct.unpack(">Q", data[:8])[0] == ts[0]
     return ts
 

@@ -7,6 +7,7 @@ import math
 import subprocess
 import sys
 
+import mavgen
 import numpy as np
 import pytest
 
@@ -135,17 +136,7 @@ def test_plan_is_continuous_inside_the_box_and_covers_every_kind():
 
 
 def _read(path):
-    from pymavlink import mavutil
-
-    conn = mavutil.mavlink_connection(str(path))
-    out = []
-    while True:
-        m = conn.recv_match()
-        if m is None:
-            break
-        out.append(m)
-    conn.close()
-    return out
+    return mavgen.read_tlog(path)
 
 
 def _by_type(msgs, name):
