@@ -1,7 +1,11 @@
 """Calibrate / check the credibility scales on simulated flights with ground truth.
 
     python3 bench/credibility_calibration.py [--model PATH] [--tlogs DIR] [--extra TLOG ...] [--sweep]
-        [--horizon H [H ...]] [--step-cost] [--threads N]
+        [--horizon H [H ...]] [--sweep-combined] [--configured-only] [--step-cost] [--threads N]
+
+First the configured credibility exactly as the daemon computes it (``Twin.run_segment``, evolution off:
+the one-step and H-step terms of the default combined mode, the ground gate); ``--sweep-combined``
+repeats that over horizon_error_k x horizon_window. Then the raw-series analysis below.
 
 For every DIR/*.tlog (default /work/main/tlogs) with its .json sidecar: the frozen twin's C(t) with the
 configured credibility settings; for nominal flights the fraction of samples with C >= gamma, for fault
@@ -134,8 +138,7 @@ def step_cost(model, cfg, val_path, horizon, n):
     from mdk_mav.twin.runtime import Twin
 
     seg = max(assemble_tlog(val_path, cfg.state).segments, key=len)
-    c = cfg.replace("evolution", enabled=False).replace("credibility", horizon=horizon,
-                                                        horizon_error_scale=1.0)
+    c = cfg.replace("evolution", enabled=False).replace("credibility", horizon=horizon)
     twin = Twin(model, c)
     dts = []
     for k in range(min(n, len(seg.t))):
@@ -145,6 +148,39 @@ def step_cost(model, cfg, val_path, horizon, n):
             dts.append(time.perf_counter() - a)
     d = np.asarray(dts) * 1e3
     return float(np.percentile(d, 50)), float(np.percentile(d, 99)), float(d.max()), len(d)
+
+
+def twin_figures(model, cfg, paths, gamma):
+    """The configured credibility exactly as the daemon / replay computes it: ``Twin.run_segment`` per
+    segment, evolution off (one-step and H-step terms, ground gate). Per flight: nominal fraction of
+    scored samples with C >= gamma, or (fault flights) latency from onset to the first C < gamma and the
+    fraction C >= gamma before the onset; plus the fraction of samples the ground gate held out."""
+    from mdk_mav.state.assembly import assemble_tlog
+    from mdk_mav.twin.runtime import Twin
+
+    c = cfg.replace("evolution", enabled=False)
+    out = {}
+    for p in paths:
+        side = p.with_suffix(".json")
+        meta = json.loads(side.read_text()) if side.exists() else {}
+        on = onset_of(meta)
+        twin = Twin(model, c)
+        res = [twin.run_segment(g.t, g.X) for g in assemble_tlog(p, c.state).segments]
+        T = np.concatenate([r["t"] for r in res])
+        C = np.concatenate([r["C"] for r in res])
+        G = np.concatenate([r["ground"] for r in res])
+        ok = np.isfinite(C)
+        T, C = T[ok], C[ok]
+        f = {"ground_frac": round(float(G.mean()), 3)}
+        if on is None:
+            f["frac_C_ge_gamma"] = round(float(np.mean(C >= gamma)), 4)
+        else:
+            pre = T < on
+            post = ~pre & (C < gamma)
+            f["latency_s"] = round(float(T[post][0] - on), 2) if post.any() else float("inf")
+            f["pre_onset_frac_ge_gamma"] = round(float(np.mean(C[pre] >= gamma)), 4)
+        out[p.name] = f
+    return out
 
 
 def report(flights, ccfg, gamma, es, ss, label):
@@ -162,6 +198,10 @@ def main() -> int:
     ap.add_argument("--sweep", action="store_true")
     ap.add_argument("--horizon", type=int, nargs="+", default=None,
                     help="credibility.horizon values to measure (default: the configured one)")
+    ap.add_argument("--sweep-combined", action="store_true",
+                    help="sweep horizon_error_k x horizon_window of the combined credibility (Twin)")
+    ap.add_argument("--configured-only", action="store_true",
+                    help="only the configured credibility through the Twin (and --sweep-combined)")
     ap.add_argument("--step-cost", action="store_true", help="time Twin.step per horizon (evolution off)")
     ap.add_argument("--steps", type=int, default=3000, help="samples timed by --step-cost")
     ap.add_argument("--no-flights", action="store_true", help="only --step-cost, no credibility figures")
@@ -186,6 +226,26 @@ def main() -> int:
     paths += [Path(p) for p in args.extra]
     val_path = Path(args.tlogs) / "val_nominal.tlog"
     ss = ccfg.seq_k * lvl_r if ccfg.seq_scale == "model" else float(ccfg.seq_scale)
+    if not args.no_flights:
+        print(f"--- configured credibility through the Twin (horizon {ccfg.horizon}, mode "
+              f"{ccfg.horizon_mode}, horizon_window {ccfg.horizon_window}, horizon_error_k "
+              f"{ccfg.horizon_error_k}, error_k {ccfg.error_k}, seq_k {ccfg.seq_k}, ground_gate "
+              f"{ccfg.ground_gate})")
+        for name, f in twin_figures(model, cfg, paths, gamma).items():
+            print(f"  {name}: {f}")
+        if args.sweep_combined:
+            print("--- combined sweep (Twin): horizon_error_k x horizon_window; nominal fractions, latencies")
+            for hw in (30, 80):
+                for hk in (15, 20, 25, 30):
+                    c2 = cfg.replace("credibility", horizon_error_k=float(hk), horizon_window=hw)
+                    fig = twin_figures(model, c2, paths, gamma)
+                    nom = [v["frac_C_ge_gamma"] for v in fig.values() if "frac_C_ge_gamma" in v]
+                    pre = [v["pre_onset_frac_ge_gamma"] for v in fig.values() if "latency_s" in v]
+                    lat = [v["latency_s"] for v in fig.values() if "latency_s" in v]
+                    print(f"  horizon_window {hw:>3} horizon_error_k {hk:>3}: nominal {nom} pre {pre} "
+                          f"latency {lat}", flush=True)
+    if args.configured_only:
+        return 0
     for H in [] if args.no_flights else args.horizon or [ccfg.horizon]:
         flights = load_flights(model, cfg, paths, H)
         if H == 1:

@@ -44,21 +44,31 @@ credibility:
   seq_scale: model          # S = 1 - R / seq_scale, R = sum||dy - dy_hat|| / sum||dy||; "model" = seq_k * validation R
   seq_k: 15.0               # seq_scale "model" = seq_k * the twin's validation error-to-motion ratio
   seq_mode: increment       # dy_hat: increment = y_hat(t) - y(t-1) (what a one-step twin claims) | trend = y_hat(t) - y_hat(t-1)
-  horizon: 1                # opt-in: Error from the H-step rollout made at t-H (1 = paper's one-step; docs/CREDIBILITY.md)
-  horizon_channels: position      # H > 1: Error over x y z (position) | same = `channels`
-  horizon_error_scale: model      # H > 1: "model" = horizon_error_k * meta's H-step val level, or a number
-  horizon_error_k: 20.0     # H > 1: multiple of the H-step validation error level
+  horizon: 15               # H-step term: the rollout prediction made H samples back (1 = paper's one-step only)
+  horizon_mode: combined    # combined: Error term = max(one-step, H-step), each over its scale | replace: H-step only
+  horizon_window: 30        # samples the H-step error is averaged over (0 = window); shorter reacts faster
+  horizon_channels: position      # H-step error over x y z (position) | same = `channels`
+  horizon_error_scale: model      # "model" = horizon_error_k * the twin's H-step validation level, or a number
+  horizon_error_k: 25.0     # multiple of the H-step validation error level (docs/CREDIBILITY.md)
+  ground_gate: true         # no scoring / evolution on the ground, at take-off and touchdown
+  ground_idle: 0.05         # on ground when every motor output (scaled 0..1) is at or below this ...
+  ground_height_m: 0.5      # ... or the vehicle is less than this above where the motors were last idle
 
 evolution:
   enabled: true             # false = a frozen twin (credibility still computed)
   gamma: 0.9                # fine-tune when C < gamma
   cooldown_s: 5.0           # at most one trigger per cooldown
+  trigger_after_s: 1.0      # C must stay below gamma this long before a trigger (0 = at once, the paper)
   lr0: 0.001                # eta = lr0 * gamma / (C + eps), capped at lr_cap
   lr_cap: 0.01              # upper bound on the adaptive learning rate
   eps: 0.000001             # the epsilon in lr0 * gamma / (C + eps)
   smoothing: 0.7            # lambda: theta = lambda theta_new + (1 - lambda) theta_old
   steps: 20                 # Adam steps per fine-tune
   holdout_fraction: 0.25    # newest part of the window held out to accept or roll back new weights
+  min_gain: 0.0             # keep new weights only if they lower the held-out one-step MSE by this fraction ...
+  guard_horizon: true       # ... and do not raise the held-out H-step error (credibility.horizon > 1)
+  loss: train               # fine-tune on: train = the model's training loss on the window | mse = one-step MSE (paper)
+  probation_s: 5.0          # the old model keeps predicting this long after a swap; the worse one goes (0 = off)
   background: true          # fine-tune in a worker thread (live); replay may run it inline
 
 link:                       # live MAVLink link (`mdk-mav run`)

@@ -92,11 +92,21 @@ class CredibilityConfig:
     seq_k: float = _f(15.0, min=1e-6)
     # dy_hat(t) = y_hat(t) - y(t-1) ("increment") or y_hat(t) - y_hat(t-1) ("trend")
     seq_mode: str = _f("increment", choices=("increment", "trend"))
-    # opt-in (docs/CREDIBILITY.md): Error from the H-step rollout prediction made at t-H; 1 = paper (one-step)
-    horizon: int = _f(1, min=1, max=1000)
+    # Horizon term (docs/CREDIBILITY.md, beyond the paper): the H-step rollout prediction made at t-H.
+    # combined = Error term max(one-step / error_scale, H-step / horizon_error_scale); replace = H-step only;
+    # horizon 1 = the paper's one-step Error only.
+    horizon: int = _f(15, min=1, max=1000)
+    horizon_mode: str = _f("combined", choices=("combined", "replace"))
+    horizon_window: int = _f(30, min=0)  # samples the H-step error is averaged over (combined); 0 = window
     horizon_error_scale: float | str = _f("model")  # "model" = horizon_error_k * meta's H-step val level
-    horizon_error_k: float = _f(20.0, min=1e-6)  # calibrated for horizon 15, position (docs/CREDIBILITY.md)
+    horizon_error_k: float = _f(25.0, min=1e-6)  # calibrated for horizon 15, position (docs/CREDIBILITY.md)
     horizon_channels: str = _f("position", choices=("position", "same"))  # H-step Error over x y z | channels
+    # Ground gate: no scoring (and so no evolution) on the ground, at touchdown or take-off, where ground
+    # contact is outside the twin's dynamics. On ground = every motor output <= ground_idle (scaled 0..1:
+    # disarmed or spinning down) or less than ground_height_m above where the motors last were idle.
+    ground_gate: bool = _f(True)
+    ground_idle: float = _f(0.05, min=-1.0, max=1.0)
+    ground_height_m: float = _f(0.5, min=0.0)
 
 
 @dataclass
@@ -104,12 +114,20 @@ class EvolutionConfig:
     enabled: bool = _f(True)
     gamma: float = _f(0.9, min=0.0, max=1.0)
     cooldown_s: float = _f(5.0, min=0.0)
+    trigger_after_s: float = _f(1.0, min=0.0)  # C must stay below gamma this long before a trigger
     lr0: float = _f(1e-3, min=0.0)
     lr_cap: float = _f(1e-2, min=0.0)
     eps: float = _f(1e-6, min=0.0)
     smoothing: float = _f(0.7, min=0.0, max=1.0)
     steps: int = _f(20, min=1)
     holdout_fraction: float = _f(0.25, min=0.05, max=0.9)
+    min_gain: float = _f(0.0, min=0.0, max=0.99)  # accept only if the held-out MSE drops by this fraction
+    guard_horizon: bool = _f(True)  # ... and the credibility's H-step error on it does not grow
+    # fine-tune objective: mse = the window's one-step MSE (paper) | train = the model's training loss on
+    # the window (MDK: reconstruction + linearity + multi-step prediction, docs/CREDIBILITY.md)
+    loss: str = _f("train", choices=("mse", "train"))
+    # an accepted evolution runs against the old model for this long (sample time); the worse one goes
+    probation_s: float = _f(5.0, min=0.0)
     background: bool = _f(True)
 
 

@@ -122,12 +122,21 @@ def _persistence_with_stats():
 
 def test_scales_from_model_default_config():
     ccfg = Config().credibility
-    sc = scales_from_model(_persistence_with_stats(), ccfg)
+    f = _persistence_with_stats()
+    f.meta["val_horizon_error_level"] = {"15": {"position": {"mean": 0.04}}}
+    sc = scales_from_model(f, ccfg)
+    assert ccfg.horizon == 15 and ccfg.horizon_mode == "combined"
+    assert sc["horizon_scale"] == pytest.approx(ccfg.horizon_error_k * 0.04)
+    assert sc["horizon_window"] == ccfg.horizon_window and sc["error_channels"] == (0, 1, 2)
+    # no H-step level in meta (an older checkpoint): one-step only, flagged, not an error
+    sc0 = scales_from_model(_persistence_with_stats(), ccfg)
+    assert sc0.pop("horizon_missing") and "horizon_scale" not in sc0 and "error_channels" not in sc0
+    assert CredibilityMeter.from_model(_persistence_with_stats(), ccfg).horizon_missing
     assert np.allclose(sc["inv_std"], 1 / np.linspace(0.5, 5.0, 10)[4:])
     assert sc["error_scale"] == pytest.approx(ccfg.error_k * 0.05)
     assert sc["seq_scale"] == pytest.approx(ccfg.seq_k * 0.05 / 0.1)
     fixed = Config().replace("credibility", error_scale=0.3, seq_scale=2.0)
-    sc2 = scales_from_model(_persistence_with_stats(), fixed.credibility)
+    sc2 = scales_from_model(f, fixed.credibility)
     assert sc2["error_scale"] == 0.3 and sc2["seq_scale"] == 2.0
 
 
@@ -244,12 +253,40 @@ def test_meter_horizon_error_term_hand_numbers():
     assert r3[1] == pytest.approx(0.5) and r3[2] == 1.0
 
 
+def test_meter_combined_error_hand_numbers():
+    from mdk_mav.twin.credibility import RollingMean, combined_error
+
+    assert combined_error(0.3, 1.0, 0.1, 0.5) == pytest.approx(0.3)
+    assert combined_error(0.1, 1.0, 0.4, 0.5) == pytest.approx(0.8)
+    r = RollingMean(3)
+    assert math.isnan(r.mean)
+    for v in (1.0, 2.0, 3.0, 10.0):
+        r.push(v)
+    assert r.mean == pytest.approx(5.0) and r.count == 3
+    # one-step prediction off by (0.3, 0.4) (||e|| 0.5), H-step off by (0.6, 0.8) (||e_H|| 1.0) in the last
+    # 2 samples (horizon_window 2): Error term = max(0.5 / 2, 1.0 / 0.5) -> clipped at 1
+    y = ramp(6, 2, 0.5)
+    off = np.array([0.3, 0.4])
+    m = CredibilityMeter(window=4, alpha=0.5, error_scale=2.0, seq_scale=1e9, channels=None,
+                         horizon_scale=4.0, horizon_window=2)
+    for k in range(6):
+        r1 = m.update(y[k], y[k] + off, None if k < 4 else y[k] + 2 * off)
+        if k == 3:  # no H-step prediction yet: the one-step term alone
+            assert r1[0] == pytest.approx(0.5 * (1 - 0.5 / 2.0) + 0.5) and m.last_error_h is None
+    c, e, s = r1
+    assert e == pytest.approx(0.5) and m.last_error_h == pytest.approx(1.0)
+    assert c == pytest.approx(0.5 * (1 - max(0.5 / 2.0, 1.0 / 4.0)) + 0.5 * s)
+    m.reset()
+    assert m.last_error_h is None and m.update(y[0], y[0]) is None
+
+
 def test_scales_from_model_horizon():
     from mdk_mav.config import ConfigError
 
     f = _persistence_with_stats()
     f.meta["val_horizon_error_level"] = {"8": {"pose": {"mean": 0.2}, "position": {"mean": 0.05}}}
-    cfg = Config().replace("credibility", horizon=8, horizon_error_k=10.0, horizon_channels="same")
+    cfg = Config().replace("credibility", horizon=8, horizon_error_k=10.0, horizon_channels="same",
+                           horizon_mode="replace")
     sc = scales_from_model(f, cfg.credibility)
     assert sc["error_scale"] == pytest.approx(10.0 * 0.2)
     assert sc["seq_scale"] == pytest.approx(cfg.credibility.seq_k * 0.05 / 0.1)  # S stays one-step
@@ -258,52 +295,57 @@ def test_scales_from_model_horizon():
     assert pos["error_scale"] == pytest.approx(10.0 * 0.05) and pos["error_channels"] == (0, 1, 2)
     fixed = scales_from_model(f, cfg.replace("credibility", horizon_error_scale=0.7).credibility)
     assert fixed["error_scale"] == 0.7
+    # replace mode has nothing to fall back on
     with pytest.raises(CheckpointError, match="horizon_error_scale"):
-        scales_from_model(f, Config().replace("credibility", horizon=15).credibility)
+        scales_from_model(f, Config().replace("credibility", horizon=15, horizon_mode="replace").credibility)
     with pytest.raises(ConfigError, match="horizon_error_scale"):
         Config().replace("credibility", horizon_error_scale="big")
     with pytest.raises(ConfigError, match="credibility.horizon"):
         Config().replace("credibility", horizon=0)
-    # the default is the paper's one-step credibility
-    d = Config().credibility
+    # horizon 1 is the paper's one-step credibility
+    d = Config().replace("credibility", horizon=1).credibility
     sc1 = scales_from_model(f, d)
-    assert d.horizon == 1 and "error_channels" not in sc1  # horizon_channels only applies with H > 1
-    assert sc1["error_scale"] == pytest.approx(d.error_k * 0.05)  # the horizon keys do not apply
+    assert "error_channels" not in sc1 and "horizon_scale" not in sc1  # horizon keys only apply with H > 1
+    assert sc1["error_scale"] == pytest.approx(d.error_k * 0.05)
 
 
 @pytest.mark.skipif(not (DEFAULT_MODEL.exists() and all((TLOGS / f"{n}.tlog").exists() for n in
                                                         ("sample_short", "fault_wind", "val_nominal"))),
                     reason="needs the bundled default model and the simulated sample flights")
 def test_horizon_calibration_detects_wind():
-    """credibility.horizon 15 (position, horizon_error_k 20; docs/CREDIBILITY.md): the 4.5 m/s wind that
-    the one-step credibility never flags drops C below gamma within a few seconds, nominal stays credible."""
+    """The default combined credibility (one-step + 15-step position term, docs/CREDIBILITY.md): the
+    4.5 m/s wind that a one-step credibility never flags drops C below gamma within a few seconds of its
+    onset; the H = 1 credibility does not see it; nominal flight stays credible."""
     import json
 
     import torch
 
     from mdk_mav.state.assembly import assemble_tlog
     from mdk_mav.twin import checkpoint
-    from mdk_mav.twin.credibility import store_horizon_level
     from mdk_mav.twin.runtime import Twin
 
     torch.set_num_threads(1)
-    cfg = Config().replace("evolution", enabled=False).replace("credibility", horizon=15)
+    cfg = Config().replace("evolution", enabled=False)
     model = checkpoint.load(DEFAULT_MODEL)
-    store_horizon_level(model, assemble_tlog(TLOGS / "val_nominal.tlog", cfg.state).segments, 15)
+    assert "15" in model.meta["val_horizon_error_level"]  # the bundled model carries its 15-step level
     gamma = cfg.evolution.gamma
 
-    def run(name):
-        s = assemble_tlog(TLOGS / f"{name}.tlog", cfg.state)
-        outs = [Twin(model, cfg).run_segment(g.t, g.X) for g in s.segments]
+    def run(name, c=cfg):
+        s = assemble_tlog(TLOGS / f"{name}.tlog", c.state)
+        outs = [Twin(model, c).run_segment(g.t, g.X) for g in s.segments]
         t = np.concatenate([o["t"] for o in outs])
-        c = np.concatenate([o["C"] for o in outs])
-        ok = ~np.isnan(c)
-        return t[ok], c[ok]
+        cc = np.concatenate([o["C"] for o in outs])
+        ok = ~np.isnan(cc)
+        return t[ok], cc[ok]
 
     t, c = run("sample_short")
     assert np.mean(c >= gamma) >= 0.95
-    t, c = run("fault_wind")
     onset = json.loads((TLOGS / "fault_wind.json").read_text())["fault"]["onset_tlog"]
-    assert np.mean(c[t < onset] >= gamma) >= 0.95
-    first = t[(t >= onset) & (c < gamma)]
-    assert len(first) and first[0] - onset < 8.0
+    for c_, detects in ((cfg, True), (cfg.replace("credibility", horizon=1), False)):
+        t, c = run("fault_wind", c_)
+        first = t[(t >= onset) & (c < gamma)]
+        if detects:
+            assert np.mean(c[t < onset] >= gamma) >= 0.9
+            assert len(first) and first[0] - onset < 6.0
+        else:
+            assert not len(first) or first[0] - onset > 20.0

@@ -98,7 +98,7 @@ def test_split_window_shapes():
 
 
 def test_trigger_and_cooldown():
-    ev = Evolver(EvolutionConfig(gamma=0.9, cooldown_s=5.0, background=False))
+    ev = Evolver(EvolutionConfig(gamma=0.9, cooldown_s=5.0, background=False, trigger_after_s=0.0))
     assert not ev.due(0.0, None)
     assert not ev.due(0.0, 0.95)
     assert ev.due(0.0, 0.5)
@@ -207,3 +207,61 @@ def test_own_adam_matches_torch_adam_step_for_step():
             opt.step()
     assert torch.allclose(a, b, atol=1e-6)
     assert not torch.allclose(a, w0, atol=1e-2)  # it did move
+
+
+def test_trigger_after_s_needs_c_low_that_long():
+    ev = Evolver(EvolutionConfig(gamma=0.9, cooldown_s=0.0, background=False, trigger_after_s=1.0))
+    assert not ev.due(0.0, 0.5) and not ev.due(0.99, 0.5)
+    assert ev.due(1.0, 0.5)
+    assert not ev.due(1.1, 0.95)  # back above gamma: the clock restarts
+    assert not ev.due(1.2, 0.5) and not ev.due(2.1, 0.5) and ev.due(2.2, 0.5)
+    assert not ev.due(2.3, None) and not ev.due(2.4, 0.5)  # no C (ground, window): restarts too
+
+
+def test_min_gain_and_horizon_guard(model):
+    X = synth_flight(400, seed=5, gain=1.6)[-(80 + model.history):]
+    kw = dict(lr=5e-3, steps=30, smoothing=0.7, holdout_fraction=0.25)
+    r = finetune(model, X, **kw)
+    assert r.outcome == "accepted" and np.isnan(r.h_before)  # one-step guard only
+    gain = 1 - r.loss_after / r.loss_before
+    assert finetune(model, X, **kw, min_gain=gain * 0.9).outcome == "accepted"
+    assert finetune(model, X, **kw, min_gain=min(0.99, gain * 1.1)).outcome == "rolled_back"
+    rh = finetune(model, X, **kw, horizon=5, horizon_channels=(4, 5, 6))
+    assert np.isfinite(rh.h_before) and np.isfinite(rh.h_after)
+    assert (rh.outcome == "accepted") == (rh.h_after <= rh.h_before)  # same one-step result as r
+
+
+def test_horizon_holdout_error_hand_numbers():
+    import torch
+
+    from mdk_mav.twin.baselines import Persistence
+    from mdk_mav.twin.evolution import horizon_holdout_error
+
+    f = Persistence()
+    f.state_std.copy_(torch.full((10,), 2.0, dtype=torch.float64))
+    X = np.zeros((30, 10))
+    X[:, 4] = 0.1 * np.arange(30)  # x moves 0.1 per sample: persistence H steps behind = 0.1 H
+    assert horizon_holdout_error(f, X, 5, 4, (4, 5, 6)) == pytest.approx(0.1 * 4 / 2.0)
+    assert horizon_holdout_error(f, X, 5, 4) == pytest.approx(0.2)  # default channels: the pose
+    assert np.isnan(horizon_holdout_error(f, X[:4], 4, 4))  # no target has a start with a history
+
+
+def test_window_objective_is_the_training_loss():
+    from mdk_mav.config import ModelConfig
+    from mdk_mav.twin.model import MDK
+
+    torch.manual_seed(0)
+    f = MDK(ModelConfig(taus=[1, 2], lengths=[2, 2], latent=8, hidden=16, dropout=0.0))
+    f.fit([synth_flight(300, seed=1)], None, TrainConfig(epochs=1, batch_size=64, threads=1, rollout_steps=4),
+          progress=False, level_horizons=())
+    X = synth_flight(120, seed=2)
+    obj = f.window_objective(X)
+    loss = obj()
+    loss.backward()
+    assert torch.isfinite(loss) and any(p.grad is not None and p.grad.abs().sum() > 0 for p in f.parameters())
+    with torch.no_grad():  # the multi-step L3 is in it
+        assert float(obj()) != pytest.approx(float(f.window_objective(X, steps=1)()))
+    with pytest.raises(ValueError):
+        f.window_objective(X[: f.history + 2])
+    lin = trained()
+    assert torch.isfinite(lin.window_objective(X)())  # models without a multi-step loss: one-step MSE

@@ -195,7 +195,11 @@ def test_gamma_and_window_flags_reach_the_config(flight, model, tmp_path, capsys
     assert s["evolution"]["triggers"] == 0  # C is never below 0
     # C is defined once the 20-sample window of scored predictions is full, in every segment
     lag = s["model"]["history"] + 20 + 2
-    assert s["samples"] - s["segments"] * lag <= s["credibility"]["defined_samples"] < s["samples"]
+    # (less the samples the ground gate holds out: on the ground and near it, plus a window after each)
+    g = s["credibility"]["ground_samples"]
+    assert g > 0
+    d = s["credibility"]["defined_samples"]
+    assert s["samples"] - s["segments"] * lag - g * 2 <= d < s["samples"] - g
 
 
 def _one_line_exit_2(capsys, *argv) -> str:

@@ -23,7 +23,9 @@ def model():
 def cfg_for(**evo):
     base = {"background": False, "cooldown_s": 1.0}
     base.update(evo)
-    return Config().replace("credibility", window=40).replace("evolution", **base)
+    # one-step credibility and no ground gate unless a test asks: the synthetic flights have no ground
+    c = Config().replace("credibility", window=40, horizon=1, ground_gate=False)
+    return c.replace("evolution", **base)
 
 
 def drifting_flight(n=900, change=400):
@@ -154,14 +156,20 @@ def test_real_mdk_twin_evolves_and_replays_like_stepping(tmp_path):
     assert np.allclose(out["C"], C, rtol=1e-5, atol=1e-6, equal_nan=True)
     assert np.isfinite(out["C"][7 + 2 :]).all()
     # horizon credibility through the MDK's latent rollout: batched replay == stepping
-    hcfg = cfg.replace("credibility", horizon=5, horizon_error_scale=0.5)
-    out_h = Twin(mdk, hcfg).run_segment(t, X)
-    hstep = Twin(mdk, hcfg)
-    hrows = [hstep.step(t[k], X[k], new_segment=(k == 0)) for k in range(len(t))]
-    assert np.array_equal(out_h["triggered"], [r.triggered for r in hrows])
-    C_h = np.array([np.nan if r.C is None else r.C for r in hrows])
-    assert np.allclose(out_h["C"], C_h, rtol=1e-5, atol=1e-6, equal_nan=True)
-    assert np.isfinite(out_h["C"][7 + 5 :]).all() and np.isnan(out_h["C"][: 7 + 5]).all()
+    # (live: StreamingRollout's in-flight latents, rebuilt after every swap; replay: batched rollouts)
+    for mode, first in (("replace", 7 + 5), ("combined", 7 + 1)):
+        hcfg = cfg.replace("credibility", horizon=5, horizon_error_scale=0.5, horizon_mode=mode)
+        out_h = Twin(mdk, hcfg).run_segment(t, X)
+        hstep = Twin(mdk, hcfg)
+        hrows = [hstep.step(t[k], X[k], new_segment=(k == 0)) for k in range(len(t))]
+        assert out_h["evolved"].sum() >= 1
+        assert np.array_equal(out_h["triggered"], [r.triggered for r in hrows])
+        assert np.array_equal(out_h["evolved"], [r.evolved for r in hrows])
+        C_h = np.array([np.nan if r.C is None else r.C for r in hrows])
+        assert np.allclose(out_h["C"], C_h, rtol=1e-5, atol=1e-6, equal_nan=True)
+        assert np.isfinite(out_h["C"][first:]).all() and np.isnan(out_h["C"][:first]).all()
+        yhh = np.array([r.y_hat_h if r.y_hat_h is not None else np.full(10, np.nan) for r in hrows])
+        assert np.allclose(out_h["y_hat_h"], yhh, rtol=1e-5, atol=1e-6, equal_nan=True)
     # an evolved MDK is still a valid checkpoint
     if stepper.counters["accepted"]:
         p = checkpoint.save(stepper.model, tmp_path / "evolved.pt", stepper.model.meta)
@@ -172,12 +180,12 @@ def test_real_mdk_twin_evolves_and_replays_like_stepping(tmp_path):
 # ------------------------------------------------------------------------------ horizon (opt-in, H > 1)
 
 
-def horizon_cfg(H, **evo):
-    return cfg_for(**evo).replace("credibility", horizon=H, horizon_error_scale=0.05)
+def horizon_cfg(H, mode="replace", **evo):
+    return cfg_for(**evo).replace("credibility", horizon=H, horizon_error_scale=0.05, horizon_mode=mode)
 
 
-def test_default_is_one_step_bit_for_bit(model):
-    """credibility.horizon = 1 (default): C is exactly the meter fed with the one-step predictions."""
+def test_horizon_1_is_one_step_bit_for_bit(model):
+    """credibility.horizon = 1: C is exactly the meter fed with the one-step predictions (the paper)."""
     from mdk_mav.twin.credibility import CredibilityMeter
 
     t, X = drifting_flight(300, 200)
@@ -235,7 +243,7 @@ def test_run_segment_equals_stepping_horizon(model):
     m = copy.deepcopy(model)
     store_horizon_level(m, [synth_flight(800, seed=5)], H)  # the "model" scale path
     t, X = drifting_flight()
-    cfg = cfg_for(steps=10).replace("credibility", horizon=H, horizon_error_k=3.0)
+    cfg = cfg_for(steps=10).replace("credibility", horizon=H, horizon_error_k=3.0, horizon_mode="replace")
     a = Twin(m, cfg)
     out = a.run_segment(t, X)
     assert out["triggered"].sum() >= 2 and out["evolved"].sum() >= 1
@@ -255,3 +263,48 @@ def test_run_segment_equals_stepping_horizon(model):
     one = Twin(m, cfg_for(enabled=False)).run_segment(t, X)
     assert np.nanmean(Twin(m, cfg.replace("evolution", enabled=False)).run_segment(t, X)["error"]) > \
         1.5 * np.nanmean(one["error"])
+
+
+def test_probation_scores_hand_numbers():
+    from mdk_mav.twin.credibility import CredibilityMeter
+    from mdk_mav.twin.runtime import _Probation
+
+    m = CredibilityMeter(window=4, error_scale=2.0, channels=None, horizon_scale=0.5)
+    p = _Probation(old=None, until=1.0)
+    y = np.zeros(2)
+    for _ in range(3):
+        p.add(m, y, y + [0.3, 0.4], None, y + [0.06, 0.08], None)  # ||e|| new 0.5, old 0.1
+    p.add(m, y, None, None, y, None)  # no prediction from one of them: not counted
+    assert p.n == 3 and p.scores(m) == pytest.approx((0.25, 0.05))
+    p.add(m, y, y, y + [0.6, 0.8], y, y)  # H-step errors: new 1.0, old 0
+    new, old = p.scores(m)
+    assert new == pytest.approx(max(0.375 / 2.0, 1.0 / 0.5)) and old == pytest.approx(0.075 / 2.0)
+
+
+def test_probation_reverts_a_worse_swap_and_keeps_a_better_one(model):
+    """An accepted evolution that predicts worse than the old model over the next probation_s seconds is
+    undone; one that predicts better stays."""
+    import copy
+
+    from mdk_mav.twin.evolution import FinetuneResult
+
+    t, X = drifting_flight(700, 650)
+    cfg = cfg_for(enabled=False).replace("evolution", probation_s=2.0)  # 2 s = 100 samples at 50 Hz
+    worse = copy.deepcopy(model)
+    with torch.no_grad():
+        worse.lin.weight.mul_(1.3)
+    for cand, reverted in ((worse, True), (copy.deepcopy(model), False)):
+        tw = Twin(model, cfg)
+        rows = []
+        for k in range(len(t)):
+            if k == 200:
+                assert tw._swap(FinetuneResult("accepted", cand, 1e-3, 0.5, t[k], 1.0, 0.5, 1.0, 0.5, 0.01))
+            rows.append(tw.step(t[k], X[k], new_segment=(k == 0)))
+        ends = [k for k, r in enumerate(rows) if r.reverted]
+        assert tw.counters["reverted"] == int(reverted) and tw.counters["kept"] == int(not reverted)
+        if reverted:
+            assert tw.model is model and ends == [300]  # decided once t >= swap time + 2 s
+            # the old model's predictions again
+            assert np.allclose(rows[301].y_hat, model.predict(X[:302])[301], rtol=1e-6, atol=1e-9)
+        else:
+            assert tw.model is cand and not ends

@@ -194,6 +194,8 @@ class TwinRun:
     lat_ms: Any  # per sample: the segment's twin time / its samples (batched, so no per-sample figure)
     counters: dict
     seconds: float
+    ground: Any = None  # per sample: held out of scoring by the ground gate
+    reverted: Any = None  # per sample: a probation ended here and the evolution was undone
 
 
 def run_twin(model, cfg, series, progress: bool, desc: str) -> TwinRun:
@@ -220,7 +222,8 @@ def run_twin(model, cfg, series, progress: bool, desc: str) -> TwinRun:
         return np.concatenate([p[key] for p in parts])
 
     return TwinRun(cat("t"), cat("y_hat"), cat("C"), cat("error"), cat("seq"), cat("triggered"),
-                   cat("evolved"), np.concatenate(lat), dict(twin.counters), seconds)
+                   cat("evolved"), np.concatenate(lat), dict(twin.counters), seconds, cat("ground"),
+                   cat("reverted"))
 
 
 def run_twins(prep: Prepared, progress: bool) -> tuple[TwinRun, TwinRun]:
@@ -234,10 +237,12 @@ def run_twins(prep: Prepared, progress: bool) -> tuple[TwinRun, TwinRun]:
 
 
 def evolution_events(run: TwinRun) -> list:
-    """Per sample: None, "accepted" or "rolled_back" (inline evolution: a trigger either swaps in the
-    new weights at that sample or they are thrown away - a non-finite fine-tune counts as rolled back)."""
-    return [("accepted" if e else "rolled_back") if tr else None
-            for tr, e in zip(run.triggered.tolist(), run.evolved.tolist(), strict=True)]
+    """Per sample: None, "accepted", "rolled_back" or "reverted" (inline evolution: a trigger either swaps
+    in the new weights at that sample or they are thrown away - a non-finite fine-tune counts as rolled
+    back; "reverted": a probation ended there and the old weights came back)."""
+    rev = run.reverted.tolist() if run.reverted is not None else [False] * len(run.triggered)
+    return [("accepted" if e else "rolled_back") if tr else ("reverted" if rv else None)
+            for tr, e, rv in zip(run.triggered.tolist(), run.evolved.tolist(), rev, strict=True)]
 
 
 # ---- fault ground truth ------------------------------------------------------------------------------
@@ -359,8 +364,10 @@ def build_summary(prep: Prepared, evo: TwinRun, frozen: TwinRun, onset: float | 
             "window": int(prep.cfg.credibility.window),
             "triggers": int(ec.get("triggers", 0)),
             "accepted": int(ec.get("accepted", 0)),
-            "rolled_back": int(ec.get("rolled_back", 0)) + int(ec.get("nonfinite", 0)),
+            "rolled_back": int(ec.get("rolled_back", 0)),  # non-finite fine-tunes included
             "nonfinite": int(ec.get("nonfinite", 0)),
+            "reverted": int(ec.get("reverted", 0)),  # accepted, then undone by the probation
+            "kept": int(ec.get("kept", 0)),
             "time_below_gamma_s": float(ec.get("time_below_s", 0.0)),
             "events": [{"t": float(evo.t[k]), "t_rel_s": float(evo.t[k]) - t0, "outcome": e}
                        for k, e in enumerate(events) if e is not None],
@@ -368,7 +375,8 @@ def build_summary(prep: Prepared, evo: TwinRun, frozen: TwinRun, onset: float | 
         "frozen": {"time_below_gamma_s": float(frozen.counters.get("time_below_s", 0.0)),
                    "detection_latency_s": report.detection_latency(frozen.t, frozen.C, gamma, onset)},
         "credibility": {"mean": float(C.mean()) if len(C) else None,
-                        "min": float(C.min()) if len(C) else None, "defined_samples": int(len(C))},
+                        "min": float(C.min()) if len(C) else None, "defined_samples": int(len(C)),
+                        "ground_samples": int(evo.ground.sum()) if evo.ground is not None else 0},
         "fault": sidecar.get("fault", sidecar) if isinstance(sidecar, dict) else None,
         "sidecar": str(prep.path.with_suffix(".json")) if sidecar is not None else None,
         "fault_onset_t": onset,

@@ -170,7 +170,7 @@ class Daemon:
 
         self.twin = Twin(model, self.cfg)
         self.asm = StateAssembler(self.cfg.state, self.rate_hz)
-        self._counted = {"accepted": 0, "rolled_back": 0}
+        self._counted = {"accepted": 0, "rolled_back": 0, "reverted": 0}
 
     def _reset_stream(self, why: str) -> None:
         """A gap or reboot: nothing on either side of it may share a credibility window."""
@@ -395,7 +395,7 @@ class Daemon:
     def _evolution_event(self) -> str | None:
         c = self.twin.counters
         event = None
-        for k in ("accepted", "rolled_back"):
+        for k in ("accepted", "rolled_back", "reverted"):
             if c.get(k, 0) > self._counted[k]:
                 self._counted[k] = c.get(k, 0)
                 event = k

@@ -224,7 +224,7 @@ def twin_records(t_tlog: np.ndarray, C, error, seq, evo_count, lat_ms, events: S
     ``t_tlog`` (n,) tlog seconds of the grid samples; ``C, error, seq`` (n,) credibility terms (NaN
     while undefined, then no NAMED_VALUE_FLOAT is sent for that value); ``evo_count`` (n,) accepted
     evolutions so far; ``lat_ms`` (n,) twin latency per sample; ``events`` (n,) None / "accepted" /
-    "rolled_back"; ``new_segment`` (n,) True at the first sample of each segment.
+    "rolled_back" / "reverted"; ``new_segment`` (n,) True at the first sample of each segment.
     ``messages`` is a ``sinks.gcs.TwinMessages`` and ``policy`` a ``sinks.gcs.AlertPolicy`` (fresh).
     """
     t_tlog = np.asarray(t_tlog, dtype=np.float64)

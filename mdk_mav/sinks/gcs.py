@@ -142,13 +142,13 @@ class AlertPolicy:
         undefined = C is None or not math.isfinite(float(C))
 
         if evolution_event is not None:
-            if evolution_event not in ("accepted", "rolled_back"):
+            if evolution_event not in ("accepted", "rolled_back", "reverted"):
                 raise ValueError(f"unknown evolution event {evolution_event!r}")
             if below:
                 if self._pending_accepted:
                     self._failures += 1  # the previous accepted evolution did not bring C back
                     self._pending_accepted = False
-                if evolution_event == "rolled_back":
+                if evolution_event in ("rolled_back", "reverted"):  # reverted: undone by its probation
                     self._failures += 1
                 else:
                     self._pending_accepted = True

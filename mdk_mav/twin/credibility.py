@@ -117,6 +117,46 @@ def credibility(error: float, seq: float, alpha: float, error_scale: float = 1.0
     return min(1.0, max(0.0, alpha * (1.0 - e) + (1.0 - alpha) * s))
 
 
+def combined_error(error: float, error_scale: float, error_h: float, horizon_scale: float) -> float:
+    """The Error term of C in combined mode, scaled: max(Error / error_scale, Error_H / horizon_scale).
+
+    A max, not a sum: each term alone is calibrated to stay low in nominal flight, and a fault shows in
+    whichever sees it first (a battery sag in the one-step roll error, wind in the H-step position drift)."""
+    return max(error / error_scale, error_h / horizon_scale)
+
+
+class RollingMean:
+    """Mean of the last ``n`` pushed values, O(1) per push (ring + running sum, re-summed every n pushes)."""
+
+    def __init__(self, n: int) -> None:
+        if n < 1:
+            raise ValueError("rolling window must be >= 1")
+        self.n = int(n)
+        self._v = np.zeros(self.n)
+        self.reset()
+
+    def reset(self) -> None:
+        self._v[:] = 0.0
+        self._i = self.count = self._pushes = 0
+        self._sum = 0.0
+
+    def push(self, v: float) -> None:
+        if self.count >= self.n:
+            self._sum -= self._v[self._i]
+        else:
+            self.count += 1
+        self._v[self._i] = v
+        self._sum += v
+        self._i = (self._i + 1) % self.n
+        self._pushes += 1
+        if self._pushes % self.n == 0:
+            self._sum = float(self._v[: self.count].sum())
+
+    @property
+    def mean(self) -> float:
+        return max(0.0, self._sum) / self.count if self.count else float("nan")
+
+
 # --------------------------------------------------------------------------------------- model-derived scales
 
 
@@ -165,6 +205,7 @@ def error_levels(meta: dict, channels: str) -> tuple[float, float]:
 # ------------------------------------------------------------------------------- horizon (multi-step) error
 
 HORIZON_META_KEY = "val_horizon_error_level"
+DEFAULT_LEVEL_HORIZONS = (15,)  # H-step levels Forecaster.fit stores (the default credibility.horizon)
 _ROLLOUT_CHUNK = 2048  # rollout targets per call: bounds the (chunk, H, 10) array of a long flight
 
 
@@ -251,20 +292,34 @@ def _horizon_error_scale(model: Any, ccfg: Any) -> float:
     return float(ccfg.horizon_error_scale)
 
 
+class _OneStep:
+    """A credibility config section seen with horizon 1 (all other keys as they are)."""
+
+    def __init__(self, ccfg: Any) -> None:
+        self._c = ccfg
+
+    def __getattr__(self, name: str):
+        return 1 if name == "horizon" else getattr(self._c, name)
+
+
 def scales_from_model(model: Any, ccfg: Any) -> dict:
     """Everything a CredibilityMeter needs from a model and the credibility config section.
 
-    With ``ccfg.horizon`` > 1 the error scale is the H-step one (``horizon_error_scale`` /
-    ``horizon_error_k``); ``error_scale`` / ``error_k`` then do not apply. S keeps the one-step scale.
+    ``ccfg.horizon`` > 1 adds the H-step term (scale ``horizon_error_scale`` / ``horizon_error_k``):
+    ``horizon_mode: combined`` keeps the one-step term too (``horizon_scale``, ``horizon_window`` for the
+    meter), ``replace`` uses the H-step term alone (its scale is then the meter's ``error_scale``, and
+    ``error_scale`` / ``error_k`` do not apply). S keeps the one-step scale either way.
     """
     channels = channel_indices(ccfg.channels)
     inv = inverse_std(model)[list(channels)]
     horizon = int(getattr(ccfg, "horizon", 1))
-    need_model = (ccfg.error_scale == "model" and horizon == 1) or ccfg.seq_scale == "model"
+    combined = horizon > 1 and getattr(ccfg, "horizon_mode", "combined") == "combined"
+    need_one_step = horizon == 1 or combined
+    need_model = (ccfg.error_scale == "model" and need_one_step) or ccfg.seq_scale == "model"
     err_lvl = dy_lvl = None
     if need_model:
         err_lvl, dy_lvl = error_levels(getattr(model, "meta", {}) or {}, ccfg.channels)
-    if horizon > 1:
+    if not need_one_step:
         error_scale = _horizon_error_scale(model, ccfg)
     elif ccfg.error_scale == "model":
         error_scale = ccfg.error_k * err_lvl
@@ -277,9 +332,19 @@ def scales_from_model(model: Any, ccfg: Any) -> dict:
         seq_scale = float(ccfg.seq_scale)
     if not (error_scale > 0 and seq_scale > 0):
         raise ConfigError("config: credibility.error_scale / seq_scale: must be positive")
-    extra = {}
+    extra: dict = {}
     if horizon > 1 and ccfg.horizon_channels != "same":
         extra["error_channels"] = horizon_error_channels(ccfg.channels, ccfg.horizon_channels)
+    if combined:
+        try:
+            extra["horizon_scale"] = _horizon_error_scale(model, ccfg)
+        except CheckpointError:
+            # An older checkpoint, or one trained on flights too short for H steps: the one-step term
+            # still works, so run on it (Twin logs horizon_term_off) rather than refuse to start.
+            return {**scales_from_model(model, _OneStep(ccfg)), "horizon_missing": True}
+        extra["horizon_window"] = int(ccfg.horizon_window) or int(ccfg.window)
+        if not extra["horizon_scale"] > 0:
+            raise ConfigError("config: credibility.horizon_error_scale: must be positive")
     return {**extra,
         "window": ccfg.window,
         "alpha": ccfg.alpha,
@@ -316,6 +381,8 @@ class CredibilityMeter:
         min_motion: float = 1e-3,
         mode: str = "increment",
         error_channels: tuple[int, ...] | None = None,
+        horizon_scale: float | None = None,
+        horizon_window: int | None = None,
     ) -> None:
         if window < 2:
             raise ValueError("credibility window must be >= 2")
@@ -331,6 +398,13 @@ class CredibilityMeter:
         self.mode = mode
         # positions (after channel selection) the Error term is taken over; None = all, S always uses all
         self.error_channels = None if error_channels is None else np.asarray(error_channels, dtype=int)
+        # combined mode (credibility.horizon_mode): a second Error term from the H-step predictions, its own
+        # rolling mean over horizon_window samples; the Error term of C is the larger of the two, each scaled
+        self.horizon_scale = None if horizon_scale is None else float(horizon_scale)
+        if self.horizon_scale is not None and not self.horizon_scale > 0:
+            raise ValueError("horizon_scale must be positive")
+        self._eh = RollingMean(int(horizon_window or window))
+        self.horizon_missing = False  # from_model: an H-step term was asked for, the model has no level
         self._e = np.zeros(self.window)  # ||y - y_hat|| of the last N samples
         self._num = np.zeros(self.window)  # ||dy - dy_hat|| of the increments (slot of the later sample)
         self._den = np.zeros(self.window)  # ||dy||
@@ -349,8 +423,10 @@ class CredibilityMeter:
         self._n_pairs = 0
         self._prev_y: np.ndarray | None = None
         self._prev_yh: np.ndarray | None = None
+        self._eh.reset()
         self.last: tuple[float, float, float] | None = None
         self.last_ratio: float | None = None
+        self.last_error_h: float | None = None  # combined mode: raw window H-step Error (normalized units)
 
     @property
     def count(self) -> int:
@@ -371,16 +447,22 @@ class CredibilityMeter:
     def update(
         self, y: np.ndarray, y_hat: np.ndarray, y_hat_err: np.ndarray | None = None
     ) -> tuple[float, float, float] | None:
-        """``y_hat_err``: a different prediction of y for the Error term only (credibility.horizon: the
-        H-step one); S always uses ``y_hat``. None = ``y_hat`` for both (the paper)."""
+        """``y_hat_err``: the H-step prediction of y. With ``horizon_scale`` (combined mode) it feeds the
+        second Error term (None = no H-step prediction for this sample yet: that term keeps its last
+        samples); without, it replaces the one-step prediction in the Error term (replace mode). S always
+        uses ``y_hat``. None and no horizon_scale = the paper."""
         y = self._prep(y)
         yh = self._prep(y_hat)
         e_seq = float(np.linalg.norm(y - yh))
-        if y_hat_err is None and self.error_channels is None:
-            e = e_seq
-        else:
+        e = e_seq
+        eh = None
+        if y_hat_err is not None or (self.error_channels is not None and self.horizon_scale is None):
             d = y - (yh if y_hat_err is None else self._prep(y_hat_err))
-            e = float(np.linalg.norm(d if self.error_channels is None else d[self.error_channels]))
+            eh = float(np.linalg.norm(d if self.error_channels is None else d[self.error_channels]))
+        if self.horizon_scale is None:
+            e = e if eh is None else eh
+        elif eh is not None:
+            self._eh.push(eh)
         slot = self._i
         # the slot's old content leaves the window (only once the ring is full)
         if self._count >= self.window:
@@ -429,11 +511,41 @@ class CredibilityMeter:
         err = max(0.0, self._sum_e) / self._count
         ratio = max(0.0, self._sum_num) / max(self._sum_den, self._n_pairs * self.min_motion, 1e-12)
         s = seq_from_ratio(ratio, self.seq_scale)
-        c = credibility(err, s, self.alpha, self.error_scale)
+        if self.horizon_scale is not None and self._eh.count:
+            self.last_error_h = self._eh.mean
+            c = credibility(combined_error(err, self.error_scale, self.last_error_h, self.horizon_scale),
+                            s, self.alpha)
+        else:
+            c = credibility(err, s, self.alpha, self.error_scale)
         self.last_ratio = ratio
         self.last = (c, err, s)
         return self.last
 
+    def sample_errors(self, y: np.ndarray, y_hat: np.ndarray, y_hat_h: np.ndarray | None = None
+                      ) -> tuple[float, float | None]:
+        """This meter's per-sample error norms (normalized units): ||y - y_hat|| over its channels and,
+        when given, the H-step one over its error channels - what the Error term(s) average."""
+        y = self._prep(y)
+        e1 = float(np.linalg.norm(y - self._prep(y_hat)))
+        if y_hat_h is None:
+            return e1, None
+        d = y - self._prep(y_hat_h)
+        return e1, float(np.linalg.norm(d if self.error_channels is None else d[self.error_channels]))
+
+    def error_term(self, e1: float, eh: float | None) -> float:
+        """The scaled Error term C uses, for (mean) one-step and H-step errors: combined mode the max of
+        the two scaled terms, replace mode the H-step one, otherwise the one-step one."""
+        if self.horizon_scale is not None:
+            return e1 / self.error_scale if eh is None else combined_error(e1, self.error_scale, eh,
+                                                                          self.horizon_scale)
+        if eh is not None:  # replace mode
+            return eh / self.error_scale
+        return e1 / self.error_scale
+
     @classmethod
     def from_model(cls, model: Any, ccfg: Any) -> CredibilityMeter:
-        return cls(**scales_from_model(model, ccfg))
+        sc = scales_from_model(model, ccfg)
+        missing = sc.pop("horizon_missing", False)
+        m = cls(**sc)
+        m.horizon_missing = missing
+        return m

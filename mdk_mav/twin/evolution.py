@@ -8,7 +8,11 @@ When C(t) < gamma (and the cooldown has passed) a COPY of the twin is fine-tuned
   fine-tune against the weights the twin had at the trigger: applied after every Adam step against the
   previous iterate it would only rescale the learning rate by lambda.
 - rollback guard (ours, not the paper's): the newest ``holdout_fraction`` of the window is held out; the
-  smoothed weights are kept only if they lower the one-step MSE on that slice and are all finite.
+  smoothed weights are kept only if they are all finite, lower the one-step MSE on that slice by at least
+  ``min_gain`` (a fraction), and - when the credibility has an H-step term - do not raise the H-step
+  error on the held-out targets (``guard_horizon``). A fine-tune on one-step MSE can trade the twin's
+  multi-step accuracy for a better next sample; the credibility's H-step term would then fall, trigger
+  again, and the twin would spiral away from nominal flight (measured: docs/CREDIBILITY.md).
 
 The fine-tune runs the copy in eval mode (dropout off): on 80 samples dropout noise only hurts, and it
 keeps a replay deterministic. ``Evolver`` runs it inline or in one worker thread; the caller keeps
@@ -87,6 +91,8 @@ class FinetuneResult:
     train_first: float
     train_last: float
     duration_s: float
+    h_before: float = float("nan")  # guard_horizon: held-out mean H-step error of the old weights
+    h_after: float = float("nan")  # ... of the new ones
 
     @property
     def accepted(self) -> bool:
@@ -103,11 +109,35 @@ def finetune(
     holdout_fraction: float,
     c: float = float("nan"),
     t: float = float("nan"),
+    min_gain: float = 0.0,
+    horizon: int = 1,
+    horizon_channels: tuple[int, ...] | None = None,
+    objective: str = "mse",
 ) -> FinetuneResult:
-    """Fine-tune a deep copy of ``model`` on window X (history context + targets); ``model`` is untouched."""
+    """Fine-tune a deep copy of ``model`` on window X (history context + targets); ``model`` is untouched.
+
+    ``horizon`` > 1: the guard also requires the H-step error over ``horizon_channels`` (state indices,
+    default the pose) on the held-out targets not to grow (``horizon_holdout_error``)."""
     with _one_thread():
         return _finetune(model, X, lr=lr, steps=steps, smoothing=smoothing, holdout_fraction=holdout_fraction,
-                         c=c, t=t)
+                         c=c, t=t, min_gain=min_gain, horizon=horizon, horizon_channels=horizon_channels,
+                         objective=objective)
+
+
+def horizon_holdout_error(model: Any, X: np.ndarray, n_hold: int, horizon: int,
+                          channels: tuple[int, ...] | None = None) -> float:
+    """Mean ||normalize(x) - normalize(x_hat_H)|| over ``channels`` (state indices, default pose) for the
+    last ``n_hold`` rows of X, each predicted by the H-step rollout from H rows earlier (targets whose
+    start lacks a full history are skipped; nan when none is left)."""
+    ch = list(range(4, 10) if channels is None else channels)
+    targets = np.arange(len(X) - n_hold, len(X))
+    starts = targets - horizon
+    ok = starts >= model.history - 1
+    if not ok.any():
+        return float("nan")
+    R = np.asarray(model.rollout(X, starts[ok], horizon), dtype=float)[:, -1]
+    E = np.asarray(model.normalize(X[targets[ok]]), dtype=float) - np.asarray(model.normalize(R), dtype=float)
+    return float(np.mean(np.linalg.norm(E[:, ch], axis=1)))
 
 
 @contextlib.contextmanager
@@ -170,11 +200,17 @@ class Adam:
                 p.addcdiv_(m, denom, value=-self.lr / c1)
 
 
-def _finetune(model, X, *, lr, steps, smoothing, holdout_fraction, c, t) -> FinetuneResult:
+def _finetune(model, X, *, lr, steps, smoothing, holdout_fraction, c, t, min_gain=0.0, horizon=1,
+              horizon_channels=None, objective="mse") -> FinetuneResult:
     import torch
 
     t0 = time.perf_counter()
-    X_train, X_hold = split_window(np.asarray(X, dtype=float), model.history, holdout_fraction)
+    X = np.asarray(X, dtype=float)
+    X_train, X_hold = split_window(X, model.history, holdout_fraction)
+    n_hold = len(X_hold) - model.history
+    h_before = h_after = float("nan")
+    if horizon > 1:
+        h_before = horizon_holdout_error(model, X, n_hold, horizon, horizon_channels)
     new = copy.deepcopy(model)
     new.eval()
     params = [p for p in new.parameters() if p.requires_grad]
@@ -184,12 +220,13 @@ def _finetune(model, X, *, lr, steps, smoothing, holdout_fraction, c, t) -> Fine
     if not params:  # a fixed rule (persistence, constant velocity): nothing to tune
         return FinetuneResult("rolled_back", None, lr, c, t, loss_before, loss_before, float("nan"),
                               float("nan"), time.perf_counter() - t0)
+    obj = new.window_objective(X_train) if objective == "train" else (lambda: new.window_loss(X_train))
     opt = Adam(params, lr=lr)
     first = last = float("nan")
     finite = True
     for i in range(steps):
         opt.zero_grad(set_to_none=True)
-        loss = new.window_loss(X_train)
+        loss = obj()
         if not torch.isfinite(loss):
             finite = False
             break
@@ -213,8 +250,12 @@ def _finetune(model, X, *, lr, steps, smoothing, holdout_fraction, c, t) -> Fine
         finite = np.isfinite(loss_after)
     if not finite:
         outcome = "nonfinite"
-    elif np.isfinite(loss_before) and loss_after < loss_before:
+    elif np.isfinite(loss_before) and loss_after < loss_before * (1.0 - min_gain):
         outcome = "accepted"
+        if np.isfinite(h_before):
+            h_after = horizon_holdout_error(new, X, n_hold, horizon, horizon_channels)
+            if not h_after <= h_before:  # nan counts as worse
+                outcome = "rolled_back"
     else:
         outcome = "rolled_back"
     return FinetuneResult(
@@ -228,6 +269,8 @@ def _finetune(model, X, *, lr, steps, smoothing, holdout_fraction, c, t) -> Fine
         train_first=first,
         train_last=last,
         duration_s=time.perf_counter() - t0,
+        h_before=h_before,
+        h_after=h_after,
     )
 
 
@@ -268,14 +311,19 @@ class Evolver:
     when it is skipped because a fine-tune is still running, so a busy worker costs one count per cooldown.
     """
 
-    def __init__(self, ecfg: Any, counters: dict | None = None, background: bool | None = None) -> None:
+    def __init__(self, ecfg: Any, counters: dict | None = None, background: bool | None = None,
+                 horizon: int = 1, horizon_channels: tuple[int, ...] | None = None) -> None:
         self.cfg = ecfg
+        # the credibility's H-step term, for the rollback guard (1 or guard_horizon off = one-step guard)
+        self.horizon = int(horizon) if getattr(ecfg, "guard_horizon", True) else 1
+        self.horizon_channels = horizon_channels
         self.background = ecfg.background if background is None else background
         self.counters = counters if counters is not None else {}
         for k in ("triggers", "accepted", "rolled_back", "nonfinite", "skipped_busy"):
             self.counters.setdefault(k, 0)
         self.counters.setdefault("last_lr", None)
         self._last_trigger_t: float | None = None
+        self._below_since: float | None = None  # sample time C went below gamma (trigger_after_s)
         self._thread: threading.Thread | None = None
         self._done: FinetuneResult | None = None
         self._error: BaseException | None = None
@@ -286,8 +334,14 @@ class Evolver:
         return self._thread is not None
 
     def due(self, t: float, c: float | None) -> bool:
-        """C < gamma and the cooldown since the last trigger has passed."""
+        """C < gamma for at least ``trigger_after_s`` (0 = at once, the paper) and the cooldown since the
+        last trigger has passed. Called once per scored sample: it also tracks how long C has been low."""
         if c is None or not c < self.cfg.gamma:
+            self._below_since = None
+            return False
+        if self._below_since is None:
+            self._below_since = t
+        if t - self._below_since < getattr(self.cfg, "trigger_after_s", 0.0):
             return False
         return self._last_trigger_t is None or t - self._last_trigger_t >= self.cfg.cooldown_s
 
@@ -307,7 +361,9 @@ class Evolver:
         lr = self.lr_for(c)
         self.counters["last_lr"] = lr
         kw = dict(lr=lr, steps=self.cfg.steps, smoothing=self.cfg.smoothing,
-                  holdout_fraction=self.cfg.holdout_fraction, c=c, t=t)
+                  holdout_fraction=self.cfg.holdout_fraction, c=c, t=t,
+                  min_gain=getattr(self.cfg, "min_gain", 0.0), horizon=self.horizon,
+                  horizon_channels=self.horizon_channels, objective=getattr(self.cfg, "loss", "mse"))
         if sync or not self.background:
             return self._finish(finetune(model, X, **kw))
         # finetune() deep-copies the model in the worker: the live model is only ever read (the runtime
@@ -366,6 +422,8 @@ class Evolver:
             holdout_after=r.loss_after,
             train_first=r.train_first,
             train_last=r.train_last,
+            holdout_h_before=r.h_before,
+            holdout_h_after=r.h_after,
             duration_ms=round(r.duration_s * 1000, 1),
         )
         return r

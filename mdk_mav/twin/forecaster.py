@@ -226,6 +226,11 @@ class Forecaster(nn.Module):
             with torch.inference_mode():
                 return self._step(torch.from_numpy(W[None]))[0].numpy()
         c = self._np_cache()
+        F, u = self._input_np(W, c)
+        return self._decode_q_np(core(F, u, c)[None], W[-1][None], c)[0]
+
+    def _input_np(self, W: np.ndarray, c: dict) -> tuple[np.ndarray, np.ndarray]:
+        """numpy twin of ``_prep`` / ``_u`` for one physical window (history, 10) -> (F, u)."""
         R = W[c["rows"]].copy()
         cur = W[-1]
         if self.relative:
@@ -235,15 +240,24 @@ class Forecaster(nn.Module):
             R[:, 4], R[:, 5] = co * R[:, 4] + si * R[:, 5], -si * R[:, 4] + co * R[:, 5]
         F = (R - c["in_mean"]) / c["in_std"]
         u = (cur[:4] - c["state_mean"][:4]) / c["state_std"][:4]
-        raw = core(F, u, c) * c["q_std"] + c["q_mean"]
+        return F, u
+
+    def _decode_q_np(self, q: np.ndarray, cur: np.ndarray, c: dict) -> np.ndarray:
+        """numpy twin of ``_decode_q`` for B rows: normalized targets q (B, 10), states cur (B, 10)."""
+        raw = q * c["q_std"] + c["q_mean"]
         if not self.relative:
             return raw
-        co, si = np.cos(cur[9]), np.sin(cur[9])
-        raw[4], raw[5] = co * raw[4] - si * raw[5], si * raw[4] + co * raw[5]
+        co, si = np.cos(cur[:, 9]), np.sin(cur[:, 9])
+        raw[:, 4], raw[:, 5] = co * raw[:, 4] - si * raw[:, 5], si * raw[:, 4] + co * raw[:, 5]
         return cur + raw
 
     def _np_cache(self) -> dict:
-        key = tuple((id(t), t._version) for t in list(self.parameters()) + list(self.buffers()))
+        # Walking the module tree for the tensors costs more than the whole numpy forward pass; the list
+        # is taken once (parameters are only ever updated in place: optimizer steps, copy_, load_state_dict).
+        tensors = self.__dict__.get("_np_tensors")
+        if tensors is None:
+            tensors = self._np_tensors = list(self.parameters()) + list(self.buffers())
+        key = tuple((id(t), t._version) for t in tensors)
         c = getattr(self, "_np", None)
         if c is None or c["key"] != key:
             c = {name: t.detach().double().numpy().copy() for name, t in self.named_parameters()}
@@ -306,6 +320,26 @@ class Forecaster(nn.Module):
         q = self._predict_q(W)
         return torch.mean((q - self._target(W[:, -1], Xt[ends + 1])) ** 2)
 
+    def window_objective(self, X, steps: int | None = None):
+        """A zero-argument callable: the model's own training loss (``_train_loss``: for MDK the paper's
+        reconstruction + linearity + multi-step prediction losses) on the samples of window X (n, 10).
+
+        The evolution's ``evolution.loss: train``. Inputs and targets are computed once here (they do not
+        depend on the weights); ``steps`` = the multi-step length (default: the model's
+        train.rollout_steps, fewer on a short window), 1 for models without a multi-step loss.
+        """
+        X = _check_X(X)
+        if not self.multistep:
+            steps = 1
+        elif steps is None:
+            steps = int((self.meta.get("train_config") or {}).get("rollout_steps", 1) or 1)
+        steps = max(1, min(int(steps), len(X) - self.history - 2))
+        if len(X) < self.history + steps + 2:
+            raise ValueError(f"window of {len(X)} rows is too short for history {self.history}")
+        cache, ks = _cache(self, [X], steps)
+        batch = _batch(cache, torch.from_numpy(ks), steps)
+        return lambda: self._train_loss(batch)[0]
+
     # ------------------------------------------------------------------ fitting
     def fit_normalization(self, segments: list[np.ndarray]) -> None:
         """z-scores of states, windows and targets from training segments (windows subsampled)."""
@@ -338,10 +372,13 @@ class Forecaster(nn.Module):
         return train_gradient(self, train, val, tcfg, progress)
 
     def fit(self, train_segments, val_segments=None, tcfg: TrainConfig | None = None, progress: bool = True,
-            rate_hz: float | None = None) -> dict:
+            rate_hz: float | None = None, level_horizons=None) -> dict:
         """Fit normalization and parameters; returns metrics (also stored in ``meta``).
 
         Without ``val_segments`` the last ``tcfg.val_fraction`` of each training segment is held out.
+        The validation error levels credibility scales by are stored in meta: one-step, and H-step for
+        each H in ``level_horizons`` (default credibility.DEFAULT_LEVEL_HORIZONS, the default
+        credibility.horizon).
         """
         tcfg = tcfg or TrainConfig()
         seed_everything(tcfg.seed, tcfg.threads)
@@ -373,6 +410,14 @@ class Forecaster(nn.Module):
         })
         if rate_hz is not None:
             self.meta["rate_hz"] = float(rate_hz)
+        from mdk_mav.twin import credibility  # credibility's scales come from here; it imports no model code
+
+        for H in sorted({int(h) for h in (credibility.DEFAULT_LEVEL_HORIZONS if level_horizons is None
+                                          else level_horizons) if int(h) > 1}):
+            try:
+                credibility.store_horizon_level(self, val if val else train, H)
+            except ValueError:  # every segment shorter than history + H: the twin then runs one-step only
+                logger.warning("no_horizon_level", horizon=H, reason="segments shorter than history + H")
         return metrics
 
     # ------------------------------------------------------------------ metrics

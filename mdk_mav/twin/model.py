@@ -204,16 +204,28 @@ class MDK(Forecaster):
 
     def _core_np(self, F, u, c):
         """numpy float64 twin of ``_core`` for one sample (Forecaster.predict_one); eval mode (no dropout)."""
+        zs = [z[None] for z in self._encode_np(F, c)]
+        zs, q = self._advance_decode_np(zs, u[None], c)
+        return q[0]
+
+    # numpy pieces shared by predict_one and the streaming rollout (mdk_mav.twin.rollout)
+    def _encode_np(self, F, c) -> list[np.ndarray]:
+        """Normalized input F (len(lags), 10) -> per-layer latent z_i (latent,)."""
         zs = []
         for i, layer in enumerate(self.layers):
             p = f"layers.{i}."
             h = F[layer.rows].reshape(-1)
             for j in (0, 3):
                 h = np.maximum(c[f"{p}encoder.net.{j}.weight"] @ h + c[f"{p}encoder.net.{j}.bias"], 0.0)
-            z = c[f"{p}encoder.net.6.weight"] @ h + c[f"{p}encoder.net.6.bias"]
-            zs.append(c[f"{p}Kx.weight"] @ z + c[f"{p}Ku.weight"] @ u)
+            zs.append(c[f"{p}encoder.net.6.weight"] @ h + c[f"{p}encoder.net.6.bias"])
+        return zs
+
+    def _advance_decode_np(self, zs, u, c) -> tuple[list[np.ndarray], np.ndarray]:
+        """One Koopman step of B latent states at once: z_i (B, latent), u (B, 4) or (1, 4) normalized
+        -> (the advanced z_i, decoded normalized targets q (B, 10))."""
+        zs = [z @ c[f"layers.{i}.Kx.weight"].T + u @ c[f"layers.{i}.Ku.weight"].T for i, z in enumerate(zs)]
         if self.cfg.fusion == "concat":
-            z = np.concatenate(zs)
+            z = np.concatenate(zs, axis=1)
         else:
             if self.cfg.fusion == "softmax":
                 e = np.exp(c["fusion_logits"] - c["fusion_logits"].max())
@@ -221,8 +233,8 @@ class MDK(Forecaster):
             else:
                 w = c["fusion_w"]
             z = sum(w[i] * zi for i, zi in enumerate(zs))
-        h = np.maximum(c["decoder.0.weight"] @ z + c["decoder.0.bias"], 0.0)
-        return c["decoder.2.weight"] @ h + c["decoder.2.bias"]
+        h = np.maximum(z @ c["decoder.0.weight"].T + c["decoder.0.bias"], 0.0)
+        return zs, h @ c["decoder.2.weight"].T + c["decoder.2.bias"]
 
     # --- multi-step: latent recursion with the recorded motors
     def _rollout_batch(self, Xt: torch.Tensor, s, H: int) -> torch.Tensor:

@@ -11,11 +11,21 @@ Per step k (sample x_k at time t_k):
      when the new weights are accepted);
   4. the current model predicts x_{k+1} from the last ``history`` samples (``y_pred_next``).
 
-With ``credibility.horizon`` H > 1 (opt-in) step 4 also computes the H-step prediction of x_{k+1}: a
-``model.rollout`` from sample k+1-H over the recorded motors x_{k+1-H} .. x_k (everything it uses is in by
-step k; the model is the one current at step k). Step 2 then scores the Error term against it, S against
-the one-step prediction. One rollout per step, O(H) model steps: generic over every Forecaster, at the cost
-of re-running H latent steps a stateful in-flight buffer could share (docs/CREDIBILITY.md has the timing).
+With ``credibility.horizon`` H > 1 step 4 also computes the H-step prediction of x_{k+1}: the rollout from
+sample k+1-H over the recorded motors x_{k+1-H} .. x_k (everything it uses is in by step k). Live it comes
+from the H in-flight latent rollouts of ``StreamingRollout`` (one encoder pass + one batched Koopman step
+per sample; rebuilt with the new weights after a swap), in replay from one batched ``model.rollout`` per
+block. Step 2 scores it as the H-step Error term (docs/CREDIBILITY.md).
+
+Probation (evolution.probation_s, ours): an accepted evolution is swapped in at once, but the old model
+keeps predicting in the shadow for probation_s seconds of sample time; then the one whose Error term
+(one-step and H-step errors over those samples, scaled as in C) is lower stays, and a loser new model is
+reverted (counter ``reverted``). The held-out slice of the fine-tune's own window says whether it fits
+what just happened; the probation whether it still fits what comes next. No trigger during a probation.
+
+Ground gate (credibility.ground_gate, mdk_mav.twin.ground): samples on or near the ground are not scored
+(C None, ``ground`` True) and cannot trigger an evolution; the credibility window starts afresh after them.
+The model keeps predicting through them.
 """
 
 from __future__ import annotations
@@ -28,6 +38,8 @@ import numpy as np
 from mdk_mav import log
 from mdk_mav.twin.credibility import CredibilityMeter, horizon_predictions
 from mdk_mav.twin.evolution import Evolver, FinetuneResult
+from mdk_mav.twin.ground import GroundGate
+from mdk_mav.twin.rollout import StreamingRollout
 
 logger = log.get(__name__)
 
@@ -44,6 +56,45 @@ class StepResult:
     evolved: bool  # a new model was swapped in at this step
     below: bool  # C < gamma
     y_hat_h: np.ndarray | None = None  # credibility.horizon > 1: H-step prediction of this sample, from t-H
+    error_h: float | None = None  # combined mode: raw window H-step Error, normalized units
+    ground: bool = False  # the ground gate held this sample out of scoring
+    reverted: bool = False  # a probation ended here and the evolution was undone (old model back)
+
+
+class _Probation:
+    """A swapped-in evolution on trial against the model it replaced (see module docstring)."""
+
+    def __init__(self, old: Any, until: float) -> None:
+        self.old = old
+        self.until = float(until)
+        self.roll: StreamingRollout | None = None  # live: the old model's in-flight rollouts
+        self.pred: np.ndarray | None = None  # live: the old model's predictions of the next sample
+        self.pred_h: np.ndarray | None = None
+        self.arrays: tuple | None = None  # replay: the old model's batched (Y, base, Yh)
+        self.n = self.nh = 0
+        self.e1_new = self.e1_old = self.eh_new = self.eh_old = 0.0
+
+    def add(self, meter: Any, x, new, new_h, old, old_h) -> None:
+        if new is None or old is None:
+            return
+        both_h = new_h is not None and old_h is not None
+        e1n, ehn = meter.sample_errors(x, new, new_h if both_h else None)
+        e1o, eho = meter.sample_errors(x, old, old_h if both_h else None)
+        self.n += 1
+        self.e1_new += e1n
+        self.e1_old += e1o
+        if both_h:
+            self.nh += 1
+            self.eh_new += ehn
+            self.eh_old += eho
+
+    def scores(self, meter: Any) -> tuple[float, float]:
+        """(new, old) scaled Error terms over the probation samples; (0, 0) with none scored."""
+        if self.n == 0:
+            return 0.0, 0.0
+        hn = self.eh_new / self.nh if self.nh else None
+        ho = self.eh_old / self.nh if self.nh else None
+        return (meter.error_term(self.e1_new / self.n, hn), meter.error_term(self.e1_old / self.n, ho))
 
 
 class _Rows:
@@ -73,14 +124,6 @@ class _Rows:
         return self.buf[end - k : end]
 
 
-def _predict_next_h(model: Any, rows: np.ndarray, H: int) -> np.ndarray:
-    """H-step prediction of the sample after ``rows`` (the last history + H - 1 rows): rollout from the
-    row H - 1 before the last one, over the recorded motors of the last H rows."""
-    # rollout wants the target row to exist; it never reads it (motors up to start + H - 1 only).
-    X = np.vstack([rows, rows[-1:]])
-    return np.asarray(model.rollout(X, [len(rows) - H], H), dtype=float)[0, -1]
-
-
 def _predict_next(model: Any, hist: np.ndarray) -> np.ndarray:
     """Prediction of the sample after ``hist`` (the last ``model.history`` rows)."""
     fast = getattr(model, "predict_one", None)
@@ -101,20 +144,50 @@ class Twin:
         self.window = int(cfg.credibility.window)
         self.gamma = float(cfg.evolution.gamma)
         self.H = int(getattr(cfg.credibility, "horizon", 1))
+        self.combined = self.H > 1 and getattr(cfg.credibility, "horizon_mode", "combined") == "combined"
         self.meter = CredibilityMeter.from_model(model, cfg.credibility)
-        self.counters: dict = {"steps": 0, "rejected": 0, "time_below_s": 0.0, "evolutions_swapped": 0}
-        self.evolver = Evolver(cfg.evolution, self.counters) if cfg.evolution.enabled else None
-        self._rows = _Rows(max(self.window + self.h, self.h + self.H - 1))
+        if self.meter.horizon_missing:
+            logger.warning("horizon_term_off", horizon=self.H,
+                           reason="the model's meta has no H-step validation level (older checkpoint?); "
+                                  "credibility runs on the one-step term. Retrain, or set "
+                                  "credibility.horizon_error_scale to a number")
+            self.H, self.combined = 1, False
+        self.gate = GroundGate.from_config(cfg.credibility)
+        self._roll = StreamingRollout(model, self.H) if self.H > 1 else None
+        self.counters: dict = {"steps": 0, "rejected": 0, "time_below_s": 0.0, "evolutions_swapped": 0,
+                               "reverted": 0, "kept": 0}
+        self.evolver = None
+        if cfg.evolution.enabled:
+            self.evolver = Evolver(cfg.evolution, self.counters, horizon=self.H,
+                                   horizon_channels=self._guard_channels(cfg.credibility))
+        self._rows = _Rows(max(self.window + self.h, self.h + self.H))
+        self.probation_s = float(getattr(cfg.evolution, "probation_s", 0.0))
+        self._prob: _Probation | None = None
+        self._pending_old: Any = None  # the model an accepted evolution just replaced (probation to start)
         self.reset()
+
+    def _guard_channels(self, ccfg) -> tuple[int, ...]:
+        """State indices of the credibility's H-step term (for the evolution's rollback guard)."""
+        from mdk_mav.twin.credibility import POSITION_CHANNELS, channel_indices
+
+        return POSITION_CHANNELS if ccfg.horizon_channels == "position" else channel_indices(ccfg.channels)
 
     # ------------------------------------------------------------------------------------------ state
     def reset(self) -> None:
-        """After a gap / new segment: empty the history and the credibility window."""
+        """After a gap / new segment: empty the history and the credibility window (a probation is
+        decided on the samples it has)."""
+        if getattr(self, "_prob", None) is not None:
+            self._decide_probation(None, force=True)
+        self._pending_old = None
         self._rows.reset()
         self.meter.reset()
         self._pred: np.ndarray | None = None
         self._pred_h: np.ndarray | None = None
         self._t_prev: float | None = None
+        self._ground = False
+        if self._roll is not None:
+            self._roll.reset()
+        # the gate's ground reference survives: a gap does not move the take-off point
 
     def close(self, timeout: float | None = None) -> None:
         """Wait for a background fine-tune (and swap it in) - for shutdown."""
@@ -123,28 +196,63 @@ class Twin:
 
     def _swap(self, r: FinetuneResult | None) -> bool:
         if r is not None and r.accepted:
+            if self.probation_s > 0:
+                self._pending_old = self.model
             self.model = r.model
             self.counters["evolutions_swapped"] += 1
             return True
         return False
 
+    def _start_probation(self, t: float) -> _Probation | None:
+        if self._pending_old is None:
+            return None
+        self._prob = _Probation(self._pending_old, t + self.probation_s)
+        self._pending_old = None
+        return self._prob
+
+    def _decide_probation(self, t: float | None, force: bool = False) -> bool:
+        """At the end of a probation: keep the new model or revert to the old one. True = reverted."""
+        p = self._prob
+        if p is None or (not force and (t is None or t < p.until)):
+            return False
+        self._prob = None
+        new, old = p.scores(self.meter)
+        revert = p.n > 0 and old < new
+        self.counters["reverted" if revert else "kept"] += 1
+        logger.info("evolution_probation", outcome="reverted" if revert else "kept", samples=p.n,
+                    error_term_new=round(new, 4), error_term_old=round(old, 4))
+        if revert:
+            self.model = p.old
+        return revert
+
     def _window_rows(self) -> np.ndarray:
         return self._rows.last(self.window + self.h)
 
     def _score(self, t: float, x: np.ndarray, y_hat: np.ndarray | None, y_hat_h: np.ndarray | None = None):
-        if self.H == 1:
-            res = self.meter.update(x, y_hat) if y_hat is not None else None
-        else:  # scored once both predictions exist (the H-step one needs H - 1 more samples)
+        """(meter result or None, below gamma, on ground)."""
+        ground = self.gate.update(x)
+        if ground:
+            if not self._ground:
+                self.meter.reset()  # the window after the gate must not join samples across it
+            self._ground = True
+            self._t_prev = t
+            return None, False, True
+        self._ground = False
+        if self.H == 1 or self.combined:  # combined: the H-step term joins once its predictions exist
+            res = self.meter.update(x, y_hat, y_hat_h) if y_hat is not None else None
+        else:  # replace: scored once both predictions exist (the H-step one needs H - 1 more samples)
             res = self.meter.update(x, y_hat, y_hat_h) if y_hat is not None and y_hat_h is not None else None
         below = res is not None and res[0] < self.gamma
         if below and self._t_prev is not None:
             self.counters["time_below_s"] += float(t - self._t_prev)
         self._t_prev = t
-        return res, below
+        return res, below, False
 
     def _maybe_trigger(self, t: float, res, sync: bool) -> tuple[bool, bool]:
         """(triggered, evolved inline)."""
         if self.evolver is None or res is None or not self.meter.full or not self.evolver.due(t, res[0]):
+            return False, False
+        if self._prob is not None or self._pending_old is not None:  # one evolution on trial at a time
             return False, False
         r = self.evolver.trigger(t, res[0], self.model, self._window_rows(), sync=sync)
         return True, self._swap(r)
@@ -162,17 +270,50 @@ class Twin:
             return StepResult(float(t), None, None, None, None, None, False, evolved, False)
         self.counters["steps"] += 1
         y_hat, y_hat_h = self._pred, self._pred_h
-        res, below = self._score(t, x, y_hat, y_hat_h)
+        res, below, ground = self._score(t, x, y_hat, y_hat_h)
+        if self._prob is not None and not ground:
+            self._prob.add(self.meter, x, y_hat, y_hat_h, self._prob.pred, self._prob.pred_h)
         self._rows.push(x)
         triggered, ev = self._maybe_trigger(t, res, sync=False)
         evolved = evolved or ev
-        self._pred = _predict_next(self.model, self._rows.last(self.h)) if self._rows.n >= self.h else None
-        if self.H > 1:
-            need = self.h + self.H - 1
-            self._pred_h = (_predict_next_h(self.model, self._rows.last(need), self.H)
-                            if self._rows.n >= need else None)
+        reverted = self._decide_probation(t)
+        self._predict(evolved or reverted)
+        self._predict_probation(t)
         c, e, s = res if res is not None else (None, None, None)
-        return StepResult(float(t), y_hat, self._pred, c, e, s, triggered, evolved, below, y_hat_h)
+        eh = self.meter.last_error_h if res is not None and self.combined else None
+        return StepResult(float(t), y_hat, self._pred, c, e, s, triggered, evolved, below, y_hat_h, eh,
+                          ground, reverted)
+
+    def _predict_probation(self, t: float) -> None:
+        """Live: the old model's predictions of the next sample while a probation runs."""
+        p = self._prob or self._start_probation(t)
+        if p is None:
+            return
+        n = self._rows.n
+        if n < self.h:
+            p.pred = p.pred_h = None
+        elif self.H == 1:
+            p.pred = _predict_next(p.old, self._rows.last(self.h))
+        elif p.roll is None:
+            p.roll = StreamingRollout(p.old, self.H)
+            p.pred, p.pred_h = p.roll.rebuild(self._rows.last(min(n, p.roll.need)))
+        else:
+            p.pred, p.pred_h = p.roll.push(self._rows.last(self.h))
+
+    def _predict(self, swapped: bool) -> None:
+        """Predictions of the next sample (one-step, and H-step when H > 1) from the buffered rows."""
+        n = self._rows.n
+        if n < self.h:
+            self._pred = self._pred_h = None
+            return
+        if self._roll is None:
+            self._pred = _predict_next(self.model, self._rows.last(self.h))
+            return
+        if swapped or self._roll.model is not self.model:
+            self._roll.set_model(self.model)  # in-flight latents are the old weights': replay the starts
+            self._pred, self._pred_h = self._roll.rebuild(self._rows.last(min(n, self._roll.need)))
+        else:
+            self._pred, self._pred_h = self._roll.push(self._rows.last(self.h))
 
     # ------------------------------------------------------------------------------------------ replay
     def run_segment(self, t: np.ndarray, X: np.ndarray) -> dict:
@@ -193,8 +334,12 @@ class Twin:
             "triggered": np.zeros(n, dtype=bool),
             "evolved": np.zeros(n, dtype=bool),
         }
+        out["ground"] = np.zeros(n, dtype=bool)
+        out["reverted"] = np.zeros(n, dtype=bool)  # a probation ended here and the old model came back
         if self.H > 1:
             out["y_hat_h"] = np.full((n, 10), np.nan)
+        if self.combined:
+            out["error_h"] = np.full(n, np.nan)
         if self.evolver is not None:
             self._swap(self.evolver.wait())
         self.reset()
@@ -227,15 +372,29 @@ class Twin:
             if Yh is not None and k - a >= h + H - 1:
                 y_hat_h = Yh[k - a]
                 out["y_hat_h"][k] = y_hat_h
-            res, _ = self._score(t[k], X[k], y_hat, y_hat_h)
+            res, _, ground = self._score(t[k], X[k], y_hat, y_hat_h)
+            out["ground"][k] = ground
+            p = self._prob
+            if p is not None and not ground:
+                Yo, base_o, Yho = p.arrays
+                yo = Yo[k - base_o] if k - a >= h else None
+                yo_h = Yho[k - a] if Yho is not None and k - a >= h + H - 1 else None
+                p.add(self.meter, X[k], y_hat, y_hat_h, yo, yo_h)
             self._rows.push(X[k])
             triggered, evolved = self._maybe_trigger(t[k], res, sync=True)
+            if self._decide_probation(t[k]):  # reverted: the old model's predictions again
+                Y, base, Yh = p.arrays
+                out["reverted"][k] = True
             if y_hat is not None:
                 out["y_hat"][k] = y_hat
             if res is not None:
                 out["C"][k], out["error"][k], out["seq"][k] = res
+                if self.combined and self.meter.last_error_h is not None:
+                    out["error_h"][k] = self.meter.last_error_h
             out["triggered"][k] = triggered
             out["evolved"][k] = evolved
+            if evolved and self._start_probation(t[k]) is not None:
+                self._prob.arrays = (Y, base, Yh)  # the old model's predictions, already batched
             if evolved and k + 1 < b:
                 base = k + 1 - h
                 Y = np.asarray(self.model.predict(X[base:b]), dtype=float)

@@ -90,7 +90,10 @@ def train_segments(model: Forecaster, train, val, cfg: Config, rate_hz: float, p
             f"training data too short: the longest segment has {n} samples, "
             f"the {model.kind} model needs more than {model.history + 1}"
         )
-    metrics = model.fit(tr, va, cfg.train, progress=progress, rate_hz=rate_hz)
+    from mdk_mav.twin.credibility import DEFAULT_LEVEL_HORIZONS
+
+    metrics = model.fit(tr, va, cfg.train, progress=progress, rate_hz=rate_hz,
+                        level_horizons=(*DEFAULT_LEVEL_HORIZONS, cfg.credibility.horizon))
     horizon = ft.horizon_samples(ROLLOUT_S, rate_hz)
     eval_on = va if any(len(X) > model.history + 1 for X in va) else tr
     table = compare({model.kind: model, **baselines_like(model, tr)}, eval_on, horizon, ref=model)
