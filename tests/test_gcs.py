@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from mdk_mav.config import GcsConfig
@@ -127,6 +128,15 @@ def test_critical_after_n_failed_evolutions_once():
     out = _run(p, seq)
     assert [(t, s) for t, s, _ in out] == [(2.0, gcs.WARNING), (15.0, gcs.CRITICAL)]
     assert p.failures == 4
+
+
+def test_a_reverted_evolution_counts_as_a_failure():
+    p = AlertPolicy(_cfg(critical_after_failures=2))
+    seq = [(0.0, 0.5, None), (2.0, 0.5, None), (3.0, 0.5, "reverted"), (4.0, 0.5, "reverted")]
+    out = _run(p, seq)
+    assert [(t, s) for t, s, _ in out] == [(2.0, gcs.WARNING), (4.0, gcs.CRITICAL)]
+    with pytest.raises(ValueError):
+        p.update(5.0, 0.5, "kept")
 
 
 def test_recovery_rearms_warning_and_resets_failures():
