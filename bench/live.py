@@ -75,7 +75,8 @@ def step_latencies(cfg, ckpt: Path, samples, busy_mode: bool):
     from mdk_mav.sinks.gcs import TwinMessages
 
     if busy_mode:
-        cfg = cfg.replace("evolution", gamma=1.0, cooldown_s=0.0, enabled=True, background=True)
+        cfg = cfg.replace("evolution", gamma=1.0, cooldown_s=0.0, enabled=True, background=True,
+                          trigger_after_s=0.0, probation_s=0.0)  # fine-tunes back to back
     else:
         cfg = cfg.replace("evolution", enabled=False)
     d = Daemon(cfg, model_path=str(ckpt))
@@ -115,7 +116,7 @@ def rss_daemon(ckpt: Path, tlog: Path, speed: float, workdir: Path) -> dict:
     cfg = workdir / "cfg.yaml"
     # gamma = 1: fine-tunes start at once and keep coming, so the peak is the worst case, not a lucky flight.
     cfg.write_text(f"persist: {{state_dir: {workdir / 'state'}}}\nlog: {{json: always, stats_every_s: 5}}\n"
-                   "evolution: {gamma: 1.0, cooldown_s: 1.0}\n")
+                   "evolution: {gamma: 1.0, cooldown_s: 1.0, trigger_after_s: 0.0, probation_s: 0.0}\n")
     env = dict(os.environ, MAVLINK20="1")
     d = subprocess.Popen([sys.executable, "-m", "mdk_mav", "run", "--config", str(cfg), "--connect",
                           f"udpin:127.0.0.1:{port}", "--model", str(ckpt)], cwd=str(ROOT), env=env,

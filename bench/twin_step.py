@@ -104,7 +104,8 @@ def main() -> int:
     s, m, _, _ = run(base, False)
     print(f"no fine-tune : step p50 {pct(s, 50):.3f} ms  p99 {pct(s, 99):.3f} ms  max {pct(s, 100):.2f} ms | "
           f"model p50 {pct(m, 50):.3f} ms  p99 {pct(m, 99):.3f} ms")
-    bg = Config().replace("evolution", background=True, cooldown_s=0.0)
+    bg = Config().replace("evolution", background=True, cooldown_s=0.0, trigger_after_s=0.0,
+                          probation_s=0.0)  # fine-tunes back to back
     from mdk_mav.twin.evolution import finetune
 
     # The first fine-tune of a process pays torch's one-off optimizer/autograd start-up (~2-3 s): not a

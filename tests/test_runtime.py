@@ -308,3 +308,33 @@ def test_probation_reverts_a_worse_swap_and_keeps_a_better_one(model):
             assert np.allclose(rows[301].y_hat, model.predict(X[:302])[301], rtol=1e-6, atol=1e-9)
         else:
             assert tw.model is cand and not ends
+
+
+def test_background_swap_catches_the_prepared_rollouts_up():
+    """Live, the fine-tune's thread prepares the new model's in-flight rollouts on its trigger window and
+    the loop only pushes the samples that arrived meanwhile: the H-step predictions after the swap are
+    the new model's rollouts, exactly."""
+    from mdk_mav.config import ModelConfig, TrainConfig
+    from mdk_mav.twin.model import MDK
+
+    torch.manual_seed(0)
+    mdk = MDK(ModelConfig(taus=[1, 3], lengths=[2, 3], latent=8, hidden=16, dropout=0.0))
+    mdk.fit([synth_flight(600, seed=s) for s in range(2)], None,
+            TrainConfig(epochs=1, batch_size=64, lr=3e-3, threads=1, rollout_steps=3), progress=False,
+            level_horizons=())
+    H = 5
+    t, X = drifting_flight(900, 300)
+    cfg = cfg_for(background=True, steps=40).replace("credibility", horizon=H, horizon_error_scale=0.3)
+    tw = Twin(mdk, cfg)
+    checked = 0
+    for k in range(len(t)):
+        r = tw.step(t[k], X[k], new_segment=(k == 0))
+        if r.evolved:
+            lag = tw._rows.pushed - tw._trigger_at[1]
+            ref = tw.model.rollout(np.vstack([X[: k + 1], X[k : k + 1]]), [k + 1 - H], H)[0, -1]
+            assert np.allclose(r.y_pred_next, tw.model.predict_one(X[k + 1 - tw.h : k + 1]), rtol=1e-9)
+            assert np.allclose(tw._pred_h, ref, rtol=1e-5, atol=1e-5), lag
+            checked += lag > 0
+        time.sleep(0.001)
+    tw.close(30)
+    assert tw.counters["accepted"] >= 1 and checked >= 1

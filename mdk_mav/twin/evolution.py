@@ -93,6 +93,7 @@ class FinetuneResult:
     duration_s: float
     h_before: float = float("nan")  # guard_horizon: held-out mean H-step error of the old weights
     h_after: float = float("nan")  # ... of the new ones
+    prepared: Any = None  # trigger(prepare=...): what it returned for an accepted model (in the worker)
 
     @property
     def accepted(self) -> bool:
@@ -302,6 +303,12 @@ def _lower_thread_priority(increment: int = 10) -> None:
 # ------------------------------------------------------------------------------------------------ trigger
 
 
+def _prepared(r: FinetuneResult, prepare, X: np.ndarray) -> FinetuneResult:
+    if prepare is not None and r.accepted:
+        r.prepared = prepare(r.model, X)
+    return r
+
+
 class Evolver:
     """Trigger (C < gamma, cooldown in sample time), fine-tune inline or in one worker thread, counters.
 
@@ -349,9 +356,13 @@ class Evolver:
         e = self.cfg
         return adaptive_lr(e.lr0, e.gamma, c, e.eps, e.lr_cap)
 
-    def trigger(self, t: float, c: float, model: Any, X: np.ndarray, sync: bool = False):
+    def trigger(self, t: float, c: float, model: Any, X: np.ndarray, sync: bool = False, prepare=None):
         """Start a fine-tune of ``model`` on window X. Inline (sync or not background): the FinetuneResult;
-        background: None (the result comes from ``poll``); also None when skipped because busy."""
+        background: None (the result comes from ``poll``); also None when skipped because busy.
+
+        ``prepare(new_model, X)``: called on an accepted model where the fine-tune ran (the worker), its
+        return value kept in ``FinetuneResult.prepared`` - work the caller would otherwise do in the loop
+        when it swaps the model in (the twin's in-flight rollouts)."""
         self.counters["triggers"] += 1
         self._last_trigger_t = t
         if self.busy:
@@ -365,7 +376,7 @@ class Evolver:
                   min_gain=getattr(self.cfg, "min_gain", 0.0), horizon=self.horizon,
                   horizon_channels=self.horizon_channels, objective=getattr(self.cfg, "loss", "mse"))
         if sync or not self.background:
-            return self._finish(finetune(model, X, **kw))
+            return self._finish(_prepared(finetune(model, X, **kw), prepare, X))
         # finetune() deep-copies the model in the worker: the live model is only ever read (the runtime
         # swaps references, it never writes weights), so the copy needs no lock and costs the loop nothing.
         Xc = np.array(X, dtype=float, copy=True)
@@ -374,7 +385,7 @@ class Evolver:
         def work() -> None:
             _lower_thread_priority()
             try:
-                self._done = finetune(model, Xc, **kw)
+                self._done = _prepared(finetune(model, Xc, **kw), prepare, Xc)
             except BaseException as e:  # surfaced by poll() in the caller's thread
                 self._error = e
 

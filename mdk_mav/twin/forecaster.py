@@ -257,7 +257,8 @@ class Forecaster(nn.Module):
         tensors = self.__dict__.get("_np_tensors")
         if tensors is None:
             tensors = self._np_tensors = list(self.parameters()) + list(self.buffers())
-        key = tuple((id(t), t._version) for t in tensors)
+        # a copied model has a new list (deepcopy), so its versions are never mistaken for the original's
+        key = (id(tensors), [t._version for t in tensors])
         c = getattr(self, "_np", None)
         if c is None or c["key"] != key:
             c = {name: t.detach().double().numpy().copy() for name, t in self.named_parameters()}

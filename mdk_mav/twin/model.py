@@ -76,6 +76,10 @@ class MDKConfig:
                    dropout=m.dropout, fusion=m.fusion)
 
 
+def _col(b: np.ndarray, one: bool) -> np.ndarray:
+    return b if one else b[:, None]
+
+
 class Encoder(nn.Module):
     def __init__(self, n_in: int, hidden: int, latent: int, dropout: float):
         super().__init__()
@@ -210,14 +214,17 @@ class MDK(Forecaster):
 
     # numpy pieces shared by predict_one and the streaming rollout (mdk_mav.twin.rollout)
     def _encode_np(self, F, c) -> list[np.ndarray]:
-        """Normalized input F (len(lags), 10) -> per-layer latent z_i (latent,)."""
+        """Normalized input F (len(lags), 10), or a batch (B, len(lags), 10) -> per-layer latents z_i
+        (latent,) or (B, latent)."""
         zs = []
+        one = F.ndim == 2
         for i, layer in enumerate(self.layers):
             p = f"layers.{i}."
-            h = F[layer.rows].reshape(-1)
-            for j in (0, 3):
-                h = np.maximum(c[f"{p}encoder.net.{j}.weight"] @ h + c[f"{p}encoder.net.{j}.bias"], 0.0)
-            zs.append(c[f"{p}encoder.net.6.weight"] @ h + c[f"{p}encoder.net.6.bias"])
+            h = F[layer.rows].reshape(-1) if one else F[:, layer.rows].reshape(len(F), -1).T  # (in, B)
+            for j in (0, 3):  # W @ h: a matrix-vector product on the stored layout (h @ W.T is slower)
+                h = np.maximum(c[f"{p}encoder.net.{j}.weight"] @ h + _col(c[f"{p}encoder.net.{j}.bias"], one), 0.0)
+            z = c[f"{p}encoder.net.6.weight"] @ h + _col(c[f"{p}encoder.net.6.bias"], one)
+            zs.append(z if one else z.T)
         return zs
 
     def _advance_decode_np(self, zs, u, c) -> tuple[list[np.ndarray], np.ndarray]:

@@ -70,17 +70,30 @@ class StreamingRollout:
         if len(rows) < self.h:
             raise ValueError(f"rebuild needs at least {self.h} rows, got {len(rows)}")
         self.reset()
+        if self.fast:  # one batched encoder pass for all starts, then the pushes' latent steps
+            m = self.model
+            c = m._np_cache()
+            Ws = [rows[end - self.h : end] for end in range(self.h, len(rows) + 1)]
+            FU = [m._input_np(W, c) for W in Ws]
+            Z = m._encode_np(np.stack([f for f, _ in FU]), c)
+            out = None
+            for j, W in enumerate(Ws):
+                out = self._push_fast(W, ([z[j] for z in Z], FU[j][1]), c)
+            return out
         out = None
         for end in range(self.h, len(rows) + 1):
             out = self.push(rows[end - self.h : end])
         return out
 
     # ------------------------------------------------------------------------------- MDK / Koopman
-    def _push_fast(self, W: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    def _push_fast(self, W: np.ndarray, encoded=None, c=None) -> tuple[np.ndarray, np.ndarray | None]:
         m = self.model
-        c = m._np_cache()
-        F, u = m._input_np(W, c)
-        z_new = m._encode_np(F, c)
+        c = m._np_cache() if c is None else c
+        if encoded is None:
+            F, u = m._input_np(W, c)
+            z_new = m._encode_np(F, c)
+        else:  # rebuild: (latents, motors) computed in one batch
+            z_new, u = encoded
         if self._zs is None or len(self._zs) != len(z_new) or self._zs[0].shape[1] != z_new[0].shape[0]:
             self._zs = [np.zeros((self.H, len(z))) for z in z_new]
         slot = self._n % self.H

@@ -111,8 +111,11 @@ class _Rows:
     def reset(self) -> None:
         self.i = -1
         self.n = 0
+        self.pushed = 0  # rows since the reset
+        self.epoch = getattr(self, "epoch", -1) + 1  # resets so far: tells stale row counts apart
 
     def push(self, x: np.ndarray) -> None:
+        self.pushed += 1
         self.i = (self.i + 1) % self.L
         self.buf[self.i] = x
         self.buf[self.i + self.L] = x
@@ -164,6 +167,8 @@ class Twin:
         self.probation_s = float(getattr(cfg.evolution, "probation_s", 0.0))
         self._prob: _Probation | None = None
         self._pending_old: Any = None  # the model an accepted evolution just replaced (probation to start)
+        self._prepared = None  # (the new model's prepared rollouts, (rows epoch, rows pushed) at trigger)
+        self._trigger_at = (0, 0)
         self.reset()
 
     def _guard_channels(self, ccfg) -> tuple[int, ...]:
@@ -187,6 +192,7 @@ class Twin:
         self._ground = False
         if self._roll is not None:
             self._roll.reset()
+        self._spare_roll: StreamingRollout | None = None
         # the gate's ground reference survives: a gap does not move the take-off point
 
     def close(self, timeout: float | None = None) -> None:
@@ -199,6 +205,7 @@ class Twin:
             if self.probation_s > 0:
                 self._pending_old = self.model
             self.model = r.model
+            self._prepared = (r.prepared, self._trigger_at) if r.prepared is not None else None
             self.counters["evolutions_swapped"] += 1
             return True
         return False
@@ -223,6 +230,7 @@ class Twin:
                     error_term_new=round(new, 4), error_term_old=round(old, 4))
         if revert:
             self.model = p.old
+            self._spare_roll = p.roll  # the old model's in-flight rollouts, in sync (live)
         return revert
 
     def _window_rows(self) -> np.ndarray:
@@ -254,8 +262,16 @@ class Twin:
             return False, False
         if self._prob is not None or self._pending_old is not None:  # one evolution on trial at a time
             return False, False
-        r = self.evolver.trigger(t, res[0], self.model, self._window_rows(), sync=sync)
+        self._trigger_at = (self._rows.epoch, self._rows.pushed)
+        prepare = self._prepare_roll if self._roll is not None else None
+        r = self.evolver.trigger(t, res[0], self.model, self._window_rows(), sync=sync, prepare=prepare)
         return True, self._swap(r)
+
+    def _prepare_roll(self, model: Any, X: np.ndarray):
+        """In the fine-tune's thread: the new model's in-flight rollouts over the trigger window, so the
+        swap only has to push the samples that came in meanwhile (``_predict``)."""
+        roll = StreamingRollout(model, self.H)
+        return roll, roll.rebuild(X[-roll.need :])
 
     # ------------------------------------------------------------------------------------------- live
     def step(self, t: float, x: np.ndarray, new_segment: bool = False) -> StepResult:
@@ -294,14 +310,22 @@ class Twin:
             p.pred = p.pred_h = None
         elif self.H == 1:
             p.pred = _predict_next(p.old, self._rows.last(self.h))
-        elif p.roll is None:
-            p.roll = StreamingRollout(p.old, self.H)
-            p.pred, p.pred_h = p.roll.rebuild(self._rows.last(min(n, p.roll.need)))
         else:
-            p.pred, p.pred_h = p.roll.push(self._rows.last(self.h))
+            if p.roll is None and self._spare_roll is not None and self._spare_roll.model is p.old:
+                p.roll, self._spare_roll = self._spare_roll, None  # in sync through the last sample
+                p.pred, p.pred_h = p.roll.push(self._rows.last(self.h))
+            elif p.roll is None:
+                p.roll = StreamingRollout(p.old, self.H)
+                p.pred, p.pred_h = p.roll.rebuild(self._rows.last(min(n, p.roll.need)))
+            else:
+                p.pred, p.pred_h = p.roll.push(self._rows.last(self.h))
 
     def _predict(self, swapped: bool) -> None:
-        """Predictions of the next sample (one-step, and H-step when H > 1) from the buffered rows."""
+        """Predictions of the next sample (one-step, and H-step when H > 1) from the buffered rows.
+
+        After a model change the in-flight latents are the previous weights': they are kept as the
+        spare (a probation's old model continues on them, a revert takes them back) and the current
+        model's are rebuilt - or taken from the spare when it is the current model's (a revert)."""
         n = self._rows.n
         if n < self.h:
             self._pred = self._pred_h = None
@@ -309,11 +333,32 @@ class Twin:
         if self._roll is None:
             self._pred = _predict_next(self.model, self._rows.last(self.h))
             return
-        if swapped or self._roll.model is not self.model:
-            self._roll.set_model(self.model)  # in-flight latents are the old weights': replay the starts
-            self._pred, self._pred_h = self._roll.rebuild(self._rows.last(min(n, self._roll.need)))
-        else:
+        if self._roll.model is self.model and not swapped:
             self._pred, self._pred_h = self._roll.push(self._rows.last(self.h))
+            return
+        spare = self._spare_roll
+        self._spare_roll = self._roll if self._roll.model is not self.model else None
+        prep, self._prepared = self._prepared, None
+        caught_up = self._catch_up(prep) if prep is not None else None
+        if caught_up is not None:
+            self._roll, (self._pred, self._pred_h) = caught_up
+        elif spare is not None and spare.model is self.model:
+            self._roll = spare
+            self._pred, self._pred_h = self._roll.push(self._rows.last(self.h))
+        else:
+            self._roll = StreamingRollout(self.model, self.H)
+            self._pred, self._pred_h = self._roll.rebuild(self._rows.last(min(n, self._roll.need)))
+
+    def _catch_up(self, prep):
+        """A roll the fine-tune prepared on its trigger window, pushed through the samples that came in
+        since (one push each instead of a full rebuild in the loop); None when it does not apply."""
+        (roll, out), (epoch, n0) = prep
+        m = self._rows.pushed - n0
+        if roll.model is not self.model or epoch != self._rows.epoch or m < 0 or self.h + m > self._rows.n:
+            return None
+        for i in range(m):  # the window ending at the (n0 + i + 1)-th row
+            out = roll.push(self._rows.last(self.h + m - 1 - i)[: self.h])
+        return roll, out
 
     # ------------------------------------------------------------------------------------------ replay
     def run_segment(self, t: np.ndarray, X: np.ndarray) -> dict:
