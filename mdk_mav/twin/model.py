@@ -222,7 +222,8 @@ class MDK(Forecaster):
             p = f"layers.{i}."
             h = F[layer.rows].reshape(-1) if one else F[:, layer.rows].reshape(len(F), -1).T  # (in, B)
             for j in (0, 3):  # W @ h: a matrix-vector product on the stored layout (h @ W.T is slower)
-                h = np.maximum(c[f"{p}encoder.net.{j}.weight"] @ h + _col(c[f"{p}encoder.net.{j}.bias"], one), 0.0)
+                b = _col(c[f"{p}encoder.net.{j}.bias"], one)
+                h = np.maximum(c[f"{p}encoder.net.{j}.weight"] @ h + b, 0.0)
             z = c[f"{p}encoder.net.6.weight"] @ h + _col(c[f"{p}encoder.net.6.bias"], one)
             zs.append(z if one else z.T)
         return zs
