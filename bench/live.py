@@ -1,6 +1,6 @@
 """The live daemon's per-sample cost and memory, against the targets.
 
-    python3 bench/live.py [--model CKPT] [--seconds 40] [--speed 4]
+    python3 bench/live.py [--model CKPT] [--seconds 40] [--speed 4] [--pace 1]
 
 1. Step latency of the daemon's own per-sample path (``Daemon._step``: range guard, Twin.step,
    alert policy, persistence check), on samples assembled from a real tlog by the StateAssembler:
@@ -67,7 +67,7 @@ def samples_of(tlog: Path, rate_hz: float):
     return out
 
 
-def step_latencies(cfg, ckpt: Path, samples, busy_mode: bool):
+def step_latencies(cfg, ckpt: Path, samples, busy_mode: bool, pace: float = 1.0):
     """(ms of steps without a fine-tune running, ms of steps with one running, counters)."""
     from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
@@ -83,7 +83,13 @@ def step_latencies(cfg, ckpt: Path, samples, busy_mode: bool):
     d.msgs = TwinMessages(mavlink2.MAVLink(None), 1)  # alerts are encoded; no link, so nothing is sent
     idle, busy = [], []
     warm = d.twin.h + 5
+    # Paced at the samples' own rate (x speed), as the link delivers them: a loop that never waits would
+    # starve the fine-tune's thread of the GIL, which no real telemetry stream does.
+    tick = time.perf_counter()
     for k, s in enumerate(samples):
+        if k and pace > 0:
+            tick += max(0.0, float(s.t - samples[k - 1].t)) / pace
+            time.sleep(max(0.0, tick - time.perf_counter()))
         running = d.twin.evolver is not None and d.twin.evolver.busy
         a = time.perf_counter()
         d._step(s)
@@ -157,6 +163,8 @@ def main() -> int:
     ap.add_argument("--tlog", help="flight to stream (default: a 40 s synthetic flight from tests/mavgen.py)")
     ap.add_argument("--seconds", type=float, default=40.0)
     ap.add_argument("--speed", type=float, default=4.0)
+    ap.add_argument("--pace", type=float, default=1.0,
+                    help="step-latency part: samples at their own rate x PACE (0 = as fast as possible)")
     a = ap.parse_args()
 
     import mavgen
@@ -179,8 +187,8 @@ def main() -> int:
           f"on an otherwise idle machine)")
     print(f"model: {src}; {len(samples)} samples at {rate:g} Hz from {tlog.name}; torch {torch.__version__}")
 
-    idle0, _, _ = step_latencies(cfg, ckpt, samples, busy_mode=False)
-    idle1, busy1, counters = step_latencies(cfg, ckpt, samples, busy_mode=True)
+    idle0, _, _ = step_latencies(cfg, ckpt, samples, busy_mode=False, pace=a.pace)
+    idle1, busy1, counters = step_latencies(cfg, ckpt, samples, busy_mode=True, pace=a.pace)
     p50, p99 = np.percentile(idle0, [50, 99])
     print(f"step, no fine-tune:        n={len(idle0)} p50={p50:.3f} ms p99={p99:.3f} ms "
           f"max={idle0.max():.3f} ms  -> p99 / target {P99_TARGET_MS} ms = {p99 / P99_TARGET_MS:.2f}")

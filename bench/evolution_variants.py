@@ -1,0 +1,87 @@
+"""Evolution variants on the simulated flights: frozen vs the paper's Algorithm 1 vs the defaults.
+
+    python3 bench/evolution_variants.py [--model PATH] [--tlogs DIR] [--extra TLOG ...] [--only NAME ...]
+
+Per flight (DIR/val_nominal and DIR/fault_*.tlog, plus --extra flights): a replay with inline evolution
+(``Twin.run_segment``, default config with each variant's evolution overrides), the one-step pose RMSE in
+state z-scores (fault flights after the onset of their sidecar, nominal flights whole), triggers,
+accepted, rolled back, reverted by the probation, and the sample time with C < gamma.
+docs/CREDIBILITY.md ("Evolution measured") has the numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+VARIANTS = {
+    "frozen": {"enabled": False},
+    "paper (loss mse, at once, no probation)": {"loss": "mse", "trigger_after_s": 0.0, "probation_s": 0.0},
+    "paper + probation 5 s": {"loss": "mse", "trigger_after_s": 0.0, "probation_s": 5.0},
+    "loss train, at once, no probation": {"loss": "train", "trigger_after_s": 0.0, "probation_s": 0.0},
+    "loss train + probation 5 s": {"loss": "train", "trigger_after_s": 0.0, "probation_s": 5.0},
+    "default": {},
+}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--model")
+    ap.add_argument("--tlogs", default=str(ROOT / "tlogs"))
+    ap.add_argument("--extra", nargs="*", default=[])
+    ap.add_argument("--only", nargs="*", help="variant names (default all)")
+    args = ap.parse_args()
+    import torch
+    from credibility_calibration import onset_of
+
+    from mdk_mav import config, log
+    from mdk_mav.state.assembly import assemble_tlog
+    from mdk_mav.twin import checkpoint
+    from mdk_mav.twin.runtime import Twin
+
+    torch.set_num_threads(1)
+    log.setup("warning")
+    model = checkpoint.load(args.model or checkpoint.default_model_path())
+    inv = 1.0 / model.state_std.numpy()
+    tl = Path(args.tlogs)
+    paths = [tl / "val_nominal.tlog", *sorted(tl.glob("fault_*.tlog")), *map(Path, args.extra)]
+    flights = []
+    for p in paths:
+        side = p.with_suffix(".json")
+        meta = json.loads(side.read_text()) if side.exists() else {}
+        flights.append((p.stem, onset_of(meta), assemble_tlog(p, config.Config().state)))
+    for name, over in VARIANTS.items():
+        if args.only and name not in args.only:
+            continue
+        cfg = config.Config().replace("evolution", background=False, **over)
+        t0 = time.perf_counter()
+        print(f"{name}:")
+        for stem, onset, series in flights:
+            twin = Twin(model, cfg)
+            E, T = [], []
+            for g in series.segments:
+                out = twin.run_segment(g.t, g.X)
+                ok = np.isfinite(out["y_hat"][:, 0])
+                E.append(((g.X - out["y_hat"]) * inv)[ok][:, 4:10])
+                T.append(g.t[ok])
+            E, T = np.concatenate(E), np.concatenate(T)
+            sel = T >= onset if onset is not None else np.ones(len(T), bool)
+            c = twin.counters
+            print(f"  {stem}: pose RMSE {np.sqrt(np.mean(E[sel] ** 2)):.4f}  triggers {c.get('triggers', 0)} "
+                  f"accepted {c.get('accepted', 0)} rolled_back {c.get('rolled_back', 0)} "
+                  f"reverted {c.get('reverted', 0)}  below gamma {c['time_below_s']:.0f} s", flush=True)
+        print(f"  ({time.perf_counter() - t0:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
