@@ -196,6 +196,7 @@ class TwinRun:
     seconds: float
     ground: Any = None  # per sample: held out of scoring by the ground gate
     reverted: Any = None  # per sample: a probation ended here and the evolution was undone
+    error_h: Any = None  # per sample: window H-step error (combined credibility), else None
 
 
 def run_twin(model, cfg, series, progress: bool, desc: str) -> TwinRun:
@@ -223,7 +224,7 @@ def run_twin(model, cfg, series, progress: bool, desc: str) -> TwinRun:
 
     return TwinRun(cat("t"), cat("y_hat"), cat("C"), cat("error"), cat("seq"), cat("triggered"),
                    cat("evolved"), np.concatenate(lat), dict(twin.counters), seconds, cat("ground"),
-                   cat("reverted"))
+                   cat("reverted"), cat("error_h") if all("error_h" in p for p in parts) and parts else None)
 
 
 def run_twins(prep: Prepared, progress: bool) -> tuple[TwinRun, TwinRun]:
@@ -406,7 +407,7 @@ def write_outputs(prep: Prepared, evo: TwinRun, frozen: TwinRun, plot: bool, fra
     t0 = time.perf_counter()
     _, X, _ = prep.series.concat()
     report.write_csv(out / "credibility.csv", evo.t, evo.C, evo.error, evo.seq, evo.triggered, evo.evolved,
-                     evo.y_hat, X)
+                     evo.y_hat, X, error_h=evo.error_h, reverted=evo.reverted, ground=evo.ground)
     timing["csv"] = time.perf_counter() - t0
 
     summary = build_summary(prep, evo, frozen, onset, sidecar, sysid)

@@ -139,7 +139,9 @@ def time_below(t: np.ndarray, C: np.ndarray, gamma: float, dt: float) -> float:
 
 
 def csv_columns() -> list[str]:
-    cols = ["t", "C", "Error", "S", "triggered", "evolved"]
+    # Error_H: the window H-step error (empty with credibility.horizon 1); reverted: a probation undid an
+    # evolution at this sample; ground: the ground gate held the sample out of scoring
+    cols = ["t", "C", "Error", "S", "triggered", "evolved", "Error_H", "reverted", "ground"]
     for name in STATE_FIELDS:
         cols += [f"{name}_pred", f"{name}_true"]
     return cols
@@ -150,18 +152,25 @@ def _num(v: float) -> str:
     return "" if not math.isfinite(v) else repr(float(v))
 
 
-def write_csv(path: str | Path, t, C, error, seq, triggered, evolved, Y_hat, Y) -> Path:
-    """credibility.csv: one row per sample (time, C, Error, S, event flags, predicted and true state)."""
+def write_csv(path: str | Path, t, C, error, seq, triggered, evolved, Y_hat, Y, error_h=None, reverted=None,
+              ground=None) -> Path:
+    """credibility.csv: one row per sample (time, C, Error, S, event flags, H-step error, ground flag,
+    predicted and true state)."""
     path = Path(path)
     Y_hat = np.asarray(Y_hat, dtype=np.float64)
     Y = np.asarray(Y, dtype=np.float64)
+    n = len(t)
+    error_h = np.full(n, np.nan) if error_h is None else np.asarray(error_h, dtype=np.float64)
+    reverted = np.zeros(n, dtype=bool) if reverted is None else np.asarray(reverted, dtype=bool)
+    ground = np.zeros(n, dtype=bool) if ground is None else np.asarray(ground, dtype=bool)
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(csv_columns())
         for k in range(len(t)):
             row = [repr(float(t[k])), _num(C[k]), _num(error[k]), _num(seq[k]),
-                   int(bool(triggered[k])), int(bool(evolved[k]))]
+                   int(bool(triggered[k])), int(bool(evolved[k])), _num(error_h[k]), int(reverted[k]),
+                   int(ground[k])]
             for j in range(Y.shape[1]):
                 row += [_num(Y_hat[k, j]), _num(Y[k, j])]
             w.writerow(row)
@@ -361,7 +370,8 @@ def format_table(summary: dict) -> str:
         "",
         f"samples {summary['samples']} ({summary['duration_s']:.1f} s), scored {summary['scored_samples']}",
         f"gamma {e['gamma']:g}: triggers {e['triggers']}, accepted {e['accepted']}, "
-        f"rolled back {e['rolled_back']}, time below gamma {e['time_below_gamma_s']:.1f} s",
+        f"rolled back {e['rolled_back']}, reverted by probation {e.get('reverted', 0)}, "
+        f"time below gamma {e['time_below_gamma_s']:.1f} s",
     ]
     if fault is not None:
         lines.append("detection latency: " + (f"{lat:.2f} s after the fault onset" if lat is not None
