@@ -12,10 +12,11 @@ configured credibility settings; for nominal flights the fraction of samples wit
 flights the detection latency (first C < gamma at or after the onset) and the time below gamma before the
 onset (false alarms). ``--sweep`` prints the same figures over a grid of error_k / seq_k.
 
-``--horizon H ...`` (credibility.horizon, opt-in): the Error term from the H-step rollout prediction made at
-t-H, scaled by horizon_error_k * the model's H-step level on DIR/val_nominal.tlog (computed here with
-``credibility.horizon_error_level`` unless the model's meta has it); ``--sweep`` then sweeps
-horizon_error_k. ``--extra`` adds flights outside DIR (a sidecar next to them is optional).
+``--horizon H ...``: the raw-series analysis of one Error term alone - H = 1 the paper's one-step term,
+H > 1 the H-step term by itself (``horizon_mode: replace``), scaled by horizon_error_k * the model's
+H-step level on DIR/val_nominal.tlog (computed here with ``credibility.horizon_error_level`` unless the
+model's meta has it); ``--sweep`` then sweeps error_k / horizon_error_k. The combined default is what the
+Twin part above measures. ``--extra`` adds flights outside DIR (a sidecar next to them is optional).
 ``--step-cost`` times ``Twin.step`` (evolution off) per H on val_nominal.
 """
 
