@@ -751,11 +751,15 @@ def markdown(R: dict, A: dict, figs: dict, out_path: Path, argv: list[str]) -> s
       f"{cfg.train.val_fraction:.0%} of the training flight by time), batch {cfg.train.batch_size}, Adam lr "
       f"{cfg.train.lr}, formulation `{cfg.model.formulation}`, MDK taus {cfg.model.taus} lengths "
       f"{cfg.model.lengths}, fusion `{cfg.model.fusion}`.")
-    a(f"- twin: credibility window {w0}, alpha {cfg.credibility.alpha}, "
-      f"channels `{cfg.credibility.channels}`, "
-      f"evolution gamma {g0}, cooldown {cfg.evolution.cooldown_s} s, {cfg.evolution.steps} Adam steps, "
-      f"lr0 {cfg.evolution.lr0}, smoothing {cfg.evolution.smoothing}, rollback guard on the newest "
-      f"{cfg.evolution.holdout_fraction:.0%} of the window; evolution inline (synchronous, deterministic).")
+    cc, ec = cfg.credibility, cfg.evolution
+    hterm = (f"one-step + {cc.horizon}-step ({cc.horizon_channels}, {cc.horizon_mode}, horizon_error_k "
+             f"{cc.horizon_error_k}, horizon_window {cc.horizon_window})" if cc.horizon > 1 else "one-step")
+    a(f"- twin: credibility window {w0}, alpha {cc.alpha}, channels `{cc.channels}`, Error term {hterm}, "
+      f"ground gate {'on' if cc.ground_gate else 'off'}; evolution gamma {g0}, trigger after "
+      f"{ec.trigger_after_s} s below, cooldown {ec.cooldown_s} s, {ec.steps} Adam steps on the "
+      f"`{ec.loss}` objective, lr0 {ec.lr0}, smoothing {ec.smoothing}, rollback guard on the newest "
+      f"{ec.holdout_fraction:.0%} of the window, probation {ec.probation_s} s; evolution inline "
+      "(synchronous, deterministic). docs/CREDIBILITY.md has each choice.")
     a("")
     a("## Data: not the paper's\n")
     a("The paper uses ~3 h 50 min of a real AscTec Pelican (100 Hz, Vicon + onboard logs, motor degradation "
@@ -933,6 +937,15 @@ def markdown(R: dict, A: dict, figs: dict, out_path: Path, argv: list[str]) -> s
       f"{nom[0]['frac_ge_gamma']:.3f} ({fmt_ms(*frac, '.3f')}), "
       f"time below gamma {nom[0]['time_below_s']:.1f} s.")
     a("")
+    lv = horizon_levels(R, "mdk")
+    if lv:
+        a("The H-step term of C is scaled by each model's own 15-step validation error (position, stored by "
+          "`fit` on its validation split): " + ", ".join(f"seed {k} {v:.4f}" for k, v in lv.items())
+          + "; the bundled model (20 epochs, levelled on val_nominal) has 0.0472. A twin whose rollout is "
+          "twice as loose gets a scale twice as wide, and a drift as small as the wind's then stays inside "
+          "it: the wind row above is the bench models', docs/CREDIBILITY.md has the bundled model's "
+          "(3.98 s).")
+        a("")
     a(f"![credibility]({rel(figs['cred'])})")
     a("")
 
@@ -957,6 +970,22 @@ def markdown(R: dict, A: dict, figs: dict, out_path: Path, argv: list[str]) -> s
 
 def args_jobs(R) -> int:
     return R["args"].jobs
+
+
+def horizon_levels(R: dict, kind: str) -> dict:
+    """{seed: mean 15-step position validation error} from the trained checkpoints' meta (empty if none)."""
+    import torch
+
+    out = {}
+    for (k, seed), m in sorted(R["trained"].items()):
+        if k != kind:
+            continue
+        try:
+            meta = torch.load(m["path"], map_location="cpu", weights_only=True).get("meta") or {}
+            out[seed] = float(meta["val_horizon_error_level"]["15"]["position"]["mean"])
+        except (OSError, KeyError, TypeError, ValueError, RuntimeError):
+            continue
+    return out
 
 
 def discussion(R: dict, A: dict) -> str:
@@ -1004,10 +1033,11 @@ def discussion(R: dict, A: dict) -> str:
         ", ".join(f"{LABEL[k]} {-gain[k]:+.4f}" for k in trainable),
         f". It helps {', '.join(up) or 'none'}; it does not help {', '.join(down) or 'none'}. ",
         "The gain is largest after the fault onset (post-onset columns of Table 3), where the frozen ",
-        "models drift from the changed dynamics. Our reading of the failures: an accepted fine-tune only ",
-        "has to lower the one-step loss on the newest quarter of the window (~20 samples), and that loss is ",
-        "over all 10 target channels (motor increments included) while credibility and this RMSE look at ",
-        "the pose, so a fine-tune can pass the guard and still predict the next seconds' pose worse.")
+        "models drift from the changed dynamics. On the nominal flight (Table 3, nominal columns) it is ",
+        "close to neutral: a fine-tune fits the newest 60 samples, which later manoeuvres need not ",
+        "resemble; the probation undoes the ones that predict the next seconds worse, and ",
+        "trigger_after_s keeps short nominal dips from starting one (docs/CREDIBILITY.md, 'Evolution ",
+        "measured').")
     if "persistence" in hz and "mdk" in hz:
         m, p = hz["mdk"]["nominal"][0][0], hz["persistence"]["nominal"][0][0]
         mf, pf = hz["mdk"]["faults"][0][0], hz["persistence"]["faults"][0][0]
@@ -1019,8 +1049,8 @@ def discussion(R: dict, A: dict) -> str:
             "motor-to-motion map (L3 over train.rollout_steps latent steps), so after a fault it ",
             "integrates the commands a healthy vehicle would answer with - the faulty rotor's raised PWM ",
             "predicts a roll that the weakened rotor never produces, and the error grows with the horizon. ",
-            "The frozen twin's rollout diverging is the fault signal itself; evolution (one-step loss, as ",
-            "in the paper) does not retrain the rollout.")
+            "The frozen twin's rollout diverging is the fault signal itself - what the credibility's ",
+            "H-step term reads (docs/CREDIBILITY.md).")
     say("The paper's evolution gain (0.5250 -> 0.4225, -20 %) comes from a model trained days before the ",
         "online data (battery, motor fatigue, flight modes changed). Our fault flights are the same vehicle ",
         "and controller with one injected fault, and about half of each flight is nominal, so there is less ",
