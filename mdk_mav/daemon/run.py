@@ -16,6 +16,7 @@ import math
 import os
 import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -144,6 +145,7 @@ class Daemon:
         self.rate_hz = self._rate_hz(model)
         self._make_twin(model)
         self._saved_accepted = 0
+        self._saver = None  # the background checkpoint save, if one runs
 
         self.conn = None
         self.src: LiveSource | None = None
@@ -402,16 +404,36 @@ class Daemon:
         return event
 
     def _maybe_save(self, force: bool = False) -> None:
+        """Save the evolved twin every persist.save_every accepted evolutions, in a thread: serializing and
+        fsyncing a checkpoint takes 7-20 ms, a whole sample period at 50 Hz, and the model object is never
+        written after it is swapped in (evolutions make new ones), so the thread can read it as it is.
+        ``force`` (shutdown) waits for a running save and saves in the caller."""
+        saver = self._saver
+        if saver is not None:
+            if not force and saver.is_alive():
+                return
+            saver.join()
+            self._saver = None
         acc = self.twin.counters.get("accepted", 0)
         new = acc - self._saved_accepted
         if new <= 0 or (not force and new < self.cfg.persist.save_every):
             return
+        model, prev = self.twin.model, self._saved_accepted
+        self._saved_accepted = acc
+        if force:
+            self._save(model, acc, prev)
+            return
+        self._saver = threading.Thread(target=self._save, args=(model, acc, prev), name="mdk-save",
+                                       daemon=True)
+        self._saver.start()
+
+    def _save(self, model, acc: int, prev: int) -> None:
         try:
-            p = self.store.save(self.twin.model, {"evolved_accepted": acc})
+            p = self.store.save(model, {"evolved_accepted": acc})
         except (OSError, MdkError) as e:
             logger.error("checkpoint_save_failed", error=str(e))
+            self._saved_accepted = min(self._saved_accepted, prev)  # try again at the next check
             return
-        self._saved_accepted = acc
         if p is not None:
             self.stats.saves += 1
             logger.info("checkpoint_saved", path=str(p), accepted=acc)

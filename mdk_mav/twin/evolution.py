@@ -25,6 +25,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import os
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -35,6 +36,8 @@ import numpy as np
 from mdk_mav import log
 
 logger = log.get(__name__)
+
+GIL_SWITCH_S = 0.0005  # sys.setswitchinterval once a background fine-tune runs (limit_torch_threads)
 
 
 # ---------------------------------------------------------------------------------------------- pure maths
@@ -287,6 +290,11 @@ def limit_torch_threads() -> int:
 
     if torch.get_num_threads() != 1:
         torch.set_num_threads(1)
+    # The loop thread wakes up for each sample and then has to take the GIL from the fine-tune's thread,
+    # which hands it over only every switch interval (5 ms by default): up to 5 ms added to a step for
+    # every hand-over. 0.5 ms keeps that within budget; the fine-tune slows by a few per cent.
+    if sys.getswitchinterval() > GIL_SWITCH_S:
+        sys.setswitchinterval(GIL_SWITCH_S)
     return torch.get_num_threads()
 
 

@@ -356,6 +356,8 @@ class Twin:
         m = self._rows.pushed - n0
         if roll.model is not self.model or epoch != self._rows.epoch or m < 0 or self.h + m > self._rows.n:
             return None
+        if m >= self.H:  # a slow fine-tune: every in-flight start is newer, a batched rebuild is cheaper
+            return None
         for i in range(m):  # the window ending at the (n0 + i + 1)-th row
             out = roll.push(self._rows.last(self.h + m - 1 - i)[: self.h])
         return roll, out
