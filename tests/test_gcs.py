@@ -25,11 +25,13 @@ def _decode(data: bytes):
 
 def test_named_values_roundtrip_from_vehicle_sysid_and_191():
     tm = TwinMessages(_mav(), sysid=7)
-    msgs = tm.named_values(12345, cred=0.75, err=0.2, seq=0.9, evo=3, lat_ms=0.31)
+    msgs = tm.named_values(12345, cred=0.75, err=0.2, seq=0.9, evo=3, lat_ms=0.31, err_h=0.05)
     wire = b"".join(tm.pack(m) for m in msgs)
     got = _decode(wire)
-    assert [m.get_type() for m in got] == ["NAMED_VALUE_FLOAT"] * 5
-    assert [m.name for m in got] == ["MDK_CRED", "MDK_ERR", "MDK_SEQ", "MDK_EVO", "MDK_LAT"]
+    assert [m.get_type() for m in got] == ["NAMED_VALUE_FLOAT"] * 6
+    assert [m.name for m in got] == ["MDK_CRED", "MDK_ERR", "MDK_SEQ", "MDK_EVO", "MDK_LAT", "MDK_ERRH"]
+    assert math.isclose(got[5].value, 0.05, rel_tol=1e-6)
+    assert len(tm.named_values(0, 0.75, 0.2, 0.9, 3, 0.31)) == 5  # no H-step term: no MDK_ERRH
     assert all(len(m.name) <= 10 for m in got)
     assert all(m.get_srcSystem() == 7 and m.get_srcComponent() == 191 for m in got)
     assert all(m.time_boot_ms == 12345 for m in got)

@@ -317,7 +317,7 @@ def twin_stream(prep: Prepared, run: TwinRun, frames=None):
     evo_count = np.cumsum(run.evolved.astype(int))
     twin = annotate.twin_records(run.t, run.C, run.error, run.seq, evo_count, run.lat_ms,
                                  evolution_events(run), new_seg, messages, policy, prep.cfg.gcs.send_hz,
-                                 clock, mavlink1=annotate.uses_mavlink1_only(frames))
+                                 clock, mavlink1=annotate.uses_mavlink1_only(frames), error_h=run.error_h)
     return annotate.annotated_stream(frames, twin), sysid
 
 

@@ -448,7 +448,7 @@ class Daemon:
         lat = max(self._lat_since_send) if self._lat_since_send else None
         self._lat_since_send = []
         for m in self.msgs.named_values(gcs.boot_ms(self.uptime()), r.C, r.error, r.seq,
-                                        self.twin.counters.get("accepted", 0), lat):
+                                        self.twin.counters.get("accepted", 0), lat, r.error_h):
             self._send(m)
 
     def _check_stale(self, now: float) -> None:

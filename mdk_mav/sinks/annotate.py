@@ -218,7 +218,7 @@ def send_mask(t: np.ndarray, send_hz: float, new_segment: np.ndarray | None = No
 
 def twin_records(t_tlog: np.ndarray, C, error, seq, evo_count, lat_ms, events: Sequence[str | None],
                  new_segment: np.ndarray, messages, policy, send_hz: float, boot_clock,
-                 mavlink1: bool = False) -> list[Record]:
+                 mavlink1: bool = False, error_h=None) -> list[Record]:
     """The twin's frames for one replay, in time order.
 
     ``t_tlog`` (n,) tlog seconds of the grid samples; ``C, error, seq`` (n,) credibility terms (NaN
@@ -226,8 +226,10 @@ def twin_records(t_tlog: np.ndarray, C, error, seq, evo_count, lat_ms, events: S
     evolutions so far; ``lat_ms`` (n,) twin latency per sample; ``events`` (n,) None / "accepted" /
     "rolled_back" / "reverted"; ``new_segment`` (n,) True at the first sample of each segment.
     ``messages`` is a ``sinks.gcs.TwinMessages`` and ``policy`` a ``sinks.gcs.AlertPolicy`` (fresh).
+    ``error_h`` (n,) the window H-step error (MDK_ERRH), or None.
     """
     t_tlog = np.asarray(t_tlog, dtype=np.float64)
+    error_h = np.full(len(t_tlog), np.nan) if error_h is None else np.asarray(error_h, dtype=np.float64)
     out: list[Record] = []
     if len(t_tlog) == 0:
         return out
@@ -245,7 +247,8 @@ def twin_records(t_tlog: np.ndarray, C, error, seq, evo_count, lat_ms, events: S
         if new_segment[k] and k > 0:
             policy.reset_episode()
         if sends[k]:
-            for msg in messages.named_values(boot_clock(tk), C[k], error[k], seq[k], evo_count[k], lat_ms[k]):
+            for msg in messages.named_values(boot_clock(tk), C[k], error[k], seq[k], evo_count[k], lat_ms[k],
+                                             error_h[k]):
                 emit(tk, msg)
         c = float(C[k])
         for sev, text in policy.update(tk, c if math.isfinite(c) else None, events[k]):

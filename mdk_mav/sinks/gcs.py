@@ -32,7 +32,8 @@ ERR = "MDK_ERR"
 SEQ = "MDK_SEQ"
 EVO = "MDK_EVO"
 LAT = "MDK_LAT"
-NAMES = (CRED, ERR, SEQ, EVO, LAT)
+ERRH = "MDK_ERRH"  # the window H-step error (credibility.horizon > 1), sent after the paper's five
+NAMES = (CRED, ERR, SEQ, EVO, LAT, ERRH)
 
 
 def clip_text(text: str, limit: int = STATUSTEXT_LEN) -> bytes:
@@ -60,11 +61,11 @@ class TwinMessages:
         mav.srcSystem = self.sysid
         mav.srcComponent = self.compid
 
-    def named_values(self, time_boot_ms: int, cred, err, seq, evo, lat_ms) -> list:
+    def named_values(self, time_boot_ms: int, cred, err, seq, evo, lat_ms, err_h=None) -> list:
         """One NAMED_VALUE_FLOAT per finite value; an undefined value (window not full yet) is left out
         rather than sent as NaN, which several GCS charts cannot draw."""
         out = []
-        for name, value in zip(NAMES, (cred, err, seq, evo, lat_ms), strict=True):
+        for name, value in zip(NAMES, (cred, err, seq, evo, lat_ms, err_h), strict=True):
             if value is None:
                 continue
             v = float(value)
