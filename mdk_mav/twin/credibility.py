@@ -29,6 +29,7 @@ rollout stays close in nominal flight.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -292,16 +293,6 @@ def _horizon_error_scale(model: Any, ccfg: Any) -> float:
     return float(ccfg.horizon_error_scale)
 
 
-class _OneStep:
-    """A credibility config section seen with horizon 1 (all other keys as they are)."""
-
-    def __init__(self, ccfg: Any) -> None:
-        self._c = ccfg
-
-    def __getattr__(self, name: str):
-        return 1 if name == "horizon" else getattr(self._c, name)
-
-
 def scales_from_model(model: Any, ccfg: Any) -> dict:
     """Everything a CredibilityMeter needs from a model and the credibility config section.
 
@@ -341,7 +332,7 @@ def scales_from_model(model: Any, ccfg: Any) -> dict:
         except CheckpointError:
             # An older checkpoint, or one trained on flights too short for H steps: the one-step term
             # still works, so run on it (Twin logs horizon_term_off) rather than refuse to start.
-            return {**scales_from_model(model, _OneStep(ccfg)), "horizon_missing": True}
+            return {**scales_from_model(model, dataclasses.replace(ccfg, horizon=1)), "horizon_missing": True}
         extra["horizon_window"] = int(ccfg.horizon_window) or int(ccfg.window)
         if not extra["horizon_scale"] > 0:
             raise ConfigError("config: credibility.horizon_error_scale: must be positive")
@@ -451,14 +442,10 @@ class CredibilityMeter:
         second Error term (None = no H-step prediction for this sample yet: that term keeps its last
         samples); without, it replaces the one-step prediction in the Error term (replace mode). S always
         uses ``y_hat``. None and no horizon_scale = the paper."""
-        y = self._prep(y)
-        yh = self._prep(y_hat)
-        e_seq = float(np.linalg.norm(y - yh))
+        if y_hat_err is None and self.horizon_scale is None and self.error_channels is not None:
+            y_hat_err = y_hat  # replace mode without an H-step prediction: the one-step error there
+        y, yh, e_seq, eh = self._norms(y, y_hat, y_hat_err)
         e = e_seq
-        eh = None
-        if y_hat_err is not None or (self.error_channels is not None and self.horizon_scale is None):
-            d = y - (yh if y_hat_err is None else self._prep(y_hat_err))
-            eh = float(np.linalg.norm(d if self.error_channels is None else d[self.error_channels]))
         if self.horizon_scale is None:
             e = e if eh is None else eh
         elif eh is not None:
@@ -513,10 +500,7 @@ class CredibilityMeter:
         s = seq_from_ratio(ratio, self.seq_scale)
         if self.horizon_scale is not None and self._eh.count:
             self.last_error_h = self._eh.mean
-            c = credibility(combined_error(err, self.error_scale, self.last_error_h, self.horizon_scale),
-                            s, self.alpha)
-        else:
-            c = credibility(err, s, self.alpha, self.error_scale)
+        c = credibility(self.error_term(err, self.last_error_h), s, self.alpha)
         self.last_ratio = ratio
         self.last = (c, err, s)
         return self.last
@@ -525,12 +509,17 @@ class CredibilityMeter:
                       ) -> tuple[float, float | None]:
         """This meter's per-sample error norms (normalized units): ||y - y_hat|| over its channels and,
         when given, the H-step one over its error channels - what the Error term(s) average."""
+        return self._norms(y, y_hat, y_hat_h)[2:]
+
+    def _norms(self, y, y_hat, y_hat_h):
+        """(y, y_hat in meter units, ||y - y_hat||, ||y - y_hat_h|| over the error channels or None)."""
         y = self._prep(y)
-        e1 = float(np.linalg.norm(y - self._prep(y_hat)))
+        yh = self._prep(y_hat)
+        e1 = float(np.linalg.norm(y - yh))
         if y_hat_h is None:
-            return e1, None
+            return y, yh, e1, None
         d = y - self._prep(y_hat_h)
-        return e1, float(np.linalg.norm(d if self.error_channels is None else d[self.error_channels]))
+        return y, yh, e1, float(np.linalg.norm(d if self.error_channels is None else d[self.error_channels]))
 
     def error_term(self, e1: float, eh: float | None) -> float:
         """The scaled Error term C uses, for (mean) one-step and H-step errors: combined mode the max of

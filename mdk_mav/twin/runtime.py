@@ -313,12 +313,15 @@ class Twin:
         else:
             if p.roll is None and self._spare_roll is not None and self._spare_roll.model is p.old:
                 p.roll, self._spare_roll = self._spare_roll, None  # in sync through the last sample
-                p.pred, p.pred_h = p.roll.push(self._rows.last(self.h))
-            elif p.roll is None:
-                p.roll = StreamingRollout(p.old, self.H)
-                p.pred, p.pred_h = p.roll.rebuild(self._rows.last(min(n, p.roll.need)))
-            else:
-                p.pred, p.pred_h = p.roll.push(self._rows.last(self.h))
+            p.roll, (p.pred, p.pred_h) = self._advance(p.roll, p.old)
+
+    def _advance(self, roll: StreamingRollout | None, model: Any):
+        """(roll, its predictions of the next sample): one push when ``roll`` is ``model``'s (in sync
+        through the previous sample), else a new roll rebuilt from the buffered rows."""
+        if roll is not None and roll.model is model:
+            return roll, roll.push(self._rows.last(self.h))
+        roll = StreamingRollout(model, self.H)
+        return roll, roll.rebuild(self._rows.last(min(self._rows.n, roll.need)))
 
     def _predict(self, swapped: bool) -> None:
         """Predictions of the next sample (one-step, and H-step when H > 1) from the buffered rows.
@@ -334,20 +337,16 @@ class Twin:
             self._pred = _predict_next(self.model, self._rows.last(self.h))
             return
         if self._roll.model is self.model and not swapped:
-            self._pred, self._pred_h = self._roll.push(self._rows.last(self.h))
+            self._roll, (self._pred, self._pred_h) = self._advance(self._roll, self.model)
             return
         spare = self._spare_roll
         self._spare_roll = self._roll if self._roll.model is not self.model else None
         prep, self._prepared = self._prepared, None
         caught_up = self._catch_up(prep) if prep is not None else None
-        if caught_up is not None:
-            self._roll, (self._pred, self._pred_h) = caught_up
-        elif spare is not None and spare.model is self.model:
-            self._roll = spare
-            self._pred, self._pred_h = self._roll.push(self._rows.last(self.h))
-        else:
-            self._roll = StreamingRollout(self.model, self.H)
-            self._pred, self._pred_h = self._roll.rebuild(self._rows.last(min(n, self._roll.need)))
+        if caught_up is None:  # a revert takes the spare back; otherwise rebuild
+            caught_up = self._advance(spare if spare is not None and spare.model is self.model else None,
+                                      self.model)
+        self._roll, (self._pred, self._pred_h) = caught_up
 
     def _catch_up(self, prep):
         """A roll the fine-tune prepared on its trigger window, pushed through the samples that came in
