@@ -205,7 +205,7 @@ class Twin:
             if self.probation_s > 0:
                 self._pending_old = self.model
             self.model = r.model
-            self._prepared = (r.prepared, self._trigger_at) if r.prepared is not None else None
+            self._prepared = r.prepared  # ((roll, its predictions), (rows epoch, rows pushed) at trigger)
             self.counters["evolutions_swapped"] += 1
             return True
         return False
@@ -262,8 +262,13 @@ class Twin:
             return False, False
         if self._prob is not None or self._pending_old is not None:  # one evolution on trial at a time
             return False, False
-        self._trigger_at = (self._rows.epoch, self._rows.pushed)
-        prepare = self._prepare_roll if self._roll is not None else None
+        at = (self._rows.epoch, self._rows.pushed)
+        if not self.evolver.busy:  # a trigger skipped while a fine-tune runs must not move the mark
+            self._trigger_at = at
+        prepare = None
+        if self._roll is not None:
+            def prepare(model, X):  # the window's position travels with its result
+                return self._prepare_roll(model, X), at
         r = self.evolver.trigger(t, res[0], self.model, self._window_rows(), sync=sync, prepare=prepare)
         return True, self._swap(r)
 
