@@ -36,6 +36,19 @@ def drifting_flight(n=900, change=400):
     return np.arange(n) * 0.02, np.vstack([a, b])
 
 
+def steps(twin, t, X):
+    """Twin.step over a whole flight (a new segment at the start)."""
+    return [twin.step(t[k], X[k], new_segment=(k == 0)) for k in range(len(t))]
+
+
+def col(rows, name):
+    """One StepResult field over the rows: a float array (None -> NaN), or (n, 10) for vector fields."""
+    vals = [getattr(r, name) for r in rows]
+    if any(isinstance(v, np.ndarray) for v in vals):
+        return np.array([np.full(10, np.nan) if v is None else v for v in vals])
+    return np.array([np.nan if v is None else v for v in vals], dtype=float)
+
+
 def test_step_bookkeeping_and_reset(model):
     twin = Twin(model, cfg_for(enabled=False))
     t, X = drifting_flight(120, 100)
@@ -87,9 +100,8 @@ def test_run_segment_equals_stepping(model):
     out = a.run_segment(t, X)
     assert out["triggered"].sum() >= 2 and out["evolved"].sum() >= 1  # the drift really made it evolve
     b = Twin(model, cfg)
-    rows = [b.step(t[k], X[k], new_segment=(k == 0)) for k in range(len(t))]
-    yh = np.array([r.y_hat if r.y_hat is not None else np.full(10, np.nan) for r in rows])
-    C = np.array([np.nan if r.C is None else r.C for r in rows])
+    rows = steps(b, t, X)
+    yh, C = col(rows, "y_hat"), col(rows, "C")
     assert np.array_equal(out["triggered"], [r.triggered for r in rows])
     assert np.array_equal(out["evolved"], [r.evolved for r in rows])
     assert np.allclose(out["y_hat"], yh, rtol=1e-5, atol=1e-6, equal_nan=True)
@@ -148,12 +160,11 @@ def test_real_mdk_twin_evolves_and_replays_like_stepping(tmp_path):
     cfg = cfg_for(steps=5)
     out = Twin(mdk, cfg).run_segment(t, X)
     stepper = Twin(mdk, cfg)
-    rows = [stepper.step(t[k], X[k], new_segment=(k == 0)) for k in range(len(t))]
+    rows = steps(stepper, t, X)
     assert out["triggered"].sum() >= 1
     assert np.array_equal(out["triggered"], [r.triggered for r in rows])
     assert np.array_equal(out["evolved"], [r.evolved for r in rows])
-    C = np.array([np.nan if r.C is None else r.C for r in rows])
-    assert np.allclose(out["C"], C, rtol=1e-5, atol=1e-6, equal_nan=True)
+    assert np.allclose(out["C"], col(rows, "C"), rtol=1e-5, atol=1e-6, equal_nan=True)
     assert np.isfinite(out["C"][7 + 2 :]).all()
     # horizon credibility through the MDK's latent rollout: batched replay == stepping
     # (live: StreamingRollout's in-flight latents, rebuilt after every swap; replay: batched rollouts)
@@ -161,15 +172,13 @@ def test_real_mdk_twin_evolves_and_replays_like_stepping(tmp_path):
         hcfg = cfg.replace("credibility", horizon=5, horizon_error_scale=0.5, horizon_mode=mode)
         out_h = Twin(mdk, hcfg).run_segment(t, X)
         hstep = Twin(mdk, hcfg)
-        hrows = [hstep.step(t[k], X[k], new_segment=(k == 0)) for k in range(len(t))]
+        hrows = steps(hstep, t, X)
         assert out_h["evolved"].sum() >= 1
         assert np.array_equal(out_h["triggered"], [r.triggered for r in hrows])
         assert np.array_equal(out_h["evolved"], [r.evolved for r in hrows])
-        C_h = np.array([np.nan if r.C is None else r.C for r in hrows])
-        assert np.allclose(out_h["C"], C_h, rtol=1e-5, atol=1e-6, equal_nan=True)
+        assert np.allclose(out_h["C"], col(hrows, "C"), rtol=1e-5, atol=1e-6, equal_nan=True)
         assert np.isfinite(out_h["C"][first:]).all() and np.isnan(out_h["C"][:first]).all()
-        yhh = np.array([r.y_hat_h if r.y_hat_h is not None else np.full(10, np.nan) for r in hrows])
-        assert np.allclose(out_h["y_hat_h"], yhh, rtol=1e-5, atol=1e-6, equal_nan=True)
+        assert np.allclose(out_h["y_hat_h"], col(hrows, "y_hat_h"), rtol=1e-5, atol=1e-6, equal_nan=True)
     # an evolved MDK is still a valid checkpoint
     if stepper.counters["accepted"]:
         p = checkpoint.save(stepper.model, tmp_path / "evolved.pt", stepper.model.meta)
@@ -248,10 +257,8 @@ def test_run_segment_equals_stepping_horizon(model):
     out = a.run_segment(t, X)
     assert out["triggered"].sum() >= 2 and out["evolved"].sum() >= 1
     b = Twin(m, cfg)
-    rows = [b.step(t[k], X[k], new_segment=(k == 0)) for k in range(len(t))]
-    yhh = np.array([r.y_hat_h if r.y_hat_h is not None else np.full(10, np.nan) for r in rows])
-    C = np.array([np.nan if r.C is None else r.C for r in rows])
-    E = np.array([np.nan if r.error is None else r.error for r in rows])
+    rows = steps(b, t, X)
+    yhh, C, E = col(rows, "y_hat_h"), col(rows, "C"), col(rows, "error")
     assert np.array_equal(out["triggered"], [r.triggered for r in rows])
     assert np.array_equal(out["evolved"], [r.evolved for r in rows])
     assert np.allclose(out["y_hat_h"], yhh, rtol=1e-5, atol=1e-6, equal_nan=True)
