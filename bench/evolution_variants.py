@@ -67,9 +67,11 @@ def main() -> int:
         print(f"{name}:")
         for stem, onset, series in flights:
             twin = Twin(model, cfg)
-            E, T = [], []
+            E, T, EH, C = [], [], [], []
             for g in series.segments:
                 out = twin.run_segment(g.t, g.X)
+                EH.append(out.get("error_h", np.full(len(g.t), np.nan)))
+                C.append(out["C"])
                 ok = np.isfinite(out["y_hat"][:, 0])
                 E.append(((g.X - out["y_hat"]) * inv)[ok][:, 4:10])
                 T.append(g.t[ok])
@@ -78,7 +80,9 @@ def main() -> int:
             c = twin.counters
             print(f"  {stem}: pose RMSE {np.sqrt(np.mean(E[sel] ** 2)):.4f}  triggers {c.get('triggers', 0)} "
                   f"accepted {c.get('accepted', 0)} rolled_back {c.get('rolled_back', 0)} "
-                  f"reverted {c.get('reverted', 0)}  below gamma {c['time_below_s']:.0f} s", flush=True)
+                  f"reverted {c.get('reverted', 0)}  below gamma {c['time_below_s']:.0f} s  "
+                  f"min C {np.nanmin(np.concatenate(C)):.3f}  max window 15-step error "
+                  f"{np.nanmax(np.concatenate(EH)):.3f}", flush=True)
         print(f"  ({time.perf_counter() - t0:.0f} s)")
     return 0
 

@@ -81,7 +81,7 @@ def step_latencies(cfg, ckpt: Path, samples, busy_mode: bool, pace: float = 1.0)
         cfg = cfg.replace("evolution", enabled=False)
     d = Daemon(cfg, model_path=str(ckpt))
     d.msgs = TwinMessages(mavlink2.MAVLink(None), 1)  # alerts are encoded; no link, so nothing is sent
-    idle, busy = [], []
+    idle, busy, swaps = [], [], []
     warm = d.twin.h + 5
     # Paced at the samples' own rate (x speed), as the link delivers them: a loop that never waits would
     # starve the fine-tune's thread of the GIL, which no real telemetry stream does.
@@ -96,8 +96,25 @@ def step_latencies(cfg, ckpt: Path, samples, busy_mode: bool, pace: float = 1.0)
         ms = (time.perf_counter() - a) * 1e3
         if k >= warm:
             (busy if running else idle).append(ms)
+            if d._last_r is not None and d._last_r.evolved:
+                swaps.append(ms)
     d.twin.close(timeout=30)
-    return np.array(idle), np.array(busy), dict(d.twin.counters)
+    return np.array(idle), np.array(busy), dict(d.twin.counters) | {"swap_ms": np.array(swaps)}
+
+
+def save_ms(ckpt: Path, work: Path, n: int = 10) -> float:
+    """Median wall time of one atomic evolved-checkpoint save (serialize + fsync + rename + prune)."""
+    from mdk_mav.daemon.persist import CheckpointStore
+    from mdk_mav.twin import checkpoint
+
+    model = checkpoint.load(ckpt)
+    store = CheckpointStore(work / "save-bench", keep=3)
+    ts = []
+    for i in range(n):
+        a = time.perf_counter()
+        store.save(model, {"evolved_accepted": i})
+        ts.append((time.perf_counter() - a) * 1e3)
+    return float(np.median(ts))
 
 
 def vm(pid: int) -> dict:
@@ -201,8 +218,14 @@ def main() -> int:
         print(f"  added by a running fine-tune: max - p99(no fine-tune) = {add:.3f} ms, "
               f"p99 - p99 = {b99 - p99:.3f} ms  -> max added / target {FINETUNE_ADD_TARGET_MS} ms = "
               f"{add / FINETUNE_ADD_TARGET_MS:.2f}")
+        sw = counters["swap_ms"]
+        if len(sw):
+            print(f"  of those, steps that swapped a new model in: n={len(sw)} p50={np.median(sw):.3f} ms "
+                  f"p99={np.percentile(sw, 99):.3f} ms max={sw.max():.3f} ms")
     else:
         print("step, fine-tune running:   no step ran while a fine-tune was running (nothing measured)")
+    print(f"checkpoint save (CheckpointStore.save, in the daemon's save thread): "
+          f"{save_ms(ckpt, work):.1f} ms median")
 
     d = rss_daemon(ckpt, tlog, a.speed, work)
     b = rss_bare_torch()

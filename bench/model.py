@@ -67,6 +67,24 @@ def speed(args) -> None:
     lat = np.array(lat[200:]) / 1e3  # drop warm-up
     print(f"predict_one latency (us): p50 {np.percentile(lat, 50):.0f}  p99 {np.percentile(lat, 99):.0f}  "
           f"max {lat.max():.0f}  (n={len(lat)}, target p99 <= 500)")
+    # the live 15-step term: one push per sample, one rebuild per swapped-in model
+    from mdk_mav.twin.rollout import StreamingRollout
+
+    roll = StreamingRollout(f, cfg.credibility.horizon)
+    push, rebuild = [], []
+    for k in range(H, min(len(X), H + args.n_latency + 200)):
+        t0 = time.perf_counter_ns()
+        roll.push(X[k - H + 1 : k + 1])
+        push.append(time.perf_counter_ns() - t0)
+        if k % 20 == 0 and k >= roll.need:
+            t0 = time.perf_counter_ns()
+            StreamingRollout(f, roll.H).rebuild(X[k + 1 - roll.need : k + 1])
+            rebuild.append(time.perf_counter_ns() - t0)
+    push = np.array(push[200:]) / 1e3
+    rebuild = np.array(rebuild) / 1e3
+    print(f"StreamingRollout (H={roll.H}) push (us): p50 {np.percentile(push, 50):.0f}  "
+          f"p99 {np.percentile(push, 99):.0f}; rebuild (us): p50 {np.percentile(rebuild, 50):.0f}  "
+          f"max {rebuild.max():.0f} (n={len(rebuild)})")
     t0 = time.perf_counter()
     reps = 0
     while time.perf_counter() - t0 < 2.0:
