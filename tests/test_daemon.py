@@ -283,24 +283,15 @@ def test_port_in_use_retries_then_falls_back_and_rejects_bad_samples(tmp_path, s
         g.close()
     stats = [e for e in d.events() if e.get("event") == "stats"][-1]
     assert stats["nonfinite_msgs"] > 0, stats  # NaN/inf fields: dropped by the assembler
-    assert stats["rejected"] > 0, stats  # finite but impossible (1000 km, 10 rad): dropped here
+    assert stats["rejected"] > 0, stats  # finite but impossible (1000 km, 10 rad): dropped by the assembler
     assert stats["steps"] > 300
     cred = g.named()
     assert cred and all(0.0 <= m.value <= 1.0 for _, m in cred)
 
 
 def test_pure_helpers():
-    import numpy as np
+    from mdk_mav.daemon.run import Backoff
 
-    from mdk_mav.daemon.run import Backoff, sample_problem
-
-    ok = np.array([0.5, 0.5, 0.5, 0.5, 1.0, 2.0, -3.0, 0.1, -0.1, 40.0])  # yaw unwrapped: any size
-    assert sample_problem(ok) is None
-    for i, v, why in ((0, np.nan, "non-finite"), (4, np.inf, "non-finite"), (2, 1.7, "motor"),
-                      (5, 2e5, "position"), (8, 3.3, "attitude")):
-        x = ok.copy()
-        x[i] = v
-        assert why in sample_problem(x)
     b = Backoff(1.0, 5.0)
     assert [b.next() for _ in range(5)] == [1.0, 2.0, 4.0, 5.0, 5.0]
     b.reset()

@@ -241,14 +241,3 @@ def test_fault_onset_clock():
     assert fault_onset(sim, 1.7e9) == 1.7e9 + 40.1
     assert fault_onset({"fault": None, "wind": None, "x": {"onset_s": 3.0}}, 100.0) is None
     assert fault_onset({"faults": [{"onset": 1.7e9 + 3}]}, 100.0) == 1.7e9 + 3
-
-
-def test_choose_rate():
-    from mdk_mav.commands.replay import choose_rate
-
-    assert choose_rate(50.0, 20.0, "auto") == (20.0, None)  # the model's grid when the log is fast enough
-    assert choose_rate(50.0, 50.2, "auto") == (50.2, None)
-    rate, warn = choose_rate(4.0, 50.0, "auto")
-    assert rate == 4.0 and "below the model" in warn
-    assert choose_rate(10.0, 20.0, 10.0) == (10.0, None)  # an explicit state.rate_hz is kept
-    assert choose_rate(50.0, None, "auto") == (50.0, None)

@@ -117,36 +117,10 @@ def check_outdir(outdir: Path) -> Path:
     return outdir
 
 
-def model_rate(model) -> float | None:
-    try:
-        r = float((model.meta or {}).get("rate_hz"))
-    except (TypeError, ValueError):
-        return None
-    return r if math.isfinite(r) and r > 0 else None
-
-
-def choose_rate(plan_rate: float | None, trained_rate: float | None,
-                cfg_rate) -> tuple[float | None, str | None]:
-    """Grid rate for the replay and a warning, if any.
-
-    The model predicts one step of its training grid, so with ``rate_hz: auto`` the log is assembled at
-    the model's rate when the log's streams are at least that fast. A slower log stays at its own rate
-    (holding values to fake a faster grid would show the model frozen telemetry) with a warning.
-    An explicit ``state.rate_hz`` is the user's call and is kept.
-    """
-    if cfg_rate != "auto" or trained_rate is None or plan_rate is None:
-        return plan_rate, None
-    if abs(plan_rate - trained_rate) <= 0.01 * trained_rate:
-        return trained_rate, None
-    if plan_rate > trained_rate:
-        return trained_rate, None
-    return plan_rate, (f"log streams run at {plan_rate:g} Hz, below the model's {trained_rate:g} Hz grid: "
-                       "one-step predictions span a longer step than the model was trained for")
-
-
 def prepare(args, cfg, progress: bool) -> Prepared:
     from mdk_mav.sources.tlog import check_file
     from mdk_mav.state.assembly import assemble_tlog, plan_tlog
+    from mdk_mav.state.checks import grid_rate, model_rate
     from mdk_mav.twin import checkpoint
 
     path = check_file(args.tlog)
@@ -163,7 +137,7 @@ def prepare(args, cfg, progress: bool) -> Prepared:
     t0 = time.perf_counter()
     plan = plan_tlog(path, cfg.state)
     warnings: list[str] = []
-    rate, warn = choose_rate(plan.get("rate_hz"), model_rate(model), cfg.state.rate_hz)
+    rate, warn = grid_rate(cfg.state.rate_hz, model_rate(model), plan.get("rate_hz"))
     if warn:
         warnings.append(warn)
     if rate is not None and rate != plan.get("rate_hz"):
@@ -327,6 +301,7 @@ def build_summary(prep: Prepared, evo: TwinRun, frozen: TwinRun, onset: float | 
 
     from mdk_mav import config as config_mod
     from mdk_mav.sinks import report
+    from mdk_mav.state import checks
 
     series = prep.series
     _, X, _ = series.concat()
@@ -352,7 +327,7 @@ def build_summary(prep: Prepared, evo: TwinRun, frozen: TwinRun, onset: float | 
         "rate_hz": float(series.rate_hz),
         "position_source": series.position_source,
         "model": {"path": str(prep.model_path), "kind": getattr(prep.model, "kind", None),
-                  "history": int(prep.model.history), "rate_hz": model_rate(prep.model)},
+                  "history": int(prep.model.history), "rate_hz": checks.model_rate(prep.model)},
         "rmse": {
             "with_evolution": report.rmse_block(evo.y_hat, X, mask, inv),
             "without_evolution": report.rmse_block(frozen.y_hat, X, mask, inv),

@@ -33,6 +33,7 @@ from mdk_mav.daemon.sdnotify import Notifier  # noqa: E402
 from mdk_mav.errors import MdkError  # noqa: E402
 from mdk_mav.sinks import gcs  # noqa: E402
 from mdk_mav.sources.live import LinkError, LiveSource, parse_url  # noqa: E402
+from mdk_mav.state.checks import grid_rate, model_rate  # noqa: E402
 
 logger = log.get("mdk_mav.daemon")
 
@@ -51,23 +52,6 @@ ACK_WAIT_S = 1.0
 
 
 # ------------------------------------------------------------------------------------------ pure helpers
-
-
-def sample_problem(x: np.ndarray) -> str | None:
-    """Why a 10-D state sample is unusable, or None. Limits are physical, not statistical: motors a
-    little outside [0, 1] are PWM calibration, a 100 km position or |roll| > pi is a broken sensor."""
-    x = np.asarray(x, dtype=float)
-    if x.shape != (10,):
-        return f"shape {x.shape}"
-    if not np.all(np.isfinite(x)):
-        return "non-finite"
-    if np.any(x[:4] < -0.5) or np.any(x[:4] > 1.5):
-        return "motor out of range"
-    if np.any(np.abs(x[4:7]) > 1e5):
-        return "position out of range"
-    if abs(x[7]) > math.pi + 1e-3 or abs(x[8]) > math.pi + 1e-3:
-        return "attitude out of range"
-    return None
 
 
 @dataclass
@@ -159,12 +143,9 @@ class Daemon:
     # ---------------------------------------------------------------------------------------- set-up
 
     def _rate_hz(self, model) -> float:
-        if not isinstance(self.cfg.state.rate_hz, str):
-            return float(self.cfg.state.rate_hz)
-        r = (getattr(model, "meta", {}) or {}).get("rate_hz")
-        if r:
-            return float(r)
-        return float(min(self.cfg.link.stream_hz, self.cfg.state.max_rate_hz))
+        rate, _ = grid_rate(self.cfg.state.rate_hz, model_rate(model), None,
+                            fallback=min(self.cfg.link.stream_hz, self.cfg.state.max_rate_hz))
+        return float(rate)
 
     def _make_twin(self, model) -> None:
         from mdk_mav.state.assembly import StateAssembler
@@ -364,11 +345,6 @@ class Daemon:
             self._step(s)
 
     def _step(self, s) -> None:
-        why = sample_problem(s.x)
-        if why is not None:
-            self.stats.rejected += 1
-            logger.debug("sample_rejected", reason=why)
-            return
         t0 = time.perf_counter()
         try:
             r = self.twin.step(s.t, s.x, s.new_segment)
@@ -473,7 +449,7 @@ class Daemon:
         lat = self.stats.lat_ms[-5000:]
         C = self._last_C
         a = self.asm.counters
-        logger.info("stats", link=self.link_state, steps=self.stats.steps, rejected=self.stats.rejected,
+        logger.info("stats", link=self.link_state, steps=self.stats.steps, rejected=a.get("implausible", 0),
                     twin_rejected=c.get("rejected", 0), nonfinite_msgs=a.get("nonfinite", 0),
                     out_of_order_msgs=a.get("out_of_order", 0), segments=a.get("segments", 0),
                     C=None if C is None else round(float(C), 4),

@@ -20,6 +20,9 @@ Choices, in the order a message meets them:
   (time_boot resets): all held values are cleared, the clock offset is re-anchored and a new segment starts.
 * **Gaps**: when nothing has arrived for more than ``gap_s``, held values are cleared, so zero-order hold
   never bridges a gap even when ``max_staleness_s`` is larger than ``gap_s``.
+* **Plausibility**: a grid point whose held values fail :func:`mdk_mav.state.checks.sample_problem`
+  (|roll| > pi, a 100 km position, motors far outside [0, 1]) is not emitted, counted (``implausible``, by
+  reason in ``rejected``) and the next emitted sample starts a new segment; live and offline alike.
 * **Grid**: points at integer multiples of 1/rate_hz. A point g is emitted once a message newer than g has
   arrived (so every message up to g is in), with the latest value of each field at or before g
   (zero-order hold), and only when all three fields are fresh (g - t_field <= ``max_staleness_s``).
@@ -46,6 +49,7 @@ from mdk_mav import log
 from mdk_mav.config import StateConfig
 from mdk_mav.errors import InputError
 from mdk_mav.state import geo
+from mdk_mav.state.checks import sample_problem
 from mdk_mav.state.series import Sample, Segment, StateSeries
 
 logger = log.get(__name__)
@@ -104,7 +108,8 @@ class StateAssembler:
         self._stale = float(cfg.max_staleness_s)
         self._gap = float(cfg.gap_s)
         self.counters = {"nonfinite": 0, "out_of_order": 0, "reboots": 0, "gaps": 0, "segments": 0,
-                         "samples": 0, "used": 0, "no_fix": 0}
+                         "samples": 0, "used": 0, "no_fix": 0, "implausible": 0}
+        self.rejected: dict[str, int] = {}  # implausible grid stretches by reason (state.checks)
         self._origin: tuple[float, float, float, bool] | None = None  # first fix (lat, lon, alt, no_fix)
         self._first_global_t: float | None = None
         self._local_seen = False
@@ -197,6 +202,13 @@ class StateAssembler:
                 break
             if x is None:
                 x = np.array((*motors, *pos, att[0], att[1], self._yaw_u))
+                why = sample_problem(x, len(motors))
+                if why is not None:  # implausible held values: no sample until a field changes
+                    self.counters["implausible"] += 1
+                    self.rejected[why] = self.rejected.get(why, 0) + 1
+                    self._force_new = True
+                    k = math.ceil((T - _EPS) * rate)
+                    break
             new = self._force_new or self._last_k is None or k != self._last_k + 1
             out.append(Sample(g, x, new))
             if new:
@@ -413,6 +425,9 @@ def assemble_tlog(path: str | Path, cfg: StateConfig, progress: bool = False) ->
         segments=[Segment(np.asarray(ts, dtype=float), np.vstack(xs)) for ts, xs in segs],
         rate_hz=plan["rate_hz"], position_source=plan["position_source"], source=str(path), warnings=[])
     series.warnings.extend(_warnings(path, stream, asm))
+    if series.n_samples == 0 and asm.counters["implausible"]:
+        why = ", ".join(f"{k} {v}" for k, v in sorted(asm.rejected.items()))
+        raise InputError(f"{path}: every sample is physically implausible ({why}); nothing to assemble")
     if series.n_samples == 0:
         raise InputError(f"{path}: no time where motors, position and attitude are all fresh "
                          f"(max_staleness_s={cfg.max_staleness_s}); nothing to assemble")
@@ -435,6 +450,10 @@ def _warnings(path: Path, stream, asm: StateAssembler) -> list[str]:
     if c["no_fix"]:
         w.append(f"{path.name}: {c['no_fix']} GLOBAL_POSITION_INT without GPS fix (lat=lon=0): "
                  "x, y held at 0, z from relative_alt")
+    if c["implausible"]:
+        why = ", ".join(f"{k} {v}" for k, v in sorted(asm.rejected.items()))
+        w.append(f"{path.name}: {c['implausible']} implausible stretches of samples dropped ({why}); "
+                 "segments split there")
     if c["reboots"]:
         w.append(f"{path.name}: {c['reboots']} autopilot reboot(s); segments split there")
     return w
