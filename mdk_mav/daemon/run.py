@@ -167,7 +167,7 @@ class Daemon:
         now = time.monotonic()
         self._last_telemetry = None
         self._last_hb_sent = -math.inf
-        self._last_gcs = now
+        self._gcs_schedule = gcs.SendSchedule(self.cfg.gcs.send_hz)
         self._last_stats = now
         self._last_stream_req = -math.inf
         self._ack_deadline = None
@@ -415,9 +415,8 @@ class Daemon:
             logger.info("checkpoint_saved", path=str(p), accepted=acc)
 
     def _send_gcs(self, now: float) -> None:
-        if now - self._last_gcs < 1.0 / self.cfg.gcs.send_hz:
+        if not self._gcs_schedule.due(now):
             return
-        self._last_gcs = now
         r = self._last_r
         if r is None or self.link_state != "up":
             return

@@ -199,20 +199,16 @@ class BootClock:
 
 
 def send_mask(t: np.ndarray, send_hz: float, new_segment: np.ndarray | None = None) -> np.ndarray:
-    """Which grid samples carry NAMED_VALUE_FLOATs at ``send_hz``: the first sample at or after each due
-    time, due times one period apart (so the mean rate is ``send_hz`` even when the grid step does not
-    divide the period - 30.3 Hz samples sent "every >= 0.2 s" would give 4.3 Hz); a microsecond of
-    tolerance for float grids; the schedule restarts at every new segment and after falling behind."""
-    t = np.asarray(t, dtype=np.float64)
-    period = 1.0 / float(send_hz)
+    """Which grid samples carry NAMED_VALUE_FLOATs at ``send_hz`` (:class:`mdk_mav.sinks.gcs.SendSchedule`
+    on the sample clock); the schedule restarts at every new segment."""
+    from mdk_mav.sinks.gcs import SendSchedule
+
+    sched = SendSchedule(send_hz)
     out = np.zeros(len(t), dtype=bool)
-    due = -math.inf
-    for k in range(len(t)):
+    for k, tk in enumerate(np.asarray(t, dtype=np.float64).tolist()):
         if new_segment is not None and new_segment[k]:
-            due = -math.inf
-        if t[k] >= due - 1e-6:
-            out[k] = True
-            due = t[k] + period if (due == -math.inf or due + period <= t[k]) else due + period
+            sched.restart()
+        out[k] = sched.due(tk)
     return out
 
 

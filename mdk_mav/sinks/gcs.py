@@ -49,6 +49,30 @@ def boot_ms(uptime_s: float) -> int:
     return int(max(uptime_s, 0.0) * 1000.0) & 0xFFFFFFFF
 
 
+class SendSchedule:
+    """When the twin's NAMED_VALUE_FLOATs go out at ``send_hz``: the daemon asks on its monotonic clock, a
+    replay's annotated.tlog on the sample clock; one rule for both.
+
+    Due times are one period apart (so the mean rate is ``send_hz`` even when the sample step does not
+    divide the period - 30.3 Hz samples sent "every >= 0.2 s" would give 4.3 Hz), with a microsecond of
+    tolerance for float grids; the schedule restarts after ``restart()`` and after falling a period behind.
+    """
+
+    def __init__(self, send_hz: float) -> None:
+        self.period = 1.0 / float(send_hz)
+        self._due = -math.inf
+
+    def restart(self) -> None:
+        self._due = -math.inf
+
+    def due(self, t: float) -> bool:
+        if t < self._due - 1e-6:
+            return False
+        late = self._due == -math.inf or self._due + self.period <= t
+        self._due = t + self.period if late else self._due + self.period
+        return True
+
+
 class TwinMessages:
     """Builds the twin's MAVLink messages from (sysid, compid); the caller sends them."""
 
