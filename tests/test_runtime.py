@@ -104,6 +104,12 @@ def test_run_segment_equals_stepping(model):
     yh, C = col(rows, "y_hat"), col(rows, "C")
     assert np.array_equal(out["triggered"], [r.triggered for r in rows])
     assert np.array_equal(out["evolved"], [r.evolved for r in rows])
+    assert list(out["event"]) == [r.event for r in rows]
+    # a trigger's event is its outcome (accepted where the new weights came in, else rolled back); the
+    # other events are probations that undid an evolution
+    trig = out["triggered"]
+    assert list(out["event"][trig]) == ["accepted" if ev else "rolled_back" for ev in out["evolved"][trig]]
+    assert list(out["event"][~trig & (out["event"] != None)]) == ["reverted"] * int(out["reverted"].sum())  # noqa: E711
     assert np.allclose(out["y_hat"], yh, rtol=1e-5, atol=1e-6, equal_nan=True)
     assert np.allclose(out["C"], C, rtol=1e-5, atol=1e-6, equal_nan=True)
     for key in ("triggers", "accepted", "rolled_back", "nonfinite"):

@@ -59,6 +59,19 @@ class StepResult:
     error_h: float | None = None  # combined mode: raw window H-step Error, normalized units
     ground: bool = False  # the ground gate held this sample out of scoring
     reverted: bool = False  # a probation ended here and the evolution was undone (old model back)
+    event: str | None = None  # "accepted" | "rolled_back" (non-finite included) | "reverted" | None
+
+
+_EVENTS = ("accepted", "rolled_back", "reverted")
+
+
+def _event(counters: dict, before: tuple) -> str | None:
+    """The evolution outcome recorded since ``before`` (the counters of _EVENTS then); the last wins."""
+    event = None
+    for k, b in zip(_EVENTS, before, strict=True):
+        if counters.get(k, 0) > b:
+            event = k
+    return event
 
 
 class _Probation:
@@ -280,6 +293,7 @@ class Twin:
 
     # ------------------------------------------------------------------------------------------- live
     def step(self, t: float, x: np.ndarray, new_segment: bool = False) -> StepResult:
+        before = tuple(self.counters.get(k, 0) for k in _EVENTS)
         evolved = self._swap(self.evolver.poll()) if self.evolver is not None else False
         x = np.asarray(x, dtype=float).reshape(10)
         if new_segment:
@@ -288,7 +302,8 @@ class Twin:
             # The sample grid is broken here; joining its neighbours would fake a dynamics step.
             self.counters["rejected"] += 1
             self.reset()
-            return StepResult(float(t), None, None, None, None, None, False, evolved, False)
+            return StepResult(float(t), None, None, None, None, None, False, evolved, False,
+                              event=_event(self.counters, before))
         self.counters["steps"] += 1
         y_hat, y_hat_h = self._pred, self._pred_h
         res, below, ground = self._score(t, x, y_hat, y_hat_h)
@@ -303,7 +318,7 @@ class Twin:
         c, e, s = res if res is not None else (None, None, None)
         eh = self.meter.last_error_h if res is not None and self.combined else None
         return StepResult(float(t), y_hat, self._pred, c, e, s, triggered, evolved, below, y_hat_h, eh,
-                          ground, reverted)
+                          ground, reverted, _event(self.counters, before))
 
     def _predict_probation(self, t: float) -> None:
         """Live: the old model's predictions of the next sample while a probation runs."""
@@ -387,6 +402,7 @@ class Twin:
         }
         out["ground"] = np.zeros(n, dtype=bool)
         out["reverted"] = np.zeros(n, dtype=bool)  # a probation ended here and the old model came back
+        out["event"] = np.full(n, None, dtype=object)  # StepResult.event per sample
         if self.H > 1:
             out["y_hat_h"] = np.full((n, 10), np.nan)
         if self.combined:
@@ -417,6 +433,7 @@ class Twin:
         # Yh[k - a]: H-step prediction of X[k] from start k - H (all starts of the block batched in rollout)
         Yh = horizon_predictions(self.model, X[a:b], H) if H > 1 else None
         for k in range(a, b):
+            before = tuple(self.counters.get(e, 0) for e in _EVENTS)
             self.counters["steps"] += 1
             y_hat = Y[k - base] if k - a >= h else None
             y_hat_h = None
@@ -444,6 +461,7 @@ class Twin:
                     out["error_h"][k] = self.meter.last_error_h
             out["triggered"][k] = triggered
             out["evolved"][k] = evolved
+            out["event"][k] = _event(self.counters, before)
             if evolved and self._start_probation(t[k]) is not None:
                 self._prob.arrays = (Y, base, Yh)  # the old model's predictions, already batched
             if evolved and k + 1 < b:
