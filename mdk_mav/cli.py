@@ -50,10 +50,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     debug = getattr(args, "debug", False)
     try:
-        from mdk_mav import config, log
+        from mdk_mav import config, process
 
         cfg = config.load(getattr(args, "config", None))
-        log.setup("debug" if debug else cfg.log.level, cfg.log.json)
+        process.configure("debug" if debug else cfg.log.level, cfg.log.json, live=args.command == "run")
         return int(args._run(args, cfg) or 0)
     except MdkError as e:
         print(f"mdk-mav: error: {e}", file=sys.stderr)

@@ -15,3 +15,11 @@ class InputError(MdkError):
 
 class CheckpointError(MdkError):
     pass
+
+
+class LinkError(MdkError):
+    """The live link cannot be opened, or no autopilot answered in time."""
+
+
+class SimDiverged(MdkError):
+    """The simulated vehicle left any sane envelope (a bad scenario or controller setting)."""

@@ -10,8 +10,8 @@ import mavgen
 import pytest
 from mavgen import free_udp_port
 
-from mdk_mav.errors import InputError, MdkError
-from mdk_mav.sources.live import LinkError, LiveSource, parse_url
+from mdk_mav.errors import InputError, LinkError, MdkError
+from mdk_mav.sources.live import LiveSource, parse_url
 from mdk_mav.sources.tlog import iter_tlog
 
 

@@ -440,7 +440,8 @@ def open_gcs(url: str):
     write and swallow the failure, streaming into the void."""
     import socket
 
-    from mdk_mav.sources.live import LinkError, open_link, parse_url
+    from mdk_mav.errors import LinkError
+    from mdk_mav.sources.live import open_link, parse_url
 
     dev, baud = parse_url(url)
     if baud is None and dev.startswith(("udpout:", "udpbcast:")):

@@ -30,9 +30,9 @@ from pymavlink import mavutil  # noqa: E402
 from mdk_mav import log  # noqa: E402
 from mdk_mav.daemon.persist import CheckpointStore, fingerprint  # noqa: E402
 from mdk_mav.daemon.sdnotify import Notifier  # noqa: E402
-from mdk_mav.errors import MdkError  # noqa: E402
+from mdk_mav.errors import LinkError, MdkError  # noqa: E402
 from mdk_mav.sinks import gcs  # noqa: E402
-from mdk_mav.sources.live import LinkError, LiveSource, parse_url  # noqa: E402
+from mdk_mav.sources.live import LiveSource, parse_url  # noqa: E402
 from mdk_mav.state.checks import grid_rate, model_rate  # noqa: E402
 
 logger = log.get("mdk_mav.daemon")

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mdk_mav import log
-from mdk_mav.errors import MdkError
+from mdk_mav.errors import SimDiverged
 from mdk_mav.sim.faults import Battery, BatterySag, MotorFault, WindGust, terminal_voltage
 from mdk_mav.sim.trajectory import FlightPlan
 
@@ -67,10 +67,6 @@ class Disturbances:
     motor: MotorFault | None = None
     sag: BatterySag | None = None
     wind: WindGust | None = None
-
-
-class SimDiverged(MdkError):
-    pass
 
 
 def fly(plan: FlightPlan, dist: Disturbances, *, seed: int, physics_hz: float = PHYSICS_HZ,

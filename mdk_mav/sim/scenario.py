@@ -14,10 +14,10 @@ from pathlib import Path
 import numpy as np
 
 from mdk_mav import __version__, log
-from mdk_mav.errors import MdkError
+from mdk_mav.errors import MdkError, SimDiverged
 from mdk_mav.sim import frames
 from mdk_mav.sim.faults import SCENARIOS, BatterySag, MotorFault, WindGust
-from mdk_mav.sim.flight import OMEGA_MAX_NOMINAL, PHYSICS_HZ, Disturbances, SimDiverged, fly
+from mdk_mav.sim.flight import OMEGA_MAX_NOMINAL, PHYSICS_HZ, Disturbances, fly
 from mdk_mav.sim.mavwriter import STREAM_HZ, SensorNoise, Timing, write_tlog
 from mdk_mav.sim.trajectory import TRAJECTORY_MODES, FlightPlan, build_plan
 

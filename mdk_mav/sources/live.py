@@ -16,16 +16,12 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from mdk_mav import log
-from mdk_mav.errors import MdkError
+from mdk_mav.errors import LinkError
 from mdk_mav.sources.tlog import is_autopilot_heartbeat
 
 logger = log.get(__name__)
 
 _NET_PREFIXES = ("udpin:", "udpout:", "udp:", "udpbcast:", "tcp:", "tcpin:")
-
-
-class LinkError(MdkError):
-    """The link cannot be opened, or no autopilot answered in time."""
 
 
 def parse_url(url: str) -> tuple[str, int | None]:
