@@ -41,22 +41,10 @@ def fitted(kind, X, **mc):
 
 
 # ----------------------------------------------------------------------------- pure features
-def test_delay_embed_hand_checked():
-    X = np.array([[0.0, 1], [10, 11], [20, 21], [30, 31], [40, 41], [50, 51]])
-    E = ft.delay_embed(X, tau=2, n=3)
-    assert E.shape == (6, 6)
-    assert np.isnan(E[:4]).all()
-    np.testing.assert_array_equal(E[4], [40, 41, 20, 21, 0, 1])
-    np.testing.assert_array_equal(E[5], [50, 51, 30, 31, 10, 11])
-    np.testing.assert_array_equal(ft.delay_embed(X, 1, 1), X)
+def test_embedding_lags_and_history():
     assert ft.history_for([1, 5, 20], [4, 4, 4]) == 61
     assert ft.embed_lags(5, 4) == [0, 5, 10, 15]
-
-
-def test_window_embed_matches_delay_embed():
-    X = np.random.default_rng(1).normal(size=(30, 10))
-    W = torch.from_numpy(X[None, 9:30])  # window ending at sample 29
-    np.testing.assert_allclose(ft.window_embed(W, 5, 4)[0].numpy(), ft.delay_embed(X, 5, 4)[29])
+    assert ft.history_for([1], [1]) == 1
 
 
 def test_heading_frame_hand_checked():
@@ -161,10 +149,10 @@ def test_mdk_structure_and_loss_bookkeeping():
     f = fitted("mdk", X)
     assert f.decoder[0].in_features == 64
     assert float(f.weights().detach().sum()) == pytest.approx(1.0)
-    from mdk_mav.twin.forecaster import _batch, _cache
+    from mdk_mav.twin.fit import batch, cache
 
-    cache, ks = _cache(f, [X])
-    b = _batch(cache, torch.from_numpy(ks[:16]))
+    c, ks = cache(f, [X])
+    b = batch(c, torch.from_numpy(ks[:16]))
     assert b["F0"].shape == (16, len(f.lags), 10) and b["u0"].shape == (16, 4)
     # the cached inputs are exactly what predict computes from raw windows
     W = f._windows(torch.from_numpy(X), ks[:16])

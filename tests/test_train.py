@@ -13,7 +13,7 @@ from mdk_mav.config import Config, ModelConfig, TrainConfig
 from mdk_mav.state.series import Segment
 from mdk_mav.twin import checkpoint
 from mdk_mav.twin.baselines import Persistence
-from mdk_mav.twin.forecaster import split_by_time
+from mdk_mav.twin.fit import split_by_time
 from mdk_mav.twin.train import compare, train_segments
 
 torch.set_num_threads(1)

@@ -28,7 +28,7 @@ def add_arguments(parser) -> None:
 def run(args, cfg) -> int:
     from mdk_mav.errors import InputError
     from mdk_mav.twin import checkpoint
-    from mdk_mav.twin.train import format_report, train_files
+    from mdk_mav.twin.train import format_report, train_files, verdict_lines
 
     changes = {}
     if args.epochs is not None:
@@ -55,6 +55,9 @@ def run(args, cfg) -> int:
     if args.json:
         json.dump({**report, "checkpoint": str(path)}, sys.stdout, indent=2)
         sys.stdout.write("\n")
+        for line in verdict_lines(report):  # stdout is JSON for a program; a person still reads stderr
+            if line.startswith("WARNING"):
+                print(line, file=sys.stderr)
     else:
         print(format_report(report))
         print(f"saved {path}")

@@ -15,7 +15,9 @@ from torch import nn
 
 from mdk_mav.config import ModelConfig
 from mdk_mav.twin import features as ft
+from mdk_mav.twin.fit import slices
 from mdk_mav.twin.forecaster import Forecaster
+from mdk_mav.twin.kernel import LinearKernel
 
 
 class _Fixed(Forecaster):
@@ -140,18 +142,11 @@ class DMDc(Forecaster):
     def _core(self, F, u):
         return self._phi(F) @ self.A.T + u @ self.B.T + self.c
 
-    def _core_np(self, F, u, c):
-        return c["A"] @ F[c["phi_rows"]].reshape(-1) + c["B"] @ u + c["c"]
-
-    def _np_cache(self):
-        c = super()._np_cache()
-        c.setdefault("phi_rows", self.phi_rows.numpy())
-        return c
+    def _numpy_kernel(self) -> LinearKernel:
+        return LinearKernel(self, self.phi_rows.numpy(), self.A, self.B, self.c)
 
     def _fit_params(self, train, val, tcfg, progress):
-        from mdk_mav.twin.forecaster import _slices
-
-        Xs, ends = _slices(train, self.history, extra=1)
+        Xs, ends = slices(train, self.history, extra=1)
         Xt = torch.from_numpy(Xs)
         G = R = None
         with torch.no_grad():

@@ -1,4 +1,4 @@
-"""Pure feature transforms shared by every forecaster: delay embedding, yaw wrapping, heading frame.
+"""Pure feature transforms shared by every forecaster: delay-embedding lags, yaw wrapping, heading frame.
 
 State layout (mdk_mav.STATE_FIELDS): 0..3 motors, 4..6 x y z (NED, m), 7 roll, 8 pitch, 9 yaw (rad).
 
@@ -30,27 +30,6 @@ def history_for(taus: list[int], lengths: list[int]) -> int:
 def embed_lags(tau: int, n: int) -> list[int]:
     """Lags (samples back from the current one) of a delay embedding, newest first: 0, tau, .., (N-1) tau."""
     return [j * tau for j in range(n)]
-
-
-def delay_embed(X: np.ndarray, tau: int, n: int) -> np.ndarray:
-    """Time-delay embedding (paper eq. 1): row k = [x_k, x_{k-tau}, .., x_{k-(N-1)tau}] flattened.
-
-    X (T, d) -> (T, N*d); rows k < (N-1) tau lack their past and are NaN.
-    """
-    X = np.asarray(X, dtype=np.float64)
-    T, d = X.shape
-    out = np.full((T, n * d), np.nan)
-    span = (n - 1) * tau
-    for j, lag in enumerate(embed_lags(tau, n)):
-        out[span:, j * d : (j + 1) * d] = X[span - lag : T - lag]
-    return out
-
-
-def window_embed(W: torch.Tensor, tau: int, n: int) -> torch.Tensor:
-    """The same embedding taken from windows W (B, T, d) whose last row is the current sample -> (B, N*d)."""
-    T = W.shape[1]
-    idx = [T - 1 - lag for lag in embed_lags(tau, n)]
-    return W[:, idx, :].reshape(W.shape[0], -1)
 
 
 def wrap_angle(a):

@@ -58,6 +58,7 @@ from mdk_mav.config import ModelConfig
 from mdk_mav.config import TrainConfig as _TrainConfig
 from mdk_mav.twin import features as ft
 from mdk_mav.twin.forecaster import Forecaster
+from mdk_mav.twin.kernel import LatentKernel, as_numpy, linear_pairs
 
 
 @dataclass
@@ -68,16 +69,11 @@ class MDKConfig:
     hidden: int = 64
     dropout: float = 0.2
     fusion: str = "softmax"  # softmax | free | concat
-    loss_weights: tuple[float, float, float] = (1 / 3, 1 / 3, 1 / 3)
 
     @classmethod
     def from_model_config(cls, m: ModelConfig) -> MDKConfig:
         return cls(taus=list(m.taus), lengths=list(m.lengths), latent=m.latent, hidden=m.hidden,
                    dropout=m.dropout, fusion=m.fusion)
-
-
-def _col(b: np.ndarray, one: bool) -> np.ndarray:
-    return b if one else b[:, None]
 
 
 class Encoder(nn.Module):
@@ -91,6 +87,10 @@ class Encoder(nn.Module):
 
     def forward(self, e: torch.Tensor) -> torch.Tensor:
         return self.net(e)
+
+    def linears(self) -> list[nn.Linear]:
+        """The Linear layers in order (ReLU between them, none after the last; dropout aside)."""
+        return [m for m in self.net if isinstance(m, nn.Linear)]
 
 
 class KoopmanLayer(nn.Module):
@@ -106,9 +106,8 @@ class KoopmanLayer(nn.Module):
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
-        for m in self.encoder.net:
-            if isinstance(m, nn.Linear):
-                m.reset_parameters()
+        for m in self.encoder.linears():
+            m.reset_parameters()
         self.Ku.reset_parameters()
         n = self.Kx.weight.shape[0]
         with torch.no_grad():  # start near the identity: the latent state persists unless driven
@@ -181,7 +180,7 @@ class MDK(Forecaster):
     def _core(self, F: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         return self.decode(self.fuse(self.advance(self.encode(F), u)))
 
-    # --- training: the three paper losses on slices S = samples k-H .. k+1
+    # --- training: the three paper losses on the batch of samples k (fit.batch)
     loss_weights: tuple[float, float, float] = tuple(_TrainConfig().loss_weights)
 
     def _train_loss(self, b: dict) -> tuple[torch.Tensor, dict]:
@@ -206,53 +205,28 @@ class MDK(Forecaster):
         self.loss_weights = tuple(float(a) for a in tcfg.loss_weights)
         return super()._fit_params(train, val, tcfg, progress)
 
-    def _core_np(self, F, u, c):
-        """numpy float64 twin of ``_core`` for one sample (Forecaster.predict_one); eval mode (no dropout)."""
-        zs = [z[None] for z in self._encode_np(F, c)]
-        zs, q = self._advance_decode_np(zs, u[None], c)
-        return q[0]
-
-    # numpy pieces shared by predict_one and the streaming rollout (mdk_mav.twin.rollout)
-    def _encode_np(self, F, c) -> list[np.ndarray]:
-        """Normalized input F (len(lags), 10), or a batch (B, len(lags), 10) -> per-layer latents z_i
-        (latent,) or (B, latent)."""
-        zs = []
-        one = F.ndim == 2
-        for i, layer in enumerate(self.layers):
-            p = f"layers.{i}."
-            h = F[layer.rows].reshape(-1) if one else F[:, layer.rows].reshape(len(F), -1).T  # (in, B)
-            for j in (0, 3):  # W @ h: a matrix-vector product on the stored layout (h @ W.T is slower)
-                b = _col(c[f"{p}encoder.net.{j}.bias"], one)
-                h = np.maximum(c[f"{p}encoder.net.{j}.weight"] @ h + b, 0.0)
-            z = c[f"{p}encoder.net.6.weight"] @ h + _col(c[f"{p}encoder.net.6.bias"], one)
-            zs.append(z if one else z.T)
-        return zs
-
-    def _advance_decode_np(self, zs, u, c) -> tuple[list[np.ndarray], np.ndarray]:
-        """One Koopman step of B latent states at once: z_i (B, latent), u (B, 4) or (1, 4) normalized
-        -> (the advanced z_i, decoded normalized targets q (B, 10))."""
-        zs = [z @ c[f"layers.{i}.Kx.weight"].T + u @ c[f"layers.{i}.Ku.weight"].T for i, z in enumerate(zs)]
-        if self.cfg.fusion == "concat":
-            z = np.concatenate(zs, axis=1)
-        else:
-            if self.cfg.fusion == "softmax":
-                e = np.exp(c["fusion_logits"] - c["fusion_logits"].max())
-                w = e / e.sum()
-            else:
-                w = c["fusion_w"]
-            z = sum(w[i] * zi for i, zi in enumerate(zs))
-        h = np.maximum(z @ c["decoder.0.weight"].T + c["decoder.0.bias"], 0.0)
-        return zs, h @ c["decoder.2.weight"].T + c["decoder.2.bias"]
+    # --- the numpy fast path (kernel.py): the same maths on float64 copies of the named weights
+    def _numpy_kernel(self) -> LatentKernel:
+        w = None  # concat
+        if self.cfg.fusion == "softmax":  # in float64 like the rest of the kernel
+            e = np.exp(as_numpy(self.fusion_logits) - as_numpy(self.fusion_logits).max())
+            w = e / e.sum()
+        elif self.cfg.fusion == "free":
+            w = as_numpy(self.fusion_w)
+        encoders = [(layer.rows, linear_pairs(layer.encoder.linears())) for layer in self.layers]
+        return LatentKernel(self, encoders, [as_numpy(layer.Kx.weight) for layer in self.layers],
+                            [as_numpy(layer.Ku.weight) for layer in self.layers], w,
+                            linear_pairs([m for m in self.decoder if isinstance(m, nn.Linear)]))
 
     # --- multi-step: latent recursion with the recorded motors
-    def _rollout_batch(self, Xt: torch.Tensor, s, H: int) -> torch.Tensor:
+    def _rollout_batch(self, Xt: torch.Tensor, s, horizon: int) -> torch.Tensor:
         W = self._windows(Xt, s)
         zs = self.encode(self._prep(W))
         x = W[:, -1]
         st = torch.as_tensor(s)
         preds = []
-        for h in range(H):
-            m = Xt[st + h, :4]
+        for step in range(horizon):
+            m = Xt[st + step, :4]
             u = ((m - self.state_mean[:4]) / self.state_std[:4]).float()
             zs = self.advance(zs, u)
             if self.relative:  # the current motors are known (recorded): anchor the motor increment there

@@ -3,7 +3,9 @@
 ``train_files`` is what ``mdk-mav train`` runs; ``train_segments`` is the same on arrays (tests, bench).
 The report compares the model with persistence and constant velocity on the *same* validation rows
 (every model starts predicting at the longest history among them) in the *same* units (the trained
-model's state z-scores), one step ahead and over a 0.5 s rollout.
+model's state z-scores), one step ahead and over a 0.5 s rollout, and says so plainly when the model
+loses to either (``report["vs_baselines"]``, also in the checkpoint's ``meta["vs_baselines"]`` and
+``meta["metrics"]["beats_baselines"]``): such a twin cannot tell a fault from a manoeuvre.
 """
 
 from __future__ import annotations
@@ -12,14 +14,14 @@ import dataclasses
 import sys
 from pathlib import Path
 
-import numpy as np
-
 from mdk_mav import __version__, log
 from mdk_mav.config import Config
 from mdk_mav.errors import InputError
 from mdk_mav.twin import checkpoint
 from mdk_mav.twin import features as ft
-from mdk_mav.twin.forecaster import POSE, Forecaster, _as_arrays, seed_everything, split_by_time
+from mdk_mav.twin.fit import as_arrays, seed_everything, split_by_time
+from mdk_mav.twin.forecaster import Forecaster
+from mdk_mav.twin.metrics import compare, versus_baselines
 
 logger = log.get(__name__)
 
@@ -31,39 +33,6 @@ def build(cfg: Config, kind: str | None = None) -> Forecaster:
     return checkpoint.build(mcfg)
 
 
-def compare(models: dict[str, Forecaster], segments, horizon: int, ref: Forecaster) -> dict:
-    """{name: {rmse_pose, rmse_all, roll_rmse_pose, roll_rmse_all, n, n_roll}} on common rows.
-
-    One-step rows: k >= max history; rollouts start at every s >= max history - 1 with s + horizon inside
-    the segment and are scored at their last step (X[s + horizon]). Units: ``ref.normalize``.
-    """
-    segs = _as_arrays(segments)
-    H0 = max(m.history for m in models.values())
-    out = {}
-    for name, m in models.items():
-        e1, eh = [], []
-        for X in segs:
-            if len(X) <= H0 + 1:
-                continue
-            Y = m.predict(X)[H0:]
-            e1.append(ref.normalize(X[H0:]) - ref.normalize(Y))
-            if len(X) > H0 + horizon:
-                starts = np.arange(H0 - 1, len(X) - horizon)
-                R = m.rollout(X, starts, horizon)[:, -1]
-                eh.append(ref.normalize(X[starts + horizon]) - ref.normalize(R))
-        r = {"n": int(sum(len(e) for e in e1)), "n_roll": int(sum(len(e) for e in eh)), "horizon": horizon}
-        if e1:
-            E = np.concatenate(e1)
-            r["rmse_pose"] = float(np.sqrt(np.mean(E[:, POSE] ** 2)))
-            r["rmse_all"] = float(np.sqrt(np.mean(E**2)))
-        if eh:
-            E = np.concatenate(eh)
-            r["roll_rmse_pose"] = float(np.sqrt(np.mean(E[:, POSE] ** 2)))
-            r["roll_rmse_all"] = float(np.sqrt(np.mean(E**2)))
-        out[name] = r
-    return out
-
-
 def baselines_like(model: Forecaster, train_segments) -> dict[str, Forecaster]:
     """Persistence and constant velocity fitted (normalization only) on the same training data."""
     from mdk_mav.twin.baselines import ConstVel, Persistence
@@ -71,7 +40,7 @@ def baselines_like(model: Forecaster, train_segments) -> dict[str, Forecaster]:
     out = {}
     for cls in (Persistence, ConstVel):
         b = cls(dataclasses.replace(model.mcfg, kind=cls.kind))
-        b.fit_normalization(_as_arrays(train_segments))
+        b.fit_normalization(as_arrays(train_segments))
         b.eval()
         out[cls.kind] = b
     return out
@@ -79,8 +48,8 @@ def baselines_like(model: Forecaster, train_segments) -> dict[str, Forecaster]:
 
 def train_segments(model: Forecaster, train, val, cfg: Config, rate_hz: float, progress: bool = True) -> dict:
     """Fit ``model`` on segments; returns the report (metrics + baseline comparison), also put in meta."""
-    tr = _as_arrays(train)
-    va = _as_arrays(val)
+    tr = as_arrays(train)
+    va = as_arrays(val)
     if not va:
         tr, va = split_by_time(tr, cfg.train.val_fraction)
     long_enough = [X for X in tr if len(X) > model.history + 1]
@@ -109,7 +78,13 @@ def train_segments(model: Forecaster, train, val, cfg: Config, rate_hz: float, p
         "epochs_run": metrics.get("epochs_run"),
         "fit_seconds": metrics.get("fit_seconds"),
     }
+    verdict = versus_baselines(table, model.kind, ROLLOUT_S)
+    report["vs_baselines"] = verdict
+    for line in verdict["worse"]:
+        logger.warning("model_worse_than_baseline", detail=line)
     model.meta["comparison"] = table
+    model.meta["vs_baselines"] = verdict
+    model.meta["metrics"]["beats_baselines"] = verdict["ok"]
     model.meta["rate_hz"] = float(rate_hz)
     return report
 
@@ -183,4 +158,18 @@ def format_report(report: dict) -> str:
             f"  {name:12s} {r.get('rmse_pose', nan):12.4f} {r.get('rmse_all', nan):11.4f} "
             f"{r.get('roll_rmse_pose', nan):10.4f} {r.get('roll_rmse_all', nan):9.4f}"
         )
+    lines.extend(verdict_lines(report))
     return "\n".join(lines)
+
+
+def verdict_lines(report: dict) -> list[str]:
+    """The comparison's verdict in words: one WARNING line per baseline the model loses to."""
+    v = report.get("vs_baselines")
+    if not v:
+        return []
+    out = [f"WARNING: {line}" for line in v["worse"]]
+    out += [f"not compared: {line}" for line in v["not_checked"]]
+    if v["ok"] and v["checks"]:
+        out.append(f"{report['kind']} beats persistence and constant velocity (pose RMSE) at one step and at "
+                   f"{report['rollout_s']:g} s")
+    return out

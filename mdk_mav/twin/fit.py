@@ -1,0 +1,265 @@
+"""Fitting a forecaster: data preparation, normalization statistics, the gradient training loop.
+
+``fit(model, train, val, tcfg)`` is what ``Forecaster.fit`` runs: seed, hold out validation data, fresh
+weights, z-scores (``fit_normalization``), parameters (the model's ``_fit_params`` hook: ``train_gradient``
+by default, least squares for DMDc, nothing for the fixed rules), then the metrics and error levels the
+checkpoint carries in ``meta``.
+
+``train_gradient``: Adam on the model's ``_train_loss`` over shuffled mini-batches, cosine learning-rate
+decay, early stopping on the validation one-step MSE, best epoch restored. Network inputs and targets are
+computed once per fit (``cache``: they do not depend on the weights), so an epoch costs only the network.
+"""
+
+from __future__ import annotations
+
+import copy
+import sys
+import time
+from dataclasses import asdict
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+
+from mdk_mav import __version__, log
+from mdk_mav.config import TrainConfig
+from mdk_mav.twin import features as ft
+
+if TYPE_CHECKING:
+    from mdk_mav.twin.forecaster import Forecaster
+
+logger = log.get(__name__)
+
+CHUNK = 4096  # windows per forward pass in predict/rollout/validation: bounds memory on long flights
+
+
+# ------------------------------------------------------------------------------------------ data
+def as_arrays(segments) -> list[np.ndarray]:
+    """Segments, StateSeries, (n, 10) arrays or a list of either -> list of float64 (n, 10) arrays."""
+    if segments is None:
+        return []
+    if hasattr(segments, "segments"):  # a StateSeries
+        segments = segments.segments
+    if isinstance(segments, np.ndarray):
+        segments = [segments]
+    out = []
+    for s in segments:
+        X = np.asarray(getattr(s, "X", s), dtype=np.float64)
+        if X.ndim != 2 or X.shape[1] != 10:
+            raise ValueError(f"expected (n, 10) state arrays, got shape {X.shape}")
+        out.append(X)
+    return out
+
+
+def split_by_time(segments: list[np.ndarray], fraction: float) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The last ``fraction`` of each segment (by time) held out; no window can straddle the cut."""
+    train, val = [], []
+    for X in segments:
+        cut = int(round(len(X) * (1.0 - fraction)))
+        if fraction > 0 and cut < len(X):
+            val.append(X[cut:])
+        train.append(X[:cut])
+    return train, val
+
+
+def slices(segs: list[np.ndarray], history: int, extra: int) -> tuple[np.ndarray, np.ndarray]:
+    """All segments stacked + the indices k of samples that have ``history - 1`` past samples and
+    ``extra`` future samples in their own segment (so nothing straddles a segment boundary)."""
+    Xs = np.concatenate(segs)
+    ends, off = [], 0
+    for X in segs:
+        ends.append(np.arange(off + history - 1, off + len(X) - extra))
+        off += len(X)
+    return Xs, np.concatenate(ends) if ends else np.zeros(0, dtype=np.int64)
+
+
+def seed_everything(seed: int, threads: int = 0) -> None:
+    """Seed torch and numpy. The CPU kernels used here (Linear, LSTM/GRU, Adam) are deterministic for a
+    fixed thread count, so no torch.use_deterministic_algorithms (importing it costs ~5 s of inductor)."""
+    torch.manual_seed(seed)
+    np.random.seed(seed % (2**32))
+    if threads:
+        torch.set_num_threads(threads)
+
+
+def _std(x: np.ndarray) -> np.ndarray:
+    s = np.std(x, axis=0)
+    return np.where(s < 1e-9, 1.0, s)  # constant channels (e.g. relative x at lag 0) keep unit scale
+
+
+def fit_normalization(model: Forecaster, segments: list[np.ndarray]) -> None:
+    """z-scores of states, windows and targets from training segments (windows subsampled)."""
+    segs = [X for X in segments if len(X) > model.history]
+    if not segs:
+        raise ValueError(f"no training segment is longer than the model history ({model.history} samples)")
+    allX = np.concatenate(segs)
+    mean, std = allX.mean(0), _std(allX)
+    # Unwrapped yaw drifts by whole turns over a flight (std of 30 rad on the sample flight), which
+    # would make any yaw error invisible in normalize(); scale yaw by its spread on the circle instead.
+    c = np.arctan2(np.mean(np.sin(allX[:, 9])), np.mean(np.cos(allX[:, 9])))
+    std[9] = _std(ft.wrap_angle(allX[:, 9] - c))
+    model.state_mean.copy_(torch.from_numpy(mean))
+    model.state_std.copy_(torch.from_numpy(std))
+    Xs, ends = slices(segs, model.history, extra=1)
+    Xt = torch.from_numpy(Xs)
+    if len(ends) > 20000:  # the statistics do not need every window
+        ends = ends[np.linspace(0, len(ends) - 1, 20000).astype(np.int64)]
+    W = model._windows(Xt, ends)
+    q = model._q_raw(W[:, -1], Xt[torch.as_tensor(ends + 1)]).numpy()
+    model.q_mean.copy_(torch.from_numpy(q.mean(0)))
+    model.q_std.copy_(torch.from_numpy(_std(q)))
+    R = model._present(W).numpy()
+    model.in_mean.copy_(torch.from_numpy(R.mean(0)))
+    model.in_std.copy_(torch.from_numpy(_std(R)))
+
+
+# ------------------------------------------------------------------------------------------ fit
+def fit(model: Forecaster, train_segments, val_segments=None, tcfg: TrainConfig | None = None,
+        progress: bool = True, rate_hz: float | None = None, level_horizons=None) -> dict:
+    """See ``Forecaster.fit``."""
+    from mdk_mav.twin import credibility  # credibility's scales come from here; it imports no model code
+
+    tcfg = tcfg or TrainConfig()
+    seed_everything(tcfg.seed, tcfg.threads)
+    train = as_arrays(train_segments)
+    val = as_arrays(val_segments)
+    if not val:
+        train, val = split_by_time(train, tcfg.val_fraction)
+    train = [X for X in train if len(X) > model.history + 1]
+    val = [X for X in val if len(X) > model.history + 1]
+    if not train:
+        raise ValueError(f"no training segment is longer than the model history ({model.history} samples)")
+    t0 = time.perf_counter()
+    model.reset_parameters()
+    model.fit_normalization(train)
+    info = model._fit_params(train, val, tcfg, progress)
+    model.eval()
+    metrics = {"train": model.evaluate(train), "val": model.evaluate(val) if val else None}
+    metrics.update(info)
+    metrics["fit_seconds"] = time.perf_counter() - t0
+    model.meta.update({
+        "kind": model.kind,
+        "mdk_mav_version": __version__,
+        "model_config": asdict(model.mcfg),
+        "train_config": asdict(tcfg),
+        "metrics": metrics,
+        "val_error_level": model.error_level(val if val else train),
+        "n_train_samples": int(sum(len(X) for X in train)),
+        "n_val_samples": int(sum(len(X) for X in val)),
+    })
+    if rate_hz is not None:
+        model.meta["rate_hz"] = float(rate_hz)
+    horizons = credibility.DEFAULT_LEVEL_HORIZONS if level_horizons is None else level_horizons
+    for horizon in sorted({int(h) for h in horizons if int(h) > 1}):
+        try:
+            credibility.store_horizon_level(model, val if val else train, horizon)
+        except ValueError:  # every segment shorter than history + horizon: the twin then runs one-step only
+            logger.warning("no_horizon_level", horizon=horizon, reason="segments shorter than history + H")
+    return metrics
+
+
+# ------------------------------------------------------------------------------------------ training loop
+def cache(model: Forecaster, segs: list[np.ndarray], steps: int = 1) -> tuple[dict, np.ndarray]:
+    """Network inputs/targets for every sample of the stacked segments, computed once per fit.
+
+    F[j] = input of the window ending at j, u[j] = motors at j, q[j] = target of the step j-1 -> j
+    (rows without enough in-segment past hold zeros and are never indexed). Returns the cache and the
+    training indices k: samples with a full window, a previous sample (q0) and ``steps`` next ones.
+    """
+    history = model.history
+    Xs = np.concatenate(segs)
+    Xt = torch.from_numpy(Xs)
+    n = len(Xs)
+    F = torch.zeros(n, len(model.lags), 10)
+    U = torch.zeros(n, 4)
+    Q = torch.zeros(n, 10)
+    ks, off = [], 0
+    with torch.no_grad():
+        for X in segs:
+            ends = np.arange(off + history - 1, off + len(X))
+            for a in range(0, len(ends), 8192):
+                e = ends[a : a + 8192]
+                W = model._windows(Xt, e)
+                F[e] = model._prep(W)
+                U[e] = model._u(W[:, -1])
+            j = np.arange(off + 1, off + len(X))
+            Q[j] = model._target(Xt[j - 1], Xt[j])
+            ks.append(np.arange(off + history, off + len(X) - steps))
+            off += len(X)
+    return {"F": F, "u": U, "q": Q}, np.concatenate(ks)
+
+
+def batch(c: dict, k: torch.Tensor, steps: int = 1) -> dict:
+    """The ``_train_loss`` batch for samples k: F0/F1 = inputs at k and k+1, u0 = motors at k,
+    q0/q1 = targets of the steps into k and k+1; with ``steps`` > 1 also U = motors u[k .. k+S-1] and
+    Q = targets q[k+1 .. k+S] for a multi-step latent loss."""
+    b = {"F0": c["F"][k], "F1": c["F"][k + 1], "u0": c["u"][k], "q0": c["q"][k], "q1": c["q"][k + 1]}
+    if steps > 1:
+        j = k[:, None] + torch.arange(steps)[None, :]
+        b["U"], b["Q"] = c["u"][j], c["q"][j + 1]
+    return b
+
+
+def _val_loss(model: Forecaster, vcache: dict, vks: torch.Tensor) -> float:
+    """Mean one-step squared error in target units over the validation samples."""
+    with torch.no_grad():
+        sq = 0.0
+        for a in range(0, len(vks), CHUNK):
+            k = vks[a : a + CHUNK]
+            err = model._core(vcache["F"][k], vcache["u"][k]) - vcache["q"][k + 1]
+            sq += torch.sum(err**2).item()
+    return sq / (len(vks) * 10)
+
+
+def train_gradient(model: Forecaster, train: list[np.ndarray], val: list[np.ndarray], tcfg: TrainConfig,
+                   progress: bool) -> dict:
+    """Adam on ``model._train_loss``; early stopping on validation one-step MSE (see module docstring)."""
+    from tqdm import tqdm
+
+    steps = tcfg.rollout_steps if model.multistep else 1
+    steps = max(1, min(steps, max(len(X) for X in train) - model.history - 1))  # short flights: fewer steps
+    tcache, ks = cache(model, train, steps)
+    if val:
+        vcache, vks = cache(model, val)
+        vks = torch.from_numpy(vks - 1)  # validation may also use the first full window (no q0 needed)
+    gen = torch.Generator().manual_seed(tcfg.seed)
+    opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr)
+    # cosine decay to 5 % of lr over the epoch budget: the last epochs polish instead of jittering
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(tcfg.epochs, 1), eta_min=0.05 * tcfg.lr)
+    best, best_state, bad, loss_history = float("inf"), None, 0, []
+    show = progress and sys.stderr.isatty()
+    bar = tqdm(range(tcfg.epochs), desc=f"train {model.kind}", unit="epoch", disable=not show, leave=False)
+    ks_t = torch.from_numpy(ks)
+    epochs_run = 0
+    for epoch in bar:
+        model.train()
+        t0 = time.perf_counter()
+        perm = ks_t[torch.randperm(len(ks_t), generator=gen)]
+        tot, nb = 0.0, 0
+        for b in range(0, len(perm), tcfg.batch_size):
+            loss, _ = model._train_loss(batch(tcache, perm[b : b + tcfg.batch_size], steps))
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            tot += float(loss.detach())
+            nb += 1
+        sched.step()
+        model.eval()
+        train_loss = tot / max(nb, 1)
+        val_loss = _val_loss(model, vcache, vks) if val and len(vks) else train_loss
+        epochs_run = epoch + 1
+        loss_history.append({"epoch": epochs_run, "train_loss": train_loss, "val_loss": val_loss,
+                             "seconds": time.perf_counter() - t0})
+        bar.set_postfix(train=f"{train_loss:.4g}", val=f"{val_loss:.4g}")
+        if val_loss < best - 1e-12:
+            best, bad = val_loss, 0
+            best_state = copy.deepcopy(model.state_dict())
+        else:
+            bad += 1
+            if bad >= tcfg.patience:
+                break
+    bar.close()
+    if best_state is not None:
+        model.load_state_dict(best_state)
+    model.eval()
+    return {"epochs_run": epochs_run, "best_val_loss": best, "loss_history": loss_history}

@@ -1,0 +1,143 @@
+"""numpy float64 inference kernels: the daemon's per-sample fast path (``predict_one``, ``StreamingRollout``).
+
+One sample through a few 64-wide layers is dominated by torch's per-op dispatch (~10 us per op); the same
+arithmetic in numpy float64 on copies of the weights is several times faster. A kernel is a snapshot:
+``Forecaster.numpy_kernel()`` builds one from the model's named parameters and buffers and hands out the
+same object until a parameter or buffer changes in place (an optimizer step, ``copy_``,
+``load_state_dict``: the evolution fine-tune), then builds a new one. Dropout is ignored (eval mode).
+
+Interface (all arrays float64, physical = the state units of mdk_mav.STATE_FIELDS):
+
+* ``Kernel``  (every kernel)
+    ``inputs(W) -> (F, u)``     physical window (history, 10) -> normalized network input (len(lags), 10)
+                                and normalized current motors (4,) - the numpy twin of Forecaster._prep/_u
+    ``outputs(q, cur) -> x``    normalized targets (B, 10) + physical current states (B, 10) -> physical
+                                next states (B, 10) - the twin of Forecaster._decode_q
+    ``core(F, u) -> q``         the network: one sample's input -> its normalized target (10,)
+    ``predict_one(W) -> x``     the three above: the next physical state (10,)
+    ``latent``                  False
+* ``LatentKernel`` (MDK, Koopman AE; ``latent`` True): the pieces ``StreamingRollout`` advances separately
+    ``encode(F) -> [z_i]``      F (len(lags), 10) -> per layer (latent,); a batch (B, len(lags), 10)
+                                -> per layer (B, latent)
+    ``advance(zs, u) -> [z_i]`` one Koopman step z_i K_x,i^T + u K_u,i^T of B latents, u (B, 4) or (1, 4)
+    ``decode(zs) -> q``         fusion + decoder -> normalized targets (B, 10)
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from torch import nn
+
+    from mdk_mav.twin.forecaster import Forecaster
+
+
+def as_numpy(t) -> np.ndarray:
+    """A float64 copy of a tensor (the kernel must not alias weights an optimizer updates in place)."""
+    return t.detach().double().numpy().copy()
+
+
+Pair = tuple[np.ndarray, np.ndarray]  # (weight, bias) of one Linear
+
+
+def linear_pairs(linears: list[nn.Linear]) -> list[Pair]:
+    return [(as_numpy(m.weight), as_numpy(m.bias)) for m in linears]
+
+
+class Kernel:
+    """The formulation's frame and z-scores in numpy, plus a network given by ``core``."""
+
+    latent = False
+
+    def __init__(self, model: Forecaster) -> None:
+        self.history = int(model.history)
+        self.relative = bool(model.relative)
+        self.rows = model.input_rows.numpy()
+        self.in_mean, self.in_std = as_numpy(model.in_mean), as_numpy(model.in_std)
+        self.state_mean, self.state_std = as_numpy(model.state_mean), as_numpy(model.state_std)
+        self.q_mean, self.q_std = as_numpy(model.q_mean), as_numpy(model.q_std)
+
+    def inputs(self, W: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        R = W[self.rows].copy()
+        cur = W[-1]
+        if self.relative:  # features.relative_window, written out for one window
+            R[:, 4:7] -= cur[4:7]
+            R[:, 9] = np.arctan2(np.sin(R[:, 9] - cur[9]), np.cos(R[:, 9] - cur[9]))
+            co, si = np.cos(cur[9]), np.sin(cur[9])
+            R[:, 4], R[:, 5] = co * R[:, 4] + si * R[:, 5], -si * R[:, 4] + co * R[:, 5]
+        F = (R - self.in_mean) / self.in_std
+        u = (cur[:4] - self.state_mean[:4]) / self.state_std[:4]
+        return F, u
+
+    def outputs(self, q: np.ndarray, cur: np.ndarray) -> np.ndarray:
+        raw = q * self.q_std + self.q_mean
+        if not self.relative:
+            return raw
+        co, si = np.cos(cur[:, 9]), np.sin(cur[:, 9])  # features.apply_increment
+        raw[:, 4], raw[:, 5] = co * raw[:, 4] - si * raw[:, 5], si * raw[:, 4] + co * raw[:, 5]
+        return cur + raw
+
+    def core(self, F: np.ndarray, u: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def predict_one(self, W: np.ndarray) -> np.ndarray:
+        F, u = self.inputs(W)
+        return self.outputs(self.core(F, u)[None], W[-1][None])[0]
+
+
+class LinearKernel(Kernel):
+    """DMDc: q = A phi(F) + B u + c, phi = the delay embeddings' rows of F, flattened."""
+
+    def __init__(self, model: Forecaster, phi_rows: np.ndarray, A, B, c) -> None:
+        super().__init__(model)
+        self.phi_rows = np.asarray(phi_rows)
+        self.A, self.B, self.c = as_numpy(A), as_numpy(B), as_numpy(c)
+
+    def core(self, F: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return self.A @ F[self.phi_rows].reshape(-1) + self.B @ u + self.c
+
+
+class LatentKernel(Kernel):
+    """MDK / Koopman AE: per layer an encoder MLP and (K_x, K_u); fusion weights (None = concatenate);
+    a decoder MLP. ``encoders[i]`` = (rows of F the layer reads, [(W, b) per Linear]); ReLU between the
+    Linears of an MLP, none after the last."""
+
+    latent = True
+
+    def __init__(self, model: Forecaster, encoders: list[tuple[list[int], list[Pair]]], Kx: list[np.ndarray],
+                 Ku: list[np.ndarray], weights: np.ndarray | None, decoder: list[Pair]) -> None:
+        super().__init__(model)
+        self.encoders, self.Kx, self.Ku = encoders, Kx, Ku
+        self.weights, self.decoder = weights, decoder
+
+    def encode(self, F: np.ndarray) -> list[np.ndarray]:
+        one = F.ndim == 2
+        zs = []
+        for rows, mlp in self.encoders:
+            h = F[rows].reshape(-1) if one else F[:, rows].reshape(len(F), -1).T  # (in,) or (in, B)
+            for j, (Wt, b) in enumerate(mlp):
+                # W @ h: a matrix-vector product on the stored layout (h @ W.T is slower)
+                h = Wt @ h + (b if one else b[:, None])
+                if j + 1 < len(mlp):
+                    h = np.maximum(h, 0.0)
+            zs.append(h if one else h.T)
+        return zs
+
+    def advance(self, zs: list[np.ndarray], u: np.ndarray) -> list[np.ndarray]:
+        return [z @ Kx.T + u @ Ku.T for z, Kx, Ku in zip(zs, self.Kx, self.Ku, strict=True)]
+
+    def decode(self, zs: list[np.ndarray]) -> np.ndarray:
+        w = self.weights
+        h = np.concatenate(zs, axis=1) if w is None else sum(w[i] * z for i, z in enumerate(zs))
+        for j, (Wt, b) in enumerate(self.decoder):
+            h = h @ Wt.T + b
+            if j + 1 < len(self.decoder):
+                h = np.maximum(h, 0.0)
+        return h
+
+    def core(self, F: np.ndarray, u: np.ndarray) -> np.ndarray:
+        zs = [z[None] for z in self.encode(F)]
+        return self.decode(self.advance(zs, u[None]))[0]
