@@ -126,3 +126,46 @@ def test_default_model_is_bundled_and_loads():
     assert lv["dy_pose"]["mean"] > 0
     Y = f.predict(flight(f.history + 5))
     assert np.isfinite(Y[f.history :]).all()
+
+
+# Predictions of the bundled model on tlogs/sample_short.tlog, recorded with the code before the issue-9
+# refactor (forecaster.py split into fit/metrics/kernel): the bundled checkpoint must keep loading into
+# the same model. Exact on the recording machine; atol covers other BLAS builds (float32 network).
+PINNED_PREDICT = {
+    61: [0.46975149574520514, 0.4705906461193737, 0.4674483720865373, 0.46899159242623095,
+         0.014230463028870108, -0.0029072909209252058, 0.01034501460832004, 0.0007682313043877783,
+         0.0011556124896517197, 1.575872603250682],
+    900: [0.47869652985947053, 0.4796742287627068, 0.4788206282568463, 0.47896092263290146,
+          3.474707033964633, 6.9339065553973676, -3.5831291066170685, -0.013250063966478312,
+          -0.03130976592300455, 3.5482649382277622],
+    1816: [0.0007049684551171972, 0.0005796894375892034, 0.00113470179782873, 0.0009040414590407824,
+           3.695669521246773, -2.17020834736183, -0.009206549968952385, 0.00016145640961713603,
+           0.0008313983395178202, 3.180797886670293],
+}
+PINNED_ROLLOUT_15 = {  # start -> X_hat[start + 15]
+    60: [0.5280798774319024, 0.5279194256311034, 0.5288412745519694, 0.5287959047027132,
+         0.031122636852107977, -0.02999075060855441, -0.11360322215172361, 4.5914850875517865e-05,
+         0.004133330837215477, 1.5806925295701897],
+    1060: [0.468044927580375, 0.46893730495355374, 0.46855067924422633, 0.468618736687484,
+           0.6041452720961897, 5.367485491100349, -5.72840669632007, 0.04176153274567252,
+           -0.02925782073612191, 3.5982425443649206],
+}
+
+
+def test_bundled_model_predictions_are_pinned():
+    from pathlib import Path
+
+    from mdk_mav.config import Config
+    from mdk_mav.state.assembly import assemble_tlog
+
+    f = checkpoint.load(checkpoint.default_model_path())
+    tlog = Path(__file__).resolve().parents[1] / "tlogs" / "sample_short.tlog"
+    (seg,) = assemble_tlog(tlog, Config().state).segments
+    X = seg.X
+    Y = f.predict(X)
+    for k, y in PINNED_PREDICT.items():
+        np.testing.assert_allclose(Y[k], y, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(f.predict_one(X[k - f.history : k]), y, rtol=0, atol=1e-6)  # numpy kernel
+    starts = list(PINNED_ROLLOUT_15)
+    R = f.rollout(X, starts, 15)[:, -1]
+    np.testing.assert_allclose(R, [PINNED_ROLLOUT_15[s] for s in starts], rtol=0, atol=1e-6)

@@ -97,7 +97,7 @@ def test_predict_rollout_contract(kind):
     starts = [f.history - 1, 150, 300 - 5]
     R = f.rollout(X, starts, 5)
     assert R.shape == (3, 5, 10) and np.isfinite(R).all()
-    np.testing.assert_allclose(R[:, 0], Y[np.array(starts) + 1], rtol=1e-6, atol=1e-8)  # h=1 == predict
+    np.testing.assert_allclose(R[:, 0], Y[np.array(starts) + 1], rtol=1e-6, atol=1e-8)  # step 1 == predict
     np.testing.assert_allclose(f.predict_one(X[150 - f.history + 1 : 151]), Y[151], rtol=1e-6, atol=1e-8)
     with pytest.raises(ValueError):
         f.rollout(X, [f.history - 2], 3)  # not enough past
@@ -322,6 +322,6 @@ def test_mdk_rollout_anchors_motors_on_the_recorded_control():
     with torch.no_grad():  # decoder says "motor increment 0" whatever the latent
         f.decoder[2].weight[:4] = 0.0
         f.decoder[2].bias[:4] = (-f.q_mean[:4] / f.q_std[:4]).float()
-    s, H = 100, 6
-    R = f.rollout(X, [s], H)[0]
-    np.testing.assert_allclose(R[:, :4], X[s : s + H, :4], atol=1e-6)  # x_hat[s+h+1] motors = u[s+h]
+    s, horizon = 100, 6
+    R = f.rollout(X, [s], horizon)[0]
+    np.testing.assert_allclose(R[:, :4], X[s : s + horizon, :4], atol=1e-6)  # x_hat[s+j+1] motors = u[s+j]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +15,8 @@ from mdk_mav.state.series import Segment
 from mdk_mav.twin import checkpoint
 from mdk_mav.twin.baselines import Persistence
 from mdk_mav.twin.fit import split_by_time
-from mdk_mav.twin.train import compare, train_segments
+from mdk_mav.twin.metrics import versus_baselines
+from mdk_mav.twin.train import compare, format_report, train_segments
 
 torch.set_num_threads(1)
 SHARED = Path(__file__).resolve().parents[2] / "shared"
@@ -95,8 +97,8 @@ def test_report_compares_with_baselines_on_same_rows():
     assert len({r["n"] for r in table.values()}) == 1 and table["dmdc"]["horizon"] == 10
     # persistence, by hand, on the common rows (k >= the longest history)
     va = split_by_time([flight()], 0.15)[1][0]
-    H = f.history
-    E = f.normalize(va[H:]) - f.normalize(va[H - 1 : -1])
+    history = f.history
+    E = f.normalize(va[history:]) - f.normalize(va[history - 1 : -1])
     assert table["persistence"]["rmse_pose"] == pytest.approx(np.sqrt(np.mean(E[:, 4:] ** 2)))
     assert table["dmdc"]["rmse_pose"] < table["persistence"]["rmse_pose"]
     again = compare({"p": Persistence()}, [va], 10, ref=f)  # unfitted model, fitted ref units
@@ -131,3 +133,66 @@ def test_train_command_on_a_real_log(tmp_path, capsys):
     assert f.kind == "dmdc" and f.meta["rate_hz"] > 0
     assert f.meta["data"]["train"][0]["sha256"] == checkpoint.sha256_file(REAL)
     assert "val_error_level" in f.meta
+
+
+# ----------------------------------------------------------------------------- the verdict vs the baselines
+def test_report_says_plainly_when_the_model_loses_to_persistence(tmp_path):
+    """A deliberately bad twin (the paper's absolute formulation, 1 epoch, a 30 s flight) must be called
+    out: in the report's text, in the report dict and in the checkpoint meta."""
+    cfg = (Config().replace("model", kind="mdk", formulation="absolute", taus=[1, 3], lengths=[3, 3])
+           .replace("train", epochs=1))
+    f = checkpoint.build(cfg.model)
+    rep = train_segments(f, [flight()], [], cfg, rate_hz=20.0, progress=False)
+    t, v = rep["comparison"], rep["vs_baselines"]
+    assert t["mdk"]["rmse_pose"] > t["persistence"]["rmse_pose"]  # the premise: it really is bad
+    assert v["ok"] is False and len(v["checks"]) == 4
+    text = format_report(rep)
+    line = next(x for x in text.splitlines() if "at one step" in x and x.startswith("WARNING"))
+    assert "mdk is worse than persistence" in line
+    assert line.endswith("this twin will not tell a fault from a manoeuvre")
+    assert f"pose RMSE {t['mdk']['rmse_pose']:.4f} vs {t['persistence']['rmse_pose']:.4f}" in line
+    assert any("0.5 s (10 steps)" in w for w in v["worse"])
+    g = checkpoint.load(checkpoint.save(f, tmp_path / "m.pt"))
+    assert g.meta["vs_baselines"]["ok"] is False and g.meta["metrics"]["beats_baselines"] is False
+
+
+def test_report_says_so_when_the_model_beats_the_baselines():
+    cfg = Config().replace("model", kind="dmdc", taus=[1, 3], lengths=[3, 3])
+    f = checkpoint.build(cfg.model)
+    rep = train_segments(f, [flight()], [], cfg, rate_hz=20.0, progress=False)
+    v = rep["vs_baselines"]
+    assert v["ok"] is True and v["worse"] == [] and f.meta["metrics"]["beats_baselines"] is True
+    assert len(v["checks"]) == 4 and not any(c["worse"] for c in v["checks"])
+    text = format_report(rep)
+    assert "WARNING" not in text and "beats persistence and constant velocity" in text
+
+
+def test_versus_baselines_wording_and_missing_rows():
+    table = {"m": {"rmse_pose": 0.5, "horizon": 15}, "persistence": {"rmse_pose": 0.4, "roll_rmse_pose": 1.0},
+             "constvel": {"rmse_pose": 0.6, "roll_rmse_pose": 2.0}}
+    v = versus_baselines(table, "m", 0.5)
+    assert v["worse"] == ["m is worse than persistence at one step: pose RMSE 0.5000 vs 0.4000"
+                          " - this twin will not tell a fault from a manoeuvre"]
+    assert len(v["not_checked"]) == 2 and not v["ok"]  # no rollout rows: said, not silently passed
+    table["m"]["rmse_pose"] = 0.7
+    assert "worse than persistence and constant velocity at one step: pose RMSE 0.7000 vs 0.4000 and 0.6000" \
+        in versus_baselines(table, "m", 0.5)["worse"][0]
+    # a persistence "model" is not compared with itself; constant velocity is worse than it at one step
+    assert versus_baselines(table, "persistence", 0.5)["ok"]
+
+
+def test_train_command_prints_the_warning(tmp_path, capsys):
+    tlog = Path(__file__).resolve().parents[1] / "tlogs" / "sample_short.tlog"
+    out = tmp_path / "bad.pt"
+    rc = cli.main(["train", str(tlog), "-o", str(out), "--model", "mdk", "--formulation", "absolute",
+                   "--epochs", "1", "--no-progress"])
+    cap = capsys.readouterr()
+    assert rc == 0 and out.exists()
+    warning = next(x for x in cap.out.splitlines() if x.startswith("WARNING") and "at one step" in x)
+    assert "mdk is worse than persistence" in warning and "pose RMSE" in warning
+    assert checkpoint.load(out).meta["vs_baselines"]["ok"] is False
+    rc = cli.main(["train", str(tlog), "-o", str(out), "--model", "mdk", "--formulation", "absolute",
+                   "--epochs", "1", "--no-progress", "--json"])
+    cap = capsys.readouterr()
+    assert rc == 0 and json.loads(cap.out)["vs_baselines"]["ok"] is False
+    assert "WARNING: mdk is worse than persistence" in cap.err  # a person running --json still sees it

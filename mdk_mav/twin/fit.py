@@ -150,11 +150,12 @@ def fit(model: Forecaster, train_segments, val_segments=None, tcfg: TrainConfig 
     if rate_hz is not None:
         model.meta["rate_hz"] = float(rate_hz)
     horizons = credibility.DEFAULT_LEVEL_HORIZONS if level_horizons is None else level_horizons
-    for horizon in sorted({int(h) for h in horizons if int(h) > 1}):
+    for horizon in sorted({int(n) for n in horizons if int(n) > 1}):
         try:
             credibility.store_horizon_level(model, val if val else train, horizon)
         except ValueError:  # every segment shorter than history + horizon: the twin then runs one-step only
-            logger.warning("no_horizon_level", horizon=horizon, reason="segments shorter than history + H")
+            logger.warning("no_horizon_level", horizon=horizon,
+                           reason="segments shorter than history + horizon")
     return metrics
 
 

@@ -122,13 +122,14 @@ def versus_baselines(table: dict, name: str, rollout_s: float) -> dict:
     step ahead and at the end of the rollout? A twin that loses to persistence predicts the vehicle no
     better than "nothing changes", so its credibility cannot separate a fault from a manoeuvre.
 
-    -> {"ok": no check lost, "worse": [one sentence per lost check], "not_checked": [reasons],
-        "checks": [{"at", "baseline", "model", "baseline_value", "worse"}]}
+    -> {"ok": no check lost, "worse": [one sentence per horizon with a lost check], "not_checked":
+        [reasons], "checks": [{"at", "metric", "baseline", "model", "baseline_value", "worse"}]}
     """
     m = table[name]
     horizon = m.get("horizon")
     checks, worse, not_checked = [], [], []
     for key, at in (("rmse_pose", "one step"), ("roll_rmse_pose", f"{rollout_s:g} s ({horizon} steps)")):
+        lost = []
         for base, label in BASELINE_LABELS.items():
             if base == name or base not in table:
                 continue
@@ -136,10 +137,12 @@ def versus_baselines(table: dict, name: str, rollout_s: float) -> dict:
             if not (_finite(a) and _finite(b)):
                 not_checked.append(f"{label} at {at}: no common rows with a finite error")
                 continue
-            lost = bool(a > b)
             checks.append({"at": at, "metric": key, "baseline": base, "model": a, "baseline_value": b,
-                           "worse": lost})
-            if lost:
-                worse.append(f"{name} is worse than {label} at {at}: pose RMSE {a:.4f} vs {b:.4f}"
-                             f" - {CONSEQUENCE}")
+                           "worse": bool(a > b)})
+            if a > b:
+                lost.append((label, b))
+        if lost:
+            worse.append(f"{name} is worse than {' and '.join(label for label, _ in lost)} at {at}: "
+                         f"pose RMSE {m[key]:.4f} vs {' and '.join(f'{b:.4f}' for _, b in lost)}"
+                         f" - {CONSEQUENCE}")
     return {"ok": not worse, "worse": worse, "not_checked": not_checked, "checks": checks}

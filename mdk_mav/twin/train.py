@@ -80,8 +80,6 @@ def train_segments(model: Forecaster, train, val, cfg: Config, rate_hz: float, p
     }
     verdict = versus_baselines(table, model.kind, ROLLOUT_S)
     report["vs_baselines"] = verdict
-    for line in verdict["worse"]:
-        logger.warning("model_worse_than_baseline", detail=line)
     model.meta["comparison"] = table
     model.meta["vs_baselines"] = verdict
     model.meta["metrics"]["beats_baselines"] = verdict["ok"]
@@ -148,9 +146,9 @@ def format_report(report: dict) -> str:
         lines.append(
             f"val   RMSE (normalized): pose {v.get('rmse_pose', nan):.4f}  all {v.get('rmse_all', nan):.4f}"
         )
-    h = next(iter(report["comparison"].values())).get("horizon")
+    horizon = next(iter(report["comparison"].values())).get("horizon")
     lines.append(f"on {report['evaluated_on']} data, same rows, model z-scores "
-                 f"(1 step | {report['rollout_s']:g} s = {h} steps rollout):")
+                 f"(1 step | {report['rollout_s']:g} s = {horizon} steps rollout):")
     hdr = ("model", "pose 1-step", "all 1-step", "pose 0.5s", "all 0.5s")
     lines.append(f"  {hdr[0]:12s} {hdr[1]:>12s} {hdr[2]:>11s} {hdr[3]:>10s} {hdr[4]:>9s}")
     for name, r in report["comparison"].items():
