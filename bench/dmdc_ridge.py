@@ -22,15 +22,16 @@ def main() -> int:
     ap.add_argument("--tlogs", default=str(ROOT / "tlogs"))
     ap.add_argument("--ridges", type=float, nargs="+", default=[1e-6, 1e-4, 1e-3, 1e-2, 3e-2, 1e-1, 3e-1])
     args = ap.parse_args()
+    from mdk_mav import process
+
+    process.configure("warning")
     import torch
 
-    from mdk_mav import log
     from mdk_mav.config import Config
     from mdk_mav.state.assembly import assemble_tlog
     from mdk_mav.twin.baselines import DMDc
 
     torch.set_num_threads(1)
-    log.setup("warning")
     cfg = Config()
     tl = Path(args.tlogs)
     tr = assemble_tlog(tl / "train_nominal.tlog", cfg.state).segments

@@ -22,11 +22,13 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from mdk_mav import process  # noqa: E402
 from mdk_mav.config import Config  # noqa: E402
 from mdk_mav.twin import checkpoint  # noqa: E402
 from mdk_mav.twin import features as ft  # noqa: E402
-from mdk_mav.twin.forecaster import seed_everything  # noqa: E402
-from mdk_mav.twin.train import _assemble, baselines_like, compare, train_segments  # noqa: E402
+from mdk_mav.twin.fit import seed_everything  # noqa: E402
+from mdk_mav.twin.metrics import compare  # noqa: E402
+from mdk_mav.twin.train import _assemble, baselines_like, train_segments  # noqa: E402
 
 
 def _segments(path, cfg, rate=None):
@@ -55,11 +57,11 @@ def speed(args) -> None:
     else:
         segs = _synthetic()
     X = max(segs, key=len)
-    H = f.history
+    history = f.history
     # daemon path: one new sample -> one prediction from the last `history` samples
     lat = []
-    ring = np.array(X[:H])
-    for k in range(H, min(len(X), H + args.n_latency + 200)):
+    ring = np.array(X[:history])
+    for k in range(history, min(len(X), history + args.n_latency + 200)):
         ring = np.concatenate([ring[1:], X[k : k + 1]])  # the daemon's own buffer update, not timed
         t0 = time.perf_counter_ns()
         f.predict_one(ring)
@@ -72,17 +74,17 @@ def speed(args) -> None:
 
     roll = StreamingRollout(f, cfg.credibility.horizon)
     push, rebuild = [], []
-    for k in range(H, min(len(X), H + args.n_latency + 200)):
+    for k in range(history, min(len(X), history + args.n_latency + 200)):
         t0 = time.perf_counter_ns()
-        roll.push(X[k - H + 1 : k + 1])
+        roll.push(X[k - history + 1 : k + 1])
         push.append(time.perf_counter_ns() - t0)
         if k % 20 == 0 and k >= roll.need:
             t0 = time.perf_counter_ns()
-            StreamingRollout(f, roll.H).rebuild(X[k + 1 - roll.need : k + 1])
+            StreamingRollout(f, roll.horizon).rebuild(X[k + 1 - roll.need : k + 1])
             rebuild.append(time.perf_counter_ns() - t0)
     push = np.array(push[200:]) / 1e3
     rebuild = np.array(rebuild) / 1e3
-    print(f"StreamingRollout (H={roll.H}) push (us): p50 {np.percentile(push, 50):.0f}  "
+    print(f"StreamingRollout (horizon={roll.horizon}) push (us): p50 {np.percentile(push, 50):.0f}  "
           f"p99 {np.percentile(push, 99):.0f}; rebuild (us): p50 {np.percentile(rebuild, 50):.0f}  "
           f"max {rebuild.max():.0f} (n={len(rebuild)})")
     t0 = time.perf_counter()
@@ -91,14 +93,15 @@ def speed(args) -> None:
         f.predict(X)
         reps += 1
     dt = (time.perf_counter() - t0) / reps
-    print(f"batched predict: {(len(X) - H) / dt:,.0f} samples/s ({len(X)} samples in {dt * 1e3:.0f} ms)")
+    print(f"batched predict: {(len(X) - history) / dt:,.0f} samples/s "
+          f"({len(X)} samples in {dt * 1e3:.0f} ms)")
     hz = f.meta.get("rate_hz") or 30.0
-    Hs = ft.horizon_samples(0.5, hz)
-    starts = np.arange(H - 1, len(X) - Hs, 10)
+    horizon = ft.horizon_samples(0.5, hz)
+    starts = np.arange(history - 1, len(X) - horizon, 10)
     t0 = time.perf_counter()
-    f.rollout(X, starts, Hs)
+    f.rollout(X, starts, horizon)
     dt = time.perf_counter() - t0
-    print(f"rollout {Hs} steps: {len(starts) / dt:,.0f} rollouts/s")
+    print(f"rollout {horizon} steps: {len(starts) / dt:,.0f} rollouts/s")
     if args.train:
         seed_everything(0)
         g = checkpoint.build(dataclasses.replace(f.mcfg))
@@ -133,9 +136,9 @@ def compare_cmd(args) -> None:
     s, tr = _segments(args.train, cfg)
     _, va = _segments(args.val, cfg, s.rate_hz)
     rate = s.rate_hz
-    Hs = ft.horizon_samples(0.5, rate)
+    horizon = ft.horizon_samples(0.5, rate)
     print(f"train {args.train} ({sum(map(len, tr))} samples), val {args.val} ({sum(map(len, va))}), "
-          f"{rate:g} Hz, 0.5 s = {Hs} steps, epochs {args.epochs}")
+          f"{rate:g} Hz, 0.5 s = {horizon} steps, epochs {args.epochs}")
     rows = {}
     ref = None
     names = [n for n in VARIANTS if not args.only or any(o in n for o in args.only)]
@@ -149,7 +152,7 @@ def compare_cmd(args) -> None:
         if ref is None:
             ref = f
             base = baselines_like(f, tr)
-        table = compare({name: f, **base}, va, Hs, ref=ref)  # one set of units and rows for all rows
+        table = compare({name: f, **base}, va, horizon, ref=ref)  # one set of units and rows for all rows
         rows[name] = table[name] | {"epochs": rep["epochs_run"], "s": time.perf_counter() - t0}
         for b in base:
             rows.setdefault(b, table[b])
@@ -180,6 +183,7 @@ def main() -> None:
     p.add_argument("--only", nargs="*", help="substrings of variant names to run (--compare)")
     p.add_argument("--json", help="write the comparison rows here")
     args = p.parse_args()
+    process.configure("warning")
     if args.compare:
         if not (args.train and args.val):
             p.error("--compare needs --train and --val")
