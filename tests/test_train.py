@@ -164,7 +164,9 @@ def test_report_says_so_when_the_model_beats_the_baselines():
     assert v["ok"] is True and v["worse"] == [] and f.meta["metrics"]["beats_baselines"] is True
     assert len(v["checks"]) == 4 and not any(c["worse"] for c in v["checks"])
     text = format_report(rep)
-    assert "WARNING" not in text and "beats persistence and constant velocity" in text
+    assert "WARNING" not in text
+    assert ("dmdc beats persistence and constant velocity (pose RMSE) at one step and at 0.5 s (10 steps)"
+            in text)
 
 
 def test_versus_baselines_wording_and_missing_rows():

@@ -39,14 +39,13 @@ import numpy as np
 import torch
 from torch import nn
 
+from mdk_mav import POSE  # noqa: F401  (old import path)
 from mdk_mav.config import ModelConfig, TrainConfig
 from mdk_mav.twin import features as ft
 from mdk_mav.twin import fit as fitting
 from mdk_mav.twin import metrics
 from mdk_mav.twin.fit import CHUNK, seed_everything, split_by_time  # noqa: F401  (old import path)
 from mdk_mav.twin.kernel import Kernel
-
-POSE = metrics.POSE
 
 
 def check_states(X) -> np.ndarray:

@@ -12,12 +12,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from mdk_mav import POSE
 from mdk_mav.twin.fit import as_arrays
 
 if TYPE_CHECKING:
     from mdk_mav.twin.forecaster import Forecaster
 
-POSE = slice(4, 10)
 BASELINE_LABELS = {"persistence": "persistence", "constvel": "constant velocity"}
 CONSEQUENCE = "this twin will not tell a fault from a manoeuvre"
 

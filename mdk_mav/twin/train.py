@@ -21,7 +21,7 @@ from mdk_mav.twin import checkpoint
 from mdk_mav.twin import features as ft
 from mdk_mav.twin.fit import as_arrays, seed_everything, split_by_time
 from mdk_mav.twin.forecaster import Forecaster
-from mdk_mav.twin.metrics import compare, versus_baselines
+from mdk_mav.twin.metrics import BASELINE_LABELS, compare, versus_baselines
 
 logger = log.get(__name__)
 
@@ -161,13 +161,15 @@ def format_report(report: dict) -> str:
 
 
 def verdict_lines(report: dict) -> list[str]:
-    """The comparison's verdict in words: one WARNING line per baseline the model loses to."""
+    """The comparison's verdict in words: a WARNING line for one step and for the rollout if the model
+    loses to a baseline there, what could not be compared, or that it beats both where compared."""
     v = report.get("vs_baselines")
     if not v:
         return []
     out = [f"WARNING: {line}" for line in v["worse"]]
     out += [f"not compared: {line}" for line in v["not_checked"]]
     if v["ok"] and v["checks"]:
-        out.append(f"{report['kind']} beats persistence and constant velocity (pose RMSE) at one step and at "
-                   f"{report['rollout_s']:g} s")
+        baselines = " and ".join(dict.fromkeys(BASELINE_LABELS[c["baseline"]] for c in v["checks"]))
+        at = " and at ".join(dict.fromkeys(c["at"] for c in v["checks"]))
+        out.append(f"{report['kind']} beats {baselines} (pose RMSE) at {at}")
     return out
