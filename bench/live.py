@@ -2,10 +2,10 @@
 
     python3 bench/live.py [--model CKPT] [--seconds 40] [--speed 4] [--pace 1]
 
-1. Step latency of the daemon's own per-sample path (``Daemon._step``: range guard, Twin.step,
-   alert policy, persistence check), on samples assembled from a real tlog by the StateAssembler:
-   once with evolution off, once with gamma=1 and no cooldown, so a fine-tune is running in the
-   evolver's worker thread back to back; steps are grouped by whether a fine-tune was running.
+1. Step latency of the daemon's own per-sample path (``TwinStage.step``: Twin.step, then every part's
+   on_step: GCS output and alert policy, saver check, stats), on samples assembled from a real tlog by
+   the StateAssembler: once with evolution off, once with gamma=1 and no cooldown, so a fine-tune is
+   running in the evolver's worker thread back to back; steps are grouped by whether a fine-tune was running.
    Targets: p99 <= 0.5 ms; a running fine-tune adds <= 2 ms to any step (max with - p99 without).
 2. Resident memory of a real `mdk-mav run` (evolution forced with gamma=1) fed by tests/fake_vehicle.py over
    UDP (VmHWM, the peak, after at least one finished fine-tune), against
@@ -31,7 +31,6 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
-os.environ.setdefault("MAVLINK20", "1")
 
 P99_TARGET_MS = 0.5
 FINETUNE_ADD_TARGET_MS = 2.0
@@ -69,18 +68,14 @@ def samples_of(tlog: Path, rate_hz: float):
 
 def step_latencies(cfg, ckpt: Path, samples, busy_mode: bool, pace: float = 1.0):
     """(ms of steps without a fine-tune running, ms of steps with one running, counters)."""
-    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
-
     from mdk_mav.daemon.run import Daemon
-    from mdk_mav.sinks.gcs import TwinMessages
 
     if busy_mode:
         cfg = cfg.replace("evolution", gamma=1.0, cooldown_s=0.0, enabled=True, background=True,
                           trigger_after_s=0.0, probation_s=0.0)  # fine-tunes back to back
     else:
         cfg = cfg.replace("evolution", enabled=False)
-    d = Daemon(cfg, model_path=str(ckpt))
-    d.msgs = TwinMessages(mavlink2.MAVLink(None), 1)  # alerts are encoded; no link, so nothing is sent
+    d = Daemon(cfg, model_path=str(ckpt))  # no link opened: alerts are encoded, nothing is sent
     idle, busy, swaps = [], [], []
     warm = d.twin.h + 5
     # Paced at the samples' own rate (x speed), as the link delivers them: a loop that never waits would
@@ -92,11 +87,11 @@ def step_latencies(cfg, ckpt: Path, samples, busy_mode: bool, pace: float = 1.0)
             time.sleep(max(0.0, tick - time.perf_counter()))
         running = d.twin.evolver is not None and d.twin.evolver.busy
         a = time.perf_counter()
-        d._step(s)
+        r = d.stage.step(s, time.monotonic())
         ms = (time.perf_counter() - a) * 1e3
         if k >= warm:
             (busy if running else idle).append(ms)
-            if d._last_r is not None and d._last_r.evolved:
+            if r is not None and r.evolved:
                 swaps.append(ms)
     d.twin.close(timeout=30)
     return np.array(idle), np.array(busy), dict(d.twin.counters) | {"swap_ms": np.array(swaps)}
@@ -187,10 +182,10 @@ def main() -> int:
     import mavgen
     import torch
 
-    from mdk_mav import log
+    from mdk_mav import process
     from mdk_mav.config import Config
 
-    log.setup("error", "never")
+    process.configure("error", "never", live=True)  # as `mdk-mav run` does: MAVLink 2, GIL switch interval
     work = Path(tempfile.mkdtemp(prefix="mdk-bench-live-"))
     tlog = Path(a.tlog) if a.tlog else mavgen.sample_flight(work / "flight.tlog", duration_s=a.seconds)
     ckpt, src = model_path(a.model, work, tlog)

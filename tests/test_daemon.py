@@ -27,7 +27,7 @@ sys.path.insert(0, str(HERE))
 import mavgen  # noqa: E402
 from mavgen import free_udp_port  # noqa: E402
 
-WARNING, NOTICE = mavutil.mavlink.MAV_SEVERITY_WARNING, mavutil.mavlink.MAV_SEVERITY_NOTICE
+WARNING, INFO = mavutil.mavlink.MAV_SEVERITY_WARNING, mavutil.mavlink.MAV_SEVERITY_INFO
 
 
 class Gcs:
@@ -212,9 +212,9 @@ def test_link_drop_stale_recovered_sdnotify_and_sigterm(tmp_path, synth):
         for name in ("MDK_ERR", "MDK_SEQ", "MDK_EVO", "MDK_LAT"):
             assert g.named(name), name
         texts = [(sev, txt) for _, sev, txt in g.texts()]
-        assert (NOTICE, "MDK: twin started") in texts
-        stale = [i for i, (sev, txt) in enumerate(texts) if sev == NOTICE and "stale" in txt]
-        back = [i for i, (sev, txt) in enumerate(texts) if sev == NOTICE and "back" in txt]
+        assert (INFO, "MDK: twin started") in texts  # INFO: not read aloud by QGroundControl
+        stale = [i for i, (sev, txt) in enumerate(texts) if sev == INFO and "stale" in txt]
+        back = [i for i, (sev, txt) in enumerate(texts) if sev == INFO and "back" in txt]
         assert stale and back and stale[0] < back[0], texts
     # our HEARTBEAT reaches the GCS through the router as an onboard controller with the vehicle's sysid
     for g in (gcs_router, gcs_extra):
@@ -290,7 +290,7 @@ def test_port_in_use_retries_then_falls_back_and_rejects_bad_samples(tmp_path, s
 
 
 def test_pure_helpers():
-    from mdk_mav.daemon.run import Backoff
+    from mdk_mav.daemon.link import Backoff
 
     b = Backoff(1.0, 5.0)
     assert [b.next() for _ in range(5)] == [1.0, 2.0, 4.0, 5.0, 5.0]

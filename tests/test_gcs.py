@@ -26,7 +26,7 @@ def _decode(data: bytes):
 def test_named_values_roundtrip_from_vehicle_sysid_and_191():
     tm = TwinMessages(_mav(), sysid=7)
     msgs = tm.named_values(12345, cred=0.75, err=0.2, seq=0.9, evo=3, lat_ms=0.31, err_h=0.05)
-    wire = b"".join(tm.pack(m) for m in msgs)
+    wire = b"".join(m.pack(tm.mav) for m in msgs)
     got = _decode(wire)
     assert [m.get_type() for m in got] == ["NAMED_VALUE_FLOAT"] * 6
     assert [m.name for m in got] == ["MDK_CRED", "MDK_ERR", "MDK_SEQ", "MDK_EVO", "MDK_LAT", "MDK_ERRH"]
@@ -53,7 +53,7 @@ def test_boot_ms_wraps_uint32():
 
 def test_statustext_prefix_and_truncation():
     tm = TwinMessages(_mav(), sysid=3)
-    (m,) = _decode(tm.pack(tm.statustext(gcs.WARNING, "x" * 80)))
+    (m,) = _decode(tm.statustext(gcs.WARNING, "x" * 80).pack(tm.mav))
     assert m.get_type() == "STATUSTEXT" and m.severity == mavlink2.MAV_SEVERITY_WARNING
     assert m.text.startswith("MDK: ") and len(m.text) == 50
     # A multi-byte character straddling byte 50 is dropped whole, never split.
@@ -78,11 +78,12 @@ def _run(policy, seq):
     return out
 
 
-def test_start_and_link_notices_rate_limited():
+def test_start_and_link_messages_are_info_and_rate_limited():
+    # INFO: QGroundControl speaks NOTICE and worse; a start or a telemetry gap is not for the operator's ears
     p = AlertPolicy(_cfg())
-    assert p.on_start(0.0) == [(gcs.NOTICE, "twin started")]
-    assert p.on_link(1.0, "stale")[0][0] == gcs.NOTICE
-    assert p.on_link(1.5, "recovered")[0][0] == gcs.NOTICE
+    assert p.on_start(0.0) == [(gcs.INFO, "twin started")]
+    assert p.on_link(1.0, "stale") == [(gcs.INFO, "telemetry stale, twin paused")]
+    assert p.on_link(1.5, "recovered") == [(gcs.INFO, "telemetry back, twin resumed")]
     assert p.on_link(2.0, "stale") == []  # 1 s after the last 'stale': held back
     assert p.on_link(3.1, "stale") != []
 
@@ -116,7 +117,7 @@ def test_info_when_an_evolution_brings_c_back():
     seq = [(0.0, 0.5, None), (2.0, 0.5, None), (2.5, 0.6, "accepted"), (3.0, 0.93, None), (3.5, 0.95, None)]
     seq += [(4.9, 0.95, None), (5.0, 0.95, None), (6.0, 0.95, None)]
     out = _run(p, seq)
-    assert [(t, s) for t, s, _ in out] == [(2.0, gcs.WARNING), (5.0, gcs.INFO)]
+    assert [(t, s) for t, s, _ in out] == [(2.0, gcs.WARNING), (5.0, gcs.NOTICE)]
     assert out[1][2].startswith("evolved")
 
 
@@ -147,7 +148,7 @@ def test_recovery_rearms_warning_and_resets_failures():
     seq += [(4.0, 0.95, None), (6.0, 0.95, None)]
     seq += [(7.0, 0.5, None), (9.0, 0.5, None), (10.0, 0.5, "rolled_back")]
     out = _run(p, seq)
-    assert [(t, s) for t, s, _ in out] == [(2.0, gcs.WARNING), (6.0, gcs.INFO), (9.0, gcs.WARNING)]
+    assert [(t, s) for t, s, _ in out] == [(2.0, gcs.WARNING), (6.0, gcs.NOTICE), (9.0, gcs.WARNING)]
     assert p.failures == 1
 
 
@@ -155,7 +156,7 @@ def test_warning_held_back_by_rate_limit_is_sent_later():
     p = AlertPolicy(_cfg(alert_after_s=0.0, statustext_min_interval_s=10.0))  # no debounce here
     seq = [(0.0, 0.5, None), (1.0, 0.95, None), (2.0, 0.5, None), (11.0, 0.5, None), (12.0, 0.5, None)]
     out = _run(p, seq)
-    assert [(t, s) for t, s, _ in out] == [(0.0, gcs.WARNING), (1.0, gcs.INFO), (11.0, gcs.WARNING)]
+    assert [(t, s) for t, s, _ in out] == [(0.0, gcs.WARNING), (1.0, gcs.NOTICE), (11.0, gcs.WARNING)]
 
 
 def test_hovering_at_the_threshold_does_not_flap():

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import sys
@@ -103,10 +102,13 @@ def test_unwritable_state_dir_is_one_clear_error(tmp_path):
         _store(f / "sub")
 
 
+# The child stops for good between its fsynced temp file and the rename (os.replace patched in that
+# process only), the moment a power cut hurts most.
 CHILD = """
-import sys
+import os, sys, time
 sys.path.insert(0, {here!r})
 from test_persist import _store, _filled
+os.replace = lambda *a, **k: time.sleep(60)
 _store({d!r}).save(_filled(2.0))
 """
 
@@ -114,8 +116,7 @@ _store({d!r}).save(_filled(2.0))
 def test_kill_9_in_the_middle_of_a_save_keeps_the_previous_checkpoint(tmp_path):
     st = _store(tmp_path)
     st.save(_filled(1.0))
-    env = dict(os.environ, **{persist.PAUSE_ENV: "30"})
-    child = subprocess.Popen([sys.executable, "-c", CHILD.format(here=str(HERE), d=str(tmp_path))], env=env)
+    child = subprocess.Popen([sys.executable, "-c", CHILD.format(here=str(HERE), d=str(tmp_path))])
     try:
         deadline = time.monotonic() + 20
         while not list(tmp_path.glob(".evolved-*.tmp")) and time.monotonic() < deadline:
@@ -148,6 +149,18 @@ def test_atomic_write_failure_leaves_nothing(tmp_path):
     with pytest.raises(OSError):
         persist.atomic_write(tmp_path / "evolved-000001.pt", boom)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_failed_rename_leaves_no_temp_file_and_keeps_what_was_there(tmp_path):
+    """A real failure after the temp file is complete: the rename target is a non-empty directory, which
+    os.replace refuses (also for root, unlike a read-only directory)."""
+    final = tmp_path / "evolved-000001.pt"
+    final.mkdir()
+    (final / "keep").write_text("x")
+    with pytest.raises(OSError):
+        persist.atomic_write(final, lambda tmp: Path(tmp).write_bytes(b"complete"))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["evolved-000001.pt"]
+    assert (final / "keep").read_text() == "x"
 
 
 def test_with_real_forecaster_checkpoints(tmp_path):

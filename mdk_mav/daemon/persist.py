@@ -26,9 +26,6 @@ logger = log.get(__name__)
 _NAME = re.compile(r"^evolved-(\d{6,})\.pt$")
 TMP_PREFIX = ".evolved-"
 TMP_SUFFIX = ".tmp"
-# Test hook: seconds to sleep between writing the temp file and renaming it, so a test can kill -9 a
-# process in the middle of a save. Unset in production.
-PAUSE_ENV = "MDK_MAV_TEST_SAVE_PAUSE_S"
 
 
 def fingerprint(path: str | Path) -> str:
@@ -61,9 +58,6 @@ def atomic_write(final: Path, write: Callable[[Path], None]) -> Path:
         write(tmp)
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
-        pause = os.environ.get(PAUSE_ENV)
-        if pause:
-            time.sleep(float(pause))
         os.replace(tmp, final)
         fsync_dir(final.parent)
     except BaseException:

@@ -101,10 +101,6 @@ class TwinMessages:
     def statustext(self, severity: int, text: str):
         return self.mav.statustext_encode(int(severity), clip_text(PREFIX + text))
 
-    def pack(self, msg) -> bytes:
-        """Wire bytes of ``msg`` with this sender's ids (the instance's sequence number advances)."""
-        return msg.pack(self.mav)
-
 
 @dataclass
 class _Kind:
@@ -115,10 +111,14 @@ class _Kind:
 class AlertPolicy:
     """Decides which STATUSTEXTs to send.
 
-    - NOTICE on start, when the link goes stale and when it recovers;
+    Severities follow what GCSs do with them: QGroundControl reads NOTICE and worse aloud and pops up
+    ERROR and worse, so only what the operator should hear is NOTICE or worse.
+
+    - INFO on start, when the link goes stale and when it recovers (logged, not spoken);
     - WARNING once per episode in which C stays below ``alert_threshold`` for ``alert_after_s``;
-    - INFO when C is back above the threshold (for ``alert_after_s`` too, so C hovering at the threshold
-      does not flap) after a WARNING; the text says whether an accepted evolution preceded it;
+    - NOTICE when C is back above the threshold (for ``alert_after_s`` too, so C hovering at the threshold
+      does not flap) after a WARNING: the all-clear is spoken like the warning was; the text says whether
+      an accepted evolution preceded it;
     - CRITICAL once per episode when ``critical_after_failures`` evolutions in a row fail to bring C back:
       a rolled-back evolution fails at once, an accepted one fails when another evolution event arrives
       while C is still below.
@@ -148,13 +148,13 @@ class AlertPolicy:
         return [(severity, text)]
 
     def on_start(self, t: float) -> list[tuple[int, str]]:
-        return self._emit("start", t, NOTICE, "twin started")
+        return self._emit("start", t, INFO, "twin started")
 
     def on_link(self, t: float, state: str) -> list[tuple[int, str]]:
         if state == "stale":
-            return self._emit("stale", t, NOTICE, "telemetry stale, twin paused")
+            return self._emit("stale", t, INFO, "telemetry stale, twin paused")
         if state == "recovered":
-            return self._emit("recovered", t, NOTICE, "telemetry back, twin resumed")
+            return self._emit("recovered", t, INFO, "telemetry back, twin resumed")
         raise ValueError(f"unknown link state {state!r}")
 
     @property
@@ -203,10 +203,10 @@ class AlertPolicy:
             if self._above_since is None:
                 self._above_since = t
             if self._warned and t - self._above_since < float(self.gcs_cfg.alert_after_s):
-                return out  # debounce: C hovering at the threshold must not flap WARNING/INFO
+                return out  # debounce: C hovering at the threshold must not flap WARNING/NOTICE
             if self._warned:
                 how = "evolved, C back" if self._evolved_since_warning else "C back"
-                out += self._emit("info", t, INFO, f"{how} {float(C):.2f}")
+                out += self._emit("back", t, NOTICE, f"{how} {float(C):.2f}")
             self._below_since = None
             self._warned = False
             self._critical_sent = False

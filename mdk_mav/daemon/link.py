@@ -1,0 +1,231 @@
+"""The MAVLink link: open it, lock onto the vehicle, send our 1 Hz HEARTBEAT, ask for the telemetry
+streams, and notice when telemetry goes stale (and when a stream link must be reopened).
+
+Our heartbeat keeps going while the vehicle is silent: a udpout link only learns its peer, and
+mavlink-router only routes to us, once we have sent something.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from pymavlink import mavutil
+
+from mdk_mav import log
+from mdk_mav.daemon.part import Part
+from mdk_mav.errors import LinkError
+from mdk_mav.sources.live import LiveSource
+
+logger = log.get("mdk_mav.daemon")
+
+TELEMETRY = ("ATTITUDE", "LOCAL_POSITION_NED", "SERVO_OUTPUT_RAW", "GLOBAL_POSITION_INT")
+STREAMS = ("ATTITUDE", "LOCAL_POSITION_NED", "SERVO_OUTPUT_RAW")  # asked for with SET_MESSAGE_INTERVAL
+# REQUEST_DATA_STREAM groups that carry those messages on ArduPilot (EXTRA1: ATTITUDE, POSITION:
+# LOCAL_POSITION_NED, RC_CHANNELS: SERVO_OUTPUT_RAW).
+LEGACY_STREAMS = ("MAV_DATA_STREAM_EXTRA1", "MAV_DATA_STREAM_POSITION", "MAV_DATA_STREAM_RC_CHANNELS")
+ACK_WAIT_S = 1.0
+STALE_REQUEST_EVERY_S = 5.0
+
+
+def _mavlink():
+    # Looked up at use time: process.configure() may re-select mavutil's dialect after this import.
+    return mavutil.mavlink
+
+
+@dataclass
+class Backoff:
+    """first, 2*first, 4*first ... capped at max; ``reset`` after a success."""
+
+    first: float
+    cap: float
+    n: int = 0
+
+    def next(self) -> float:
+        d = min(self.cap, self.first * (2**self.n))
+        self.n += 1
+        return d
+
+    def reset(self) -> None:
+        self.n = 0
+
+
+def describe_link_error(url: str, e: BaseException) -> str:
+    """One line a user can act on, for failures outside LiveSource's own LinkError messages."""
+    msg = getattr(e, "strerror", None) or str(e) or type(e).__name__
+    return f"link: {url}: {msg}"
+
+
+class Link(Part):
+    """Owns the LiveSource, the locked vehicle's ids, the link state ("down", "connecting",
+    "waiting_heartbeat", "up", "stale") and its clocks: last telemetry, last heartbeat sent, stream
+    requests and their ACKs. ``emit(hook, now)`` tells the other parts about "on_stale"/"on_recovered"."""
+
+    def __init__(self, cfg, outputs, notifier, emit: Callable[[str, float], None],
+                 stopping: Callable[[], bool]):
+        self.cfg = cfg
+        self.url = cfg.link.connect
+        self.outputs = outputs
+        self.notifier = notifier
+        self.emit = emit
+        self.stopping = stopping
+        self.src: LiveSource | None = None
+        self.vsys: int | None = cfg.link.sysid or None
+        self.vcomp = 1
+        self.state = "down"
+        self.stale_events = 0
+        self._clear_clocks()
+
+    def _clear_clocks(self) -> None:
+        self._last_telemetry: float | None = None
+        self._last_hb_sent = -math.inf
+        self._last_request = -math.inf
+        self._ack_deadline: float | None = None
+        self._acks = 0
+
+    @property
+    def is_open(self) -> bool:
+        return self.src is not None
+
+    # ------------------------------------------------------------------------------------------ open
+    def connect(self) -> bool:
+        """Open the link and lock onto the autopilot; retried with backoff by the caller."""
+        logger.info("link_connecting", url=self.url)
+        self.state = "connecting"
+        compid = self.cfg.link.compid
+        try:
+            self.src = LiveSource(self.url, sysid=self.vsys or 0,
+                                  heartbeat_timeout_s=self.cfg.link.heartbeat_timeout_s,
+                                  source_system=self.vsys or 1, source_component=compid)
+        except LinkError as e:  # serial device missing, UDP port in use, host unreachable ...
+            self.close()
+            logger.error("link_error", url=self.url, error=str(e))
+            self.notifier.status(str(e))
+            return False
+        self.outputs.attach(self.src.conn, self.vsys or 1)
+        self._clear_clocks()
+        hb = self._wait_heartbeat()
+        if hb is None:
+            self.close()
+            return False
+        self.vsys, self.vcomp = hb
+        self.outputs.set_ids(self.vsys)
+        self.state = "up"
+        logger.info("link_up", url=self.url, sysid=self.vsys, compid=self.vcomp,
+                    autopilot=self.src.autopilot, vehicle_type=self.src.vehicle_type)
+        self._request_streams(time.monotonic())
+        return True
+
+    def _wait_heartbeat(self):
+        self.state = "waiting_heartbeat"
+        deadline = time.monotonic() + self.cfg.link.heartbeat_timeout_s
+        while not self.stopping() and time.monotonic() < deadline:
+            now = time.monotonic()
+            self._heartbeat(now)
+            self.notifier.watchdog(now)
+            try:
+                # Short slices: our heartbeat must go out while we wait (a udpout peer or mavlink-router
+                # only learns where we are from it), and the watchdog must be fed.
+                return self.src.wait_heartbeat(timeout=0.1)
+            except LinkError:
+                continue
+        if not self.stopping():
+            logger.warning("no_heartbeat", url=self.url, waited_s=self.cfg.link.heartbeat_timeout_s,
+                           sysid=self.vsys or "any")
+            self.notifier.status(f"no autopilot heartbeat on {self.url}")
+        return None
+
+    def start_telemetry_clock(self) -> None:
+        """A fresh link gets link.stale_s to deliver telemetry, from the end of its set-up."""
+        self._last_telemetry = time.monotonic()
+
+    def recv(self, timeout: float):
+        """The locked vehicle's next ``(t, msg)`` or None; LinkError when the link broke."""
+        return self.src.recv(timeout=timeout)
+
+    def close(self) -> None:
+        if self.src is not None:
+            self.src.close()
+        self.src = None
+        self.outputs.detach()
+
+    # ------------------------------------------------------------------------------------- streams
+    def _heartbeat(self, now: float) -> None:
+        if now - self._last_hb_sent < 1.0 or self.src is None:
+            return
+        self._last_hb_sent = now
+        mav = _mavlink()
+        # Through the second output too: a GCS there sees component 191 alive even with no autopilot.
+        self.outputs.send(self.src.conn.mav.heartbeat_encode(
+            mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE))
+
+    def _request_streams(self, now: float) -> None:
+        """SET_MESSAGE_INTERVAL for each stream; REQUEST_DATA_STREAM follows unless all are ACKed in ~1 s."""
+        mav = _mavlink()
+        self._last_request = now
+        self._acks = 0
+        interval_us = 1e6 / self.cfg.link.stream_hz
+        for name in STREAMS:
+            mid = getattr(mav, f"MAVLINK_MSG_ID_{name}")
+            self.src.conn.mav.command_long_send(self.vsys, self.vcomp, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                                mid, interval_us, 0, 0, 0, 0, 0)
+        self._ack_deadline = now + ACK_WAIT_S
+
+    def _check_acks(self, now: float) -> None:
+        if self._ack_deadline is None or now < self._ack_deadline:
+            return
+        self._ack_deadline = None
+        if self._acks >= len(STREAMS):
+            logger.info("streams_requested", method="SET_MESSAGE_INTERVAL", hz=self.cfg.link.stream_hz)
+            return
+        mav = _mavlink()
+        rate = max(1, int(round(self.cfg.link.stream_hz)))
+        for sid in LEGACY_STREAMS:
+            self.src.conn.mav.request_data_stream_send(self.vsys, self.vcomp, getattr(mav, sid), rate, 1)
+        logger.info("streams_requested", method="REQUEST_DATA_STREAM", hz=rate, acked=self._acks,
+                    of=len(STREAMS))
+
+    # --------------------------------------------------------------------------------------- hooks
+    def on_message(self, m, now: float) -> None:
+        kind = m.get_type()
+        if kind == "COMMAND_ACK":
+            mav = _mavlink()
+            if getattr(m, "target_component", 0) not in (0, self.cfg.link.compid):
+                return  # an ACK for another component's command (the GCS's, say)
+            if m.command == mav.MAV_CMD_SET_MESSAGE_INTERVAL and m.result == mav.MAV_RESULT_ACCEPTED:
+                self._acks += 1  # the ACK does not say which message it was for: count them
+            return
+        if kind not in TELEMETRY:
+            return
+        if self.state == "stale":
+            self.state = "up"
+            logger.info("link_recovered", sysid=self.vsys, stale_for_s=round(now - self._last_telemetry, 2))
+            self.emit("on_recovered", now)
+            self.notifier.status("telemetry back")
+            self._request_streams(now)  # the autopilot may have rebooted and forgotten our intervals
+        self._last_telemetry = now
+
+    def on_tick(self, now: float) -> None:
+        if self.src is None:
+            return
+        self._heartbeat(now)
+        self._check_acks(now)
+        if self.state == "up" and self._last_telemetry is not None \
+                and now - self._last_telemetry >= self.cfg.link.stale_s:
+            self.state = "stale"
+            self.stale_events += 1
+            logger.warning("link_stale", sysid=self.vsys, silent_s=round(now - self._last_telemetry, 2))
+            self.emit("on_stale", now)
+            self.notifier.status("telemetry stale, twin paused")
+        if self.state == "stale" and now - self._last_request > STALE_REQUEST_EVERY_S:
+            self._request_streams(now)
+
+    def reopen_due(self, now: float) -> bool:
+        """A stream link (TCP, serial) silent for the heartbeat timeout is reopened; UDP just waits."""
+        if (self.state == "stale" and not self.url.startswith("udp")
+                and now - self._last_telemetry > self.cfg.link.heartbeat_timeout_s):
+            logger.warning("link_reopen", url=self.url)
+            return True
+        return False

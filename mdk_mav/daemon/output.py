@@ -1,0 +1,136 @@
+"""What the daemon sends the GCS: where it goes (``Outputs``) and what and when (``Gcs``).
+
+Every message leaves through both outputs: the link itself (mavlink-router routes it to the GCS) and
+gcs.extra_output, if set. Both send as the vehicle's system id, component link.compid (191).
+"""
+
+from __future__ import annotations
+
+from pymavlink import mavutil
+
+from mdk_mav import log
+from mdk_mav.daemon.link import describe_link_error
+from mdk_mav.daemon.part import Part
+from mdk_mav.sinks import gcs
+
+logger = log.get("mdk_mav.daemon")
+
+
+class Outputs:
+    """Owns the connections we send on (the link's, while it is open, and the extra output) and the
+    message builder carrying our ids."""
+
+    def __init__(self, cfg):
+        self.cfg = cfg
+        self.compid = cfg.link.compid
+        self.conn = None
+        self.extra = None
+        # An encoder of its own until a link is open, so alerts can be built (and dropped) without one.
+        self.msgs = gcs.TwinMessages(mavutil.mavlink.MAVLink(None), cfg.link.sysid or 1, self.compid)
+
+    def attach(self, conn, sysid: int) -> None:
+        self.conn = conn
+        self._open_extra(sysid)
+        self.set_ids(sysid)
+
+    def detach(self) -> None:
+        self.conn = None
+
+    def set_ids(self, sysid: int) -> None:
+        if self.conn is not None:
+            self.msgs = gcs.TwinMessages(self.conn.mav, sysid, self.compid)
+        if self.extra is not None:
+            self.extra.mav.srcSystem = sysid
+            self.extra.mav.srcComponent = self.compid
+
+    def _open_extra(self, sysid: int) -> None:
+        url = self.cfg.gcs.extra_output
+        if not url or self.extra is not None:
+            return
+        try:
+            self.extra = mavutil.mavlink_connection(url, source_system=sysid, source_component=self.compid)
+        except Exception as e:
+            logger.warning("extra_output_error", url=url, error=describe_link_error(url, e))
+            self.extra = None
+
+    def send(self, msg) -> None:
+        for c in (self.conn, self.extra):
+            if c is None:
+                continue
+            try:
+                c.mav.send(msg)
+            except OSError as e:  # a GCS side that went away must not stop the twin
+                logger.debug("send_failed", error=str(e))
+
+    def close(self) -> None:
+        self.conn = None
+        if self.extra is not None:
+            try:
+                self.extra.close()
+            except Exception:
+                pass
+            self.extra = None
+
+
+class Gcs(Part):
+    """The twin's NAMED_VALUE_FLOATs at gcs.send_hz (``sinks.gcs.SendSchedule``, monotonic clock) and the
+    STATUSTEXT alerts of ``sinks.gcs.AlertPolicy`` (vehicle clock). Owns the schedule, the last result,
+    the step latencies since the last send and the policy."""
+
+    def __init__(self, cfg, outputs: Outputs, notifier, uptime, twin):
+        self.cfg = cfg
+        self.outputs = outputs
+        self.notifier = notifier
+        self.uptime = uptime
+        self.twin = twin  # for MDK_EVO, the accepted evolutions
+        self.policy = gcs.AlertPolicy(cfg.gcs)
+        self._fresh()
+
+    def _fresh(self) -> None:
+        self.schedule = gcs.SendSchedule(self.cfg.gcs.send_hz)
+        self.last = None  # the last StepResult, None while there is nothing current to report
+        self.sending = False
+        self._lat: list[float] = []
+
+    def alert(self, alerts) -> None:
+        for sev, text in alerts:
+            self.outputs.send(self.outputs.msgs.statustext(sev, text))
+            emit = logger.warning if sev <= gcs.WARNING else logger.info
+            emit("alert", severity=sev, text=gcs.PREFIX + text)
+            self.notifier.status(text)
+
+    # --------------------------------------------------------------------------------------- hooks
+    def on_link_up(self, now: float, first: bool) -> None:
+        self._fresh()
+        self.sending = True
+        if first:
+            self.alert(self.policy.on_start(self.uptime()))
+
+    def on_stale(self, now: float) -> None:
+        self.last = None
+        self.sending = False
+        self.alert(self.policy.on_link(self.uptime(), "stale"))
+
+    def on_recovered(self, now: float) -> None:
+        self.sending = True
+        self.alert(self.policy.on_link(self.uptime(), "recovered"))
+
+    def on_reset(self, why: str) -> None:
+        self.policy.reset_episode()
+
+    def on_step(self, sample, r, lat_ms: float, now: float) -> None:
+        self._lat.append(lat_ms)
+        self.last = r
+        self.alert(self.policy.update(sample.t, r.C, r.event))
+
+    def on_tick(self, now: float) -> None:
+        if not self.schedule.due(now):
+            return
+        r = self.last
+        if r is None or not self.sending:
+            return
+        lat = max(self._lat) if self._lat else None
+        self._lat = []
+        for m in self.outputs.msgs.named_values(gcs.boot_ms(self.uptime()), r.C, r.error, r.seq,
+                                                self.twin.counters.get("accepted", 0), lat, r.error_h):
+            self.outputs.send(m)
