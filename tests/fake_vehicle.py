@@ -1,7 +1,7 @@
 """A real MAVLink peer that plays a tlog as the vehicle, for end-to-end tests of `mdk-mav run`.
 
     python tests/fake_vehicle.py FLIGHT.tlog --connect udpout:127.0.0.1:14550 --speed 4 \
-        [--pause-at 10 --pause-for 5] [--no-ack] [--forward udpout:127.0.0.1:14560] [--sysid 1]
+        [--pause-at 10 --pause-for 5] [--no-ack] [--forward udpout:127.0.0.1:14560 ...] [--sysid 1]
 
 * streams the vehicle's frames (original bytes: sysid, compid, sequence numbers as recorded) at ``speed``
   times the recorded pace; other systems' frames (the recording GCS) are left out;
@@ -9,8 +9,8 @@
   telemetry drop, not a vanished vehicle;
 * answers COMMAND_LONG MAV_CMD_SET_MESSAGE_INTERVAL with COMMAND_ACK (ACCEPTED), unless ``--no-ack``
   (an autopilot that ignores it; REQUEST_DATA_STREAM is then expected);
-* ``--forward URL`` plays mavlink-router: every frame it sends and every frame it receives from the
-  companion is copied to URL (where a GCS listens);
+* ``--forward URL`` (repeatable) plays mavlink-router: every frame it sends and every frame it receives
+  from the companion is copied to each URL (where a GCS listens);
 * prints one JSON line per event on stdout (``started``, ``command``, ``request_data_stream``, ``paused``,
   ``resumed``, ``done``) so a test can check what the companion asked for.
 """
@@ -68,7 +68,7 @@ def main(argv=None) -> int:
     p.add_argument("--no-ack", action="store_true")
     p.add_argument("--mark-at", type=float, default=None,
                    help="print a 'mark' event with the wall time (time.time) when tlog second S is sent")
-    p.add_argument("--forward", default="")
+    p.add_argument("--forward", action="append", default=[])
     p.add_argument("--start-delay", type=float, default=0.0, help="heartbeats only, this long, first")
     p.add_argument("--linger", type=float, default=0.0, help="keep heartbeats going this long after the end")
     a = p.parse_args(argv)
@@ -80,15 +80,13 @@ def main(argv=None) -> int:
     if not frames:
         raise SystemExit("fake_vehicle: nothing between --start-at and --end-at")
     conn = mavutil.mavlink_connection(a.connect, source_system=sysid, source_component=1)
-    fwd = None
-    if a.forward:
-        fwd = mavutil.mavlink_connection(a.forward, source_system=sysid, source_component=1)
+    fwd = [mavutil.mavlink_connection(url, source_system=sysid, source_component=1) for url in a.forward]
     emit("started", sysid=sysid, frames=len(frames), duration_s=frames[-1][0] - frames[0][0])
 
     def write(buf: bytes) -> None:
         conn.write(buf)
-        if fwd is not None:
-            fwd.write(buf)
+        for f in fwd:
+            f.write(buf)
 
     last_hb = [-1e9]
 
@@ -105,8 +103,8 @@ def main(argv=None) -> int:
                 return
             if m.get_type() == "BAD_DATA":
                 continue
-            if fwd is not None:
-                fwd.write(bytes(m.get_msgbuf()))
+            for f in fwd:
+                f.write(bytes(m.get_msgbuf()))
             if m.get_type() == "COMMAND_LONG" and m.target_system == sysid:
                 emit("command", command=int(m.command), param1=m.param1, param2=m.param2,
                      src=[m.get_srcSystem(), m.get_srcComponent()])

@@ -410,7 +410,26 @@ def test_warning_on_fault_flight_not_on_nominal_and_sigterm_saves(tmp_path):
     assert not list(fstate.glob("evolved-*.pt")) and list(fstate.glob("reset-*/evolved-*.pt"))
 
 
-def test_mavproxy_as_the_gcs(tmp_path, synth):
+def _mavproxy(exe: str, port: int, home: Path, *opts) -> Proc:
+    home.mkdir()
+    return Proc([sys.executable, exe, f"--master=udpin:127.0.0.1:{port}", "--non-interactive", "--nowait",
+                 f"--state-basedir={home}", "--default-modules=", *opts],
+                env=dict(os.environ, PYTHONUNBUFFERED="1", HOME=str(home)))
+
+
+def _wait_line(p: Proc, text: str, timeout: float) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if any(text in line for line in p.out + p.err):
+            return True
+        time.sleep(0.1)
+    return False
+
+
+def test_mavproxy_behind_the_router_shows_our_statustexts_with_target_system(tmp_path, synth):
+    """MAVProxy locks onto the autopilot's component on its first heartbeat and from then on drops other
+    components' STATUSTEXTs (mavproxy_link.py: message_is_from_primary_vehicle); with --target-system set
+    it never locks a component, so component 191's texts print as "AP: MDK: ..."."""
     pytest.importorskip("MAVProxy")
     # the venv's bin/ is not on PATH when pytest runs as .venv/bin/python -m pytest
     exe = shutil.which("mavproxy.py", path=os.pathsep.join([str(Path(sys.executable).parent),
@@ -418,29 +437,36 @@ def test_mavproxy_as_the_gcs(tmp_path, synth):
     if exe is None:
         pytest.skip("mavproxy.py not on PATH")
     tlog, ckpt = synth
-    dport, mport = free_udp_port(), free_udp_port()
-    extra = {"extra_output": f"udpout:127.0.0.1:{mport}"}
-    cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state", gcs=extra, log={"stats_every_s": 0.5})
-    mp = Proc([sys.executable, exe, f"--master=udpin:127.0.0.1:{mport}", "--non-interactive",
-               "--nowait", f"--state-basedir={tmp_path}", "--default-modules=", "--show-errors"],
-              env=dict(os.environ, PYTHONUNBUFFERED="1", HOME=str(tmp_path)))
+    dport, plain_port, target_port = free_udp_port(), free_udp_port(), free_udp_port()
+    cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state", log={"stats_every_s": 0.5})
+    plain = _mavproxy(exe, plain_port, tmp_path / "plain")
+    target = _mavproxy(exe, target_port, tmp_path / "target", "--target-system=1")
     d = daemon(cfg, f"udpin:127.0.0.1:{dport}", ckpt)
     v = None
     try:
         d.wait_event("link_connecting", timeout=30)
-        v = vehicle(tlog, f"udpout:127.0.0.1:{dport}", "--speed", 8, "--start-delay", 0.3)
-        end = time.monotonic() + 30
-        while time.monotonic() < end and not any("MDK: twin started" in line for line in mp.out + mp.err):
-            time.sleep(0.1)
+        # both MAVProxies listening before the vehicle's first heartbeat, so the plain one locks on it
+        # before our first STATUSTEXT arrives
+        assert _wait_line(plain, "link 1 down", 30) and _wait_line(target, "link 1 down", 30)
+        v = vehicle(tlog, f"udpout:127.0.0.1:{dport}", "--speed", 8, "--start-delay", 0.3,
+                    "--forward", f"udpout:127.0.0.1:{plain_port}",
+                    "--forward", f"udpout:127.0.0.1:{target_port}")
+        _wait_line(target, "AP: MDK: twin started", 30)
+        _wait_line(plain, "Detected vehicle 1:191", 10)
         assert d.stop() == 0
     finally:
         d.kill()
         if v is not None:
             v.kill()
-        mp.p.terminate()
-        try:
-            mp.p.wait(5)
-        except subprocess.TimeoutExpired:
-            mp.kill()
-    text = "\n".join(mp.out + mp.err)
-    assert "MDK: twin started" in text, text[-2000:]
+        for mp in (plain, target):
+            mp.p.terminate()
+            try:
+                mp.p.wait(5)
+            except subprocess.TimeoutExpired:
+                mp.kill()
+    shown = "\n".join(target.out + target.err)
+    assert "AP: MDK: twin started" in shown, shown[-2000:]
+    dropped = "\n".join(plain.out + plain.err)
+    # the plain MAVProxy got our frames (it saw component 191) and locked onto the autopilot, but printed none
+    assert "online system 1" in dropped and "Detected vehicle 1:191" in dropped, dropped[-2000:]
+    assert "MDK:" not in dropped, dropped[-2000:]
