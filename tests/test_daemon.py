@@ -470,3 +470,45 @@ def test_mavproxy_behind_the_router_shows_our_statustexts_with_target_system(tmp
     # the plain MAVProxy got our frames (it saw component 191) and locked onto the autopilot, but printed none
     assert "online system 1" in dropped and "Detected vehicle 1:191" in dropped, dropped[-2000:]
     assert "MDK:" not in dropped, dropped[-2000:]
+
+
+def _router_conf_errors(text: str) -> list[str]:
+    """mavlink-router's own rules (src/common/conf_file.cpp, ConfFile::_parse_file/_add_section/_add_config):
+    comments are whole lines starting with '#' or ';', nothing may follow a section's ']', a section name
+    has at most one single space, an option is key=value with both non-empty; values are taken verbatim,
+    so an end-of-line '# ...' would become part of a numeric or enum value and fail to parse."""
+    errors, section = [], None
+    for n, raw in enumerate(text.splitlines(), 1):
+        line = raw.strip()
+        if not line or line[0] in "#;":
+            continue
+        if line[0] == "[":
+            end = line.find("]")
+            name = line[1:end]
+            if end < 0 or end != len(line) - 1:
+                errors.append(f"line {n}: characters after the section name: {raw!r}")
+            elif name != name.strip() or "  " in name or name.count(" ") > 1:
+                errors.append(f"line {n}: bad section name {name!r}")
+            section = name
+            continue
+        key, eq, value = line.partition("=")
+        if section is None or not eq or not key.strip() or not value.strip():
+            errors.append(f"line {n}: not key = value inside a section: {raw!r}")
+        elif "#" in value or ";" in value:
+            errors.append(f"line {n}: end-of-line comment in a value: {raw!r}")
+        elif key.strip().lower() == "mode" and value.strip().lower() not in ("normal", "server"):
+            errors.append(f"line {n}: UdpEndpoint Mode must be Normal or Server: {raw!r}")
+    return errors
+
+
+def test_readme_mavlink_router_snippet_follows_its_config_syntax():
+    readme = (ROOT / "README.md").read_text()
+    deploy = readme.split("## Deploy on a companion board", 1)[1].split("\n## ", 1)[0]
+    blocks = [b.split("```", 1)[0] for b in deploy.split("```ini\n")[1:]]
+    assert blocks, "no ini block in the deploy section"
+    for b in blocks:
+        assert _router_conf_errors(b) == [], b
+        assert "[UdpEndpoint mdk-mav]" in b and "Port = 14550" in b
+    # the checker itself rejects what the README used to have
+    assert _router_conf_errors("[UdpEndpoint mdk-mav]  # to mdk-mav\nMode = Normal\n")
+    assert _router_conf_errors("[UdpEndpoint x]\nPort = 14550  # GCS\n")
