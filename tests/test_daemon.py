@@ -512,3 +512,41 @@ def test_readme_mavlink_router_snippet_follows_its_config_syntax():
     # the checker itself rejects what the README used to have
     assert _router_conf_errors("[UdpEndpoint mdk-mav]  # to mdk-mav\nMode = Normal\n")
     assert _router_conf_errors("[UdpEndpoint x]\nPort = 14550  # GCS\n")
+
+
+def test_parts_in_process_evolution_events_reach_saver_stats_and_gcs(tmp_path):
+    """The daemon's parts wired as `mdk-mav run` wires them, driven sample by sample with no link: every
+    step reaches the stats and the GCS output, and accepted evolutions (StepResult.event) are saved by the
+    saver thread every persist.save_every of them."""
+    import torch
+
+    from mdk_mav.config import Config
+    from mdk_mav.daemon.run import Daemon
+    from mdk_mav.sources.tlog import iter_tlog
+    from mdk_mav.state.assembly import StateAssembler
+    from mdk_mav.twin.checkpoint import default_model_path
+
+    if not default_model_path().exists():
+        pytest.skip("bundled model not generated yet")
+    torch.set_num_threads(1)
+    cfg = Config().replace("persist", state_dir=str(tmp_path / "state"), save_every=1)
+    # inline (deterministic), a short fine-tune whenever C < 1 and the 1 s cooldown allows
+    cfg = cfg.replace("evolution", gamma=1.0, cooldown_s=1.0, trigger_after_s=0.0, probation_s=0.0, steps=3,
+                      background=False)
+    handler, switch = signal.getsignal(signal.SIGTERM), sys.getswitchinterval()
+    d = Daemon(cfg)
+    # no process-wide side effects from the constructor: main() installs the signals, configure() the rest
+    assert signal.getsignal(signal.SIGTERM) is handler and sys.getswitchinterval() == switch
+    asm = StateAssembler(cfg.state, d.stage.rate_hz)
+    samples = [s for t, m in iter_tlog(mavgen.sample_flight(tmp_path / "f.tlog", duration_s=10))
+               for s in asm.push(t, m)]
+    events = []
+    for s in samples:
+        r = d.stage.step(s, time.monotonic())
+        events.append(r.event)
+        assert d.gcs.last is r
+    d.saver.maybe_save(force=True)
+    accepted = events.count("accepted")
+    assert accepted >= 2 and accepted == d.twin.counters["accepted"]
+    assert d.stats.steps == len(samples) and d.stage.step_errors == 0
+    assert d.saver.saves >= 2 and sorted((tmp_path / "state").glob("evolved-*.pt"))
