@@ -111,8 +111,8 @@ class _Kind:
 class AlertPolicy:
     """Decides which STATUSTEXTs to send.
 
-    Severities follow what GCSs do with them: QGroundControl reads NOTICE and worse aloud and pops up
-    ERROR and worse, so only what the operator should hear is NOTICE or worse.
+    Severities follow what GCSs do with them: QGroundControl reads NOTICE and worse aloud and flags
+    ERROR and worse as critical, so only what the operator should hear is NOTICE or worse.
 
     - INFO on start, when the link goes stale and when it recovers (logged, not spoken);
     - WARNING once per episode in which C stays below ``alert_threshold`` for ``alert_after_s``;
