@@ -93,7 +93,7 @@ class Daemon:
     def emit(self, hook: str, *args) -> None:
         for p in self.parts:
             getattr(p, hook)(*args)
-        if hook == "on_stale":
+        if hook == "on_stale":  # the gap breaks the stream: no credibility window may span it
             self.emit("on_reset", "telemetry stale")
 
     # -------------------------------------------------------------------------------------------- loop
