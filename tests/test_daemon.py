@@ -27,7 +27,7 @@ sys.path.insert(0, str(HERE))
 import mavgen  # noqa: E402
 from mavgen import free_udp_port  # noqa: E402
 
-WARNING, NOTICE = mavutil.mavlink.MAV_SEVERITY_WARNING, mavutil.mavlink.MAV_SEVERITY_NOTICE
+WARNING, INFO = mavutil.mavlink.MAV_SEVERITY_WARNING, mavutil.mavlink.MAV_SEVERITY_INFO
 
 
 class Gcs:
@@ -212,9 +212,9 @@ def test_link_drop_stale_recovered_sdnotify_and_sigterm(tmp_path, synth):
         for name in ("MDK_ERR", "MDK_SEQ", "MDK_EVO", "MDK_LAT"):
             assert g.named(name), name
         texts = [(sev, txt) for _, sev, txt in g.texts()]
-        assert (NOTICE, "MDK: twin started") in texts
-        stale = [i for i, (sev, txt) in enumerate(texts) if sev == NOTICE and "stale" in txt]
-        back = [i for i, (sev, txt) in enumerate(texts) if sev == NOTICE and "back" in txt]
+        assert (INFO, "MDK: twin started") in texts  # INFO: not read aloud by QGroundControl
+        stale = [i for i, (sev, txt) in enumerate(texts) if sev == INFO and "stale" in txt]
+        back = [i for i, (sev, txt) in enumerate(texts) if sev == INFO and "back" in txt]
         assert stale and back and stale[0] < back[0], texts
     # our HEARTBEAT reaches the GCS through the router as an onboard controller with the vehicle's sysid
     for g in (gcs_router, gcs_extra):
@@ -290,7 +290,7 @@ def test_port_in_use_retries_then_falls_back_and_rejects_bad_samples(tmp_path, s
 
 
 def test_pure_helpers():
-    from mdk_mav.daemon.run import Backoff
+    from mdk_mav.daemon.link import Backoff
 
     b = Backoff(1.0, 5.0)
     assert [b.next() for _ in range(5)] == [1.0, 2.0, 4.0, 5.0, 5.0]
@@ -410,7 +410,26 @@ def test_warning_on_fault_flight_not_on_nominal_and_sigterm_saves(tmp_path):
     assert not list(fstate.glob("evolved-*.pt")) and list(fstate.glob("reset-*/evolved-*.pt"))
 
 
-def test_mavproxy_as_the_gcs(tmp_path, synth):
+def _mavproxy(exe: str, port: int, home: Path, *opts) -> Proc:
+    home.mkdir()
+    return Proc([sys.executable, exe, f"--master=udpin:127.0.0.1:{port}", "--non-interactive", "--nowait",
+                 f"--state-basedir={home}", "--default-modules=", *opts],
+                env=dict(os.environ, PYTHONUNBUFFERED="1", HOME=str(home)))
+
+
+def _wait_line(p: Proc, text: str, timeout: float) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if any(text in line for line in p.out + p.err):
+            return True
+        time.sleep(0.1)
+    return False
+
+
+def test_mavproxy_behind_the_router_shows_our_statustexts_with_target_system(tmp_path, synth):
+    """MAVProxy locks onto the autopilot's component on its first heartbeat and from then on drops other
+    components' STATUSTEXTs (mavproxy_link.py: message_is_from_primary_vehicle); with --target-system set
+    it never locks a component, so component 191's texts print as "AP: MDK: ..."."""
     pytest.importorskip("MAVProxy")
     # the venv's bin/ is not on PATH when pytest runs as .venv/bin/python -m pytest
     exe = shutil.which("mavproxy.py", path=os.pathsep.join([str(Path(sys.executable).parent),
@@ -418,29 +437,116 @@ def test_mavproxy_as_the_gcs(tmp_path, synth):
     if exe is None:
         pytest.skip("mavproxy.py not on PATH")
     tlog, ckpt = synth
-    dport, mport = free_udp_port(), free_udp_port()
-    extra = {"extra_output": f"udpout:127.0.0.1:{mport}"}
-    cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state", gcs=extra, log={"stats_every_s": 0.5})
-    mp = Proc([sys.executable, exe, f"--master=udpin:127.0.0.1:{mport}", "--non-interactive",
-               "--nowait", f"--state-basedir={tmp_path}", "--default-modules=", "--show-errors"],
-              env=dict(os.environ, PYTHONUNBUFFERED="1", HOME=str(tmp_path)))
+    dport, plain_port, target_port = free_udp_port(), free_udp_port(), free_udp_port()
+    cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state", log={"stats_every_s": 0.5})
+    plain = _mavproxy(exe, plain_port, tmp_path / "plain")
+    target = _mavproxy(exe, target_port, tmp_path / "target", "--target-system=1")
     d = daemon(cfg, f"udpin:127.0.0.1:{dport}", ckpt)
     v = None
     try:
         d.wait_event("link_connecting", timeout=30)
-        v = vehicle(tlog, f"udpout:127.0.0.1:{dport}", "--speed", 8, "--start-delay", 0.3)
-        end = time.monotonic() + 30
-        while time.monotonic() < end and not any("MDK: twin started" in line for line in mp.out + mp.err):
-            time.sleep(0.1)
+        # both MAVProxies listening before the vehicle's first heartbeat, so the plain one locks on it
+        # before our first STATUSTEXT arrives
+        assert _wait_line(plain, "link 1 down", 30) and _wait_line(target, "link 1 down", 30)
+        v = vehicle(tlog, f"udpout:127.0.0.1:{dport}", "--speed", 8, "--start-delay", 0.3,
+                    "--forward", f"udpout:127.0.0.1:{plain_port}",
+                    "--forward", f"udpout:127.0.0.1:{target_port}")
+        _wait_line(target, "AP: MDK: twin started", 30)
+        _wait_line(plain, "Detected vehicle 1:191", 10)
         assert d.stop() == 0
     finally:
         d.kill()
         if v is not None:
             v.kill()
-        mp.p.terminate()
-        try:
-            mp.p.wait(5)
-        except subprocess.TimeoutExpired:
-            mp.kill()
-    text = "\n".join(mp.out + mp.err)
-    assert "MDK: twin started" in text, text[-2000:]
+        for mp in (plain, target):
+            mp.p.terminate()
+            try:
+                mp.p.wait(5)
+            except subprocess.TimeoutExpired:
+                mp.kill()
+    shown = "\n".join(target.out + target.err)
+    assert "AP: MDK: twin started" in shown, shown[-2000:]
+    dropped = "\n".join(plain.out + plain.err)
+    # the plain MAVProxy got our frames (it saw component 191) and locked onto the autopilot, but printed none
+    assert "online system 1" in dropped and "Detected vehicle 1:191" in dropped, dropped[-2000:]
+    assert "MDK:" not in dropped, dropped[-2000:]
+
+
+def _router_conf_errors(text: str) -> list[str]:
+    """mavlink-router's own rules (src/common/conf_file.cpp, ConfFile::_parse_file/_add_section/_add_config):
+    comments are whole lines starting with '#' or ';', nothing may follow a section's ']', a section name
+    has at most one single space, an option is key=value with both non-empty; values are taken verbatim,
+    so an end-of-line '# ...' would become part of a numeric or enum value and fail to parse."""
+    errors, section = [], None
+    for n, raw in enumerate(text.splitlines(), 1):
+        line = raw.strip()
+        if not line or line[0] in "#;":
+            continue
+        if line[0] == "[":
+            end = line.find("]")
+            name = line[1:end]
+            if end < 0 or end != len(line) - 1:
+                errors.append(f"line {n}: characters after the section name: {raw!r}")
+            elif name != name.strip() or "  " in name or name.count(" ") > 1:
+                errors.append(f"line {n}: bad section name {name!r}")
+            section = name
+            continue
+        key, eq, value = line.partition("=")
+        if section is None or not eq or not key.strip() or not value.strip():
+            errors.append(f"line {n}: not key = value inside a section: {raw!r}")
+        elif "#" in value or ";" in value:
+            errors.append(f"line {n}: end-of-line comment in a value: {raw!r}")
+        elif key.strip().lower() == "mode" and value.strip().lower() not in ("normal", "server"):
+            errors.append(f"line {n}: UdpEndpoint Mode must be Normal or Server: {raw!r}")
+    return errors
+
+
+def test_readme_mavlink_router_snippet_follows_its_config_syntax():
+    readme = (ROOT / "README.md").read_text()
+    deploy = readme.split("## Deploy on a companion board", 1)[1].split("\n## ", 1)[0]
+    blocks = [b.split("```", 1)[0] for b in deploy.split("```ini\n")[1:]]
+    assert blocks, "no ini block in the deploy section"
+    for b in blocks:
+        assert _router_conf_errors(b) == [], b
+        assert "[UdpEndpoint mdk-mav]" in b and "Port = 14550" in b
+    # the checker itself rejects what the README used to have
+    assert _router_conf_errors("[UdpEndpoint mdk-mav]  # to mdk-mav\nMode = Normal\n")
+    assert _router_conf_errors("[UdpEndpoint x]\nPort = 14550  # GCS\n")
+
+
+def test_parts_in_process_evolution_events_reach_saver_stats_and_gcs(tmp_path):
+    """The daemon's parts wired as `mdk-mav run` wires them, driven sample by sample with no link: every
+    step reaches the stats and the GCS output, and accepted evolutions (StepResult.event) are saved by the
+    saver thread every persist.save_every of them."""
+    import torch
+
+    from mdk_mav.config import Config
+    from mdk_mav.daemon.run import Daemon
+    from mdk_mav.sources.tlog import iter_tlog
+    from mdk_mav.state.assembly import StateAssembler
+    from mdk_mav.twin.checkpoint import default_model_path
+
+    if not default_model_path().exists():
+        pytest.skip("bundled model not generated yet")
+    torch.set_num_threads(1)
+    cfg = Config().replace("persist", state_dir=str(tmp_path / "state"), save_every=1)
+    # inline (deterministic), a short fine-tune whenever C < 1 and the 1 s cooldown allows
+    cfg = cfg.replace("evolution", gamma=1.0, cooldown_s=1.0, trigger_after_s=0.0, probation_s=0.0, steps=3,
+                      background=False)
+    handler, switch = signal.getsignal(signal.SIGTERM), sys.getswitchinterval()
+    d = Daemon(cfg)
+    # no process-wide side effects from the constructor: main() installs the signals, configure() the rest
+    assert signal.getsignal(signal.SIGTERM) is handler and sys.getswitchinterval() == switch
+    asm = StateAssembler(cfg.state, d.stage.rate_hz)
+    samples = [s for t, m in iter_tlog(mavgen.sample_flight(tmp_path / "f.tlog", duration_s=10))
+               for s in asm.push(t, m)]
+    events = []
+    for s in samples:
+        r = d.stage.step(s, time.monotonic())
+        events.append(r.event)
+        assert d.gcs.last is r
+    d.saver.maybe_save(force=True)
+    accepted = events.count("accepted")
+    assert accepted >= 2 and accepted == d.twin.counters["accepted"]
+    assert d.stats.steps == len(samples) and d.stage.step_errors == 0
+    assert d.saver.saves >= 2 and sorted((tmp_path / "state").glob("evolved-*.pt"))
