@@ -10,7 +10,9 @@ fi
 .venv/bin/python -m pip install -q torch==2.13.0
 .venv/bin/python -m pip install -q -e '.[dev,sim]'
 # MAVProxy is the real GCS the daemon test talks to. Its declared deps pull vtk and opencv (~650 MB) for
-# map/3-D modules the test never loads, so it is installed without them plus the few it needs to run.
-.venv/bin/python -m pip install -q --no-deps MAVProxy
+# map/3-D modules the test never loads, so its runtime deps are installed first and MAVProxy itself last
+# with --no-deps: in the other order pip's post-install check prints an "ERROR: ... dependency conflicts"
+# block about the missing vtk/opencv. `pip check` reports the same three on purpose; nothing here runs it.
 .venv/bin/python -m pip install -q pyserial defusedxml pynmeagps
+.venv/bin/python -m pip install -q --no-deps --no-warn-conflicts MAVProxy
 .venv/bin/python -c "import mdk_mav, torch, pymavlink; print('mdk-mav ready: torch', torch.__version__)"
