@@ -1,92 +1,47 @@
-# mdk-mav configuration. Every key is optional; a missing key takes the value shown here.
-# Validated once at start: an unknown key or a bad value is a one-line error naming it.
+# mdk-mav configuration reference: every key, with its built-in default and what it does.
+# configs/default.yaml is the short file an operator starts from; any key of this file can be added to it.
+# Every key is optional: a missing key takes the value shown here (mdk_mav/config.py holds the defaults,
+# a test keeps this file equal to them). Validated once at start: an unknown key or a bad value is a
+# one-line error naming it.
 
-state:                      # state assembly: MAVLink messages -> 10-D samples on a fixed-rate grid
-  rate_hz: auto             # grid rate in Hz, or "auto" = median rate of the slowest of the three streams
-  max_rate_hz: 50.0         # cap for "auto"
-  max_staleness_s: 0.5      # a field older than this is stale; a grid point with a stale field is dropped
-  gap_s: 1.0                # no usable sample for this long -> new segment (never interpolated across)
-  motor_channels: [1, 2, 3, 4]   # SERVO_OUTPUT_RAW servoN_raw used as motors m1..m4
-  pwm_min: 1000.0           # PWM that maps to motor 0.0
-  pwm_max: 2000.0           # PWM that maps to motor 1.0
-  position_source: auto     # auto | local (LOCAL_POSITION_NED) | global (GLOBAL_POSITION_INT, flat-earth NED)
-  sysid: 0                  # vehicle to lock onto in a log; 0 = first autopilot seen
+# preset: a named set of values applied over these defaults and under your own keys (a key you set wins).
+#   none  = this project's defaults, as below
+#   paper = the paper's method wherever the defaults extend it (docs/CREDIBILITY.md, docs/MODEL.md):
+#           credibility.horizon 1, credibility.ground_gate false, evolution.loss mse,
+#           evolution.trigger_after_s 0, evolution.probation_s 0, evolution.guard_horizon false,
+#           model.formulation absolute, train.rollout_steps 1 (the keys marked "paper:" below).
+# `--preset NAME` on the command line overrides this key.
+preset: none                # none | paper
 
-model:                      # the twin's model (used by `train`; a checkpoint carries its own copy)
-  kind: mdk                 # mdk | koopman | lstm | gru | bilstm | bigru | dmdc | persistence | constvel
-  formulation: relative     # relative (increments, pose relative to the current sample) | absolute (paper)
-  taus: [1, 5, 20]          # delay tau_i of each embedding layer, in samples
-  lengths: [4, 4, 4]        # embedding length N_i of each layer
-  latent: 64                # Koopman latent size per layer
-  hidden: 64                # encoder/decoder hidden width
-  dropout: 0.2              # paper Table 1
-  fusion: softmax           # softmax (w_i >= 0, sum 1) | free (unconstrained w_i) | concat (192-wide decoder input)
-  rnn_window: 20            # past samples seen by the LSTM/GRU baselines
-
-train:
-  epochs: 30                # maximum epochs (early stopping usually ends sooner)
-  batch_size: 32            # paper Table 1
-  lr: 0.001                 # paper Table 1 (Adam)
-  val_fraction: 0.15        # last fraction of each flight (by time) held out for validation
-  patience: 5               # early stopping on validation loss
-  seed: 0                   # torch/numpy seed: same data + seed -> same model
-  loss_weights: [0.3333333, 0.3333333, 0.3333333]   # reconstruction, linearity, one-step prediction
-  threads: 1                # torch threads (1: small nets, no gain from more; 0 = torch default)
-  rollout_steps: 15         # MDK/Koopman: L3 averaged over this many latent Koopman steps (1 = paper's one-step)
-
-credibility:
-  window: 80                # N samples in the rolling window
-  alpha: 0.5                # C = alpha (1 - Error) + (1 - alpha) S
-  channels: pose            # pose (x y z roll pitch yaw) | all (10 channels)
-  error_scale: model        # Error is divided by this; "model" = the twin's validation error level
-  min_motion: 0.001         # floor on the window's mean ||dy|| (normalized) so S stays meaningful in hover
-  error_k: 12.0             # error_scale "model" = error_k * the twin's mean validation error (docs/CREDIBILITY.md)
-  seq_scale: model          # S = 1 - R / seq_scale, R = sum||dy - dy_hat|| / sum||dy||; "model" = seq_k * validation R
-  seq_k: 15.0               # seq_scale "model" = seq_k * the twin's validation error-to-motion ratio
-  seq_mode: increment       # dy_hat: increment = y_hat(t) - y(t-1) (what a one-step twin claims) | trend = y_hat(t) - y_hat(t-1)
-  horizon: 15               # H-step term: the rollout prediction made H samples back (1 = paper's one-step only)
-  horizon_mode: combined    # combined: Error term = max(one-step, H-step), each over its scale | replace: H-step only
-  horizon_window: 30        # samples the H-step error is averaged over (0 = window); shorter reacts faster
-  horizon_channels: position      # H-step error over x y z (position) | same = `channels`
-  horizon_error_scale: model      # "model" = horizon_error_k * the twin's H-step validation level, or a number
-  horizon_error_k: 25.0     # multiple of the H-step validation error level (docs/CREDIBILITY.md)
-  ground_gate: true         # no scoring / evolution on the ground, at take-off and touchdown
-  ground_idle: 0.05         # on ground when every motor output (scaled 0..1) is at or below this ...
-  ground_height_m: 0.5      # ... or the vehicle is less than this above where the motors were last idle
-
-evolution:
-  enabled: true             # false = a frozen twin (credibility still computed)
-  gamma: 0.9                # fine-tune when C < gamma
-  cooldown_s: 5.0           # at most one trigger per cooldown
-  trigger_after_s: 1.0      # C must stay below gamma this long before a trigger (0 = at once, the paper)
-  lr0: 0.001                # eta = lr0 * gamma / (C + eps), capped at lr_cap
-  lr_cap: 0.01              # upper bound on the adaptive learning rate
-  eps: 0.000001             # the epsilon in lr0 * gamma / (C + eps)
-  smoothing: 0.7            # lambda: theta = lambda theta_new + (1 - lambda) theta_old
-  steps: 20                 # Adam steps per fine-tune
-  holdout_fraction: 0.25    # newest part of the window held out to accept or roll back new weights
-  min_gain: 0.0             # keep new weights only if they lower the held-out one-step MSE by this fraction ...
-  guard_horizon: true       # ... and do not raise the held-out H-step error (credibility.horizon > 1)
-  loss: train               # fine-tune on: train = the model's training loss on the window | mse = one-step MSE (paper)
-  probation_s: 5.0          # the old model keeps predicting this long after a swap; the worse one goes (0 = off)
-  background: true          # fine-tune in a worker thread (live); replay may run it inline
+# ---- the operator's keys (also in configs/default.yaml) come first in each section ------------------------
 
 link:                       # live MAVLink link (`mdk-mav run`)
   connect: "udpin:0.0.0.0:14550"   # pymavlink URL: udpin:, udpout:, tcp:, /dev/ttyX,baud
   sysid: 0                  # vehicle sysid to follow; 0 = first autopilot heartbeat seen
-  compid: 191               # our component id (MAV_COMP_ID_ONBOARD_COMPUTER)
   stream_hz: 50.0           # requested rate of ATTITUDE, LOCAL_POSITION_NED, SERVO_OUTPUT_RAW
+  compid: 191               # our component id (MAV_COMP_ID_ONBOARD_COMPUTER)
   heartbeat_timeout_s: 30.0 # wait this long for the autopilot heartbeat before retrying
   stale_s: 2.0              # no telemetry for this long -> link 'stale'
   retry_backoff_s: [1.0, 30.0]     # reconnect backoff: first, max seconds
 
 gcs:                        # what the GCS sees
-  send_hz: 5.0              # NAMED_VALUE_FLOAT rate
   extra_output: ""          # optional second output, e.g. "udpout:127.0.0.1:14551"
   alert_threshold: 0.9      # WARNING when C stays below this ...
   alert_after_s: 2.0        # ... for this long
+  send_hz: 5.0              # NAMED_VALUE_FLOAT rate
   critical_after_failures: 3      # CRITICAL after this many evolutions in a row that fail to recover C
   statustext_min_interval_s: 2.0  # at most one STATUSTEXT per kind per interval
+
+state:                      # state assembly: MAVLink messages -> 10-D samples on a fixed-rate grid
+  motor_channels: [1, 2, 3, 4]   # SERVO_OUTPUT_RAW servoN_raw used as motors m1..m4
+  pwm_min: 1000.0           # PWM that maps to motor 0.0
+  pwm_max: 2000.0           # PWM that maps to motor 1.0
+  rate_hz: auto             # grid rate in Hz, or "auto" = median rate of the slowest of the three streams
+  max_rate_hz: 50.0         # cap for "auto"
+  max_staleness_s: 0.5      # a field older than this is stale; a grid point with a stale field is dropped
+  gap_s: 1.0                # no usable sample for this long -> new segment (never interpolated across)
+  position_source: auto     # auto | local (LOCAL_POSITION_NED) | global (GLOBAL_POSITION_INT, flat-earth NED)
+  sysid: 0                  # vehicle to lock onto in a log; 0 = first autopilot seen
 
 persist:
   state_dir: "~/.local/state/mdk-mav"   # evolved checkpoints live here
@@ -95,5 +50,68 @@ persist:
 
 log:
   level: info               # debug | info | warning | error
-  json: auto                # auto (JSON when not a TTY) | always | never
-  stats_every_s: 30.0       # periodic stats line
+  json: auto                # auto (JSON lines when stderr is not a TTY: journald, files) | always | never
+  stats_every_s: 30.0       # periodic stats line (0 = none)
+
+evolution:
+  enabled: true             # false = a frozen twin (credibility still computed)
+  gamma: 0.9                # fine-tune when C < gamma
+  cooldown_s: 5.0           # at most one trigger per cooldown
+  lr0: 0.001                # eta = lr0 * gamma / (C + eps), capped at lr_cap
+  lr_cap: 0.01              # upper bound on the adaptive learning rate
+  eps: 0.000001             # the epsilon in lr0 * gamma / (C + eps)
+  smoothing: 0.7            # lambda: theta = lambda theta_new + (1 - lambda) theta_old
+  steps: 20                 # Adam steps per fine-tune
+  holdout_fraction: 0.25    # newest part of the window held out to accept or roll back new weights
+  min_gain: 0.0             # keep new weights only if they lower the held-out one-step MSE by this fraction ...
+  background: true          # fine-tune in a worker thread (live); replay runs it inline
+  # beyond the paper (preset paper switches them back):
+  guard_horizon: true       # ... and do not raise the held-out H-step error (credibility.horizon > 1); paper: false
+  trigger_after_s: 1.0      # C must stay below gamma this long before a trigger; paper: 0 (at once)
+  loss: train               # fine-tune on: train = the model's training loss on the window | mse = one-step MSE; paper: mse
+  probation_s: 5.0          # the old model keeps predicting this long after a swap; the worse one goes (0 = off); paper: 0
+
+credibility:
+  window: 80                # N samples in the rolling window
+  alpha: 0.5                # C = alpha (1 - Error) + (1 - alpha) S
+  channels: pose            # pose (x y z roll pitch yaw) | all (10 channels)
+  error_scale: model        # Error is divided by this; "model" = the twin's validation error level
+  error_k: 12.0             # error_scale "model" = error_k * the twin's mean validation error (docs/CREDIBILITY.md)
+  seq_scale: model          # S = 1 - R / seq_scale, R = sum||dy - dy_hat|| / sum||dy||; "model" = seq_k * validation R
+  seq_k: 15.0               # seq_scale "model" = seq_k * the twin's validation error-to-motion ratio
+  seq_mode: increment       # dy_hat: increment = y_hat(t) - y(t-1) (what a one-step twin claims) | trend = y_hat(t) - y_hat(t-1) (the literal formula, blind to a constant bias)
+  min_motion: 0.001         # floor on the window's mean ||dy|| (normalized) so S stays meaningful in hover
+  # beyond the paper (preset paper switches them back):
+  horizon: 15               # H-step term: the rollout prediction made H samples back; paper: 1 (one-step Error only)
+  horizon_mode: combined    # combined: Error term = max(one-step, H-step), each over its scale | replace: H-step only
+  horizon_window: 30        # samples the H-step error is averaged over (0 = window); shorter reacts faster
+  horizon_channels: position      # H-step error over x y z (position) | same = `channels`
+  horizon_error_scale: model      # "model" = horizon_error_k * the twin's H-step validation level, or a number
+  horizon_error_k: 25.0     # multiple of the H-step validation error level (docs/CREDIBILITY.md)
+  ground_gate: true         # no scoring / evolution on the ground, at take-off and touchdown; paper: false
+  ground_idle: 0.05         # on ground when every motor output (scaled 0..1) is at or below this ...
+  ground_height_m: 0.5      # ... or the vehicle is less than this above where the motors were last idle
+
+model:                      # the twin's model (used by `train`; a checkpoint carries its own copy)
+  kind: mdk                 # mdk | koopman | lstm | gru | bilstm | bigru | dmdc | persistence | constvel
+  taus: [1, 5, 20]          # delay tau_i of each embedding layer, in samples
+  lengths: [4, 4, 4]        # embedding length N_i of each layer
+  latent: 64                # Koopman latent size per layer
+  hidden: 64                # encoder/decoder hidden width
+  dropout: 0.2              # paper Table 1
+  fusion: softmax           # softmax (w_i >= 0, sum 1) | free (unconstrained w_i) | concat (192-wide decoder input)
+  rnn_window: 20            # past samples seen by the LSTM/GRU baselines
+  # beyond the paper (preset paper switches it back):
+  formulation: relative     # relative (increments, pose relative to the current sample) | absolute; paper: absolute
+
+train:                      # `mdk-mav train`
+  epochs: 30                # maximum epochs (early stopping usually ends sooner)
+  batch_size: 32            # paper Table 1
+  lr: 0.001                 # paper Table 1 (Adam)
+  val_fraction: 0.15        # last fraction of each flight (by time) held out for validation
+  patience: 5               # early stopping on validation loss
+  seed: 0                   # torch/numpy seed: same data + seed -> same model
+  loss_weights: [0.3333333, 0.3333333, 0.3333333]   # reconstruction, linearity, prediction (paper: 1/3 each)
+  threads: 1                # torch threads (1: small nets, no gain from more; 0 = torch default)
+  # beyond the paper (preset paper switches it back):
+  rollout_steps: 15         # MDK/Koopman: L3 averaged over this many latent Koopman steps; paper: 1 (one-step)

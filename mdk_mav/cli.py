@@ -1,7 +1,8 @@
 """`mdk-mav` entry point: one subcommand per module in mdk_mav/commands/.
 
 Each command module defines ``HELP``, ``add_arguments(parser)`` and ``run(args, cfg) -> int`` and keeps
-heavy imports (torch, matplotlib) inside ``run`` so that ``mdk-mav inspect`` starts fast.
+heavy imports (torch, matplotlib) inside ``run`` so that ``mdk-mav inspect`` starts fast; importing every
+command module for the parser is therefore cheap, and one that fails to import is a bug that must show.
 User errors (``MdkError``) are one line on stderr and exit code 2; nothing prints a traceback unless
 ``--debug`` is given.
 """
@@ -26,16 +27,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mdk-mav",
                                 description="MAVLink digital twin (multi-layer deep Koopman)")
     p.add_argument("--version", action="version", version=f"mdk-mav {__version__}")
-    p.add_argument("--config", "-c", help="YAML config (default: built-in defaults, as configs/default.yaml)")
+    p.add_argument("--config", "-c", help="YAML config (default: built-in defaults, configs/reference.yaml)")
+    p.add_argument("--preset", help="values applied under the config's own: paper (configs/reference.yaml)")
     p.add_argument("--debug", action="store_true", help="show tracebacks and debug logs")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
-        try:
-            mod = _module(name)
-        except ImportError:  # a command whose module is not built yet is simply not offered
-            continue
+        mod = _module(name)
         sp = sub.add_parser(name, help=mod.HELP, description=mod.HELP)
         sp.add_argument("--config", "-c", default=argparse.SUPPRESS, help="YAML config")
+        sp.add_argument("--preset", default=argparse.SUPPRESS, help="named value set: paper")
         sp.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks")
         mod.add_arguments(sp)
         sp.set_defaults(_run=mod.run)
@@ -52,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         from mdk_mav import config, process
 
-        cfg = config.load(getattr(args, "config", None))
+        cfg = config.load(getattr(args, "config", None), preset=getattr(args, "preset", None))
         process.configure("debug" if debug else cfg.log.level, cfg.log.json, live=args.command == "run")
         return int(args._run(args, cfg) or 0)
     except MdkError as e:

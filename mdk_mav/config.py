@@ -1,12 +1,21 @@
 """The one config object.
 
-Built from YAML (configs/default.yaml documents every key), validated once at start. Each section is a
-dataclass; a value is checked against the field's type and, where given, its ``choices`` / ``min`` /
-``max`` metadata. Errors name the offending key as a dotted path (``credibility.alpha``).
+The dataclasses below are the one source of defaults. configs/reference.yaml lists and explains every key
+(a test checks it equals ``Config()``); configs/default.yaml holds only the keys an operator touches on a
+new vehicle. Any key left out of a file takes its default here, so a file never has to repeat them.
+
+Built from YAML, validated once at start. Each section is a dataclass; a value is checked against the
+field's type and, where given, its ``choices`` / ``min`` / ``max`` metadata. Errors name the offending key
+as a dotted path (``credibility.alpha``).
+
+``preset`` (a top-level key, or ``--preset`` on the command line) names a set of values from ``PRESETS``
+that is applied over the defaults and under the file's own keys: ``preset: paper`` switches every
+extension back to the paper's method (docs/CREDIBILITY.md, docs/MODEL.md), and a key the file sets still
+wins over the preset's.
 
 Sections own the keys of one module each (state assembly, model, training, credibility, evolution,
 live link, GCS output, persistence, logging); add a key by adding a field here and a commented line
-in configs/default.yaml.
+in configs/reference.yaml.
 """
 
 from __future__ import annotations
@@ -166,8 +175,24 @@ class LogConfig:
     stats_every_s: float = _f(30.0, min=0.0)
 
 
+# The paper's method (Cheng et al. 2025), where this project's defaults extend it: the one-step Error term
+# only, no ground gate, the one-step MSE as the fine-tune objective, an immediate trigger, no probation
+# (docs/CREDIBILITY.md), and for training the absolute formulation with the one-step L3 (docs/MODEL.md).
+PRESETS: dict[str, dict[str, dict[str, Any]]] = {
+    "none": {},
+    "paper": {
+        "model": {"formulation": "absolute"},
+        "train": {"rollout_steps": 1},
+        "credibility": {"horizon": 1, "ground_gate": False},
+        "evolution": {"loss": "mse", "trigger_after_s": 0.0, "probation_s": 0.0, "guard_horizon": False},
+    },
+}
+
+
 @dataclass
 class Config:
+    # which PRESETS entry the values were built over; kept so a summary or a re-load records it
+    preset: str = _f("none", choices=tuple(PRESETS))
     state: StateConfig = field(default_factory=StateConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
@@ -269,27 +294,39 @@ def _cross_check(name: str, obj: Any) -> None:
         raise ConfigError(f"config: {name}.retry_backoff_s: need [first, max] seconds")
 
 
-def from_dict(data: Any) -> Config:
+SECTIONS = tuple(f.name for f in dataclasses.fields(Config) if f.name != "preset")
+
+
+def from_dict(data: Any, *, preset: str | None = None) -> Config:
+    """Validate a parsed YAML mapping. ``preset`` (the CLI's ``--preset``) overrides the file's own."""
     if data is None:
         data = {}
     if not isinstance(data, dict):
         raise ConfigError("config: top level must be a mapping of sections")
-    sections = {f.name: f for f in dataclasses.fields(Config)}
-    unknown = sorted(set(data) - set(sections))
+    unknown = sorted(set(data) - set(SECTIONS) - {"preset"})
     if unknown:
-        raise ConfigError(f"config: {unknown[0]}: unknown section (known: {', '.join(sections)})")
+        raise ConfigError(f"config: {unknown[0]}: unknown section (known: preset, {', '.join(SECTIONS)})")
+    name = preset if preset is not None else data.get("preset", "none")
+    meta = dict(next(f for f in dataclasses.fields(Config) if f.name == "preset").metadata)
+    name = _check_value("preset", name, str, meta)
     hints = typing.get_type_hints(Config)
-    return Config(**{k: _build_section(k, hints[k], data.get(k)) for k in sections})
+    sections = {}
+    for k in SECTIONS:
+        user = data.get(k)
+        if user is not None and not isinstance(user, dict):
+            raise ConfigError(f"config: {k}: expected a mapping of keys, got {user!r}")
+        sections[k] = _build_section(k, hints[k], {**PRESETS[name].get(k, {}), **(user or {})})
+    return Config(preset=name, **sections)
 
 
 def to_dict(cfg: Config) -> dict:
     return dataclasses.asdict(cfg)
 
 
-def load(path: str | Path | None) -> Config:
-    """Load and validate a YAML config; ``None`` gives the defaults."""
+def load(path: str | Path | None, *, preset: str | None = None) -> Config:
+    """Load and validate a YAML config; ``None`` gives the defaults (with ``preset`` applied)."""
     if path is None:
-        return Config()
+        return from_dict({}, preset=preset)
     p = Path(path)
     try:
         text = p.read_text()
@@ -301,4 +338,4 @@ def load(path: str | Path | None) -> Config:
         mark = getattr(e, "problem_mark", None)
         where = f" (line {mark.line + 1})" if mark is not None else ""
         raise ConfigError(f"config: {p} is not valid YAML{where}") from None
-    return from_dict(data)
+    return from_dict(data, preset=preset)
