@@ -3,7 +3,7 @@
 Messages are encoded with pymavlink's own MAVLink encoder (real CRCs, real sequence numbers) and written
 as a real .tlog: an 8-byte big-endian microsecond timestamp before each frame.
 
-    from tests import mavgen            # or `import mavgen` with tests/ on sys.path
+    import mavgen                       # in any test module: tests/conftest.py puts tests/ on sys.path
     recs = [(t, mavgen.attitude(int(t * 1000), roll=0.1)) for t in ...]
     mavgen.write_tlog(path, recs)
     mavgen.sample_flight(path, duration_s=20)   # a little flight: vehicle + GCS heartbeats, 3 streams

@@ -14,18 +14,14 @@ import threading
 import time
 from pathlib import Path
 
+import mavgen
 import pytest
-
-os.environ.setdefault("MAVLINK20", "1")
-
-from pymavlink import mavutil  # noqa: E402
+from mavgen import free_udp_port
+from pymavlink import mavutil  # MAVLink 2: conftest.py configures the process as the CLI does
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 TLOGS = ROOT / "tlogs"
-sys.path.insert(0, str(HERE))
-import mavgen  # noqa: E402
-from mavgen import free_udp_port  # noqa: E402
 
 WARNING, NOTICE = mavutil.mavlink.MAV_SEVERITY_WARNING, mavutil.mavlink.MAV_SEVERITY_NOTICE
 

@@ -111,11 +111,12 @@ def test_bad_output_name(capsys, tmp_path, flight):
     assert rc == 2 and "use .csv or .npz" in err
 
 
-def test_subprocess_inspect(flight):
+def test_subprocess_inspect(flight, mdk_mav_exe):
+    # `python -m mdk_mav` and the console script, as README calls them: by path, no venv activated
     r = subprocess.run([sys.executable, "-m", "mdk_mav", "inspect", "--json", str(flight)],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["vehicle"]["sysid"] == 1
-    r = subprocess.run(["mdk-mav", "inspect", str(flight) + ".nope"], capture_output=True, text=True,
+    r = subprocess.run([str(mdk_mav_exe), "inspect", str(flight) + ".nope"], capture_output=True, text=True,
                        timeout=60)
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "no such file" in r.stderr

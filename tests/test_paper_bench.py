@@ -12,7 +12,6 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
-sys.path.insert(0, str(ROOT / "tests"))
 
 torch = pytest.importorskip("torch")
 KINDS = "mdk,koopman,dmdc,persistence,constvel"

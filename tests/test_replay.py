@@ -9,19 +9,16 @@ import io
 import json
 import math
 import struct
-import sys
 from collections import Counter
 from pathlib import Path
 
+import mavgen
 import numpy as np
 import pytest
 import torch
 
 from mdk_mav import cli
 from mdk_mav.sinks import report
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import mavgen  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "tlogs" / "sample_short.tlog"

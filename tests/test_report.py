@@ -6,10 +6,10 @@ import csv
 import json
 import math
 import struct
-import sys
 from collections import Counter
 from pathlib import Path
 
+import mavgen
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
@@ -18,9 +18,6 @@ from mdk_mav import STATE_FIELDS
 from mdk_mav.config import GcsConfig
 from mdk_mav.sinks import annotate, report
 from mdk_mav.sinks.gcs import AlertPolicy, TwinMessages
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import mavgen  # noqa: E402
 
 # ---- RMSE and baselines ------------------------------------------------------------------------------
 

@@ -74,8 +74,19 @@ def fly(plan: FlightPlan, dist: Disturbances, *, seed: int, physics_hz: float = 
     from rotorpy.controllers.quadrotor_control import SE3Control
     from rotorpy.vehicles.multirotor import Multirotor
 
-    # rotorpy draws motor noise and Dryden turbulence from numpy's global generator.
+    # rotorpy draws motor noise and Dryden turbulence from numpy's global generator: seed it for the
+    # flight and hand the caller's generator state back afterwards, so a flight leaves no trace on it.
+    saved = np.random.get_state()
     np.random.seed(seed % (2**32))
+    try:
+        return _fly(plan, dist, SE3Control, Multirotor, physics_hz=physics_hz, battery=battery,
+                    motor_noise_std=motor_noise_std, progress=progress)
+    finally:
+        np.random.set_state(saved)
+
+
+def _fly(plan: FlightPlan, dist: Disturbances, SE3Control, Multirotor, *, physics_hz: float,
+         battery: Battery | None, motor_noise_std: float, progress: bool) -> FlightRecord:
     params = vehicle_params(motor_noise_std)
     dt = 1.0 / physics_hz
     n = int(round(plan.duration * physics_hz)) + 1
