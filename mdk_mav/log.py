@@ -75,7 +75,8 @@ def _short(value: Any) -> str:
     if isinstance(value, bool) or value is None:
         return str(value).lower() if value is not None else "null"
     if isinstance(value, float):
-        return f"{value:.4g}"
+        # 4 significant digits, but never an exponent for a large value (a log's Unix time, a byte count)
+        return f"{value:.1f}" if abs(value) >= 1e4 else f"{value:.4g}"
     if isinstance(value, list):
         return "[" + ", ".join(_short(v) for v in value) + "]"
     if isinstance(value, dict):
@@ -85,8 +86,8 @@ def _short(value: Any) -> str:
 
 
 class CompactRenderer:
-    """``12:04:05 WARN  link_stale  last_s=2.01 url=udpin:0.0.0.0:14550``: time of day, level, event, then
-    key=value with floats at 4 significant digits (the JSON lines keep full precision)."""
+    """``12:04:05 WARN  link_stale last_s=2.01 url=udpin:0.0.0.0:14550``: time of day, level, event, then
+    key=value with floats at 4 significant digits, one decimal from 10^4 up (JSON keeps full precision)."""
 
     def __call__(self, _logger, method: str, event_dict: dict) -> str:
         ev = dict(event_dict)

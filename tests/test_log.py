@@ -53,9 +53,11 @@ def test_numpy_values_render_as_plain_numbers(capsys):
                         r"nested=\{a: 0.25\} ok=true\n", text), text
 
 
-def test_compact_lines_quote_text_with_spaces(capsys):
-    text = _capture(capsys, "never", path="a b.tlog", url="udpin:0.0.0.0:14550", missing=None)
-    assert text.split(" ", 1)[1] == "INFO  thing path='a b.tlog' url=udpin:0.0.0.0:14550 missing=null\n"
+def test_compact_lines_quote_text_and_keep_large_numbers_readable(capsys):
+    text = _capture(capsys, "never", path="a b.tlog", url="udpin:0.0.0.0:14550", missing=None,
+                    t=np.float64(1716000000.3), lr=0.00102345)
+    assert text.split(" ", 1)[1] == ("INFO  thing path='a b.tlog' url=udpin:0.0.0.0:14550 missing=null "
+                                     "t=1716000000.3 lr=0.001023\n")
 
 
 CHILD = r"""
