@@ -29,8 +29,11 @@ def bare_scan(path: Path) -> int:
 
 
 def main() -> None:
+    from mdk_mav import process
     from mdk_mav.config import Config
     from mdk_mav.state.assembly import assemble_tlog
+
+    process.configure("warning")  # as the CLI sets up the process: MAVLink 2 for both readers, logging
 
     if len(sys.argv) > 1:
         path = Path(sys.argv[1])
