@@ -4,10 +4,13 @@
 #   scripts/make_flights.sh            all flights, two at a time
 #   JOBS=1 scripts/make_flights.sh     one at a time
 #   scripts/make_flights.sh sample_short fault_wind    only these
+#   MDK_MAV=/path/to/mdk-mav scripts/make_flights.sh   another install (default .venv/bin/mdk-mav)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-tlogs}
 JOBS=${JOBS:-2}
+# the project's own venv (scripts/setup.sh) unless MDK_MAV names another; no venv has to be activated
+MDK_MAV=${MDK_MAV:-$([ -x .venv/bin/mdk-mav ] && echo .venv/bin/mdk-mav || echo mdk-mav)}
 mkdir -p "$OUT"
 
 declare -A CMD=(
@@ -30,7 +33,7 @@ for name in "${ORDER[@]}"; do
   (
     t0=$(date +%s)
     # shellcheck disable=SC2086
-    mdk-mav simulate ${CMD[$name]} -o "$OUT/$name.tlog" --no-progress 2>"$OUT/.$name.log" \
+    "$MDK_MAV" simulate ${CMD[$name]} -o "$OUT/$name.tlog" --no-progress 2>"$OUT/.$name.log" \
       || { cat "$OUT/.$name.log" >&2; exit 1; }
     rm -f "$OUT/.$name.log"
     echo "$name: $(( $(date +%s) - t0 )) s wall"
