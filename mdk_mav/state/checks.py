@@ -20,9 +20,6 @@ POSITION_LIMIT_M = 1e5
 ANGLE_LIMIT = math.pi + 1e-3
 YAW_LIMIT = 1e4  # yaw is unwrapped: ~1600 turns within one segment is not a multirotor
 
-PROBLEMS = ("non-finite", "motor out of range", "position out of range", "attitude out of range")
-
-
 def sample_problem(x: np.ndarray, n_motors: int = 4) -> str | None:
     """Why an assembled state sample (motors then x y z roll pitch yaw) is unusable, or None."""
     x = np.asarray(x, dtype=float)
