@@ -227,8 +227,12 @@ def test_sidecar_content(nominal):
 
 def test_same_seed_same_bytes(tmp_path, nominal):
     path, _ = nominal
+    np.random.seed(12345)  # the caller's global generator: a flight seeds rotorpy's draws, then hands it back
+    before = np.random.get_state()
     again, _ = _sim(tmp_path, "again", "--scenario", "nominal")
     assert again.read_bytes() == path.read_bytes()
+    after = np.random.get_state()
+    assert before[0] == after[0] and np.array_equal(before[1], after[1]) and before[2:] == after[2:]
     from mdk_mav.sim.trajectory import build_plan
 
     assert build_plan(12, 3).describe() != build_plan(12, 4).describe()  # the seed matters
