@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mdk_mav.config import Config
+from mdk_mav.config import Config, CredibilityConfig
 from mdk_mav.errors import CheckpointError
 from mdk_mav.twin.credibility import (
     CredibilityMeter,
@@ -19,6 +19,14 @@ from mdk_mav.twin.credibility import (
     scales_from_model,
     sequence_consistency,
 )
+
+
+def unscaled_meter(**kw):
+    """A meter on already selected, normalized channels, unscaled; the rest as configured by default."""
+    c = CredibilityConfig()
+    base = dict(alpha=c.alpha, error_scale=1.0, seq_scale=1.0, channels=None, inv_std=None,
+                min_motion=c.min_motion, mode=c.seq_mode)
+    return CredibilityMeter(**{**base, **kw})
 
 
 def ramp(n=10, d=2, v=0.5):
@@ -68,7 +76,7 @@ def test_hover_stays_finite():
     # R = 19 * ||0.01 * ones(6)|| / (19 * 1e-3) = 0.0245 / 1e-3 -> S clipped at 0
     assert consistency_ratio(y, y_hat, min_motion=1e-3) == pytest.approx(0.01 * math.sqrt(6) / 1e-3)
     assert sequence_consistency(y, y, min_motion=0.0) == 1.0  # 0/0 guarded too
-    m = CredibilityMeter(window=5, channels=None, min_motion=0.0)
+    m = unscaled_meter(window=5, min_motion=0.0)
     for _ in range(8):
         c, e, s = m.update(np.zeros(6), np.zeros(6)) or (1.0, 0.0, 1.0)
         assert all(np.isfinite(v) for v in (c, e, s))
@@ -239,14 +247,14 @@ def test_horizon_error_level_hand_numbers_and_meta():
 def test_meter_horizon_error_term_hand_numbers():
     # S from y_hat (perfect: S = 1), Error from y_hat_err (off by (0.3, 0.4) -> 0.5)
     y = ramp(6, 2, 0.5)
-    m = CredibilityMeter(window=4, alpha=0.5, error_scale=2.0, channels=None)
+    m = unscaled_meter(window=4, alpha=0.5, error_scale=2.0)
     for k in range(6):
         r = m.update(y[k], y[k], y[k] + np.array([0.3, 0.4]))
     c, e, s = r
     assert e == pytest.approx(0.5) and s == 1.0
     assert c == pytest.approx(0.5 * (1 - 0.5 / 2.0) + 0.5)
     # error_channels: the Error term over the first two positions only; S still over all three
-    m3 = CredibilityMeter(window=4, alpha=0.5, error_scale=2.0, channels=None, error_channels=(0, 1))
+    m3 = unscaled_meter(window=4, alpha=0.5, error_scale=2.0, error_channels=(0, 1))
     y3 = np.c_[y, np.zeros(6)]
     for k in range(6):
         r3 = m3.update(y3[k], y3[k], y3[k] + np.array([0.3, 0.4, 1.2]))
@@ -267,8 +275,8 @@ def test_meter_combined_error_hand_numbers():
     # 2 samples (horizon_window 2): Error term = max(0.5 / 2, 1.0 / 0.5) -> clipped at 1
     y = ramp(6, 2, 0.5)
     off = np.array([0.3, 0.4])
-    m = CredibilityMeter(window=4, alpha=0.5, error_scale=2.0, seq_scale=1e9, channels=None,
-                         horizon_scale=4.0, horizon_window=2)
+    m = unscaled_meter(window=4, alpha=0.5, error_scale=2.0, seq_scale=1e9, horizon_scale=4.0,
+                       horizon_window=2)
     for k in range(6):
         r1 = m.update(y[k], y[k] + off, None if k < 4 else y[k] + 2 * off)
         if k == 3:  # no H-step prediction yet: the one-step term alone

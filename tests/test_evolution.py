@@ -110,7 +110,8 @@ def test_trigger_and_cooldown():
 def test_finetune_accepts_on_new_regime_and_leaves_model_untouched(model):
     X = synth_flight(400, seed=5, gain=1.6)[-(80 + model.history):]
     before = {k: v.clone() for k, v in model.state_dict().items()}
-    r = finetune(model, X, lr=5e-3, steps=30, smoothing=0.7, holdout_fraction=0.25, c=0.4, t=1.0)
+    r = finetune(model, X, lr=5e-3, steps=30, smoothing=0.7, holdout_fraction=0.25, c=0.4, t=1.0,
+                 objective="mse")
     assert r.outcome == "accepted", r
     assert r.loss_after < r.loss_before
     for k, v in model.state_dict().items():
@@ -126,7 +127,7 @@ def test_rollback_when_holdout_is_another_regime(model):
     good = synth_flight(300, seed=8, gain=1.0)[-20:]
     good = good - good[0] + bad[-1]  # continuous positions at the seam
     X = np.vstack([bad, good])
-    r = finetune(model, X, lr=1e-2, steps=40, smoothing=1.0, holdout_fraction=0.25)
+    r = finetune(model, X, lr=1e-2, steps=40, smoothing=1.0, holdout_fraction=0.25, objective="mse")
     assert r.outcome == "rolled_back", r
     assert r.model is None and r.loss_after >= r.loss_before
 
@@ -140,7 +141,7 @@ def test_nan_never_enters_the_weights(model):
     assert ev.counters["nonfinite"] == 1 and ev.counters["accepted"] == 0
     # an absurd learning rate that blows the weights up is caught the same way
     X2 = synth_flight(200, seed=3)[-(80 + model.history):]
-    r2 = finetune(model, X2, lr=1e30, steps=5, smoothing=1.0, holdout_fraction=0.25)
+    r2 = finetune(model, X2, lr=1e30, steps=5, smoothing=1.0, holdout_fraction=0.25, objective="mse")
     assert r2.outcome in ("nonfinite", "rolled_back") and r2.model is None
     assert all(torch.isfinite(p).all() for p in model.parameters())
 
@@ -220,7 +221,7 @@ def test_trigger_after_s_needs_c_low_that_long():
 
 def test_min_gain_and_horizon_guard(model):
     X = synth_flight(400, seed=5, gain=1.6)[-(80 + model.history):]
-    kw = dict(lr=5e-3, steps=30, smoothing=0.7, holdout_fraction=0.25)
+    kw = dict(lr=5e-3, steps=30, smoothing=0.7, holdout_fraction=0.25, objective="mse")
     r = finetune(model, X, **kw)
     assert r.outcome == "accepted" and np.isnan(r.h_before)  # one-step guard only
     gain = 1 - r.loss_after / r.loss_before

@@ -26,7 +26,7 @@ def test_on_ground_hand_numbers():
 
 
 def test_gate_follows_take_off_and_touchdown():
-    g = GroundGate(idle=0.05, height_m=0.5)
+    g = GroundGate(idle=0.05, height_m=0.5, enabled=True)
     seq = [([0.0] * 4, 0.0, True),     # disarmed on the pad: ground reference z = 0
            ([0.5] * 4, -0.2, True),    # spinning up, still close
            ([0.5] * 4, -2.0, False),   # flying
@@ -35,7 +35,7 @@ def test_gate_follows_take_off_and_touchdown():
     for motors, z, want in seq:
         assert g.update(state(motors, z)) is want
     assert g.ground_z == -0.05
-    off = GroundGate(enabled=False)
+    off = GroundGate(idle=0.05, height_m=0.5, enabled=False)
     assert not off.update(state([0.0] * 4, 0.0))
 
 

@@ -279,11 +279,11 @@ def test_run_segment_equals_stepping_horizon(model):
 
 
 def test_probation_scores_hand_numbers():
-    from mdk_mav.twin.credibility import CredibilityMeter
-    from mdk_mav.twin.runtime import _Probation
+    from mdk_mav.twin.swap import Probation
+    from tests.test_credibility import unscaled_meter
 
-    m = CredibilityMeter(window=4, error_scale=2.0, channels=None, horizon_scale=0.5)
-    p = _Probation(old=None, until=1.0)
+    m = unscaled_meter(window=4, error_scale=2.0, horizon_scale=0.5)
+    p = Probation(old=None, until=1.0)
     y = np.zeros(2)
     for _ in range(3):
         p.add(m, y, y + [0.3, 0.4], None, y + [0.06, 0.08], None)  # ||e|| new 0.5, old 0.1
@@ -311,7 +311,8 @@ def test_probation_reverts_a_worse_swap_and_keeps_a_better_one(model):
         rows = []
         for k in range(len(t)):
             if k == 200:
-                assert tw._swap(FinetuneResult("accepted", cand, 1e-3, 0.5, t[k], 1.0, 0.5, 1.0, 0.5, 0.01))
+                done = FinetuneResult("accepted", cand, 1e-3, 0.5, t[k], 1.0, 0.5, 1.0, 0.5, 0.01)
+                assert tw.swap.accept(done)
             rows.append(tw.step(t[k], X[k], new_segment=(k == 0)))
         ends = [k for k, r in enumerate(rows) if r.reverted]
         assert tw.counters["reverted"] == int(reverted) and tw.counters["kept"] == int(not reverted)
@@ -343,10 +344,10 @@ def test_background_swap_catches_the_prepared_rollouts_up():
     for k in range(len(t)):
         r = tw.step(t[k], X[k], new_segment=(k == 0))
         if r.evolved:
-            lag = tw._rows.pushed - tw._trigger_at[1]
+            lag = tw._rows.pushed - tw.evolver.last_result.prepared.done  # samples since the trigger
             ref = tw.model.rollout(np.vstack([X[: k + 1], X[k : k + 1]]), [k + 1 - H], H)[0, -1]
-            assert np.allclose(r.y_pred_next, tw.model.predict_one(X[k + 1 - tw.h : k + 1]), rtol=1e-9)
-            assert np.allclose(tw._pred_h, ref, rtol=1e-5, atol=1e-5), lag
+            assert np.allclose(r.y_pred_next, tw.model.predict_one(X[k + 1 - tw.history : k + 1]), rtol=1e-9)
+            assert np.allclose(tw._pred[1], ref, rtol=1e-5, atol=1e-5), lag
             checked += lag > 0
         time.sleep(0.001)
     tw.close(30)

@@ -25,7 +25,6 @@ from __future__ import annotations
 import contextlib
 import copy
 import os
-import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -34,10 +33,9 @@ from typing import Any
 import numpy as np
 
 from mdk_mav import log
+from mdk_mav.config import EvolutionConfig
 
 logger = log.get(__name__)
-
-GIL_SWITCH_S = 0.0005  # sys.setswitchinterval once a background fine-tune runs (limit_torch_threads)
 
 
 # ---------------------------------------------------------------------------------------------- pure maths
@@ -116,7 +114,7 @@ def finetune(
     min_gain: float = 0.0,
     horizon: int = 1,
     horizon_channels: tuple[int, ...] | None = None,
-    objective: str = "mse",
+    objective: str,
 ) -> FinetuneResult:
     """Fine-tune a deep copy of ``model`` on window X (history context + targets); ``model`` is untouched.
 
@@ -205,7 +203,7 @@ class Adam:
 
 
 def _finetune(model, X, *, lr, steps, smoothing, holdout_fraction, c, t, min_gain=0.0, horizon=1,
-              horizon_channels=None, objective="mse") -> FinetuneResult:
+              horizon_channels=None, objective) -> FinetuneResult:
     import torch
 
     t0 = time.perf_counter()
@@ -290,11 +288,8 @@ def limit_torch_threads() -> int:
 
     if torch.get_num_threads() != 1:
         torch.set_num_threads(1)
-    # The loop thread wakes up for each sample and then has to take the GIL from the fine-tune's thread,
-    # which hands it over only every switch interval (5 ms by default): up to 5 ms added to a step for
-    # every hand-over. 0.5 ms keeps that within budget; the fine-tune slows by a few per cent.
-    if sys.getswitchinterval() > GIL_SWITCH_S:
-        sys.setswitchinterval(GIL_SWITCH_S)
+    # The GIL hand-over between the loop and the fine-tune's thread is the other half of this (the switch
+    # interval): process-wide, so the CLI sets it once for the daemon (mdk_mav.process.configure(live=True)).
     return torch.get_num_threads()
 
 
@@ -326,11 +321,11 @@ class Evolver:
     when it is skipped because a fine-tune is still running, so a busy worker costs one count per cooldown.
     """
 
-    def __init__(self, ecfg: Any, counters: dict | None = None, background: bool | None = None,
+    def __init__(self, ecfg: EvolutionConfig, counters: dict | None = None, background: bool | None = None,
                  horizon: int = 1, horizon_channels: tuple[int, ...] | None = None) -> None:
         self.cfg = ecfg
         # the credibility's H-step term, for the rollback guard (1 or guard_horizon off = one-step guard)
-        self.horizon = int(horizon) if getattr(ecfg, "guard_horizon", True) else 1
+        self.horizon = int(horizon) if ecfg.guard_horizon else 1
         self.horizon_channels = horizon_channels
         self.background = ecfg.background if background is None else background
         self.counters = counters if counters is not None else {}
@@ -356,7 +351,7 @@ class Evolver:
             return False
         if self._below_since is None:
             self._below_since = t
-        if t - self._below_since < getattr(self.cfg, "trigger_after_s", 0.0):
+        if t - self._below_since < self.cfg.trigger_after_s:
             return False
         return self._last_trigger_t is None or t - self._last_trigger_t >= self.cfg.cooldown_s
 
@@ -381,8 +376,8 @@ class Evolver:
         self.counters["last_lr"] = lr
         kw = dict(lr=lr, steps=self.cfg.steps, smoothing=self.cfg.smoothing,
                   holdout_fraction=self.cfg.holdout_fraction, c=c, t=t,
-                  min_gain=getattr(self.cfg, "min_gain", 0.0), horizon=self.horizon,
-                  horizon_channels=self.horizon_channels, objective=getattr(self.cfg, "loss", "mse"))
+                  min_gain=self.cfg.min_gain, horizon=self.horizon,
+                  horizon_channels=self.horizon_channels, objective=self.cfg.loss)
         if sync or not self.background:
             return self._finish(_prepared(finetune(model, X, **kw), prepare, X))
         # finetune() deep-copies the model in the worker: the live model is only ever read (the runtime

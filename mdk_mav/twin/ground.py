@@ -21,6 +21,8 @@ import math
 
 import numpy as np
 
+from mdk_mav.config import CredibilityConfig
+
 MOTORS = slice(0, 4)
 Z = 6
 
@@ -39,16 +41,15 @@ def on_ground(x: np.ndarray, ground_z: float | None, idle: float, height_m: floa
 class GroundGate:
     """``update(x) -> True`` when sample x is on or near the ground (see the module docstring)."""
 
-    def __init__(self, idle: float = 0.05, height_m: float = 0.5, enabled: bool = True) -> None:
+    def __init__(self, idle: float, height_m: float, enabled: bool) -> None:
         self.idle = float(idle)
         self.height_m = float(height_m)
         self.enabled = bool(enabled)
         self.ground_z: float | None = None
 
     @classmethod
-    def from_config(cls, ccfg) -> GroundGate:
-        return cls(getattr(ccfg, "ground_idle", 0.05), getattr(ccfg, "ground_height_m", 0.5),
-                   getattr(ccfg, "ground_gate", False))
+    def from_config(cls, ccfg: CredibilityConfig) -> GroundGate:
+        return cls(ccfg.ground_idle, ccfg.ground_height_m, ccfg.ground_gate)
 
     def update(self, x: np.ndarray) -> bool:
         if not self.enabled:

@@ -1,0 +1,236 @@
+"""The streaming credibility: ``CredibilityMeter`` (O(1) per sample) and its ``RollingMean``.
+
+The formulas are in mdk_mav.twin.credibility's docstring; tests/test_credibility.py checks the meter
+against the batch forms in credibility_formulas.py.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from mdk_mav.config import CredibilityConfig
+from mdk_mav.twin.credibility_formulas import SEQ_MODES, combined_error, credibility, seq_from_ratio
+from mdk_mav.twin.credibility_scales import scales_from_model
+
+
+class RollingMean:
+    """Mean of the last ``n`` pushed values, O(1) per push (ring + running sum, re-summed every n pushes)."""
+
+    def __init__(self, n: int) -> None:
+        if n < 1:
+            raise ValueError("rolling window must be >= 1")
+        self.n = int(n)
+        self._v = np.zeros(self.n)
+        self.reset()
+
+    def reset(self) -> None:
+        self._v[:] = 0.0
+        self._i = self.count = self._pushes = 0
+        self._sum = 0.0
+
+    def push(self, v: float) -> None:
+        if self.count >= self.n:
+            self._sum -= self._v[self._i]
+        else:
+            self.count += 1
+        self._v[self._i] = v
+        self._sum += v
+        self._i = (self._i + 1) % self.n
+        self._pushes += 1
+        if self._pushes % self.n == 0:
+            self._sum = float(self._v[: self.count].sum())
+
+    @property
+    def mean(self) -> float:
+        return max(0.0, self._sum) / self.count if self.count else float("nan")
+
+
+class CredibilityMeter:
+    """Rolling-window credibility, O(1) per update (ring buffers + running sums).
+
+    ``update(y, y_hat)`` takes one sample and the prediction that was made for it, both (10,) in physical
+    units (or already channel-selected and normalized when ``channels=None, inv_std=None``). It returns
+    ``(C, Error, S)`` - Error raw in normalized units, S scaled - or ``None`` while the window holds fewer
+    than 2 samples (S needs one increment). Before the window is full the averages run over the samples
+    seen so far; ``full`` says whether N samples are in.
+    """
+
+    def __init__(
+        self,
+        window: int,
+        alpha: float,
+        error_scale: float,
+        seq_scale: float,
+        channels: tuple[int, ...] | None,
+        inv_std: np.ndarray | None,
+        min_motion: float,
+        mode: str,
+        error_channels: tuple[int, ...] | None = None,
+        horizon_scale: float | None = None,
+        horizon_window: int | None = None,
+    ) -> None:
+        if window < 2:
+            raise ValueError("credibility window must be >= 2")
+        if mode not in SEQ_MODES:
+            raise ValueError(f"unknown consistency mode {mode!r}")
+        self.window = int(window)
+        self.alpha = float(alpha)
+        self.error_scale = float(error_scale)
+        self.seq_scale = float(seq_scale)
+        self.channels = None if channels is None else np.asarray(channels, dtype=int)
+        self.inv_std = None if inv_std is None else np.asarray(inv_std, dtype=float)
+        self.min_motion = float(min_motion)
+        self.mode = mode
+        # positions (after channel selection) the Error term is taken over; None = all, S always uses all
+        self.error_channels = None if error_channels is None else np.asarray(error_channels, dtype=int)
+        # combined mode (credibility.horizon_mode): a second Error term from the H-step predictions, its own
+        # rolling mean over horizon_window samples; the Error term of C is the larger of the two, each scaled
+        self.horizon_scale = None if horizon_scale is None else float(horizon_scale)
+        if self.horizon_scale is not None and not self.horizon_scale > 0:
+            raise ValueError("horizon_scale must be positive")
+        self._eh = RollingMean(int(horizon_window or window))
+        self.horizon_missing = False  # from_model: an H-step term was asked for, the model has no level
+        self._e = np.zeros(self.window)  # ||y - y_hat|| of the last N samples
+        self._num = np.zeros(self.window)  # ||dy - dy_hat|| of the increments (slot of the later sample)
+        self._den = np.zeros(self.window)  # ||dy||
+        self._has_pair = np.zeros(self.window, dtype=bool)
+        self.reset()
+
+    def reset(self) -> None:
+        self._e[:] = 0.0
+        self._num[:] = 0.0
+        self._den[:] = 0.0
+        self._has_pair[:] = False
+        self._i = 0  # next slot
+        self._count = 0  # samples in the window
+        self._pushes = 0
+        self._sum_e = self._sum_num = self._sum_den = 0.0
+        self._n_pairs = 0
+        self._prev_y: np.ndarray | None = None
+        self._prev_yh: np.ndarray | None = None
+        self._eh.reset()
+        self.last: tuple[float, float, float] | None = None
+        self.last_ratio: float | None = None
+        self.last_error_h: float | None = None  # combined mode: raw window H-step Error (normalized units)
+
+    @property
+    def count(self) -> int:
+        return self._count
+
+    @property
+    def full(self) -> bool:
+        return self._count >= self.window
+
+    def _prep(self, v: np.ndarray) -> np.ndarray:
+        v = np.asarray(v, dtype=float)
+        if self.channels is not None:
+            v = v[self.channels]
+        if self.inv_std is not None:
+            v = v * self.inv_std
+        return v
+
+    def update(
+        self, y: np.ndarray, y_hat: np.ndarray, y_hat_err: np.ndarray | None = None
+    ) -> tuple[float, float, float] | None:
+        """``y_hat_err``: the H-step prediction of y. With ``horizon_scale`` (combined mode) it feeds the
+        second Error term (None = no H-step prediction for this sample yet: that term keeps its last
+        samples); without, it replaces the one-step prediction in the Error term (replace mode). S always
+        uses ``y_hat``. None and no horizon_scale = the paper."""
+        if y_hat_err is None and self.horizon_scale is None and self.error_channels is not None:
+            y_hat_err = y_hat  # replace mode without an H-step prediction: the one-step error there
+        y, yh, e_seq, eh = self._norms(y, y_hat, y_hat_err)
+        e = e_seq
+        if self.horizon_scale is None:
+            e = e if eh is None else eh
+        elif eh is not None:
+            self._eh.push(eh)
+        slot = self._i
+        # the slot's old content leaves the window (only once the ring is full)
+        if self._count >= self.window:
+            self._sum_e -= self._e[slot]
+            if self._has_pair[slot]:
+                self._sum_num -= self._num[slot]
+                self._sum_den -= self._den[slot]
+                self._n_pairs -= 1
+        else:
+            self._count += 1
+        self._e[slot] = e
+        self._sum_e += e
+        if self._prev_y is not None:
+            dy = y - self._prev_y
+            if self.mode == "increment":
+                num = e_seq  # dy - (y_hat - y_prev) = y - y_hat
+            else:
+                num = float(np.linalg.norm(dy - (yh - self._prev_yh)))
+            den = float(np.linalg.norm(dy))
+            self._num[slot], self._den[slot], self._has_pair[slot] = num, den, True
+            self._sum_num += num
+            self._sum_den += den
+            self._n_pairs += 1
+        else:
+            self._num[slot] = self._den[slot] = 0.0
+            self._has_pair[slot] = False
+        # The oldest sample's increment reaches outside the window: drop it so N samples give N-1 pairs.
+        if self._count >= self.window:
+            old = (slot + 1) % self.window
+            if self._has_pair[old]:
+                self._sum_num -= self._num[old]
+                self._sum_den -= self._den[old]
+                self._n_pairs -= 1
+                self._has_pair[old] = False
+                self._num[old] = self._den[old] = 0.0
+        self._prev_y, self._prev_yh = y, yh
+        self._i = (slot + 1) % self.window
+        self._pushes += 1
+        if self._pushes % self.window == 0:  # re-sum exactly now and then: running sums drift
+            self._sum_e = float(self._e[: self._count].sum())
+            self._sum_num = float(self._num[self._has_pair].sum())
+            self._sum_den = float(self._den[self._has_pair].sum())
+        if self._count < 2 or self._n_pairs < 1:
+            self.last = None
+            return None
+        err = max(0.0, self._sum_e) / self._count
+        ratio = max(0.0, self._sum_num) / max(self._sum_den, self._n_pairs * self.min_motion, 1e-12)
+        s = seq_from_ratio(ratio, self.seq_scale)
+        if self.horizon_scale is not None and self._eh.count:
+            self.last_error_h = self._eh.mean
+        c = credibility(self.error_term(err, self.last_error_h), s, self.alpha)
+        self.last_ratio = ratio
+        self.last = (c, err, s)
+        return self.last
+
+    def sample_errors(self, y: np.ndarray, y_hat: np.ndarray, y_hat_h: np.ndarray | None = None
+                      ) -> tuple[float, float | None]:
+        """This meter's per-sample error norms (normalized units): ||y - y_hat|| over its channels and,
+        when given, the H-step one over its error channels - what the Error term(s) average."""
+        return self._norms(y, y_hat, y_hat_h)[2:]
+
+    def _norms(self, y, y_hat, y_hat_h):
+        """(y, y_hat in meter units, ||y - y_hat||, ||y - y_hat_h|| over the error channels or None)."""
+        y = self._prep(y)
+        yh = self._prep(y_hat)
+        e1 = float(np.linalg.norm(y - yh))
+        if y_hat_h is None:
+            return y, yh, e1, None
+        d = y - self._prep(y_hat_h)
+        return y, yh, e1, float(np.linalg.norm(d if self.error_channels is None else d[self.error_channels]))
+
+    def error_term(self, e1: float, eh: float | None) -> float:
+        """The scaled Error term C uses, for (mean) one-step and H-step errors: combined mode the max of
+        the two scaled terms, replace mode the H-step one, otherwise the one-step one."""
+        if self.horizon_scale is not None:
+            return e1 / self.error_scale if eh is None else combined_error(e1, self.error_scale, eh,
+                                                                          self.horizon_scale)
+        if eh is not None:  # replace mode
+            return eh / self.error_scale
+        return e1 / self.error_scale
+
+    @classmethod
+    def from_model(cls, model: Any, ccfg: CredibilityConfig) -> CredibilityMeter:
+        sc = scales_from_model(model, ccfg)
+        missing = sc.pop("horizon_missing", False)
+        m = cls(**sc)
+        m.horizon_missing = missing
+        return m

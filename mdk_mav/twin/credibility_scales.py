@@ -1,0 +1,209 @@
+"""What the credibility's scales are made of, read from the model: its z-score (``inverse_std``), its
+one-step validation error level (meta["val_error_level"], ``error_levels``) and its H-step one
+(``horizon_predictions``, ``horizon_error_level``, stored by ``store_horizon_level``); then
+``scales_from_model``: everything a CredibilityMeter needs from a model and the credibility config.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import numpy as np
+
+from mdk_mav.config import CredibilityConfig
+from mdk_mav.errors import CheckpointError, ConfigError
+from mdk_mav.twin.credibility_formulas import (
+    POSE_CHANNELS,
+    POSITION_CHANNELS,
+    channel_indices,
+    horizon_error_channels,
+)
+
+
+def inverse_std(model: Any) -> np.ndarray:
+    """Per-channel 1/std of the model's z-scores, read back through ``model.normalize``.
+
+    The z-score is affine per channel, so normalize(1) - normalize(0) is 1/std; a third point checks that
+    the model's normalization really is affine (otherwise differences would not be meaningful).
+    """
+    z0 = np.asarray(model.normalize(np.zeros((1, 10))), dtype=float)[0]
+    z1 = np.asarray(model.normalize(np.ones((1, 10))), dtype=float)[0]
+    z3 = np.asarray(model.normalize(np.full((1, 10), 3.0)), dtype=float)[0]
+    inv = z1 - z0
+    if not (np.all(np.isfinite(inv)) and np.allclose(z3 - z0, 3 * inv, rtol=1e-5, atol=1e-9)):
+        raise CheckpointError(
+            "model: normalize() is not a per-channel affine z-score; cannot score credibility"
+        )
+    return inv
+
+
+def _mean(stats: Any) -> float | None:
+    try:
+        v = float(stats["mean"])
+    except (KeyError, TypeError, ValueError):
+        return None
+    return v if math.isfinite(v) and v > 0 else None
+
+
+def error_levels(meta: dict, channels: str) -> tuple[float, float]:
+    """(mean val ||y - y_hat||, mean val ||dy||) in normalized units from a model's meta.
+
+    Reads meta["val_error_level"] as Forecaster.fit writes it ({"pose": {...}, "dy_pose": {...}, ...});
+    meta["val_error"] is accepted as an alias.
+    """
+    lv = meta.get("val_error_level") or meta.get("val_error") or {}
+    err = _mean(lv.get(channels)) if isinstance(lv, dict) else None
+    dy = _mean(lv.get("dy_" + channels)) if isinstance(lv, dict) else None
+    if err is None or dy is None:
+        raise CheckpointError(
+            f"model: meta has no validation error level for channels {channels!r} "
+            "(meta['val_error_level']); retrain it or set credibility.error_scale and seq_scale to numbers"
+        )
+    return err, dy
+
+
+# ------------------------------------------------------------------------------- horizon (multi-step) error
+
+HORIZON_META_KEY = "val_horizon_error_level"
+DEFAULT_LEVEL_HORIZONS = (15,)  # H-step levels Forecaster.fit stores (the default credibility.horizon)
+_ROLLOUT_CHUNK = 2048  # rollout targets per call: bounds the (chunk, H, 10) array of a long flight
+
+
+def horizon_predictions(model: Any, X: np.ndarray, horizon: int, first: int = 0) -> np.ndarray:
+    """(n, 10): row k = the H-step prediction of X[k] made at k-H, i.e. ``model.rollout`` from start k-H
+    (history X[..k-H]) fed with the recorded motors X[k-H .. k-1]; nothing at or after k is used.
+
+    Rows before ``first`` and rows k < history - 1 + H (no full history at k-H) are NaN.
+    """
+    X = np.asarray(X, dtype=float)
+    horizon = int(horizon)
+    if horizon < 1:
+        raise ValueError(f"horizon must be >= 1, got {horizon}")
+    out = np.full((len(X), 10), np.nan)
+    targets = np.arange(max(int(model.history) - 1 + horizon, int(first)), len(X))
+    for a in range(0, len(targets), _ROLLOUT_CHUNK):
+        tg = targets[a : a + _ROLLOUT_CHUNK]
+        out[tg] = np.asarray(model.rollout(X, tg - horizon, horizon), dtype=float)[:, -1]
+    return out
+
+
+def horizon_error_level(model: Any, segments: Any, horizon: int) -> dict:
+    """The model's H-step error level on (validation) segments: mean/p95/p99 over samples of
+    ||normalize(y) - normalize(y_hat_H)|| (Euclidean, state z-scores) on the pose and on all channels,
+    y_hat_H from ``horizon_predictions`` - the counterpart of meta["val_error_level"] for credibility.horizon.
+
+    ``segments``: arrays (n, 10) or objects with ``.X`` (state Segments).
+    """
+    e_pose, e_all, e_pos = [], [], []
+    for seg in segments:
+        X = np.asarray(getattr(seg, "X", seg), dtype=float)
+        Y = horizon_predictions(model, X, horizon)
+        ok = np.all(np.isfinite(Y), axis=1)
+        if not ok.any():
+            continue
+        E = np.asarray(model.normalize(X[ok]), dtype=float) - np.asarray(model.normalize(Y[ok]), dtype=float)
+        e_pose.append(np.linalg.norm(E[:, list(POSE_CHANNELS)], axis=1))
+        e_all.append(np.linalg.norm(E, axis=1))
+        e_pos.append(np.linalg.norm(E[:, list(POSITION_CHANNELS)], axis=1))
+    if not e_all:
+        raise ValueError(f"no segment is longer than history + horizon ({model.history} + {horizon} samples)")
+
+    def stats(parts: list[np.ndarray]) -> dict:
+        v = np.concatenate(parts)
+        p95, p99 = np.percentile(v, [95, 99])
+        return {"mean": float(v.mean()), "p95": float(p95), "p99": float(p99)}
+
+    return {"pose": stats(e_pose), "all": stats(e_all), "position": stats(e_pos),
+            "n": int(sum(len(v) for v in e_all)),
+            "horizon": int(horizon), "units": "state z-score (Forecaster.normalize), Euclidean norm"}
+
+
+def store_horizon_level(model: Any, segments: Any, horizon: int) -> dict:
+    """Compute ``horizon_error_level`` and keep it in ``model.meta[HORIZON_META_KEY][str(H)]`` so that a
+    checkpoint saved afterwards carries it (``credibility.horizon_error_scale: model`` reads it)."""
+    lv = horizon_error_level(model, segments, horizon)
+    meta = getattr(model, "meta", None)
+    if meta is None:
+        meta = model.meta = {}
+    meta.setdefault(HORIZON_META_KEY, {})[str(int(horizon))] = lv
+    return lv
+
+
+def horizon_level(meta: dict, channels: str, horizon: int) -> float:
+    """Mean validation H-step ||y - y_hat_H|| (normalized units) stored by ``store_horizon_level``;
+    ``channels``: pose | all | position."""
+    lv = (meta.get(HORIZON_META_KEY) or {}) if isinstance(meta, dict) else {}
+    entry = lv.get(str(int(horizon))) if isinstance(lv, dict) else None
+    v = _mean(entry.get(channels)) if isinstance(entry, dict) else None
+    if v is None:
+        raise CheckpointError(
+            f"model: meta has no {horizon}-step validation error level for channels {channels!r} "
+            f"(meta['{HORIZON_META_KEY}']['{horizon}']); set credibility.horizon_error_scale to a number "
+            f"(bench/credibility_calibration.py --horizon {horizon} prints one) or store it with "
+            "mdk_mav.twin.credibility.store_horizon_level"
+        )
+    return v
+
+
+def _horizon_error_scale(model: Any, ccfg: CredibilityConfig) -> float:
+    if ccfg.horizon_error_scale == "model":
+        key = "position" if ccfg.horizon_channels == "position" else ccfg.channels
+        return ccfg.horizon_error_k * horizon_level(getattr(model, "meta", {}) or {}, key, ccfg.horizon)
+    return float(ccfg.horizon_error_scale)
+
+
+def scales_from_model(model: Any, ccfg: CredibilityConfig) -> dict:
+    """Everything a CredibilityMeter needs from a model and the credibility config section.
+
+    ``ccfg.horizon`` > 1 adds the H-step term (scale ``horizon_error_scale`` / ``horizon_error_k``):
+    ``horizon_mode: combined`` keeps the one-step term too (``horizon_scale``, ``horizon_window`` for the
+    meter), ``replace`` uses the H-step term alone (its scale is then the meter's ``error_scale``, and
+    ``error_scale`` / ``error_k`` do not apply). S keeps the one-step scale either way.
+    """
+    channels = channel_indices(ccfg.channels)
+    inv = inverse_std(model)[list(channels)]
+    horizon = int(ccfg.horizon)
+    combined = horizon > 1 and ccfg.horizon_mode == "combined"
+    need_one_step = horizon == 1 or combined
+    need_model = (ccfg.error_scale == "model" and need_one_step) or ccfg.seq_scale == "model"
+    err_lvl = dy_lvl = None
+    if need_model:
+        err_lvl, dy_lvl = error_levels(getattr(model, "meta", {}) or {}, ccfg.channels)
+    if not need_one_step:
+        error_scale = _horizon_error_scale(model, ccfg)
+    elif ccfg.error_scale == "model":
+        error_scale = ccfg.error_k * err_lvl
+    else:
+        error_scale = float(ccfg.error_scale)
+    if ccfg.seq_scale == "model":
+        ratio_lvl = err_lvl / max(dy_lvl, ccfg.min_motion, 1e-12)
+        seq_scale = ccfg.seq_k * ratio_lvl
+    else:
+        seq_scale = float(ccfg.seq_scale)
+    if not (error_scale > 0 and seq_scale > 0):
+        raise ConfigError("config: credibility.error_scale / seq_scale: must be positive")
+    extra: dict = {}
+    if horizon > 1 and ccfg.horizon_channels != "same":
+        extra["error_channels"] = horizon_error_channels(ccfg.channels, ccfg.horizon_channels)
+    if combined:
+        try:
+            extra["horizon_scale"] = _horizon_error_scale(model, ccfg)
+        except CheckpointError:
+            # An older checkpoint, or one trained on flights too short for H steps: the one-step term
+            # still works, so run on it (Twin logs horizon_term_off) rather than refuse to start.
+            return {**scales_from_model(model, dataclasses.replace(ccfg, horizon=1)), "horizon_missing": True}
+        extra["horizon_window"] = int(ccfg.horizon_window) or int(ccfg.window)
+        if not extra["horizon_scale"] > 0:
+            raise ConfigError("config: credibility.horizon_error_scale: must be positive")
+    return {**extra,
+        "window": ccfg.window,
+        "alpha": ccfg.alpha,
+        "error_scale": error_scale,
+        "seq_scale": seq_scale,
+        "channels": channels,
+        "inv_std": inv,
+        "min_motion": ccfg.min_motion,
+        "mode": ccfg.seq_mode,
+    }
