@@ -47,12 +47,12 @@ def main() -> int:
     args = ap.parse_args()
     import torch
 
-    from mdk_mav import log
+    from mdk_mav import process
     from mdk_mav.config import Config, ModelConfig, TrainConfig
     from mdk_mav.twin import checkpoint
     from mdk_mav.twin.runtime import Twin
 
-    log.setup("warning")
+    process.configure("warning", live=True)  # the daemon's process settings (GIL switch interval)
     if args.threads:
         torch.set_num_threads(args.threads)
     path = Path(args.model) if args.model else checkpoint.default_model_path()
@@ -80,7 +80,7 @@ def main() -> int:
                 time.sleep(max(0.0, tick - time.perf_counter()))
             j = k % len(X)
             if busy and twin.meter.full and not twin.evolver.busy:
-                twin.evolver.trigger(t[j], 0.5, twin.model, twin._window_rows())
+                twin.evolver.trigger(t[j], 0.5, twin.model, twin._rows.last(twin.window + twin.history))
             running = busy and twin.evolver.busy
             a = time.perf_counter()
             twin.step(t[k % len(X)] + (k // len(X)) * t[-1], X[j], new_segment=(j == 0))
@@ -91,7 +91,7 @@ def main() -> int:
                 durations.append(twin.evolver.last_result.duration_s)
             if j > 150 and (running or not busy):
                 step_t.append(b - a)
-                w = twin._rows.last(model.history)
+                w = twin._rows.last(twin.history)
                 a = time.perf_counter()
                 model.predict_one(w)
                 model_t.append(time.perf_counter() - a)
@@ -111,7 +111,7 @@ def main() -> int:
     # The first fine-tune of a process pays torch's one-off optimizer/autograd start-up (~2-3 s): not a
     # steady-state figure, so it runs here untimed.
     w = X[: bg.credibility.window + model.history]
-    finetune(model, w, lr=1e-3, steps=2, smoothing=0.7, holdout_fraction=0.25)
+    finetune(model, w, lr=1e-3, steps=2, smoothing=0.7, holdout_fraction=0.25, objective=bg.evolution.loss)
     s, m, c, d = run(bg, True)
     print(f"fine-tune running ({len(d)} fine-tunes of {bg.evolution.steps} steps, median "
           f"{np.median(d) * 1e3 if d else float('nan'):.0f} ms each; threads {torch.get_num_threads()}): "
