@@ -205,18 +205,18 @@ def test_horizon_predictions_alignment_hand_numbers():
 
     f = _persistence_with_stats()  # history 1: the prediction of X[k] made at k-H is X[k-H] (pose)
     X = _ramp_flight()
-    H = 5
-    Y = horizon_predictions(f, X, H)
-    assert np.isnan(Y[:H]).all() and np.isfinite(Y[H:]).all()  # first target: history - 1 + H = 5
+    horizon = 5
+    Y = horizon_predictions(f, X, horizon)
+    assert np.isnan(Y[:horizon]).all() and np.isfinite(Y[horizon:]).all()  # first target: history - 1 + H = 5
     assert Y[7, 4] == pytest.approx(0.2)  # made at 7 - 5 = 2 from x = 0.2, not at 3 (0.3) or 7 (0.7)
-    assert np.allclose(Y[H:, 4:], X[:-H, 4:])
+    assert np.allclose(Y[horizon:, 4:], X[:-horizon, 4:])
     # nothing at or after k - H + 1 except the motors can change Y[k]: scramble those poses
     k = 20
     Z = X.copy()
-    Z[k - H + 1 :, 4:] += 100.0
-    assert np.array_equal(horizon_predictions(f, Z, H)[k], Y[k])
+    Z[k - horizon + 1 :, 4:] += 100.0
+    assert np.array_equal(horizon_predictions(f, Z, horizon)[k], Y[k])
     # first= leaves the earlier rows NaN; H = 1 is the one-step prediction
-    assert np.isnan(horizon_predictions(f, X, H, first=12)[:12]).all()
+    assert np.isnan(horizon_predictions(f, X, horizon, first=12)[:12]).all()
     assert np.allclose(horizon_predictions(f, X, 1)[1:], f.predict(X)[1:])
 
 

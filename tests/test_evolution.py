@@ -122,8 +122,8 @@ def test_finetune_accepts_on_new_regime_and_leaves_model_untouched(model):
 def test_rollback_when_holdout_is_another_regime(model):
     # Older part of the window from a strongly different regime, newest (held-out) part nominal:
     # fine-tuning towards the old part makes the held-out slice worse -> keep the old weights.
-    h = model.history
-    bad = synth_flight(300, seed=7, gain=3.0)[-(60 + h):]
+    history = model.history
+    bad = synth_flight(300, seed=7, gain=3.0)[-(60 + history):]
     good = synth_flight(300, seed=8, gain=1.0)[-20:]
     good = good - good[0] + bad[-1]  # continuous positions at the seam
     X = np.vstack([bad, good])
@@ -223,13 +223,13 @@ def test_min_gain_and_horizon_guard(model):
     X = synth_flight(400, seed=5, gain=1.6)[-(80 + model.history):]
     kw = dict(lr=5e-3, steps=30, smoothing=0.7, holdout_fraction=0.25, objective="mse")
     r = finetune(model, X, **kw)
-    assert r.outcome == "accepted" and np.isnan(r.h_before)  # one-step guard only
+    assert r.outcome == "accepted" and np.isnan(r.horizon_before)  # one-step guard only
     gain = 1 - r.loss_after / r.loss_before
     assert finetune(model, X, **kw, min_gain=gain * 0.9).outcome == "accepted"
     assert finetune(model, X, **kw, min_gain=min(0.99, gain * 1.1)).outcome == "rolled_back"
     rh = finetune(model, X, **kw, horizon=5, horizon_channels=(4, 5, 6))
-    assert np.isfinite(rh.h_before) and np.isfinite(rh.h_after)
-    assert (rh.outcome == "accepted") == (rh.h_after <= rh.h_before)  # same one-step result as r
+    assert np.isfinite(rh.horizon_before) and np.isfinite(rh.horizon_after)
+    assert (rh.outcome == "accepted") == (rh.horizon_after <= rh.horizon_before)  # same one-step result as r
 
 
 def test_horizon_holdout_error_hand_numbers():

@@ -52,16 +52,16 @@ def col(rows, name):
 def test_step_bookkeeping_and_reset(model):
     twin = Twin(model, cfg_for(enabled=False))
     t, X = drifting_flight(120, 100)
-    h = model.history
+    history = model.history
     prev_next = None
     for k in range(60):
         r = twin.step(t[k], X[k], new_segment=(k == 0))
-        if k < h:
+        if k < history:
             assert r.y_hat is None
         else:
             assert np.array_equal(r.y_hat, prev_next)  # scored against the prediction made one step earlier
-        assert (r.y_pred_next is None) == (k < h - 1)
-        if k <= h:  # C needs two scored samples
+        assert (r.y_pred_next is None) == (k < history - 1)
+        if k <= history:  # C needs two scored samples
             assert r.C is None
         else:
             assert 0.0 <= r.C <= 1.0 and r.error >= 0 and 0.0 <= r.seq <= 1.0
@@ -195,8 +195,8 @@ def test_real_mdk_twin_evolves_and_replays_like_stepping(tmp_path):
 # ------------------------------------------------------------------------------ horizon (opt-in, H > 1)
 
 
-def horizon_cfg(H, mode="replace", **evo):
-    return cfg_for(**evo).replace("credibility", horizon=H, horizon_error_scale=0.05, horizon_mode=mode)
+def horizon_cfg(horizon, mode="replace", **evo):
+    return cfg_for(**evo).replace("credibility", horizon=horizon, horizon_error_scale=0.05, horizon_mode=mode)
 
 
 def test_horizon_1_is_one_step_bit_for_bit(model):
@@ -222,25 +222,25 @@ def test_horizon_1_is_one_step_bit_for_bit(model):
 
 def test_step_horizon_alignment(model):
     """The H-step prediction scored at step k was made from samples up to k - H (+ motors up to k - 1)."""
-    H, h = 4, model.history
+    horizon, history = 4, model.history
     t, X = drifting_flight(80, 60)
-    twin = Twin(model, horizon_cfg(H, enabled=False))
+    twin = Twin(model, horizon_cfg(horizon, enabled=False))
     rows = [twin.step(t[k], X[k], new_segment=(k == 0)) for k in range(40)]
-    first = h - 1 + H  # first sample with a full history at k - H
+    first = history - 1 + horizon  # first sample with a full history at k - H
     assert all(r.y_hat_h is None for r in rows[:first]) and rows[first].y_hat_h is not None
     assert all(r.C is None for r in rows[: first + 1]) and rows[first + 1].C is not None  # S needs 2
     k = 30
-    ref = model.rollout(X[: k + 1], [k - H], H)[0, -1]
+    ref = model.rollout(X[: k + 1], [k - horizon], horizon)[0, -1]
     assert np.allclose(rows[k].y_hat_h, ref, rtol=1e-6, atol=1e-9)
     # poses after k - H (the future of the prediction) do not change it; motors up to k - 1 do
     Z = X.copy()
-    Z[k - H + 1 :, 4:] += 50.0
-    other = Twin(model, horizon_cfg(H, enabled=False))
+    Z[k - horizon + 1 :, 4:] += 50.0
+    other = Twin(model, horizon_cfg(horizon, enabled=False))
     zrows = [other.step(t[j], Z[j], new_segment=(j == 0)) for j in range(k + 1)]
     assert np.array_equal(zrows[k].y_hat_h, rows[k].y_hat_h)
     Z = X.copy()
     Z[k - 1, :4] += 0.2
-    other = Twin(model, horizon_cfg(H, enabled=False))
+    other = Twin(model, horizon_cfg(horizon, enabled=False))
     zrows = [other.step(t[j], Z[j], new_segment=(j == 0)) for j in range(k + 1)]
     assert not np.allclose(zrows[k].y_hat_h, rows[k].y_hat_h)
     # the one-step path is untouched by the horizon
@@ -254,11 +254,12 @@ def test_run_segment_equals_stepping_horizon(model):
 
     from mdk_mav.twin.credibility import store_horizon_level
 
-    H = 6
+    horizon = 6
     m = copy.deepcopy(model)
-    store_horizon_level(m, [synth_flight(800, seed=5)], H)  # the "model" scale path
+    store_horizon_level(m, [synth_flight(800, seed=5)], horizon)  # the "model" scale path
     t, X = drifting_flight()
-    cfg = cfg_for(steps=10).replace("credibility", horizon=H, horizon_error_k=3.0, horizon_mode="replace")
+    cfg = cfg_for(steps=10).replace("credibility", horizon=horizon, horizon_error_k=3.0,
+                                    horizon_mode="replace")
     a = Twin(m, cfg)
     out = a.run_segment(t, X)
     assert out["triggered"].sum() >= 2 and out["evolved"].sum() >= 1
@@ -270,7 +271,7 @@ def test_run_segment_equals_stepping_horizon(model):
     assert np.allclose(out["y_hat_h"], yhh, rtol=1e-5, atol=1e-6, equal_nan=True)
     assert np.allclose(out["C"], C, rtol=1e-5, atol=1e-6, equal_nan=True)
     assert np.allclose(out["error"], E, rtol=1e-5, atol=1e-6, equal_nan=True)
-    assert np.isfinite(out["C"][m.history + H :]).all()
+    assert np.isfinite(out["C"][m.history + horizon :]).all()
     assert a.counters["accepted"] == b.counters["accepted"]
     # the Error term really is the H-step one: larger than the one-step error of the same run
     one = Twin(m, cfg_for(enabled=False)).run_segment(t, X)
@@ -336,16 +337,16 @@ def test_background_swap_catches_the_prepared_rollouts_up():
     mdk.fit([synth_flight(600, seed=s) for s in range(2)], None,
             TrainConfig(epochs=1, batch_size=64, lr=3e-3, threads=1, rollout_steps=3), progress=False,
             level_horizons=())
-    H = 5
+    horizon = 5
     t, X = drifting_flight(900, 300)
-    cfg = cfg_for(background=True, steps=40).replace("credibility", horizon=H, horizon_error_scale=0.3)
+    cfg = cfg_for(background=True, steps=40).replace("credibility", horizon=horizon, horizon_error_scale=0.3)
     tw = Twin(mdk, cfg)
     checked = 0
     for k in range(len(t)):
         r = tw.step(t[k], X[k], new_segment=(k == 0))
         if r.evolved:
             lag = tw._rows.pushed - tw.evolver.last_result.prepared.done  # samples since the trigger
-            ref = tw.model.rollout(np.vstack([X[: k + 1], X[k : k + 1]]), [k + 1 - H], H)[0, -1]
+            ref = tw.model.rollout(np.vstack([X[: k + 1], X[k : k + 1]]), [k + 1 - horizon], horizon)[0, -1]
             assert np.allclose(r.y_pred_next, tw.model.predict_one(X[k + 1 - tw.history : k + 1]), rtol=1e-9)
             assert np.allclose(tw._pred[1], ref, rtol=1e-5, atol=1e-5), lag
             checked += lag > 0

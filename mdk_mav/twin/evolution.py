@@ -92,8 +92,8 @@ class FinetuneResult:
     train_first: float
     train_last: float
     duration_s: float
-    h_before: float = float("nan")  # guard_horizon: held-out mean H-step error of the old weights
-    h_after: float = float("nan")  # ... of the new ones
+    horizon_before: float = float("nan")  # guard_horizon: held-out mean H-step error of the old weights
+    horizon_after: float = float("nan")  # ... of the new ones
     prepared: Any = None  # trigger(prepare=...): what it returned for an accepted model (in the worker)
 
     @property
@@ -210,9 +210,9 @@ def _finetune(model, X, *, lr, steps, smoothing, holdout_fraction, c, t, min_gai
     X = np.asarray(X, dtype=float)
     X_train, X_hold = split_window(X, model.history, holdout_fraction)
     n_hold = len(X_hold) - model.history
-    h_before = h_after = float("nan")
+    horizon_before = horizon_after = float("nan")
     if horizon > 1:
-        h_before = horizon_holdout_error(model, X, n_hold, horizon, horizon_channels)
+        horizon_before = horizon_holdout_error(model, X, n_hold, horizon, horizon_channels)
     new = copy.deepcopy(model)
     new.eval()
     params = [p for p in new.parameters() if p.requires_grad]
@@ -254,9 +254,9 @@ def _finetune(model, X, *, lr, steps, smoothing, holdout_fraction, c, t, min_gai
         outcome = "nonfinite"
     elif np.isfinite(loss_before) and loss_after < loss_before * (1.0 - min_gain):
         outcome = "accepted"
-        if np.isfinite(h_before):
-            h_after = horizon_holdout_error(new, X, n_hold, horizon, horizon_channels)
-            if not h_after <= h_before:  # nan counts as worse
+        if np.isfinite(horizon_before):
+            horizon_after = horizon_holdout_error(new, X, n_hold, horizon, horizon_channels)
+            if not horizon_after <= horizon_before:  # nan counts as worse
                 outcome = "rolled_back"
     else:
         outcome = "rolled_back"
@@ -271,8 +271,8 @@ def _finetune(model, X, *, lr, steps, smoothing, holdout_fraction, c, t, min_gai
         train_first=first,
         train_last=last,
         duration_s=time.perf_counter() - t0,
-        h_before=h_before,
-        h_after=h_after,
+        horizon_before=horizon_before,
+        horizon_after=horizon_after,
     )
 
 
@@ -436,8 +436,8 @@ class Evolver:
             holdout_after=r.loss_after,
             train_first=r.train_first,
             train_last=r.train_last,
-            holdout_h_before=r.h_before,
-            holdout_h_after=r.h_after,
+            holdout_h_before=r.horizon_before,
+            holdout_h_after=r.horizon_after,
             duration_ms=round(r.duration_s * 1000, 1),
         )
         return r
