@@ -353,3 +353,46 @@ def test_background_swap_catches_the_prepared_rollouts_up():
         time.sleep(0.001)
     tw.close(30)
     assert tw.counters["accepted"] >= 1 and checked >= 1
+
+
+def test_stream_predictions_catch_a_prepared_roll_up_from_its_trigger_mark(model):
+    """The prepared rollouts carry the rows position of their own trigger: the source pushes exactly the
+    samples since then (a later trigger, e.g. one skipped while the fine-tune ran, cannot move it), and
+    rebuilds when that is not possible (a reset in between) or not cheaper (horizon or more samples)."""
+    import copy
+
+    from mdk_mav.twin.predictions import Rows, StreamPredictions
+    from mdk_mav.twin.rollout import StreamingRollout
+
+    horizon, history = 4, model.history
+    _, X = drifting_flight(80, 60)
+    new = copy.deepcopy(model)
+    with torch.no_grad():
+        new.lin.weight.mul_(1.01)
+
+    def rebuilt(rows):
+        roll = StreamingRollout(new, horizon)
+        return roll.rebuild(rows.last(min(rows.n, roll.need)))
+
+    for lag, catches_up in ((0, True), (2, True), (horizon - 1, True), (horizon, False)):
+        src, rows = StreamPredictions(horizon), Rows(40)
+        for k in range(30):
+            rows.push(X[k])
+        prepare = src.preparer(rows)  # the trigger, at 30 rows
+        window = rows.last(20).copy()
+        for k in range(30, 30 + lag):
+            rows.push(X[k])
+        src.preparer(rows)  # a later trigger: its mark goes nowhere
+        prepared = prepare(new, window)
+        assert prepared.done == 30
+        y1, yh = src.next(new, rows, prepared)
+        ref1, refh = rebuilt(rows)
+        assert np.allclose(y1, ref1, rtol=1e-9) and np.allclose(yh, refh, rtol=1e-9)
+        assert (src._tracks[0].roll is prepared.roll) == catches_up
+    rows.reset()  # a gap: a roll prepared before it cannot be caught up
+    for k in range(history + horizon):
+        rows.push(X[k])
+    prepared = prepare(new, window)
+    src = StreamPredictions(horizon)
+    y1, yh = src.next(new, rows, prepared)
+    assert src._tracks[0].roll is not prepared.roll and np.allclose(yh, rebuilt(rows)[1], rtol=1e-9)
