@@ -3,7 +3,8 @@
 When C(t) < gamma (and the cooldown has passed) a COPY of the twin is fine-tuned on the recent window:
 
 - learning rate  eta = min(lr_cap, lr0 * gamma / (C + eps))        (Algorithm 1, step E, capped)
-- Adam for ``steps`` steps on the copy's window one-step MSE (``f.window_loss``), steps D/F
+- Adam for ``steps`` steps on the window (steps D/F): evolution.loss ``mse`` = the one-step MSE
+  (``f.window_loss``, the paper), ``train`` = the model's training loss (``f.window_objective``)
 - smoothing      theta = lambda theta_new + (1 - lambda) theta_old   (step G), applied once after the
   fine-tune against the weights the twin had at the trigger: applied after every Adam step against the
   previous iterate it would only rescale the learning rate by lambda.
@@ -15,9 +16,10 @@ When C(t) < gamma (and the cooldown has passed) a COPY of the twin is fine-tuned
   again, and the twin would spiral away from nominal flight (measured: docs/CREDIBILITY.md).
 
 The fine-tune runs the copy in eval mode (dropout off): on 80 samples dropout noise only hurts, and it
-keeps a replay deterministic. ``Evolver`` runs it inline or in one worker thread; the caller keeps
-predicting with the old model and swaps in the new one (one reference assignment) when ``poll()``
-returns it.
+keeps a replay deterministic. ``Evolver`` runs it inline (``trigger(sync=True)``: a replay, or
+evolution.background off) or in one worker thread; meanwhile the twin keeps predicting with the old model,
+and its ModelSwap (mdk_mav.twin.swap) swaps the new one in (one reference assignment) when ``poll()``
+returns it. Every setting comes from the EvolutionConfig section (config.py holds the defaults).
 """
 
 from __future__ import annotations
