@@ -396,3 +396,22 @@ def test_stream_predictions_catch_a_prepared_roll_up_from_its_trigger_mark(model
     src = StreamPredictions(horizon)
     y1, yh = src.next(new, rows, prepared)
     assert src._tracks[0].roll is not prepared.roll and np.allclose(yh, rebuilt(rows)[1], rtol=1e-9)
+
+
+def test_run_segment_equals_stepping_across_rejected_samples(model):
+    """Non-finite samples split the segment into blocks (each starts afresh): the batched predictions
+    start again after each, as the stepping twin's buffer does."""
+    t, X = drifting_flight()
+    X = X.copy()
+    X[150, 5] = np.nan
+    X[500:503, 2] = np.inf
+    cfg = horizon_cfg(4, steps=10)
+    out = Twin(model, cfg).run_segment(t, X)
+    stepper = Twin(model, cfg)
+    rows = steps(stepper, t, X)
+    assert out["evolved"].sum() >= 1 and stepper.counters["rejected"] == 4
+    assert np.isnan(out["C"][[150, 500, 501, 502, 503]]).all() and np.isfinite(out["C"][520:]).all()
+    assert np.array_equal(out["triggered"], [r.triggered for r in rows])
+    assert np.array_equal(out["evolved"], [r.evolved for r in rows])
+    for key in ("y_hat", "y_hat_h", "C"):
+        assert np.allclose(out[key], col(rows, key), rtol=1e-5, atol=1e-6, equal_nan=True), key
