@@ -110,7 +110,8 @@ class Twin:
 
     @property
     def model(self) -> Any:
-        """The current model (swapped atomically by the background evolver)."""
+        """The current model: ModelSwap replaces the reference (in the loop's thread) when an evolution is
+        accepted or a probation reverts it."""
         return self.swap.model
 
     @property
