@@ -110,7 +110,8 @@ def test_trigger_and_cooldown():
 def test_finetune_accepts_on_new_regime_and_leaves_model_untouched(model):
     X = synth_flight(400, seed=5, gain=1.6)[-(80 + model.history):]
     before = {k: v.clone() for k, v in model.state_dict().items()}
-    r = finetune(model, X, lr=5e-3, steps=30, smoothing=0.7, holdout_fraction=0.25, c=0.4, t=1.0)
+    r = finetune(model, X, lr=5e-3, steps=30, smoothing=0.7, holdout_fraction=0.25, c=0.4, t=1.0,
+                 objective="mse")
     assert r.outcome == "accepted", r
     assert r.loss_after < r.loss_before
     for k, v in model.state_dict().items():
@@ -121,12 +122,12 @@ def test_finetune_accepts_on_new_regime_and_leaves_model_untouched(model):
 def test_rollback_when_holdout_is_another_regime(model):
     # Older part of the window from a strongly different regime, newest (held-out) part nominal:
     # fine-tuning towards the old part makes the held-out slice worse -> keep the old weights.
-    h = model.history
-    bad = synth_flight(300, seed=7, gain=3.0)[-(60 + h):]
+    history = model.history
+    bad = synth_flight(300, seed=7, gain=3.0)[-(60 + history):]
     good = synth_flight(300, seed=8, gain=1.0)[-20:]
     good = good - good[0] + bad[-1]  # continuous positions at the seam
     X = np.vstack([bad, good])
-    r = finetune(model, X, lr=1e-2, steps=40, smoothing=1.0, holdout_fraction=0.25)
+    r = finetune(model, X, lr=1e-2, steps=40, smoothing=1.0, holdout_fraction=0.25, objective="mse")
     assert r.outcome == "rolled_back", r
     assert r.model is None and r.loss_after >= r.loss_before
 
@@ -140,7 +141,7 @@ def test_nan_never_enters_the_weights(model):
     assert ev.counters["nonfinite"] == 1 and ev.counters["accepted"] == 0
     # an absurd learning rate that blows the weights up is caught the same way
     X2 = synth_flight(200, seed=3)[-(80 + model.history):]
-    r2 = finetune(model, X2, lr=1e30, steps=5, smoothing=1.0, holdout_fraction=0.25)
+    r2 = finetune(model, X2, lr=1e30, steps=5, smoothing=1.0, holdout_fraction=0.25, objective="mse")
     assert r2.outcome in ("nonfinite", "rolled_back") and r2.model is None
     assert all(torch.isfinite(p).all() for p in model.parameters())
 
@@ -220,15 +221,15 @@ def test_trigger_after_s_needs_c_low_that_long():
 
 def test_min_gain_and_horizon_guard(model):
     X = synth_flight(400, seed=5, gain=1.6)[-(80 + model.history):]
-    kw = dict(lr=5e-3, steps=30, smoothing=0.7, holdout_fraction=0.25)
+    kw = dict(lr=5e-3, steps=30, smoothing=0.7, holdout_fraction=0.25, objective="mse")
     r = finetune(model, X, **kw)
-    assert r.outcome == "accepted" and np.isnan(r.h_before)  # one-step guard only
+    assert r.outcome == "accepted" and np.isnan(r.horizon_before)  # one-step guard only
     gain = 1 - r.loss_after / r.loss_before
     assert finetune(model, X, **kw, min_gain=gain * 0.9).outcome == "accepted"
     assert finetune(model, X, **kw, min_gain=min(0.99, gain * 1.1)).outcome == "rolled_back"
     rh = finetune(model, X, **kw, horizon=5, horizon_channels=(4, 5, 6))
-    assert np.isfinite(rh.h_before) and np.isfinite(rh.h_after)
-    assert (rh.outcome == "accepted") == (rh.h_after <= rh.h_before)  # same one-step result as r
+    assert np.isfinite(rh.horizon_before) and np.isfinite(rh.horizon_after)
+    assert (rh.outcome == "accepted") == (rh.horizon_after <= rh.horizon_before)  # same one-step result as r
 
 
 def test_horizon_holdout_error_hand_numbers():

@@ -3,7 +3,8 @@
 When C(t) < gamma (and the cooldown has passed) a COPY of the twin is fine-tuned on the recent window:
 
 - learning rate  eta = min(lr_cap, lr0 * gamma / (C + eps))        (Algorithm 1, step E, capped)
-- Adam for ``steps`` steps on the copy's window one-step MSE (``f.window_loss``), steps D/F
+- Adam for ``steps`` steps on the window (steps D/F): evolution.loss ``mse`` = the one-step MSE
+  (``f.window_loss``, the paper), ``train`` = the model's training loss (``f.window_objective``)
 - smoothing      theta = lambda theta_new + (1 - lambda) theta_old   (step G), applied once after the
   fine-tune against the weights the twin had at the trigger: applied after every Adam step against the
   previous iterate it would only rescale the learning rate by lambda.
@@ -15,9 +16,10 @@ When C(t) < gamma (and the cooldown has passed) a COPY of the twin is fine-tuned
   again, and the twin would spiral away from nominal flight (measured: docs/CREDIBILITY.md).
 
 The fine-tune runs the copy in eval mode (dropout off): on 80 samples dropout noise only hurts, and it
-keeps a replay deterministic. ``Evolver`` runs it inline or in one worker thread; the caller keeps
-predicting with the old model and swaps in the new one (one reference assignment) when ``poll()``
-returns it.
+keeps a replay deterministic. ``Evolver`` runs it inline (``trigger(sync=True)``: a replay, or
+evolution.background off) or in one worker thread; meanwhile the twin keeps predicting with the old model,
+and its ModelSwap (mdk_mav.twin.swap) swaps the new one in (one reference assignment) when ``poll()``
+returns it. Every setting comes from the EvolutionConfig section (config.py holds the defaults).
 """
 
 from __future__ import annotations
@@ -25,7 +27,6 @@ from __future__ import annotations
 import contextlib
 import copy
 import os
-import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -34,10 +35,9 @@ from typing import Any
 import numpy as np
 
 from mdk_mav import log
+from mdk_mav.config import EvolutionConfig
 
 logger = log.get(__name__)
-
-GIL_SWITCH_S = 0.0005  # sys.setswitchinterval once a background fine-tune runs (limit_torch_threads)
 
 
 # ---------------------------------------------------------------------------------------------- pure maths
@@ -94,8 +94,8 @@ class FinetuneResult:
     train_first: float
     train_last: float
     duration_s: float
-    h_before: float = float("nan")  # guard_horizon: held-out mean H-step error of the old weights
-    h_after: float = float("nan")  # ... of the new ones
+    horizon_before: float = float("nan")  # guard_horizon: held-out mean H-step error of the old weights
+    horizon_after: float = float("nan")  # ... of the new ones
     prepared: Any = None  # trigger(prepare=...): what it returned for an accepted model (in the worker)
 
     @property
@@ -116,7 +116,7 @@ def finetune(
     min_gain: float = 0.0,
     horizon: int = 1,
     horizon_channels: tuple[int, ...] | None = None,
-    objective: str = "mse",
+    objective: str,
 ) -> FinetuneResult:
     """Fine-tune a deep copy of ``model`` on window X (history context + targets); ``model`` is untouched.
 
@@ -205,16 +205,16 @@ class Adam:
 
 
 def _finetune(model, X, *, lr, steps, smoothing, holdout_fraction, c, t, min_gain=0.0, horizon=1,
-              horizon_channels=None, objective="mse") -> FinetuneResult:
+              horizon_channels=None, objective) -> FinetuneResult:
     import torch
 
     t0 = time.perf_counter()
     X = np.asarray(X, dtype=float)
     X_train, X_hold = split_window(X, model.history, holdout_fraction)
     n_hold = len(X_hold) - model.history
-    h_before = h_after = float("nan")
+    horizon_before = horizon_after = float("nan")
     if horizon > 1:
-        h_before = horizon_holdout_error(model, X, n_hold, horizon, horizon_channels)
+        horizon_before = horizon_holdout_error(model, X, n_hold, horizon, horizon_channels)
     new = copy.deepcopy(model)
     new.eval()
     params = [p for p in new.parameters() if p.requires_grad]
@@ -256,9 +256,9 @@ def _finetune(model, X, *, lr, steps, smoothing, holdout_fraction, c, t, min_gai
         outcome = "nonfinite"
     elif np.isfinite(loss_before) and loss_after < loss_before * (1.0 - min_gain):
         outcome = "accepted"
-        if np.isfinite(h_before):
-            h_after = horizon_holdout_error(new, X, n_hold, horizon, horizon_channels)
-            if not h_after <= h_before:  # nan counts as worse
+        if np.isfinite(horizon_before):
+            horizon_after = horizon_holdout_error(new, X, n_hold, horizon, horizon_channels)
+            if not horizon_after <= horizon_before:  # nan counts as worse
                 outcome = "rolled_back"
     else:
         outcome = "rolled_back"
@@ -273,8 +273,8 @@ def _finetune(model, X, *, lr, steps, smoothing, holdout_fraction, c, t, min_gai
         train_first=first,
         train_last=last,
         duration_s=time.perf_counter() - t0,
-        h_before=h_before,
-        h_after=h_after,
+        horizon_before=horizon_before,
+        horizon_after=horizon_after,
     )
 
 
@@ -290,11 +290,8 @@ def limit_torch_threads() -> int:
 
     if torch.get_num_threads() != 1:
         torch.set_num_threads(1)
-    # The loop thread wakes up for each sample and then has to take the GIL from the fine-tune's thread,
-    # which hands it over only every switch interval (5 ms by default): up to 5 ms added to a step for
-    # every hand-over. 0.5 ms keeps that within budget; the fine-tune slows by a few per cent.
-    if sys.getswitchinterval() > GIL_SWITCH_S:
-        sys.setswitchinterval(GIL_SWITCH_S)
+    # The GIL hand-over between the loop and the fine-tune's thread is the other half of this (the switch
+    # interval): process-wide, so the CLI sets it once for the daemon (mdk_mav.process.configure(live=True)).
     return torch.get_num_threads()
 
 
@@ -326,11 +323,11 @@ class Evolver:
     when it is skipped because a fine-tune is still running, so a busy worker costs one count per cooldown.
     """
 
-    def __init__(self, ecfg: Any, counters: dict | None = None, background: bool | None = None,
+    def __init__(self, ecfg: EvolutionConfig, counters: dict | None = None, background: bool | None = None,
                  horizon: int = 1, horizon_channels: tuple[int, ...] | None = None) -> None:
         self.cfg = ecfg
         # the credibility's H-step term, for the rollback guard (1 or guard_horizon off = one-step guard)
-        self.horizon = int(horizon) if getattr(ecfg, "guard_horizon", True) else 1
+        self.horizon = int(horizon) if ecfg.guard_horizon else 1
         self.horizon_channels = horizon_channels
         self.background = ecfg.background if background is None else background
         self.counters = counters if counters is not None else {}
@@ -356,7 +353,7 @@ class Evolver:
             return False
         if self._below_since is None:
             self._below_since = t
-        if t - self._below_since < getattr(self.cfg, "trigger_after_s", 0.0):
+        if t - self._below_since < self.cfg.trigger_after_s:
             return False
         return self._last_trigger_t is None or t - self._last_trigger_t >= self.cfg.cooldown_s
 
@@ -381,8 +378,8 @@ class Evolver:
         self.counters["last_lr"] = lr
         kw = dict(lr=lr, steps=self.cfg.steps, smoothing=self.cfg.smoothing,
                   holdout_fraction=self.cfg.holdout_fraction, c=c, t=t,
-                  min_gain=getattr(self.cfg, "min_gain", 0.0), horizon=self.horizon,
-                  horizon_channels=self.horizon_channels, objective=getattr(self.cfg, "loss", "mse"))
+                  min_gain=self.cfg.min_gain, horizon=self.horizon,
+                  horizon_channels=self.horizon_channels, objective=self.cfg.loss)
         if sync or not self.background:
             return self._finish(_prepared(finetune(model, X, **kw), prepare, X))
         # finetune() deep-copies the model in the worker: the live model is only ever read (the runtime
@@ -441,8 +438,8 @@ class Evolver:
             holdout_after=r.loss_after,
             train_first=r.train_first,
             train_last=r.train_last,
-            holdout_h_before=r.h_before,
-            holdout_h_after=r.h_after,
+            holdout_h_before=r.horizon_before,
+            holdout_h_after=r.horizon_after,
             duration_ms=round(r.duration_s * 1000, 1),
         )
         return r
