@@ -77,7 +77,7 @@ def step_latencies(cfg, ckpt: Path, samples, busy_mode: bool, pace: float = 1.0)
         cfg = cfg.replace("evolution", enabled=False)
     d = Daemon(cfg, model_path=str(ckpt))  # no link opened: alerts are encoded, nothing is sent
     idle, busy, swaps = [], [], []
-    warm = d.twin.h + 5
+    warm = d.twin.history + 5
     # Paced at the samples' own rate (x speed), as the link delivers them: a loop that never waits would
     # starve the fine-tune's thread of the GIL, which no real telemetry stream does.
     tick = time.perf_counter()

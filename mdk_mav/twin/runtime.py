@@ -114,10 +114,6 @@ class Twin:
         accepted or a probation reverts it."""
         return self.swap.model
 
-    @property
-    def h(self) -> int:  # the old name of ``history`` (bench/live.py)
-        return self.history
-
     # ------------------------------------------------------------------------------------------ state
     def reset(self) -> None:
         """After a gap / new segment: empty the history and the credibility window (a probation is
