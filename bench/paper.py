@@ -130,8 +130,8 @@ class Flight:
 
 def load_flights(tlogs: Path, cfg, max_seconds: float | None = None):
     """(train Flight, val Flight, [fault Flights]) assembled on the training flight's grid."""
-    from mdk_mav.commands.replay import fault_onset, read_sidecar
     from mdk_mav.errors import InputError
+    from mdk_mav.sources.sidecar import fault_onset, read_sidecar
     from mdk_mav.state.assembly import assemble_tlog
     from mdk_mav.twin import checkpoint
 

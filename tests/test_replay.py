@@ -230,7 +230,7 @@ def test_bad_inputs_exit_2_with_one_line(flight, model, tmp_path, capsys):
 
 
 def test_fault_onset_clock():
-    from mdk_mav.commands.replay import fault_onset
+    from mdk_mav.sources.sidecar import fault_onset
 
     assert fault_onset(None, 100.0) is None
     assert fault_onset({"fault": None}, 100.0) is None

@@ -18,7 +18,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from mdk_mav import cli
-from mdk_mav.commands.replay import StreamStats, format_stream_line, pace_offsets, stream_records
+from mdk_mav.offline.realtime import StreamStats, format_stream_line, pace_offsets, stream_records
 from mdk_mav.sinks import annotate
 from mdk_mav.sinks.annotate import Record
 

@@ -42,6 +42,8 @@ MAGIC_V2 = 0xFD
 MSG_HEARTBEAT = 0
 MSG_ATTITUDE = 30
 MSG_SERVO_OUTPUT_RAW = 36
+MSG_NAMED_VALUE_FLOAT = 251
+MSG_STATUSTEXT = 253
 MAV_TYPE_GCS = 6
 MAV_AUTOPILOT_INVALID = 8
 COMPID_TWIN = 191
@@ -148,6 +150,26 @@ def split_records(buf: bytes) -> Iterator[Record]:
 
 def read_frames(path: str | Path) -> list[Record]:
     return list(split_records(Path(path).read_bytes()))
+
+
+def is_twin_frame(rec: Record) -> bool:
+    """A frame the twin itself sent (the daemon, or a replay's annotated stream): from component 191, a
+    NAMED_VALUE_FLOAT named ``MDK_*`` or a STATUSTEXT starting ``MDK:``. A GCS recording of the daemon or
+    of ``replay --realtime`` carries them; replaying it must not write a second, conflicting series."""
+    if rec.kind != "orig" or rec.compid != COMPID_TWIN:
+        return False
+    if rec.msgid == MSG_NAMED_VALUE_FLOAT:  # wire order: time_boot_ms u32, value f32, name char[10]
+        return rec.payload().ljust(18, b"\0")[8:18].startswith(b"MDK_")
+    if rec.msgid == MSG_STATUSTEXT:  # severity u8, text char[50]
+        return rec.payload().ljust(51, b"\0")[1:51].startswith(b"MDK:")
+    return False
+
+
+def drop_twin_frames(frames: Iterable[Record]) -> tuple[list[Record], int]:
+    """(the records without the twin's own frames, how many were dropped)."""
+    frames = list(frames)
+    kept = [r for r in frames if not is_twin_frame(r)]
+    return kept, len(frames) - len(kept)
 
 
 def vehicle_sysid(frames: Sequence[Record], prefer: int = 0) -> int:

@@ -221,8 +221,10 @@ def _break_gaps(t: np.ndarray, dt: float, *arrays: np.ndarray):
     return (out_t, *out)
 
 
-_UNITS = {"x": "m", "y": "m", "z": "m", "roll": "deg", "pitch": "deg", "yaw": "deg"}
-_FLOOR = {"m": 0.5, "deg": 2.0}  # smallest half-range a panel shows, so hover noise is not blown up
+_UNITS = {"m1": "0-1", "m2": "0-1", "m3": "0-1", "m4": "0-1", "x": "m", "y": "m", "z": "m", "roll": "deg",
+          "pitch": "deg", "yaw": "deg"}
+# smallest half-range a panel shows, so hover noise is not blown up
+_FLOOR = {"m": 0.5, "deg": 2.0, "0-1": 0.05}
 
 
 def truth_limits(y: np.ndarray, floor: float, margin: float = 0.25) -> tuple[float, float] | None:
@@ -240,14 +242,40 @@ def truth_limits(y: np.ndarray, floor: float, margin: float = 0.25) -> tuple[flo
     return mid - half, mid + half
 
 
+def wrap_deg(a: np.ndarray) -> np.ndarray:
+    """Angles in degrees wrapped to [-180, 180), with NaN where the wrapped series jumps by more than
+    180 degrees, so a line plot does not draw a vertical stroke across the panel at every wrap."""
+    w = (np.asarray(a, dtype=np.float64) + 180.0) % 360.0 - 180.0
+    if len(w) > 1:
+        jump = np.abs(np.diff(w)) > 180.0
+        w[1:][jump] = np.nan
+    return w
+
+
+def _panel_data(Y, Y_hat, Y_frozen):
+    """The pose and motor columns for plotting: angles in degrees, yaw wrapped (an unwrapped yaw after a
+    few turns reads as -2000 deg, which no operator recognises)."""
+    out = []
+    for A in (Y, Y_hat, Y_frozen):
+        if A is None:
+            out.append(None)
+            continue
+        B = np.asarray(A, dtype=np.float64).copy()
+        B[:, 7:10] = np.degrees(B[:, 7:10])
+        B[:, YAW] = wrap_deg(B[:, YAW])
+        out.append(B)
+    return out
+
+
 def plot_report(path: str | Path, t, Y, Y_hat, C, gamma: float, *, dt: float,
                 Y_frozen=None, C_frozen=None, accepted_t: Sequence[float] = (),
                 rolled_back_t: Sequence[float] = (), fault_onset: float | None = None, title: str = "",
-                mask: np.ndarray | None = None) -> Path:
-    """report.png: truth vs one-step prediction for the six pose channels, and C(t) with the gamma line,
-    the evolution events (accepted / rolled back) and the fault onset if known. Time axis in seconds
-    from the first sample. ``mask`` selects the rows the RMSE in the panel titles is computed on (default:
-    rows with a prediction), so the titles can match summary.json."""
+                mask: np.ndarray | None = None, note: str | None = None) -> Path:
+    """report.png: truth vs one-step prediction for the six pose channels and the four motors, and C(t)
+    with the gamma line, the evolution events (accepted / rolled back) and the fault onset if known. Time
+    axis in seconds from the first sample. ``mask`` selects the rows the RMSE in the panel titles is
+    computed on (default: rows with a prediction), so the titles can match summary.json; ``note`` is
+    written on the C panel (e.g. why C was never computed)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -259,23 +287,22 @@ def plot_report(path: str | Path, t, Y, Y_hat, C, gamma: float, *, dt: float,
     titles = []
     for A, tag in ((Y_hat, "twin" if Y_frozen is None else "evolving"), (Y_frozen, "frozen")):
         if A is not None:
-            r = rmse_per_channel(A, Y, mask)[POSE]
-            r[3:] = np.degrees(r[3:])
+            r = rmse_per_channel(A, Y, mask)
+            r[7:10] = np.degrees(r[7:10])
             titles.append([f"{tag} {v:.3g}" for v in r])
-    Yp, Yhp = np.asarray(Y)[:, POSE].copy(), np.asarray(Y_hat)[:, POSE].copy()
-    Yfp = None if Y_frozen is None else np.asarray(Y_frozen)[:, POSE].copy()
-    for A in (Yp, Yhp, Yfp):
-        if A is not None:
-            A[:, 3:] = np.degrees(A[:, 3:])  # angles read better in degrees
+    Yp, Yhp, Yfp = _panel_data(Y, Y_hat, Y_frozen)
     ts, Yp, Yhp, Cs = _break_gaps(t - t0, dt, Yp, Yhp, np.asarray(C, dtype=np.float64))
     if Yfp is not None:
         _, Yfp = _break_gaps(t - t0, dt, Yfp)
     onset = None if fault_onset is None else float(fault_onset) - t0
 
-    fig = plt.figure(figsize=(14, 9), dpi=100, constrained_layout=True)
-    gs = fig.add_gridspec(3, 3, height_ratios=[1, 1, 1.1])
-    for j, name in enumerate(POSE_FIELDS):
-        ax = fig.add_subplot(gs[j // 3, j % 3])
+    fig = plt.figure(figsize=(15, 12), dpi=100, constrained_layout=True)
+    gs = fig.add_gridspec(4, 12, height_ratios=[1, 1, 0.9, 1.1])
+    cells = [(j, gs[(j - 4) // 3, 4 * ((j - 4) % 3) : 4 * ((j - 4) % 3) + 4]) for j in range(4, 10)]
+    cells += [(j, gs[2, 3 * j : 3 * j + 3]) for j in range(4)]
+    for j, cell in cells:
+        name = STATE_FIELDS[j]
+        ax = fig.add_subplot(cell)
         ax.plot(ts, Yp[:, j], color="black", lw=1.3, label="telemetry", zorder=3)  # on top: the reference
         if Yfp is not None:
             ax.plot(ts, Yfp[:, j], color="tab:orange", lw=0.9, ls="--", label="twin, frozen")
@@ -285,19 +312,24 @@ def plot_report(path: str | Path, t, Y, Y_hat, C, gamma: float, *, dt: float,
         # Scale to the telemetry: a twin that has lost track would otherwise flatten the truth to a line.
         lim = truth_limits(Yp[:, j], _FLOOR[_UNITS[name]])
         if lim is not None:
+            if j == YAW:
+                lim = (max(lim[0], -185.0), min(lim[1], 185.0))
             ax.set_ylim(*lim)
             preds = [A[:, j] for A in (Yhp, Yfp) if A is not None]
             if any(np.any((P < lim[0]) | (P > lim[1])) for P in preds):
                 ax.text(0.99, 0.02, "predictions clipped", transform=ax.transAxes, ha="right", va="bottom",
                         fontsize=7, color="dimgray", zorder=5,
                         bbox={"facecolor": "white", "edgecolor": "none", "alpha": 0.8, "pad": 1.5})
-        ax.set_title(f"{name} [{_UNITS[name]}]   RMSE " + " / ".join(rmse_txt[j] for rmse_txt in titles),
+        unit = "PWM scaled" if _UNITS[name] == "0-1" else _UNITS[name]
+        label = f"{name}, wrapped" if j == YAW else name
+        sep = "\n" if j < 4 else "   "
+        ax.set_title(f"{label} [{unit}]{sep}RMSE " + " / ".join(rmse_txt[j] for rmse_txt in titles),
                      fontsize=9)
         ax.grid(alpha=0.3)
         ax.tick_params(labelsize=8)
-        if j == 0:
+        if j == 4:
             ax.legend(fontsize=8, loc="best")
-    axc = fig.add_subplot(gs[2, :])
+    axc = fig.add_subplot(gs[3, :])
     if C_frozen is not None:
         _, Cf = _break_gaps(t - t0, dt, np.asarray(C_frozen, dtype=np.float64))
         axc.plot(ts, Cf, color="tab:orange", lw=0.8, alpha=0.8, label="C(t), frozen twin")
@@ -319,7 +351,12 @@ def plot_report(path: str | Path, t, Y, Y_hat, C, gamma: float, *, dt: float,
                     zorder=3, label=f"evolution rolled back ({len(r)})")
     if onset is not None:
         axc.axvline(onset, color="tab:red", lw=1.0, ls=":", label=f"fault onset (t = {onset:.1f} s)")
+    if note:
+        axc.text(0.5, 0.5, note, transform=axc.transAxes, ha="center", va="center", fontsize=9, wrap=True,
+                 bbox={"facecolor": "lightyellow", "edgecolor": "tab:gray", "pad": 4})
     axc.set_ylim(lo - 0.02, 1.01)
+    if len(ts):
+        axc.set_xlim(float(np.nanmin(ts)), float(np.nanmax(ts)))
     axc.set_xlabel("time since first sample [s]")
     axc.set_ylabel("C")
     axc.grid(alpha=0.3)
@@ -373,6 +410,12 @@ def format_table(summary: dict) -> str:
         f"rolled back {e['rolled_back']}, reverted by probation {e.get('reverted', 0)}, "
         f"time below gamma {e['time_below_gamma_s']:.1f} s",
     ]
+    reason = (summary.get("credibility") or {}).get("undefined_reason")
+    if reason:
+        lines.append(f"credibility: {reason}")
+    dropped = summary.get("input_twin_frames_dropped")
+    if dropped:
+        lines.append(f"input: {dropped} twin frames of an earlier run dropped from annotated.tlog")
     if fault is not None:
         lines.append("detection latency: " + (f"{lat:.2f} s after the fault onset" if lat is not None
                                               else "not detected (C never fell below gamma after the onset)"))

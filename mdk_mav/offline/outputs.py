@@ -1,0 +1,141 @@
+"""The replay's files in OUTDIR: credibility.csv, summary.json, report.png, annotated.tlog.
+
+:func:`check_outdir` runs before any long work (writable, and not another flight's outputs);
+:func:`input_frames` + :func:`twin_stream` build the annotated record stream that both annotated.tlog
+and ``--realtime`` send; :func:`write_outputs` writes the four files.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+from mdk_mav.errors import MdkError
+
+SUMMARY = "summary.json"
+
+
+def _other_input(outdir: Path, tlog: Path) -> str | None:
+    """The input of the replay whose summary.json is in OUTDIR, when it is not ``tlog``; else None."""
+    try:
+        prev = json.loads((outdir / SUMMARY).read_text())
+    except (OSError, ValueError):
+        return None  # none, or unreadable: nothing to protect that we can name
+    if not isinstance(prev, dict) or not prev.get("input"):
+        return None
+    other = Path(prev.get("input_resolved") or prev["input"])
+    try:
+        same = other.resolve() == tlog.resolve()
+    except OSError:
+        same = False
+    return None if same else str(prev["input"])
+
+
+def check_outdir(outdir: Path, tlog: str | Path | None = None, force: bool = False) -> Path:
+    """Create OUTDIR and prove it is writable; refuse one that holds another flight's outputs (a rerun of
+    the same input overwrites; ``force`` overwrites anyway)."""
+    if tlog is not None and not force:
+        other = _other_input(outdir, Path(tlog))
+        if other is not None:
+            raise MdkError(f"output directory {outdir} holds the outputs of another flight ({other}), "
+                           f"not {tlog}: choose another -o DIR, or pass --force to overwrite them")
+    try:
+        outdir.mkdir(parents=True, exist_ok=True)
+        probe = outdir / f".mdk-write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise MdkError(f"output directory {outdir}: not writable: {e.strerror or e}") from None
+    return outdir
+
+
+def input_frames(prep) -> tuple[list, int]:
+    """(the input's records without the twin frames an earlier run left in it, how many were dropped).
+    A dropped count adds a warning to ``prep.warnings``: annotated.tlog then holds this replay's twin only."""
+    from mdk_mav.sinks import annotate
+
+    frames, dropped = annotate.drop_twin_frames(annotate.read_frames(prep.path))
+    if dropped:
+        prep.warnings.append(
+            f"{prep.path.name} already carries {dropped} twin frames (MDK_* NAMED_VALUE_FLOAT / 'MDK:' "
+            f"STATUSTEXT from component {annotate.COMPID_TWIN}: a recording of the daemon or of replay "
+            "--realtime); they are left out of the annotated stream, which carries this replay's twin")
+    return frames, dropped
+
+
+def twin_stream(prep, run, frames):
+    """The annotated stream (input records with the twin's records interleaved, time order) and the
+    vehicle sysid. ``frames``: from :func:`input_frames`."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    from mdk_mav.sinks import annotate
+    from mdk_mav.sinks.gcs import AlertPolicy, TwinMessages
+
+    sysid = int(prep.plan.get("sysid") or 0) or annotate.vehicle_sysid(frames, prep.cfg.state.sysid)
+    clock = annotate.BootClock.from_frames(frames, sysid)
+    messages = TwinMessages(mavlink2.MAVLink(None), sysid, annotate.COMPID_TWIN)
+    policy = AlertPolicy(prep.cfg.gcs)
+    evo_count = run.evolved.astype(int).cumsum()
+    twin = annotate.twin_records(run.t, run.C, run.error, run.seq, evo_count, run.lat_ms, run.event,
+                                 run.new_segment, messages, policy, prep.cfg.gcs.send_hz, clock,
+                                 mavlink1=annotate.uses_mavlink1_only(frames), error_h=run.error_h)
+    return annotate.annotated_stream(frames, twin), sysid
+
+
+def _plot(prep, out: Path, evo, frozen, summary: dict, onset) -> None:
+    from mdk_mav.sinks import report
+
+    _, X, _ = prep.series.concat()
+    both = prep.cfg.evolution.enabled
+    title = (f"{prep.path.name}: {summary['model']['kind']} twin, {prep.series.rate_hz:g} Hz, "
+             f"gamma {summary['evolution']['gamma']:g}, window {summary['evolution']['window']}")
+    V = report.per_segment(report.constvel_pred, [s.X for s in prep.series.segments])
+    report.plot_report(out / "report.png", evo.t, X, evo.y_hat, evo.C, summary["evolution"]["gamma"],
+                       dt=1.0 / prep.series.rate_hz, Y_frozen=frozen.y_hat if both else None,
+                       C_frozen=frozen.C if both else None, accepted_t=evo.event_times("accepted"),
+                       rolled_back_t=evo.event_times("rolled_back"), fault_onset=onset, title=title,
+                       mask=report.common_mask(evo.y_hat, frozen.y_hat, V),
+                       note=summary["credibility"].get("undefined_reason"))
+
+
+def write_outputs(prep, outdir: Path, evo, frozen, plot: bool, frames=None, dropped: int = 0) -> dict:
+    """Write the four files; returns the summary (as written to summary.json)."""
+    from mdk_mav.offline.summary import build_summary
+    from mdk_mav.sinks import annotate, report
+    from mdk_mav.sources.sidecar import fault_onset, read_sidecar
+
+    out = outdir
+    timing = prep.timing
+    sidecar = read_sidecar(prep.path)
+
+    t0 = time.perf_counter()
+    if frames is None:
+        frames, dropped = input_frames(prep)
+    first = next((r.t_us for r in frames if r.kind == "orig"), 0) * 1e-6
+    onset = fault_onset(sidecar, first)
+    stream, sysid = twin_stream(prep, evo, frames)
+    counts = annotate.write_tlog(out / "annotated.tlog", stream)
+    timing["annotated_tlog"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    _, X, _ = prep.series.concat()
+    report.write_csv(out / "credibility.csv", evo.t, evo.C, evo.error, evo.seq, evo.triggered, evo.evolved,
+                     evo.y_hat, X, error_h=evo.error_h, reverted=evo.reverted, ground=evo.ground)
+    timing["csv"] = time.perf_counter() - t0
+
+    summary = build_summary(prep, evo, frozen, onset, sidecar, sysid)
+    summary["annotated_frames"] = counts
+    summary["input_twin_frames_dropped"] = int(dropped)
+    if plot:
+        t0 = time.perf_counter()
+        _plot(prep, out, evo, frozen, summary, onset)
+        timing["png"] = time.perf_counter() - t0
+    timing["outputs"] = timing["annotated_tlog"] + timing["csv"] + timing.get("png", 0.0)
+    summary["timing_s"] = dict(timing)
+    summary["outputs"] = {k: str(out / k) for k in ("credibility.csv", SUMMARY, "annotated.tlog")}
+    if plot:
+        summary["outputs"]["report.png"] = str(out / "report.png")
+    report.write_summary(out / SUMMARY, summary)
+    return summary

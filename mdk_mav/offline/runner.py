@@ -1,0 +1,175 @@
+"""Run a recorded flight through the twin: the one loop replay and the benches share.
+
+    prep = prepare(tlog, cfg, model_path)        # checked log + model, assembled on the model's grid
+    evo, frozen = run_twins(prep)                # evolving and frozen Twin over every segment
+    run = run_twin(model, cfg, segments)         # one Twin over any segments (benches: their own flights)
+
+A :class:`TwinRun` holds the per-sample arrays of ``Twin.run_segment`` concatenated over the segments
+(with the twin's own ``event`` column) plus its counters, so nothing downstream re-derives what the twin
+decided. Evolution is inline (``evolution.background`` off): deterministic, and equal to stepping.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mdk_mav.errors import InputError, MdkError
+
+
+def replay_config(cfg, gamma: float | None = None, window: int | None = None, no_evolve: bool = False):
+    """The config with the command-line overrides (validated like YAML: a bad value is a one-line
+    ConfigError naming the key). Offline runs evolve inline, never in a worker thread."""
+    evo: dict = {"background": False}
+    if gamma is not None:
+        evo["gamma"] = gamma
+    if no_evolve:
+        evo["enabled"] = False
+    cfg = cfg.replace("evolution", **evo)
+    if window is not None:
+        cfg = cfg.replace("credibility", window=window)
+    return cfg
+
+
+def load_model(model_path: str | Path | None = None):
+    """(model, its path): ``model_path``, else the bundled model (a one-line error if it is missing)."""
+    from mdk_mav.twin import checkpoint
+
+    path = Path(model_path) if model_path else checkpoint.default_model_path()
+    if not model_path and not path.is_file():
+        raise MdkError(f"no bundled model at {path}; pass --model CKPT (train one with `mdk-mav train`)")
+    return checkpoint.load(path), path
+
+
+@dataclass
+class Prepared:
+    path: Path
+    cfg: Any  # the config actually used (grid rate and overrides applied)
+    model: Any
+    model_path: Path | None  # None: a model handed in by the caller
+    series: Any  # StateSeries
+    plan: dict  # the tlog pre-scan (sysid, stream rates)
+    warnings: list[str] = field(default_factory=list)
+    timing: dict = field(default_factory=dict)
+
+
+def prepare(tlog: str | Path, cfg, model_path: str | Path | None = None, progress: bool = False,
+            model=None) -> Prepared:
+    """Check the log, load the model (unless given), choose the grid (``state.checks.grid_rate``: the one
+    rule replay and the daemon share) and assemble the log on it."""
+    from mdk_mav.sources.tlog import check_file
+    from mdk_mav.state.assembly import assemble_tlog, plan_tlog
+    from mdk_mav.state.checks import grid_rate, model_rate
+
+    path = check_file(tlog)
+    if model is None:
+        model, model_path = load_model(model_path)
+    t0 = time.perf_counter()
+    plan = plan_tlog(path, cfg.state)
+    warnings: list[str] = []
+    rate, warn = grid_rate(cfg.state.rate_hz, model_rate(model), plan.get("rate_hz"))
+    if warn:
+        warnings.append(warn)
+    if rate is not None and rate != plan.get("rate_hz"):
+        cfg = cfg.replace("state", rate_hz=float(rate))
+    try:
+        series = assemble_tlog(path, cfg.state, progress=progress)
+    except MdkError:
+        raise
+    except Exception as e:  # a decoder surprise on a damaged file is still the file's problem
+        raise InputError(f"{path}: cannot read as a MAVLink log ({type(e).__name__}: {e})") from None
+    t_parse = time.perf_counter() - t0
+    if all(len(s) <= model.history for s in series.segments):
+        raise InputError(f"{path}: no segment longer than the model's history ({model.history} samples)")
+    return Prepared(path, cfg, model, Path(model_path) if model_path else None, series, plan,
+                    list(series.warnings) + warnings, {"parse_assemble": t_parse})
+
+
+@dataclass
+class TwinRun:
+    """One twin's pass over a flight, per sample (concatenated segments)."""
+
+    t: np.ndarray
+    y_hat: np.ndarray  # (n, 10) one-step prediction, NaN where there is none
+    C: np.ndarray  # NaN while undefined
+    error: np.ndarray
+    seq: np.ndarray
+    triggered: np.ndarray
+    evolved: np.ndarray
+    event: list  # the twin's outcome per sample: None / "accepted" / "rolled_back" / "reverted"
+    ground: np.ndarray  # held out of scoring by the ground gate
+    reverted: np.ndarray
+    error_h: np.ndarray | None  # window H-step error (combined credibility), else None
+    new_segment: np.ndarray  # True at the first sample of each segment
+    lat_ms: np.ndarray  # the segment's twin time / its samples (batched: no per-sample figure)
+    counters: dict
+    seconds: float
+    segment_lengths: list[int] = field(default_factory=list)
+
+    def event_times(self, outcome: str) -> list[float]:
+        return [float(self.t[k]) for k, e in enumerate(self.event) if e == outcome]
+
+
+def _segments(segments) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(t, X) pairs from a StateSeries, a list of Segments or a list of (t, X)."""
+    segs = getattr(segments, "segments", segments)
+    return [(s.t, s.X) if hasattr(s, "X") else (s[0], s[1]) for s in segs]
+
+
+def run_twin(model, cfg, segments, progress: bool = False, desc: str = "twin",
+             copy_model: bool = True) -> TwinRun:
+    """One Twin over every segment (``copy_model``: on its own copy, so an evolving run leaves the
+    caller's model untouched)."""
+    from tqdm import tqdm
+
+    from mdk_mav.twin.runtime import Twin
+
+    segs = _segments(segments)
+    twin = Twin(copy.deepcopy(model) if copy_model else model, cfg)
+    parts: list[dict] = []
+    lat: list[np.ndarray] = []
+    t0 = time.perf_counter()
+    try:
+        with tqdm(total=sum(len(t) for t, _ in segs), desc=desc, unit="sample", disable=not progress,
+                  leave=False) as bar:
+            for t, X in segs:
+                s0 = time.perf_counter()
+                parts.append(twin.run_segment(t, X))
+                lat.append(np.full(len(t), (time.perf_counter() - s0) * 1000.0 / max(len(t), 1)))
+                bar.update(len(t))
+    finally:
+        twin.close()
+    seconds = time.perf_counter() - t0
+    lengths = [len(t) for t, _ in segs]
+
+    def cat(key, dtype=None):
+        if not parts:
+            return np.zeros((0, 10) if key == "y_hat" else 0, dtype=dtype or float)
+        return np.concatenate([p[key] for p in parts])
+
+    new_seg = np.zeros(sum(lengths), dtype=bool)
+    starts = np.cumsum([0] + lengths[:-1])
+    new_seg[starts[starts < len(new_seg)]] = True
+    error_h = cat("error_h") if parts and all("error_h" in p for p in parts) else None
+    event = [e for p in parts for e in p["event"].tolist()]
+    return TwinRun(cat("t"), cat("y_hat"), cat("C"), cat("error"), cat("seq"), cat("triggered", bool),
+                   cat("evolved", bool), event, cat("ground", bool), cat("reverted", bool), error_h, new_seg,
+                   np.concatenate(lat) if lat else np.zeros(0), dict(twin.counters), seconds, lengths)
+
+
+def run_twins(prep: Prepared, progress: bool = False) -> tuple[TwinRun, TwinRun]:
+    """(evolving, frozen) on the same samples. With evolution disabled both are the same frozen run."""
+    frozen_cfg = prep.cfg.replace("evolution", enabled=False)
+    frozen = run_twin(prep.model, frozen_cfg, prep.series, progress, "twin (frozen)")
+    prep.timing["twin_frozen"] = frozen.seconds
+    if not prep.cfg.evolution.enabled:
+        prep.timing["twin_evolving"] = 0.0
+        return frozen, frozen
+    evolving = run_twin(prep.model, prep.cfg, prep.series, progress, "twin (evolving)")
+    prep.timing["twin_evolving"] = evolving.seconds
+    return evolving, frozen

@@ -1,0 +1,131 @@
+"""summary.json of a replay, from the evolving and frozen :class:`~mdk_mav.offline.runner.TwinRun`.
+
+One-step RMSE of both twins next to the persistence and constant-velocity baselines on the same samples,
+the twin's counters and events (its own ``event`` column), the fault ground truth and detection latency,
+and - when credibility never came to be - why (:func:`credibility_coverage`), so a replay that scored
+samples but never computed C says so instead of printing ``triggers 0``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def _runs(ok: np.ndarray) -> int:
+    """Longest run of True in ``ok``."""
+    best = cur = 0
+    for v in ok.tolist():
+        cur = cur + 1 if v else 0
+        best = max(best, cur)
+    return best
+
+
+def credibility_coverage(run, history: int, window: int, evolution: bool = True) -> dict:
+    """Whether C was computed and the credibility window ever filled, and if not, why, in counts.
+
+    C needs two scored predictions in a row (S needs one increment): ``history + 2`` samples of a segment,
+    off the ground. A trigger needs the window full: ``window`` scored samples in a row after the history,
+    none of them ground-gated (the gate empties the window).
+    """
+    n = len(run.t)
+    ground = np.asarray(run.ground, dtype=bool) if run.ground is not None else np.zeros(n, bool)
+    defined = int(np.count_nonzero(np.isfinite(run.C)))
+    lengths = list(run.segment_lengths) or [n]
+    need_c, need_w = int(history) + 2, int(history) + int(window)
+    short_c = sum(1 for L in lengths if L < need_c)
+    short_w = sum(1 for L in lengths if L < need_w)
+    longest, a = 0, 0
+    for L in lengths:
+        scored = ~ground[a : a + L]
+        scored[: min(history, L)] = False
+        longest = max(longest, _runs(scored))
+        a += L
+    g = int(ground.sum())
+    why = []
+    if g:
+        why.append(f"{g} of {n} samples gated as on the ground")
+    reason = None
+    if defined == 0:
+        if short_c:
+            why.append(f"{short_c} of {len(lengths)} segments shorter than the {need_c} samples C needs "
+                       f"(model history {history} + 2)")
+        reason = "C was never computed: " + ("; ".join(why) or "no sample had a one-step prediction")
+    elif longest < window and evolution:
+        if short_w:
+            why.append(f"{short_w} of {len(lengths)} segments shorter than history + window = {need_w}")
+        why.append(f"longest scored stretch {longest} samples")
+        reason = (f"the {window}-sample credibility window was never full, so evolution could not trigger: "
+                  + "; ".join(why))
+    return {"computed": defined > 0, "window_full": longest >= window, "longest_scored_run": longest,
+            "samples_needed_for_c": need_c, "samples_needed_for_window": need_w,
+            "segments_too_short_for_c": short_c, "segments_too_short_for_window": short_w,
+            "undefined_reason": reason}
+
+
+def build_summary(prep, evo, frozen, onset: float | None, sidecar: dict | None, sysid: int | None) -> dict:
+    from mdk_mav import config as config_mod
+    from mdk_mav.sinks import report
+    from mdk_mav.sources.sidecar import sidecar_path
+    from mdk_mav.state import checks
+
+    series = prep.series
+    _, X, _ = series.concat()
+    P = report.per_segment(report.persistence_pred, [s.X for s in series.segments])
+    V = report.per_segment(report.constvel_pred, [s.X for s in series.segments])
+    mask = report.common_mask(evo.y_hat, frozen.y_hat, P, V)
+    try:
+        inv = report.inverse_std(prep.model.normalize)
+    except Exception:  # a model without z-scores: physical numbers only
+        inv = None
+    gamma = float(prep.cfg.evolution.gamma)
+    window = int(prep.cfg.credibility.window)
+    ec = evo.counters
+    t0 = float(evo.t[0]) if len(evo.t) else 0.0
+    C = evo.C[np.isfinite(evo.C)]
+    cred = {"mean": float(C.mean()) if len(C) else None, "min": float(C.min()) if len(C) else None,
+            "defined_samples": int(len(C)),
+            "ground_samples": int(evo.ground.sum()) if evo.ground is not None else 0}
+    cred.update(credibility_coverage(evo, int(prep.model.history), window, bool(prep.cfg.evolution.enabled)))
+    return {
+        "input": str(prep.path),
+        "input_resolved": str(prep.path.resolve()),
+        "vehicle_sysid": sysid,
+        "samples": int(series.n_samples),
+        "segments": len(series.segments),
+        "scored_samples": int(mask.sum()),
+        "duration_s": float(series.duration_s),
+        "rate_hz": float(series.rate_hz),
+        "position_source": series.position_source,
+        "model": {"path": str(prep.model_path), "kind": getattr(prep.model, "kind", None),
+                  "history": int(prep.model.history), "rate_hz": checks.model_rate(prep.model)},
+        "rmse": {
+            "with_evolution": report.rmse_block(evo.y_hat, X, mask, inv),
+            "without_evolution": report.rmse_block(frozen.y_hat, X, mask, inv),
+            "persistence": report.rmse_block(P, X, mask, inv),
+            "constvel": report.rmse_block(V, X, mask, inv),
+        },
+        "evolution": {
+            "enabled": bool(prep.cfg.evolution.enabled),
+            "gamma": gamma,
+            "window": window,
+            "triggers": int(ec.get("triggers", 0)),
+            "accepted": int(ec.get("accepted", 0)),
+            "rolled_back": int(ec.get("rolled_back", 0)),  # non-finite fine-tunes included
+            "nonfinite": int(ec.get("nonfinite", 0)),
+            "reverted": int(ec.get("reverted", 0)),  # accepted, then undone by the probation
+            "kept": int(ec.get("kept", 0)),
+            "time_below_gamma_s": float(ec.get("time_below_s", 0.0)),
+            "events": [{"t": float(evo.t[k]), "t_rel_s": float(evo.t[k]) - t0, "outcome": e}
+                       for k, e in enumerate(evo.event) if e is not None],
+        },
+        "frozen": {"time_below_gamma_s": float(frozen.counters.get("time_below_s", 0.0)),
+                   "detection_latency_s": report.detection_latency(frozen.t, frozen.C, gamma, onset)},
+        "credibility": cred,
+        "fault": sidecar.get("fault", sidecar) if isinstance(sidecar, dict) else None,
+        "sidecar": str(sidecar_path(prep.path)) if sidecar is not None else None,
+        "fault_onset_t": onset,
+        "detection_latency_s": report.detection_latency(evo.t, evo.C, gamma, onset),
+        "config": config_mod.to_dict(prep.cfg),
+        "warnings": prep.warnings,
+        "timing_s": dict(prep.timing),
+    }
