@@ -23,7 +23,6 @@ Twin part above measures. ``--extra`` adds flights outside DIR (a sidecar next t
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -32,17 +31,12 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def onset_of(meta: dict) -> float | None:
-    """Fault onset (tlog seconds) from a sidecar; None for a nominal flight."""
-    for key in ("onset_tlog", "fault_onset_tlog_s", "onset_tlog_s"):
-        if key in meta and meta[key] is not None:
-            return float(meta[key])
-    f = meta.get("fault") or meta.get("faults")
-    if isinstance(f, list):
-        f = f[0] if f else None
-    if isinstance(f, dict):
-        return onset_of(f)
-    return None
+def onset_of(path: Path, t_first: float = 0.0) -> float | None:
+    """Fault onset (tlog seconds) from the flight's sidecar (``sources.sidecar``: the rule replay uses);
+    None for a nominal flight or no sidecar."""
+    from mdk_mav.sources.sidecar import flight_onset
+
+    return flight_onset(path, t_first)[1]
 
 
 def raw_series(model, series, ccfg, horizon: int = 1):
@@ -106,14 +100,9 @@ def load_flights(model, cfg, paths, horizon):
 
     flights = {}
     for p in paths:
-        side = p.with_suffix(".json")
-        meta = json.loads(side.read_text()) if side.exists() else {}
         series = assemble_tlog(p, cfg.state)
         T, E, R, F = raw_series(model, series, cfg.credibility, horizon)
-        on = onset_of(meta)
-        if on is None and isinstance(meta.get("fault"), dict) and "onset_s" in meta["fault"]:
-            on = float(meta["fault"]["onset_s"]) + float(meta.get("time", {}).get("first_tlog", 0.0))
-        flights[p.name] = (T, E, R, F, on)
+        flights[p.name] = (T, E, R, F, onset_of(p))
     return flights
 
 
@@ -156,20 +145,15 @@ def twin_figures(model, cfg, paths, gamma):
     segment, evolution off (one-step and H-step terms, ground gate). Per flight: nominal fraction of
     scored samples with C >= gamma, or (fault flights) latency from onset to the first C < gamma and the
     fraction C >= gamma before the onset; plus the fraction of samples the ground gate held out."""
+    from mdk_mav.offline import runner
     from mdk_mav.state.assembly import assemble_tlog
-    from mdk_mav.twin.runtime import Twin
 
     c = cfg.replace("evolution", enabled=False)
     out = {}
     for p in paths:
-        side = p.with_suffix(".json")
-        meta = json.loads(side.read_text()) if side.exists() else {}
-        on = onset_of(meta)
-        twin = Twin(model, c)
-        res = [twin.run_segment(g.t, g.X) for g in assemble_tlog(p, c.state).segments]
-        T = np.concatenate([r["t"] for r in res])
-        C = np.concatenate([r["C"] for r in res])
-        G = np.concatenate([r["ground"] for r in res])
+        on = onset_of(p)
+        run = runner.run_twin(model, c, assemble_tlog(p, c.state), copy_model=False)
+        T, C, G = run.t, run.C, run.ground
         ok = np.isfinite(C)
         T, C = T[ok], C[ok]
         f = {"ground_frac": round(float(G.mean()), 3)}
@@ -210,12 +194,12 @@ def main() -> int:
     args = ap.parse_args()
     import torch
 
-    from mdk_mav import config, log
+    from mdk_mav import config, process
     from mdk_mav.twin import checkpoint
     from mdk_mav.twin.credibility import error_levels
 
+    process.configure("warning")
     torch.set_num_threads(max(1, args.threads))
-    log.setup("warning")
     cfg = config.load(args.config)
     model = checkpoint.load(args.model or checkpoint.default_model_path())
     ccfg, gamma = cfg.credibility, cfg.evolution.gamma

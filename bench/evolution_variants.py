@@ -12,7 +12,6 @@ docs/CREDIBILITY.md ("Evolution measured") has the numbers.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -21,7 +20,6 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "bench"))
 
 VARIANTS = {
     "frozen": {"enabled": False},
@@ -41,24 +39,22 @@ def main() -> int:
     ap.add_argument("--only", nargs="*", help="variant names (default all)")
     args = ap.parse_args()
     import torch
-    from credibility_calibration import onset_of
 
-    from mdk_mav import config, log
+    from mdk_mav import config, process
+    from mdk_mav.offline import runner
+    from mdk_mav.sources.sidecar import flight_onset
     from mdk_mav.state.assembly import assemble_tlog
     from mdk_mav.twin import checkpoint
-    from mdk_mav.twin.runtime import Twin
 
+    process.configure("warning")
     torch.set_num_threads(1)
-    log.setup("warning")
     model = checkpoint.load(args.model or checkpoint.default_model_path())
     inv = 1.0 / model.state_std.numpy()
     tl = Path(args.tlogs)
     paths = [tl / "val_nominal.tlog", *sorted(tl.glob("fault_*.tlog")), *map(Path, args.extra)]
     flights = []
     for p in paths:
-        side = p.with_suffix(".json")
-        meta = json.loads(side.read_text()) if side.exists() else {}
-        flights.append((p.stem, onset_of(meta), assemble_tlog(p, config.Config().state)))
+        flights.append((p.stem, flight_onset(p)[1], assemble_tlog(p, config.Config().state)))
     for name, over in VARIANTS.items():
         if args.only and name not in args.only:
             continue
@@ -66,23 +62,18 @@ def main() -> int:
         t0 = time.perf_counter()
         print(f"{name}:")
         for stem, onset, series in flights:
-            twin = Twin(model, cfg)
-            E, T, EH, C = [], [], [], []
-            for g in series.segments:
-                out = twin.run_segment(g.t, g.X)
-                EH.append(out.get("error_h", np.full(len(g.t), np.nan)))
-                C.append(out["C"])
-                ok = np.isfinite(out["y_hat"][:, 0])
-                E.append(((g.X - out["y_hat"]) * inv)[ok][:, 4:10])
-                T.append(g.t[ok])
-            E, T = np.concatenate(E), np.concatenate(T)
+            run = runner.run_twin(model, cfg, series, copy_model=False)
+            _, X, _ = series.concat()
+            ok = np.isfinite(run.y_hat[:, 0])
+            E, T = ((X - run.y_hat) * inv)[ok][:, 4:10], run.t[ok]
+            EH = run.error_h if run.error_h is not None else np.full(len(run.t), np.nan)
             sel = T >= onset if onset is not None else np.ones(len(T), bool)
-            c = twin.counters
+            c = run.counters
             print(f"  {stem}: pose RMSE {np.sqrt(np.mean(E[sel] ** 2)):.4f}  triggers {c.get('triggers', 0)} "
                   f"accepted {c.get('accepted', 0)} rolled_back {c.get('rolled_back', 0)} "
                   f"reverted {c.get('reverted', 0)}  below gamma {c['time_below_s']:.0f} s  "
-                  f"min C {np.nanmin(np.concatenate(C)):.3f}  max window 15-step error "
-                  f"{np.nanmax(np.concatenate(EH)):.3f}", flush=True)
+                  f"min C {np.nanmin(run.C):.3f}  max window 15-step error "
+                  f"{np.nanmax(EH):.3f}", flush=True)
         print(f"  ({time.perf_counter() - t0:.0f} s)")
     return 0
 

@@ -59,7 +59,8 @@ PAPER = {
 }
 MODEL_SOURCES = ("twin/forecaster.py", "twin/model.py", "twin/baselines.py", "twin/features.py",
                  "twin/checkpoint.py")
-TWIN_SOURCES = ("twin/runtime.py", "twin/credibility.py", "twin/evolution.py", "sinks/report.py")
+TWIN_SOURCES = ("twin/runtime.py", "twin/credibility.py", "twin/evolution.py", "sinks/report.py",
+                "offline/runner.py")
 
 
 # ------------------------------------------------------------------------------------------ pure helpers
@@ -131,7 +132,7 @@ class Flight:
 def load_flights(tlogs: Path, cfg, max_seconds: float | None = None):
     """(train Flight, val Flight, [fault Flights]) assembled on the training flight's grid."""
     from mdk_mav.errors import InputError
-    from mdk_mav.sources.sidecar import fault_onset, read_sidecar
+    from mdk_mav.sources.sidecar import flight_onset
     from mdk_mav.state.assembly import assemble_tlog
     from mdk_mav.twin import checkpoint
 
@@ -154,9 +155,8 @@ def load_flights(tlogs: Path, cfg, max_seconds: float | None = None):
                 keep.append((t[:left], X[:left]))
                 left -= len(t)
             segs = keep
-        side = read_sidecar(p)
-        t_first = float(((side or {}).get("time") or {}).get("first_tlog", segs[0][0][0] if segs else 0.0))
-        onset = fault_onset(side, t_first) if p.name.startswith("fault_") else None
+        _, onset = flight_onset(p, segs[0][0][0] if segs else 0.0)
+        onset = onset if p.name.startswith("fault_") else None
         if p.name.startswith("fault_") and onset is None:
             raise InputError(f"{p}: its sidecar {p.with_suffix('.json').name} gives no fault onset")
         return Flight(p.stem, str(p), segs, onset, float(s.rate_hz), checkpoint.sha256_file(p))
@@ -183,9 +183,9 @@ def reference(train: Flight):
 def _worker_init(threads: int) -> None:
     import torch
 
-    from mdk_mav import log
+    from mdk_mav import process
 
-    log.setup("warning")
+    process.configure("warning")  # a spawned worker is a fresh process
     torch.set_num_threads(max(1, threads))
 
 
@@ -225,9 +225,9 @@ def stream_job(job: dict) -> dict:
     import torch
 
     from mdk_mav import config
+    from mdk_mav.offline import runner
     from mdk_mav.sinks import report
     from mdk_mav.twin import checkpoint
-    from mdk_mav.twin.runtime import Twin
 
     cpath = job.get("cache_path")
     if cpath and job["use_cache"] and Path(cpath).is_file():
@@ -237,33 +237,23 @@ def stream_job(job: dict) -> dict:
         except Exception:
             pass
     torch.set_num_threads(max(1, job["threads"]))
-    cfg = config.from_dict(job["cfg"])
-    cfg = cfg.replace("evolution", enabled=job["evolve"], gamma=job["gamma"], background=False)
-    cfg = cfg.replace("credibility", window=job["window"])
-    model = checkpoint.load(job["model_path"])
-    twin = Twin(model, cfg)
-    t0 = time.perf_counter()
-    parts = [twin.run_segment(t, X) for t, X in job["segments"]]
-    twin.close()
-    secs = time.perf_counter() - t0
-    t = np.concatenate([p["t"] for p in parts])
+    cfg = runner.replay_config(config.from_dict(job["cfg"]), job["gamma"], job["window"])
+    cfg = cfg.replace("evolution", enabled=job["evolve"])
+    run = runner.run_twin(checkpoint.load(job["model_path"]), cfg, job["segments"], copy_model=False)
     Y = np.concatenate([X for _, X in job["segments"]])
-    Yh = np.concatenate([p["y_hat"] for p in parts])
-    C = np.concatenate([p["C"] for p in parts])
-    mask = scored_mask([len(p["t"]) for p in parts], job["skip"]) & np.isfinite(Yh).all(axis=1)
-    R = report.residuals(Yh, Y) * np.asarray(job["inv_std"])
-    out = {"n": int(mask.sum()), "sq": np.sum(R[mask] ** 2, axis=0), "seconds": secs}
+    mask = scored_mask(run.segment_lengths, job["skip"]) & np.isfinite(run.y_hat).all(axis=1)
+    R = report.residuals(run.y_hat, Y) * np.asarray(job["inv_std"])
+    out = {"n": int(mask.sum()), "sq": np.sum(R[mask] ** 2, axis=0), "seconds": run.seconds}
     if job["onset"] is not None:
-        post = mask & (t >= job["onset"])
+        post = mask & (run.t >= job["onset"])
         out.update(n_post=int(post.sum()), sq_post=np.sum(R[post] ** 2, axis=0))
     out.update(
-        t=t.astype(np.float64), C=C.astype(np.float32),
-        triggered=np.flatnonzero(np.concatenate([p["triggered"] for p in parts])),
-        evolved=np.flatnonzero(np.concatenate([p["evolved"] for p in parts])),
-        counters={k: v for k, v in twin.counters.items() if isinstance(v, (int, float)) or v is None},
+        t=run.t.astype(np.float64), C=run.C.astype(np.float32),
+        triggered=np.flatnonzero(run.triggered), evolved=np.flatnonzero(run.evolved),
+        counters={k: v for k, v in run.counters.items() if isinstance(v, (int, float)) or v is None},
     )
     if job.get("keep_pred"):
-        out["y_hat"] = Yh.astype(np.float32)
+        out["y_hat"] = run.y_hat.astype(np.float32)
     if cpath:
         Path(cpath).parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(cpath).with_suffix(".tmp")
@@ -384,11 +374,10 @@ def seeds_of(kind: str, n: int) -> list[int]:
 
 
 def run(args) -> dict:
-    from mdk_mav import config, log
+    from mdk_mav import config
     from mdk_mav.twin import features as ft
     from mdk_mav.twin import train as train_mod
 
-    log.setup("warning")
     plan = make_plan(args)
     cfg = config.load(args.config)
     cfg_dict = config.to_dict(cfg)
@@ -1108,8 +1097,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     argv_list = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv_list)
+    from mdk_mav import process
     from mdk_mav.errors import MdkError
 
+    process.configure("warning")
     if args.no_cache:
         import shutil
         import tempfile
