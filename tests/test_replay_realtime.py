@@ -178,26 +178,139 @@ def test_realtime_stream_reaches_a_udp_gcs_at_the_logs_pace(tmp_path):
     assert 0.25 * span < np.median(arrive) < 0.75 * span
 
 
+class Run:
+    """The CLI in a subprocess; stdout lines collected by a thread with their arrival time, so a test
+    can wait for a line with a timeout; stderr to a file (its JSON log lines must never fill a pipe)."""
+
+    def __init__(self, tmp_path, *argv):
+        import queue
+
+        self.err = tmp_path / "stderr.txt"
+        self.p = subprocess.Popen([sys.executable, "-m", "mdk_mav", "replay", *map(str, argv)], cwd=ROOT,
+                                  stdout=subprocess.PIPE, stderr=open(self.err, "w"), text=True,
+                                  env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        self.lines: list[str] = []
+        self._q: queue.Queue = queue.Queue()
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self):
+        for line in self.p.stdout:
+            self._q.put((time.monotonic(), line.rstrip("\n")))
+        self._q.put((time.monotonic(), None))
+
+    def wait_line(self, prefix: str, timeout: float) -> float | None:
+        """Arrival time of the first stdout line starting with ``prefix`` (None: EOF or timeout)."""
+        import queue
+
+        deadline = time.monotonic() + timeout
+        while (left := deadline - time.monotonic()) > 0:
+            try:
+                t, line = self._q.get(timeout=left)
+            except queue.Empty:
+                return None
+            if line is None:
+                return None
+            self.lines.append(line)
+            if line.startswith(prefix):
+                return t
+        return None
+
+    def stderr(self) -> str:
+        return self.err.read_text()[-3000:]
+
+    def finish(self, timeout: float) -> int:
+        rc = self.p.wait(timeout=timeout)
+        self.wait_line("\0", 5)  # drain the rest
+        return rc
+
+    def kill(self):
+        if self.p.poll() is None:
+            self.p.kill()
+
+
+def _wait_for(pred, timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+# Generous bounds: a loaded 2-core box starts torch slowly and tears it down slowly (the interpreter's exit
+# alone took 1-4 s at load 6, measured); the stop itself - SIGINT to the summary line - is what is prompt.
+START_S, LINE_S, EXIT_S = 180, 5, 60
+
+
 @needs_sample
-def test_ctrl_c_stops_cleanly_with_a_summary_line():
+def test_ctrl_c_stops_cleanly_with_a_summary_line(tmp_path):
+    """SIGINT while streaming: the stream stops between frames (sleeps are sliced, a flag is checked), the
+    summary line comes at once and the process exits 0."""
     gcs = Listener()
+    r = Run(tmp_path, SAMPLE, "--realtime", "--gcs", f"udpout:127.0.0.1:{gcs.port}", "-o", "-", "--no-evolve")
     try:
-        p = _mdk(SAMPLE, "--realtime", "--gcs", f"udpout:127.0.0.1:{gcs.port}", "-o", "-", "--no-evolve")
-        deadline = time.monotonic() + 60
-        while len(gcs.got) < 50 and time.monotonic() < deadline and p.poll() is None:
-            time.sleep(0.05)
-        assert len(gcs.got) >= 50, p.communicate(timeout=5)
-        p.send_signal(signal.SIGINT)
-        out, err = p.communicate(timeout=20)
+        assert r.wait_line("realtime: streaming", START_S), (r.lines, r.stderr())
+        assert _wait_for(lambda: len(gcs.got) >= 20, 60), "no frames reached the listener"
+        r.p.send_signal(signal.SIGINT)
+        t_sig = time.monotonic()
+        t_line = r.wait_line("realtime: stopped by Ctrl-C after ", 30)
+        assert t_line is not None, (r.lines, r.stderr())
+        rc = r.finish(EXIT_S)
     finally:
-        if p.poll() is None:
-            p.kill()
+        r.kill()
         gcs.close()
-    assert p.returncode == 0, err
-    assert "Traceback" not in err
-    last = out.strip().splitlines()[-1]
-    assert last.startswith("realtime: stopped by Ctrl-C after "), out
-    assert "twin, frozen" not in out  # -o -: no offline table, no files
+    assert rc == 0, r.stderr()
+    assert "Traceback" not in r.stderr()
+    print(f"SIGINT->line {t_line - t_sig:.2f} s, exit {time.monotonic() - t_sig:.2f} s")
+    assert t_line - t_sig < LINE_S, t_line - t_sig  # not the ~55 s of flight left to stream
+    assert not any("twin, frozen" in x for x in r.lines)  # -o -: no offline table, no files
+
+
+@needs_sample
+def test_ctrl_c_during_the_precompute_stops_with_a_summary_line(tmp_path):
+    """SIGINT while the evolving twin is still being precomputed (after its first fine-tune is logged):
+    a summary line saying nothing was sent, exit 130, no traceback."""
+    gcs = Listener()
+    flight = ROOT / "tlogs" / "fault_motor.tlog"  # 9 fine-tunes over 150 s: the precompute takes a while
+    r = Run(tmp_path, flight, "--realtime", "--gcs", f"udpout:127.0.0.1:{gcs.port}", "-o", "-")
+    try:
+        assert _wait_for(lambda: '"event": "evolution"' in r.stderr() or r.p.poll() is not None, START_S)
+        assert r.p.poll() is None, r.stderr()
+        r.p.send_signal(signal.SIGINT)
+        t_sig = time.monotonic()
+        t_line = r.wait_line("realtime: stopped by Ctrl-C during the precompute", 30)
+        assert t_line is not None, (r.lines, r.stderr())
+        rc = r.finish(EXIT_S)
+    finally:
+        r.kill()
+        gcs.close()
+    assert rc == 130, r.stderr()
+    assert "Traceback" not in r.stderr()
+    print(f"SIGINT->line {t_line - t_sig:.2f} s, exit {time.monotonic() - t_sig:.2f} s")
+    assert t_line - t_sig < LINE_S, t_line - t_sig
+    assert not any(x.startswith("realtime: streaming") for x in r.lines) and not gcs.got
+
+
+def test_stop_flag_ends_a_long_sleep_promptly():
+    """A stop while the sender waits for a frame due in 30 s: it looks at the flag every slice."""
+    import threading
+
+    recs = [Record(0, b"a", "orig"), Record(30_000_000, b"b", "orig")]
+    sent = []
+    stop = threading.Event()
+    threading.Timer(0.2, stop.set).start()
+    t0 = time.monotonic()
+    st = stream_records(SimpleConn(sent), recs, stop=stop)
+    assert time.monotonic() - t0 < 2.0
+    assert st.interrupted and st.sent == 1 and sent == [b"a"]
+
+
+class SimpleConn:
+    def __init__(self, sent):
+        self.sent = sent
+
+    def write(self, b):
+        self.sent.append(b)
 
 
 def test_bad_link_is_one_line_exit_2(tmp_path, capsys):

@@ -254,3 +254,46 @@ def test_twin_records_interleave_in_time_order(tmp_path):
     assert all(m.get_srcComponent() == 191 and m.get_srcSystem() == sysid for m in cred)
     # time_boot_ms follows the vehicle's clock (mavgen boots 100 s before the log starts)
     assert 100_000 <= cred[0].time_boot_ms < 100_500
+
+
+def test_yaw_is_plotted_wrapped_with_no_stroke_across_the_panel():
+    deg = np.array([170.0, 179.0, 181.0, 190.0, -2000.0, -2001.0])
+    w = report.wrap_deg(deg)
+    assert np.all((w[np.isfinite(w)] >= -180) & (w[np.isfinite(w)] < 180))
+    assert w[0] == 170 and w[1] == 179 and np.isnan(w[2])  # the wrap 179 -> -179: a break, not a line
+    assert w[3] == pytest.approx(-170) and np.isnan(w[4]) and w[5] == pytest.approx(159)
+    # the panel data: radians -> degrees for the angles, yaw wrapped, motors and positions untouched
+    Y = np.zeros((3, 10))
+    Y[:, 0] = 0.4
+    Y[:, 4] = 7.0
+    Y[:, 9] = np.radians([-2000.0, -2001.0, -2002.0])
+    P, _, F = report._panel_data(Y, Y, None)
+    assert F is None and P[0, 0] == 0.4 and P[0, 4] == 7.0
+    np.testing.assert_allclose(P[:, 9], [160.0, 159.0, 158.0])
+
+
+def test_plot_with_motor_panels_and_a_note(tmp_path):
+    n = 400
+    t = 1_700_000_000.0 + np.arange(n) * 0.033
+    Y = np.zeros((n, 10))
+    Y[:, :4] = 0.5 + 0.05 * np.sin(np.arange(n)[:, None] / 15.0 + np.arange(4))
+    Y[:, 9] = -np.arange(n) * 0.1  # ~ -2300 deg unwrapped by the end
+    p = report.plot_report(tmp_path / "r.png", t, Y, Y + 0.01, np.full(n, np.nan), 0.9, dt=0.033,
+                           note="C was never computed: 400 of 400 samples gated as on the ground")
+    assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 20_000
+
+
+def test_format_table_says_why_c_is_missing():
+    blk = {"physical": dict.fromkeys(STATE_FIELDS, 0.1), "normalized_pose": 0.25, "normalized_all": 0.3}
+    s = {"rmse": {"with_evolution": blk}, "samples": 628, "duration_s": 20.7, "scored_samples": 628,
+         "evolution": {"gamma": 0.9, "triggers": 0, "accepted": 0, "rolled_back": 0,
+                       "time_below_gamma_s": 0.0},
+         "credibility": {"undefined_reason": ("C was never computed: 628 of 628 samples gated as on "
+                                              "the ground")},
+         "input_twin_frames_dropped": 12}
+    out = report.format_table(s)
+    assert "credibility: C was never computed: 628 of 628 samples gated as on the ground" in out
+    assert "12 twin frames of an earlier run dropped" in out
+    s["credibility"]["undefined_reason"] = None
+    s["input_twin_frames_dropped"] = 0
+    assert "credibility:" not in report.format_table(s) and "dropped" not in report.format_table(s)

@@ -314,6 +314,8 @@ def plot_report(path: str | Path, t, Y, Y_hat, C, gamma: float, *, dt: float,
         if lim is not None:
             if j == YAW:
                 lim = (max(lim[0], -185.0), min(lim[1], 185.0))
+                if lim[1] - lim[0] > 200:  # compass quarters read faster than 150 / -150
+                    ax.set_yticks([-180, -90, 0, 90, 180])
             ax.set_ylim(*lim)
             preds = [A[:, j] for A in (Yhp, Yfp) if A is not None]
             if any(np.any((P < lim[0]) | (P > lim[1])) for P in preds):
