@@ -1,4 +1,5 @@
-"""sinks/report.py and sinks/annotate.py on hand-built arrays and hand-built tlogs (real pymavlink frames)."""
+"""sinks/report.py, sinks/plot.py and sinks/annotate.py on hand-built arrays and hand-built tlogs (real
+pymavlink frames)."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from mdk_mav import STATE_FIELDS
 from mdk_mav.config import GcsConfig
-from mdk_mav.sinks import annotate, report
+from mdk_mav.sinks import annotate, plot, report
 from mdk_mav.sinks.gcs import AlertPolicy, TwinMessages
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -139,16 +140,16 @@ def test_plot_is_a_png(tmp_path):
     Yh = Y + 0.01
     Yh[:5] = np.nan
     C = np.clip(1 - np.arange(n) / n, 0, 1)
-    p = report.plot_report(tmp_path / "r.png", t, Y, Yh, C, 0.9, dt=0.02, Y_frozen=Y - 0.01,
+    p = plot.plot_report(tmp_path / "r.png", t, Y, Yh, C, 0.9, dt=0.02, Y_frozen=Y - 0.01,
                            accepted_t=[t[100]], rolled_back_t=[t[200]], fault_onset=float(t[90]), title="x")
     assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert p.stat().st_size > 20_000
 
 
 def test_truth_limits():
-    assert report.truth_limits(np.array([0.0, 4.0, np.nan]), floor=0.5) == (-1.0, 5.0)
-    assert report.truth_limits(np.array([1.0, 1.0]), floor=0.5) == (0.5, 1.5)
-    assert report.truth_limits(np.array([np.nan]), floor=0.5) is None
+    assert plot.truth_limits(np.array([0.0, 4.0, np.nan]), floor=0.5) == (-1.0, 5.0)
+    assert plot.truth_limits(np.array([1.0, 1.0]), floor=0.5) == (0.5, 1.5)
+    assert plot.truth_limits(np.array([np.nan]), floor=0.5) is None
 
 
 def test_format_table_mentions_every_number():
@@ -258,7 +259,7 @@ def test_twin_records_interleave_in_time_order(tmp_path):
 
 def test_yaw_is_plotted_wrapped_with_no_stroke_across_the_panel():
     deg = np.array([170.0, 179.0, 181.0, 190.0, -2000.0, -2001.0])
-    w = report.wrap_deg(deg)
+    w = plot.wrap_deg(deg)
     assert np.all((w[np.isfinite(w)] >= -180) & (w[np.isfinite(w)] < 180))
     assert w[0] == 170 and w[1] == 179 and np.isnan(w[2])  # the wrap 179 -> -179: a break, not a line
     assert w[3] == pytest.approx(-170) and np.isnan(w[4]) and w[5] == pytest.approx(159)
@@ -267,7 +268,7 @@ def test_yaw_is_plotted_wrapped_with_no_stroke_across_the_panel():
     Y[:, 0] = 0.4
     Y[:, 4] = 7.0
     Y[:, 9] = np.radians([-2000.0, -2001.0, -2002.0])
-    P, _, F = report._panel_data(Y, Y, None)
+    P, _, F = plot._panel_data(Y, Y, None)
     assert F is None and P[0, 0] == 0.4 and P[0, 4] == 7.0
     np.testing.assert_allclose(P[:, 9], [160.0, 159.0, 158.0])
 
@@ -278,7 +279,7 @@ def test_plot_with_motor_panels_and_a_note(tmp_path):
     Y = np.zeros((n, 10))
     Y[:, :4] = 0.5 + 0.05 * np.sin(np.arange(n)[:, None] / 15.0 + np.arange(4))
     Y[:, 9] = -np.arange(n) * 0.1  # ~ -2300 deg unwrapped by the end
-    p = report.plot_report(tmp_path / "r.png", t, Y, Y + 0.01, np.full(n, np.nan), 0.9, dt=0.033,
+    p = plot.plot_report(tmp_path / "r.png", t, Y, Y + 0.01, np.full(n, np.nan), 0.9, dt=0.033,
                            note="C was never computed: 400 of 400 samples gated as on the ground")
     assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 20_000
 

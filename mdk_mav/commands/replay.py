@@ -102,12 +102,11 @@ def _offline(args, cfg, progress, need_frames: bool = False):
         outputs.check_outdir(outdir, check_file(args.tlog), args.force)
     try:
         prep = runner.prepare(args.tlog, cfg, args.model, progress)
-        frames = None
+        frames = outputs.input_frames(prep) if need_frames else None
         if outdir is None:  # -o -: only the twin that is streamed
             evo = runner.run_twin(prep.model, prep.cfg, prep.series, progress, "twin")
         else:
             evo, frozen = runner.run_twins(prep, progress)
-            frames = outputs.input_frames(prep) if need_frames else None
             fr, dropped = frames or (None, 0)
             summary = outputs.write_outputs(prep, outdir, evo, frozen, plot=not args.no_plot, frames=fr,
                                             dropped=dropped)
@@ -136,8 +135,7 @@ def _realtime(args, cfg, progress, conn, url, speed, max_gap) -> int:
     from mdk_mav.sinks import annotate
 
     try:  # Ctrl-C before the stream starts (the precompute): the same clean stop, nothing sent
-        prep, evo, frames = _offline(args, cfg, progress, need_frames=True)
-        frames, _ = frames or outputs.input_frames(prep)
+        prep, evo, (frames, _) = _offline(args, cfg, progress, need_frames=True)
         stream, sysid = outputs.twin_stream(prep, evo, frames)
         records = list(stream)
     except KeyboardInterrupt:

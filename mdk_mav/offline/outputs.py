@@ -85,14 +85,14 @@ def twin_stream(prep, run, frames):
 
 
 def _plot(prep, out: Path, evo, frozen, summary: dict, onset) -> None:
-    from mdk_mav.sinks import report
+    from mdk_mav.sinks import plot, report
 
     _, X, _ = prep.series.concat()
     both = prep.cfg.evolution.enabled
     title = (f"{prep.path.name}: {summary['model']['kind']} twin, {prep.series.rate_hz:g} Hz, "
              f"gamma {summary['evolution']['gamma']:g}, window {summary['evolution']['window']}")
     V = report.per_segment(report.constvel_pred, [s.X for s in prep.series.segments])
-    report.plot_report(out / "report.png", evo.t, X, evo.y_hat, evo.C, summary["evolution"]["gamma"],
+    plot.plot_report(out / "report.png", evo.t, X, evo.y_hat, evo.C, summary["evolution"]["gamma"],
                        dt=1.0 / prep.series.rate_hz, Y_frozen=frozen.y_hat if both else None,
                        C_frozen=frozen.C if both else None, accepted_t=evo.event_times("accepted"),
                        rolled_back_t=evo.event_times("rolled_back"), fault_onset=onset, title=title,
