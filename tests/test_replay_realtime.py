@@ -175,7 +175,7 @@ def test_realtime_stream_reaches_a_udp_gcs_at_the_logs_pace(tmp_path):
     assert 0.5 * expected < span < 3.0 * expected, (span, expected)
     # ... and spread over that span, not a burst at the end
     arrive = np.array([t for t, _ in gcs.got]) - gcs.got[0][0]
-    assert 0.25 * span < np.median(arrive) < 0.75 * span
+    assert 0.25 * span < np.median(arrive) < 0.75 * span, (np.median(arrive), span, expected)
 
 
 class Run:
