@@ -1,5 +1,5 @@
 """Replay outputs that take plain arrays: one-step RMSE (twin and honest baselines), credibility.csv,
-summary.json, report.png and the console table.
+summary.json and the console table (report.png: ``sinks.plot``).
 
 Everything here is a small pure function over numpy arrays, so it is tested on hand-built numbers and
 stays independent of how the twin produced them. Arrays follow the project conventions: time ``t`` (n,)
@@ -21,7 +21,6 @@ import numpy as np
 from mdk_mav import POSE, STATE_FIELDS
 
 YAW = STATE_FIELDS.index("yaw")
-POSE_FIELDS = STATE_FIELDS[POSE]
 
 
 # ---- errors and baselines -------------------------------------------------------------------------
@@ -206,134 +205,6 @@ def write_summary(path: str | Path, summary: dict) -> Path:
     return path
 
 
-# ---- plot -------------------------------------------------------------------------------------------
-
-
-def _break_gaps(t: np.ndarray, dt: float, *arrays: np.ndarray):
-    """Insert a NaN row where consecutive times are more than 1.5 grid steps apart, so lines are not
-    drawn across telemetry gaps."""
-    t = np.asarray(t, dtype=np.float64)
-    if len(t) < 2:
-        return (t, *arrays)
-    cut = np.flatnonzero(np.diff(t) > 1.5 * dt) + 1
-    out_t = np.insert(t, cut, np.nan)
-    out = [np.insert(np.asarray(a, dtype=np.float64), cut, np.nan, axis=0) for a in arrays]
-    return (out_t, *out)
-
-
-_UNITS = {"x": "m", "y": "m", "z": "m", "roll": "deg", "pitch": "deg", "yaw": "deg"}
-_FLOOR = {"m": 0.5, "deg": 2.0}  # smallest half-range a panel shows, so hover noise is not blown up
-
-
-def truth_limits(y: np.ndarray, floor: float, margin: float = 0.25) -> tuple[float, float] | None:
-    """y-limits around the finite values of ``y``: their range plus ``margin`` of it on each side, and at
-    least ``floor`` either side of the centre."""
-    y = np.asarray(y, dtype=np.float64)
-    y = y[np.isfinite(y)]
-    if len(y) == 0:
-        return None
-    lo, hi = float(y.min()), float(y.max())
-    pad = margin * (hi - lo)
-    lo, hi = lo - pad, hi + pad
-    mid = 0.5 * (lo + hi)
-    half = max(0.5 * (hi - lo), floor)
-    return mid - half, mid + half
-
-
-def plot_report(path: str | Path, t, Y, Y_hat, C, gamma: float, *, dt: float,
-                Y_frozen=None, C_frozen=None, accepted_t: Sequence[float] = (),
-                rolled_back_t: Sequence[float] = (), fault_onset: float | None = None, title: str = "",
-                mask: np.ndarray | None = None) -> Path:
-    """report.png: truth vs one-step prediction for the six pose channels, and C(t) with the gamma line,
-    the evolution events (accepted / rolled back) and the fault onset if known. Time axis in seconds
-    from the first sample. ``mask`` selects the rows the RMSE in the panel titles is computed on (default:
-    rows with a prediction), so the titles can match summary.json."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    t = np.asarray(t, dtype=np.float64)
-    t0 = float(t[0]) if len(t) else 0.0
-    # One-step predictions sit on top of the truth at any usable rate, so each title states the error.
-    titles = []
-    for A, tag in ((Y_hat, "twin" if Y_frozen is None else "evolving"), (Y_frozen, "frozen")):
-        if A is not None:
-            r = rmse_per_channel(A, Y, mask)[POSE]
-            r[3:] = np.degrees(r[3:])
-            titles.append([f"{tag} {v:.3g}" for v in r])
-    Yp, Yhp = np.asarray(Y)[:, POSE].copy(), np.asarray(Y_hat)[:, POSE].copy()
-    Yfp = None if Y_frozen is None else np.asarray(Y_frozen)[:, POSE].copy()
-    for A in (Yp, Yhp, Yfp):
-        if A is not None:
-            A[:, 3:] = np.degrees(A[:, 3:])  # angles read better in degrees
-    ts, Yp, Yhp, Cs = _break_gaps(t - t0, dt, Yp, Yhp, np.asarray(C, dtype=np.float64))
-    if Yfp is not None:
-        _, Yfp = _break_gaps(t - t0, dt, Yfp)
-    onset = None if fault_onset is None else float(fault_onset) - t0
-
-    fig = plt.figure(figsize=(14, 9), dpi=100, constrained_layout=True)
-    gs = fig.add_gridspec(3, 3, height_ratios=[1, 1, 1.1])
-    for j, name in enumerate(POSE_FIELDS):
-        ax = fig.add_subplot(gs[j // 3, j % 3])
-        ax.plot(ts, Yp[:, j], color="black", lw=1.3, label="telemetry", zorder=3)  # on top: the reference
-        if Yfp is not None:
-            ax.plot(ts, Yfp[:, j], color="tab:orange", lw=0.9, ls="--", label="twin, frozen")
-        ax.plot(ts, Yhp[:, j], color="tab:blue", lw=0.9, label="twin" if Yfp is None else "twin, evolving")
-        if onset is not None:
-            ax.axvline(onset, color="tab:red", lw=1.0, ls=":")
-        # Scale to the telemetry: a twin that has lost track would otherwise flatten the truth to a line.
-        lim = truth_limits(Yp[:, j], _FLOOR[_UNITS[name]])
-        if lim is not None:
-            ax.set_ylim(*lim)
-            preds = [A[:, j] for A in (Yhp, Yfp) if A is not None]
-            if any(np.any((P < lim[0]) | (P > lim[1])) for P in preds):
-                ax.text(0.99, 0.02, "predictions clipped", transform=ax.transAxes, ha="right", va="bottom",
-                        fontsize=7, color="dimgray", zorder=5,
-                        bbox={"facecolor": "white", "edgecolor": "none", "alpha": 0.8, "pad": 1.5})
-        ax.set_title(f"{name} [{_UNITS[name]}]   RMSE " + " / ".join(rmse_txt[j] for rmse_txt in titles),
-                     fontsize=9)
-        ax.grid(alpha=0.3)
-        ax.tick_params(labelsize=8)
-        if j == 0:
-            ax.legend(fontsize=8, loc="best")
-    axc = fig.add_subplot(gs[2, :])
-    if C_frozen is not None:
-        _, Cf = _break_gaps(t - t0, dt, np.asarray(C_frozen, dtype=np.float64))
-        axc.plot(ts, Cf, color="tab:orange", lw=0.8, alpha=0.8, label="C(t), frozen twin")
-        Cs_all = np.concatenate([Cs, Cf])
-    else:
-        Cs_all = Cs
-    axc.plot(ts, Cs, color="tab:blue", lw=1.0, label="credibility C(t)")
-    axc.axhline(gamma, color="tab:gray", ls="--", lw=1.0, label=f"gamma = {gamma:g}")
-    finite = Cs_all[np.isfinite(Cs_all)]
-    # Zoom on the range that matters (C near gamma), never hiding the lowest C or the gamma line.
-    lo = max(0.0, min(float(finite.min()) if len(finite) else 0.0, gamma) - 0.05)
-    if len(accepted_t):
-        a = np.asarray(accepted_t, dtype=np.float64) - t0
-        axc.scatter(a, np.interp(a, t - t0, np.nan_to_num(C, nan=1.0)), marker="^", s=40, color="tab:green",
-                    zorder=3, label=f"evolution accepted ({len(a)})")
-    if len(rolled_back_t):
-        r = np.asarray(rolled_back_t, dtype=np.float64) - t0
-        axc.scatter(r, np.interp(r, t - t0, np.nan_to_num(C, nan=1.0)), marker="x", s=40, color="tab:red",
-                    zorder=3, label=f"evolution rolled back ({len(r)})")
-    if onset is not None:
-        axc.axvline(onset, color="tab:red", lw=1.0, ls=":", label=f"fault onset (t = {onset:.1f} s)")
-    axc.set_ylim(lo - 0.02, 1.01)
-    axc.set_xlabel("time since first sample [s]")
-    axc.set_ylabel("C")
-    axc.grid(alpha=0.3)
-    axc.legend(fontsize=8, loc="lower left", ncol=3)
-    if title:
-        fig.suptitle(title, fontsize=11)
-    path = Path(path)
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
-
-
 # ---- console ----------------------------------------------------------------------------------------
 
 
@@ -373,6 +244,12 @@ def format_table(summary: dict) -> str:
         f"rolled back {e['rolled_back']}, reverted by probation {e.get('reverted', 0)}, "
         f"time below gamma {e['time_below_gamma_s']:.1f} s",
     ]
+    reason = (summary.get("credibility") or {}).get("undefined_reason")
+    if reason:
+        lines.append(f"credibility: {reason}")
+    dropped = summary.get("input_twin_frames_dropped")
+    if dropped:
+        lines.append(f"input: {dropped} twin frames of an earlier run dropped from annotated.tlog")
     if fault is not None:
         lines.append("detection latency: " + (f"{lat:.2f} s after the fault onset" if lat is not None
                                               else "not detected (C never fell below gamma after the onset)"))
