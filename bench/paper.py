@@ -58,8 +58,10 @@ PAPER = {
                "bigru": (0.4415, 0.0382), "mdk": (0.4275, 0.0115)},
 }
 MODEL_SOURCES = ("twin/forecaster.py", "twin/model.py", "twin/baselines.py", "twin/features.py",
-                 "twin/checkpoint.py")
-TWIN_SOURCES = ("twin/runtime.py", "twin/credibility.py", "twin/evolution.py", "sinks/report.py",
+                 "twin/checkpoint.py", "twin/fit.py", "twin/kernel.py", "twin/metrics.py")
+TWIN_SOURCES = ("twin/runtime.py", "twin/predictions.py", "twin/swap.py", "twin/credibility.py",
+                "twin/credibility_formulas.py", "twin/credibility_meter.py", "twin/credibility_scales.py",
+                "twin/evolution.py", "twin/ground.py", "twin/rollout.py", "sinks/report.py",
                 "offline/runner.py")
 
 
