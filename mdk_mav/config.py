@@ -273,8 +273,11 @@ def _cross_check(name: str, obj: Any) -> None:
             raise ConfigError(f"config: {name}.rate_hz: expected a number or 'auto', got {obj.rate_hz!r}")
         if isinstance(obj.rate_hz, float) and not (0.1 <= obj.rate_hz <= 1000):
             raise ConfigError(f"config: {name}.rate_hz: {obj.rate_hz} is outside 0.1..1000 Hz")
-        if len(obj.motor_channels) != 4 or any(not 1 <= c <= 16 for c in obj.motor_channels):
-            raise ConfigError(f"config: {name}.motor_channels: need 4 servo channel numbers in 1..16")
+        ch = obj.motor_channels
+        # 4..8 motors: quad, hexa, octa and the coaxial frames (mdk_mav.layout); each a distinct servo
+        if not 4 <= len(ch) <= 8 or any(not 1 <= c <= 16 for c in ch) or len(set(ch)) != len(ch):
+            raise ConfigError(f"config: {name}.motor_channels: need 4 to 8 distinct servo channel numbers in "
+                              f"1..16, got {list(ch)}")
         if obj.pwm_max <= obj.pwm_min:
             raise ConfigError(f"config: {name}.pwm_max: must be greater than pwm_min")
     if isinstance(obj, ModelConfig):

@@ -84,10 +84,32 @@ def prepare(tlog: str | Path, cfg, model_path: str | Path | None = None, progres
     except Exception as e:  # a decoder surprise on a damaged file is still the file's problem
         raise InputError(f"{path}: cannot read as a MAVLink log ({type(e).__name__}: {e})") from None
     t_parse = time.perf_counter() - t0
+    check_frame(model, path, model_path, series, cfg)
     if all(len(s) <= model.history for s in series.segments):
         raise InputError(f"{path}: no segment longer than the model's history ({model.history} samples)")
     return Prepared(path, cfg, model, Path(model_path) if model_path else None, series, plan,
                     list(series.warnings) + warnings, {"parse_assemble": t_parse})
+
+
+def series_motors(series, cfg) -> tuple[int | None, list | None]:
+    """(motors in the assembled states, the servo channels they came from when known); (None, None) for a
+    series without samples."""
+    seg = next((s for s in series.segments if len(s)), None)
+    if seg is None:
+        return None, None
+    n = int(np.shape(seg.X)[1]) - 6  # mdk_mav.layout: N motors + the six pose channels
+    ch = getattr(series, "motor_channels", None) or list(cfg.state.motor_channels)
+    return n, (list(ch) if len(ch) == n else None)
+
+
+def check_frame(model, path: Path, model_path, series, cfg) -> None:
+    """A model built for another frame than the log's refuses it: one line naming the fix (exit 2)."""
+    from mdk_mav.twin import checkpoint
+
+    n, channels = series_motors(series, cfg)
+    if n is not None:
+        name = str(model_path) if model_path else ""
+        checkpoint.check_frame(model, n, name, "the log", channels, str(path))
 
 
 @dataclass
@@ -95,7 +117,7 @@ class TwinRun:
     """One twin's pass over a flight, per sample (concatenated segments)."""
 
     t: np.ndarray
-    y_hat: np.ndarray  # (n, 10) one-step prediction, NaN where there is none
+    y_hat: np.ndarray  # (n, N + 6) one-step prediction, NaN where there is none
     C: np.ndarray  # NaN while undefined
     error: np.ndarray
     seq: np.ndarray
@@ -149,7 +171,7 @@ def run_twin(model, cfg, segments, progress: bool = False, desc: str = "twin",
 
     def cat(key, dtype=None):
         if not parts:
-            return np.zeros((0, 10) if key == "y_hat" else 0, dtype=dtype or float)
+            return np.zeros((0, twin.dim) if key == "y_hat" else 0, dtype=dtype or float)
         return np.concatenate([p[key] for p in parts])
 
     new_seg = np.zeros(sum(lengths), dtype=bool)

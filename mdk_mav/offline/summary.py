@@ -74,7 +74,7 @@ def build_summary(prep, evo, frozen, onset: float | None, sidecar: dict | None, 
     V = report.per_segment(report.constvel_pred, [s.X for s in series.segments])
     mask = report.common_mask(evo.y_hat, frozen.y_hat, P, V)
     try:
-        inv = report.inverse_std(prep.model.normalize)
+        inv = report.inverse_std(prep.model.normalize, X.shape[1])
     except Exception:  # a model without z-scores: physical numbers only
         inv = None
     gamma = float(prep.cfg.evolution.gamma)
@@ -97,7 +97,9 @@ def build_summary(prep, evo, frozen, onset: float | None, sidecar: dict | None, 
         "rate_hz": float(series.rate_hz),
         "position_source": series.position_source,
         "model": {"path": str(prep.model_path), "kind": getattr(prep.model, "kind", None),
-                  "history": int(prep.model.history), "rate_hz": checks.model_rate(prep.model)},
+                  "history": int(prep.model.history), "rate_hz": checks.model_rate(prep.model),
+                  "n_motors": int(getattr(prep.model, "n_motors", 4))},
+        "state_fields": list(report.fields_of(X)),
         "rmse": {
             "with_evolution": report.rmse_block(evo.y_hat, X, mask, inv),
             "without_evolution": report.rmse_block(frozen.y_hat, X, mask, inv),

@@ -1,17 +1,19 @@
 """report.png of a replay: truth vs one-step prediction for the pose and the motors, and C(t) with gamma,
 the evolution events and the fault onset. Plain arrays in (project conventions: ``t`` (n,) seconds, states
-(n, 10) in STATE_FIELDS order and physical units, NaN rows where there is no prediction).
+(n, N + 6) in mdk_mav.layout order - N motors, then the pose - and physical units, NaN rows where there is
+no prediction). One panel per motor, so a hexa's report shows six.
 """
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
-from mdk_mav import STATE_FIELDS
+from mdk_mav import layout
 from mdk_mav.sinks.report import YAW, rmse_per_channel
 
 
@@ -27,8 +29,8 @@ def _break_gaps(t: np.ndarray, dt: float, *arrays: np.ndarray):
     return (out_t, *out)
 
 
-_UNITS = {"m1": "0-1", "m2": "0-1", "m3": "0-1", "m4": "0-1", "x": "m", "y": "m", "z": "m", "roll": "deg",
-          "pitch": "deg", "yaw": "deg"}
+_UNITS = {**{f"m{i}": "0-1" for i in range(1, layout.MAX_MOTORS + 1)}, "x": "m", "y": "m", "z": "m",
+          "roll": "deg", "pitch": "deg", "yaw": "deg"}
 # smallest half-range a panel shows, so hover noise is not blown up
 _FLOOR = {"m": 0.5, "deg": 2.0, "0-1": 0.05}
 
@@ -67,7 +69,8 @@ def _panel_data(Y, Y_hat, Y_frozen):
             out.append(None)
             continue
         B = np.asarray(A, dtype=np.float64).copy()
-        B[:, 7:10] = np.degrees(B[:, 7:10])
+        att = layout.attitude(B.shape[1] - layout.N_POSE)
+        B[:, att] = np.degrees(B[:, att])
         B[:, YAW] = wrap_deg(B[:, YAW])
         out.append(B)
     return out
@@ -77,7 +80,7 @@ def plot_report(path: str | Path, t, Y, Y_hat, C, gamma: float, *, dt: float,
                 Y_frozen=None, C_frozen=None, accepted_t: Sequence[float] = (),
                 rolled_back_t: Sequence[float] = (), fault_onset: float | None = None, title: str = "",
                 mask: np.ndarray | None = None, note: str | None = None) -> Path:
-    """report.png: truth vs one-step prediction for the six pose channels and the four motors, and C(t)
+    """report.png: truth vs one-step prediction for the six pose channels and the N motors, and C(t)
     with the gamma line, the evolution events (accepted / rolled back) and the fault onset if known. Time
     axis in seconds from the first sample. ``mask`` selects the rows the RMSE in the panel titles is
     computed on (default: rows with a prediction), so the titles can match summary.json; ``note`` is
@@ -89,12 +92,14 @@ def plot_report(path: str | Path, t, Y, Y_hat, C, gamma: float, *, dt: float,
 
     t = np.asarray(t, dtype=np.float64)
     t0 = float(t[0]) if len(t) else 0.0
+    n = np.shape(Y)[1] - layout.N_POSE  # motors
+    fields, att, yaw = layout.state_fields(n), layout.attitude(n), n + layout.N_POSE - 1
     # One-step predictions sit on top of the truth at any usable rate, so each title states the error.
     titles = []
     for A, tag in ((Y_hat, "twin" if Y_frozen is None else "evolving"), (Y_frozen, "frozen")):
         if A is not None:
             r = rmse_per_channel(A, Y, mask)
-            r[7:10] = np.degrees(r[7:10])
+            r[att] = np.degrees(r[att])
             titles.append([f"{tag} {v:.3g}" for v in r])
     Yp, Yhp, Yfp = _panel_data(Y, Y_hat, Y_frozen)
     ts, Yp, Yhp, Cs = _break_gaps(t - t0, dt, Yp, Yhp, np.asarray(C, dtype=np.float64))
@@ -103,11 +108,13 @@ def plot_report(path: str | Path, t, Y, Y_hat, C, gamma: float, *, dt: float,
     onset = None if fault_onset is None else float(fault_onset) - t0
 
     fig = plt.figure(figsize=(15, 12), dpi=100, constrained_layout=True)
-    gs = fig.add_gridspec(4, 12, height_ratios=[1, 1, 0.9, 1.1])
-    cells = [(j, gs[(j - 4) // 3, 4 * ((j - 4) % 3) : 4 * ((j - 4) % 3) + 4]) for j in range(4, 10)]
-    cells += [(j, gs[2, 3 * j : 3 * j + 3]) for j in range(4)]
+    cols = math.lcm(3, n)  # three pose panels a row, the n motor panels on one row, all of equal width
+    pw, mw = cols // 3, cols // n
+    gs = fig.add_gridspec(4, cols, height_ratios=[1, 1, 0.9, 1.1])
+    cells = [(j, gs[(j - n) // 3, pw * ((j - n) % 3) : pw * ((j - n) % 3) + pw]) for j in range(n, n + 6)]
+    cells += [(j, gs[2, mw * j : mw * j + mw]) for j in range(n)]
     for j, cell in cells:
-        name = STATE_FIELDS[j]
+        name = fields[j]
         ax = fig.add_subplot(cell)
         ax.plot(ts, Yp[:, j], color="black", lw=1.3, label="telemetry", zorder=3)  # on top: the reference
         if Yfp is not None:
@@ -118,7 +125,7 @@ def plot_report(path: str | Path, t, Y, Y_hat, C, gamma: float, *, dt: float,
         # Scale to the telemetry: a twin that has lost track would otherwise flatten the truth to a line.
         lim = truth_limits(Yp[:, j], _FLOOR[_UNITS[name]])
         if lim is not None:
-            if j == YAW:
+            if j == yaw:
                 lim = (max(lim[0], -185.0), min(lim[1], 185.0))
                 if lim[1] - lim[0] > 200:  # compass quarters read faster than 150 / -150
                     ax.set_yticks([-180, -90, 0, 90, 180])
@@ -129,13 +136,13 @@ def plot_report(path: str | Path, t, Y, Y_hat, C, gamma: float, *, dt: float,
                         fontsize=7, color="dimgray", zorder=5,
                         bbox={"facecolor": "white", "edgecolor": "none", "alpha": 0.8, "pad": 1.5})
         unit = "PWM scaled" if _UNITS[name] == "0-1" else _UNITS[name]
-        label = f"{name}, wrapped" if j == YAW else name
-        sep = "\n" if j < 4 else "   "
+        label = f"{name}, wrapped" if j == yaw else name
+        sep = "\n" if j < n else "   "
         ax.set_title(f"{label} [{unit}]{sep}RMSE " + " / ".join(rmse_txt[j] for rmse_txt in titles),
                      fontsize=9)
         ax.grid(alpha=0.3)
         ax.tick_params(labelsize=8)
-        if j == 4:
+        if j == n:
             ax.legend(fontsize=8, loc="best")
     axc = fig.add_subplot(gs[3, :])
     if C_frozen is not None:

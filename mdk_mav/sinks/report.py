@@ -3,8 +3,9 @@ summary.json and the console table (report.png: ``sinks.plot``).
 
 Everything here is a small pure function over numpy arrays, so it is tested on hand-built numbers and
 stays independent of how the twin produced them. Arrays follow the project conventions: time ``t`` (n,)
-seconds, states ``Y`` / predictions ``Y_hat`` (n, 10) in STATE_FIELDS order and physical units, with NaN
-rows where there is no prediction (the first ``history`` samples of each segment).
+seconds, states ``Y`` / predictions ``Y_hat`` (n, N + 6) in mdk_mav.layout order (N motors, then the
+pose) and physical units, with NaN rows where there is no prediction (the first ``history`` samples of
+each segment).
 """
 
 from __future__ import annotations
@@ -18,9 +19,14 @@ from pathlib import Path
 
 import numpy as np
 
-from mdk_mav import POSE, STATE_FIELDS
+from mdk_mav import STATE_FIELDS, layout
 
-YAW = STATE_FIELDS.index("yaw")
+YAW = -1  # the last channel of every frame's state (mdk_mav.layout)
+
+
+def fields_of(Y: np.ndarray) -> tuple[str, ...]:
+    """Channel names of states with ``Y.shape[-1]`` columns (N motors + the pose)."""
+    return layout.state_fields(np.shape(Y)[-1] - layout.N_POSE)
 
 
 # ---- errors and baselines -------------------------------------------------------------------------
@@ -37,7 +43,7 @@ def residuals(Y_hat: np.ndarray, Y: np.ndarray) -> np.ndarray:
 def rmse_per_channel(Y_hat: np.ndarray, Y: np.ndarray, mask: np.ndarray | None = None,
                      scale: np.ndarray | None = None) -> np.ndarray:
     """Root mean square one-step error per channel over the rows in ``mask`` (default: rows where both
-    are finite). ``scale`` (10,) divides each channel first (normalized units). All-NaN if no row."""
+    are finite). ``scale`` (N + 6,) divides each channel first (normalized units). All-NaN if no row."""
     R = residuals(Y_hat, Y)
     if mask is None:
         mask = np.isfinite(R).all(axis=1)
@@ -73,7 +79,7 @@ def constvel_pred(X: np.ndarray) -> np.ndarray:
         return Y
     d = X[1:-1] - X[:-2]
     d[:, YAW] = np.arctan2(np.sin(d[:, YAW]), np.cos(d[:, YAW]))
-    d[:, :4] = 0.0
+    d[:, : X.shape[1] - layout.N_POSE] = 0.0
     Y[2:] = X[1:-1] + d
     return Y
 
@@ -86,6 +92,7 @@ def per_segment(fn: Callable[[np.ndarray], np.ndarray], segments: Sequence[np.nd
 
 
 def inverse_std(normalize: Callable[[np.ndarray], np.ndarray], d: int = len(STATE_FIELDS)) -> np.ndarray:
+    # d: the state's channels, N + 6 (10 for the quad)
     """1/std per channel of an affine z-score map, probed at 0 and 1 (the map is (x - mean) / std)."""
     z0 = np.asarray(normalize(np.zeros((1, d))), dtype=np.float64)[0]
     z1 = np.asarray(normalize(np.ones((1, d))), dtype=np.float64)[0]
@@ -94,13 +101,14 @@ def inverse_std(normalize: Callable[[np.ndarray], np.ndarray], d: int = len(STAT
 
 def rmse_block(Y_hat: np.ndarray, Y: np.ndarray, mask: np.ndarray, inv_std: np.ndarray | None) -> dict:
     """RMSE of one forecaster as it goes into summary.json: physical and normalized, per channel, plus
-    overall normalized numbers for the pose (what credibility scores) and for all ten channels."""
+    overall normalized numbers for the pose (what credibility scores) and for all N + 6 channels."""
     phys = rmse_per_channel(Y_hat, Y, mask)
-    out: dict = {"physical": dict(zip(STATE_FIELDS, phys.tolist(), strict=True))}
+    fields = fields_of(Y)
+    out: dict = {"physical": dict(zip(fields, phys.tolist(), strict=True))}
     if inv_std is not None:
         norm = rmse_per_channel(Y_hat, Y, mask, scale=1.0 / np.asarray(inv_std))
-        out["normalized"] = dict(zip(STATE_FIELDS, norm.tolist(), strict=True))
-        out["normalized_pose"] = rmse_overall(norm, POSE)
+        out["normalized"] = dict(zip(fields, norm.tolist(), strict=True))
+        out["normalized_pose"] = rmse_overall(norm, layout.pose(len(fields) - layout.N_POSE))
         out["normalized_all"] = rmse_overall(norm)
     return out
 
@@ -137,11 +145,11 @@ def time_below(t: np.ndarray, C: np.ndarray, gamma: float, dt: float) -> float:
 # ---- files ------------------------------------------------------------------------------------------
 
 
-def csv_columns() -> list[str]:
+def csv_columns(n_motors: int = 4) -> list[str]:
     # Error_H: the window H-step error (empty with credibility.horizon 1); reverted: a probation undid an
     # evolution at this sample; ground: the ground gate held the sample out of scoring
     cols = ["t", "C", "Error", "S", "triggered", "evolved", "Error_H", "reverted", "ground"]
-    for name in STATE_FIELDS:
+    for name in layout.state_fields(n_motors):
         cols += [f"{name}_pred", f"{name}_true"]
     return cols
 
@@ -165,7 +173,7 @@ def write_csv(path: str | Path, t, C, error, seq, triggered, evolved, Y_hat, Y, 
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(csv_columns())
+        w.writerow(csv_columns(Y.shape[1] - layout.N_POSE))
         for k in range(len(t)):
             row = [repr(float(t[k])), _num(C[k]), _num(error[k]), _num(seq[k]),
                    int(bool(triggered[k])), int(bool(evolved[k])), _num(error_h[k]), int(reverted[k]),

@@ -39,8 +39,8 @@ class _Fixed(Forecaster):
 class Persistence(_Fixed):
     kind = "persistence"
 
-    def __init__(self, mcfg: ModelConfig | None = None):
-        super().__init__(mcfg, history=1)
+    def __init__(self, mcfg: ModelConfig | None = None, n_motors: int = 4):
+        super().__init__(mcfg, history=1, n_motors=n_motors)
 
     def _next(self, W):
         return W[:, -1].clone()
@@ -49,14 +49,14 @@ class Persistence(_Fixed):
 class ConstVel(_Fixed):
     kind = "constvel"
 
-    def __init__(self, mcfg: ModelConfig | None = None):
-        super().__init__(mcfg, history=2)
+    def __init__(self, mcfg: ModelConfig | None = None, n_motors: int = 4):
+        super().__init__(mcfg, history=2, n_motors=n_motors)
 
     def _next(self, W):
         cur, prev = W[:, -1], W[:, -2]
         d = cur - prev
         d[:, ft.YAW] = ft.wrap_angle(d[:, ft.YAW])
-        d[:, :4] = 0.0
+        d[:, : self.n_motors] = 0.0
         return cur + d
 
 
@@ -71,12 +71,12 @@ class _RNN(Forecaster):
     cell: type = nn.LSTM
     bidirectional = False
 
-    def __init__(self, mcfg: ModelConfig | None = None):
+    def __init__(self, mcfg: ModelConfig | None = None, n_motors: int = 4):
         mcfg = mcfg or ModelConfig()
-        super().__init__(mcfg, history=mcfg.rnn_window)
-        self.rnn = self.cell(10, mcfg.hidden, batch_first=True, bidirectional=self.bidirectional)
+        super().__init__(mcfg, history=mcfg.rnn_window, n_motors=n_motors)
+        self.rnn = self.cell(self.dim, mcfg.hidden, batch_first=True, bidirectional=self.bidirectional)
         self.drop = nn.Dropout(mcfg.dropout)
-        self.head = nn.Linear(mcfg.hidden * (2 if self.bidirectional else 1), 10)
+        self.head = nn.Linear(mcfg.hidden * (2 if self.bidirectional else 1), self.dim)
 
     def _core(self, F, u):
         _, h = self.rnn(F)
@@ -120,16 +120,16 @@ class DMDc(Forecaster):
     kind = "dmdc"
     ridge = 1e-6  # relative to the mean diagonal of the normal equations
 
-    def __init__(self, mcfg: ModelConfig | None = None):
+    def __init__(self, mcfg: ModelConfig | None = None, n_motors: int = 4):
         mcfg = mcfg or ModelConfig()
         embeds = list(zip(mcfg.taus, mcfg.lengths, strict=True))
         lags = [lag for t, n in embeds for lag in ft.embed_lags(t, n)]
-        super().__init__(mcfg, history=ft.history_for(mcfg.taus, mcfg.lengths), lags=lags)
+        super().__init__(mcfg, history=ft.history_for(mcfg.taus, mcfg.lengths), lags=lags, n_motors=n_motors)
         self.phi_rows = torch.tensor([self.row(lag) for t, n in embeds for lag in ft.embed_lags(t, n)])
-        d = 10 * len(self.phi_rows)
-        self.A = nn.Parameter(torch.zeros(10, d))
-        self.B = nn.Parameter(torch.zeros(10, 4))
-        self.c = nn.Parameter(torch.zeros(10))
+        d = self.dim * len(self.phi_rows)
+        self.A = nn.Parameter(torch.zeros(self.dim, d))
+        self.B = nn.Parameter(torch.zeros(self.dim, self.n_motors))
+        self.c = nn.Parameter(torch.zeros(self.dim))
 
     def reset_parameters(self) -> None:
         with torch.no_grad():
@@ -159,10 +159,10 @@ class DMDc(Forecaster):
                 g, r = P.T @ P, P.T @ Q
                 G, R = (g, r) if G is None else (G + g, R + r)
         lam = self.ridge * float(torch.diagonal(G).mean()) + 1e-12
-        theta = np.linalg.solve(G.numpy() + lam * np.eye(G.shape[0]), R.numpy())  # (d + 5, 10)
-        d = self.A.shape[1]
+        theta = np.linalg.solve(G.numpy() + lam * np.eye(G.shape[0]), R.numpy())  # (d + N + 1, D)
+        d, m = self.A.shape[1], self.n_motors
         with torch.no_grad():
             self.A.copy_(torch.from_numpy(theta[:d].T))
-            self.B.copy_(torch.from_numpy(theta[d : d + 4].T))
-            self.c.copy_(torch.from_numpy(theta[d + 4]))
+            self.B.copy_(torch.from_numpy(theta[d : d + m].T))
+            self.c.copy_(torch.from_numpy(theta[d + m]))
         return {"epochs_run": 0, "ridge": lam}

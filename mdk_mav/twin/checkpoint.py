@@ -3,9 +3,11 @@
 Layout (a plain dict, loadable with ``torch.load(weights_only=True)``, so a checkpoint cannot run code)::
 
     {"format": "mdk-mav-checkpoint", "format_version": 1, "mdk_mav_version": "0.1.0",
-     "kind": "mdk", "model_config": {...ModelConfig fields...},
+     "kind": "mdk", "model_config": {...ModelConfig fields...}, "n_motors": 6,
      "state_dict": {name: tensor}, "meta": {...json-like: metrics, val_error_level, rate_hz, data sha256s}}
 
+``n_motors`` is the frame the model is built for (its state has n_motors + 6 channels, mdk_mav.layout);
+a checkpoint without it is from before frames other than the quad and loads as 4 (the bundled model).
 Anything unreadable or inconsistent is a one-line ``CheckpointError`` naming the file and the problem.
 """
 
@@ -19,7 +21,7 @@ from pathlib import Path
 
 import torch
 
-from mdk_mav import __version__
+from mdk_mav import __version__, layout
 from mdk_mav.config import ModelConfig, from_dict
 from mdk_mav.errors import CheckpointError, ConfigError
 
@@ -47,12 +49,33 @@ def kinds() -> dict[str, type]:
     return out
 
 
-def build(mcfg: ModelConfig):
-    """A fresh (untrained) forecaster of ``mcfg.kind``."""
+def build(mcfg: ModelConfig, n_motors: int = 4):
+    """A fresh (untrained) forecaster of ``mcfg.kind`` for a frame of ``n_motors`` motors."""
     table = kinds()
     if mcfg.kind not in table:
         raise CheckpointError(f"unknown model kind {mcfg.kind!r} (known: {', '.join(sorted(table))})")
-    return table[mcfg.kind](mcfg)
+    return table[mcfg.kind](mcfg, n_motors=n_motors)
+
+
+def frame_mismatch(model, n_motors: int, model_name: str = "", data: str = "the log", channels=None,
+                   log: str = "LOG") -> str | None:
+    """The one-line refusal when ``model`` was built for another frame than the data's ``n_motors``
+    (None when they match): names the model, both motor counts, the channels and the fix."""
+    have = int(getattr(model, "n_motors", 4))
+    if have == int(n_motors):
+        return None
+    name = f"model {model_name}" if model_name else f"the {getattr(model, 'kind', 'twin')} model"
+    where = f" (state.motor_channels {list(channels)})" if channels is not None else ""
+    return (f"{name} is for {have} motors, {data} has {int(n_motors)}{where}: train a model for this frame "
+            f"with `mdk-mav train {log} -o model.pt`")
+
+
+def check_frame(model, n_motors: int, model_name: str = "", data: str = "the log", channels=None,
+                log: str = "LOG") -> None:
+    """Raise the ``frame_mismatch`` line as a CheckpointError (CLI: one line, exit 2)."""
+    msg = frame_mismatch(model, n_motors, model_name, data, channels, log)
+    if msg is not None:
+        raise CheckpointError(msg)
 
 
 def default_model_path() -> Path:
@@ -93,6 +116,7 @@ def save(f, path: str | Path, meta: dict | None = None) -> Path:
         "mdk_mav_version": __version__,
         "kind": f.kind,
         "model_config": dataclasses.asdict(f.mcfg),
+        "n_motors": int(f.n_motors),
         "state_dict": {k: v.detach().clone().contiguous() for k, v in f.state_dict().items()},
         "meta": _plain(m),
     }
@@ -139,7 +163,11 @@ def load(path: str | Path):
         raise CheckpointError(
             f"checkpoint {path}: kind {blob.get('kind')!r} does not match its config {mcfg.kind!r}"
         )
-    f = build(mcfg)
+    n_motors = blob.get("n_motors", 4)
+    if not isinstance(n_motors, int) or not layout.MIN_MOTORS <= n_motors <= layout.MAX_MOTORS:
+        raise CheckpointError(
+            f"checkpoint {path}: n_motors {n_motors!r} is not in {layout.MIN_MOTORS}..{layout.MAX_MOTORS}")
+    f = build(mcfg, n_motors)
     sd = blob.get("state_dict")
     if not isinstance(sd, dict):
         raise CheckpointError(f"checkpoint {path}: weights missing")

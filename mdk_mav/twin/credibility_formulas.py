@@ -9,34 +9,42 @@ from __future__ import annotations
 
 import numpy as np
 
+from mdk_mav import layout
 from mdk_mav.config import CredibilityConfig
 from mdk_mav.errors import ConfigError
 
+# The quad's channels (mdk_mav.layout); the functions below take the frame's n_motors.
 POSE_CHANNELS = (4, 5, 6, 7, 8, 9)
 ALL_CHANNELS = tuple(range(10))
 POSITION_CHANNELS = (4, 5, 6)
+
+
+def position_channels(n_motors: int = 4) -> tuple[int, ...]:
+    p = layout.position(n_motors)
+    return tuple(range(p.start, p.stop))
 HORIZON_CHANNELS = ("same", "position")
 SEQ_MODES = ("increment", "trend")
 
 
-def horizon_error_channels(channels: str, horizon_channels: str) -> tuple[int, ...] | None:
+def horizon_error_channels(channels: str, horizon_channels: str, n_motors: int = 4) -> tuple[int, ...] | None:
     """Positions, within the ``channels`` selection, of the channels the H-step Error is taken over
     (None = all of them). "position": x y z only - wind shows as a position drift over H steps, while
     the H-step attitude error of agile nominal flight is large and would hide it."""
     if horizon_channels == "same":
         return None
     if horizon_channels == "position":
-        sel = channel_indices(channels)
-        return tuple(sel.index(c) for c in POSITION_CHANNELS)
+        sel = channel_indices(channels, n_motors)
+        return tuple(sel.index(c) for c in position_channels(n_motors))
     raise ConfigError(f"config: credibility.horizon_channels: {horizon_channels!r} is not one of "
                       f"{', '.join(HORIZON_CHANNELS)}")
 
 
-def channel_indices(channels: str) -> tuple[int, ...]:
+def channel_indices(channels: str, n_motors: int = 4) -> tuple[int, ...]:
     if channels == "pose":
-        return POSE_CHANNELS
+        p = layout.pose(n_motors)
+        return tuple(range(p.start, p.stop))
     if channels == "all":
-        return ALL_CHANNELS
+        return tuple(range(layout.state_dim(n_motors)))
     raise ConfigError(f"config: credibility.channels: {channels!r} is not one of pose, all")
 
 
@@ -101,6 +109,8 @@ def combined_error(error: float, error_scale: float, error_h: float, horizon_sca
     return max(error / error_scale, error_h / horizon_scale)
 
 
-def horizon_state_channels(ccfg: CredibilityConfig) -> tuple[int, ...]:
+def horizon_state_channels(ccfg: CredibilityConfig, n_motors: int = 4) -> tuple[int, ...]:
     """State indices the H-step Error term is taken over (the evolution's rollback guard uses them)."""
-    return POSITION_CHANNELS if ccfg.horizon_channels == "position" else channel_indices(ccfg.channels)
+    if ccfg.horizon_channels == "position":
+        return position_channels(n_motors)
+    return channel_indices(ccfg.channels, n_motors)

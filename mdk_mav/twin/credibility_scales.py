@@ -12,11 +12,10 @@ from typing import Any
 
 import numpy as np
 
+from mdk_mav import layout
 from mdk_mav.config import CredibilityConfig
 from mdk_mav.errors import CheckpointError, ConfigError
 from mdk_mav.twin.credibility_formulas import (
-    POSE_CHANNELS,
-    POSITION_CHANNELS,
     channel_indices,
     horizon_error_channels,
 )
@@ -28,9 +27,10 @@ def inverse_std(model: Any) -> np.ndarray:
     The z-score is affine per channel, so normalize(1) - normalize(0) is 1/std; a third point checks that
     the model's normalization really is affine (otherwise differences would not be meaningful).
     """
-    z0 = np.asarray(model.normalize(np.zeros((1, 10))), dtype=float)[0]
-    z1 = np.asarray(model.normalize(np.ones((1, 10))), dtype=float)[0]
-    z3 = np.asarray(model.normalize(np.full((1, 10), 3.0)), dtype=float)[0]
+    d = layout.state_dim(getattr(model, "n_motors", 4))
+    z0 = np.asarray(model.normalize(np.zeros((1, d))), dtype=float)[0]
+    z1 = np.asarray(model.normalize(np.ones((1, d))), dtype=float)[0]
+    z3 = np.asarray(model.normalize(np.full((1, d), 3.0)), dtype=float)[0]
     inv = z1 - z0
     if not (np.all(np.isfinite(inv)) and np.allclose(z3 - z0, 3 * inv, rtol=1e-5, atol=1e-9)):
         raise CheckpointError(
@@ -81,7 +81,7 @@ def horizon_predictions(model: Any, X: np.ndarray, horizon: int, first: int = 0)
     horizon = int(horizon)
     if horizon < 1:
         raise ValueError(f"horizon must be >= 1, got {horizon}")
-    out = np.full((len(X), 10), np.nan)
+    out = np.full(X.shape, np.nan)
     targets = np.arange(max(int(model.history) - 1 + horizon, int(first)), len(X))
     for a in range(0, len(targets), _ROLLOUT_CHUNK):
         tg = targets[a : a + _ROLLOUT_CHUNK]
@@ -96,6 +96,8 @@ def horizon_error_level(model: Any, segments: Any, horizon: int) -> dict:
 
     ``segments``: arrays (n, 10) or objects with ``.X`` (state Segments).
     """
+    n_motors = getattr(model, "n_motors", 4)
+    pose, pos = layout.pose(n_motors), layout.position(n_motors)
     e_pose, e_all, e_pos = [], [], []
     for seg in segments:
         X = np.asarray(getattr(seg, "X", seg), dtype=float)
@@ -104,9 +106,9 @@ def horizon_error_level(model: Any, segments: Any, horizon: int) -> dict:
         if not ok.any():
             continue
         E = np.asarray(model.normalize(X[ok]), dtype=float) - np.asarray(model.normalize(Y[ok]), dtype=float)
-        e_pose.append(np.linalg.norm(E[:, list(POSE_CHANNELS)], axis=1))
+        e_pose.append(np.linalg.norm(E[:, list(range(pose.start, pose.stop))], axis=1))
         e_all.append(np.linalg.norm(E, axis=1))
-        e_pos.append(np.linalg.norm(E[:, list(POSITION_CHANNELS)], axis=1))
+        e_pos.append(np.linalg.norm(E[:, list(range(pos.start, pos.stop))], axis=1))
     if not e_all:
         raise ValueError(f"no segment is longer than history + horizon ({model.history} + {horizon} samples)")
 
@@ -162,7 +164,8 @@ def scales_from_model(model: Any, ccfg: CredibilityConfig) -> dict:
     meter), ``replace`` uses the H-step term alone (its scale is then the meter's ``error_scale``, and
     ``error_scale`` / ``error_k`` do not apply). S keeps the one-step scale either way.
     """
-    channels = channel_indices(ccfg.channels)
+    n_motors = getattr(model, "n_motors", 4)
+    channels = channel_indices(ccfg.channels, n_motors)
     inv = inverse_std(model)[list(channels)]
     horizon = int(ccfg.horizon)
     combined = horizon > 1 and ccfg.horizon_mode == "combined"
@@ -186,7 +189,7 @@ def scales_from_model(model: Any, ccfg: CredibilityConfig) -> dict:
         raise ConfigError("config: credibility.error_scale / seq_scale: must be positive")
     extra: dict = {}
     if horizon > 1 and ccfg.horizon_channels != "same":
-        extra["error_channels"] = horizon_error_channels(ccfg.channels, ccfg.horizon_channels)
+        extra["error_channels"] = horizon_error_channels(ccfg.channels, ccfg.horizon_channels, n_motors)
     if combined:
         try:
             extra["horizon_scale"] = _horizon_error_scale(model, ccfg)

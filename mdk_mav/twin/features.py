@@ -1,6 +1,7 @@
 """Pure feature transforms shared by every forecaster: delay-embedding lags, yaw wrapping, heading frame.
 
-State layout (mdk_mav.STATE_FIELDS): 0..3 motors, 4..6 x y z (NED, m), 7 roll, 8 pitch, 9 yaw (rad).
+State layout (mdk_mav.layout): N motors, then x y z (NED, m), roll, pitch, yaw (rad). The pose channels are
+indexed from the end, so every transform here works for any N without knowing it.
 
 The "relative" formulation rests on a symmetry of multirotor flight: the dynamics do not depend on
 where the vehicle is (translation in x y z) nor on which way it faces (rotation about the down axis).
@@ -19,7 +20,7 @@ import math
 import numpy as np
 import torch
 
-X, Y, Z, ROLL, PITCH, YAW = 4, 5, 6, 7, 8, 9
+X, Y, Z, ROLL, PITCH, YAW = -6, -5, -4, -3, -2, -1  # from the end: motors come first, N of them
 
 
 def history_for(taus: list[int], lengths: list[int]) -> int:
@@ -52,7 +53,7 @@ def from_heading(fwd: torch.Tensor, right: torch.Tensor, yaw: torch.Tensor) -> t
 
 
 def relative_window(W: torch.Tensor, heading: bool = True) -> torch.Tensor:
-    """Window W (B, T, 10) re-expressed relative to its last row (see module docstring)."""
+    """Window W (B, T, N + 6) re-expressed relative to its last row (see module docstring)."""
     cur = W[:, -1:, :]
     R = W.clone()
     R[..., X : Z + 1] = W[..., X : Z + 1] - cur[..., X : Z + 1]
@@ -63,7 +64,7 @@ def relative_window(W: torch.Tensor, heading: bool = True) -> torch.Tensor:
 
 
 def increment(x_cur: torch.Tensor, x_next: torch.Tensor, heading: bool = True) -> torch.Tensor:
-    """Step x_cur -> x_next (B, 10) as an increment in the frame of x_cur (yaw change wrapped)."""
+    """Step x_cur -> x_next (B, N + 6) as an increment in the frame of x_cur (yaw change wrapped)."""
     d = x_next - x_cur
     d[..., YAW] = wrap_angle(d[..., YAW])
     if heading:

@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
-from mdk_mav import __version__, log
+from mdk_mav import __version__, layout, log
 from mdk_mav.config import TrainConfig
 from mdk_mav.twin import features as ft
 
@@ -34,8 +34,11 @@ CHUNK = 4096  # windows per forward pass in predict/rollout/validation: bounds m
 
 
 # ------------------------------------------------------------------------------------------ data
-def as_arrays(segments) -> list[np.ndarray]:
-    """Segments, StateSeries, (n, 10) arrays or a list of either -> list of float64 (n, 10) arrays."""
+def as_arrays(segments, dim: int | None = None) -> list[np.ndarray]:
+    """Segments, StateSeries, (n, D) arrays or a list of either -> list of float64 (n, D) arrays.
+
+    D = N + 6 for a frame of N motors (mdk_mav.layout): ``dim`` when given, else any valid D, the same
+    for all."""
     if segments is None:
         return []
     if hasattr(segments, "segments"):  # a StateSeries
@@ -45,8 +48,11 @@ def as_arrays(segments) -> list[np.ndarray]:
     out = []
     for s in segments:
         X = np.asarray(getattr(s, "X", s), dtype=np.float64)
-        if X.ndim != 2 or X.shape[1] != 10:
-            raise ValueError(f"expected (n, 10) state arrays, got shape {X.shape}")
+        want = dim if dim is not None else (out[0].shape[1] if out else None)
+        ok_dim = X.ndim == 2 and (X.shape[1] == want if want is not None
+                                  else layout.MIN_MOTORS <= X.shape[1] - layout.N_POSE <= layout.MAX_MOTORS)
+        if not ok_dim:
+            raise ValueError(f"expected (n, {want or 'N + 6'}) state arrays, got shape {X.shape}")
         out.append(X)
     return out
 
@@ -121,8 +127,8 @@ def fit(model: Forecaster, train_segments, val_segments=None, tcfg: TrainConfig 
 
     tcfg = tcfg or TrainConfig()
     seed_everything(tcfg.seed, tcfg.threads)
-    train = as_arrays(train_segments)
-    val = as_arrays(val_segments)
+    train = as_arrays(train_segments, model.dim)
+    val = as_arrays(val_segments, model.dim)
     if not val:
         train, val = split_by_time(train, tcfg.val_fraction)
     train = [X for X in train if len(X) > model.history + 1]
@@ -171,9 +177,9 @@ def cache(model: Forecaster, segs: list[np.ndarray], steps: int = 1) -> tuple[di
     Xs = np.concatenate(segs)
     Xt = torch.from_numpy(Xs)
     n = len(Xs)
-    F = torch.zeros(n, len(model.lags), 10)
-    U = torch.zeros(n, 4)
-    Q = torch.zeros(n, 10)
+    F = torch.zeros(n, len(model.lags), model.dim)
+    U = torch.zeros(n, model.n_motors)
+    Q = torch.zeros(n, model.dim)
     ks, off = [], 0
     with torch.no_grad():
         for X in segs:
@@ -209,7 +215,7 @@ def _val_loss(model: Forecaster, vcache: dict, vks: torch.Tensor) -> float:
             k = vks[a : a + CHUNK]
             err = model._core(vcache["F"][k], vcache["u"][k]) - vcache["q"][k + 1]
             sq += torch.sum(err**2).item()
-    return sq / (len(vks) * 10)
+    return sq / (len(vks) * model.dim)
 
 
 def train_gradient(model: Forecaster, train: list[np.ndarray], val: list[np.ndarray], tcfg: TrainConfig,

@@ -1,6 +1,7 @@
 """The Forecaster base class: the one interface every twin model (MDK and the baselines) offers.
 
-A forecaster predicts the next 10-D state from a window of the last ``history`` samples. The base class
+A forecaster predicts the next state (N motors + 6 pose channels, mdk_mav.layout; the paper's 10-D state
+is the quad case) from a window of the last ``history`` samples. The base class
 owns everything that is not the network itself, so every model handles units, yaw and formulation the
 same way:
 
@@ -16,15 +17,15 @@ same way:
   only the network runs in float32 (absolute positions of hundreds of metres would lose cm in float32).
 * buffers (saved in the checkpoint): ``state_mean/state_std`` (the z-scores of ``normalize``, used by
   credibility; yaw is scaled by its circular spread, not by the std of the unwrapped angle),
-  ``in_mean/in_std`` (len(lags), 10) window z-scores, ``q_mean/q_std`` target z-scores.
+  ``in_mean/in_std`` (len(lags), D) window z-scores, ``q_mean/q_std`` target z-scores.
 * the public API in physical units: ``predict`` / ``predict_one`` / ``rollout`` / ``window_loss`` /
   ``window_objective`` / ``fit`` / ``evaluate`` / ``error_level`` / ``numpy_kernel``.
 
 Elsewhere: fitting and the training loop in ``fit.py``, metrics in ``metrics.py``, the numpy fast path
 in ``kernel.py``.
 
-A subclass implements ``_core(F, u) -> q`` (normalized window (B, T, 10) and normalized current motors
-(B, 4) -> normalized target (B, 10)) and may override ``_train_loss`` (MDK adds its L1/L2 terms),
+A subclass implements ``_core(F, u) -> q`` (normalized window (B, T, D) and normalized current motors
+(B, N) -> normalized target (B, D), D = N + 6) and may override ``_train_loss`` (MDK adds its L1/L2 terms),
 ``_fit_params`` (DMDc solves least squares), ``_rollout_batch`` (MDK rolls out in latent space) and
 ``_numpy_kernel`` (a kernel.Kernel for the numpy fast path; default None = torch path).
 Models are kept in eval mode outside ``fit`` so ``predict`` and ``window_loss`` are deterministic
@@ -39,7 +40,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from mdk_mav import POSE  # noqa: F401  (old import path)
+from mdk_mav import POSE, layout  # noqa: F401  (POSE: old import path)
 from mdk_mav.config import ModelConfig, TrainConfig
 from mdk_mav.twin import features as ft
 from mdk_mav.twin import fit as fitting
@@ -48,10 +49,10 @@ from mdk_mav.twin.fit import CHUNK, seed_everything, split_by_time  # noqa: F401
 from mdk_mav.twin.kernel import Kernel
 
 
-def check_states(X) -> np.ndarray:
+def check_states(X, dim: int = 10) -> np.ndarray:
     X = np.asarray(X, dtype=np.float64)
-    if X.ndim != 2 or X.shape[1] != 10:
-        raise ValueError(f"expected states of shape (n, 10), got {X.shape}")
+    if X.ndim != 2 or X.shape[1] != dim:
+        raise ValueError(f"expected states of shape (n, {dim}), got {X.shape}")
     return X
 
 
@@ -59,8 +60,12 @@ class Forecaster(nn.Module):
     kind = "base"
     multistep = False  # True: _train_loss uses the multi-step batch (U, Q) of train.rollout_steps
 
-    def __init__(self, mcfg: ModelConfig | None = None, history: int = 1, lags: list[int] | None = None):
+    def __init__(self, mcfg: ModelConfig | None = None, history: int = 1, lags: list[int] | None = None,
+                 n_motors: int = 4):
         super().__init__()
+        # The frame the model is built for: its state is n_motors motors + the six pose channels.
+        self.n_motors = layout.check_n_motors(n_motors)
+        self.dim = d = layout.state_dim(self.n_motors)
         self.mcfg = copy.deepcopy(mcfg) if mcfg is not None else ModelConfig()
         self.mcfg.kind = self.kind
         self.history = int(history)
@@ -71,12 +76,16 @@ class Forecaster(nn.Module):
         self.lags = lags
         self.input_rows = torch.tensor([self.history - 1 - lag for lag in lags])  # window rows -> F rows
         n_lags = len(lags)
-        self.register_buffer("state_mean", torch.zeros(10, dtype=torch.float64))
-        self.register_buffer("state_std", torch.ones(10, dtype=torch.float64))
-        self.register_buffer("in_mean", torch.zeros(n_lags, 10, dtype=torch.float64))
-        self.register_buffer("in_std", torch.ones(n_lags, 10, dtype=torch.float64))
-        self.register_buffer("q_mean", torch.zeros(10, dtype=torch.float64))
-        self.register_buffer("q_std", torch.ones(10, dtype=torch.float64))
+        self.register_buffer("state_mean", torch.zeros(d, dtype=torch.float64))
+        self.register_buffer("state_std", torch.ones(d, dtype=torch.float64))
+        self.register_buffer("in_mean", torch.zeros(n_lags, d, dtype=torch.float64))
+        self.register_buffer("in_std", torch.ones(n_lags, d, dtype=torch.float64))
+        self.register_buffer("q_mean", torch.zeros(d, dtype=torch.float64))
+        self.register_buffer("q_std", torch.ones(d, dtype=torch.float64))
+
+    def check_states(self, X) -> np.ndarray:
+        """X as float64 (n, D) for this model's frame, or a ValueError naming the shapes."""
+        return check_states(X, self.dim)
 
     # ------------------------------------------------------------------ formulation: frames and units
     @property
@@ -88,23 +97,24 @@ class Forecaster(nn.Module):
         return self.lags.index(lag)
 
     def _present(self, W: torch.Tensor) -> torch.Tensor:
-        """Physical windows (B, history, 10) -> the rows the network reads, in the formulation's frame."""
+        """Physical windows (B, history, D) -> the rows the network reads, in the formulation's frame."""
         W = W[:, self.input_rows]
         return ft.relative_window(W) if self.relative else W
 
     def _prep(self, W: torch.Tensor) -> torch.Tensor:
-        """Physical float64 windows (B, history, 10) -> normalized float32 input (B, len(lags), 10)."""
+        """Physical float64 windows (B, history, D) -> normalized float32 input (B, len(lags), D)."""
         return ((self._present(W) - self.in_mean) / self.in_std).float()
 
     def _u(self, x: torch.Tensor) -> torch.Tensor:
-        """Current motors (B, 10) physical -> normalized control input (B, 4)."""
-        return ((x[:, :4] - self.state_mean[:4]) / self.state_std[:4]).float()
+        """Current motors (B, D) physical -> normalized control input (B, N)."""
+        m = self.n_motors
+        return ((x[:, :m] - self.state_mean[:m]) / self.state_std[:m]).float()
 
     def _q_raw(self, x_cur: torch.Tensor, x_next: torch.Tensor) -> torch.Tensor:
         return ft.increment(x_cur, x_next) if self.relative else x_next.clone()
 
     def _target(self, x_cur: torch.Tensor, x_next: torch.Tensor) -> torch.Tensor:
-        """Normalized float32 target for the step x_cur -> x_next (both physical float64, (B, 10))."""
+        """Normalized float32 target for the step x_cur -> x_next (both physical float64, (B, D))."""
         return ((self._q_raw(x_cur, x_next) - self.q_mean) / self.q_std).float()
 
     def _decode_q(self, q: torch.Tensor, x_cur: torch.Tensor) -> torch.Tensor:
@@ -113,7 +123,7 @@ class Forecaster(nn.Module):
         return ft.apply_increment(x_cur, raw) if self.relative else raw
 
     def _windows(self, X: torch.Tensor, ends: np.ndarray) -> torch.Tensor:
-        """Windows of ``history`` rows ending at the given sample indices -> (len(ends), history, 10)."""
+        """Windows of ``history`` rows ending at the given sample indices -> (len(ends), history, D)."""
         idx = torch.as_tensor(ends)[:, None] + torch.arange(-self.history + 1, 1)[None, :]
         return X[idx]
 
@@ -122,7 +132,7 @@ class Forecaster(nn.Module):
         raise NotImplementedError
 
     def _predict_q(self, W: torch.Tensor) -> torch.Tensor:
-        """Physical windows (B, history, 10) float64 -> normalized next-step target (B, 10)."""
+        """Physical windows (B, history, D) float64 -> normalized next-step target (B, D)."""
         return self._core(self._prep(W), self._u(W[:, -1]))
 
     def _step(self, W: torch.Tensor) -> torch.Tensor:
@@ -162,9 +172,9 @@ class Forecaster(nn.Module):
 
     def predict(self, X: np.ndarray) -> np.ndarray:
         """Y[k] = one-step prediction of X[k] from X[:k]; rows k < history are NaN."""
-        X = check_states(X)
+        X = self.check_states(X)
         n, history = len(X), self.history
-        Y = np.full((n, 10), np.nan)
+        Y = np.full((n, self.dim), np.nan)
         if n <= history:
             return Y
         Xt = torch.from_numpy(X)
@@ -202,12 +212,12 @@ class Forecaster(nn.Module):
         return state
 
     def predict_one(self, window: np.ndarray) -> np.ndarray:
-        """Prediction of the next sample from the last ``history`` samples (history, 10) -> (10,).
+        """Prediction of the next sample from the last ``history`` samples (history, D) -> (D,).
 
         The daemon's per-sample path: the numpy kernel when the model has one, else torch.
         """
         W = np.asarray(window, dtype=np.float64)[-self.history :]
-        if W.shape != (self.history, 10):
+        if W.shape != (self.history, self.dim):
             raise ValueError(f"predict_one needs the last {self.history} samples, got shape {W.shape}")
         kernel = self.numpy_kernel()
         if kernel is not None:
@@ -227,12 +237,12 @@ class Forecaster(nn.Module):
         return starts
 
     def rollout(self, X: np.ndarray, starts, horizon: int) -> np.ndarray:
-        """(len(starts), horizon, 10): predictions of X[s+1 .. s+horizon] from X[..s], feeding back
-        predictions and the recorded motors X[s .. s+horizon-1, :4] as control input (the predicted motors
+        """(len(starts), horizon, D): predictions of X[s+1 .. s+horizon] from X[..s], feeding back
+        predictions and the recorded motors X[s .. s+horizon-1, :N] as control input (the predicted motors
         are reported but the window always carries the recorded ones)."""
-        X = check_states(X)
+        X = self.check_states(X)
         starts = self._check_starts(X, starts, horizon)
-        out = np.full((len(starts), horizon, 10), np.nan)
+        out = np.full((len(starts), horizon, self.dim), np.nan)
         Xt = torch.from_numpy(X)
         with torch.inference_mode():
             for a in range(0, len(starts), CHUNK):
@@ -248,12 +258,13 @@ class Forecaster(nn.Module):
             preds.append(y)
             if step + 1 < horizon:
                 nxt = y.clone()
-                nxt[:, :4] = Xt[torch.as_tensor(s + step + 1), :4]  # recorded motors = control input
+                m = self.n_motors
+                nxt[:, :m] = Xt[torch.as_tensor(s + step + 1), :m]  # recorded motors = control input
                 W = torch.cat([W[:, 1:], nxt[:, None]], dim=1)
         return torch.stack(preds, dim=1)
 
     def window_loss(self, X) -> torch.Tensor:
-        """Differentiable mean one-step MSE over a window X (n, 10), n > history.
+        """Differentiable mean one-step MSE over a window X (n, D), n > history.
 
         Units: the model's normalized target units (z-scored increments for "relative", z-scored states
         for "absolute"); both are the same error y - y_hat up to a fixed per-channel scale. For models
@@ -262,8 +273,9 @@ class Forecaster(nn.Module):
         Xt = torch.as_tensor(np.asarray(X, dtype=np.float64) if not isinstance(X, torch.Tensor) else X)
         Xt = Xt.double()
         n = Xt.shape[0]
-        if Xt.ndim != 2 or Xt.shape[1] != 10 or n <= self.history:
-            raise ValueError(f"window_loss needs X of shape (n > {self.history}, 10), got {tuple(Xt.shape)}")
+        if Xt.ndim != 2 or Xt.shape[1] != self.dim or n <= self.history:
+            raise ValueError(
+                f"window_loss needs X of shape (n > {self.history}, {self.dim}), got {tuple(Xt.shape)}")
         ends = np.arange(self.history - 1, n - 1)
         W = self._windows(Xt, ends)
         q = self._predict_q(W)
@@ -271,13 +283,13 @@ class Forecaster(nn.Module):
 
     def window_objective(self, X, steps: int | None = None):
         """A zero-argument callable: the model's own training loss (``_train_loss``: for MDK the paper's
-        reconstruction + linearity + multi-step prediction losses) on the samples of window X (n, 10).
+        reconstruction + linearity + multi-step prediction losses) on the samples of window X (n, D).
 
         The evolution's ``evolution.loss: train``. Inputs and targets are computed once here (they do not
         depend on the weights); ``steps`` = the multi-step length (default: the model's
         train.rollout_steps, fewer on a short window), 1 for models without a multi-step loss.
         """
-        X = check_states(X)
+        X = self.check_states(X)
         if not self.multistep:
             steps = 1
         elif steps is None:

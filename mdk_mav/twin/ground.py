@@ -23,8 +23,9 @@ import numpy as np
 
 from mdk_mav.config import CredibilityConfig
 
-MOTORS = slice(0, 4)
-Z = 6
+# From the end of the state, so every motor of any frame is checked: N motors, then x y z roll pitch yaw.
+MOTORS = slice(0, -6)
+Z = -4
 
 
 def is_idle(x: np.ndarray, idle: float) -> bool:
@@ -32,7 +33,7 @@ def is_idle(x: np.ndarray, idle: float) -> bool:
 
 
 def on_ground(x: np.ndarray, ground_z: float | None, idle: float, height_m: float) -> bool:
-    """Pure form of the gate for one state x (10,) and the NED z of the last idle sample (or None)."""
+    """Pure form of the gate for one state x (N + 6,) and the NED z of the last idle sample (or None)."""
     if is_idle(x, idle):
         return True
     return ground_z is not None and (ground_z - float(x[Z])) < height_m  # NED: height = ground_z - z

@@ -6,7 +6,8 @@ arithmetic in numpy float64 on copies of the weights is several times faster. A 
 same object until a parameter or buffer changes in place (an optimizer step, ``copy_``,
 ``load_state_dict``: the evolution fine-tune), then builds a new one. Dropout is ignored (eval mode).
 
-Interface (all arrays float64, physical = the state units of mdk_mav.STATE_FIELDS):
+Interface (all arrays float64, physical = the state units of mdk_mav.layout; D = N + 6 channels for N
+motors, the shapes below are the quad's):
 
 * ``Kernel``  (every kernel)
     ``inputs(W) -> (F, u)``     physical window (history, 10) -> normalized network input (len(lags), 10)
@@ -54,6 +55,8 @@ class Kernel:
 
     def __init__(self, model: Forecaster) -> None:
         self.history = int(model.history)
+        self.n_motors = m = int(model.n_motors)
+        self._pos = slice(m, m + 3)
         self.relative = bool(model.relative)
         self.rows = model.input_rows.numpy()
         self.in_mean, self.in_std = as_numpy(model.in_mean), as_numpy(model.in_std)
@@ -64,20 +67,22 @@ class Kernel:
         R = W[self.rows].copy()
         cur = W[-1]
         if self.relative:  # features.relative_window, written out for one window
-            R[:, 4:7] -= cur[4:7]
-            R[:, 9] = np.arctan2(np.sin(R[:, 9] - cur[9]), np.cos(R[:, 9] - cur[9]))
-            co, si = np.cos(cur[9]), np.sin(cur[9])
-            R[:, 4], R[:, 5] = co * R[:, 4] + si * R[:, 5], -si * R[:, 4] + co * R[:, 5]
+            p, x, y = self._pos, -6, -5  # pose channels from the end (features.X, features.Y), yaw last
+            R[:, p] -= cur[p]
+            R[:, -1] = np.arctan2(np.sin(R[:, -1] - cur[-1]), np.cos(R[:, -1] - cur[-1]))
+            co, si = np.cos(cur[-1]), np.sin(cur[-1])
+            R[:, x], R[:, y] = co * R[:, x] + si * R[:, y], -si * R[:, x] + co * R[:, y]
+        m = self.n_motors
         F = (R - self.in_mean) / self.in_std
-        u = (cur[:4] - self.state_mean[:4]) / self.state_std[:4]
+        u = (cur[:m] - self.state_mean[:m]) / self.state_std[:m]
         return F, u
 
     def outputs(self, q: np.ndarray, cur: np.ndarray) -> np.ndarray:
         raw = q * self.q_std + self.q_mean
         if not self.relative:
             return raw
-        co, si = np.cos(cur[:, 9]), np.sin(cur[:, 9])  # features.apply_increment
-        raw[:, 4], raw[:, 5] = co * raw[:, 4] - si * raw[:, 5], si * raw[:, 4] + co * raw[:, 5]
+        co, si = np.cos(cur[:, -1]), np.sin(cur[:, -1])  # features.apply_increment
+        raw[:, -6], raw[:, -5] = co * raw[:, -6] - si * raw[:, -5], si * raw[:, -6] + co * raw[:, -5]
         return cur + raw
 
     def core(self, F: np.ndarray, u: np.ndarray) -> np.ndarray:

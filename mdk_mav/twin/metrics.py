@@ -2,7 +2,7 @@
 comparison with persistence / constant velocity on common rows, and the verdict on that comparison.
 
 Units: ``Forecaster.normalize`` (the state z-scores fitted on training data; yaw scaled by its circular
-spread). "pose" = the 6 channels x y z roll pitch yaw, "all" = all 10.
+spread). "pose" = the 6 channels x y z roll pitch yaw, "all" = all N + 6 (10 for a quad).
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from mdk_mav import POSE
+from mdk_mav import layout
 from mdk_mav.twin.fit import as_arrays
 
 if TYPE_CHECKING:
@@ -34,14 +34,15 @@ def norm_stats(errors: np.ndarray) -> dict:
 
 
 def _rmse(E: np.ndarray) -> tuple[float, float]:
-    return float(np.sqrt(np.mean(E[:, POSE] ** 2))), float(np.sqrt(np.mean(E**2)))
+    pose = layout.pose(E.shape[1] - layout.N_POSE)
+    return float(np.sqrt(np.mean(E[:, pose] ** 2))), float(np.sqrt(np.mean(E**2)))
 
 
 def evaluate(model: Forecaster, segments, horizon: int | None = None) -> dict:
     """One-step RMSE (pose, all) over every predicted row, and with ``horizon`` the RMSE at the last step
     of a ``horizon``-step rollout started at every valid sample."""
     err, roll = [], []
-    for X in as_arrays(segments):
+    for X in as_arrays(segments, model.dim):
         if len(X) <= model.history:
             continue
         Y = model.predict(X)
@@ -63,18 +64,19 @@ def evaluate(model: Forecaster, segments, horizon: int | None = None) -> dict:
 
 def error_level(model: Forecaster, segments) -> dict:
     """One-step error level for credibility scaling: mean/p95/p99 over samples of ||y - y_hat|| and of
-    ||y(t) - y(t-1)|| (Euclidean, state z-score units), over the 6 pose channels and over all 10."""
+    ||y(t) - y(t-1)|| (Euclidean, state z-score units), over the 6 pose channels and over all N + 6."""
+    pose = layout.pose(model.n_motors)
     e_pose, e_all, d_pose, d_all = [], [], [], []
-    for X in as_arrays(segments):
+    for X in as_arrays(segments, model.dim):
         if len(X) <= model.history:
             continue
         Y = model.predict(X)
         ok = ~np.isnan(Y[:, 0])
         E = model.normalize(X[ok]) - model.normalize(Y[ok])
         D = np.diff(model.normalize(X), axis=0)[ok[1:]]
-        e_pose.append(np.linalg.norm(E[:, POSE], axis=1))
+        e_pose.append(np.linalg.norm(E[:, pose], axis=1))
         e_all.append(np.linalg.norm(E, axis=1))
-        d_pose.append(np.linalg.norm(D[:, POSE], axis=1))
+        d_pose.append(np.linalg.norm(D[:, pose], axis=1))
         d_all.append(np.linalg.norm(D, axis=1))
     cat = lambda xs: np.concatenate(xs) if xs else np.zeros(0)  # noqa: E731
     return {
@@ -90,7 +92,7 @@ def compare(models: dict[str, Forecaster], segments, horizon: int, ref: Forecast
     One-step rows: k >= max history; rollouts start at every s >= max history - 1 with s + horizon inside
     the segment and are scored at their last step (X[s + horizon]). Units: ``ref.normalize``.
     """
-    segs = as_arrays(segments)
+    segs = as_arrays(segments, ref.dim)
     first = max(m.history for m in models.values())  # the first row every model predicts
     out = {}
     for name, m in models.items():

@@ -11,6 +11,9 @@
         L2 = mean_i ||phi_i(E_i[k+1]) - (K_x,i z_i[k] + K_u,i u_k)||^2   linearity, per layer
         L3 = ||q[k+1] - psi(fuse_i(K_x,i z_i[k] + K_u,i u_k))||^2        one-step prediction
 
+Other frames: a model for N motors reads states of N + 6 channels (mdk_mav.layout), so "10" below is N + 6
+and "four motor commands" is N; the quad's sizes are the paper's.
+
 Choices where the paper is silent or ambiguous (each one is a line of code below):
 
 * What the encoder sees: the delay embedding of the full 10-D state *as the model's formulation presents
@@ -96,13 +99,13 @@ class Encoder(nn.Module):
 class KoopmanLayer(nn.Module):
     """One embedding layer: its delay embedding, encoder phi_i and linear operators K_x,i, K_u,i."""
 
-    def __init__(self, tau: int, n: int, cfg: MDKConfig, rows: list[int]):
+    def __init__(self, tau: int, n: int, cfg: MDKConfig, rows: list[int], n_motors: int = 4):
         super().__init__()
         self.tau, self.n = tau, n
         self.rows = rows  # where x_k, x_{k-tau}, .. sit in the network input (Forecaster.row)
-        self.encoder = Encoder(10 * n, cfg.hidden, cfg.latent, cfg.dropout)
+        self.encoder = Encoder((n_motors + 6) * n, cfg.hidden, cfg.latent, cfg.dropout)
         self.Kx = nn.Linear(cfg.latent, cfg.latent, bias=False)
-        self.Ku = nn.Linear(4, cfg.latent, bias=False)
+        self.Ku = nn.Linear(n_motors, cfg.latent, bias=False)
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
@@ -124,16 +127,17 @@ class MDK(Forecaster):
     kind = "mdk"
     multistep = True
 
-    def __init__(self, mcfg: ModelConfig | None = None):
+    def __init__(self, mcfg: ModelConfig | None = None, n_motors: int = 4):
         mcfg = mcfg or ModelConfig()
         cfg = self._config(mcfg)
         lags = [lag for t, n in zip(cfg.taus, cfg.lengths, strict=True) for lag in ft.embed_lags(t, n)]
-        super().__init__(mcfg, history=ft.history_for(cfg.taus, cfg.lengths), lags=lags)
+        super().__init__(mcfg, history=ft.history_for(cfg.taus, cfg.lengths), lags=lags, n_motors=n_motors)
         self.cfg = cfg
         self.mcfg.taus, self.mcfg.lengths = list(cfg.taus), list(cfg.lengths)
         pairs = zip(cfg.taus, cfg.lengths, strict=True)
         self.layers = nn.ModuleList(
-            KoopmanLayer(t, n, cfg, [self.row(lag) for lag in ft.embed_lags(t, n)]) for t, n in pairs
+            KoopmanLayer(t, n, cfg, [self.row(lag) for lag in ft.embed_lags(t, n)], self.n_motors)
+            for t, n in pairs
         )
         M = len(self.layers)
         if cfg.fusion == "softmax":
@@ -141,7 +145,7 @@ class MDK(Forecaster):
         elif cfg.fusion == "free":
             self.fusion_w = nn.Parameter(torch.full((M,), 1.0 / M))
         d_in = cfg.latent * (M if cfg.fusion == "concat" else 1)
-        self.decoder = nn.Sequential(nn.Linear(d_in, cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, 10))
+        self.decoder = nn.Sequential(nn.Linear(d_in, cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, self.dim))
 
     def _config(self, mcfg: ModelConfig) -> MDKConfig:
         return MDKConfig.from_model_config(mcfg)
@@ -226,11 +230,11 @@ class MDK(Forecaster):
         st = torch.as_tensor(s)
         preds = []
         for step in range(horizon):
-            m = Xt[st + step, :4]
-            u = ((m - self.state_mean[:4]) / self.state_std[:4]).float()
+            m = Xt[st + step, : self.n_motors]
+            u = self._u(Xt[st + step])
             zs = self.advance(zs, u)
             if self.relative:  # the current motors are known (recorded): anchor the motor increment there
-                x = torch.cat([m, x[:, 4:]], dim=1)
+                x = torch.cat([m, x[:, self.n_motors :]], dim=1)
             x = self._decode_q(self.decode(self.fuse(zs)), x)
             preds.append(x)
         return torch.stack(preds, dim=1)

@@ -32,7 +32,7 @@ import numpy as np
 from mdk_mav.twin.credibility_scales import horizon_predictions
 from mdk_mav.twin.rollout import StreamingRollout
 
-Pair = tuple  # (one-step (10,) or None, H-step (10,) or None)
+Pair = tuple  # (one-step (D,) or None, H-step (D,) or None), D = N + 6
 NONE: Pair = (None, None)
 
 
@@ -70,7 +70,7 @@ def predict_next(model: Any, window: np.ndarray) -> np.ndarray:
     """Prediction of the sample after ``window`` (the last ``model.history`` rows)."""
     fast = getattr(model, "predict_one", None)
     if fast is not None:
-        return np.asarray(fast(window), dtype=float).reshape(10)
+        return np.asarray(fast(window), dtype=float).reshape(np.shape(window)[-1])
     # predict(X)[k] uses only X[:k]: append a placeholder row and read the last prediction.
     X = np.vstack([window, window[-1:]])
     return np.asarray(model.predict(X), dtype=float)[-1]
@@ -183,7 +183,7 @@ class _Table:
 
 
 class BatchPredictions:
-    """Replay predictions over one segment X (n, 10), batched per model and block; see the module
+    """Replay predictions over one segment X (n, D), batched per model and block; see the module
     docstring. The caller sets ``k``, the index in X of the sample being stepped, before each step."""
 
     inline = True

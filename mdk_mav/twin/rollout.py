@@ -52,21 +52,23 @@ class StreamingRollout:
     def set_model(self, model: Any) -> None:
         self.model = model
         self.history = int(model.history)
+        self.n_motors = int(getattr(model, "n_motors", 4))
+        self.dim = self.n_motors + 6  # mdk_mav.layout.state_dim
         self.fast = latent_kernel(model) is not None
         self.reset()
 
     def reset(self) -> None:
         self._n = 0  # rollouts pushed since the reset (the in-flight ones are the last min(n, horizon))
         self._zs: list[np.ndarray] | None = None  # per layer (horizon, latent), ring slot = start mod horizon
-        self._x = np.zeros((self.horizon, 10))  # each rollout's current predicted state (physical)
+        self._x = np.zeros((self.horizon, self.dim))  # each rollout's current predicted state (physical)
         self._gen: list[np.ndarray] = []  # generic path: the last history + horizon - 1 windows' rows
 
     def push(self, window: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        """``window``: the last ``history`` samples (history, 10), newest last. Returns (prediction of the
+        """``window``: the last ``history`` samples (history, N + 6), newest last. Returns (prediction of the
         next sample, its horizon-step prediction started horizon - 1 samples ago or None while fewer are
         in flight)."""
         W = np.asarray(window, dtype=np.float64)
-        if W.shape != (self.history, 10):
+        if W.shape != (self.history, self.dim):
             raise ValueError(
                 f"StreamingRollout.push needs the last {self.history} samples, got shape {W.shape}"
             )
@@ -116,7 +118,7 @@ class StreamingRollout:
         zs = [Z[idx] for Z in self._zs]
         x = self._x[idx]
         if kernel.relative:  # this sample's recorded motors anchor the motor increment (MDK._rollout_batch)
-            x[:, :4] = W[-1, :4]
+            x[:, : self.n_motors] = W[-1, : self.n_motors]
         zs = kernel.advance(zs, u[None])
         x = kernel.outputs(kernel.decode(zs), x)
         for Z, z in zip(self._zs, zs, strict=True):
@@ -136,7 +138,7 @@ class StreamingRollout:
         else:
             self._gen = list(W)
         self._gen = self._gen[-self.need :]
-        y_1 = np.asarray(m.predict_one(W), dtype=float).reshape(10)
+        y_1 = np.asarray(m.predict_one(W), dtype=float).reshape(self.dim)
         if self.horizon == 1:
             return y_1, y_1
         if len(self._gen) < self.need:

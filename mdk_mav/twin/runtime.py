@@ -51,8 +51,8 @@ logger = log.get(__name__)
 @dataclass
 class StepResult:
     t: float
-    y_hat: np.ndarray | None  # (10,) prediction of this sample, made at the previous step
-    y_pred_next: np.ndarray | None  # (10,) prediction of the next sample
+    y_hat: np.ndarray | None  # (N + 6,) prediction of this sample, made at the previous step
+    y_pred_next: np.ndarray | None  # (N + 6,) prediction of the next sample
     C: float | None
     error: float | None  # raw window Error, normalized units
     seq: float | None  # scaled sequence consistency S
@@ -85,6 +85,9 @@ class Twin:
         ccfg, ecfg = cfg.credibility, cfg.evolution
         self.cfg = cfg
         self.history = int(model.history)
+        # The frame is fixed for the twin's life: an evolution or probation swaps weights, never the layout.
+        self.n_motors = int(getattr(model, "n_motors", 4))
+        self.dim = self.n_motors + 6  # mdk_mav.layout.state_dim
         self.window = int(ccfg.window)
         self.gamma = float(ecfg.gamma)
         self.horizon = int(ccfg.horizon)
@@ -102,8 +105,8 @@ class Twin:
         self.evolver = None
         if ecfg.enabled:
             self.evolver = Evolver(ecfg, self.counters, horizon=self.horizon,
-                                   horizon_channels=horizon_state_channels(ccfg))
-        self._rows = Rows(max(self.window + self.history, self.history + self.horizon))
+                                   horizon_channels=horizon_state_channels(ccfg, self.n_motors))
+        self._rows = Rows(max(self.window + self.history, self.history + self.horizon), self.dim)
         self._live = StreamPredictions(self.horizon)
         self._source: StreamPredictions | BatchPredictions = self._live
         self.reset()
@@ -137,7 +140,10 @@ class Twin:
         """One sample through the loop (module docstring); the live entry point, and replay's too."""
         before = tuple(self.counters.get(k, 0) for k in _EVENTS)
         evolved = self.evolver is not None and self.swap.accept(self.evolver.poll())
-        x = np.asarray(x, dtype=float).reshape(10)
+        x = np.asarray(x, dtype=float).reshape(-1)
+        if x.shape != (self.dim,):
+            raise ValueError(f"step: the model is for {self.n_motors} motors, a state of {self.dim} values; "
+                             f"got shape {x.shape}")
         if new_segment:
             self.reset()
         if not np.isfinite(x).all():
@@ -210,12 +216,12 @@ class Twin:
         (``BatchPredictions``); the segment starts fresh. Returns per-sample arrays of the step results."""
         t = np.asarray(t, dtype=float)
         X = np.asarray(X, dtype=float)
-        if X.ndim != 2 or X.shape[1] != 10 or len(t) != len(X):
-            raise ValueError(f"run_segment: need t (n,) and X (n, 10), got {t.shape} and {X.shape}")
+        if X.ndim != 2 or X.shape[1] != self.dim or len(t) != len(X):
+            raise ValueError(f"run_segment: need t (n,) and X (n, {self.dim}), got {t.shape} and {X.shape}")
         n = len(X)
         out = {
             "t": t.copy(),
-            "y_hat": np.full((n, 10), np.nan),
+            "y_hat": np.full((n, self.dim), np.nan),
             "C": np.full(n, np.nan),
             "error": np.full(n, np.nan),
             "seq": np.full(n, np.nan),
@@ -226,7 +232,7 @@ class Twin:
             "event": np.full(n, None, dtype=object),  # StepResult.event per sample
         }
         if self.horizon > 1:
-            out["y_hat_h"] = np.full((n, 10), np.nan)
+            out["y_hat_h"] = np.full((n, self.dim), np.nan)
         if self.combined:
             out["error_h"] = np.full(n, np.nan)
         if self.evolver is not None:

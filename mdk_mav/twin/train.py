@@ -14,7 +14,9 @@ import dataclasses
 import sys
 from pathlib import Path
 
-from mdk_mav import __version__, log
+import numpy as np
+
+from mdk_mav import __version__, layout, log
 from mdk_mav.config import Config
 from mdk_mav.errors import InputError
 from mdk_mav.twin import checkpoint
@@ -28,9 +30,31 @@ logger = log.get(__name__)
 ROLLOUT_S = 0.5
 
 
-def build(cfg: Config, kind: str | None = None) -> Forecaster:
+def build(cfg: Config, kind: str | None = None, n_motors: int = 4) -> Forecaster:
+    """A fresh model of ``kind`` (default model.kind) for a frame of ``n_motors`` motors."""
     mcfg = dataclasses.replace(cfg.model, kind=kind or cfg.model.kind)
-    return checkpoint.build(mcfg)
+    return checkpoint.build(mcfg, n_motors)
+
+
+def data_motors(segments) -> int | None:
+    """Motors of the frame the segments come from (mdk_mav.layout: N motors + 6 pose channels), None for
+    no data; an InputError when they mix frames (one model is built for one frame)."""
+    dims = {int(X.shape[1]) for X in as_arrays_any(segments)}
+    if len(dims) > 1:
+        have = ", ".join(str(d - layout.N_POSE) for d in sorted(dims))
+        raise InputError(f"training data mixes frames ({have} motors): train one model per frame")
+    return dims.pop() - layout.N_POSE if dims else None
+
+
+def as_arrays_any(segments) -> list:
+    """Segment arrays of any width (as_arrays checks one frame)."""
+    if segments is None:
+        return []
+    if hasattr(segments, "segments"):
+        segments = segments.segments
+    if isinstance(segments, np.ndarray):
+        segments = [segments]
+    return [np.asarray(getattr(s, "X", s)) for s in segments]
 
 
 def baselines_like(model: Forecaster, train_segments) -> dict[str, Forecaster]:
@@ -39,17 +63,22 @@ def baselines_like(model: Forecaster, train_segments) -> dict[str, Forecaster]:
 
     out = {}
     for cls in (Persistence, ConstVel):
-        b = cls(dataclasses.replace(model.mcfg, kind=cls.kind))
-        b.fit_normalization(as_arrays(train_segments))
+        b = cls(dataclasses.replace(model.mcfg, kind=cls.kind), n_motors=model.n_motors)
+        b.fit_normalization(as_arrays(train_segments, model.dim))
         b.eval()
         out[cls.kind] = b
     return out
 
 
 def train_segments(model: Forecaster, train, val, cfg: Config, rate_hz: float, progress: bool = True) -> dict:
-    """Fit ``model`` on segments; returns the report (metrics + baseline comparison), also put in meta."""
-    tr = as_arrays(train)
-    va = as_arrays(val)
+    """Fit ``model`` on segments; returns the report (metrics + baseline comparison), also put in meta.
+    A model built for another frame than the data's refuses it (one line naming the fix)."""
+    for part in (train, val):
+        n = data_motors(part)
+        if n is not None:
+            checkpoint.check_frame(model, n, data="the training data")
+    tr = as_arrays(train, model.dim)
+    va = as_arrays(val, model.dim)
     if not va:
         tr, va = split_by_time(tr, cfg.train.val_fraction)
     long_enough = [X for X in tr if len(X) > model.history + 1]
@@ -68,6 +97,7 @@ def train_segments(model: Forecaster, train, val, cfg: Config, rate_hz: float, p
     table = compare({model.kind: model, **baselines_like(model, tr)}, eval_on, horizon, ref=model)
     report = {
         "kind": model.kind,
+        "n_motors": model.n_motors,
         "formulation": model.mcfg.formulation,
         "rate_hz": rate_hz,
         "rollout_s": ROLLOUT_S,
@@ -84,6 +114,7 @@ def train_segments(model: Forecaster, train, val, cfg: Config, rate_hz: float, p
     model.meta["vs_baselines"] = verdict
     model.meta["metrics"]["beats_baselines"] = verdict["ok"]
     model.meta["rate_hz"] = float(rate_hz)
+    model.meta["n_motors"] = int(model.n_motors)  # also the checkpoint's "n_motors" key (what load reads)
     return report
 
 
@@ -114,12 +145,11 @@ def train_files(paths: list[str], cfg: Config, kind: str | None = None, val_path
     rate = first.rate_hz
     series = [first] + _assemble(paths[1:], cfg, rate, progress)
     vseries = _assemble(val_paths or [], cfg, rate, progress)
+    train_segs = [s for x in series for s in x.segments]
+    n_motors = data_motors(train_segs + [s for x in vseries for s in x.segments])
     seed_everything(cfg.train.seed, cfg.train.threads)
-    model = build(cfg, kind)
-    report = train_segments(
-        model, [s for x in series for s in x.segments], [s for x in vseries for s in x.segments], cfg, rate,
-        progress,
-    )
+    model = build(cfg, kind, n_motors or 4)
+    report = train_segments(model, train_segs, [s for x in vseries for s in x.segments], cfg, rate, progress)
     model.meta["data"] = {
         "train": [{"file": Path(p).name, "sha256": checkpoint.sha256_file(p)} for p in paths],
         "val": [{"file": Path(p).name, "sha256": checkpoint.sha256_file(p)} for p in (val_paths or [])],
@@ -136,7 +166,8 @@ def format_report(report: dict) -> str:
     nan = float("nan")
     t, v = report.get("train") or {}, report.get("val") or {}
     lines.append(
-        f"{report['kind']} ({report['formulation']}) at {report['rate_hz']:g} Hz, "
+        f"{report['kind']} ({report['formulation']}, {report.get('n_motors', 4)} motors) at "
+        f"{report['rate_hz']:g} Hz, "
         f"{report.get('epochs_run')} epochs, {report.get('fit_seconds', 0):.1f} s"
     )
     lines.append(

@@ -1,0 +1,53 @@
+"""The state layout for a frame with N motors: N motor channels first, then x y z roll pitch yaw.
+
+The paper's 10-D state is the quad case (N = 4). Everything that indexes a state asks this module for its
+slices instead of writing 4 or 10, so a hexa (12-D) or octa (14-D) state flows through the same
+code. Pose channels sit at the end, so they are also the last six columns whatever N is.
+"""
+
+from __future__ import annotations
+
+MIN_MOTORS, MAX_MOTORS = 4, 8
+POSE_FIELDS = ("x", "y", "z", "roll", "pitch", "yaw")
+N_POSE = len(POSE_FIELDS)
+
+
+def check_n_motors(n_motors) -> int:
+    n = int(n_motors)
+    if n != n_motors or not MIN_MOTORS <= n <= MAX_MOTORS:
+        raise ValueError(f"n_motors must be an integer in {MIN_MOTORS}..{MAX_MOTORS}, got {n_motors!r}")
+    return n
+
+
+def state_dim(n_motors: int = 4) -> int:
+    return int(n_motors) + N_POSE
+
+
+def n_motors_of(dim: int) -> int:
+    """Motors of a state of ``dim`` channels (the inverse of ``state_dim``)."""
+    return check_n_motors(int(dim) - N_POSE)
+
+
+def state_fields(n_motors: int = 4) -> tuple[str, ...]:
+    return tuple(f"m{i}" for i in range(1, int(n_motors) + 1)) + POSE_FIELDS
+
+
+def motors(n_motors: int = 4) -> slice:
+    return slice(0, int(n_motors))
+
+
+def pose(n_motors: int = 4) -> slice:
+    return slice(int(n_motors), int(n_motors) + N_POSE)
+
+
+def position(n_motors: int = 4) -> slice:
+    return slice(int(n_motors), int(n_motors) + 3)
+
+
+def attitude(n_motors: int = 4) -> slice:
+    return slice(int(n_motors) + 3, int(n_motors) + N_POSE)
+
+
+def index(name: str, n_motors: int = 4) -> int:
+    """Column of a field ("x", "yaw", "m6", ...) in an N-motor state."""
+    return state_fields(n_motors).index(name)
