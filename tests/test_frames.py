@@ -12,6 +12,7 @@ import csv
 import json
 import math
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -353,3 +354,34 @@ def test_evolution_copy_keeps_the_frame():
     f = fitted("mdk", 6)
     g = copy.deepcopy(f)
     assert g.n_motors == 6 and g.layers[0].Ku.weight.shape[1] == 6 and g.decoder[-1].out_features == 12
+
+
+def test_daemon_with_a_quad_model_exits_2_on_a_hexa_link(tmp_path):
+    """The real daemon against a fake hexa vehicle over UDP: at the first sample after link-up it logs
+    one frame_mismatch error and exits 2 with the one line (no step is retried or counted)."""
+    from test_daemon import daemon, vehicle, write_cfg
+
+    tlog = frame_tlog(tmp_path / "hexa.tlog", 6, duration_s=12.0)
+    port = mavgen.free_udp_port()
+    cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state", state={"motor_channels": [1, 2, 3, 4, 5, 6]})
+    d = daemon(cfg, f"udpin:127.0.0.1:{port}")
+    v = None
+    try:
+        d.wait_event("link_connecting", timeout=30)
+        v = vehicle(tlog, f"udpout:127.0.0.1:{port}", "--speed", 2, "--start-delay", 0.3)
+        d.wait_event("link_up", timeout=15)
+        rc = d.p.wait(timeout=30)
+    finally:
+        d.kill()
+        if v is not None:
+            v.kill()
+    time.sleep(0.3)  # the pump threads drain
+    assert rc == 2, d.err[-10:]
+    events = d.events()
+    assert [e for e in events if e.get("event") == "twin_step_failed"] == []
+    mismatch = [e for e in events if e.get("event") == "frame_mismatch"]
+    assert len(mismatch) == 1 and mismatch[0]["level"] == "error"
+    line = ("mdk-mav: error: the mdk model is for 4 motors, the link has 6 (state.motor_channels "
+            "[1, 2, 3, 4, 5, 6]): train a model for this frame with `mdk-mav train LOG -o model.pt`")
+    assert d.err[-1] == line
+    assert mismatch[0]["error"] == line.removeprefix("mdk-mav: error: ")

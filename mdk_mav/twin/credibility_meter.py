@@ -50,7 +50,7 @@ class RollingMean:
 class CredibilityMeter:
     """Rolling-window credibility, O(1) per update (ring buffers + running sums).
 
-    ``update(y, y_hat)`` takes one sample and the prediction that was made for it, both (10,) in physical
+    ``update(y, y_hat)`` takes one sample and the prediction that was made for it, both (N + 6,) in physical
     units (or already channel-selected and normalized when ``channels=None, inv_std=None``). It returns
     ``(C, Error, S)`` - Error raw in normalized units, S scaled - or ``None`` while the window holds fewer
     than 2 samples (S needs one increment). Before the window is full the averages run over the samples

@@ -68,11 +68,11 @@ def error_levels(meta: dict, channels: str) -> tuple[float, float]:
 
 HORIZON_META_KEY = "val_horizon_error_level"
 DEFAULT_LEVEL_HORIZONS = (15,)  # H-step levels Forecaster.fit stores (the default credibility.horizon)
-_ROLLOUT_CHUNK = 2048  # rollout targets per call: bounds the (chunk, H, 10) array of a long flight
+_ROLLOUT_CHUNK = 2048  # rollout targets per call: bounds the (chunk, H, D) array of a long flight
 
 
 def horizon_predictions(model: Any, X: np.ndarray, horizon: int, first: int = 0) -> np.ndarray:
-    """(n, 10): row k = the H-step prediction of X[k] made at k-H, i.e. ``model.rollout`` from start k-H
+    """(n, D): row k = the H-step prediction of X[k] made at k-H, i.e. ``model.rollout`` from start k-H
     (history X[..k-H]) fed with the recorded motors X[k-H .. k-1]; nothing at or after k is used.
 
     Rows before ``first`` and rows k < history - 1 + H (no full history at k-H) are NaN.
@@ -94,7 +94,7 @@ def horizon_error_level(model: Any, segments: Any, horizon: int) -> dict:
     ||normalize(y) - normalize(y_hat_H)|| (Euclidean, state z-scores) on the pose and on all channels,
     y_hat_H from ``horizon_predictions`` - the counterpart of meta["val_error_level"] for credibility.horizon.
 
-    ``segments``: arrays (n, 10) or objects with ``.X`` (state Segments).
+    ``segments``: arrays (n, D) or objects with ``.X`` (state Segments).
     """
     n_motors = getattr(model, "n_motors", 4)
     pose, pos = layout.pose(n_motors), layout.position(n_motors)

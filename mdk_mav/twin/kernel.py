@@ -10,18 +10,18 @@ Interface (all arrays float64, physical = the state units of mdk_mav.layout; D =
 motors, the shapes below are the quad's):
 
 * ``Kernel``  (every kernel)
-    ``inputs(W) -> (F, u)``     physical window (history, 10) -> normalized network input (len(lags), 10)
+    ``inputs(W) -> (F, u)``     physical window (history, D) -> normalized network input (len(lags), D)
                                 and normalized current motors (4,) - the numpy twin of Forecaster._prep/_u
-    ``outputs(q, cur) -> x``    normalized targets (B, 10) + physical current states (B, 10) -> physical
-                                next states (B, 10) - the twin of Forecaster._decode_q
-    ``core(F, u) -> q``         the network: one sample's input -> its normalized target (10,)
-    ``predict_one(W) -> x``     the three above: the next physical state (10,)
+    ``outputs(q, cur) -> x``    normalized targets (B, D) + physical current states (B, D) -> physical
+                                next states (B, D) - the twin of Forecaster._decode_q
+    ``core(F, u) -> q``         the network: one sample's input -> its normalized target (D,)
+    ``predict_one(W) -> x``     the three above: the next physical state (D,)
     ``latent``                  False
 * ``LatentKernel`` (MDK, Koopman AE; ``latent`` True): the pieces ``StreamingRollout`` advances separately
-    ``encode(F) -> [z_i]``      F (len(lags), 10) -> per layer (latent,); a batch (B, len(lags), 10)
+    ``encode(F) -> [z_i]``      F (len(lags), D) -> per layer (latent,); a batch (B, len(lags), D)
                                 -> per layer (B, latent)
     ``advance(zs, u) -> [z_i]`` one Koopman step z_i K_x,i^T + u K_u,i^T of B latents, u (B, 4) or (1, 4)
-    ``decode(zs) -> q``         fusion + decoder -> normalized targets (B, 10)
+    ``decode(zs) -> q``         fusion + decoder -> normalized targets (B, D)
 """
 
 from __future__ import annotations
