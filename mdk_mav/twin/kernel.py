@@ -6,12 +6,12 @@ arithmetic in numpy float64 on copies of the weights is several times faster. A 
 same object until a parameter or buffer changes in place (an optimizer step, ``copy_``,
 ``load_state_dict``: the evolution fine-tune), then builds a new one. Dropout is ignored (eval mode).
 
-Interface (all arrays float64, physical = the state units of mdk_mav.layout; D = N + 6 channels for N
-motors, the shapes below are the quad's):
+Interface (all arrays float64, physical = the state units of mdk_mav.layout; D = N + 6 channels for a
+frame of N motors, 10 for the quad):
 
 * ``Kernel``  (every kernel)
     ``inputs(W) -> (F, u)``     physical window (history, D) -> normalized network input (len(lags), D)
-                                and normalized current motors (4,) - the numpy twin of Forecaster._prep/_u
+                                and normalized current motors (N,) - the numpy twin of Forecaster._prep/_u
     ``outputs(q, cur) -> x``    normalized targets (B, D) + physical current states (B, D) -> physical
                                 next states (B, D) - the twin of Forecaster._decode_q
     ``core(F, u) -> q``         the network: one sample's input -> its normalized target (D,)
@@ -20,7 +20,7 @@ motors, the shapes below are the quad's):
 * ``LatentKernel`` (MDK, Koopman AE; ``latent`` True): the pieces ``StreamingRollout`` advances separately
     ``encode(F) -> [z_i]``      F (len(lags), D) -> per layer (latent,); a batch (B, len(lags), D)
                                 -> per layer (B, latent)
-    ``advance(zs, u) -> [z_i]`` one Koopman step z_i K_x,i^T + u K_u,i^T of B latents, u (B, 4) or (1, 4)
+    ``advance(zs, u) -> [z_i]`` one Koopman step z_i K_x,i^T + u K_u,i^T of B latents, u (B, N) or (1, N)
     ``decode(zs) -> q``         fusion + decoder -> normalized targets (B, D)
 """
 
