@@ -61,8 +61,8 @@ MODEL_SOURCES = ("twin/forecaster.py", "twin/model.py", "twin/baselines.py", "tw
                  "twin/checkpoint.py", "twin/fit.py", "twin/kernel.py", "twin/metrics.py")
 TWIN_SOURCES = ("twin/runtime.py", "twin/predictions.py", "twin/swap.py", "twin/credibility.py",
                 "twin/credibility_formulas.py", "twin/credibility_meter.py", "twin/credibility_scales.py",
-                "twin/evolution.py", "twin/ground.py", "twin/rollout.py", "sinks/report.py",
-                "offline/runner.py")
+                "twin/evolution.py", "twin/finetune.py", "twin/ground.py", "twin/rollout.py",
+                "sinks/report.py", "offline/runner.py")
 
 
 # ------------------------------------------------------------------------------------------ pure helpers
