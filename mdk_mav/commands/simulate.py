@@ -1,4 +1,4 @@
-"""`mdk-mav simulate`: fly a simulated quadrotor (rotorpy) and write a MAVLink 2 tlog plus a JSON sidecar."""
+"""`mdk-mav simulate`: fly a simulated multirotor (rotorpy) and write a MAVLink 2 tlog plus a JSON sidecar."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ HELP = "simulate a flight (nominal or with a fault) with rotorpy and write a tlo
 
 SCENARIOS = ("nominal", "motor-degradation", "battery-sag", "wind")  # mirrors mdk_mav.sim.faults
 TRAJECTORIES = ("mixed", "hover", "lissajous", "minsnap", "circle")
+FRAMES = ("quad", "hexa", "octa")  # mirrors mdk_mav.sim.airframes
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -23,12 +24,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-o", "--output", required=True, help="output .tlog; the sidecar goes next to it as .json")
     p.add_argument("--trajectory", default="mixed",
                    help=f"trajectory pieces: {', '.join(TRAJECTORIES)} (default mixed = all of them)")
+    p.add_argument("--frame", default="quad",
+                   help=f"airframe: {', '.join(FRAMES)} (ArduPilot QUAD/X, HEXA/X, OCTA/X; default quad)")
     p.add_argument("--physics-hz", type=float, default=100.0, help="physics and control rate (default 100)")
     p.add_argument("--fault-onset", type=float, default=None,
                    help="fault start, seconds since the log start (default: drawn from the seed, after 60 s)")
     p.add_argument("--fault-magnitude", type=float, default=None,
                    help="motor: thrust fraction lost; battery: reachable speed fraction lost; wind: mean m/s")
-    p.add_argument("--fault-rotor", type=int, default=None, help="motor-degradation: ArduPilot motor 1..4")
+    p.add_argument("--fault-rotor", type=int, default=None,
+                   help="motor-degradation: ArduPilot motor 1..N of the frame")
     p.add_argument("--fault-profile", default=None, help="abrupt | gradual (default drawn from the seed)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -45,7 +49,7 @@ def run(args: argparse.Namespace, cfg) -> int:
     req = SimRequest(scenario=args.scenario, duration=args.duration, seed=args.seed, output=Path(args.output),
                      trajectory=args.trajectory, physics_hz=args.physics_hz, fault_onset=args.fault_onset,
                      fault_magnitude=args.fault_magnitude, fault_rotor=args.fault_rotor,
-                     fault_profile=args.fault_profile,
+                     fault_profile=args.fault_profile, frame=args.frame,
                      progress=not args.no_progress and sys.stderr.isatty())
     side = simulate(req)
     # Record how the file was made, so it can be regenerated.
@@ -53,6 +57,8 @@ def run(args: argparse.Namespace, cfg) -> int:
 
     argv = ["mdk-mav", "simulate", "--scenario", args.scenario, "--duration", f"{args.duration:g}",
             "--seed", str(args.seed), "--trajectory", args.trajectory, "-o", args.output]
+    if args.frame != "quad":  # quad commands read as they did before frames existed
+        argv += ["--frame", args.frame]
     if args.physics_hz != 100.0:
         argv += ["--physics-hz", f"{args.physics_hz:g}"]
     for flag, val in (("--fault-onset", args.fault_onset), ("--fault-magnitude", args.fault_magnitude),

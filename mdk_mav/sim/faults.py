@@ -29,13 +29,14 @@ def ramp01(t: float, onset: float, ramp_s: float) -> float:
 
 @dataclass
 class MotorFault:
-    rotor: int  # rotorpy rotor index 0..3
+    rotor: int  # rotorpy rotor index 0..n_rotors-1
     magnitude: float  # thrust lost at full severity, 0..1
     onset: float  # sim seconds
     ramp_s: float  # 0 = abrupt
+    n_rotors: int = 4
 
     def thrust_scale(self, t: float) -> np.ndarray:
-        s = np.ones(4)
+        s = np.ones(self.n_rotors)
         s[self.rotor] = 1.0 - self.magnitude * ramp01(t, self.onset, self.ramp_s)
         return s
 

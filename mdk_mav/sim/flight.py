@@ -1,6 +1,6 @@
 """The physics loop: rotorpy's Multirotor stepped by hand under its SE3 controller, faults injected per step.
 
-Control chain per step (all in rotorpy's ENU world / FLU body, rotor order r1..r4):
+Control chain per step (all in rotorpy's ENU world / FLU body, rotor order r1..rN of the airframe):
 
     SE3Control -> omega_cmd -> u = clip(omega_cmd / omega_max_believed, spin_armed, 1)   (the ESC output; PWM)
                -> omega_motor = u * omega_max_true * sqrt(thrust_scale)  -> Multirotor.step
@@ -19,6 +19,7 @@ import numpy as np
 
 from mdk_mav import log
 from mdk_mav.errors import SimDiverged
+from mdk_mav.sim.airframes import QUAD, Airframe, rotorpy_params
 from mdk_mav.sim.faults import Battery, BatterySag, MotorFault, WindGust, terminal_voltage
 from mdk_mav.sim.trajectory import FlightPlan
 
@@ -30,14 +31,10 @@ INTEGRATOR = {"method": "RK45", "rtol": 1e-3, "atol": 1e-3}
 OMEGA_MAX_NOMINAL = 1000.0  # rad/s: hover sits near mid-throttle (~0.47), like a typical ArduPilot quad
 
 
-def vehicle_params(motor_noise_std: float = 2.0) -> dict:
-    """rotorpy's AscTec Hummingbird, with the top rotor speed lowered so hover needs ~47 % of it."""
-    from rotorpy.vehicles.hummingbird_params import quad_params
-
-    p = dict(quad_params)
-    p["rotor_speed_max"] = OMEGA_MAX_NOMINAL
-    p["motor_noise_std"] = motor_noise_std
-    return p
+def vehicle_params(motor_noise_std: float = 2.0, frame: Airframe = QUAD) -> dict:
+    """rotorpy's AscTec Hummingbird (or its hexa / octa relative), with the top rotor speed lowered so hover
+    needs ~47 % of it."""
+    return rotorpy_params(frame, OMEGA_MAX_NOMINAL, motor_noise_std)
 
 
 @dataclass
@@ -49,8 +46,8 @@ class FlightRecord:
     vel: np.ndarray  # (n, 3) ENU m/s
     quat: np.ndarray  # (n, 4) [i j k w], body FLU -> world ENU
     rates: np.ndarray  # (n, 3) FLU rad/s
-    rotor: np.ndarray  # (n, 4) actual rotor speeds rad/s (rotorpy order)
-    u: np.ndarray  # (n, 4) motor output fraction 0..1 (rotorpy order)
+    rotor: np.ndarray  # (n, N) actual rotor speeds rad/s (rotorpy order)
+    u: np.ndarray  # (n, N) motor output fraction 0..1 (rotorpy order)
     armed: np.ndarray  # (n,) bool
     wind: np.ndarray  # (n, 3) ENU m/s
     ref: np.ndarray  # (n, 3) reference position ENU
@@ -70,34 +67,36 @@ class Disturbances:
 
 
 def fly(plan: FlightPlan, dist: Disturbances, *, seed: int, physics_hz: float = PHYSICS_HZ,
-        battery: Battery | None = None, motor_noise_std: float = 2.0, progress: bool = False) -> FlightRecord:
-    from rotorpy.controllers.quadrotor_control import SE3Control
-    from rotorpy.vehicles.multirotor import Multirotor
+        battery: Battery | None = None, motor_noise_std: float = 2.0, progress: bool = False,
+        frame: Airframe = QUAD) -> FlightRecord:
+    from mdk_mav.sim import nrotor
 
     # rotorpy draws motor noise and Dryden turbulence from numpy's global generator: seed it for the
     # flight and hand the caller's generator state back afterwards, so a flight leaves no trace on it.
     saved = np.random.get_state()
     np.random.seed(seed % (2**32))
     try:
-        return _fly(plan, dist, SE3Control, Multirotor, physics_hz=physics_hz, battery=battery,
-                    motor_noise_std=motor_noise_std, progress=progress)
+        return _fly(plan, dist, nrotor, physics_hz=physics_hz, battery=battery,
+                    motor_noise_std=motor_noise_std, progress=progress, frame=frame)
     finally:
         np.random.set_state(saved)
 
 
-def _fly(plan: FlightPlan, dist: Disturbances, SE3Control, Multirotor, *, physics_hz: float,
-         battery: Battery | None, motor_noise_std: float, progress: bool) -> FlightRecord:
-    params = vehicle_params(motor_noise_std)
+def _fly(plan: FlightPlan, dist: Disturbances, nrotor, *, physics_hz: float,
+         battery: Battery | None, motor_noise_std: float, progress: bool, frame: Airframe) -> FlightRecord:
+    params = vehicle_params(motor_noise_std, frame)
+    nr = frame.n_rotors
     dt = 1.0 / physics_hz
     n = int(round(plan.duration * physics_hz)) + 1
     start = {"x": np.zeros(3), "v": np.zeros(3), "q": np.array([0.0, 0.0, 0.0, 1.0]), "w": np.zeros(3),
-             "wind": np.zeros(3), "rotor_speeds": np.zeros(4)}
+             "wind": np.zeros(3), "rotor_speeds": np.zeros(nr)}
     # One RK45 step per physics step: rotorpy's default tolerances (atol 1e-6) make it sub-step ~3x for the
     # 5 ms motor lag at no visible gain in tracking (RK45 at 100 Hz: 19 vs 8 evaluations per step).
-    vehicle = Multirotor(params, initial_state=start, control_abstraction="cmd_motor_speeds", aero=True,
-                         enable_ground=True, integrator_kwargs=INTEGRATOR)
-    ctrl = SE3Control(params)
-    bat = battery or Battery()
+    vehicle = nrotor.vehicle(params, initial_state=start, control_abstraction="cmd_motor_speeds", aero=True,
+                             enable_ground=True, integrator_kwargs=INTEGRATOR)
+    ctrl = nrotor.controller(params, SPIN_ARMED)
+    # the same 3S pack chemistry, its capacity grown with the rotor count (similar minutes of flight)
+    bat = battery or Battery(capacity_mah=Battery.capacity_mah * nr / 4)
     gust = None
     if dist.wind is not None:
         from rotorpy.wind.dryden_winds import DrydenGust
@@ -105,7 +104,7 @@ def _fly(plan: FlightPlan, dist: Disturbances, SE3Control, Multirotor, *, physic
         sigma = np.asarray(dist.wind.sigma, float)
         gust = DrydenGust(dt=dt, avg_wind=np.zeros(3), sig_wind=sigma, altitude=3.0)
 
-    widths = {"pos": 3, "vel": 3, "quat": 4, "rates": 3, "rotor": 4, "u": 4, "wind": 3, "ref": 3}
+    widths = {"pos": 3, "vel": 3, "quat": 4, "rates": 3, "rotor": nr, "u": nr, "wind": 3, "ref": 3}
     rec = {k: np.zeros((n, d)) for k, d in widths.items()}
     scal = {k: np.zeros(n) for k in ("voltage", "current", "soc", "omega_max")}
     armed_arr = np.zeros(n, dtype=bool)
@@ -126,10 +125,12 @@ def _fly(plan: FlightPlan, dist: Disturbances, SE3Control, Multirotor, *, physic
         sag = dist.sag.fraction(t) if dist.sag is not None else 0.0
         omega_max = OMEGA_MAX_NOMINAL * (1.0 - sag)
         if armed:
+            if nr != 4:  # the N-rotor mixer budgets yaw within the speeds the autopilot believes reachable
+                ctrl.omega_max = omega_max
             cmd = ctrl.update(t, state, flat)["cmd_motor_speeds"]
             u = np.clip(cmd / omega_max, SPIN_ARMED, 1.0)
         else:
-            u = np.zeros(4)
+            u = np.zeros(nr)
         motor_cmd = u * omega_max
         if dist.motor is not None:
             motor_cmd = motor_cmd * dist.motor.speed_scale(t)

@@ -11,6 +11,11 @@ Timing model: the autopilot emits each stream on its own schedule (nominal perio
 latency of 1.5 ms plus an exponential tail (mean 1.2 ms, capped at 12 ms), so
 ``tlog_time - time_boot_ms / 1000`` is constant to within a few ms. Records are written in reception
 order and packed in that order, so sequence numbers increase through the file.
+
+Airframes: HEARTBEAT carries the frame's MAV_TYPE and SERVO_OUTPUT_RAW servo1..N the ArduPilot motors 1..N
+(unused channels up to servo8 are 0). Hexa and octa logs also hold the GCS's parameter download just after
+the first heartbeat (PARAM_VALUE FRAME_CLASS, FRAME_TYPE and the motor output range), as a real tlog does;
+quad logs have none, so they stay the bytes they were before frames existed.
 """
 
 from __future__ import annotations
@@ -22,11 +27,14 @@ from pathlib import Path
 import numpy as np
 
 from mdk_mav.sim import frames
-from mdk_mav.sim.flight import FlightRecord
+from mdk_mav.sim.airframes import FRAME_TYPE_X, QUAD, Airframe
+from mdk_mav.sim.flight import SPIN_ARMED, FlightRecord
 
 STREAM_HZ = {"HEARTBEAT": 1.0, "SYS_STATUS": 1.0, "ATTITUDE": 50.0, "LOCAL_POSITION_NED": 30.0,
              "SERVO_OUTPUT_RAW": 50.0}
-_ORDER = {k: i for i, k in enumerate(STREAM_HZ)}
+_ORDER = {k: i for i, k in enumerate(STREAM_HZ)} | {"PARAM_VALUE": len(STREAM_HZ)}
+PARAMS_AT_S = 0.3  # the GCS asks for the parameters once it has seen the first heartbeat
+PARAM_SPACING_S = 0.004
 
 COPTER_MODE_GUIDED = 4
 
@@ -71,8 +79,30 @@ def _mav():
     return mavlink2, mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
 
 
+def frame_params(frame: Airframe, m) -> list[tuple[str, float, int]]:
+    """(name, value, MAV_PARAM_TYPE) of the parameters a GCS tlog of this frame records."""
+    return [("FRAME_CLASS", frame.frame_class, m.MAV_PARAM_TYPE_INT8),
+            ("FRAME_TYPE", FRAME_TYPE_X, m.MAV_PARAM_TYPE_INT8),
+            ("MOT_PWM_MIN", frames.PWM_MIN, m.MAV_PARAM_TYPE_INT16),
+            ("MOT_PWM_MAX", frames.PWM_MAX, m.MAV_PARAM_TYPE_INT16),
+            ("MOT_SPIN_ARM", SPIN_ARMED, m.MAV_PARAM_TYPE_REAL32)]
+
+
+def _param_events(frame: Airframe, m, seed: int, timing: Timing) -> list[tuple[float, int, object]]:
+    if frame.name == QUAD.name:
+        return []
+    rng = np.random.default_rng([seed, 13])  # its own generator: the streams draw what they always drew
+    params = frame_params(frame, m)
+    out = []
+    for i, (name, value, ptype) in enumerate(params):
+        lat = min(timing.latency_s + rng.exponential(timing.latency_tail_s), timing.latency_max_s)
+        msg = m.MAVLink_param_value_message(name.encode(), float(value), ptype, len(params), i)
+        out.append((PARAMS_AT_S + i * PARAM_SPACING_S + lat, _ORDER["PARAM_VALUE"], msg))
+    return out
+
+
 def write_tlog(rec: FlightRecord, path: str | Path, *, seed: int, timing: Timing,
-               noise: SensorNoise | None = None) -> dict:
+               noise: SensorNoise | None = None, frame: Airframe = QUAD) -> dict:
     """Write the tlog; returns message counts and the first/last record timestamps (Unix seconds)."""
     noise = noise or SensorNoise()
     rng = np.random.default_rng([seed, 11])
@@ -85,7 +115,10 @@ def write_tlog(rec: FlightRecord, path: str | Path, *, seed: int, timing: Timing
     pos_ned = frames.enu_to_ned(rec.pos)
     vel_ned = frames.enu_to_ned(rec.vel)
     rates_frd = frames.flu_to_frd(rec.rates)
-    pwm = frames.pwm_from_fraction(frames.rotorpy_to_ap_order(rec.u))
+    pwm = frames.pwm_from_fraction(frame.rotorpy_to_ap(rec.u))
+    if pwm.shape[1] > 8:
+        raise ValueError(f"SERVO_OUTPUT_RAW here carries at most 8 motors, the frame has {pwm.shape[1]}")
+    unused = [0] * (8 - pwm.shape[1])
 
     def zoh(ts):
         return np.clip(np.searchsorted(t_phys, ts, side="right") - 1, 0, len(t_phys) - 1)
@@ -117,7 +150,7 @@ def write_tlog(rec: FlightRecord, path: str | Path, *, seed: int, timing: Timing
                         | m.MAV_MODE_FLAG_STABILIZE_ENABLED | m.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
                         | (m.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0))
                 state = m.MAV_STATE_ACTIVE if armed else m.MAV_STATE_STANDBY
-                msgs.append(m.MAVLink_heartbeat_message(m.MAV_TYPE_QUADROTOR, m.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                msgs.append(m.MAVLink_heartbeat_message(frame.mav_type, m.MAV_AUTOPILOT_ARDUPILOTMEGA,
                                                         base, COPTER_MODE_GUIDED, state, 3))
         elif name == "SYS_STATUS":
             volt = rec.voltage[k] + rng.normal(0.0, 0.01, n)
@@ -144,11 +177,12 @@ def write_tlog(rec: FlightRecord, path: str | Path, *, seed: int, timing: Timing
                     for i in range(n)]
         else:  # SERVO_OUTPUT_RAW: the output command, held between control steps
             us = (np.rint((timing.boot_offset_s + ts) * 1e6).astype(np.int64)) % (2**32)
-            msgs = [m.MAVLink_servo_output_raw_message(int(us[i]), 0, *map(int, pwm[k[i]]), 0, 0, 0, 0)
+            msgs = [m.MAVLink_servo_output_raw_message(int(us[i]), 0, *map(int, pwm[k[i]]), *unused)
                     for i in range(n)]
         lat = np.minimum(timing.latency_s + rng.exponential(timing.latency_tail_s, n), timing.latency_max_s)
         events.extend(zip((ts + lat).tolist(), [_ORDER[name]] * n, msgs, strict=True))
 
+    events.extend(_param_events(frame, m, seed, timing))
     events.sort(key=lambda e: (e[0], e[1]))
     counts = dict.fromkeys(STREAM_HZ, 0)
     out = bytearray()
@@ -157,7 +191,7 @@ def write_tlog(rec: FlightRecord, path: str | Path, *, seed: int, timing: Timing
         out += struct.pack(">Q", t0_us + int(round(t_rx * 1e6)))
         out += msg.pack(mav)
         mav.seq = (mav.seq + 1) % 256  # MAVLink.send() would do this; we pack without sending
-        counts[msg.get_type()] += 1
+        counts[msg.get_type()] = counts.get(msg.get_type(), 0) + 1
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".part")

@@ -15,7 +15,7 @@ import numpy as np
 
 from mdk_mav import __version__, log
 from mdk_mav.errors import MdkError, SimDiverged
-from mdk_mav.sim import frames
+from mdk_mav.sim import airframes, frames
 from mdk_mav.sim.faults import SCENARIOS, BatterySag, MotorFault, WindGust
 from mdk_mav.sim.flight import OMEGA_MAX_NOMINAL, PHYSICS_HZ, Disturbances, fly
 from mdk_mav.sim.mavwriter import STREAM_HZ, SensorNoise, Timing, write_tlog
@@ -26,7 +26,6 @@ logger = log.get(__name__)
 SIDECAR_FORMAT = "mdk-mav-sim/1"
 MIN_DURATION_S = 10.0
 MIN_NOMINAL_BEFORE_FAULT_S = 60.0
-POSITIONS = ("front-right", "rear-left", "front-left", "rear-right")  # ArduPilot QUAD/X motors 1..4
 EPOCH_BASE = 1714557600.0  # 2024-05-01T10:00:00Z; shifted by the seed so flights don't share a clock
 
 
@@ -40,9 +39,10 @@ class SimRequest:
     physics_hz: float = PHYSICS_HZ
     fault_onset: float | None = None  # seconds since the start of the log
     fault_magnitude: float | None = None
-    fault_rotor: int | None = None  # ArduPilot motor number 1..4
+    fault_rotor: int | None = None  # ArduPilot motor number 1..N
     fault_profile: str | None = None  # abrupt | gradual
     progress: bool = False
+    frame: str = "quad"  # quad | hexa | octa (airframes.AIRFRAMES)
 
 
 def validate(req: SimRequest) -> None:
@@ -59,8 +59,10 @@ def validate(req: SimRequest) -> None:
         raise MdkError(f"simulate: --physics-hz must be within 50..2000, got {req.physics_hz:g}")
     if req.fault_magnitude is not None and not 0.0 < req.fault_magnitude < 0.9:
         raise MdkError(f"simulate: --fault-magnitude must be within (0, 0.9), got {req.fault_magnitude:g}")
-    if req.fault_rotor is not None and req.fault_rotor not in (1, 2, 3, 4):
-        raise MdkError(f"simulate: --fault-rotor must be an ArduPilot motor 1..4, got {req.fault_rotor}")
+    n = airframes.get(req.frame).n_rotors
+    if req.fault_rotor is not None and not 1 <= req.fault_rotor <= n:
+        raise MdkError(f"simulate: --fault-rotor must be an ArduPilot motor 1..{n} of the {req.frame}, "
+                       f"got {req.fault_rotor}")
     if req.fault_profile is not None and req.fault_profile not in ("abrupt", "gradual"):
         raise MdkError(f"simulate: --fault-profile must be abrupt or gradual, got {req.fault_profile!r}")
     if req.fault_onset is not None and not 0.0 < req.fault_onset < req.duration:
@@ -79,6 +81,7 @@ def _flight_window(plan: FlightPlan) -> tuple[float, float]:
 
 def draw_disturbances(req: SimRequest, plan: FlightPlan) -> tuple[Disturbances, dict | None]:
     """The scenario's fault from the seed (overridden by the request's explicit values)."""
+    frame = airframes.get(req.frame)
     rng = np.random.default_rng([req.seed, 3])
     arm, land = _flight_window(plan)
     if req.scenario == "nominal":
@@ -95,15 +98,15 @@ def draw_disturbances(req: SimRequest, plan: FlightPlan) -> tuple[Disturbances, 
         onset = float(rng.uniform(lo, hi))
     info: dict = {"kind": req.scenario}
     if req.scenario == "motor-degradation":
-        ap_motor = req.fault_rotor or int(rng.integers(1, 5))
+        ap_motor = req.fault_rotor or int(rng.integers(1, frame.n_rotors + 1))
         mag = req.fault_magnitude if req.fault_magnitude is not None else float(rng.uniform(0.2, 0.4))
         profile = req.fault_profile or ("abrupt" if rng.random() < 0.5 else "gradual")
         ramp = 0.0 if profile == "abrupt" else float(rng.uniform(5.0, 20.0))
-        rp = frames.ROTORPY_INDEX_FOR_AP_MOTOR[ap_motor - 1]
-        fault = MotorFault(rotor=rp, magnitude=mag, onset=onset, ramp_s=ramp)
+        rp = frame.ap_to_rotorpy[ap_motor - 1]
+        fault = MotorFault(rotor=rp, magnitude=mag, onset=onset, ramp_s=ramp, n_rotors=frame.n_rotors)
         info.update(magnitude=mag, profile=profile, ramp_s=ramp,
                     rotor={"ardupilot_motor": ap_motor, "servo_channel": ap_motor, "rotorpy_index": rp,
-                           "position": POSITIONS[ap_motor - 1]},
+                           "position": frame.position(ap_motor)},
                     model="thrust of the rotor x (1 - magnitude * ramp); its speed command x sqrt of that")
         return Disturbances(motor=fault), info
     if req.scenario == "battery-sag":
@@ -128,7 +131,7 @@ def draw_disturbances(req: SimRequest, plan: FlightPlan) -> tuple[Disturbances, 
     return Disturbances(wind=WindGust(mean_enu=mean, sigma=sigma, onset=onset, ramp_s=ramp)), info
 
 
-def _checks(plan: FlightPlan, rec) -> dict:
+def _checks(plan: FlightPlan, rec, frame: airframes.Airframe) -> dict:
     t = rec.t
     cruise = np.zeros(len(t), dtype=bool)
     for p in plan.pieces:
@@ -146,10 +149,28 @@ def _checks(plan: FlightPlan, rec) -> dict:
         "mean_tracking_error_m": round(float(err[cruise].mean()), 3) if cruise.any() else None,
         "max_tracking_error_m": round(float(err[cruise].max()), 3) if cruise.any() else None,
         "max_speed_mps": round(float(np.linalg.norm(rec.vel, axis=1).max()), 3),
-        "motor_output_mean": np.round(frames.rotorpy_to_ap_order(armed_u.mean(axis=0)), 4).tolist(),
-        "motor_output_std": np.round(frames.rotorpy_to_ap_order(armed_u.std(axis=0)), 4).tolist(),
+        "motor_output_mean": np.round(frame.rotorpy_to_ap(armed_u.mean(axis=0)), 4).tolist(),
+        "motor_output_std": np.round(frame.rotorpy_to_ap(armed_u.std(axis=0)), 4).tolist(),
         "motor_saturated_fraction": round(float(np.mean(armed_u >= 0.999)), 4),
     }
+
+
+def _vehicle(frame: airframes.Airframe, physics_hz: float) -> dict:
+    from mdk_mav.sim.flight import vehicle_params
+
+    p = vehicle_params(frame=frame)
+    model = "rotorpy Hummingbird" if frame.n_rotors == 4 else f"rotorpy Hummingbird rotors on a {frame.label}"
+    return {"model": model, "rotor_speed_max_rad_s": OMEGA_MAX_NOMINAL,
+            "controller": "rotorpy SE3Control" + ("" if frame.n_rotors == 4 else ", pseudo-inverse mixer"),
+            "physics_hz": physics_hz, "control_hz": physics_hz,
+            "mass_kg": p["mass"], "arm_m": round(float(np.linalg.norm(p["rotor_pos"]["r1"])), 4),
+            "inertia_kg_m2": [round(p[k], 6) for k in ("Ixx", "Iyy", "Izz")], "frame": frame.describe()}
+
+
+def _motor_convention(frame: airframes.Airframe) -> str:
+    n = frame.n_rotors
+    rotors = ", ".join(f"r{i + 1}" for i in frame.ap_to_rotorpy)
+    return f"SERVO_OUTPUT_RAW servo1..{n} = ArduPilot {frame.label} motors 1..{n} = rotorpy rotors {rotors}"
 
 
 def _versions() -> dict:
@@ -167,10 +188,11 @@ def _versions() -> dict:
 def simulate(req: SimRequest) -> dict:
     """Fly and write ``req.output`` and its sidecar ``.json``; returns the sidecar content."""
     validate(req)
+    frame = airframes.get(req.frame)
     plan = build_plan(req.duration, req.seed, req.trajectory)
     dist, fault = draw_disturbances(req, plan)
-    rec = fly(plan, dist, seed=req.seed, physics_hz=req.physics_hz, progress=req.progress)
-    checks = _checks(plan, rec)
+    rec = fly(plan, dist, seed=req.seed, physics_hz=req.physics_hz, progress=req.progress, frame=frame)
+    checks = _checks(plan, rec, frame)
     if checks["min_altitude_cruise_m"] is not None and checks["min_altitude_cruise_m"] < 0.2:
         raise SimDiverged(f"simulate: the vehicle came down to {checks['min_altitude_cruise_m']} m in cruise "
                           f"(seed {req.seed}); try another seed or a milder fault")
@@ -178,7 +200,7 @@ def simulate(req: SimRequest) -> dict:
     timing = Timing(epoch0=EPOCH_BASE + (req.seed % 1000) * 3600.0,
                     boot_offset_s=float(trng.uniform(15.0, 45.0)))
     noise = SensorNoise()
-    stats = write_tlog(rec, req.output, seed=req.seed, timing=timing, noise=noise)
+    stats = write_tlog(rec, req.output, seed=req.seed, timing=timing, noise=noise, frame=frame)
     first = stats["first_tlog"]
 
     def when(t_sim: float) -> dict:
@@ -205,10 +227,10 @@ def simulate(req: SimRequest) -> dict:
         "seed": req.seed,
         "duration_s": req.duration,
         "trajectory": req.trajectory,
+        "frame": frame.name,
+        "motors": frame.n_rotors,
         "command": None,  # filled by the CLI
-        "vehicle": {"model": "rotorpy Hummingbird", "rotor_speed_max_rad_s": OMEGA_MAX_NOMINAL,
-                    "controller": "rotorpy SE3Control", "physics_hz": req.physics_hz,
-                    "control_hz": req.physics_hz},
+        "vehicle": _vehicle(frame, req.physics_hz),
         "time": {"first_tlog": first, "last_tlog": stats["last_tlog"], "epoch0_tlog": timing.epoch0,
                  "boot_offset_s": round(timing.boot_offset_s, 6),
                  "note": "tlog = epoch0_tlog + t_sim + latency; "
@@ -225,8 +247,7 @@ def simulate(req: SimRequest) -> dict:
             "position": "LOCAL_POSITION_NED, origin at the take-off point, metres, z down",
             "attitude": "ATTITUDE roll/pitch/yaw: ZYX Euler angles of the FRD body in NED (ArduPilot)",
             "sim_frames": "rotorpy world ENU, body FLU; v_ned = (v_n, v_e, -v_u); R_ned_frd = P R_enu_flu D",
-            "motors": "SERVO_OUTPUT_RAW servo1..4 = ArduPilot QUAD/X motors 1..4 "
-                      "= rotorpy rotors r2, r4, r1, r3",
+            "motors": _motor_convention(frame),
             "pwm": "pwm_us = 1000 + 1000 * clip(omega_cmd / omega_max, 0, 1); "
                    "1000 when disarmed, >= 1080 armed",
             "battery": "SYS_STATUS voltage: 3S pack, (OCV(soc) - R_int * I) * (1 - sag)",
