@@ -308,3 +308,134 @@ def test_cli_does_not_import_rotorpy_until_run():
     code = "import sys, mdk_mav.cli as c; c.build_parser(); print('rotorpy' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+# ----------------------------------------------------------------------------------------- airframes
+
+# sha256 of `simulate --duration 12 --seed 3 --scenario nominal` (the `nominal` fixture) as written before
+# frames existed, with these library versions; --frame must not change a quad's bytes.
+QUAD_12S_SEED3_SHA256 = "91b7cb275b78806c6486f5364b2b7ac820ab5978a052a32d6ad6295d76d0d898"
+QUAD_HASH_VERSIONS = {"rotorpy": "3.0.0", "numpy": "2.4.6", "scipy": "1.17.1", "pymavlink": "2.4.50"}
+
+# ArduPilot AP_MotorsMatrix.cpp, MOTOR_FRAME_TYPE_X: motor n -> (angle deg clockwise from the nose, CW?)
+AP_X_LAYOUT = {
+    "hexa": {1: (90, True), 2: (-90, False), 3: (-30, True), 4: (150, False), 5: (30, False),
+             6: (-150, True)},
+    "octa": {1: (22.5, True), 2: (-157.5, True), 3: (67.5, False), 4: (157.5, False), 5: (-22.5, False),
+             6: (-112.5, False), 7: (-67.5, True), 8: (112.5, True)},
+}
+
+
+def test_quad_bytes_are_the_ones_from_before_frames(tmp_path, nominal):
+    import hashlib
+    from importlib import metadata
+
+    path, side = nominal
+    assert side["frame"] == "quad" and side["motors"] == 4 and "--frame" not in side["command"]
+    explicit, _ = _sim(tmp_path, "explicit", "--scenario", "nominal", "--frame", "quad")
+    assert explicit.read_bytes() == path.read_bytes()
+    assert not _by_type(_read(path), "PARAM_VALUE")  # quad logs keep their old message set
+    if {p: metadata.version(p) for p in QUAD_HASH_VERSIONS} != QUAD_HASH_VERSIONS:
+        pytest.skip("the recorded quad hash is for other numpy/scipy/rotorpy/pymavlink versions")
+    assert hashlib.sha256(path.read_bytes()).hexdigest() == QUAD_12S_SEED3_SHA256
+
+
+@pytest.mark.parametrize("name", ["hexa", "octa"])
+def test_airframe_layout_matches_ardupilot_x(name):
+    from mdk_mav.sim import airframes, nrotor
+    from mdk_mav.sim.flight import OMEGA_MAX_NOMINAL, vehicle_params
+
+    f = airframes.get(name)
+    p = vehicle_params(frame=f)
+    assert p["num_rotors"] == f.n_rotors == len(AP_X_LAYOUT[name])
+    pos = list(p["rotor_pos"].values())
+    for ap, (angle, cw) in AP_X_LAYOUT[name].items():
+        i = f.ap_to_rotorpy[ap - 1]
+        frd = frames.flu_to_frd(pos[i])
+        a = math.radians(angle)  # clockwise from the nose = towards +y (right) in FRD
+        np.testing.assert_allclose(frd[:2] / np.linalg.norm(frd[:2]), [math.cos(a), math.sin(a)], atol=1e-12)
+        assert p["rotor_directions"][i] == (1 if cw else -1), ap  # rotorpy +1 = yaw moment up = spins CW
+    # props (radius 0.1 m) do not overlap; the mixer is a right inverse; hover is an even ~47 % split
+    hubs = np.array(pos)
+    gaps = np.linalg.norm(hubs[:, None] - hubs[None], axis=2) + np.eye(len(hubs)) * 9
+    assert gaps.min() > 2 * p["rotor_radius"]
+    f_to_tm, tm_to_f = nrotor.mixer(p)
+    np.testing.assert_allclose(f_to_tm @ tm_to_f, np.eye(4), atol=1e-9)
+    hover = tm_to_f @ [p["mass"] * 9.81, 0, 0, 0]
+    u = np.sqrt(hover / p["k_eta"]) / OMEGA_MAX_NOMINAL
+    np.testing.assert_allclose(u, 0.469, atol=0.01)
+    assert p["Izz"] > p["Ixx"] > vehicle_params()["Ixx"]
+
+
+def test_octa_fault_motor_is_drawn_from_all_eight():
+    from mdk_mav.sim.scenario import SimRequest, draw_disturbances
+    from mdk_mav.sim.trajectory import build_plan
+
+    plan = build_plan(150.0, 1, "hover")
+    seen = set()
+    for seed in range(40):
+        req = SimRequest(scenario="motor-degradation", duration=150.0, seed=seed, output=None, frame="octa")
+        dist, info = draw_disturbances(req, plan)
+        ap = info["rotor"]["ardupilot_motor"]
+        assert dist.motor.rotor == ap - 1 and len(dist.motor.thrust_scale(1e9)) == 8
+        seen.add(ap)
+    assert seen == set(range(1, 9))
+
+
+@pytest.fixture(scope="module", params=["hexa", "octa"])
+def multi(request, tmp_path_factory):
+    name = request.param
+    return name, *_sim(tmp_path_factory.mktemp(name), name, "--frame", name, "--scenario", "nominal",
+                       duration=16, seed=5)
+
+
+def test_multirotor_flight_decodes_with_n_motor_channels(multi):
+    name, path, side = multi
+    n = {"hexa": 6, "octa": 8}[name]
+    assert side["frame"] == name and side["motors"] == n and "--frame " + name in side["command"]
+    assert side["vehicle"]["frame"]["motors"] == n and side["vehicle"]["frame"]["frame_class"] == n // 2 - 1
+    c = side["checks"]
+    assert c["max_tilt_deg"] < 20 and c["min_altitude_cruise_m"] > 1.0 and c["max_tracking_error_m"] < 0.3
+    assert len(c["motor_output_mean"]) == n
+    msgs = _read(path)
+    assert {m.type for m in _by_type(msgs, "HEARTBEAT")} == {13 if n == 6 else 14}
+    params = {m.param_id: m.param_value for m in _by_type(msgs, "PARAM_VALUE")}
+    assert params["FRAME_CLASS"] == n // 2 - 1 and params["FRAME_TYPE"] == 1  # 2 hexa, 3 octa; X
+    assert side["messages"]["PARAM_VALUE"] == len(params)
+    servo = _by_type(msgs, "SERVO_OUTPUT_RAW")
+    pwm = np.array([[getattr(m, f"servo{i}_raw") for i in range(1, 9)] for m in servo])
+    flying = pwm[:, 0] > 1000
+    assert flying.any() and not flying[0] and not flying[-1]
+    assert np.all(pwm[flying, :n] >= 1080) and np.all(pwm[:, n:] == 0)
+    assert np.all(pwm[flying, :n].std(axis=0) > 10)  # every motor's output moves
+    assert 1400 < np.median(pwm[flying, :n]) < 1550
+
+
+def test_hexa_motor_fault_raises_its_output_and_lowers_the_opposite_one(tmp_path):
+    path, side = _sim(tmp_path, "hexa_motor", "--frame", "hexa", "--scenario", "motor-degradation",
+                      "--fault-onset", "6", "--fault-magnitude", "0.35", "--fault-rotor", "5",
+                      "--fault-profile", "abrupt", duration=14)
+    f = side["fault"]
+    assert f["rotor"]["ardupilot_motor"] == 5 and f["rotor"]["rotorpy_index"] == 4
+    assert f["rotor"]["position"].startswith("front-right")  # HEXA/X motor 5 sits at +30 deg
+    assert side["checks"]["max_tilt_deg"] < 20
+    msgs = _read(path)
+    servo = _by_type(msgs, "SERVO_OUTPUT_RAW")
+    t = np.array([m._timestamp for m in servo]) - side["time"]["first_tlog"]
+    pwm = np.array([[getattr(m, f"servo{i}_raw") for i in range(1, 7)] for m in servo], float)
+    before = (t > 4.0) & (t < 6.0)
+    after = (t > 7.0) & (t < side["time"]["landing_start_s"])
+    others = pwm[:, [0, 1, 2, 3]].mean(axis=1)
+    assert abs((pwm[before, 4] - others[before]).mean()) < 15
+    assert (pwm[after, 4] - others[after]).mean() > 30  # the weak rotor is pushed harder
+    assert (pwm[after, 5] - others[after]).mean() < -30  # motor 6 (-150 deg) sits opposite it
+
+
+def test_fault_rotor_must_exist_on_the_frame(tmp_path, capsys):
+    rc = main(["simulate", "-o", str(tmp_path / "x.tlog"), "--frame", "hexa", "--scenario",
+               "motor-degradation", "--fault-rotor", "7", "--fault-onset", "5"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and "1..6" in err
+    rc = main(["simulate", "-o", str(tmp_path / "x.tlog"), "--frame", "dodeca"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and "dodeca" in err and "octa" in err

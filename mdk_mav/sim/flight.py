@@ -118,6 +118,7 @@ def _fly(plan: FlightPlan, dist: Disturbances, nrotor, *, physics_hz: float,
         bar = tqdm(total=int(plan.duration), unit="sim-s", desc="simulate", leave=False)
     wall0 = time.perf_counter()
     shown = 0
+    yaw_limited = 0  # armed steps in which the N-rotor mixer cut the yaw demand
     for k in range(n):
         t = t_arr[k]
         flat = plan.update(t)
@@ -128,6 +129,7 @@ def _fly(plan: FlightPlan, dist: Disturbances, nrotor, *, physics_hz: float,
             if nr != 4:  # the N-rotor mixer budgets yaw within the speeds the autopilot believes reachable
                 ctrl.omega_max = omega_max
             cmd = ctrl.update(t, state, flat)["cmd_motor_speeds"]
+            yaw_limited += int(getattr(ctrl, "yaw_scale", 1.0) < 1.0)
             u = np.clip(cmd / omega_max, SPIN_ARMED, 1.0)
         else:
             u = np.zeros(nr)
@@ -166,4 +168,5 @@ def _fly(plan: FlightPlan, dist: Disturbances, nrotor, *, physics_hz: float,
     wall = time.perf_counter() - wall0
     logger.info("sim_flown", sim_s=round(plan.duration, 1), wall_s=round(wall, 1),
                 realtime_factor=round(plan.duration / max(wall, 1e-9), 2), physics_hz=physics_hz)
-    return FlightRecord(t=t_arr, armed=armed_arr, wall_s=wall, **rec, **scal)
+    info = {"yaw_limited_fraction": round(yaw_limited / max(int(armed_arr.sum()), 1), 4)} if nr != 4 else {}
+    return FlightRecord(t=t_arr, armed=armed_arr, wall_s=wall, info=info, **rec, **scal)

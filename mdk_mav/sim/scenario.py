@@ -152,6 +152,7 @@ def _checks(plan: FlightPlan, rec, frame: airframes.Airframe) -> dict:
         "motor_output_mean": np.round(frame.rotorpy_to_ap(armed_u.mean(axis=0)), 4).tolist(),
         "motor_output_std": np.round(frame.rotorpy_to_ap(armed_u.std(axis=0)), 4).tolist(),
         "motor_saturated_fraction": round(float(np.mean(armed_u >= 0.999)), 4),
+        **rec.info,  # hexa / octa: yaw_limited_fraction
     }
 
 
