@@ -21,8 +21,11 @@ declare -A CMD=(
   [fault_wind]="--scenario wind --duration 150 --seed 505 --trajectory mixed"
   [fault_motor_abrupt]="--scenario motor-degradation --duration 150 --seed 707 --trajectory mixed --fault-profile abrupt"
   [sample_short]="--scenario nominal --duration 60 --seed 606 --trajectory mixed"
+  [sample_hexa]="--frame hexa --scenario nominal --duration 60 --seed 814 --trajectory mixed"
+  [sample_octa]="--frame octa --scenario nominal --duration 60 --seed 909 --trajectory mixed"
 )
-ORDER=(train_nominal val_nominal fault_motor fault_battery fault_wind fault_motor_abrupt sample_short)
+ORDER=(train_nominal val_nominal fault_motor fault_battery fault_wind fault_motor_abrupt sample_short
+       sample_hexa sample_octa)
 [ $# -gt 0 ] && ORDER=("$@")
 
 start=$(date +%s)
@@ -59,11 +62,13 @@ for side in sorted(out.glob("*.json")):
     f = d.get("fault")
     fault = "-" if not f else (f"{f['kind']} at {f['onset_s']:.1f} s, magnitude {f['magnitude']:.2f}, {f['profile']}"
                                + (f", motor {f['rotor']['ardupilot_motor']}" if f.get("rotor") else ""))
-    rows.append(f"| `{tlog.name}` | {d['duration_s']:g} s | {tlog.stat().st_size / 1e6:.2f} MB | {fault} "
-                f"| `{d['command']}` |")
+    frame = f"{d.get('frame', 'quad')} ({d.get('motors', 4)})"
+    rows.append(f"| `{tlog.name}` | {frame} | {d['duration_s']:g} s | {tlog.stat().st_size / 1e6:.2f} MB "
+                f"| {fault} | `{d['command']}` |")
 text = (out / "README.md").read_text() if (out / "README.md").exists() else ""
 start, end = "<!-- flights:begin -->", "<!-- flights:end -->"
-table = "\n".join([start, "| file | duration | size | fault | command |", "|---|---|---|---|---|", *rows, end])
+table = "\n".join([start, "| file | frame (motors) | duration | size | fault | command |", "|---|---|---|---|---|---|",
+                   *rows, end])
 if start in text and end in text:
     text = text[: text.index(start)] + table + text[text.index(end) + len(end):]
 else:
