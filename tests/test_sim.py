@@ -110,12 +110,19 @@ def test_fault_models():
 
 
 def test_plan_is_continuous_inside_the_box_and_covers_every_kind():
-    from mdk_mav.sim.trajectory import ALT_MIN, BOX_XY, build_plan
+    from mdk_mav.sim.trajectory import build_plan
 
     plan = build_plan(150.0, 2, "mixed")
-    assert plan.duration == pytest.approx(150.0)
     kinds = {p.kind for p in plan.pieces}
     assert {"hover", "lissajous", "minsnap", "circle", "takeoff", "landing"} <= kinds
+    assert "figure8" not in kinds  # mixed keeps its old kinds (and bytes)
+    _check_plan(plan, 150.0)
+
+
+def _check_plan(plan, duration):
+    from mdk_mav.sim.trajectory import ALT_MIN, BOX_XY
+
+    assert plan.duration == pytest.approx(duration)
     dt = 0.02
     ts = np.arange(0.0, plan.duration, dt)
     out = [plan.update(t) for t in ts]
@@ -130,6 +137,60 @@ def test_plan_is_continuous_inside_the_box_and_covers_every_kind():
     assert x[cruise, 2].min() >= ALT_MIN - 0.05
     assert x[0, 2] == 0.0 and x[-1, 2] == pytest.approx(0.0, abs=1e-6)
     assert not plan.armed(0.0) and not plan.armed(plan.duration - 0.01)
+    return x, v
+
+
+def test_figure_eight_crosses_itself_and_its_derivatives_agree():
+    from mdk_mav.sim.pieces import FigureEight
+
+    f = FigureEight(A=3.0, B=1.2, H=0.5, w=0.4, heading=0.7)
+    period = 2 * math.pi / 0.4
+    ts = np.linspace(0.0, period, 4001)
+    out = [f.update(t) for t in ts]
+    x = np.array([o["x"] for o in out])
+    v = np.array([o["x_dot"] for o in out])
+    a = np.array([o["x_ddot"] for o in out])
+    dt = ts[1] - ts[0]
+    np.testing.assert_allclose(np.gradient(x, dt, axis=0)[1:-1], v[1:-1], atol=1e-4)
+    np.testing.assert_allclose(np.gradient(v, dt, axis=0)[1:-1], a[1:-1], atol=1e-4)
+    # an eight: through the centre at t = 0 and half a period, heading along the long axis both times,
+    # with one lobe on each side of the centre
+    np.testing.assert_allclose(x[[0, 2000]], 0.0, atol=1e-9)
+    axis = np.array([math.cos(0.7), math.sin(0.7), 0.0])
+    along = x @ axis
+    assert along.max() == pytest.approx(3.0, abs=1e-3) and along.min() == pytest.approx(-3.0, abs=1e-3)
+    assert np.ptp(x[:, 2]) == pytest.approx(1.0, abs=1e-3)
+
+
+def test_all_mode_adds_figure_eights_within_the_box():
+    from mdk_mav.sim.trajectory import build_plan
+
+    plan = build_plan(200.0, 4, "all")
+    assert {"hover", "lissajous", "minsnap", "circle", "figure8"} <= {p.kind for p in plan.pieces}
+    _check_plan(plan, 200.0)
+    only = build_plan(90.0, 5, "figure8")
+    moving = {p.kind for p in only.pieces} - {"ground", "takeoff", "landing", "transfer", "hover"}
+    assert moving == {"figure8"}
+
+
+def test_speed_scale_scales_the_plan_and_one_keeps_it():
+    from mdk_mav.sim.trajectory import build_plan
+
+    assert build_plan(150.0, 2, "mixed", 1.0).describe() == build_plan(150.0, 2, "mixed").describe()
+    periodic, speed = {}, {}
+    for scale in (0.5, 1.0, 1.6):
+        plan = build_plan(150.0, 2, "mixed", scale)
+        _, v = _check_plan(plan, 150.0)
+        pieces = [p for p in plan.pieces if p.kind in ("circle", "lissajous")]
+        periodic[scale] = [p.params["speed_mps"] for p in pieces]
+        # the flown speed inside the first (same shape, same envelope; tours have their own peak caps)
+        ts = np.arange(pieces[0].t0, pieces[0].t0 + pieces[0].T, 0.05)
+        speed[scale] = np.mean([np.linalg.norm(plan.update(t)["x_dot"]) for t in ts])
+    for scale in (0.5, 1.6):  # below the centripetal cap the periodic pieces fly exactly scale x as fast
+        n = min(len(periodic[scale]), len(periodic[1.0]))  # slower transfers leave room for fewer pieces
+        assert n >= 1
+        np.testing.assert_allclose(periodic[scale][:n], np.multiply(periodic[1.0][:n], scale))
+    assert speed[0.5] < 0.65 * speed[1.0] and speed[1.6] > 1.35 * speed[1.0]
 
 
 # ----------------------------------------------------------------------------------------- flights
@@ -290,6 +351,7 @@ def test_bad_scenario_is_one_line_exit_2(tmp_path, capsys):
     (["--duration", "3"], "--duration"),
     (["--scenario", "wind", "--duration", "30"], "--fault-onset"),
     (["--scenario", "motor-degradation", "--fault-rotor", "7", "--fault-onset", "5"], "--fault-rotor"),
+    (["--speed-scale", "9"], "--speed-scale"),
 ])
 def test_bad_arguments_are_one_line_exit_2(tmp_path, capsys, args, needle):
     rc = main(["simulate", "-o", str(tmp_path / "x.tlog"), *args])

@@ -12,7 +12,8 @@ from mdk_mav.errors import MdkError
 HELP = "simulate a flight (nominal or with a fault) with rotorpy and write a tlog + sidecar JSON"
 
 SCENARIOS = ("nominal", "motor-degradation", "battery-sag", "wind")  # mirrors mdk_mav.sim.faults
-TRAJECTORIES = ("mixed", "hover", "lissajous", "minsnap", "circle")
+# mirrors mdk_mav.sim.trajectory
+TRAJECTORIES = ("mixed", "all", "hover", "lissajous", "minsnap", "circle", "figure8")
 FRAMES = ("quad", "hexa", "octa")  # mirrors mdk_mav.sim.airframes
 
 
@@ -23,7 +24,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="random seed: plan, fault, noise (default 0)")
     p.add_argument("-o", "--output", required=True, help="output .tlog; the sidecar goes next to it as .json")
     p.add_argument("--trajectory", default="mixed",
-                   help=f"trajectory pieces: {', '.join(TRAJECTORIES)} (default mixed = all of them)")
+                   help=f"trajectory pieces: {', '.join(TRAJECTORIES)} (default mixed = hover, lissajous, "
+                        "minsnap, circle; all = those + figure8)")
+    p.add_argument("--speed-scale", type=float, default=1.0,
+                   help="multiply the plan's slow/medium/fast speeds (0.25..2.5, default 1; "
+                        "acceleration caps still apply)")
     p.add_argument("--frame", default="quad",
                    help=f"airframe: {', '.join(FRAMES)} (ArduPilot QUAD/X, HEXA/X, OCTA/X; default quad)")
     p.add_argument("--physics-hz", type=float, default=100.0, help="physics and control rate (default 100)")
@@ -49,7 +54,7 @@ def run(args: argparse.Namespace, cfg) -> int:
     req = SimRequest(scenario=args.scenario, duration=args.duration, seed=args.seed, output=Path(args.output),
                      trajectory=args.trajectory, physics_hz=args.physics_hz, fault_onset=args.fault_onset,
                      fault_magnitude=args.fault_magnitude, fault_rotor=args.fault_rotor,
-                     fault_profile=args.fault_profile, frame=args.frame,
+                     fault_profile=args.fault_profile, frame=args.frame, speed_scale=args.speed_scale,
                      progress=not args.no_progress and sys.stderr.isatty())
     side = simulate(req)
     # Record how the file was made, so it can be regenerated.
@@ -59,6 +64,8 @@ def run(args: argparse.Namespace, cfg) -> int:
             "--seed", str(args.seed), "--trajectory", args.trajectory, "-o", args.output]
     if args.frame != "quad":  # quad commands read as they did before frames existed
         argv += ["--frame", args.frame]
+    if args.speed_scale != 1.0:
+        argv += ["--speed-scale", f"{args.speed_scale:g}"]
     if args.physics_hz != 100.0:
         argv += ["--physics-hz", f"{args.physics_hz:g}"]
     for flag, val in (("--fault-onset", args.fault_onset), ("--fault-magnitude", args.fault_magnitude),

@@ -58,6 +58,25 @@ class HoldPiece(Piece):
         return self.start.copy(), self.yaw(self.T, np.zeros(3))[0]
 
 
+class FigureEight:
+    """A figure-eight (Gerono lemniscate) about the origin: ``A sin(w t)`` along the axis at ENU heading
+    ``heading``, ``B sin(2 w t)`` across it, and ``H sin(w t)`` up, so the vehicle climbs through one lobe
+    and descends through the other. Same ``update(t)`` flat output as rotorpy's trajectories."""
+
+    def __init__(self, A: float, B: float, H: float, w: float, heading: float):
+        self.A, self.B, self.H, self.w = A, B, H, w
+        c, s = math.cos(heading), math.sin(heading)
+        self.R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+    def update(self, t: float) -> dict:
+        w, s1, c1 = self.w, math.sin(self.w * t), math.cos(self.w * t)
+        s2, c2 = math.sin(2 * w * t), math.cos(2 * w * t)
+        x = np.array([self.A * s1, self.B * s2, self.H * s1])
+        v = np.array([self.A * w * c1, 2 * self.B * w * c2, self.H * w * c1])
+        a = np.array([-self.A * w * w * s1, -4 * self.B * w * w * s2, -self.H * w * w * s1])
+        return {"x": self.R @ x, "x_dot": self.R @ v, "x_ddot": self.R @ a}
+
+
 class EnvelopedPiece(Piece):
     """A periodic rotorpy trajectory ``traj`` about ``centre``, faded in and out by a smooth envelope."""
 

@@ -19,7 +19,7 @@ from mdk_mav.sim import airframes, frames
 from mdk_mav.sim.faults import SCENARIOS, BatterySag, MotorFault, WindGust
 from mdk_mav.sim.flight import OMEGA_MAX_NOMINAL, PHYSICS_HZ, Disturbances, fly
 from mdk_mav.sim.mavwriter import STREAM_HZ, SensorNoise, Timing, write_tlog
-from mdk_mav.sim.trajectory import TRAJECTORY_MODES, FlightPlan, build_plan
+from mdk_mav.sim.trajectory import SPEED_SCALE_RANGE, TRAJECTORY_MODES, FlightPlan, build_plan
 
 logger = log.get(__name__)
 
@@ -43,6 +43,7 @@ class SimRequest:
     fault_profile: str | None = None  # abrupt | gradual
     progress: bool = False
     frame: str = "quad"  # quad | hexa | octa (airframes.AIRFRAMES)
+    speed_scale: float = 1.0  # x the plan's slow / medium / fast speeds
 
 
 def validate(req: SimRequest) -> None:
@@ -68,6 +69,9 @@ def validate(req: SimRequest) -> None:
     if req.fault_onset is not None and not 0.0 < req.fault_onset < req.duration:
         raise MdkError(f"simulate: --fault-onset {req.fault_onset:g} s is outside the flight "
                        f"(0..{req.duration:g} s)")
+    lo, hi = SPEED_SCALE_RANGE
+    if not (math.isfinite(req.speed_scale) and lo <= req.speed_scale <= hi):
+        raise MdkError(f"simulate: --speed-scale must be within {lo:g}..{hi:g}, got {req.speed_scale:g}")
     if req.output.suffix != ".tlog":
         raise MdkError(f"simulate: output {req.output} should end in .tlog")
 
@@ -190,7 +194,7 @@ def simulate(req: SimRequest) -> dict:
     """Fly and write ``req.output`` and its sidecar ``.json``; returns the sidecar content."""
     validate(req)
     frame = airframes.get(req.frame)
-    plan = build_plan(req.duration, req.seed, req.trajectory)
+    plan = build_plan(req.duration, req.seed, req.trajectory, req.speed_scale)
     dist, fault = draw_disturbances(req, plan)
     rec = fly(plan, dist, seed=req.seed, physics_hz=req.physics_hz, progress=req.progress, frame=frame)
     checks = _checks(plan, rec, frame)
@@ -228,6 +232,7 @@ def simulate(req: SimRequest) -> dict:
         "seed": req.seed,
         "duration_s": req.duration,
         "trajectory": req.trajectory,
+        "speed_scale": req.speed_scale,
         "frame": frame.name,
         "motors": frame.n_rotors,
         "command": None,  # filled by the CLI

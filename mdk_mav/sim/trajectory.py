@@ -1,6 +1,12 @@
 """Flight plans drawn from a seed: take-off, a shuffled cycle of hover / Lissajous / min-snap tour /
 circle pieces at slow, medium and fast speeds, landing (the pieces live in ``pieces.py``, their yaw
 profiles in ``yaw.py``). Everything is in rotorpy's ENU world with ENU yaw.
+
+Modes: ``mixed`` cycles the four original kinds (its plans are the same as before figure-eights existed,
+so old commands still write the same bytes); ``all`` adds figure-eights; the other modes fly one kind.
+``speed_scale`` multiplies the slow / medium / fast speeds; the comfort caps stay (centripetal
+acceleration of periodic pieces, min-snap peak speed and acceleration, transfer speeds), so a large scale
+saturates at them.
 """
 
 from __future__ import annotations
@@ -9,7 +15,7 @@ import math
 
 import numpy as np
 
-from mdk_mav.sim.pieces import EnvelopedPiece, FlightPlan, HoldPiece, MinSnapPiece, Piece
+from mdk_mav.sim.pieces import EnvelopedPiece, FigureEight, FlightPlan, HoldPiece, MinSnapPiece, Piece
 from mdk_mav.sim.yaw import ForwardYaw, SineYaw, SpinYaw, YawProfile
 
 __all__ = ["ALT_MAX", "ALT_MIN", "BOX_XY", "SPEED_LEVELS", "TRAJECTORY_MODES", "FlightPlan", "build_plan"]
@@ -26,12 +32,15 @@ A_PERIODIC = 3.5  # m/s^2 cap on the centripetal acceleration of circles and Lis
 # ---------------------------------------------------------------------------------------------------------
 # Plan building
 
-TRAJECTORY_MODES = ("mixed", "hover", "lissajous", "minsnap", "circle")
+TRAJECTORY_MODES = ("mixed", "all", "hover", "lissajous", "minsnap", "circle", "figure8")
+MIXED_KINDS = ["hover", "lissajous", "minsnap", "circle"]
+SPEED_SCALE_RANGE = (0.25, 2.5)
 
 
 class _Builder:
-    def __init__(self, rng: np.random.Generator):
+    def __init__(self, rng: np.random.Generator, speed_scale: float = 1.0):
         self.rng = rng
+        self.speed_scale = speed_scale
         self.pieces: list[Piece] = []
         self.pos = np.zeros(3)
         self.yaw = 0.0
@@ -64,7 +73,7 @@ class _Builder:
         if np.linalg.norm(target - self.pos) < 0.3:
             return None
         dyaw = float(self.rng.uniform(-1.2, 1.2)) if self.rng.random() < 0.5 else 0.0
-        speed = max(0.8, min(speed, 2.5))
+        speed = max(0.8 * self.speed_scale, min(speed, 2.5 * self.speed_scale))
         return MinSnapPiece("transfer", [self.pos, target], [self.yaw, self.yaw + dyaw], speed)
 
     def hover(self, T: float) -> HoldPiece:
@@ -103,6 +112,22 @@ class _Builder:
         ramp = min(4.0, T / 4)
         return centre, EnvelopedPiece("circle", T, traj, [0, 0, 0], centre, self.yaw, yp, ramp, params)
 
+    def figure8(self, speed: float, T: float) -> tuple[np.ndarray, EnvelopedPiece]:
+        A = float(self.rng.uniform(2.0, 4.0))
+        B = A * float(self.rng.uniform(0.3, 0.6))
+        H = float(self.rng.uniform(0.0, 0.8))
+        heading = float(self.rng.uniform(-math.pi, math.pi))
+        w = speed / math.hypot(A, 2 * B, H)  # the path's top speed is at the crossing
+        w = min(w, math.sqrt(A_PERIODIC / math.hypot(A, 4 * B, H)))
+        speed = w * math.hypot(A, 2 * B, H)
+        centre = self.random_centre(math.hypot(A, B), H)
+        params = {"A_m": A, "B_m": B, "H_m": H, "w_rad_s": w, "heading_rad": heading, "speed_mps": speed,
+                  "centre_enu_m": centre}
+        yp = self.yaw_profile(T, allow_forward=True)
+        ramp = min(4.0, T / 4)
+        return centre, EnvelopedPiece("figure8", T, FigureEight(A, B, H, w, heading), [0, 0, 0], centre,
+                                      self.yaw, yp, ramp, params)
+
     def tour(self, speed: float, n: int) -> MinSnapPiece | None:
         lim = BOX_XY - 2.0
         for _attempt in range(10):
@@ -125,7 +150,7 @@ class _Builder:
         return None
 
 
-def build_plan(duration: float, seed: int, mode: str = "mixed") -> FlightPlan:
+def build_plan(duration: float, seed: int, mode: str = "mixed", speed_scale: float = 1.0) -> FlightPlan:
     """A plan filling exactly ``duration`` s: idle (disarmed), take-off, pieces, landing, idle (disarmed).
 
     The pieces cycle through the kinds of ``mode`` in a shuffled order and through slow/medium/fast
@@ -133,8 +158,10 @@ def build_plan(duration: float, seed: int, mode: str = "mixed") -> FlightPlan:
     """
     if mode not in TRAJECTORY_MODES:
         raise ValueError(mode)
+    if not SPEED_SCALE_RANGE[0] <= speed_scale <= SPEED_SCALE_RANGE[1]:
+        raise ValueError(f"speed_scale {speed_scale}")
     rng = np.random.default_rng([seed, 7])
-    b = _Builder(rng)
+    b = _Builder(rng, speed_scale)
     short = duration < 30
     pre, post = (0.5, 0.5) if short else (2.0, 2.0)
     h0 = float(rng.uniform(1.8, 2.5)) if short else float(rng.uniform(2.0, 3.0))
@@ -146,7 +173,7 @@ def build_plan(duration: float, seed: int, mode: str = "mixed") -> FlightPlan:
         return max(pos[2], 0.2) / 0.8 + 1.0
 
     end_flight = duration - post
-    kinds = ["hover", "lissajous", "minsnap", "circle"] if mode == "mixed" else [mode]
+    kinds = {"mixed": MIXED_KINDS, "all": [*MIXED_KINDS, "figure8"]}.get(mode, [mode])
     levels = list(SPEED_LEVELS)
     i = 0
     stop = False
@@ -154,7 +181,7 @@ def build_plan(duration: float, seed: int, mode: str = "mixed") -> FlightPlan:
         for kind in rng.permutation(kinds):
             level = levels[i % len(levels)]
             i += 1
-            speed = SPEED_LEVELS[level] * float(rng.uniform(0.85, 1.15))
+            speed = SPEED_LEVELS[level] * float(rng.uniform(0.85, 1.15)) * speed_scale
             cand: list[Piece] = []
             snap = (b.pos.copy(), b.yaw, b.t)
             try:
@@ -164,10 +191,10 @@ def build_plan(duration: float, seed: int, mode: str = "mixed") -> FlightPlan:
                         cand.append(tr)
                         b.pos, b.yaw = tr.end()
                     cand.append(b.hover(float(rng.uniform(8, 20))))
-                elif kind in ("lissajous", "circle"):
+                elif kind in ("lissajous", "circle", "figure8"):
                     T = float(rng.uniform(25, 45))
-                    centre, piece = (b.lissajous if kind == "lissajous" else b.circle)(speed, T)
-                    tr = b.transfer(centre, 1.5)
+                    centre, piece = getattr(b, kind)(speed, T)
+                    tr = b.transfer(centre, 1.5 * speed_scale)
                     if tr is not None:
                         cand.append(tr)
                         b.pos, b.yaw = tr.end()
