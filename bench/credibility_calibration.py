@@ -207,7 +207,11 @@ def main() -> int:
     lvl_r = lvl_e / max(lvl_dy, ccfg.min_motion)
     print(f"model {model.kind}, history {model.history}; val level ||e|| {lvl_e:.4f}, ||dy|| {lvl_dy:.4f}, "
           f"R {lvl_r:.3f}; window {ccfg.window}, alpha {ccfg.alpha}, gamma {gamma}, mode {ccfg.seq_mode}")
-    paths = [p for p in sorted(Path(args.tlogs).glob("*.tlog")) if not p.name.startswith("train")]
+    from mdk_mav.sources.sidecar import read_sidecar
+
+    # the bundled model is a quad's: flights of other frames (sidecar "motors") are not its to score
+    paths = [p for p in sorted(Path(args.tlogs).glob("*.tlog"))
+             if not p.name.startswith("train") and (read_sidecar(p) or {}).get("motors", 4) == model.n_motors]
     paths += [Path(p) for p in args.extra]
     val_path = Path(args.tlogs) / "val_nominal.tlog"
     ss = ccfg.seq_k * lvl_r if ccfg.seq_scale == "model" else float(ccfg.seq_scale)
