@@ -1,0 +1,240 @@
+"""The operator's view of a replay: which WARNING / CRITICAL STATUSTEXTs reach the GCS, and when.
+
+    trace = run_trace(model, cfg, prep.series)            # a Twin over the flight + per-sample residuals
+    msgs = operator_messages(trace, cfg.gcs)              # what annotated.tlog / the daemon would send
+    ft = fault_times(sidecar, t_first)                    # onset, when it reached 10 %, when it is steady
+    row = flight_row(trace, msgs, ft, gamma, after_s)     # false WARNINGs / h, latency, missed, recovery
+
+The STATUSTEXTs come from ``sinks.annotate.twin_records`` with a fresh ``sinks.gcs.AlertPolicy``: the very
+code a replay writes into annotated.tlog, decoded back, so the policy is never re-implemented here. A
+detector other than C drives the same policy through ``detector_feed``: its alarm is handed to the policy
+as "C below the threshold", the twin's evolution events stay as they are.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mdk_mav.sinks.gcs import CRITICAL, NOTICE, WARNING
+
+SPOKEN = (WARNING, CRITICAL, NOTICE)
+
+
+@dataclass
+class Trace:
+    """What the operator table needs of one twin's pass over a flight (per sample, segments joined)."""
+
+    t: np.ndarray
+    C: np.ndarray  # NaN where the twin gives no verdict (ground gate, window start)
+    event: list  # None / "accepted" / "rolled_back" / "reverted"
+    new_segment: np.ndarray
+    ground: np.ndarray
+    z: np.ndarray  # per-sample scaled residual (detector.scaled_residual), NaN where C is
+    evolved: np.ndarray
+    counters: dict = field(default_factory=dict)
+    seconds: float = 0.0
+
+    @property
+    def dt(self) -> float:
+        d = np.diff(self.t)
+        d = d[d > 0]
+        return float(np.median(d)) if len(d) else 0.0
+
+
+def run_trace(model, cfg, segments, copy_model: bool = True) -> Trace:
+    """One Twin over every segment (like ``offline.runner.run_twin``, inline evolution) keeping its
+    H-step predictions too, so the per-sample residuals C averages can be fed to a detector."""
+    import time
+
+    from mdk_mav.offline.runner import _segments
+    from mdk_mav.twin.credibility_meter import CredibilityMeter
+    from mdk_mav.twin.detector import scaled_residual
+    from mdk_mav.twin.runtime import Twin
+
+    segs = _segments(segments)
+    twin = Twin(copy.deepcopy(model) if copy_model else model, cfg)
+    meter = CredibilityMeter.from_model(model, cfg.credibility)  # only its per-sample norms and scales
+    parts, e1, eh = [], [], []
+    t0 = time.perf_counter()
+    try:
+        for t, X in segs:
+            p = twin.run_segment(t, X)
+            parts.append(p)
+            yh_h = p.get("y_hat_h")
+            for k in range(len(t)):
+                if not math.isfinite(p["C"][k]):
+                    e1.append(np.nan)
+                    eh.append(np.nan)
+                    continue
+                h = None if yh_h is None or not np.isfinite(yh_h[k]).all() else yh_h[k]
+                a, b = meter.sample_errors(X[k], p["y_hat"][k], h)
+                e1.append(a)
+                eh.append(np.nan if b is None else b)
+    finally:
+        twin.close()
+    seconds = time.perf_counter() - t0
+    lengths = [len(t) for t, _ in segs]
+    new_seg = np.zeros(sum(lengths), dtype=bool)
+    starts = np.cumsum([0] + lengths[:-1]).astype(int)
+    new_seg[starts[starts < len(new_seg)]] = True
+
+    def cat(key, dtype=float):
+        return np.concatenate([p[key] for p in parts]).astype(dtype) if parts else np.zeros(0, dtype)
+
+    hs = meter.horizon_scale if twin.combined else None
+    z = scaled_residual(np.asarray(e1), meter.error_scale, np.asarray(eh) if hs else None, hs)
+    return Trace(cat("t"), cat("C"), [e for p in parts for e in p["event"].tolist()], new_seg,
+                 cat("ground", bool), z, cat("evolved", bool), dict(twin.counters), seconds)
+
+
+def operator_messages(trace: Trace, gcs_cfg, C: np.ndarray | None = None) -> list[tuple[float, int, str]]:
+    """(t, severity, text) of every WARNING / CRITICAL / NOTICE STATUSTEXT a replay of ``trace`` sends:
+    ``sinks.annotate.twin_records`` with a fresh AlertPolicy, decoded back from the frames. ``C``
+    replaces the trace's C as the policy's input (``detector_feed``)."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+    from mdk_mav.sinks import annotate
+    from mdk_mav.sinks.gcs import AlertPolicy, TwinMessages
+
+    C = trace.C if C is None else np.asarray(C, dtype=np.float64)
+    n = len(trace.t)
+    messages = TwinMessages(mavlink2.MAVLink(None), 1, annotate.COMPID_TWIN)
+    clock = annotate.BootClock(np.zeros(0), np.zeros(0))
+    zeros = np.zeros(n)
+    recs = annotate.twin_records(trace.t, C, zeros, zeros, trace.evolved.astype(int).cumsum(), zeros,
+                                 trace.event, trace.new_segment, messages, AlertPolicy(gcs_cfg),
+                                 float(gcs_cfg.send_hz), clock)
+    out = []
+    for r in recs:
+        if r.msgid != annotate.MSG_STATUSTEXT:
+            continue
+        p = r.payload().ljust(51, b"\0")
+        if p[0] in SPOKEN:
+            out.append((r.t_us * 1e-6, int(p[0]), p[1:51].rstrip(b"\0").decode("utf-8", "replace")))
+    return out
+
+
+def detector_feed(C: np.ndarray, on: np.ndarray, threshold: float) -> np.ndarray:
+    """The value handed to the AlertPolicy when a detector decides: below ``threshold`` while the alarm
+    is on, at or above it otherwise (C itself where that already agrees), NaN where C is (no verdict)."""
+    C = np.asarray(C, dtype=np.float64)
+    on = np.asarray(on, dtype=bool)
+    below = np.minimum(C, np.nextafter(threshold, -np.inf))
+    above = np.maximum(C, threshold)
+    return np.where(np.isfinite(C), np.where(on, below, above), np.nan)
+
+
+@dataclass
+class FaultTimes:
+    kind: str
+    profile: str
+    onset: float  # tlog seconds
+    reach: float | None  # when it reached the set magnitude (None: a disturbance, or it never does)
+    steady: float  # when it stopped growing (onset + ramp)
+    magnitude: float | None
+    is_fault: bool  # False for wind: a disturbance the twin should adapt to, not a fault to flag
+
+
+def fault_times(sidecar: dict | None, t_first: float, level: float = 0.1) -> FaultTimes | None:
+    """Onset, time the fault reached ``level`` and time it is fully in, on the tlog clock, from an
+    ``mdk-mav-sim/1`` sidecar (``sim.faults``: ramp01 is linear over ``ramp_s`` from the onset; motor
+    thrust x (1 - magnitude r), battery voltage x (1 - magnitude r)). Sim and tlog clocks run at the same
+    rate, so offsets from the onset carry over. None for a nominal flight."""
+    from mdk_mav.sources.sidecar import fault_onset, first_tlog
+
+    f = (sidecar or {}).get("fault")
+    if not isinstance(f, dict):
+        return None
+    onset = fault_onset(sidecar, first_tlog(sidecar, t_first))
+    if onset is None:
+        return None
+    kind = str(f.get("kind", "?"))
+    ramp = float(f.get("ramp_s") or 0.0)
+    mag = f.get("magnitude")
+    mag = float(mag) if isinstance(mag, (int, float)) else None
+    profile = str(f.get("profile") or ("abrupt" if ramp <= 0 else "gradual"))
+    abrupt = profile == "abrupt" or ramp <= 0
+    steady = onset + (0.0 if abrupt else ramp)
+    if kind == "wind":
+        return FaultTimes(kind, profile, onset, None, steady, mag, False)
+    if abrupt:
+        reach = onset
+    elif mag and mag > 0 and level <= mag:
+        reach = onset + ramp * level / mag
+    else:
+        reach = None
+    return FaultTimes(kind, profile, onset, reach, steady, mag, True)
+
+
+def _recovery(t: np.ndarray, C: np.ndarray, gamma: float, start: float, hold_s: float) -> float | None:
+    """Seconds from ``start`` until C is >= gamma and stays there for ``hold_s`` (the policy's NOTICE
+    rule); None if that never happens."""
+    ok = np.isfinite(C) & (C >= gamma)
+    since = None
+    for k in np.flatnonzero(t >= start).tolist():
+        if not np.isfinite(C[k]):
+            since = None
+            continue
+        if ok[k]:
+            since = t[k] if since is None else since
+            if t[k] - since >= hold_s:
+                return float(max(since - start, 0.0))
+        else:
+            since = None
+    return None
+
+
+def flight_row(trace: Trace, msgs: list[tuple[float, int, str]], ft: FaultTimes | None, gamma: float,
+               hold_s: float, exclude: list[tuple[float, float]] | None = None) -> dict:
+    """The operator figures of one flight: airborne and nominal hours (scored airborne samples before
+    the onset, outside ``exclude`` windows in tlog seconds), false WARNINGs (on nominal time) and their
+    rate, WARNINGs after the onset, latency of the first of those from the onset and from ``ft.reach``,
+    missed (a fault with no WARNING after its onset), CRITICALs (all, and on nominal time) and the time
+    from the fault being fully in to C >= gamma held for ``hold_s`` (inf: never; None: the fault is
+    still growing at the end of the flight)."""
+    t = trace.t
+    dt = trace.dt
+    scored = np.isfinite(trace.C)
+    onset = ft.onset if ft is not None else math.inf
+    excl = exclude or []
+
+    def nominal_at(tk: float) -> bool:
+        return tk < onset and not any(a <= tk <= b for a, b in excl)
+
+    nominal = scored & (t < onset)
+    for a, b in excl:
+        nominal &= ~((t >= a) & (t <= b))
+    warn = [m[0] for m in msgs if m[1] == WARNING]
+    crit = [m[0] for m in msgs if m[1] == CRITICAL]
+    false_w = [w for w in warn if nominal_at(w)]
+    after = [w for w in warn if w >= onset]
+    nom_h = float(nominal.sum() * dt / 3600.0)
+    row = {
+        "airborne_h": float((~trace.ground).sum() * dt / 3600.0),
+        "nominal_h": nom_h,
+        "false_warnings": len(false_w),
+        "false_per_h": (len(false_w) / nom_h) if nom_h > 0 else None,
+        "warnings_after_onset": len(after) if ft is not None else None,
+        "latency_onset_s": None,
+        "latency_reach_s": None,
+        "missed": None,
+        "criticals": len(crit),
+        "criticals_nominal": len([c for c in crit if nominal_at(c)]),
+        "recover_s": None,
+        "first_warning_t": after[0] if after else None,
+    }
+    if ft is None:
+        return row
+    if after:
+        row["latency_onset_s"] = after[0] - ft.onset
+        if ft.reach is not None:
+            row["latency_reach_s"] = after[0] - ft.reach
+    row["missed"] = bool(ft.is_fault and not after)
+    if scored.any() and ft.steady <= t[scored][-1] - hold_s:
+        rec = _recovery(t, trace.C, gamma, ft.steady, hold_s)
+        row["recover_s"] = math.inf if rec is None else rec
+    return row

@@ -1,0 +1,91 @@
+"""Sequential change detectors on the twin's scaled residuals: small pure functions over numpy series.
+
+C is a windowed mean, so a step change in the residual shows in C only once it fills a good part of
+the window, and the alert policy then waits ``gcs.alert_after_s`` more. A CUSUM accumulates the excess
+of every sample over a reference level ``k`` and alarms when the sum reaches ``h``: for a jump of size
+d > k it alarms after about h / (d - k) samples, and it forgets nominal spikes at the rate k - z.
+
+    S = cusum(z, k)                 # z: per-sample scaled residual (NaN = not scored: ground, gap)
+    on = alarm(S, h)                # True from S >= h until S falls back to 0 (hysteresis, no flapping)
+    h = zero_alarm_threshold([S_nominal_1, ...])   # the smallest h that never fires on those flights
+
+These only compute; which residual to feed and how an alarm reaches the operator (the same AlertPolicy
+that C drives) is ``mdk_mav.offline.operator``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import numpy as np
+
+
+def scaled_residual(e1: np.ndarray, error_scale: float, e_h: np.ndarray | None = None,
+                    horizon_scale: float | None = None) -> np.ndarray:
+    """Per-sample version of C's Error term: max(||e|| / error_scale, ||e_H|| / horizon_scale), so the
+    detector and C read the residuals in the same units (C < gamma = 0.9 near a window mean of 0.2 when
+    S = 1). A missing H-step error (NaN, or no H-step term) leaves the one-step part alone."""
+    z = np.asarray(e1, dtype=np.float64) / float(error_scale)
+    if e_h is None or horizon_scale is None:
+        return z
+    zh = np.asarray(e_h, dtype=np.float64) / float(horizon_scale)
+    out = np.where(np.isfinite(zh), np.fmax(z, zh), z)
+    return out
+
+
+def cusum(z: np.ndarray, k: float, reset: np.ndarray | None = None) -> np.ndarray:
+    """One-sided CUSUM S_t = max(0, S_{t-1} + z_t - k) with S_{-1} = 0.
+
+    A non-finite z_t (a sample the twin does not score) gives S_t = NaN and restarts the sum from 0, so
+    evidence never joins across the ground gate or a gap; ``reset`` (bool, same length) restarts it at
+    the marked samples too (before adding z_t)."""
+    z = np.asarray(z, dtype=np.float64)
+    out = np.empty(len(z))
+    s = 0.0
+    rs = np.zeros(len(z), dtype=bool) if reset is None else np.asarray(reset, dtype=bool)
+    for i, v in enumerate(z.tolist()):
+        if rs[i]:
+            s = 0.0
+        if not np.isfinite(v):
+            s = 0.0
+            out[i] = np.nan
+            continue
+        s = max(0.0, s + v - k)
+        out[i] = s
+    return out
+
+
+def alarm(S: np.ndarray, h: float, release: float = 0.0) -> np.ndarray:
+    """Alarm state: on when S >= h, off again once S <= ``release`` (0: the CUSUM has forgotten the
+    episode); NaN (not scored) is off and ends the episode."""
+    S = np.asarray(S, dtype=np.float64)
+    out = np.zeros(len(S), dtype=bool)
+    on = False
+    for i, v in enumerate(S.tolist()):
+        if not np.isfinite(v):
+            on = False
+        elif on:
+            on = v > release
+        else:
+            on = v >= h
+        out[i] = on
+    return out
+
+
+def zero_alarm_threshold(stats: Iterable[np.ndarray], margin: float = 1.05, floor: float = 1e-9) -> float:
+    """The threshold h that gives no alarm on any of ``stats`` (CUSUM series of nominal flights): their
+    largest value times ``margin`` (> 1: a strict inequality with some room), at least ``floor``."""
+    peak = 0.0
+    for s in stats:
+        s = np.asarray(s, dtype=np.float64)
+        s = s[np.isfinite(s)]
+        if len(s):
+            peak = max(peak, float(s.max()))
+    return max(peak * float(margin), float(floor))
+
+
+def first_alarm(t: np.ndarray, on: np.ndarray, after: float = -np.inf) -> float | None:
+    """Time of the first sample at or after ``after`` where the alarm turns on (or is on), else None."""
+    t = np.asarray(t, dtype=np.float64)
+    hit = np.flatnonzero(np.asarray(on, dtype=bool) & (t >= after))
+    return float(t[hit[0]]) if len(hit) else None
