@@ -34,6 +34,8 @@ class Trace:
     new_segment: np.ndarray
     ground: np.ndarray
     z: np.ndarray  # per-sample scaled residual (detector.scaled_residual), NaN where C is
+    z1: np.ndarray  # its one-step part, ||e|| / error_scale
+    zh: np.ndarray  # its H-step part, ||e_H|| / horizon_scale (NaN without an H-step term)
     evolved: np.ndarray
     counters: dict = field(default_factory=dict)
     seconds: float = 0.0
@@ -86,9 +88,12 @@ def run_trace(model, cfg, segments, copy_model: bool = True) -> Trace:
         return np.concatenate([p[key] for p in parts]).astype(dtype) if parts else np.zeros(0, dtype)
 
     hs = meter.horizon_scale if twin.combined else None
-    z = scaled_residual(np.asarray(e1), meter.error_scale, np.asarray(eh) if hs else None, hs)
+    e1, eh = np.asarray(e1, dtype=np.float64), np.asarray(eh, dtype=np.float64)
+    z = scaled_residual(e1, meter.error_scale, eh if hs else None, hs)
+    zh = eh / hs if hs else np.full(len(eh), np.nan)
     return Trace(cat("t"), cat("C"), [e for p in parts for e in p["event"].tolist()], new_seg,
-                 cat("ground", bool), z, cat("evolved", bool), dict(twin.counters), seconds)
+                 cat("ground", bool), z, e1 / meter.error_scale, zh, cat("evolved", bool),
+                 dict(twin.counters), seconds)
 
 
 def operator_messages(trace: Trace, gcs_cfg, C: np.ndarray | None = None) -> list[tuple[float, int, str]]:

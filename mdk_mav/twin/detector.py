@@ -89,3 +89,14 @@ def first_alarm(t: np.ndarray, on: np.ndarray, after: float = -np.inf) -> float 
     t = np.asarray(t, dtype=np.float64)
     hit = np.flatnonzero(np.asarray(on, dtype=bool) & (t >= after))
     return float(t[hit[0]]) if len(hit) else None
+
+
+def cusum_alarm(channels: Iterable[tuple[np.ndarray, float, float]], reset: np.ndarray | None = None
+                ) -> np.ndarray:
+    """Alarm of several CUSUMs at once: ``channels`` = (z, k, h) each (e.g. the one-step and the H-step
+    residual, whose nominal levels differ); on while any of them is on. No channel: never on."""
+    out = None
+    for z, k, h in channels:
+        on = alarm(cusum(z, k, reset), h)
+        out = on if out is None else (out | on)
+    return np.zeros(0, dtype=bool) if out is None else out

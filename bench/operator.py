@@ -1,0 +1,345 @@
+"""The operator table: what the GCS receives (WARNING / CRITICAL STATUSTEXTs), flight by flight.
+
+    python3 bench/operator.py [--model PATH] [--tlogs DIR] [--extra TLOG ...] [--real PATH ...]
+        [--twins frozen evolving] [--kh K ...] [--k1 K ...] [--md FILE] [--cache DIR] [--exclude NAME:A-B ...]
+
+Flights: the simulated fault flights of DIR (default: this repo's tlogs/), the held-out nominal ones
+(val_nominal, sample_short, plus --extra), and real logs (default: ../shared/logs/ardupilot_erle/*); any
+log ``offline.runner.prepare`` cannot read is skipped with one line (DataFlash .BIN until the reader for
+it lands). train_nominal is the bundled model's training flight and is left out.
+
+Per flight and twin (frozen; evolving = inline evolution as in replay), for each detector:
+  C        the default policy: gcs.alert_threshold / alert_after_s on C (what the daemon does now);
+  C fast   the same policy on C with alert_after_s 0.5 s and the highest alert_threshold (0.01 steps)
+           that gives no false WARNING on the nominal simulated time - the windowed mean at its best;
+  CUSUM    detector.cusum on the per-sample scaled residual (C's Error term sample by sample), its
+           alarm fed to the same AlertPolicy with alert_after_s 0 (the CUSUM is its own evidence
+           accumulator); k from --k, h = 1.05 x the largest CUSUM value on the nominal simulated time,
+           k chosen for the smallest worst latency over the faults.
+Nominal simulated time = the held-out nominal flights plus the fault flights before their onsets (all
+unseen by the model). Latency: first WARNING at or after the onset, from the onset and from the moment
+the fault reached 10 % (motor thrust / battery voltage, sim.faults' linear ramp; abrupt = onset).
+Recovery: seconds from the fault being fully in (onset + ramp) to C >= gamma held for alert_after_s.
+Wind is a disturbance: its WARNINGs are listed, not counted false, and it must never give CRITICAL.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import math
+import os
+import pickle
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+SIM_FAULTS = [("fault_motor", "motor decay"), ("fault_motor_abrupt", "abrupt motor loss"),
+              ("fault_battery", "battery sag"), ("fault_wind", "wind")]
+NOT_SIMULATED = ["payload change", "stuck motor"]
+NOMINAL = ["val_nominal", "sample_short"]
+# The one unhealthy stretch of the real flights (SOURCES.md): the tip-over at the first landing and the
+# time on its back until the re-arm, seconds since the log's first sample. Not nominal time.
+DEFAULT_EXCLUDE = {"6-11-2014_Loiter_RTL": (25.0, 55.0)}
+C_FAST_AFTER_S = 0.5
+
+
+def _cache_key(path: Path, model_path: Path, twin: str) -> str:
+    h = hashlib.sha1()
+    for p in (path, model_path):
+        st = p.stat()
+        h.update(f"{p.resolve()}:{st.st_size}:{st.st_mtime_ns}".encode())
+    src = REPO / "mdk_mav"
+    for f in sorted(src.rglob("*.py")):  # a changed twin must not reuse an old trace
+        h.update(f.read_bytes())
+    h.update(twin.encode())
+    return h.hexdigest()[:16]
+
+
+def load_flight(path: Path, cfg, model, model_path: Path, twins: list[str], cache: Path | None):
+    """{twin: Trace} and the prepared log, or a one-line reason it cannot be read."""
+    from mdk_mav.errors import MdkError
+    from mdk_mav.offline import operator as op
+    from mdk_mav.offline import runner
+
+    traces = {}
+    prep = None
+    for twin in twins:
+        f = cache / f"{path.stem}-{_cache_key(path, model_path, twin)}.pkl" if cache else None
+        if f is not None and f.is_file():
+            traces[twin] = pickle.loads(f.read_bytes())
+            continue
+        if prep is None:
+            try:
+                prep = runner.prepare(path, cfg, model=model)
+            except MdkError as e:
+                return None, str(e).splitlines()[0]
+        tcfg = prep.cfg if twin == "evolving" else prep.cfg.replace("evolution", enabled=False)
+        traces[twin] = op.run_trace(prep.model, tcfg, prep.series)
+        if f is not None:
+            f.write_bytes(pickle.dumps(traces[twin]))
+    return traces, None
+
+
+def fmt(v, nd=2, none="-"):
+    if v is None:
+        return none
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        if math.isinf(v):
+            return "never"
+        return f"{v:.{nd}f}"
+    return str(v)
+
+
+def chan_text(chans) -> str:
+    names = {"zh": "H-step", "z1": "one-step"}
+    return ", ".join(f"{names[a]} k {k:g} h {h:.2f}" for a, k, h in chans)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--model", type=Path, default=None)
+    ap.add_argument("--tlogs", type=Path, default=REPO / "tlogs")
+    ap.add_argument("--extra", type=Path, nargs="*", default=[], help="more held-out nominal flights")
+    ap.add_argument("--real", type=Path, nargs="*", default=None,
+                    help="real logs (files or directories); default ../shared/logs/ardupilot_erle")
+    ap.add_argument("--twins", nargs="+", default=["frozen", "evolving"], choices=["frozen", "evolving"])
+    ap.add_argument("--kh", type=float, nargs="+", default=[0.06, 0.08, 0.1, 0.12, 0.16],
+                    help="CUSUM reference of the H-step channel (units of C's scaled Error term)")
+    ap.add_argument("--k1", type=float, nargs="*", default=[0.25, 0.33],
+                    help="CUSUM reference of the one-step channel (also tried off)")
+    ap.add_argument("--exclude", nargs="*", default=[], help="NAME:A-B seconds since the log's start")
+    ap.add_argument("--md", type=Path, default=None)
+    ap.add_argument("--cache", type=Path, default=None, help="keep traces here (keyed by file + source)")
+    args = ap.parse_args(argv)
+
+    import torch
+
+    from mdk_mav import config
+    from mdk_mav.offline import operator as op
+    from mdk_mav.offline import runner
+    from mdk_mav.sources.sidecar import read_sidecar
+    from mdk_mav.twin import detector as det
+
+    torch.set_num_threads(1)  # a shared 2-core box; the twin's tensors gain nothing from more
+    t_start = time.perf_counter()
+    load0 = os.getloadavg()
+    cfg = runner.replay_config(config.load(None))
+    model, model_path = runner.load_model(args.model)
+    if args.cache:
+        args.cache.mkdir(parents=True, exist_ok=True)
+    exclude = dict(DEFAULT_EXCLUDE)
+    for spec in args.exclude:
+        name, _, rng = spec.partition(":")
+        a, _, b = rng.partition("-")
+        exclude[name] = (float(a), float(b))
+
+    flights = []  # (name, kind, group, path)
+    for stem, kind in SIM_FAULTS:
+        flights.append((stem, kind, "sim fault", args.tlogs / f"{stem}.tlog"))
+    for stem in NOMINAL:
+        flights.append((stem, "nominal", "sim nominal", args.tlogs / f"{stem}.tlog"))
+    for p in args.extra:
+        flights.append((p.stem, "nominal", "sim nominal", p))
+    real = args.real if args.real is not None else [SHARED / "logs" / "ardupilot_erle"]
+    for p in real:
+        files = sorted(q for q in p.iterdir() if q.suffix.lower() in (".bin", ".tlog", ".log")) \
+            if p.is_dir() else [p]
+        for q in files:
+            flights.append((q.stem, "real", "real", q))
+
+    lines: list[str] = []
+
+    def out(s=""):
+        print(s, flush=True)
+        lines.append(s)
+
+    data = {}  # name -> (kind, group, {twin: Trace}, FaultTimes | None, exclude windows)
+    skipped = []
+    for name, kind, group, path in flights:
+        t0 = time.perf_counter()
+        if not path.is_file():
+            skipped.append(f"{name}: {path} not found")
+            continue
+        traces, why = load_flight(path, cfg, model, model_path, args.twins, args.cache)
+        if traces is None:
+            skipped.append(f"{name}: cannot read ({why})")
+            continue
+        tr0 = next(iter(traces.values()))
+        ft = op.fault_times(read_sidecar(path), float(tr0.t[0])) if group == "sim fault" else None
+        t0_log = float(tr0.t[0])
+        ex = [(t0_log + a, t0_log + b) for a, b in [exclude[name]]] if name in exclude else []
+        data[name] = (kind, group, traces, ft, ex)
+        print(f"# {name}: {len(tr0.t)} samples, {time.perf_counter() - t0:.1f} s", file=sys.stderr,
+              flush=True)
+
+    gamma = float(cfg.evolution.gamma)
+    hold = float(cfg.gcs.alert_after_s)
+    sim_names = [n for n, v in data.items() if v[1] != "real"]
+
+    def nominal_mask(tr, ft, ex):
+        m = np.isfinite(tr.C) & (tr.t < (ft.onset if ft else math.inf))
+        for a, b in ex:
+            m &= ~((tr.t >= a) & (tr.t <= b))
+        return m
+
+    def rows_for(twin, feed, gcs_cfg):
+        """{name: row} for one detector: feed(trace) -> the policy's input (None = C itself)."""
+        res = {}
+        for name, (_kind, _group, traces, ft, ex) in data.items():
+            tr = traces[twin]
+            msgs = op.operator_messages(tr, gcs_cfg, feed(tr))
+            res[name] = op.flight_row(tr, msgs, ft, gamma, hold, ex)
+        return res
+
+    def sim_false(rows):
+        return sum(rows[n]["false_warnings"] for n in sim_names)
+
+    def worst_latency(rows):
+        lats = []
+        for n in sim_names:
+            ft = data[n][3]
+            if ft is None or not ft.is_fault:
+                continue
+            r = rows[n]
+            v = r["latency_reach_s"] if r["latency_reach_s"] is not None else r["latency_onset_s"]
+            lats.append(math.inf if v is None else v)
+        return max(lats) if lats else math.inf
+
+    tables = {}
+    sweeps = {}
+    for twin in args.twins:
+        gcs_default = cfg.gcs
+        variants = {"C": rows_for(twin, lambda tr: None, gcs_default)}
+        # C fast: the highest threshold (0.01 steps, down to 0.5) with no false WARNING on nominal sim time
+        fast_cfg = cfg.replace("gcs", alert_after_s=C_FAST_AFTER_S).gcs
+        thr = None
+        for cand in np.round(np.arange(float(cfg.gcs.alert_threshold), 0.495, -0.01), 2):
+            g = cfg.replace("gcs", alert_after_s=C_FAST_AFTER_S, alert_threshold=float(cand)).gcs
+            false = 0
+            for n in sim_names:
+                tr, ft, ex = data[n][2][twin], data[n][3], data[n][4]
+                false += op.flight_row(tr, op.operator_messages(tr, g), ft, gamma, hold, ex)["false_warnings"]
+                if false:
+                    break
+            if not false:
+                thr, fast_cfg = float(cand), g
+                break
+        if thr is not None:
+            variants[f"C fast (threshold {thr:.2f}, after {C_FAST_AFTER_S:g} s)"] = rows_for(
+                twin, lambda tr: None, fast_cfg)
+        # CUSUM: per channel (one-step z1, H-step zh) h from the nominal simulated time, then the (k1, kh)
+        # pair with the smallest worst latency; k1 None = the one-step channel off
+        det_cfg = cfg.replace("gcs", alert_after_s=0.0).gcs
+        thr_c = float(cfg.gcs.alert_threshold)
+        best = None
+        sweep = []
+
+        def h_for(attr, k, names, twin=twin):
+            trs = {n: data[n][2][twin] for n in names}
+            return det.zero_alarm_threshold(
+                [det.cusum(getattr(trs[n], attr), k, trs[n].new_segment)[
+                    nominal_mask(trs[n], data[n][3], data[n][4])] for n in names])
+
+        for k1 in [*args.k1, None]:
+            for kh in args.kh:
+                chans = [("zh", kh, h_for("zh", kh, sim_names))]
+                if k1 is not None:
+                    chans.append(("z1", k1, h_for("z1", k1, sim_names)))
+
+                def feed(tr, chans=chans, thr_c=thr_c):
+                    on = det.cusum_alarm([(getattr(tr, a), k, h) for a, k, h in chans], tr.new_segment)
+                    return op.detector_feed(tr.C, on, thr_c)
+
+                rows = rows_for(twin, feed, det_cfg)
+                # leave one flight out: each nominal simulated flight judged at the h of the others
+                loo = 0
+                for n in sim_names:
+                    others = [m for m in sim_names if m != n]
+                    ch = [(a, k, h_for(a, k, others)) for a, k, _h in chans]
+                    tr = data[n][2][twin]
+                    fed = op.detector_feed(tr.C, det.cusum_alarm([(getattr(tr, a), k, h) for a, k, h in ch],
+                                                                 tr.new_segment), thr_c)
+                    loo += op.flight_row(tr, op.operator_messages(tr, det_cfg, fed), data[n][3], gamma, hold,
+                                         data[n][4])["false_warnings"]
+                wl = worst_latency(rows)
+                sweep.append((chans, rows, wl, loo))
+                if best is None or (wl, loo) < (best[2], best[3]):
+                    best = (chans, rows, wl, loo)
+        sweeps[twin] = sweep
+        if best is not None:
+            name = f"CUSUM ({chan_text(best[0])}, after 0 s; leave-one-out false WARNINGs {best[3]})"
+            variants[name] = best[1]
+        tables[twin] = variants
+
+    # ------------------------------------------------------------------ print
+    load1 = os.getloadavg()
+    out(f"# Operator table ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; model {model_path.name}; "
+        f"gamma {gamma:g}; policy threshold {cfg.gcs.alert_threshold:g} after {hold:g} s, "
+        f"min interval {cfg.gcs.statustext_min_interval_s:g} s, CRITICAL after "
+        f"{cfg.gcs.critical_after_failures} failed evolutions)")
+    out()
+    for line in skipped:
+        out(f"skipped: {line}")
+    for kind in NOT_SIMULATED:
+        out(f"{kind}: not simulated yet (no scenario in sim/)")
+    out()
+    head = ("| flight | kind | airborne h | nominal h | false WARN (per h) | WARN after onset "
+            "| latency onset s | latency 10 % s | missed | CRIT | recover s |")
+    sep = "|" + "---|" * 11
+    for twin, variants in tables.items():
+        for vname, rows in variants.items():
+            out(f"## {twin} twin, {vname}")
+            out()
+            out(head)
+            out(sep)
+            for name, (kind, _g, _tr, _ft, _ex) in data.items():
+                r = rows[name]
+                fpr = "" if r["false_per_h"] is None else f" ({r['false_per_h']:.1f})"
+                crit = f"{r['criticals']}"
+                if r["criticals_nominal"]:
+                    crit += f" ({r['criticals_nominal']} nominal)"
+                out(f"| {name} | {kind} | {r['airborne_h']:.4f} | {r['nominal_h']:.4f} | "
+                    f"{r['false_warnings']}{fpr} | {fmt(r['warnings_after_onset'])} | "
+                    f"{fmt(r['latency_onset_s'])} | "
+                    f"{fmt(r['latency_reach_s'])} | {fmt(r['missed'])} | {crit} | {fmt(r['recover_s'], 1)} |")
+            for kind in NOT_SIMULATED:
+                out(f"| - | {kind} | not simulated yet | | | | | | | | |")
+            tot_nom = sum(rows[n]["nominal_h"] for n in data if data[n][1] == "real")
+            tot_false = sum(rows[n]["false_warnings"] for n in data if data[n][1] == "real")
+            if tot_nom > 0:
+                out(f"\nreal flights: {tot_false} false WARNINGs in {tot_nom * 60:.1f} nominal airborne "
+                    f"minutes ({tot_false / tot_nom:.2f} per h)")
+            out(f"\nsimulated nominal time: {sim_false(rows)} false WARNINGs; worst fault latency "
+                f"{fmt(worst_latency(rows))} s (from 10 % / abrupt onset)")
+            out()
+        out(f"### {twin} twin: CUSUM sweep (h for 0 false WARNINGs on nominal simulated time)")
+        out()
+        fault_names = [n for n in sim_names if data[n][3] is not None]
+        out("| channels | " + " | ".join(f"{n} latency (10 %)" for n in fault_names)
+            + " | leave-one-out false WARN | real false WARN |")
+        out("|" + "---|" * (3 + len(fault_names)))
+        for chans, rows, _wl, loo in sweeps[twin]:
+            lat = [fmt(rows[n]["latency_reach_s"] if rows[n]["latency_reach_s"] is not None
+                       else rows[n]["latency_onset_s"]) for n in fault_names]
+            rf = sum(rows[n]["false_warnings"] for n in data if data[n][1] == "real")
+            out(f"| {chan_text(chans)} | " + " | ".join(lat) + f" | {loo} | {rf} |")
+        out()
+    wall = time.perf_counter() - t_start
+    out(f"bench: {wall:.0f} s wall, load average {load0[0]:.2f} at start, {load1[0]:.2f} at end "
+        f"({os.cpu_count()} cores), torch 1 thread")
+    if args.md:
+        args.md.write_text("\n".join(lines) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
