@@ -219,23 +219,24 @@ def main(argv=None) -> int:
     for twin in args.twins:
         gcs_default = cfg.gcs
         variants = {"C": rows_for(twin, lambda tr: None, gcs_default)}
-        # C fast: the highest threshold (0.01 steps, down to 0.5) with no false WARNING on nominal sim time
-        fast_cfg = cfg.replace("gcs", alert_after_s=C_FAST_AFTER_S).gcs
-        thr = None
-        for cand in np.round(np.arange(float(cfg.gcs.alert_threshold), 0.495, -0.01), 2):
-            g = cfg.replace("gcs", alert_after_s=C_FAST_AFTER_S, alert_threshold=float(cand)).gcs
-            false = 0
-            for n in sim_names:
-                tr, ft, ex = data[n][2][twin], data[n][3], data[n][4]
-                false += op.flight_row(tr, op.operator_messages(tr, g), ft, gamma, hold, ex)["false_warnings"]
-                if false:
-                    break
-            if not false:
-                thr, fast_cfg = float(cand), g
-                break
-        if thr is not None:
-            variants[f"C fast (threshold {thr:.2f}, after {C_FAST_AFTER_S:g} s)"] = rows_for(
-                twin, lambda tr: None, fast_cfg)
+        # C fast: per flight the highest threshold (0.01 steps, down to 0.5) with no false WARNING on its
+        # nominal time; the table uses the lowest of those (no false WARNING on any), leave-one-out
+        # judges each flight at the lowest of the others'
+        def thr_for(n, twin=twin):
+            tr, ft, ex = data[n][2][twin], data[n][3], data[n][4]
+            for cand in np.round(np.arange(float(cfg.gcs.alert_threshold), 0.495, -0.01), 2):
+                g = cfg.replace("gcs", alert_after_s=C_FAST_AFTER_S, alert_threshold=float(cand)).gcs
+                if not op.flight_row(tr, op.operator_messages(tr, g), ft, gamma, hold, ex)["false_warnings"]:
+                    return float(cand)
+            return None
+
+        per = {n: thr_for(n) for n in sim_names}
+        if sim_names and all(v is not None for v in per.values()):
+            thr = min(per.values())
+            loo_c = sum(1 for n in sim_names if min([per[m] for m in sim_names if m != n] or [thr]) > per[n])
+            fast_cfg = cfg.replace("gcs", alert_after_s=C_FAST_AFTER_S, alert_threshold=thr).gcs
+            variants[f"C fast (threshold {thr:.2f}, after {C_FAST_AFTER_S:g} s; leave-one-out flights with a "
+                     f"false WARNING {loo_c})"] = rows_for(twin, lambda tr: None, fast_cfg)
         # CUSUM: per channel (one-step z1, H-step zh) h from the nominal simulated time, then the (k1, kh)
         # pair with the smallest worst latency; k1 None = the one-step channel off
         det_cfg = cfg.replace("gcs", alert_after_s=0.0).gcs

@@ -110,9 +110,9 @@ def operator_messages(trace: Trace, gcs_cfg, C: np.ndarray | None = None) -> lis
     messages = TwinMessages(mavlink2.MAVLink(None), 1, annotate.COMPID_TWIN)
     clock = annotate.BootClock(np.zeros(0), np.zeros(0))
     zeros = np.zeros(n)
+    # the NAMED_VALUE_FLOAT schedule does not touch the policy: the slowest rate keeps them cheap
     recs = annotate.twin_records(trace.t, C, zeros, zeros, trace.evolved.astype(int).cumsum(), zeros,
-                                 trace.event, trace.new_segment, messages, AlertPolicy(gcs_cfg),
-                                 float(gcs_cfg.send_hz), clock)
+                                 trace.event, trace.new_segment, messages, AlertPolicy(gcs_cfg), 0.1, clock)
     out = []
     for r in recs:
         if r.msgid != annotate.MSG_STATUSTEXT:
