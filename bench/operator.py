@@ -12,10 +12,12 @@ Per flight and twin (frozen; evolving = inline evolution as in replay), for each
   C        the default policy: gcs.alert_threshold / alert_after_s on C (what the daemon does now);
   C fast   the same policy on C with alert_after_s 0.5 s and the highest alert_threshold (0.01 steps)
            that gives no false WARNING on the nominal simulated time - the windowed mean at its best;
-  CUSUM    detector.cusum on the per-sample scaled residual (C's Error term sample by sample), its
-           alarm fed to the same AlertPolicy with alert_after_s 0 (the CUSUM is its own evidence
-           accumulator); k from --k, h = 1.05 x the largest CUSUM value on the nominal simulated time,
-           k chosen for the smallest worst latency over the faults.
+  CUSUM    detector.cusum on the per-sample H-step residual ||e_H|| / horizon_error_scale (C's H-step
+           Error term sample by sample), optionally OR-ed with one on the one-step residual; the alarm is
+           fed to the same AlertPolicy with alert_after_s 0 (the CUSUM is its own evidence accumulator).
+           k from --kh / --k1, h = 1.05 x the largest CUSUM value on the nominal simulated time; the
+           (k1, kh) with the smallest worst latency wins (ties: fewer leave-one-out false WARNINGs, i.e.
+           each nominal flight judged at the h of the others).
 Nominal simulated time = the held-out nominal flights plus the fault flights before their onsets (all
 unseen by the model). Latency: first WARNING at or after the onset, from the onset and from the moment
 the fault reached 10 % (motor thrust / battery voltage, sim.faults' linear ramp; abrupt = onset).
