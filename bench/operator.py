@@ -1,12 +1,14 @@
 """The operator table: what the GCS receives (WARNING / CRITICAL STATUSTEXTs), flight by flight.
 
-    python3 bench/operator.py [--model PATH] [--tlogs DIR] [--extra TLOG ...] [--real PATH ...]
-        [--twins frozen evolving] [--kh K ...] [--k1 K ...] [--md FILE] [--cache DIR] [--exclude NAME:A-B ...]
+    python3 bench/operator.py [--model PATH] [--tlogs DIR] [--extra TLOG ...] [--test TLOG ...]
+        [--real PATH ...] [--twins frozen evolving] [--kh K ...] [--k1 K ...] [--md FILE] [--cache DIR]
+        [--exclude NAME:A-B ...]
 
 Flights: the simulated fault flights of DIR (default: this repo's tlogs/), the held-out nominal ones
-(val_nominal, sample_short, plus --extra), and real logs (default: ../shared/logs/ardupilot_erle/*); any
-log ``offline.runner.prepare`` cannot read is skipped with one line (DataFlash .BIN until the reader for
-it lands). train_nominal is the bundled model's training flight and is left out.
+(val_nominal, sample_short, plus --extra; --test ones are judged but set no threshold), and real logs
+(default: ../shared/logs/ardupilot_erle/*); any log ``offline.runner.prepare`` cannot read is skipped
+with one line (DataFlash .BIN until the reader for it lands). train_nominal is the bundled model's
+training flight and is left out.
 
 Per flight and twin (frozen; evolving = inline evolution as in replay), for each detector:
   C        the default policy: gcs.alert_threshold / alert_after_s on C (what the daemon does now);
@@ -111,6 +113,8 @@ def main(argv=None) -> int:
     ap.add_argument("--model", type=Path, default=None)
     ap.add_argument("--tlogs", type=Path, default=REPO / "tlogs")
     ap.add_argument("--extra", type=Path, nargs="*", default=[], help="more held-out nominal flights")
+    ap.add_argument("--test", type=Path, nargs="*", default=[],
+                    help="nominal flights judged only: no threshold is set on them (out of sample)")
     ap.add_argument("--real", type=Path, nargs="*", default=None,
                     help="real logs (files or directories); default ../shared/logs/ardupilot_erle")
     ap.add_argument("--twins", nargs="+", default=["frozen", "evolving"], choices=["frozen", "evolving"])
@@ -151,6 +155,8 @@ def main(argv=None) -> int:
         flights.append((stem, "nominal", "sim nominal", args.tlogs / f"{stem}.tlog"))
     for p in args.extra:
         flights.append((p.stem, "nominal", "sim nominal", p))
+    for p in args.test:
+        flights.append((p.stem, "nominal (test)", "sim test", p))
     real = args.real if args.real is not None else [SHARED / "logs" / "ardupilot_erle"]
     for p in real:
         files = sorted(q for q in p.iterdir() if q.suffix.lower() in (".bin", ".tlog", ".log")) \
@@ -185,7 +191,8 @@ def main(argv=None) -> int:
 
     gamma = float(cfg.evolution.gamma)
     hold = float(cfg.gcs.alert_after_s)
-    sim_names = [n for n, v in data.items() if v[1] != "real"]
+    sim_names = [n for n, v in data.items() if v[1] in ("sim fault", "sim nominal")]  # set thresholds
+    test_names = [n for n, v in data.items() if v[1] == "sim test"]
 
     def nominal_mask(tr, ft, ex):
         m = np.isfinite(tr.C) & (tr.t < (ft.onset if ft else math.inf))
@@ -323,18 +330,24 @@ def main(argv=None) -> int:
                     f"minutes ({tot_false / tot_nom:.2f} per h)")
             out(f"\nsimulated nominal time: {sim_false(rows)} false WARNINGs; worst fault latency "
                 f"{fmt(worst_latency(rows))} s (from 10 % / abrupt onset)")
+            if test_names:
+                tf = sum(rows[n]["false_warnings"] for n in test_names)
+                th = sum(rows[n]["nominal_h"] for n in test_names)
+                out(f"out-of-sample nominal flights ({', '.join(test_names)}): {tf} false WARNINGs in "
+                    f"{th * 60:.1f} min")
             out()
         out(f"### {twin} twin: CUSUM sweep (h for 0 false WARNINGs on nominal simulated time)")
         out()
         fault_names = [n for n in sim_names if data[n][3] is not None]
         out("| channels | " + " | ".join(f"{n} latency (10 %)" for n in fault_names)
-            + " | leave-one-out false WARN | real false WARN |")
-        out("|" + "---|" * (3 + len(fault_names)))
+            + " | leave-one-out false WARN | test false WARN | real false WARN |")
+        out("|" + "---|" * (4 + len(fault_names)))
         for chans, rows, _wl, loo in sweeps[twin]:
             lat = [fmt(rows[n]["latency_reach_s"] if rows[n]["latency_reach_s"] is not None
                        else rows[n]["latency_onset_s"]) for n in fault_names]
             rf = sum(rows[n]["false_warnings"] for n in data if data[n][1] == "real")
-            out(f"| {chan_text(chans)} | " + " | ".join(lat) + f" | {loo} | {rf} |")
+            tf = sum(rows[n]["false_warnings"] for n in test_names)
+            out(f"| {chan_text(chans)} | " + " | ".join(lat) + f" | {loo} | {tf} | {rf} |")
         out()
     wall = time.perf_counter() - t_start
     out(f"bench: {wall:.0f} s wall, load average {load0[0]:.2f} at start, {load1[0]:.2f} at end "
