@@ -146,3 +146,27 @@ def test_run_trace_is_the_replay_twin():
     m = CredibilityMeter.from_model(prep.model, prep.cfg.credibility)
     assert np.mean(tr.z1[k - w + 1 : k + 1]) * m.error_scale == pytest.approx(meter_err, rel=1e-6)
     assert np.nanmax(tr.zh[scored]) > 0
+
+
+def test_bench_prints_the_table_and_skips_what_it_cannot_read(tmp_path, capsys):
+    """bench/operator.py end to end on one short flight: a row per readable flight, one `skipped:` line
+    for a log the runner cannot prepare (a DataFlash .BIN today) and for a missing one."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("operator_bench", TLOGS.parent / "bench" / "operator.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    d = tmp_path / "tlogs"
+    d.mkdir()
+    (d / "val_nominal.tlog").symlink_to(TLOGS / "sample_short.tlog")
+    bad = tmp_path / "flight.BIN"
+    bad.write_bytes(b"\xa3\x95\x80\x80" * 64)
+    md = tmp_path / "table.md"
+    assert bench.main(["--tlogs", str(d), "--real", str(bad), "--twins", "frozen", "--kh", "0.1", "--k1",
+                       "--md", str(md)]) == 0
+    text = md.read_text()
+    assert "skipped: flight: cannot read" in text
+    assert "skipped: fault_motor:" in text and "not found" in text
+    assert "| val_nominal | nominal |" in text
+    assert "| - | stuck motor | not simulated yet |" in text
+    assert "CUSUM (H-step k 0.1 h" in text
