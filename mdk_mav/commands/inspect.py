@@ -1,22 +1,26 @@
-"""`mdk-mav inspect FILE.tlog [--json]`: what is in a telemetry log and how it would be assembled."""
+"""`mdk-mav inspect FILE [--json]`: what is in a flight log and how it would be assembled.
+
+FILE is a .tlog, an ArduPilot DataFlash .bin / .log or a PX4 .ulg; the format is found by content.
+"""
 
 from __future__ import annotations
 
 import json
 import sys
 
-HELP = "show message types, rates, vehicle, armed time, available state fields and damage of a .tlog"
+HELP = ("show format, message types, rates, vehicle and frame, armed time, available state fields and damage "
+        "of a log (.tlog, DataFlash .bin/.log, PX4 .ulg)")
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("file", help="telemetry log (.tlog)")
+    parser.add_argument("file", help="flight log: .tlog, DataFlash .bin/.log or PX4 .ulg (format by content)")
     parser.add_argument("--json", action="store_true", help="machine-readable JSON instead of a table")
 
 
 def run(args, cfg) -> int:
-    from mdk_mav.state.inspect import format_report, inspect_tlog
+    from mdk_mav.state.inspect import format_report, inspect_log
 
-    report = inspect_tlog(args.file, cfg.state)
+    report = inspect_log(args.file, cfg.state)
     if args.json:
         json.dump(report, sys.stdout, indent=2)
         sys.stdout.write("\n")

@@ -56,6 +56,11 @@ def input_frames(prep) -> tuple[list, int]:
     A dropped count adds a warning to ``prep.warnings``: annotated.tlog then holds this replay's twin only."""
     from mdk_mav.sinks import annotate
 
+    fmt = (prep.plan or {}).get("format", "tlog")
+    if fmt != "tlog":  # an onboard log: its state streams as MAVLink frames (state.onboard)
+        from mdk_mav.state.onboard import mavlink_records
+
+        return mavlink_records(prep.path, fmt, prep.cfg.state), 0
     frames, dropped = annotate.drop_twin_frames(annotate.read_frames(prep.path))
     if dropped:
         prep.warnings.append(

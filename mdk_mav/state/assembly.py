@@ -237,13 +237,54 @@ class StateAssembler:
             self._advance(self._tmax + 2 * _EPS, out)
         return out
 
+    # -- neutral updates (every source: MAVLink via push, DataFlash, ULog) -------------------------------
+    # ``t`` is the receive clock (tlog timestamp, wall clock; offline logs: the autopilot clock itself),
+    # ``boot_s`` the autopilot clock in seconds (0 = unknown: ``t`` is used). Each returns the grid samples
+    # the update completes.
+
+    def attitude(self, t: float, boot_s: float, roll: float, pitch: float, yaw: float) -> list[Sample]:
+        """Roll, pitch, yaw in radians (yaw is unwrapped here)."""
+        out: list[Sample] = []
+        self._attitude(t, boot_s, roll, pitch, yaw, out)
+        return out
+
+    def local(self, t: float, boot_s: float, x: float, y: float, z: float) -> list[Sample]:
+        """Local NED position in metres (the autopilot's own estimate)."""
+        out: list[Sample] = []
+        self._local(t, boot_s, x, y, z, out)
+        return out
+
+    def global_fix(self, t: float, boot_s: float, lat: float, lon: float, alt: float,
+                   relative_alt: float | None = None) -> list[Sample]:
+        """A global fix in degrees and metres AMSL; ``relative_alt`` (m above home) is used without a fix."""
+        out: list[Sample] = []
+        self._global(t, boot_s, lat, lon, alt, alt if relative_alt is None else relative_alt, out)
+        return out
+
+    def motors(self, t: float, boot_s: float, pwm) -> list[Sample]:
+        """Motor outputs in PWM microseconds, one per motor in state order (scaled by pwm_min/pwm_max)."""
+        pmin, pmax = self._pmin, self._pmax
+        out: list[Sample] = []
+        self._motors_in(t, boot_s, [scale_pwm(v, pmin, pmax) for v in pwm], out)
+        return out
+
+    def motors_scaled(self, t: float, boot_s: float, values) -> list[Sample]:
+        """Motor outputs already in [0, 1] (PX4 actuator_motors); clipped like scaled PWM."""
+        out: list[Sample] = []
+        self._motors_in(t, boot_s, [0.0 if v < 0.0 else (1.0 if v > 1.0 else float(v)) for v in values], out)
+        return out
+
+    # -- MAVLink -----------------------------------------------------------------------------------------
+
     def _on_attitude(self, t: float, msg, out: list[Sample]) -> None:
-        r, p, y = msg.roll, msg.pitch, msg.yaw
+        self._attitude(t, msg.time_boot_ms * 1e-3, msg.roll, msg.pitch, msg.yaw, out)
+
+    def _attitude(self, t: float, boot_s: float, r: float, p: float, y: float, out: list[Sample]) -> None:
         s = r + p + y
         if s - s != 0.0:  # NaN or inf in any of them (float32 values cannot overflow the double sum)
             self.counters["nonfinite"] += 1
             return
-        T = self._time(t, msg.time_boot_ms * 1e-3, 0)
+        T = self._time(t, boot_s, 0)
         if T is None:
             return
         self._advance(T, out)
@@ -257,14 +298,16 @@ class StateAssembler:
         self.counters["used"] += 1
 
     def _on_local(self, t: float, msg, out: list[Sample]) -> None:
+        self._local(t, msg.time_boot_ms * 1e-3, msg.x, msg.y, msg.z, out)
+
+    def _local(self, t: float, boot_s: float, x: float, y: float, z: float, out: list[Sample]) -> None:
         if self._pos_mode == "global":
             return
-        x, y, z = msg.x, msg.y, msg.z
         s = x + y + z
         if s - s != 0.0:
             self.counters["nonfinite"] += 1
             return
-        T = self._time(t, msg.time_boot_ms * 1e-3, 1)
+        T = self._time(t, boot_s, 1)
         if T is None:
             return
         if self.position_source != "local":
@@ -280,15 +323,22 @@ class StateAssembler:
         self.counters["used"] += 1
 
     def _on_global(self, t: float, msg, out: list[Sample]) -> None:
+        self._global(t, msg.time_boot_ms * 1e-3, msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3,
+                     msg.relative_alt * 1e-3, out)
+
+    def _global(self, t: float, boot_s: float, lat: float, lon: float, alt_amsl: float, alt_rel: float,
+                out: list[Sample]) -> None:
         if self._pos_mode == "local" or self._local_seen:
             return
-        lat, lon = msg.lat * 1e-7, msg.lon * 1e-7
         if not geo.on_globe(lat, lon):
             self.counters["nonfinite"] += 1
             return
         nofix = geo.no_fix(lat, lon)
         # Without a GPS fix only the baro height is real: use relative_alt then (same deltas as alt).
-        alt = (msg.relative_alt if nofix else msg.alt) * 1e-3
+        alt = alt_rel if nofix else alt_amsl
+        if alt - alt != 0.0:
+            self.counters["nonfinite"] += 1
+            return
         origin = self._origin
         if origin is not None and origin[3] and not nofix:
             origin = None  # first real fix: re-anchor there; the jump starts a new segment
@@ -297,7 +347,7 @@ class StateAssembler:
         elif origin is not None and nofix and not origin[3]:
             self.counters["no_fix"] += 1  # fix lost: no position until it is back
             return
-        T = self._time(t, msg.time_boot_ms * 1e-3, 2)
+        T = self._time(t, boot_s, 2)
         if T is None:
             return
         if self.position_source is None:
@@ -324,7 +374,14 @@ class StateAssembler:
         b = msg.time_usec * 1e-6
         if b > 0.0 and self._boot_last is not None and self._boot_last > _USEC_WRAP / 2:
             b += round((self._boot_last - b) / _USEC_WRAP) * _USEC_WRAP
-        T = self._time(t, b, 3)
+        self._motors_in(t, b, m, out)
+
+    def _motors_in(self, t: float, boot_s: float, m: list[float], out: list[Sample]) -> None:
+        s = sum(m)
+        if s - s != 0.0:
+            self.counters["nonfinite"] += 1
+            return
+        T = self._time(t, boot_s, 3)
         if T is None:
             return
         self._advance(T, out)
@@ -336,8 +393,41 @@ class StateAssembler:
 # ---- offline ---------------------------------------------------------------------------------------
 
 
-def plan_tlog(path: str | Path, cfg: StateConfig) -> dict:
-    """Pre-scan decisions for one log: sysid, position source, per-stream rates, grid rate."""
+def plan_log(path: str | Path, cfg: StateConfig) -> dict:
+    """Pre-scan decisions for any log (format by content): sysid, position source, stream rates, grid rate."""
+    from mdk_mav.sources.detect import detect
+
+    d = detect(path)
+    if d.kind == "tlog":
+        return plan_mavlink(d.path, cfg)
+    from mdk_mav.state import onboard
+
+    return onboard.plan_onboard(onboard.read(d.path, d.kind, cfg), cfg)
+
+
+def assemble_log(path: str | Path, cfg: StateConfig, progress: bool = False) -> StateSeries:
+    """Any supported log as a StateSeries (format by content, :mod:`mdk_mav.sources.detect`); InputError
+    with a one-line reason when it is unreadable or nothing usable is in it."""
+    from mdk_mav.sources.detect import detect
+
+    d = detect(path)
+    if d.kind == "tlog":
+        series = assemble_mavlink(d.path, cfg, progress)
+        if d.note:
+            series.warnings.insert(0, d.note)
+        return series
+    from mdk_mav.state.onboard import assemble_onboard
+
+    return assemble_onboard(d.path, d.kind, cfg, d.note)
+
+
+# The names every caller has used since tlogs were the only input; they read every format now.
+plan_tlog = plan_log
+assemble_tlog = assemble_log
+
+
+def plan_mavlink(path: str | Path, cfg: StateConfig) -> dict:
+    """Pre-scan decisions for one tlog: sysid, position source, per-stream rates, grid rate."""
     from mdk_mav.sources import tlog
 
     sysid, times = tlog.prescan(path, cfg.sysid)
@@ -356,8 +446,9 @@ def plan_tlog(path: str | Path, cfg: StateConfig) -> dict:
         rate = auto_rate(stream_rates.values(), cfg.max_rate_hz)
     else:
         rate = float(cfg.rate_hz)
-    return {"sysid": sysid, "position_source": pos, "stream_rates": stream_rates, "rate_hz": rate,
-            "has_local": has_local, "has_global": has_global, "counts": {k: len(v) for k, v in times.items()}}
+    return {"sysid": sysid, "format": "tlog", "position_source": pos, "stream_rates": stream_rates,
+            "rate_hz": rate, "has_local": has_local, "has_global": has_global,
+            "counts": {k: len(v) for k, v in times.items()}}
 
 
 def _missing_reason(path: Path, plan: dict) -> str | None:
@@ -377,13 +468,13 @@ def _missing_reason(path: Path, plan: dict) -> str | None:
     return None
 
 
-def assemble_tlog(path: str | Path, cfg: StateConfig, progress: bool = False) -> StateSeries:
-    """The whole log as a StateSeries; InputError with a one-line reason when nothing usable is in it."""
+def assemble_mavlink(path: str | Path, cfg: StateConfig, progress: bool = False) -> StateSeries:
+    """A whole tlog as a StateSeries; InputError with a one-line reason when nothing usable is in it."""
     from mdk_mav.sources.tlog import iter_tlog
 
     path = Path(path)
     stream = iter_tlog(path, cfg.sysid)  # checks the file first (missing, directory, empty)
-    plan = plan_tlog(path, cfg)
+    plan = plan_mavlink(path, cfg)
     if plan["sysid"] == 0:
         raise InputError(f"{path}: no MAVLink vehicle found (not a .tlog, or entirely damaged)")
     reason = _missing_reason(path, plan)
@@ -442,6 +533,13 @@ def _warnings(path: Path, stream, asm: StateAssembler) -> list[str]:
     if dmg:
         w.append(dmg)
     w.extend(f"{path.name}: {e}" for e in stream.errors)
+    w.extend(_counter_warnings(path, asm))
+    return w
+
+
+def _counter_warnings(path: Path, asm: StateAssembler) -> list[str]:
+    """The assembler's own counts as warnings (every format)."""
+    w = []
     c = asm.counters
     if c["nonfinite"]:
         w.append(f"{path.name}: {c['nonfinite']} messages with NaN/inf values dropped")

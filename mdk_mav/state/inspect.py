@@ -1,4 +1,7 @@
-"""What is in a tlog, and what the state assembly would make of it (``mdk-mav inspect``).
+"""What is in a log, and what the state assembly would make of it (``mdk-mav inspect``).
+
+:func:`inspect_log` finds the format by content (:mod:`mdk_mav.sources.detect`); onboard logs (DataFlash,
+ULog) are summarised from the same reader the assembly uses (:func:`inspect_onboard`), tlogs as below.
 
 One decoding pass over the file for the locked vehicle (message counts, rates, heartbeats, gaps) plus the
 assembly's own headers-only pre-scan (:func:`mdk_mav.state.assembly.plan_tlog`), so the grid rate shown is
@@ -116,6 +119,7 @@ def inspect_tlog(path: str | Path, cfg: StateConfig) -> dict:
     rate = plan["rate_hz"]
     return {
         "file": str(path),
+        "format": "tlog",
         "bytes": stream.bytes_total,
         "bytes_unreadable": stream.bytes_bad,
         "duration_s": round(duration, 3),
@@ -142,15 +146,23 @@ def inspect_tlog(path: str | Path, cfg: StateConfig) -> dict:
 def format_report(r: dict) -> str:
     """The terminal table."""
     v = r["vehicle"]
+    air = f"   airborne {r['airborne_s']:.1f} s" if r.get("airborne_s") is not None else ""
     lines = [
         f"file        {r['file']}  ({r['bytes']} bytes, {r['bytes_unreadable']} unreadable)",
-        f"duration    {r['duration_s']:.1f} s   armed {r['armed_s']:.1f} s",
-        f"vehicle     sysid {v['sysid']} compid {v['compid']}  {v['type']}  autopilot {v['autopilot']}",
-        "systems     " + ", ".join(f"{s['sysid']}/{s['compid']}" + (f" {s['type']}" if s["type"] else "")
-                                   + f" ({s['frames']} frames)" for s in r["sources"]),
-        "",
-        f"{'message':<32}{'count':>8}{'rate Hz':>10}",
+        f"format      {r.get('format_name', r.get('format', 'tlog'))}",
+        f"duration    {r['duration_s']:.1f} s   armed {r['armed_s']:.1f} s{air}",
+        f"vehicle     sysid {v['sysid']} compid {v['compid']}  {v['type']}  autopilot {v['autopilot']}"
+        + (f"  firmware {v['firmware']}" if v.get("firmware") else ""),
     ]
+    if r.get("frame"):
+        f = r["frame"]
+        lines.append(f"frame       {f['motors'] if f['motors'] is not None else '?'} motors"
+                     f" ({f['source'] or 'not declared in the log'})")
+    if r["sources"]:
+        lines.append("systems     " + ", ".join(
+            f"{s['sysid']}/{s['compid']}" + (f" {s['type']}" if s["type"] else "")
+            + f" ({s['frames']} frames)" for s in r["sources"]))
+    lines += ["", f"{'message':<32}{'count':>8}{'rate Hz':>10}"]
     for k, m in r["messages"].items():
         rate = f"{m['rate_hz']:.2f}" if m["rate_hz"] is not None else "-"
         lines.append(f"{k:<32}{m['count']:>8}{rate:>10}")
@@ -161,8 +173,106 @@ def format_report(r: dict) -> str:
     sr = ", ".join(f"{k} {v:.2f} Hz" if v else f"{k} -" for k, v in a["stream_rates_hz"].items())
     lines += ["", f"assembly    position from {a['position_source'] or '-'}; streams: {sr}",
               f"            grid {a['rate_hz'] if a['rate_hz'] is not None else '-'} Hz ({a['rate_rule']})"]
+    for note in a.get("notes", []):
+        lines.append(f"            {note}")
     gl = [f"{k} {g['count']} (longest {g['longest_s']:.1f} s)" for k, g in r["gaps"].items() if g["count"]]
     lines.append("gaps        " + ("; ".join(gl) if gl else "none"))
     for w in r["warnings"]:
         lines.append(f"warning     {w}")
     return "\n".join(lines)
+
+
+def inspect_log(path: str | Path, cfg: StateConfig) -> dict:
+    """:func:`inspect_tlog` or :func:`inspect_onboard` by the file's content."""
+    from mdk_mav.sources.detect import detect
+
+    d = detect(path)
+    if d.kind == "tlog":
+        r = inspect_tlog(d.path, cfg)
+    else:
+        r = inspect_onboard(d.path, d.kind, cfg)
+    r["format_name"] = d.name
+    if d.note:
+        r["warnings"].insert(0, d.note)
+    return r
+
+
+def inspect_onboard(path: Path, kind: str, cfg: StateConfig) -> dict:
+    """A DataFlash or ULog file summarised like a tlog (same keys), plus the frame it declares."""
+    from mdk_mav.sources.onboard import armed_seconds as onboard_armed
+    from mdk_mav.state import onboard
+
+    lg = onboard.read(path, kind, cfg)
+    plan = onboard.plan_onboard(lg, cfg)
+    reason = onboard.missing_reason(lg, plan)
+    t0, t1 = lg.t_first, lg.t_last
+    duration = (t1 - t0) if t0 is not None and t1 is not None else 0.0
+    pos = plan["position_source"]
+    mot = lg.motor_stream
+    fields = {}
+    for i, name in enumerate(STATE_FIELDS):
+        n_mot = len(STATE_FIELDS) - 6
+        if i < n_mot:
+            src = lg.sources.get(mot) if mot else None
+            if src:
+                src = f"{src} [{i + 1}]"
+        elif i < n_mot + 3:
+            src = lg.sources.get(pos) if pos else None
+        else:
+            src = lg.sources.get("attitude")
+        fields[name] = {"available": src is not None, "source": src}
+    gaps = {}
+    for k, (t, _) in lg.streams.items():
+        if len(t):
+            g = find_gaps(sorted(t.tolist()), cfg.gap_s)
+            gaps[k] = {"count": len(g), "longest_s": round(max((x[1] for x in g), default=0.0), 3),
+                       "first_at_s": round(g[0][0] - t0, 3) if g else None}
+    warnings = []
+    dmg = lg.damage_warning()
+    if dmg:
+        warnings.append(dmg)
+    warnings.extend(lg.warnings)
+    if plan["rate_note"]:
+        warnings.append(plan["rate_note"])
+    if reason:
+        warnings.append(f"cannot assemble the state: {reason}")
+    v = lg.vehicle
+    landed = v.get("landed_transitions")
+    rate = plan["rate_hz"]
+    stream_msgs = {k: {"count": len(t), "rate_hz": round(r, 3) if (r := _rate(t)) else None}
+                   for k, (t, _) in lg.streams.items()}
+    return {
+        "file": str(path),
+        "format": kind,
+        "bytes": lg.bytes_total,
+        "bytes_unreadable": lg.bytes_bad,
+        "duration_s": round(duration, 3),
+        "vehicle": {"sysid": v.get("sysid"), "compid": v.get("compid"), "type": v.get("type", "unknown"),
+                    "autopilot": v.get("autopilot", "unknown"), "firmware": v.get("firmware")},
+        "frame": lg.frame,
+        "armed_s": round(onboard_armed(lg.armed, t1), 3),
+        "airborne_s": (round(onboard_armed([(t, not ld) for t, ld in landed], t1), 3) if landed else None),
+        "sources": [],
+        "messages": {k: {"count": n, "rate_hz": round(n / duration, 3) if duration > 0 else None}
+                     for k, n in lg.counts.items()},
+        "streams": stream_msgs,
+        "fields": fields,
+        "assembly": {
+            "position_source": pos,
+            "stream_rates_hz": {k: (round(x, 3) if x else None) for k, x in plan["stream_rates"].items()},
+            "rate_hz": rate,
+            "rate_rule": (f"auto: median rate of the slowest of motors/position/attitude, capped at "
+                          f"{cfg.max_rate_hz:g} Hz") if cfg.rate_hz == "auto" else "fixed (state.rate_hz)",
+            "rate_note": plan["rate_note"],
+            "notes": list(lg.notes),
+            "assemblable": reason is None,
+        },
+        "gaps": gaps,
+        "warnings": warnings,
+    }
+
+
+def _rate(t) -> float | None:
+    from mdk_mav.state.assembly import median_rate
+
+    return median_rate(t)

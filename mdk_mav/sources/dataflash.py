@@ -1,0 +1,402 @@
+"""ArduPilot DataFlash logs (binary .bin and text .log) -> :class:`~mdk_mav.sources.onboard.OnboardLog`.
+
+Read with pymavlink's own DataFlash reader (``DFReader``). For binary logs its index (the file offset of
+every record, by type) is used directly and only the record types the state needs are unpacked, with the
+reader's own FMT structs and multipliers: decoding every record of a 400 Hz log as DFMessage objects would
+cost most of the time. Text logs go through ``DFReader_text.recv_match`` on the same types.
+
+Field mapping (docs/FORMATS.md has the firmware variants):
+
+* attitude: ``ATT.Roll/Pitch/Yaw`` (degrees -> radians; yaw 0..360 -> -pi..pi);
+* position: the EKF's core-0 ``PN/PE/PD`` (m, NED): ``XKF1`` (EKF3), ``NKF1`` (EKF2), ``EKF1`` (the
+  original EKF); ``AHRS_EKF_TYPE`` picks between XKF1 and NKF1 when both are logged, and a ``C`` (core)
+  column, where present, keeps core 0. Without any, ``POS`` (Lat/Lng/Alt) and then ``GPS`` (3D fixes only,
+  instance 0) give a global position that the assembler turns into local NED around the first fix;
+* motors: ``RCOU.C<n>`` (current firmware) or ``RCOU.Ch<n>`` (3.3 era) for ``state.motor_channels``;
+* time: ``TimeUS`` (microseconds) or ``TimeMS`` (milliseconds) since boot; 3.3's GPS record carries GPS
+  time of week in TimeMS and boot time in ``T``;
+* arming: ``EV`` ids 10/11 (ARMED/DISARMED; EV has no time of its own in 3.3 logs: the time of the
+  nearest earlier ATT record), ``ARM.ArmState`` where logged;
+* frame: ``FRAME_CLASS`` (3.5+), else the ``Frame: QUAD`` message older builds write, else ``FRAME``
+  (orientation only).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+
+from mdk_mav import log
+from mdk_mav.errors import InputError
+from mdk_mav.sources.onboard import AP_FRAME_CLASS_MOTORS, AP_FRAME_NAMES, OnboardLog, wrap_pi
+
+logger = log.get(__name__)
+
+_DEG = math.pi / 180.0
+EV_ARMED, EV_DISARMED = 10, 11
+EKF_TYPES = ("XKF1", "NKF1", "EKF1")
+NEEDED = ("ATT", *EKF_TYPES, "POS", "GPS", "RCOU", "EV", "ARM", "PARM", "MSG")
+
+
+class _Records:
+    """Rows of chosen columns of one record type, with file positions (offsets or sequence numbers)."""
+
+    def __init__(self, path: Path, text: bool):
+        from pymavlink import DFReader
+
+        self.text = text
+        self._bytes: np.ndarray | None = None
+        self.captured = io.StringIO()  # DFReader prints damage reports; they become warnings, not noise
+        with contextlib.redirect_stdout(self.captured), contextlib.redirect_stderr(self.captured):
+            if text:
+                self.r = DFReader.DFReader_text(str(path), zero_time_base=True)
+                self._text_rows()
+            else:
+                self.r = _Binary(str(path), zero_time_base=True)
+        if text:
+            self.counts = {k: len(v[1]) for k, v in self._rows.items()}
+            self.counts.update(self._other_counts)
+        else:
+            self.counts = {}
+            for tid, n in enumerate(self.r.counts):
+                name = self.r.id_to_name.get(tid)
+                if n and name:
+                    self.counts[name] = self.counts.get(name, 0) + n
+
+    def _text_rows(self) -> None:
+        rows: dict[str, tuple[list[str], list, list]] = {}
+        other: dict[str, int] = {}
+        r = self.r
+        seq = 0
+        while True:
+            m = r.recv_msg()
+            if m is None:
+                break
+            seq += 1
+            name = m.get_type()
+            if name not in NEEDED:
+                other[name] = other.get(name, 0) + 1
+                continue
+            entry = rows.get(name)
+            if entry is None:
+                entry = rows[name] = (list(m._fieldnames), [], [])
+            cols = entry[0]
+            if list(m._fieldnames) != cols:
+                continue
+            entry[1].append(seq)
+            entry[2].append([getattr(m, c) for c in cols])
+        self._rows = rows
+        self._other_counts = other
+
+    def columns(self, name: str) -> list[str] | None:
+        if self.text:
+            e = self._rows.get(name)
+            return e[0] if e else None
+        tid = self.r.name_to_id.get(name)
+        return list(self.r.formats[tid].columns) if tid is not None else None
+
+    def get(self, name: str, cols: list[str], numeric: bool = True) -> tuple[np.ndarray, list | np.ndarray]:
+        """(positions (n,), rows): an (n, len(cols)) float array, or a list of tuples when not numeric."""
+        if self.text:
+            e = self._rows.get(name)
+            if e is None:
+                return np.zeros(0), (np.zeros((0, len(cols))) if numeric else [])
+            idx = [e[0].index(c) for c in cols]
+            rows = [tuple(row[i] for i in idx) for row in e[2]]
+            pos = np.asarray(e[1], dtype=float)
+        else:
+            pos, colv = self._binary(name, cols)
+            if not numeric:
+                return pos, list(zip(*colv, strict=True)) if colv else []
+            if not colv:
+                return pos, np.zeros((0, len(cols)))
+            return pos, np.column_stack([np.asarray(v, dtype=float) for v in colv])
+        if not numeric:
+            return pos, rows
+        arr = np.asarray(rows, dtype=float) if rows else np.zeros((0, len(cols)))
+        return pos, arr.reshape(len(rows), len(cols))
+
+    def _binary(self, name: str, cols: list[str]):
+        """All records of one type at once: the index's offsets gather the records' bytes into a numpy
+        structured array built from the reader's own FMT struct (one vectorised step instead of one
+        DFMessage per record)."""
+        r = self.r
+        tid = r.name_to_id.get(name)
+        if tid is None:
+            return np.zeros(0), []
+        fmt = r.formats[tid]
+        dtype = _numpy_dtype(fmt)
+        if dtype is None or dtype.itemsize != fmt.len - 3:
+            return np.zeros(0), []  # a FMT record that disagrees with itself: not decodable
+        offs = np.asarray(r.offsets[tid], dtype=np.int64)
+        offs = offs[offs <= r.data_len - fmt.len]
+        if self._bytes is None:
+            self._bytes = np.frombuffer(r.data_map, dtype=np.uint8)
+        recs = self._bytes[(offs + 3)[:, None] + np.arange(dtype.itemsize)].view(dtype).reshape(len(offs))
+        out = []
+        for c in cols:
+            i = fmt.colhash[c]
+            v = recs[f"f{i}"]
+            m = fmt.msg_mults[i]
+            if m is not None:
+                # as DFMessage does: dividing by 1e2 / 1e7 is more exact than multiplying by 1e-2 / 1e-7
+                v = v / (1.0 / m) if 0.0 < m < 1.0 else v * m
+            out.append(v)
+        return offs.astype(float), out
+
+    def bytes_good(self) -> int:
+        if self.text:
+            return self.r.data_len
+        r = self.r
+        return sum(n * r.formats[tid].len for tid, n in enumerate(r.counts) if n and tid in r.formats)
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self.r.close()
+
+
+_NP = {"b": "i1", "B": "u1", "h": "<i2", "H": "<u2", "i": "<i4", "I": "<u4", "f": "<f4", "d": "<f8",
+       "e": "<f2", "q": "<i8", "Q": "<u8"}
+
+
+def _numpy_dtype(fmt) -> np.dtype | None:
+    """The record layout of a DFFormat as a packed numpy dtype (fields f0, f1, ...), None if unknown."""
+    import re as _re
+
+    parts = _re.findall(r"(\d*)([a-zA-Z])", fmt.msg_struct.lstrip("<"))
+    fields = []
+    for i, (count, ch) in enumerate(parts):
+        if ch == "s":
+            fields.append((f"f{i}", f"S{int(count or 1)}"))
+        elif ch in _NP and not count:
+            fields.append((f"f{i}", _NP[ch]))
+        else:
+            return None
+    return np.dtype(fields) if fields else None
+
+
+def _binary_class():
+    from pymavlink import DFReader
+
+    class Binary(DFReader.DFReader_binary):
+        # The state uses the log's own boot clock; pymavlink's GPS-based wall clock would cost a pass over
+        # a log without GPS and is never used here.
+        def init_clock(self):
+            self.clock = None
+            self._rewind(keep_messages=True)
+
+    return Binary
+
+
+def _Binary(path: str, zero_time_base: bool = True):
+    return _binary_class()(path, zero_time_base=zero_time_base)
+
+
+def _time_col(cols: list[str], prefer: tuple[str, ...] = ("TimeUS", "TimeMS")) -> tuple[str, float] | None:
+    for c in prefer:
+        if c in cols:
+            return c, (1e-6 if c == "TimeUS" else 1e-3)
+    return None
+
+
+def _text(v) -> str:
+    if isinstance(v, bytes):
+        v = v.decode("latin-1")
+    return str(v).split("\x00", 1)[0].strip()
+
+
+def read_dataflash(path: str | Path, cfg, text: bool = False) -> OnboardLog:
+    """The state streams of a DataFlash log (InputError, one line, when it cannot be read at all)."""
+    path = Path(path)
+    try:
+        rec = _Records(path, text)
+    except Exception as e:  # DFReader reports broken files in many ways (struct.error, IndexError, ...)
+        raise InputError(f"{path}: cannot read as a DataFlash log ({type(e).__name__}: {e})") from None
+    try:
+        return _build(path, rec, cfg, text)
+    except InputError:
+        raise
+    except Exception as e:  # records that decoded into nonsense (a damaged FMT, a wrong column type)
+        raise InputError(f"{path}: cannot read as a DataFlash log ({type(e).__name__}: {e})") from None
+    finally:
+        rec.close()
+
+
+def _build(path: Path, rec: _Records, cfg, text: bool) -> OnboardLog:
+    kind = "dataflash-text" if text else "dataflash"
+    lg = OnboardLog(path, kind, {}, {}, by_time=False, counts=dict(sorted(rec.counts.items())))
+    lg.bytes_total = path.stat().st_size
+    lg.bytes_bad = max(0, lg.bytes_total - rec.bytes_good()) if not text else 0
+    skipped = re.findall(r"Skipped (\d+) bad bytes", rec.captured.getvalue())
+    if skipped:
+        lg.warnings.append(f"{path.name}: DataFlash reader skipped {sum(map(int, skipped))} bad bytes "
+                           f"in {len(skipped)} place(s)")
+    if not rec.counts:
+        raise InputError(f"{path}: no DataFlash records found (damaged, or not a DataFlash log)")
+    # parameters, messages
+    _, parm = rec.get("PARM", ["Name", "Value"], numeric=False) if rec.columns("PARM") else (None, [])
+    for name, value in parm:
+        with contextlib.suppress(TypeError, ValueError):
+            lg.params[_text(name)] = float(value)
+    msgs = []
+    if rec.columns("MSG"):
+        _, rows = rec.get("MSG", ["Message"], numeric=False)
+        msgs = [_text(r[0]) for r in rows]
+    firmware = next((m for m in msgs if m.startswith(("ArduCopter", "ArduPlane", "ArduRover", "APM:",
+                                                     "ArduSub", "Blimp"))), None)
+    lg.vehicle = {"sysid": int(lg.params.get("SYSID_THISMAV", 1) or 1), "compid": 1,
+                  "type": _vehicle_type(firmware), "autopilot": "ARDUPILOTMEGA", "firmware": firmware}
+    lg.frame = _frame(lg.params, msgs)
+
+    att_cols = rec.columns("ATT")
+    if att_cols and _time_col(att_cols) and {"Roll", "Pitch", "Yaw"} <= set(att_cols):
+        tc, unit = _time_col(att_cols)
+        pos, a = rec.get("ATT", [tc, "Roll", "Pitch", "Yaw"])
+        v = a[:, 1:] * _DEG
+        v[:, 2] = wrap_pi(v[:, 2])
+        lg.streams["attitude"] = (a[:, 0] * unit, v)
+        lg.positions["attitude"] = pos
+        lg.sources["attitude"] = "ATT.Roll/Pitch/Yaw (degrees)"
+
+    ekf = _choose_ekf(rec, lg.params)
+    if ekf is not None:
+        name, cols = ekf
+        tc, unit = _time_col(cols)
+        want = [tc, "PN", "PE", "PD"] + (["C"] if "C" in cols else [])
+        pos, a = rec.get(name, want)
+        if "C" in cols:
+            keep = a[:, 4] == 0
+            pos, a = pos[keep], a[keep]
+        lg.streams["local"] = (a[:, 0] * unit, a[:, 1:4])
+        lg.positions["local"] = pos
+        lg.sources["local"] = f"{name}.PN/PE/PD" + (" (core 0)" if "C" in cols else "")
+        if len(a) and np.all(a[:, 1:3] == 0.0):
+            lg.warnings.append(f"{path.name}: {name}.PN/PE stay 0 for the whole log (no GPS: the EKF has no "
+                               "horizontal position); x, y are 0 in every sample")
+    glob = _global(rec)
+    if glob is not None:
+        name, pos, t, v = glob
+        lg.streams["global"] = (t, v)
+        lg.positions["global"] = pos
+        lg.sources["global"] = name
+
+    rc = rec.columns("RCOU")
+    if rc and _time_col(rc):
+        tc, unit = _time_col(rc)
+        names = []
+        for ch in cfg.motor_channels:
+            c = next((f"{p}{ch}" for p in ("C", "Ch") if f"{p}{ch}" in rc), None)
+            if c is None:
+                lg.warnings.append(f"{path.name}: RCOU has no column for motor channel {ch}")
+                names = []
+                break
+            names.append(c)
+        if names:
+            pos, a = rec.get("RCOU", [tc, *names])
+            lg.streams["motors"] = (a[:, 0] * unit, a[:, 1:])
+            lg.positions["motors"] = pos
+            lg.sources["motors"] = "RCOU." + "/".join(names) + " (PWM)"
+
+    lg.armed = _arming(rec, lg)
+    times = [s[0] for s in lg.streams.values() if len(s[0])]
+    if times:
+        lg.t_first = float(min(t.min() for t in times))
+        lg.t_last = float(max(t.max() for t in times))
+    return lg
+
+
+def _vehicle_type(firmware: str | None) -> str:
+    if not firmware:
+        return "unknown"
+    for key, name in (("Copter", "COPTER"), ("Plane", "FIXED_WING"), ("Rover", "GROUND_ROVER"),
+                      ("Sub", "SUBMARINE"), ("Blimp", "AIRSHIP")):
+        if key in firmware:
+            return name
+    return "unknown"
+
+
+def _frame(params: dict, msgs: list[str]) -> dict:
+    fc = params.get("FRAME_CLASS")
+    if fc is not None and int(fc) in AP_FRAME_CLASS_MOTORS:
+        src = f"FRAME_CLASS={int(fc)}"
+        if "FRAME_TYPE" in params:
+            src += f", FRAME_TYPE={int(params['FRAME_TYPE'])}"
+        return {"motors": AP_FRAME_CLASS_MOTORS[int(fc)], "source": src}
+    for m in msgs:
+        if m.startswith("Frame:"):
+            name = m.split(":", 1)[1].strip().split()[0].upper() if m.split(":", 1)[1].strip() else ""
+            return {"motors": AP_FRAME_NAMES.get(name), "source": f"MSG '{m}'"}
+    if "FRAME" in params:
+        return {"motors": None, "source": f"FRAME={int(params['FRAME'])} (orientation only; the motor count "
+                                          "is compiled into this firmware)"}
+    return {"motors": None, "source": None}
+
+
+def _choose_ekf(rec: _Records, params: dict):
+    have = {}
+    for name in EKF_TYPES:
+        cols = rec.columns(name)
+        if cols and _time_col(cols) and {"PN", "PE", "PD"} <= set(cols) and rec.counts.get(name):
+            have[name] = cols
+    if not have:
+        return None
+    t = params.get("AHRS_EKF_TYPE")
+    prefer = {3: "XKF1", 2: "NKF1"}.get(int(t)) if t is not None else None
+    name = prefer if prefer in have else next(n for n in EKF_TYPES if n in have)
+    return name, have[name]
+
+
+def _global(rec: _Records):
+    """(source, positions, boot s, (n, 4) lat lon alt relalt) from POS, else GPS 3D fixes; None if neither."""
+    cols = rec.columns("POS")
+    if cols and _time_col(cols) and {"Lat", "Lng", "Alt"} <= set(cols) and rec.counts.get("POS"):
+        tc, unit = _time_col(cols)
+        rel = next((c for c in ("RelHomeAlt", "RelAlt") if c in cols), "Alt")
+        pos, a = rec.get("POS", [tc, "Lat", "Lng", "Alt", rel])
+        return "POS.Lat/Lng/Alt (flat-earth NED)", pos, a[:, 0] * unit, a[:, 1:]
+    cols = rec.columns("GPS")
+    if cols and {"Lat", "Lng", "Alt", "Status"} <= set(cols) and rec.counts.get("GPS"):
+        tcu = ("TimeUS", 1e-6) if "TimeUS" in cols else (("T", 1e-3) if "T" in cols else None)
+        if tcu is None:
+            return None
+        rel = "RelAlt" if "RelAlt" in cols else "Alt"
+        want = [tcu[0], "Lat", "Lng", "Alt", rel, "Status"] + (["I"] if "I" in cols else [])
+        pos, a = rec.get("GPS", want)
+        keep = a[:, 5] >= 3
+        if "I" in cols:
+            keep &= a[:, 6] == 0
+        return "GPS.Lat/Lng/Alt, 3D fixes (flat-earth NED)", pos[keep], a[keep, 0] * tcu[1], a[keep, 1:5]
+    return None
+
+
+def _arming(rec: _Records, lg: OnboardLog) -> list[tuple[float, bool]]:
+    out: list[tuple[float, bool]] = []
+    cols = rec.columns("ARM")
+    if cols and "ArmState" in cols and _time_col(cols):
+        tc, unit = _time_col(cols)
+        _, a = rec.get("ARM", [tc, "ArmState"])
+        return [(float(t * unit), bool(s)) for t, s in a]
+    cols = rec.columns("EV")
+    if not cols or "Id" not in cols:
+        return out
+    tcu = _time_col(cols)
+    pos, a = rec.get("EV", ([tcu[0]] if tcu else []) + ["Id"])
+    ref = lg.streams.get("attitude")
+    for k in range(len(a)):
+        ev = int(a[k, -1])
+        if ev not in (EV_ARMED, EV_DISARMED):
+            continue
+        if tcu:
+            t = float(a[k, 0] * tcu[1])
+        elif ref is not None and len(ref[0]):
+            j = int(np.searchsorted(lg.positions["attitude"], pos[k])) - 1
+            t = float(ref[0][max(j, 0)])
+        else:
+            continue
+        out.append((t, ev == EV_ARMED))
+    return out
