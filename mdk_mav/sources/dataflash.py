@@ -52,12 +52,17 @@ class _Records:
         self.text = text
         self._bytes: np.ndarray | None = None
         self.captured = io.StringIO()  # DFReader prints damage reports; they become warnings, not noise
+        self.bad_lines = 0
         with contextlib.redirect_stdout(self.captured), contextlib.redirect_stderr(self.captured):
             if text:
                 self.r = DFReader.DFReader_text(str(path), zero_time_base=True)
                 self._text_rows()
             else:
-                self.r = _Binary(str(path), zero_time_base=True)
+                # pymavlink's compiled indexer prints one C-level line per damaged byte: catch the file
+                # descriptors, not only sys.stdout
+                with _quiet_fds() as printed:
+                    self.r = _Binary(str(path), zero_time_base=True)
+                self.captured.write(printed.text)
         if text:
             self.counts = {k: len(v[1]) for k, v in self._rows.items()}
             self.counts.update(self._other_counts)
@@ -74,7 +79,13 @@ class _Records:
         r = self.r
         seq = 0
         while True:
-            m = r.recv_msg()
+            try:
+                m = r.recv_msg()
+            except Exception:  # a damaged line (DFReader has already moved past it): skip it, not forever
+                self.bad_lines += 1
+                if self.bad_lines > 10000:
+                    break
+                continue
             if m is None:
                 break
             seq += 1
@@ -88,8 +99,13 @@ class _Records:
             cols = entry[0]
             if list(m._fieldnames) != cols:
                 continue
+            try:  # DFMessage converts text to numbers on access: a damaged line fails here
+                row = [getattr(m, c) for c in cols]
+            except Exception:
+                self.bad_lines += 1
+                continue
             entry[1].append(seq)
-            entry[2].append([getattr(m, c) for c in cols])
+            entry[2].append(row)
         self._rows = rows
         self._other_counts = other
 
@@ -180,6 +196,39 @@ def _numpy_dtype(fmt) -> np.dtype | None:
     return np.dtype(fields) if fields else None
 
 
+class _Printed:
+    text = ""
+
+
+@contextlib.contextmanager
+def _quiet_fds():
+    """Send what C code prints on fds 1 and 2 to a temporary file for the duration; ``.text`` after."""
+    import os
+    import sys
+    import tempfile
+
+    out = _Printed()
+    for stream in (sys.stdout, sys.stderr, sys.__stdout__, sys.__stderr__):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    saved = [os.dup(1), os.dup(2)]
+    with tempfile.TemporaryFile(mode="w+b") as tmp:
+        try:
+            os.dup2(tmp.fileno(), 1)
+            os.dup2(tmp.fileno(), 2)
+            yield out
+        finally:
+            for stream in (sys.__stdout__, sys.__stderr__):
+                with contextlib.suppress(Exception):
+                    stream.flush()
+            os.dup2(saved[0], 1)
+            os.dup2(saved[1], 2)
+            os.close(saved[0])
+            os.close(saved[1])
+            tmp.seek(0)
+            out.text = tmp.read(1 << 20).decode("latin-1")
+
+
 def _binary_class():
     from pymavlink import DFReader
 
@@ -232,10 +281,12 @@ def _build(path: Path, rec: _Records, cfg, text: bool) -> OnboardLog:
     lg = OnboardLog(path, kind, {}, {}, by_time=False, counts=dict(sorted(rec.counts.items())))
     lg.bytes_total = path.stat().st_size
     lg.bytes_bad = max(0, lg.bytes_total - rec.bytes_good()) if not text else 0
-    skipped = re.findall(r"Skipped (\d+) bad bytes", rec.captured.getvalue())
-    if skipped:
-        lg.warnings.append(f"{path.name}: DataFlash reader skipped {sum(map(int, skipped))} bad bytes "
-                           f"in {len(skipped)} place(s)")
+    printed = rec.captured.getvalue()
+    bad = len(re.findall(r"bad header", printed))
+    if bad:
+        lg.warnings.append(f"{path.name}: the DataFlash index skipped {bad} bytes that start no record")
+    if rec.bad_lines:
+        lg.warnings.append(f"{path.name}: {rec.bad_lines} damaged text lines skipped")
     if not rec.counts:
         raise InputError(f"{path}: no DataFlash records found (damaged, or not a DataFlash log)")
     # parameters, messages

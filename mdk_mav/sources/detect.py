@@ -84,8 +84,8 @@ def detect(path: str | Path) -> Detected:
             raise InputError(f"{p}: DataFlash records without the FMT record first (the start of the log is "
                              "missing or damaged); cannot decode it")
         elif head.startswith(ULOG_MAGIC[:4]):
-            raise InputError(f"{p}: ULog header with an unsupported version byte "
-                             f"{head[4:7].hex(' ') if len(head) >= 7 else head[4:].hex(' ')}")
+            raise InputError(f"{p}: a damaged ULog header ('ULog' then {head[4:8].hex(' ') or 'nothing'}, "
+                             "expected 01 12 35 and the version)")
         else:
             raise InputError(f"{p}: not a recognised log (starts with bytes {head[:8].hex(' ')}); "
                              "expected a .tlog, an ArduPilot DataFlash .bin/.log or a PX4 .ulg")
