@@ -51,7 +51,8 @@ def _fmt_record(tid: int, name: str, body: str, fmtstr: str, cols: str) -> bytes
     return DF_HEAD + bytes([0x80]) + payload
 
 
-def dataflash_bytes(duration_s: float = 20.0, att_hz: float = 50.0, rcou_hz: float = 10.0, legacy: bool = False,
+def dataflash_bytes(duration_s: float = 20.0, att_hz: float = 50.0, rcou_hz: float = 10.0,
+                    legacy: bool = False,
                     with_att: bool = True, frame_class: int | None = 1) -> bytes:
     """A DataFlash binary log: FMT first, PARM, MSG, then ATT and the EKF at ``att_hz``, RCOU at ``rcou_hz``,
     an ARMED event at 1 s. ``legacy``: the ArduCopter 3.3 layout (TimeMS, EKF1, Ch1..)."""
@@ -66,7 +67,8 @@ def dataflash_bytes(duration_s: float = 20.0, att_hz: float = 50.0, rcou_hz: flo
         out.extend(DF_HEAD + bytes([tid]) + struct.pack(body, *vals))
 
     tstamp = (lambda s: int(round(s * 1000))) if legacy else (lambda s: int(round(s * 1e6)))
-    params = {"FRAME_CLASS": frame_class, "FRAME_TYPE": 1, "SYSID_THISMAV": 1} if frame_class else {"FRAME": 1}
+    params = ({"FRAME_CLASS": frame_class, "FRAME_TYPE": 1, "SYSID_THISMAV": 1} if frame_class
+              else {"FRAME": 1})
     for k, v in params.items():
         rec("PARM", *(() if legacy else (0,)), k.encode(), float(v))
     msg = b"ArduCopter V3.3-dev (test)" if legacy else b"ArduCopter V4.5.0 (test)"
@@ -103,12 +105,13 @@ def dataflash_text(duration_s: float = 10.0, att_hz: float = 25.0, rcou_hz: floa
         lines.append(f"FMT, {tid}, {3 + struct.calcsize(body)}, {name}, {f}, {cols}")
     lines.append("PARM, 0, FRAME_CLASS, 1")
     n = int(duration_s * att_hz)
-    t_att = 0.5 + np.arange(n) / att_hz
+    t_att = 0.4 + np.arange(n) / att_hz  # RCOU record times are then grid points (multiples of 0.2 s)
     tr = truth(t_att)
     every = int(round(att_hz / rcou_hz))
     for i, t in enumerate(t_att.tolist()):
         us = int(round(t * 1e6))
-        lines.append(f"ATT, {us}, 0, {tr['roll'][i]:.2f}, 0, {tr['pitch'][i]:.2f}, 0, {tr['yaw'][i]:.2f}, 0, 0")
+        lines.append(f"ATT, {us}, 0, {tr['roll'][i]:.2f}, 0, {tr['pitch'][i]:.2f}, 0, "
+                     f"{tr['yaw'][i]:.2f}, 0, 0")
         lines.append(f"XKF1, {us}, 0, 0, 0, 0, 0, 0, {tr['pn'][i]:.6f}, {tr['pe'][i]:.6f}, {tr['pd'][i]:.6f}")
         if i % every == 0:
             pw = ", ".join(str(int(v)) for v in tr["pwm"][i])
@@ -149,7 +152,8 @@ def euler_to_quat(roll: float, pitch: float, yaw: float) -> tuple[float, float, 
 
 
 def ulog_bytes(duration_s: float = 20.0, att_hz: float = 50.0, pos_hz: float = 10.0, mot_hz: float = 10.0,
-               motors: str = "outputs", topics: tuple[str, ...] | None = None, second_outputs: bool = True) -> bytes:
+               motors: str = "outputs", topics: tuple[str, ...] | None = None,
+               second_outputs: bool = True) -> bytes:
     """A ULog with vehicle_attitude, vehicle_local_position, vehicle_status and ``motors``: "outputs"
     (actuator_outputs PWM, plus an idle instance 1 when ``second_outputs``) or "motors" (actuator_motors
     normalised). ``topics`` restricts which topics are written (a ULog without the state topics)."""
@@ -183,7 +187,7 @@ def ulog_bytes(duration_s: float = 20.0, att_hz: float = 50.0, pos_hz: float = 1
         tr = truth(np.array([t]))
         s = ULOG_FORMATS[name][1]
         if name == "vehicle_attitude":
-            q = euler_to_quat(math.radians(tr["roll"][0]), math.radians(tr["pitch"][0]), math.radians(tr["yaw"][0]))
+            q = euler_to_quat(*(math.radians(tr[k][0]) for k in ("roll", "pitch", "yaw")))
             body = struct.pack(s, t_us, *q)
         elif name == "vehicle_local_position":
             body = struct.pack(s, t_us, tr["pn"][0], tr["pe"][0], tr["pd"][0], True, True)

@@ -154,7 +154,8 @@ def test_fuzz_onboard_named(tmp_path):
         for cmd in (["inspect", str(p)], ["export-state", str(p), "-o", str(tmp_path / "o.csv")]):
             rc, text = _run_cli(cmd)
             _check(name, rc, text)
-            if cmd[0] == "export-state" or needle in ("not a recognised log", "empty file", "a damaged ULog header"):
+            fatal = ("not a recognised log", "empty file", "a damaged ULog header", "without the FMT record")
+            if cmd[0] == "export-state" or needle in fatal:
                 assert rc == 2, (name, cmd[0], text)
                 if needle:
                     assert needle in text, (name, cmd[0], text)

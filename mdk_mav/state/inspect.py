@@ -210,16 +210,14 @@ def inspect_onboard(path: Path, kind: str, cfg: StateConfig) -> dict:
     pos = plan["position_source"]
     mot = lg.motor_stream
     fields = {}
+    n_mot = len(STATE_FIELDS) - 6
     for i, name in enumerate(STATE_FIELDS):
-        n_mot = len(STATE_FIELDS) - 6
         if i < n_mot:
-            src = lg.sources.get(mot) if mot else None
-            if src:
-                src = f"{src} [{i + 1}]"
+            src = _column_source(lg.sources.get(mot) if mot else None, i, n_mot)
         elif i < n_mot + 3:
-            src = lg.sources.get(pos) if pos else None
+            src = _column_source(lg.sources.get(pos) if pos else None, i - n_mot, 3)
         else:
-            src = lg.sources.get("attitude")
+            src = _column_source(lg.sources.get("attitude"), i - n_mot - 3, 3)
         fields[name] = {"available": src is not None, "source": src}
     gaps = {}
     for k, (t, _) in lg.streams.items():
@@ -276,3 +274,16 @@ def _rate(t) -> float | None:
     from mdk_mav.state.assembly import median_rate
 
     return median_rate(t)
+
+
+def _column_source(src: str | None, k: int, n: int) -> str | None:
+    """Column ``k`` of a reader's stream description: "RCOU.Ch1/Ch2/Ch3/Ch4 (PWM)" -> "RCOU.Ch2 (PWM)";
+    a description that does not list ``n`` columns ("vehicle_attitude.q (quaternion ...)") is kept whole."""
+    if not src:
+        return None
+    head, _, tail = src.partition(" (")
+    record, _, cols = head.partition(".")
+    parts = cols.split("/")
+    if len(parts) != n:
+        return src
+    return f"{record}.{parts[k]}" + (f" ({tail}" if tail else "")
