@@ -298,3 +298,37 @@ def test_implausible_samples_are_dropped_and_split_the_segment():
     n = asm.counters["implausible"]
     assert n > 0 and asm.rejected == {"attitude out of range": n}
     assert sum(s.new_segment for s in out) == 2  # the absurd stretch split the flight
+
+
+def test_neutral_updates_equal_mavlink_push():
+    """push(t, msg) is only a dispatcher: the same values through attitude/local/motors give the same
+    samples (DataFlash and ULog go that way)."""
+    import mavgen
+
+    from mdk_mav.state.assembly import StateAssembler
+
+    recs = mavgen.flight_records(duration_s=6, rate_hz=10, seed=5)
+    a = StateAssembler(cfg(), 10.0, "local")
+    b = StateAssembler(cfg(), 10.0, "local")
+    out_a, out_b = [], []
+    for t, m in recs:
+        out_a += a.push(t, m)
+        kind = m.get_type()
+        if kind == "ATTITUDE":
+            out_b += b.attitude(t, m.time_boot_ms * 1e-3, m.roll, m.pitch, m.yaw)
+        elif kind == "LOCAL_POSITION_NED":
+            out_b += b.local(t, m.time_boot_ms * 1e-3, m.x, m.y, m.z)
+        elif kind == "SERVO_OUTPUT_RAW":
+            out_b += b.motors(t, m.time_usec * 1e-6, [getattr(m, f"servo{c}_raw") for c in (1, 2, 3, 4)])
+    out_a += a.flush()
+    out_b += b.flush()
+    assert len(out_a) > 40 and len(out_a) == len(out_b)
+    for x, y in zip(out_a, out_b, strict=True):
+        assert x.t == y.t and x.new_segment == y.new_segment
+        np.testing.assert_array_equal(x.x, y.x)
+    c = StateAssembler(cfg(), 10.0, "local")  # scaled motors: [0, 1] in, clipped like PWM
+    c.attitude(1.0, 1.0, 0.0, 0.0, 0.0)
+    c.local(1.0, 1.0, 0.0, 0.0, 0.0)
+    c.motors_scaled(1.0, 1.0, [0.25, 1.5, -0.1, 0.5])
+    (s,) = c.attitude(1.2, 1.2, 0.0, 0.0, 0.0)[:1]
+    np.testing.assert_array_equal(s.x[:4], [0.25, 1.0, 0.0, 0.5])

@@ -1,4 +1,5 @@
-"""`mdk-mav export-state FILE.tlog -o state.csv|state.npz`: the assembled 10-D state series."""
+"""`mdk-mav export-state FILE -o state.csv|state.npz`: the assembled state series of a .tlog, DataFlash
+.bin/.log or PX4 .ulg (format by content)."""
 
 from __future__ import annotations
 
@@ -7,11 +8,11 @@ from pathlib import Path
 
 from mdk_mav.errors import InputError
 
-HELP = "assemble the 10-D state of a .tlog on the fixed grid and write it as CSV or NPZ"
+HELP = "assemble the state of a log (.tlog, DataFlash .bin/.log, PX4 .ulg) on the fixed grid as CSV or NPZ"
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("file", help="telemetry log (.tlog)")
+    parser.add_argument("file", help="flight log: .tlog, DataFlash .bin/.log or PX4 .ulg (format by content)")
     parser.add_argument("-o", "--output", required=True, help="output file: .csv or .npz")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -38,7 +39,7 @@ def write_npz(path: Path, series) -> None:
 
 
 def run(args, cfg) -> int:
-    from mdk_mav.state.assembly import assemble_tlog
+    from mdk_mav.state.assembly import assemble_log
 
     out = Path(args.output)
     ext = out.suffix.lower()
@@ -49,7 +50,7 @@ def run(args, cfg) -> int:
     if not out.parent.exists():
         raise InputError(f"{out.parent}: no such directory")
     progress = not args.no_progress and sys.stderr.isatty()
-    series = assemble_tlog(args.file, cfg.state, progress=progress)
+    series = assemble_log(args.file, cfg.state, progress=progress)
     for w in series.warnings:
         print(f"mdk-mav: warning: {w}", file=sys.stderr)
     tmp = out.with_name(out.name + ".part")

@@ -1,4 +1,4 @@
-"""`mdk-mav train TLOG... -o model.pt`: fit a twin model offline on recorded flights."""
+"""`mdk-mav train LOG... -o model.pt`: fit a twin model offline on recorded flights (any supported format)."""
 
 from __future__ import annotations
 
@@ -11,14 +11,15 @@ KINDS = ("mdk", "koopman", "lstm", "gru", "bilstm", "bigru", "dmdc", "persistenc
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("tlogs", nargs="+", metavar="TLOG", help="training flight log(s)")
+    parser.add_argument("tlogs", nargs="+", metavar="LOG",
+                        help="training flight log(s): .tlog, DataFlash .bin/.log or PX4 .ulg (by content)")
     parser.add_argument("-o", "--output", required=True, help="checkpoint to write (.pt)")
     parser.add_argument("--model", choices=KINDS, default=None, help="model kind (default: model.kind)")
     parser.add_argument("--formulation", choices=("relative", "absolute"), default=None,
                         help="default: config model.formulation")
     parser.add_argument("--epochs", type=int, default=None, help="default: config train.epochs")
     parser.add_argument("--seed", type=int, default=None, help="default: config train.seed")
-    parser.add_argument("--val", nargs="+", metavar="TLOG", default=None,
+    parser.add_argument("--val", nargs="+", metavar="LOG", default=None,
                         help="validation log(s); default: the last train.val_fraction of each flight")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: train.threads)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -63,14 +63,14 @@ def prepare(tlog: str | Path, cfg, model_path: str | Path | None = None, progres
     """Check the log, load the model (unless given), choose the grid (``state.checks.grid_rate``: the one
     rule replay and the daemon share) and assemble the log on it."""
     from mdk_mav.sources.tlog import check_file
-    from mdk_mav.state.assembly import assemble_tlog, plan_tlog
+    from mdk_mav.state.assembly import assemble_log, plan_log
     from mdk_mav.state.checks import grid_rate, model_rate
 
     path = check_file(tlog)
     if model is None:
         model, model_path = load_model(model_path)
     t0 = time.perf_counter()
-    plan = plan_tlog(path, cfg.state)
+    plan = plan_log(path, cfg.state)  # any format, by content (plan["format"])
     warnings: list[str] = []
     rate, warn = grid_rate(cfg.state.rate_hz, model_rate(model), plan.get("rate_hz"))
     if warn:
@@ -78,11 +78,12 @@ def prepare(tlog: str | Path, cfg, model_path: str | Path | None = None, progres
     if rate is not None and rate != plan.get("rate_hz"):
         cfg = cfg.replace("state", rate_hz=float(rate))
     try:
-        series = assemble_tlog(path, cfg.state, progress=progress)
+        series = assemble_log(path, cfg.state, progress=progress)
     except MdkError:
         raise
     except Exception as e:  # a decoder surprise on a damaged file is still the file's problem
-        raise InputError(f"{path}: cannot read as a MAVLink log ({type(e).__name__}: {e})") from None
+        raise InputError(f"{path}: cannot read as a {plan.get('format', 'MAVLink')} log "
+                         f"({type(e).__name__}: {e})") from None
     t_parse = time.perf_counter() - t0
     if all(len(s) <= model.history for s in series.segments):
         raise InputError(f"{path}: no segment longer than the model's history ({model.history} samples)")

@@ -125,6 +125,7 @@ def inspect_tlog(path: str | Path, cfg: StateConfig) -> dict:
         "duration_s": round(duration, 3),
         "vehicle": {"sysid": stream.sysid, "compid": stream.compid, "type": _enum_name("MAV_TYPE", vtype),
                     "autopilot": _enum_name("MAV_AUTOPILOT", autopilot)},
+        "frame": _heartbeat_frame(vtype),
         "armed_s": round(armed_seconds(beats), 3),
         "sources": srcs,
         "messages": {k: {"count": n, "rate_hz": round(n / duration, 3) if duration > 0 else None}
@@ -180,6 +181,15 @@ def format_report(r: dict) -> str:
     for w in r["warnings"]:
         lines.append(f"warning     {w}")
     return "\n".join(lines)
+
+
+def _heartbeat_frame(vtype: int | None) -> dict:
+    """The motor count a tlog declares: its vehicle's HEARTBEAT type (a quadrotor, hexarotor, ...)."""
+    from mdk_mav.sources.onboard import MAV_TYPE_MOTORS
+
+    if vtype is None:
+        return {"motors": None, "source": None}
+    return {"motors": MAV_TYPE_MOTORS.get(vtype), "source": f"HEARTBEAT type {_enum_name('MAV_TYPE', vtype)}"}
 
 
 def inspect_log(path: str | Path, cfg: StateConfig) -> dict:

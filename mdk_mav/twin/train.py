@@ -88,13 +88,13 @@ def train_segments(model: Forecaster, train, val, cfg: Config, rate_hz: float, p
 
 
 def _assemble(paths, cfg: Config, rate_hz: float | None, progress: bool):
-    from mdk_mav.state.assembly import assemble_tlog
+    from mdk_mav.state.assembly import assemble_log
 
     scfg = cfg.state if rate_hz is None else dataclasses.replace(cfg.state, rate_hz=float(rate_hz))
     progress = progress and sys.stderr.isatty()  # no progress bars into logs or pipes
     out = []
     for p in paths:
-        s = assemble_tlog(p, scfg, progress=progress)
+        s = assemble_log(p, scfg, progress=progress)  # any format, by content
         if not s.segments:
             raise InputError(f"{p}: no usable state samples (see `mdk-mav inspect {p}`)")
         out.append(s)
