@@ -45,6 +45,24 @@ def test_inspect_json(capsys, flight):
     assert r["fields"]["x"]["source"] == "LOCAL_POSITION_NED.x"
     assert r["assembly"]["rate_hz"] == 20.0 and r["assembly"]["position_source"] == "local"
     assert r["bytes_unreadable"] == 0 and r["warnings"] == []
+    assert r["format"] == "tlog" and r["format_name"] == "MAVLink telemetry log (.tlog)"
+    assert r["frame"] == {"motors": 4, "source": "HEARTBEAT type MAV_TYPE_QUADROTOR"}
+
+
+def test_tlog_is_found_by_content_whatever_its_name(capsys, tmp_path, flight):
+    """A tlog called .bin is still a tlog (and inspect says the extension is wrong); an unknown file is
+    one line naming the bytes it starts with."""
+    p = tmp_path / "flight.bin"
+    p.write_bytes(flight.read_bytes())
+    rc, out, _ = run(capsys, "inspect", str(p), "--json")
+    r = json.loads(out)
+    assert rc == 0 and r["format"] == "tlog" and "not what the extension .bin suggests" in r["warnings"][0]
+    q = tmp_path / "notes.txt"
+    q.write_text("hello, this is not a flight log\n")
+    rc, _, err = run(capsys, "inspect", str(q))
+    assert rc == 2 and err.strip() == (f"mdk-mav: error: {q}: not a recognised log (starts with bytes "
+                                       "68 65 6c 6c 6f 2c 20 74); expected a .tlog, an ArduPilot DataFlash "
+                                       ".bin/.log or a PX4 .ulg")
 
 
 def test_inspect_table(capsys, flight):

@@ -40,7 +40,7 @@ def check_file(path: str | Path) -> Path:
     if not p.exists():
         raise InputError(f"{p}: no such file")
     if p.is_dir():
-        raise InputError(f"{p}: is a directory, expected a .tlog file")
+        raise InputError(f"{p}: is a directory, expected a log file (.tlog, .bin, .log, .ulg)")
     try:
         size = p.stat().st_size
         with open(p, "rb"):
@@ -90,7 +90,10 @@ class TlogStream:
         from pymavlink import mavutil
 
         try:
-            conn = mavutil.mavlink_connection(str(self.path), robust_parsing=True)
+            # The reader mavlink_connection picks for a plain file, chosen here directly: mavlink_connection
+            # picks by name, so a tlog called .bin / .log would go to the DataFlash reader, and a path
+            # containing "/bin/" would be executed as a child process.
+            conn = mavutil.mavmmaplog(str(self.path))
         except Exception as e:  # pymavlink reports unreadable files in many ways
             raise InputError(f"{self.path}: cannot open as a MAVLink log: {e}") from None
         failures = 0
