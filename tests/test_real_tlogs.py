@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from mdk_mav.config import Config
+from mdk_mav.sources.detect import detect
 from mdk_mav.state.assembly import assemble_tlog
 from mdk_mav.state.inspect import inspect_tlog
 
@@ -34,6 +35,8 @@ def test_real_log(path):
     assert ("LOCAL_POSITION_NED" in r["messages"]) == (not no_local)
     assert s.position_source == ("global" if no_local else "local")
     assert r["vehicle"]["sysid"] == 1 and r["vehicle"]["autopilot"] == "MAV_AUTOPILOT_ARDUPILOTMEGA"
+    assert detect(path).kind == "tlog" and detect(path).note is None
+    assert r["frame"]["source"] == f"HEARTBEAT type {r['vehicle']['type']}"
     if path.stem in FACTS:
         dur, vtype = FACTS[path.stem]
         assert r["duration_s"] == pytest.approx(dur, abs=2)
