@@ -24,6 +24,7 @@ Field mapping (docs/FORMATS.md has the firmware variants):
 from __future__ import annotations
 
 import contextlib
+import functools
 import io
 import math
 import re
@@ -182,9 +183,7 @@ _NP = {"b": "i1", "B": "u1", "h": "<i2", "H": "<u2", "i": "<i4", "I": "<u4", "f"
 
 def _numpy_dtype(fmt) -> np.dtype | None:
     """The record layout of a DFFormat as a packed numpy dtype (fields f0, f1, ...), None if unknown."""
-    import re as _re
-
-    parts = _re.findall(r"(\d*)([a-zA-Z])", fmt.msg_struct.lstrip("<"))
+    parts = re.findall(r"(\d*)([a-zA-Z])", fmt.msg_struct.lstrip("<"))
     fields = []
     for i, (count, ch) in enumerate(parts):
         if ch == "s":
@@ -233,6 +232,7 @@ def _quiet_fds():
             out.text = tmp.read(1 << 20).decode("latin-1")
 
 
+@functools.cache
 def _binary_class():
     from pymavlink import DFReader
 
