@@ -96,11 +96,11 @@ def figures(flights, alpha, gamma, es, ss):
 
 
 def load_flights(model, cfg, paths, horizon):
-    from mdk_mav.state.assembly import assemble_tlog
+    from mdk_mav.state.logs import assemble_log
 
     flights = {}
     for p in paths:
-        series = assemble_tlog(p, cfg.state)
+        series = assemble_log(p, cfg.state)
         T, E, R, F = raw_series(model, series, cfg.credibility, horizon)
         flights[p.name] = (T, E, R, F, onset_of(p))
     return flights
@@ -109,7 +109,7 @@ def load_flights(model, cfg, paths, horizon):
 def horizon_scale_level(model, cfg, val_path, horizon):
     """(mean H-step val ||e||, where it came from): the model's meta if it has it, else val_path."""
     from mdk_mav.errors import CheckpointError
-    from mdk_mav.state.assembly import assemble_tlog
+    from mdk_mav.state.logs import assemble_log
     from mdk_mav.twin.credibility import horizon_error_level, horizon_level
 
     ccfg = cfg.credibility
@@ -117,17 +117,17 @@ def horizon_scale_level(model, cfg, val_path, horizon):
     try:
         return horizon_level(model.meta, key, horizon), "model meta"
     except CheckpointError:
-        lv = horizon_error_level(model, assemble_tlog(val_path, cfg.state).segments, horizon)
+        lv = horizon_error_level(model, assemble_log(val_path, cfg.state).segments, horizon)
         return lv[key]["mean"], f"{key}, computed on {val_path.name} (n={lv['n']})"
 
 
 def step_cost(model, cfg, val_path, horizon, n):
     import time
 
-    from mdk_mav.state.assembly import assemble_tlog
+    from mdk_mav.state.logs import assemble_log
     from mdk_mav.twin.runtime import Twin
 
-    seg = max(assemble_tlog(val_path, cfg.state).segments, key=len)
+    seg = max(assemble_log(val_path, cfg.state).segments, key=len)
     c = cfg.replace("evolution", enabled=False).replace("credibility", horizon=horizon)
     twin = Twin(model, c)
     dts = []
@@ -146,13 +146,13 @@ def twin_figures(model, cfg, paths, gamma):
     scored samples with C >= gamma, or (fault flights) latency from onset to the first C < gamma and the
     fraction C >= gamma before the onset; plus the fraction of samples the ground gate held out."""
     from mdk_mav.offline import runner
-    from mdk_mav.state.assembly import assemble_tlog
+    from mdk_mav.state.logs import assemble_log
 
     c = cfg.replace("evolution", enabled=False)
     out = {}
     for p in paths:
         on = onset_of(p)
-        run = runner.run_twin(model, c, assemble_tlog(p, c.state), copy_model=False)
+        run = runner.run_twin(model, c, assemble_log(p, c.state), copy_model=False)
         T, C, G = run.t, run.C, run.ground
         ok = np.isfinite(C)
         T, C = T[ok], C[ok]

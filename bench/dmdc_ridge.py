@@ -28,15 +28,15 @@ def main() -> int:
     import torch
 
     from mdk_mav.config import Config
-    from mdk_mav.state.assembly import assemble_tlog
+    from mdk_mav.state.logs import assemble_log
     from mdk_mav.twin.baselines import DMDc
 
     torch.set_num_threads(1)
     cfg = Config()
     tl = Path(args.tlogs)
-    tr = assemble_tlog(tl / "train_nominal.tlog", cfg.state).segments
-    va = assemble_tlog(tl / "val_nominal.tlog", cfg.state).segments
-    faults = {p.stem: assemble_tlog(p, cfg.state).segments for p in sorted(tl.glob("fault_*.tlog"))}
+    tr = assemble_log(tl / "train_nominal.tlog", cfg.state).segments
+    va = assemble_log(tl / "val_nominal.tlog", cfg.state).segments
+    faults = {p.stem: assemble_log(p, cfg.state).segments for p in sorted(tl.glob("fault_*.tlog"))}
     default = DMDc.ridge
     try:
         for ridge in args.ridges:

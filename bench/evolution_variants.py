@@ -43,7 +43,7 @@ def main() -> int:
     from mdk_mav import config, process
     from mdk_mav.offline import runner
     from mdk_mav.sources.sidecar import flight_onset
-    from mdk_mav.state.assembly import assemble_tlog
+    from mdk_mav.state.logs import assemble_log
     from mdk_mav.twin import checkpoint
 
     process.configure("warning")
@@ -54,7 +54,7 @@ def main() -> int:
     paths = [tl / "val_nominal.tlog", *sorted(tl.glob("fault_*.tlog")), *map(Path, args.extra)]
     flights = []
     for p in paths:
-        flights.append((p.stem, flight_onset(p)[1], assemble_tlog(p, config.Config().state)))
+        flights.append((p.stem, flight_onset(p)[1], assemble_log(p, config.Config().state)))
     for name, over in VARIANTS.items():
         if args.only and name not in args.only:
             continue

@@ -47,7 +47,7 @@ def bare_scan_bin(path: Path) -> int:
 
 def measure(path: Path, scan, label: str) -> None:
     from mdk_mav.config import Config
-    from mdk_mav.state.assembly import assemble_log
+    from mdk_mav.state.logs import assemble_log
 
     cfg = Config().state
     scan(path)  # warm the page cache and the readers' imports for both

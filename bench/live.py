@@ -39,7 +39,7 @@ RSS_TARGET_MB = 100.0
 
 def model_path(arg: str | None, workdir: Path, tlog: Path) -> tuple[Path, str]:
     from mdk_mav.config import Config, ModelConfig, TrainConfig
-    from mdk_mav.state.assembly import assemble_tlog
+    from mdk_mav.state.logs import assemble_log
     from mdk_mav.twin import checkpoint
 
     if arg:
@@ -47,7 +47,7 @@ def model_path(arg: str | None, workdir: Path, tlog: Path) -> tuple[Path, str]:
     p = checkpoint.default_model_path()
     if p.exists():
         return p, str(p)
-    ser = assemble_tlog(tlog, Config().state)
+    ser = assemble_log(tlog, Config().state)
     m = checkpoint.build(ModelConfig())
     m.fit(ser.segments, None, TrainConfig(epochs=1), progress=False, rate_hz=ser.rate_hz)
     out = checkpoint.save(m, workdir / "mdk_1epoch.pt")

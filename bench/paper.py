@@ -135,7 +135,7 @@ def load_flights(tlogs: Path, cfg, max_seconds: float | None = None):
     """(train Flight, val Flight, [fault Flights]) assembled on the training flight's grid."""
     from mdk_mav.errors import InputError
     from mdk_mav.sources.sidecar import flight_onset
-    from mdk_mav.state.assembly import assemble_tlog
+    from mdk_mav.state.logs import assemble_log
     from mdk_mav.twin import checkpoint
 
     train_p, val_p = tlogs / "train_nominal.tlog", tlogs / "val_nominal.tlog"
@@ -147,7 +147,7 @@ def load_flights(tlogs: Path, cfg, max_seconds: float | None = None):
         raise InputError(f"{tlogs}: no fault_*.tlog flights")
 
     def one(p: Path, scfg) -> Flight:
-        s = assemble_tlog(p, scfg)
+        s = assemble_log(p, scfg)
         segs = [(seg.t, seg.X) for seg in s.segments]
         if max_seconds:
             keep, left = [], int(max_seconds * s.rate_hz)

@@ -12,12 +12,12 @@ from mdk_mav.config import Config
 from mdk_mav.state import geo
 from mdk_mav.state.assembly import (
     StateAssembler,
-    assemble_tlog,
     auto_rate,
     median_rate,
     scale_pwm,
     unwrap_step,
 )
+from mdk_mav.state.logs import assemble_log
 
 T0 = 990.0  # tlog clock = autopilot boot clock + T0 (no latency) unless a test says otherwise
 
@@ -50,7 +50,7 @@ def stream(n, boot0=10.0, dt=0.1, skip=lambda k, kind: False, t_jitter=None, loc
 
 def assemble(tmp_path, recs, c=None, name="t.tlog"):
     p = mavgen.write_tlog(tmp_path / name, recs)
-    return assemble_tlog(p, c or cfg())
+    return assemble_log(p, c or cfg())
 
 
 # ---- pure functions ---------------------------------------------------------------------------------

@@ -156,11 +156,11 @@ def test_bundled_model_predictions_are_pinned():
     from pathlib import Path
 
     from mdk_mav.config import Config
-    from mdk_mav.state.assembly import assemble_tlog
+    from mdk_mav.state.logs import assemble_log
 
     f = checkpoint.load(checkpoint.default_model_path())
     tlog = Path(__file__).resolve().parents[1] / "tlogs" / "sample_short.tlog"
-    (seg,) = assemble_tlog(tlog, Config().state).segments
+    (seg,) = assemble_log(tlog, Config().state).segments
     X = seg.X
     Y = f.predict(X)
     for k, y in PINNED_PREDICT.items():

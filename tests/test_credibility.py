@@ -161,7 +161,7 @@ def test_default_calibration_on_sample_flights():
     motor fault (thrust loss ramped over ~17 s) drops C below gamma within a few seconds of its onset."""
     import json
 
-    from mdk_mav.state.assembly import assemble_tlog
+    from mdk_mav.state.logs import assemble_log
     from mdk_mav.twin import checkpoint
     from mdk_mav.twin.runtime import Twin
 
@@ -170,7 +170,7 @@ def test_default_calibration_on_sample_flights():
     gamma = cfg.evolution.gamma
 
     def run(name):
-        s = assemble_tlog(TLOGS / f"{name}.tlog", cfg.state)
+        s = assemble_log(TLOGS / f"{name}.tlog", cfg.state)
         twin = Twin(model, cfg)
         outs = [twin.run_segment(g.t, g.X) for g in s.segments]
         t = np.concatenate([o["t"] for o in outs])
@@ -328,7 +328,7 @@ def test_horizon_calibration_detects_wind():
 
     import torch
 
-    from mdk_mav.state.assembly import assemble_tlog
+    from mdk_mav.state.logs import assemble_log
     from mdk_mav.twin import checkpoint
     from mdk_mav.twin.runtime import Twin
 
@@ -339,7 +339,7 @@ def test_horizon_calibration_detects_wind():
     gamma = cfg.evolution.gamma
 
     def run(name, c=cfg):
-        s = assemble_tlog(TLOGS / f"{name}.tlog", c.state)
+        s = assemble_log(TLOGS / f"{name}.tlog", c.state)
         outs = [Twin(model, c).run_segment(g.t, g.X) for g in s.segments]
         t = np.concatenate([o["t"] for o in outs])
         cc = np.concatenate([o["C"] for o in outs])

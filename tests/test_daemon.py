@@ -142,12 +142,12 @@ def vehicle(tlog: Path, connect: str, *args) -> Proc:
 def synth(tmp_path_factory):
     """A 40 s synthetic flight and a real (untrained-weights-free) constant-velocity twin fitted on it."""
     from mdk_mav.config import Config
-    from mdk_mav.state.assembly import assemble_tlog
+    from mdk_mav.state.logs import assemble_log
     from mdk_mav.twin import baselines, checkpoint
 
     d = tmp_path_factory.mktemp("synth")
     tlog = mavgen.sample_flight(d / "flight.tlog", duration_s=32)
-    ser = assemble_tlog(tlog, Config().state)
+    ser = assemble_log(tlog, Config().state)
     f = baselines.ConstVel()
     f.fit(ser.segments, ser.segments, Config().train, progress=False, rate_hz=ser.rate_hz)
     ckpt = checkpoint.save(f, d / "constvel.pt")

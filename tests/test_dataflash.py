@@ -16,8 +16,8 @@ from mdk_mav.cli import main
 from mdk_mav.config import Config
 from mdk_mav.errors import InputError
 from mdk_mav.sources.detect import detect
-from mdk_mav.state.assembly import assemble_log, plan_log
 from mdk_mav.state.inspect import inspect_log
+from mdk_mav.state.logs import assemble_log, plan_log
 
 ERLE = Path(__file__).resolve().parents[2] / "shared" / "logs" / "ardupilot_erle"
 ERLE_FILES = sorted(ERLE.glob("*.[bB][iI][nN]")) if ERLE.is_dir() else []

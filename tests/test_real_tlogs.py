@@ -9,8 +9,8 @@ import pytest
 
 from mdk_mav.config import Config
 from mdk_mav.sources.detect import detect
-from mdk_mav.state.assembly import assemble_tlog
 from mdk_mav.state.inspect import inspect_tlog
+from mdk_mav.state.logs import assemble_log
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 REAL = SHARED / "tlogs" / "real"
@@ -30,7 +30,7 @@ pytestmark = pytest.mark.skipif(not LOGS, reason="../shared/tlogs/real not prese
 def test_real_log(path):
     cfg = Config().state
     r = inspect_tlog(path, cfg)
-    s = assemble_tlog(path, cfg)
+    s = assemble_log(path, cfg)
     no_local = path.stem.endswith("_no_localpos")
     assert ("LOCAL_POSITION_NED" in r["messages"]) == (not no_local)
     assert s.position_source == ("global" if no_local else "local")

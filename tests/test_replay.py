@@ -42,10 +42,10 @@ def model(flight, tmp_path_factory) -> Path:
     if bundled.is_file():
         return bundled
     from mdk_mav.config import Config, ModelConfig, TrainConfig
-    from mdk_mav.state.assembly import assemble_tlog
+    from mdk_mav.state.logs import assemble_log
 
     torch.set_num_threads(1)
-    series = assemble_tlog(flight, Config().state)
+    series = assemble_log(flight, Config().state)
     f = checkpoint.build(ModelConfig(kind="mdk", taus=[1, 5], lengths=[3, 3], latent=8, hidden=16))
     f.fit(series, tcfg=TrainConfig(epochs=3, threads=1), progress=False, rate_hz=series.rate_hz)
     return checkpoint.save(f, tmp_path_factory.mktemp("model") / "tiny.pt")

@@ -17,8 +17,8 @@ from mdk_mav.config import Config
 from mdk_mav.errors import InputError
 from mdk_mav.sources.detect import detect
 from mdk_mav.sources.onboard import quat_to_euler
-from mdk_mav.state.assembly import assemble_log, plan_log
 from mdk_mav.state.inspect import inspect_log
+from mdk_mav.state.logs import assemble_log, plan_log
 
 PX4 = Path(__file__).resolve().parents[2] / "shared" / "logs" / "px4"
 PX4_FILES = sorted(PX4.glob("*.ulg")) if PX4.is_dir() else []

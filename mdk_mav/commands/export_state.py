@@ -39,7 +39,7 @@ def write_npz(path: Path, series) -> None:
 
 
 def run(args, cfg) -> int:
-    from mdk_mav.state.assembly import assemble_log
+    from mdk_mav.state.logs import assemble_log
 
     out = Path(args.output)
     ext = out.suffix.lower()

@@ -63,8 +63,8 @@ def prepare(tlog: str | Path, cfg, model_path: str | Path | None = None, progres
     """Check the log, load the model (unless given), choose the grid (``state.checks.grid_rate``: the one
     rule replay and the daemon share) and assemble the log on it."""
     from mdk_mav.sources.tlog import check_file
-    from mdk_mav.state.assembly import assemble_log, plan_log
     from mdk_mav.state.checks import grid_rate, model_rate
+    from mdk_mav.state.logs import assemble_log, plan_log
 
     path = check_file(tlog)
     if model is None:

@@ -29,7 +29,7 @@ Choices, in the order a message meets them:
 * **Segments**: a segment is contiguous on the grid: any skipped grid point (stale field, gap), a reboot or a
   position-source switch starts a new one (``Sample.new_segment``). Models rely on rows being exactly
   1/rate_hz apart, so a segment never has holes.
-* **Rate** ``auto`` (offline, :func:`assemble_tlog`): a headers-only pre-scan (:func:`mdk_mav.sources.tlog.
+* **Rate** ``auto`` (offline, :func:`assemble_log`): a headers-only pre-scan (:func:`mdk_mav.sources.tlog.
   prescan`) measures each stream's median interval on the autopilot clock; the grid rate is the rate of the
   slowest of the three streams, capped at ``max_rate_hz`` (see :func:`auto_rate`).
 * **Position source** ``auto`` while streaming: LOCAL_POSITION_NED as soon as one arrives; GLOBAL_POSITION_INT
@@ -41,16 +41,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
-from pathlib import Path
 
 import numpy as np
 
 from mdk_mav import log
 from mdk_mav.config import StateConfig
-from mdk_mav.errors import InputError
 from mdk_mav.state import geo
 from mdk_mav.state.checks import sample_problem
-from mdk_mav.state.series import Sample, Segment, StateSeries
+from mdk_mav.state.series import Sample
 
 logger = log.get(__name__)
 
@@ -388,170 +386,3 @@ class StateAssembler:
         self._motors = m
         self._held_t[MOT] = T
         self.counters["used"] += 1
-
-
-# ---- offline ---------------------------------------------------------------------------------------
-
-
-def plan_log(path: str | Path, cfg: StateConfig) -> dict:
-    """Pre-scan decisions for any log (format by content): sysid, position source, stream rates, grid rate."""
-    from mdk_mav.sources.detect import detect
-
-    d = detect(path)
-    if d.kind == "tlog":
-        return plan_mavlink(d.path, cfg)
-    from mdk_mav.state import onboard
-
-    return onboard.plan_onboard(onboard.read(d.path, d.kind, cfg), cfg)
-
-
-def assemble_log(path: str | Path, cfg: StateConfig, progress: bool = False) -> StateSeries:
-    """Any supported log as a StateSeries (format by content, :mod:`mdk_mav.sources.detect`); InputError
-    with a one-line reason when it is unreadable or nothing usable is in it."""
-    from mdk_mav.sources.detect import detect
-
-    d = detect(path)
-    if d.kind == "tlog":
-        series = assemble_mavlink(d.path, cfg, progress)
-        if d.note:
-            series.warnings.insert(0, d.note)
-        return series
-    from mdk_mav.state.onboard import assemble_onboard
-
-    return assemble_onboard(d.path, d.kind, cfg, d.note)
-
-
-# The names every caller has used since tlogs were the only input; they read every format now.
-plan_tlog = plan_log
-assemble_tlog = assemble_log
-
-
-def plan_mavlink(path: str | Path, cfg: StateConfig) -> dict:
-    """Pre-scan decisions for one tlog: sysid, position source, per-stream rates, grid rate."""
-    from mdk_mav.sources import tlog
-
-    sysid, times = tlog.prescan(path, cfg.sysid)
-    unit = {tlog.SERVO_OUTPUT_RAW_ID: 1e-6}  # time_usec; the others are time_boot_ms
-    rates = {mid: median_rate(np.asarray(v, dtype=float) * unit.get(mid, 1e-3)) for mid, v in times.items()}
-    has_local = bool(times.get(tlog.LOCAL_POSITION_NED_ID))
-    has_global = bool(times.get(tlog.GLOBAL_POSITION_INT_ID))
-    if cfg.position_source == "auto":
-        pos = "local" if has_local else ("global" if has_global else None)
-    else:
-        pos = cfg.position_source
-    pos_id = tlog.LOCAL_POSITION_NED_ID if pos == "local" else tlog.GLOBAL_POSITION_INT_ID
-    stream_rates = {"motors": rates.get(tlog.SERVO_OUTPUT_RAW_ID), "position": rates.get(pos_id),
-                    "attitude": rates.get(tlog.ATTITUDE_ID)}
-    if cfg.rate_hz == "auto":
-        rate = auto_rate(stream_rates.values(), cfg.max_rate_hz)
-    else:
-        rate = float(cfg.rate_hz)
-    return {"sysid": sysid, "format": "tlog", "position_source": pos, "stream_rates": stream_rates,
-            "rate_hz": rate, "has_local": has_local, "has_global": has_global,
-            "counts": {k: len(v) for k, v in times.items()}}
-
-
-def _missing_reason(path: Path, plan: dict) -> str | None:
-    c = plan["counts"]
-    from mdk_mav.sources import tlog
-
-    if not c.get(tlog.ATTITUDE_ID):
-        return "no ATTITUDE messages (attitude is required)"
-    if not c.get(tlog.SERVO_OUTPUT_RAW_ID):
-        return "no SERVO_OUTPUT_RAW messages (motor outputs are required)"
-    if plan["position_source"] is None:
-        return "no LOCAL_POSITION_NED or GLOBAL_POSITION_INT messages (position is required)"
-    if plan["position_source"] == "local" and not plan["has_local"]:
-        return "no LOCAL_POSITION_NED messages (state.position_source is 'local')"
-    if plan["position_source"] == "global" and not plan["has_global"]:
-        return "no GLOBAL_POSITION_INT messages (state.position_source is 'global')"
-    return None
-
-
-def assemble_mavlink(path: str | Path, cfg: StateConfig, progress: bool = False) -> StateSeries:
-    """A whole tlog as a StateSeries; InputError with a one-line reason when nothing usable is in it."""
-    from mdk_mav.sources.tlog import iter_tlog
-
-    path = Path(path)
-    stream = iter_tlog(path, cfg.sysid)  # checks the file first (missing, directory, empty)
-    plan = plan_mavlink(path, cfg)
-    if plan["sysid"] == 0:
-        raise InputError(f"{path}: no MAVLink vehicle found (not a .tlog, or entirely damaged)")
-    reason = _missing_reason(path, plan)
-    if reason:
-        raise InputError(f"{path}: {reason}")
-    if plan["rate_hz"] is None:
-        raise InputError(f"{path}: too few messages to measure a rate (set state.rate_hz)")
-    stream.sysid = plan["sysid"]
-    asm = StateAssembler(cfg, plan["rate_hz"], plan["position_source"])
-    segs: list[tuple[list[float], list[np.ndarray]]] = []
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=stream.bytes_total, unit="B", unit_scale=True, desc=path.name, leave=False)
-
-    def take(samples: list[Sample]) -> None:
-        for s in samples:
-            if s.new_segment or not segs:
-                segs.append(([], []))
-            segs[-1][0].append(s.t)
-            segs[-1][1].append(s.x)
-
-    push = asm.push
-    n = 0
-    for t, msg in stream:
-        out = push(t, msg)
-        if out:
-            take(out)
-        n += 1
-        if bar is not None and n % 2000 == 0:
-            bar.n = stream.bytes_good
-            bar.refresh()
-    take(asm.flush())
-    if bar is not None:
-        bar.close()
-    stream.require_messages()
-    series = StateSeries(
-        segments=[Segment(np.asarray(ts, dtype=float), np.vstack(xs)) for ts, xs in segs],
-        rate_hz=plan["rate_hz"], position_source=plan["position_source"], source=str(path), warnings=[])
-    series.warnings.extend(_warnings(path, stream, asm))
-    if series.n_samples == 0 and asm.counters["implausible"]:
-        why = ", ".join(f"{k} {v}" for k, v in sorted(asm.rejected.items()))
-        raise InputError(f"{path}: every sample is physically implausible ({why}); nothing to assemble")
-    if series.n_samples == 0:
-        raise InputError(f"{path}: no time where motors, position and attitude are all fresh "
-                         f"(max_staleness_s={cfg.max_staleness_s}); nothing to assemble")
-    logger.debug("assembled", path=str(path), n_segments=len(series.segments),
-                 rate_hz=series.rate_hz, **asm.counters)
-    return series
-
-
-def _warnings(path: Path, stream, asm: StateAssembler) -> list[str]:
-    w = []
-    dmg = stream.damage_warning()
-    if dmg:
-        w.append(dmg)
-    w.extend(f"{path.name}: {e}" for e in stream.errors)
-    w.extend(_counter_warnings(path, asm))
-    return w
-
-
-def _counter_warnings(path: Path, asm: StateAssembler) -> list[str]:
-    """The assembler's own counts as warnings (every format)."""
-    w = []
-    c = asm.counters
-    if c["nonfinite"]:
-        w.append(f"{path.name}: {c['nonfinite']} messages with NaN/inf values dropped")
-    if c["out_of_order"]:
-        w.append(f"{path.name}: {c['out_of_order']} messages dropped for going back in time")
-    if c["no_fix"]:
-        w.append(f"{path.name}: {c['no_fix']} GLOBAL_POSITION_INT without GPS fix (lat=lon=0): "
-                 "x, y held at 0, z from relative_alt")
-    if c["implausible"]:
-        why = ", ".join(f"{k} {v}" for k, v in sorted(asm.rejected.items()))
-        w.append(f"{path.name}: {c['implausible']} implausible stretches of samples dropped ({why}); "
-                 "segments split there")
-    if c["reboots"]:
-        w.append(f"{path.name}: {c['reboots']} autopilot reboot(s); segments split there")
-    return w

@@ -4,7 +4,7 @@
 ULog) are summarised from the same reader the assembly uses (:func:`inspect_onboard`), tlogs as below.
 
 One decoding pass over the file for the locked vehicle (message counts, rates, heartbeats, gaps) plus the
-assembly's own headers-only pre-scan (:func:`mdk_mav.state.assembly.plan_tlog`), so the grid rate shown is
+assembly's own headers-only pre-scan (:func:`mdk_mav.state.logs.plan_log`), so the grid rate shown is
 exactly the one ``export-state`` and ``train`` will use: with ``state.rate_hz: auto`` it is the median rate
 of the slowest of the three streams (motors, position, attitude), capped at ``state.max_rate_hz``.
 """
@@ -48,7 +48,7 @@ def find_gaps(times: list[float], gap_s: float) -> list[tuple[float, float]]:
 
 def inspect_tlog(path: str | Path, cfg: StateConfig) -> dict:
     """A JSON-able summary of one log (InputError when it has no MAVLink messages at all)."""
-    from mdk_mav.state.assembly import _missing_reason, plan_tlog
+    from mdk_mav.state.logs import _missing_reason, plan_log
 
     path = Path(path)
     stream = iter_tlog(path, cfg.sysid)
@@ -77,7 +77,7 @@ def inspect_tlog(path: str | Path, cfg: StateConfig) -> dict:
     stream.require_messages()
     # The whole recording's span (GCS frames included), as a user would measure the log.
     duration = (stream.t_last - stream.t_first) if stream.t_first is not None else 0.0
-    plan = plan_tlog(path, cfg)
+    plan = plan_log(path, cfg)
     reason = _missing_reason(path, plan) if plan["sysid"] else "no vehicle found"
 
     pos_names = {"local": "LOCAL_POSITION_NED", "global": "GLOBAL_POSITION_INT"}

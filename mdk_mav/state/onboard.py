@@ -1,6 +1,6 @@
 """Onboard logs (DataFlash, ULog) through the same StateAssembler as tlogs and the live link.
 
-``plan_onboard`` takes the decisions ``plan_tlog`` takes for a tlog (position source, per-stream rates on the
+``plan_onboard`` takes the decisions ``plan_log`` takes for a tlog (position source, per-stream rates on the
 autopilot clock, grid rate); ``assemble_onboard`` feeds every record to the assembler's neutral update
 methods in the reader's order, so grid, staleness, gaps, reboots, plausibility and segments are decided
 by exactly the code the live twin runs. The log clock is the autopilot clock: receive time = boot time.
@@ -184,7 +184,7 @@ def assemble_onboard(path: Path, kind: str, cfg: StateConfig, note: str | None =
     w.extend(lg.warnings)
     if plan["rate_note"]:
         w.append(f"{path.name}: {plan['rate_note']}")
-    from mdk_mav.state.assembly import _counter_warnings
+    from mdk_mav.state.logs import _counter_warnings
 
     w.extend(_counter_warnings(path, asm))
     if series.n_samples == 0 and asm.counters["implausible"]:

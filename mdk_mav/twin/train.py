@@ -119,7 +119,7 @@ def train_segments(model: Forecaster, train, val, cfg: Config, rate_hz: float, p
 
 
 def _assemble(paths, cfg: Config, rate_hz: float | None, progress: bool):
-    from mdk_mav.state.assembly import assemble_log
+    from mdk_mav.state.logs import assemble_log
 
     scfg = cfg.state if rate_hz is None else dataclasses.replace(cfg.state, rate_hz=float(rate_hz))
     progress = progress and sys.stderr.isatty()  # no progress bars into logs or pipes
