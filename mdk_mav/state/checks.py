@@ -20,19 +20,22 @@ POSITION_LIMIT_M = 1e5
 ANGLE_LIMIT = math.pi + 1e-3
 YAW_LIMIT = 1e4  # yaw is unwrapped: ~1600 turns within one segment is not a multirotor
 
-def sample_problem(x: np.ndarray, n_motors: int = 4) -> str | None:
-    """Why an assembled state sample (motors then x y z roll pitch yaw) is unusable, or None."""
-    x = np.asarray(x, dtype=float)
-    if x.ndim != 1 or x.shape[0] != n_motors + 6:
-        return f"shape {x.shape}"
-    if not np.all(np.isfinite(x)):
+def sample_problem(x, n_motors: int = 4) -> str | None:
+    """Why an assembled state sample (motors then x y z roll pitch yaw) is unusable, or None.
+
+    Plain float arithmetic, not numpy: it runs once per grid sample, and on ten numbers numpy's per-call
+    overhead made it ~10 % of a tlog's assembly time (profiled 2026-12-16)."""
+    v = x.tolist() if isinstance(x, np.ndarray) else list(x)
+    if isinstance(x, np.ndarray) and x.ndim != 1 or len(v) != n_motors + 6:
+        return f"shape {np.shape(x)}"
+    if not all(map(math.isfinite, v)):
         return "non-finite"
-    m = x[:n_motors]
-    if np.any(m < MOTOR_RANGE[0]) or np.any(m > MOTOR_RANGE[1]):
+    lo, hi = MOTOR_RANGE
+    if min(v[:n_motors]) < lo or max(v[:n_motors]) > hi:
         return "motor out of range"
-    if np.any(np.abs(x[n_motors : n_motors + 3]) > POSITION_LIMIT_M):
+    px, py, pz, roll, pitch, yaw = v[n_motors:]
+    if max(abs(px), abs(py), abs(pz)) > POSITION_LIMIT_M:
         return "position out of range"
-    roll, pitch, yaw = x[n_motors + 3 :]
     if abs(roll) > ANGLE_LIMIT or abs(pitch) > ANGLE_LIMIT or abs(yaw) > YAW_LIMIT:
         return "attitude out of range"
     return None
