@@ -13,7 +13,6 @@ as "C below the threshold", the twin's evolution events stay as they are.
 
 from __future__ import annotations
 
-import copy
 import math
 from dataclasses import dataclass, field
 
@@ -48,52 +47,28 @@ class Trace:
 
 
 def run_trace(model, cfg, segments, copy_model: bool = True) -> Trace:
-    """One Twin over every segment (like ``offline.runner.run_twin``, inline evolution) keeping its
-    H-step predictions too, so the per-sample residuals C averages can be fed to a detector."""
-    import time
-
-    from mdk_mav.offline.runner import _segments
+    """``offline.runner.run_twin`` (inline evolution) plus the per-sample residuals C averages, scaled as
+    in C, so they can be fed to a detector."""
+    from mdk_mav.offline.runner import _segments, run_twin
     from mdk_mav.twin.credibility_meter import CredibilityMeter
     from mdk_mav.twin.detector import scaled_residual
-    from mdk_mav.twin.runtime import Twin
 
     segs = _segments(segments)
-    twin = Twin(copy.deepcopy(model) if copy_model else model, cfg)
+    run = run_twin(model, cfg, segs, copy_model=copy_model)
+    X = np.concatenate([x for _, x in segs]) if segs else np.zeros((0, 10))
     meter = CredibilityMeter.from_model(model, cfg.credibility)  # only its per-sample norms and scales
-    parts, e1, eh = [], [], []
-    t0 = time.perf_counter()
-    try:
-        for t, X in segs:
-            p = twin.run_segment(t, X)
-            parts.append(p)
-            yh_h = p.get("y_hat_h")
-            for k in range(len(t)):
-                if not math.isfinite(p["C"][k]):
-                    e1.append(np.nan)
-                    eh.append(np.nan)
-                    continue
-                h = None if yh_h is None or not np.isfinite(yh_h[k]).all() else yh_h[k]
-                a, b = meter.sample_errors(X[k], p["y_hat"][k], h)
-                e1.append(a)
-                eh.append(np.nan if b is None else b)
-    finally:
-        twin.close()
-    seconds = time.perf_counter() - t0
-    lengths = [len(t) for t, _ in segs]
-    new_seg = np.zeros(sum(lengths), dtype=bool)
-    starts = np.cumsum([0] + lengths[:-1]).astype(int)
-    new_seg[starts[starts < len(new_seg)]] = True
-
-    def cat(key, dtype=float):
-        return np.concatenate([p[key] for p in parts]).astype(dtype) if parts else np.zeros(0, dtype)
-
-    hs = meter.horizon_scale if twin.combined else None
-    e1, eh = np.asarray(e1, dtype=np.float64), np.asarray(eh, dtype=np.float64)
+    e1 = np.full(len(run.t), np.nan)
+    eh = np.full(len(run.t), np.nan)
+    for k in np.flatnonzero(np.isfinite(run.C)).tolist():
+        h = None if run.y_hat_h is None or not np.isfinite(run.y_hat_h[k]).all() else run.y_hat_h[k]
+        a, b = meter.sample_errors(X[k], run.y_hat[k], h)
+        e1[k] = a
+        eh[k] = np.nan if b is None else b
+    hs = meter.horizon_scale if run.combined else None
     z = scaled_residual(e1, meter.error_scale, eh if hs else None, hs)
     zh = eh / hs if hs else np.full(len(eh), np.nan)
-    return Trace(cat("t"), cat("C"), [e for p in parts for e in p["event"].tolist()], new_seg,
-                 cat("ground", bool), z, e1 / meter.error_scale, zh, cat("evolved", bool),
-                 dict(twin.counters), seconds)
+    return Trace(run.t, run.C, run.event, run.new_segment, run.ground, z, e1 / meter.error_scale, zh,
+                 run.evolved, run.counters, run.seconds)
 
 
 def operator_messages(trace: Trace, gcs_cfg, C: np.ndarray | None = None) -> list[tuple[float, int, str]]:

@@ -133,6 +133,8 @@ class TwinRun:
     counters: dict
     seconds: float
     segment_lengths: list[int] = field(default_factory=list)
+    y_hat_h: np.ndarray | None = None  # (n, N + 6) H-step prediction (credibility.horizon > 1), else None
+    combined: bool = False  # the twin's credibility combined its one-step and H-step terms
 
     def event_times(self, outcome: str) -> list[float]:
         return [float(self.t[k]) for k, e in enumerate(self.event) if e == outcome]
@@ -180,9 +182,11 @@ def run_twin(model, cfg, segments, progress: bool = False, desc: str = "twin",
     new_seg[starts[starts < len(new_seg)]] = True
     error_h = cat("error_h") if parts and all("error_h" in p for p in parts) else None
     event = [e for p in parts for e in p["event"].tolist()]
+    y_hat_h = cat("y_hat_h") if parts and all("y_hat_h" in p for p in parts) else None
     return TwinRun(cat("t"), cat("y_hat"), cat("C"), cat("error"), cat("seq"), cat("triggered", bool),
                    cat("evolved", bool), event, cat("ground", bool), cat("reverted", bool), error_h, new_seg,
-                   np.concatenate(lat) if lat else np.zeros(0), dict(twin.counters), seconds, lengths)
+                   np.concatenate(lat) if lat else np.zeros(0), dict(twin.counters), seconds, lengths,
+                   y_hat_h, bool(twin.combined))
 
 
 def run_twins(prep: Prepared, progress: bool = False) -> tuple[TwinRun, TwinRun]:
