@@ -4,7 +4,7 @@
 # method - can be added. Validated once at start: an unknown key or a bad value is a one-line error.
 
 link:
-  connect: "udpin:0.0.0.0:14550"   # pymavlink URL: udpin:, udpout:, tcp:, /dev/ttyX,baud
+  connect: "udpin:127.0.0.1:14550" # pymavlink URL: udpin:, udpout:, tcp:, /dev/ttyX,baud (local only)
   sysid: 0                  # vehicle to follow; 0 = first autopilot heartbeat (set it on a multi-vehicle link)
   stream_hz: 50.0           # telemetry rate asked of the autopilot (MAV_CMD_SET_MESSAGE_INTERVAL)
 

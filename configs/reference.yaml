@@ -16,13 +16,15 @@ preset: none                # none | paper
 # ---- the operator's keys (also in configs/default.yaml) come first in each section ------------------------
 
 link:                       # live MAVLink link (`mdk-mav run`)
-  connect: "udpin:0.0.0.0:14550"   # pymavlink URL: udpin:, udpout:, tcp:, /dev/ttyX,baud
+  connect: "udpin:127.0.0.1:14550" # pymavlink URL: udpin:, udpout:, tcp:, /dev/ttyX,baud (local only)
   sysid: 0                  # vehicle sysid to follow; 0 = first autopilot heartbeat seen
   stream_hz: 50.0           # requested rate of ATTITUDE, LOCAL_POSITION_NED, SERVO_OUTPUT_RAW
   compid: 191               # our component id (MAV_COMP_ID_ONBOARD_COMPUTER)
   heartbeat_timeout_s: 30.0 # wait this long for the autopilot heartbeat before retrying
   stale_s: 2.0              # no telemetry for this long -> link 'stale'
   retry_backoff_s: [1.0, 30.0]     # reconnect backoff: first, max seconds
+  relock_s: 2.0             # locked vehicle silent this long while another autopilot streams -> follow it
+  signing_key_file: ""      # MAVLink 2 signing: file with the key (64 hex digits) or passphrase; "" = off (docs/DEPLOY.md)
 
 gcs:                        # what the GCS sees
   extra_output: ""          # optional second output, e.g. "udpout:127.0.0.1:14551"

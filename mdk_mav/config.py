@@ -142,13 +142,16 @@ class EvolutionConfig:
 
 @dataclass
 class LinkConfig:
-    connect: str = _f("udpin:0.0.0.0:14550")
+    connect: str = _f("udpin:127.0.0.1:14550")
     sysid: int = _f(0, min=0, max=255)
     compid: int = _f(191, min=1, max=255)
     stream_hz: float = _f(50.0, min=0.1, max=500.0)
     heartbeat_timeout_s: float = _f(30.0, min=0.1)
     stale_s: float = _f(2.0, min=0.1)
     retry_backoff_s: list[float] = _f([1.0, 30.0])
+    # the locked vehicle silent this long while another autopilot streams -> follow that one
+    relock_s: float = _f(2.0, min=0.1)
+    signing_key_file: str = _f("")  # MAVLink 2 signing key (64 hex digits or a passphrase); "" = off
 
 
 @dataclass

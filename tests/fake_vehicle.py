@@ -2,6 +2,7 @@
 
     python tests/fake_vehicle.py FLIGHT.tlog --connect udpout:127.0.0.1:14550 --speed 4 \
         [--pause-at 10 --pause-for 5] [--no-ack] [--forward udpout:127.0.0.1:14560 ...] [--sysid 1]
+        [--signing-key FILE] [--servo-until S]
 
 * streams the vehicle's frames (original bytes: sysid, compid, sequence numbers as recorded) at ``speed``
   times the recorded pace; other systems' frames (the recording GCS) are left out;
@@ -11,6 +12,9 @@
   (an autopilot that ignores it; REQUEST_DATA_STREAM is then expected);
 * ``--forward URL`` (repeatable) plays mavlink-router: every frame it sends and every frame it receives
   from the companion is copied to each URL (where a GCS listens);
+* ``--signing-key FILE`` (mdk_mav's key file format) signs every frame it sends (re-encoded, so sequence
+  numbers are its own) and counts the frames it receives with a good signature (``signed_in`` in ``done``);
+* ``--servo-until S`` stops SERVO_OUTPUT_RAW from tlog second S on (a stream that dies, the rest goes on);
 * prints one JSON line per event on stdout (``started``, ``command``, ``request_data_stream``, ``paused``,
   ``resumed``, ``done``) so a test can check what the companion asked for.
 """
@@ -34,8 +38,8 @@ def emit(event: str, **kw) -> None:
     print(json.dumps({"event": event, **kw}), flush=True)
 
 
-def load_frames(path: str, sysid: int) -> tuple[int, list[tuple[float, bytes]]]:
-    """(vehicle sysid, [(tlog time, frame bytes)]) for the vehicle's own frames."""
+def load_frames(path: str, sysid: int) -> tuple[int, list[tuple[float, bytes, object]]]:
+    """(vehicle sysid, [(tlog time, frame bytes, message)]) for the vehicle's own frames."""
     src = mavutil.mavlink_connection(path, dialect="ardupilotmega")
     frames = []
     while True:
@@ -48,7 +52,7 @@ def load_frames(path: str, sysid: int) -> tuple[int, list[tuple[float, bytes]]]:
                 and m.type != mavlink.MAV_TYPE_GCS:
             sysid = m.get_srcSystem()
         if sysid and m.get_srcSystem() == sysid:
-            frames.append((m._timestamp, bytes(m.get_msgbuf())))
+            frames.append((m._timestamp, bytes(m.get_msgbuf()), m))
     src.close()
     if not frames:
         raise SystemExit(f"fake_vehicle: no vehicle frames in {path}")
@@ -71,16 +75,26 @@ def main(argv=None) -> int:
     p.add_argument("--forward", action="append", default=[])
     p.add_argument("--start-delay", type=float, default=0.0, help="heartbeats only, this long, first")
     p.add_argument("--linger", type=float, default=0.0, help="keep heartbeats going this long after the end")
+    p.add_argument("--signing-key", default=None)
+    p.add_argument("--servo-until", type=float, default=None)
     a = p.parse_args(argv)
 
     sysid, frames = load_frames(a.tlog, a.sysid)
     t_log0 = frames[0][0]
     end = float("inf") if a.end_at is None else a.end_at
-    frames = [(t, b) for t, b in frames if a.start_at <= t - t_log0 <= end]
+    frames = [(t, b, m) for t, b, m in frames if a.start_at <= t - t_log0 <= end
+              and not (a.servo_until is not None and t - t_log0 >= a.servo_until
+                       and m.get_type() == "SERVO_OUTPUT_RAW")]
     if not frames:
         raise SystemExit("fake_vehicle: nothing between --start-at and --end-at")
     conn = mavutil.mavlink_connection(a.connect, source_system=sysid, source_component=1)
     fwd = [mavutil.mavlink_connection(url, source_system=sysid, source_component=1) for url in a.forward]
+    signed_in = [0]
+    if a.signing_key:
+        from mdk_mav.sources.live import read_signing_key
+
+        conn.setup_signing(read_signing_key(a.signing_key), sign_outgoing=True,
+                           allow_unsigned_callback=lambda _mav, _msgid: False)
     emit("started", sysid=sysid, frames=len(frames), duration_s=frames[-1][0] - frames[0][0])
 
     def write(buf: bytes) -> None:
@@ -103,6 +117,8 @@ def main(argv=None) -> int:
                 return
             if m.get_type() == "BAD_DATA":
                 continue
+            if getattr(m, "_signed", False):
+                signed_in[0] += 1
             for f in fwd:
                 f.write(bytes(m.get_msgbuf()))
             if m.get_type() == "COMMAND_LONG" and m.target_system == sysid:
@@ -127,7 +143,9 @@ def main(argv=None) -> int:
     wall0 = time.monotonic() - (frames[0][0] - t_first) / a.speed
     paused = False
     marked = False
-    for t, buf in frames:
+    for t, buf, msg in frames:
+        if a.signing_key:
+            buf = msg.pack(conn.mav)  # re-encoded with our sequence numbers, signed
         rel = t - t_first
         if a.mark_at is not None and not marked and rel >= a.mark_at:
             marked = True
@@ -146,7 +164,7 @@ def main(argv=None) -> int:
                 break
             time.sleep(min(0.005, due - now))
         write(buf)
-    emit("done")
+    emit("done", signed_in=signed_in[0])
     if a.linger:
         idle(a.linger)
     return 0

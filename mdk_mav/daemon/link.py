@@ -63,9 +63,10 @@ class Link(Part):
     "waiting_heartbeat", "up", "stale") and its clocks: last telemetry, last heartbeat sent, stream
     requests and their ACKs. ``emit(hook, now)`` tells the other parts about "on_stale"/"on_recovered"."""
 
-    def __init__(self, cfg, outputs, notifier, emit: Callable[[str, float], None],
-                 stopping: Callable[[], bool]):
+    def __init__(self, cfg, outputs, notifier, emit: Callable[..., None],
+                 stopping: Callable[[], bool], signing_key: bytes | None = None):
         self.cfg = cfg
+        self.signing_key = signing_key
         self.url = cfg.link.connect
         self.outputs = outputs
         self.notifier = notifier
@@ -76,6 +77,8 @@ class Link(Part):
         self.vcomp = 1
         self.state = "down"
         self.stale_events = 0
+        self.relocks = 0
+        self._lock_changes = 0
         self._clear_clocks()
 
     def _clear_clocks(self) -> None:
@@ -96,9 +99,12 @@ class Link(Part):
         self.state = "connecting"
         compid = self.cfg.link.compid
         try:
-            self.src = LiveSource(self.url, sysid=self.vsys or 0,
+            # A re-opened link locks afresh (link.sysid or none): the vehicle we followed may be the
+            # wrong one, and the lock rule finds the right one again from its telemetry.
+            self.src = LiveSource(self.url, sysid=self.cfg.link.sysid,
                                   heartbeat_timeout_s=self.cfg.link.heartbeat_timeout_s,
-                                  source_system=self.vsys or 1, source_component=compid)
+                                  source_system=self.vsys or 1, source_component=compid,
+                                  relock_s=self.cfg.link.relock_s, signing_key=self.signing_key)
         except LinkError as e:  # serial device missing, UDP port in use, host unreachable ...
             self.close()
             logger.error("link_error", url=self.url, error=str(e))
@@ -111,6 +117,7 @@ class Link(Part):
             self.close()
             return False
         self.vsys, self.vcomp = hb
+        self._lock_changes = self.src.lock.changes
         self.outputs.set_ids(self.vsys)
         self.state = "up"
         logger.info("link_up", url=self.url, sysid=self.vsys, compid=self.vcomp,
@@ -143,7 +150,30 @@ class Link(Part):
 
     def recv(self, timeout: float):
         """The locked vehicle's next ``(t, msg)`` or None; LinkError when the link broke."""
-        return self.src.recv(timeout=timeout)
+        r = self.src.recv(timeout=timeout)
+        if self.src.lock.changes != self._lock_changes:
+            self._relocked(time.monotonic())
+        return r
+
+    def _relocked(self, now: float) -> None:
+        """The lock moved to another vehicle (module lock.py): its stream starts over, under its ids."""
+        self._lock_changes = self.src.lock.changes
+        self.relocks += 1
+        self.vsys, self.vcomp = self.src.sysid, self.src.compid
+        self.outputs.set_ids(self.vsys)
+        self.emit("on_reset", "vehicle relocked")
+        self.notifier.status(f"following vehicle {self.vsys}:{self.vcomp}")
+        self._last_telemetry = now
+        if self.state == "stale":
+            self.state = "up"
+        self._request_streams(now)
+
+    @property
+    def counters(self) -> dict:
+        s = self.src
+        return {"relocks": self.relocks, "ignored": s.ignored if s else 0,
+                "bad_frames": s.bad_frames if s else 0,
+                "signature_rejected": s.signature_rejected if s else 0}
 
     def close(self) -> None:
         if self.src is not None:

@@ -1,7 +1,10 @@
 """What the daemon sends the GCS: where it goes (``Outputs``) and what and when (``Gcs``).
 
 Every message leaves through both outputs: the link itself (mavlink-router routes it to the GCS) and
-gcs.extra_output, if set. Both send as the vehicle's system id, component link.compid (191).
+gcs.extra_output, if set. Both send as the vehicle's system id, component link.compid (191), signed when
+link.signing_key_file is set. On a udpin link the only peer is the locked vehicle's address
+(sources/live.py), so no sender of datagrams gets our output: what we send is paced by our own clocks
+(1 Hz heartbeat, gcs.send_hz values, rate-limited texts), never by what arrives.
 """
 
 from __future__ import annotations
@@ -20,8 +23,9 @@ class Outputs:
     """Owns the connections we send on (the link's, while it is open, and the extra output) and the
     message builder carrying our ids."""
 
-    def __init__(self, cfg):
+    def __init__(self, cfg, signing_key: bytes | None = None):
         self.cfg = cfg
+        self.signing_key = signing_key
         self.compid = cfg.link.compid
         self.conn = None
         self.extra = None
@@ -49,6 +53,9 @@ class Outputs:
             return
         try:
             self.extra = mavutil.mavlink_connection(url, source_system=sysid, source_component=self.compid)
+            if self.signing_key is not None:
+                self.extra.setup_signing(self.signing_key, sign_outgoing=True,
+                                         allow_unsigned_callback=lambda _mav, _msgid: False)
         except Exception as e:
             logger.warning("extra_output_error", url=url, error=describe_link_error(url, e))
             self.extra = None

@@ -27,7 +27,7 @@ from mdk_mav.daemon.sdnotify import Notifier
 from mdk_mav.daemon.stage import TwinStage
 from mdk_mav.daemon.stats import Stats
 from mdk_mav.errors import LinkError
-from mdk_mav.sources.live import parse_url
+from mdk_mav.sources.live import parse_url, read_signing_key
 
 logger = log.get("mdk_mav.daemon")
 
@@ -72,8 +72,10 @@ class Daemon:
         logger.info("model_loaded", base=str(base_path), evolved=str(loaded) if loaded else None,
                     kind=getattr(model, "kind", type(model).__name__))
 
-        self.outputs = Outputs(cfg)
-        self.link = Link(cfg, self.outputs, self.notifier, self.emit, lambda: self.stop.requested)
+        key = read_signing_key(cfg.link.signing_key_file) if cfg.link.signing_key_file else None
+        logger.info("signing", enabled=key is not None)
+        self.outputs = Outputs(cfg, key)
+        self.link = Link(cfg, self.outputs, self.notifier, self.emit, lambda: self.stop.requested, key)
         self.stage = TwinStage(cfg, model, self.emit)
         self.saver = Saver(cfg, store, self.stage.twin)
         self.gcs = Gcs(cfg, self.outputs, self.notifier, self.uptime, self.stage.twin)

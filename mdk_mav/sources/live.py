@@ -1,23 +1,34 @@
 """A live MAVLink link locked onto one vehicle: ``LiveSource(url, sysid=0).messages()``.
 
-URLs are pymavlink connection strings: ``udpin:0.0.0.0:14550``, ``udpout:host:port``, ``tcp:host:port``,
+URLs are pymavlink connection strings: ``udpin:127.0.0.1:14550``, ``udpout:host:port``, ``tcp:host:port``,
 ``tcpin:host:port`` or a serial device ``/dev/ttyACM0,115200`` (baud after a comma; 115200 if omitted).
-The vehicle is locked with the same rule as a tlog (:func:`mdk_mav.sources.tlog.is_autopilot_heartbeat`):
-the given sysid, else the first autopilot heartbeat. Frames from other systems and GCSs are dropped, so
-the stream matches :func:`mdk_mav.sources.tlog.iter_tlog` and everything downstream is shared.
+The vehicle is locked with the same rule as a tlog (:mod:`mdk_mav.sources.lock`): one (sysid, compid),
+the autopilot component whose heartbeat came and whose telemetry streams, re-locked when it falls silent
+while another streams. Every other frame (other systems, GCSs, other components of the vehicle's system)
+is dropped, so the stream matches :func:`mdk_mav.sources.tlog.iter_tlog` and everything downstream is
+shared. ``lock.changes`` grows at each re-lock (the caller restarts its stream then).
+
+MAVLink 2 signing (``signing_key``): frames that are unsigned or signed with another key are dropped and
+counted (``signature_rejected``), everything sent is signed.
+
+A UDP server link (``udpin:``) answers one peer only: pymavlink's own socket sends every message to every
+address that ever sent it a datagram, so a flood from many sockets would be amplified. Here the peer is
+the address the locked vehicle's frames come from (before the lock: the last sender, for our heartbeat).
+
 Times are the wall clock at receipt (``time.time()``; pass ``clock=time.monotonic`` for monotonic time).
 ``.conn`` is the pymavlink connection, for sending.
 """
 
 from __future__ import annotations
 
+import hashlib
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from mdk_mav import log
-from mdk_mav.errors import LinkError
-from mdk_mav.sources.tlog import is_autopilot_heartbeat
+from mdk_mav.errors import ConfigError, LinkError
+from mdk_mav.sources.lock import VehicleLock
 
 logger = log.get(__name__)
 
@@ -33,7 +44,7 @@ def parse_url(url: str) -> tuple[str, int | None]:
         rest = url.split(":", 1)[1]
         host, sep, port = rest.rpartition(":")
         if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-            raise LinkError(f"link: bad address in {url!r} (expected e.g. udpin:0.0.0.0:14550)")
+            raise LinkError(f"link: bad address in {url!r} (expected e.g. udpin:127.0.0.1:14550)")
         return url, None
     if url.startswith(("/", "COM", "com")):
         dev, _, baud = url.partition(",")
@@ -64,42 +75,132 @@ def open_link(url: str, source_system: int = 255, source_component: int = 191):
         raise LinkError(f"link: cannot open {url}: {e}") from None
 
 
+def read_signing_key(path: str | Path) -> bytes:
+    """The 32-byte MAVLink 2 signing key in ``path``: 64 hex digits, else a passphrase whose SHA-256 is the
+    key (what MAVProxy's ``signing setup PASSPHRASE`` and Mission Planner derive). ConfigError otherwise."""
+    p = Path(path).expanduser()
+    try:
+        if not p.is_file():
+            raise ConfigError(f"config: link.signing_key_file: {p} is not a file")
+        raw = p.read_bytes()[:4096]
+    except OSError as e:
+        raise ConfigError(f"config: link.signing_key_file: cannot read {p}: {e.strerror or e}") from None
+    text = raw.strip()
+    if not text:
+        raise ConfigError(f"config: link.signing_key_file: {p} is empty")
+    try:
+        s = text.decode("ascii")
+        if len(s) == 64:
+            return bytes.fromhex(s)
+    except (UnicodeDecodeError, ValueError):
+        pass
+    return hashlib.sha256(text).digest()
+
+
+def _pin_udp_peer(conn) -> None:
+    """Make a udpin connection receive from anyone but send to one peer (module docstring).
+
+    Each decoded frame's datagram address is kept in ``conn._mdk_from``; ``conn._mdk_peer`` (set by
+    LiveSource when the locked vehicle's frame arrives) is where everything goes."""
+    conn._mdk_from = None
+    conn._mdk_peer = None
+
+    def recv_msg():
+        conn.pre_message()
+        # Finish the frames of the last datagram before reading the next, so each frame's address is
+        # that of the datagram it came in.
+        m = conn.mav.parse_char(b"") if conn.mav.buf_len() else None
+        if m is None:
+            try:
+                data, addr = conn.port.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return None
+            except ConnectionRefusedError:
+                return None
+            conn._mdk_from = addr
+            m = conn.mav.parse_char(data)
+        if m is not None:
+            conn.post_message(m)
+        return m
+
+    def write(buf) -> None:
+        peer = conn._mdk_peer or conn._mdk_from
+        if peer is None:
+            return
+        try:
+            conn.port.sendto(buf, peer)
+        except OSError:  # a peer that went away; the next frame may bring a new address
+            pass
+
+    conn.recv_msg = recv_msg
+    conn.write = write
+
+
 class LiveSource:
     """One vehicle's messages from a live link."""
 
     def __init__(self, url: str, sysid: int = 0, heartbeat_timeout_s: float = 30.0,
                  source_system: int = 255, source_component: int = 191,
-                 clock: Callable[[], float] = time.time):
+                 clock: Callable[[], float] = time.time, relock_s: float = 2.0,
+                 signing_key: bytes | None = None, signing_link_id: int | None = None):
         self.url = url
-        self.sysid = int(sysid)  # 0 until the autopilot heartbeat is seen
-        self.compid: int | None = None
+        self.lock = VehicleLock(sysid, relock_s, source=url)
         self.heartbeat_timeout_s = float(heartbeat_timeout_s)
         self.clock = clock
         self.bad_frames = 0
-        self.ignored = 0  # frames from other systems
+        self.ignored = 0  # frames of other systems and components
+        self.signature_rejected = 0
         self.vehicle_type: int | None = None
         self.autopilot: int | None = None
         self.conn = open_link(url, source_system, source_component)
+        self._udp_server = bool(getattr(self.conn, "udp_server", False)) and hasattr(self.conn, "port")
+        if self._udp_server:
+            _pin_udp_peer(self.conn)
+        if signing_key is not None:
+            # Unsigned frames are refused (the callback says no to every one); pymavlink keeps the
+            # per-stream timestamps that refuse replayed frames.
+            self.conn.setup_signing(signing_key, sign_outgoing=True,
+                                    allow_unsigned_callback=lambda _mav, _msgid: False,
+                                    link_id=signing_link_id)
+
+    @property
+    def sysid(self) -> int:
+        return self.lock.sysid or self.lock.want
+
+    @property
+    def compid(self) -> int | None:
+        return self.lock.compid
+
+    @property
+    def peer(self):
+        """The UDP address we answer (udpin only), else None."""
+        return getattr(self.conn, "_mdk_peer", None)
 
     def wait_heartbeat(self, timeout: float | None = None) -> tuple[int, int]:
-        """Block until the vehicle's autopilot heartbeat; ``(sysid, compid)``. LinkError on timeout."""
+        """Block until an autopilot heartbeat gives a lock; ``(sysid, compid)``. LinkError on timeout."""
         timeout = self.heartbeat_timeout_s if timeout is None else timeout
         deadline = time.monotonic() + timeout
-        while True:
+        while self.lock.locked is None:
             left = deadline - time.monotonic()
             if left <= 0:
-                who = f"sysid {self.sysid}" if self.sysid else "any autopilot"
+                who = f"sysid {self.lock.want}" if self.lock.want else "any autopilot"
                 raise LinkError(f"link: no heartbeat from {who} on {self.url} within {timeout:g} s")
             msg = self._recv_raw(left)
-            if msg is None or msg.get_type() != "HEARTBEAT" or not is_autopilot_heartbeat(msg):
-                continue
-            if self.sysid and msg.get_srcSystem() != self.sysid:
-                continue
-            self.sysid, self.compid = msg.get_srcSystem(), msg.get_srcComponent()
+            if msg is not None:
+                self._observe(msg)
+        return self.lock.locked
+
+    def _observe(self, msg) -> bool:
+        """Feed the lock; True when ``msg`` is the locked vehicle's."""
+        self.lock.observe(time.monotonic(), msg)
+        if not self.lock.accepts(msg):
+            self.ignored += 1
+            return False
+        if self._udp_server:
+            self.conn._mdk_peer = self.conn._mdk_from
+        if msg.get_type() == "HEARTBEAT":
             self.vehicle_type, self.autopilot = msg.type, msg.autopilot
-            logger.info("vehicle_locked", url=self.url, sysid=self.sysid, compid=self.compid,
-                        mav_type=msg.type, autopilot=msg.autopilot)
-            return self.sysid, self.compid
+        return True
 
     def _recv_raw(self, timeout: float):
         try:
@@ -107,21 +208,22 @@ class LiveSource:
         except OSError as e:
             raise LinkError(f"link: {self.url}: {e.strerror or e}") from None
         if msg is not None and msg.get_type() == "BAD_DATA":
-            self.bad_frames += 1
+            if "signature" in str(getattr(msg, "reason", "")):
+                self.signature_rejected += 1
+            else:
+                self.bad_frames += 1
             return None
         return msg
 
     def recv(self, timeout: float) -> tuple[float, object] | None:
         """The next message of the locked vehicle, or None when nothing arrives within ``timeout`` s."""
-        if not self.sysid or self.compid is None:
+        if self.lock.locked is None:
             self.wait_heartbeat()
         deadline = time.monotonic() + timeout
         while True:
             msg = self._recv_raw(deadline - time.monotonic())
-            if msg is not None:
-                if msg.get_srcSystem() == self.sysid:
-                    return self.clock(), msg
-                self.ignored += 1
+            if msg is not None and self._observe(msg):
+                return self.clock(), msg
             if time.monotonic() >= deadline:
                 return None
 

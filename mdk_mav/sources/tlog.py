@@ -1,10 +1,10 @@
 """Read a .tlog (8-byte big-endian usec timestamp before each MAVLink 1 or 2 frame) for one vehicle.
 
-``iter_tlog(path, sysid=0)`` yields ``(t_tlog_seconds, msg)`` for the locked vehicle only. Lock rule (shared
-with the live link, see :func:`is_autopilot_heartbeat`): the given sysid, else the first HEARTBEAT from an
-autopilot (autopilot != MAV_AUTOPILOT_INVALID and not a GCS / onboard computer / peripheral), else - when
-no such heartbeat ever comes - the first sysid that sends ATTITUDE. Messages before the lock is known are
-buffered (bounded) so nothing at the start of the log is lost.
+``iter_tlog(path, sysid=0)`` yields ``(t_tlog_seconds, msg)`` for the locked vehicle only: one (sysid,
+compid), by the rule the live link uses (:mod:`mdk_mav.sources.lock`): the autopilot component (from its
+HEARTBEAT) whose telemetry arrives, within the given sysid if any; a re-lock when it goes silent for
+RELOCK_S while another streams; when no autopilot heartbeat ever comes, the first ATTITUDE sender.
+Messages before the lock is confirmed are buffered (bounded) so nothing at the start of the log is lost.
 
 Damage is survived, not hidden: pymavlink's BAD_DATA frames are skipped, and ``bytes_total`` /
 ``bytes_bad`` (file size minus the bytes of frames that decoded, timestamps included) let callers warn
@@ -20,18 +20,18 @@ from pathlib import Path
 
 from mdk_mav import log
 from mdk_mav.errors import InputError
+from mdk_mav.sources.lock import (  # noqa: F401  (re-exported: the lock rule's names)
+    MAV_AUTOPILOT_INVALID,
+    NON_VEHICLE_TYPES,
+    VehicleLock,
+    is_autopilot,
+    is_autopilot_heartbeat,
+)
 
 logger = log.get(__name__)
 
-MAV_AUTOPILOT_INVALID = 8
-# MAV_TYPE values that are never "the vehicle": GCS, onboard controller, gimbal, ADSB, camera, servo,
-# ODID, battery, log, OSD, IMU, GPS, winch, generic (MAVLink common.xml).
-NON_VEHICLE_TYPES = frozenset({6, 18, 26, 27, 30, 31, 34, 35, 36, 37, 38, 39, 40, 41, 42})
-_LOCK_BUFFER = 20000  # messages kept while waiting for the vehicle's heartbeat
-
-
-def is_autopilot_heartbeat(msg) -> bool:
-    return msg.autopilot != MAV_AUTOPILOT_INVALID and msg.type not in NON_VEHICLE_TYPES
+_LOCK_BUFFER = 20000  # messages kept while waiting for the vehicle's telemetry
+RELOCK_S = 2.0  # tlog seconds a locked vehicle may be silent before another streaming autopilot takes over
 
 
 def check_file(path: str | Path) -> Path:
@@ -57,8 +57,7 @@ class TlogStream:
 
     def __init__(self, path: str | Path, sysid: int = 0):
         self.path = check_file(path)
-        self.sysid = int(sysid)  # 0 until locked
-        self.compid: int | None = None  # the autopilot's component (from its heartbeat)
+        self.lock = VehicleLock(sysid, RELOCK_S, source=self.path.name, quiet=True)
         self.bytes_total = os.path.getsize(self.path)
         self.bytes_good = 0
         self.n_good = 0
@@ -69,6 +68,20 @@ class TlogStream:
         self.t_first: float | None = None  # tlog time span of every readable frame, all systems
         self.t_last: float | None = None
         self._used = False
+
+    @property
+    def sysid(self) -> int:
+        """The locked vehicle's sysid (0 until locked); setting it before iterating fixes the system."""
+        return self.lock.sysid or self.lock.want
+
+    @sysid.setter
+    def sysid(self, value: int) -> None:
+        self.lock.want = int(value)
+
+    @property
+    def compid(self) -> int | None:
+        """The locked autopilot component (from its heartbeat)."""
+        return self.lock.compid
 
     @property
     def bytes_bad(self) -> int:
@@ -111,10 +124,14 @@ class TlogStream:
             conn.close()
 
     def _run(self) -> Iterator[tuple[float, object]]:
+        """The lock rule of :mod:`mdk_mav.sources.lock`; frames wait in ``pending`` until the locked
+        vehicle's telemetry confirms it (bounded; then the first ATTITUDE sender is taken, as for a log
+        without any autopilot heartbeat)."""
         sources = self.sources
         heartbeats = self.heartbeats
-        pending: list[tuple[float, object]] | None = None if self.sysid else []
-        att_sender = 0
+        lock = self.lock
+        pending: list[tuple[float, object]] | None = []
+        att_sender: tuple[int, int] | None = None
         for msg in self._frames():
             mtype = msg.get_type()
             if mtype == "BAD_DATA":
@@ -130,33 +147,31 @@ class TlogStream:
             self.t_last = ts
             if mtype == "HEARTBEAT":
                 heartbeats[src] = (msg.type, msg.autopilot)
-                if not self.sysid and is_autopilot_heartbeat(msg):
-                    self.sysid = src[0]
-                if src[0] == self.sysid and self.compid is None and is_autopilot_heartbeat(msg):
-                    self.compid = src[1]
-            if not self.sysid:
-                if mtype == "ATTITUDE" and not att_sender:
-                    att_sender = src[0]
-                pending.append((msg._timestamp, msg))
-                if len(pending) >= _LOCK_BUFFER and att_sender:
-                    self.sysid = att_sender
-                    logger.info("tlog_lock_without_heartbeat", sysid=att_sender)
-                continue
+            lock.observe(ts, msg)
             if pending is not None:
-                for t, m in pending:
-                    if m.get_srcSystem() == self.sysid:
-                        yield t, m
+                if mtype == "ATTITUDE" and att_sender is None and (not lock.want or src[0] == lock.want):
+                    att_sender = src
+                pending.append((ts, msg))
+                if not lock.confirmed and len(pending) < _LOCK_BUFFER:
+                    continue
+                if not lock.confirmed:
+                    self._fallback(att_sender)
+                yield from ((t, m) for t, m in pending if lock.accepts(m))
                 pending = None
-            if src[0] == self.sysid:
-                yield msg._timestamp, msg
+                continue
+            if lock.accepts(msg):
+                yield ts, msg
         if pending:
-            if not att_sender:
-                return
-            self.sysid = att_sender
-            logger.info("tlog_lock_without_heartbeat", sysid=att_sender)
-            for t, m in pending:
-                if m.get_srcSystem() == self.sysid:
-                    yield t, m
+            if not lock.confirmed:
+                self._fallback(att_sender)
+            yield from ((t, m) for t, m in pending if lock.accepts(m))
+
+    def _fallback(self, att_sender: tuple[int, int] | None) -> None:
+        """No locked vehicle streamed within the buffer: a heartbeat-only lock stands if there is one,
+        else the first ATTITUDE sender (a log without any autopilot heartbeat)."""
+        if self.lock.locked is None and att_sender is not None:
+            self.lock.force(att_sender, "no autopilot heartbeat: first ATTITUDE sender")
+            logger.info("tlog_lock_without_heartbeat", sysid=att_sender[0], compid=att_sender[1])
 
     def require_messages(self) -> None:
         """After iterating: InputError when nothing readable was found at all."""
@@ -185,9 +200,10 @@ def prescan(path: str | Path, sysid: int = 0) -> tuple[int, dict[int, list[int]]
     """
     data = check_file(path).read_bytes()
     n = len(data)
-    times: dict[tuple[int, int], list[int]] = {}
-    first_autopilot = 0
-    first_att = 0
+    times: dict[tuple[int, int, int], list[int]] = {}
+    lock = VehicleLock(sysid, RELOCK_S, source=Path(path).name, quiet=True)
+    first_att: tuple[int, int] | None = None
+    chosen: tuple[int, int] | None = None  # the first confirmed lock: what TlogStream starts with
     p = 0
     while p + 16 <= n:
         magic = data[p + 8]
@@ -196,12 +212,14 @@ def prescan(path: str | Path, sysid: int = 0) -> tuple[int, dict[int, list[int]]
                 break
             ln = data[p + 9]
             src = data[p + 13]
+            comp = data[p + 14]
             msgid = data[p + 15] | (data[p + 16] << 8) | (data[p + 17] << 16)
             pay = p + 18
             end = pay + ln + 2 + (13 if data[p + 10] & 1 else 0)
         elif magic == 0xFE:
             ln = data[p + 9]
             src = data[p + 11]
+            comp = data[p + 12]
             msgid = data[p + 13]
             pay = p + 14
             end = pay + ln + 2
@@ -214,7 +232,7 @@ def prescan(path: str | Path, sysid: int = 0) -> tuple[int, dict[int, list[int]]
         if end > n:
             break
         if msgid in _SCAN_IDS:
-            key = (src, msgid)
+            key = (src, comp, msgid)
             lst = times.get(key)
             if lst is None:
                 lst = times[key] = []
@@ -222,12 +240,20 @@ def prescan(path: str | Path, sysid: int = 0) -> tuple[int, dict[int, list[int]]
                 lst.append(data[pay] | (data[pay + 1] << 8) | (data[pay + 2] << 16) | (data[pay + 3] << 24))
             else:  # MAVLink 2 drops trailing zero bytes of the payload, even inside the time field
                 lst.append(int.from_bytes(data[pay:pay + ln], "little"))
-            if msgid == ATTITUDE_ID and not first_att:
-                first_att = src
-        elif msgid == 0 and not first_autopilot and ln >= 6:
-            mtype, autopilot = data[pay + 4], data[pay + 5]
-            if autopilot != MAV_AUTOPILOT_INVALID and mtype not in NON_VEHICLE_TYPES:
-                first_autopilot = src
+            if msgid == ATTITUDE_ID and first_att is None and (not sysid or src == sysid):
+                first_att = (src, comp)
+            if chosen is None:
+                lock.telemetry(_tlog_time(data, p), (src, comp))
+                if lock.confirmed:
+                    chosen = lock.locked
+        elif msgid == 0 and chosen is None and ln >= 6:
+            lock.heartbeat(0.0, (src, comp), is_autopilot(data[pay + 4], data[pay + 5]))
         p = end
-    locked = sysid or first_autopilot or first_att
-    return locked, {mid: lst for (s, mid), lst in times.items() if s == locked}
+    chosen = chosen or lock.locked or first_att
+    if chosen is None:
+        return sysid, {}
+    return chosen[0], {mid: lst for (s, c, mid), lst in times.items() if (s, c) == chosen}
+
+
+def _tlog_time(data: bytes, p: int) -> float:
+    return int.from_bytes(data[p:p + 8], "big") * 1e-6

@@ -1,0 +1,321 @@
+"""Issue 14: the daemon against a hostile or broken link, on 127.0.0.1 with real sockets and processes.
+
+Each test plays one attack or fault (bounded in datagrams and seconds) and checks what now holds."""
+
+from __future__ import annotations
+
+import hashlib
+import socket
+import threading
+import time
+
+import mavgen
+import pytest
+from mavgen import free_udp_port
+from pymavlink import mavutil
+from test_daemon import Gcs, daemon, synth, vehicle, write_cfg  # noqa: F401  (synth: the fixture)
+
+from mdk_mav.sources.live import LiveSource, read_signing_key
+from mdk_mav.sources.tlog import iter_tlog, prescan
+
+
+def _send(sock: socket.socket, port: int, msgs) -> None:
+    for m in msgs:
+        sock.sendto(mavgen.frame_bytes(m), ("127.0.0.1", port))
+
+
+def _stats(d) -> dict:
+    return [e for e in d.events() if e.get("event") == "stats"][-1]
+
+
+# ------------------------------------------------------------------ 1. component ids and signing
+
+
+def test_other_component_of_the_vehicles_system_never_reaches_the_twin():
+    port = free_udp_port()
+    src = LiveSource(f"udpin:127.0.0.1:{port}", heartbeat_timeout_s=3)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    spoof = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        _send(tx, port, [mavgen.heartbeat()])
+        assert src.wait_heartbeat(2) == (1, 1)
+        for k in range(40):
+            _send(tx, port, [mavgen.attitude(1000 + 20 * k, roll=0.1)])
+            _send(spoof, port, [mavgen.attitude(1000 + 20 * k, roll=1.5, compid=42)])
+        got = []
+        while (r := src.recv(0.3)) is not None:
+            got.append(r[1])
+        assert len(got) == 40 and all(m.roll == pytest.approx(0.1) for m in got)
+        assert src.ignored == 40
+    finally:
+        src.close()
+        tx.close()
+        spoof.close()
+
+
+def test_spoofed_component_in_a_flight_is_dropped_and_counted(tmp_path, synth):  # noqa: F811
+    tlog, ckpt = synth
+    dport, gport = free_udp_port(), free_udp_port()
+    cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state", log={"stats_every_s": 0.5},
+                    gcs={"extra_output": f"udpout:127.0.0.1:{gport}"})
+    g = Gcs(gport)
+    d = daemon(cfg, f"udpin:127.0.0.1:{dport}", ckpt)
+    v = None
+    spoof = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        d.wait_event("link_connecting", timeout=30)
+        v = vehicle(tlog, f"udpout:127.0.0.1:{dport}", "--speed", 4, "--start-delay", 0.3)
+        d.wait_event("link_up", timeout=15)
+        for k in range(600):  # 600 frames in ~3 s, wild attitudes under the vehicle's sysid
+            _send(spoof, dport, [mavgen.attitude(200_000 + 20 * k, roll=10.0, compid=42)])
+            time.sleep(0.005)
+        v.wait_event("done", which="out", timeout=30)
+        time.sleep(0.6)
+        assert d.stop() == 0
+    finally:
+        spoof.close()
+        d.kill()
+        if v is not None:
+            v.kill()
+        g.close()
+    st = _stats(d)
+    assert st["ignored"] >= 300 and st["steps"] > 300, st  # (the socket buffer may drop some)
+    # not one spoofed 10 rad roll (implausible) or clock 100 s ahead (a new segment) reached the assembler
+    assert st["rejected"] == 0 and st["out_of_order_msgs"] == 0 and st["segments"] == 1, st
+
+
+def _key(tmp_path, name: str, secret: str) -> tuple:
+    p = tmp_path / name
+    p.write_text(secret + "\n")
+    return p, read_signing_key(p)
+
+
+def test_signing_key_file_formats(tmp_path):
+    _, k = _key(tmp_path, "pass", "correct horse")
+    assert k == hashlib.sha256(b"correct horse").digest()
+    _, k = _key(tmp_path, "hex", "ab" * 32)
+    assert k == bytes.fromhex("ab" * 32)
+    from mdk_mav.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="signing_key_file"):
+        read_signing_key(tmp_path / "nope")
+    (tmp_path / "empty").write_text("\n")
+    with pytest.raises(ConfigError, match="empty"):
+        read_signing_key(tmp_path / "empty")
+
+
+def test_signing_drops_unsigned_and_wrongly_signed_and_signs_what_it_sends(tmp_path):
+    _, key = _key(tmp_path, "k", "fleet secret")
+    port = free_udp_port()
+    src = LiveSource(f"udpin:127.0.0.1:{port}", heartbeat_timeout_s=3, source_system=1, signing_key=key)
+    good = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1, source_component=1)
+    good.setup_signing(key, sign_outgoing=True)
+    bad = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1, source_component=1)
+    bad.setup_signing(hashlib.sha256(b"guess").digest(), sign_outgoing=True)
+    plain = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1, source_component=1)
+    try:
+        mav = mavutil.mavlink
+        for c in (plain, bad, good):
+            c.mav.heartbeat_send(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4)
+        assert src.wait_heartbeat(2) == (1, 1)
+        for k in range(10):
+            for c, roll in ((plain, 1.0), (bad, 2.0), (good, 0.1)):
+                c.mav.attitude_send(1000 + k, roll, 0, 0, 0, 0, 0)
+        got = []
+        while (r := src.recv(0.3)) is not None:
+            got.append(r[1])
+        assert [m.get_type() for m in got] == ["ATTITUDE"] * 10
+        assert all(m.roll == pytest.approx(0.1) for m in got)
+        assert src.signature_rejected >= 20  # the 2 x 10 attitudes (+ the 2 heartbeats)
+        src.conn.mav.heartbeat_send(mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID, 0, 0, 4)
+        m = good.recv_match(type="HEARTBEAT", blocking=True, timeout=2)
+        assert m is not None and m.get_signed()
+    finally:
+        for c in (src, good, bad, plain):
+            c.close()
+
+
+def test_signed_daemon_ignores_an_unsigned_spoofer(tmp_path, synth):  # noqa: F811
+    tlog, ckpt = synth
+    keyfile, _ = _key(tmp_path, "k", "fleet secret")
+    dport, gport = free_udp_port(), free_udp_port()
+    cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state", link={"signing_key_file": str(keyfile)},
+                    gcs={"extra_output": f"udpout:127.0.0.1:{gport}"}, log={"stats_every_s": 0.5})
+    g = Gcs(gport)  # an unsigned listener still decodes signed frames (it cannot check them)
+    d = daemon(cfg, f"udpin:127.0.0.1:{dport}", ckpt)
+    v = None
+    spoof = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        d.wait_event("link_connecting", timeout=30)
+        v = vehicle(tlog, f"udpout:127.0.0.1:{dport}", "--speed", 4, "--start-delay", 0.3,
+                    "--signing-key", keyfile)
+        d.wait_event("link_up", timeout=15)
+        for k in range(300):  # the right ids, no signature
+            _send(spoof, dport, [mavgen.attitude(200_000 + 20 * k, roll=10.0)])
+            time.sleep(0.005)
+        done = v.wait_event("done", which="out", timeout=30)
+        time.sleep(0.6)
+        assert d.stop() == 0
+    finally:
+        spoof.close()
+        d.kill()
+        if v is not None:
+            v.kill()
+        g.close()
+    st = _stats(d)
+    assert st["signature_rejected"] >= 100 and st["steps"] > 300, st  # (the socket buffer may drop some)
+    assert st["rejected"] == 0 and st["out_of_order_msgs"] == 0 and st["segments"] == 1, st
+    assert done["signed_in"] > 5  # our heartbeats and stream requests reached the vehicle signed
+    assert len(g.named()) > 10  # the GCS output, signed, still decodes at a GCS that does not check
+
+
+# ------------------------------------------------------------------ 2. the vehicle lock
+
+
+def _rogue_heartbeats(n: int = 3, sysid: int = 77) -> list:
+    return [mavgen.heartbeat(sysid=sysid) for _ in range(n)]
+
+
+def test_rogue_first_heartbeat_does_not_hold_the_lock_live(tmp_path, synth):  # noqa: F811
+    tlog, ckpt = synth
+    dport, gport = free_udp_port(), free_udp_port()
+    cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state", log={"stats_every_s": 0.5},
+                    gcs={"extra_output": f"udpout:127.0.0.1:{gport}"})
+    g = Gcs(gport)
+    d = daemon(cfg, f"udpin:127.0.0.1:{dport}", ckpt)
+    v = None
+    rogue = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        d.wait_event("link_connecting", timeout=30)
+        _send(rogue, dport, _rogue_heartbeats())
+        up = d.wait_event("link_up", timeout=15)
+        assert up["sysid"] == 77  # the provisional lock ...
+        v = vehicle(tlog, f"udpout:127.0.0.1:{dport}", "--speed", 4)
+        e = d.wait_event("vehicle_relocked", timeout=15)  # ... moves to the system that streams
+        assert (e["sysid"], e["compid"]) == (1, 1)
+        v.wait_event("done", which="out", timeout=30)
+        time.sleep(0.6)
+        assert d.stop() == 0
+    finally:
+        rogue.close()
+        d.kill()
+        if v is not None:
+            v.kill()
+        g.close()
+    st = _stats(d)
+    assert st["steps"] > 300 and st["relocks"] == 1, st
+    cmds = [c for c in v.events("out") if c["event"] == "command"]
+    assert {c["param1"] for c in cmds} >= {30.0, 32.0, 36.0}  # the streams were asked of vehicle 1
+    cred = g.named()
+    assert len(cred) > 10 and cred[-1][1].get_srcSystem() == 1
+
+
+def test_rogue_first_heartbeat_offline_export_state(tmp_path, mdk_mav_exe):
+    import subprocess
+
+    recs = [(1_699_999_999.0 + 0.1 * i, m) for i, m in enumerate(_rogue_heartbeats())]
+    p = mavgen.write_tlog(tmp_path / "f.tlog", recs + mavgen.flight_records(duration_s=10))
+    st = iter_tlog(p)
+    msgs = list(st)
+    assert (st.sysid, st.compid) == (1, 1) and sum(m.get_type() == "ATTITUDE" for _, m in msgs) == 500
+    assert prescan(p)[0] == 1
+    out = tmp_path / "s.csv"
+    r = subprocess.run([str(mdk_mav_exe), "export-state", str(p), "-o", str(out), "--no-progress"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert len(out.read_text().splitlines()) > 400
+
+
+def test_relock_when_the_locked_vehicle_falls_silent_and_another_streams():
+    from mdk_mav.sources.lock import VehicleLock
+
+    class M:
+        def __init__(self, kind, s, c=1, autopilot=3, type=2):
+            self.kind, self.s, self.c, self.autopilot, self.type = kind, s, c, autopilot, type
+
+        def get_type(self):
+            return self.kind
+
+        def get_srcSystem(self):
+            return self.s
+
+        def get_srcComponent(self):
+            return self.c
+
+    lk = VehicleLock(relock_s=2.0)
+    lk.observe(0.0, M("HEARTBEAT", 1))
+    lk.observe(0.0, M("HEARTBEAT", 2))
+    lk.observe(0.1, M("ATTITUDE", 1))
+    assert lk.locked == (1, 1) and lk.confirmed
+    lk.observe(1.0, M("ATTITUDE", 2))  # both stream: the lock stays
+    assert lk.locked == (1, 1)
+    lk.observe(1.0, M("ATTITUDE", 1, c=42))  # no heartbeat from (1, 42): never a candidate
+    lk.observe(3.0, M("ATTITUDE", 2))  # 1 silent for 2.9 s
+    assert lk.locked == (2, 1) and lk.changes == 2
+    fixed = VehicleLock(sysid=1)
+    fixed.observe(0.0, M("HEARTBEAT", 2))
+    assert fixed.locked is None
+
+
+# ------------------------------------------------------------------ 4. no amplification, local bind
+
+
+def test_default_bind_is_local():
+    from mdk_mav.config import Config
+
+    assert Config().link.connect.startswith("udpin:127.0.0.1:")
+
+
+def test_flood_from_many_sockets_buys_no_output(tmp_path, synth):  # noqa: F811
+    tlog, ckpt = synth
+    dport, gport = free_udp_port(), free_udp_port()
+    cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state", log={"stats_every_s": 0.5},
+                    gcs={"extra_output": f"udpout:127.0.0.1:{gport}"})
+    g = Gcs(gport)
+    d = daemon(cfg, f"udpin:127.0.0.1:{dport}", ckpt)
+    v = None
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(200)]
+    back = [0]
+
+    def drain():
+        end = time.monotonic() + 8
+        while time.monotonic() < end:
+            for s in socks:
+                try:
+                    while True:
+                        s.recv(4096)
+                        back[0] += 1
+                except (BlockingIOError, OSError):
+                    pass
+            time.sleep(0.05)
+
+    for s in socks:
+        s.setblocking(False)
+    try:
+        d.wait_event("link_connecting", timeout=30)
+        v = vehicle(tlog, f"udpout:127.0.0.1:{dport}", "--speed", 4, "--start-delay", 0.3)
+        d.wait_event("link_up", timeout=15)
+        th = threading.Thread(target=drain, daemon=True)
+        th.start()
+        hb = mavgen.frame_bytes(mavgen.gcs_heartbeat())
+        for _ in range(25):  # 200 sockets x 25 = 5000 datagrams in ~2.5 s
+            for s in socks:
+                s.sendto(hb, ("127.0.0.1", dport))
+            time.sleep(0.1)
+        th.join(10)
+        v.wait_event("done", which="out", timeout=30)
+        time.sleep(0.5)
+        assert d.stop() == 0
+    finally:
+        for s in socks:
+            s.close()
+        d.kill()
+        if v is not None:
+            v.kill()
+        g.close()
+    assert back[0] == 0, f"{back[0]} datagrams sent to flood sockets"
+    st = _stats(d)
+    assert st["steps"] > 300, st
+    assert len(g.named()) > 20  # the GCS output went on
+    cmds = [c for c in v.events("out") if c["event"] == "command"]
+    assert cmds  # and the vehicle still got what was meant for it
