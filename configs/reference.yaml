@@ -24,7 +24,7 @@ link:                       # live MAVLink link (`mdk-mav run`)
   stale_s: 2.0              # no telemetry for this long -> link 'stale'
   retry_backoff_s: [1.0, 30.0]     # reconnect backoff: first, max seconds
   relock_s: 2.0             # locked vehicle silent this long while another autopilot streams -> follow it
-  signing_key_file: ""      # MAVLink 2 signing: file with the key (64 hex digits) or passphrase; "" = off (docs/DEPLOY.md)
+  signing_key_file: ""      # MAVLink 2 signing key file (64 hex digits or a passphrase); "" = off (docs/DEPLOY.md)
 
 gcs:                        # what the GCS sees
   extra_output: ""          # optional second output, e.g. "udpout:127.0.0.1:14551"
@@ -49,6 +49,12 @@ persist:
   state_dir: "~/.local/state/mdk-mav"   # evolved checkpoints live here
   save_every: 5             # save the evolved model every K accepted evolutions (and on SIGTERM)
   keep: 3                   # evolved checkpoints kept
+  # poisoning guard (docs/DEPLOY.md): an evolution is saved only after its probation, and only if it predicts
+  # the stored reference set (this vehicle's nominal samples, reference.npz) at most (1 + max_drift) x as badly
+  max_drift: 3.0            # as the base model does (a motor-fault adaptation measured 2.4)
+  reference_samples: 600    # nominal samples (C >= gcs.alert_threshold, before any evolution) in the reference set
+  max_saves_per_hour: 6     # saves per hour at most (counted in audit.jsonl, across restarts)
+  retry_s: 30.0             # a failed save (full disk) is retried after this, doubling up to 16x
 
 log:
   level: info               # debug | info | warning | error

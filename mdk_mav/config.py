@@ -169,6 +169,12 @@ class PersistConfig:
     state_dir: str = _f("~/.local/state/mdk-mav")
     save_every: int = _f(5, min=1)
     keep: int = _f(3, min=1)
+    # the poisoning guard (daemon/saver.py): an evolved model is saved only if its one-step error on the
+    # stored reference set (reference_samples nominal samples) is at most (1 + max_drift) x the base's
+    max_drift: float = _f(3.0, min=0.0)
+    reference_samples: int = _f(600, min=10)
+    max_saves_per_hour: int = _f(6, min=1)
+    retry_s: float = _f(30.0, min=0.1)  # a failed save (full disk) waits this long, doubling to 16x
 
 
 @dataclass

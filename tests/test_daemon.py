@@ -387,7 +387,9 @@ def test_warning_on_fault_flight_not_on_nominal_and_sigterm_saves(tmp_path):
     stats = [e for e in fd.events() if e.get("event") == "stats"][-1]
     assert stats["accepted"] > 0, f"no accepted evolution on the fault flight: {stats}"
     saved = sorted(fstate.glob("evolved-*.pt"))
-    assert saved, "no checkpoint written on SIGTERM"
+    why = [e for e in fd.events() if e.get("event") in ("checkpoint_held", "evolution_probation",
+                                                        "reference_stored", "checkpoint_save_failed")]
+    assert saved, f"no checkpoint written on SIGTERM: {why}"
     r = daemon(write_cfg(tmp_path / "again.yaml", fstate, link={"heartbeat_timeout_s": 0.5}),
                f"udpin:127.0.0.1:{free_udp_port()}", model)
     try:
@@ -510,6 +512,18 @@ def test_readme_mavlink_router_snippet_follows_its_config_syntax():
     assert _router_conf_errors("[UdpEndpoint x]\nPort = 14550  # GCS\n")
 
 
+def _seed_reference(state_dir: Path, tlog: Path, cfg) -> Path:
+    """The saver's reference set from a nominal flight, as `mdk-mav export-state ... -o x.npz` writes it."""
+    import numpy as np
+
+    from mdk_mav.state.assembly import assemble_tlog
+
+    t, X, seg = assemble_tlog(tlog, cfg.state).concat()
+    state_dir.mkdir(parents=True, exist_ok=True)
+    np.savez(state_dir / "reference.npz", t=t, X=X, segment=seg)
+    return state_dir / "reference.npz"
+
+
 def test_parts_in_process_evolution_events_reach_saver_stats_and_gcs(tmp_path):
     """The daemon's parts wired as `mdk-mav run` wires them, driven sample by sample with no link: every
     step reaches the stats and the GCS output, and accepted evolutions (StepResult.event) are saved by the
@@ -525,17 +539,18 @@ def test_parts_in_process_evolution_events_reach_saver_stats_and_gcs(tmp_path):
     if not default_model_path().exists():
         pytest.skip("bundled model not generated yet")
     torch.set_num_threads(1)
-    cfg = Config().replace("persist", state_dir=str(tmp_path / "state"), save_every=1)
+    cfg = Config().replace("persist", state_dir=str(tmp_path / "state"), save_every=1, max_drift=100.0)
     # inline (deterministic), a short fine-tune whenever C < 1 and the 1 s cooldown allows
     cfg = cfg.replace("evolution", gamma=1.0, cooldown_s=1.0, trigger_after_s=0.0, probation_s=0.0, steps=3,
                       background=False)
     handler, switch = signal.getsignal(signal.SIGTERM), sys.getswitchinterval()
+    flight = mavgen.sample_flight(tmp_path / "f.tlog", duration_s=10)
+    _seed_reference(tmp_path / "state", flight, cfg)
     d = Daemon(cfg)
     # no process-wide side effects from the constructor: main() installs the signals, configure() the rest
     assert signal.getsignal(signal.SIGTERM) is handler and sys.getswitchinterval() == switch
     asm = StateAssembler(cfg.state, d.stage.rate_hz)
-    samples = [s for t, m in iter_tlog(mavgen.sample_flight(tmp_path / "f.tlog", duration_s=10))
-               for s in asm.push(t, m)]
+    samples = [s for t, m in iter_tlog(flight) for s in asm.push(t, m)]
     events = []
     for s in samples:
         r = d.stage.step(s, time.monotonic())

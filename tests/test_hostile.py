@@ -319,3 +319,124 @@ def test_flood_from_many_sockets_buys_no_output(tmp_path, synth):  # noqa: F811
     assert len(g.named()) > 20  # the GCS output went on
     cmds = [c for c in v.events("out") if c["event"] == "command"]
     assert cmds  # and the vehicle still got what was meant for it
+
+
+# ------------------------------------------------------------------ 1b. the poisoning guard
+
+
+def _in_process(tmp_path, state=None, ref_s: float = 20.0, **persist):
+    import torch
+    from test_daemon import _seed_reference
+
+    from mdk_mav.config import Config
+    from mdk_mav.daemon.run import Daemon
+    from mdk_mav.twin.checkpoint import default_model_path
+
+    if not default_model_path().exists():
+        pytest.skip("bundled model not generated yet")
+    torch.set_num_threads(1)
+    state = state or tmp_path / "state"
+    cfg = Config().replace("persist", state_dir=str(state), save_every=1, **persist)
+    cfg = cfg.replace("evolution", gamma=1.0, cooldown_s=1.0, trigger_after_s=0.0, probation_s=1.0, steps=20,
+                      background=False)
+    _seed_reference(state, mavgen.sample_flight(tmp_path / "n.tlog", duration_s=ref_s, seed=1), cfg)
+    return cfg, Daemon(cfg)
+
+
+def _odd_flight(path):
+    recs = mavgen.flight_records(duration_s=20, seed=2)
+    for _, m in recs:  # a stream the twin has not seen: evolutions, some kept by their probation
+        if m.get_type() == "ATTITUDE":
+            m.roll, m.pitch = 0.3 - 3 * m.roll, -3 * m.pitch
+        elif m.get_type() == "LOCAL_POSITION_NED":
+            m.x, m.y = -2 * m.y, 2 * m.x
+    return mavgen.write_tlog(path, recs)
+
+
+def _drive(d, cfg, tlog) -> None:
+    from mdk_mav.state.assembly import StateAssembler
+
+    asm = StateAssembler(cfg.state, d.stage.rate_hz)
+    for t, m in iter_tlog(tlog):
+        for s in asm.push(t, m):
+            d.stage.step(s, time.monotonic())
+
+
+def _audit(state) -> list[dict]:
+    import json
+
+    p = state / "audit.jsonl"
+    return [json.loads(x) for x in p.read_text().splitlines()] if p.exists() else []
+
+
+def test_only_proven_evolutions_are_saved_and_at_most_n_per_hour(tmp_path):
+    """Probation-kept evolutions only (reverted never), the hourly bound across a restart, all audited."""
+    cfg, d = _in_process(tmp_path, max_saves_per_hour=1)
+    _drive(d, cfg, _odd_flight(tmp_path / "odd.tlog"))
+    d.saver.maybe_save(force=True)
+    c = d.twin.counters
+    assert c["accepted"] > c["kept"] >= 2 and c["reverted"] >= 1, c
+    state = tmp_path / "state"
+    audit = _audit(state)
+    saved = [e for e in audit if e["event"] == "saved"]
+    assert len(saved) == 1 and len(list(state.glob("evolved-*.pt"))) == 1, audit
+    assert saved[0]["kept"] >= 1 and saved[0]["drift"] is not None
+    assert any(e["event"] == "held" and e["reason"] == "hourly save limit" for e in audit), audit
+    # a restart within the hour is still bound by it
+    from mdk_mav.daemon.persist import CheckpointStore
+    from mdk_mav.daemon.saver import Saver
+
+    again = Saver(cfg, CheckpointStore(state), d.twin)
+    assert len(again._recent_saves()) == 1 and again._ref is not None
+
+
+def test_an_evolution_that_forgot_the_nominal_flight_is_not_saved(tmp_path):
+    import copy
+
+    import torch
+
+    cfg, d = _in_process(tmp_path)
+    poisoned = copy.deepcopy(d.twin.model)
+    torch.manual_seed(0)
+    with torch.no_grad():
+        for p in poisoned.parameters():
+            p.add_(0.3 * torch.randn_like(p))  # what a fine-tune on spoofed data leaves behind
+    d.saver._candidate, d.saver._pending = poisoned, 1  # as if its probation had passed
+    d.saver.maybe_save(force=True)
+    state = tmp_path / "state"
+    held = [e for e in _audit(state) if e["event"] == "held"]
+    assert not list(state.glob("evolved-*.pt"))
+    assert held and held[0]["reason"] == "drift bound", held
+    assert held[0]["drift"] is None or held[0]["drift"] > 4, held
+
+
+# ------------------------------------------------------------------ 6. a full state dir
+
+
+def test_full_disk_backs_off_and_leaves_no_temp_files(tmp_path):
+    import subprocess
+
+    state = tmp_path / "full"
+    state.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=96k", "tmpfs", str(state)],
+                      capture_output=True).returncode != 0:
+        pytest.skip("cannot mount a small tmpfs here (needs root)")
+    try:
+        cfg, d = _in_process(tmp_path, state=state, ref_s=4.0, retry_s=30.0, max_saves_per_hour=100)
+        with open(state / "filler", "wb", buffering=0) as f:  # the rest of the file system
+            try:
+                while True:
+                    f.write(b"\1" * 1024)
+            except OSError:
+                pass
+        _drive(d, cfg, _odd_flight(tmp_path / "odd.tlog"))
+        if d.saver._thread is not None:
+            d.saver._thread.join(10)
+        c = d.twin.counters
+        assert c["kept"] >= 2, c
+        # one attempt, then the 30 s backoff (it used to retry on every step: 778 failures in 12.6 s)
+        assert d.saver.save_failures == 1 and d.saver.saves == 0
+        left = sorted(p.name for p in state.iterdir() if p.name not in ("filler", "reference.npz"))
+        assert left == [] or left == ["audit.jsonl"], left  # no .evolved-*.tmp(.tmp) litter
+    finally:
+        subprocess.run(["umount", "-l", str(state)], capture_output=True)

@@ -24,6 +24,8 @@ from mdk_mav.errors import CheckpointError, MdkError
 logger = log.get(__name__)
 
 _NAME = re.compile(r"^evolved-(\d{6,})\.pt$")
+REFERENCE = "reference.npz"  # the vehicle's nominal samples the drift bound is measured on (saver.py)
+AUDIT = "audit.jsonl"  # one JSON line per persisted or held evolution (saver.py)
 TMP_PREFIX = ".evolved-"
 TMP_SUFFIX = ".tmp"
 
@@ -61,9 +63,16 @@ def atomic_write(final: Path, write: Callable[[Path], None]) -> Path:
         os.replace(tmp, final)
         fsync_dir(final.parent)
     except BaseException:
-        tmp.unlink(missing_ok=True)
+        # ``write`` may have made its own temp file next to ours (checkpoint.save writes <tmp>.tmp and
+        # renames it): on a full disk neither may stay behind.
+        for p in final.parent.glob(glob_escape(tmp.name) + "*"):
+            p.unlink(missing_ok=True)
         raise
     return final
+
+
+def glob_escape(name: str) -> str:
+    return "".join(f"[{c}]" if c in "*?[" else c for c in name)
 
 
 def _finite(model) -> bool:
@@ -183,9 +192,10 @@ class CheckpointStore:
         return base, None
 
     def reset(self) -> Path | None:
-        """Move every evolved checkpoint aside (into ``reset-<time>/``) so the next start uses the base
-        model; nothing is deleted, in case the evolved twin is wanted for analysis."""
-        found = self.checkpoints()
+        """Move every evolved checkpoint, the reference set and the audit log aside (into
+        ``reset-<time>/``) so the next start uses the base model and collects a fresh reference; nothing
+        is deleted, in case the evolved twin is wanted for analysis."""
+        found = self.checkpoints() + [p for p in (self.dir / REFERENCE, self.dir / AUDIT) if p.exists()]
         if not found:
             return None
         aside = self.dir / time.strftime("reset-%Y%m%dT%H%M%S")

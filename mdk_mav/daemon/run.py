@@ -77,7 +77,7 @@ class Daemon:
         self.outputs = Outputs(cfg, key)
         self.link = Link(cfg, self.outputs, self.notifier, self.emit, lambda: self.stop.requested, key)
         self.stage = TwinStage(cfg, model, self.emit)
-        self.saver = Saver(cfg, store, self.stage.twin)
+        self.saver = Saver(cfg, store, self.stage.twin, base)
         self.gcs = Gcs(cfg, self.outputs, self.notifier, self.uptime, self.stage.twin)
         self.stats = Stats(cfg, self.link, self.stage, self.saver, self.notifier, self.uptime)
         # Hook order matters twice: the link sees a message before the stage steps on it (so "recovered"

@@ -1,4 +1,25 @@
-"""Background saves of the evolved twin, every persist.save_every accepted evolutions and at shutdown.
+"""Background saves of the evolved twin, guarded against poisoning, and the audit log of each decision.
+
+An evolution learns from whatever telemetry arrived; a spoofed or broken stream can teach the twin
+nonsense, and a saved model outlives the attack (the next start loads it). So an evolved model is
+persisted only when
+
+* it has proven itself live: its probation ended "kept" (twin counter ``kept``; with
+  evolution.probation_s 0 there is no probation and an accepted evolution counts);
+* it still predicts the vehicle's nominal flight: its mean one-step error on the reference set (samples
+  of this vehicle that the twin scored credible, C >= gcs.alert_threshold, before any evolution, stored
+  as reference.npz in the state dir) is at most (1 + persist.max_drift) times the base model's;
+* fewer than persist.max_saves_per_hour saves were made in the last hour (counted from the audit log,
+  so a restart does not reset it).
+
+The reference set may also be given: ``mdk-mav export-state NOMINAL.tlog -o STATE_DIR/reference.npz``
+(a flight of this vehicle the operator trusts) replaces the collection.
+
+Every save and every hold is a line in audit.jsonl (and the log): what was saved or why not, the drift
+ratio, the evolution counters. ``mdk-mav run --reset`` moves checkpoints, reference and audit aside.
+
+A failed save (a full disk) backs off: the next attempt waits persist.retry_s, doubling to 16 times it,
+one log line per attempt, and leaves no temp file behind (persist.atomic_write).
 
 Serializing and fsyncing a checkpoint takes 7-20 ms, a whole sample period at 50 Hz, so it runs in a
 thread; the model object is never written after it is swapped in (evolutions make new ones), so the
@@ -7,28 +28,120 @@ thread can read it as it is.
 
 from __future__ import annotations
 
+import json
 import threading
+import time
+
+import numpy as np
 
 from mdk_mav import log
 from mdk_mav.daemon.part import Part
+from mdk_mav.daemon.persist import AUDIT, REFERENCE, atomic_write
 from mdk_mav.errors import MdkError
 
 logger = log.get("mdk_mav.daemon")
 
 
-class Saver(Part):
-    """Owns the CheckpointStore, the save thread, how many accepted evolutions are saved and the save
-    count."""
+def reference_error(model, segments: list[np.ndarray]) -> float:
+    """Mean squared one-step error of ``model`` over the reference segments, in its normalized units."""
+    total, n = 0.0, 0
+    for X in segments:
+        Y = model.predict(X)
+        ok = np.isfinite(Y).all(axis=1)
+        if not ok.any():
+            continue
+        d = model.normalize(Y[ok]) - model.normalize(X[ok])
+        total += float(np.sum(d * d))
+        n += int(ok.sum())
+    return total / n if n else float("nan")
 
-    def __init__(self, cfg, store, twin):
-        self.every = int(cfg.persist.save_every)
+
+class Saver(Part):
+    """Owns the CheckpointStore, the save thread, the reference set being collected, the proven
+    evolutions not yet saved, the save backoff and the save count."""
+
+    def __init__(self, cfg, store, twin, base=None):
+        p = cfg.persist
+        self.every = int(p.save_every)
+        self.max_per_hour = int(p.max_saves_per_hour)
+        self.max_drift = float(p.max_drift)
+        self.ref_samples = int(p.reference_samples)
+        self.retry_s = float(p.retry_s)
+        self.threshold = float(cfg.gcs.alert_threshold)
+        self.proof = "kept" if cfg.evolution.probation_s > 0 else "accepted"
         self.store = store
         self.twin = twin
+        self.base = base if base is not None else twin.model
         self.saves = 0
-        self._saved_accepted = 0
+        self.held = 0
+        self.save_failures = 0
+        self._seen = 0  # proven evolutions seen
+        self._pending = 0  # ... not saved yet
+        self._candidate = None  # the newest proven model
         self._thread: threading.Thread | None = None
+        self._next_try = 0.0  # monotonic: after a failure or a full hour
+        self._fail_streak = 0
+        self._ref: list[np.ndarray] | None = self._load_reference()
+        self._ref_base_err: float | None = None
+        self._collect: list[list[np.ndarray]] = [[]]
+        self._collected = 0
 
+    # --------------------------------------------------------------------------------- reference
+    def _load_reference(self) -> list[np.ndarray] | None:
+        path = self.store.dir / REFERENCE
+        if not path.exists():
+            return None
+        try:
+            with np.load(path) as z:
+                if "X" in z.files:  # an `mdk-mav export-state nominal.tlog -o reference.npz` file
+                    X, seg = np.asarray(z["X"], dtype=np.float64), np.asarray(z["segment"])
+                    segs = [X[seg == k] for k in np.unique(seg)]
+                else:
+                    segs = [np.asarray(z[k], dtype=np.float64) for k in sorted(z.files)]
+            if not segs or any(x.ndim != 2 or x.shape[1] != 10 for x in segs):
+                raise ValueError("not (n, 10) state segments")
+        except Exception as e:  # a damaged file is collected again, not trusted
+            logger.warning("reference_unreadable", path=str(path), error=f"{type(e).__name__}: {e}")
+            return None
+        logger.info("reference_loaded", path=str(path), samples=sum(len(x) for x in segs))
+        return segs
+
+    def _gather(self, sample, r) -> None:
+        if self._ref is not None:
+            return
+        nominal = (r.C is not None and r.C >= self.threshold and not r.ground
+                   and self.twin.counters.get("accepted", 0) == 0)
+        cur = self._collect[-1]
+        if not nominal or sample.new_segment:
+            if cur:
+                self._collect.append([])
+            if not nominal:
+                return
+            cur = self._collect[-1]
+        cur.append(np.array(sample.x, dtype=np.float64))
+        self._collected += 1
+        if self._collected >= self.ref_samples:
+            segs = [np.stack(c) for c in self._collect if len(c) > getattr(self.base, "history", 1) + 1]
+            self._collect = [[]]
+            self._collected = 0
+            if not segs:
+                return
+            try:
+                atomic_write(self.store.dir / REFERENCE,
+                             lambda tmp: _savez(tmp, {f"seg{i:04d}": x for i, x in enumerate(segs)}))
+            except OSError as e:
+                logger.error("reference_save_failed", error=e.strerror or str(e))
+            self._ref = segs
+            logger.info("reference_stored", samples=sum(len(x) for x in segs), segments=len(segs))
+
+    # ------------------------------------------------------------------------------------ saving
     def on_step(self, sample, r, lat_ms: float, now: float) -> None:
+        self._gather(sample, r)
+        proven = self.twin.counters.get(self.proof, 0)
+        if proven > self._seen:
+            self._pending += proven - self._seen
+            self._seen = proven
+            self._candidate = self.twin.model
         self.maybe_save()
 
     def maybe_save(self, force: bool = False) -> None:
@@ -39,29 +152,97 @@ class Saver(Part):
                 return
             th.join()
             self._thread = None
-        acc = self.twin.counters.get("accepted", 0)
-        new = acc - self._saved_accepted
-        if new <= 0 or (not force and new < self.every):
+        if self._candidate is None or self._pending <= 0 or (not force and self._pending < self.every):
             return
-        model, prev = self.twin.model, self._saved_accepted
-        self._saved_accepted = acc
+        if not force and time.monotonic() < self._next_try:
+            return
         if force:
-            self._save(model, acc, prev)
+            self._save()
             return
-        self._thread = threading.Thread(target=self._save, args=(model, acc, prev), name="mdk-save",
-                                        daemon=True)
+        self._thread = threading.Thread(target=self._save, name="mdk-save", daemon=True)
         self._thread.start()
 
-    def _save(self, model, acc: int, prev: int) -> None:
-        try:
-            p = self.store.save(model, {"evolved_accepted": acc})
-        except (OSError, MdkError) as e:
-            logger.error("checkpoint_save_failed", error=str(e))
-            self._saved_accepted = min(self._saved_accepted, prev)  # try again at the next check
+    def _hold(self, why: str, **kw) -> None:
+        self.held += 1
+        logger.warning("checkpoint_held", reason=why, **kw)
+        self._audit({"event": "held", "reason": why, **kw})
+
+    def _save(self) -> None:
+        model, pending = self._candidate, self._pending
+        counters = {k: self.twin.counters.get(k, 0) for k in ("accepted", "kept", "reverted", "rolled_back")}
+        recent = self._recent_saves()
+        if len(recent) >= self.max_per_hour:
+            self._next_try = time.monotonic() + max(1.0, 3600.0 - (time.time() - min(recent)))
+            self._hold("hourly save limit", limit=self.max_per_hour, retry_in_s=round(self._next_try
+                                                                                      - time.monotonic()))
             return
+        if self._ref is None:
+            self._next_try = time.monotonic() + self.retry_s
+            self._hold("no reference set yet", needed=self.ref_samples, have=self._collected)
+            return
+        drift = self._drift(model)
+        if not drift <= 1.0 + self.max_drift:  # NaN too
+            self._pending = 0
+            self._candidate = None
+            self._hold("drift bound", drift=_round(drift), bound=1.0 + self.max_drift, **counters)
+            return
+        try:
+            p = self.store.save(model, {"evolved_accepted": counters["accepted"], "reference_drift": drift})
+        except (OSError, MdkError) as e:
+            self.save_failures += 1
+            self._fail_streak += 1
+            wait = self.retry_s * 2 ** min(4, self._fail_streak - 1)
+            self._next_try = time.monotonic() + wait
+            logger.error("checkpoint_save_failed", error=str(e), retry_in_s=wait, failures=self.save_failures)
+            return
+        self._fail_streak = 0
+        self._pending = max(0, self._pending - pending)
         if p is not None:
             self.saves += 1
-            logger.info("checkpoint_saved", path=str(p), accepted=acc)
+            logger.info("checkpoint_saved", path=str(p), drift=_round(drift), **counters)
+            self._audit({"event": "saved", "path": p.name, "drift": _round(drift), **counters})
+
+    def _drift(self, model) -> float:
+        if self._ref_base_err is None:
+            self._ref_base_err = reference_error(self.base, self._ref)
+        err = reference_error(model, self._ref)
+        base = self._ref_base_err
+        return err / base if base > 0 else (1.0 if err <= base else float("inf"))
+
+    # ------------------------------------------------------------------------------------- audit
+    def _recent_saves(self) -> list[float]:
+        path = self.store.dir / AUDIT
+        now = time.time()
+        out = []
+        try:
+            with open(path) as f:
+                for line in f:
+                    try:
+                        e = json.loads(line)
+                    except ValueError:
+                        continue
+                    if e.get("event") == "saved" and now - float(e.get("unix", 0)) < 3600.0:
+                        out.append(float(e["unix"]))
+        except OSError:
+            pass
+        return out
+
+    def _audit(self, entry: dict) -> None:
+        entry = {"unix": round(time.time(), 3), **entry}
+        try:
+            with open(self.store.dir / AUDIT, "a") as f:
+                f.write(json.dumps(entry) + "\n")
+        except OSError as e:  # a full disk: the log line above is the record
+            logger.debug("audit_write_failed", error=e.strerror or str(e))
 
     def close(self) -> None:
         self.maybe_save(force=True)
+
+
+def _savez(path, arrays: dict) -> None:
+    with open(path, "wb") as f:  # an open file keeps numpy from appending .npz to the name
+        np.savez(f, **arrays)
+
+
+def _round(x: float) -> float | None:
+    return round(float(x), 4) if np.isfinite(x) else None

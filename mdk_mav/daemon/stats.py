@@ -60,7 +60,9 @@ class Stats(Part):
                     C=None if C is None else round(float(C), 4),
                     triggers=c.get("triggers", 0), accepted=c.get("accepted", 0),
                     rolled_back=c.get("rolled_back", 0), stale_events=self.link.stale_events,
-                    saves=self.saver.saves, step_errors=self.stage.step_errors, **self.link.counters,
+                    saves=self.saver.saves, saves_held=self.saver.held,
+                    save_failures=self.saver.save_failures, step_errors=self.stage.step_errors,
+                    **self.link.counters,
                     p50_ms=percentile_ms(lat, 50), p99_ms=percentile_ms(lat, 99),
                     uptime_s=round(self.uptime(), 1))
         if C is not None:
