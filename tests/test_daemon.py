@@ -212,6 +212,7 @@ def test_link_drop_stale_recovered_sdnotify_and_sigterm(tmp_path, synth):
         stale = [i for i, (sev, txt) in enumerate(texts) if sev == INFO and "stale" in txt]
         back = [i for i, (sev, txt) in enumerate(texts) if sev == INFO and "back" in txt]
         assert stale and back and stale[0] < back[0], texts
+        assert not any("stalled" in txt for _, txt in texts), texts  # a silent link is "stale", not a stall
     # our HEARTBEAT reaches the GCS through the router as an onboard controller with the vehicle's sysid
     for g in (gcs_router, gcs_extra):
         hb = [m for _, m in g.msgs if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 191]

@@ -440,3 +440,38 @@ def test_full_disk_backs_off_and_leaves_no_temp_files(tmp_path):
         assert left == [] or left == ["audit.jsonl"], left  # no .evolved-*.tmp(.tmp) litter
     finally:
         subprocess.run(["umount", "-l", str(state)], capture_output=True)
+
+
+# ------------------------------------------------------------------ 3. liveness
+
+
+def test_a_dead_stream_stops_mdk_cred_and_is_named(tmp_path, synth):  # noqa: F811
+    tlog, ckpt = synth
+    dport, gport = free_udp_port(), free_udp_port()
+    cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state", log={"stats_every_s": 0.5},
+                    gcs={"extra_output": f"udpout:127.0.0.1:{gport}"})  # link.stale_s 1.0
+    g = Gcs(gport)
+    d = daemon(cfg, f"udpin:127.0.0.1:{dport}", ckpt)
+    v = None
+    try:
+        d.wait_event("link_connecting", timeout=30)
+        # SERVO_OUTPUT_RAW stops 12 s into the flight; ATTITUDE and the positions go on for 20 s more
+        v = vehicle(tlog, f"udpout:127.0.0.1:{dport}", "--speed", 4, "--start-delay", 0.3,
+                    "--servo-until", 12, "--mark-at", 12)
+        d.wait_event("twin_stalled", timeout=30)
+        v.wait_event("done", which="out", timeout=30)
+        time.sleep(0.5)
+        assert d.stop() == 0
+    finally:
+        d.kill()
+        if v is not None:
+            v.kill()
+        g.close()
+    mark = v.wait_event("mark", which="out", timeout=1)["wall"]
+    cred = g.named()
+    assert any(t < mark for t, _ in cred), "no MDK_CRED before the stream died"
+    late = [t - mark for t, _ in cred if t > mark + 1.0 + 0.6]  # link.stale_s + slack
+    assert not late, f"MDK_CRED still sent {late[-1]:.1f} s after SERVO_OUTPUT_RAW stopped"
+    texts = [(sev, txt) for _, sev, txt in g.texts()]
+    assert (mavutil.mavlink.MAV_SEVERITY_WARNING, "MDK: twin stalled: no SERVO_OUTPUT_RAW") in texts, texts
+    assert d.wait_event("twin_stalled", timeout=1)["missing"] == ["SERVO_OUTPUT_RAW"]

@@ -9,14 +9,19 @@ link.signing_key_file is set. On a udpin link the only peer is the locked vehicl
 
 from __future__ import annotations
 
+import math
+
 from pymavlink import mavutil
 
 from mdk_mav import log
-from mdk_mav.daemon.link import describe_link_error
+from mdk_mav.daemon.link import TELEMETRY, describe_link_error
 from mdk_mav.daemon.part import Part
 from mdk_mav.sinks import gcs
 
 logger = log.get("mdk_mav.daemon")
+
+STREAMS = ("ATTITUDE", "SERVO_OUTPUT_RAW")  # needed for every sample, and a position from either of
+POSITION = ("LOCAL_POSITION_NED", "GLOBAL_POSITION_INT")
 
 
 class Outputs:
@@ -82,7 +87,11 @@ class Outputs:
 class Gcs(Part):
     """The twin's NAMED_VALUE_FLOATs at gcs.send_hz (``sinks.gcs.SendSchedule``, monotonic clock) and the
     STATUSTEXT alerts of ``sinks.gcs.AlertPolicy`` (vehicle clock). Owns the schedule, the last result,
-    the step latencies since the last send and the policy."""
+    the step latencies since the last send, the policy and the liveness watch.
+
+    Liveness: values go out only while the twin steps. When the link is up but no step came for
+    link.stale_s (SERVO_OUTPUT_RAW stopped while ATTITUDE goes on, the vehicle's clock jumped ahead),
+    sending stops and a WARNING names the streams that stopped (or says none did)."""
 
     def __init__(self, cfg, outputs: Outputs, notifier, uptime, twin):
         self.cfg = cfg
@@ -91,12 +100,17 @@ class Gcs(Part):
         self.uptime = uptime
         self.twin = twin  # for MDK_EVO, the accepted evolutions
         self.policy = gcs.AlertPolicy(cfg.gcs)
+        self.stall_s = float(cfg.link.stale_s)
+        self.stalls = 0
         self._fresh()
 
-    def _fresh(self) -> None:
+    def _fresh(self, now: float | None = None) -> None:
         self.schedule = gcs.SendSchedule(self.cfg.gcs.send_hz)
         self.last = None  # the last StepResult, None while there is nothing current to report
         self.sending = False
+        self.stalled = False
+        self._last_step = now  # monotonic; the link's start counts as a step for the stall clock
+        self._seen: dict[str, float] = {}  # telemetry kind -> last receipt (monotonic)
         self._lat: list[float] = []
 
     def alert(self, alerts) -> None:
@@ -108,7 +122,7 @@ class Gcs(Part):
 
     # --------------------------------------------------------------------------------------- hooks
     def on_link_up(self, now: float, first: bool) -> None:
-        self._fresh()
+        self._fresh(now)
         self.sending = True
         if first:
             self.alert(self.policy.on_start(self.uptime()))
@@ -120,17 +134,51 @@ class Gcs(Part):
 
     def on_recovered(self, now: float) -> None:
         self.sending = True
+        self._last_step = now
         self.alert(self.policy.on_link(self.uptime(), "recovered"))
 
     def on_reset(self, why: str) -> None:
         self.policy.reset_episode()
 
+    def on_message(self, m, now: float) -> None:
+        kind = m.get_type()
+        if kind in TELEMETRY:
+            self._seen[kind] = now
+
     def on_step(self, sample, r, lat_ms: float, now: float) -> None:
+        self._last_step = now
+        if self.stalled:
+            self.stalled = False
+            logger.info("twin_unstalled")
+            self.alert(self.policy.on_unstall(self.uptime()))
         self._lat.append(lat_ms)
         self.last = r
         self.alert(self.policy.update(sample.t, r.C, r.event))
 
+    def _check_stall(self, now: float) -> None:
+        if not self.sending or self.stalled or self._last_step is None:
+            return
+        if now - self._last_step < self.stall_s:
+            return
+        if not any(now - t < self.stall_s / 2 for t in self._seen.values()):
+            return  # nothing arrives at all: the link's "stale" (its own alert), not a stall
+        self.stalled = True
+        self.stalls += 1
+        self.last = None
+
+        def silent(k: str) -> bool:
+            return now - self._seen.get(k, -math.inf) >= self.stall_s
+
+        old = [k for k in STREAMS if silent(k)]
+        pos = [k for k in POSITION if k in self._seen]
+        if all(silent(k) for k in pos):  # the position comes from either message
+            old += pos or [POSITION[0]]
+        what = "no " + ", ".join(old) if old else "telemetry arrives but gives no samples (vehicle clock?)"
+        logger.warning("twin_stalled", silent_s=round(now - self._last_step, 2), missing=old)
+        self.alert(self.policy.on_stall(self.uptime(), what))
+
     def on_tick(self, now: float) -> None:
+        self._check_stall(now)
         if not self.schedule.due(now):
             return
         r = self.last

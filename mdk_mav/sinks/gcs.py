@@ -115,6 +115,8 @@ class AlertPolicy:
     ERROR and worse as critical, so only what the operator should hear is NOTICE or worse.
 
     - INFO on start, when the link goes stale and when it recovers (logged, not spoken);
+- WARNING when the link is up but the twin has not stepped for link.stale_s (``on_stall``: a stream
+  stopped, or the vehicle's clock jumped), INFO when it steps again;
     - WARNING once per episode in which C stays below ``alert_threshold`` for ``alert_after_s``;
     - NOTICE when C is back above the threshold (for ``alert_after_s`` too, so C hovering at the threshold
       does not flap) after a WARNING: the all-clear is spoken like the warning was; the text says whether
@@ -156,6 +158,14 @@ class AlertPolicy:
         if state == "recovered":
             return self._emit("recovered", t, INFO, "telemetry back, twin resumed")
         raise ValueError(f"unknown link state {state!r}")
+
+    def on_stall(self, t: float, what: str) -> list[tuple[int, str]]:
+        """The link is up but the twin stopped stepping (a stream died, the vehicle's clock jumped):
+        the GCS must not take silence for a steady C."""
+        return self._emit("stall", t, WARNING, f"twin stalled: {what}")
+
+    def on_unstall(self, t: float) -> list[tuple[int, str]]:
+        return self._emit("unstall", t, INFO, "twin stepping again")
 
     @property
     def failures(self) -> int:
