@@ -475,3 +475,50 @@ def test_a_dead_stream_stops_mdk_cred_and_is_named(tmp_path, synth):  # noqa: F8
     texts = [(sev, txt) for _, sev, txt in g.texts()]
     assert (mavutil.mavlink.MAV_SEVERITY_WARNING, "MDK: twin stalled: no SERVO_OUTPUT_RAW") in texts, texts
     assert d.wait_event("twin_stalled", timeout=1)["missing"] == ["SERVO_OUTPUT_RAW"]
+
+
+# ------------------------------------------------------------------ 5. implausible values offline
+
+
+def _poisoned_log(path, every: int, roll=None, x=None):
+    """The synthetic flight with every ``every``-th attitude / position replaced (every=1: all of them)."""
+    recs = mavgen.flight_records(duration_s=8)
+    k = 0
+    for _, m in recs:
+        if m.get_type() == "ATTITUDE" and roll is not None:
+            k += 1
+            if k % every == 0:
+                m.roll = roll
+        elif m.get_type() == "LOCAL_POSITION_NED" and x is not None:
+            if k % every == 0:
+                m.x = x
+    return mavgen.write_tlog(path, recs)
+
+
+@pytest.mark.parametrize("cmd", ["replay", "train"])
+@pytest.mark.parametrize("what", [{"roll": 1e30}, {"x": 3.4e38}])
+def test_only_implausible_values_is_one_line_and_exit_2(tmp_path, mdk_mav_exe, cmd, what):
+    import subprocess
+
+    p = _poisoned_log(tmp_path / "bad.tlog", 1, **what)
+    argv = [str(mdk_mav_exe), cmd, str(p)]
+    argv += ["-o", str(tmp_path / "out"), "--no-plot", "-q"] if cmd == "replay" else \
+        ["-o", str(tmp_path / "m.pt"), "--model", "constvel"]
+    r = subprocess.run(argv, capture_output=True, text=True, timeout=120)
+    lines = [x for x in r.stderr.splitlines() if x.strip() and not x.startswith("{")]
+    assert r.returncode == 2, r.stderr[-800:]
+    assert len(lines) == 1, r.stderr[-800:]
+    assert "implausible" in lines[0] and "nothing to assemble" in lines[0], lines
+
+
+def test_some_implausible_values_are_counted_in_the_replay(tmp_path, mdk_mav_exe):
+    import json
+    import subprocess
+
+    p = _poisoned_log(tmp_path / "some.tlog", 50, roll=1e30)
+    out = tmp_path / "out"
+    r = subprocess.run([str(mdk_mav_exe), "replay", str(p), "-o", str(out), "--no-plot", "-q", "--no-evolve"],
+                       capture_output=True, text=True, timeout=180)
+    assert r.returncode == 0, r.stderr[-800:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert "implausible" in json.dumps(summary), summary  # the count reaches the report
