@@ -43,8 +43,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from mdk_mav.daemon import signals
+
+    live = "run" in (sys.argv[1:] if argv is None else argv)
+    if live:  # first of all: a SIGTERM/SIGHUP while pymavlink and torch load must end in a clean stop
+        signals.Stop().install()
     parser = build_parser()
     args = parser.parse_args(argv)
+    if live and args.command != "run":
+        signals.uninstall()  # "run" was an argument (a file name), not the command
     if not getattr(args, "_run", None):
         parser.print_help()
         return 2

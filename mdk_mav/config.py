@@ -332,15 +332,31 @@ def to_dict(cfg: Config) -> dict:
     return dataclasses.asdict(cfg)
 
 
+MAX_CONFIG_BYTES = 1 << 20
+
+
 def load(path: str | Path | None, *, preset: str | None = None) -> Config:
     """Load and validate a YAML config; ``None`` gives the defaults (with ``preset`` applied)."""
     if path is None:
         return from_dict({}, preset=preset)
     p = Path(path)
     try:
-        text = p.read_text()
+        # Only a regular file: open() on a FIFO blocks, /dev/zero never ends, a directory is no config.
+        if not p.exists():
+            raise ConfigError(f"config: {p}: no such file")
+        if not p.is_file():
+            raise ConfigError(f"config: {p} is not a regular file")
+        if p.stat().st_size > MAX_CONFIG_BYTES:
+            raise ConfigError(f"config: {p} is larger than {MAX_CONFIG_BYTES // 1024} KiB, not a config")
+        raw = p.read_bytes()
     except OSError as e:
         raise ConfigError(f"config: cannot read {p}: {e.strerror or e}") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = raw[:e.start].count(b"\n") + 1
+        bad = f"byte 0x{raw[e.start]:02x} on line {line}"
+        raise ConfigError(f"config: {p} is not UTF-8 text ({bad})") from None
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as e:

@@ -522,3 +522,86 @@ def test_some_implausible_values_are_counted_in_the_replay(tmp_path, mdk_mav_exe
     assert r.returncode == 0, r.stderr[-800:]
     summary = json.loads((out / "summary.json").read_text())
     assert "implausible" in json.dumps(summary), summary  # the count reaches the report
+
+
+# ------------------------------------------------------------------ 8-9. error paths and signals
+
+
+def _cli(*argv, timeout=60):
+    import subprocess
+    import sys
+
+    from test_daemon import ROOT
+
+    return subprocess.run([sys.executable, "-m", "mdk_mav", *map(str, argv)], capture_output=True, text=True,
+                          timeout=timeout, cwd=str(ROOT))
+
+
+@pytest.mark.parametrize("kind", ["latin1", "dir", "fifo", "devzero", "missing"])
+def test_config_file_problems_are_one_line_exit_2(tmp_path, kind):
+    import os
+
+    p = tmp_path / "cfg.yaml"
+    if kind == "latin1":
+        p.write_bytes(b"link:\n  connect: \"udpin:127.0.0.1:14550\"  # caf\xe9\n")
+    elif kind == "dir":
+        p.mkdir()
+    elif kind == "fifo":
+        os.mkfifo(p)  # open() would block for ever
+    elif kind == "devzero":
+        p = "/dev/zero"
+    r = _cli("run", "--config", p, timeout=30)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("mdk-mav: error: config:") and str(p) in lines[0], lines
+    if kind == "latin1":
+        assert "UTF-8" in lines[0] and "line 2" in lines[0]
+
+
+@pytest.mark.parametrize("delay", [0.4, 0.8, 1.2])
+def test_sigterm_during_start_is_a_clean_stop(tmp_path, delay):
+    import signal
+
+    cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state", link={"heartbeat_timeout_s": 0.5})
+    d = daemon(cfg, f"udpin:127.0.0.1:{free_udp_port()}")
+    time.sleep(delay)
+    rc = d.stop(signal.SIGTERM, timeout=60)
+    assert rc == 0, (rc, d.err[-5:])
+
+
+def test_sighup_saves_and_exits_0(tmp_path, synth):  # noqa: F811
+    import signal
+
+    tlog, ckpt = synth
+    dport = free_udp_port()
+    cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state")
+    d = daemon(cfg, f"udpin:127.0.0.1:{dport}", ckpt)
+    v = None
+    try:
+        d.wait_event("link_connecting", timeout=30)
+        v = vehicle(tlog, f"udpout:127.0.0.1:{dport}", "--speed", 4, "--start-delay", 0.3)
+        d.wait_event("link_up", timeout=15)
+        time.sleep(1.0)
+        rc = d.stop(signal.SIGHUP, timeout=30)
+    finally:
+        d.kill()
+        if v is not None:
+            v.kill()
+    assert rc == 0, d.err[-5:]
+    e = d.wait_event("stopped", timeout=1)
+    assert e["signal"] == "SIGHUP"
+    assert any(x.get("event") == "stats" for x in d.events())  # the shutdown path ran (it saves there)
+
+
+def test_run_as_an_argument_leaves_other_commands_killable(tmp_path):
+    import signal
+
+    from mdk_mav import cli
+
+    before = signal.getsignal(signal.SIGTERM)
+    try:
+        assert cli.main(["inspect", str(tmp_path / "run")]) == 2  # "run" is a file name here
+        assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    finally:
+        signal.signal(signal.SIGTERM, before)

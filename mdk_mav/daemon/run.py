@@ -6,14 +6,13 @@ a checkpoint save in another). The loop never blocks for long: every wait is sli
 watchdog is fed, SIGTERM is honoured within ~0.1 s and our 1 Hz HEARTBEAT keeps going.
 
 Process-wide settings (MAVLink 2, the GIL switch interval) are made by ``mdk_mav.process.configure``
-(the CLI); the signal handlers by ``main``, before the model loads, so a SIGTERM during start still
-ends in a clean stop (exit 0).
+(the CLI); the signal handlers (daemon/signals.py: SIGTERM, SIGINT, SIGHUP) by the CLI before any heavy
+import, so a signal during start still ends in a clean stop (exit 0).
 """
 
 from __future__ import annotations
 
 import os
-import signal
 import sys
 import time
 from pathlib import Path
@@ -24,6 +23,7 @@ from mdk_mav.daemon.output import Gcs, Outputs
 from mdk_mav.daemon.persist import CheckpointStore, fingerprint
 from mdk_mav.daemon.saver import Saver
 from mdk_mav.daemon.sdnotify import Notifier
+from mdk_mav.daemon.signals import Stop, installed
 from mdk_mav.daemon.stage import TwinStage
 from mdk_mav.daemon.stats import Stats
 from mdk_mav.errors import LinkError
@@ -32,21 +32,6 @@ from mdk_mav.sources.live import parse_url, read_signing_key
 logger = log.get("mdk_mav.daemon")
 
 RECV_SLICE_S = 0.05
-
-
-class Stop:
-    """Set by SIGTERM/SIGINT (``install``) or by a caller; the loop checks it between slices."""
-
-    def __init__(self) -> None:
-        self.requested = False
-
-    def __call__(self, *_args) -> None:
-        self.requested = True
-
-    def install(self) -> Stop:
-        signal.signal(signal.SIGTERM, self)
-        signal.signal(signal.SIGINT, self)
-        return self
 
 
 class Daemon:
@@ -164,14 +149,15 @@ class Daemon:
             logger.warning("evolution_wait_failed", error=str(e))
         self.saver.close()
         self.stats.line(time.monotonic())
-        logger.info("stopped", uptime_s=round(self.uptime(), 1))
+        logger.info("stopped", uptime_s=round(self.uptime(), 1), signal=self.stop.signal)
         self.link.close()
         self.outputs.close()
         self.notifier.close()
 
 
 def main(cfg, *, model_path=None, reset=False) -> int:
-    stop = Stop().install()  # first: a SIGTERM while the model loads must still end in a clean stop
+    # The CLI installed the handlers before its heavy imports; a SIGTERM since then is in ``stop``.
+    stop = installed() or Stop().install()
     rc = Daemon(cfg, model_path=model_path, reset=reset, stop=stop).run()
     sys.stderr.flush()
     return rc
