@@ -605,3 +605,28 @@ def test_run_as_an_argument_leaves_other_commands_killable(tmp_path):
         assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
     finally:
         signal.signal(signal.SIGTERM, before)
+
+
+# ------------------------------------------------------------------ 10. the unit's exposure
+
+
+def test_systemd_unit_exposure_at_most_2(tmp_path):
+    import re
+    import shutil
+    import subprocess
+
+    from test_daemon import ROOT
+
+    exe = shutil.which("systemd-analyze")
+    if exe is None:
+        pytest.skip("systemd-analyze not installed (apt-get install systemd)")
+    unit = tmp_path / "mdk-mav.service"
+    shutil.copy(ROOT / "systemd" / "mdk-mav.service", unit)
+    r = subprocess.run([exe, "security", "--offline=yes", str(unit)], capture_output=True, text=True,
+                       timeout=60)
+    m = re.search(r"Overall exposure level for mdk-mav.service: ([0-9.]+)", r.stdout + r.stderr)
+    assert m, (r.stdout + r.stderr)[-1500:]
+    assert float(m.group(1)) <= 2.0, r.stdout[-3000:]
+    text = unit.read_text()
+    for key in ("SystemCallFilter=", "IPAddressDeny=any", "ProtectProc=", "UMask=0077"):
+        assert key in text
