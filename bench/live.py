@@ -10,6 +10,10 @@
 2. Resident memory of a real `mdk-mav run` (evolution forced with gamma=1) fed by tests/fake_vehicle.py over
    UDP (VmHWM, the peak, after at least one finished fine-tune), against
    a bare `python -c "import torch"`. Target: <= +100 MB.
+3. Under a flood (issue 14): a real `mdk-mav run` fed at the flight's own pace, once quiet and once while
+   200 other sockets send it 20k datagrams in 10 s: the MDK_CRED rate at the GCS output, the step
+   latency p99 (the daemon's stats line) and the datagrams the flood sockets got back (must be 0).
+   ``--flood-only`` runs just this part.
 
 Uses the bundled model when it exists, else an MDK fitted for one epoch on a synthetic flight.
 """
@@ -169,6 +173,75 @@ def rss_bare_torch() -> dict:
         p.wait()
 
 
+FLOOD_SOCKETS, FLOOD_DATAGRAMS, FLOOD_S = 200, 20000, 10.0
+
+
+def flood_run(ckpt: Path, tlog: Path, work: Path, flood: bool) -> dict:
+    """One daemon run at the flight's pace; with ``flood``, the flood starts 2 s after link up."""
+    import mavgen
+    from test_daemon import Gcs, daemon, vehicle, write_cfg
+
+    name = "flood" if flood else "quiet"
+    dport, gport = free_port(), free_port()
+    cfg = write_cfg(work / f"{name}.yaml", work / f"{name}-state", log={"stats_every_s": 1.0},
+                    gcs={"extra_output": f"udpout:127.0.0.1:{gport}"})
+    g = Gcs(gport)
+    d = daemon(cfg, f"udpin:127.0.0.1:{dport}", ckpt)
+    v = None
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(FLOOD_SOCKETS)]
+    for x in socks:
+        x.setblocking(False)
+    back = [0]
+    try:
+        d.wait_event("link_connecting", timeout=60)
+        v = vehicle(tlog, f"udpout:127.0.0.1:{dport}", "--speed", 1, "--start-delay", 0.3,
+                    "--end-at", FLOOD_S + 4)
+        d.wait_event("link_up", timeout=30)
+        time.sleep(2.0)
+        t0 = time.time()
+        if flood:
+            hb = mavgen.frame_bytes(mavgen.gcs_heartbeat())
+            per_round = FLOOD_SOCKETS
+            rounds = FLOOD_DATAGRAMS // per_round
+            for k in range(rounds):
+                for x in socks:
+                    x.sendto(hb, ("127.0.0.1", dport))
+                for x in socks:
+                    try:
+                        while True:
+                            x.recv(4096)
+                            back[0] += 1
+                    except OSError:
+                        pass
+                time.sleep(max(0.0, t0 + (k + 1) * FLOOD_S / rounds - time.time()))
+        else:
+            time.sleep(FLOOD_S)
+        t1 = time.time()
+        stats = [e for e in d.events() if e.get("event") == "stats"][-1]
+        v.wait_event("done", which="out", timeout=60)
+        d.stop()
+    finally:
+        for x in socks:
+            x.close()
+        d.kill()
+        if v is not None:
+            v.kill()
+        g.close()
+    cred = [t for t, _ in g.named("MDK_CRED") if t0 <= t <= t1]
+    return {"cred_hz": len(cred) / (t1 - t0), "p99_ms": stats.get("p99_ms"), "p50_ms": stats.get("p50_ms"),
+            "steps": stats.get("steps"), "back": back[0], "seconds": t1 - t0}
+
+
+def flood_part(ckpt: Path, tlog: Path, work: Path) -> None:
+    q = flood_run(ckpt, tlog, work, flood=False)
+    f = flood_run(ckpt, tlog, work, flood=True)
+    for name, r in (("quiet", q), ("flood", f)):
+        print(f"{name}: MDK_CRED {r['cred_hz']:.2f} Hz over {r['seconds']:.1f} s, "
+              f"step p50 {r['p50_ms']:.3f} ms p99 {r['p99_ms']:.3f} ms ({r['steps']} steps)"
+              + (f"; {FLOOD_DATAGRAMS} datagrams from {FLOOD_SOCKETS} sockets in {FLOOD_S:g} s, "
+                 f"{r['back']} sent back to them" if name == "flood" else ""))
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--model")
@@ -177,6 +250,7 @@ def main() -> int:
     ap.add_argument("--speed", type=float, default=4.0)
     ap.add_argument("--pace", type=float, default=1.0,
                     help="step-latency part: samples at their own rate x PACE (0 = as fast as possible)")
+    ap.add_argument("--flood-only", action="store_true", help="only part 3 (quiet vs flooded daemon)")
     a = ap.parse_args()
 
     import mavgen
@@ -198,6 +272,10 @@ def main() -> int:
     print(f"machine: {os.cpu_count()} CPUs, load average {load[0]:.2f} (latency numbers are only meaningful "
           f"on an otherwise idle machine)")
     print(f"model: {src}; {len(samples)} samples at {rate:g} Hz from {tlog.name}; torch {torch.__version__}")
+    if a.flood_only:
+        flood_part(ckpt, tlog, work)
+        shutil.rmtree(work, ignore_errors=True)
+        return 0
 
     idle0, _, _ = step_latencies(cfg, ckpt, samples, busy_mode=False, pace=a.pace)
     idle1, busy1, counters = step_latencies(cfg, ckpt, samples, busy_mode=True, pace=a.pace)
@@ -229,6 +307,7 @@ def main() -> int:
           f"fine-tunes), bare 'import torch' "
           f"{b['VmHWM']:.1f} MB -> +{extra:.1f} MB; / target +{RSS_TARGET_MB:.0f} MB = "
           f"{extra / RSS_TARGET_MB:.2f}")
+    flood_part(ckpt, tlog, work)
     shutil.rmtree(work, ignore_errors=True)
     return 0
 
