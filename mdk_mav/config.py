@@ -343,9 +343,9 @@ def load(path: str | Path | None, *, preset: str | None = None) -> Config:
     try:
         # Only a regular file: open() on a FIFO blocks, /dev/zero never ends, a directory is no config.
         if not p.exists():
-            raise ConfigError(f"config: {p}: no such file")
+            raise ConfigError(f"config: cannot read {p}: no such file")
         if not p.is_file():
-            raise ConfigError(f"config: {p} is not a regular file")
+            raise ConfigError(f"config: cannot read {p}: not a regular file")
         if p.stat().st_size > MAX_CONFIG_BYTES:
             raise ConfigError(f"config: {p} is larger than {MAX_CONFIG_BYTES // 1024} KiB, not a config")
         raw = p.read_bytes()
