@@ -165,3 +165,13 @@ def test_hovering_at_the_threshold_does_not_flap():
     seq += [(2.5 + 0.1 * k, 0.95 if k % 10 < 5 else 0.85, None) for k in range(100)]  # 0.5 s up, 0.5 s down
     out = _run(p, seq)
     assert [s for _, s, _ in out] == [gcs.WARNING]
+
+
+def test_stall_is_a_rate_limited_warning_and_its_end_info():
+    p = AlertPolicy(GcsConfig(statustext_min_interval_s=2.0))
+    assert p.on_stall(10.0, "no SERVO_OUTPUT_RAW") == [(gcs.WARNING, "twin stalled: no SERVO_OUTPUT_RAW")]
+    assert p.on_stall(11.0, "no SERVO_OUTPUT_RAW") == []  # flapping streams cannot flood the GCS
+    assert p.on_unstall(11.5) == [(gcs.INFO, "twin stepping again")]
+    assert p.on_stall(12.5, "no ATTITUDE") == [(gcs.WARNING, "twin stalled: no ATTITUDE")]
+    msg = TwinMessages(mavlink2.MAVLink(None), 1).statustext(gcs.WARNING, "twin stalled: no SERVO_OUTPUT_RAW")
+    assert len(msg.text) <= gcs.STATUSTEXT_LEN

@@ -630,3 +630,42 @@ def test_systemd_unit_exposure_at_most_2(tmp_path):
     text = unit.read_text()
     for key in ("SystemCallFilter=", "IPAddressDeny=any", "ProtectProc=", "UMask=0077"):
         assert key in text
+
+
+def test_a_clock_jump_in_one_stream_stops_mdk_cred_and_warns(tmp_path, synth):  # noqa: F811
+    """ATTITUDE's time_boot_ms jumps 1000 s ahead while the other streams go on: every stream still
+    arrives, no sample can be assembled; MDK_CRED stops and a WARNING says why, instead of a frozen C.
+    (A jump of the whole clock is a new segment: the twin steps on.)"""
+    _, ckpt = synth
+    recs = mavgen.flight_records(duration_s=24)
+    t_jump = recs[0][0] + 10.0
+    for t, m in recs:
+        if t >= t_jump:
+            if m.get_type() == "ATTITUDE":
+                m.time_boot_ms += 1_000_000
+    tlog = mavgen.write_tlog(tmp_path / "jump.tlog", recs)
+    dport, gport = free_udp_port(), free_udp_port()
+    cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state", log={"stats_every_s": 0.5},
+                    gcs={"extra_output": f"udpout:127.0.0.1:{gport}"})
+    g = Gcs(gport)
+    d = daemon(cfg, f"udpin:127.0.0.1:{dport}", ckpt)
+    v = None
+    try:
+        d.wait_event("link_connecting", timeout=30)
+        v = vehicle(tlog, f"udpout:127.0.0.1:{dport}", "--speed", 2, "--start-delay", 0.3, "--mark-at", 10)
+        v.wait_event("done", which="out", timeout=40)
+        time.sleep(0.5)
+        assert d.stop() == 0
+    finally:
+        d.kill()
+        if v is not None:
+            v.kill()
+        g.close()
+    mark = v.wait_event("mark", which="out", timeout=1)["wall"]
+    e = d.wait_event("twin_stalled", timeout=1)
+    assert e["missing"] == []  # everything arrives; the clocks do not fit
+    assert any(sev == mavutil.mavlink.MAV_SEVERITY_WARNING and txt.startswith("MDK: twin stalled: telemetry")
+               for _, sev, txt in g.texts()), g.texts()
+    assert any(t < mark for t, _ in g.named())
+    late = [t - mark for t, _ in g.named() if t > mark + 1.0 + 0.6]
+    assert not late, f"MDK_CRED still sent {late[-1]:.1f} s after the jump"
