@@ -142,13 +142,16 @@ class EvolutionConfig:
 
 @dataclass
 class LinkConfig:
-    connect: str = _f("udpin:0.0.0.0:14550")
+    connect: str = _f("udpin:127.0.0.1:14550")
     sysid: int = _f(0, min=0, max=255)
     compid: int = _f(191, min=1, max=255)
     stream_hz: float = _f(50.0, min=0.1, max=500.0)
     heartbeat_timeout_s: float = _f(30.0, min=0.1)
     stale_s: float = _f(2.0, min=0.1)
     retry_backoff_s: list[float] = _f([1.0, 30.0])
+    # the locked vehicle silent this long while another autopilot streams -> follow that one
+    relock_s: float = _f(2.0, min=0.1)
+    signing_key_file: str = _f("")  # MAVLink 2 signing key (64 hex digits or a passphrase); "" = off
 
 
 @dataclass
@@ -166,6 +169,12 @@ class PersistConfig:
     state_dir: str = _f("~/.local/state/mdk-mav")
     save_every: int = _f(5, min=1)
     keep: int = _f(3, min=1)
+    # the poisoning guard (daemon/saver.py): an evolved model is saved only if its one-step error on the
+    # stored reference set (reference_samples nominal samples) is at most (1 + max_drift) x the base's
+    max_drift: float = _f(3.0, min=0.0)
+    reference_samples: int = _f(600, min=10)
+    max_saves_per_hour: int = _f(6, min=1)
+    retry_s: float = _f(30.0, min=0.1)  # a failed save (full disk) waits this long, doubling to 16x
 
 
 @dataclass
@@ -326,15 +335,31 @@ def to_dict(cfg: Config) -> dict:
     return dataclasses.asdict(cfg)
 
 
+MAX_CONFIG_BYTES = 1 << 20
+
+
 def load(path: str | Path | None, *, preset: str | None = None) -> Config:
     """Load and validate a YAML config; ``None`` gives the defaults (with ``preset`` applied)."""
     if path is None:
         return from_dict({}, preset=preset)
     p = Path(path)
     try:
-        text = p.read_text()
+        # Only a regular file: open() on a FIFO blocks, /dev/zero never ends, a directory is no config.
+        if not p.exists():
+            raise ConfigError(f"config: cannot read {p}: no such file")
+        if not p.is_file():
+            raise ConfigError(f"config: cannot read {p}: not a regular file")
+        if p.stat().st_size > MAX_CONFIG_BYTES:
+            raise ConfigError(f"config: {p} is larger than {MAX_CONFIG_BYTES // 1024} KiB, not a config")
+        raw = p.read_bytes()
     except OSError as e:
         raise ConfigError(f"config: cannot read {p}: {e.strerror or e}") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = raw[:e.start].count(b"\n") + 1
+        bad = f"byte 0x{raw[e.start]:02x} on line {line}"
+        raise ConfigError(f"config: {p} is not UTF-8 text ({bad})") from None
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as e:
