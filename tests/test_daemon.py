@@ -517,9 +517,9 @@ def _seed_reference(state_dir: Path, tlog: Path, cfg) -> Path:
     """The saver's reference set from a nominal flight, as `mdk-mav export-state ... -o x.npz` writes it."""
     import numpy as np
 
-    from mdk_mav.state.assembly import assemble_tlog
+    from mdk_mav.state.logs import assemble_log
 
-    t, X, seg = assemble_tlog(tlog, cfg.state).concat()
+    t, X, seg = assemble_log(tlog, cfg.state).concat()
     state_dir.mkdir(parents=True, exist_ok=True)
     np.savez(state_dir / "reference.npz", t=t, X=X, segment=seg)
     return state_dir / "reference.npz"
