@@ -138,12 +138,7 @@ def assemble_mavlink(path: str | Path, cfg: StateConfig, progress: bool = False)
         segments=[Segment(np.asarray(ts, dtype=float), np.vstack(xs)) for ts, xs in segs],
         rate_hz=plan["rate_hz"], position_source=plan["position_source"], source=str(path), warnings=[])
     series.warnings.extend(_warnings(path, stream, asm))
-    if series.n_samples == 0 and asm.counters["implausible"]:
-        why = ", ".join(f"{k} {v}" for k, v in sorted(asm.rejected.items()))
-        raise InputError(f"{path}: every sample is physically implausible ({why}); nothing to assemble")
-    if series.n_samples == 0:
-        raise InputError(f"{path}: no time where motors, position and attitude are all fresh "
-                         f"(max_staleness_s={cfg.max_staleness_s}); nothing to assemble")
+    require_samples(path, series, asm, cfg)
     logger.debug("assembled", path=str(path), n_segments=len(series.segments),
                  rate_hz=series.rate_hz, **asm.counters)
     return series
@@ -177,3 +172,14 @@ def _counter_warnings(path: Path, asm: StateAssembler) -> list[str]:
     if c["reboots"]:
         w.append(f"{path.name}: {c['reboots']} autopilot reboot(s); segments split there")
     return w
+
+
+def require_samples(path: Path, series: StateSeries, asm: StateAssembler, cfg: StateConfig) -> None:
+    """InputError, one line saying why, when an assembled log has no sample at all (any format)."""
+    if series.n_samples:
+        return
+    if asm.counters["implausible"]:
+        why = ", ".join(f"{k} {v}" for k, v in sorted(asm.rejected.items()))
+        raise InputError(f"{path}: every sample is physically implausible ({why}); nothing to assemble")
+    raise InputError(f"{path}: no time where motors, position and attitude are all fresh "
+                     f"(max_staleness_s={cfg.max_staleness_s}); nothing to assemble")

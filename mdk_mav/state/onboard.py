@@ -184,15 +184,10 @@ def assemble_onboard(path: Path, kind: str, cfg: StateConfig, note: str | None =
     w.extend(lg.warnings)
     if plan["rate_note"]:
         w.append(f"{path.name}: {plan['rate_note']}")
-    from mdk_mav.state.logs import _counter_warnings
+    from mdk_mav.state.logs import _counter_warnings, require_samples
 
     w.extend(_counter_warnings(path, asm))
-    if series.n_samples == 0 and asm.counters["implausible"]:
-        why = ", ".join(f"{k} {v}" for k, v in sorted(asm.rejected.items()))
-        raise InputError(f"{path}: every sample is physically implausible ({why}); nothing to assemble")
-    if series.n_samples == 0:
-        raise InputError(f"{path}: no time where motors, position and attitude are all fresh "
-                         f"(max_staleness_s={cfg.max_staleness_s}); nothing to assemble")
+    require_samples(path, series, asm, cfg)
     logger.debug("assembled", path=str(path), format=kind, n_segments=len(series.segments),
                  rate_hz=series.rate_hz, **asm.counters)
     return series
