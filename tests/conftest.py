@@ -7,6 +7,8 @@
 * The test process is set up the way the CLI sets up its own (``mdk_mav.process.configure``: MAVLink 2
   for pymavlink's mavutil, logging to stderr), before any test module is imported: a test never depends
   on an earlier test having run the CLI, and library code never has to do it at import.
+* ``synth``: a short synthetic flight (tlog) and a constant-velocity twin fitted on it, for the daemon tests
+  (their subprocess helpers are in ``daemonkit``).
 * ``mdk_mav_exe``: the ``mdk-mav`` console script of the interpreter running the tests, for tests that
   call the project as a user does from a shell (README: ``.venv/bin/...``, no venv activated, so a bare
   ``mdk-mav`` need not be on PATH).
@@ -26,6 +28,24 @@ if str(HERE) not in sys.path:
     sys.path.insert(0, str(HERE))
 
 process.configure()
+
+
+@pytest.fixture(scope="session")
+def synth(tmp_path_factory):
+    """(daemon tests) A synthetic flight and a constant-velocity twin fitted on it (no training noise)."""
+    import mavgen
+
+    from mdk_mav.config import Config
+    from mdk_mav.state.logs import assemble_log
+    from mdk_mav.twin import baselines, checkpoint
+
+    d = tmp_path_factory.mktemp("synth")
+    tlog = mavgen.sample_flight(d / "flight.tlog", duration_s=32)
+    ser = assemble_log(tlog, Config().state)
+    f = baselines.ConstVel()
+    f.fit(ser.segments, ser.segments, Config().train, progress=False, rate_hz=ser.rate_hz)
+    ckpt = checkpoint.save(f, d / "constvel.pt")
+    return tlog, ckpt
 
 
 @pytest.fixture(scope="session")

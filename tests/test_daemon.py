@@ -16,142 +16,11 @@ from pathlib import Path
 
 import mavgen
 import pytest
+from daemonkit import ROOT, TLOGS, Gcs, Proc, daemon, seed_reference, vehicle, write_cfg
 from mavgen import free_udp_port
 from pymavlink import mavutil  # MAVLink 2: conftest.py configures the process as the CLI does
 
-HERE = Path(__file__).resolve().parent
-ROOT = HERE.parent
-TLOGS = ROOT / "tlogs"
-
 WARNING, INFO = mavutil.mavlink.MAV_SEVERITY_WARNING, mavutil.mavlink.MAV_SEVERITY_INFO
-
-
-class Gcs:
-    """A GCS-side listener: collects (wall time, message) from a udpin socket in a thread."""
-
-    def __init__(self, port: int):
-        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}")
-        self.msgs: list[tuple[float, object]] = []
-        self._stop = False
-        self._th = threading.Thread(target=self._run, daemon=True)
-        self._th.start()
-
-    def _run(self):
-        while not self._stop:
-            m = self.conn.recv_match(blocking=True, timeout=0.1)
-            if m is not None and m.get_type() in ("NAMED_VALUE_FLOAT", "STATUSTEXT", "HEARTBEAT"):
-                self.msgs.append((time.time(), m))
-
-    def close(self):
-        self._stop = True
-        self._th.join(2)
-        self.conn.close()
-
-    def named(self, name="MDK_CRED"):
-        return [(t, m) for t, m in self.msgs if m.get_type() == "NAMED_VALUE_FLOAT" and m.name == name]
-
-    def texts(self):
-        return [(t, m.severity, m.text) for t, m in self.msgs if m.get_type() == "STATUSTEXT"]
-
-
-class Proc:
-    """A subprocess whose stdout/stderr lines are collected by threads."""
-
-    def __init__(self, argv, env=None):
-        self.p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                  env=env, cwd=str(ROOT))
-        self.out: list[str] = []
-        self.err: list[str] = []
-        for stream, sink in ((self.p.stdout, self.out), (self.p.stderr, self.err)):
-            threading.Thread(target=self._pump, args=(stream, sink), daemon=True).start()
-
-    @staticmethod
-    def _pump(stream, sink):
-        for line in stream:
-            sink.append(line.rstrip("\n"))
-
-    def events(self, which="err") -> list[dict]:
-        out = []
-        for line in list(self.err if which == "err" else self.out):
-            try:
-                out.append(json.loads(line))
-            except ValueError:
-                pass
-        return out
-
-    def wait_event(self, name, timeout=20.0, which="err", **match) -> dict:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            for e in self.events(which):
-                if e.get("event") == name and all(e.get(k) == v for k, v in match.items()):
-                    return e
-            if self.p.poll() is not None and which == "err":
-                time.sleep(0.2)  # let the pump threads drain
-                for e in self.events(which):
-                    if e.get("event") == name:
-                        return e
-                break
-            time.sleep(0.05)
-        raise AssertionError(f"no {name} event; stderr tail: {self.err[-15:]}; stdout tail: {self.out[-5:]}")
-
-    def stop(self, sig=signal.SIGTERM, timeout=20.0) -> int:
-        if self.p.poll() is None:
-            self.p.send_signal(sig)
-        try:
-            return self.p.wait(timeout)
-        except subprocess.TimeoutExpired:
-            self.p.kill()
-            self.p.wait()
-            raise
-
-    def kill(self):
-        if self.p.poll() is None:
-            self.p.kill()
-            self.p.wait()
-
-
-def write_cfg(path: Path, state_dir: Path, **sections) -> Path:
-    import yaml
-
-    data = {
-        "link": {"stale_s": 1.0, "heartbeat_timeout_s": 10.0, "retry_backoff_s": [0.3, 1.0]},
-        "log": {"json": "always", "stats_every_s": 2.0},
-        "persist": {"state_dir": str(state_dir)},
-    }
-    for k, v in sections.items():
-        data.setdefault(k, {}).update(v)
-    path.write_text(yaml.safe_dump(data))
-    return path
-
-
-def daemon(cfg: Path, connect: str, model: Path | None = None, extra=(), env=None) -> Proc:
-    argv = [sys.executable, "-m", "mdk_mav", "run", "--config", str(cfg), "--connect", connect]
-    if model is not None:
-        argv += ["--model", str(model)]
-    e = dict(os.environ, PYTHONUNBUFFERED="1", MAVLINK20="1")
-    e.update(env or {})
-    return Proc(argv + list(extra), env=e)
-
-
-def vehicle(tlog: Path, connect: str, *args) -> Proc:
-    argv = [sys.executable, str(HERE / "fake_vehicle.py"), str(tlog), "--connect", connect, *map(str, args)]
-    return Proc(argv, env=dict(os.environ, PYTHONUNBUFFERED="1", MAVLINK20="1"))
-
-
-@pytest.fixture(scope="module")
-def synth(tmp_path_factory):
-    """A 40 s synthetic flight and a real (untrained-weights-free) constant-velocity twin fitted on it."""
-    from mdk_mav.config import Config
-    from mdk_mav.state.logs import assemble_log
-    from mdk_mav.twin import baselines, checkpoint
-
-    d = tmp_path_factory.mktemp("synth")
-    tlog = mavgen.sample_flight(d / "flight.tlog", duration_s=32)
-    ser = assemble_log(tlog, Config().state)
-    f = baselines.ConstVel()
-    f.fit(ser.segments, ser.segments, Config().train, progress=False, rate_hz=ser.rate_hz)
-    ckpt = checkpoint.save(f, d / "constvel.pt")
-    return tlog, ckpt
 
 
 def test_link_drop_stale_recovered_sdnotify_and_sigterm(tmp_path, synth):
@@ -513,18 +382,6 @@ def test_readme_mavlink_router_snippet_follows_its_config_syntax():
     assert _router_conf_errors("[UdpEndpoint x]\nPort = 14550  # GCS\n")
 
 
-def _seed_reference(state_dir: Path, tlog: Path, cfg) -> Path:
-    """The saver's reference set from a nominal flight, as `mdk-mav export-state ... -o x.npz` writes it."""
-    import numpy as np
-
-    from mdk_mav.state.logs import assemble_log
-
-    t, X, seg = assemble_log(tlog, cfg.state).concat()
-    state_dir.mkdir(parents=True, exist_ok=True)
-    np.savez(state_dir / "reference.npz", t=t, X=X, segment=seg)
-    return state_dir / "reference.npz"
-
-
 def test_parts_in_process_evolution_events_reach_saver_stats_and_gcs(tmp_path):
     """The daemon's parts wired as `mdk-mav run` wires them, driven sample by sample with no link: every
     step reaches the stats and the GCS output, and accepted evolutions (StepResult.event) are saved by the
@@ -546,7 +403,7 @@ def test_parts_in_process_evolution_events_reach_saver_stats_and_gcs(tmp_path):
                       background=False)
     handler, switch = signal.getsignal(signal.SIGTERM), sys.getswitchinterval()
     flight = mavgen.sample_flight(tmp_path / "f.tlog", duration_s=10)
-    _seed_reference(tmp_path / "state", flight, cfg)
+    seed_reference(tmp_path / "state", flight, cfg)
     d = Daemon(cfg)
     # no process-wide side effects from the constructor: main() installs the signals, configure() the rest
     assert signal.getsignal(signal.SIGTERM) is handler and sys.getswitchinterval() == switch

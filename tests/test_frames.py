@@ -359,7 +359,7 @@ def test_evolution_copy_keeps_the_frame():
 def test_daemon_with_a_quad_model_exits_2_on_a_hexa_link(tmp_path):
     """The real daemon against a fake hexa vehicle over UDP: at the first sample after link-up it logs
     one frame_mismatch error and exits 2 with the one line (no step is retried or counted)."""
-    from test_daemon import daemon, vehicle, write_cfg
+    from daemonkit import daemon, vehicle, write_cfg
 
     tlog = frame_tlog(tmp_path / "hexa.tlog", 6, duration_s=12.0)
     port = mavgen.free_udp_port()

@@ -11,9 +11,9 @@ import time
 
 import mavgen
 import pytest
+from daemonkit import Gcs, daemon, vehicle, write_cfg
 from mavgen import free_udp_port
 from pymavlink import mavutil
-from test_daemon import Gcs, daemon, synth, vehicle, write_cfg  # noqa: F401  (synth: the fixture)
 
 from mdk_mav.sources.live import LiveSource, read_signing_key
 from mdk_mav.sources.tlog import iter_tlog, prescan
@@ -53,32 +53,41 @@ def test_other_component_of_the_vehicles_system_never_reaches_the_twin():
         spoof.close()
 
 
-def test_spoofed_component_in_a_flight_is_dropped_and_counted(tmp_path, synth):  # noqa: F811
+def _spoofed_flight(tmp_path, synth, n_spoof: int, spoof_compid: int, link: dict | None = None,
+                    vehicle_args: tuple = ()):
+    """A nominal flight streamed to the daemon while a second socket sends ``n_spoof`` ATTITUDE frames with
+    a wild 10 rad roll and a clock 100 s ahead under the vehicle's sysid (component ``spoof_compid``).
+    Returns (stats line, the vehicle's done event, the GCS listener's NAMED_VALUE_FLOATs)."""
     tlog, ckpt = synth
     dport, gport = free_udp_port(), free_udp_port()
-    cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state", log={"stats_every_s": 0.5},
-                    gcs={"extra_output": f"udpout:127.0.0.1:{gport}"})
-    g = Gcs(gport)
+    cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state", link=link or {},
+                    gcs={"extra_output": f"udpout:127.0.0.1:{gport}"}, log={"stats_every_s": 0.5})
+    g = Gcs(gport)  # an unsigned listener still decodes signed frames (it cannot check them)
     d = daemon(cfg, f"udpin:127.0.0.1:{dport}", ckpt)
     v = None
     spoof = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         d.wait_event("link_connecting", timeout=30)
-        v = vehicle(tlog, f"udpout:127.0.0.1:{dport}", "--speed", 4, "--start-delay", 0.3)
+        v = vehicle(tlog, f"udpout:127.0.0.1:{dport}", "--speed", 4, "--start-delay", 0.3, *vehicle_args)
         d.wait_event("link_up", timeout=15)
-        for k in range(600):  # 600 frames in ~3 s, wild attitudes under the vehicle's sysid
-            _send(spoof, dport, [mavgen.attitude(200_000 + 20 * k, roll=10.0, compid=42)])
+        for k in range(n_spoof):
+            _send(spoof, dport, [mavgen.attitude(200_000 + 20 * k, roll=10.0, compid=spoof_compid)])
             time.sleep(0.005)
-        v.wait_event("done", which="out", timeout=30)
+        done = v.wait_event("done", which="out", timeout=30)
         time.sleep(0.6)
         assert d.stop() == 0
+        named = g.named()
     finally:
         spoof.close()
         d.kill()
         if v is not None:
             v.kill()
         g.close()
-    st = _stats(d)
+    return _stats(d), done, named
+
+
+def test_spoofed_component_in_a_flight_is_dropped_and_counted(tmp_path, synth):
+    st, _, _ = _spoofed_flight(tmp_path, synth, 600, spoof_compid=42)  # 600 frames in ~3 s
     assert st["ignored"] >= 300 and st["steps"] > 300, st  # (the socket buffer may drop some)
     # not one spoofed 10 rad roll (implausible) or clock 100 s ahead (a new segment) reached the assembler
     assert st["rejected"] == 0 and st["out_of_order_msgs"] == 0 and st["segments"] == 1, st
@@ -135,38 +144,16 @@ def test_signing_drops_unsigned_and_wrongly_signed_and_signs_what_it_sends(tmp_p
             c.close()
 
 
-def test_signed_daemon_ignores_an_unsigned_spoofer(tmp_path, synth):  # noqa: F811
-    tlog, ckpt = synth
+def test_signed_daemon_ignores_an_unsigned_spoofer(tmp_path, synth):
     keyfile, _ = _key(tmp_path, "k", "fleet secret")
-    dport, gport = free_udp_port(), free_udp_port()
-    cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state", link={"signing_key_file": str(keyfile)},
-                    gcs={"extra_output": f"udpout:127.0.0.1:{gport}"}, log={"stats_every_s": 0.5})
-    g = Gcs(gport)  # an unsigned listener still decodes signed frames (it cannot check them)
-    d = daemon(cfg, f"udpin:127.0.0.1:{dport}", ckpt)
-    v = None
-    spoof = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        d.wait_event("link_connecting", timeout=30)
-        v = vehicle(tlog, f"udpout:127.0.0.1:{dport}", "--speed", 4, "--start-delay", 0.3,
-                    "--signing-key", keyfile)
-        d.wait_event("link_up", timeout=15)
-        for k in range(300):  # the right ids, no signature
-            _send(spoof, dport, [mavgen.attitude(200_000 + 20 * k, roll=10.0)])
-            time.sleep(0.005)
-        done = v.wait_event("done", which="out", timeout=30)
-        time.sleep(0.6)
-        assert d.stop() == 0
-    finally:
-        spoof.close()
-        d.kill()
-        if v is not None:
-            v.kill()
-        g.close()
-    st = _stats(d)
+    # the right ids, no signature
+    st, done, named = _spoofed_flight(tmp_path, synth, 300, spoof_compid=1,
+                                      link={"signing_key_file": str(keyfile)},
+                                      vehicle_args=("--signing-key", keyfile))
     assert st["signature_rejected"] >= 100 and st["steps"] > 300, st  # (the socket buffer may drop some)
     assert st["rejected"] == 0 and st["out_of_order_msgs"] == 0 and st["segments"] == 1, st
     assert done["signed_in"] > 5  # our heartbeats and stream requests reached the vehicle signed
-    assert len(g.named()) > 10  # the GCS output, signed, still decodes at a GCS that does not check
+    assert len(named) > 10  # the GCS output, signed, still decodes at a GCS that does not check
 
 
 # ------------------------------------------------------------------ 2. the vehicle lock
@@ -176,7 +163,7 @@ def _rogue_heartbeats(n: int = 3, sysid: int = 77) -> list:
     return [mavgen.heartbeat(sysid=sysid) for _ in range(n)]
 
 
-def test_rogue_first_heartbeat_does_not_hold_the_lock_live(tmp_path, synth):  # noqa: F811
+def test_rogue_first_heartbeat_does_not_hold_the_lock_live(tmp_path, synth):
     tlog, ckpt = synth
     dport, gport = free_udp_port(), free_udp_port()
     cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state", log={"stats_every_s": 0.5},
@@ -266,7 +253,7 @@ def test_default_bind_is_local():
     assert Config().link.connect.startswith("udpin:127.0.0.1:")
 
 
-def test_flood_from_many_sockets_buys_no_output(tmp_path, synth):  # noqa: F811
+def test_flood_from_many_sockets_buys_no_output(tmp_path, synth):
     tlog, ckpt = synth
     dport, gport = free_udp_port(), free_udp_port()
     cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state", log={"stats_every_s": 0.5},
@@ -326,7 +313,7 @@ def test_flood_from_many_sockets_buys_no_output(tmp_path, synth):  # noqa: F811
 
 def _in_process(tmp_path, state=None, ref_s: float = 20.0, **persist):
     import torch
-    from test_daemon import _seed_reference
+    from daemonkit import seed_reference
 
     from mdk_mav.config import Config
     from mdk_mav.daemon.run import Daemon
@@ -339,7 +326,7 @@ def _in_process(tmp_path, state=None, ref_s: float = 20.0, **persist):
     cfg = Config().replace("persist", state_dir=str(state), save_every=1, **persist)
     cfg = cfg.replace("evolution", gamma=1.0, cooldown_s=1.0, trigger_after_s=0.0, probation_s=1.0, steps=20,
                       background=False)
-    _seed_reference(state, mavgen.sample_flight(tmp_path / "n.tlog", duration_s=ref_s, seed=1), cfg)
+    seed_reference(state, mavgen.sample_flight(tmp_path / "n.tlog", duration_s=ref_s, seed=1), cfg)
     return cfg, Daemon(cfg)
 
 
@@ -445,7 +432,7 @@ def test_full_disk_backs_off_and_leaves_no_temp_files(tmp_path):
 # ------------------------------------------------------------------ 3. liveness
 
 
-def test_a_dead_stream_stops_mdk_cred_and_is_named(tmp_path, synth):  # noqa: F811
+def test_a_dead_stream_stops_mdk_cred_and_is_named(tmp_path, synth):
     tlog, ckpt = synth
     dport, gport = free_udp_port(), free_udp_port()
     cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state", log={"stats_every_s": 0.5},
@@ -531,7 +518,7 @@ def _cli(*argv, timeout=60):
     import subprocess
     import sys
 
-    from test_daemon import ROOT
+    from daemonkit import ROOT
 
     return subprocess.run([sys.executable, "-m", "mdk_mav", *map(str, argv)], capture_output=True, text=True,
                           timeout=timeout, cwd=str(ROOT))
@@ -569,7 +556,7 @@ def test_sigterm_during_start_is_a_clean_stop(tmp_path, delay):
     assert rc == 0, (rc, d.err[-5:])
 
 
-def test_sighup_saves_and_exits_0(tmp_path, synth):  # noqa: F811
+def test_sighup_saves_and_exits_0(tmp_path, synth):
     import signal
 
     tlog, ckpt = synth
@@ -615,7 +602,7 @@ def test_systemd_unit_exposure_at_most_2(tmp_path):
     import shutil
     import subprocess
 
-    from test_daemon import ROOT
+    from daemonkit import ROOT
 
     exe = shutil.which("systemd-analyze")
     if exe is None:
@@ -632,7 +619,7 @@ def test_systemd_unit_exposure_at_most_2(tmp_path):
         assert key in text
 
 
-def test_a_clock_jump_in_one_stream_stops_mdk_cred_and_warns(tmp_path, synth):  # noqa: F811
+def test_a_clock_jump_in_one_stream_stops_mdk_cred_and_warns(tmp_path, synth):
     """ATTITUDE's time_boot_ms jumps 1000 s ahead while the other streams go on: every stream still
     arrives, no sample can be assembled; MDK_CRED stops and a WARNING says why, instead of a frozen C.
     (A jump of the whole clock is a new segment: the twin steps on.)"""

@@ -1,0 +1,143 @@
+"""The daemon tests' shared pieces: the daemon and the fake vehicle as real subprocesses, a GCS listener
+on a real UDP socket, a config writer (tests/test_daemon.py, test_hostile.py, test_frames.py use them)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from pymavlink import mavutil
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+TLOGS = ROOT / "tlogs"
+
+
+class Gcs:
+    """A GCS-side listener: collects (wall time, message) from a udpin socket in a thread."""
+
+    def __init__(self, port: int):
+        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}")
+        self.msgs: list[tuple[float, object]] = []
+        self._stop = False
+        self._th = threading.Thread(target=self._run, daemon=True)
+        self._th.start()
+
+    def _run(self):
+        while not self._stop:
+            m = self.conn.recv_match(blocking=True, timeout=0.1)
+            if m is not None and m.get_type() in ("NAMED_VALUE_FLOAT", "STATUSTEXT", "HEARTBEAT"):
+                self.msgs.append((time.time(), m))
+
+    def close(self):
+        self._stop = True
+        self._th.join(2)
+        self.conn.close()
+
+    def named(self, name="MDK_CRED"):
+        return [(t, m) for t, m in self.msgs if m.get_type() == "NAMED_VALUE_FLOAT" and m.name == name]
+
+    def texts(self):
+        return [(t, m.severity, m.text) for t, m in self.msgs if m.get_type() == "STATUSTEXT"]
+
+
+class Proc:
+    """A subprocess whose stdout/stderr lines are collected by threads."""
+
+    def __init__(self, argv, env=None):
+        self.p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                  env=env, cwd=str(ROOT))
+        self.out: list[str] = []
+        self.err: list[str] = []
+        for stream, sink in ((self.p.stdout, self.out), (self.p.stderr, self.err)):
+            threading.Thread(target=self._pump, args=(stream, sink), daemon=True).start()
+
+    @staticmethod
+    def _pump(stream, sink):
+        for line in stream:
+            sink.append(line.rstrip("\n"))
+
+    def events(self, which="err") -> list[dict]:
+        out = []
+        for line in list(self.err if which == "err" else self.out):
+            try:
+                out.append(json.loads(line))
+            except ValueError:
+                pass
+        return out
+
+    def wait_event(self, name, timeout=20.0, which="err", **match) -> dict:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            for e in self.events(which):
+                if e.get("event") == name and all(e.get(k) == v for k, v in match.items()):
+                    return e
+            if self.p.poll() is not None and which == "err":
+                time.sleep(0.2)  # let the pump threads drain
+                for e in self.events(which):
+                    if e.get("event") == name:
+                        return e
+                break
+            time.sleep(0.05)
+        raise AssertionError(f"no {name} event; stderr tail: {self.err[-15:]}; stdout tail: {self.out[-5:]}")
+
+    def stop(self, sig=signal.SIGTERM, timeout=20.0) -> int:
+        if self.p.poll() is None:
+            self.p.send_signal(sig)
+        try:
+            return self.p.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.p.kill()
+            self.p.wait()
+            raise
+
+    def kill(self):
+        if self.p.poll() is None:
+            self.p.kill()
+            self.p.wait()
+
+
+def write_cfg(path: Path, state_dir: Path, **sections) -> Path:
+    import yaml
+
+    data = {
+        "link": {"stale_s": 1.0, "heartbeat_timeout_s": 10.0, "retry_backoff_s": [0.3, 1.0]},
+        "log": {"json": "always", "stats_every_s": 2.0},
+        "persist": {"state_dir": str(state_dir)},
+    }
+    for k, v in sections.items():
+        data.setdefault(k, {}).update(v)
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def daemon(cfg: Path, connect: str, model: Path | None = None, extra=(), env=None) -> Proc:
+    argv = [sys.executable, "-m", "mdk_mav", "run", "--config", str(cfg), "--connect", connect]
+    if model is not None:
+        argv += ["--model", str(model)]
+    e = dict(os.environ, PYTHONUNBUFFERED="1", MAVLINK20="1")
+    e.update(env or {})
+    return Proc(argv + list(extra), env=e)
+
+
+def vehicle(tlog: Path, connect: str, *args) -> Proc:
+    argv = [sys.executable, str(HERE / "fake_vehicle.py"), str(tlog), "--connect", connect, *map(str, args)]
+    return Proc(argv, env=dict(os.environ, PYTHONUNBUFFERED="1", MAVLINK20="1"))
+
+
+def seed_reference(state_dir: Path, tlog: Path, cfg) -> Path:
+    """The saver's reference set from a nominal flight, as `mdk-mav export-state ... -o x.npz` writes it."""
+    import numpy as np
+
+    from mdk_mav.state.logs import assemble_log
+
+    t, X, seg = assemble_log(tlog, cfg.state).concat()
+    state_dir.mkdir(parents=True, exist_ok=True)
+    np.savez(state_dir / "reference.npz", t=t, X=X, segment=seg)
+    return state_dir / "reference.npz"
