@@ -25,6 +25,7 @@ NAMES = {"tlog": "MAVLink telemetry log (.tlog)", "dataflash": "ArduPilot DataFl
 _EXT = {".tlog": "tlog", ".bin": "dataflash", ".log": "dataflash-text", ".ulg": "ulog"}
 _USEC_2000, _USEC_2100 = 946684800 * 10**6, 4102444800 * 10**6
 _SNIFF = 65536
+_SCAN_LIMIT = 8 << 20  # a .tlog with no record in its first 8 MB is not read further
 
 
 @dataclass
@@ -78,8 +79,14 @@ def detect(path: str | Path) -> Detected:
     kind = _kind(head)
     if kind is None:
         # Damage at the very start: a tlog resynchronises on its next record, the others cannot.
-        if by_ext == "tlog" or any(_tlog_like(head, i) for i in _candidates(head)):
+        if any(_tlog_like(head, i) for i in _candidates(head)) or (by_ext == "tlog" and _frame_within(p)):
             kind = "tlog"
+        elif _raw_mavlink(head):
+            raise InputError(f"{p}: MAVLink frames without a tlog's 8-byte timestamps (a raw stream "
+                             "capture); record a .tlog with a GCS or MAVProxy (--logfile) instead")
+        elif by_ext == "tlog":
+            raise InputError(f"{p}: no MAVLink frame in the first {_SCAN_LIMIT >> 20} MB (starts with bytes "
+                             f"{head[:8].hex(' ')}); not a telemetry log, or damaged beyond reading")
         elif head.startswith(DF_HEAD):
             raise InputError(f"{p}: DataFlash records without the FMT record first (the start of the log is "
                              "missing or damaged); cannot decode it")
@@ -96,12 +103,37 @@ def detect(path: str | Path) -> Detected:
     return Detected(p, kind, note)
 
 
-def _candidates(head: bytes):
-    """Offsets 8 bytes before each MAVLink magic byte in the first 64 KB (at most a few hundred)."""
+def _frame_within(p: Path, limit: int = _SCAN_LIMIT) -> bool:
+    """A .tlog whose first 64 KB are damaged: is there a tlog record anywhere in its first ``limit`` bytes?
+    Without one it is refused at once: a 200 MB all-zero (sparse) file would otherwise be scanned to its
+    end byte by byte."""
+    with open(p, "rb") as f:
+        data = f.read(limit)
+    return any(_tlog_like(data, i) for i in _candidates(data, limit_n=10_000))
+
+
+def _candidates(head: bytes, limit_n: int = 400):
+    """Offsets 8 bytes before each MAVLink magic byte (0xFE, 0xFD) in ``head``, in order, at most
+    ``limit_n`` + 1 of them (found with bytes.find: an all-zero megabyte costs next to nothing)."""
     n = 0
-    for i in range(8, len(head) - 2):
-        if head[i] in (0xFE, 0xFD):
-            yield i - 8
-            n += 1
-            if n > 400:
-                return
+    i = 8
+    end = len(head) - 2
+    while n <= limit_n and i < end:
+        hits = [x for x in (head.find(b"\xfe", i, end), head.find(b"\xfd", i, end)) if x >= 0]
+        if not hits:
+            return
+        nxt = min(hits)
+        yield nxt - 8
+        n += 1
+        i = nxt + 1
+
+
+def _raw_mavlink(head: bytes) -> bool:
+    """Three MAVLink frames back to back from the first byte, with no timestamps between them."""
+    i = 0
+    for _ in range(3):
+        if i + 3 > len(head) or head[i] not in (0xFD, 0xFE):
+            return False
+        n = head[i + 1]
+        i += (12 + n + (13 if head[i + 2] & 1 else 0)) if head[i] == 0xFD else 8 + n
+    return True

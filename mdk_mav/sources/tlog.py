@@ -14,6 +14,7 @@ Damage is survived, not hidden: pymavlink's BAD_DATA frames are skipped, and ``b
 from __future__ import annotations
 
 import os
+import stat
 from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
@@ -35,19 +36,29 @@ RELOCK_S = 2.0  # tlog seconds a locked vehicle may be silent before another str
 
 
 def check_file(path: str | Path) -> Path:
-    """One-line InputError for the file problems a user can fix (missing, directory, empty, unreadable)."""
+    """One-line InputError for the file problems a user can fix: missing, not a regular file (a directory,
+    a FIFO - whose open() would block until a writer comes -, a device such as /dev/zero, which never
+    ends), empty, unreadable. Checked with stat() before anything opens the path."""
     p = Path(path)
-    if not p.exists():
-        raise InputError(f"{p}: no such file")
-    if p.is_dir():
-        raise InputError(f"{p}: is a directory, expected a log file (.tlog, .bin, .log, .ulg)")
     try:
-        size = p.stat().st_size
+        st = os.stat(p)
+    except FileNotFoundError:
+        raise InputError(f"{p}: no such file") from None
+    except OSError as e:
+        raise InputError(f"{p}: cannot read: {e.strerror or e}") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise InputError(f"{p}: is a directory, expected a log file (.tlog, .bin, .log, .ulg)")
+    if not stat.S_ISREG(st.st_mode):
+        what = ("a FIFO (named pipe)" if stat.S_ISFIFO(st.st_mode) else
+                "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else
+                "a socket" if stat.S_ISSOCK(st.st_mode) else "not a regular file")
+        raise InputError(f"{p}: is {what}, expected a log file (.tlog, .bin, .log, .ulg)")
+    try:
         with open(p, "rb"):
             pass
     except OSError as e:
         raise InputError(f"{p}: cannot read: {e.strerror or e}") from None
-    if size == 0:
+    if st.st_size == 0:
         raise InputError(f"{p}: empty file")
     return p
 

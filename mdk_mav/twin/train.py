@@ -138,9 +138,10 @@ def train_files(paths: list[str], cfg: Config, kind: str | None = None, val_path
 
     Every file after the first is assembled at the first file's rate so that one model sees one grid.
     """
+    from mdk_mav.sources.tlog import check_file
+
     for p in list(paths) + list(val_paths or []):
-        if not Path(p).is_file():
-            raise InputError(f"{p}: no such file")
+        check_file(p)  # missing, a directory, a FIFO, a device: one line before any long work
     first = _assemble(paths[:1], cfg, None, progress)[0]
     rate = first.rate_hz
     series = [first] + _assemble(paths[1:], cfg, rate, progress)
