@@ -46,6 +46,13 @@ def find_gaps(times: list[float], gap_s: float) -> list[tuple[float, float]]:
     return [(a, b - a) for a, b in zip(times, times[1:], strict=False) if b - a > gap_s]
 
 
+def gap_summary(times: list[float], gap_s: float, t0: float) -> dict:
+    """Count, longest and first (seconds after ``t0``) of the gaps longer than ``gap_s`` in one stream."""
+    g = find_gaps(sorted(times), gap_s)
+    return {"count": len(g), "longest_s": round(max((x[1] for x in g), default=0.0), 3),
+            "first_at_s": round(g[0][0] - t0, 3) if g else None}
+
+
 def inspect_tlog(path: str | Path, cfg: StateConfig) -> dict:
     """A JSON-able summary of one log (InputError when it has no MAVLink messages at all)."""
     from mdk_mav.state.logs import _missing_reason, plan_log
@@ -97,12 +104,7 @@ def inspect_tlog(path: str | Path, cfg: StateConfig) -> dict:
             src = f"ATTITUDE.{name}" if ok else ""
         fields[name] = {"available": ok, "source": src if ok else None}
 
-    gaps = {}
-    for s, ts in stream_times.items():
-        g = find_gaps(sorted(ts), cfg.gap_s)
-        if ts:
-            gaps[s] = {"count": len(g), "longest_s": round(max((x[1] for x in g), default=0.0), 3),
-                       "first_at_s": round(g[0][0] - first_t, 3) if g else None}
+    gaps = {s: gap_summary(ts, cfg.gap_s, first_t) for s, ts in stream_times.items() if ts}
     warnings = []
     dmg = stream.damage_warning()
     if dmg:
@@ -229,12 +231,7 @@ def inspect_onboard(path: Path, kind: str, cfg: StateConfig) -> dict:
         else:
             src = _column_source(lg.sources.get("attitude"), i - n_mot - 3, 3)
         fields[name] = {"available": src is not None, "source": src}
-    gaps = {}
-    for k, (t, _) in lg.streams.items():
-        if len(t):
-            g = find_gaps(sorted(t.tolist()), cfg.gap_s)
-            gaps[k] = {"count": len(g), "longest_s": round(max((x[1] for x in g), default=0.0), 3),
-                       "first_at_s": round(g[0][0] - t0, 3) if g else None}
+    gaps = {k: gap_summary(t.tolist(), cfg.gap_s, t0) for k, (t, _) in lg.streams.items() if len(t)}
     warnings = []
     dmg = lg.damage_warning()
     if dmg:
