@@ -14,7 +14,7 @@ gcs:
   alert_after_s: 2.0        # ... for this long
 
 state:
-  motor_channels: [1, 2, 3, 4]   # SERVO_OUTPUT_RAW channels of the four motors (m1..m4)
+  motor_channels: auto      # motors m1..mN = servo channels 1..N, N from the vehicle's frame; or a list, e.g. [1, 2, 3, 4]
   pwm_min: 1000.0           # PWM that maps to motor 0.0
   pwm_max: 2000.0           # PWM that maps to motor 1.0
 

@@ -35,7 +35,8 @@ gcs:                        # what the GCS sees
   statustext_min_interval_s: 2.0  # at most one STATUSTEXT per kind per interval
 
 state:                      # state assembly: MAVLink messages -> 10-D samples on a fixed-rate grid
-  motor_channels: [1, 2, 3, 4]   # SERVO_OUTPUT_RAW servoN_raw used as motors m1..m4
+  motor_channels: auto      # servo channels of motors m1..mN (4..8), or auto = 1..N with N from the vehicle's
+                            # frame: HEARTBEAT MAV_TYPE, FRAME_CLASS, CA_ROTOR_COUNT; 4 + a warning when undeclared
   pwm_min: 1000.0           # PWM that maps to motor 0.0
   pwm_max: 2000.0           # PWM that maps to motor 1.0
   rate_hz: auto             # grid rate in Hz, or "auto" = median rate of the slowest of the three streams

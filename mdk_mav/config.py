@@ -52,7 +52,9 @@ class StateConfig:
     max_rate_hz: float = _f(50.0, min=0.1, max=1000.0)
     max_staleness_s: float = _f(0.5, min=0.0)
     gap_s: float = _f(1.0, min=0.0)
-    motor_channels: list[int] = _f([1, 2, 3, 4])
+    # "auto": N motors on servo channels 1..N, N from the vehicle's frame (tlog / live: HEARTBEAT MAV_TYPE;
+    # DataFlash: FRAME_CLASS; ULog: CA_ROTOR_COUNT / MAV_TYPE; mdk_mav/state/frame.py); or an explicit list
+    motor_channels: list[int] | str = _f("auto")
     pwm_min: float = _f(1000.0, min=0.0, max=3000.0)
     pwm_max: float = _f(2000.0, min=0.0, max=3000.0)
     position_source: str = _f("auto", choices=("auto", "local", "global"))
@@ -283,6 +285,11 @@ def _cross_check(name: str, obj: Any) -> None:
         if isinstance(obj.rate_hz, float) and not (0.1 <= obj.rate_hz <= 1000):
             raise ConfigError(f"config: {name}.rate_hz: {obj.rate_hz} is outside 0.1..1000 Hz")
         ch = obj.motor_channels
+        if isinstance(ch, str):
+            if ch != "auto":
+                raise ConfigError(f"config: {name}.motor_channels: expected 'auto' or a list of 4 to 8 servo "
+                                  f"channel numbers, got {ch!r}")
+            ch = [1, 2, 3, 4]  # auto: checked per log (state/frame.py)
         # 4..8 motors: quad, hexa, octa and the coaxial frames (mdk_mav.layout); each a distinct servo
         if not 4 <= len(ch) <= 8 or any(not 1 <= c <= 16 for c in ch) or len(set(ch)) != len(ch):
             raise ConfigError(f"config: {name}.motor_channels: need 4 to 8 distinct servo channel numbers in "

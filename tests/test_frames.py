@@ -251,24 +251,40 @@ def test_train_refuses_a_model_for_another_frame_and_mixed_frames():
         data_motors([synth(4, 10), synth(6, 10)])
 
 
-def test_daemon_stage_refuses_the_first_sample_of_another_frame(capsys):
-    """At link-up the first hexa sample stops a quad model's daemon: a logged error line, then the
-    FrameMismatch (an MdkError: the CLI prints it and exits 2) - never the counted, retried step failure."""
+def test_daemon_stage_refuses_another_frame(capsys):
+    """An explicit state.motor_channels of another N than the model's is known at start: FrameMismatch (an
+    MdkError: the CLI prints it and exits 2). With auto, a hexa's heartbeat at link-up leaves the twin
+    off (idle, one logged line, an ERROR STATUSTEXT) and no sample is stepped; a quad's steps.
+    (tests/test_frames_auto.py runs both over real UDP.)"""
     from mdk_mav.daemon.stage import FrameMismatch, TwinStage
 
     quad = checkpoint.load(checkpoint.default_model_path())
     cfg = config.from_dict({"state": {"motor_channels": [1, 2, 3, 4, 5, 6]}})
-    steps = []
-    stage = TwinStage(cfg, quad, lambda hook, *a: steps.append(hook), model_name="base.pt")
     with pytest.raises(FrameMismatch) as e:
-        stage.step(Sample(1.0, np.full(12, 0.5), True), 0.0)
-    assert str(e.value) == ("model base.pt is for 4 motors, the link has 6 (state.motor_channels "
-                            "[1, 2, 3, 4, 5, 6]): train a model for this frame with "
-                            "`mdk-mav train LOG -o model.pt`")
-    assert steps == [] and stage.step_errors == 0
+        TwinStage(cfg, quad, lambda hook, *a: None, model_name="base.pt")
+    assert str(e.value) == ("model base.pt is for 4 motors, state.motor_channels lists 6 "
+                            "([1, 2, 3, 4, 5, 6]): train a 6-motor model (mdk-mav train LOG -o model.pt) "
+                            "and run with --model, or set state.motor_channels to auto or 4 channels")
+    steps, alerts, vtype = [], [], [13]
+    stage = TwinStage(config.Config(), quad, lambda hook, *a: steps.append(hook), model_name="base.pt",
+                      vehicle_type=lambda: vtype[0], alert=lambda sev, text: alerts.append((sev, text)))
+    stage.on_link_up(0.0, True)
+    assert stage.idle == ("model base.pt is for 4 motors, the vehicle has 6 (HEARTBEAT MAV_TYPE_HEXAROTOR): "
+                          "the twin is off; train a 6-motor model (mdk-mav train LOG -o model.pt) and run "
+                          "with --model, or set state.motor_channels")
+    assert alerts == [(3, "model 4 motors, vehicle has 6: twin off")]  # MAV_SEVERITY_ERROR
+    assert len(b"MDK: " + alerts[0][1].encode()) <= 50
+    stage.on_tick(10.0)
+    stage.on_tick(31.0)  # repeated for a GCS that connects later
+    assert len(alerts) == 2
     assert "frame_mismatch" in capsys.readouterr().err
-    # the model's own frame steps
+    vtype[0] = 2  # a quadrotor after a relock: the twin runs again
+    stage.on_reset("vehicle relocked")
+    assert stage.idle is None
     assert stage.step(Sample(1.0, np.full(10, 0.5), True), 0.0) is not None and steps == ["on_step"]
+    vtype[0] = 15  # a tricopter: refused, not read as a quad
+    stage.on_link_up(40.0, False)
+    assert "3 rotor(s)" in stage.idle and alerts[-1][1] == "vehicle has 3 rotors, not 4-8: twin off"
 
 
 # ---- end to end: real tlogs, the real CLI ------------------------------------------------------------------
@@ -356,32 +372,22 @@ def test_evolution_copy_keeps_the_frame():
     assert g.n_motors == 6 and g.layers[0].Ku.weight.shape[1] == 6 and g.decoder[-1].out_features == 12
 
 
-def test_daemon_with_a_quad_model_exits_2_on_a_hexa_link(tmp_path):
-    """The real daemon against a fake hexa vehicle over UDP: at the first sample after link-up it logs
-    one frame_mismatch error and exits 2 with the one line (no step is retried or counted)."""
-    from daemonkit import daemon, vehicle, write_cfg
+def test_daemon_with_a_quad_model_and_six_channels_exits_2_at_start(tmp_path):
+    """An explicit state.motor_channels of 6 with the bundled quad model is a config error known before any
+    link: one line, exit 2 (with auto, a hexa link leaves the twin idle: tests/test_frames_auto.py)."""
+    from daemonkit import daemon, write_cfg
 
-    tlog = frame_tlog(tmp_path / "hexa.tlog", 6, duration_s=12.0)
     port = mavgen.free_udp_port()
     cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state", state={"motor_channels": [1, 2, 3, 4, 5, 6]})
     d = daemon(cfg, f"udpin:127.0.0.1:{port}")
-    v = None
     try:
-        d.wait_event("link_connecting", timeout=30)
-        v = vehicle(tlog, f"udpout:127.0.0.1:{port}", "--speed", 2, "--start-delay", 0.3)
-        d.wait_event("link_up", timeout=15)
-        rc = d.p.wait(timeout=30)
+        rc = d.p.wait(timeout=60)
     finally:
         d.kill()
-        if v is not None:
-            v.kill()
     time.sleep(0.3)  # the pump threads drain
     assert rc == 2, d.err[-10:]
-    events = d.events()
-    assert [e for e in events if e.get("event") == "twin_step_failed"] == []
-    mismatch = [e for e in events if e.get("event") == "frame_mismatch"]
-    assert len(mismatch) == 1 and mismatch[0]["level"] == "error"
-    line = ("mdk-mav: error: the mdk model is for 4 motors, the link has 6 (state.motor_channels "
-            "[1, 2, 3, 4, 5, 6]): train a model for this frame with `mdk-mav train LOG -o model.pt`")
-    assert d.err[-1] == line
-    assert mismatch[0]["error"] == line.removeprefix("mdk-mav: error: ")
+    assert not [e for e in d.events() if e.get("event") == "link_connecting"]
+    assert d.err[-1] == (f"mdk-mav: error: model {checkpoint.default_model_path()} is for 4 motors, "
+                         "state.motor_channels lists 6 ([1, 2, 3, 4, 5, 6]): train a 6-motor model "
+                         "(mdk-mav train LOG -o model.pt) and run with --model, or set "
+                         "state.motor_channels to auto or 4 channels")

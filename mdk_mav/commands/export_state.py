@@ -17,12 +17,18 @@ def add_arguments(parser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def write_csv(path: Path, series) -> None:
-    from mdk_mav import STATE_FIELDS
+def fields_of(series) -> tuple[str, ...]:
+    """Column names for the series' N motors (mdk_mav.layout.state_fields)."""
+    from mdk_mav import layout
 
+    seg = next((s for s in series.segments if len(s)), None)
+    return layout.state_fields(layout.n_motors_of(seg.X.shape[1]) if seg is not None else 4)
+
+
+def write_csv(path: Path, series) -> None:
     t, X, seg = series.concat()
     with open(path, "w") as f:
-        f.write("t,segment," + ",".join(STATE_FIELDS) + "\n")
+        f.write("t,segment," + ",".join(fields_of(series)) + "\n")
         for ti, si, row in zip(t, seg, X, strict=True):
             f.write(f"{ti:.6f},{si}," + ",".join(f"{v:.9g}" for v in row) + "\n")
 
@@ -30,12 +36,12 @@ def write_csv(path: Path, series) -> None:
 def write_npz(path: Path, series) -> None:
     import numpy as np
 
-    from mdk_mav import STATE_FIELDS
-
     t, X, seg = series.concat()
     with open(path, "wb") as f:  # an open file keeps numpy from appending .npz to the name
-        np.savez(f, t=t, X=X, segment=seg, fields=np.array(STATE_FIELDS), rate_hz=np.float64(series.rate_hz),
-                 position_source=np.array(series.position_source))
+        np.savez(f, t=t, X=X, segment=seg, fields=np.array(fields_of(series)),
+                 rate_hz=np.float64(series.rate_hz), position_source=np.array(series.position_source),
+                 motor_channels=np.array(series.motor_channels or [], dtype=np.int64),
+                 motors_from=np.array(series.motors_from or ""))
 
 
 def run(args, cfg) -> int:
@@ -61,5 +67,6 @@ def run(args, cfg) -> int:
         tmp.unlink(missing_ok=True)
         raise InputError(f"{out}: cannot write: {e.strerror or e}") from None
     print(f"{out}: {series.n_samples} samples in {len(series.segments)} segment(s) at {series.rate_hz:g} Hz, "
-          f"position from {series.position_source}", file=sys.stderr)
+          f"position from {series.position_source}, {len(fields_of(series)) - 6} motors"
+          + (f" ({series.motors_from})" if series.motors_from else ""), file=sys.stderr)
     return 0

@@ -18,9 +18,19 @@ def add_arguments(parser) -> None:
 
 
 def run(args, cfg) -> int:
+    from mdk_mav.sources.detect import detect
+    from mdk_mav.state.frame import is_auto
     from mdk_mav.state.inspect import format_report, inspect_log
+    from mdk_mav.state.logs import tlog_channels
 
-    report = inspect_log(args.file, cfg.state)
+    state = cfg.state
+    motors = None
+    if is_auto(state) and detect(args.file).kind == "tlog":  # onboard readers resolve auto themselves
+        state, motors = tlog_channels(args.file, state, strict=False)
+    report = inspect_log(args.file, state)
+    for w in (motors or {}).get("warning"), (motors or {}).get("refusal"):
+        if w:
+            report["warnings"].append(w)
     if args.json:
         json.dump(report, sys.stdout, indent=2)
         sys.stdout.write("\n")

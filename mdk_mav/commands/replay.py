@@ -47,6 +47,9 @@ def add_arguments(p) -> None:
                         "files (streams only, and skips the frozen-twin comparison)")
     p.add_argument("--force", action="store_true",
                    help="overwrite OUTDIR even when it holds the outputs of another flight")
+    p.add_argument("--force-rate", action="store_true",
+                   help="run the model on the log's grid even when its streams are slower than the model's "
+                        "grid rate or state.rate_hz is not the model's (a loud warning; not comparable)")
     p.add_argument("--no-plot", action="store_true", help="skip report.png")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bars, no table")
     g = p.add_argument_group("realtime (a demo with no drone)")
@@ -101,7 +104,7 @@ def _offline(args, cfg, progress, need_frames: bool = False):
 
         outputs.check_outdir(outdir, check_file(args.tlog), args.force)
     try:
-        prep = runner.prepare(args.tlog, cfg, args.model, progress)
+        prep = runner.prepare(args.tlog, cfg, args.model, progress, force_rate=args.force_rate)
         frames = outputs.input_frames(prep) if need_frames else None
         if outdir is None:  # -o -: only the twin that is streamed
             evo = runner.run_twin(prep.model, prep.cfg, prep.series, progress, "twin")

@@ -39,10 +39,34 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fault-rotor", type=int, default=None,
                    help="motor-degradation: ArduPilot motor 1..N of the frame")
     p.add_argument("--fault-profile", default=None, help="abrupt | gradual (default drawn from the seed)")
+    p.add_argument("--rates", metavar="ATT,POS,MOT", default=None,
+                   help="telemetry stream rates in Hz: ATTITUDE, LOCAL_POSITION_NED, SERVO_OUTPUT_RAW "
+                        "(0.5..200 each; default 50,30,50)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+RATE_STREAMS = ("ATTITUDE", "LOCAL_POSITION_NED", "SERVO_OUTPUT_RAW")
+RATE_RANGE = (0.5, 200.0)
+
+
+def parse_rates(text: str | None) -> dict[str, float] | None:
+    """``"ATT,POS,MOT"`` Hz -> {message: Hz} (None for None); one-line MdkError on anything else."""
+    if text is None:
+        return None
+    parts = text.split(",")
+    try:
+        hz = [float(x) for x in parts]
+    except ValueError:
+        hz = []
+    lo, hi = RATE_RANGE
+    if len(hz) != 3 or not all(lo <= h <= hi for h in hz):
+        raise MdkError(f"simulate: --rates must be three rates ATT,POS,MOT in {lo:g}..{hi:g} Hz, "
+                       f"got {text!r}")
+    return dict(zip(RATE_STREAMS, hz, strict=True))
+
+
 def run(args: argparse.Namespace, cfg) -> int:
+    rates = parse_rates(args.rates)  # a bad value is one line before the slow imports
     try:
         import rotorpy  # noqa: F401
         from rotorpy.trajectories import minsnap  # noqa: F401  (needs cvxopt)
@@ -55,6 +79,7 @@ def run(args: argparse.Namespace, cfg) -> int:
                      trajectory=args.trajectory, physics_hz=args.physics_hz, fault_onset=args.fault_onset,
                      fault_magnitude=args.fault_magnitude, fault_rotor=args.fault_rotor,
                      fault_profile=args.fault_profile, frame=args.frame, speed_scale=args.speed_scale,
+                     stream_hz=rates,
                      progress=not args.no_progress and sys.stderr.isatty())
     side = simulate(req)
     # Record how the file was made, so it can be regenerated.
@@ -66,6 +91,8 @@ def run(args: argparse.Namespace, cfg) -> int:
         argv += ["--frame", args.frame]
     if args.speed_scale != 1.0:
         argv += ["--speed-scale", f"{args.speed_scale:g}"]
+    if args.rates is not None:
+        argv += ["--rates", ",".join(f"{v:g}" for v in rates.values())]
     if args.physics_hz != 100.0:
         argv += ["--physics-hz", f"{args.physics_hz:g}"]
     for flag, val in (("--fault-onset", args.fault_onset), ("--fault-magnitude", args.fault_magnitude),

@@ -78,6 +78,8 @@ class Link(Part):
         self.state = "down"
         self.stale_events = 0
         self.relocks = 0
+        # what the streams are asked for: link.stream_hz, raised by the daemon to the model's grid rate
+        self.request_hz = float(cfg.link.stream_hz)
         self._lock_changes = 0
         self._clear_clocks()
 
@@ -196,7 +198,7 @@ class Link(Part):
         mav = _mavlink()
         self._last_request = now
         self._acks = 0
-        interval_us = 1e6 / self.cfg.link.stream_hz
+        interval_us = 1e6 / self.request_hz
         for name in STREAMS:
             mid = getattr(mav, f"MAVLINK_MSG_ID_{name}")
             self.src.conn.mav.command_long_send(self.vsys, self.vcomp, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
@@ -207,15 +209,18 @@ class Link(Part):
         if self._ack_deadline is None or now < self._ack_deadline:
             return
         self._ack_deadline = None
+        why = ("link.stream_hz" if self.request_hz <= self.cfg.link.stream_hz
+               else "the model's grid rate (above link.stream_hz)")
         if self._acks >= len(STREAMS):
-            logger.info("streams_requested", method="SET_MESSAGE_INTERVAL", hz=self.cfg.link.stream_hz)
+            logger.info("streams_requested", method="SET_MESSAGE_INTERVAL", hz=round(self.request_hz, 3),
+                        because=why)
             return
         mav = _mavlink()
-        rate = max(1, int(round(self.cfg.link.stream_hz)))
+        rate = max(1, math.ceil(self.request_hz - 1e-9))  # whole Hz, never below the model's rate
         for sid in LEGACY_STREAMS:
             self.src.conn.mav.request_data_stream_send(self.vsys, self.vcomp, getattr(mav, sid), rate, 1)
         logger.info("streams_requested", method="REQUEST_DATA_STREAM", hz=rate, acked=self._acks,
-                    of=len(STREAMS))
+                    of=len(STREAMS), because=why)
 
     # --------------------------------------------------------------------------------------- hooks
     def on_message(self, m, now: float) -> None:

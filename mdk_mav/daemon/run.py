@@ -61,7 +61,11 @@ class Daemon:
         logger.info("signing", enabled=key is not None)
         self.outputs = Outputs(cfg, key)
         self.link = Link(cfg, self.outputs, self.notifier, self.emit, lambda: self.stop.requested, key)
-        self.stage = TwinStage(cfg, model, self.emit)
+        self.stage = TwinStage(cfg, model, self.emit, model_name=str(base_path),
+                               vehicle_type=lambda: self.link.src.vehicle_type if self.link.src else None,
+                               alert=lambda sev, text: self.gcs.alert([(sev, text)]))
+        # the autopilot is asked for at least the model's grid rate (state.checks.grid_rate)
+        self.link.request_hz = max(float(cfg.link.stream_hz), self.stage.rate_hz)
         self.saver = Saver(cfg, store, self.stage.twin, base)
         self.gcs = Gcs(cfg, self.outputs, self.notifier, self.uptime, self.stage.twin)
         self.stats = Stats(cfg, self.link, self.stage, self.saver, self.notifier, self.uptime)
@@ -113,7 +117,10 @@ class Daemon:
             return False
         now = time.monotonic()
         if r is not None and r[1].get_srcSystem() == self.link.vsys:
-            self.emit("on_message", r[1], now)
+            if self.stage.idle:  # the twin is off (frame mismatch): only the link keeps its clocks
+                self.link.on_message(r[1], now)
+            else:
+                self.emit("on_message", r[1], now)
         self.emit("on_tick", now)
         return not self.link.reopen_due(now)
 

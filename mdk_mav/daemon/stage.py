@@ -7,6 +7,7 @@ and the alert policy therefore run on the vehicle's clock, the rest of the daemo
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 
@@ -21,57 +22,134 @@ logger = log.get("mdk_mav.daemon")
 MAX_ERRORS_LOGGED = 5
 
 
+FRAME_ALERT_EVERY_S = 30.0  # the idle twin's STATUSTEXT again, for a GCS that connects later
+
+
 class FrameMismatch(CheckpointError):
-    """The live link's states have another number of motors than the model was built for."""
+    """The model's frame and rate cannot run with this config (known before any link: exit 2)."""
 
 
 def rate_hz(cfg, model) -> float:
-    """The sample grid: state.rate_hz, else the model's own rate, else what we ask the autopilot for."""
+    """The sample grid: the model's own rate (state.checks.grid_rate; an explicit state.rate_hz that differs
+    is refused), else state.rate_hz, else what we ask the autopilot for."""
     rate, _ = grid_rate(cfg.state.rate_hz, model_rate(model), None,
                         fallback=min(cfg.link.stream_hz, cfg.state.max_rate_hz))
     return float(rate)
 
 
 class TwinStage(Part):
-    """Owns the StateAssembler, the Twin and the count of failed steps; hands every step's result to the
-    other parts through ``emit("on_step", sample, result, latency_ms, now)``."""
+    """Owns the StateAssembler, the Twin, the vehicle's frame check and the count of failed steps; hands
+    every step's result to the other parts through ``emit("on_step", sample, result, latency_ms, now)``.
 
-    def __init__(self, cfg, model, emit: Callable[..., None], model_name: str = ""):
-        from mdk_mav.state.assembly import StateAssembler
+    The frame is checked at link-up (and after a relock): with ``state.motor_channels: auto`` N is the
+    vehicle's HEARTBEAT MAV_TYPE (state/frame.py). A vehicle of another N than the model's leaves the
+    twin off - ``idle`` holds the one line saying why, logged, sent as an ERROR STATUSTEXT every
+    FRAME_ALERT_EVERY_S and in the sd_notify status - while the daemon stays up: the link, our heartbeat
+    and the watchdog go on, and the next link-up checks again. Exiting would only have systemd restart
+    it into the same refusal until the start limit, and leave the GCS with silence instead of a reason."""
+
+    def __init__(self, cfg, model, emit: Callable[..., None], model_name: str = "",
+                 vehicle_type: Callable[[], int | None] = lambda: None,
+                 alert: Callable[[int, str], None] = lambda sev, text: None):
+        from mdk_mav.state import frame
         from mdk_mav.twin.runtime import Twin
 
+        self.cfg = cfg
         self.rate_hz = rate_hz(cfg, model)
         self.twin = Twin(model, cfg)
-        self.asm = StateAssembler(cfg.state, self.rate_hz)
         self.emit = emit
         self.step_errors = 0
         self.model_name = str(model_name)  # the checkpoint's path, for the frame-mismatch line
-        self.motor_channels = list(cfg.state.motor_channels)
+        self.vehicle_type = vehicle_type
+        self.alert = alert
+        self.idle: str | None = None  # why the twin is off (a frame mismatch), None while it runs
+        self._short = ""
+        self._idle_sent = -math.inf
+        self.frame: dict = {}
+        n = self.twin.n_motors
+        # auto: the model's frame until the vehicle's heartbeat says otherwise (no sample comes before)
+        auto = frame.is_auto(cfg.state)
+        self.motor_channels = frame.channels(n) if auto else list(cfg.state.motor_channels)
+        if len(self.motor_channels) != n:  # known before any link: a config error, exit 2
+            ch = self.motor_channels
+            raise FrameMismatch(f"{self._name()} is for {n} motors, state.motor_channels lists {len(ch)} "
+                                f"({ch}): train a {len(ch)}-motor model (mdk-mav train LOG -o model.pt) and "
+                                f"run with --model, or set state.motor_channels to auto or {n} channels")
+        self.asm = self._assembler()
+
+    def _assembler(self):
+        from mdk_mav.state.assembly import StateAssembler
+        from mdk_mav.state.frame import with_channels
+
+        return StateAssembler(with_channels(self.cfg.state, self.motor_channels), self.rate_hz)
+
+    def _name(self) -> str:
+        return f"model {self.model_name}" if self.model_name else f"the {self.twin.model.kind} model"
+
+    def _mismatch(self, n: int, source: str) -> str:
+        return (f"{self._name()} is for {self.twin.n_motors} motors, the vehicle has {n} ({source}): the "
+                f"twin is off; train a {n}-motor model (mdk-mav train LOG -o model.pt) and run with "
+                "--model, or set state.motor_channels")
+
+    def check_vehicle(self, now: float) -> None:
+        """The frame check at link-up: the twin runs (on channels 1..N) or stays off with one line."""
+        from mdk_mav.state import frame
+
+        vt = self.vehicle_type()
+        declared, source = frame.declared_by_mav_type(vt)
+        was, self.idle = self.idle, None
+        if not frame.is_auto(self.cfg.state):
+            if declared is not None and declared != len(self.motor_channels):
+                logger.warning("frame_differs_from_config", vehicle=source, motors=declared,
+                               motor_channels=self.motor_channels)
+            self.frame = {"motors": len(self.motor_channels), "from": "state.motor_channels"}
+            return
+        info = frame.decide(declared, source, f"vehicle ({source})")
+        self.frame = {"motors": info["motors"], "from": info["from"]}
+        if info["refusal"]:
+            self.idle = info["refusal"]
+            self._short = f"vehicle has {declared} rotors, not 4-8: twin off"
+        elif info["motors"] != self.twin.n_motors:
+            self.idle = self._mismatch(info["motors"], info["from"])
+            self._short = f"model {self.twin.n_motors} motors, vehicle has {info['motors']}: twin off"
+        else:
+            if info["warning"]:
+                logger.warning("frame_undeclared", message=info["warning"])
+            logger.info("vehicle_frame", motors=info["motors"], source=info["from"],
+                        motor_channels=info["channels"])
+            return
+        if self.idle != was:
+            logger.error("frame_mismatch", error=self.idle)
+        self._idle_sent = -math.inf
+        self.on_tick(now)
+
+    def short_reason(self) -> str:
+        """The STATUSTEXT (50 bytes with its prefix): the full line is in the log."""
+        return self._short
+
+    def on_link_up(self, now: float, first: bool) -> None:
+        self.check_vehicle(now)
+
+    def on_tick(self, now: float) -> None:
+        if self.idle and now - self._idle_sent >= FRAME_ALERT_EVERY_S:
+            self._idle_sent = now
+            from mdk_mav.sinks.gcs import ERROR
+
+            self.alert(ERROR, self.short_reason())
 
     def on_message(self, m, now: float) -> None:
-        if m.get_type() not in TELEMETRY:
+        if self.idle or m.get_type() not in TELEMETRY:
             return
         for s in self.asm.push(time.time(), m):
             self.step(s, now)
 
-    def check_frame(self, x) -> None:
-        """The link's frame must be the model's: a model for 4 motors cannot score a hexa. Fatal, not a
-        failed step (those are retried and then only counted): the error is logged once and raised, the
-        CLI prints it and exits 2, and systemd's start limit ends the restarts - never a silent loop."""
-        from mdk_mav.twin import checkpoint
-
-        n = len(x) - 6  # mdk_mav.layout: N motors + the six pose channels
-        if n == self.twin.n_motors:
-            return
-        ch = self.motor_channels if len(self.motor_channels) == n else None
-        msg = checkpoint.frame_mismatch(self.twin.model, n, self.model_name, "the link", ch)
-        logger.error("frame_mismatch", error=msg)
-        raise FrameMismatch(msg)
-
     def step(self, s, now: float):
         """One twin step on sample ``s``; its StepResult, or None when the step failed."""
-        if len(s.x) != self.twin.dim:
-            self.check_frame(s.x)
+        if len(s.x) != self.twin.dim:  # cannot happen after check_vehicle; never a retried step failure
+            self.idle = self._mismatch(len(s.x) - 6, "the link's samples")
+            self._short = f"model {self.twin.n_motors} motors, vehicle has {len(s.x) - 6}: twin off"
+            logger.error("frame_mismatch", error=self.idle)
+            return None
         t0 = time.perf_counter()
         try:
             r = self.twin.step(s.t, s.x, s.new_segment)
@@ -91,3 +169,5 @@ class TwinStage(Part):
         self.twin.reset()
         self.asm.reset()  # keeps its counters (nonfinite, out_of_order, ...) for the stats line
         logger.debug("stream_reset", reason=why)
+        if why == "vehicle relocked":  # another vehicle: its own frame
+            self.check_vehicle(time.monotonic())

@@ -56,12 +56,14 @@ class Prepared:
     plan: dict  # the tlog pre-scan (sysid, stream rates)
     warnings: list[str] = field(default_factory=list)
     timing: dict = field(default_factory=dict)
+    rates: dict = field(default_factory=dict)  # grid / model / slowest stream Hz, resampled, forced
 
 
 def prepare(tlog: str | Path, cfg, model_path: str | Path | None = None, progress: bool = False,
-            model=None) -> Prepared:
+            model=None, force_rate: bool = False) -> Prepared:
     """Check the log, load the model (unless given), choose the grid (``state.checks.grid_rate``: the one
-    rule replay and the daemon share) and assemble the log on it."""
+    rule replay and the daemon share - the model's own grid, or refused; ``force_rate`` runs it anyway
+    with a loud warning) and assemble the log on it."""
     from mdk_mav.sources.tlog import check_file
     from mdk_mav.state.checks import grid_rate, model_rate
     from mdk_mav.state.logs import assemble_log, plan_log
@@ -72,9 +74,17 @@ def prepare(tlog: str | Path, cfg, model_path: str | Path | None = None, progres
     t0 = time.perf_counter()
     plan = plan_log(path, cfg.state)  # any format, by content (plan["format"])
     warnings: list[str] = []
-    rate, warn = grid_rate(cfg.state.rate_hz, model_rate(model), plan.get("rate_hz"))
+    streams = [r for r in (plan.get("stream_rates") or {}).values() if r]
+    slowest = min(streams) if streams else plan.get("rate_hz")
+    m_rate = model_rate(model)
+    rate, warn = grid_rate(cfg.state.rate_hz, m_rate, slowest, force=force_rate, where=str(path))
     if warn:
         warnings.append(warn)
+        from mdk_mav import log
+
+        log.get(__name__).warning("rate_forced", message=warn)
+    rates = {"grid_hz": rate, "model_hz": m_rate, "slowest_stream_hz": round(slowest, 3) if slowest else None,
+             "resampled": bool(rate and slowest and slowest > rate * 1.01), "forced": warn is not None}
     if rate is not None and rate != plan.get("rate_hz"):
         cfg = cfg.replace("state", rate_hz=float(rate))
     try:
@@ -89,7 +99,7 @@ def prepare(tlog: str | Path, cfg, model_path: str | Path | None = None, progres
     if all(len(s) <= model.history for s in series.segments):
         raise InputError(f"{path}: no segment longer than the model's history ({model.history} samples)")
     return Prepared(path, cfg, model, Path(model_path) if model_path else None, series, plan,
-                    list(series.warnings) + warnings, {"parse_assemble": t_parse})
+                    list(series.warnings) + warnings, {"parse_assemble": t_parse}, rates)
 
 
 def series_motors(series, cfg) -> tuple[int | None, list | None]:
@@ -110,6 +120,9 @@ def check_frame(model, path: Path, model_path, series, cfg) -> None:
     n, channels = series_motors(series, cfg)
     if n is not None:
         name = str(model_path) if model_path else ""
+        src = getattr(series, "motors_from", "")
+        if src and src != "state.motor_channels":  # auto: say what declared N, not the channel list
+            checkpoint.check_frame(model, n, name, f"the log's vehicle ({src})", None, str(path))
         checkpoint.check_frame(model, n, name, "the log", channels, str(path))
 
 

@@ -62,6 +62,19 @@ def credibility_coverage(run, history: int, window: int, evolution: bool = True)
             "undefined_reason": reason}
 
 
+def input_block(prep) -> dict:
+    """What was found in the input (``summary.json["input_log"]``; ``"input"`` stays the path): format by
+    content, motors N and where N came from, the grid rate and the model's."""
+    s, plan, rates = prep.series, prep.plan, getattr(prep, "rates", {}) or {}
+    seg = next((x for x in s.segments if len(x)), None)
+    return {"format": plan.get("format"), "motors": int(seg.X.shape[1]) - 6 if seg is not None else None,
+            "motor_channels": getattr(s, "motor_channels", None),
+            "motors_from": getattr(s, "motors_from", None),
+            "grid_rate_hz": float(s.rate_hz), "model_rate_hz": rates.get("model_hz"),
+            "slowest_stream_hz": rates.get("slowest_stream_hz"), "resampled": rates.get("resampled"),
+            "rate_forced": rates.get("forced")}
+
+
 def build_summary(prep, evo, frozen, onset: float | None, sidecar: dict | None, sysid: int | None) -> dict:
     from mdk_mav import config as config_mod
     from mdk_mav.sinks import report
@@ -90,6 +103,7 @@ def build_summary(prep, evo, frozen, onset: float | None, sidecar: dict | None, 
         "input": str(prep.path),
         "input_resolved": str(prep.path.resolve()),
         "vehicle_sysid": sysid,
+        "input_log": input_block(prep),
         "samples": int(series.n_samples),
         "segments": len(series.segments),
         "scored_samples": int(mask.sum()),

@@ -102,9 +102,12 @@ def _param_events(frame: Airframe, m, seed: int, timing: Timing) -> list[tuple[f
 
 
 def write_tlog(rec: FlightRecord, path: str | Path, *, seed: int, timing: Timing,
-               noise: SensorNoise | None = None, frame: Airframe = QUAD) -> dict:
-    """Write the tlog; returns message counts and the first/last record timestamps (Unix seconds)."""
+               noise: SensorNoise | None = None, frame: Airframe = QUAD,
+               stream_hz: dict[str, float] | None = None) -> dict:
+    """Write the tlog; returns message counts and the first/last record timestamps (Unix seconds).
+    ``stream_hz`` overrides some of ``STREAM_HZ`` (``simulate --rates``: slower or faster telemetry)."""
     noise = noise or SensorNoise()
+    rates = {**STREAM_HZ, **(stream_hz or {})}
     rng = np.random.default_rng([seed, 11])
     m, mav = _mav()
     t_phys = rec.t
@@ -135,7 +138,7 @@ def write_tlog(rec: FlightRecord, path: str | Path, *, seed: int, timing: Timing
     def boot_ms(ts):
         return np.rint((timing.boot_offset_s + ts) * 1000.0).astype(np.int64)
 
-    for name, hz in STREAM_HZ.items():
+    for name, hz in rates.items():
         ts = sample_times(duration, hz, rng, timing.sched_jitter_s)
         if name == "HEARTBEAT":
             ts[0] = 0.0  # the log opens on the autopilot's heartbeat

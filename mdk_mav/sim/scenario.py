@@ -44,6 +44,7 @@ class SimRequest:
     progress: bool = False
     frame: str = "quad"  # quad | hexa | octa (airframes.AIRFRAMES)
     speed_scale: float = 1.0  # x the plan's slow / medium / fast speeds
+    stream_hz: dict | None = None  # ATTITUDE / LOCAL_POSITION_NED / SERVO_OUTPUT_RAW rates (--rates)
 
 
 def validate(req: SimRequest) -> None:
@@ -205,7 +206,8 @@ def simulate(req: SimRequest) -> dict:
     timing = Timing(epoch0=EPOCH_BASE + (req.seed % 1000) * 3600.0,
                     boot_offset_s=float(trng.uniform(15.0, 45.0)))
     noise = SensorNoise()
-    stats = write_tlog(rec, req.output, seed=req.seed, timing=timing, noise=noise, frame=frame)
+    stats = write_tlog(rec, req.output, seed=req.seed, timing=timing, noise=noise, frame=frame,
+                       stream_hz=req.stream_hz)
     first = stats["first_tlog"]
 
     def when(t_sim: float) -> dict:
@@ -248,7 +250,7 @@ def simulate(req: SimRequest) -> dict:
         "pieces": [{**p, "start_s": round(timing.epoch0 + p["start_s"] - first, 3),
                     "end_s": round(timing.epoch0 + p["end_s"] - first, 3)} for p in plan.describe()],
         "messages": stats["counts"],
-        "stream_hz": STREAM_HZ,
+        "stream_hz": {**STREAM_HZ, **(req.stream_hz or {})},
         "conventions": {
             "position": "LOCAL_POSITION_NED, origin at the take-off point, metres, z down",
             "attitude": "ATTITUDE roll/pitch/yaw: ZYX Euler angles of the FRD body in NED (ArduPilot)",

@@ -12,7 +12,8 @@ Field mapping (docs/FORMATS.md has the firmware variants):
   original EKF); ``AHRS_EKF_TYPE`` picks between XKF1 and NKF1 when both are logged, and a ``C`` (core)
   column, where present, keeps core 0. Without any, ``POS`` (Lat/Lng/Alt) and then ``GPS`` (3D fixes only,
   instance 0) give a global position that the assembler turns into local NED around the first fix;
-* motors: ``RCOU.C<n>`` (current firmware) or ``RCOU.Ch<n>`` (3.3 era) for ``state.motor_channels``;
+* motors: ``RCOU.C<n>`` (current firmware) or ``RCOU.Ch<n>`` (3.3 era) for ``state.motor_channels``
+  (``auto``: 1..N, N from the frame below);
 * time: ``TimeUS`` (microseconds) or ``TimeMS`` (milliseconds) since boot; 3.3's GPS record carries GPS
   time of week in TimeMS and boot time in ``T``;
 * arming: ``EV`` ids 10/11 (ARMED/DISARMED; EV has no time of its own in 3.3 logs: the time of the
@@ -33,7 +34,7 @@ import numpy as np
 from mdk_mav import log
 from mdk_mav.errors import InputError
 from mdk_mav.sources.dataflash_records import EKF_TYPES, _Records, _text, _time_col
-from mdk_mav.sources.onboard import AP_FRAME_CLASS_MOTORS, AP_FRAME_NAMES, OnboardLog, wrap_pi
+from mdk_mav.sources.onboard import AP_FRAME_CLASS_MOTORS, AP_FRAME_NAMES, OnboardLog, motor_channels, wrap_pi
 
 logger = log.get(__name__)
 
@@ -122,7 +123,7 @@ def _build(path: Path, rec: _Records, cfg, text: bool) -> OnboardLog:
     if rc and _time_col(rc):
         tc, unit = _time_col(rc)
         names = []
-        for ch in cfg.motor_channels:
+        for ch in motor_channels(lg, cfg):
             c = next((f"{p}{ch}" for p in ("C", "Ch") if f"{p}{ch}" in rc), None)
             if c is None:
                 lg.warnings.append(f"{path.name}: RCOU has no column for motor channel {ch}")

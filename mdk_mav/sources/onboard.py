@@ -46,6 +46,7 @@ class OnboardLog:
     counts: dict[str, int] = field(default_factory=dict)  # record type / topic -> records
     armed: list[tuple[float, bool]] = field(default_factory=list)  # (boot s, armed) transitions
     frame: dict = field(default_factory=lambda: {"motors": None, "source": None})
+    motor_info: dict = field(default_factory=dict)  # the channels read and why (state/frame.py resolve)
     vehicle: dict = field(default_factory=dict)  # sysid, type, autopilot, firmware, ...
     params: dict = field(default_factory=dict)
     bytes_total: int = 0
@@ -71,6 +72,20 @@ class OnboardLog:
             return None
         pct = 100.0 * self.bytes_bad / max(1, self.bytes_total)
         return f"{self.path.name}: {self.bytes_bad} of {self.bytes_total} bytes unreadable ({pct:.1f}%)"
+
+
+def motor_channels(lg: OnboardLog, cfg) -> list[int]:
+    """The servo channels to read as motors: ``cfg``'s list, or for ``auto`` 1..N from ``lg.frame``
+    (state/frame.py); how they were chosen goes to ``lg.motor_info``, its warning or refusal to
+    ``lg.warnings`` (the refusal is raised by the assembly, so inspect can still show the log)."""
+    from mdk_mav.state.frame import resolve
+
+    _, info = resolve(cfg, lg.frame.get("motors"), lg.frame.get("source"), lg.path.name)
+    lg.motor_info = info
+    for w in (info["warning"], info["refusal"]):
+        if w:
+            lg.warnings.append(w)
+    return list(info["channels"])
 
 
 def wrap_pi(a: np.ndarray) -> np.ndarray:

@@ -204,20 +204,41 @@ ATTITUDE_ID, GLOBAL_POSITION_INT_ID, LOCAL_POSITION_NED_ID, SERVO_OUTPUT_RAW_ID 
 _SCAN_IDS = (ATTITUDE_ID, GLOBAL_POSITION_INT_ID, LOCAL_POSITION_NED_ID, SERVO_OUTPUT_RAW_ID)
 
 
-def prescan(path: str | Path, sysid: int = 0) -> tuple[int, dict[int, list[int]]]:
+_PRESCAN_CACHE: dict = {}  # the last file's result: plan_log runs before assemble_log's own plan
+
+
+def prescan(path: str | Path, sysid: int = 0, info: dict | None = None) -> tuple[int, dict[int, list[int]]]:
     """Headers-only pass over a tlog, ~20x faster than decoding: ``(sysid, {msgid: [autopilot time]})``.
 
     Autopilot times are the first uint32 of the payload (time_boot_ms, or time_usec for SERVO_OUTPUT_RAW),
     which is where MAVLink's field ordering puts them for these four messages. CRCs are not checked, so the
     result is only good for statistics (rates, which streams exist), never for values. The sysid rule is the
-    one :class:`TlogStream` uses.
+    one :class:`TlogStream` uses. ``info``, when given, receives ``compid`` and ``mav_type`` (the chosen
+    vehicle's first HEARTBEAT type, None without one: ``state.motor_channels: auto``, state/frame.py).
+
+    The result of the last file scanned is kept (keyed by path, size and mtime), so a plan followed by
+    an assembly of the same log reads it once.
     """
+    st = check_file(path).stat()
+    key = (str(Path(path).resolve()), st.st_size, st.st_mtime_ns, int(sysid))
+    hit = _PRESCAN_CACHE.get(key)
+    if hit is None:
+        hit = _prescan(path, sysid)
+        _PRESCAN_CACHE.clear()
+        _PRESCAN_CACHE[key] = hit
+    if info is not None:
+        info.update(hit[2])
+    return hit[0], hit[1]
+
+
+def _prescan(path: str | Path, sysid: int) -> tuple[int, dict[int, list[int]], dict]:
     data = check_file(path).read_bytes()
     n = len(data)
     times: dict[tuple[int, int, int], list[int]] = {}
     lock = VehicleLock(sysid, RELOCK_S, source=Path(path).name, quiet=True)
     first_att: tuple[int, int] | None = None
     chosen: tuple[int, int] | None = None  # the first confirmed lock: what TlogStream starts with
+    hb_type: dict[tuple[int, int], int] = {}  # (sysid, compid) -> its first HEARTBEAT type
     p = 0
     while p + 16 <= n:
         magic = data[p + 8]
@@ -260,13 +281,16 @@ def prescan(path: str | Path, sysid: int = 0) -> tuple[int, dict[int, list[int]]
                 lock.telemetry(_tlog_time(data, p), (src, comp))
                 if lock.confirmed:
                     chosen = lock.locked
-        elif msgid == 0 and chosen is None and ln >= 6:
-            lock.heartbeat(0.0, (src, comp), is_autopilot(data[pay + 4], data[pay + 5]))
+        elif msgid == 0 and ln >= 6:
+            hb_type.setdefault((src, comp), data[pay + 4])
+            if chosen is None:
+                lock.heartbeat(0.0, (src, comp), is_autopilot(data[pay + 4], data[pay + 5]))
         p = end
     chosen = chosen or lock.locked or first_att
     if chosen is None:
-        return sysid, {}
-    return chosen[0], {mid: lst for (s, c, mid), lst in times.items() if (s, c) == chosen}
+        return sysid, {}, {"compid": None, "mav_type": None}
+    info = {"compid": chosen[1], "mav_type": hb_type.get(chosen)}
+    return chosen[0], {mid: lst for (s, c, mid), lst in times.items() if (s, c) == chosen}, info
 
 
 def _tlog_time(data: bytes, p: int) -> float:

@@ -8,7 +8,8 @@ Field mapping (docs/FORMATS.md has the details and the instance rules):
   while ``xy_valid`` is false); without it ``vehicle_global_position.lat/lon/alt`` (flat-earth NED in
   the assembler);
 * motors: ``actuator_motors.control[c-1]`` (normalised [0, 1], NaN = motor stopped -> 0) when logged, else
-  ``actuator_outputs.output[c-1]`` (PWM) for c in ``state.motor_channels``; of several actuator_outputs
+  ``actuator_outputs.output[c-1]`` (PWM) for c in ``state.motor_channels`` (``auto``: 1..N, N from the
+  frame below); of several actuator_outputs
   instances the lowest ``multi_id`` whose motor channels move is used (on a multicopter the mixer drives
   instance 0; instance 1 is the auxiliary / IO output);
 * arming: ``vehicle_status.arming_state`` (2 = armed); ``vehicle_land_detected.landed`` for inspect;
@@ -26,7 +27,7 @@ import numpy as np
 
 from mdk_mav import log
 from mdk_mav.errors import InputError
-from mdk_mav.sources.onboard import MAV_TYPE_MOTORS, OnboardLog, quat_to_euler
+from mdk_mav.sources.onboard import MAV_TYPE_MOTORS, OnboardLog, motor_channels, quat_to_euler
 
 logger = log.get(__name__)
 
@@ -127,6 +128,7 @@ def _build(path: Path, u, cfg, printed: str) -> OnboardLog:
             lg.streams["global"] = (np.asarray(d.data["timestamp"], dtype=float) * 1e-6,
                                     np.column_stack([v, v[:, 2]]))
             lg.sources["global"] = "vehicle_global_position.lat/lon/alt (flat-earth NED)"
+    lg.frame = _frame(lg.params, lg.params.get("MAV_TYPE"), topics)  # before the motors: auto reads N
     _motors(lg, topics, cfg)
 
     st = topics.get("vehicle_status")
@@ -146,7 +148,6 @@ def _build(path: Path, u, cfg, printed: str) -> OnboardLog:
     lg.vehicle.update({"compid": 1, "type": _mav_type_name(mav_type), "autopilot": "PX4",
                        "firmware": " ".join(str(x) for x in (info.get("sys_name"), info.get("ver_hw"),
                                                              _release(info.get("ver_sw_release"))) if x)})
-    lg.frame = _frame(lg.params, mav_type, topics)
     times = [s[0] for s in lg.streams.values() if len(s[0])]
     if times:
         lg.t_first = float(min(t.min() for t in times))
@@ -155,7 +156,7 @@ def _build(path: Path, u, cfg, printed: str) -> OnboardLog:
 
 
 def _motors(lg: OnboardLog, topics: dict, cfg) -> None:
-    chans = list(cfg.motor_channels)
+    chans = motor_channels(lg, cfg)
     am = topics.get("actuator_motors")
     if am:
         d = am[0]

@@ -101,7 +101,9 @@ class StateAssembler:
         self.dt = 1.0 / self.rate_hz
         self._pos_mode = position_source or cfg.position_source
         self.position_source: str | None = self._pos_mode if self._pos_mode != "auto" else None
-        self._chans = [f"servo{c}_raw" for c in cfg.motor_channels]
+        # motor_channels "auto" is decided per log / link before assembly (state/frame.py); undecided: a quad
+        chans = cfg.motor_channels if not isinstance(cfg.motor_channels, str) else (1, 2, 3, 4)
+        self._chans = [f"servo{c}_raw" for c in chans]
         self._pmin, self._pmax = float(cfg.pwm_min), float(cfg.pwm_max)
         self._stale = float(cfg.max_staleness_s)
         self._gap = float(cfg.gap_s)

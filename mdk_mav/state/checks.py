@@ -3,8 +3,8 @@
 * :func:`sample_problem` - is an assembled sample physically plausible? The assembler applies it to every
   grid point it emits, so ``train``, ``replay``, ``export-state`` and the daemon reject the same samples
   (counted by reason in ``StateAssembler.counters``) and a rejected sample breaks the segment.
-* :func:`grid_rate` - on which grid rate does a model run? ``replay`` (log streams measured by the pre-scan)
-  and the daemon (streams not measured yet at start) both ask it.
+* :func:`grid_rate` - on which grid rate does a model run? Its own, or refused. ``replay`` (log streams
+  measured by the pre-scan) and the daemon (streams not measured yet at start) both ask it.
 """
 
 from __future__ import annotations
@@ -41,27 +41,51 @@ def sample_problem(x, n_motors: int = 4) -> str | None:
     return None
 
 
-def grid_rate(cfg_rate: float | str, model_rate: float | None, stream_rate: float | None,
-              fallback: float | None = None) -> tuple[float | None, str | None]:
-    """(grid rate in Hz, a warning or None) for running a model.
+RATE_TOLERANCE = 0.01  # a grid within 1 % of the model's is the model's (30.303 Hz vs a 30 Hz stream)
 
-    * an explicit ``state.rate_hz`` is the user's call and is kept;
-    * with ``auto`` the model runs on its own training grid (it predicts one step of that grid) when the
-      streams are at least that fast, or not measured yet (live: the daemon asks the autopilot for its
-      streams at ``link.stream_hz``);
-    * streams slower than the model's grid stay at their own rate with a warning: holding values to fake a
-      faster grid would show the model frozen telemetry;
-    * a model without a stored rate runs on the streams' rate, else on ``fallback``.
+
+def grid_rate(cfg_rate: float | str, model_rate: float | None, stream_rate: float | None,
+              fallback: float | None = None, force: bool = False,
+              where: str = "the log") -> tuple[float | None, str | None]:
+    """(grid rate in Hz, a warning or None) for running a model: a model runs on its own grid, never
+    silently on another (its grid rate is part of the model: it predicts one step of that grid).
+
+    * ``auto`` and streams at least as fast as the model's grid (or not measured yet: live, where the
+      daemon asks the autopilot for at least the model's rate): the model's grid; faster streams are
+      resampled onto it by the assembler's zero-order hold (the latest sample at or before each grid
+      point, the same live and offline; docs/FORMATS.md "Grid rate" has the measurement);
+    * streams slower than the model's grid: refused (InputError, one line naming the fix), because
+      holding values to fake the faster grid shows the model frozen telemetry, and running it on the
+      slower grid asks it for a longer step than it learnt;
+    * an explicit ``state.rate_hz`` other than the model's: refused (ConfigError naming the key);
+    * ``force`` (``replay --force-rate``) keeps the pre-refusal behaviour - the slower stream rate or the
+      explicit rate - with a loud warning;
+    * a model without a stored rate runs on ``state.rate_hz``, else the streams' rate, else ``fallback``.
     """
-    if cfg_rate != "auto":
-        return float(cfg_rate), None
+    from mdk_mav.errors import ConfigError, InputError
+
     if model_rate is None:
+        if cfg_rate != "auto":
+            return float(cfg_rate), None
         return (stream_rate if stream_rate is not None else fallback), None
-    if stream_rate is None or stream_rate >= model_rate * 0.99:
+    if cfg_rate != "auto":
+        rate = float(cfg_rate)
+        if abs(rate - model_rate) <= model_rate * RATE_TOLERANCE:
+            return float(model_rate), None
+        msg = (f"state.rate_hz is {rate:g} Hz but the model's grid is {model_rate:g} Hz: set state.rate_hz "
+               "to auto (the model's own grid) or train a model at this rate")
+        if not force:
+            raise ConfigError(f"config: {msg}")
+        return rate, f"RATE FORCED: {msg}; the model runs on a grid it was not trained on"
+    if stream_rate is None or stream_rate >= model_rate * (1.0 - RATE_TOLERANCE):
         return float(model_rate), None
-    warn = (f"log streams run at {stream_rate:g} Hz, below the model's {model_rate:g} Hz grid: "
-            "one-step predictions span a longer step than the model was trained for")
-    return float(stream_rate), warn
+    msg = (f"{where}: streams run at {stream_rate:g} Hz, below the model's {model_rate:g} Hz grid: train a "
+           f"model at this rate (mdk-mav train on logs like it) or record the telemetry at >= "
+           f"{model_rate:g} Hz (SET_MESSAGE_INTERVAL / SRn_ parameters)")
+    if not force:
+        raise InputError(msg + "; --force-rate runs it anyway")
+    return float(stream_rate), (f"RATE FORCED: {msg}; one-step predictions span a longer step than the "
+                                "model was trained for")
 
 
 def model_rate(model) -> float | None:

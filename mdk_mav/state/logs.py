@@ -39,7 +39,11 @@ def assemble_log(path: str | Path, cfg: StateConfig, progress: bool = False) -> 
 
     d = detect(path)
     if d.kind == "tlog":
+        cfg, motors = tlog_channels(d.path, cfg)
         series = assemble_mavlink(d.path, cfg, progress)
+        series.motor_channels, series.motors_from = motors["channels"], motors["from"]
+        if motors["warning"]:
+            series.warnings.insert(0, motors["warning"])
         if d.note:
             series.warnings.insert(0, d.note)
         return series
@@ -48,11 +52,27 @@ def assemble_log(path: str | Path, cfg: StateConfig, progress: bool = False) -> 
     return assemble_onboard(d.path, d.kind, cfg, d.note)
 
 
-def plan_mavlink(path: str | Path, cfg: StateConfig) -> dict:
-    """Pre-scan decisions for one tlog: sysid, position source, per-stream rates, grid rate."""
-    from mdk_mav.sources import tlog
+def tlog_channels(path: Path, cfg: StateConfig, strict: bool = True) -> tuple[StateConfig, dict]:
+    """(``cfg`` with explicit motor channels, how they were chosen: state/frame.py) for a tlog: ``auto``
+    takes N from the locked vehicle's HEARTBEAT type; ``strict``: InputError for a frame the twin does
+    not model (inspect reports it instead)."""
+    from mdk_mav.state import frame
 
-    sysid, times = tlog.prescan(path, cfg.sysid)
+    fr = plan_mavlink(path, cfg)["frame"]
+    cfg, motors = frame.resolve(cfg, fr["motors"], fr["source"], Path(path).name)
+    if strict:
+        frame.require(motors)
+    return cfg, motors
+
+
+def plan_mavlink(path: str | Path, cfg: StateConfig) -> dict:
+    """Pre-scan decisions for one tlog: sysid, position source, per-stream rates, grid rate, and the
+    frame the vehicle's HEARTBEAT declares (``mav_type``, ``frame``)."""
+    from mdk_mav.sources import tlog
+    from mdk_mav.state.frame import declared_by_mav_type
+
+    info: dict = {}
+    sysid, times = tlog.prescan(path, cfg.sysid, info)
     unit = {tlog.SERVO_OUTPUT_RAW_ID: 1e-6}  # time_usec; the others are time_boot_ms
     rates = {mid: median_rate(np.asarray(v, dtype=float) * unit.get(mid, 1e-3)) for mid, v in times.items()}
     has_local = bool(times.get(tlog.LOCAL_POSITION_NED_ID))
@@ -70,7 +90,9 @@ def plan_mavlink(path: str | Path, cfg: StateConfig) -> dict:
         rate = float(cfg.rate_hz)
     return {"sysid": sysid, "format": "tlog", "position_source": pos, "stream_rates": stream_rates,
             "rate_hz": rate, "has_local": has_local, "has_global": has_global,
-            "counts": {k: len(v) for k, v in times.items()}}
+            "counts": {k: len(v) for k, v in times.items()},
+            "mav_type": info.get("mav_type"),
+            "frame": dict(zip(("motors", "source"), declared_by_mav_type(info.get("mav_type")), strict=True))}
 
 
 def _missing_reason(path: Path, plan: dict) -> str | None:

@@ -83,7 +83,7 @@ def plan_onboard(lg: OnboardLog, cfg: StateConfig) -> dict:
     return {"sysid": int(lg.vehicle.get("sysid") or 1), "format": lg.kind, "position_source": pos,
             "stream_rates": stream_rates, "rate_hz": rate, "has_local": has_local, "has_global": has_global,
             "counts": {k: len(v[0]) for k, v in lg.streams.items()}, "frame": lg.frame,
-            "rate_note": rate_note(stream_rates, rate, cfg)}
+            "motors": lg.motor_info, "rate_note": rate_note(stream_rates, rate, cfg)}
 
 
 def rate_note(stream_rates: dict, rate: float | None, cfg: StateConfig) -> str | None:
@@ -150,10 +150,13 @@ def feed(lg: OnboardLog, asm, plan: dict, take) -> int:
 
 def assemble_onboard(path: Path, kind: str, cfg: StateConfig, note: str | None = None):
     """The whole onboard log as a StateSeries (InputError with a one-line reason when nothing is usable)."""
+    from mdk_mav.state import frame
     from mdk_mav.state.assembly import StateAssembler
     from mdk_mav.state.series import Segment, StateSeries
 
     lg = read(path, kind, cfg)
+    frame.require(lg.motor_info)  # a tricopter, a helicopter: one line naming state.motor_channels
+    cfg = frame.with_channels(cfg, lg.motor_info["channels"])
     plan = plan_onboard(lg, cfg)
     reason = missing_reason(lg, plan)
     if reason:
@@ -174,7 +177,8 @@ def assemble_onboard(path: Path, kind: str, cfg: StateConfig, note: str | None =
     take(asm.flush())
     series = StateSeries(
         segments=[Segment(np.asarray(ts, dtype=float), np.vstack(xs)) for ts, xs in segs],
-        rate_hz=plan["rate_hz"], position_source=plan["position_source"], source=str(path), warnings=[])
+        rate_hz=plan["rate_hz"], position_source=plan["position_source"], source=str(path), warnings=[],
+        motor_channels=list(lg.motor_info["channels"]), motors_from=lg.motor_info["from"])
     w = series.warnings
     if note:
         w.append(note)
@@ -235,7 +239,7 @@ def mavlink_records(path: str | Path, kind: str, cfg: StateConfig) -> list:
         t, v = lg.streams[mot]
         if mot == "motors_scaled":
             v = cfg.pwm_min + np.clip(v, 0.0, 1.0) * (cfg.pwm_max - cfg.pwm_min)
-        chans = list(cfg.motor_channels)
+        chans = list(lg.motor_info["channels"])
         for ti, row in zip(t.tolist(), v.tolist(), strict=True):
             servo = [0] * 16
             for ch, pwm in zip(chans, row, strict=True):

@@ -30,6 +30,8 @@ class StateSeries:
     position_source: str  # "local" | "global"
     source: str = ""
     warnings: list[str] = field(default_factory=list)
+    motor_channels: list[int] | None = None  # servo channels of m1..mN (state/frame.py), None = unknown
+    motors_from: str = ""  # where N came from: "HEARTBEAT MAV_TYPE_HEXAROTOR", "state.motor_channels", ...
 
     @property
     def n_samples(self) -> int:
