@@ -77,6 +77,8 @@ def main(argv=None) -> int:
     p.add_argument("--linger", type=float, default=0.0, help="keep heartbeats going this long after the end")
     p.add_argument("--signing-key", default=None)
     p.add_argument("--servo-until", type=float, default=None)
+    p.add_argument("--mav-type", type=int, default=mavlink.MAV_TYPE_QUADROTOR,
+                   help="HEARTBEAT type of our own 1 Hz heartbeat (13 = hexarotor)")
     a = p.parse_args(argv)
 
     sysid, frames = load_frames(a.tlog, a.sysid)
@@ -107,7 +109,7 @@ def main(argv=None) -> int:
     def service(now: float) -> None:
         if now - last_hb[0] >= 1.0:
             last_hb[0] = now
-            hb = conn.mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+            hb = conn.mav.heartbeat_encode(a.mav_type, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
                                            mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0,
                                            mavlink.MAV_STATE_ACTIVE)
             write(hb.pack(conn.mav))

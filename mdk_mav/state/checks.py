@@ -79,7 +79,7 @@ def grid_rate(cfg_rate: float | str, model_rate: float | None, stream_rate: floa
         return rate, f"RATE FORCED: {msg}; the model runs on a grid it was not trained on"
     if stream_rate is None or stream_rate >= model_rate * (1.0 - RATE_TOLERANCE):
         return float(model_rate), None
-    msg = (f"{where}: streams run at {stream_rate:g} Hz, below the model's {model_rate:g} Hz grid: train a "
+    msg = (f"{where}: streams run at {stream_rate:.4g} Hz, below the model's {model_rate:g} Hz grid: train a "
            f"model at this rate (mdk-mav train on logs like it) or record the telemetry at >= "
            f"{model_rate:g} Hz (SET_MESSAGE_INTERVAL / SRn_ parameters)")
     if not force:

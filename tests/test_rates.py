@@ -1,0 +1,120 @@
+"""A model runs on its own grid (state.checks.grid_rate): faster streams are resampled onto it (latest sample
+at or before each grid point), slower streams and another state.rate_hz are refused with one line;
+``replay --force-rate`` keeps the old behaviour with a loud warning. bench/rates.py measures why."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import mavgen
+import numpy as np
+import pytest
+
+from mdk_mav import config
+from mdk_mav.errors import ConfigError
+from mdk_mav.offline import runner
+from mdk_mav.twin import checkpoint
+
+MODEL_HZ = 30.303  # the bundled model's grid
+
+
+def _cli(capsys, *argv):
+    from mdk_mav.cli import main
+
+    rc = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def test_bundled_model_rate():
+    from mdk_mav.state.checks import model_rate
+
+    assert model_rate(checkpoint.load(checkpoint.default_model_path())) == MODEL_HZ
+
+
+def test_slower_streams_are_refused_and_force_rate_warns(tmp_path, capsys):
+    tlog = mavgen.sample_flight(tmp_path / "slow.tlog", 30.0, rate_hz=15.0)
+    rc, _, err = _cli(capsys, "replay", tlog, "-o", tmp_path / "o", "--no-plot", "-q", "--no-evolve")
+    assert rc == 2
+    assert err.strip().splitlines() == [
+        f"mdk-mav: error: {tlog}: streams run at 14.93 Hz, below the model's {MODEL_HZ:g} Hz grid: train a "
+        f"model at this rate (mdk-mav train on logs like it) or record the telemetry at >= {MODEL_HZ:g} Hz "
+        "(SET_MESSAGE_INTERVAL / SRn_ parameters); --force-rate runs it anyway"]
+    rc, _, err = _cli(capsys, "replay", tlog, "-o", tmp_path / "f", "--no-plot", "-q", "--no-evolve",
+                      "--force-rate")
+    assert rc == 0, err
+    s = json.loads((tmp_path / "f" / "summary.json").read_text())
+    assert s["rate_hz"] == pytest.approx(14.925, abs=1e-3) and s["input_log"]["rate_forced"] is True
+    assert any(w.startswith(f"RATE FORCED: {tlog}: streams run at 14.93 Hz") for w in s["warnings"])
+
+
+def test_explicit_rate_other_than_the_models_is_refused(tmp_path, capsys):
+    tlog = mavgen.sample_flight(tmp_path / "f.tlog", 10.0, rate_hz=50.0)
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("state:\n  rate_hz: 50\n")
+    rc, _, err = _cli(capsys, "replay", tlog, "-c", cfg, "-o", tmp_path / "o", "--no-plot", "-q",
+                      "--no-evolve")
+    assert rc == 2
+    assert err.strip().splitlines() == [
+        f"mdk-mav: error: config: state.rate_hz is 50 Hz but the model's grid is {MODEL_HZ:g} Hz: set "
+        "state.rate_hz to auto (the model's own grid) or train a model at this rate"]
+    # the daemon: known before any link, the same line (exit 2 through the CLI)
+    from mdk_mav.daemon.stage import rate_hz
+
+    model = checkpoint.load(checkpoint.default_model_path())
+    with pytest.raises(ConfigError, match="state.rate_hz is 50 Hz but the model's grid"):
+        rate_hz(config.from_dict({"state": {"rate_hz": 50}}), model)
+    assert rate_hz(config.Config(), model) == MODEL_HZ
+
+
+def _raw(tlog: Path) -> dict:
+    """Each stream's (boot s, values) straight from the frames: the truth resampling must reproduce."""
+    out: dict = {"ATTITUDE": ([], []), "LOCAL_POSITION_NED": ([], []), "SERVO_OUTPUT_RAW": ([], [])}
+    for m in mavgen.read_tlog(tlog):
+        k = m.get_type()
+        if k == "ATTITUDE":
+            out[k][0].append(m.time_boot_ms / 1000.0)
+            out[k][1].append((m.roll, m.pitch))
+        elif k == "LOCAL_POSITION_NED":
+            out[k][0].append(m.time_boot_ms / 1000.0)
+            out[k][1].append((m.x, m.y, m.z))
+        elif k == "SERVO_OUTPUT_RAW":
+            out[k][0].append(m.time_usec / 1e6)
+            out[k][1].append([(getattr(m, f"servo{c}_raw") - 1000.0) / 1000.0 for c in (1, 2, 3, 4)])
+    return {k: (np.asarray(t), np.asarray(v, dtype=float)) for k, (t, v) in out.items()}
+
+
+def test_faster_streams_are_resampled_by_latest_sample_not_interpolated(tmp_path):
+    """A 50 Hz log on the 30.303 Hz model grid: every grid sample is the latest raw sample at or before the
+    grid point, for every stream; an interpolating or nearest-sample resampler fails this."""
+    t0, boot0 = 1_700_000_000.0, 100.0
+    tlog = mavgen.sample_flight(tmp_path / "fast.tlog", 20.0, rate_hz=50.0, t0=t0, boot_s=boot0)
+    model = checkpoint.load(checkpoint.default_model_path())
+    prep = runner.prepare(tlog, config.Config(), model=model)
+    assert prep.series.rate_hz == MODEL_HZ and prep.rates["resampled"] is True
+    (seg,) = prep.series.segments
+    assert np.allclose(np.diff(seg.t), 1.0 / MODEL_HZ)
+    offset = t0 + 0.002 - boot0  # tlog time - boot time of the first timed frame (mavgen's latency)
+    boot = seg.t - offset
+    raw = _raw(tlog)
+    cols = {"SERVO_OUTPUT_RAW": slice(0, 4), "LOCAL_POSITION_NED": slice(4, 7), "ATTITUDE": slice(7, 9)}
+    for name, sl in cols.items():
+        tr, vr = raw[name]
+        k = np.searchsorted(tr, boot + 1e-6, side="right") - 1
+        assert (k >= 0).all()
+        np.testing.assert_allclose(seg.X[:, sl], vr[k], rtol=0, atol=1e-12, err_msg=name)
+    # 50 Hz into 30.3 Hz: no raw sample is used twice, and some are skipped (resampled down, not held)
+    k_att = np.searchsorted(raw["ATTITUDE"][0], boot + 1e-6, side="right") - 1
+    assert len(np.unique(k_att)) == len(k_att) and k_att[-1] - k_att[0] > len(k_att)
+
+
+def test_simulate_rates_option():
+    from mdk_mav.commands.simulate import parse_rates
+    from mdk_mav.errors import MdkError
+
+    assert parse_rates(None) is None
+    assert parse_rates("20,10,50") == {"ATTITUDE": 20.0, "LOCAL_POSITION_NED": 10.0, "SERVO_OUTPUT_RAW": 50.0}
+    for bad in ("20,10", "20,x,5", "0.1,10,10", "10,10,500"):
+        with pytest.raises(MdkError, match=r"^simulate: --rates must be three rates ATT,POS,MOT in 0.5..200"):
+            parse_rates(bad)
