@@ -5,6 +5,7 @@ at or before each grid point), slower streams and another state.rate_hz are refu
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import mavgen
@@ -17,6 +18,7 @@ from mdk_mav.offline import runner
 from mdk_mav.twin import checkpoint
 
 MODEL_HZ = 30.303  # the bundled model's grid
+WARNING = 4  # MAV_SEVERITY_WARNING
 
 
 def _cli(capsys, *argv):
@@ -118,3 +120,67 @@ def test_simulate_rates_option():
     for bad in ("20,10", "20,x,5", "0.1,10,10", "10,10,500"):
         with pytest.raises(MdkError, match=r"^simulate: --rates must be three rates ATT,POS,MOT in 0.5..200"):
             parse_rates(bad)
+
+
+def test_rate_watch_hand_checked():
+    """The daemon's judgement of the live streams: once, after the settle time, the slowest of attitude,
+    motors and position (the faster of LOCAL_POSITION_NED / GLOBAL_POSITION_INT)."""
+    from mdk_mav.daemon.stage import RATE_SAMPLES, RateWatch
+
+    def feed(w, rate, now=10.0, n=RATE_SAMPLES + 5, pos_rate=None):
+        out = []
+        for k in range(n):
+            ms = 1000 + round(1000 * k / rate)
+            msgs = [mavgen.attitude(ms), mavgen.servo_output_raw(ms * 1000)]
+            if pos_rate is None or k % round(rate / pos_rate) == 0:
+                msgs.append(mavgen.local_position_ned(ms))
+            msgs.append(mavgen.global_position_int(ms, 47.0, 8.0, 500.0, 10.0))
+            out += [r for r in (w.push(m, now) for m in msgs) if r is not None]
+        return out
+
+    w = RateWatch(MODEL_HZ)
+    assert feed(w, 15.0, now=0.0) == []  # before reset: the link is not up yet
+    w.reset(5.0)
+    assert feed(w, 15.0, now=4.0) == []  # within the settle time
+    out = feed(w, 15.0)
+    assert len(out) == 1 and out[0][0] == pytest.approx(15.0, rel=0.01)
+    assert feed(w, 15.0) == []  # judged once per link-up
+    w.reset(0.0)
+    assert feed(w, 50.0) == []
+    w.reset(0.0)
+    assert feed(w, 50.0, pos_rate=10.0) == []  # global at 50 Hz covers a slow local
+    assert RateWatch(None).push(mavgen.attitude(1), 10.0) is None  # a model without a rate
+
+
+def test_daemon_says_when_the_vehicle_streams_slower_than_the_model(tmp_path):
+    """A vehicle that ignores our interval request and streams at 15 Hz: one warning line and a WARNING
+    STATUSTEXT; the twin keeps running on the model's grid (it is not idle)."""
+    from daemonkit import Gcs, daemon, vehicle, write_cfg
+
+    tlog = mavgen.sample_flight(tmp_path / "slow.tlog", 24.0, rate_hz=15.0)
+    port, gport = mavgen.free_udp_port(), mavgen.free_udp_port()
+    cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state",
+                    gcs={"extra_output": f"udpout:127.0.0.1:{gport}"})
+    gcs = Gcs(gport)
+    d = daemon(cfg, f"udpin:127.0.0.1:{port}")
+    v = None
+    try:
+        d.wait_event("link_connecting", timeout=30)
+        v = vehicle(tlog, f"udpout:127.0.0.1:{port}", "--speed", 2, "--start-delay", 0.3)
+        d.wait_event("link_up", timeout=15)
+        e = d.wait_event("streams_below_model_rate", timeout=20)
+        v.wait_event("done", which="out", timeout=30)
+        time.sleep(0.5)
+        rc = d.stop()
+    finally:
+        d.kill()
+        if v is not None:
+            v.kill()
+        gcs.close()
+    assert rc == 0
+    assert e["level"] == "warning" and e["model_hz"] == MODEL_HZ
+    assert e["hz"] == pytest.approx(15.0, rel=0.01)  # the autopilot clock: --speed 2 does not change it
+    assert e["stream"] in ("ATTITUDE", "SERVO_OUTPUT_RAW", "position")
+    assert (WARNING, "MDK: streams 15 Hz < model 30 Hz") in [(s, t) for _, s, t in gcs.texts()]
+    assert len([x for x in d.events() if x.get("event") == "streams_below_model_rate"]) == 1
+    assert gcs.named()  # not idle: the twin steps on its own grid, with held samples

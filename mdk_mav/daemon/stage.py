@@ -23,6 +23,52 @@ MAX_ERRORS_LOGGED = 5
 
 
 FRAME_ALERT_EVERY_S = 30.0  # the idle twin's STATUSTEXT again, for a GCS that connects later
+RATE_SETTLE_S = 2.0  # after link-up the autopilot switches to the requested intervals; judge after this
+RATE_SAMPLES = 60  # autopilot times per stream the live rates are judged on
+
+
+class RateWatch:
+    """The live streams' median rates on the autopilot clock, judged once per link-up against the model's
+    grid: streams slower than it (the autopilot or a router ignored our request) are said, not hidden -
+    the twin then sees held samples on its grid (bench/rates.py: 87 % of a nominal flight above gamma at
+    20 Hz streams, 50 % at 10 Hz, against 98 % at the model's rate)."""
+
+    KEYS = {"ATTITUDE": "ATTITUDE", "SERVO_OUTPUT_RAW": "SERVO_OUTPUT_RAW", "LOCAL_POSITION_NED": "position",
+            "GLOBAL_POSITION_INT": "position"}
+
+    def __init__(self, model_hz: float | None):
+        self.model_hz = model_hz
+        self.reset(math.inf)
+
+    def reset(self, start: float) -> None:
+        self.start = start  # monotonic time from which times are collected
+        self.times: dict[str, list[float]] = {}
+        self.done = self.model_hz is None
+
+    def push(self, m, now: float) -> tuple[float, str] | None:
+        """(slowest rate, stream) once, when the streams turn out slower than the model's grid."""
+        if self.done or now < self.start:
+            return None
+        kind = m.get_type()
+        key = self.KEYS.get(kind)
+        if key is None:
+            return None
+        t = m.time_usec * 1e-6 if kind == "SERVO_OUTPUT_RAW" else m.time_boot_ms * 1e-3
+        self.times.setdefault(f"{key}:{kind}", []).append(t)
+        rates: dict[str, float] = {}
+        for k, ts in self.times.items():
+            if len(ts) >= RATE_SAMPLES:
+                from mdk_mav.state.assembly import median_rate
+
+                r = median_rate(ts)
+                if r is not None:
+                    name = k.split(":")[0]
+                    rates[name] = max(rates.get(name, 0.0), r)
+        if len(rates) < 3:
+            return None
+        self.done = True
+        slow = min(rates, key=rates.get)
+        return (rates[slow], slow) if rates[slow] < self.model_hz * 0.99 else None
 
 
 class FrameMismatch(CheckpointError):
@@ -76,6 +122,7 @@ class TwinStage(Part):
                                 f"({ch}): train a {len(ch)}-motor model (mdk-mav train LOG -o model.pt) and "
                                 f"run with --model, or set state.motor_channels to auto or {n} channels")
         self.asm = self._assembler()
+        self.rates = RateWatch(model_rate(model))
 
     def _assembler(self):
         from mdk_mav.state.assembly import StateAssembler
@@ -129,6 +176,7 @@ class TwinStage(Part):
 
     def on_link_up(self, now: float, first: bool) -> None:
         self.check_vehicle(now)
+        self.rates.reset(now + RATE_SETTLE_S)
 
     def on_tick(self, now: float) -> None:
         if self.idle and now - self._idle_sent >= FRAME_ALERT_EVERY_S:
@@ -140,6 +188,17 @@ class TwinStage(Part):
     def on_message(self, m, now: float) -> None:
         if self.idle or m.get_type() not in TELEMETRY:
             return
+        slow = self.rates.push(m, now)
+        if slow is not None:
+            from mdk_mav.sinks.gcs import WARNING
+
+            logger.warning("streams_below_model_rate", stream=slow[1], hz=round(slow[0], 3),
+                           model_hz=self.rates.model_hz,
+                           message=f"{slow[1]} arrives at {slow[0]:.4g} Hz, below the model's "
+                                   f"{self.rates.model_hz:g} Hz grid: the twin sees held samples and its "
+                                   "credibility drops; raise the autopilot's stream rates (SRn_ parameters, "
+                                   "router limits)")
+            self.alert(WARNING, f"streams {slow[0]:.0f} Hz < model {self.rates.model_hz:.0f} Hz")
         for s in self.asm.push(time.time(), m):
             self.step(s, now)
 
@@ -169,5 +228,6 @@ class TwinStage(Part):
         self.twin.reset()
         self.asm.reset()  # keeps its counters (nonfinite, out_of_order, ...) for the stats line
         logger.debug("stream_reset", reason=why)
-        if why == "vehicle relocked":  # another vehicle: its own frame
+        if why == "vehicle relocked":  # another vehicle: its own frame and streams
             self.check_vehicle(time.monotonic())
+            self.rates.reset(time.monotonic() + RATE_SETTLE_S)
