@@ -131,7 +131,9 @@ def test_replay_of_a_bin_writes_a_tlog_that_assembles_the_same(tmp_path):
     p = tmp_path / "f.bin"
     p.write_bytes(onboardgen.dataflash_bytes(duration_s=30))
     out = tmp_path / "out"
-    rc, _, err = _cli("replay", str(p), "-o", str(out), "--no-plot", "--quiet", "--no-evolve")
+    # --force-rate: the .bin streams at 10 Hz, the bundled model's grid is 30.303 Hz (refused otherwise,
+    # tests/test_rates.py); this test is about annotated.tlog
+    rc, _, err = _cli("replay", str(p), "-o", str(out), "--no-plot", "--quiet", "--no-evolve", "--force-rate")
     assert rc == 0, err
     a = assemble_log(p, Config().state)
     b = assemble_log(out / "annotated.tlog", Config().state)

@@ -79,7 +79,8 @@ def test_export_csv_and_npz(capsys, flight, tmp_path):
     rc, _, err = run(capsys, "export-state", str(flight), "-o", str(tmp_path / "s.npz"))
     assert rc == 0, err
     d = np.load(tmp_path / "s.npz")
-    assert set(d.files) == {"t", "X", "segment", "fields", "rate_hz", "position_source"}
+    assert set(d.files) == {"t", "X", "segment", "fields", "rate_hz", "position_source", "motor_channels",
+                            "motors_from"}
     assert d["X"].shape == (len(lines) - 1, 10) and np.isfinite(d["X"]).all()
     assert str(d["position_source"]) == "local" and float(d["rate_hz"]) == 20.0
     assert list(d["fields"]) == ["m1", "m2", "m3", "m4", "x", "y", "z", "roll", "pitch", "yaw"]
