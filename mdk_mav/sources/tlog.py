@@ -216,8 +216,8 @@ def prescan(path: str | Path, sysid: int = 0, info: dict | None = None) -> tuple
     one :class:`TlogStream` uses. ``info``, when given, receives ``compid`` and ``mav_type`` (the chosen
     vehicle's first HEARTBEAT type, None without one: ``state.motor_channels: auto``, state/frame.py).
 
-    The result of the last file scanned is kept (keyed by path, size and mtime), so a plan followed by
-    an assembly of the same log reads it once.
+    The result of the last file scanned is kept (keyed by path, size and mtime) until
+    :func:`forget_prescan`, so replay's plan, the frame decision and the assembly read the log once.
     """
     st = check_file(path).stat()
     key = (str(Path(path).resolve()), st.st_size, st.st_mtime_ns, int(sysid))
@@ -229,6 +229,11 @@ def prescan(path: str | Path, sysid: int = 0, info: dict | None = None) -> tuple
     if info is not None:
         info.update(hit[2])
     return hit[0], hit[1]
+
+
+def forget_prescan() -> None:
+    """Drop the kept result (a big log's stream times are worth hundreds of MB)."""
+    _PRESCAN_CACHE.clear()
 
 
 def _prescan(path: str | Path, sysid: int) -> tuple[int, dict[int, list[int]], dict]:

@@ -39,8 +39,13 @@ def assemble_log(path: str | Path, cfg: StateConfig, progress: bool = False) -> 
 
     d = detect(path)
     if d.kind == "tlog":
-        cfg, motors = tlog_channels(d.path, cfg)
-        series = assemble_mavlink(d.path, cfg, progress)
+        from mdk_mav.sources.tlog import forget_prescan
+
+        try:
+            cfg, motors = tlog_channels(d.path, cfg)
+            series = assemble_mavlink(d.path, cfg, progress)
+        finally:
+            forget_prescan()
         series.motor_channels, series.motors_from = motors["channels"], motors["from"]
         if motors["warning"]:
             series.warnings.insert(0, motors["warning"])
