@@ -47,6 +47,16 @@ def read(path: str | Path, kind: str, cfg: StateConfig) -> OnboardLog:
     return lg
 
 
+def motor_info(lg: OnboardLog, cfg: StateConfig) -> dict:
+    """How the motor channels were chosen (state/frame.py); a reader that found no motor stream at all
+    never decided, so it is decided here from the frame the log declares."""
+    if lg.motor_info:
+        return lg.motor_info
+    from mdk_mav.state.frame import resolve
+
+    return resolve(cfg, lg.frame.get("motors"), lg.frame.get("source"), lg.path.name)[1]
+
+
 def drop_repeats(lg: OnboardLog) -> None:
     """ArduCopter 3.3 writes ATT and EKF1 twice in the loop where its 10 Hz and 50 Hz logging meet (same
     TimeMS, same values). The assembler would drop the second as not newer and count it as going back in
@@ -155,8 +165,9 @@ def assemble_onboard(path: Path, kind: str, cfg: StateConfig, note: str | None =
     from mdk_mav.state.series import Segment, StateSeries
 
     lg = read(path, kind, cfg)
-    frame.require(lg.motor_info)  # a tricopter, a helicopter: one line naming state.motor_channels
-    cfg = frame.with_channels(cfg, lg.motor_info["channels"])
+    info = motor_info(lg, cfg)
+    frame.require(info)  # a tricopter, a helicopter: one line naming state.motor_channels
+    cfg = frame.with_channels(cfg, info["channels"])
     plan = plan_onboard(lg, cfg)
     reason = missing_reason(lg, plan)
     if reason:
@@ -178,7 +189,7 @@ def assemble_onboard(path: Path, kind: str, cfg: StateConfig, note: str | None =
     series = StateSeries(
         segments=[Segment(np.asarray(ts, dtype=float), np.vstack(xs)) for ts, xs in segs],
         rate_hz=plan["rate_hz"], position_source=plan["position_source"], source=str(path), warnings=[],
-        motor_channels=list(lg.motor_info["channels"]), motors_from=lg.motor_info["from"])
+        motor_channels=list(info["channels"]), motors_from=info["from"])
     w = series.warnings
     if note:
         w.append(note)
@@ -239,7 +250,7 @@ def mavlink_records(path: str | Path, kind: str, cfg: StateConfig) -> list:
         t, v = lg.streams[mot]
         if mot == "motors_scaled":
             v = cfg.pwm_min + np.clip(v, 0.0, 1.0) * (cfg.pwm_max - cfg.pwm_min)
-        chans = list(lg.motor_info["channels"])
+        chans = list(motor_info(lg, cfg)["channels"])
         for ti, row in zip(t.tolist(), v.tolist(), strict=True):
             servo = [0] * 16
             for ch, pwm in zip(chans, row, strict=True):
