@@ -9,7 +9,8 @@
 #   paper = the paper's method wherever the defaults extend it (docs/CREDIBILITY.md, docs/MODEL.md):
 #           credibility.horizon 1, credibility.ground_gate false, evolution.loss mse,
 #           evolution.trigger_after_s 0, evolution.probation_s 0, evolution.guard_horizon false,
-#           model.formulation absolute, train.rollout_steps 1 (the keys marked "paper:" below).
+#           model.formulation absolute, train.rollout_steps 1, train.airborne_only false,
+#           train.val_split time (the keys marked "paper:" below).
 # `--preset NAME` on the command line overrides this key.
 preset: none                # none | paper
 
@@ -97,8 +98,11 @@ credibility:
   horizon_error_scale: model      # "model" = horizon_error_k * the twin's H-step validation level, or a number
   horizon_error_k: 25.0     # multiple of the H-step validation error level (docs/CREDIBILITY.md)
   ground_gate: true         # no scoring / evolution on the ground, at take-off and touchdown; paper: false
-  ground_idle: 0.05         # on ground when every motor output (scaled 0..1) is at or below this ...
+  ground_idle: 0.12         # on ground when every motor output (scaled 0..1) is at or below this (armed spin) ...
   ground_height_m: 0.5      # ... or the vehicle is less than this above where the motors were last idle
+  max_tilt_deg: 60.0        # ... or tipped past this with the motors running (until they idle: a tip-over)
+  max_speed_m_s: 30.0       # ... or the position moved faster than this (an EKF reset, a GPS glitch) ...
+  jump_hold_s: 1.0          # ... within this long of the jump
 
 model:                      # the twin's model (used by `train`; a checkpoint carries its own copy)
   kind: mdk                 # mdk | koopman | lstm | gru | bilstm | bigru | dmdc | persistence | constvel
@@ -116,10 +120,13 @@ train:                      # `mdk-mav train`
   epochs: 30                # maximum epochs (early stopping usually ends sooner)
   batch_size: 32            # paper Table 1
   lr: 0.001                 # paper Table 1 (Adam)
-  val_fraction: 0.15        # last fraction of each flight (by time) held out for validation
+  val_fraction: 0.15        # fraction of the flights (val_split flights) or of each flight's end (time) held out
   patience: 5               # early stopping on validation loss
   seed: 0                   # torch/numpy seed: same data + seed -> same model
   loss_weights: [0.3333333, 0.3333333, 0.3333333]   # reconstruction, linearity, prediction (paper: 1/3 each)
   threads: 1                # torch threads (1: small nets, no gain from more; 0 = torch default)
   # beyond the paper (preset paper switches it back):
   rollout_steps: 15         # MDK/Koopman: L3 averaged over this many latent Koopman steps; paper: 1 (one-step)
+  airborne_only: true       # train on nominal airborne samples only (same gate as credibility.ground_gate); paper: false
+  exclude_margin_s: 2.0     # ... and not this long before a tip-over or a position jump
+  val_split: flights        # flights = whole held-out flights (>= 2 logs) | time = each flight's tail; paper: time

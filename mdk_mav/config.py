@@ -86,6 +86,13 @@ class TrainConfig:
     # OpenMP threads made training 28-50x slower (bench/paper.py runs); 0 = torch default
     threads: int = _f(1, min=0)
     rollout_steps: int = _f(15, min=1)  # MDK/Koopman: prediction loss over this many latent steps (1 = paper)
+    # train only on nominal airborne samples (mdk_mav.state.segments), and not within exclude_margin_s
+    # before a tip-over or a position jump; False = every assembled sample (the paper)
+    airborne_only: bool = _f(True)
+    exclude_margin_s: float = _f(2.0, min=0.0)
+    # validation on whole held-out flights ("flights": val_fraction of the logs, at least one, when there
+    # are two or more) or on the last val_fraction of each flight ("time": leaks the flight's conditions)
+    val_split: str = _f("flights", choices=("flights", "time"))
 
 
 @dataclass
@@ -114,8 +121,15 @@ class CredibilityConfig:
     # contact is outside the twin's dynamics. On ground = every motor output <= ground_idle (scaled 0..1:
     # disarmed or spinning down) or less than ground_height_m above where the motors last were idle.
     ground_gate: bool = _f(True)
-    ground_idle: float = _f(0.05, min=-1.0, max=1.0)
+    # 0.12: above the armed spin of ArduCopter (MOT_SPIN_ARM 0.10 today; 0.06 on the 3.3-era Erle logs) and
+    # the simulator (0.08), so a vehicle armed on the pad counts as idle; hover is 0.3-0.6
+    ground_idle: float = _f(0.12, min=-1.0, max=1.0)
     ground_height_m: float = _f(0.5, min=0.0)
+    # ... and (mdk_mav.state.segments) tipped past max_tilt_deg with the motors running, until they idle;
+    # or within jump_hold_s of the position moving faster than max_speed_m_s (an EKF reset, a GPS glitch)
+    max_tilt_deg: float = _f(60.0, min=1.0, max=180.0)
+    max_speed_m_s: float = _f(30.0, min=0.1)
+    jump_hold_s: float = _f(1.0, min=0.0)
 
 
 @dataclass
@@ -191,7 +205,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "none": {},
     "paper": {
         "model": {"formulation": "absolute"},
-        "train": {"rollout_steps": 1},
+        "train": {"rollout_steps": 1, "airborne_only": False, "val_split": "time"},
         "credibility": {"horizon": 1, "ground_gate": False},
         "evolution": {"loss": "mse", "trigger_after_s": 0.0, "probation_s": 0.0, "guard_horizon": False},
     },

@@ -50,7 +50,8 @@ def test_twin_does_not_score_or_evolve_on_ground():
     X[:60, 6] = -5.0 + 5.0  # ... on the ground at z = 0
     X[300:, :4] = 0.0  # and land (disarm) at the end
     t = np.arange(len(X)) * 0.02
-    cfg = Config().replace("credibility", window=40, horizon=1).replace(
+    # max_speed_m_s: the synthetic take-off is a 5 m teleport, which the jump check would rightly gate
+    cfg = Config().replace("credibility", window=40, horizon=1, max_speed_m_s=1e4).replace(
         "evolution", background=False, cooldown_s=0.0, gamma=1.0)  # gamma 1: any scored sample triggers
     out = Twin(model, cfg).run_segment(t, X)
     assert out["ground"][:60].all() and out["ground"][300:].all() and not out["ground"][100:300].any()

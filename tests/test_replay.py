@@ -112,7 +112,8 @@ def test_csv_and_summary(evolved, flight):
     # the RMSE in the summary is the RMSE of the CSV's columns on the scored rows
     Y = np.array([[float(r[f"{c}_true"]) for c in ("x", "z")] for r in rows])
     Yh = np.array([[float(r[f"{c}_pred"]) if r[f"{c}_pred"] else np.nan for c in ("x", "z")] for r in rows])
-    ok = np.isfinite(Yh).all(axis=1)
+    # scored: rows with a prediction that the ground gate did not hold out (airborne only)
+    ok = np.isfinite(Yh).all(axis=1) & np.array([r["ground"] == "0" for r in rows])
     x_rmse = np.sqrt(np.mean((Yh[ok, 0] - Y[ok, 0]) ** 2))
     # the scorer also needs the constant-velocity baseline, which lacks the first 2 rows of a segment
     exact = ok.sum() == s["scored_samples"]

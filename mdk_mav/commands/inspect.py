@@ -20,7 +20,7 @@ def add_arguments(parser) -> None:
 def run(args, cfg) -> int:
     from mdk_mav.state.inspect import format_report, inspect_log
 
-    report = inspect_log(args.file, cfg.state)
+    report = inspect_log(args.file, cfg.state, cfg.credibility)
     if args.json:
         json.dump(report, sys.stdout, indent=2)
         sys.stdout.write("\n")

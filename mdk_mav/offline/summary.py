@@ -62,6 +62,17 @@ def credibility_coverage(run, history: int, window: int, evolution: bool = True)
             "undefined_reason": reason}
 
 
+def excluded_counts(run, rate_hz: float) -> dict:
+    """Samples held out of scoring by reason (mdk_mav.state.segments), and the line a person reads."""
+    from mdk_mav.state import segments as sg
+
+    ex = run.excluded if run.excluded is not None else np.full(len(run.t), None, dtype=object)
+    labels = np.where(np.equal(ex, None), sg.AIRBORNE, ex)
+    counts = sg.count([labels])
+    return {"by_reason": {k: v for k, v in counts.items() if k != sg.AIRBORNE},
+            "airborne": counts[sg.AIRBORNE], "line": sg.describe(counts, rate_hz)}
+
+
 def build_summary(prep, evo, frozen, onset: float | None, sidecar: dict | None, sysid: int | None) -> dict:
     from mdk_mav import config as config_mod
     from mdk_mav.sinks import report
@@ -72,7 +83,10 @@ def build_summary(prep, evo, frozen, onset: float | None, sidecar: dict | None, 
     _, X, _ = series.concat()
     P = report.per_segment(report.persistence_pred, [s.X for s in series.segments])
     V = report.per_segment(report.constvel_pred, [s.X for s in series.segments])
-    mask = report.common_mask(evo.y_hat, frozen.y_hat, P, V)
+    # scored on nominal airborne samples only (the gate, mdk_mav.state.segments): ground contact, a
+    # tip-over or an EKF jump is not the dynamics any of these models claims to predict
+    airborne = ~np.asarray(evo.ground, dtype=bool)
+    mask = report.common_mask(evo.y_hat, frozen.y_hat, P, V) & airborne
     try:
         inv = report.inverse_std(prep.model.normalize, X.shape[1])
     except Exception:  # a model without z-scores: physical numbers only
@@ -85,6 +99,7 @@ def build_summary(prep, evo, frozen, onset: float | None, sidecar: dict | None, 
     cred = {"mean": float(C.mean()) if len(C) else None, "min": float(C.min()) if len(C) else None,
             "defined_samples": int(len(C)),
             "ground_samples": int(evo.ground.sum()) if evo.ground is not None else 0}
+    excluded = excluded_counts(evo, series.rate_hz)
     cred.update(credibility_coverage(evo, int(prep.model.history), window, bool(prep.cfg.evolution.enabled)))
     return {
         "input": str(prep.path),
@@ -93,6 +108,8 @@ def build_summary(prep, evo, frozen, onset: float | None, sidecar: dict | None, 
         "samples": int(series.n_samples),
         "segments": len(series.segments),
         "scored_samples": int(mask.sum()),
+        "airborne_samples": int(airborne.sum()),
+        "excluded": excluded,
         "duration_s": float(series.duration_s),
         "rate_hz": float(series.rate_hz),
         "position_source": series.position_source,

@@ -247,7 +247,8 @@ def format_table(summary: dict) -> str:
     fault = summary.get("fault")
     lines += [
         "",
-        f"samples {summary['samples']} ({summary['duration_s']:.1f} s), scored {summary['scored_samples']}",
+        f"samples {summary['samples']} ({summary['duration_s']:.1f} s), scored {summary['scored_samples']}"
+        + (f"; {summary['excluded']['line']}" if summary.get("excluded") else ""),
         f"gamma {e['gamma']:g}: triggers {e['triggers']}, accepted {e['accepted']}, "
         f"rolled back {e['rolled_back']}, reverted by probation {e.get('reverted', 0)}, "
         f"time below gamma {e['time_below_gamma_s']:.1f} s",

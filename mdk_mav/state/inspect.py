@@ -178,6 +178,8 @@ def format_report(r: dict) -> str:
               f"            grid {a['rate_hz'] if a['rate_hz'] is not None else '-'} Hz ({a['rate_rule']})"]
     for note in a.get("notes", []):
         lines.append(f"            {note}")
+    if r.get("airborne"):
+        lines.append(f"segments    {r['airborne']['line']}")
     gl = [f"{k} {g['count']} (longest {g['longest_s']:.1f} s)" for k, g in r["gaps"].items() if g["count"]]
     lines.append("gaps        " + ("; ".join(gl) if gl else "none"))
     for w in r["warnings"]:
@@ -194,8 +196,9 @@ def _heartbeat_frame(vtype: int | None) -> dict:
     return {"motors": MAV_TYPE_MOTORS.get(vtype), "source": f"HEARTBEAT type {_enum_name('MAV_TYPE', vtype)}"}
 
 
-def inspect_log(path: str | Path, cfg: StateConfig) -> dict:
-    """:func:`inspect_tlog` or :func:`inspect_onboard` by the file's content."""
+def inspect_log(path: str | Path, cfg: StateConfig, ccfg=None) -> dict:
+    """:func:`inspect_tlog` or :func:`inspect_onboard` by the file's content; with the credibility section
+    ``ccfg`` also the airborne segmentation (:func:`airborne_report`)."""
     from mdk_mav.sources.detect import detect
 
     d = detect(path)
@@ -206,7 +209,25 @@ def inspect_log(path: str | Path, cfg: StateConfig) -> dict:
     r["format_name"] = d.name
     if d.note:
         r["warnings"].insert(0, d.note)
+    if ccfg is not None and r["assembly"].get("assemblable"):
+        r["airborne"] = airborne_report(d.path, cfg, ccfg)
     return r
+
+
+def airborne_report(path: Path, cfg: StateConfig, ccfg) -> dict | None:
+    """Grid samples by airborne label (mdk_mav.state.segments): what the twin would score and train on."""
+    from mdk_mav.errors import InputError
+    from mdk_mav.state import segments as sg
+    from mdk_mav.state.logs import assemble_log
+
+    try:
+        series = assemble_log(path, cfg)
+    except InputError:
+        return None
+    counts = sg.count(sg.label_series(series.segments, sg.AirborneGate.from_config(ccfg)))
+    return {"rate_hz": series.rate_hz, "samples": counts,
+            "seconds": {k: round(v / series.rate_hz, 2) for k, v in counts.items()},
+            "line": sg.describe(counts, series.rate_hz)}
 
 
 def inspect_onboard(path: Path, kind: str, cfg: StateConfig) -> dict:

@@ -1,15 +1,12 @@
-"""Ground gate: which samples the twin should not be scored on (credibility.ground_gate).
+"""The twin's ground gate (credibility.ground_gate): samples that are not nominal airborne flight are not
+scored and cannot trigger an evolution.
 
-On the ground, at take-off and at touchdown the vehicle is pushed by the ground, which is not in the
-twin's dynamics: its errors there say nothing about the vehicle's health, and an evolution fine-tuned on
-them teaches the twin ground contact. Decided from the state alone (no HEARTBEAT / EXTENDED_SYS_STATE
-needed, so a replayed tlog and the live link agree):
-
-* idle: every motor output (scaled 0..1 by state.pwm_min/pwm_max) <= ``idle`` - disarmed, or spinning
-  down after touchdown;
-* near ground: less than ``height_m`` above the NED z at which the motors were last idle - the take-off
-  point, or the last touchdown. Unknown (no idle sample seen, e.g. the daemon started in flight) = not
-  near ground.
+On the ground, at take-off and touchdown the vehicle is pushed by the ground, lying on its back after a
+tip-over it is not flying, and across an EKF position jump the "motion" is the estimator's, not the
+vehicle's: none of that is in the twin's dynamics, its errors there say nothing about the vehicle's health,
+and an evolution fine-tuned on them teaches the twin ground contact. The decision itself is the state
+level's :class:`mdk_mav.state.segments.AirborneGate` (one place: training excludes the same samples);
+this module keeps the twin's view of it, a bool plus the reason.
 
 It assumes the vehicle lands at about the height it took off from; on a landing site lower than the
 take-off point the gate opens late (only once the motors idle), on a higher one early.
@@ -17,11 +14,10 @@ take-off point the gate opens late (only once the motors idle), on a higher one 
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from mdk_mav.config import CredibilityConfig
+from mdk_mav.state.segments import AIRBORNE, AirborneGate
 
 # From the end of the state, so every motor of any frame is checked: N motors, then x y z roll pitch yaw.
 MOTORS = slice(0, -6)
@@ -33,28 +29,25 @@ def is_idle(x: np.ndarray, idle: float) -> bool:
 
 
 def on_ground(x: np.ndarray, ground_z: float | None, idle: float, height_m: float) -> bool:
-    """Pure form of the gate for one state x (N + 6,) and the NED z of the last idle sample (or None)."""
+    """Pure form of the idle / near-ground part of the gate for one state x (N + 6,) and the NED z of the
+    last idle sample (or None)."""
     if is_idle(x, idle):
         return True
     return ground_z is not None and (ground_z - float(x[Z])) < height_m  # NED: height = ground_z - z
 
 
-class GroundGate:
-    """``update(x) -> True`` when sample x is on or near the ground (see the module docstring)."""
+class GroundGate(AirborneGate):
+    """``update(x, dt) -> True`` when sample x is not nominal airborne flight; ``reason`` says why
+    (mdk_mav.state.segments labels), None when it is airborne."""
 
-    def __init__(self, idle: float, height_m: float, enabled: bool) -> None:
-        self.idle = float(idle)
-        self.height_m = float(height_m)
-        self.enabled = bool(enabled)
-        self.ground_z: float | None = None
+    reason: str | None = None
 
     @classmethod
     def from_config(cls, ccfg: CredibilityConfig) -> GroundGate:
-        return cls(ccfg.ground_idle, ccfg.ground_height_m, ccfg.ground_gate)
+        return cls(ccfg.ground_idle, ccfg.ground_height_m, ccfg.max_tilt_deg, ccfg.max_speed_m_s,
+                   ccfg.jump_hold_s, ccfg.ground_gate)
 
-    def update(self, x: np.ndarray) -> bool:
-        if not self.enabled:
-            return False
-        if is_idle(x, self.idle) and math.isfinite(float(x[Z])):
-            self.ground_z = float(x[Z])
-        return on_ground(x, self.ground_z, self.idle, self.height_m)
+    def update(self, x: np.ndarray, dt: float | None = None) -> bool:  # type: ignore[override]
+        label = super().update(x, dt)
+        self.reason = None if label == AIRBORNE else label
+        return self.reason is not None

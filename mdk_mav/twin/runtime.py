@@ -64,6 +64,7 @@ class StepResult:
     ground: bool = False  # the ground gate held this sample out of scoring
     reverted: bool = False  # a probation ended here and the evolution was undone (old model back)
     event: str | None = None  # "accepted" | "rolled_back" (non-finite included) | "reverted" | None
+    excluded: str | None = None  # why the gate held it out (mdk_mav.state.segments reasons), None = scored
 
 
 _EVENTS = ("accepted", "rolled_back", "reverted")
@@ -128,7 +129,9 @@ class Twin:
         self._pred: tuple = NONE  # (one-step, H-step) predictions of the next sample
         self._t_prev: float | None = None
         self._ground = False
-        # the gate's ground reference survives: a gap does not move the take-off point
+        # the gate's ground reference survives: a gap does not move the take-off point, but the speed
+        # across a gap is unknown
+        self.gate.forget_motion()
 
     def close(self, timeout: float | None = None) -> None:
         """Wait for a background fine-tune (and swap it in) - for shutdown."""
@@ -164,11 +167,12 @@ class Twin:
         c, e, s = res if res is not None else (None, None, None)
         eh = self.meter.last_error_h if res is not None and self.combined else None
         return StepResult(float(t), y_hat, self._pred[0], c, e, s, triggered, evolved or inline, below,
-                          y_hat_h, eh, ground, reverted, _event(self.counters, before))
+                          y_hat_h, eh, ground, reverted, _event(self.counters, before),
+                          self.gate.reason if ground else None)
 
     def _score(self, t: float, x: np.ndarray, y_hat: np.ndarray | None, y_hat_h: np.ndarray | None):
         """(meter result or None, below gamma, on ground)."""
-        ground = self.gate.update(x)
+        ground = self.gate.update(x, None if self._t_prev is None else float(t - self._t_prev))
         if ground:
             if not self._ground:
                 self.meter.reset()  # the window after the gate must not join samples across it
@@ -228,6 +232,7 @@ class Twin:
             "triggered": np.zeros(n, dtype=bool),
             "evolved": np.zeros(n, dtype=bool),
             "ground": np.zeros(n, dtype=bool),
+            "excluded": np.full(n, None, dtype=object),  # StepResult.excluded per sample
             "reverted": np.zeros(n, dtype=bool),  # a probation ended here and the old model came back
             "event": np.full(n, None, dtype=object),  # StepResult.event per sample
         }
@@ -252,6 +257,7 @@ class Twin:
                     out["error_h"][k] = r.error_h
                 out["triggered"][k], out["evolved"][k] = r.triggered, r.evolved
                 out["ground"][k], out["reverted"][k], out["event"][k] = r.ground, r.reverted, r.event
+                out["excluded"][k] = r.excluded
         finally:
             self._source = self._live
             self.reset()  # the next segment starts fresh anyway; a probation is decided here

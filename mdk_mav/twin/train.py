@@ -132,11 +132,47 @@ def _assemble(paths, cfg: Config, rate_hz: float | None, progress: bool):
     return out
 
 
+def airborne_parts(series, cfg: Config) -> tuple[list, dict]:
+    """The flight's nominal airborne stretches as Segments (train.airborne_only; mdk_mav.state.segments),
+    and the sample counts by label. With airborne_only off every segment is kept whole."""
+    from mdk_mav.state import segments as sg
+    from mdk_mav.state.series import Segment
+
+    ccfg = cfg.credibility
+    gate = sg.AirborneGate(ccfg.ground_idle, ccfg.ground_height_m, ccfg.max_tilt_deg, ccfg.max_speed_m_s,
+                           ccfg.jump_hold_s, enabled=cfg.train.airborne_only)
+    labels = sg.label_series(series.segments, gate)
+    parts = []
+    for seg, lab in zip(series.segments, labels, strict=True):
+        keep = sg.training_mask(lab, series.rate_hz, cfg.train.exclude_margin_s if cfg.train.airborne_only
+                                else 0.0)
+        parts += [Segment(seg.t[a:b], seg.X[a:b]) for a, b in sg.runs(keep)]
+    counts = sg.count(labels)
+    counts["margin"] = counts[sg.AIRBORNE] - sum(len(p) for p in parts)  # airborne, cut by the look-back
+    return parts, counts
+
+
+def pick_val_flights(names: list[str], fraction: float, seed: int) -> list[int]:
+    """Indices of the flights held out whole for validation: round(fraction * n), at least 1 and leaving
+    at least 1 to train on; drawn with ``seed`` from the flights sorted by name, so the choice does not
+    depend on the order they were given in. Fewer than two flights: none (a time split is the fallback)."""
+    n = len(names)
+    if n < 2 or fraction <= 0:
+        return []
+    k = min(max(1, int(round(fraction * n))), n - 1)
+    order = sorted(range(n), key=lambda i: (names[i], i))
+    rng = np.random.default_rng(seed)
+    return sorted(order[i] for i in rng.permutation(n)[:k])
+
+
 def train_files(paths: list[str], cfg: Config, kind: str | None = None, val_paths: list[str] | None = None,
                 progress: bool = True) -> tuple[Forecaster, dict]:
     """Assemble the logs (all on the grid rate of the first), train, return (model, report).
 
     Every file after the first is assembled at the first file's rate so that one model sees one grid.
+    Only nominal airborne stretches are trained on (train.airborne_only). Validation is ``val_paths``
+    when given, else whole flights held out (train.val_split "flights", two or more logs), else the last
+    val_fraction of each flight (a time split, which leaks the flight's conditions into validation).
     """
     from mdk_mav.sources.tlog import check_file
 
@@ -146,19 +182,51 @@ def train_files(paths: list[str], cfg: Config, kind: str | None = None, val_path
     rate = first.rate_hz
     series = [first] + _assemble(paths[1:], cfg, rate, progress)
     vseries = _assemble(val_paths or [], cfg, rate, progress)
-    train_segs = [s for x in series for s in x.segments]
-    n_motors = data_motors(train_segs + [s for x in vseries for s in x.segments])
+    names = [str(p) for p in paths]
+    held = [] if val_paths or cfg.train.val_split != "flights" else pick_val_flights(
+        names, cfg.train.val_fraction, cfg.train.seed)
+    if held:
+        vseries, val_paths = [series[i] for i in held], [paths[i] for i in held]
+        series, paths = ([x for i, x in enumerate(series) if i not in held],
+                         [p for i, p in enumerate(paths) if i not in held])
+    train_parts = [airborne_parts(x, cfg) for x in series]
+    val_parts = [airborne_parts(x, cfg) for x in vseries]
+    train_segs = [s for segs, _ in train_parts for s in segs]
+    val_segs = [s for segs, _ in val_parts for s in segs]
+    if not train_segs:
+        raise InputError("no nominal airborne samples to train on in "
+                         f"{', '.join(Path(p).name for p in paths)} (all on the ground, tipped or after "
+                         "position jumps; see `mdk-mav inspect`, or set train.airborne_only: false)")
+    n_motors = data_motors(train_segs + val_segs)
     seed_everything(cfg.train.seed, cfg.train.threads)
     model = build(cfg, kind, n_motors or 4)
-    report = train_segments(model, train_segs, [s for x in vseries for s in x.segments], cfg, rate, progress)
+    report = train_segments(model, train_segs, val_segs, cfg, rate, progress)
+    split = "given" if (val_paths and not held) else ("flights" if held else "time")
+    report["validation"] = {"split": split, "flights": [Path(p).name for p in (val_paths or [])]}
+    report["excluded"] = {"train": _sum_counts(c for _, c in train_parts),
+                          "val": _sum_counts(c for _, c in val_parts), "rate_hz": rate}
+    if split == "time" and len(paths) >= 1:
+        report.setdefault("notes", []).append(
+            "validation is the last part of each training flight (one flight, or train.val_split time): it "
+            "shares the flight's conditions, so it flatters the model; give two or more flights")
+    model.meta["validation"] = report["validation"]
+    model.meta["excluded"] = report["excluded"]
     model.meta["data"] = {
         "train": [{"file": Path(p).name, "sha256": checkpoint.sha256_file(p)} for p in paths],
         "val": [{"file": Path(p).name, "sha256": checkpoint.sha256_file(p)} for p in (val_paths or [])],
-        "position_source": sorted({s.position_source for s in series}),
+        "position_source": sorted({s.position_source for s in series + vseries}),
         "warnings": [w for s in series + vseries for w in s.warnings][:20],
     }
     model.meta["mdk_mav_version"] = __version__
     return model, report
+
+
+def _sum_counts(counts) -> dict:
+    out: dict = {}
+    for c in counts:
+        for k, v in c.items():
+            out[k] = out.get(k, 0) + int(v)
+    return out
 
 
 def format_report(report: dict) -> str:
@@ -189,6 +257,23 @@ def format_report(report: dict) -> str:
             f"{r.get('roll_rmse_pose', nan):10.4f} {r.get('roll_rmse_all', nan):9.4f}"
         )
     lines.extend(verdict_lines(report))
+    val = report.get("validation")
+    if val:
+        what = {"flights": f"held-out flights {', '.join(val['flights'])}",
+                "given": f"--val {', '.join(val['flights'])}",
+                "time": "the last part of each flight (time split)"}[val["split"]]
+        lines.append(f"validation: {what}")
+    ex = report.get("excluded")
+    if ex:
+        from mdk_mav.state.segments import describe
+
+        for part in ("train", "val"):
+            c = {k: v for k, v in ex[part].items() if k != "margin"}
+            if sum(c.values()):
+                m = ex[part].get("margin", 0)
+                more = f", {m / ex['rate_hz']:.1f} s before tip-overs/jumps" if m else ""
+                lines.append(f"{part}: {describe(c, ex['rate_hz'])}{more}")
+    lines += [f"note: {n}" for n in report.get("notes", [])]
     return "\n".join(lines)
 
 
