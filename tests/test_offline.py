@@ -197,4 +197,6 @@ def test_a_flight_all_on_the_ground_says_c_was_never_computed(tmp_path, capsys):
     assert c["undefined_reason"].startswith(f"C was never computed: {s['samples']} of {s['samples']} samples "
                                             "gated as on the ground")
     assert f"credibility: C was never computed: {s['samples']} of" in out
-    assert s["scored_samples"] > 0  # the one-step RMSE is still scored: only C is missing
+    # nothing airborne: the RMSE table is not scored either (scored = airborne samples only)
+    assert s["scored_samples"] == 0 and s["airborne_samples"] == 0
+    assert s["excluded"]["by_reason"]["idle"] == s["samples"]
