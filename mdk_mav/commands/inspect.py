@@ -27,7 +27,7 @@ def run(args, cfg) -> int:
     motors = None
     if is_auto(state) and detect(args.file).kind == "tlog":  # onboard readers resolve auto themselves
         state, motors = tlog_channels(args.file, state, strict=False)
-    report = inspect_log(args.file, state)
+    report = inspect_log(args.file, state, cfg.credibility)
     for w in (motors or {}).get("warning"), (motors or {}).get("refusal"):
         if w:
             report["warnings"].append(w)
