@@ -151,7 +151,7 @@ class TwinStage(Part):
                                motor_channels=self.motor_channels)
             self.frame = {"motors": len(self.motor_channels), "from": "state.motor_channels"}
             return
-        info = frame.decide(declared, source, f"vehicle ({source})")
+        info = frame.decide(declared, source, "the link")
         self.frame = {"motors": info["motors"], "from": info["from"]}
         if info["refusal"]:
             self.idle = info["refusal"]
