@@ -53,20 +53,26 @@ class RateWatch:
         key = self.KEYS.get(kind)
         if key is None:
             return None
-        t = m.time_usec * 1e-6 if kind == "SERVO_OUTPUT_RAW" else m.time_boot_ms * 1e-3
-        self.times.setdefault(f"{key}:{kind}", []).append(t)
-        rates: dict[str, float] = {}
-        for k, ts in self.times.items():
-            if len(ts) >= RATE_SAMPLES:
-                from mdk_mav.state.assembly import median_rate
+        ts = self.times.setdefault(f"{key}:{kind}", [])
+        if len(ts) >= RATE_SAMPLES:
+            return None
+        ts.append(m.time_usec * 1e-6 if kind == "SERVO_OUTPUT_RAW" else m.time_boot_ms * 1e-3)
+        if len(ts) < RATE_SAMPLES:  # per message only this: the link's busiest seconds follow link-up
+            return None
+        full = {k.split(":")[0] for k, v in self.times.items() if len(v) >= RATE_SAMPLES}
+        if len(full) < 3:
+            return None
+        from mdk_mav.state.assembly import median_rate
 
-                r = median_rate(ts)
-                if r is not None:
-                    name = k.split(":")[0]
-                    rates[name] = max(rates.get(name, 0.0), r)
+        rates: dict[str, float] = {}
+        for k, v in self.times.items():
+            r = median_rate(v) if len(v) >= RATE_SAMPLES else None
+            if r is not None:
+                name = k.split(":")[0]
+                rates[name] = max(rates.get(name, 0.0), r)
+        self.done = True
         if len(rates) < 3:
             return None
-        self.done = True
         slow = min(rates, key=rates.get)
         return (rates[slow], slow) if rates[slow] < self.model_hz * 0.99 else None
 
