@@ -19,11 +19,14 @@ from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
+
 from mdk_mav import log
 from mdk_mav.errors import InputError
 from mdk_mav.sources.lock import (  # noqa: F401  (re-exported: the lock rule's names)
     MAV_AUTOPILOT_INVALID,
     NON_VEHICLE_TYPES,
+    TELEMETRY_IDS,
     VehicleLock,
     is_autopilot,
     is_autopilot_heartbeat,
@@ -32,6 +35,7 @@ from mdk_mav.sources.lock import (  # noqa: F401  (re-exported: the lock rule's 
 logger = log.get(__name__)
 
 _LOCK_BUFFER = 20000  # messages kept while waiting for the vehicle's telemetry
+_TEL_IDS = np.array(sorted(TELEMETRY_IDS))
 RELOCK_S = 2.0  # tlog seconds a locked vehicle may be silent before another streaming autopilot takes over
 
 
@@ -179,6 +183,82 @@ class TlogStream:
             if not lock.confirmed:
                 self._fallback(att_sender)
             yield from ((t, m) for t, m in pending if lock.accepts(m))
+
+    def telemetry_rows(self):
+        """Instead of iterating: ``(walk, rows)``, the locked vehicle's telemetry frames (the good-frame
+        indices of :func:`mdk_mav.sources.tlog_scan.walk`) that iterating would yield, in order, with the
+        same statistics filled in; None when the fast walk cannot promise that (iterate instead)."""
+        from mdk_mav.sources import tlog_scan
+
+        if self._used:
+            raise RuntimeError("a TlogStream can be iterated once")
+        try:
+            w = tlog_scan.walk(self.path.read_bytes())
+        except tlog_scan.Unsupported as e:
+            logger.debug("tlog_fast_walk_unsupported", path=str(self.path), reason=str(e))
+            return None
+        self._used = True
+        n = len(w.q)
+        self.n_good, self.n_bad = n, w.n_bad
+        self.bytes_good = int(w.size.sum()) + 8 * n
+        if n:
+            self.t_first, self.t_last = float(w.t[0]), float(w.t[-1])
+        codes, counts = np.unique(w.src, return_counts=True)
+        for c, k in zip(codes.tolist(), counts.tolist(), strict=True):
+            self.sources[(c >> 8, c & 0xFF)] = k
+        hb = np.flatnonzero(w.mid == 0)
+        f = tlog_scan.fields(w, 0, ["type", "autopilot"], hb)
+        hb_src = w.src[hb].tolist()
+        hb_val = list(zip(f["type"].tolist(), f["autopilot"].tolist(), strict=True))
+        for s, v in zip(hb_src, hb_val, strict=True):
+            self.heartbeats[(s >> 8, s & 0xFF)] = v
+        return w, self._select(w, hb, hb_val)
+
+    def _select(self, w, hb: np.ndarray, hb_val: list[tuple[int, int]]) -> list[int]:
+        """``_run``'s lock rule on the frames that can move the lock (heartbeats, telemetry)."""
+        lock = self.lock
+        tel = np.isin(w.mid, _TEL_IDS)
+        rel = np.flatnonzero(tel | (w.mid == 0)).tolist()
+        is_hb = dict(zip(hb.tolist(), hb_val, strict=True))
+        mids, srcs, ts = w.mid.tolist(), w.src.tolist(), w.t.tolist()
+        pend: list[int] | None = []  # pending telemetry frames
+        att_sender: tuple[int, int] | None = None
+        last = _LOCK_BUFFER - 1  # the good frame at which the buffer is full and flushed anyway
+        rows: list[int] = []
+        for i in rel:
+            if pend is not None and i > last:
+                rows = self._flush(pend, srcs, att_sender)
+                pend = None
+            s = srcs[i]
+            src = (s >> 8, s & 0xFF)
+            v = is_hb.get(i)
+            if v is not None:
+                lock.heartbeat(ts[i], src, is_autopilot(*v))
+            else:
+                lock.telemetry(ts[i], src)
+            if pend is not None:
+                if v is None:
+                    pend.append(i)
+                    if mids[i] == ATTITUDE_ID and att_sender is None and (not lock.want
+                                                                          or src[0] == lock.want):
+                        att_sender = src
+                if lock.confirmed or i == last:
+                    rows = self._flush(pend, srcs, att_sender)
+                    pend = None
+                continue
+            if v is None and lock.locked == src:
+                rows.append(i)
+        if pend is not None and mids:
+            rows = self._flush(pend, srcs, att_sender)
+        return rows
+
+    def _flush(self, pend: list[int], srcs: list[int], att_sender) -> list[int]:
+        if not self.lock.confirmed:
+            self._fallback(att_sender)
+        if self.lock.locked is None:
+            return []
+        code = (self.lock.locked[0] << 8) | self.lock.locked[1]
+        return [i for i in pend if srcs[i] == code]
 
     def _fallback(self, att_sender: tuple[int, int] | None) -> None:
         """No locked vehicle streamed within the buffer: a heartbeat-only lock stands if there is one,

@@ -175,20 +175,23 @@ class StateAssembler:
             self.counters["gaps"] += 1
             self._clear_held()
             self._next_k = None
+        rate = self.rate_hz
         if self._next_k is None:
-            self._next_k = math.ceil((T - _EPS) * self.rate_hz)
+            self._next_k = math.ceil((T - _EPS) * rate)
         if tmax is None or T > tmax:
             self._tmax = T
         motors, pos, att = self._motors, self._pos, self._att
         if motors is None or pos is None or att is None:
-            self._next_k = max(self._next_k, math.ceil((T - _EPS) * self.rate_hz))
+            self._next_k = max(self._next_k, math.ceil((T - _EPS) * rate))
             return
         ht = self._held_t
         newest = max(ht)
-        oldest = min(ht)
-        k = max(self._next_k, math.ceil((newest - _EPS) * self.rate_hz))
-        rate = self.rate_hz
+        k = max(self._next_k, math.ceil((newest - _EPS) * rate))
         limit = T - _EPS
+        if k / rate >= limit:  # no grid point due (most messages): what the loop below would conclude
+            self._next_k = k
+            return
+        oldest = min(ht)
         fresh_until = oldest + self._stale + _EPS
         x = None
         while True:
@@ -226,6 +229,21 @@ class StateAssembler:
             return []
         out: list[Sample] = []
         h(t, msg, out)
+        return out
+
+    def push_decoded(self, kinds, streams: dict) -> list[Sample]:
+        """Feed MAVLink telemetry decoded elsewhere (the tlog fast path), without message objects: ``kinds``
+        names each message in arrival order, ``streams[kind]`` yields that kind's values in order as the
+        message would give them to :meth:`push`: ATTITUDE ``(t, time_boot_ms * 1e-3, roll, pitch, yaw)``,
+        LOCAL_POSITION_NED ``(t, time_boot_ms * 1e-3, x, y, z)``, GLOBAL_POSITION_INT ``(t, time_boot_ms *
+        1e-3, lat * 1e-7, lon * 1e-7, alt * 1e-3, relative_alt * 1e-3)``, SERVO_OUTPUT_RAW (port 0 only)
+        ``(t, time_usec * 1e-6, [scale_pwm(servoN_raw) for the motor channels])``. Returns every sample."""
+        h = {"ATTITUDE": self._attitude, "LOCAL_POSITION_NED": self._local,
+             "GLOBAL_POSITION_INT": self._global, "SERVO_OUTPUT_RAW": self._servo}
+        nxt = {k: iter(v).__next__ for k, v in streams.items()}
+        out: list[Sample] = []
+        for k in kinds:
+            h[k](*nxt[k](), out)
         return out
 
     def flush(self) -> list[Sample]:
@@ -369,7 +387,10 @@ class StateAssembler:
             return
         pmin, pmax = self._pmin, self._pmax
         m = [scale_pwm(getattr(msg, c), pmin, pmax) for c in self._chans]
-        b = msg.time_usec * 1e-6
+        self._servo(t, msg.time_usec * 1e-6, m, out)
+
+    def _servo(self, t: float, b: float, m: list[float], out: list[Sample]) -> None:
+        """Port-0 motor outputs, already scaled; ``b`` is time_usec in seconds, unwrapped here."""
         if b > 0.0 and self._boot_last is not None and self._boot_last > _USEC_WRAP / 2:
             b += round((self._boot_last - b) / _USEC_WRAP) * _USEC_WRAP
         self._motors_in(t, b, m, out)

@@ -1,0 +1,311 @@
+"""The tlog reader's frames without decoding them: what :class:`~mdk_mav.sources.tlog.TlogStream` would read,
+found by walking the bytes, with only the few messages the state needs decoded (numpy, on the payloads).
+
+:func:`walk` reproduces, frame for frame, what pymavlink's ``mavmmaplog.recv_msg`` returns for the file, as
+``TlogStream`` reads it: the 8-byte timestamp read before each frame, the parser's buffer and expected length,
+its resync on a bad start byte, the BAD_DATA of a frame whose CRC (pymavlink's CRC_EXTRA, x25crc) or
+incompat flags are wrong, the timestamp re-scan after damage, and even the state the reader's opening index
+pass (``init_arrays``) leaves behind. The common case (parser buffer empty, a whole frame where the next one
+is expected) is handled here with a header look and one CRC call; anything else - damage, a short MAVLink 1
+frame after a MAVLink 2 one, the end of the file - is handed to pymavlink's own parser, fed exactly the reads
+``mavlogfile`` would make, until its buffer is empty again. So the same frames are accepted, with the same
+timestamps, as by the reader (tests/test_ingest_fast.py checks it on every project and real tlog and fuzzed
+variants of them). ``walk`` returns None when it cannot promise that (a dialect other than MAVLink 2, an
+index pass that pymavlink itself would fail on); the caller then uses the decoding reader.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+_V1, _V2 = 0xFE, 0xFD
+_SCAN_BACK_S = 3 * 24 * 60 * 60  # mavlogfile.scan_timestamp's "reasonable range" after BAD_DATA
+_UNKNOWN = -2  # MAVLink_unknown's id; such frames are good, with source (0, 0)
+_NP = {"B": "u1", "b": "i1", "H": "<u2", "h": "<i2", "I": "<u4", "i": "<i4", "Q": "<u8", "q": "<i8",
+       "f": "<f4", "d": "<f8"}
+
+
+class Unsupported(Exception):
+    """The fast walk cannot promise the decoding reader's result for this file."""
+
+
+@dataclass
+class Walk:
+    """Every frame the reader would return as a message (BAD_DATA excluded), in order."""
+
+    data: bytes
+    q: np.ndarray            # frame start in ``data`` (fast frames) or -1 - index into ``msgs``
+    msgs: list = field(default_factory=list)  # (timestamp, pymavlink message) parsed by pymavlink itself
+    n_bad: int = 0
+    # per good frame, filled by ``_columns``
+    t: np.ndarray | None = None
+    mid: np.ndarray | None = None
+    src: np.ndarray | None = None  # sysid << 8 | compid
+    size: np.ndarray | None = None  # frame bytes (the reader's len(msg.get_msgbuf()))
+
+
+def _mavlink():
+    from pymavlink import mavutil
+
+    mav = mavutil.mavlink
+    if mav.WIRE_PROTOCOL_VERSION != "2.0":  # mavutil would switch dialects on the first frame
+        raise Unsupported("pymavlink dialect is not MAVLink 2")
+    return mav
+
+
+def _crc_fn(mav):
+    """pymavlink's own CRC (fastcrc when it has it); checks ``body`` + CRC_EXTRA against ``want``."""
+    try:
+        from pymavlink.generator.mavcrc import mcrf4xx
+    except ImportError:  # pragma: no cover - older pymavlink
+        mcrf4xx = None
+    if mcrf4xx is None:
+        def check(body, extra: int, want: int) -> bool:
+            c = mav.x25crc(bytes(body))
+            c.accumulate(bytes((extra,)))
+            return c.crc == want
+        return check
+    extras = [bytes((i,)) for i in range(256)]
+
+    def check(body, extra: int, want: int) -> bool:
+        return mcrf4xx(extras[extra], mcrf4xx(body)) == want
+    return check
+
+
+class _Reader:
+    """``mavlogfile.recv_msg`` on ``data``: pre_message's timestamp read, then pymavlink's parser fed
+    ``bytes_needed()`` at a time. Only used where the fast path cannot be sure."""
+
+    def __init__(self, data: bytes, mav):
+        self.data, self.n, self.pos = data, len(data), 0
+        self.mav = mav.MAVLink(None)
+        self.mav.robust_parsing = True
+        self.ts: float | None = None  # None: mavlogfile's wall-clock start value, never a log time
+        self.last_ts: float | None = None  # the last good message's timestamp
+        self.last_bad = False
+
+    def read(self, k: int) -> bytes:
+        s = self.data[self.pos:self.pos + k]
+        self.pos += len(s)
+        return s
+
+    def timestamp(self, tbuf: bytes) -> float:
+        t = int.from_bytes(tbuf, "big") * 1.0e-6
+        if self.last_ts is not None and self.last_bad and abs(t - self.last_ts) > _SCAN_BACK_S:
+            while abs(t - self.last_ts) > _SCAN_BACK_S:
+                c = self.read(1)
+                if len(c) != 1:
+                    break
+                tbuf = tbuf[1:] + c
+                t = int.from_bytes(tbuf, "big") * 1.0e-6
+        return t
+
+    def recv(self):
+        tbuf = self.read(8)
+        if len(tbuf) == 8:
+            self.ts = self.timestamp(tbuf)
+        mav = self.mav
+        while True:
+            s = self.read(mav.bytes_needed())
+            m = mav.parse_char(s)
+            if m is not None:
+                self.post(m)
+                return m
+            if not s:
+                return None
+
+    def post(self, m) -> None:
+        self.last_bad = m.get_type() == "BAD_DATA"
+        if not self.last_bad:
+            if self.ts is None:
+                raise Unsupported("a frame before any timestamp (the reader would use the wall clock)")
+            self.last_ts = self.ts
+
+
+def _index_pass(rd: _Reader, mav) -> None:
+    """``mavmmaplog.init_arrays``: decodes the first frame of every message type it finds (its own header
+    walk, resyncing byte by byte), which leaves the parser, the timestamp and the BAD_DATA flag as the real
+    reading then starts with them."""
+    data, n, known = rd.data, rd.n, mav.mavlink_map
+    seen: set[int] = set()
+    instanced: set[int] = set()
+    ofs = 0
+    while ofs + 14 < n:
+        marker = data[ofs + 8]
+        plen = data[ofs + 9]
+        if marker == _V1:
+            mtype, mlen, dofs = data[ofs + 13], plen + 16, 14
+        elif marker == _V2:
+            if ofs + 18 > n:
+                break
+            mtype = data[ofs + 15] | (data[ofs + 16] << 8) | (data[ofs + 17] << 16)
+            mlen, dofs = plen + 20 + (13 if data[ofs + 10] & 1 else 0), 18
+        else:
+            ofs += 1
+            continue
+        if mtype not in seen:
+            if mtype not in known:
+                ofs += mlen
+                continue
+            seen.add(mtype)
+            rd.pos = ofs
+            m = rd.recv()
+            if m is None:  # pymavlink's init_arrays raises here: let the decoding reader report it
+                raise Unsupported("the reader's index pass fails on this file")
+            if m._instance_field is not None:
+                instanced.add(mtype)
+        if mtype in instanced and ofs + dofs + plen > n:
+            break
+        ofs += mlen
+    rd.pos = 0
+
+
+def _ts(data: bytes, q: int) -> float:
+    return int.from_bytes(data[q - 8:q], "big") * 1.0e-6
+
+
+def walk(data: bytes) -> Walk:
+    """All good frames of a tlog as the reader returns them (see the module docstring); raises Unsupported."""
+    mav = _mavlink()
+    rd = _Reader(data, mav)
+    _index_pass(rd, mav)
+    check = _crc_fn(mav)
+    extra = {mid: cls.crc_extra for mid, cls in mav.mavlink_map.items()}
+    view = memoryview(data)
+    parser = rd.mav
+    n = len(data)
+    qs: list[int] = []
+    msgs: list = []
+    n_bad = 0
+    pos = 0
+    last_bad = rd.last_bad
+    rec_q = good_q = -1  # the last fast frame and the last good one since the slow path ran
+    while True:
+        E = parser.expected_length
+        q = pos + 8
+        # The fast path: nothing buffered, no timestamp re-scan due, a whole frame at q at least as long as
+        # the parser's next read (a shorter one would leave bytes in its buffer).
+        if q + E <= n and not last_bad and parser.buf_len() == 0:
+            m0 = data[q]
+            if m0 == _V2:
+                flags = data[q + 2]
+                sig = 13 if flags & 1 else 0
+                L = data[q + 1] + 12 + sig
+                hl = 12
+            elif m0 == _V1:
+                flags = sig = 0
+                L = data[q + 1] + 8
+                hl = 8
+            else:
+                L = 0
+            if L >= E and q + L <= n:
+                pos = q + L
+                parser.expected_length = hl  # what the parser expects after a frame of this version
+                rec_q = q
+                if flags & 0xFE:  # MAVLink 2 incompat flags other than "signed"
+                    n_bad += 1
+                    last_bad = True
+                    continue
+                mid = (data[q + 7] | (data[q + 8] << 8) | (data[q + 9] << 16)) if m0 == _V2 else data[q + 5]
+                x = extra.get(mid)
+                if x is not None and not check(view[q + 1:pos - 2 - sig], x,
+                                               data[pos - 2 - sig] | (data[pos - 1 - sig] << 8)):
+                    n_bad += 1
+                    last_bad = True
+                    continue
+                qs.append(q)
+                good_q = q
+                continue
+        if rec_q >= 0:  # hand the slow path the reader state the fast frames left
+            rd.ts = _ts(data, rec_q)
+            if good_q >= 0:
+                rd.last_ts = _ts(data, good_q)
+            rec_q = good_q = -1
+        rd.last_bad = last_bad
+        rd.pos = pos
+        m = rd.recv()
+        pos = rd.pos
+        last_bad = rd.last_bad
+        if m is None:
+            break
+        if last_bad:
+            n_bad += 1
+        else:
+            qs.append(-1 - len(msgs))
+            msgs.append((rd.ts, m))
+    w = Walk(data=data, q=np.asarray(qs, dtype=np.int64), msgs=msgs, n_bad=n_bad)
+    _columns(w, mav)
+    return w
+
+
+def _columns(w: Walk, mav) -> None:
+    """Timestamp, message id, source and frame size of every good frame (numpy on the headers)."""
+    D = np.frombuffer(w.data, dtype=np.uint8)
+    q = w.q
+    fast = q >= 0
+    qf = q[fast]
+    v2 = D[qf] == _V2
+    plen = D[qf + 1].astype(np.int64)
+    size = plen + np.where(v2, 12 + 13 * (D[qf + 2] & 1).astype(np.int64), 8)
+    mid = np.where(v2, D[qf + 7].astype(np.int64) | (D[qf + 8].astype(np.int64) << 8)
+                   | (D[qf + 9].astype(np.int64) << 16), D[qf + 5])
+    known = np.isin(mid, np.fromiter(mav.mavlink_map.keys(), dtype=np.int64))
+    src = np.where(v2, (D[qf + 5].astype(np.int64) << 8) | D[qf + 6],
+                   (D[qf + 3].astype(np.int64) << 8) | D[qf + 4])
+    src = np.where(known, src, 0)  # pymavlink gives an unknown message no header: source (0, 0)
+    mid = np.where(known, mid, _UNKNOWN)
+    tus = np.zeros(len(qf), dtype=np.uint64)
+    for k in range(8):
+        tus |= D[qf - 8 + k].astype(np.uint64) << np.uint64(56 - 8 * k)
+    t = tus.astype(np.float64) * 1.0e-6
+    big = np.flatnonzero(tus >= np.uint64(1 << 53))  # beyond float64's integers: convert as Python does
+    for i in big.tolist():
+        t[i] = int(tus[i]) * 1.0e-6
+    n = len(q)
+    w.t, w.mid, w.src, w.size = (np.empty(n, np.float64), np.empty(n, np.int64), np.empty(n, np.int64),
+                                 np.empty(n, np.int64))
+    w.t[fast], w.mid[fast], w.src[fast], w.size[fast] = t, mid, src, size
+    slow = np.flatnonzero(~fast)
+    for i, (ts, m) in zip(slow.tolist(), w.msgs, strict=True):
+        w.t[i] = ts
+        w.mid[i] = m.get_msgId()
+        w.src[i] = (m.get_srcSystem() << 8) | m.get_srcComponent()
+        w.size[i] = len(m.get_msgbuf())
+
+
+def fields(w: Walk, mid: int, names: list[str], rows: np.ndarray) -> dict[str, np.ndarray]:
+    """The named fields of the good frames ``rows`` (all of message ``mid``), decoded as pymavlink does:
+    its struct layout and field order, a short (MAVLink 2 zero-trimmed) payload padded with zeros."""
+    from pymavlink import mavutil
+
+    cls = mavutil.mavlink.mavlink_map[mid]
+    fmt = cls.unpacker.format.lstrip("<")
+    if any(c not in _NP for c in fmt) or sum(cls.lengths) != len(cls.lengths):
+        raise Unsupported(f"{cls.msgname}: arrays or strings are not decoded here")
+    size = cls.unpacker.size
+    offs = np.cumsum([0] + [np.dtype(_NP[c]).itemsize for c in fmt])
+    col = {name: cls.orders[i] for i, name in enumerate(cls.fieldnames)}
+    dt = np.dtype({"names": [f"f{j}" for j in range(len(fmt))], "formats": [_NP[c] for c in fmt],
+                   "offsets": offs[:-1].tolist(), "itemsize": size})
+    q = w.q[rows]
+    fast = q >= 0
+    qf = q[fast]
+    D = np.frombuffer(w.data, dtype=np.uint8)
+    v2 = D[qf] == _V2
+    start = qf + np.where(v2, 10, 6)
+    plen = D[qf + 1].astype(np.int64)
+    j = np.arange(size)
+    idx = np.minimum(start[:, None] + j, len(D) - 1)
+    pay = np.where(j < plen[:, None], D[idx], 0).astype(np.uint8)
+    rec = np.ascontiguousarray(pay).view(dt).reshape(-1)
+    out = {}
+    for name in names:
+        a = rec[f"f{col[name]}"]
+        full = np.empty(len(q), dtype=a.dtype)
+        full[fast] = a
+        for i in np.flatnonzero(~fast).tolist():
+            full[i] = getattr(w.msgs[-1 - int(q[i])][1], name)
+        out[name] = full
+    return out
