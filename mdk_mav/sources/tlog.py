@@ -217,39 +217,61 @@ class TlogStream:
     def _select(self, w, hb: np.ndarray, hb_val: list[tuple[int, int]]) -> list[int]:
         """``_run``'s lock rule on the frames that can move the lock (heartbeats, telemetry)."""
         lock = self.lock
-        tel = np.isin(w.mid, _TEL_IDS)
-        rel = np.flatnonzero(tel | (w.mid == 0)).tolist()
+        rel = np.flatnonzero(np.isin(w.mid, _TEL_IDS) | (w.mid == 0)).tolist()
         is_hb = dict(zip(hb.tolist(), hb_val, strict=True))
         mids, srcs, ts = w.mid.tolist(), w.src.tolist(), w.t.tolist()
-        pend: list[int] | None = []  # pending telemetry frames
+        pend: list[int] = []  # pending telemetry frames, until the lock is confirmed or the buffer full
         att_sender: tuple[int, int] | None = None
         last = _LOCK_BUFFER - 1  # the good frame at which the buffer is full and flushed anyway
-        rows: list[int] = []
-        for i in rel:
-            if pend is not None and i > last:
+        rows: list[int] | None = None
+        j = 0
+        for j, i in enumerate(rel):
+            if i > last:
+                break
+            src = (srcs[i] >> 8, srcs[i] & 0xFF)
+            v = is_hb.get(i)
+            if v is not None:
+                lock.heartbeat(ts[i], src, is_autopilot(*v))
+                continue
+            lock.telemetry(ts[i], src)
+            pend.append(i)
+            if mids[i] == ATTITUDE_ID and att_sender is None and (not lock.want or src[0] == lock.want):
+                att_sender = src
+            if lock.confirmed or i == last:
                 rows = self._flush(pend, srcs, att_sender)
-                pend = None
+                j += 1
+                break
+        else:
+            j = len(rel)
+        if rows is None:
+            if not mids:
+                return []
+            rows = self._flush(pend, srcs, att_sender)
+        # After the flush: the locked vehicle's telemetry is taken at once; the lock only needs its newest
+        # time, handed over before anything else (a heartbeat, another sender) can move the lock.
+        code = (lock.locked[0] << 8) | lock.locked[1] if lock.locked else -1
+        held = None
+        for i in rel[j:]:
             s = srcs[i]
+            if s == code and mids[i]:
+                rows.append(i)
+                held = ts[i]
+                continue
+            if held is not None:
+                lock.telemetry(held, lock.locked)
+                held = None
             src = (s >> 8, s & 0xFF)
             v = is_hb.get(i)
             if v is not None:
                 lock.heartbeat(ts[i], src, is_autopilot(*v))
             else:
                 lock.telemetry(ts[i], src)
-            if pend is not None:
-                if v is None:
-                    pend.append(i)
-                    if mids[i] == ATTITUDE_ID and att_sender is None and (not lock.want
-                                                                          or src[0] == lock.want):
-                        att_sender = src
-                if lock.confirmed or i == last:
-                    rows = self._flush(pend, srcs, att_sender)
-                    pend = None
-                continue
-            if v is None and lock.locked == src:
-                rows.append(i)
-        if pend is not None and mids:
-            rows = self._flush(pend, srcs, att_sender)
+            if lock.locked:
+                code = (lock.locked[0] << 8) | lock.locked[1]
+                if v is None and s == code:
+                    rows.append(i)
+        if held is not None:
+            lock.telemetry(held, lock.locked)
         return rows
 
     def _flush(self, pend: list[int], srcs: list[int], att_sender) -> list[int]:

@@ -56,22 +56,20 @@ def _mavlink():
 
 
 def _crc_fn(mav):
-    """pymavlink's own CRC (fastcrc when it has it); checks ``body`` + CRC_EXTRA against ``want``."""
+    """pymavlink's CRC-16/MCRF4XX as ``crc(data, start)`` (fastcrc, as the dialect uses when installed)."""
     try:
         from pymavlink.generator.mavcrc import mcrf4xx
     except ImportError:  # pragma: no cover - older pymavlink
         mcrf4xx = None
-    if mcrf4xx is None:
-        def check(body, extra: int, want: int) -> bool:
-            c = mav.x25crc(bytes(body))
-            c.accumulate(bytes((extra,)))
-            return c.crc == want
-        return check
-    extras = [bytes((i,)) for i in range(256)]
+    if mcrf4xx is not None:
+        return mcrf4xx
 
-    def check(body, extra: int, want: int) -> bool:
-        return mcrf4xx(extras[extra], mcrf4xx(body)) == want
-    return check
+    def crc(data, start: int = 0xFFFF) -> int:
+        c = mav.x25crc()
+        c.crc = start
+        c.accumulate(bytes(data))
+        return c.crc
+    return crc
 
 
 class _Reader:
@@ -171,8 +169,8 @@ def walk(data: bytes) -> Walk:
     mav = _mavlink()
     rd = _Reader(data, mav)
     _index_pass(rd, mav)
-    check = _crc_fn(mav)
-    extra = {mid: cls.crc_extra for mid, cls in mav.mavlink_map.items()}
+    crc = _crc_fn(mav)
+    extra = {mid: bytes((cls.crc_extra,)) for mid, cls in mav.mavlink_map.items()}
     view = memoryview(data)
     parser = rd.mav
     n = len(data)
@@ -181,13 +179,14 @@ def walk(data: bytes) -> Walk:
     n_bad = 0
     pos = 0
     last_bad = rd.last_bad
+    empty = parser.buf_len() == 0  # only the slow path touches the parser's buffer
     rec_q = good_q = -1  # the last fast frame and the last good one since the slow path ran
     while True:
         E = parser.expected_length
         q = pos + 8
         # The fast path: nothing buffered, no timestamp re-scan due, a whole frame at q at least as long as
         # the parser's next read (a shorter one would leave bytes in its buffer).
-        if q + E <= n and not last_bad and parser.buf_len() == 0:
+        if q + E <= n and not last_bad and empty:
             m0 = data[q]
             if m0 == _V2:
                 flags = data[q + 2]
@@ -210,8 +209,8 @@ def walk(data: bytes) -> Walk:
                     continue
                 mid = (data[q + 7] | (data[q + 8] << 8) | (data[q + 9] << 16)) if m0 == _V2 else data[q + 5]
                 x = extra.get(mid)
-                if x is not None and not check(view[q + 1:pos - 2 - sig], x,
-                                               data[pos - 2 - sig] | (data[pos - 1 - sig] << 8)):
+                if x is not None and crc(x, crc(view[q + 1:pos - 2 - sig])) != (data[pos - 2 - sig]
+                                                                              | (data[pos - 1 - sig] << 8)):
                     n_bad += 1
                     last_bad = True
                     continue
@@ -228,6 +227,7 @@ def walk(data: bytes) -> Walk:
         m = rd.recv()
         pos = rd.pos
         last_bad = rd.last_bad
+        empty = parser.buf_len() == 0
         if m is None:
             break
         if last_bad:

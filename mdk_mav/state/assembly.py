@@ -202,8 +202,9 @@ class StateAssembler:
                 k = math.ceil((T - _EPS) * rate)  # stale until a field updates: skip ahead
                 break
             if x is None:
-                x = np.array((*motors, *pos, att[0], att[1], self._yaw_u))
-                why = sample_problem(x, len(motors))
+                vals = (*motors, *pos, att[0], att[1], self._yaw_u)
+                x = np.array(vals)
+                why = sample_problem(vals, len(motors))  # the same floats; a tuple is quicker to check
                 if why is not None:  # implausible held values: no sample until a field changes
                     self.counters["implausible"] += 1
                     self.rejected[why] = self.rejected.get(why, 0) + 1
