@@ -1,4 +1,4 @@
-"""Ingest speed: assembling a flight's state vs a bare pymavlink scan of the same message types in the same file.
+"""Ingest speed: assembling a flight's state vs a bare pymavlink scan of the same message types in one file.
 
     python3 bench/ingest.py [FLIGHT.tlog ...] [--long LONG.tlog] [--real] [--bin FLIGHT.bin] [--repeat N]
 
@@ -86,8 +86,8 @@ def measure(path: Path, scan, label: str, repeat: int, decoding: bool = False) -
           f"{repeat})")
     if decoding:
         t_old, _ = best(lambda: assemble_mavlink(path, cfg, fast=False), 1)
-        print(f"[{label}] decoding path {t_old:.3f} s  {mb / t_old:6.2f} MB/s  (assemble_mavlink(fast=False), "
-              f"every frame decoded, once)")
+        print(f"[{label}] decoding path {t_old:.3f} s  {mb / t_old:6.2f} MB/s  "
+              "(assemble_mavlink(fast=False), every frame decoded, once)")
     target = "target >= 3" if decoding else "issue 10's target >= 0.8"
     print(f"[{label}] ratio assemble/bare-scan speed = {t_scan / t_asm:.2f}  ({target})")
 

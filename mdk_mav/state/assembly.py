@@ -184,9 +184,13 @@ class StateAssembler:
         if motors is None or pos is None or att is None:
             self._next_k = max(self._next_k, math.ceil((T - _EPS) * rate))
             return
-        ht = self._held_t
-        newest = max(ht)
-        k = max(self._next_k, math.ceil((newest - _EPS) * rate))
+        h0, h1, h2 = ht = self._held_t
+        newest = h0 if h0 >= h1 else h1  # max(ht), min(ht) without the builtins' call cost (per message)
+        if h2 > newest:
+            newest = h2
+        k = math.ceil((newest - _EPS) * rate)
+        if self._next_k > k:
+            k = self._next_k
         limit = T - _EPS
         if k / rate >= limit:  # no grid point due (most messages): what the loop below would conclude
             self._next_k = k
