@@ -107,7 +107,10 @@ class _Reader:
         mav = self.mav
         while True:
             s = self.read(mav.bytes_needed())
-            m = mav.parse_char(s)
+            try:
+                m = mav.parse_char(s)
+            except Exception as e:  # the reader skips on after a decoder error; not reproduced here
+                raise Unsupported(f"pymavlink's parser failed: {type(e).__name__}") from None
             if m is not None:
                 self.post(m)
                 return m
