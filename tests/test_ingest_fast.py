@@ -271,3 +271,15 @@ def test_no_autopilot_heartbeat_and_a_full_lock_buffer(tmp_path):
     check_stream(p)
     q = mavgen.write_tlog(tmp_path / "short.tlog", recs[:300])
     check_stream(q)
+
+
+def test_state_identical_with_other_settings():
+    """A given sysid, a forced position source, other motor channels and PWM range: still the same state."""
+    import dataclasses
+
+    logs = [*REAL_LOGS, *(p for p in PROJECT if "hexa" in p.name)]
+    variants = [dict(sysid=1), dict(position_source="global"), dict(position_source="local"),
+                dict(motor_channels=[5, 6, 7, 8, 1, 2], pwm_min=1100.0, pwm_max=1900.0)]
+    for path in logs:
+        for v in variants:
+            check_state(path, dataclasses.replace(Config().state, **v))
