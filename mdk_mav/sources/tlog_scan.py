@@ -299,10 +299,12 @@ def fields(w: Walk, mid: int, names: list[str], rows: np.ndarray) -> dict[str, n
     v2 = D[qf] == _V2
     start = qf + np.where(v2, 10, 6)
     plen = D[qf + 1].astype(np.int64)
-    j = np.arange(size)
-    idx = np.minimum(start[:, None] + j, len(D) - 1)
-    pay = np.where(j < plen[:, None], D[idx], 0).astype(np.uint8)
-    rec = np.ascontiguousarray(pay).view(dt).reshape(-1)
+    rows_of = np.lib.stride_tricks.sliding_window_view(np.concatenate([D, np.zeros(size, np.uint8)]), size)
+    pay = rows_of[start]  # a copy: (frames, size) bytes from each payload start
+    short = np.flatnonzero(plen < size)  # MAVLink 2 trimmed the trailing zeros: put them back
+    if len(short):
+        pay[short] = np.where(np.arange(size) < plen[short, None], pay[short], 0)
+    rec = pay.view(dt).reshape(-1)
     out = {}
     for name in names:
         a = rec[f"f{col[name]}"]
