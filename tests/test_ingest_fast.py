@@ -283,3 +283,18 @@ def test_state_identical_with_other_settings():
     for path in logs:
         for v in variants:
             check_state(path, dataclasses.replace(Config().state, **v))
+
+
+def test_first_record_odd(corner, tmp_path):
+    """Where the walk must be redone from the index pass's state: junk before the first frame, a bad first
+    CRC, a 10-byte MAVLink 1 first frame (shorter than the 12 bytes the parser reads after a v2 frame)."""
+    data = corner.read_bytes()
+    short = mavgen.tlog_bytes([(1.7e9, mavgen._src(mavgen.mav.MAVLink_param_request_list_message(1, 1),
+                                                   255, 190, True))])
+    flipped = bytearray(data)
+    flipped[12] ^= 0xFF
+    for k, variant in enumerate([b"\x00\x01\x02" + data, bytes(flipped), short + data, short * 3 + data]):
+        p = tmp_path / f"odd{k}.tlog"
+        p.write_bytes(variant)
+        check_walk(p)
+        check_stream(p)

@@ -125,15 +125,30 @@ class _Reader:
             self.last_ts = self.ts
 
 
-def _index_pass(rd: _Reader, mav) -> None:
+def _index_pass(rd: _Reader, mav, runs: dict | None = None) -> None:
     """``mavmmaplog.init_arrays``: decodes the first frame of every message type it finds (its own header
     walk, resyncing byte by byte), which leaves the parser, the timestamp and the BAD_DATA flag as the real
-    reading then starts with them."""
+    reading then starts with them. ``runs`` (:func:`_runs`): stretches of whole frames back to back, which
+    its walk steps through frame by frame - jumped over, only their first frame of each type looked at."""
     data, n, known = rd.data, rd.n, mav.mavlink_map
     seen: set[int] = set()
     instanced: set[int] = set()
     ofs = 0
+    runs = runs or {}
     while ofs + 14 < n:
+        run = runs.get(ofs)
+        if run is not None:
+            for start, mtype in run[1]:
+                if mtype in known and mtype not in seen:
+                    seen.add(mtype)
+                    rd.pos = start
+                    m = rd.recv()
+                    if m is None:
+                        raise Unsupported("the reader's index pass fails on this file")
+                    if m._instance_field is not None:
+                        instanced.add(mtype)
+            ofs = run[0]
+            continue
         marker = data[ofs + 8]
         plen = data[ofs + 9]
         if marker == _V1:
@@ -168,19 +183,61 @@ def _ts(data: bytes, q: int) -> float:
 
 
 def walk(data: bytes) -> Walk:
-    """All good frames of a tlog as the reader returns them (see the module docstring); raises Unsupported."""
+    """All good frames of a tlog as the reader returns them (see the module docstring); raises Unsupported.
+
+    The reading is walked first as if the index pass had left a fresh reader; the index pass then jumps
+    over the frames found (:func:`_runs`). When the state it leaves could change the reading's first frame,
+    the reading is walked again from that state (in practice: never)."""
     mav = _mavlink()
+    w, bad_q = _reading(_Reader(data, mav), mav)
     rd = _Reader(data, mav)
-    _index_pass(rd, mav)
+    _index_pass(rd, mav, _runs(data, np.concatenate([w.q[w.q >= 0], np.asarray(bad_q, np.int64)])))
+    # From the first good frame on (the file's first record, whole), both states read the same.
+    L = 0
+    if len(w.q) and w.q[0] == 8:
+        L = data[9] + (12 + 13 * (data[10] & 1) if data[8] == _V2 else 8)
+    if not (L and L >= rd.mav.expected_length and rd.mav.buf_len() == 0 and not rd.last_bad):
+        rd.pos = 0
+        w, _ = _reading(rd, mav)
+    _columns(w, mav)
+    return w
+
+
+def _runs(data: bytes, q: np.ndarray) -> dict[int, tuple[int, list[tuple[int, int]]]]:
+    """Frames found at ``q`` (any order), as stretches back to back: {first record start: (end, [(record
+    start, message id) of the first frame of each id, in order])}."""
+    q = np.sort(q)
+    if not len(q):
+        return {}
+    D = np.frombuffer(data, dtype=np.uint8)
+    v2 = D[q] == _V2
+    L = D[q + 1].astype(np.int64) + np.where(v2, 12 + 13 * (D[q + 2] & 1).astype(np.int64), 8)
+    mid = np.where(v2, D[q + 7].astype(np.int64) | (D[q + 8].astype(np.int64) << 8)
+                   | (D[q + 9].astype(np.int64) << 16), D[q + 5])
+    end = q + L
+    cut = np.flatnonzero(q[1:] != end[:-1] + 8) + 1  # the next frame starts after its timestamp
+    out = {}
+    for a, b in zip(np.r_[0, cut].tolist(), np.r_[cut, len(q)].tolist(), strict=True):
+        _, first = np.unique(mid[a:b], return_index=True)
+        first = np.sort(first) + a
+        heads = list(zip((q[first] - 8).tolist(), mid[first].tolist(), strict=True))
+        out[int(q[a]) - 8] = (int(end[b - 1]), heads)
+    return out
+
+
+def _reading(rd: _Reader, mav) -> tuple[Walk, list[int]]:
+    """The reader's recv_msg loop from ``rd``'s state: the good frames, and where fast frames were bad."""
+    data = rd.data
     crc = _crc_fn(mav)
     extra = {mid: bytes((cls.crc_extra,)) for mid, cls in mav.mavlink_map.items()}
     view = memoryview(data)
     parser = rd.mav
     n = len(data)
     qs: list[int] = []
+    bad_q: list[int] = []
     msgs: list = []
     n_bad = 0
-    pos = 0
+    pos = rd.pos
     last_bad = rd.last_bad
     empty = parser.buf_len() == 0  # only the slow path touches the parser's buffer
     rec_q = good_q = -1  # the last fast frame and the last good one since the slow path ran
@@ -209,6 +266,7 @@ def walk(data: bytes) -> Walk:
                 if flags & 0xFE:  # MAVLink 2 incompat flags other than "signed"
                     n_bad += 1
                     last_bad = True
+                    bad_q.append(q)
                     continue
                 mid = (data[q + 7] | (data[q + 8] << 8) | (data[q + 9] << 16)) if m0 == _V2 else data[q + 5]
                 x = extra.get(mid)
@@ -216,6 +274,7 @@ def walk(data: bytes) -> Walk:
                                                                               | (data[pos - 1 - sig] << 8)):
                     n_bad += 1
                     last_bad = True
+                    bad_q.append(q)
                     continue
                 qs.append(q)
                 good_q = q
@@ -238,9 +297,7 @@ def walk(data: bytes) -> Walk:
         else:
             qs.append(-1 - len(msgs))
             msgs.append((rd.ts, m))
-    w = Walk(data=data, q=np.asarray(qs, dtype=np.int64), msgs=msgs, n_bad=n_bad)
-    _columns(w, mav)
-    return w
+    return Walk(data=data, q=np.asarray(qs, dtype=np.int64), msgs=msgs, n_bad=n_bad), bad_q
 
 
 def _columns(w: Walk, mav) -> None:
