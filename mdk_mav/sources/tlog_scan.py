@@ -10,8 +10,8 @@ is expected) is handled here with a header look and one CRC call; anything else 
 frame after a MAVLink 2 one, the end of the file - is handed to pymavlink's own parser, fed exactly the reads
 ``mavlogfile`` would make, until its buffer is empty again. So the same frames are accepted, with the same
 timestamps, as by the reader (tests/test_ingest_fast.py checks it on every project and real tlog and fuzzed
-variants of them). ``walk`` returns None when it cannot promise that (a dialect other than MAVLink 2, an
-index pass that pymavlink itself would fail on); the caller then uses the decoding reader.
+variants of them). ``walk`` raises :class:`Unsupported` when it cannot promise that (a dialect other than
+MAVLink 2, an index pass or a parse that pymavlink itself fails on); the caller then uses the decoding reader.
 """
 
 from __future__ import annotations
@@ -186,8 +186,8 @@ def walk(data: bytes) -> Walk:
     """All good frames of a tlog as the reader returns them (see the module docstring); raises Unsupported.
 
     The reading is walked first as if the index pass had left a fresh reader; the index pass then jumps
-    over the frames found (:func:`_runs`). When the state it leaves could change the reading's first frame,
-    the reading is walked again from that state (in practice: never)."""
+    over the frames found (:func:`_runs`). When the state it leaves could change the reading's first frame
+    (junk or a bad frame first, a short MAVLink 1 frame first), the reading is walked again from it."""
     mav = _mavlink()
     w, bad_q = _reading(_Reader(data, mav), mav)
     rd = _Reader(data, mav)
