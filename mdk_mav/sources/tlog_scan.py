@@ -238,15 +238,15 @@ def _reading(rd: _Reader, mav) -> tuple[Walk, list[int]]:
     msgs: list = []
     n_bad = 0
     pos = rd.pos
-    last_bad = rd.last_bad
-    empty = parser.buf_len() == 0  # only the slow path touches the parser's buffer
+    E = parser.expected_length
+    # The fast path needs the parser's buffer empty and no timestamp re-scan due (the last frame good).
+    ok = parser.buf_len() == 0 and not rd.last_bad
     rec_q = good_q = -1  # the last fast frame and the last good one since the slow path ran
     while True:
-        E = parser.expected_length
         q = pos + 8
-        # The fast path: nothing buffered, no timestamp re-scan due, a whole frame at q at least as long as
-        # the parser's next read (a shorter one would leave bytes in its buffer).
-        if q + E <= n and not last_bad and empty:
+        # A whole frame at q at least as long as the parser's next read (a shorter one would leave bytes in
+        # its buffer): read here.
+        if ok and q + E <= n:
             m0 = data[q]
             if m0 == _V2:
                 flags = data[q + 2]
@@ -261,21 +261,22 @@ def _reading(rd: _Reader, mav) -> tuple[Walk, list[int]]:
                 L = 0
             if L >= E and q + L <= n:
                 pos = q + L
-                parser.expected_length = hl  # what the parser expects after a frame of this version
+                E = hl  # what the parser expects after a frame of this version
                 rec_q = q
                 if flags & 0xFE:  # MAVLink 2 incompat flags other than "signed"
                     n_bad += 1
-                    last_bad = True
+                    ok = False
                     bad_q.append(q)
                     continue
                 mid = (data[q + 7] | (data[q + 8] << 8) | (data[q + 9] << 16)) if m0 == _V2 else data[q + 5]
                 x = extra.get(mid)
-                if x is not None and crc(x, crc(view[q + 1:pos - 2 - sig])) != (data[pos - 2 - sig]
-                                                                              | (data[pos - 1 - sig] << 8)):
-                    n_bad += 1
-                    last_bad = True
-                    bad_q.append(q)
-                    continue
+                if x is not None:
+                    e = pos - 2 - sig
+                    if crc(x, crc(view[q + 1:e])) != data[e] | (data[e + 1] << 8):
+                        n_bad += 1
+                        ok = False
+                        bad_q.append(q)
+                        continue
                 qs.append(q)
                 good_q = q
                 continue
@@ -283,16 +284,17 @@ def _reading(rd: _Reader, mav) -> tuple[Walk, list[int]]:
             rd.ts = _ts(data, rec_q)
             if good_q >= 0:
                 rd.last_ts = _ts(data, good_q)
+            rd.last_bad = good_q != rec_q
             rec_q = good_q = -1
-        rd.last_bad = last_bad
+        parser.expected_length = E
         rd.pos = pos
         m = rd.recv()
         pos = rd.pos
-        last_bad = rd.last_bad
-        empty = parser.buf_len() == 0
+        E = parser.expected_length
+        ok = parser.buf_len() == 0 and not rd.last_bad
         if m is None:
             break
-        if last_bad:
+        if rd.last_bad:
             n_bad += 1
         else:
             qs.append(-1 - len(msgs))
