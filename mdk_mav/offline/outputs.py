@@ -85,7 +85,8 @@ def twin_stream(prep, run, frames):
     evo_count = run.evolved.astype(int).cumsum()
     twin = annotate.twin_records(run.t, run.C, run.error, run.seq, evo_count, run.lat_ms, run.event,
                                  run.new_segment, messages, policy, prep.cfg.gcs.send_hz, clock,
-                                 mavlink1=annotate.uses_mavlink1_only(frames), error_h=run.error_h)
+                                 mavlink1=annotate.uses_mavlink1_only(frames), error_h=run.error_h,
+                                 envelope=run.envelope)
     return annotate.annotated_stream(frames, twin), sysid
 
 
@@ -127,7 +128,8 @@ def write_outputs(prep, outdir: Path, evo, frozen, plot: bool, frames=None, drop
     t0 = time.perf_counter()
     _, X, _ = prep.series.concat()
     report.write_csv(out / "credibility.csv", evo.t, evo.C, evo.error, evo.seq, evo.triggered, evo.evolved,
-                     evo.y_hat, X, error_h=evo.error_h, reverted=evo.reverted, ground=evo.ground)
+                     evo.y_hat, X, error_h=evo.error_h, reverted=evo.reverted, ground=evo.ground,
+                     envelope=evo.envelope)
     timing["csv"] = time.perf_counter() - t0
 
     summary = build_summary(prep, evo, frozen, onset, sidecar, sysid)

@@ -136,6 +136,8 @@ class TwinRun:
     y_hat_h: np.ndarray | None = None  # (n, N + 6) H-step prediction (credibility.horizon > 1), else None
     combined: bool = False  # the twin's credibility combined its one-step and H-step terms
     excluded: np.ndarray | None = None  # why the gate held a sample out (state.segments), None = scored
+    envelope: np.ndarray | None = None  # StepResult.envelope per sample (None not judged, () inside)
+    envelope_known: bool = False  # the model carries a training envelope (twin/envelope.py)
 
     def event_times(self, outcome: str) -> list[float]:
         return [float(self.t[k]) for k, e in enumerate(self.event) if e == outcome]
@@ -187,7 +189,8 @@ def run_twin(model, cfg, segments, progress: bool = False, desc: str = "twin",
     return TwinRun(cat("t"), cat("y_hat"), cat("C"), cat("error"), cat("seq"), cat("triggered", bool),
                    cat("evolved", bool), event, cat("ground", bool), cat("reverted", bool), error_h, new_seg,
                    np.concatenate(lat) if lat else np.zeros(0), dict(twin.counters), seconds, lengths,
-                   y_hat_h, bool(twin.combined), cat("excluded", object))
+                   y_hat_h, bool(twin.combined), cat("excluded", object), cat("envelope", object),
+                   twin.envelope.known)
 
 
 def run_twins(prep: Prepared, progress: bool = False) -> tuple[TwinRun, TwinRun]:

@@ -73,6 +73,42 @@ def excluded_counts(run, rate_hz: float) -> dict:
             "airborne": counts[sg.AIRBORNE], "line": sg.describe(counts, rate_hz)}
 
 
+def envelope_summary(run, rate_hz: float, why_unknown: str | None = None) -> dict:
+    """Time outside the model's training envelope (twin/envelope.py) over the judged (airborne) samples:
+    in total, by feature, the worst value per feature, and the line a person reads."""
+    from mdk_mav.twin import envelope as ev
+
+    if not getattr(run, "envelope_known", False) or run.envelope is None:
+        why = why_unknown or "the model has no training envelope"
+        return {"known": False, "reason": why, "line": f"training envelope unknown: {why}"}
+    dt = 1.0 / float(rate_hz)
+    judged = [e for e in run.envelope if e is not None]
+    out = [e for e in judged if e]
+    by: dict[str, int] = {}
+    worst: dict[str, dict] = {}
+    for e in out:
+        for o in e:
+            by[o.name] = by.get(o.name, 0) + 1
+            w = worst.get(o.name)
+            if w is None or abs(o.value - o.limit) > abs(w["value"] - w["limit"]):
+                worst[o.name] = {"value": o.value, "limit": o.limit, "text": o.text()}
+    frac = len(out) / len(judged) if judged else None
+    if not out:
+        line = f"inside the training envelope throughout ({len(judged) * dt:.1f} s airborne)"
+    else:
+        feats = ", ".join(f"{ev.describe_feature(k)[0]} {v * dt:.1f} s" for k, v in
+                          sorted(by.items(), key=lambda kv: -kv[1]))
+        line = (f"outside the training envelope {len(out) * dt:.1f} s of {len(judged) * dt:.1f} s airborne "
+                f"({100 * frac:.0f} %): {feats}; worst {max(worst.values(), key=_excess)['text']}")
+    return {"known": True, "judged_samples": len(judged), "outside_samples": len(out),
+            "airborne_s": len(judged) * dt, "outside_s": len(out) * dt, "fraction_outside": frac,
+            "outside_s_by_feature": {k: v * dt for k, v in by.items()}, "worst": worst, "line": line}
+
+
+def _excess(w: dict) -> float:
+    return abs(w["value"] - w["limit"]) / max(abs(w["limit"]), 1e-9)
+
+
 def build_summary(prep, evo, frozen, onset: float | None, sidecar: dict | None, sysid: int | None) -> dict:
     from mdk_mav import config as config_mod
     from mdk_mav.sinks import report
@@ -140,6 +176,7 @@ def build_summary(prep, evo, frozen, onset: float | None, sidecar: dict | None, 
         "frozen": {"time_below_gamma_s": float(frozen.counters.get("time_below_s", 0.0)),
                    "detection_latency_s": report.detection_latency(frozen.t, frozen.C, gamma, onset)},
         "credibility": cred,
+        "envelope": envelope_summary(evo, series.rate_hz, _why_unknown(prep.model)),
         "fault": sidecar.get("fault", sidecar) if isinstance(sidecar, dict) else None,
         "sidecar": str(sidecar_path(prep.path)) if sidecar is not None else None,
         "fault_onset_t": onset,
@@ -148,3 +185,9 @@ def build_summary(prep, evo, frozen, onset: float | None, sidecar: dict | None, 
         "warnings": prep.warnings,
         "timing_s": dict(prep.timing),
     }
+
+
+def _why_unknown(model) -> str | None:
+    from mdk_mav.twin.envelope import usable
+
+    return usable((getattr(model, "meta", None) or {}).get("envelope"))

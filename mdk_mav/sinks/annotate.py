@@ -1,7 +1,8 @@
 """annotated.tlog: the input log with the twin's own MAVLink traffic interleaved in time order.
 
 Every record of the input is copied byte for byte, with its original 8-byte timestamp, in its original
-order; the twin's NAMED_VALUE_FLOAT (MDK_CRED, MDK_ERR, MDK_SEQ, MDK_EVO, MDK_LAT) and STATUSTEXT frames
+order; the twin's NAMED_VALUE_FLOAT (MDK_CRED, MDK_ERR, MDK_SEQ, MDK_EVO, MDK_LAT, MDK_ERRH, MDK_ENV) and
+STATUSTEXT frames
 are inserted between records at the tlog time of the grid sample they describe, sent from the vehicle's
 sysid and component 191 - so MAVProxy, MAVExplorer or a GCS replaying the file shows the twin as if it
 had been flying on the companion computer.
@@ -236,7 +237,7 @@ def send_mask(t: np.ndarray, send_hz: float, new_segment: np.ndarray | None = No
 
 def twin_records(t_tlog: np.ndarray, C, error, seq, evo_count, lat_ms, events: Sequence[str | None],
                  new_segment: np.ndarray, messages, policy, send_hz: float, boot_clock,
-                 mavlink1: bool = False, error_h=None) -> list[Record]:
+                 mavlink1: bool = False, error_h=None, envelope=None) -> list[Record]:
     """The twin's frames for one replay, in time order.
 
     ``t_tlog`` (n,) tlog seconds of the grid samples; ``C, error, seq`` (n,) credibility terms (NaN
@@ -244,10 +245,14 @@ def twin_records(t_tlog: np.ndarray, C, error, seq, evo_count, lat_ms, events: S
     evolutions so far; ``lat_ms`` (n,) twin latency per sample; ``events`` (n,) None / "accepted" /
     "rolled_back" / "reverted"; ``new_segment`` (n,) True at the first sample of each segment.
     ``messages`` is a ``sinks.gcs.TwinMessages`` and ``policy`` a ``sinks.gcs.AlertPolicy`` (fresh).
-    ``error_h`` (n,) the window H-step error (MDK_ERRH), or None.
+    ``error_h`` (n,) the window H-step error (MDK_ERRH), or None; ``envelope`` (n,) StepResult.envelope
+    per sample (MDK_ENV and the policy's envelope texts), or None.
     """
+    from mdk_mav.sinks.gcs import env_value
+
     t_tlog = np.asarray(t_tlog, dtype=np.float64)
     error_h = np.full(len(t_tlog), np.nan) if error_h is None else np.asarray(error_h, dtype=np.float64)
+    envelope = [None] * len(t_tlog) if envelope is None else list(envelope)
     out: list[Record] = []
     if len(t_tlog) == 0:
         return out
@@ -266,10 +271,10 @@ def twin_records(t_tlog: np.ndarray, C, error, seq, evo_count, lat_ms, events: S
             policy.reset_episode()
         if sends[k]:
             for msg in messages.named_values(boot_clock(tk), C[k], error[k], seq[k], evo_count[k], lat_ms[k],
-                                             error_h[k]):
+                                             error_h[k], env_value(envelope[k])):
                 emit(tk, msg)
         c = float(C[k])
-        for sev, text in policy.update(tk, c if math.isfinite(c) else None, events[k]):
+        for sev, text in policy.update(tk, c if math.isfinite(c) else None, events[k], envelope[k]):
             emit(tk, messages.statustext(sev, text))
     return out
 

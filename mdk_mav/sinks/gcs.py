@@ -33,7 +33,9 @@ SEQ = "MDK_SEQ"
 EVO = "MDK_EVO"
 LAT = "MDK_LAT"
 ERRH = "MDK_ERRH"  # the window H-step error (credibility.horizon > 1), sent after the paper's five
-NAMES = (CRED, ERR, SEQ, EVO, LAT, ERRH)
+ENV = "MDK_ENV"  # 1 outside the training envelope, 0 inside; not sent when unknown or not judged (ground)
+NAMES = (CRED, ERR, SEQ, EVO, LAT, ERRH, ENV)
+ENV_NOTE = " (outside envelope)"  # on a WARNING / CRITICAL while the twin is outside: fits the 50 bytes
 
 
 def clip_text(text: str, limit: int = STATUSTEXT_LEN) -> bytes:
@@ -42,6 +44,11 @@ def clip_text(text: str, limit: int = STATUSTEXT_LEN) -> bytes:
     if len(raw) <= limit:
         return raw
     return raw[:limit].decode("utf-8", errors="ignore").encode("utf-8")
+
+
+def env_value(envelope) -> float | None:
+    """MDK_ENV of a StepResult.envelope: None (not judged) -> not sent, () -> 0.0, outside -> 1.0."""
+    return None if envelope is None else float(bool(envelope))
 
 
 def boot_ms(uptime_s: float) -> int:
@@ -85,11 +92,11 @@ class TwinMessages:
         mav.srcSystem = self.sysid
         mav.srcComponent = self.compid
 
-    def named_values(self, time_boot_ms: int, cred, err, seq, evo, lat_ms, err_h=None) -> list:
+    def named_values(self, time_boot_ms: int, cred, err, seq, evo, lat_ms, err_h=None, env=None) -> list:
         """One NAMED_VALUE_FLOAT per finite value; an undefined value (window not full yet) is left out
         rather than sent as NaN, which several GCS charts cannot draw."""
         out = []
-        for name, value in zip(NAMES, (cred, err, seq, evo, lat_ms, err_h), strict=True):
+        for name, value in zip(NAMES, (cred, err, seq, evo, lat_ms, err_h, env), strict=True):
             if value is None:
                 continue
             v = float(value)
@@ -124,6 +131,10 @@ class AlertPolicy:
     - CRITICAL once per episode when ``critical_after_failures`` evolutions in a row fail to bring C back:
       a rolled-back evolution fails at once, an accepted one fails when another evolution event arrives
       while C is still below.
+    - NOTICE when the twin leaves its training envelope (``envelope``: StepResult.envelope; twin/envelope.py)
+      naming the first feature outside, INFO when it has been back inside for ``alert_after_s``: not a
+      vehicle fault, but the operator should know C means less there; a WARNING / CRITICAL sent while the
+      twin is outside says so (ENV_NOTE), so "never seen this" is told from "not behaving like itself";
     Every kind is rate-limited to one per ``statustext_min_interval_s``; a WARNING/CRITICAL held back by
     the limit is sent later if its condition still holds.
     """
@@ -137,6 +148,8 @@ class AlertPolicy:
     _failures: int = 0
     _pending_accepted: bool = False
     _evolved_since_warning: bool = False
+    _env_out: bool = False
+    _env_in_since: float | None = None
 
     @property
     def threshold(self) -> float:
@@ -171,8 +184,29 @@ class AlertPolicy:
     def failures(self) -> int:
         return self._failures
 
-    def update(self, t: float, C, evolution_event: str | None = None) -> list[tuple[int, str]]:
-        out: list[tuple[int, str]] = []
+    def _envelope(self, t: float, envelope) -> list[tuple[int, str]]:
+        if envelope is None:  # not judged (ground, no envelope): no change either way
+            return []
+        if envelope:
+            self._env_in_since = None
+            if self._env_out:
+                return []
+            sent = self._emit("env_out", t, NOTICE, "outside envelope: " + envelope[0].text(short=True))
+            self._env_out = bool(sent)
+            return sent
+        if not self._env_out:
+            return []
+        if self._env_in_since is None:
+            self._env_in_since = t
+        if t - self._env_in_since < float(self.gcs_cfg.alert_after_s):
+            return []
+        sent = self._emit("env_in", t, INFO, "back inside training envelope")
+        self._env_out = not sent
+        return sent
+
+    def update(self, t: float, C, evolution_event: str | None = None, envelope=None) -> list[tuple[int, str]]:
+        out: list[tuple[int, str]] = self._envelope(t, envelope)
+        note = ENV_NOTE if envelope else ""
         below = C is not None and math.isfinite(float(C)) and float(C) < self.threshold
         undefined = C is None or not math.isfinite(float(C))
 
@@ -198,13 +232,13 @@ class AlertPolicy:
             if self._below_since is None:
                 self._below_since = t
             if not self._warned and t - self._below_since >= float(self.gcs_cfg.alert_after_s):
-                sent = self._emit("warning", t, WARNING, f"credibility low C={float(C):.2f}")
+                sent = self._emit("warning", t, WARNING, f"credibility low C={float(C):.2f}{note}")
                 if sent:
                     self._warned = True
                     self._evolved_since_warning = False
                     out += sent
             if not self._critical_sent and self._failures >= int(self.gcs_cfg.critical_after_failures):
-                text = f"{self._failures} evolutions failed C={float(C):.2f}"
+                text = f"{self._failures} evolutions failed C={float(C):.2f}{note}"
                 sent = self._emit("critical", t, CRITICAL, text)
                 if sent:
                     self._critical_sent = True

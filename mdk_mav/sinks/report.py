@@ -148,7 +148,10 @@ def time_below(t: np.ndarray, C: np.ndarray, gamma: float, dt: float) -> float:
 def csv_columns(n_motors: int = 4) -> list[str]:
     # Error_H: the window H-step error (empty with credibility.horizon 1); reverted: a probation undid an
     # evolution at this sample; ground: the ground gate held the sample out of scoring
-    cols = ["t", "C", "Error", "S", "triggered", "evolved", "Error_H", "reverted", "ground"]
+    # out_of_envelope: 1 outside the training envelope, 0 inside, empty when not judged (no envelope in
+    # the model, ground); envelope_features: the features outside, "+"-joined (twin/envelope.py)
+    cols = ["t", "C", "Error", "S", "triggered", "evolved", "Error_H", "reverted", "ground",
+            "out_of_envelope", "envelope_features"]
     for name in layout.state_fields(n_motors):
         cols += [f"{name}_pred", f"{name}_true"]
     return cols
@@ -160,7 +163,7 @@ def _num(v: float) -> str:
 
 
 def write_csv(path: str | Path, t, C, error, seq, triggered, evolved, Y_hat, Y, error_h=None, reverted=None,
-              ground=None) -> Path:
+              ground=None, envelope=None) -> Path:
     """credibility.csv: one row per sample (time, C, Error, S, event flags, H-step error, ground flag,
     predicted and true state)."""
     path = Path(path)
@@ -170,6 +173,7 @@ def write_csv(path: str | Path, t, C, error, seq, triggered, evolved, Y_hat, Y, 
     error_h = np.full(n, np.nan) if error_h is None else np.asarray(error_h, dtype=np.float64)
     reverted = np.zeros(n, dtype=bool) if reverted is None else np.asarray(reverted, dtype=bool)
     ground = np.zeros(n, dtype=bool) if ground is None else np.asarray(ground, dtype=bool)
+    envelope = [None] * n if envelope is None else list(envelope)
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w", newline="") as fh:
         w = csv.writer(fh)
@@ -177,7 +181,8 @@ def write_csv(path: str | Path, t, C, error, seq, triggered, evolved, Y_hat, Y, 
         for k in range(len(t)):
             row = [repr(float(t[k])), _num(C[k]), _num(error[k]), _num(seq[k]),
                    int(bool(triggered[k])), int(bool(evolved[k])), _num(error_h[k]), int(reverted[k]),
-                   int(ground[k])]
+                   int(ground[k]), "" if envelope[k] is None else int(bool(envelope[k])),
+                   "+".join(o.name for o in envelope[k] or ())]
             for j in range(Y.shape[1]):
                 row += [_num(Y_hat[k, j]), _num(Y[k, j])]
             w.writerow(row)
@@ -253,6 +258,9 @@ def format_table(summary: dict) -> str:
         f"rolled back {e['rolled_back']}, reverted by probation {e.get('reverted', 0)}, "
         f"time below gamma {e['time_below_gamma_s']:.1f} s",
     ]
+    env = summary.get("envelope") or {}
+    if env.get("outside_samples"):
+        lines.append(f"envelope: {env['line']}")
     reason = (summary.get("credibility") or {}).get("undefined_reason")
     if reason:
         lines.append(f"credibility: {reason}")

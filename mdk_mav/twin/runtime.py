@@ -40,6 +40,7 @@ from mdk_mav import log
 from mdk_mav.config import Config
 from mdk_mav.twin.credibility_formulas import horizon_state_channels
 from mdk_mav.twin.credibility_meter import CredibilityMeter
+from mdk_mav.twin.envelope import EnvelopeCheck
 from mdk_mav.twin.evolution import Evolver
 from mdk_mav.twin.ground import GroundGate
 from mdk_mav.twin.predictions import NONE, BatchPredictions, Rows, StreamPredictions
@@ -65,6 +66,7 @@ class StepResult:
     reverted: bool = False  # a probation ended here and the evolution was undone (old model back)
     event: str | None = None  # "accepted" | "rolled_back" (non-finite included) | "reverted" | None
     excluded: str | None = None  # why the gate held it out (mdk_mav.state.segments reasons), None = scored
+    envelope: tuple | None = None  # twin.envelope: None not judged (no envelope, gated); () inside; Outside's
 
 
 _EVENTS = ("accepted", "rolled_back", "reverted")
@@ -101,6 +103,7 @@ class Twin:
                                   "credibility.horizon_error_scale to a number")
             self.horizon, self.combined = 1, False
         self.gate = GroundGate.from_config(ccfg)
+        self.envelope = EnvelopeCheck.for_model(model)  # the base model's training envelope, across swaps
         self.counters: dict = {"steps": 0, "rejected": 0, "time_below_s": 0.0, "reverted": 0, "kept": 0}
         self.swap = ModelSwap(model, ecfg.probation_s, self.counters)
         self.evolver = None
@@ -132,6 +135,7 @@ class Twin:
         # the gate's ground reference survives: a gap does not move the take-off point, but the speed
         # across a gap is unknown
         self.gate.forget_motion()
+        self.envelope.reset()
 
     def close(self, timeout: float | None = None) -> None:
         """Wait for a background fine-tune (and swap it in) - for shutdown."""
@@ -158,6 +162,7 @@ class Twin:
         self.counters["steps"] += 1
         y_hat, y_hat_h = self._pred
         res, below, ground = self._score(t, x, y_hat, y_hat_h)
+        env = self.envelope.update(t, x, judge=not ground)
         if not ground:
             self.swap.score(self.meter, x, y_hat, y_hat_h)
         self._rows.push(x)
@@ -168,7 +173,7 @@ class Twin:
         eh = self.meter.last_error_h if res is not None and self.combined else None
         return StepResult(float(t), y_hat, self._pred[0], c, e, s, triggered, evolved or inline, below,
                           y_hat_h, eh, ground, reverted, _event(self.counters, before),
-                          self.gate.reason if ground else None)
+                          self.gate.reason if ground else None, env)
 
     def _score(self, t: float, x: np.ndarray, y_hat: np.ndarray | None, y_hat_h: np.ndarray | None):
         """(meter result or None, below gamma, on ground)."""
@@ -235,6 +240,7 @@ class Twin:
             "excluded": np.full(n, None, dtype=object),  # StepResult.excluded per sample
             "reverted": np.zeros(n, dtype=bool),  # a probation ended here and the old model came back
             "event": np.full(n, None, dtype=object),  # StepResult.event per sample
+            "envelope": np.full(n, None, dtype=object),  # StepResult.envelope per sample
         }
         if self.horizon > 1:
             out["y_hat_h"] = np.full((n, self.dim), np.nan)
@@ -257,7 +263,7 @@ class Twin:
                     out["error_h"][k] = r.error_h
                 out["triggered"][k], out["evolved"][k] = r.triggered, r.evolved
                 out["ground"][k], out["reverted"][k], out["event"][k] = r.ground, r.reverted, r.event
-                out["excluded"][k] = r.excluded
+                out["excluded"][k], out["envelope"][k] = r.excluded, r.envelope
         finally:
             self._source = self._live
             self.reset()  # the next segment starts fresh anyway; a probation is decided here

@@ -19,7 +19,7 @@ import numpy as np
 from mdk_mav import __version__, layout, log
 from mdk_mav.config import Config
 from mdk_mav.errors import InputError
-from mdk_mav.twin import checkpoint
+from mdk_mav.twin import checkpoint, envelope
 from mdk_mav.twin import features as ft
 from mdk_mav.twin.fit import as_arrays, seed_everything, split_by_time
 from mdk_mav.twin.forecaster import Forecaster
@@ -114,6 +114,8 @@ def train_segments(model: Forecaster, train, val, cfg: Config, rate_hz: float, p
     model.meta["vs_baselines"] = verdict
     model.meta["metrics"]["beats_baselines"] = verdict["ok"]
     model.meta["rate_hz"] = float(rate_hz)
+    # what the twin has seen (speeds, attitudes, motors, rate), so it can say when it is beyond it
+    model.meta["envelope"] = envelope.fit(tr, rate_hz)
     model.meta["n_motors"] = int(model.n_motors)  # also the checkpoint's "n_motors" key (what load reads)
     return report
 
