@@ -114,8 +114,9 @@ def train_segments(model: Forecaster, train, val, cfg: Config, rate_hz: float, p
     model.meta["vs_baselines"] = verdict
     model.meta["metrics"]["beats_baselines"] = verdict["ok"]
     model.meta["rate_hz"] = float(rate_hz)
-    # what the twin has seen (speeds, attitudes, motors, rate), so it can say when it is beyond it
-    model.meta["envelope"] = envelope.fit(tr, rate_hz)
+    # what the twin has seen (speeds, attitudes, motors, rate), so it can say when it is beyond it: the
+    # training and the validation samples, on which C's scales are calibrated (docs/CREDIBILITY.md)
+    model.meta["envelope"] = envelope.fit(tr + va, rate_hz)
     model.meta["n_motors"] = int(model.n_motors)  # also the checkpoint's "n_motors" key (what load reads)
     return report
 
