@@ -109,7 +109,7 @@ def test_csv_columns_rows_and_missing_values(tmp_path):
     rows = list(csv.DictReader(open(p)))
     assert len(rows) == n
     assert list(rows[0]) == report.csv_columns()
-    assert len(report.csv_columns()) == 9 + 20
+    assert len(report.csv_columns()) == 11 + 20  # + out_of_envelope, envelope_features
     assert rows[0]["C"] == "" and rows[0]["m1_pred"] == ""
     assert float(rows[2]["yaw_true"]) == Y[2, 9] and float(rows[2]["yaw_pred"]) == Y[2, 9] + 0.5
     assert rows[1]["triggered"] == "1" and rows[2]["evolved"] == "1"
