@@ -16,6 +16,7 @@ from mdk_mav.config import Config
 from mdk_mav.sinks import gcs
 from mdk_mav.twin import envelope as ev
 
+ROOT = Path(__file__).resolve().parents[1]
 RATE = 10.0  # span = 0.2 s * 10 Hz = 2 samples
 
 
@@ -348,3 +349,26 @@ def test_daemon_sends_mdk_env_over_udp(flights, tmp_path):
     texts = g.texts()
     out = [x for x in texts if x[2].startswith("MDK: outside envelope")]
     assert out and all(sev == gcs.NOTICE for _, sev, _ in out), texts
+
+
+def test_add_envelope_script_refits_what_train_recorded(flights, tmp_path):
+    import importlib.util
+
+    from mdk_mav.twin import checkpoint
+
+    nominal, fast, model = flights
+    spec = importlib.util.spec_from_file_location("add_envelope", ROOT / "scripts" / "add_envelope.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    old = checkpoint.load(model)
+    recorded = old.meta.pop("envelope")
+    bare = checkpoint.save(old, tmp_path / "old.pt")  # a checkpoint from before the envelope
+    assert "envelope" not in checkpoint.load(bare).meta
+    assert mod.main([str(bare), str(fast)]) == 2  # not a flight it was trained on
+    assert mod.main([str(bare), str(nominal), "-o", str(tmp_path / "new.pt")]) == 0
+    env = checkpoint.load(tmp_path / "new.pt").meta["envelope"]
+    # train fits on its train + validation pieces (a time split: a few speed rows fewer at the cut)
+    assert abs(env["samples"] - recorded["samples"]) <= 2 * ev.span_samples(recorded["rate_hz"])
+    for name, b in recorded["features"].items():
+        assert env["features"][name]["hi"] == pytest.approx(b["hi"], abs=0.05), name
+        assert env["features"][name]["lo"] == pytest.approx(b["lo"], abs=0.05), name
