@@ -181,6 +181,10 @@ def test_mdk_env_value():
     assert [m.value for m in tm.named_values(0, 0.9, 0.1, 0.9, 0, 0.3, None, gcs.env_value(()))
             if m.name == "MDK_ENV"] == [0.0]
     assert all(m.name != "MDK_ENV" for m in tm.named_values(0, 0.9, 0.1, 0.9, 0, 0.3, None, None))
+    motors = (ev.Outside("m2", 0.9, 0.6), ev.Outside("motor_spread", 0.5, 0.1))
+    assert gcs.env_value(motors) == 2.0  # motor levels only: how a motor fault looks
+    assert gcs.env_value(motors + (ev.Outside("roll", 40.0, 30.0),)) == 1.0
+    assert ev.verdict(None) is None and ev.verdict(()) == ev.INSIDE
     assert len(gcs.ENV) <= gcs.NAME_LEN
 
 
@@ -202,6 +206,11 @@ def test_policy_envelope_texts_and_warning_note():
     q = gcs.AlertPolicy(Config().gcs)  # inside: the WARNING has no note
     assert [x for k in range(30) for x in q.update(0.1 * k, 0.5, None, ())] == \
         [(gcs.WARNING, "credibility low C=0.50")]
+    # motor levels alone outside (a motor fault): no envelope text, and the WARNING is not softened
+    m = gcs.AlertPolicy(Config().gcs)
+    motors = (ev.Outside("m2", 0.9, 0.6),)
+    assert [x for k in range(30) for x in m.update(0.1 * k, 0.5, None, motors)] == \
+        [(gcs.WARNING, "credibility low C=0.50")]
 
 
 # ---- replay outputs ------------------------------------------------------------------------------------
@@ -212,12 +221,14 @@ def test_csv_columns(tmp_path):
     from mdk_mav.sinks import report
 
     t, X = _flight(n=3)
-    env = [None, (), (ev.Outside("h_speed", 5.0, 2.5), ev.Outside("tilt", 40.0, 30.0))]
-    p = report.write_csv(tmp_path / "c.csv", t, [np.nan] * 3, [np.nan] * 3, [np.nan] * 3, [0] * 3, [0] * 3,
+    t, X = _flight(n=4)
+    env = [None, (), (ev.Outside("h_speed", 5.0, 2.5), ev.Outside("tilt", 40.0, 30.0)),
+           (ev.Outside("motor_spread", 0.5, 0.1),)]
+    p = report.write_csv(tmp_path / "c.csv", t, [np.nan] * 4, [np.nan] * 4, [np.nan] * 4, [0] * 4, [0] * 4,
                          X, X, envelope=env)
     rows = list(csv.DictReader(open(p)))
-    assert [r["out_of_envelope"] for r in rows] == ["", "0", "1"]
-    assert [r["envelope_features"] for r in rows] == ["", "", "h_speed+tilt"]
+    assert [r["out_of_envelope"] for r in rows] == ["", "0", "1", "2"]
+    assert [r["envelope_features"] for r in rows] == ["", "", "h_speed+tilt", "motor_spread"]
 
 
 def test_summary_block_by_hand():
@@ -227,15 +238,21 @@ def test_summary_block_by_hand():
     from mdk_mav.sinks.report import format_table
 
     o = ev.Outside("h_speed", 5.0, 2.5)
+    m = ev.Outside("m1", 0.8, 0.6)
     run = SimpleNamespace(envelope_known=True,
-                          envelope=np.array([None, (), (), (o,), (o, ev.Outside("tilt", 33.0, 30.0))],
+                          envelope=np.array([None, (), (m,), (o,), (o, ev.Outside("tilt", 33.0, 30.0))],
                                             dtype=object))
     s = envelope_summary(run, 10.0)
     assert s["judged_samples"] == 4 and s["outside_samples"] == 2 and s["fraction_outside"] == 0.5
+    assert s["motors_only_samples"] == 1 and s["motors_only_s"] == pytest.approx(0.1)
     assert s["outside_s"] == pytest.approx(0.2) and s["outside_s_by_feature"] == pytest.approx(
-        {"h_speed": 0.2, "tilt": 0.1})
+        {"h_speed": 0.2, "tilt": 0.1, "m1": 0.1})
     assert s["line"] == ("outside the training envelope 0.2 s of 0.4 s airborne (50 %): horizontal speed "
-                         "0.2 s, tilt 0.1 s; worst horizontal speed 5.0 m/s > 2.5")
+                         "0.2 s, tilt 0.1 s; worst horizontal speed 5.0 m/s > 2.5; motor levels beyond "
+                         "training with the flight conditions inside 0.1 s (as a motor fault looks), worst "
+                         "motor 1 0.80 > 0.60")
+    inside = envelope_summary(SimpleNamespace(envelope_known=True, envelope=[(), ()]), 10.0)
+    assert inside["line"] == "flight conditions inside the training envelope (0.2 s airborne)"
     unknown = envelope_summary(SimpleNamespace(envelope_known=False, envelope=None), 10.0)
     assert unknown["known"] is False and "unknown" in unknown["line"]
     summary = {"rmse": {}, "evolution": {"gamma": 0.9, "triggers": 0, "accepted": 0, "rolled_back": 0,
@@ -313,11 +330,11 @@ def test_replay_flags_the_fast_flight_not_the_nominal_one(flights, tmp_path):
     # annotated.tlog: MDK_ENV and the NOTICE, decoded by pymavlink's own reader
     msgs = mavgen.read_tlog(tmp_path / "fast" / "annotated.tlog")
     values = {m.value for m in msgs if m.get_type() == "NAMED_VALUE_FLOAT" and m.name == "MDK_ENV"}
-    assert values == {0.0, 1.0}
+    assert {0.0, 1.0} <= values <= {0.0, 1.0, 2.0}
     notes = [m for m in msgs if m.get_type() == "STATUSTEXT" and m.text.startswith("MDK: outside envelope")]
     assert notes and all(m.severity == gcs.NOTICE for m in notes)
     nom = mavgen.read_tlog(tmp_path / "nominal" / "annotated.tlog")
-    assert {m.value for m in nom if m.get_type() == "NAMED_VALUE_FLOAT" and m.name == "MDK_ENV"} <= {0.0, 1.0}
+    assert 0.0 in {m.value for m in nom if m.get_type() == "NAMED_VALUE_FLOAT" and m.name == "MDK_ENV"}
 
 
 def test_daemon_sends_mdk_env_over_udp(flights, tmp_path):

@@ -75,7 +75,9 @@ def excluded_counts(run, rate_hz: float) -> dict:
 
 def envelope_summary(run, rate_hz: float, why_unknown: str | None = None) -> dict:
     """Time outside the model's training envelope (twin/envelope.py) over the judged (airborne) samples:
-    in total, by feature, the worst value per feature, and the line a person reads."""
+    with a flight condition outside (``outside_s``, ``fraction_outside``), with only motor levels outside
+    (``motors_only_s``: how a motor fault looks), by feature, the worst value per feature, and the line a
+    person reads."""
     from mdk_mav.twin import envelope as ev
 
     if not getattr(run, "envelope_known", False) or run.envelope is None:
@@ -83,25 +85,36 @@ def envelope_summary(run, rate_hz: float, why_unknown: str | None = None) -> dic
         return {"known": False, "reason": why, "line": f"training envelope unknown: {why}"}
     dt = 1.0 / float(rate_hz)
     judged = [e for e in run.envelope if e is not None]
-    out = [e for e in judged if e]
+    out = [e for e in judged if ev.conditions(e)]
+    effort = sum(1 for e in judged if ev.verdict(e) == ev.EFFORT_ONLY)
     by: dict[str, int] = {}
     worst: dict[str, dict] = {}
-    for e in out:
+    for e in judged:
         for o in e:
             by[o.name] = by.get(o.name, 0) + 1
             w = worst.get(o.name)
             if w is None or abs(o.value - o.limit) > abs(w["value"] - w["limit"]):
                 worst[o.name] = {"value": o.value, "limit": o.limit, "text": o.text()}
     frac = len(out) / len(judged) if judged else None
+
+    def feats(effort_only: bool) -> str:
+        return ", ".join(f"{ev.describe_feature(k)[0]} {v * dt:.1f} s" for k, v in
+                         sorted(by.items(), key=lambda kv: -kv[1]) if ev.is_effort(k) == effort_only)
+
+    def worst_of(effort_only: bool) -> str:
+        return max((w for k, w in worst.items() if ev.is_effort(k) == effort_only), key=_excess)["text"]
+
     if not out:
-        line = f"inside the training envelope throughout ({len(judged) * dt:.1f} s airborne)"
+        line = f"flight conditions inside the training envelope ({len(judged) * dt:.1f} s airborne)"
     else:
-        feats = ", ".join(f"{ev.describe_feature(k)[0]} {v * dt:.1f} s" for k, v in
-                          sorted(by.items(), key=lambda kv: -kv[1]))
         line = (f"outside the training envelope {len(out) * dt:.1f} s of {len(judged) * dt:.1f} s airborne "
-                f"({100 * frac:.0f} %): {feats}; worst {max(worst.values(), key=_excess)['text']}")
+                f"({100 * frac:.0f} %): {feats(False)}; worst {worst_of(False)}")
+    if effort:
+        line += (f"; motor levels beyond training with the flight conditions inside {effort * dt:.1f} s "
+                 f"(as a motor fault looks), worst {worst_of(True)}")
     return {"known": True, "judged_samples": len(judged), "outside_samples": len(out),
             "airborne_s": len(judged) * dt, "outside_s": len(out) * dt, "fraction_outside": frac,
+            "motors_only_samples": effort, "motors_only_s": effort * dt,
             "outside_s_by_feature": {k: v * dt for k, v in by.items()}, "worst": worst, "line": line}
 
 

@@ -12,6 +12,8 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from mdk_mav.twin.envelope import conditions
+
 # Real MAV_SEVERITY values (common.xml), re-exported so callers need not import a dialect.
 EMERGENCY = mavlink2.MAV_SEVERITY_EMERGENCY
 ALERT = mavlink2.MAV_SEVERITY_ALERT
@@ -33,7 +35,7 @@ SEQ = "MDK_SEQ"
 EVO = "MDK_EVO"
 LAT = "MDK_LAT"
 ERRH = "MDK_ERRH"  # the window H-step error (credibility.horizon > 1), sent after the paper's five
-ENV = "MDK_ENV"  # 1 outside the training envelope, 0 inside; not sent when unknown or not judged (ground)
+ENV = "MDK_ENV"  # training envelope: 0 inside, 1 a flight condition outside, 2 motor levels only
 NAMES = (CRED, ERR, SEQ, EVO, LAT, ERRH, ENV)
 ENV_NOTE = " (outside envelope)"  # on a WARNING / CRITICAL while the twin is outside: fits the 50 bytes
 
@@ -47,8 +49,12 @@ def clip_text(text: str, limit: int = STATUSTEXT_LEN) -> bytes:
 
 
 def env_value(envelope) -> float | None:
-    """MDK_ENV of a StepResult.envelope: None (not judged) -> not sent, () -> 0.0, outside -> 1.0."""
-    return None if envelope is None else float(bool(envelope))
+    """MDK_ENV of a StepResult.envelope: None (not judged) -> not sent, else ``envelope.verdict``: 0.0
+    inside, 1.0 a flight condition outside, 2.0 only motor levels outside."""
+    from mdk_mav.twin.envelope import verdict
+
+    v = verdict(envelope)
+    return None if v is None else float(v)
 
 
 def boot_ms(uptime_s: float) -> int:
@@ -131,10 +137,11 @@ class AlertPolicy:
     - CRITICAL once per episode when ``critical_after_failures`` evolutions in a row fail to bring C back:
       a rolled-back evolution fails at once, an accepted one fails when another evolution event arrives
       while C is still below.
-    - NOTICE when the twin leaves its training envelope (``envelope``: StepResult.envelope; twin/envelope.py)
-      naming the first feature outside, INFO when it has been back inside for ``alert_after_s``: not a
-      vehicle fault, but the operator should know C means less there; a WARNING / CRITICAL sent while the
-      twin is outside says so (ENV_NOTE), so "never seen this" is told from "not behaving like itself";
+    - NOTICE when a flight condition leaves the training envelope (``envelope``: StepResult.envelope;
+      twin/envelope.py) naming the first one, INFO when they have been back inside for ``alert_after_s``:
+      not a vehicle fault, but C means less there; a WARNING / CRITICAL sent while one is outside says so
+      (ENV_NOTE), so "never seen this" is told from "not behaving like itself". Motor levels alone beyond
+      the training range say nothing here: that is what a motor fault looks like;
     Every kind is rate-limited to one per ``statustext_min_interval_s``; a WARNING/CRITICAL held back by
     the limit is sent later if its condition still holds.
     """
@@ -187,6 +194,7 @@ class AlertPolicy:
     def _envelope(self, t: float, envelope) -> list[tuple[int, str]]:
         if envelope is None:  # not judged (ground, no envelope): no change either way
             return []
+        envelope = conditions(envelope)
         if envelope:
             self._env_in_since = None
             if self._env_out:
@@ -206,7 +214,7 @@ class AlertPolicy:
 
     def update(self, t: float, C, evolution_event: str | None = None, envelope=None) -> list[tuple[int, str]]:
         out: list[tuple[int, str]] = self._envelope(t, envelope)
-        note = ENV_NOTE if envelope else ""
+        note = ENV_NOTE if conditions(envelope) else ""
         below = C is not None and math.isfinite(float(C)) and float(C) < self.threshold
         undefined = C is None or not math.isfinite(float(C))
 

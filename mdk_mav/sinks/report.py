@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from mdk_mav import STATE_FIELDS, layout
+from mdk_mav.twin.envelope import verdict
 
 YAW = -1  # the last channel of every frame's state (mdk_mav.layout)
 
@@ -148,8 +149,9 @@ def time_below(t: np.ndarray, C: np.ndarray, gamma: float, dt: float) -> float:
 def csv_columns(n_motors: int = 4) -> list[str]:
     # Error_H: the window H-step error (empty with credibility.horizon 1); reverted: a probation undid an
     # evolution at this sample; ground: the ground gate held the sample out of scoring
-    # out_of_envelope: 1 outside the training envelope, 0 inside, empty when not judged (no envelope in
-    # the model, ground); envelope_features: the features outside, "+"-joined (twin/envelope.py)
+    # out_of_envelope: 1 a flight condition outside the training envelope, 2 only motor levels outside,
+    # 0 inside, empty when not judged (no envelope in the model, ground); envelope_features: every
+    # feature outside, "+"-joined (twin/envelope.py)
     cols = ["t", "C", "Error", "S", "triggered", "evolved", "Error_H", "reverted", "ground",
             "out_of_envelope", "envelope_features"]
     for name in layout.state_fields(n_motors):
@@ -181,7 +183,7 @@ def write_csv(path: str | Path, t, C, error, seq, triggered, evolved, Y_hat, Y, 
         for k in range(len(t)):
             row = [repr(float(t[k])), _num(C[k]), _num(error[k]), _num(seq[k]),
                    int(bool(triggered[k])), int(bool(evolved[k])), _num(error_h[k]), int(reverted[k]),
-                   int(ground[k]), "" if envelope[k] is None else int(bool(envelope[k])),
+                   int(ground[k]), "" if envelope[k] is None else verdict(envelope[k]),
                    "+".join(o.name for o in envelope[k] or ())]
             for j in range(Y.shape[1]):
                 row += [_num(Y_hat[k, j]), _num(Y[k, j])]
@@ -259,7 +261,7 @@ def format_table(summary: dict) -> str:
         f"time below gamma {e['time_below_gamma_s']:.1f} s",
     ]
     env = summary.get("envelope") or {}
-    if env.get("outside_samples"):
+    if env.get("outside_samples") or env.get("motors_only_samples"):
         lines.append(f"envelope: {env['line']}")
     reason = (summary.get("credibility") or {}).get("undefined_reason")
     if reason:

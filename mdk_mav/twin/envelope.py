@@ -25,6 +25,13 @@ on both sides by MARGIN of the range plus a floor in the feature's unit (FLOOR):
 outlier, and a flight exactly like the training ones stays inside. A sample is outside when any feature
 is beyond its range; features that cannot be computed yet (the first m samples after a gap) are not
 judged.
+
+Conditions and effort: speeds, attitude, yaw rate and the grid rate describe what the vehicle is doing
+(the flight conditions); the motor levels are also what the vehicle *answers* with - a degraded motor
+drives its own output and the spread beyond anything seen in training while the flight conditions stay
+ordinary. So "outside the envelope" (the flag: MDK_ENV 1, the csv's 1, the STATUSTEXT, the WARNING's
+note) means a flight condition is outside; motor levels alone outside (``EFFORT_ONLY``: MDK_ENV 2) are
+reported as such and never soften a warning - that is how a motor fault looks.
 """
 
 from __future__ import annotations
@@ -56,6 +63,28 @@ POSE_FEATURES = {
 SHORT = {"h_speed": "h speed", "v_speed": "v speed", "motor_spread": "spread", "rate_hz": "rate"}
 MOTOR_FLOOR = 0.03
 RATE_FLOOR = 0.05  # of the grid rate
+
+
+INSIDE, CONDITIONS, EFFORT_ONLY = 0, 1, 2  # verdict(): the MDK_ENV value and the csv's out_of_envelope
+
+
+def is_effort(name: str) -> bool:
+    """A motor feature (m1 .. mN, motor_spread): the vehicle's answer rather than its flight condition."""
+    return name == "motor_spread" or (name[:1] == "m" and name[1:].isdigit())
+
+
+def conditions(found) -> tuple:
+    """The flight-condition features among ``found`` (not the motor levels)."""
+    return tuple(o for o in found or () if not is_effort(o.name))
+
+
+def verdict(found) -> int | None:
+    """None not judged; INSIDE; CONDITIONS (a flight condition outside); EFFORT_ONLY (motor levels only)."""
+    if found is None:
+        return None
+    if not found:
+        return INSIDE
+    return CONDITIONS if conditions(found) else EFFORT_ONLY
 
 
 class Outside(NamedTuple):
