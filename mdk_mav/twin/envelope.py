@@ -256,8 +256,8 @@ def usable(env) -> str | None:
     """Why ``env`` (a meta["envelope"] value) cannot be used, or None when it can."""
     if env is None:
         return "the model has no training envelope (a checkpoint from before it was recorded)"
-    if not isinstance(env, dict) or env.get("version") != VERSION or not isinstance(env.get("features"),
-                                                                                      dict):
+    ok = isinstance(env, dict) and env.get("version") == VERSION and isinstance(env.get("features"), dict)
+    if not ok:
         return f"the model's training envelope is not version {VERSION}"
     return None
 
