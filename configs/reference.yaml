@@ -7,7 +7,8 @@
 # preset: a named set of values applied over these defaults and under your own keys (a key you set wins).
 #   none  = this project's defaults, as below
 #   paper = the paper's method wherever the defaults extend it (docs/CREDIBILITY.md, docs/MODEL.md):
-#           credibility.horizon 1, credibility.ground_gate false, evolution.loss mse,
+#           credibility.horizon 1, credibility.ground_gate false, credibility.calibration off,
+#           evolution.loss mse,
 #           evolution.trigger_after_s 0, evolution.probation_s 0, evolution.guard_horizon false,
 #           model.formulation absolute, train.rollout_steps 1, train.airborne_only false,
 #           train.val_split time (the keys marked "paper:" below).
@@ -103,6 +104,10 @@ credibility:
   max_tilt_deg: 60.0        # ... or tipped past this with the motors running (until they idle: a tip-over)
   max_speed_m_s: 30.0       # ... or the position moved faster than this (an EKF reset, a GPS glitch) ...
   jump_hold_s: 1.0          # ... within this long of the jump
+  calibration: model        # model = the scales `train` / `calibrate` stored in the checkpoint (held-out
+                            # nominal flights within the false-alarm budget); off = k x validation level; paper: off
+  false_alarms_per_hour: 1.0      # calibration budget: false WARNINGs per hour of nominal airborne flight
+  calibration_margin: 1.2   # the calibrated scales x this (room for flights unlike the held-out ones)
 
 model:                      # the twin's model (used by `train`; a checkpoint carries its own copy)
   kind: mdk                 # mdk | koopman | lstm | gru | bilstm | bigru | dmdc | persistence | constvel

@@ -16,7 +16,7 @@ import sys
 from mdk_mav import __version__
 from mdk_mav.errors import MdkError
 
-COMMANDS = ("inspect", "export-state", "simulate", "train", "replay", "run")
+COMMANDS = ("inspect", "export-state", "simulate", "train", "calibrate", "replay", "run")
 
 
 def _module(name: str):

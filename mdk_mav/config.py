@@ -130,6 +130,14 @@ class CredibilityConfig:
     max_tilt_deg: float = _f(60.0, min=1.0, max=180.0)
     max_speed_m_s: float = _f(30.0, min=0.1)
     jump_hold_s: float = _f(1.0, min=0.0)
+    # Calibration (docs/CREDIBILITY.md): `mdk-mav train` replays the twin over its held-out flights and
+    # `mdk-mav calibrate` over more nominal flights, and stores in the checkpoint the scales (error_k,
+    # seq_k, horizon_error_k x one factor) at which the alert policy's false WARNINGs stay within
+    # false_alarms_per_hour of airborne time, times calibration_margin. "model" = use them where a scale
+    # is "model"; "off" = k x the validation level (the paper preset).
+    calibration: str = _f("model", choices=("model", "off"))
+    false_alarms_per_hour: float = _f(1.0, min=1e-3)
+    calibration_margin: float = _f(1.2, min=1.0, max=10.0)
 
 
 @dataclass
@@ -206,7 +214,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "paper": {
         "model": {"formulation": "absolute"},
         "train": {"rollout_steps": 1, "airborne_only": False, "val_split": "time"},
-        "credibility": {"horizon": 1, "ground_gate": False},
+        "credibility": {"horizon": 1, "ground_gate": False, "calibration": "off"},
         "evolution": {"loss": "mse", "trigger_after_s": 0.0, "probation_s": 0.0, "guard_horizon": False},
     },
 }

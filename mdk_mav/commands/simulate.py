@@ -11,7 +11,8 @@ from mdk_mav.errors import MdkError
 
 HELP = "simulate a flight (nominal or with a fault) with rotorpy and write a tlog + sidecar JSON"
 
-SCENARIOS = ("nominal", "motor-degradation", "battery-sag", "wind")  # mirrors mdk_mav.sim.faults
+# mirrors mdk_mav.sim.faults
+SCENARIOS = ("nominal", "motor-degradation", "battery-sag", "wind", "payload-change", "stuck-motor")
 # mirrors mdk_mav.sim.trajectory
 TRAJECTORIES = ("mixed", "all", "hover", "lissajous", "minsnap", "circle", "figure8")
 FRAMES = ("quad", "hexa", "octa")  # mirrors mdk_mav.sim.airframes
@@ -35,9 +36,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fault-onset", type=float, default=None,
                    help="fault start, seconds since the log start (default: drawn from the seed, after 60 s)")
     p.add_argument("--fault-magnitude", type=float, default=None,
-                   help="motor: thrust fraction lost; battery: reachable speed fraction lost; wind: mean m/s")
+                   help="motor: thrust fraction lost; battery: reachable speed fraction lost; "
+                        "wind: mean m/s; payload: mass fraction added")
     p.add_argument("--fault-rotor", type=int, default=None,
-                   help="motor-degradation: ArduPilot motor 1..N of the frame")
+                   help="motor-degradation, stuck-motor: ArduPilot motor 1..N of the frame")
     p.add_argument("--fault-profile", default=None, help="abrupt | gradual (default drawn from the seed)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 

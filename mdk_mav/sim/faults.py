@@ -6,6 +6,11 @@
 - battery-sag: the reachable rotor speed (rotorpy's ``rotor_speed_max``) and the pack voltage fall by a
   fraction ramping from 0 at the onset to ``magnitude`` at the end of the flight.
 - wind: a mean wind faded in over ``ramp_s`` from the onset plus rotorpy's Dryden turbulence.
+- payload-change: the vehicle's mass grows by ``magnitude`` (a fraction) at the onset (a payload picked up
+  or a shifted load); the controller keeps flying on the mass it believes, like an autopilot's hover
+  throttle learnt before the change.
+- stuck-motor: one rotor's speed command freezes at the onset at the value it had then (a seized ESC
+  input); the autopilot keeps sending its outputs and sees the rotor not follow.
 """
 
 from __future__ import annotations
@@ -15,7 +20,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-SCENARIOS = ("nominal", "motor-degradation", "battery-sag", "wind")
+SCENARIOS = ("nominal", "motor-degradation", "battery-sag", "wind", "payload-change", "stuck-motor")
 
 
 def ramp01(t: float, onset: float, ramp_s: float) -> float:
@@ -64,6 +69,44 @@ class WindGust:
     def weight(self, t: float) -> float:
         r = ramp01(t, self.onset, self.ramp_s)
         return 0.5 - 0.5 * math.cos(math.pi * r)  # smooth fade-in
+
+
+@dataclass
+class PayloadChange:
+    magnitude: float  # fraction of the take-off mass added
+    onset: float
+    ramp_s: float = 0.0
+
+    def mass_scale(self, t: float) -> float:
+        return 1.0 + self.magnitude * ramp01(t, self.onset, self.ramp_s)
+
+
+@dataclass
+class StuckMotor:
+    rotor: int  # rotorpy rotor index
+    onset: float
+    held: float | None = None  # the rotor's speed command at the onset (set by the physics loop)
+
+    def apply(self, t: float, motor_cmd: np.ndarray) -> np.ndarray:
+        """The commands the rotors receive: the stuck rotor's frozen at its first value at or after the
+        onset."""
+        if t < self.onset:
+            return motor_cmd
+        if self.held is None:
+            self.held = float(motor_cmd[self.rotor])
+        out = np.array(motor_cmd, dtype=float)
+        out[self.rotor] = self.held
+        return out
+
+
+def level_time(onset: float, ramp_s: float, magnitude: float | None, level: float = 0.1) -> float | None:
+    """When a fault ramped linearly over ``ramp_s`` to ``magnitude`` reaches ``level`` (abrupt: the onset);
+    None when it never does (magnitude below the level)."""
+    if ramp_s <= 0:
+        return onset
+    if magnitude is None or magnitude < level:
+        return None
+    return onset + ramp_s * level / magnitude
 
 
 @dataclass

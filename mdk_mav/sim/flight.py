@@ -20,7 +20,15 @@ import numpy as np
 from mdk_mav import log
 from mdk_mav.errors import SimDiverged
 from mdk_mav.sim.airframes import QUAD, Airframe, rotorpy_params
-from mdk_mav.sim.faults import Battery, BatterySag, MotorFault, WindGust, terminal_voltage
+from mdk_mav.sim.faults import (
+    Battery,
+    BatterySag,
+    MotorFault,
+    PayloadChange,
+    StuckMotor,
+    WindGust,
+    terminal_voltage,
+)
 from mdk_mav.sim.trajectory import FlightPlan
 
 logger = log.get(__name__)
@@ -64,6 +72,13 @@ class Disturbances:
     motor: MotorFault | None = None
     sag: BatterySag | None = None
     wind: WindGust | None = None
+    payload: PayloadChange | None = None
+    stuck: StuckMotor | None = None
+
+    @property
+    def fault(self):
+        """The one fault or disturbance of the flight (None: nominal)."""
+        return self.motor or self.sag or self.wind or self.payload or self.stuck
 
 
 def fly(plan: FlightPlan, dist: Disturbances, *, seed: int, physics_hz: float = PHYSICS_HZ,
@@ -95,6 +110,7 @@ def _fly(plan: FlightPlan, dist: Disturbances, nrotor, *, physics_hz: float,
     vehicle = nrotor.vehicle(params, initial_state=start, control_abstraction="cmd_motor_speeds", aero=True,
                              enable_ground=True, integrator_kwargs=INTEGRATOR)
     ctrl = nrotor.controller(params, SPIN_ARMED)
+    mass0 = float(vehicle.mass)
     # the same 3S pack chemistry, its capacity grown with the rotor count (similar minutes of flight)
     bat = battery or Battery(capacity_mah=Battery.capacity_mah * nr / 4)
     gust = None
@@ -136,6 +152,8 @@ def _fly(plan: FlightPlan, dist: Disturbances, nrotor, *, physics_hz: float,
         motor_cmd = u * omega_max
         if dist.motor is not None:
             motor_cmd = motor_cmd * dist.motor.speed_scale(t)
+        if dist.stuck is not None and armed:
+            motor_cmd = dist.stuck.apply(t, motor_cmd)
         wind = np.zeros(3)
         if gust is not None:
             turb = np.asarray(gust.update(t, state["x"]), float)
@@ -155,6 +173,9 @@ def _fly(plan: FlightPlan, dist: Disturbances, nrotor, *, physics_hz: float,
 
         state["wind"] = wind
         vehicle.rotor_speed_max = omega_max
+        if dist.payload is not None:
+            vehicle.mass = mass0 * dist.payload.mass_scale(t)
+            vehicle.weight = np.array([0.0, 0.0, -vehicle.mass * vehicle.g])
         state = vehicle.step(state, {"cmd_motor_speeds": motor_cmd}, dt)
         soc -= current * dt / 3600.0 / (bat.capacity_mah / 1000.0)
         x = state["x"]

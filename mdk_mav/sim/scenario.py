@@ -16,7 +16,15 @@ import numpy as np
 from mdk_mav import __version__, log
 from mdk_mav.errors import MdkError, SimDiverged
 from mdk_mav.sim import airframes, frames
-from mdk_mav.sim.faults import SCENARIOS, BatterySag, MotorFault, WindGust
+from mdk_mav.sim.faults import (
+    SCENARIOS,
+    BatterySag,
+    MotorFault,
+    PayloadChange,
+    StuckMotor,
+    WindGust,
+    level_time,
+)
 from mdk_mav.sim.flight import OMEGA_MAX_NOMINAL, PHYSICS_HZ, Disturbances, fly
 from mdk_mav.sim.mavwriter import STREAM_HZ, SensorNoise, Timing, write_tlog
 from mdk_mav.sim.trajectory import SPEED_SCALE_RANGE, TRAJECTORY_MODES, FlightPlan, build_plan
@@ -124,6 +132,21 @@ def draw_disturbances(req: SimRequest, plan: FlightPlan) -> tuple[Disturbances, 
                     omega_max_final_rad_s=OMEGA_MAX_NOMINAL * (1 - mag),
                     model="rotor_speed_max and pack voltage x (1 - magnitude * ramp)")
         return Disturbances(sag=BatterySag(magnitude=mag, onset=onset, ramp_s=ramp)), info
+    if req.scenario == "payload-change":
+        mag = req.fault_magnitude if req.fault_magnitude is not None else float(rng.uniform(0.2, 0.35))
+        profile = req.fault_profile or "abrupt"
+        ramp = 0.0 if profile == "abrupt" else float(rng.uniform(3.0, 10.0))
+        info.update(magnitude=mag, profile=profile, ramp_s=ramp, rotor=None,
+                    model="vehicle mass x (1 + magnitude * ramp); the controller keeps the take-off mass")
+        return Disturbances(payload=PayloadChange(magnitude=mag, onset=onset, ramp_s=ramp)), info
+    if req.scenario == "stuck-motor":
+        ap_motor = req.fault_rotor or int(rng.integers(1, frame.n_rotors + 1))
+        rp = frame.ap_to_rotorpy[ap_motor - 1]
+        info.update(magnitude=None, profile="abrupt", ramp_s=0.0,
+                    rotor={"ardupilot_motor": ap_motor, "servo_channel": ap_motor, "rotorpy_index": rp,
+                           "position": frame.position(ap_motor)},
+                    model="the rotor's speed command frozen at its value at the onset; PWM still commanded")
+        return Disturbances(stuck=StuckMotor(rotor=rp, onset=onset)), info
     # wind
     speed = req.fault_magnitude if req.fault_magnitude is not None else float(rng.uniform(4.0, 7.0))
     heading = float(rng.uniform(0.0, 2 * math.pi))
@@ -214,8 +237,11 @@ def simulate(req: SimRequest) -> dict:
                 "onset_time_boot_ms": int(round((timing.boot_offset_s + t_sim) * 1000))}
 
     if fault is not None:
-        onset_sim = (dist.motor or dist.sag or dist.wind).onset
+        onset_sim = dist.fault.onset
         fault.update(when(onset_sim))
+        if fault["kind"] != "wind":  # the moment the latency of a gradual fault is measured from
+            lv = level_time(onset_sim, float(fault.get("ramp_s") or 0.0), fault.get("magnitude"), 0.1)
+            fault["level_10pct_s"] = None if lv is None else when(lv)["onset_s"]
     wind = None
     if dist.wind is not None:
         w = dist.wind

@@ -12,7 +12,7 @@ import numpy as np
 
 from mdk_mav.config import CredibilityConfig
 from mdk_mav.twin.credibility_formulas import SEQ_MODES, combined_error, credibility, seq_from_ratio
-from mdk_mav.twin.credibility_scales import scales_from_model
+from mdk_mav.twin.credibility_scales import calibrated_scales, scales_from_model
 
 
 class RollingMean:
@@ -91,6 +91,7 @@ class CredibilityMeter:
         if self.horizon_scale is not None and not self.horizon_scale > 0:
             raise ValueError("horizon_scale must be positive")
         self._eh = RollingMean(int(horizon_window or window))
+        self.calibrated = False  # from_model: the scales came from meta["calibration"]
         self.horizon_missing = False  # from_model: an H-step term was asked for, the model has no level
         self._e = np.zeros(self.window)  # ||y - y_hat|| of the last N samples
         self._num = np.zeros(self.window)  # ||dy - dy_hat|| of the increments (slot of the later sample)
@@ -233,4 +234,6 @@ class CredibilityMeter:
         missing = sc.pop("horizon_missing", False)
         m = cls(**sc)
         m.horizon_missing = missing
+        # scales from the checkpoint's calibration (mdk-mav train / calibrate), not k x validation level
+        m.calibrated = calibrated_scales(getattr(model, "meta", {}) or {}, ccfg, quiet=True) is not None
         return m

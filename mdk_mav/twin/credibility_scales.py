@@ -156,6 +156,37 @@ def _horizon_error_scale(model: Any, ccfg: CredibilityConfig) -> float:
     return float(ccfg.horizon_error_scale)
 
 
+# ---------------------------------------------------------------------------------- calibrated scales
+
+CALIBRATION_META_KEY = "calibration"
+# the credibility keys the raw window terms depend on: scales calibrated under other values do not apply
+SIGNATURE_KEYS = ("window", "alpha", "channels", "min_motion", "seq_mode", "horizon", "horizon_mode",
+                  "horizon_window", "horizon_channels", "ground_gate")
+
+
+def signature(ccfg: CredibilityConfig) -> dict:
+    return {k: getattr(ccfg, k) for k in SIGNATURE_KEYS}
+
+
+def calibrated_scales(meta: dict, ccfg: CredibilityConfig, quiet: bool = False) -> dict | None:
+    """The scales ``mdk-mav train`` / ``calibrate`` stored in meta["calibration"] when
+    ``credibility.calibration`` is "model" and they were calibrated under this credibility config; None
+    otherwise (then the k x validation-level scales apply; a mismatch is logged)."""
+    cal = meta.get(CALIBRATION_META_KEY) if isinstance(meta, dict) else None
+    if ccfg.calibration != "model" or not isinstance(cal, dict) or not isinstance(cal.get("scales"), dict):
+        return None
+    if cal.get("signature") != signature(ccfg):
+        if quiet:
+            return None
+        from mdk_mav import log
+
+        log.get(__name__).warning(
+            "calibration_not_applied", reason="the checkpoint was calibrated under other credibility "
+            "settings; run `mdk-mav calibrate` with this config", calibrated=cal.get("signature"))
+        return None
+    return cal["scales"]
+
+
 def scales_from_model(model: Any, ccfg: CredibilityConfig) -> dict:
     """Everything a CredibilityMeter needs from a model and the credibility config section.
 
@@ -185,6 +216,12 @@ def scales_from_model(model: Any, ccfg: CredibilityConfig) -> dict:
         seq_scale = ccfg.seq_k * ratio_lvl
     else:
         seq_scale = float(ccfg.seq_scale)
+    cal = calibrated_scales(getattr(model, "meta", {}) or {}, ccfg)
+    if cal is not None:  # a number in the config still wins over the calibration
+        if (ccfg.error_scale if need_one_step else ccfg.horizon_error_scale) == "model":
+            error_scale = float(cal["error_scale"])
+        if ccfg.seq_scale == "model":
+            seq_scale = float(cal["seq_scale"])
     if not (error_scale > 0 and seq_scale > 0):
         raise ConfigError("config: credibility.error_scale / seq_scale: must be positive")
     extra: dict = {}
@@ -197,6 +234,8 @@ def scales_from_model(model: Any, ccfg: CredibilityConfig) -> dict:
             # An older checkpoint, or one trained on flights too short for H steps: the one-step term
             # still works, so run on it (Twin logs horizon_term_off) rather than refuse to start.
             return {**scales_from_model(model, dataclasses.replace(ccfg, horizon=1)), "horizon_missing": True}
+        if cal is not None and cal.get("horizon_scale") and ccfg.horizon_error_scale == "model":
+            extra["horizon_scale"] = float(cal["horizon_scale"])
         extra["horizon_window"] = int(ccfg.horizon_window) or int(ccfg.window)
         if not extra["horizon_scale"] > 0:
             raise ConfigError("config: credibility.horizon_error_scale: must be positive")

@@ -209,6 +209,14 @@ def train_files(paths: list[str], cfg: Config, kind: str | None = None, val_path
         report.setdefault("notes", []).append(
             "validation is the last part of each training flight (one flight, or train.val_split time): it "
             "shares the flight's conditions, so it flatters the model; give two or more flights")
+    from mdk_mav.offline.calibration import after_training
+
+    f = cfg.train.val_fraction
+    tails = [] if vseries else [(s.t[c:], s.X[c:]) for s in train_segs
+                                for c in [int(round(len(s) * (1.0 - f)))] if f > 0 and c < len(s)]
+    cal = after_training(model, cfg, vseries, [Path(p).name for p in (val_paths or [])], tails)
+    if cal is not None:
+        report["calibration"] = cal
     model.meta["validation"] = report["validation"]
     model.meta["excluded"] = report["excluded"]
     model.meta["data"] = {
@@ -273,6 +281,10 @@ def format_report(report: dict) -> str:
                 m = ex[part].get("margin", 0)
                 more = f", {m / ex['rate_hz']:.1f} s before tip-overs/jumps" if m else ""
                 lines.append(f"{part}: {describe(c, ex['rate_hz'])}{more}")
+    if report.get("calibration"):
+        from mdk_mav.offline.calibration import describe as describe_calibration
+
+        lines += describe_calibration(report["calibration"])
     lines += [f"note: {n}" for n in report.get("notes", [])]
     return "\n".join(lines)
 
