@@ -10,7 +10,8 @@ on what the alert policy sends (``sinks.gcs.AlertPolicy``: a WARNING when C stay
 
 The three scales move together by one factor f (their ratios are the design's error_k : seq_k :
 horizon_error_k). C rises with f, so the factor is a sensitivity dial: ``choose_scales`` takes the
-smallest f on a fixed geometric grid such that the flights' false WARNINGs stay within
+smallest f on a fixed geometric grid such that the flights' false alarms (``false_alarms``: the
+WARNINGs, plus one per minute C is below the threshold) stay within
 floor(budget x airborne hours) at that f and at every larger one on the grid (the WARNING count need not
 be monotone in f: an episode can split in two), times ``margin``. Everything is deterministic: the same
 flights give the same scales.
@@ -27,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 GRID = tuple(2.0 ** (i / 16.0) for i in range(-64, 129))  # 1/16 .. 256 x the base, 4.4 % steps
+RED_MINUTE_S = 60.0  # a nominal minute spent below the alert threshold counts as one more false alarm
 CONFIDENCE_EVENTS = 3.0  # zero events in T hours bound the rate to 3 / T per hour at 95 % (rule of three)
 
 
@@ -83,6 +85,21 @@ def warning_times(t: np.ndarray, C: np.ndarray, gcs_cfg) -> list[float]:
     return out
 
 
+def false_alarms(t: np.ndarray, C: np.ndarray, gcs_cfg) -> int:
+    """False alarms on a nominal flight: each WARNING, plus one for every full ``RED_MINUTE_S`` C spends
+    below the alert threshold. The policy warns once per episode, so without the second part a C that
+    never comes back (the GCS red all flight) would count as one alarm only."""
+    t = np.asarray(t, dtype=np.float64)
+    C = np.asarray(C, dtype=np.float64)
+    below = C < float(gcs_cfg.alert_threshold)  # NaN compares False
+    if not below.any():
+        return 0
+    d = np.diff(t)
+    d = d[d > 0]
+    dt = float(np.median(d)) if len(d) else 0.0
+    return len(warning_times(t, C, gcs_cfg)) + int(float(below.sum()) * dt // RED_MINUTE_S)
+
+
 def allowed_alarms(budget_per_h: float, hours: float) -> int:
     """False WARNINGs the budget allows on ``hours`` of nominal flight (rounded down: 0.9 allowed is 0)."""
     return int(math.floor(float(budget_per_h) * float(hours) + 1e-9))
@@ -105,9 +122,9 @@ def evidence_note(budget_per_h: float, hours: float, flights: int) -> str | None
 
 def alarms_at(flights: list[Flight], factor: float, base: dict, alpha: float, gcs_cfg) -> dict[str, int]:
     hs = base.get("horizon_scale")
-    return {f.name: len(warning_times(f.t, credibility_series(
+    return {f.name: false_alarms(f.t, credibility_series(
         f, alpha, base["error_scale"] * factor, base["seq_scale"] * factor,
-        None if hs is None else hs * factor), gcs_cfg)) for f in flights}
+        None if hs is None else hs * factor), gcs_cfg) for f in flights}
 
 
 def choose_factor(flights: list[Flight], base: dict, alpha: float, gcs_cfg, allowed: int,

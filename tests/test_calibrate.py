@@ -1,0 +1,174 @@
+"""Calibration of the credibility scales: the maths on hand numbers, C recomputed as the twin computes it,
+`mdk-mav train` / `mdk-mav calibrate` end to end on small real files, same seed -> same scales, the
+too-few-hours message, the paper preset untouched."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from mdk_mav import config
+from mdk_mav.config import Config
+from mdk_mav.offline import calibration, runner
+from mdk_mav.twin import calibrate as ca
+from mdk_mav.twin import checkpoint
+from mdk_mav.twin.credibility_meter import CredibilityMeter
+from mdk_mav.twin.credibility_scales import scales_from_model, signature
+
+torch.set_num_threads(1)
+TLOGS = Path(__file__).resolve().parents[1] / "tlogs"
+SHORT = TLOGS / "sample_short.tlog"
+
+
+def _flight(err, ratio=None, err_h=None, dt=0.1, name="f"):
+    err = np.asarray(err, dtype=float)
+    ratio = np.zeros(len(err)) if ratio is None else np.asarray(ratio, dtype=float)
+    return ca.Flight(name, np.arange(len(err)) * dt, err, None if err_h is None else np.asarray(err_h), ratio)
+
+
+def test_credibility_series_hand_numbers():
+    f = _flight([0.1, 0.2, np.nan, 3.0], ratio=[0.5, 0.0, 0.0, 0.25], err_h=[np.nan, 0.6, 0.1, 0.0])
+    # alpha 0.5, error_scale 1, seq_scale 1: C = 0.5 (1 - min(1, E)) + 0.5 (1 - R)
+    c = ca.credibility_series(f, 0.5, 1.0, 1.0)
+    assert c[0] == pytest.approx(0.5 * 0.9 + 0.5 * 0.5) and c[1] == pytest.approx(0.9)
+    assert math.isnan(c[2]) and c[3] == pytest.approx(0.5 * 0.0 + 0.5 * 0.75)  # E clipped at 1
+    # combined: the H-step term 0.6 / 2 = 0.3 beats 0.2 where it exists; NaN leaves the one-step term
+    c = ca.credibility_series(f, 0.5, 1.0, 1.0, horizon_scale=2.0)
+    assert c[0] == pytest.approx(0.7) and c[1] == pytest.approx(0.5 * 0.7 + 0.5)
+
+
+def test_allowed_alarms_and_the_evidence_note():
+    assert ca.allowed_alarms(1.0, 2.5) == 2 and ca.allowed_alarms(1.0, 0.9) == 0
+    assert ca.allowed_alarms(2.0, 1.5) == 3
+    assert ca.evidence_note(1.0, 5.0, 3) is None  # 3 / 5 h = 0.6 per h < 1: enough
+    note = ca.evidence_note(1.0, 0.5, 3)
+    assert "0.50 held-out airborne hours are too few" in note and "6.0 per hour at 95 %" in note
+    assert "2.5 more hours" in note
+    assert "one held-out flight" in ca.evidence_note(1.0, 5.0, 1)
+
+
+def test_choose_scales_hand_numbers():
+    """600 s at 10 Hz, the window error 0.09 with a 5 s bump to 0.5, S = 1 (R = 0), alpha 0.5, threshold
+    0.9, 2 s: C = 0.5 (1 - err / f) + 0.5 < 0.9 <=> err / f > 0.2. The bump warns for f < 2.5, the
+    nominal level for f < 0.45."""
+    err = np.full(6000, 0.09)
+    err[3000:3050] = 0.5
+    fl = _flight(err)
+    gcs = Config().gcs
+    base = {"error_scale": 1.0, "seq_scale": 1.0, "horizon_scale": None}
+    # budget 1 / h on 1/6 h: none allowed -> the first grid step above 2.5 (2^(22/16)), x margin 1.2
+    res = ca.choose_scales([fl], base, 0.5, gcs, budget_per_h=1.0, margin=1.2)
+    assert res["allowed"] == 0 and res["factor_unmargined"] == pytest.approx(2 ** (22 / 16))
+    assert res["factor"] == pytest.approx(1.2 * 2 ** (22 / 16))
+    assert res["scales"]["error_scale"] == pytest.approx(res["factor"]) and res["alarms"] == {"f": 0}
+    assert res["alarms_at_base"] == {"f": 1} and res["airborne_hours"] == pytest.approx(600 / 3600)
+    assert any("too few" in n for n in res["notes"])
+    # budget 6 / h: one alarm allowed -> the bump may warn, the nominal level may not (one WARNING, but
+    # 10 minutes below the threshold: 11 alarms): 2^(-18/16) > 0.45
+    t = fl.t
+    assert ca.false_alarms(t, ca.credibility_series(fl, 0.5, 0.4, 1.0), gcs) == 11
+    res = ca.choose_scales([fl], base, 0.5, gcs, budget_per_h=6.0, margin=1.0)
+    assert res["allowed"] == 1 and res["factor"] == pytest.approx(2 ** (-18 / 16))
+    assert res["alarms"] == {"f": 1}
+    # deterministic: the same flights give the same numbers
+    assert ca.choose_scales([fl], base, 0.5, gcs, 6.0, 1.0) == res
+
+
+def test_no_factor_meets_the_budget_is_said():
+    fl = _flight(np.full(600, 1e6))
+    res = ca.choose_scales([fl], {"error_scale": 1.0, "seq_scale": 1.0, "horizon_scale": None}, 0.5,
+                           Config().gcs, 1.0, 1.0)
+    assert any("does not fit them" in n for n in res["notes"])
+
+
+@pytest.fixture(scope="module")
+def bundled():
+    model, _ = runner.load_model(None)
+    return model
+
+
+def test_recomputed_c_is_the_twins(bundled):
+    """The raw terms from the frozen twin give back its own C at its own scales."""
+    cfg = runner.replay_config(config.load(None), no_evolve=True)
+    prep = runner.prepare(SHORT, cfg, model=bundled)
+    fl = calibration.nominal_flight(prep.model, prep.cfg, prep.series, "s")
+    run = runner.run_twin(prep.model, prep.cfg, prep.series)
+    b = calibration.base_scales(bundled, cfg)
+    c = ca.credibility_series(fl, cfg.credibility.alpha, b["error_scale"], b["seq_scale"], b["horizon_scale"])
+    assert np.array_equal(np.isfinite(c), np.isfinite(run.C)) and np.isfinite(c).sum() > 300
+    assert np.nanmax(np.abs(c - run.C)) < 1e-9
+
+
+def test_meter_reads_the_calibration_and_the_paper_preset_does_not(bundled):
+    import copy
+
+    m = copy.deepcopy(bundled)
+    cfg = Config()
+    base = scales_from_model(m, cfg.credibility)
+    m.meta["calibration"] = {"scales": {"error_scale": 7.0, "seq_scale": 8.0, "horizon_scale": 9.0},
+                             "signature": signature(cfg.credibility)}
+    sc = scales_from_model(m, cfg.credibility)
+    assert (sc["error_scale"], sc["seq_scale"], sc["horizon_scale"]) == (7.0, 8.0, 9.0)
+    assert CredibilityMeter.from_model(m, cfg.credibility).calibrated
+    # a number in the config still wins; other credibility settings: the calibration does not apply
+    assert scales_from_model(m, cfg.replace("credibility", error_scale=0.3).credibility)["error_scale"] == 0.3
+    other = cfg.replace("credibility", window=40).credibility
+    assert scales_from_model(m, other)["error_scale"] == pytest.approx(base["error_scale"])
+    assert not CredibilityMeter.from_model(m, other).calibrated
+    paper = config.load(None, preset="paper")
+    assert paper.credibility.calibration == "off"
+    ps = scales_from_model(m, paper.credibility)
+    level = m.meta["val_error_level"]["pose"]["mean"]
+    assert ps["error_scale"] == pytest.approx(paper.credibility.error_k * level)
+    assert "horizon_scale" not in ps
+
+
+def _cli(exe, *args):
+    return subprocess.run([str(exe), *map(str, args)], capture_output=True, text=True, timeout=900)
+
+
+def test_calibrate_command_end_to_end(tmp_path, mdk_mav_exe):
+    src = checkpoint.default_model_path()
+    model = tmp_path / "m.pt"
+    model.write_bytes(src.read_bytes())
+    r = _cli(mdk_mav_exe, "calibrate", model, SHORT, "--json")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["flights"] == ["sample_short.tlog"] and out["method"].startswith("calibrate")
+    assert (tmp_path / "m.pt.bak").read_bytes() == src.read_bytes()  # in place: the old one kept
+    cal = checkpoint.load(model).meta["calibration"]
+    assert cal["scales"] == out["scales"] and cal["alarms"] == {"sample_short.tlog": 0}
+    assert any("too few to show a false-alarm rate of 1 per hour" in n for n in cal["notes"])
+    # the model's own training flight is refused, one line, exit 2, nothing written
+    r = _cli(mdk_mav_exe, "calibrate", model, TLOGS / "train_nominal.tlog", "-o", tmp_path / "x.pt")
+    assert r.returncode == 2 and "trained on this flight" in r.stderr and len(r.stderr.splitlines()) == 1
+    assert not (tmp_path / "x.pt").exists()
+    r = _cli(mdk_mav_exe, "calibrate", model, SHORT, "--budget", "0", "-o", tmp_path / "x.pt")
+    assert r.returncode == 2 and "--budget" in r.stderr
+    r = _cli(mdk_mav_exe, "--preset", "paper", "calibrate", model, SHORT, "-o", tmp_path / "x.pt")
+    assert r.returncode == 2 and "credibility.calibration is off" in r.stderr
+
+
+def test_train_calibrates_on_held_out_flights_same_seed_same_scales(tmp_path, mdk_mav_exe):
+    """Two flights: one trained on, one held out whole (train.val_split flights); the calibration is made
+    on the held-out one only, and a second training with the same seed gives the same scales."""
+    logs = [SHORT, TLOGS / "fault_wind.tlog"]  # wind starts at 70 s: the held-out flight is cut below
+    cals = []
+    for name in ("a.pt", "b.pt"):
+        r = _cli(mdk_mav_exe, "train", *logs, "-o", tmp_path / name, "--epochs", "1", "--seed", "4",
+                 "--no-progress", "--json")
+        assert r.returncode == 0, r.stderr
+        rep = json.loads(r.stdout)
+        cals.append(checkpoint.load(tmp_path / name).meta["calibration"])
+        assert rep["calibration"]["flights"] == rep["validation"]["flights"]
+        assert rep["calibration"]["method"] == "held-out flights"
+        trained = [d["file"] for d in checkpoint.load(tmp_path / name).meta["data"]["train"]]
+        assert not set(trained) & set(cals[-1]["flights"])
+    assert cals[0]["scales"] == cals[1]["scales"] and cals[0]["factor"] == cals[1]["factor"]
+    assert cals[0]["signature"] == signature(Config().credibility)
