@@ -45,8 +45,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
 SIM_FAULTS = [("fault_motor", "motor decay"), ("fault_motor_abrupt", "abrupt motor loss"),
-              ("fault_battery", "battery sag"), ("fault_wind", "wind")]
-NOT_SIMULATED = ["payload change", "stuck motor"]
+              ("fault_battery", "battery sag"), ("fault_wind", "wind"), ("fault_payload", "payload change"),
+              ("fault_stuck", "stuck motor")]
+NOT_SIMULATED: list[str] = []
 NOMINAL = ["val_nominal", "sample_short"]
 # The one unhealthy stretch of the real flights (SOURCES.md): the tip-over at the first landing and the
 # time on its back until the re-arm, seconds since the log's first sample. Not nominal time.
@@ -54,8 +55,8 @@ DEFAULT_EXCLUDE = {"6-11-2014_Loiter_RTL": (25.0, 55.0)}
 C_FAST_AFTER_S = 0.5
 
 
-def _cache_key(path: Path, model_path: Path, twin: str) -> str:
-    h = hashlib.sha1()
+def _cache_key(path: Path, model_path: Path, twin: str, tag: str = "") -> str:
+    h = hashlib.sha1(tag.encode())
     for p in (path, model_path):
         st = p.stat()
         h.update(f"{p.resolve()}:{st.st_size}:{st.st_mtime_ns}".encode())
@@ -66,7 +67,8 @@ def _cache_key(path: Path, model_path: Path, twin: str) -> str:
     return h.hexdigest()[:16]
 
 
-def load_flight(path: Path, cfg, model, model_path: Path, twins: list[str], cache: Path | None):
+def load_flight(path: Path, cfg, model, model_path: Path, twins: list[str], cache: Path | None,
+                tag: str = ""):
     """{twin: Trace} and the prepared log, or a one-line reason it cannot be read."""
     from mdk_mav.errors import MdkError
     from mdk_mav.offline import operator as op
@@ -75,7 +77,7 @@ def load_flight(path: Path, cfg, model, model_path: Path, twins: list[str], cach
     traces = {}
     prep = None
     for twin in twins:
-        f = cache / f"{path.stem}-{_cache_key(path, model_path, twin)}.pkl" if cache else None
+        f = cache / f"{path.stem}-{_cache_key(path, model_path, twin, tag)}.pkl" if cache else None
         if f is not None and f.is_file():
             traces[twin] = pickle.loads(f.read_bytes())
             continue
@@ -89,6 +91,12 @@ def load_flight(path: Path, cfg, model, model_path: Path, twins: list[str], cach
         if f is not None:
             f.write_bytes(pickle.dumps(traces[twin]))
     return traces, None
+
+
+def calibration_lines(cal: dict) -> list[str]:
+    from mdk_mav.offline import calibration
+
+    return calibration.describe(cal)
 
 
 def fmt(v, nd=2, none="-"):
@@ -123,6 +131,14 @@ def main(argv=None) -> int:
     ap.add_argument("--k1", type=float, nargs="*", default=[0.25, 0.33],
                     help="CUSUM reference of the one-step channel (also tried off)")
     ap.add_argument("--exclude", nargs="*", default=[], help="NAME:A-B seconds since the log's start")
+    ap.add_argument("--calibrate", nargs="*", default=None,
+                    help="recalibrate the (simulation) model in memory on these held-out nominal flights "
+                         "first (names of the nominal flights; default: all of them; none: as stored)")
+    ap.add_argument("--alert-after", type=float, default=None,
+                    help="gcs.alert_after_s for the policy (and the calibration); default: the config's")
+    ap.add_argument("--real-model", type=Path, default=None,
+                    help="model for the real logs (a twin of that vehicle: `mdk-mav train` on its flights, "
+                         "calibrated on its held-out ones); default --model")
     ap.add_argument("--md", type=Path, default=None)
     ap.add_argument("--cache", type=Path, default=None, help="keep traces here (keyed by file + source)")
     args = ap.parse_args(argv)
@@ -139,7 +155,11 @@ def main(argv=None) -> int:
     t_start = time.perf_counter()
     load0 = os.getloadavg()
     cfg = runner.replay_config(config.load(None))
+    if args.alert_after is not None:
+        cfg = cfg.replace("gcs", alert_after_s=args.alert_after)
     model, model_path = runner.load_model(args.model)
+    real_model, real_path = runner.load_model(args.real_model) if args.real_model else (model, model_path)
+    real_trained = {d.get("file") for d in (real_model.meta.get("data") or {}).get("train", [])}
     if args.cache:
         args.cache.mkdir(parents=True, exist_ok=True)
     exclude = dict(DEFAULT_EXCLUDE)
@@ -162,13 +182,32 @@ def main(argv=None) -> int:
         files = sorted(q for q in p.iterdir() if q.suffix.lower() in (".bin", ".tlog", ".log")) \
             if p.is_dir() else [p]
         for q in files:
-            flights.append((q.stem, "real", "real", q))
+            flights.append((q.stem, "real (trained on)" if q.name in real_trained else "real (held out)",
+                            "real", q))
 
     lines: list[str] = []
 
     def out(s=""):
         print(s, flush=True)
         lines.append(s)
+
+    cal_lines: list[str] = []
+    tag = ""
+    if args.calibrate is not None:  # the sim model recalibrated on held-out nominal flights, in memory
+        from mdk_mav.offline import calibration
+
+        names = args.calibrate or [n for n, _k, g, _p in flights if g == "sim nominal"]
+        cfl = []
+        for n, _k, _g, p in flights:
+            if n in names and p.is_file():
+                prep = runner.prepare(p, cfg, model=model)
+                cfl.append(calibration.nominal_flight(prep.model, prep.cfg, prep.series, n))
+        cal = calibration.calibrate_model(model, cfg, cfl, "bench: held-out nominal simulated flights")
+        cal_lines = calibration.describe(cal)
+        tag = f"calibrated {cal['factor']:.9g}"
+    real_cal = real_model.meta.get("calibration")
+    if real_model is not model and real_cal:
+        cal_lines += ["real-log model " + line for line in calibration_lines(real_cal)]
 
     data = {}  # name -> (kind, group, {twin: Trace}, FaultTimes | None, exclude windows)
     skipped = []
@@ -177,7 +216,8 @@ def main(argv=None) -> int:
         if not path.is_file():
             skipped.append(f"{name}: {path} not found")
             continue
-        traces, why = load_flight(path, cfg, model, model_path, args.twins, args.cache)
+        m, mp = (real_model, real_path) if group == "real" else (model, model_path)
+        traces, why = load_flight(path, cfg, m, mp, args.twins, args.cache, tag if m is model else "")
         if traces is None:
             skipped.append(f"{name}: cannot read ({why})")
             continue
@@ -297,6 +337,10 @@ def main(argv=None) -> int:
         f"min interval {cfg.gcs.statustext_min_interval_s:g} s, CRITICAL after "
         f"{cfg.gcs.critical_after_failures} failed evolutions)")
     out()
+    if args.real_model:
+        out(f"real logs: model {real_path.name} (trained on {len(real_trained)} of them)")
+    for line in cal_lines:
+        out(line)
     for line in skipped:
         out(f"skipped: {line}")
     for kind in NOT_SIMULATED:
@@ -323,11 +367,13 @@ def main(argv=None) -> int:
                     f"{fmt(r['latency_reach_s'])} | {fmt(r['missed'])} | {crit} | {fmt(r['recover_s'], 1)} |")
             for kind in NOT_SIMULATED:
                 out(f"| - | {kind} | not simulated yet | | | | | | | | |")
-            tot_nom = sum(rows[n]["nominal_h"] for n in data if data[n][1] == "real")
-            tot_false = sum(rows[n]["false_warnings"] for n in data if data[n][1] == "real")
-            if tot_nom > 0:
-                out(f"\nreal flights: {tot_false} false WARNINGs in {tot_nom * 60:.1f} nominal airborne "
-                    f"minutes ({tot_false / tot_nom:.2f} per h)")
+            for label, pick in (("real flights", lambda k: k.startswith("real")),
+                                ("  of which held out from training", lambda k: k == "real (held out)")):
+                tot_nom = sum(rows[n]["nominal_h"] for n in data if pick(data[n][0]))
+                tot_false = sum(rows[n]["false_warnings"] for n in data if pick(data[n][0]))
+                if tot_nom > 0:
+                    out(f"\n{label}: {tot_false} false WARNINGs in {tot_nom * 60:.1f} nominal airborne "
+                        f"minutes ({tot_false / tot_nom:.2f} per h)")
             out(f"\nsimulated nominal time: {sim_false(rows)} false WARNINGs; worst fault latency "
                 f"{fmt(worst_latency(rows))} s (from 10 % / abrupt onset)")
             if test_names:

@@ -158,7 +158,7 @@ def test_calibrate_command_end_to_end(tmp_path, mdk_mav_exe):
 def test_train_calibrates_on_held_out_flights_same_seed_same_scales(tmp_path, mdk_mav_exe):
     """Two flights: one trained on, one held out whole (train.val_split flights); the calibration is made
     on the held-out one only, and a second training with the same seed gives the same scales."""
-    logs = [SHORT, TLOGS / "fault_wind.tlog"]  # wind starts at 70 s: the held-out flight is cut below
+    logs = [SHORT, TLOGS / "val_nominal.tlog"]
     cals = []
     for name in ("a.pt", "b.pt"):
         r = _cli(mdk_mav_exe, "train", *logs, "-o", tmp_path / name, "--epochs", "1", "--seed", "4",

@@ -141,8 +141,11 @@ def fault_times(sidecar: dict | None, t_first: float, level: float = 0.1) -> Fau
     steady = onset + (0.0 if abrupt else ramp)
     if kind == "wind":
         return FaultTimes(kind, profile, onset, None, steady, mag, False)
+    lv = f.get("level_10pct_s")  # the sidecar's own ground truth (newer flights), seconds like onset_s
     if abrupt:
         reach = onset
+    elif level == 0.1 and isinstance(lv, (int, float)) and isinstance(f.get("onset_s"), (int, float)):
+        reach = onset + float(lv) - float(f["onset_s"])
     elif mag and mag > 0 and level <= mag:
         reach = onset + ramp * level / mag
     else:
