@@ -20,12 +20,14 @@ declare -A CMD=(
   [fault_battery]="--scenario battery-sag --duration 150 --seed 404 --trajectory mixed"
   [fault_wind]="--scenario wind --duration 150 --seed 505 --trajectory mixed"
   [fault_motor_abrupt]="--scenario motor-degradation --duration 150 --seed 707 --trajectory mixed --fault-profile abrupt"
+  [fault_payload]="--scenario payload-change --duration 150 --seed 808 --trajectory mixed"
+  [fault_stuck]="--scenario stuck-motor --duration 110 --seed 909 --trajectory mixed --fault-onset 75.0"
   [sample_short]="--scenario nominal --duration 60 --seed 606 --trajectory mixed"
   [sample_hexa]="--frame hexa --scenario nominal --duration 60 --seed 814 --trajectory mixed"
   [sample_octa]="--frame octa --scenario nominal --duration 60 --seed 909 --trajectory mixed"
 )
 ORDER=(train_nominal val_nominal fault_motor fault_battery fault_wind fault_motor_abrupt sample_short
-       sample_hexa sample_octa)
+       sample_hexa sample_octa fault_payload fault_stuck)
 [ $# -gt 0 ] && ORDER=("$@")
 
 start=$(date +%s)

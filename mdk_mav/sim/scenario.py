@@ -145,7 +145,8 @@ def draw_disturbances(req: SimRequest, plan: FlightPlan) -> tuple[Disturbances, 
         info.update(magnitude=None, profile="abrupt", ramp_s=0.0,
                     rotor={"ardupilot_motor": ap_motor, "servo_channel": ap_motor, "rotorpy_index": rp,
                            "position": frame.position(ap_motor)},
-                    model="the rotor's speed command frozen at its value at the onset; PWM still commanded")
+                    model="the rotor's speed command frozen at its value at the onset; PWM still commanded; "
+                          "a quad comes down (checks.min_altitude_cruise_m)")
         return Disturbances(stuck=StuckMotor(rotor=rp, onset=onset)), info
     # wind
     speed = req.fault_magnitude if req.fault_magnitude is not None else float(rng.uniform(4.0, 7.0))
@@ -221,7 +222,9 @@ def simulate(req: SimRequest) -> dict:
     dist, fault = draw_disturbances(req, plan)
     rec = fly(plan, dist, seed=req.seed, physics_hz=req.physics_hz, progress=req.progress, frame=frame)
     checks = _checks(plan, rec, frame)
-    if checks["min_altitude_cruise_m"] is not None and checks["min_altitude_cruise_m"] < 0.2:
+    # a quad with a frozen rotor cannot hold its attitude: it comes down, and that flight is the point
+    crash_ok = req.scenario == "stuck-motor"
+    if not crash_ok and checks["min_altitude_cruise_m"] is not None and checks["min_altitude_cruise_m"] < 0.2:
         raise SimDiverged(f"simulate: the vehicle came down to {checks['min_altitude_cruise_m']} m in cruise "
                           f"(seed {req.seed}); try another seed or a milder fault")
     trng = np.random.default_rng([req.seed, 5])
