@@ -80,6 +80,18 @@ def test_choose_scales_hand_numbers():
     assert ca.choose_scales([fl], base, 0.5, gcs, 6.0, 1.0) == res
 
 
+def test_choose_cusum_hand_numbers():
+    """z = 1 (below k = 2: S stays 0) with 10 samples at 3: S climbs by 1 per sample to 10, one episode."""
+    z = np.ones(300)
+    z[100:110] = 3.0
+    fl = ca.Flight("f", np.arange(300) * 0.1, np.zeros(300), None, np.zeros(300), z, np.zeros(300, bool))
+    assert ca.cusum_alarms(fl, 2.0, 10.0) == 1 and ca.cusum_alarms(fl, 2.0, 10.01) == 0
+    res = ca.choose_cusum([fl], allowed=0, margin=1.0)
+    assert res["h"] == pytest.approx(2 ** (27 / 8)) and res["alarms"] == {"f": 0} and res["k"] == 2.0
+    assert ca.choose_cusum([fl], allowed=1, margin=1.0)["h"] == pytest.approx(0.25)
+    assert ca.choose_cusum([_flight([0.1, 0.2])], 0, 1.2) is None  # no H-step residuals
+
+
 def test_no_factor_meets_the_budget_is_said():
     fl = _flight(np.full(600, 1e6))
     res = ca.choose_scales([fl], {"error_scale": 1.0, "seq_scale": 1.0, "horizon_scale": None}, 0.5,
@@ -145,6 +157,8 @@ def test_calibrate_command_end_to_end(tmp_path, mdk_mav_exe):
     cal = checkpoint.load(model).meta["calibration"]
     assert cal["scales"] == out["scales"] and cal["alarms"] == {"sample_short.tlog": 0}
     assert any("too few to show a false-alarm rate of 1 per hour" in n for n in cal["notes"])
+    cu = cal["detector"]["cusum"]
+    assert cu["k"] == 2.0 and cu["h"] > 0 and cu["alarms"] == {"sample_short.tlog": 0}
     # the model's own training flight is refused, one line, exit 2, nothing written
     r = _cli(mdk_mav_exe, "calibrate", model, TLOGS / "train_nominal.tlog", "-o", tmp_path / "x.pt")
     assert r.returncode == 2 and "trained on this flight" in r.stderr and len(r.stderr.splitlines()) == 1

@@ -15,7 +15,7 @@ import datetime as _dt
 
 import numpy as np
 
-from mdk_mav.twin.calibrate import Flight, choose_scales
+from mdk_mav.twin.calibrate import Flight, choose_cusum, choose_scales
 
 _RAW_SEQ_SCALE = 1.0e6  # R of a nominal window is < 100 (min_motion floors the denominator)
 
@@ -39,7 +39,25 @@ def nominal_flight(model, cfg, segments, name: str) -> Flight:
     ratio = (1.0 - run.seq) * _RAW_SEQ_SCALE
     if np.any(run.seq[np.isfinite(run.seq)] <= 0.0):
         raise RuntimeError("calibration: the consistency ratio reached the raw seq_scale")
-    return Flight(name, run.t, run.error, run.error_h if run.combined else None, ratio)
+    return Flight(name, run.t, run.error, run.error_h if run.combined else None, ratio,
+                  _h_step_residual(model, cfg, segments, run), run.new_segment)
+
+
+def _h_step_residual(model, cfg, segments, run) -> np.ndarray | None:
+    """Per-sample ||e_H|| over the H-step channels / the model's H-step validation mean (NaN where the
+    twin gave no verdict), None without an H-step term."""
+    from mdk_mav.offline.runner import _segments
+    from mdk_mav.twin.credibility_meter import CredibilityMeter
+
+    if not run.combined or run.y_hat_h is None:
+        return None
+    ccfg = cfg.replace("credibility", calibration="off").credibility
+    meter = CredibilityMeter.from_model(model, ccfg)
+    X = np.concatenate([x for _, x in _segments(segments)])
+    out = np.full(len(run.t), np.nan)
+    for k in np.flatnonzero(np.isfinite(run.C) & np.isfinite(run.y_hat_h).all(axis=1)).tolist():
+        out[k] = meter.sample_errors(X[k], run.y_hat[k], run.y_hat_h[k])[1]
+    return out / (meter.horizon_scale / float(ccfg.horizon_error_k))
 
 
 def calibrate_model(model, cfg, flights: list[Flight], method: str, store: bool = True) -> dict:
@@ -54,7 +72,9 @@ def calibrate_model(model, cfg, flights: list[Flight], method: str, store: bool 
         **res,
         "method": method,
         "detector": {"kind": "windowed mean C", "alert_threshold": float(cfg.gcs.alert_threshold),
-                     "alert_after_s": float(cfg.gcs.alert_after_s)},
+                     "alert_after_s": float(cfg.gcs.alert_after_s),
+                     # evidence for the sequential test bench/operator.py compares; the policy runs on C
+                     "cusum": choose_cusum(flights, res["allowed"], float(ccfg.calibration_margin))},
         "signature": signature(ccfg),
         "date": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
     }
@@ -96,5 +116,10 @@ def describe(cal: dict) -> list[str]:
              f"validation-level ones (error {sc['error_scale']:.4g}, S {sc['seq_scale']:.4g}{h}); "
              f"{n_alarms} false WARNING(s) there (budget {cal['budget_per_h']:g} per h, "
              f"{cal['allowed']} allowed; {sum(cal['alarms_at_base'].values())} at the uncalibrated scales)"]
+    cu = (cal.get("detector") or {}).get("cusum")
+    if cu:
+        lines.append(f"CUSUM on the H-step error (evidence; the alerts run on C): k {cu['k']:g} "
+                     f"h {cu['h']:.3g} validation means, {sum(cu['alarms'].values())} alarm(s) on these "
+                     "flights")
     lines += [f"note: {n}" for n in cal.get("notes", [])]
     return lines

@@ -41,6 +41,8 @@ class Flight:
     error: np.ndarray  # raw window one-step Error (normalized units)
     error_h: np.ndarray | None  # raw window H-step Error (combined mode), NaN before it exists
     ratio: np.ndarray  # raw window consistency ratio R
+    z_h: np.ndarray | None = None  # per-sample H-step error / its validation mean (the CUSUM's input)
+    new_segment: np.ndarray | None = None  # True where the twin's segments start (a CUSUM restarts there)
 
     @property
     def scored(self) -> np.ndarray:
@@ -175,3 +177,35 @@ def choose_scales(flights: list[Flight], base: dict, alpha: float, gcs_cfg, budg
         "alarms_at_base": {k: int(v) for k, v in alarms_at(flights, 1.0, base, alpha, gcs_cfg).items()},
         "notes": notes,
     }
+
+
+# ------------------------------------------------------------------------------------- the CUSUM detector
+
+CUSUM_K = 2.0  # reference: 2 x the H-step validation mean (bench/operator.py: k 0.08 of a 25 x level scale)
+H_GRID = tuple(2.0 ** (i / 8.0) for i in range(-16, 97))  # 0.25 .. 4096 validation means
+
+
+def cusum_alarms(f: Flight, k: float, h: float) -> int:
+    """Alarm episodes of a one-sided CUSUM on ``f.z_h`` (detector.cusum / detector.alarm)."""
+    from mdk_mav.twin import detector
+
+    on = detector.alarm(detector.cusum(f.z_h, k, f.new_segment), h)
+    return int(np.count_nonzero(on[1:] & ~on[:-1]) + (1 if len(on) and on[0] else 0))
+
+
+def choose_cusum(flights: list[Flight], allowed: int, margin: float, k: float = CUSUM_K,
+                 grid: tuple[float, ...] = H_GRID) -> dict | None:
+    """The CUSUM's threshold h on the same flights and budget as the scales: the smallest grid h with at
+    most ``allowed`` alarm episodes there and at every larger h, times ``margin``; None without H-step
+    residuals (horizon 1, replace mode)."""
+    fl = [f for f in flights if f.z_h is not None]
+    if not fl:
+        return None
+    best = grid[-1]
+    for h in sorted(grid, reverse=True):
+        if sum(cusum_alarms(f, k, h) for f in fl) > allowed:
+            break
+        best = h
+    h = best * float(margin)
+    return {"channel": "H-step error / its validation mean, per sample", "k": float(k), "h": float(h),
+            "alarms": {f.name: cusum_alarms(f, k, h) for f in fl}}
