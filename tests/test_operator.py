@@ -168,5 +168,5 @@ def test_bench_prints_the_table_and_skips_what_it_cannot_read(tmp_path, capsys):
     assert "skipped: flight: cannot read" in text
     assert "skipped: fault_motor:" in text and "not found" in text
     assert "| val_nominal | nominal |" in text
-    assert "| - | stuck motor | not simulated yet |" in text
+    assert "skipped: fault_stuck:" in text  # every fault kind is simulated now: a missing file is said
     assert "CUSUM (H-step k 0.1 h" in text
