@@ -92,6 +92,15 @@ def test_choose_cusum_hand_numbers():
     assert ca.choose_cusum([_flight([0.1, 0.2])], 0, 1.2) is None  # no H-step residuals
 
 
+def test_a_large_factor_is_said():
+    """A window error of 1.0 needs f > 5 (C < 0.9 <=> err / f > 0.2): said, a poorly fitting twin."""
+    base = {"error_scale": 1.0, "seq_scale": 1.0, "horizon_scale": None}
+    res = ca.choose_scales([_flight(np.full(600, 1.0))], base, 0.5, Config().gcs, 1.0, 1.0)
+    assert res["factor"] > 5 and any("had to grow" in n for n in res["notes"])
+    res = ca.choose_scales([_flight(np.full(600, 0.5))], base, 0.5, Config().gcs, 1.0, 1.0)
+    assert res["factor"] < 4 and not any("had to grow" in n for n in res["notes"])
+
+
 def test_no_factor_meets_the_budget_is_said():
     fl = _flight(np.full(600, 1e6))
     res = ca.choose_scales([fl], {"error_scale": 1.0, "seq_scale": 1.0, "horizon_scale": None}, 0.5,

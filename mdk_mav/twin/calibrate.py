@@ -30,6 +30,7 @@ import numpy as np
 GRID = tuple(2.0 ** (i / 16.0) for i in range(-64, 129))  # 1/16 .. 256 x the base, 4.4 % steps
 RED_MINUTE_S = 60.0  # a nominal minute spent below the alert threshold counts as one more false alarm
 CONFIDENCE_EVENTS = 3.0  # zero events in T hours bound the rate to 3 / T per hour at 95 % (rule of three)
+LARGE_FACTOR = 4.0  # scales grown past this to keep nominal flights quiet: the twin fits them poorly
 
 
 @dataclass
@@ -157,6 +158,10 @@ def choose_scales(flights: list[Flight], base: dict, alpha: float, gcs_cfg, budg
     if fac0 >= grid[-1] and sum(alarms_at(flights, grid[-1], base, alpha, gcs_cfg).values()) > allowed:
         notes.append(f"no scale up to {grid[-1]:g} x the base meets the budget on these flights: the twin "
                      "does not fit them (retrain on this vehicle's flights)")
+    elif fac0 > LARGE_FACTOR:
+        notes.append(f"the scales had to grow {fac0:.1f} x their validation-level values to keep these "
+                     "flights quiet: the twin fits them much worse than its validation windows, so C will be "
+                     "slow to flag a fault (retrain on more of this vehicle's flights)")
     note = evidence_note(budget_per_h, hours, len(flights))
     if note:
         notes.append(note)
