@@ -73,6 +73,55 @@ def excluded_counts(run, rate_hz: float) -> dict:
             "airborne": counts[sg.AIRBORNE], "line": sg.describe(counts, rate_hz)}
 
 
+def envelope_summary(run, rate_hz: float, why_unknown: str | None = None) -> dict:
+    """Time outside the model's training envelope (twin/envelope.py) over the judged (airborne) samples:
+    with a flight condition outside (``outside_s``, ``fraction_outside``), with only motor levels outside
+    (``motors_only_s``: how a motor fault looks), by feature, the worst value per feature, and the line a
+    person reads."""
+    from mdk_mav.twin import envelope as ev
+
+    if not getattr(run, "envelope_known", False) or run.envelope is None:
+        why = why_unknown or "the model has no training envelope"
+        return {"known": False, "reason": why, "line": f"training envelope unknown: {why}"}
+    dt = 1.0 / float(rate_hz)
+    judged = [e for e in run.envelope if e is not None]
+    out = [e for e in judged if ev.conditions(e)]
+    effort = sum(1 for e in judged if ev.verdict(e) == ev.EFFORT_ONLY)
+    by: dict[str, int] = {}
+    worst: dict[str, dict] = {}
+    for e in judged:
+        for o in e:
+            by[o.name] = by.get(o.name, 0) + 1
+            w = worst.get(o.name)
+            if w is None or abs(o.value - o.limit) > abs(w["value"] - w["limit"]):
+                worst[o.name] = {"value": o.value, "limit": o.limit, "text": o.text()}
+    frac = len(out) / len(judged) if judged else None
+
+    def feats(effort_only: bool) -> str:
+        return ", ".join(f"{ev.describe_feature(k)[0]} {v * dt:.1f} s" for k, v in
+                         sorted(by.items(), key=lambda kv: -kv[1]) if ev.is_effort(k) == effort_only)
+
+    def worst_of(effort_only: bool) -> str:
+        return max((w for k, w in worst.items() if ev.is_effort(k) == effort_only), key=_excess)["text"]
+
+    if not out:
+        line = f"flight conditions inside the training envelope ({len(judged) * dt:.1f} s airborne)"
+    else:
+        line = (f"outside the training envelope {len(out) * dt:.1f} s of {len(judged) * dt:.1f} s airborne "
+                f"({100 * frac:.0f} %): {feats(False)}; worst {worst_of(False)}")
+    if effort:
+        line += (f"; motor levels beyond training with the flight conditions inside {effort * dt:.1f} s "
+                 f"(as a motor fault looks), worst {worst_of(True)}")
+    return {"known": True, "judged_samples": len(judged), "outside_samples": len(out),
+            "airborne_s": len(judged) * dt, "outside_s": len(out) * dt, "fraction_outside": frac,
+            "motors_only_samples": effort, "motors_only_s": effort * dt,
+            "outside_s_by_feature": {k: v * dt for k, v in by.items()}, "worst": worst, "line": line}
+
+
+def _excess(w: dict) -> float:
+    return abs(w["value"] - w["limit"]) / max(abs(w["limit"]), 1e-9)
+
+
 def build_summary(prep, evo, frozen, onset: float | None, sidecar: dict | None, sysid: int | None) -> dict:
     from mdk_mav import config as config_mod
     from mdk_mav.sinks import report
@@ -140,6 +189,7 @@ def build_summary(prep, evo, frozen, onset: float | None, sidecar: dict | None, 
         "frozen": {"time_below_gamma_s": float(frozen.counters.get("time_below_s", 0.0)),
                    "detection_latency_s": report.detection_latency(frozen.t, frozen.C, gamma, onset)},
         "credibility": cred,
+        "envelope": envelope_summary(evo, series.rate_hz, _why_unknown(prep.model)),
         "fault": sidecar.get("fault", sidecar) if isinstance(sidecar, dict) else None,
         "sidecar": str(sidecar_path(prep.path)) if sidecar is not None else None,
         "fault_onset_t": onset,
@@ -148,3 +198,9 @@ def build_summary(prep, evo, frozen, onset: float | None, sidecar: dict | None, 
         "warnings": prep.warnings,
         "timing_s": dict(prep.timing),
     }
+
+
+def _why_unknown(model) -> str | None:
+    from mdk_mav.twin.envelope import usable
+
+    return usable((getattr(model, "meta", None) or {}).get("envelope"))
