@@ -19,6 +19,12 @@ over a pymavlink link (``--gcs``, default ``udpout:127.0.0.1:14550``), paced on 
 (``--speed K`` = K times real time). ``-o -`` streams without writing any file (and runs only the twin
 that is streamed, not the frozen comparison). Ctrl-C stops it with a summary line, during the
 precompute as well as while streaming.
+
+A fleet (several logs, a directory - recursively - or an ``@LIST`` file, ``sources.inputs.expand``):
+each flight's four files in ``OUT/<flight name>/`` and the fleet's table in ``OUT/fleet.csv``,
+``fleet.md``, ``fleet.png`` and ``fleet.jsonl``, worst first, on ``--jobs N`` worker processes; the work
+is in ``mdk_mav.offline.fleet``. A file that fails is a row with its one-line error; the exit code is 0
+when at least one flight was replayed, 2 when none was, 130 on Ctrl-C (the finished rows are written).
 """
 
 from __future__ import annotations
@@ -30,25 +36,36 @@ from mdk_mav import log
 from mdk_mav.errors import MdkError
 from mdk_mav.offline.realtime import DEFAULT_GCS, DEFAULT_MAX_GAP_S
 
-HELP = ("replay a .tlog through the twin offline (credibility.csv, summary.json, report.png, "
-        "annotated.tlog); --realtime also streams the log + the twin's messages to a GCS at the log's pace")
+HELP = ("replay a log through the twin offline (credibility.csv, summary.json, report.png, "
+        "annotated.tlog); several logs / a directory / @LIST: a fleet, one row per flight in "
+        "OUT/fleet.csv, .md, .png (--jobs N); --realtime also streams one log + the twin's messages to a "
+        "GCS at the log's pace")
 
 logger = log.get(__name__)
 
 
 def add_arguments(p) -> None:
-    p.add_argument("tlog", help="telemetry log (.tlog)")
+    p.add_argument("logs", nargs="+", metavar="LOG",
+                   help="a log (.tlog, DataFlash .bin/.log, ULog .ulg); several, a directory (recursive) or "
+                        "@LIST (one path a line) replay a fleet")
     p.add_argument("--model", metavar="CKPT", help="model checkpoint (default: the bundled model)")
     p.add_argument("--no-evolve", action="store_true", help="frozen twin only: no fine-tuning")
     p.add_argument("--gamma", type=float, metavar="G", help="evolution threshold (evolution.gamma)")
     p.add_argument("--window", type=int, metavar="N", help="credibility window, samples (credibility.window)")
     p.add_argument("-o", "--outdir", metavar="OUTDIR",
-                   help="output directory (default: ./out/<tlog stem>/); with --realtime, '-' writes no "
-                        "files (streams only, and skips the frozen-twin comparison)")
+                   help="output directory (default: ./out/<log stem>/, a fleet ./out/fleet/); with "
+                        "--realtime, '-' writes no files (streams only, and skips the frozen-twin "
+                        "comparison)")
     p.add_argument("--force", action="store_true",
                    help="overwrite OUTDIR even when it holds the outputs of another flight")
     p.add_argument("--no-plot", action="store_true", help="skip report.png")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bars, no table")
+    f = p.add_argument_group("fleet (several logs, a directory or @LIST)")
+    f.add_argument("--jobs", "-j", type=int, default=1, metavar="N",
+                   help="worker processes replaying flights side by side (default 1; one torch thread each)")
+    f.add_argument("--resume", action="store_true",
+                   help="skip flights OUT/fleet.jsonl already has as replayed (their summary.json still "
+                        "there); failed ones are tried again")
     g = p.add_argument_group("realtime (a demo with no drone)")
     g.add_argument("--realtime", action="store_true",
                    help="after the replay, send the log's frames and the twin's NAMED_VALUE_FLOAT/STATUSTEXT "
@@ -63,10 +80,17 @@ def add_arguments(p) -> None:
                         f"(default {DEFAULT_MAX_GAP_S:g}; 0 = keep every gap)")
 
 
+def _is_fleet(logs: list[str]) -> bool:
+    return len(logs) > 1 or any(a.startswith("@") or Path(a).is_dir() for a in logs)
+
+
 def run(args, cfg) -> int:
     from mdk_mav.offline import realtime
     from mdk_mav.twin.evolution import limit_torch_threads
 
+    if _is_fleet(args.logs):
+        return _fleet(args, cfg)
+    args.tlog = args.logs[0]
     speed, max_gap = realtime.check_realtime_args(args)
     progress = not args.quiet and sys.stderr.isatty()
     # The twin's tensors are tiny (one window per fine-tune, batched one-step predictions): one thread is
@@ -82,6 +106,67 @@ def run(args, cfg) -> int:
     finally:
         if conn is not None:
             conn.close()
+
+
+def _fleet(args, cfg) -> int:
+    """Several logs: one worker-process replay per flight, the fleet table, progress over the fleet."""
+    from tqdm import tqdm
+
+    from mdk_mav.errors import InputError
+    from mdk_mav.offline import fleet, fleet_rows, runner
+    from mdk_mav.sources.inputs import expand
+
+    if args.realtime:
+        raise InputError("--realtime streams one log: name a single file, not a fleet")
+    if args.outdir == "-":
+        raise InputError("-o - (no files) is for --realtime; a fleet replay writes OUT/<flight>/ per flight")
+    if args.jobs < 1:
+        raise InputError(f"--jobs {args.jobs}: must be at least 1")
+    paths = expand(args.logs)
+    out = Path(args.outdir) if args.outdir else Path("out") / "fleet"
+    from mdk_mav.offline import outputs
+
+    outputs.check_outdir(out)
+    run_cfg = runner.replay_config(cfg, args.gamma, args.window, args.no_evolve)  # a bad value: now, once
+    if not args.model:
+        runner.load_model(None)  # no bundled model: one line now, not one failed row per flight
+    debug = bool(getattr(args, "debug", False))
+    opts = fleet.FleetOptions(model=args.model, gamma=args.gamma, window=args.window,
+                              no_evolve=args.no_evolve, plot=not args.no_plot, force=args.force,
+                              log_level="debug" if debug else "error", debug=debug)
+    bar = tqdm(total=len(paths), desc="fleet", unit="flight", file=sys.stderr, dynamic_ncols=True,
+               disable=args.quiet or not sys.stderr.isatty())
+    failed = 0
+
+    def on_row(row: dict, done: int, total: int) -> None:
+        nonlocal failed
+        failed += row.get("status") != "ok"
+        bar.update(1)
+        bar.set_postfix(failed=failed)
+        if not args.quiet:
+            line = fleet_rows.console_line(row, done, total) + (" (resumed)" if row.get("resumed") else "")
+            tqdm.write(line, file=sys.stdout)
+    try:
+        rows, interrupted = fleet.run_fleet(paths, out, cfg, opts, jobs=args.jobs, resume=args.resume,
+                                            on_row=on_row, log_json=cfg.log.json)
+    finally:
+        bar.close()
+    gamma = float(run_cfg.evolution.gamma)
+    try:
+        fleet.write_tables(out, rows, gamma, plot=not args.no_plot)
+    except OSError as e:
+        raise MdkError(f"{getattr(e, 'filename', None) or out}: {e.strerror or e}") from None
+    ok = sum(1 for r in rows if r.get("status") == "ok")
+    logger.info("fleet_done", files=len(paths), replayed=ok, failed=len(rows) - ok, out=str(out),
+                interrupted=interrupted)
+    print(f"fleet: {len(rows)} of {len(paths)} files, {ok} replayed, {len(rows) - ok} failed"
+          f"{' (interrupted)' if interrupted else ''}: {out}/fleet.md, fleet.csv, fleet.png, fleet.jsonl")
+    if interrupted:
+        return 130
+    if ok == 0:
+        raise MdkError(f"none of the {len(paths)} files could be replayed (their errors are in "
+                       f"{out}/fleet.md)")
+    return 0
 
 
 def _outdir(args) -> Path | None:
