@@ -59,6 +59,8 @@ def flight_names(paths: list[Path]) -> list[str]:
         dups = [g for g in groups.values() if len(g) > 1]
         grew = False
         for g in dups:
+            if len({full[i].parent for i in g}) == 1:
+                continue  # one directory: only the suffix tells them apart
             for i in g:
                 if depth[i] < len(full[i].parent.parts) - 1:
                     depth[i] += 1

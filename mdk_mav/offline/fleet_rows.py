@@ -78,15 +78,18 @@ def one_line(text: str, limit: int = 400) -> str:
 
 
 def worst_key(row: dict) -> tuple:
-    """Worst first: most operator alerts (WARNING + CRITICAL) per airborne hour, then the largest share of
-    airborne time with C below gamma, then the lowest min C; a flight where C was never computed after
-    every scored one; files that could not be replayed last (they have no verdict to rank), by name."""
+    """Worst first: the largest share of airborne time with C below gamma (how much of the flight the twin
+    did not trust), then more operator alerts (WARNING + CRITICAL), then the lowest min C; flights where C
+    was never computed after every scored one; files that could not be replayed last (no verdict to
+    rank), by name. Not alerts per hour: the policy warns once per episode, so a flight that stays below
+    gamma throughout gets one WARNING however long it is."""
     if row.get("status") != "ok":
-        return (2, 0.0, 0.0, 0.0, row.get("name", ""))
+        return (2, 0.0, 0, 0.0, row.get("name", ""))
     mc = row.get("min_c")
     if mc is None:
-        return (1, 0.0, 0.0, 0.0, row.get("name", ""))
-    return (0, -(row.get("alerts_per_h") or 0.0), -(row.get("below_share") or 0.0), mc, row.get("name", ""))
+        return (1, 0.0, 0, 0.0, row.get("name", ""))
+    alerts = int(row.get("warnings") or 0) + int(row.get("criticals") or 0)
+    return (0, -(row.get("below_share") or 0.0), -alerts, mc, row.get("name", ""))
 
 
 def ranked(rows: list[dict]) -> list[dict]:
@@ -128,8 +131,8 @@ def markdown(rows: list[dict], gamma: float | None) -> str:
     ok = sum(1 for r in rows if r.get("status") == "ok")
     g = f" {gamma:g}" if gamma is not None else ""
     lines = [f"# Fleet replay: {len(rows)} files, {ok} replayed, {len(rows) - ok} failed", "",
-             f"Worst first: operator alerts (WARNING + CRITICAL) per airborne hour, then share of airborne "
-             f"time with C below gamma{g}, then min C; failed files last.", "",
+             f"Worst first: share of airborne time with C below gamma{g}, then operator alerts (WARNING + "
+             "CRITICAL), then min C; flights where C was never computed, then failed files, last.", "",
              "| # | flight | format | vehicle | duration s | airborne s | min C | below gamma s | WARN "
              "| CRIT | evolutions | excluded | error |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]

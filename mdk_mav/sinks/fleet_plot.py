@@ -30,6 +30,8 @@ def _label(row: dict) -> str:
 def _text(row: dict) -> str:
     if row.get("status") != "ok":
         err = str(row.get("error") or "")
+        if row.get("file"):  # the row's label names the file already: keep the width for the reason
+            err = err.replace(str(row["file"]), Path(row["file"]).name)
         return "FAILED: " + (err if len(err) <= 90 else err[:87] + "...")
     if row.get("min_c") is None:
         return f"C never computed; {row.get('airborne_s') or 0:.0f} s airborne"
@@ -54,8 +56,8 @@ def plot_fleet(path: str | Path, rows: list[dict], gamma: float | None, title: s
         share = (r.get("below_share") or 0.0) if ok else 1.0
         ax.barh(y, 100.0 * min(share, 1.0), color=bar_colour(r), hatch=None if ok else "//",
                 edgecolor="0.4" if not ok else None, height=0.7)
-        ax.text(1.0, y, _text(r), va="center", ha="left", fontsize=8,
-                color="0.15" if ok else "black")
+        ax.text(1.0, y, _text(r), va="center", ha="left", fontsize=8, color="black",
+                bbox={"facecolor": "white", "alpha": 0.75, "edgecolor": "none", "pad": 1})  # readable on red
         mc = r.get("min_c")
         if ok and mc is not None:
             axc.plot([mc], [y], "o", color=bar_colour(r), ms=6)

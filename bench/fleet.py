@@ -1,0 +1,139 @@
+"""Fleet scale: fleet-replay throughput with --jobs 1 and 2, ingest MB/s against a bare pymavlink scan, and
+an estimate (labelled as one) of what a 16-core node and a 4-node job would give.
+
+    python3 bench/fleet.py [--quick] [--jobs 1,2] [LOG_OR_DIR ...]
+
+The fixed set: tlogs/*.tlog (the project's simulated flights) and, when ../shared is there, the Erle
+DataFlash logs in ../shared/logs/ardupilot_erle; ``--quick``: the three 60 s sample flights and the two
+smallest Erle logs. Each --jobs value runs the real command, ``mdk-mav replay SET -o TMP --jobs N -q``, in
+a fresh process and times it end to end (worker start-up and torch import included); fleet.jsonl gives
+the per-flight seconds inside the workers. Ingest: ``state.logs.assemble_log`` vs the bare pymavlink
+``recv_match`` scan of the state messages (bench/ingest.py's ``bare_scan`` / ``bare_scan_bin``) over every
+file of the set, once each after a warm-up read. When bench/fleet_train.py exists it is run and its
+output printed. Nothing here is a pass/fail target; the numbers depend on the machine and its load.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+ERLE = ROOT.parent / "shared" / "logs" / "ardupilot_erle"
+EXE = Path(sys.executable).parent / "mdk-mav"
+
+
+def fleet_set(quick: bool) -> list[Path]:
+    tl = sorted((ROOT / "tlogs").glob("*.tlog"))
+    erle = sorted((p for p in ERLE.glob("*") if p.suffix.lower() == ".bin"), key=lambda p: p.stat().st_size) \
+        if ERLE.is_dir() else []
+    if quick:
+        return [p for p in tl if p.stem.startswith("sample_")] + erle[:2]
+    return tl + sorted(erle)
+
+
+def run_fleet(paths: list[Path], jobs: int) -> dict:
+    out = Path(tempfile.mkdtemp(prefix=f"fleet_j{jobs}_"))
+    cmd = [str(EXE), "replay", *map(str, paths), "-o", str(out), "--jobs", str(jobs), "-q", "--no-plot"]
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    rows = [json.loads(x) for x in (out / "fleet.jsonl").read_text().splitlines() if x.strip()]
+    ok = [r for r in rows if r["status"] == "ok"]
+    return {"jobs": jobs, "rc": proc.returncode, "wall_s": wall, "files": len(rows), "ok": len(ok),
+            "worker_s": sum(r["wall_s"] for r in rows), "flight_s": sum(r.get("duration_s") or 0 for r in ok),
+            "out": out, "stderr": proc.stderr.strip().splitlines()[-1:] if proc.returncode else []}
+
+
+def ingest(paths: list[Path]) -> dict:
+    from ingest import bare_scan, bare_scan_bin
+
+    from mdk_mav.config import Config
+    from mdk_mav.sources.detect import detect
+    from mdk_mav.state.logs import assemble_log
+
+    cfg = Config().state
+    tot = {"tlog": [0.0, 0.0, 0.0], "dataflash": [0.0, 0.0, 0.0]}  # MB, scan s, assemble s
+    for p in paths:
+        kind = detect(p).kind
+        if kind not in tot:
+            continue
+        scan = bare_scan if kind == "tlog" else bare_scan_bin
+        scan(p)  # page cache and imports warm for both
+        t = time.perf_counter()
+        scan(p)
+        ts = time.perf_counter() - t
+        t = time.perf_counter()
+        assemble_log(p, cfg)
+        ta = time.perf_counter() - t
+        acc = tot[kind]
+        acc[0] += p.stat().st_size / 1e6
+        acc[1] += ts
+        acc[2] += ta
+    return tot
+
+
+def main() -> None:
+    from mdk_mav import process
+
+    process.configure("warning")
+    args = sys.argv[1:]
+    quick = "--quick" in args
+    jobs = [1, 2]
+    if "--jobs" in args:
+        i = args.index("--jobs")
+        jobs = [int(x) for x in args[i + 1].split(",")]
+        del args[i:i + 2]
+    named = [a for a in args if not a.startswith("--")]
+    if named:
+        from mdk_mav.sources.inputs import expand
+
+        paths = expand(named)
+    else:
+        paths = fleet_set(quick)
+    mb = sum(p.stat().st_size for p in paths) / 1e6
+    print(f"set: {len(paths)} files, {mb:.1f} MB ({'quick' if quick else 'full'}; {os.cpu_count()} CPUs, "
+          f"load average {os.getloadavg()[0]:.1f} at start)")
+    results = {}
+    for j in jobs:
+        r = run_fleet(paths, j)
+        results[j] = r
+        print(f"[fleet --jobs {j}] {r['files']} files ({r['ok']} replayed) in {r['wall_s']:.1f} s = "
+              f"{60 * r['files'] / r['wall_s']:.2f} flights/min; {r['flight_s']:.0f} s of flight = "
+              f"{r['flight_s'] / r['wall_s']:.1f}x real time; per-flight worker time {r['worker_s']:.1f} s"
+              + (f"; exit {r['rc']}: {r['stderr']}" if r["rc"] else ""))
+    tot = ingest(paths)
+    for kind, (m, ts, ta) in tot.items():
+        if m:
+            print(f"[ingest {kind}] {m:.1f} MB: assemble_log {m / ta:.2f} MB/s, bare pymavlink scan "
+                  f"{m / ts:.2f} MB/s (ratio scan/assemble {ts / ta:.2f})")
+    ft = ROOT / "bench" / "fleet_train.py"
+    if ft.is_file():
+        print(f"--- {ft.relative_to(ROOT)} ---", flush=True)
+        p = subprocess.run([sys.executable, str(ft)], capture_output=True, text=True)
+        print((p.stdout + p.stderr).rstrip())
+        print(f"--- (exit {p.returncode}) ---")
+    else:
+        print("bench/fleet_train.py: not there (fleet training is another helper's bench)")
+    if 1 in results:
+        r1 = results[1]
+        per_proc = 60 * r1["files"] / r1["wall_s"]
+        eff = 1.0
+        if 2 in results:
+            eff = (60 * results[2]["files"] / results[2]["wall_s"]) / (2 * per_proc)
+        node = 16 * per_proc * min(eff, 1.0)
+        print(f"ESTIMATE (not measured): one process {per_proc:.2f} flights/min on this set; 2-process "
+              f"efficiency measured here {eff:.2f}; a 16-core node at that efficiency per process "
+              f"~{node:.0f} flights/min; a 4-node job ~{4 * node:.0f} flights/min (flights are independent, "
+              "so nodes add up; assumes memory ~0.4 GB per worker fits and the logs are on local disk)")
+
+
+if __name__ == "__main__":
+    main()
