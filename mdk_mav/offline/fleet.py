@@ -242,8 +242,10 @@ def _run_pool(tasks: list[tuple[int, Path, str]], out: Path, cfg, opts: FleetOpt
                     broken.append((i, p, n))
                     continue
                 on_row(i, row)
-        except BaseException:
+        except BaseException:  # Ctrl-C (or SIGINT to this process only): stop the running flights too
             ex.shutdown(wait=False, cancel_futures=True)
+            for proc in list(getattr(ex, "_processes", {}).values()):  # no public API to stop a worker
+                proc.terminate()
             raise
     return broken
 
