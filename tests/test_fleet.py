@@ -82,6 +82,8 @@ def test_fleet_rows_for_every_file_failures_with_their_error(run1):
     assert 59 < full["duration_s"] < 61 and 0 < full["airborne_s"] <= full["duration_s"]
     assert full["excluded_samples"] == sum(full["excluded"].values()) > 0  # the ground at take-off/landing
     summary = json.loads((out / "a__sample_short" / "summary.json").read_text())
+    assert full["excluded"] == {k: v for k, v in summary["excluded"]["by_reason"].items() if v}
+    assert full["airborne_s"] == pytest.approx(summary["airborne_samples"] / summary["rate_hz"])
     assert full["min_c"] == pytest.approx(summary["credibility"]["min"])
     assert full["below_gamma_s"] == pytest.approx(summary["evolution"]["time_below_gamma_s"])
     assert full["evolutions"] == summary["evolution"]["accepted"]
@@ -203,8 +205,10 @@ def test_worst_key_order():
     assert [r["rank"] for r in fleet_rows.ranked(rows)] == list(range(1, 9))
 
 
-def test_excluded_counts_prefers_per_reason_counts():
+def test_excluded_counts_by_reason():
     assert fleet_rows.excluded_counts({"credibility": {"ground_samples": 7}}) == {"ground": 7}
-    seg = {"segmentation": {"excluded": {"ground": 3, "takeoff": 2}}, "credibility": {"ground_samples": 9}}
-    assert fleet_rows.excluded_counts(seg) == {"ground": 3, "takeoff": 2}
+    summary = {"excluded": {"by_reason": {"idle": 3, "near_ground": 2, "tipped": 0}, "airborne": 90},
+               "credibility": {"ground_samples": 5}}
+    assert fleet_rows.excluded_counts(summary) == {"idle": 3, "near_ground": 2}
+    assert fleet_rows.excluded_counts({"excluded": {"by_reason": {}}}) == {}
     assert fleet_rows.one_line("a\n  b\tc") == "a b c"

@@ -27,12 +27,13 @@ def _f(v) -> float | None:
 
 
 def excluded_counts(summary: dict) -> dict[str, int]:
-    """The samples the replay held out of scoring, by reason, from whatever summary.json records: the
-    airborne segmentation's per-reason counts when present, else the ground gate's count."""
-    seg = summary.get("segmentation") or summary.get("airborne") or {}
-    per = seg.get("excluded") if isinstance(seg, dict) else None
-    if isinstance(per, dict) and per:
-        return {str(k): int(v) for k, v in per.items() if isinstance(v, (int, float))}
+    """The samples the replay held out of scoring, by reason (``state.segments``: idle, near_ground,
+    tipped, position_jump), from summary.json's ``excluded.by_reason``; a summary from before the airborne
+    segmentation has only the ground gate's count."""
+    ex = summary.get("excluded")
+    per = ex.get("by_reason") if isinstance(ex, dict) else None
+    if isinstance(per, dict):
+        return {str(k): int(v) for k, v in per.items() if isinstance(v, (int, float)) and v}
     cred = summary.get("credibility") or {}
     return {"ground": int(cred.get("ground_samples") or 0)}
 
@@ -148,12 +149,18 @@ def markdown(rows: list[dict], gamma: float | None) -> str:
             lines.append(f"| {r.get('rank', '')} | {link} | {r.get('format') or '-'} | {veh} | "
                          f"{_md(r.get('duration_s'), '.0f')} | {_md(r.get('airborne_s'), '.0f')} | "
                          f"{_md(r.get('min_c'))} | {below} | {r['warnings']} | {r['criticals']} | "
-                         f"{r['evolutions']} | {r['excluded_samples']} | {note} |")
+                         f"{r['evolutions']} | {_excluded(r)} | {note} |")
         else:
             err = (r.get("error") or "").replace("|", "/")
             lines.append(f"| {r.get('rank', '')} | {name} | {r.get('format') or '-'} | - | - | - | - | - | - "
                          f"| - | - | - | **failed**: {err} |")
     return "\n".join(lines) + "\n"
+
+
+def _excluded(row: dict) -> str:
+    per = row.get("excluded") or {}
+    parts = ", ".join(f"{k} {v}" for k, v in per.items())
+    return f"{row.get('excluded_samples', 0)}" + (f" ({parts})" if parts else "")
 
 
 def write_markdown(path: Path, rows: list[dict], gamma: float | None) -> Path:
