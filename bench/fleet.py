@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -42,13 +43,17 @@ def run_fleet(paths: list[Path], jobs: int) -> dict:
     out = Path(tempfile.mkdtemp(prefix=f"fleet_j{jobs}_"))
     cmd = [str(EXE), "replay", *map(str, paths), "-o", str(out), "--jobs", str(jobs), "-q", "--no-plot"]
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
     wall = time.perf_counter() - t0
+    ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)  # the command and its (joined) workers
+    cpu = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
     rows = [json.loads(x) for x in (out / "fleet.jsonl").read_text().splitlines() if x.strip()]
     ok = [r for r in rows if r["status"] == "ok"]
     return {"jobs": jobs, "rc": proc.returncode, "wall_s": wall, "files": len(rows), "ok": len(ok),
             "worker_s": sum(r["wall_s"] for r in rows), "flight_s": sum(r.get("duration_s") or 0 for r in ok),
+            "cpu_s": cpu, "flight_cpu_s": sum(r.get("cpu_s") or 0 for r in rows),
             "out": out, "stderr": proc.stderr.strip().splitlines()[-1:] if proc.returncode else []}
 
 
@@ -107,7 +112,8 @@ def main() -> None:
         results[j] = r
         print(f"[fleet --jobs {j}] {r['files']} files ({r['ok']} replayed) in {r['wall_s']:.1f} s = "
               f"{60 * r['files'] / r['wall_s']:.2f} flights/min; {r['flight_s']:.0f} s of flight = "
-              f"{r['flight_s'] / r['wall_s']:.1f}x real time; per-flight worker time {r['worker_s']:.1f} s"
+              f"{r['flight_s'] / r['wall_s']:.1f}x real time; CPU {r['cpu_s']:.1f} s in all, "
+              f"{r['flight_cpu_s']:.1f} s of it in the flights (the rest: start-up, imports, model load)"
               + (f"; exit {r['rc']}: {r['stderr']}" if r["rc"] else ""))
     tot = ingest(paths)
     for kind, (m, ts, ta) in tot.items():
@@ -123,16 +129,29 @@ def main() -> None:
     else:
         print("bench/fleet_train.py: not there (fleet training is another helper's bench)")
     if 1 in results:
-        r1 = results[1]
-        per_proc = 60 * r1["files"] / r1["wall_s"]
-        eff = 1.0
-        if 2 in results:
-            eff = (60 * results[2]["files"] / results[2]["wall_s"]) / (2 * per_proc)
-        node = 16 * per_proc * min(eff, 1.0)
-        print(f"ESTIMATE (not measured): one process {per_proc:.2f} flights/min on this set; 2-process "
-              f"efficiency measured here {eff:.2f}; a 16-core node at that efficiency per process "
-              f"~{node:.0f} flights/min; a 4-node job ~{4 * node:.0f} flights/min (flights are independent, "
-              "so nodes add up; assumes memory ~0.4 GB per worker fits and the logs are on local disk)")
+        estimate(results)
+
+
+def estimate(results: dict) -> None:
+    """From the measured per-process figures: CPU seconds per flight (load-independent, unlike wall time
+    on a shared box) and the 2-process wall-clock efficiency."""
+    r1 = results[1]
+    n = r1["files"]
+    per_flight = r1["cpu_s"] / n  # start-up amortised over this set, as a fleet run pays it
+    core_rate = 60.0 / per_flight
+    print(f"per process (measured, --jobs 1): {per_flight:.1f} CPU s per flight incl. start-up "
+          f"({r1['flight_cpu_s'] / n:.1f} s in the flight itself) = {core_rate:.2f} flights per core-minute")
+    eff = None
+    if 2 in results:
+        eff = (results[1]["wall_s"] / results[2]["wall_s"]) / 2.0
+        print(f"2-process wall-clock efficiency measured here: {eff:.2f} (load average "
+              f"{os.getloadavg()[0]:.1f} now; on a shared 2-core box this is the box, not the code)")
+    node = 16 * core_rate
+    print(f"ESTIMATE (not measured): a 16-core node, one worker per core, CPU-bound flights: "
+          f"~{node:.0f} flights/min if workers scale linearly; ~{node * min(eff or 1.0, 1.0):.0f} "
+          "flights/min at the 2-process efficiency measured here. A 4-node job: "
+          f"~{4 * node:.0f} flights/min (flights are independent, so nodes add up). Assumes ~0.4 GB RSS "
+          "per worker fits (6.4 GB per node) and the logs are on local disk.")
 
 
 if __name__ == "__main__":

@@ -24,7 +24,7 @@ MODEL = ROOT / "mdk_mav" / "data" / "default_model.pt"
 pytestmark = pytest.mark.skipif(not (SAMPLE.is_file() and MODEL.is_file()),
                                 reason="needs tlogs/sample_short.tlog and the bundled model")
 
-VOLATILE = ("wall_s", "outdir", "rank")  # timings, and where the run wrote
+VOLATILE = ("wall_s", "cpu_s", "outdir", "rank")  # timings, and where the run wrote
 
 
 def _cli(*argv) -> tuple[int, str, str]:

@@ -112,11 +112,13 @@ def _format_of(path: Path) -> str | None:
 def replay_flight(path: str | Path, name: str, outdir: str | Path, cfg, opts: FleetOptions) -> dict:
     """One flight as ``mdk-mav replay FILE -o OUTDIR`` does it; its row (an error row on any failure)."""
     path, outdir = Path(path), Path(outdir)
+    c0 = time.process_time()
     try:
         row = _guarded(path, name, outdir, cfg, opts, time.perf_counter())
     except BaseException:
         _drop_if_empty(outdir)
         raise
+    row["cpu_s"] = time.process_time() - c0  # this worker's CPU for the flight: the load-independent cost
     if row["status"] != "ok":
         _drop_if_empty(outdir)  # a failed file leaves no empty directory behind
     return row

@@ -19,7 +19,8 @@ FRAMES = {4: "quad", 6: "hexa", 8: "octa"}
 
 COLUMNS = ("rank", "status", "name", "file", "format", "sysid", "motors", "frame", "duration_s", "airborne_s",
            "min_c", "below_gamma_s", "below_share", "warnings", "criticals", "alerts_per_h", "evolutions",
-           "kept", "triggers", "excluded_samples", "excluded", "warnings_log", "wall_s", "outdir", "error")
+           "kept", "triggers", "excluded_samples", "excluded", "warnings_log", "wall_s", "cpu_s", "outdir",
+           "error")
 
 
 def _f(v) -> float | None:
