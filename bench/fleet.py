@@ -9,8 +9,11 @@ smallest Erle logs. Each --jobs value runs the real command, ``mdk-mav replay SE
 a fresh process and times it end to end (worker start-up and torch import included); fleet.jsonl gives
 the per-flight seconds inside the workers. Ingest: ``state.logs.assemble_log`` vs the bare pymavlink
 ``recv_match`` scan of the state messages (bench/ingest.py's ``bare_scan`` / ``bare_scan_bin``) over every
-file of the set, once each after a warm-up read. When bench/fleet_train.py exists it is run and its
-output printed. Nothing here is a pass/fail target; the numbers depend on the machine and its load.
+file of the set, once each after a warm-up read, in CPU seconds (MB per CPU-second: on a shared machine
+wall time mostly measures the neighbours). Throughput is reported in wall time and in CPU seconds; the
+16-core / 4-node estimate is built from CPU seconds per flight. When bench/fleet_train.py exists it is
+run and its output printed. Nothing here is a pass/fail target; the numbers depend on the machine and its
+load.
 """
 
 from __future__ import annotations
@@ -72,12 +75,13 @@ def ingest(paths: list[Path]) -> dict:
             continue
         scan = bare_scan if kind == "tlog" else bare_scan_bin
         scan(p)  # page cache and imports warm for both
-        t = time.perf_counter()
+        # CPU seconds of this (single-threaded) process: on a shared box wall time measures the neighbours
+        t = time.process_time()
         scan(p)
-        ts = time.perf_counter() - t
-        t = time.perf_counter()
+        ts = time.process_time() - t
+        t = time.process_time()
         assemble_log(p, cfg)
-        ta = time.perf_counter() - t
+        ta = time.process_time() - t
         acc = tot[kind]
         acc[0] += p.stat().st_size / 1e6
         acc[1] += ts
@@ -118,8 +122,8 @@ def main() -> None:
     tot = ingest(paths)
     for kind, (m, ts, ta) in tot.items():
         if m:
-            print(f"[ingest {kind}] {m:.1f} MB: assemble_log {m / ta:.2f} MB/s, bare pymavlink scan "
-                  f"{m / ts:.2f} MB/s (ratio scan/assemble {ts / ta:.2f})")
+            print(f"[ingest {kind}] {m:.1f} MB: assemble_log {m / ta:.2f} MB per CPU-second, bare pymavlink "
+                  f"scan {m / ts:.2f} MB per CPU-second (ratio scan/assemble {ts / ta:.2f})")
     ft = ROOT / "bench" / "fleet_train.py"
     if ft.is_file():
         print(f"--- {ft.relative_to(ROOT)} ---", flush=True)
