@@ -245,8 +245,9 @@ def _run_pool(tasks: list[tuple[int, Path, str]], out: Path, cfg, opts: FleetOpt
                     continue
                 on_row(i, row)
         except BaseException:  # Ctrl-C (or SIGINT to this process only): stop the running flights too
+            procs = list((getattr(ex, "_processes", None) or {}).values())  # no public API to stop a worker
             ex.shutdown(wait=False, cancel_futures=True)
-            for proc in list(getattr(ex, "_processes", {}).values()):  # no public API to stop a worker
+            for proc in procs:
                 proc.terminate()
             raise
     return broken
