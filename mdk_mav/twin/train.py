@@ -19,7 +19,7 @@ import numpy as np
 from mdk_mav import __version__, layout, log
 from mdk_mav.config import Config
 from mdk_mav.errors import InputError
-from mdk_mav.twin import checkpoint
+from mdk_mav.twin import checkpoint, envelope
 from mdk_mav.twin import features as ft
 from mdk_mav.twin.fit import as_arrays, seed_everything, split_by_time
 from mdk_mav.twin.forecaster import Forecaster
@@ -114,6 +114,9 @@ def train_segments(model: Forecaster, train, val, cfg: Config, rate_hz: float, p
     model.meta["vs_baselines"] = verdict
     model.meta["metrics"]["beats_baselines"] = verdict["ok"]
     model.meta["rate_hz"] = float(rate_hz)
+    # what the twin has seen (speeds, attitudes, motors, rate), so it can say when it is beyond it: the
+    # training and the validation samples, on which C's scales are calibrated (docs/CREDIBILITY.md)
+    model.meta["envelope"] = envelope.fit(tr + va, rate_hz)
     model.meta["n_motors"] = int(model.n_motors)  # also the checkpoint's "n_motors" key (what load reads)
     return report
 
@@ -209,6 +212,14 @@ def train_files(paths: list[str], cfg: Config, kind: str | None = None, val_path
         report.setdefault("notes", []).append(
             "validation is the last part of each training flight (one flight, or train.val_split time): it "
             "shares the flight's conditions, so it flatters the model; give two or more flights")
+    from mdk_mav.offline.calibration import after_training
+
+    f = cfg.train.val_fraction
+    tails = [] if vseries else [(s.t[c:], s.X[c:]) for s in train_segs
+                                for c in [int(round(len(s) * (1.0 - f)))] if f > 0 and c < len(s)]
+    cal = after_training(model, cfg, vseries, [Path(p).name for p in (val_paths or [])], tails)
+    if cal is not None:
+        report["calibration"] = cal
     model.meta["validation"] = report["validation"]
     model.meta["excluded"] = report["excluded"]
     model.meta["data"] = {
@@ -273,6 +284,10 @@ def format_report(report: dict) -> str:
                 m = ex[part].get("margin", 0)
                 more = f", {m / ex['rate_hz']:.1f} s before tip-overs/jumps" if m else ""
                 lines.append(f"{part}: {describe(c, ex['rate_hz'])}{more}")
+    if report.get("calibration"):
+        from mdk_mav.offline.calibration import describe as describe_calibration
+
+        lines += describe_calibration(report["calibration"])
     lines += [f"note: {n}" for n in report.get("notes", [])]
     return "\n".join(lines)
 
