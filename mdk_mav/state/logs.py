@@ -128,6 +128,8 @@ def assemble_mavlink(path: str | Path, cfg: StateConfig, progress: bool = False,
 
     path = Path(path)
     stream = iter_tlog(path, cfg.sysid)  # checks the file first (missing, directory, empty)
+    if isinstance(cfg.motor_channels, str):  # "auto", called directly: assemble_log decides it first
+        cfg, _ = tlog_channels(path, cfg)
     plan = plan_mavlink(path, cfg)
     if plan["sysid"] == 0:
         raise InputError(f"{path}: no MAVLink vehicle found (not a .tlog, or entirely damaged)")
