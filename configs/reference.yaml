@@ -123,3 +123,8 @@ train:                      # `mdk-mav train`
   threads: 1                # torch threads (1: small nets, no gain from more; 0 = torch default)
   # beyond the paper (preset paper switches it back):
   rollout_steps: 15         # MDK/Koopman: L3 averaged over this many latent Koopman steps; paper: 1 (one-step)
+  # fleet runs (`mdk-mav train --stream`, and every torchrun rank; README "Training on a fleet"):
+  cache: true               # keep assembled segments in the cache (key: file content + state config + version)
+  cache_dir: ""             # "" = $XDG_CACHE_HOME/mdk-mav/segments (~/.cache/mdk-mav/segments)
+  jobs: 0                   # processes assembling logs not yet cached (0 = one per CPU core)
+  chunk_samples: 100000     # samples loaded and shuffled at a time: bounds memory whatever the fleet's size

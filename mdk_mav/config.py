@@ -86,6 +86,13 @@ class TrainConfig:
     # OpenMP threads made training 28-50x slower (bench/paper.py runs); 0 = torch default
     threads: int = _f(1, min=0)
     rollout_steps: int = _f(15, min=1)  # MDK/Koopman: prediction loss over this many latent steps (1 = paper)
+    # fleet runs (`train --stream`, torchrun; twin/fleet.py): the assembled-segment cache (state/cache.py;
+    # "" = $XDG_CACHE_HOME/mdk-mav/segments), the assembly processes (0 = one per core) and the samples
+    # streamed per chunk (bounds the memory: ~0.5 kB per sample for the MDK's inputs)
+    cache: bool = _f(True)
+    cache_dir: str = _f("")
+    jobs: int = _f(0, min=0)
+    chunk_samples: int = _f(100000, min=100)
 
 
 @dataclass

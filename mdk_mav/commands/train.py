@@ -12,7 +12,8 @@ KINDS = ("mdk", "koopman", "lstm", "gru", "bilstm", "bigru", "dmdc", "persistenc
 
 def add_arguments(parser) -> None:
     parser.add_argument("tlogs", nargs="+", metavar="LOG",
-                        help="training flight log(s): .tlog, DataFlash .bin/.log or PX4 .ulg (by content)")
+                        help="training flight log(s): .tlog, DataFlash .bin/.log or PX4 .ulg (by content); "
+                             "a directory (every log under it) or @LIST (a file of paths)")
     parser.add_argument("-o", "--output", required=True, help="checkpoint to write (.pt)")
     parser.add_argument("--model", choices=KINDS, default=None, help="model kind (default: model.kind)")
     parser.add_argument("--formulation", choices=("relative", "absolute"), default=None,
@@ -24,6 +25,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: train.threads)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
+    fleet = parser.add_argument_group("fleet (README: Training on a fleet; always on under torchrun)")
+    fleet.add_argument("--stream", action="store_true",
+                       help="stream windows from the segment cache in chunks (memory bounded), resumable")
+    fleet.add_argument("--jobs", type=int, default=None, help="assembly processes (default: train.jobs)")
+    fleet.add_argument("--no-cache", action="store_true", help="parse every log again (train.cache false)")
+    fleet.add_argument("--fresh", action="store_true", help="ignore (delete) OUTPUT.resume.pt, start over")
 
 
 def run(args, cfg) -> int:
@@ -42,6 +49,12 @@ def run(args, cfg) -> int:
         if args.threads < 0:
             raise InputError(f"--threads: must be >= 0, got {args.threads}")
         changes["threads"] = args.threads
+    if args.jobs is not None:
+        if args.jobs < 0:
+            raise InputError(f"--jobs: must be >= 0, got {args.jobs}")
+        changes["jobs"] = args.jobs
+    if args.no_cache:
+        changes["cache"] = False
     if changes:
         cfg = cfg.replace("train", **changes)
     if args.model or args.formulation:
@@ -51,8 +64,27 @@ def run(args, cfg) -> int:
         if args.formulation:
             mch["formulation"] = args.formulation
         cfg = cfg.replace("model", **mch)
-    model, report = train_files(args.tlogs, cfg, val_paths=args.val, progress=not args.no_progress)
-    path = checkpoint.save(model, args.output)
+    from mdk_mav.sources.inputs import expand
+    from mdk_mav.twin import distributed
+
+    logs = [str(p) for p in expand(args.tlogs)]
+    val = [str(p) for p in expand(args.val)] if args.val else None
+    ctx = distributed.from_env()
+    if not (args.stream or ctx.torchrun):
+        model, report = train_files(logs, cfg, val_paths=val, progress=not args.no_progress)
+        path = checkpoint.save(model, args.output)
+    else:
+        from mdk_mav.twin import fleet
+
+        try:
+            model, report = fleet.train_files(logs, cfg, val_paths=val, progress=not args.no_progress,
+                                              output=args.output, fresh=args.fresh, ctx=ctx)
+            if not ctx.is_main:  # rank 0 writes the checkpoint and the report
+                return 0
+            path = checkpoint.save(model, args.output)
+            distributed.drop_resume(distributed.resume_path(args.output))
+        finally:
+            distributed.shutdown()
     if args.json:
         json.dump({**report, "checkpoint": str(path)}, sys.stdout, indent=2)
         sys.stdout.write("\n")
@@ -61,5 +93,17 @@ def run(args, cfg) -> int:
                 print(line, file=sys.stderr)
     else:
         print(format_report(report))
+        if "fleet" in report:
+            print(fleet_line(report["fleet"]))
         print(f"saved {path}")
     return 0
+
+
+def fleet_line(f: dict) -> str:
+    """One line on a fleet run: logs used, skipped, cached, ranks, resume."""
+    out = (f"fleet: {f['logs']} logs ({f['cached']} from the cache, {f['parsed']} parsed in "
+           f"{f['assemble_seconds']:.1f} s), {len(f['skipped'])} skipped, "
+           f"{f['train_samples']} training samples in {f['chunks']} chunk(s), {f['world_size']} process(es)")
+    if f.get("resumed_from_epoch") is not None:
+        out += f", resumed after epoch {f['resumed_from_epoch']}"
+    return out

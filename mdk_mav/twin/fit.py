@@ -223,6 +223,10 @@ def train_gradient(model: Forecaster, train: list[np.ndarray], val: list[np.ndar
     """Adam on ``model._train_loss``; early stopping on validation one-step MSE (see module docstring)."""
     from tqdm import tqdm
 
+    from mdk_mav.twin import fleet
+
+    if fleet.active() is not None:  # a fleet run: every window streamed from the cache, maybe on N ranks
+        return fleet.active()(model, tcfg, progress)
     steps = tcfg.rollout_steps if model.multistep else 1
     steps = max(1, min(steps, max(len(X) for X in train) - model.history - 1))  # short flights: fewer steps
     tcache, ks = cache(model, train, steps)
