@@ -63,6 +63,13 @@ def one(path: str, scfg: StateConfig, root: str, use_cache: bool = True) -> tupl
     return "ok", cache.put(key, series), False
 
 
+def _lookup(path: Path, scfg: StateConfig, cache: SegmentCache) -> Entry | None:
+    try:
+        return cache.entry(entry_key(content_hash(path), scfg))
+    except OSError:
+        return None  # unreadable: the worker says so in its one line
+
+
 def _worker_init(level: str) -> None:
     from mdk_mav import process
 
@@ -94,7 +101,13 @@ def assemble_many(paths, scfg: StateConfig, cache: SegmentCache, jobs: int = 0, 
         if results[i][0] == "ok":
             scfg = dataclasses.replace(scfg, rate_hz=float(results[i][1].rate_hz))
             break
-    todo = list(range(rest, len(paths)))
+    todo = []
+    for i in range(rest, len(paths)):  # hits here: a worker's start costs more than a warm fleet's lookups
+        hit = _lookup(paths[i], scfg, cache) if use_cache else None
+        if hit is not None:
+            note(i, ("ok", hit, True))
+        else:
+            todo.append(i)
     jobs = jobs or os.cpu_count() or 1
     if jobs <= 1 or len(todo) <= 1:
         for i in todo:
