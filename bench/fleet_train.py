@@ -90,14 +90,16 @@ def throughput(logdir: Path, tmp: Path, procs: int, cache: Path) -> dict:
     rep = json.loads(r.stdout)
     f = rep["fleet"]
     return {"procs": procs, "samples_s": f["rank_samples_trained"] * procs / f["rank_train_seconds"],
-            "val_rmse_pose": (rep["val"] or {}).get("rmse_pose", float("nan")), "seconds": f["rank_train_seconds"]}
+            "val_rmse_pose": (rep["val"] or {}).get("rmse_pose", float("nan")),
+            "seconds": f["rank_train_seconds"]}
 
 
 def peak_rss(logdir: Path, tmp: Path, stream: bool, cache: Path) -> tuple[float, float]:
     cfg = tmp / "small.yaml"
     cfg.write_text(SMALL)
     exe = [PY, "-m", "mdk_mav", "train", str(logdir), "-o", str(tmp / "rss.pt"), "--epochs", "1",
-           "--no-progress", "--json", "-c", str(cfg), "--fresh"] + (["--stream", "--jobs", "1"] if stream else [])
+           "--no-progress", "--json", "-c", str(cfg), "--fresh"]
+    exe += ["--stream", "--jobs", "1"] if stream else []
     t0 = time.perf_counter()
     r = subprocess.run([PY, "-c", LAUNCH, *exe], capture_output=True, text=True, env=_env(cache))
     kb, rc = r.stdout.strip().splitlines()[-1].split()
@@ -119,8 +121,8 @@ def main(argv=None) -> int:
     tmp = Path(a.keep) if a.keep else Path(tempfile.mkdtemp(prefix="fleet_train_"))
     try:
         fleets = {n: make_fleet(tmp / f"fleet{n}", n, seconds) for n in sizes}
-        print(f"fleet_train {time.strftime('%Y-%m-%d')}, {os.cpu_count()} cores, logs of {seconds:g} s at 20 Hz "
-              f"(~{int(seconds * 20)} samples each)")
+        print(f"fleet_train {time.strftime('%Y-%m-%d')}, {os.cpu_count()} cores, logs of {seconds:g} s "
+              f"at 20 Hz (~{int(seconds * 20)} samples each)", flush=True)
         big = sizes[-1]
         print(f"\n1. assembly of {big} logs (state/pool.py, cache state/cache.py):")
         rows = assembly(fleets[big], tmp)

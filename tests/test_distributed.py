@@ -140,3 +140,27 @@ def test_streaming_on_one_process_is_mdk_mav_train_and_a_foreign_resume_file_is_
     a, b = _weights(plain), _weights(stream)
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert not distributed.resume_path(stream).exists()
+
+
+def test_a_fleet_larger_than_a_chunk_trains_chunk_by_chunk_and_deterministically(tmp_path, monkeypatch):
+    """Three flights in a directory, chunks of 1100 samples: every epoch two chunks, one mixing flights."""
+    import mavgen
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    fleet = tmp_path / "fleet" / "sub"
+    fleet.mkdir(parents=True)
+    for i in range(3):
+        mavgen.sample_flight(fleet / f"f{i}.tlog", duration_s=30, rate_hz=20, seed=i)
+    cfg = _config(tmp_path)
+    cfg.write_text(SMALL + "train:\n  chunk_samples: 1100\n")
+    runs = []
+    for name in ("a", "b"):
+        out = tmp_path / f"{name}.pt"
+        assert cli.main(["train", str(tmp_path / "fleet"), "-o", str(out), "--stream", "--epochs", "2",
+                         "--no-progress", "-c", str(cfg), "--jobs", "1"]) == 0
+        runs.append(torch.load(out, weights_only=True))
+    meta = runs[0]["meta"]
+    assert len(meta["data"]["train"]) == 3 and meta["world_size"] == 1 and meta["fleet"]["chunks"] == 2
+    assert all(torch.equal(runs[0]["state_dict"][k], runs[1]["state_dict"][k]) for k in runs[0]["state_dict"])
+    hist = meta["metrics"]["loss_history"]
+    assert len(hist) == 2 and all(h["val_loss"] == h["val_loss"] for h in hist)  # finite, not NaN

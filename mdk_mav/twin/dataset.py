@@ -8,8 +8,9 @@ a batch mixes windows of many flights and the chunk order changes between epochs
 
 Exactness: a fleet that fits in one chunk is one chunk holding every piece in input order, which is the
 in-memory training set of ``mdk-mav train`` sample for sample. A segment longer than a chunk is cut into
-pieces that overlap by ``overlap`` samples (the model's history + the loss's steps), so every training
-window of the segment is in exactly one piece.
+pieces that overlap by ``overlap`` samples (the model's history + train.rollout_steps + 1), so every
+training window of the segment is in a piece: exactly one for the multi-step models (MDK, Koopman), and
+for the others the ``rollout_steps - 1`` windows before each cut in two.
 """
 
 from __future__ import annotations

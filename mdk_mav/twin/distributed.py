@@ -106,6 +106,31 @@ def gather_rng() -> list[torch.Tensor]:
     return out
 
 
+def from_rank0(obj):
+    """Rank 0's ``obj`` on every rank (pickled; rank 0's files need not be visible to the other nodes)."""
+    if not active():
+        return obj
+    import torch.distributed as dist
+
+    box = [obj]
+    dist.broadcast_object_list(box, src=0)
+    return box[0]
+
+
+def load_resume_on_rank0(path: Path | None, fingerprint: str, ctx: Context) -> dict | None:
+    """``load_resume`` on rank 0, its result (or its one-line refusal) on every rank."""
+    got: tuple = (None, None)
+    if ctx.is_main and path is not None:
+        try:
+            got = (load_resume(path, fingerprint), None)
+        except CheckpointError as e:
+            got = (None, str(e))
+    state, err = from_rank0(got)
+    if err:
+        raise CheckpointError(err)
+    return state
+
+
 class _Loss(torch.nn.Module):
     """DDP synchronizes gradients of what its module's forward computes; a forecaster's training loss
     is ``_train_loss``, so this forward is that."""

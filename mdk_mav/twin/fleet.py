@@ -108,7 +108,7 @@ class StreamTrainer:
         best, best_state, bad, loss_history, start = float("inf"), None, 0, [], 0
         if ctx.rank:  # its own dropout masks; rank 0 keeps fit's stream, so one process = mdk-mav train
             torch.manual_seed(tcfg.seed + 1_000_003 * ctx.rank)
-        state = distributed.load_resume(self.resume, self.fingerprint) if self.resume else None
+        state = distributed.load_resume_on_rank0(self.resume, self.fingerprint, ctx)
         if state is not None:
             model.load_state_dict(state["model"])
             opt.load_state_dict(state["optimizer"])
@@ -277,5 +277,6 @@ def train_files(paths, cfg: Config, kind: str | None = None, val_paths=None, pro
     }
     model.meta["mdk_mav_version"] = __version__
     model.meta["world_size"] = ctx.world
+    model.meta["fleet"] = {**report["fleet"], "skipped": report["fleet"]["skipped"][:20]}
     return model, report
 
