@@ -89,7 +89,7 @@ def test_pieces_cover_every_window_once_across_cuts():
     from mdk_mav.state.cache import Entry
 
     e = Entry("k", None, "s", 20.0, "local", (25, 7), 10)
-    ps = dataset.pieces([e], max_len=10, overlap=3)
+    ps = dataset.pieces(dataset.whole([e]), max_len=10, overlap=3)
     assert [(p.seg, p.start, p.stop) for p in ps] == [(0, 0, 10), (0, 7, 17), (0, 14, 24), (0, 21, 25),
                                                       (1, 0, 7)]
     tr, va = dataset.split_by_time([dataset.Piece(0, 0, 10, 30)], 0.15)

@@ -127,9 +127,13 @@ def test_two_ranks_killed_and_resumed_equal_two_ranks_never_killed(tmp_path):
 
 def test_streaming_on_one_process_is_mdk_mav_train_and_a_foreign_resume_file_is_refused(tmp_path, capsys,
                                                                                            monkeypatch):
+    """Two flights: one trained on, one held out whole (train.val_split flights), airborne samples only."""
+    import mavgen
+
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    other = mavgen.sample_flight(tmp_path / "other.tlog", duration_s=40, rate_hz=20, seed=5)
     plain, stream = tmp_path / "plain.pt", tmp_path / "stream.pt"
-    args = [str(TLOG), "--epochs", "2", "--no-progress", "-c", str(_config(tmp_path))]
+    args = [str(TLOG), str(other), "--epochs", "2", "--no-progress", "-c", str(_config(tmp_path))]
     assert cli.main(["train", *args, "-o", str(plain)]) == 0
     distributed.save_resume(distributed.resume_path(stream), {"fingerprint": "another run"})
     capsys.readouterr()
@@ -139,20 +143,24 @@ def test_streaming_on_one_process_is_mdk_mav_train_and_a_foreign_resume_file_is_
     assert cli.main(["train", *args, "-o", str(stream), "--stream", "--fresh"]) == 0
     a, b = _weights(plain), _weights(stream)
     assert all(torch.equal(a[k], b[k]) for k in a)
+    ma, mb = (torch.load(p, weights_only=True)["meta"] for p in (plain, stream))
+    assert ma["validation"] == mb["validation"] and ma["validation"]["split"] == "flights"
+    assert ma["metrics"]["val"] == mb["metrics"]["val"] and ma["excluded"] == mb["excluded"]
     assert not distributed.resume_path(stream).exists()
 
 
 def test_a_fleet_larger_than_a_chunk_trains_chunk_by_chunk_and_deterministically(tmp_path, monkeypatch):
-    """Three flights in a directory, chunks of 1100 samples: every epoch two chunks, one mixing flights."""
+    """Four flights in a directory (one held out for validation), chunks of 1300 samples: every epoch two
+chunks, one of them mixing two flights."""
     import mavgen
 
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     fleet = tmp_path / "fleet" / "sub"
     fleet.mkdir(parents=True)
-    for i in range(3):
+    for i in range(4):
         mavgen.sample_flight(fleet / f"f{i}.tlog", duration_s=30, rate_hz=20, seed=i)
     cfg = _config(tmp_path)
-    cfg.write_text(SMALL + "train:\n  chunk_samples: 1100\n")
+    cfg.write_text(SMALL + "train:\n  chunk_samples: 1300\n")
     runs = []
     for name in ("a", "b"):
         out = tmp_path / f"{name}.pt"
@@ -160,7 +168,8 @@ def test_a_fleet_larger_than_a_chunk_trains_chunk_by_chunk_and_deterministically
                          "--no-progress", "-c", str(cfg), "--jobs", "1"]) == 0
         runs.append(torch.load(out, weights_only=True))
     meta = runs[0]["meta"]
-    assert len(meta["data"]["train"]) == 3 and meta["world_size"] == 1 and meta["fleet"]["chunks"] == 2
+    assert len(meta["data"]["train"]) == 3 and len(meta["data"]["val"]) == 1
+    assert meta["world_size"] == 1 and meta["fleet"]["chunks"] == 2
     assert all(torch.equal(runs[0]["state_dict"][k], runs[1]["state_dict"][k]) for k in runs[0]["state_dict"])
     hist = meta["metrics"]["loss_history"]
     assert len(hist) == 2 and all(h["val_loss"] == h["val_loss"] for h in hist)  # finite, not NaN

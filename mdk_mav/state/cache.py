@@ -74,6 +74,12 @@ class Entry:
     def n_samples(self) -> int:
         return sum(self.lengths)
 
+    def load_series(self) -> StateSeries:
+        """The whole series (one log's arrays)."""
+        with np.load(self.path, allow_pickle=False) as z:
+            segs = [Segment(z[f"t{i}"], z[f"X{i}"]) for i in range(len(self.lengths))]
+        return StateSeries(segs, self.rate_hz, self.position_source, self.source, list(self.warnings))
+
     def load_X(self, i: int) -> np.ndarray:
         """Segment ``i``'s state array (only that member of the file is read)."""
         with np.load(self.path, allow_pickle=False) as z:

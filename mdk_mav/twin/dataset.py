@@ -35,23 +35,27 @@ class Piece:
         return self.stop - self.start
 
 
-def pieces(entries: Sequence[Entry], max_len: int = 0, overlap: int = 0) -> list[Piece]:
-    """One piece per segment of each entry, a segment longer than ``max_len`` (> 0) cut into overlapping
-    pieces of at most ``max_len`` samples."""
+def pieces(spans, max_len: int = 0, overlap: int = 0) -> list[Piece]:
+    """One piece per (entry, segment, start, stop) span, a span longer than ``max_len`` (> 0) cut into
+    overlapping pieces of at most ``max_len`` samples."""
     out = []
-    for e, entry in enumerate(entries):
-        for s, n in enumerate(entry.lengths):
-            if max_len <= overlap or n <= max_len:
-                out.append(Piece(e, s, 0, n))
-                continue
-            a = 0
-            while True:
-                b = min(a + max_len, n)
-                out.append(Piece(e, s, a, b))
-                if b == n:
-                    break
-                a = b - overlap
+    for e, s, start, stop in spans:
+        if max_len <= overlap or stop - start <= max_len:
+            out.append(Piece(e, s, start, stop))
+            continue
+        a = start
+        while True:
+            b = min(a + max_len, stop)
+            out.append(Piece(e, s, a, b))
+            if b == stop:
+                break
+            a = b - overlap
     return out
+
+
+def whole(entries: Sequence[Entry]) -> list[tuple[int, int, int, int]]:
+    """Every segment of every entry as a span."""
+    return [(e, s, 0, n) for e, entry in enumerate(entries) for s, n in enumerate(entry.lengths)]
 
 
 def split_by_time(ps: Sequence[Piece], fraction: float) -> tuple[list[Piece], list[Piece]]:

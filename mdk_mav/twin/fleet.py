@@ -203,13 +203,29 @@ def _n_motors(entries) -> int:
     return dims.pop() - layout.N_POSE
 
 
+def _airborne(entries, cfg: Config, first: int) -> tuple[list, dict]:
+    """The nominal airborne spans of each entry as (entry index, segment, start, stop), one log loaded at
+    a time (``train.airborne_spans``: the same gate as ``mdk-mav train``), and the counts by label."""
+    from mdk_mav.state import segments as sg
+    from mdk_mav.twin.train import airborne_spans
+
+    spans, counts = [], {}
+    for j, e in enumerate(entries):
+        sp, c = airborne_spans(e.load_series(), cfg)
+        spans += [(first + j, i, a, b) for i, a, b in sp]
+        c["margin"] = c[sg.AIRBORNE] - sum(b - a for _, a, b in sp)
+        for k, v in c.items():
+            counts[k] = counts.get(k, 0) + int(v)
+    return spans, counts
+
+
 def train_files(paths, cfg: Config, kind: str | None = None, val_paths=None, progress: bool = True,
                 output: str | Path | None = None, fresh: bool = False,
                 ctx: distributed.Context | None = None):
     """Assemble (cached, pooled), train streaming, return (model, report); see the module docstring."""
     from mdk_mav.state import pool
     from mdk_mav.state.cache import SegmentCache
-    from mdk_mav.twin.train import build, train_segments
+    from mdk_mav.twin.train import build, pick_val_flights, train_segments
 
     ctx = ctx or distributed.from_env()
     distributed.init(ctx)
@@ -231,15 +247,28 @@ def train_files(paths, cfg: Config, kind: str | None = None, val_paths=None, pro
     if not got.entries:
         why = got.skipped[0][1] if len(got.skipped) == 1 else f"none of the {len(paths)} logs is usable"
         raise InputError(why)
-    entries, ventries = got.entries, vgot.entries
+    entries, ventries = list(got.entries), list(vgot.entries)
+    tpaths, vpaths = list(got.paths), list(vgot.paths)
+    held = [] if val_paths or tcfg.val_split != "flights" else pick_val_flights(
+        [str(p) for p in tpaths], tcfg.val_fraction, tcfg.seed)  # as train.train_files: whole flights
+    if held:
+        ventries, vpaths = [entries[i] for i in held], [tpaths[i] for i in held]
+        entries = [e for i, e in enumerate(entries) if i not in held]
+        tpaths = [p for i, p in enumerate(tpaths) if i not in held]
     n_motors = _n_motors(entries + ventries)
     fitting.seed_everything(tcfg.seed, tcfg.threads)
     model = build(cfg, kind, n_motors)
     overlap = model.history + tcfg.rollout_steps + 1
     allent = entries + ventries
-    tr_p = dataset.pieces(entries, tcfg.chunk_samples, overlap)
-    va_p = [dataclasses.replace(p, entry=p.entry + len(entries))
-            for p in dataset.pieces(ventries, tcfg.chunk_samples, overlap)]
+    tspans, tcounts = _airborne(entries, cfg, 0)
+    vspans, vcounts = _airborne(ventries, cfg, len(entries))
+    tr_p = dataset.pieces(tspans, tcfg.chunk_samples, overlap)
+    va_p = dataset.pieces(vspans, tcfg.chunk_samples, overlap)
+    if not tr_p:
+        raise InputError("no nominal airborne samples to train on in "
+                         f"{len(entries)} log(s) (all on the ground, tipped or after position jumps; see "
+                         "`mdk-mav inspect`, or set train.airborne_only: false)")
+    split = "given" if (val_paths and not held) else ("flights" if held else "time")
     if not va_p:
         tr_p, va_p = dataset.split_by_time(tr_p, tcfg.val_fraction)
     tr_p = [p for p in tr_p if p.n > model.history + 1]
@@ -258,6 +287,14 @@ def train_files(paths, cfg: Config, kind: str | None = None, val_paths=None, pro
     va_s = dataset.sample(allent, va_p, tcfg.chunk_samples, tcfg.seed)
     with streaming(trainer):
         report = train_segments(model, tr_s, va_s, cfg, got.rate_hz, progress and ctx.is_main)
+    report["validation"] = {"split": split, "flights": [Path(p).name for p in vpaths]}
+    report["excluded"] = {"train": tcounts, "val": vcounts, "rate_hz": got.rate_hz}
+    if split == "time":
+        report.setdefault("notes", []).append(
+            "validation is the last part of each training flight (one flight, or train.val_split time): it "
+            "shares the flight's conditions, so it flatters the model; give two or more flights")
+    model.meta["validation"] = report["validation"]
+    model.meta["excluded"] = report["excluded"]
     report["fleet"] = {
         "logs": len(got.entries), "skipped": [{"log": p, "reason": r} for p, r in got.skipped],
         "cached": got.hits, "parsed": got.parsed, "assemble_seconds": round(got.seconds + vgot.seconds, 3),
@@ -267,10 +304,8 @@ def train_files(paths, cfg: Config, kind: str | None = None, val_paths=None, pro
         "rank_train_seconds": round(trainer.train_seconds, 3),
     }
     model.meta["data"] = {
-        "train": [{"file": Path(p).name, "cache_key": e.key} for p, e in zip(got.paths, entries, strict=True)
-                  ],
-        "val": [{"file": Path(p).name, "cache_key": e.key} for p, e in zip(vgot.paths, ventries, strict=True)
-                ],
+        "train": [{"file": Path(p).name, "cache_key": e.key} for p, e in zip(tpaths, entries, strict=True)],
+        "val": [{"file": Path(p).name, "cache_key": e.key} for p, e in zip(vpaths, ventries, strict=True)],
         "position_source": sorted({e.position_source for e in allent}),
         "warnings": [w for e in allent for w in e.warnings][:20],
         "skipped": len(got.skipped) + len(vgot.skipped),
