@@ -9,8 +9,9 @@ copies of one file would share one cache entry): ``--seconds`` of flight at 20 H
 2. training throughput: ``mdk-mav train --stream --epochs 1`` under torchrun with 1 and 2 processes on the
    middle fleet (default MDK); samples/s = the windows all ranks stepped on / rank 0's training seconds;
 3. peak RSS of one ``mdk-mav train`` process (getrusage of a launcher's children) for each fleet size,
-   in memory (today's path) and streamed with ``train.chunk_samples`` 20000, both 1 epoch of a small
-   MDK (the memory is the data's; the network's size barely matters);
+   in memory (today's path, which parses every log) and streamed with ``train.chunk_samples`` 20000 from
+   the cache step 1 filled (the smaller fleets are the first flights of the largest: same seeds, same
+   bytes), both 1 epoch of a small MDK with batches of 512 (the memory is the data's);
 4. an ESTIMATE for a 16-core node and a 4-node job from the measured per-process rate and the measured
    2-process efficiency (not measured: this box has 2 cores).
 """
@@ -31,7 +32,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "tests")]  # this checkout's mdk_mav, and mavgen
 PY = sys.executable
-SMALL = "model:\n  latent: 16\n  hidden: 16\ntrain:\n  chunk_samples: 20000\n"
+# the RSS runs: a small MDK and big batches (the memory is the data's, and this keeps the runs short)
+SMALL = "model:\n  latent: 16\n  hidden: 16\ntrain:\n  batch_size: 512\n  chunk_samples: 20000\n"
 LAUNCH = ("import resource, subprocess, sys; r = subprocess.run(sys.argv[1:]); "
           "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, r.returncode)")
 
@@ -62,12 +64,10 @@ def _port() -> int:
 
 
 def assembly(fleet: list[Path], tmp: Path) -> list[tuple[str, float]]:
-    from mdk_mav import process
     from mdk_mav.config import Config
     from mdk_mav.state import pool
     from mdk_mav.state.cache import SegmentCache
 
-    process.configure("warning")
     rows = []
     for jobs in (1, 2):
         cache = SegmentCache(tmp / f"cache_j{jobs}")
@@ -94,9 +94,10 @@ def throughput(logdir: Path, tmp: Path, procs: int, cache: Path) -> dict:
             "seconds": f["rank_train_seconds"]}
 
 
-def peak_rss(logdir: Path, tmp: Path, stream: bool, cache: Path) -> tuple[float, float]:
+def peak_rss(logdir: Path, tmp: Path, stream: bool, cache: Path, chunk: int = 20000) -> tuple[float, float]:
     cfg = tmp / "small.yaml"
-    cfg.write_text(SMALL)
+    cfg.write_text(SMALL.replace("20000", str(chunk))
+                   + f"  cache_dir: {tmp / 'cache_j1'}\n")  # warm: step 1 parsed these flights
     exe = [PY, "-m", "mdk_mav", "train", str(logdir), "-o", str(tmp / "rss.pt"), "--epochs", "1",
            "--no-progress", "--json", "-c", str(cfg), "--fresh"]
     exe += ["--stream", "--jobs", "1"] if stream else []
@@ -115,15 +116,31 @@ def main(argv=None) -> int:
     ap.add_argument("--procs", default="1,2")
     ap.add_argument("--quick", action="store_true", help="sizes 3,6, 20 s logs (a smoke run)")
     ap.add_argument("--keep", default=None, help="generate the fleets here and keep them")
+    ap.add_argument("--rss-chunk", type=int, default=0,
+                    help="only the streamed RSS runs, with this train.chunk_samples (needs --keep of a run)")
     a = ap.parse_args(argv)
+    from mdk_mav import process
+
+    process.configure("warning")
     sizes = [3, 6] if a.quick else [int(x) for x in a.sizes.split(",")]
     seconds = 20.0 if a.quick else a.seconds
     tmp = Path(a.keep) if a.keep else Path(tempfile.mkdtemp(prefix="fleet_train_"))
     try:
         fleets = {n: make_fleet(tmp / f"fleet{n}", n, seconds) for n in sizes}
         print(f"fleet_train {time.strftime('%Y-%m-%d')}, {os.cpu_count()} cores, logs of {seconds:g} s "
-              f"at 20 Hz (~{int(seconds * 20)} samples each)", flush=True)
+              f"at 20 Hz (~{int(seconds * 20)} samples each), load average {os.getloadavg()[0]:.1f}")
         big = sizes[-1]
+        if a.rss_chunk:
+            from mdk_mav.config import Config
+            from mdk_mav.state import pool
+            from mdk_mav.state.cache import SegmentCache
+
+            pool.assemble_many(fleets[big], Config().state, SegmentCache(tmp / "cache_j1"), 2, False)
+            print(f"streamed peak RSS, train.chunk_samples {a.rss_chunk}, warm cache:")
+            for n in sizes:
+                st, tt = peak_rss(tmp / f"fleet{n}", tmp, True, tmp / "xdg", a.rss_chunk)
+                print(f"   {n:4d} logs {n * int(seconds * 20):8d} samples   {st:6.0f} MB {tt:7.1f} s")
+            return 0
         print(f"\n1. assembly of {big} logs (state/pool.py, cache state/cache.py):")
         rows = assembly(fleets[big], tmp)
         for what, s in rows:
@@ -156,6 +173,7 @@ def main(argv=None) -> int:
             print(f"   16-core node, 16 ranks:  ~{16 * per * eff:.0f} samples/s (if the efficiency holds)")
             print(f"   4 such nodes, 64 ranks:  ~{64 * per * eff:.0f} samples/s, less the network's share of "
                   "each step's all-reduce (50,701 float32 gradients = 0.2 MB per step)")
+        print(f"\nload average at the end: {os.getloadavg()[0]:.1f} (2 cores; other jobs share them)")
     finally:
         if not a.keep:
             shutil.rmtree(tmp, ignore_errors=True)

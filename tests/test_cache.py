@@ -105,6 +105,8 @@ def test_chunks_are_bounded_mixed_across_flights_and_reshuffled_per_epoch():
     assert sorted(p for c in c0 for p in c) == ps  # every piece once
     assert c0 != c1 and c0 == dataset.chunks(ps, 300, seed=0, epoch=0)
     assert all(c == sorted(c) for c in c0)
+    for tag in (-1, -2):  # the sample and the validation order use epochs of their own
+        assert sorted(p for c in dataset.chunks(ps, 300, seed=0, epoch=tag) for p in c) == ps
 
 
 def test_rank_rows_are_disjoint_and_equal_in_number():

@@ -75,7 +75,8 @@ def chunks(ps: Sequence[Piece], chunk_samples: int, seed: int, epoch: int) -> li
     ps = list(ps)
     if sum(p.n for p in ps) <= chunk_samples:
         return [ps] if ps else []
-    order = np.random.default_rng([int(seed) % (2**32), int(epoch) + 1]).permutation(len(ps))
+    # epoch -1 (the sample) and -2 (validation order) are draws of their own: entropy must be >= 0
+    order = np.random.default_rng([int(seed) % (2**32), int(epoch) + 3]).permutation(len(ps))
     groups, cur, n = [], [], 0
     for i in order:
         if cur and n + ps[i].n > chunk_samples:
