@@ -29,8 +29,8 @@ TLOG = Path(__file__).resolve().parents[1] / "tlogs" / "sample_short.tlog"
 EPOCHS = 2
 # a small MDK: the test is about the distributed machinery, its cost is the ranks' start and these epochs
 SMALL = "model:\n  latent: 16\n  hidden: 16\n"
-# 2 ranks vs 1 process, validation pose RMSE (z-scores); measured 2026-12-16 (2-core sandbox): see
-# test_two_ranks_... for the figures; the bound leaves room for other boxes
+# 2 ranks vs 1 process, validation pose RMSE (z-scores), measured 2026-12-16 (2-core sandbox): 0.0557 on
+# one process, 0.0558 on two ranks; the bound leaves room for other boxes and torch versions
 VAL_RTOL = 0.25
 
 pytestmark = pytest.mark.skipif(not TLOG.exists(), reason="tlogs/sample_short.tlog not in the checkout")
