@@ -146,6 +146,8 @@ def test_streaming_on_one_process_is_mdk_mav_train_and_a_foreign_resume_file_is_
     ma, mb = (torch.load(p, weights_only=True)["meta"] for p in (plain, stream))
     assert ma["validation"] == mb["validation"] and ma["validation"]["split"] == "flights"
     assert ma["metrics"]["val"] == mb["metrics"]["val"] and ma["excluded"] == mb["excluded"]
+    ca, cb = ({k: v for k, v in (m.get("calibration") or {}).items() if k != "date"} for m in (ma, mb))
+    assert ca == cb and ca  # the same calibration on the held-out flight (made at another second)
     assert not distributed.resume_path(stream).exists()
 
 

@@ -219,6 +219,19 @@ def _airborne(entries, cfg: Config, first: int) -> tuple[list, dict]:
     return spans, counts
 
 
+def _calibrate(model, cfg: Config, allent, ventries, vpaths, tail_pieces):
+    """``mdk-mav train``'s calibration (offline/calibration.after_training): the held-out flights are
+    loaded one at a time as the replay reaches them, the time-split tails are the validation pieces."""
+    from mdk_mav.offline.calibration import after_training
+
+    series = (e.load_series() for e in ventries) if ventries else []
+    tails = []
+    for p in tail_pieces:
+        seg = allent[p.entry].load_series().segments[p.seg]
+        tails.append((seg.t[p.start : p.stop], seg.X[p.start : p.stop]))
+    return after_training(model, cfg, series, [Path(p).name for p in vpaths], tails)
+
+
 def train_files(paths, cfg: Config, kind: str | None = None, val_paths=None, progress: bool = True,
                 output: str | Path | None = None, fresh: bool = False,
                 ctx: distributed.Context | None = None):
@@ -287,6 +300,12 @@ def train_files(paths, cfg: Config, kind: str | None = None, val_paths=None, pro
     va_s = dataset.sample(allent, va_p, tcfg.chunk_samples, tcfg.seed)
     with streaming(trainer):
         report = train_segments(model, tr_s, va_s, cfg, got.rate_hz, progress and ctx.is_main)
+    tails = []  # as bounded as the sample: one chunk of the validation pieces
+    if split == "time":
+        tails = (dataset.chunks(va_p, tcfg.chunk_samples, tcfg.seed, epoch=-1) or [[]])[0]
+    cal = _calibrate(model, cfg, allent, ventries, vpaths, tails)
+    if cal is not None:
+        report["calibration"] = cal
     report["validation"] = {"split": split, "flights": [Path(p).name for p in vpaths]}
     report["excluded"] = {"train": tcounts, "val": vcounts, "rate_hz": got.rate_hz}
     if split == "time":
