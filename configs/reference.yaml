@@ -136,3 +136,8 @@ train:                      # `mdk-mav train`
   airborne_only: true       # train on nominal airborne samples only (same gate as credibility.ground_gate); paper: false
   exclude_margin_s: 2.0     # ... and not this long before a tip-over or a position jump
   val_split: flights        # flights = whole held-out flights (>= 2 logs) | time = each flight's tail; paper: time
+  # fleet runs (`mdk-mav train --stream`, and every torchrun rank; README "Training on a fleet"):
+  cache: true               # keep assembled segments in the cache (key: file content + state config + version)
+  cache_dir: ""             # "" = $XDG_CACHE_HOME/mdk-mav/segments (~/.cache/mdk-mav/segments)
+  jobs: 0                   # processes assembling logs not yet cached (0 = one per CPU core)
+  chunk_samples: 100000     # samples loaded and shuffled at a time: bounds memory whatever the fleet's size

@@ -95,6 +95,13 @@ class TrainConfig:
     # validation on whole held-out flights ("flights": val_fraction of the logs, at least one, when there
     # are two or more) or on the last val_fraction of each flight ("time": leaks the flight's conditions)
     val_split: str = _f("flights", choices=("flights", "time"))
+    # fleet runs (`train --stream`, torchrun; twin/fleet.py): the assembled-segment cache (state/cache.py;
+    # "" = $XDG_CACHE_HOME/mdk-mav/segments), the assembly processes (0 = one per core) and the samples
+    # streamed per chunk (bounds the memory: ~0.5 kB per sample for the MDK's inputs)
+    cache: bool = _f(True)
+    cache_dir: str = _f("")
+    jobs: int = _f(0, min=0)
+    chunk_samples: int = _f(100000, min=100)
 
 
 @dataclass

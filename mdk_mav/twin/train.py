@@ -141,18 +141,27 @@ def airborne_parts(series, cfg: Config) -> tuple[list, dict]:
     from mdk_mav.state import segments as sg
     from mdk_mav.state.series import Segment
 
+    spans, counts = airborne_spans(series, cfg)
+    parts = [Segment(series.segments[i].t[a:b], series.segments[i].X[a:b]) for i, a, b in spans]
+    counts["margin"] = counts[sg.AIRBORNE] - sum(len(p) for p in parts)  # airborne, cut by the look-back
+    return parts, counts
+
+
+def airborne_spans(series, cfg: Config) -> tuple[list[tuple[int, int, int]], dict]:
+    """``airborne_parts`` as (segment index, start, end) spans (the fleet stream's pieces, twin/fleet.py)
+    and the sample counts by label."""
+    from mdk_mav.state import segments as sg
+
     ccfg = cfg.credibility
     gate = sg.AirborneGate(ccfg.ground_idle, ccfg.ground_height_m, ccfg.max_tilt_deg, ccfg.max_speed_m_s,
                            ccfg.jump_hold_s, enabled=cfg.train.airborne_only)
     labels = sg.label_series(series.segments, gate)
-    parts = []
-    for seg, lab in zip(series.segments, labels, strict=True):
+    spans = []
+    for i, lab in enumerate(labels):
         keep = sg.training_mask(lab, series.rate_hz, cfg.train.exclude_margin_s if cfg.train.airborne_only
                                 else 0.0)
-        parts += [Segment(seg.t[a:b], seg.X[a:b]) for a, b in sg.runs(keep)]
-    counts = sg.count(labels)
-    counts["margin"] = counts[sg.AIRBORNE] - sum(len(p) for p in parts)  # airborne, cut by the look-back
-    return parts, counts
+        spans += [(i, a, b) for a, b in sg.runs(keep)]
+    return spans, sg.count(labels)
 
 
 def pick_val_flights(names: list[str], fraction: float, seed: int) -> list[int]:
