@@ -63,7 +63,7 @@ class StateConfig:
 class ModelConfig:
     kind: str = _f("mdk", choices=("mdk", "koopman", "lstm", "gru", "bilstm", "bigru", "dmdc", "persistence",
                                    "constvel"))
-    formulation: str = _f("relative", choices=("relative", "absolute"))
+    formulation: str = _f("relative", choices=("relative", "absolute", "kinematic"))
     taus: list[int] = _f([1, 5, 20])
     lengths: list[int] = _f([4, 4, 4])
     latent: int = _f(64, min=1)

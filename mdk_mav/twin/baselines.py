@@ -27,7 +27,7 @@ class _Fixed(Forecaster):
         raise NotImplementedError
 
     def _predict_q(self, W):
-        return self._target(W[:, -1], self._next(W))
+        return self._target(W[:, -1], self._next(W), self._prev(W))
 
     def _step(self, W):  # exact, not via the float32 target round trip
         return self._next(W)
@@ -155,7 +155,7 @@ class DMDc(Forecaster):
                 W = self._windows(Xt, e)
                 ones = torch.ones(len(e), 1)
                 P = torch.cat([self._phi(self._prep(W)), self._u(W[:, -1]), ones], -1).double()
-                Q = self._target(W[:, -1], Xt[e + 1]).double()
+                Q = self._target(W[:, -1], Xt[e + 1], self._prev(W)).double()
                 g, r = P.T @ P, P.T @ Q
                 G, R = (g, r) if G is None else (G + g, R + r)
         lam = self.ridge * float(torch.diagonal(G).mean()) + 1e-12

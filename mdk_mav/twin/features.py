@@ -9,6 +9,10 @@ So a window is re-expressed relative to its newest sample: positions minus the c
 horizontal part rotated into the current heading frame, yaw minus the current yaw (wrapped, so a 2 pi
 jump in the telemetry never looks like a huge error). Roll, pitch and motors are already invariant.
 
+The "kinematic" formulation keeps that window and subtracts a constant-velocity prior from the target
+(``kinematic_target``): the network learns a residual on what constant velocity predicts, so a zero
+output is constant velocity, not persistence.
+
 Heading frame: yaw psi is measured from north towards east about the down axis, so a displacement
 (dn, de) in NED becomes (forward, right) = (cos psi dn + sin psi de, -sin psi dn + cos psi de).
 """
@@ -78,6 +82,31 @@ def apply_increment(x_cur: torch.Tensor, d: torch.Tensor, heading: bool = True) 
         dn, de = from_heading(d[..., X], d[..., Y], x_cur[..., YAW])
         d = torch.cat([d[..., :X], dn[..., None], de[..., None], d[..., Y + 1 :]], dim=-1)
     return x_cur + d
+
+
+def step_prior(x_prev: torch.Tensor, x_cur: torch.Tensor, n_motors: int,
+               heading: bool = True) -> torch.Tensor:
+    """The constant-velocity prior for the next increment, in the frame of x_cur: the last step
+    x_prev -> x_cur on the pose (yaw wrapped), zero on the motors (they persist, like ConstVel)."""
+    d = x_cur - x_prev
+    d[..., :n_motors] = 0.0
+    d[..., YAW] = wrap_angle(d[..., YAW])
+    if heading:
+        d[..., X], d[..., Y] = to_heading(d[..., X], d[..., Y], x_cur[..., YAW])
+    return d
+
+
+def kinematic_target(x_prev: torch.Tensor, x_cur: torch.Tensor, x_next: torch.Tensor,
+                     n_motors: int) -> torch.Tensor:
+    """The "kinematic" target: the increment x_cur -> x_next minus the constant-velocity prior, both in
+    the heading frame of x_cur (a second difference on the pose, the first difference on the motors)."""
+    return increment(x_cur, x_next) - step_prior(x_prev, x_cur, n_motors)
+
+
+def apply_kinematic(x_prev: torch.Tensor, x_cur: torch.Tensor, r: torch.Tensor,
+                    n_motors: int) -> torch.Tensor:
+    """Inverse of :func:`kinematic_target`: the next state from the last two and the residual r."""
+    return apply_increment(x_cur, r + step_prior(x_prev, x_cur, n_motors))
 
 
 def horizon_samples(seconds: float, rate_hz: float) -> int:

@@ -111,7 +111,7 @@ def fit_normalization(model: Forecaster, segments: list[np.ndarray]) -> None:
     if len(ends) > 20000:  # the statistics do not need every window
         ends = ends[np.linspace(0, len(ends) - 1, 20000).astype(np.int64)]
     W = model._windows(Xt, ends)
-    q = model._q_raw(W[:, -1], Xt[torch.as_tensor(ends + 1)]).numpy()
+    q = model._q_raw(W[:, -1], Xt[torch.as_tensor(ends + 1)], model._prev(W)).numpy()
     model.q_mean.copy_(torch.from_numpy(q.mean(0)))
     model.q_std.copy_(torch.from_numpy(_std(q)))
     R = model._present(W).numpy()
@@ -190,7 +190,8 @@ def cache(model: Forecaster, segs: list[np.ndarray], steps: int = 1) -> tuple[di
                 F[e] = model._prep(W)
                 U[e] = model._u(W[:, -1])
             j = np.arange(off + 1, off + len(X))
-            Q[j] = model._target(Xt[j - 1], Xt[j])
+            # the sample before j - 1 (row off + 1 has none; its target is never indexed when history >= 2)
+            Q[j] = model._target(Xt[j - 1], Xt[j], Xt[np.maximum(j - 2, off)])
             ks.append(np.arange(off + history, off + len(X) - steps))
             off += len(X)
     return {"F": F, "u": U, "q": Q}, np.concatenate(ks)

@@ -10,9 +10,13 @@ same way:
   - "relative" (default): the window relative to its newest sample (features.relative_window: positions
     and yaw minus the current ones, horizontal plane rotated into the current heading frame); the target
     is the increment x[k+1] - x[k] in the current heading frame (features.increment), z-scored with the
-    increments' own mean/std. A multirotor's dynamics do not depend on where it is or which way it faces,
-    and the increment is what actually has to be learned at 20-50 Hz: an absolute target makes the net
-    re-learn the identity map to a precision finer than one step of motion.
+    increments' own mean/std: a residual on persistence.
+  - "kinematic": the "relative" window; the target is the increment minus the constant-velocity prior
+    x[k] - x[k-1] (features.kinematic_target: a residual on constant velocity; motors persist). Needs
+    two samples, so every model's history is at least 2.
+  A multirotor's dynamics do not depend on where it is or which way it faces, and the increment is what
+  actually has to be learned at 20-50 Hz: an absolute target makes the net re-learn the identity map to
+  a precision finer than one step of motion.
   The window z-scores are per (lag, channel), fitted on training windows. All geometry is done in float64,
   only the network runs in float32 (absolute positions of hundreds of metres would lose cm in float32).
 * buffers (saved in the checkpoint): ``state_mean/state_std`` (the z-scores of ``normalize``, used by
@@ -68,7 +72,8 @@ class Forecaster(nn.Module):
         self.dim = d = layout.state_dim(self.n_motors)
         self.mcfg = copy.deepcopy(mcfg) if mcfg is not None else ModelConfig()
         self.mcfg.kind = self.kind
-        self.history = int(history)
+        # the kinematic prior reads x[k-1]: every model of that formulation sees at least two samples
+        self.history = max(int(history), 2 if self.mcfg.formulation == "kinematic" else 1)
         self.meta: dict = {}
         # The lags (samples back) the network reads; the window rows it sees are these, oldest first.
         # A sparse set (MDK: 0..3, 5, 10, 15, 20, 40, 60) keeps the cached training inputs small.
@@ -90,7 +95,18 @@ class Forecaster(nn.Module):
     # ------------------------------------------------------------------ formulation: frames and units
     @property
     def relative(self) -> bool:
-        return self.mcfg.formulation == "relative"
+        """Windows relative to the newest sample, targets increments ("relative" and "kinematic")."""
+        return self.mcfg.formulation in ("relative", "kinematic")
+
+    @property
+    def kinematic(self) -> bool:
+        """Targets are residuals on constant velocity (needs the previous sample, see _prev)."""
+        return self.mcfg.formulation == "kinematic"
+
+    @staticmethod
+    def _prev(W: torch.Tensor) -> torch.Tensor | None:
+        """The sample before the newest of windows (B, T, D), None for one-sample windows."""
+        return W[:, -2] if W.shape[1] >= 2 else None
 
     def row(self, lag: int) -> int:
         """Index, in the network input F, of the sample ``lag`` steps back."""
@@ -110,16 +126,25 @@ class Forecaster(nn.Module):
         m = self.n_motors
         return ((x[:, :m] - self.state_mean[:m]) / self.state_std[:m]).float()
 
-    def _q_raw(self, x_cur: torch.Tensor, x_next: torch.Tensor) -> torch.Tensor:
+    def _q_raw(self, x_cur: torch.Tensor, x_next: torch.Tensor,
+               x_prev: torch.Tensor | None = None) -> torch.Tensor:
+        if self.kinematic:
+            return ft.kinematic_target(x_prev, x_cur, x_next, self.n_motors)
         return ft.increment(x_cur, x_next) if self.relative else x_next.clone()
 
-    def _target(self, x_cur: torch.Tensor, x_next: torch.Tensor) -> torch.Tensor:
-        """Normalized float32 target for the step x_cur -> x_next (both physical float64, (B, D))."""
-        return ((self._q_raw(x_cur, x_next) - self.q_mean) / self.q_std).float()
+    def _target(self, x_cur: torch.Tensor, x_next: torch.Tensor,
+                x_prev: torch.Tensor | None = None) -> torch.Tensor:
+        """Normalized float32 target for the step x_cur -> x_next (both physical float64, (B, D));
+        ``x_prev`` (the sample before x_cur) is needed by the kinematic formulation only."""
+        return ((self._q_raw(x_cur, x_next, x_prev) - self.q_mean) / self.q_std).float()
 
-    def _decode_q(self, q: torch.Tensor, x_cur: torch.Tensor) -> torch.Tensor:
-        """Normalized target (float32) -> next physical state (float64), given the current state."""
+    def _decode_q(self, q: torch.Tensor, x_cur: torch.Tensor,
+                  x_prev: torch.Tensor | None = None) -> torch.Tensor:
+        """Normalized target (float32) -> next physical state (float64), given the current state (and the
+        previous one for "kinematic")."""
         raw = q.double() * self.q_std + self.q_mean
+        if self.kinematic:
+            return ft.apply_kinematic(x_prev, x_cur, raw, self.n_motors)
         return ft.apply_increment(x_cur, raw) if self.relative else raw
 
     def _windows(self, X: torch.Tensor, ends: np.ndarray) -> torch.Tensor:
@@ -137,7 +162,7 @@ class Forecaster(nn.Module):
 
     def _step(self, W: torch.Tensor) -> torch.Tensor:
         """Physical windows -> physical one-step predictions (float64)."""
-        return self._decode_q(self._predict_q(W), W[:, -1])
+        return self._decode_q(self._predict_q(W), W[:, -1], self._prev(W))
 
     def _train_loss(self, b: dict) -> tuple[torch.Tensor, dict]:
         """Training loss on a batch of cached inputs (fit.batch); default: one-step MSE in target units."""
@@ -279,7 +304,7 @@ class Forecaster(nn.Module):
         ends = np.arange(self.history - 1, n - 1)
         W = self._windows(Xt, ends)
         q = self._predict_q(W)
-        return torch.mean((q - self._target(W[:, -1], Xt[ends + 1])) ** 2)
+        return torch.mean((q - self._target(W[:, -1], Xt[ends + 1], self._prev(W))) ** 2)
 
     def window_objective(self, X, steps: int | None = None):
         """A zero-argument callable: the model's own training loss (``_train_loss``: for MDK the paper's

@@ -12,8 +12,9 @@ frame of N motors, 10 for the quad):
 * ``Kernel``  (every kernel)
     ``inputs(W) -> (F, u)``     physical window (history, D) -> normalized network input (len(lags), D)
                                 and normalized current motors (N,) - the numpy twin of Forecaster._prep/_u
-    ``outputs(q, cur) -> x``    normalized targets (B, D) + physical current states (B, D) -> physical
-                                next states (B, D) - the twin of Forecaster._decode_q
+    ``outputs(q, cur, prev) -> x``  normalized targets (B, D) + physical current states (B, D) -> physical
+                                next states (B, D) - the twin of Forecaster._decode_q; ``prev`` (the
+                                states before ``cur``, (B, D)) is read by the kinematic formulation only
     ``core(F, u) -> q``         the network: one sample's input -> its normalized target (D,)
     ``predict_one(W) -> x``     the three above: the next physical state (D,)
     ``latent``                  False
@@ -58,6 +59,7 @@ class Kernel:
         self.n_motors = m = int(model.n_motors)
         self._pos = slice(m, m + 3)
         self.relative = bool(model.relative)
+        self.kinematic = bool(model.kinematic)
         self.rows = model.input_rows.numpy()
         self.in_mean, self.in_std = as_numpy(model.in_mean), as_numpy(model.in_std)
         self.state_mean, self.state_std = as_numpy(model.state_mean), as_numpy(model.state_std)
@@ -77,12 +79,17 @@ class Kernel:
         u = (cur[:m] - self.state_mean[:m]) / self.state_std[:m]
         return F, u
 
-    def outputs(self, q: np.ndarray, cur: np.ndarray) -> np.ndarray:
+    def outputs(self, q: np.ndarray, cur: np.ndarray, prev: np.ndarray | None = None) -> np.ndarray:
         raw = q * self.q_std + self.q_mean
         if not self.relative:
             return raw
         co, si = np.cos(cur[:, -1]), np.sin(cur[:, -1])  # features.apply_increment
         raw[:, -6], raw[:, -5] = co * raw[:, -6] - si * raw[:, -5], si * raw[:, -6] + co * raw[:, -5]
+        if self.kinematic:  # + the constant-velocity step (features.step_prior, already in NED)
+            d = cur - prev
+            d[:, : self.n_motors] = 0.0
+            d[:, -1] = np.arctan2(np.sin(d[:, -1]), np.cos(d[:, -1]))
+            raw += d
         return cur + raw
 
     def core(self, F: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -90,7 +97,7 @@ class Kernel:
 
     def predict_one(self, W: np.ndarray) -> np.ndarray:
         F, u = self.inputs(W)
-        return self.outputs(self.core(F, u)[None], W[-1][None])[0]
+        return self.outputs(self.core(F, u)[None], W[-1][None], W[-2:-1] if len(W) > 1 else None)[0]
 
 
 class LinearKernel(Kernel):

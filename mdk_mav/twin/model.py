@@ -226,7 +226,7 @@ class MDK(Forecaster):
     def _rollout_batch(self, Xt: torch.Tensor, s, horizon: int) -> torch.Tensor:
         W = self._windows(Xt, s)
         zs = self.encode(self._prep(W))
-        x = W[:, -1]
+        x, x_prev = W[:, -1], self._prev(W)
         st = torch.as_tensor(s)
         preds = []
         for step in range(horizon):
@@ -235,7 +235,8 @@ class MDK(Forecaster):
             zs = self.advance(zs, u)
             if self.relative:  # the current motors are known (recorded): anchor the motor increment there
                 x = torch.cat([m, x[:, self.n_motors :]], dim=1)
-            x = self._decode_q(self.decode(self.fuse(zs)), x)
+            # kinematic: the prior is the last *predicted* step, so constant velocity carries through
+            x, x_prev = self._decode_q(self.decode(self.fuse(zs)), x, x_prev), x
             preds.append(x)
         return torch.stack(preds, dim=1)
 

@@ -61,6 +61,7 @@ class StreamingRollout:
         self._n = 0  # rollouts pushed since the reset (the in-flight ones are the last min(n, horizon))
         self._zs: list[np.ndarray] | None = None  # per layer (horizon, latent), ring slot = start mod horizon
         self._x = np.zeros((self.horizon, self.dim))  # each rollout's current predicted state (physical)
+        self._xp = np.zeros((self.horizon, self.dim))  # ... and the one before it (the kinematic prior)
         self._gen: list[np.ndarray] = []  # generic path: the last history + horizon - 1 windows' rows
 
     def push(self, window: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
@@ -111,6 +112,7 @@ class StreamingRollout:
         for Z, z in zip(self._zs, z_new, strict=True):
             Z[slot] = z
         self._x[slot] = W[-1]
+        self._xp[slot] = W[-2] if len(W) > 1 else W[-1]
         self._n += 1
         live = min(self._n, horizon)
         # the in-flight slots, oldest start first: slot + 1 - live .. slot (mod horizon)
@@ -120,10 +122,11 @@ class StreamingRollout:
         if kernel.relative:  # this sample's recorded motors anchor the motor increment (MDK._rollout_batch)
             x[:, : self.n_motors] = W[-1, : self.n_motors]
         zs = kernel.advance(zs, u[None])
-        x = kernel.outputs(kernel.decode(zs), x)
+        x_new = kernel.outputs(kernel.decode(zs), x, self._xp[idx])
         for Z, z in zip(self._zs, zs, strict=True):
             Z[idx] = z
-        self._x[idx] = x
+        self._xp[idx] = x
+        self._x[idx] = x = x_new
         y_h = x[0].copy() if live == horizon else None  # the oldest start has now made horizon steps
         y_1 = x[-1].copy()
         if horizon == 1:

@@ -1,0 +1,333 @@
+"""Table 3 on a real vehicle: every model kind on held-out Erle flights (leave-some-flights-out).
+
+    nice -n 10 python3 bench/realflight.py [--logs DIR] [--seeds N] [--kinds mdk,gru,..] [--splits A,B,C]
+                                           [--set section.key=value ...] [--jobs J] [--quick] [--out FILE]
+
+Data: the twelve ArduCopter DataFlash logs of /work/shared/logs/ardupilot_erle (SOURCES.md there), each
+assembled by the product (``state.logs.assemble_log``, every log on the first log's grid: 10 Hz) and cut
+to its nominal airborne stretches (``twin.train.airborne_parts``: what ``mdk-mav train`` trains on and
+what replay scores).
+
+Protocol, by flight, never by time:
+  * three splits (SPLITS), each holding out 3-4 whole flights for the test; together they hold out every
+    flight that has airborne samples once. The two flights without any (no GPS: the EKF altitude never
+    leaves the take-off height band) are always on the training side, where they add nothing.
+  * per split and seed: validation (early stopping, and anything else fitted after training) = 2 of the
+    split's training flights, drawn with the seed (``twin.train.pick_val_flights``); the rest train.
+    Test flights are never seen by training or model selection.
+  * training: ``twin.train.build`` + ``twin.train.train_segments`` (the product's code path and config;
+    ``--set`` overrides keys, e.g. ``--set model.formulation=relative``).
+  * scoring: on the SAME test samples for every model and baseline: in each airborne test segment the
+    rows from the longest history among all kinds on (MDK: 61 samples = 6 s at 10 Hz), one-step
+    predictions and 0.5 s rollouts (5 steps, the recorded motors as input; MDK/Koopman: latent rollout)
+    scored at their last step. Units: pose RMSE in the z-scores of the split's training data (one
+    reference for every kind), position RMSE in m (x y z) and attitude RMSE in deg (roll pitch yaw, yaw
+    wrapped).
+  * each (split, seed) gives one number per model; the table gives mean +- std over all of them, and the
+    ratio of the mean to the better of persistence / constant velocity (targets: one step <= 0.85,
+    0.5 s <= 0.7).
+
+Trained models and scores are cached in --cache (default /tmp/mdk-realflight), keyed by kind, split,
+seed, config and the model sources, so a rerun only trains what changed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import pickle
+import platform
+import shlex
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+KINDS = ("mdk", "koopman", "lstm", "gru", "bilstm", "bigru", "dmdc")
+BASES = ("persistence", "constvel")
+FIXED = ("dmdc",)  # closed form: one seed is enough
+LABEL = {"mdk": "MDK", "koopman": "Koopman (1 layer)", "lstm": "LSTM", "gru": "GRU", "bilstm": "Bi-LSTM",
+         "bigru": "Bi-GRU", "dmdc": "DMDc", "persistence": "persistence", "constvel": "const. velocity"}
+SPLITS = {
+    "A": ("15-12-2014_16.BIN", "6-11-2014_Loiter_RTL.bin", "10-11-2014_105.BIN"),
+    "B": ("5-12-2014_218.BIN", "6-11-2014_GPS_issues2.BIN", "22-12-2014_37.BIN"),
+    "C": ("10-11-2014_104.BIN", "6-3-2014_7.BIN", "6-11-2014_GPS_issues1.BIN", "6-3-2014_6.BIN"),
+}
+ROLLOUT_S = 0.5
+TARGET_1, TARGET_H = 0.85, 0.7
+SOURCES = ("twin/forecaster.py", "twin/model.py", "twin/baselines.py", "twin/features.py", "twin/fit.py",
+           "twin/train.py", "twin/kernel.py", "config.py", "state/segments.py")
+
+
+def default_logs() -> Path:
+    for p in (ROOT.parent / "shared", ROOT.parents[1] / "shared", Path("/work/shared")):
+        if (p / "logs" / "ardupilot_erle").is_dir():
+            return p / "logs" / "ardupilot_erle"
+    return Path("/work/shared/logs/ardupilot_erle")
+
+
+def config(sets: list[str]):
+    """The default Config with ``section.key=value`` overrides (values parsed as YAML)."""
+    import yaml
+
+    from mdk_mav.config import Config
+
+    cfg = Config()
+    for item in sets:
+        key, _, value = item.partition("=")
+        section, _, name = key.partition(".")
+        cfg = cfg.replace(section, **{name: yaml.safe_load(value)})
+    return cfg
+
+
+def load_flights(logs: Path, cfg, cache: Path) -> tuple[float, dict[str, list[np.ndarray]]]:
+    """{flight name: [airborne segment arrays]} for every log in ``logs``, on the first log's grid."""
+    from mdk_mav.twin import train as tr
+
+    paths = sorted(p for p in logs.iterdir() if p.suffix.lower() == ".bin")
+    if not paths:
+        raise SystemExit(f"no .BIN logs in {logs}")
+    h = hashlib.sha256()
+    for p in paths:
+        h.update(p.name.encode())
+        h.update(str(p.stat().st_size).encode())
+    h.update(repr((cfg.state, cfg.credibility, cfg.train.airborne_only, cfg.train.exclude_margin_s)).encode())
+    h.update((ROOT / "mdk_mav/state/segments.py").read_bytes())
+    f = cache / f"flights-{h.hexdigest()[:16]}.pkl"
+    if f.exists():
+        return pickle.loads(f.read_bytes())
+    first = tr._assemble([str(paths[0])], cfg, None, False)[0]
+    series = [first] + tr._assemble([str(p) for p in paths[1:]], cfg, first.rate_hz, False)
+    out = (first.rate_hz, {p.name: [s.X for s in tr.airborne_parts(x, cfg)[0]]
+                           for p, x in zip(paths, series, strict=True)})
+    tmp = f.with_suffix(".tmp")
+    tmp.write_bytes(pickle.dumps(out))
+    os.replace(tmp, f)
+    return out
+
+
+def source_hash() -> str:
+    h = hashlib.sha256()
+    for s in SOURCES:
+        h.update((ROOT / "mdk_mav" / s).read_bytes())
+    return h.hexdigest()[:12]
+
+
+def job_key(kind: str, split: str, seed: int, sets: list[str]) -> str:
+    return hashlib.sha256(repr((kind, split, seed, sorted(sets), source_hash())).encode()).hexdigest()[:20]
+
+
+def errors(model, segs: list[np.ndarray], first: int, horizon: int, ref) -> dict:
+    """Residuals on the common rows (see the module docstring): z-scores and physical, one step and H."""
+    from mdk_mav.twin import features as ft
+
+    e1, eh, p1, ph = [], [], [], []
+    for X in segs:
+        if len(X) <= first + horizon:
+            continue
+        Y = model.predict(X)[first:]
+        starts = np.arange(first - 1, len(X) - horizon)
+        R = model.rollout(X, starts, horizon)[:, -1]
+        for Xt, Yp, z, p in ((X[first:], Y, e1, p1), (X[starts + horizon], R, eh, ph)):
+            d = Xt - Yp
+            d[:, -1] = ft.wrap_angle(d[:, -1])
+            z.append(d[:, -6:] / ref.state_std.numpy()[-6:])
+            p.append(d[:, -6:])
+    cat = np.concatenate
+    out = {"n": int(sum(len(e) for e in e1)), "n_roll": int(sum(len(e) for e in eh))}
+    for tag, z, p in (("1", e1, p1), ("h", eh, ph)):
+        Z, P = cat(z), cat(p)
+        out[f"z{tag}"] = float(np.sqrt(np.mean(Z**2)))
+        out[f"m{tag}"] = float(np.sqrt(np.mean(P[:, :3] ** 2)))
+        out[f"deg{tag}"] = float(np.degrees(np.sqrt(np.mean(P[:, 3:] ** 2))))
+    return out
+
+
+def run_job(job: dict) -> dict:
+    """Train one (kind, split, seed) through the product's code and score it with the baselines."""
+    import torch
+
+    from mdk_mav import process
+    from mdk_mav.twin import train as tr
+    from mdk_mav.twin.baselines import Persistence
+
+    process.configure("warning")
+    torch.set_num_threads(1)
+    cfg = config(job["sets"])
+    cfg = cfg.replace("train", seed=job["seed"], threads=1)
+    rate, flights = job["rate"], job["flights"]
+    test = [n for n in SPLITS[job["split"]]]
+    usable = sorted(n for n in flights if n not in test and flights[n])
+    held = tr.pick_val_flights(usable, 2 / len(usable), job["seed"])
+    val = [usable[i] for i in held]
+    train = [n for n in flights if n not in test and n not in val]
+    tr_segs = [X for n in train for X in flights[n]]
+    va_segs = [X for n in val for X in flights[n]]
+    te_segs = [X for n in test for X in flights[n]]
+    tr.seed_everything(job["seed"], 1)
+    t0 = time.perf_counter()
+    model = tr.build(cfg, job["kind"], 4)
+    report = tr.train_segments(model, tr_segs, va_segs, cfg, rate, progress=False)
+    seconds = time.perf_counter() - t0
+    ref = Persistence(n_motors=4)
+    ref.fit_normalization(tr_segs)
+    horizon = tr.ft.horizon_samples(ROLLOUT_S, rate)
+    out = {"kind": job["kind"], "split": job["split"], "seed": job["seed"], "val": val, "seconds": seconds,
+           "epochs_run": report.get("epochs_run"), "scores": {}}
+    models = {job["kind"]: model, **tr.baselines_like(model, tr_segs)}
+    for name, m in models.items():
+        out["scores"][name] = errors(m, te_segs, job["first"], horizon, ref)
+    return out
+
+
+def stats(vals: list[float]) -> tuple[float, float]:
+    a = np.asarray(vals, dtype=float)
+    return float(a.mean()), float(a.std()) if len(a) > 1 else 0.0
+
+
+def table(results: list[dict], kinds: list[str]) -> list[str]:
+    """Markdown: per kind mean +- std over (split, seed) of every score, ratios to the better baseline."""
+    rows = []
+    hdr = ("model", "1-step pose (z)", "0.5 s pose (z)", "1-step m", "0.5 s m", "1-step deg", "0.5 s deg",
+           "1-step / best base", "0.5 s / best base", "targets met")
+    rows.append("| " + " | ".join(hdr) + " |")
+    rows.append("|" + "---|" * len(hdr))
+    for kind in list(kinds) + list(BASES):
+        rs = [r for r in results if r["kind"] == kind] if kind in kinds else \
+             [r for r in results if r["kind"] == kinds[0]]
+        if not rs:
+            continue
+        sc = [r["scores"][kind] for r in rs]
+        cells = [LABEL[kind] + ("" if kind not in FIXED else " (closed form, 1 seed)")]
+        for key in ("z1", "zh", "m1", "mh", "deg1", "degh"):
+            m, s = stats([x[key] for x in sc])
+            cells.append(f"{m:.4f} +- {s:.4f}" if key[0] == "z" else f"{m:.3f} +- {s:.3f}")
+        # the ratio per (split, seed) to the better baseline on the same rows, then its mean +- std
+        r1 = [r["scores"][kind]["z1"] / min(r["scores"][b]["z1"] for b in BASES) for r in rs]
+        rh = [r["scores"][kind]["zh"] / min(r["scores"][b]["zh"] for b in BASES) for r in rs]
+        (a, sa), (b, sb) = stats(r1), stats(rh)
+        cells += [f"{a:.3f} +- {sa:.3f}", f"{b:.3f} +- {sb:.3f}"]
+        met = (f"{'yes' if a <= TARGET_1 else 'no'} / {'yes' if b <= TARGET_H else 'no'}"
+               if kind not in BASES else "-")
+        cells.append(met)
+        rows.append("| " + " | ".join(cells) + " |")
+    return rows
+
+
+def per_split(results: list[dict], kinds: list[str]) -> list[str]:
+    rows = ["| model | " + " | ".join(f"split {s}: 1-step / 0.5 s (z)" for s in SPLITS) + " |",
+            "|---|" + "---|" * len(SPLITS)]
+    for kind in list(kinds) + list(BASES):
+        cells = [LABEL[kind]]
+        for s in SPLITS:
+            owner = kind if kind in kinds else kinds[0]
+            rs = [r for r in results if r["split"] == s and r["kind"] == owner]
+            if not rs:
+                cells.append("-")
+                continue
+            a, _ = stats([r["scores"][kind]["z1"] for r in rs])
+            b, _ = stats([r["scores"][kind]["zh"] for r in rs])
+            cells.append(f"{a:.4f} / {b:.4f}")
+        rows.append("| " + " | ".join(cells) + " |")
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--logs", type=Path, default=None)
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--kinds", default=",".join(KINDS))
+    ap.add_argument("--splits", default=",".join(SPLITS))
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    ap.add_argument("--jobs", type=int, default=1)
+    ap.add_argument("--quick", action="store_true", help="1 seed, MDK and DMDc only")
+    ap.add_argument("--cache", type=Path, default=Path("/tmp/mdk-realflight"))
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args(argv)
+    from mdk_mav import process
+    from mdk_mav.twin import train as tr
+
+    process.configure("warning")
+    kinds = ["mdk", "dmdc"] if args.quick else [k.strip() for k in args.kinds.split(",") if k.strip()]
+    seeds = 1 if args.quick else args.seeds
+    splits = [s.strip() for s in args.splits.split(",")]
+    cfg = config(args.sets)
+    args.cache.mkdir(parents=True, exist_ok=True)
+    logs = args.logs or default_logs()
+    t_start = time.perf_counter()
+    rate, flights = load_flights(logs, cfg, args.cache)
+    first = max(tr.build(cfg, k, 4).history for k in KINDS + BASES)
+    jobs = [{"kind": k, "split": s, "seed": seed, "sets": args.sets, "rate": rate, "flights": flights,
+             "first": first}
+            for s in splits for k in kinds for seed in range(1 if k in FIXED else seeds)]
+    results, todo = [], []
+    for j in jobs:
+        f = args.cache / f"job-{job_key(j['kind'], j['split'], j['seed'], j['sets'])}.json"
+        if f.exists():
+            results.append(json.loads(f.read_text()))
+        else:
+            todo.append((j, f))
+
+    def keep(res: dict, f: Path) -> None:
+        tmp = f.with_suffix(".tmp")
+        tmp.write_text(json.dumps(res))
+        os.replace(tmp, f)
+        results.append(res)
+        sc = res["scores"]
+        print(f"  {res['kind']:8s} split {res['split']} seed {res['seed']}: "
+              f"{sc[res['kind']]['z1']:.4f} / {sc[res['kind']]['zh']:.4f}  (persistence "
+              f"{sc['persistence']['z1']:.4f} / {sc['persistence']['zh']:.4f}, constvel "
+              f"{sc['constvel']['z1']:.4f} / {sc['constvel']['zh']:.4f})  {res['seconds']:.0f} s, "
+              f"{res['epochs_run']} epochs", file=sys.stderr, flush=True)
+
+    if args.jobs > 1 and len(todo) > 1:
+        with ProcessPoolExecutor(args.jobs) as ex:
+            for (_, f), res in zip(todo, ex.map(run_job, [j for j, _ in todo]), strict=True):
+                keep(res, f)
+    else:
+        for j, f in todo:
+            keep(run_job(j), f)
+    wall = time.perf_counter() - t_start
+    n_test = {s: sum(len(X) for n in SPLITS[s] for X in flights[n]) for s in splits}
+    any_r = next(r for r in results if r["kind"] == kinds[0])
+    lines = [
+        f"Measured {time.strftime('%Y-%m-%d')} on a 2-core sandbox ({platform.machine()}, {os.cpu_count()} "
+        f"CPUs, torch threads 1), {wall / 60:.1f} min wall (training cached: {len(jobs) - len(todo)} of "
+        f"{len(jobs)} jobs): `nice -n 10 python3 bench/realflight.py "
+        + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])) + "`",
+        "",
+        f"Grid {rate:g} Hz; 0.5 s = {tr.ft.horizon_samples(ROLLOUT_S, rate)} steps; scored from sample "
+        f"{first} of each airborne segment; config overrides: {', '.join(args.sets) or 'none (defaults)'}; "
+        f"{seeds} seed(s) x {len(splits)} split(s) (DMDc: 1 seed), mean +- std over them.",
+        "",
+        "Splits (test flights; airborne samples in the test flights; scored rows one-step / 0.5 s):",
+        "",
+    ]
+    for s in splits:
+        r = next(x for x in results if x["split"] == s and x["kind"] == kinds[0])
+        sc = r["scores"][kinds[0]]
+        lines.append(f"* {s}: {', '.join(SPLITS[s])} ({n_test[s]} samples; {sc['n']} / {sc['n_roll']} rows)")
+    del any_r
+    lines += ["", *table(results, kinds), "", "Per split (mean over seeds, z-scores):", "",
+              *per_split(results, kinds), ""]
+    secs = {k: stats([r["seconds"] for r in results if r["kind"] == k]) for k in kinds}
+    lines.append("Training time per model (s, mean +- std): " +
+                 ", ".join(f"{LABEL[k]} {m:.0f} +- {s:.0f}" for k, (m, s) in secs.items()))
+    text = "\n".join(lines) + "\n"
+    print(text)
+    if args.out:
+        tmp = args.out.with_suffix(".tmp")
+        tmp.write_text(text)
+        os.replace(tmp, args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
