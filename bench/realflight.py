@@ -180,7 +180,8 @@ def run_job(job: dict) -> dict:
     ref.fit_normalization(tr_segs)
     horizon = tr.ft.horizon_samples(ROLLOUT_S, rate)
     out = {"kind": job["kind"], "split": job["split"], "seed": job["seed"], "val": val, "seconds": seconds,
-           "epochs_run": report.get("epochs_run"), "scores": {}}
+           "epochs_run": report.get("epochs_run"), "scores": {},
+           "loss_history": [(h["train_loss"], h["val_loss"]) for h in model.meta["metrics"].get("loss_history", [])]}
     models = {job["kind"]: model, **tr.baselines_like(model, tr_segs)}
     for name, m in models.items():
         out["scores"][name] = errors(m, te_segs, job["first"], horizon, ref)

@@ -10,7 +10,7 @@
 #           credibility.horizon 1, credibility.ground_gate false, evolution.loss mse,
 #           evolution.trigger_after_s 0, evolution.probation_s 0, evolution.guard_horizon false,
 #           model.formulation absolute, train.rollout_steps 1, train.airborne_only false,
-#           train.val_split time (the keys marked "paper:" below).
+#           train.val_split time, train.gate off (the keys marked "paper:" below).
 # `--preset NAME` on the command line overrides this key.
 preset: none                # none | paper
 
@@ -114,7 +114,8 @@ model:                      # the twin's model (used by `train`; a checkpoint ca
   fusion: softmax           # softmax (w_i >= 0, sum 1) | free (unconstrained w_i) | concat (192-wide decoder input)
   rnn_window: 20            # past samples seen by the LSTM/GRU baselines
   # beyond the paper (preset paper switches it back):
-  formulation: relative     # relative (increments, pose relative to the current sample) | absolute; paper: absolute
+  formulation: relative     # relative (increments, pose relative to the current sample) | kinematic (the relative
+                            # window, target = residual on constant velocity) | absolute; paper: absolute
 
 train:                      # `mdk-mav train`
   epochs: 30                # maximum epochs (early stopping usually ends sooner)
@@ -130,3 +131,5 @@ train:                      # `mdk-mav train`
   airborne_only: true       # train on nominal airborne samples only (same gate as credibility.ground_gate); paper: false
   exclude_margin_s: 2.0     # ... and not this long before a tip-over or a position jump
   val_split: flights        # flights = whole held-out flights (>= 2 logs) | time = each flight's tail; paper: time
+  gate: rollout             # rollout = shrink each pose channel's learned residual towards the prior (persistence
+                            # | constant velocity) by a factor in 0..1 chosen on the validation data | off; paper: off

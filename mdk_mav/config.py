@@ -93,6 +93,10 @@ class TrainConfig:
     # validation on whole held-out flights ("flights": val_fraction of the logs, at least one, when there
     # are two or more) or on the last val_fraction of each flight ("time": leaks the flight's conditions)
     val_split: str = _f("flights", choices=("flights", "time"))
+    # after training, shrink each pose channel's learned residual towards the formulation's prior
+    # (persistence / constant velocity) by a factor chosen on the validation flights (twin/fit.py fit_gate);
+    # "off" = the network's output as is (the paper)
+    gate: str = _f("rollout", choices=("rollout", "off"))
 
 
 @dataclass
@@ -205,7 +209,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "none": {},
     "paper": {
         "model": {"formulation": "absolute"},
-        "train": {"rollout_steps": 1, "airborne_only": False, "val_split": "time"},
+        "train": {"rollout_steps": 1, "airborne_only": False, "val_split": "time", "gate": "off"},
         "credibility": {"horizon": 1, "ground_gate": False},
         "evolution": {"loss": "mse", "trigger_after_s": 0.0, "probation_s": 0.0, "guard_horizon": False},
     },

@@ -87,6 +87,10 @@ class Forecaster(nn.Module):
         self.register_buffer("in_std", torch.ones(n_lags, d, dtype=torch.float64))
         self.register_buffer("q_mean", torch.zeros(d, dtype=torch.float64))
         self.register_buffer("q_std", torch.ones(d, dtype=torch.float64))
+        # per-channel shrinkage of the learned residual towards the formulation's prior (persistence for
+        # "relative", constant velocity for "kinematic"); 1 = as trained, 0 = the prior alone. Fitted on
+        # the validation flights after training (train.gate, fit.fit_gate); unused for "absolute".
+        self.register_buffer("gate", torch.ones(d, dtype=torch.float64))
 
     def check_states(self, X) -> np.ndarray:
         """X as float64 (n, D) for this model's frame, or a ValueError naming the shapes."""
@@ -143,6 +147,8 @@ class Forecaster(nn.Module):
         """Normalized target (float32) -> next physical state (float64), given the current state (and the
         previous one for "kinematic")."""
         raw = q.double() * self.q_std + self.q_mean
+        if self.relative:
+            raw = raw * self.gate
         if self.kinematic:
             return ft.apply_kinematic(x_prev, x_cur, raw, self.n_motors)
         return ft.apply_increment(x_cur, raw) if self.relative else raw
@@ -226,6 +232,11 @@ class Forecaster(nn.Module):
         if cached is None or cached[0] is not tensors or cached[1] != versions:
             cached = self._kernel_cache = (tensors, versions, self._numpy_kernel())
         return cached[2]
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # checkpoints from before the gate existed: no shrinkage (what those models did)
+        state_dict.setdefault(prefix + "gate", torch.ones_like(self.gate))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def __getstate__(self) -> dict:
         # A deepcopy (the evolution's working copy) restarts its tensors' version counters near 0, so an

@@ -64,6 +64,7 @@ class Kernel:
         self.in_mean, self.in_std = as_numpy(model.in_mean), as_numpy(model.in_std)
         self.state_mean, self.state_std = as_numpy(model.state_mean), as_numpy(model.state_std)
         self.q_mean, self.q_std = as_numpy(model.q_mean), as_numpy(model.q_std)
+        self.gate = as_numpy(model.gate)
 
     def inputs(self, W: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         R = W[self.rows].copy()
@@ -83,6 +84,7 @@ class Kernel:
         raw = q * self.q_std + self.q_mean
         if not self.relative:
             return raw
+        raw *= self.gate
         co, si = np.cos(cur[:, -1]), np.sin(cur[:, -1])  # features.apply_increment
         raw[:, -6], raw[:, -5] = co * raw[:, -6] - si * raw[:, -5], si * raw[:, -6] + co * raw[:, -5]
         if self.kinematic:  # + the constant-velocity step (features.step_prior, already in NED)
