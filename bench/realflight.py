@@ -28,7 +28,8 @@ Protocol, by flight, never by time:
     0.5 s <= 0.7).
 
 Trained models and scores are cached in --cache (default /tmp/mdk-realflight), keyed by kind, split,
-seed, config and the model sources, so a rerun only trains what changed.
+seed, config and the model sources, so a rerun only trains what changed. ``--out FILE`` writes the table
+between two marker lines of FILE (docs/RESULTS.md keeps the rest of its text), or appends it.
 """
 
 from __future__ import annotations
@@ -181,7 +182,9 @@ def run_job(job: dict) -> dict:
     horizon = tr.ft.horizon_samples(ROLLOUT_S, rate)
     out = {"kind": job["kind"], "split": job["split"], "seed": job["seed"], "val": val, "seconds": seconds,
            "epochs_run": report.get("epochs_run"), "scores": {},
-           "loss_history": [(h["train_loss"], h["val_loss"]) for h in model.meta["metrics"].get("loss_history", [])]}
+           "loss_history": [(h["train_loss"], h["val_loss"])
+                            for h in model.meta["metrics"].get("loss_history", [])],
+           "gate": (model.meta["metrics"].get("gate") or {}).get("gate")}
     models = {job["kind"]: model, **tr.baselines_like(model, tr_segs)}
     for name, m in models.items():
         out["scores"][name] = errors(m, te_segs, job["first"], horizon, ref)
@@ -324,10 +327,26 @@ def main(argv: list[str] | None = None) -> int:
     text = "\n".join(lines) + "\n"
     print(text)
     if args.out:
-        tmp = args.out.with_suffix(".tmp")
-        tmp.write_text(text)
-        os.replace(tmp, args.out)
+        write_section(args.out, text)
     return 0
+
+
+BEGIN, END = "<!-- bench/realflight.py: begin -->", "<!-- bench/realflight.py: end -->"
+
+
+def write_section(path: Path, text: str) -> None:
+    """Replace the text between the BEGIN/END markers of ``path`` (or append a marked block; a new file
+    holds only the block), atomically: tmp + os.replace."""
+    block = f"{BEGIN}\n{text}{END}\n"
+    old = path.read_text() if path.exists() else ""
+    if BEGIN in old and END in old:
+        head, rest = old.split(BEGIN, 1)
+        new = head + block + rest.split(END, 1)[1].lstrip("\n")
+    else:
+        new = (old.rstrip("\n") + "\n\n" if old else "") + block
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(new)
+    os.replace(tmp, path)
 
 
 if __name__ == "__main__":

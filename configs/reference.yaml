@@ -115,7 +115,9 @@ model:                      # the twin's model (used by `train`; a checkpoint ca
   rnn_window: 20            # past samples seen by the LSTM/GRU baselines
   # beyond the paper (preset paper switches it back):
   formulation: relative     # relative (increments, pose relative to the current sample) | kinematic (the relative
-                            # window, target = residual on constant velocity) | absolute; paper: absolute
+                            # window, target = residual on constant velocity) | damped (kinematic, the prior's
+                            # velocity scaled per channel by a factor fitted on the training data) | absolute;
+                            # paper: absolute
 
 train:                      # `mdk-mav train`
   epochs: 30                # maximum epochs (early stopping usually ends sooner)
@@ -133,3 +135,4 @@ train:                      # `mdk-mav train`
   val_split: flights        # flights = whole held-out flights (>= 2 logs) | time = each flight's tail; paper: time
   gate: rollout             # rollout = shrink each pose channel's learned residual towards the prior (persistence
                             # | constant velocity) by a factor in 0..1 chosen on the validation data | off; paper: off
+  motor_loss_weight: 1.0    # weight of the motor channels in the training loss (pose channels: 1)

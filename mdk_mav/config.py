@@ -63,7 +63,7 @@ class StateConfig:
 class ModelConfig:
     kind: str = _f("mdk", choices=("mdk", "koopman", "lstm", "gru", "bilstm", "bigru", "dmdc", "persistence",
                                    "constvel"))
-    formulation: str = _f("relative", choices=("relative", "absolute", "kinematic"))
+    formulation: str = _f("relative", choices=("relative", "absolute", "kinematic", "damped"))
     taus: list[int] = _f([1, 5, 20])
     lengths: list[int] = _f([4, 4, 4])
     latent: int = _f(64, min=1)
@@ -97,6 +97,9 @@ class TrainConfig:
     # (persistence / constant velocity) by a factor chosen on the validation flights (twin/fit.py fit_gate);
     # "off" = the network's output as is (the paper)
     gate: str = _f("rollout", choices=("rollout", "off"))
+    # weight of the motor channels' squared errors in the training loss (the pose channels weigh 1): the
+    # next motor output is the autopilot's decision, not the vehicle's dynamics; 1 = every channel alike
+    motor_loss_weight: float = _f(1.0, min=0.0)
 
 
 @dataclass

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from test_model import flight
 
 from mdk_mav.config import ModelConfig, TrainConfig
 from mdk_mav.twin import checkpoint
@@ -14,7 +15,6 @@ from mdk_mav.twin import features as ft
 from mdk_mav.twin import fit as fitting
 from mdk_mav.twin.baselines import ConstVel, Persistence
 from mdk_mav.twin.rollout import StreamingRollout
-from test_model import flight
 
 torch.set_num_threads(1)
 T = lambda v: torch.tensor([v], dtype=torch.float64)  # noqa: E731
@@ -35,7 +35,8 @@ def test_kinematic_target_hand_checked():
 
 
 def test_kinematic_prior_wraps_yaw():
-    prev, cur = T([0.5] * 4 + [0, 0, 0, 0, 0, math.pi - 0.05]), T([0.5] * 4 + [0, 0, 0, 0, 0, -math.pi + 0.05])
+    prev = T([0.5] * 4 + [0, 0, 0, 0, 0, math.pi - 0.05])
+    cur = T([0.5] * 4 + [0, 0, 0, 0, 0, -math.pi + 0.05])
     assert abs(float(ft.step_prior(prev, cur, 4)[0, -1]) - 0.1) < 1e-12
 
 
@@ -125,3 +126,26 @@ def test_gate_off_and_absolute_leave_the_network_alone():
     a = checkpoint.build(ModelConfig(kind="dmdc", formulation="absolute", taus=[1], lengths=[3]))
     a.fit([X], [V], TrainConfig(), progress=False, rate_hz=10.0)
     assert a.meta["metrics"]["gate"] is None
+
+
+def test_fit_damping_hand_checked():
+    p = torch.tensor([[0.0, 1.0, 2.0, 1.0], [0.0, -1.0, 1.0, 2.0]], dtype=torch.float64)
+    q = torch.tensor([[0.0, 0.5, -2.0, 3.0], [0.0, -0.5, -1.0, 6.0]], dtype=torch.float64)
+    # no motion -> 1 (nothing to learn); half kept; reversing -> 0 (clipped); amplifying -> 1 (clipped)
+    assert ft.fit_damping([(p, q)]).tolist() == [1.0, 0.5, 0.0, 1.0]
+
+
+def test_damped_prior_is_fitted_and_carried_by_the_rollout():
+    X, V = damped(600, beta=0.5, seed=0), damped(300, beta=0.5, seed=1)
+    f = checkpoint.build(ModelConfig(kind="dmdc", formulation="damped", taus=[1], lengths=[2]))
+    f.fit([X], [V], TrainConfig(gate="off"), progress=False, rate_hz=10.0)
+    assert np.allclose(f.beta.numpy()[4:9], 0.5, atol=0.05)  # the data's damping (yaw: held, beta 1)
+    with torch.no_grad():
+        f.gate[4:] = 0.0  # the prior alone: x[k+j] = x[k] + sum_i beta^i (x[k] - x[k-1])
+    s = 100
+    R = f.rollout(V, [s], 3)[0]
+    b = f.beta.numpy()[4:]
+    v = V[s, 4:] - V[s - 1, 4:]
+    want = V[s, 4:] + (b + b**2 + b**3) * v
+    assert np.allclose(R[-1, 4:], want, atol=1e-9)
+    assert np.allclose(f.predict_one(V[s - f.history + 1 : s + 1])[4:], V[s, 4:] + b * v, atol=1e-9)

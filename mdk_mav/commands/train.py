@@ -15,7 +15,8 @@ def add_arguments(parser) -> None:
                         help="training flight log(s): .tlog, DataFlash .bin/.log or PX4 .ulg (by content)")
     parser.add_argument("-o", "--output", required=True, help="checkpoint to write (.pt)")
     parser.add_argument("--model", choices=KINDS, default=None, help="model kind (default: model.kind)")
-    parser.add_argument("--formulation", choices=("relative", "absolute", "kinematic"), default=None,
+    parser.add_argument("--formulation", choices=("relative", "absolute", "kinematic", "damped"),
+                        default=None,
                         help="default: config model.formulation")
     parser.add_argument("--epochs", type=int, default=None, help="default: config train.epochs")
     parser.add_argument("--seed", type=int, default=None, help="default: config train.seed")

@@ -85,28 +85,36 @@ def apply_increment(x_cur: torch.Tensor, d: torch.Tensor, heading: bool = True) 
 
 
 def step_prior(x_prev: torch.Tensor, x_cur: torch.Tensor, n_motors: int,
-               heading: bool = True) -> torch.Tensor:
-    """The constant-velocity prior for the next increment, in the frame of x_cur: the last step
-    x_prev -> x_cur on the pose (yaw wrapped), zero on the motors (they persist, like ConstVel)."""
-    d = x_cur - x_prev
+               beta: torch.Tensor | None = None) -> torch.Tensor:
+    """The constant-velocity prior for the next increment, in the heading frame of x_cur: the last step
+    x_prev -> x_cur on the pose (yaw wrapped), zero on the motors (they persist, like ConstVel); times
+    ``beta`` per channel when given (the damped prior: 1 = constant velocity, 0 = persistence)."""
+    d = increment(x_prev, x_cur, heading=False)
     d[..., :n_motors] = 0.0
-    d[..., YAW] = wrap_angle(d[..., YAW])
-    if heading:
-        d[..., X], d[..., Y] = to_heading(d[..., X], d[..., Y], x_cur[..., YAW])
-    return d
+    d[..., X], d[..., Y] = to_heading(d[..., X], d[..., Y], x_cur[..., YAW])
+    return d if beta is None else d * beta
 
 
-def kinematic_target(x_prev: torch.Tensor, x_cur: torch.Tensor, x_next: torch.Tensor,
-                     n_motors: int) -> torch.Tensor:
-    """The "kinematic" target: the increment x_cur -> x_next minus the constant-velocity prior, both in
-    the heading frame of x_cur (a second difference on the pose, the first difference on the motors)."""
-    return increment(x_cur, x_next) - step_prior(x_prev, x_cur, n_motors)
+def kinematic_target(x_prev: torch.Tensor, x_cur: torch.Tensor, x_next: torch.Tensor, n_motors: int,
+                     beta: torch.Tensor | None = None) -> torch.Tensor:
+    """The "kinematic" target: the increment x_cur -> x_next minus the (damped) constant-velocity prior,
+    both in the heading frame of x_cur (a second difference on the pose, the first on the motors)."""
+    return increment(x_cur, x_next) - step_prior(x_prev, x_cur, n_motors, beta)
 
 
-def apply_kinematic(x_prev: torch.Tensor, x_cur: torch.Tensor, r: torch.Tensor,
-                    n_motors: int) -> torch.Tensor:
+def apply_kinematic(x_prev: torch.Tensor, x_cur: torch.Tensor, r: torch.Tensor, n_motors: int,
+                    beta: torch.Tensor | None = None) -> torch.Tensor:
     """Inverse of :func:`kinematic_target`: the next state from the last two and the residual r."""
-    return apply_increment(x_cur, r + step_prior(x_prev, x_cur, n_motors))
+    return apply_increment(x_cur, r + step_prior(x_prev, x_cur, n_motors, beta))
+
+
+def fit_damping(steps: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
+    """Per channel least-squares beta of the next increment on the last one (both in the current heading
+    frame: pairs (prior step, next increment), each (B, D)), clipped to [0, 1]: how much of its velocity
+    a channel keeps from one sample to the next."""
+    num = sum(torch.sum(p * q, 0) for p, q in steps)
+    den = sum(torch.sum(p * p, 0) for p, _ in steps)
+    return torch.where(den > 0, num / torch.clamp(den, min=1e-300), torch.ones_like(den)).clamp(0.0, 1.0)
 
 
 def horizon_samples(seconds: float, rate_hz: float) -> int:

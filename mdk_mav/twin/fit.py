@@ -111,6 +111,10 @@ def fit_normalization(model: Forecaster, segments: list[np.ndarray]) -> None:
     if len(ends) > 20000:  # the statistics do not need every window
         ends = ends[np.linspace(0, len(ends) - 1, 20000).astype(np.int64)]
     W = model._windows(Xt, ends)
+    model.beta.fill_(1.0)
+    if model.mcfg.formulation == "damped":
+        nxt = ft.increment(W[:, -1], Xt[torch.as_tensor(ends + 1)])
+        model.beta.copy_(ft.fit_damping([(ft.step_prior(W[:, -2], W[:, -1], model.n_motors), nxt)]))
     q = model._q_raw(W[:, -1], Xt[torch.as_tensor(ends + 1)], model._prev(W)).numpy()
     model.q_mean.copy_(torch.from_numpy(q.mean(0)))
     model.q_std.copy_(torch.from_numpy(_std(q)))
@@ -211,12 +215,16 @@ def fit_gate(model: Forecaster, val: list[np.ndarray], rate_hz: float | None) ->
             model.gate[pose] = g
             scores[g] = pose_mse(model, segs, horizon)
         p1, ph = scores[0.0]
-        obj = {g: e1 / np.maximum(p1, 1e-12) + eh / np.maximum(ph, 1e-12) for g, (e1, eh) in scores.items()}
+
+        def rel(e1, eh):  # per channel: one-step and 0.5 s MSE, each relative to the prior's
+            return e1 / np.maximum(p1, 1e-12) + eh / np.maximum(ph, 1e-12)
+
+        obj = {g: rel(e1, eh) for g, (e1, eh) in scores.items()}
         best = np.array([min(GATE_GRID, key=lambda g, c=c: obj[g][c]) for c in range(len(p1))])
         model.gate.fill_(1.0)
         model.gate[pose] = torch.from_numpy(best)
         e1, eh = pose_mse(model, segs, horizon)
-        total = {"per_channel": float(np.sum(e1 / p1 + eh / ph))}
+        total = {"per_channel": float(np.sum(rel(e1, eh)))}
         total.update({g: float(np.sum(obj[g])) for g in (0.0, 1.0)})
         pick = min(total, key=total.get)
         if pick != "per_channel":
@@ -275,8 +283,8 @@ def _val_loss(model: Forecaster, vcache: dict, vks: torch.Tensor) -> float:
         for a in range(0, len(vks), CHUNK):
             k = vks[a : a + CHUNK]
             err = model._core(vcache["F"][k], vcache["u"][k]) - vcache["q"][k + 1]
-            sq += torch.sum(err**2).item()
-    return sq / (len(vks) * model.dim)
+            sq += model._sq(err).item() * len(k)
+    return sq / len(vks)
 
 
 def train_gradient(model: Forecaster, train: list[np.ndarray], val: list[np.ndarray], tcfg: TrainConfig,
@@ -284,6 +292,7 @@ def train_gradient(model: Forecaster, train: list[np.ndarray], val: list[np.ndar
     """Adam on ``model._train_loss``; early stopping on validation one-step MSE (see module docstring)."""
     from tqdm import tqdm
 
+    model.set_loss_weights(tcfg.motor_loss_weight)
     steps = tcfg.rollout_steps if model.multistep else 1
     steps = max(1, min(steps, max(len(X) for X in train) - model.history - 1))  # short flights: fewer steps
     tcache, ks = cache(model, train, steps)

@@ -14,6 +14,8 @@ same way:
   - "kinematic": the "relative" window; the target is the increment minus the constant-velocity prior
     x[k] - x[k-1] (features.kinematic_target: a residual on constant velocity; motors persist). Needs
     two samples, so every model's history is at least 2.
+  - "damped": "kinematic" with the prior's step scaled per channel by ``beta`` (fitted on the training
+    data with the z-scores, features.fit_damping): between persistence (0) and constant velocity (1).
   A multirotor's dynamics do not depend on where it is or which way it faces, and the increment is what
   actually has to be learned at 20-50 Hz: an absolute target makes the net re-learn the identity map to
   a precision finer than one step of motion.
@@ -73,7 +75,7 @@ class Forecaster(nn.Module):
         self.mcfg = copy.deepcopy(mcfg) if mcfg is not None else ModelConfig()
         self.mcfg.kind = self.kind
         # the kinematic prior reads x[k-1]: every model of that formulation sees at least two samples
-        self.history = max(int(history), 2 if self.mcfg.formulation == "kinematic" else 1)
+        self.history = max(int(history), 2 if self.mcfg.formulation in ("kinematic", "damped") else 1)
         self.meta: dict = {}
         # The lags (samples back) the network reads; the window rows it sees are these, oldest first.
         # A sparse set (MDK: 0..3, 5, 10, 15, 20, 40, 60) keeps the cached training inputs small.
@@ -91,6 +93,8 @@ class Forecaster(nn.Module):
         # "relative", constant velocity for "kinematic"); 1 = as trained, 0 = the prior alone. Fitted on
         # the validation flights after training (train.gate, fit.fit_gate); unused for "absolute".
         self.register_buffer("gate", torch.ones(d, dtype=torch.float64))
+        # the damped prior's per-channel velocity retention ("damped": fitted with the z-scores; else 1)
+        self.register_buffer("beta", torch.ones(d, dtype=torch.float64))
 
     def check_states(self, X) -> np.ndarray:
         """X as float64 (n, D) for this model's frame, or a ValueError naming the shapes."""
@@ -100,12 +104,12 @@ class Forecaster(nn.Module):
     @property
     def relative(self) -> bool:
         """Windows relative to the newest sample, targets increments ("relative" and "kinematic")."""
-        return self.mcfg.formulation in ("relative", "kinematic")
+        return self.mcfg.formulation in ("relative", "kinematic", "damped")
 
     @property
     def kinematic(self) -> bool:
-        """Targets are residuals on constant velocity (needs the previous sample, see _prev)."""
-        return self.mcfg.formulation == "kinematic"
+        """Targets are residuals on (damped) constant velocity (needs the previous sample, see _prev)."""
+        return self.mcfg.formulation in ("kinematic", "damped")
 
     @staticmethod
     def _prev(W: torch.Tensor) -> torch.Tensor | None:
@@ -133,7 +137,7 @@ class Forecaster(nn.Module):
     def _q_raw(self, x_cur: torch.Tensor, x_next: torch.Tensor,
                x_prev: torch.Tensor | None = None) -> torch.Tensor:
         if self.kinematic:
-            return ft.kinematic_target(x_prev, x_cur, x_next, self.n_motors)
+            return ft.kinematic_target(x_prev, x_cur, x_next, self.n_motors, self.beta)
         return ft.increment(x_cur, x_next) if self.relative else x_next.clone()
 
     def _target(self, x_cur: torch.Tensor, x_next: torch.Tensor,
@@ -150,7 +154,7 @@ class Forecaster(nn.Module):
         if self.relative:
             raw = raw * self.gate
         if self.kinematic:
-            return ft.apply_kinematic(x_prev, x_cur, raw, self.n_motors)
+            return ft.apply_kinematic(x_prev, x_cur, raw, self.n_motors, self.beta)
         return ft.apply_increment(x_cur, raw) if self.relative else raw
 
     def _windows(self, X: torch.Tensor, ends: np.ndarray) -> torch.Tensor:
@@ -170,9 +174,24 @@ class Forecaster(nn.Module):
         """Physical windows -> physical one-step predictions (float64)."""
         return self._decode_q(self._predict_q(W), W[:, -1], self._prev(W))
 
+    def set_loss_weights(self, motor_weight: float) -> None:
+        """Per-channel weights of the squared target errors in training (train.motor_loss_weight on the
+        motor channels, 1 on the pose), scaled to mean 1 so the loss keeps its size."""
+        w = torch.ones(self.dim)
+        w[: self.n_motors] = float(motor_weight)
+        self._loss_w = w / w.mean() if float(w.mean()) > 0 else torch.ones(self.dim)
+
+    def _sq(self, err: torch.Tensor) -> torch.Tensor:
+        """Mean of the channel-weighted squared errors (err (..., D) in target units)."""
+        w = self.__dict__.get("_loss_w")
+        if w is None:  # a loaded model (the evolution's fine-tune): the weights it was trained with
+            self.set_loss_weights((self.meta.get("train_config") or {}).get("motor_loss_weight", 1.0))
+            w = self._loss_w
+        return torch.mean(err**2 * w)
+
     def _train_loss(self, b: dict) -> tuple[torch.Tensor, dict]:
         """Training loss on a batch of cached inputs (fit.batch); default: one-step MSE in target units."""
-        loss = torch.mean((self._core(b["F0"], b["u0"]) - b["q1"]) ** 2)
+        loss = self._sq(self._core(b["F0"], b["u0"]) - b["q1"])
         return loss, {"pred": float(loss.detach())}
 
     def _fit_params(self, train: list[np.ndarray], val: list[np.ndarray], tcfg: TrainConfig,
@@ -236,6 +255,7 @@ class Forecaster(nn.Module):
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         # checkpoints from before the gate existed: no shrinkage (what those models did)
         state_dict.setdefault(prefix + "gate", torch.ones_like(self.gate))
+        state_dict.setdefault(prefix + "beta", torch.ones_like(self.beta))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def __getstate__(self) -> dict:

@@ -64,7 +64,7 @@ class Kernel:
         self.in_mean, self.in_std = as_numpy(model.in_mean), as_numpy(model.in_std)
         self.state_mean, self.state_std = as_numpy(model.state_mean), as_numpy(model.state_std)
         self.q_mean, self.q_std = as_numpy(model.q_mean), as_numpy(model.q_std)
-        self.gate = as_numpy(model.gate)
+        self.gate, self.beta = as_numpy(model.gate), as_numpy(model.beta)
 
     def inputs(self, W: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         R = W[self.rows].copy()
@@ -85,14 +85,15 @@ class Kernel:
         if not self.relative:
             return raw
         raw *= self.gate
-        co, si = np.cos(cur[:, -1]), np.sin(cur[:, -1])  # features.apply_increment
-        raw[:, -6], raw[:, -5] = co * raw[:, -6] - si * raw[:, -5], si * raw[:, -6] + co * raw[:, -5]
-        if self.kinematic:  # + the constant-velocity step (features.step_prior, already in NED)
+        co, si = np.cos(cur[:, -1]), np.sin(cur[:, -1])
+        if self.kinematic:  # + the (damped) constant-velocity step in the heading frame (features.step_prior)
             d = cur - prev
             d[:, : self.n_motors] = 0.0
             d[:, -1] = np.arctan2(np.sin(d[:, -1]), np.cos(d[:, -1]))
-            raw += d
-        return cur + raw
+            d[:, -6], d[:, -5] = co * d[:, -6] + si * d[:, -5], -si * d[:, -6] + co * d[:, -5]
+            raw += d * self.beta
+        raw[:, -6], raw[:, -5] = co * raw[:, -6] - si * raw[:, -5], si * raw[:, -6] + co * raw[:, -5]
+        return cur + raw  # features.apply_increment
 
     def core(self, F: np.ndarray, u: np.ndarray) -> np.ndarray:
         raise NotImplementedError

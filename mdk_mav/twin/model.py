@@ -191,16 +191,16 @@ class MDK(Forecaster):
         zk = self.encode(b["F0"])
         zk1 = self.encode(b["F1"])
         zp = self.advance(zk, b["u0"])
-        l1 = torch.mean((self.decode(self.fuse(zk)) - b["q0"]) ** 2)
+        l1 = self._sq(self.decode(self.fuse(zk)) - b["q0"])
         l2 = sum(torch.mean((a - c) ** 2) for a, c in zip(zk1, zp, strict=True)) / len(zp)
         if "Q" in b:  # L3 over S latent steps: z <- K_x z + K_u u_{k+j}, decoded against q[k+1+j]
             z, preds = zk, []
             for j in range(b["Q"].shape[1]):
                 z = self.advance(z, b["U"][:, j]) if j else zp
                 preds.append(self.fuse(z))
-            l3 = torch.mean((self.decode(torch.stack(preds, dim=1)) - b["Q"]) ** 2)
+            l3 = self._sq(self.decode(torch.stack(preds, dim=1)) - b["Q"])
         else:
-            l3 = torch.mean((self.decode(self.fuse(zp)) - b["q1"]) ** 2)
+            l3 = self._sq(self.decode(self.fuse(zp)) - b["q1"])
         a1, a2, a3 = self.loss_weights
         loss = a1 * l1 + a2 * l2 + a3 * l3
         return loss, {"L1": float(l1.detach()), "L2": float(l2.detach()), "L3": float(l3.detach())}
