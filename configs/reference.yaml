@@ -136,3 +136,4 @@ train:                      # `mdk-mav train`
   gate: rollout             # rollout = shrink each pose channel's learned residual towards the prior (persistence
                             # | constant velocity) by a factor in 0..1 chosen on the validation data | off; paper: off
   motor_loss_weight: 1.0    # weight of the motor channels in the training loss (pose channels: 1)
+  huber_delta: 0.0          # > 0: Huber loss, linear beyond this many target stds (GPS glitches) | 0 = squared

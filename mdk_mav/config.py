@@ -100,6 +100,9 @@ class TrainConfig:
     # weight of the motor channels' squared errors in the training loss (the pose channels weigh 1): the
     # next motor output is the autopilot's decision, not the vehicle's dynamics; 1 = every channel alike
     motor_loss_weight: float = _f(1.0, min=0.0)
+    # > 0: Huber loss (squared below this many target stds, linear above) in training and validation,
+    # so the few samples of a GPS glitch do not steer the fit; 0 = squared error (the paper)
+    huber_delta: float = _f(0.0, min=0.0)
 
 
 @dataclass

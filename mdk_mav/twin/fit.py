@@ -292,7 +292,7 @@ def train_gradient(model: Forecaster, train: list[np.ndarray], val: list[np.ndar
     """Adam on ``model._train_loss``; early stopping on validation one-step MSE (see module docstring)."""
     from tqdm import tqdm
 
-    model.set_loss_weights(tcfg.motor_loss_weight)
+    model.set_loss_weights(tcfg.motor_loss_weight, tcfg.huber_delta)
     steps = tcfg.rollout_steps if model.multistep else 1
     steps = max(1, min(steps, max(len(X) for X in train) - model.history - 1))  # short flights: fewer steps
     tcache, ks = cache(model, train, steps)
