@@ -247,6 +247,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--logs", type=Path, default=None)
     ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--other-seeds", type=int, default=None,
+                    help="seeds for the kinds other than MDK (default: --seeds); DMDc always 1")
     ap.add_argument("--kinds", default=",".join(KINDS))
     ap.add_argument("--splits", default=",".join(SPLITS))
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="SECTION.KEY=VALUE")
@@ -262,6 +264,11 @@ def main(argv: list[str] | None = None) -> int:
     kinds = ["mdk", "dmdc"] if args.quick else [k.strip() for k in args.kinds.split(",") if k.strip()]
     seeds = 1 if args.quick else args.seeds
     splits = [s.strip() for s in args.splits.split(",")]
+    others = seeds if args.other_seeds is None or args.quick else args.other_seeds
+
+    def n_seeds(kind: str) -> int:
+        return 1 if kind in FIXED else seeds if kind == "mdk" else others
+
     cfg = config(args.sets)
     args.cache.mkdir(parents=True, exist_ok=True)
     logs = args.logs or default_logs()
@@ -270,7 +277,7 @@ def main(argv: list[str] | None = None) -> int:
     first = max(tr.build(cfg, k, 4).history for k in KINDS + BASES)
     jobs = [{"kind": k, "split": s, "seed": seed, "sets": args.sets, "rate": rate, "flights": flights,
              "first": first}
-            for s in splits for k in kinds for seed in range(1 if k in FIXED else seeds)]
+            for s in splits for k in kinds for seed in range(n_seeds(k))]
     results, todo = [], []
     for j in jobs:
         f = args.cache / f"job-{job_key(j['kind'], j['split'], j['seed'], j['sets'])}.json"
@@ -309,7 +316,8 @@ def main(argv: list[str] | None = None) -> int:
         "",
         f"Grid {rate:g} Hz; 0.5 s = {tr.ft.horizon_samples(ROLLOUT_S, rate)} steps; scored from sample "
         f"{first} of each airborne segment; config overrides: {', '.join(args.sets) or 'none (defaults)'}; "
-        f"{seeds} seed(s) x {len(splits)} split(s) (DMDc: 1 seed), mean +- std over them.",
+        f"{seeds} seed(s) x {len(splits)} split(s) (DMDc: 1 seed"
+        + (f"; the other kinds: {others}" if others != seeds else "") + "), mean +- std over them.",
         "",
         "Splits (test flights; airborne samples in the test flights; scored rows one-step / 0.5 s):",
         "",
