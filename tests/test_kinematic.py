@@ -149,3 +149,14 @@ def test_damped_prior_is_fitted_and_carried_by_the_rollout():
     want = V[s, 4:] + (b + b**2 + b**3) * v
     assert np.allclose(R[-1, 4:], want, atol=1e-9)
     assert np.allclose(f.predict_one(V[s - f.history + 1 : s + 1])[4:], V[s, 4:] + b * v, atol=1e-9)
+
+
+def test_loss_weights_and_huber_hand_checked():
+    f = checkpoint.build(ModelConfig(kind="dmdc"))
+    err = torch.tensor([[1.0, 1.0, 1.0, 1.0, 2.0, 0.0, 0.0, 0.0, 0.0, 3.0]])
+    f.set_loss_weights(1.0)
+    assert abs(float(f._sq(err)) - (4 + 4 + 9) / 10) < 1e-6
+    f.set_loss_weights(0.0)  # motors out; pose weights 10/6 (mean 1)
+    assert abs(float(f._sq(err)) - (4 + 9) / 10 * 10 / 6) < 1e-6
+    f.set_loss_weights(1.0, huber=1.0)  # |e| > 1 counts 2|e| - 1: 2 -> 3, 3 -> 5
+    assert abs(float(f._sq(err)) - (4 + 3 + 5) / 10) < 1e-6
