@@ -256,6 +256,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="1 seed, MDK and DMDc only")
     ap.add_argument("--cache", type=Path, default=Path("/tmp/mdk-realflight"))
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--cached-only", action="store_true",
+                    help="train nothing: the table from the jobs already in --cache (missing ones left out)")
     args = ap.parse_args(argv)
     from mdk_mav import process
     from mdk_mav.twin import train as tr
@@ -298,6 +300,11 @@ def main(argv: list[str] | None = None) -> int:
               f"{sc['constvel']['z1']:.4f} / {sc['constvel']['zh']:.4f})  {res['seconds']:.0f} s, "
               f"{res['epochs_run']} epochs", file=sys.stderr, flush=True)
 
+    if args.cached_only:
+        missing = [f"{j['kind']} {j['split']} seed {j['seed']}" for j, _ in todo]
+        if missing:
+            print(f"not in the cache (left out): {', '.join(missing)}", file=sys.stderr)
+        todo = []
     if args.jobs > 1 and len(todo) > 1:
         with ProcessPoolExecutor(args.jobs) as ex:
             for (_, f), res in zip(todo, ex.map(run_job, [j for j, _ in todo]), strict=True):
@@ -311,7 +318,7 @@ def main(argv: list[str] | None = None) -> int:
     lines = [
         f"Measured {time.strftime('%Y-%m-%d')} on a 2-core sandbox ({platform.machine()}, {os.cpu_count()} "
         f"CPUs, torch threads 1), {wall / 60:.1f} min wall (training cached: {len(jobs) - len(todo)} of "
-        f"{len(jobs)} jobs): `nice -n 10 python3 bench/realflight.py "
+        f"{len(jobs)} jobs, {len(results)} in the table): `nice -n 10 python3 bench/realflight.py "
         + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])) + "`",
         "",
         f"Grid {rate:g} Hz; 0.5 s = {tr.ft.horizon_samples(ROLLOUT_S, rate)} steps; scored from sample "
