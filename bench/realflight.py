@@ -1,7 +1,8 @@
 """Table 3 on a real vehicle: every model kind on held-out Erle flights (leave-some-flights-out).
 
-    nice -n 10 python3 bench/realflight.py [--logs DIR] [--seeds N] [--kinds mdk,gru,..] [--splits A,B,C]
-                                           [--set section.key=value ...] [--jobs J] [--quick] [--out FILE]
+    nice -n 10 python3 bench/realflight.py [--logs DIR] [--recipe D|R|default] [--seeds N] [--other-seeds N]
+                                           [--kinds mdk,gru,..] [--splits A,B,C] [--set section.key=value ...]
+                                           [--jobs J] [--quick] [--cached-only] [--out FILE]
 
 Data: the twelve ArduCopter DataFlash logs of /work/shared/logs/ardupilot_erle (SOURCES.md there), each
 assembled by the product (``state.logs.assemble_log``, every log on the first log's grid: 10 Hz) and cut
@@ -16,7 +17,7 @@ Protocol, by flight, never by time:
     split's training flights, drawn with the seed (``twin.train.pick_val_flights``); the rest train.
     Test flights are never seen by training or model selection.
   * training: ``twin.train.build`` + ``twin.train.train_segments`` (the product's code path and config;
-    ``--set`` overrides keys, e.g. ``--set model.formulation=relative``).
+    ``--recipe`` picks a set of overrides (RECIPES), ``--set`` adds keys, e.g. ``--set train.epochs=30``).
   * scoring: on the SAME test samples for every model and baseline: in each airborne test segment the
     rows from the longest history among all kinds on (MDK: 61 samples = 6 s at 10 Hz), one-step
     predictions and 0.5 s rollouts (5 steps, the recorded motors as input; MDK/Koopman: latent rollout)
@@ -60,6 +61,15 @@ SPLITS = {
     "A": ("15-12-2014_16.BIN", "6-11-2014_Loiter_RTL.bin", "10-11-2014_105.BIN"),
     "B": ("5-12-2014_218.BIN", "6-11-2014_GPS_issues2.BIN", "22-12-2014_37.BIN"),
     "C": ("10-11-2014_104.BIN", "6-3-2014_7.BIN", "6-11-2014_GPS_issues1.BIN", "6-3-2014_6.BIN"),
+}
+# The config recipes docs/RESULTS.md reports (each --set is a config key; --set after --recipe wins).
+# Epochs capped at 8 so the table fits the 2-core box; docs/MODEL.md explains each key.
+LOSS = ["train.motor_loss_weight=0.1", "train.rollout_steps=5", "model.dropout=0.0", "train.huber_delta=1.0",
+        "train.epochs=8"]
+RECIPES = {
+    "D": ["model.formulation=damped", *LOSS],  # the best MDK found on these flights
+    "R": ["model.formulation=relative", *LOSS],  # the same with the residual on persistence
+    "default": [],  # the product's defaults (30 epochs, patience 5)
 }
 ROLLOUT_S = 0.5
 TARGET_1, TARGET_H = 0.85, 0.7
@@ -247,10 +257,13 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--logs", type=Path, default=None)
     ap.add_argument("--seeds", type=int, default=3)
-    ap.add_argument("--other-seeds", type=int, default=None,
-                    help="seeds for the kinds other than MDK (default: --seeds); DMDc always 1")
+    ap.add_argument("--other-seeds", type=int, default=1,
+                    help="seeds for the kinds other than MDK (default 1: the full table then fits ~45 min on "
+                         "a busy 2-core box); DMDc always 1")
     ap.add_argument("--kinds", default=",".join(KINDS))
     ap.add_argument("--splits", default=",".join(SPLITS))
+    ap.add_argument("--recipe", choices=tuple(RECIPES), default="D",
+                    help="config overrides docs/RESULTS.md reports (default D); --set adds to them")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="SECTION.KEY=VALUE")
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--quick", action="store_true", help="1 seed, MDK and DMDc only")
@@ -259,6 +272,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cached-only", action="store_true",
                     help="train nothing: the table from the jobs already in --cache (missing ones left out)")
     args = ap.parse_args(argv)
+    args.sets = RECIPES[args.recipe] + args.sets
     from mdk_mav import process
     from mdk_mav.twin import train as tr
 
