@@ -11,7 +11,7 @@
 #           evolution.loss mse,
 #           evolution.trigger_after_s 0, evolution.probation_s 0, evolution.guard_horizon false,
 #           model.formulation absolute, train.rollout_steps 1, train.airborne_only false,
-#           train.val_split time (the keys marked "paper:" below).
+#           train.val_split time, train.gate off (the keys marked "paper:" below).
 # `--preset NAME` on the command line overrides this key.
 preset: none                # none | paper
 
@@ -119,7 +119,10 @@ model:                      # the twin's model (used by `train`; a checkpoint ca
   fusion: softmax           # softmax (w_i >= 0, sum 1) | free (unconstrained w_i) | concat (192-wide decoder input)
   rnn_window: 20            # past samples seen by the LSTM/GRU baselines
   # beyond the paper (preset paper switches it back):
-  formulation: relative     # relative (increments, pose relative to the current sample) | absolute; paper: absolute
+  formulation: relative     # relative (increments, pose relative to the current sample) | kinematic (the relative
+                            # window, target = residual on constant velocity) | damped (kinematic, the prior's
+                            # velocity scaled per channel by a factor fitted on the training data) | absolute;
+                            # paper: absolute
 
 train:                      # `mdk-mav train`
   epochs: 30                # maximum epochs (early stopping usually ends sooner)
@@ -140,3 +143,7 @@ train:                      # `mdk-mav train`
   cache_dir: ""             # "" = $XDG_CACHE_HOME/mdk-mav/segments (~/.cache/mdk-mav/segments)
   jobs: 0                   # processes assembling logs not yet cached (0 = one per CPU core)
   chunk_samples: 100000     # samples loaded and shuffled at a time: bounds memory whatever the fleet's size
+  gate: rollout             # rollout = shrink each pose channel's learned residual towards the prior (persistence
+                            # | constant velocity) by a factor in 0..1 chosen on the validation data | off; paper: off
+  motor_loss_weight: 1.0    # weight of the motor channels in the training loss (pose channels: 1)
+  huber_delta: 0.0          # > 0: Huber loss, linear beyond this many target stds (GPS glitches) | 0 = squared

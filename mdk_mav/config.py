@@ -63,7 +63,7 @@ class StateConfig:
 class ModelConfig:
     kind: str = _f("mdk", choices=("mdk", "koopman", "lstm", "gru", "bilstm", "bigru", "dmdc", "persistence",
                                    "constvel"))
-    formulation: str = _f("relative", choices=("relative", "absolute"))
+    formulation: str = _f("relative", choices=("relative", "absolute", "kinematic", "damped"))
     taus: list[int] = _f([1, 5, 20])
     lengths: list[int] = _f([4, 4, 4])
     latent: int = _f(64, min=1)
@@ -100,6 +100,16 @@ class TrainConfig:
     cache_dir: str = _f("")
     jobs: int = _f(0, min=0)
     chunk_samples: int = _f(100000, min=100)
+    # after training, shrink each pose channel's learned residual towards the formulation's prior
+    # (persistence / constant velocity) by a factor chosen on the validation flights (twin/fit.py fit_gate);
+    # "off" = the network's output as is (the paper)
+    gate: str = _f("rollout", choices=("rollout", "off"))
+    # weight of the motor channels' squared errors in the training loss (the pose channels weigh 1): the
+    # next motor output is the autopilot's decision, not the vehicle's dynamics; 1 = every channel alike
+    motor_loss_weight: float = _f(1.0, min=0.0)
+    # > 0: Huber loss (squared below this many target stds, linear above) in training and validation,
+    # so the few samples of a GPS glitch do not steer the fit; 0 = squared error (the paper)
+    huber_delta: float = _f(0.0, min=0.0)
 
 
 @dataclass
@@ -220,7 +230,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "none": {},
     "paper": {
         "model": {"formulation": "absolute"},
-        "train": {"rollout_steps": 1, "airborne_only": False, "val_split": "time"},
+        "train": {"rollout_steps": 1, "airborne_only": False, "val_split": "time", "gate": "off"},
         "credibility": {"horizon": 1, "ground_gate": False, "calibration": "off"},
         "evolution": {"loss": "mse", "trigger_after_s": 0.0, "probation_s": 0.0, "guard_horizon": False},
     },
