@@ -501,3 +501,76 @@ def test_fault_rotor_must_exist_on_the_frame(tmp_path, capsys):
     rc = main(["simulate", "-o", str(tmp_path / "x.tlog"), "--frame", "dodeca"])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and len(err.splitlines()) == 1 and "dodeca" in err and "octa" in err
+
+
+# ------------------------------------------------------------------------------- stream rates, noise
+
+
+def _hover_record(duration=10.0, hz=100.0):
+    from mdk_mav.sim.flight import FlightRecord
+
+    t = np.arange(0.0, duration, 1.0 / hz)
+    n = len(t)
+    z = np.zeros((n, 3))
+    pos = z.copy()
+    pos[:, 2] = 2.0
+    quat = np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
+    return FlightRecord(t=t, pos=pos, vel=z.copy(), quat=quat, rates=z.copy(), rotor=np.full((n, 4), 500.0),
+                        u=np.full((n, 4), 0.5), armed=np.ones(n, bool), wind=z.copy(), ref=pos.copy(),
+                        voltage=np.full(n, 12.0), current=np.full(n, 5.0), soc=np.ones(n),
+                        omega_max=np.full(n, 1000.0))
+
+
+def _write(tmp_path, name, **kw):
+    from mdk_mav.sim.mavwriter import Timing, write_tlog
+
+    out = tmp_path / f"{name}.tlog"
+    stats = write_tlog(_hover_record(), out, seed=7, timing=Timing(epoch0=1.7e9, boot_offset_s=20.0), **kw)
+    return out, stats
+
+
+def test_stream_rates_override_some_streams_and_defaults_keep_the_bytes(tmp_path):
+    from mdk_mav.sim.mavwriter import STREAM_HZ
+
+    base, s0 = _write(tmp_path, "base")
+    same, _ = _write(tmp_path, "same", stream_hz={})
+    assert same.read_bytes() == base.read_bytes() and s0["stream_hz"] == STREAM_HZ
+    slow, s1 = _write(tmp_path, "slow", stream_hz={"ATTITUDE": 40.0, "LOCAL_POSITION_NED": 20.0,
+                                                   "SERVO_OUTPUT_RAW": 25.0})
+    msgs = _read(slow)
+    dur = 10.0
+    expect = (("ATTITUDE", 40), ("LOCAL_POSITION_NED", 20), ("SERVO_OUTPUT_RAW", 25), ("HEARTBEAT", 1))
+    for name, hz in expect:
+        assert abs(len(_by_type(msgs, name)) - hz * dur) <= 2, name
+        assert s1["counts"][name] == len(_by_type(msgs, name))
+    t = np.array([m._timestamp for m in _by_type(msgs, "LOCAL_POSITION_NED")])
+    assert 0.045 < np.median(np.diff(t)) < 0.055  # 20 Hz
+
+
+def test_noise_scale_multiplies_every_sigma(tmp_path):
+    from mdk_mav.sim.mavwriter import scaled_noise
+
+    quiet, _ = _write(tmp_path, "quiet", noise=scaled_noise(0.0))
+    loud, stats = _write(tmp_path, "loud", noise=scaled_noise(4.0))
+    assert stats["noise"]["pos_xy_m"] == pytest.approx(0.04)
+    assert stats["noise"]["att_rad"] == pytest.approx(0.008)
+
+    def north(path):
+        return np.array([m.x for m in _by_type(_read(path), "LOCAL_POSITION_NED")])
+
+    assert np.all(north(quiet) == 0.0)  # the hover record holds x = 0: only noise moves it
+    assert 0.03 < north(loud).std() < 0.05
+
+
+@pytest.mark.parametrize("field, value, needle", [
+    ("stream_hz", {"GPS_RAW_INT": 5.0}, "unknown stream 'GPS_RAW_INT'"),
+    ("stream_hz", {"ATTITUDE": 0.0}, "ATTITUDE rate 0 Hz is outside"),
+    ("noise_scale", -1.0, "noise scale must be within 0..50"),
+])
+def test_bad_stream_rates_and_noise_are_one_line_errors(tmp_path, field, value, needle):
+    from mdk_mav.errors import MdkError
+    from mdk_mav.sim.scenario import SimRequest, validate
+
+    req = SimRequest(scenario="nominal", duration=20, seed=1, output=tmp_path / "x.tlog", **{field: value})
+    with pytest.raises(MdkError, match=needle):
+        validate(req)

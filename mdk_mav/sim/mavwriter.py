@@ -101,10 +101,31 @@ def _param_events(frame: Airframe, m, seed: int, timing: Timing) -> list[tuple[f
     return out
 
 
+def stream_rates(overrides: dict[str, float] | None = None) -> dict[str, float]:
+    """STREAM_HZ with some streams' rates replaced (a real autopilot's SRx_ rates differ per link); an
+    unknown stream or a rate outside 0.2..200 Hz is a ValueError naming it."""
+    out = dict(STREAM_HZ)
+    for name, hz in (overrides or {}).items():
+        if name not in STREAM_HZ:
+            raise ValueError(f"unknown stream {name!r} (streams: {', '.join(STREAM_HZ)})")
+        if not 0.2 <= float(hz) <= 200.0:
+            raise ValueError(f"stream {name} rate {hz:g} Hz is outside 0.2..200 Hz")
+        out[name] = float(hz)
+    return out
+
+
+def scaled_noise(scale: float) -> SensorNoise:
+    """The default SensorNoise with every sigma times ``scale`` (0 = noiseless)."""
+    return SensorNoise(**{k: v * scale for k, v in asdict(SensorNoise()).items()})
+
+
 def write_tlog(rec: FlightRecord, path: str | Path, *, seed: int, timing: Timing,
-               noise: SensorNoise | None = None, frame: Airframe = QUAD) -> dict:
-    """Write the tlog; returns message counts and the first/last record timestamps (Unix seconds)."""
+               noise: SensorNoise | None = None, frame: Airframe = QUAD,
+               stream_hz: dict[str, float] | None = None) -> dict:
+    """Write the tlog; returns message counts and the first/last record timestamps (Unix seconds).
+    ``stream_hz`` replaces some streams' rates (``stream_rates``); the defaults write the same bytes."""
     noise = noise or SensorNoise()
+    rates = stream_rates(stream_hz)
     rng = np.random.default_rng([seed, 11])
     m, mav = _mav()
     t_phys = rec.t
@@ -135,7 +156,7 @@ def write_tlog(rec: FlightRecord, path: str | Path, *, seed: int, timing: Timing
     def boot_ms(ts):
         return np.rint((timing.boot_offset_s + ts) * 1000.0).astype(np.int64)
 
-    for name, hz in STREAM_HZ.items():
+    for name, hz in rates.items():
         ts = sample_times(duration, hz, rng, timing.sched_jitter_s)
         if name == "HEARTBEAT":
             ts[0] = 0.0  # the log opens on the autopilot's heartbeat
@@ -199,4 +220,4 @@ def write_tlog(rec: FlightRecord, path: str | Path, *, seed: int, timing: Timing
     tmp.replace(path)
     return {"counts": counts, "first_tlog": (t0_us + round(events[0][0] * 1e6)) / 1e6,
             "last_tlog": (t0_us + round(events[-1][0] * 1e6)) / 1e6, "bytes": len(out),
-            "noise": asdict(noise), "timing": asdict(timing)}
+            "noise": asdict(noise), "timing": asdict(timing), "stream_hz": rates}

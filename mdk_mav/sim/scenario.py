@@ -18,7 +18,7 @@ from mdk_mav.errors import MdkError, SimDiverged
 from mdk_mav.sim import airframes, frames
 from mdk_mav.sim.faults import SCENARIOS, BatterySag, MotorFault, WindGust
 from mdk_mav.sim.flight import OMEGA_MAX_NOMINAL, PHYSICS_HZ, Disturbances, fly
-from mdk_mav.sim.mavwriter import STREAM_HZ, SensorNoise, Timing, write_tlog
+from mdk_mav.sim.mavwriter import Timing, scaled_noise, stream_rates, write_tlog
 from mdk_mav.sim.trajectory import SPEED_SCALE_RANGE, TRAJECTORY_MODES, FlightPlan, build_plan
 
 logger = log.get(__name__)
@@ -44,6 +44,8 @@ class SimRequest:
     progress: bool = False
     frame: str = "quad"  # quad | hexa | octa (airframes.AIRFRAMES)
     speed_scale: float = 1.0  # x the plan's slow / medium / fast speeds
+    stream_hz: dict | None = None  # some streams' rates replaced, e.g. {"LOCAL_POSITION_NED": 20.0}
+    noise_scale: float = 1.0  # x every SensorNoise sigma
 
 
 def validate(req: SimRequest) -> None:
@@ -72,6 +74,12 @@ def validate(req: SimRequest) -> None:
     lo, hi = SPEED_SCALE_RANGE
     if not (math.isfinite(req.speed_scale) and lo <= req.speed_scale <= hi):
         raise MdkError(f"simulate: --speed-scale must be within {lo:g}..{hi:g}, got {req.speed_scale:g}")
+    try:
+        stream_rates(req.stream_hz)
+    except ValueError as e:
+        raise MdkError(f"simulate: {e}") from None
+    if not (math.isfinite(req.noise_scale) and 0.0 <= req.noise_scale <= 50.0):
+        raise MdkError(f"simulate: noise scale must be within 0..50, got {req.noise_scale:g}")
     if req.output.suffix != ".tlog":
         raise MdkError(f"simulate: output {req.output} should end in .tlog")
 
@@ -204,8 +212,8 @@ def simulate(req: SimRequest) -> dict:
     trng = np.random.default_rng([req.seed, 5])
     timing = Timing(epoch0=EPOCH_BASE + (req.seed % 1000) * 3600.0,
                     boot_offset_s=float(trng.uniform(15.0, 45.0)))
-    noise = SensorNoise()
-    stats = write_tlog(rec, req.output, seed=req.seed, timing=timing, noise=noise, frame=frame)
+    stats = write_tlog(rec, req.output, seed=req.seed, timing=timing, noise=scaled_noise(req.noise_scale),
+                       frame=frame, stream_hz=req.stream_hz)
     first = stats["first_tlog"]
 
     def when(t_sim: float) -> dict:
@@ -248,7 +256,7 @@ def simulate(req: SimRequest) -> dict:
         "pieces": [{**p, "start_s": round(timing.epoch0 + p["start_s"] - first, 3),
                     "end_s": round(timing.epoch0 + p["end_s"] - first, 3)} for p in plan.describe()],
         "messages": stats["counts"],
-        "stream_hz": STREAM_HZ,
+        "stream_hz": stats["stream_hz"],
         "conventions": {
             "position": "LOCAL_POSITION_NED, origin at the take-off point, metres, z down",
             "attitude": "ATTITUDE roll/pitch/yaw: ZYX Euler angles of the FRD body in NED (ArduPilot)",
