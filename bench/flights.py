@@ -1,0 +1,94 @@
+"""Simulated flight sets for the generalisation bench and the bundled model's recipe, generated once and
+cached (``mdk_mav.sim.scenario.simulate``, the code behind ``mdk-mav simulate``; seeds fixed, so a flight
+is the same bytes on the same numpy/scipy/rotorpy versions).
+
+A cached tlog is named by its flight name plus a hash of its request and of the simulator's source, so a
+changed simulator or request regenerates it and a stale file is never reused.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# The issue's example of other stream rates: a log with streams at 40 / 20 / 25 Hz.
+RATES_402025 = {"ATTITUDE": 40.0, "LOCAL_POSITION_NED": 20.0, "SERVO_OUTPUT_RAW": 25.0}
+RATES_402540 = {"ATTITUDE": 40.0, "LOCAL_POSITION_NED": 25.0, "SERVO_OUTPUT_RAW": 40.0}
+RATES_10 = {"ATTITUDE": 10.0, "LOCAL_POSITION_NED": 10.0, "SERVO_OUTPUT_RAW": 10.0}
+RATES_25 = {"ATTITUDE": 25.0, "LOCAL_POSITION_NED": 25.0, "SERVO_OUTPUT_RAW": 25.0}
+
+# Training: the four original shapes (``mixed``) at several speeds, stream rates, light wind and noise.
+TRAIN = {
+    "tr_mixed": dict(trajectory="mixed", seed=1101),
+    "tr_slow": dict(trajectory="mixed", speed_scale=0.6, seed=1102),
+    "tr_fast_rates": dict(trajectory="mixed", speed_scale=1.4, seed=1103,
+                          stream_hz=RATES_402540),
+    "tr_lissajous_25hz": dict(trajectory="lissajous", seed=1104,
+                              stream_hz=RATES_25),
+    "tr_breeze": dict(scenario="wind", trajectory="mixed", seed=1105, fault_onset=15.0, fault_magnitude=2.0),
+    "tr_noisy": dict(trajectory="mixed", seed=1106, noise_scale=2.0),
+}
+VAL = {"va_mixed": dict(trajectory="mixed", speed_scale=1.2, seed=1107, noise_scale=1.5)}
+
+# Held out: never trained or validated on. Each changes one thing the training set did not have.
+HELD_OUT = {
+    "figure8 (unseen shape)": dict(trajectory="figure8", seed=2101),
+    "2x speed": dict(trajectory="mixed", speed_scale=2.0, seed=2102),
+    "gusty wind 5 m/s": dict(scenario="wind", trajectory="mixed", seed=2103, fault_onset=12.0,
+                             fault_magnitude=5.0),
+    "streams 40/20/25 Hz": dict(trajectory="mixed", seed=2104, stream_hz=RATES_402025),
+    "sensor noise x4": dict(trajectory="mixed", seed=2105, noise_scale=4.0),
+    # the 2014 ArduPilot DataFlash logs in ../shared assemble at 10 Hz
+    "streams 10 Hz": dict(trajectory="mixed", seed=2106, stream_hz=RATES_10),
+}
+TRAIN_S = 90.0
+HELD_OUT_S = 75.0
+
+
+def _sim_hash() -> str:
+    h = hashlib.sha256()
+    for p in sorted((ROOT / "mdk_mav" / "sim").glob("*.py")):
+        h.update(p.name.encode() + p.read_bytes())
+    return h.hexdigest()[:10]
+
+
+def _slug(name: str) -> str:
+    return "".join(c if c.isalnum() else "_" for c in name).strip("_")
+
+
+def cached_path(cache: Path, name: str, spec: dict, duration: float, sim_hash: str) -> Path:
+    key = json.dumps({**spec, "duration": duration, "sim": sim_hash}, sort_keys=True)
+    return cache / f"{_slug(name)}-{hashlib.sha256(key.encode()).hexdigest()[:10]}.tlog"
+
+
+def _fly(args) -> tuple[str, float]:
+    path, spec, duration = args
+    os.nice(10)  # a shared 2-core box: the simulator yields to interactive work
+    from mdk_mav.sim.scenario import SimRequest, simulate
+
+    t0 = time.perf_counter()
+    req = SimRequest(scenario=spec.get("scenario", "nominal"), duration=duration, seed=spec["seed"],
+                     output=Path(path), **{k: v for k, v in spec.items() if k not in ("scenario", "seed")})
+    simulate(req)
+    return path, time.perf_counter() - t0
+
+
+def ensure(flights: dict[str, dict], duration: float, cache: Path, jobs: int = 2,
+           say=print) -> dict[str, Path]:
+    """{name: tlog} for every flight, simulating the ones not in ``cache`` (``jobs`` at a time)."""
+    cache.mkdir(parents=True, exist_ok=True)
+    sim_hash = _sim_hash()
+    paths = {name: cached_path(cache, name, spec, duration, sim_hash) for name, spec in flights.items()}
+    todo = [(str(paths[n]), flights[n], duration) for n in flights if not paths[n].is_file()]
+    if todo:
+        say(f"simulating {len(todo)} flight(s) of {duration:g} s into {cache} ({jobs} at a time)")
+        with ProcessPoolExecutor(max_workers=max(1, jobs)) as pool:
+            for path, wall in pool.map(_fly, todo):
+                say(f"  {Path(path).name}: {wall:.0f} s wall")
+    return paths

@@ -1,0 +1,254 @@
+"""Generalisation to unseen manoeuvres and rates (issue 11): train on some simulated flight families, test
+on held-out ones, against persistence and constant velocity on the same airborne samples.
+
+    nice -n 10 python3 bench/generalise.py [--seeds 3] [--quick] [--config FILE] [--set KEY=VALUE ...]
+        [--model CKPT] [--rate-hz 20] [--cache DIR] [--jobs 2] [--out FILE]
+
+Flights (bench/flights.py, simulated once and cached under --cache): training = the four original shapes
+at 0.6 / 1 / 1.4x speed, streams at 50/30/50, 40/25/40 and 25/25/25 Hz, a 2 m/s breeze, 2x sensor noise;
+validation (early stopping) = one more such flight; held out = a figure-eight (a shape never trained on),
+2x speed, 5 m/s gusty wind, streams at 40/20/25 Hz, 4x sensor noise.
+
+Everything through the product's code: ``twin.train.train_files`` (nominal airborne stretches, the given
+validation flight) for each seed, ``offline.runner.prepare`` (the replay's grid rule, ``grid_rate``) and
+``train.airborne_parts`` for the held-out samples, ``twin.metrics.compare`` for one-step and 0.5 s pose RMSE
+(model z-scores; the same rows for the model and both baselines), ``offline.runner.run_twin`` with evolution
+off for the frozen twin's C. Targets (issue 11): one-step pose RMSE <= 0.85x the better baseline, 0.5 s
+<= 0.7x, C >= gamma on >= 95 % of the nominal airborne samples (the twin's own gate: ``excluded`` None).
+
+The model is a parameter: --config FILE and --set section.key=value (YAML values, validated like the
+config file) change what is trained (e.g. --set model.formulation=relative); --model CKPT evaluates a
+checkpoint instead of training (e.g. the bundled mdk_mav/data/default_model.pt).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import shlex
+import sys
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+import flights as fl  # noqa: E402  (bench/flights.py, next to this file)
+
+TARGET_ONE, TARGET_ROLL, TARGET_C = 0.85, 0.7, 0.95
+ROLLOUT_S = 0.5
+
+
+def apply_sets(cfg, sets: list[str]):
+    """``section.key=value`` overrides (value parsed as YAML), validated like the config file."""
+    import yaml
+
+    from mdk_mav.errors import ConfigError
+
+    for item in sets:
+        key, eq, raw = item.partition("=")
+        section, dot, name = key.partition(".")
+        if not (eq and dot and name):
+            raise ConfigError(f"--set {item!r}: expected section.key=value")
+        cfg = cfg.replace(section, **{name: yaml.safe_load(raw)})
+    return cfg
+
+
+def evaluate(model, cfg, tlog: Path) -> dict:
+    """One model on one held-out flight: pose RMSE vs both baselines, and the frozen twin's C."""
+    from mdk_mav.offline.runner import prepare, run_twin
+    from mdk_mav.twin import features as ft
+    from mdk_mav.twin.metrics import compare
+    from mdk_mav.twin.train import airborne_parts, baselines_like
+
+    prep = prepare(tlog, cfg, model=model)
+    parts, _ = airborne_parts(prep.series, prep.cfg)
+    horizon = ft.horizon_samples(ROLLOUT_S, prep.series.rate_hz)
+    table = compare({"model": model, **baselines_like(model, parts)}, parts, horizon, ref=model)
+    run = run_twin(model, prep.cfg.replace("evolution", enabled=False), prep.series)
+    scored = np.array([e is None for e in run.excluded], dtype=bool) & np.isfinite(run.C)
+    gamma = prep.cfg.evolution.gamma
+    return {"rate_hz": prep.series.rate_hz, "n": table["model"]["n"], "horizon": horizon,
+            "one": {k: v.get("rmse_pose") for k, v in table.items()},
+            "roll": {k: v.get("roll_rmse_pose") for k, v in table.items()},
+            "c_ok": float(np.mean(run.C[scored] >= gamma)) if scored.any() else float("nan"),
+            "n_c": int(scored.sum()), "warnings": prep.warnings}
+
+
+def train_one(paths: list[Path], val: list[Path], cfg, seed: int):
+    from mdk_mav.twin.train import train_files
+
+    return train_files([str(p) for p in paths], cfg.replace("train", seed=seed),
+                       val_paths=[str(p) for p in val], progress=False)
+
+
+def _ms(xs) -> tuple[float, float]:
+    a = np.asarray([x for x in xs if x is not None and math.isfinite(x)], float)
+    return (float(a.mean()), float(a.std())) if len(a) else (float("nan"), float("nan"))
+
+
+def summarise(results: dict[str, list[dict]]) -> list[dict]:
+    """Per family: mean +- std over seeds of the model's RMSE, its ratio to the better baseline, C."""
+    rows = []
+    for fam, runs in results.items():
+        row = {"family": fam, "n": runs[0]["n"], "rate_hz": runs[0]["rate_hz"], "seeds": len(runs)}
+        for part, target in (("one", TARGET_ONE), ("roll", TARGET_ROLL)):
+            model = [r[part]["model"] for r in runs]
+            best = [min(r[part]["persistence"], r[part]["constvel"]) for r in runs]
+            ratio = [m / b for m, b in zip(model, best, strict=True)]
+            row[part] = {"model": _ms(model), "persistence": _ms([r[part]["persistence"] for r in runs]),
+                         "constvel": _ms([r[part]["constvel"] for r in runs]), "ratio": _ms(ratio),
+                         "met": sum(x <= target for x in ratio)}
+        row["c_ok"] = _ms([r["c_ok"] for r in runs])
+        row["c_met"] = sum(r["c_ok"] >= TARGET_C for r in runs)
+        rows.append(row)
+    return rows
+
+
+def _pm(ms, d=4) -> str:
+    m, s = ms
+    return f"{m:.{d}f} ± {s:.{d}f}" if s > 0 else f"{m:.{d}f}"
+
+
+def markdown(rows: list[dict], head: str) -> str:
+    out = [head, "",
+           "| held-out family | airborne samples (grid) | 1-step model | persistence | const. vel. | ratio "
+           "(≤ 0.85) | 0.5 s model | persistence | const. vel. | ratio (≤ 0.7) | C ≥ γ (≥ 95 %) |",
+           "|---|---|---|---|---|---|---|---|---|---|---|"]
+    def verdict(met, k):
+        return "met" if met == k else ("missed" if met == 0 else f"met {met}/{k} seeds")
+
+    for r in rows:
+        k = r["seeds"]
+        o, h = r["one"], r["roll"]
+        c_m, c_s = r["c_ok"]
+        c = f"{100 * c_m:.1f} %" + (f" ± {100 * c_s:.1f}" if c_s > 0 else "")
+        out.append(
+            f"| {r['family']} | {r['n']} ({r['rate_hz']:g} Hz) | {_pm(o['model'])} | "
+            f"{_pm(o['persistence'])} | {_pm(o['constvel'])} | {_pm(o['ratio'], 2)} {verdict(o['met'], k)} | "
+            f"{_pm(h['model'])} | "
+            f"{_pm(h['persistence'])} | {_pm(h['constvel'])} | {_pm(h['ratio'], 2)} {verdict(h['met'], k)} | "
+            f"{c} {verdict(r['c_met'], k)} |")
+    return "\n".join(out)
+
+
+def run_bench(models_or_seeds, cfg, held: dict[str, Path], say=print) -> dict[str, list[dict]]:
+    """{family: [evaluate(...) per model]} for already trained models."""
+    results: dict[str, list[dict]] = {fam: [] for fam in held}
+    for i, model in enumerate(models_or_seeds):
+        for fam, path in held.items():
+            t0 = time.perf_counter()
+            r = evaluate(model, cfg, path)
+            results[fam].append(r)
+            say(f"  model {i} on {fam}: 1-step {r['one']['model']:.4f} (pers {r['one']['persistence']:.4f}, "
+                f"cv {r['one']['constvel']:.4f}), 0.5 s {r['roll']['model']:.4f}, C>=gamma "
+                f"{100 * r['c_ok']:.1f} % ({time.perf_counter() - t0:.0f} s)")
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--seeds", type=int, default=3, help="training seeds 0..N-1 (default 3)")
+    p.add_argument("--quick", action="store_true",
+                   help="1 seed, 5 epochs, 3 training flights (the same cached flights)")
+    p.add_argument("--config", help="YAML config the models are trained and run with")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override, e.g. model.formulation=relative (repeatable)")
+    p.add_argument("--model", help="evaluate this checkpoint instead of training")
+    p.add_argument("--rate-hz", type=float, default=20.0,
+                   help="training grid rate (default 20: at or below every held-out stream, so the product's "
+                        "grid rule runs the model on its own grid; 0 = auto, the first training flight's)")
+    p.add_argument("--epochs", type=int, default=20, help="training epochs (default 20; --quick 5)")
+    p.add_argument("--cache", default=str(ROOT / "tmp" / "generalise"), help="simulated flights go here")
+    p.add_argument("--jobs", type=int, default=2, help="flights simulated at a time (default 2)")
+    p.add_argument("--out", help="write the markdown table here (and its numbers to OUT .json)")
+    args = p.parse_args(argv)
+
+    import torch
+
+    from mdk_mav import config, process
+    from mdk_mav.errors import MdkError
+    from mdk_mav.twin import checkpoint
+
+    process.configure("warning")
+    torch.set_num_threads(1)
+    try:
+        os.nice(10)
+    except OSError:
+        pass
+
+    def say(msg):
+        print(msg, file=sys.stderr, flush=True)
+
+    t_start = time.perf_counter()
+    try:
+        cfg = apply_sets(config.load(args.config), args.set).replace("train", threads=1)
+        cache = Path(args.cache)
+        held = fl.ensure(fl.HELD_OUT, fl.HELD_OUT_S, cache, args.jobs, say)
+        if args.model:
+            models = [checkpoint.load(args.model)]
+            what = f"checkpoint {args.model}"
+            train_info = []
+        else:
+            train_flights = dict(list(fl.TRAIN.items())[:3]) if args.quick else fl.TRAIN
+            paths = fl.ensure({**train_flights, **fl.VAL}, fl.TRAIN_S, cache, args.jobs, say)
+            tr = [paths[n] for n in train_flights]
+            va = [paths[n] for n in fl.VAL]
+            epochs = 5 if args.quick else args.epochs
+            tcfg = cfg.replace("train", epochs=epochs)
+            if args.rate_hz > 0:
+                tcfg = tcfg.replace("state", rate_hz=args.rate_hz)
+            models, train_info = [], []
+            for seed in range(1 if args.quick else args.seeds):
+                t0 = time.perf_counter()
+                model, report = train_one(tr, va, tcfg, seed)
+                models.append(model)
+                train_info.append({"seed": seed, "seconds": time.perf_counter() - t0,
+                                   "epochs_run": report.get("epochs_run"),
+                                   "val_vs_baselines_ok": report["vs_baselines"]["ok"],
+                                   "val_comparison": report["comparison"]})
+                say(f"seed {seed}: trained in {train_info[-1]['seconds']:.0f} s, {report.get('epochs_run')} "
+                    f"epochs, {report['rate_hz']:g} Hz, beats baselines on val: "
+                    f"{report['vs_baselines']['ok']}")
+            m = cfg.model
+            what = (f"{m.kind} ({m.formulation}) trained on {len(tr)} flights x {fl.TRAIN_S:g} s "
+                    f"({', '.join(train_flights)}), val {', '.join(fl.VAL)}, {epochs} epochs, grid "
+                    f"{args.rate_hz:g} Hz, seeds 0..{len(models) - 1}")
+        results = run_bench(models, cfg, held, say)
+    except MdkError as e:
+        print(f"generalise: {e}", file=sys.stderr)
+        return 2
+    rows = summarise(results)
+    total = time.perf_counter() - t_start
+    stamp = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    cmd = shlex.join(["python3", "bench/generalise.py", *(argv if argv is not None else sys.argv[1:])])
+    head = (f"{stamp}, {platform.machine()} {os.cpu_count()}-core sandbox (shared), `{cmd}`, "
+            f"{total / 60:.1f} min. Model: {what}. Held-out flights {fl.HELD_OUT_S:g} s each. "
+            f"RMSE: pose, model z-scores, "
+            f"mean ± std over models; ratio = model / the better baseline per model; C from the frozen twin "
+            f"(gamma {cfg.evolution.gamma:g}) over its scored samples.")
+    text = markdown(rows, head)
+    print(text)
+    if args.out:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = out.with_name(out.name + ".part")
+        tmp.write_text(text + "\n")
+        tmp.replace(out)
+        dump = {"command": cmd, "when": stamp, "seconds": total, "model": what, "train": train_info,
+                "rows": rows, "results": results}
+        tmp = out.with_suffix(".json.part")
+        tmp.write_text(json.dumps(dump, indent=1, default=float) + "\n")
+        tmp.replace(out.with_suffix(".json"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

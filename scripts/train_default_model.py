@@ -1,0 +1,103 @@
+"""The bundled model's recipe: simulate varied training flights, train, write the checkpoint + its report.
+
+    nice -n 10 .venv/bin/python scripts/train_default_model.py [-o mdk_mav/data/default_model.pt]
+        [--config FILE] [--set KEY=VALUE ...] [--epochs 20] [--rate-hz 20] [--seed 0] [--cache DIR]
+        [--no-eval]
+
+Training data: tlogs/train_nominal.tlog (660 s, the four original shapes) plus bench/flights.py's TRAIN set
+(0.6 / 1 / 1.4x speed, streams at 40/25/40 and 25/25/25 Hz, a 2 m/s breeze, 2x sensor noise; simulated
+once into --cache); validation (early stopping): tlogs/val_nominal.tlog and bench/flights.py's VAL flight.
+The grid is 20 Hz: at or below the streams of the logs this model is meant for (a log at 40/20/25 Hz
+runs it on its own grid; a 30 Hz model there runs on a coarser grid than it was trained for).
+None of bench/generalise.py's held-out flights is used. Deterministic for a machine and thread count (1).
+
+Then (unless --no-eval) it prints the model on the held-out families (bench/generalise.py's evaluate),
+so a new bundled model is only committed when it beats the old one there and on the quick-start demo
+(``mdk-mav replay tlogs/fault_motor.tlog -o out/demo --model OUT``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+import flights as fl  # noqa: E402  (bench/flights.py)
+import generalise as gen  # noqa: E402  (bench/generalise.py)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("-o", "--output", default=str(ROOT / "mdk_mav" / "data" / "default_model.pt"),
+                   help="checkpoint to write; its report goes next to it as .json")
+    p.add_argument("--config", help="YAML config to train with")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+    p.add_argument("--epochs", type=int, default=20)
+    p.add_argument("--rate-hz", type=float, default=20.0, help="training grid rate (default 20)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--cache", default=str(ROOT / "tmp" / "generalise"), help="simulated flights go here")
+    p.add_argument("--jobs", type=int, default=2, help="flights simulated at a time")
+    p.add_argument("--no-eval", action="store_true", help="skip the held-out evaluation")
+    args = p.parse_args(argv)
+
+    import torch
+
+    from mdk_mav import config, process
+    from mdk_mav.errors import MdkError
+    from mdk_mav.twin import checkpoint
+    from mdk_mav.twin.train import format_report, train_files
+
+    process.configure("warning")
+    torch.set_num_threads(1)
+    try:
+        os.nice(10)
+    except OSError:
+        pass
+
+    def say(msg):
+        print(msg, file=sys.stderr, flush=True)
+
+    try:
+        cfg = gen.apply_sets(config.load(args.config), args.set)
+        cfg = cfg.replace("train", epochs=args.epochs, seed=args.seed, threads=1)
+        cfg = cfg.replace("state", rate_hz=args.rate_hz)
+        cache = Path(args.cache)
+        sim = fl.ensure({**fl.TRAIN, **fl.VAL}, fl.TRAIN_S, cache, args.jobs, say)
+        train = [ROOT / "tlogs" / "train_nominal.tlog", *(sim[n] for n in fl.TRAIN)]
+        val = [ROOT / "tlogs" / "val_nominal.tlog", *(sim[n] for n in fl.VAL)]
+        t0 = time.perf_counter()
+        model, report = train_files([str(x) for x in train], cfg, val_paths=[str(x) for x in val],
+                                    progress=False)
+        seconds = time.perf_counter() - t0
+        recipe = {"script": "scripts/train_default_model.py",
+                  "argv": argv if argv is not None else sys.argv[1:],
+                  "train_flights": {"tlogs": ["train_nominal.tlog"], "sim": fl.TRAIN},
+                  "val_flights": {"tlogs": ["val_nominal.tlog"], "sim": fl.VAL},
+                  "sim_seconds_each": fl.TRAIN_S, "train_wall_s": round(seconds, 1)}
+        path = checkpoint.save(model, args.output, {"recipe": recipe})
+        out_json = Path(args.output).with_suffix(".json")
+        tmp = out_json.with_name(out_json.name + ".part")
+        tmp.write_text(json.dumps({**report, "recipe": recipe, "checkpoint": path.name}, indent=2,
+                                  default=float) + "\n")
+        tmp.replace(out_json)
+        print(format_report(report))
+        print(f"wrote {path} and {out_json} (training {seconds:.0f} s wall)")
+        if not args.no_eval:
+            held = fl.ensure(fl.HELD_OUT, fl.HELD_OUT_S, cache, args.jobs, say)
+            rows = gen.summarise(gen.run_bench([model], cfg.replace("state", rate_hz="auto"), held, say))
+            print(gen.markdown(rows, f"Held-out families (bench/flights.py), {path.name}:"))
+    except MdkError as e:
+        print(f"train_default_model: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
