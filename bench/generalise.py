@@ -169,6 +169,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cache", default=str(ROOT / "tmp" / "generalise"), help="simulated flights go here")
     p.add_argument("--jobs", type=int, default=2, help="flights simulated at a time (default 2)")
     p.add_argument("--out", help="write the markdown table here (and its numbers to OUT .json)")
+    p.add_argument("--section", metavar="MD",
+                   help="also put the table into MD between the generalise markers (docs/RESULTS.md)")
     args = p.parse_args(argv)
 
     import torch
@@ -247,7 +249,25 @@ def main(argv: list[str] | None = None) -> int:
         tmp = out.with_suffix(".json.part")
         tmp.write_text(json.dumps(dump, indent=1, default=float) + "\n")
         tmp.replace(out.with_suffix(".json"))
+    if args.section:
+        put_section(Path(args.section), text)
     return 0
+
+
+BEGIN, END = "<!-- generalise:begin (bench/generalise.py --section) -->", "<!-- generalise:end -->"
+
+
+def put_section(md: Path, text: str) -> None:
+    """Replace the text between the markers in ``md`` (appended with them when absent), atomically."""
+    old = md.read_text() if md.exists() else ""
+    block = f"{BEGIN}\n{text}\n{END}"
+    if BEGIN in old and END in old:
+        new = old[: old.index(BEGIN)] + block + old[old.index(END) + len(END):]
+    else:
+        new = old.rstrip("\n") + "\n\n" + block + "\n"
+    tmp = md.with_name(md.name + ".part")
+    tmp.write_text(new)
+    tmp.replace(md)
 
 
 if __name__ == "__main__":

@@ -42,3 +42,14 @@ def test_summary_ratios_to_the_better_baseline_and_targets_per_seed():
     table = gen.markdown([row], "head")
     assert "| fam | 100 (20 Hz) | 0.0850 ± 0.0050 |" in table
     assert "0.85 ± 0.05 met 1/2 seeds" in table and "94.5 % ± 4.5 met 1/2 seeds" in table
+
+
+def test_section_replaces_only_the_text_between_its_markers(tmp_path):
+    md = tmp_path / "RESULTS.md"
+    md.write_text("# top\n\nkeep me\n")
+    gen.put_section(md, "table 1")
+    assert md.read_text().startswith("# top\n\nkeep me\n\n" + gen.BEGIN) and "table 1" in md.read_text()
+    md.write_text(md.read_text() + "\n## after\nkeep me too\n")
+    gen.put_section(md, "table 2")
+    text = md.read_text()
+    assert "table 1" not in text and "table 2" in text and text.endswith("## after\nkeep me too\n")
