@@ -574,3 +574,18 @@ def test_bad_stream_rates_and_noise_are_one_line_errors(tmp_path, field, value, 
     req = SimRequest(scenario="nominal", duration=20, seed=1, output=tmp_path / "x.tlog", **{field: value})
     with pytest.raises(MdkError, match=needle):
         validate(req)
+
+
+def test_wind_magnitude_is_metres_per_second_and_the_others_a_fraction(tmp_path):
+    from mdk_mav.errors import MdkError
+    from mdk_mav.sim.scenario import SimRequest, validate
+
+    def req(scenario, mag):
+        return SimRequest(scenario=scenario, duration=60, seed=1, output=tmp_path / "x.tlog",
+                          fault_onset=20.0, fault_magnitude=mag)
+
+    validate(req("wind", 5.0))  # the help's "wind: mean m/s"; 5 m/s used to be refused as > 0.9
+    with pytest.raises(MdkError, match=r"within \(0, 15\) m/s for wind, got 20"):
+        validate(req("wind", 20.0))
+    with pytest.raises(MdkError, match=r"within \(0, 0.9\) for motor-degradation"):
+        validate(req("motor-degradation", 5.0))

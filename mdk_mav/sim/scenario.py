@@ -26,6 +26,7 @@ logger = log.get(__name__)
 SIDECAR_FORMAT = "mdk-mav-sim/1"
 MIN_DURATION_S = 10.0
 MIN_NOMINAL_BEFORE_FAULT_S = 60.0
+WIND_MAX_MPS = 15.0
 EPOCH_BASE = 1714557600.0  # 2024-05-01T10:00:00Z; shifted by the seed so flights don't share a clock
 
 
@@ -60,8 +61,11 @@ def validate(req: SimRequest) -> None:
         raise MdkError(f"simulate: --duration {req.duration:g} s is over the 2 h limit")
     if not 50 <= req.physics_hz <= 2000:
         raise MdkError(f"simulate: --physics-hz must be within 50..2000, got {req.physics_hz:g}")
-    if req.fault_magnitude is not None and not 0.0 < req.fault_magnitude < 0.9:
-        raise MdkError(f"simulate: --fault-magnitude must be within (0, 0.9), got {req.fault_magnitude:g}")
+    # wind's magnitude is its mean speed in m/s (the --fault-magnitude help); the others lose a fraction
+    hi, unit = (WIND_MAX_MPS, " m/s") if req.scenario == "wind" else (0.9, "")
+    if req.fault_magnitude is not None and not 0.0 < req.fault_magnitude < hi:
+        raise MdkError(f"simulate: --fault-magnitude must be within (0, {hi:g}){unit} for {req.scenario}, "
+                       f"got {req.fault_magnitude:g}")
     n = airframes.get(req.frame).n_rotors
     if req.fault_rotor is not None and not 1 <= req.fault_rotor <= n:
         raise MdkError(f"simulate: --fault-rotor must be an ArduPilot motor 1..{n} of the {req.frame}, "
