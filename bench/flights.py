@@ -23,18 +23,18 @@ RATES_402540 = {"ATTITUDE": 40.0, "LOCAL_POSITION_NED": 25.0, "SERVO_OUTPUT_RAW"
 RATES_10 = {"ATTITUDE": 10.0, "LOCAL_POSITION_NED": 10.0, "SERVO_OUTPUT_RAW": 10.0}
 RATES_25 = {"ATTITUDE": 25.0, "LOCAL_POSITION_NED": 25.0, "SERVO_OUTPUT_RAW": 25.0}
 
-# Training: the four original shapes (``mixed``) at several speeds, stream rates, light wind and noise.
+# Training: tlogs/train_nominal.tlog (660 s, the four original shapes at the plan's own speeds, streams at
+# 50/30/50 Hz; validation tlogs/val_nominal.tlog, 240 s) plus these: slower and faster, other stream rates,
+# a light breeze and more sensor noise. The bench trains on exactly the bundled model's recipe
+# (scripts/train_default_model.py), so its seed-0 model is that recipe's model.
+TLOGS_TRAIN = ("train_nominal.tlog",)
+TLOGS_VAL = ("val_nominal.tlog",)
 TRAIN = {
-    "tr_mixed": dict(trajectory="mixed", seed=1101),
-    "tr_slow": dict(trajectory="mixed", speed_scale=0.6, seed=1102),
-    "tr_fast_rates": dict(trajectory="mixed", speed_scale=1.4, seed=1103,
-                          stream_hz=RATES_402540),
-    "tr_lissajous_25hz": dict(trajectory="lissajous", seed=1104,
-                              stream_hz=RATES_25),
-    "tr_breeze": dict(scenario="wind", trajectory="mixed", seed=1105, fault_onset=15.0, fault_magnitude=2.0),
-    "tr_noisy": dict(trajectory="mixed", seed=1106, noise_scale=2.0),
+    "tr_slow_25hz": dict(trajectory="mixed", speed_scale=0.6, seed=1102, stream_hz=RATES_25),
+    "tr_fast_402540": dict(trajectory="mixed", speed_scale=1.4, seed=1103, stream_hz=RATES_402540),
+    "tr_breeze_noisy": dict(scenario="wind", trajectory="mixed", seed=1105, fault_onset=12.0,
+                            fault_magnitude=2.0, noise_scale=2.0),
 }
-VAL = {"va_mixed": dict(trajectory="mixed", speed_scale=1.2, seed=1107, noise_scale=1.5)}
 
 # Held out: never trained or validated on. Each changes one thing the training set did not have.
 HELD_OUT = {
@@ -47,7 +47,7 @@ HELD_OUT = {
     # the 2014 ArduPilot DataFlash logs in ../shared assemble at 10 Hz
     "streams 10 Hz": dict(trajectory="mixed", seed=2106, stream_hz=RATES_10),
 }
-TRAIN_S = 90.0
+TRAIN_S = 60.0
 HELD_OUT_S = 75.0
 
 

@@ -4,10 +4,13 @@ on held-out ones, against persistence and constant velocity on the same airborne
     nice -n 10 python3 bench/generalise.py [--seeds 3] [--quick] [--config FILE] [--set KEY=VALUE ...]
         [--model CKPT] [--rate-hz 20] [--cache DIR] [--jobs 2] [--out FILE]
 
-Flights (bench/flights.py, simulated once and cached under --cache): training = the four original shapes
-at 0.6 / 1 / 1.4x speed, streams at 50/30/50, 40/25/40 and 25/25/25 Hz, a 2 m/s breeze, 2x sensor noise;
-validation (early stopping) = one more such flight; held out = a figure-eight (a shape never trained on),
-2x speed, 5 m/s gusty wind, streams at 40/20/25 Hz, 4x sensor noise.
+Flights (bench/flights.py; simulated once and cached under --cache): training = tlogs/train_nominal.tlog
+(the four original shapes, streams at 50/30/50 Hz) + 60 s flights at 0.6x speed with 25 Hz streams, at
+1.4x with 40/25/40 Hz, in a 2 m/s breeze with 2x sensor noise; validation (early stopping) =
+tlogs/val_nominal.tlog; held out = a figure-eight (a shape never trained on), 2x speed, 5 m/s gusty wind,
+streams at 40/20/25 Hz and at 10 Hz, 4x sensor noise. This is the bundled model's recipe
+(scripts/train_default_model.py); trained checkpoints are cached (bench/gen_jobs.py), so either reuses
+the other's seed-0 model.
 
 Everything through the product's code: ``twin.train.train_files`` (nominal airborne stretches, the given
 validation flight) for each seed, ``offline.runner.prepare`` (the replay's grid rule, ``grid_rate``) and
@@ -41,9 +44,9 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 import flights as fl  # noqa: E402  (bench/flights.py, next to this file)
+import gen_jobs as jobs  # noqa: E402  (bench/gen_jobs.py)
 
 TARGET_ONE, TARGET_ROLL, TARGET_C = 0.85, 0.7, 0.95
-ROLLOUT_S = 0.5
 
 
 def apply_sets(cfg, sets: list[str]):
@@ -59,34 +62,6 @@ def apply_sets(cfg, sets: list[str]):
             raise ConfigError(f"--set {item!r}: expected section.key=value")
         cfg = cfg.replace(section, **{name: yaml.safe_load(raw)})
     return cfg
-
-
-def evaluate(model, cfg, tlog: Path) -> dict:
-    """One model on one held-out flight: pose RMSE vs both baselines, and the frozen twin's C."""
-    from mdk_mav.offline.runner import prepare, run_twin
-    from mdk_mav.twin import features as ft
-    from mdk_mav.twin.metrics import compare
-    from mdk_mav.twin.train import airborne_parts, baselines_like
-
-    prep = prepare(tlog, cfg, model=model)
-    parts, _ = airborne_parts(prep.series, prep.cfg)
-    horizon = ft.horizon_samples(ROLLOUT_S, prep.series.rate_hz)
-    table = compare({"model": model, **baselines_like(model, parts)}, parts, horizon, ref=model)
-    run = run_twin(model, prep.cfg.replace("evolution", enabled=False), prep.series)
-    scored = np.array([e is None for e in run.excluded], dtype=bool) & np.isfinite(run.C)
-    gamma = prep.cfg.evolution.gamma
-    return {"rate_hz": prep.series.rate_hz, "n": table["model"]["n"], "horizon": horizon,
-            "one": {k: v.get("rmse_pose") for k, v in table.items()},
-            "roll": {k: v.get("roll_rmse_pose") for k, v in table.items()},
-            "c_ok": float(np.mean(run.C[scored] >= gamma)) if scored.any() else float("nan"),
-            "n_c": int(scored.sum()), "warnings": prep.warnings}
-
-
-def train_one(paths: list[Path], val: list[Path], cfg, seed: int):
-    from mdk_mav.twin.train import train_files
-
-    return train_files([str(p) for p in paths], cfg.replace("train", seed=seed),
-                       val_paths=[str(p) for p in val], progress=False)
 
 
 def _ms(xs) -> tuple[float, float]:
@@ -139,25 +114,11 @@ def markdown(rows: list[dict], head: str) -> str:
     return "\n".join(out)
 
 
-def run_bench(models_or_seeds, cfg, held: dict[str, Path], say=print) -> dict[str, list[dict]]:
-    """{family: [evaluate(...) per model]} for already trained models."""
-    results: dict[str, list[dict]] = {fam: [] for fam in held}
-    for i, model in enumerate(models_or_seeds):
-        for fam, path in held.items():
-            t0 = time.perf_counter()
-            r = evaluate(model, cfg, path)
-            results[fam].append(r)
-            say(f"  model {i} on {fam}: 1-step {r['one']['model']:.4f} (pers {r['one']['persistence']:.4f}, "
-                f"cv {r['one']['constvel']:.4f}), 0.5 s {r['roll']['model']:.4f}, C>=gamma "
-                f"{100 * r['c_ok']:.1f} % ({time.perf_counter() - t0:.0f} s)")
-    return results
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--seeds", type=int, default=3, help="training seeds 0..N-1 (default 3)")
     p.add_argument("--quick", action="store_true",
-                   help="1 seed, 5 epochs, 3 training flights (the same cached flights)")
+                   help="1 seed, 5 epochs, only the simulated training flights (no tlogs/train_nominal)")
     p.add_argument("--config", help="YAML config the models are trained and run with")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="config override, e.g. model.formulation=relative (repeatable)")
@@ -167,7 +128,8 @@ def main(argv: list[str] | None = None) -> int:
                         "grid rule runs the model on its own grid; 0 = auto, the first training flight's)")
     p.add_argument("--epochs", type=int, default=20, help="training epochs (default 20; --quick 5)")
     p.add_argument("--cache", default=str(ROOT / "tmp" / "generalise"), help="simulated flights go here")
-    p.add_argument("--jobs", type=int, default=2, help="flights simulated at a time (default 2)")
+    p.add_argument("--jobs", type=int, default=2, help="processes at a time: flights, seeds, evaluations "
+                   "(default 2)")
     p.add_argument("--out", help="write the markdown table here (and its numbers to OUT .json)")
     p.add_argument("--section", metavar="MD",
                    help="also put the table into MD between the generalise markers (docs/RESULTS.md)")
@@ -177,7 +139,6 @@ def main(argv: list[str] | None = None) -> int:
 
     from mdk_mav import config, process
     from mdk_mav.errors import MdkError
-    from mdk_mav.twin import checkpoint
 
     process.configure("warning")
     torch.set_num_threads(1)
@@ -190,40 +151,37 @@ def main(argv: list[str] | None = None) -> int:
         print(msg, file=sys.stderr, flush=True)
 
     t_start = time.perf_counter()
+    train_info: list[dict] = []
     try:
         cfg = apply_sets(config.load(args.config), args.set).replace("train", threads=1)
         cache = Path(args.cache)
         held = fl.ensure(fl.HELD_OUT, fl.HELD_OUT_S, cache, args.jobs, say)
         if args.model:
-            models = [checkpoint.load(args.model)]
+            ckpts = [Path(args.model)]
             what = f"checkpoint {args.model}"
-            train_info = []
         else:
-            train_flights = dict(list(fl.TRAIN.items())[:3]) if args.quick else fl.TRAIN
-            paths = fl.ensure({**train_flights, **fl.VAL}, fl.TRAIN_S, cache, args.jobs, say)
-            tr = [paths[n] for n in train_flights]
-            va = [paths[n] for n in fl.VAL]
+            sim = fl.ensure(fl.TRAIN, fl.TRAIN_S, cache, args.jobs, say)
+            tlogs = [] if args.quick else [ROOT / "tlogs" / n for n in fl.TLOGS_TRAIN]
+            tr = tlogs + [sim[n] for n in fl.TRAIN]
+            va = [ROOT / "tlogs" / n for n in fl.TLOGS_VAL]
             epochs = 5 if args.quick else args.epochs
             tcfg = cfg.replace("train", epochs=epochs)
             if args.rate_hz > 0:
                 tcfg = tcfg.replace("state", rate_hz=args.rate_hz)
-            models, train_info = [], []
-            for seed in range(1 if args.quick else args.seeds):
-                t0 = time.perf_counter()
-                model, report = train_one(tr, va, tcfg, seed)
-                models.append(model)
-                train_info.append({"seed": seed, "seconds": time.perf_counter() - t0,
-                                   "epochs_run": report.get("epochs_run"),
-                                   "val_vs_baselines_ok": report["vs_baselines"]["ok"],
-                                   "val_comparison": report["comparison"]})
-                say(f"seed {seed}: trained in {train_info[-1]['seconds']:.0f} s, {report.get('epochs_run')} "
-                    f"epochs, {report['rate_hz']:g} Hz, beats baselines on val: "
-                    f"{report['vs_baselines']['ok']}")
-            m = cfg.model
-            what = (f"{m.kind} ({m.formulation}) trained on {len(tr)} flights x {fl.TRAIN_S:g} s "
-                    f"({', '.join(train_flights)}), val {', '.join(fl.VAL)}, {epochs} epochs, grid "
-                    f"{args.rate_hz:g} Hz, seeds 0..{len(models) - 1}")
-        results = run_bench(models, cfg, held, say)
+            seeds = list(range(1 if args.quick else args.seeds))
+            trained = jobs.train_all(tr, va, tcfg, seeds, cache, args.jobs, say)
+            ckpts = [c for c, _ in trained]
+            train_info = [{"seed": s, "checkpoint": str(c), "train_wall_s": r.get("train_wall_s"),
+                           "epochs_run": r.get("epochs_run"), "val_vs_baselines": r.get("vs_baselines"),
+                           "val_comparison": r.get("comparison")}
+                          for s, (c, r) in zip(seeds, trained, strict=True)]
+            m = tcfg.model
+            what = (f"{m.kind} ({m.formulation}) trained on {', '.join(p.name for p in tlogs)}"
+                    f"{' + ' if tlogs else ''}{len(fl.TRAIN)} simulated {fl.TRAIN_S:g} s flights "
+                    f"({', '.join(fl.TRAIN)}), validation {', '.join(p.name for p in va)}, "
+                    f"{epochs} epochs max, "
+                    f"grid {args.rate_hz:g} Hz, seeds {seeds[0]}..{seeds[-1]}")
+        results = jobs.eval_all(ckpts, cfg, held, args.jobs, say)
     except MdkError as e:
         print(f"generalise: {e}", file=sys.stderr)
         return 2

@@ -4,9 +4,11 @@
         [--config FILE] [--set KEY=VALUE ...] [--epochs 20] [--rate-hz 20] [--seed 0] [--cache DIR]
         [--no-eval]
 
-Training data: tlogs/train_nominal.tlog (660 s, the four original shapes) plus bench/flights.py's TRAIN set
-(0.6 / 1 / 1.4x speed, streams at 40/25/40 and 25/25/25 Hz, a 2 m/s breeze, 2x sensor noise; simulated
-once into --cache); validation (early stopping): tlogs/val_nominal.tlog and bench/flights.py's VAL flight.
+Training data: tlogs/train_nominal.tlog (660 s, the four original shapes, 50/30/50 Hz streams) plus
+bench/flights.py's TRAIN set (60 s each: 0.6x speed with 25 Hz streams, 1.4x with 40/25/40 Hz, a 2 m/s
+breeze with 2x sensor noise; simulated once into --cache); validation (early stopping):
+tlogs/val_nominal.tlog. The training job and its checkpoint cache are bench/gen_jobs.py's, so the bench's
+seed-0 model is this model.
 The grid is 20 Hz: at or below the streams of the logs this model is meant for (a log at 40/20/25 Hz
 runs it on its own grid; a 30 Hz model there runs on a coarser grid than it was trained for).
 None of bench/generalise.py's held-out flights is used. Deterministic for a machine and thread count (1).
@@ -22,7 +24,6 @@ import argparse
 import json
 import os
 import sys
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -30,6 +31,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 import flights as fl  # noqa: E402  (bench/flights.py)
+import gen_jobs as jobs  # noqa: E402  (bench/gen_jobs.py)
 import generalise as gen  # noqa: E402  (bench/generalise.py)
 
 
@@ -52,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     from mdk_mav import config, process
     from mdk_mav.errors import MdkError
     from mdk_mav.twin import checkpoint
-    from mdk_mav.twin.train import format_report, train_files
+    from mdk_mav.twin.train import format_report
 
     process.configure("warning")
     torch.set_num_threads(1)
@@ -66,21 +68,20 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         cfg = gen.apply_sets(config.load(args.config), args.set)
-        cfg = cfg.replace("train", epochs=args.epochs, seed=args.seed, threads=1)
+        cfg = cfg.replace("train", epochs=args.epochs, threads=1)
         cfg = cfg.replace("state", rate_hz=args.rate_hz)
         cache = Path(args.cache)
-        sim = fl.ensure({**fl.TRAIN, **fl.VAL}, fl.TRAIN_S, cache, args.jobs, say)
-        train = [ROOT / "tlogs" / "train_nominal.tlog", *(sim[n] for n in fl.TRAIN)]
-        val = [ROOT / "tlogs" / "val_nominal.tlog", *(sim[n] for n in fl.VAL)]
-        t0 = time.perf_counter()
-        model, report = train_files([str(x) for x in train], cfg, val_paths=[str(x) for x in val],
-                                    progress=False)
-        seconds = time.perf_counter() - t0
+        sim = fl.ensure(fl.TRAIN, fl.TRAIN_S, cache, args.jobs, say)
+        train = [*(ROOT / "tlogs" / n for n in fl.TLOGS_TRAIN), *(sim[n] for n in fl.TRAIN)]
+        val = [ROOT / "tlogs" / n for n in fl.TLOGS_VAL]
+        # the bench's training job and cache: the same recipe is trained once, whoever asks first
+        ((ckpt, report),) = jobs.train_all(train, val, cfg, [args.seed], cache, 1, say)
+        model = checkpoint.load(ckpt)
         recipe = {"script": "scripts/train_default_model.py",
                   "argv": argv if argv is not None else sys.argv[1:],
-                  "train_flights": {"tlogs": ["train_nominal.tlog"], "sim": fl.TRAIN},
-                  "val_flights": {"tlogs": ["val_nominal.tlog"], "sim": fl.VAL},
-                  "sim_seconds_each": fl.TRAIN_S, "train_wall_s": round(seconds, 1)}
+                  "train_flights": {"tlogs": list(fl.TLOGS_TRAIN), "sim": fl.TRAIN,
+                                    "sim_seconds": fl.TRAIN_S},
+                  "val_flights": {"tlogs": list(fl.TLOGS_VAL)}, "train_wall_s": report.get("train_wall_s")}
         path = checkpoint.save(model, args.output, {"recipe": recipe})
         out_json = Path(args.output).with_suffix(".json")
         tmp = out_json.with_name(out_json.name + ".part")
@@ -88,10 +89,11 @@ def main(argv: list[str] | None = None) -> int:
                                   default=float) + "\n")
         tmp.replace(out_json)
         print(format_report(report))
-        print(f"wrote {path} and {out_json} (training {seconds:.0f} s wall)")
+        print(f"wrote {path} and {out_json} (training {report.get('train_wall_s', 0):.0f} s wall)")
         if not args.no_eval:
             held = fl.ensure(fl.HELD_OUT, fl.HELD_OUT_S, cache, args.jobs, say)
-            rows = gen.summarise(gen.run_bench([model], cfg.replace("state", rate_hz="auto"), held, say))
+            results = jobs.eval_all([path], cfg.replace("state", rate_hz="auto"), held, args.jobs, say)
+            rows = gen.summarise(results)
             print(gen.markdown(rows, f"Held-out families (bench/flights.py), {path.name}:"))
     except MdkError as e:
         print(f"train_default_model: {e}", file=sys.stderr)
