@@ -67,9 +67,18 @@ def cached_path(cache: Path, name: str, spec: dict, duration: float, sim_hash: s
     return cache / f"{_slug(name)}-{hashlib.sha256(key.encode()).hexdigest()[:10]}.tlog"
 
 
+def nice10() -> None:
+    """Niceness 10 (a shared 2-core box), not more: ``nice -n 10`` plus this in every worker would
+    otherwise stack to 19 and starve the run behind everyone else's."""
+    try:
+        os.nice(max(0, 10 - os.nice(0)))
+    except OSError:
+        pass
+
+
 def _fly(args) -> tuple[str, float]:
     path, spec, duration = args
-    os.nice(10)  # a shared 2-core box: the simulator yields to interactive work
+    nice10()
     from mdk_mav.sim.scenario import SimRequest, simulate
 
     t0 = time.perf_counter()

@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
+import flights as fl  # bench/flights.py
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -27,10 +27,7 @@ def _worker_setup() -> None:
 
     from mdk_mav import process
 
-    try:
-        os.nice(10)  # a shared 2-core box
-    except OSError:
-        pass
+    fl.nice10()
     process.configure("warning")
     torch.set_num_threads(1)
 

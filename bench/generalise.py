@@ -142,10 +142,7 @@ def main(argv: list[str] | None = None) -> int:
 
     process.configure("warning")
     torch.set_num_threads(1)
-    try:
-        os.nice(10)
-    except OSError:
-        pass
+    fl.nice10()
 
     def say(msg):
         print(msg, file=sys.stderr, flush=True)

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -58,10 +57,7 @@ def main(argv: list[str] | None = None) -> int:
 
     process.configure("warning")
     torch.set_num_threads(1)
-    try:
-        os.nice(10)
-    except OSError:
-        pass
+    fl.nice10()
 
     def say(msg):
         print(msg, file=sys.stderr, flush=True)
