@@ -7,10 +7,11 @@
 # preset: a named set of values applied over these defaults and under your own keys (a key you set wins).
 #   none  = this project's defaults, as below
 #   paper = the paper's method wherever the defaults extend it (docs/CREDIBILITY.md, docs/MODEL.md):
-#           credibility.horizon 1, credibility.ground_gate false, evolution.loss mse,
+#           credibility.horizon 1, credibility.ground_gate false, credibility.calibration off,
+#           evolution.loss mse,
 #           evolution.trigger_after_s 0, evolution.probation_s 0, evolution.guard_horizon false,
 #           model.formulation absolute, train.rollout_steps 1, train.airborne_only false,
-#           train.val_split time (the keys marked "paper:" below).
+#           train.val_split time, train.gate off (the keys marked "paper:" below).
 # `--preset NAME` on the command line overrides this key.
 preset: none                # none | paper
 
@@ -103,6 +104,10 @@ credibility:
   max_tilt_deg: 60.0        # ... or tipped past this with the motors running (until they idle: a tip-over)
   max_speed_m_s: 30.0       # ... or the position moved faster than this (an EKF reset, a GPS glitch) ...
   jump_hold_s: 1.0          # ... within this long of the jump
+  calibration: model        # model = the scales `train` / `calibrate` stored in the checkpoint (held-out
+                            # nominal flights within the false-alarm budget); off = k x validation level; paper: off
+  false_alarms_per_hour: 1.0      # calibration budget: false WARNINGs per hour of nominal airborne flight
+  calibration_margin: 1.2   # the calibrated scales x this (room for flights unlike the held-out ones)
 
 model:                      # the twin's model (used by `train`; a checkpoint carries its own copy)
   kind: mdk                 # mdk | koopman | lstm | gru | bilstm | bigru | dmdc | persistence | constvel
@@ -114,7 +119,10 @@ model:                      # the twin's model (used by `train`; a checkpoint ca
   fusion: softmax           # softmax (w_i >= 0, sum 1) | free (unconstrained w_i) | concat (192-wide decoder input)
   rnn_window: 20            # past samples seen by the LSTM/GRU baselines
   # beyond the paper (preset paper switches it back):
-  formulation: relative     # relative (increments, pose relative to the current sample) | absolute; paper: absolute
+  formulation: relative     # relative (increments, pose relative to the current sample) | kinematic (the relative
+                            # window, target = residual on constant velocity) | damped (kinematic, the prior's
+                            # velocity scaled per channel by a factor fitted on the training data) | absolute;
+                            # paper: absolute
 
 train:                      # `mdk-mav train`
   epochs: 30                # maximum epochs (early stopping usually ends sooner)
@@ -130,3 +138,12 @@ train:                      # `mdk-mav train`
   airborne_only: true       # train on nominal airborne samples only (same gate as credibility.ground_gate); paper: false
   exclude_margin_s: 2.0     # ... and not this long before a tip-over or a position jump
   val_split: flights        # flights = whole held-out flights (>= 2 logs) | time = each flight's tail; paper: time
+  # fleet runs (`mdk-mav train --stream`, and every torchrun rank; README "Training on a fleet"):
+  cache: true               # keep assembled segments in the cache (key: file content + state config + version)
+  cache_dir: ""             # "" = $XDG_CACHE_HOME/mdk-mav/segments (~/.cache/mdk-mav/segments)
+  jobs: 0                   # processes assembling logs not yet cached (0 = one per CPU core)
+  chunk_samples: 100000     # samples loaded and shuffled at a time: bounds memory whatever the fleet's size
+  gate: rollout             # rollout = shrink each pose channel's learned residual towards the prior (persistence
+                            # | constant velocity) by a factor in 0..1 chosen on the validation data | off; paper: off
+  motor_loss_weight: 1.0    # weight of the motor channels in the training loss (pose channels: 1)
+  huber_delta: 0.0          # > 0: Huber loss, linear beyond this many target stds (GPS glitches) | 0 = squared

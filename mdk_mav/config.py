@@ -63,7 +63,7 @@ class StateConfig:
 class ModelConfig:
     kind: str = _f("mdk", choices=("mdk", "koopman", "lstm", "gru", "bilstm", "bigru", "dmdc", "persistence",
                                    "constvel"))
-    formulation: str = _f("relative", choices=("relative", "absolute"))
+    formulation: str = _f("relative", choices=("relative", "absolute", "kinematic", "damped"))
     taus: list[int] = _f([1, 5, 20])
     lengths: list[int] = _f([4, 4, 4])
     latent: int = _f(64, min=1)
@@ -93,6 +93,23 @@ class TrainConfig:
     # validation on whole held-out flights ("flights": val_fraction of the logs, at least one, when there
     # are two or more) or on the last val_fraction of each flight ("time": leaks the flight's conditions)
     val_split: str = _f("flights", choices=("flights", "time"))
+    # fleet runs (`train --stream`, torchrun; twin/fleet.py): the assembled-segment cache (state/cache.py;
+    # "" = $XDG_CACHE_HOME/mdk-mav/segments), the assembly processes (0 = one per core) and the samples
+    # streamed per chunk (bounds the memory: ~0.5 kB per sample for the MDK's inputs)
+    cache: bool = _f(True)
+    cache_dir: str = _f("")
+    jobs: int = _f(0, min=0)
+    chunk_samples: int = _f(100000, min=100)
+    # after training, shrink each pose channel's learned residual towards the formulation's prior
+    # (persistence / constant velocity) by a factor chosen on the validation flights (twin/fit.py fit_gate);
+    # "off" = the network's output as is (the paper)
+    gate: str = _f("rollout", choices=("rollout", "off"))
+    # weight of the motor channels' squared errors in the training loss (the pose channels weigh 1): the
+    # next motor output is the autopilot's decision, not the vehicle's dynamics; 1 = every channel alike
+    motor_loss_weight: float = _f(1.0, min=0.0)
+    # > 0: Huber loss (squared below this many target stds, linear above) in training and validation,
+    # so the few samples of a GPS glitch do not steer the fit; 0 = squared error (the paper)
+    huber_delta: float = _f(0.0, min=0.0)
 
 
 @dataclass
@@ -130,6 +147,14 @@ class CredibilityConfig:
     max_tilt_deg: float = _f(60.0, min=1.0, max=180.0)
     max_speed_m_s: float = _f(30.0, min=0.1)
     jump_hold_s: float = _f(1.0, min=0.0)
+    # Calibration (docs/CREDIBILITY.md): `mdk-mav train` replays the twin over its held-out flights and
+    # `mdk-mav calibrate` over more nominal flights, and stores in the checkpoint the scales (error_k,
+    # seq_k, horizon_error_k x one factor) at which the alert policy's false WARNINGs stay within
+    # false_alarms_per_hour of airborne time, times calibration_margin. "model" = use them where a scale
+    # is "model"; "off" = k x the validation level (the paper preset).
+    calibration: str = _f("model", choices=("model", "off"))
+    false_alarms_per_hour: float = _f(1.0, min=1e-3)
+    calibration_margin: float = _f(1.2, min=1.0, max=10.0)
 
 
 @dataclass
@@ -205,8 +230,8 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "none": {},
     "paper": {
         "model": {"formulation": "absolute"},
-        "train": {"rollout_steps": 1, "airborne_only": False, "val_split": "time"},
-        "credibility": {"horizon": 1, "ground_gate": False},
+        "train": {"rollout_steps": 1, "airborne_only": False, "val_split": "time", "gate": "off"},
+        "credibility": {"horizon": 1, "ground_gate": False, "calibration": "off"},
         "evolution": {"loss": "mse", "trigger_after_s": 0.0, "probation_s": 0.0, "guard_horizon": False},
     },
 }

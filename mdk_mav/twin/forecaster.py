@@ -10,9 +10,15 @@ same way:
   - "relative" (default): the window relative to its newest sample (features.relative_window: positions
     and yaw minus the current ones, horizontal plane rotated into the current heading frame); the target
     is the increment x[k+1] - x[k] in the current heading frame (features.increment), z-scored with the
-    increments' own mean/std. A multirotor's dynamics do not depend on where it is or which way it faces,
-    and the increment is what actually has to be learned at 20-50 Hz: an absolute target makes the net
-    re-learn the identity map to a precision finer than one step of motion.
+    increments' own mean/std: a residual on persistence.
+  - "kinematic": the "relative" window; the target is the increment minus the constant-velocity prior
+    x[k] - x[k-1] (features.kinematic_target: a residual on constant velocity; motors persist). Needs
+    two samples, so every model's history is at least 2.
+  - "damped": "kinematic" with the prior's step scaled per channel by ``beta`` (fitted on the training
+    data with the z-scores, features.fit_damping): between persistence (0) and constant velocity (1).
+  A multirotor's dynamics do not depend on where it is or which way it faces, and the increment is what
+  actually has to be learned at 20-50 Hz: an absolute target makes the net re-learn the identity map to
+  a precision finer than one step of motion.
   The window z-scores are per (lag, channel), fitted on training windows. All geometry is done in float64,
   only the network runs in float32 (absolute positions of hundreds of metres would lose cm in float32).
 * buffers (saved in the checkpoint): ``state_mean/state_std`` (the z-scores of ``normalize``, used by
@@ -68,7 +74,8 @@ class Forecaster(nn.Module):
         self.dim = d = layout.state_dim(self.n_motors)
         self.mcfg = copy.deepcopy(mcfg) if mcfg is not None else ModelConfig()
         self.mcfg.kind = self.kind
-        self.history = int(history)
+        # the kinematic prior reads x[k-1]: every model of that formulation sees at least two samples
+        self.history = max(int(history), 2 if self.mcfg.formulation in ("kinematic", "damped") else 1)
         self.meta: dict = {}
         # The lags (samples back) the network reads; the window rows it sees are these, oldest first.
         # A sparse set (MDK: 0..3, 5, 10, 15, 20, 40, 60) keeps the cached training inputs small.
@@ -82,6 +89,12 @@ class Forecaster(nn.Module):
         self.register_buffer("in_std", torch.ones(n_lags, d, dtype=torch.float64))
         self.register_buffer("q_mean", torch.zeros(d, dtype=torch.float64))
         self.register_buffer("q_std", torch.ones(d, dtype=torch.float64))
+        # per-channel shrinkage of the learned residual towards the formulation's prior (persistence for
+        # "relative", constant velocity for "kinematic"); 1 = as trained, 0 = the prior alone. Fitted on
+        # the validation flights after training (train.gate, fit.fit_gate); unused for "absolute".
+        self.register_buffer("gate", torch.ones(d, dtype=torch.float64))
+        # the damped prior's per-channel velocity retention ("damped": fitted with the z-scores; else 1)
+        self.register_buffer("beta", torch.ones(d, dtype=torch.float64))
 
     def check_states(self, X) -> np.ndarray:
         """X as float64 (n, D) for this model's frame, or a ValueError naming the shapes."""
@@ -90,7 +103,18 @@ class Forecaster(nn.Module):
     # ------------------------------------------------------------------ formulation: frames and units
     @property
     def relative(self) -> bool:
-        return self.mcfg.formulation == "relative"
+        """Windows relative to the newest sample, targets increments ("relative" and "kinematic")."""
+        return self.mcfg.formulation in ("relative", "kinematic", "damped")
+
+    @property
+    def kinematic(self) -> bool:
+        """Targets are residuals on (damped) constant velocity (needs the previous sample, see _prev)."""
+        return self.mcfg.formulation in ("kinematic", "damped")
+
+    @staticmethod
+    def _prev(W: torch.Tensor) -> torch.Tensor | None:
+        """The sample before the newest of windows (B, T, D), None for one-sample windows."""
+        return W[:, -2] if W.shape[1] >= 2 else None
 
     def row(self, lag: int) -> int:
         """Index, in the network input F, of the sample ``lag`` steps back."""
@@ -110,16 +134,27 @@ class Forecaster(nn.Module):
         m = self.n_motors
         return ((x[:, :m] - self.state_mean[:m]) / self.state_std[:m]).float()
 
-    def _q_raw(self, x_cur: torch.Tensor, x_next: torch.Tensor) -> torch.Tensor:
+    def _q_raw(self, x_cur: torch.Tensor, x_next: torch.Tensor,
+               x_prev: torch.Tensor | None = None) -> torch.Tensor:
+        if self.kinematic:
+            return ft.kinematic_target(x_prev, x_cur, x_next, self.n_motors, self.beta)
         return ft.increment(x_cur, x_next) if self.relative else x_next.clone()
 
-    def _target(self, x_cur: torch.Tensor, x_next: torch.Tensor) -> torch.Tensor:
-        """Normalized float32 target for the step x_cur -> x_next (both physical float64, (B, D))."""
-        return ((self._q_raw(x_cur, x_next) - self.q_mean) / self.q_std).float()
+    def _target(self, x_cur: torch.Tensor, x_next: torch.Tensor,
+                x_prev: torch.Tensor | None = None) -> torch.Tensor:
+        """Normalized float32 target for the step x_cur -> x_next (both physical float64, (B, D));
+        ``x_prev`` (the sample before x_cur) is needed by the kinematic formulation only."""
+        return ((self._q_raw(x_cur, x_next, x_prev) - self.q_mean) / self.q_std).float()
 
-    def _decode_q(self, q: torch.Tensor, x_cur: torch.Tensor) -> torch.Tensor:
-        """Normalized target (float32) -> next physical state (float64), given the current state."""
+    def _decode_q(self, q: torch.Tensor, x_cur: torch.Tensor,
+                  x_prev: torch.Tensor | None = None) -> torch.Tensor:
+        """Normalized target (float32) -> next physical state (float64), given the current state (and the
+        previous one for "kinematic")."""
         raw = q.double() * self.q_std + self.q_mean
+        if self.relative:
+            raw = raw * self.gate
+        if self.kinematic:
+            return ft.apply_kinematic(x_prev, x_cur, raw, self.n_motors, self.beta)
         return ft.apply_increment(x_cur, raw) if self.relative else raw
 
     def _windows(self, X: torch.Tensor, ends: np.ndarray) -> torch.Tensor:
@@ -137,11 +172,33 @@ class Forecaster(nn.Module):
 
     def _step(self, W: torch.Tensor) -> torch.Tensor:
         """Physical windows -> physical one-step predictions (float64)."""
-        return self._decode_q(self._predict_q(W), W[:, -1])
+        return self._decode_q(self._predict_q(W), W[:, -1], self._prev(W))
+
+    def set_loss_weights(self, motor_weight: float, huber: float = 0.0) -> None:
+        """Per-channel weights of the squared target errors in training (train.motor_loss_weight on the
+        motor channels, 1 on the pose), scaled to mean 1 so the loss keeps its size; ``huber`` > 0: errors
+        beyond that many target stds count linearly (train.huber_delta)."""
+        w = torch.ones(self.dim)
+        w[: self.n_motors] = float(motor_weight)
+        self._loss_w = w / w.mean() if float(w.mean()) > 0 else torch.ones(self.dim)
+        self._huber = float(huber)
+
+    def _sq(self, err: torch.Tensor) -> torch.Tensor:
+        """Mean of the channel-weighted squared errors (err (..., D) in target units)."""
+        w = self.__dict__.get("_loss_w")
+        if w is None:  # a loaded model (the evolution's fine-tune): the weights it was trained with
+            tc = self.meta.get("train_config") or {}
+            self.set_loss_weights(tc.get("motor_loss_weight", 1.0), tc.get("huber_delta", 0.0))
+            w = self._loss_w
+        d = self._huber
+        if d > 0:  # Huber, scaled like the squared error below delta (a GPS glitch is one bad sample)
+            a = err.abs()
+            return torch.mean(torch.where(a <= d, err**2, 2 * d * a - d * d) * w)
+        return torch.mean(err**2 * w)
 
     def _train_loss(self, b: dict) -> tuple[torch.Tensor, dict]:
         """Training loss on a batch of cached inputs (fit.batch); default: one-step MSE in target units."""
-        loss = torch.mean((self._core(b["F0"], b["u0"]) - b["q1"]) ** 2)
+        loss = self._sq(self._core(b["F0"], b["u0"]) - b["q1"])
         return loss, {"pred": float(loss.detach())}
 
     def _fit_params(self, train: list[np.ndarray], val: list[np.ndarray], tcfg: TrainConfig,
@@ -201,6 +258,12 @@ class Forecaster(nn.Module):
         if cached is None or cached[0] is not tensors or cached[1] != versions:
             cached = self._kernel_cache = (tensors, versions, self._numpy_kernel())
         return cached[2]
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # checkpoints from before the gate existed: no shrinkage (what those models did)
+        state_dict.setdefault(prefix + "gate", torch.ones_like(self.gate))
+        state_dict.setdefault(prefix + "beta", torch.ones_like(self.beta))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def __getstate__(self) -> dict:
         # A deepcopy (the evolution's working copy) restarts its tensors' version counters near 0, so an
@@ -279,7 +342,7 @@ class Forecaster(nn.Module):
         ends = np.arange(self.history - 1, n - 1)
         W = self._windows(Xt, ends)
         q = self._predict_q(W)
-        return torch.mean((q - self._target(W[:, -1], Xt[ends + 1])) ** 2)
+        return torch.mean((q - self._target(W[:, -1], Xt[ends + 1], self._prev(W))) ** 2)
 
     def window_objective(self, X, steps: int | None = None):
         """A zero-argument callable: the model's own training loss (``_train_loss``: for MDK the paper's
