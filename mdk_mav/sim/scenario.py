@@ -26,7 +26,7 @@ from mdk_mav.sim.faults import (
     level_time,
 )
 from mdk_mav.sim.flight import OMEGA_MAX_NOMINAL, PHYSICS_HZ, Disturbances, fly
-from mdk_mav.sim.mavwriter import STREAM_HZ, SensorNoise, Timing, write_tlog
+from mdk_mav.sim.mavwriter import Timing, scaled_noise, stream_rates, write_tlog
 from mdk_mav.sim.trajectory import SPEED_SCALE_RANGE, TRAJECTORY_MODES, FlightPlan, build_plan
 
 logger = log.get(__name__)
@@ -34,6 +34,7 @@ logger = log.get(__name__)
 SIDECAR_FORMAT = "mdk-mav-sim/1"
 MIN_DURATION_S = 10.0
 MIN_NOMINAL_BEFORE_FAULT_S = 60.0
+WIND_MAX_MPS = 15.0
 EPOCH_BASE = 1714557600.0  # 2024-05-01T10:00:00Z; shifted by the seed so flights don't share a clock
 
 
@@ -52,7 +53,8 @@ class SimRequest:
     progress: bool = False
     frame: str = "quad"  # quad | hexa | octa (airframes.AIRFRAMES)
     speed_scale: float = 1.0  # x the plan's slow / medium / fast speeds
-    stream_hz: dict | None = None  # ATTITUDE / LOCAL_POSITION_NED / SERVO_OUTPUT_RAW rates (--rates)
+    stream_hz: dict | None = None  # some streams' rates replaced, e.g. {"LOCAL_POSITION_NED": 20.0}
+    noise_scale: float = 1.0  # x every SensorNoise sigma
 
 
 def validate(req: SimRequest) -> None:
@@ -67,8 +69,11 @@ def validate(req: SimRequest) -> None:
         raise MdkError(f"simulate: --duration {req.duration:g} s is over the 2 h limit")
     if not 50 <= req.physics_hz <= 2000:
         raise MdkError(f"simulate: --physics-hz must be within 50..2000, got {req.physics_hz:g}")
-    if req.fault_magnitude is not None and not 0.0 < req.fault_magnitude < 0.9:
-        raise MdkError(f"simulate: --fault-magnitude must be within (0, 0.9), got {req.fault_magnitude:g}")
+    # wind's magnitude is its mean speed in m/s (the --fault-magnitude help); the others lose a fraction
+    hi, unit = (WIND_MAX_MPS, " m/s") if req.scenario == "wind" else (0.9, "")
+    if req.fault_magnitude is not None and not 0.0 < req.fault_magnitude < hi:
+        raise MdkError(f"simulate: --fault-magnitude must be within (0, {hi:g}){unit} for {req.scenario}, "
+                       f"got {req.fault_magnitude:g}")
     n = airframes.get(req.frame).n_rotors
     if req.fault_rotor is not None and not 1 <= req.fault_rotor <= n:
         raise MdkError(f"simulate: --fault-rotor must be an ArduPilot motor 1..{n} of the {req.frame}, "
@@ -81,6 +86,12 @@ def validate(req: SimRequest) -> None:
     lo, hi = SPEED_SCALE_RANGE
     if not (math.isfinite(req.speed_scale) and lo <= req.speed_scale <= hi):
         raise MdkError(f"simulate: --speed-scale must be within {lo:g}..{hi:g}, got {req.speed_scale:g}")
+    try:
+        stream_rates(req.stream_hz)
+    except ValueError as e:
+        raise MdkError(f"simulate: {e}") from None
+    if not (math.isfinite(req.noise_scale) and 0.0 <= req.noise_scale <= 50.0):
+        raise MdkError(f"simulate: noise scale must be within 0..50, got {req.noise_scale:g}")
     if req.output.suffix != ".tlog":
         raise MdkError(f"simulate: output {req.output} should end in .tlog")
 
@@ -231,9 +242,8 @@ def simulate(req: SimRequest) -> dict:
     trng = np.random.default_rng([req.seed, 5])
     timing = Timing(epoch0=EPOCH_BASE + (req.seed % 1000) * 3600.0,
                     boot_offset_s=float(trng.uniform(15.0, 45.0)))
-    noise = SensorNoise()
-    stats = write_tlog(rec, req.output, seed=req.seed, timing=timing, noise=noise, frame=frame,
-                       stream_hz=req.stream_hz)
+    stats = write_tlog(rec, req.output, seed=req.seed, timing=timing, noise=scaled_noise(req.noise_scale),
+                       frame=frame, stream_hz=req.stream_hz)
     first = stats["first_tlog"]
 
     def when(t_sim: float) -> dict:
@@ -279,7 +289,7 @@ def simulate(req: SimRequest) -> dict:
         "pieces": [{**p, "start_s": round(timing.epoch0 + p["start_s"] - first, 3),
                     "end_s": round(timing.epoch0 + p["end_s"] - first, 3)} for p in plan.describe()],
         "messages": stats["counts"],
-        "stream_hz": {**STREAM_HZ, **(req.stream_hz or {})},
+        "stream_hz": stats["stream_hz"],
         "conventions": {
             "position": "LOCAL_POSITION_NED, origin at the take-off point, metres, z down",
             "attitude": "ATTITUDE roll/pitch/yaw: ZYX Euler angles of the FRD body in NED (ArduPilot)",
