@@ -22,7 +22,11 @@ def _run(exe, argv, tmp_path) -> subprocess.CompletedProcess:
 def test_fifo_device_and_directory_are_one_line_exit_2(tmp_path, mdk_mav_exe, cmd):
     fifo = tmp_path / "pipe.tlog"
     os.mkfifo(fifo)
-    for path, what in ((fifo, "FIFO"), ("/dev/zero", "device"), (tmp_path, "directory")):
+    # replay and train take directories (a fleet, sources.inputs): one with no log in it is the error;
+    # inspect and export-state take one file, so any directory is
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    for path, what in ((fifo, "FIFO"), ("/dev/zero", "device"), (empty, "directory")):
         r = _run(mdk_mav_exe, [cmd[0], str(path), *cmd[1:]], tmp_path)
         lines = r.stderr.strip().splitlines()
         assert r.returncode == 2 and len(lines) == 1 and what in lines[0], (path, r.stderr)
