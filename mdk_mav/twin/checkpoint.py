@@ -120,9 +120,16 @@ def save(f, path: str | Path, meta: dict | None = None) -> Path:
         "state_dict": {k: v.detach().clone().contiguous() for k, v in f.state_dict().items()},
         "meta": _plain(m),
     }
+    write_atomic(path, blob, "checkpoint")
+    return path
+
+
+def write_atomic(path: Path, obj, what: str, tmp_suffix: str = ".tmp") -> None:
+    """torch.save ``obj`` to ``path`` through a synced temporary file and a rename: a crash leaves the old
+    file or the new one, never half of one. ``what`` names the file in the one-line error."""
     buf = io.BytesIO()
-    torch.save(blob, buf)
-    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, buf)
+    tmp = path.with_name(path.name + tmp_suffix)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         with open(tmp, "wb") as fh:
@@ -131,8 +138,7 @@ def save(f, path: str | Path, meta: dict | None = None) -> Path:
             os.fsync(fh.fileno())
         os.replace(tmp, path)
     except OSError as e:
-        raise CheckpointError(f"checkpoint {path}: cannot write: {e.strerror or e}") from None
-    return path
+        raise CheckpointError(f"{what} {path}: cannot write: {e.strerror or e}") from None
 
 
 def load(path: str | Path):

@@ -15,7 +15,6 @@ another fingerprint is refused (the fix: ``--fresh``, or delete the file).
 
 from __future__ import annotations
 
-import io
 import os
 from dataclasses import dataclass
 from datetime import timedelta
@@ -161,18 +160,9 @@ def resume_path(checkpoint: str | Path) -> Path:
 
 def save_resume(path: Path, state: dict) -> None:
     """``state`` to ``path`` atomically (rank 0 only calls this)."""
-    buf = io.BytesIO()
-    torch.save({"format": RESUME_FORMAT, **state}, buf)
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with open(tmp, "wb") as fh:
-            fh.write(buf.getvalue())
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except OSError as e:
-        raise CheckpointError(f"resume file {path}: cannot write: {e.strerror or e}") from None
+    from mdk_mav.twin.checkpoint import write_atomic
+
+    write_atomic(path, {"format": RESUME_FORMAT, **state}, "resume file", tmp_suffix=f".tmp{os.getpid()}")
 
 
 def load_resume(path: Path, fingerprint: str) -> dict | None:
