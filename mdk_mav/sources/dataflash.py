@@ -109,7 +109,13 @@ def _build(path: Path, rec: _Records, cfg, text: bool) -> OnboardLog:
         lg.streams["local"] = (a[:, 0] * unit, a[:, 1:4])
         lg.positions["local"] = pos
         lg.sources["local"] = f"{name}.PN/PE/PD" + (" (core 0)" if "C" in cols else "")
-        if len(a) and np.all(a[:, 1:3] == 0.0):
+        if len(a) and np.all(a[:, 1:4] == 0.0):
+            # seen on 2 of the 12 Erle flights (ArduCopter 3.3, EKF1 all zeros): z 0 throughout reads as
+            # a vehicle that never leaves the ground, so the airborne gate holds the whole flight out
+            lg.warnings.append(f"{path.name}: {name}.PN/PE/PD stay 0 for the whole log (the EKF has no "
+                               "position at all): the vehicle never seems to leave the ground, so no sample "
+                               "of it is scored or trained on")
+        elif len(a) and np.all(a[:, 1:3] == 0.0):
             lg.warnings.append(f"{path.name}: {name}.PN/PE stay 0 for the whole log (no GPS: the EKF has no "
                                "horizontal position); x, y are 0 in every sample")
     glob = _global(rec)
