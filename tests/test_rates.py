@@ -184,3 +184,19 @@ def test_daemon_says_when_the_vehicle_streams_slower_than_the_model(tmp_path):
     assert (WARNING, "MDK: streams 15 Hz < model 30 Hz") in [(s, t) for _, s, t in gcs.texts()]
     assert len([x for x in d.events() if x.get("event") == "streams_below_model_rate"]) == 1
     assert gcs.named()  # not idle: the twin steps on its own grid, with held samples
+
+
+def test_fleet_replay_refuses_slow_flights_as_rows_and_force_rate_reaches_the_workers(tmp_path, capsys):
+    (tmp_path / "logs").mkdir()
+    slow = mavgen.sample_flight(tmp_path / "logs" / "slow.tlog", 30.0, rate_hz=15.0)
+    mavgen.sample_flight(tmp_path / "logs" / "fast.tlog", 30.0, rate_hz=50.0)
+    rc, _, err = _cli(capsys, "replay", slow.parent, "-o", tmp_path / "o", "--no-plot", "--no-evolve")
+    rows = {r["name"]: r for r in map(json.loads, (tmp_path / "o" / "fleet.jsonl").read_text().splitlines())}
+    assert rc == 0, err
+    assert "below the model's" in rows["slow"]["error"] and not rows["fast"].get("error")
+    rc, _, err = _cli(capsys, "replay", slow.parent, "-o", tmp_path / "f", "--no-plot", "--no-evolve",
+                      "--force-rate")
+    rows = {r["name"]: r for r in map(json.loads, (tmp_path / "f" / "fleet.jsonl").read_text().splitlines())}
+    assert rc == 0 and not any(r.get("error") for r in rows.values()), (err, rows)
+    s = json.loads((tmp_path / "f" / "slow" / "summary.json").read_text())
+    assert s["input_log"]["rate_forced"] is True

@@ -136,6 +136,7 @@ def _fleet(args, cfg) -> int:
     debug = bool(getattr(args, "debug", False))
     opts = fleet.FleetOptions(model=args.model, gamma=args.gamma, window=args.window,
                               no_evolve=args.no_evolve, plot=not args.no_plot, force=args.force,
+                              force_rate=args.force_rate,
                               log_level="debug" if debug else "error", debug=debug)
     bar = tqdm(total=len(paths), desc="fleet", unit="flight", file=sys.stderr, dynamic_ncols=True,
                disable=args.quiet or not sys.stderr.isatty())

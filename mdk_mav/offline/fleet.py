@@ -36,6 +36,7 @@ class FleetOptions:
     no_evolve: bool = False
     plot: bool = True  # each flight's report.png
     force: bool = False
+    force_rate: bool = False  # replay --force-rate: run on a grid other than the model's (warned per flight)
     log_level: str = "error"  # the workers' own log lines (per-flight warnings are in summary.json)
     debug: bool = False
 
@@ -158,7 +159,7 @@ def _replay(path: Path, name: str, outdir: Path, cfg, opts: FleetOptions, t0: fl
     cfg = runner.replay_config(cfg, opts.gamma, opts.window, opts.no_evolve)
     model, model_path = _model(opts.model)
     outputs.check_outdir(outdir, path, opts.force)
-    prep = runner.prepare(path, cfg, model_path, model=model)
+    prep = runner.prepare(path, cfg, model_path, model=model, force_rate=opts.force_rate)
     evo, frozen = runner.run_twins(prep)
     summary = outputs.write_outputs(prep, outdir, evo, frozen, plot=opts.plot)
     messages = operator.operator_messages(evo, prep.cfg.gcs)
