@@ -1096,6 +1096,21 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+# Sections of docs/RESULTS.md that other benches own (bench/realflight.py, bench/generalise.py): a rerun of
+# this bench rewrites its own sections and keeps those, from the first of these headings to the end.
+OTHER_SECTIONS = ("## Table 3 on a real vehicle", "## Generalisation to unseen manoeuvres")
+
+
+def kept_sections(out: Path) -> str:
+    """The tail of an existing ``out`` from the first heading in OTHER_SECTIONS, or ''."""
+    try:
+        old = out.read_text()
+    except OSError:
+        return ""
+    starts = [i for i in (old.find(h) for h in OTHER_SECTIONS) if i >= 0]
+    return ("\n" + old[min(starts):]) if starts else ""
+
+
 def main(argv: list[str] | None = None) -> int:
     argv_list = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv_list)
@@ -1115,7 +1130,7 @@ def main(argv: list[str] | None = None) -> int:
         figs = figures(R, A, out.parent / "figures")
         md = markdown(R, A, figs, out, ["python3", "bench/paper.py", *argv_list])
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(md)
+        out.write_text(md + kept_sections(out))
         jpath = (R["cache"] or Path(args.tmp)) / "results.json"
         dump_json(R, A, jpath)
         print(f"wrote {out} ({len(md)} chars), figures in {out.parent / 'figures'}, numbers in {jpath}; "
