@@ -287,6 +287,18 @@ def _val_loss(model: Forecaster, vcache: dict, vks: torch.Tensor) -> float:
     return sq / len(vks)
 
 
+def end_epoch(model, bar, loss_history: list, epochs_run: int, train_loss: float, val_loss: float, t0: float,
+              best: float, bad: int, best_state):
+    """An epoch's bookkeeping, the same on one process and in a fleet run: its losses into the history and
+    the bar, and early stopping's state -> (best, epochs without improvement, best weights)."""
+    loss_history.append({"epoch": epochs_run, "train_loss": train_loss, "val_loss": val_loss,
+                         "seconds": time.perf_counter() - t0})
+    bar.set_postfix(train=f"{train_loss:.4g}", val=f"{val_loss:.4g}")
+    if val_loss < best - 1e-12:
+        return val_loss, 0, copy.deepcopy(model.state_dict())
+    return best, bad + 1, best_state
+
+
 def train_gradient(model: Forecaster, train: list[np.ndarray], val: list[np.ndarray], tcfg: TrainConfig,
                    progress: bool) -> dict:
     """Adam on ``model._train_loss``; early stopping on validation one-step MSE (see module docstring)."""
@@ -329,16 +341,10 @@ def train_gradient(model: Forecaster, train: list[np.ndarray], val: list[np.ndar
         train_loss = tot / max(nb, 1)
         val_loss = _val_loss(model, vcache, vks) if val and len(vks) else train_loss
         epochs_run = epoch + 1
-        loss_history.append({"epoch": epochs_run, "train_loss": train_loss, "val_loss": val_loss,
-                             "seconds": time.perf_counter() - t0})
-        bar.set_postfix(train=f"{train_loss:.4g}", val=f"{val_loss:.4g}")
-        if val_loss < best - 1e-12:
-            best, bad = val_loss, 0
-            best_state = copy.deepcopy(model.state_dict())
-        else:
-            bad += 1
-            if bad >= tcfg.patience:
-                break
+        best, bad, best_state = end_epoch(model, bar, loss_history, epochs_run, train_loss, val_loss, t0,
+                                          best, bad, best_state)
+        if bad >= tcfg.patience:
+            break
     bar.close()
     if best_state is not None:
         model.load_state_dict(best_state)

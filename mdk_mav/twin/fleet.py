@@ -20,7 +20,6 @@ What is expected of the numbers (tests/test_distributed.py):
 from __future__ import annotations
 
 import contextlib
-import copy
 import dataclasses
 import hashlib
 import json
@@ -155,14 +154,8 @@ class StreamTrainer:
             v = self.val_loss(model) if self.va else None
             val_loss = v if v is not None else train_loss
             epochs_run = epoch + 1
-            loss_history.append({"epoch": epochs_run, "train_loss": train_loss, "val_loss": val_loss,
-                                 "seconds": time.perf_counter() - t0})
-            bar.set_postfix(train=f"{train_loss:.4g}", val=f"{val_loss:.4g}")
-            if val_loss < best - 1e-12:
-                best, bad = val_loss, 0
-                best_state = copy.deepcopy(model.state_dict())
-            else:
-                bad += 1
+            best, bad, best_state = fitting.end_epoch(model, bar, loss_history, epochs_run, train_loss,
+                                                      val_loss, t0, best, bad, best_state)
             self._save(epochs_run, model, opt, sched, gen, best, best_state, bad, loss_history)
             if bad >= tcfg.patience:
                 break

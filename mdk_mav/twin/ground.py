@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from mdk_mav.config import CredibilityConfig
 from mdk_mav.state.segments import AIRBORNE, AirborneGate
 
 # From the end of the state, so every motor of any frame is checked: N motors, then x y z roll pitch yaw.
@@ -41,11 +40,6 @@ class GroundGate(AirborneGate):
     (mdk_mav.state.segments labels), None when it is airborne."""
 
     reason: str | None = None
-
-    @classmethod
-    def from_config(cls, ccfg: CredibilityConfig) -> GroundGate:
-        return cls(ccfg.ground_idle, ccfg.ground_height_m, ccfg.max_tilt_deg, ccfg.max_speed_m_s,
-                   ccfg.jump_hold_s, ccfg.ground_gate)
 
     def update(self, x: np.ndarray, dt: float | None = None) -> bool:  # type: ignore[override]
         label = super().update(x, dt)
