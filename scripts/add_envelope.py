@@ -64,7 +64,14 @@ def fit_from_logs(ckpt: str, logs: list[str], cfg, any_logs: bool = False,
         print(f"add_envelope: fewer than {envelope.MIN_SAMPLES} airborne samples in the logs",
               file=sys.stderr)
         return None
-    out = checkpoint.save(model, out or ckpt, {"envelope": env})
+    # only meta["envelope"] is added: the rest of the stored blob (weights, format fields, the absence of
+    # n_motors in a checkpoint from before frames other than the quad) is written back as it was read
+    import torch
+
+    blob = torch.load(ckpt, map_location="cpu", weights_only=True)
+    blob["meta"] = checkpoint._plain({**blob.get("meta", {}), "envelope": env})
+    out = Path(out or ckpt)
+    checkpoint.write_atomic(out, blob, "checkpoint")
     print(f"envelope of {env['samples']} samples written to {out}: "
           + ", ".join(f"{k} {v['lo']:.2f}..{v['hi']:.2f}" for k, v in env["features"].items()))
     return env

@@ -389,3 +389,42 @@ def test_add_envelope_script_refits_what_train_recorded(flights, tmp_path):
     for name, b in recorded["features"].items():
         assert env["features"][name]["hi"] == pytest.approx(b["hi"], abs=0.05), name
         assert env["features"][name]["lo"] == pytest.approx(b["lo"], abs=0.05), name
+
+
+def test_add_envelope_script_changes_nothing_but_the_envelope(flights, tmp_path):
+    """scripts/add_envelope.py writes back the stored blob as read plus meta["envelope"]: the weights and the
+    format fields are the same, and a key the old checkpoint lacked (n_motors) is not added."""
+    import importlib.util
+
+    import torch
+
+    from mdk_mav.twin import checkpoint
+
+    nominal, _, model = flights
+    spec = importlib.util.spec_from_file_location("add_envelope", ROOT / "scripts" / "add_envelope.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    blob = torch.load(model, weights_only=True)
+    del blob["meta"]["envelope"], blob["n_motors"]  # as a checkpoint from before both
+    torch.save(blob, tmp_path / "old.pt")
+    assert mod.main([str(tmp_path / "old.pt"), str(nominal), "-o", str(tmp_path / "new.pt")]) == 0
+    new = torch.load(tmp_path / "new.pt", weights_only=True)
+    assert set(new) == set(blob) and "n_motors" not in new
+    assert all(new[k] == blob[k] for k in blob if k not in ("meta", "state_dict"))
+    assert all(torch.equal(new["state_dict"][k], v) for k, v in blob["state_dict"].items())
+    assert {k: v for k, v in new["meta"].items() if k != "envelope"} == blob["meta"]
+    assert checkpoint.load(tmp_path / "new.pt").meta["envelope"]["samples"] > 0
+
+
+def test_bundled_model_carries_an_envelope_from_its_training_flights():
+    """mdk_mav/data/default_model.pt: envelope fitted by scripts/add_envelope.py on tlogs/train_nominal.tlog
+    and tlogs/val_nominal.tlog (the flights its meta["data"] names), so the twin judges it (no
+    envelope_unknown)."""
+    from mdk_mav.twin import checkpoint
+
+    m = checkpoint.load(checkpoint.default_model_path())
+    env = m.meta["envelope"]
+    assert env["samples"] == 26787 and env["rate_hz"] == pytest.approx(m.meta["rate_hz"])
+    assert env["features"]["h_speed"]["hi"] == pytest.approx(5.28, abs=0.01)
+    assert env["features"]["tilt"]["hi"] == pytest.approx(30.32, abs=0.01)
+    assert ev.usable(env) is None and ev.EnvelopeCheck.for_model(m).known
