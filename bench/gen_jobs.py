@@ -95,7 +95,10 @@ def evaluate(model, cfg, tlog: Path) -> dict:
     from mdk_mav.twin.metrics import compare
     from mdk_mav.twin.train import airborne_parts, baselines_like
 
-    prep = prepare(tlog, cfg, model=model)  # the replay's grid rule (state.checks.grid_rate)
+    # the replay's grid rule (state.checks.grid_rate): the model's own grid when the streams are at least
+    # that fast; slower streams are refused there unless --force-rate, which the bench always passes (the
+    # streams' rate, a warning, "forced" in the table) so that a slow family is scored rather than dropped
+    prep = prepare(tlog, cfg, model=model, force_rate=True)
     parts, _ = airborne_parts(prep.series, prep.cfg)
     horizon = ft.horizon_samples(ROLLOUT_S, prep.series.rate_hz)
     table = compare({"model": model, **baselines_like(model, parts)}, parts, horizon, ref=model)
@@ -106,7 +109,7 @@ def evaluate(model, cfg, tlog: Path) -> dict:
             "one": {k: v.get("rmse_pose") for k, v in table.items()},
             "roll": {k: v.get("roll_rmse_pose") for k, v in table.items()},
             "c_ok": float(np.mean(run.C[scored] >= gamma)) if scored.any() else float("nan"),
-            "n_c": int(scored.sum()), "warnings": prep.warnings}
+            "n_c": int(scored.sum()), "warnings": prep.warnings, "forced": bool(prep.rates.get("forced"))}
 
 
 def eval_job(job: tuple) -> dict:

@@ -13,11 +13,13 @@ streams at 40/20/25 Hz and at 10 Hz, 4x sensor noise. This is the bundled model'
 the other's seed-0 model.
 
 Everything through the product's code: ``twin.train.train_files`` (nominal airborne stretches, the given
-validation flight) for each seed, ``offline.runner.prepare`` (the replay's grid rule, ``grid_rate``) and
-``train.airborne_parts`` for the held-out samples, ``twin.metrics.compare`` for one-step and 0.5 s pose RMSE
-(model z-scores; the same rows for the model and both baselines), ``offline.runner.run_twin`` with evolution
-off for the frozen twin's C. Targets (issue 11): one-step pose RMSE <= 0.85x the better baseline, 0.5 s
-<= 0.7x, C >= gamma on >= 95 % of the nominal airborne samples (the twin's own gate: ``excluded`` None).
+validation flight) for each seed, ``offline.runner.prepare`` (the replay's grid rule, ``grid_rate``, with
+``force_rate``: streams slower than the model's grid run at their own rate, as ``replay --force-rate``,
+"forced" in the table) and ``train.airborne_parts`` for the held-out samples, ``twin.metrics.compare``
+for one-step and 0.5 s pose RMSE (model z-scores; the same rows for the model and both baselines),
+``offline.runner.run_twin`` with evolution off for the frozen twin's C. Targets (issue 11): one-step
+pose RMSE <= 0.85x the better baseline, 0.5 s <= 0.7x, C >= gamma on >= 95 % of the nominal airborne
+samples (the twin's own gate: ``excluded`` None).
 
 The model is a parameter: --config FILE and --set section.key=value (YAML values, validated like the
 config file) change what is trained (e.g. --set model.formulation=relative); --model CKPT evaluates a
@@ -73,7 +75,8 @@ def summarise(results: dict[str, list[dict]]) -> list[dict]:
     """Per family: mean +- std over seeds of the model's RMSE, its ratio to the better baseline, C."""
     rows = []
     for fam, runs in results.items():
-        row = {"family": fam, "n": runs[0]["n"], "rate_hz": runs[0]["rate_hz"], "seeds": len(runs)}
+        row = {"family": fam, "n": runs[0]["n"], "rate_hz": runs[0]["rate_hz"], "seeds": len(runs),
+               "forced": any(r.get("forced") for r in runs)}
         for part, target in (("one", TARGET_ONE), ("roll", TARGET_ROLL)):
             model = [r[part]["model"] for r in runs]
             best = [min(r[part]["persistence"], r[part]["constvel"]) for r in runs]
@@ -106,7 +109,8 @@ def markdown(rows: list[dict], head: str) -> str:
         c_m, c_s = r["c_ok"]
         c = f"{100 * c_m:.1f} %" + (f" ± {100 * c_s:.1f}" if c_s > 0 else "")
         out.append(
-            f"| {r['family']} | {r['n']} ({r['rate_hz']:g} Hz) | {_pm(o['model'])} | "
+            f"| {r['family']} | {r['n']} ({r['rate_hz']:g} Hz{', forced' if r.get('forced') else ''}) | "
+            f"{_pm(o['model'])} | "
             f"{_pm(o['persistence'])} | {_pm(o['constvel'])} | {_pm(o['ratio'], 2)} {verdict(o['met'], k)} | "
             f"{_pm(h['model'])} | "
             f"{_pm(h['persistence'])} | {_pm(h['constvel'])} | {_pm(h['ratio'], 2)} {verdict(h['met'], k)} | "
