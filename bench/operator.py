@@ -11,7 +11,9 @@ with one line (DataFlash .BIN until the reader for it lands). train_nominal is t
 training flight and is left out.
 
 Per flight and twin (frozen; evolving = inline evolution as in replay), for each detector:
-  C        the default policy: gcs.alert_threshold / alert_after_s on C (what the daemon does now);
+  shipped  what replay and the daemon send with the default config (credibility.detector cusum): the
+           twin's own CUSUM on the H-step error, h from the model's calibration (or the default);
+  C        the window policy: gcs.alert_threshold / alert_after_s on C (credibility.detector window);
   C fast   the same policy on C with alert_after_s 0.5 s and the highest alert_threshold (0.01 steps)
            that gives no false WARNING on the nominal simulated time - the windowed mean at its best;
   CUSUM    detector.cusum on the per-sample H-step residual ||e_H|| / horizon_error_scale (C's H-step
@@ -240,12 +242,13 @@ def main(argv=None) -> int:
             m &= ~((tr.t >= a) & (tr.t <= b))
         return m
 
-    def rows_for(twin, feed, gcs_cfg):
-        """{name: row} for one detector: feed(trace) -> the policy's input (None = C itself)."""
+    def rows_for(twin, feed, gcs_cfg, live=False):
+        """{name: row} for one detector: feed(trace) -> the policy's input (None = C itself); ``live``:
+        the twin's own alarm (what replay and the daemon send with the config's credibility.detector)."""
         res = {}
         for name, (_kind, _group, traces, ft, ex) in data.items():
             tr = traces[twin]
-            msgs = op.operator_messages(tr, gcs_cfg, feed(tr))
+            msgs = op.operator_messages(tr, gcs_cfg, feed(tr), live=live)
             res[name] = op.flight_row(tr, msgs, ft, gamma, hold, ex)
         return res
 
@@ -268,6 +271,11 @@ def main(argv=None) -> int:
     for twin in args.twins:
         gcs_default = cfg.gcs
         variants = {"C": rows_for(twin, lambda tr: None, gcs_default)}
+        live = [data[n][2][twin].detector for n in data if data[n][2][twin].alarm is not None]
+        if live:
+            srcs = sorted({f"{d['source']} h {d['h']:.4g}" for d in live})
+            variants[f"shipped: the twin's CUSUM (k {live[0]['k']:g}; {', '.join(srcs)})"] = rows_for(
+                twin, lambda tr: None, gcs_default, live=True)
         # C fast: per flight the highest threshold (0.01 steps, down to 0.5) with no false WARNING on its
         # nominal time; the table uses the lowest of those (no false WARNING on any), leave-one-out
         # judges each flight at the lowest of the others'

@@ -30,8 +30,8 @@ link:                       # live MAVLink link (`mdk-mav run`)
 
 gcs:                        # what the GCS sees
   extra_output: ""          # optional second output, e.g. "udpout:127.0.0.1:14551"
-  alert_threshold: 0.9      # WARNING when C stays below this ...
-  alert_after_s: 2.0        # ... for this long
+  alert_threshold: 0.9      # credibility.detector window: WARNING when C stays below this ...
+  alert_after_s: 2.0        # ... for this long; either detector: the all-clear NOTICE after this long clear
   send_hz: 5.0              # NAMED_VALUE_FLOAT rate
   critical_after_failures: 3      # CRITICAL after this many evolutions in a row that fail to recover C
   statustext_min_interval_s: 2.0  # at most one STATUSTEXT per kind per interval
@@ -109,6 +109,11 @@ credibility:
                             # nominal flights within the false-alarm budget); off = k x validation level; paper: off
   false_alarms_per_hour: 1.0      # calibration budget: false WARNINGs per hour of nominal airborne flight
   calibration_margin: 1.2   # the calibrated scales x this (room for flights unlike the held-out ones)
+  detector: cusum           # what raises the WARNING: cusum = a CUSUM on the per-sample H-step error (in units of
+                            # its validation mean), at once when it reaches cusum_h | window = C below
+                            # gcs.alert_threshold for gcs.alert_after_s; paper: window. C is sent either way
+  cusum_k: 2.0              # CUSUM reference: the error it forgets per sample (2 x the validation mean)
+  cusum_h: model            # CUSUM threshold; model = chosen by train / calibrate on held-out flights, else 171.5
 
 model:                      # the twin's model (used by `train`; a checkpoint carries its own copy)
   kind: mdk                 # mdk | koopman | lstm | gru | bilstm | bigru | dmdc | persistence | constvel

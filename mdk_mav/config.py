@@ -157,6 +157,14 @@ class CredibilityConfig:
     calibration: str = _f("model", choices=("model", "off"))
     false_alarms_per_hour: float = _f(1.0, min=1e-3)
     calibration_margin: float = _f(1.2, min=1.0, max=10.0)
+    # What raises the operator's WARNING (docs/CREDIBILITY.md "Alerts"). cusum = a one-sided CUSUM on the
+    # per-sample H-step error in units of its validation mean: S = max(0, S + z - cusum_k), WARNING at once
+    # when S >= cusum_h ("model" = the h `train` / `calibrate` chose on held-out flights, else
+    # DEFAULT_CUSUM_H of twin/credibility_scales.py); window = C below gcs.alert_threshold for
+    # gcs.alert_after_s (the paper preset). C stays the telemetry the GCS plots and the evolution trigger.
+    detector: str = _f("cusum", choices=("cusum", "window"))
+    cusum_k: float = _f(2.0, min=0.0)
+    cusum_h: float | str = _f("model")
 
 
 @dataclass
@@ -233,7 +241,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "paper": {
         "model": {"formulation": "absolute"},
         "train": {"rollout_steps": 1, "airborne_only": False, "val_split": "time", "gate": "off"},
-        "credibility": {"horizon": 1, "ground_gate": False, "calibration": "off"},
+        "credibility": {"horizon": 1, "ground_gate": False, "calibration": "off", "detector": "window"},
         "evolution": {"loss": "mse", "trigger_after_s": 0.0, "probation_s": 0.0, "guard_horizon": False},
     },
 }
@@ -344,10 +352,12 @@ def _cross_check(name: str, obj: Any) -> None:
         raise ConfigError(f"config: {name}.loss_weights: need 3 weights "
                           "(reconstruction, linearity, prediction)")
     if isinstance(obj, CredibilityConfig):
-        for key in ("error_scale", "seq_scale", "horizon_error_scale"):
+        for key in ("error_scale", "seq_scale", "horizon_error_scale", "cusum_h"):
             value = getattr(obj, key)
             if isinstance(value, str) and value != "model":
                 raise ConfigError(f"config: {name}.{key}: expected a number or 'model', got {value!r}")
+        if not isinstance(obj.cusum_h, str) and obj.cusum_h <= 0:
+            raise ConfigError(f"config: {name}.cusum_h: must be > 0 (or 'model'), got {obj.cusum_h!r}")
     if isinstance(obj, LinkConfig) and len(obj.retry_backoff_s) != 2:
         raise ConfigError(f"config: {name}.retry_backoff_s: need [first, max] seconds")
 

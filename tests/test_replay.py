@@ -142,7 +142,9 @@ def test_annotated_tlog(evolved, flight):
     sysid = s["vehicle_sysid"]
     assert all(m.get_srcSystem() == sysid for m in ours)
     names = {m.name for m in ours if m.get_type() == "NAMED_VALUE_FLOAT"}
-    assert {"MDK_CRED", "MDK_ERR", "MDK_SEQ", "MDK_EVO", "MDK_LAT", "MDK_ERRH"} <= names
+    assert {"MDK_CRED", "MDK_ERR", "MDK_SEQ", "MDK_EVO", "MDK_LAT", "MDK_ERRH", "MDK_ALRM"} <= names
+    alrm = [m.value for m in ours if m.get_type() == "NAMED_VALUE_FLOAT" and m.name == "MDK_ALRM"]
+    assert all(v >= 0.0 for v in alrm)  # the CUSUM over its threshold (credibility.detector cusum)
     # about 5 Hz over the time C is defined
     tc = np.array([m._timestamp for m in cred])
     rate = (len(tc) - 1) / (tc[-1] - tc[0])

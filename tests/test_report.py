@@ -109,14 +109,17 @@ def test_csv_columns_rows_and_missing_values(tmp_path):
     rows = list(csv.DictReader(open(p)))
     assert len(rows) == n
     assert list(rows[0]) == report.csv_columns()
-    assert len(report.csv_columns()) == 11 + 20  # + out_of_envelope, envelope_features
+    assert len(report.csv_columns()) == 13 + 20  # + out_of_envelope, envelope_features, alarm, cusum
+    assert rows[1]["alarm"] == "" and rows[1]["cusum"] == ""
     assert rows[0]["C"] == "" and rows[0]["m1_pred"] == ""
     assert float(rows[2]["yaw_true"]) == Y[2, 9] and float(rows[2]["yaw_pred"]) == Y[2, 9] + 0.5
     assert rows[1]["triggered"] == "1" and rows[2]["evolved"] == "1"
     assert rows[1]["Error_H"] == "" and rows[1]["ground"] == "0" and rows[1]["reverted"] == "0"
     p2 = report.write_csv(tmp_path / "d.csv", np.arange(n) * 0.1, C, C, C, [0] * n, [0] * n, Yh, Y,
-                          error_h=C * 2, reverted=[0, 0, 0, 1], ground=[1, 0, 0, 0])
+                          error_h=C * 2, reverted=[0, 0, 0, 1], ground=[1, 0, 0, 0],
+                          alarm=[np.nan, 0.0, 1.0, 0.0], cusum_level=[np.nan, 0.25, 1.5, 0.0])
     rows2 = list(csv.DictReader(open(p2)))
+    assert [r["alarm"] for r in rows2] == ["", "0", "1", "0"] and float(rows2[2]["cusum"]) == 1.5
     assert rows2[0]["ground"] == "1" and rows2[3]["reverted"] == "1" and float(rows2[1]["Error_H"]) == 1.8
 
 

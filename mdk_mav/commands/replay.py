@@ -213,6 +213,7 @@ def _print_table(prep, summary: dict, outdir: Path) -> None:
 
     tm = summary["timing_s"]
     print(report.format_table(summary))
+    print(summary["alerts"]["line"])
     twin_s = (f"twin {tm['twin_evolving']:.2f} s evolving + {tm['twin_frozen']:.2f} s frozen"
               if prep.cfg.evolution.enabled else f"twin {tm['twin_frozen']:.2f} s (frozen only)")
     print(f"time: parse+assemble {tm['parse_assemble']:.2f} s, {twin_s}, outputs {tm['outputs']:.2f} s")

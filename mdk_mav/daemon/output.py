@@ -153,7 +153,7 @@ class Gcs(Part):
             self.alert(self.policy.on_unstall(self.uptime()))
         self._lat.append(lat_ms)
         self.last = r
-        self.alert(self.policy.update(sample.t, r.C, r.event, r.envelope))
+        self.alert(self.policy.update(sample.t, r.C, r.event, r.envelope, r.alarm))
 
     def _check_stall(self, now: float) -> None:
         if not self.sending or self.stalled or self._last_step is None:
@@ -188,5 +188,6 @@ class Gcs(Part):
         self._lat = []
         for m in self.outputs.msgs.named_values(gcs.boot_ms(self.uptime()), r.C, r.error, r.seq,
                                                 self.twin.counters.get("accepted", 0), lat, r.error_h,
-                                                gcs.env_value(r.envelope)):
+                                                gcs.env_value(r.envelope),
+                                                gcs.alarm_level(r.cusum, self.twin.cusum_params)):
             self.outputs.send(m)

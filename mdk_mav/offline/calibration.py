@@ -33,7 +33,7 @@ def nominal_flight(model, cfg, segments, name: str) -> Flight:
     """One frozen twin pass (evolution off) over ``segments``, as the raw terms calibration needs."""
     from mdk_mav.offline.runner import run_twin
 
-    raw = cfg.replace("credibility", calibration="off", seq_scale=_RAW_SEQ_SCALE)
+    raw = cfg.replace("credibility", calibration="off", seq_scale=_RAW_SEQ_SCALE, detector="window")
     raw = raw.replace("evolution", enabled=False, background=False)
     run = run_twin(model, raw, segments)
     ratio = (1.0 - run.seq) * _RAW_SEQ_SCALE
@@ -71,10 +71,13 @@ def calibrate_model(model, cfg, flights: list[Flight], method: str, store: bool 
     cal = {
         **res,
         "method": method,
-        "detector": {"kind": "windowed mean C", "alert_threshold": float(cfg.gcs.alert_threshold),
+        # the scales are chosen for the window rule on C (the telemetry, the evolution trigger and
+        # credibility.detector window); the CUSUM's h (credibility.detector cusum, cusum_h model) on the
+        # same flights and budget
+        "detector": {"kind": str(ccfg.detector), "alert_threshold": float(cfg.gcs.alert_threshold),
                      "alert_after_s": float(cfg.gcs.alert_after_s),
-                     # evidence for the sequential test bench/operator.py compares; the policy runs on C
-                     "cusum": choose_cusum(flights, res["allowed"], float(ccfg.calibration_margin))},
+                     "cusum": choose_cusum(flights, res["allowed"], float(ccfg.calibration_margin),
+                                           k=float(ccfg.cusum_k))},
         "signature": signature(ccfg),
         "date": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
     }
@@ -118,8 +121,8 @@ def describe(cal: dict) -> list[str]:
              f"{cal['allowed']} allowed; {sum(cal['alarms_at_base'].values())} at the uncalibrated scales)"]
     cu = (cal.get("detector") or {}).get("cusum")
     if cu:
-        lines.append(f"CUSUM on the H-step error (evidence; the alerts run on C): k {cu['k']:g} "
-                     f"h {cu['h']:.3g} validation means, {sum(cu['alarms'].values())} alarm(s) on these "
-                     "flights")
+        lines.append(f"CUSUM on the H-step error (what raises the WARNING with credibility.detector cusum): "
+                     f"k {cu['k']:g} h {cu['h']:.4g} validation means, {sum(cu['alarms'].values())} "
+                     "alarm(s) on these flights")
     lines += [f"note: {n}" for n in cal.get("notes", [])]
     return lines

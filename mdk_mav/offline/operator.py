@@ -38,6 +38,8 @@ class Trace:
     evolved: np.ndarray
     counters: dict = field(default_factory=dict)
     seconds: float = 0.0
+    alarm: np.ndarray | None = None  # the twin's own CUSUM alarm (credibility.detector cusum), else None
+    detector: dict | None = None  # its cusum_params (k, h, unit, source)
 
     @property
     def dt(self) -> float:
@@ -68,13 +70,15 @@ def run_trace(model, cfg, segments, copy_model: bool = True) -> Trace:
     z = scaled_residual(e1, meter.error_scale, eh if hs else None, hs)
     zh = eh / hs if hs else np.full(len(eh), np.nan)
     return Trace(run.t, run.C, run.event, run.new_segment, run.ground, z, e1 / meter.error_scale, zh,
-                 run.evolved, run.counters, run.seconds)
+                 run.evolved, run.counters, run.seconds, run.alarm, run.detector)
 
 
-def operator_messages(trace: Trace, gcs_cfg, C: np.ndarray | None = None) -> list[tuple[float, int, str]]:
+def operator_messages(trace: Trace, gcs_cfg, C: np.ndarray | None = None, live: bool = False
+                      ) -> list[tuple[float, int, str]]:
     """(t, severity, text) of every WARNING / CRITICAL / NOTICE STATUSTEXT a replay of ``trace`` sends:
     ``sinks.annotate.twin_records`` with a fresh AlertPolicy, decoded back from the frames. ``C``
-    replaces the trace's C as the policy's input (``detector_feed``)."""
+    replaces the trace's C as the policy's input (``detector_feed``); ``live``: the twin's own alarm
+    decides, as in replay and the daemon (credibility.detector cusum), else the window rule on C."""
     from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
     from mdk_mav.sinks import annotate
@@ -87,15 +91,9 @@ def operator_messages(trace: Trace, gcs_cfg, C: np.ndarray | None = None) -> lis
     zeros = np.zeros(n)
     # the NAMED_VALUE_FLOAT schedule does not touch the policy: the slowest rate keeps them cheap
     recs = annotate.twin_records(trace.t, C, zeros, zeros, trace.evolved.astype(int).cumsum(), zeros,
-                                 trace.event, trace.new_segment, messages, AlertPolicy(gcs_cfg), 0.1, clock)
-    out = []
-    for r in recs:
-        if r.msgid != annotate.MSG_STATUSTEXT:
-            continue
-        p = r.payload().ljust(51, b"\0")
-        if p[0] in SPOKEN:
-            out.append((r.t_us * 1e-6, int(p[0]), p[1:51].rstrip(b"\0").decode("utf-8", "replace")))
-    return out
+                                 trace.event, trace.new_segment, messages, AlertPolicy(gcs_cfg), 0.1, clock,
+                                 alarm=trace.alarm if live else None)
+    return [m for m in annotate.statustexts(recs) if m[1] in SPOKEN]
 
 
 def detector_feed(C: np.ndarray, on: np.ndarray, threshold: float) -> np.ndarray:

@@ -73,6 +73,15 @@ def input_frames(prep) -> tuple[list, int]:
 def twin_stream(prep, run, frames):
     """The annotated stream (input records with the twin's records interleaved, time order) and the
     vehicle sysid. ``frames``: from :func:`input_frames`."""
+    from mdk_mav.sinks import annotate
+
+    twin, sysid = twin_records(prep, run, frames)
+    return annotate.annotated_stream(frames, twin), sysid
+
+
+def twin_records(prep, run, frames):
+    """The twin's own records of a replay (NAMED_VALUE_FLOATs and the alert policy's STATUSTEXTs, time
+    order) and the vehicle sysid."""
     from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
     from mdk_mav.sinks import annotate
@@ -86,8 +95,36 @@ def twin_stream(prep, run, frames):
     twin = annotate.twin_records(run.t, run.C, run.error, run.seq, evo_count, run.lat_ms, run.event,
                                  run.new_segment, messages, policy, prep.cfg.gcs.send_hz, clock,
                                  mavlink1=annotate.uses_mavlink1_only(frames), error_h=run.error_h,
-                                 envelope=run.envelope)
-    return annotate.annotated_stream(frames, twin), sysid
+                                 envelope=run.envelope, alarm=run.alarm, cusum=run.cusum,
+                                 detector=run.detector)
+    return twin, sysid
+
+
+def alerts_summary(texts, run, onset: float | None) -> dict:
+    """What the operator received: the WARNING / CRITICAL / NOTICE STATUSTEXTs of the replay (the same
+    frames annotated.tlog carries), the first WARNING after a fault onset, and which detector sent it."""
+    from mdk_mav.sinks.gcs import CRITICAL, NOTICE, WARNING
+
+    t0 = float(run.t[0]) if len(run.t) else 0.0
+    names = {WARNING: "WARNING", CRITICAL: "CRITICAL", NOTICE: "NOTICE"}
+    spoken = [{"t_rel_s": t - t0, "severity": names[sev], "text": text} for t, sev, text in texts
+              if sev in names]
+    warn = [t for t, sev, _ in texts if sev == WARNING]
+    first = next((t for t in warn if onset is not None and t >= onset), None)
+    det = run.detector
+    if det is None:
+        how = "C below the alert threshold (detector window)"
+    else:
+        src = {"calibration": "calibrated", "default": "uncalibrated default", "config": "config"}
+        how = f"CUSUM on the H-step error (k {det['k']:g}, h {det['h']:.4g}, {src.get(det['source'])})"
+    n_crit = sum(1 for s in spoken if s["severity"] == "CRITICAL")
+    line = f"GCS alerts: {len(warn)} WARNING, {n_crit} CRITICAL"
+    if onset is not None:
+        line += (f"; first WARNING {first - onset:.2f} s after the fault onset" if first is not None
+                 else "; no WARNING after the fault onset")
+    line += f"; WARNING from {how}"
+    return {"detector": det, "statustexts": spoken, "warnings": len(warn), "criticals": n_crit,
+            "first_warning_after_onset_s": None if first is None else first - onset, "line": line}
 
 
 def _plot(prep, out: Path, evo, frozen, summary: dict, onset) -> None:
@@ -121,18 +158,20 @@ def write_outputs(prep, outdir: Path, evo, frozen, plot: bool, frames=None, drop
         frames, dropped = input_frames(prep)
     first = next((r.t_us for r in frames if r.kind == "orig"), 0) * 1e-6
     onset = fault_onset(sidecar, first)
-    stream, sysid = twin_stream(prep, evo, frames)
-    counts = annotate.write_tlog(out / "annotated.tlog", stream)
+    twin, sysid = twin_records(prep, evo, frames)
+    counts = annotate.write_tlog(out / "annotated.tlog", annotate.annotated_stream(frames, twin))
     timing["annotated_tlog"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     _, X, _ = prep.series.concat()
     report.write_csv(out / "credibility.csv", evo.t, evo.C, evo.error, evo.seq, evo.triggered, evo.evolved,
                      evo.y_hat, X, error_h=evo.error_h, reverted=evo.reverted, ground=evo.ground,
-                     envelope=evo.envelope)
+                     envelope=evo.envelope, alarm=evo.alarm,
+                     cusum_level=None if evo.cusum is None else evo.cusum / evo.detector["h"])
     timing["csv"] = time.perf_counter() - t0
 
     summary = build_summary(prep, evo, frozen, onset, sidecar, sysid)
+    summary["alerts"] = alerts_summary(annotate.statustexts(twin), evo, onset)
     summary["annotated_frames"] = counts
     summary["input_twin_frames_dropped"] = int(dropped)
     if plot:

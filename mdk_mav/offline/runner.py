@@ -151,6 +151,9 @@ class TwinRun:
     excluded: np.ndarray | None = None  # why the gate held a sample out (state.segments), None = scored
     envelope: np.ndarray | None = None  # StepResult.envelope per sample (None not judged, () inside)
     envelope_known: bool = False  # the model carries a training envelope (twin/envelope.py)
+    alarm: np.ndarray | None = None  # credibility.detector cusum: 1 / 0 / NaN (no verdict); else None
+    cusum: np.ndarray | None = None  # ... the CUSUM statistic S (H-step validation means)
+    detector: dict | None = None  # the twin's cusum_params (k, h, unit, source); None: window detector
 
     def event_times(self, outcome: str) -> list[float]:
         return [float(self.t[k]) for k, e in enumerate(self.event) if e == outcome]
@@ -203,7 +206,10 @@ def run_twin(model, cfg, segments, progress: bool = False, desc: str = "twin",
                    cat("evolved", bool), event, cat("ground", bool), cat("reverted", bool), error_h, new_seg,
                    np.concatenate(lat) if lat else np.zeros(0), dict(twin.counters), seconds, lengths,
                    y_hat_h, bool(twin.combined), cat("excluded", object), cat("envelope", object),
-                   twin.envelope.known)
+                   twin.envelope.known,
+                   cat("alarm") if parts and all("alarm" in p for p in parts) else None,
+                   cat("cusum") if parts and all("cusum" in p for p in parts) else None,
+                   twin.cusum_params)
 
 
 def run_twins(prep: Prepared, progress: bool = False) -> tuple[TwinRun, TwinRun]:

@@ -237,7 +237,8 @@ def send_mask(t: np.ndarray, send_hz: float, new_segment: np.ndarray | None = No
 
 def twin_records(t_tlog: np.ndarray, C, error, seq, evo_count, lat_ms, events: Sequence[str | None],
                  new_segment: np.ndarray, messages, policy, send_hz: float, boot_clock,
-                 mavlink1: bool = False, error_h=None, envelope=None) -> list[Record]:
+                 mavlink1: bool = False, error_h=None, envelope=None, alarm=None, cusum=None,
+                 detector: dict | None = None) -> list[Record]:
     """The twin's frames for one replay, in time order.
 
     ``t_tlog`` (n,) tlog seconds of the grid samples; ``C, error, seq`` (n,) credibility terms (NaN
@@ -246,13 +247,17 @@ def twin_records(t_tlog: np.ndarray, C, error, seq, evo_count, lat_ms, events: S
     "rolled_back" / "reverted"; ``new_segment`` (n,) True at the first sample of each segment.
     ``messages`` is a ``sinks.gcs.TwinMessages`` and ``policy`` a ``sinks.gcs.AlertPolicy`` (fresh).
     ``error_h`` (n,) the window H-step error (MDK_ERRH), or None; ``envelope`` (n,) StepResult.envelope
-    per sample (MDK_ENV and the policy's envelope texts), or None.
+    per sample (MDK_ENV and the policy's envelope texts), or None. ``alarm``, ``cusum`` (n,) the twin's
+    CUSUM verdict (1 / 0 / NaN) and statistic, ``detector`` its cusum_params (MDK_ALRM), or None: the
+    policy then warns on C (the window detector).
     """
-    from mdk_mav.sinks.gcs import env_value
+    from mdk_mav.sinks.gcs import alarm_level, env_value
 
     t_tlog = np.asarray(t_tlog, dtype=np.float64)
     error_h = np.full(len(t_tlog), np.nan) if error_h is None else np.asarray(error_h, dtype=np.float64)
     envelope = [None] * len(t_tlog) if envelope is None else list(envelope)
+    alarm = None if alarm is None else np.asarray(alarm, dtype=np.float64)
+    cusum = np.full(len(t_tlog), np.nan) if cusum is None else np.asarray(cusum, dtype=np.float64)
     out: list[Record] = []
     if len(t_tlog) == 0:
         return out
@@ -271,11 +276,25 @@ def twin_records(t_tlog: np.ndarray, C, error, seq, evo_count, lat_ms, events: S
             policy.reset_episode()
         if sends[k]:
             for msg in messages.named_values(boot_clock(tk), C[k], error[k], seq[k], evo_count[k], lat_ms[k],
-                                             error_h[k], env_value(envelope[k])):
+                                             error_h[k], env_value(envelope[k]),
+                                             alarm_level(cusum[k], detector)):
                 emit(tk, msg)
         c = float(C[k])
-        for sev, text in policy.update(tk, c if math.isfinite(c) else None, events[k], envelope[k]):
+        a = None if alarm is None else (bool(alarm[k]) if math.isfinite(alarm[k]) else False)
+        for sev, text in policy.update(tk, c if math.isfinite(c) else None, events[k], envelope[k], a):
             emit(tk, messages.statustext(sev, text))
+    return out
+
+
+def statustexts(records: Iterable[Record]) -> list[tuple[float, int, str]]:
+    """(t seconds, severity, text) of the STATUSTEXT records among ``records``, decoded from their bytes:
+    what a GCS shows of a replay."""
+    out = []
+    for r in records:
+        if r.msgid != MSG_STATUSTEXT:
+            continue
+        p = r.payload().ljust(51, b"\0")
+        out.append((r.t_us * 1e-6, int(p[0]), p[1:51].rstrip(b"\0").decode("utf-8", "replace")))
     return out
 
 

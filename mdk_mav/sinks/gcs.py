@@ -36,7 +36,8 @@ EVO = "MDK_EVO"
 LAT = "MDK_LAT"
 ERRH = "MDK_ERRH"  # the window H-step error (credibility.horizon > 1), sent after the paper's five
 ENV = "MDK_ENV"  # training envelope: 0 inside, 1 a flight condition outside, 2 motor levels only
-NAMES = (CRED, ERR, SEQ, EVO, LAT, ERRH, ENV)
+ALRM = "MDK_ALRM"  # credibility.detector cusum: the CUSUM statistic / its threshold (WARNING at 1)
+NAMES = (CRED, ERR, SEQ, EVO, LAT, ERRH, ENV, ALRM)
 ENV_NOTE = " (outside envelope)"  # on a WARNING / CRITICAL while the twin is outside: fits the 50 bytes
 
 
@@ -55,6 +56,15 @@ def env_value(envelope) -> float | None:
 
     v = verdict(envelope)
     return None if v is None else float(v)
+
+
+def alarm_level(cusum, params: dict | None) -> float | None:
+    """MDK_ALRM: the CUSUM statistic over its threshold (the WARNING comes at 1); None (not sent) without a
+    CUSUM verdict. ``params``: the twin's ``cusum_params``."""
+    if params is None or cusum is None:
+        return None
+    v = float(cusum)
+    return v / float(params["h"]) if math.isfinite(v) else None
 
 
 def boot_ms(uptime_s: float) -> int:
@@ -98,11 +108,12 @@ class TwinMessages:
         mav.srcSystem = self.sysid
         mav.srcComponent = self.compid
 
-    def named_values(self, time_boot_ms: int, cred, err, seq, evo, lat_ms, err_h=None, env=None) -> list:
+    def named_values(self, time_boot_ms: int, cred, err, seq, evo, lat_ms, err_h=None, env=None,
+                     alarm_level=None) -> list:
         """One NAMED_VALUE_FLOAT per finite value; an undefined value (window not full yet) is left out
         rather than sent as NaN, which several GCS charts cannot draw."""
         out = []
-        for name, value in zip(NAMES, (cred, err, seq, evo, lat_ms, err_h, env), strict=True):
+        for name, value in zip(NAMES, (cred, err, seq, evo, lat_ms, err_h, env, alarm_level), strict=True):
             if value is None:
                 continue
             v = float(value)
@@ -130,10 +141,12 @@ class AlertPolicy:
     - INFO on start, when the link goes stale and when it recovers (logged, not spoken);
 - WARNING when the link is up but the twin has not stepped for link.stale_s (``on_stall``: a stream
   stopped, or the vehicle's clock jumped), INFO when it steps again;
-    - WARNING once per episode in which C stays below ``alert_threshold`` for ``alert_after_s``;
-    - NOTICE when C is back above the threshold (for ``alert_after_s`` too, so C hovering at the threshold
-      does not flap) after a WARNING: the all-clear is spoken like the warning was; the text says whether
-      an accepted evolution preceded it;
+    - WARNING once per episode in which C stays below ``alert_threshold`` for ``alert_after_s``, or, when
+      the twin's CUSUM decides (``alarm`` given: credibility.detector cusum), at once when it alarms - the
+      CUSUM is its own evidence accumulator, and C stays what the GCS plots;
+    - NOTICE when C is back above the threshold (the alarm off) for ``alert_after_s`` (so C hovering at the
+      threshold does not flap) after a WARNING: the all-clear is spoken like the warning was; the text says
+      whether an accepted evolution preceded it;
     - CRITICAL once per episode when ``critical_after_failures`` evolutions in a row fail to bring C back:
       a rolled-back evolution fails at once, an accepted one fails when another evolution event arrives
       while C is still below.
@@ -212,11 +225,19 @@ class AlertPolicy:
         self._env_out = not sent
         return sent
 
-    def update(self, t: float, C, evolution_event: str | None = None, envelope=None) -> list[tuple[int, str]]:
+    def update(self, t: float, C, evolution_event: str | None = None, envelope=None,
+               alarm: bool | None = None) -> list[tuple[int, str]]:
+        """``alarm``: the twin's detector verdict (StepResult.alarm); None = the window rule on C."""
         out: list[tuple[int, str]] = self._envelope(t, envelope)
         note = ENV_NOTE if conditions(envelope) else ""
-        below = C is not None and math.isfinite(float(C)) and float(C) < self.threshold
         undefined = C is None or not math.isfinite(float(C))
+        cusum = alarm is not None
+        if cusum:
+            below, wait = bool(alarm) and not undefined, 0.0
+            low_text, back_text = "dynamics changed", "residual back"
+        else:
+            below, wait = not undefined and float(C) < self.threshold, float(self.gcs_cfg.alert_after_s)
+            low_text, back_text = "credibility low", "C back"
 
         if evolution_event is not None:
             if evolution_event not in ("accepted", "rolled_back", "reverted"):
@@ -239,8 +260,8 @@ class AlertPolicy:
             self._above_since = None
             if self._below_since is None:
                 self._below_since = t
-            if not self._warned and t - self._below_since >= float(self.gcs_cfg.alert_after_s):
-                sent = self._emit("warning", t, WARNING, f"credibility low C={float(C):.2f}{note}")
+            if not self._warned and t - self._below_since >= wait:
+                sent = self._emit("warning", t, WARNING, f"{low_text} C={float(C):.2f}{note}")
                 if sent:
                     self._warned = True
                     self._evolved_since_warning = False
@@ -257,7 +278,7 @@ class AlertPolicy:
             if self._warned and t - self._above_since < float(self.gcs_cfg.alert_after_s):
                 return out  # debounce: C hovering at the threshold must not flap WARNING/NOTICE
             if self._warned:
-                how = "evolved, C back" if self._evolved_since_warning else "C back"
+                how = f"evolved, {back_text}" if self._evolved_since_warning else back_text
                 out += self._emit("back", t, NOTICE, f"{how} {float(C):.2f}")
             self._below_since = None
             self._warned = False

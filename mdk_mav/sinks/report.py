@@ -151,9 +151,10 @@ def csv_columns(n_motors: int = 4) -> list[str]:
     # evolution at this sample; ground: the ground gate held the sample out of scoring
     # out_of_envelope: 1 a flight condition outside the training envelope, 2 only motor levels outside,
     # 0 inside, empty when not judged (no envelope in the model, ground); envelope_features: every
-    # feature outside, "+"-joined (twin/envelope.py)
+    # feature outside, "+"-joined (twin/envelope.py); alarm: the twin's CUSUM alarm (1 / 0, empty with the
+    # window detector or no verdict), cusum: its statistic over its threshold (the WARNING comes at 1)
     cols = ["t", "C", "Error", "S", "triggered", "evolved", "Error_H", "reverted", "ground",
-            "out_of_envelope", "envelope_features"]
+            "out_of_envelope", "envelope_features", "alarm", "cusum"]
     for name in layout.state_fields(n_motors):
         cols += [f"{name}_pred", f"{name}_true"]
     return cols
@@ -165,7 +166,7 @@ def _num(v: float) -> str:
 
 
 def write_csv(path: str | Path, t, C, error, seq, triggered, evolved, Y_hat, Y, error_h=None, reverted=None,
-              ground=None, envelope=None) -> Path:
+              ground=None, envelope=None, alarm=None, cusum_level=None) -> Path:
     """credibility.csv: one row per sample (time, C, Error, S, event flags, H-step error, ground flag,
     predicted and true state)."""
     path = Path(path)
@@ -176,6 +177,8 @@ def write_csv(path: str | Path, t, C, error, seq, triggered, evolved, Y_hat, Y, 
     reverted = np.zeros(n, dtype=bool) if reverted is None else np.asarray(reverted, dtype=bool)
     ground = np.zeros(n, dtype=bool) if ground is None else np.asarray(ground, dtype=bool)
     envelope = [None] * n if envelope is None else list(envelope)
+    alarm = np.full(n, np.nan) if alarm is None else np.asarray(alarm, dtype=np.float64)
+    cusum_level = np.full(n, np.nan) if cusum_level is None else np.asarray(cusum_level, dtype=np.float64)
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w", newline="") as fh:
         w = csv.writer(fh)
@@ -184,7 +187,8 @@ def write_csv(path: str | Path, t, C, error, seq, triggered, evolved, Y_hat, Y, 
             row = [repr(float(t[k])), _num(C[k]), _num(error[k]), _num(seq[k]),
                    int(bool(triggered[k])), int(bool(evolved[k])), _num(error_h[k]), int(reverted[k]),
                    int(ground[k]), "" if envelope[k] is None else verdict(envelope[k]),
-                   "+".join(o.name for o in envelope[k] or ())]
+                   "+".join(o.name for o in envelope[k] or ()),
+                   "" if not math.isfinite(alarm[k]) else int(alarm[k]), _num(cusum_level[k])]
             for j in range(Y.shape[1]):
                 row += [_num(Y_hat[k, j]), _num(Y[k, j])]
             w.writerow(row)

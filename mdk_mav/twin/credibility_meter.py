@@ -115,6 +115,7 @@ class CredibilityMeter:
         self.last: tuple[float, float, float] | None = None
         self.last_ratio: float | None = None
         self.last_error_h: float | None = None  # combined mode: raw window H-step Error (normalized units)
+        self.last_sample_error_h: float | None = None
 
     @property
     def count(self) -> int:
@@ -142,6 +143,7 @@ class CredibilityMeter:
         if y_hat_err is None and self.horizon_scale is None and self.error_channels is not None:
             y_hat_err = y_hat  # replace mode without an H-step prediction: the one-step error there
         y, yh, e_seq, eh = self._norms(y, y_hat, y_hat_err)
+        self.last_sample_error_h = eh  # this sample's ||e_H|| (None: no H-step prediction): the CUSUM's input
         e = e_seq
         if self.horizon_scale is None:
             e = e if eh is None else eh

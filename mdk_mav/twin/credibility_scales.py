@@ -187,6 +187,46 @@ def calibrated_scales(meta: dict, ccfg: CredibilityConfig, quiet: bool = False) 
     return cal["scales"]
 
 
+# credibility.cusum_h "model" on a checkpoint without a calibrated h: 1.05 x the largest CUSUM (k 2) on the
+# bundled model's nominal simulated time (bench/operator.py, 2026-12-16: h 6.86 in C's 25 x level units)
+DEFAULT_CUSUM_H = 171.5
+
+
+def calibrated_cusum(meta: dict, ccfg: CredibilityConfig) -> float | None:
+    """The CUSUM threshold h `train` / `calibrate` stored (meta["calibration"]["detector"]["cusum"]) when it
+    applies: calibration "model", the same credibility signature and the same reference k."""
+    cal = meta.get(CALIBRATION_META_KEY) if isinstance(meta, dict) else None
+    if ccfg.calibration != "model" or not isinstance(cal, dict) or cal.get("signature") != signature(ccfg):
+        return None
+    cu = (cal.get("detector") or {}).get("cusum")
+    try:
+        k, h = float(cu["k"]), float(cu["h"])
+    except (KeyError, TypeError, ValueError):
+        return None
+    return h if math.isclose(k, float(ccfg.cusum_k)) and math.isfinite(h) and h > 0 else None
+
+
+def cusum_params(model: Any, ccfg: CredibilityConfig) -> dict | None:
+    """What the twin's CUSUM needs (``credibility.detector: cusum``): k, h, ``unit`` (the model's mean
+    validation H-step error: the per-sample residual is divided by it) and ``source`` of h (config,
+    calibration, default). None when the WARNING is the window detector's: detector window, no H-step
+    term (horizon 1, replace mode) or a checkpoint without an H-step level."""
+    if ccfg.detector != "cusum" or int(ccfg.horizon) <= 1 or ccfg.horizon_mode != "combined":
+        return None
+    try:
+        unit = _horizon_error_scale(model, ccfg) / ccfg.horizon_error_k  # never calibrated: the val mean
+    except CheckpointError:
+        return None
+    if ccfg.cusum_h != "model":
+        h, source = float(ccfg.cusum_h), "config"
+    else:
+        h = calibrated_cusum(getattr(model, "meta", {}) or {}, ccfg)
+        source = "calibration"
+        if h is None:
+            h, source = DEFAULT_CUSUM_H, "default"
+    return {"k": float(ccfg.cusum_k), "h": float(h), "unit": float(unit), "source": source}
+
+
 def scales_from_model(model: Any, ccfg: CredibilityConfig) -> dict:
     """Everything a CredibilityMeter needs from a model and the credibility config section.
 

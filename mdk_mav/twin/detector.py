@@ -100,3 +100,30 @@ def cusum_alarm(channels: Iterable[tuple[np.ndarray, float, float]], reset: np.n
         on = alarm(cusum(z, k, reset), h)
         out = on if out is None else (out | on)
     return np.zeros(0, dtype=bool) if out is None else out
+
+
+class Cusum:
+    """The streaming form of ``alarm(cusum(z, k), h)``, one sample at a time (the twin's live detector).
+
+        det = Cusum(k, h)
+        on = det.update(z)      # z None / NaN: not scored -> the sum restarts, the alarm is off
+
+    Equal to the array functions sample by sample (tests), so the bench's numbers are what live sends."""
+
+    def __init__(self, k: float, h: float, release: float = 0.0) -> None:
+        if not (np.isfinite(k) and np.isfinite(h) and h > 0):
+            raise ValueError(f"CUSUM needs a finite k and h > 0, got k={k}, h={h}")
+        self.k, self.h, self.release = float(k), float(h), float(release)
+        self.reset()
+
+    def reset(self) -> None:
+        self.s = 0.0
+        self.on = False
+
+    def update(self, z: float | None) -> bool:
+        if z is None or not np.isfinite(z):
+            self.reset()
+            return False
+        self.s = max(0.0, self.s + float(z) - self.k)
+        self.on = self.s > self.release if self.on else self.s >= self.h
+        return self.on

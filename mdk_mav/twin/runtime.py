@@ -40,6 +40,8 @@ from mdk_mav import log
 from mdk_mav.config import Config
 from mdk_mav.twin.credibility_formulas import horizon_state_channels
 from mdk_mav.twin.credibility_meter import CredibilityMeter
+from mdk_mav.twin.credibility_scales import cusum_params
+from mdk_mav.twin.detector import Cusum
 from mdk_mav.twin.envelope import EnvelopeCheck
 from mdk_mav.twin.evolution import Evolver
 from mdk_mav.twin.ground import GroundGate
@@ -67,6 +69,8 @@ class StepResult:
     event: str | None = None  # "accepted" | "rolled_back" (non-finite included) | "reverted" | None
     excluded: str | None = None  # why the gate held it out (mdk_mav.state.segments reasons), None = scored
     envelope: tuple | None = None  # twin.envelope: None not judged (no envelope, gated); () inside; Outside's
+    alarm: bool | None = None  # detector cusum: the CUSUM's alarm (None: window detector, or no verdict)
+    cusum: float | None = None  # ... and its statistic S, in H-step validation means
 
 
 _EVENTS = ("accepted", "rolled_back", "reverted")
@@ -103,6 +107,17 @@ class Twin:
                                   "credibility.horizon_error_scale to a number")
             self.horizon, self.combined = 1, False
         self.gate = GroundGate.from_config(ccfg)
+        self.cusum_params = cusum_params(model, ccfg) if self.combined else None
+        self.cusum = None
+        if self.cusum_params is not None:
+            self.cusum = Cusum(self.cusum_params["k"], self.cusum_params["h"])
+            if self.cusum_params["source"] == "default":
+                logger.info("cusum_uncalibrated", h=self.cusum_params["h"],
+                            reason="the checkpoint has no calibrated CUSUM threshold; `mdk-mav calibrate` "
+                                   "on this vehicle's nominal flights sets one")
+        elif ccfg.detector == "cusum":
+            logger.warning("cusum_off", reason="no H-step term (credibility.horizon 1, replace mode or an "
+                                               "older checkpoint): the WARNING runs on C (detector window)")
         self.envelope = EnvelopeCheck.for_model(model)  # the base model's training envelope, across swaps
         self.counters: dict = {"steps": 0, "rejected": 0, "time_below_s": 0.0, "reverted": 0, "kept": 0}
         self.swap = ModelSwap(model, ecfg.probation_s, self.counters)
@@ -136,6 +151,8 @@ class Twin:
         # across a gap is unknown
         self.gate.forget_motion()
         self.envelope.reset()
+        if self.cusum is not None:
+            self.cusum.reset()  # evidence never joins across a gap or a new segment
 
     def close(self, timeout: float | None = None) -> None:
         """Wait for a background fine-tune (and swap it in) - for shutdown."""
@@ -171,9 +188,19 @@ class Twin:
         self._predict(t)
         c, e, s = res if res is not None else (None, None, None)
         eh = self.meter.last_error_h if res is not None and self.combined else None
+        alarm, stat = self._detect(res)
         return StepResult(float(t), y_hat, self._pred[0], c, e, s, triggered, evolved or inline, below,
                           y_hat_h, eh, ground, reverted, _event(self.counters, before),
-                          self.gate.reason if ground else None, env)
+                          self.gate.reason if ground else None, env, alarm, stat)
+
+    def _detect(self, res) -> tuple[bool | None, float | None]:
+        """The CUSUM on this sample's H-step error / its validation mean; a sample without a verdict (no
+        C, no H-step prediction yet) restarts it, as ``detector.cusum`` does with a NaN."""
+        if self.cusum is None:
+            return None, None
+        eh = self.meter.last_sample_error_h if res is not None else None
+        on = self.cusum.update(None if eh is None else eh / self.cusum_params["unit"])
+        return (on, self.cusum.s) if res is not None else (None, None)
 
     def _score(self, t: float, x: np.ndarray, y_hat: np.ndarray | None, y_hat_h: np.ndarray | None):
         """(meter result or None, below gamma, on ground)."""
@@ -242,6 +269,9 @@ class Twin:
             "event": np.full(n, None, dtype=object),  # StepResult.event per sample
             "envelope": np.full(n, None, dtype=object),  # StepResult.envelope per sample
         }
+        if self.cusum is not None:
+            out["alarm"] = np.full(n, np.nan)  # 1 / 0 / NaN (no verdict)
+            out["cusum"] = np.full(n, np.nan)
         if self.horizon > 1:
             out["y_hat_h"] = np.full((n, self.dim), np.nan)
         if self.combined:
@@ -264,6 +294,8 @@ class Twin:
                 out["triggered"][k], out["evolved"][k] = r.triggered, r.evolved
                 out["ground"][k], out["reverted"][k], out["event"][k] = r.ground, r.reverted, r.event
                 out["excluded"][k], out["envelope"][k] = r.excluded, r.envelope
+                if r.alarm is not None:
+                    out["alarm"][k], out["cusum"][k] = float(r.alarm), r.cusum
         finally:
             self._source = self._live
             self.reset()  # the next segment starts fresh anyway; a probation is decided here

@@ -1,0 +1,127 @@
+"""The WARNING from the twin's own CUSUM (credibility.detector cusum): the streaming detector equals the
+array functions, the twin's alarm is the CUSUM of its H-step residual, where h comes from, the policy
+warns at once on it, and replay reports what the operator received."""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from mdk_mav import config
+from mdk_mav.config import Config
+from mdk_mav.errors import ConfigError
+from mdk_mav.offline import calibration, runner
+from mdk_mav.sinks import gcs
+from mdk_mav.twin import detector as det
+from mdk_mav.twin.credibility_scales import DEFAULT_CUSUM_H, cusum_params, signature
+
+torch.set_num_threads(1)
+TLOGS = Path(__file__).resolve().parents[1] / "tlogs"
+
+
+@pytest.fixture(scope="module")
+def bundled():
+    model, _ = runner.load_model(None)
+    return model
+
+
+def test_streaming_cusum_equals_the_array_functions():
+    rng = np.random.default_rng(3)
+    z = rng.exponential(1.0, 400)
+    z[[50, 51, 200]] = np.nan
+    z[120:160] += 3.0  # an episode
+    k, h = 1.2, 6.0
+    on = det.alarm(det.cusum(z, k), h)
+    S = det.cusum(z, k)
+    c = det.Cusum(k, h)
+    got = [c.update(None if math.isnan(v) else v) for v in z]
+    assert got == on.tolist() and on.any()
+    c2 = det.Cusum(k, h)
+    stats = []
+    for v in z:
+        c2.update(v)
+        stats.append(c2.s)
+    np.testing.assert_allclose(np.where(np.isnan(S), 0.0, S), stats)
+    with pytest.raises(ValueError):
+        det.Cusum(1.0, 0.0)
+
+
+def test_cusum_params_where_h_comes_from(bundled):
+    cfg = Config()
+    m = copy.deepcopy(bundled)
+    p = cusum_params(m, cfg.credibility)
+    unit = m.meta["val_horizon_error_level"]["15"]["position"]["mean"]
+    assert p == {"k": 2.0, "h": DEFAULT_CUSUM_H, "unit": pytest.approx(unit), "source": "default"}
+    assert cusum_params(m, cfg.replace("credibility", cusum_h=40.0).credibility)["source"] == "config"
+    m.meta["calibration"] = {"signature": signature(cfg.credibility), "scales": {},
+                             "detector": {"cusum": {"k": 2.0, "h": 55.0}}}
+    p = cusum_params(m, cfg.credibility)
+    assert (p["h"], p["source"]) == (55.0, "calibration")
+    assert cusum_params(m, cfg.replace("credibility", cusum_k=3.0).credibility)["source"] == "default"
+    assert cusum_params(m, cfg.replace("credibility", window=40).credibility)["source"] == "default"
+    assert cusum_params(m, cfg.replace("credibility", detector="window").credibility) is None
+    assert cusum_params(m, cfg.replace("credibility", horizon=1).credibility) is None
+    paper = config.load(None, preset="paper")
+    assert paper.credibility.detector == "window" and cusum_params(m, paper.credibility) is None
+
+
+def test_config_names_the_key():
+    with pytest.raises(ConfigError, match="credibility.cusum_h"):
+        config.from_dict({"credibility": {"cusum_h": -1.0}})
+    with pytest.raises(ConfigError, match="credibility.cusum_h"):
+        config.from_dict({"credibility": {"cusum_h": "auto"}})
+    with pytest.raises(ConfigError, match="credibility.detector"):
+        config.from_dict({"credibility": {"detector": "glr"}})
+
+
+def test_the_twins_alarm_is_the_cusum_of_its_h_step_residual(bundled):
+    """Replay's per-sample alarm == detector.alarm(detector.cusum(z_H)) on calibration's own residual."""
+    cfg = runner.replay_config(config.load(None), no_evolve=True).replace("credibility", cusum_h=4.0)
+    prep = runner.prepare(TLOGS / "sample_short.tlog", cfg, model=bundled)
+    run = runner.run_twin(prep.model, prep.cfg, prep.series)
+    fl = calibration.nominal_flight(prep.model, prep.cfg, prep.series, "s")
+    S = det.cusum(fl.z_h, 2.0, fl.new_segment)
+    on = det.alarm(S, 4.0)
+    scored = np.isfinite(run.C)
+    assert np.array_equal(np.isfinite(run.alarm), scored)
+    assert np.array_equal(run.alarm[scored] == 1.0, on[scored]) and on.any() and not on.all()
+    both = np.isfinite(S) & scored
+    np.testing.assert_allclose(run.cusum[both], S[both], rtol=1e-9, atol=1e-12)
+    assert run.detector["source"] == "config"
+
+
+def test_policy_warns_at_once_on_the_alarm_and_waits_for_c():
+    pol = gcs.AlertPolicy(Config().gcs)  # alert_after_s 2
+    assert pol.update(0.0, 0.95, alarm=False) == []
+    out = pol.update(0.1, 0.95, alarm=True)
+    assert out == [(gcs.WARNING, "dynamics changed C=0.95")]
+    assert pol.update(0.2, 0.95, alarm=False) == []  # the all-clear waits alert_after_s
+    assert pol.update(2.3, 0.95, alarm=False) == [(gcs.NOTICE, "residual back 0.95")]
+    pol = gcs.AlertPolicy(Config().gcs)
+    assert pol.update(0.0, 0.5) == [] and pol.update(1.9, 0.5) == []  # the window rule: C for 2 s
+    assert pol.update(2.0, 0.5) == [(gcs.WARNING, "credibility low C=0.50")]
+    pol = gcs.AlertPolicy(Config().gcs)
+    assert pol.update(0.0, None, alarm=True) == []  # no C: no verdict either way
+
+
+def test_replay_warns_within_a_second_of_an_abrupt_motor_loss(tmp_path, mdk_mav_exe):
+    """The quick-start model, default config: what annotated.tlog carries, as summary.json counts it."""
+    out = tmp_path / "o"
+    r = subprocess.run([str(mdk_mav_exe), "replay", str(TLOGS / "fault_motor_abrupt.tlog"), "-o", str(out),
+                        "--no-plot"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    s = json.loads((out / "summary.json").read_text())
+    a = s["alerts"]
+    assert a["detector"]["source"] == "default" and "GCS alerts:" in r.stdout
+    assert 0.0 <= a["first_warning_after_onset_s"] < 1.0
+    assert not any(x["severity"] == "WARNING" and x["t_rel_s"] + s["evolution"]["events"][0]["t"]
+                   - s["evolution"]["events"][0]["t_rel_s"] < s["fault_onset_t"] for x in a["statustexts"])
+    rows = (out / "credibility.csv").read_text().splitlines()
+    assert rows[0].split(",")[11:13] == ["alarm", "cusum"]
