@@ -125,3 +125,35 @@ def test_replay_warns_within_a_second_of_an_abrupt_motor_loss(tmp_path, mdk_mav_
                    - s["evolution"]["events"][0]["t_rel_s"] < s["fault_onset_t"] for x in a["statustexts"])
     rows = (out / "credibility.csv").read_text().splitlines()
     assert rows[0].split(",")[11:13] == ["alarm", "cusum"]
+
+
+def test_an_evolution_cannot_raise_an_alarm_the_base_model_would_not(bundled):
+    """After a (deliberately poor) model is swapped in, the CUSUM runs on min(current, base) H-step
+    error: its statistic is the frozen twin's, sample for sample, while C follows the poor model."""
+    from mdk_mav.twin.finetune import FinetuneResult
+    from mdk_mav.twin.runtime import Twin
+
+    cfg = runner.replay_config(config.load(None), no_evolve=True).replace(
+        "credibility", cusum_h=30.0).replace("evolution", probation_s=0.0)
+    prep = runner.prepare(TLOGS / "sample_short.tlog", cfg, model=bundled)
+    t, X, _ = prep.series.concat()
+    n = min(len(t), 900)
+    poor = copy.deepcopy(bundled)
+    with torch.no_grad():
+        for p in poor.parameters():
+            p.mul_(1.3)
+    runs = {}
+    for name in ("frozen", "swapped"):
+        tw = Twin(copy.deepcopy(bundled), cfg)
+        S, C = [], []
+        for k in range(n):
+            if name == "swapped" and k == 400:
+                tw.swap.accept(FinetuneResult("accepted", poor, 0.0, 0.5, float(t[k]), 0, 0, 0, 0, 0))
+            r = tw.step(t[k], X[k], new_segment=k == 0)
+            S.append(np.nan if r.cusum is None else r.cusum)
+            C.append(np.nan if r.C is None else r.C)
+        runs[name] = (np.array(S), np.array(C))
+    (s0, c0), (s1, c1) = runs["frozen"], runs["swapped"]
+    assert np.isfinite(s0[400:]).sum() > 300
+    np.testing.assert_allclose(s1, s0, rtol=1e-9, atol=1e-9, equal_nan=True)
+    assert np.nanmax(np.abs(c1[420:] - c0[420:])) > 1e-3  # C is the poor model's

@@ -109,6 +109,10 @@ class Twin:
         self.gate = GroundGate.from_config(ccfg)
         self.cusum_params = cusum_params(model, ccfg) if self.combined else None
         self.cusum = None
+        # the model the twin started with (its calibration's): the alarm's residual is the smaller of the
+        # current model's and this one's, so an evolution can quiet a fault it has learned, but a poor
+        # evolution cannot raise an alarm that the nominal model would not (Twin._detect)
+        self.base_model = model
         if self.cusum_params is not None:
             self.cusum = Cusum(self.cusum_params["k"], self.cusum_params["h"])
             if self.cusum_params["source"] == "default":
@@ -145,6 +149,7 @@ class Twin:
         self.meter.reset()
         self._source.reset(self._rows)
         self._pred: tuple = NONE  # (one-step, H-step) predictions of the next sample
+        self._ref: tuple = NONE  # ... by the base model, when an evolution replaced it (the CUSUM's)
         self._t_prev: float | None = None
         self._ground = False
         # the gate's ground reference survives: a gap does not move the take-off point, but the speed
@@ -178,6 +183,7 @@ class Twin:
                               event=_event(self.counters, before))
         self.counters["steps"] += 1
         y_hat, y_hat_h = self._pred
+        ref = self._ref
         res, below, ground = self._score(t, x, y_hat, y_hat_h)
         env = self.envelope.update(t, x, judge=not ground)
         if not ground:
@@ -188,17 +194,21 @@ class Twin:
         self._predict(t)
         c, e, s = res if res is not None else (None, None, None)
         eh = self.meter.last_error_h if res is not None and self.combined else None
-        alarm, stat = self._detect(res)
+        alarm, stat = self._detect(res, x, ref)
         return StepResult(float(t), y_hat, self._pred[0], c, e, s, triggered, evolved or inline, below,
                           y_hat_h, eh, ground, reverted, _event(self.counters, before),
                           self.gate.reason if ground else None, env, alarm, stat)
 
-    def _detect(self, res) -> tuple[bool | None, float | None]:
+    def _detect(self, res, x: np.ndarray, ref: tuple) -> tuple[bool | None, float | None]:
         """The CUSUM on this sample's H-step error / its validation mean; a sample without a verdict (no
-        C, no H-step prediction yet) restarts it, as ``detector.cusum`` does with a NaN."""
+        C, no H-step prediction yet) restarts it, as ``detector.cusum`` does with a NaN. After an
+        evolution the error is the smaller of the current and the base model's (``ref``: its predictions
+        of this sample), the residual the threshold was calibrated on bounding it."""
         if self.cusum is None:
             return None, None
         eh = self.meter.last_sample_error_h if res is not None else None
+        if eh is not None and ref[0] is not None and ref[1] is not None:
+            eh = min(eh, float(self.meter.sample_errors(x, ref[0], ref[1])[1]))
         on = self.cusum.update(None if eh is None else eh / self.cusum_params["unit"])
         return (on, self.cusum.s) if res is not None else (None, None)
 
@@ -239,12 +249,15 @@ class Twin:
         sw, src = self.swap, self._source
         self._pred = src.next(sw.model, self._rows, sw.take_prepared())
         p = sw.probation
-        if p is None:
-            src.retain(sw.model)
-            return
-        sw.start(t)
-        p.pred = src.next(p.old, self._rows)
-        src.retain(sw.model, p.old)
+        if p is not None:
+            sw.start(t)
+            p.pred = src.next(p.old, self._rows)
+        base = self.base_model if self.cusum is not None and sw.model is not self.base_model else None
+        if base is None:
+            self._ref = NONE
+        else:
+            self._ref = p.pred if p is not None and p.old is base else src.next(base, self._rows)
+        src.retain(*(m for m in (sw.model, p.old if p is not None else None, base) if m is not None))
 
     # ------------------------------------------------------------------------------------------ replay
     def run_segment(self, t: np.ndarray, X: np.ndarray) -> dict:
