@@ -242,7 +242,7 @@ def main(argv=None) -> int:
             m &= ~((tr.t >= a) & (tr.t <= b))
         return m
 
-    def rows_for(twin, feed, gcs_cfg, live=False):
+    def rows_for(twin, feed, gcs_cfg, live=False):  # live False: the window rule on C (or on the feed)
         """{name: row} for one detector: feed(trace) -> the policy's input (None = C itself); ``live``:
         the twin's own alarm (what replay and the daemon send with the config's credibility.detector)."""
         res = {}
@@ -283,7 +283,8 @@ def main(argv=None) -> int:
             tr, ft, ex = data[n][2][twin], data[n][3], data[n][4]
             for cand in np.round(np.arange(float(cfg.gcs.alert_threshold), 0.495, -0.01), 2):
                 g = cfg.replace("gcs", alert_after_s=C_FAST_AFTER_S, alert_threshold=float(cand)).gcs
-                if not op.flight_row(tr, op.operator_messages(tr, g), ft, gamma, hold, ex)["false_warnings"]:
+                if not op.flight_row(tr, op.operator_messages(tr, g, live=False), ft, gamma, hold,
+                                     ex)["false_warnings"]:
                     return float(cand)
             return None
 

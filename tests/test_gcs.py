@@ -133,6 +133,19 @@ def test_critical_after_n_failed_evolutions_once():
     assert p.failures == 4
 
 
+def test_failed_evolutions_outside_the_envelope_do_not_escalate():
+    from mdk_mav.twin.envelope import Outside
+
+    p = AlertPolicy(_cfg(critical_after_failures=2))
+    out = p.update(0.0, 0.5) + p.update(2.0, 0.5)  # WARNING at 2.0
+    outside = (Outside("tilt", 70.0, 40.0),)
+    for t in (3.0, 4.0, 5.0):  # a twin failing to learn what it has never seen: no CRITICAL
+        out += p.update(t, 0.5, "rolled_back", envelope=outside)
+    assert [s for s, _ in out] == [gcs.WARNING, gcs.NOTICE] and p.failures == 0  # NOTICE: outside
+    out = p.update(6.0, 0.5, "rolled_back", envelope=()) + p.update(7.0, 0.5, "rolled_back", envelope=())
+    assert [s for s, _ in out] == [gcs.CRITICAL] and p.failures == 2
+
+
 def test_a_reverted_evolution_counts_as_a_failure():
     p = AlertPolicy(_cfg(critical_after_failures=2))
     seq = [(0.0, 0.5, None), (2.0, 0.5, None), (3.0, 0.5, "reverted"), (4.0, 0.5, "reverted")]

@@ -162,7 +162,7 @@ def _replay(path: Path, name: str, outdir: Path, cfg, opts: FleetOptions, t0: fl
     prep = runner.prepare(path, cfg, model_path, model=model, force_rate=opts.force_rate)
     evo, frozen = runner.run_twins(prep)
     summary = outputs.write_outputs(prep, outdir, evo, frozen, plot=opts.plot)
-    messages = operator.operator_messages(evo, prep.cfg.gcs)
+    messages = operator.operator_messages(evo, prep.cfg.gcs)  # what annotated.tlog carries
     ground = np.asarray(evo.ground, dtype=bool) if evo.ground is not None else np.zeros(len(evo.t), bool)
     airborne_s = float((~ground).sum()) / float(prep.series.rate_hz)
     n_motors, _ = runner.series_motors(prep.series, prep.cfg)

@@ -73,17 +73,19 @@ def run_trace(model, cfg, segments, copy_model: bool = True) -> Trace:
                  run.evolved, run.counters, run.seconds, run.alarm, run.detector)
 
 
-def operator_messages(trace: Trace, gcs_cfg, C: np.ndarray | None = None, live: bool = False
+def operator_messages(trace: Trace, gcs_cfg, C: np.ndarray | None = None, live: bool = True
                       ) -> list[tuple[float, int, str]]:
     """(t, severity, text) of every WARNING / CRITICAL / NOTICE STATUSTEXT a replay of ``trace`` sends:
     ``sinks.annotate.twin_records`` with a fresh AlertPolicy, decoded back from the frames. ``C``
-    replaces the trace's C as the policy's input (``detector_feed``); ``live``: the twin's own alarm
-    decides, as in replay and the daemon (credibility.detector cusum), else the window rule on C."""
+    replaces the trace's C as the policy's input (``detector_feed``: then the window rule decides on it);
+    otherwise ``live``: the twin's own alarm decides when it has one (credibility.detector cusum), as in
+    replay and the daemon; ``live`` False: the window rule on C."""
     from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
     from mdk_mav.sinks import annotate
     from mdk_mav.sinks.gcs import AlertPolicy, TwinMessages
 
+    alarm = getattr(trace, "alarm", None) if live and C is None else None
     C = trace.C if C is None else np.asarray(C, dtype=np.float64)
     n = len(trace.t)
     messages = TwinMessages(mavlink2.MAVLink(None), 1, annotate.COMPID_TWIN)
@@ -92,7 +94,7 @@ def operator_messages(trace: Trace, gcs_cfg, C: np.ndarray | None = None, live: 
     # the NAMED_VALUE_FLOAT schedule does not touch the policy: the slowest rate keeps them cheap
     recs = annotate.twin_records(trace.t, C, zeros, zeros, trace.evolved.astype(int).cumsum(), zeros,
                                  trace.event, trace.new_segment, messages, AlertPolicy(gcs_cfg), 0.1, clock,
-                                 alarm=trace.alarm if live else None)
+                                 alarm=alarm)
     return [m for m in annotate.statustexts(recs) if m[1] in SPOKEN]
 
 

@@ -149,7 +149,8 @@ class AlertPolicy:
       whether an accepted evolution preceded it;
     - CRITICAL once per episode when ``critical_after_failures`` evolutions in a row fail to bring C back:
       a rolled-back evolution fails at once, an accepted one fails when another evolution event arrives
-      while C is still below.
+      while C is still below; an evolution event while a flight condition is outside the training
+      envelope is not counted (a twin that cannot learn what it has never seen is no news).
     - NOTICE when a flight condition leaves the training envelope (``envelope``: StepResult.envelope;
       twin/envelope.py) naming the first one, INFO when they have been back inside for ``alert_after_s``:
       not a vehicle fault, but C means less there; a WARNING / CRITICAL sent while one is outside says so
@@ -242,7 +243,9 @@ class AlertPolicy:
         if evolution_event is not None:
             if evolution_event not in ("accepted", "rolled_back", "reverted"):
                 raise ValueError(f"unknown evolution event {evolution_event!r}")
-            if below:
+            # outside the training envelope an evolution that fails says nothing about the vehicle (the
+            # twin has never seen this): not counted towards CRITICAL
+            if below and not note:
                 if self._pending_accepted:
                     self._failures += 1  # the previous accepted evolution did not bring C back
                     self._pending_accepted = False
