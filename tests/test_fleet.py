@@ -176,6 +176,17 @@ def test_fleet_refusals_are_one_line(tmp_path, fleet_dir):
     assert rc == 2 and "missing.tlog: no such file or directory" in se
     rc, _, se = _cli(fleet_dir, "-o", tmp_path / "o", "--jobs", "0")
     assert rc == 2 and "--jobs 0" in se
+    rc, _, se = _cli(fleet_dir, "-o", tmp_path / "o", "--flight-timeout", "0")
+    assert rc == 2 and "--flight-timeout 0" in se
+
+
+def test_a_flight_over_its_time_limit_is_a_row(tmp_path, fleet_dir):
+    """A flight that does not finish within --flight-timeout is its row, not a stalled worker."""
+    out = tmp_path / "out"
+    rc, _, se = _cli(fleet_dir / "a", "-o", out, "--flight-timeout", "0.05", "--no-plot")
+    assert rc == 2 and "Traceback" not in se
+    (row,) = _rows(out).values()
+    assert row["status"] == "error" and "timed out after 0.05 s" in row["error"]
 
 
 # ---- the pure parts, hand-checked -----------------------------------------------------------------------

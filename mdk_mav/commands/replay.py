@@ -69,6 +69,8 @@ def add_arguments(p) -> None:
     f.add_argument("--resume", action="store_true",
                    help="skip flights OUT/fleet.jsonl already has as replayed (their summary.json still "
                         "there); failed ones are tried again")
+    f.add_argument("--flight-timeout", type=float, metavar="S",
+                   help="give up on a flight after S seconds of wall time (its row says so; default: none)")
     g = p.add_argument_group("realtime (a demo with no drone)")
     g.add_argument("--realtime", action="store_true",
                    help="after the replay, send the log's frames and the twin's NAMED_VALUE_FLOAT/STATUSTEXT "
@@ -125,6 +127,8 @@ def _fleet(args, cfg) -> int:
         raise InputError("-o - (no files) is for --realtime; a fleet replay writes OUT/<flight>/ per flight")
     if args.jobs < 1:
         raise InputError(f"--jobs {args.jobs}: must be at least 1")
+    if args.flight_timeout is not None and not args.flight_timeout > 0:
+        raise InputError(f"--flight-timeout {args.flight_timeout:g}: must be a positive number of seconds")
     paths = expand(args.logs)
     out = Path(args.outdir) if args.outdir else Path("out") / "fleet"
     from mdk_mav.offline import outputs
@@ -136,7 +140,7 @@ def _fleet(args, cfg) -> int:
     debug = bool(getattr(args, "debug", False))
     opts = fleet.FleetOptions(model=args.model, gamma=args.gamma, window=args.window,
                               no_evolve=args.no_evolve, plot=not args.no_plot, force=args.force,
-                              force_rate=args.force_rate,
+                              force_rate=args.force_rate, timeout_s=float(args.flight_timeout or 0.0),
                               log_level="debug" if debug else "error", debug=debug)
     bar = tqdm(total=len(paths), desc="fleet", unit="flight", file=sys.stderr, dynamic_ncols=True,
                disable=args.quiet or not sys.stderr.isatty())

@@ -39,6 +39,15 @@ class FleetOptions:
     force_rate: bool = False  # replay --force-rate: run on a grid other than the model's (warned per flight)
     log_level: str = "error"  # the workers' own log lines (per-flight warnings are in summary.json)
     debug: bool = False
+    timeout_s: float = 0.0  # one flight's wall-time limit in its worker (0 = none): a hung flight is its row
+
+
+class FlightTimeout(BaseException):
+    """Not an Exception: the flight's own error handling must not swallow it as an internal error."""
+
+
+def _on_alarm(signum, frame) -> None:
+    raise FlightTimeout()
 
 
 def _label(p: Path, depth: int) -> str:
@@ -112,13 +121,26 @@ def _format_of(path: Path) -> str | None:
 
 def replay_flight(path: str | Path, name: str, outdir: str | Path, cfg, opts: FleetOptions) -> dict:
     """One flight as ``mdk-mav replay FILE -o OUTDIR`` does it; its row (an error row on any failure)."""
+    import signal
+
     path, outdir = Path(path), Path(outdir)
     c0 = time.process_time()
+    t0 = time.perf_counter()
+    timed = opts.timeout_s > 0 and hasattr(signal, "setitimer")
+    if timed:  # the worker's main thread runs the flight: SIGALRM interrupts it between bytecodes
+        signal.signal(signal.SIGALRM, _on_alarm)
+        signal.setitimer(signal.ITIMER_REAL, float(opts.timeout_s))
     try:
-        row = _guarded(path, name, outdir, cfg, opts, time.perf_counter())
+        row = _guarded(path, name, outdir, cfg, opts, t0)
+    except FlightTimeout:
+        row = fleet_rows.error_row(path, name, _format_of(path), f"timed out after {opts.timeout_s:g} s "
+                                   "(replay --flight-timeout)", time.perf_counter() - t0)
     except BaseException:
         _drop_if_empty(outdir)
         raise
+    finally:
+        if timed:
+            signal.setitimer(signal.ITIMER_REAL, 0.0)
     row["cpu_s"] = time.process_time() - c0  # this worker's CPU for the flight: the load-independent cost
     if row["status"] != "ok":
         _drop_if_empty(outdir)  # a failed file leaves no empty directory behind
