@@ -32,25 +32,31 @@ def bundled():
     return model
 
 
-def test_streaming_cusum_equals_the_array_functions():
+def test_streaming_cusum_by_hand_and_its_cap():
+    # k 1, h 3: S 2, 4 -> on and capped at 3, stays 3 while z = 3, then 2, 1, 0 -> off; uncapped S would
+    # have been 2, 4, 6, 8, 7, 6, ... (the alarm 6 samples longer)
+    c = det.Cusum(1.0, 3.0)
+    got = [(c.update(v), c.s) for v in (3.0, 3.0, 3.0, 3.0, 0.0, 0.0, 0.0)]
+    assert got == [(False, 2.0), (True, 3.0), (True, 3.0), (True, 3.0), (True, 2.0), (True, 1.0),
+                   (False, 0.0)]
+    assert c.update(None) is False and c.s == 0.0
+    with pytest.raises(ValueError):
+        det.Cusum(1.0, 0.0)
+
+
+def test_alarm_episodes_is_the_streaming_cusum_and_starts_with_the_plain_one():
     rng = np.random.default_rng(3)
     z = rng.exponential(1.0, 400)
     z[[50, 51, 200]] = np.nan
     z[120:160] += 3.0  # an episode
     k, h = 1.2, 6.0
-    on = det.alarm(det.cusum(z, k), h)
-    S = det.cusum(z, k)
+    S, on = det.alarm_episodes(z, k, h)
     c = det.Cusum(k, h)
-    got = [c.update(None if math.isnan(v) else v) for v in z]
-    assert got == on.tolist() and on.any()
-    c2 = det.Cusum(k, h)
-    stats = []
-    for v in z:
-        c2.update(v)
-        stats.append(c2.s)
-    np.testing.assert_allclose(np.where(np.isnan(S), 0.0, S), stats)
-    with pytest.raises(ValueError):
-        det.Cusum(1.0, 0.0)
+    assert [c.update(None if math.isnan(v) else v) for v in z] == on.tolist() and on.any()
+    plain = det.alarm(det.cusum(z, k), h)
+    first = int(np.flatnonzero(on)[0])
+    assert first == int(np.flatnonzero(plain)[0]) and on.sum() <= plain.sum()
+    assert np.nanmax(S) <= h and np.isnan(S[50])
 
 
 def test_cusum_params_where_h_comes_from(bundled):
@@ -87,8 +93,7 @@ def test_the_twins_alarm_is_the_cusum_of_its_h_step_residual(bundled):
     prep = runner.prepare(TLOGS / "sample_short.tlog", cfg, model=bundled)
     run = runner.run_twin(prep.model, prep.cfg, prep.series)
     fl = calibration.nominal_flight(prep.model, prep.cfg, prep.series, "s")
-    S = det.cusum(fl.z_h, 2.0, fl.new_segment)
-    on = det.alarm(S, 4.0)
+    S, on = det.alarm_episodes(fl.z_h, 2.0, 4.0, fl.new_segment)
     scored = np.isfinite(run.C)
     assert np.array_equal(np.isfinite(run.alarm), scored)
     assert np.array_equal(run.alarm[scored] == 1.0, on[scored]) and on.any() and not on.all()

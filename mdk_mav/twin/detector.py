@@ -103,12 +103,16 @@ def cusum_alarm(channels: Iterable[tuple[np.ndarray, float, float]], reset: np.n
 
 
 class Cusum:
-    """The streaming form of ``alarm(cusum(z, k), h)``, one sample at a time (the twin's live detector).
+    """The twin's detector, one sample at a time: ``alarm(cusum(z, k), h)`` with one change - while the
+    alarm is on, S is capped at h, so an episode ends within h / k samples of a twin that agrees again
+    instead of working off however far a long mismatch had driven S (on a real flight the twin could not
+    fit, S reached 7 x h and would have held the alarm, and the failed evolutions counted towards
+    CRITICAL, for minutes). The onset of an alarm is the uncapped CUSUM's.
 
         det = Cusum(k, h)
         on = det.update(z)      # z None / NaN: not scored -> the sum restarts, the alarm is off
 
-    Equal to the array functions sample by sample (tests), so the bench's numbers are what live sends."""
+    ``alarm_episodes`` is the same over a series (calibration)."""
 
     def __init__(self, k: float, h: float, release: float = 0.0) -> None:
         if not (np.isfinite(k) and np.isfinite(h) and h > 0):
@@ -126,4 +130,23 @@ class Cusum:
             return False
         self.s = max(0.0, self.s + float(z) - self.k)
         self.on = self.s > self.release if self.on else self.s >= self.h
+        if self.on:
+            self.s = min(self.s, self.h)
         return self.on
+
+
+def alarm_episodes(z: np.ndarray, k: float, h: float, reset: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """(S, on) of ``Cusum(k, h)`` over a series, restarted where ``reset`` is True; S is NaN where z is."""
+    z = np.asarray(z, dtype=np.float64)
+    rs = np.zeros(len(z), dtype=bool) if reset is None else np.asarray(reset, dtype=bool)
+    c = Cusum(k, h)
+    S = np.full(len(z), np.nan)
+    on = np.zeros(len(z), dtype=bool)
+    for i, v in enumerate(z.tolist()):
+        if rs[i]:
+            c.reset()
+        on[i] = c.update(v)
+        if np.isfinite(v):
+            S[i] = c.s
+    return S, on
