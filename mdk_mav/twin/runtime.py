@@ -74,6 +74,7 @@ class StepResult:
 
 
 _EVENTS = ("accepted", "rolled_back", "reverted")
+_SAID = {"cusum_uncalibrated": False}
 
 
 def _event(counters: dict, before: tuple) -> str | None:
@@ -115,7 +116,8 @@ class Twin:
         self.base_model = model
         if self.cusum_params is not None:
             self.cusum = Cusum(self.cusum_params["k"], self.cusum_params["h"])
-            if self.cusum_params["source"] == "default":
+            if self.cusum_params["source"] == "default" and not _SAID["cusum_uncalibrated"]:
+                _SAID["cusum_uncalibrated"] = True  # once per process: replay builds two twins per flight
                 logger.info("cusum_uncalibrated", h=self.cusum_params["h"],
                             reason="the checkpoint has no calibrated CUSUM threshold; `mdk-mav calibrate` "
                                    "on this vehicle's nominal flights sets one")
