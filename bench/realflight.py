@@ -131,8 +131,9 @@ def source_hash() -> str:
     return h.hexdigest()[:12]
 
 
-def job_key(kind: str, split: str, seed: int, sets: list[str]) -> str:
-    return hashlib.sha256(repr((kind, split, seed, sorted(sets), source_hash())).encode()).hexdigest()[:20]
+def job_key(kind: str, split: str, seed: int, sets: list[str], first: int) -> str:
+    key = (kind, split, seed, sorted(sets), source_hash()) + ((first,) if first != 61 else ())
+    return hashlib.sha256(repr(key).encode()).hexdigest()[:20]
 
 
 def errors(model, segs: list[np.ndarray], first: int, horizon: int, ref) -> dict:
@@ -266,6 +267,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="config overrides docs/RESULTS.md reports (default D); --set adds to them")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="SECTION.KEY=VALUE")
     ap.add_argument("--jobs", type=int, default=1)
+    ap.add_argument("--first", type=int, default=0,
+                    help="score from this sample of each segment (default: the longest history of all "
+                         "kinds), e.g. 61 to compare shorter-history recipes with the default's rows")
     ap.add_argument("--quick", action="store_true", help="1 seed, MDK and DMDc only")
     ap.add_argument("--cache", type=Path, default=Path("/tmp/mdk-realflight"))
     ap.add_argument("--out", type=Path, default=None)
@@ -291,12 +295,16 @@ def main(argv: list[str] | None = None) -> int:
     t_start = time.perf_counter()
     rate, flights = load_flights(logs, cfg, args.cache)
     first = max(tr.build(cfg, k, 4).history for k in KINDS + BASES)
+    if args.first:
+        if args.first < first:
+            raise SystemExit(f"--first {args.first}: a model here needs {first} samples of history")
+        first = args.first
     jobs = [{"kind": k, "split": s, "seed": seed, "sets": args.sets, "rate": rate, "flights": flights,
              "first": first}
             for s in splits for k in kinds for seed in range(n_seeds(k))]
     results, todo = [], []
     for j in jobs:
-        f = args.cache / f"job-{job_key(j['kind'], j['split'], j['seed'], j['sets'])}.json"
+        f = args.cache / f"job-{job_key(j['kind'], j['split'], j['seed'], j['sets'], j['first'])}.json"
         if f.exists():
             results.append(json.loads(f.read_text()))
         else:

@@ -148,3 +148,5 @@ train:                      # `mdk-mav train`
                             # | constant velocity) by a factor in 0..1 chosen on the validation data | off; paper: off
   motor_loss_weight: 1.0    # weight of the motor channels in the training loss (pose channels: 1)
   huber_delta: 0.0          # > 0: Huber loss, linear beyond this many target stds (GPS glitches) | 0 = squared
+  input_noise: 0.0          # > 0: Gaussian noise (input z-scores) on the training inputs | 0 = off
+  select_horizon: 0         # > 0: best epoch on the validation pose MSE of rollouts this long | 0 = one-step

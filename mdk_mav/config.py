@@ -112,6 +112,12 @@ class TrainConfig:
     # > 0: Huber loss (squared below this many target stds, linear above) in training and validation,
     # so the few samples of a GPS glitch do not steer the fit; 0 = squared error (the paper)
     huber_delta: float = _f(0.0, min=0.0)
+    # > 0: Gaussian noise of this std (in the network inputs' z-scores) added to every training batch's
+    # inputs (augmentation against sensor noise; single-process training only); 0 = off (the paper)
+    input_noise: float = _f(0.0, min=0.0)
+    # > 0: early stopping / best epoch on the validation pose MSE at the last step of rollouts of this
+    # many steps (MDK/Koopman: the latent rollout) instead of the one-step loss; 0 = one-step (the paper)
+    select_horizon: int = _f(0, min=0)
 
 
 @dataclass

@@ -6,8 +6,10 @@ by default, least squares for DMDc, nothing for the fixed rules), then the metri
 checkpoint carries in ``meta``.
 
 ``train_gradient``: Adam on the model's ``_train_loss`` over shuffled mini-batches, cosine learning-rate
-decay, early stopping on the validation one-step MSE, best epoch restored. Network inputs and targets are
-computed once per fit (``cache``: they do not depend on the weights), so an epoch costs only the network.
+decay, early stopping on the validation one-step MSE (or, with ``train.select_horizon``, the H-step rollout
+pose MSE), best epoch restored; ``train.input_noise`` adds Gaussian noise to the batches' inputs. Network
+inputs and targets are computed once per fit (``cache``: they do not depend on the weights), so an epoch
+costs only the network.
 """
 
 from __future__ import annotations
@@ -287,6 +289,14 @@ def _val_loss(model: Forecaster, vcache: dict, vks: torch.Tensor) -> float:
     return sq / len(vks)
 
 
+def _val_rollout(model: Forecaster, val: list[np.ndarray], horizon: int) -> float:
+    """train.select_horizon: the validation pose MSE (state z-scores, summed over the pose channels) at the
+    last step of ``horizon``-step rollouts from every sample with a full window."""
+    segs = [X for X in val if len(X) > model.history + horizon]
+    with torch.no_grad():
+        return float(np.sum(pose_mse(model, segs, horizon)[1]))
+
+
 def end_epoch(model, bar, loss_history: list, epochs_run: int, train_loss: float, val_loss: float, t0: float,
               best: float, bad: int, best_state):
     """An epoch's bookkeeping, the same on one process and in a fleet run: its losses into the history and
@@ -316,6 +326,10 @@ def train_gradient(model: Forecaster, train: list[np.ndarray], val: list[np.ndar
         vcache, vks = cache(model, val)
         vks = torch.from_numpy(vks - 1)  # validation may also use the first full window (no q0 needed)
     gen = torch.Generator().manual_seed(tcfg.seed)
+    noise = float(tcfg.input_noise)
+    select = int(tcfg.select_horizon)
+    if select and not any(len(X) > model.history + select for X in val):
+        select = 0  # validation too short for that rollout: the one-step loss
     opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr)
     # cosine decay to 5 % of lr over the epoch budget: the last epochs polish instead of jittering
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(tcfg.epochs, 1), eta_min=0.05 * tcfg.lr)
@@ -330,7 +344,11 @@ def train_gradient(model: Forecaster, train: list[np.ndarray], val: list[np.ndar
         perm = ks_t[torch.randperm(len(ks_t), generator=gen)]
         tot, nb = 0.0, 0
         for b in range(0, len(perm), tcfg.batch_size):
-            loss, _ = model._train_loss(batch(tcache, perm[b : b + tcfg.batch_size], steps))
+            bt = batch(tcache, perm[b : b + tcfg.batch_size], steps)
+            if noise > 0:  # train.input_noise: fresh Gaussian noise on the inputs of both windows
+                for key in ("F0", "F1"):
+                    bt[key] = bt[key] + noise * torch.randn(bt[key].shape, generator=gen)
+            loss, _ = model._train_loss(bt)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -339,7 +357,10 @@ def train_gradient(model: Forecaster, train: list[np.ndarray], val: list[np.ndar
         sched.step()
         model.eval()
         train_loss = tot / max(nb, 1)
-        val_loss = _val_loss(model, vcache, vks) if val and len(vks) else train_loss
+        if val and len(vks):
+            val_loss = _val_rollout(model, val, select) if select else _val_loss(model, vcache, vks)
+        else:
+            val_loss = train_loss
         epochs_run = epoch + 1
         best, bad, best_state = end_epoch(model, bar, loss_history, epochs_run, train_loss, val_loss, t0,
                                           best, bad, best_state)
