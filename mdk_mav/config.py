@@ -118,6 +118,10 @@ class TrainConfig:
     # > 0: early stopping / best epoch on the validation pose MSE at the last step of rollouts of this
     # many steps (MDK/Koopman: the latent rollout) instead of the one-step loss; 0 = one-step (the paper)
     select_horizon: int = _f(0, min=0)
+    # weight of the attitude channels (roll pitch yaw) in the training loss relative to the positions (the
+    # motor channels keep motor_loss_weight; scaled to mean 1): on 10 Hz real logs the pose error in state
+    # z-scores is nearly all roll/pitch; 1 = every pose channel alike (single-process training only)
+    attitude_loss_weight: float = _f(1.0, min=0.0)
 
 
 @dataclass

@@ -1,0 +1,66 @@
+"""train.input_noise and train.select_horizon: off by default, deterministic, and doing what they say."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from mdk_mav.config import ModelConfig, TrainConfig
+from mdk_mav.twin import checkpoint
+from mdk_mav.twin import fit as fitting
+
+torch.set_num_threads(1)
+
+
+def flight(n=500, seed=0):
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) * 0.1
+    X = np.zeros((n, 10))
+    X[:, :4] = 0.5 + 0.05 * np.sin(t)[:, None] + 0.01 * rng.normal(size=(n, 4))
+    X[:, 4], X[:, 5], X[:, 6] = 5 * np.cos(0.3 * t), 5 * np.sin(0.3 * t), -3 + np.sin(0.4 * t)
+    X[:, 7], X[:, 8], X[:, 9] = 0.1 * np.sin(t), 0.1 * np.cos(t), 0.3 * t
+    return X
+
+
+def _fit(epochs=3, **tc):
+    f = checkpoint.build(ModelConfig(kind="mdk", taus=[1, 3], lengths=[3, 3], formulation="damped"))
+    m = f.fit([flight()], [flight(300, seed=1)], TrainConfig(epochs=epochs, seed=2, rollout_steps=3, **tc),
+              progress=False, rate_hz=10.0)
+    return f, m
+
+
+def test_new_keys_default_off():
+    tc = TrainConfig()
+    assert tc.input_noise == 0.0 and tc.select_horizon == 0
+
+
+def test_input_noise_changes_training_and_is_deterministic():
+    X = flight(200, seed=5)
+    f0, _ = _fit()
+    f1, _ = _fit(input_noise=0.1)
+    f2, _ = _fit(input_noise=0.1)
+    h = f0.history
+    np.testing.assert_array_equal(f1.predict(X)[h:], f2.predict(X)[h:])
+    assert not np.array_equal(f0.predict(X)[h:], f1.predict(X)[h:])
+
+
+def test_select_horizon_uses_the_rollout_pose_mse():
+    f, m = _fit(select_horizon=5, gate="off")
+    val = [flight(300, seed=1)]
+    hist = m["loss_history"]
+    # the restored epoch is the one whose validation score was best, and that score is the 5-step pose MSE
+    assert m["best_val_loss"] == min(h["val_loss"] for h in hist)
+    assert np.isclose(fitting._val_rollout(f, val, 5), m["best_val_loss"], rtol=1e-9)
+    assert np.isclose(fitting._val_rollout(f, val, 5), float(np.sum(fitting.pose_mse(f, val, 5)[1])))
+    # off: the one-step validation loss (a different number)
+    _, m0 = _fit(gate="off")
+    assert m0["loss_history"][0]["val_loss"] != hist[0]["val_loss"]
+
+
+def test_attitude_loss_weight_reweights_the_loss():
+    f, _ = _fit(epochs=1, attitude_loss_weight=4.0, motor_loss_weight=0.5)
+    w = f._loss_w.numpy()
+    assert np.isclose(w.mean(), 1.0)
+    assert np.allclose(w[-3:] / w[4], 4.0) and np.allclose(w[:4] / w[4], 0.5)
+    f1, _ = _fit(epochs=1)
+    assert np.allclose(f1._loss_w.numpy(), 1.0)
