@@ -73,6 +73,9 @@ class ModelConfig:
     dropout: float = _f(0.2, min=0.0, max=0.95)
     fusion: str = _f("softmax", choices=("softmax", "free", "concat"))
     rnn_window: int = _f(20, min=1)
+    # MDK/Koopman multi-step predictions: "latent" = encode once, then K_x z + K_u u (the paper); "window" =
+    # re-embed each predicted state like the other models (the window-feedback rollout)
+    rollout: str = _f("latent", choices=("latent", "window"))
 
 
 @dataclass

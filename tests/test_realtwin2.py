@@ -64,3 +64,23 @@ def test_attitude_loss_weight_reweights_the_loss():
     assert np.allclose(w[-3:] / w[4], 4.0) and np.allclose(w[:4] / w[4], 0.5)
     f1, _ = _fit(epochs=1)
     assert np.allclose(f1._loss_w.numpy(), 1.0)
+
+
+def test_window_rollout_re_embeds_predictions():
+    from mdk_mav.twin.forecaster import Forecaster
+    from mdk_mav.twin.rollout import latent_kernel
+
+    f, _ = _fit(epochs=1)
+    X = flight(120, seed=7)
+    starts = np.arange(f.history - 1, 100)
+    latent = f.rollout(X, starts, 4)
+    assert latent_kernel(f) is not None
+    f.mcfg.rollout = "window"
+    f._kernel_cache = None
+    win = f.rollout(X, starts, 4)
+    with torch.no_grad():
+        ref = Forecaster._rollout_batch(f, torch.from_numpy(X), starts, 4).numpy()
+    np.testing.assert_allclose(win, ref)
+    np.testing.assert_allclose(win[:, 0], latent[:, 0], rtol=1e-6, atol=1e-9)  # the first step is one step
+    assert not np.allclose(win[:, -1], latent[:, -1])
+    assert latent_kernel(f) is None  # the live H-step then takes the generic path (model.rollout)

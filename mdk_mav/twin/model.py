@@ -46,7 +46,8 @@ Choices where the paper is silent or ambiguous (each one is a line of code below
   predicted states: the latent recursion is the Koopman model's own multi-step prediction. For
   "relative", each decoded increment is applied in the heading frame of the previous predicted state,
   and the motor increment to the recorded motors of that sample (they are the known control input,
-  exactly as the window-feedback rollout of the other models does).
+  exactly as the window-feedback rollout of the other models does). ``model.rollout: window`` instead
+  re-embeds each predicted state (the other models' window-feedback rollout; training is unchanged).
 """
 
 from __future__ import annotations
@@ -218,12 +219,17 @@ class MDK(Forecaster):
         elif self.cfg.fusion == "free":
             w = as_numpy(self.fusion_w)
         encoders = [(layer.rows, linear_pairs(layer.encoder.linears())) for layer in self.layers]
-        return LatentKernel(self, encoders, [as_numpy(layer.Kx.weight) for layer in self.layers],
-                            [as_numpy(layer.Ku.weight) for layer in self.layers], w,
-                            linear_pairs([m for m in self.decoder if isinstance(m, nn.Linear)]))
+        kernel = LatentKernel(self, encoders, [as_numpy(layer.Kx.weight) for layer in self.layers],
+                              [as_numpy(layer.Ku.weight) for layer in self.layers], w,
+                              linear_pairs([m for m in self.decoder if isinstance(m, nn.Linear)]))
+        if getattr(self.mcfg, "rollout", "latent") == "window":  # the live H-step takes the generic path
+            kernel.latent = False
+        return kernel
 
     # --- multi-step: latent recursion with the recorded motors
     def _rollout_batch(self, Xt: torch.Tensor, s, horizon: int) -> torch.Tensor:
+        if getattr(self.mcfg, "rollout", "latent") == "window":  # model.rollout: re-embed predicted states
+            return Forecaster._rollout_batch(self, Xt, s, horizon)
         W = self._windows(Xt, s)
         zs = self.encode(self._prep(W))
         x, x_prev = W[:, -1], self._prev(W)
