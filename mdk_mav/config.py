@@ -125,6 +125,8 @@ class TrainConfig:
     # motor channels keep motor_loss_weight; scaled to mean 1): on 10 Hz real logs the pose error in state
     # z-scores is nearly all roll/pitch; 1 = every pose channel alike (single-process training only)
     attitude_loss_weight: float = _f(1.0, min=0.0)
+    # > 0: decoupled weight decay (AdamW) on every parameter, a regularizer for a few flights; 0 = Adam
+    weight_decay: float = _f(0.0, min=0.0)
 
 
 @dataclass

@@ -84,3 +84,11 @@ def test_window_rollout_re_embeds_predictions():
     np.testing.assert_allclose(win[:, 0], latent[:, 0], rtol=1e-6, atol=1e-9)  # the first step is one step
     assert not np.allclose(win[:, -1], latent[:, -1])
     assert latent_kernel(f) is None  # the live H-step then takes the generic path (model.rollout)
+
+
+def test_weight_decay_shrinks_the_weights():
+    f0, _ = _fit(epochs=2)
+    f1, _ = _fit(epochs=2, weight_decay=5.0)
+    n0 = sum(float((p**2).sum()) for p in f0.decoder.parameters())
+    n1 = sum(float((p**2).sum()) for p in f1.decoder.parameters())
+    assert n1 < n0

@@ -334,7 +334,10 @@ def train_gradient(model: Forecaster, train: list[np.ndarray], val: list[np.ndar
     select = int(tcfg.select_horizon)
     if select and not any(len(X) > model.history + select for X in val):
         select = 0  # validation too short for that rollout: the one-step loss
-    opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr)
+    if tcfg.weight_decay > 0:  # train.weight_decay
+        opt = torch.optim.AdamW(model.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
+    else:
+        opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr)
     # cosine decay to 5 % of lr over the epoch budget: the last epochs polish instead of jittering
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(tcfg.epochs, 1), eta_min=0.05 * tcfg.lr)
     best, best_state, bad, loss_history = float("inf"), None, 0, []
