@@ -89,6 +89,6 @@ def test_window_rollout_re_embeds_predictions():
 def test_weight_decay_shrinks_the_weights():
     f0, _ = _fit(epochs=2)
     f1, _ = _fit(epochs=2, weight_decay=5.0)
-    n0 = sum(float((p**2).sum()) for p in f0.decoder.parameters())
-    n1 = sum(float((p**2).sum()) for p in f1.decoder.parameters())
+    n0 = sum(float((p.detach()**2).sum()) for p in f0.decoder.parameters())
+    n1 = sum(float((p.detach()**2).sum()) for p in f1.decoder.parameters())
     assert n1 < n0
