@@ -1,6 +1,6 @@
 """Table 3 on a real vehicle: every model kind on held-out Erle flights (leave-some-flights-out).
 
-    nice -n 10 python3 bench/realflight.py [--logs DIR] [--recipe D|R|default] [--seeds N] [--other-seeds N]
+    nice -n 10 python3 bench/realflight.py [--logs DIR] [--recipe W|D|R|default] [--seeds N] [--other-seeds N]
                                            [--kinds mdk,gru,..] [--splits A,B,C] [--set section.key=value ...]
                                            [--jobs J] [--quick] [--cached-only] [--out FILE]
 
@@ -20,7 +20,8 @@ Protocol, by flight, never by time:
     ``--recipe`` picks a set of overrides (RECIPES), ``--set`` adds keys, e.g. ``--set train.epochs=30``).
   * scoring: on the SAME test samples for every model and baseline: in each airborne test segment the
     rows from the longest history among all kinds on (MDK: 61 samples = 6 s at 10 Hz), one-step
-    predictions and 0.5 s rollouts (5 steps, the recorded motors as input; MDK/Koopman: latent rollout)
+    predictions and 0.5 s rollouts (5 steps, the recorded motors as input; MDK/Koopman: latent rollout, or
+    window feedback with ``model.rollout=window``, recipe W)
     scored at their last step. Units: pose RMSE in the z-scores of the split's training data (one
     reference for every kind), position RMSE in m (x y z) and attitude RMSE in deg (roll pitch yaw, yaw
     wrapped).
@@ -67,7 +68,9 @@ SPLITS = {
 LOSS = ["train.motor_loss_weight=0.1", "train.rollout_steps=5", "model.dropout=0.0", "train.huber_delta=1.0",
         "train.epochs=8"]
 RECIPES = {
-    "D": ["model.formulation=damped", *LOSS],  # the best MDK found on these flights
+    "D": ["model.formulation=damped", *LOSS],  # the best MDK of 2026-12-16
+    # D with the window-feedback rollout (re-embed each predicted state): the best MDK of 2026-12-19
+    "W": ["model.formulation=damped", *LOSS, "model.rollout=window"],
     "R": ["model.formulation=relative", *LOSS],  # the same with the residual on persistence
     "default": [],  # the product's defaults (30 epochs, patience 5)
 }
@@ -263,8 +266,8 @@ def main(argv: list[str] | None = None) -> int:
                          "a busy 2-core box); DMDc always 1")
     ap.add_argument("--kinds", default=",".join(KINDS))
     ap.add_argument("--splits", default=",".join(SPLITS))
-    ap.add_argument("--recipe", choices=tuple(RECIPES), default="D",
-                    help="config overrides docs/RESULTS.md reports (default D); --set adds to them")
+    ap.add_argument("--recipe", choices=tuple(RECIPES), default="W",
+                    help="config overrides docs/RESULTS.md reports (default W); --set adds to them")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="SECTION.KEY=VALUE")
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--first", type=int, default=0,
