@@ -69,8 +69,10 @@ LOSS = ["train.motor_loss_weight=0.1", "train.rollout_steps=5", "model.dropout=0
         "train.epochs=8"]
 RECIPES = {
     "D": ["model.formulation=damped", *LOSS],  # the best MDK of 2026-12-16
-    # D with the window-feedback rollout (re-embed each predicted state): the best MDK of 2026-12-19
-    "W": ["model.formulation=damped", *LOSS, "model.rollout=window"],
+    # D + the window-feedback rollout (re-embed each predicted state), L3-heavy loss weights, AdamW weight
+    # decay and delays for 10 Hz (history 22 = 2.1 s): the best MDK of 2026-12-19 (docs/RESULTS.md)
+    "W": ["model.formulation=damped", *LOSS, "model.rollout=window", "train.loss_weights=[0.1,0.1,0.8]",
+          "train.weight_decay=0.01", "model.taus=[1,2,7]"],
     "R": ["model.formulation=relative", *LOSS],  # the same with the residual on persistence
     "default": [],  # the product's defaults (30 epochs, patience 5)
 }
