@@ -38,6 +38,8 @@ class Trace:
     evolved: np.ndarray
     counters: dict = field(default_factory=dict)
     seconds: float = 0.0
+    alarm: np.ndarray | None = None  # the twin's own CUSUM alarm (credibility.detector cusum), else None
+    detector: dict | None = None  # its cusum_params (k, h, unit, source)
 
     @property
     def dt(self) -> float:
@@ -68,18 +70,22 @@ def run_trace(model, cfg, segments, copy_model: bool = True) -> Trace:
     z = scaled_residual(e1, meter.error_scale, eh if hs else None, hs)
     zh = eh / hs if hs else np.full(len(eh), np.nan)
     return Trace(run.t, run.C, run.event, run.new_segment, run.ground, z, e1 / meter.error_scale, zh,
-                 run.evolved, run.counters, run.seconds)
+                 run.evolved, run.counters, run.seconds, run.alarm, run.detector)
 
 
-def operator_messages(trace: Trace, gcs_cfg, C: np.ndarray | None = None) -> list[tuple[float, int, str]]:
+def operator_messages(trace: Trace, gcs_cfg, C: np.ndarray | None = None, live: bool = True
+                      ) -> list[tuple[float, int, str]]:
     """(t, severity, text) of every WARNING / CRITICAL / NOTICE STATUSTEXT a replay of ``trace`` sends:
     ``sinks.annotate.twin_records`` with a fresh AlertPolicy, decoded back from the frames. ``C``
-    replaces the trace's C as the policy's input (``detector_feed``)."""
+    replaces the trace's C as the policy's input (``detector_feed``: then the window rule decides on it);
+    otherwise ``live``: the twin's own alarm decides when it has one (credibility.detector cusum), as in
+    replay and the daemon; ``live`` False: the window rule on C."""
     from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
     from mdk_mav.sinks import annotate
     from mdk_mav.sinks.gcs import AlertPolicy, TwinMessages
 
+    alarm = getattr(trace, "alarm", None) if live and C is None else None
     C = trace.C if C is None else np.asarray(C, dtype=np.float64)
     n = len(trace.t)
     messages = TwinMessages(mavlink2.MAVLink(None), 1, annotate.COMPID_TWIN)
@@ -87,15 +93,9 @@ def operator_messages(trace: Trace, gcs_cfg, C: np.ndarray | None = None) -> lis
     zeros = np.zeros(n)
     # the NAMED_VALUE_FLOAT schedule does not touch the policy: the slowest rate keeps them cheap
     recs = annotate.twin_records(trace.t, C, zeros, zeros, trace.evolved.astype(int).cumsum(), zeros,
-                                 trace.event, trace.new_segment, messages, AlertPolicy(gcs_cfg), 0.1, clock)
-    out = []
-    for r in recs:
-        if r.msgid != annotate.MSG_STATUSTEXT:
-            continue
-        p = r.payload().ljust(51, b"\0")
-        if p[0] in SPOKEN:
-            out.append((r.t_us * 1e-6, int(p[0]), p[1:51].rstrip(b"\0").decode("utf-8", "replace")))
-    return out
+                                 trace.event, trace.new_segment, messages, AlertPolicy(gcs_cfg), 0.1, clock,
+                                 alarm=alarm)
+    return [m for m in annotate.statustexts(recs) if m[1] in SPOKEN]
 
 
 def detector_feed(C: np.ndarray, on: np.ndarray, threshold: float) -> np.ndarray:

@@ -100,3 +100,53 @@ def cusum_alarm(channels: Iterable[tuple[np.ndarray, float, float]], reset: np.n
         on = alarm(cusum(z, k, reset), h)
         out = on if out is None else (out | on)
     return np.zeros(0, dtype=bool) if out is None else out
+
+
+class Cusum:
+    """The twin's detector, one sample at a time: ``alarm(cusum(z, k), h)`` with one change - while the
+    alarm is on, S is capped at h, so an episode ends within h / k samples of a twin that agrees again
+    instead of working off however far a long mismatch had driven S (on a real flight the twin could not
+    fit, S reached 7 x h and would have held the alarm, and the failed evolutions counted towards
+    CRITICAL, for minutes). The onset of an alarm is the uncapped CUSUM's.
+
+        det = Cusum(k, h)
+        on = det.update(z)      # z None / NaN: not scored -> the sum restarts, the alarm is off
+
+    ``alarm_episodes`` is the same over a series (calibration)."""
+
+    def __init__(self, k: float, h: float, release: float = 0.0) -> None:
+        if not (np.isfinite(k) and np.isfinite(h) and h > 0):
+            raise ValueError(f"CUSUM needs a finite k and h > 0, got k={k}, h={h}")
+        self.k, self.h, self.release = float(k), float(h), float(release)
+        self.reset()
+
+    def reset(self) -> None:
+        self.s = 0.0
+        self.on = False
+
+    def update(self, z: float | None) -> bool:
+        if z is None or not np.isfinite(z):
+            self.reset()
+            return False
+        self.s = max(0.0, self.s + float(z) - self.k)
+        self.on = self.s > self.release if self.on else self.s >= self.h
+        if self.on:
+            self.s = min(self.s, self.h)
+        return self.on
+
+
+def alarm_episodes(z: np.ndarray, k: float, h: float, reset: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """(S, on) of ``Cusum(k, h)`` over a series, restarted where ``reset`` is True; S is NaN where z is."""
+    z = np.asarray(z, dtype=np.float64)
+    rs = np.zeros(len(z), dtype=bool) if reset is None else np.asarray(reset, dtype=bool)
+    c = Cusum(k, h)
+    S = np.full(len(z), np.nan)
+    on = np.zeros(len(z), dtype=bool)
+    for i, v in enumerate(z.tolist()):
+        if rs[i]:
+            c.reset()
+        on[i] = c.update(v)
+        if np.isfinite(v):
+            S[i] = c.s
+    return S, on
