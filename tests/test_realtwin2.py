@@ -92,3 +92,31 @@ def test_weight_decay_shrinks_the_weights():
     n0 = sum(float((p.detach()**2).sum()) for p in f0.decoder.parameters())
     n1 = sum(float((p.detach()**2).sum()) for p in f1.decoder.parameters())
     assert n1 < n0
+
+
+def test_the_real_10hz_config_is_the_benchs_recipe_w():
+    """configs/real_10hz.yaml (what the README tells an operator to train with) is bench/realflight.py's
+    recipe W, key for key, so the measured numbers are the shipped file's."""
+    import ast
+    import sys
+    from pathlib import Path
+
+    import yaml
+
+    from mdk_mav import config
+
+    root = Path(__file__).resolve().parents[1]
+    sys.path.insert(0, str(root / "bench"))
+    import realflight
+
+    cfg = config.load(str(root / "configs" / "real_10hz.yaml"))
+    data = yaml.safe_load((root / "configs" / "real_10hz.yaml").read_text())
+    assert sum(len(v) for v in data.values()) == len(realflight.RECIPES["W"])
+    for item in realflight.RECIPES["W"]:
+        key, _, raw = item.partition("=")
+        section, name = key.split(".")
+        try:
+            want = ast.literal_eval(raw)
+        except (ValueError, SyntaxError):
+            want = raw
+        assert getattr(getattr(cfg, section), name) == want, item

@@ -297,6 +297,22 @@ def _val_rollout(model: Forecaster, val: list[np.ndarray], horizon: int) -> floa
         return float(np.sum(pose_mse(model, segs, horizon)[1]))
 
 
+def optimizer(model: Forecaster, tcfg) -> torch.optim.Optimizer:
+    """Adam at train.lr, AdamW with train.weight_decay > 0 (one place for the single-process and the fleet
+    trainer)."""
+    if tcfg.weight_decay > 0:
+        return torch.optim.AdamW(model.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
+    return torch.optim.Adam(model.parameters(), lr=tcfg.lr)
+
+
+def add_input_noise(bt: dict, noise: float, gen: torch.Generator) -> dict:
+    """train.input_noise: fresh Gaussian noise on the network inputs of both windows of a batch."""
+    if noise > 0:
+        for key in ("F0", "F1"):
+            bt[key] = bt[key] + noise * torch.randn(bt[key].shape, generator=gen)
+    return bt
+
+
 def end_epoch(model, bar, loss_history: list, epochs_run: int, train_loss: float, val_loss: float, t0: float,
               best: float, bad: int, best_state):
     """An epoch's bookkeeping, the same on one process and in a fleet run: its losses into the history and
@@ -334,10 +350,7 @@ def train_gradient(model: Forecaster, train: list[np.ndarray], val: list[np.ndar
     select = int(tcfg.select_horizon)
     if select and not any(len(X) > model.history + select for X in val):
         select = 0  # validation too short for that rollout: the one-step loss
-    if tcfg.weight_decay > 0:  # train.weight_decay
-        opt = torch.optim.AdamW(model.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
-    else:
-        opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr)
+    opt = optimizer(model, tcfg)
     # cosine decay to 5 % of lr over the epoch budget: the last epochs polish instead of jittering
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(tcfg.epochs, 1), eta_min=0.05 * tcfg.lr)
     best, best_state, bad, loss_history = float("inf"), None, 0, []
@@ -351,10 +364,7 @@ def train_gradient(model: Forecaster, train: list[np.ndarray], val: list[np.ndar
         perm = ks_t[torch.randperm(len(ks_t), generator=gen)]
         tot, nb = 0.0, 0
         for b in range(0, len(perm), tcfg.batch_size):
-            bt = batch(tcache, perm[b : b + tcfg.batch_size], steps)
-            if noise > 0:  # train.input_noise: fresh Gaussian noise on the inputs of both windows
-                for key in ("F0", "F1"):
-                    bt[key] = bt[key] + noise * torch.randn(bt[key].shape, generator=gen)
+            bt = add_input_noise(batch(tcache, perm[b : b + tcfg.batch_size], steps), noise, gen)
             loss, _ = model._train_loss(bt)
             opt.zero_grad(set_to_none=True)
             loss.backward()

@@ -101,7 +101,10 @@ class StreamTrainer:
         steps = tcfg.rollout_steps if model.multistep else 1
         steps = max(1, min(steps, max(p.n for p in self.tr) - model.history - 1))
         gen = torch.Generator().manual_seed(tcfg.seed)
-        opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr)
+        opt = fitting.optimizer(model, tcfg)
+        if tcfg.select_horizon:
+            logger.warning("select_horizon_ignored", reason="the fleet trainer selects the epoch on the "
+                           "one-step validation loss; train.select_horizon applies to plain `mdk-mav train`")
         sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(tcfg.epochs, 1),
                                                            eta_min=0.05 * tcfg.lr)
         best, best_state, bad, loss_history, start = float("inf"), None, 0, [], 0
@@ -137,7 +140,8 @@ class StreamTrainer:
                 perm = ks_t[torch.randperm(len(ks_t), generator=gen)]
                 mine = dataset.rank_rows(perm, ctx.rank, ctx.world)
                 for b in range(0, len(mine), tcfg.batch_size):
-                    bt = fitting.batch(tc, mine[b : b + tcfg.batch_size], steps)
+                    bt = fitting.add_input_noise(fitting.batch(tc, mine[b : b + tcfg.batch_size], steps),
+                                                 float(tcfg.input_noise), gen)
                     loss = net(bt) if net is not None else model._train_loss(bt)[0]
                     opt.zero_grad(set_to_none=True)
                     loss.backward()
