@@ -1,6 +1,6 @@
 """Table 3 on a real vehicle: every model kind on held-out Erle flights (leave-some-flights-out).
 
-    nice -n 10 python3 bench/realflight.py [--logs DIR] [--recipe D|R|default] [--seeds N] [--other-seeds N]
+    nice -n 10 python3 bench/realflight.py [--logs DIR] [--recipe W|D|R|default] [--seeds N] [--other-seeds N]
                                            [--kinds mdk,gru,..] [--splits A,B,C] [--set section.key=value ...]
                                            [--jobs J] [--quick] [--cached-only] [--out FILE]
 
@@ -20,7 +20,8 @@ Protocol, by flight, never by time:
     ``--recipe`` picks a set of overrides (RECIPES), ``--set`` adds keys, e.g. ``--set train.epochs=30``).
   * scoring: on the SAME test samples for every model and baseline: in each airborne test segment the
     rows from the longest history among all kinds on (MDK: 61 samples = 6 s at 10 Hz), one-step
-    predictions and 0.5 s rollouts (5 steps, the recorded motors as input; MDK/Koopman: latent rollout)
+    predictions and 0.5 s rollouts (5 steps, the recorded motors as input; MDK/Koopman: latent rollout, or
+    window feedback with ``model.rollout=window``, recipe W)
     scored at their last step. Units: pose RMSE in the z-scores of the split's training data (one
     reference for every kind), position RMSE in m (x y z) and attitude RMSE in deg (roll pitch yaw, yaw
     wrapped).
@@ -67,7 +68,11 @@ SPLITS = {
 LOSS = ["train.motor_loss_weight=0.1", "train.rollout_steps=5", "model.dropout=0.0", "train.huber_delta=1.0",
         "train.epochs=8"]
 RECIPES = {
-    "D": ["model.formulation=damped", *LOSS],  # the best MDK found on these flights
+    "D": ["model.formulation=damped", *LOSS],  # the best MDK of 2026-12-16
+    # D + the window-feedback rollout (re-embed each predicted state), L3-heavy loss weights, AdamW weight
+    # decay and delays for 10 Hz (history 22 = 2.1 s): the best MDK of 2026-12-19 (docs/RESULTS.md)
+    "W": ["model.formulation=damped", *LOSS, "model.rollout=window", "train.loss_weights=[0.1,0.1,0.8]",
+          "train.weight_decay=0.01", "model.taus=[1,2,7]"],
     "R": ["model.formulation=relative", *LOSS],  # the same with the residual on persistence
     "default": [],  # the product's defaults (30 epochs, patience 5)
 }
@@ -131,8 +136,9 @@ def source_hash() -> str:
     return h.hexdigest()[:12]
 
 
-def job_key(kind: str, split: str, seed: int, sets: list[str]) -> str:
-    return hashlib.sha256(repr((kind, split, seed, sorted(sets), source_hash())).encode()).hexdigest()[:20]
+def job_key(kind: str, split: str, seed: int, sets: list[str], first: int) -> str:
+    key = (kind, split, seed, sorted(sets), source_hash()) + ((first,) if first != 61 else ())
+    return hashlib.sha256(repr(key).encode()).hexdigest()[:20]
 
 
 def errors(model, segs: list[np.ndarray], first: int, horizon: int, ref) -> dict:
@@ -262,10 +268,13 @@ def main(argv: list[str] | None = None) -> int:
                          "a busy 2-core box); DMDc always 1")
     ap.add_argument("--kinds", default=",".join(KINDS))
     ap.add_argument("--splits", default=",".join(SPLITS))
-    ap.add_argument("--recipe", choices=tuple(RECIPES), default="D",
-                    help="config overrides docs/RESULTS.md reports (default D); --set adds to them")
+    ap.add_argument("--recipe", choices=tuple(RECIPES), default="W",
+                    help="config overrides docs/RESULTS.md reports (default W); --set adds to them")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="SECTION.KEY=VALUE")
     ap.add_argument("--jobs", type=int, default=1)
+    ap.add_argument("--first", type=int, default=0,
+                    help="score from this sample of each segment (default: the longest history of all "
+                         "kinds), e.g. 61 to compare shorter-history recipes with the default's rows")
     ap.add_argument("--quick", action="store_true", help="1 seed, MDK and DMDc only")
     ap.add_argument("--cache", type=Path, default=Path("/tmp/mdk-realflight"))
     ap.add_argument("--out", type=Path, default=None)
@@ -291,12 +300,16 @@ def main(argv: list[str] | None = None) -> int:
     t_start = time.perf_counter()
     rate, flights = load_flights(logs, cfg, args.cache)
     first = max(tr.build(cfg, k, 4).history for k in KINDS + BASES)
+    if args.first:
+        if args.first < first:
+            raise SystemExit(f"--first {args.first}: a model here needs {first} samples of history")
+        first = args.first
     jobs = [{"kind": k, "split": s, "seed": seed, "sets": args.sets, "rate": rate, "flights": flights,
              "first": first}
             for s in splits for k in kinds for seed in range(n_seeds(k))]
     results, todo = [], []
     for j in jobs:
-        f = args.cache / f"job-{job_key(j['kind'], j['split'], j['seed'], j['sets'])}.json"
+        f = args.cache / f"job-{job_key(j['kind'], j['split'], j['seed'], j['sets'], j['first'])}.json"
         if f.exists():
             results.append(json.loads(f.read_text()))
         else:

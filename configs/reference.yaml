@@ -124,6 +124,7 @@ model:                      # the twin's model (used by `train`; a checkpoint ca
   dropout: 0.2              # paper Table 1
   fusion: softmax           # softmax (w_i >= 0, sum 1) | free (unconstrained w_i) | concat (192-wide decoder input)
   rnn_window: 20            # past samples seen by the LSTM/GRU baselines
+  rollout: latent           # MDK/Koopman multi-step: latent = K_x z + K_u u from one encoding | window = re-embed
   # beyond the paper (preset paper switches it back):
   formulation: relative     # relative (increments, pose relative to the current sample) | kinematic (the relative
                             # window, target = residual on constant velocity) | damped (kinematic, the prior's
@@ -153,3 +154,7 @@ train:                      # `mdk-mav train`
                             # | constant velocity) by a factor in 0..1 chosen on the validation data | off; paper: off
   motor_loss_weight: 1.0    # weight of the motor channels in the training loss (pose channels: 1)
   huber_delta: 0.0          # > 0: Huber loss, linear beyond this many target stds (GPS glitches) | 0 = squared
+  input_noise: 0.0          # > 0: Gaussian noise (input z-scores) on the training inputs | 0 = off
+  select_horizon: 0         # > 0: best epoch on the validation pose MSE of rollouts this long | 0 = one-step
+  attitude_loss_weight: 1.0 # weight of roll/pitch/yaw in the training loss relative to the positions
+  weight_decay: 0.0         # > 0: AdamW weight decay (single-process training) | 0 = Adam

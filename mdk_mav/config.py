@@ -73,6 +73,9 @@ class ModelConfig:
     dropout: float = _f(0.2, min=0.0, max=0.95)
     fusion: str = _f("softmax", choices=("softmax", "free", "concat"))
     rnn_window: int = _f(20, min=1)
+    # MDK/Koopman multi-step predictions: "latent" = encode once, then K_x z + K_u u (the paper); "window" =
+    # re-embed each predicted state like the other models (the window-feedback rollout)
+    rollout: str = _f("latent", choices=("latent", "window"))
 
 
 @dataclass
@@ -112,6 +115,18 @@ class TrainConfig:
     # > 0: Huber loss (squared below this many target stds, linear above) in training and validation,
     # so the few samples of a GPS glitch do not steer the fit; 0 = squared error (the paper)
     huber_delta: float = _f(0.0, min=0.0)
+    # > 0: Gaussian noise of this std (in the network inputs' z-scores) added to every training batch's
+    # inputs (augmentation against sensor noise; single-process training only); 0 = off (the paper)
+    input_noise: float = _f(0.0, min=0.0)
+    # > 0: early stopping / best epoch on the validation pose MSE at the last step of rollouts of this
+    # many steps (MDK/Koopman: the latent rollout) instead of the one-step loss; 0 = one-step (the paper)
+    select_horizon: int = _f(0, min=0)
+    # weight of the attitude channels (roll pitch yaw) in the training loss relative to the positions (the
+    # motor channels keep motor_loss_weight; scaled to mean 1): on 10 Hz real logs the pose error in state
+    # z-scores is nearly all roll/pitch; 1 = every pose channel alike (single-process training only)
+    attitude_loss_weight: float = _f(1.0, min=0.0)
+    # > 0: decoupled weight decay (AdamW) on every parameter, a regularizer for a few flights; 0 = Adam
+    weight_decay: float = _f(0.0, min=0.0)
 
 
 @dataclass
