@@ -9,9 +9,9 @@ import contextlib
 import csv
 import io
 import json
-import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from mdk_mav import cli
@@ -43,7 +43,7 @@ def fleet_dir(tmp_path_factory) -> Path:
         (d / sub / "sample_short.tlog").write_bytes(data)
     (d / "cut_tail.tlog").write_bytes(data[:40_001])  # ~12 s of flight, the last frame cut in half
     (d / "cut_short.tlog").write_bytes(data[:4_000])  # shorter than the model's history
-    (d / "garbage.tlog").write_bytes(os.urandom(5_000))
+    (d / "garbage.tlog").write_bytes(np.random.default_rng(5).bytes(5_000))  # seeded: one error text
     (d / "notes.txt").write_text("not a log: a directory walk skips it")
     return d
 
@@ -73,7 +73,8 @@ def test_fleet_rows_for_every_file_failures_with_their_error(run1):
     assert set(rows) == {"a__sample_short", "b__sample_short", "cut_tail", "cut_short", "garbage"}
     ok = {n for n, r in rows.items() if r["status"] == "ok"}
     assert ok == {"a__sample_short", "b__sample_short", "cut_tail"}
-    assert "not a telemetry log" in rows["garbage"]["error"]
+    # random bytes hold stray MAVLink start bytes: which of the two refusals comes depends on the bytes
+    assert any(m in rows["garbage"]["error"] for m in ("not a telemetry log", "no MAVLink vehicle found"))
     assert "no segment longer than the model's history" in rows["cut_short"]["error"]
     for r in rows.values():
         assert r["status"] == "ok" or ("\n" not in r["error"] and r["error"].startswith(str(r["file"])))
