@@ -250,6 +250,9 @@ def test_warning_on_fault_flight_not_on_nominal_and_sigterm_saves(tmp_path):
     f_warn = [x for x in fg.texts() if x[1] == WARNING]
     assert not n_warn, f"WARNING on the nominal flight: {n_warn}"
     assert f_warn, f"no WARNING on the fault flight: {fg.texts()}"
+    # the alarm detector's evidence goes out too (credibility.detector cusum): it reaches 1 at the WARNING
+    alrm = [m.value for _, m in fg.named("MDK_ALRM")]
+    assert alrm and max(alrm) >= 1.0 and max(m.value for _, m in ng.named("MDK_ALRM")) < 1.0
     mark = fv.wait_event("mark", which="out", timeout=1)["wall"]
     assert f_warn[0][0] >= mark - 0.5, "WARNING before the fault onset"
 
