@@ -120,3 +120,15 @@ def test_the_real_10hz_config_is_the_benchs_recipe_w():
         except (ValueError, SyntaxError):
             want = raw
         assert getattr(getattr(cfg, section), name) == want, item
+
+
+def test_train_hints_the_10hz_recipe_only_where_it_applies():
+    from mdk_mav.twin.train import verdict_lines
+
+    v = {"worse": ["mdk is worse than constant velocity at one step"], "not_checked": [], "ok": False,
+         "checks": []}
+    base = {"kind": "mdk", "rate_hz": 10.0, "taus": [1, 5, 20], "vs_baselines": v}
+    assert any("configs/real_10hz.yaml" in x for x in verdict_lines(base))
+    for other in ({"rate_hz": 30.303}, {"taus": [1, 2, 7]}, {"kind": "gru"},
+                  {"vs_baselines": {**v, "worse": [], "ok": True}}):
+        assert not any("real_10hz" in x for x in verdict_lines({**base, **other})), other

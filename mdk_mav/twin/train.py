@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from mdk_mav import __version__, layout, log
-from mdk_mav.config import Config
+from mdk_mav.config import Config, ModelConfig
 from mdk_mav.errors import InputError
 from mdk_mav.twin import checkpoint, envelope
 from mdk_mav.twin import features as ft
@@ -99,6 +99,7 @@ def train_segments(model: Forecaster, train, val, cfg: Config, rate_hz: float, p
         "kind": model.kind,
         "n_motors": model.n_motors,
         "formulation": model.mcfg.formulation,
+        "taus": list(model.mcfg.taus),
         "rate_hz": rate_hz,
         "rollout_s": ROLLOUT_S,
         "evaluated_on": "val" if eval_on is va else "train",
@@ -301,6 +302,9 @@ def format_report(report: dict) -> str:
     return "\n".join(lines)
 
 
+SLOW_LOG_HZ = 12.0  # logs on a grid this slow or slower: the defaults' delays (set for 30 Hz) span seconds
+
+
 def verdict_lines(report: dict) -> list[str]:
     """The comparison's verdict in words: a WARNING line for one step and for the rollout if the model
     loses to a baseline there, what could not be compared, or that it beats both where compared."""
@@ -309,6 +313,11 @@ def verdict_lines(report: dict) -> list[str]:
         return []
     out = [f"WARNING: {line}" for line in v["worse"]]
     out += [f"not compared: {line}" for line in v["not_checked"]]
+    slow = float(report.get("rate_hz") or 0) <= SLOW_LOG_HZ
+    if v["worse"] and slow and report.get("kind") == "mdk" and report.get("taus") == list(ModelConfig().taus):
+        out.append(f"hint: on logs at {report['rate_hz']:g} Hz, `-c configs/real_10hz.yaml` (recipe W: "
+                   "delays for 10 Hz, docs/MODEL.md) trained an MDK that beats both baselines on held-out "
+                   "real ArduCopter flights where these defaults lose")
     if v["ok"] and v["checks"]:
         baselines = " and ".join(dict.fromkeys(BASELINE_LABELS[c["baseline"]] for c in v["checks"]))
         at = " and at ".join(dict.fromkeys(c["at"] for c in v["checks"]))
