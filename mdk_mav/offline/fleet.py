@@ -176,7 +176,7 @@ def _guarded(path: Path, name: str, outdir: Path, cfg, opts: FleetOptions, t0: f
 def _replay(path: Path, name: str, outdir: Path, cfg, opts: FleetOptions, t0: float) -> dict:
     import numpy as np
 
-    from mdk_mav.offline import operator, outputs, runner
+    from mdk_mav.offline import outputs, runner
 
     cfg = runner.replay_config(cfg, opts.gamma, opts.window, opts.no_evolve)
     model, model_path = _model(opts.model)
@@ -184,12 +184,11 @@ def _replay(path: Path, name: str, outdir: Path, cfg, opts: FleetOptions, t0: fl
     prep = runner.prepare(path, cfg, model_path, model=model, force_rate=opts.force_rate)
     evo, frozen = runner.run_twins(prep)
     summary = outputs.write_outputs(prep, outdir, evo, frozen, plot=opts.plot)
-    messages = operator.operator_messages(evo, prep.cfg.gcs)  # what annotated.tlog carries
     ground = np.asarray(evo.ground, dtype=bool) if evo.ground is not None else np.zeros(len(evo.t), bool)
     airborne_s = float((~ground).sum()) / float(prep.series.rate_hz)
     n_motors, _ = runner.series_motors(prep.series, prep.cfg)
     return fleet_rows.flight_row(path, name, str(prep.plan.get("format", "tlog")), summary, airborne_s,
-                                 n_motors, messages, outdir, time.perf_counter() - t0)
+                                 n_motors, outdir, time.perf_counter() - t0)
 
 
 # ---- the fleet -----------------------------------------------------------------------------------------

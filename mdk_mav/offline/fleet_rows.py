@@ -40,16 +40,14 @@ def excluded_counts(summary: dict) -> dict[str, int]:
 
 
 def flight_row(path: Path, name: str, fmt: str, summary: dict, airborne_s: float, n_motors: int | None,
-               messages: list[tuple[float, int, str]], outdir: Path, wall_s: float) -> dict:
-    """The row of a flight that replayed. ``messages``: ``operator.operator_messages`` of the evolving
-    twin, (t, severity, text)."""
-    from mdk_mav.sinks.gcs import CRITICAL, WARNING
-
+               outdir: Path, wall_s: float) -> dict:
+    """The row of a flight that replayed; its WARNINGs and CRITICALs are ``summary["alerts"]``, the
+    STATUSTEXTs decoded from the replay's own annotated records."""
     evo = summary.get("evolution") or {}
     cred = summary.get("credibility") or {}
     below = float(evo.get("time_below_gamma_s") or 0.0)
-    warn = sum(1 for m in messages if m[1] == WARNING)
-    crit = sum(1 for m in messages if m[1] == CRITICAL)
+    alerts = summary.get("alerts") or {}
+    warn, crit = int(alerts.get("warnings") or 0), int(alerts.get("criticals") or 0)
     excl = excluded_counts(summary)
     return {
         "status": "ok", "name": name, "file": str(path), "input_resolved": str(Path(path).resolve()),

@@ -147,6 +147,7 @@ def write_outputs(prep, outdir: Path, evo, frozen, plot: bool, frames=None, drop
     """Write the four files; returns the summary (as written to summary.json)."""
     from mdk_mav.offline.summary import build_summary
     from mdk_mav.sinks import annotate, report
+    from mdk_mav.sinks.gcs import alarm_level
     from mdk_mav.sources.sidecar import fault_onset, read_sidecar
 
     out = outdir
@@ -167,7 +168,8 @@ def write_outputs(prep, outdir: Path, evo, frozen, plot: bool, frames=None, drop
     report.write_csv(out / "credibility.csv", evo.t, evo.C, evo.error, evo.seq, evo.triggered, evo.evolved,
                      evo.y_hat, X, error_h=evo.error_h, reverted=evo.reverted, ground=evo.ground,
                      envelope=evo.envelope, alarm=evo.alarm,
-                     cusum_level=None if evo.cusum is None else evo.cusum / evo.detector["h"])
+                     cusum_level=None if evo.cusum is None else
+                     [alarm_level(v, evo.detector) for v in evo.cusum.tolist()])
     timing["csv"] = time.perf_counter() - t0
 
     summary = build_summary(prep, evo, frozen, onset, sidecar, sysid)
