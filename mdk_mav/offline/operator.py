@@ -85,7 +85,7 @@ def operator_messages(trace: Trace, gcs_cfg, C: np.ndarray | None = None, live: 
     from mdk_mav.sinks import annotate
     from mdk_mav.sinks.gcs import AlertPolicy, TwinMessages
 
-    alarm = getattr(trace, "alarm", None) if live and C is None else None
+    alarm = trace.alarm if live and C is None else None
     C = trace.C if C is None else np.asarray(C, dtype=np.float64)
     n = len(trace.t)
     messages = TwinMessages(mavlink2.MAVLink(None), 1, annotate.COMPID_TWIN)
