@@ -76,6 +76,15 @@ RECIPES = {
     "R": ["model.formulation=relative", *LOSS],  # the same with the residual on persistence
     "default": [],  # the product's defaults (30 epochs, patience 5)
 }
+# --motor-mix (a bench experiment, not a config key): the four motor outputs replaced, before training and
+# scoring, by an orthonormal mix: collective and the roll / pitch / yaw differentials of ArduCopter's quad
+# X (motor 1 front right CCW, 2 back left CCW, 3 front left CW, 4 back right CW) or quad + (1 right,
+# 2 left, 3 front, 4 back). Pose scores are untouched by it (the baselines never read the motors).
+MIXES = {
+    "x": np.array([[1, 1, 1, 1], [-1, 1, 1, -1], [1, -1, 1, -1], [1, 1, -1, -1]], dtype=float) / 2,
+    "plus": np.array([[1, 1, 1, 1], [-1, 1, 0, 0], [0, 0, 1, -1], [1, 1, -1, -1]], dtype=float)
+    / np.array([[2], [2**0.5], [2**0.5], [2]]),
+}
 ROLLOUT_S = 0.5
 TARGET_1, TARGET_H = 0.85, 0.7
 SOURCES = ("twin/forecaster.py", "twin/model.py", "twin/baselines.py", "twin/features.py", "twin/fit.py",
@@ -95,11 +104,14 @@ def config(sets: list[str]):
 
     from mdk_mav.config import Config
 
-    cfg = Config()
+    by_section: dict[str, dict] = {}  # one replace per section: keys checked together (taus with lengths)
     for item in sets:
         key, _, value = item.partition("=")
         section, _, name = key.partition(".")
-        cfg = cfg.replace(section, **{name: yaml.safe_load(value)})
+        by_section.setdefault(section, {})[name] = yaml.safe_load(value)
+    cfg = Config()
+    for section, values in by_section.items():
+        cfg = cfg.replace(section, **values)
     return cfg
 
 
@@ -136,8 +148,9 @@ def source_hash() -> str:
     return h.hexdigest()[:12]
 
 
-def job_key(kind: str, split: str, seed: int, sets: list[str], first: int) -> str:
-    key = (kind, split, seed, sorted(sets), source_hash()) + ((first,) if first != 61 else ())
+def job_key(kind: str, split: str, seed: int, sets: list[str], first: int, mix: str = "none") -> str:
+    key = (kind, split, seed, sorted(sets), source_hash()) + ((first,) if first != 61 else ()) \
+        + ((mix,) if mix != "none" else ())
     return hashlib.sha256(repr(key).encode()).hexdigest()[:20]
 
 
@@ -180,6 +193,10 @@ def run_job(job: dict) -> dict:
     cfg = config(job["sets"])
     cfg = cfg.replace("train", seed=job["seed"], threads=1)
     rate, flights = job["rate"], job["flights"]
+    mix = MIXES.get(job.get("mix", "none"))
+    if mix is not None:
+        flights = {n: [np.concatenate([X[:, :4] @ mix.T, X[:, 4:]], axis=1) for X in segs]
+                   for n, segs in flights.items()}
     test = [n for n in SPLITS[job["split"]]]
     usable = sorted(n for n in flights if n not in test and flights[n])
     held = tr.pick_val_flights(usable, 2 / len(usable), job["seed"])
@@ -275,6 +292,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--first", type=int, default=0,
                     help="score from this sample of each segment (default: the longest history of all "
                          "kinds), e.g. 61 to compare shorter-history recipes with the default's rows")
+    ap.add_argument("--motor-mix", choices=("none", *MIXES), default="none",
+                    help="replace the 4 motors by collective + roll/pitch/yaw differentials (quad x or +)")
     ap.add_argument("--quick", action="store_true", help="1 seed, MDK and DMDc only")
     ap.add_argument("--cache", type=Path, default=Path("/tmp/mdk-realflight"))
     ap.add_argument("--out", type=Path, default=None)
@@ -305,11 +324,12 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(f"--first {args.first}: a model here needs {first} samples of history")
         first = args.first
     jobs = [{"kind": k, "split": s, "seed": seed, "sets": args.sets, "rate": rate, "flights": flights,
-             "first": first}
+             "first": first, "mix": args.motor_mix}
             for s in splits for k in kinds for seed in range(n_seeds(k))]
     results, todo = [], []
     for j in jobs:
-        f = args.cache / f"job-{job_key(j['kind'], j['split'], j['seed'], j['sets'], j['first'])}.json"
+        key = job_key(j["kind"], j["split"], j["seed"], j["sets"], j["first"], j["mix"])
+        f = args.cache / f"job-{key}.json"
         if f.exists():
             results.append(json.loads(f.read_text()))
         else:
@@ -350,6 +370,8 @@ def main(argv: list[str] | None = None) -> int:
         "",
         f"Grid {rate:g} Hz; 0.5 s = {tr.ft.horizon_samples(ROLLOUT_S, rate)} steps; scored from sample "
         f"{first} of each airborne segment; config overrides: {', '.join(args.sets) or 'none (defaults)'}; "
+        + (f"motors mixed ({args.motor_mix}: collective + roll/pitch/yaw differentials); "
+           if args.motor_mix != "none" else "") +
         f"{seeds} seed(s) x {len(splits)} split(s) (DMDc: 1 seed"
         + (f"; the other kinds: {others}" if others != seeds else "") + "), mean +- std over them.",
         "",
