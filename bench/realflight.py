@@ -1,8 +1,9 @@
 """Table 3 on a real vehicle: every model kind on held-out Erle flights (leave-some-flights-out).
 
-    nice -n 10 python3 bench/realflight.py [--logs DIR] [--recipe W|D|R|default] [--seeds N] [--other-seeds N]
-                                           [--kinds mdk,gru,..] [--splits A,B,C] [--set section.key=value ...]
-                                           [--jobs J] [--quick] [--cached-only] [--out FILE]
+    nice -n 10 python3 bench/realflight.py [--logs DIR] [--recipe W|W7|D|R|default] [--seeds N]
+                                           [--other-seeds N] [--kinds mdk,gru,..] [--splits A,B,C]
+                                           [--set section.key=value ...] [--jobs J] [--quick] [--cached-only]
+                                           [--motor-mix x|plus] [--out FILE]
 
 Data: the twelve ArduCopter DataFlash logs of /work/shared/logs/ardupilot_erle (SOURCES.md there), each
 assembled by the product (``state.logs.assemble_log``, every log on the first log's grid: 10 Hz) and cut
@@ -70,9 +71,13 @@ LOSS = ["train.motor_loss_weight=0.1", "train.rollout_steps=5", "model.dropout=0
 RECIPES = {
     "D": ["model.formulation=damped", *LOSS],  # the best MDK of 2026-12-16
     # D + the window-feedback rollout (re-embed each predicted state), L3-heavy loss weights, AdamW weight
-    # decay and delays for 10 Hz (history 22 = 2.1 s): the best MDK of 2026-12-19 (docs/RESULTS.md)
+    # decay and delays for 10 Hz (history 16 = 1.5 s): the best MDK of 2026-12-19 (docs/RESULTS.md; taus
+    # [1,2,5] won over [1,2,7] on 13 / 12 of 18 paired (split, seed) runs, one step / 0.5 s)
     "W": ["model.formulation=damped", *LOSS, "model.rollout=window", "train.loss_weights=[0.1,0.1,0.8]",
-          "train.weight_decay=0.01", "model.taus=[1,2,7]"],
+          "train.weight_decay=0.01", "model.taus=[1,2,5]"],
+    # W as first measured (taus [1,2,7], history 22): the 2026-12-19 tables that name it "recipe W"
+    "W7": ["model.formulation=damped", *LOSS, "model.rollout=window", "train.loss_weights=[0.1,0.1,0.8]",
+           "train.weight_decay=0.01", "model.taus=[1,2,7]"],
     "R": ["model.formulation=relative", *LOSS],  # the same with the residual on persistence
     "default": [],  # the product's defaults (30 epochs, patience 5)
 }

@@ -1,11 +1,12 @@
 # Recipe W (docs/MODEL.md, docs/RESULTS.md "Table 3 on a real vehicle", 2026-12-19): the best MDK measured
-# on held-out real ArduCopter flights logged at 10 Hz (0.92 / 0.85 of the better of persistence / constant
-# velocity, one step / 0.5 s). Not the default: it was not checked on the simulated flights.
+# on held-out real ArduCopter flights logged at 10 Hz (0.91 / 0.84 of the better of persistence / constant
+# velocity, one step / 0.5 s, 3 splits x 3 seeds; 0.92 / 0.85 over 6 seeds). Not the default: it was not
+# checked on the simulated flights.
 #
 #   mdk-mav train flights/ -o vehicle.pt -c configs/real_10hz.yaml
 model:
   formulation: damped       # residual on a per-channel damped constant-velocity prior
-  taus: [1, 2, 7]           # history 22 samples (2.2 s at 10 Hz) instead of 61
+  taus: [1, 2, 5]           # history 16 samples (1.5 s at 10 Hz) instead of 61
   rollout: window           # multi-step predictions re-embed each predicted state
   dropout: 0.0
 train:
