@@ -24,16 +24,25 @@ RATES_10 = {"ATTITUDE": 10.0, "LOCAL_POSITION_NED": 10.0, "SERVO_OUTPUT_RAW": 10
 RATES_25 = {"ATTITUDE": 25.0, "LOCAL_POSITION_NED": 25.0, "SERVO_OUTPUT_RAW": 25.0}
 
 # Training: tlogs/train_nominal.tlog (660 s, the four original shapes at the plan's own speeds, streams at
-# 50/30/50 Hz; validation tlogs/val_nominal.tlog, 240 s) plus these: slower and faster, other stream rates,
-# a light breeze and more sensor noise. The bench trains on exactly the bundled model's recipe
-# (scripts/train_default_model.py), so its seed-0 model is that recipe's model.
+# 50/30/50 Hz; validation tlogs/val_nominal.tlog, 240 s) plus these: slower and faster, a light breeze and
+# more sensor noise, every stream at the quick-start demo's 50/30/50 Hz (the simulator's default), so the
+# recipe's 30.303 Hz grid is at or below every training stream. The bench trains on exactly the bundled
+# model's recipe (scripts/train_default_model.py), so its seed-0 model is that recipe's model.
 TLOGS_TRAIN = ("train_nominal.tlog",)
 TLOGS_VAL = ("val_nominal.tlog",)
 TRAIN = {
-    "tr_slow_25hz": dict(trajectory="mixed", speed_scale=0.6, seed=1102, stream_hz=RATES_25),
-    "tr_fast_402540": dict(trajectory="mixed", speed_scale=1.4, seed=1103, stream_hz=RATES_402540),
+    "tr_slow": dict(trajectory="mixed", speed_scale=0.6, seed=1102),
+    "tr_fast": dict(trajectory="mixed", speed_scale=1.4, seed=1103),
     "tr_breeze_noisy": dict(scenario="wind", trajectory="mixed", seed=1105, fault_onset=12.0,
                             fault_magnitude=2.0, noise_scale=2.0),
+}
+# The recipe's grid: the demo's native one (LOCAL_POSITION_NED at 30 Hz assembles at 30.303 Hz).
+TRAIN_RATE_HZ = 30.303
+# The 2026-12-19 20 Hz candidate's set (0.6x at 25 Hz streams, 1.4x at 40/25/40 Hz), kept to rerun it.
+TRAIN_20HZ = {
+    "tr_slow_25hz": dict(trajectory="mixed", speed_scale=0.6, seed=1102, stream_hz=RATES_25),
+    "tr_fast_402540": dict(trajectory="mixed", speed_scale=1.4, seed=1103, stream_hz=RATES_402540),
+    "tr_breeze_noisy": TRAIN["tr_breeze_noisy"],
 }
 
 # Held out: never trained or validated on. Each changes one thing the training set did not have.
@@ -42,6 +51,9 @@ HELD_OUT = {
     "2x speed": dict(trajectory="mixed", speed_scale=2.0, seed=2102),
     "gusty wind 5 m/s": dict(scenario="wind", trajectory="mixed", seed=2103, fault_onset=12.0,
                              fault_magnitude=5.0),
+    # lighter gusts: the C >= gamma target read where the wind is not one of the project's faults
+    "gusty wind 2.5 m/s": dict(scenario="wind", trajectory="mixed", seed=2107, fault_onset=12.0,
+                               fault_magnitude=2.5),
     "streams 40/20/25 Hz": dict(trajectory="mixed", seed=2104, stream_hz=RATES_402025),
     "sensor noise x4": dict(trajectory="mixed", seed=2105, noise_scale=4.0),
     # the 2014 ArduPilot DataFlash logs in ../shared assemble at 10 Hz

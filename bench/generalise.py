@@ -2,15 +2,15 @@
 on held-out ones, against persistence and constant velocity on the same airborne samples.
 
     nice -n 10 python3 bench/generalise.py [--seeds 3] [--quick] [--config FILE] [--set KEY=VALUE ...]
-        [--model CKPT] [--rate-hz 20] [--cache DIR] [--jobs 2] [--out FILE]
+        [--model CKPT] [--rate-hz 30.303] [--cache DIR] [--jobs 2] [--out FILE]
 
 Flights (bench/flights.py; simulated once and cached under --cache): training = tlogs/train_nominal.tlog
-(the four original shapes, streams at 50/30/50 Hz) + 60 s flights at 0.6x speed with 25 Hz streams, at
-1.4x with 40/25/40 Hz, in a 2 m/s breeze with 2x sensor noise; validation (early stopping) =
-tlogs/val_nominal.tlog; held out = a figure-eight (a shape never trained on), 2x speed, 5 m/s gusty wind,
-streams at 40/20/25 Hz and at 10 Hz, 4x sensor noise. This is the bundled model's recipe
-(scripts/train_default_model.py); trained checkpoints are cached (bench/gen_jobs.py), so either reuses
-the other's seed-0 model.
+(the four original shapes, streams at 50/30/50 Hz) + 60 s flights at 0.6x and 1.4x speed and in a 2 m/s
+breeze with 2x sensor noise, every stream at 50/30/50 Hz; validation (early stopping) =
+tlogs/val_nominal.tlog; held out = a figure-eight (a shape never trained on), 2x speed, gusty wind at
+5 m/s and at 2.5 m/s, streams at 40/20/25 Hz and at 10 Hz, 4x sensor noise. This is the bundled model's
+recipe (scripts/train_default_model.py, grid 30.303 Hz: the quick-start demo's); trained checkpoints are
+cached (bench/gen_jobs.py), so either reuses the other's seed-0 model.
 
 Everything through the product's code: ``twin.train.train_files`` (nominal airborne stretches, the given
 validation flight) for each seed, ``offline.runner.prepare`` (the replay's grid rule, ``grid_rate``, with
@@ -127,9 +127,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="config override, e.g. model.formulation=relative (repeatable)")
     p.add_argument("--model", help="evaluate this checkpoint instead of training")
-    p.add_argument("--rate-hz", type=float, default=20.0,
-                   help="training grid rate (default 20: at or below every held-out stream, so the product's "
-                        "grid rule runs the model on its own grid; 0 = auto, the first training flight's)")
+    p.add_argument("--rate-hz", type=float, default=fl.TRAIN_RATE_HZ,
+                   help=f"training grid rate (default {fl.TRAIN_RATE_HZ:g}, the bundled model's recipe: "
+                        "slower held-out streams run forced at their own rate; 0 = auto, the first training "
+                        "flight's)")
     p.add_argument("--epochs", type=int, default=20, help="training epochs (default 20; --quick 5)")
     p.add_argument("--cache", default=str(ROOT / "tmp" / "generalise"), help="simulated flights go here")
     p.add_argument("--jobs", type=int, default=2, help="processes at a time: flights, seeds, evaluations "

@@ -1,16 +1,17 @@
 """The bundled model's recipe: simulate varied training flights, train, write the checkpoint + its report.
 
     nice -n 10 .venv/bin/python scripts/train_default_model.py [-o mdk_mav/data/default_model.pt]
-        [--config FILE] [--set KEY=VALUE ...] [--epochs 20] [--rate-hz 20] [--seed 0] [--cache DIR]
-        [--no-eval]
+        [--config FILE] [--set KEY=VALUE ...] [--epochs 20] [--rate-hz 30.303] [--seed 0] [--cache DIR]
+        [--train-set default|20hz|none] [--no-eval]
 
 Training data: tlogs/train_nominal.tlog (660 s, the four original shapes, 50/30/50 Hz streams) plus
-bench/flights.py's TRAIN set (60 s each: 0.6x speed with 25 Hz streams, 1.4x with 40/25/40 Hz, a 2 m/s
-breeze with 2x sensor noise; simulated once into --cache); validation (early stopping):
-tlogs/val_nominal.tlog. The training job and its checkpoint cache are bench/gen_jobs.py's, so the bench's
-seed-0 model is this model.
-The grid is 20 Hz: at or below the streams of the logs this model is meant for (a log at 40/20/25 Hz
-runs it on its own grid; a 30 Hz model there runs on a coarser grid than it was trained for).
+bench/flights.py's TRAIN set (60 s each, streams 50/30/50 Hz: 0.6x speed, 1.4x speed, a 2 m/s breeze with
+2x sensor noise; simulated once into --cache); validation (early stopping): tlogs/val_nominal.tlog. The
+training job and its checkpoint cache are bench/gen_jobs.py's, so the bench's seed-0 model is this model.
+The grid is 30.303 Hz, the quick-start demo's own (a 30 Hz LOCAL_POSITION_NED): logs with slower streams
+(40/20/25 Hz, 10 Hz) need ``replay --force-rate`` and then run the model on a coarser grid than it was
+trained for. ``--train-set 20hz --rate-hz 20`` reruns the 2026-12-19 20 Hz candidate (0.6x at 25 Hz
+streams, 1.4x at 40/25/40 Hz), which lost to constant velocity on the demo.
 None of bench/generalise.py's held-out flights is used. Deterministic for a machine and thread count (1).
 
 Then (unless --no-eval) it prints the model on the held-out families (bench/generalise.py's evaluate),
@@ -41,7 +42,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--config", help="YAML config to train with")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
     p.add_argument("--epochs", type=int, default=20)
-    p.add_argument("--rate-hz", type=float, default=20.0, help="training grid rate (default 20)")
+    p.add_argument("--rate-hz", type=float, default=fl.TRAIN_RATE_HZ,
+                   help=f"training grid rate (default {fl.TRAIN_RATE_HZ:g}; 0 = auto, the streams')")
+    p.add_argument("--train-set", choices=("default", "20hz", "none"), default="default",
+                   help="simulated training flights: bench/flights.py TRAIN (default), TRAIN_20HZ (the "
+                        "2026-12-19 20 Hz candidate's) or none (tlogs/train_nominal.tlog alone, a control)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--cache", default=str(ROOT / "tmp" / "generalise"), help="simulated flights go here")
     p.add_argument("--jobs", type=int, default=2, help="flights simulated at a time")
@@ -65,17 +70,18 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = gen.apply_sets(config.load(args.config), args.set)
         cfg = cfg.replace("train", epochs=args.epochs, threads=1)
-        cfg = cfg.replace("state", rate_hz=args.rate_hz)
+        cfg = cfg.replace("state", rate_hz=args.rate_hz if args.rate_hz > 0 else "auto")
         cache = Path(args.cache)
-        sim = fl.ensure(fl.TRAIN, fl.TRAIN_S, cache, args.jobs, say)
-        train = [*(ROOT / "tlogs" / n for n in fl.TLOGS_TRAIN), *(sim[n] for n in fl.TRAIN)]
+        flights = {"default": fl.TRAIN, "20hz": fl.TRAIN_20HZ, "none": {}}[args.train_set]
+        sim = fl.ensure(flights, fl.TRAIN_S, cache, args.jobs, say)
+        train = [*(ROOT / "tlogs" / n for n in fl.TLOGS_TRAIN), *(sim[n] for n in flights)]
         val = [ROOT / "tlogs" / n for n in fl.TLOGS_VAL]
         # the bench's training job and cache: the same recipe is trained once, whoever asks first
         ((ckpt, report),) = jobs.train_all(train, val, cfg, [args.seed], cache, 1, say)
         model = checkpoint.load(ckpt)
         recipe = {"script": "scripts/train_default_model.py",
                   "argv": argv if argv is not None else sys.argv[1:],
-                  "train_flights": {"tlogs": list(fl.TLOGS_TRAIN), "sim": fl.TRAIN,
+                  "train_flights": {"tlogs": list(fl.TLOGS_TRAIN), "sim": flights,
                                     "sim_seconds": fl.TRAIN_S},
                   "val_flights": {"tlogs": list(fl.TLOGS_VAL)}, "train_wall_s": report.get("train_wall_s")}
         path = checkpoint.save(model, args.output, {"recipe": recipe})
