@@ -2,7 +2,7 @@
 
     nice -n 10 .venv/bin/python scripts/train_default_model.py [-o mdk_mav/data/default_model.pt]
         [--config FILE] [--set KEY=VALUE ...] [--epochs 20] [--rate-hz 30.303] [--seed 0] [--cache DIR]
-        [--train-set default|20hz|none] [--no-eval]
+        [--train-set default|20hz|none] [--train-seconds 60] [--no-eval]
 
 Training data: tlogs/train_nominal.tlog (660 s, the four original shapes, 50/30/50 Hz streams) plus
 bench/flights.py's TRAIN set (60 s each, streams 50/30/50 Hz: 0.6x speed, 1.4x speed, a 2 m/s breeze with
@@ -47,6 +47,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--train-set", choices=("default", "20hz", "none"), default="default",
                    help="simulated training flights: bench/flights.py TRAIN (default), TRAIN_20HZ (the "
                         "2026-12-19 20 Hz candidate's) or none (tlogs/train_nominal.tlog alone, a control)")
+    p.add_argument("--train-seconds", type=float, default=fl.TRAIN_S,
+                   help=f"length of each simulated training flight (default {fl.TRAIN_S:g} s)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--cache", default=str(ROOT / "tmp" / "generalise"), help="simulated flights go here")
     p.add_argument("--jobs", type=int, default=2, help="flights simulated at a time")
@@ -73,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = cfg.replace("state", rate_hz=args.rate_hz if args.rate_hz > 0 else "auto")
         cache = Path(args.cache)
         flights = {"default": fl.TRAIN, "20hz": fl.TRAIN_20HZ, "none": {}}[args.train_set]
-        sim = fl.ensure(flights, fl.TRAIN_S, cache, args.jobs, say)
+        sim = fl.ensure(flights, args.train_seconds, cache, args.jobs, say)
         train = [*(ROOT / "tlogs" / n for n in fl.TLOGS_TRAIN), *(sim[n] for n in flights)]
         val = [ROOT / "tlogs" / n for n in fl.TLOGS_VAL]
         # the bench's training job and cache: the same recipe is trained once, whoever asks first
@@ -82,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
         recipe = {"script": "scripts/train_default_model.py",
                   "argv": argv if argv is not None else sys.argv[1:],
                   "train_flights": {"tlogs": list(fl.TLOGS_TRAIN), "sim": flights,
-                                    "sim_seconds": fl.TRAIN_S},
+                                    "sim_seconds": args.train_seconds},
                   "val_flights": {"tlogs": list(fl.TLOGS_VAL)}, "train_wall_s": report.get("train_wall_s")}
         path = checkpoint.save(model, args.output, {"recipe": recipe})
         out_json = Path(args.output).with_suffix(".json")
