@@ -178,6 +178,10 @@ class CredibilityConfig:
     # DEFAULT_CUSUM_H of twin/credibility_scales.py); window = C below gcs.alert_threshold for
     # gcs.alert_after_s (the paper preset). C stays the telemetry the GCS plots and the evolution trigger.
     detector: str = _f("cusum", choices=("cusum", "window"))
+    # The one-step Error term without the sensor noise beyond the training level (twin/noise.py; the
+    # checkpoint's meta["envelope"]["noise"]): 4x noisier sensors are not a twin that fits 3.5x worse.
+    # Not part of the calibration's signature: on nominal flights at the training noise it changes nothing.
+    noise_floor: bool = _f(True)
     cusum_k: float = _f(2.0, min=0.0)
     cusum_h: float | str = _f("model")
 
@@ -256,7 +260,8 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "paper": {
         "model": {"formulation": "absolute"},
         "train": {"rollout_steps": 1, "airborne_only": False, "val_split": "time", "gate": "off"},
-        "credibility": {"horizon": 1, "ground_gate": False, "calibration": "off", "detector": "window"},
+        "credibility": {"horizon": 1, "ground_gate": False, "calibration": "off", "detector": "window",
+                        "noise_floor": False},
         "evolution": {"loss": "mse", "trigger_after_s": 0.0, "probation_s": 0.0, "guard_horizon": False},
     },
 }

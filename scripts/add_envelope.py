@@ -59,7 +59,7 @@ def fit_from_logs(ckpt: str, logs: list[str], cfg, any_logs: bool = False,
                              "pass --any-logs to fit the envelope on it anyway")
         segs, _ = airborne_parts(assemble_log(log, scfg), cfg)
         parts += segs
-    env = envelope.fit(parts, rate)
+    env = envelope.fit(parts, rate, model=model)
     if env is None:
         print(f"add_envelope: fewer than {envelope.MIN_SAMPLES} airborne samples in the logs",
               file=sys.stderr)

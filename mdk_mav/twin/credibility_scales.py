@@ -15,6 +15,7 @@ import numpy as np
 from mdk_mav import layout
 from mdk_mav.config import CredibilityConfig
 from mdk_mav.errors import CheckpointError, ConfigError
+from mdk_mav.twin import noise
 from mdk_mav.twin.credibility_formulas import (
     channel_indices,
     horizon_error_channels,
@@ -227,6 +228,32 @@ def cusum_params(model: Any, ccfg: CredibilityConfig) -> dict | None:
     return {"k": float(ccfg.cusum_k), "h": float(h), "unit": float(unit), "source": source}
 
 
+def noise_items(model: Any, ccfg: CredibilityConfig, n_motors: int) -> dict:
+    """The meter's sensor-noise arguments (twin/noise.py) from meta["envelope"]["noise"], the training
+    noise level; {} when credibility.noise_floor is off or the checkpoint has no noise level (then the
+    one-step Error term is the raw one, as before it was recorded; a checkpoint whose envelope was fitted
+    without the model has no kappa / e2 either)."""
+    env = (getattr(model, "meta", None) or {}).get("envelope")
+    nz = env.get("noise") if isinstance(env, dict) else None
+    if not ccfg.noise_floor or not isinstance(nz, dict) or ccfg.channels != "pose":  # e2 is the pose's
+        return {}
+    try:
+        ref = np.asarray(nz["var"], dtype=float)
+        rate = float(env["rate_hz"])
+        hi = float(nz["hi"])
+        kappa, e2 = float(nz["kappa"]), float(nz["e2"])
+    except (KeyError, TypeError, ValueError):
+        return {}
+    pose = layout.pose(n_motors)
+    if ref.shape != (layout.N_POSE,) or not np.all(np.isfinite(ref)) or not (kappa > 0 and e2 > 0):
+        return {}
+    inv2 = inverse_std(model)[pose] ** 2
+    window = noise.window_samples(rate, nz.get("window_s", noise.WINDOW_S))
+    return {"noise": noise.NoiseMeter(ref, inv2, window),
+            "noise_index": tuple(range(pose.start, pose.stop)), "noise_inv2": inv2, "noise_hi": hi,
+            "noise_kappa": kappa, "noise_e2": e2}
+
+
 def scales_from_model(model: Any, ccfg: CredibilityConfig) -> dict:
     """Everything a CredibilityMeter needs from a model and the credibility config section.
 
@@ -279,6 +306,7 @@ def scales_from_model(model: Any, ccfg: CredibilityConfig) -> dict:
         extra["horizon_window"] = int(ccfg.horizon_window) or int(ccfg.window)
         if not extra["horizon_scale"] > 0:
             raise ConfigError("config: credibility.horizon_error_scale: must be positive")
+    extra.update(noise_items(model, ccfg, n_motors))
     return {**extra,
         "window": ccfg.window,
         "alpha": ccfg.alpha,

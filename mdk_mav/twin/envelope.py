@@ -17,6 +17,8 @@ Features, from the state (mdk_mav.layout order) on the grid:
   m1 .. mN   motor output level [0, 1]
   motor_spread  max - min of the motor levels
   rate_hz    the grid rate, 1 / (t[k] - t[k-1])
+  noise      (meta["envelope"]["noise"], twin/noise.py) the pose sensor noise over the last 10 s, RMS x
+             the training level, outside above its "hi"; the credibility meter measures it
 m = SPAN_S * rate_hz samples (at least 1): differences over 0.2 s rather than one grid step, so the noise of
 one position sample does not read as a speed the vehicle never flew.
 
@@ -42,6 +44,7 @@ from typing import NamedTuple
 import numpy as np
 
 from mdk_mav import layout, log
+from mdk_mav.twin import noise
 
 logger = log.get(__name__)
 
@@ -60,7 +63,8 @@ POSE_FEATURES = {
     "pitch": ("pitch", "deg", 3.0),
     "yaw_rate": ("yaw rate", "deg/s", 10.0),
 }
-SHORT = {"h_speed": "h speed", "v_speed": "v speed", "motor_spread": "spread", "rate_hz": "rate"}
+SHORT = {"h_speed": "h speed", "v_speed": "v speed", "motor_spread": "spread", "rate_hz": "rate",
+         "noise": "noise"}
 MOTOR_FLOOR = 0.03
 RATE_FLOOR = 0.05  # of the grid rate
 
@@ -116,6 +120,8 @@ def describe_feature(name: str) -> tuple[str, str]:
         return "motor spread", ""
     if name == "rate_hz":
         return "grid rate", "Hz"
+    if name == "noise":
+        return "sensor noise", "x training"
     return f"motor {name[1:]}", ""
 
 
@@ -186,10 +192,11 @@ def sample_features(t: float, x, t_back: float | None, x_back, t_prev: float | N
     return out
 
 
-def fit(segments, rate_hz: float) -> dict | None:
+def fit(segments, rate_hz: float, model=None, probe=None) -> dict | None:
     """The envelope of training segments (arrays (n, N + 6) on a grid of ``rate_hz``, or objects with
     ``.t`` and ``.X``): per feature [lo, hi] (module doc). None when there are fewer than MIN_SAMPLES rows
-    with every feature defined."""
+    with every feature defined. With ``model``, its sensitivity to sensor noise is measured on ``probe``
+    (the validation segments; default ``segments``) into ["noise"]["kappa"] and ["e2"] (twin/noise.py)."""
     rate_hz = float(rate_hz)
     span = span_samples(rate_hz)
     cols: dict[str, list] = {}
@@ -215,8 +222,16 @@ def fit(segments, rate_hz: float) -> dict | None:
         p_lo, p_hi = (float(q) for q in np.percentile(v, PERCENTILES))
         pad = MARGIN * (p_hi - p_lo) + floor(name, rate_hz)
         feats[name] = {"lo": p_lo - pad, "hi": p_hi + pad, "p_lo": p_lo, "p_hi": p_hi}
-    return {"version": VERSION, "rate_hz": rate_hz, "span_s": SPAN_S, "percentiles": list(PERCENTILES),
-            "margin": MARGIN, "samples": int(n), "n_motors": int(n_motors), "features": feats}
+    out = {"version": VERSION, "rate_hz": rate_hz, "span_s": SPAN_S, "percentiles": list(PERCENTILES),
+           "margin": MARGIN, "samples": int(n), "n_motors": int(n_motors), "features": feats}
+    nz = noise.fit(segments, rate_hz)  # the training sensor-noise level (twin/noise.py)
+    if nz is not None:
+        if model is not None:
+            sens = noise.sensitivity(model, probe if probe else segments, nz["var"])
+            if sens is not None:
+                nz["kappa"], nz["e2"] = sens
+        out["noise"] = nz
+    return out
 
 
 def floor(name: str, rate_hz: float) -> float:
@@ -289,8 +304,11 @@ class EnvelopeCheck:
     def reset(self) -> None:
         self._t, self._x = [], []
 
-    def update(self, t: float, x: np.ndarray, judge: bool = True) -> tuple[Outside, ...] | None:
-        """``judge`` False (a ground-gated sample): the sample only extends the speed history."""
+    def update(self, t: float, x: np.ndarray, judge: bool = True,
+               noise_ratio: float | None = None) -> tuple[Outside, ...] | None:
+        """``judge`` False (a ground-gated sample): the sample only extends the speed history.
+        ``noise_ratio``: the credibility meter's sensor noise / the training level (None: not known yet),
+        outside above the envelope's meta["envelope"]["noise"]["hi"]."""
         if self.env is None:
             return None
         self._t.append(float(t))
@@ -301,5 +319,9 @@ class EnvelopeCheck:
             return None
         full = len(self._t) > self.span
         prev = self._t[-2] if len(self._t) > 1 else None
-        return outside(self.env, sample_features(self._t[-1], self._x[-1], self._t[0] if full else None,
-                                                 self._x[0] if full else None, prev))
+        found = outside(self.env, sample_features(self._t[-1], self._x[-1], self._t[0] if full else None,
+                                                  self._x[0] if full else None, prev))
+        hi = (self.env.get("noise") or {}).get("hi")
+        if noise_ratio is not None and hi is not None and noise_ratio > float(hi):
+            found = (*found, Outside("noise", float(noise_ratio), float(hi)))
+        return found

@@ -187,7 +187,7 @@ class Twin:
         y_hat, y_hat_h = self._pred
         ref = self._ref
         res, below, ground = self._score(t, x, y_hat, y_hat_h)
-        env = self.envelope.update(t, x, judge=not ground)
+        env = self.envelope.update(t, x, judge=not ground, noise_ratio=self.meter.noise_ratio)
         if not ground:
             self.swap.score(self.meter, x, y_hat, y_hat_h)
         self._rows.push(x)

@@ -117,7 +117,7 @@ def train_segments(model: Forecaster, train, val, cfg: Config, rate_hz: float, p
     model.meta["rate_hz"] = float(rate_hz)
     # what the twin has seen (speeds, attitudes, motors, rate), so it can say when it is beyond it: the
     # training and the validation samples, on which C's scales are calibrated (docs/CREDIBILITY.md)
-    model.meta["envelope"] = envelope.fit(tr + va, rate_hz)
+    model.meta["envelope"] = envelope.fit(tr + va, rate_hz, model=model, probe=va)
     model.meta["n_motors"] = int(model.n_motors)  # also the checkpoint's "n_motors" key (what load reads)
     return report
 
