@@ -112,6 +112,8 @@ credibility:
   detector: cusum           # what raises the WARNING: cusum = a CUSUM on the per-sample H-step error (in units of
                             # its validation mean), at once when it reaches cusum_h | window = C below
                             # gcs.alert_threshold for gcs.alert_after_s; paper: window. C is sent either way
+  noise_floor: true         # the one-step Error term without the sensor noise beyond the training level
+                            # (the checkpoint's envelope; docs/CREDIBILITY.md "Sensor noise"); paper: false
   cusum_k: 2.0              # CUSUM reference: the error it forgets per sample (2 x the validation mean)
   cusum_h: model            # CUSUM threshold; model = chosen by train / calibrate on held-out flights, else 171.5
 

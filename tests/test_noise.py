@@ -152,3 +152,33 @@ def test_bundled_model_sensitivity_is_about_two():
     kappa, e2 = noise.sensitivity(model, [X], nz["var"])
     assert 1.5 < kappa < 3.5 and e2 > 0
     assert noise.sensitivity(model, [X], nz["var"]) == (kappa, e2)  # seeded
+
+
+def test_twin_on_a_noisier_flight_keeps_its_credibility_and_says_why():
+    """The bundled model's twin on its validation flight with white noise 4x the simulator's sensor noise
+    added to the pose: with the noise floor C stays mostly >= gamma and the envelope names the noise;
+    without it (the paper's one-step Error) C drops."""
+    from pathlib import Path
+
+    from mdk_mav.offline.runner import run_twin
+    from mdk_mav.state.logs import assemble_log
+    from mdk_mav.twin import checkpoint
+    from mdk_mav.twin.train import airborne_parts
+
+    root = Path(__file__).resolve().parents[1]
+    model = checkpoint.load(checkpoint.default_model_path())
+    nz = model.meta["envelope"]["noise"]
+    cfg = Config().replace("evolution", enabled=False)
+    rate = float(model.meta["rate_hz"])
+    series = assemble_log(root / "tlogs" / "val_nominal.tlog", dataclasses.replace(cfg.state, rate_hz=rate))
+    seg = airborne_parts(series, cfg)[0][0]
+    t, X = seg.t[:1800], seg.X[:1800].copy()
+    rng = np.random.default_rng(3)
+    X[:, 4:10] += rng.normal(0.0, 1.0, (len(X), 6)) * np.sqrt(15.0 * np.asarray(nz["var"]))  # 4x in std
+    on = run_twin(model, cfg, [(t, X)])
+    off = run_twin(model, cfg.replace("credibility", noise_floor=False), [(t, X)])
+    ok = np.isfinite(on.C)
+    frac_on, frac_off = float(np.mean(on.C[ok] >= 0.9)), float(np.mean(off.C[ok] >= 0.9))
+    assert frac_off < 0.1 and frac_on > 0.75  # 0.0 and 0.87 (2026-12-19)
+    flagged = [e for e in on.envelope if e and "noise" in ev.names(e)]
+    assert len(flagged) > 0.5 * ok.sum()

@@ -33,6 +33,10 @@ from mdk_mav import layout
 WINDOW_S = 10.0
 KAPPA = 2.0
 MIN_FILL = 0.2  # of the window (2 s): fewer products and the level is not known yet (no correction, no flag)
+# The training level is at least this per channel (x y z in m^2, roll pitch yaw in rad^2: 1 cm, 1 mrad):
+# EKF outputs of real logs are smoother than the estimator can resolve (it reads 0 on the Erle flights'
+# y, roll, pitch and yaw, 2026-12-19), and a ratio to 0 would call every breath of noise "77x training"
+VAR_FLOOR = np.array([1e-4, 1e-4, 1e-4, 1e-6, 1e-6, 1e-6])
 LIMIT_FLOOR = 1.5  # the envelope's noise limit (x the training level's RMS) is at least this
 MARGIN = 0.10
 
@@ -97,7 +101,7 @@ def fit(segments, rate_hz: float) -> dict | None:
     P = np.concatenate(prods) if prods else np.zeros((0, layout.N_POSE))
     if len(P) < win:
         return None
-    var = np.maximum(0.0, -P.mean(axis=0) / 4.0)
+    var = np.maximum(VAR_FLOOR, -P.mean(axis=0) / 4.0)
     std = np.concatenate(pose_rows).std(axis=0)
     w = np.where(std > 0, 1.0 / np.maximum(std, 1e-12) ** 2, 0.0)
     if not float(np.sum(w * var)) > 0:
