@@ -49,6 +49,14 @@ def _wrap(d: np.ndarray, angles: np.ndarray) -> np.ndarray:
     return np.where(angles, np.arctan2(np.sin(d), np.cos(d)), d)
 
 
+def _wrap1(d: np.ndarray) -> np.ndarray:
+    """``_wrap`` of one pose difference, the angles in plain floats (a per-sample cost: 6 values)."""
+    d = d.copy()
+    for i in (3, 4, 5):
+        d[i] = math.remainder(float(d[i]), 2.0 * math.pi)
+    return d
+
+
 def _products(Z: np.ndarray, angles: np.ndarray = ANGLES) -> np.ndarray:
     """(n - 3, c): d2_k * d2_{k+1} per channel of the pose rows Z (n, c)."""
     Z = np.asarray(Z, dtype=np.float64)
@@ -142,6 +150,7 @@ class NoiseMeter:
         self._i = self._count = self._pushes = 0
         self._z: list[np.ndarray] = []  # the last 3 samples
         self._d2: np.ndarray | None = None
+        self._level: np.ndarray | None = None
 
     def update(self, z: np.ndarray) -> None:
         self._z.append(np.asarray(z, dtype=np.float64))
@@ -149,7 +158,7 @@ class NoiseMeter:
             del self._z[0]
         if len(self._z) < 3:
             return
-        d2 = _wrap(self._z[2] - self._z[1], ANGLES) - _wrap(self._z[1] - self._z[0], ANGLES)
+        d2 = _wrap1(self._z[2] - self._z[1]) - _wrap1(self._z[1] - self._z[0])
         prev, self._d2 = self._d2, d2
         if prev is None:
             return
@@ -164,6 +173,7 @@ class NoiseMeter:
         self._pushes += 1
         if self._pushes % self.window == 0:  # re-sum now and then: running sums drift
             self._sum = self._p[: self._count].sum(axis=0)
+        self._level = None
 
     @property
     def known(self) -> bool:
@@ -173,7 +183,9 @@ class NoiseMeter:
         """Per-channel variance over the window, None while not ``known``."""
         if not self.known:
             return None
-        return np.maximum(0.0, -self._sum / self._count / 4.0)
+        if self._level is None:  # once per sample: excess() and ratio() both read it
+            self._level = np.maximum(0.0, -self._sum / self._count / 4.0)
+        return self._level
 
     def excess(self) -> np.ndarray | None:
         lv = self.level()
