@@ -64,7 +64,7 @@ def run_trace(model, cfg, segments, copy_model: bool = True) -> Trace:
     for k in np.flatnonzero(np.isfinite(run.C)).tolist():
         h = None if run.y_hat_h is None or not np.isfinite(run.y_hat_h[k]).all() else run.y_hat_h[k]
         a, b = meter.sample_errors(X[k], run.y_hat[k], h)
-        e1[k] = a
+        e1[k] = a if run.sample_error is None else run.sample_error[k]  # the twin's: noise-deflated
         eh[k] = np.nan if b is None else b
     hs = meter.horizon_scale if run.combined else None
     z = scaled_residual(e1, meter.error_scale, eh if hs else None, hs)

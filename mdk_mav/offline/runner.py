@@ -154,6 +154,7 @@ class TwinRun:
     alarm: np.ndarray | None = None  # credibility.detector cusum: 1 / 0 / NaN (no verdict); else None
     cusum: np.ndarray | None = None  # ... the CUSUM statistic S (H-step validation means)
     detector: dict | None = None  # the twin's cusum_params (k, h, unit, source); None: window detector
+    sample_error: np.ndarray | None = None  # StepResult.sample_error per sample (NaN where no C)
 
     def event_times(self, outcome: str) -> list[float]:
         return [float(self.t[k]) for k, e in enumerate(self.event) if e == outcome]
@@ -209,7 +210,7 @@ def run_twin(model, cfg, segments, progress: bool = False, desc: str = "twin",
                    twin.envelope.known,
                    cat("alarm") if parts and all("alarm" in p for p in parts) else None,
                    cat("cusum") if parts and all("cusum" in p for p in parts) else None,
-                   twin.cusum_params)
+                   twin.cusum_params, cat("sample_error"))
 
 
 def run_twins(prep: Prepared, progress: bool = False) -> tuple[TwinRun, TwinRun]:

@@ -132,6 +132,7 @@ class CredibilityMeter:
         if self.noise is not None:
             self.noise.reset()
         self.noise_ratio = None
+        self.last_sample_error: float | None = None
         self.last: tuple[float, float, float] | None = None
         self.last_ratio: float | None = None
         self.last_error_h: float | None = None  # combined mode: raw window H-step Error (normalized units)
@@ -166,6 +167,7 @@ class CredibilityMeter:
         y, yh, e_seq, eh = self._norms(y, y_hat, y_hat_err)
         self.last_sample_error_h = eh  # this sample's ||e_H|| (None: no H-step prediction): the CUSUM's input
         e = e_seq * deflation(self.noise_e2, floor2)
+        self.last_sample_error = e  # what the one-step Error term averages for this sample
         if self.horizon_scale is None:
             e = e if eh is None else eh
         elif eh is not None:

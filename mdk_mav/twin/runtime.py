@@ -71,6 +71,8 @@ class StepResult:
     envelope: tuple | None = None  # twin.envelope: None not judged (no envelope, gated); () inside; Outside's
     alarm: bool | None = None  # detector cusum: the CUSUM's alarm (None: window detector, or no verdict)
     cusum: float | None = None  # ... and its statistic S, in H-step validation means
+    sample_error: float | None = None  # this sample's one-step error as the Error term averages it (raw
+    # ||y - y_hat|| over the channels, deflated by the sensor noise beyond training: twin/noise.py)
 
 
 _EVENTS = ("accepted", "rolled_back", "reverted")
@@ -199,7 +201,8 @@ class Twin:
         alarm, stat = self._detect(res, x, ref)
         return StepResult(float(t), y_hat, self._pred[0], c, e, s, triggered, evolved or inline, below,
                           y_hat_h, eh, ground, reverted, _event(self.counters, before),
-                          self.gate.reason if ground else None, env, alarm, stat)
+                          self.gate.reason if ground else None, env, alarm, stat,
+                          self.meter.last_sample_error if res is not None else None)
 
     def _detect(self, res, x: np.ndarray, ref: tuple) -> tuple[bool | None, float | None]:
         """The CUSUM on this sample's H-step error / its validation mean; a sample without a verdict (no
@@ -283,6 +286,7 @@ class Twin:
             "reverted": np.zeros(n, dtype=bool),  # a probation ended here and the old model came back
             "event": np.full(n, None, dtype=object),  # StepResult.event per sample
             "envelope": np.full(n, None, dtype=object),  # StepResult.envelope per sample
+            "sample_error": np.full(n, np.nan),  # StepResult.sample_error
         }
         if self.cusum is not None:
             out["alarm"] = np.full(n, np.nan)  # 1 / 0 / NaN (no verdict)
@@ -302,6 +306,7 @@ class Twin:
                     out["y_hat"][k] = r.y_hat
                 if r.C is not None:
                     out["C"][k], out["error"][k], out["seq"][k] = r.C, r.error, r.seq
+                    out["sample_error"][k] = r.sample_error
                 if r.y_hat_h is not None:
                     out["y_hat_h"][k] = r.y_hat_h
                 if r.error_h is not None:
