@@ -160,3 +160,15 @@ def test_loss_weights_and_huber_hand_checked():
     assert abs(float(f._sq(err)) - (4 + 9) / 10 * 10 / 6) < 1e-6
     f.set_loss_weights(1.0, huber=1.0)  # |e| > 1 counts 2|e| - 1: 2 -> 3, 3 -> 5
     assert abs(float(f._sq(err)) - (4 + 3 + 5) / 10) < 1e-6
+
+
+def test_attitude_loss_weight_in_one_place_and_kept_by_a_loaded_model():
+    f = checkpoint.build(ModelConfig(kind="dmdc"))
+    err = torch.tensor([[1.0, 1.0, 1.0, 1.0, 2.0, 0.0, 0.0, 0.0, 0.0, 3.0]])
+    f.set_loss_weights(1.0, attitude_weight=2.0)  # weights 1 x7, 2 x3: mean 1.3
+    assert abs(float(f._sq(err)) - (4 + 4 + 2 * 9) / 1.3 / 10) < 1e-6
+    # a loaded model (no _loss_w yet: the evolution's fine-tune) rebuilds them from its train_config
+    g = checkpoint.build(ModelConfig(kind="dmdc"))
+    g.meta["train_config"] = {"motor_loss_weight": 1.0, "huber_delta": 0.0, "attitude_loss_weight": 2.0}
+    g.__dict__.pop("_loss_w", None)
+    assert abs(float(g._sq(err)) - float(f._sq(err))) < 1e-9

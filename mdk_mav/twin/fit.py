@@ -332,11 +332,7 @@ def train_gradient(model: Forecaster, train: list[np.ndarray], val: list[np.ndar
 
     from mdk_mav.twin import fleet
 
-    model.set_loss_weights(tcfg.motor_loss_weight, tcfg.huber_delta)
-    if tcfg.attitude_loss_weight != 1.0:  # train.attitude_loss_weight: roll pitch yaw (the last 3 channels)
-        w = model._loss_w.clone()
-        w[-3:] *= float(tcfg.attitude_loss_weight)
-        model._loss_w = w / w.mean() if float(w.mean()) > 0 else torch.ones(model.dim)
+    model.set_loss_weights(tcfg.motor_loss_weight, tcfg.huber_delta, tcfg.attitude_loss_weight)
     if fleet.active() is not None:  # a fleet run: every window streamed from the cache, maybe on N ranks
         return fleet.active()(model, tcfg, progress)
     steps = tcfg.rollout_steps if model.multistep else 1

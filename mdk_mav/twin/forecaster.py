@@ -174,12 +174,14 @@ class Forecaster(nn.Module):
         """Physical windows -> physical one-step predictions (float64)."""
         return self._decode_q(self._predict_q(W), W[:, -1], self._prev(W))
 
-    def set_loss_weights(self, motor_weight: float, huber: float = 0.0) -> None:
+    def set_loss_weights(self, motor_weight: float, huber: float = 0.0, attitude_weight: float = 1.0) -> None:
         """Per-channel weights of the squared target errors in training (train.motor_loss_weight on the
-        motor channels, 1 on the pose), scaled to mean 1 so the loss keeps its size; ``huber`` > 0: errors
-        beyond that many target stds count linearly (train.huber_delta)."""
+        motor channels, train.attitude_loss_weight on roll pitch yaw, 1 on the position), scaled to mean 1
+        so the loss keeps its size; ``huber`` > 0: errors beyond that many target stds count linearly
+        (train.huber_delta)."""
         w = torch.ones(self.dim)
         w[: self.n_motors] = float(motor_weight)
+        w[-3:] *= float(attitude_weight)
         self._loss_w = w / w.mean() if float(w.mean()) > 0 else torch.ones(self.dim)
         self._huber = float(huber)
 
@@ -188,7 +190,8 @@ class Forecaster(nn.Module):
         w = self.__dict__.get("_loss_w")
         if w is None:  # a loaded model (the evolution's fine-tune): the weights it was trained with
             tc = self.meta.get("train_config") or {}
-            self.set_loss_weights(tc.get("motor_loss_weight", 1.0), tc.get("huber_delta", 0.0))
+            self.set_loss_weights(tc.get("motor_loss_weight", 1.0), tc.get("huber_delta", 0.0),
+                                  tc.get("attitude_loss_weight", 1.0))
             w = self._loss_w
         d = self._huber
         if d > 0:  # Huber, scaled like the squared error below delta (a GPS glitch is one bad sample)
