@@ -132,6 +132,9 @@ def main(argv: list[str] | None = None) -> int:
                         "slower held-out streams run forced at their own rate; 0 = auto, the first training "
                         "flight's)")
     p.add_argument("--epochs", type=int, default=20, help="training epochs (default 20; --quick 5)")
+    p.add_argument("--train-set", choices=("default", "20hz"), default="default",
+                   help="simulated training flights: bench/flights.py TRAIN (default: all streams at "
+                        "50/30/50 Hz) or TRAIN_20HZ (the 2026-12-19 20 Hz set; with --rate-hz 20)")
     p.add_argument("--cache", default=str(ROOT / "tmp" / "generalise"), help="simulated flights go here")
     p.add_argument("--jobs", type=int, default=2, help="processes at a time: flights, seeds, evaluations "
                    "(default 2)")
@@ -162,9 +165,10 @@ def main(argv: list[str] | None = None) -> int:
             ckpts = [Path(args.model)]
             what = f"checkpoint {args.model}"
         else:
-            sim = fl.ensure(fl.TRAIN, fl.TRAIN_S, cache, args.jobs, say)
+            flights = fl.TRAIN_20HZ if args.train_set == "20hz" else fl.TRAIN
+            sim = fl.ensure(flights, fl.TRAIN_S, cache, args.jobs, say)
             tlogs = [] if args.quick else [ROOT / "tlogs" / n for n in fl.TLOGS_TRAIN]
-            tr = tlogs + [sim[n] for n in fl.TRAIN]
+            tr = tlogs + [sim[n] for n in flights]
             va = [ROOT / "tlogs" / n for n in fl.TLOGS_VAL]
             epochs = 5 if args.quick else args.epochs
             tcfg = cfg.replace("train", epochs=epochs)
@@ -179,8 +183,8 @@ def main(argv: list[str] | None = None) -> int:
                           for s, (c, r) in zip(seeds, trained, strict=True)]
             m = tcfg.model
             what = (f"{m.kind} ({m.formulation}) trained on {', '.join(p.name for p in tlogs)}"
-                    f"{' + ' if tlogs else ''}{len(fl.TRAIN)} simulated {fl.TRAIN_S:g} s flights "
-                    f"({', '.join(fl.TRAIN)}), validation {', '.join(p.name for p in va)}, "
+                    f"{' + ' if tlogs else ''}{len(flights)} simulated {fl.TRAIN_S:g} s flights "
+                    f"({', '.join(flights)}), validation {', '.join(p.name for p in va)}, "
                     f"{epochs} epochs max, "
                     f"grid {args.rate_hz:g} Hz, seeds {seeds[0]}..{seeds[-1]}")
         results = jobs.eval_all(ckpts, cfg, held, args.jobs, say)
