@@ -226,7 +226,16 @@ class Twin:
             self._ground = True
             self._t_prev = t
             return None, False, True
-        self._ground = False
+        if self._ground:
+            # Take-off: the history rows hold ground contact, which the model never trained on (train uses
+            # airborne stretches only) - its predictions from them mispredict the climb, and one false
+            # WARNING there grew the calibrated scales 1.4-2.1x (docs/CREDIBILITY.md "Ground gate"). The
+            # history restarts here; scoring resumes once the model has an airborne history.
+            self._ground = False
+            self._rows.reset()
+            self._source.reset(self._rows)
+            self._t_prev = t
+            return None, False, False
         if self.horizon == 1 or self.combined:  # combined: the H-step term joins once its predictions exist
             res = self.meter.update(x, y_hat, y_hat_h) if y_hat is not None else None
         else:  # replace: scored once both predictions exist (the H-step one needs horizon - 1 more samples)
