@@ -14,38 +14,7 @@ from mdk_mav.config import CredibilityConfig
 from mdk_mav.twin.credibility_formulas import SEQ_MODES, combined_error, credibility, seq_from_ratio
 from mdk_mav.twin.credibility_scales import calibrated_scales, scales_from_model
 from mdk_mav.twin.noise import KAPPA, NoiseMeter, deflation
-
-
-class RollingMean:
-    """Mean of the last ``n`` pushed values, O(1) per push (ring + running sum, re-summed every n pushes)."""
-
-    def __init__(self, n: int) -> None:
-        if n < 1:
-            raise ValueError("rolling window must be >= 1")
-        self.n = int(n)
-        self._v = np.zeros(self.n)
-        self.reset()
-
-    def reset(self) -> None:
-        self._v[:] = 0.0
-        self._i = self.count = self._pushes = 0
-        self._sum = 0.0
-
-    def push(self, v: float) -> None:
-        if self.count >= self.n:
-            self._sum -= self._v[self._i]
-        else:
-            self.count += 1
-        self._v[self._i] = v
-        self._sum += v
-        self._i = (self._i + 1) % self.n
-        self._pushes += 1
-        if self._pushes % self.n == 0:
-            self._sum = float(self._v[: self.count].sum())
-
-    @property
-    def mean(self) -> float:
-        return max(0.0, self._sum) / self.count if self.count else float("nan")
+from mdk_mav.twin.rolling import RollingMean
 
 
 class CredibilityMeter:

@@ -29,6 +29,7 @@ import math
 import numpy as np
 
 from mdk_mav import layout
+from mdk_mav.twin.rolling import RollingMean
 
 WINDOW_S = 10.0
 KAPPA = 2.0
@@ -141,13 +142,11 @@ class NoiseMeter:
         self.ref = np.asarray(ref, dtype=np.float64)
         self.weights = np.asarray(weights, dtype=np.float64)
         self.window = int(window)
-        self._p = np.zeros((self.window, len(self.ref)))
+        self._p = RollingMean(self.window, (len(self.ref),))  # the products d2_k * d2_{k+1}
         self.reset()
 
     def reset(self) -> None:
-        self._p[:] = 0.0
-        self._sum = np.zeros(len(self.ref))
-        self._i = self._count = self._pushes = 0
+        self._p.reset()
         self._z: list[np.ndarray] = []  # the last 3 samples
         self._d2: np.ndarray | None = None
         self._level: np.ndarray | None = None
@@ -162,29 +161,19 @@ class NoiseMeter:
         prev, self._d2 = self._d2, d2
         if prev is None:
             return
-        p = prev * d2
-        if self._count >= self.window:
-            self._sum -= self._p[self._i]
-        else:
-            self._count += 1
-        self._p[self._i] = p
-        self._sum += p
-        self._i = (self._i + 1) % self.window
-        self._pushes += 1
-        if self._pushes % self.window == 0:  # re-sum now and then: running sums drift
-            self._sum = self._p[: self._count].sum(axis=0)
+        self._p.push(prev * d2)
         self._level = None
 
     @property
     def known(self) -> bool:
-        return self._count >= MIN_FILL * self.window
+        return self._p.count >= MIN_FILL * self.window
 
     def level(self) -> np.ndarray | None:
         """Per-channel variance over the window, None while not ``known``."""
         if not self.known:
             return None
         if self._level is None:  # once per sample: excess() and ratio() both read it
-            self._level = np.maximum(0.0, -self._sum / self._count / 4.0)
+            self._level = np.maximum(0.0, -self._p.total / self._p.count / 4.0)
         return self._level
 
     def excess(self) -> np.ndarray | None:
