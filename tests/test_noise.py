@@ -67,8 +67,7 @@ def test_deflation_and_ratio_by_hand():
 def _meter(with_noise: bool, ref, e2):
     kw = {}
     if with_noise:
-        kw = {"noise": noise.NoiseMeter(ref, np.ones(6), 200), "noise_index": tuple(range(4, 10)),
-              "noise_inv2": np.ones(6), "noise_kappa": 2.0, "noise_e2": e2, "noise_hi": 1.5}
+        kw = {"noise": noise.NoiseMeter(ref, np.ones(6), 200, kappa=2.0, e2=e2, index=tuple(range(4, 10)))}
     return CredibilityMeter(window=80, alpha=0.5, error_scale=1.0, seq_scale=1.0,
                             channels=tuple(range(4, 10)), inv_std=np.ones(6), min_motion=1e-3,
                             mode="increment", **kw)
@@ -112,7 +111,7 @@ def test_envelope_flags_noise_beyond_its_limit_as_a_flight_condition():
     X[:, 4] = 2.0 * t
     X[:, 6] = -10.0
     env = ev.fit([type("S", (), {"t": t, "X": X})()], 10.0)
-    env["noise"] = {"var": [1e-4] * 6, "hi": 1.9}
+    env["features"]["noise"] = {"lo": 0.0, "hi": 1.9}
     check = ev.EnvelopeCheck(env)
     for k in range(5):
         found = check.update(t[k], X[k], noise_ratio=1.2)
@@ -148,7 +147,7 @@ def test_bundled_model_sensitivity_is_about_two():
     series = assemble_log(root / "tlogs" / "val_nominal.tlog", scfg)
     segs, _ = airborne_parts(series, cfg)
     X = segs[0].X[:1500]
-    nz = noise.fit([X], float(model.meta["rate_hz"]))
+    nz = ev.fit([X], float(model.meta["rate_hz"]))["noise"]
     kappa, e2 = noise.sensitivity(model, [X], nz["var"])
     assert 1.5 < kappa < 3.5 and e2 > 0
     assert noise.sensitivity(model, [X], nz["var"]) == (kappa, e2)  # seeded

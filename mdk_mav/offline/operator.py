@@ -59,13 +59,12 @@ def run_trace(model, cfg, segments, copy_model: bool = True) -> Trace:
     run = run_twin(model, cfg, segs, copy_model=copy_model)
     X = np.concatenate([x for _, x in segs]) if segs else np.zeros((0, 10))
     meter = CredibilityMeter.from_model(model, cfg.credibility)  # only its per-sample norms and scales
-    e1 = np.full(len(run.t), np.nan)
+    e1 = run.sample_error  # the one-step error as the twin's Error term averaged it (noise-deflated)
     eh = np.full(len(run.t), np.nan)
-    for k in np.flatnonzero(np.isfinite(run.C)).tolist():
-        h = None if run.y_hat_h is None or not np.isfinite(run.y_hat_h[k]).all() else run.y_hat_h[k]
-        a, b = meter.sample_errors(X[k], run.y_hat[k], h)
-        e1[k] = a if run.sample_error is None else run.sample_error[k]  # the twin's: noise-deflated
-        eh[k] = np.nan if b is None else b
+    if run.y_hat_h is not None:
+        for k in np.flatnonzero(np.isfinite(run.C)).tolist():
+            if np.isfinite(run.y_hat_h[k]).all():
+                eh[k] = meter.sample_errors(X[k], run.y_hat[k], run.y_hat_h[k])[1]
     hs = meter.horizon_scale if run.combined else None
     z = scaled_residual(e1, meter.error_scale, eh if hs else None, hs)
     zh = eh / hs if hs else np.full(len(eh), np.nan)

@@ -13,7 +13,7 @@ import numpy as np
 from mdk_mav.config import CredibilityConfig
 from mdk_mav.twin.credibility_formulas import SEQ_MODES, combined_error, credibility, seq_from_ratio
 from mdk_mav.twin.credibility_scales import calibrated_scales, scales_from_model
-from mdk_mav.twin.noise import KAPPA, NoiseMeter, deflation
+from mdk_mav.twin.noise import NoiseMeter
 from mdk_mav.twin.rolling import RollingMean
 
 
@@ -41,11 +41,6 @@ class CredibilityMeter:
         horizon_scale: float | None = None,
         horizon_window: int | None = None,
         noise: NoiseMeter | None = None,
-        noise_index: tuple[int, ...] | None = None,
-        noise_inv2: np.ndarray | None = None,
-        noise_kappa: float = KAPPA,
-        noise_e2: float = 0.0,
-        noise_hi: float | None = None,
     ) -> None:
         if window < 2:
             raise ValueError("credibility window must be >= 2")
@@ -68,14 +63,8 @@ class CredibilityMeter:
             raise ValueError("horizon_scale must be positive")
         self._eh = RollingMean(int(horizon_window or window))
         # credibility.noise_floor (twin/noise.py): the one-step Error term is deflated by the noise energy
-        # beyond the training level; ``noise_index`` = where the pose sits in the raw state, ``noise_inv2``
-        # its 1/std^2
+        # beyond the training level
         self.noise = noise
-        self.noise_index = None if noise_index is None else np.asarray(noise_index, dtype=int)
-        self.noise_inv2 = None if noise_inv2 is None else np.asarray(noise_inv2, dtype=float)
-        self.noise_kappa = float(noise_kappa)
-        self.noise_e2 = float(noise_e2)  # the model's mean squared validation one-step error (meter units)
-        self.noise_hi = noise_hi  # the envelope's limit on noise_ratio
         self.noise_ratio: float | None = None  # the last sample's noise RMS / the training level's
         self.calibrated = False  # from_model: the scales came from meta["calibration"]
         self.horizon_missing = False  # from_model: an H-step term was asked for, the model has no level
@@ -132,10 +121,13 @@ class CredibilityMeter:
         uses ``y_hat``. None and no horizon_scale = the paper."""
         if y_hat_err is None and self.horizon_scale is None and self.error_channels is not None:
             y_hat_err = y_hat  # replace mode without an H-step prediction: the one-step error there
-        floor2 = self._noise_floor(y)
+        shrink = 1.0
+        if self.noise is not None:
+            shrink = self.noise.observe(y)
+            self.noise_ratio = self.noise.ratio()
         y, yh, e_seq, eh = self._norms(y, y_hat, y_hat_err)
         self.last_sample_error_h = eh  # this sample's ||e_H|| (None: no H-step prediction): the CUSUM's input
-        e = e_seq * deflation(self.noise_e2, floor2)
+        e = e_seq * shrink
         self.last_sample_error = e  # what the one-step Error term averages for this sample
         if self.horizon_scale is None:
             e = e if eh is None else eh
@@ -195,16 +187,6 @@ class CredibilityMeter:
         self.last_ratio = ratio
         self.last = (c, err, s)
         return self.last
-
-    def _noise_floor(self, y: np.ndarray) -> float:
-        """KAPPA x the noise energy beyond the training level (meter units, squared), from the raw sample y
-        (which it also feeds to the noise estimate); 0 without a noise meter or before its level is known."""
-        if self.noise is None:
-            return 0.0
-        self.noise.update(np.asarray(y, dtype=float)[self.noise_index])
-        self.noise_ratio = self.noise.ratio()
-        ex = self.noise.excess()
-        return 0.0 if ex is None else self.noise_kappa * float(np.dot(ex, self.noise_inv2))
 
     def sample_errors(self, y: np.ndarray, y_hat: np.ndarray, y_hat_h: np.ndarray | None = None
                       ) -> tuple[float, float | None]:

@@ -240,18 +240,15 @@ def noise_items(model: Any, ccfg: CredibilityConfig, n_motors: int) -> dict:
     try:
         ref = np.asarray(nz["var"], dtype=float)
         rate = float(env["rate_hz"])
-        hi = float(nz["hi"])
         kappa, e2 = float(nz["kappa"]), float(nz["e2"])
     except (KeyError, TypeError, ValueError):
         return {}
     pose = layout.pose(n_motors)
     if ref.shape != (layout.N_POSE,) or not np.all(np.isfinite(ref)) or not (kappa > 0 and e2 > 0):
         return {}
-    inv2 = inverse_std(model)[pose] ** 2
     window = noise.window_samples(rate, nz.get("window_s", noise.WINDOW_S))
-    return {"noise": noise.NoiseMeter(ref, inv2, window),
-            "noise_index": tuple(range(pose.start, pose.stop)), "noise_inv2": inv2, "noise_hi": hi,
-            "noise_kappa": kappa, "noise_e2": e2}
+    return {"noise": noise.NoiseMeter(ref, inverse_std(model)[pose] ** 2, window, kappa, e2,
+                                      tuple(range(pose.start, pose.stop)))}
 
 
 def scales_from_model(model: Any, ccfg: CredibilityConfig) -> dict:

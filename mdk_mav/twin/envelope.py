@@ -17,8 +17,8 @@ Features, from the state (mdk_mav.layout order) on the grid:
   m1 .. mN   motor output level [0, 1]
   motor_spread  max - min of the motor levels
   rate_hz    the grid rate, 1 / (t[k] - t[k-1])
-  noise      (meta["envelope"]["noise"], twin/noise.py) the pose sensor noise over the last 10 s, RMS x
-             the training level, outside above its "hi"; the credibility meter measures it
+  noise      the pose sensor noise over the last 10 s, RMS x the training level (twin/noise.py; the
+             credibility meter measures it, meta["envelope"]["noise"] holds the training level)
 m = SPAN_S * rate_hz samples (at least 1): differences over 0.2 s rather than one grid step, so the noise of
 one position sample does not read as a speed the vehicle never flew.
 
@@ -224,8 +224,10 @@ def fit(segments, rate_hz: float, model=None, probe=None) -> dict | None:
         feats[name] = {"lo": p_lo - pad, "hi": p_hi + pad, "p_lo": p_lo, "p_hi": p_hi}
     out = {"version": VERSION, "rate_hz": rate_hz, "span_s": SPAN_S, "percentiles": list(PERCENTILES),
            "margin": MARGIN, "samples": int(n), "n_motors": int(n_motors), "features": feats}
-    nz = noise.fit(segments, rate_hz)  # the training sensor-noise level (twin/noise.py)
+    nz = noise.fit(segments, rate_hz, PERCENTILES[1], MARGIN)  # the training sensor-noise level
     if nz is not None:
+        # a feature like the others (the runtime value: the credibility meter's noise ratio, x training)
+        feats["noise"] = {"lo": 0.0, "hi": nz.pop("hi")}
         if model is not None:
             sens = noise.sensitivity(model, probe if probe else segments, nz["var"])
             if sens is not None:
@@ -308,7 +310,7 @@ class EnvelopeCheck:
                noise_ratio: float | None = None) -> tuple[Outside, ...] | None:
         """``judge`` False (a ground-gated sample): the sample only extends the speed history.
         ``noise_ratio``: the credibility meter's sensor noise / the training level (None: not known yet),
-        outside above the envelope's meta["envelope"]["noise"]["hi"]."""
+        the "noise" feature."""
         if self.env is None:
             return None
         self._t.append(float(t))
@@ -319,9 +321,8 @@ class EnvelopeCheck:
             return None
         full = len(self._t) > self.span
         prev = self._t[-2] if len(self._t) > 1 else None
-        found = outside(self.env, sample_features(self._t[-1], self._x[-1], self._t[0] if full else None,
-                                                  self._x[0] if full else None, prev))
-        hi = (self.env.get("noise") or {}).get("hi")
-        if noise_ratio is not None and hi is not None and noise_ratio > float(hi):
-            found = (*found, Outside("noise", float(noise_ratio), float(hi)))
-        return found
+        values = sample_features(self._t[-1], self._x[-1], self._t[0] if full else None,
+                                 self._x[0] if full else None, prev)
+        if noise_ratio is not None:
+            values["noise"] = float(noise_ratio)
+        return outside(self.env, values)

@@ -29,6 +29,7 @@ import math
 import numpy as np
 
 from mdk_mav import layout
+from mdk_mav.twin.features import wrap_angle
 from mdk_mav.twin.rolling import RollingMean
 
 WINDOW_S = 10.0
@@ -39,42 +40,37 @@ MIN_FILL = 0.2  # of the window (2 s): fewer products and the level is not known
 # y, roll, pitch and yaw, 2026-12-19), and a ratio to 0 would call every breath of noise "77x training"
 VAR_FLOOR = np.array([1e-4, 1e-4, 1e-4, 1e-6, 1e-6, 1e-6])
 LIMIT_FLOOR = 1.5  # the envelope's noise limit (x the training level's RMS) is at least this
-MARGIN = 0.10
 
 
-ANGLES = np.array([False, False, False, True, True, True])  # x y z roll pitch yaw: differences wrapped
-
-
-def _wrap(d: np.ndarray, angles: np.ndarray) -> np.ndarray:
-    """Differences with the angle channels wrapped to (-pi, pi]: a yaw through +-180 deg is no jump."""
-    return np.where(angles, np.arctan2(np.sin(d), np.cos(d)), d)
-
-
-def _wrap1(d: np.ndarray) -> np.ndarray:
-    """``_wrap`` of one pose difference, the angles in plain floats (a per-sample cost: 6 values)."""
-    d = d.copy()
-    for i in (3, 4, 5):
-        d[i] = math.remainder(float(d[i]), 2.0 * math.pi)
+def _wrap(d: np.ndarray) -> np.ndarray:
+    """Pose differences (..., 6) with roll pitch yaw wrapped to (-pi, pi]: a yaw through +-180 deg is no
+    jump."""
+    d = np.array(d, dtype=np.float64)
+    d[..., 3:] = wrap_angle(d[..., 3:])
     return d
 
 
-def _products(Z: np.ndarray, angles: np.ndarray = ANGLES) -> np.ndarray:
-    """(n - 3, c): d2_k * d2_{k+1} per channel of the pose rows Z (n, c)."""
+def _products(Z: np.ndarray) -> np.ndarray:
+    """(n - 3, 6): d2_k * d2_{k+1} per channel of the pose rows Z (n, 6)."""
     Z = np.asarray(Z, dtype=np.float64)
     if len(Z) < 4:
         return np.zeros((0, Z.shape[1]))
-    d1 = _wrap(np.diff(Z, axis=0), angles)
-    d2 = np.diff(d1, axis=0)
+    d2 = np.diff(_wrap(np.diff(Z, axis=0)), axis=0)
     return d2[1:] * d2[:-1]
 
 
-def noise_var(Z: np.ndarray, angles: np.ndarray = ANGLES) -> np.ndarray:
+def _var(mean_product: np.ndarray) -> np.ndarray:
+    """The white-noise variance from the mean lag-1 product of second differences (module doc)."""
+    return np.maximum(0.0, -np.asarray(mean_product) / 4.0)
+
+
+def noise_var(Z: np.ndarray) -> np.ndarray:
     """Per-channel white-noise variance of the pose rows Z (n, 6), physical units, over the whole array
     (module doc); NaN when n < 4."""
-    P = _products(Z, angles)
+    P = _products(Z)
     if not len(P):
         return np.full(np.asarray(Z).shape[1], np.nan)
-    return np.maximum(0.0, -P.mean(axis=0) / 4.0)
+    return _var(P.mean(axis=0))
 
 
 def deflation(e2: float, floor2: float) -> float:
@@ -94,11 +90,11 @@ def ratio(var: np.ndarray, ref: np.ndarray, weights: np.ndarray) -> float:
     return math.sqrt(max(0.0, float(np.sum(weights * var))) / den) if den > 0 else float("nan")
 
 
-def fit(segments, rate_hz: float) -> dict | None:
+def fit(segments, rate_hz: float, percentile: float, margin: float) -> dict | None:
     """The training noise level of the pose channels, for meta["envelope"]["noise"]: per channel the
-    variance (physical units, layout.POSE_FIELDS order) over every training segment, and ``hi``, the largest
-    ``ratio`` of a WINDOW_S window of training samples to it (0.5 / 99.5 percentiles as the envelope's other
-    features, widened by MARGIN, at least LIMIT_FLOOR). None without enough samples."""
+    variance (physical units, layout.POSE_FIELDS order, at least VAR_FLOOR) over every training segment,
+    and ``hi``, the ``percentile`` of the ``ratio`` of WINDOW_S windows of training samples to it, times
+    1 + ``margin`` (the envelope's own), at least LIMIT_FLOOR. None without enough samples."""
     win = window_samples(rate_hz)
     prods, pose_rows = [], []
     for s in segments:
@@ -110,7 +106,7 @@ def fit(segments, rate_hz: float) -> dict | None:
     P = np.concatenate(prods) if prods else np.zeros((0, layout.N_POSE))
     if len(P) < win:
         return None
-    var = np.maximum(VAR_FLOOR, -P.mean(axis=0) / 4.0)
+    var = np.maximum(VAR_FLOOR, _var(P.mean(axis=0)))
     std = np.concatenate(pose_rows).std(axis=0)
     w = np.where(std > 0, 1.0 / np.maximum(std, 1e-12) ** 2, 0.0)
     if not float(np.sum(w * var)) > 0:
@@ -120,28 +116,33 @@ def fit(segments, rate_hz: float) -> dict | None:
         if len(p) < win:
             continue
         c = np.cumsum(np.vstack([np.zeros((1, p.shape[1])), p]), axis=0)
-        wv = np.maximum(0.0, -(c[win:] - c[:-win]) / win / 4.0)
+        wv = _var((c[win:] - c[:-win]) / win)
         ratios.append(np.sqrt(np.maximum(0.0, wv @ w) / float(np.sum(w * var))))
     hi = LIMIT_FLOOR
     if ratios:
-        p_hi = float(np.percentile(np.concatenate(ratios), 99.5))
-        hi = max(LIMIT_FLOOR, p_hi * (1.0 + MARGIN))
+        p_hi = float(np.percentile(np.concatenate(ratios), percentile))
+        hi = max(LIMIT_FLOOR, p_hi * (1.0 + margin))
     return {"var": [float(v) for v in var], "channels": list(layout.POSE_FIELDS), "window_s": WINDOW_S,
             "hi": float(hi)}
 
 
 class NoiseMeter:
-    """The pose noise level over the last ``window`` samples, O(1) per sample (ring of the products).
+    """The pose noise level over the last ``window`` samples, O(1) per sample (ring of the products), and
+    what it does to the one-step error.
 
-    ``update`` takes the pose (x y z roll pitch yaw, physical units); ``ref``: the training variances
-    (fit's "var"); ``weights`` as in ``ratio``. ``excess()``: per channel max(0, level - ref), None until
-    MIN_FILL of the window is in.
+    ``observe(y)`` takes a raw state sample (the pose at ``index``, physical units) and returns the factor
+    its one-step error is multiplied by (``deflation``). ``ref``: the training variances (fit's "var");
+    ``weights``: 1 / std^2 of the pose channels (the model's z-scores); ``kappa``, ``e2``: the model's
+    (``sensitivity``). ``excess()``: per channel max(0, level - ref), None until MIN_FILL of the window is in.
     """
 
-    def __init__(self, ref: np.ndarray, weights: np.ndarray, window: int) -> None:
+    def __init__(self, ref: np.ndarray, weights: np.ndarray, window: int, kappa: float = KAPPA,
+                 e2: float = 0.0, index: tuple[int, ...] | None = None) -> None:
         self.ref = np.asarray(ref, dtype=np.float64)
         self.weights = np.asarray(weights, dtype=np.float64)
         self.window = int(window)
+        self.kappa, self.e2 = float(kappa), float(e2)
+        self.index = None if index is None else np.asarray(index, dtype=int)
         self._p = RollingMean(self.window, (len(self.ref),))  # the products d2_k * d2_{k+1}
         self.reset()
 
@@ -152,17 +153,24 @@ class NoiseMeter:
         self._level: np.ndarray | None = None
 
     def update(self, z: np.ndarray) -> None:
+        """One pose sample (x y z roll pitch yaw, physical units)."""
         self._z.append(np.asarray(z, dtype=np.float64))
         if len(self._z) > 3:
             del self._z[0]
         if len(self._z) < 3:
             return
-        d2 = _wrap1(self._z[2] - self._z[1]) - _wrap1(self._z[1] - self._z[0])
+        d2 = _wrap(self._z[2] - self._z[1]) - _wrap(self._z[1] - self._z[0])
         prev, self._d2 = self._d2, d2
         if prev is None:
             return
         self._p.push(prev * d2)
         self._level = None
+
+    def observe(self, y: np.ndarray) -> float:
+        """Feed the raw state sample ``y``; the deflation of its one-step error."""
+        self.update(np.asarray(y, dtype=np.float64)[self.index])
+        ex = self.excess()
+        return 1.0 if ex is None else deflation(self.e2, self.kappa * float(np.dot(ex, self.weights)))
 
     @property
     def known(self) -> bool:
@@ -173,7 +181,7 @@ class NoiseMeter:
         if not self.known:
             return None
         if self._level is None:  # once per sample: excess() and ratio() both read it
-            self._level = np.maximum(0.0, -self._p.total / self._p.count / 4.0)
+            self._level = _var(self._p.total / self._p.count)
         return self._level
 
     def excess(self) -> np.ndarray | None:
