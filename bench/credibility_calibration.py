@@ -43,13 +43,9 @@ def raw_series(model, series, ccfg, horizon: int = 1):
     """Per sample: t, raw window Error, raw consistency ratio R (normalized units), window full flag.
 
     horizon > 1: Error from the H-step predictions (Twin's scoring: only samples that have both)."""
-    from mdk_mav.twin.credibility import (
-        CredibilityMeter,
-        channel_indices,
-        horizon_error_channels,
-        horizon_predictions,
-        inverse_std,
-    )
+    from mdk_mav.credibility.formulas import channel_indices, horizon_error_channels
+    from mdk_mav.credibility.meter import CredibilityMeter
+    from mdk_mav.credibility.scales import horizon_predictions, inverse_std
 
     ch = channel_indices(ccfg.channels)
     err_ch = horizon_error_channels(ccfg.channels, ccfg.horizon_channels) if horizon > 1 else None
@@ -108,9 +104,9 @@ def load_flights(model, cfg, paths, horizon):
 
 def horizon_scale_level(model, cfg, val_path, horizon):
     """(mean H-step val ||e||, where it came from): the model's meta if it has it, else val_path."""
+    from mdk_mav.credibility.scales import horizon_error_level, horizon_level
     from mdk_mav.errors import CheckpointError
     from mdk_mav.state.logs import assemble_log
-    from mdk_mav.twin.credibility import horizon_error_level, horizon_level
 
     ccfg = cfg.credibility
     key = "position" if ccfg.horizon_channels == "position" else ccfg.channels
@@ -195,8 +191,8 @@ def main() -> int:
     import torch
 
     from mdk_mav import config, process
-    from mdk_mav.twin import checkpoint
-    from mdk_mav.twin.credibility import error_levels
+    from mdk_mav.credibility.scales import error_levels
+    from mdk_mav.model import checkpoint
 
     process.configure("warning")
     torch.set_num_threads(max(1, args.threads))

@@ -28,8 +28,8 @@ def main() -> int:
     import torch
 
     from mdk_mav.config import Config
+    from mdk_mav.model.baselines import DMDc
     from mdk_mav.state.logs import assemble_log
-    from mdk_mav.twin.baselines import DMDc
 
     torch.set_num_threads(1)
     cfg = Config()

@@ -41,10 +41,10 @@ def main() -> int:
     import torch
 
     from mdk_mav import config, process
+    from mdk_mav.model import checkpoint
     from mdk_mav.offline import runner
     from mdk_mav.sources.sidecar import flight_onset
     from mdk_mav.state.logs import assemble_log
-    from mdk_mav.twin import checkpoint
 
     process.configure("warning")
     torch.set_num_threads(1)

@@ -56,8 +56,8 @@ def train_job(job: tuple) -> dict:
     """Train one seed with ``twin.train.train_files``; write the checkpoint and its report."""
     train, val, cfg, seed, ckpt = job
     _worker_setup()
-    from mdk_mav.twin import checkpoint
-    from mdk_mav.twin.train import train_files
+    from mdk_mav.model import checkpoint
+    from mdk_mav.training.pipeline import train_files
 
     t0 = time.perf_counter()
     model, report = train_files([str(p) for p in train], cfg.replace("train", seed=seed),
@@ -90,10 +90,10 @@ def train_all(train: list[Path], val: list[Path], cfg, seeds: list[int], cache: 
 def evaluate(model, cfg, tlog: Path) -> dict:
     """One model on one held-out flight: pose RMSE of the model and both baselines on the same airborne
     rows (``twin.metrics.compare``), and the share of the frozen twin's scored samples with C >= gamma."""
+    from mdk_mav.model import features as ft
+    from mdk_mav.model.metrics import compare
     from mdk_mav.offline.runner import prepare, run_twin
-    from mdk_mav.twin import features as ft
-    from mdk_mav.twin.metrics import compare
-    from mdk_mav.twin.train import airborne_parts, baselines_like
+    from mdk_mav.training.pipeline import airborne_parts, baselines_like
 
     # the replay's grid rule (state.checks.grid_rate): the model's own grid when the streams are at least
     # that fast; slower streams are refused there unless --force-rate, which the bench always passes (the
@@ -115,7 +115,7 @@ def evaluate(model, cfg, tlog: Path) -> dict:
 def eval_job(job: tuple) -> dict:
     ckpt, cfg, tlog = job
     _worker_setup()
-    from mdk_mav.twin import checkpoint
+    from mdk_mav.model import checkpoint
 
     t0 = time.perf_counter()
     r = evaluate(checkpoint.load(ckpt), cfg, tlog)

@@ -43,8 +43,8 @@ RSS_TARGET_MB = 100.0
 
 def model_path(arg: str | None, workdir: Path, tlog: Path) -> tuple[Path, str]:
     from mdk_mav.config import Config, ModelConfig, TrainConfig
+    from mdk_mav.model import checkpoint
     from mdk_mav.state.logs import assemble_log
-    from mdk_mav.twin import checkpoint
 
     if arg:
         return Path(arg), arg
@@ -104,7 +104,7 @@ def step_latencies(cfg, ckpt: Path, samples, busy_mode: bool, pace: float = 1.0)
 def save_ms(ckpt: Path, work: Path, n: int = 10) -> float:
     """Median wall time of one atomic evolved-checkpoint save (serialize + fsync + rename + prune)."""
     from mdk_mav.daemon.persist import CheckpointStore
-    from mdk_mav.twin import checkpoint
+    from mdk_mav.model import checkpoint
 
     model = checkpoint.load(ckpt)
     store = CheckpointStore(work / "save-bench", keep=3)
@@ -263,7 +263,7 @@ def main() -> int:
     work = Path(tempfile.mkdtemp(prefix="mdk-bench-live-"))
     tlog = Path(a.tlog) if a.tlog else mavgen.sample_flight(work / "flight.tlog", duration_s=a.seconds)
     ckpt, src = model_path(a.model, work, tlog)
-    from mdk_mav.twin import checkpoint
+    from mdk_mav.model import checkpoint
 
     rate = float(checkpoint.load(ckpt).meta.get("rate_hz") or 50.0)
     samples = samples_of(tlog, rate)

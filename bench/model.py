@@ -24,11 +24,11 @@ sys.path.insert(0, str(ROOT))
 
 from mdk_mav import process  # noqa: E402
 from mdk_mav.config import Config  # noqa: E402
+from mdk_mav.model.metrics import compare  # noqa: E402
+from mdk_mav.training.fit import seed_everything  # noqa: E402
+from mdk_mav.training.pipeline import _assemble, baselines_like, train_segments  # noqa: E402
 from mdk_mav.twin import checkpoint  # noqa: E402
 from mdk_mav.twin import features as ft  # noqa: E402
-from mdk_mav.twin.fit import seed_everything  # noqa: E402
-from mdk_mav.twin.metrics import compare  # noqa: E402
-from mdk_mav.twin.train import _assemble, baselines_like, train_segments  # noqa: E402
 
 
 def _segments(path, cfg, rate=None):
@@ -70,7 +70,7 @@ def speed(args) -> None:
     print(f"predict_one latency (us): p50 {np.percentile(lat, 50):.0f}  p99 {np.percentile(lat, 99):.0f}  "
           f"max {lat.max():.0f}  (n={len(lat)}, target p99 <= 500)")
     # the live 15-step term: one push per sample, one rebuild per swapped-in model
-    from mdk_mav.twin.rollout import StreamingRollout
+    from mdk_mav.model.rollout import StreamingRollout
 
     roll = StreamingRollout(f, cfg.credibility.horizon)
     push, rebuild = [], []

@@ -148,10 +148,10 @@ def main(argv=None) -> int:
     import torch
 
     from mdk_mav import config
+    from mdk_mav.credibility import detector as det
     from mdk_mav.offline import operator as op
     from mdk_mav.offline import runner
     from mdk_mav.sources.sidecar import read_sidecar
-    from mdk_mav.twin import detector as det
 
     torch.set_num_threads(1)  # a shared 2-core box; the twin's tensors gain nothing from more
     t_start = time.perf_counter()

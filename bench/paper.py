@@ -57,11 +57,11 @@ PAPER = {
     "table3": {"lstm": (0.4936, 0.0317), "gru": (0.4529, 0.0268), "bilstm": (0.4431, 0.0263),
                "bigru": (0.4415, 0.0382), "mdk": (0.4275, 0.0115)},
 }
-MODEL_SOURCES = ("twin/forecaster.py", "twin/model.py", "twin/baselines.py", "twin/features.py",
-                 "twin/checkpoint.py", "twin/fit.py", "twin/kernel.py", "twin/metrics.py")
+MODEL_SOURCES = ("model/forecaster.py", "model/mdk.py", "model/baselines.py", "model/features.py",
+                 "model/checkpoint.py", "training/fit.py", "model/kernel.py", "model/metrics.py")
 TWIN_SOURCES = ("twin/runtime.py", "twin/predictions.py", "twin/swap.py", "twin/credibility.py",
-                "twin/credibility_formulas.py", "twin/credibility_meter.py", "twin/credibility_scales.py",
-                "twin/evolution.py", "twin/finetune.py", "twin/ground.py", "twin/rollout.py",
+                "credibility/formulas.py", "credibility/meter.py", "credibility/scales.py",
+                "twin/evolution.py", "twin/finetune.py", "credibility/ground.py", "model/rollout.py",
                 "sinks/report.py", "offline/runner.py")
 
 
@@ -134,9 +134,9 @@ class Flight:
 def load_flights(tlogs: Path, cfg, max_seconds: float | None = None):
     """(train Flight, val Flight, [fault Flights]) assembled on the training flight's grid."""
     from mdk_mav.errors import InputError
+    from mdk_mav.model import checkpoint
     from mdk_mav.sources.sidecar import flight_onset
     from mdk_mav.state.logs import assemble_log
-    from mdk_mav.twin import checkpoint
 
     train_p, val_p = tlogs / "train_nominal.tlog", tlogs / "val_nominal.tlog"
     faults = sorted(tlogs.glob("fault_*.tlog"))
@@ -171,7 +171,7 @@ def load_flights(tlogs: Path, cfg, max_seconds: float | None = None):
 def reference(train: Flight):
     """The common normalizer: a persistence model's z-scores fitted on the training flight (the same
     statistics every model stores, since all are fitted on the same data)."""
-    from mdk_mav.twin.baselines import Persistence
+    from mdk_mav.model.baselines import Persistence
 
     ref = Persistence()
     ref.fit_normalization([X for _, X in train.segments])
@@ -196,8 +196,8 @@ def train_job(job: dict) -> dict:
     import torch
 
     from mdk_mav import config
-    from mdk_mav.twin import checkpoint
-    from mdk_mav.twin import train as train_mod
+    from mdk_mav.model import checkpoint
+    from mdk_mav.training import pipeline as train_mod
 
     path = Path(job["path"])
     if path.is_file() and job["use_cache"]:
@@ -227,9 +227,9 @@ def stream_job(job: dict) -> dict:
     import torch
 
     from mdk_mav import config
+    from mdk_mav.model import checkpoint
     from mdk_mav.offline import runner
     from mdk_mav.sinks import report
-    from mdk_mav.twin import checkpoint
 
     cpath = job.get("cache_path")
     if cpath and job["use_cache"] and Path(cpath).is_file():
@@ -269,8 +269,8 @@ def horizon_job(job: dict) -> dict:
     """0.5 s rollouts of a frozen model on several flights: squared residual sums at the final step."""
     import torch
 
+    from mdk_mav.model import checkpoint
     from mdk_mav.sinks import report
-    from mdk_mav.twin import checkpoint
 
     torch.set_num_threads(max(1, job["threads"]))
     model = checkpoint.load(job["model_path"])
@@ -377,8 +377,8 @@ def seeds_of(kind: str, n: int) -> list[int]:
 
 def run(args) -> dict:
     from mdk_mav import config
-    from mdk_mav.twin import features as ft
-    from mdk_mav.twin import train as train_mod
+    from mdk_mav.model import features as ft
+    from mdk_mav.training import pipeline as train_mod
 
     plan = make_plan(args)
     cfg = config.load(args.config)

@@ -92,8 +92,8 @@ MIXES = {
 }
 ROLLOUT_S = 0.5
 TARGET_1, TARGET_H = 0.85, 0.7
-SOURCES = ("twin/forecaster.py", "twin/model.py", "twin/baselines.py", "twin/features.py", "twin/fit.py",
-           "twin/train.py", "twin/kernel.py", "config.py", "state/segments.py")
+SOURCES = ("model/forecaster.py", "model/mdk.py", "model/baselines.py", "model/features.py",
+           "training/fit.py", "training/pipeline.py", "model/kernel.py", "config.py", "state/segments.py")
 
 
 def default_logs() -> Path:
@@ -122,7 +122,7 @@ def config(sets: list[str]):
 
 def load_flights(logs: Path, cfg, cache: Path) -> tuple[float, dict[str, list[np.ndarray]]]:
     """{flight name: [airborne segment arrays]} for every log in ``logs``, on the first log's grid."""
-    from mdk_mav.twin import train as tr
+    from mdk_mav.training import pipeline as tr
 
     paths = sorted(p for p in logs.iterdir() if p.suffix.lower() == ".bin")
     if not paths:
@@ -161,7 +161,7 @@ def job_key(kind: str, split: str, seed: int, sets: list[str], first: int, mix: 
 
 def errors(model, segs: list[np.ndarray], first: int, horizon: int, ref) -> dict:
     """Residuals on the common rows (see the module docstring): z-scores and physical, one step and H."""
-    from mdk_mav.twin import features as ft
+    from mdk_mav.model import features as ft
 
     e1, eh, p1, ph = [], [], [], []
     for X in segs:
@@ -190,8 +190,8 @@ def run_job(job: dict) -> dict:
     import torch
 
     from mdk_mav import process
-    from mdk_mav.twin import train as tr
-    from mdk_mav.twin.baselines import Persistence
+    from mdk_mav.model.baselines import Persistence
+    from mdk_mav.training import pipeline as tr
 
     process.configure("warning")
     torch.set_num_threads(1)
@@ -307,7 +307,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     args.sets = RECIPES[args.recipe] + args.sets
     from mdk_mav import process
-    from mdk_mav.twin import train as tr
+    from mdk_mav.training import pipeline as tr
 
     process.configure("warning")
     kinds = ["mdk", "dmdc"] if args.quick else [k.strip() for k in args.kinds.split(",") if k.strip()]

@@ -49,7 +49,7 @@ def main() -> int:
 
     from mdk_mav import process
     from mdk_mav.config import Config, ModelConfig, TrainConfig
-    from mdk_mav.twin import checkpoint
+    from mdk_mav.model import checkpoint
     from mdk_mav.twin.runtime import Twin
 
     process.configure("warning", live=True)  # the daemon's process settings (GIL switch interval)

@@ -98,15 +98,16 @@ class TrainConfig:
     # validation on whole held-out flights ("flights": val_fraction of the logs, at least one, when there
     # are two or more) or on the last val_fraction of each flight ("time": leaks the flight's conditions)
     val_split: str = _f("flights", choices=("flights", "time"))
-    # fleet runs (`train --stream`, torchrun; twin/fleet.py): the assembled-segment cache (state/cache.py;
-    # "" = $XDG_CACHE_HOME/mdk-mav/segments), the assembly processes (0 = one per core) and the samples
-    # streamed per chunk (bounds the memory: ~0.5 kB per sample for the MDK's inputs)
+    # fleet runs (`train --stream`, torchrun; training/stream.py): the assembled-segment cache
+    # (state/cache.py; "" = $XDG_CACHE_HOME/mdk-mav/segments), the assembly processes (0 = one per core)
+    # and the samples streamed per chunk (bounds the memory: ~0.5 kB per sample for the MDK's inputs)
     cache: bool = _f(True)
     cache_dir: str = _f("")
     jobs: int = _f(0, min=0)
     chunk_samples: int = _f(100000, min=100)
     # after training, shrink each pose channel's learned residual towards the formulation's prior
-    # (persistence / constant velocity) by a factor chosen on the validation flights (twin/fit.py fit_gate);
+    # (persistence / constant velocity) by a factor chosen on the validation flights (training/fit.py
+    # fit_gate);
     # "off" = the network's output as is (the paper)
     gate: str = _f("rollout", choices=("rollout", "off"))
     # weight of the motor channels' squared errors in the training loss (the pose channels weigh 1): the
@@ -175,10 +176,10 @@ class CredibilityConfig:
     # What raises the operator's WARNING (docs/CREDIBILITY.md "Alerts"). cusum = a one-sided CUSUM on the
     # per-sample H-step error in units of its validation mean: S = max(0, S + z - cusum_k), WARNING at once
     # when S >= cusum_h ("model" = the h `train` / `calibrate` chose on held-out flights, else
-    # DEFAULT_CUSUM_H of twin/credibility_scales.py); window = C below gcs.alert_threshold for
+    # DEFAULT_CUSUM_H of credibility/scales.py); window = C below gcs.alert_threshold for
     # gcs.alert_after_s (the paper preset). C stays the telemetry the GCS plots and the evolution trigger.
     detector: str = _f("cusum", choices=("cusum", "window"))
-    # The one-step Error term without the sensor noise beyond the training level (twin/noise.py; the
+    # The one-step Error term without the sensor noise beyond the training level (credibility/noise.py; the
     # checkpoint's meta["envelope"]["noise"]): 4x noisier sensors are not a twin that fits 3.5x worse.
     # Not part of the calibration's signature: on nominal flights at the training noise it changes nothing.
     noise_floor: bool = _f(True)

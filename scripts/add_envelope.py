@@ -1,4 +1,4 @@
-"""Add a training envelope (mdk_mav/twin/envelope.py) to a checkpoint trained before it was recorded.
+"""Add a training envelope (mdk_mav/credibility/envelope.py) to a checkpoint trained before it was recorded.
 
     .venv/bin/python scripts/add_envelope.py CKPT LOG [LOG ...] [-o OUT] [--config FILE]
 
@@ -43,10 +43,11 @@ def main(argv=None) -> int:
 
 def fit_from_logs(ckpt: str, logs: list[str], cfg, any_logs: bool = False,
                   out: str | None = None) -> dict | None:
+    from mdk_mav.credibility import envelope
     from mdk_mav.errors import InputError
+    from mdk_mav.model import checkpoint
     from mdk_mav.state.logs import assemble_log
-    from mdk_mav.twin import checkpoint, envelope
-    from mdk_mav.twin.train import airborne_parts
+    from mdk_mav.training.pipeline import airborne_parts
 
     model = checkpoint.load(ckpt)
     known = {d["sha256"] for part in ("train", "val") for d in (model.meta.get("data") or {}).get(part, [])}

@@ -9,4 +9,4 @@ PY=${PY:-.venv/bin/python}
     --model mdk --formulation relative --epochs 20 --seed 0 --threads 1 --no-progress \
     -o mdk_mav/data/default_model.pt --json > mdk_mav/data/default_model.json
 "$PY" -c "import json; r = json.load(open('mdk_mav/data/default_model.json')); \
-from mdk_mav.twin.train import format_report; print(format_report(r))"
+from mdk_mav.training.pipeline import format_report; print(format_report(r))"

@@ -36,8 +36,8 @@ def synth(tmp_path_factory):
     import mavgen
 
     from mdk_mav.config import Config
+    from mdk_mav.model import baselines, checkpoint
     from mdk_mav.state.logs import assemble_log
-    from mdk_mav.twin import baselines, checkpoint
 
     d = tmp_path_factory.mktemp("synth")
     tlog = mavgen.sample_flight(d / "flight.tlog", duration_s=32)

@@ -16,11 +16,11 @@ import torch
 
 from mdk_mav import config
 from mdk_mav.config import Config
+from mdk_mav.credibility import detector as det
+from mdk_mav.credibility.scales import DEFAULT_CUSUM_H, cusum_params, signature
 from mdk_mav.errors import ConfigError
 from mdk_mav.offline import calibration, runner
 from mdk_mav.sinks import gcs
-from mdk_mav.twin import detector as det
-from mdk_mav.twin.credibility_scales import DEFAULT_CUSUM_H, cusum_params, signature
 
 torch.set_num_threads(1)
 TLOGS = Path(__file__).resolve().parents[1] / "tlogs"

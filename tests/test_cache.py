@@ -12,7 +12,7 @@ from mdk_mav.config import Config
 from mdk_mav.state import pool
 from mdk_mav.state.cache import SegmentCache, content_hash, entry_key
 from mdk_mav.state.logs import assemble_log
-from mdk_mav.twin import dataset
+from mdk_mav.training import dataset
 
 
 @pytest.fixture(scope="module")

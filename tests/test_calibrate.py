@@ -15,11 +15,11 @@ import torch
 
 from mdk_mav import config
 from mdk_mav.config import Config
+from mdk_mav.credibility.meter import CredibilityMeter
+from mdk_mav.credibility.scales import scales_from_model, signature
+from mdk_mav.model import checkpoint
 from mdk_mav.offline import calibration, runner
-from mdk_mav.twin import calibrate as ca
-from mdk_mav.twin import checkpoint
-from mdk_mav.twin.credibility_meter import CredibilityMeter
-from mdk_mav.twin.credibility_scales import scales_from_model, signature
+from mdk_mav.training import calibrate as ca
 
 torch.set_num_threads(1)
 TLOGS = Path(__file__).resolve().parents[1] / "tlogs"

@@ -8,7 +8,7 @@ import torch
 
 from mdk_mav.config import ModelConfig
 from mdk_mav.errors import CheckpointError
-from mdk_mav.twin import checkpoint
+from mdk_mav.model import checkpoint
 
 torch.set_num_threads(1)
 

@@ -9,16 +9,15 @@ import numpy as np
 import pytest
 
 from mdk_mav.config import Config, CredibilityConfig
-from mdk_mav.errors import CheckpointError
-from mdk_mav.twin.credibility import (
-    CredibilityMeter,
+from mdk_mav.credibility.formulas import (
     consistency_ratio,
     credibility,
-    error_levels,
     prediction_error,
-    scales_from_model,
     sequence_consistency,
 )
+from mdk_mav.credibility.meter import CredibilityMeter
+from mdk_mav.credibility.scales import error_levels, scales_from_model
+from mdk_mav.errors import CheckpointError
 
 
 def unscaled_meter(**kw):
@@ -119,7 +118,7 @@ def test_error_levels_from_meta_and_missing():
 def _persistence_with_stats():
     import torch
 
-    from mdk_mav.twin.baselines import Persistence
+    from mdk_mav.model.baselines import Persistence
 
     f = Persistence()
     f.state_mean.copy_(torch.arange(10.0, dtype=torch.float64))
@@ -161,8 +160,8 @@ def test_default_calibration_on_sample_flights():
     motor fault (thrust loss ramped over ~17 s) drops C below gamma within a few seconds of its onset."""
     import json
 
+    from mdk_mav.model import checkpoint
     from mdk_mav.state.logs import assemble_log
-    from mdk_mav.twin import checkpoint
     from mdk_mav.twin.runtime import Twin
 
     cfg = Config().replace("evolution", enabled=False)
@@ -201,7 +200,7 @@ def _ramp_flight(n=30, v=0.1):
 
 
 def test_horizon_predictions_alignment_hand_numbers():
-    from mdk_mav.twin.credibility import horizon_predictions
+    from mdk_mav.credibility.scales import horizon_predictions
 
     f = _persistence_with_stats()  # history 1: the prediction of X[k] made at k-H is X[k-H] (pose)
     X = _ramp_flight()
@@ -221,7 +220,7 @@ def test_horizon_predictions_alignment_hand_numbers():
 
 
 def test_horizon_error_level_hand_numbers_and_meta():
-    from mdk_mav.twin.credibility import (
+    from mdk_mav.credibility.scales import (
         HORIZON_META_KEY,
         horizon_error_level,
         horizon_level,
@@ -262,7 +261,8 @@ def test_meter_horizon_error_term_hand_numbers():
 
 
 def test_meter_combined_error_hand_numbers():
-    from mdk_mav.twin.credibility import RollingMean, combined_error
+    from mdk_mav.credibility.formulas import combined_error
+    from mdk_mav.credibility.rolling import RollingMean
 
     assert combined_error(0.3, 1.0, 0.1, 0.5) == pytest.approx(0.3)
     assert combined_error(0.1, 1.0, 0.4, 0.5) == pytest.approx(0.8)
@@ -328,8 +328,8 @@ def test_horizon_calibration_detects_wind():
 
     import torch
 
+    from mdk_mav.model import checkpoint
     from mdk_mav.state.logs import assemble_log
-    from mdk_mav.twin import checkpoint
     from mdk_mav.twin.runtime import Twin
 
     torch.set_num_threads(1)

@@ -181,7 +181,7 @@ def test_bad_config_and_missing_model_are_one_line_exit_2(tmp_path):
 
 
 def _sample_data():
-    from mdk_mav.twin.checkpoint import default_model_path
+    from mdk_mav.model.checkpoint import default_model_path
 
     # MDK_MAV_TEST_MODEL: run this test with another checkpoint than the bundled one
     model = Path(os.environ.get("MDK_MAV_TEST_MODEL") or default_model_path())
@@ -393,9 +393,9 @@ def test_parts_in_process_evolution_events_reach_saver_stats_and_gcs(tmp_path):
 
     from mdk_mav.config import Config
     from mdk_mav.daemon.run import Daemon
+    from mdk_mav.model.checkpoint import default_model_path
     from mdk_mav.sources.tlog import iter_tlog
     from mdk_mav.state.assembly import StateAssembler
-    from mdk_mav.twin.checkpoint import default_model_path
 
     if not default_model_path().exists():
         pytest.skip("bundled model not generated yet")

@@ -1,4 +1,4 @@
-"""mdk_mav.twin.detector: CUSUM, alarm hysteresis and thresholds on hand-checked numbers."""
+"""mdk_mav.credibility.detector: CUSUM, alarm hysteresis and thresholds on hand-checked numbers."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from mdk_mav.twin import detector as det
+from mdk_mav.credibility import detector as det
 
 nan = math.nan
 

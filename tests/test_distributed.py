@@ -1,5 +1,5 @@
 """Fleet training under torchrun (issue 13): two real gloo ranks on 127.0.0.1, a real SIGKILL mid-run, a
-resume from the resume file, and what each result is expected to equal (twin/fleet.py's docstring).
+resume from the resume file, and what each result is expected to equal (training/stream.py's docstring).
 
 * 2 ranks killed after an epoch and started again = 2 ranks never killed, bit for bit;
 * 2 ranks vs one process: not the same model (each rank steps on half of every chunk), validation error
@@ -23,7 +23,7 @@ import pytest
 import torch
 
 from mdk_mav import cli
-from mdk_mav.twin import distributed
+from mdk_mav.training import distributed
 
 TLOG = Path(__file__).resolve().parents[1] / "tlogs" / "sample_short.tlog"
 EPOCHS = 2

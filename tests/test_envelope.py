@@ -1,6 +1,7 @@
-"""The training envelope (twin/envelope.py): the maths on hand-checked numbers, the Twin's per-step verdict,
-the GCS messages and the policy's texts (sinks/gcs.py), the csv columns and the summary block. The end-to-end
-replay of a flight flown at twice the training speed and the daemon's MDK_ENV over UDP are at the end."""
+"""The training envelope (credibility/envelope.py): the maths on hand-checked numbers, the Twin's per-step
+verdict, the GCS messages and the policy's texts (sinks/gcs.py), the csv columns and the summary block. The
+end-to-end replay of a flight flown at twice the training speed and the daemon's MDK_ENV over UDP are at
+the end."""
 
 from __future__ import annotations
 
@@ -13,8 +14,8 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from mdk_mav.config import Config
+from mdk_mav.credibility import envelope as ev
 from mdk_mav.sinks import gcs
-from mdk_mav.twin import envelope as ev
 
 ROOT = Path(__file__).resolve().parents[1]
 RATE = 10.0  # span = 0.2 s * 10 Hz = 2 samples
@@ -128,7 +129,7 @@ def test_check_needs_the_speed_history_and_resets():
 def model():
     """A constant-velocity baseline: trains in no time, carries meta like any model."""
     from mdk_mav.config import ModelConfig, TrainConfig
-    from mdk_mav.twin import checkpoint
+    from mdk_mav.model import checkpoint
 
     f = checkpoint.build(ModelConfig(kind="constvel"))
     _, X = _flight(n=400)
@@ -308,7 +309,7 @@ def test_replay_flags_the_fast_flight_not_the_nominal_one(flights, tmp_path):
 
     import mavgen
 
-    from mdk_mav.twin import checkpoint
+    from mdk_mav.model import checkpoint
 
     nominal, fast, model = flights
     env = checkpoint.load(model).meta["envelope"]
@@ -371,7 +372,7 @@ def test_daemon_sends_mdk_env_over_udp(flights, tmp_path):
 def test_add_envelope_script_refits_what_train_recorded(flights, tmp_path):
     import importlib.util
 
-    from mdk_mav.twin import checkpoint
+    from mdk_mav.model import checkpoint
 
     nominal, fast, model = flights
     spec = importlib.util.spec_from_file_location("add_envelope", ROOT / "scripts" / "add_envelope.py")
@@ -398,7 +399,7 @@ def test_add_envelope_script_changes_nothing_but_the_envelope(flights, tmp_path)
 
     import torch
 
-    from mdk_mav.twin import checkpoint
+    from mdk_mav.model import checkpoint
 
     nominal, _, model = flights
     spec = importlib.util.spec_from_file_location("add_envelope", ROOT / "scripts" / "add_envelope.py")
@@ -420,7 +421,7 @@ def test_bundled_model_carries_an_envelope_from_its_training_flights():
     """mdk_mav/data/default_model.pt: envelope fitted by scripts/add_envelope.py on tlogs/train_nominal.tlog
     and tlogs/val_nominal.tlog (the flights its meta["data"] names), so the twin judges it (no
     envelope_unknown)."""
-    from mdk_mav.twin import checkpoint
+    from mdk_mav.model import checkpoint
 
     m = checkpoint.load(checkpoint.default_model_path())
     env = m.meta["envelope"]

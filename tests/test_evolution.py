@@ -11,8 +11,8 @@ import torch
 from torch import nn
 
 from mdk_mav.config import Config, EvolutionConfig, TrainConfig
+from mdk_mav.model.forecaster import Forecaster
 from mdk_mav.twin.evolution import Evolver, adaptive_lr, finetune, smooth_params, split_window
-from mdk_mav.twin.forecaster import Forecaster
 
 torch.set_num_threads(1)
 
@@ -235,7 +235,7 @@ def test_min_gain_and_horizon_guard(model):
 def test_horizon_holdout_error_hand_numbers():
     import torch
 
-    from mdk_mav.twin.baselines import Persistence
+    from mdk_mav.model.baselines import Persistence
     from mdk_mav.twin.evolution import horizon_holdout_error
 
     f = Persistence()
@@ -249,7 +249,7 @@ def test_horizon_holdout_error_hand_numbers():
 
 def test_window_objective_is_the_training_loss():
     from mdk_mav.config import ModelConfig
-    from mdk_mav.twin.model import MDK
+    from mdk_mav.model.mdk import MDK
 
     torch.manual_seed(0)
     f = MDK(ModelConfig(taus=[1, 2], lengths=[2, 2], latent=8, hidden=16, dropout=0.0))

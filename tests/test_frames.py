@@ -22,8 +22,8 @@ import yaml
 
 from mdk_mav import cli, config, layout
 from mdk_mav.errors import CheckpointError
+from mdk_mav.model import checkpoint
 from mdk_mav.state.series import Sample, Segment, StateSeries
-from mdk_mav.twin import checkpoint
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import mavgen  # noqa: E402
@@ -173,8 +173,8 @@ def test_checkpoint_without_n_motors_is_a_quad(tmp_path):
 
 
 def test_credibility_channels_and_ground_gate_follow_n():
-    from mdk_mav.twin import credibility as cr
-    from mdk_mav.twin.ground import is_idle, on_ground
+    from mdk_mav.credibility import formulas as cr
+    from mdk_mav.credibility.ground import is_idle, on_ground
 
     assert cr.channel_indices("pose", 6) == (6, 7, 8, 9, 10, 11)
     assert cr.channel_indices("all", 8) == tuple(range(14))
@@ -240,7 +240,7 @@ def test_runner_refuses_another_frame():
 
 def test_train_refuses_a_model_for_another_frame_and_mixed_frames():
     from mdk_mav.errors import InputError
-    from mdk_mav.twin.train import data_motors, train_segments
+    from mdk_mav.training.pipeline import data_motors, train_segments
 
     quad = checkpoint.build(config.ModelConfig(kind="persistence"))
     with pytest.raises(CheckpointError, match="^the persistence model is for 4 motors, the training data "

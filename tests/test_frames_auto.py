@@ -15,9 +15,9 @@ from pymavlink import mavutil
 
 from mdk_mav import config, layout
 from mdk_mav.errors import ConfigError, InputError
+from mdk_mav.model import checkpoint
 from mdk_mav.state import frame
 from mdk_mav.state.logs import assemble_log, plan_log
-from mdk_mav.twin import checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 HEXA, OCTA, QUAD = ROOT / "tlogs" / "sample_hexa.tlog", ROOT / "tlogs" / "sample_octa.tlog", \

@@ -134,7 +134,7 @@ def test_critical_after_n_failed_evolutions_once():
 
 
 def test_failed_evolutions_outside_the_envelope_do_not_escalate():
-    from mdk_mav.twin.envelope import Outside
+    from mdk_mav.credibility.envelope import Outside
 
     p = AlertPolicy(_cfg(critical_after_failures=2))
     out = p.update(0.0, 0.5) + p.update(2.0, 0.5)  # WARNING at 2.0

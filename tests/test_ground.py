@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from mdk_mav.config import Config
-from mdk_mav.twin.ground import GroundGate, on_ground
+from mdk_mav.credibility.ground import GroundGate, on_ground
 
 
 def state(motors, z):

@@ -317,7 +317,7 @@ def _in_process(tmp_path, state=None, ref_s: float = 20.0, **persist):
 
     from mdk_mav.config import Config
     from mdk_mav.daemon.run import Daemon
-    from mdk_mav.twin.checkpoint import default_model_path
+    from mdk_mav.model.checkpoint import default_model_path
 
     if not default_model_path().exists():
         pytest.skip("bundled model not generated yet")

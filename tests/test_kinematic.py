@@ -10,11 +10,11 @@ import torch
 from test_model import flight
 
 from mdk_mav.config import ModelConfig, TrainConfig
-from mdk_mav.twin import checkpoint
-from mdk_mav.twin import features as ft
-from mdk_mav.twin import fit as fitting
-from mdk_mav.twin.baselines import ConstVel, Persistence
-from mdk_mav.twin.rollout import StreamingRollout
+from mdk_mav.model import checkpoint
+from mdk_mav.model import features as ft
+from mdk_mav.model.baselines import ConstVel, Persistence
+from mdk_mav.model.rollout import StreamingRollout
+from mdk_mav.training import fit as fitting
 
 torch.set_num_threads(1)
 T = lambda v: torch.tensor([v], dtype=torch.float64)  # noqa: E731

@@ -9,10 +9,10 @@ import pytest
 import torch
 
 from mdk_mav.config import ModelConfig, TrainConfig
-from mdk_mav.twin import checkpoint
-from mdk_mav.twin import features as ft
-from mdk_mav.twin.baselines import ConstVel, DMDc, Persistence
-from mdk_mav.twin.model import MDK, KoopmanAE
+from mdk_mav.model import checkpoint
+from mdk_mav.model import features as ft
+from mdk_mav.model.baselines import ConstVel, DMDc, Persistence
+from mdk_mav.model.mdk import MDK, KoopmanAE
 
 torch.set_num_threads(1)
 
@@ -149,7 +149,7 @@ def test_mdk_structure_and_loss_bookkeeping():
     f = fitted("mdk", X)
     assert f.decoder[0].in_features == 64
     assert float(f.weights().detach().sum()) == pytest.approx(1.0)
-    from mdk_mav.twin.fit import batch, cache
+    from mdk_mav.training.fit import batch, cache
 
     c, ks = cache(f, [X])
     b = batch(c, torch.from_numpy(ks[:16]))

@@ -1,6 +1,6 @@
-"""Sensor noise (twin/noise.py): the estimator on hand-made signals, the streaming form against the batch
-one, the deflation on hand numbers, the meter's one-step Error term with 4x noise, the envelope's flag and
-the model's measured sensitivity on the bundled model."""
+"""Sensor noise (credibility/noise.py): the estimator on hand-made signals, the streaming form against the
+batch one, the deflation on hand numbers, the meter's one-step Error term with 4x noise, the envelope's flag
+and the model's measured sensitivity on the bundled model."""
 
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from mdk_mav.config import Config, CredibilityConfig
-from mdk_mav.twin import envelope as ev
-from mdk_mav.twin import noise
-from mdk_mav.twin.credibility_meter import CredibilityMeter
+from mdk_mav.credibility import envelope as ev
+from mdk_mav.credibility import noise
+from mdk_mav.credibility.meter import CredibilityMeter
 
 RATE = 20.0
 
@@ -136,9 +136,9 @@ def test_bundled_model_sensitivity_is_about_two():
     20 Hz varied-set models, 2026-12-19)."""
     from pathlib import Path
 
+    from mdk_mav.model import checkpoint
     from mdk_mav.state.logs import assemble_log
-    from mdk_mav.twin import checkpoint
-    from mdk_mav.twin.train import airborne_parts
+    from mdk_mav.training.pipeline import airborne_parts
 
     root = Path(__file__).resolve().parents[1]
     model = checkpoint.load(checkpoint.default_model_path())
@@ -159,10 +159,10 @@ def test_twin_on_a_noisier_flight_keeps_its_credibility_and_says_why():
     without it (the paper's one-step Error) C drops."""
     from pathlib import Path
 
+    from mdk_mav.model import checkpoint
     from mdk_mav.offline.runner import run_twin
     from mdk_mav.state.logs import assemble_log
-    from mdk_mav.twin import checkpoint
-    from mdk_mav.twin.train import airborne_parts
+    from mdk_mav.training.pipeline import airborne_parts
 
     root = Path(__file__).resolve().parents[1]
     model = checkpoint.load(checkpoint.default_model_path())

@@ -16,11 +16,11 @@ import torch
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from mdk_mav import cli, config
+from mdk_mav.model import checkpoint
 from mdk_mav.offline import runner
 from mdk_mav.offline.summary import credibility_coverage
 from mdk_mav.sinks import annotate
 from mdk_mav.sinks.annotate import Record
-from mdk_mav.twin import checkpoint
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import mavgen  # noqa: E402

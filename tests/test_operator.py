@@ -141,7 +141,7 @@ def test_run_trace_is_the_replay_twin():
     k = int(np.flatnonzero(scored)[-1])
     w = int(prep.cfg.credibility.window)
     meter_err = ref.error[k]
-    from mdk_mav.twin.credibility_meter import CredibilityMeter
+    from mdk_mav.credibility.meter import CredibilityMeter
 
     m = CredibilityMeter.from_model(prep.model, prep.cfg.credibility)
     assert np.mean(tr.z1[k - w + 1 : k + 1]) * m.error_scale == pytest.approx(meter_err, rel=1e-6)

@@ -164,11 +164,11 @@ def test_failed_rename_leaves_no_temp_file_and_keeps_what_was_there(tmp_path):
 
 
 def test_with_real_forecaster_checkpoints(tmp_path):
-    """The store's default save/load are mdk_mav.twin.checkpoint's; meta survives the round trip."""
+    """The store's default save/load are mdk_mav.model.checkpoint's; meta survives the round trip."""
     import numpy as np
 
     from mdk_mav.config import Config
-    from mdk_mav.twin import baselines, checkpoint
+    from mdk_mav.model import baselines, checkpoint
 
     X = np.cumsum(np.full((200, 10), 0.01), axis=0)
     f = baselines.ConstVel()

@@ -14,8 +14,8 @@ import pytest
 
 from mdk_mav import config
 from mdk_mav.errors import ConfigError
+from mdk_mav.model import checkpoint
 from mdk_mav.offline import runner
-from mdk_mav.twin import checkpoint
 
 MODEL_HZ = 30.303  # the bundled model's grid
 WARNING = 4  # MAV_SEVERITY_WARNING

@@ -6,8 +6,8 @@ import numpy as np
 import torch
 
 from mdk_mav.config import ModelConfig, TrainConfig
-from mdk_mav.twin import checkpoint
-from mdk_mav.twin import fit as fitting
+from mdk_mav.model import checkpoint
+from mdk_mav.training import fit as fitting
 
 torch.set_num_threads(1)
 
@@ -67,8 +67,8 @@ def test_attitude_loss_weight_reweights_the_loss():
 
 
 def test_window_rollout_re_embeds_predictions():
-    from mdk_mav.twin.forecaster import Forecaster
-    from mdk_mav.twin.rollout import latent_kernel
+    from mdk_mav.model.forecaster import Forecaster
+    from mdk_mav.model.rollout import latent_kernel
 
     f, _ = _fit(epochs=1)
     X = flight(120, seed=7)
@@ -123,7 +123,7 @@ def test_the_real_10hz_config_is_the_benchs_recipe_w():
 
 
 def test_train_hints_the_10hz_recipe_only_where_it_applies():
-    from mdk_mav.twin.train import verdict_lines
+    from mdk_mav.training.pipeline import verdict_lines
 
     v = {"worse": ["mdk is worse than constant velocity at one step"], "not_checked": [], "ok": False,
          "checks": []}

@@ -36,7 +36,7 @@ def flight(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def model(flight, tmp_path_factory) -> Path:
     """The bundled model, else a tiny MDK trained for real on the flight (a few seconds)."""
-    from mdk_mav.twin import checkpoint
+    from mdk_mav.model import checkpoint
 
     bundled = checkpoint.default_model_path()
     if bundled.is_file():

@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from mdk_mav.config import ModelConfig, TrainConfig
-from mdk_mav.twin.checkpoint import build
-from mdk_mav.twin.rollout import StreamingRollout
+from mdk_mav.model.checkpoint import build
+from mdk_mav.model.rollout import StreamingRollout
 from tests.test_evolution import synth_flight
 
 torch.set_num_threads(1)

@@ -154,8 +154,8 @@ def test_background_step_swaps_model(model):
 
 def test_real_mdk_twin_evolves_and_replays_like_stepping(tmp_path):
     from mdk_mav.config import ModelConfig, TrainConfig
-    from mdk_mav.twin import checkpoint
-    from mdk_mav.twin.model import MDK
+    from mdk_mav.model import checkpoint
+    from mdk_mav.model.mdk import MDK
 
     torch.manual_seed(0)
     mdk = MDK(ModelConfig(taus=[1, 3], lengths=[2, 3], latent=8, hidden=16, dropout=0.0))
@@ -201,7 +201,7 @@ def horizon_cfg(horizon, mode="replace", **evo):
 
 def test_horizon_1_is_one_step_bit_for_bit(model):
     """credibility.horizon = 1: C is exactly the meter fed with the one-step predictions (the paper)."""
-    from mdk_mav.twin.credibility import CredibilityMeter
+    from mdk_mav.credibility.meter import CredibilityMeter
 
     t, X = drifting_flight(300, 200)
     cfg = cfg_for(enabled=False)
@@ -252,7 +252,7 @@ def test_step_horizon_alignment(model):
 def test_run_segment_equals_stepping_horizon(model):
     import copy
 
-    from mdk_mav.twin.credibility import store_horizon_level
+    from mdk_mav.credibility.scales import store_horizon_level
 
     horizon = 6
     m = copy.deepcopy(model)
@@ -330,7 +330,7 @@ def test_background_swap_catches_the_prepared_rollouts_up():
     the loop only pushes the samples that arrived meanwhile: the H-step predictions after the swap are
     the new model's rollouts, exactly."""
     from mdk_mav.config import ModelConfig, TrainConfig
-    from mdk_mav.twin.model import MDK
+    from mdk_mav.model.mdk import MDK
 
     torch.manual_seed(0)
     mdk = MDK(ModelConfig(taus=[1, 3], lengths=[2, 3], latent=8, hidden=16, dropout=0.0))
@@ -361,8 +361,8 @@ def test_stream_predictions_catch_a_prepared_roll_up_from_its_trigger_mark(model
     rebuilds when that is not possible (a reset in between) or not cheaper (horizon or more samples)."""
     import copy
 
+    from mdk_mav.model.rollout import StreamingRollout
     from mdk_mav.twin.predictions import Rows, StreamPredictions
-    from mdk_mav.twin.rollout import StreamingRollout
 
     horizon, history = 4, model.history
     _, X = drifting_flight(80, 60)

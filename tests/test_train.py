@@ -11,12 +11,12 @@ import torch
 
 from mdk_mav import cli
 from mdk_mav.config import Config, ModelConfig, TrainConfig
+from mdk_mav.model import checkpoint
+from mdk_mav.model.baselines import Persistence
+from mdk_mav.model.metrics import versus_baselines
 from mdk_mav.state.series import Segment
-from mdk_mav.twin import checkpoint
-from mdk_mav.twin.baselines import Persistence
-from mdk_mav.twin.fit import split_by_time
-from mdk_mav.twin.metrics import versus_baselines
-from mdk_mav.twin.train import compare, format_report, train_segments
+from mdk_mav.training.fit import split_by_time
+from mdk_mav.training.pipeline import compare, format_report, train_segments
 
 torch.set_num_threads(1)
 SHARED = Path(__file__).resolve().parents[2] / "shared"

@@ -26,9 +26,9 @@ def run(args, cfg) -> int:
     from pathlib import Path
 
     from mdk_mav.errors import InputError
+    from mdk_mav.model import checkpoint
     from mdk_mav.offline import calibration, runner
     from mdk_mav.sources.inputs import expand
-    from mdk_mav.twin import checkpoint
 
     if args.budget is not None:
         if not args.budget > 0:

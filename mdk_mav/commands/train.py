@@ -36,8 +36,8 @@ def add_arguments(parser) -> None:
 
 def run(args, cfg) -> int:
     from mdk_mav.errors import InputError
-    from mdk_mav.twin import checkpoint
-    from mdk_mav.twin.train import format_report, train_files, verdict_lines
+    from mdk_mav.model import checkpoint
+    from mdk_mav.training.pipeline import format_report, train_files, verdict_lines
 
     changes = {}
     if args.epochs is not None:
@@ -66,7 +66,7 @@ def run(args, cfg) -> int:
             mch["formulation"] = args.formulation
         cfg = cfg.replace("model", **mch)
     from mdk_mav.sources.inputs import expand
-    from mdk_mav.twin import distributed
+    from mdk_mav.training import distributed
 
     logs = [str(p) for p in expand(args.tlogs)]
     val = [str(p) for p in expand(args.val)] if args.val else None
@@ -75,7 +75,7 @@ def run(args, cfg) -> int:
         model, report = train_files(logs, cfg, val_paths=val, progress=not args.no_progress)
         path = checkpoint.save(model, args.output)
     else:
-        from mdk_mav.twin import fleet
+        from mdk_mav.training import stream as fleet
 
         try:
             model, report = fleet.train_files(logs, cfg, val_paths=val, progress=not args.no_progress,

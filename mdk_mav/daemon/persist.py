@@ -32,7 +32,7 @@ TMP_SUFFIX = ".tmp"
 
 def fingerprint(path: str | Path) -> str:
     """sha256 of a file (the base model's identity)."""
-    from mdk_mav.twin.checkpoint import sha256_file
+    from mdk_mav.model.checkpoint import sha256_file
 
     return sha256_file(path)
 
@@ -86,13 +86,13 @@ def _shapes(model) -> dict:
 
 
 def _default_save(model, path: Path, meta: dict) -> None:
-    from mdk_mav.twin import checkpoint
+    from mdk_mav.model import checkpoint
 
     checkpoint.save(model, path, meta)
 
 
 def _default_load(path: Path):
-    from mdk_mav.twin import checkpoint
+    from mdk_mav.model import checkpoint
 
     return checkpoint.load(path)
 

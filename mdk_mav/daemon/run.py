@@ -37,7 +37,7 @@ RECV_SLICE_S = 0.05
 class Daemon:
     def __init__(self, cfg, *, model_path: str | None = None, reset: bool = False, env=None,
                  stop: Stop | None = None):
-        from mdk_mav.twin import checkpoint
+        from mdk_mav.model import checkpoint
 
         self.cfg = cfg
         self.stop = stop or Stop()

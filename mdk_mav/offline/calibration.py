@@ -2,7 +2,7 @@
 
     flight = nominal_flight(model, cfg, segments, name)     # a frozen twin's raw window terms
     cal = calibrate_model(model, cfg, [flight, ...], method="held-out flights")
-    model.meta["calibration"] == cal                          # what the meter reads (credibility_scales)
+    model.meta["calibration"] == cal                          # what the meter reads (credibility/scales.py)
 
 The frozen twin runs with ``credibility.calibration: off`` (the k x validation-level scales, whatever an
 earlier calibration said) and with a huge fixed ``seq_scale``, so that S = 1 - R / seq_scale never clips
@@ -15,14 +15,14 @@ import datetime as _dt
 
 import numpy as np
 
-from mdk_mav.twin.calibrate import Flight, choose_cusum, choose_scales
+from mdk_mav.training.calibrate import Flight, choose_cusum, choose_scales
 
 _RAW_SEQ_SCALE = 1.0e6  # R of a nominal window is < 100 (min_motion floors the denominator)
 
 
 def base_scales(model, cfg) -> dict:
     """The model's k x validation-level scales for this credibility config (no calibration applied)."""
-    from mdk_mav.twin.credibility_scales import scales_from_model
+    from mdk_mav.credibility.scales import scales_from_model
 
     sc = scales_from_model(model, cfg.replace("credibility", calibration="off").credibility)
     return {"error_scale": float(sc["error_scale"]), "seq_scale": float(sc["seq_scale"]),
@@ -46,8 +46,8 @@ def nominal_flight(model, cfg, segments, name: str) -> Flight:
 def _h_step_residual(model, cfg, segments, run) -> np.ndarray | None:
     """Per-sample ||e_H|| over the H-step channels / the model's H-step validation mean (NaN where the
     twin gave no verdict), None without an H-step term."""
+    from mdk_mav.credibility.meter import CredibilityMeter
     from mdk_mav.offline.runner import _segments
-    from mdk_mav.twin.credibility_meter import CredibilityMeter
 
     if not run.combined or run.y_hat_h is None:
         return None
@@ -63,7 +63,7 @@ def _h_step_residual(model, cfg, segments, run) -> np.ndarray | None:
 def calibrate_model(model, cfg, flights: list[Flight], method: str, store: bool = True) -> dict:
     """Choose the scales on ``flights`` within ``credibility.false_alarms_per_hour`` and (``store``) keep
     them with their evidence in ``model.meta["calibration"]``."""
-    from mdk_mav.twin.credibility_scales import CALIBRATION_META_KEY, signature
+    from mdk_mav.credibility.scales import CALIBRATION_META_KEY, signature
 
     ccfg = cfg.credibility
     res = choose_scales(flights, base_scales(model, cfg), float(ccfg.alpha), cfg.gcs,

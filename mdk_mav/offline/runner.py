@@ -38,7 +38,7 @@ def replay_config(cfg, gamma: float | None = None, window: int | None = None, no
 
 def load_model(model_path: str | Path | None = None):
     """(model, its path): ``model_path``, else the bundled model (a one-line error if it is missing)."""
-    from mdk_mav.twin import checkpoint
+    from mdk_mav.model import checkpoint
 
     path = Path(model_path) if model_path else checkpoint.default_model_path()
     if not model_path and not path.is_file():
@@ -115,7 +115,7 @@ def series_motors(series, cfg) -> tuple[int | None, list | None]:
 
 def check_frame(model, path: Path, model_path, series, cfg) -> None:
     """A model built for another frame than the log's refuses it: one line naming the fix (exit 2)."""
-    from mdk_mav.twin import checkpoint
+    from mdk_mav.model import checkpoint
 
     n, channels = series_motors(series, cfg)
     if n is not None:
@@ -150,7 +150,7 @@ class TwinRun:
     combined: bool = False  # the twin's credibility combined its one-step and H-step terms
     excluded: np.ndarray | None = None  # why the gate held a sample out (state.segments), None = scored
     envelope: np.ndarray | None = None  # StepResult.envelope per sample (None not judged, () inside)
-    envelope_known: bool = False  # the model carries a training envelope (twin/envelope.py)
+    envelope_known: bool = False  # the model carries a training envelope (credibility/envelope.py)
     alarm: np.ndarray | None = None  # credibility.detector cusum: 1 / 0 / NaN (no verdict); else None
     cusum: np.ndarray | None = None  # ... the CUSUM statistic S (H-step validation means)
     detector: dict | None = None  # the twin's cusum_params (k, h, unit, source); None: window detector

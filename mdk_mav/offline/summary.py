@@ -87,11 +87,11 @@ def excluded_counts(run, rate_hz: float) -> dict:
 
 
 def envelope_summary(run, rate_hz: float, why_unknown: str | None = None) -> dict:
-    """Time outside the model's training envelope (twin/envelope.py) over the judged (airborne) samples:
-    with a flight condition outside (``outside_s``, ``fraction_outside``), with only motor levels outside
-    (``motors_only_s``: how a motor fault looks), by feature, the worst value per feature, and the line a
-    person reads."""
-    from mdk_mav.twin import envelope as ev
+    """Time outside the model's training envelope (credibility/envelope.py) over the judged (airborne)
+    samples: with a flight condition outside (``outside_s``, ``fraction_outside``), with only motor levels
+    outside (``motors_only_s``: how a motor fault looks), by feature, the worst value per feature, and
+    the line a person reads."""
+    from mdk_mav.credibility import envelope as ev
 
     if not getattr(run, "envelope_known", False) or run.envelope is None:
         why = why_unknown or "the model has no training envelope"
@@ -215,6 +215,6 @@ def build_summary(prep, evo, frozen, onset: float | None, sidecar: dict | None, 
 
 
 def _why_unknown(model) -> str | None:
-    from mdk_mav.twin.envelope import usable
+    from mdk_mav.credibility.envelope import usable
 
     return usable((getattr(model, "meta", None) or {}).get("envelope"))

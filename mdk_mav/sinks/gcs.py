@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from mdk_mav.twin.envelope import conditions
+from mdk_mav.credibility.envelope import conditions
 
 # Real MAV_SEVERITY values (common.xml), re-exported so callers need not import a dialect.
 EMERGENCY = mavlink2.MAV_SEVERITY_EMERGENCY
@@ -52,7 +52,7 @@ def clip_text(text: str, limit: int = STATUSTEXT_LEN) -> bytes:
 def env_value(envelope) -> float | None:
     """MDK_ENV of a StepResult.envelope: None (not judged) -> not sent, else ``envelope.verdict``: 0.0
     inside, 1.0 a flight condition outside, 2.0 only motor levels outside."""
-    from mdk_mav.twin.envelope import verdict
+    from mdk_mav.credibility.envelope import verdict
 
     v = verdict(envelope)
     return None if v is None else float(v)
@@ -152,7 +152,8 @@ class AlertPolicy:
       while C is still below; an evolution event while a flight condition is outside the training
       envelope is not counted (a twin that cannot learn what it has never seen is no news).
     - NOTICE when a flight condition leaves the training envelope (``envelope``: StepResult.envelope;
-      twin/envelope.py) naming the first one, INFO when they have been back inside for ``alert_after_s``:
+      credibility/envelope.py) naming the first one, INFO when they have been back inside for
+      ``alert_after_s``:
       not a vehicle fault, but C means less there; a WARNING / CRITICAL sent while one is outside says so
       (ENV_NOTE), so "never seen this" is told from "not behaving like itself". Motor levels alone beyond
       the training range say nothing here: that is what a motor fault looks like;

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from mdk_mav import STATE_FIELDS, layout
-from mdk_mav.twin.envelope import verdict
+from mdk_mav.credibility.envelope import verdict
 
 YAW = -1  # the last channel of every frame's state (mdk_mav.layout)
 
@@ -151,8 +151,9 @@ def csv_columns(n_motors: int = 4) -> list[str]:
     # evolution at this sample; ground: the ground gate held the sample out of scoring
     # out_of_envelope: 1 a flight condition outside the training envelope, 2 only motor levels outside,
     # 0 inside, empty when not judged (no envelope in the model, ground); envelope_features: every
-    # feature outside, "+"-joined (twin/envelope.py); alarm: the twin's CUSUM alarm (1 / 0, empty with the
-    # window detector or no verdict), cusum: its statistic over its threshold (the WARNING comes at 1)
+    # feature outside, "+"-joined (credibility/envelope.py); alarm: the twin's CUSUM alarm (1 / 0, empty
+    # with the window detector or no verdict), cusum: its statistic over its threshold (the WARNING comes
+    # at 1)
     cols = ["t", "C", "Error", "S", "triggered", "evolved", "Error_H", "reverted", "ground",
             "out_of_envelope", "envelope_features", "alarm", "cusum"]
     for name in layout.state_fields(n_motors):

@@ -3,7 +3,7 @@
 ``assemble_many`` hashes each log, takes its series from the cache (``state/cache.py``) when the entry is
 there and otherwise assembles it (``state.logs.assemble_log``, any format) in a process pool and stores
 it. It returns the cache entries, not the arrays: the parent process never holds the fleet in memory,
-the training stream (``twin/dataset.py``) reads segments from the entries when it needs them.
+the training stream (``training/dataset.py``) reads segments from the entries when it needs them.
 
 The first good log fixes the grid rate (the config's, or what "auto" chose for it) and every other log
 is assembled on that grid, as ``mdk-mav train`` always did: one model sees one grid. A log that cannot

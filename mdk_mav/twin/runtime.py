@@ -24,9 +24,9 @@ The source also says whether evolution runs inline: always in replay (a replay i
 configured (evolution.background: the fine-tune in a worker thread, the loop predicting with the old
 model until it is done). Replay and stepping give the same results (tests/test_runtime.py).
 
-Ground gate (credibility.ground_gate, mdk_mav.twin.ground): samples on or near the ground are not scored
-(C None, ``ground`` True) and cannot trigger an evolution; the credibility window starts afresh after them.
-The model keeps predicting through them.
+Ground gate (credibility.ground_gate, mdk_mav.credibility.ground): samples on or near the ground are not
+scored (C None, ``ground`` True) and cannot trigger an evolution; the credibility window starts afresh after
+them. The model keeps predicting through them.
 """
 
 from __future__ import annotations
@@ -38,13 +38,13 @@ import numpy as np
 
 from mdk_mav import log
 from mdk_mav.config import Config
-from mdk_mav.twin.credibility_formulas import horizon_state_channels
-from mdk_mav.twin.credibility_meter import CredibilityMeter
-from mdk_mav.twin.credibility_scales import cusum_params
-from mdk_mav.twin.detector import Cusum
-from mdk_mav.twin.envelope import EnvelopeCheck
+from mdk_mav.credibility.detector import Cusum
+from mdk_mav.credibility.envelope import EnvelopeCheck
+from mdk_mav.credibility.formulas import horizon_state_channels
+from mdk_mav.credibility.ground import GroundGate
+from mdk_mav.credibility.meter import CredibilityMeter
+from mdk_mav.credibility.scales import cusum_params
 from mdk_mav.twin.evolution import Evolver
-from mdk_mav.twin.ground import GroundGate
 from mdk_mav.twin.predictions import NONE, BatchPredictions, Rows, StreamPredictions
 from mdk_mav.twin.swap import ModelSwap
 
@@ -72,7 +72,7 @@ class StepResult:
     alarm: bool | None = None  # detector cusum: the CUSUM's alarm (None: window detector, or no verdict)
     cusum: float | None = None  # ... and its statistic S, in H-step validation means
     sample_error: float | None = None  # this sample's one-step error as the Error term averages it (raw
-    # ||y - y_hat|| over the channels, deflated by the sensor noise beyond training: twin/noise.py)
+    # ||y - y_hat|| over the channels, deflated by the sensor noise beyond training: credibility/noise.py)
 
 
 _EVENTS = ("accepted", "rolled_back", "reverted")

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from mdk_mav import log
-from mdk_mav.twin.credibility_meter import CredibilityMeter
+from mdk_mav.credibility.meter import CredibilityMeter
 from mdk_mav.twin.evolution import FinetuneResult
 
 logger = log.get(__name__)

@@ -13,10 +13,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from mdk_mav import layout
-from mdk_mav.twin.fit import as_arrays
+from mdk_mav.training.fit import as_arrays
 
 if TYPE_CHECKING:
-    from mdk_mav.twin.forecaster import Forecaster
+    from mdk_mav.model.forecaster import Forecaster
 
 BASELINE_LABELS = {"persistence": "persistence", "constvel": "constant velocity"}
 CONSEQUENCE = "this twin will not tell a fault from a manoeuvre"

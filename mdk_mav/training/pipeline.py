@@ -18,12 +18,13 @@ import numpy as np
 
 from mdk_mav import __version__, layout, log
 from mdk_mav.config import Config, ModelConfig
+from mdk_mav.credibility import envelope
 from mdk_mav.errors import InputError
-from mdk_mav.twin import checkpoint, envelope
-from mdk_mav.twin import features as ft
-from mdk_mav.twin.fit import as_arrays, seed_everything, split_by_time
-from mdk_mav.twin.forecaster import Forecaster
-from mdk_mav.twin.metrics import BASELINE_LABELS, compare, versus_baselines
+from mdk_mav.model import checkpoint
+from mdk_mav.model import features as ft
+from mdk_mav.model.forecaster import Forecaster
+from mdk_mav.model.metrics import BASELINE_LABELS, compare, versus_baselines
+from mdk_mav.training.fit import as_arrays, seed_everything, split_by_time
 
 logger = log.get(__name__)
 
@@ -59,7 +60,7 @@ def as_arrays_any(segments) -> list:
 
 def baselines_like(model: Forecaster, train_segments) -> dict[str, Forecaster]:
     """Persistence and constant velocity fitted (normalization only) on the same training data."""
-    from mdk_mav.twin.baselines import ConstVel, Persistence
+    from mdk_mav.model.baselines import ConstVel, Persistence
 
     out = {}
     for cls in (Persistence, ConstVel):
@@ -88,7 +89,7 @@ def train_segments(model: Forecaster, train, val, cfg: Config, rate_hz: float, p
             f"training data too short: the longest segment has {n} samples, "
             f"the {model.kind} model needs more than {model.history + 1}"
         )
-    from mdk_mav.twin.credibility import DEFAULT_LEVEL_HORIZONS
+    from mdk_mav.credibility.scales import DEFAULT_LEVEL_HORIZONS
 
     metrics = model.fit(tr, va, cfg.train, progress=progress, rate_hz=rate_hz,
                         level_horizons=(*DEFAULT_LEVEL_HORIZONS, cfg.credibility.horizon))
@@ -149,7 +150,7 @@ def airborne_parts(series, cfg: Config) -> tuple[list, dict]:
 
 
 def airborne_spans(series, cfg: Config) -> tuple[list[tuple[int, int, int]], dict]:
-    """``airborne_parts`` as (segment index, start, end) spans (the fleet stream's pieces, twin/fleet.py)
+    """``airborne_parts`` as (segment index, start, end) spans (the fleet stream's pieces, training/stream.py)
     and the sample counts by label."""
     from mdk_mav.state import segments as sg
 

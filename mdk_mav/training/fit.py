@@ -25,10 +25,10 @@ import torch
 
 from mdk_mav import __version__, layout, log
 from mdk_mav.config import TrainConfig
-from mdk_mav.twin import features as ft
+from mdk_mav.model import features as ft
 
 if TYPE_CHECKING:
-    from mdk_mav.twin.forecaster import Forecaster
+    from mdk_mav.model.forecaster import Forecaster
 
 logger = log.get(__name__)
 
@@ -129,7 +129,7 @@ def fit_normalization(model: Forecaster, segments: list[np.ndarray]) -> None:
 def fit(model: Forecaster, train_segments, val_segments=None, tcfg: TrainConfig | None = None,
         progress: bool = True, rate_hz: float | None = None, level_horizons=None) -> dict:
     """See ``Forecaster.fit``."""
-    from mdk_mav.twin import credibility  # credibility's scales come from here; it imports no model code
+    from mdk_mav.credibility import scales as credibility
 
     tcfg = tcfg or TrainConfig()
     seed_everything(tcfg.seed, tcfg.threads)
@@ -330,7 +330,7 @@ def train_gradient(model: Forecaster, train: list[np.ndarray], val: list[np.ndar
     """Adam on ``model._train_loss``; early stopping on validation one-step MSE (see module docstring)."""
     from tqdm import tqdm
 
-    from mdk_mav.twin import fleet
+    from mdk_mav.training import stream as fleet
 
     model.set_loss_weights(tcfg.motor_loss_weight, tcfg.huber_delta, tcfg.attitude_loss_weight)
     if fleet.active() is not None:  # a fleet run: every window streamed from the cache, maybe on N ranks

@@ -26,49 +26,9 @@ stored in meta by ``store_horizon_level``) or a configured number. S stays one-s
 mostly sensor noise; over H steps a changed dynamics (wind, a weak rotor) accumulates while the twin's
 rollout stays close in nominal flight.
 
-The code is in three parts, each importable from here as before:
-
-* credibility_formulas.py - the pure formulas above and the channel selections;
-* credibility_scales.py - what the scales are made of, from the model (z-score, validation levels, the
-  H-step predictions and their level) and ``scales_from_model``;
-* credibility_meter.py - ``CredibilityMeter``, the O(1) streaming form the twin updates per sample.
+The package: formulas.py (the pure formulas above and the channel selections), scales.py (what the scales
+are made of, from the model: z-score, validation levels, the H-step predictions and their level),
+meter.py (``CredibilityMeter``, the O(1) streaming form the twin updates per sample), noise.py (the
+sensor-noise floor), envelope.py (the training envelope), ground.py (the ground gate), detector.py (the
+change detectors that raise the WARNING), rolling.py (a rolling mean).
 """
-
-from __future__ import annotations
-
-from mdk_mav.twin.credibility_formulas import (
-    ALL_CHANNELS,
-    HORIZON_CHANNELS,
-    POSE_CHANNELS,
-    POSITION_CHANNELS,
-    SEQ_MODES,
-    channel_indices,
-    combined_error,
-    consistency_ratio,
-    credibility,
-    horizon_error_channels,
-    horizon_state_channels,
-    prediction_error,
-    seq_from_ratio,
-    sequence_consistency,
-)
-from mdk_mav.twin.credibility_meter import CredibilityMeter, RollingMean
-from mdk_mav.twin.credibility_scales import (
-    DEFAULT_LEVEL_HORIZONS,
-    HORIZON_META_KEY,
-    error_levels,
-    horizon_error_level,
-    horizon_level,
-    horizon_predictions,
-    inverse_std,
-    scales_from_model,
-    store_horizon_level,
-)
-
-__all__ = [
-    "ALL_CHANNELS", "DEFAULT_LEVEL_HORIZONS", "HORIZON_CHANNELS", "HORIZON_META_KEY", "POSE_CHANNELS",
-    "POSITION_CHANNELS", "SEQ_MODES", "CredibilityMeter", "RollingMean", "channel_indices", "combined_error",
-    "consistency_ratio", "credibility", "error_levels", "horizon_error_channels", "horizon_error_level",
-    "horizon_level", "horizon_predictions", "horizon_state_channels", "inverse_std", "prediction_error",
-    "scales_from_model", "seq_from_ratio", "sequence_consistency", "store_horizon_level",
-]

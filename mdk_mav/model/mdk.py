@@ -60,9 +60,9 @@ from torch import nn
 
 from mdk_mav.config import ModelConfig
 from mdk_mav.config import TrainConfig as _TrainConfig
-from mdk_mav.twin import features as ft
-from mdk_mav.twin.forecaster import Forecaster
-from mdk_mav.twin.kernel import LatentKernel, as_numpy, linear_pairs
+from mdk_mav.model import features as ft
+from mdk_mav.model.forecaster import Forecaster
+from mdk_mav.model.kernel import LatentKernel, as_numpy, linear_pairs
 
 
 @dataclass

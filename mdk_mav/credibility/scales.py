@@ -14,12 +14,12 @@ import numpy as np
 
 from mdk_mav import layout
 from mdk_mav.config import CredibilityConfig
-from mdk_mav.errors import CheckpointError, ConfigError
-from mdk_mav.twin import noise
-from mdk_mav.twin.credibility_formulas import (
+from mdk_mav.credibility import noise
+from mdk_mav.credibility.formulas import (
     channel_indices,
     horizon_error_channels,
 )
+from mdk_mav.errors import CheckpointError, ConfigError
 
 
 def inverse_std(model: Any) -> np.ndarray:
@@ -145,7 +145,7 @@ def horizon_level(meta: dict, channels: str, horizon: int) -> float:
             f"model: meta has no {horizon}-step validation error level for channels {channels!r} "
             f"(meta['{HORIZON_META_KEY}']['{horizon}']); set credibility.horizon_error_scale to a number "
             f"(bench/credibility_calibration.py --horizon {horizon} prints one) or store it with "
-            "mdk_mav.twin.credibility.store_horizon_level"
+            "mdk_mav.credibility.scales.store_horizon_level"
         )
     return v
 
@@ -229,7 +229,7 @@ def cusum_params(model: Any, ccfg: CredibilityConfig) -> dict | None:
 
 
 def noise_items(model: Any, ccfg: CredibilityConfig, n_motors: int) -> dict:
-    """The meter's sensor-noise arguments (twin/noise.py) from meta["envelope"]["noise"], the training
+    """The meter's sensor-noise arguments (credibility/noise.py) from meta["envelope"]["noise"], the training
     noise level; {} when credibility.noise_floor is off or the checkpoint has no noise level (then the
     one-step Error term is the raw one, as before it was recorded; a checkpoint whose envelope was fitted
     without the model has no kappa / e2 either)."""

@@ -192,7 +192,7 @@ H_GRID = tuple(2.0 ** (i / 8.0) for i in range(-16, 97))  # 0.25 .. 4096 validat
 
 def cusum_alarms(f: Flight, k: float, h: float) -> int:
     """Alarm episodes of the twin's CUSUM on ``f.z_h`` (detector.alarm_episodes: what live sends)."""
-    from mdk_mav.twin import detector
+    from mdk_mav.credibility import detector
 
     on = detector.alarm_episodes(f.z_h, k, h, f.new_segment)[1]
     return int(np.count_nonzero(on[1:] & ~on[:-1]) + (1 if len(on) and on[0] else 0))

@@ -160,7 +160,7 @@ def resume_path(checkpoint: str | Path) -> Path:
 
 def save_resume(path: Path, state: dict) -> None:
     """``state`` to ``path`` atomically (rank 0 only calls this)."""
-    from mdk_mav.twin.checkpoint import write_atomic
+    from mdk_mav.model.checkpoint import write_atomic
 
     write_atomic(path, {"format": RESUME_FORMAT, **state}, "resume file", tmp_suffix=f".tmp{os.getpid()}")
 

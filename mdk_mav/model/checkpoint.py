@@ -31,10 +31,10 @@ FORMAT_VERSION = 1
 
 def kinds() -> dict[str, type]:
     """Model kind -> Forecaster class (imported lazily: model.py imports torch-heavy modules)."""
-    from mdk_mav.twin import baselines
+    from mdk_mav.model import baselines
 
     try:
-        from mdk_mav.twin import model
+        from mdk_mav.model import mdk as model
     except ImportError:
         model = None
     out = {c.kind: c for c in (baselines.Persistence, baselines.ConstVel)}

@@ -6,7 +6,7 @@ bounded *sample* of the fleet (at most ``train.chunk_samples`` samples of the tr
 validation pieces, drawn across flights: all of them when the fleet fits): the normalization, the
 metrics, the error levels and the baseline comparison come from that sample. Only the gradient loop is
 replaced (``fit.train_gradient`` asks ``active()``): ``StreamTrainer`` trains on *every* window of the
-fleet, one chunk at a time (``twin/dataset.py``), each rank on its share of every chunk.
+fleet, one chunk at a time (``training/dataset.py``), each rank on its share of every chunk.
 
 What is expected of the numbers (tests/test_distributed.py):
 * one process, fleet in one chunk: the same model as ``mdk-mav train``, bit for bit;
@@ -32,8 +32,8 @@ import torch
 from mdk_mav import __version__, log
 from mdk_mav.config import Config
 from mdk_mav.errors import InputError
-from mdk_mav.twin import dataset, distributed
-from mdk_mav.twin import fit as fitting
+from mdk_mav.training import dataset, distributed
+from mdk_mav.training import fit as fitting
 
 logger = log.get(__name__)
 
@@ -204,7 +204,7 @@ def _airborne(entries, cfg: Config, first: int) -> tuple[list, dict]:
     """The nominal airborne spans of each entry as (entry index, segment, start, stop), one log loaded at
     a time (``train.airborne_spans``: the same gate as ``mdk-mav train``), and the counts by label."""
     from mdk_mav.state import segments as sg
-    from mdk_mav.twin.train import airborne_spans
+    from mdk_mav.training.pipeline import airborne_spans
 
     spans, counts = [], {}
     for j, e in enumerate(entries):
@@ -235,7 +235,7 @@ def train_files(paths, cfg: Config, kind: str | None = None, val_paths=None, pro
     """Assemble (cached, pooled), train streaming, return (model, report); see the module docstring."""
     from mdk_mav.state import pool
     from mdk_mav.state.cache import SegmentCache
-    from mdk_mav.twin.train import build, pick_val_flights, train_segments
+    from mdk_mav.training.pipeline import build, pick_val_flights, train_segments
 
     ctx = ctx or distributed.from_env()
     distributed.init(ctx)

@@ -34,7 +34,7 @@ import numpy as np
 if TYPE_CHECKING:
     from torch import nn
 
-    from mdk_mav.twin.forecaster import Forecaster
+    from mdk_mav.model.forecaster import Forecaster
 
 
 def as_numpy(t) -> np.ndarray:

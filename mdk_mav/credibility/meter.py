@@ -1,7 +1,7 @@
 """The streaming credibility: ``CredibilityMeter`` (O(1) per sample) and its ``RollingMean``.
 
-The formulas are in mdk_mav.twin.credibility's docstring; tests/test_credibility.py checks the meter
-against the batch forms in credibility_formulas.py.
+The formulas are in the package's docstring (mdk_mav/credibility/__init__.py); tests/test_credibility.py
+checks the meter against the batch forms in formulas.py.
 """
 
 from __future__ import annotations
@@ -11,10 +11,10 @@ from typing import Any
 import numpy as np
 
 from mdk_mav.config import CredibilityConfig
-from mdk_mav.twin.credibility_formulas import SEQ_MODES, combined_error, credibility, seq_from_ratio
-from mdk_mav.twin.credibility_scales import calibrated_scales, scales_from_model
-from mdk_mav.twin.noise import NoiseMeter
-from mdk_mav.twin.rolling import RollingMean
+from mdk_mav.credibility.formulas import SEQ_MODES, combined_error, credibility, seq_from_ratio
+from mdk_mav.credibility.noise import NoiseMeter
+from mdk_mav.credibility.rolling import RollingMean
+from mdk_mav.credibility.scales import calibrated_scales, scales_from_model
 
 
 class CredibilityMeter:
@@ -62,8 +62,8 @@ class CredibilityMeter:
         if self.horizon_scale is not None and not self.horizon_scale > 0:
             raise ValueError("horizon_scale must be positive")
         self._eh = RollingMean(int(horizon_window or window))
-        # credibility.noise_floor (twin/noise.py): the one-step Error term is deflated by the noise energy
-        # beyond the training level
+        # credibility.noise_floor (credibility/noise.py): the one-step Error term is deflated by the noise
+        # energy beyond the training level
         self.noise = noise
         self.noise_ratio: float | None = None  # the last sample's noise RMS / the training level's
         self.calibrated = False  # from_model: the scales came from meta["calibration"]

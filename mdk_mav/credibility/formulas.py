@@ -1,8 +1,8 @@
 """Credibility's pure formulas (paper section 3.2) and channel selections; no model, no state.
 
-The definitions (Error, R, S, C and the combined Error term) are in mdk_mav.twin.credibility's docstring;
-the streaming form is ``CredibilityMeter`` (credibility_meter.py), the scales come from the model
-(credibility_scales.py).
+The definitions (Error, R, S, C and the combined Error term) are in the package's docstring
+(mdk_mav/credibility/__init__.py); the streaming form is ``CredibilityMeter`` (meter.py), the scales come
+from the model (scales.py).
 """
 
 from __future__ import annotations

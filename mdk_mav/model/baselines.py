@@ -14,10 +14,10 @@ import torch
 from torch import nn
 
 from mdk_mav.config import ModelConfig
-from mdk_mav.twin import features as ft
-from mdk_mav.twin.fit import slices
-from mdk_mav.twin.forecaster import Forecaster
-from mdk_mav.twin.kernel import LinearKernel
+from mdk_mav.model import features as ft
+from mdk_mav.model.forecaster import Forecaster
+from mdk_mav.model.kernel import LinearKernel
+from mdk_mav.training.fit import slices
 
 
 class _Fixed(Forecaster):

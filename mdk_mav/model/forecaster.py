@@ -48,11 +48,11 @@ from torch import nn
 
 from mdk_mav import POSE, layout  # noqa: F401  (POSE: old import path)
 from mdk_mav.config import ModelConfig, TrainConfig
-from mdk_mav.twin import features as ft
-from mdk_mav.twin import fit as fitting
-from mdk_mav.twin import metrics
-from mdk_mav.twin.fit import CHUNK, seed_everything, split_by_time  # noqa: F401  (old import path)
-from mdk_mav.twin.kernel import Kernel
+from mdk_mav.model import features as ft
+from mdk_mav.model import metrics
+from mdk_mav.model.kernel import Kernel
+from mdk_mav.training import fit as fitting
+from mdk_mav.training.fit import CHUNK, seed_everything, split_by_time  # noqa: F401  (old import path)
 
 
 def check_states(X, dim: int = 10) -> np.ndarray:

@@ -17,7 +17,7 @@ Features, from the state (mdk_mav.layout order) on the grid:
   m1 .. mN   motor output level [0, 1]
   motor_spread  max - min of the motor levels
   rate_hz    the grid rate, 1 / (t[k] - t[k-1])
-  noise      the pose sensor noise over the last 10 s, RMS x the training level (twin/noise.py; the
+  noise      the pose sensor noise over the last 10 s, RMS x the training level (credibility/noise.py; the
              credibility meter measures it, meta["envelope"]["noise"] holds the training level)
 m = SPAN_S * rate_hz samples (at least 1): differences over 0.2 s rather than one grid step, so the noise of
 one position sample does not read as a speed the vehicle never flew.
@@ -44,7 +44,7 @@ from typing import NamedTuple
 import numpy as np
 
 from mdk_mav import layout, log
-from mdk_mav.twin import noise
+from mdk_mav.credibility import noise
 
 logger = log.get(__name__)
 
@@ -196,7 +196,8 @@ def fit(segments, rate_hz: float, model=None, probe=None) -> dict | None:
     """The envelope of training segments (arrays (n, N + 6) on a grid of ``rate_hz``, or objects with
     ``.t`` and ``.X``): per feature [lo, hi] (module doc). None when there are fewer than MIN_SAMPLES rows
     with every feature defined. With ``model``, its sensitivity to sensor noise is measured on ``probe``
-    (the validation segments; default ``segments``) into ["noise"]["kappa"] and ["e2"] (twin/noise.py)."""
+    (the validation segments; default ``segments``) into ["noise"]["kappa"] and ["e2"]
+    (credibility/noise.py)."""
     rate_hz = float(rate_hz)
     span = span_samples(rate_hz)
     cols: dict[str, list] = {}

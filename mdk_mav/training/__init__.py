@@ -1,0 +1,1 @@
+"""Training: logs -> cached segments -> windows -> one gradient loop -> gate -> calibration -> checkpoint."""
