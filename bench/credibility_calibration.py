@@ -141,14 +141,14 @@ def twin_figures(model, cfg, paths, gamma):
     segment, evolution off (one-step and H-step terms, ground gate). Per flight: nominal fraction of
     scored samples with C >= gamma, or (fault flights) latency from onset to the first C < gamma and the
     fraction C >= gamma before the onset; plus the fraction of samples the ground gate held out."""
-    from mdk_mav.offline import runner
     from mdk_mav.state.logs import assemble_log
+    from mdk_mav.twin import batch
 
     c = cfg.replace("evolution", enabled=False)
     out = {}
     for p in paths:
         on = onset_of(p)
-        run = runner.run_twin(model, c, assemble_log(p, c.state), copy_model=False)
+        run = batch.run_twin(model, c, assemble_log(p, c.state), copy_model=False)
         T, C, G = run.t, run.C, run.ground
         ok = np.isfinite(C)
         T, C = T[ok], C[ok]

@@ -42,7 +42,8 @@ def main() -> int:
         for ridge in args.ridges:
             DMDc.ridge = ridge
             f = DMDc(cfg.model)
-            f.fit(tr, va, cfg.train, progress=False, level_horizons=())
+            from mdk_mav.training.fit import fit
+            fit(f, tr, va, cfg.train, progress=False, level_horizons=())
             row = [f"val_nominal {f.evaluate(va)['rmse_pose']:.4f}"]
             row += [f"{n} {f.evaluate(s)['rmse_pose']:.4f}" for n, s in faults.items()]
             print(f"ridge {ridge:g}{' (default)' if ridge == default else ''}: " + "  ".join(row), flush=True)

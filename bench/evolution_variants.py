@@ -42,9 +42,9 @@ def main() -> int:
 
     from mdk_mav import config, process
     from mdk_mav.model import checkpoint
-    from mdk_mav.offline import runner
     from mdk_mav.sources.sidecar import flight_onset
     from mdk_mav.state.logs import assemble_log
+    from mdk_mav.twin import batch
 
     process.configure("warning")
     torch.set_num_threads(1)
@@ -62,7 +62,7 @@ def main() -> int:
         t0 = time.perf_counter()
         print(f"{name}:")
         for stem, onset, series in flights:
-            run = runner.run_twin(model, cfg, series, copy_model=False)
+            run = batch.run_twin(model, cfg, series, copy_model=False)
             _, X, _ = series.concat()
             ok = np.isfinite(run.y_hat[:, 0])
             E, T = ((X - run.y_hat) * inv)[ok][:, 4:10], run.t[ok]

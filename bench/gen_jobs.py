@@ -53,7 +53,7 @@ def model_key(train: list[Path], val: list[Path], cfg, seed: int) -> str:
 
 
 def train_job(job: tuple) -> dict:
-    """Train one seed with ``twin.train.train_files``; write the checkpoint and its report."""
+    """Train one seed with ``training.pipeline.train_files``; write the checkpoint and its report."""
     train, val, cfg, seed, ckpt = job
     _worker_setup()
     from mdk_mav.model import checkpoint
@@ -89,11 +89,13 @@ def train_all(train: list[Path], val: list[Path], cfg, seeds: list[int], cache: 
 
 def evaluate(model, cfg, tlog: Path) -> dict:
     """One model on one held-out flight: pose RMSE of the model and both baselines on the same airborne
-    rows (``twin.metrics.compare``), and the share of the frozen twin's scored samples with C >= gamma."""
+    rows (``model.metrics.compare``), and the share of the frozen twin's scored samples with C >= gamma."""
     from mdk_mav.model import features as ft
     from mdk_mav.model.metrics import compare
-    from mdk_mav.offline.runner import prepare, run_twin
-    from mdk_mav.training.pipeline import airborne_parts, baselines_like
+    from mdk_mav.offline.runner import prepare
+    from mdk_mav.training.data import airborne_parts
+    from mdk_mav.training.pipeline import baselines_like
+    from mdk_mav.twin.batch import run_twin
 
     # the replay's grid rule (state.checks.grid_rate): the model's own grid when the streams are at least
     # that fast; slower streams are refused there unless --force-rate, which the bench always passes (the

@@ -12,14 +12,14 @@ tlogs/val_nominal.tlog; held out = a figure-eight (a shape never trained on), 2x
 recipe (scripts/train_default_model.py, grid 30.303 Hz: the quick-start demo's); trained checkpoints are
 cached (bench/gen_jobs.py), so either reuses the other's seed-0 model.
 
-Everything through the product's code: ``twin.train.train_files`` (nominal airborne stretches, the given
-validation flight) for each seed, ``offline.runner.prepare`` (the replay's grid rule, ``grid_rate``, with
-``force_rate``: streams slower than the model's grid run at their own rate, as ``replay --force-rate``,
-"forced" in the table) and ``train.airborne_parts`` for the held-out samples, ``twin.metrics.compare``
-for one-step and 0.5 s pose RMSE (model z-scores; the same rows for the model and both baselines),
-``offline.runner.run_twin`` with evolution off for the frozen twin's C. Targets (issue 11): one-step
-pose RMSE <= 0.85x the better baseline, 0.5 s <= 0.7x, C >= gamma on >= 95 % of the nominal airborne
-samples (the twin's own gate: ``excluded`` None).
+Everything through the product's code: ``training.pipeline.train_files`` (nominal airborne stretches,
+the given validation flight) for each seed, ``offline.runner.prepare`` (the replay's grid rule,
+``grid_rate``, with ``force_rate``: streams slower than the model's grid run at their own rate, as
+``replay --force-rate``, "forced" in the table) and ``training.data.airborne_parts`` for the held-out
+samples, ``model.metrics.compare`` for one-step and 0.5 s pose RMSE (model z-scores; the same rows for the
+model and both baselines), ``twin.batch.run_twin`` with evolution off for the frozen twin's C. Targets
+(issue 11): one-step pose RMSE <= 0.85x the better baseline, 0.5 s <= 0.7x, C >= gamma on >= 95 % of the
+nominal airborne samples (the twin's own gate: ``excluded`` None).
 
 The model is a parameter: --config FILE and --set section.key=value (YAML values, validated like the
 config file) change what is trained (e.g. --set model.formulation=relative); --model CKPT evaluates a

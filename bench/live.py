@@ -53,7 +53,8 @@ def model_path(arg: str | None, workdir: Path, tlog: Path) -> tuple[Path, str]:
         return p, str(p)
     ser = assemble_log(tlog, Config().state)
     m = checkpoint.build(ModelConfig())
-    m.fit(ser.segments, None, TrainConfig(epochs=1), progress=False, rate_hz=ser.rate_hz)
+    from mdk_mav.training.fit import fit
+    fit(m, ser.segments, None, TrainConfig(epochs=1), progress=False, rate_hz=ser.rate_hz)
     out = checkpoint.save(m, workdir / "mdk_1epoch.pt")
     return out, "MDK fitted 1 epoch on a synthetic flight (no bundled model yet)"
 

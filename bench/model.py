@@ -24,15 +24,19 @@ sys.path.insert(0, str(ROOT))
 
 from mdk_mav import process  # noqa: E402
 from mdk_mav.config import Config  # noqa: E402
+from mdk_mav.model import checkpoint  # noqa: E402
+from mdk_mav.model import features as ft  # noqa: E402
 from mdk_mav.model.metrics import compare  # noqa: E402
-from mdk_mav.training.fit import seed_everything  # noqa: E402
-from mdk_mav.training.pipeline import _assemble, baselines_like, train_segments  # noqa: E402
-from mdk_mav.twin import checkpoint  # noqa: E402
-from mdk_mav.twin import features as ft  # noqa: E402
+from mdk_mav.training.fit import fit, seed_everything  # noqa: E402
+from mdk_mav.training.pipeline import baselines_like, train_segments  # noqa: E402
 
 
 def _segments(path, cfg, rate=None):
-    s = _assemble([path], cfg, rate, progress=False)[0]
+    import dataclasses
+
+    from mdk_mav.state.logs import assemble_log
+
+    s = assemble_log(path, cfg.state if rate is None else dataclasses.replace(cfg.state, rate_hz=float(rate)))
     return s, [x.X for x in s.segments]
 
 
@@ -106,7 +110,7 @@ def speed(args) -> None:
         seed_everything(0)
         g = checkpoint.build(dataclasses.replace(f.mcfg))
         tc = dataclasses.replace(cfg.train, epochs=args.epochs, patience=args.epochs)
-        m = g.fit(segs, None, tc, progress=False)
+        m = fit(g, segs, None, tc, progress=False)
         per = [h["seconds"] for h in m.get("loss_history", [])]
         if per:
             n = sum(len(s) for s in segs)

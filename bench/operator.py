@@ -96,7 +96,7 @@ def load_flight(path: Path, cfg, model, model_path: Path, twins: list[str], cach
 
 
 def calibration_lines(cal: dict) -> list[str]:
-    from mdk_mav.offline import calibration
+    from mdk_mav.training import calibrate as calibration
 
     return calibration.describe(cal)
 

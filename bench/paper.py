@@ -212,7 +212,8 @@ def train_job(job: dict) -> dict:
     cfg = cfg.replace("train", epochs=job["epochs"], seed=job["seed"], threads=job["threads"])
     model = train_mod.build(cfg, job["kind"])
     t0 = time.perf_counter()
-    met = model.fit([np.asarray(X) for X in job["train"]], None, cfg.train, progress=job["progress"],
+    from mdk_mav.training.fit import fit
+    met = fit(model, [np.asarray(X) for X in job["train"]], None, cfg.train, progress=job["progress"],
                     rate_hz=job["rate_hz"])
     secs = time.perf_counter() - t0
     keep = {"train": met.get("train"), "val": met.get("val"), "epochs_run": met.get("epochs_run"),
@@ -230,6 +231,7 @@ def stream_job(job: dict) -> dict:
     from mdk_mav.model import checkpoint
     from mdk_mav.offline import runner
     from mdk_mav.sinks import report
+    from mdk_mav.twin import batch
 
     cpath = job.get("cache_path")
     if cpath and job["use_cache"] and Path(cpath).is_file():
@@ -241,7 +243,7 @@ def stream_job(job: dict) -> dict:
     torch.set_num_threads(max(1, job["threads"]))
     cfg = runner.replay_config(config.from_dict(job["cfg"]), job["gamma"], job["window"])
     cfg = cfg.replace("evolution", enabled=job["evolve"])
-    run = runner.run_twin(checkpoint.load(job["model_path"]), cfg, job["segments"], copy_model=False)
+    run = batch.run_twin(checkpoint.load(job["model_path"]), cfg, job["segments"], copy_model=False)
     Y = np.concatenate([X for _, X in job["segments"]])
     mask = scored_mask(run.segment_lengths, job["skip"]) & np.isfinite(run.y_hat).all(axis=1)
     R = report.residuals(run.y_hat, Y) * np.asarray(job["inv_std"])

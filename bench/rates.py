@@ -77,8 +77,8 @@ def grid_state(st: dict, rate: float, how: str) -> tuple[np.ndarray, np.ndarray]
 
 
 def measure(model, cfg, t: np.ndarray, X: np.ndarray) -> dict:
-    from mdk_mav.offline.runner import run_twin
     from mdk_mav.sinks import report
+    from mdk_mav.twin.batch import run_twin
 
     run = run_twin(model, cfg, [(t, X)])
     P, V = report.persistence_pred(X), report.constvel_pred(X)

@@ -7,7 +7,7 @@
 
 Data: the twelve ArduCopter DataFlash logs of /work/shared/logs/ardupilot_erle (SOURCES.md there), each
 assembled by the product (``state.logs.assemble_log``, every log on the first log's grid: 10 Hz) and cut
-to its nominal airborne stretches (``twin.train.airborne_parts``: what ``mdk-mav train`` trains on and
+to its nominal airborne stretches (``training.data.airborne_parts``: what ``mdk-mav train`` trains on and
 what replay scores).
 
 Protocol, by flight, never by time:
@@ -15,9 +15,9 @@ Protocol, by flight, never by time:
     flight that has airborne samples once. The two flights without any (no GPS: the EKF altitude never
     leaves the take-off height band) are always on the training side, where they add nothing.
   * per split and seed: validation (early stopping, and anything else fitted after training) = 2 of the
-    split's training flights, drawn with the seed (``twin.train.pick_val_flights``); the rest train.
+    split's training flights, drawn with the seed (``training.data.pick_val_flights``); the rest train.
     Test flights are never seen by training or model selection.
-  * training: ``twin.train.build`` + ``twin.train.train_segments`` (the product's code path and config;
+  * training: ``training.pipeline.build`` + ``.train_segments`` (the product's code path and config;
     ``--recipe`` picks a set of overrides (RECIPES), ``--set`` adds keys, e.g. ``--set train.epochs=30``).
   * scoring: on the SAME test samples for every model and baseline: in each airborne test segment the
     rows from the longest history among all kinds on (MDK: 61 samples = 6 s at 10 Hz), one-step
@@ -122,7 +122,7 @@ def config(sets: list[str]):
 
 def load_flights(logs: Path, cfg, cache: Path) -> tuple[float, dict[str, list[np.ndarray]]]:
     """{flight name: [airborne segment arrays]} for every log in ``logs``, on the first log's grid."""
-    from mdk_mav.training import pipeline as tr
+    from mdk_mav.training import data as trdata
 
     paths = sorted(p for p in logs.iterdir() if p.suffix.lower() == ".bin")
     if not paths:
@@ -136,9 +136,14 @@ def load_flights(logs: Path, cfg, cache: Path) -> tuple[float, dict[str, list[np
     f = cache / f"flights-{h.hexdigest()[:16]}.pkl"
     if f.exists():
         return pickle.loads(f.read_bytes())
-    first = tr._assemble([str(paths[0])], cfg, None, False)[0]
-    series = [first] + tr._assemble([str(p) for p in paths[1:]], cfg, first.rate_hz, False)
-    out = (first.rate_hz, {p.name: [s.X for s in tr.airborne_parts(x, cfg)[0]]
+    import dataclasses
+
+    from mdk_mav.state.logs import assemble_log
+
+    first = assemble_log(paths[0], cfg.state)
+    rest = dataclasses.replace(cfg.state, rate_hz=first.rate_hz)
+    series = [first] + [assemble_log(p, rest) for p in paths[1:]]
+    out = (first.rate_hz, {p.name: [s.X for s in trdata.airborne_parts(x, cfg)[0]]
                            for p, x in zip(paths, series, strict=True)})
     tmp = f.with_suffix(".tmp")
     tmp.write_bytes(pickle.dumps(out))
@@ -191,6 +196,7 @@ def run_job(job: dict) -> dict:
 
     from mdk_mav import process
     from mdk_mav.model.baselines import Persistence
+    from mdk_mav.training import data as trdata
     from mdk_mav.training import pipeline as tr
 
     process.configure("warning")
@@ -204,7 +210,7 @@ def run_job(job: dict) -> dict:
                    for n, segs in flights.items()}
     test = [n for n in SPLITS[job["split"]]]
     usable = sorted(n for n in flights if n not in test and flights[n])
-    held = tr.pick_val_flights(usable, 2 / len(usable), job["seed"])
+    held = trdata.pick_val_flights(usable, 2 / len(usable), job["seed"])
     val = [usable[i] for i in held]
     train = [n for n in flights if n not in test and n not in val]
     tr_segs = [X for n in train for X in flights[n]]

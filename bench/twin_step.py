@@ -61,7 +61,8 @@ def main() -> int:
         src = str(path)
     else:
         model = checkpoint.build(ModelConfig())
-        model.fit([synth(3000)], None, TrainConfig(epochs=1), progress=False)
+        from mdk_mav.training.fit import fit
+        fit(model, [synth(3000)], None, TrainConfig(epochs=1), progress=False)
         src = "MDK fitted 1 epoch on a synthetic flight"
     X = synth(args.steps + 200, seed=1)
     t = np.arange(len(X)) * 0.02

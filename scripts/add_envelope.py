@@ -4,9 +4,9 @@
 
 LOG: the flights the model was trained and validated on (its meta["data"] names them with their sha256;
 a file that does not match is refused unless --any-logs). They are assembled on the model's grid and cut
-to their nominal airborne stretches exactly as `mdk-mav train` does (train.airborne_parts); the envelope
-is fitted on all of them and written into a copy of the checkpoint (OUT, default CKPT itself, atomic).
-Nothing else in the checkpoint changes. Example (the bundled model):
+to their nominal airborne stretches exactly as `mdk-mav train` does (training.data.airborne_parts); the
+envelope is fitted on all of them and written into a copy of the checkpoint (OUT, default CKPT itself,
+atomic). Nothing else in the checkpoint changes. Example (the bundled model):
 
     .venv/bin/python scripts/add_envelope.py mdk_mav/data/default_model.pt \
         tlogs/train_nominal.tlog tlogs/val_nominal.tlog
@@ -47,7 +47,7 @@ def fit_from_logs(ckpt: str, logs: list[str], cfg, any_logs: bool = False,
     from mdk_mav.errors import InputError
     from mdk_mav.model import checkpoint
     from mdk_mav.state.logs import assemble_log
-    from mdk_mav.training.pipeline import airborne_parts
+    from mdk_mav.training.data import airborne_parts
 
     model = checkpoint.load(ckpt)
     known = {d["sha256"] for part in ("train", "val") for d in (model.meta.get("data") or {}).get(part, [])}

@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     from mdk_mav import config, process
     from mdk_mav.errors import MdkError
     from mdk_mav.model import checkpoint
-    from mdk_mav.training.pipeline import format_report
+    from mdk_mav.training.report import format_report
 
     process.configure("warning")
     torch.set_num_threads(1)

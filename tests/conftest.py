@@ -22,6 +22,7 @@ from pathlib import Path
 import pytest
 
 from mdk_mav import process
+from mdk_mav.training.fit import fit
 
 HERE = Path(__file__).resolve().parent
 if str(HERE) not in sys.path:
@@ -43,7 +44,7 @@ def synth(tmp_path_factory):
     tlog = mavgen.sample_flight(d / "flight.tlog", duration_s=32)
     ser = assemble_log(tlog, Config().state)
     f = baselines.ConstVel()
-    f.fit(ser.segments, ser.segments, Config().train, progress=False, rate_hz=ser.rate_hz)
+    fit(f, ser.segments, ser.segments, Config().train, progress=False, rate_hz=ser.rate_hz)
     ckpt = checkpoint.save(f, d / "constvel.pt")
     return tlog, ckpt
 

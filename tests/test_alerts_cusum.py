@@ -19,8 +19,10 @@ from mdk_mav.config import Config
 from mdk_mav.credibility import detector as det
 from mdk_mav.credibility.scales import DEFAULT_CUSUM_H, cusum_params, signature
 from mdk_mav.errors import ConfigError
-from mdk_mav.offline import calibration, runner
+from mdk_mav.offline import runner
 from mdk_mav.sinks import gcs
+from mdk_mav.training import calibrate as calibration
+from mdk_mav.twin import batch
 
 torch.set_num_threads(1)
 TLOGS = Path(__file__).resolve().parents[1] / "tlogs"
@@ -91,7 +93,7 @@ def test_the_twins_alarm_is_the_cusum_of_its_h_step_residual(bundled):
     """Replay's per-sample alarm == detector.alarm(detector.cusum(z_H)) on calibration's own residual."""
     cfg = runner.replay_config(config.load(None), no_evolve=True).replace("credibility", cusum_h=4.0)
     prep = runner.prepare(TLOGS / "sample_short.tlog", cfg, model=bundled)
-    run = runner.run_twin(prep.model, prep.cfg, prep.series)
+    run = batch.run_twin(prep.model, prep.cfg, prep.series)
     fl = calibration.nominal_flight(prep.model, prep.cfg, prep.series, "s")
     S, on = det.alarm_episodes(fl.z_h, 2.0, 4.0, fl.new_segment)
     scored = np.isfinite(run.C)

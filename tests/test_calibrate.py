@@ -18,8 +18,10 @@ from mdk_mav.config import Config
 from mdk_mav.credibility.meter import CredibilityMeter
 from mdk_mav.credibility.scales import scales_from_model, signature
 from mdk_mav.model import checkpoint
-from mdk_mav.offline import calibration, runner
+from mdk_mav.offline import runner
 from mdk_mav.training import calibrate as ca
+from mdk_mav.training import calibrate as calibration
+from mdk_mav.twin import batch
 
 torch.set_num_threads(1)
 TLOGS = Path(__file__).resolve().parents[1] / "tlogs"
@@ -119,7 +121,7 @@ def test_recomputed_c_is_the_twins(bundled):
     cfg = runner.replay_config(config.load(None), no_evolve=True)
     prep = runner.prepare(SHORT, cfg, model=bundled)
     fl = calibration.nominal_flight(prep.model, prep.cfg, prep.series, "s")
-    run = runner.run_twin(prep.model, prep.cfg, prep.series)
+    run = batch.run_twin(prep.model, prep.cfg, prep.series)
     b = calibration.base_scales(bundled, cfg)
     c = ca.credibility_series(fl, cfg.credibility.alpha, b["error_scale"], b["seq_scale"], b["horizon_scale"])
     assert np.array_equal(np.isfinite(c), np.isfinite(run.C)) and np.isfinite(c).sum() > 300

@@ -16,6 +16,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from mdk_mav.config import Config
 from mdk_mav.credibility import envelope as ev
 from mdk_mav.sinks import gcs
+from mdk_mav.training.fit import fit
 
 ROOT = Path(__file__).resolve().parents[1]
 RATE = 10.0  # span = 0.2 s * 10 Hz = 2 samples
@@ -135,7 +136,7 @@ def model():
     _, X = _flight(n=400)
     X[:, :4] += np.random.default_rng(0).normal(0, 0.01, (400, 4))  # z-scores need a spread
     X[:, 4:] += np.random.default_rng(1).normal(0, 0.01, (400, 6))
-    f.fit([X], tcfg=TrainConfig(epochs=1, threads=1), progress=False, rate_hz=RATE)
+    fit(f, [X], tcfg=TrainConfig(epochs=1, threads=1), progress=False, rate_hz=RATE)
     f.meta["envelope"] = ev.fit([X], RATE)
     return f
 

@@ -12,6 +12,7 @@ from torch import nn
 
 from mdk_mav.config import Config, EvolutionConfig, TrainConfig
 from mdk_mav.model.forecaster import Forecaster
+from mdk_mav.training.fit import fit
 from mdk_mav.twin.evolution import Evolver, adaptive_lr, finetune, smooth_params, split_window
 
 torch.set_num_threads(1)
@@ -57,7 +58,7 @@ def trained(history: int = 3, seed: int = 0, gain: float = 1.0) -> LinearForecas
     torch.manual_seed(seed)
     f = LinearForecaster(history)
     tcfg = TrainConfig(epochs=6, batch_size=64, lr=3e-3, patience=3, threads=1)
-    f.fit([synth_flight(800, seed=seed + s, gain=gain) for s in range(3)], None, tcfg, progress=False)
+    fit(f, [synth_flight(800, seed=seed + s, gain=gain) for s in range(3)], None, tcfg, progress=False)
     return f
 
 
@@ -253,8 +254,8 @@ def test_window_objective_is_the_training_loss():
 
     torch.manual_seed(0)
     f = MDK(ModelConfig(taus=[1, 2], lengths=[2, 2], latent=8, hidden=16, dropout=0.0))
-    f.fit([synth_flight(300, seed=1)], None, TrainConfig(epochs=1, batch_size=64, threads=1, rollout_steps=4),
-          progress=False, level_horizons=())
+    fit(f, [synth_flight(300, seed=1)], None,
+        TrainConfig(epochs=1, batch_size=64, threads=1, rollout_steps=4), progress=False, level_horizons=())
     X = synth_flight(120, seed=2)
     obj = f.window_objective(X)
     loss = obj()

@@ -24,6 +24,7 @@ from mdk_mav import cli, config, layout
 from mdk_mav.errors import CheckpointError
 from mdk_mav.model import checkpoint
 from mdk_mav.state.series import Sample, Segment, StateSeries
+from mdk_mav.training.fit import fit
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import mavgen  # noqa: E402
@@ -89,7 +90,7 @@ def _cli(capsys, *argv) -> tuple[int, str, str]:
 def fitted(kind: str, n_motors: int, segs=None):
     f = checkpoint.build(config.ModelConfig(kind=kind, **SMALL), n_motors)
     tcfg = config.TrainConfig(epochs=1, batch_size=128, threads=1, patience=1)
-    f.fit(segs or [synth(n_motors, 300, seed=s) for s in range(2)], None, tcfg, progress=False, rate_hz=50.0)
+    fit(f, segs or [synth(n_motors, 300, seed=s) for s in range(2)], None, tcfg, progress=False, rate_hz=50.0)
     return f
 
 

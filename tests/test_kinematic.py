@@ -14,7 +14,8 @@ from mdk_mav.model import checkpoint
 from mdk_mav.model import features as ft
 from mdk_mav.model.baselines import ConstVel, Persistence
 from mdk_mav.model.rollout import StreamingRollout
-from mdk_mav.training import fit as fitting
+from mdk_mav.training import gate
+from mdk_mav.training.fit import fit
 
 torch.set_num_threads(1)
 T = lambda v: torch.tensor([v], dtype=torch.float64)  # noqa: E731
@@ -107,13 +108,13 @@ def damped(n=500, beta=0.5, seed=0):
 def test_gate_keeps_a_residual_that_helps_and_drops_one_that_does_not():
     X, V = damped(600, seed=0), damped(400, seed=1)
     f = checkpoint.build(ModelConfig(kind="dmdc", formulation="kinematic", taus=[1], lengths=[3]))
-    f.fit([X], [V], TrainConfig(gate="rollout"), progress=False, rate_hz=10.0)
+    fit(f, [X], [V], TrainConfig(gate="rollout"), progress=False, rate_hz=10.0)
     # DMDc recovers the damping (up to the unpredictable kicks): the residual is kept on every pose channel
     assert min(f.meta["metrics"]["gate"]["gate"][:5]) >= 0.75
     # a residual of pure noise on the same data: every channel back to constant velocity
     with torch.no_grad():
         f.A.normal_(0.0, 0.5)
-    info = fitting.fit_gate(f, [V], 10.0)
+    info = gate.fit_gate(f, [V], 10.0)
     assert info["gate"][:5] == [0.0] * 5
     assert torch.equal(f.gate[:4], torch.ones(4, dtype=torch.float64))  # motors are not gated
 
@@ -121,10 +122,10 @@ def test_gate_keeps_a_residual_that_helps_and_drops_one_that_does_not():
 def test_gate_off_and_absolute_leave_the_network_alone():
     X, V = damped(400, seed=0), damped(300, seed=1)
     f = checkpoint.build(ModelConfig(kind="dmdc", formulation="kinematic", taus=[1], lengths=[3]))
-    f.fit([X], [V], TrainConfig(gate="off"), progress=False, rate_hz=10.0)
+    fit(f, [X], [V], TrainConfig(gate="off"), progress=False, rate_hz=10.0)
     assert "gate" not in f.meta["metrics"] and torch.equal(f.gate, torch.ones_like(f.gate))
     a = checkpoint.build(ModelConfig(kind="dmdc", formulation="absolute", taus=[1], lengths=[3]))
-    a.fit([X], [V], TrainConfig(), progress=False, rate_hz=10.0)
+    fit(a, [X], [V], TrainConfig(), progress=False, rate_hz=10.0)
     assert a.meta["metrics"]["gate"] is None
 
 
@@ -138,7 +139,7 @@ def test_fit_damping_hand_checked():
 def test_damped_prior_is_fitted_and_carried_by_the_rollout():
     X, V = damped(600, beta=0.5, seed=0), damped(300, beta=0.5, seed=1)
     f = checkpoint.build(ModelConfig(kind="dmdc", formulation="damped", taus=[1], lengths=[2]))
-    f.fit([X], [V], TrainConfig(gate="off"), progress=False, rate_hz=10.0)
+    fit(f, [X], [V], TrainConfig(gate="off"), progress=False, rate_hz=10.0)
     assert np.allclose(f.beta.numpy()[4:9], 0.5, atol=0.05)  # the data's damping (yaw: held, beta 1)
     with torch.no_grad():
         f.gate[4:] = 0.0  # the prior alone: x[k+j] = x[k] + sum_i beta^i (x[k] - x[k-1])

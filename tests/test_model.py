@@ -13,6 +13,7 @@ from mdk_mav.model import checkpoint
 from mdk_mav.model import features as ft
 from mdk_mav.model.baselines import ConstVel, DMDc, Persistence
 from mdk_mav.model.mdk import MDK, KoopmanAE
+from mdk_mav.training.fit import fit
 
 torch.set_num_threads(1)
 
@@ -149,7 +150,7 @@ def test_mdk_structure_and_loss_bookkeeping():
     f = fitted("mdk", X)
     assert f.decoder[0].in_features == 64
     assert float(f.weights().detach().sum()) == pytest.approx(1.0)
-    from mdk_mav.training.fit import batch, cache
+    from mdk_mav.model.batches import batch, cache
 
     c, ks = cache(f, [X])
     b = batch(c, torch.from_numpy(ks[:16]))
@@ -228,7 +229,7 @@ def _zero_ku(f):
 def test_dmdc_learns_linear_system_exactly():
     X, Xv = linear_system(1500, 1), linear_system(500, 2)
     f = DMDc(ModelConfig(kind="dmdc", formulation="absolute", taus=[1, 2], lengths=[2, 2]))
-    f.fit([X], None, TrainConfig(), progress=False)
+    fit(f, [X], None, TrainConfig(), progress=False)
     assert pose_mse(f, Xv) < 1e-8
     _zero_ku(f)
     assert pose_mse(f, Xv) > 1e-3
@@ -278,7 +279,7 @@ def test_deep_koopman_learns_linear_system(cls, flights):
     mc = ModelConfig(kind=cls.kind, formulation="absolute", dropout=0.0, taus=[1, 2], lengths=[2, 2])
     torch.manual_seed(0)
     f = cls(mc)
-    f.fit(train, None, TrainConfig(epochs=30, lr=3e-3, patience=50, rollout_steps=1), progress=False)
+    fit(f, train, None, TrainConfig(epochs=30, lr=3e-3, patience=50, rollout_steps=1), progress=False)
     mse = segments_pose_mse(f, fresh)
     p = Persistence()
     p.fit_normalization(train)

@@ -138,7 +138,7 @@ def test_bundled_model_sensitivity_is_about_two():
 
     from mdk_mav.model import checkpoint
     from mdk_mav.state.logs import assemble_log
-    from mdk_mav.training.pipeline import airborne_parts
+    from mdk_mav.training.data import airborne_parts
 
     root = Path(__file__).resolve().parents[1]
     model = checkpoint.load(checkpoint.default_model_path())
@@ -160,9 +160,9 @@ def test_twin_on_a_noisier_flight_keeps_its_credibility_and_says_why():
     from pathlib import Path
 
     from mdk_mav.model import checkpoint
-    from mdk_mav.offline.runner import run_twin
     from mdk_mav.state.logs import assemble_log
-    from mdk_mav.training.pipeline import airborne_parts
+    from mdk_mav.training.data import airborne_parts
+    from mdk_mav.twin.batch import run_twin
 
     root = Path(__file__).resolve().parents[1]
     model = checkpoint.load(checkpoint.default_model_path())

@@ -21,6 +21,7 @@ from mdk_mav.offline import runner
 from mdk_mav.offline.summary import credibility_coverage
 from mdk_mav.sinks import annotate
 from mdk_mav.sinks.annotate import Record
+from mdk_mav.twin import batch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import mavgen  # noqa: E402
@@ -54,7 +55,7 @@ def test_runner_is_run_segment_over_every_segment():
     torch.set_num_threads(1)
     cfg = runner.replay_config(config.Config(), gamma=0.95)
     prep = runner.prepare(SAMPLE, cfg)
-    run = runner.run_twin(prep.model, prep.cfg, prep.series)
+    run = batch.run_twin(prep.model, prep.cfg, prep.series)
     twin = Twin(checkpoint.load(checkpoint.default_model_path()), prep.cfg)
     parts = [twin.run_segment(s.t, s.X) for s in prep.series.segments]
     twin.close()
@@ -73,7 +74,7 @@ def test_summary_events_are_the_twins_event_column(tmp_path, capsys):
     assert rc == 0, err
     s = _summary(tmp_path)
     prep = runner.prepare(SAMPLE, runner.replay_config(config.Config(), gamma=0.95))
-    run = runner.run_twin(prep.model, prep.cfg, prep.series)
+    run = batch.run_twin(prep.model, prep.cfg, prep.series)
     want = [(float(t), e) for t, e in zip(run.t, run.event, strict=True) if e is not None]
     assert [(ev["t"], ev["outcome"]) for ev in s["evolution"]["events"]] == want
     n = {k: sum(1 for _, e in want if e == k) for k in ("accepted", "rolled_back", "reverted")}

@@ -126,12 +126,13 @@ def test_flight_row_counts_false_warnings_latency_and_recovery():
 
 
 def test_run_trace_is_the_replay_twin():
-    """run_trace keeps the same C as offline.runner.run_twin (the replay loop) and residuals where C is."""
+    """run_trace keeps the same C as twin.batch.run_twin (the replay loop) and residuals where C is."""
     from mdk_mav.offline import runner
+    from mdk_mav.twin import batch
 
     cfg = runner.replay_config(config.load(None), no_evolve=True)
     prep = runner.prepare(TLOGS / "sample_short.tlog", cfg)
-    ref = runner.run_twin(prep.model, prep.cfg, prep.series)
+    ref = batch.run_twin(prep.model, prep.cfg, prep.series)
     tr = op.run_trace(prep.model, prep.cfg, prep.series)
     np.testing.assert_array_equal(np.isfinite(tr.C), np.isfinite(ref.C))
     np.testing.assert_allclose(tr.C[np.isfinite(tr.C)], ref.C[np.isfinite(ref.C)])

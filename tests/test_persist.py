@@ -13,6 +13,7 @@ import torch
 
 from mdk_mav.daemon import persist
 from mdk_mav.daemon.persist import CheckpointStore
+from mdk_mav.training.fit import fit
 
 HERE = Path(__file__).resolve().parent
 
@@ -172,7 +173,7 @@ def test_with_real_forecaster_checkpoints(tmp_path):
 
     X = np.cumsum(np.full((200, 10), 0.01), axis=0)
     f = baselines.ConstVel()
-    f.fit([X], [X], Config().train, progress=False, rate_hz=50.0)
+    fit(f, [X], [X], Config().train, progress=False, rate_hz=50.0)
     base_path = checkpoint.save(f, tmp_path / "base.pt")
     st = CheckpointStore(tmp_path / "state", keep=2, base_fingerprint=persist.fingerprint(base_path))
     base = checkpoint.load(base_path)

@@ -7,7 +7,8 @@ import torch
 
 from mdk_mav.config import ModelConfig, TrainConfig
 from mdk_mav.model import checkpoint
-from mdk_mav.training import fit as fitting
+from mdk_mav.training import gate, loop
+from mdk_mav.training.fit import fit
 
 torch.set_num_threads(1)
 
@@ -24,7 +25,7 @@ def flight(n=500, seed=0):
 
 def _fit(epochs=3, **tc):
     f = checkpoint.build(ModelConfig(kind="mdk", taus=[1, 3], lengths=[3, 3], formulation="damped"))
-    m = f.fit([flight()], [flight(300, seed=1)], TrainConfig(epochs=epochs, seed=2, rollout_steps=3, **tc),
+    m = fit(f, [flight()], [flight(300, seed=1)], TrainConfig(epochs=epochs, seed=2, rollout_steps=3, **tc),
               progress=False, rate_hz=10.0)
     return f, m
 
@@ -50,8 +51,8 @@ def test_select_horizon_uses_the_rollout_pose_mse():
     hist = m["loss_history"]
     # the restored epoch is the one whose validation score was best, and that score is the 5-step pose MSE
     assert m["best_val_loss"] == min(h["val_loss"] for h in hist)
-    assert np.isclose(fitting._val_rollout(f, val, 5), m["best_val_loss"], rtol=1e-9)
-    assert np.isclose(fitting._val_rollout(f, val, 5), float(np.sum(fitting.pose_mse(f, val, 5)[1])))
+    assert np.isclose(loop.val_rollout(f, val, 5), m["best_val_loss"], rtol=1e-9)
+    assert np.isclose(loop.val_rollout(f, val, 5), float(np.sum(gate.pose_mse(f, val, 5)[1])))
     # off: the one-step validation loss (a different number)
     _, m0 = _fit(gate="off")
     assert m0["loss_history"][0]["val_loss"] != hist[0]["val_loss"]
@@ -123,7 +124,7 @@ def test_the_real_10hz_config_is_the_benchs_recipe_w():
 
 
 def test_train_hints_the_10hz_recipe_only_where_it_applies():
-    from mdk_mav.training.pipeline import verdict_lines
+    from mdk_mav.training.report import verdict_lines
 
     v = {"worse": ["mdk is worse than constant velocity at one step"], "not_checked": [], "ok": False,
          "checks": []}

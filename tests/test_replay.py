@@ -19,6 +19,7 @@ import torch
 
 from mdk_mav import cli
 from mdk_mav.sinks import report
+from mdk_mav.training.fit import fit
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "tlogs" / "sample_short.tlog"
@@ -47,7 +48,7 @@ def model(flight, tmp_path_factory) -> Path:
     torch.set_num_threads(1)
     series = assemble_log(flight, Config().state)
     f = checkpoint.build(ModelConfig(kind="mdk", taus=[1, 5], lengths=[3, 3], latent=8, hidden=16))
-    f.fit(series, tcfg=TrainConfig(epochs=3, threads=1), progress=False, rate_hz=series.rate_hz)
+    fit(f, series, tcfg=TrainConfig(epochs=3, threads=1), progress=False, rate_hz=series.rate_hz)
     return checkpoint.save(f, tmp_path_factory.mktemp("model") / "tiny.pt")
 
 

@@ -10,6 +10,7 @@ import torch
 from mdk_mav.config import ModelConfig, TrainConfig
 from mdk_mav.model.checkpoint import build
 from mdk_mav.model.rollout import StreamingRollout
+from mdk_mav.training.fit import fit
 from tests.test_evolution import synth_flight
 
 torch.set_num_threads(1)
@@ -20,7 +21,7 @@ def _model(kind, formulation="relative", fusion="softmax"):
     mc = ModelConfig(kind=kind, taus=[1, 3], lengths=[2, 3], latent=8, hidden=16, dropout=0.0,
                      formulation=formulation, fusion=fusion)
     f = build(mc)
-    f.fit([synth_flight(400, seed=s) for s in range(2)], None,
+    fit(f, [synth_flight(400, seed=s) for s in range(2)], None,
           TrainConfig(epochs=1, batch_size=64, lr=3e-3, threads=1, rollout_steps=3), progress=False,
           level_horizons=())
     return f

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from mdk_mav.config import Config
+from mdk_mav.training.fit import fit
 from mdk_mav.twin.runtime import Twin
 from tests.test_evolution import synth_flight, trained
 
@@ -159,7 +160,7 @@ def test_real_mdk_twin_evolves_and_replays_like_stepping(tmp_path):
 
     torch.manual_seed(0)
     mdk = MDK(ModelConfig(taus=[1, 3], lengths=[2, 3], latent=8, hidden=16, dropout=0.0))
-    mdk.fit([synth_flight(600, seed=s) for s in range(3)], None,
+    fit(mdk, [synth_flight(600, seed=s) for s in range(3)], None,
             TrainConfig(epochs=2, batch_size=64, lr=3e-3, threads=1), progress=False)
     assert mdk.history == 7 and "val_error_level" in mdk.meta
     t, X = drifting_flight(700, 300)
@@ -334,7 +335,7 @@ def test_background_swap_catches_the_prepared_rollouts_up():
 
     torch.manual_seed(0)
     mdk = MDK(ModelConfig(taus=[1, 3], lengths=[2, 3], latent=8, hidden=16, dropout=0.0))
-    mdk.fit([synth_flight(600, seed=s) for s in range(2)], None,
+    fit(mdk, [synth_flight(600, seed=s) for s in range(2)], None,
             TrainConfig(epochs=1, batch_size=64, lr=3e-3, threads=1, rollout_steps=3), progress=False,
             level_horizons=())
     horizon = 5

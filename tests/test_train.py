@@ -15,8 +15,9 @@ from mdk_mav.model import checkpoint
 from mdk_mav.model.baselines import Persistence
 from mdk_mav.model.metrics import versus_baselines
 from mdk_mav.state.series import Segment
-from mdk_mav.training.fit import split_by_time
-from mdk_mav.training.pipeline import compare, format_report, train_segments
+from mdk_mav.training.fit import fit, split_by_time
+from mdk_mav.training.pipeline import compare, train_segments
+from mdk_mav.training.report import format_report
 
 torch.set_num_threads(1)
 SHARED = Path(__file__).resolve().parents[2] / "shared"
@@ -45,7 +46,7 @@ def test_split_by_time_hand_checked():
 def _fit(kind="koopman", seed=3, epochs=2, **tc):
     torch.manual_seed(123)  # fit must not depend on the generator state before it
     f = checkpoint.build(ModelConfig(kind=kind, taus=[1, 3], lengths=[3, 3]))
-    m = f.fit([Segment(t=np.arange(600) * 0.05, X=flight())], None,
+    m = fit(f, [Segment(t=np.arange(600) * 0.05, X=flight())], None,
               TrainConfig(epochs=epochs, seed=seed, **tc), progress=False, rate_hz=20.0)
     return f, m
 
@@ -79,7 +80,7 @@ def test_meta_error_levels():
     assert f.meta["rate_hz"] == 20.0 and f.meta["kind"] == "koopman"
     # persistence predicts y(t-1): its error IS the motion ||dy||, sample for sample
     p = Persistence()
-    p.fit([flight()], None, TrainConfig(), progress=False)
+    fit(p, [flight()], None, TrainConfig(), progress=False)
     lv = p.meta["val_error_level"]
     assert lv["pose"] == pytest.approx(lv["dy_pose"]) and lv["all"] == pytest.approx(lv["dy_all"])
     _, va = split_by_time([flight()], 0.15)

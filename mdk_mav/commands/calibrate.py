@@ -27,8 +27,9 @@ def run(args, cfg) -> int:
 
     from mdk_mav.errors import InputError
     from mdk_mav.model import checkpoint
-    from mdk_mav.offline import calibration, runner
+    from mdk_mav.offline import runner
     from mdk_mav.sources.inputs import expand
+    from mdk_mav.training import calibrate as calibration
 
     if args.budget is not None:
         if not args.budget > 0:

@@ -186,6 +186,7 @@ def _outdir(args) -> Path | None:
 def _offline(args, cfg, progress, need_frames: bool = False):
     """The offline run and its files: (Prepared, evolving TwinRun, (frames, dropped) or None)."""
     from mdk_mav.offline import outputs, runner
+    from mdk_mav.twin import batch
 
     outdir = _outdir(args)
     cfg = runner.replay_config(cfg, args.gamma, args.window, args.no_evolve)
@@ -197,7 +198,7 @@ def _offline(args, cfg, progress, need_frames: bool = False):
         prep = runner.prepare(args.tlog, cfg, args.model, progress, force_rate=args.force_rate)
         frames = outputs.input_frames(prep) if need_frames else None
         if outdir is None:  # -o -: only the twin that is streamed
-            evo = runner.run_twin(prep.model, prep.cfg, prep.series, progress, "twin")
+            evo = batch.run_twin(prep.model, prep.cfg, prep.series, progress, "twin")
         else:
             evo, frozen = runner.run_twins(prep, progress)
             fr, dropped = frames or (None, 0)

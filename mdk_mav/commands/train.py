@@ -37,7 +37,8 @@ def add_arguments(parser) -> None:
 def run(args, cfg) -> int:
     from mdk_mav.errors import InputError
     from mdk_mav.model import checkpoint
-    from mdk_mav.training.pipeline import format_report, train_files, verdict_lines
+    from mdk_mav.training.pipeline import train_files
+    from mdk_mav.training.report import fleet_line, format_report, verdict_lines
 
     changes = {}
     if args.epochs is not None:
@@ -66,26 +67,25 @@ def run(args, cfg) -> int:
             mch["formulation"] = args.formulation
         cfg = cfg.replace("model", **mch)
     from mdk_mav.sources.inputs import expand
+    from mdk_mav.sources.tlog import check_file
     from mdk_mav.training import distributed
 
     logs = [str(p) for p in expand(args.tlogs)]
     val = [str(p) for p in expand(args.val)] if args.val else None
     ctx = distributed.from_env()
-    if not (args.stream or ctx.torchrun):
-        model, report = train_files(logs, cfg, val_paths=val, progress=not args.no_progress)
+    stream = args.stream or ctx.torchrun
+    if not stream:  # a fleet skips bad logs; one run refuses them before any long work
+        for p in logs + (val or []):
+            check_file(p)
+    try:
+        model, report = train_files(logs, cfg, val_paths=val, progress=not args.no_progress, stream=stream,
+                                    output=args.output, fresh=args.fresh, ctx=ctx)
+        if not ctx.is_main:  # rank 0 writes the checkpoint and the report
+            return 0
         path = checkpoint.save(model, args.output)
-    else:
-        from mdk_mav.training import stream as fleet
-
-        try:
-            model, report = fleet.train_files(logs, cfg, val_paths=val, progress=not args.no_progress,
-                                              output=args.output, fresh=args.fresh, ctx=ctx)
-            if not ctx.is_main:  # rank 0 writes the checkpoint and the report
-                return 0
-            path = checkpoint.save(model, args.output)
-            distributed.drop_resume(distributed.resume_path(args.output))
-        finally:
-            distributed.shutdown()
+        distributed.drop_resume(distributed.resume_path(args.output))
+    finally:
+        distributed.shutdown()
     if args.json:
         json.dump({**report, "checkpoint": str(path)}, sys.stdout, indent=2)
         sys.stdout.write("\n")
@@ -99,12 +99,3 @@ def run(args, cfg) -> int:
         print(f"saved {path}")
     return 0
 
-
-def fleet_line(f: dict) -> str:
-    """One line on a fleet run: logs used, skipped, cached, ranks, resume."""
-    out = (f"fleet: {f['logs']} logs ({f['cached']} from the cache, {f['parsed']} parsed in "
-           f"{f['assemble_seconds']:.1f} s), {len(f['skipped'])} skipped, "
-           f"{f['train_samples']} training samples in {f['chunks']} chunk(s), {f['world_size']} process(es)")
-    if f.get("resumed_from_epoch") is not None:
-        out += f", resumed after epoch {f['resumed_from_epoch']}"
-    return out

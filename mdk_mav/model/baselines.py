@@ -15,9 +15,9 @@ from torch import nn
 
 from mdk_mav.config import ModelConfig
 from mdk_mav.model import features as ft
+from mdk_mav.model.batches import slices
 from mdk_mav.model.forecaster import Forecaster
 from mdk_mav.model.kernel import LinearKernel
-from mdk_mav.training.fit import slices
 
 
 class _Fixed(Forecaster):
@@ -32,7 +32,8 @@ class _Fixed(Forecaster):
     def _step(self, W):  # exact, not via the float32 target round trip
         return self._next(W)
 
-    def _fit_params(self, train, val, tcfg, progress):
+    def solve(self, train, val, tcfg) -> dict:
+        """Nothing to fit beyond the z-scores."""
         return {"epochs_run": 0}
 
 
@@ -145,7 +146,8 @@ class DMDc(Forecaster):
     def _numpy_kernel(self) -> LinearKernel:
         return LinearKernel(self, self.phi_rows.numpy(), self.A, self.B, self.c)
 
-    def _fit_params(self, train, val, tcfg, progress):
+    def solve(self, train, val, tcfg) -> dict:
+        """Ridge-regularized least squares on every training window, in closed form."""
         Xs, ends = slices(train, self.history, extra=1)
         Xt = torch.from_numpy(Xs)
         G = R = None

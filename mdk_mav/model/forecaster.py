@@ -25,16 +25,18 @@ same way:
   credibility; yaw is scaled by its circular spread, not by the std of the unwrapped angle),
   ``in_mean/in_std`` (len(lags), D) window z-scores, ``q_mean/q_std`` target z-scores.
 * the public API in physical units: ``predict`` / ``predict_one`` / ``rollout`` / ``window_loss`` /
-  ``window_objective`` / ``fit`` / ``evaluate`` / ``error_level`` / ``numpy_kernel``.
+  ``window_objective`` / ``evaluate`` / ``error_level`` / ``numpy_kernel``; ``_train_loss`` on a batch
+  (batches.py) is the loss the training loop and the evolution minimise.
 
-Elsewhere: fitting and the training loop in ``fit.py``, metrics in ``metrics.py``, the numpy fast path
+A model knows no trainer: ``mdk_mav.training.fit.fit(model, ...)`` fits it. Elsewhere here: the training
+batches in ``batches.py``, the z-scores in ``normalize.py``, metrics in ``metrics.py``, the numpy fast path
 in ``kernel.py``.
 
 A subclass implements ``_core(F, u) -> q`` (normalized window (B, T, D) and normalized current motors
-(B, N) -> normalized target (B, D), D = N + 6) and may override ``_train_loss`` (MDK adds its L1/L2 terms),
-``_fit_params`` (DMDc solves least squares), ``_rollout_batch`` (MDK rolls out in latent space) and
-``_numpy_kernel`` (a kernel.Kernel for the numpy fast path; default None = torch path).
-Models are kept in eval mode outside ``fit`` so ``predict`` and ``window_loss`` are deterministic
+(B, N) -> normalized target (B, D), D = N + 6) and may override ``_train_loss`` (MDK adds its L1/L2
+terms), ``solve`` (a model fitted in closed form: DMDc's least squares), ``_rollout_batch`` (MDK rolls out
+in latent space) and ``_numpy_kernel`` (a kernel.Kernel for the numpy fast path; default None = torch path).
+Models are kept in eval mode outside training so ``predict`` and ``window_loss`` are deterministic
 (dropout off); a fine-tune that wants dropout may call ``.train()`` itself.
 """
 
@@ -48,11 +50,10 @@ from torch import nn
 
 from mdk_mav import POSE, layout  # noqa: F401  (POSE: old import path)
 from mdk_mav.config import ModelConfig, TrainConfig
+from mdk_mav.model import batches, metrics
 from mdk_mav.model import features as ft
-from mdk_mav.model import metrics
+from mdk_mav.model.batches import CHUNK
 from mdk_mav.model.kernel import Kernel
-from mdk_mav.training import fit as fitting
-from mdk_mav.training.fit import CHUNK, seed_everything, split_by_time  # noqa: F401  (old import path)
 
 
 def check_states(X, dim: int = 10) -> np.ndarray:
@@ -91,7 +92,7 @@ class Forecaster(nn.Module):
         self.register_buffer("q_std", torch.ones(d, dtype=torch.float64))
         # per-channel shrinkage of the learned residual towards the formulation's prior (persistence for
         # "relative", constant velocity for "kinematic"); 1 = as trained, 0 = the prior alone. Fitted on
-        # the validation flights after training (train.gate, fit.fit_gate); unused for "absolute".
+        # the validation flights after training (train.gate, training/gate.py); unused for "absolute".
         self.register_buffer("gate", torch.ones(d, dtype=torch.float64))
         # the damped prior's per-channel velocity retention ("damped": fitted with the z-scores; else 1)
         self.register_buffer("beta", torch.ones(d, dtype=torch.float64))
@@ -174,6 +175,11 @@ class Forecaster(nn.Module):
         """Physical windows -> physical one-step predictions (float64)."""
         return self._decode_q(self._predict_q(W), W[:, -1], self._prev(W))
 
+    def configure_loss(self, tcfg: TrainConfig) -> None:
+        """The loss as train.* defines it (the training loop calls this before its first step; a loaded
+        model's fine-tune gets it from the train config stored in its meta, ``_sq``)."""
+        self.set_loss_weights(tcfg.motor_loss_weight, tcfg.huber_delta, tcfg.attitude_loss_weight)
+
     def set_loss_weights(self, motor_weight: float, huber: float = 0.0, attitude_weight: float = 1.0) -> None:
         """Per-channel weights of the squared target errors in training (train.motor_loss_weight on the
         motor channels, train.attitude_loss_weight on roll pitch yaw, 1 on the position), scaled to mean 1
@@ -200,21 +206,17 @@ class Forecaster(nn.Module):
         return torch.mean(err**2 * w)
 
     def _train_loss(self, b: dict) -> tuple[torch.Tensor, dict]:
-        """Training loss on a batch of cached inputs (fit.batch); default: one-step MSE in target units."""
+        """Training loss on a batch of cached inputs (batches.batch); default: one-step MSE in target
+        units."""
         loss = self._sq(self._core(b["F0"], b["u0"]) - b["q1"])
         return loss, {"pred": float(loss.detach())}
-
-    def _fit_params(self, train: list[np.ndarray], val: list[np.ndarray], tcfg: TrainConfig,
-                    progress: bool) -> dict:
-        """Gradient training with Adam on the model's ``_train_loss``, early stopping on validation."""
-        return fitting.train_gradient(self, train, val, tcfg, progress)
 
     def _numpy_kernel(self) -> Kernel | None:
         """A fresh kernel.Kernel for the current weights, or None: this model has no numpy fast path."""
         return None
 
     def reset_parameters(self) -> None:
-        """Fresh random weights (drawn from torch's seeded generator): ``fit`` always trains from scratch."""
+        """Fresh random weights (drawn from torch's seeded generator): a fit always trains from scratch."""
         def reset(mod: nn.Module) -> None:
             for c in mod.children():  # the outermost module that knows how to reset itself does it
                 if hasattr(c, "reset_parameters"):
@@ -363,23 +365,15 @@ class Forecaster(nn.Module):
         steps = max(1, min(int(steps), len(X) - self.history - 2))
         if len(X) < self.history + steps + 2:
             raise ValueError(f"window of {len(X)} rows is too short for history {self.history}")
-        cache, ks = fitting.cache(self, [X], steps)
-        batch = fitting.batch(cache, torch.from_numpy(ks), steps)
+        cache, ks = batches.cache(self, [X], steps)
+        batch = batches.batch(cache, torch.from_numpy(ks), steps)
         return lambda: self._train_loss(batch)[0]
 
     def fit_normalization(self, segments: list[np.ndarray]) -> None:
         """z-scores of states, windows and targets from training segments (windows subsampled)."""
-        fitting.fit_normalization(self, segments)
+        from mdk_mav.model.normalize import fit_normalization
 
-    def fit(self, train_segments, val_segments=None, tcfg: TrainConfig | None = None, progress: bool = True,
-            rate_hz: float | None = None, level_horizons=None) -> dict:
-        """Fit normalization and parameters (always from scratch); returns metrics (also stored in ``meta``).
-
-        Without ``val_segments`` the last ``tcfg.val_fraction`` of each training segment is held out.
-        The validation error levels credibility scales by are stored in meta: one-step, and multi-step for
-        each horizon in ``level_horizons`` (default credibility.DEFAULT_LEVEL_HORIZONS).
-        """
-        return fitting.fit(self, train_segments, val_segments, tcfg, progress, rate_hz, level_horizons)
+        fit_normalization(self, segments)
 
     def evaluate(self, segments, horizon: int | None = None) -> dict:
         """Normalized (state z-score) RMSE of one-step predictions on pose and all channels, and of a

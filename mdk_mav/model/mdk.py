@@ -206,9 +206,9 @@ class MDK(Forecaster):
         loss = a1 * l1 + a2 * l2 + a3 * l3
         return loss, {"L1": float(l1.detach()), "L2": float(l2.detach()), "L3": float(l3.detach())}
 
-    def _fit_params(self, train, val, tcfg, progress):
+    def configure_loss(self, tcfg) -> None:
+        super().configure_loss(tcfg)
         self.loss_weights = tuple(float(a) for a in tcfg.loss_weights)
-        return super()._fit_params(train, val, tcfg, progress)
 
     # --- the numpy fast path (kernel.py): the same maths on float64 copies of the named weights
     def _numpy_kernel(self) -> LatentKernel:

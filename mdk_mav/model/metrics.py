@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from mdk_mav import layout
-from mdk_mav.training.fit import as_arrays
+from mdk_mav.model.batches import as_arrays
 
 if TYPE_CHECKING:
     from mdk_mav.model.forecaster import Forecaster

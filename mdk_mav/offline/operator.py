@@ -49,11 +49,11 @@ class Trace:
 
 
 def run_trace(model, cfg, segments, copy_model: bool = True) -> Trace:
-    """``offline.runner.run_twin`` (inline evolution) plus the per-sample residuals C averages, scaled as
+    """``twin.batch.run_twin`` (inline evolution) plus the per-sample residuals C averages, scaled as
     in C, so they can be fed to a detector."""
     from mdk_mav.credibility.detector import scaled_residual
     from mdk_mav.credibility.meter import CredibilityMeter
-    from mdk_mav.offline.runner import _segments, run_twin
+    from mdk_mav.twin.batch import _segments, run_twin
 
     segs = _segments(segments)
     run = run_twin(model, cfg, segs, copy_model=copy_model)

@@ -1,4 +1,4 @@
-"""summary.json of a replay, from the evolving and frozen :class:`~mdk_mav.offline.runner.TwinRun`.
+"""summary.json of a replay, from the evolving and frozen :class:`~mdk_mav.twin.batch.TwinRun`.
 
 One-step RMSE of both twins next to the persistence and constant-velocity baselines on the same samples,
 the twin's counters and events (its own ``event`` column), the fault ground truth and detection latency,
