@@ -17,8 +17,8 @@ Per flight and twin (frozen; evolving = inline evolution as in replay), for each
   C fast   the same policy on C with alert_after_s 0.5 s and the highest alert_threshold (0.01 steps)
            that gives no false WARNING on the nominal simulated time - the windowed mean at its best;
   CUSUM    detector.cusum on the per-sample H-step residual ||e_H|| / horizon_error_scale (C's H-step
-           Error term sample by sample), optionally OR-ed with one on the one-step residual; the alarm is
-           fed to the same AlertPolicy with alert_after_s 0 (the CUSUM is its own evidence accumulator).
+           Error term sample by sample), optionally OR-ed with one on the one-step residual; the alarm
+           goes to the same AlertPolicy, with alert_after_s 0 (the CUSUM is its own evidence accumulator).
            k from --kh / --k1, h = 1.05 x the largest CUSUM value on the nominal simulated time; the
            (k1, kh) with the smallest worst latency wins (ties: fewer leave-one-out false WARNINGs, i.e.
            each nominal flight judged at the h of the others).
@@ -248,7 +248,7 @@ def main(argv=None) -> int:
         res = {}
         for name, (_kind, _group, traces, ft, ex) in data.items():
             tr = traces[twin]
-            msgs = op.operator_messages(tr, gcs_cfg, feed(tr), live=live)
+            msgs = op.operator_messages(tr, gcs_cfg, alarm=feed(tr), live=live)
             res[name] = op.flight_row(tr, msgs, ft, gamma, hold, ex)
         return res
 
@@ -298,7 +298,6 @@ def main(argv=None) -> int:
         # CUSUM: per channel (one-step z1, H-step zh) h from the nominal simulated time, then the (k1, kh)
         # pair with the smallest worst latency; k1 None = the one-step channel off
         det_cfg = cfg.replace("gcs", alert_after_s=0.0).gcs
-        thr_c = float(cfg.gcs.alert_threshold)
         best = None
         sweep = []
 
@@ -314,9 +313,8 @@ def main(argv=None) -> int:
                 if k1 is not None:
                     chans.append(("z1", k1, h_for("z1", k1, sim_names)))
 
-                def feed(tr, chans=chans, thr_c=thr_c):
-                    on = det.cusum_alarm([(getattr(tr, a), k, h) for a, k, h in chans], tr.new_segment)
-                    return op.detector_feed(tr.C, on, thr_c)
+                def feed(tr, chans=chans):
+                    return det.cusum_alarm([(getattr(tr, a), k, h) for a, k, h in chans], tr.new_segment)
 
                 rows = rows_for(twin, feed, det_cfg)
                 # leave one flight out: each nominal simulated flight judged at the h of the others
@@ -325,10 +323,9 @@ def main(argv=None) -> int:
                     others = [m for m in sim_names if m != n]
                     ch = [(a, k, h_for(a, k, others)) for a, k, _h in chans]
                     tr = data[n][2][twin]
-                    fed = op.detector_feed(tr.C, det.cusum_alarm([(getattr(tr, a), k, h) for a, k, h in ch],
-                                                                 tr.new_segment), thr_c)
-                    loo += op.flight_row(tr, op.operator_messages(tr, det_cfg, fed), data[n][3], gamma, hold,
-                                         data[n][4])["false_warnings"]
+                    on = det.cusum_alarm([(getattr(tr, a), k, h) for a, k, h in ch], tr.new_segment)
+                    loo += op.flight_row(tr, op.operator_messages(tr, det_cfg, alarm=on), data[n][3], gamma,
+                                         hold, data[n][4])["false_warnings"]
                 wl = worst_latency(rows)
                 sweep.append((chans, rows, wl, loo))
                 if best is None or (wl, loo) < (best[2], best[3]):

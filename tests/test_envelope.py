@@ -15,8 +15,11 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from mdk_mav.config import Config
 from mdk_mav.credibility import envelope as ev
+from mdk_mav.record import StepResult
 from mdk_mav.sinks import gcs
 from mdk_mav.training.fit import fit
+from mdk_mav.twin.alerts import AlertPolicy
+from mdk_mav.twin.batch import TwinRun
 
 ROOT = Path(__file__).resolve().parents[1]
 RATE = 10.0  # span = 0.2 s * 10 Hz = 2 samples
@@ -177,21 +180,24 @@ def test_old_checkpoint_without_envelope_runs(model, capsys):
 
 def test_mdk_env_value():
     tm = gcs.TwinMessages(mavlink2.MAVLink(None), 1, 191)
-    msgs = tm.named_values(0, 0.9, 0.1, 0.9, 0, 0.3, None, gcs.env_value((ev.Outside("tilt", 40.0, 30.0),)))
+    def nv(envelope):
+        return tm.named_values(0, gcs.values(StepResult(C=0.9, error=0.1, seq=0.9, evolutions=0, lat_ms=0.3,
+                                                        envelope=envelope)))
+
+    msgs = nv((ev.Outside("tilt", 40.0, 30.0),))
     env = [m for m in msgs if m.name == "MDK_ENV"]
     assert len(env) == 1 and env[0].value == 1.0
-    assert [m.value for m in tm.named_values(0, 0.9, 0.1, 0.9, 0, 0.3, None, gcs.env_value(()))
-            if m.name == "MDK_ENV"] == [0.0]
-    assert all(m.name != "MDK_ENV" for m in tm.named_values(0, 0.9, 0.1, 0.9, 0, 0.3, None, None))
+    assert [m.value for m in nv(()) if m.name == "MDK_ENV"] == [0.0]
+    assert all(m.name != "MDK_ENV" for m in nv(None))
     motors = (ev.Outside("m2", 0.9, 0.6), ev.Outside("motor_spread", 0.5, 0.1))
     assert gcs.env_value(motors) == 2.0  # motor levels only: how a motor fault looks
     assert gcs.env_value(motors + (ev.Outside("roll", 40.0, 30.0),)) == 1.0
     assert ev.verdict(None) is None and ev.verdict(()) == ev.INSIDE
-    assert len(gcs.ENV) <= gcs.NAME_LEN
+    assert all(len(n) <= gcs.NAME_LEN for n in gcs.NAMES) and "MDK_ENV" in gcs.NAMES
 
 
 def test_policy_envelope_texts_and_warning_note():
-    p = gcs.AlertPolicy(Config().gcs)  # alert_after_s 2, min interval 2, threshold 0.9
+    p = AlertPolicy(Config().gcs)  # alert_after_s 2, min interval 2, threshold 0.9
     out = (ev.Outside("h_speed", 14.2, 9.8),)
     assert p.update(0.0, 0.95, None, ()) == []
     sent = p.update(1.0, 0.95, None, out)
@@ -205,11 +211,11 @@ def test_policy_envelope_texts_and_warning_note():
     assert p.update(6.1, 0.95, None, ()) == []  # inside, but not yet for alert_after_s
     assert p.update(8.2, 0.95, None, ()) == [(gcs.INFO, "back inside training envelope"),
                                              (gcs.NOTICE, "C back 0.95")]
-    q = gcs.AlertPolicy(Config().gcs)  # inside: the WARNING has no note
+    q = AlertPolicy(Config().gcs)  # inside: the WARNING has no note
     assert [x for k in range(30) for x in q.update(0.1 * k, 0.5, None, ())] == \
         [(gcs.WARNING, "credibility low C=0.50")]
     # motor levels alone outside (a motor fault): no envelope text, and the WARNING is not softened
-    m = gcs.AlertPolicy(Config().gcs)
+    m = AlertPolicy(Config().gcs)
     motors = (ev.Outside("m2", 0.9, 0.6),)
     assert [x for k in range(30) for x in m.update(0.1 * k, 0.5, None, motors)] == \
         [(gcs.WARNING, "credibility low C=0.50")]
@@ -226,8 +232,7 @@ def test_csv_columns(tmp_path):
     t, X = _flight(n=4)
     env = [None, (), (ev.Outside("h_speed", 5.0, 2.5), ev.Outside("tilt", 40.0, 30.0)),
            (ev.Outside("motor_spread", 0.5, 0.1),)]
-    p = report.write_csv(tmp_path / "c.csv", t, [np.nan] * 4, [np.nan] * 4, [np.nan] * 4, [0] * 4, [0] * 4,
-                         X, X, envelope=env)
+    p = report.write_csv(tmp_path / "c.csv", TwinRun.of(t, X, y_hat=X, envelope=env))
     rows = list(csv.DictReader(open(p)))
     assert [r["out_of_envelope"] for r in rows] == ["", "0", "1", "2"]
     assert [r["envelope_features"] for r in rows] == ["", "", "h_speed+tilt", "motor_spread"]

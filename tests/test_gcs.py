@@ -8,8 +8,10 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from mdk_mav.config import GcsConfig
+from mdk_mav.record import StepResult
 from mdk_mav.sinks import gcs
-from mdk_mav.sinks.gcs import AlertPolicy, TwinMessages
+from mdk_mav.sinks.gcs import TwinMessages
+from mdk_mav.twin.alerts import AlertPolicy
 
 
 def _mav():
@@ -25,13 +27,15 @@ def _decode(data: bytes):
 
 def test_named_values_roundtrip_from_vehicle_sysid_and_191():
     tm = TwinMessages(_mav(), sysid=7)
-    msgs = tm.named_values(12345, cred=0.75, err=0.2, seq=0.9, evo=3, lat_ms=0.31, err_h=0.05)
+    r = StepResult(C=0.75, error=0.2, seq=0.9, evolutions=3, lat_ms=0.31, error_h=0.05)
+    msgs = tm.named_values(12345, gcs.values(r))
     wire = b"".join(m.pack(tm.mav) for m in msgs)
     got = _decode(wire)
     assert [m.get_type() for m in got] == ["NAMED_VALUE_FLOAT"] * 6
     assert [m.name for m in got] == ["MDK_CRED", "MDK_ERR", "MDK_SEQ", "MDK_EVO", "MDK_LAT", "MDK_ERRH"]
     assert math.isclose(got[5].value, 0.05, rel_tol=1e-6)
-    assert len(tm.named_values(0, 0.75, 0.2, 0.9, 3, 0.31)) == 5  # no H-step term: no MDK_ERRH
+    r.error_h = None
+    assert len(gcs.values(r)) == 5  # no H-step term: no MDK_ERRH
     assert all(len(m.name) <= 10 for m in got)
     assert all(m.get_srcSystem() == 7 and m.get_srcComponent() == 191 for m in got)
     assert all(m.time_boot_ms == 12345 for m in got)
@@ -41,7 +45,8 @@ def test_named_values_roundtrip_from_vehicle_sysid_and_191():
 
 def test_undefined_values_are_left_out():
     tm = TwinMessages(_mav(), sysid=1, compid=191)
-    msgs = tm.named_values(0, cred=None, err=float("nan"), seq=float("inf"), evo=0, lat_ms=0.1)
+    r = StepResult(C=None, error=float("nan"), seq=float("inf"), evolutions=0, lat_ms=0.1)
+    msgs = tm.named_values(0, gcs.values(r))
     assert [m.name for m in msgs] == ["MDK_EVO", "MDK_LAT"]
 
 

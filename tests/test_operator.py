@@ -87,18 +87,16 @@ def test_operator_messages_critical_after_failed_evolutions():
     assert len(crit) == 1 and crit[0][0] == pytest.approx(105.0, abs=1e-6)
 
 
-def test_detector_feed_drives_the_same_policy():
+def test_another_detectors_alarm_drives_the_same_policy():
     gcs = config.load(None).replace("gcs", alert_after_s=0.0).gcs
     C = np.full(40, 0.97)
     C[0] = np.nan
     on = np.zeros(40, bool)
     on[20:30] = True
-    fed = op.detector_feed(C, on, 0.9)
-    assert math.isnan(fed[0]) and fed[20] < 0.9 and fed[19] == pytest.approx(0.97)
-    assert op.detector_feed(np.array([0.5]), np.array([False]), 0.9)[0] == pytest.approx(0.9)
-    msgs = op.operator_messages(_trace(C), gcs, fed)
+    msgs = op.operator_messages(_trace(C), gcs, alarm=on)
     assert [m[1] for m in msgs] == [WARNING, NOTICE]
-    assert msgs[0][0] == pytest.approx(102.0, abs=1e-6)
+    assert msgs[0][0] == pytest.approx(102.0, abs=1e-6) and msgs[0][2].startswith("MDK: dynamics changed")
+    assert msgs[1][0] == pytest.approx(103.0, abs=1e-6)
 
 
 def test_flight_row_counts_false_warnings_latency_and_recovery():

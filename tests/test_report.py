@@ -18,7 +18,9 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from mdk_mav import STATE_FIELDS
 from mdk_mav.config import GcsConfig
 from mdk_mav.sinks import annotate, plot, report
-from mdk_mav.sinks.gcs import AlertPolicy, TwinMessages
+from mdk_mav.sinks.gcs import TwinMessages
+from mdk_mav.twin.alerts import replay_policy
+from mdk_mav.twin.batch import TwinRun
 
 # ---- RMSE and baselines ------------------------------------------------------------------------------
 
@@ -105,7 +107,9 @@ def test_csv_columns_rows_and_missing_values(tmp_path):
     Yh = Y + 0.5
     Yh[0] = np.nan
     C = np.array([np.nan, 0.9, 0.8, 0.95])
-    p = report.write_csv(tmp_path / "c.csv", np.arange(n) * 0.1, C, C, C, [0, 1, 0, 0], [0, 0, 1, 0], Yh, Y)
+    flags = {"horizon": False, "combined": False, "cusum": False}  # no H-step term, the window detector
+    p = report.write_csv(tmp_path / "c.csv", TwinRun.of(np.arange(n) * 0.1, Y, flags, y_hat=Yh, C=C, error=C,
+                                                        seq=C, triggered=[0, 1, 0, 0], evolved=[0, 0, 1, 0]))
     rows = list(csv.DictReader(open(p)))
     assert len(rows) == n
     assert list(rows[0]) == report.csv_columns()
@@ -115,9 +119,10 @@ def test_csv_columns_rows_and_missing_values(tmp_path):
     assert float(rows[2]["yaw_true"]) == Y[2, 9] and float(rows[2]["yaw_pred"]) == Y[2, 9] + 0.5
     assert rows[1]["triggered"] == "1" and rows[2]["evolved"] == "1"
     assert rows[1]["Error_H"] == "" and rows[1]["ground"] == "0" and rows[1]["reverted"] == "0"
-    p2 = report.write_csv(tmp_path / "d.csv", np.arange(n) * 0.1, C, C, C, [0] * n, [0] * n, Yh, Y,
-                          error_h=C * 2, reverted=[0, 0, 0, 1], ground=[1, 0, 0, 0],
-                          alarm=[np.nan, 0.0, 1.0, 0.0], cusum_level=[np.nan, 0.25, 1.5, 0.0])
+    run = TwinRun.of(np.arange(n) * 0.1, Y, y_hat=Yh, C=C, error=C, seq=C, error_h=C * 2,
+                     reverted=[0, 0, 0, 1], ground=[1, 0, 0, 0], alarm=[np.nan, 0.0, 1.0, 0.0],
+                     alarm_level=[np.nan, 0.25, 1.5, 0.0])
+    p2 = report.write_csv(tmp_path / "d.csv", run)
     rows2 = list(csv.DictReader(open(p2)))
     assert [r["alarm"] for r in rows2] == ["", "0", "1", "0"] and float(rows2[2]["cusum"]) == 1.5
     assert rows2[0]["ground"] == "1" and rows2[3]["reverted"] == "1" and float(rows2[1]["Error_H"]) == 1.8
@@ -233,8 +238,15 @@ def test_twin_records_interleave_in_time_order(tmp_path):
     ev = [None] * n
     ev[150] = "rolled_back"
     tm = TwinMessages(mavlink2.MAVLink(None), sysid, 191)
-    twin = annotate.twin_records(t, C, C, C, np.zeros(n), np.full(n, 0.2), ev, np.eye(1, n, 0, bool)[0],
-                                 tm, AlertPolicy(GcsConfig(alert_after_s=0.5)), 5.0, clock)
+    said = replay_policy(t, C, GcsConfig(alert_after_s=0.5), events=ev, start=True)
+    alerts = [()] * n
+    for tk, sev, text in said[1:]:
+        k = int(np.flatnonzero(t == tk)[0])
+        alerts[k] = alerts[k] + ((sev, text),)
+    run = TwinRun.of(t, np.zeros((n, 10)), C=C, error=C, seq=C, lat_ms=np.full(n, 0.2), event=ev,
+                     alerts=alerts)
+    run.started = ((said[0][1], said[0][2]),)
+    twin = annotate.twin_records(run, tm, 5.0, clock)
     kinds = Counter(r.msgid for r in twin)
     assert kinds[mavlink2.MAVLINK_MSG_ID_STATUSTEXT] >= 2  # start + warning
     stream = list(annotate.annotated_stream(frames, twin))

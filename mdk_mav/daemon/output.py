@@ -86,8 +86,9 @@ class Outputs:
 
 class Gcs(Part):
     """The twin's NAMED_VALUE_FLOATs at gcs.send_hz (``sinks.gcs.SendSchedule``, monotonic clock) and the
-    STATUSTEXT alerts of ``sinks.gcs.AlertPolicy`` (vehicle clock). Owns the schedule, the last result,
-    the step latencies since the last send, the policy and the liveness watch.
+    STATUSTEXTs the twin decides (``StepResult.alerts``; the link's start, stale, recovered and stall are
+    asked of the twin's own ``alerts`` policy). Owns the schedule, the last result, the step latencies
+    since the last send and the liveness watch.
 
     Liveness: values go out only while the twin steps. When the link is up but no step came for
     link.stale_s (SERVO_OUTPUT_RAW stopped while ATTITUDE goes on, the vehicle's clock jumped ahead),
@@ -98,8 +99,7 @@ class Gcs(Part):
         self.outputs = outputs
         self.notifier = notifier
         self.uptime = uptime
-        self.twin = twin  # for MDK_EVO, the accepted evolutions
-        self.policy = gcs.AlertPolicy(cfg.gcs)
+        self.twin = twin  # its alert policy decides what the link's events say
         self.stall_s = float(cfg.link.stale_s)
         self.stalls = 0
         self._fresh()
@@ -125,20 +125,20 @@ class Gcs(Part):
         self._fresh(now)
         self.sending = True
         if first:
-            self.alert(self.policy.on_start(self.uptime()))
+            self.alert(self.twin.alerts.on_start(self.uptime()))
 
     def on_stale(self, now: float) -> None:
         self.last = None
         self.sending = False
-        self.alert(self.policy.on_link(self.uptime(), "stale"))
+        self.alert(self.twin.alerts.on_link(self.uptime(), "stale"))
 
     def on_recovered(self, now: float) -> None:
         self.sending = True
         self._last_step = now
-        self.alert(self.policy.on_link(self.uptime(), "recovered"))
+        self.alert(self.twin.alerts.on_link(self.uptime(), "recovered"))
 
     def on_reset(self, why: str) -> None:
-        self.policy.reset_episode()
+        self.twin.alerts.reset_episode()
 
     def on_message(self, m, now: float) -> None:
         kind = m.get_type()
@@ -150,10 +150,10 @@ class Gcs(Part):
         if self.stalled:
             self.stalled = False
             logger.info("twin_unstalled")
-            self.alert(self.policy.on_unstall(self.uptime()))
+            self.alert(self.twin.alerts.on_unstall(self.uptime()))
         self._lat.append(lat_ms)
         self.last = r
-        self.alert(self.policy.update(sample.t, r.C, r.event, r.envelope, r.alarm))
+        self.alert(r.alerts)
 
     def _check_stall(self, now: float) -> None:
         if not self.sending or self.stalled or self._last_step is None:
@@ -175,7 +175,7 @@ class Gcs(Part):
             old += pos or [POSITION[0]]
         what = "no " + ", ".join(old) if old else "telemetry arrives but gives no samples (vehicle clock?)"
         logger.warning("twin_stalled", silent_s=round(now - self._last_step, 2), missing=old)
-        self.alert(self.policy.on_stall(self.uptime(), what))
+        self.alert(self.twin.alerts.on_stall(self.uptime(), what))
 
     def on_tick(self, now: float) -> None:
         self._check_stall(now)
@@ -186,8 +186,5 @@ class Gcs(Part):
             return
         lat = max(self._lat) if self._lat else None
         self._lat = []
-        for m in self.outputs.msgs.named_values(gcs.boot_ms(self.uptime()), r.C, r.error, r.seq,
-                                                self.twin.counters.get("accepted", 0), lat, r.error_h,
-                                                gcs.env_value(r.envelope),
-                                                gcs.alarm_level(r.cusum, self.twin.cusum_params)):
+        for m in self.outputs.msgs.named_values(gcs.boot_ms(self.uptime()), gcs.values(r, lat_ms=lat)):
             self.outputs.send(m)

@@ -2,13 +2,13 @@
 
     trace = run_trace(model, cfg, prep.series)            # a Twin over the flight + per-sample residuals
     msgs = operator_messages(trace, cfg.gcs)              # what annotated.tlog / the daemon would send
+    msgs = operator_messages(trace, cfg.gcs, alarm=on)    # ... had another detector decided (benches)
     ft = fault_times(sidecar, t_first)                    # onset, when it reached 10 %, when it is steady
     row = flight_row(trace, msgs, ft, gamma, after_s)     # false WARNINGs / h, latency, missed, recovery
 
-The STATUSTEXTs come from ``sinks.annotate.twin_records`` with a fresh ``sinks.gcs.AlertPolicy``: the very
-code a replay writes into annotated.tlog, decoded back, so the policy is never re-implemented here. A
-detector other than C drives the same policy through ``detector_feed``: its alarm is handed to the policy
-as "C below the threshold", the twin's evolution events stay as they are.
+The STATUSTEXTs come from the twin's own alert policy (``twin.alerts.replay_policy``: the same state
+machine the twin runs per step), fed with the trace's C and evolution events and the detector's alarm:
+the twin's CUSUM (``live``), the window rule on C, or an alarm given.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mdk_mav.sinks.gcs import CRITICAL, NOTICE, WARNING
+from mdk_mav.record import CRITICAL, NOTICE, WARNING
 
 SPOKEN = (WARNING, CRITICAL, NOTICE)
 
@@ -49,62 +49,40 @@ class Trace:
 
 
 def run_trace(model, cfg, segments, copy_model: bool = True) -> Trace:
-    """``twin.batch.run_twin`` (inline evolution) plus the per-sample residuals C averages, scaled as
-    in C, so they can be fed to a detector."""
+    """``twin.batch.run_twin`` (inline evolution) plus the per-sample residuals C averages, scaled as in
+    C, so they can be fed to a detector: the twin's own per-sample errors (its record), over the meter's
+    scales."""
     from mdk_mav.credibility.detector import scaled_residual
     from mdk_mav.credibility.meter import CredibilityMeter
-    from mdk_mav.twin.batch import _segments, run_twin
+    from mdk_mav.twin.batch import run_twin
 
-    segs = _segments(segments)
-    run = run_twin(model, cfg, segs, copy_model=copy_model)
-    X = np.concatenate([x for _, x in segs]) if segs else np.zeros((0, 10))
-    meter = CredibilityMeter.from_model(model, cfg.credibility)  # only its per-sample norms and scales
+    run = run_twin(model, cfg, segments, copy_model=copy_model)
+    meter = CredibilityMeter.from_model(model, cfg.credibility)  # only its scales
     e1 = run.sample_error  # the one-step error as the twin's Error term averaged it (noise-deflated)
-    eh = np.full(len(run.t), np.nan)
-    if run.y_hat_h is not None:
-        for k in np.flatnonzero(np.isfinite(run.C)).tolist():
-            if np.isfinite(run.y_hat_h[k]).all():
-                eh[k] = meter.sample_errors(X[k], run.y_hat[k], run.y_hat_h[k])[1]
+    eh = run.sample_error_h if run.sample_error_h is not None else np.full(len(run.t), np.nan)
+    eh = np.where(np.isfinite(run.C), eh, np.nan)
     hs = meter.horizon_scale if run.combined else None
     z = scaled_residual(e1, meter.error_scale, eh if hs else None, hs)
     zh = eh / hs if hs else np.full(len(eh), np.nan)
-    return Trace(run.t, run.C, run.event, run.new_segment, run.ground, z, e1 / meter.error_scale, zh,
+    return Trace(run.t, run.C, list(run.event), run.new_segment, run.ground, z, e1 / meter.error_scale, zh,
                  run.evolved, run.counters, run.seconds, run.alarm, run.detector)
 
 
-def operator_messages(trace: Trace, gcs_cfg, C: np.ndarray | None = None, live: bool = True
-                      ) -> list[tuple[float, int, str]]:
-    """(t, severity, text) of every WARNING / CRITICAL / NOTICE STATUSTEXT a replay of ``trace`` sends:
-    ``sinks.annotate.twin_records`` with a fresh AlertPolicy, decoded back from the frames. ``C``
-    replaces the trace's C as the policy's input (``detector_feed``: then the window rule decides on it);
-    otherwise ``live``: the twin's own alarm decides when it has one (credibility.detector cusum), as in
-    replay and the daemon; ``live`` False: the window rule on C."""
-    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+def operator_messages(trace: Trace, gcs_cfg, C: np.ndarray | None = None, live: bool = True,
+                      alarm: np.ndarray | None = None) -> list[tuple[float, int, str]]:
+    """(t, severity, text) of every WARNING / CRITICAL / NOTICE STATUSTEXT the twin's policy sends over
+    ``trace`` (the text as the GCS shows it). The policy decides on ``alarm`` when given (another
+    detector's verdict per sample); else, with ``live`` and no replacement ``C``, on the twin's own alarm
+    when it has one (credibility.detector cusum), as in replay and the daemon; else by the window rule on
+    C (``C`` replaces the trace's)."""
+    from mdk_mav.sinks.gcs import as_sent
+    from mdk_mav.twin.alerts import replay_policy
 
-    from mdk_mav.sinks import annotate
-    from mdk_mav.sinks.gcs import AlertPolicy, TwinMessages
-
-    alarm = trace.alarm if live and C is None else None
+    if alarm is None and live and C is None:
+        alarm = trace.alarm
     C = trace.C if C is None else np.asarray(C, dtype=np.float64)
-    n = len(trace.t)
-    messages = TwinMessages(mavlink2.MAVLink(None), 1, annotate.COMPID_TWIN)
-    clock = annotate.BootClock(np.zeros(0), np.zeros(0))
-    zeros = np.zeros(n)
-    # the NAMED_VALUE_FLOAT schedule does not touch the policy: the slowest rate keeps them cheap
-    recs = annotate.twin_records(trace.t, C, zeros, zeros, trace.evolved.astype(int).cumsum(), zeros,
-                                 trace.event, trace.new_segment, messages, AlertPolicy(gcs_cfg), 0.1, clock,
-                                 alarm=alarm)
-    return [m for m in annotate.statustexts(recs) if m[1] in SPOKEN]
-
-
-def detector_feed(C: np.ndarray, on: np.ndarray, threshold: float) -> np.ndarray:
-    """The value handed to the AlertPolicy when a detector decides: below ``threshold`` while the alarm
-    is on, at or above it otherwise (C itself where that already agrees), NaN where C is (no verdict)."""
-    C = np.asarray(C, dtype=np.float64)
-    on = np.asarray(on, dtype=bool)
-    below = np.minimum(C, np.nextafter(threshold, -np.inf))
-    above = np.maximum(C, threshold)
-    return np.where(np.isfinite(C), np.where(on, below, above), np.nan)
+    said = replay_policy(trace.t, C, gcs_cfg, events=trace.event, alarm=alarm, new_segment=trace.new_segment)
+    return [(t, sev, as_sent(text)) for t, sev, text in said if sev in SPOKEN]
 
 
 @dataclass

@@ -80,34 +80,30 @@ def twin_stream(prep, run, frames):
 
 
 def twin_records(prep, run, frames):
-    """The twin's own records of a replay (NAMED_VALUE_FLOATs and the alert policy's STATUSTEXTs, time
-    order) and the vehicle sysid."""
+    """The twin's own records of a replay (its NAMED_VALUE_FLOATs and STATUSTEXTs, time order) and the
+    vehicle sysid."""
     from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
     from mdk_mav.sinks import annotate
-    from mdk_mav.sinks.gcs import AlertPolicy, TwinMessages
+    from mdk_mav.sinks.gcs import TwinMessages
 
     sysid = int(prep.plan.get("sysid") or 0) or annotate.vehicle_sysid(frames, prep.cfg.state.sysid)
     clock = annotate.BootClock.from_frames(frames, sysid)
     messages = TwinMessages(mavlink2.MAVLink(None), sysid, annotate.COMPID_TWIN)
-    policy = AlertPolicy(prep.cfg.gcs)
-    evo_count = run.evolved.astype(int).cumsum()
-    twin = annotate.twin_records(run.t, run.C, run.error, run.seq, evo_count, run.lat_ms, run.event,
-                                 run.new_segment, messages, policy, prep.cfg.gcs.send_hz, clock,
-                                 mavlink1=annotate.uses_mavlink1_only(frames), error_h=run.error_h,
-                                 envelope=run.envelope, alarm=run.alarm, cusum=run.cusum,
-                                 detector=run.detector)
+    twin = annotate.twin_records(run, messages, prep.cfg.gcs.send_hz, clock,
+                                 mavlink1=annotate.uses_mavlink1_only(frames))
     return twin, sysid
 
 
 def alerts_summary(texts, run, onset: float | None) -> dict:
-    """What the operator received: the WARNING / CRITICAL / NOTICE STATUSTEXTs of the replay (the same
-    frames annotated.tlog carries), the first WARNING after a fault onset, and which detector sent it."""
-    from mdk_mav.sinks.gcs import CRITICAL, NOTICE, WARNING
+    """What the operator received: the WARNING / CRITICAL / NOTICE STATUSTEXTs of the replay (the texts
+    annotated.tlog carries), the first WARNING after a fault onset, and which detector sent it. ``texts``:
+    (t, severity, text) as the twin said them (``run.statustexts()``)."""
+    from mdk_mav.sinks.gcs import CRITICAL, NOTICE, WARNING, as_sent
 
     t0 = float(run.t[0]) if len(run.t) else 0.0
     names = {WARNING: "WARNING", CRITICAL: "CRITICAL", NOTICE: "NOTICE"}
-    spoken = [{"t_rel_s": t - t0, "severity": names[sev], "text": text} for t, sev, text in texts
+    spoken = [{"t_rel_s": t - t0, "severity": names[sev], "text": as_sent(text)} for t, sev, text in texts
               if sev in names]
     warn = [t for t, sev, _ in texts if sev == WARNING]
     first = next((t for t in warn if onset is not None and t >= onset), None)
@@ -147,7 +143,6 @@ def write_outputs(prep, outdir: Path, evo, frozen, plot: bool, frames=None, drop
     """Write the four files; returns the summary (as written to summary.json)."""
     from mdk_mav.offline.summary import build_summary
     from mdk_mav.sinks import annotate, report
-    from mdk_mav.sinks.gcs import alarm_level
     from mdk_mav.sources.sidecar import fault_onset, read_sidecar
 
     out = outdir
@@ -164,16 +159,11 @@ def write_outputs(prep, outdir: Path, evo, frozen, plot: bool, frames=None, drop
     timing["annotated_tlog"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    _, X, _ = prep.series.concat()
-    report.write_csv(out / "credibility.csv", evo.t, evo.C, evo.error, evo.seq, evo.triggered, evo.evolved,
-                     evo.y_hat, X, error_h=evo.error_h, reverted=evo.reverted, ground=evo.ground,
-                     envelope=evo.envelope, alarm=evo.alarm,
-                     cusum_level=None if evo.cusum is None else
-                     [alarm_level(v, evo.detector) for v in evo.cusum.tolist()])
+    report.write_csv(out / "credibility.csv", evo)
     timing["csv"] = time.perf_counter() - t0
 
     summary = build_summary(prep, evo, frozen, onset, sidecar, sysid)
-    summary["alerts"] = alerts_summary(annotate.statustexts(twin), evo, onset)
+    summary["alerts"] = alerts_summary(evo.statustexts(), evo, onset)
     summary["annotated_frames"] = counts
     summary["input_twin_frames_dropped"] = int(dropped)
     if plot:

@@ -1,9 +1,8 @@
 """annotated.tlog: the input log with the twin's own MAVLink traffic interleaved in time order.
 
 Every record of the input is copied byte for byte, with its original 8-byte timestamp, in its original
-order; the twin's NAMED_VALUE_FLOAT (MDK_CRED, MDK_ERR, MDK_SEQ, MDK_EVO, MDK_LAT, MDK_ERRH, MDK_ENV) and
-STATUSTEXT frames
-are inserted between records at the tlog time of the grid sample they describe, sent from the vehicle's
+order; the twin's NAMED_VALUE_FLOAT (MDK_CRED, MDK_ERR, ...: mdk_mav/record.py) and STATUSTEXT frames are
+inserted between records at the tlog time of the grid sample they describe, sent from the vehicle's
 sysid and component 191 - so MAVProxy, MAVExplorer or a GCS replaying the file shows the twin as if it
 had been flying on the companion computer.
 
@@ -12,7 +11,7 @@ The pieces, in data order:
     frames = read_frames(path)                      # the input split into records (no payload decoding)
     sysid = vehicle_sysid(frames)                    # whose telemetry it is
     clock = BootClock.from_frames(frames, sysid)     # tlog time -> the vehicle's time_boot_ms
-    twin = twin_records(...)                         # [Record] built with sinks.gcs from the twin's arrays
+    twin = twin_records(run, ...)                    # [Record]: the twin's record, encoded by sinks.gcs
     for rec in annotated_stream(frames, twin): ...   # one time-ordered stream of Records
     write_tlog(out_path, annotated_stream(frames, twin))
 
@@ -29,7 +28,6 @@ foreign blob) are passed through untouched as ``"junk"`` and nothing is inserted
 
 from __future__ import annotations
 
-import math
 import os
 import struct
 from collections.abc import Iterable, Iterator, Sequence
@@ -235,29 +233,27 @@ def send_mask(t: np.ndarray, send_hz: float, new_segment: np.ndarray | None = No
     return out
 
 
-def twin_records(t_tlog: np.ndarray, C, error, seq, evo_count, lat_ms, events: Sequence[str | None],
-                 new_segment: np.ndarray, messages, policy, send_hz: float, boot_clock,
-                 mavlink1: bool = False, error_h=None, envelope=None, alarm=None, cusum=None,
-                 detector: dict | None = None) -> list[Record]:
-    """The twin's frames for one replay, in time order.
+class _Row:
+    """Row ``k`` of a run's columns, read like a step result (``gcs.values``)."""
 
-    ``t_tlog`` (n,) tlog seconds of the grid samples; ``C, error, seq`` (n,) credibility terms (NaN
-    while undefined, then no NAMED_VALUE_FLOAT is sent for that value); ``evo_count`` (n,) accepted
-    evolutions so far; ``lat_ms`` (n,) twin latency per sample; ``events`` (n,) None / "accepted" /
-    "rolled_back" / "reverted"; ``new_segment`` (n,) True at the first sample of each segment.
-    ``messages`` is a ``sinks.gcs.TwinMessages`` and ``policy`` a ``sinks.gcs.AlertPolicy`` (fresh).
-    ``error_h`` (n,) the window H-step error (MDK_ERRH), or None; ``envelope`` (n,) StepResult.envelope
-    per sample (MDK_ENV and the policy's envelope texts), or None. ``alarm``, ``cusum`` (n,) the twin's
-    CUSUM verdict (1 / 0 / NaN) and statistic, ``detector`` its cusum_params (MDK_ALRM), or None: the
-    policy then warns on C (the window detector).
-    """
-    from mdk_mav.sinks.gcs import alarm_level, env_value
+    __slots__ = ("run", "k")
 
-    t_tlog = np.asarray(t_tlog, dtype=np.float64)
-    error_h = np.full(len(t_tlog), np.nan) if error_h is None else np.asarray(error_h, dtype=np.float64)
-    envelope = [None] * len(t_tlog) if envelope is None else list(envelope)
-    alarm = None if alarm is None else np.asarray(alarm, dtype=np.float64)
-    cusum = np.full(len(t_tlog), np.nan) if cusum is None else np.asarray(cusum, dtype=np.float64)
+    def __init__(self, run, k: int):
+        self.run, self.k = run, k
+
+    def __getattr__(self, name: str):
+        col = getattr(self.run, name)
+        return None if col is None else col[self.k]
+
+
+def twin_records(run, messages, send_hz: float, boot_clock, mavlink1: bool = False) -> list[Record]:
+    """The twin's frames for one replay, in time order: its record's NAMED_VALUE_FLOATs at ``send_hz``
+    (``gcs.values`` of each sent sample; the schedule restarts at every segment) and the STATUSTEXTs the
+    twin said (``run.started``, then ``run.alerts`` per sample), stamped with the sample's tlog time.
+    ``run``: a twin.batch.TwinRun (``t`` in tlog seconds); ``messages`` a ``sinks.gcs.TwinMessages``."""
+    from mdk_mav.sinks.gcs import values
+
+    t_tlog = np.asarray(run.t, dtype=np.float64)
     out: list[Record] = []
     if len(t_tlog) == 0:
         return out
@@ -267,21 +263,15 @@ def twin_records(t_tlog: np.ndarray, C, error, seq, evo_count, lat_ms, events: S
         frame = bytes(msg.pack(messages.mav, force_mavlink1=mavlink1))
         out.append(Record(int(round(t * 1e6)), frame, "twin", sysid, compid, msg.get_msgId()))
 
-    for sev, text in policy.on_start(float(t_tlog[0])):
+    for sev, text in run.started:
         emit(float(t_tlog[0]), messages.statustext(sev, text))
-    sends = send_mask(t_tlog, send_hz, new_segment)
+    sends = send_mask(t_tlog, send_hz, run.new_segment)
     for k in range(len(t_tlog)):
         tk = float(t_tlog[k])
-        if new_segment[k] and k > 0:
-            policy.reset_episode()
         if sends[k]:
-            for msg in messages.named_values(boot_clock(tk), C[k], error[k], seq[k], evo_count[k], lat_ms[k],
-                                             error_h[k], env_value(envelope[k]),
-                                             alarm_level(cusum[k], detector)):
+            for msg in messages.named_values(boot_clock(tk), values(_Row(run, k))):
                 emit(tk, msg)
-        c = float(C[k])
-        a = None if alarm is None else (bool(alarm[k]) if math.isfinite(alarm[k]) else False)
-        for sev, text in policy.update(tk, c if math.isfinite(c) else None, events[k], envelope[k], a):
+        for sev, text in run.alerts[k] or ():
             emit(tk, messages.statustext(sev, text))
     return out
 

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mdk_mav import STATE_FIELDS, layout
+from mdk_mav import STATE_FIELDS, layout, record
 from mdk_mav.credibility.envelope import verdict
 
 YAW = -1  # the last channel of every frame's state (mdk_mav.layout)
@@ -146,16 +146,14 @@ def time_below(t: np.ndarray, C: np.ndarray, gamma: float, dt: float) -> float:
 # ---- files ------------------------------------------------------------------------------------------
 
 
+_PAIRS = ("y_hat", "x")  # their columns are per state channel, interleaved: m1_pred, m1_true, m2_pred, ...
+_CSV = tuple(f for f in record.FIELDS if f.csv and f.name not in _PAIRS)
+
+
 def csv_columns(n_motors: int = 4) -> list[str]:
-    # Error_H: the window H-step error (empty with credibility.horizon 1); reverted: a probation undid an
-    # evolution at this sample; ground: the ground gate held the sample out of scoring
-    # out_of_envelope: 1 a flight condition outside the training envelope, 2 only motor levels outside,
-    # 0 inside, empty when not judged (no envelope in the model, ground); envelope_features: every
-    # feature outside, "+"-joined (credibility/envelope.py); alarm: the twin's CUSUM alarm (1 / 0, empty
-    # with the window detector or no verdict), cusum: its statistic over its threshold (the WARNING comes
-    # at 1)
-    cols = ["t", "C", "Error", "S", "triggered", "evolved", "Error_H", "reverted", "ground",
-            "out_of_envelope", "envelope_features", "alarm", "cusum"]
+    """credibility.csv's header: every record field with csv columns (mdk_mav/record.py says what each
+    is), then the predicted and true state per channel."""
+    cols = [c for f in _CSV for c in f.csv]
     for name in layout.state_fields(n_motors):
         cols += [f"{name}_pred", f"{name}_true"]
     return cols
@@ -166,30 +164,40 @@ def _num(v: float) -> str:
     return "" if not math.isfinite(v) else repr(float(v))
 
 
-def write_csv(path: str | Path, t, C, error, seq, triggered, evolved, Y_hat, Y, error_h=None, reverted=None,
-              ground=None, envelope=None, alarm=None, cusum_level=None) -> Path:
-    """credibility.csv: one row per sample (time, C, Error, S, event flags, H-step error, ground flag,
-    predicted and true state)."""
+def _envelope(v) -> list:
+    # out_of_envelope: 1 a flight condition outside, 2 only motor levels outside, 0 inside, empty when not
+    # judged; envelope_features: every feature outside, "+"-joined
+    return ["" if v is None else verdict(v), "+".join(o.name for o in v or ())]
+
+
+def _cell(f, v) -> list:
+    """The csv cells of field ``f``'s value ``v`` (None: the twin does not produce the field)."""
+    if f.name == "envelope":
+        return _envelope(v)
+    if v is None:
+        return [""]
+    if f.name == "t":
+        return [repr(float(v))]
+    if f.kind in ("bool", "int"):
+        return [int(v)]
+    if f.kind == "flag":
+        return ["" if not math.isfinite(v) else int(v)]
+    return [_num(v)]
+
+
+def write_csv(path: str | Path, run) -> Path:
+    """credibility.csv: one row per sample of ``run`` (a twin.batch.TwinRun), the columns of
+    ``csv_columns``."""
     path = Path(path)
-    Y_hat = np.asarray(Y_hat, dtype=np.float64)
-    Y = np.asarray(Y, dtype=np.float64)
-    n = len(t)
-    error_h = np.full(n, np.nan) if error_h is None else np.asarray(error_h, dtype=np.float64)
-    reverted = np.zeros(n, dtype=bool) if reverted is None else np.asarray(reverted, dtype=bool)
-    ground = np.zeros(n, dtype=bool) if ground is None else np.asarray(ground, dtype=bool)
-    envelope = [None] * n if envelope is None else list(envelope)
-    alarm = np.full(n, np.nan) if alarm is None else np.asarray(alarm, dtype=np.float64)
-    cusum_level = np.full(n, np.nan) if cusum_level is None else np.asarray(cusum_level, dtype=np.float64)
+    Y_hat = np.asarray(run.y_hat, dtype=np.float64)
+    Y = np.asarray(run.x, dtype=np.float64)
+    cols = [(f, getattr(run, f.name)) for f in _CSV]
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(csv_columns(Y.shape[1] - layout.N_POSE))
-        for k in range(len(t)):
-            row = [repr(float(t[k])), _num(C[k]), _num(error[k]), _num(seq[k]),
-                   int(bool(triggered[k])), int(bool(evolved[k])), _num(error_h[k]), int(reverted[k]),
-                   int(ground[k]), "" if envelope[k] is None else verdict(envelope[k]),
-                   "+".join(o.name for o in envelope[k] or ()),
-                   "" if not math.isfinite(alarm[k]) else int(alarm[k]), _num(cusum_level[k])]
+        for k in range(len(Y)):
+            row = [c for f, col in cols for c in _cell(f, None if col is None else col[k])]
             for j in range(Y.shape[1]):
                 row += [_num(Y_hat[k, j]), _num(Y[k, j])]
             w.writerow(row)

@@ -1,7 +1,7 @@
 """Calibration of the credibility scales on nominal flights the model never trained on.
 
 The question an operator asks is "how often will the GCS warn me for nothing?". So the scales are chosen
-on what the alert policy sends (``sinks.gcs.AlertPolicy``: a WARNING when C stays below
+on what the alert policy sends (``twin.alerts.AlertPolicy``: a WARNING when C stays below
 ``gcs.alert_threshold`` for ``gcs.alert_after_s``), replayed over held-out nominal flights:
 
     flights = [Flight(name, t, error, error_h, ratio), ...]   # a frozen twin's raw window terms
@@ -84,19 +84,14 @@ def credibility_series(f: Flight, alpha: float, error_scale: float, seq_scale: f
 
 
 def warning_times(t: np.ndarray, C: np.ndarray, gcs_cfg) -> list[float]:
-    """Times of the WARNINGs the alert policy sends on this C series (no evolution: a frozen twin)."""
-    from mdk_mav.sinks.gcs import WARNING, AlertPolicy
+    """Times of the WARNINGs the twin's alert policy sends on this C series (no evolution: a frozen twin)."""
+    from mdk_mav.record import WARNING
+    from mdk_mav.twin.alerts import replay_policy
 
     C = np.asarray(C, dtype=np.float64)
     if not np.any(C < float(gcs_cfg.alert_threshold)):  # never below: nothing to send, skip the loop
         return []
-    pol = AlertPolicy(gcs_cfg)
-    out = []
-    for tk, ck in zip(np.asarray(t, dtype=float).tolist(), C.tolist(), strict=True):
-        for sev, _text in pol.update(tk, None if not math.isfinite(ck) else ck):
-            if sev == WARNING:
-                out.append(tk)
-    return out
+    return [tk for tk, sev, _text in replay_policy(t, C, gcs_cfg) if sev == WARNING]
 
 
 def false_alarms(t: np.ndarray, C: np.ndarray, gcs_cfg) -> int:
@@ -256,19 +251,15 @@ def nominal_flight(model, cfg, segments, name: str) -> Flight:
 
 
 def _h_step_residual(model, cfg, segments, run) -> np.ndarray | None:
-    """Per-sample ||e_H|| over the H-step channels / the model's H-step validation mean (NaN where the
-    twin gave no verdict), None without an H-step term."""
+    """Per-sample ||e_H|| over the H-step channels (the twin's record) / the model's H-step validation
+    mean (NaN where the twin gave no verdict), None without an H-step term."""
     from mdk_mav.credibility.meter import CredibilityMeter
-    from mdk_mav.twin.batch import _segments
 
-    if not run.combined or run.y_hat_h is None:
+    if not run.combined or run.sample_error_h is None:
         return None
     ccfg = cfg.replace("credibility", calibration="off").credibility
-    meter = CredibilityMeter.from_model(model, ccfg)
-    X = np.concatenate([x for _, x in _segments(segments)])
-    out = np.full(len(run.t), np.nan)
-    for k in np.flatnonzero(np.isfinite(run.C) & np.isfinite(run.y_hat_h).all(axis=1)).tolist():
-        out[k] = meter.sample_errors(X[k], run.y_hat[k], run.y_hat_h[k])[1]
+    meter = CredibilityMeter.from_model(model, ccfg)  # only its H-step scale: k x the validation mean
+    out = np.where(np.isfinite(run.C), run.sample_error_h, np.nan)
     return out / (meter.horizon_scale / float(ccfg.horizon_error_k))
 
 

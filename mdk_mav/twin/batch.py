@@ -16,39 +16,60 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mdk_mav import record
+
 
 @dataclass
 class TwinRun:
-    """One twin's pass over a flight, per sample (concatenated segments)."""
+    """One twin's pass over a flight: the record's columns (``run.C``, ``run.y_hat``, ... - every kept field
+    of mdk_mav.record the twin produced; a field it does not produce reads None), concatenated over the
+    segments, and what describes the pass as a whole."""
 
-    t: np.ndarray
-    y_hat: np.ndarray  # (n, N + 6) one-step prediction, NaN where there is none
-    C: np.ndarray  # NaN while undefined
-    error: np.ndarray
-    seq: np.ndarray
-    triggered: np.ndarray
-    evolved: np.ndarray
-    event: list  # the twin's outcome per sample: None / "accepted" / "rolled_back" / "reverted"
-    ground: np.ndarray  # held out of scoring by the ground gate
-    reverted: np.ndarray
-    error_h: np.ndarray | None  # window H-step error (combined credibility), else None
+    cols: dict  # field name -> (n, ...) array (mdk_mav.record.columns)
     new_segment: np.ndarray  # True at the first sample of each segment
-    lat_ms: np.ndarray  # the segment's twin time / its samples (batched: no per-sample figure)
     counters: dict
     seconds: float
     segment_lengths: list[int] = field(default_factory=list)
-    y_hat_h: np.ndarray | None = None  # (n, N + 6) H-step prediction (credibility.horizon > 1), else None
     combined: bool = False  # the twin's credibility combined its one-step and H-step terms
-    excluded: np.ndarray | None = None  # why the gate held a sample out (state.segments), None = scored
-    envelope: np.ndarray | None = None  # StepResult.envelope per sample (None not judged, () inside)
     envelope_known: bool = False  # the model carries a training envelope (credibility/envelope.py)
-    alarm: np.ndarray | None = None  # credibility.detector cusum: 1 / 0 / NaN (no verdict); else None
-    cusum: np.ndarray | None = None  # ... the CUSUM statistic S (H-step validation means)
     detector: dict | None = None  # the twin's cusum_params (k, h, unit, source); None: window detector
-    sample_error: np.ndarray | None = None  # StepResult.sample_error per sample (NaN where no C)
+    started: tuple = ()  # the policy's "twin started" alerts, said before the first sample
+
+    def __getattr__(self, name: str):
+        cols = self.__dict__.get("cols")
+        if cols is not None and name in cols:
+            return cols[name]
+        if name in record.BY_NAME:
+            return None
+        raise AttributeError(name)
+
+    @classmethod
+    def of(cls, t, x, flags: dict | None = None, **given) -> TwinRun:
+        """A run of one segment from columns given by name (tests, tools): the other kept fields of the
+        record hold their missing value; ``flags``: which optional fields exist (default: all)."""
+        x = np.asarray(x, dtype=np.float64)
+        flags = {"horizon": True, "combined": True, "cusum": True} if flags is None else flags
+        cols = record.columns(len(x), x.shape[1], flags)
+        cols["t"][:], cols["x"][:] = np.asarray(t, dtype=np.float64), x
+        for name, v in given.items():
+            if v is None:
+                cols.pop(name, None)
+            elif isinstance(cols[name], np.ndarray) and cols[name].dtype == object:
+                cols[name][:] = np.array(list(v) + [None], dtype=object)[:-1]
+            else:
+                cols[name][:] = v
+        return cls(cols, np.eye(1, len(x), 0, bool)[0] if len(x) else np.zeros(0, bool), {}, 0.0, [len(x)])
 
     def event_times(self, outcome: str) -> list[float]:
         return [float(self.t[k]) for k, e in enumerate(self.event) if e == outcome]
+
+    def statustexts(self) -> list[tuple[float, int, str]]:
+        """(t, severity, text) of everything the twin told the operator over the pass, in time order."""
+        t0 = float(self.t[0]) if len(self.t) else 0.0
+        out = [(t0, sev, text) for sev, text in self.started]
+        for k in np.flatnonzero([bool(a) for a in self.alerts]).tolist():
+            out += [(float(self.t[k]), sev, text) for sev, text in self.alerts[k]]
+        return out
 
 
 def _segments(segments) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -60,45 +81,34 @@ def _segments(segments) -> list[tuple[np.ndarray, np.ndarray]]:
 def run_twin(model, cfg, segments, progress: bool = False, desc: str = "twin",
              copy_model: bool = True) -> TwinRun:
     """One Twin over every segment (``copy_model``: on its own copy, so an evolving run leaves the
-    caller's model untouched)."""
+    caller's model untouched). ``lat_ms`` per sample is its segment's twin time / its samples (batched
+    predictions have no per-sample figure)."""
     from tqdm import tqdm
 
     from mdk_mav.twin.runtime import Twin
 
     segs = _segments(segments)
     twin = Twin(copy.deepcopy(model) if copy_model else model, cfg)
+    started = tuple(twin.alerts.on_start(float(segs[0][0][0]))) if segs and len(segs[0][0]) else ()
     parts: list[dict] = []
-    lat: list[np.ndarray] = []
     t0 = time.perf_counter()
     try:
         with tqdm(total=sum(len(t) for t, _ in segs), desc=desc, unit="sample", disable=not progress,
                   leave=False) as bar:
             for t, X in segs:
                 s0 = time.perf_counter()
-                parts.append(twin.run_segment(t, X))
-                lat.append(np.full(len(t), (time.perf_counter() - s0) * 1000.0 / max(len(t), 1)))
+                part = twin.run_segment(t, X)
+                part["lat_ms"][:] = (time.perf_counter() - s0) * 1000.0 / max(len(t), 1)
+                parts.append(part)
                 bar.update(len(t))
     finally:
         twin.close()
     seconds = time.perf_counter() - t0
     lengths = [len(t) for t, _ in segs]
-
-    def cat(key, dtype=None):
-        if not parts:
-            return np.zeros((0, twin.dim) if key == "y_hat" else 0, dtype=dtype or float)
-        return np.concatenate([p[key] for p in parts])
-
+    cols = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]} if parts else \
+        record.columns(0, twin.dim, twin.produces)
     new_seg = np.zeros(sum(lengths), dtype=bool)
     starts = np.cumsum([0] + lengths[:-1])
     new_seg[starts[starts < len(new_seg)]] = True
-    error_h = cat("error_h") if parts and all("error_h" in p for p in parts) else None
-    event = [e for p in parts for e in p["event"].tolist()]
-    y_hat_h = cat("y_hat_h") if parts and all("y_hat_h" in p for p in parts) else None
-    return TwinRun(cat("t"), cat("y_hat"), cat("C"), cat("error"), cat("seq"), cat("triggered", bool),
-                   cat("evolved", bool), event, cat("ground", bool), cat("reverted", bool), error_h, new_seg,
-                   np.concatenate(lat) if lat else np.zeros(0), dict(twin.counters), seconds, lengths,
-                   y_hat_h, bool(twin.combined), cat("excluded", object), cat("envelope", object),
-                   twin.envelope.known,
-                   cat("alarm") if parts and all("alarm" in p for p in parts) else None,
-                   cat("cusum") if parts and all("cusum" in p for p in parts) else None,
-                   twin.cusum_params, cat("sample_error"))
+    return TwinRun(cols, new_seg, dict(twin.counters), seconds, lengths, bool(twin.combined),
+                   twin.envelope.known, twin.cusum_params, started)

@@ -31,12 +31,11 @@ them. The model keeps predicting through them.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from mdk_mav import log
+from mdk_mav import log, record
 from mdk_mav.config import Config
 from mdk_mav.credibility.detector import Cusum
 from mdk_mav.credibility.envelope import EnvelopeCheck
@@ -44,35 +43,13 @@ from mdk_mav.credibility.formulas import horizon_state_channels
 from mdk_mav.credibility.ground import GroundGate
 from mdk_mav.credibility.meter import CredibilityMeter
 from mdk_mav.credibility.scales import cusum_params
+from mdk_mav.record import StepResult
+from mdk_mav.twin.alerts import AlertPolicy
 from mdk_mav.twin.evolution import Evolver
 from mdk_mav.twin.predictions import NONE, BatchPredictions, Rows, StreamPredictions
 from mdk_mav.twin.swap import ModelSwap
 
 logger = log.get(__name__)
-
-
-@dataclass
-class StepResult:
-    t: float
-    y_hat: np.ndarray | None  # (N + 6,) prediction of this sample, made at the previous step
-    y_pred_next: np.ndarray | None  # (N + 6,) prediction of the next sample
-    C: float | None
-    error: float | None  # raw window Error, normalized units
-    seq: float | None  # scaled sequence consistency S
-    triggered: bool
-    evolved: bool  # a new model was swapped in at this step
-    below: bool  # C < gamma
-    y_hat_h: np.ndarray | None = None  # credibility.horizon > 1: H-step prediction of this sample
-    error_h: float | None = None  # combined mode: raw window H-step Error, normalized units
-    ground: bool = False  # the ground gate held this sample out of scoring
-    reverted: bool = False  # a probation ended here and the evolution was undone (old model back)
-    event: str | None = None  # "accepted" | "rolled_back" (non-finite included) | "reverted" | None
-    excluded: str | None = None  # why the gate held it out (mdk_mav.state.segments reasons), None = scored
-    envelope: tuple | None = None  # twin.envelope: None not judged (no envelope, gated); () inside; Outside's
-    alarm: bool | None = None  # detector cusum: the CUSUM's alarm (None: window detector, or no verdict)
-    cusum: float | None = None  # ... and its statistic S, in H-step validation means
-    sample_error: float | None = None  # this sample's one-step error as the Error term averages it (raw
-    # ||y - y_hat|| over the channels, deflated by the sensor noise beyond training: credibility/noise.py)
 
 
 _EVENTS = ("accepted", "rolled_back", "reverted")
@@ -133,6 +110,12 @@ class Twin:
         if ecfg.enabled:
             self.evolver = Evolver(ecfg, self.counters, horizon=self.horizon,
                                    horizon_channels=horizon_state_channels(ccfg, self.n_motors))
+        # what the twin tells the operator (twin/alerts.py); the daemon asks it about the link too
+        self.alerts = AlertPolicy(cfg.gcs)
+        self._swaps = 0  # evolved models swapped in so far (StepResult.evolutions)
+        # which of the record's optional fields this twin produces (mdk_mav.record: Field.only)
+        self.produces = {"horizon": self.horizon > 1, "combined": self.combined,
+                         "cusum": self.cusum is not None}
         self._rows = Rows(max(self.window + self.history, self.history + self.horizon), self.dim)
         self._live = StreamPredictions(self.horizon)
         self._source: StreamPredictions | BatchPredictions = self._live
@@ -179,12 +162,14 @@ class Twin:
                              f"got shape {x.shape}")
         if new_segment:
             self.reset()
+            self.alerts.reset_episode()  # a gap is neither below nor above
         if not np.isfinite(x).all():
             # The sample grid is broken here; joining its neighbours would fake a dynamics step.
             self.counters["rejected"] += 1
             self.reset()
-            return StepResult(float(t), None, None, None, None, None, False, evolved, False,
-                              event=_event(self.counters, before))
+            return self._result(t, StepResult(t=float(t), triggered=False, evolved=evolved, below=False,
+                                              ground=False, reverted=False,
+                                              event=_event(self.counters, before)))
         self.counters["steps"] += 1
         y_hat, y_hat_h = self._pred
         ref = self._ref
@@ -197,12 +182,26 @@ class Twin:
         reverted = self.swap.decide(t, self.meter)
         self._predict(t)
         c, e, s = res if res is not None else (None, None, None)
-        eh = self.meter.last_error_h if res is not None and self.combined else None
+        scored = res is not None
         alarm, stat = self._detect(res, x, ref)
-        return StepResult(float(t), y_hat, self._pred[0], c, e, s, triggered, evolved or inline, below,
-                          y_hat_h, eh, ground, reverted, _event(self.counters, before),
-                          self.gate.reason if ground else None, env, alarm, stat,
-                          self.meter.last_sample_error if res is not None else None)
+        r = StepResult(
+            t=float(t), x=x, y_hat=y_hat, y_pred_next=self._pred[0], C=c, error=e, seq=s, triggered=triggered,
+            evolved=evolved or inline, below=below, y_hat_h=y_hat_h,
+            error_h=self.meter.last_error_h if scored and self.combined else None, ground=ground,
+            reverted=reverted, event=_event(self.counters, before),
+            excluded=self.gate.reason if ground else None, envelope=env, alarm=alarm, cusum=stat,
+            alarm_level=None if stat is None else stat / float(self.cusum_params["h"]),
+            sample_error=self.meter.last_sample_error if scored else None,
+            sample_error_h=self.meter.last_sample_error_h if scored and self.horizon > 1 else None)
+        return self._result(t, r)
+
+    def _result(self, t: float, r: StepResult) -> StepResult:
+        """The step's evolution count and what the operator is told (the alert policy's decision)."""
+        self._swaps += bool(r.evolved)
+        r.evolutions = self._swaps
+        a = r.alarm if r.alarm is not None else (False if self.cusum is not None else None)
+        r.alerts = tuple(self.alerts.update(float(t), r.C, r.event, r.envelope, a))
+        return r
 
     def _detect(self, res, x: np.ndarray, ref: tuple) -> tuple[bool | None, float | None]:
         """The CUSUM on this sample's H-step error / its validation mean; a sample without a verdict (no
@@ -276,55 +275,22 @@ class Twin:
     # ------------------------------------------------------------------------------------------ replay
     def run_segment(self, t: np.ndarray, X: np.ndarray) -> dict:
         """One segment offline: ``step`` per sample with inline evolution and the predictions batched
-        (``BatchPredictions``); the segment starts fresh. Returns per-sample arrays of the step results."""
+        (``BatchPredictions``); the segment starts fresh. Returns the per-sample columns of the step
+        results (mdk_mav.record: every kept field the twin produces)."""
         t = np.asarray(t, dtype=float)
         X = np.asarray(X, dtype=float)
         if X.ndim != 2 or X.shape[1] != self.dim or len(t) != len(X):
             raise ValueError(f"run_segment: need t (n,) and X (n, {self.dim}), got {t.shape} and {X.shape}")
         n = len(X)
-        out = {
-            "t": t.copy(),
-            "y_hat": np.full((n, self.dim), np.nan),
-            "C": np.full(n, np.nan),
-            "error": np.full(n, np.nan),
-            "seq": np.full(n, np.nan),
-            "triggered": np.zeros(n, dtype=bool),
-            "evolved": np.zeros(n, dtype=bool),
-            "ground": np.zeros(n, dtype=bool),
-            "excluded": np.full(n, None, dtype=object),  # StepResult.excluded per sample
-            "reverted": np.zeros(n, dtype=bool),  # a probation ended here and the old model came back
-            "event": np.full(n, None, dtype=object),  # StepResult.event per sample
-            "envelope": np.full(n, None, dtype=object),  # StepResult.envelope per sample
-            "sample_error": np.full(n, np.nan),  # StepResult.sample_error
-        }
-        if self.cusum is not None:
-            out["alarm"] = np.full(n, np.nan)  # 1 / 0 / NaN (no verdict)
-            out["cusum"] = np.full(n, np.nan)
-        if self.horizon > 1:
-            out["y_hat_h"] = np.full((n, self.dim), np.nan)
-        if self.combined:
-            out["error_h"] = np.full(n, np.nan)
+        out = record.columns(n, self.dim, self.produces)
+        out["t"][:] = t
         if self.evolver is not None:
             self.swap.accept(self.evolver.wait())
         self._source = src = BatchPredictions(X, self.horizon)
         try:
             for k in range(n):
                 src.k = k
-                r = self.step(t[k], X[k], new_segment=k == 0)
-                if r.y_hat is not None:
-                    out["y_hat"][k] = r.y_hat
-                if r.C is not None:
-                    out["C"][k], out["error"][k], out["seq"][k] = r.C, r.error, r.seq
-                    out["sample_error"][k] = r.sample_error
-                if r.y_hat_h is not None:
-                    out["y_hat_h"][k] = r.y_hat_h
-                if r.error_h is not None:
-                    out["error_h"][k] = r.error_h
-                out["triggered"][k], out["evolved"][k] = r.triggered, r.evolved
-                out["ground"][k], out["reverted"][k], out["event"][k] = r.ground, r.reverted, r.event
-                out["excluded"][k], out["envelope"][k] = r.excluded, r.envelope
-                if r.alarm is not None:
-                    out["alarm"][k], out["cusum"][k] = float(r.alarm), r.cusum
+                record.store(out, k, self.step(t[k], X[k], new_segment=k == 0))
         finally:
             self._source = self._live
             self.reset()  # the next segment starts fresh anyway; a probation is decided here

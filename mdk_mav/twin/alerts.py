@@ -1,0 +1,212 @@
+"""What the twin tells the operator: the STATUSTEXT decisions (severity and text), made in the twin.
+
+``AlertPolicy`` is a pure state machine over (time, C, evolution events, envelope, the detector's alarm)
+that returns ``(severity, text)`` pairs; the Twin owns one and puts each step's pairs in
+``StepResult.alerts``; the daemon asks it about the link (start, stale, recovered, stall). The sinks only
+encode the pairs as STATUSTEXT and send them (sinks/gcs.py). ``replay_policy`` runs a fresh policy over
+per-sample columns: what a twin would have said with another C or another alarm (calibration, benches).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from mdk_mav.credibility.envelope import conditions
+from mdk_mav.record import CRITICAL, INFO, NOTICE, WARNING
+
+ENV_NOTE = " (outside envelope)"  # on a WARNING / CRITICAL while the twin is outside: fits the 50 bytes
+
+
+@dataclass
+class _Kind:
+    last_sent: float = -math.inf
+
+
+@dataclass
+class AlertPolicy:
+    """Decides which STATUSTEXTs to send.
+
+    Severities follow what GCSs do with them: QGroundControl reads NOTICE and worse aloud and flags
+    ERROR and worse as critical, so only what the operator should hear is NOTICE or worse.
+
+    - INFO on start, when the link goes stale and when it recovers (logged, not spoken);
+- WARNING when the link is up but the twin has not stepped for link.stale_s (``on_stall``: a stream
+  stopped, or the vehicle's clock jumped), INFO when it steps again;
+    - WARNING once per episode in which C stays below ``alert_threshold`` for ``alert_after_s``, or, when
+      the twin's CUSUM decides (``alarm`` given: credibility.detector cusum), at once when it alarms - the
+      CUSUM is its own evidence accumulator, and C stays what the GCS plots;
+    - NOTICE when C is back above the threshold (the alarm off) for ``alert_after_s`` (so C hovering at the
+      threshold does not flap) after a WARNING: the all-clear is spoken like the warning was; the text says
+      whether an accepted evolution preceded it;
+    - CRITICAL once per episode when ``critical_after_failures`` evolutions in a row fail to bring C back:
+      a rolled-back evolution fails at once, an accepted one fails when another evolution event arrives
+      while C is still below; an evolution event while a flight condition is outside the training
+      envelope is not counted (a twin that cannot learn what it has never seen is no news).
+    - NOTICE when a flight condition leaves the training envelope (``envelope``: StepResult.envelope;
+      credibility/envelope.py) naming the first one, INFO when they have been back inside for
+      ``alert_after_s``:
+      not a vehicle fault, but C means less there; a WARNING / CRITICAL sent while one is outside says so
+      (ENV_NOTE), so "never seen this" is told from "not behaving like itself". Motor levels alone beyond
+      the training range say nothing here: that is what a motor fault looks like;
+    Every kind is rate-limited to one per ``statustext_min_interval_s``; a WARNING/CRITICAL held back by
+    the limit is sent later if its condition still holds.
+    """
+
+    gcs_cfg: object
+    _kinds: dict = field(default_factory=dict)
+    _below_since: float | None = None
+    _above_since: float | None = None
+    _warned: bool = False
+    _critical_sent: bool = False
+    _failures: int = 0
+    _pending_accepted: bool = False
+    _evolved_since_warning: bool = False
+    _env_out: bool = False
+    _env_in_since: float | None = None
+
+    @property
+    def threshold(self) -> float:
+        return float(self.gcs_cfg.alert_threshold)
+
+    def _emit(self, kind: str, t: float, severity: int, text: str) -> list[tuple[int, str]]:
+        k = self._kinds.setdefault(kind, _Kind())
+        if t - k.last_sent < float(self.gcs_cfg.statustext_min_interval_s):
+            return []
+        k.last_sent = t
+        return [(severity, text)]
+
+    def on_start(self, t: float) -> list[tuple[int, str]]:
+        return self._emit("start", t, INFO, "twin started")
+
+    def on_link(self, t: float, state: str) -> list[tuple[int, str]]:
+        if state == "stale":
+            return self._emit("stale", t, INFO, "telemetry stale, twin paused")
+        if state == "recovered":
+            return self._emit("recovered", t, INFO, "telemetry back, twin resumed")
+        raise ValueError(f"unknown link state {state!r}")
+
+    def on_stall(self, t: float, what: str) -> list[tuple[int, str]]:
+        """The link is up but the twin stopped stepping (a stream died, the vehicle's clock jumped):
+        the GCS must not take silence for a steady C."""
+        return self._emit("stall", t, WARNING, f"twin stalled: {what}")
+
+    def on_unstall(self, t: float) -> list[tuple[int, str]]:
+        return self._emit("unstall", t, INFO, "twin stepping again")
+
+    @property
+    def failures(self) -> int:
+        return self._failures
+
+    def _envelope(self, t: float, envelope) -> list[tuple[int, str]]:
+        if envelope is None:  # not judged (ground, no envelope): no change either way
+            return []
+        envelope = conditions(envelope)
+        if envelope:
+            self._env_in_since = None
+            if self._env_out:
+                return []
+            sent = self._emit("env_out", t, NOTICE, "outside envelope: " + envelope[0].text(short=True))
+            self._env_out = bool(sent)
+            return sent
+        if not self._env_out:
+            return []
+        if self._env_in_since is None:
+            self._env_in_since = t
+        if t - self._env_in_since < float(self.gcs_cfg.alert_after_s):
+            return []
+        sent = self._emit("env_in", t, INFO, "back inside training envelope")
+        self._env_out = not sent
+        return sent
+
+    def update(self, t: float, C, evolution_event: str | None = None, envelope=None,
+               alarm: bool | None = None) -> list[tuple[int, str]]:
+        """``alarm``: the twin's detector verdict (StepResult.alarm); None = the window rule on C."""
+        out: list[tuple[int, str]] = self._envelope(t, envelope)
+        note = ENV_NOTE if conditions(envelope) else ""
+        undefined = C is None or not math.isfinite(float(C))
+        cusum = alarm is not None
+        if cusum:
+            below, wait = bool(alarm) and not undefined, 0.0
+            low_text, back_text = "dynamics changed", "residual back"
+        else:
+            below, wait = not undefined and float(C) < self.threshold, float(self.gcs_cfg.alert_after_s)
+            low_text, back_text = "credibility low", "C back"
+
+        if evolution_event is not None:
+            if evolution_event not in ("accepted", "rolled_back", "reverted"):
+                raise ValueError(f"unknown evolution event {evolution_event!r}")
+            # outside the training envelope an evolution that fails says nothing about the vehicle (the
+            # twin has never seen this): not counted towards CRITICAL
+            if below and not note:
+                if self._pending_accepted:
+                    self._failures += 1  # the previous accepted evolution did not bring C back
+                    self._pending_accepted = False
+                if evolution_event in ("rolled_back", "reverted"):  # reverted: undone by its probation
+                    self._failures += 1
+                else:
+                    self._pending_accepted = True
+            if evolution_event == "accepted":
+                self._evolved_since_warning = True
+
+        if undefined:
+            return out  # window not full (start, after a gap): no verdict either way
+
+        if below:
+            self._above_since = None
+            if self._below_since is None:
+                self._below_since = t
+            if not self._warned and t - self._below_since >= wait:
+                sent = self._emit("warning", t, WARNING, f"{low_text} C={float(C):.2f}{note}")
+                if sent:
+                    self._warned = True
+                    self._evolved_since_warning = False
+                    out += sent
+            if not self._critical_sent and self._failures >= int(self.gcs_cfg.critical_after_failures):
+                text = f"{self._failures} evolutions failed C={float(C):.2f}{note}"
+                sent = self._emit("critical", t, CRITICAL, text)
+                if sent:
+                    self._critical_sent = True
+                    out += sent
+        else:
+            if self._above_since is None:
+                self._above_since = t
+            if self._warned and t - self._above_since < float(self.gcs_cfg.alert_after_s):
+                return out  # debounce: C hovering at the threshold must not flap WARNING/NOTICE
+            if self._warned:
+                how = f"evolved, {back_text}" if self._evolved_since_warning else back_text
+                out += self._emit("back", t, NOTICE, f"{how} {float(C):.2f}")
+            self._below_since = None
+            self._warned = False
+            self._critical_sent = False
+            self._failures = 0
+            self._pending_accepted = False
+            self._evolved_since_warning = False
+        return out
+
+    def reset_episode(self) -> None:
+        """After a telemetry gap: the below/above clocks restart (a gap is neither)."""
+        self._below_since = None
+        self._above_since = None
+
+
+def replay_policy(t, C, gcs_cfg, events=None, envelope=None, alarm=None, new_segment=None,
+                  start: bool = False) -> list[tuple[float, int, str]]:
+    """(t, severity, text) of every STATUSTEXT a fresh policy says over per-sample columns, as a twin
+    would (a new segment restarts the episode clocks). ``alarm`` None: the window rule on C."""
+    pol = AlertPolicy(gcs_cfg)
+    n = len(t)
+    out = []
+    if start and n:
+        out += [(float(t[0]), s, x) for s, x in pol.on_start(float(t[0]))]
+    for k in range(n):
+        tk = float(t[k])
+        if new_segment is not None and new_segment[k] and k > 0:
+            pol.reset_episode()
+        c = float(C[k])
+        a = None if alarm is None else (bool(alarm[k]) if math.isfinite(float(alarm[k])) else False)
+        ev = None if events is None else events[k]
+        env = None if envelope is None else envelope[k]
+        for sev, text in pol.update(tk, c if math.isfinite(c) else None, ev, env, a):
+            out.append((tk, sev, text))
+    return out
