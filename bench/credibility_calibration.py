@@ -45,7 +45,7 @@ def raw_series(model, series, ccfg, horizon: int = 1):
     horizon > 1: Error from the H-step predictions (Twin's scoring: only samples that have both)."""
     from mdk_mav.credibility.formulas import channel_indices, horizon_error_channels
     from mdk_mav.credibility.meter import CredibilityMeter
-    from mdk_mav.credibility.scales import horizon_predictions, inverse_std
+    from mdk_mav.credibility.terms import horizon_predictions, inverse_std
 
     ch = channel_indices(ccfg.channels)
     err_ch = horizon_error_channels(ccfg.channels, ccfg.horizon_channels) if horizon > 1 else None

@@ -13,8 +13,8 @@ training flight and is left out.
 Per flight and twin (frozen; evolving = inline evolution as in replay), for each detector:
   shipped  what replay and the daemon send with the default config (credibility.detector cusum): the
            twin's own CUSUM on the H-step error, h from the model's calibration (or the default);
-  C        the window policy: gcs.alert_threshold / alert_after_s on C (credibility.detector window);
-  C fast   the same policy on C with alert_after_s 0.5 s and the highest alert_threshold (0.01 steps)
+  C        the window policy: evolution.gamma / alert_after_s on C (credibility.detector window);
+  C fast   the same policy on C with alert_after_s 0.5 s and the highest threshold (0.01 steps)
            that gives no false WARNING on the nominal simulated time - the windowed mean at its best;
   CUSUM    detector.cusum on the per-sample H-step residual ||e_H|| / horizon_error_scale (C's H-step
            Error term sample by sample), optionally OR-ed with one on the one-step residual; the alarm
@@ -269,7 +269,7 @@ def main(argv=None) -> int:
     tables = {}
     sweeps = {}
     for twin in args.twins:
-        gcs_default = cfg.gcs
+        gcs_default = cfg
         variants = {"C": rows_for(twin, lambda tr: None, gcs_default)}
         live = [data[n][2][twin].detector for n in data if data[n][2][twin].alarm is not None]
         if live:
@@ -281,8 +281,8 @@ def main(argv=None) -> int:
         # judges each flight at the lowest of the others'
         def thr_for(n, twin=twin):
             tr, ft, ex = data[n][2][twin], data[n][3], data[n][4]
-            for cand in np.round(np.arange(float(cfg.gcs.alert_threshold), 0.495, -0.01), 2):
-                g = cfg.replace("gcs", alert_after_s=C_FAST_AFTER_S, alert_threshold=float(cand)).gcs
+            for cand in np.round(np.arange(float(cfg.evolution.gamma), 0.495, -0.01), 2):
+                g = cfg.replace("gcs", alert_after_s=C_FAST_AFTER_S).replace("evolution", gamma=float(cand))
                 if not op.flight_row(tr, op.operator_messages(tr, g, live=False), ft, gamma, hold,
                                      ex)["false_warnings"]:
                     return float(cand)
@@ -292,12 +292,12 @@ def main(argv=None) -> int:
         if sim_names and all(v is not None for v in per.values()):
             thr = min(per.values())
             loo_c = sum(1 for n in sim_names if min([per[m] for m in sim_names if m != n] or [thr]) > per[n])
-            fast_cfg = cfg.replace("gcs", alert_after_s=C_FAST_AFTER_S, alert_threshold=thr).gcs
+            fast_cfg = cfg.replace("gcs", alert_after_s=C_FAST_AFTER_S).replace("evolution", gamma=thr)
             variants[f"C fast (threshold {thr:.2f}, after {C_FAST_AFTER_S:g} s; leave-one-out flights with a "
                      f"false WARNING {loo_c})"] = rows_for(twin, lambda tr: None, fast_cfg)
         # CUSUM: per channel (one-step z1, H-step zh) h from the nominal simulated time, then the (k1, kh)
         # pair with the smallest worst latency; k1 None = the one-step channel off
-        det_cfg = cfg.replace("gcs", alert_after_s=0.0).gcs
+        det_cfg = cfg.replace("gcs", alert_after_s=0.0)
         best = None
         sweep = []
 
@@ -339,7 +339,7 @@ def main(argv=None) -> int:
     # ------------------------------------------------------------------ print
     load1 = os.getloadavg()
     out(f"# Operator table ({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; model {model_path.name}; "
-        f"gamma {gamma:g}; policy threshold {cfg.gcs.alert_threshold:g} after {hold:g} s, "
+        f"gamma {gamma:g}; policy threshold {cfg.evolution.gamma:g} after {hold:g} s, "
         f"min interval {cfg.gcs.statustext_min_interval_s:g} s, CRITICAL after "
         f"{cfg.gcs.critical_after_failures} failed evolutions)")
     out()

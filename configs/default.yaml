@@ -10,8 +10,7 @@ link:
 
 gcs:
   extra_output: ""          # optional second output for the twin's messages, e.g. "udpout:192.168.1.20:14551"
-  alert_threshold: 0.9      # STATUSTEXT WARNING when C stays below this ...
-  alert_after_s: 2.0        # ... for this long
+  alert_after_s: 2.0        # the all-clear NOTICE after the twin agrees again for this long
 
 state:
   motor_channels: auto      # motors m1..mN = servo channels 1..N, N from the vehicle's frame; or a list, e.g. [1, 2, 3, 4]
@@ -20,10 +19,7 @@ state:
 
 evolution:
   enabled: true             # false = a frozen twin (credibility still computed and sent)
-  gamma: 0.9                # fine-tune the twin when its credibility C drops below this
-
-credibility:
-  window: 80                # samples C is computed over (about 2.6 s at 30 Hz); shorter reacts faster, noisier
+  gamma: 0.9                # C below this: the twin is not credible (the GCS colour), evolution fine-tunes it
 
 persist:
   state_dir: "~/.local/state/mdk-mav"   # evolved checkpoints live here (the systemd unit passes --state-dir)

@@ -30,8 +30,8 @@ link:                       # live MAVLink link (`mdk-mav run`)
 
 gcs:                        # what the GCS sees
   extra_output: ""          # optional second output, e.g. "udpout:127.0.0.1:14551"
-  alert_threshold: 0.9      # credibility.detector window: WARNING when C stays below this ...
-  alert_after_s: 2.0        # ... for this long; either detector: the all-clear NOTICE after this long clear
+  alert_after_s: 2.0        # credibility.detector window: WARNING when C stays below evolution.gamma this long;
+                            # either detector: the all-clear NOTICE after this long clear
   send_hz: 5.0              # NAMED_VALUE_FLOAT rate
   critical_after_failures: 3      # CRITICAL after this many evolutions in a row that fail to recover C
   statustext_min_interval_s: 2.0  # at most one STATUSTEXT per kind per interval
@@ -55,7 +55,7 @@ persist:
   # poisoning guard (docs/DEPLOY.md): an evolution is saved only after its probation, and only if it predicts
   # the stored reference set (this vehicle's nominal samples, reference.npz) at most (1 + max_drift) x as badly
   max_drift: 3.0            # as the base model does (a motor-fault adaptation measured 2.4)
-  reference_samples: 600    # nominal samples (C >= gcs.alert_threshold, before any evolution) in the reference set
+  reference_samples: 600    # nominal samples (C >= evolution.gamma, before any evolution) in the reference set
   max_saves_per_hour: 6     # saves per hour at most (counted in audit.jsonl, across restarts)
   retry_s: 30.0             # a failed save (full disk) is retried after this, doubling up to 16x
 
@@ -111,7 +111,7 @@ credibility:
   calibration_margin: 1.2   # the calibrated scales x this (room for flights unlike the held-out ones)
   detector: cusum           # what raises the WARNING: cusum = a CUSUM on the per-sample H-step error (in units of
                             # its validation mean), at once when it reaches cusum_h | window = C below
-                            # gcs.alert_threshold for gcs.alert_after_s; paper: window. C is sent either way
+                            # evolution.gamma for gcs.alert_after_s; paper: window. C is sent either way
   noise_floor: true         # the one-step Error term without the sensor noise beyond the training level
                             # (the checkpoint's envelope; docs/CREDIBILITY.md "Sensor noise"); paper: false
   cusum_k: 2.0              # CUSUM reference: the error it forgets per sample (2 x the validation mean)

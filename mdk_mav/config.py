@@ -176,7 +176,7 @@ class CredibilityConfig:
     # What raises the operator's WARNING (docs/CREDIBILITY.md "Alerts"). cusum = a one-sided CUSUM on the
     # per-sample H-step error in units of its validation mean: S = max(0, S + z - cusum_k), WARNING at once
     # when S >= cusum_h ("model" = the h `train` / `calibrate` chose on held-out flights, else
-    # DEFAULT_CUSUM_H of credibility/scales.py); window = C below gcs.alert_threshold for
+    # DEFAULT_CUSUM_H of credibility/scales.py); window = C below evolution.gamma for
     # gcs.alert_after_s (the paper preset). C stays the telemetry the GCS plots and the evolution trigger.
     detector: str = _f("cusum", choices=("cusum", "window"))
     # The one-step Error term without the sensor noise beyond the training level (credibility/noise.py; the
@@ -227,7 +227,6 @@ class LinkConfig:
 class GcsConfig:
     send_hz: float = _f(5.0, min=0.1, max=100.0)
     extra_output: str = _f("")
-    alert_threshold: float = _f(0.9, min=0.0, max=1.0)
     alert_after_s: float = _f(2.0, min=0.0)
     critical_after_failures: int = _f(3, min=1)
     statustext_min_interval_s: float = _f(2.0, min=0.0)
@@ -330,6 +329,13 @@ def _check_value(path: str, value: Any, tp: Any, meta: dict) -> Any:
     return value
 
 
+# keys that were merged into others: a config that still sets one is told where it went
+REMOVED = {
+    "gcs.alert_threshold": "the alert threshold is evolution.gamma now (one threshold: the evolution trigger "
+                           "and the window rule's WARNING); set that instead",
+}
+
+
 def _build_section(name: str, cls: type, data: Any) -> Any:
     if data is None:
         data = {}
@@ -337,6 +343,9 @@ def _build_section(name: str, cls: type, data: Any) -> Any:
         raise ConfigError(f"config: {name}: expected a mapping of keys, got {data!r}")
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
+    for key in sorted(data):
+        if f"{name}.{key}" in REMOVED:
+            raise ConfigError(f"config: {name}.{key}: {REMOVED[f'{name}.{key}']}")
     unknown = sorted(set(data) - set(fields))
     if unknown:
         raise ConfigError(f"config: {name}.{unknown[0]}: unknown key (known: {', '.join(fields)})")

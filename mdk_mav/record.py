@@ -76,9 +76,8 @@ FIELDS: tuple[Field, ...] = (
 BY_NAME = {f.name: f for f in FIELDS}
 GCS_NAMES = tuple(f.gcs for f in FIELDS if f.gcs)
 
-StepResult = make_dataclass(
-    "StepResult", [(f.name, object, _field(default=None)) for f in FIELDS], module=__name__,
-)
+StepResult = make_dataclass("StepResult", [(f.name, object, _field(default=None)) for f in FIELDS])
+StepResult.__module__ = __name__
 StepResult.__doc__ = "One twin step (mdk_mav.record.FIELDS: every field, its meaning and its outputs)."
 
 

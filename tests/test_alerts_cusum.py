@@ -106,16 +106,16 @@ def test_the_twins_alarm_is_the_cusum_of_its_h_step_residual(bundled):
 
 
 def test_policy_warns_at_once_on_the_alarm_and_waits_for_c():
-    pol = AlertPolicy(Config().gcs)  # alert_after_s 2
+    pol = AlertPolicy(Config())  # alert_after_s 2
     assert pol.update(0.0, 0.95, alarm=False) == []
     out = pol.update(0.1, 0.95, alarm=True)
     assert out == [(gcs.WARNING, "dynamics changed C=0.95")]
     assert pol.update(0.2, 0.95, alarm=False) == []  # the all-clear waits alert_after_s
     assert pol.update(2.3, 0.95, alarm=False) == [(gcs.NOTICE, "residual back 0.95")]
-    pol = AlertPolicy(Config().gcs)
+    pol = AlertPolicy(Config())
     assert pol.update(0.0, 0.5) == [] and pol.update(1.9, 0.5) == []  # the window rule: C for 2 s
     assert pol.update(2.0, 0.5) == [(gcs.WARNING, "credibility low C=0.50")]
-    pol = AlertPolicy(Config().gcs)
+    pol = AlertPolicy(Config())
     assert pol.update(0.0, None, alarm=True) == []  # no C: no verdict either way
 
 

@@ -62,7 +62,7 @@ def test_choose_scales_hand_numbers():
     err = np.full(6000, 0.09)
     err[3000:3050] = 0.5
     fl = _flight(err)
-    gcs = Config().gcs
+    gcs = Config()
     base = {"error_scale": 1.0, "seq_scale": 1.0, "horizon_scale": None}
     # budget 1 / h on 1/6 h: none allowed -> the first grid step above 2.5 (2^(22/16)), x margin 1.2
     res = ca.choose_scales([fl], base, 0.5, gcs, budget_per_h=1.0, margin=1.2)
@@ -97,16 +97,16 @@ def test_choose_cusum_hand_numbers():
 def test_a_large_factor_is_said():
     """A window error of 1.0 needs f > 5 (C < 0.9 <=> err / f > 0.2): said, a poorly fitting twin."""
     base = {"error_scale": 1.0, "seq_scale": 1.0, "horizon_scale": None}
-    res = ca.choose_scales([_flight(np.full(600, 1.0))], base, 0.5, Config().gcs, 1.0, 1.0)
+    res = ca.choose_scales([_flight(np.full(600, 1.0))], base, 0.5, Config(), 1.0, 1.0)
     assert res["factor"] > 5 and any("had to grow" in n for n in res["notes"])
-    res = ca.choose_scales([_flight(np.full(600, 0.5))], base, 0.5, Config().gcs, 1.0, 1.0)
+    res = ca.choose_scales([_flight(np.full(600, 0.5))], base, 0.5, Config(), 1.0, 1.0)
     assert res["factor"] < 4 and not any("had to grow" in n for n in res["notes"])
 
 
 def test_no_factor_meets_the_budget_is_said():
     fl = _flight(np.full(600, 1e6))
     res = ca.choose_scales([fl], {"error_scale": 1.0, "seq_scale": 1.0, "horizon_scale": None}, 0.5,
-                           Config().gcs, 1.0, 1.0)
+                           Config(), 1.0, 1.0)
     assert any("does not fit them" in n for n in res["notes"])
 
 

@@ -200,7 +200,7 @@ def _ramp_flight(n=30, v=0.1):
 
 
 def test_horizon_predictions_alignment_hand_numbers():
-    from mdk_mav.credibility.scales import horizon_predictions
+    from mdk_mav.credibility.terms import horizon_predictions
 
     f = _persistence_with_stats()  # history 1: the prediction of X[k] made at k-H is X[k-H] (pose)
     X = _ramp_flight()

@@ -197,7 +197,7 @@ def test_mdk_env_value():
 
 
 def test_policy_envelope_texts_and_warning_note():
-    p = AlertPolicy(Config().gcs)  # alert_after_s 2, min interval 2, threshold 0.9
+    p = AlertPolicy(Config())  # alert_after_s 2, min interval 2, threshold 0.9
     out = (ev.Outside("h_speed", 14.2, 9.8),)
     assert p.update(0.0, 0.95, None, ()) == []
     sent = p.update(1.0, 0.95, None, out)
@@ -211,11 +211,11 @@ def test_policy_envelope_texts_and_warning_note():
     assert p.update(6.1, 0.95, None, ()) == []  # inside, but not yet for alert_after_s
     assert p.update(8.2, 0.95, None, ()) == [(gcs.INFO, "back inside training envelope"),
                                              (gcs.NOTICE, "C back 0.95")]
-    q = AlertPolicy(Config().gcs)  # inside: the WARNING has no note
+    q = AlertPolicy(Config())  # inside: the WARNING has no note
     assert [x for k in range(30) for x in q.update(0.1 * k, 0.5, None, ())] == \
         [(gcs.WARNING, "credibility low C=0.50")]
     # motor levels alone outside (a motor fault): no envelope text, and the WARNING is not softened
-    m = AlertPolicy(Config().gcs)
+    m = AlertPolicy(Config())
     motors = (ev.Outside("m2", 0.9, 0.6),)
     assert [x for k in range(30) for x in m.update(0.1 * k, 0.5, None, motors)] == \
         [(gcs.WARNING, "credibility low C=0.50")]

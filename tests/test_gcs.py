@@ -7,7 +7,7 @@ import math
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from mdk_mav.config import GcsConfig
+from mdk_mav.config import Config
 from mdk_mav.record import StepResult
 from mdk_mav.sinks import gcs
 from mdk_mav.sinks.gcs import TwinMessages
@@ -69,10 +69,10 @@ def test_statustext_prefix_and_truncation():
 
 
 def _cfg(**kw):
-    base = dict(alert_threshold=0.9, alert_after_s=2.0, critical_after_failures=3)
+    base = dict(alert_after_s=2.0, critical_after_failures=3)
     base["statustext_min_interval_s"] = 2.0
     base.update(kw)
-    return GcsConfig(**base)
+    return Config().replace("gcs", **base)  # the threshold is evolution.gamma 0.9
 
 
 def _run(policy, seq):
@@ -186,7 +186,7 @@ def test_hovering_at_the_threshold_does_not_flap():
 
 
 def test_stall_is_a_rate_limited_warning_and_its_end_info():
-    p = AlertPolicy(GcsConfig(statustext_min_interval_s=2.0))
+    p = AlertPolicy(Config().replace("gcs", statustext_min_interval_s=2.0))
     assert p.on_stall(10.0, "no SERVO_OUTPUT_RAW") == [(gcs.WARNING, "twin stalled: no SERVO_OUTPUT_RAW")]
     assert p.on_stall(11.0, "no SERVO_OUTPUT_RAW") == []  # flapping streams cannot flood the GCS
     assert p.on_unstall(11.5) == [(gcs.INFO, "twin stepping again")]

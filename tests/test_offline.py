@@ -62,7 +62,7 @@ def test_runner_is_run_segment_over_every_segment():
     for key in ("t", "y_hat", "C", "triggered", "evolved", "ground", "reverted"):
         np.testing.assert_array_equal(getattr(run, key), np.concatenate([p[key] for p in parts]), err_msg=key)
     events = [e for p in parts for e in p["event"].tolist()]
-    assert run.event == events and any(e is not None for e in events)
+    assert list(run.event) == events and any(e is not None for e in events)
     assert run.counters == twin.counters and run.counters["triggers"] > 0
     assert run.event_times("accepted") == [float(t) for t, e in zip(run.t, events, strict=True)
                                            if e == "accepted"]

@@ -62,38 +62,38 @@ def test_fault_times_battery_abrupt_wind_nominal():
 
 
 def test_operator_messages_follow_the_alert_policy_timing():
-    gcs = config.load(None).gcs  # threshold 0.9, after 2 s, min interval 2 s
+    cfg = config.load(None)  # threshold (gamma) 0.9, after 2 s, min interval 2 s
     # 1 s high, 3 s low, 3 s high at 10 Hz
     C = np.r_[np.full(10, 0.95), np.full(30, 0.5), np.full(30, 0.95)]
-    msgs = op.operator_messages(_trace(C), gcs)
+    msgs = op.operator_messages(_trace(C), cfg)
     assert [m[1] for m in msgs] == [WARNING, NOTICE]
-    assert msgs[0][0] == pytest.approx(100.0 + 1.0 + gcs.alert_after_s, abs=1e-6)
-    assert msgs[1][0] == pytest.approx(100.0 + 4.0 + gcs.alert_after_s, abs=1e-6)
+    assert msgs[0][0] == pytest.approx(100.0 + 1.0 + cfg.gcs.alert_after_s, abs=1e-6)
+    assert msgs[1][0] == pytest.approx(100.0 + 4.0 + cfg.gcs.alert_after_s, abs=1e-6)
     assert "credibility low" in msgs[0][2]
     # a dip shorter than alert_after_s is not spoken
     short = np.r_[np.full(10, 0.95), np.full(15, 0.5), np.full(30, 0.95)]
-    assert op.operator_messages(_trace(short), gcs) == []
+    assert op.operator_messages(_trace(short), cfg) == []
 
 
 def test_operator_messages_critical_after_failed_evolutions():
-    gcs = config.load(None).gcs
+    cfg = config.load(None)
     n = 80
     C = np.full(n, 0.5)
     events = [None] * n
     for k in (30, 40, 50):
         events[k] = "rolled_back"
-    msgs = op.operator_messages(_trace(C, events=events), gcs)
+    msgs = op.operator_messages(_trace(C, events=events), cfg)
     crit = [m for m in msgs if m[1] == CRITICAL]
     assert len(crit) == 1 and crit[0][0] == pytest.approx(105.0, abs=1e-6)
 
 
 def test_another_detectors_alarm_drives_the_same_policy():
-    gcs = config.load(None).replace("gcs", alert_after_s=0.0).gcs
+    cfg = config.load(None).replace("gcs", alert_after_s=0.0)
     C = np.full(40, 0.97)
     C[0] = np.nan
     on = np.zeros(40, bool)
     on[20:30] = True
-    msgs = op.operator_messages(_trace(C), gcs, alarm=on)
+    msgs = op.operator_messages(_trace(C), cfg, alarm=on)
     assert [m[1] for m in msgs] == [WARNING, NOTICE]
     assert msgs[0][0] == pytest.approx(102.0, abs=1e-6) and msgs[0][2].startswith("MDK: dynamics changed")
     assert msgs[1][0] == pytest.approx(103.0, abs=1e-6)

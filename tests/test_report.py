@@ -16,7 +16,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from mdk_mav import STATE_FIELDS
-from mdk_mav.config import GcsConfig
+from mdk_mav.config import Config
 from mdk_mav.sinks import annotate, plot, report
 from mdk_mav.sinks.gcs import TwinMessages
 from mdk_mav.twin.alerts import replay_policy
@@ -238,7 +238,7 @@ def test_twin_records_interleave_in_time_order(tmp_path):
     ev = [None] * n
     ev[150] = "rolled_back"
     tm = TwinMessages(mavlink2.MAVLink(None), sysid, 191)
-    said = replay_policy(t, C, GcsConfig(alert_after_s=0.5), events=ev, start=True)
+    said = replay_policy(t, C, Config().replace("gcs", alert_after_s=0.5), events=ev, start=True)
     alerts = [()] * n
     for tk, sev, text in said[1:]:
         k = int(np.flatnonzero(t == tk)[0])

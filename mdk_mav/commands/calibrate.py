@@ -47,13 +47,20 @@ def run(args, cfg) -> int:
         if checkpoint.sha256_file(p) in trained:
             raise InputError(f"{p}: the model trained on this flight; calibrating on it would hide its false "
                              "alarms (give flights it has not seen)")
-        prep = runner.prepare(p, cfg, model=model)
-        flights.append(calibration.nominal_flight(prep.model, prep.cfg, prep.series, Path(p).name))
+        # the config's credibility keys, not the model's: a recalibration may move them (settle() is not
+        # asked here; the twin replays with calibration off anyway)
+        prep = runner.prepare(p, cfg.replace("credibility", calibration="off"), model=model)
+        flights.append(calibration.nominal_flight(prep.model, cfg, prep.series, Path(p).name))
     previous = model.meta.get("calibration")
     cal = calibration.calibrate_model(model, cfg, flights, "calibrate: nominal flights")
     if previous:
         cal["previous"] = {k: previous.get(k) for k in ("method", "flights", "airborne_hours", "factor",
-                                                         "date")}
+                                                         "date", "signature")}
+        moved = {k: (v, cal["signature"][k]) for k, v in (previous.get("signature") or {}).items()
+                 if cal["signature"].get(k) != v}
+        if moved:
+            cal["notes"].append("recalibrated under other credibility keys (model facts now): " + ", ".join(
+                f"credibility.{k} {a!r} -> {b!r}" for k, (a, b) in sorted(moved.items())))
     out = Path(args.output) if args.output else model_path
     if out.resolve() == model_path.resolve():
         shutil.copy2(model_path, model_path.with_name(model_path.name + ".bak"))

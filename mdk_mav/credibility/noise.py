@@ -199,7 +199,7 @@ def sensitivity(model, segments, var, factor: float = 3.0, seed: int = 0) -> tup
     ``var`` is added to the pose (scored against the noisy samples), divided by the added noise energy,
     clipped to [1, 10]. None when no segment is long enough to predict. Seeded: the same model and
     segments give the same numbers."""
-    from mdk_mav.credibility.scales import horizon_predictions, inverse_std
+    from mdk_mav.credibility.terms import horizon_predictions, inverse_std
 
     nm = int(getattr(model, "n_motors", 4))
     pose = layout.pose(nm)

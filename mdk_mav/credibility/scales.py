@@ -19,25 +19,8 @@ from mdk_mav.credibility.formulas import (
     channel_indices,
     horizon_error_channels,
 )
+from mdk_mav.credibility.terms import horizon_predictions, inverse_std
 from mdk_mav.errors import CheckpointError, ConfigError
-
-
-def inverse_std(model: Any) -> np.ndarray:
-    """Per-channel 1/std of the model's z-scores, read back through ``model.normalize``.
-
-    The z-score is affine per channel, so normalize(1) - normalize(0) is 1/std; a third point checks that
-    the model's normalization really is affine (otherwise differences would not be meaningful).
-    """
-    d = layout.state_dim(getattr(model, "n_motors", 4))
-    z0 = np.asarray(model.normalize(np.zeros((1, d))), dtype=float)[0]
-    z1 = np.asarray(model.normalize(np.ones((1, d))), dtype=float)[0]
-    z3 = np.asarray(model.normalize(np.full((1, d), 3.0)), dtype=float)[0]
-    inv = z1 - z0
-    if not (np.all(np.isfinite(inv)) and np.allclose(z3 - z0, 3 * inv, rtol=1e-5, atol=1e-9)):
-        raise CheckpointError(
-            "model: normalize() is not a per-channel affine z-score; cannot score credibility"
-        )
-    return inv
 
 
 def _mean(stats: Any) -> float | None:
@@ -69,25 +52,6 @@ def error_levels(meta: dict, channels: str) -> tuple[float, float]:
 
 HORIZON_META_KEY = "val_horizon_error_level"
 DEFAULT_LEVEL_HORIZONS = (15,)  # H-step levels Forecaster.fit stores (the default credibility.horizon)
-_ROLLOUT_CHUNK = 2048  # rollout targets per call: bounds the (chunk, H, D) array of a long flight
-
-
-def horizon_predictions(model: Any, X: np.ndarray, horizon: int, first: int = 0) -> np.ndarray:
-    """(n, D): row k = the H-step prediction of X[k] made at k-H, i.e. ``model.rollout`` from start k-H
-    (history X[..k-H]) fed with the recorded motors X[k-H .. k-1]; nothing at or after k is used.
-
-    Rows before ``first`` and rows k < history - 1 + H (no full history at k-H) are NaN.
-    """
-    X = np.asarray(X, dtype=float)
-    horizon = int(horizon)
-    if horizon < 1:
-        raise ValueError(f"horizon must be >= 1, got {horizon}")
-    out = np.full(X.shape, np.nan)
-    targets = np.arange(max(int(model.history) - 1 + horizon, int(first)), len(X))
-    for a in range(0, len(targets), _ROLLOUT_CHUNK):
-        tg = targets[a : a + _ROLLOUT_CHUNK]
-        out[tg] = np.asarray(model.rollout(X, tg - horizon, horizon), dtype=float)[:, -1]
-    return out
 
 
 def horizon_error_level(model: Any, segments: Any, horizon: int) -> dict:
@@ -167,6 +131,34 @@ SIGNATURE_KEYS = ("window", "alpha", "channels", "min_motion", "seq_mode", "hori
 
 def signature(ccfg: CredibilityConfig) -> dict:
     return {k: getattr(ccfg, k) for k in SIGNATURE_KEYS}
+
+
+def settle(model: Any, cfg: Any) -> Any:
+    """``cfg`` with the credibility keys the model was calibrated under (its signature): model facts, which
+    travel with the model and win over the config, so that its calibrated scales and CUSUM threshold
+    apply. A key the config sets to a value other than both its default and the model's is refused (a
+    ConfigError naming it and the fix); ``credibility.calibration: off`` (the paper preset) and an
+    uncalibrated model leave the config as it is. `mdk-mav calibrate` recalibrates under the config's
+    keys (it runs with calibration off and stores the new signature)."""
+    cal = (getattr(model, "meta", None) or {}).get(CALIBRATION_META_KEY)
+    ccfg = cfg.credibility
+    if ccfg.calibration != "model" or not isinstance(cal, dict) or not isinstance(cal.get("signature"), dict):
+        return cfg
+    default = type(ccfg)()
+    changes = {}
+    for k in SIGNATURE_KEYS:
+        if k not in cal["signature"]:
+            continue
+        mine, theirs = getattr(ccfg, k), cal["signature"][k]
+        if mine == theirs:
+            continue
+        if mine != getattr(default, k):
+            raise ConfigError(f"config: credibility.{k} {mine!r}: the model was calibrated with {theirs!r}, "
+                              "a fact of the model (its scales and CUSUM threshold hold there only); drop "
+                              "the key, or recalibrate the model under it (mdk-mav calibrate MODEL LOG... "
+                              "with this config)")
+        changes[k] = theirs
+    return cfg.replace("credibility", **changes) if changes else cfg
 
 
 def calibrated_scales(meta: dict, ccfg: CredibilityConfig, quiet: bool = False) -> dict | None:

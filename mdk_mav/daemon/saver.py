@@ -7,7 +7,7 @@ persisted only when
 * it has proven itself live: its probation ended "kept" (twin counter ``kept``; with
   evolution.probation_s 0 there is no probation and an accepted evolution counts);
 * it still predicts the vehicle's nominal flight: its mean one-step error on the reference set (samples
-  of this vehicle that the twin scored credible, C >= gcs.alert_threshold, before any evolution, stored
+  of this vehicle that the twin scored credible, C >= evolution.gamma, before any evolution, stored
   as reference.npz in the state dir) is at most (1 + persist.max_drift) times the base model's;
 * fewer than persist.max_saves_per_hour saves were made in the last hour (counted from the audit log,
   so a restart does not reset it).
@@ -67,7 +67,7 @@ class Saver(Part):
         self.max_drift = float(p.max_drift)
         self.ref_samples = int(p.reference_samples)
         self.retry_s = float(p.retry_s)
-        self.threshold = float(cfg.gcs.alert_threshold)
+        self.threshold = float(cfg.evolution.gamma)
         self.proof = "kept" if cfg.evolution.probation_s > 0 else "accepted"
         self.store = store
         self.twin = twin

@@ -8,15 +8,10 @@ these; the training loop (mdk_mav/training/loop.py) only draws the k.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 import torch
 
 from mdk_mav import layout
-
-if TYPE_CHECKING:
-    from mdk_mav.model.forecaster import Forecaster
 
 CHUNK = 4096  # windows per forward pass in predict/rollout/validation: bounds memory on long flights
 
@@ -55,7 +50,7 @@ def slices(segs: list[np.ndarray], history: int, extra: int) -> tuple[np.ndarray
     return Xs, np.concatenate(ends) if ends else np.zeros(0, dtype=np.int64)
 
 
-def cache(model: Forecaster, segs: list[np.ndarray], steps: int = 1) -> tuple[dict, np.ndarray]:
+def cache(model, segs: list[np.ndarray], steps: int = 1) -> tuple[dict, np.ndarray]:
     """Network inputs/targets for every sample of the stacked segments, computed once per fit.
 
     F[j] = input of the window ending at j, u[j] = motors at j, q[j] = target of the step j-1 -> j

@@ -27,14 +27,7 @@ frame of N motors, 10 for the quad):
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
-
-if TYPE_CHECKING:
-    from torch import nn
-
-    from mdk_mav.model.forecaster import Forecaster
 
 
 def as_numpy(t) -> np.ndarray:
@@ -45,7 +38,7 @@ def as_numpy(t) -> np.ndarray:
 Pair = tuple[np.ndarray, np.ndarray]  # (weight, bias) of one Linear
 
 
-def linear_pairs(linears: list[nn.Linear]) -> list[Pair]:
+def linear_pairs(linears: list) -> list[Pair]:
     return [(as_numpy(m.weight), as_numpy(m.bias)) for m in linears]
 
 
@@ -54,7 +47,7 @@ class Kernel:
 
     latent = False
 
-    def __init__(self, model: Forecaster) -> None:
+    def __init__(self, model) -> None:
         self.history = int(model.history)
         self.n_motors = m = int(model.n_motors)
         self._pos = slice(m, m + 3)
@@ -106,7 +99,7 @@ class Kernel:
 class LinearKernel(Kernel):
     """DMDc: q = A phi(F) + B u + c, phi = the delay embeddings' rows of F, flattened."""
 
-    def __init__(self, model: Forecaster, phi_rows: np.ndarray, A, B, c) -> None:
+    def __init__(self, model, phi_rows: np.ndarray, A, B, c) -> None:
         super().__init__(model)
         self.phi_rows = np.asarray(phi_rows)
         self.A, self.B, self.c = as_numpy(A), as_numpy(B), as_numpy(c)
@@ -122,7 +115,7 @@ class LatentKernel(Kernel):
 
     latent = True
 
-    def __init__(self, model: Forecaster, encoders: list[tuple[list[int], list[Pair]]], Kx: list[np.ndarray],
+    def __init__(self, model, encoders: list[tuple[list[int], list[Pair]]], Kx: list[np.ndarray],
                  Ku: list[np.ndarray], weights: np.ndarray | None, decoder: list[Pair]) -> None:
         super().__init__(model)
         self.encoders, self.Kx, self.Ku = encoders, Kx, Ku

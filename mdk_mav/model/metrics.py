@@ -8,15 +8,11 @@ spread). "pose" = the 6 channels x y z roll pitch yaw, "all" = all N + 6 (10 for
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from mdk_mav import layout
 from mdk_mav.model.batches import as_arrays
-
-if TYPE_CHECKING:
-    from mdk_mav.model.forecaster import Forecaster
 
 BASELINE_LABELS = {"persistence": "persistence", "constvel": "constant velocity"}
 CONSEQUENCE = "this twin will not tell a fault from a manoeuvre"
@@ -38,7 +34,7 @@ def _rmse(E: np.ndarray) -> tuple[float, float]:
     return float(np.sqrt(np.mean(E[:, pose] ** 2))), float(np.sqrt(np.mean(E**2)))
 
 
-def evaluate(model: Forecaster, segments, horizon: int | None = None) -> dict:
+def evaluate(model, segments, horizon: int | None = None) -> dict:
     """One-step RMSE (pose, all) over every predicted row, and with ``horizon`` the RMSE at the last step
     of a ``horizon``-step rollout started at every valid sample."""
     err, roll = [], []
@@ -62,7 +58,7 @@ def evaluate(model: Forecaster, segments, horizon: int | None = None) -> dict:
     return out
 
 
-def error_level(model: Forecaster, segments) -> dict:
+def error_level(model, segments) -> dict:
     """One-step error level for credibility scaling: mean/p95/p99 over samples of ||y - y_hat|| and of
     ||y(t) - y(t-1)|| (Euclidean, state z-score units), over the 6 pose channels and over all N + 6."""
     pose = layout.pose(model.n_motors)
@@ -86,7 +82,7 @@ def error_level(model: Forecaster, segments) -> dict:
     }
 
 
-def compare(models: dict[str, Forecaster], segments, horizon: int, ref: Forecaster) -> dict:
+def compare(models: dict, segments, horizon: int, ref) -> dict:
     """{name: {rmse_pose, rmse_all, roll_rmse_pose, roll_rmse_all, n, n_roll}} on common rows.
 
     One-step rows: k >= max history; rollouts start at every s >= max history - 1 with s + horizon inside

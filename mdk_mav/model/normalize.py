@@ -5,16 +5,11 @@ Not training: the statistics every forecaster, the fixed rules included, needs b
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 import torch
 
 from mdk_mav.model import features as ft
 from mdk_mav.model.batches import slices
-
-if TYPE_CHECKING:
-    from mdk_mav.model.forecaster import Forecaster
 
 
 def _std(x: np.ndarray) -> np.ndarray:
@@ -22,7 +17,7 @@ def _std(x: np.ndarray) -> np.ndarray:
     return np.where(s < 1e-9, 1.0, s)  # constant channels (e.g. relative x at lag 0) keep unit scale
 
 
-def fit_normalization(model: Forecaster, segments: list[np.ndarray]) -> None:
+def fit_normalization(model, segments: list[np.ndarray]) -> None:
     """z-scores of states, windows and targets from training segments (windows subsampled)."""
     segs = [X for X in segments if len(X) > model.history]
     if not segs:

@@ -1,8 +1,8 @@
 """The operator's view of a replay: which WARNING / CRITICAL STATUSTEXTs reach the GCS, and when.
 
     trace = run_trace(model, cfg, prep.series)            # a Twin over the flight + per-sample residuals
-    msgs = operator_messages(trace, cfg.gcs)              # what annotated.tlog / the daemon would send
-    msgs = operator_messages(trace, cfg.gcs, alarm=on)    # ... had another detector decided (benches)
+    msgs = operator_messages(trace, cfg)                  # what annotated.tlog / the daemon would send
+    msgs = operator_messages(trace, cfg, alarm=on)        # ... had another detector decided (benches)
     ft = fault_times(sidecar, t_first)                    # onset, when it reached 10 %, when it is steady
     row = flight_row(trace, msgs, ft, gamma, after_s)     # false WARNINGs / h, latency, missed, recovery
 
@@ -68,7 +68,7 @@ def run_trace(model, cfg, segments, copy_model: bool = True) -> Trace:
                  run.evolved, run.counters, run.seconds, run.alarm, run.detector)
 
 
-def operator_messages(trace: Trace, gcs_cfg, C: np.ndarray | None = None, live: bool = True,
+def operator_messages(trace: Trace, cfg, C: np.ndarray | None = None, live: bool = True,
                       alarm: np.ndarray | None = None) -> list[tuple[float, int, str]]:
     """(t, severity, text) of every WARNING / CRITICAL / NOTICE STATUSTEXT the twin's policy sends over
     ``trace`` (the text as the GCS shows it). The policy decides on ``alarm`` when given (another
@@ -81,7 +81,7 @@ def operator_messages(trace: Trace, gcs_cfg, C: np.ndarray | None = None, live: 
     if alarm is None and live and C is None:
         alarm = trace.alarm
     C = trace.C if C is None else np.asarray(C, dtype=np.float64)
-    said = replay_policy(trace.t, C, gcs_cfg, events=trace.event, alarm=alarm, new_segment=trace.new_segment)
+    said = replay_policy(trace.t, C, cfg, events=trace.event, alarm=alarm, new_segment=trace.new_segment)
     return [(t, sev, as_sent(text)) for t, sev, text in said if sev in SPOKEN]
 
 

@@ -62,6 +62,7 @@ def prepare(tlog: str | Path, cfg, model_path: str | Path | None = None, progres
     """Check the log, load the model (unless given), choose the grid (``state.checks.grid_rate``: the one
     rule replay and the daemon share - the model's own grid, or refused; ``force_rate`` runs it anyway
     with a loud warning) and assemble the log on it."""
+    from mdk_mav.credibility.scales import settle
     from mdk_mav.sources.tlog import check_file
     from mdk_mav.state.checks import grid_rate, model_rate
     from mdk_mav.state.logs import assemble_log, plan_log
@@ -69,6 +70,7 @@ def prepare(tlog: str | Path, cfg, model_path: str | Path | None = None, progres
     path = check_file(tlog)
     if model is None:
         model, model_path = load_model(model_path)
+    cfg = settle(model, cfg)  # the model's credibility facts win; a config that contradicts them: one line
     t0 = time.perf_counter()
     plan = plan_log(path, cfg.state)  # any format, by content (plan["format"])
     warnings: list[str] = []

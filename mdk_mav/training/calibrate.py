@@ -1,11 +1,11 @@
 """Calibration of the credibility scales on nominal flights the model never trained on.
 
 The question an operator asks is "how often will the GCS warn me for nothing?". So the scales are chosen
-on what the alert policy sends (``twin.alerts.AlertPolicy``: a WARNING when C stays below
-``gcs.alert_threshold`` for ``gcs.alert_after_s``), replayed over held-out nominal flights:
+on what the alert policy sends (``twin.alerts.AlertPolicy``: a WARNING when C stays below gamma -
+``evolution.gamma``, the one threshold - for ``gcs.alert_after_s``), replayed over held-out nominal flights:
 
     flights = [Flight(name, t, error, error_h, ratio), ...]   # a frozen twin's raw window terms
-    res = choose_scales(flights, base, alpha, gcs_cfg, budget_per_h=1.0, margin=1.2)
+    res = choose_scales(flights, base, alpha, cfg, budget_per_h=1.0, margin=1.2)
     res["scales"]   # {"error_scale", "seq_scale", "horizon_scale"}: base x res["factor"]
 
 The three scales move together by one factor f (their ratios are the design's error_k : seq_k :
@@ -83,30 +83,30 @@ def credibility_series(f: Flight, alpha: float, error_scale: float, seq_scale: f
     return np.where(f.scored, c, np.nan)
 
 
-def warning_times(t: np.ndarray, C: np.ndarray, gcs_cfg) -> list[float]:
+def warning_times(t: np.ndarray, C: np.ndarray, cfg) -> list[float]:
     """Times of the WARNINGs the twin's alert policy sends on this C series (no evolution: a frozen twin)."""
     from mdk_mav.record import WARNING
     from mdk_mav.twin.alerts import replay_policy
 
     C = np.asarray(C, dtype=np.float64)
-    if not np.any(C < float(gcs_cfg.alert_threshold)):  # never below: nothing to send, skip the loop
+    if not np.any(C < float(cfg.evolution.gamma)):  # never below: nothing to send, skip the loop
         return []
-    return [tk for tk, sev, _text in replay_policy(t, C, gcs_cfg) if sev == WARNING]
+    return [tk for tk, sev, _text in replay_policy(t, C, cfg) if sev == WARNING]
 
 
-def false_alarms(t: np.ndarray, C: np.ndarray, gcs_cfg) -> int:
+def false_alarms(t: np.ndarray, C: np.ndarray, cfg) -> int:
     """False alarms on a nominal flight: each WARNING, plus one for every full ``RED_MINUTE_S`` C spends
     below the alert threshold. The policy warns once per episode, so without the second part a C that
     never comes back (the GCS red all flight) would count as one alarm only."""
     t = np.asarray(t, dtype=np.float64)
     C = np.asarray(C, dtype=np.float64)
-    below = C < float(gcs_cfg.alert_threshold)  # NaN compares False
+    below = C < float(cfg.evolution.gamma)  # NaN compares False
     if not below.any():
         return 0
     d = np.diff(t)
     d = d[d > 0]
     dt = float(np.median(d)) if len(d) else 0.0
-    return len(warning_times(t, C, gcs_cfg)) + int(float(below.sum()) * dt // RED_MINUTE_S)
+    return len(warning_times(t, C, cfg)) + int(float(below.sum()) * dt // RED_MINUTE_S)
 
 
 def allowed_alarms(budget_per_h: float, hours: float) -> int:
@@ -129,26 +129,26 @@ def evidence_note(budget_per_h: float, hours: float, flights: int) -> str | None
     return "; ".join(notes) or None
 
 
-def alarms_at(flights: list[Flight], factor: float, base: dict, alpha: float, gcs_cfg) -> dict[str, int]:
+def alarms_at(flights: list[Flight], factor: float, base: dict, alpha: float, cfg) -> dict[str, int]:
     hs = base.get("horizon_scale")
     return {f.name: false_alarms(f.t, credibility_series(
         f, alpha, base["error_scale"] * factor, base["seq_scale"] * factor,
-        None if hs is None else hs * factor), gcs_cfg) for f in flights}
+        None if hs is None else hs * factor), cfg) for f in flights}
 
 
-def choose_factor(flights: list[Flight], base: dict, alpha: float, gcs_cfg, allowed: int,
+def choose_factor(flights: list[Flight], base: dict, alpha: float, cfg, allowed: int,
                   grid: tuple[float, ...] = GRID) -> float:
     """The smallest grid factor at which the flights' total WARNINGs are <= ``allowed`` there and at every
     larger grid factor; the largest grid factor when none qualifies (the caller says so)."""
     best = grid[-1]
     for fac in sorted(grid, reverse=True):
-        if sum(alarms_at(flights, fac, base, alpha, gcs_cfg).values()) > allowed:
+        if sum(alarms_at(flights, fac, base, alpha, cfg).values()) > allowed:
             break
         best = fac
     return best
 
 
-def choose_scales(flights: list[Flight], base: dict, alpha: float, gcs_cfg, budget_per_h: float,
+def choose_scales(flights: list[Flight], base: dict, alpha: float, cfg, budget_per_h: float,
                   margin: float = 1.2, grid: tuple[float, ...] = GRID) -> dict:
     """The calibration result: factor, scales, and the evidence (flights, hours, alarms at the chosen
     scales and at the base ones, allowed, notes). ``base``: the model's k x validation-level scales
@@ -157,11 +157,11 @@ def choose_scales(flights: list[Flight], base: dict, alpha: float, gcs_cfg, budg
         raise ValueError("calibration needs at least one nominal flight")
     hours = sum(f.hours for f in flights)
     allowed = allowed_alarms(budget_per_h, hours)
-    fac0 = choose_factor(flights, base, alpha, gcs_cfg, allowed, grid)
+    fac0 = choose_factor(flights, base, alpha, cfg, allowed, grid)
     factor = fac0 * float(margin)
-    at = alarms_at(flights, factor, base, alpha, gcs_cfg)
+    at = alarms_at(flights, factor, base, alpha, cfg)
     notes = []
-    if fac0 >= grid[-1] and sum(alarms_at(flights, grid[-1], base, alpha, gcs_cfg).values()) > allowed:
+    if fac0 >= grid[-1] and sum(alarms_at(flights, grid[-1], base, alpha, cfg).values()) > allowed:
         notes.append(f"no scale up to {grid[-1]:g} x the base meets the budget on these flights: the twin "
                      "does not fit them (retrain on this vehicle's flights)")
     elif fac0 > LARGE_FACTOR:
@@ -185,7 +185,7 @@ def choose_scales(flights: list[Flight], base: dict, alpha: float, gcs_cfg, budg
         "budget_per_h": float(budget_per_h),
         "allowed": int(allowed),
         "alarms": {k: int(v) for k, v in at.items()},
-        "alarms_at_base": {k: int(v) for k, v in alarms_at(flights, 1.0, base, alpha, gcs_cfg).items()},
+        "alarms_at_base": {k: int(v) for k, v in alarms_at(flights, 1.0, base, alpha, cfg).items()},
         "notes": notes,
     }
 
@@ -269,7 +269,7 @@ def calibrate_model(model, cfg, flights: list[Flight], method: str, store: bool 
     from mdk_mav.credibility.scales import CALIBRATION_META_KEY, signature
 
     ccfg = cfg.credibility
-    res = choose_scales(flights, base_scales(model, cfg), float(ccfg.alpha), cfg.gcs,
+    res = choose_scales(flights, base_scales(model, cfg), float(ccfg.alpha), cfg,
                         float(ccfg.false_alarms_per_hour), float(ccfg.calibration_margin))
     cal = {
         **res,
@@ -277,7 +277,7 @@ def calibrate_model(model, cfg, flights: list[Flight], method: str, store: bool 
         # the scales are chosen for the window rule on C (the telemetry, the evolution trigger and
         # credibility.detector window); the CUSUM's h (credibility.detector cusum, cusum_h model) on the
         # same flights and budget
-        "detector": {"kind": str(ccfg.detector), "alert_threshold": float(cfg.gcs.alert_threshold),
+        "detector": {"kind": str(ccfg.detector), "alert_threshold": float(cfg.evolution.gamma),
                      "alert_after_s": float(cfg.gcs.alert_after_s),
                      "cusum": choose_cusum(flights, res["allowed"], float(ccfg.calibration_margin),
                                            k=float(ccfg.cusum_k))},

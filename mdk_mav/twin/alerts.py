@@ -33,7 +33,7 @@ class AlertPolicy:
     - INFO on start, when the link goes stale and when it recovers (logged, not spoken);
 - WARNING when the link is up but the twin has not stepped for link.stale_s (``on_stall``: a stream
   stopped, or the vehicle's clock jumped), INFO when it steps again;
-    - WARNING once per episode in which C stays below ``alert_threshold`` for ``alert_after_s``, or, when
+    - WARNING once per episode in which C stays below gamma for ``alert_after_s``, or, when
       the twin's CUSUM decides (``alarm`` given: credibility.detector cusum), at once when it alarms - the
       CUSUM is its own evidence accumulator, and C stays what the GCS plots;
     - NOTICE when C is back above the threshold (the alarm off) for ``alert_after_s`` (so C hovering at the
@@ -53,7 +53,8 @@ class AlertPolicy:
     the limit is sent later if its condition still holds.
     """
 
-    gcs_cfg: object
+    cfg: object  # the Config: gcs.alert_after_s, critical_after_failures, statustext_min_interval_s and
+    # evolution.gamma, the one threshold (the evolution trigger's and the window rule's)
     _kinds: dict = field(default_factory=dict)
     _below_since: float | None = None
     _above_since: float | None = None
@@ -67,11 +68,11 @@ class AlertPolicy:
 
     @property
     def threshold(self) -> float:
-        return float(self.gcs_cfg.alert_threshold)
+        return float(self.cfg.evolution.gamma)
 
     def _emit(self, kind: str, t: float, severity: int, text: str) -> list[tuple[int, str]]:
         k = self._kinds.setdefault(kind, _Kind())
-        if t - k.last_sent < float(self.gcs_cfg.statustext_min_interval_s):
+        if t - k.last_sent < float(self.cfg.gcs.statustext_min_interval_s):
             return []
         k.last_sent = t
         return [(severity, text)]
@@ -113,7 +114,7 @@ class AlertPolicy:
             return []
         if self._env_in_since is None:
             self._env_in_since = t
-        if t - self._env_in_since < float(self.gcs_cfg.alert_after_s):
+        if t - self._env_in_since < float(self.cfg.gcs.alert_after_s):
             return []
         sent = self._emit("env_in", t, INFO, "back inside training envelope")
         self._env_out = not sent
@@ -130,7 +131,7 @@ class AlertPolicy:
             below, wait = bool(alarm) and not undefined, 0.0
             low_text, back_text = "dynamics changed", "residual back"
         else:
-            below, wait = not undefined and float(C) < self.threshold, float(self.gcs_cfg.alert_after_s)
+            below, wait = not undefined and float(C) < self.threshold, float(self.cfg.gcs.alert_after_s)
             low_text, back_text = "credibility low", "C back"
 
         if evolution_event is not None:
@@ -162,7 +163,7 @@ class AlertPolicy:
                     self._warned = True
                     self._evolved_since_warning = False
                     out += sent
-            if not self._critical_sent and self._failures >= int(self.gcs_cfg.critical_after_failures):
+            if not self._critical_sent and self._failures >= int(self.cfg.gcs.critical_after_failures):
                 text = f"{self._failures} evolutions failed C={float(C):.2f}{note}"
                 sent = self._emit("critical", t, CRITICAL, text)
                 if sent:
@@ -171,7 +172,7 @@ class AlertPolicy:
         else:
             if self._above_since is None:
                 self._above_since = t
-            if self._warned and t - self._above_since < float(self.gcs_cfg.alert_after_s):
+            if self._warned and t - self._above_since < float(self.cfg.gcs.alert_after_s):
                 return out  # debounce: C hovering at the threshold must not flap WARNING/NOTICE
             if self._warned:
                 how = f"evolved, {back_text}" if self._evolved_since_warning else back_text
@@ -190,11 +191,11 @@ class AlertPolicy:
         self._above_since = None
 
 
-def replay_policy(t, C, gcs_cfg, events=None, envelope=None, alarm=None, new_segment=None,
+def replay_policy(t, C, cfg, events=None, envelope=None, alarm=None, new_segment=None,
                   start: bool = False) -> list[tuple[float, int, str]]:
     """(t, severity, text) of every STATUSTEXT a fresh policy says over per-sample columns, as a twin
     would (a new segment restarts the episode clocks). ``alarm`` None: the window rule on C."""
-    pol = AlertPolicy(gcs_cfg)
+    pol = AlertPolicy(cfg)
     n = len(t)
     out = []
     if start and n:

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from mdk_mav.credibility.scales import horizon_predictions
+from mdk_mav.credibility.terms import horizon_predictions
 from mdk_mav.model.rollout import StreamingRollout
 
 Pair = tuple  # (one-step (D,) or None, H-step (D,) or None), D = N + 6

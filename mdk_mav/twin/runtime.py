@@ -42,7 +42,7 @@ from mdk_mav.credibility.envelope import EnvelopeCheck
 from mdk_mav.credibility.formulas import horizon_state_channels
 from mdk_mav.credibility.ground import GroundGate
 from mdk_mav.credibility.meter import CredibilityMeter
-from mdk_mav.credibility.scales import cusum_params
+from mdk_mav.credibility.scales import cusum_params, settle
 from mdk_mav.record import StepResult
 from mdk_mav.twin.alerts import AlertPolicy
 from mdk_mav.twin.evolution import Evolver
@@ -69,6 +69,7 @@ class Twin:
     """One twin: ``step`` per sample (live), ``run_segment`` per segment (replay); see module doc."""
 
     def __init__(self, model: Any, cfg: Config) -> None:
+        cfg = settle(model, cfg)  # the credibility keys the model was calibrated under win (model facts)
         ccfg, ecfg = cfg.credibility, cfg.evolution
         self.cfg = cfg
         self.history = int(model.history)
@@ -111,7 +112,7 @@ class Twin:
             self.evolver = Evolver(ecfg, self.counters, horizon=self.horizon,
                                    horizon_channels=horizon_state_channels(ccfg, self.n_motors))
         # what the twin tells the operator (twin/alerts.py); the daemon asks it about the link too
-        self.alerts = AlertPolicy(cfg.gcs)
+        self.alerts = AlertPolicy(cfg)
         self._swaps = 0  # evolved models swapped in so far (StepResult.evolutions)
         # which of the record's optional fields this twin produces (mdk_mav.record: Field.only)
         self.produces = {"horizon": self.horizon > 1, "combined": self.combined,
