@@ -74,7 +74,6 @@ FIELDS: tuple[Field, ...] = (
     Field("alerts", "object", "what the twin tells the operator here: ((MAV_SEVERITY, text), ...)"),
 )
 BY_NAME = {f.name: f for f in FIELDS}
-GCS_NAMES = tuple(f.gcs for f in FIELDS if f.gcs)
 
 StepResult = make_dataclass("StepResult", [(f.name, object, _field(default=None)) for f in FIELDS])
 StepResult.__module__ = __name__

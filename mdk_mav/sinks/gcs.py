@@ -17,8 +17,8 @@ PREFIX = "MDK: "
 STATUSTEXT_LEN = 50  # bytes in STATUSTEXT.text (MAVLink 1 and 2 without chunking)
 NAME_LEN = 10  # bytes in NAMED_VALUE_FLOAT.name
 # Names as they appear in the GCS (Mission Planner shows them as MAV_<name>), in the record's order
-NAMES = record.GCS_NAMES
 _SENT = tuple(f for f in record.FIELDS if f.gcs)
+NAMES = tuple(f.gcs for f in _SENT)
 
 
 def clip_text(text: str, limit: int = STATUSTEXT_LEN) -> bytes:
