@@ -1,14 +1,10 @@
 """Airframes: the quad (rotorpy's Hummingbird), a hexa-X and an octa-X, each in ArduPilot's motor numbering.
 
 ArduPilot lays a matrix frame out as ``add_motor(n, angle, yaw_factor)`` per motor n (AP_MotorsMatrix.cpp,
-MOTOR_FRAME_TYPE_X); the angle is measured clockwise from the nose seen from above, so motor n sits at
-FLU ``arm * (cos a, -sin a, 0)``. A CW motor (yaw factor -1) turns clockwise from above and pushes the body
-counter-clockwise, which is rotorpy's ``rotor_directions = +1`` (yaw moment along body +z up).
-
-    QUAD/X  (FRAME_CLASS 1): 1: 45 CCW, 2: -135 CCW, 3: -45 CW, 4: 135 CW
-    HEXA/X  (FRAME_CLASS 2): 1: 90 CW, 2: -90 CCW, 3: -30 CW, 4: 150 CCW, 5: 30 CCW, 6: -150 CW
-    OCTA/X  (FRAME_CLASS 3): 1: 22.5 CW, 2: -157.5 CW, 3: 67.5 CCW, 4: 157.5 CCW, 5: -22.5 CCW,
-                             6: -112.5 CCW, 7: -67.5 CW, 8: 112.5 CW
+MOTOR_FRAME_TYPE_X); the table is :mod:`mdk_mav.geometry` (the fault locator reads the same one). The angle
+is measured clockwise from the nose seen from above, so motor n sits at FLU ``arm * (cos a, -sin a, 0)``.
+A CW motor (yaw factor -1) turns clockwise from above and pushes the body counter-clockwise, which is
+rotorpy's ``rotor_directions = +1`` (yaw moment along body +z up).
 
 The quad keeps rotorpy's Hummingbird rotor order (r1 front-left, r2 front-right, r3 rear-right, r4 rear-left;
 servo n = rotorpy rotor ``ap_to_rotorpy[n-1]``), so its flights are the same bytes as before frames existed.
@@ -27,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mdk_mav import geometry
 from mdk_mav.errors import MdkError
 from mdk_mav.sim import frames
 
@@ -75,15 +72,15 @@ def _side(angle: float) -> str:
     return "-".join(s for s in (fb, lr) if s) or "front"
 
 
-QUAD = Airframe("quad", "QUAD/X", MAV_TYPE_QUADROTOR, 1,
-                ((45.0, CCW), (-135.0, CCW), (-45.0, CW), (135.0, CW)), frames.ROTORPY_INDEX_FOR_AP_MOTOR)
-HEXA = Airframe("hexa", "HEXA/X", MAV_TYPE_HEXAROTOR, 2,
-                ((90.0, CW), (-90.0, CCW), (-30.0, CW), (150.0, CCW), (30.0, CCW), (-150.0, CW)),
-                tuple(range(6)), mass=0.75, arm=0.25)
-OCTA = Airframe("octa", "OCTA/X", MAV_TYPE_OCTOROTOR, 3,
-                ((22.5, CW), (-157.5, CW), (67.5, CCW), (157.5, CCW), (-22.5, CCW), (-112.5, CCW),
-                 (-67.5, CW), (112.5, CW)),
-                tuple(range(8)), mass=1.0, arm=0.30)
+def _layout(frame_class: int) -> tuple[tuple[float, int], ...]:
+    """ArduPilot's X layout of the class (mdk_mav.geometry) as (angle, rotorpy spin) per motor 1..N."""
+    g = geometry.geometry(frame_class, geometry.FRAME_TYPE_X)
+    return tuple((m.angle_deg, CW if m.spin == geometry.CW else CCW) for m in g.motors)
+
+
+QUAD = Airframe("quad", "QUAD/X", MAV_TYPE_QUADROTOR, 1, _layout(1), frames.ROTORPY_INDEX_FOR_AP_MOTOR)
+HEXA = Airframe("hexa", "HEXA/X", MAV_TYPE_HEXAROTOR, 2, _layout(2), tuple(range(6)), mass=0.75, arm=0.25)
+OCTA = Airframe("octa", "OCTA/X", MAV_TYPE_OCTOROTOR, 3, _layout(3), tuple(range(8)), mass=1.0, arm=0.30)
 AIRFRAMES = {f.name: f for f in (QUAD, HEXA, OCTA)}
 
 
