@@ -1,0 +1,171 @@
+"""Simulated rotor faults: 10 / 20 / 30 % thrust lost on each motor of a quad, hexa and octa.
+
+    nice -n 10 python3 bench/rotor_faults.py [--cache DIR] [--frames quad,hexa,octa] [--k 0.5]
+                                             [--margin 1.2] [--kinds residual,output] [--quick]
+
+Flights (made once with the product's own ``python -m mdk_mav simulate``, 60 s each, kept in --cache):
+per frame three nominal calibration flights (trajectories circle, lissajous, hover; seeds 101-103), two
+nominal test flights on other manoeuvres (figure8, minsnap; seeds 201-202), and one fault flight per motor
+and magnitude (``--scenario motor-degradation --fault-profile abrupt --fault-onset 30``, figure8 or
+minsnap, seed 300 + 10 motor + j). The detectors are calibrated on the calibration flights only
+(bench/detect_common.calibrate: the ridge stand-in for the twin fitted on them, the bias test on their
+held-out residuals, the locator's healthy level), then run on the test flights, unseen manoeuvres.
+
+Scored: a false alarm is any alarm on a nominal test flight or before a fault's onset; latency = first
+alarm at or after the onset minus the onset (targets: <= 1 s at 30 %, <= 3 s at 10 %); the motor named
+in that alarm's finding against the one the sidecar says failed (confusion table, "?" = cannot tell,
+"-" = no alarm). ``--quick``: the quad, motors 1 and 3, 10 and 30 %.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
+
+import detect_common as dc  # noqa: E402
+
+from mdk_mav.sources.sidecar import flight_onset  # noqa: E402
+
+FRAMES = {"quad": 4, "hexa": 6, "octa": 8}
+MAGNITUDES = (0.1, 0.2, 0.3)
+TARGET_S = {0.1: 3.0, 0.2: 3.0, 0.3: 1.0}  # 20 %: no target of its own; held to the 10 % one
+DURATION_S, ONSET_S = 60, 30
+
+
+def plan(frame: str, quick: bool) -> list[tuple[str, list[str], dict]]:
+    """(name, simulate arguments, what it is) for every flight of a frame."""
+    jobs = []
+    for i, traj in enumerate(("circle", "lissajous", "hover")):
+        args = ["--scenario", "nominal", "--trajectory", traj, "--seed", str(101 + i)]
+        jobs.append((f"{frame}_cal{i}", args, {"role": "cal"}))
+    for i, traj in enumerate(("figure8", "minsnap")[: 1 if quick else 2]):
+        args = ["--scenario", "nominal", "--trajectory", traj, "--seed", str(201 + i)]
+        jobs.append((f"{frame}_nom{i}", args, {"role": "nominal"}))
+    motors = (1, 3) if quick else range(1, FRAMES[frame] + 1)
+    for m in motors:
+        for j, mag in enumerate(MAGNITUDES):
+            if quick and mag == 0.2:
+                continue
+            traj = ("figure8", "minsnap")[(m + j) % 2]
+            args = ["--scenario", "motor-degradation", "--trajectory", traj, "--seed", str(300 + 10 * m + j),
+                    "--fault-onset", str(ONSET_S), "--fault-magnitude", str(mag), "--fault-rotor", str(m),
+                    "--fault-profile", "abrupt"]
+            jobs.append((f"{frame}_m{m}_{int(round(mag * 100))}", args,
+                         {"role": "fault", "motor": m, "magnitude": mag}))
+    return jobs
+
+
+def make(cache: Path, frame: str, name: str, args: list[str]) -> Path:
+    out = cache / f"{name}.tlog"
+    if not out.exists():
+        cmd = [sys.executable, "-m", "mdk_mav", "simulate", "--frame", frame, "--duration", str(DURATION_S),
+               "--no-progress", "-o", str(out), *args]
+        subprocess.run(cmd, check=True, capture_output=True)
+    return out
+
+
+def evaluate(frame: str, flights: dict, jobs, kind: str, k: tuple, margin: tuple) -> list[dict]:
+    cal = [flights[n] for n, _, w in jobs if w["role"] == "cal"]
+    model, bcal, level = dc.calibrate(cal, kind, k, margin)
+    rows = []
+    for name, _, what in jobs:
+        if what["role"] == "cal":
+            continue
+        f = flights[name]
+        det, R = dc.detector_for(f, kind, model, bcal, level)
+        out = dc.run(f, det, R, onset=f.onset, look_s=TARGET_S.get(what.get("magnitude"), 3.0))
+        nominal = what["role"] == "nominal"
+        rows.append({"frame": frame, "flight": name, **what,
+                     "false_alarm": out["alarm"] is not None if nominal else out["false"] is not None,
+                     "latency": None if nominal or out["alarm"] is None else out["alarm"] - f.onset,
+                     "named": dc.named(out["later"]), "named_first": dc.named(out["finding"]),
+                     "alarmed": not nominal and out["alarm"] is not None,
+                     "text": (out["later"] or {}).get("text")})
+    return rows
+
+
+def report(rows: list[dict], frames: list[str]) -> None:
+    nominal = [r for r in rows if r["role"] == "nominal"]
+    faults = [r for r in rows if r["role"] == "fault"]
+    fa = sum(r["false_alarm"] for r in rows)
+    print(f"false alarms: {fa} (nominal test flights {len(nominal)}, plus the {len(faults)} fault flights' "
+          "first 30 s)\n")
+    print("| frame | magnitude | alarmed | latency median / max (s) | within target | motor named right |")
+    print("|---|---|---|---|---|---|")
+    for fr in frames:
+        for mag in MAGNITUDES:
+            rs = [r for r in faults if r["frame"] == fr and r["magnitude"] == mag]
+            if not rs:
+                continue
+            lat = sorted(r["latency"] for r in rs if r["latency"] is not None)
+            med = "-" if not lat else f"{lat[len(lat) // 2]:.2f} / {lat[-1]:.2f}"
+            ok = sum(1 for r in rs if r["latency"] is not None and r["latency"] <= TARGET_S[mag])
+            named = sum(1 for r in rs if r["named"] == r["motor"])
+            print(f"| {fr} | {int(mag * 100)} % | {len(lat)}/{len(rs)} | {med} | {ok}/{len(rs)} "
+                  f"(<= {TARGET_S[mag]:g} s) | {named}/{len(rs)} |")
+    for fr in frames:
+        rs = [r for r in faults if r["frame"] == fr]
+        if not rs:
+            continue
+        ms = sorted({r["motor"] for r in rs})
+        print(f"\nconfusion, {fr} (rows: the motor that failed; columns: the motor named, ? = cannot tell, "
+              "- = no alarm)\n")
+        cols = [*range(1, FRAMES[fr] + 1), "?", "-"]
+        print("| failed | " + " | ".join(str(c) for c in cols) + " |")
+        print("|---" * (len(cols) + 1) + "|")
+        for m in ms:
+            cnt = {c: 0 for c in cols}
+            for r in rs:
+                if r["motor"] == m:
+                    cnt["-" if not r["alarmed"] else ("?" if r["named"] is None else r["named"])] += 1
+            print(f"| {m} | " + " | ".join(str(cnt[c] or ".") for c in cols) + " |")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cache", default="/tmp/mdk-rotor-faults")
+    ap.add_argument("--frames", default="quad,hexa,octa")
+    ap.add_argument("--k", type=float, default=0.5, help="reference of the residual channels, std")
+    ap.add_argument("--margin", type=float, default=1.2, help="threshold margin of the residual channels")
+    ap.add_argument("--k-out", type=float, default=2.0, help="reference of the output-wrench channels, std")
+    ap.add_argument("--margin-out", type=float, default=2.0, help="threshold margin of the output channels")
+    ap.add_argument("--kinds", default="both,residual,output")
+    ap.add_argument("--lam", type=float, default=dc.LAM, help="the ridge stand-in's penalty")
+    ap.add_argument("--vertical", action="store_true", help="add the z residual channel")
+    ap.add_argument("--quick", action="store_true")
+    a = ap.parse_args(argv)
+    dc.LAM = a.lam
+    if a.vertical:
+        dc.CHANNELS = dc.RESIDUALS
+    cache = Path(a.cache)
+    cache.mkdir(parents=True, exist_ok=True)
+    frames = ["quad"] if a.quick else [f for f in a.frames.split(",") if f]
+    print(dc.header("bench/rotor_faults.py"))
+    print(f"residual channels k = {a.k} std, margin {a.margin}; output channels k = {a.k_out}, margin "
+          f"{a.margin_out}; ridge penalty {a.lam:g}; {DURATION_S} s flights, abrupt onset at {ONSET_S} s; "
+          "calibration on circle / lissajous / hover, tests on figure8 / minsnap\n")
+    by_kind: dict[str, list[dict]] = {k: [] for k in a.kinds.split(",")}
+    for fr in frames:
+        jobs = plan(fr, a.quick)
+        flights = {}
+        for name, args, what in jobs:
+            path = make(cache, fr, name, args)
+            onset = flight_onset(path)[1] if what["role"] == "fault" else None
+            flights[name] = dc.load_flight(path, onset=onset)
+        for kind in by_kind:
+            k, m = dc.per_channel(kind, a.k, a.k_out), dc.per_channel(kind, a.margin, a.margin_out)
+            by_kind[kind] += evaluate(fr, flights, jobs, kind, k, m)
+    for kind, rows in by_kind.items():
+        print(f"## input: {kind}\n")
+        report(rows, frames)
+        print()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
