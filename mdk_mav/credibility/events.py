@@ -62,9 +62,7 @@ class _Rule:
 
     def __init__(self, hold_s: float, gap_s: float) -> None:
         self.held = _Held(hold_s, gap_s)
-        self.evidence = 0.0
-        self.on = False
-        self._finding: dict | None = None
+        self.reset()
 
     def reset(self) -> None:
         self.held.reset()
@@ -113,13 +111,12 @@ class MotorLimit(_Rule):
 
     def __init__(self, geom: FrameGeometry | None = None, low: float = 0.01, high: float = 0.40,
                  sat: float = 0.98, sat_gap: float = 0.25, hold_s: float = 0.2, gap_s: float = GAP_S) -> None:
-        super().__init__(hold_s, gap_s)
         self.geom, self.low, self.high, self.sat, self.sat_gap = geom, low, high, sat, sat_gap
-        self.motor: int | None = None
+        super().__init__(hold_s, gap_s)
 
     def reset(self) -> None:
         super().reset()
-        self.motor = None
+        self.motor: int | None = None
         self.ran: np.ndarray | None = None  # per motor: above ``high`` at some sample since the reset
 
     def _name(self, i: int) -> str:
