@@ -32,7 +32,12 @@ RESIDUALS = ("roll", "pitch", "yaw", "z")  # what the ridge predicts (the next c
 # collective faults (payload, battery) of other benches. ``--vertical`` adds it (it raised the only false
 # alarms of both benches when tried: a figure-eight climb the ridge had not seen, a CUAV line flight).
 CHANNELS = ("roll", "pitch", "yaw")
-MIX_CHANNELS = ("roll_mix", "pitch_mix", "yaw_mix")  # the output wrench: roll, pitch, yaw demand (0..1)
+# The output wrench channels the test reads: the roll and pitch demand of the motor outputs (0..1 units).
+# The yaw demand is left to the locator: it follows every yaw manoeuvre (the yaw acceleration the autopilot
+# asks for) rather than holding a trim as roll and pitch do - on the simulated quad (2026-12-23) a sine-yaw
+# figure-eight, unlike the calibration flights, swung it by +-0.05 (2.5-5 healthy std) for 4 s at a time
+# and raised the bench's only false alarm with it in.
+MIX_CHANNELS = ("roll_mix", "pitch_mix")
 LAGS = 3
 # ridge penalty x samples: 0.1 chosen on the CUAV leave-one-out (bench/propeller.py --lam: 1e-3 and 1e-2 were
 # also run; with three training flights and four nearly collinear motors the weaker penalties let the motor
@@ -169,7 +174,7 @@ def run(f: Flight, det: motors.ThrustAsymmetry, R: np.ndarray, onset: float | No
     take-off) if the alarm is on then, and the number of alarm episodes."""
     U = f.X[:, : f.n_motors]
     ref = f.takeoff if onset is None else onset
-    out = {"false": None, "alarm": None, "finding": None, "later": None, "episodes": 0}
+    out = {"false": None, "false_finding": None, "alarm": None, "finding": None, "later": None, "episodes": 0}
     was, prev_seg = False, None
     for i, ti in enumerate(f.t.tolist()):
         if prev_seg is not None and f.seg[i] != prev_seg:
@@ -181,7 +186,7 @@ def run(f: Flight, det: motors.ThrustAsymmetry, R: np.ndarray, onset: float | No
         was = on
         out["episodes"] += int(rising)
         if onset is not None and rising and ti < onset and out["false"] is None:
-            out["false"] = ti
+            out["false"], out["false_finding"] = ti, det.finding()
         if on and (onset is None or ti >= onset) and out["alarm"] is None:
             out["alarm"], out["finding"] = ti, det.finding()
         if look_s is not None and out["later"] is None and ti >= ref + look_s and out["alarm"] is not None:
@@ -206,7 +211,8 @@ def inputs(f: Flight, kind: str, model: Ridge | None) -> np.ndarray:
     if kind in ("residual", "both"):
         parts.append(model.residual(f)[:, [RESIDUALS.index(c) for c in CHANNELS]])
     if kind in ("output", "both"):
-        parts.append(motors.wrench(f.motors_or_nan(), f.geom))
+        cols = [motors.AXES.index(c.removesuffix("_mix")) for c in MIX_CHANNELS]
+        parts.append(motors.wrench(f.motors_or_nan(), f.geom)[:, cols])
     return np.hstack(parts)
 
 
@@ -214,12 +220,14 @@ def per_channel(kind: str, residual_value: float, output_value: float) -> tuple[
     return tuple(residual_value if c in CHANNELS else output_value for c in channels_for(kind))
 
 
-def calibrate(train: list[Flight], kind: str, k: tuple[float, ...], margin: tuple[float, ...]
-              ) -> tuple[Ridge | None, bias.BiasCalibration, motors.OutputLevel]:
+def calibrate(train: list[Flight], kind: str, k: tuple[float, ...], margin: tuple[float, ...],
+              smooth: tuple[float, ...] | float = 0.0) -> tuple[Ridge | None, bias.BiasCalibration,
+                                                                 motors.OutputLevel]:
     """The detectors of one split, from its healthy ``train`` flights only: the bias test on ``kind``'s
     inputs (``inputs``), calibrated on held-out series - each training flight's residual from a ridge
     fitted on the others (so the threshold sees flights the predictor did not), the final ridge on all of
-    them; the locator's healthy output level from the same flights. ``k``, ``margin``: per channel."""
+    them; the locator's healthy output level from the same flights. ``k``, ``margin``, ``smooth`` (the
+    boxcar, s): per channel."""
     level = motors.output_level([(f.t, f.motors_or_nan()) for f in train], train[0].geom)
     model = None
     if kind in ("residual", "both"):
@@ -227,7 +235,7 @@ def calibrate(train: list[Flight], kind: str, k: tuple[float, ...], margin: tupl
         model = Ridge().fit(train)
     else:
         series = [(f.t, inputs(f, kind, None)) for f in train]
-    cal = bias.choose_bias(series, channels_for(kind), k=k, margin=margin)["calibration"]
+    cal = bias.choose_bias(series, channels_for(kind), k=k, margin=margin, smooth_s=smooth)["calibration"]
     return model, cal, level
 
 

@@ -36,9 +36,9 @@ SUSPECT = 1  # motor 1 runs ~100 us above the others in the damaged flights (SOU
 DEADLINE_S = 10.0
 
 
-def fold(flights: dict, held: str, kind: str, k: tuple, margin: tuple) -> list[dict]:
+def fold(flights: dict, held: str, kind: str, k: tuple, margin: tuple, smooth: tuple) -> list[dict]:
     train = [flights[n] for n in HEALTHY if n != held]
-    model, cal, level = dc.calibrate(train, kind, k, margin)
+    model, cal, level = dc.calibrate(train, kind, k, margin, smooth)
     rows = []
     for name in (held, *DAMAGED):
         f = flights[name]
@@ -61,6 +61,7 @@ def main(argv=None) -> int:
     ap.add_argument("--margin", type=float, default=1.2, help="threshold margin of the residual channels")
     ap.add_argument("--k-out", type=float, default=2.0, help="reference of the output-wrench channels, std")
     ap.add_argument("--margin-out", type=float, default=2.0, help="threshold margin of the output channels")
+    ap.add_argument("--smooth-out", type=float, default=1.0, help="boxcar of the output channels, s")
     ap.add_argument("--kinds", default="both,residual,output")
     ap.add_argument("--lam", type=float, default=dc.LAM, help="the ridge stand-in's penalty")
     ap.add_argument("--vertical", action="store_true", help="add the z residual channel")
@@ -77,7 +78,8 @@ def main(argv=None) -> int:
     held_out = HEALTHY[:2] if a.quick else HEALTHY
     print(dc.header("bench/propeller.py"))
     print(f"residual channels k = {a.k} std, margin {a.margin}; output channels k = {a.k_out}, margin "
-          f"{a.margin_out}; budget 1 per airborne hour; ridge penalty {a.lam:g}; times from take-off\n")
+          f"{a.margin_out}, boxcar {a.smooth_out:g} s; budget 1 per airborne hour; ridge penalty {a.lam:g}; "
+          "times from take-off\n")
     summary = []
     for kind in a.kinds.split(","):
         print(f"## input: {kind}\n")
@@ -85,7 +87,8 @@ def main(argv=None) -> int:
               f"at {DEADLINE_S:g} s | pass |")
         print("|---|---|---|---|---|---|---|")
         k, m = dc.per_channel(kind, a.k, a.k_out), dc.per_channel(kind, a.margin, a.margin_out)
-        rows = [r for h in held_out for r in fold(flights, h, kind, k, m)]
+        sm = dc.per_channel(kind, 0.0, a.smooth_out)
+        rows = [r for h in held_out for r in fold(flights, h, kind, k, m, sm)]
         for r in rows:
             s = "-" if r["alarm_s"] is None else f"{r['alarm_s']:.1f}"
             later = "" if r["later"] == r["text"] else r["later"] or ""

@@ -69,9 +69,10 @@ def make(cache: Path, frame: str, name: str, args: list[str]) -> Path:
     return out
 
 
-def evaluate(frame: str, flights: dict, jobs, kind: str, k: tuple, margin: tuple) -> list[dict]:
+def evaluate(frame: str, flights: dict, jobs, kind: str, k: tuple, margin: tuple,
+             smooth: tuple) -> list[dict]:
     cal = [flights[n] for n, _, w in jobs if w["role"] == "cal"]
-    model, bcal, level = dc.calibrate(cal, kind, k, margin)
+    model, bcal, level = dc.calibrate(cal, kind, k, margin, smooth)
     rows = []
     for name, _, what in jobs:
         if what["role"] == "cal":
@@ -82,6 +83,8 @@ def evaluate(frame: str, flights: dict, jobs, kind: str, k: tuple, margin: tuple
         nominal = what["role"] == "nominal"
         rows.append({"frame": frame, "flight": name, **what,
                      "false_alarm": out["alarm"] is not None if nominal else out["false"] is not None,
+                     "false_text": ((out["finding"] if nominal else out["false_finding"]) or {}).get("text",
+                                                                                                      ""),
                      "latency": None if nominal or out["alarm"] is None else out["alarm"] - f.onset,
                      "named": dc.named(out["later"]), "named_first": dc.named(out["finding"]),
                      "alarmed": not nominal and out["alarm"] is not None,
@@ -92,9 +95,10 @@ def evaluate(frame: str, flights: dict, jobs, kind: str, k: tuple, margin: tuple
 def report(rows: list[dict], frames: list[str]) -> None:
     nominal = [r for r in rows if r["role"] == "nominal"]
     faults = [r for r in rows if r["role"] == "fault"]
-    fa = sum(r["false_alarm"] for r in rows)
-    print(f"false alarms: {fa} (nominal test flights {len(nominal)}, plus the {len(faults)} fault flights' "
-          "first 30 s)\n")
+    fa = [r for r in rows if r["false_alarm"]]
+    which = ", ".join(f"{r['flight']} ({r['false_text']})" for r in fa)
+    print(f"false alarms: {len(fa)} (nominal test flights {len(nominal)}, plus the {len(faults)} fault "
+          f"flights' first {ONSET_S} s){': ' if fa else ''}{which}\n")
     print("| frame | magnitude | alarmed | latency median / max (s) | within target | motor named right |")
     print("|---|---|---|---|---|---|")
     for fr in frames:
@@ -134,6 +138,7 @@ def main(argv=None) -> int:
     ap.add_argument("--margin", type=float, default=1.2, help="threshold margin of the residual channels")
     ap.add_argument("--k-out", type=float, default=2.0, help="reference of the output-wrench channels, std")
     ap.add_argument("--margin-out", type=float, default=2.0, help="threshold margin of the output channels")
+    ap.add_argument("--smooth-out", type=float, default=1.0, help="boxcar of the output channels, s")
     ap.add_argument("--kinds", default="both,residual,output")
     ap.add_argument("--lam", type=float, default=dc.LAM, help="the ridge stand-in's penalty")
     ap.add_argument("--vertical", action="store_true", help="add the z residual channel")
@@ -147,8 +152,9 @@ def main(argv=None) -> int:
     frames = ["quad"] if a.quick else [f for f in a.frames.split(",") if f]
     print(dc.header("bench/rotor_faults.py"))
     print(f"residual channels k = {a.k} std, margin {a.margin}; output channels k = {a.k_out}, margin "
-          f"{a.margin_out}; ridge penalty {a.lam:g}; {DURATION_S} s flights, abrupt onset at {ONSET_S} s; "
-          "calibration on circle / lissajous / hover, tests on figure8 / minsnap\n")
+          f"{a.margin_out}, boxcar {a.smooth_out:g} s; ridge penalty {a.lam:g}; {DURATION_S} s flights, "
+          f"abrupt onset at {ONSET_S} s; calibration on circle / lissajous / hover, tests on figure8 / "
+          "minsnap\n")
     by_kind: dict[str, list[dict]] = {k: [] for k in a.kinds.split(",")}
     for fr in frames:
         jobs = plan(fr, a.quick)
@@ -159,7 +165,8 @@ def main(argv=None) -> int:
             flights[name] = dc.load_flight(path, onset=onset)
         for kind in by_kind:
             k, m = dc.per_channel(kind, a.k, a.k_out), dc.per_channel(kind, a.margin, a.margin_out)
-            by_kind[kind] += evaluate(fr, flights, jobs, kind, k, m)
+            sm = dc.per_channel(kind, 0.0, a.smooth_out)
+            by_kind[kind] += evaluate(fr, flights, jobs, kind, k, m, sm)
     for kind, rows in by_kind.items():
         print(f"## input: {kind}\n")
         report(rows, frames)

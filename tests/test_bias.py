@@ -106,9 +106,31 @@ def test_choose_bias_on_healthy_series():
     assert np.any(bias.episodes(t, R, cal)[1][:, 0])
 
 
+def test_boxcar_averages_a_manoeuvre_out_and_keeps_a_bias():
+    box = bias.Boxcar([1.0, 0.0])
+    # channel 0: sum of z dt over the last 1 s / 1 s (the first sample has dt 0, the unfilled part counts
+    # 0): +20 for 0.5 s then -20 then +20. At t = 0.4: 0.1..0.4 weigh 0.1 x 20 each = 8; at 0.9: 0.1..0.4
+    # at +20, 0.5..0.9 at -20 = -2; at 1.4 the window (0.4, 1.4] is five -20 and five +20 = 0.
+    # Channel 1 is the raw sample.
+    z = [20.0] * 5 + [-20.0] * 5 + [20.0] * 5
+    out = [box.update(round(i / 10, 10), np.array([v, v])) for i, v in enumerate(z)]
+    assert out[4] == pytest.approx([8.0, 20.0]) and out[9] == pytest.approx([-2.0, -20.0])
+    assert out[14][0] == pytest.approx(0.0, abs=1e-9)  # 0.5..0.9 at -20, 1.0..1.4 at +20
+    # the detector fed the same: a zero-mean swing of 20 std at 1 Hz never alarms with a 1 s boxcar; a
+    # steady 3 std from t = 5 fills the boxcar 0.3 a sample (0.3, 0.6, ... 3.0 at 5.9), S gains
+    # (z - k) 0.1 = 0.01, 0.04, 0.07, 0.1 at 5.6..5.9 and 0.1 a sample after: h = 2 at t = 7.7
+    t = np.round(np.arange(0, 20, 0.1), 10)
+    swing = 20.0 * np.sign(np.sin(2 * np.pi * (t + 0.05)))
+    cal = _cal(h=2.0, k=2.0)
+    smooth = bias.BiasCalibration(cal.channels, cal.mean, cal.std, cal.h, cal.k, 1.0)
+    assert _first_alarm(t, swing, cal)[0] is not None and _first_alarm(t, swing, smooth)[0] is None
+    assert _first_alarm(t, np.where(t >= 5.0, 3.0, 0.0), smooth)[0] == pytest.approx(7.7)
+
+
 def test_calibration_meta_round_trip_and_bad_input():
-    cal = bias.BiasCalibration(("roll", "pitch"), (0.0, 1.0), (1.0, 2.0), (3.0, 4.0), (0.5, 2.0))
+    cal = bias.BiasCalibration(("roll", "pitch"), (0.0, 1.0), (1.0, 2.0), (3.0, 4.0), (0.5, 2.0), (0.0, 1.0))
     assert bias.BiasCalibration.from_meta(cal.to_meta()).to_meta() == cal.to_meta()
+    assert cal.to_meta()["smooth_s"] == [0.0, 1.0]
     assert bias.BiasCalibration.from_meta({**cal.to_meta(), "k": 0.7}).ks == (0.7, 0.7)
     with pytest.raises(ValueError):
         bias.BiasCalibration.from_meta({**cal.to_meta(), "std": [1.0, 0.0]})
@@ -126,6 +148,7 @@ def test_cuav_leave_one_out_quiet_on_healthy_and_motor_1_within_10_s():
     flights = {n: propeller.dc.load_flight(CUAV / f"{n}.BIN") for n in propeller.HEALTHY + propeller.DAMAGED}
     k = propeller.dc.per_channel("both", 0.5, 2.0)
     m = propeller.dc.per_channel("both", 1.2, 2.0)
+    sm = propeller.dc.per_channel("both", 0.0, 1.0)
     for held in ("hover_good_2", "line_good_1"):
-        rows = propeller.fold(flights, held, "both", k, m)
+        rows = propeller.fold(flights, held, "both", k, m, sm)
         assert all(r["ok"] for r in rows), rows

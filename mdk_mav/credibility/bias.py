@@ -27,6 +27,7 @@ the sums and ends the alarm.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,14 +50,19 @@ class BiasCalibration:
     std: tuple[float, ...]  # healthy per-sample std
     h: tuple[float, ...]  # threshold per channel, std x s
     k: tuple[float, ...] | float = DEFAULT_K  # reference per channel (one number: all of them), std
+    smooth_s: tuple[float, ...] | float = 0.0  # per channel: the test reads the mean z of the last smooth_s
 
     def to_meta(self) -> dict:
         return {"channels": list(self.channels), "mean": list(self.mean), "std": list(self.std),
-                "h": list(self.h), "k": list(self.ks)}
+                "h": list(self.h), "k": list(self.ks), "smooth_s": list(self.smooths)}
 
     @property
     def ks(self) -> tuple[float, ...]:
         return _per_channel(self.k, len(self.channels))
+
+    @property
+    def smooths(self) -> tuple[float, ...]:
+        return _per_channel(self.smooth_s, len(self.channels))
 
     @classmethod
     def from_meta(cls, d: dict) -> BiasCalibration:
@@ -65,7 +71,8 @@ class BiasCalibration:
         if any(len(v) != len(c) for v in vals) or not all(s > 0 for s in vals[1]) or not all(
                 h > 0 for h in vals[2]):
             raise ValueError("bias calibration: mean, std and h need one value per channel, std and h > 0")
-        return cls(c, *vals, k=_per_channel(d.get("k", DEFAULT_K), len(c)))
+        return cls(c, *vals, k=_per_channel(d.get("k", DEFAULT_K), len(c)),
+                   smooth_s=_per_channel(d.get("smooth_s", 0.0), len(c)))
 
 
 def _per_channel(v, n: int) -> tuple[float, ...]:
@@ -73,6 +80,50 @@ def _per_channel(v, n: int) -> tuple[float, ...]:
     if len(vals) != n:
         raise ValueError(f"bias calibration: {len(vals)} values for {n} channels")
     return vals
+
+
+class Boxcar:
+    """Per channel, the time-weighted mean of the last ``window_s`` seconds of samples (0: the sample
+    itself), the part of the window before the first sample counted as 0 (the healthy mean): a restart
+    does not let one sample stand for a whole window. A motor output's roll or pitch demand is mostly the
+    angular acceleration the autopilot asks for, whose mean over a window is the change of rate across it
+    divided by its length: a manoeuvre's demand averages out within a second or two, a weak motor's does
+    not."""
+
+    def __init__(self, windows, dt_max: float = DT_MAX_S) -> None:
+        self.w = np.asarray(windows, dtype=float)
+        self.dt_max = float(dt_max)
+        self.reset()
+
+    def reset(self) -> None:
+        self.ring: deque[tuple[float, float, np.ndarray]] = deque()  # (t, dt, z)
+        self.t_prev: float | None = None
+
+    def update(self, t: float, z: np.ndarray) -> np.ndarray:
+        if not np.any(self.w > 0):
+            return z
+        dt = 0.0 if self.t_prev is None else min(max(t - self.t_prev, 0.0), self.dt_max)
+        self.t_prev = t
+        self.ring.append((t, dt, z))
+        eps = 1e-9  # a sample exactly one window back is out, whatever the float rounding of t
+        while self.ring and self.ring[0][0] <= t - float(self.w.max()) + eps:
+            self.ring.popleft()
+        out = np.array(z, dtype=float)
+        for c in np.flatnonzero(self.w > 0):
+            out[c] = sum(d * v[c] for ti, d, v in self.ring if ti > t - self.w[c] + eps) / self.w[c]
+        return out
+
+
+def smoothed(t: np.ndarray, Z: np.ndarray, windows) -> np.ndarray:
+    """``Boxcar`` over a series (n, c) as the detector runs it: restarted at every non-finite row."""
+    box = Boxcar(windows)
+    out = np.full(Z.shape, np.nan)
+    for i, (ti, z) in enumerate(zip(np.asarray(t, dtype=float).tolist(), Z, strict=True)):
+        if not np.all(np.isfinite(z)):
+            box.reset()
+            continue
+        out[i] = box.update(ti, z)
+    return out
 
 
 class BiasDetector:
@@ -84,6 +135,7 @@ class BiasDetector:
         self.std = np.asarray(cal.std, dtype=float)
         self.h = np.asarray(cal.h, dtype=float)
         self.k = np.asarray(cal.ks, dtype=float)
+        self.smooth = Boxcar(cal.smooths)
         self.dt_max = float(dt_max)
         self.reset()
 
@@ -92,6 +144,8 @@ class BiasDetector:
         self.s = np.zeros((2, c))  # [side, channel]: side 0 = positive shift, 1 = negative
         self.on = np.zeros((2, c), dtype=bool)
         self.t_prev: float | None = None
+        if hasattr(self, "smooth"):
+            self.smooth.reset()
         self.integral = np.zeros(c)  # int z dt since the reset (all channels)
         self.t_run = np.full((2, c), np.nan)  # when each side's run left 0
         self.run_from = np.zeros((2, c, c))  # ``integral`` at that moment, to get every channel's mean
@@ -112,7 +166,7 @@ class BiasDetector:
         if r is None or not np.all(np.isfinite(r)):
             self._restart()
             return False
-        z = (np.asarray(r, dtype=float) - self.mean) / self.std
+        z = self.smooth.update(float(t), (np.asarray(r, dtype=float) - self.mean) / self.std)
         dt = 0.0 if self.t_prev is None else min(max(float(t) - self.t_prev, 0.0), self.dt_max)
         self.t_prev = float(t)
         self.integral += z * dt
@@ -137,6 +191,7 @@ class BiasDetector:
         return self.alarm
 
     def _restart(self) -> None:
+        self.smooth.reset()
         self.s[:] = 0.0
         self.on[:] = False
         self.t_prev = None
@@ -227,12 +282,13 @@ def window_means(t: np.ndarray, R: np.ndarray, window_s: float) -> np.ndarray:
 
 
 def choose_bias(series: list[tuple[np.ndarray, np.ndarray]], channels: tuple[str, ...], k=DEFAULT_K,
-                budget_per_h: float = 1.0, margin=1.2, scale_window_s: float | None = None,
+                budget_per_h: float = 1.0, margin=1.2, smooth_s=0.0, scale_window_s: float | None = None,
                 grid: tuple[float, ...] = H_GRID) -> dict:
     """The calibration from healthy held-out series [(t, R), ...] (R (n, c), NaN rows not scored): the mean
     pooled over their finite samples; the std of their ``scale_window_s`` means around it (None: of the
-    samples); per channel the smallest grid h with at most the allowed alarm episodes (floor(budget x
-    airborne hours), split evenly over the channels) there and at every larger grid h, times ``margin``.
+    samples); per channel (``smooth_s``: the test's boxcar) the smallest grid h with at most the allowed
+    alarm episodes (floor(budget x airborne hours), split evenly over the channels) there and at every
+    larger grid h, times ``margin``. ``k``, ``margin``, ``smooth_s``: one number or one per channel.
     Returns {"calibration": BiasCalibration, "hours", "allowed_per_channel", "alarms", "notes"};
     ValueError without enough finite samples."""
     rows = [np.asarray(R, dtype=float).reshape(len(t), -1) for t, R in series]
@@ -249,12 +305,13 @@ def choose_bias(series: list[tuple[np.ndarray, np.ndarray]], channels: tuple[str
             std = np.sqrt(np.mean((wm - mean) ** 2, axis=0))
     std = np.where(std > 0, std, 1e-12)
     ks, margins = _per_channel(k, len(channels)), _per_channel(margin, len(channels))
+    smooths = _per_channel(smooth_s, len(channels))
     hours = sum(_scored_hours(t, R) for t, R in zip((s[0] for s in series), rows, strict=True))
     allowed = int(math.floor(float(budget_per_h) * hours + 1e-9)) // len(channels)
     g = np.asarray(sorted(grid), dtype=float)
     counts = np.zeros((len(channels), len(g)), dtype=int)
     for (t, _), R in zip(series, rows, strict=True):
-        Z = (R - mean) / std
+        Z = smoothed(t, (R - mean) / std, smooths)
         for c in range(len(channels)):
             counts[c] += _grid_episodes(np.asarray(t, dtype=float), Z[:, c], ks[c], g)
     h, notes = [], []
@@ -266,7 +323,7 @@ def choose_bias(series: list[tuple[np.ndarray, np.ndarray]], channels: tuple[str
             i = len(g) - 1
         h.append(float(g[i]) * margins[c])
     cal = BiasCalibration(tuple(channels), tuple(float(v) for v in mean), tuple(float(v) for v in std),
-                          tuple(h), ks)
+                          tuple(h), ks, smooths)
     alarms = [int(np.count_nonzero(np.diff(np.concatenate([[0], episodes(t, R, cal)[1].any(axis=1)])) > 0))
               for (t, _), R in zip(series, rows, strict=True)]
     return {"calibration": cal, "hours": float(hours), "allowed_per_channel": allowed, "alarms": alarms,
