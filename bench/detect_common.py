@@ -22,22 +22,18 @@ import numpy as np
 
 from mdk_mav import geometry
 from mdk_mav.config import StateConfig
-from mdk_mav.credibility import bias, motors
+from mdk_mav.credibility import thrust
 from mdk_mav.state.logs import assemble_log
 from mdk_mav.state.segments import AIRBORNE, AirborneGate, label_series
 
 RESIDUALS = ("roll", "pitch", "yaw", "z")  # what the ridge predicts (the next change of each)
-# The residual channels the thrust-asymmetry test reads: one weak motor is a torque; the altitude loop
-# takes its collective share within a fraction of a second, and the vertical residual carries the
-# collective faults (payload, battery) of other benches. ``--vertical`` adds it (it raised the only false
-# alarms of both benches when tried: a figure-eight climb the ridge had not seen, a CUAV line flight).
-CHANNELS = ("roll", "pitch", "yaw")
-# The output wrench channels the test reads: the roll and pitch demand of the motor outputs (0..1 units).
-# The yaw demand is left to the locator: it follows every yaw manoeuvre (the yaw acceleration the autopilot
-# asks for) rather than holding a trim as roll and pitch do - on the simulated quad (2026-12-23) a sine-yaw
-# figure-eight, unlike the calibration flights, swung it by +-0.05 (2.5-5 healthy std) for 4 s at a time
-# and raised the bench's only false alarm with it in.
-MIX_CHANNELS = ("roll_mix", "pitch_mix")
+# The detector reads thrust.CHANNELS: the roll / pitch / yaw residual and the roll / pitch output demand.
+# Left out, as measured 2026-12-23: the vertical residual (one weak motor is a torque; the altitude loop
+# takes its collective share within a fraction of a second) raised the only false alarms of both benches
+# when it was in - a figure-eight climb the ridge had not seen, a CUAV line flight; the yaw demand follows
+# every yaw manoeuvre rather than holding a trim (a sine-yaw figure-eight swung it by 2.5-5 healthy std
+# for 4 s), it stays with the locator.
+KINDS = {"residual": thrust.RESIDUAL, "output": thrust.OUTPUT, "both": thrust.CHANNELS}
 LAGS = 3
 # ridge penalty x samples: 0.1 chosen on the CUAV leave-one-out (bench/propeller.py --lam: 1e-3 and 1e-2 were
 # also run; with three training flights and four nearly collinear motors the weaker penalties let the motor
@@ -131,6 +127,15 @@ def _design(f: Flight) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return A, Y, ok
 
 
+def change(f: Flight) -> np.ndarray:
+    """(n, 4) the change of roll pitch yaw z from the previous sample, aligned as ``Ridge.residual``
+    (row i: x[i] - x[i - 1]); what persistence predicts as zero."""
+    _, Y, ok = _design(f)
+    out = np.full_like(Y, np.nan)
+    out[1:] = np.where(ok[:-1, None], Y[:-1], np.nan)
+    return out
+
+
 class Ridge:
     """The twin's stand-in: ridge regression of the next attitude / height change (fitted on healthy
     flights; all of them with setpoints or all without)."""
@@ -165,13 +170,13 @@ class Ridge:
 # ------------------------------------------------------------------------------------------ running
 
 
-def run(f: Flight, det: motors.ThrustAsymmetry, R: np.ndarray, onset: float | None = None,
+def run(f: Flight, det: thrust.ThrustDetector, R: np.ndarray | None, onset: float | None = None,
         look_s: float | None = None) -> dict:
     """Feed ``det`` the flight sample by sample as the twin would (u = the motor outputs, None when not
-    airborne; r = the input row, None when not scored; a new segment restarts the sums). Returns the first
-    alarm before ``onset`` (a false one; None = no onset: every alarm counts as "after"), the first at or
-    after it with its finding, the finding ``look_s`` after that alarm's reference (the onset, else the
-    take-off) if the alarm is on then, and the number of alarm episodes."""
+    airborne; residual = the ridge's roll / pitch / yaw row, None when it has none; a new segment is a
+    reset of the sums). Returns the first alarm before ``onset`` (a false one; None = no onset: every alarm
+    counts as "after"), the first at or after it with its finding, the finding ``look_s`` after that
+    alarm's reference (the onset, else the take-off) if the alarm is on then, and the alarm episodes."""
     U = f.X[:, : f.n_motors]
     ref = f.takeoff if onset is None else onset
     out = {"false": None, "false_finding": None, "alarm": None, "finding": None, "later": None, "episodes": 0}
@@ -180,8 +185,8 @@ def run(f: Flight, det: motors.ThrustAsymmetry, R: np.ndarray, onset: float | No
         if prev_seg is not None and f.seg[i] != prev_seg:
             det.bias.update(ti, None)
         prev_seg = f.seg[i]
-        r = R[i] if f.air[i] and np.all(np.isfinite(R[i])) else None
-        on = det.update(ti, U[i] if f.air[i] else None, r)
+        res = None if R is None or not np.all(np.isfinite(R[i, :3])) else R[i, :3]
+        on = det.update(ti, U[i] if f.air[i] else None, res)
         rising = on and not was
         was = on
         out["episodes"] += int(rising)
@@ -200,52 +205,51 @@ def named(finding: dict | None) -> int | None:
     return (((finding or {}).get("numbers") or {}).get("location") or {}).get("motor")
 
 
-def channels_for(kind: str) -> tuple[str, ...]:
-    return {"residual": CHANNELS, "output": MIX_CHANNELS, "both": CHANNELS + MIX_CHANNELS}[kind]
+def calibrate(train: list[Flight], kind: str, settings: dict | None = None) -> tuple[Ridge | None, dict]:
+    """The detector of one split from its healthy ``train`` flights only (``thrust.calibrate`` on
+    ``KINDS[kind]``, ``settings`` over its DEFAULTS). With residual channels it is calibrated on held-out
+    residuals - each training flight's from a ridge fitted on the others, so the threshold sees flights
+    the predictor did not - and the twin's stand-in is then the ridge fitted on all of them. Returns
+    (ridge or None, the detector's meta: ``fresh`` makes one per flight)."""
+    channels = KINDS[kind]
+    needs = kind != "output"
+    series = [(f.t, f.motors_or_nan(), Ridge().fit([g for g in train if g is not f]).residual(f)[:, :3]
+               if needs else None) for f in train]
+    meta = thrust.calibrate(series, train[0].geom, channels, settings=settings)
+    model = Ridge().fit(train) if needs else None
+    return model, meta
 
 
-def inputs(f: Flight, kind: str, model: Ridge | None) -> np.ndarray:
-    """The detector's input series of ``kind``: the ridge residual (roll pitch yaw z), the motor-output
-    wrench (roll_mix pitch_mix yaw_mix), or both side by side."""
-    parts = []
-    if kind in ("residual", "both"):
-        parts.append(model.residual(f)[:, [RESIDUALS.index(c) for c in CHANNELS]])
-    if kind in ("output", "both"):
-        cols = [motors.AXES.index(c.removesuffix("_mix")) for c in MIX_CHANNELS]
-        parts.append(motors.wrench(f.motors_or_nan(), f.geom)[:, cols])
-    return np.hstack(parts)
-
-
-def per_channel(kind: str, residual_value: float, output_value: float) -> tuple[float, ...]:
-    return tuple(residual_value if c in CHANNELS else output_value for c in channels_for(kind))
-
-
-def calibrate(train: list[Flight], kind: str, k: tuple[float, ...], margin: tuple[float, ...],
-              smooth: tuple[float, ...] | float = 0.0) -> tuple[Ridge | None, bias.BiasCalibration,
-                                                                 motors.OutputLevel]:
-    """The detectors of one split, from its healthy ``train`` flights only: the bias test on ``kind``'s
-    inputs (``inputs``), calibrated on held-out series - each training flight's residual from a ridge
-    fitted on the others (so the threshold sees flights the predictor did not), the final ridge on all of
-    them; the locator's healthy output level from the same flights. ``k``, ``margin``, ``smooth`` (the
-    boxcar, s): per channel."""
-    level = motors.output_level([(f.t, f.motors_or_nan()) for f in train], train[0].geom)
-    model = None
-    if kind in ("residual", "both"):
-        series = [(f.t, inputs(f, kind, Ridge().fit([g for g in train if g is not f]))) for f in train]
-        model = Ridge().fit(train)
-    else:
-        series = [(f.t, inputs(f, kind, None)) for f in train]
-    cal = bias.choose_bias(series, channels_for(kind), k=k, margin=margin, smooth_s=smooth)["calibration"]
-    return model, cal, level
-
-
-def detector_for(f: Flight, kind: str, model: Ridge | None, cal: bias.BiasCalibration,
-                 level: motors.OutputLevel) -> tuple[motors.ThrustAsymmetry, np.ndarray]:
-    det = motors.ThrustAsymmetry(bias.BiasDetector(cal), motors.OutputDifferential(f.geom, level))
-    return det, inputs(f, kind, model)
+def fresh(meta: dict, f: Flight) -> thrust.ThrustDetector:
+    return thrust.ThrustDetector.from_meta(meta, f.geom)
 
 
 def header(title: str) -> str:
     load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
     return (f"{title} - {time.strftime('%Y-%m-%d %H:%M %Z')}, {platform.machine()} {os.cpu_count()} cores "
             f"({platform.node()}), load average {load[0]:.1f} {load[1]:.1f} {load[2]:.1f}")
+
+
+def add_args(ap) -> None:
+    """The detector settings both benches take (defaults: thrust.DEFAULTS) and the ridge's penalty."""
+    r, o = thrust.DEFAULTS["residual"], thrust.DEFAULTS["output"]
+    ap.add_argument("--k", type=float, default=r["k"], help="reference of the residual channels, std")
+    ap.add_argument("--margin", type=float, default=r["margin"], help="threshold margin, residual channels")
+    ap.add_argument("--k-out", type=float, default=o["k"], help="reference of the output channels, std")
+    ap.add_argument("--margin-out", type=float, default=o["margin"], help="threshold margin, output channels")
+    ap.add_argument("--smooth-out", type=float, default=o["smooth_s"], help="output channels boxcar, s")
+    ap.add_argument("--kinds", default="both,residual,output", help="channel sets: both, residual, output")
+    ap.add_argument("--lam", type=float, default=LAM, help="the ridge stand-in's penalty")
+
+
+def settings_of(a) -> dict:
+    global LAM
+    LAM = a.lam
+    return {"residual": {"k": a.k, "margin": a.margin},
+            "output": {"k": a.k_out, "margin": a.margin_out, "smooth_s": a.smooth_out}}
+
+
+def describe(a) -> str:
+    return (f"residual channels (roll, pitch, yaw) k = {a.k} std, margin {a.margin}; output channels (roll, "
+            f"pitch demand) k = {a.k_out} std, margin {a.margin_out}, boxcar {a.smooth_out:g} s; budget 1 "
+            f"false alarm per airborne hour; ridge penalty {a.lam:g}")

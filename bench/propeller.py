@@ -13,10 +13,12 @@ held-out residuals (each from a ridge fitted on the other two; ``bias.choose_bia
 margin ``--margin``), the locator's healthy output level taken from them. The held-out healthy flight
 must raise no alarm; each damaged flight must raise one within 10 s of take-off and name motor 1.
 
-Two inputs to the same detector (``motors.ThrustAsymmetry``): ``residual`` = the ridge's one-step
-residual of roll, pitch, yaw and z (what the twin will feed it); ``output`` = the motor-output
-differential itself, projected through the quad-X mixer onto roll, pitch and yaw. Both are located by
-the output differential against the healthy level. ``--quick``: two folds.
+The detector is the product's (``credibility.thrust.ThrustDetector``, its DEFAULTS unless overridden)
+on three channel sets (``--kinds``): ``residual`` = the ridge's one-step residual of roll, pitch and yaw
+(what the twin will feed it), ``output`` = the roll and pitch demand of the motor outputs (the quad-X
+mixer), ``both`` = the product's default. All are located by the output differential against the healthy
+level. Before the folds, a table of what separates the flights (each against the healthy flights other
+than itself). ``--quick``: two folds.
 """
 
 from __future__ import annotations
@@ -29,6 +31,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
 
 import detect_common as dc  # noqa: E402
+import numpy as np  # noqa: E402
+
+from mdk_mav.credibility import motors  # noqa: E402
 
 HEALTHY = ("hover_good_1", "hover_good_2", "line_good_1", "line_good_2")
 DAMAGED = ("hover_cut20mm_1", "line_cut20mm_1")
@@ -36,14 +41,14 @@ SUSPECT = 1  # motor 1 runs ~100 us above the others in the damaged flights (SOU
 DEADLINE_S = 10.0
 
 
-def fold(flights: dict, held: str, kind: str, k: tuple, margin: tuple, smooth: tuple) -> list[dict]:
+def fold(flights: dict, held: str, kind: str, settings: dict) -> list[dict]:
     train = [flights[n] for n in HEALTHY if n != held]
-    model, cal, level = dc.calibrate(train, kind, k, margin, smooth)
+    model, meta = dc.calibrate(train, kind, settings)
     rows = []
     for name in (held, *DAMAGED):
         f = flights[name]
-        det, R = dc.detector_for(f, kind, model, cal, level)
-        out = dc.run(f, det, R, look_s=DEADLINE_S)
+        R = None if model is None else model.residual(f)
+        out = dc.run(f, dc.fresh(meta, f), R, look_s=DEADLINE_S)
         t_rel = None if out["alarm"] is None else out["alarm"] - f.takeoff
         healthy = name in HEALTHY
         motor = dc.named(out["later"])
@@ -54,41 +59,61 @@ def fold(flights: dict, held: str, kind: str, k: tuple, margin: tuple, smooth: t
     return rows
 
 
+def separation(flights: dict) -> None:
+    """What separates the flights, each against healthy flights other than itself: the motor outputs'
+    differential (each motor minus the mean of the four, us) and its wrench, the locator on the whole
+    flight, and the ridge stand-in's mean signed residual and one-step RMSE against persistence."""
+    print("| flight | output - healthy, m1 m2 m3 m4 (us) | roll / pitch / yaw demand (us) | locator, "
+          "whole flight | ridge residual mean roll / pitch / yaw (deg/step) | ridge RMSE / persistence "
+          "(deg) |")
+    print("|---|---|---|---|---|---|")
+    for name in (*HEALTHY, *DAMAGED):
+        f = flights[name]
+        ref = [flights[n] for n in HEALTHY if n != name]
+
+        def rel(g):
+            u = g.X[g.air, : g.n_motors]
+            return np.mean(u - u.mean(axis=1, keepdims=True), axis=0)
+
+        d = (rel(f) - np.mean([rel(g) for g in ref], axis=0)) * 1000.0
+        level = motors.output_level([(g.t, g.motors_or_nan()) for g in ref], f.geom)
+        w = np.nanmean(motors.wrench(f.motors_or_nan(), f.geom), axis=0) - np.asarray(level.mean)
+        loc = motors.locate(w, level.noise(30.0), f.geom)
+        R = dc.Ridge().fit(ref).residual(f)[:, :3]
+        ok = np.all(np.isfinite(R), axis=1)
+        Y = dc.change(f)[:, :3][ok]
+        rmse = np.degrees(np.sqrt(np.mean(R[ok] ** 2)))
+        pers = np.degrees(np.sqrt(np.mean(Y ** 2)))
+        demand = " / ".join(f"{v * 1000:+.0f}" for v in w)
+        res = " / ".join(f"{v:+.3f}" for v in np.degrees(R[ok].mean(axis=0)))
+        print(f"| {name} | {' '.join(f'{v:+.0f}' for v in d)} | {demand} | {loc.text()}, {loc.strength:.1f} "
+              f"noise units | {res} | {rmse:.3f} / {pers:.3f} |")
+    print()
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--logs", default=str(ROOT.parent / "shared" / "logs" / "ardupilot_cuav"))
-    ap.add_argument("--k", type=float, default=0.5, help="reference of the residual channels, std")
-    ap.add_argument("--margin", type=float, default=1.2, help="threshold margin of the residual channels")
-    ap.add_argument("--k-out", type=float, default=2.0, help="reference of the output-wrench channels, std")
-    ap.add_argument("--margin-out", type=float, default=2.0, help="threshold margin of the output channels")
-    ap.add_argument("--smooth-out", type=float, default=1.0, help="boxcar of the output channels, s")
-    ap.add_argument("--kinds", default="both,residual,output")
-    ap.add_argument("--lam", type=float, default=dc.LAM, help="the ridge stand-in's penalty")
-    ap.add_argument("--vertical", action="store_true", help="add the z residual channel")
+    dc.add_args(ap)
     ap.add_argument("--quick", action="store_true")
     a = ap.parse_args(argv)
     logs = Path(a.logs)
     if not logs.is_dir():
         print(f"propeller: no logs at {logs}", file=sys.stderr)
         return 2
-    dc.LAM = a.lam
-    if a.vertical:
-        dc.CHANNELS = dc.RESIDUALS
+    settings = dc.settings_of(a)
     flights = {n: dc.load_flight(logs / f"{n}.BIN") for n in HEALTHY + DAMAGED}
     held_out = HEALTHY[:2] if a.quick else HEALTHY
     print(dc.header("bench/propeller.py"))
-    print(f"residual channels k = {a.k} std, margin {a.margin}; output channels k = {a.k_out}, margin "
-          f"{a.margin_out}, boxcar {a.smooth_out:g} s; budget 1 per airborne hour; ridge penalty {a.lam:g}; "
-          "times from take-off\n")
+    print(f"{dc.describe(a)}; times from take-off\n")
+    separation(flights)
     summary = []
     for kind in a.kinds.split(","):
         print(f"## input: {kind}\n")
         print(f"| held out | flight | alarm (s after take-off) | episodes | first WARNING | "
               f"at {DEADLINE_S:g} s | pass |")
         print("|---|---|---|---|---|---|---|")
-        k, m = dc.per_channel(kind, a.k, a.k_out), dc.per_channel(kind, a.margin, a.margin_out)
-        sm = dc.per_channel(kind, 0.0, a.smooth_out)
-        rows = [r for h in held_out for r in fold(flights, h, kind, k, m, sm)]
+        rows = [r for h in held_out for r in fold(flights, h, kind, settings)]
         for r in rows:
             s = "-" if r["alarm_s"] is None else f"{r['alarm_s']:.1f}"
             later = "" if r["later"] == r["text"] else r["later"] or ""

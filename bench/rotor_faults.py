@@ -69,17 +69,15 @@ def make(cache: Path, frame: str, name: str, args: list[str]) -> Path:
     return out
 
 
-def evaluate(frame: str, flights: dict, jobs, kind: str, k: tuple, margin: tuple,
-             smooth: tuple) -> list[dict]:
-    cal = [flights[n] for n, _, w in jobs if w["role"] == "cal"]
-    model, bcal, level = dc.calibrate(cal, kind, k, margin, smooth)
+def evaluate(frame: str, flights: dict, jobs, kind: str, settings: dict) -> list[dict]:
+    model, meta = dc.calibrate([flights[n] for n, _, w in jobs if w["role"] == "cal"], kind, settings)
     rows = []
     for name, _, what in jobs:
         if what["role"] == "cal":
             continue
         f = flights[name]
-        det, R = dc.detector_for(f, kind, model, bcal, level)
-        out = dc.run(f, det, R, onset=f.onset, look_s=TARGET_S.get(what.get("magnitude"), 3.0))
+        R = None if model is None else model.residual(f)
+        out = dc.run(f, dc.fresh(meta, f), R, onset=f.onset, look_s=TARGET_S.get(what.get("magnitude"), 3.0))
         nominal = what["role"] == "nominal"
         rows.append({"frame": frame, "flight": name, **what,
                      "false_alarm": out["alarm"] is not None if nominal else out["false"] is not None,
@@ -134,27 +132,16 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cache", default="/tmp/mdk-rotor-faults")
     ap.add_argument("--frames", default="quad,hexa,octa")
-    ap.add_argument("--k", type=float, default=0.5, help="reference of the residual channels, std")
-    ap.add_argument("--margin", type=float, default=1.2, help="threshold margin of the residual channels")
-    ap.add_argument("--k-out", type=float, default=2.0, help="reference of the output-wrench channels, std")
-    ap.add_argument("--margin-out", type=float, default=2.0, help="threshold margin of the output channels")
-    ap.add_argument("--smooth-out", type=float, default=1.0, help="boxcar of the output channels, s")
-    ap.add_argument("--kinds", default="both,residual,output")
-    ap.add_argument("--lam", type=float, default=dc.LAM, help="the ridge stand-in's penalty")
-    ap.add_argument("--vertical", action="store_true", help="add the z residual channel")
+    dc.add_args(ap)
     ap.add_argument("--quick", action="store_true")
     a = ap.parse_args(argv)
-    dc.LAM = a.lam
-    if a.vertical:
-        dc.CHANNELS = dc.RESIDUALS
+    settings = dc.settings_of(a)
     cache = Path(a.cache)
     cache.mkdir(parents=True, exist_ok=True)
     frames = ["quad"] if a.quick else [f for f in a.frames.split(",") if f]
     print(dc.header("bench/rotor_faults.py"))
-    print(f"residual channels k = {a.k} std, margin {a.margin}; output channels k = {a.k_out}, margin "
-          f"{a.margin_out}, boxcar {a.smooth_out:g} s; ridge penalty {a.lam:g}; {DURATION_S} s flights, "
-          f"abrupt onset at {ONSET_S} s; calibration on circle / lissajous / hover, tests on figure8 / "
-          "minsnap\n")
+    print(f"{dc.describe(a)}; {DURATION_S} s flights, abrupt onset at {ONSET_S} s; calibration on circle / "
+          "lissajous / hover, tests on figure8 / minsnap\n")
     by_kind: dict[str, list[dict]] = {k: [] for k in a.kinds.split(",")}
     for fr in frames:
         jobs = plan(fr, a.quick)
@@ -164,9 +151,7 @@ def main(argv=None) -> int:
             onset = flight_onset(path)[1] if what["role"] == "fault" else None
             flights[name] = dc.load_flight(path, onset=onset)
         for kind in by_kind:
-            k, m = dc.per_channel(kind, a.k, a.k_out), dc.per_channel(kind, a.margin, a.margin_out)
-            sm = dc.per_channel(kind, 0.0, a.smooth_out)
-            by_kind[kind] += evaluate(fr, flights, jobs, kind, k, m, sm)
+            by_kind[kind] += evaluate(fr, flights, jobs, kind, settings)
     for kind, rows in by_kind.items():
         print(f"## input: {kind}\n")
         report(rows, frames)

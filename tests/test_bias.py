@@ -140,15 +140,13 @@ def test_calibration_meta_round_trip_and_bad_input():
 
 @pytest.mark.skipif(not (CUAV / "hover_good_1.BIN").exists(), reason="no ../shared/logs/ardupilot_cuav")
 def test_cuav_leave_one_out_quiet_on_healthy_and_motor_1_within_10_s():
-    """bench/propeller.py's default (residual + output channels), two of its four folds: the held-out
-    healthy flight raises nothing; each 20 mm flight alarms within 10 s of take-off naming motor 1."""
+    """bench/propeller.py with the product's defaults (thrust.DEFAULTS: residual + output channels), two of
+    its four folds: the held-out healthy flight raises nothing; each 20 mm flight alarms within 10 s of
+    take-off naming motor 1."""
     sys.path.insert(0, str(Path(__file__).parents[1] / "bench"))
     import propeller
 
     flights = {n: propeller.dc.load_flight(CUAV / f"{n}.BIN") for n in propeller.HEALTHY + propeller.DAMAGED}
-    k = propeller.dc.per_channel("both", 0.5, 2.0)
-    m = propeller.dc.per_channel("both", 1.2, 2.0)
-    sm = propeller.dc.per_channel("both", 0.0, 1.0)
     for held in ("hover_good_2", "line_good_1"):
-        rows = propeller.fold(flights, held, "both", k, m, sm)
+        rows = propeller.fold(flights, held, "both", {})  # thrust.DEFAULTS
         assert all(r["ok"] for r in rows), rows

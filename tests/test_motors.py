@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from mdk_mav import geometry
-from mdk_mav.credibility import bias, motors
+from mdk_mav.credibility import bias, motors, thrust
 from mdk_mav.credibility.finding import MAX_TEXT_BYTES
 from mdk_mav.sim import airframes
 
@@ -131,30 +131,61 @@ def test_output_level_and_differential_since_a_time():
     assert diff.since(40.0)[1] == pytest.approx(20.9)
 
 
-def _detector(level, cal, geom):
-    return motors.ThrustAsymmetry(bias.BiasDetector(cal), motors.OutputDifferential(geom, level))
-
-
-def test_thrust_asymmetry_warns_with_the_motor_and_its_start():
+def test_thrust_detector_warns_with_the_motor_and_its_start():
     q = geometry.geometry(1, 1)
-    t = np.arange(0, 40, 0.1)
-    lev = motors.output_level([(t, np.full((len(t), 4), 0.5) + 1e-3 * np.sin(t)[:, None])], q)
-    cal = bias.BiasCalibration(("roll",), (0.0,), (1.0,), (2.0,), 0.5)
-    det = _detector(lev, cal, q)
+    t = np.round(np.arange(0, 40, 0.1), 10)
+    U0 = np.full((len(t), 4), 0.5) + 1e-3 * np.sin(t)[:, None]
+    # calibrated by hand: the roll residual in units of 1, h = 2 std s; the output channels out of reach
+    cal = bias.BiasCalibration(thrust.CHANNELS, (0.0,) * 5, (1.0,) * 5, (2.0, 2.0, 2.0, 1e6, 1e6),
+                               (0.5, 0.5, 0.5, 2.0, 2.0), (0.0, 0.0, 0.0, 2.0, 2.0))
+    det = thrust.ThrustDetector(cal, motors.output_level([(t, U0)], q), q)
     texts = []
     for ti in t:
         weak = ti >= 20.0
         u = np.array([0.55 if weak else 0.5, 0.5, 0.5, 0.5])  # the autopilot pushes motor 1 up
-        r = np.array([1.0 if weak else 0.0])  # and the residual rolls right: 1 std from t = 20 s
+        r = np.array([1.0 if weak else 0.0, 0.0, 0.0])  # and the roll residual is 1 std from t = 20 s
         if det.update(ti, u, r):
             texts.append((round(ti, 1), det.finding()["text"]))
     # S grows 0.05 per 0.1 s sample from t = 20.0: reaches h = 2 at the 40th sample, t = 23.9
     assert texts[0] == (23.9, "thrust low motor 1 (front-right) 99%")
     f = det.finding()
     assert f["kind"] == "thrust_asymmetry" and f["started"] == pytest.approx(19.9)
-    assert f["numbers"]["location"]["motor"] == 1
+    assert f["numbers"]["channel"] == "roll" and f["numbers"]["location"]["motor"] == 1
+    assert not det.update(40.0, None, None)  # not airborne: not scored, the alarm ends
     det.reset()
     assert det.finding() is None and det.evidence == 0.0
+
+
+def test_thrust_calibrate_meta_round_trip():
+    q = geometry.geometry(2, 1)
+    rng = np.random.default_rng(1)
+    flights = []
+    for _ in range(2):
+        t = np.arange(0, 90, 0.05)
+        U = 0.45 + 0.005 * rng.standard_normal((len(t), 6))
+        R = 0.002 * rng.standard_normal((len(t), 3))
+        flights.append((t, U, R))
+    meta = thrust.calibrate(flights, q)
+    assert meta["frame"] == {"class": 2, "type": 1, "label": "HEXA/X"} and meta["alarms"] == [0, 0]
+    assert meta["bias"]["channels"] == list(thrust.CHANNELS)
+    assert meta["bias"]["k"] == [0.5, 0.5, 0.5, 2.0, 2.0]
+    assert meta["bias"]["smooth_s"] == [0.0, 0.0, 0.0, 2.0, 2.0]
+    det = thrust.ThrustDetector.from_meta(meta, q)
+    t, U, R = flights[0]
+    assert not any(det.update(ti, u, r) for ti, u, r in zip(t, U, R, strict=True))
+    # motor 5 (front-right, CCW) loses thrust: the autopilot raises it 0.05 from t = 30 s on a new flight
+    det.reset()
+    on = None
+    for ti, u, r in zip(t, U, R, strict=True):
+        u = u.copy()
+        if ti >= 30.0:
+            u[4] += 0.05
+        if det.update(ti, u, r) and on is None:
+            on = ti
+    # roll / pitch demand move -0.025 / +0.043 (-0.5 and 0.866 x 0.05), ~3 and 5 healthy std: found as
+    # the 2 s boxcar fills (31.2 s when written)
+    assert on is not None and 30.0 < on < 32.0
+    assert det.finding()["text"].startswith("thrust low motor 5 (front-right)")
 
 
 @pytest.mark.skipif(not (CUAV / "hover_good_1.BIN").exists(), reason="no ../shared/logs/ardupilot_cuav")

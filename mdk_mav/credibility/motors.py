@@ -12,7 +12,8 @@ leaves unbalanced (a twin's roll / pitch / yaw residual) points the other way, a
 evidence's noise per channel; the confidence is the posterior of the best motor with equal priors. It
 says "cannot tell" (motor None) when the evidence is within ``min_strength`` noise units of nothing, or
 no motor reaches ``min_confidence`` - e.g. on a quad X a roll bias alone fits front-right and rear-right
-equally. ``OutputDifferential`` keeps the recent wrench differential of a flight for the locator.
+equally. ``OutputDifferential`` keeps the recent wrench differential of a flight for the locator;
+``credibility.thrust`` puts the detector and the locator together.
 """
 
 from __future__ import annotations
@@ -220,58 +221,3 @@ def bearing_deg(v) -> float:
     """Arm angle (deg clockwise from the nose) a roll / pitch output differential points at: +b_i of a
     motor at angle a is (-sin a, cos a)."""
     return math.degrees(math.atan2(-float(v[0]), float(v[1])))
-
-
-class ThrustAsymmetry:
-    """The WARNING of issue 21 items 4-5: a persistent change (``bias.BiasDetector`` on the twin's residual,
-    or on the output wrench itself) named by the locator on the output differential since it started.
-
-        det = ThrustAsymmetry(BiasDetector(cal), OutputDifferential(geom, level))
-        on = det.update(t, u, r)   # u: motor outputs (N,), None when not airborne; r: residual, None = not
-                                   # scored
-        det.finding()              # "thrust low motor 1 (front-right) 97%", or the bias's own line
-
-    The motor is located when the alarm turns on and again while it stays on, from the output differential
-    since the first episode after the last ``reset()`` began (the twin resets at take-off);
-    ``finding()["numbers"]["location"]`` holds the evidence. A bias the locator cannot pin to a motor stays
-    a "persistent_change"."""
-
-    def __init__(self, detector, differential: OutputDifferential) -> None:
-        self.bias, self.diff = detector, differential
-        self._finding: dict | None = None
-        self._was_on = False
-        self._t0: float | None = None  # start of the first episode since the reset: the evidence window
-
-    @property
-    def evidence(self) -> float:
-        return self.bias.evidence
-
-    def reset(self) -> None:
-        self.bias.reset()
-        self.diff.reset()
-        self._finding, self._was_on, self._t0 = None, False, None
-
-    def update(self, t: float, u, r) -> bool:
-        self.diff.update(t, u)
-        on = self.bias.update(t, r)
-        if on:  # located at the rising edge, then again every sample while on: the evidence grows
-            self._finding = self._locate(t)
-        self._was_on = on
-        return on
-
-    def _locate(self, t: float) -> dict:
-        from mdk_mav.credibility.finding import make_finding
-
-        base = self.bias.finding() or {}
-        started = base.get("started")
-        if started is not None and (self._t0 is None or started < self._t0):
-            self._t0 = started  # a persistent change that flickers off and on keeps its first start
-        loc = self.diff.locate(self._t0)
-        numbers = {**base.get("numbers", {}), "location": None if loc is None else loc.to_dict()}
-        if loc is None or loc.motor is None:
-            text = base.get("text", "persistent change")
-            return make_finding("persistent_change", text, base.get("started"), numbers)
-        return make_finding("thrust_asymmetry", thrust_text(loc), base.get("started"), numbers)
-
-    def finding(self) -> dict | None:
-        return self._finding
