@@ -93,24 +93,30 @@ class Boxcar:
     def __init__(self, windows, dt_max: float = DT_MAX_S) -> None:
         self.w = np.asarray(windows, dtype=float)
         self.dt_max = float(dt_max)
+        # channels sharing a window share one ring of d * z and its running sum: O(1) a sample
+        self.groups = [(float(w), np.flatnonzero(self.w == w)) for w in sorted(set(self.w.tolist())) if w > 0]
         self.reset()
 
     def reset(self) -> None:
-        self.ring: deque[tuple[float, float, np.ndarray]] = deque()  # (t, dt, z)
+        self.rings = [deque() for _ in self.groups]  # (t, d * z[channels])
+        self.sums = [np.zeros(len(idx)) for _, idx in self.groups]
         self.t_prev: float | None = None
 
     def update(self, t: float, z: np.ndarray) -> np.ndarray:
-        if not np.any(self.w > 0):
+        if not self.groups:
             return z
         dt = 0.0 if self.t_prev is None else min(max(t - self.t_prev, 0.0), self.dt_max)
         self.t_prev = t
-        self.ring.append((t, dt, z))
-        eps = 1e-9  # a sample exactly one window back is out, whatever the float rounding of t
-        while self.ring and self.ring[0][0] <= t - float(self.w.max()) + eps:
-            self.ring.popleft()
         out = np.array(z, dtype=float)
-        for c in np.flatnonzero(self.w > 0):
-            out[c] = sum(d * v[c] for ti, d, v in self.ring if ti > t - self.w[c] + eps) / self.w[c]
+        eps = 1e-9  # a sample exactly one window back is out, whatever the float rounding of t
+        for g, (w, idx) in enumerate(self.groups):
+            ring = self.rings[g]
+            v = dt * out[idx]
+            ring.append((t, v))
+            self.sums[g] = self.sums[g] + v
+            while ring and ring[0][0] <= t - w + eps:
+                self.sums[g] = self.sums[g] - ring.popleft()[1]
+            out[idx] = self.sums[g] / w
         return out
 
 
@@ -127,95 +133,125 @@ def smoothed(t: np.ndarray, Z: np.ndarray, windows) -> np.ndarray:
 
 
 class BiasDetector:
-    """The two-sided CUSUM above on every channel, one sample at a time (``update(t, r) -> bool``)."""
+    """The two-sided CUSUM above on every channel, one sample at a time (``update(t, r) -> bool``). Plain
+    floats per channel (a handful of channels: numpy's per-call cost would dominate the twin's step);
+    while the alarm is on the finding is refreshed every ``REFRESH_S``."""
+
+    REFRESH_S = 0.5
 
     def __init__(self, cal: BiasCalibration, dt_max: float = DT_MAX_S) -> None:
         self.cal = cal
-        self.mean = np.asarray(cal.mean, dtype=float)
-        self.std = np.asarray(cal.std, dtype=float)
-        self.h = np.asarray(cal.h, dtype=float)
-        self.k = np.asarray(cal.ks, dtype=float)
+        self.n = len(cal.channels)
+        self._mean, self._std = [float(v) for v in cal.mean], [float(v) for v in cal.std]
+        self._h, self._k = [float(v) for v in cal.h], [float(v) for v in cal.ks]
+        self.h = np.asarray(self._h)
         self.smooth = Boxcar(cal.smooths)
         self.dt_max = float(dt_max)
         self.reset()
 
     def reset(self) -> None:
-        c = len(self.cal.channels)
-        self.s = np.zeros((2, c))  # [side, channel]: side 0 = positive shift, 1 = negative
-        self.on = np.zeros((2, c), dtype=bool)
+        c = self.n
+        self._s = [[0.0] * c, [0.0] * c]  # [side][channel]: side 0 = positive shift, 1 = negative
+        self._on = [[False] * c, [False] * c]
         self.t_prev: float | None = None
-        if hasattr(self, "smooth"):
-            self.smooth.reset()
-        self.integral = np.zeros(c)  # int z dt since the reset (all channels)
-        self.t_run = np.full((2, c), np.nan)  # when each side's run left 0
-        self.run_from = np.zeros((2, c, c))  # ``integral`` at that moment, to get every channel's mean
+        self.smooth.reset()
+        self.integral = [0.0] * c  # int z dt since the reset (all channels)
+        self.t_run = [[math.nan] * c, [math.nan] * c]  # when each side's run left 0
+        self.run_from: list[list[list[float] | None]] = [[None] * c, [None] * c]  # ``integral`` then
         self._alarm: tuple[int, int] | None = None  # (side, channel) of the current / last episode
         self._finding: dict | None = None
+        self._refreshed = -math.inf
+
+    @property
+    def s(self) -> np.ndarray:
+        return np.asarray(self._s)
+
+    @property
+    def on(self) -> np.ndarray:
+        return np.asarray(self._on)
 
     @property
     def evidence(self) -> float:
-        return float(np.max(self.s / self.h)) if self.s.size else 0.0
+        return max((self._s[side][c] / self._h[c] for side in (0, 1) for c in range(self.n)), default=0.0)
 
     @property
     def alarm(self) -> bool:
-        return bool(self.on.any())
+        return any(self._on[0]) or any(self._on[1])
 
     def update(self, t: float, r) -> bool:
         """``r``: this sample's residual per channel (the calibration's units); None / non-finite = not
         scored: the sums restart and the alarm ends (the finding of the last episode is kept)."""
-        if r is None or not np.all(np.isfinite(r)):
+        if r is None:
             self._restart()
             return False
-        z = self.smooth.update(float(t), (np.asarray(r, dtype=float) - self.mean) / self.std)
-        dt = 0.0 if self.t_prev is None else min(max(float(t) - self.t_prev, 0.0), self.dt_max)
-        self.t_prev = float(t)
-        self.integral += z * dt
-        was_zero = self.s == 0.0
-        self.s[0] = np.maximum(0.0, self.s[0] + (z - self.k) * dt)
-        self.s[1] = np.maximum(0.0, self.s[1] + (-z - self.k) * dt)
-        started = was_zero & (self.s > 0.0)
-        for side, ch in zip(*np.nonzero(started), strict=True):
-            self.t_run[side, ch] = float(t) - dt
-            self.run_from[side, ch] = self.integral - z * dt
-        self.t_run[self.s == 0.0] = np.nan
-        rising = ~self.on & (self.s >= self.h)
-        self.on = np.where(self.on, self.s > 0.0, self.s >= self.h)
-        self.s = np.where(self.on, np.minimum(self.s, self.h), self.s)
-        if rising.any():
-            ratio = np.where(rising, self.s / self.h, -1.0)
-            side, ch = np.unravel_index(int(np.argmax(ratio)), ratio.shape)
-            self._alarm = (int(side), int(ch))
-            self._finding = self._make_finding(float(t))
-        elif self._alarm is not None and self.on[self._alarm]:
-            self._finding = self._make_finding(float(t))
+        r = [float(v) for v in r]
+        if not all(math.isfinite(v) for v in r):
+            self._restart()
+            return False
+        t = float(t)
+        z = [(v - m) / sd for v, m, sd in zip(r, self._mean, self._std, strict=True)]
+        if self.smooth.groups:
+            z = self.smooth.update(t, np.asarray(z)).tolist()
+        dt = 0.0 if self.t_prev is None else min(max(t - self.t_prev, 0.0), self.dt_max)
+        self.t_prev = t
+        before = list(self.integral)
+        for c in range(self.n):
+            self.integral[c] += z[c] * dt
+        rising = None
+        for side, sign in ((0, 1.0), (1, -1.0)):
+            S, on, t_run = self._s[side], self._on[side], self.t_run[side]
+            for c in range(self.n):
+                was_zero = S[c] == 0.0
+                v = max(0.0, S[c] + (sign * z[c] - self._k[c]) * dt)
+                if v == 0.0:
+                    t_run[c] = math.nan
+                elif was_zero:
+                    t_run[c] = t - dt
+                    self.run_from[side][c] = before
+                h = self._h[c]
+                if on[c]:
+                    on[c] = v > 0.0
+                elif v >= h:
+                    on[c] = True
+                    if rising is None or v / h > rising[0]:
+                        rising = (v / h, side, c)
+                S[c] = min(v, h) if on[c] else v
+        if rising is not None:
+            self._alarm = (rising[1], rising[2])
+            self._finding, self._refreshed = self._make_finding(t), t
+        elif self._alarm is not None and self._on[self._alarm[0]][self._alarm[1]] and \
+                t - self._refreshed >= self.REFRESH_S:
+            self._finding, self._refreshed = self._make_finding(t), t
         return self.alarm
 
     def _restart(self) -> None:
         self.smooth.reset()
-        self.s[:] = 0.0
-        self.on[:] = False
+        c = self.n
+        self._s = [[0.0] * c, [0.0] * c]
+        self._on = [[False] * c, [False] * c]
         self.t_prev = None
-        self.t_run[:] = np.nan
+        self.t_run = [[math.nan] * c, [math.nan] * c]
 
     def run_mean_z(self, t: float, side: int, ch: int) -> np.ndarray | None:
         """Every channel's mean z since (side, ch)'s run left 0 (the episode's start), None outside a run."""
-        t0 = self.t_run[side, ch]
-        if not np.isfinite(t0) or t <= t0:
+        t0 = self.t_run[side][ch]
+        start = self.run_from[side][ch]
+        if not math.isfinite(t0) or t <= t0 or start is None:
             return None
-        return (self.integral - self.run_from[side, ch]) / (t - t0)
+        return (np.asarray(self.integral) - np.asarray(start)) / (t - t0)
 
     def _make_finding(self, t: float) -> dict:
         side, ch = self._alarm
         mz = self.run_mean_z(t, side, ch)
-        mz = np.zeros(len(self.std)) if mz is None else mz
+        mz = np.zeros(self.n) if mz is None else mz
         name = self.cal.channels[ch]
-        mean_raw = mz * self.std  # residual minus its healthy mean, the channel's units
+        mean_raw = mz * np.asarray(self._std)  # residual minus its healthy mean, the channel's units
         scale, unit = DISPLAY.get(name, (1.0, ""))
         text = f"{name} bias {mean_raw[ch] * scale:+.2g}{'' if unit in ('', '%') else ' '}{unit}"
-        return make_finding("persistent_change", text, self.t_run[side, ch], {
-            "channel": name, "sign": 1 if side == 0 else -1, "s_over_h": float(self.s[side, ch] / self.h[ch]),
+        return make_finding("persistent_change", text, self.t_run[side][ch], {
+            "channel": name, "sign": 1 if side == 0 else -1, "s_over_h": self._s[side][ch] / self._h[ch],
             "mean_z": [float(v) for v in mz], "mean": [float(v) for v in mean_raw],
-            "channels": list(self.cal.channels), "k": float(self.k[ch]), "h": float(self.h[ch])})
+            "channels": list(self.cal.channels), "k": self._k[ch], "h": self._h[ch]})
 
     def finding(self) -> dict | None:
         return self._finding

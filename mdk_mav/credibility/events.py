@@ -94,12 +94,14 @@ class Tumble(_Rule):
         self.limit, self.running = math.radians(limit_deg), float(running)
 
     def update(self, t: float, x) -> bool:
-        x = np.asarray(x, dtype=float)
-        roll, pitch = float(x[-3]), float(x[-2])
+        v = x.tolist() if isinstance(x, np.ndarray) else list(x)
+        roll, pitch = float(v[-3]), float(v[-2])
         worst = max(abs(roll), abs(pitch))
-        running = float(np.max(_motors(x))) > self.running
+        running = max(v[:-6]) > self.running
         self.evidence = worst / self.limit if running else 0.0
         on = self.held.step(float(t), running and worst > self.limit)
+        if not on:
+            return self._fire(False, "", {})
         axis = "roll" if abs(roll) >= abs(pitch) else "pitch"
         ang = roll if axis == "roll" else pitch
         return self._fire(on, f"tumble: {axis} {ang * DEG:+.0f} deg", {
@@ -117,7 +119,7 @@ class MotorLimit(_Rule):
     def reset(self) -> None:
         super().reset()
         self.motor: int | None = None
-        self.ran: np.ndarray | None = None  # per motor: above ``high`` at some sample since the reset
+        self.ran: list[bool] | None = None  # per motor: above ``high`` at some sample since the reset
 
     def _name(self, i: int) -> str:
         if self.geom is None or i >= self.geom.n_motors:
@@ -125,26 +127,31 @@ class MotorLimit(_Rule):
         return f"motor {i + 1} ({self.geom.motors[i].position})"
 
     def update(self, t: float, x) -> bool:
-        u = _motors(x)
-        high = u > self.high
-        self.ran = high if self.ran is None or len(self.ran) != len(u) else (self.ran | high)
-        lo, hi = int(np.argmin(u)), int(np.argmax(u))
-        others_hi = np.delete(u, hi)
-        stopped = u[lo] <= self.low and bool(self.ran[lo]) and float(np.max(np.delete(u, lo))) > self.high
-        saturated = u[hi] >= self.sat and float(np.mean(others_hi)) <= u[hi] - self.sat_gap
+        u = _motors(x).tolist()
+        n = len(u)
+        if self.ran is None or len(self.ran) != n:
+            self.ran = [False] * n
+        self.ran = [r or v > self.high for r, v in zip(self.ran, u, strict=True)]
+        lo = min(range(n), key=u.__getitem__)
+        hi = max(range(n), key=u.__getitem__)
+        top_other = max(v for i, v in enumerate(u) if i != lo)
+        mean_other = (sum(u) - u[hi]) / (n - 1)
+        stopped = u[lo] <= self.low and self.ran[lo] and top_other > self.high
+        saturated = u[hi] >= self.sat and mean_other <= u[hi] - self.sat_gap
         which = lo if stopped else hi
-        ev_stop = float(np.max(np.delete(u, lo))) / self.high if u[lo] <= self.low else 0.0
-        ev_sat = (u[hi] - float(np.mean(others_hi))) / self.sat_gap if u[hi] >= self.sat else 0.0
+        ev_stop = top_other / self.high if u[lo] <= self.low else 0.0
+        ev_sat = (u[hi] - mean_other) / self.sat_gap if u[hi] >= self.sat else 0.0
         self.evidence = max(ev_stop, ev_sat)
         cond = stopped or saturated
         if cond and self.held.since is not None and self.motor is not None and which != self.motor:
             self.held.since = None  # another motor: the hold starts again
         on = self.held.step(float(t), cond)
         self.motor = which if cond else None
+        if not on:
+            return self._fire(False, "", {})
         what = "stopped" if stopped else "at max"
         return self._fire(on, f"{self._name(which)} {what}", {
-            "motor": which + 1, "state": "stopped" if stopped else "saturated",
-            "outputs": [float(v) for v in u]})
+            "motor": which + 1, "state": "stopped" if stopped else "saturated", "outputs": u})
 
 
 class SetpointNotFollowed(_Rule):
@@ -155,7 +162,6 @@ class SetpointNotFollowed(_Rule):
         self.bound = math.radians(bound_deg)
 
     def update(self, t: float, x, roll_des: float | None = None, pitch_des: float | None = None) -> bool:
-        x = np.asarray(x, dtype=float)
         err = []
         for des, got in ((roll_des, x[-3]), (pitch_des, x[-2])):
             ok = des is not None and math.isfinite(des)
@@ -168,6 +174,8 @@ class SetpointNotFollowed(_Rule):
         worst = max(e)
         self.evidence = worst / self.bound
         on = self.held.step(float(t), worst > self.bound)
+        if not on:
+            return self._fire(False, "", {})
         axis = "roll" if e[0] >= e[1] else "pitch"
         return self._fire(on, f"{axis} setpoint missed by {worst * DEG:.0f} deg", {
             "roll_error_deg": err[0] * DEG, "pitch_error_deg": err[1] * DEG, "bound_deg": self.bound * DEG})

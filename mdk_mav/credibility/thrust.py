@@ -83,6 +83,11 @@ class ThrustDetector:
         self.cal, self.geom = cal, geom
         self.bias = bias.BiasDetector(cal)
         self.diff = motors.OutputDifferential(geom, level)
+        # per sample: the output channels are u @ B_out; the residual ones are picked from the residual
+        B = motors.mixer(geom)[1:].T  # (N, 3)
+        self._out = [i for i, c in enumerate(cal.channels) if group(c) == "output"]
+        self._B_out = B[:, [motors.AXES.index(cal.channels[i][:-4]) for i in self._out]]
+        self._res = [(i, RESIDUAL.index(c)) for i, c in enumerate(cal.channels) if group(c) == "residual"]
         self.reset()
 
     @classmethod
@@ -99,15 +104,31 @@ class ThrustDetector:
         self.diff.reset()
         self._finding: dict | None = None
         self._t0: float | None = None  # start of the first episode since the reset: the evidence window
+        self._located = -float("inf")
+
+    def _row(self, u: np.ndarray, residual) -> list[float] | None:
+        row = [0.0] * len(self.cal.channels)
+        if self._res:
+            if residual is None:
+                return None  # no verdict from the twin: not scored
+            for i, j in self._res:
+                row[i] = float(residual[j])
+        if self._out:
+            for i, v in zip(self._out, (u @ self._B_out).tolist(), strict=True):
+                row[i] = v
+        return row
 
     def update(self, t: float, u, residual=None) -> bool:
         r = None
         if u is not None:
+            u = np.asarray(u, dtype=float)
             self.diff.update(t, u)
-            r = inputs(u, residual, self.geom, self.cal.channels)
-        on = self.bias.update(t, r)  # NaN in r (no residual yet): not scored
-        if on:  # located at the rising edge, then again every sample while on: the evidence grows
-            self._finding = self._locate()
+            r = self._row(u, residual)
+        was = self.bias.alarm
+        on = self.bias.update(t, r)  # None / NaN: not scored
+        # located at the rising edge, then again while on (every REFRESH_S): the evidence grows
+        if on and (not was or t - self._located >= bias.BiasDetector.REFRESH_S):
+            self._finding, self._located = self._locate(), t
         return on
 
     def _locate(self) -> dict:
