@@ -38,6 +38,16 @@ def test_motor_stopped_in_flight_is_named_after_the_hold():
     assert f["started"] == pytest.approx(1.0) and f["numbers"]["motor"] == 2
 
 
+@pytest.mark.parametrize("hz", [10.0, 50.0])
+def test_hold_is_in_seconds_at_10_and_50_hz(hz):
+    n0 = int(hz)  # 1 s running, then motor 4 of a hexa at 1000 us
+    geom = geometry.geometry(2, 1)
+    rows = [_x([0.5] * 6)] * n0 + [_x([0.6, 0.6, 0.6, 0.0, 0.6, 0.6])] * n0
+    rule = MotorLimit(geom)
+    assert _fire_time(rule, rows, hz=hz) == pytest.approx(1.2, abs=0.5 / hz)
+    assert rule.finding()["text"] == "motor 4 (rear-right) stopped"
+
+
 def test_a_channel_that_never_ran_is_not_a_stopped_motor_and_idle_is_quiet():
     rows = [_x([0.6, 0.5, 0.0, 0.5])] * 30  # a VTOL's unused channel
     assert _fire_time(MotorLimit(QUAD_X), rows) is None
