@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 from bisect import bisect_left
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -81,23 +82,33 @@ def locate(v, noise, geom: FrameGeometry, source: str = "output", axes: tuple[st
            min_strength: float = MIN_STRENGTH, min_confidence: float = MIN_CONFIDENCE) -> Location:
     """The motor whose thrust loss best explains ``v`` (len(axes) values along ``axes``, e.g. the mean
     wrench differential against the healthy level), ``noise`` its std per axis (> 0)."""
-    idx = [AXES.index(a) for a in axes]
-    S = signatures(geom, source)[:, idx] / np.asarray(noise, dtype=float)  # whitened signatures
-    w = np.asarray(v, dtype=float) / np.asarray(noise, dtype=float)
-    loglik = np.empty(len(S))
-    amp = np.empty(len(S))
-    for i, s in enumerate(S):
-        a = max(0.0, float(w @ s) / float(s @ s)) if float(s @ s) > 0 else 0.0
-        amp[i] = a
-        loglik[i] = -0.5 * float(np.sum((w - a * s) ** 2))
-    p = np.exp(loglik - loglik.max())
-    p /= p.sum()
-    best = int(np.argmax(p))
-    strength = float(np.linalg.norm(w))
+    sig = _signature_rows(geom, source, tuple(axes))
+    nz = [float(x) for x in np.asarray(noise, dtype=float).ravel()]
+    w = [float(x) / n for x, n in zip(np.asarray(v, dtype=float).ravel(), nz, strict=True)]
+    ww = sum(x * x for x in w)
+    loglik, amp = [], []
+    for row in sig:  # plain floats: N <= 8 motors x 3 axes, called while an alarm is on
+        s_ = [x / n for x, n in zip(row, nz, strict=True)]
+        ss = sum(x * x for x in s_)
+        ws = sum(x * y for x, y in zip(s_, w, strict=True))
+        a = max(ws, 0.0) / ss if ss > 0 else 0.0
+        amp.append(a)
+        loglik.append(-0.5 * (ww - 2.0 * a * ws + a * a * ss))  # |w - a s|^2 with the best a >= 0
+    top = max(loglik)
+    e = [math.exp(x - top) for x in loglik]
+    p = [x / sum(e) for x in e]
+    best = max(range(len(p)), key=p.__getitem__)
+    strength = math.sqrt(ww)
     named = strength >= min_strength and p[best] >= min_confidence and amp[best] > 0
     m = geom.motors[best]
-    return Location(m.number if named else None, m.position if named else None, float(p[best]),
-                    tuple(float(x) for x in p), strength, float(amp[best]))
+    return Location(m.number if named else None, m.position if named else None, p[best], tuple(p), strength,
+                    amp[best])
+
+
+@lru_cache(maxsize=64)
+def _signature_rows(geom: FrameGeometry, source: str, axes: tuple[str, ...]) -> tuple[tuple[float, ...], ...]:
+    idx = [AXES.index(a) for a in axes]
+    return tuple(tuple(float(x) for x in row[idx]) for row in signatures(geom, source))
 
 
 # ------------------------------------------------------------------------------------- output differential
