@@ -109,7 +109,7 @@ def test_event_rules_keep_the_first_finding():
     assert ev.finding() is None and ev.findings() == []
 
 
-def _series(path):
+def _series(path):  # the product's assembly, as the twin sees a log
     from mdk_mav.config import StateConfig
     from mdk_mav.state.logs import assemble_log
 
@@ -149,8 +149,18 @@ HEALTHY = [p for p in HEALTHY if p.exists()]
 @pytest.mark.parametrize("path", HEALTHY, ids=lambda p: p.stem)
 def test_flights_without_an_upset_raise_no_clear_event(path):
     """Real flights that never tip past 60 deg (the CUAV ones, damaged propeller included: no motor at its
-    limit; the Erle flights SOURCES.md lists without a tip-over) give the generic twin nothing to warn on
-    from the state (the setpoint rule needs the extras, not here)."""
-    t, X, geom = _series(path)
-    ev = EventRules(geom)
-    assert not any(ev.update(ti, x) for ti, x in zip(t, X, strict=True)), ev.finding()
+    limit; the Erle flights SOURCES.md lists without a tip-over) give the generic twin nothing to warn on,
+    with the autopilot's attitude setpoint (ATT.DesRoll / DesPitch, read by bench/detect_common.py with
+    DataFlash's own reader) as with the state alone."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parents[1] / "bench"))
+    import detect_common
+
+    f = detect_common.load_flight(path)
+    assert f.des is not None
+    for with_setpoint in (False, True):
+        ev = EventRules(f.geom)
+        for i, (ti, x) in enumerate(zip(f.t, f.X, strict=True)):
+            des = f.des[i] if with_setpoint else (None, None)
+            assert not ev.update(ti, x, des[0], des[1]), (with_setpoint, ev.finding())
