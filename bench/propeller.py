@@ -1,0 +1,135 @@
+"""Real propeller damage: does the thrust-asymmetry detector find a cut propeller, and stay quiet otherwise?
+
+    nice -n 10 python3 bench/propeller.py [--logs DIR] [--k 0.5] [--margin 1.2] [--quick]
+
+Data: /work/shared/logs/ardupilot_cuav (SOURCES.md there): one ArduCopter 4.1.3 QUAD/X, four healthy
+flights (two hovers, two straight lines) and two with one propeller cut 20 mm before take-off (motor 1's
+output runs high: the suspect). There is no onset inside a flight, so "in time" means within 10 s of
+take-off (the airborne gate's first sample).
+
+Protocol, by flight: leave one healthy flight out in turn. The three others are the healthy data: the
+ridge stand-in for the twin (bench/detect_common.py) is fitted on them, the bias test calibrated on their
+held-out residuals (each from a ridge fitted on the other two; ``bias.choose_bias``: budget 1 per hour,
+margin ``--margin``), the locator's healthy output level taken from them. The held-out healthy flight
+must raise no alarm; each damaged flight must raise one within 10 s of take-off and name motor 1.
+
+The detector is the product's (``credibility.thrust.ThrustDetector``, its DEFAULTS unless overridden)
+on three channel sets (``--kinds``): ``residual`` = the ridge's one-step residual of roll, pitch and yaw
+(what the twin will feed it), ``output`` = the roll and pitch demand of the motor outputs (the quad-X
+mixer), ``both`` = the product's default. All are located by the output differential against the healthy
+level. Before the folds, a table of what separates the flights (each against the healthy flights other
+than itself). ``--quick``: two folds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
+
+import detect_common as dc  # noqa: E402
+import numpy as np  # noqa: E402
+
+from mdk_mav.credibility import motors  # noqa: E402
+
+HEALTHY = ("hover_good_1", "hover_good_2", "line_good_1", "line_good_2")
+DAMAGED = ("hover_cut20mm_1", "line_cut20mm_1")
+SUSPECT = 1  # motor 1 runs ~100 us above the others in the damaged flights (SOURCES.md)
+DEADLINE_S = 10.0
+
+
+def fold(flights: dict, held: str, kind: str, settings: dict) -> list[dict]:
+    train = [flights[n] for n in HEALTHY if n != held]
+    model, meta = dc.calibrate(train, kind, settings)
+    rows = []
+    for name in (held, *DAMAGED):
+        f = flights[name]
+        R = None if model is None else model.residual(f)
+        out = dc.run(f, dc.fresh(meta, f), R, look_s=DEADLINE_S)
+        t_rel = None if out["alarm"] is None else out["alarm"] - f.takeoff
+        healthy = name in HEALTHY
+        motor = dc.named(out["later"])
+        ok = (t_rel is None) if healthy else (t_rel is not None and t_rel <= DEADLINE_S and motor == SUSPECT)
+        rows.append({"held": held, "flight": name, "healthy": healthy, "alarm_s": t_rel,
+                     "episodes": out["episodes"], "text": (out["finding"] or {}).get("text"),
+                     "later": (out["later"] or {}).get("text"), "motor": motor, "ok": ok})
+    return rows
+
+
+def separation(flights: dict) -> None:
+    """What separates the flights, each against healthy flights other than itself: the motor outputs'
+    differential (each motor minus the mean of the four, us) and its wrench, the locator on the whole
+    flight, and the ridge stand-in's mean signed residual and one-step RMSE against persistence."""
+    print("| flight | output - healthy, m1 m2 m3 m4 (us) | roll / pitch / yaw demand (us) | locator, "
+          "whole flight | ridge residual mean roll / pitch / yaw (deg/step) | ridge RMSE / persistence "
+          "(deg) |")
+    print("|---|---|---|---|---|---|")
+    for name in (*HEALTHY, *DAMAGED):
+        f = flights[name]
+        ref = [flights[n] for n in HEALTHY if n != name]
+
+        def rel(g):
+            u = g.X[g.air, : g.n_motors]
+            return np.mean(u - u.mean(axis=1, keepdims=True), axis=0)
+
+        d = (rel(f) - np.mean([rel(g) for g in ref], axis=0)) * 1000.0
+        level = motors.output_level([(g.t, g.motors_or_nan()) for g in ref], f.geom)
+        w = np.nanmean(motors.wrench(f.motors_or_nan(), f.geom), axis=0) - np.asarray(level.mean)
+        loc = motors.locate(w, level.noise(30.0), f.geom)
+        R = dc.Ridge().fit(ref).residual(f)[:, :3]
+        ok = np.all(np.isfinite(R), axis=1)
+        Y = dc.change(f)[:, :3][ok]
+        rmse = np.degrees(np.sqrt(np.mean(R[ok] ** 2)))
+        pers = np.degrees(np.sqrt(np.mean(Y ** 2)))
+        demand = " / ".join(f"{v * 1000:+.0f}" for v in w)
+        res = " / ".join(f"{v:+.3f}" for v in np.degrees(R[ok].mean(axis=0)))
+        print(f"| {name} | {' '.join(f'{v:+.0f}' for v in d)} | {demand} | {loc.text()}, {loc.strength:.1f} "
+              f"noise units | {res} | {rmse:.3f} / {pers:.3f} |")
+    print()
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--logs", default=str(ROOT.parent / "shared" / "logs" / "ardupilot_cuav"))
+    dc.add_args(ap)
+    ap.add_argument("--quick", action="store_true")
+    a = ap.parse_args(argv)
+    logs = Path(a.logs)
+    if not logs.is_dir():
+        print(f"propeller: no logs at {logs}", file=sys.stderr)
+        return 2
+    settings = dc.settings_of(a)
+    flights = {n: dc.load_flight(logs / f"{n}.BIN") for n in HEALTHY + DAMAGED}
+    held_out = HEALTHY[:2] if a.quick else HEALTHY
+    print(dc.header("bench/propeller.py"))
+    print(f"{dc.describe(a)}; times from take-off\n")
+    separation(flights)
+    summary = []
+    for kind in a.kinds.split(","):
+        print(f"## input: {kind}\n")
+        print(f"| held out | flight | alarm (s after take-off) | episodes | first WARNING | "
+              f"at {DEADLINE_S:g} s | pass |")
+        print("|---|---|---|---|---|---|---|")
+        rows = [r for h in held_out for r in fold(flights, h, kind, settings)]
+        for r in rows:
+            s = "-" if r["alarm_s"] is None else f"{r['alarm_s']:.1f}"
+            later = "" if r["later"] == r["text"] else r["later"] or ""
+            print(f"| {r['held']} | {r['flight']} | {s} | {r['episodes']} | {r['text'] or '-'} | {later} | "
+                  f"{'yes' if r['ok'] else 'NO'} |")
+        fa = sum(1 for r in rows if r["healthy"] and r["alarm_s"] is not None)
+        hit = [r for r in rows if not r["healthy"]]
+        timely = sum(1 for r in hit if r["alarm_s"] is not None and r["alarm_s"] <= DEADLINE_S)
+        named = sum(1 for r in hit if r["motor"] == SUSPECT)
+        summary.append(f"{kind}: false alarms on held-out healthy flights {fa}/{len(held_out)}; damaged "
+                       f"flights alarmed within {DEADLINE_S:g} s {timely}/{len(hit)}, motor {SUSPECT} named "
+                       f"{named}/{len(hit)}; all criteria {sum(r['ok'] for r in rows)}/{len(rows)}")
+        print()
+    print("\n".join(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
