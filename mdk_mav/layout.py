@@ -51,3 +51,22 @@ def attitude(n_motors: int = 4) -> slice:
 def index(name: str, n_motors: int = 4) -> int:
     """Column of a field ("x", "yaw", "m6", ...) in an N-motor state."""
     return state_fields(n_motors).index(name)
+
+
+# Extra signals beside the state (issue 21): the autopilot's setpoints, body rates and velocities, where the
+# source has them. They ride on the state's grid (state.series.Segment.E, Sample.e), NaN where a group is
+# not available or stale; the state X itself never depends on them.
+EXTRA_GROUPS: dict[str, tuple[str, str, str]] = {
+    "att_target": ("roll_des", "pitch_des", "yaw_des"),  # attitude setpoint, rad (yaw_des next to yaw)
+    "rates": ("p", "q", "r"),  # body rates FRD, rad/s
+    "rates_target": ("p_des", "q_des", "r_des"),  # rate setpoint, rad/s
+    "velocity": ("vn", "ve", "vd"),  # NED velocity, m/s
+}
+EXTRA_FIELDS: tuple[str, ...] = tuple(f for g in EXTRA_GROUPS.values() for f in g)
+N_EXTRA = len(EXTRA_FIELDS)
+
+
+def extra_slice(group: str) -> slice:
+    """Columns of one extra group in E (``"rates"`` -> slice(3, 6))."""
+    i = list(EXTRA_GROUPS).index(group)
+    return slice(3 * i, 3 * i + 3)

@@ -122,6 +122,19 @@ def statustext(text: str, severity: int = mavlink2.MAV_SEVERITY_INFO, sysid: int
     return _src(mavlink2.MAVLink_statustext_message(severity, text.encode()[:50]), sysid, compid, False)
 
 
+def attitude_target(time_boot_ms: int, q=(1.0, 0.0, 0.0, 0.0), rates=(0.0, 0.0, 0.0), type_mask: int = 0,
+                    thrust: float = 0.5, sysid: int = 1, compid: int = 1):
+    msg = mavlink2.MAVLink_attitude_target_message(int(time_boot_ms), type_mask, list(q), *rates, thrust)
+    return _src(msg, sysid, compid, False)
+
+
+def nav_controller_output(nav_roll_deg: float = 0.0, nav_pitch_deg: float = 0.0, nav_bearing_deg: int = 0,
+                          sysid: int = 1, compid: int = 1):
+    msg = mavlink2.MAVLink_nav_controller_output_message(nav_roll_deg, nav_pitch_deg, int(nav_bearing_deg), 0,
+                                                         0, 0.0, 0.0, 0.0)
+    return _src(msg, sysid, compid, False)
+
+
 # ---- whole flights ---------------------------------------------------------------------------------
 
 

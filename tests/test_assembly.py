@@ -275,25 +275,18 @@ def test_missing_streams_are_one_line_errors(tmp_path):
 
 def test_implausible_samples_are_dropped_and_split_the_segment():
     """An attitude of 1e30 rad (finite, absurd) is never a sample, live or offline; the stretch is counted."""
-    from types import SimpleNamespace
-
     from mdk_mav.config import StateConfig
     from mdk_mav.state.assembly import StateAssembler
 
     asm = StateAssembler(StateConfig(), 10.0)
-
-    def msg(kind, **kw):
-        return SimpleNamespace(get_type=lambda: kind, **kw)
-
     out = []
-    for i in range(40):
+    for i in range(40):  # real pymavlink messages (they carry every field, rates and velocities too)
         t = 100.0 + i * 0.1
         ms = int(i * 100)
         roll = 1e30 if 15 <= i < 20 else 0.01
-        out += asm.push(t, msg("ATTITUDE", time_boot_ms=ms, roll=roll, pitch=0.0, yaw=0.2))
-        out += asm.push(t, msg("LOCAL_POSITION_NED", time_boot_ms=ms, x=1.0, y=2.0, z=-3.0))
-        out += asm.push(t, msg("SERVO_OUTPUT_RAW", time_usec=ms * 1000, port=0, servo1_raw=1500,
-                               servo2_raw=1500, servo3_raw=1500, servo4_raw=1500))
+        out += asm.push(t, mavgen.attitude(ms, roll=roll, pitch=0.0, yaw=0.2))
+        out += asm.push(t, mavgen.local_position_ned(ms, x=1.0, y=2.0, z=-3.0))
+        out += asm.push(t, mavgen.servo_output_raw(ms * 1000, pwm=(1500, 1500, 1500, 1500)))
     assert out and all(abs(s.x[7]) < 1 for s in out)
     n = asm.counters["implausible"]
     assert n > 0 and asm.rejected == {"attitude out of range": n}

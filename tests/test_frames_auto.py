@@ -106,7 +106,9 @@ def test_export_state_names_n_motor_columns(tmp_path, capsys):
     assert rc == 0 and "6 motors (HEARTBEAT MAV_TYPE_HEXAROTOR)" in err
     with open(tmp_path / "s.csv") as fh:
         rows = list(csv.reader(fh))
-    assert rows[0] == ["t", "segment", *layout.state_fields(6)] and len(rows[1]) == 14
+    extras = [f for g in ("rates", "velocity") for f in layout.EXTRA_GROUPS[g]]  # what the simulator streams
+    assert rows[0][:14] == ["t", "segment", *layout.state_fields(6)] and len(rows[1]) == len(rows[0])
+    assert [c for c in rows[0][14:] if c in extras] == extras
     rc, _, _ = _cli(capsys, "export-state", HEXA, "-o", tmp_path / "s.npz", "--no-progress")
     z = np.load(tmp_path / "s.npz")
     assert list(z["fields"]) == list(layout.state_fields(6)) and z["X"].shape[1] == 12

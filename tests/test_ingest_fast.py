@@ -5,8 +5,8 @@ Three levels, each compared with pymavlink itself, so any difference fails:
   source and size, the BAD_DATA count, and the decoded state fields;
 * the stream (``TlogStream.telemetry_rows``) against iterating the same stream: the locked vehicle's
   telemetry in order and every statistic (bytes, sources, heartbeats, time span);
-* the state (``assemble_mavlink(fast=True)`` vs ``fast=False``): the same segments bit for bit, warnings,
-  errors;
+* the state (``assemble_mavlink(fast=True)`` vs ``fast=False``): the same segments bit for bit (X and the
+  extra signals E), warnings, errors;
 on every project and real tlog, on hand-built logs with the corner cases (MAVLink 1 and 2 mixed, short v1
 frames after v2, signed frames, unknown ids, trimmed payloads, no autopilot heartbeat) and on damaged
 variants: truncated, bytes flipped / inserted / deleted at seeded positions, zeroed runs, bad timestamps.
@@ -30,9 +30,12 @@ ROOT = Path(__file__).resolve().parents[1]
 REAL = ROOT.parent / "shared" / "tlogs" / "real"
 PROJECT = sorted((ROOT / "tlogs").glob("*.tlog"))
 REAL_LOGS = sorted(REAL.glob("*.tlog")) if REAL.is_dir() else []
-STATE_IDS = {30: ["time_boot_ms", "roll", "pitch", "yaw"], 32: ["time_boot_ms", "x", "y", "z"],
-             33: ["time_boot_ms", "lat", "lon", "alt", "relative_alt"],
-             36: ["time_usec", "port", "servo1_raw", "servo4_raw"], 0: ["type", "autopilot"]}
+STATE_IDS = {30: ["time_boot_ms", "roll", "pitch", "yaw", "rollspeed"],
+             32: ["time_boot_ms", "x", "y", "z", "vx"],
+             33: ["time_boot_ms", "lat", "lon", "alt", "relative_alt", "vz"],
+             36: ["time_usec", "port", "servo1_raw", "servo4_raw"], 0: ["type", "autopilot", "custom_mode"],
+             83: ["time_boot_ms", "type_mask", "q"], 62: ["nav_roll", "nav_bearing"],  # an array field, int16
+             253: ["severity", "text"]}  # a char array
 
 
 def reader_frames(path: Path):
@@ -111,6 +114,8 @@ def check_state(path: Path, cfg=None) -> None:
     assert len(a.segments) == len(b.segments)
     for x, y in zip(a.segments, b.segments, strict=True):
         assert np.array_equal(x.t, y.t) and np.array_equal(x.X, y.X)
+        assert (x.E is None and y.E is None) or np.array_equal(x.E, y.E, equal_nan=True)  # the extras too
+    assert (a.extras, a.extras_from) == (b.extras, b.extras_from)
 
 
 # ---- damage ------------------------------------------------------------------------------------------

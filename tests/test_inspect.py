@@ -75,17 +75,22 @@ def test_export_csv_and_npz(capsys, flight, tmp_path):
     rc, _, err = run(capsys, "export-state", str(flight), "-o", str(tmp_path / "s.csv"))
     assert rc == 0, err
     lines = (tmp_path / "s.csv").read_text().splitlines()
-    assert lines[0] == "t,segment,m1,m2,m3,m4,x,y,z,roll,pitch,yaw"
+    # the state, then the extra signals the tlog has: ATTITUDE's body rates, LOCAL_POSITION_NED's velocity
+    assert lines[0] == "t,segment,m1,m2,m3,m4,x,y,z,roll,pitch,yaw,p,q,r,vn,ve,vd"
     rc, _, err = run(capsys, "export-state", str(flight), "-o", str(tmp_path / "s.npz"))
     assert rc == 0, err
     d = np.load(tmp_path / "s.npz")
     assert set(d.files) == {"t", "X", "segment", "fields", "rate_hz", "position_source", "motor_channels",
-                            "motors_from"}
+                            "motors_from", "E", "extra_fields", "extras", "missing"}
     assert d["X"].shape == (len(lines) - 1, 10) and np.isfinite(d["X"]).all()
     assert str(d["position_source"]) == "local" and float(d["rate_hz"]) == 20.0
     assert list(d["fields"]) == ["m1", "m2", "m3", "m4", "x", "y", "z", "roll", "pitch", "yaw"]
+    assert list(d["extras"]) == ["rates", "velocity"] and d["E"].shape == (len(lines) - 1, 12)
+    assert list(d["extra_fields"][3:6]) == ["p", "q", "r"] and np.isnan(d["E"][:, 0:3]).all()
     csv = np.loadtxt(tmp_path / "s.csv", delimiter=",", skiprows=1)
-    assert np.allclose(csv[:, 2:], d["X"], atol=1e-6) and np.allclose(csv[:, 0], d["t"], atol=1e-5)
+    assert np.allclose(csv[:, 2:12], d["X"], atol=1e-6) and np.allclose(csv[:, 0], d["t"], atol=1e-5)
+    assert np.allclose(csv[:, 12:15], d["E"][:, 3:6], atol=1e-6)
+    assert np.allclose(csv[:, 15:18], d["E"][:, 9:12], atol=1e-6)
 
 
 def bad_files(tmp_path, flight):

@@ -25,12 +25,27 @@ def fields_of(series) -> tuple[str, ...]:
     return layout.state_fields(layout.n_motors_of(seg.X.shape[1]) if seg is not None else 4)
 
 
+def extra_columns(series) -> tuple[list[str], list[int]]:
+    """The extra signals' column names and their indices in E: the groups the log has (series.extras)."""
+    from mdk_mav import layout
+
+    names, idx = [], []
+    for g in series.extras:
+        sl = layout.extra_slice(g)
+        names += list(layout.EXTRA_GROUPS[g])
+        idx += list(range(sl.start, sl.stop))
+    return names, idx
+
+
 def write_csv(path: Path, series) -> None:
     t, X, seg = series.concat()
+    names, idx = extra_columns(series)
+    E = series.concat_extras()[:, idx] if idx else None
     with open(path, "w") as f:
-        f.write("t,segment," + ",".join(fields_of(series)) + "\n")
-        for ti, si, row in zip(t, seg, X, strict=True):
-            f.write(f"{ti:.6f},{si}," + ",".join(f"{v:.9g}" for v in row) + "\n")
+        f.write("t,segment," + ",".join([*fields_of(series), *names]) + "\n")
+        for k, (ti, si, row) in enumerate(zip(t, seg, X, strict=True)):
+            tail = ("," + ",".join(f"{v:.9g}" for v in E[k])) if E is not None else ""  # NaN: "nan"
+            f.write(f"{ti:.6f},{si}," + ",".join(f"{v:.9g}" for v in row) + tail + "\n")
 
 
 def write_npz(path: Path, series) -> None:
@@ -38,10 +53,15 @@ def write_npz(path: Path, series) -> None:
 
     t, X, seg = series.concat()
     with open(path, "wb") as f:  # an open file keeps numpy from appending .npz to the name
+        from mdk_mav import layout
+
         np.savez(f, t=t, X=X, segment=seg, fields=np.array(fields_of(series)),
                  rate_hz=np.float64(series.rate_hz), position_source=np.array(series.position_source),
                  motor_channels=np.array(series.motor_channels or [], dtype=np.int64),
-                 motors_from=np.array(series.motors_from or ""))
+                 motors_from=np.array(series.motors_from or ""),
+                 E=series.concat_extras(), extra_fields=np.array(layout.EXTRA_FIELDS),
+                 extras=np.array(list(series.extras), dtype=str),
+                 missing=np.array(list(series.missing), dtype=str))
 
 
 def run(args, cfg) -> int:
@@ -68,5 +88,7 @@ def run(args, cfg) -> int:
         raise InputError(f"{out}: cannot write: {e.strerror or e}") from None
     print(f"{out}: {series.n_samples} samples in {len(series.segments)} segment(s) at {series.rate_hz:g} Hz, "
           f"position from {series.position_source}, {len(fields_of(series)) - 6} motors"
-          + (f" ({series.motors_from})" if series.motors_from else ""), file=sys.stderr)
+          + (f" ({series.motors_from})" if series.motors_from else "")
+          + (f"; extras: {', '.join(series.extras)}" if series.extras else "; no extra signals"),
+          file=sys.stderr)
     return 0

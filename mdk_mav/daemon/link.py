@@ -22,10 +22,17 @@ from mdk_mav.sources.live import LiveSource
 logger = log.get("mdk_mav.daemon")
 
 TELEMETRY = ("ATTITUDE", "LOCAL_POSITION_NED", "SERVO_OUTPUT_RAW", "GLOBAL_POSITION_INT")
-STREAMS = ("ATTITUDE", "LOCAL_POSITION_NED", "SERVO_OUTPUT_RAW")  # asked for with SET_MESSAGE_INTERVAL
+# Asked for with SET_MESSAGE_INTERVAL: the state's streams, then the autopilot's setpoints (the extra signals,
+# state/assembly_inputs.py). ArduCopter sends ATTITUDE_TARGET (4.1+) only when asked like this - it is in no
+# SRn_ stream group - and NAV_CONTROLLER_OUTPUT (the attitude controller's target angles) in EXTENDED_STATUS;
+# PX4 streams ATTITUDE_TARGET by default. A firmware that cannot send one DENIES it: the REQUEST_DATA_STREAM
+# fallback below then runs, which is what an older ArduCopter needs for NAV_CONTROLLER_OUTPUT anyway.
+STREAMS = ("ATTITUDE", "LOCAL_POSITION_NED", "SERVO_OUTPUT_RAW", "ATTITUDE_TARGET", "NAV_CONTROLLER_OUTPUT")
 # REQUEST_DATA_STREAM groups that carry those messages on ArduPilot (EXTRA1: ATTITUDE, POSITION:
-# LOCAL_POSITION_NED, RC_CHANNELS: SERVO_OUTPUT_RAW).
-LEGACY_STREAMS = ("MAV_DATA_STREAM_EXTRA1", "MAV_DATA_STREAM_POSITION", "MAV_DATA_STREAM_RC_CHANNELS")
+# LOCAL_POSITION_NED, RC_CHANNELS: SERVO_OUTPUT_RAW, EXTENDED_STATUS: NAV_CONTROLLER_OUTPUT with SYS_STATUS
+# and GPS_RAW_INT, which the health monitor reads too; ArduCopter GCS_Mavlink.cpp stream tables).
+LEGACY_STREAMS = ("MAV_DATA_STREAM_EXTRA1", "MAV_DATA_STREAM_POSITION", "MAV_DATA_STREAM_RC_CHANNELS",
+                  "MAV_DATA_STREAM_EXTENDED_STATUS")
 ACK_WAIT_S = 1.0
 STALE_REQUEST_EVERY_S = 5.0
 

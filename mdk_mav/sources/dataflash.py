@@ -118,6 +118,9 @@ def _build(path: Path, rec: _Records, cfg, text: bool) -> OnboardLog:
         elif len(a) and np.all(a[:, 1:3] == 0.0):
             lg.warnings.append(f"{path.name}: {name}.PN/PE stay 0 for the whole log (no GPS: the EKF has no "
                                "horizontal position); x, y are 0 in every sample")
+    from mdk_mav.sources.dataflash_extras import read_extras
+
+    read_extras(rec, lg, ekf)
     glob = _global(rec)
     if glob is not None:
         name, pos, t, v = glob

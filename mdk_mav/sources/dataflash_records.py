@@ -17,7 +17,11 @@ from pathlib import Path
 import numpy as np
 
 EKF_TYPES = ("XKF1", "NKF1", "EKF1")
-NEEDED = ("ATT", *EKF_TYPES, "POS", "GPS", "RCOU", "EV", "ARM", "PARM", "MSG")
+# what the text reader keeps: the state, the extra signals (RATE, IMU), the barometer (BARO, CTUN), MOT
+# (3.1-era motors) and the health records (mdk_mav.sources.dataflash_health)
+HEALTH_TYPES = ("ERR", "EV", "MSG", "MODE", "XKF4", "NKF4", "EKF4", "VIBE", "BAT", "CURR", "RAD", "RSSI")
+NEEDED = ("ATT", *EKF_TYPES, "POS", "GPS", "RCOU", "MOT", "ARM", "PARM", "RATE", "IMU", "BARO", "CTUN",
+          *HEALTH_TYPES)
 
 
 class _Records:

@@ -7,7 +7,10 @@ An :class:`OnboardLog` holds the state streams already in the assembler's units,
 * ``local``: (n, 3) local NED position in metres (the EKF's);
 * ``global``: (n, 4) lat, lon (degrees), alt AMSL, alt above home (metres);
 * ``motors``: (n, k) PWM microseconds, one column per configured motor; or ``motors_scaled``: (n, k) in
-  [0, 1] (PX4 actuator_motors).
+  [0, 1] (PX4 actuator_motors);
+* the extra signals where the log has them: ``att_target`` (n, 3) roll, pitch, yaw setpoint in radians (yaw
+  in (-pi, pi]); ``rates`` and ``rates_target`` (n, 3) body rates and their setpoint in rad/s (FRD);
+  ``velocity`` (n, 3) NED velocity in m/s.
 
 ``order`` is the sequence in which the assembler meets the records: the file order for DataFlash (so a
 record that goes back in time is seen as such) and the time order for ULog (whose topics are stored in
@@ -23,6 +26,9 @@ from pathlib import Path
 import numpy as np
 
 STREAMS = ("attitude", "local", "global", "motors", "motors_scaled")
+# The extra signals (mdk_mav.layout.EXTRA_GROUPS), (n, 3) each: attitude setpoint (rad), body rates, rate
+# setpoint (rad/s, FRD), NED velocity (m/s).
+EXTRA_STREAMS = ("att_target", "rates", "rates_target", "velocity")
 
 # ArduCopter FRAME_CLASS -> motors (AP_Motors: quad, hexa, octa, octaquad, Y6, heli, tri, single, coax,
 # bicopter, heli dual, dodeca-hexa, heli quad, deca).

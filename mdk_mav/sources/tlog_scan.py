@@ -337,19 +337,35 @@ def _columns(w: Walk, mav) -> None:
         w.size[i] = len(m.get_msgbuf())
 
 
+def _layout(cls) -> list[tuple[str, int]]:
+    """The wire fields of a message class as (struct code, count): ``"<I4fffffB"`` -> [("I", 1), ("f", 4),
+    ...]; a char array is ("s", length)."""
+    import re
+
+    out = []
+    for count, ch in re.findall(r"(\d*)([a-zA-Z])", cls.unpacker.format.lstrip("<")):
+        if ch != "s" and ch not in _NP:
+            raise Unsupported(f"{cls.msgname}: struct code {ch!r} is not decoded here")
+        out.append((ch, int(count or 1)))
+    return out
+
+
 def fields(w: Walk, mid: int, names: list[str], rows: np.ndarray) -> dict[str, np.ndarray]:
     """The named fields of the good frames ``rows`` (all of message ``mid``), decoded as pymavlink does:
-    its struct layout and field order, a short (MAVLink 2 zero-trimmed) payload padded with zeros."""
+    its struct layout and field order, a short (MAVLink 2 zero-trimmed) payload padded with zeros; an array
+    field is an (n, length) array, a char array an object array of the str pymavlink makes of it (cut at
+    the first NUL, ASCII with replacement characters)."""
     from pymavlink import mavutil
 
     cls = mavutil.mavlink.mavlink_map[mid]
-    fmt = cls.unpacker.format.lstrip("<")
-    if any(c not in _NP for c in fmt) or sum(cls.lengths) != len(cls.lengths):
-        raise Unsupported(f"{cls.msgname}: arrays or strings are not decoded here")
+    lay = _layout(cls)
     size = cls.unpacker.size
-    offs = np.cumsum([0] + [np.dtype(_NP[c]).itemsize for c in fmt])
+    sizes = [count * (1 if ch == "s" else np.dtype(_NP[ch]).itemsize) for ch, count in lay]
+    offs = np.cumsum([0] + sizes)
+    formats = [f"S{count}" if ch == "s" else (_NP[ch] if count == 1 else (_NP[ch], (count,)))
+               for ch, count in lay]
     col = {name: cls.orders[i] for i, name in enumerate(cls.fieldnames)}
-    dt = np.dtype({"names": [f"f{j}" for j in range(len(fmt))], "formats": [_NP[c] for c in fmt],
+    dt = np.dtype({"names": [f"f{j}" for j in range(len(lay))], "formats": formats,
                    "offsets": offs[:-1].tolist(), "itemsize": size})
     q = w.q[rows]
     fast = q >= 0
@@ -366,8 +382,12 @@ def fields(w: Walk, mid: int, names: list[str], rows: np.ndarray) -> dict[str, n
     rec = pay.view(dt).reshape(-1)
     out = {}
     for name in names:
-        a = rec[f"f{col[name]}"]
-        full = np.empty(len(q), dtype=a.dtype)
+        j = col[name]
+        a = rec[f"f{j}"]
+        if lay[j][0] == "s":  # as the dialect's message class does with the NUL-padded bytes
+            a = np.array([b.split(b"\x00", 1)[0].decode("ascii", errors="replace") for b in a.tolist()],
+                         dtype=object)
+        full = np.empty((len(q),) + a.shape[1:], dtype=a.dtype)
         full[fast] = a
         for i in np.flatnonzero(~fast).tolist():
             full[i] = getattr(w.msgs[-1 - int(q[i])][1], name)

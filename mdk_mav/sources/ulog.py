@@ -33,6 +33,13 @@ logger = log.get(__name__)
 
 TOPICS = ["vehicle_attitude", "vehicle_local_position", "vehicle_global_position", "actuator_motors",
           "actuator_outputs", "vehicle_status", "vehicle_land_detected"]
+
+
+def _all_topics() -> list[str]:
+    """The state's topics, the extra signals' (sources/ulog_extras.py)."""
+    from mdk_mav.sources.ulog_extras import TOPICS as EXTRA_TOPICS
+
+    return TOPICS + EXTRA_TOPICS
 ARMING_STATE_ARMED = 2
 
 
@@ -69,7 +76,7 @@ def read_ulog(path: str | Path, cfg) -> OnboardLog:
     captured = io.StringIO()  # pyulog prints its corruption notes; they become one warning
     try:
         with contextlib.redirect_stdout(captured), contextlib.redirect_stderr(captured):
-            u = ULog(str(path), TOPICS)
+            u = ULog(str(path), _all_topics())
     except MemoryError:
         raise InputError(f"{path}: cannot read as a ULog (a damaged length field)") from None
     except Exception as e:  # pyulog raises ULogException, struct.error, IndexError, ... on damage
@@ -128,6 +135,9 @@ def _build(path: Path, u, cfg, printed: str) -> OnboardLog:
             lg.streams["global"] = (np.asarray(d.data["timestamp"], dtype=float) * 1e-6,
                                     np.column_stack([v, v[:, 2]]))
             lg.sources["global"] = "vehicle_global_position.lat/lon/alt (flat-earth NED)"
+    from mdk_mav.sources.ulog_extras import read_extras
+
+    read_extras(lg, topics)
     lg.frame = _frame(lg.params, lg.params.get("MAV_TYPE"), topics)  # before the motors: auto reads N
     _motors(lg, topics, cfg)
 

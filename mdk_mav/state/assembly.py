@@ -47,7 +47,9 @@ import numpy as np
 from mdk_mav import log
 from mdk_mav.config import StateConfig
 from mdk_mav.state import geo
+from mdk_mav.state.assembly_inputs import AssemblerInputs, scale_pwm  # noqa: F401  (scale_pwm: re-exported)
 from mdk_mav.state.checks import sample_problem
+from mdk_mav.state.extras import ExtraHold
 from mdk_mav.state.series import Sample
 
 logger = log.get(__name__)
@@ -56,12 +58,6 @@ _TWO_PI = 2.0 * math.pi
 _USEC_WRAP = 4294.967296  # SERVO_OUTPUT_RAW.time_usec is uint32 microseconds
 _EPS = 1e-6  # a message exactly on a grid point belongs to it
 MOT, POS, ATT = 0, 1, 2  # held-field slots
-
-
-def scale_pwm(pwm: float, pwm_min: float, pwm_max: float) -> float:
-    """PWM microseconds -> [0, 1]; 0 (channel not driven) and out-of-range values clip."""
-    v = (pwm - pwm_min) / (pwm_max - pwm_min)
-    return 0.0 if v < 0.0 else (1.0 if v > 1.0 else v)
 
 
 def unwrap_step(prev_raw: float, prev_unwrapped: float, raw: float) -> float:
@@ -90,8 +86,10 @@ def auto_rate(stream_rates: Iterable[float | None], max_rate_hz: float) -> float
     return round(min(min(rates), max_rate_hz), 3)
 
 
-class StateAssembler:
-    """Streaming assembler: ``push(t, msg) -> list[Sample]`` (see the module docstring for the rules)."""
+class StateAssembler(AssemblerInputs):
+    """Streaming assembler: ``push(t, msg) -> list[Sample]`` (see the module docstring for the rules; the
+    inputs - neutral methods, MAVLink messages - are :mod:`mdk_mav.state.assembly_inputs`, the extra signals
+    :mod:`mdk_mav.state.extras`)."""
 
     def __init__(self, cfg: StateConfig, rate_hz: float, position_source: str | None = None):
         if not (isinstance(rate_hz, (int, float)) and rate_hz > 0 and math.isfinite(rate_hz)):
@@ -113,12 +111,10 @@ class StateAssembler:
         self._origin: tuple[float, float, float, bool] | None = None  # first fix (lat, lon, alt, no_fix)
         self._first_global_t: float | None = None
         self._local_seen = False
-        self._handlers = {
-            "ATTITUDE": self._on_attitude,
-            "LOCAL_POSITION_NED": self._on_local,
-            "GLOBAL_POSITION_INT": self._on_global,
-            "SERVO_OUTPUT_RAW": self._on_servo,
-        }
+        self._handlers = self._mavlink_handlers()
+        self._xh = ExtraHold(self._stale)  # the extra signals: sampled at the grid points, never gate them
+        self.extras_from: dict[str, str] = {}  # group -> the message / record it came from
+        self._target_src: str | None = None  # "ATTITUDE_TARGET" once it streams
         self._new_session()
 
     # -- state ---------------------------------------------------------------------------------------
@@ -131,6 +127,7 @@ class StateAssembler:
         self._tmax: float | None = None
         self._next_k: int | None = None
         self._last_k: int | None = None
+        self._xh.reset()
         self._clear_held()
 
     def _clear_held(self) -> None:
@@ -141,6 +138,7 @@ class StateAssembler:
         self._yaw_raw: float | None = None
         self._yaw_u = 0.0
         self._force_new = True
+        self._xh.clear()
 
     def reset(self) -> None:
         """Drop everything held (e.g. after the live link reconnects)."""
@@ -218,7 +216,7 @@ class StateAssembler:
                     k = math.ceil((T - _EPS) * rate)
                     break
             new = self._force_new or self._last_k is None or k != self._last_k + 1
-            out.append(Sample(g, x, new))
+            out.append(Sample(g, x, new, self._xh.at(g, vals[-1])))
             if new:
                 self.counters["segments"] += 1
             self._force_new = False
@@ -229,30 +227,6 @@ class StateAssembler:
 
     # -- messages ------------------------------------------------------------------------------------
 
-    def push(self, t: float, msg) -> list[Sample]:
-        """Feed one message (receive time ``t`` in seconds); returns the grid samples it completes."""
-        h = self._handlers.get(msg.get_type())
-        if h is None:
-            return []
-        out: list[Sample] = []
-        h(t, msg, out)
-        return out
-
-    def push_decoded(self, kinds, streams: dict) -> list[Sample]:
-        """Feed MAVLink telemetry decoded elsewhere (the tlog fast path), without message objects: ``kinds``
-        names each message in arrival order, ``streams[kind]`` yields that kind's values in order as the
-        message would give them to :meth:`push`: ATTITUDE ``(t, time_boot_ms * 1e-3, roll, pitch, yaw)``,
-        LOCAL_POSITION_NED ``(t, time_boot_ms * 1e-3, x, y, z)``, GLOBAL_POSITION_INT ``(t, time_boot_ms *
-        1e-3, lat * 1e-7, lon * 1e-7, alt * 1e-3, relative_alt * 1e-3)``, SERVO_OUTPUT_RAW (port 0 only)
-        ``(t, time_usec * 1e-6, [scale_pwm(servoN_raw) for the motor channels])``. Returns every sample."""
-        h = {"ATTITUDE": self._attitude, "LOCAL_POSITION_NED": self._local,
-             "GLOBAL_POSITION_INT": self._global, "SERVO_OUTPUT_RAW": self._servo}
-        nxt = {k: iter(v).__next__ for k, v in streams.items()}
-        out: list[Sample] = []
-        for k in kinds:
-            h[k](*nxt[k](), out)
-        return out
-
     def flush(self) -> list[Sample]:
         """At the end of a log: emit the grid points up to and including the newest message."""
         out: list[Sample] = []
@@ -260,49 +234,10 @@ class StateAssembler:
             self._advance(self._tmax + 2 * _EPS, out)
         return out
 
-    # -- neutral updates (every source: MAVLink via push, DataFlash, ULog) -------------------------------
-    # ``t`` is the receive clock (tlog timestamp, wall clock; offline logs: the autopilot clock itself),
-    # ``boot_s`` the autopilot clock in seconds (0 = unknown: ``t`` is used). Each returns the grid samples
-    # the update completes.
+    # -- field updates ---------------------------------------------------------------------------------
 
-    def attitude(self, t: float, boot_s: float, roll: float, pitch: float, yaw: float) -> list[Sample]:
-        """Roll, pitch, yaw in radians (yaw is unwrapped here)."""
-        out: list[Sample] = []
-        self._attitude(t, boot_s, roll, pitch, yaw, out)
-        return out
-
-    def local(self, t: float, boot_s: float, x: float, y: float, z: float) -> list[Sample]:
-        """Local NED position in metres (the autopilot's own estimate)."""
-        out: list[Sample] = []
-        self._local(t, boot_s, x, y, z, out)
-        return out
-
-    def global_fix(self, t: float, boot_s: float, lat: float, lon: float, alt: float,
-                   relative_alt: float | None = None) -> list[Sample]:
-        """A global fix in degrees and metres AMSL; ``relative_alt`` (m above home) is used without a fix."""
-        out: list[Sample] = []
-        self._global(t, boot_s, lat, lon, alt, alt if relative_alt is None else relative_alt, out)
-        return out
-
-    def motors(self, t: float, boot_s: float, pwm) -> list[Sample]:
-        """Motor outputs in PWM microseconds, one per motor in state order (scaled by pwm_min/pwm_max)."""
-        pmin, pmax = self._pmin, self._pmax
-        out: list[Sample] = []
-        self._motors_in(t, boot_s, [scale_pwm(v, pmin, pmax) for v in pwm], out)
-        return out
-
-    def motors_scaled(self, t: float, boot_s: float, values) -> list[Sample]:
-        """Motor outputs already in [0, 1] (PX4 actuator_motors); clipped like scaled PWM."""
-        out: list[Sample] = []
-        self._motors_in(t, boot_s, [0.0 if v < 0.0 else (1.0 if v > 1.0 else float(v)) for v in values], out)
-        return out
-
-    # -- MAVLink -----------------------------------------------------------------------------------------
-
-    def _on_attitude(self, t: float, msg, out: list[Sample]) -> None:
-        self._attitude(t, msg.time_boot_ms * 1e-3, msg.roll, msg.pitch, msg.yaw, out)
-
-    def _attitude(self, t: float, boot_s: float, r: float, p: float, y: float, out: list[Sample]) -> None:
+    def _attitude(self, t: float, boot_s: float, r: float, p: float, y: float,
+                  out: list[Sample]) -> float | None:
         s = r + p + y
         if s - s != 0.0:  # NaN or inf in any of them (float32 values cannot overflow the double sum)
             self.counters["nonfinite"] += 1
@@ -319,11 +254,10 @@ class StateAssembler:
         self._att = (r, p, y)
         self._held_t[ATT] = T
         self.counters["used"] += 1
+        return T
 
-    def _on_local(self, t: float, msg, out: list[Sample]) -> None:
-        self._local(t, msg.time_boot_ms * 1e-3, msg.x, msg.y, msg.z, out)
-
-    def _local(self, t: float, boot_s: float, x: float, y: float, z: float, out: list[Sample]) -> None:
+    def _local(self, t: float, boot_s: float, x: float, y: float, z: float,
+               out: list[Sample]) -> float | None:
         if self._pos_mode == "global":
             return
         s = x + y + z
@@ -344,13 +278,10 @@ class StateAssembler:
         self._pos = (x, y, z)
         self._held_t[POS] = T
         self.counters["used"] += 1
-
-    def _on_global(self, t: float, msg, out: list[Sample]) -> None:
-        self._global(t, msg.time_boot_ms * 1e-3, msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3,
-                     msg.relative_alt * 1e-3, out)
+        return T
 
     def _global(self, t: float, boot_s: float, lat: float, lon: float, alt_amsl: float, alt_rel: float,
-                out: list[Sample]) -> None:
+                out: list[Sample]) -> float | None:
         if self._pos_mode == "local" or self._local_seen:
             return
         if not geo.on_globe(lat, lon):
@@ -388,6 +319,7 @@ class StateAssembler:
         self._pos = geo.global_to_ned(lat, lon, alt, origin[0], origin[1], origin[2])
         self._held_t[POS] = T
         self.counters["used"] += 1
+        return T
 
     def _on_servo(self, t: float, msg, out: list[Sample]) -> None:
         if msg.port != 0:

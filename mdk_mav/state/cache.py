@@ -6,7 +6,9 @@ a renamed or copied log hits, an edited one misses), the state config the log is
 the mdk_mav version plus this module's ``FORMAT`` (a new assembler may assemble differently).
 
 An entry is one ``.npz`` (uncompressed: the arrays load with no decoding cost) holding ``t{i}`` / ``X{i}``
-per segment and a JSON ``meta`` (rate, position source, source name, warnings, segment lengths); written
+(and ``E{i}``, the extra signals, when the log has any) per segment and a JSON ``meta`` (rate, position
+source, source name, warnings, segment lengths, extras and where they came from, missing state fields, the
+autopilot's health events); written
 to a temporary file and renamed into place, so a reader never sees half an entry and two writers of the
 same key (two nodes sharing a cache directory) both leave a whole one. An entry that cannot be read back
 is a warning naming it, is deleted, and the log is parsed again.
@@ -33,7 +35,7 @@ from mdk_mav.state.series import Segment, StateSeries
 
 logger = log.get(__name__)
 
-FORMAT = 1  # bump when the entry layout changes
+FORMAT = 2  # bump when the entry layout changes (2: extras E{i}, missing, health)
 
 
 def default_dir() -> Path:
@@ -69,6 +71,18 @@ class Entry:
     lengths: tuple[int, ...]  # samples per segment
     dim: int  # state channels (n_motors + 6), 0 for a log with no segment
     warnings: tuple[str, ...] = ()
+    meta: dict = dataclasses.field(default_factory=dict, compare=False)  # extras, missing, health
+
+    def _series(self, z) -> StateSeries:
+        from mdk_mav.state.health import HealthEvent
+
+        m = self.meta
+        segs = [Segment(z[f"t{i}"], z[f"X{i}"], z[f"E{i}"] if f"E{i}" in z.files else None)
+                for i in range(len(self.lengths))]
+        return StateSeries(segs, self.rate_hz, self.position_source, self.source, list(self.warnings),
+                           extras=tuple(m.get("extras", ())), extras_from=dict(m.get("extras_from", {})),
+                           missing=tuple(m.get("missing", ())),
+                           health=[HealthEvent(**h) for h in m.get("health", [])])
 
     @property
     def n_samples(self) -> int:
@@ -77,8 +91,7 @@ class Entry:
     def load_series(self) -> StateSeries:
         """The whole series (one log's arrays)."""
         with np.load(self.path, allow_pickle=False) as z:
-            segs = [Segment(z[f"t{i}"], z[f"X{i}"]) for i in range(len(self.lengths))]
-        return StateSeries(segs, self.rate_hz, self.position_source, self.source, list(self.warnings))
+            return self._series(z)
 
     def load_X(self, i: int) -> np.ndarray:
         """Segment ``i``'s state array (only that member of the file is read)."""
@@ -105,7 +118,8 @@ class SegmentCache:
             if meta.get("key") != key or any(f"X{i}" not in names for i in range(len(meta["lengths"]))):
                 raise ValueError("entry does not match its key")
             return Entry(key, p, meta["source"], float(meta["rate_hz"]), meta["position_source"],
-                         tuple(int(n) for n in meta["lengths"]), int(meta["dim"]), tuple(meta["warnings"]))
+                         tuple(int(n) for n in meta["lengths"]), int(meta["dim"]), tuple(meta["warnings"]),
+                         {k: meta[k] for k in ("extras", "extras_from", "missing", "health") if k in meta})
         except Exception as e:  # noqa: BLE001 -- any damage means: parse the log again
             logger.warning("cache_entry_corrupt", path=str(p), error=f"{type(e).__name__}: {e}",
                            action="re-parsing the log")
@@ -119,13 +133,12 @@ class SegmentCache:
             return None
         try:
             with np.load(e.path, allow_pickle=False) as z:
-                segs = [Segment(z[f"t{i}"], z[f"X{i}"]) for i in range(len(e.lengths))]
+                return e._series(z)
         except Exception as err:  # noqa: BLE001
             logger.warning("cache_entry_corrupt", path=str(e.path), error=f"{type(err).__name__}: {err}",
                            action="re-parsing the log")
             e.path.unlink(missing_ok=True)
             return None
-        return StateSeries(segs, e.rate_hz, e.position_source, e.source, list(e.warnings))
 
     def put(self, key: str, series: StateSeries) -> Entry:
         """Store ``series`` under ``key`` atomically; returns its entry."""
@@ -133,13 +146,17 @@ class SegmentCache:
         p.parent.mkdir(parents=True, exist_ok=True)
         lengths = [len(s) for s in series.segments]
         dim = int(series.segments[0].X.shape[1]) if series.segments else 0
+        extra = {"extras": list(series.extras), "extras_from": dict(series.extras_from),
+                 "missing": list(series.missing), "health": [dataclasses.asdict(h) for h in series.health]}
         meta = {"key": key, "source": series.source, "rate_hz": float(series.rate_hz),
                 "position_source": series.position_source, "lengths": lengths, "dim": dim,
-                "warnings": [str(w) for w in series.warnings]}
+                "warnings": [str(w) for w in series.warnings], **extra}
         arrays = {"meta": np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)}
         for i, s in enumerate(series.segments):
             arrays[f"t{i}"] = np.asarray(s.t, dtype=np.float64)
             arrays[f"X{i}"] = np.asarray(s.X, dtype=np.float64)
+            if s.E is not None:
+                arrays[f"E{i}"] = np.asarray(s.E, dtype=np.float64)
         fd, tmp = tempfile.mkstemp(prefix=f".{key}.", suffix=".tmp", dir=p.parent)
         try:
             with os.fdopen(fd, "wb") as fh:
@@ -151,5 +168,5 @@ class SegmentCache:
             Path(tmp).unlink(missing_ok=True)
             raise
         return Entry(key, p, series.source, float(series.rate_hz), series.position_source, tuple(lengths),
-                     dim, tuple(meta["warnings"]))
+                     dim, tuple(meta["warnings"]), extra)
 

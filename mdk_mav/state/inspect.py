@@ -17,6 +17,7 @@ from pathlib import Path
 from mdk_mav import STATE_FIELDS
 from mdk_mav.config import StateConfig
 from mdk_mav.sources.tlog import MAV_AUTOPILOT_INVALID, iter_tlog
+from mdk_mav.state.inspect_signals import extras_onboard, extras_tlog, format_lines
 
 ARMED_FLAG = 128  # MAV_MODE_FLAG_SAFETY_ARMED
 _STREAMS = ("SERVO_OUTPUT_RAW", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT", "ATTITUDE")
@@ -133,6 +134,7 @@ def inspect_tlog(path: str | Path, cfg: StateConfig) -> dict:
         "messages": {k: {"count": n, "rate_hz": round(n / duration, 3) if duration > 0 else None}
                      for k, n in sorted(counts.items())},
         "fields": fields,
+        "extras": extras_tlog(counts, plan["position_source"]),
         "assembly": {
             "position_source": plan["position_source"],
             "stream_rates_hz": {k: (round(v, 3) if v else None) for k, v in plan["stream_rates"].items()},
@@ -182,6 +184,7 @@ def format_report(r: dict) -> str:
         lines.append(f"segments    {r['airborne']['line']}")
     gl = [f"{k} {g['count']} (longest {g['longest_s']:.1f} s)" for k, g in r["gaps"].items() if g["count"]]
     lines.append("gaps        " + ("; ".join(gl) if gl else "none"))
+    lines += format_lines(r)
     for w in r["warnings"]:
         lines.append(f"warning     {w}")
     return "\n".join(lines)
@@ -252,7 +255,10 @@ def inspect_onboard(path: Path, kind: str, cfg: StateConfig) -> dict:
         else:
             src = _column_source(lg.sources.get("attitude"), i - n_mot - 3, 3)
         fields[name] = {"available": src is not None, "source": src}
-    gaps = {k: gap_summary(t.tolist(), cfg.gap_s, t0) for k, (t, _) in lg.streams.items() if len(t)}
+    from mdk_mav.sources.onboard import EXTRA_STREAMS
+
+    gaps = {k: gap_summary(t.tolist(), cfg.gap_s, t0) for k, (t, _) in lg.streams.items()
+            if len(t) and k not in EXTRA_STREAMS}
     warnings = []
     dmg = lg.damage_warning()
     if dmg:
@@ -283,6 +289,7 @@ def inspect_onboard(path: Path, kind: str, cfg: StateConfig) -> dict:
                      for k, n in lg.counts.items()},
         "streams": stream_msgs,
         "fields": fields,
+        "extras": extras_onboard(lg.sources, lg.has),
         "assembly": {
             "position_source": pos,
             "stream_rates_hz": {k: (round(x, 3) if x else None) for k, x in plan["stream_rates"].items()},

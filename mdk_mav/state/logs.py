@@ -140,30 +140,60 @@ def assemble_mavlink(path: str | Path, cfg: StateConfig, progress: bool = False,
         raise InputError(f"{path}: too few messages to measure a rate (set state.rate_hz)")
     stream.sysid = plan["sysid"]
     asm = StateAssembler(cfg, plan["rate_hz"], plan["position_source"])
-    segs: list[tuple[list[float], list[np.ndarray]]] = []
-
-    def take(samples: list[Sample]) -> None:
-        for s in samples:
-            if s.new_segment or not segs:
-                segs.append(([], []))
-            segs[-1][0].append(s.t)
-            segs[-1][1].append(s.x)
-
+    take = Collect()
     found = stream.telemetry_rows() if fast else None
     if found is not None:
-        take(asm.push_decoded(*_decoded(*found, cfg)))
+        from mdk_mav.state.tlog_decoded import decoded
+
+        take(asm.push_decoded(*decoded(*found, cfg)))
     else:
         _push_messages(stream, asm, take, progress)
     take(asm.flush())
     stream.require_messages()
-    series = StateSeries(
-        segments=[Segment(np.asarray(ts, dtype=float), np.vstack(xs)) for ts, xs in segs],
-        rate_hz=plan["rate_hz"], position_source=plan["position_source"], source=str(path), warnings=[])
+    series = StateSeries(segments=take.segments(), rate_hz=plan["rate_hz"],
+                         position_source=plan["position_source"], source=str(path), warnings=[])
+    take.extras_into(series, asm.extras_from)
     series.warnings.extend(_warnings(path, stream, asm))
     require_samples(path, series, asm, cfg)
     logger.debug("assembled", path=str(path), n_segments=len(series.segments), fast=found is not None,
                  rate_hz=series.rate_hz, **asm.counters)
     return series
+
+
+class Collect:
+    """The assembler's samples into segments (t, X and the extras E), for every format."""
+
+    def __init__(self) -> None:
+        self.segs: list[tuple[list[float], list[np.ndarray], list[np.ndarray]]] = []
+
+    def __call__(self, samples: list[Sample]) -> None:
+        segs = self.segs
+        for s in samples:
+            if s.new_segment or not segs:
+                segs.append(([], [], []))
+            seg = segs[-1]
+            seg[0].append(s.t)
+            seg[1].append(s.x)
+            seg[2].append(s.e)
+
+    def segments(self) -> list[Segment]:
+        out = [Segment(np.asarray(ts, dtype=float), np.vstack(xs), np.vstack(es)) for ts, xs, es in self.segs]
+        self.segs = []
+        return out
+
+    @staticmethod
+    def extras_into(series: StateSeries, sources: dict[str, str]) -> None:
+        """``series.extras``: the groups with a value in some sample (E is None for all segments without
+        any), with where each came from."""
+        from mdk_mav.layout import EXTRA_GROUPS, extra_slice
+
+        have = [g for g in EXTRA_GROUPS
+                if any(np.isfinite(s.E[:, extra_slice(g)]).any() for s in series.segments)]
+        series.extras = tuple(have)
+        series.extras_from = {g: sources.get(g, "") for g in have}
+        if not have:
+            for s in series.segments:
+                s.E = None
 
 
 def _push_messages(stream, asm: StateAssembler, take, progress: bool) -> None:
@@ -185,54 +215,6 @@ def _push_messages(stream, asm: StateAssembler, take, progress: bool) -> None:
             bar.refresh()
     if bar is not None:
         bar.close()
-
-
-def _decoded(w, rows: list[int], cfg: StateConfig) -> tuple[list[str], dict]:
-    """The locked vehicle's telemetry frames ``rows`` of a fast walk as :meth:`StateAssembler.push_decoded`
-    takes them: the same arithmetic as the message handlers, on numpy columns (float64, IEEE, elementwise)."""
-    from mdk_mav.sources import tlog, tlog_scan
-
-    r = np.asarray(rows, dtype=np.int64)
-    mid = w.mid[r]
-    streams: dict[str, list] = {}
-    keep = np.ones(len(r), dtype=bool)
-
-    def take(m: int, names: list[str]):
-        sel = r[mid == m]
-        return w.t[sel].tolist(), tlog_scan.fields(w, m, names, sel)
-
-    t, f = take(tlog.ATTITUDE_ID, ["time_boot_ms", "roll", "pitch", "yaw"])
-    streams["ATTITUDE"] = zip(t, _ms(f["time_boot_ms"]), *(f[k].tolist() for k in ("roll", "pitch", "yaw")),
-                              strict=True)
-    t, f = take(tlog.LOCAL_POSITION_NED_ID, ["time_boot_ms", "x", "y", "z"])
-    streams["LOCAL_POSITION_NED"] = zip(t, _ms(f["time_boot_ms"]), *(f[k].tolist() for k in ("x", "y", "z")),
-                                        strict=True)
-    t, f = take(tlog.GLOBAL_POSITION_INT_ID, ["time_boot_ms", "lat", "lon", "alt", "relative_alt"])
-    streams["GLOBAL_POSITION_INT"] = zip(t, _ms(f["time_boot_ms"]),
-                                         *(_scaled(f[k], 1e-7) for k in ("lat", "lon")),
-                                         *(_scaled(f[k], 1e-3) for k in ("alt", "relative_alt")), strict=True)
-    chans = [f"servo{c}_raw" for c in cfg.motor_channels]
-    sel = r[mid == tlog.SERVO_OUTPUT_RAW_ID]
-    f = tlog_scan.fields(w, tlog.SERVO_OUTPUT_RAW_ID, ["time_usec", "port", *chans], sel)
-    port0 = f["port"] == 0  # the handler ignores other ports before anything else
-    keep[np.flatnonzero(mid == tlog.SERVO_OUTPUT_RAW_ID)[~port0]] = False
-    pwm = np.stack([f[c][port0].astype(np.float64) for c in chans], axis=1)
-    v = (pwm - float(cfg.pwm_min)) / (float(cfg.pwm_max) - float(cfg.pwm_min))  # scale_pwm, elementwise
-    v = np.where(v < 0.0, 0.0, np.where(v > 1.0, 1.0, v))
-    t = w.t[sel[port0]].tolist()
-    streams["SERVO_OUTPUT_RAW"] = zip(t, _scaled(f["time_usec"][port0], 1e-6), v.tolist(), strict=True)
-    names = {tlog.ATTITUDE_ID: "ATTITUDE", tlog.LOCAL_POSITION_NED_ID: "LOCAL_POSITION_NED",
-             tlog.GLOBAL_POSITION_INT_ID: "GLOBAL_POSITION_INT", tlog.SERVO_OUTPUT_RAW_ID: "SERVO_OUTPUT_RAW"}
-    return [names[m] for m in mid[keep].tolist()], streams
-
-
-def _ms(a: np.ndarray) -> list[float]:
-    return _scaled(a, 1e-3)
-
-
-def _scaled(a: np.ndarray, k: float) -> list[float]:
-    """``int_field * k`` as Python computes it for one message: the integer is exact in float64."""
-    return (a.astype(np.float64) * k).tolist()
 
 
 def _warnings(path: Path, stream, asm: StateAssembler) -> list[str]:

@@ -124,25 +124,31 @@ def missing_reason(lg: OnboardLog, plan: dict) -> str | None:
 
 
 def feed(lg: OnboardLog, asm, plan: dict, take) -> int:
-    """Every record of the chosen streams into ``asm`` in the reader's order; ``take(samples)`` per output."""
+    """Every record of the chosen streams into ``asm`` in the reader's order; ``take(samples)`` per output.
+    The extra signals' streams (``att_target``, ``rates``, ``rates_target``, ``velocity``) go in with them,
+    in the same order, through ``asm.extra`` (they never emit a sample)."""
+    from mdk_mav.sources.onboard import EXTRA_STREAMS
+
     pos = plan["position_source"]
     mot = lg.motor_stream
     chosen = [("attitude", asm.attitude), (pos, asm.local if pos == "local" else asm.global_fix),
               (mot, asm.motors if mot == "motors" else asm.motors_scaled)]
-    keys, times, rows, methods = [], [], [], []
-    for code, (name, meth) in enumerate(chosen):
+    chosen += [(name, None) for name in EXTRA_STREAMS if lg.has(name)]
+    keys, times, rows = [], [], []
+    for name, _ in chosen:
         t, v = lg.streams[name]
         keys.append(lg.positions[name] if not lg.by_time else t)
         times.append(t)
         rows.append(v)
-        methods.append((code, meth))
     key = np.concatenate(keys)
     code = np.concatenate([np.full(len(t), i, dtype=np.int8) for i, t in enumerate(times)])
     order = np.argsort(key, kind="stable")
     t_all = np.concatenate(times)[order].tolist()
     code = code[order].tolist()
     per = [iter(r[np.argsort(k, kind="stable")].tolist()) for r, k in zip(rows, keys, strict=True)]
-    att, posm, motm = (m for _, m in methods)
+    att, posm, motm = (m for _, m in chosen[:3])
+    groups = [name for name, _ in chosen]
+    extra = asm.extra
     n = 0
     for c, t in zip(code, t_all, strict=True):
         vals = next(per[c])
@@ -150,8 +156,11 @@ def feed(lg: OnboardLog, asm, plan: dict, take) -> int:
             out = att(t, t, vals[0], vals[1], vals[2])
         elif c == 1:
             out = posm(t, t, *vals)
-        else:
+        elif c == 2:
             out = motm(t, t, vals)
+        else:
+            extra(groups[c], t, t, vals[0], vals[1], vals[2])
+            continue
         if out:
             take(out)
         n += 1
@@ -160,9 +169,10 @@ def feed(lg: OnboardLog, asm, plan: dict, take) -> int:
 
 def assemble_onboard(path: Path, kind: str, cfg: StateConfig, note: str | None = None):
     """The whole onboard log as a StateSeries (InputError with a one-line reason when nothing is usable)."""
+    from mdk_mav.sources.onboard import EXTRA_STREAMS
     from mdk_mav.state import frame
     from mdk_mav.state.assembly import StateAssembler
-    from mdk_mav.state.series import Segment, StateSeries
+    from mdk_mav.state.series import StateSeries
 
     lg = read(path, kind, cfg)
     info = motor_info(lg, cfg)
@@ -175,21 +185,15 @@ def assemble_onboard(path: Path, kind: str, cfg: StateConfig, note: str | None =
     if plan["rate_hz"] is None:
         raise InputError(f"{path}: too few records to measure a rate (set state.rate_hz)")
     asm = StateAssembler(cfg, plan["rate_hz"], plan["position_source"])
-    segs: list[tuple[list[float], list[np.ndarray]]] = []
+    from mdk_mav.state.logs import Collect
 
-    def take(samples) -> None:
-        for s in samples:
-            if s.new_segment or not segs:
-                segs.append(([], []))
-            segs[-1][0].append(s.t)
-            segs[-1][1].append(s.x)
-
+    take = Collect()
     feed(lg, asm, plan, take)
     take(asm.flush())
     series = StateSeries(
-        segments=[Segment(np.asarray(ts, dtype=float), np.vstack(xs)) for ts, xs in segs],
-        rate_hz=plan["rate_hz"], position_source=plan["position_source"], source=str(path), warnings=[],
-        motor_channels=list(info["channels"]), motors_from=info["from"])
+        segments=take.segments(), rate_hz=plan["rate_hz"], position_source=plan["position_source"],
+        source=str(path), warnings=[], motor_channels=list(info["channels"]), motors_from=info["from"])
+    take.extras_into(series, {g: lg.sources.get(g, "") for g in EXTRA_STREAMS})
     w = series.warnings
     if note:
         w.append(note)

@@ -1,4 +1,11 @@
-"""The assembled 10-D state: time-aligned segments on one fixed-rate grid."""
+"""The assembled state: time-aligned segments on one fixed-rate grid, with the extra signals beside it.
+
+``X`` is the state the twin predicts and scores (N motors, x y z, roll pitch yaw); ``E`` holds the extra
+signals of :data:`mdk_mav.layout.EXTRA_FIELDS` on the same grid points (NaN where a group is missing or
+stale: an extra never drops a sample). ``StateSeries.extras`` names the groups with data, ``missing`` the
+state fields that were not measured (filled with 0, e.g. ``("x", "y")`` without an EKF position) and
+``health`` the autopilot's own records (:mod:`mdk_mav.state.health`).
+"""
 
 from __future__ import annotations
 
@@ -6,11 +13,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mdk_mav.layout import N_EXTRA
+
 
 @dataclass
 class Segment:
     t: np.ndarray  # (n,) float64 seconds, strictly increasing, on the grid
     X: np.ndarray  # (n, 10) float64 in STATE_FIELDS order, finite
+    E: np.ndarray | None = None  # (n, 12) float64 in EXTRA_FIELDS order, NaN where unavailable / stale
 
     def __len__(self) -> int:
         return len(self.t)
@@ -21,17 +31,22 @@ class Sample:
     t: float
     x: np.ndarray  # (10,)
     new_segment: bool
+    e: np.ndarray | None = None  # (12,) extras at this grid point, NaN where unavailable
 
 
 @dataclass
 class StateSeries:
     segments: list[Segment]
     rate_hz: float
-    position_source: str  # "local" | "global"
+    position_source: str  # "local" | "global" | "baro" (z only; x, y in ``missing``)
     source: str = ""
     warnings: list[str] = field(default_factory=list)
     motor_channels: list[int] | None = None  # servo channels of m1..mN (state/frame.py), None = unknown
     motors_from: str = ""  # where N came from: "HEARTBEAT MAV_TYPE_HEXAROTOR", "state.motor_channels", ...
+    extras: tuple[str, ...] = ()  # EXTRA_GROUPS with data in this log / link
+    extras_from: dict[str, str] = field(default_factory=dict)  # group -> message / record it came from
+    missing: tuple[str, ...] = ()  # state fields not measured (0 in X), e.g. ("x", "y")
+    health: list = field(default_factory=list)  # [state.health.HealthEvent], time order, sample clock
 
     @property
     def n_samples(self) -> int:
@@ -49,3 +64,8 @@ class StateSeries:
         X = np.concatenate([s.X for s in self.segments])
         idx = np.concatenate([np.full(len(s), i) for i, s in enumerate(self.segments)])
         return t, X, idx
+
+    def concat_extras(self) -> np.ndarray:
+        """(n, 12) E over all segments (NaN rows for a segment without extras)."""
+        parts = [s.E if s.E is not None else np.full((len(s), N_EXTRA), np.nan) for s in self.segments]
+        return np.concatenate(parts) if parts else np.zeros((0, N_EXTRA))
