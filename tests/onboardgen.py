@@ -119,6 +119,55 @@ def dataflash_text(duration_s: float = 10.0, att_hz: float = 25.0, rcou_hz: floa
     return "\n".join(lines) + "\n"
 
 
+# The FMT lines of ArduCopter 3.1, as its text logs (ArduPilot's Tools/LogAnalyzer/examples) carry them: ATT,
+# MOT, CTUN and CURR have no time column; GPS carries the GPS time of week (TimeMS) and the boot time (T, ms).
+AC31_FMT = """FMT, 128, 89, FMT, BBnNZ, Type,Length,Name,Format
+FMT, 129, 23, PARM, Nf, Name,Value
+FMT, 130, 45, GPS, BIHBcLLeeEefI, Status,TimeMS,Week,NSats,HDop,Lat,Lng,RelAlt,Alt,Spd,GCrs,VZ,T
+FMT, 131, 31, IMU, Iffffff, TimeMS,GyrX,GyrY,GyrZ,AccX,AccY,AccZ
+FMT, 132, 67, MSG, Z, Message
+FMT, 9, 19, CURR, hIhhhf, ThrOut,ThrInt,Volt,Curr,Vcc,CurrTot
+FMT, 11, 11, MOT, hhhh, Mot1,Mot2,Mot3,Mot4
+FMT, 4, 25, CTUN, hcefchhhh, ThrIn,SonAlt,BarAlt,WPAlt,DesSonAlt,AngBst,CRate,ThrOut,DCRate
+FMT, 1, 17, ATT, cccccCC, RollIn,Roll,PitchIn,Pitch,YawIn,Yaw,NavYaw
+FMT, 3, 6, MODE, Mh, Mode,ThrCrs
+FMT, 13, 4, EV, B, Id
+FMT, 19, 5, ERR, BB, Subsys,ECode"""
+
+
+def dataflash_text_31(duration_s: float = 20.0, gps_hz: float = 5.0, att_hz: float = 10.0,
+                      gps: bool = True) -> str:
+    """An ArduCopter 3.1-era text log: the header lines before the first FMT, the 3.1 FMT lines, PARM, MSG,
+    MODE by name, EV, then GPS at ``gps_hz`` (boot time in T) and ATT / CTUN / MOT at ``att_hz`` between them
+    (no time of their own), the barometric altitude in CTUN.BarAlt; ERR 11/2 (GPS glitch) near the end.
+    ``gps=False``: status 1 (no fix) throughout - still the time base."""
+    lines = ["9", "", "ArduCopter V3.1 (5c6503e2)", "Free RAM: 1044", "ArduPilot 2", AC31_FMT,
+             "PARM, SYSID_THISMAV, 1.000000", "PARM, FRAME, 1.000000", "PARM, GPS_HDOP_GOOD, 200.0000",
+             "MSG, ArduCopter V3.1 (5c6503e2)", "MODE, STABILIZE, 352", "EV, 10"]
+    n_gps = int(duration_s * gps_hz)
+    per = int(round(att_hz / gps_hz))
+    t0 = 66.937
+    for k in range(n_gps):
+        tb = t0 + k / gps_hz
+        st = 3 if gps else 1
+        lines.append(f"GPS, {st}, {109206800 + int(round(k * 1000 / gps_hz))}, 1774, 9, 2.42, "
+                     f"{-39.49503 + 1e-6 * k:.7f}, 176.7483511, 0.05, 46.82, 0.03, 202.77, 0.080000, "
+                     f"{int(round(tb * 1000))}")
+        for j in range(per):
+            s = (k * per + j) / att_hz
+            tr = truth(np.array([s]))
+            alt = 2.0 * min(1.0, s / 5.0)  # climbs to 2 m in 5 s and stays
+            lines.append(f"CTUN, 300, 0.00, {alt:.2f}, 0.000000, 0.00, 0, 10, 400, 0")
+            lines.append(f"ATT, {tr['roll'][0] + 1.0:.2f}, {tr['roll'][0]:.2f}, {tr['pitch'][0]:.2f}, "
+                         f"{tr['pitch'][0]:.2f}, 0.00, {tr['yaw'][0] % 360:.2f}, {tr['yaw'][0] % 360:.2f}")
+            pw = ", ".join(str(int(v)) for v in tr["pwm"][0])
+            lines.append(f"MOT, {pw}")
+        if k == n_gps - 10:
+            lines.append("ERR, 11, 2")
+    lines.append("EV, 11")
+    return "\n".join(lines) + "\n"
+
+
 # ---- ULog -------------------------------------------------------------------------------------------
 
 ULOG_MAGIC = b"ULog\x01\x12\x35"

@@ -157,9 +157,11 @@ def test_every_erle_log_assembles():
         if p.name.startswith(("22-12", "15-12", "6-3-")):  # 50 / 50 / 10 Hz
             assert r["assembly"]["stream_rates_hz"]["attitude"] == pytest.approx(50.0, rel=0.02)
             assert "mixed rates" in r["assembly"]["rate_note"]
-    nogps = assemble_log(ERLE / "19-10-2014_ALT_HOLD_test1.BIN", cfg)  # EKF1 all zeros: no position at all
-    assert any("PN/PE/PD stay 0" in w and "never seems to leave the ground" in w for w in nogps.warnings)
-    assert np.all(nogps.segments[0].X[:, 4:7] == 0.0)
+    # EKF1 all zeros (no position at all): z from the barometer, x and y marked missing (issue 22 item 5)
+    nogps = assemble_log(ERLE / "19-10-2014_ALT_HOLD_test1.BIN", cfg)
+    assert any("z from the barometer (BARO.Alt)" in w for w in nogps.warnings) and nogps.missing == ("x", "y")
+    X = np.concatenate([seg.X for seg in nogps.segments])
+    assert np.all(X[:, 4:6] == 0.0) and np.ptp(X[:, 6]) > 3.0  # the flight climbs a few metres
     nohoriz = assemble_log(ERLE / "6-3-2014_7.BIN", cfg)  # no GPS, but the EKF height moves
-    assert any("PN/PE stay 0" in w for w in nohoriz.warnings)
+    assert any("PN/PE stay 0" in w for w in nohoriz.warnings) and nohoriz.missing == ("x", "y")
     assert np.all(nohoriz.segments[0].X[:, 4:6] == 0.0) and np.ptp(nohoriz.segments[0].X[:, 6]) > 1.0

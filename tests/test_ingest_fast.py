@@ -116,6 +116,7 @@ def check_state(path: Path, cfg=None) -> None:
         assert np.array_equal(x.t, y.t) and np.array_equal(x.X, y.X)
         assert (x.E is None and y.E is None) or np.array_equal(x.E, y.E, equal_nan=True)  # the extras too
     assert (a.extras, a.extras_from) == (b.extras, b.extras_from)
+    assert a.health == b.health  # the autopilot's health events (state/health_mavlink.py)
 
 
 # ---- damage ------------------------------------------------------------------------------------------

@@ -33,6 +33,7 @@ import numpy as np
 
 from mdk_mav import log
 from mdk_mav.errors import InputError
+from mdk_mav.sources import dataflash_compat as compat
 from mdk_mav.sources.dataflash_records import EKF_TYPES, _Records, _text, _time_col
 from mdk_mav.sources.onboard import AP_FRAME_CLASS_MOTORS, AP_FRAME_NAMES, OnboardLog, motor_channels, wrap_pi
 
@@ -85,17 +86,20 @@ def _build(path: Path, rec: _Records, cfg, text: bool) -> OnboardLog:
                                                      "ArduSub", "Blimp"))), None)
     lg.vehicle = {"sysid": int(lg.params.get("SYSID_THISMAV", 1) or 1), "compid": 1,
                   "type": _vehicle_type(firmware), "autopilot": "ARDUPILOTMEGA", "firmware": firmware}
-    lg.frame = _frame(lg.params, msgs)
+    lg.frame = _frame(lg.params, msgs, compat.mot_count(rec))
 
     att_cols = rec.columns("ATT")
-    if att_cols and _time_col(att_cols) and {"Roll", "Pitch", "Yaw"} <= set(att_cols):
-        tc, unit = _time_col(att_cols)
-        pos, a = rec.get("ATT", [tc, "Roll", "Pitch", "Yaw"])
-        v = a[:, 1:] * _DEG
+    # 3.0 / 3.1: ATT, MOT, CTUN carry no time; the GPS records' boot time spreads them (dataflash_compat.py)
+    clock = compat.gps_clock(rec) if att_cols and not _time_col(att_cols) else None
+    if att_cols and (_time_col(att_cols) or clock) and {"Roll", "Pitch", "Yaw"} <= set(att_cols):
+        tc = _time_col(att_cols)
+        pos, a = rec.get("ATT", ([tc[0]] if tc else []) + ["Roll", "Pitch", "Yaw"])
+        t = a[:, 0] * tc[1] if tc else clock("ATT", pos)
+        v = a[:, -3:] * _DEG
         v[:, 2] = wrap_pi(v[:, 2])
-        lg.streams["attitude"] = (a[:, 0] * unit, v)
+        lg.streams["attitude"] = (t, v)
         lg.positions["attitude"] = pos
-        lg.sources["attitude"] = "ATT.Roll/Pitch/Yaw (degrees)"
+        lg.sources["attitude"] = "ATT.Roll/Pitch/Yaw (degrees)" + ("" if tc else "; time from GPS.T")
 
     ekf = _choose_ekf(rec, lg.params)
     if ekf is not None:
@@ -110,26 +114,42 @@ def _build(path: Path, rec: _Records, cfg, text: bool) -> OnboardLog:
         lg.positions["local"] = pos
         lg.sources["local"] = f"{name}.PN/PE/PD" + (" (core 0)" if "C" in cols else "")
         if len(a) and np.all(a[:, 1:4] == 0.0):
-            # seen on 2 of the 12 Erle flights (ArduCopter 3.3, EKF1 all zeros): z 0 throughout reads as
-            # a vehicle that never leaves the ground, so the airborne gate holds the whole flight out
-            lg.warnings.append(f"{path.name}: {name}.PN/PE/PD stay 0 for the whole log (the EKF has no "
-                               "position at all): the vehicle never seems to leave the ground, so no sample "
-                               "of it is scored or trained on")
+            # 2 of the 12 Erle flights (ArduCopter 3.3 without GPS): EKF1 all zeros. z 0 throughout would read
+            # as a vehicle that never leaves the ground: z comes from the barometer instead (below)
+            del lg.streams["local"], lg.positions["local"], lg.sources["local"]
+            lg.notes.append(f"{name}.PN/PE/PD stay 0 for the whole log (the EKF has no position)")
         elif len(a) and np.all(a[:, 1:3] == 0.0):
+            lg.missing = ["x", "y"]
             lg.warnings.append(f"{path.name}: {name}.PN/PE stay 0 for the whole log (no GPS: the EKF has no "
-                               "horizontal position); x, y are 0 in every sample")
+                               "horizontal position); x, y are not measured (0 in every sample)")
     from mdk_mav.sources.dataflash_extras import read_extras
 
-    read_extras(rec, lg, ekf)
+    read_extras(rec, lg, ekf, clock)
     glob = _global(rec)
-    if glob is not None:
+    if glob is not None and len(glob[2]):
         name, pos, t, v = glob
         lg.streams["global"] = (t, v)
         lg.positions["global"] = pos
         lg.sources["global"] = name
+    if not lg.has("local") and not lg.has("global"):
+        baro = compat.baro_z(rec, clock)
+        if baro is not None:
+            pos, t, z, src = baro
+            lg.streams["local"] = (t, np.column_stack([np.zeros(len(z)), np.zeros(len(z)), z]))
+            lg.positions["local"] = pos
+            lg.sources["local"] = src
+            lg.missing = ["x", "y"]
+            lg.warnings.append(f"{path.name}: no EKF or GPS position: z from the barometer "
+                               f"({src.split(' ')[0]}), x, y not measured (0 in every sample)")
 
     rc = rec.columns("RCOU")
-    if rc and _time_col(rc):
+    if not (rc and rec.counts.get("RCOU")):  # 3.0 / 3.1: MOT
+        got = compat.mot_motors(rec, motor_channels(lg, cfg), clock)
+        if got is not None:
+            lg.streams["motors"] = (got[1], got[2])
+            lg.positions["motors"] = got[0]
+            lg.sources["motors"] = got[3]
+    elif rc and _time_col(rc):
         tc, unit = _time_col(rc)
         names = []
         for ch in motor_channels(lg, cfg):
@@ -146,11 +166,33 @@ def _build(path: Path, rec: _Records, cfg, text: bool) -> OnboardLog:
             lg.sources["motors"] = "RCOU." + "/".join(names) + " (PWM)"
 
     lg.armed = _arming(rec, lg)
+    if not lg.armed and lg.has("motors"):
+        lg.armed = compat.armed_from_motors(*lg.streams["motors"], lg.params, cfg.pwm_min, cfg.pwm_max)
+        if lg.armed:
+            lg.notes.append("armed from the motor outputs (no ARM or EV arming record in the log)")
+    from mdk_mav.sources.dataflash_health import read_health
+
+    read_health(rec, lg, ekf[0] if ekf else None, _untimed(lg))
+    if lg.has("attitude") and "time from GPS.T" in lg.sources["attitude"]:
+        lg.notes.append("ATT, MOT and CTUN carry no time (ArduCopter 3.0 / 3.1): spread between the GPS "
+                        "records' boot times")
     times = [s[0] for s in lg.streams.values() if len(s[0])]
     if times:
         lg.t_first = float(min(t.min() for t in times))
         lg.t_last = float(max(t.max() for t in times))
     return lg
+
+
+def _untimed(lg: OnboardLog):
+    """Boot seconds for the records of a type without a time column (3.3's ERR, EV, MODE, MSG): the time of
+    the ATT record before each in the file; None without ATT."""
+    ref, refpos = lg.streams.get("attitude"), lg.positions.get("attitude")
+
+    def times(name: str, pos: np.ndarray):
+        if ref is None or not len(ref[0]):
+            return None
+        return ref[0][np.maximum(np.searchsorted(refpos, pos) - 1, 0)]
+    return times
 
 
 def _vehicle_type(firmware: str | None) -> str:
@@ -163,7 +205,7 @@ def _vehicle_type(firmware: str | None) -> str:
     return "unknown"
 
 
-def _frame(params: dict, msgs: list[str]) -> dict:
+def _frame(params: dict, msgs: list[str], mot_n: int | None = None) -> dict:
     fc = params.get("FRAME_CLASS")
     if fc is not None and int(fc) in AP_FRAME_CLASS_MOTORS:
         src = f"FRAME_CLASS={int(fc)}"
@@ -174,6 +216,8 @@ def _frame(params: dict, msgs: list[str]) -> dict:
         if m.startswith("Frame:"):
             name = m.split(":", 1)[1].strip().split()[0].upper() if m.split(":", 1)[1].strip() else ""
             return {"motors": AP_FRAME_NAMES.get(name), "source": f"MSG '{m}'"}
+    if mot_n:  # 3.0 / 3.1 log one MOT column per motor of the compiled frame
+        return {"motors": mot_n, "source": f"MOT record with {mot_n} motor columns (the compiled frame)"}
     if "FRAME" in params:
         return {"motors": None, "source": f"FRAME={int(params['FRAME'])} (orientation only; the motor count "
                                           "is compiled into this firmware)"}

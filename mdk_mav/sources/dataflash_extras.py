@@ -71,7 +71,7 @@ def read_extras(rec, lg, ekf: tuple[str, list[str]] | None, times=None) -> None:
     if ekf is not None and {"VN", "VE", "VD"} <= set(ekf[1]):
         name, cols = ekf
         got = _first_instance(timed(name, ["VN", "VE", "VD"] + (["C"] if "C" in cols else [])))
-        if got is not None:
+        if got is not None and np.any(got[2][:, :3] != 0.0):  # all zero: the EKF had no velocity (no GPS)
             put("velocity", got, got[2][:, :3], f"{name}.VN/VE/VD" + (" (core 0)" if "C" in cols else ""))
             return
     _gps_velocity(rec, lg, timed, put)

@@ -2,7 +2,8 @@
 
 * ``tlog``: an 8-byte big-endian microsecond timestamp, then a MAVLink 1 (0xFE) or 2 (0xFD) frame;
 * ``dataflash``: ArduPilot DataFlash binary, records start 0xA3 0x95 and the first one is FMT (type 0x80);
-* ``dataflash-text``: the text form of the same (``mavlogdump`` / Mission Planner .log), lines ``FMT, ...``;
+* ``dataflash-text``: the text form of the same (``mavlogdump`` / Mission Planner .log), lines ``FMT, ...``
+  (ArduCopter 3.0 / 3.1 text logs: after a few plain header lines);
 * ``ulog``: PX4 ULog, magic ``ULog\\x01\\x12\\x35``.
 
 A tlog whose first bytes are damaged is still found when a timestamped frame follows within the first 64 KB,
@@ -11,6 +12,7 @@ or when its name ends in .tlog (the tlog reader then reports the damage itself).
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -60,11 +62,28 @@ def _kind(head: bytes) -> str | None:
     if head.startswith(DF_HEAD) and len(head) > 2 and head[2] == DF_FMT:
         return "dataflash"
     text = head.lstrip(b"\xef\xbb\xbf \t\r\n")
-    if text.startswith(b"FMT,"):
+    if text.startswith(b"FMT,") or _text_log_after_header(text):
         return "dataflash-text"
     if _tlog_like(head):
         return "tlog"
     return None
+
+
+_FMT_LINE = re.compile(rb"^FMT, *\d+, *\d+, *[A-Za-z0-9_]+, ")
+
+
+def _text_log_after_header(text: bytes, max_lines: int = 12) -> bool:
+    """ArduCopter 3.0 / 3.1 text logs (ArduPilot's LogAnalyzer examples) start with a few plain lines - the
+    log number, the firmware, ``Free RAM: 1044`` - before the first FMT line: printable lines, then
+    ``FMT, 128, 89, FMT, ...`` within the first ``max_lines``."""
+    lines = text[:4096].split(b"\n")[:max_lines]
+    for line in lines:
+        line = line.rstrip(b"\r")
+        if _FMT_LINE.match(line):
+            return True
+        if any(c < 0x20 and c != 0x09 or c > 0x7E for c in line):
+            return False
+    return False
 
 
 def detect(path: str | Path) -> Detected:

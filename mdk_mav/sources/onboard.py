@@ -61,6 +61,8 @@ class OnboardLog:
     t_last: float | None = None
     warnings: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)  # how streams were chosen (instances, fallbacks)
+    health: dict = field(default_factory=dict)  # health records (sources/dataflash_health.py, ulog_health.py)
+    missing: list[str] = field(default_factory=list)  # state fields not measured (0 in X), e.g. ["x", "y"]
 
     def has(self, stream: str) -> bool:
         s = self.streams.get(stream)

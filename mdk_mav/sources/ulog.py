@@ -36,10 +36,11 @@ TOPICS = ["vehicle_attitude", "vehicle_local_position", "vehicle_global_position
 
 
 def _all_topics() -> list[str]:
-    """The state's topics, the extra signals' (sources/ulog_extras.py)."""
+    """The state's topics, the extra signals' (sources/ulog_extras.py), the health records'."""
     from mdk_mav.sources.ulog_extras import TOPICS as EXTRA_TOPICS
+    from mdk_mav.sources.ulog_health import TOPICS as HEALTH_TOPICS
 
-    return TOPICS + EXTRA_TOPICS
+    return TOPICS + EXTRA_TOPICS + HEALTH_TOPICS
 ARMING_STATE_ARMED = 2
 
 
@@ -138,6 +139,9 @@ def _build(path: Path, u, cfg, printed: str) -> OnboardLog:
     from mdk_mav.sources.ulog_extras import read_extras
 
     read_extras(lg, topics)
+    from mdk_mav.sources.ulog_health import read_health
+
+    read_health(lg, u, topics)
     lg.frame = _frame(lg.params, lg.params.get("MAV_TYPE"), topics)  # before the motors: auto reads N
     _motors(lg, topics, cfg)
 

@@ -17,7 +17,8 @@ from pathlib import Path
 from mdk_mav import STATE_FIELDS
 from mdk_mav.config import StateConfig
 from mdk_mav.sources.tlog import MAV_AUTOPILOT_INVALID, iter_tlog
-from mdk_mav.state.inspect_signals import extras_onboard, extras_tlog, format_lines
+from mdk_mav.state.health import events_from_log
+from mdk_mav.state.inspect_signals import extras_onboard, extras_tlog, format_lines, health_block
 
 ARMED_FLAG = 128  # MAV_MODE_FLAG_SAFETY_ARMED
 _STREAMS = ("SERVO_OUTPUT_RAW", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT", "ATTITUDE")
@@ -66,7 +67,11 @@ def inspect_tlog(path: str | Path, cfg: StateConfig) -> dict:
     beats: list[tuple[float, bool]] = []
     vtype = autopilot = None
     used_channels: set[int] = set()
+    from mdk_mav.state.health import HealthMonitor
+
+    monitor = HealthMonitor()
     for t, msg in stream:
+        monitor.push(t, msg)
         mtype = msg.get_type()
         counts[mtype] += 1
         if first_t is None:
@@ -135,6 +140,8 @@ def inspect_tlog(path: str | Path, cfg: StateConfig) -> dict:
                      for k, n in sorted(counts.items())},
         "fields": fields,
         "extras": extras_tlog(counts, plan["position_source"]),
+        "health": health_block(monitor.events),
+        "t0_s": first_t,
         "assembly": {
             "position_source": plan["position_source"],
             "stream_rates_hz": {k: (round(v, 3) if v else None) for k, v in plan["stream_rates"].items()},
@@ -290,6 +297,8 @@ def inspect_onboard(path: Path, kind: str, cfg: StateConfig) -> dict:
         "streams": stream_msgs,
         "fields": fields,
         "extras": extras_onboard(lg.sources, lg.has),
+        "health": health_block(events_from_log(lg)),
+        "t0_s": t0,
         "assembly": {
             "position_source": pos,
             "stream_rates_hz": {k: (round(x, 3) if x else None) for k, x in plan["stream_rates"].items()},

@@ -66,8 +66,8 @@ def format_lines(r: dict) -> list[str]:
         t0 = r.get("t0_s") or 0.0
         shown = _pick(ev, TIMELINE_MAX)
         for e in shown:
-            lines.append(f"  {e['t'] - t0:8.1f} s  {SEVERITY_NAMES.get(e['severity'], '?'):<9}{e['kind']:<11}"
-                         f"{e['text']}")
+            sev = SEVERITY_NAMES.get(e["severity"], "?")
+            lines.append(f"  {e['t'] - t0:8.1f} s  {sev:<10}{e['kind']:<11}{e['text']}")
         if len(shown) < len(ev):
             lines.append(f"  ... {len(ev) - len(shown)} more (--json lists them all)")
     return lines

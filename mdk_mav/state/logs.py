@@ -140,19 +140,24 @@ def assemble_mavlink(path: str | Path, cfg: StateConfig, progress: bool = False,
         raise InputError(f"{path}: too few messages to measure a rate (set state.rate_hz)")
     stream.sysid = plan["sysid"]
     asm = StateAssembler(cfg, plan["rate_hz"], plan["position_source"])
+    from mdk_mav.state.health import HealthMonitor
+
+    mon = HealthMonitor()
     take = Collect()
     found = stream.telemetry_rows() if fast else None
     if found is not None:
-        from mdk_mav.state.tlog_decoded import decoded
+        from mdk_mav.state import tlog_decoded
 
-        take(asm.push_decoded(*decoded(*found, cfg)))
+        take(asm.push_decoded(*tlog_decoded.decoded(*found, cfg)))
+        tlog_decoded.health(*found, mon)
     else:
-        _push_messages(stream, asm, take, progress)
+        _push_messages(stream, asm, take, progress, mon)
     take(asm.flush())
     stream.require_messages()
     series = StateSeries(segments=take.segments(), rate_hz=plan["rate_hz"],
                          position_source=plan["position_source"], source=str(path), warnings=[])
     take.extras_into(series, asm.extras_from)
+    series.health = mon.events
     series.warnings.extend(_warnings(path, stream, asm))
     require_samples(path, series, asm, cfg)
     logger.debug("assembled", path=str(path), n_segments=len(series.segments), fast=found is not None,
@@ -196,7 +201,7 @@ class Collect:
                 s.E = None
 
 
-def _push_messages(stream, asm: StateAssembler, take, progress: bool) -> None:
+def _push_messages(stream, asm: StateAssembler, take, progress: bool, monitor=None) -> None:
     """The decoding path: every frame through pymavlink, message by message."""
     bar = None
     if progress:
@@ -204,11 +209,14 @@ def _push_messages(stream, asm: StateAssembler, take, progress: bool) -> None:
 
         bar = tqdm(total=stream.bytes_total, unit="B", unit_scale=True, desc=stream.path.name, leave=False)
     push = asm.push
+    watch = monitor.push if monitor is not None else None
     n = 0
     for t, msg in stream:
         out = push(t, msg)
         if out:
             take(out)
+        if watch is not None:
+            watch(t, msg)
         n += 1
         if bar is not None and n % 2000 == 0:
             bar.n = stream.bytes_good

@@ -194,6 +194,10 @@ def assemble_onboard(path: Path, kind: str, cfg: StateConfig, note: str | None =
         segments=take.segments(), rate_hz=plan["rate_hz"], position_source=plan["position_source"],
         source=str(path), warnings=[], motor_channels=list(info["channels"]), motors_from=info["from"])
     take.extras_into(series, {g: lg.sources.get(g, "") for g in EXTRA_STREAMS})
+    from mdk_mav.state.health import events_from_log
+
+    series.health = events_from_log(lg)
+    series.missing = tuple(lg.missing)
     w = series.warnings
     if note:
         w.append(note)

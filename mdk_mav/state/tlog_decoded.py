@@ -90,3 +90,37 @@ def _ms(a: np.ndarray) -> list[float]:
 def _scaled(a: np.ndarray, k: float) -> list[float]:
     """``int_field * k`` as Python computes it for one message: the integer is exact in float64."""
     return (a.astype(np.float64) * k).tolist()
+
+
+# the health monitor's messages (state/health_mavlink.py) and the fields its neutral methods take, in order
+HEALTH = {253: ("statustext", ["severity", "text"]),
+          0: ("heartbeat", ["type", "autopilot", "base_mode", "custom_mode", "system_status"]),
+          1: ("sys_status", ["onboard_control_sensors_present", "onboard_control_sensors_enabled",
+                             "onboard_control_sensors_health"]),
+          24: ("gps_raw", ["fix_type", "eph", "satellites_visible"]),
+          193: ("ekf_status", ["flags", "velocity_variance", "pos_horiz_variance", "pos_vert_variance",
+                               "compass_variance"]),
+          241: ("vibration", ["vibration_x", "vibration_y", "vibration_z", "clipping_0", "clipping_1",
+                              "clipping_2"]),
+          147: ("battery_status", ["id", "charge_state", "battery_remaining"])}
+
+
+def health(w, rows, monitor) -> None:
+    """The locked vehicle's health messages of a fast walk into ``monitor``'s neutral methods, in file
+    order, with the values pymavlink would give (tlog_scan.fields)."""
+    from mdk_mav.sources import tlog_scan
+
+    r = locked_rows(w, rows, list(HEALTH))
+    if not len(r):
+        return
+    mid = w.mid[r]
+    per = {}
+    for m, (name, fields) in HEALTH.items():
+        sel = r[mid == m]
+        if len(sel):
+            f = tlog_scan.fields(w, m, fields, sel)
+            per[m] = (getattr(monitor, name), zip(w.t[sel].tolist(), *(f[k].tolist() for k in fields),
+                                                  strict=True).__next__)
+    for m in mid.tolist():
+        fn, nxt = per[m]
+        fn(*nxt())
