@@ -166,7 +166,11 @@ def _build(path: Path, rec: _Records, cfg, text: bool) -> OnboardLog:
             lg.sources["motors"] = "RCOU." + "/".join(names) + " (PWM)"
 
     lg.armed = _arming(rec, lg)
-    if not lg.armed and lg.has("motors"):
+    starts = [float(t[0]) for t, _ in lg.streams.values() if len(t)]
+    if lg.armed and not lg.armed[0][1] and starts:  # a disarm first: logging began at arming (LOG_DISARMED 0)
+        lg.armed.insert(0, (min(starts), True))
+        lg.notes.append("the log starts armed (its first arming record is a disarm)")
+    elif not lg.armed and lg.has("motors"):
         lg.armed = compat.armed_from_motors(*lg.streams["motors"], lg.params, cfg.pwm_min, cfg.pwm_max)
         if lg.armed:
             lg.notes.append("armed from the motor outputs (no ARM or EV arming record in the log)")

@@ -144,6 +144,11 @@ class StateAssembler(AssemblerInputs):
         """Drop everything held (e.g. after the live link reconnects)."""
         self._new_session()
 
+    @property
+    def xy_missing(self) -> bool:
+        """The position is global and never had a fix: x, y are held at 0 (only the height is measured)."""
+        return self.position_source == "global" and self._origin is not None and self._origin[3]
+
     # -- time ----------------------------------------------------------------------------------------
 
     def _time(self, t: float, boot_s: float, stream: int) -> float | None:

@@ -158,6 +158,8 @@ def assemble_mavlink(path: str | Path, cfg: StateConfig, progress: bool = False,
                          position_source=plan["position_source"], source=str(path), warnings=[])
     take.extras_into(series, asm.extras_from)
     series.health = mon.events
+    if asm.xy_missing:
+        series.missing = ("x", "y")
     series.warnings.extend(_warnings(path, stream, asm))
     require_samples(path, series, asm, cfg)
     logger.debug("assembled", path=str(path), n_segments=len(series.segments), fast=found is not None,
