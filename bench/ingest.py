@@ -1,19 +1,24 @@
-"""Ingest speed: assembling a flight's state vs a bare pymavlink scan of the same message types in one file.
+"""Ingest speed: mdk-mav's assembly of a flight's state (with the extra signals and the health records)
+side by side with the fastest decoders on the package index, and a bare pymavlink scan.
 
     python3 bench/ingest.py [FLIGHT.tlog ...] [--long LONG.tlog] [--real] [--bin FLIGHT.bin] [--repeat N]
 
 The tlogs: the FLIGHT.tlog arguments, else tlogs/train_nominal.tlog when it exists, else a generated
 10-minute 50 Hz flight (tests/mavgen.py); ``--long``: a 60-minute flight, simulated first when the file does
-not exist (``mdk-mav simulate --scenario nominal --duration 3600``; minutes on a 2-core machine); ``--real``:
-also every tlog in ../shared/tlogs/real. For each tlog, best of N: the bare scan (pymavlink's
-``mavmmaplog`` + ``recv_match(type=[ATTITUDE, LOCAL_POSITION_NED, SERVO_OUTPUT_RAW])``, its type-filtered
-fast way), ``assemble_log`` (the fast path: frames filtered on message id before decoding) and, once,
-``assemble_mavlink(fast=False)`` (every frame decoded, the path before 2026-12-16). Printed: MB/s of each and
-the ratio assemble speed / bare scan speed (target >= 3; issue 10's target was >= 0.8).
+not exist (``mdk-mav simulate --scenario nominal --duration 3600 --rates 40,20,25``: attitude / position /
+motors at 40 / 20 / 25 Hz, as issue 22 measured; ~40 min on a loaded 2-core machine); ``--real``: also every
+tlog in ../shared/tlogs/real. For each tlog, best of N, alternating so that load changes hit all alike:
 
-The DataFlash log: --bin, else the longest 50 Hz Erle flight in ../shared/logs when that exists; its
-scan is ``recv_match`` over ATT, the EKF record and RCOU (DFReader's type-filtered path). Its reader already
-filters on the format id (the DFReader index: only the needed record types are unpacked).
+* ``fasttlogparser.parseTLog`` (PyPI, C++: every message into numpy columns) - the reference;
+* the bare scan (pymavlink's ``mavmmaplog`` + ``recv_match`` over the 3 state messages);
+* ``assemble_log``: read + plan + assembly of the state, the extras and the health events.
+
+Printed: seconds, MB/s and the ratio assemble / fasttlogparser (issue 22 item 6: target <= 2).
+
+The DataFlash log: --bin, else the largest Erle flight in ../shared/logs (6-3-2014_7.BIN, 3.4 MB; 50 / 50 /
+10 Hz); ``mavparser.parse`` (PyPI, C: every record into dicts) against ``assemble_log`` and pymavlink's
+type-filtered ``recv_match`` over ATT, the EKF record and RCOU. A decoder that is not installed is reported
+and skipped (pip install fasttlogparser --no-build-isolation; pip install mavparser).
 """
 
 from __future__ import annotations
@@ -63,6 +68,34 @@ def best(fn, repeat: int) -> tuple[float, object]:
     return b, out
 
 
+def competitor(kind: str):
+    """(name, fn(path)) of the package-index decoder for ``kind``, or (name, None) when not installed."""
+    try:
+        if kind == "tlog":
+            import fasttlogparser
+
+            return "fasttlogparser", lambda p: fasttlogparser.parseTLog(str(p))
+        import mavparser
+
+        return "mavparser", lambda p: mavparser.parse(str(p))
+    except Exception as e:  # noqa: BLE001 -- missing or broken: say so, measure the rest
+        name = "fasttlogparser" if kind == "tlog" else "mavparser"
+        print(f"[{kind}] {name} unavailable: {type(e).__name__}: {e}")
+        return name, None
+
+
+def best_alternating(fns: dict, repeat: int) -> dict:
+    """Best wall time of each function over ``repeat`` rounds, one call of each per round."""
+    out = {k: float("inf") for k in fns}
+    res = {}
+    for _ in range(repeat):
+        for k, fn in fns.items():
+            t = time.perf_counter()
+            res[k] = fn()
+            out[k] = min(out[k], time.perf_counter() - t)
+    return out, res
+
+
 def measure(path: Path, scan, label: str, repeat: int, decoding: bool = False) -> None:
     from mdk_mav.config import Config
     from mdk_mav.errors import InputError
@@ -70,34 +103,44 @@ def measure(path: Path, scan, label: str, repeat: int, decoding: bool = False) -
 
     cfg = Config().state
     mb = path.stat().st_size / 1e6
-    scan(path)  # warm the page cache and the readers' imports for both
-    t_scan, n = best(lambda: scan(path), repeat)
+    name, comp = competitor("tlog" if label == "tlog" else "bin")
+    scan(path)  # warm the page cache and the readers' imports for all
     try:
-        t_asm, s = best(lambda: assemble_log(path, cfg), repeat)
+        assemble_log(path, cfg)
     except InputError as e:
         print(f"[{label}] {path.name}: {e}")
         return
-    print(f"[{label}] file  {path} ({mb:.2f} MB, {n} state messages)")
+    fns = {"scan": lambda: scan(path), "assemble": lambda: assemble_log(path, cfg)}
+    if comp is not None:
+        comp(path)
+        fns[name] = lambda: comp(path)
+    t, res = best_alternating(fns, repeat)
+    s = res["assemble"]
+    print(f"[{label}] file  {path} ({mb:.2f} MB, {res['scan']} state messages)")
     print(f"[{label}] series {s.n_samples} samples, {len(s.segments)} segment(s), {s.rate_hz:g} Hz, "
-          f"{s.duration_s:.0f} s, position {s.position_source}")
-    print(f"[{label}] bare scan     {t_scan:.3f} s  {mb / t_scan:6.2f} MB/s  (recv_match over the 3 state "
-          f"messages, best of {repeat})")
-    print(f"[{label}] assemble_log  {t_asm:.3f} s  {mb / t_asm:6.2f} MB/s  (read + plan + assembly, best of "
-          f"{repeat})")
+          f"{s.duration_s:.0f} s, position {s.position_source}; extras {', '.join(s.extras) or '-'}; "
+          f"{len(s.health)} health events")
+    if comp is not None:
+        print(f"[{label}] {name:<14}{t[name]:.3f} s  {mb / t[name]:6.2f} MB/s  (best of {repeat})")
+    print(f"[{label}] bare scan     {t['scan']:.3f} s  {mb / t['scan']:6.2f} MB/s  (recv_match over the "
+          f"state messages, best of {repeat})")
+    print(f"[{label}] assemble_log  {t['assemble']:.3f} s  {mb / t['assemble']:6.2f} MB/s  (read + plan + "
+          f"state + extras + health, best of {repeat})")
     if decoding:
         t_old, _ = best(lambda: assemble_mavlink(path, cfg, fast=False), 1)
         print(f"[{label}] decoding path {t_old:.3f} s  {mb / t_old:6.2f} MB/s  "
-              "(assemble_mavlink(fast=False), every frame decoded, once)")
-    target = "target >= 3" if decoding else "issue 10's target >= 0.8"
-    print(f"[{label}] ratio assemble/bare-scan speed = {t_scan / t_asm:.2f}  ({target})")
+              "(assemble_mavlink(fast=False), every frame decoded by pymavlink, once)")
+    if comp is not None:
+        print(f"[{label}] ratio assemble/{name} time = {t['assemble'] / t[name]:.2f}  (target <= 2)")
+    print(f"[{label}] ratio assemble/bare-scan speed = {t['scan'] / t['assemble']:.2f}")
 
 
 def long_flight(path: Path) -> Path:
     if not path.exists():
         print(f"simulating a 60-minute flight: {path} (takes minutes)", flush=True)
         exe = Path(sys.executable).parent / "mdk-mav"
-        subprocess.run([str(exe), "simulate", "--scenario", "nominal", "--duration", "3600", "--no-progress",
-                        "-o", str(path)], check=True)
+        subprocess.run([str(exe), "simulate", "--scenario", "nominal", "--duration", "3600", "--rates",
+                        "40,20,25", "--no-progress", "-o", str(path)], check=True)
     return path
 
 

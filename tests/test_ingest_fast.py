@@ -304,3 +304,56 @@ def test_first_record_odd(corner, tmp_path):
         p.write_bytes(variant)
         check_walk(p)
         check_stream(p)
+
+
+# ---- the whole-log shortcuts (issue 22 item 6): each taken only where it gives the reader's result ------
+
+
+@pytest.mark.parametrize("path", PROJECT + REAL_LOGS, ids=lambda p: p.name)
+def test_prescan_from_the_walk_is_the_header_prescan(path):
+    from mdk_mav.sources import tlog
+
+    tlog.forget_prescan()
+    got = tlog._prescan_walked(path, 0)
+    want = tlog._prescan(path, 0)
+    tlog.forget_prescan()
+    if got is not None:
+        assert (got[0], got[2]) == (want[0], want[2])
+        assert {k: list(v) for k, v in got[1].items()} == want[1]
+
+
+def test_clean_project_logs_take_the_tiled_walk_and_the_batch_assembly():
+    """So that test_state_identical_on_every_log compares the shortcuts, not the fallbacks."""
+    from mdk_mav.sources import tlog
+    from mdk_mav.state import batch, tlog_decoded
+    from mdk_mav.state.logs import plan_mavlink, tlog_channels
+
+    p = ROOT / "tlogs" / "train_nominal.tlog"
+    if not p.exists():
+        pytest.skip("no project tlogs")
+    data = p.read_bytes()
+    assert tlog_scan._tiled_reading(data, tlog_scan._mavlink()) is not None
+    cfg, _ = tlog_channels(p, Config().state)
+    found = TlogStream(p).telemetry_rows()
+    plan = plan_mavlink(p, cfg)
+    assert batch.assemble(tlog_decoded.arrays(*found, cfg), cfg, plan["rate_hz"], "local") is not None
+    tlog.forget_prescan()
+    damaged = bytearray(data)
+    damaged[5000] ^= 0xFF  # one flipped byte: no more tiling or a bad CRC, the reader's own loop takes it
+    assert tlog_scan._tiled_reading(bytes(damaged), tlog_scan._mavlink()) is None
+
+
+def test_crc_many_is_pymavlinks_x25crc():
+    from pymavlink.generator.mavcrc import x25crc
+
+    rng = np.random.default_rng(4)
+    D = rng.integers(0, 256, 600, dtype=np.uint8)
+    start = np.array([0, 10, 50, 300])
+    end = np.array([9, 40, 80, 555])
+    extra = np.array([50, 39, 185, 0])
+    want = []
+    for a, b, x in zip(start, end, extra, strict=True):
+        c = x25crc(bytes(D[a:b]))
+        c.accumulate(bytes([int(x)]))
+        want.append(c.crc)
+    assert tlog_scan.crc_many(D, start, end, extra).tolist() == want

@@ -193,7 +193,7 @@ class TlogStream:
         if self._used:
             raise RuntimeError("a TlogStream can be iterated once")
         try:
-            w = tlog_scan.walk(self.path.read_bytes())
+            w = tlog_scan.walk_file(self.path)  # the pre-scan's walk when it had one (sources/tlog_scan.py)
         except tlog_scan.Unsupported as e:
             logger.debug("tlog_fast_walk_unsupported", path=str(self.path), reason=str(e))
             return None
@@ -250,6 +250,15 @@ class TlogStream:
         # After the flush: the locked vehicle's telemetry is taken at once; the lock only needs its newest
         # time, handed over before anything else (a heartbeat, another sender) can move the lock.
         code = (lock.locked[0] << 8) | lock.locked[1] if lock.locked else -1
+        rest = np.asarray(rel[j:], dtype=np.int64)
+        tel = rest[w.mid[rest] != 0]
+        if code >= 0 and bool((w.src[tel] == code).all()):
+            # every later telemetry frame is the locked vehicle's: nothing can move the lock (a re-lock needs
+            # another sender's telemetry), so the loop below would take them all - at once here
+            rows.extend(tel.tolist())
+            if len(tel):
+                lock.telemetry(ts[int(tel[-1])], lock.locked)
+            return rows
         held = None
         for i in rel[j:]:
             s = srcs[i]
@@ -325,7 +334,7 @@ def prescan(path: str | Path, sysid: int = 0, info: dict | None = None) -> tuple
     key = (str(Path(path).resolve()), st.st_size, st.st_mtime_ns, int(sysid))
     hit = _PRESCAN_CACHE.get(key)
     if hit is None:
-        hit = _prescan(path, sysid)
+        hit = _prescan_walked(path, sysid) or _prescan(path, sysid)
         _PRESCAN_CACHE.clear()
         _PRESCAN_CACHE[key] = hit
     if info is not None:
@@ -334,8 +343,56 @@ def prescan(path: str | Path, sysid: int = 0, info: dict | None = None) -> tuple
 
 
 def forget_prescan() -> None:
-    """Drop the kept result (a big log's stream times are worth hundreds of MB)."""
+    """Drop the kept result (a big log's stream times are worth hundreds of MB) and the kept walk."""
+    from mdk_mav.sources import tlog_scan
+
     _PRESCAN_CACHE.clear()
+    tlog_scan.forget()
+
+
+def _prescan_walked(path: str | Path, sysid: int):
+    """:func:`_prescan`'s result from the fast walk (kept for the assembly, which walks the file anyway),
+    for a file whose every byte is in a good frame - then the headers-only walk meets exactly those frames;
+    None otherwise (or when no vehicle is confirmed), and the headers are walked."""
+    from mdk_mav.sources import tlog_scan
+
+    try:
+        w = tlog_scan.walk_file(path)
+    except tlog_scan.Unsupported:
+        return None
+    if not len(w.q) or not tlog_scan.tiled(w):
+        return None
+    D = np.frombuffer(w.data, dtype=np.uint8)
+    plen = D[w.q + 1]
+    lock = VehicleLock(sysid, RELOCK_S, source=Path(path).name, quiet=True)
+    chosen = None
+    rel = np.flatnonzero(np.isin(w.mid, _SCAN_IDS) | ((w.mid == 0) & (plen >= 6)))
+    srcs, mids, ts = w.src[rel].tolist(), w.mid[rel].tolist(), w.t[rel].tolist()
+    hbs = rel[w.mid[rel] == 0]
+    hb = tlog_scan.fields(w, 0, ["type", "autopilot"], hbs)
+    hb_of = dict(zip(hbs.tolist(), zip(hb["type"].tolist(), hb["autopilot"].tolist(), strict=True),
+                     strict=True))
+    for i, s, m, t in zip(rel.tolist(), srcs, mids, ts, strict=True):
+        src = (s >> 8, s & 0xFF)
+        if m == 0:
+            lock.heartbeat(0.0, src, is_autopilot(*hb_of[i]))
+            continue
+        lock.telemetry(t, src)
+        if lock.confirmed:
+            chosen = lock.locked
+            break
+    if chosen is None:
+        return None
+    code = (chosen[0] << 8) | chosen[1]
+    mine = rel[w.src[rel] == code]
+    times = {}
+    for mid in _SCAN_IDS:
+        r = mine[w.mid[mine] == mid]
+        if len(r):
+            times[mid] = tlog_scan.first_u32(w, r)  # an array; the header walk gives a list (same values)
+    first_hb = mine[w.mid[mine] == 0]
+    mav_type = hb_of[int(first_hb[0])][0] if len(first_hb) else None
+    return chosen[0], times, {"compid": chosen[1], "mav_type": mav_type}
 
 
 def _prescan(path: str | Path, sysid: int) -> tuple[int, dict[int, list[int]], dict]:

@@ -68,7 +68,7 @@ def unwrap_step(prev_raw: float, prev_unwrapped: float, raw: float) -> float:
 
 def median_rate(boot_times: Iterable[float]) -> float | None:
     """Rate (Hz) from the median positive interval of a stream's autopilot times (seconds); None if < 2."""
-    t = np.asarray(sorted(boot_times), dtype=float)
+    t = np.sort(np.asarray(boot_times, dtype=float))
     if len(t) < 2:
         return None
     d = np.diff(t)

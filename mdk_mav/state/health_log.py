@@ -8,10 +8,12 @@ import numpy as np
 from mdk_mav.state.health import (
     ALERT,
     CRITICAL,
+    EKF_FAILSAFE_S,
     EMERGENCY,
     ERROR,
     FS_EKF_THRESH,
     GPS_HDOP_GOOD,
+    HYSTERESIS,
     INFO,
     NOTICE,
     VIBE_BAD,
@@ -197,7 +199,7 @@ def events(lg) -> list:
         out += _modes(h["mode"])
     if "ekf" in h:
         chk = EkfCheck(h["ekf"]["source"], float(p.get("FS_EKF_THRESH", FS_EKF_THRESH) or FS_EKF_THRESH))
-        _run(h["ekf"], lambda t, v: chk.update(t, *v, out))
+        _run(_busy(h["ekf"], chk.thresh * HYSTERESIS, EKF_FAILSAFE_S), lambda t, v: chk.update(t, *v, out))
     if "vibe" in h:
         _vibe(h["vibe"], out)
     if "battery" in h:
@@ -223,6 +225,24 @@ def events(lg) -> list:
         _px4_status(h["px4_status"], out)
     out.sort(key=lambda e: e.t)
     return out
+
+
+def _busy(table: dict, level: float, hold_s: float) -> dict:
+    """The rows a level check can act on: where a value is at or above ``level`` (below it, with nothing
+    reached, the checks do nothing) and ``hold_s`` after them (falling back, a rule clearing); the rest of a
+    50 Hz EKF record is skipped, the events are the same."""
+    t, v = table["t"], np.asarray(table["v"], dtype=float)
+    hot = np.flatnonzero((v >= level).any(axis=1))
+    if not len(hot):
+        return {"t": t[:0], "v": v[:0]}
+    keep = np.zeros(len(t), dtype=bool)
+    keep[hot] = True
+    stop = np.searchsorted(t, t[hot] + hold_s, side="right") + 1  # a row past the hold, to see it clear
+    mark = np.zeros(len(t) + 2, dtype=np.int64)
+    np.add.at(mark, hot, 1)
+    np.add.at(mark, np.minimum(stop, len(t) + 1), -1)
+    keep |= np.cumsum(mark)[: len(t)] > 0
+    return {"t": t[keep], "v": v[keep]}
 
 
 def _run(table: dict, fn) -> None:

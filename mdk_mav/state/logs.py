@@ -80,8 +80,8 @@ def plan_mavlink(path: str | Path, cfg: StateConfig) -> dict:
     sysid, times = tlog.prescan(path, cfg.sysid, info)
     unit = {tlog.SERVO_OUTPUT_RAW_ID: 1e-6}  # time_usec; the others are time_boot_ms
     rates = {mid: median_rate(np.asarray(v, dtype=float) * unit.get(mid, 1e-3)) for mid, v in times.items()}
-    has_local = bool(times.get(tlog.LOCAL_POSITION_NED_ID))
-    has_global = bool(times.get(tlog.GLOBAL_POSITION_INT_ID))
+    has_local = len(times.get(tlog.LOCAL_POSITION_NED_ID, ())) > 0  # lists or arrays (tlog.prescan)
+    has_global = len(times.get(tlog.GLOBAL_POSITION_INT_ID, ())) > 0
     if cfg.position_source == "auto":
         pos = "local" if has_local else ("global" if has_global else None)
     else:
@@ -145,17 +145,25 @@ def assemble_mavlink(path: str | Path, cfg: StateConfig, progress: bool = False,
     mon = HealthMonitor()
     take = Collect()
     found = stream.telemetry_rows() if fast else None
+    batched = None
     if found is not None:
-        from mdk_mav.state import tlog_decoded
+        from mdk_mav.state import batch, tlog_decoded
 
-        take(asm.push_decoded(*tlog_decoded.decoded(*found, cfg)))
+        cols = tlog_decoded.arrays(*found, cfg)
+        batched = batch.assemble(cols, cfg, plan["rate_hz"], plan["position_source"])  # None: not clean
+        if batched is None:
+            take(asm.push_decoded(*tlog_decoded.decoded(*found, cfg, cols)))
+        else:
+            asm.counters.update(batched["counters"])
+            asm.extras_from.update(batched["extras_from"])
         tlog_decoded.health(*found, mon)
     else:
         _push_messages(stream, asm, take, progress, mon)
     take(asm.flush())
     stream.require_messages()
-    series = StateSeries(segments=take.segments(), rate_hz=plan["rate_hz"],
-                         position_source=plan["position_source"], source=str(path), warnings=[])
+    segments = batched["segments"] if batched else take.segments()
+    series = StateSeries(segments=segments, rate_hz=plan["rate_hz"], position_source=plan["position_source"],
+                         source=str(path), warnings=[])
     take.extras_into(series, asm.extras_from)
     series.health = mon.events
     if asm.xy_missing:
@@ -163,6 +171,7 @@ def assemble_mavlink(path: str | Path, cfg: StateConfig, progress: bool = False,
     series.warnings.extend(_warnings(path, stream, asm))
     require_samples(path, series, asm, cfg)
     logger.debug("assembled", path=str(path), n_segments=len(series.segments), fast=found is not None,
+                 batch=batched is not None,
                  rate_hz=series.rate_hz, **asm.counters)
     return series
 

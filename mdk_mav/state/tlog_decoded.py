@@ -29,35 +29,46 @@ def locked_rows(w, rows, ids) -> np.ndarray:
     return cand[w.src[cand] == w.src[r[j]]]
 
 
-def decoded(w, rows: list[int], cfg: StateConfig) -> tuple[list[str], dict]:
-    """(kinds in arrival order, {kind: values}) for :meth:`StateAssembler.push_decoded`."""
+KINDS = ("ATTITUDE", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT", "SERVO_OUTPUT_RAW", "ATTITUDE_TARGET",
+         "NAV_CONTROLLER_OUTPUT")
+FIELDS = {  # per kind, the values in push_decoded's order after (t, boot seconds); NAV has no boot time
+    "ATTITUDE": ("roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed"),
+    "LOCAL_POSITION_NED": ("x", "y", "z", "vx", "vy", "vz"),
+    "GLOBAL_POSITION_INT": ("lat", "lon", "alt", "relative_alt", "vx", "vy", "vz"),
+    "ATTITUDE_TARGET": ("type_mask", "q0", "q1", "q2", "q3", "body_roll_rate", "body_pitch_rate",
+                        "body_yaw_rate"),
+    "NAV_CONTROLLER_OUTPUT": ("nav_roll", "nav_pitch", "nav_bearing"),
+}
+
+
+def arrays(w, rows: list[int], cfg: StateConfig) -> dict:
+    """The locked vehicle's state and setpoint messages as numpy columns: ``order`` (kind codes, KINDS
+    index, in arrival order) and per kind ``t``, ``b`` (boot seconds) and the FIELDS (float64, the values
+    the message handlers compute with); SERVO_OUTPUT_RAW as ``m`` (n, motors), scaled, port 0 only."""
     from mdk_mav.sources import tlog, tlog_scan
 
     r = np.sort(np.concatenate([np.asarray(rows, dtype=np.int64), locked_rows(w, rows, EXTRA_IDS)]))
     mid = w.mid[r]
-    streams: dict[str, object] = {}
     keep = np.ones(len(r), dtype=bool)
+    out: dict = {}
 
     def take(m: int, names: list[str]):
         sel = r[mid == m]
-        return w.t[sel].tolist(), tlog_scan.fields(w, m, names, sel)
+        return w.t[sel], tlog_scan.fields(w, m, names, sel)
 
-    def cols(f, names):
-        return (f[k].tolist() for k in names)
+    def f64(a):
+        return np.asarray(a).astype(np.float64)
 
-    t, f = take(tlog.ATTITUDE_ID, ["time_boot_ms", "roll", "pitch", "yaw", "rollspeed", "pitchspeed",
-                                   "yawspeed"])
-    streams["ATTITUDE"] = zip(t, _ms(f["time_boot_ms"]), *cols(f, ("roll", "pitch", "yaw", "rollspeed",
-                                                                     "pitchspeed", "yawspeed")), strict=True)
-    t, f = take(tlog.LOCAL_POSITION_NED_ID, ["time_boot_ms", "x", "y", "z", "vx", "vy", "vz"])
-    streams["LOCAL_POSITION_NED"] = zip(t, _ms(f["time_boot_ms"]),
-                                        *cols(f, ("x", "y", "z", "vx", "vy", "vz")), strict=True)
-    t, f = take(tlog.GLOBAL_POSITION_INT_ID, ["time_boot_ms", "lat", "lon", "alt", "relative_alt", "vx", "vy",
-                                              "vz"])
-    streams["GLOBAL_POSITION_INT"] = zip(t, _ms(f["time_boot_ms"]),
-                                         *(_scaled(f[k], 1e-7) for k in ("lat", "lon")),
-                                         *(_scaled(f[k], 1e-3) for k in ("alt", "relative_alt")),
-                                         *cols(f, ("vx", "vy", "vz")), strict=True)
+    t, f = take(tlog.ATTITUDE_ID, ["time_boot_ms", *FIELDS["ATTITUDE"]])
+    out["ATTITUDE"] = {"t": t, "b": f64(f["time_boot_ms"]) * 1e-3,
+                       **{k: f64(f[k]) for k in FIELDS["ATTITUDE"]}}
+    t, f = take(tlog.LOCAL_POSITION_NED_ID, ["time_boot_ms", *FIELDS["LOCAL_POSITION_NED"]])
+    out["LOCAL_POSITION_NED"] = {"t": t, "b": f64(f["time_boot_ms"]) * 1e-3,
+                                 **{k: f64(f[k]) for k in FIELDS["LOCAL_POSITION_NED"]}}
+    t, f = take(tlog.GLOBAL_POSITION_INT_ID, ["time_boot_ms", *FIELDS["GLOBAL_POSITION_INT"]])
+    g = {"t": t, "b": f64(f["time_boot_ms"]) * 1e-3, "lat": f64(f["lat"]) * 1e-7, "lon": f64(f["lon"]) * 1e-7,
+         "alt": f64(f["alt"]) * 1e-3, "relative_alt": f64(f["relative_alt"]) * 1e-3}
+    out["GLOBAL_POSITION_INT"] = {**g, **{k: f64(f[k]) for k in ("vx", "vy", "vz")}}
     chans = [f"servo{c}_raw" for c in cfg.motor_channels]
     sel = r[mid == tlog.SERVO_OUTPUT_RAW_ID]
     f = tlog_scan.fields(w, tlog.SERVO_OUTPUT_RAW_ID, ["time_usec", "port", *chans], sel)
@@ -65,22 +76,41 @@ def decoded(w, rows: list[int], cfg: StateConfig) -> tuple[list[str], dict]:
     keep[np.flatnonzero(mid == tlog.SERVO_OUTPUT_RAW_ID)[~port0]] = False
     pwm = np.stack([f[c][port0].astype(np.float64) for c in chans], axis=1)
     v = (pwm - float(cfg.pwm_min)) / (float(cfg.pwm_max) - float(cfg.pwm_min))  # scale_pwm, elementwise
-    v = np.where(v < 0.0, 0.0, np.where(v > 1.0, 1.0, v))
-    t = w.t[sel[port0]].tolist()
-    streams["SERVO_OUTPUT_RAW"] = zip(t, _scaled(f["time_usec"][port0], 1e-6), v.tolist(), strict=True)
+    out["SERVO_OUTPUT_RAW"] = {"t": w.t[sel[port0]], "b": f64(f["time_usec"][port0]) * 1e-6,
+                               "m": np.where(v < 0.0, 0.0, np.where(v > 1.0, 1.0, v))}
     t, f = take(ATTITUDE_TARGET_ID, ["time_boot_ms", "type_mask", "q", "body_roll_rate", "body_pitch_rate",
                                      "body_yaw_rate"])
-    q = f["q"].reshape(-1, 4)
-    streams["ATTITUDE_TARGET"] = zip(t, _ms(f["time_boot_ms"]), f["type_mask"].tolist(),
-                                     *(q[:, i].tolist() for i in range(4)),
-                                     *cols(f, ("body_roll_rate", "body_pitch_rate", "body_yaw_rate")),
-                                     strict=True)
-    t, f = take(NAV_CONTROLLER_OUTPUT_ID, ["nav_roll", "nav_pitch", "nav_bearing"])
-    streams["NAV_CONTROLLER_OUTPUT"] = zip(t, *cols(f, ("nav_roll", "nav_pitch", "nav_bearing")), strict=True)
-    names = {tlog.ATTITUDE_ID: "ATTITUDE", tlog.LOCAL_POSITION_NED_ID: "LOCAL_POSITION_NED",
-             tlog.GLOBAL_POSITION_INT_ID: "GLOBAL_POSITION_INT", tlog.SERVO_OUTPUT_RAW_ID: "SERVO_OUTPUT_RAW",
-             ATTITUDE_TARGET_ID: "ATTITUDE_TARGET", NAV_CONTROLLER_OUTPUT_ID: "NAV_CONTROLLER_OUTPUT"}
-    return [names[m] for m in mid[keep].tolist()], streams
+    q = f64(f["q"]).reshape(-1, 4)
+    out["ATTITUDE_TARGET"] = {"t": t, "b": f64(f["time_boot_ms"]) * 1e-3, "type_mask": f["type_mask"],
+                              **{f"q{i}": q[:, i] for i in range(4)},
+                              **{k: f64(f[k]) for k in FIELDS["ATTITUDE_TARGET"][5:]}}
+    t, f = take(NAV_CONTROLLER_OUTPUT_ID, list(FIELDS["NAV_CONTROLLER_OUTPUT"]))
+    out["NAV_CONTROLLER_OUTPUT"] = {"t": t, **{k: f64(f[k]) for k in FIELDS["NAV_CONTROLLER_OUTPUT"]}}
+    code = {tlog.ATTITUDE_ID: 0, tlog.LOCAL_POSITION_NED_ID: 1, tlog.GLOBAL_POSITION_INT_ID: 2,
+            tlog.SERVO_OUTPUT_RAW_ID: 3, ATTITUDE_TARGET_ID: 4, NAV_CONTROLLER_OUTPUT_ID: 5}
+    lut = np.zeros(max(code) + 1, dtype=np.int8)
+    for m, c in code.items():
+        lut[m] = c
+    out["order"] = lut[mid[keep]]
+    return out
+
+
+def decoded(w, rows: list[int], cfg: StateConfig, cols: dict | None = None) -> tuple[list[str], dict]:
+    """(kinds in arrival order, {kind: values}) for :meth:`StateAssembler.push_decoded`."""
+    a = cols if cols is not None else arrays(w, rows, cfg)
+    streams: dict[str, object] = {}
+    for kind, d in a.items():
+        if kind == "order":
+            continue
+        if kind == "SERVO_OUTPUT_RAW":
+            streams[kind] = zip(d["t"].tolist(), d["b"].tolist(), d["m"].tolist(), strict=True)
+        elif kind == "ATTITUDE_TARGET":
+            streams[kind] = zip(d["t"].tolist(), d["b"].tolist(), d["type_mask"].tolist(),
+                                *(d[k].tolist() for k in FIELDS[kind][1:]), strict=True)
+        else:
+            head = [d["t"].tolist()] + ([d["b"].tolist()] if "b" in d else [])
+            streams[kind] = zip(*head, *(d[k].tolist() for k in FIELDS[kind]), strict=True)
+    return [KINDS[c] for c in a["order"].tolist()], streams
 
 
 def _ms(a: np.ndarray) -> list[float]:
