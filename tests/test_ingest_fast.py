@@ -5,8 +5,8 @@ Three levels, each compared with pymavlink itself, so any difference fails:
   source and size, the BAD_DATA count, and the decoded state fields;
 * the stream (``TlogStream.telemetry_rows``) against iterating the same stream: the locked vehicle's
   telemetry in order and every statistic (bytes, sources, heartbeats, time span);
-* the state (``assemble_mavlink(fast=True)`` vs ``fast=False``): the same segments bit for bit, warnings,
-  errors;
+* the state (``assemble_mavlink(fast=True)`` vs ``fast=False``): the same segments bit for bit (X and the
+  extra signals E), warnings, errors;
 on every project and real tlog, on hand-built logs with the corner cases (MAVLink 1 and 2 mixed, short v1
 frames after v2, signed frames, unknown ids, trimmed payloads, no autopilot heartbeat) and on damaged
 variants: truncated, bytes flipped / inserted / deleted at seeded positions, zeroed runs, bad timestamps.
@@ -30,9 +30,12 @@ ROOT = Path(__file__).resolve().parents[1]
 REAL = ROOT.parent / "shared" / "tlogs" / "real"
 PROJECT = sorted((ROOT / "tlogs").glob("*.tlog"))
 REAL_LOGS = sorted(REAL.glob("*.tlog")) if REAL.is_dir() else []
-STATE_IDS = {30: ["time_boot_ms", "roll", "pitch", "yaw"], 32: ["time_boot_ms", "x", "y", "z"],
-             33: ["time_boot_ms", "lat", "lon", "alt", "relative_alt"],
-             36: ["time_usec", "port", "servo1_raw", "servo4_raw"], 0: ["type", "autopilot"]}
+STATE_IDS = {30: ["time_boot_ms", "roll", "pitch", "yaw", "rollspeed"],
+             32: ["time_boot_ms", "x", "y", "z", "vx"],
+             33: ["time_boot_ms", "lat", "lon", "alt", "relative_alt", "vz"],
+             36: ["time_usec", "port", "servo1_raw", "servo4_raw"], 0: ["type", "autopilot", "custom_mode"],
+             83: ["time_boot_ms", "type_mask", "q"], 62: ["nav_roll", "nav_bearing"],  # an array field, int16
+             253: ["severity", "text"]}  # a char array
 
 
 def reader_frames(path: Path):
@@ -111,6 +114,9 @@ def check_state(path: Path, cfg=None) -> None:
     assert len(a.segments) == len(b.segments)
     for x, y in zip(a.segments, b.segments, strict=True):
         assert np.array_equal(x.t, y.t) and np.array_equal(x.X, y.X)
+        assert (x.E is None and y.E is None) or np.array_equal(x.E, y.E, equal_nan=True)  # the extras too
+    assert (a.extras, a.extras_from) == (b.extras, b.extras_from)
+    assert a.health == b.health  # the autopilot's health events (state/health_mavlink.py)
 
 
 # ---- damage ------------------------------------------------------------------------------------------
@@ -298,3 +304,56 @@ def test_first_record_odd(corner, tmp_path):
         p.write_bytes(variant)
         check_walk(p)
         check_stream(p)
+
+
+# ---- the whole-log shortcuts (issue 22 item 6): each taken only where it gives the reader's result ------
+
+
+@pytest.mark.parametrize("path", PROJECT + REAL_LOGS, ids=lambda p: p.name)
+def test_prescan_from_the_walk_is_the_header_prescan(path):
+    from mdk_mav.sources import tlog
+
+    tlog.forget_prescan()
+    got = tlog._prescan_walked(path, 0)
+    want = tlog._prescan(path, 0)
+    tlog.forget_prescan()
+    if got is not None:
+        assert (got[0], got[2]) == (want[0], want[2])
+        assert {k: list(v) for k, v in got[1].items()} == want[1]
+
+
+def test_clean_project_logs_take_the_tiled_walk_and_the_batch_assembly():
+    """So that test_state_identical_on_every_log compares the shortcuts, not the fallbacks."""
+    from mdk_mav.sources import tlog
+    from mdk_mav.state import batch, tlog_decoded
+    from mdk_mav.state.logs import plan_mavlink, tlog_channels
+
+    p = ROOT / "tlogs" / "train_nominal.tlog"
+    if not p.exists():
+        pytest.skip("no project tlogs")
+    data = p.read_bytes()
+    assert tlog_scan._tiled_reading(data, tlog_scan._mavlink()) is not None
+    cfg, _ = tlog_channels(p, Config().state)
+    found = TlogStream(p).telemetry_rows()
+    plan = plan_mavlink(p, cfg)
+    assert batch.assemble(tlog_decoded.arrays(*found, cfg), cfg, plan["rate_hz"], "local") is not None
+    tlog.forget_prescan()
+    damaged = bytearray(data)
+    damaged[5000] ^= 0xFF  # one flipped byte: no more tiling or a bad CRC, the reader's own loop takes it
+    assert tlog_scan._tiled_reading(bytes(damaged), tlog_scan._mavlink()) is None
+
+
+def test_crc_many_is_pymavlinks_x25crc():
+    from pymavlink.generator.mavcrc import x25crc
+
+    rng = np.random.default_rng(4)
+    D = rng.integers(0, 256, 600, dtype=np.uint8)
+    start = np.array([0, 10, 50, 300])
+    end = np.array([9, 40, 80, 555])
+    extra = np.array([50, 39, 185, 0])
+    want = []
+    for a, b, x in zip(start, end, extra, strict=True):
+        c = x25crc(bytes(D[a:b]))
+        c.accumulate(bytes([int(x)]))
+        want.append(c.crc)
+    assert tlog_scan.crc_many(D, start, end, extra).tolist() == want
