@@ -53,7 +53,7 @@ class StateConfig:
     max_staleness_s: float = _f(0.5, min=0.0)
     gap_s: float = _f(1.0, min=0.0)
     # "auto": N motors on servo channels 1..N, N from the vehicle's frame (tlog / live: HEARTBEAT MAV_TYPE;
-    # DataFlash: FRAME_CLASS; ULog: CA_ROTOR_COUNT / MAV_TYPE; mdk_mav/state/frame.py); or an explicit list
+    # DataFlash: FRAME_CLASS; ULog: CA_ROTOR_COUNT / MAV_TYPE; mdk_mav/sources/frame.py); or an explicit list
     motor_channels: list[int] | str = _f("auto")
     pwm_min: float = _f(1000.0, min=0.0, max=3000.0)
     pwm_max: float = _f(2000.0, min=0.0, max=3000.0)
@@ -366,7 +366,7 @@ def _cross_check(name: str, obj: Any) -> None:
             if ch != "auto":
                 raise ConfigError(f"config: {name}.motor_channels: expected 'auto' or a list of 4 to 8 servo "
                                   f"channel numbers, got {ch!r}")
-            ch = [1, 2, 3, 4]  # auto: checked per log (state/frame.py)
+            ch = [1, 2, 3, 4]  # auto: checked per log (sources/frame.py)
         # 4..8 motors: quad, hexa, octa and the coaxial frames (mdk_mav.layout); each a distinct servo
         if not 4 <= len(ch) <= 8 or any(not 1 <= c <= 16 for c in ch) or len(set(ch)) != len(ch):
             raise ConfigError(f"config: {name}.motor_channels: need 4 to 8 distinct servo channel numbers in "

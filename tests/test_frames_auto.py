@@ -1,4 +1,4 @@
-"""state.motor_channels: auto - N from the vehicle's frame (state/frame.py), offline and at the daemon's
+"""state.motor_channels: auto - N from the vehicle's frame (sources/frame.py), offline and at the daemon's
 link-up over real UDP; export-state and summary.json name the N motors."""
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from pymavlink import mavutil
 from mdk_mav import config, layout
 from mdk_mav.errors import ConfigError, InputError
 from mdk_mav.model import checkpoint
-from mdk_mav.state import frame
+from mdk_mav.sources import frame
 from mdk_mav.state.logs import assemble_log, plan_log
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -18,9 +18,9 @@ from mdk_mav.state.health import (
     EkfCheck,
     GpsCheck,
     HealthEvent,
-    HealthMonitor,
     Level,
 )
+from mdk_mav.state.health_mavlink import HealthMonitor
 from mdk_mav.state.logs import assemble_log, assemble_mavlink, tlog_channels
 
 mav = mavgen.mav

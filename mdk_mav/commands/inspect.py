@@ -19,7 +19,7 @@ def add_arguments(parser) -> None:
 
 def run(args, cfg) -> int:
     from mdk_mav.sources.detect import detect
-    from mdk_mav.state.frame import is_auto
+    from mdk_mav.sources.frame import is_auto
     from mdk_mav.state.inspect import format_report, inspect_log
     from mdk_mav.state.logs import tlog_channels
 

@@ -94,7 +94,7 @@ class TwinStage(Part):
     every step's result to the other parts through ``emit("on_step", sample, result, latency_ms, now)``.
 
     The frame is checked at link-up (and after a relock): with ``state.motor_channels: auto`` N is the
-    vehicle's HEARTBEAT MAV_TYPE (state/frame.py). A vehicle of another N than the model's leaves the
+    vehicle's HEARTBEAT MAV_TYPE (sources/frame.py). A vehicle of another N than the model's leaves the
     twin off - ``idle`` holds the one line saying why, logged, sent as an ERROR STATUSTEXT every
     FRAME_ALERT_EVERY_S and in the sd_notify status - while the daemon stays up: the link, our heartbeat
     and the watchdog go on, and the next link-up checks again. Exiting would only have systemd restart
@@ -103,7 +103,7 @@ class TwinStage(Part):
     def __init__(self, cfg, model, emit: Callable[..., None], model_name: str = "",
                  vehicle_type: Callable[[], int | None] = lambda: None,
                  alert: Callable[[int, str], None] = lambda sev, text: None):
-        from mdk_mav.state import frame
+        from mdk_mav.sources import frame
         from mdk_mav.twin.runtime import Twin
 
         self.cfg = cfg
@@ -131,8 +131,8 @@ class TwinStage(Part):
         self.rates = RateWatch(model_rate(model))
 
     def _assembler(self):
+        from mdk_mav.sources.frame import with_channels
         from mdk_mav.state.assembly import StateAssembler
-        from mdk_mav.state.frame import with_channels
 
         return StateAssembler(with_channels(self.cfg.state, self.motor_channels), self.rate_hz)
 
@@ -146,7 +146,7 @@ class TwinStage(Part):
 
     def check_vehicle(self, now: float) -> None:
         """The frame check at link-up: the twin runs (on channels 1..N) or stays off with one line."""
-        from mdk_mav.state import frame
+        from mdk_mav.sources import frame
 
         vt = self.vehicle_type()
         declared, source = frame.declared_by_mav_type(vt)

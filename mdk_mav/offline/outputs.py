@@ -58,7 +58,7 @@ def input_frames(prep) -> tuple[list, int]:
 
     fmt = (prep.plan or {}).get("format", "tlog")
     if fmt != "tlog":  # an onboard log: its state streams as MAVLink frames (state.onboard)
-        from mdk_mav.state.onboard import mavlink_records
+        from mdk_mav.offline.onboard_frames import mavlink_records
 
         return mavlink_records(prep.path, fmt, prep.cfg.state), 0
     frames, dropped = annotate.drop_twin_frames(annotate.read_frames(prep.path))

@@ -52,7 +52,7 @@ class OnboardLog:
     counts: dict[str, int] = field(default_factory=dict)  # record type / topic -> records
     armed: list[tuple[float, bool]] = field(default_factory=list)  # (boot s, armed) transitions
     frame: dict = field(default_factory=lambda: {"motors": None, "source": None})
-    motor_info: dict = field(default_factory=dict)  # the channels read and why (state/frame.py resolve)
+    motor_info: dict = field(default_factory=dict)  # the channels read and why (sources/frame.py resolve)
     vehicle: dict = field(default_factory=dict)  # sysid, type, autopilot, firmware, ...
     params: dict = field(default_factory=dict)
     bytes_total: int = 0
@@ -84,9 +84,9 @@ class OnboardLog:
 
 def motor_channels(lg: OnboardLog, cfg) -> list[int]:
     """The servo channels to read as motors: ``cfg``'s list, or for ``auto`` 1..N from ``lg.frame``
-    (state/frame.py); how they were chosen goes to ``lg.motor_info``, its warning or refusal to
+    (sources/frame.py); how they were chosen goes to ``lg.motor_info``, its warning or refusal to
     ``lg.warnings`` (the refusal is raised by the assembly, so inspect can still show the log)."""
-    from mdk_mav.state.frame import resolve
+    from mdk_mav.sources.frame import resolve
 
     _, info = resolve(cfg, lg.frame.get("motors"), lg.frame.get("source"), lg.path.name)
     lg.motor_info = info

@@ -325,7 +325,7 @@ def prescan(path: str | Path, sysid: int = 0, info: dict | None = None) -> tuple
     which is where MAVLink's field ordering puts them for these four messages. CRCs are not checked, so the
     result is only good for statistics (rates, which streams exist), never for values. The sysid rule is the
     one :class:`TlogStream` uses. ``info``, when given, receives ``compid`` and ``mav_type`` (the chosen
-    vehicle's first HEARTBEAT type, None without one: ``state.motor_channels: auto``, state/frame.py).
+    vehicle's first HEARTBEAT type, None without one: ``state.motor_channels: auto``, sources/frame.py).
 
     The result of the last file scanned is kept (keyed by path, size and mtime) until
     :func:`forget_prescan`, so replay's plan, the frame decision and the assembly read the log once.

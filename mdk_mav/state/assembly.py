@@ -99,7 +99,7 @@ class StateAssembler(AssemblerInputs):
         self.dt = 1.0 / self.rate_hz
         self._pos_mode = position_source or cfg.position_source
         self.position_source: str | None = self._pos_mode if self._pos_mode != "auto" else None
-        # motor_channels "auto" is decided per log / link before assembly (state/frame.py); undecided: a quad
+        # motor_channels "auto" is decided per log / link before assembly (sources/frame.py); undecided: quad
         chans = cfg.motor_channels if not isinstance(cfg.motor_channels, str) else (1, 2, 3, 4)
         self._chans = [f"servo{c}_raw" for c in chans]
         self._pmin, self._pmax = float(cfg.pwm_min), float(cfg.pwm_max)

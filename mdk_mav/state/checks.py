@@ -13,6 +13,8 @@ import math
 
 import numpy as np
 
+from mdk_mav.errors import InputError
+
 # Physical, not statistical limits: motors a little outside [0, 1] are PWM calibration; a 100 km position
 # or |roll| > pi is a broken sensor or a hostile frame, never a flight.
 MOTOR_RANGE = (-0.5, 1.5)
@@ -95,3 +97,36 @@ def model_rate(model) -> float | None:
     except (TypeError, ValueError):
         return None
     return r if math.isfinite(r) and r > 0 else None
+
+
+# ---- what an assembly's counters say about a log (every format) ----------------------------------------
+
+def counter_warnings(path, asm) -> list[str]:
+    """The assembler's own counts as warnings (every format)."""
+    w = []
+    c = asm.counters
+    if c["nonfinite"]:
+        w.append(f"{path.name}: {c['nonfinite']} messages with NaN/inf values dropped")
+    if c["out_of_order"]:
+        w.append(f"{path.name}: {c['out_of_order']} messages dropped for going back in time")
+    if c["no_fix"]:
+        w.append(f"{path.name}: {c['no_fix']} GLOBAL_POSITION_INT without GPS fix (lat=lon=0): "
+                 "x, y held at 0, z from relative_alt")
+    if c["implausible"]:
+        why = ", ".join(f"{k} {v}" for k, v in sorted(asm.rejected.items()))
+        w.append(f"{path.name}: {c['implausible']} implausible stretches of samples dropped ({why}); "
+                 "segments split there")
+    if c["reboots"]:
+        w.append(f"{path.name}: {c['reboots']} autopilot reboot(s); segments split there")
+    return w
+
+
+def require_samples(path, series, asm, cfg) -> None:
+    """InputError, one line saying why, when an assembled log has no sample at all (any format)."""
+    if series.n_samples:
+        return
+    if asm.counters["implausible"]:
+        why = ", ".join(f"{k} {v}" for k, v in sorted(asm.rejected.items()))
+        raise InputError(f"{path}: every sample is physically implausible ({why}); nothing to assemble")
+    raise InputError(f"{path}: no time where motors, position and attitude are all fresh "
+                     f"(max_staleness_s={cfg.max_staleness_s}); nothing to assemble")

@@ -28,7 +28,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-EMERGENCY, ALERT, CRITICAL, ERROR, WARNING, NOTICE, INFO, DEBUG = range(8)  # MAV_SEVERITY
+from mdk_mav.record import ALERT, CRITICAL, DEBUG, EMERGENCY, ERROR, INFO, NOTICE, WARNING  # noqa: F401
+
 SEVERITY_NAMES = {0: "EMERGENCY", 1: "ALERT", 2: "CRITICAL", 3: "ERROR", 4: "WARNING", 5: "NOTICE", 6: "INFO",
                   7: "DEBUG"}
 KINDS = ("error", "event", "message", "mode", "failsafe", "ekf", "vibration", "clipping", "battery", "gps",
@@ -177,13 +178,6 @@ class GpsCheck:
                                    f"{self.source} satellites", float(sats)))
 
 
-def events_from_log(onboard_log) -> list[HealthEvent]:
-    """The health events of a DataFlash or ULog file (:mod:`mdk_mav.state.health_log`), in time order."""
-    from mdk_mav.state.health_log import events
-
-    return events(onboard_log)
-
-
 def summary(events: list[HealthEvent]) -> str:
     """One line: how many events of each kind, and the worst."""
     if not events:
@@ -195,5 +189,3 @@ def summary(events: list[HealthEvent]) -> str:
     return (", ".join(f"{k} {n}" for k, n in sorted(by.items()))
             + f"; worst {SEVERITY_NAMES[worst.severity]}: {worst.text}")
 
-
-from mdk_mav.state.health_mavlink import HealthMonitor  # noqa: E402,F401  (the streaming side, re-exported)

@@ -17,7 +17,7 @@ from pathlib import Path
 from mdk_mav import STATE_FIELDS
 from mdk_mav.config import StateConfig
 from mdk_mav.sources.tlog import MAV_AUTOPILOT_INVALID, iter_tlog
-from mdk_mav.state.health import events_from_log
+from mdk_mav.state.health_log import events as events_from_log
 from mdk_mav.state.inspect_signals import extras_onboard, extras_tlog, format_lines, health_block
 
 ARMED_FLAG = 128  # MAV_MODE_FLAG_SAFETY_ARMED
@@ -67,7 +67,7 @@ def inspect_tlog(path: str | Path, cfg: StateConfig) -> dict:
     beats: list[tuple[float, bool]] = []
     vtype = autopilot = None
     used_channels: set[int] = set()
-    from mdk_mav.state.health import HealthMonitor
+    from mdk_mav.state.health_mavlink import HealthMonitor
 
     monitor = HealthMonitor()
     for t, msg in stream:

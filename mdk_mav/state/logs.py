@@ -15,7 +15,8 @@ from mdk_mav import log
 from mdk_mav.config import StateConfig
 from mdk_mav.errors import InputError
 from mdk_mav.state.assembly import StateAssembler, auto_rate, median_rate
-from mdk_mav.state.series import Sample, Segment, StateSeries
+from mdk_mav.state.checks import counter_warnings, require_samples
+from mdk_mav.state.series import Collect, StateSeries
 
 logger = log.get(__name__)
 
@@ -58,10 +59,10 @@ def assemble_log(path: str | Path, cfg: StateConfig, progress: bool = False) -> 
 
 
 def tlog_channels(path: Path, cfg: StateConfig, strict: bool = True) -> tuple[StateConfig, dict]:
-    """(``cfg`` with explicit motor channels, how they were chosen: state/frame.py) for a tlog: ``auto``
+    """(``cfg`` with explicit motor channels, how they were chosen: sources/frame.py) for a tlog: ``auto``
     takes N from the locked vehicle's HEARTBEAT type; ``strict``: InputError for a frame the twin does
     not model (inspect reports it instead)."""
-    from mdk_mav.state import frame
+    from mdk_mav.sources import frame
 
     fr = plan_mavlink(path, cfg)["frame"]
     cfg, motors = frame.resolve(cfg, fr["motors"], fr["source"], Path(path).name)
@@ -74,7 +75,7 @@ def plan_mavlink(path: str | Path, cfg: StateConfig) -> dict:
     """Pre-scan decisions for one tlog: sysid, position source, per-stream rates, grid rate, and the
     frame the vehicle's HEARTBEAT declares (``mav_type``, ``frame``)."""
     from mdk_mav.sources import tlog
-    from mdk_mav.state.frame import declared_by_mav_type
+    from mdk_mav.sources.frame import declared_by_mav_type
 
     info: dict = {}
     sysid, times = tlog.prescan(path, cfg.sysid, info)
@@ -140,7 +141,7 @@ def assemble_mavlink(path: str | Path, cfg: StateConfig, progress: bool = False,
         raise InputError(f"{path}: too few messages to measure a rate (set state.rate_hz)")
     stream.sysid = plan["sysid"]
     asm = StateAssembler(cfg, plan["rate_hz"], plan["position_source"])
-    from mdk_mav.state.health import HealthMonitor
+    from mdk_mav.state.health_mavlink import HealthMonitor
 
     mon = HealthMonitor()
     take = Collect()
@@ -176,42 +177,6 @@ def assemble_mavlink(path: str | Path, cfg: StateConfig, progress: bool = False,
     return series
 
 
-class Collect:
-    """The assembler's samples into segments (t, X and the extras E), for every format."""
-
-    def __init__(self) -> None:
-        self.segs: list[tuple[list[float], list[np.ndarray], list[np.ndarray]]] = []
-
-    def __call__(self, samples: list[Sample]) -> None:
-        segs = self.segs
-        for s in samples:
-            if s.new_segment or not segs:
-                segs.append(([], [], []))
-            seg = segs[-1]
-            seg[0].append(s.t)
-            seg[1].append(s.x)
-            seg[2].append(s.e)
-
-    def segments(self) -> list[Segment]:
-        out = [Segment(np.asarray(ts, dtype=float), np.vstack(xs), np.vstack(es)) for ts, xs, es in self.segs]
-        self.segs = []
-        return out
-
-    @staticmethod
-    def extras_into(series: StateSeries, sources: dict[str, str]) -> None:
-        """``series.extras``: the groups with a value in some sample (E is None for all segments without
-        any), with where each came from."""
-        from mdk_mav.layout import EXTRA_GROUPS, extra_slice
-
-        have = [g for g in EXTRA_GROUPS
-                if any(np.isfinite(s.E[:, extra_slice(g)]).any() for s in series.segments)]
-        series.extras = tuple(have)
-        series.extras_from = {g: sources.get(g, "") for g in have}
-        if not have:
-            for s in series.segments:
-                s.E = None
-
-
 def _push_messages(stream, asm: StateAssembler, take, progress: bool, monitor=None) -> None:
     """The decoding path: every frame through pymavlink, message by message."""
     bar = None
@@ -242,36 +207,5 @@ def _warnings(path: Path, stream, asm: StateAssembler) -> list[str]:
     if dmg:
         w.append(dmg)
     w.extend(f"{path.name}: {e}" for e in stream.errors)
-    w.extend(_counter_warnings(path, asm))
+    w.extend(counter_warnings(path, asm))
     return w
-
-
-def _counter_warnings(path: Path, asm: StateAssembler) -> list[str]:
-    """The assembler's own counts as warnings (every format)."""
-    w = []
-    c = asm.counters
-    if c["nonfinite"]:
-        w.append(f"{path.name}: {c['nonfinite']} messages with NaN/inf values dropped")
-    if c["out_of_order"]:
-        w.append(f"{path.name}: {c['out_of_order']} messages dropped for going back in time")
-    if c["no_fix"]:
-        w.append(f"{path.name}: {c['no_fix']} GLOBAL_POSITION_INT without GPS fix (lat=lon=0): "
-                 "x, y held at 0, z from relative_alt")
-    if c["implausible"]:
-        why = ", ".join(f"{k} {v}" for k, v in sorted(asm.rejected.items()))
-        w.append(f"{path.name}: {c['implausible']} implausible stretches of samples dropped ({why}); "
-                 "segments split there")
-    if c["reboots"]:
-        w.append(f"{path.name}: {c['reboots']} autopilot reboot(s); segments split there")
-    return w
-
-
-def require_samples(path: Path, series: StateSeries, asm: StateAssembler, cfg: StateConfig) -> None:
-    """InputError, one line saying why, when an assembled log has no sample at all (any format)."""
-    if series.n_samples:
-        return
-    if asm.counters["implausible"]:
-        why = ", ".join(f"{k} {v}" for k, v in sorted(asm.rejected.items()))
-        raise InputError(f"{path}: every sample is physically implausible ({why}); nothing to assemble")
-    raise InputError(f"{path}: no time where motors, position and attitude are all fresh "
-                     f"(max_staleness_s={cfg.max_staleness_s}); nothing to assemble")

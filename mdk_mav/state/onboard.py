@@ -48,11 +48,11 @@ def read(path: str | Path, kind: str, cfg: StateConfig) -> OnboardLog:
 
 
 def motor_info(lg: OnboardLog, cfg: StateConfig) -> dict:
-    """How the motor channels were chosen (state/frame.py); a reader that found no motor stream at all
+    """How the motor channels were chosen (sources/frame.py); a reader that found no motor stream at all
     never decided, so it is decided here from the frame the log declares."""
     if lg.motor_info:
         return lg.motor_info
-    from mdk_mav.state.frame import resolve
+    from mdk_mav.sources.frame import resolve
 
     return resolve(cfg, lg.frame.get("motors"), lg.frame.get("source"), lg.path.name)[1]
 
@@ -169,8 +169,8 @@ def feed(lg: OnboardLog, asm, plan: dict, take) -> int:
 
 def assemble_onboard(path: Path, kind: str, cfg: StateConfig, note: str | None = None):
     """The whole onboard log as a StateSeries (InputError with a one-line reason when nothing is usable)."""
+    from mdk_mav.sources import frame
     from mdk_mav.sources.onboard import EXTRA_STREAMS
-    from mdk_mav.state import frame
     from mdk_mav.state.assembly import StateAssembler
     from mdk_mav.state.series import StateSeries
 
@@ -185,7 +185,7 @@ def assemble_onboard(path: Path, kind: str, cfg: StateConfig, note: str | None =
     if plan["rate_hz"] is None:
         raise InputError(f"{path}: too few records to measure a rate (set state.rate_hz)")
     asm = StateAssembler(cfg, plan["rate_hz"], plan["position_source"])
-    from mdk_mav.state.logs import Collect
+    from mdk_mav.state.series import Collect
 
     take = Collect()
     feed(lg, asm, plan, take)
@@ -194,7 +194,7 @@ def assemble_onboard(path: Path, kind: str, cfg: StateConfig, note: str | None =
         segments=take.segments(), rate_hz=plan["rate_hz"], position_source=plan["position_source"],
         source=str(path), warnings=[], motor_channels=list(info["channels"]), motors_from=info["from"])
     take.extras_into(series, {g: lg.sources.get(g, "") for g in EXTRA_STREAMS})
-    from mdk_mav.state.health import events_from_log
+    from mdk_mav.state.health_log import events as events_from_log
 
     series.health = events_from_log(lg)
     series.missing = tuple(lg.missing)
@@ -207,77 +207,10 @@ def assemble_onboard(path: Path, kind: str, cfg: StateConfig, note: str | None =
     w.extend(lg.warnings)
     if plan["rate_note"]:
         w.append(f"{path.name}: {plan['rate_note']}")
-    from mdk_mav.state.logs import _counter_warnings, require_samples
+    from mdk_mav.state.checks import counter_warnings, require_samples
 
-    w.extend(_counter_warnings(path, asm))
+    w.extend(counter_warnings(path, asm))
     require_samples(path, series, asm, cfg)
     logger.debug("assembled", path=str(path), format=kind, n_segments=len(series.segments),
                  rate_hz=series.rate_hz, **asm.counters)
     return series
-
-
-def mavlink_records(path: str | Path, kind: str, cfg: StateConfig) -> list:
-    """An onboard log's state streams as MAVLink records (``sinks.annotate.Record``, time order): ATTITUDE,
-    LOCAL_POSITION_NED or GLOBAL_POSITION_INT, SERVO_OUTPUT_RAW and a 1 Hz HEARTBEAT (armed flag from the
-    log's arming events), stamped with the autopilot clock (tlog time = seconds since boot).
-
-    ``replay`` writes them with the twin's frames as annotated.tlog and ``replay --realtime`` streams them,
-    so a GCS sees the recorded vehicle next to its twin exactly as for a tlog input."""
-    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
-
-    from mdk_mav.sinks.annotate import Record
-    lg = read(path, kind, cfg)
-    plan = plan_onboard(lg, cfg)
-    sysid = plan["sysid"]
-    mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=1)
-    recs: list = []
-
-    def add(t: float, msg) -> None:
-        buf = msg.pack(mav)
-        recs.append(Record(int(round(t * 1e6)), bytes(buf), "orig", sysid, 1, msg.get_msgId()))
-
-    def ms(t: float) -> int:
-        return int(round(t * 1000.0)) & 0xFFFFFFFF
-
-    if lg.has("attitude"):
-        t, v = lg.streams["attitude"]
-        for ti, (r, p, y) in zip(t.tolist(), v.tolist(), strict=True):
-            add(ti, mavlink2.MAVLink_attitude_message(ms(ti), r, p, y, 0.0, 0.0, 0.0))
-    pos = plan["position_source"]
-    if pos == "local" and lg.has("local"):
-        t, v = lg.streams["local"]
-        for ti, (x, y, z) in zip(t.tolist(), v.tolist(), strict=True):
-            add(ti, mavlink2.MAVLink_local_position_ned_message(ms(ti), x, y, z, 0.0, 0.0, 0.0))
-    elif pos == "global" and lg.has("global"):
-        t, v = lg.streams["global"]
-        for ti, (la, lo, alt, rel) in zip(t.tolist(), v.tolist(), strict=True):
-            add(ti, mavlink2.MAVLink_global_position_int_message(
-                ms(ti), int(la * 1e7), int(lo * 1e7), int(alt * 1e3), int(rel * 1e3), 0, 0, 0, 65535))
-    mot = lg.motor_stream
-    if mot:
-        t, v = lg.streams[mot]
-        if mot == "motors_scaled":
-            v = cfg.pwm_min + np.clip(v, 0.0, 1.0) * (cfg.pwm_max - cfg.pwm_min)
-        chans = list(motor_info(lg, cfg)["channels"])
-        for ti, row in zip(t.tolist(), v.tolist(), strict=True):
-            servo = [0] * 16
-            for ch, pwm in zip(chans, row, strict=True):
-                servo[ch - 1] = int(min(max(pwm, 0), 65535)) if pwm == pwm else 0
-            add(ti, mavlink2.MAVLink_servo_output_raw_message(int(round(ti * 1e6)) & 0xFFFFFFFF, 0, *servo))
-    if lg.t_first is not None:
-        mtype = MAV_TYPE_MOTORS_REV.get(lg.frame.get("motors"), 2)
-        autopilot = 12 if kind == "ulog" else 3  # MAV_AUTOPILOT_PX4 / ARDUPILOTMEGA
-        events = sorted(lg.armed)
-        k, armed = 0, False
-        t = lg.t_first
-        while t <= lg.t_last:
-            while k < len(events) and events[k][0] <= t:
-                armed = events[k][1]
-                k += 1
-            add(t, mavlink2.MAVLink_heartbeat_message(mtype, autopilot, 128 if armed else 0, 0, 4, 3))
-            t += 1.0
-    recs.sort(key=lambda r: r.t_us)
-    return recs
-
-
-MAV_TYPE_MOTORS_REV = {4: 2, 6: 13, 8: 14, 3: 15}  # motors -> MAV_TYPE (quad, hexa, octo, tri)

@@ -41,7 +41,7 @@ class StateSeries:
     position_source: str  # "local" | "global" | "baro" (z only; x, y in ``missing``)
     source: str = ""
     warnings: list[str] = field(default_factory=list)
-    motor_channels: list[int] | None = None  # servo channels of m1..mN (state/frame.py), None = unknown
+    motor_channels: list[int] | None = None  # servo channels of m1..mN (sources/frame.py), None = unknown
     motors_from: str = ""  # where N came from: "HEARTBEAT MAV_TYPE_HEXAROTOR", "state.motor_channels", ...
     extras: tuple[str, ...] = ()  # EXTRA_GROUPS with data in this log / link
     extras_from: dict[str, str] = field(default_factory=dict)  # group -> message / record it came from
@@ -69,3 +69,39 @@ class StateSeries:
         """(n, 12) E over all segments (NaN rows for a segment without extras)."""
         parts = [s.E if s.E is not None else np.full((len(s), N_EXTRA), np.nan) for s in self.segments]
         return np.concatenate(parts) if parts else np.zeros((0, N_EXTRA))
+
+
+class Collect:
+    """The assembler's samples into segments (t, X and the extras E), for every format."""
+
+    def __init__(self) -> None:
+        self.segs: list[tuple[list[float], list[np.ndarray], list[np.ndarray]]] = []
+
+    def __call__(self, samples: list[Sample]) -> None:
+        segs = self.segs
+        for s in samples:
+            if s.new_segment or not segs:
+                segs.append(([], [], []))
+            seg = segs[-1]
+            seg[0].append(s.t)
+            seg[1].append(s.x)
+            seg[2].append(s.e)
+
+    def segments(self) -> list[Segment]:
+        out = [Segment(np.asarray(ts, dtype=float), np.vstack(xs), np.vstack(es)) for ts, xs, es in self.segs]
+        self.segs = []
+        return out
+
+    @staticmethod
+    def extras_into(series: StateSeries, sources: dict[str, str]) -> None:
+        """``series.extras``: the groups with a value in some sample (E is None for all segments without
+        any), with where each came from."""
+        from mdk_mav.layout import EXTRA_GROUPS, extra_slice
+
+        have = [g for g in EXTRA_GROUPS
+                if any(np.isfinite(s.E[:, extra_slice(g)]).any() for s in series.segments)]
+        series.extras = tuple(have)
+        series.extras_from = {g: sources.get(g, "") for g in have}
+        if not have:
+            for s in series.segments:
+                s.E = None
