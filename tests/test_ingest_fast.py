@@ -311,10 +311,10 @@ def test_first_record_odd(corner, tmp_path):
 
 @pytest.mark.parametrize("path", PROJECT + REAL_LOGS, ids=lambda p: p.name)
 def test_prescan_from_the_walk_is_the_header_prescan(path):
-    from mdk_mav.sources import tlog
+    from mdk_mav.sources import tlog, tlog_tiled
 
     tlog.forget_prescan()
-    got = tlog._prescan_walked(path, 0)
+    got = tlog_tiled.prescan_walked(path, 0)
     want = tlog._prescan(path, 0)
     tlog.forget_prescan()
     if got is not None:
@@ -324,7 +324,7 @@ def test_prescan_from_the_walk_is_the_header_prescan(path):
 
 def test_clean_project_logs_take_the_tiled_walk_and_the_batch_assembly():
     """So that test_state_identical_on_every_log compares the shortcuts, not the fallbacks."""
-    from mdk_mav.sources import tlog
+    from mdk_mav.sources import tlog, tlog_tiled
     from mdk_mav.state import batch, tlog_decoded
     from mdk_mav.state.logs import plan_mavlink, tlog_channels
 
@@ -332,7 +332,7 @@ def test_clean_project_logs_take_the_tiled_walk_and_the_batch_assembly():
     if not p.exists():
         pytest.skip("no project tlogs")
     data = p.read_bytes()
-    assert tlog_scan._tiled_reading(data, tlog_scan._mavlink()) is not None
+    assert tlog_tiled.tiled_reading(data, tlog_scan._mavlink()) is not None
     cfg, _ = tlog_channels(p, Config().state)
     found = TlogStream(p).telemetry_rows()
     plan = plan_mavlink(p, cfg)
@@ -340,11 +340,13 @@ def test_clean_project_logs_take_the_tiled_walk_and_the_batch_assembly():
     tlog.forget_prescan()
     damaged = bytearray(data)
     damaged[5000] ^= 0xFF  # one flipped byte: no more tiling or a bad CRC, the reader's own loop takes it
-    assert tlog_scan._tiled_reading(bytes(damaged), tlog_scan._mavlink()) is None
+    assert tlog_tiled.tiled_reading(bytes(damaged), tlog_scan._mavlink()) is None
 
 
 def test_crc_many_is_pymavlinks_x25crc():
     from pymavlink.generator.mavcrc import x25crc
+
+    from mdk_mav.sources import tlog_tiled
 
     rng = np.random.default_rng(4)
     D = rng.integers(0, 256, 600, dtype=np.uint8)
@@ -356,4 +358,4 @@ def test_crc_many_is_pymavlinks_x25crc():
         c = x25crc(bytes(D[a:b]))
         c.accumulate(bytes([int(x)]))
         want.append(c.crc)
-    assert tlog_scan.crc_many(D, start, end, extra).tolist() == want
+    assert tlog_tiled.crc_many(D, start, end, extra).tolist() == want

@@ -188,12 +188,12 @@ class TlogStream:
         """Instead of iterating: ``(walk, rows)``, the locked vehicle's telemetry frames (the good-frame
         indices of :func:`mdk_mav.sources.tlog_scan.walk`) that iterating would yield, in order, with the
         same statistics filled in; None when the fast walk cannot promise that (iterate instead)."""
-        from mdk_mav.sources import tlog_scan
+        from mdk_mav.sources import tlog_scan, tlog_tiled
 
         if self._used:
             raise RuntimeError("a TlogStream can be iterated once")
         try:
-            w = tlog_scan.walk_file(self.path)  # the pre-scan's walk when it had one (sources/tlog_scan.py)
+            w = tlog_tiled.walk_file(self.path)  # the pre-scan's walk when it had one (sources/tlog_tiled.py)
         except tlog_scan.Unsupported as e:
             logger.debug("tlog_fast_walk_unsupported", path=str(self.path), reason=str(e))
             return None
@@ -330,11 +330,13 @@ def prescan(path: str | Path, sysid: int = 0, info: dict | None = None) -> tuple
     The result of the last file scanned is kept (keyed by path, size and mtime) until
     :func:`forget_prescan`, so replay's plan, the frame decision and the assembly read the log once.
     """
+    from mdk_mav.sources import tlog_tiled
+
     st = check_file(path).stat()
     key = (str(Path(path).resolve()), st.st_size, st.st_mtime_ns, int(sysid))
     hit = _PRESCAN_CACHE.get(key)
     if hit is None:
-        hit = _prescan_walked(path, sysid) or _prescan(path, sysid)
+        hit = tlog_tiled.prescan_walked(path, sysid) or _prescan(path, sysid)
         _PRESCAN_CACHE.clear()
         _PRESCAN_CACHE[key] = hit
     if info is not None:
@@ -344,55 +346,10 @@ def prescan(path: str | Path, sysid: int = 0, info: dict | None = None) -> tuple
 
 def forget_prescan() -> None:
     """Drop the kept result (a big log's stream times are worth hundreds of MB) and the kept walk."""
-    from mdk_mav.sources import tlog_scan
+    from mdk_mav.sources import tlog_tiled
 
     _PRESCAN_CACHE.clear()
-    tlog_scan.forget()
-
-
-def _prescan_walked(path: str | Path, sysid: int):
-    """:func:`_prescan`'s result from the fast walk (kept for the assembly, which walks the file anyway),
-    for a file whose every byte is in a good frame - then the headers-only walk meets exactly those frames;
-    None otherwise (or when no vehicle is confirmed), and the headers are walked."""
-    from mdk_mav.sources import tlog_scan
-
-    try:
-        w = tlog_scan.walk_file(path)
-    except tlog_scan.Unsupported:
-        return None
-    if not len(w.q) or not tlog_scan.tiled(w):
-        return None
-    D = np.frombuffer(w.data, dtype=np.uint8)
-    plen = D[w.q + 1]
-    lock = VehicleLock(sysid, RELOCK_S, source=Path(path).name, quiet=True)
-    chosen = None
-    rel = np.flatnonzero(np.isin(w.mid, _SCAN_IDS) | ((w.mid == 0) & (plen >= 6)))
-    srcs, mids, ts = w.src[rel].tolist(), w.mid[rel].tolist(), w.t[rel].tolist()
-    hbs = rel[w.mid[rel] == 0]
-    hb = tlog_scan.fields(w, 0, ["type", "autopilot"], hbs)
-    hb_of = dict(zip(hbs.tolist(), zip(hb["type"].tolist(), hb["autopilot"].tolist(), strict=True),
-                     strict=True))
-    for i, s, m, t in zip(rel.tolist(), srcs, mids, ts, strict=True):
-        src = (s >> 8, s & 0xFF)
-        if m == 0:
-            lock.heartbeat(0.0, src, is_autopilot(*hb_of[i]))
-            continue
-        lock.telemetry(t, src)
-        if lock.confirmed:
-            chosen = lock.locked
-            break
-    if chosen is None:
-        return None
-    code = (chosen[0] << 8) | chosen[1]
-    mine = rel[w.src[rel] == code]
-    times = {}
-    for mid in _SCAN_IDS:
-        r = mine[w.mid[mine] == mid]
-        if len(r):
-            times[mid] = tlog_scan.first_u32(w, r)  # an array; the header walk gives a list (same values)
-    first_hb = mine[w.mid[mine] == 0]
-    mav_type = hb_of[int(first_hb[0])][0] if len(first_hb) else None
-    return chosen[0], times, {"compid": chosen[1], "mav_type": mav_type}
+    tlog_tiled.forget()
 
 
 def _prescan(path: str | Path, sysid: int) -> tuple[int, dict[int, list[int]], dict]:

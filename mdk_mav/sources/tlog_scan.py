@@ -189,7 +189,9 @@ def walk(data: bytes) -> Walk:
     over the frames found (:func:`_runs`). When the state it leaves could change the reading's first frame
     (junk or a bad frame first, a short MAVLink 1 frame first), the reading is walked again from it."""
     mav = _mavlink()
-    w = _tiled_reading(data, mav)  # a clean file in one tight pass; None: the reader's own loop
+    from mdk_mav.sources.tlog_tiled import tiled_reading
+
+    w = tiled_reading(data, mav)  # a clean file in one tight pass; None: the reader's own loop
     bad_q: list[int] = []
     if w is None:
         w, bad_q = _reading(_Reader(data, mav), mav)
@@ -204,144 +206,6 @@ def walk(data: bytes) -> Walk:
         w, _ = _reading(rd, mav)
     _columns(w, mav)
     return w
-
-
-_WALK_CACHE: dict = {}  # the last file's walk: the pre-scan and the assembly read it once
-
-
-def walk_file(path) -> Walk:
-    """:func:`walk` of a file, kept (keyed by path, size and mtime) until :func:`forget`."""
-    from pathlib import Path
-
-    p = Path(path)
-    st = p.stat()
-    key = (str(p.resolve()), st.st_size, st.st_mtime_ns)
-    hit = _WALK_CACHE.get(key)
-    if hit is None:
-        _WALK_CACHE.clear()
-        try:
-            hit = walk(p.read_bytes())
-        except Unsupported as e:
-            hit = e
-        _WALK_CACHE[key] = hit
-    if isinstance(hit, Unsupported):
-        raise hit
-    return hit
-
-
-def forget() -> None:
-    _WALK_CACHE.clear()
-
-
-def tiled(w: Walk) -> bool:
-    """Every byte of the file is in a good frame read on the fast path (no damage, no junk, no frame for
-    pymavlink's parser): what a headers-only walk finds is then exactly these frames."""
-    return w.n_bad == 0 and bool((w.q >= 0).all()) and int(w.size.sum()) + 8 * len(w.q) == len(w.data)
-
-
-def first_u32(w: Walk, rows: np.ndarray) -> np.ndarray:
-    """The first uint32 of each frame's payload (MAVLink 2 trims trailing zero bytes: missing bytes are 0)."""
-    D = np.frombuffer(w.data, dtype=np.uint8)
-    q = w.q[rows]
-    pay = q + np.where(D[q] == _V2, 10, 6)
-    plen = D[q + 1].astype(np.int64)
-    out = np.zeros(len(q), dtype=np.int64)
-    for k in range(4):
-        b = D[np.minimum(pay + k, len(D) - 1)].astype(np.int64)
-        out |= np.where(plen > k, b, 0) << (8 * k)
-    return out
-
-
-def _tiled_reading(data: bytes, mav) -> Walk | None:
-    """:func:`_reading` from a fresh reader for a file that is one good frame after another to its last
-    byte - the case where every frame takes the fast branch: the frame chain in a tight loop, then each of
-    that branch's conditions checked for all frames at once (start byte, the parser's expected length,
-    incompat flags, CRC). None as soon as one frame would need more (then :func:`_reading` does it all)."""
-    n = len(data)
-    D = np.frombuffer(data, dtype=np.uint8)
-    Q = frame_chain(D)
-    if Q is None:
-        return None
-    m0 = D[Q]
-    v2 = m0 == _V2
-    if not (v2 | (m0 == _V1)).all():
-        return None
-    L = D[Q + 1].astype(np.int64) + np.where(v2, 12 + 13 * (D[Q + 2] & 1).astype(np.int64), 8)
-    E = np.concatenate([[_mavlink_parser_expected(mav)], np.where(v2[:-1], 12, 8)])
-    if not ((L >= E) & (Q + E <= n)).all() or (v2 & ((D[Q + 2] & 0xFE) != 0)).any():
-        return None
-    mid = np.where(v2, D[Q + 7].astype(np.int64) | (D[Q + 8].astype(np.int64) << 8)
-                   | (D[Q + 9].astype(np.int64) << 16), D[Q + 5])
-    ids, inv = np.unique(mid, return_inverse=True)  # CRC_EXTRA by message id, -1: unknown (no check)
-    x = np.array([mav.mavlink_map[m].crc_extra if m in mav.mavlink_map else -1 for m in ids.tolist()],
-                 dtype=np.int64)[inv]
-    e = Q + L - 2 - np.where(v2, 13 * (D[Q + 2] & 1).astype(np.int64), 0)  # where the CRC sits
-    known = np.flatnonzero(x >= 0)
-    got = crc_many(D, Q[known] + 1, e[known], x[known])
-    if not (got == (D[e[known]].astype(np.int64) | (D[e[known] + 1].astype(np.int64) << 8))).all():
-        return None
-    return Walk(data=data, q=Q, msgs=[], n_bad=0)
-
-
-def _crc_table() -> np.ndarray:
-    t = np.zeros(256, dtype=np.int64)
-    for i in range(256):
-        c = i
-        for _ in range(8):
-            c = (c >> 1) ^ 0x8408 if c & 1 else c >> 1
-        t[i] = c
-    return t
-
-
-_CRC_TABLE = _crc_table()
-
-
-def crc_many(D: np.ndarray, start: np.ndarray, end: np.ndarray, extra: np.ndarray) -> np.ndarray:
-    """MAVLink's CRC-16/MCRF4XX (pymavlink's x25crc: reflected 0x1021, init 0xFFFF) of D[start:end] then
-    the CRC_EXTRA byte, for many frames at once: frames of one length together, one byte column at a time
-    (table-driven, 16-bit), instead of one call per frame."""
-    table = _CRC_TABLE.astype(np.uint16)
-    out = np.empty(len(start), dtype=np.int64)
-    n = end - start
-    for length in np.unique(n).tolist():
-        sel = np.flatnonzero(n == length)
-        cols = np.ascontiguousarray(D[start[sel][None, :] + np.arange(length)[:, None]])  # (length, frames)
-        crc = np.full(len(sel), 0xFFFF, dtype=np.uint16)
-        for k in range(length):
-            crc = (crc >> 8) ^ table[(crc ^ cols[k]) & 0xFF]
-        out[sel] = (crc >> 8) ^ table[(crc ^ extra[sel].astype(np.uint16)) & 0xFF]
-    return out
-
-
-def frame_chain(D: np.ndarray) -> np.ndarray | None:
-    """The start bytes of a tlog's frames when they follow one another from the first record to the last
-    byte of the file (each frame: 8 bytes of timestamp, then a MAVLink 1 / 2 frame of the length its
-    header says), found for all candidate start bytes at once by pointer doubling; None if they do not."""
-    n = len(D)
-    if n < 9:
-        return None
-    cand = np.flatnonzero((D[8:] == _V2) | (D[8:] == _V1)) + 8
-    if not len(cand) or cand[0] != 8:
-        return None
-    Dp = np.concatenate([D, np.zeros(3, np.uint8)])
-    v2 = Dp[cand] == _V2
-    tail = np.where(v2, 20 + 13 * (Dp[cand + 2] & 1).astype(np.int64), 16)
-    nxt_pos = cand + Dp[cand + 1].astype(np.int64) + tail
-    end = len(cand)  # one node past the last: "stop"
-    j = np.searchsorted(cand, nxt_pos)
-    hit = (j < end) & (cand[np.minimum(j, end - 1)] == nxt_pos)
-    jump = np.append(np.where(hit, j, end), end)
-    path = np.zeros(1, dtype=np.int64)
-    while path[-1] != end:  # path: the nodes at distance 0 .. 2^k - 1 from the first frame, in order
-        path = np.concatenate([path, jump[path]])
-        jump = jump[jump]
-    stop = int(np.argmax(path == end))
-    Q = cand[path[:stop]]
-    return Q if int(nxt_pos[path[stop - 1]]) == n + 8 else None
-
-
-def _mavlink_parser_expected(mav) -> int:
-    return mav.MAVLink(None).expected_length
 
 
 def _runs(data: bytes, q: np.ndarray) -> dict[int, tuple[int, list[tuple[int, int]]]]:
