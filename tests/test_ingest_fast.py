@@ -22,7 +22,7 @@ import pytest
 
 from mdk_mav.config import Config
 from mdk_mav.errors import InputError
-from mdk_mav.sources import tlog_scan
+from mdk_mav.sources import tlog_scan, tlog_tiled
 from mdk_mav.sources.tlog import TlogStream
 from mdk_mav.state.logs import assemble_mavlink
 
@@ -63,9 +63,9 @@ def check_walk(path: Path) -> None:
         good, bad = reader_frames(path)
     except Exception:  # pymavlink's index pass fails: the fast walk must decline, not guess
         with pytest.raises(tlog_scan.Unsupported):
-            tlog_scan.walk(path.read_bytes())
+            tlog_scan.walk(path.read_bytes(), fast=tlog_tiled.tiled_reading)
         return
-    w = tlog_scan.walk(path.read_bytes())
+    w = tlog_scan.walk(path.read_bytes(), fast=tlog_tiled.tiled_reading)
     want = [(m._timestamp, m.get_msgId(), m.get_srcSystem(), m.get_srcComponent(), len(m.get_msgbuf()))
             for m in good]
     got = list(zip(w.t.tolist(), w.mid.tolist(), (w.src >> 8).tolist(), (w.src & 0xFF).tolist(),
@@ -234,9 +234,9 @@ def test_corner_cases_match_the_reader(corner, signed):
         check_walk(path)
         check_stream(path)
         check_stream(path, 2)
-    w = tlog_scan.walk(corner.read_bytes())
+    w = tlog_scan.walk(corner.read_bytes(), fast=tlog_tiled.tiled_reading)
     assert (w.mid == -2).sum() > 20 and len(w.msgs) > 0  # unknown ids seen; the slow path was needed
-    assert (tlog_scan.walk(signed.read_bytes()).mid == 30).sum() > 200
+    assert (tlog_scan.walk(signed.read_bytes(), fast=tlog_tiled.tiled_reading).mid == 30).sum() > 200
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -314,7 +314,7 @@ def test_prescan_from_the_walk_is_the_header_prescan(path):
     from mdk_mav.sources import tlog, tlog_tiled
 
     tlog.forget_prescan()
-    got = tlog_tiled.prescan_walked(path, 0)
+    got = tlog_tiled.prescan_walked(path, 0, tlog._SCAN_IDS, tlog._LOCK_BUFFER, tlog.RELOCK_S)
     want = tlog._prescan(path, 0)
     tlog.forget_prescan()
     if got is not None:

@@ -336,7 +336,8 @@ def prescan(path: str | Path, sysid: int = 0, info: dict | None = None) -> tuple
     key = (str(Path(path).resolve()), st.st_size, st.st_mtime_ns, int(sysid))
     hit = _PRESCAN_CACHE.get(key)
     if hit is None:
-        hit = tlog_tiled.prescan_walked(path, sysid) or _prescan(path, sysid)
+        hit = (tlog_tiled.prescan_walked(path, sysid, _SCAN_IDS, _LOCK_BUFFER, RELOCK_S)
+               or _prescan(path, sysid))
         _PRESCAN_CACHE.clear()
         _PRESCAN_CACHE[key] = hit
     if info is not None:

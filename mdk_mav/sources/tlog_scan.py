@@ -182,16 +182,16 @@ def _ts(data: bytes, q: int) -> float:
     return int.from_bytes(data[q - 8:q], "big") * 1.0e-6
 
 
-def walk(data: bytes) -> Walk:
+def walk(data: bytes, fast=None) -> Walk:
     """All good frames of a tlog as the reader returns them (see the module docstring); raises Unsupported.
 
     The reading is walked first as if the index pass had left a fresh reader; the index pass then jumps
     over the frames found (:func:`_runs`). When the state it leaves could change the reading's first frame
-    (junk or a bad frame first, a short MAVLink 1 frame first), the reading is walked again from it."""
+    (junk or a bad frame first, a short MAVLink 1 frame first), the reading is walked again from it.
+    ``fast(data, mav)``: a reading of a clean file in one tight pass, or None for the reader's own loop
+    (``tlog_tiled.walk`` passes its ``tiled_reading``)."""
     mav = _mavlink()
-    from mdk_mav.sources.tlog_tiled import tiled_reading
-
-    w = tiled_reading(data, mav)  # a clean file in one tight pass; None: the reader's own loop
+    w = fast(data, mav) if fast is not None else None
     bad_q: list[int] = []
     if w is None:
         w, bad_q = _reading(_Reader(data, mav), mav)

@@ -30,7 +30,7 @@ def walk_file(path) -> Walk:
     if hit is None:
         _WALK_CACHE.clear()
         try:
-            hit = walk(p.read_bytes())
+            hit = walk(p.read_bytes(), fast=tiled_reading)
         except Unsupported as e:
             hit = e
         _WALK_CACHE[key] = hit
@@ -171,12 +171,10 @@ def _mavlink_parser_expected(mav) -> int:
 
 
 
-def prescan_walked(path: str | Path, sysid: int):
+def prescan_walked(path: str | Path, sysid: int, scan_ids: tuple, lock_buffer: int, relock_s: float):
     """:func:`_prescan`'s result from the fast walk (kept for the assembly, which walks the file anyway),
     for a file whose every byte is in a good frame - then the headers-only walk meets exactly those frames;
     None otherwise (or when no vehicle is confirmed), and the headers are walked."""
-    from mdk_mav.sources.tlog import _LOCK_BUFFER, _SCAN_IDS, RELOCK_S
-
     try:
         w = walk_file(path)
     except Unsupported:
@@ -185,10 +183,10 @@ def prescan_walked(path: str | Path, sysid: int):
         return None
     D = np.frombuffer(w.data, dtype=np.uint8)
     plen = D[w.q + 1]
-    lock = VehicleLock(sysid, RELOCK_S, source=Path(path).name, quiet=True)
+    lock = VehicleLock(sysid, relock_s, source=Path(path).name, quiet=True)
     chosen = None
-    rel = np.flatnonzero(np.isin(w.mid, _SCAN_IDS) | ((w.mid == 0) & (plen >= 6)))
-    head = rel[:_LOCK_BUFFER]  # a vehicle confirms within its first frames; else the headers are walked
+    rel = np.flatnonzero(np.isin(w.mid, scan_ids) | ((w.mid == 0) & (plen >= 6)))
+    head = rel[:lock_buffer]  # a vehicle confirms within its first frames; else the headers are walked
     srcs, mids, ts = w.src[head].tolist(), w.mid[head].tolist(), w.t[head].tolist()
     hbs = rel[w.mid[rel] == 0]
     hb = fields(w, 0, ["type", "autopilot"], hbs)
@@ -208,7 +206,7 @@ def prescan_walked(path: str | Path, sysid: int):
     code = (chosen[0] << 8) | chosen[1]
     mine = rel[w.src[rel] == code]
     times = {}
-    for mid in _SCAN_IDS:
+    for mid in scan_ids:
         r = mine[w.mid[mine] == mid]
         if len(r):
             times[mid] = first_u32(w, r)  # an array; the header walk gives a list (same values)
