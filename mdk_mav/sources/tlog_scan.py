@@ -379,8 +379,9 @@ def fields(w: Walk, mid: int, names: list[str], rows: np.ndarray) -> dict[str, n
     v2 = D[qf] == _V2
     start = qf + np.where(v2, 10, 6)
     plen = D[qf + 1].astype(np.int64)
-    rows_of = np.lib.stride_tricks.sliding_window_view(np.concatenate([D, np.zeros(size, np.uint8)]), size)
-    pay = rows_of[start]  # a copy: (frames, size) bytes from each payload start
+    if len(start) and int(start.max()) + size > len(D):  # a short payload near the end: pad the file
+        D = np.concatenate([D, np.zeros(size, np.uint8)])
+    pay = np.lib.stride_tricks.sliding_window_view(D, size)[start]  # a copy: (frames, size) from each start
     short = np.flatnonzero(plen < size)  # MAVLink 2 trimmed the trailing zeros: put them back
     if len(short):
         pay[short] = np.where(np.arange(size) < plen[short, None], pay[short], 0)

@@ -126,15 +126,16 @@ def crc_many(D: np.ndarray, start: np.ndarray, end: np.ndarray, extra: np.ndarra
     n = end - start
     for length in np.unique(n).tolist():
         sel = np.flatnonzero(n == length)
-        b = D[start[sel][None, :] + np.arange(length)[:, None]].astype(np.uint16)  # (length, frames)
-        b = np.concatenate([b, extra[sel].astype(np.uint16)[None, :]])  # CRC_EXTRA is the last byte
+        rows = np.lib.stride_tricks.sliding_window_view(D, length)[start[sel]] if length else \
+            np.zeros((len(sel), 0), np.uint8)  # (frames, length): each frame's bytes, one copy
+        b = np.concatenate([rows, extra[sel].astype(np.uint8)[:, None]], axis=1).astype(np.uint16)
         crc = np.full(len(sel), 0xFFFF, dtype=np.uint16)
-        m = len(b) // 2
-        words = b[0:2 * m:2] | (b[1:2 * m:2] << 8)
+        m = b.shape[1] // 2
+        words = np.ascontiguousarray((b[:, 0:2 * m:2] | (b[:, 1:2 * m:2] << 8)).T)  # (m, frames)
         for k in range(m):
             crc = t2[crc ^ words[k]]
-        if len(b) % 2:
-            crc = (crc >> 8) ^ t1[(crc ^ b[-1]) & 0xFF]
+        if b.shape[1] % 2:
+            crc = (crc >> 8) ^ t1[(crc ^ b[:, -1]) & 0xFF]
         out[sel] = crc
     return out
 
