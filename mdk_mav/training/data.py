@@ -200,7 +200,9 @@ def airborne_parts(series, cfg: Config) -> tuple[list, dict]:
     from mdk_mav.state.series import Segment
 
     spans, counts = airborne_spans(series, cfg)
-    parts = [Segment(series.segments[i].t[a:b], series.segments[i].X[a:b]) for i, a, b in spans]
+    segs = series.segments
+    parts = [Segment(segs[i].t[a:b], segs[i].X[a:b], None if segs[i].E is None else segs[i].E[a:b])
+             for i, a, b in spans]
     counts["margin"] = counts[sg.AIRBORNE] - sum(len(p) for p in parts)  # airborne, cut by the look-back
     return parts, counts
 
