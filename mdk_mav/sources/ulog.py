@@ -162,6 +162,9 @@ def _build(path: Path, u, cfg, printed: str) -> OnboardLog:
     lg.vehicle.update({"compid": 1, "type": _mav_type_name(mav_type), "autopilot": "PX4",
                        "firmware": " ".join(str(x) for x in (info.get("sys_name"), info.get("ver_hw"),
                                                              _release(info.get("ver_sw_release"))) if x)})
+    # what identifies the unit (state/identity.py): the board, its unique id, the firmware build
+    lg.vehicle.update({"board": info.get("ver_hw"), "uuid": info.get("sys_uuid"), "git": info.get("ver_sw"),
+                       "release": _release(info.get("ver_sw_release"))})
     times = [s[0] for s in lg.streams.values() if len(s[0])]
     if times:
         lg.t_first = float(min(t.min() for t in times))

@@ -35,7 +35,7 @@ from mdk_mav.state.series import Segment, StateSeries
 
 logger = log.get(__name__)
 
-FORMAT = 2  # bump when the entry layout changes (2: extras E{i}, missing, health)
+FORMAT = 3  # bump when the entry layout changes (2: extras E{i}, missing, health; 3: vehicle)
 
 
 def default_dir() -> Path:
@@ -82,7 +82,8 @@ class Entry:
         return StateSeries(segs, self.rate_hz, self.position_source, self.source, list(self.warnings),
                            extras=tuple(m.get("extras", ())), extras_from=dict(m.get("extras_from", {})),
                            missing=tuple(m.get("missing", ())),
-                           health=[HealthEvent(**h) for h in m.get("health", [])])
+                           health=[HealthEvent(**h) for h in m.get("health", [])],
+                           vehicle=dict(m.get("vehicle", {})))
 
     @property
     def n_samples(self) -> int:
@@ -119,7 +120,8 @@ class SegmentCache:
                 raise ValueError("entry does not match its key")
             return Entry(key, p, meta["source"], float(meta["rate_hz"]), meta["position_source"],
                          tuple(int(n) for n in meta["lengths"]), int(meta["dim"]), tuple(meta["warnings"]),
-                         {k: meta[k] for k in ("extras", "extras_from", "missing", "health") if k in meta})
+                         {k: meta[k] for k in ("extras", "extras_from", "missing", "health", "vehicle")
+                          if k in meta})
         except Exception as e:  # noqa: BLE001 -- any damage means: parse the log again
             logger.warning("cache_entry_corrupt", path=str(p), error=f"{type(e).__name__}: {e}",
                            action="re-parsing the log")
@@ -147,7 +149,8 @@ class SegmentCache:
         lengths = [len(s) for s in series.segments]
         dim = int(series.segments[0].X.shape[1]) if series.segments else 0
         extra = {"extras": list(series.extras), "extras_from": dict(series.extras_from),
-                 "missing": list(series.missing), "health": [dataclasses.asdict(h) for h in series.health]}
+                 "missing": list(series.missing), "health": [dataclasses.asdict(h) for h in series.health],
+                 "vehicle": dict(series.vehicle)}
         meta = {"key": key, "source": series.source, "rate_hz": float(series.rate_hz),
                 "position_source": series.position_source, "lengths": lengths, "dim": dim,
                 "warnings": [str(w) for w in series.warnings], **extra}

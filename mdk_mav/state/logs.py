@@ -45,6 +45,10 @@ def assemble_log(path: str | Path, cfg: StateConfig, progress: bool = False) -> 
         try:
             cfg, motors = tlog_channels(d.path, cfg)
             series = assemble_mavlink(d.path, cfg, progress)
+            from mdk_mav.sources.vehicle_facts import tlog_facts
+            from mdk_mav.state.identity import identity_of
+
+            series.vehicle = identity_of(tlog_facts(d.path, cfg.sysid))  # reads the walk the assembly kept
         finally:
             forget_prescan()
         series.motor_channels, series.motors_from = motors["channels"], motors["from"]

@@ -198,6 +198,9 @@ def assemble_onboard(path: Path, kind: str, cfg: StateConfig, note: str | None =
 
     series.health = events_from_log(lg)
     series.missing = tuple(lg.missing)
+    from mdk_mav.state.identity import identity_of
+
+    series.vehicle = identity_of(lg)
     w = series.warnings
     if note:
         w.append(note)

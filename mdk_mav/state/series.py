@@ -4,7 +4,8 @@
 signals of :data:`mdk_mav.layout.EXTRA_FIELDS` on the same grid points (NaN where a group is missing or
 stale: an extra never drops a sample). ``StateSeries.extras`` names the groups with data, ``missing`` the
 state fields that were not measured (filled with 0, e.g. ``("x", "y")`` without an EKF position) and
-``health`` the autopilot's own records (:mod:`mdk_mav.state.health`).
+``health`` the autopilot's own records (:mod:`mdk_mav.state.health`), ``vehicle`` which vehicle it is
+(:mod:`mdk_mav.state.identity`).
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ class StateSeries:
     extras_from: dict[str, str] = field(default_factory=dict)  # group -> message / record it came from
     missing: tuple[str, ...] = ()  # state fields not measured (0 in X), e.g. ("x", "y")
     health: list = field(default_factory=list)  # [state.health.HealthEvent], time order, sample clock
+    vehicle: dict = field(default_factory=dict)  # which vehicle (state.identity.identity_of), JSON-ready
 
     @property
     def n_samples(self) -> int:
