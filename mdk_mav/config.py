@@ -64,7 +64,7 @@ class StateConfig:
 @dataclass
 class ModelConfig:
     kind: str = _f("mdk", choices=("mdk", "koopman", "lstm", "gru", "bilstm", "bigru", "dmdc", "persistence",
-                                   "constvel"))
+                                   "constvel", "generic"))
     formulation: str = _f("relative", choices=("relative", "absolute", "kinematic", "damped"))
     taus: list[int] = _f([1, 5, 20])
     lengths: list[int] = _f([4, 4, 4])

@@ -37,7 +37,9 @@ def kinds() -> dict[str, type]:
         from mdk_mav.model import mdk as model
     except ImportError:
         model = None
-    out = {c.kind: c for c in (baselines.Persistence, baselines.ConstVel)}
+    from mdk_mav.model.generic import Generic
+
+    out = {c.kind: c for c in (baselines.Persistence, baselines.ConstVel, Generic)}
     for name in ("MDK", "KoopmanAE"):
         if hasattr(model, name):
             c = getattr(model, name)
