@@ -282,7 +282,7 @@ def cell(r: dict) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--only", help="comma-separated tools (default all installed)")
+    ap.add_argument("--only", help="comma-separated tools (default: all but mdk-mav --force-rate)")
     ap.add_argument("--logs", help="one glob under ../shared instead of the default sets")
     ap.add_argument("--out", help="append the section to this file (docs/RESULTS.md)")
     ap.add_argument("--cache", default="/tmp/mdk-analyzers.json",
@@ -295,7 +295,8 @@ def main(argv=None) -> int:
 
     process.configure()
     torch.set_num_threads(1)
-    tools = [t for t in TOOLS if not a.only or t in a.only.split(",")]
+    default = [t for t in TOOLS if t != "mdk-mav --force-rate"]  # opt-in: a second replay per log
+    tools = [t for t in TOOLS if (t in a.only.split(",") if a.only else t in default)]
     missing = [t for t in tools if not available(t)]
     tools = [t for t in tools if t not in missing]
     if missing:

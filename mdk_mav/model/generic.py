@@ -123,6 +123,7 @@ def _interp_levels(rate: float, horizons) -> tuple[dict, dict]:
 
 class Generic(Forecaster):
     kind = "generic"
+    uses_extras = True  # predict / rollout / predict_one take the extras (E) as an optional argument
 
     def __init__(self, mcfg: ModelConfig | None = None, n_motors: int = 4, rate_hz: float = 30.0,
                  params: dict | None = None):
