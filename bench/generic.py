@@ -14,10 +14,12 @@ rate) steps, the recorded motors and - for the generic model - the recorded setp
 at their last step. Units: pose RMSE in the generic model's fixed z-scores (one reference for all models),
 position RMSE in m, attitude RMSE in deg (yaw wrapped).
 
-``--fit`` grid-searches tau_pos and tau_att on the FIT sims (all rates together: the objective is the mean
-over rates of one-step + 0.5 s pose RMSE, so one set must serve every rate) and omega / zeta on the SITL
-logs before the fault (the simulator writes no attitude setpoint); ``--levels`` prints the LEVELS table
-(one-step and H-step error levels per rate on the FIT sims) for generic.py. Without them the bench measures
+``--fit`` searches tau_pos and tau_att on the FIT sims (all rates together: the objective is the mean over
+rates of one-step + 0.5 s pose RMSE, so one set must serve every rate), and the weights of the measured
+velocity and rates and the setpoint loop (omega, zeta, yaw setpoint on/off) on the SITL logs before the
+fault (written by ArduPilot itself; the simulator writes no setpoint); CUAV, Erle and PX4 stay unseen;
+``--levels`` writes mdk_mav/data/generic_levels.json (one-step and H-step error levels per rate on the FIT
+sims, with the constants of this run). Without them the bench measures
 the constants in generic.py. Credibility: the Twin (frozen, default config) with the generic model on the
 healthy flights (CUAV good, Erle 5-12-2014_218 "the longest healthy one", the TEST sims): share of scored
 airborne samples with C >= 0.9.
@@ -155,11 +157,11 @@ def load_sets(sims: Path) -> dict:
     sets: dict[str, list] = {}
     for kind, trajs in (("fit", FIT), ("test", TEST)):
         for rate in RATES:
-            spans = []
+            by_n: dict[int, list] = {}
             for traj in trajs:
                 sp, r, n, _ = airborne(sim_path(sims, kind, traj, rate))
-                spans += sp
-            sets[f"sim {kind} {rate} Hz"] = [(spans, r, n)]
+                by_n.setdefault(n, []).extend(sp)
+            sets[f"sim {kind} {rate} Hz"] = [(sp, float(rate), n) for n, sp in sorted(by_n.items())]
     for folder in ("ardupilot_cuav", "ardupilot_erle", "ardupilot_sitl", "px4"):
         d = SHARED / "logs" / folder
         if not d.is_dir():
@@ -199,9 +201,11 @@ def fit(sets: dict) -> dict:
     sims = [sets[f"sim fit {r} Hz"][0] for r in RATES]
     sitl = sets.get("real ardupilot_sitl") or []
     for _ in range(2):
-        for key in ("tau_pos", "tau_att", "w_vel", "w_rate"):
+        for key in ("tau_pos", "tau_att"):
             best[key] = min(GRID[key], key=lambda v, k=key: _objective(sims, {**best, k: v}))
-        for key in ("omega", "zeta", "yaw_des") if sitl else ():
+        # how much to trust an instantaneous rate / velocity sample, and the setpoint loop: on logs the
+        # autopilot wrote (the simulator's telemetry is cleaner than any autopilot's log at 10 Hz)
+        for key in ("w_vel", "w_rate", "omega", "zeta", "yaw_des") if sitl else ():
             best[key] = min(GRID[key], key=lambda v, k=key: _objective(sitl, {**best, k: v}))
     print(f"fitted: {best}; objective sims {_objective(sims, best):.4f}"
           + (f", SITL {_objective(sitl, best):.4f}" if sitl else ""))
@@ -210,7 +214,7 @@ def fit(sets: dict) -> dict:
 
 
 def levels(sets: dict, params: dict | None = None) -> dict:
-    """LEVELS for generic.py: per rate the one-step levels and the H-step ones on the FIT sims."""
+    """data/generic_levels.json: per rate the one-step levels and the H-step ones on the FIT sims."""
     from mdk_mav.credibility.scales import horizon_error_level
     from mdk_mav.model.generic import Generic
 
@@ -225,7 +229,17 @@ def levels(sets: dict, params: dict | None = None) -> dict:
             h = horizon_error_level(g, [X for X, _ in spans], H)
             hs[str(H)] = {k: {s: round(v, 5) for s, v in h[k].items()} for k in ("pose", "all", "position")}
         table[float(rate)] = {"one": one, "h": hs}
-    print("LEVELS = " + repr(table))
+    import json
+
+    from mdk_mav.model import generic
+
+    generic.LEVELS_FILE.write_text(json.dumps({
+        "made_by": f"bench/generic.py --levels, {time.strftime('%Y-%m-%d')} (the FIT sims: {', '.join(FIT)}, "
+                   f"seed 1, at {'/'.join(map(str, RATES))} Hz; constants {params or generic.PARAMS})",
+        "units": "state z-score (Generic.normalize, SCALES), Euclidean norm",
+        "levels": {str(k): v for k, v in table.items()}}, indent=1) + "\n")
+    generic.levels_table.cache_clear()
+    print(f"wrote {generic.LEVELS_FILE}")
     return table
 
 
@@ -273,7 +287,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--sims", default="/tmp/mdk-generic-sims", help="simulated flights (made when missing)")
     ap.add_argument("--fit", action="store_true", help="grid-search the constants and print them")
-    ap.add_argument("--levels", action="store_true", help="print the LEVELS table for generic.py")
+    ap.add_argument("--levels", action="store_true", help="write mdk_mav/data/generic_levels.json")
     ap.add_argument("--no-credibility", action="store_true", help="skip the Twin runs on healthy flights")
     ap.add_argument("--out", help="append the tables to this file (e.g. docs/RESULTS.md)")
     a = ap.parse_args(argv)

@@ -24,12 +24,15 @@ the recorded rates or velocities (measurements of what it predicts).
 For the credibility meter it gives what any model gives: ``normalize`` with fixed physical scales per
 channel (SCALES: the bundled model's spread on its simulated flights, 2026-12-23, yaw tighter so that a
 heading error counts), and ``meta["val_error_level"]`` / ``meta["val_horizon_error_level"]`` at the log's
-rate, interpolated in log(rate) from LEVELS (measured by bench/generic.py on simulated flights).
+rate, interpolated in log(rate) from data/generic_levels.json (bench/generic.py --levels, simulated flights).
 """
 
 from __future__ import annotations
 
+import json
 import math
+from functools import cache
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -41,13 +44,13 @@ from mdk_mav.model.forecaster import Forecaster
 LABEL = "generic: not a twin of this vehicle"
 # fitted by bench/generic.py --fit (2026-12-23): tau_pos, tau_att on simulated flights at 10/20/30/50 Hz,
 # omega / zeta (attitude loop towards the setpoint) on the ArduPilot SITL logs before their motor stops
-PARAMS = {"tau_pos": 2.0, "tau_att": 0.3, "omega": 12.0, "zeta": 0.8, "w_vel": 0.0, "w_rate": 0.0,
-          "yaw_des": 0.0}
+PARAMS = {"tau_pos": 8.0, "tau_att": 1.0, "omega": 16.0, "zeta": 0.5, "w_vel": 1.0, "w_rate": 1.0,
+          "yaw_des": 1.0}
 NAMES = tuple(PARAMS)
 # fixed z-score scales: motors, x y z (m), roll pitch yaw (rad)
 SCALES = {"motor": 0.05, "xy": 4.0, "z": 1.5, "tilt": 0.1, "yaw": 0.3}
 # rate_hz -> {"one": one-step levels, "h": {H: H-step levels}} (bench/generic.py --levels, 2026-12-23)
-LEVELS: dict[float, dict] = {}
+LEVELS_FILE = Path(__file__).resolve().parents[1] / "data" / "generic_levels.json"
 _MIN_COS = 0.1  # Euler rates are singular at 90 deg of pitch; beyond ~84 deg the rate is held
 
 
@@ -85,9 +88,20 @@ def euler_rates(att: np.ndarray, pqr: np.ndarray) -> np.ndarray:
     return np.column_stack([pqr[:, 0] + qs * np.sin(p) / cp, pqr[:, 1] * cr - pqr[:, 2] * sr, qs / cp])
 
 
+@cache
+def levels_table() -> dict[float, dict]:
+    """rate_hz -> {"one": one-step levels, "h": {"H": H-step levels}} from LEVELS_FILE ({} if absent)."""
+    try:
+        raw = json.loads(LEVELS_FILE.read_text())["levels"]
+    except (OSError, ValueError, KeyError):
+        return {}
+    return {float(k): v for k, v in raw.items()}
+
+
 def _interp_levels(rate: float, horizons) -> tuple[dict, dict]:
     """(one-step level dict, {str(H): H-step level dict}) at ``rate`` from LEVELS (log-rate interpolation,
     held beyond the table's ends; H not in the table: the nearest one, scaled by sqrt(H / H_table))."""
+    LEVELS = levels_table()
     if not LEVELS:
         return {}, {}
     rates = sorted(LEVELS)
