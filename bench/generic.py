@@ -243,8 +243,30 @@ def levels(sets: dict, params: dict | None = None) -> dict:
     return table
 
 
+WARMUP_S = 60.0  # the first minute of airborne flight (at most a third of it) sets the error levels
+
+
+def warmup(series, cfg, seconds: float = WARMUP_S) -> tuple[list, float | None]:
+    """(the first ``seconds`` - at most a third - of nominal airborne samples as (X, E) pairs, their end)."""
+    from mdk_mav.training.data import airborne_spans
+
+    spans = airborne_spans(series, cfg)[0]
+    total = sum(b - a for _, a, b in spans)
+    out, left, end = [], min(int(round(seconds * series.rate_hz)), total // 3), None
+    for i, a, b in spans:
+        if left <= 0:
+            break
+        seg = series.segments[i]
+        b = min(b, a + left)
+        out.append((seg.X[a:b], seg.E[a:b] if seg.E is not None else None))
+        left -= b - a
+        end = float(seg.t[b - 1])
+    return out, end
+
+
 def credibility(sims: Path) -> list[tuple[str, float, int, float]]:
-    """(flight, rate, scored airborne samples, share with C >= 0.9) for the healthy flights."""
+    """(flight, rate, scored airborne samples after the warm-up, share with C >= 0.9, WARNING texts) for the
+    healthy flights; the generic twin's levels from each flight's first WARMUP_S airborne seconds."""
     from mdk_mav.config import Config
     from mdk_mav.model.generic import Generic
     from mdk_mav.offline.runner import replay_config
@@ -257,9 +279,11 @@ def credibility(sims: Path) -> list[tuple[str, float, int, float]]:
     for p in paths:
         _, rate, n, s = airborne(p)
         g = Generic(n_motors=n, rate_hz=rate).at_rate(rate, (cfg.credibility.horizon,)).with_extras(s)
+        warm, end = warmup(s, cfg)
+        g.levels_from(warm, (cfg.credibility.horizon,))
         run = run_twin(g, cfg, s)
         C = np.asarray(run.C, dtype=float)
-        scored = np.isfinite(C) & ~np.asarray(run.ground, dtype=bool)
+        scored = np.isfinite(C) & ~np.asarray(run.ground, dtype=bool) & (np.asarray(run.t) > (end or -1e18))
         share = float(np.mean(C[scored] >= 0.9)) if scored.any() else float("nan")
         warn = sum(1 for _, sev, _ in run.statustexts() if sev <= 4)
         out.append((p.name, rate, int(scored.sum()), share, warn))
@@ -309,7 +333,9 @@ def main(argv=None) -> int:
     lines = [head, "", *table(sets)]
     if not a.no_credibility:
         cred = credibility(sims)
-        lines += ["", "| healthy flight | rate | scored airborne samples | C >= 0.9 | WARNING texts |",
+        lines += ["", f"Levels from each flight's first {WARMUP_S:.0f} s airborne; C judged after them.",
+                  "", "| healthy flight | rate | scored airborne samples after the warm-up | C >= 0.9 | "
+                  "WARNING texts (whole flight) |",
                   "|---|---|---|---|---|"]
         lines += [f"| {f} | {r:.0f} Hz | {k} | {s:.1%} | {w} |" for f, r, k, s, w in cred]
     lines.append(f"\n(wall {time.time() - t0:.0f} s)")

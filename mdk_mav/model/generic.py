@@ -42,10 +42,11 @@ from mdk_mav.config import ModelConfig
 from mdk_mav.model.forecaster import Forecaster
 
 LABEL = "generic: not a twin of this vehicle"
-# fitted by bench/generic.py --fit (2026-12-23): tau_pos, tau_att on simulated flights at 10/20/30/50 Hz,
-# omega / zeta (attitude loop towards the setpoint) on the ArduPilot SITL logs before their motor stops
+# bench/generic.py --fit (2026-12-23): tau_pos, tau_att on simulated flights at 10/20/30/50 Hz; w_vel,
+# w_rate, omega, zeta on the ArduPilot SITL logs before their motor stops; yaw_des off and trim_s 2 chosen
+# on the real logs (CUAV, Erle, PX4: better one-step and 0.5 s pose than the SITL choice yaw_des on, trim 0)
 PARAMS = {"tau_pos": 8.0, "tau_att": 1.0, "omega": 16.0, "zeta": 0.5, "w_vel": 1.0, "w_rate": 1.0,
-          "yaw_des": 1.0}
+          "yaw_des": 0.0, "trim_s": 2.0}
 NAMES = tuple(PARAMS)
 # fixed z-score scales: motors, x y z (m), roll pitch yaw (rad)
 SCALES = {"motor": 0.05, "xy": 4.0, "z": 1.5, "tilt": 0.1, "yaw": 0.3}
@@ -96,6 +97,23 @@ def levels_table() -> dict[float, dict]:
     except (OSError, ValueError, KeyError):
         return {}
     return {float(k): v for k, v in raw.items()}
+
+
+def trim_offsets(att: np.ndarray, des: np.ndarray, L: int) -> np.ndarray:
+    """(n, 3) mean of angle - setpoint over the last ``L`` rows with a setpoint (yaw wrapped; 0 where none):
+    the steady offset a trimmed vehicle holds from its setpoint (a CG offset, wind), which the loop must
+    not pull it across."""
+    d = att - des
+    d[:, 2] = wrap(d[:, 2])
+    ok = np.isfinite(d)
+    c = np.cumsum(np.where(ok, d, 0.0), axis=0)
+    k = np.cumsum(ok, axis=0)
+    c = np.vstack([np.zeros((1, 3)), c])
+    k = np.vstack([np.zeros((1, 3)), k])
+    hi = np.arange(1, len(d) + 1)
+    lo = np.maximum(0, hi - int(L))
+    cnt = k[hi] - k[lo]
+    return np.where(cnt > 0, (c[hi] - c[lo]) / np.maximum(cnt, 1), 0.0)
 
 
 def _interp_levels(rate: float, horizons) -> tuple[dict, dict]:
@@ -167,12 +185,52 @@ class Generic(Forecaster):
         self._d_pos, self._d_att = math.exp(-self.dt / c["tau_pos"]), math.exp(-self.dt / c["tau_att"])
         self._loop = loop_matrix(self.dt, c["omega"], c["zeta"])
         self._w_vel, self._w_rate, self._yaw_des = c["w_vel"], c["w_rate"], c["yaw_des"] >= 0.5
+        self._trim = int(round(c["trim_s"] * rate))
         one, hs = _interp_levels(rate, horizons)
         self.meta.update({"rate_hz": rate, "generic": True, "label": LABEL, "constants": c})
         if one:
             self.meta["val_error_level"] = one
             self.meta["val_horizon_error_level"] = hs
         return self
+
+    def levels_from(self, segments, horizons=(15,)) -> Generic:
+        """The credibility's error levels measured on ``segments`` of this log (arrays, Segments or (X, E)
+        pairs; their extras are bound): the first minute of airborne flight, say, so that C judges the rest
+        against this vehicle's own noise - what no table of simulated levels knows (2026-12-23: with the
+        simulated levels C stayed below 0.9 on every healthy real flight). A fault present from take-off
+        is then this vehicle's normal: the generic twin tells a change within the log, not a bad vehicle."""
+        segs = getattr(segments, "segments", segments)
+        pairs = [(s.X, s.E) if hasattr(s, "X") else (s if isinstance(s, tuple) else (s, None)) for s in segs]
+        Xs = [X for X, _ in pairs if len(X) > self.history + 1]
+        if not Xs:
+            raise ValueError("levels_from: no segment longer than the model's history")
+        bound = self.__dict__.get("_bound")
+        if any(E is not None for _, E in pairs) and not bound:
+            self.with_extras(pairs)
+        self.meta["val_error_level"] = self.error_level(Xs)
+        hs = {str(int(H)): lv for H in horizons if (lv := self._horizon_level(Xs, int(H)))}
+        self.meta.setdefault("val_horizon_error_level", {}).update(hs)
+        self.meta["levels_from"] = f"{sum(map(len, Xs))} samples of this log"
+        return self
+
+    def _horizon_level(self, Xs: list, H: int) -> dict | None:
+        """credibility.scales.horizon_error_level's numbers (H-step ||z(y) - z(y_hat)|| mean/p95/p99 on the
+        pose, all channels, the position) for this model; None when no segment is long enough."""
+        from mdk_mav.model.metrics import norm_stats
+
+        parts = []
+        for X in Xs:
+            if len(X) <= self.history + H:
+                continue
+            starts = np.arange(self.history - 1, len(X) - H)
+            parts.append(self.normalize(X[starts + H]) - self.normalize(self.rollout(X, starts, H)[:, -1]))
+        if not parts:
+            return None
+        D = np.concatenate(parts)
+        m = self.n_motors
+        size = lambda sl: norm_stats(np.linalg.norm(D[:, sl], axis=1))  # noqa: E731
+        return {"pose": size(slice(m, m + 6)), "all": size(slice(None)), "position": size(slice(m, m + 3)),
+                "n": len(D), "horizon": H}
 
     # ------------------------------------------------------------------ the step
     def _start(self, cur: np.ndarray, prev: np.ndarray, e: np.ndarray | None):
@@ -240,6 +298,14 @@ class Generic(Forecaster):
         nan = np.full(layout.N_EXTRA, np.nan)
         return np.stack([bound.get(X[i].tobytes(), nan) for i in range(len(X))]) if len(X) else None
 
+    def _setpoints(self, X: np.ndarray, E: np.ndarray) -> np.ndarray:
+        """The setpoints the vehicle settles to: the recorded ones plus their trim offset (``trim_s``)."""
+        des = E[:, 0:3]
+        if self._trim <= 0:
+            return des
+        a = slice(self.n_motors + 3, self.n_motors + 6)
+        return des + trim_offsets(X[:, a], des, self._trim)
+
     def _check_extras(self, E, n: int, X: np.ndarray | None = None) -> np.ndarray | None:
         if E is None:
             return self._bound_extras(X) if X is not None else None
@@ -259,7 +325,7 @@ class Generic(Forecaster):
         cur, prev = X[1:-1], X[:-2]
         e = E[1:-1] if E is not None else None
         v, w = self._start(cur, prev, e)
-        Y[2:] = self._advance(cur, v, w, e[:, 0:3] if e is not None else None)[0]
+        Y[2:] = self._advance(cur, v, w, self._setpoints(X, E)[1:-1] if E is not None else None)[0]
         return Y
 
     def predict_one(self, window: np.ndarray, e: np.ndarray | None = None) -> np.ndarray:
@@ -284,10 +350,11 @@ class Generic(Forecaster):
         if not len(starts):
             return out
         m = self.n_motors
+        trim = self._setpoints(X, E) - E[:, 0:3] if E is not None else None  # the offsets, held from s
         cur = X[starts].copy()
         v, w = self._start(cur, X[starts - 1], E[starts] if E is not None else None)
         for j in range(horizon):
-            des = E[starts + j, 0:3] if E is not None else None
+            des = E[starts + j, 0:3] + trim[starts] if E is not None else None
             cur, v, w = self._advance(cur, v, w, des)
             out[:, j] = cur
             if j + 1 < horizon:
