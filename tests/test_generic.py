@@ -12,11 +12,11 @@ import pytest
 from mdk_mav import layout
 from mdk_mav.config import ModelConfig
 from mdk_mav.model import checkpoint
-from mdk_mav.model.generic import LABEL, Generic, euler_rates, glide, loop_matrix
+from mdk_mav.model.generic import LABEL, Generic, euler_rates, glide, loop_matrix, trim_offsets
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 needs_shared = pytest.mark.skipif(not (SHARED / "logs").is_dir(), reason="needs ../shared")
-CV = {"tau_pos": 1e9, "tau_att": 1e9, "w_vel": 0.0, "w_rate": 0.0, "yaw_des": 0.0}
+CV = {"tau_pos": 1e9, "tau_att": 1e9, "w_vel": 0.0, "w_rate": 0.0, "yaw_des": 0.0, "trim_s": 0.0}
 
 
 def test_glide_and_loop_by_hand():
@@ -85,6 +85,32 @@ def test_setpoint_pulls_the_attitude_and_rollout_reads_recorded_commands():
     assert R[-1] == pytest.approx(0.2, abs=0.01) and np.all(np.diff(R[:5]) > 0)  # settles on the setpoint
     bound = Generic(rate_hz=rate, params={**CV, "omega": 8.0, "zeta": 0.9}).with_extras([(X, E)])
     assert np.allclose(bound.predict(X)[2:], y[2:]) and np.allclose(bound.rollout(X, [1], 30)[0, :, 7], R)
+
+
+def test_trim_offsets_by_hand_and_a_trimmed_vehicle_is_not_pulled():
+    att = np.array([[0.1, 0, 0], [0.3, 0, 0], [0.5, 0, 0]], dtype=float)
+    des = np.array([[0.0, np.nan, 0], [0.0, np.nan, 0], [0.0, np.nan, 0]])
+    off = trim_offsets(att, des, 2)  # means over the last two rows with a setpoint
+    assert np.allclose(off[:, 0], [0.1, 0.2, 0.4]) and np.allclose(off[:, 1], 0.0)
+    X = np.zeros((40, 10))
+    X[:, 7] = 0.05  # holds 0.05 rad of roll against a 0 setpoint (a CG offset)
+    E = np.full((40, layout.N_EXTRA), np.nan)
+    E[:, 0] = 0.0
+    pulled = Generic(rate_hz=20.0, params={**CV, "omega": 8.0}).predict(X, E)[20, 7]
+    trimmed = Generic(rate_hz=20.0, params={**CV, "omega": 8.0, "trim_s": 1.0}).predict(X, E)[20, 7]
+    assert pulled < 0.05 - 1e-3 and trimmed == pytest.approx(0.05)
+
+
+def test_levels_from_the_log_itself():
+    X = _line(n=200)
+    X[:, 4] += 0.01 * np.random.default_rng(0).standard_normal(200)
+    g = Generic(rate_hz=20.0, params=CV).levels_from([X], (15,))
+    lv = g.meta["val_error_level"]
+    assert lv["pose"]["mean"] > 0 and lv["n"] == 198
+    assert g.meta["val_horizon_error_level"]["15"]["horizon"] == 15
+    assert g.meta["val_horizon_error_level"]["15"]["position"]["mean"] > lv["pose"]["mean"]
+    with pytest.raises(ValueError):
+        g.levels_from([X[:2]])
 
 
 def test_measured_rates_and_velocity_are_blended():
