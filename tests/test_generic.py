@@ -26,7 +26,8 @@ def test_glide_and_loop_by_hand():
     P = loop_matrix(0.5, 2.0, 1.0)
     assert P[0, 0] == pytest.approx(2 * math.exp(-1.0), rel=1e-12)  # (1 + 1) e^-1
     assert P[0, 1] == pytest.approx(0.5 * math.exp(-1.0), rel=1e-12)  # t e^-2t
-    assert np.allclose(loop_matrix(0.02, 12.0, 0.8) @ loop_matrix(0.02, 12.0, 0.8), loop_matrix(0.04, 12.0, 0.8))
+    half = loop_matrix(0.02, 12.0, 0.8)
+    assert np.allclose(half @ half, loop_matrix(0.04, 12.0, 0.8))  # a step of 2 dt = two steps of dt
 
 
 def test_euler_rates_level_and_banked():
