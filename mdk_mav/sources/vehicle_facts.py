@@ -95,11 +95,11 @@ class VehicleFacts:
 
 def tlog_facts(path: str | Path, sysid: int = 0) -> VehicleFacts:
     """The facts of the vehicle ``sysid`` (0: the first autopilot) in a tlog."""
-    from mdk_mav.sources import tlog_scan
+    from mdk_mav.sources import tlog_scan, tlog_tiled
 
     facts = VehicleFacts(sysid)
     try:
-        w = tlog_scan.walk_file(path)  # kept by the assembly's walk: no second read of the file
+        w = tlog_tiled.walk_file(path)  # kept by the assembly's walk: no second read of the file
     except tlog_scan.Unsupported:
         w = None
     if w is None:
