@@ -19,6 +19,12 @@ from mdk_mav.errors import MdkError
 COMMANDS = ("inspect", "export-state", "simulate", "train", "calibrate", "replay", "run")
 
 
+def one_line(text: str) -> str:
+    """The error line with control characters escaped: a file name may hold a newline, and the message
+    must stay one line (a log reader, a systemd journal, a test take the first line as the error)."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+
+
 def _module(name: str):
     return importlib.import_module("mdk_mav.commands." + name.replace("-", "_"))
 
@@ -63,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
         process.configure("debug" if debug else cfg.log.level, cfg.log.json, live=args.command == "run")
         return int(args._run(args, cfg) or 0)
     except MdkError as e:
-        print(f"mdk-mav: error: {e}", file=sys.stderr)
+        print(f"mdk-mav: error: {one_line(str(e))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("mdk-mav: interrupted", file=sys.stderr)
@@ -73,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:  # a bug: still one line for the user, the traceback with --debug
         if debug:
             raise
-        print(f"mdk-mav: internal error: {type(e).__name__}: {e} (run with --debug for details)",
+        print(f"mdk-mav: internal error: {type(e).__name__}: {one_line(str(e))} (run with --debug for details)",
               file=sys.stderr)
         return 1
 

@@ -21,6 +21,7 @@ in configs/reference.yaml.
 from __future__ import annotations
 
 import dataclasses
+import reprlib
 import types
 import typing
 from dataclasses import dataclass, field
@@ -288,6 +289,15 @@ class Config:
         return from_dict(data)
 
 
+def _show(value: Any, limit: int = 60) -> str:
+    """A value in an error line: repr, cut (a huge or deeply nested value must not become the message)."""
+    try:
+        text = reprlib.repr(value)
+    except Exception:  # a value whose repr fails is still an error to report
+        text = f"<{type(value).__name__}>"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def _check_value(path: str, value: Any, tp: Any, meta: dict) -> Any:
     origin = typing.get_origin(tp)
     if origin in (typing.Union, types.UnionType):
@@ -297,35 +307,42 @@ def _check_value(path: str, value: Any, tp: Any, meta: dict) -> Any:
                 return _check_value(path, value, alt, meta)
             except ConfigError as e:
                 errors.append(str(e))
-        raise ConfigError(errors[0] if errors else f"config: {path}: bad value {value!r}")
+        raise ConfigError(errors[0] if errors else f"config: {path}: bad value {_show(value)}")
     if origin is list:
         (item_tp,) = typing.get_args(tp)
         if not isinstance(value, list):
-            raise ConfigError(f"config: {path}: expected a list, got {value!r}")
+            raise ConfigError(f"config: {path}: expected a list, got {_show(value)}")
         return [_check_value(f"{path}[{i}]", v, item_tp, {}) for i, v in enumerate(value)]
     if tp is bool:
         if not isinstance(value, bool):
-            raise ConfigError(f"config: {path}: expected true/false, got {value!r}")
+            raise ConfigError(f"config: {path}: expected true/false, got {_show(value)}")
         return value
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"config: {path}: expected an integer, got {value!r}")
+            raise ConfigError(f"config: {path}: expected an integer, got {_show(value)}")
     elif tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"config: {path}: expected a number, got {value!r}")
-        value = float(value)
+            raise ConfigError(f"config: {path}: expected a number, got {_show(value)}")
+        try:
+            value = float(value)
+        except OverflowError:  # an integer of hundreds of digits
+            raise ConfigError(f"config: {path}: {_show(value)} is too large") from None
         if value != value or value in (float("inf"), float("-inf")):
-            raise ConfigError(f"config: {path}: expected a finite number, got {value!r}")
+            raise ConfigError(f"config: {path}: expected a finite number, got {_show(value)}")
     elif tp is str:
         if not isinstance(value, str):
-            raise ConfigError(f"config: {path}: expected a string, got {value!r}")
+            raise ConfigError(f"config: {path}: expected a string, got {_show(value)}")
+        if len(value) > MAX_STR:
+            raise ConfigError(f"config: {path}: a string of {len(value)} characters (at most {MAX_STR})")
+        if any(ord(c) < 32 or ord(c) == 127 for c in value):
+            raise ConfigError(f"config: {path}: control character in {_show(value)}")
     if "choices" in meta and value not in meta["choices"]:
-        raise ConfigError(f"config: {path}: {value!r} is not one of {', '.join(map(str, meta['choices']))}")
+        raise ConfigError(f"config: {path}: {_show(value)} is not one of {', '.join(map(str, meta['choices']))}")
     if isinstance(value, (int, float)) and not isinstance(value, bool):
         if "min" in meta and value < meta["min"]:
-            raise ConfigError(f"config: {path}: {value} is below the minimum {meta['min']}")
+            raise ConfigError(f"config: {path}: {_show(value)} is below the minimum {meta['min']}")
         if "max" in meta and value > meta["max"]:
-            raise ConfigError(f"config: {path}: {value} is above the maximum {meta['max']}")
+            raise ConfigError(f"config: {path}: {_show(value)} is above the maximum {meta['max']}")
     return value
 
 
@@ -333,7 +350,7 @@ def _build_section(name: str, cls: type, data: Any) -> Any:
     if data is None:
         data = {}
     if not isinstance(data, dict):
-        raise ConfigError(f"config: {name}: expected a mapping of keys, got {data!r}")
+        raise ConfigError(f"config: {name}: expected a mapping of keys, got {_show(data)}")
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - set(fields))
@@ -375,11 +392,41 @@ def _cross_check(name: str, obj: Any) -> None:
         for key in ("error_scale", "seq_scale", "horizon_error_scale", "cusum_h"):
             value = getattr(obj, key)
             if isinstance(value, str) and value != "model":
-                raise ConfigError(f"config: {name}.{key}: expected a number or 'model', got {value!r}")
+                raise ConfigError(f"config: {name}.{key}: expected a number or 'model', got {_show(value)}")
         if not isinstance(obj.cusum_h, str) and obj.cusum_h <= 0:
             raise ConfigError(f"config: {name}.cusum_h: must be > 0 (or 'model'), got {obj.cusum_h!r}")
-    if isinstance(obj, LinkConfig) and len(obj.retry_backoff_s) != 2:
-        raise ConfigError(f"config: {name}.retry_backoff_s: need [first, max] seconds")
+    if isinstance(obj, LinkConfig):
+        b = obj.retry_backoff_s
+        if len(b) != 2 or not 0 < b[0] <= b[1]:
+            raise ConfigError(f"config: {name}.retry_backoff_s: need [first, max] seconds, 0 < first <= max")
+        _check_url(f"{name}.connect", obj.connect)
+        if obj.signing_key_file:
+            _check_path(f"{name}.signing_key_file", obj.signing_key_file)
+    if isinstance(obj, GcsConfig) and obj.extra_output:
+        _check_url(f"{name}.extra_output", obj.extra_output)
+    if isinstance(obj, PersistConfig):
+        _check_path(f"{name}.state_dir", obj.state_dir)
+    if isinstance(obj, TrainConfig) and obj.cache_dir:
+        _check_path(f"{name}.cache_dir", obj.cache_dir)
+
+
+def _check_url(key: str, url: str) -> None:
+    """A link URL that would fail only later (a typo in a host, a port of 5000 digits): refused at start."""
+    from mdk_mav.errors import LinkError
+    from mdk_mav.sources.live import parse_url
+
+    try:
+        parse_url(url)
+    except LinkError as e:
+        raise ConfigError(f"config: {key}: {str(e).removeprefix('link: ')}") from None
+
+
+def _check_path(key: str, path: str) -> None:
+    """A path that cannot even be spelled out (``~nosuchuser/...``) is a config error, not a crash later."""
+    try:
+        Path(path).expanduser()
+    except RuntimeError as e:  # pathlib: "Could not determine home directory."
+        raise ConfigError(f"config: {key}: cannot expand {_show(path)}: {e}") from None
 
 
 SECTIONS = tuple(f.name for f in dataclasses.fields(Config) if f.name != "preset")
@@ -402,7 +449,7 @@ def from_dict(data: Any, *, preset: str | None = None) -> Config:
     for k in SECTIONS:
         user = data.get(k)
         if user is not None and not isinstance(user, dict):
-            raise ConfigError(f"config: {k}: expected a mapping of keys, got {user!r}")
+            raise ConfigError(f"config: {k}: expected a mapping of keys, got {_show(user)}")
         sections[k] = _build_section(k, hints[k], {**PRESETS[name].get(k, {}), **(user or {})})
     return Config(preset=name, **sections)
 
@@ -412,6 +459,75 @@ def to_dict(cfg: Config) -> dict:
 
 
 MAX_CONFIG_BYTES = 1 << 20
+# A config is a few dozen keys: these bounds are far above any real one and far below what hurts. An alias
+# bomb (9 anchors of 9 aliases each, 407 bytes) expands to 9^9 values; 5000 nested "[" overflow a recursive
+# composer. Both are refused from the parse events, before any Python object is built.
+MAX_DEPTH = 32  # nested mappings / lists
+MAX_ALIASES = 100  # "*name" references
+MAX_NODES = 100_000  # values after alias expansion
+MAX_STR = 4096  # characters in one string value (a path, a URL)
+_OPEN = ("BlockMappingStartToken", "BlockSequenceStartToken", "FlowMappingStartToken", "FlowSequenceStartToken")
+_CLOSE = ("BlockEndToken", "FlowMappingEndToken", "FlowSequenceEndToken")
+
+
+def _loader():
+    return getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # libyaml when built with it: no Python recursion
+
+
+def _expanded_size(node, where: str) -> int:
+    """Values in ``node`` with every alias expanded (aliases share one node object), without expanding:
+    memoised per node, a cycle (an anchor used inside itself) refused."""
+    sizes: dict[int, int] = {}
+    busy: set[int] = set()
+
+    def size(n) -> int:
+        k = id(n)
+        if k in sizes:
+            return sizes[k]
+        if k in busy:
+            raise ConfigError(f"config: {where}: a YAML anchor is used inside itself")
+        busy.add(k)
+        total = 1
+        if isinstance(n, yaml.SequenceNode):
+            total += sum(size(v) for v in n.value)
+        elif isinstance(n, yaml.MappingNode):
+            total += sum(size(a) + size(b) for a, b in n.value)
+        busy.discard(k)
+        sizes[k] = min(total, MAX_NODES + 1)
+        return sizes[k]
+
+    return size(node)
+
+
+def parse_yaml(text: str, where: str) -> Any:
+    """``yaml.safe_load`` with the bounds above; ConfigError (one line) when one is exceeded."""
+    depth = peak = aliases = 0
+    for tok in yaml.scan(text, Loader=_loader()):
+        name = type(tok).__name__
+        if name in _OPEN:
+            depth += 1
+            if depth > MAX_DEPTH:
+                raise ConfigError(f"config: {where}: nested more than {MAX_DEPTH} levels deep, not a config")
+            peak = max(peak, depth)
+        elif name in _CLOSE:
+            depth -= 1
+        elif name == "AliasToken":
+            aliases += 1
+            if aliases > MAX_ALIASES:
+                raise ConfigError(f"config: {where}: more than {MAX_ALIASES} YAML aliases (*name), not a "
+                                  "config")
+    node = yaml.compose(text, Loader=_loader())
+    if node is None:
+        return None
+    if _expanded_size(node, where) > MAX_NODES:
+        raise ConfigError(f"config: {where}: YAML aliases expand to more than {MAX_NODES} values (an alias "
+                          "bomb?), not a config")
+    from yaml.constructor import SafeConstructor
+
+    try:
+        return SafeConstructor().construct_document(node)
+    except ValueError as e:  # an integer of more than 4300 digits (Python's int() limit), a bad date
+        raise ConfigError(f"config: {where}: a value YAML cannot convert ({_show(str(e), 80)})") from None
 
 
 def load(path: str | Path | None, *, preset: str | None = None) -> Config:
@@ -427,7 +543,10 @@ def load(path: str | Path | None, *, preset: str | None = None) -> Config:
             raise ConfigError(f"config: cannot read {p}: not a regular file")
         if p.stat().st_size > MAX_CONFIG_BYTES:
             raise ConfigError(f"config: {p} is larger than {MAX_CONFIG_BYTES // 1024} KiB, not a config")
-        raw = p.read_bytes()
+        with open(p, "rb") as f:
+            raw = f.read(MAX_CONFIG_BYTES + 1)  # the file may grow between stat() and read()
+        if len(raw) > MAX_CONFIG_BYTES:
+            raise ConfigError(f"config: {p} is larger than {MAX_CONFIG_BYTES // 1024} KiB, not a config")
     except OSError as e:
         raise ConfigError(f"config: cannot read {p}: {e.strerror or e}") from None
     try:
@@ -437,9 +556,11 @@ def load(path: str | Path | None, *, preset: str | None = None) -> Config:
         bad = f"byte 0x{raw[e.start]:02x} on line {line}"
         raise ConfigError(f"config: {p} is not UTF-8 text ({bad})") from None
     try:
-        data = yaml.safe_load(text)
+        data = parse_yaml(text, str(p))
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f" (line {mark.line + 1})" if mark is not None else ""
         raise ConfigError(f"config: {p} is not valid YAML{where}") from None
+    except RecursionError:  # the pure-Python composer without libyaml, on nesting the scan let through
+        raise ConfigError(f"config: {p}: nested too deep, not a config") from None
     return from_dict(data, preset=preset)

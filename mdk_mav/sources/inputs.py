@@ -15,6 +15,7 @@ turns out not to be a log is the reader's one-line error, so a fleet run can rep
 from __future__ import annotations
 
 import os
+import stat
 from pathlib import Path
 
 from mdk_mav.errors import InputError
@@ -22,35 +23,93 @@ from mdk_mav.errors import InputError
 LOG_SUFFIXES = (".tlog", ".bin", ".log", ".ulg")
 
 
+# Bounds on what a command line can make us read: far above a real fleet, far below what hurts.
+MAX_LIST_BYTES = 16 << 20  # an @LIST file (a million 16-byte paths)
+MAX_FILES = 1_000_000  # log files from one argument (directory or list)
+MAX_DIR_ENTRIES = 5_000_000  # directory entries looked at under one directory argument
+MAX_DEPTH = 64  # directory levels under one directory argument
+
+
 def _is_hidden(name: str) -> bool:
     return name.startswith(".")
 
 
 def walk_logs(root: Path) -> list[Path]:
-    """Log files under directory ``root``, recursively, sorted; hidden entries skipped."""
+    """Log files under directory ``root``, recursively, sorted; hidden entries skipped. Directory symlinks
+    are not followed (no loop can form); a file symlink that loops stays in the list, so the reader gives
+    it its one-line error (a fleet row), instead of the walk ending the run."""
     found: list[Path] = []
+    seen = 0
+    base = len(root.parts)
     for dirpath, dirnames, filenames in os.walk(root, followlinks=False):
+        seen += len(dirnames) + len(filenames)
+        if seen > MAX_DIR_ENTRIES:
+            raise InputError(f"{root}: more than {MAX_DIR_ENTRIES} entries under this directory; name the "
+                             "logs' own directories (or an @LIST) instead")
+        if len(Path(dirpath).parts) - base >= MAX_DEPTH:
+            dirnames[:] = []
+            raise InputError(f"{root}: directories nest more than {MAX_DEPTH} levels deep under it")
         dirnames[:] = sorted(d for d in dirnames if not _is_hidden(d))
         for name in sorted(filenames):
             if not _is_hidden(name) and Path(name).suffix.lower() in LOG_SUFFIXES:
                 found.append(Path(dirpath) / name)
+                if len(found) > MAX_FILES:
+                    raise InputError(f"{root}: more than {MAX_FILES} log files under this directory")
     return found
+
+
+def _read_list_text(path: Path) -> str:
+    """The list file's text: a regular file of at most MAX_LIST_BYTES (@/dev/zero never ends, a FIFO
+    blocks), read with that bound even if it grows meanwhile."""
+    try:
+        st = os.stat(path)
+        if not stat.S_ISREG(st.st_mode):
+            what = "a directory" if stat.S_ISDIR(st.st_mode) else "not a regular file (a device, a FIFO?)"
+            raise InputError(f"@{path}: the list file is {what}; expected a text file of paths")
+        if st.st_size > MAX_LIST_BYTES:
+            raise InputError(f"@{path}: the list file is larger than {MAX_LIST_BYTES >> 20} MB")
+        with open(path, "rb") as f:
+            raw = f.read(MAX_LIST_BYTES + 1)
+    except FileNotFoundError:
+        raise InputError(f"@{path}: cannot read the list file: no such file") from None
+    except OSError as e:
+        raise InputError(f"@{path}: cannot read the list file: {e.strerror or e}") from None
+    if len(raw) > MAX_LIST_BYTES:
+        raise InputError(f"@{path}: the list file is larger than {MAX_LIST_BYTES >> 20} MB")
+    if b"\0" in raw:
+        raise InputError(f"@{path}: the list file holds NUL bytes; expected a text file of paths")
+    return raw.decode("utf-8", errors="replace")
 
 
 def read_list(path: Path) -> list[str]:
     """Entries of a list file (one path per line, ``#`` comments), relative ones resolved next to it."""
-    try:
-        text = path.read_text(encoding="utf-8", errors="replace")
-    except OSError as e:
-        raise InputError(f"@{path}: cannot read the list file: {e.strerror or e}") from None
+    text = _read_list_text(path)
     out = []
     for line in text.splitlines():
         line = line.split("#", 1)[0].strip()
         if line:
             at = "@" if line.startswith("@") else ""
-            p = Path(line[len(at):]).expanduser()
+            p = _user_path(line[len(at):])
             out.append(at + str(p if p.is_absolute() else path.parent / p))
+            if len(out) > MAX_FILES:
+                raise InputError(f"@{path}: more than {MAX_FILES} entries")
     return out
+
+
+def _user_path(text: str) -> Path:
+    try:
+        return Path(text).expanduser()
+    except RuntimeError:  # ~nosuchuser/...
+        raise InputError(f"{text}: cannot expand the ~ in this path (no such user)") from None
+
+
+def resolved(p: Path) -> str:
+    """``str(p.resolve())``, or the path as given where it cannot be resolved (a symlink loop raises
+    RuntimeError in Python 3.11, OSError elsewhere)."""
+    try:
+        return str(p.resolve())
+    except (OSError, RuntimeError):
+        return str(os.path.abspath(p))
 
 
 def expand(args: list[str] | tuple[str, ...], _depth: int = 0) -> list[Path]:
@@ -65,10 +124,7 @@ def expand(args: list[str] | tuple[str, ...], _depth: int = 0) -> list[Path]:
     seen: set[str] = set()
 
     def add(p: Path) -> None:
-        try:
-            key = str(p.resolve())
-        except OSError:
-            key = str(p)
+        key = resolved(p)
         if key not in seen:
             seen.add(key)
             out.append(p)
@@ -76,10 +132,10 @@ def expand(args: list[str] | tuple[str, ...], _depth: int = 0) -> list[Path]:
     for a in args:
         a = str(a)
         if a.startswith("@") and len(a) > 1:
-            for p in expand(read_list(Path(a[1:]).expanduser()), _depth + 1):
+            for p in expand(read_list(_user_path(a[1:])), _depth + 1):
                 add(p)
             continue
-        p = Path(a).expanduser()
+        p = _user_path(a)
         if p.is_dir():
             logs = walk_logs(p)
             if not logs:

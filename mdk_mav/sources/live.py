@@ -22,6 +22,7 @@ Times are the wall clock at receipt (``time.time()``; pass ``clock=time.monotoni
 from __future__ import annotations
 
 import hashlib
+import ipaddress
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -35,20 +36,45 @@ logger = log.get(__name__)
 _NET_PREFIXES = ("udpin:", "udpout:", "udp:", "udpbcast:", "tcp:", "tcpin:")
 
 
+def host_problem(host: str) -> str | None:
+    """Why ``host`` cannot be connected to (a typo), or None: an IPv4 address or an RFC 1123 host name.
+    Syntax only, no DNS lookup: the daemon may start before the network (a name resolves later)."""
+    if host.startswith("[") or ":" in host:
+        return "IPv6 addresses are not supported by pymavlink's links (use an IPv4 address or a name)"
+    if all(c.isdigit() or c == "." for c in host):
+        try:
+            ipaddress.IPv4Address(host)
+        except ValueError:
+            return "not an IPv4 address"
+        return None
+    if len(host) > 253:
+        return "a host name of more than 253 characters"
+    for label in host.rstrip(".").split("."):
+        if not label or len(label) > 63 or label[0] == "-" or label[-1] == "-" \
+                or not all(c.isascii() and (c.isalnum() or c == "-") for c in label):
+            return "not a valid host name"
+    return None
+
+
 def parse_url(url: str) -> tuple[str, int | None]:
-    """``(device, baud)``: baud is None for network links. LinkError for a URL we cannot use."""
+    """``(device, baud)``: baud is None for network links. LinkError for a URL we cannot use, checked so
+    that nothing fails later on it (a bad host name made pymavlink raise UnicodeError at the first send)."""
     if not isinstance(url, str) or not url.strip():
         raise LinkError("link: empty connection URL")
     url = url.strip()
     if url.startswith(_NET_PREFIXES):
         rest = url.split(":", 1)[1]
         host, sep, port = rest.rpartition(":")
-        if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        # a port of thousands of digits would make int() itself fail (Python's 4300-digit limit)
+        if not sep or not host or not port.isdigit() or len(port) > 5 or not 0 < int(port) < 65536:
             raise LinkError(f"link: bad address in {url!r} (expected e.g. udpin:127.0.0.1:14550)")
+        why = host_problem(host)
+        if why:
+            raise LinkError(f"link: bad host {host!r} in {url!r}: {why}")
         return url, None
     if url.startswith(("/", "COM", "com")):
         dev, _, baud = url.partition(",")
-        if baud and not baud.isdigit():
+        if baud and (not baud.isdigit() or len(baud) > 8 or int(baud) == 0):
             raise LinkError(f"link: bad baud rate {baud!r} in {url!r} (expected /dev/ttyX,115200)")
         return dev, int(baud) if baud else 115200
     raise LinkError(f"link: unsupported connection URL {url!r} "
