@@ -558,6 +558,8 @@ def load(path: str | Path | None, *, preset: str | None = None) -> Config:
     try:
         data = parse_yaml(text, str(p))
     except yaml.YAMLError as e:
+        if "nesting depth" in str(getattr(e, "problem", "")):  # libyaml's own limit (1000) came first
+            raise ConfigError(f"config: {p}: nested more than {MAX_DEPTH} levels deep, not a config") from None
         mark = getattr(e, "problem_mark", None)
         where = f" (line {mark.line + 1})" if mark is not None else ""
         raise ConfigError(f"config: {p} is not valid YAML{where}") from None

@@ -141,3 +141,19 @@ def seed_reference(state_dir: Path, tlog: Path, cfg) -> Path:
     state_dir.mkdir(parents=True, exist_ok=True)
     np.savez(state_dir / "reference.npz", t=t, X=X, segment=seg)
     return state_dir / "reference.npz"
+
+
+def cli(*argv, timeout: float = 60.0, env=None) -> subprocess.CompletedProcess:
+    """``python -m mdk_mav ARGV`` as a user runs it; TimeoutExpired past ``timeout`` (a hang is a failure)."""
+    e = dict(os.environ, PYTHONUNBUFFERED="1")
+    e.update(env or {})
+    return subprocess.run([sys.executable, "-m", "mdk_mav", *map(str, argv)], capture_output=True, text=True,
+                          timeout=timeout, cwd=str(ROOT), env=e)
+
+
+def error_line(r: subprocess.CompletedProcess) -> str:
+    """The one error line of a refused command: exit 2, exactly one non-log line on stderr, no traceback."""
+    lines = [x for x in r.stderr.splitlines() if x.strip() and not x.startswith("{")]
+    assert r.returncode == 2, (r.returncode, r.stderr[-1500:])
+    assert len(lines) == 1 and lines[0].startswith("mdk-mav: error: "), r.stderr[-1500:]
+    return lines[0]

@@ -26,6 +26,8 @@ logger = log.get(__name__)
 _NAME = re.compile(r"^evolved-(\d{6,})\.pt$")
 REFERENCE = "reference.npz"  # the vehicle's nominal samples the drift bound is measured on (saver.py)
 AUDIT = "audit.jsonl"  # one JSON line per persisted or held evolution (saver.py)
+AUDIT_MAX_BYTES = 1 << 20  # audit.jsonl is rotated to audit.jsonl.1 beyond this (two files at most)
+LOCK = ".lock"  # held by the one daemon that uses the state dir (StateLock)
 TMP_PREFIX = ".evolved-"
 TMP_SUFFIX = ".tmp"
 
@@ -95,6 +97,64 @@ def _default_load(path: Path):
     from mdk_mav.twin import checkpoint
 
     return checkpoint.load(path)
+
+
+class StateLock:
+    """One daemon per state dir: an exclusive ``flock`` on ``STATE_DIR/.lock``, held for the daemon's life.
+
+    Two daemons on one state dir wrote the same checkpoint names (one save lost) and pruned each other's
+    files. The kernel drops the lock when the process ends however it ends (kill -9, power loss), so a
+    stale lock file never blocks a restart; the pid written into it is only for the error line."""
+
+    def __init__(self, state_dir: str | Path):
+        import fcntl
+
+        self.path = Path(state_dir).expanduser() / LOCK
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o600)
+        except OSError as e:
+            raise MdkError(f"persist.state_dir: cannot create {self.path}: {e.strerror or e}") from None
+        try:
+            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            other = os.pread(self._fd, 32, 0).decode("ascii", "replace").strip() or "?"
+            os.close(self._fd)
+            self._fd = None
+            raise MdkError(f"persist.state_dir {self.path.parent} is in use by another `mdk-mav run` (pid "
+                           f"{other}); give each daemon its own --state-dir") from None
+        os.ftruncate(self._fd, 0)
+        os.pwrite(self._fd, f"{os.getpid()}\n".encode(), 0)
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)  # closing the descriptor drops the flock
+            self._fd = None
+
+
+def rotate_if_big(path: Path, limit: int | None = None) -> bool:
+    """``path`` -> ``path.1`` (replacing an older one) once it exceeds ``limit`` bytes (AUDIT_MAX_BYTES);
+    True if rotated."""
+    try:
+        if path.stat().st_size <= (AUDIT_MAX_BYTES if limit is None else limit):
+            return False
+        os.replace(path, path.with_name(path.name + ".1"))
+        return True
+    except OSError:
+        return False
+
+
+def read_tail(path: Path, limit: int) -> list[str]:
+    """The complete lines in the last ``limit`` bytes of ``path`` ([] when missing)."""
+    try:
+        with open(path, "rb") as f:
+            size = f.seek(0, os.SEEK_END)
+            f.seek(max(0, size - limit))
+            data = f.read(limit)
+    except OSError:
+        return []
+    lines = data.decode("utf-8", "replace").splitlines()
+    return lines[1:] if size > limit and lines else lines  # the first one may be cut
 
 
 class CheckpointStore:

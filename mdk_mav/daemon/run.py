@@ -20,7 +20,7 @@ from pathlib import Path
 from mdk_mav import log
 from mdk_mav.daemon.link import Backoff, Link
 from mdk_mav.daemon.output import Gcs, Outputs
-from mdk_mav.daemon.persist import CheckpointStore, fingerprint
+from mdk_mav.daemon.persist import CheckpointStore, StateLock, fingerprint
 from mdk_mav.daemon.saver import Saver
 from mdk_mav.daemon.sdnotify import Notifier
 from mdk_mav.daemon.signals import Stop, installed
@@ -37,8 +37,6 @@ RECV_SLICE_S = 0.05
 class Daemon:
     def __init__(self, cfg, *, model_path: str | None = None, reset: bool = False, env=None,
                  stop: Stop | None = None):
-        from mdk_mav.twin import checkpoint
-
         self.cfg = cfg
         self.stop = stop or Stop()
         parse_url(cfg.link.connect)  # a malformed URL is a config error (exit 2), not a link to retry
@@ -46,6 +44,15 @@ class Daemon:
             parse_url(cfg.gcs.extra_output)
         self.t0 = time.monotonic()
         self.notifier = Notifier(os.environ if env is None else env)
+        self.state_lock = StateLock(cfg.persist.state_dir)  # a second daemon here: one line, exit 2
+        try:
+            self._build(cfg, model_path, reset)
+        except BaseException:
+            self.state_lock.release()
+            raise
+
+    def _build(self, cfg, model_path, reset) -> None:
+        from mdk_mav.twin import checkpoint
 
         base_path = Path(model_path) if model_path else checkpoint.default_model_path()
         base = checkpoint.load(base_path)  # CheckpointError: fatal, one line, exit 2
@@ -160,6 +167,7 @@ class Daemon:
         self.link.close()
         self.outputs.close()
         self.notifier.close()
+        self.state_lock.release()
 
 
 def main(cfg, *, model_path=None, reset=False) -> int:

@@ -36,7 +36,7 @@ import numpy as np
 
 from mdk_mav import log
 from mdk_mav.daemon.part import Part
-from mdk_mav.daemon.persist import AUDIT, REFERENCE, atomic_write
+from mdk_mav.daemon.persist import AUDIT, AUDIT_MAX_BYTES, REFERENCE, atomic_write, read_tail, rotate_if_big
 from mdk_mav.errors import MdkError
 
 logger = log.get("mdk_mav.daemon")
@@ -85,6 +85,7 @@ class Saver(Part):
         self._ref_base_err: float | None = None
         self._collect: list[list[np.ndarray]] = [[]]
         self._collected = 0
+        self._saves_unix = self._load_saves()
 
     # --------------------------------------------------------------------------------- reference
     def _load_reference(self) -> list[np.ndarray] | None:
@@ -210,27 +211,35 @@ class Saver(Part):
         return err / base if base > 0 else (1.0 if err <= base else float("inf"))
 
     # ------------------------------------------------------------------------------------- audit
-    def _recent_saves(self) -> list[float]:
-        path = self.store.dir / AUDIT
+    def _load_saves(self) -> list[float]:
+        """The save times of the last hour, from the audit log's tail - once, at start: the log is bounded
+        (rotated at AUDIT_MAX_BYTES) and never read whole on a save; the saves since are kept here."""
         now = time.time()
         out = []
-        try:
-            with open(path) as f:
-                for line in f:
-                    try:
-                        e = json.loads(line)
-                    except ValueError:
-                        continue
+        path = self.store.dir / AUDIT
+        for p in (path.with_name(path.name + ".1"), path):
+            for line in read_tail(p, AUDIT_MAX_BYTES):
+                try:
+                    e = json.loads(line)
                     if e.get("event") == "saved" and now - float(e.get("unix", 0)) < 3600.0:
                         out.append(float(e["unix"]))
-        except OSError:
-            pass
-        return out
+                except (ValueError, TypeError, AttributeError):
+                    continue
+        return sorted(out)
+
+    def _recent_saves(self) -> list[float]:
+        now = time.time()
+        self._saves_unix = [u for u in self._saves_unix if now - u < 3600.0]
+        return list(self._saves_unix)
 
     def _audit(self, entry: dict) -> None:
         entry = {"unix": round(time.time(), 3), **entry}
+        if entry.get("event") == "saved":
+            self._saves_unix.append(entry["unix"])
+        path = self.store.dir / AUDIT
         try:
-            with open(self.store.dir / AUDIT, "a") as f:
+            rotate_if_big(path)
+            with open(path, "a") as f:
                 f.write(json.dumps(entry) + "\n")
         except OSError as e:  # a full disk: the log line above is the record
             logger.debug("audit_write_failed", error=e.strerror or str(e))

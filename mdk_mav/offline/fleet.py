@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mdk_mav.offline import fleet_rows
+from mdk_mav.sources.inputs import resolved
 
 JSONL = "fleet.jsonl"
 
@@ -93,10 +94,48 @@ def flight_names(paths: list[Path]) -> list[str]:
 _MODELS: dict = {}
 
 
-def _init_worker(log_level: str, log_json: str) -> None:
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+PARENT_POLL_S = 1.0
+
+
+def die_with_parent(parent_pid: int) -> str:
+    """Make this (worker) process end when ``parent_pid`` does: a killed `replay --jobs N` must not leave
+    its workers replaying for minutes as orphans (0.33 GB each). On Linux the kernel sends SIGKILL
+    (prctl PR_SET_PDEATHSIG); elsewhere, or if prctl fails, a daemon thread polls the parent pid. Either
+    way a parent already gone when this runs ends the worker at once. Returns which mechanism is on."""
+    import signal
+    import sys
+    import threading
+
+    how = "watchdog"
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            if libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) == 0:
+                how = "pdeathsig"
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent_pid:  # the parent died before the line above took effect
+        os._exit(1)
+    if how == "watchdog":
+        def watch() -> None:
+            while True:
+                time.sleep(PARENT_POLL_S)
+                if os.getppid() != parent_pid:
+                    os._exit(1)
+
+        threading.Thread(target=watch, name="mdk-parent-watch", daemon=True).start()
+    return how
+
+
+def _init_worker(log_level: str, log_json: str, parent_pid: int | None = None) -> None:
     from mdk_mav import process
     from mdk_mav.twin.evolution import limit_torch_threads
 
+    if parent_pid is not None:
+        die_with_parent(parent_pid)
     process.configure(log_level, log_json)
     limit_torch_threads()
 
@@ -218,7 +257,7 @@ def _done_rows(out: Path, paths: list[Path], names: list[str]) -> dict[int, dict
             if r.get("status") == "ok"}
     done = {}
     for i, (p, n) in enumerate(zip(paths, names, strict=True)):
-        r = prev.get((str(p.resolve()), n))
+        r = prev.get((resolved(p), n))
         if r is not None and (out / n / "summary.json").is_file():
             done[i] = r
     return done
@@ -247,7 +286,7 @@ def _pool(jobs: int, log_level: str, log_json: str) -> ProcessPoolExecutor:
     import multiprocessing
 
     return ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_init_worker, initargs=(log_level, log_json))
+                               initializer=_init_worker, initargs=(log_level, log_json, os.getpid()))
 
 
 def _run_pool(tasks: list[tuple[int, Path, str]], out: Path, cfg, opts: FleetOptions, jobs: int,
@@ -296,7 +335,10 @@ def run_fleet(paths: list[Path], out: Path, cfg, opts: FleetOptions, jobs: int =
     for i in sorted(done):
         if on_row is not None:
             on_row({**done[i], "resumed": True}, len(rows), total)
-    tasks = [(i, p, n) for i, (p, n) in enumerate(zip(paths, names, strict=True)) if i not in done]
+    for i, p in enumerate(paths):  # a symlink loop cannot even be named by its real path: its row now
+        if i not in done and (why := _unresolvable(p)) is not None:
+            finished(i, _path_error_row(p, names[i], why))
+    tasks = [(i, p, n) for i, (p, n) in enumerate(zip(paths, names, strict=True)) if i not in rows]
     interrupted = False
     try:
         broken = _run_pool(tasks, out, cfg, opts, max(1, min(jobs, len(tasks) or 1)), log_json, finished)
@@ -310,6 +352,26 @@ def run_fleet(paths: list[Path], out: Path, cfg, opts: FleetOptions, jobs: int =
     finally:
         log.close()
     return [rows[i] for i in sorted(rows)], interrupted
+
+
+def _unresolvable(p: Path) -> str | None:
+    """The one-line reason a path cannot be resolved (a symlink loop), else None."""
+    try:
+        Path(p).resolve()
+    except (OSError, RuntimeError):
+        try:
+            os.stat(p)
+        except OSError as e:
+            return f"{p}: cannot read: {e.strerror or e}"
+        return f"{p}: cannot resolve the path (a symbolic link loop?)"
+    return None
+
+
+def _path_error_row(p: Path, name: str, why: str) -> dict:
+    """fleet_rows.error_row for a path it cannot resolve itself (it records the resolved path)."""
+    row = fleet_rows.error_row(Path(os.curdir), name, None, why, 0.0)
+    row.update(file=str(p), input_resolved=resolved(p))
+    return row
 
 
 def write_tables(out: Path, rows: list[dict], gamma: float | None, plot: bool = True) -> list[dict]:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import io
+import math
 import os
 from pathlib import Path
 
@@ -141,11 +142,110 @@ def write_atomic(path: Path, obj, what: str, tmp_suffix: str = ".tmp") -> None:
         raise CheckpointError(f"{what} {path}: cannot write: {e.strerror or e}") from None
 
 
+# ---- checks at load (issue 23): a damaged or absurd checkpoint is refused with one line ---------------
+
+CHECKSUM_SUFFIX = ".sha256"  # the bundled model's checksum file, next to it (mdk_mav/data/)
+MAX_RATE_HZ = 1000.0  # state.max_rate_hz's own bound (config.py)
+
+
+def bundled_checksum_path() -> Path:
+    p = default_model_path()
+    return p.with_name(p.name + CHECKSUM_SUFFIX)
+
+
+def verify_file(path: Path) -> None:
+    """Before torch reads it: the zip members' CRC-32s (torch.load does not check them, so a flipped bit
+    in a weight loaded as a different number), and for the bundled model its recorded sha256."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as z:
+            bad = z.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError, RuntimeError):
+        bad = None  # not a zip (a legacy or foreign file): torch.load decides, with its own line
+    except Exception:  # zlib.error and kin: a damaged member
+        bad = "a member"
+    if bad is not None:
+        raise CheckpointError(f"checkpoint {path}: damaged (CRC mismatch in {bad}): restore or retrain it")
+    try:
+        bundled = path.resolve() == default_model_path().resolve()
+    except (OSError, RuntimeError):
+        bundled = False
+    if bundled:
+        want = bundled_checksum_path()
+        try:
+            recorded = want.read_text(encoding="ascii", errors="replace").split()[0].lower()
+        except (OSError, IndexError):
+            raise CheckpointError(f"the bundled model's checksum file {want} is missing: reinstall mdk-mav"
+                                  ) from None
+        if sha256_file(path) != recorded:
+            raise CheckpointError(f"the bundled model {path} does not match its recorded sha256 ({want.name}):"
+                                  " the installed file is damaged or was replaced; reinstall mdk-mav, or run "
+                                  "with --model CKPT")
+
+
+def _finite_number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def weights_problem(f) -> str | None:
+    """Why the weights and buffers cannot be used (NaN or inf anywhere), or None."""
+    bad, total, first = 0, 0, None
+    for name, t in f.state_dict().items():
+        if not torch.is_tensor(t) or not (t.is_floating_point() or t.is_complex()):
+            continue
+        n = int(t.numel())
+        nf = n - int(torch.isfinite(t).sum())
+        total += n
+        if nf:
+            bad += nf
+            first = first or name
+    if not bad:
+        return None
+    what = "all" if bad == total else f"{bad} of"
+    return (f"{what} {total} weights are not finite (NaN/inf; first in {first!r}): damaged, or from a training "
+            "that diverged; retrain or restore it")
+
+
+def meta_problem(meta: dict) -> str | None:
+    """Why the meta cannot drive a twin (a grid rate of 0, NaN or "fast", a non-positive error level), or
+    None. Keys a model may lack are not required; those present must make sense."""
+    if "rate_hz" in meta and meta["rate_hz"] is not None:
+        r = meta["rate_hz"]
+        if not _finite_number(r) or not 0 < r <= MAX_RATE_HZ:
+            return f"meta rate_hz {r!r} is not a rate (a number in (0, {MAX_RATE_HZ:g}] Hz)"
+    for key in ("val_error_level", "val_horizon_error_level"):
+        levels = meta.get(key)
+        if levels is None:
+            continue
+        if not isinstance(levels, dict):
+            return f"meta {key} is not a mapping"
+        stack = [(key, levels)]
+        while stack:
+            where, d = stack.pop()
+            for k, v in d.items():
+                if isinstance(v, dict):
+                    stack.append((f"{where}.{k}", v))
+                elif k == "mean" and (not _finite_number(v) or v <= 0):
+                    return f"meta {where}.mean {v!r} is not a positive error level"
+                elif k in ("p95", "p99") and v is not None and (not _finite_number(v) or v < 0):
+                    return f"meta {where}.{k} {v!r} is not an error level"
+    return None
+
+
+def check_loaded(f, path: Path) -> None:
+    """A loaded model that cannot run a twin is refused here, not discovered as a constant C later."""
+    why = weights_problem(f) or meta_problem(f.meta)
+    if why:
+        raise CheckpointError(f"checkpoint {path}: {why}")
+
+
 def load(path: str | Path):
     """Read a checkpoint -> Forecaster in eval mode, with ``meta`` restored."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path}: no such file")
+    verify_file(path)
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)
     except Exception:  # torch raises many types for garbage/truncated/pickled-code files
@@ -187,5 +287,6 @@ def load(path: str | Path):
         ) from None
     f.meta = dict(blob.get("meta") or {})
     f.meta.setdefault("mdk_mav_version", blob.get("mdk_mav_version"))
+    check_loaded(f, path)
     f.eval()
     return f
