@@ -79,8 +79,8 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:  # a bug: still one line for the user, the traceback with --debug
         if debug:
             raise
-        print(f"mdk-mav: internal error: {type(e).__name__}: {one_line(str(e))} (run with --debug for details)",
-              file=sys.stderr)
+        print(f"mdk-mav: internal error: {type(e).__name__}: {one_line(str(e))} "
+              "(run with --debug for details)", file=sys.stderr)
         return 1
 
 

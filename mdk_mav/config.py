@@ -214,6 +214,9 @@ class LinkConfig:
     connect: str = _f("udpin:127.0.0.1:14550")
     sysid: int = _f(0, min=0, max=255)
     compid: int = _f(191, min=1, max=255)
+    # with sysid: the vehicle's component (1 = the autopilot), a hard pin - no other component is ever
+    # followed; 0 = the autopilot component of that system whose telemetry streams (sources/lock.py)
+    vehicle_compid: int = _f(0, min=0, max=255)
     stream_hz: float = _f(50.0, min=0.1, max=500.0)
     heartbeat_timeout_s: float = _f(30.0, min=0.1)
     stale_s: float = _f(2.0, min=0.1)
@@ -337,7 +340,8 @@ def _check_value(path: str, value: Any, tp: Any, meta: dict) -> Any:
         if any(ord(c) < 32 or ord(c) == 127 for c in value):
             raise ConfigError(f"config: {path}: control character in {_show(value)}")
     if "choices" in meta and value not in meta["choices"]:
-        raise ConfigError(f"config: {path}: {_show(value)} is not one of {', '.join(map(str, meta['choices']))}")
+        known = ", ".join(map(str, meta["choices"]))
+        raise ConfigError(f"config: {path}: {_show(value)} is not one of {known}")
     if isinstance(value, (int, float)) and not isinstance(value, bool):
         if "min" in meta and value < meta["min"]:
             raise ConfigError(f"config: {path}: {_show(value)} is below the minimum {meta['min']}")
@@ -396,6 +400,9 @@ def _cross_check(name: str, obj: Any) -> None:
         if not isinstance(obj.cusum_h, str) and obj.cusum_h <= 0:
             raise ConfigError(f"config: {name}.cusum_h: must be > 0 (or 'model'), got {obj.cusum_h!r}")
     if isinstance(obj, LinkConfig):
+        if obj.vehicle_compid and not obj.sysid:
+            raise ConfigError(f"config: {name}.vehicle_compid: pins a component of link.sysid; set "
+                              "link.sysid")
         b = obj.retry_backoff_s
         if len(b) != 2 or not 0 < b[0] <= b[1]:
             raise ConfigError(f"config: {name}.retry_backoff_s: need [first, max] seconds, 0 < first <= max")
@@ -466,7 +473,8 @@ MAX_DEPTH = 32  # nested mappings / lists
 MAX_ALIASES = 100  # "*name" references
 MAX_NODES = 100_000  # values after alias expansion
 MAX_STR = 4096  # characters in one string value (a path, a URL)
-_OPEN = ("BlockMappingStartToken", "BlockSequenceStartToken", "FlowMappingStartToken", "FlowSequenceStartToken")
+_OPEN = ("BlockMappingStartToken", "BlockSequenceStartToken", "FlowMappingStartToken",
+         "FlowSequenceStartToken")
 _CLOSE = ("BlockEndToken", "FlowMappingEndToken", "FlowSequenceEndToken")
 
 
@@ -559,7 +567,8 @@ def load(path: str | Path | None, *, preset: str | None = None) -> Config:
         data = parse_yaml(text, str(p))
     except yaml.YAMLError as e:
         if "nesting depth" in str(getattr(e, "problem", "")):  # libyaml's own limit (1000) came first
-            raise ConfigError(f"config: {p}: nested more than {MAX_DEPTH} levels deep, not a config") from None
+            raise ConfigError(f"config: {p}: nested more than {MAX_DEPTH} levels deep, not a config"
+                              ) from None
         mark = getattr(e, "problem_mark", None)
         where = f" (line {mark.line + 1})" if mark is not None else ""
         raise ConfigError(f"config: {p} is not valid YAML{where}") from None

@@ -143,12 +143,21 @@ def seed_reference(state_dir: Path, tlog: Path, cfg) -> Path:
     return state_dir / "reference.npz"
 
 
-def cli(*argv, timeout: float = 60.0, env=None) -> subprocess.CompletedProcess:
-    """``python -m mdk_mav ARGV`` as a user runs it; TimeoutExpired past ``timeout`` (a hang is a failure)."""
+def cli(*argv, timeout: float = 60.0, env=None, mem_mb: int | None = None) -> subprocess.CompletedProcess:
+    """``python -m mdk_mav ARGV`` as a user runs it; TimeoutExpired past ``timeout`` (a hang is a failure).
+    ``mem_mb`` caps the child's address space: an input that makes it allocate without bound (an alias
+    bomb) then fails fast as a MemoryError instead of taking the test machine's memory."""
     e = dict(os.environ, PYTHONUNBUFFERED="1")
     e.update(env or {})
+
+    def cap():
+        import resource
+
+        n = mem_mb << 20
+        resource.setrlimit(resource.RLIMIT_AS, (n, n))
+
     return subprocess.run([sys.executable, "-m", "mdk_mav", *map(str, argv)], capture_output=True, text=True,
-                          timeout=timeout, cwd=str(ROOT), env=e)
+                          timeout=timeout, cwd=str(ROOT), env=e, preexec_fn=cap if mem_mb else None)
 
 
 def error_line(r: subprocess.CompletedProcess) -> str:
@@ -157,3 +166,113 @@ def error_line(r: subprocess.CompletedProcess) -> str:
     assert r.returncode == 2, (r.returncode, r.stderr[-1500:])
     assert len(lines) == 1 and lines[0].startswith("mdk-mav: error: "), r.stderr[-1500:]
     return lines[0]
+
+
+# ---- in-process pieces, for the short attack tests (tests/test_attacks_*.py) --------------------------
+#
+# The daemon as a thread of the test process (the real Daemon and its parts, real UDP sockets on
+# 127.0.0.1), its log events captured; the vehicle as a thread playing a tlog (fake_vehicle.main). They save
+# the 3-5 s a subprocess spends importing torch, and let an attacker react to each frame the vehicle sends.
+
+
+class _Capture:
+    """Every structlog event (after the level is added) also lands in ``events``, while installed."""
+
+    def __init__(self):
+        self.events: list[dict] = []
+
+    def __call__(self, _logger, _method, event_dict):
+        self.events.append(dict(event_dict))
+        return event_dict
+
+    def __enter__(self):
+        import structlog
+
+        self._old = structlog.get_config()["processors"]
+        structlog.configure(processors=[self._old[0], self, *self._old[1:]])
+        return self
+
+    def __exit__(self, *exc):
+        import structlog
+
+        structlog.configure(processors=self._old)
+
+
+def wait_for(events: list[dict], name: str, timeout: float = 20.0, **match) -> dict:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        for e in list(events):
+            if e.get("event") == name and all(e.get(k) == v for k, v in match.items()):
+                return e
+        time.sleep(0.02)
+    raise AssertionError(f"no {name} event {match or ''}; last: {[e.get('event') for e in events[-12:]]}")
+
+
+class LiveDaemon:
+    """``mdk-mav run`` in a thread of this process: ``with LiveDaemon(cfg_path, connect, model) as d:``;
+    ``d.events`` (log events), ``d.wait_event``, ``d.stats()`` (the last stats line), ``d.daemon``."""
+
+    def __init__(self, cfg_path: Path, connect: str, model: Path | None = None, **changes):
+        from mdk_mav import config
+        from mdk_mav.daemon.run import Daemon
+        from mdk_mav.daemon.signals import Stop
+
+        cfg = config.load(cfg_path).replace("link", connect=connect)
+        for section, keys in changes.items():
+            cfg = cfg.replace(section, **keys)
+        self.cap = _Capture().__enter__()
+        self.events = self.cap.events
+        self._stop = Stop()
+        try:
+            self.daemon = Daemon(cfg, model_path=str(model) if model else None, stop=self._stop)
+        except BaseException:
+            self.cap.__exit__()
+            raise
+        self.rc = None
+        self._th = threading.Thread(target=self._run, name="mdk-daemon-test", daemon=True)
+        self._th.start()
+
+    def _run(self):
+        self.rc = self.daemon.run()
+
+    def wait_event(self, name: str, timeout: float = 20.0, **match) -> dict:
+        return wait_for(self.events, name, timeout, **match)
+
+    def stats(self) -> dict:
+        return [e for e in self.events if e.get("event") == "stats"][-1]
+
+    def stop(self, timeout: float = 30.0) -> int:
+        self._stop()
+        self._th.join(timeout)
+        self.cap.__exit__()
+        assert not self._th.is_alive(), "the daemon thread did not stop"
+        return self.rc
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        if self._th.is_alive():
+            self.stop()
+
+
+class VehicleThread:
+    """fake_vehicle.py in a thread: ``VehicleThread(tlog, "udpout:127.0.0.1:PORT", "--speed", 4, ...,
+    on_frame=fn)``; ``events`` as the script prints them (with a wall time), ``wait_event``, ``stop``."""
+
+    def __init__(self, tlog: Path, connect: str, *args, on_frame=None):
+        import fake_vehicle
+
+        self.events: list[dict] = []
+        self.hooks = fake_vehicle.Hooks(self.events, on_frame)
+        argv = [str(tlog), "--connect", connect, *map(str, args)]
+        self._th = threading.Thread(target=fake_vehicle.main, args=(argv, self.hooks),
+                                    name="mdk-vehicle-test", daemon=True)
+        self._th.start()
+
+    def wait_event(self, name: str, timeout: float = 30.0, **match) -> dict:
+        return wait_for(self.events, name, timeout, **match)
+
+    def stop(self) -> None:
+        self.hooks.stop = True
+        self._th.join(10)

@@ -38,6 +38,22 @@ def emit(event: str, **kw) -> None:
     print(json.dumps({"event": event, **kw}), flush=True)
 
 
+class Hooks:
+    """In-process use (daemonkit.VehicleThread): where events go, when to stop, and a callback after each
+    frame of the tlog is sent (an attacker that answers every real ATTITUDE)."""
+
+    def __init__(self, events: list | None = None, on_frame=None):
+        self.events = events
+        self.on_frame = on_frame  # on_frame(msg, sent_bytes) after each recorded frame goes out
+        self.stop = False
+
+    def emit(self, event: str, **kw) -> None:
+        if self.events is None:
+            emit(event, **kw)
+        else:
+            self.events.append({"event": event, "wall": time.time(), **kw})
+
+
 def load_frames(path: str, sysid: int) -> tuple[int, list[tuple[float, bytes, object]]]:
     """(vehicle sysid, [(tlog time, frame bytes, message)]) for the vehicle's own frames."""
     src = mavutil.mavlink_connection(path, dialect="ardupilotmega")
@@ -59,7 +75,7 @@ def load_frames(path: str, sysid: int) -> tuple[int, list[tuple[float, bytes, ob
     return sysid, frames
 
 
-def main(argv=None) -> int:
+def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser()
     p.add_argument("tlog")
     p.add_argument("--connect", required=True)
@@ -79,7 +95,13 @@ def main(argv=None) -> int:
     p.add_argument("--servo-until", type=float, default=None)
     p.add_argument("--mav-type", type=int, default=mavlink.MAV_TYPE_QUADROTOR,
                    help="HEARTBEAT type of our own 1 Hz heartbeat (13 = hexarotor)")
-    a = p.parse_args(argv)
+    return p
+
+
+def main(argv=None, hooks: Hooks | None = None) -> int:
+    a = parser().parse_args(argv)
+    hooks = hooks or Hooks()
+    emit = hooks.emit  # this run's events go where the hooks say (printed, or a list)
 
     sysid, frames = load_frames(a.tlog, a.sysid)
     t_log0 = frames[0][0]
@@ -135,7 +157,7 @@ def main(argv=None) -> int:
 
     def idle(seconds: float) -> None:
         end = time.monotonic() + seconds
-        while time.monotonic() < end:
+        while time.monotonic() < end and not hooks.stop:
             service(time.monotonic())
             time.sleep(0.01)
 
@@ -146,6 +168,8 @@ def main(argv=None) -> int:
     paused = False
     marked = False
     for t, buf, msg in frames:
+        if hooks.stop:
+            break
         if a.signing_key:
             buf = msg.pack(conn.mav)  # re-encoded with our sequence numbers, signed
         rel = t - t_first
@@ -166,9 +190,14 @@ def main(argv=None) -> int:
                 break
             time.sleep(min(0.005, due - now))
         write(buf)
+        if hooks.on_frame is not None:
+            hooks.on_frame(msg, buf)
     emit("done", signed_in=signed_in[0])
     if a.linger:
         idle(a.linger)
+    conn.close()
+    for f in fwd:
+        f.close()
     return 0
 
 

@@ -105,7 +105,8 @@ def test_an_absurd_meta_rate_is_refused(tmp_path, rate):
 
 
 def test_a_zero_error_level_is_refused(tmp_path):
-    p = _edit(_bundled_copy(tmp_path), lambda b: b["meta"]["val_error_level"]["pose"].__setitem__("mean", 0.0))
+    p = _edit(_bundled_copy(tmp_path),
+              lambda b: b["meta"]["val_error_level"]["pose"].__setitem__("mean", 0.0))
     with pytest.raises(CheckpointError, match="val_error_level.pose.mean"):
         checkpoint.load(p)
 

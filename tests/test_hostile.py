@@ -232,12 +232,14 @@ def test_relock_when_the_locked_vehicle_falls_silent_and_another_streams():
     lk = VehicleLock(relock_s=2.0)
     lk.observe(0.0, M("HEARTBEAT", 1))
     lk.observe(0.0, M("HEARTBEAT", 2))
-    lk.observe(0.1, M("ATTITUDE", 1))
+    for k in range(10):  # a stream (issue 23: 2 Hz of ATTITUDE at least; a trickle never confirms)
+        lk.observe(0.1 * k, M("ATTITUDE", 1))
     assert lk.locked == (1, 1) and lk.confirmed
-    lk.observe(1.0, M("ATTITUDE", 2))  # both stream: the lock stays
+    for k in range(10):
+        lk.observe(1.0 + 0.01 * k, M("ATTITUDE", 2))  # both stream: the lock stays
+        lk.observe(1.0 + 0.01 * k, M("ATTITUDE", 1, c=42))  # no heartbeat from (1, 42): never a candidate
     assert lk.locked == (1, 1)
-    lk.observe(1.0, M("ATTITUDE", 1, c=42))  # no heartbeat from (1, 42): never a candidate
-    lk.observe(3.0, M("ATTITUDE", 2))  # 1 silent for 2.9 s
+    lk.observe(3.0, M("ATTITUDE", 2))  # 1 silent for 2.1 s
     assert lk.locked == (2, 1) and lk.changes == 2
     fixed = VehicleLock(sysid=1)
     fixed.observe(0.0, M("HEARTBEAT", 2))

@@ -16,6 +16,7 @@ from pymavlink import mavutil
 
 from mdk_mav import log
 from mdk_mav.daemon.part import Part
+from mdk_mav.daemon.watch import SigningWatch
 from mdk_mav.errors import LinkError
 from mdk_mav.sources.live import LiveSource
 
@@ -64,8 +65,12 @@ class Link(Part):
     requests and their ACKs. ``emit(hook, now)`` tells the other parts about "on_stale"/"on_recovered"."""
 
     def __init__(self, cfg, outputs, notifier, emit: Callable[..., None],
-                 stopping: Callable[[], bool], signing_key: bytes | None = None):
+                 stopping: Callable[[], bool], signing_key: bytes | None = None,
+                 alert: Callable[[int, str], None] = lambda sev, text: None):
         self.cfg = cfg
+        self.alert = alert
+        self.signing_watch = SigningWatch()
+        self._totals: dict[str, int] = {}  # counters of the links closed so far (a reopen keeps them)
         self.signing_key = signing_key
         self.url = cfg.link.connect
         self.outputs = outputs
@@ -106,7 +111,8 @@ class Link(Part):
             self.src = LiveSource(self.url, sysid=self.cfg.link.sysid,
                                   heartbeat_timeout_s=self.cfg.link.heartbeat_timeout_s,
                                   source_system=self.vsys or 1, source_component=compid,
-                                  relock_s=self.cfg.link.relock_s, signing_key=self.signing_key)
+                                  relock_s=self.cfg.link.relock_s, signing_key=self.signing_key,
+                                  compid=self.cfg.link.vehicle_compid)
         except LinkError as e:  # serial device missing, UDP port in use, host unreachable ...
             self.close()
             logger.error("link_error", url=self.url, error=str(e))
@@ -134,6 +140,7 @@ class Link(Part):
             now = time.monotonic()
             self._heartbeat(now)
             self.notifier.watchdog(now)
+            self._watch_signing(now)
             try:
                 # Short slices: our heartbeat must go out while we wait (a udpout peer or mavlink-router
                 # only learns where we are from it), and the watchdog must be fed.
@@ -141,9 +148,19 @@ class Link(Part):
             except LinkError:
                 continue
         if not self.stopping():
+            src = self.src
+            refused = src.signature_rejected if src else 0
+            why = {}
+            if refused:
+                ids = src.rejected_ids.most_common(1)
+                who = f"{ids[0][0][0]}:{ids[0][0][1]}" if ids else "?"
+                why = {"signature_rejected": refused,
+                       "reason": f"{refused} frames refused by MAVLink signing (most from {who}): the "
+                                 "vehicle signs with another key, or does not sign"}
             logger.warning("no_heartbeat", url=self.url, waited_s=self.cfg.link.heartbeat_timeout_s,
-                           sysid=self.vsys or "any")
-            self.notifier.status(f"no autopilot heartbeat on {self.url}")
+                           sysid=self.vsys or "any", **why)
+            self.notifier.status(f"no autopilot heartbeat on {self.url}"
+                                 + (" (signature rejected)" if refused else ""))
         return None
 
     def start_telemetry_clock(self) -> None:
@@ -170,15 +187,26 @@ class Link(Part):
             self.state = "up"
         self._request_streams(now)
 
+    def _source_counters(self) -> dict[str, int]:
+        s = self.src
+        if s is None:
+            return {}
+        return {"ignored": s.ignored, "bad_frames": s.bad_frames, "signature_rejected": s.signature_rejected}
+
     @property
     def counters(self) -> dict:
-        s = self.src
-        return {"relocks": self.relocks, "ignored": s.ignored if s else 0,
-                "bad_frames": s.bad_frames if s else 0,
-                "signature_rejected": s.signature_rejected if s else 0}
+        """Since the daemon started: a reopened link adds to them (the journal showed signature_rejected 0
+        for a vehicle with a wrong key, because the count was read after the link was reopened)."""
+        now = self._source_counters()
+        out = {"relocks": self.relocks}
+        for k in ("ignored", "bad_frames", "signature_rejected"):
+            out[k] = self._totals.get(k, 0) + now.get(k, 0)
+        return out
 
     def close(self) -> None:
         if self.src is not None:
+            for k, v in self._source_counters().items():
+                self._totals[k] = self._totals.get(k, 0) + v
             self.src.close()
         self.src = None
         self.outputs.detach()
@@ -242,9 +270,21 @@ class Link(Part):
             self._request_streams(now)  # the autopilot may have rebooted and forgotten our intervals
         self._last_telemetry = now
 
+    def _watch_signing(self, now: float) -> None:
+        if self.src is None or self.src.signing is None:
+            return
+        vehicle = (self.vsys, self.vcomp) if self.state in ("up", "stale") else None
+        text = self.signing_watch.update(now, self.src, vehicle, self.cfg.link.sysid,
+                                         streaming=self.state == "up")
+        if text is not None:
+            from mdk_mav.sinks.gcs import WARNING
+
+            self.alert(WARNING, text)
+
     def on_tick(self, now: float) -> None:
         if self.src is None:
             return
+        self._watch_signing(now)
         self._heartbeat(now)
         self._check_acks(now)
         if self.state == "up" and self._last_telemetry is not None \

@@ -67,7 +67,8 @@ class Daemon:
         key = read_signing_key(cfg.link.signing_key_file) if cfg.link.signing_key_file else None
         logger.info("signing", enabled=key is not None)
         self.outputs = Outputs(cfg, key)
-        self.link = Link(cfg, self.outputs, self.notifier, self.emit, lambda: self.stop.requested, key)
+        self.link = Link(cfg, self.outputs, self.notifier, self.emit, lambda: self.stop.requested, key,
+                         alert=lambda sev, text: self.gcs.alert([(sev, text)]))
         self.stage = TwinStage(cfg, model, self.emit, model_name=str(base_path),
                                vehicle_type=lambda: self.link.src.vehicle_type if self.link.src else None,
                                alert=lambda sev, text: self.gcs.alert([(sev, text)]))

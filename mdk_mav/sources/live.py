@@ -24,11 +24,13 @@ from __future__ import annotations
 import hashlib
 import ipaddress
 import time
+from collections import Counter
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from mdk_mav import log
 from mdk_mav.errors import ConfigError, LinkError
+from mdk_mav.sources import signing
 from mdk_mav.sources.lock import VehicleLock
 
 logger = log.get(__name__)
@@ -123,6 +125,19 @@ def read_signing_key(path: str | Path) -> bytes:
     return hashlib.sha256(text).digest()
 
 
+def frame_ids(data) -> tuple[int, int] | None:
+    """(sysid, compid) from the header of a raw MAVLink frame (a BAD_DATA's bytes), None if too short."""
+    try:
+        b = bytes(data)
+    except TypeError:
+        return None
+    if len(b) >= 7 and b[0] == 0xFD:
+        return b[5], b[6]
+    if len(b) >= 5 and b[0] == 0xFE:
+        return b[3], b[4]
+    return None
+
+
 def _pin_udp_peer(conn) -> None:
     """Make a udpin connection receive from anyone but send to one peer (module docstring).
 
@@ -168,9 +183,9 @@ class LiveSource:
     def __init__(self, url: str, sysid: int = 0, heartbeat_timeout_s: float = 30.0,
                  source_system: int = 255, source_component: int = 191,
                  clock: Callable[[], float] = time.time, relock_s: float = 2.0,
-                 signing_key: bytes | None = None, signing_link_id: int | None = None):
+                 signing_key: bytes | None = None, signing_link_id: int | None = None, compid: int = 0):
         self.url = url
-        self.lock = VehicleLock(sysid, relock_s, source=url)
+        self.lock = VehicleLock(sysid, relock_s, source=url, compid=compid)
         self.heartbeat_timeout_s = float(heartbeat_timeout_s)
         self.clock = clock
         self.bad_frames = 0
@@ -182,12 +197,15 @@ class LiveSource:
         self._udp_server = bool(getattr(self.conn, "udp_server", False)) and hasattr(self.conn, "port")
         if self._udp_server:
             _pin_udp_peer(self.conn)
+        self.signing = None  # SigningCounters with a key
+        self.rejected_ids: Counter = Counter()  # (sysid, compid) the refused signed/unsigned frames claim
         if signing_key is not None:
-            # Unsigned frames are refused (the callback says no to every one); pymavlink keeps the
-            # per-stream timestamps that refuse replayed frames.
+            # Unsigned frames are refused; the signature is checked before any stream timestamp moves
+            # (sources/signing.py: pymavlink's own check let one forged frame black out the vehicle).
             self.conn.setup_signing(signing_key, sign_outgoing=True,
                                     allow_unsigned_callback=lambda _mav, _msgid: False,
                                     link_id=signing_link_id)
+            self.signing = signing.install(self.conn.mav)
 
     @property
     def sysid(self) -> int:
@@ -236,6 +254,9 @@ class LiveSource:
         if msg is not None and msg.get_type() == "BAD_DATA":
             if "signature" in str(getattr(msg, "reason", "")):
                 self.signature_rejected += 1
+                ids = frame_ids(getattr(msg, "data", b""))
+                if ids is not None and (ids in self.rejected_ids or len(self.rejected_ids) < 64):
+                    self.rejected_ids[ids] += 1
             else:
                 self.bad_frames += 1
             return None

@@ -318,7 +318,7 @@ class TlogStream:
             if v is not None:
                 lock.heartbeat(ts[i], src, is_autopilot(*v))
                 continue
-            lock.telemetry(ts[i], src)
+            lock.telemetry(ts[i], src, mids[i] == ATTITUDE_ID)
             pend.append(i)
             if mids[i] == ATTITUDE_ID and att_sender is None and (not lock.want or src[0] == lock.want):
                 att_sender = src
@@ -332,32 +332,37 @@ class TlogStream:
             if not mids:
                 return []
             rows = self._flush(pend, srcs, att_sender)
-        # After the flush: the locked vehicle's telemetry is taken at once; the lock only needs its newest
-        # time, handed over before anything else (a heartbeat, another sender) can move the lock.
+        # After the flush: the locked vehicle's telemetry is taken at once; its frames (which cannot move
+        # the lock) are handed to the lock in one batch before anything else (a heartbeat, another sender)
+        # can move it.
         code = (lock.locked[0] << 8) | lock.locked[1] if lock.locked else -1
-        held = None
+        held: list[int] = []
         for i in rel[j:]:
             s = srcs[i]
             if s == code and mids[i]:
                 rows.append(i)
-                held = ts[i]
+                held.append(i)
                 continue
-            if held is not None:
-                lock.telemetry(held, lock.locked)
-                held = None
+            if held:
+                self._hand_over(held, ts, mids)
             src = (s >> 8, s & 0xFF)
             v = is_hb.get(i)
             if v is not None:
                 lock.heartbeat(ts[i], src, is_autopilot(*v))
             else:
-                lock.telemetry(ts[i], src)
+                lock.telemetry(ts[i], src, mids[i] == ATTITUDE_ID)
             if lock.locked:
                 code = (lock.locked[0] << 8) | lock.locked[1]
                 if v is None and s == code:
                     rows.append(i)
-        if held is not None:
-            lock.telemetry(held, lock.locked)
+        if held:
+            self._hand_over(held, ts, mids)
         return rows
+
+    def _hand_over(self, held: list[int], ts: list[float], mids: list[int]) -> None:
+        self.lock.telemetry_many([ts[i] for i in held], self.lock.locked,
+                                 [mids[i] == ATTITUDE_ID for i in held])
+        held.clear()
 
     def _flush(self, pend: list[int], srcs: list[int], att_sender) -> list[int]:
         if not self.lock.confirmed:
@@ -472,7 +477,7 @@ def _prescan(path: str | Path, sysid: int) -> tuple[int, dict[int, list[int]], d
             if msgid == ATTITUDE_ID and first_att is None and (not sysid or src == sysid):
                 first_att = (src, comp)
             if chosen is None:
-                lock.telemetry(_tlog_time(data, p), (src, comp))
+                lock.telemetry(_tlog_time(data, p), (src, comp), msgid == ATTITUDE_ID)
                 if lock.confirmed:
                     chosen = lock.locked
         elif msgid == 0 and ln >= 6:

@@ -179,9 +179,9 @@ def verify_file(path: Path) -> None:
             raise CheckpointError(f"the bundled model's checksum file {want} is missing: reinstall mdk-mav"
                                   ) from None
         if sha256_file(path) != recorded:
-            raise CheckpointError(f"the bundled model {path} does not match its recorded sha256 ({want.name}):"
-                                  " the installed file is damaged or was replaced; reinstall mdk-mav, or run "
-                                  "with --model CKPT")
+            raise CheckpointError(f"the bundled model {path} does not match its recorded sha256 "
+                                  f"({want.name}): the installed file is damaged or was replaced; "
+                                  "reinstall mdk-mav, or run with --model CKPT")
 
 
 def _finite_number(x) -> bool:
@@ -203,8 +203,8 @@ def weights_problem(f) -> str | None:
     if not bad:
         return None
     what = "all" if bad == total else f"{bad} of"
-    return (f"{what} {total} weights are not finite (NaN/inf; first in {first!r}): damaged, or from a training "
-            "that diverged; retrain or restore it")
+    return (f"{what} {total} weights are not finite (NaN/inf; first in {first!r}): damaged, or from a "
+            "training that diverged; retrain or restore it")
 
 
 def meta_problem(meta: dict) -> str | None:
