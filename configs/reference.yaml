@@ -23,6 +23,7 @@ link:                       # live MAVLink link (`mdk-mav run`)
   stream_hz: 50.0           # requested rate of ATTITUDE, LOCAL_POSITION_NED, SERVO_OUTPUT_RAW
   compid: 191               # our component id (MAV_COMP_ID_ONBOARD_COMPUTER)
   vehicle_compid: 0         # with sysid: the vehicle's component (1 = autopilot), a hard pin; 0 = the one that streams
+  peer: ""                  # udpin: the vehicle's / router's IPv4:PORT, the only source taken and answered; "" = first seen
   heartbeat_timeout_s: 30.0 # wait this long for the autopilot heartbeat before retrying
   stale_s: 2.0              # no telemetry for this long -> link 'stale'
   retry_backoff_s: [1.0, 30.0]     # reconnect backoff: first, max seconds

@@ -217,6 +217,9 @@ class LinkConfig:
     # with sysid: the vehicle's component (1 = the autopilot), a hard pin - no other component is ever
     # followed; 0 = the autopilot component of that system whose telemetry streams (sources/lock.py)
     vehicle_compid: int = _f(0, min=0, max=255)
+    # udpin: the vehicle's (or its router's) address "IPv4:PORT"; only its frames are taken and our output
+    # goes there only; "" = the address the vehicle's telemetry first came from (sources/sameid.py)
+    peer: str = _f("")
     stream_hz: float = _f(50.0, min=0.1, max=500.0)
     heartbeat_timeout_s: float = _f(30.0, min=0.1)
     stale_s: float = _f(2.0, min=0.1)
@@ -407,6 +410,14 @@ def _cross_check(name: str, obj: Any) -> None:
         if len(b) != 2 or not 0 < b[0] <= b[1]:
             raise ConfigError(f"config: {name}.retry_backoff_s: need [first, max] seconds, 0 < first <= max")
         _check_url(f"{name}.connect", obj.connect)
+        if obj.peer:
+            from mdk_mav.errors import LinkError
+            from mdk_mav.sources.live import parse_peer
+
+            try:
+                parse_peer(obj.peer)
+            except LinkError as e:
+                raise ConfigError(f"config: {name}.peer: {str(e).removeprefix('link: ')}") from None
         if obj.signing_key_file:
             _check_path(f"{name}.signing_key_file", obj.signing_key_file)
     if isinstance(obj, GcsConfig) and obj.extra_output:

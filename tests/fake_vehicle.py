@@ -45,6 +45,7 @@ class Hooks:
     def __init__(self, events: list | None = None, on_frame=None):
         self.events = events
         self.on_frame = on_frame  # on_frame(msg, sent_bytes) after each recorded frame goes out
+        self.send = None  # set by main(): send bytes through the vehicle's own socket
         self.stop = False
 
     def emit(self, event: str, **kw) -> None:
@@ -125,6 +126,8 @@ def main(argv=None, hooks: Hooks | None = None) -> int:
         conn.write(buf)
         for f in fwd:
             f.write(buf)
+
+    hooks.send = write  # an in-process attacker behind the same socket (one address: mavlink-router)
 
     last_hb = [-1e9]
 

@@ -155,7 +155,8 @@ def test_a_vehicle_with_the_wrong_key_is_named_even_after_a_reopen(tmp_path, syn
     finally:
         g.close()
     nohb = [e for e in d.events if e.get("event") == "no_heartbeat"]
-    assert nohb[0]["signature_rejected"] > 0 and "signing" in nohb[0]["reason"], nohb[0]
+    assert st["signature_rejected"] > 0, st  # read after the reopen: before, 0
+    assert nohb[0].get("signature_rejected", 0) > 0 and "signing" in nohb[0].get("reason", ""), nohb[0]
     assert st["signature_rejected"] >= nohb[0]["signature_rejected"], st
     assert st["steps"] == 0
     texts = g.texts()

@@ -28,6 +28,7 @@ STREAMS = ("ATTITUDE", "LOCAL_POSITION_NED", "SERVO_OUTPUT_RAW")  # asked for wi
 # LOCAL_POSITION_NED, RC_CHANNELS: SERVO_OUTPUT_RAW).
 LEGACY_STREAMS = ("MAV_DATA_STREAM_EXTRA1", "MAV_DATA_STREAM_POSITION", "MAV_DATA_STREAM_RC_CHANNELS")
 ACK_WAIT_S = 1.0
+SPOOF_ALERT_EVERY_S = 30.0
 STALE_REQUEST_EVERY_S = 5.0
 
 
@@ -70,6 +71,8 @@ class Link(Part):
         self.cfg = cfg
         self.alert = alert
         self.signing_watch = SigningWatch()
+        self.spoofed = False  # a same-id spoofer is active on the link
+        self._spoof_alerted = -math.inf
         self._totals: dict[str, int] = {}  # counters of the links closed so far (a reopen keeps them)
         self.signing_key = signing_key
         self.url = cfg.link.connect
@@ -112,7 +115,7 @@ class Link(Part):
                                   heartbeat_timeout_s=self.cfg.link.heartbeat_timeout_s,
                                   source_system=self.vsys or 1, source_component=compid,
                                   relock_s=self.cfg.link.relock_s, signing_key=self.signing_key,
-                                  compid=self.cfg.link.vehicle_compid)
+                                  compid=self.cfg.link.vehicle_compid, peer=self.cfg.link.peer)
         except LinkError as e:  # serial device missing, UDP port in use, host unreachable ...
             self.close()
             logger.error("link_error", url=self.url, error=str(e))
@@ -172,7 +175,27 @@ class Link(Part):
         r = self.src.recv(timeout=timeout)
         if self.src.lock.changes != self._lock_changes:
             self._relocked(time.monotonic())
+        self._watch_same_id(time.monotonic())
         return r
+
+    def _watch_same_id(self, now: float) -> None:
+        """A same-id spoofer (sources/sameid.py): the other parts hear it once per change (``on_spoof``),
+        the GCS a WARNING at its start and every SPOOF_ALERT_EVERY_S while it lasts."""
+        w = self.src.sameid
+        if w.active != self.spoofed:
+            self.spoofed = w.active
+            self.emit("on_spoof", now, w.active, w.reason)
+            self._spoof_alerted = -math.inf
+            if not w.active:
+                from mdk_mav.sinks.gcs import INFO
+
+                self.alert(INFO, "spoofer gone, evolution back on")
+        if self.spoofed and now - self._spoof_alerted >= SPOOF_ALERT_EVERY_S:
+            from mdk_mav.sinks.gcs import WARNING
+
+            self._spoof_alerted = now
+            what = "two addresses" if (w.reason or "").startswith("two addresses") else "two clocks"
+            self.alert(WARNING, f"spoofer as {self.vsys}:{self.vcomp}: {what}, evolution off")
 
     def _relocked(self, now: float) -> None:
         """The lock moved to another vehicle (module lock.py): its stream starts over, under its ids."""
@@ -191,7 +214,8 @@ class Link(Part):
         s = self.src
         if s is None:
             return {}
-        return {"ignored": s.ignored, "bad_frames": s.bad_frames, "signature_rejected": s.signature_rejected}
+        return {"ignored": s.ignored, "bad_frames": s.bad_frames, "signature_rejected": s.signature_rejected,
+                "same_id_events": s.sameid.events, "same_id_frames": s.sameid.frames}
 
     @property
     def counters(self) -> dict:
@@ -199,7 +223,7 @@ class Link(Part):
         for a vehicle with a wrong key, because the count was read after the link was reopened)."""
         now = self._source_counters()
         out = {"relocks": self.relocks}
-        for k in ("ignored", "bad_frames", "signature_rejected"):
+        for k in ("ignored", "bad_frames", "signature_rejected", "same_id_events", "same_id_frames"):
             out[k] = self._totals.get(k, 0) + now.get(k, 0)
         return out
 
@@ -210,6 +234,9 @@ class Link(Part):
             self.src.close()
         self.src = None
         self.outputs.detach()
+        if self.spoofed:  # a new link starts without the evidence: evolution resumes with it
+            self.spoofed = False
+            self.emit("on_spoof", time.monotonic(), False, "link closed")
 
     # ------------------------------------------------------------------------------------- streams
     def _heartbeat(self, now: float) -> None:

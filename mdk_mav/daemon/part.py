@@ -30,3 +30,7 @@ class Part:
 
     def on_reset(self, why: str) -> None:
         """The sample stream broke (stale telemetry, a reopened link): no window may span it."""
+
+    def on_spoof(self, now: float, active: bool, why: str | None) -> None:
+        """A second source of the vehicle's own ids appeared (``active``) or went (sources/sameid.py):
+        nothing learned from the stream may be kept while it lasts."""

@@ -6,9 +6,14 @@ persisted only when
 
 * it has proven itself live: its probation ended "kept" (twin counter ``kept``; with
   evolution.probation_s 0 there is no probation and an accepted evolution counts);
-* it still predicts the vehicle's nominal flight: its mean one-step error on the reference set (samples
-  of this vehicle that the twin scored credible, C >= gcs.alert_threshold, before any evolution, stored
-  as reference.npz in the state dir) is at most (1 + persist.max_drift) times the base model's;
+* it still predicts nominal flight: its mean one-step error on the reference set is at most
+  (1 + persist.max_drift) times the base model's. The reference is trusted data: the held-out samples of
+  the base model's own training run, stored in its checkpoint (``checkpoint.store_reference``); an
+  operator's ``export-state`` file (below) takes precedence. Only a checkpoint from before issue 23,
+  without one, falls back to samples of this link that the twin scored credible (C >=
+  gcs.alert_threshold) before any evolution (reference.npz in the state dir), with one log line: that
+  stream is unauthenticated, and a spoofer present from the start shapes it (issue 23: started under a
+  0.12 rad bias, its mean roll was 0.0997 rad);
 * fewer than persist.max_saves_per_hour saves were made in the last hour (counted from the audit log,
   so a restart does not reset it).
 
@@ -81,31 +86,59 @@ class Saver(Part):
         self._thread: threading.Thread | None = None
         self._next_try = 0.0  # monotonic: after a failure or a full hour
         self._fail_streak = 0
+        self.reference_source = "none"  # "operator" (export-state file), "checkpoint" or "live"
         self._ref: list[np.ndarray] | None = self._load_reference()
         self._ref_base_err: float | None = None
         self._collect: list[list[np.ndarray]] = [[]]
         self._collected = 0
         self._saves_unix = self._load_saves()
+        self.suspended = False  # a same-id spoofer is active (on_spoof)
 
     # --------------------------------------------------------------------------------- reference
     def _load_reference(self) -> list[np.ndarray] | None:
+        """The operator's export-state file, else the base checkpoint's held-out samples, else (an older
+        checkpoint) a set collected from the link, loaded or still to collect."""
+        from mdk_mav.twin.checkpoint import stored_reference
+
         path = self.store.dir / REFERENCE
+        given = self._read_reference(path)
+        if given is not None and given[1]:
+            self.reference_source = "operator"
+            return given[0]
+        stored = stored_reference(self.base)
+        if stored is not None:
+            self.reference_source = "checkpoint"
+            logger.info("reference_loaded", source="checkpoint", samples=sum(len(x) for x in stored))
+            return stored
+        logger.warning("reference_from_live_telemetry",
+                       reason="the base model's checkpoint has no held-out reference (trained before issue "
+                              "23): the poisoning guard scores on samples of this link, which a spoofer "
+                              "present from the start shapes; retrain, or add one with "
+                              "scripts/add_reference.py")
+        self.reference_source = "live"
+        return given[0] if given is not None else None
+
+    def _read_reference(self, path) -> tuple[list[np.ndarray], bool] | None:
+        """(segments, given by the operator) from reference.npz, None when absent or unreadable."""
         if not path.exists():
             return None
         try:
             with np.load(path) as z:
-                if "X" in z.files:  # an `mdk-mav export-state nominal.tlog -o reference.npz` file
+                given = "X" in z.files  # an `mdk-mav export-state nominal.tlog -o reference.npz` file
+                if given:
                     X, seg = np.asarray(z["X"], dtype=np.float64), np.asarray(z["segment"])
                     segs = [X[seg == k] for k in np.unique(seg)]
                 else:
                     segs = [np.asarray(z[k], dtype=np.float64) for k in sorted(z.files)]
-            if not segs or any(x.ndim != 2 or x.shape[1] != 10 for x in segs):
-                raise ValueError("not (n, 10) state segments")
+            width = int(getattr(self.base, "n_motors", 4)) + 6
+            if not segs or any(x.ndim != 2 or x.shape[1] != width for x in segs):
+                raise ValueError(f"not (n, {width}) state segments")
         except Exception as e:  # a damaged file is collected again, not trusted
             logger.warning("reference_unreadable", path=str(path), error=f"{type(e).__name__}: {e}")
             return None
-        logger.info("reference_loaded", path=str(path), samples=sum(len(x) for x in segs))
-        return segs
+        logger.info("reference_loaded", path=str(path), samples=sum(len(x) for x in segs),
+                    source="operator" if given else "collected")
+        return segs, given
 
     def _gather(self, sample, r) -> None:
         if self._ref is not None:
@@ -136,9 +169,20 @@ class Saver(Part):
             logger.info("reference_stored", samples=sum(len(x) for x in segs), segments=len(segs))
 
     # ------------------------------------------------------------------------------------ saving
+    def on_spoof(self, now: float, active: bool, why: str | None) -> None:
+        """While a same-id spoofer is active nothing is saved or collected, and an evolution proven meanwhile
+        never counts (it was proven on the spoofer's frames)."""
+        if active != self.suspended:
+            self.suspended = active
+            (logger.warning if active else logger.info)("saving_suspended" if active else "saving_resumed",
+                                                        reason=why)
+
     def on_step(self, sample, r, lat_ms: float, now: float) -> None:
-        self._gather(sample, r)
         proven = self.twin.counters.get(self.proof, 0)
+        if self.suspended:
+            self._seen = proven
+            return
+        self._gather(sample, r)
         if proven > self._seen:
             self._pending += proven - self._seen
             self._seen = proven
@@ -153,6 +197,8 @@ class Saver(Part):
                 return
             th.join()
             self._thread = None
+        if self.suspended:
+            return
         if self._candidate is None or self._pending <= 0 or (not force and self._pending < self.every):
             return
         if not force and time.monotonic() < self._next_try:

@@ -14,6 +14,7 @@ from collections.abc import Callable
 from mdk_mav import log
 from mdk_mav.daemon.link import TELEMETRY
 from mdk_mav.daemon.part import Part
+from mdk_mav.daemon.watch import ScoringWatch
 from mdk_mav.errors import CheckpointError
 from mdk_mav.state.checks import grid_rate, model_rate
 
@@ -25,6 +26,7 @@ MAX_ERRORS_LOGGED = 5
 FRAME_ALERT_EVERY_S = 30.0  # the idle twin's STATUSTEXT again, for a GCS that connects later
 RATE_SETTLE_S = 2.0  # after link-up the autopilot switches to the requested intervals; judge after this
 RATE_SAMPLES = 60  # autopilot times per stream the live rates are judged on
+SCORING_MIN_S = 5.0  # the scoring watch's limit is never shorter (daemon/watch.py ScoringWatch)
 
 
 class RateWatch:
@@ -129,6 +131,10 @@ class TwinStage(Part):
                                 f"run with --model, or set state.motor_channels to auto or {n} channels")
         self.asm = self._assembler()
         self.rates = RateWatch(model_rate(model))
+        self._held_evolver = None  # the twin's Evolver while a spoofer is active (on_spoof)
+        tw = self.twin
+        first_c = (tw.history + tw.window + tw.horizon) / self.rate_hz  # samples a fresh history needs
+        self.scoring = ScoringWatch(max(SCORING_MIN_S, 2.0 * first_c))
 
     def _assembler(self):
         from mdk_mav.state.assembly import StateAssembler
@@ -228,7 +234,28 @@ class TwinStage(Part):
             self.twin.reset()
             return None
         self.emit("on_step", s, r, (time.perf_counter() - t0) * 1e3, now)
+        said = self.scoring.update(s.t, r, {**self.asm.counters,
+                                            "rejected": self.twin.counters.get("rejected", 0)})
+        if said is not None:
+            from mdk_mav.sinks.gcs import INFO, WARNING
+
+            self.alert(WARNING if said[0] == "warning" else INFO, said[1])
         return r
+
+    def on_spoof(self, now: float, active: bool, why: str | None) -> None:
+        """A same-id spoofer: no fine-tune starts, none is swapped in while it lasts (the evolver is held
+        aside); one that was running when it began learned from its frames and is dropped on resume."""
+        tw = self.twin
+        if active and self._held_evolver is None and tw.evolver is not None:
+            self._held_evolver, tw.evolver = tw.evolver, None
+            logger.warning("evolution_suspended", reason=why, finetune_running=self._held_evolver.busy)
+        elif not active and self._held_evolver is not None:
+            from mdk_mav.twin.evolution import Evolver
+
+            old, self._held_evolver = self._held_evolver, None
+            tw.evolver = old if not old.busy else Evolver(old.cfg, tw.counters, old.background, old.horizon,
+                                                          old.horizon_channels)
+            logger.info("evolution_resumed", dropped_finetune=old.busy)
 
     def on_reset(self, why: str) -> None:
         self.twin.reset()

@@ -57,6 +57,7 @@ class Stats(Part):
         logger.info("stats", link=self.link.state, steps=self.steps, rejected=a.get("implausible", 0),
                     twin_rejected=c.get("rejected", 0), nonfinite_msgs=a.get("nonfinite", 0),
                     out_of_order_msgs=a.get("out_of_order", 0), segments=a.get("segments", 0),
+                    reboots=a.get("reboots", 0), not_scoring_alerts=self.stage.scoring.alerts,
                     C=None if C is None else round(float(C), 4),
                     triggers=c.get("triggers", 0), accepted=c.get("accepted", 0),
                     rolled_back=c.get("rolled_back", 0), stale_events=self.link.stale_events,

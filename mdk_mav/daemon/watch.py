@@ -52,3 +52,55 @@ class SigningWatch:
         who = f" as {ids[0]}:{ids[1]}" if ids else ""
         return (f"signature rejected: vehicle{who}, key?" if own and not streaming
                 else f"signature rejected: {new} frames{who}")
+
+
+class ScoringWatch:
+    """The twin steps but gives no credibility (no C, off the ground) for ``limit_s`` of sample time (the
+    vehicle's clock: a history is so many samples, whatever the link's pace): a WARNING that names
+    why - autopilot clock resets (a reboot storm), stream breaks, non-finite samples, no model prediction -
+    instead of MDK_CRED that is absent while MDK_EVO / LAT / ENV keep coming and the stall watch (which
+    only sees missing steps) says nothing. Again every ALERT_EVERY_S while it lasts; an INFO when C is back.
+    ``limit_s`` is twice what a fresh history needs before its first C (history + window + horizon)."""
+
+    ALERT_EVERY_S = 30.0
+    REASONS = (("reboots", "autopilot clock resets"), ("gaps", "stream gaps"),
+               ("rejected", "non-finite samples"), ("implausible", "implausible samples"),
+               ("out_of_order", "out-of-order messages"))
+
+    def __init__(self, limit_s: float):
+        self.limit_s = float(limit_s)
+        self._ok: float | None = None  # the last step that scored (or was not meant to: on the ground)
+        self._base: dict = {}
+        self._alerted: float | None = None
+        self._no_pred = 0
+        self.alerts = 0
+
+    def update(self, now: float, r, counters: dict) -> tuple[str, str] | None:
+        """One step; ``counters``: the assembler's and the twin's merged. ("warning" | "info", text)."""
+        scored = r.C is not None or bool(r.ground)
+        if self._ok is None or scored:
+            back = self._alerted is not None and scored
+            self._ok, self._base, self._no_pred, self._alerted = now, dict(counters), 0, None
+            if back:
+                logger.info("twin_scoring_again")
+                return "info", "twin scoring again"
+            return None
+        if r.y_hat is None or not math.isfinite(float(sum(r.y_hat))):
+            self._no_pred += 1
+        silent = now - self._ok
+        if silent < self.limit_s or (self._alerted is not None and now - self._alerted < self.ALERT_EVERY_S):
+            return None
+        self._alerted = now
+        self.alerts += 1
+        why = self.reason(counters, silent)
+        logger.warning("twin_not_scoring", silent_s=round(silent, 1), reason=why)
+        return "warning", f"twin not scoring: {why}"[:45]
+
+    def reason(self, counters: dict, silent: float) -> str:
+        for key, what in self.REASONS:
+            n = counters.get(key, 0) - self._base.get(key, 0)
+            if n > 0:
+                return f"{n} {what} in {silent:.0f} s"
+        if self._no_pred:
+            return "no model prediction"
+        return f"no C for {silent:.0f} s"

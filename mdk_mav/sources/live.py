@@ -32,6 +32,7 @@ from mdk_mav import log
 from mdk_mav.errors import ConfigError, LinkError
 from mdk_mav.sources import signing
 from mdk_mav.sources.lock import VehicleLock
+from mdk_mav.sources.sameid import SameIdWatch
 
 logger = log.get(__name__)
 
@@ -125,6 +126,20 @@ def read_signing_key(path: str | Path) -> bytes:
     return hashlib.sha256(text).digest()
 
 
+def parse_peer(text: str) -> tuple[str, int]:
+    """``link.peer`` "IPv4:PORT" -> the (address, port) a UDP datagram from it carries."""
+    host, sep, port = text.strip().rpartition(":")
+    try:
+        ipaddress.IPv4Address(host)
+        ok = sep and port.isdigit() and len(port) <= 5 and 0 < int(port) < 65536
+    except ValueError:
+        ok = False
+    if not ok:
+        raise LinkError(f"link: bad peer {text!r} (expected the vehicle's or router's IPv4:PORT, e.g. "
+                        "127.0.0.1:14555)")
+    return host, int(port)
+
+
 def frame_ids(data) -> tuple[int, int] | None:
     """(sysid, compid) from the header of a raw MAVLink frame (a BAD_DATA's bytes), None if too short."""
     try:
@@ -183,9 +198,12 @@ class LiveSource:
     def __init__(self, url: str, sysid: int = 0, heartbeat_timeout_s: float = 30.0,
                  source_system: int = 255, source_component: int = 191,
                  clock: Callable[[], float] = time.time, relock_s: float = 2.0,
-                 signing_key: bytes | None = None, signing_link_id: int | None = None, compid: int = 0):
+                 signing_key: bytes | None = None, signing_link_id: int | None = None, compid: int = 0,
+                 peer: str = ""):
         self.url = url
         self.lock = VehicleLock(sysid, relock_s, source=url, compid=compid)
+        self.sameid = SameIdWatch(relock_s, parse_peer(peer) if peer else None)
+        self.same_id_dropped = 0  # frames of the vehicle's ids from the other source
         self.heartbeat_timeout_s = float(heartbeat_timeout_s)
         self.clock = clock
         self.bad_frames = 0
@@ -197,6 +215,7 @@ class LiveSource:
         self._udp_server = bool(getattr(self.conn, "udp_server", False)) and hasattr(self.conn, "port")
         if self._udp_server:
             _pin_udp_peer(self.conn)
+            self.conn._mdk_peer = self.sameid.fixed_peer
         self.signing = None  # SigningCounters with a key
         self.rejected_ids: Counter = Counter()  # (sysid, compid) the refused signed/unsigned frames claim
         if signing_key is not None:
@@ -235,13 +254,23 @@ class LiveSource:
         return self.lock.locked
 
     def _observe(self, msg) -> bool:
-        """Feed the lock; True when ``msg`` is the locked vehicle's."""
-        self.lock.observe(time.monotonic(), msg)
+        """Feed the lock; True when ``msg`` is the locked vehicle's (from its address, on its clock)."""
+        now = time.monotonic()
+        fixed = self.sameid.fixed_peer
+        if fixed is not None and self._udp_server and self.conn._mdk_from != fixed:
+            self.ignored += 1  # link.peer: nothing from anywhere else counts, not even for the lock
+            return False
+        if self.lock.observe(now, msg):
+            self.sameid.reset()  # another vehicle: its own address and clocks
         if not self.lock.accepts(msg):
             self.ignored += 1
             return False
+        if not self.sameid.accept(msg, now, self.conn._mdk_from if self._udp_server else None):
+            self.same_id_dropped += 1
+            return False
         if self._udp_server:
-            self.conn._mdk_peer = self.conn._mdk_from
+            # our output goes to the vehicle's (first, or link.peer) address only, never to a spoofer's
+            self.conn._mdk_peer = self.sameid.peer
         if msg.get_type() == "HEARTBEAT":
             self.vehicle_type, self.autopilot = msg.type, msg.autopilot
         return True
@@ -267,6 +296,7 @@ class LiveSource:
         if self.lock.locked is None:
             self.wait_heartbeat()
         deadline = time.monotonic() + timeout
+        self.sameid.tick(time.monotonic())
         while True:
             msg = self._recv_raw(deadline - time.monotonic())
             if msg is not None and self._observe(msg):

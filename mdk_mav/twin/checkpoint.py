@@ -20,6 +20,7 @@ import math
 import os
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from mdk_mav import __version__, layout
@@ -140,6 +141,57 @@ def write_atomic(path: Path, obj, what: str, tmp_suffix: str = ".tmp") -> None:
         os.replace(tmp, path)
     except OSError as e:
         raise CheckpointError(f"{what} {path}: cannot write: {e.strerror or e}") from None
+
+
+# ---- the poisoning guard's trusted reference (issue 23) -----------------------------------------------
+
+REFERENCE_KEY = "reference"
+REFERENCE_SAMPLES = 600  # scored samples (persist.reference_samples' default)
+REFERENCE_SCORED = 100  # scored samples per stored window (each also carries the model's history before it)
+
+
+def pick_reference(segments, history: int, n: int = REFERENCE_SAMPLES,
+                   scored: int = REFERENCE_SCORED) -> list[np.ndarray]:
+    """About ``n`` samples to score a model on, from ``segments`` (held-out flights: Segment objects or
+    (rows, channels) arrays): windows of ``history + scored`` contiguous rows, spread evenly over every
+    segment long enough (deterministic: the same data give the same windows)."""
+    length = int(history) + int(scored)
+    arrays = [np.asarray(getattr(s, "X", s), dtype=np.float64) for s in segments]
+    arrays = [x for x in arrays if x.ndim == 2 and len(x) >= length and np.isfinite(x).all()]
+    if not arrays:
+        return []
+    k = max(1, -(-int(n) // int(scored)))
+    starts = [(i, j) for i, x in enumerate(arrays) for j in range(0, len(x) - length + 1, length)]
+    pick = [starts[round(q)] for q in np.linspace(0, len(starts) - 1, min(k, len(starts)))]
+    return [arrays[i][j:j + length].copy() for i, j in sorted(set(pick))]
+
+
+def store_reference(model, segments, n: int = REFERENCE_SAMPLES) -> int:
+    """Put ``n`` held-out samples (``pick_reference``) into ``model.meta["reference"]``: the data the
+    daemon's poisoning guard scores an evolution on (daemon/saver.py), trusted because they come from the
+    training run, not from a link a spoofer may share. Returns the samples stored (0: none long enough)."""
+    wins = pick_reference(segments, int(getattr(model, "history", 1)), n)
+    if not wins:
+        return 0
+    model.meta[REFERENCE_KEY] = {"version": 1, "source": "held-out training samples",
+                                 "history": int(getattr(model, "history", 1)),
+                                 "windows": [w.tolist() for w in wins]}
+    return int(sum(len(w) for w in wins))
+
+
+def stored_reference(model) -> list | None:
+    """The windows ``store_reference`` put in a checkpoint, as float64 arrays of the model's state width;
+    None when there are none (an older checkpoint) or they do not fit the model."""
+    ref = (getattr(model, "meta", None) or {}).get(REFERENCE_KEY)
+    if not isinstance(ref, dict) or not isinstance(ref.get("windows"), list):
+        return None
+    width = int(getattr(model, "n_motors", 4)) + 6
+    try:
+        wins = [np.asarray(w, dtype=np.float64) for w in ref["windows"]]
+    except (TypeError, ValueError):
+        return None
+    wins = [w for w in wins if w.ndim == 2 and w.shape[1] == width and np.isfinite(w).all()]
+    return wins or None
 
 
 # ---- checks at load (issue 23): a damaged or absurd checkpoint is refused with one line ---------------

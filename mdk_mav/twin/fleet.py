@@ -32,7 +32,7 @@ import torch
 from mdk_mav import __version__, log
 from mdk_mav.config import Config
 from mdk_mav.errors import InputError
-from mdk_mav.twin import dataset, distributed
+from mdk_mav.twin import checkpoint, dataset, distributed
 from mdk_mav.twin import fit as fitting
 
 logger = log.get(__name__)
@@ -297,6 +297,7 @@ def train_files(paths, cfg: Config, kind: str | None = None, val_paths=None, pro
     va_s = dataset.sample(allent, va_p, tcfg.chunk_samples, tcfg.seed)
     with streaming(trainer):
         report = train_segments(model, tr_s, va_s, cfg, got.rate_hz, progress and ctx.is_main)
+    checkpoint.store_reference(model, va_s)  # the daemon's trusted reference (daemon/saver.py)
     tails = []  # as bounded as the sample: one chunk of the validation pieces
     if split == "time":
         tails = (dataset.chunks(va_p, tcfg.chunk_samples, tcfg.seed, epoch=-1) or [[]])[0]

@@ -227,6 +227,7 @@ def train_files(paths: list[str], cfg: Config, kind: str | None = None, val_path
     f = cfg.train.val_fraction
     tails = [] if vseries else [(s.t[c:], s.X[c:]) for s in train_segs
                                 for c in [int(round(len(s) * (1.0 - f)))] if f > 0 and c < len(s)]
+    checkpoint.store_reference(model, val_segs or [X for _, X in tails])  # the daemon's trusted reference
     cal = after_training(model, cfg, vseries, [Path(p).name for p in (val_paths or [])], tails)
     if cal is not None:
         report["calibration"] = cal
