@@ -198,11 +198,13 @@ class _Capture:
         structlog.configure(processors=self._old)
 
 
-def wait_for(events: list[dict], name: str, timeout: float = 20.0, **match) -> dict:
+def wait_for(events: list[dict], name: str, timeout: float = 20.0, where=None, **match) -> dict:
+    """The first event ``name`` whose keys equal ``match`` (and for which ``where(event)`` is true)."""
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         for e in list(events):
-            if e.get("event") == name and all(e.get(k) == v for k, v in match.items()):
+            if e.get("event") == name and all(e.get(k) == v for k, v in match.items()) \
+                    and (where is None or where(e)):
                 return e
         time.sleep(0.02)
     raise AssertionError(f"no {name} event {match or ''}; last: {[e.get('event') for e in events[-12:]]}")
@@ -235,8 +237,8 @@ class LiveDaemon:
     def _run(self):
         self.rc = self.daemon.run()
 
-    def wait_event(self, name: str, timeout: float = 20.0, **match) -> dict:
-        return wait_for(self.events, name, timeout, **match)
+    def wait_event(self, name: str, timeout: float = 20.0, where=None, **match) -> dict:
+        return wait_for(self.events, name, timeout, where, **match)
 
     def stats(self) -> dict:
         return [e for e in self.events if e.get("event") == "stats"][-1]

@@ -425,7 +425,7 @@ def test_full_disk_backs_off_and_leaves_no_temp_files(tmp_path):
         assert c["kept"] >= 2, c
         # one attempt, then the 30 s backoff (it used to retry on every step: 778 failures in 12.6 s)
         assert d.saver.save_failures == 1 and d.saver.saves == 0
-        left = sorted(p.name for p in state.iterdir() if p.name not in ("filler", "reference.npz"))
+        left = sorted(p.name for p in state.iterdir() if p.name not in ("filler", "reference.npz", ".lock"))
         assert left == [] or left == ["audit.jsonl"], left  # no .evolved-*.tmp(.tmp) litter
     finally:
         subprocess.run(["umount", "-l", str(state)], capture_output=True)

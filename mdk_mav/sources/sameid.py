@@ -6,13 +6,15 @@ cannot hide without the signing key.
   the address may change (a restarted router) only after the pinned one has sent nothing for ``relock_s``.
   Behind mavlink-router every frame comes from the router's one address, so this rule cannot apply there.
 * **Two interleaved clocks**: each state stream's autopilot time (``time_boot_ms``; SERVO_OUTPUT_RAW's
-  ``time_usec``, modulo its 71.6-minute wrap) advances with the wall clock. A frame off that clock by more
-  than ``TOLERANCE_S`` starts a new clock (a reboot, a clock jump: the rule follows it); a frame that then
-  fits the *previous* clock again is a return - two senders taking turns. ``RETURNS`` returns within
-  ``WINDOW_S`` mark a spoofer; from then on frames off the vehicle's clock (the one that was there first)
-  are dropped, so the twin's stream stays whole - one spoofed ``time_boot_ms`` jump per second no longer
-  makes one "autopilot reboot" per second. A spoofer that copies the vehicle's clock to within the
-  tolerance, from the router's address, is not seen here: only signing stops it (docs/DEPLOY.md).
+  ``time_usec``, modulo its 71.6-minute wrap) moves on by its own period from one frame to the next. A
+  frame more than ``TOLERANCE_S`` from the last one starts a new clock (a reboot, a jump, a link gap: the
+  rule follows it); a frame that then fits the *previous* clock again is a return - two senders taking
+  turns. Only autopilot times are compared, never the receive time, so a link that delivers late or in
+  bursts (or a tlog played faster than real time) is no evidence. ``RETURNS`` returns within ``WINDOW_S``
+  mark a spoofer; from then on frames off the vehicle's clock (the one that was there first) are dropped,
+  so the twin's stream stays whole - one spoofed ``time_boot_ms`` jump per second no longer makes one
+  "autopilot reboot" per second. A spoofer that copies the vehicle's clock to within the tolerance, from
+  the router's address, is not seen here: only signing stops it (docs/DEPLOY.md).
 
 ``active`` holds while evidence keeps coming (``QUIET_S``); ``events`` counts the episodes, ``frames`` the
 frames dropped or seen as the spoofer's. The caller (the daemon's link) says so and suspends evolution.
@@ -24,7 +26,7 @@ from mdk_mav import log
 
 logger = log.get(__name__)
 
-TOLERANCE_S = 3.0  # autopilot time vs wall time since the last frame: link jitter and bursts stay within
+TOLERANCE_S = 3.0  # autopilot time since the stream's last frame: a period, or a short gap, stays within
 RETURNS = 2
 WINDOW_S = 10.0
 QUIET_S = 10.0  # no evidence this long: the episode ends
@@ -42,17 +44,18 @@ def vehicle_time(msg) -> float | None:
     return v * (1e-6 if field == "time_usec" else 1e-3) or None
 
 
-def offset(tv: float, anchor: tuple, now: float, wraps: bool) -> float:
-    """How far autopilot time ``tv`` (received at ``now``) is from the clock of ``anchor`` (tv0, now0, _)."""
-    d = tv - (anchor[0] + (now - anchor[1]))
+def offset(tv: float, anchor: tuple, wraps: bool) -> float:
+    """How far autopilot time ``tv`` is from the last time of the clock ``anchor`` (tv0, receive time,
+    first seen)."""
+    d = tv - anchor[0]
     if wraps:  # the shortest way round the uint32 microsecond wrap
         d = (d + _WRAP_S / 2) % _WRAP_S - _WRAP_S / 2
     return d
 
 
 class _Clock:
-    """One stream's clocks: the current one and the one before it (for returns). An anchor is (autopilot
-    time, receive time, when that clock was first seen): the oldest clock is the vehicle's."""
+    """One stream's clocks: the current one and the one before it (for returns). An anchor is (last
+    autopilot time, its receive time, when that clock was first seen): the oldest clock is the vehicle's."""
 
     __slots__ = ("cur", "prev", "trusted")
 
@@ -135,7 +138,7 @@ class SameIdWatch:
             c = self._clocks[kind] = _Clock()
         wraps = kind == "SERVO_OUTPUT_RAW"
         if c.trusted is not None:  # a spoofer is active: only the vehicle's clock passes
-            if abs(offset(tv, c.trusted, now, wraps)) <= TOLERANCE_S:
+            if abs(offset(tv, c.trusted, wraps)) <= TOLERANCE_S:
                 c.trusted = c.cur = (tv, now, c.trusted[2])
                 return True
             if now - c.trusted[1] >= self.relock_s:  # the vehicle's clock went silent: follow this one
@@ -144,10 +147,10 @@ class SameIdWatch:
                 return True
             self._flag(now, "two interleaved clocks")
             return False
-        if c.cur is None or abs(offset(tv, c.cur, now, wraps)) <= TOLERANCE_S:
+        if c.cur is None or abs(offset(tv, c.cur, wraps)) <= TOLERANCE_S:
             c.cur = (tv, now, now if c.cur is None else c.cur[2])
             return True
-        if c.prev is not None and abs(offset(tv, c.prev, now, wraps)) <= TOLERANCE_S:
+        if c.prev is not None and abs(offset(tv, c.prev, wraps)) <= TOLERANCE_S:
             # back on the clock before the last jump: two senders take turns
             c.prev, c.cur = c.cur, (tv, now, c.prev[2])
             self._returns = [t for t in self._returns if now - t <= WINDOW_S] + [now]
