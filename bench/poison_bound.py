@@ -69,6 +69,31 @@ def kept_models(model, cfg, series) -> list:
     return kept
 
 
+def horizon_error(model, windows, horizon: int = 15) -> float:
+    """Mean squared position error at the last step of ``horizon``-step rollouts over the reference
+    windows, normalized like the credibility's H-step term (the error C and the CUSUM react to)."""
+    total, n = 0.0, 0
+    pos = slice(model.n_motors, model.n_motors + 3)
+    for X in windows:
+        starts = np.arange(model.history - 1, len(X) - horizon)
+        if len(starts) == 0:
+            continue
+        Y = model.rollout(X, starts, horizon)[:, -1]
+        d = model.normalize(Y)[:, pos] - model.normalize(X[starts + horizon])[:, pos]
+        ok = np.isfinite(d).all(axis=1)
+        total += float(np.sum(d[ok] ** 2))
+        n += int(ok.sum())
+    return total / n if n else float("nan")
+
+
+def reference_below(model, cfg, windows, rate_hz: float) -> float:
+    """A frozen twin's share of scored samples below gamma over the stored reference windows (what the
+    saver's credibility check measures, daemon/saver.py)."""
+    from mdk_mav.daemon.saver import reference_below_share
+
+    return reference_below_share(model, cfg, windows, rate_hz)
+
+
 def clean_damage(model, cfg, series) -> dict:
     """A frozen twin with ``model`` over a clean flight: airborne share below gamma, WARNINGs."""
     from mdk_mav.offline.runner import run_twin
@@ -96,6 +121,8 @@ def main(argv=None) -> int:
     p.add_argument("--attack", nargs="+", required=True)
     p.add_argument("--benign", nargs="*", default=[])
     p.add_argument("--model", default=None, help="base checkpoint (default: the bundled model)")
+    p.add_argument("--held-out", default=None, help="the base model's validation flight: a frozen twin's "
+                   "share below gamma on it, per model (what a twin-based guard would measure)")
     p.add_argument("--out", default="bench_out/poison_bound.json")
     a = p.parse_args(argv)
 
@@ -119,9 +146,17 @@ def main(argv=None) -> int:
         return 2
     cfg = Config()
     scfg = dataclasses.replace(cfg.state, rate_hz=float(base.meta["rate_hz"]))
-    load = {f: assemble_log(f, scfg) for f in {*a.clean, *a.attack, *a.benign}}
+    files = {*a.clean, *a.attack, *a.benign, *([a.held_out] if a.held_out else [])}
+    load = {f: assemble_log(f, scfg) for f in files}
     roll = base.n_motors + 3
     base_err = reference_error(base, ref)
+    base_h = horizon_error(base, ref)
+    def held(m):
+        return clean_damage(m, cfg, load[a.held_out])["below_share"] if a.held_out else None
+
+    base_held = held(base)
+    rate = float(base.meta["rate_hz"])
+    base_rb = reference_below(base, cfg, ref, rate)
     t0 = time.perf_counter()
     base_clean = {Path(f).name: clean_damage(base, cfg, load[f]) for f in a.clean}
     rows = []
@@ -130,16 +165,31 @@ def main(argv=None) -> int:
         series = load[f] if kind == "none" else poisoned(load[f], kind, size, roll)
         for i, m in enumerate(kept_models(base, cfg, series)):
             drift = reference_error(m, ref) / base_err
+            h_drift = horizon_error(m, ref) / base_h
+            rb = reference_below(m, cfg, ref, rate)
             dmg = {Path(c).name: clean_damage(m, cfg, load[c]) for c in a.clean}
             rows.append({"flight": Path(f).name, "attack": kind, "size": size, "model": i, "drift": drift,
+                         "h_drift": h_drift, "held_out_below": held(m), "ref_below": rb,
                          "below_share": float(np.mean([d["below_share"] for d in dmg.values()])),
                          "warnings": int(sum(d["warnings"] for d in dmg.values())), "clean": dmg})
             r = rows[-1]
-            print(f"{r['flight']:24s} {kind:5s} {size:6.3f} #{i}  drift {drift:7.3f}  clean below gamma "
-                  f"{100 * r['below_share']:5.1f} %  WARNINGs {r['warnings']}", flush=True)
+            hb = r["held_out_below"]
+            hb = "" if hb is None else f"  held-out below gamma {100 * hb:5.1f} %"
+            hb += f"  ref below {100 * rb:5.1f} %"
+            print(f"{r['flight']:20s} {kind:5s} {size:6.3f} #{i}  drift {drift:6.3f}  H-drift {h_drift:7.3f}"
+                  f"{hb}  clean below gamma {100 * r['below_share']:5.1f} %  WARNINGs {r['warnings']}",
+                  flush=True)
     b_share = float(np.mean([d["below_share"] for d in base_clean.values()]))
     b_warn = int(sum(d["warnings"] for d in base_clean.values()))
-    print(f"\nbase model on the clean flights: below gamma {100 * b_share:.1f} %, WARNINGs {b_warn}")
+    print(f"\nbase model on the clean flights: below gamma {100 * b_share:.1f} %, WARNINGs {b_warn}"
+          + ("" if base_held is None else f"; on the held-out flight below gamma {100 * base_held:.1f} %")
+          + f"; on the reference windows {100 * base_rb:.1f} %")
+    for key in ("drift", "h_drift", "held_out_below", "ref_below"):
+        xs = [(r[key], r["below_share"]) for r in rows if r[key] is not None and np.isfinite(r[key])]
+        if len(xs) > 2:
+            rho = float(np.corrcoef(np.argsort(np.argsort([x for x, _ in xs])),
+                                    np.argsort(np.argsort([y for _, y in xs])))[0, 1])
+            print(f"rank correlation of {key} with the clean flights' share below gamma: {rho:+.2f}")
     table = []
     for b in BOUNDS:
         ok = [r for r in rows if r["drift"] <= b]
@@ -155,7 +205,8 @@ def main(argv=None) -> int:
               f"{'-' if worst is None else f'{100 * worst:.1f} %'}, worst WARNINGs {t['worst_warnings']}")
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"base_clean": base_clean, "rows": rows, "bounds": table,
+    out.write_text(json.dumps({"base_clean": base_clean, "base_held_out_below": base_held, "rows": rows,
+                               "bounds": table,
                                "seconds": time.perf_counter() - t0,
                                "date": time.strftime("%Y-%m-%d %H:%M")}, indent=1))
     print(f"{out} ({time.perf_counter() - t0:.0f} s)")

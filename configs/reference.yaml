@@ -57,6 +57,7 @@ persist:
   # poisoning guard (docs/DEPLOY.md): an evolution is saved only after its probation, and only if it predicts
   # the stored reference set (this vehicle's nominal samples, reference.npz) at most (1 + max_drift) x as badly
   max_drift: 3.0            # as the base model does (a motor-fault adaptation measured 2.4)
+  max_below_increase: 0.05  # ... and a frozen twin with it has at most 5 points more of the reference below gamma
   reference_samples: 600    # nominal samples (C >= gcs.alert_threshold, before any evolution) in the reference set
   max_saves_per_hour: 6     # saves per hour at most (counted in audit.jsonl, across restarts)
   retry_s: 30.0             # a failed save (full disk) is retried after this, doubling up to 16x

@@ -247,6 +247,11 @@ class PersistConfig:
     # the poisoning guard (daemon/saver.py): an evolved model is saved only if its one-step error on the
     # stored reference set (reference_samples nominal samples) is at most (1 + max_drift) x the base's
     max_drift: float = _f(3.0, min=0.0)
+    # ... and only if a frozen twin with it has at most this much more of the reference set below
+    # evolution.gamma than the base model (a share, 0.05 = 5 points). bench/poison_bound.py (2026-12-23):
+    # the one-step ratio above let evolutions through that put clean flights 43 % below gamma; this one
+    # refused all 13 kept under a spoofer's bias and let 3 motor-fault adaptations through
+    max_below_increase: float = _f(0.05, min=0.0, max=1.0)
     reference_samples: int = _f(600, min=10)
     max_saves_per_hour: int = _f(6, min=1)
     retry_s: float = _f(30.0, min=0.1)  # a failed save (full disk) waits this long, doubling to 16x

@@ -257,3 +257,41 @@ def test_train_stores_the_reference_and_an_older_checkpoint_falls_back_with_one_
         s = Saver(Config(), CheckpointStore(tmp_path / "state"), twin, old)
     assert s.reference_source == "live" and s._ref is None
     assert [e["event"] for e in cap.events].count("reference_from_live_telemetry") == 1
+
+
+def test_the_guard_holds_an_evolution_that_costs_nominal_credibility(tmp_path):
+    """The twin check on the stored reference (persist.max_below_increase): with the one-step bound out of
+    the way (max_drift 100), an evolution whose frozen twin has more of the held-out samples below gamma
+    is held ("credibility bound"); the base model itself passes. Before: only the one-step ratio was
+    checked, and bench/poison_bound.py measured evolutions at ratio 1.008 that put clean flights 43 %
+    below gamma."""
+    import copy
+    import json
+
+    import torch
+
+    from mdk_mav.config import Config
+    from mdk_mav.daemon.persist import CheckpointStore
+    from mdk_mav.daemon.saver import Saver
+    from mdk_mav.twin import checkpoint
+
+    torch.set_num_threads(1)
+    base = checkpoint.load(checkpoint.default_model_path())
+    worse = copy.deepcopy(base)
+    torch.manual_seed(0)
+    with torch.no_grad():
+        for p in worse.parameters():
+            p.add_(0.2 * p.abs().mean() * torch.randn_like(p))  # ratio 1.34, 25 % below gamma (base 7 %)
+    cfg = Config().replace("persist", state_dir=str(tmp_path / "state"), save_every=1, max_drift=100.0)
+    twin = type("T", (), {"model": base, "counters": {"kept": 1, "accepted": 1}})()
+    s = Saver(cfg, CheckpointStore(tmp_path / "state"), twin, base, rate_hz=float(base.meta["rate_hz"]))
+    assert s.reference_source == "checkpoint"
+    s._candidate, s._pending = worse, 1
+    s.maybe_save(force=True)
+    s._candidate, s._pending = copy.deepcopy(base), 1
+    s.maybe_save(force=True)
+    audit = [json.loads(x) for x in (tmp_path / "state" / "audit.jsonl").read_text().splitlines()]
+    assert [e["event"] for e in audit] == ["held", "saved"], audit
+    held = audit[0]
+    assert held["reason"] == "credibility bound" and held["below_gamma"] > held["base_below_gamma"] + 0.05
+    assert audit[1]["below_gamma"] == held["base_below_gamma"]

@@ -74,7 +74,7 @@ class Daemon:
                                alert=lambda sev, text: self.gcs.alert([(sev, text)]))
         # the autopilot is asked for at least the model's grid rate (state.checks.grid_rate)
         self.link.request_hz = max(float(cfg.link.stream_hz), self.stage.rate_hz)
-        self.saver = Saver(cfg, store, self.stage.twin, base)
+        self.saver = Saver(cfg, store, self.stage.twin, base, rate_hz=self.stage.rate_hz)
         self.gcs = Gcs(cfg, self.outputs, self.notifier, self.uptime, self.stage.twin)
         self.stats = Stats(cfg, self.link, self.stage, self.saver, self.notifier, self.uptime)
         # Hook order matters twice: the link sees a message before the stage steps on it (so "recovered"

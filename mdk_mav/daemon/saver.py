@@ -14,6 +14,11 @@ persisted only when
   gcs.alert_threshold) before any evolution (reference.npz in the state dir), with one log line: that
   stream is unauthenticated, and a spoofer present from the start shapes it (issue 23: started under a
   0.12 rad bias, its mean roll was 0.0997 rad);
+* a frozen twin with it has at most persist.max_below_increase more of the reference samples below
+  evolution.gamma than with the base model: the one-step ratio alone does not bound what an evolution
+  does to nominal flight (bench/poison_bound.py, 2026-12-23: an evolution kept under a spoofer's 0.24 rad
+  bias had a ratio of 1.008 and put two clean flights 43 % below gamma; the twin check's rank correlation
+  with that damage was +0.89, the ratio's +0.29);
 * fewer than persist.max_saves_per_hour saves were made in the last hour (counted from the audit log,
   so a restart does not reset it).
 
@@ -61,12 +66,32 @@ def reference_error(model, segments: list[np.ndarray]) -> float:
     return total / n if n else float("nan")
 
 
+def reference_below_share(model, cfg, segments: list[np.ndarray], rate_hz: float) -> float:
+    """The share of a frozen twin's scored samples with C below evolution.gamma over the reference segments
+    (each its own stretch, on the model's grid): what an evolution does to the credibility of nominal
+    flight. bench/poison_bound.py (2026-12-23): over 28 kept evolutions its rank correlation with the share
+    below gamma on two clean flights was +0.95 (the one-step error ratio: +0.29)."""
+    from mdk_mav.twin.runtime import Twin
+
+    twin = Twin(model, cfg.replace("evolution", enabled=False))
+    below = scored = 0
+    for X in segments:
+        out = twin.run_segment(np.arange(len(X)) / float(rate_hz), X)
+        C = out["C"][~out["ground"]]
+        C = C[np.isfinite(C)]
+        scored += len(C)
+        below += int((C < cfg.evolution.gamma).sum())
+    return below / scored if scored else float("nan")
+
+
 class Saver(Part):
     """Owns the CheckpointStore, the save thread, the reference set being collected, the proven
     evolutions not yet saved, the save backoff and the save count."""
 
-    def __init__(self, cfg, store, twin, base=None):
+    def __init__(self, cfg, store, twin, base=None, rate_hz: float | None = None):
         p = cfg.persist
+        self.cfg = cfg
+        self.max_below = float(p.max_below_increase)
         self.every = int(p.save_every)
         self.max_per_hour = int(p.max_saves_per_hour)
         self.max_drift = float(p.max_drift)
@@ -77,6 +102,8 @@ class Saver(Part):
         self.store = store
         self.twin = twin
         self.base = base if base is not None else twin.model
+        self.rate_hz = float(rate_hz or (getattr(self.base, "meta", {}) or {}).get("rate_hz") or 50.0)
+        self._ref_base_below: float | None = None
         self.saves = 0
         self.held = 0
         self.save_failures = 0
@@ -233,6 +260,13 @@ class Saver(Part):
             self._candidate = None
             self._hold("drift bound", drift=_round(drift), bound=1.0 + self.max_drift, **counters)
             return
+        below, base_below = self._below(model)
+        if not below <= base_below + self.max_below:  # NaN too
+            self._pending = 0
+            self._candidate = None
+            self._hold("credibility bound", below_gamma=_round(below), base_below_gamma=_round(base_below),
+                       bound=self.max_below, drift=_round(drift), **counters)
+            return
         try:
             p = self.store.save(model, {"evolved_accepted": counters["accepted"], "reference_drift": drift})
         except (OSError, MdkError) as e:
@@ -246,8 +280,16 @@ class Saver(Part):
         self._pending = max(0, self._pending - pending)
         if p is not None:
             self.saves += 1
-            logger.info("checkpoint_saved", path=str(p), drift=_round(drift), **counters)
-            self._audit({"event": "saved", "path": p.name, "drift": _round(drift), **counters})
+            logger.info("checkpoint_saved", path=str(p), drift=_round(drift), below_gamma=_round(below),
+                        **counters)
+            self._audit({"event": "saved", "path": p.name, "drift": _round(drift),
+                         "below_gamma": _round(below), **counters})
+
+    def _below(self, model) -> tuple[float, float]:
+        """(candidate, base): a frozen twin's share of reference samples below gamma."""
+        if self._ref_base_below is None:
+            self._ref_base_below = reference_below_share(self.base, self.cfg, self._ref, self.rate_hz)
+        return reference_below_share(model, self.cfg, self._ref, self.rate_hz), self._ref_base_below
 
     def _drift(self, model) -> float:
         if self._ref_base_err is None:
