@@ -153,7 +153,8 @@ def test_a_twin_that_stops_scoring_says_why(tmp_path):
     st = d.stats()
     assert st["steps"] > 100 and st["reboots"] >= 3 and st["same_id_events"] == 0, st
     said = _texts(g, "twin not scoring")
-    assert said and "autopilot clock resets" in said[0], g.texts()
+    assert said and "clock resets" in said[0], g.texts()
+    assert "autopilot clock resets" in d.wait_event("twin_not_scoring", timeout=1)["reason"]
     assert not g.named(), "MDK_CRED sent without a C"
 
 

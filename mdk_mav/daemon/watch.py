@@ -63,9 +63,11 @@ class ScoringWatch:
     ``limit_s`` is twice what a fresh history needs before its first C (history + window + horizon)."""
 
     ALERT_EVERY_S = 30.0
-    REASONS = (("reboots", "autopilot clock resets"), ("gaps", "stream gaps"),
-               ("rejected", "non-finite samples"), ("implausible", "implausible samples"),
-               ("out_of_order", "out-of-order messages"))
+    # counter, what it means (the log line), its short name (the 45-character STATUSTEXT)
+    REASONS = (("reboots", "autopilot clock resets", "clock resets"), ("gaps", "stream gaps", "stream gaps"),
+               ("rejected", "non-finite samples", "bad samples"),
+               ("implausible", "implausible samples", "implausible"),
+               ("out_of_order", "out-of-order messages", "late msgs"))
 
     def __init__(self, limit_s: float):
         self.limit_s = float(limit_s)
@@ -92,15 +94,16 @@ class ScoringWatch:
             return None
         self._alerted = now
         self.alerts += 1
-        why = self.reason(counters, silent)
+        why, short = self.reason(counters, silent)
         logger.warning("twin_not_scoring", silent_s=round(silent, 1), reason=why)
-        return "warning", f"twin not scoring: {why}"[:45]
+        return "warning", f"twin not scoring: {short}"[:45]
 
-    def reason(self, counters: dict, silent: float) -> str:
-        for key, what in self.REASONS:
+    def reason(self, counters: dict, silent: float) -> tuple[str, str]:
+        """(for the log, for the STATUSTEXT)."""
+        for key, what, short in self.REASONS:
             n = counters.get(key, 0) - self._base.get(key, 0)
             if n > 0:
-                return f"{n} {what} in {silent:.0f} s"
+                return f"{n} {what} in {silent:.0f} s", f"{n} {short} in {silent:.0f} s"
         if self._no_pred:
-            return "no model prediction"
-        return f"no C for {silent:.0f} s"
+            return "no model prediction", "no prediction"
+        return f"no C for {silent:.0f} s", f"no C for {silent:.0f} s"
