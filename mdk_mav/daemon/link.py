@@ -206,8 +206,9 @@ class Link(Part):
         self.emit("on_reset", "vehicle relocked")
         self.notifier.status(f"following vehicle {self.vsys}:{self.vcomp}")
         self._last_telemetry = now
-        if self.state == "stale":
+        if self.state == "stale":  # the vehicle we now follow streams: the parts resume (GCS output too)
             self.state = "up"
+            self.emit("on_recovered", now)
         self._request_streams(now)
 
     def _source_counters(self) -> dict[str, int]:
