@@ -8,12 +8,17 @@ while another streams. Every other frame (other systems, GCSs, other components 
 is dropped, so the stream matches :func:`mdk_mav.sources.tlog.iter_tlog` and everything downstream is
 shared. ``lock.changes`` grows at each re-lock (the caller restarts its stream then).
 
-MAVLink 2 signing (``signing_key``): frames that are unsigned or signed with another key are dropped and
-counted (``signature_rejected``), everything sent is signed.
+MAVLink 2 signing (``signing_key``): frames that are unsigned, signed with another key or replayed are
+dropped and counted (``signature_rejected``; by reason in ``signing``, by claimed ids in ``rejected_ids``),
+checked by :mod:`mdk_mav.sources.signing` before any stream timestamp moves; everything sent is signed.
+
+A second source of the locked vehicle's own ids (two addresses, two interleaved clocks) is found by
+:mod:`mdk_mav.sources.sameid` (``sameid``): its frames are dropped and counted, ``sameid.active`` tells.
 
 A UDP server link (``udpin:``) answers one peer only: pymavlink's own socket sends every message to every
 address that ever sent it a datagram, so a flood from many sockets would be amplified. Here the peer is
-the address the locked vehicle's frames come from (before the lock: the last sender, for our heartbeat).
+the address the locked vehicle's frames first came from, or ``peer`` (link.peer) when given (before the
+lock: the last sender, for our heartbeat).
 
 Times are the wall clock at receipt (``time.time()``; pass ``clock=time.monotonic`` for monotonic time).
 ``.conn`` is the pymavlink connection, for sending.
