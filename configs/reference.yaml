@@ -22,6 +22,8 @@ link:                       # live MAVLink link (`mdk-mav run`)
   sysid: 0                  # vehicle sysid to follow; 0 = first autopilot heartbeat seen
   stream_hz: 50.0           # requested rate of ATTITUDE, LOCAL_POSITION_NED, SERVO_OUTPUT_RAW
   compid: 191               # our component id (MAV_COMP_ID_ONBOARD_COMPUTER)
+  vehicle_compid: 0         # with sysid: the vehicle's component (1 = autopilot), a hard pin; 0 = the one that streams
+  peer: ""                  # udpin: the vehicle's / router's IPv4:PORT, the only source taken and answered; "" = first seen
   heartbeat_timeout_s: 30.0 # wait this long for the autopilot heartbeat before retrying
   stale_s: 2.0              # no telemetry for this long -> link 'stale'
   retry_backoff_s: [1.0, 30.0]     # reconnect backoff: first, max seconds
@@ -55,6 +57,7 @@ persist:
   # poisoning guard (docs/DEPLOY.md): an evolution is saved only after its probation, and only if it predicts
   # the stored reference set (this vehicle's nominal samples, reference.npz) at most (1 + max_drift) x as badly
   max_drift: 3.0            # as the base model does (a motor-fault adaptation measured 2.4)
+  max_below_increase: 0.05  # ... and a frozen twin with it has at most 5 points more of the reference below gamma
   reference_samples: 600    # nominal samples (C >= evolution.gamma, before any evolution) in the reference set
   max_saves_per_hour: 6     # saves per hour at most (counted in audit.jsonl, across restarts)
   retry_s: 30.0             # a failed save (full disk) is retried after this, doubling up to 16x

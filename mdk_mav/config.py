@@ -21,6 +21,7 @@ in configs/reference.yaml.
 from __future__ import annotations
 
 import dataclasses
+import reprlib
 import types
 import typing
 from dataclasses import dataclass, field
@@ -29,6 +30,7 @@ from typing import Any
 
 import yaml
 
+from mdk_mav import yaml_bounds
 from mdk_mav.errors import ConfigError
 
 
@@ -214,6 +216,12 @@ class LinkConfig:
     connect: str = _f("udpin:127.0.0.1:14550")
     sysid: int = _f(0, min=0, max=255)
     compid: int = _f(191, min=1, max=255)
+    # with sysid: the vehicle's component (1 = the autopilot), a hard pin - no other component is ever
+    # followed; 0 = the autopilot component of that system whose telemetry streams (sources/lock.py)
+    vehicle_compid: int = _f(0, min=0, max=255)
+    # udpin: the vehicle's (or its router's) address "IPv4:PORT"; only its frames are taken and our output
+    # goes there only; "" = the address the vehicle's telemetry first came from (sources/sameid.py)
+    peer: str = _f("")
     stream_hz: float = _f(50.0, min=0.1, max=500.0)
     heartbeat_timeout_s: float = _f(30.0, min=0.1)
     stale_s: float = _f(2.0, min=0.1)
@@ -240,6 +248,11 @@ class PersistConfig:
     # the poisoning guard (daemon/saver.py): an evolved model is saved only if its one-step error on the
     # stored reference set (reference_samples nominal samples) is at most (1 + max_drift) x the base's
     max_drift: float = _f(3.0, min=0.0)
+    # ... and only if a frozen twin with it has at most this much more of the reference set below
+    # evolution.gamma than the base model (a share, 0.05 = 5 points). bench/poison_bound.py (2026-12-23):
+    # the one-step ratio above let evolutions through that put clean flights 43 % below gamma; this one
+    # refused all 13 kept under a spoofer's bias and let 3 motor-fault adaptations through
+    max_below_increase: float = _f(0.05, min=0.0, max=1.0)
     reference_samples: int = _f(600, min=10)
     max_saves_per_hour: int = _f(6, min=1)
     retry_s: float = _f(30.0, min=0.1)  # a failed save (full disk) waits this long, doubling to 16x
@@ -288,6 +301,15 @@ class Config:
         return from_dict(data)
 
 
+def _show(value: Any, limit: int = 60) -> str:
+    """A value in an error line: repr, cut (a huge or deeply nested value must not become the message)."""
+    try:
+        text = reprlib.repr(value)
+    except Exception:  # a value whose repr fails is still an error to report
+        text = f"<{type(value).__name__}>"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def _check_value(path: str, value: Any, tp: Any, meta: dict) -> Any:
     origin = typing.get_origin(tp)
     if origin in (typing.Union, types.UnionType):
@@ -297,35 +319,43 @@ def _check_value(path: str, value: Any, tp: Any, meta: dict) -> Any:
                 return _check_value(path, value, alt, meta)
             except ConfigError as e:
                 errors.append(str(e))
-        raise ConfigError(errors[0] if errors else f"config: {path}: bad value {value!r}")
+        raise ConfigError(errors[0] if errors else f"config: {path}: bad value {_show(value)}")
     if origin is list:
         (item_tp,) = typing.get_args(tp)
         if not isinstance(value, list):
-            raise ConfigError(f"config: {path}: expected a list, got {value!r}")
+            raise ConfigError(f"config: {path}: expected a list, got {_show(value)}")
         return [_check_value(f"{path}[{i}]", v, item_tp, {}) for i, v in enumerate(value)]
     if tp is bool:
         if not isinstance(value, bool):
-            raise ConfigError(f"config: {path}: expected true/false, got {value!r}")
+            raise ConfigError(f"config: {path}: expected true/false, got {_show(value)}")
         return value
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"config: {path}: expected an integer, got {value!r}")
+            raise ConfigError(f"config: {path}: expected an integer, got {_show(value)}")
     elif tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"config: {path}: expected a number, got {value!r}")
-        value = float(value)
+            raise ConfigError(f"config: {path}: expected a number, got {_show(value)}")
+        try:
+            value = float(value)
+        except OverflowError:  # an integer of hundreds of digits
+            raise ConfigError(f"config: {path}: {_show(value)} is too large") from None
         if value != value or value in (float("inf"), float("-inf")):
-            raise ConfigError(f"config: {path}: expected a finite number, got {value!r}")
+            raise ConfigError(f"config: {path}: expected a finite number, got {_show(value)}")
     elif tp is str:
         if not isinstance(value, str):
-            raise ConfigError(f"config: {path}: expected a string, got {value!r}")
+            raise ConfigError(f"config: {path}: expected a string, got {_show(value)}")
+        if len(value) > MAX_STR:
+            raise ConfigError(f"config: {path}: a string of {len(value)} characters (at most {MAX_STR})")
+        if any(ord(c) < 32 or ord(c) == 127 for c in value):
+            raise ConfigError(f"config: {path}: control character in {_show(value)}")
     if "choices" in meta and value not in meta["choices"]:
-        raise ConfigError(f"config: {path}: {value!r} is not one of {', '.join(map(str, meta['choices']))}")
+        known = ", ".join(map(str, meta["choices"]))
+        raise ConfigError(f"config: {path}: {_show(value)} is not one of {known}")
     if isinstance(value, (int, float)) and not isinstance(value, bool):
         if "min" in meta and value < meta["min"]:
-            raise ConfigError(f"config: {path}: {value} is below the minimum {meta['min']}")
+            raise ConfigError(f"config: {path}: {_show(value)} is below the minimum {meta['min']}")
         if "max" in meta and value > meta["max"]:
-            raise ConfigError(f"config: {path}: {value} is above the maximum {meta['max']}")
+            raise ConfigError(f"config: {path}: {_show(value)} is above the maximum {meta['max']}")
     return value
 
 
@@ -340,7 +370,7 @@ def _build_section(name: str, cls: type, data: Any) -> Any:
     if data is None:
         data = {}
     if not isinstance(data, dict):
-        raise ConfigError(f"config: {name}: expected a mapping of keys, got {data!r}")
+        raise ConfigError(f"config: {name}: expected a mapping of keys, got {_show(data)}")
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     for key in sorted(data):
@@ -385,11 +415,52 @@ def _cross_check(name: str, obj: Any) -> None:
         for key in ("error_scale", "seq_scale", "horizon_error_scale", "cusum_h"):
             value = getattr(obj, key)
             if isinstance(value, str) and value != "model":
-                raise ConfigError(f"config: {name}.{key}: expected a number or 'model', got {value!r}")
+                raise ConfigError(f"config: {name}.{key}: expected a number or 'model', got {_show(value)}")
         if not isinstance(obj.cusum_h, str) and obj.cusum_h <= 0:
             raise ConfigError(f"config: {name}.cusum_h: must be > 0 (or 'model'), got {obj.cusum_h!r}")
-    if isinstance(obj, LinkConfig) and len(obj.retry_backoff_s) != 2:
-        raise ConfigError(f"config: {name}.retry_backoff_s: need [first, max] seconds")
+    if isinstance(obj, LinkConfig):
+        if obj.vehicle_compid and not obj.sysid:
+            raise ConfigError(f"config: {name}.vehicle_compid: pins a component of link.sysid; set "
+                              "link.sysid")
+        b = obj.retry_backoff_s
+        if len(b) != 2 or not 0 < b[0] <= b[1]:
+            raise ConfigError(f"config: {name}.retry_backoff_s: need [first, max] seconds, 0 < first <= max")
+        _check_url(f"{name}.connect", obj.connect)
+        if obj.peer:
+            from mdk_mav.errors import LinkError
+            from mdk_mav.sources.live import parse_peer
+
+            try:
+                parse_peer(obj.peer)
+            except LinkError as e:
+                raise ConfigError(f"config: {name}.peer: {str(e).removeprefix('link: ')}") from None
+        if obj.signing_key_file:
+            _check_path(f"{name}.signing_key_file", obj.signing_key_file)
+    if isinstance(obj, GcsConfig) and obj.extra_output:
+        _check_url(f"{name}.extra_output", obj.extra_output)
+    if isinstance(obj, PersistConfig):
+        _check_path(f"{name}.state_dir", obj.state_dir)
+    if isinstance(obj, TrainConfig) and obj.cache_dir:
+        _check_path(f"{name}.cache_dir", obj.cache_dir)
+
+
+def _check_url(key: str, url: str) -> None:
+    """A link URL that would fail only later (a typo in a host, a port of 5000 digits): refused at start."""
+    from mdk_mav.errors import LinkError
+    from mdk_mav.sources.live import parse_url
+
+    try:
+        parse_url(url)
+    except LinkError as e:
+        raise ConfigError(f"config: {key}: {str(e).removeprefix('link: ')}") from None
+
+
+def _check_path(key: str, path: str) -> None:
+    """A path that cannot even be spelled out (``~nosuchuser/...``) is a config error, not a crash later."""
+    try:
+        Path(path).expanduser()
+    except RuntimeError as e:  # pathlib: "Could not determine home directory."
+        raise ConfigError(f"config: {key}: cannot expand {_show(path)}: {e}") from None
 
 
 SECTIONS = tuple(f.name for f in dataclasses.fields(Config) if f.name != "preset")
@@ -412,7 +483,7 @@ def from_dict(data: Any, *, preset: str | None = None) -> Config:
     for k in SECTIONS:
         user = data.get(k)
         if user is not None and not isinstance(user, dict):
-            raise ConfigError(f"config: {k}: expected a mapping of keys, got {user!r}")
+            raise ConfigError(f"config: {k}: expected a mapping of keys, got {_show(user)}")
         sections[k] = _build_section(k, hints[k], {**PRESETS[name].get(k, {}), **(user or {})})
     return Config(preset=name, **sections)
 
@@ -422,6 +493,7 @@ def to_dict(cfg: Config) -> dict:
 
 
 MAX_CONFIG_BYTES = 1 << 20
+MAX_STR = 4096  # characters in one string value (a path, a URL)
 
 
 def load(path: str | Path | None, *, preset: str | None = None) -> Config:
@@ -437,7 +509,10 @@ def load(path: str | Path | None, *, preset: str | None = None) -> Config:
             raise ConfigError(f"config: cannot read {p}: not a regular file")
         if p.stat().st_size > MAX_CONFIG_BYTES:
             raise ConfigError(f"config: {p} is larger than {MAX_CONFIG_BYTES // 1024} KiB, not a config")
-        raw = p.read_bytes()
+        with open(p, "rb") as f:
+            raw = f.read(MAX_CONFIG_BYTES + 1)  # the file may grow between stat() and read()
+        if len(raw) > MAX_CONFIG_BYTES:
+            raise ConfigError(f"config: {p} is larger than {MAX_CONFIG_BYTES // 1024} KiB, not a config")
     except OSError as e:
         raise ConfigError(f"config: cannot read {p}: {e.strerror or e}") from None
     try:
@@ -447,9 +522,14 @@ def load(path: str | Path | None, *, preset: str | None = None) -> Config:
         bad = f"byte 0x{raw[e.start]:02x} on line {line}"
         raise ConfigError(f"config: {p} is not UTF-8 text ({bad})") from None
     try:
-        data = yaml.safe_load(text)
+        data = yaml_bounds.parse(text, str(p))
     except yaml.YAMLError as e:
+        if "nesting depth" in str(getattr(e, "problem", "")):  # libyaml's own limit (1000) came first
+            raise ConfigError(f"config: {p}: nested more than {yaml_bounds.MAX_DEPTH} levels deep, not a "
+                              "config") from None
         mark = getattr(e, "problem_mark", None)
         where = f" (line {mark.line + 1})" if mark is not None else ""
         raise ConfigError(f"config: {p} is not valid YAML{where}") from None
+    except RecursionError:  # the pure-Python composer without libyaml, on nesting the scan let through
+        raise ConfigError(f"config: {p}: nested too deep, not a config") from None
     return from_dict(data, preset=preset)

@@ -16,6 +16,7 @@ from pymavlink import mavutil
 
 from mdk_mav import log
 from mdk_mav.daemon.part import Part
+from mdk_mav.daemon.watch import SigningWatch
 from mdk_mav.errors import LinkError
 from mdk_mav.sources.live import LiveSource
 
@@ -34,6 +35,7 @@ STREAMS = ("ATTITUDE", "LOCAL_POSITION_NED", "SERVO_OUTPUT_RAW", "ATTITUDE_TARGE
 LEGACY_STREAMS = ("MAV_DATA_STREAM_EXTRA1", "MAV_DATA_STREAM_POSITION", "MAV_DATA_STREAM_RC_CHANNELS",
                   "MAV_DATA_STREAM_EXTENDED_STATUS")
 ACK_WAIT_S = 1.0
+SPOOF_ALERT_EVERY_S = 30.0
 STALE_REQUEST_EVERY_S = 5.0
 
 
@@ -71,8 +73,14 @@ class Link(Part):
     requests and their ACKs. ``emit(hook, now)`` tells the other parts about "on_stale"/"on_recovered"."""
 
     def __init__(self, cfg, outputs, notifier, emit: Callable[..., None],
-                 stopping: Callable[[], bool], signing_key: bytes | None = None):
+                 stopping: Callable[[], bool], signing_key: bytes | None = None,
+                 alert: Callable[[int, str], None] = lambda sev, text: None):
         self.cfg = cfg
+        self.alert = alert
+        self.signing_watch = SigningWatch()
+        self.spoofed = False  # a same-id spoofer is active on the link
+        self._spoof_alerted = -math.inf
+        self._totals: dict[str, int] = {}  # counters of the links closed so far (a reopen keeps them)
         self.signing_key = signing_key
         self.url = cfg.link.connect
         self.outputs = outputs
@@ -113,7 +121,8 @@ class Link(Part):
             self.src = LiveSource(self.url, sysid=self.cfg.link.sysid,
                                   heartbeat_timeout_s=self.cfg.link.heartbeat_timeout_s,
                                   source_system=self.vsys or 1, source_component=compid,
-                                  relock_s=self.cfg.link.relock_s, signing_key=self.signing_key)
+                                  relock_s=self.cfg.link.relock_s, signing_key=self.signing_key,
+                                  compid=self.cfg.link.vehicle_compid, peer=self.cfg.link.peer)
         except LinkError as e:  # serial device missing, UDP port in use, host unreachable ...
             self.close()
             logger.error("link_error", url=self.url, error=str(e))
@@ -141,6 +150,7 @@ class Link(Part):
             now = time.monotonic()
             self._heartbeat(now)
             self.notifier.watchdog(now)
+            self._watch_signing(now)
             try:
                 # Short slices: our heartbeat must go out while we wait (a udpout peer or mavlink-router
                 # only learns where we are from it), and the watchdog must be fed.
@@ -148,9 +158,19 @@ class Link(Part):
             except LinkError:
                 continue
         if not self.stopping():
+            src = self.src
+            refused = src.signature_rejected if src else 0
+            why = {}
+            if refused:
+                ids = src.rejected_ids.most_common(1)
+                who = f"{ids[0][0][0]}:{ids[0][0][1]}" if ids else "?"
+                why = {"signature_rejected": refused,
+                       "reason": f"{refused} frames refused by MAVLink signing (most from {who}): the "
+                                 "vehicle signs with another key, or does not sign"}
             logger.warning("no_heartbeat", url=self.url, waited_s=self.cfg.link.heartbeat_timeout_s,
-                           sysid=self.vsys or "any")
-            self.notifier.status(f"no autopilot heartbeat on {self.url}")
+                           sysid=self.vsys or "any", **why)
+            self.notifier.status(f"no autopilot heartbeat on {self.url}"
+                                 + (" (signature rejected)" if refused else ""))
         return None
 
     def start_telemetry_clock(self) -> None:
@@ -162,7 +182,27 @@ class Link(Part):
         r = self.src.recv(timeout=timeout)
         if self.src.lock.changes != self._lock_changes:
             self._relocked(time.monotonic())
+        self._watch_same_id(time.monotonic())
         return r
+
+    def _watch_same_id(self, now: float) -> None:
+        """A same-id spoofer (sources/sameid.py): the other parts hear it once per change (``on_spoof``),
+        the GCS a WARNING at its start and every SPOOF_ALERT_EVERY_S while it lasts."""
+        w = self.src.sameid
+        if w.active != self.spoofed:
+            self.spoofed = w.active
+            self.emit("on_spoof", now, w.active, w.reason)
+            self._spoof_alerted = -math.inf
+            if not w.active:
+                from mdk_mav.sinks.gcs import INFO
+
+                self.alert(INFO, "spoofer gone, evolution back on")
+        if self.spoofed and now - self._spoof_alerted >= SPOOF_ALERT_EVERY_S:
+            from mdk_mav.sinks.gcs import WARNING
+
+            self._spoof_alerted = now
+            what = "two addresses" if (w.reason or "").startswith("two addresses") else "two clocks"
+            self.alert(WARNING, f"spoofer as {self.vsys}:{self.vcomp}: {what}, evolution off")
 
     def _relocked(self, now: float) -> None:
         """The lock moved to another vehicle (module lock.py): its stream starts over, under its ids."""
@@ -173,22 +213,38 @@ class Link(Part):
         self.emit("on_reset", "vehicle relocked")
         self.notifier.status(f"following vehicle {self.vsys}:{self.vcomp}")
         self._last_telemetry = now
-        if self.state == "stale":
+        if self.state == "stale":  # the vehicle we now follow streams: the parts resume (GCS output too)
             self.state = "up"
+            self.emit("on_recovered", now)
         self._request_streams(now)
+
+    def _source_counters(self) -> dict[str, int]:
+        s = self.src
+        if s is None:
+            return {}
+        return {"ignored": s.ignored, "bad_frames": s.bad_frames, "signature_rejected": s.signature_rejected,
+                "same_id_events": s.sameid.events, "same_id_frames": s.sameid.frames}
 
     @property
     def counters(self) -> dict:
-        s = self.src
-        return {"relocks": self.relocks, "ignored": s.ignored if s else 0,
-                "bad_frames": s.bad_frames if s else 0,
-                "signature_rejected": s.signature_rejected if s else 0}
+        """Since the daemon started: a reopened link adds to them (the journal showed signature_rejected 0
+        for a vehicle with a wrong key, because the count was read after the link was reopened)."""
+        now = self._source_counters()
+        out = {"relocks": self.relocks}
+        for k in ("ignored", "bad_frames", "signature_rejected", "same_id_events", "same_id_frames"):
+            out[k] = self._totals.get(k, 0) + now.get(k, 0)
+        return out
 
     def close(self) -> None:
         if self.src is not None:
+            for k, v in self._source_counters().items():
+                self._totals[k] = self._totals.get(k, 0) + v
             self.src.close()
         self.src = None
         self.outputs.detach()
+        if self.spoofed:  # a new link starts without the evidence: evolution resumes with it
+            self.spoofed = False
+            self.emit("on_spoof", time.monotonic(), False, "link closed")
 
     # ------------------------------------------------------------------------------------- streams
     def _heartbeat(self, now: float) -> None:
@@ -249,9 +305,21 @@ class Link(Part):
             self._request_streams(now)  # the autopilot may have rebooted and forgotten our intervals
         self._last_telemetry = now
 
+    def _watch_signing(self, now: float) -> None:
+        if self.src is None or self.src.signing is None:
+            return
+        vehicle = (self.vsys, self.vcomp) if self.state in ("up", "stale") else None
+        text = self.signing_watch.update(now, self.src, vehicle, self.cfg.link.sysid,
+                                         streaming=self.state == "up")
+        if text is not None:
+            from mdk_mav.sinks.gcs import WARNING
+
+            self.alert(WARNING, text)
+
     def on_tick(self, now: float) -> None:
         if self.src is None:
             return
+        self._watch_signing(now)
         self._heartbeat(now)
         self._check_acks(now)
         if self.state == "up" and self._last_telemetry is not None \

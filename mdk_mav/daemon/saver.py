@@ -6,9 +6,19 @@ persisted only when
 
 * it has proven itself live: its probation ended "kept" (twin counter ``kept``; with
   evolution.probation_s 0 there is no probation and an accepted evolution counts);
-* it still predicts the vehicle's nominal flight: its mean one-step error on the reference set (samples
-  of this vehicle that the twin scored credible, C >= evolution.gamma, before any evolution, stored
-  as reference.npz in the state dir) is at most (1 + persist.max_drift) times the base model's;
+* it still predicts nominal flight: its mean one-step error on the reference set is at most
+  (1 + persist.max_drift) times the base model's. The reference is trusted data: the held-out samples of
+  the base model's own training run, stored in its checkpoint (``checkpoint.store_reference``); an
+  operator's ``export-state`` file (below) takes precedence. Only a checkpoint from before issue 23,
+  without one, falls back to samples of this link that the twin scored credible (C >=
+  evolution.gamma) before any evolution (reference.npz in the state dir), with one log line: that
+  stream is unauthenticated, and a spoofer present from the start shapes it (issue 23: started under a
+  0.12 rad bias, its mean roll was 0.0997 rad);
+* a frozen twin with it has at most persist.max_below_increase more of the reference samples below
+  evolution.gamma than with the base model: the one-step ratio alone does not bound what an evolution
+  does to nominal flight (bench/poison_bound.py, 2026-12-23: an evolution kept under a spoofer's 0.24 rad
+  bias had a ratio of 1.008 and put two clean flights 43 % below gamma; the twin check's rank correlation
+  with that damage was +0.89, the ratio's +0.29);
 * fewer than persist.max_saves_per_hour saves were made in the last hour (counted from the audit log,
   so a restart does not reset it).
 
@@ -36,7 +46,7 @@ import numpy as np
 
 from mdk_mav import log
 from mdk_mav.daemon.part import Part
-from mdk_mav.daemon.persist import AUDIT, REFERENCE, atomic_write
+from mdk_mav.daemon.persist import AUDIT, AUDIT_MAX_BYTES, REFERENCE, atomic_write, read_tail, rotate_if_big
 from mdk_mav.errors import MdkError
 
 logger = log.get("mdk_mav.daemon")
@@ -56,12 +66,32 @@ def reference_error(model, segments: list[np.ndarray]) -> float:
     return total / n if n else float("nan")
 
 
+def reference_below_share(model, cfg, segments: list[np.ndarray], rate_hz: float) -> float:
+    """The share of a frozen twin's scored samples with C below evolution.gamma over the reference segments
+    (each its own stretch, on the model's grid): what an evolution does to the credibility of nominal
+    flight. bench/poison_bound.py (2026-12-23): over 28 kept evolutions its rank correlation with the share
+    below gamma on two clean flights was +0.95 (the one-step error ratio: +0.29)."""
+    from mdk_mav.twin.runtime import Twin
+
+    twin = Twin(model, cfg.replace("evolution", enabled=False))
+    below = scored = 0
+    for X in segments:
+        out = twin.run_segment(np.arange(len(X)) / float(rate_hz), X)
+        C = out["C"][~out["ground"]]
+        C = C[np.isfinite(C)]
+        scored += len(C)
+        below += int((C < cfg.evolution.gamma).sum())
+    return below / scored if scored else float("nan")
+
+
 class Saver(Part):
     """Owns the CheckpointStore, the save thread, the reference set being collected, the proven
     evolutions not yet saved, the save backoff and the save count."""
 
-    def __init__(self, cfg, store, twin, base=None):
+    def __init__(self, cfg, store, twin, base=None, rate_hz: float | None = None):
         p = cfg.persist
+        self.cfg = cfg
+        self.max_below = float(p.max_below_increase)
         self.every = int(p.save_every)
         self.max_per_hour = int(p.max_saves_per_hour)
         self.max_drift = float(p.max_drift)
@@ -72,6 +102,8 @@ class Saver(Part):
         self.store = store
         self.twin = twin
         self.base = base if base is not None else twin.model
+        self.rate_hz = float(rate_hz or (getattr(self.base, "meta", {}) or {}).get("rate_hz") or 50.0)
+        self._ref_base_below: float | None = None
         self.saves = 0
         self.held = 0
         self.save_failures = 0
@@ -81,30 +113,59 @@ class Saver(Part):
         self._thread: threading.Thread | None = None
         self._next_try = 0.0  # monotonic: after a failure or a full hour
         self._fail_streak = 0
+        self.reference_source = "none"  # "operator" (export-state file), "checkpoint" or "live"
         self._ref: list[np.ndarray] | None = self._load_reference()
         self._ref_base_err: float | None = None
         self._collect: list[list[np.ndarray]] = [[]]
         self._collected = 0
+        self._saves_unix = self._load_saves()
+        self.suspended = False  # a same-id spoofer is active (on_spoof)
 
     # --------------------------------------------------------------------------------- reference
     def _load_reference(self) -> list[np.ndarray] | None:
+        """The operator's export-state file, else the base checkpoint's held-out samples, else (an older
+        checkpoint) a set collected from the link, loaded or still to collect."""
+        from mdk_mav.twin.checkpoint import stored_reference
+
         path = self.store.dir / REFERENCE
+        given = self._read_reference(path)
+        if given is not None and given[1]:
+            self.reference_source = "operator"
+            return given[0]
+        stored = stored_reference(self.base)
+        if stored is not None:
+            self.reference_source = "checkpoint"
+            logger.info("reference_loaded", source="checkpoint", samples=sum(len(x) for x in stored))
+            return stored
+        logger.warning("reference_from_live_telemetry",
+                       reason="the base model's checkpoint has no held-out reference (trained before issue "
+                              "23): the poisoning guard scores on samples of this link, which a spoofer "
+                              "present from the start shapes; retrain, or add one with "
+                              "scripts/add_reference.py")
+        self.reference_source = "live"
+        return given[0] if given is not None else None
+
+    def _read_reference(self, path) -> tuple[list[np.ndarray], bool] | None:
+        """(segments, given by the operator) from reference.npz, None when absent or unreadable."""
         if not path.exists():
             return None
         try:
             with np.load(path) as z:
-                if "X" in z.files:  # an `mdk-mav export-state nominal.tlog -o reference.npz` file
+                given = "X" in z.files  # an `mdk-mav export-state nominal.tlog -o reference.npz` file
+                if given:
                     X, seg = np.asarray(z["X"], dtype=np.float64), np.asarray(z["segment"])
                     segs = [X[seg == k] for k in np.unique(seg)]
                 else:
                     segs = [np.asarray(z[k], dtype=np.float64) for k in sorted(z.files)]
-            if not segs or any(x.ndim != 2 or x.shape[1] != 10 for x in segs):
-                raise ValueError("not (n, 10) state segments")
+            width = int(getattr(self.base, "n_motors", 4)) + 6
+            if not segs or any(x.ndim != 2 or x.shape[1] != width for x in segs):
+                raise ValueError(f"not (n, {width}) state segments")
         except Exception as e:  # a damaged file is collected again, not trusted
             logger.warning("reference_unreadable", path=str(path), error=f"{type(e).__name__}: {e}")
             return None
-        logger.info("reference_loaded", path=str(path), samples=sum(len(x) for x in segs))
-        return segs
+        logger.info("reference_loaded", path=str(path), samples=sum(len(x) for x in segs),
+                    source="operator" if given else "collected")
+        return segs, given
 
     def _gather(self, sample, r) -> None:
         if self._ref is not None:
@@ -135,9 +196,20 @@ class Saver(Part):
             logger.info("reference_stored", samples=sum(len(x) for x in segs), segments=len(segs))
 
     # ------------------------------------------------------------------------------------ saving
+    def on_spoof(self, now: float, active: bool, why: str | None) -> None:
+        """While a same-id spoofer is active nothing is saved or collected, and an evolution proven meanwhile
+        never counts (it was proven on the spoofer's frames)."""
+        if active != self.suspended:
+            self.suspended = active
+            (logger.warning if active else logger.info)("saving_suspended" if active else "saving_resumed",
+                                                        reason=why)
+
     def on_step(self, sample, r, lat_ms: float, now: float) -> None:
-        self._gather(sample, r)
         proven = self.twin.counters.get(self.proof, 0)
+        if self.suspended:
+            self._seen = proven
+            return
+        self._gather(sample, r)
         if proven > self._seen:
             self._pending += proven - self._seen
             self._seen = proven
@@ -152,6 +224,8 @@ class Saver(Part):
                 return
             th.join()
             self._thread = None
+        if self.suspended:
+            return
         if self._candidate is None or self._pending <= 0 or (not force and self._pending < self.every):
             return
         if not force and time.monotonic() < self._next_try:
@@ -186,6 +260,13 @@ class Saver(Part):
             self._candidate = None
             self._hold("drift bound", drift=_round(drift), bound=1.0 + self.max_drift, **counters)
             return
+        below, base_below = self._below(model)
+        if not below <= base_below + self.max_below:  # NaN too
+            self._pending = 0
+            self._candidate = None
+            self._hold("credibility bound", below_gamma=_round(below), base_below_gamma=_round(base_below),
+                       bound=self.max_below, drift=_round(drift), **counters)
+            return
         try:
             p = self.store.save(model, {"evolved_accepted": counters["accepted"], "reference_drift": drift})
         except (OSError, MdkError) as e:
@@ -199,8 +280,16 @@ class Saver(Part):
         self._pending = max(0, self._pending - pending)
         if p is not None:
             self.saves += 1
-            logger.info("checkpoint_saved", path=str(p), drift=_round(drift), **counters)
-            self._audit({"event": "saved", "path": p.name, "drift": _round(drift), **counters})
+            logger.info("checkpoint_saved", path=str(p), drift=_round(drift), below_gamma=_round(below),
+                        **counters)
+            self._audit({"event": "saved", "path": p.name, "drift": _round(drift),
+                         "below_gamma": _round(below), **counters})
+
+    def _below(self, model) -> tuple[float, float]:
+        """(candidate, base): a frozen twin's share of reference samples below gamma."""
+        if self._ref_base_below is None:
+            self._ref_base_below = reference_below_share(self.base, self.cfg, self._ref, self.rate_hz)
+        return reference_below_share(model, self.cfg, self._ref, self.rate_hz), self._ref_base_below
 
     def _drift(self, model) -> float:
         if self._ref_base_err is None:
@@ -210,27 +299,35 @@ class Saver(Part):
         return err / base if base > 0 else (1.0 if err <= base else float("inf"))
 
     # ------------------------------------------------------------------------------------- audit
-    def _recent_saves(self) -> list[float]:
-        path = self.store.dir / AUDIT
+    def _load_saves(self) -> list[float]:
+        """The save times of the last hour, from the audit log's tail - once, at start: the log is bounded
+        (rotated at AUDIT_MAX_BYTES) and never read whole on a save; the saves since are kept here."""
         now = time.time()
         out = []
-        try:
-            with open(path) as f:
-                for line in f:
-                    try:
-                        e = json.loads(line)
-                    except ValueError:
-                        continue
+        path = self.store.dir / AUDIT
+        for p in (path.with_name(path.name + ".1"), path):
+            for line in read_tail(p, AUDIT_MAX_BYTES):
+                try:
+                    e = json.loads(line)
                     if e.get("event") == "saved" and now - float(e.get("unix", 0)) < 3600.0:
                         out.append(float(e["unix"]))
-        except OSError:
-            pass
-        return out
+                except (ValueError, TypeError, AttributeError):
+                    continue
+        return sorted(out)
+
+    def _recent_saves(self) -> list[float]:
+        now = time.time()
+        self._saves_unix = [u for u in self._saves_unix if now - u < 3600.0]
+        return list(self._saves_unix)
 
     def _audit(self, entry: dict) -> None:
         entry = {"unix": round(time.time(), 3), **entry}
+        if entry.get("event") == "saved":
+            self._saves_unix.append(entry["unix"])
+        path = self.store.dir / AUDIT
         try:
-            with open(self.store.dir / AUDIT, "a") as f:
+            rotate_if_big(path)
+            with open(path, "a") as f:
                 f.write(json.dumps(entry) + "\n")
         except OSError as e:  # a full disk: the log line above is the record
             logger.debug("audit_write_failed", error=e.strerror or str(e))

@@ -31,6 +31,7 @@ from mdk_mav.sources.lock import (  # noqa: F401  (re-exported: the lock rule's 
     is_autopilot,
     is_autopilot_heartbeat,
 )
+from mdk_mav.sources.tlog_bounds import ZERO_TAIL_MIN, bounded_reader, check_tlog
 
 logger = log.get(__name__)
 
@@ -71,9 +72,10 @@ class TlogStream:
     """Iterator of ``(t, msg)`` for one vehicle, with read statistics filled in as it goes."""
 
     def __init__(self, path: str | Path, sysid: int = 0):
-        self.path = check_file(path)
+        self.path, self.end = check_tlog(path)
         self.lock = VehicleLock(sysid, RELOCK_S, source=self.path.name, quiet=True)
         self.bytes_total = os.path.getsize(self.path)
+        self.zero_tail = self.bytes_total - self.end  # zero bytes after the content, not read
         self.bytes_good = 0
         self.n_good = 0
         self.n_bad = 0
@@ -106,7 +108,9 @@ class TlogStream:
         if self.bytes_bad == 0:
             return None
         pct = 100.0 * self.bytes_bad / max(1, self.bytes_total)
-        return f"{self.path.name}: {self.bytes_bad} of {self.bytes_total} bytes unreadable ({pct:.1f}%)"
+        tail = (f", {self.zero_tail} of them zero bytes at the end (not read)"
+                if self.zero_tail >= ZERO_TAIL_MIN else "")
+        return f"{self.path.name}: {self.bytes_bad} of {self.bytes_total} bytes unreadable ({pct:.1f}%){tail}"
 
     def __iter__(self) -> Iterator[tuple[float, object]]:
         if self._used:
@@ -115,13 +119,11 @@ class TlogStream:
         return self._run()
 
     def _frames(self) -> Iterator[object]:
-        from pymavlink import mavutil
-
         try:
             # The reader mavlink_connection picks for a plain file, chosen here directly: mavlink_connection
             # picks by name, so a tlog called .bin / .log would go to the DataFlash reader, and a path
             # containing "/bin/" would be executed as a child process.
-            conn = mavutil.mavmmaplog(str(self.path))
+            conn = bounded_reader(self.path, self.end)
         except Exception as e:  # pymavlink reports unreadable files in many ways
             raise InputError(f"{self.path}: cannot open as a MAVLink log: {e}") from None
         failures = 0
@@ -193,7 +195,11 @@ class TlogStream:
         if self._used:
             raise RuntimeError("a TlogStream can be iterated once")
         try:
-            w = tlog_tiled.walk_file(self.path)  # the pre-scan's walk when it had one (sources/tlog_tiled.py)
+            if self.end >= self.path.stat().st_size:
+                w = tlog_tiled.walk_file(self.path)  # the pre-scan's walk when it had one (tlog_tiled.py)
+            else:  # a zero tail (sources/tlog_bounds.py): only the bytes before it
+                with open(self.path, "rb") as f:
+                    w = tlog_scan.walk(f.read(self.end), fast=tlog_tiled.tiled_reading)
         except tlog_scan.Unsupported as e:
             logger.debug("tlog_fast_walk_unsupported", path=str(self.path), reason=str(e))
             return None
@@ -233,7 +239,7 @@ class TlogStream:
             if v is not None:
                 lock.heartbeat(ts[i], src, is_autopilot(*v))
                 continue
-            lock.telemetry(ts[i], src)
+            lock.telemetry(ts[i], src, mids[i] == ATTITUDE_ID)
             pend.append(i)
             if mids[i] == ATTITUDE_ID and att_sender is None and (not lock.want or src[0] == lock.want):
                 att_sender = src
@@ -247,41 +253,47 @@ class TlogStream:
             if not mids:
                 return []
             rows = self._flush(pend, srcs, att_sender)
-        # After the flush: the locked vehicle's telemetry is taken at once; the lock only needs its newest
-        # time, handed over before anything else (a heartbeat, another sender) can move the lock.
+        # After the flush: the locked vehicle's telemetry is taken at once; its frames (which cannot move
+        # the lock) are handed to the lock in one batch before anything else (a heartbeat, another sender)
+        # can move it.
         code = (lock.locked[0] << 8) | lock.locked[1] if lock.locked else -1
         rest = np.asarray(rel[j:], dtype=np.int64)
         tel = rest[w.mid[rest] != 0]
         if code >= 0 and bool((w.src[tel] == code).all()):
             # every later telemetry frame is the locked vehicle's: nothing can move the lock (a re-lock needs
-            # another sender's telemetry), so the loop below would take them all - at once here
+            # another sender's streaming telemetry), so the loop below would take them all - at once here,
+            # handed to the lock as it would have been
             rows.extend(tel.tolist())
             if len(tel):
-                lock.telemetry(ts[int(tel[-1])], lock.locked)
+                self._hand_over(tel.tolist(), ts, mids)
             return rows
-        held = None
+        held: list[int] = []
         for i in rel[j:]:
             s = srcs[i]
             if s == code and mids[i]:
                 rows.append(i)
-                held = ts[i]
+                held.append(i)
                 continue
-            if held is not None:
-                lock.telemetry(held, lock.locked)
-                held = None
+            if held:
+                self._hand_over(held, ts, mids)
             src = (s >> 8, s & 0xFF)
             v = is_hb.get(i)
             if v is not None:
                 lock.heartbeat(ts[i], src, is_autopilot(*v))
             else:
-                lock.telemetry(ts[i], src)
+                lock.telemetry(ts[i], src, mids[i] == ATTITUDE_ID)
             if lock.locked:
                 code = (lock.locked[0] << 8) | lock.locked[1]
                 if v is None and s == code:
                     rows.append(i)
-        if held is not None:
-            lock.telemetry(held, lock.locked)
+        if held:
+            self._hand_over(held, ts, mids)
         return rows
+
+    def _hand_over(self, held: list[int], ts: list[float], mids: list[int]) -> None:
+        self.lock.telemetry_many([ts[i] for i in held], self.lock.locked,
+                                 [mids[i] == ATTITUDE_ID for i in held])
+        held.clear()
 
     def _flush(self, pend: list[int], srcs: list[int], att_sender) -> list[int]:
         if not self.lock.confirmed:
@@ -354,7 +366,9 @@ def forget_prescan() -> None:
 
 
 def _prescan(path: str | Path, sysid: int) -> tuple[int, dict[int, list[int]], dict]:
-    data = check_file(path).read_bytes()
+    p, end = check_tlog(path)
+    with open(p, "rb") as f:
+        data = f.read(end)
     n = len(data)
     times: dict[tuple[int, int, int], list[int]] = {}
     lock = VehicleLock(sysid, RELOCK_S, source=Path(path).name, quiet=True)
@@ -400,7 +414,7 @@ def _prescan(path: str | Path, sysid: int) -> tuple[int, dict[int, list[int]], d
             if msgid == ATTITUDE_ID and first_att is None and (not sysid or src == sysid):
                 first_att = (src, comp)
             if chosen is None:
-                lock.telemetry(_tlog_time(data, p), (src, comp))
+                lock.telemetry(_tlog_time(data, p), (src, comp), msgid == ATTITUDE_ID)
                 if lock.confirmed:
                     chosen = lock.locked
         elif msgid == 0 and ln >= 6:

@@ -182,6 +182,8 @@ def train_files(paths, cfg: Config, kind: str | None = None, val_paths=None, pro
         distributed.barrier()
     report = train_segments(model, tr_s, va_s, cfg, flights.rate_hz, show, windows, res, fp)
     ran = {k: model.meta["metrics"].pop(k, None) for k in _RANK_KEYS}  # the fleet line's, not the model's
+    # held-out samples the daemon's poisoning guard scores an evolution on: trusted, unlike a link's
+    checkpoint.store_reference(model, va_s)
     report["validation"] = {"split": flights.split, "flights": flights.val_names}
     report["excluded"] = parts.excluded
     if flights.split == "time":
