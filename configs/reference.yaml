@@ -162,4 +162,4 @@ train:                      # `mdk-mav train`
   input_noise: 0.0          # > 0: Gaussian noise (input z-scores) on the training inputs | 0 = off
   select_horizon: 0         # > 0: best epoch on the validation pose MSE of rollouts this long | 0 = one-step
   attitude_loss_weight: 1.0 # weight of roll/pitch/yaw in the training loss relative to the positions
-  weight_decay: 0.0         # > 0: AdamW weight decay (single-process training) | 0 = Adam
+  weight_decay: 0.0         # > 0: AdamW weight decay (every training mode) | 0 = Adam

@@ -100,7 +100,7 @@ class TrainConfig:
     # validation on whole held-out flights ("flights": val_fraction of the logs, at least one, when there
     # are two or more) or on the last val_fraction of each flight ("time": leaks the flight's conditions)
     val_split: str = _f("flights", choices=("flights", "time"))
-    # fleet runs (`train --stream`, torchrun; training/stream.py): the assembled-segment cache
+    # fleet runs (`train --stream`, torchrun; training/data.py, loop.py): the assembled-segment cache
     # (state/cache.py; "" = $XDG_CACHE_HOME/mdk-mav/segments), the assembly processes (0 = one per core)
     # and the samples streamed per chunk (bounds the memory: ~0.5 kB per sample for the MDK's inputs)
     cache: bool = _f(True)
@@ -108,8 +108,7 @@ class TrainConfig:
     jobs: int = _f(0, min=0)
     chunk_samples: int = _f(100000, min=100)
     # after training, shrink each pose channel's learned residual towards the formulation's prior
-    # (persistence / constant velocity) by a factor chosen on the validation flights (training/fit.py
-    # fit_gate);
+    # (persistence / constant velocity) by a factor chosen on the validation flights (training/gate.py);
     # "off" = the network's output as is (the paper)
     gate: str = _f("rollout", choices=("rollout", "off"))
     # weight of the motor channels' squared errors in the training loss (the pose channels weigh 1): the
@@ -119,14 +118,14 @@ class TrainConfig:
     # so the few samples of a GPS glitch do not steer the fit; 0 = squared error (the paper)
     huber_delta: float = _f(0.0, min=0.0)
     # > 0: Gaussian noise of this std (in the network inputs' z-scores) added to every training batch's
-    # inputs (augmentation against sensor noise; single-process training only); 0 = off (the paper)
+    # inputs (augmentation against sensor noise; every training mode); 0 = off (the paper)
     input_noise: float = _f(0.0, min=0.0)
     # > 0: early stopping / best epoch on the validation pose MSE at the last step of rollouts of this
     # many steps (MDK/Koopman: the latent rollout) instead of the one-step loss; 0 = one-step (the paper)
     select_horizon: int = _f(0, min=0)
     # weight of the attitude channels (roll pitch yaw) in the training loss relative to the positions (the
     # motor channels keep motor_loss_weight; scaled to mean 1): on 10 Hz real logs the pose error in state
-    # z-scores is nearly all roll/pitch; 1 = every pose channel alike (single-process training only)
+    # z-scores is nearly all roll/pitch; 1 = every pose channel alike
     attitude_loss_weight: float = _f(1.0, min=0.0)
     # > 0: decoupled weight decay (AdamW) on every parameter, a regularizer for a few flights; 0 = Adam
     weight_decay: float = _f(0.0, min=0.0)
