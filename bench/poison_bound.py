@@ -133,8 +133,8 @@ def main(argv=None) -> int:
     from mdk_mav import process
     from mdk_mav.config import Config
     from mdk_mav.daemon.saver import reference_error
+    from mdk_mav.model import checkpoint
     from mdk_mav.state.logs import assemble_log
-    from mdk_mav.twin import checkpoint
 
     process.configure("warning")
     torch.set_num_threads(1)

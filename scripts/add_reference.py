@@ -1,4 +1,4 @@
-"""Add the poisoning guard's reference (held-out samples, mdk_mav/twin/checkpoint.py store_reference) to a
+"""Add the poisoning guard's reference (held-out samples, mdk_mav/model/checkpoint.py store_reference) to a
 checkpoint trained before `mdk-mav train` stored one (issue 23).
 
     .venv/bin/python scripts/add_reference.py CKPT LOG [LOG ...] [-o OUT] [--config FILE]
@@ -43,11 +43,11 @@ def main(argv=None) -> int:
 
 def add_from_logs(ckpt: str, logs: list[str], cfg, any_logs: bool = False, out: str | None = None) -> int:
     import torch
-    from mdk_mav.twin.train import airborne_parts
 
     from mdk_mav.errors import InputError
+    from mdk_mav.model import checkpoint
     from mdk_mav.state.logs import assemble_log
-    from mdk_mav.twin import checkpoint
+    from mdk_mav.training.data import airborne_parts
 
     model = checkpoint.load(ckpt)
     known = {d.get("sha256") for d in (model.meta.get("data") or {}).get("val", [])}

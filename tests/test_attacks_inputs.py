@@ -154,7 +154,7 @@ def test_audit_log_is_rotated_and_not_read_on_each_save(tmp_path, monkeypatch):
 
     from mdk_mav.config import Config
     from mdk_mav.daemon import persist, saver
-    from mdk_mav.twin import baselines
+    from mdk_mav.model import baselines
 
     state = tmp_path / "state"
     store = persist.CheckpointStore(state)

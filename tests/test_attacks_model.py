@@ -14,7 +14,7 @@ import torch
 from daemonkit import TLOGS, cli, error_line
 
 from mdk_mav.errors import CheckpointError
-from mdk_mav.twin import checkpoint
+from mdk_mav.model import checkpoint
 
 
 def _bundled_copy(tmp_path):

@@ -211,7 +211,7 @@ def test_the_reference_is_the_checkpoints_held_out_data_not_the_link(tmp_path, s
     now it is the held-out samples stored in the checkpoint by `train`, and nothing is collected."""
     import numpy as np
 
-    from mdk_mav.twin import checkpoint
+    from mdk_mav.model import checkpoint
 
     _, ckpt = synth
     model = checkpoint.load(ckpt)
@@ -239,12 +239,12 @@ def test_the_reference_is_the_checkpoints_held_out_data_not_the_link(tmp_path, s
 
 def test_train_stores_the_reference_and_an_older_checkpoint_falls_back_with_one_line(tmp_path):
     from daemonkit import _Capture
-    from mdk_mav.twin.train import train_files
 
     from mdk_mav.config import Config
     from mdk_mav.daemon.persist import CheckpointStore
     from mdk_mav.daemon.saver import Saver
-    from mdk_mav.twin import checkpoint
+    from mdk_mav.model import checkpoint
+    from mdk_mav.training.pipeline import train_files
 
     a = mavgen.sample_flight(tmp_path / "a.tlog", duration_s=12, seed=1)
     b = mavgen.sample_flight(tmp_path / "b.tlog", duration_s=12, seed=2)
@@ -274,7 +274,7 @@ def test_the_guard_holds_an_evolution_that_costs_nominal_credibility(tmp_path):
     from mdk_mav.config import Config
     from mdk_mav.daemon.persist import CheckpointStore
     from mdk_mav.daemon.saver import Saver
-    from mdk_mav.twin import checkpoint
+    from mdk_mav.model import checkpoint
 
     torch.set_num_threads(1)
     base = checkpoint.load(checkpoint.default_model_path())

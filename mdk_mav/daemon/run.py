@@ -52,7 +52,7 @@ class Daemon:
             raise
 
     def _build(self, cfg, model_path, reset) -> None:
-        from mdk_mav.twin import checkpoint
+        from mdk_mav.model import checkpoint
 
         base_path = Path(model_path) if model_path else checkpoint.default_model_path()
         base = checkpoint.load(base_path)  # CheckpointError: fatal, one line, exit 2

@@ -125,7 +125,7 @@ class Saver(Part):
     def _load_reference(self) -> list[np.ndarray] | None:
         """The operator's export-state file, else the base checkpoint's held-out samples, else (an older
         checkpoint) a set collected from the link, loaded or still to collect."""
-        from mdk_mav.twin.checkpoint import stored_reference
+        from mdk_mav.model.checkpoint import stored_reference
 
         path = self.store.dir / REFERENCE
         given = self._read_reference(path)
