@@ -1,6 +1,7 @@
 """Real propeller damage: does the thrust-asymmetry detector find a cut propeller, and stay quiet otherwise?
 
     nice -n 10 python3 bench/propeller.py [--logs DIR] [--k 0.5] [--margin 1.2] [--quick]
+    nice -n 10 python3 bench/propeller.py --twin [--config configs/real_10hz.yaml] [--seeds 0] [--quick]
 
 Data: /work/shared/logs/ardupilot_cuav (SOURCES.md there): one ArduCopter 4.1.3 QUAD/X, four healthy
 flights (two hovers, two straight lines) and two with one propeller cut 20 mm before take-off (motor 1's
@@ -19,6 +20,18 @@ on three channel sets (``--kinds``): ``residual`` = the ridge's one-step residua
 mixer), ``both`` = the product's default. All are located by the output differential against the healthy
 level. Before the folds, a table of what separates the flights (each against the healthy flights other
 than itself). ``--quick``: two folds.
+
+``--twin``: the product end to end instead of the ridge stand-in - per fold and seed ``train_files`` (what
+`mdk-mav train A B C --val D -c CONFIG` runs: the recipe trains on the three healthy flights and
+calibrates the credibility scales, the CUSUM, the thrust test and the healthy reference on the held-out
+one), then the product's replay of the held-out healthy flight and both damaged ones (``runner.prepare``,
+``run_twins``, ``outputs.write_outputs``: what `mdk-mav replay LOG --model CKPT` writes), tabling the
+GCS WARNINGs as the operator receives them (times from take-off), the findings, the verdict and the
+twin's one-step error against constant velocity. Pass: 0 WARNINGs on the held-out healthy flight; on each
+damaged flight a WARNING within 10 s of take-off whose text names motor 1. The held-out healthy flight is
+the calibration flight there, so its silence is nearly by construction; ``--strict`` is the harder split:
+per healthy test flight T and calibration flight C != T, train on the other two, calibrate on C, replay T
+(unseen by training and calibration) and the damaged flights (4 x 3 folds).
 """
 
 from __future__ import annotations
@@ -91,16 +104,116 @@ def separation(flights: dict) -> None:
     print()
 
 
+# --------------------------------------------------------------------------------- --twin: the product
+
+
+def _takeoff(run) -> float:
+    """The first airborne sample of the twin's own gate (its take-off)."""
+    import numpy as np
+
+    air = np.flatnonzero(~np.asarray(run.ground, dtype=bool))
+    return float(run.t[air[0]]) if len(air) else float(run.t[0])
+
+
+def twin_fold(logs: Path, held: str, cfg, seed: int, out: Path, evolve: bool, test: str | None = None
+              ) -> list[dict]:
+    """Train on the healthy flights but ``held`` (and ``test``), calibrated on ``held``; replay ``test``
+    (default ``held``) and the damaged flights; one row per replayed flight."""
+    from mdk_mav.offline import outputs, runner
+    from mdk_mav.training.pipeline import train_files
+
+    test = test or held
+    train = [str(logs / f"{n}.BIN") for n in HEALTHY if n not in (held, test)]
+    cfg = cfg.replace("train", seed=seed)
+    model, report = train_files(train, cfg, val_paths=[str(logs / f"{held}.BIN")], progress=False)
+    vs = report.get("vs_baselines") or {}
+    rcfg = runner.replay_config(cfg, no_evolve=not evolve)
+    rows = []
+    for name in (test, *DAMAGED):
+        prep = runner.prepare(logs / f"{name}.BIN", rcfg, model=model)
+        evo, frozen = runner.run_twins(prep)
+        d = out / f"{held}_{test}_s{seed}" / name
+        outputs.check_outdir(d, force=True)
+        summ = outputs.write_outputs(prep, d, evo, frozen, plot=False)
+        t_off = _takeoff(frozen) - float(evo.t[0])
+        warns = [x for x in summ["alerts"]["statustexts"] if x["severity"] == "WARNING"]
+        first = warns[0] if warns else None
+        named = [x for x in warns if f"motor {SUSPECT} (" in x["text"] and x["t_rel_s"] - t_off <= DEADLINE_S]
+        healthy = name in HEALTHY
+        ok = not warns if healthy else bool(named)
+        sk = (summ["detectors"]["scores"].get("skill") or {})
+        rows.append({"held": held if test == held else f"cal {held}", "seed": seed, "flight": name,
+                     "healthy": healthy, "warnings": len(warns),
+                     "criticals": summ["alerts"]["criticals"],
+                     "first_s": None if first is None else first["t_rel_s"] - t_off,
+                     "first": None if first is None else first["text"][5:],
+                     "named_s": None if not named else named[0]["t_rel_s"] - t_off,
+                     "verdict": summ["verdict"]["line"], "skill": sk.get("ratio"),
+                     "val_vs": vs.get("ok"), "ok": ok})
+    return rows
+
+
+def twin_main(a, logs: Path) -> int:
+    import tempfile
+
+    from mdk_mav import config, process
+    from mdk_mav.twin.evolution import limit_torch_threads
+
+    process.configure("error", "never")
+    limit_torch_threads()
+    cfg = config.load(a.config)
+    seeds = [int(x) for x in a.seeds.split(",")]
+    out = Path(a.out) if a.out else Path(tempfile.mkdtemp(prefix="propeller-twin-"))
+    held_out = HEALTHY[:2] if a.quick else HEALTHY
+    folds = [(c, t) for t in held_out for c in HEALTHY if c != t] if a.strict else [(h, h) for h in held_out]
+    print(dc.header("bench/propeller.py --twin"))
+    print(f"recipe {a.config}, seeds {seeds}, {'evolving' if a.evolve else 'frozen'} twin; times from "
+          f"take-off (the twin's gate); outputs in {out}\n")
+    print("| held out | seed | flight | WARNINGs | first WARNING (s) | first WARNING | motor "
+          f"{SUSPECT} named (s) | twin / const. vel. one-step | verdict | pass |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    rows = []
+    for held, test in folds:
+        for seed in seeds:
+            for r in twin_fold(logs, held, cfg, seed, out, a.evolve, test):
+                rows.append(r)
+                f = "-" if r["first_s"] is None else f"{r['first_s']:.1f}"
+                m = "-" if r["named_s"] is None else f"{r['named_s']:.1f}"
+                sk = "-" if r["skill"] is None else f"{r['skill']:.2f}"
+                print(f"| {r['held']} | {r['seed']} | {r['flight']} | {r['warnings']} | {f} | "
+                      f"{r['first'] or '-'} | {m} | {sk} | {r['verdict']} | {'yes' if r['ok'] else 'NO'} |",
+                      flush=True)
+    h = [r for r in rows if r["healthy"]]
+    d = [r for r in rows if not r["healthy"]]
+    print(f"\nheld-out healthy flights with a WARNING: {sum(1 for r in h if r['warnings'])}/{len(h)} "
+          f"({sum(r['warnings'] for r in h)} WARNINGs); damaged flights warned naming motor {SUSPECT} within "
+          f"{DEADLINE_S:g} s of take-off: {sum(1 for r in d if r['ok'])}/{len(d)}; any WARNING within "
+          f"{DEADLINE_S:g} s: {sum(1 for r in d if r['first_s'] is not None and r['first_s'] <= DEADLINE_S)}"
+          f"/{len(d)}; verdict unlike on damaged {sum(1 for r in d if r['verdict'].startswith('unlike'))}"
+          f"/{len(d)}, looks healthy on healthy {sum(1 for r in h if r['verdict'].startswith('looks'))}"
+          f"/{len(h)}")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--logs", default=str(ROOT.parent / "shared" / "logs" / "ardupilot_cuav"))
     dc.add_args(ap)
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--twin", action="store_true", help="the product's train / calibrate / replay per fold")
+    ap.add_argument("--config", default=str(ROOT / "configs" / "real_10hz.yaml"), help="--twin: the recipe")
+    ap.add_argument("--seeds", default="0", help="--twin: training seeds, comma-separated")
+    ap.add_argument("--out", default=None, help="--twin: keep each fold's checkpoint and replay outputs here")
+    ap.add_argument("--evolve", action="store_true", help="--twin: the evolving twin (default: frozen)")
+    ap.add_argument("--strict", action="store_true",
+                    help="--twin: train on two, calibrate on the third, test on the fourth healthy flight")
     a = ap.parse_args(argv)
     logs = Path(a.logs)
     if not logs.is_dir():
         print(f"propeller: no logs at {logs}", file=sys.stderr)
         return 2
+    if a.twin:
+        return twin_main(a, logs)
     settings = dc.settings_of(a)
     flights = {n: dc.load_flight(logs / f"{n}.BIN") for n in HEALTHY + DAMAGED}
     held_out = HEALTHY[:2] if a.quick else HEALTHY

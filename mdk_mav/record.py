@@ -10,8 +10,9 @@ csv, sinks/gcs.py for MAVLink).
 Field kinds and how a missing value is kept in a column: ``float`` NaN; ``flag`` 1 / 0 / NaN (no verdict);
 ``bool`` False; ``int`` 0; ``vector`` a row of NaN (the state's N + 6 channels); ``object`` None.
 ``only``: the twin produces the field only in that set-up (``horizon``: credibility.horizon > 1;
-``combined``: its H-step Error term; ``cusum``: the CUSUM detector) - elsewhere the column is absent
-(None). ``keep`` False: live only, not kept per sample.
+``combined``: its H-step Error term; ``cusum``: the CUSUM detector; ``thrust``: the thrust-asymmetry test,
+a model calibrated on healthy flights; ``detectors``: the project's detectors, credibility.detector
+cusum) - elsewhere the column is absent (None). ``keep`` False: live only, not kept per sample.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ class Field:
     doc: str
     csv: tuple[str, ...] = ()  # credibility.csv columns ("_pred" / "_true": one per state channel)
     gcs: str | None = None  # NAMED_VALUE_FLOAT name (<= 10 bytes), sent when the value is finite
-    only: str | None = None  # "horizon" | "combined" | "cusum"
+    only: str | None = None  # "horizon" | "combined" | "cusum" | "thrust" | "detectors"
     keep: bool = True
 
 
@@ -59,6 +60,17 @@ FIELDS: tuple[Field, ...] = (
     Field("alarm_level", "float", "the CUSUM statistic over its threshold h (the WARNING comes at 1)",
           csv=("cusum",), gcs="MDK_ALRM", only="cusum"),
     Field("cusum", "float", "the CUSUM statistic S, in H-step validation means", only="cusum"),
+    Field("thrust_alarm", "flag", "the thrust-asymmetry test's alarm (credibility/thrust.py; 1 / 0, empty "
+          "where it has no verdict: on the ground, no prediction)", csv=("thrust_alarm",), only="thrust"),
+    Field("thrust_evidence", "float", "its largest CUSUM over its threshold (the alarm at 1)",
+          csv=("thrust",), gcs="MDK_BIAS", only="thrust"),
+    Field("event_alarm", "flag", "a clear event's alarm: tumble, a motor at its limit, the setpoint not "
+          "followed (credibility/events.py)", csv=("event_alarm",), only="detectors"),
+    Field("event_evidence", "float", "the clear events' largest evidence (1 = at a rule's limit)",
+          csv=("event",), gcs="MDK_EVT", only="detectors"),
+    Field("finding", "object", "the finding of the detector whose alarm is on (credibility/finding.py: "
+          "kind, text, started, numbers; events first, then thrust, then the CUSUM), None = no alarm",
+          csv=("finding_kind", "finding"), only="detectors"),
     Field("y_hat", "vector", "one-step prediction of this sample, made at the previous step",
           csv=("_pred",)),
     Field("x", "vector", "the sample itself", csv=("_true",)),

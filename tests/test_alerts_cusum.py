@@ -39,10 +39,17 @@ def test_streaming_cusum_by_hand_and_its_cap():
     # k 1, h 3: S 2, 4 -> on and capped at 3, stays 3 while z = 3, then 2, 1, 0 -> off; uncapped S would
     # have been 2, 4, 6, 8, 7, 6, ... (the alarm 6 samples longer)
     c = det.Cusum(1.0, 3.0)
-    got = [(c.update(v), c.s) for v in (3.0, 3.0, 3.0, 3.0, 0.0, 0.0, 0.0)]
+    got = [(c.update(0.1 * i, v), c.s) for i, v in enumerate((3.0, 3.0, 3.0, 3.0, 0.0, 0.0, 0.0))]
     assert got == [(False, 2.0), (True, 3.0), (True, 3.0), (True, 3.0), (True, 2.0), (True, 1.0),
                    (False, 0.0)]
-    assert c.update(None) is False and c.s == 0.0
+    # the finding: said at the rising edge, the run's mean z (3, 3) since it left 0 at t = 0
+    f = c.finding()
+    assert f["kind"] == "dynamics_changed" and f["text"] == "dynamics changed: H-step error 3.0x"
+    assert f["started"] == 0.0 and f["numbers"]["samples"] == 2 and c.evidence == 0.0
+    assert isinstance(c, det.Detector)
+    assert c.update(1.0, None) is False and c.s == 0.0 and c.finding() is f  # the last finding is kept
+    c.reset()
+    assert c.finding() is None
     with pytest.raises(ValueError):
         det.Cusum(1.0, 0.0)
 
@@ -55,7 +62,7 @@ def test_alarm_episodes_is_the_streaming_cusum_and_starts_with_the_plain_one():
     k, h = 1.2, 6.0
     S, on = det.alarm_episodes(z, k, h)
     c = det.Cusum(k, h)
-    assert [c.update(None if math.isnan(v) else v) for v in z] == on.tolist() and on.any()
+    assert [c.update(i, None if math.isnan(v) else v) for i, v in enumerate(z)] == on.tolist() and on.any()
     plain = det.alarm(det.cusum(z, k), h)
     first = int(np.flatnonzero(on)[0])
     assert first == int(np.flatnonzero(plain)[0]) and on.sum() <= plain.sum()
@@ -109,7 +116,7 @@ def test_policy_warns_at_once_on_the_alarm_and_waits_for_c():
     pol = AlertPolicy(Config())  # alert_after_s 2
     assert pol.update(0.0, 0.95, alarm=False) == []
     out = pol.update(0.1, 0.95, alarm=True)
-    assert out == [(gcs.WARNING, "dynamics changed C=0.95")]
+    assert out == [(gcs.WARNING, "dynamics changed")]  # a caller without the CUSUM's finding; never C
     assert pol.update(0.2, 0.95, alarm=False) == []  # the all-clear waits alert_after_s
     assert pol.update(2.3, 0.95, alarm=False) == [(gcs.NOTICE, "residual back 0.95")]
     pol = AlertPolicy(Config())

@@ -21,6 +21,7 @@ from mdk_mav.model import checkpoint
 from mdk_mav.offline import runner
 from mdk_mav.training import calibrate as ca
 from mdk_mav.training import calibrate as calibration
+from mdk_mav.training import detectors as td
 from mdk_mav.twin import batch
 
 torch.set_num_threads(1)
@@ -87,11 +88,11 @@ def test_choose_cusum_hand_numbers():
     z = np.ones(300)
     z[100:110] = 3.0
     fl = ca.Flight("f", np.arange(300) * 0.1, np.zeros(300), None, np.zeros(300), z, np.zeros(300, bool))
-    assert ca.cusum_alarms(fl, 2.0, 10.0) == 1 and ca.cusum_alarms(fl, 2.0, 10.01) == 0
-    res = ca.choose_cusum([fl], allowed=0, margin=1.0)
+    assert td.cusum_alarms(fl, 2.0, 10.0) == 1 and td.cusum_alarms(fl, 2.0, 10.01) == 0
+    res = td.choose_cusum([fl], allowed=0, margin=1.0)
     assert res["h"] == pytest.approx(2 ** (27 / 8)) and res["alarms"] == {"f": 0} and res["k"] == 2.0
-    assert ca.choose_cusum([fl], allowed=1, margin=1.0)["h"] == pytest.approx(0.25)
-    assert ca.choose_cusum([_flight([0.1, 0.2])], 0, 1.2) is None  # no H-step residuals
+    assert td.choose_cusum([fl], allowed=1, margin=1.0)["h"] == pytest.approx(0.25)
+    assert td.choose_cusum([_flight([0.1, 0.2])], 0, 1.2) is None  # no H-step residuals
 
 
 def test_a_large_factor_is_said():

@@ -76,7 +76,7 @@ def test_setpoint_not_followed_after_a_second_and_only_with_a_setpoint():
     rule = SetpointNotFollowed()
     # error 35 deg > 30 from the first sample: fires once held 1.0 s
     assert _fire_time(rule, rows, roll_des=math.radians(40), pitch_des=0.0) == pytest.approx(1.0)
-    assert rule.finding()["text"] == "roll setpoint missed by 35 deg"
+    assert rule.finding()["text"] == "setpoint not followed: roll 35 deg"
     assert _fire_time(SetpointNotFollowed(), rows, roll_des=math.radians(30), pitch_des=0.0) is None
     assert _fire_time(SetpointNotFollowed(), rows, roll_des=float("nan"), pitch_des=None) is None
 

@@ -113,8 +113,11 @@ def test_csv_columns_rows_and_missing_values(tmp_path):
     rows = list(csv.DictReader(open(p)))
     assert len(rows) == n
     assert list(rows[0]) == report.csv_columns()
-    assert len(report.csv_columns()) == 13 + 20  # + out_of_envelope, envelope_features, alarm, cusum
+    # + out_of_envelope, envelope_features, alarm, cusum; thrust_alarm, thrust, event_alarm, event,
+    # finding_kind, finding (the detectors: empty where the twin did not run them)
+    assert len(report.csv_columns()) == 13 + 6 + 20
     assert rows[1]["alarm"] == "" and rows[1]["cusum"] == ""
+    assert rows[1]["thrust"] == "" and rows[1]["finding"] == "" and rows[1]["finding_kind"] == ""
     assert rows[0]["C"] == "" and rows[0]["m1_pred"] == ""
     assert float(rows[2]["yaw_true"]) == Y[2, 9] and float(rows[2]["yaw_pred"]) == Y[2, 9] + 0.5
     assert rows[1]["triggered"] == "1" and rows[2]["evolved"] == "1"

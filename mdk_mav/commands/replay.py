@@ -217,8 +217,10 @@ def _print_table(prep, summary: dict, outdir: Path) -> None:
     from mdk_mav.sinks import report
 
     tm = summary["timing_s"]
+    from mdk_mav.offline.outputs import terminal_lines
+
     print(report.format_table(summary))
-    print(summary["alerts"]["line"])
+    print("\n".join(terminal_lines(summary)))
     twin_s = (f"twin {tm['twin_evolving']:.2f} s evolving + {tm['twin_frozen']:.2f} s frozen"
               if prep.cfg.evolution.enabled else f"twin {tm['twin_frozen']:.2f} s (frozen only)")
     print(f"time: parse+assemble {tm['parse_assemble']:.2f} s, {twin_s}, outputs {tm['outputs']:.2f} s")

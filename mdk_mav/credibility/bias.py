@@ -152,6 +152,7 @@ class BiasDetector:
     def reset(self) -> None:
         c = self.n
         self._s = [[0.0] * c, [0.0] * c]  # [side][channel]: side 0 = positive shift, 1 = negative
+        self._free = [[0.0] * c, [0.0] * c]  # the same sums without the cap (``evidence_uncapped``)
         self._on = [[False] * c, [False] * c]
         self.t_prev: float | None = None
         self.smooth.reset()
@@ -173,6 +174,12 @@ class BiasDetector:
     @property
     def evidence(self) -> float:
         return max((self._s[side][c] / self._h[c] for side in (0, 1) for c in range(self.n)), default=0.0)
+
+    @property
+    def evidence_uncapped(self) -> float:
+        """The largest S / h of the sums without the cap: how far past its threshold the evidence went
+        while the alarm was on (what a flight's verdict compares; the cap only shortens the episode)."""
+        return max((self._free[side][c] / self._h[c] for side in (0, 1) for c in range(self.n)), default=0.0)
 
     @property
     def alarm(self) -> bool:
@@ -199,8 +206,9 @@ class BiasDetector:
             self.integral[c] += z[c] * dt
         rising = None
         for side, sign in ((0, 1.0), (1, -1.0)):
-            S, on, t_run = self._s[side], self._on[side], self.t_run[side]
+            S, on, t_run, free = self._s[side], self._on[side], self.t_run[side], self._free[side]
             for c in range(self.n):
+                free[c] = max(0.0, free[c] + (sign * z[c] - self._k[c]) * dt)
                 was_zero = S[c] == 0.0
                 v = max(0.0, S[c] + (sign * z[c] - self._k[c]) * dt)
                 if v == 0.0:
@@ -228,6 +236,7 @@ class BiasDetector:
         self.smooth.reset()
         c = self.n
         self._s = [[0.0] * c, [0.0] * c]
+        self._free = [[0.0] * c, [0.0] * c]
         self._on = [[False] * c, [False] * c]
         self.t_prev = None
         self.t_run = [[math.nan] * c, [math.nan] * c]

@@ -9,15 +9,42 @@ d > k it alarms after about h / (d - k) samples, and it forgets nominal spikes a
     on = alarm(S, h)                # True from S >= h until S falls back to 0 (hysteresis, no flapping)
     h = zero_alarm_threshold([S_nominal_1, ...])   # the smallest h that never fires on those flights
 
-These only compute; which residual to feed and how an alarm reaches the operator (the same AlertPolicy
-that C drives) is ``mdk_mav.offline.operator``.
+These only compute. The twin runs its detectors one sample at a time through one small interface,
+:class:`Detector` (the twin's CUSUM below, ``credibility.thrust.ThrustDetector``,
+``credibility.events.EventRules``); ``twin/detectors.py`` feeds them and ``twin/alerts.py`` turns their
+findings into what the operator is told.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
+from typing import Protocol, runtime_checkable
 
 import numpy as np
+
+from mdk_mav.credibility.finding import make_finding
+
+
+@runtime_checkable
+class Detector(Protocol):
+    """A change detector, River-style, one sample at a time (times in seconds, so a hold or an onset means
+    the same at 10 Hz as at 50 Hz):
+
+        on = det.update(t, ...)   # True while the alarm is on; what follows t is the detector's input
+        det.evidence              # float, 1.0 = at the threshold
+        det.reset()               # forget everything (a new flight, a take-off)
+        det.finding()             # None, or the finding dict of credibility.finding while / after an alarm
+    """
+
+    @property
+    def evidence(self) -> float: ...
+
+    def update(self, t: float, *args, **kwargs) -> bool: ...
+
+    def reset(self) -> None: ...
+
+    def finding(self) -> dict | None: ...
 
 
 def scaled_residual(e1: np.ndarray, error_scale: float, e_h: np.ndarray | None = None,
@@ -103,16 +130,21 @@ def cusum_alarm(channels: Iterable[tuple[np.ndarray, float, float]], reset: np.n
 
 
 class Cusum:
-    """The twin's detector, one sample at a time: ``alarm(cusum(z, k), h)`` with one change - while the
-    alarm is on, S is capped at h, so an episode ends within h / k samples of a twin that agrees again
-    instead of working off however far a long mismatch had driven S (on a real flight the twin could not
-    fit, S reached 7 x h and would have held the alarm, and the failed evolutions counted towards
-    CRITICAL, for minutes). The onset of an alarm is the uncapped CUSUM's.
+    """The twin's detector on the size of its H-step error, one sample at a time: ``alarm(cusum(z, k), h)``
+    with one change - while the alarm is on, S is capped at h, so an episode ends within h / k samples of
+    a twin that agrees again instead of working off however far a long mismatch had driven S (on a real
+    flight the twin could not fit, S reached 7 x h and would have held the alarm, and the failed
+    evolutions counted towards CRITICAL, for minutes). The onset of an alarm is the uncapped CUSUM's.
 
         det = Cusum(k, h)
-        on = det.update(z)      # z None / NaN: not scored -> the sum restarts, the alarm is off
+        on = det.update(t, z)   # z: the H-step error / its validation mean; None / NaN: not scored ->
+                                # the sum restarts, the alarm is off (the last finding is kept)
+        det.finding()           # "dynamics changed: H-step error 3.1x": the error's mean since the run
+                                # that crossed h left 0, in validation means
 
-    ``alarm_episodes`` is the same over a series (calibration)."""
+    A :class:`Detector`. ``alarm_episodes`` is the same over a series (calibration)."""
+
+    kind = "dynamics_changed"
 
     def __init__(self, k: float, h: float, release: float = 0.0) -> None:
         if not (np.isfinite(k) and np.isfinite(h) and h > 0):
@@ -121,17 +153,47 @@ class Cusum:
         self.reset()
 
     def reset(self) -> None:
-        self.s = 0.0
-        self.on = False
+        self._restart()
+        self._finding: dict | None = None
 
-    def update(self, z: float | None) -> bool:
-        if z is None or not np.isfinite(z):
-            self.reset()
+    def _restart(self) -> None:
+        self.s = 0.0
+        self.s_free = 0.0  # S without the cap: how far past h the evidence went (``evidence_uncapped``)
+        self.on = False
+        self._run_t: float | None = None  # when the current run of S > 0 began
+        self._run_sum, self._run_n = 0.0, 0
+
+    @property
+    def evidence(self) -> float:
+        return self.s / self.h
+
+    @property
+    def evidence_uncapped(self) -> float:
+        return self.s_free / self.h
+
+    def finding(self) -> dict | None:
+        return self._finding
+
+    def update(self, t: float, z: float | None) -> bool:
+        if z is None or not math.isfinite(z):
+            self._restart()
             return False
-        self.s = max(0.0, self.s + float(z) - self.k)
+        z = float(z)
+        if self.s == 0.0:
+            self._run_t, self._run_sum, self._run_n = float(t), 0.0, 0
+        self.s = max(0.0, self.s + z - self.k)
+        self.s_free = max(0.0, self.s_free + z - self.k)
+        self._run_sum += z
+        self._run_n += 1
+        was = self.on
         self.on = self.s > self.release if self.on else self.s >= self.h
         if self.on:
             self.s = min(self.s, self.h)
+            if not was:
+                mean = self._run_sum / self._run_n
+                self._finding = make_finding(self.kind, f"dynamics changed: H-step error {mean:.1f}x",
+                                             self._run_t, {"mean_z": mean, "k": self.k, "h": self.h,
+                                                           "samples": self._run_n})
         return self.on
 
 
@@ -146,7 +208,7 @@ def alarm_episodes(z: np.ndarray, k: float, h: float, reset: np.ndarray | None =
     for i, v in enumerate(z.tolist()):
         if rs[i]:
             c.reset()
-        on[i] = c.update(v)
+        on[i] = c.update(float(i), v)
         if np.isfinite(v):
             S[i] = c.s
     return S, on

@@ -177,7 +177,7 @@ class SetpointNotFollowed(_Rule):
         if not on:
             return self._fire(False, "", {})
         axis = "roll" if e[0] >= e[1] else "pitch"
-        return self._fire(on, f"{axis} setpoint missed by {worst * DEG:.0f} deg", {
+        return self._fire(on, f"setpoint not followed: {axis} {worst * DEG:.0f} deg", {
             "roll_error_deg": err[0] * DEG, "pitch_error_deg": err[1] * DEG, "bound_deg": self.bound * DEG})
 
 

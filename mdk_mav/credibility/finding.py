@@ -1,12 +1,7 @@
-"""What a detector tells the operator: a finding, and the small interface every detector keeps.
+"""What a detector tells the operator: a finding (the interface every detector keeps is
+``credibility.detector.Detector``: ``update(t, ...) -> bool``, ``evidence``, ``reset()``, ``finding()``).
 
-A detector is River-style, one sample at a time (issue 21 items 3-5, issue 22 items 1 and 3):
-
-    on = det.update(t, ...)   # True while the alarm is on; t in seconds (hold times and onsets are in
-                              # seconds, so a rule means the same at 10 Hz as at 50 Hz)
-    det.evidence              # float, 1.0 = at the threshold
-    det.reset()               # forget everything (a new flight, a gap)
-    det.finding()             # None, or {"kind", "text", "started", "numbers"} while or after an alarm
+A finding is {"kind", "text", "started", "numbers"} (issue 21 items 3-5, issue 22 items 1 and 3).
 
 ``text`` is the one line a GCS shows: it must fit a 50-byte STATUSTEXT after the 5-byte "MDK: " prefix
 (45 bytes), e.g. "thrust low motor 1 (front-right) 80%". ``started`` is when the change began as far as
@@ -16,23 +11,12 @@ the detector can tell (a CUSUM's last zero before the alarm, a rule's first samp
 
 from __future__ import annotations
 
-from typing import Protocol
-
 STATUSTEXT_BYTES = 50
 PREFIX = "MDK: "
 MAX_TEXT_BYTES = STATUSTEXT_BYTES - len(PREFIX)
 
-KINDS = ("thrust_asymmetry", "persistent_change", "tumble", "motor_limit", "setpoint_not_followed")
-
-
-class Detector(Protocol):
-    evidence: float
-
-    def update(self, t: float, *args, **kwargs) -> bool: ...
-
-    def reset(self) -> None: ...
-
-    def finding(self) -> dict | None: ...
+KINDS = ("thrust_asymmetry", "persistent_change", "tumble", "motor_limit", "setpoint_not_followed",
+         "dynamics_changed")
 
 
 def fit_text(text: str, limit: int = MAX_TEXT_BYTES) -> str:

@@ -22,12 +22,18 @@ change began: "thrust low motor 1 (front-right) 97%". Per sample the twin calls
     det.reset()                       # at take-off / a new flight
 
 and ``calibrate([(t, U, R), ...], geom)`` makes that meta from healthy flights the twin did not train on.
+The frame it locates on is the model's: ``frame_record`` is what training stores in meta["frame"] (the
+frame the training logs declared), ``frame_geometry`` reads it back (X of the model's N for a checkpoint
+without one).
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 import numpy as np
 
+from mdk_mav import geometry
 from mdk_mav.credibility import bias, motors
 from mdk_mav.credibility.finding import make_finding
 from mdk_mav.geometry import FrameGeometry
@@ -39,6 +45,30 @@ CHANNELS = RESIDUAL + OUTPUT
 # (CUAV leave-one-out) and bench/rotor_faults.py (quad and hexa; the octa was run after: see the report).
 DEFAULTS = {"residual": {"k": 0.5, "margin": 1.2, "smooth_s": 0.0},
             "output": {"k": 2.0, "margin": 2.0, "smooth_s": 2.0}}
+
+
+def frame_record(n_motors: int, declared: Iterable = ()) -> dict:
+    """meta["frame"] of a model trained on logs that declared ``declared`` (per log its
+    ``StateSeries.motors_from``, or an object carrying one - a series; the first that names a frame
+    wins): {"motors", "class", "type", "label", "from", "assumed"}."""
+    names = (d if isinstance(d, str) or d is None else getattr(d, "motors_from", "") for d in declared)
+    src = next((d for d in names if d), "")
+    g = geometry.from_declared(int(n_motors), src)
+    return {"motors": int(n_motors), "class": g.frame_class, "type": g.frame_type, "label": g.label,
+            "from": src or f"{n_motors} motors, no frame declared", "assumed": bool(g.assumed)}
+
+
+def frame_geometry(meta: dict | None, n_motors: int) -> FrameGeometry:
+    """The frame a model is for: its meta["frame"] when it names one for its N, else X of its N
+    (``assumed``: an older checkpoint)."""
+    fr = (meta or {}).get("frame")
+    if isinstance(fr, dict) and int(fr.get("motors", -1)) == int(n_motors):
+        try:
+            g = geometry.for_vehicle(int(n_motors), fr.get("class"), fr.get("type"))
+            return FrameGeometry(g.frame_class, g.frame_type, g.motors, bool(fr.get("assumed")) or g.assumed)
+        except (TypeError, ValueError):
+            pass
+    return geometry.for_vehicle(int(n_motors))
 
 
 def group(channel: str) -> str:
@@ -99,6 +129,10 @@ class ThrustDetector:
     def evidence(self) -> float:
         return self.bias.evidence
 
+    @property
+    def evidence_uncapped(self) -> float:
+        return self.bias.evidence_uncapped
+
     def reset(self) -> None:
         self.bias.reset()
         self.diff.reset()
@@ -144,3 +178,15 @@ class ThrustDetector:
 
     def finding(self) -> dict | None:
         return self._finding
+
+    def motor_behind(self, started: float | None, numbers: dict) -> dict | None:
+        """For another detector's alarm (the twin's CUSUM): the motor the output differential since the
+        reset points at, as a thrust-asymmetry finding "changed: thrust low motor 1 (front-right) 99%"
+        (``started`` and ``numbers`` the other detector's), or None when the locator cannot name one. The
+        locator speaks only after an alarm, so it has to tell which motor, not whether (credibility.motors
+        MIN_STRENGTH)."""
+        loc = self.diff.locate(None)
+        if loc is None or loc.motor is None:
+            return None
+        return make_finding("thrust_asymmetry", "changed: " + motors.thrust_text(loc), started,
+                            {**numbers, "location": loc.to_dict(), "located_by": "output differential"})

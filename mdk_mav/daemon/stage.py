@@ -217,7 +217,7 @@ class TwinStage(Part):
             return None
         t0 = time.perf_counter()
         try:
-            r = self.twin.step(s.t, s.x, s.new_segment)
+            r = self.twin.step(s.t, s.x, s.new_segment, s.e)
         except Exception as e:  # e.g. a fine-tune that failed in the worker, re-raised here by poll()
             # The twin starts over on the next sample; the link, the GCS output and earlier
             # evolutions survive. Logged a few times, then counted only, so a persistent fault

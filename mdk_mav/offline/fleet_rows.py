@@ -1,9 +1,10 @@
 """One row per flight of a fleet replay, the "worst first" order, and the fleet.csv / fleet.md tables.
 
 A row is plain JSON (what fleet.jsonl holds, one line per finished flight). Its figures come from the
-flight's summary.json and from the operator's view of the evolving twin (``offline.operator``: the
-WARNING / CRITICAL STATUSTEXTs the alert policy sends, the same ones annotated.tlog carries), so the fleet
-table never re-derives what a replay decided. A file that could not be replayed is a row with
+flight's summary.json (its verdict against the model's healthy flights too: offline/verdict.py) and from
+the operator's view of the evolving twin (``offline.operator``: the WARNING / CRITICAL STATUSTEXTs the
+alert policy sends, the same ones annotated.tlog carries), so the fleet table never re-derives what a
+replay decided. A file that could not be replayed is a row with
 ``status = "error"`` and its one-line error.
 """
 
@@ -15,12 +16,14 @@ import math
 import os
 from pathlib import Path
 
+from mdk_mav.offline import verdict
+
 FRAMES = {4: "quad", 6: "hexa", 8: "octa"}
 
 COLUMNS = ("rank", "status", "name", "file", "format", "sysid", "motors", "frame", "duration_s", "airborne_s",
-           "min_c", "below_gamma_s", "below_share", "warnings", "criticals", "alerts_per_h", "evolutions",
-           "kept", "triggers", "excluded_samples", "excluded", "warnings_log", "wall_s", "cpu_s", "outdir",
-           "error")
+           "verdict", "verdict_score", "finding", "min_c", "below_gamma_s", "below_share", "warnings",
+           "criticals", "alerts_per_h", "evolutions", "kept", "triggers", "excluded_samples", "excluded",
+           "warnings_log", "wall_s", "cpu_s", "outdir", "error")
 
 
 def _f(v) -> float | None:
@@ -49,11 +52,15 @@ def flight_row(path: Path, name: str, fmt: str, summary: dict, airborne_s: float
     alerts = summary.get("alerts") or {}
     warn, crit = int(alerts.get("warnings") or 0), int(alerts.get("criticals") or 0)
     excl = excluded_counts(summary)
+    v = summary.get("verdict") or {}
+    reasons = v.get("reasons") or []
     return {
         "status": "ok", "name": name, "file": str(path), "input_resolved": str(Path(path).resolve()),
         "format": fmt, "sysid": summary.get("vehicle_sysid"), "motors": n_motors,
         "frame": FRAMES.get(n_motors or 0, f"{n_motors} motors" if n_motors else None),
         "duration_s": _f(summary.get("duration_s")), "airborne_s": float(airborne_s),
+        "verdict": v.get("status"), "verdict_score": _f(v.get("score")),
+        "finding": reasons[0]["text"] if reasons else None, "verdict_line": v.get("line"),
         "min_c": _f(cred.get("min")), "below_gamma_s": below,
         "below_share": below / airborne_s if airborne_s > 0 else None,
         "warnings": warn, "criticals": crit,
@@ -78,7 +85,9 @@ def one_line(text: str, limit: int = 400) -> str:
 
 
 def worst_key(row: dict) -> tuple:
-    """Worst first: the largest share of airborne time with C below gamma (how much of the flight the twin
+    """Worst first: the flight's verdict against the model's healthy flights (offline/verdict.py: unlike
+    ones first, then without a reference, then healthy-looking; the larger score first), then the largest
+    share of airborne time with C below gamma (how much of the flight the twin
     did not trust), then more operator alerts (WARNING + CRITICAL), then the lowest min C; flights where C
     was never computed after every scored one; files that could not be replayed last (no verdict to
     rank), by name. Not alerts per hour: the policy warns once per episode, so a flight that stays below
@@ -89,7 +98,10 @@ def worst_key(row: dict) -> tuple:
     if mc is None:
         return (1, 0.0, 0, 0.0, row.get("name", ""))
     alerts = int(row.get("warnings") or 0) + int(row.get("criticals") or 0)
-    return (0, -(row.get("below_share") or 0.0), -alerts, mc, row.get("name", ""))
+    status = row.get("verdict")
+    order, score = verdict.rank_key({"status": status, "score": row.get("verdict_score")}) if status \
+        else (1, 0.0)
+    return (0, order, score, -(row.get("below_share") or 0.0), -alerts, mc, row.get("name", ""))
 
 
 def ranked(rows: list[dict]) -> list[dict]:
@@ -131,11 +143,13 @@ def markdown(rows: list[dict], gamma: float | None) -> str:
     ok = sum(1 for r in rows if r.get("status") == "ok")
     g = f" {gamma:g}" if gamma is not None else ""
     lines = [f"# Fleet replay: {len(rows)} files, {ok} replayed, {len(rows) - ok} failed", "",
-             f"Worst first: share of airborne time with C below gamma{g}, then operator alerts (WARNING + "
-             "CRITICAL), then min C; flights where C was never computed, then failed files, last.", "",
-             "| # | flight | format | vehicle | duration s | airborne s | min C | below gamma s | WARN "
-             "| CRIT | evolutions | excluded | error |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "Worst first: the verdict against the model's healthy held-out flights (unlike them first, "
+             f"the larger evidence ratio first), then share of airborne time with C below gamma{g}, then "
+             "operator alerts (WARNING + CRITICAL), then min C; flights where C was never computed, then "
+             "failed files, last.", "",
+             "| # | flight | format | vehicle | duration s | airborne s | verdict | min C | below gamma s "
+             "| WARN | CRIT | evolutions | excluded | error |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         name = r.get("name", "")
         if r.get("status") == "ok":
@@ -147,13 +161,19 @@ def markdown(rows: list[dict], gamma: float | None) -> str:
             note = (r.get("c_reason") or "").replace("|", "/")
             lines.append(f"| {r.get('rank', '')} | {link} | {r.get('format') or '-'} | {veh} | "
                          f"{_md(r.get('duration_s'), '.0f')} | {_md(r.get('airborne_s'), '.0f')} | "
-                         f"{_md(r.get('min_c'))} | {below} | {r['warnings']} | {r['criticals']} | "
-                         f"{r['evolutions']} | {_excluded(r)} | {note} |")
+                         f"{_verdict(r)} | {_md(r.get('min_c'))} | {below} | {r['warnings']} | "
+                         f"{r['criticals']} | {r['evolutions']} | {_excluded(r)} | {note} |")
         else:
             err = (r.get("error") or "").replace("|", "/")
             lines.append(f"| {r.get('rank', '')} | {name} | {r.get('format') or '-'} | - | - | - | - | - | - "
-                         f"| - | - | - | **failed**: {err} |")
+                         f"| - | - | - | - | **failed**: {err} |")
     return "\n".join(lines) + "\n"
+
+
+def _verdict(row: dict) -> str:
+    line = (row.get("verdict_line") or row.get("verdict") or "-").replace("|", "/")
+    return line if row.get("verdict") != "unknown" else "no healthy reference" + (
+        f": {row['finding']}" if row.get("finding") else "")
 
 
 def _excluded(row: dict) -> str:
@@ -175,4 +195,5 @@ def console_line(row: dict, done: int, total: int) -> str:
     return (f"{head}: {row.get('format')} {row.get('frame') or '-'}, {_md(row.get('duration_s'), '.0f')} s "
             f"({_md(row.get('airborne_s'), '.0f')} s airborne), min C {_md(mc, '.3f')}, below gamma "
             f"{row['below_gamma_s']:.1f} s, {row['warnings']} WARNING {row['criticals']} CRITICAL, "
-            f"{row['evolutions']} evolutions ({row['wall_s']:.1f} s)")
+            f"{row['evolutions']} evolutions ({row['wall_s']:.1f} s)"
+            + (f"; {row['verdict_line']}" if row.get("verdict_line") else ""))

@@ -123,6 +123,19 @@ def alerts_summary(texts, run, onset: float | None) -> dict:
             "first_warning_after_onset_s": None if first is None else first - onset, "line": line}
 
 
+def terminal_lines(summary: dict) -> list[str]:
+    """What replay prints after its table: the GCS alerts, the findings, the verdict."""
+    lines = [summary["alerts"]["line"]]
+    found = (summary.get("detectors") or {}).get("findings") or []
+    if found:
+        shown = "; ".join(f"{f['text']} at {f['t_rel_s']:.1f} s" for f in found[:4])
+        lines.append(f"findings: {shown}" + (f" (+{len(found) - 4} more)" if len(found) > 4 else ""))
+    v = summary.get("verdict")
+    if v:
+        lines.append(f"verdict: {v['line']}")
+    return lines
+
+
 def _plot(prep, out: Path, evo, frozen, summary: dict, onset) -> None:
     from mdk_mav.sinks import plot, report
 

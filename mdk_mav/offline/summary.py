@@ -2,8 +2,10 @@
 
 One-step RMSE of both twins next to the persistence and constant-velocity baselines on the same samples,
 the twin's counters and events (its own ``event`` column), the fault ground truth and detection latency,
-and - when credibility never came to be - why (:func:`credibility_coverage`), so a replay that scored
-samples but never computed C says so instead of printing ``triggers 0``.
+the detectors' scores and findings with the flight's verdict against the model's healthy flights
+(``detectors``, ``verdict``: offline/verdict.py), and - when credibility never came to be - why
+(:func:`credibility_coverage`), so a replay that scored samples but never computed C says so instead of
+printing ``triggers 0``.
 """
 
 from __future__ import annotations
@@ -135,8 +137,29 @@ def _excess(w: dict) -> float:
     return abs(w["value"] - w["limit"]) / max(abs(w["limit"]), 1e-9)
 
 
+def detectors_block(prep, evo, frozen) -> dict:
+    """The twin's detectors on this flight: which ran (the thrust test only on a model calibrated on
+    healthy flights), the frozen twin's scores (twin/scores.py: what the verdict ranks) and the findings
+    of the evolving twin (what the operator was told)."""
+    from mdk_mav.credibility.terms import inverse_std
+    from mdk_mav.twin import scores
+
+    try:
+        inv = inverse_std(prep.model)
+    except Exception:  # a model without z-scores: the skill in physical units
+        inv = None
+    sc = scores.flight_scores(frozen, inv)
+    off = ("credibility.detector window (the paper's rule on C alone)" if not evo.detectors else
+           "the model has no thrust calibration (`mdk-mav calibrate MODEL LOGS` on healthy flights)")
+    return {"enabled": bool(evo.detectors), "cusum": evo.detector,
+            "thrust": evo.thrust if evo.thrust is not None else {"off": off},
+            "events": bool(evo.detectors), "frame": (getattr(prep.model, "meta", None) or {}).get("frame"),
+            "scores": sc, "findings": sc["findings"] if evo is frozen else scores.findings(evo)}
+
+
 def build_summary(prep, evo, frozen, onset: float | None, sidecar: dict | None, sysid: int | None) -> dict:
     from mdk_mav import config as config_mod
+    from mdk_mav.offline import verdict
     from mdk_mav.sinks import report
     from mdk_mav.sources.sidecar import sidecar_path
     from mdk_mav.state import checks
@@ -163,6 +186,7 @@ def build_summary(prep, evo, frozen, onset: float | None, sidecar: dict | None, 
             "ground_samples": int(evo.ground.sum()) if evo.ground is not None else 0}
     excluded = excluded_counts(evo, series.rate_hz)
     cred.update(credibility_coverage(evo, int(prep.model.history), window, bool(prep.cfg.evolution.enabled)))
+    detectors = detectors_block(prep, evo, frozen)
     return {
         "input": str(prep.path),
         "input_resolved": str(prep.path.resolve()),
@@ -208,6 +232,8 @@ def build_summary(prep, evo, frozen, onset: float | None, sidecar: dict | None, 
         "sidecar": str(sidecar_path(prep.path)) if sidecar is not None else None,
         "fault_onset_t": onset,
         "detection_latency_s": report.detection_latency(evo.t, evo.C, gamma, onset),
+        "detectors": detectors,
+        "verdict": verdict.judge(detectors["scores"], verdict.reference(getattr(prep.model, "meta", None))),
         "config": config_mod.to_dict(prep.cfg),
         "warnings": prep.warnings,
         "timing_s": dict(prep.timing),

@@ -170,10 +170,17 @@ def _envelope(v) -> list:
     return ["" if v is None else verdict(v), "+".join(o.name for o in v or ())]
 
 
+def _finding(v) -> list:
+    # finding_kind, finding: the active finding's kind and the line the GCS was told (empty: no alarm)
+    return ["", ""] if not isinstance(v, dict) else [v.get("kind", ""), v.get("text", "")]
+
+
 def _cell(f, v) -> list:
     """The csv cells of field ``f``'s value ``v`` (None: the twin does not produce the field)."""
     if f.name == "envelope":
         return _envelope(v)
+    if f.name == "finding":
+        return _finding(v)
     if v is None:
         return [""]
     if f.name == "t":

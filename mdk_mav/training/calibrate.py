@@ -28,6 +28,13 @@ stage, `mdk-mav calibrate` calls ``calibrate_model`` on more flights.
     flight = nominal_flight(model, cfg, segments, name)
     cal = calibrate_model(model, cfg, [flight, ...], method="held-out flights")
     model.meta["calibration"] == cal                          # what the meter reads (credibility/scales.py)
+
+On the same flights and budget (training/detectors.py): the CUSUM's h (``choose_cusum``) and the
+thrust-asymmetry test (``calibrate_thrust``: credibility.thrust.calibrate on the twin's one-step roll /
+pitch / yaw residual and the motors, stored as cal["detector"]["thrust"]); then, with everything stored,
+one more frozen pass of the calibrated twin over each flight gives the flight's scores (twin/scores.py),
+kept as cal["verdict"]: what a replayed flight is ranked against ("looks like your healthy ones",
+offline/verdict.py).
 """
 
 from __future__ import annotations
@@ -55,6 +62,9 @@ class Flight:
     ratio: np.ndarray  # raw window consistency ratio R
     z_h: np.ndarray | None = None  # per-sample H-step error / its validation mean (the CUSUM's input)
     new_segment: np.ndarray | None = None  # True where the twin's segments start (a CUSUM restarts there)
+    U: np.ndarray | None = None  # (n, N) motor outputs, NaN rows where the twin's gate held it out
+    R: np.ndarray | None = None  # (n, 3) the twin's one-step roll / pitch / yaw residual x - y_hat (rad)
+    segments: list | None = None  # what the twin ran on (the scores' pass replays it)
 
     @property
     def scored(self) -> np.ndarray:
@@ -190,38 +200,6 @@ def choose_scales(flights: list[Flight], base: dict, alpha: float, cfg, budget_p
     }
 
 
-# ------------------------------------------------------------------------------------- the CUSUM detector
-
-CUSUM_K = 2.0  # reference: 2 x the H-step validation mean (bench/operator.py: k 0.08 of a 25 x level scale)
-H_GRID = tuple(2.0 ** (i / 8.0) for i in range(-16, 97))  # 0.25 .. 4096 validation means
-
-
-def cusum_alarms(f: Flight, k: float, h: float) -> int:
-    """Alarm episodes of the twin's CUSUM on ``f.z_h`` (detector.alarm_episodes: what live sends)."""
-    from mdk_mav.credibility import detector
-
-    on = detector.alarm_episodes(f.z_h, k, h, f.new_segment)[1]
-    return int(np.count_nonzero(on[1:] & ~on[:-1]) + (1 if len(on) and on[0] else 0))
-
-
-def choose_cusum(flights: list[Flight], allowed: int, margin: float, k: float = CUSUM_K,
-                 grid: tuple[float, ...] = H_GRID) -> dict | None:
-    """The CUSUM's threshold h on the same flights and budget as the scales: the smallest grid h with at
-    most ``allowed`` alarm episodes there and at every larger h, times ``margin``; None without H-step
-    residuals (horizon 1, replace mode)."""
-    fl = [f for f in flights if f.z_h is not None]
-    if not fl:
-        return None
-    best = grid[-1]
-    for h in sorted(grid, reverse=True):
-        if sum(cusum_alarms(f, k, h) for f in fl) > allowed:
-            break
-        best = h
-    h = best * float(margin)
-    return {"channel": "H-step error / its validation mean, per sample", "k": float(k), "h": float(h),
-            "alarms": {f.name: cusum_alarms(f, k, h) for f in fl}}
-
-
 # ------------------------------------------------------------------------------------- the flights, the stage
 
 _RAW_SEQ_SCALE = 1.0e6  # R of a nominal window is < 100 (min_motion floors the denominator)
@@ -246,8 +224,28 @@ def nominal_flight(model, cfg, segments, name: str) -> Flight:
     ratio = (1.0 - run.seq) * _RAW_SEQ_SCALE
     if np.any(run.seq[np.isfinite(run.seq)] <= 0.0):
         raise RuntimeError("calibration: the consistency ratio reached the raw seq_scale")
+    U, R = _thrust_inputs(run, int(getattr(model, "n_motors", 4)))
     return Flight(name, run.t, run.error, run.error_h if run.combined else None, ratio,
-                  _h_step_residual(model, cfg, segments, run), run.new_segment)
+                  _h_step_residual(model, cfg, segments, run), run.new_segment, U, R, _keep(segments))
+
+
+def _keep(segments) -> list:
+    """The flight's segments as (t, X, E), for the scores' pass (a StateSeries may be one log of many)."""
+    segs = getattr(segments, "segments", segments)
+    return [(s.t, s.X, getattr(s, "E", None)) if hasattr(s, "X") else tuple(s) for s in segs]
+
+
+def _thrust_inputs(run, n_motors: int) -> tuple[np.ndarray, np.ndarray]:
+    """What the twin hands its thrust test per sample: the motors where its gate says airborne (NaN rows
+    elsewhere) and its one-step roll / pitch / yaw residual where it scored the sample (NaN elsewhere)."""
+    X = np.asarray(run.x, dtype=float)
+    air = ~np.asarray(run.ground, dtype=bool) & np.isfinite(X).all(axis=1)
+    U = np.where(air[:, None], X[:, :n_motors], np.nan)
+    att = slice(n_motors + 3, n_motors + 6)
+    R = X[:, att] - np.asarray(run.y_hat, dtype=float)[:, att]
+    R[:, 2] = np.arctan2(np.sin(R[:, 2]), np.cos(R[:, 2]))
+    R[~(air & np.isfinite(run.C))] = np.nan
+    return U, R
 
 
 def _h_step_residual(model, cfg, segments, run) -> np.ndarray | None:
@@ -264,13 +262,19 @@ def _h_step_residual(model, cfg, segments, run) -> np.ndarray | None:
 
 
 def calibrate_model(model, cfg, flights: list[Flight], method: str, store: bool = True) -> dict:
-    """Choose the scales on ``flights`` within ``credibility.false_alarms_per_hour`` and (``store``) keep
-    them with their evidence in ``model.meta["calibration"]``."""
+    """Choose the scales on ``flights`` within ``credibility.false_alarms_per_hour``, the CUSUM's h and the
+    thrust test on the same flights and budget, and (``store``) keep them with their evidence in
+    ``model.meta["calibration"]``, with the flights' scores under the calibration (cal["verdict"])."""
     from mdk_mav.credibility.scales import CALIBRATION_META_KEY, signature
 
     ccfg = cfg.credibility
     res = choose_scales(flights, base_scales(model, cfg), float(ccfg.alpha), cfg,
                         float(ccfg.false_alarms_per_hour), float(ccfg.calibration_margin))
+    from mdk_mav.training.detectors import calibrate_thrust, choose_cusum, healthy_scores
+
+    thrust_cal, why = calibrate_thrust(model, flights, float(ccfg.false_alarms_per_hour))
+    if why:
+        res["notes"].append(why)
     cal = {
         **res,
         "method": method,
@@ -280,12 +284,18 @@ def calibrate_model(model, cfg, flights: list[Flight], method: str, store: bool 
         "detector": {"kind": str(ccfg.detector), "alert_threshold": float(cfg.evolution.gamma),
                      "alert_after_s": float(cfg.gcs.alert_after_s),
                      "cusum": choose_cusum(flights, res["allowed"], float(ccfg.calibration_margin),
-                                           k=float(ccfg.cusum_k))},
+                                           k=float(ccfg.cusum_k)),
+                     "thrust": thrust_cal},
         "signature": signature(ccfg),
         "date": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
     }
-    if store:
-        model.meta[CALIBRATION_META_KEY] = cal
+    before = model.meta.get(CALIBRATION_META_KEY)
+    model.meta[CALIBRATION_META_KEY] = cal  # the scores' pass runs the twin as calibrated
+    try:
+        cal["verdict"] = healthy_scores(model, cfg, flights)
+    finally:
+        if not store:
+            model.meta[CALIBRATION_META_KEY] = before
     return cal
 
 
@@ -327,5 +337,19 @@ def describe(cal: dict) -> list[str]:
         lines.append(f"CUSUM on the H-step error (what raises the WARNING with credibility.detector cusum): "
                      f"k {cu['k']:g} h {cu['h']:.4g} validation means, {sum(cu['alarms'].values())} "
                      "alarm(s) on these flights")
+    th = (cal.get("detector") or {}).get("thrust")
+    if th:
+        b = th["bias"]
+        lines.append(f"thrust-asymmetry test ({th['frame']['label']}): {', '.join(b['channels'])}, h "
+                     f"{' '.join(f'{v:.3g}' for v in b['h'])} std x s, {sum(th['alarms'])} alarm(s) on "
+                     "these flights")
+    v = cal.get("verdict") or {}
+    mx = v.get("max") or {}
+    if v.get("flights"):
+        peaks = ", ".join(f"{d} {mx[d]['peak']:.2f}" for d in ("cusum", "thrust", "events")
+                          if mx.get(d) and mx[d].get("peak") is not None)
+        sk = mx.get("skill_ratio")
+        lines.append(f"healthy reference for replay verdicts: {len(v['flights'])} flight(s); peak evidence "
+                     f"{peaks or '-'}" + (f"; one-step error <= {sk:.2f}x constant velocity" if sk else ""))
     lines += [f"note: {n}" for n in cal.get("notes", [])]
     return lines

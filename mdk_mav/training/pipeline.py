@@ -31,6 +31,7 @@ import numpy as np
 from mdk_mav import __version__, layout, log
 from mdk_mav.config import Config
 from mdk_mav.credibility import envelope
+from mdk_mav.credibility.thrust import frame_record
 from mdk_mav.errors import InputError
 from mdk_mav.model import checkpoint
 from mdk_mav.model import features as ft
@@ -186,6 +187,7 @@ def train_files(paths, cfg: Config, kind: str | None = None, val_paths=None, pro
     report["excluded"] = parts.excluded
     if flights.split == "time":
         report.setdefault("notes", []).append(NOTE_TIME_SPLIT)
+    model.meta["frame"] = frame_record(n_motors, [getattr(e, "series", e) for e in flights.entries])
     _calibrate(model, cfg, flights, parts, limit, report)
     model.meta["validation"] = report["validation"]
     model.meta["excluded"] = report["excluded"]

@@ -13,9 +13,15 @@ import math
 from dataclasses import dataclass, field
 
 from mdk_mav.credibility.envelope import conditions
+from mdk_mav.credibility.finding import MAX_TEXT_BYTES
 from mdk_mav.record import CRITICAL, INFO, NOTICE, WARNING
 
-ENV_NOTE = " (outside envelope)"  # on a WARNING / CRITICAL while the twin is outside: fits the 50 bytes
+ENV_NOTE = " (outside envelope)"  # on a WARNING / CRITICAL while the twin is outside, where it fits
+
+
+def with_note(text: str, note: str) -> str:
+    """A WARNING's text with the envelope note when both fit the STATUSTEXT (the finding comes first)."""
+    return text + note if len((text + note).encode("utf-8")) <= MAX_TEXT_BYTES else text
 
 
 @dataclass
@@ -33,9 +39,13 @@ class AlertPolicy:
     - INFO on start, when the link goes stale and when it recovers (logged, not spoken);
 - WARNING when the link is up but the twin has not stepped for link.stale_s (``on_stall``: a stream
   stopped, or the vehicle's clock jumped), INFO when it steps again;
-    - WARNING once per episode in which C stays below gamma for ``alert_after_s``, or, when
-      the twin's CUSUM decides (``alarm`` given: credibility.detector cusum), at once when it alarms - the
-      CUSUM is its own evidence accumulator, and C stays what the GCS plots;
+    - WARNING once per episode in which C stays below gamma for ``alert_after_s`` ("credibility low
+      C=0.50": the window rule, the paper preset), or, with the twin's detectors (credibility.detector
+      cusum), at once when one alarms, in the words of its finding: "dynamics changed: H-step error
+      3.1x" (the CUSUM), "thrust low motor 1 (front-right) 97%", "tumble: roll +75 deg", "motor 3
+      (rear-left) stopped", "setpoint not followed: roll 32 deg" - each kind once per episode, so a
+      later, more specific finding (the motor behind a change) is said too. The CUSUM and the tests are
+      their own evidence accumulators; C stays what the GCS plots (MDK_CRED), never in a detector's text;
     - NOTICE when C is back above the threshold (the alarm off) for ``alert_after_s`` (so C hovering at the
       threshold does not flap) after a WARNING: the all-clear is spoken like the warning was; the text says
       whether an accepted evolution preceded it;
@@ -59,6 +69,7 @@ class AlertPolicy:
     _below_since: float | None = None
     _above_since: float | None = None
     _warned: bool = False
+    _said: set = field(default_factory=set)  # the finding kinds warned about in this episode
     _critical_sent: bool = False
     _failures: int = 0
     _pending_accepted: bool = False
@@ -121,18 +132,21 @@ class AlertPolicy:
         return sent
 
     def update(self, t: float, C, evolution_event: str | None = None, envelope=None,
-               alarm: bool | None = None) -> list[tuple[int, str]]:
-        """``alarm``: the twin's detector verdict (StepResult.alarm); None = the window rule on C."""
+               alarm: bool | None = None, findings: tuple = ()) -> list[tuple[int, str]]:
+        """``alarm``: the twin's CUSUM verdict (StepResult.alarm); None = the window rule on C.
+        ``findings``: the findings of the twin's detectors whose alarm is on (twin/detectors.py: clear
+        events, thrust asymmetry, the CUSUM's, most specific first); each kind is said once per episode,
+        one WARNING a step, the text the finding's own. A finding needs no C: a tumble is news while the
+        twin's gate holds the sample out of scoring."""
         out: list[tuple[int, str]] = self._envelope(t, envelope)
         note = ENV_NOTE if conditions(envelope) else ""
         undefined = C is None or not math.isfinite(float(C))
         cusum = alarm is not None
         if cusum:
-            below, wait = bool(alarm) and not undefined, 0.0
-            low_text, back_text = "dynamics changed", "residual back"
+            below, wait, back_text = bool(alarm) and not undefined, 0.0, "residual back"
         else:
-            below, wait = not undefined and float(C) < self.threshold, float(self.cfg.gcs.alert_after_s)
-            low_text, back_text = "credibility low", "C back"
+            below = not undefined and float(C) < self.threshold
+            wait, back_text = float(self.cfg.gcs.alert_after_s), "C back"
 
         if evolution_event is not None:
             if evolution_event not in ("accepted", "rolled_back", "reverted"):
@@ -150,20 +164,34 @@ class AlertPolicy:
             if evolution_event == "accepted":
                 self._evolved_since_warning = True
 
-        if undefined:
-            return out  # window not full (start, after a gap): no verdict either way
+        if undefined and not findings:
+            return out  # window not full (start, after a gap), nothing alarming: no verdict either way
 
         if below:
-            self._above_since = None
             if self._below_since is None:
                 self._below_since = t
-            if not self._warned and t - self._below_since >= wait:
-                sent = self._emit("warning", t, WARNING, f"{low_text} C={float(C):.2f}{note}")
+        elif not undefined:
+            self._below_since = None
+        say = [(f["kind"], f["text"]) for f in findings]
+        if below and t - self._below_since >= wait:
+            if not cusum:
+                say.append(("credibility_low", f"credibility low C={float(C):.2f}"))
+            elif all(k != "dynamics_changed" for k, _ in say):
+                say.append(("dynamics_changed", "dynamics changed"))  # a caller without the finding
+        if below or say:
+            self._above_since = None
+            for kind, text in say:
+                if kind in self._said:
+                    continue
+                sent = self._emit("warning", t, WARNING, with_note(text, note))
                 if sent:
+                    self._said.add(kind)
                     self._warned = True
                     self._evolved_since_warning = False
                     out += sent
-            if not self._critical_sent and self._failures >= int(self.cfg.gcs.critical_after_failures):
+                break  # one WARNING a step: the next finding after the rate limit
+            if below and not self._critical_sent and \
+                    self._failures >= int(self.cfg.gcs.critical_after_failures):
                 text = f"{self._failures} evolutions failed C={float(C):.2f}{note}"
                 sent = self._emit("critical", t, CRITICAL, text)
                 if sent:
@@ -179,6 +207,7 @@ class AlertPolicy:
                 out += self._emit("back", t, NOTICE, f"{how} {float(C):.2f}")
             self._below_since = None
             self._warned = False
+            self._said = set()
             self._critical_sent = False
             self._failures = 0
             self._pending_accepted = False
@@ -192,9 +221,11 @@ class AlertPolicy:
 
 
 def replay_policy(t, C, cfg, events=None, envelope=None, alarm=None, new_segment=None,
-                  start: bool = False) -> list[tuple[float, int, str]]:
+                  start: bool = False, findings=None) -> list[tuple[float, int, str]]:
     """(t, severity, text) of every STATUSTEXT a fresh policy says over per-sample columns, as a twin
-    would (a new segment restarts the episode clocks). ``alarm`` None: the window rule on C."""
+    would (a new segment restarts the episode clocks). ``alarm`` None: the window rule on C.
+    ``findings``: per sample the active findings (a tuple, or one finding / None as in
+    ``StepResult.finding``)."""
     pol = AlertPolicy(cfg)
     n = len(t)
     out = []
@@ -208,6 +239,8 @@ def replay_policy(t, C, cfg, events=None, envelope=None, alarm=None, new_segment
         a = None if alarm is None else (bool(alarm[k]) if math.isfinite(float(alarm[k])) else False)
         ev = None if events is None else events[k]
         env = None if envelope is None else envelope[k]
-        for sev, text in pol.update(tk, c if math.isfinite(c) else None, ev, env, a):
+        fs = () if findings is None or findings[k] is None else findings[k]
+        fs = (fs,) if isinstance(fs, dict) else tuple(fs)
+        for sev, text in pol.update(tk, c if math.isfinite(c) else None, ev, env, a, fs):
             out.append((tk, sev, text))
     return out

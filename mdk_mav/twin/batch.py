@@ -34,6 +34,9 @@ class TwinRun:
     envelope_known: bool = False  # the model carries a training envelope (credibility/envelope.py)
     detector: dict | None = None  # the twin's cusum_params (k, h, unit, source); None: window detector
     started: tuple = ()  # the policy's "twin started" alerts, said before the first sample
+    thrust: dict | None = None  # the thrust test's settings (twin/detectors.py), None: it did not run
+    detectors: bool = False  # the project's detectors ran (credibility.detector cusum)
+    peaks: dict = field(default_factory=dict)  # per detector its largest uncapped evidence (detectors.py)
 
     def __getattr__(self, name: str):
         cols = self.__dict__.get("cols")
@@ -48,7 +51,8 @@ class TwinRun:
         """A run of one segment from columns given by name (tests, tools): the other kept fields of the
         record hold their missing value; ``flags``: which optional fields exist (default: all)."""
         x = np.asarray(x, dtype=np.float64)
-        flags = {"horizon": True, "combined": True, "cusum": True} if flags is None else flags
+        flags = {"horizon": True, "combined": True, "cusum": True, "thrust": True, "detectors": True} \
+            if flags is None else flags
         cols = record.columns(len(x), x.shape[1], flags)
         cols["t"][:], cols["x"][:] = np.asarray(t, dtype=np.float64), x
         for name, v in given.items():
@@ -72,10 +76,12 @@ class TwinRun:
         return out
 
 
-def _segments(segments) -> list[tuple[np.ndarray, np.ndarray]]:
-    """(t, X) pairs from a StateSeries, a list of Segments or a list of (t, X)."""
+def _segments(segments) -> list[tuple[np.ndarray, np.ndarray, np.ndarray | None]]:
+    """(t, X, E) from a StateSeries, a list of Segments or a list of (t, X) / (t, X, E); E None without
+    extras."""
     segs = getattr(segments, "segments", segments)
-    return [(s.t, s.X) if hasattr(s, "X") else (s[0], s[1]) for s in segs]
+    return [(s.t, s.X, getattr(s, "E", None)) if hasattr(s, "X") else
+            (s[0], s[1], s[2] if len(s) > 2 else None) for s in segs]
 
 
 def run_twin(model, cfg, segments, progress: bool = False, desc: str = "twin",
@@ -93,22 +99,23 @@ def run_twin(model, cfg, segments, progress: bool = False, desc: str = "twin",
     parts: list[dict] = []
     t0 = time.perf_counter()
     try:
-        with tqdm(total=sum(len(t) for t, _ in segs), desc=desc, unit="sample", disable=not progress,
+        with tqdm(total=sum(len(t) for t, _, _ in segs), desc=desc, unit="sample", disable=not progress,
                   leave=False) as bar:
-            for t, X in segs:
+            for t, X, E in segs:
                 s0 = time.perf_counter()
-                part = twin.run_segment(t, X)
+                part = twin.run_segment(t, X, E)
                 part["lat_ms"][:] = (time.perf_counter() - s0) * 1000.0 / max(len(t), 1)
                 parts.append(part)
                 bar.update(len(t))
     finally:
         twin.close()
     seconds = time.perf_counter() - t0
-    lengths = [len(t) for t, _ in segs]
+    lengths = [len(t) for t, _, _ in segs]
     cols = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]} if parts else \
         record.columns(0, twin.dim, twin.produces)
     new_seg = np.zeros(sum(lengths), dtype=bool)
     starts = np.cumsum([0] + lengths[:-1])
     new_seg[starts[starts < len(new_seg)]] = True
     return TwinRun(cols, new_seg, dict(twin.counters), seconds, lengths, bool(twin.combined),
-                   twin.envelope.known, twin.cusum_params, started)
+                   twin.envelope.known, twin.cusum_params, started, twin.detectors.thrust_info,
+                   twin.detectors.enabled, dict(twin.detectors.peaks))

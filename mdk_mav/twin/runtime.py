@@ -14,7 +14,10 @@ One step loop, ``Twin.step``, for `mdk-mav run` (live, a sample at a time) and `
 
 With ``credibility.horizon`` > 1 step 5 also gives the H-step prediction of x_{k+1}: the rollout from
 sample k+1-horizon over the recorded motors up to x_k (everything it uses is in by step k); step 2
-scores it as the H-step Error term (docs/CREDIBILITY.md).
+scores it as the H-step Error term (docs/CREDIBILITY.md). Beside the state, a sample may carry the extra
+signals (``e``: mdk_mav.layout.EXTRA_FIELDS, NaN where missing); the twin hands them to its detectors
+(twin/detectors.py: the CUSUM, the thrust-asymmetry test, the clear events), whose findings its alert
+policy turns into what the operator is told (twin/alerts.py).
 
 Who owns what: the Twin the history rows, the meter and the ground gate; ``ModelSwap`` (swap.py) the
 current model, the probation and the fine-tune's prepared rollouts; the predictions source
@@ -37,14 +40,14 @@ import numpy as np
 
 from mdk_mav import log, record
 from mdk_mav.config import Config
-from mdk_mav.credibility.detector import Cusum
 from mdk_mav.credibility.envelope import EnvelopeCheck
 from mdk_mav.credibility.formulas import horizon_state_channels
 from mdk_mav.credibility.ground import GroundGate
 from mdk_mav.credibility.meter import CredibilityMeter
-from mdk_mav.credibility.scales import cusum_params, settle
+from mdk_mav.credibility.scales import settle
 from mdk_mav.record import StepResult
 from mdk_mav.twin.alerts import AlertPolicy
+from mdk_mav.twin.detectors import TwinDetectors
 from mdk_mav.twin.evolution import Evolver
 from mdk_mav.twin.predictions import NONE, BatchPredictions, Rows, StreamPredictions
 from mdk_mav.twin.swap import ModelSwap
@@ -88,14 +91,15 @@ class Twin:
                                   "credibility.horizon_error_scale to a number")
             self.horizon, self.combined = 1, False
         self.gate = GroundGate.from_config(ccfg)
-        self.cusum_params = cusum_params(model, ccfg) if self.combined else None
-        self.cusum = None
+        self.detectors = TwinDetectors(model, cfg, self.n_motors, self.combined)
+        self.cusum_params = self.detectors.cusum_params
+        self.cusum = self.detectors.cusum
         # the model the twin started with (its calibration's): the alarm's residual is the smaller of the
         # current model's and this one's, so an evolution can quiet a fault it has learned, but a poor
-        # evolution cannot raise an alarm that the nominal model would not (Twin._detect)
+        # evolution cannot raise an alarm that the nominal model would not (Twin._detect); the thrust test
+        # reads its one-step residual
         self.base_model = model
         if self.cusum_params is not None:
-            self.cusum = Cusum(self.cusum_params["k"], self.cusum_params["h"])
             if self.cusum_params["source"] == "default" and not _SAID["cusum_uncalibrated"]:
                 _SAID["cusum_uncalibrated"] = True  # once per process: replay builds two twins per flight
                 logger.info("cusum_uncalibrated", h=self.cusum_params["h"],
@@ -115,8 +119,7 @@ class Twin:
         self.alerts = AlertPolicy(cfg)
         self._swaps = 0  # evolved models swapped in so far (StepResult.evolutions)
         # which of the record's optional fields this twin produces (mdk_mav.record: Field.only)
-        self.produces = {"horizon": self.horizon > 1, "combined": self.combined,
-                         "cusum": self.cusum is not None}
+        self.produces = {"horizon": self.horizon > 1, "combined": self.combined, **self.detectors.flags}
         self._rows = Rows(max(self.window + self.history, self.history + self.horizon), self.dim)
         self._live = StreamPredictions(self.horizon)
         self._source: StreamPredictions | BatchPredictions = self._live
@@ -140,12 +143,12 @@ class Twin:
         self._ref: tuple = NONE  # ... by the base model, when an evolution replaced it (the CUSUM's)
         self._t_prev: float | None = None
         self._ground = False
+        self._ground_reason: str | None = None  # the gate's label while on the ground side
         # the gate's ground reference survives: a gap does not move the take-off point, but the speed
         # across a gap is unknown
         self.gate.forget_motion()
         self.envelope.reset()
-        if self.cusum is not None:
-            self.cusum.reset()  # evidence never joins across a gap or a new segment
+        self.detectors.reset()  # evidence never joins across a gap or a new segment
 
     def close(self, timeout: float | None = None) -> None:
         """Wait for a background fine-tune (and swap it in) - for shutdown."""
@@ -153,8 +156,10 @@ class Twin:
             self.swap.accept(self.evolver.wait(timeout))
 
     # ------------------------------------------------------------------------------------------- step
-    def step(self, t: float, x: np.ndarray, new_segment: bool = False) -> StepResult:
-        """One sample through the loop (module docstring); the live entry point, and replay's too."""
+    def step(self, t: float, x: np.ndarray, new_segment: bool = False, e: np.ndarray | None = None
+             ) -> StepResult:
+        """One sample through the loop (module docstring); the live entry point, and replay's too. ``e``:
+        the sample's extra signals (mdk_mav.layout.EXTRA_FIELDS, NaN where missing), None without any."""
         before = tuple(self.counters.get(k, 0) for k in _EVENTS)
         evolved = self.evolver is not None and self.swap.accept(self.evolver.poll())
         x = np.asarray(x, dtype=float).reshape(-1)
@@ -182,40 +187,45 @@ class Twin:
         triggered, inline = self._maybe_trigger(t, res)
         reverted = self.swap.decide(t, self.meter)
         self._predict(t)
-        c, e, s = res if res is not None else (None, None, None)
+        v = self._detect(t, res, x, e, ground, y_hat, ref)
+        c, err, s = res if res is not None else (None, None, None)
         scored = res is not None
-        alarm, stat = self._detect(res, x, ref)
+        alarm, stat = v.cusum_on, v.cusum_s
         r = StepResult(
-            t=float(t), x=x, y_hat=y_hat, y_pred_next=self._pred[0], C=c, error=e, seq=s, triggered=triggered,
-            evolved=evolved or inline, below=below, y_hat_h=y_hat_h,
+            t=float(t), x=x, y_hat=y_hat, y_pred_next=self._pred[0], C=c, error=err, seq=s,
+            triggered=triggered, evolved=evolved or inline, below=below, y_hat_h=y_hat_h,
             error_h=self.meter.last_error_h if scored and self.combined else None, ground=ground,
             reverted=reverted, event=_event(self.counters, before),
             excluded=self.gate.reason if ground else None, envelope=env, alarm=alarm, cusum=stat,
             alarm_level=None if stat is None else stat / float(self.cusum_params["h"]),
             sample_error=self.meter.last_sample_error if scored else None,
-            sample_error_h=self.meter.last_sample_error_h if scored and self.horizon > 1 else None)
-        return self._result(t, r)
+            sample_error_h=self.meter.last_sample_error_h if scored and self.horizon > 1 else None,
+            thrust_alarm=v.thrust_on, thrust_evidence=v.thrust_evidence, event_alarm=v.event_on,
+            event_evidence=v.event_evidence, finding=v.findings[0] if v.findings else None)
+        return self._result(t, r, v.findings)
 
-    def _result(self, t: float, r: StepResult) -> StepResult:
+    def _result(self, t: float, r: StepResult, findings: tuple = ()) -> StepResult:
         """The step's evolution count and what the operator is told (the alert policy's decision)."""
         self._swaps += bool(r.evolved)
         r.evolutions = self._swaps
         a = r.alarm if r.alarm is not None else (False if self.cusum is not None else None)
-        r.alerts = tuple(self.alerts.update(float(t), r.C, r.event, r.envelope, a))
+        r.alerts = tuple(self.alerts.update(float(t), r.C, r.event, r.envelope, a, findings))
         return r
 
-    def _detect(self, res, x: np.ndarray, ref: tuple) -> tuple[bool | None, float | None]:
-        """The CUSUM on this sample's H-step error / its validation mean; a sample without a verdict (no
-        C, no H-step prediction yet) restarts it, as ``detector.cusum`` does with a NaN. After an
-        evolution the error is the smaller of the current and the base model's (``ref``: its predictions
-        of this sample), the residual the threshold was calibrated on bounding it."""
-        if self.cusum is None:
-            return None, None
-        eh = self.meter.last_sample_error_h if res is not None else None
-        if eh is not None and ref[0] is not None and ref[1] is not None:
-            eh = min(eh, float(self.meter.sample_errors(x, ref[0], ref[1])[1]))
-        on = self.cusum.update(None if eh is None else eh / self.cusum_params["unit"])
-        return (on, self.cusum.s) if res is not None else (None, None)
+    def _detect(self, t: float, res, x: np.ndarray, e, ground: bool, y_hat, ref: tuple):
+        """The detectors on this sample (twin/detectors.py). The CUSUM's input is the H-step error / its
+        validation mean; a sample without a verdict (no C, no H-step prediction yet) restarts it, as
+        ``detector.cusum`` does with a NaN. After an evolution the errors are the base model's too
+        (``ref``: its predictions of this sample): the CUSUM takes the smaller H-step error, bounded by
+        the residual its threshold was calibrated on; the thrust test the base model's one-step residual."""
+        eh = None
+        if self.cusum is not None and res is not None:
+            eh = self.meter.last_sample_error_h
+            if eh is not None and ref[0] is not None and ref[1] is not None:
+                eh = min(eh, float(self.meter.sample_errors(x, ref[0], ref[1])[1]))
+        z = None if eh is None else eh / self.cusum_params["unit"]
+        y_base = (ref[0] if ref[0] is not None else y_hat) if res is not None else None  # no verdict: none
+        return self.detectors.update(float(t), x, e, z, res is not None, not ground, y_base)
 
     def _score(self, t: float, x: np.ndarray, y_hat: np.ndarray | None, y_hat_h: np.ndarray | None):
         """(meter result or None, below gamma, on ground)."""
@@ -224,9 +234,11 @@ class Twin:
             if not self._ground:
                 self.meter.reset()  # the window after the gate must not join samples across it
             self._ground = True
+            self._ground_reason = self.gate.reason
             self._t_prev = t
             return None, False, True
         if self._ground:
+            self.detectors.take_off(self._ground_reason)
             # Take-off: the history rows hold ground contact, which the model never trained on (train uses
             # airborne stretches only) - its predictions from them mispredict the climb, and one false
             # WARNING there grew the calibrated scales 1.4-2.1x (docs/CREDIBILITY.md "Ground gate"). The
@@ -274,14 +286,17 @@ class Twin:
         src.retain(*(m for m in (sw.model, p.old if p is not None else None, base) if m is not None))
 
     # ------------------------------------------------------------------------------------------ replay
-    def run_segment(self, t: np.ndarray, X: np.ndarray) -> dict:
+    def run_segment(self, t: np.ndarray, X: np.ndarray, E: np.ndarray | None = None) -> dict:
         """One segment offline: ``step`` per sample with inline evolution and the predictions batched
-        (``BatchPredictions``); the segment starts fresh. Returns the per-sample columns of the step
-        results (mdk_mav.record: every kept field the twin produces)."""
+        (``BatchPredictions``); the segment starts fresh. ``E``: the segment's extras (n, 12), None
+        without. Returns the per-sample columns of the step results (mdk_mav.record: every kept field the
+        twin produces)."""
         t = np.asarray(t, dtype=float)
         X = np.asarray(X, dtype=float)
         if X.ndim != 2 or X.shape[1] != self.dim or len(t) != len(X):
             raise ValueError(f"run_segment: need t (n,) and X (n, {self.dim}), got {t.shape} and {X.shape}")
+        if E is not None and (np.ndim(E) != 2 or len(E) != len(X)):
+            raise ValueError(f"run_segment: E must be (n, extras) beside X, got {np.shape(E)}")
         n = len(X)
         out = record.columns(n, self.dim, self.produces)
         out["t"][:] = t
@@ -291,7 +306,7 @@ class Twin:
         try:
             for k in range(n):
                 src.k = k
-                record.store(out, k, self.step(t[k], X[k], new_segment=k == 0))
+                record.store(out, k, self.step(t[k], X[k], k == 0, None if E is None else E[k]))
         finally:
             self._source = self._live
             self.reset()  # the next segment starts fresh anyway; a probation is decided here
