@@ -32,6 +32,11 @@ damaged flight a WARNING within 10 s of take-off whose text names motor 1. The h
 the calibration flight there, so its silence is nearly by construction; ``--strict`` is the harder split:
 per healthy test flight T and calibration flight C != T, train on the other two, calibrate on C, replay T
 (unseen by training and calibration) and the damaged flights (4 x 3 folds).
+
+``--sim``: the quick start's flights (tlogs/) through the bundled model, as shipped (uncalibrated: the
+CUSUM at its default h, the clear events, no thrust test) and calibrated in memory on the nominal
+val_nominal + sample_short (`mdk-mav calibrate` would store the same): per flight the WARNINGs before and
+after the fault onset (the sidecar's), the first after it, and the findings.
 """
 
 from __future__ import annotations
@@ -153,6 +158,52 @@ def twin_fold(logs: Path, held: str, cfg, seed: int, out: Path, evolve: bool, te
     return rows
 
 
+def sim_main(a) -> int:
+    import copy
+
+    from mdk_mav import config, process
+    from mdk_mav.offline import outputs, runner
+    from mdk_mav.training import calibrate as calibration
+    from mdk_mav.twin.evolution import limit_torch_threads
+
+    process.configure("error", "never")
+    limit_torch_threads()
+    tl = ROOT / "tlogs"
+    cfg = runner.replay_config(config.load(None), no_evolve=not a.evolve)
+    base, _ = runner.load_model(None)
+    cal = copy.deepcopy(base)
+    cfl = [calibration.nominal_flight(cal, cfg, runner.prepare(tl / f"{n}.tlog", cfg.replace(
+        "credibility", calibration="off"), model=cal).series, n) for n in ("val_nominal", "sample_short")]
+    lines = calibration.describe(calibration.calibrate_model(cal, cfg, cfl, "bench: nominal sim flights"))
+    print(dc.header("bench/propeller.py --sim"))
+    print(f"bundled model, {'evolving' if a.evolve else 'frozen'} twin; times from the fault onset (sidecar)")
+    print("calibrated copy: " + "\n  ".join(lines) + "\n")
+    print("| model | flight | WARNINGs before onset | after | first after onset (s) | first WARNING after "
+          "onset | verdict |")
+    print("|---|---|---|---|---|---|---|")
+    out = Path(a.out) if a.out else None
+    for tag, model in (("bundled (uncalibrated)", base), ("calibrated in memory", cal)):
+        for name in ("fault_motor", "fault_motor_abrupt", "fault_stuck", "fault_payload", "fault_battery",
+                     "fault_wind", "val_nominal", "sample_short"):
+            prep = runner.prepare(tl / f"{name}.tlog", cfg, model=model)
+            evo, frozen = runner.run_twins(prep)
+            d = (out or Path("/tmp")) / f"propeller-sim-{tag.split()[0]}" / name
+            outputs.check_outdir(d, force=True)
+            summ = outputs.write_outputs(prep, d, evo, frozen, plot=False)
+            onset = summ["fault_onset_t"]
+            t0 = float(evo.t[0])
+            on_rel = None if onset is None else onset - t0
+            w = [x for x in summ["alerts"]["statustexts"] if x["severity"] == "WARNING"]
+            before = [x for x in w if on_rel is not None and x["t_rel_s"] < on_rel]
+            after = [x for x in w if on_rel is None or x["t_rel_s"] >= on_rel]
+            first = after[0] if after and on_rel is not None else None
+            fb = "; ".join(f"{x['text'][5:]} at {x['t_rel_s'] - (on_rel or 0):+.1f} s" for x in before)
+            print(f"| {tag} | {name} | {len(before)}{' (' + fb + ')' if fb else ''} | {len(after)} | "
+                  f"{'-' if first is None else format(first['t_rel_s'] - on_rel, '.2f')} | "
+                  f"{'-' if first is None else first['text'][5:]} | {summ['verdict']['line']} |", flush=True)
+    return 0
+
+
 def twin_main(a, logs: Path) -> int:
     import tempfile
 
@@ -205,9 +256,12 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", default="0", help="--twin: training seeds, comma-separated")
     ap.add_argument("--out", default=None, help="--twin: keep each fold's checkpoint and replay outputs here")
     ap.add_argument("--evolve", action="store_true", help="--twin: the evolving twin (default: frozen)")
+    ap.add_argument("--sim", action="store_true", help="the bundled model on the quick start's flights")
     ap.add_argument("--strict", action="store_true",
                     help="--twin: train on two, calibrate on the third, test on the fourth healthy flight")
     a = ap.parse_args(argv)
+    if a.sim:
+        return sim_main(a)
     logs = Path(a.logs)
     if not logs.is_dir():
         print(f"propeller: no logs at {logs}", file=sys.stderr)

@@ -103,6 +103,19 @@ def test_policy_says_each_finding_once_in_its_own_words():
     assert pol.update(6.5, 0.95, alarm=False, findings=(th,)) == [(WARNING, th["text"])]  # a new episode
 
 
+def test_a_cusum_alarm_named_after_a_motor_is_not_said_twice():
+    pol = AlertPolicy(Config())
+    cu = _finding("dynamics_changed", "dynamics changed: H-step error 3.5x")
+    named = {**_finding("thrust_asymmetry", "changed: thrust low motor 1 (front-right) 99%"),
+             "numbers": {"covers": ["dynamics_changed"]}}
+    th = _finding("thrust_asymmetry", "thrust low motor 1 (front-right) 99%")
+    assert pol.update(0.0, 0.9, alarm=True, findings=(named, cu)) == [(WARNING, named["text"])]
+    assert pol.update(3.0, 0.9, alarm=True, findings=(th, named, cu)) == []  # both kinds told
+    pol = AlertPolicy(Config())  # the signed test first: the CUSUM's alarm then in its own words
+    assert pol.update(0.0, 0.9, alarm=False, findings=(th,)) == [(WARNING, th["text"])]
+    assert pol.update(3.0, 0.9, alarm=True, findings=(th, named, cu)) == [(WARNING, cu["text"])]
+
+
 def test_a_clear_event_needs_no_c_and_the_window_rule_is_unchanged():
     pol = AlertPolicy(Config())
     tumble = _finding("tumble", "tumble: roll +75 deg")
@@ -297,3 +310,43 @@ def test_the_daemon_stage_hands_the_extras_to_the_twin(bundled):
     e = np.arange(layout.N_EXTRA, dtype=float)
     stage.step(Sample(1.0, np.zeros(10), True, e), 0.0)
     assert got["e"] is e
+
+
+# ------------------------------------------------------------------ end to end on the real CUAV quad
+
+CUAV = Path(__file__).resolve().parents[1].parent / "shared" / "logs" / "ardupilot_cuav"
+
+
+@pytest.mark.skipif(not CUAV.is_dir(), reason="../shared/logs/ardupilot_cuav not present")
+def test_train_calibrate_replay_on_the_cuav_quad(tmp_path, capsys):
+    """`train` records the frame the logs declare and calibrates the thrust test and the healthy reference
+    on the held-out flight; `calibrate` redoes both on other flights; `replay` says the verdict (a linear
+    DMDc twin: seconds to train; the numbers of the default recipe are bench/propeller.py --twin's)."""
+    import json
+
+    from mdk_mav import cli
+    from mdk_mav.model import checkpoint
+
+    out = tmp_path / "m.pt"
+    logs = [str(CUAV / f"{n}.BIN") for n in ("hover_good_1", "line_good_1")]
+    rc = cli.main(["train", *logs, "--val", str(CUAV / "hover_good_2.BIN"), "-o", str(out), "--model", "dmdc",
+                   "--no-progress"])
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    assert "thrust-asymmetry test (QUAD/X)" in text and "healthy reference for replay verdicts: 1" in text
+    m = checkpoint.load(out)
+    assert m.meta["frame"]["label"] == "QUAD/X" and m.meta["frame"]["from"] == "FRAME_CLASS=1, FRAME_TYPE=1"
+    cal = m.meta["calibration"]
+    assert cal["detector"]["thrust"]["frame"]["label"] == "QUAD/X"
+    assert [f["name"] for f in cal["verdict"]["flights"]] == ["hover_good_2.BIN"]
+    rc = cli.main(["calibrate", str(out), str(CUAV / "line_good_2.BIN")])
+    assert rc == 0 and "thrust-asymmetry test" in capsys.readouterr().out
+    m = checkpoint.load(out)
+    assert [f["name"] for f in m.meta["calibration"]["verdict"]["flights"]] == ["line_good_2.BIN"]
+    rc = cli.main(["replay", str(CUAV / "line_good_2.BIN"), "--model", str(out), "-o", str(tmp_path / "r"),
+                   "--no-plot", "--no-evolve"])
+    text = capsys.readouterr().out
+    assert rc == 0 and "verdict: looks like your healthy ones (1 held-out flight" in text
+    s = json.loads((tmp_path / "r" / "summary.json").read_text())
+    assert s["verdict"]["status"] == "healthy" and s["detectors"]["thrust"]["frame"] == "QUAD/X"
+    assert s["detectors"]["scores"]["thrust"]["alarms"] == 0

@@ -6,7 +6,9 @@ A finding is {"kind", "text", "started", "numbers"} (issue 21 items 3-5, issue 2
 ``text`` is the one line a GCS shows: it must fit a 50-byte STATUSTEXT after the 5-byte "MDK: " prefix
 (45 bytes), e.g. "thrust low motor 1 (front-right) 80%". ``started`` is when the change began as far as
 the detector can tell (a CUSUM's last zero before the alarm, a rule's first sample over its limit);
-``numbers`` the evidence behind it, plain floats / ints / strings for summary.json.
+``numbers`` the evidence behind it, plain floats / ints / strings for summary.json; ``numbers["covers"]``
+(optional) the other kinds a finding also tells (a CUSUM alarm named after a motor covers
+"dynamics_changed"), so the operator is not told the same change twice.
 """
 
 from __future__ import annotations

@@ -189,4 +189,5 @@ class ThrustDetector:
         if loc is None or loc.motor is None:
             return None
         return make_finding("thrust_asymmetry", "changed: " + motors.thrust_text(loc), started,
-                            {**numbers, "location": loc.to_dict(), "located_by": "output differential"})
+                            {**numbers, "location": loc.to_dict(), "located_by": "output differential",
+                             "covers": ["dynamics_changed"]})

@@ -33,16 +33,31 @@ def reference(meta: dict | None) -> dict | None:
     return ref if isinstance(ref, dict) and ref.get("flights") else None
 
 
+def _x(r: float) -> str:
+    """3.2x, 41.1x, 12,013x (the uncapped evidence of a long alarm grows with its length)."""
+    return f"{r:.1f}x" if r < 100 else f"{r:,.0f}x"
+
+
 def _ratio(v: float | None, ref: float | None) -> float | None:
     if v is None or ref is None:
         return None
     return v / ref if ref > 1e-9 else (float("inf") if v > 1e-9 else 1.0)
 
 
+_KINDS = {"events": ("tumble", "motor_limit", "setpoint_not_followed"),
+          "thrust": ("thrust_asymmetry", "persistent_change"), "cusum": ("dynamics_changed",)}
+
+
+def _by(f: dict) -> str:
+    """Which detector a finding is from: a CUSUM alarm named after a motor covers "dynamics_changed"."""
+    if "dynamics_changed" in ((f.get("numbers") or {}).get("covers") or ()):
+        return "cusum"
+    return next((d for d, k in _KINDS.items() if f.get("kind") in k), "")
+
+
 def _finding_of(scores: dict, det: str) -> dict | None:
-    kinds = {"events": ("tumble", "motor_limit", "setpoint_not_followed"),
-             "thrust": ("thrust_asymmetry", "persistent_change"), "cusum": ("dynamics_changed",)}[det]
-    found = [f for f in scores.get("findings") or [] if f.get("kind") in kinds]
+    """The detector's first finding on the flight, one that names a motor when there is one."""
+    found = [f for f in scores.get("findings") or [] if _by(f) == det]
     located = [f for f in found if f["kind"] == "thrust_asymmetry"]  # the motor named beats "roll bias"
     return (located or found or [None])[0]
 
@@ -62,7 +77,7 @@ def judge(scores: dict, ref: dict | None) -> dict:
             f = _finding_of(scores, det)
             text = f["text"] if f else f"{det} alarm"
             if r is not None and healthy is not None:
-                text += f", evidence {r:.1f}x the healthy max"
+                text += f", evidence {_x(r)} the healthy max"
             reasons.append({"detector": det, "text": text, "alarm_s": s.get("alarm_s"),
                             "peak": s.get("peak"), "healthy_peak": healthy, "ratio": r})
     sk = (scores.get("skill") or {}).get("ratio")

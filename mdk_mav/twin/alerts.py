@@ -172,20 +172,20 @@ class AlertPolicy:
                 self._below_since = t
         elif not undefined:
             self._below_since = None
-        say = [(f["kind"], f["text"]) for f in findings]
+        say = [(f["kind"], f["text"], tuple((f.get("numbers") or {}).get("covers", ()))) for f in findings]
         if below and t - self._below_since >= wait:
             if not cusum:
-                say.append(("credibility_low", f"credibility low C={float(C):.2f}"))
-            elif all(k != "dynamics_changed" for k, _ in say):
-                say.append(("dynamics_changed", "dynamics changed"))  # a caller without the finding
+                say.append(("credibility_low", f"credibility low C={float(C):.2f}", ()))
+            elif all(k != "dynamics_changed" and "dynamics_changed" not in c for k, _, c in say):
+                say.append(("dynamics_changed", "dynamics changed", ()))  # a caller without the finding
         if below or say:
             self._above_since = None
-            for kind, text in say:
+            for kind, text, covers in say:
                 if kind in self._said:
                     continue
                 sent = self._emit("warning", t, WARNING, with_note(text, note))
                 if sent:
-                    self._said.add(kind)
+                    self._said.update((kind, *covers))
                     self._warned = True
                     self._evolved_since_warning = False
                     out += sent

@@ -176,7 +176,9 @@ class TwinDetectors:
                 v.cusum_on, v.cusum_s = on, self.cusum.s
             self.peaks["cusum"] = max(self.peaks["cusum"], self.cusum.evidence_uncapped)
             if on and self.cusum.finding() is not None:
-                found.append(self._behind(t, self.cusum.finding()))
+                f = self.cusum.finding()
+                named = self._behind(t, f)
+                found += [named, f] if named is not f else [f]  # its own words when the named one was said
             elif not on:
                 self._located = None
         v.findings = tuple(found)
