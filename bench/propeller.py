@@ -120,8 +120,8 @@ def _takeoff(run) -> float:
     return float(run.t[air[0]]) if len(air) else float(run.t[0])
 
 
-def twin_fold(logs: Path, held: str, cfg, seed: int, out: Path, evolve: bool, test: str | None = None
-              ) -> list[dict]:
+def twin_fold(logs: Path, held: str, cfg, seed: int, out: Path, evolve: bool, test: str | None = None,
+              with_train: bool = False) -> list[dict]:
     """Train on the healthy flights but ``held`` (and ``test``), calibrated on ``held``; replay ``test``
     (default ``held``) and the damaged flights; one row per replayed flight."""
     from mdk_mav.offline import outputs, runner
@@ -133,6 +133,13 @@ def twin_fold(logs: Path, held: str, cfg, seed: int, out: Path, evolve: bool, te
     model, report = train_files(train, cfg, val_paths=[str(logs / f"{held}.BIN")], progress=False)
     vs = report.get("vs_baselines") or {}
     rcfg = runner.replay_config(cfg, no_evolve=not evolve)
+    if with_train:  # a proposal measured: calibrate on the training flights too (what `calibrate` would do)
+        from mdk_mav.training import calibrate as calibration
+
+        cfl = [calibration.nominal_flight(model, rcfg, runner.prepare(p, rcfg.replace(
+            "credibility", calibration="off"), model=model).series, Path(p).name)
+            for p in [str(logs / f"{held}.BIN"), *train]]
+        calibration.calibrate_model(model, rcfg, cfl, "bench: held-out + training flights")
     rows = []
     for name in (test, *DAMAGED):
         prep = runner.prepare(logs / f"{name}.BIN", rcfg, model=model)
@@ -218,6 +225,8 @@ def twin_main(a, logs: Path) -> int:
     held_out = HEALTHY[:2] if a.quick else HEALTHY
     folds = [(c, t) for t in held_out for c in HEALTHY if c != t] if a.strict else [(h, h) for h in held_out]
     print(dc.header("bench/propeller.py --twin"))
+    if a.calibrate_on_train:
+        print("calibrated on the held-out flight and the training flights together")
     print(f"recipe {a.config}, seeds {seeds}, {'evolving' if a.evolve else 'frozen'} twin; times from "
           f"take-off (the twin's gate); outputs in {out}\n")
     print("| held out | seed | flight | WARNINGs | first WARNING (s) | first WARNING | motor "
@@ -226,7 +235,7 @@ def twin_main(a, logs: Path) -> int:
     rows = []
     for held, test in folds:
         for seed in seeds:
-            for r in twin_fold(logs, held, cfg, seed, out, a.evolve, test):
+            for r in twin_fold(logs, held, cfg, seed, out, a.evolve, test, a.calibrate_on_train):
                 rows.append(r)
                 f = "-" if r["first_s"] is None else f"{r['first_s']:.1f}"
                 m = "-" if r["named_s"] is None else f"{r['named_s']:.1f}"
@@ -257,6 +266,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None, help="--twin: keep each fold's checkpoint and replay outputs here")
     ap.add_argument("--evolve", action="store_true", help="--twin: the evolving twin (default: frozen)")
     ap.add_argument("--sim", action="store_true", help="the bundled model on the quick start's flights")
+    ap.add_argument("--calibrate-on-train", action="store_true",
+                    help="--twin: recalibrate each fold on its held-out and its training flights together")
     ap.add_argument("--strict", action="store_true",
                     help="--twin: train on two, calibrate on the third, test on the fourth healthy flight")
     a = ap.parse_args(argv)

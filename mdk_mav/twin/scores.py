@@ -105,10 +105,13 @@ def skill(run, airborne: np.ndarray, inv_std: np.ndarray | None) -> dict | None:
 
 
 def _key(f: dict) -> tuple:
-    """What makes a finding new: its kind, and for a located thrust asymmetry the motor (the locator's
-    confidence moves while the alarm is on; the same motor is the same finding)."""
-    loc = (f.get("numbers") or {}).get("location") or {}
-    return (f["kind"], loc.get("motor") if f["kind"] == "thrust_asymmetry" else None)
+    """What makes a finding new: its kind and what else it covers (a CUSUM alarm named after a motor is
+    not the thrust test's finding), and for a located thrust asymmetry the motor (the locator's confidence
+    moves while the alarm is on; the same motor is the same finding)."""
+    nb = f.get("numbers") or {}
+    loc = nb.get("location") or {}
+    return (f["kind"], tuple(nb.get("covers") or ()), loc.get("motor") if f["kind"] == "thrust_asymmetry"
+            else None)
 
 
 def findings(run) -> list[dict]:
