@@ -33,6 +33,10 @@ the calibration flight there, so its silence is nearly by construction; ``--stri
 per healthy test flight T and calibration flight C != T, train on the other two, calibrate on C, replay T
 (unseen by training and calibration) and the damaged flights (4 x 3 folds).
 
+``--cost CKPT``: what the detectors add to a live step - ``Twin.step`` sample by sample (the daemon's
+path) over the damaged hover with the checkpoint (a calibrated one runs all three), timing the whole step
+and the detectors' part (``TwinDetectors.update``) per sample.
+
 ``--sim``: the quick start's flights (tlogs/) through the bundled model, as shipped (uncalibrated: the
 CUSUM at its default h, the clear events, no thrust test) and calibrated in memory on the nominal
 val_nominal + sample_short (`mdk-mav calibrate` would store the same): per flight the WARNINGs before and
@@ -165,6 +169,53 @@ def twin_fold(logs: Path, held: str, cfg, seed: int, out: Path, evolve: bool, te
     return rows
 
 
+def cost_main(a, logs: Path) -> int:
+    import time
+
+    import numpy as np
+
+    from mdk_mav import config, process
+    from mdk_mav.model import checkpoint
+    from mdk_mav.offline import runner
+    from mdk_mav.twin.evolution import limit_torch_threads
+    from mdk_mav.twin.runtime import Twin
+
+    process.configure("error", "never")
+    limit_torch_threads()
+    model = checkpoint.load(a.cost)
+    cfg = runner.replay_config(config.load(None), no_evolve=True)
+    prep = runner.prepare(logs / "hover_cut20mm_1.BIN", cfg, model=model)
+    twin = Twin(model, prep.cfg)
+    det, inner = twin.detectors, []
+    update = det.update
+
+    def timed(*args):
+        t0 = time.perf_counter()
+        out = update(*args)
+        inner.append(time.perf_counter() - t0)
+        return out
+
+    det.update = timed
+    whole = []
+    for _ in range(a.repeat):
+        for seg in prep.series.segments:
+            E = seg.E
+            for k in range(len(seg.t)):
+                t0 = time.perf_counter()
+                twin.step(seg.t[k], seg.X[k], k == 0, None if E is None else E[k])
+                whole.append(time.perf_counter() - t0)
+    w, d = np.asarray(whole) * 1e3, np.asarray(inner) * 1e3
+    print(dc.header("bench/propeller.py --cost"))
+    print(f"{a.cost}: thrust test {'on' if det.thrust is not None else 'off'}, events "
+          f"{'on' if det.events is not None else 'off'}, CUSUM {'on' if det.cusum is not None else 'off'}; "
+          f"{len(w)} steps (hover_cut20mm_1 x {a.repeat}, frozen twin, stepped as live)")
+    for name, v in (("Twin.step", w), ("detectors", d)):
+        print(f"{name}: p50 {np.percentile(v, 50):.3f} ms, p99 {np.percentile(v, 99):.3f} ms, "
+              f"max {v.max():.3f} ms")
+    print(f"detectors / step at p50: {np.percentile(d, 50) / np.percentile(w, 50):.2f}")
+    return 0
+
+
 def sim_main(a) -> int:
     import copy
 
@@ -266,6 +317,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None, help="--twin: keep each fold's checkpoint and replay outputs here")
     ap.add_argument("--evolve", action="store_true", help="--twin: the evolving twin (default: frozen)")
     ap.add_argument("--sim", action="store_true", help="the bundled model on the quick start's flights")
+    ap.add_argument("--cost", metavar="CKPT", help="time the detectors in Twin.step with this checkpoint")
+    ap.add_argument("--repeat", type=int, default=3, help="--cost: passes over the flight")
     ap.add_argument("--calibrate-on-train", action="store_true",
                     help="--twin: recalibrate each fold on its held-out and its training flights together")
     ap.add_argument("--strict", action="store_true",
@@ -273,6 +326,8 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if a.sim:
         return sim_main(a)
+    if a.cost:
+        return cost_main(a, Path(a.logs))
     logs = Path(a.logs)
     if not logs.is_dir():
         print(f"propeller: no logs at {logs}", file=sys.stderr)

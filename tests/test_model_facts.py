@@ -77,12 +77,13 @@ def test_the_record_is_the_one_declaration():
     names = [f.name for f in record.FIELDS]
     assert len(names) == len(set(names))
     assert gcs.NAMES == ("MDK_CRED", "MDK_ERR", "MDK_SEQ", "MDK_EVO", "MDK_LAT", "MDK_ERRH", "MDK_ENV",
-                         "MDK_ALRM")
+                         "MDK_ALRM", "MDK_BIAS", "MDK_EVT")
     assert all(len(n) <= gcs.NAME_LEN for n in gcs.NAMES)
     cols = report.csv_columns(4)
     assert cols[:13] == ["t", "C", "Error", "S", "triggered", "evolved", "Error_H", "reverted", "ground",
                          "out_of_envelope", "envelope_features", "alarm", "cusum"]
-    assert cols[13:15] == ["m1_pred", "m1_true"] and len(cols) == 13 + 20
+    assert cols[13:19] == ["thrust_alarm", "thrust", "event_alarm", "event", "finding_kind", "finding"]
+    assert cols[19:21] == ["m1_pred", "m1_true"] and len(cols) == 19 + 20
     r = record.StepResult(t=1.0, C=0.5)
     assert r.alerts is None and r.y_hat is None  # every field exists, missing = None
     cols = record.columns(3, 10, {"horizon": False, "combined": False, "cusum": False})
