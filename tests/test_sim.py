@@ -589,3 +589,71 @@ def test_wind_magnitude_is_metres_per_second_and_the_others_a_fraction(tmp_path)
         validate(req("wind", 20.0))
     with pytest.raises(MdkError, match=r"within \(0, 0.9\) for motor-degradation"):
         validate(req("motor-degradation", 5.0))
+
+
+# ------------------------------------------------------------------ the control loop's streams (issue 21)
+
+
+def test_euler_to_quaternion_hand_checked_and_inverse_of_euler_zyx():
+    h = math.sqrt(0.5)
+    np.testing.assert_allclose(frames.euler_to_quat_wxyz([math.pi / 2, 0, 0]), [h, h, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(frames.euler_to_quat_wxyz([0, 0, math.pi / 2]), [h, 0, 0, h], atol=1e-12)
+    e = np.array([[-0.4, 0.3, -2.0], [0.1, -0.2, 3.0]])
+    q = frames.euler_to_quat_wxyz(e)
+    R = frames.quat_to_matrix(q[:, [1, 2, 3, 0]])  # quat_to_matrix is scalar-last
+    np.testing.assert_allclose(frames.euler_zyx(R), e, atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def with_control(tmp_path_factory):
+    return _sim(tmp_path_factory.mktemp("simctl"), "ctl", "--scenario", "nominal", "--control-rates", "20,10")
+
+
+def test_control_streams_are_off_by_default(nominal):
+    path, side = nominal
+    names = {m.get_type() for m in _read(path)}
+    assert not names & {"ATTITUDE_TARGET", "NAV_CONTROLLER_OUTPUT"}
+    assert "ATTITUDE_TARGET" not in side["stream_hz"] and "ATTITUDE_TARGET" not in side["messages"]
+
+
+def test_control_streams_carry_the_controllers_target_and_leave_other_messages(nominal, with_control):
+    path, side = with_control
+    msgs = _read(path)
+    dur = side["duration_s"]
+    at, nav = _by_type(msgs, "ATTITUDE_TARGET"), _by_type(msgs, "NAV_CONTROLLER_OUTPUT")
+    assert abs(len(at) - 20 * dur) <= 2 and abs(len(nav) - 10 * dur) <= 2
+    assert side["messages"]["ATTITUDE_TARGET"] == len(at) and side["stream_hz"]["NAV_CONTROLLER_OUTPUT"] == 10
+    assert "--control-rates 20,10" in side["command"]
+    seq = np.array([m.get_seq() for m in msgs])
+    assert np.all(np.diff(seq) % 256 == 1)  # one sequence through the file, the new frames included
+    # the quaternion is a unit [w x y z] and says the same roll / pitch as NAV_CONTROLLER_OUTPUT (degrees)
+    q = np.array([m.q for m in at])
+    np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-6)
+    e = frames.euler_zyx(frames.quat_to_matrix(q[:, [1, 2, 3, 0]]))
+    t_at = np.array([m._timestamp for m in at])  # NAV_CONTROLLER_OUTPUT has no time field: reception time
+    t_nav = np.array([m._timestamp for m in nav])
+    j = np.clip(np.searchsorted(t_at, t_nav), 0, len(at) - 1)
+    close = np.abs(t_at[j] - t_nav) < 0.004  # the same 10 ms controller step
+    assert close.sum() > 5
+    roll_nav = np.array([m.nav_roll for m in nav])
+    assert np.max(np.abs(np.degrees(e[j[close], 0]) - roll_nav[close])) < 1.0
+    # airborne, the target leads the attitude the vehicle then has (hover-ish flight: within a few degrees)
+    att = _by_type(msgs, "ATTITUDE")
+    t_att = np.array([m._timestamp for m in att])
+    armed = np.array([m.thrust for m in at]) > 0.2
+    k = np.clip(np.searchsorted(t_att, t_at[armed]), 0, len(att) - 1)
+    pitch_att = np.array([att[i].pitch for i in k])
+    assert np.median(np.abs(e[armed, 1] - pitch_att)) < math.radians(3)
+    assert 0.2 < np.median(np.array([m.thrust for m in at])[armed]) < 0.6  # hover near mid-throttle
+    # every message the default flight has is there with the same fields (only sequence numbers moved)
+    base = [m for m in _read(nominal[0])]
+    mine = [m for m in msgs if m.get_type() not in ("ATTITUDE_TARGET", "NAV_CONTROLLER_OUTPUT")]
+    assert len(base) == len(mine)
+    for a, b in zip(base, mine, strict=True):
+        assert a.get_type() == b.get_type() and a.get_payload() == b.get_payload()
+
+
+def test_control_rates_flag_checks_its_values(tmp_path, capsys):
+    rc = main(["simulate", "-o", str(tmp_path / "x.tlog"), "--control-rates", "20"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and "--control-rates" in err

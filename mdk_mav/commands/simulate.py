@@ -44,11 +44,30 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rates", metavar="ATT,POS,MOT", default=None,
                    help="telemetry stream rates in Hz: ATTITUDE, LOCAL_POSITION_NED, SERVO_OUTPUT_RAW "
                         "(0.5..200 each; default 50,30,50)")
+    p.add_argument("--control-rates", metavar="TARGET,NAV", default=None,
+                   help="the control loop's streams in Hz: ATTITUDE_TARGET, NAV_CONTROLLER_OUTPUT (0 = not "
+                        "sent, 0.5..200 each; default 0,0: off, the bundled logs' bytes)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 RATE_STREAMS = ("ATTITUDE", "LOCAL_POSITION_NED", "SERVO_OUTPUT_RAW")
+CONTROL_STREAMS = ("ATTITUDE_TARGET", "NAV_CONTROLLER_OUTPUT")
 RATE_RANGE = (0.5, 200.0)
+
+
+def parse_control_rates(text: str | None) -> dict[str, float]:
+    """``"TARGET,NAV"`` Hz -> {message: Hz} for the rates above 0 ({} for None); one-line MdkError else."""
+    if text is None:
+        return {}
+    try:
+        hz = [float(x) for x in text.split(",")]
+    except ValueError:
+        hz = []
+    lo, hi = RATE_RANGE
+    if len(hz) != 2 or not all(h == 0 or lo <= h <= hi for h in hz):
+        raise MdkError(f"simulate: --control-rates must be two rates TARGET,NAV, each 0 or {lo:g}..{hi:g} "
+                       f"Hz, got {text!r}")
+    return {name: h for name, h in zip(CONTROL_STREAMS, hz, strict=True) if h > 0}
 
 
 def parse_rates(text: str | None) -> dict[str, float] | None:
@@ -69,6 +88,7 @@ def parse_rates(text: str | None) -> dict[str, float] | None:
 
 def run(args: argparse.Namespace, cfg) -> int:
     rates = parse_rates(args.rates)  # a bad value is one line before the slow imports
+    control = parse_control_rates(args.control_rates)
     try:
         import rotorpy  # noqa: F401
         from rotorpy.trajectories import minsnap  # noqa: F401  (needs cvxopt)
@@ -81,7 +101,7 @@ def run(args: argparse.Namespace, cfg) -> int:
                      trajectory=args.trajectory, physics_hz=args.physics_hz, fault_onset=args.fault_onset,
                      fault_magnitude=args.fault_magnitude, fault_rotor=args.fault_rotor,
                      fault_profile=args.fault_profile, frame=args.frame, speed_scale=args.speed_scale,
-                     stream_hz=rates,
+                     stream_hz={**(rates or {}), **control} or None,
                      progress=not args.no_progress and sys.stderr.isatty())
     side = simulate(req)
     # Record how the file was made, so it can be regenerated.
@@ -95,6 +115,8 @@ def run(args: argparse.Namespace, cfg) -> int:
         argv += ["--speed-scale", f"{args.speed_scale:g}"]
     if args.rates is not None:
         argv += ["--rates", ",".join(f"{v:g}" for v in rates.values())]
+    if control:
+        argv += ["--control-rates", ",".join(f"{control.get(n, 0.0):g}" for n in CONTROL_STREAMS)]
     if args.physics_hz != 100.0:
         argv += ["--physics-hz", f"{args.physics_hz:g}"]
     for flag, val in (("--fault-onset", args.fault_onset), ("--fault-magnitude", args.fault_magnitude),

@@ -65,6 +65,11 @@ class FlightRecord:
     omega_max: np.ndarray  # (n,) reachable rotor speed rad/s
     wall_s: float = 0.0
     info: dict = field(default_factory=dict)
+    # What the SE3 controller commanded at each step (what an autopilot's ATTITUDE_TARGET and
+    # NAV_CONTROLLER_OUTPUT carry); None in records built by hand. Disarmed: the current attitude, 0, 0.
+    cmd_q: np.ndarray | None = None  # (n, 4) [i j k w] desired attitude, body FLU -> world ENU
+    cmd_rates: np.ndarray | None = None  # (n, 3) FLU rad/s: the rate command (PD on the attitude error)
+    cmd_thrust: np.ndarray | None = None  # (n,) collective thrust / the rotors' nominal maximum, 0..1
 
 
 @dataclass
@@ -123,6 +128,8 @@ def _fly(plan: FlightPlan, dist: Disturbances, nrotor, *, physics_hz: float,
     widths = {"pos": 3, "vel": 3, "quat": 4, "rates": 3, "rotor": nr, "u": nr, "wind": 3, "ref": 3}
     rec = {k: np.zeros((n, d)) for k, d in widths.items()}
     scal = {k: np.zeros(n) for k in ("voltage", "current", "soc", "omega_max")}
+    cmds = {"cmd_q": np.zeros((n, 4)), "cmd_rates": np.zeros((n, 3)), "cmd_thrust": np.zeros(n)}
+    thrust_max = nr * float(params["k_eta"]) * OMEGA_MAX_NOMINAL**2  # N, all rotors at the nominal top speed
     armed_arr = np.zeros(n, dtype=bool)
     t_arr = np.arange(n) * dt
     state = {k: np.array(v, dtype=float) for k, v in start.items()}
@@ -144,11 +151,15 @@ def _fly(plan: FlightPlan, dist: Disturbances, nrotor, *, physics_hz: float,
         if armed:
             if nr != 4:  # the N-rotor mixer budgets yaw within the speeds the autopilot believes reachable
                 ctrl.omega_max = omega_max
-            cmd = ctrl.update(t, state, flat)["cmd_motor_speeds"]
+            out = ctrl.update(t, state, flat)
+            cmd = out["cmd_motor_speeds"]
+            cmds["cmd_q"][k], cmds["cmd_rates"][k] = out["cmd_q"], out["cmd_w"]
+            cmds["cmd_thrust"][k] = min(max(float(out["cmd_thrust"]) / thrust_max, 0.0), 1.0)
             yaw_limited += int(getattr(ctrl, "yaw_scale", 1.0) < 1.0)
             u = np.clip(cmd / omega_max, SPIN_ARMED, 1.0)
         else:
             u = np.zeros(nr)
+            cmds["cmd_q"][k] = state["q"]  # disarmed: no target; the attitude as it is, no rate, no thrust
         motor_cmd = u * omega_max
         if dist.motor is not None:
             motor_cmd = motor_cmd * dist.motor.speed_scale(t)
@@ -190,4 +201,4 @@ def _fly(plan: FlightPlan, dist: Disturbances, nrotor, *, physics_hz: float,
     logger.info("sim_flown", sim_s=round(plan.duration, 1), wall_s=round(wall, 1),
                 realtime_factor=round(plan.duration / max(wall, 1e-9), 2), physics_hz=physics_hz)
     info = {"yaw_limited_fraction": round(yaw_limited / max(int(armed_arr.sum()), 1), 4)} if nr != 4 else {}
-    return FlightRecord(t=t_arr, armed=armed_arr, wall_s=wall, info=info, **rec, **scal)
+    return FlightRecord(t=t_arr, armed=armed_arr, wall_s=wall, info=info, **rec, **scal, **cmds)

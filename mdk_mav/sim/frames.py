@@ -87,6 +87,20 @@ def euler_zyx(R: np.ndarray) -> np.ndarray:
     return out[0] if single else out
 
 
+def euler_to_quat_wxyz(euler: np.ndarray) -> np.ndarray:
+    """ZYX Euler angles (roll, pitch, yaw), shape (3,) or (n, 3) -> unit quaternions [w, x, y, z] (MAVLink's
+    order, e.g. ATTITUDE_TARGET.q) of R = Rz(yaw) Ry(pitch) Rx(roll); the inverse of ``euler_zyx``."""
+    e = np.asarray(euler, dtype=float)
+    single = e.ndim == 1
+    e = np.atleast_2d(e)
+    cr, sr = np.cos(e[:, 0] / 2), np.sin(e[:, 0] / 2)
+    cp, sp = np.cos(e[:, 1] / 2), np.sin(e[:, 1] / 2)
+    cy, sy = np.cos(e[:, 2] / 2), np.sin(e[:, 2] / 2)
+    q = np.stack([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+                  cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy], axis=1)
+    return q[0] if single else q
+
+
 def rotorpy_quat_to_ned_euler(q: np.ndarray) -> np.ndarray:
     """rotorpy attitude quaternion(s) (ENU world, FLU body) -> ArduPilot (roll, pitch, yaw) in NED/FRD."""
     return euler_zyx(enu_flu_to_ned_frd(quat_to_matrix(q)))

@@ -16,6 +16,25 @@ Airframes: HEARTBEAT carries the frame's MAV_TYPE and SERVO_OUTPUT_RAW servo1..N
 (unused channels up to servo8 are 0). Hexa and octa logs also hold the GCS's parameter download just after
 the first heartbeat (PARAM_VALUE FRAME_CLASS, FRAME_TYPE and the motor output range), as a real tlog does;
 quad logs have none, so they stay the bytes they were before frames existed.
+
+Control-loop streams (off by default, 0 Hz in STREAM_HZ, so the bundled tlogs keep their bytes): what the
+SE3 controller commanded, as ArduCopter reports its attitude controller's target (``stream_hz`` turns
+them on, e.g. {"ATTITUDE_TARGET": 10.0}):
+
+* ATTITUDE_TARGET (ArduCopter 4.x ``send_attitude_target``: the attitude controller's target quaternion
+  [w x y z] in NED/FRD, its body rates, ``thrust`` = the throttle in, 0..1; ArduCopter puts it in no SRx_
+  stream group, a GCS asks for it with MAV_CMD_SET_MESSAGE_INTERVAL, message 83): here q = the commanded
+  attitude, body rates = the rate command (FRD, rad/s), thrust = commanded collective thrust over the
+  rotors' nominal maximum;
+* NAV_CONTROLLER_OUTPUT (``send_nav_controller_output``, stream group EXTENDED_STATUS, SRx_EXT_STAT):
+  nav_roll / nav_pitch = the target roll / pitch in degrees, nav_bearing = the target yaw in whole
+  degrees (-180..180), target_bearing = the bearing to the reference position (0..360), wp_dist = the
+  distance to it (m), alt_error = reference altitude minus altitude (m, positive below the target),
+  aspd_error and xtrack_error 0 (a copter fills neither outside AUTO).
+
+Both are the controller's output held between control steps (like SERVO_OUTPUT_RAW), noiseless, drawn on
+their own random generator: turning them on adds frames (so later frames' sequence numbers move) but
+changes no field of any other message.
 """
 
 from __future__ import annotations
@@ -32,7 +51,12 @@ from mdk_mav.sim.flight import SPIN_ARMED, FlightRecord
 
 STREAM_HZ = {"HEARTBEAT": 1.0, "SYS_STATUS": 1.0, "ATTITUDE": 50.0, "LOCAL_POSITION_NED": 30.0,
              "SERVO_OUTPUT_RAW": 50.0}
-_ORDER = {k: i for i, k in enumerate(STREAM_HZ)} | {"PARAM_VALUE": len(STREAM_HZ)}
+# the control-loop streams: configured like the others (stream_hz), 0 Hz = not sent, the default; a stream
+# that is not sent is not listed in the rates or counts write_tlog reports (sidecars keep their content)
+CONTROL_STREAM_HZ = {"ATTITUDE_TARGET": 0.0, "NAV_CONTROLLER_OUTPUT": 0.0}
+CONTROL_STREAMS = tuple(CONTROL_STREAM_HZ)
+_ORDER = {"HEARTBEAT": 0, "SYS_STATUS": 1, "ATTITUDE": 2, "LOCAL_POSITION_NED": 3, "SERVO_OUTPUT_RAW": 4,
+          "PARAM_VALUE": 5, "ATTITUDE_TARGET": 6, "NAV_CONTROLLER_OUTPUT": 7}
 PARAMS_AT_S = 0.3  # the GCS asks for the parameters once it has seen the first heartbeat
 PARAM_SPACING_S = 0.004
 
@@ -101,13 +125,58 @@ def _param_events(frame: Airframe, m, seed: int, timing: Timing) -> list[tuple[f
     return out
 
 
+def _control_events(rec: FlightRecord, rates: dict[str, float], m, seed: int, timing: Timing,
+                    euler_of) -> list[tuple[float, int, object]]:
+    """ATTITUDE_TARGET / NAV_CONTROLLER_OUTPUT frames at their configured rates (module docstring)."""
+    on = {name: float(rates.get(name, 0.0)) for name in CONTROL_STREAMS if float(rates.get(name, 0.0)) > 0}
+    if not on:
+        return []
+    if rec.cmd_q is None or rec.cmd_rates is None or rec.cmd_thrust is None:
+        raise ValueError("the flight record has no controller commands: cannot write "
+                         f"{', '.join(on)} (fly it with sim.flight.fly)")
+    rng = np.random.default_rng([seed, 17])  # their own generator (timing and latency only)
+    t_phys = rec.t
+    duration = float(t_phys[-1])
+    des = euler_of(rec.cmd_q)  # (n, 3) desired roll pitch yaw, NED/FRD
+    quat = frames.euler_to_quat_wxyz(des)
+    rate_frd = frames.flu_to_frd(rec.cmd_rates)
+    pos_ned, ref_ned = frames.enu_to_ned(rec.pos), frames.enu_to_ned(rec.ref)
+    out = []
+    for name, hz in on.items():
+        ts = sample_times(duration, hz, rng, timing.sched_jitter_s)
+        k = np.clip(np.searchsorted(t_phys, ts, side="right") - 1, 0, len(t_phys) - 1)
+        ms = np.rint((timing.boot_offset_s + ts) * 1000.0).astype(np.int64)
+        if name == "ATTITUDE_TARGET":
+            msgs = [m.MAVLink_attitude_target_message(int(ms[i]), 0, [float(v) for v in quat[j]],
+                                                      *map(float, rate_frd[j]), float(rec.cmd_thrust[j]))
+                    for i, j in enumerate(k)]
+        else:  # NAV_CONTROLLER_OUTPUT
+            d = ref_ned[k] - pos_ned[k]
+            bearing = np.rint(np.degrees(np.arctan2(d[:, 1], d[:, 0])) % 360.0).astype(int) % 360
+            dist = np.minimum(np.rint(np.hypot(d[:, 0], d[:, 1])), 65535).astype(int)
+            roll, pitch = np.degrees(des[k, 0]), np.degrees(des[k, 1])
+            yaw = np.rint(np.degrees(frames.wrap_pi(des[k, 2]))).astype(int)
+            msgs = [m.MAVLink_nav_controller_output_message(float(roll[i]), float(pitch[i]), int(yaw[i]),
+                                                            int(bearing[i]), int(dist[i]), float(-d[i, 2]),
+                                                            0.0, 0.0) for i in range(len(ts))]
+        lat = np.minimum(timing.latency_s + rng.exponential(timing.latency_tail_s, len(ts)),
+                         timing.latency_max_s)
+        out.extend(zip((ts + lat).tolist(), [_ORDER[name]] * len(ts), msgs, strict=True))
+    return out
+
+
 def stream_rates(overrides: dict[str, float] | None = None) -> dict[str, float]:
     """STREAM_HZ with some streams' rates replaced (a real autopilot's SRx_ rates differ per link); an
-    unknown stream or a rate outside 0.2..200 Hz is a ValueError naming it."""
+    unknown stream or a rate outside 0.2..200 Hz is a ValueError naming it (the control-loop streams also
+    take 0: not sent)."""
     out = dict(STREAM_HZ)
+    known = {**STREAM_HZ, **CONTROL_STREAM_HZ}
     for name, hz in (overrides or {}).items():
-        if name not in STREAM_HZ:
-            raise ValueError(f"unknown stream {name!r} (streams: {', '.join(STREAM_HZ)})")
+        if name not in known:
+            raise ValueError(f"unknown stream {name!r} (streams: {', '.join(known)})")
+        if name in CONTROL_STREAMS and float(hz) == 0.0:
+            out.pop(name, None)
+            continue
         if not 0.2 <= float(hz) <= 200.0:
             raise ValueError(f"stream {name} rate {hz:g} Hz is outside 0.2..200 Hz")
         out[name] = float(hz)
@@ -157,6 +226,8 @@ def write_tlog(rec: FlightRecord, path: str | Path, *, seed: int, timing: Timing
         return np.rint((timing.boot_offset_s + ts) * 1000.0).astype(np.int64)
 
     for name, hz in rates.items():
+        if name in CONTROL_STREAMS:
+            continue  # their own generator, below: the other streams draw what they always drew
         ts = sample_times(duration, hz, rng, timing.sched_jitter_s)
         if name == "HEARTBEAT":
             ts[0] = 0.0  # the log opens on the autopilot's heartbeat
@@ -204,8 +275,9 @@ def write_tlog(rec: FlightRecord, path: str | Path, *, seed: int, timing: Timing
         events.extend(zip((ts + lat).tolist(), [_ORDER[name]] * n, msgs, strict=True))
 
     events.extend(_param_events(frame, m, seed, timing))
+    events.extend(_control_events(rec, rates, m, seed, timing, euler_of=frames.rotorpy_quat_to_ned_euler))
     events.sort(key=lambda e: (e[0], e[1]))
-    counts = dict.fromkeys(STREAM_HZ, 0)
+    counts = dict.fromkeys(rates, 0)
     out = bytearray()
     t0_us = int(round(timing.epoch0 * 1e6))
     for t_rx, _, msg in events:
