@@ -130,6 +130,9 @@ model:                      # the twin's model (used by `train`; a checkpoint ca
   fusion: softmax           # softmax (w_i >= 0, sum 1) | free (unconstrained w_i) | concat (192-wide decoder input)
   rnn_window: 20            # past samples seen by the LSTM/GRU baselines
   rollout: latent           # MDK/Koopman multi-step: latent = K_x z + K_u u from one encoding | window = re-embed
+  extras: []                # the control loop's signals read beside the state: att_target rates rates_target
+                            # velocity (layout.EXTRA_GROUPS); [] = the 10-D state only (paper)
+  extras_in: both           # where att_target / rates_target enter: both | embedding (encoder) | control (K_u)
   # beyond the paper (preset paper switches it back):
   formulation: relative     # relative (increments, pose relative to the current sample) | kinematic (the relative
                             # window, target = residual on constant velocity) | damped (kinematic, the prior's

@@ -78,6 +78,12 @@ class ModelConfig:
     # MDK/Koopman multi-step predictions: "latent" = encode once, then K_x z + K_u u (the paper); "window" =
     # re-embed each predicted state like the other models (the window-feedback rollout)
     rollout: str = _f("latent", choices=("latent", "window"))
+    # the control loop's signals the model reads beside the state (layout.EXTRA_GROUPS: att_target, rates,
+    # rates_target, velocity; [] = the paper's 10-D input). The state stays what is predicted and scored.
+    extras: list[str] = _f([])
+    # where the setpoint groups (att_target, rates_target) enter the MDK: the encoder's delay embedding, the
+    # Koopman control u next to the motors (K_u), or both; rates and velocity are state: the embedding
+    extras_in: str = _f("both", choices=("both", "embedding", "control"))
 
 
 @dataclass

@@ -70,3 +70,20 @@ def extra_slice(group: str) -> slice:
     """Columns of one extra group in E (``"rates"`` -> slice(3, 6))."""
     i = list(EXTRA_GROUPS).index(group)
     return slice(3 * i, 3 * i + 3)
+
+
+# the autopilot's commands (they enter the Koopman control u next to the motors); the others are state
+CONTROL_GROUPS = ("att_target", "rates_target")
+
+
+def extra_columns(groups) -> list[int]:
+    """Columns of EXTRA_FIELDS the groups occupy, in the contract's order (ValueError on an unknown one)."""
+    unknown = [g for g in groups if g not in EXTRA_GROUPS]
+    if unknown:
+        raise ValueError(f"unknown extra signal group(s) {', '.join(unknown)} "
+                         f"(known: {', '.join(EXTRA_GROUPS)})")
+    cols = []
+    for i, g in enumerate(EXTRA_GROUPS):
+        if g in groups:
+            cols += [3 * i, 3 * i + 1, 3 * i + 2]
+    return cols

@@ -43,7 +43,7 @@ def horizon_predictions(model: Any, X: np.ndarray, horizon: int, first: int = 0)
     horizon = int(horizon)
     if horizon < 1:
         raise ValueError(f"horizon must be >= 1, got {horizon}")
-    out = np.full(X.shape, np.nan)
+    out = np.full((len(X), layout.state_dim(getattr(model, "n_motors", 4))), np.nan)  # rows may carry extras
     targets = np.arange(max(int(model.history) - 1 + horizon, int(first)), len(X))
     for a in range(0, len(targets), _ROLLOUT_CHUNK):
         tg = targets[a : a + _ROLLOUT_CHUNK]

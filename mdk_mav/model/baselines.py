@@ -75,7 +75,7 @@ class _RNN(Forecaster):
     def __init__(self, mcfg: ModelConfig | None = None, n_motors: int = 4):
         mcfg = mcfg or ModelConfig()
         super().__init__(mcfg, history=mcfg.rnn_window, n_motors=n_motors)
-        self.rnn = self.cell(self.dim, mcfg.hidden, batch_first=True, bidirectional=self.bidirectional)
+        self.rnn = self.cell(self.width, mcfg.hidden, batch_first=True, bidirectional=self.bidirectional)
         self.drop = nn.Dropout(mcfg.dropout)
         self.head = nn.Linear(mcfg.hidden * (2 if self.bidirectional else 1), self.dim)
 
@@ -127,9 +127,9 @@ class DMDc(Forecaster):
         lags = [lag for t, n in embeds for lag in ft.embed_lags(t, n)]
         super().__init__(mcfg, history=ft.history_for(mcfg.taus, mcfg.lengths), lags=lags, n_motors=n_motors)
         self.phi_rows = torch.tensor([self.row(lag) for t, n in embeds for lag in ft.embed_lags(t, n)])
-        d = self.dim * len(self.phi_rows)
+        d = self.width * len(self.phi_rows)
         self.A = nn.Parameter(torch.zeros(self.dim, d))
-        self.B = nn.Parameter(torch.zeros(self.dim, self.n_motors))
+        self.B = nn.Parameter(torch.zeros(self.dim, self.n_u))
         self.c = nn.Parameter(torch.zeros(self.dim))
 
     def reset_parameters(self) -> None:
@@ -143,7 +143,9 @@ class DMDc(Forecaster):
     def _core(self, F, u):
         return self._phi(F) @ self.A.T + u @ self.B.T + self.c
 
-    def _numpy_kernel(self) -> LinearKernel:
+    def _numpy_kernel(self) -> LinearKernel | None:
+        if self.n_extra:  # the numpy kernel knows the state only
+            return None
         return LinearKernel(self, self.phi_rows.numpy(), self.A, self.B, self.c)
 
     def solve(self, train, val, tcfg) -> dict:
@@ -162,7 +164,7 @@ class DMDc(Forecaster):
                 G, R = (g, r) if G is None else (G + g, R + r)
         lam = self.ridge * float(torch.diagonal(G).mean()) + 1e-12
         theta = np.linalg.solve(G.numpy() + lam * np.eye(G.shape[0]), R.numpy())  # (d + N + 1, D)
-        d, m = self.A.shape[1], self.n_motors
+        d, m = self.A.shape[1], self.n_u
         with torch.no_grad():
             self.A.copy_(torch.from_numpy(theta[:d].T))
             self.B.copy_(torch.from_numpy(theta[d : d + m].T))

@@ -20,7 +20,9 @@ def as_arrays(segments, dim: int | None = None) -> list[np.ndarray]:
     """Segments, StateSeries, (n, D) arrays or a list of either -> list of float64 (n, D) arrays.
 
     D = N + 6 for a frame of N motors (mdk_mav.layout): ``dim`` when given, else any valid D, the same
-    for all."""
+    for all. Arrays of D + 12 columns (the state and the contract's extras, layout.EXTRA_FIELDS) pass as
+    they are, and a Segment with extras (``.E``, (n, 12)) gives that; a list mixing the two pads the
+    state-only ones with NaN extras."""
     if segments is None:
         return []
     if hasattr(segments, "segments"):  # a StateSeries
@@ -30,13 +32,31 @@ def as_arrays(segments, dim: int | None = None) -> list[np.ndarray]:
     out = []
     for s in segments:
         X = np.asarray(getattr(s, "X", s), dtype=np.float64)
-        want = dim if dim is not None else (out[0].shape[1] if out else None)
-        ok_dim = X.ndim == 2 and (X.shape[1] == want if want is not None
-                                  else layout.MIN_MOTORS <= X.shape[1] - layout.N_POSE <= layout.MAX_MOTORS)
+        E = getattr(s, "E", None)
+        if E is not None and X.ndim == 2:
+            X = np.hstack([X, np.asarray(E, dtype=np.float64)])
+        want = dim if dim is not None else (state_width(out[0]) if out else None)
+        lo, hi = layout.MIN_MOTORS + layout.N_POSE, layout.MAX_MOTORS + layout.N_POSE
+        if X.ndim != 2:
+            ok_dim = False
+        elif want is not None:  # the state, then up to the 12 extras (all of them, or a model's selection)
+            ok_dim = want <= X.shape[1] <= want + layout.N_EXTRA
+        else:
+            ok_dim = lo <= state_width(X) <= hi
         if not ok_dim:
             raise ValueError(f"expected (n, {want or 'N + 6'}) state arrays, got shape {X.shape}")
         out.append(X)
+    if {X.shape[1] - state_width(X) for X in out} == {0, layout.N_EXTRA}:  # with and without extras: NaN
+        pad = layout.N_EXTRA
+        out = [X if X.shape[1] > state_width(X) else np.hstack([X, np.full((len(X), pad), np.nan)])
+               for X in out]
     return out
+
+
+def state_width(X: np.ndarray) -> int:
+    """The state's columns of an (n, D) or (n, D + 12) array (a frame has at most 14 state channels)."""
+    w = X.shape[1]
+    return w - layout.N_EXTRA if w - layout.N_EXTRA >= layout.MIN_MOTORS + layout.N_POSE else w
 
 
 def slices(segs: list[np.ndarray], history: int, extra: int) -> tuple[np.ndarray, np.ndarray]:
@@ -61,8 +81,8 @@ def cache(model, segs: list[np.ndarray], steps: int = 1) -> tuple[dict, np.ndarr
     Xs = np.concatenate(segs)
     Xt = torch.from_numpy(Xs)
     n = len(Xs)
-    F = torch.zeros(n, len(model.lags), model.dim)
-    U = torch.zeros(n, model.n_motors)
+    F = torch.zeros(n, len(model.lags), model.width)
+    U = torch.zeros(n, model.n_u)
     Q = torch.zeros(n, model.dim)
     ks, off = [], 0
     with torch.no_grad():

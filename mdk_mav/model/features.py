@@ -120,3 +120,60 @@ def fit_damping(steps: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
 def horizon_samples(seconds: float, rate_hz: float) -> int:
     """Rollout horizon in samples for a duration at a grid rate (at least one step)."""
     return max(1, int(math.floor(seconds * rate_hz + 0.5)))
+
+
+# ------------------------------------------------------------------ the control loop's signals (issue 21)
+# A model that reads extras (layout.EXTRA_GROUPS; ModelConfig.extras) sees windows of state + its extras'
+# columns: (B, T, D + n_extra), the extras in the contract's order. ``groups`` = the model's groups.
+
+
+def relative_extras(WE: torch.Tensor, W: torch.Tensor, groups) -> torch.Tensor:
+    """Extras of windows (B, T, n_extra) in the "relative" frame of the state windows W (B, T, D): the
+    attitude setpoint as the setpoint error des - actual of each row (yaw wrapped: heading-invariant),
+    velocity with its horizontal part in the heading frame of the newest row (as the positions are);
+    body rates and rate setpoints are body-frame already."""
+    R = WE.clone()
+    c = 0
+    for g in ("att_target", "rates", "rates_target", "velocity"):
+        if g not in groups:
+            continue
+        if g == "att_target":
+            R[..., c : c + 3] = WE[..., c : c + 3] - W[..., ROLL:]
+            R[..., c + 2] = wrap_angle(R[..., c + 2])
+        elif g == "velocity":
+            R[..., c], R[..., c + 1] = to_heading(WE[..., c], WE[..., c + 1], W[:, -1:, YAW])
+        c += 3
+    return R
+
+
+def body_rates_from_euler(prev: torch.Tensor, cur: torch.Tensor, dt: float) -> torch.Tensor:
+    """FRD body rates (B, 3) from two attitudes (B, >= 3: ... roll pitch yaw last) dt apart: the Euler angle
+    rates of the step, mapped at its midpoint (p = phi' - sin(theta) psi', q = cos(phi) theta' + sin(phi)
+    cos(theta) psi', r = -sin(phi) theta' + cos(phi) cos(theta) psi')."""
+    d = (cur[..., ROLL:] - prev[..., ROLL:]) / dt
+    d[..., 2] = wrap_angle(cur[..., YAW] - prev[..., YAW]) / dt
+    phi = 0.5 * (cur[..., ROLL] + prev[..., ROLL])
+    th = 0.5 * (cur[..., PITCH] + prev[..., PITCH])
+    p = d[..., 0] - torch.sin(th) * d[..., 2]
+    q = torch.cos(phi) * d[..., 1] + torch.sin(phi) * torch.cos(th) * d[..., 2]
+    r = -torch.sin(phi) * d[..., 1] + torch.cos(phi) * torch.cos(th) * d[..., 2]
+    return torch.stack([p, q, r], dim=-1)
+
+
+def next_extras(recorded: torch.Tensor, prev: torch.Tensor, cur: torch.Tensor, groups,
+                dt: float) -> torch.Tensor:
+    """The extras of a *predicted* row (window-feedback rollouts): the setpoints as recorded (the
+    autopilot's commands are known inputs, like the recorded motors), the body rates and the velocity
+    derived from the predicted step prev -> cur (states (B, D)): what the vehicle would be doing, not what it
+    was measured doing (no measurement after the rollout's start is read)."""
+    out = recorded.clone()
+    c = 0
+    for g in ("att_target", "rates", "rates_target", "velocity"):
+        if g not in groups:
+            continue
+        if g == "rates":
+            out[:, c : c + 3] = body_rates_from_euler(prev, cur, dt)
+        elif g == "velocity":
+            out[:, c : c + 3] = (cur[:, X : Z + 1] - prev[:, X : Z + 1]) / dt
+        c += 3
+    return out

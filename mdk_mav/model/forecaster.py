@@ -32,6 +32,15 @@ A model knows no trainer: ``mdk_mav.training.fit.fit(model, ...)`` fits it. Else
 batches in ``batches.py``, the z-scores in ``normalize.py``, metrics in ``metrics.py``, the numpy fast path
 in ``kernel.py``.
 
+Extras (issue 21, ``model.extras``): a model may read the control loop's signals beside the state
+(layout.EXTRA_GROUPS). Its arrays are then the state and its extras' columns side by side, (n, D +
+n_extra) (``check_states`` takes states (n, D), the state + the 12 contract extras (n, D + 12), or that
+selection; missing extras are NaN and read as their training mean: the model falls back to the state).
+The extras enter the network input F next to the state at every lag (setpoints as the setpoint error
+des - actual, velocity in the heading frame: ``features.relative_extras``), and the setpoint groups also
+enter the control ``u`` next to the motors (``model.extras_in``: both | embedding | control). The target,
+the predictions and every score stay the D-channel state.
+
 A subclass implements ``_core(F, u) -> q`` (normalized window (B, T, D) and normalized current motors
 (B, N) -> normalized target (B, D), D = N + 6) and may override ``_train_loss`` (MDK adds its L1/L2
 terms), ``solve`` (a model fitted in closed form: DMDc's least squares), ``_rollout_batch`` (MDK rolls out
@@ -75,6 +84,23 @@ class Forecaster(nn.Module):
         self.dim = d = layout.state_dim(self.n_motors)
         self.mcfg = copy.deepcopy(mcfg) if mcfg is not None else ModelConfig()
         self.mcfg.kind = self.kind
+        if self.kind in ("persistence", "constvel"):
+            self.mcfg.extras = []  # the kinematic baselines read the state only, whatever the config says
+        # the extra signal groups this model reads, in the contract's order, and their layout
+        self.extras = tuple(g for g in layout.EXTRA_GROUPS if g in (self.mcfg.extras or []))
+        self.extra_cols = layout.extra_columns(self.mcfg.extras or [])
+        self.n_extra = len(self.extra_cols)
+        self.width = d + self.n_extra  # the network input's channels per lag
+        ctrl = [3 * i + j for i, g in enumerate(self.extras) if g in layout.CONTROL_GROUPS for j in range(3)]
+        where = getattr(self.mcfg, "extras_in", "both")
+        # the commands that join u: the roll / pitch setpoints as they are (body angles: heading-invariant)
+        # and the rate setpoints; never a measured quantity, so a rollout's u at a future step reads only
+        # the recorded commands (the setpoint *error* des - actual would read the measured attitude)
+        cmds = [3 * i + j for i, g in enumerate(self.extras) if g in layout.CONTROL_GROUPS
+                for j in ((0, 1) if g == "att_target" else (0, 1, 2))]
+        self.u_extra = cmds if where in ("both", "control") else []
+        self.f_mask = ctrl if where == "control" else []  # setpoint channels kept out of the embedding
+        self.n_u = self.n_motors + len(self.u_extra)
         # the kinematic prior reads x[k-1]: every model of that formulation sees at least two samples
         self.history = max(int(history), 2 if self.mcfg.formulation in ("kinematic", "damped") else 1)
         self.meta: dict = {}
@@ -86,8 +112,8 @@ class Forecaster(nn.Module):
         n_lags = len(lags)
         self.register_buffer("state_mean", torch.zeros(d, dtype=torch.float64))
         self.register_buffer("state_std", torch.ones(d, dtype=torch.float64))
-        self.register_buffer("in_mean", torch.zeros(n_lags, d, dtype=torch.float64))
-        self.register_buffer("in_std", torch.ones(n_lags, d, dtype=torch.float64))
+        self.register_buffer("in_mean", torch.zeros(n_lags, self.width, dtype=torch.float64))
+        self.register_buffer("in_std", torch.ones(n_lags, self.width, dtype=torch.float64))
         self.register_buffer("q_mean", torch.zeros(d, dtype=torch.float64))
         self.register_buffer("q_std", torch.ones(d, dtype=torch.float64))
         # per-channel shrinkage of the learned residual towards the formulation's prior (persistence for
@@ -96,10 +122,25 @@ class Forecaster(nn.Module):
         self.register_buffer("gate", torch.ones(d, dtype=torch.float64))
         # the damped prior's per-channel velocity retention ("damped": fitted with the z-scores; else 1)
         self.register_buffer("beta", torch.ones(d, dtype=torch.float64))
+        # z-scores of the commands in u beyond the motors (fitted with the others; model.extras)
+        self.register_buffer("u_mean", torch.zeros(len(self.u_extra), dtype=torch.float64))
+        self.register_buffer("u_std", torch.ones(len(self.u_extra), dtype=torch.float64))
+        # the grid step (s) the model was fitted at: window-feedback rollouts derive a predicted row's body
+        # rates and velocity from the predicted step (features.next_extras)
+        self.register_buffer("sample_dt", torch.tensor(0.05, dtype=torch.float64))
 
     def check_states(self, X) -> np.ndarray:
-        """X as float64 (n, D) for this model's frame, or a ValueError naming the shapes."""
-        return check_states(X, self.dim)
+        """X as float64 (n, width) for this model: states (n, D) (extras NaN), states + the 12 contract
+        extras (n, D + 12, layout.EXTRA_FIELDS) or already this model's (n, width); else a ValueError."""
+        X = np.asarray(X, dtype=np.float64)
+        if X.ndim == 2 and X.shape[1] == self.width:
+            return X
+        if X.ndim == 2 and X.shape[1] == self.dim + layout.N_EXTRA:
+            return np.ascontiguousarray(X[:, list(range(self.dim)) + [self.dim + c for c in self.extra_cols]])
+        X = check_states(X, self.dim)
+        if self.n_extra:  # no extras in this data: NaN, read as the training mean (the state alone)
+            X = np.hstack([X, np.full((len(X), self.n_extra), np.nan)])
+        return X
 
     # ------------------------------------------------------------------ formulation: frames and units
     @property
@@ -122,21 +163,46 @@ class Forecaster(nn.Module):
         return self.lags.index(lag)
 
     def _present(self, W: torch.Tensor) -> torch.Tensor:
-        """Physical windows (B, history, D) -> the rows the network reads, in the formulation's frame."""
+        """Physical windows (B, history, width) -> the rows the network reads, in the formulation's frame."""
         W = W[:, self.input_rows]
-        return ft.relative_window(W) if self.relative else W
+        S = W[..., : self.dim]
+        R = ft.relative_window(S) if self.relative else S
+        if not self.n_extra:
+            return R
+        E = W[..., self.dim :]
+        E = ft.relative_extras(E, S, self.extras) if self.relative else E
+        return torch.cat([R, E], dim=-1)
 
     def _prep(self, W: torch.Tensor) -> torch.Tensor:
-        """Physical float64 windows (B, history, D) -> normalized float32 input (B, len(lags), D)."""
-        return ((self._present(W) - self.in_mean) / self.in_std).float()
+        """Physical float64 windows (B, history, width) -> normalized float32 input (B, len(lags), width);
+        a missing extra (NaN) reads as its training mean (0), setpoints kept out with extras_in control."""
+        F = (self._present(W) - self.in_mean) / self.in_std
+        if self.n_extra:
+            F = torch.nan_to_num(F, nan=0.0)
+            if self.f_mask:
+                F[..., [self.dim + c for c in self.f_mask]] = 0.0
+        return F.float()
+
+    def _u_commands(self, x: torch.Tensor) -> torch.Tensor:
+        """The recorded commands of samples (B, width) that join u, physical (B, n_u - N)."""
+        return x[:, [self.dim + c for c in self.u_extra]]
 
     def _u(self, x: torch.Tensor) -> torch.Tensor:
-        """Current motors (B, D) physical -> normalized control input (B, N)."""
+        """Current sample (B, width) physical -> normalized control input (B, n_u): the N motors, then the
+        roll / pitch and rate setpoints when they enter u (model.extras_in); a missing one reads 0 (its
+        training mean)."""
         m = self.n_motors
-        return ((x[:, :m] - self.state_mean[:m]) / self.state_std[:m]).float()
+        u = (x[:, :m] - self.state_mean[:m]) / self.state_std[:m]
+        if self.u_extra:
+            z = (self._u_commands(x) - self.u_mean) / self.u_std
+            u = torch.cat([u, torch.nan_to_num(z, nan=0.0)], dim=1)
+        return u.float()
 
     def _q_raw(self, x_cur: torch.Tensor, x_next: torch.Tensor,
                x_prev: torch.Tensor | None = None) -> torch.Tensor:
+        d = self.dim  # the target is the state's, whatever extras the rows carry
+        x_cur, x_next = x_cur[..., :d], x_next[..., :d]
+        x_prev = None if x_prev is None else x_prev[..., :d]
         if self.kinematic:
             return ft.kinematic_target(x_prev, x_cur, x_next, self.n_motors, self.beta)
         return ft.increment(x_cur, x_next) if self.relative else x_next.clone()
@@ -152,6 +218,8 @@ class Forecaster(nn.Module):
         """Normalized target (float32) -> next physical state (float64), given the current state (and the
         previous one for "kinematic")."""
         raw = q.double() * self.q_std + self.q_mean
+        x_cur = x_cur[..., : self.dim]
+        x_prev = None if x_prev is None else x_prev[..., : self.dim]
         if self.relative:
             raw = raw * self.gate
         if self.kinematic:
@@ -228,8 +296,8 @@ class Forecaster(nn.Module):
 
     # ------------------------------------------------------------------ public API (physical units)
     def normalize(self, X: np.ndarray) -> np.ndarray:
-        """z-scores of states with the stored training mean/std (float64, same shape as X)."""
-        X = np.asarray(X, dtype=np.float64)
+        """z-scores of states with the stored training mean/std (float64, (..., D): extras dropped)."""
+        X = np.asarray(X, dtype=np.float64)[..., : self.dim]
         return (X - self.state_mean.numpy()) / self.state_std.numpy()
 
     def predict(self, X: np.ndarray) -> np.ndarray:
@@ -268,6 +336,9 @@ class Forecaster(nn.Module):
         # checkpoints from before the gate existed: no shrinkage (what those models did)
         state_dict.setdefault(prefix + "gate", torch.ones_like(self.gate))
         state_dict.setdefault(prefix + "beta", torch.ones_like(self.beta))
+        state_dict.setdefault(prefix + "sample_dt", torch.tensor(0.05, dtype=torch.float64))
+        state_dict.setdefault(prefix + "u_mean", torch.zeros_like(self.u_mean))
+        state_dict.setdefault(prefix + "u_std", torch.ones_like(self.u_std))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def __getstate__(self) -> dict:
@@ -284,8 +355,8 @@ class Forecaster(nn.Module):
 
         The daemon's per-sample path: the numpy kernel when the model has one, else torch.
         """
-        W = np.asarray(window, dtype=np.float64)[-self.history :]
-        if W.shape != (self.history, self.dim):
+        W = self.check_states(np.asarray(window, dtype=np.float64)[-self.history :])
+        if W.shape != (self.history, self.width):
             raise ValueError(f"predict_one needs the last {self.history} samples, got shape {W.shape}")
         kernel = self.numpy_kernel()
         if kernel is not None:
@@ -327,7 +398,12 @@ class Forecaster(nn.Module):
             if step + 1 < horizon:
                 nxt = y.clone()
                 m = self.n_motors
-                nxt[:, :m] = Xt[torch.as_tensor(s + step + 1), :m]  # recorded motors = control input
+                rec = Xt[torch.as_tensor(s + step + 1)]
+                nxt[:, :m] = rec[:, :m]  # recorded motors = control input
+                if self.n_extra:  # setpoints as recorded; rates and velocity from the predicted step
+                    e = ft.next_extras(rec[:, self.dim :], W[:, -1, : self.dim], nxt, self.extras,
+                                       float(self.sample_dt))
+                    nxt = torch.cat([nxt, e], dim=1)
                 W = torch.cat([W[:, 1:], nxt[:, None]], dim=1)
         return torch.stack(preds, dim=1)
 
@@ -338,10 +414,10 @@ class Forecaster(nn.Module):
         for "absolute"); both are the same error y - y_hat up to a fixed per-channel scale. For models
         without parameters (persistence, constant velocity) the result carries no gradient.
         """
-        Xt = torch.as_tensor(np.asarray(X, dtype=np.float64) if not isinstance(X, torch.Tensor) else X)
+        Xt = torch.as_tensor(self.check_states(X) if not isinstance(X, torch.Tensor) else X)
         Xt = Xt.double()
         n = Xt.shape[0]
-        if Xt.ndim != 2 or Xt.shape[1] != self.dim or n <= self.history:
+        if Xt.ndim != 2 or Xt.shape[1] != self.width or n <= self.history:
             raise ValueError(
                 f"window_loss needs X of shape (n > {self.history}, {self.dim}), got {tuple(Xt.shape)}")
         ends = np.arange(self.history - 1, n - 1)

@@ -100,13 +100,15 @@ class Encoder(nn.Module):
 class KoopmanLayer(nn.Module):
     """One embedding layer: its delay embedding, encoder phi_i and linear operators K_x,i, K_u,i."""
 
-    def __init__(self, tau: int, n: int, cfg: MDKConfig, rows: list[int], n_motors: int = 4):
+    def __init__(self, tau: int, n: int, cfg: MDKConfig, rows: list[int], n_motors: int = 4,
+                 width: int | None = None, n_u: int | None = None):
         super().__init__()
         self.tau, self.n = tau, n
         self.rows = rows  # where x_k, x_{k-tau}, .. sit in the network input (Forecaster.row)
-        self.encoder = Encoder((n_motors + 6) * n, cfg.hidden, cfg.latent, cfg.dropout)
+        # width: channels per lag (the state, plus the extras a model reads); n_u: the control's size
+        self.encoder = Encoder((width or n_motors + 6) * n, cfg.hidden, cfg.latent, cfg.dropout)
         self.Kx = nn.Linear(cfg.latent, cfg.latent, bias=False)
-        self.Ku = nn.Linear(n_motors, cfg.latent, bias=False)
+        self.Ku = nn.Linear(n_u or n_motors, cfg.latent, bias=False)
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
@@ -137,7 +139,8 @@ class MDK(Forecaster):
         self.mcfg.taus, self.mcfg.lengths = list(cfg.taus), list(cfg.lengths)
         pairs = zip(cfg.taus, cfg.lengths, strict=True)
         self.layers = nn.ModuleList(
-            KoopmanLayer(t, n, cfg, [self.row(lag) for lag in ft.embed_lags(t, n)], self.n_motors)
+            KoopmanLayer(t, n, cfg, [self.row(lag) for lag in ft.embed_lags(t, n)], self.n_motors, self.width,
+                         self.n_u)
             for t, n in pairs
         )
         M = len(self.layers)
@@ -211,7 +214,9 @@ class MDK(Forecaster):
         self.loss_weights = tuple(float(a) for a in tcfg.loss_weights)
 
     # --- the numpy fast path (kernel.py): the same maths on float64 copies of the named weights
-    def _numpy_kernel(self) -> LatentKernel:
+    def _numpy_kernel(self) -> LatentKernel | None:
+        if self.n_extra:  # the numpy kernel knows the state only: a model with extras takes the torch path
+            return None
         w = None  # concat
         if self.cfg.fusion == "softmax":  # in float64 like the rest of the kernel
             e = np.exp(as_numpy(self.fusion_logits) - as_numpy(self.fusion_logits).max())

@@ -5,6 +5,8 @@ Not training: the statistics every forecaster, the fixed rules included, needs b
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import torch
 
@@ -19,10 +21,10 @@ def _std(x: np.ndarray) -> np.ndarray:
 
 def fit_normalization(model, segments: list[np.ndarray]) -> None:
     """z-scores of states, windows and targets from training segments (windows subsampled)."""
-    segs = [X for X in segments if len(X) > model.history]
+    segs = [model.check_states(X) for X in segments if len(X) > model.history]
     if not segs:
         raise ValueError(f"no training segment is longer than the model history ({model.history} samples)")
-    allX = np.concatenate(segs)
+    allX = np.concatenate(segs)[:, : model.dim]
     mean, std = allX.mean(0), _std(allX)
     # Unwrapped yaw drifts by whole turns over a flight (std of 30 rad on the sample flight), which
     # would make any yaw error invisible in normalize(); scale yaw by its spread on the circle instead.
@@ -37,11 +39,29 @@ def fit_normalization(model, segments: list[np.ndarray]) -> None:
     W = model._windows(Xt, ends)
     model.beta.fill_(1.0)
     if model.mcfg.formulation == "damped":
-        nxt = ft.increment(W[:, -1], Xt[torch.as_tensor(ends + 1)])
-        model.beta.copy_(ft.fit_damping([(ft.step_prior(W[:, -2], W[:, -1], model.n_motors), nxt)]))
+        d = model.dim
+        nxt = ft.increment(W[:, -1, :d], Xt[torch.as_tensor(ends + 1), :d])
+        model.beta.copy_(ft.fit_damping([(ft.step_prior(W[:, -2, :d], W[:, -1, :d], model.n_motors), nxt)]))
     q = model._q_raw(W[:, -1], Xt[torch.as_tensor(ends + 1)], model._prev(W)).numpy()
     model.q_mean.copy_(torch.from_numpy(q.mean(0)))
     model.q_std.copy_(torch.from_numpy(_std(q)))
     R = model._present(W).numpy()
+    if model.n_extra:  # extras may be missing (NaN) in some rows: statistics over the rows that have them
+        mu, sd = _nan_stats(R)
+        model.in_mean.copy_(torch.from_numpy(mu))
+        model.in_std.copy_(torch.from_numpy(sd))
+        if model.u_extra:
+            mu, sd = _nan_stats(model._u_commands(W[:, -1]).numpy())
+            model.u_mean.copy_(torch.from_numpy(mu))
+            model.u_std.copy_(torch.from_numpy(sd))
+        return
     model.in_mean.copy_(torch.from_numpy(R.mean(0)))
     model.in_std.copy_(torch.from_numpy(_std(R)))
+
+
+def _nan_stats(R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean / std over the first axis ignoring NaN; 0 / 1 where a column has nothing (or is constant)."""
+    with warnings.catch_warnings():  # an all-NaN column (a group absent everywhere) is 0 / 1 below
+        warnings.simplefilter("ignore", RuntimeWarning)
+        mu, sd = np.nanmean(R, 0), np.nanstd(R, 0)
+    return np.where(np.isfinite(mu), mu, 0.0), np.where(np.isfinite(sd) & (sd >= 1e-9), sd, 1.0)

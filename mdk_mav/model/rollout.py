@@ -54,6 +54,7 @@ class StreamingRollout:
         self.history = int(model.history)
         self.n_motors = int(getattr(model, "n_motors", 4))
         self.dim = self.n_motors + 6  # mdk_mav.layout.state_dim
+        self.width = int(getattr(model, "width", self.dim))  # the rows' channels (state + a model's extras)
         self.fast = latent_kernel(model) is not None
         self.reset()
 
@@ -69,7 +70,7 @@ class StreamingRollout:
         next sample, its horizon-step prediction started horizon - 1 samples ago or None while fewer are
         in flight)."""
         W = np.asarray(window, dtype=np.float64)
-        if W.shape != (self.history, self.dim):
+        if W.shape != (self.history, self.width):
             raise ValueError(
                 f"StreamingRollout.push needs the last {self.history} samples, got shape {W.shape}"
             )

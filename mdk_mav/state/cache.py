@@ -99,6 +99,21 @@ class Entry:
         with np.load(self.path, allow_pickle=False) as z:
             return z[f"X{i}"]
 
+    def load_rows(self, i: int) -> np.ndarray:
+        """Segment ``i``'s state and its 12 extras side by side (n, D + 12), NaN where the log has none."""
+        with np.load(self.path, allow_pickle=False) as z:
+            X = z[f"X{i}"]
+            E = z[f"E{i}"] if f"E{i}" in z.files else None
+        return rows_of(X, E)
+
+
+def rows_of(X: np.ndarray, E: np.ndarray | None) -> np.ndarray:
+    """The state beside the contract's extras (layout.EXTRA_FIELDS), NaN where there are none."""
+    from mdk_mav.layout import N_EXTRA
+
+    E = np.full((len(X), N_EXTRA), np.nan) if E is None else np.asarray(E, dtype=np.float64)
+    return np.hstack([np.asarray(X, dtype=np.float64), E])
+
 
 class SegmentCache:
     def __init__(self, root: str | Path | None = None):

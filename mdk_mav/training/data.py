@@ -61,6 +61,12 @@ class MemoryEntry:
     def load_X(self, i: int) -> np.ndarray:
         return self.series.segments[i].X
 
+    def load_rows(self, i: int) -> np.ndarray:
+        from mdk_mav.state.cache import rows_of
+
+        seg = self.series.segments[i]
+        return rows_of(seg.X, seg.E)
+
 
 @dataclass
 class Flights:

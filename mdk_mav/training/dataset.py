@@ -89,23 +89,26 @@ def chunks(ps: Sequence[Piece], chunk_samples: int, seed: int, epoch: int) -> li
     return [[ps[i] for i in g] for g in groups]
 
 
-def load(entries: Sequence[Entry], chunk: Sequence[Piece]) -> list[np.ndarray]:
-    """The state arrays of a chunk's pieces (each segment read once per chunk)."""
+def load(entries: Sequence[Entry], chunk: Sequence[Piece], rows: bool = False) -> list[np.ndarray]:
+    """The state arrays of a chunk's pieces (each segment read once per chunk); ``rows``: the state and
+    its 12 extras side by side (a model that reads the extras)."""
     out, seen = [], {}
     for p in chunk:
         k = (p.entry, p.seg)
         if k not in seen:
             seen.clear()  # pieces of one segment are adjacent in a chunk: keep only the current segment
-            seen[k] = entries[p.entry].load_X(p.seg)
+            e = entries[p.entry]
+            seen[k] = e.load_rows(p.seg) if rows else e.load_X(p.seg)
         out.append(seen[k][p.start : p.stop])
     return out
 
 
-def sample(entries: Sequence[Entry], ps: Sequence[Piece], max_samples: int, seed: int) -> list[np.ndarray]:
+def sample(entries: Sequence[Entry], ps: Sequence[Piece], max_samples: int, seed: int,
+           rows: bool = False) -> list[np.ndarray]:
     """At most ``max_samples`` samples of pieces drawn across flights (all of them when they fit): what
     the normalization, the metrics and the baseline comparison are computed on."""
     got = chunks(ps, max_samples, seed, epoch=-1)
-    return load(entries, got[0]) if got else []
+    return load(entries, got[0], rows) if got else []
 
 
 def rank_rows(perm, rank: int, world: int):

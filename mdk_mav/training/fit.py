@@ -63,8 +63,8 @@ def fit(model: Forecaster, train_segments, val_segments=None, tcfg: TrainConfig 
 
     tcfg = tcfg or TrainConfig()
     seed_everything(tcfg.seed, tcfg.threads)
-    train = as_arrays(train_segments, model.dim)
-    val = as_arrays(val_segments, model.dim)
+    train = [model.check_states(X) for X in as_arrays(train_segments, model.dim)]
+    val = [model.check_states(X) for X in as_arrays(val_segments, model.dim)]
     if not val:
         train, val = split_by_time(train, tcfg.val_fraction)
     train = [X for X in train if len(X) > model.history + 1]
@@ -74,6 +74,8 @@ def fit(model: Forecaster, train_segments, val_segments=None, tcfg: TrainConfig 
     t0 = time.perf_counter()
     model.reset_parameters()
     model.gate.fill_(1.0)
+    if rate_hz:
+        model.sample_dt.fill_(1.0 / float(rate_hz))
     model.fit_normalization(train)
     solve = getattr(model, "solve", None)
     if solve is not None:  # closed form (DMDc) or nothing to fit (persistence, constant velocity)

@@ -33,7 +33,8 @@ def pose_mse(model: Forecaster, segs: list[np.ndarray], horizon: int) -> tuple[n
         Y = model.predict(X)[model.history:]
         starts = np.arange(model.history - 1, len(X) - horizon)
         R = model.rollout(X, starts, horizon)[:, -1]
-        for target, pred, out in ((X[model.history:], Y, e1), (X[starts + horizon], R, eh)):
+        S = X[:, : model.dim]  # the state (the rows may carry extras)
+        for target, pred, out in ((S[model.history:], Y, e1), (S[starts + horizon], R, eh)):
             d = target[:, m:] - pred[:, m:]
             d[:, -1] = ft.wrap_angle(d[:, -1])
             out.append((d / std) ** 2)

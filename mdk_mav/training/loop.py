@@ -44,6 +44,8 @@ class ArrayEntry:
     def load_X(self, i: int) -> np.ndarray:
         return self.X
 
+    load_rows = load_X  # the arrays are the model's rows already
+
 
 @dataclass
 class Windows:
@@ -56,6 +58,7 @@ class Windows:
     chunk_samples: int | None = None
     ctx: distributed.Context = field(default_factory=distributed.Context)
     val_segments: list = field(default_factory=list)  # for train.select_horizon (arrays, bounded)
+    rows: bool = False  # load the state and its extras (a model that reads them)
     _memo: dict = field(default_factory=dict, repr=False)
 
     @classmethod
@@ -78,7 +81,8 @@ class Windows:
         key = (which, steps)
         if key in self._memo:
             return self._memo[key]
-        c = batches.cache(model, dataset.load(self.entries, chunk), steps)
+        arrays = dataset.load(self.entries, chunk, self.rows)
+        c = batches.cache(model, [model.check_states(X) for X in arrays], steps)
         pieces = self.train if which == "train" else self.val
         if sum(p.n for p in pieces) <= self._limit(pieces):
             self._memo[key] = c

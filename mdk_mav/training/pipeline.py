@@ -64,6 +64,8 @@ def data_motors(segments) -> int | None:
     if isinstance(segments, np.ndarray):
         segments = [segments]
     dims = {int(np.asarray(getattr(s, "X", s)).shape[1]) for s in (segments or [])}
+    dims = {d - layout.N_EXTRA if d - layout.N_EXTRA >= layout.MIN_MOTORS + layout.N_POSE else d
+            for d in dims}  # rows may carry the 12 extras
     if len(dims) > 1:
         have = ", ".join(str(d - layout.N_POSE) for d in sorted(dims))
         raise InputError(f"training data mixes frames ({have} motors): train one model per frame")
@@ -133,7 +135,8 @@ def train_segments(model: Forecaster, train, val, cfg: Config, rate_hz: float, p
     model.meta["rate_hz"] = float(rate_hz)
     # what the twin has seen (speeds, attitudes, motors, rate), so it can say when it is beyond it: the
     # training and the validation samples, on which C's scales are calibrated (docs/CREDIBILITY.md)
-    model.meta["envelope"] = envelope.fit(tr + va, rate_hz, model=model, probe=va)
+    states = [X[:, : model.dim] for X in tr + va]  # the envelope is the state's (rows may carry extras)
+    model.meta["envelope"] = envelope.fit(states, rate_hz, model=model, probe=va)
     model.meta["n_motors"] = int(model.n_motors)  # also the checkpoint's "n_motors" key (what load reads)
     return report
 
@@ -166,15 +169,17 @@ def train_files(paths, cfg: Config, kind: str | None = None, val_paths=None, pro
     chunk = tcfg.chunk_samples if stream else 0
     parts = data.pieces(flights, cfg, model.history + tcfg.rollout_steps + 1, chunk)
     limit = chunk or max(1, sum(p.n for p in parts.train + parts.val))
-    tr_s = dataset.sample(flights.entries, parts.train, limit, tcfg.seed)
-    va_s = dataset.sample(flights.entries, parts.val, limit, tcfg.seed)
+    rows = bool(getattr(model, "n_extra", 0))  # a model that reads the extras trains on them
+    tr_s = dataset.sample(flights.entries, parts.train, limit, tcfg.seed, rows)
+    va_s = dataset.sample(flights.entries, parts.val, limit, tcfg.seed, rows)
     longer = [p for p in parts.train if p.n > model.history + 1]
     if stream and not longer:  # in memory, train_segments says it with the segment's length
         n = max((e.n_samples for e in flights.train_entries), default=0)
         raise InputError(f"training data too short: the longest log has {n} samples, "
                          f"the {model.kind} model needs more than {model.history + 1}")
     windows = loop.Windows(flights.entries, longer, [p for p in parts.val if p.n > model.history + 1],
-                           chunk or None, ctx, val_segments=[X for X in va_s if len(X) > model.history + 1])
+                           chunk or None, ctx, val_segments=[X for X in va_s if len(X) > model.history + 1],
+                           rows=rows)
     res, fp = None, ""
     if stream and output is not None:
         res, fp = distributed.resume_path(output), fingerprint(flights, cfg, model.kind, n_motors)

@@ -115,8 +115,9 @@ def horizon_holdout_error(model: Any, X: np.ndarray, n_hold: int, horizon: int,
     """Mean ||normalize(x) - normalize(x_hat_H)|| over ``channels`` (state indices, default pose) for the
     last ``n_hold`` rows of X, each predicted by the H-step rollout from H rows earlier (targets whose
     start lacks a full history are skipped; nan when none is left)."""
-    n = len(POSE_FIELDS)  # default: the pose, the last six channels of any frame's state
-    ch = list(range(X.shape[1] - n, X.shape[1]) if channels is None else channels)
+    n = len(POSE_FIELDS)  # default: the pose, the last six channels of the state (rows may carry extras)
+    d = int(getattr(model, "dim", X.shape[1]))
+    ch = list(range(d - n, d) if channels is None else channels)
     targets = np.arange(len(X) - n_hold, len(X))
     starts = targets - horizon
     ok = starts >= model.history - 1

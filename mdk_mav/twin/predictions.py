@@ -70,7 +70,7 @@ def predict_next(model: Any, window: np.ndarray) -> np.ndarray:
     """Prediction of the sample after ``window`` (the last ``model.history`` rows)."""
     fast = getattr(model, "predict_one", None)
     if fast is not None:
-        return np.asarray(fast(window), dtype=float).reshape(np.shape(window)[-1])
+        return np.asarray(fast(window), dtype=float).reshape(-1)
     # predict(X)[k] uses only X[:k]: append a placeholder row and read the last prediction.
     X = np.vstack([window, window[-1:]])
     return np.asarray(model.predict(X), dtype=float)[-1]
@@ -188,10 +188,11 @@ class BatchPredictions:
 
     inline = True
 
-    def __init__(self, X: np.ndarray, horizon: int) -> None:
+    def __init__(self, X: np.ndarray, horizon: int, dim: int | None = None) -> None:
         self.X = X
         self.horizon = int(horizon)
-        self._bad = np.flatnonzero(~np.all(np.isfinite(X), axis=1))  # block ends
+        # block ends: a non-finite state (the first ``dim`` columns: extras after them may be NaN)
+        self._bad = np.flatnonzero(~np.all(np.isfinite(X[:, :dim]), axis=1))
         self.k = -1
         self._tables: list[_Table] = []
 

@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from mdk_mav import log, record
+from mdk_mav import layout, log, record
 from mdk_mav.config import Config
 from mdk_mav.credibility.envelope import EnvelopeCheck
 from mdk_mav.credibility.formulas import horizon_state_channels
@@ -79,6 +79,9 @@ class Twin:
         # The frame is fixed for the twin's life: an evolution or probation swaps weights, never the layout.
         self.n_motors = int(getattr(model, "n_motors", 4))
         self.dim = self.n_motors + 6  # mdk_mav.layout.state_dim
+        # a model that reads the control loop's signals (issue 21) takes rows of the state + its extras
+        self.width = int(getattr(model, "width", self.dim))
+        self._as_row = getattr(model, "check_states", None)  # rows of other widths -> the model's
         self.window = int(ccfg.window)
         self.gamma = float(ecfg.gamma)
         self.horizon = int(ccfg.horizon)
@@ -120,7 +123,7 @@ class Twin:
         self._swaps = 0  # evolved models swapped in so far (StepResult.evolutions)
         # which of the record's optional fields this twin produces (mdk_mav.record: Field.only)
         self.produces = {"horizon": self.horizon > 1, "combined": self.combined, **self.detectors.flags}
-        self._rows = Rows(max(self.window + self.history, self.history + self.horizon), self.dim)
+        self._rows = Rows(max(self.window + self.history, self.history + self.horizon), self.width)
         self._live = StreamPredictions(self.horizon)
         self._source: StreamPredictions | BatchPredictions = self._live
         self.reset()
@@ -163,13 +166,17 @@ class Twin:
         before = tuple(self.counters.get(k, 0) for k in _EVENTS)
         evolved = self.evolver is not None and self.swap.accept(self.evolver.poll())
         x = np.asarray(x, dtype=float).reshape(-1)
-        if x.shape != (self.dim,):
+        if e is not None and self.width > self.dim and x.shape == (self.dim,):  # the model reads extras
+            x = np.concatenate([x, np.asarray(e, dtype=float).reshape(-1)])
+        if self._as_row is not None and x.shape != (self.width,):  # the state (extras NaN) or + the 12 extras
+            x = self._as_row(x[None])[0] if x.shape in ((self.dim,), (self.dim + layout.N_EXTRA,)) else x
+        if x.shape != (self.width,):
             raise ValueError(f"step: the model is for {self.n_motors} motors, a state of {self.dim} values; "
                              f"got shape {x.shape}")
         if new_segment:
             self.reset()
             self.alerts.reset_episode()  # a gap is neither below nor above
-        if not np.isfinite(x).all():
+        if not np.isfinite(x[: self.dim]).all():  # a missing extra is NaN: the model reads its mean
             # The sample grid is broken here; joining its neighbours would fake a dynamics step.
             self.counters["rejected"] += 1
             self.reset()
@@ -180,7 +187,7 @@ class Twin:
         y_hat, y_hat_h = self._pred
         ref = self._ref
         res, below, ground = self._score(t, x, y_hat, y_hat_h)
-        env = self.envelope.update(t, x, judge=not ground, noise_ratio=self.meter.noise_ratio)
+        env = self.envelope.update(t, x[: self.dim], judge=not ground, noise_ratio=self.meter.noise_ratio)
         if not ground:
             self.swap.score(self.meter, x, y_hat, y_hat_h)
         self._rows.push(x)
@@ -192,7 +199,7 @@ class Twin:
         scored = res is not None
         alarm, stat = v.cusum_on, v.cusum_s
         r = StepResult(
-            t=float(t), x=x, y_hat=y_hat, y_pred_next=self._pred[0], C=c, error=err, seq=s,
+            t=float(t), x=x[: self.dim], y_hat=y_hat, y_pred_next=self._pred[0], C=c, error=err, seq=s,
             triggered=triggered, evolved=evolved or inline, below=below, y_hat_h=y_hat_h,
             error_h=self.meter.last_error_h if scored and self.combined else None, ground=ground,
             reverted=reverted, event=_event(self.counters, before),
@@ -229,6 +236,7 @@ class Twin:
 
     def _score(self, t: float, x: np.ndarray, y_hat: np.ndarray | None, y_hat_h: np.ndarray | None):
         """(meter result or None, below gamma, on ground)."""
+        x = x[: self.dim]  # the state: the gate and the meter read it from the end (the rows carry extras)
         ground = self.gate.update(x, None if self._t_prev is None else float(t - self._t_prev))
         if ground:
             if not self._ground:
@@ -293,7 +301,12 @@ class Twin:
         twin produces)."""
         t = np.asarray(t, dtype=float)
         X = np.asarray(X, dtype=float)
-        if X.ndim != 2 or X.shape[1] != self.dim or len(t) != len(X):
+        if E is not None and self.width > self.dim and X.ndim == 2 and X.shape[1] == self.dim:
+            X = np.hstack([X, np.asarray(E, dtype=float)])  # the model's rows: the state and its extras
+        if self._as_row is not None and X.ndim == 2 and X.shape[1] in (self.dim, self.dim + layout.N_EXTRA) \
+                and X.shape[1] != self.width:
+            X = self._as_row(X)
+        if X.ndim != 2 or X.shape[1] != self.width or len(t) != len(X):
             raise ValueError(f"run_segment: need t (n,) and X (n, {self.dim}), got {t.shape} and {X.shape}")
         if E is not None and (np.ndim(E) != 2 or len(E) != len(X)):
             raise ValueError(f"run_segment: E must be (n, extras) beside X, got {np.shape(E)}")
@@ -302,7 +315,7 @@ class Twin:
         out["t"][:] = t
         if self.evolver is not None:
             self.swap.accept(self.evolver.wait())
-        self._source = src = BatchPredictions(X, self.horizon)
+        self._source = src = BatchPredictions(X, self.horizon, self.dim)
         try:
             for k in range(n):
                 src.k = k
