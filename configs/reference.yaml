@@ -133,6 +133,8 @@ model:                      # the twin's model (used by `train`; a checkpoint ca
   extras: []                # the control loop's signals read beside the state: att_target rates rates_target
                             # velocity (layout.EXTRA_GROUPS); [] = the 10-D state only (paper)
   extras_in: both           # where att_target / rates_target enter: both | embedding (encoder) | control (K_u)
+  prior: last_step          # the (damped) prior's step: last_step | measured = damped, mixed per channel with the
+                            # step the measured velocity / body rates give (needs those extras)
   # beyond the paper (preset paper switches it back):
   formulation: relative     # relative (increments, pose relative to the current sample) | kinematic (the relative
                             # window, target = residual on constant velocity) | damped (kinematic, the prior's

@@ -84,6 +84,11 @@ class ModelConfig:
     # where the setpoint groups (att_target, rates_target) enter the MDK: the encoder's delay embedding, the
     # Koopman control u next to the motors (K_u), or both; rates and velocity are state: the embedding
     extras_in: str = _f("both", choices=("both", "embedding", "control"))
+    # the kinematic / damped prior's increment: last_step = the last step (x beta for damped) | measured =
+    # for damped, per channel a least-squares mix of the last step and the step the measured rates give
+    # (velocity x dt, body rates x dt; needs the rates / velocity extras), the last step alone where a row
+    # has no measurement (a predicted one)
+    prior: str = _f("last_step", choices=("last_step", "measured"))
 
 
 @dataclass

@@ -1,4 +1,5 @@
-"""Issue 21 prototype: the control loop's signals as inputs; the twin's response to a motor differential."""
+"""Issue 21 prototype: the control loop's signals as inputs, the kinematic prior credibility compares with,
+and the twin's response to a motor differential."""
 
 from __future__ import annotations
 
@@ -179,3 +180,31 @@ def test_bundled_model_rolls_right_when_the_left_motors_push():
         phys = mr.physical_gain(u.mean(0), direction, axis) * 0.01
         assert phys > 0 and np.mean(acc > 0) > 0.95
         assert 0.3 < np.median(acc) / phys < 5.0  # the physics' order of magnitude (2.7x / 1.6x measured)
+
+
+def test_measured_prior_uses_the_measured_velocity_and_falls_back_without():
+    """model.prior measured: on a flight whose velocity is measured exactly, the prior's one-step position
+    error is far below the damped prior's; a row without the measurement gets the damped prior."""
+    X = flight(400)
+    t = np.arange(400) * 0.02
+    XE = np.hstack([X, np.full((400, layout.N_EXTRA), np.nan)])
+    XE[:, 19], XE[:, 20], XE[:, 21] = -3 * np.sin(0.3 * t), 3 * np.cos(0.3 * t), 0.5 * np.cos(0.5 * t)
+    errs = {}
+    for prior in ("last_step", "measured"):
+        torch.manual_seed(0)
+        f = checkpoint.build(ModelConfig(kind="dmdc", formulation="damped", taus=[1], lengths=[2],
+                                         extras=["velocity"], prior=prior))
+        f.sample_dt.fill_(0.02)
+        f.fit_normalization([XE])
+        with torch.no_grad():
+            f.gate.zero_()  # the prior alone
+        Y = f.predict(XE)
+        errs[prior] = float(np.sqrt(np.mean((Y[5:, 4:7] - X[5:, 4:7]) ** 2)))
+        if prior == "measured":
+            assert f.measured_prior and float(f.kappa[4]) > 0.5
+            Y0 = f.predict(X)  # no measurement in the rows: the damped prior (a rollout's predicted rows)
+            W = torch.from_numpy(X)
+            zero = torch.zeros(len(X) - 2, 10, dtype=torch.float64)
+            expect = ft.apply_kinematic(W[:-2], W[1:-1], zero, 4, f.beta).numpy()
+            assert np.allclose(Y0[2:, 4:], expect[:, 4:], atol=1e-9)
+    assert errs["measured"] < 0.5 * errs["last_step"]

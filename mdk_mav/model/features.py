@@ -177,3 +177,56 @@ def next_extras(recorded: torch.Tensor, prev: torch.Tensor, cur: torch.Tensor, g
             out[:, c : c + 3] = (cur[:, X : Z + 1] - prev[:, X : Z + 1]) / dt
         c += 3
     return out
+
+
+def measured_step(x_cur: torch.Tensor, groups, dim: int, dt: float) -> torch.Tensor:
+    """The one-step increment the measured rates give at samples x_cur (B, D + n_extra): velocity x dt in
+    the heading frame on x y z, the Euler angle rates of the body rates x dt on roll pitch yaw; NaN on the
+    channels whose group the model does not read or the sample lacks, 0 on the motors (B, D)."""
+    out = torch.full((x_cur.shape[0], dim), float("nan"), dtype=x_cur.dtype)
+    out[:, : dim - 6] = 0.0
+    c = dim
+    yaw = x_cur[:, dim - 1]
+    for g in ("att_target", "rates", "rates_target", "velocity"):
+        if g not in groups:
+            continue
+        e = x_cur[:, c : c + 3]
+        if g == "velocity":
+            f, r = to_heading(e[:, 0], e[:, 1], yaw)
+            out[:, dim - 6], out[:, dim - 5], out[:, dim - 4] = f * dt, r * dt, e[:, 2] * dt
+        elif g == "rates":
+            roll, pitch = x_cur[:, dim - 3], x_cur[:, dim - 2]
+            sr, cr, cp = torch.sin(roll), torch.cos(roll), torch.cos(pitch)
+            out[:, dim - 3] = (e[:, 0] + (e[:, 1] * sr + e[:, 2] * cr) * torch.tan(pitch)) * dt
+            out[:, dim - 2] = (e[:, 1] * cr - e[:, 2] * sr) * dt
+            out[:, dim - 1] = (e[:, 1] * sr + e[:, 2] * cr) / cp * dt
+        c += 3
+    return out
+
+
+def mixed_step(last: torch.Tensor, measured: torch.Tensor, beta: torch.Tensor, beta_mix: torch.Tensor,
+               kappa: torch.Tensor) -> torch.Tensor:
+    """The "measured" prior's increment per channel: beta_mix x the last step + kappa x the measured one
+    where the measurement exists, else the damped prior beta x the last step (a predicted row: no
+    measurement after a rollout's start)."""
+    ok = torch.isfinite(measured)
+    return torch.where(ok, beta_mix * last + kappa * torch.nan_to_num(measured, nan=0.0), beta * last)
+
+
+def fit_mixed(last: torch.Tensor, measured: torch.Tensor, nxt: torch.Tensor,
+              beta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per channel least squares of the next increment on (last step, measured step) over the rows with a
+    measurement: (beta_mix, kappa); a channel with too few rows or collinear regressors keeps the damped
+    prior (beta, 0)."""
+    d = last.shape[1]
+    bm, ka = beta.clone(), torch.zeros(d, dtype=last.dtype)
+    for c in range(d):
+        ok = torch.isfinite(measured[:, c])
+        if int(ok.sum()) < 10:
+            continue
+        A = torch.stack([last[ok, c], measured[ok, c]], 1)
+        if float(torch.linalg.matrix_rank(A)) < 2:
+            continue
+        sol = torch.linalg.lstsq(A, nxt[ok, c][:, None]).solution[:, 0]
+        bm[c], ka[c] = sol[0], sol[1]
+    return bm, ka

@@ -122,6 +122,9 @@ class Forecaster(nn.Module):
         self.register_buffer("gate", torch.ones(d, dtype=torch.float64))
         # the damped prior's per-channel velocity retention ("damped": fitted with the z-scores; else 1)
         self.register_buffer("beta", torch.ones(d, dtype=torch.float64))
+        # model.prior measured: the mix of the last step and the measured one (fitted in fit_normalization)
+        self.register_buffer("beta_mix", torch.ones(d, dtype=torch.float64))
+        self.register_buffer("kappa", torch.zeros(d, dtype=torch.float64))
         # z-scores of the commands in u beyond the motors (fitted with the others; model.extras)
         self.register_buffer("u_mean", torch.zeros(len(self.u_extra), dtype=torch.float64))
         self.register_buffer("u_std", torch.ones(len(self.u_extra), dtype=torch.float64))
@@ -198,13 +201,28 @@ class Forecaster(nn.Module):
             u = torch.cat([u, torch.nan_to_num(z, nan=0.0)], dim=1)
         return u.float()
 
+    @property
+    def measured_prior(self) -> bool:
+        """model.prior measured on a damped model that reads rates or velocity."""
+        return (getattr(self.mcfg, "prior", "last_step") == "measured" and self.mcfg.formulation == "damped"
+                and bool({"rates", "velocity"} & set(self.extras)))
+
+    def _prior_d(self, x_prev: torch.Tensor, x_cur: torch.Tensor) -> torch.Tensor:
+        """The kinematic prior's increment from x_cur in its heading frame (B, D), from rows of any width:
+        the (damped) last step, or with the measured prior its mix with the measured step."""
+        d = self.dim
+        last = ft.step_prior(x_prev[..., :d], x_cur[..., :d], self.n_motors)
+        if not self.measured_prior or x_cur.shape[-1] == d:
+            return last * self.beta
+        ms = ft.measured_step(x_cur, self.extras, d, float(self.sample_dt))
+        return ft.mixed_step(last, ms, self.beta, self.beta_mix, self.kappa)
+
     def _q_raw(self, x_cur: torch.Tensor, x_next: torch.Tensor,
                x_prev: torch.Tensor | None = None) -> torch.Tensor:
         d = self.dim  # the target is the state's, whatever extras the rows carry
-        x_cur, x_next = x_cur[..., :d], x_next[..., :d]
-        x_prev = None if x_prev is None else x_prev[..., :d]
         if self.kinematic:
-            return ft.kinematic_target(x_prev, x_cur, x_next, self.n_motors, self.beta)
+            return ft.increment(x_cur[..., :d], x_next[..., :d]) - self._prior_d(x_prev, x_cur)
+        x_cur, x_next = x_cur[..., :d], x_next[..., :d]
         return ft.increment(x_cur, x_next) if self.relative else x_next.clone()
 
     def _target(self, x_cur: torch.Tensor, x_next: torch.Tensor,
@@ -218,12 +236,11 @@ class Forecaster(nn.Module):
         """Normalized target (float32) -> next physical state (float64), given the current state (and the
         previous one for "kinematic")."""
         raw = q.double() * self.q_std + self.q_mean
-        x_cur = x_cur[..., : self.dim]
-        x_prev = None if x_prev is None else x_prev[..., : self.dim]
         if self.relative:
             raw = raw * self.gate
         if self.kinematic:
-            return ft.apply_kinematic(x_prev, x_cur, raw, self.n_motors, self.beta)
+            return ft.apply_increment(x_cur[..., : self.dim], raw + self._prior_d(x_prev, x_cur))
+        x_cur = x_cur[..., : self.dim]
         return ft.apply_increment(x_cur, raw) if self.relative else raw
 
     def _windows(self, X: torch.Tensor, ends: np.ndarray) -> torch.Tensor:
@@ -338,6 +355,8 @@ class Forecaster(nn.Module):
         state_dict.setdefault(prefix + "beta", torch.ones_like(self.beta))
         state_dict.setdefault(prefix + "sample_dt", torch.tensor(0.05, dtype=torch.float64))
         state_dict.setdefault(prefix + "u_mean", torch.zeros_like(self.u_mean))
+        state_dict.setdefault(prefix + "beta_mix", torch.ones_like(self.beta_mix))
+        state_dict.setdefault(prefix + "kappa", torch.zeros_like(self.kappa))
         state_dict.setdefault(prefix + "u_std", torch.ones_like(self.u_std))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 

@@ -38,10 +38,18 @@ def fit_normalization(model, segments: list[np.ndarray]) -> None:
         ends = ends[np.linspace(0, len(ends) - 1, 20000).astype(np.int64)]
     W = model._windows(Xt, ends)
     model.beta.fill_(1.0)
+    model.beta_mix.fill_(1.0)
+    model.kappa.zero_()
     if model.mcfg.formulation == "damped":
         d = model.dim
         nxt = ft.increment(W[:, -1, :d], Xt[torch.as_tensor(ends + 1), :d])
-        model.beta.copy_(ft.fit_damping([(ft.step_prior(W[:, -2, :d], W[:, -1, :d], model.n_motors), nxt)]))
+        last = ft.step_prior(W[:, -2, :d], W[:, -1, :d], model.n_motors)
+        model.beta.copy_(ft.fit_damping([(last, nxt)]))
+        if model.measured_prior:  # the mix with the measured step, on the rows that have it
+            ms = ft.measured_step(W[:, -1], model.extras, d, float(model.sample_dt))
+            bm, ka = ft.fit_mixed(last, ms, nxt, model.beta)
+            model.beta_mix.copy_(bm)
+            model.kappa.copy_(ka)
     q = model._q_raw(W[:, -1], Xt[torch.as_tensor(ends + 1)], model._prev(W)).numpy()
     model.q_mean.copy_(torch.from_numpy(q.mean(0)))
     model.q_std.copy_(torch.from_numpy(_std(q)))
