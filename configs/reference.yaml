@@ -119,6 +119,9 @@ credibility:
                             # (the checkpoint's envelope; docs/CREDIBILITY.md "Sensor noise"); paper: false
   cusum_k: 2.0              # CUSUM reference: the error it forgets per sample (2 x the validation mean)
   cusum_h: model            # CUSUM threshold; model = chosen by train / calibrate on held-out flights, else 171.5
+  versus_prior: "off"       # off = the paper's C | cap = C <= 1 - (1 - prior_c) rho, rho = the window's one-step
+                            # error / the twin's kinematic prior's (twin/prior.py) | cap_h = also the H-step ratio
+  prior_c: 0.9              # C of a twin exactly as good as its prior (0.9 = gamma: worse than the prior is C < gamma)
 
 model:                      # the twin's model (used by `train`; a checkpoint carries its own copy)
   kind: mdk                 # mdk | koopman | lstm | gru | bilstm | bigru | dmdc | persistence | constvel

@@ -195,6 +195,12 @@ class CredibilityConfig:
     # checkpoint's meta["envelope"]["noise"]): 4x noisier sensors are not a twin that fits 3.5x worse.
     # Not part of the calibration's signature: on nominal flights at the training noise it changes nothing.
     noise_floor: bool = _f(True)
+    # Credible means better than the twin's own kinematic prior (issue 21): "cap" bounds C by
+    # 1 - (1 - prior_c) rho, rho = the window's one-step error / its prior's on the same samples (constant
+    # velocity, the damped prior or persistence: the formulation's prior; twin/prior.py), so a twin worse
+    # than its prior has C < prior_c; "off" = the paper's C (scaled by the validation level only)
+    versus_prior: str = _f("off", choices=("off", "cap", "cap_h"))
+    prior_c: float = _f(0.9, min=0.0, max=1.0)  # C when the twin is exactly as good as its prior (= gamma)
     cusum_k: float = _f(2.0, min=0.0)
     cusum_h: float | str = _f("model")
 

@@ -15,6 +15,8 @@ from mdk_mav import layout
 from mdk_mav.config import Config, ModelConfig, TrainConfig
 from mdk_mav.twin import checkpoint
 from mdk_mav.twin import features as ft
+from mdk_mav.twin.credibility import CredibilityMeter
+from mdk_mav.twin.prior import Prior
 
 torch.set_num_threads(1)
 T = lambda v: torch.tensor([v], dtype=torch.float64)  # noqa: E731
@@ -52,6 +54,80 @@ def test_body_rates_from_euler_hand_checked():
     assert np.allclose(ft.body_rates_from_euler(prev, cur, 0.1).numpy(), [[0.0, 0.0, 1.0]])
     p2, c2 = T([0] * 4 + [0, 0, 0, math.pi / 2, 0.0, 0.0]), T([0] * 4 + [0, 0, 0, math.pi / 2, 0.0, 0.1])
     assert np.allclose(ft.body_rates_from_euler(p2, c2, 0.1).numpy(), [[0.0, 1.0, 0.0]], atol=1e-12)
+
+
+# ----------------------------------------------------------------------------------- the prior
+@pytest.mark.parametrize("formulation", ["damped", "kinematic", "relative"])
+def test_prior_is_the_model_with_its_gate_closed(formulation):
+    X = flight(300)
+    torch.manual_seed(0)
+    f = checkpoint.build(ModelConfig(kind="dmdc", formulation=formulation))
+    f.fit_normalization([X])
+    if formulation == "damped":
+        assert not torch.allclose(f.beta[4:], torch.ones(6, dtype=torch.float64))  # a real damping
+    with torch.no_grad():
+        f.gate[4:] = 0.0
+    p = Prior.of(f)
+    Y = f.predict(X)
+    ks = np.arange(f.history, len(X))
+    P = np.stack([p.next(X[k - 2], X[k - 1]) for k in ks])
+    assert np.allclose(P[:, 4:], Y[ks, 4:], atol=1e-9)
+    R = f.rollout(X, [100, 150], 7)[:, -1]
+    assert np.allclose(np.stack([p.rollout(X[s - 1], X[s], 7) for s in (100, 150)])[:, 4:], R[:, 4:], atol=1e-9)
+    assert p.name == {"damped": "damped prior", "kinematic": "constant velocity", "relative": "persistence"}[
+        formulation]
+
+
+# -------------------------------------------------------------------------- credibility vs the prior
+def _meter(mode, **kw):
+    return CredibilityMeter(window=10, alpha=0.5, error_scale=100.0, seq_scale=100.0, channels=None,
+                            inv_std=None, min_motion=1e-3, mode="increment", versus_prior=mode, **kw)
+
+
+def test_versus_prior_caps_c_by_the_error_ratio_hand_checked():
+    y = np.outer(np.arange(12.0), [1.0, 1.0])  # moving: S ~ 1, the paper's C ~ 1 at these scales
+    on, off = _meter("cap"), _meter("off")
+    for k in range(12):  # the twin 0.2 off, its prior 0.1 off: rho = 2, cap 1 - 0.1 * 2 = 0.8
+        c_on = on.update(y[k], y[k] + [0.2, 0.0], y_prior=y[k] + [0.0, 0.1])
+        c_off = off.update(y[k], y[k] + [0.2, 0.0])
+    assert on.last_rho == pytest.approx(2.0)
+    assert c_off[0] > 0.99 and c_on[0] == pytest.approx(0.8)
+    better = _meter("cap", prior_c=0.95)
+    for k in range(12):  # the twin twice as good as its prior: cap 1 - 0.05 * 0.5, above the paper's C
+        c = better.update(y[k], y[k] + [0.05, 0.0], y_prior=y[k] + [0.1, 0.0])
+    assert c[0] == pytest.approx(min(c_off[0], 0.975), abs=1e-3)
+
+
+def test_versus_prior_horizon_term_takes_the_larger_ratio():
+    m = _meter("cap_h", horizon_scale=100.0, horizon_window=5)
+    for k in range(8):  # one step as good as the prior (rho 1), over H steps 3x worse (rho_h 3)
+        y = np.array([k, k], dtype=float)
+        c = m.update(y, y + [0.1, 0], y + [0.3, 0], y_prior=y + [0.1, 0], y_prior_h=y + [0.1, 0])
+    assert m.last_rho == pytest.approx(1.0) and m.last_rho_h == pytest.approx(3.0)
+    assert c[0] == pytest.approx(0.7)
+
+
+def test_the_twin_scores_against_its_prior_in_replay():
+    """A replayed twin with versus_prior: C never above 1 - (1 - prior_c) rho, rho computed offline from
+    the same predictions and the prior (the meter's window, the pose channels)."""
+    from mdk_mav.offline.runner import run_twin
+
+    X = flight(400)
+    torch.manual_seed(0)
+    f = checkpoint.build(ModelConfig(kind="dmdc", formulation="relative"))  # a persistence-prior twin
+    f.fit(X[:300], X[300:], TrainConfig(gate="off", threads=1), progress=False, rate_hz=50.0)
+    cfg = Config().replace("credibility", versus_prior="cap", ground_gate=False, horizon=1, calibration="off")
+    cfg = cfg.replace("evolution", enabled=False)
+    run = run_twin(f, cfg, [(np.arange(len(X)) * 0.02, X)])
+    p = Prior.of(f)
+    inv = 1.0 / f.state_std.numpy()[4:]
+    e_t = np.linalg.norm((X - run.y_hat)[:, 4:] * inv, axis=1)
+    e_p = np.full(len(X), np.nan)
+    e_p[2:] = [np.linalg.norm((X[k] - p.next(X[k - 2], X[k - 1]))[4:] * inv) for k in range(2, len(X))]
+    ok = np.flatnonzero(np.isfinite(run.C))
+    k = ok[-1]
+    rho = np.nansum(e_t[k - 79 : k + 1]) / np.nansum(e_p[k - 79 : k + 1])
+    assert run.C[k] <= 1.0 - 0.1 * rho + 1e-9
 
 
 # ------------------------------------------------------------------------------- extras as inputs
@@ -207,4 +283,11 @@ def test_measured_prior_uses_the_measured_velocity_and_falls_back_without():
             zero = torch.zeros(len(X) - 2, 10, dtype=torch.float64)
             expect = ft.apply_kinematic(W[:-2], W[1:-1], zero, 4, f.beta).numpy()
             assert np.allclose(Y0[2:, 4:], expect[:, 4:], atol=1e-9)
+            measured = f
     assert errs["measured"] < 0.5 * errs["last_step"]
+    # the credibility's reference (twin/prior.py) is the same prior, from the model's rows
+    p = Prior.of(measured)
+    rows = measured.check_states(XE)  # the model's rows: the state and its extras
+    Y = measured.predict(XE)
+    assert np.allclose(p.next(rows[99], rows[100])[4:7], Y[101, 4:7], atol=1e-9)
+    assert np.allclose(p.next(X[99], X[100]), Prior(measured.beta.numpy(), 4).next(X[99], X[100]))

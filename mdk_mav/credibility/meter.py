@@ -41,6 +41,8 @@ class CredibilityMeter:
         horizon_scale: float | None = None,
         horizon_window: int | None = None,
         noise: NoiseMeter | None = None,
+        versus_prior: str = "off",
+        prior_c: float = 0.9,
     ) -> None:
         if window < 2:
             raise ValueError("credibility window must be >= 2")
@@ -66,6 +68,15 @@ class CredibilityMeter:
         # energy beyond the training level
         self.noise = noise
         self.noise_ratio: float | None = None  # the last sample's noise RMS / the training level's
+        # credibility.versus_prior (issue 21): C <= 1 - (1 - prior_c) rho, rho = the window's raw one-step
+        # error / the twin's kinematic prior's on the same samples ("cap_h": the larger of that and the
+        # H-step ratio over horizon_window); pairs (twin, prior) averaged together, so the ratio is exact
+        if versus_prior not in ("off", "cap", "cap_h"):
+            raise ValueError(f"unknown versus_prior {versus_prior!r}")
+        self.versus_prior = versus_prior
+        self.prior_c = float(prior_c)
+        self._vp = RollingMean(self.window, (2,))
+        self._vp_h = RollingMean(int(horizon_window or window), (2,))
         self.calibrated = False  # from_model: the scales came from meta["calibration"]
         self.horizon_missing = False  # from_model: an H-step term was asked for, the model has no level
         self._e = np.zeros(self.window)  # ||y - y_hat|| of the last N samples
@@ -87,6 +98,10 @@ class CredibilityMeter:
         self._prev_y: np.ndarray | None = None
         self._prev_yh: np.ndarray | None = None
         self._eh.reset()
+        self._vp.reset()
+        self._vp_h.reset()
+        self.last_rho: float | None = None  # versus_prior: the window's twin / prior error ratio
+        self.last_rho_h: float | None = None
         if self.noise is not None:
             self.noise.reset()
         self.noise_ratio = None
@@ -113,20 +128,28 @@ class CredibilityMeter:
         return v
 
     def update(
-        self, y: np.ndarray, y_hat: np.ndarray, y_hat_err: np.ndarray | None = None
+        self, y: np.ndarray, y_hat: np.ndarray, y_hat_err: np.ndarray | None = None,
+        y_prior: np.ndarray | None = None, y_prior_h: np.ndarray | None = None,
     ) -> tuple[float, float, float] | None:
         """``y_hat_err``: the H-step prediction of y. With ``horizon_scale`` (combined mode) it feeds the
         second Error term (None = no H-step prediction for this sample yet: that term keeps its last
         samples); without, it replaces the one-step prediction in the Error term (replace mode). S always
-        uses ``y_hat``. None and no horizon_scale = the paper."""
+        uses ``y_hat``. None and no horizon_scale = the paper. ``y_prior`` / ``y_prior_h``: the kinematic
+        prior's one-step / H-step predictions of y (versus_prior; None = not for this sample)."""
         if y_hat_err is None and self.horizon_scale is None and self.error_channels is not None:
             y_hat_err = y_hat  # replace mode without an H-step prediction: the one-step error there
         shrink = 1.0
         if self.noise is not None:
             shrink = self.noise.observe(y)
             self.noise_ratio = self.noise.ratio()
+        y_in = y
         y, yh, e_seq, eh = self._norms(y, y_hat, y_hat_err)
         self.last_sample_error_h = eh  # this sample's ||e_H|| (None: no H-step prediction): the CUSUM's input
+        if self.versus_prior != "off" and y_prior is not None:
+            self._vp.push((e_seq, float(np.linalg.norm(y - self._prep(y_prior)))))
+            if self.versus_prior == "cap_h" and eh is not None and y_prior_h is not None:
+                eph = self._norms(y_in, y_hat, y_prior_h)[3]
+                self._vp_h.push((eh, eph))
         e = e_seq * shrink
         self.last_sample_error = e  # what the one-step Error term averages for this sample
         if self.horizon_scale is None:
@@ -184,9 +207,22 @@ class CredibilityMeter:
         if self.horizon_scale is not None and self._eh.count:
             self.last_error_h = self._eh.mean
         c = credibility(self.error_term(err, self.last_error_h), s, self.alpha)
+        c = self._versus_prior(c)
         self.last_ratio = ratio
         self.last = (c, err, s)
         return self.last
+
+    def _versus_prior(self, c: float) -> float:
+        """C bounded by the prior's cap (versus_prior): 1 - (1 - prior_c) rho, clipped to [0, 1]."""
+        if self.versus_prior == "off" or self._vp.count < 2:
+            return c
+        twin, prior = self._vp.total
+        self.last_rho = rho = max(0.0, twin) / max(prior, 1e-12)
+        if self.versus_prior == "cap_h" and self._vp_h.count >= 2:
+            th, ph = self._vp_h.total
+            self.last_rho_h = max(0.0, th) / max(ph, 1e-12)
+            rho = max(rho, self.last_rho_h)
+        return min(c, min(1.0, max(0.0, 1.0 - (1.0 - self.prior_c) * rho)))
 
     def sample_errors(self, y: np.ndarray, y_hat: np.ndarray, y_hat_h: np.ndarray | None = None
                       ) -> tuple[float, float | None]:

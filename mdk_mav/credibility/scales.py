@@ -296,6 +296,8 @@ def scales_from_model(model: Any, ccfg: CredibilityConfig) -> dict:
         if not extra["horizon_scale"] > 0:
             raise ConfigError("config: credibility.horizon_error_scale: must be positive")
     extra.update(noise_items(model, ccfg, n_motors))
+    if getattr(ccfg, "versus_prior", "off") != "off":
+        extra.update(versus_prior=ccfg.versus_prior, prior_c=float(ccfg.prior_c))
     return {**extra,
         "window": ccfg.window,
         "alpha": ccfg.alpha,

@@ -50,6 +50,7 @@ from mdk_mav.twin.alerts import AlertPolicy
 from mdk_mav.twin.detectors import TwinDetectors
 from mdk_mav.twin.evolution import Evolver
 from mdk_mav.twin.predictions import NONE, BatchPredictions, Rows, StreamPredictions
+from mdk_mav.twin.prior import Prior
 from mdk_mav.twin.swap import ModelSwap
 
 logger = log.get(__name__)
@@ -112,6 +113,8 @@ class Twin:
             logger.warning("cusum_off", reason="no H-step term (credibility.horizon 1, replace mode or an "
                                                "older checkpoint): the WARNING runs on C (detector window)")
         self.envelope = EnvelopeCheck.for_model(model)  # the base model's training envelope, across swaps
+        # credibility.versus_prior: the base model's kinematic prior, the reference C is bounded by
+        self.prior = Prior.of(model) if getattr(ccfg, "versus_prior", "off") != "off" else None
         self.counters: dict = {"steps": 0, "rejected": 0, "time_below_s": 0.0, "reverted": 0, "kept": 0}
         self.swap = ModelSwap(model, ecfg.probation_s, self.counters)
         self.evolver = None
@@ -144,6 +147,7 @@ class Twin:
         self._source.reset(self._rows)
         self._pred: tuple = NONE  # (one-step, H-step) predictions of the next sample
         self._ref: tuple = NONE  # ... by the base model, when an evolution replaced it (the CUSUM's)
+        self._prior_pred: tuple = NONE  # ... by the kinematic prior (versus_prior)
         self._t_prev: float | None = None
         self._ground = False
         self._ground_reason: str | None = None  # the gate's label while on the ground side
@@ -186,7 +190,7 @@ class Twin:
         self.counters["steps"] += 1
         y_hat, y_hat_h = self._pred
         ref = self._ref
-        res, below, ground = self._score(t, x, y_hat, y_hat_h)
+        res, below, ground = self._score(t, x, y_hat, y_hat_h, self._prior_pred)
         env = self.envelope.update(t, x[: self.dim], judge=not ground, noise_ratio=self.meter.noise_ratio)
         if not ground:
             self.swap.score(self.meter, x, y_hat, y_hat_h)
@@ -234,7 +238,8 @@ class Twin:
         y_base = (ref[0] if ref[0] is not None else y_hat) if res is not None else None  # no verdict: none
         return self.detectors.update(float(t), x, e, z, res is not None, not ground, y_base)
 
-    def _score(self, t: float, x: np.ndarray, y_hat: np.ndarray | None, y_hat_h: np.ndarray | None):
+    def _score(self, t: float, x: np.ndarray, y_hat: np.ndarray | None, y_hat_h: np.ndarray | None,
+               prior: tuple = NONE):
         """(meter result or None, below gamma, on ground)."""
         x = x[: self.dim]  # the state: the gate and the meter read it from the end (the rows carry extras)
         ground = self.gate.update(x, None if self._t_prev is None else float(t - self._t_prev))
@@ -257,9 +262,10 @@ class Twin:
             self._t_prev = t
             return None, False, False
         if self.horizon == 1 or self.combined:  # combined: the H-step term joins once its predictions exist
-            res = self.meter.update(x, y_hat, y_hat_h) if y_hat is not None else None
+            res = self.meter.update(x, y_hat, y_hat_h, *prior) if y_hat is not None else None
         else:  # replace: scored once both predictions exist (the H-step one needs horizon - 1 more samples)
-            res = self.meter.update(x, y_hat, y_hat_h) if y_hat is not None and y_hat_h is not None else None
+            res = (self.meter.update(x, y_hat, y_hat_h, *prior)
+                   if y_hat is not None and y_hat_h is not None else None)
         below = res is not None and res[0] < self.gamma
         if below and self._t_prev is not None:
             self.counters["time_below_s"] += float(t - self._t_prev)
@@ -282,6 +288,7 @@ class Twin:
         """Step 5: the current model's predictions of the next sample, and the old one's in a probation."""
         sw, src = self.swap, self._source
         self._pred = src.next(sw.model, self._rows, sw.take_prepared())
+        self._prior_pred = self._prior_next()
         p = sw.probation
         if p is not None:
             sw.start(t)
@@ -292,6 +299,20 @@ class Twin:
         else:
             self._ref = p.pred if p is not None and p.old is base else src.next(base, self._rows)
         src.retain(*(m for m in (sw.model, p.old if p is not None else None, base) if m is not None))
+
+    def _prior_next(self) -> tuple:
+        """The kinematic prior's one-step and H-step predictions of the next sample (versus_prior), from
+        the same rows the twin's predictions use (NONE while fewer are in, or without versus_prior)."""
+        rows, p, d = self._rows, self.prior, self.dim
+        if p is None or rows.n < max(2, self.history):
+            return NONE
+        last = rows.last(2)  # full rows: a measured prior reads the current sample's rates / velocity
+        one = p.next(last[0], last[1])[:d]
+        h = None
+        if self.horizon > 1 and rows.n >= max(self.history, 2) + self.horizon - 1:
+            w = rows.last(self.horizon + 1)  # the rollout started at the sample horizon - 1 rows back
+            h = p.rollout(w[0], w[1], self.horizon)
+        return one, h
 
     # ------------------------------------------------------------------------------------------ replay
     def run_segment(self, t: np.ndarray, X: np.ndarray, E: np.ndarray | None = None) -> dict:
