@@ -291,3 +291,8 @@ def test_measured_prior_uses_the_measured_velocity_and_falls_back_without():
     Y = measured.predict(XE)
     assert np.allclose(p.next(rows[99], rows[100])[4:7], Y[101, 4:7], atol=1e-9)
     assert np.allclose(p.next(X[99], X[100]), Prior(measured.beta.numpy(), 4).next(X[99], X[100]))
+    # a rollout's first step reads the start's measurements, the later (predicted) rows the damped prior
+    # (window-feedback rollouts derive those rows' rates: they are not measurements)
+    measured.mcfg.rollout = "window"
+    R = measured.rollout(rows, [100], 4)[0, -1]
+    assert np.allclose(R[4:], p.rollout(rows[99], rows[100], 4)[4:], atol=1e-9)

@@ -29,7 +29,7 @@ class _Fixed(Forecaster):
     def _predict_q(self, W):
         return self._target(W[:, -1], self._next(W), self._prev(W))
 
-    def _step(self, W):  # exact, not via the float32 target round trip
+    def _step(self, W, measured: bool = True):  # exact, not via the float32 target round trip
         return self._next(W)
 
     def solve(self, train, val, tcfg) -> dict:

@@ -207,12 +207,13 @@ class Forecaster(nn.Module):
         return (getattr(self.mcfg, "prior", "last_step") == "measured" and self.mcfg.formulation == "damped"
                 and bool({"rates", "velocity"} & set(self.extras)))
 
-    def _prior_d(self, x_prev: torch.Tensor, x_cur: torch.Tensor) -> torch.Tensor:
+    def _prior_d(self, x_prev: torch.Tensor, x_cur: torch.Tensor, measured: bool = True) -> torch.Tensor:
         """The kinematic prior's increment from x_cur in its heading frame (B, D), from rows of any width:
-        the (damped) last step, or with the measured prior its mix with the measured step."""
+        the (damped) last step, or with the measured prior its mix with the measured step (``measured``
+        False: x_cur is a predicted row, whose rates were derived, not measured: the damped prior)."""
         d = self.dim
         last = ft.step_prior(x_prev[..., :d], x_cur[..., :d], self.n_motors)
-        if not self.measured_prior or x_cur.shape[-1] == d:
+        if not (self.measured_prior and measured) or x_cur.shape[-1] == d:
             return last * self.beta
         ms = ft.measured_step(x_cur, self.extras, d, float(self.sample_dt))
         return ft.mixed_step(last, ms, self.beta, self.beta_mix, self.kappa)
@@ -232,14 +233,14 @@ class Forecaster(nn.Module):
         return ((self._q_raw(x_cur, x_next, x_prev) - self.q_mean) / self.q_std).float()
 
     def _decode_q(self, q: torch.Tensor, x_cur: torch.Tensor,
-                  x_prev: torch.Tensor | None = None) -> torch.Tensor:
+                  x_prev: torch.Tensor | None = None, measured: bool = True) -> torch.Tensor:
         """Normalized target (float32) -> next physical state (float64), given the current state (and the
         previous one for "kinematic")."""
         raw = q.double() * self.q_std + self.q_mean
         if self.relative:
             raw = raw * self.gate
         if self.kinematic:
-            return ft.apply_increment(x_cur[..., : self.dim], raw + self._prior_d(x_prev, x_cur))
+            return ft.apply_increment(x_cur[..., : self.dim], raw + self._prior_d(x_prev, x_cur, measured))
         x_cur = x_cur[..., : self.dim]
         return ft.apply_increment(x_cur, raw) if self.relative else raw
 
@@ -256,9 +257,9 @@ class Forecaster(nn.Module):
         """Physical windows (B, history, D) float64 -> normalized next-step target (B, D)."""
         return self._core(self._prep(W), self._u(W[:, -1]))
 
-    def _step(self, W: torch.Tensor) -> torch.Tensor:
+    def _step(self, W: torch.Tensor, measured: bool = True) -> torch.Tensor:
         """Physical windows -> physical one-step predictions (float64)."""
-        return self._decode_q(self._predict_q(W), W[:, -1], self._prev(W))
+        return self._decode_q(self._predict_q(W), W[:, -1], self._prev(W), measured)
 
     def configure_loss(self, tcfg: TrainConfig) -> None:
         """The loss as train.* defines it (the training loop calls this before its first step; a loaded
@@ -412,7 +413,7 @@ class Forecaster(nn.Module):
         W = self._windows(Xt, s).clone()
         preds = []
         for step in range(horizon):
-            y = self._step(W)
+            y = self._step(W) if step == 0 else self._step(W, measured=False)  # later rows: predicted
             preds.append(y)
             if step + 1 < horizon:
                 nxt = y.clone()
