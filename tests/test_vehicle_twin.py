@@ -73,7 +73,8 @@ def test_prior_is_the_model_with_its_gate_closed(formulation):
     P = np.stack([p.next(X[k - 2], X[k - 1]) for k in ks])
     assert np.allclose(P[:, 4:], Y[ks, 4:], atol=1e-9)
     R = f.rollout(X, [100, 150], 7)[:, -1]
-    assert np.allclose(np.stack([p.rollout(X[s - 1], X[s], 7) for s in (100, 150)])[:, 4:], R[:, 4:], atol=1e-9)
+    P7 = np.stack([p.rollout(X[s - 1], X[s], 7) for s in (100, 150)])
+    assert np.allclose(P7[:, 4:], R[:, 4:], atol=1e-9)
     assert p.name == {"damped": "damped prior", "kinematic": "constant velocity", "relative": "persistence"}[
         formulation]
 
