@@ -113,3 +113,27 @@ def ensure(flights: dict[str, dict], duration: float, cache: Path, jobs: int = 2
             for path, wall in pool.map(_fly, todo):
                 say(f"  {Path(path).name}: {wall:.0f} s wall")
     return paths
+
+
+# ------------------------------------------------------------- issue 21: one manoeuvre in, others out
+# Streams as in the issue (ATTITUDE / LOCAL_POSITION_NED / SERVO_OUTPUT_RAW at 40 / 20 / 25 Hz) plus the
+# control loop's streams (ATTITUDE_TARGET 20 Hz, NAV_CONTROLLER_OUTPUT 10 Hz; sim/mavwriter.py), 150 s
+# each. Training and validation flights are of ONE manoeuvre; every held-out flight is another manoeuvre,
+# another stream rate, or the figure-eight with a rotor losing 30 % of its thrust at 100 s.
+CTRL = {"ATTITUDE_TARGET": 20.0, "NAV_CONTROLLER_OUTPUT": 10.0}
+ISSUE_HZ = {**RATES_402025, **CTRL}
+VEHICLE = {
+    "lissajous_a": dict(trajectory="lissajous", seed=3102, stream_hz=ISSUE_HZ),
+    "lissajous_b": dict(trajectory="lissajous", seed=3112, stream_hz=ISSUE_HZ),
+    "circle_a": dict(trajectory="circle", seed=3101, stream_hz=ISSUE_HZ),
+    "circle_b": dict(trajectory="circle", seed=3111, stream_hz=ISSUE_HZ),
+    "figure8": dict(trajectory="figure8", seed=3103, stream_hz=ISSUE_HZ),
+    "figure8_rotor30": dict(scenario="motor-degradation", trajectory="figure8", seed=3103, stream_hz=ISSUE_HZ,
+                            fault_onset=100.0, fault_magnitude=0.3, fault_profile="abrupt", fault_rotor=1),
+    "minsnap": dict(trajectory="minsnap", seed=3106, stream_hz=ISSUE_HZ),
+    "hover": dict(trajectory="hover", seed=3107, stream_hz=ISSUE_HZ),
+    "mixed": dict(trajectory="mixed", seed=3108, stream_hz=ISSUE_HZ),
+    "figure8_10hz": dict(trajectory="figure8", seed=3109, stream_hz={**RATES_10, **CTRL}),
+    "figure8_503050": dict(trajectory="figure8", seed=3110, stream_hz=CTRL),
+}
+VEHICLE_S = 150.0

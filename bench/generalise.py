@@ -132,9 +132,13 @@ def main(argv: list[str] | None = None) -> int:
                         "slower held-out streams run forced at their own rate; 0 = auto, the first training "
                         "flight's)")
     p.add_argument("--epochs", type=int, default=20, help="training epochs (default 20; --quick 5)")
-    p.add_argument("--train-set", choices=("default", "20hz"), default="default",
+    p.add_argument("--train-set", choices=("default", "20hz", "one"), default="default",
                    help="simulated training flights: bench/flights.py TRAIN (default: all streams at "
-                        "50/30/50 Hz) or TRAIN_20HZ (the 2026-12-19 20 Hz set; with --rate-hz 20)")
+                        "50/30/50 Hz), TRAIN_20HZ (the 2026-12-19 20 Hz set; with --rate-hz 20) or one: ONE "
+                        "manoeuvre (bench/flights.py VEHICLE --one-train, validated on --one-val, 40/20/25 "
+                        "Hz streams, --rate-hz 20), held out = the other VEHICLE flights (issue 21)")
+    p.add_argument("--one-train", default="lissajous_a", help="--train-set one: the training flight")
+    p.add_argument("--one-val", default="lissajous_b", help="--train-set one: the validation flight")
     p.add_argument("--cache", default=str(ROOT / "tmp" / "generalise"), help="simulated flights go here")
     p.add_argument("--jobs", type=int, default=2, help="processes at a time: flights, seeds, evaluations "
                    "(default 2)")
@@ -160,16 +164,26 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = apply_sets(config.load(args.config), args.set).replace("train", threads=1)
         cache = Path(args.cache)
-        held = fl.ensure(fl.HELD_OUT, fl.HELD_OUT_S, cache, args.jobs, say)
+        if args.train_set == "one":  # issue 21: one manoeuvre in, the others (and other rates) out
+            fit = {args.one_train, args.one_val}
+            held = fl.ensure({n: v for n, v in fl.VEHICLE.items() if n not in fit}, fl.VEHICLE_S, cache,
+                             args.jobs, say)
+        else:
+            held = fl.ensure(fl.HELD_OUT, fl.HELD_OUT_S, cache, args.jobs, say)
         if args.model:
             ckpts = [Path(args.model)]
             what = f"checkpoint {args.model}"
         else:
-            flights = fl.TRAIN_20HZ if args.train_set == "20hz" else fl.TRAIN
-            sim = fl.ensure(flights, fl.TRAIN_S, cache, args.jobs, say)
-            tlogs = [] if args.quick else [ROOT / "tlogs" / n for n in fl.TLOGS_TRAIN]
-            tr = tlogs + [sim[n] for n in flights]
-            va = [ROOT / "tlogs" / n for n in fl.TLOGS_VAL]
+            if args.train_set == "one":
+                flights = {args.one_train: fl.VEHICLE[args.one_train]}
+                one = fl.ensure({n: fl.VEHICLE[n] for n in fit}, fl.VEHICLE_S, cache, args.jobs, say)
+                tlogs, tr, va = [], [one[args.one_train]], [one[args.one_val]]
+            else:
+                flights = fl.TRAIN_20HZ if args.train_set == "20hz" else fl.TRAIN
+                sim = fl.ensure(flights, fl.TRAIN_S, cache, args.jobs, say)
+                tlogs = [] if args.quick else [ROOT / "tlogs" / n for n in fl.TLOGS_TRAIN]
+                tr = tlogs + [sim[n] for n in flights]
+                va = [ROOT / "tlogs" / n for n in fl.TLOGS_VAL]
             epochs = 5 if args.quick else args.epochs
             tcfg = cfg.replace("train", epochs=epochs)
             if args.rate_hz > 0:
@@ -182,8 +196,9 @@ def main(argv: list[str] | None = None) -> int:
                            "val_comparison": r.get("comparison")}
                           for s, (c, r) in zip(seeds, trained, strict=True)]
             m = tcfg.model
+            dur = fl.VEHICLE_S if args.train_set == "one" else fl.TRAIN_S
             what = (f"{m.kind} ({m.formulation}) trained on {', '.join(p.name for p in tlogs)}"
-                    f"{' + ' if tlogs else ''}{len(flights)} simulated {fl.TRAIN_S:g} s flights "
+                    f"{' + ' if tlogs else ''}{len(flights)} simulated {dur:g} s flights "
                     f"({', '.join(flights)}), validation {', '.join(p.name for p in va)}, "
                     f"{epochs} epochs max, "
                     f"grid {args.rate_hz:g} Hz, seeds {seeds[0]}..{seeds[-1]}")
@@ -196,7 +211,8 @@ def main(argv: list[str] | None = None) -> int:
     stamp = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     cmd = shlex.join(["python3", "bench/generalise.py", *(argv if argv is not None else sys.argv[1:])])
     head = (f"{stamp}, {platform.machine()} {os.cpu_count()}-core sandbox (shared), `{cmd}`, "
-            f"{total / 60:.1f} min. Model: {what}. Held-out flights {fl.HELD_OUT_S:g} s each. "
+            f"{total / 60:.1f} min. Model: {what}. Held-out flights "
+            f"{fl.VEHICLE_S if args.train_set == 'one' else fl.HELD_OUT_S:g} s each. "
             f"RMSE: pose, model z-scores, "
             f"mean ± std over models; ratio = model / the better baseline per model; C from the frozen twin "
             f"(gamma {cfg.evolution.gamma:g}) over its scored samples.")
