@@ -194,7 +194,7 @@ def airborne_with_extras(path: str | Path, cfg, rate_hz: float | None = None):
     import dataclasses
 
     from mdk_mav.state.logs import assemble_log
-    from mdk_mav.twin.train import airborne_parts
+    from mdk_mav.training.pipeline import airborne_parts
 
     scfg = cfg.state if rate_hz is None else dataclasses.replace(cfg.state, rate_hz=float(rate_hz))
     s = assemble_log(path, scfg)

@@ -48,7 +48,7 @@ def load(folder: Path, names) -> dict[str, list[tuple[np.ndarray, np.ndarray, fl
     """{flight: [(X, E, rate_hz) per airborne part]}, every log on its own grid."""
     from mdk_mav.config import Config
     from mdk_mav.state.logs import assemble_log
-    from mdk_mav.twin.train import airborne_parts
+    from mdk_mav.training.pipeline import airborne_parts
 
     cfg = Config()
     out = {}

@@ -79,7 +79,7 @@ def main(argv=None) -> int:
 
     from mdk_mav import process
     from mdk_mav.config import Config
-    from mdk_mav.twin import checkpoint
+    from mdk_mav.model import checkpoint
 
     process.configure("warning")
     print("| model | formulation, extras | roll: right sign | roll: median model / physics | "

@@ -64,8 +64,8 @@ RECIPES = {
     "kinematic": ["model.formulation=kinematic"],
     "W": W,  # bench/realflight.py recipe W without its 10 Hz delays (set model.taus for them)
 }
-SRC = ("twin/forecaster.py", "twin/model.py", "twin/baselines.py", "twin/features.py", "twin/fit.py",
-       "twin/train.py", "config.py", "layout.py")
+SRC = ("model/forecaster.py", "model/mdk.py", "model/baselines.py", "model/features.py", "training/fit.py",
+       "training/pipeline.py", "config.py", "layout.py")
 ROLLOUT_S = 0.5
 
 
@@ -143,7 +143,7 @@ def folds(args, cfg) -> list[dict]:
 
 
 def split_rest(fold: dict, seed: int, n_val: int) -> tuple[list, list]:
-    from mdk_mav.twin.train import pick_val_flights
+    from mdk_mav.training.data import pick_val_flights
 
     rest = fold["rest"]
     held = pick_val_flights([f["name"] for f in rest], n_val / len(rest), seed)
@@ -168,10 +168,10 @@ def source_hash() -> str:
 def trained(kind: str, cfg, sets: list[str], train: list, val: list, seed: int, rate: float):
     """A model trained (and calibrated on ``val``) through the product's code, cached."""
     import torch
-
     from mdk_mav.offline.calibration import after_training
-    from mdk_mav.twin import checkpoint
-    from mdk_mav.twin import train as tr
+
+    from mdk_mav.model import checkpoint
+    from mdk_mav.training import pipeline as tr
 
     key = hashlib.sha256(repr((kind, sorted(sets), [f["name"] for f in train], [f["name"] for f in val],
                                seed, rate, source_hash())).encode()).hexdigest()[:20]
@@ -198,7 +198,7 @@ def trained(kind: str, cfg, sets: list[str], train: list, val: list, seed: int, 
 # ---------------------------------------------------------------------------------------------- scoring
 def errors(model, parts: list, first: int, horizon: int, ref) -> dict:
     """Pose residuals on the common rows (bench/realflight.py's errors, rows carrying extras)."""
-    from mdk_mav.twin import features as ft
+    from mdk_mav.model import features as ft
 
     e1, eh = [], []
     d = ref.dim
@@ -305,7 +305,7 @@ def credibility(model, cfg, fl_: dict, evolve: bool) -> dict:
 
 
 def score_fold(model, cfg, test: list, first: int, horizon: int, ref, cred: bool, evolve: bool) -> dict:
-    from mdk_mav.twin.train import baselines_like
+    from mdk_mav.training.pipeline import baselines_like
 
     out = {}
     bases = baselines_like(model, [X for fl_ in test for _, X in fl_["parts"]])
@@ -390,8 +390,8 @@ def main(argv=None) -> int:
     import torch
 
     from mdk_mav import process
-    from mdk_mav.twin import train as tr
-    from mdk_mav.twin.baselines import Persistence
+    from mdk_mav.model.baselines import Persistence
+    from mdk_mav.training import pipeline as tr
 
     process.configure("warning")
     torch.set_num_threads(1)

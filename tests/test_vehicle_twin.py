@@ -13,9 +13,10 @@ from test_model import flight
 
 from mdk_mav import layout
 from mdk_mav.config import Config, ModelConfig, TrainConfig
-from mdk_mav.twin import checkpoint
-from mdk_mav.twin import features as ft
-from mdk_mav.twin.credibility import CredibilityMeter
+from mdk_mav.credibility.meter import CredibilityMeter
+from mdk_mav.model import checkpoint
+from mdk_mav.model import features as ft
+from mdk_mav.training.fit import fit
 from mdk_mav.twin.prior import Prior
 
 torch.set_num_threads(1)
@@ -116,7 +117,7 @@ def test_the_twin_scores_against_its_prior_in_replay():
     X = flight(400)
     torch.manual_seed(0)
     f = checkpoint.build(ModelConfig(kind="dmdc", formulation="relative"))  # a persistence-prior twin
-    f.fit(X[:300], X[300:], TrainConfig(gate="off", threads=1), progress=False, rate_hz=50.0)
+    fit(f, X[:300], X[300:], TrainConfig(gate="off", threads=1), progress=False, rate_hz=50.0)
     cfg = Config().replace("credibility", versus_prior="cap", ground_gate=False, horizon=1, calibration="off")
     cfg = cfg.replace("evolution", enabled=False)
     run = run_twin(f, cfg, [(np.arange(len(X)) * 0.02, X)])
@@ -184,7 +185,7 @@ def test_setpoints_through_the_control_make_a_linear_twin_exact():
     for extras in ([], ["att_target"]):
         f = checkpoint.build(ModelConfig(kind="dmdc", formulation="relative", taus=[1], lengths=[2],
                                          extras=extras))
-        f.fit([XE[:400]], [XE[400:]], TrainConfig(gate="off", threads=1), progress=False, rate_hz=50.0)
+        fit(f, [XE[:400]], [XE[400:]], TrainConfig(gate="off", threads=1), progress=False, rate_hz=50.0)
         Y = f.predict(XE[400:])
         errs[bool(extras)] = float(np.sqrt(np.nanmean((Y[5:, 7] - X[405:, 7]) ** 2)))
     assert errs[True] < 1e-6 < 0.01 * errs[False]
@@ -244,9 +245,9 @@ def test_bundled_model_rolls_right_when_the_left_motors_push():
 
     sys.path.append(str(ROOT / "bench"))
     import motor_response as mr
-    from mdk_mav.twin.train import airborne_parts
 
     from mdk_mav.state.logs import assemble_log
+    from mdk_mav.training.data import airborne_parts
 
     model = checkpoint.load(checkpoint.default_model_path())
     cfg = Config().replace("state", rate_hz=float(model.meta["rate_hz"]))

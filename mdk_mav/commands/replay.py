@@ -191,7 +191,7 @@ def _offline(args, cfg, progress, need_frames: bool = False):
     outdir = _outdir(args)
     cfg = runner.replay_config(cfg, args.gamma, args.window, args.no_evolve)
     if outdir is not None:
-        from mdk_mav.sources.tlog import check_file
+        from mdk_mav.sources.inputs import check_file
 
         outputs.check_outdir(outdir, check_file(args.tlog), args.force)
     try:

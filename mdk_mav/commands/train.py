@@ -66,8 +66,7 @@ def run(args, cfg) -> int:
         if args.formulation:
             mch["formulation"] = args.formulation
         cfg = cfg.replace("model", **mch)
-    from mdk_mav.sources.inputs import expand
-    from mdk_mav.sources.tlog import check_file
+    from mdk_mav.sources.inputs import check_file, expand
     from mdk_mav.training import distributed
 
     logs = [str(p) for p in expand(args.tlogs)]

@@ -63,7 +63,7 @@ def prepare(tlog: str | Path, cfg, model_path: str | Path | None = None, progres
     rule replay and the daemon share - the model's own grid, or refused; ``force_rate`` runs it anyway
     with a loud warning) and assemble the log on it."""
     from mdk_mav.credibility.scales import settle
-    from mdk_mav.sources.tlog import check_file
+    from mdk_mav.sources.inputs import check_file
     from mdk_mav.state.checks import grid_rate, model_rate
     from mdk_mav.state.logs import assemble_log, plan_log
 

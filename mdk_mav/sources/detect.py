@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mdk_mav.errors import InputError
-from mdk_mav.sources.tlog import check_file
+from mdk_mav.sources.inputs import check_file
 
 ULOG_MAGIC = b"ULog\x01\x12\x35"
 DF_HEAD = b"\xa3\x95"

@@ -148,3 +148,31 @@ def expand(args: list[str] | tuple[str, ...], _depth: int = 0) -> list[Path]:
         else:
             raise InputError(f"{p}: no such file or directory")
     return out
+
+
+def check_file(path: str | Path) -> Path:
+    """One-line InputError for the file problems a user can fix: missing, not a regular file (a directory,
+    a FIFO - whose open() would block until a writer comes -, a device such as /dev/zero, which never
+    ends), empty, unreadable. Checked with stat() before anything opens the path."""
+    p = Path(path)
+    try:
+        st = os.stat(p)
+    except FileNotFoundError:
+        raise InputError(f"{p}: no such file") from None
+    except OSError as e:
+        raise InputError(f"{p}: cannot read: {e.strerror or e}") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise InputError(f"{p}: is a directory, expected a log file (.tlog, .bin, .log, .ulg)")
+    if not stat.S_ISREG(st.st_mode):
+        what = ("a FIFO (named pipe)" if stat.S_ISFIFO(st.st_mode) else
+                "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else
+                "a socket" if stat.S_ISSOCK(st.st_mode) else "not a regular file")
+        raise InputError(f"{p}: is {what}, expected a log file (.tlog, .bin, .log, .ulg)")
+    try:
+        with open(p, "rb"):
+            pass
+    except OSError as e:
+        raise InputError(f"{p}: cannot read: {e.strerror or e}") from None
+    if st.st_size == 0:
+        raise InputError(f"{p}: empty file")
+    return p

@@ -14,7 +14,6 @@ Damage is survived, not hidden: pymavlink's BAD_DATA frames are skipped, and ``b
 from __future__ import annotations
 
 import os
-import stat
 from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
@@ -23,6 +22,7 @@ import numpy as np
 
 from mdk_mav import log
 from mdk_mav.errors import InputError
+from mdk_mav.sources.inputs import check_file
 from mdk_mav.sources.lock import (  # noqa: F401  (re-exported: the lock rule's names)
     MAV_AUTOPILOT_INVALID,
     NON_VEHICLE_TYPES,
@@ -38,34 +38,6 @@ logger = log.get(__name__)
 _LOCK_BUFFER = 20000  # messages kept while waiting for the vehicle's telemetry
 _TEL_IDS = np.array(sorted(TELEMETRY_IDS))
 RELOCK_S = 2.0  # tlog seconds a locked vehicle may be silent before another streaming autopilot takes over
-
-
-def check_file(path: str | Path) -> Path:
-    """One-line InputError for the file problems a user can fix: missing, not a regular file (a directory,
-    a FIFO - whose open() would block until a writer comes -, a device such as /dev/zero, which never
-    ends), empty, unreadable. Checked with stat() before anything opens the path."""
-    p = Path(path)
-    try:
-        st = os.stat(p)
-    except FileNotFoundError:
-        raise InputError(f"{p}: no such file") from None
-    except OSError as e:
-        raise InputError(f"{p}: cannot read: {e.strerror or e}") from None
-    if stat.S_ISDIR(st.st_mode):
-        raise InputError(f"{p}: is a directory, expected a log file (.tlog, .bin, .log, .ulg)")
-    if not stat.S_ISREG(st.st_mode):
-        what = ("a FIFO (named pipe)" if stat.S_ISFIFO(st.st_mode) else
-                "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else
-                "a socket" if stat.S_ISSOCK(st.st_mode) else "not a regular file")
-        raise InputError(f"{p}: is {what}, expected a log file (.tlog, .bin, .log, .ulg)")
-    try:
-        with open(p, "rb"):
-            pass
-    except OSError as e:
-        raise InputError(f"{p}: cannot read: {e.strerror or e}") from None
-    if st.st_size == 0:
-        raise InputError(f"{p}: empty file")
-    return p
 
 
 class TlogStream:

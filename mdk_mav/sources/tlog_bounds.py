@@ -48,7 +48,7 @@ def raw_capture(head: bytes) -> bool:
 def check_tlog(path: str | Path) -> tuple[Path, int]:
     """``check_file`` plus the tlog's own bounds: a raw capture is a one-line InputError; returns the path
     and where its content ends (``data_end``)."""
-    from mdk_mav.sources.tlog import check_file
+    from mdk_mav.sources.inputs import check_file
 
     p = check_file(path)
     try:

@@ -1,6 +1,6 @@
 """The twin's own kinematic prior, sample by sample (numpy): what credibility compares the twin with.
 
-A residual formulation's network that outputs zero predicts its prior (twin/forecaster.py): "relative" ->
+A residual formulation's network that outputs zero predicts its prior (model/forecaster.py): "relative" ->
 persistence, "kinematic" -> constant velocity, "damped" -> constant velocity with the last step scaled per
 channel by ``beta`` in the heading frame of the current sample. "absolute" has no prior of its own; its
 kinematic reference is constant velocity. A twin that predicts worse than that reference has learned
@@ -12,7 +12,7 @@ nothing the vehicle does (issue 21): ``credibility.versus_prior`` bounds C there
 
 Pose channels only (the state's last six, mdk_mav.layout); the motors persist, as in every prior here.
 Rows may carry the model's extras (x_prev, x_cur of its width): a damped model with ``model.prior
-measured`` mixes the last step with the measured one (twin/forecaster.py ``_prior_d``, through the model:
+measured`` mixes the last step with the measured one (model/forecaster.py ``_prior_d``, through the model:
 the torch path such models take anyway); a rollout's later steps have no measurement (the damped prior).
 """
 
@@ -79,7 +79,7 @@ class Prior:
         if self.model is not None and len(x_cur) > self.dim:
             import torch
 
-            from mdk_mav.twin import features as ft
+            from mdk_mav.model import features as ft
 
             with torch.no_grad():
                 a, b = torch.from_numpy(x_prev[None]), torch.from_numpy(x_cur[None])
