@@ -220,7 +220,9 @@ def test_warning_on_fault_flight_not_on_nominal_and_sigterm_saves(tmp_path):
         for name, tlog in (("nominal", nominal), ("fault", fault)):
             dport, gport = free_udp_port(), free_udp_port()
             sd = tmp_path / name
-            cfg = write_cfg(tmp_path / f"{name}.yaml", sd / "state", persist={"save_every": 1000},
+            cfg = write_cfg(tmp_path / f"{name}.yaml", sd / "state",
+                            # the guard's credibility bound has its own tests (test_attacks_spoof.py)
+                            persist={"save_every": 1000, "max_below_increase": 1.0},
                             gcs={"extra_output": f"udpout:127.0.0.1:{gport}"})
             g = Gcs(gport)
             d = daemon(cfg, f"udpin:127.0.0.1:{dport}", model)

@@ -304,7 +304,10 @@ def test_the_daemon_stage_hands_the_extras_to_the_twin(bundled):
     got = {}
 
     def step(t, x, new_segment=False, e=None):
+        from mdk_mav.record import StepResult
+
         got["e"] = e
+        return StepResult(t=t, ground=True)  # what the stage's scoring watch reads
 
     stage.twin.step = step
     e = np.arange(layout.N_EXTRA, dtype=float)

@@ -167,11 +167,7 @@ class TlogStream:
         if self._used:
             raise RuntimeError("a TlogStream can be iterated once")
         try:
-            if self.end >= self.path.stat().st_size:
-                w = tlog_tiled.walk_file(self.path)  # the pre-scan's walk when it had one (tlog_tiled.py)
-            else:  # a zero tail (sources/tlog_bounds.py): only the bytes before it
-                with open(self.path, "rb") as f:
-                    w = tlog_scan.walk(f.read(self.end), fast=tlog_tiled.tiled_reading)
+            w = tlog_tiled.walk_file(self.path)  # the pre-scan's walk when it had one, to the content's end
         except tlog_scan.Unsupported as e:
             logger.debug("tlog_fast_walk_unsupported", path=str(self.path), reason=str(e))
             return None

@@ -22,15 +22,20 @@ _WALK_CACHE: dict = {}  # the last file's walk: the pre-scan and the assembly re
 
 
 def walk_file(path) -> Walk:
-    """:func:`walk` of a file, kept (keyed by path, size and mtime) until :func:`forget`."""
+    """:func:`walk` of a file up to where its content ends (a zero tail is not walked: tlog_bounds.data_end),
+    kept (keyed by path, size and mtime) until :func:`forget`."""
+    from mdk_mav.sources.tlog_bounds import data_end
+
     p = Path(path)
     st = p.stat()
     key = (str(p.resolve()), st.st_size, st.st_mtime_ns)
     hit = _WALK_CACHE.get(key)
     if hit is None:
         _WALK_CACHE.clear()
+        end = data_end(p)
         try:
-            hit = walk(p.read_bytes(), fast=tiled_reading)
+            with open(p, "rb") as f:
+                hit = walk(f.read(end), fast=tiled_reading)
         except Unsupported as e:
             hit = e
         _WALK_CACHE[key] = hit
