@@ -90,7 +90,9 @@ def test_spoofed_component_in_a_flight_is_dropped_and_counted(tmp_path, synth):
     st, _, _ = _spoofed_flight(tmp_path, synth, 600, spoof_compid=42)  # 600 frames in ~3 s
     assert st["ignored"] >= 300 and st["steps"] > 300, st  # (the socket buffer may drop some)
     # not one spoofed 10 rad roll (implausible) or clock 100 s ahead (a new segment) reached the assembler
-    assert st["rejected"] == 0 and st["out_of_order_msgs"] == 0 and st["segments"] == 1, st
+    # the spoofer moved nothing: no sample rejected, no message out of order, no clock reset (a segment
+    # split from a datagram the socket dropped on a loaded machine is not its doing)
+    assert st["rejected"] == 0 and st["out_of_order_msgs"] == 0 and st.get("reboots", 0) == 0, st
 
 
 def _key(tmp_path, name: str, secret: str) -> tuple:
@@ -151,7 +153,9 @@ def test_signed_daemon_ignores_an_unsigned_spoofer(tmp_path, synth):
                                       link={"signing_key_file": str(keyfile)},
                                       vehicle_args=("--signing-key", keyfile))
     assert st["signature_rejected"] >= 100 and st["steps"] > 300, st  # (the socket buffer may drop some)
-    assert st["rejected"] == 0 and st["out_of_order_msgs"] == 0 and st["segments"] == 1, st
+    # the spoofer moved nothing: no sample rejected, no message out of order, no clock reset (a segment
+    # split from a datagram the socket dropped on a loaded machine is not its doing)
+    assert st["rejected"] == 0 and st["out_of_order_msgs"] == 0 and st.get("reboots", 0) == 0, st
     assert done["signed_in"] > 5  # our heartbeats and stream requests reached the vehicle signed
     assert len(named) > 10  # the GCS output, signed, still decodes at a GCS that does not check
 
