@@ -17,7 +17,7 @@ ardupilot-mcp agomax``):
   * mdk-mav replay (bundled model; ``--no-evolve``): the CLI as a user runs it; a refusal (exit 2) is
     reported with its reason. ``--force-rate``: the same model forced onto the log's grid (not comparable).
   * generic twin (this branch): the Twin with ``model/generic.py`` at the log's rate, extras bound
-    (``with_extras``), its error levels from the log's first airborne minute (a third at most:
+    (the Twin's rows), its error levels from the log's first airborne minute (a third at most:
     bench/generic.py ``warmup``), default config, frozen: what ``replay`` can run once it is wired.
   mdk-mav alerts = the STATUSTEXTs of severity WARNING or worse.
 Times: seconds after the log's first attitude record, on the autopilot clock (each tool's times are mapped
@@ -228,16 +228,14 @@ def run_generic(path: Path) -> list[float]:
     from mdk_mav.config import Config
     from mdk_mav.model.generic import Generic
     from mdk_mav.offline.runner import replay_config
+    from mdk_mav.offline.warmup import warmup  # the first airborne minute (a third at most): the levels
     from mdk_mav.state.logs import assemble_log
     from mdk_mav.twin.batch import run_twin
-
-    sys.path.insert(0, str(ROOT / "bench"))
-    from generic import warmup  # bench/generic.py: the first airborne minute (a third at most): the levels
 
     cfg = replay_config(Config(), no_evolve=True)
     s = assemble_log(path, cfg.state)
     n = s.segments[0].X.shape[1] - 6
-    g = Generic(n_motors=n).at_rate(s.rate_hz, (cfg.credibility.horizon,)).with_extras(s)
+    g = Generic(n_motors=n).at_rate(s.rate_hz, (cfg.credibility.horizon,))  # the Twin builds its rows
     warm, _ = warmup(s, cfg)
     if warm:
         g.levels_from(warm, (cfg.credibility.horizon,))

@@ -131,7 +131,8 @@ def score(spans, rate: float, n: int, params: dict | None = None, names=None) ->
             Ei = None if name != "generic" else E
             if len(X) <= 3:
                 continue
-            Y = (m.predict(X, Ei) if name.startswith("generic") else m.predict(X))[2:]
+            rows = np.hstack([X, Ei]) if Ei is not None else X  # rows: the state and its extras
+            Y = m.predict(rows)[2:]
             e1.append(ref.normalize(X[2:]) - ref.normalize(Y))
             d = X[2:] - Y
             pos.append(d[:, n : n + 3])
@@ -140,7 +141,7 @@ def score(spans, rate: float, n: int, params: dict | None = None, names=None) ->
             att.append(np.degrees(a))
             if len(X) > 2 + H:
                 starts = np.arange(1, len(X) - H)
-                R = (m.rollout(X, starts, H, Ei) if name.startswith("generic") else m.rollout(X, starts, H))
+                R = m.rollout(rows, starts, H)
                 eh.append(ref.normalize(X[starts + H]) - ref.normalize(R[:, -1]))
         if not e1:
             continue
@@ -221,12 +222,12 @@ def levels(sets: dict, params: dict | None = None) -> dict:
     table = {}
     for rate in RATES:
         spans, r, n = sets[f"sim fit {rate} Hz"][0]
-        g = Generic(n_motors=n, rate_hz=r, params=params).with_extras(spans)
-        lv = g.error_level([X for X, _ in spans])
+        g = Generic(n_motors=n, rate_hz=r, params=params)
+        lv = g.error_level([np.hstack([X, E]) for X, E in spans])
         one = {k: {s: round(v, 5) for s, v in lv[k].items()} for k in ("pose", "all", "dy_pose", "dy_all")}
         hs = {}
         for H in (5, 10, 15, 20, 30):
-            h = horizon_error_level(g, [X for X, _ in spans], H)
+            h = horizon_error_level(g, [np.hstack([X, E]) for X, E in spans], H)
             hs[str(H)] = {k: {s: round(v, 5) for s, v in h[k].items()} for k in ("pose", "all", "position")}
         table[float(rate)] = {"one": one, "h": hs}
     import json
@@ -243,25 +244,7 @@ def levels(sets: dict, params: dict | None = None) -> dict:
     return table
 
 
-WARMUP_S = 60.0  # the first minute of airborne flight (at most a third of it) sets the error levels
-
-
-def warmup(series, cfg, seconds: float = WARMUP_S) -> tuple[list, float | None]:
-    """(the first ``seconds`` - at most a third - of nominal airborne samples as (X, E) pairs, their end)."""
-    from mdk_mav.training.data import airborne_spans
-
-    spans = airborne_spans(series, cfg)[0]
-    total = sum(b - a for _, a, b in spans)
-    out, left, end = [], min(int(round(seconds * series.rate_hz)), total // 3), None
-    for i, a, b in spans:
-        if left <= 0:
-            break
-        seg = series.segments[i]
-        b = min(b, a + left)
-        out.append((seg.X[a:b], seg.E[a:b] if seg.E is not None else None))
-        left -= b - a
-        end = float(seg.t[b - 1])
-    return out, end
+from mdk_mav.offline.warmup import WARMUP_S, warmup  # noqa: E402  (moved to the product: replay uses it)
 
 
 def credibility(sims: Path) -> list[tuple[str, float, int, float]]:
@@ -278,7 +261,7 @@ def credibility(sims: Path) -> list[tuple[str, float, int, float]]:
     out = []
     for p in paths:
         _, rate, n, s = airborne(p)
-        g = Generic(n_motors=n, rate_hz=rate).at_rate(rate, (cfg.credibility.horizon,)).with_extras(s)
+        g = Generic(n_motors=n, rate_hz=rate).at_rate(rate, (cfg.credibility.horizon,))
         warm, end = warmup(s, cfg)
         g.levels_from(warm, (cfg.credibility.horizon,))
         run = run_twin(g, cfg, s)

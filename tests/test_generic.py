@@ -78,14 +78,13 @@ def test_setpoint_pulls_the_attitude_and_rollout_reads_recorded_commands():
     E = np.full((n, layout.N_EXTRA), np.nan)
     E[:, 0] = 0.2  # roll setpoint 0.2 rad, the vehicle still level
     g = Generic(rate_hz=rate, params={**CV, "omega": 8.0, "zeta": 0.9})
-    y = g.predict(X, E)
+    y = g.predict(np.hstack([X, E]))  # rows: the state and its extras (model/forecaster.py)
     P = loop_matrix(1 / rate, 8.0, 0.9)
     assert y[5, 7] == pytest.approx(0.2 + P[0, 0] * (0.0 - 0.2))  # e' = 0: the loop's first column
     assert np.allclose(g.predict(X)[2:], 0.0)  # without extras: nothing moves
-    R = g.rollout(X, [1], 30, E)[0, :, 7]
+    R = g.rollout(np.hstack([X, E]), [1], 30)[0, :, 7]
     assert R[-1] == pytest.approx(0.2, abs=0.01) and np.all(np.diff(R[:5]) > 0)  # settles on the setpoint
-    bound = Generic(rate_hz=rate, params={**CV, "omega": 8.0, "zeta": 0.9}).with_extras([(X, E)])
-    assert np.allclose(bound.predict(X)[2:], y[2:]) and np.allclose(bound.rollout(X, [1], 30)[0, :, 7], R)
+    assert g.width == 10 + layout.N_EXTRA and g.check_states(X).shape == (n, g.width)
 
 
 def test_trim_offsets_by_hand_and_a_trimmed_vehicle_is_not_pulled():
@@ -97,8 +96,9 @@ def test_trim_offsets_by_hand_and_a_trimmed_vehicle_is_not_pulled():
     X[:, 7] = 0.05  # holds 0.05 rad of roll against a 0 setpoint (a CG offset)
     E = np.full((40, layout.N_EXTRA), np.nan)
     E[:, 0] = 0.0
-    pulled = Generic(rate_hz=20.0, params={**CV, "omega": 8.0}).predict(X, E)[20, 7]
-    trimmed = Generic(rate_hz=20.0, params={**CV, "omega": 8.0, "trim_s": 1.0}).predict(X, E)[20, 7]
+    R = np.hstack([X, E])
+    pulled = Generic(rate_hz=20.0, params={**CV, "omega": 8.0}).predict(R)[20, 7]
+    trimmed = Generic(rate_hz=20.0, params={**CV, "omega": 8.0, "trim_s": 1.0}).predict(R)[20, 7]
     assert pulled < 0.05 - 1e-3 and trimmed == pytest.approx(0.05)
 
 
@@ -119,9 +119,9 @@ def test_measured_rates_and_velocity_are_blended():
     E = np.full((len(X), layout.N_EXTRA), np.nan)
     E[:, 9] = 5.0  # the EKF says 5 m/s, the differences 3 m/s
     g = Generic(rate_hz=20.0, params={**CV, "w_vel": 0.5})
-    assert g.predict(X, E)[10, 4] == pytest.approx(X[9, 4] + 4.0 / 20.0)
-    with pytest.raises(ValueError, match="extras must have shape"):
-        g.predict(X, E[:5])
+    assert g.predict(np.hstack([X, E]))[10, 4] == pytest.approx(X[9, 4] + 4.0 / 20.0)
+    with pytest.raises(ValueError, match="expected states of shape"):
+        g.predict(np.hstack([X, E[:, :5]]))  # neither the state, nor the state + the 12 extras
 
 
 def test_meta_scales_registration_and_checkpoint(tmp_path):
@@ -152,9 +152,40 @@ def test_a_real_10hz_log_through_the_twin():
 
     cfg = replay_config(Config(), no_evolve=True)
     s = assemble_log(SHARED / "logs" / "ardupilot_cuav" / "hover_good_1.BIN", cfg.state)
-    g = Generic(rate_hz=s.rate_hz).at_rate(s.rate_hz, (cfg.credibility.horizon,)).with_extras(s)
+    g = Generic(rate_hz=s.rate_hz).at_rate(s.rate_hz, (cfg.credibility.horizon,))
     if not g.meta.get("val_error_level"):
         pytest.skip("generic.LEVELS not filled (bench/generic.py --levels)")
     run = run_twin(g, cfg, s)
     C = np.asarray(run.C, dtype=float)
     assert np.isfinite(C).sum() > 300
+
+
+def test_a_window_of_history_rows_predicts_what_the_batch_predicts():
+    """Live (predict_one on the last ``history`` rows, the trim window) == replay (predict over the block),
+    with setpoints, rates and velocity in the rows; and the Twin stepping == run_segment."""
+    from mdk_mav.config import Config
+    from mdk_mav.offline.runner import replay_config
+    from mdk_mav.twin.runtime import Twin
+
+    rng = np.random.default_rng(3)
+    n, rate = 120, 20.0
+    X = _line(n=n, rate=rate)
+    X[:, 6:9] += 0.02 * rng.standard_normal((n, 3)).cumsum(0)
+    E = np.full((n, layout.N_EXTRA), np.nan)
+    E[:, 0:3] = X[:, 6:9] + 0.03 * rng.standard_normal((n, 3))  # setpoints near the attitude
+    E[:, 3:6] = 0.1 * rng.standard_normal((n, 3))
+    E[:, 9:12] = [3.0, 0.0, 0.0]
+    g = Generic(rate_hz=rate)
+    assert g.history == round(g.params["trim_s"] * rate)  # 2 s of rows
+    R = np.hstack([X, E])
+    Y = g.predict(R)
+    for k in range(g.history, n):
+        assert np.allclose(g.predict_one(R[k - g.history : k]), Y[k], atol=1e-12)
+    cfg = replay_config(Config(), no_evolve=True)
+    t = np.arange(n) / rate
+    batch = Twin(g, cfg).run_segment(t, X, E)
+    tw = Twin(g, cfg)
+    stepped = [tw.step(t[k], X[k], k == 0, E[k]) for k in range(n)]
+    c = np.array([np.nan if r.C is None else r.C for r in stepped])
+    assert np.isfinite(c).sum() > 20
+    assert np.allclose(np.asarray(batch["C"], dtype=float), c, equal_nan=True, atol=1e-9)

@@ -31,12 +31,53 @@ def test_gate_follows_take_off_and_touchdown():
            ([0.5] * 4, -0.2, True),    # spinning up, still close
            ([0.5] * 4, -2.0, False),   # flying
            ([0.5] * 4, -0.3, True),    # descending to touchdown
-           ([0.0] * 4, -0.05, True)]   # disarmed again: new reference
+           ([0.0] * 4, -0.05, True)]   # disarmed again ...
     for motors, z, want in seq:
-        assert g.update(state(motors, z)) is want
+        assert g.update(state(motors, z), 0.1) is want
+    assert g.ground_z == 0.0  # ... a moment of idle is not yet a landing (state/segments GROUND_IDLE_S)
+    for _ in range(10):  # idle for 1 s: the new reference
+        assert g.update(state([0.0] * 4, -0.05), 0.1)
     assert g.ground_z == -0.05
     off = GroundGate(idle=0.05, height_m=0.5, enabled=False)
     assert not off.update(state([0.0] * 4, 0.0))
+
+
+def test_a_throttle_cut_in_flight_is_not_the_ground():
+    """Half a second of idle motors at 5.5 m (the Erle flight 6-11-2014_GPS_issues1 at 18.5 s) is idle, but
+    the flight after it at 6 m is not "near the ground"; the first idle of a log sets the ground at once."""
+    g = GroundGate(idle=0.12, height_m=0.5)
+    assert g.update(state([0.06] * 4, 0.0), None) and g.ground_z == 0.0
+    for z in (-3.0, -5.5):
+        assert not g.update(state([0.6] * 4, z), 0.1)
+    for _ in range(5):
+        assert g.update(state([0.06] * 4, -5.6), 0.1) and g.reason == "idle"
+    assert g.ground_z == 0.0
+    assert not g.update(state([0.6] * 4, -5.9), 0.1) and g.reason is None
+
+
+def test_position_jump_scores_the_attitude_and_holds_the_position():
+    g = GroundGate(idle=0.12, height_m=0.5, max_speed_m_s=30.0, jump_hold_s=1.0)
+    g.update(state([0.0] * 4, 0.0), None)
+    a = state([0.6] * 4, -5.0)
+    assert not g.update(a, None) and g.partial is None  # after a gap: no speed check
+    b = state([0.6] * 4, -5.0)
+    b[4] = 300.0  # 300 m in 0.1 s: an EKF jump
+    b[7] = 0.2  # roll
+    assert not g.update(b, 0.1) and g.reason is None and g.partial == "position_jump"
+    y_hat = b.copy()
+    y_hat[4], y_hat[7] = 1.0, 0.15
+    xm, ym, none = g.masked(b, y_hat, None)
+    assert none is None and xm[4] == 0.0 and ym[4] == 0.0 and xm[6] == -5.0  # held at the last scored
+    assert xm[7] == 0.2 and ym[7] == 0.15  # the attitude as it is
+    g.no_xy = True
+    for _ in range(12):  # after jump_hold_s: scored whole again, but a log without x, y masks them
+        g.update(state([0.6] * 4, -5.0), 0.1)
+    assert g.partial == "no_position"
+    c = state([0.6] * 4, -5.1)
+    pred = state([0.6] * 4, -5.3)
+    pred[4] = 2.0
+    xm, pm = g.masked(c, pred)
+    assert pm[4] == xm[4] and pm[6] == -5.3  # x y held, z scored
 
 
 def test_twin_does_not_score_or_evolve_on_ground():

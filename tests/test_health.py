@@ -173,3 +173,24 @@ def test_ulog_health_from_messages_and_vehicle_status():
     assert any(e.kind == "message" and e.severity == WARNING and "GPS fix too low" in e.text
                for e in s.health)
     assert any(e.kind == "mode" for e in s.health) and any(e.kind == "radio" for e in s.health)
+
+
+def test_battery_status_without_charge_state_under_mavlink1_is_read_not_raised(tmp_path):
+    """BATTERY_STATUS's charge_state is a MAVLink 2 extension: the MAVLink 1 dialect's message has no such
+    attribute (it raised AttributeError at health_mavlink.py:111 on a real tlog); it now says nothing."""
+    from pymavlink.dialects.v10 import ardupilotmega as v1
+
+    msg = v1.MAVLink_battery_status_message(0, 0, 0, 32767, [12600] + [65535] * 9, 0, 0, 0, 100)
+    assert not hasattr(msg, "charge_state")
+    m = HealthMonitor()
+    assert m.push(1.0, msg) == [] and m.events == []
+
+
+REAL_TLOGS = Path(__file__).resolve().parents[2] / "shared" / "tlogs" / "real"
+
+
+@pytest.mark.skipif(not (REAL_TLOGS / "arducopter_sitl_esc.tlog").exists(), reason="needs ../shared")
+def test_the_real_esc_tlog_assembles_with_its_health_records():
+    s = assemble_log(REAL_TLOGS / "arducopter_sitl_esc.tlog", Config().state)
+    assert s.health and all(e.source for e in s.health)
+    assert any(e.kind == "mode" for e in s.health)

@@ -19,6 +19,12 @@ one, the autopilot's attitude setpoint, and holds its condition for a time in se
 Each is a detector (credibility.finding): ``update(t, x[, roll_des, pitch_des]) -> bool``, ``evidence``,
 ``reset()``, ``finding()``. A sample more than ``gap_s`` after the previous one restarts the hold.
 ``EventRules`` runs the three and keeps the first finding.
+
+Three findings that are not rules on a sample but on a whole pass (issue 22 item 3), each with when it
+started and its numbers: :func:`envelope_finding` (the first judged sample with a flight condition outside
+the training envelope, credibility/envelope.py), :func:`estimator_finding` (the autopilot's own EKF / GPS
+records of WARNING or worse, state/health.py) and :func:`gap_finding` (the gaps between the assembled
+segments: link or logging).
 """
 
 from __future__ import annotations
@@ -214,3 +220,66 @@ class EventRules:
 
     def findings(self) -> list[dict]:
         return [f for f in (r.finding() for r in self.rules) if f is not None]
+
+
+# ---- findings of a whole pass --------------------------------------------------------------------------
+
+ESTIMATOR_KINDS = ("ekf", "gps")
+WARNING_SEVERITY = 4  # MAV_SEVERITY WARNING
+
+
+def envelope_finding(t, envelopes) -> dict | None:
+    """The first judged sample (``envelopes``: StepResult.envelope per sample, None = not judged) with a
+    flight condition outside the training envelope, with the worst excess of each feature over the pass."""
+    from mdk_mav.credibility.envelope import conditions
+
+    first, worst, n = None, {}, 0
+    for tk, e in zip(t, envelopes, strict=True):
+        out = conditions(e) if e is not None else ()
+        if not out:
+            continue
+        n += 1
+        if first is None:
+            first = (float(tk), out[0])
+        for o in out:
+            w = worst.get(o.name)
+            if w is None or abs(o.value - o.limit) > abs(w.value - w.limit):
+                worst[o.name] = o
+    if first is None:
+        return None
+    return make_finding("envelope", "beyond envelope: " + first[1].text(short=True), first[0], {
+        "samples_outside": n, "first": first[1].text(),
+        "worst": {k: {"value": float(o.value), "limit": float(o.limit), "text": o.text()}
+                  for k, o in worst.items()}})
+
+
+def estimator_finding(events) -> dict | None:
+    """The autopilot's EKF / GPS records of WARNING or worse (HealthEvents, time order): when the first
+    came, the worst, how many, from which records."""
+    bad = [e for e in events if e.kind in ESTIMATOR_KINDS and e.severity <= WARNING_SEVERITY]
+    if not bad:
+        return None
+    worst = min(bad, key=lambda e: (e.severity, e.t))
+    first = bad[0]
+    what = "EKF" if first.kind == "ekf" else "GPS"
+    return make_finding("estimator", f"estimator: {what}: {first.text}", first.t, {
+        "events": len(bad), "first": first.text, "first_source": first.source, "worst": worst.text,
+        "worst_severity": int(worst.severity), "sources": sorted({e.source for e in bad}),
+        "value": first.value})
+
+
+def gap_finding(segments, rate_hz: float, gap_s: float) -> dict | None:
+    """The gaps between assembled segments longer than ``gap_s`` (state.gap_s: the link or the log lost
+    the stream; the twin restarts after each): when the first began, how many, the longest."""
+    gaps = []
+    for a, b in zip(segments, segments[1:], strict=False):
+        if len(a) and len(b):
+            d = float(b.t[0]) - float(a.t[-1]) - 1.0 / float(rate_hz)
+            if d >= gap_s:
+                gaps.append((float(a.t[-1]), d))
+    if not gaps:
+        return None
+    longest = max(d for _, d in gaps)
+    return make_finding("link_gap", f"stream gap {gaps[0][1]:.1f} s ({len(gaps)} in all)", gaps[0][0], {
+        "gaps": len(gaps), "longest_s": longest, "total_s": sum(d for _, d in gaps),
+        "first_gap_s": gaps[0][1]})

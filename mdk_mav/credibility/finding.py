@@ -18,7 +18,15 @@ PREFIX = "MDK: "
 MAX_TEXT_BYTES = STATUSTEXT_BYTES - len(PREFIX)
 
 KINDS = ("thrust_asymmetry", "persistent_change", "tumble", "motor_limit", "setpoint_not_followed",
-         "dynamics_changed")
+         "dynamics_changed", "envelope", "estimator", "link_gap")
+# what each kind tells, for a person reading a fleet table or summary.json
+MEANING = {"thrust_asymmetry": "thrust asymmetry (a motor or propeller)",
+           "persistent_change": "a persistent bias in a residual", "tumble": "tumble",
+           "motor_limit": "a motor stopped or at its limit", "setpoint_not_followed": "setpoint not followed",
+           "dynamics_changed": "dynamics changed (the twin's H-step error)",
+           "envelope": "attitude or position beyond the training envelope",
+           "estimator": "estimator trouble (the autopilot's EKF / GPS records)",
+           "link_gap": "link or logging gap"}
 
 
 def fit_text(text: str, limit: int = MAX_TEXT_BYTES) -> str:

@@ -15,11 +15,13 @@ and the sample interval ``dt`` of the log's grid (:meth:`Generic.at_rate`) are a
 Because every constant is in seconds, the grid rate enters only through dt: one set of numbers serves 10 Hz
 DataFlash logs and 50 Hz telemetry alike (bench/generic.py measures it at 10, 20, 30, 50 Hz).
 
-The extras are not an input of the Forecaster API (``predict(X)``): here they are an optional argument,
-``predict(X, E)``, ``rollout(X, starts, horizon, E)``, ``predict_one(window, e)`` (E: (n, 12) in
-``layout.EXTRA_FIELDS`` order, NaN where missing, as ``Segment.E``); without them the model uses the state's
-own differences. A rollout takes the recorded setpoints as it takes the recorded motors (commands), never
-the recorded rates or velocities (measurements of what it predicts).
+The extras come as every model's do (model/forecaster.py): in the rows, the state and the 12 contract
+extras side by side ((n, D + 12), ``layout.EXTRA_FIELDS`` order, NaN where missing: the Twin builds them from
+x and e, ``model.batches.as_arrays`` from a Segment's X and E); states alone (n, D) read as rows without any,
+and the model then uses the state's own differences. A rollout takes the recorded setpoints as it takes the
+recorded motors (commands), never the recorded rates or velocities (measurements of what it predicts). The
+history is the trim window (``trim_s`` at the rate, at least 2 rows), so that a window of ``history`` rows
+(``predict_one``, live) gives what the batched ``predict`` gives (replay).
 
 For the credibility meter it gives what any model gives: ``normalize`` with fixed physical scales per
 channel (SCALES: the bundled model's spread on its simulated flights, 2026-12-23, yaw tighter so that a
@@ -29,6 +31,7 @@ rate, interpolated in log(rate) from data/generic_levels.json (bench/generic.py 
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 from functools import cache
@@ -155,10 +158,11 @@ def _interp_levels(rate: float, horizons) -> tuple[dict, dict]:
 
 class Generic(Forecaster):
     kind = "generic"
-    uses_extras = True  # predict / rollout / predict_one take the extras (E) as an optional argument
 
     def __init__(self, mcfg: ModelConfig | None = None, n_motors: int = 4, rate_hz: float = 30.0,
                  params: dict | None = None):
+        mcfg = copy.deepcopy(mcfg) if mcfg is not None else ModelConfig()
+        mcfg.extras = list(layout.EXTRA_GROUPS)  # rows: the state + all 12 extras, whatever the config says
         super().__init__(mcfg, history=2, n_motors=n_motors)
         m = self.n_motors
         p = {**PARAMS, **(params or {})}
@@ -186,6 +190,7 @@ class Generic(Forecaster):
         self._loop = loop_matrix(self.dt, c["omega"], c["zeta"])
         self._w_vel, self._w_rate, self._yaw_des = c["w_vel"], c["w_rate"], c["yaw_des"] >= 0.5
         self._trim = int(round(c["trim_s"] * rate))
+        self.history = max(2, self._trim)  # a window of history rows holds the trim's (module docstring)
         one, hs = _interp_levels(rate, horizons)
         self.meta.update({"rate_hz": rate, "generic": True, "label": LABEL, "constants": c})
         if one:
@@ -194,19 +199,17 @@ class Generic(Forecaster):
         return self
 
     def levels_from(self, segments, horizons=(15,)) -> Generic:
-        """The credibility's error levels measured on ``segments`` of this log (arrays, Segments or (X, E)
-        pairs; their extras are bound): the first minute of airborne flight, say, so that C judges the rest
-        against this vehicle's own noise - what no table of simulated levels knows (2026-12-23: with the
-        simulated levels C stayed below 0.9 on every healthy real flight). A fault present from take-off
-        is then this vehicle's normal: the generic twin tells a change within the log, not a bad vehicle."""
-        segs = getattr(segments, "segments", segments)
-        pairs = [(s.X, s.E) if hasattr(s, "X") else (s if isinstance(s, tuple) else (s, None)) for s in segs]
-        Xs = [X for X, _ in pairs if len(X) > self.history + 1]
+        """The credibility's error levels measured on ``segments`` of this log (Segments with their extras,
+        rows or states; ``model.batches.as_arrays``): the first minute of airborne flight, say, so that C
+        judges the rest against this vehicle's own noise - what no table of simulated levels knows
+        (2026-12-23: with the simulated levels C stayed below 0.9 on every healthy real flight). A fault
+        present from take-off is then this vehicle's normal: the generic twin tells a change within the log,
+        not a bad vehicle."""
+        from mdk_mav.model.batches import as_arrays
+
+        Xs = [X for X in as_arrays(segments, self.dim) if len(X) > self.history + 1]
         if not Xs:
             raise ValueError("levels_from: no segment longer than the model's history")
-        bound = self.__dict__.get("_bound")
-        if any(E is not None for _, E in pairs) and not bound:
-            self.with_extras(pairs)
         self.meta["val_error_level"] = self.error_level(Xs)
         hs = {str(int(H)): lv for H in horizons if (lv := self._horizon_level(Xs, int(H)))}
         self.meta.setdefault("val_horizon_error_level", {}).update(hs)
@@ -273,31 +276,6 @@ class Generic(Forecaster):
         nxt[:, m + 3 : m + 6] = a_new
         return nxt, v * self._d_pos, w_new
 
-    def with_extras(self, segments) -> Generic:
-        """Bind the extras of whole segments (``Segment``s, a StateSeries, or (X, E) pairs) to their state
-        rows, so that ``predict(X)`` / ``rollout(X, ...)`` without ``E`` - the Forecaster API the twin calls
-        today - find them by the rows' values (a row not bound: no extras). Replaces earlier bindings."""
-        segs = getattr(segments, "segments", segments)
-        bound: dict[bytes, np.ndarray] = {}
-        for s in segs:
-            X, E = (s.X, s.E) if hasattr(s, "X") else s
-            if E is None:
-                continue
-            X = np.ascontiguousarray(X, dtype=np.float64)
-            E = np.asarray(E, dtype=np.float64)
-            for i in range(len(X)):
-                bound[X[i].tobytes()] = E[i]
-        self._bound = bound
-        return self
-
-    def _bound_extras(self, X: np.ndarray) -> np.ndarray | None:
-        bound = self.__dict__.get("_bound")
-        if not bound:
-            return None
-        X = np.ascontiguousarray(X)
-        nan = np.full(layout.N_EXTRA, np.nan)
-        return np.stack([bound.get(X[i].tobytes(), nan) for i in range(len(X))]) if len(X) else None
-
     def _setpoints(self, X: np.ndarray, E: np.ndarray) -> np.ndarray:
         """The setpoints the vehicle settles to: the recorded ones plus their trim offset (``trim_s``)."""
         des = E[:, 0:3]
@@ -306,64 +284,54 @@ class Generic(Forecaster):
         a = slice(self.n_motors + 3, self.n_motors + 6)
         return des + trim_offsets(X[:, a], des, self._trim)
 
-    def _check_extras(self, E, n: int, X: np.ndarray | None = None) -> np.ndarray | None:
-        if E is None:
-            return self._bound_extras(X) if X is not None else None
-        E = np.asarray(E, dtype=np.float64)
-        if E.shape != (n, layout.N_EXTRA):
-            raise ValueError(f"extras must have shape ({n}, {layout.N_EXTRA}), got {E.shape}")
-        return E
-
     # ------------------------------------------------------------------ public API (physical units)
-    def predict(self, X: np.ndarray, E: np.ndarray | None = None) -> np.ndarray:
-        """Y[k] = one-step prediction of X[k] from X[k-2 .. k-1] (and E[k-1]); rows 0, 1 NaN."""
-        X = self.check_states(X)
-        E = self._check_extras(E, len(X), X)
-        Y = np.full(X.shape, np.nan)
-        if len(X) <= self.history:
+    def _split(self, X) -> tuple[np.ndarray, np.ndarray]:
+        """Rows of any accepted width (``check_states``) -> (states (n, D), extras (n, 12), NaN: none)."""
+        R = self.check_states(X)
+        return R[:, : self.dim], R[:, self.dim :]
+
+    def predict(self, X: np.ndarray) -> np.ndarray:
+        """Y[k] = one-step prediction of X[k] from the rows up to k - 1; rows 0, 1 NaN."""
+        S, E = self._split(X)
+        Y = np.full(S.shape, np.nan)
+        if len(S) <= 2:
             return Y
-        cur, prev = X[1:-1], X[:-2]
-        e = E[1:-1] if E is not None else None
-        v, w = self._start(cur, prev, e)
-        Y[2:] = self._advance(cur, v, w, self._setpoints(X, E)[1:-1] if E is not None else None)[0]
+        v, w = self._start(S[1:-1], S[:-2], E[1:-1])
+        Y[2:] = self._advance(S[1:-1], v, w, self._setpoints(S, E)[1:-1])[0]
         return Y
 
-    def predict_one(self, window: np.ndarray, e: np.ndarray | None = None) -> np.ndarray:
-        """The next sample from the last two (window (>= 2, D)) and the newest sample's extras ``e`` (12,)."""
-        W = np.asarray(window, dtype=np.float64)[-2:]
-        if W.shape != (2, self.dim):
-            raise ValueError(f"predict_one needs the last 2 samples, got shape {W.shape}")
-        if e is None:
-            e = self._bound_extras(W[1:])
-        else:
-            e = np.asarray(e, dtype=np.float64).reshape(1, layout.N_EXTRA)
-        v, w = self._start(W[1:], W[:1], e)
-        return self._advance(W[1:], v, w, e[:, 0:3] if e is not None else None)[0][0]
+    def predict_one(self, window: np.ndarray) -> np.ndarray:
+        """The next sample from the last ``history`` rows (the trim reads them all, the step the last two)."""
+        S, E = self._split(np.asarray(window, dtype=np.float64)[-self.history :])
+        if len(S) != self.history:
+            raise ValueError(f"predict_one needs the last {self.history} samples, got {len(S)}")
+        des = self._setpoints(S, E)[-1:]
+        v, w = self._start(S[-1:], S[-2:-1], E[-1:])
+        return self._advance(S[-1:], v, w, des)[0][0]
 
-    def rollout(self, X: np.ndarray, starts, horizon: int, E: np.ndarray | None = None) -> np.ndarray:
-        """(len(starts), horizon, D): X[s+1 .. s+horizon] from X[..s], the recorded motors X[s .. s+j] and
-        the recorded setpoints E[s .. s+j] (commands); the rates / velocities only at s."""
-        X = self.check_states(X)
-        E = self._check_extras(E, len(X), X)
-        starts = self._check_starts(X, starts, horizon)
+    def rollout(self, X: np.ndarray, starts, horizon: int) -> np.ndarray:
+        """(len(starts), horizon, D): X[s+1 .. s+horizon] from the rows up to s, the recorded motors
+        X[s .. s+j] and the recorded setpoints E[s .. s+j] (commands); the rates / velocities only at s."""
+        S, E = self._split(X)
+        starts = self._check_starts(S, starts, horizon)
         out = np.full((len(starts), horizon, self.dim), np.nan)
         if not len(starts):
             return out
         m = self.n_motors
-        trim = self._setpoints(X, E) - E[:, 0:3] if E is not None else None  # the offsets, held from s
-        cur = X[starts].copy()
-        v, w = self._start(cur, X[starts - 1], E[starts] if E is not None else None)
+        trim = self._setpoints(S, E) - E[:, 0:3]  # the offsets, held from s (0 where no setpoint)
+        trim = np.nan_to_num(trim)
+        cur = S[starts].copy()
+        v, w = self._start(cur, S[starts - 1], E[starts])
         for j in range(horizon):
-            des = E[starts + j, 0:3] + trim[starts] if E is not None else None
-            cur, v, w = self._advance(cur, v, w, des)
+            cur, v, w = self._advance(cur, v, w, E[starts + j, 0:3] + trim[starts])
             out[:, j] = cur
             if j + 1 < horizon:
                 cur = cur.copy()
-                cur[:, :m] = X[starts + j + 1, :m]
+                cur[:, :m] = S[starts + j + 1, :m]
         return out
 
-    def _step(self, W: torch.Tensor) -> torch.Tensor:  # the torch path (window_loss, fine-tunes): no extras
-        Wn = W.detach().numpy()
+    def _step(self, W: torch.Tensor, measured: bool = True) -> torch.Tensor:  # the torch path: no extras
+        Wn = W.detach().numpy()[..., : self.dim]
         v, w = self._start(Wn[:, -1], Wn[:, -2], None)
         return torch.from_numpy(self._advance(Wn[:, -1], v, w, None)[0])
 

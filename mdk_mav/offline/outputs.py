@@ -95,20 +95,33 @@ def twin_records(prep, run, frames):
     return twin, sysid
 
 
-def alerts_summary(texts, run, onset: float | None) -> dict:
+def alerts_summary(texts, run, onset: float | None, generic: bool = False) -> dict:
     """What the operator received: the WARNING / CRITICAL / NOTICE STATUSTEXTs of the replay (the texts
-    annotated.tlog carries), the first WARNING after a fault onset, and which detector sent it. ``texts``:
-    (t, severity, text) as the twin said them (``run.statustexts()``)."""
+    annotated.tlog carries; a WARNING with its whole line and the autopilot record it cites, twin/alerts.py),
+    the first WARNING after a fault onset, and which detector sent it. ``texts``: (t, severity, text) as the
+    twin said them (``run.statustexts()``)."""
     from mdk_mav.sinks.gcs import CRITICAL, NOTICE, WARNING, as_sent
 
     t0 = float(run.t[0]) if len(run.t) else 0.0
     names = {WARNING: "WARNING", CRITICAL: "CRITICAL", NOTICE: "NOTICE"}
-    spoken = [{"t_rel_s": t - t0, "severity": names[sev], "text": as_sent(text)} for t, sev, text in texts
-              if sev in names]
+    lines = {(round(a["t"], 6), a["text"]): a for a in (getattr(run, "alert_lines", None) or [])}
+    spoken = []
+    for t, sev, text in texts:
+        if sev not in names:
+            continue
+        item = {"t_rel_s": t - t0, "severity": names[sev], "text": as_sent(text)}
+        full = lines.get((round(t, 6), text)) if sev == WARNING else None
+        if full is not None:
+            item.update(line=full["line"], finding=full["kind"], autopilot=full["autopilot"])
+            if full["autopilot"] is not None:
+                item["autopilot"] = {**full["autopilot"], "t_rel_s": full["autopilot"]["t"] - t0}
+        spoken.append(item)
     warn = [t for t, sev, _ in texts if sev == WARNING]
     first = next((t for t in warn if onset is not None and t >= onset), None)
     det = run.detector
-    if det is None:
+    if generic:
+        how = "the clear events only (generic twin: tumble, a motor at its limit, setpoint not followed)"
+    elif det is None:
         how = "C below the alert threshold (detector window)"
     else:
         src = {"calibration": "calibrated", "default": "uncalibrated default", "config": "config"}
@@ -124,12 +137,31 @@ def alerts_summary(texts, run, onset: float | None) -> dict:
 
 
 def terminal_lines(summary: dict) -> list[str]:
-    """What replay prints after its table: the GCS alerts, the findings, the verdict."""
-    lines = [summary["alerts"]["line"]]
-    found = (summary.get("detectors") or {}).get("findings") or []
+    """What replay prints after its table: which twin (the generic one says so first), which vehicle,
+    the GCS alerts (each WARNING's whole line), the findings, the autopilot's own words, the verdict."""
+    lines = []
+    g = summary.get("generic")
+    if g:
+        lines += [f"GENERIC: {g['line']}", f"  it can tell: {'; '.join(g['can'])}",
+                  f"  it cannot tell: {'; '.join(g['cannot'])}", f"  its levels: {g['levels_from']}"]
+    veh = summary.get("vehicle") or {}
+    if veh.get("line"):
+        lines.append(f"NOTICE vehicle: {veh['line']}")
+    lines.append(summary["alerts"]["line"])
+    for a in summary["alerts"].get("statustexts", []):
+        if a.get("line"):
+            lines.append(f"  WARNING at {a['t_rel_s']:.1f} s: {a['line']}")
+    found = summary.get("findings") or (summary.get("detectors") or {}).get("findings") or []
     if found:
-        shown = "; ".join(f"{f['text']} at {f['t_rel_s']:.1f} s" for f in found[:4])
-        lines.append(f"findings: {shown}" + (f" (+{len(found) - 4} more)" if len(found) > 4 else ""))
+        def at(f):
+            t = f.get("started_rel_s") if f.get("started_rel_s") is not None else f.get("t_rel_s")
+            return f"{f['text']} at {t:.1f} s" if t is not None else f["text"]
+
+        shown = "; ".join(at(f) for f in found[:5])
+        lines.append(f"findings: {shown}" + (f" (+{len(found) - 5} more)" if len(found) > 5 else ""))
+    ap = summary.get("autopilot")
+    if ap:
+        lines.append(f"autopilot: {ap['line']}")
     v = summary.get("verdict")
     if v:
         lines.append(f"verdict: {v['line']}")
@@ -143,13 +175,19 @@ def _plot(prep, out: Path, evo, frozen, summary: dict, onset) -> None:
     both = prep.cfg.evolution.enabled
     title = (f"{prep.path.name}: {summary['model']['kind']} twin, {prep.series.rate_hz:g} Hz, "
              f"gamma {summary['evolution']['gamma']:g}, window {summary['evolution']['window']}")
+    g = summary.get("generic")
+    banner = f"{g['label'].upper()} ({g['why']}): WARNINGs from clear events only" if g else None
+    marks = [(a["t_rel_s"], "twin", a["severity"], a["text"].removeprefix("MDK: "))
+             for a in summary["alerts"]["statustexts"] if a["severity"] in ("WARNING", "CRITICAL")]
+    marks += [(e["t_rel_s"], "autopilot", e["severity"], e["text"])
+              for e in (summary.get("autopilot") or {}).get("timeline", [])]
     V = report.per_segment(report.constvel_pred, [s.X for s in prep.series.segments])
     plot.plot_report(out / "report.png", evo.t, X, evo.y_hat, evo.C, summary["evolution"]["gamma"],
                        dt=1.0 / prep.series.rate_hz, Y_frozen=frozen.y_hat if both else None,
                        C_frozen=frozen.C if both else None, accepted_t=evo.event_times("accepted"),
                        rolled_back_t=evo.event_times("rolled_back"), fault_onset=onset, title=title,
                        mask=report.common_mask(evo.y_hat, frozen.y_hat, V),
-                       note=summary["credibility"].get("undefined_reason"))
+                       note=summary["credibility"].get("undefined_reason"), banner=banner, marks=marks)
 
 
 def write_outputs(prep, outdir: Path, evo, frozen, plot: bool, frames=None, dropped: int = 0) -> dict:
@@ -176,7 +214,7 @@ def write_outputs(prep, outdir: Path, evo, frozen, plot: bool, frames=None, drop
     timing["csv"] = time.perf_counter() - t0
 
     summary = build_summary(prep, evo, frozen, onset, sidecar, sysid)
-    summary["alerts"] = alerts_summary(evo.statustexts(), evo, onset)
+    summary["alerts"] = alerts_summary(evo.statustexts(), evo, onset, bool(getattr(prep, "generic", None)))
     summary["annotated_frames"] = counts
     summary["input_twin_frames_dropped"] = int(dropped)
     if plot:

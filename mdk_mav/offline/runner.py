@@ -55,27 +55,37 @@ class Prepared:
     warnings: list[str] = field(default_factory=list)
     timing: dict = field(default_factory=dict)
     rates: dict = field(default_factory=dict)  # grid / model / slowest stream Hz, resampled, forced
+    generic: str | None = None  # why the generic twin runs (no model of this vehicle), None: the model
 
 
 def prepare(tlog: str | Path, cfg, model_path: str | Path | None = None, progress: bool = False,
             model=None, force_rate: bool = False) -> Prepared:
     """Check the log, load the model (unless given), choose the grid (``state.checks.grid_rate``: the one
     rule replay and the daemon share - the model's own grid, or refused; ``force_rate`` runs it anyway
-    with a loud warning) and assemble the log on it."""
+    with a loud warning) and assemble the log on it. Without a model (neither ``model_path`` nor
+    ``model``), a log the bundled model refuses (its grid rate or frame) runs the generic twin instead, at
+    the log's own rate and frame (offline/warmup.py; ``Prepared.generic`` says why); a model that was named
+    keeps its refusal."""
     from mdk_mav.credibility.scales import settle
+    from mdk_mav.offline.warmup import fallback_reason
     from mdk_mav.sources.inputs import check_file
     from mdk_mav.state.checks import grid_rate, model_rate
-    from mdk_mav.state.logs import assemble_log, plan_log
+    from mdk_mav.state.logs import plan_log
 
     path = check_file(tlog)
+    bundled = model is None and not model_path and not force_rate
     if model is None:
         model, model_path = load_model(model_path)
+    given = cfg
     cfg = settle(model, cfg)  # the model's credibility facts win; a config that contradicts them: one line
     t0 = time.perf_counter()
     plan = plan_log(path, cfg.state)  # any format, by content (plan["format"])
     warnings: list[str] = []
     streams = [r for r in (plan.get("stream_rates") or {}).values() if r]
     slowest = min(streams) if streams else plan.get("rate_hz")
+    why = fallback_reason(model, (plan.get("frame") or {}).get("motors"), slowest, cfg) if bundled else None
+    if why is not None:
+        return _generic(path, given, plan, slowest, why, progress, t0)
     m_rate = model_rate(model)
     rate, warn = grid_rate(cfg.state.rate_hz, m_rate, slowest, force=force_rate, where=str(path))
     if warn:
@@ -87,19 +97,80 @@ def prepare(tlog: str | Path, cfg, model_path: str | Path | None = None, progres
              "resampled": bool(rate and slowest and slowest > rate * 1.01), "forced": warn is not None}
     if rate is not None and rate != plan.get("rate_hz"):
         cfg = cfg.replace("state", rate_hz=float(rate))
+    series = _assemble(path, cfg, plan, progress)
+    t_parse = time.perf_counter() - t0
     try:
-        series = assemble_log(path, cfg.state, progress=progress)
+        check_frame(model, path, model_path, series, cfg)
+    except MdkError:
+        if not bundled:
+            raise
+        n, _ = series_motors(series, cfg)  # the plan did not know the frame, the assembly does
+        why = fallback_reason(model, n, None, cfg) or f"the bundled model does not fit this log's {n} motors"
+        return _generic(path, given, plan, slowest, why, progress, t0, series)
+    line = vehicle_frame_error(model, series)
+    if line is not None:  # another frame class / type than the model's (state/identity.py)
+        if bundled:
+            return _generic(path, given, plan, slowest, f"the bundled model's {line}", progress, t0, series)
+        from mdk_mav.errors import CheckpointError
+
+        raise CheckpointError(f"{path}: {line} (model {model_path}): train a model on this vehicle's flights "
+                              "(mdk-mav train LOG -o model.pt)")
+    if all(len(s) <= model.history for s in series.segments):
+        raise InputError(f"{path}: no segment longer than the model's history ({model.history} samples)")
+    return Prepared(path, cfg, model, Path(model_path) if model_path else None, series, plan,
+                    list(series.warnings) + warnings, {"parse_assemble": t_parse}, rates)
+
+
+def _assemble(path: Path, cfg, plan: dict, progress: bool):
+    from mdk_mav.state.logs import assemble_log
+
+    try:
+        return assemble_log(path, cfg.state, progress=progress)
     except MdkError:
         raise
     except Exception as e:  # a decoder surprise on a damaged file is still the file's problem
         raise InputError(f"{path}: cannot read as a {plan.get('format', 'MAVLink')} log "
                          f"({type(e).__name__}: {e})") from None
+
+
+def _generic(path: Path, cfg, plan: dict, slowest, why: str, progress: bool, t0: float,
+             series=None) -> Prepared:
+    """The generic twin on this log (offline/warmup.py): the log's own grid (``state.rate_hz`` auto: its
+    slowest stream, capped at state.max_rate_hz) and frame, evolution off."""
+    from mdk_mav import log
+    from mdk_mav.offline.warmup import generic_for
+    from mdk_mav.state.checks import grid_rate
+
+    cfg = cfg.replace("evolution", enabled=False)
+    if series is None:
+        rate, _ = grid_rate(cfg.state.rate_hz, None, slowest, fallback=plan.get("rate_hz"))
+        if rate is not None and rate != plan.get("rate_hz"):
+            cfg = cfg.replace("state", rate_hz=float(rate))
+        series = _assemble(path, cfg, plan, progress)
     t_parse = time.perf_counter() - t0
-    check_frame(model, path, model_path, series, cfg)
+    model = generic_for(series, cfg)
     if all(len(s) <= model.history for s in series.segments):
-        raise InputError(f"{path}: no segment longer than the model's history ({model.history} samples)")
-    return Prepared(path, cfg, model, Path(model_path) if model_path else None, series, plan,
-                    list(series.warnings) + warnings, {"parse_assemble": t_parse}, rates)
+        raise InputError(f"{path}: no segment longer than the generic twin's history ({model.history} "
+                         "samples)")
+    model.meta["generic"]["why"] = why
+    log.get(__name__).info("generic_twin", why=why, rate_hz=series.rate_hz, levels=model.meta["generic"]
+                           ["levels_from"])
+    rates = {"grid_hz": float(series.rate_hz), "model_hz": None,
+             "slowest_stream_hz": round(slowest, 3) if slowest else None, "resampled": False, "forced": False}
+    return Prepared(path, cfg, model, None, series, plan, list(series.warnings), {"parse_assemble": t_parse},
+                    rates, generic=why)
+
+
+def vehicle_frame_error(model, series) -> str | None:
+    """The frame difference between the vehicle the model was trained on (``meta["vehicle"]``) and the log's
+    (state/identity.py compare: motors, frame class or type), as one line; None when none or unknown."""
+    from mdk_mav.state.identity import compare
+
+    known = (getattr(model, "meta", None) or {}).get("vehicle")
+    if not known:
+        return None
+    err = [d for d in compare(known, getattr(series, "vehicle", None) or {}) if d.level == "error"]
+    return err[0].text if err else None
 
 
 def series_motors(series, cfg) -> tuple[int | None, list | None]:

@@ -78,14 +78,26 @@ def input_block(prep) -> dict:
 
 
 def excluded_counts(run, rate_hz: float) -> dict:
-    """Samples held out of scoring by reason (mdk_mav.state.segments), and the line a person reads."""
+    """Samples held out of scoring by reason (mdk_mav.state.segments), the airborne ones scored on their
+    attitude only (a position jump, no horizontal position: credibility/ground.py), and the line a person
+    reads."""
     from mdk_mav.state import segments as sg
 
-    ex = run.excluded if run.excluded is not None else np.full(len(run.t), None, dtype=object)
-    labels = np.where(np.equal(ex, None), sg.AIRBORNE, ex)
+    n = len(run.t)
+    ex = run.excluded if run.excluded is not None else np.full(n, None, dtype=object)
+    ground = np.asarray(run.ground, dtype=bool) if run.ground is not None else np.zeros(n, bool)
+    partial = ~ground & ~np.equal(ex, None)
+    labels = np.where(np.equal(ex, None) | partial, sg.AIRBORNE, ex)
     counts = sg.count([labels])
+    att: dict[str, int] = {}
+    for v in ex[partial].tolist():
+        att[v] = att.get(v, 0) + 1
+    line = sg.describe(counts, rate_hz)
+    if att:
+        line += "; scored on attitude only: " + ", ".join(f"{k.replace('_', ' ')} {v / rate_hz:.1f} s"
+                                                         for k, v in att.items())
     return {"by_reason": {k: v for k, v in counts.items() if k != sg.AIRBORNE},
-            "airborne": counts[sg.AIRBORNE], "line": sg.describe(counts, rate_hz)}
+            "airborne": counts[sg.AIRBORNE], "attitude_only": att, "line": line}
 
 
 def envelope_summary(run, rate_hz: float, why_unknown: str | None = None) -> dict:
@@ -187,7 +199,11 @@ def build_summary(prep, evo, frozen, onset: float | None, sidecar: dict | None, 
     excluded = excluded_counts(evo, series.rate_hz)
     cred.update(credibility_coverage(evo, int(prep.model.history), window, bool(prep.cfg.evolution.enabled)))
     detectors = detectors_block(prep, evo, frozen)
+    from mdk_mav.offline import context
+
+    generic = context.generic_block(prep)
     return {
+        "generic": generic,
         "input": str(prep.path),
         "input_resolved": str(prep.path.resolve()),
         "vehicle_sysid": sysid,
@@ -200,7 +216,8 @@ def build_summary(prep, evo, frozen, onset: float | None, sidecar: dict | None, 
         "duration_s": float(series.duration_s),
         "rate_hz": float(series.rate_hz),
         "position_source": series.position_source,
-        "model": {"path": str(prep.model_path), "kind": getattr(prep.model, "kind", None),
+        "model": {"path": str(prep.model_path) if prep.model_path else None,
+                  "kind": getattr(prep.model, "kind", None), "label": generic["label"] if generic else None,
                   "history": int(prep.model.history), "rate_hz": checks.model_rate(prep.model),
                   "n_motors": int(getattr(prep.model, "n_motors", 4))},
         "state_fields": list(report.fields_of(X)),
@@ -233,6 +250,9 @@ def build_summary(prep, evo, frozen, onset: float | None, sidecar: dict | None, 
         "fault_onset_t": onset,
         "detection_latency_s": report.detection_latency(evo.t, evo.C, gamma, onset),
         "detectors": detectors,
+        "findings": context.findings_block(prep, evo, detectors["findings"]),
+        "autopilot": context.autopilot_block(series, t0),
+        "vehicle": context.vehicle_block(prep),
         "verdict": verdict.judge(detectors["scores"], verdict.reference(getattr(prep.model, "meta", None))),
         "config": config_mod.to_dict(prep.cfg),
         "warnings": prep.warnings,

@@ -79,12 +79,15 @@ def _panel_data(Y, Y_hat, Y_frozen):
 def plot_report(path: str | Path, t, Y, Y_hat, C, gamma: float, *, dt: float,
                 Y_frozen=None, C_frozen=None, accepted_t: Sequence[float] = (),
                 rolled_back_t: Sequence[float] = (), fault_onset: float | None = None, title: str = "",
-                mask: np.ndarray | None = None, note: str | None = None) -> Path:
+                mask: np.ndarray | None = None, note: str | None = None, banner: str | None = None,
+                marks: Sequence[tuple] = ()) -> Path:
     """report.png: truth vs one-step prediction for the six pose channels and the N motors, and C(t)
     with the gamma line, the evolution events (accepted / rolled back) and the fault onset if known. Time
     axis in seconds from the first sample. ``mask`` selects the rows the RMSE in the panel titles is
     computed on (default: rows with a prediction), so the titles can match summary.json; ``note`` is
-    written on the C panel (e.g. why C was never computed)."""
+    written on the C panel (e.g. why C was never computed); ``banner`` in red under the title (the
+    generic twin's label); ``marks`` (t from the first sample, lane "twin" | "autopilot", severity name,
+    text): two lanes under C, the twin's WARNINGs and the autopilot's own records (timeline_marks)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -169,6 +172,8 @@ def plot_report(path: str | Path, t, Y, Y_hat, C, gamma: float, *, dt: float,
     if note:
         axc.text(0.5, 0.5, note, transform=axc.transAxes, ha="center", va="center", fontsize=9, wrap=True,
                  bbox={"facecolor": "lightyellow", "edgecolor": "tab:gray", "pad": 4})
+    if marks:
+        lo = timeline_marks(axc, marks, lo)
     axc.set_ylim(lo - 0.02, 1.01)
     if len(ts):
         axc.set_xlim(float(np.nanmin(ts)), float(np.nanmax(ts)))
@@ -176,11 +181,36 @@ def plot_report(path: str | Path, t, Y, Y_hat, C, gamma: float, *, dt: float,
     axc.set_ylabel("C")
     axc.grid(alpha=0.3)
     axc.legend(fontsize=8, loc="lower left", ncol=3)
-    if title:
-        fig.suptitle(title, fontsize=11)
+    if title or banner:
+        fig.suptitle(title + (f"\n{banner}" if banner else ""), fontsize=11,
+                     color="tab:red" if banner else "black")
     path = Path(path)
     tmp = path.with_name(path.stem + ".tmp.png")
     fig.savefig(tmp)
     plt.close(fig)
     os.replace(tmp, path)
     return path
+
+
+SEVERITY_COLOR = {"EMERGENCY": "darkred", "ALERT": "darkred", "CRITICAL": "tab:red", "ERROR": "tab:red",
+                  "WARNING": "tab:orange", "NOTICE": "goldenrod", "INFO": "tab:gray", "DEBUG": "lightgray"}
+LABELLED = ("EMERGENCY", "ALERT", "CRITICAL", "ERROR", "WARNING")
+MAX_LABELS = 8  # texts written per lane (the first ones): more only clutter the panel
+
+
+def timeline_marks(ax, marks, lo: float) -> float:
+    """Two lanes below the C curve: the twin's WARNINGs (upper) and the autopilot's records (lower), one
+    tick per event coloured by severity, the first WARNING-or-worse texts written; returns the new bottom
+    of the panel."""
+    step = 0.06
+    y = {"twin": lo - step, "autopilot": lo - 2 * step}
+    labelled = {"twin": 0, "autopilot": 0}
+    for t, lane, sev, text in sorted(marks, key=lambda m: m[0]):
+        yl = y.get(lane, y["autopilot"])
+        ax.plot([t, t], [yl - 0.02, yl + 0.02], color=SEVERITY_COLOR.get(sev, "tab:gray"), lw=1.2)
+        if sev in LABELLED and labelled.get(lane, 0) < MAX_LABELS:
+            labelled[lane] = labelled.get(lane, 0) + 1
+            ax.text(t, yl + 0.025, text[:40], fontsize=6, rotation=20, color=SEVERITY_COLOR.get(sev, "black"))
+    for lane, yl in y.items():
+        ax.text(0.0, yl, f"{lane} ", transform=ax.get_yaxis_transform(), ha="right", va="center", fontsize=7)
+    return lo - 2 * step - 0.03

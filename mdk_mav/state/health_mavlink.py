@@ -78,7 +78,12 @@ class HealthMonitor:
 
     def push(self, t: float, msg) -> list[HealthEvent]:
         h = self._handlers.get(msg.get_type())
-        return h(t, msg) if h is not None else []
+        if h is None:
+            return []
+        try:
+            return h(t, msg)
+        except AttributeError:  # a dialect without a field the handler reads: that message says nothing
+            return []
 
     def _keep(self, out: list[HealthEvent]) -> list[HealthEvent]:
         self.events.extend(out)
@@ -108,7 +113,9 @@ class HealthMonitor:
                               m.clipping_2)
 
     def _on_battery(self, t, m):
-        return self.battery_status(t, m.id, m.charge_state, m.battery_remaining)
+        # charge_state is a MAVLink 2 extension: the MAVLink 1 dialect (and a v1 frame) has none; 0 is
+        # MAV_BATTERY_CHARGE_STATE_UNDEFINED, which says nothing (../shared/tlogs/real/arducopter_sitl_esc)
+        return self.battery_status(t, m.id, getattr(m, "charge_state", 0), m.battery_remaining)
 
     # -- neutral updates (the values as the message carries them) ------------------------------------------
 

@@ -8,7 +8,10 @@ Each grid sample gets one label:
 * ``airborne`` - scored by the twin and used for training;
 * ``idle`` - every motor output (scaled 0..1) <= ``idle``: disarmed, or spinning down after touchdown;
 * ``near_ground`` - less than ``height_m`` above the NED z at which the motors were last idle (take-off,
-  landing). Unknown before the first idle sample (the daemon started in flight): not near ground;
+  landing). Unknown before the first idle sample (the daemon started in flight): not near ground. The
+  first idle sample sets that ground height; a later one moves it only once the motors have idled for
+  ``GROUND_IDLE_S`` (a landing): a throttle cut in flight is not the ground (2026-12-23: on the Erle flight
+  6-11-2014_GPS_issues1 half a second of idle motors at 5.5 m made 54 s of the flight "near ground");
 * ``tipped`` - tilt (the angle between body z and vertical) above ``max_tilt_deg`` with the motors running;
   it stays ``tipped`` until the motors idle or the log has a gap (a vehicle on its back does not right
   itself while the motors run);
@@ -38,6 +41,7 @@ NEAR_GROUND = "near_ground"
 TIPPED = "tipped"
 JUMP = "position_jump"
 REASONS = (IDLE, NEAR_GROUND, TIPPED, JUMP)  # the exclusion reasons, in the order they are checked
+GROUND_IDLE_S = 1.0  # idle this long moves the ground height (a landing), a shorter idle does not
 
 
 def tilt(roll: float, pitch: float) -> float:
@@ -62,6 +66,7 @@ class AirborneGate:
         self._tipped = False
         self._prev: tuple[float, float, float] | None = None
         self._since_jump: float | None = None  # s since the last position jump, None = none recent
+        self._idle_s = 0.0  # how long the motors have idled, for moving ground_z
 
     @classmethod
     def from_config(cls, ccfg) -> AirborneGate:
@@ -92,10 +97,12 @@ class AirborneGate:
             if self._since_jump > self.jump_hold_s:
                 self._since_jump = None
         if max(v[:-6]) <= self.idle:
-            if math.isfinite(pz):
+            self._idle_s += dt if dt is not None and self._idle_s > 0 else 1e-9
+            if math.isfinite(pz) and (self.ground_z is None or self._idle_s >= GROUND_IDLE_S - 1e-6):
                 self.ground_z = pz
             self._tipped = False
             return IDLE
+        self._idle_s = 0.0
         if self._tipped or tilt(roll, pitch) > self.max_tilt:
             self._tipped = True
             return TIPPED

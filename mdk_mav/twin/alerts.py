@@ -17,11 +17,46 @@ from mdk_mav.credibility.finding import MAX_TEXT_BYTES
 from mdk_mav.record import CRITICAL, INFO, NOTICE, WARNING
 
 ENV_NOTE = " (outside envelope)"  # on a WARNING / CRITICAL while the twin is outside, where it fits
+# the autopilot's own records a WARNING cites (state/health.py): its WARNING or worse within this many
+# seconds before the twin's (issue 22: the autopilot flagged a GPS glitch 27.9 s before an upset)
+AUTOPILOT_LOOKBACK_S = 30.0
+AUTOPILOT_SEVERITY = 4  # MAV_SEVERITY WARNING and worse
+_AP_LABEL = {"ekf": "EKF", "gps": "GPS", "failsafe": "failsafe", "vibration": "vibration",
+             "clipping": "IMU clipping", "battery": "battery", "radio": "radio", "error": "error",
+             "message": "message", "mode": "mode", "event": "event"}
+LINES_KEPT = 100  # the full lines of the WARNINGs said, for summary.json (live: the last ones)
 
 
 def with_note(text: str, note: str) -> str:
     """A WARNING's text with the envelope note when both fit the STATUSTEXT (the finding comes first)."""
     return text + note if len((text + note).encode("utf-8")) <= MAX_TEXT_BYTES else text
+
+
+def _fits(text: str) -> bool:
+    return len(text.encode("utf-8")) <= MAX_TEXT_BYTES
+
+
+def autopilot_note(events, times, t: float, lookback_s: float = AUTOPILOT_LOOKBACK_S):
+    """The autopilot's record a WARNING at ``t`` cites: the most severe of its WARNING-or-worse events in
+    the ``lookback_s`` before (the latest of equals), as (event, seconds before); None without one.
+    ``events`` in time order, ``times`` their t (bisect: nothing after ``t`` is seen)."""
+    import bisect
+
+    hi = bisect.bisect_right(times, t)
+    lo = bisect.bisect_left(times, t - lookback_s, 0, hi)
+    best = None
+    for e in events[lo:hi]:
+        if e.severity <= AUTOPILOT_SEVERITY and (best is None or e.severity <= best.severity):
+            best = e
+    return None if best is None else (best, float(t - best.t))
+
+
+def note_texts(ev, dt: float) -> tuple[list[str], str]:
+    """(the short notes, longest first, one of which is appended where it fits; the full note)."""
+    label = _AP_LABEL.get(ev.kind, ev.kind)
+    full = f"autopilot: {ev.text} ({ev.source}) {dt:.1f} s earlier"
+    return [f"; autopilot: {ev.text} {dt:.1f} s earlier", f"; autopilot: {label} {dt:.1f} s earlier",
+            f"; AP {label} {dt:.0f}s before", f"; AP {label}"], full
 
 
 @dataclass
@@ -65,6 +100,7 @@ class AlertPolicy:
 
     cfg: object  # the Config: gcs.alert_after_s, critical_after_failures, statustext_min_interval_s and
     # evolution.gamma, the one threshold (the evolution trigger's and the window rule's)
+    label: str = ""  # what the twin is when it is not this vehicle's ("generic: not a twin of this vehicle")
     _kinds: dict = field(default_factory=dict)
     _below_since: float | None = None
     _above_since: float | None = None
@@ -76,6 +112,41 @@ class AlertPolicy:
     _evolved_since_warning: bool = False
     _env_out: bool = False
     _env_in_since: float | None = None
+    autopilot: list = field(default_factory=list)  # the autopilot's health events (state/health.py), t order
+    _ap_times: list = field(default_factory=list)
+    lines: list = field(default_factory=list)  # per WARNING said: its full line and what it cites
+
+    def note_autopilot(self, events) -> None:
+        """Events the autopilot reported (HealthEvents, on the samples' clock, in time order): live one by
+        one as they arrive, in replay the whole log's at once - a WARNING only sees those before it."""
+        for e in events:
+            if self._ap_times and e.t < self._ap_times[-1]:  # out of order: keep the list sorted
+                import bisect
+
+                i = bisect.bisect_right(self._ap_times, e.t)
+                self._ap_times.insert(i, e.t)
+                self.autopilot.insert(i, e)
+            else:
+                self._ap_times.append(e.t)
+                self.autopilot.append(e)
+
+    def _warning_text(self, t: float, kind: str, text: str, note: str) -> str:
+        """The finding first, the autopilot's note if it fits, the envelope note if it fits; the whole line
+        goes to ``lines``."""
+        cited = autopilot_note(self.autopilot, self._ap_times, t) if self.autopilot else None
+        sent, full, ap = text, text, None
+        if cited is not None:
+            ev, dt = cited
+            shorts, note_full = note_texts(ev, dt)
+            full = f"{text}; {note_full}"
+            sent = next((text + n for n in shorts if _fits(text + n)), text)
+            ap = {"kind": ev.kind, "severity": ev.severity, "text": ev.text, "source": ev.source,
+                  "t": ev.t, "seconds_before": dt}
+        sent = with_note(sent, note)
+        full += note
+        self.lines.append({"t": float(t), "kind": kind, "text": sent, "line": full, "autopilot": ap})
+        del self.lines[:-LINES_KEPT]
+        return sent
 
     @property
     def threshold(self) -> float:
@@ -89,7 +160,11 @@ class AlertPolicy:
         return [(severity, text)]
 
     def on_start(self, t: float) -> list[tuple[int, str]]:
-        return self._emit("start", t, INFO, "twin started")
+        """INFO "twin started"; a twin that is not this vehicle's says what it is, as a NOTICE (spoken)."""
+        out = self._emit("start", t, INFO, "twin started")
+        if self.label:
+            out += self._emit("label", t, NOTICE, self.label)
+        return out
 
     def on_link(self, t: float, state: str) -> list[tuple[int, str]]:
         if state == "stale":
@@ -183,7 +258,10 @@ class AlertPolicy:
             for kind, text, covers in say:
                 if kind in self._said:
                     continue
-                sent = self._emit("warning", t, WARNING, with_note(text, note))
+                k = self._kinds.get("warning")
+                if k is not None and t - k.last_sent < float(self.cfg.gcs.statustext_min_interval_s):
+                    break  # rate-limited: said later if it still holds
+                sent = self._emit("warning", t, WARNING, self._warning_text(t, kind, text, note))
                 if sent:
                     self._said.update((kind, *covers))
                     self._warned = True

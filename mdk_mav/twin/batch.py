@@ -37,6 +37,7 @@ class TwinRun:
     thrust: dict | None = None  # the thrust test's settings (twin/detectors.py), None: it did not run
     detectors: bool = False  # the project's detectors ran (credibility.detector cusum)
     peaks: dict = field(default_factory=dict)  # per detector its largest uncapped evidence (detectors.py)
+    alert_lines: list = field(default_factory=list)  # per WARNING its whole line (twin/alerts.py ``lines``)
 
     def __getattr__(self, name: str):
         cols = self.__dict__.get("cols")
@@ -95,6 +96,8 @@ def run_twin(model, cfg, segments, progress: bool = False, desc: str = "twin",
 
     segs = _segments(segments)
     twin = Twin(copy.deepcopy(model) if copy_model else model, cfg)
+    twin.alerts.note_autopilot(getattr(segments, "health", None) or ())  # the autopilot's own words
+    twin.gate.no_xy = {"x", "y"} <= set(getattr(segments, "missing", None) or ())  # attitude scored only
     started = tuple(twin.alerts.on_start(float(segs[0][0][0]))) if segs and len(segs[0][0]) else ()
     parts: list[dict] = []
     t0 = time.perf_counter()
@@ -118,4 +121,4 @@ def run_twin(model, cfg, segments, progress: bool = False, desc: str = "twin",
     new_seg[starts[starts < len(new_seg)]] = True
     return TwinRun(cols, new_seg, dict(twin.counters), seconds, lengths, bool(twin.combined),
                    twin.envelope.known, twin.cusum_params, started, twin.detectors.thrust_info,
-                   twin.detectors.enabled, dict(twin.detectors.peaks))
+                   twin.detectors.enabled, dict(twin.detectors.peaks), list(twin.alerts.lines))

@@ -73,22 +73,25 @@ class TwinDetectors:
     def __init__(self, model, cfg, n_motors: int, combined: bool) -> None:
         ccfg = cfg.credibility
         self.n_motors = int(n_motors)
-        self.cusum_params = cusum_params(model, ccfg) if combined else None
+        meta = getattr(model, "meta", None) or {}
+        # the generic twin (model/generic.py) knows no healthy level of this vehicle: no CUSUM, no thrust
+        # test; only the clear events may WARN, and C never does (``events_only``: the alarm is off, not None)
+        self.events_only = bool(meta.get("generic")) and ccfg.detector == "cusum"
+        self.cusum_params = cusum_params(model, ccfg) if combined and not self.events_only else None
         p = self.cusum_params
         self.cusum = None if p is None else Cusum(p["k"], p["h"])
         self.enabled = ccfg.detector == "cusum"
-        meta = getattr(model, "meta", None) or {}
         self.geom = frame_geometry(meta, self.n_motors)
         self.thrust: ThrustDetector | None = None
         self.events: EventRules | None = EventRules(self.geom) if self.enabled else None
-        th = calibrated_thrust(meta, ccfg) if self.enabled else None
+        th = calibrated_thrust(meta, ccfg) if self.enabled and not self.events_only else None
         if th is not None:
             try:
                 self.thrust = ThrustDetector.from_meta(th, self.geom)
             except (KeyError, TypeError, ValueError) as e:
                 logger.warning("thrust_calibration_unusable", error=f"{type(e).__name__}: {e}",
                                action="the thrust test is off; run `mdk-mav calibrate` on healthy flights")
-        elif self.enabled and not _SAID["thrust_uncalibrated"]:
+        elif self.enabled and not self.events_only and not _SAID["thrust_uncalibrated"]:
             _SAID["thrust_uncalibrated"] = True  # once per process: replay builds two twins per flight
             logger.info("thrust_test_off", reason="the checkpoint has no thrust calibration; `mdk-mav "
                                                   "calibrate` on this vehicle's healthy flights sets one")
@@ -151,7 +154,9 @@ class TwinDetectors:
                airborne: bool, y_base: np.ndarray | None) -> Verdicts:
         """Feed every detector this sample: ``z_h`` the CUSUM's input (None: no verdict, the sum restarts),
         ``scored`` whether the twin scored the sample, ``airborne`` its gate's verdict, ``y_base`` the base
-        model's one-step prediction of x (the residual the thrust test was calibrated on)."""
+        model's one-step prediction of x (the residual the thrust test was calibrated on). ``x`` may be the
+        model's row (the state + its extras): the detectors read the state."""
+        x = x[: self.n_motors + 6]  # the rules read the motors and the pose from the end (credibility/events)
         v = Verdicts()
         found = []
         if self.events is not None:

@@ -109,7 +109,7 @@ class Twin:
                 logger.info("cusum_uncalibrated", h=self.cusum_params["h"],
                             reason="the checkpoint has no calibrated CUSUM threshold; `mdk-mav calibrate` "
                                    "on this vehicle's nominal flights sets one")
-        elif ccfg.detector == "cusum":
+        elif ccfg.detector == "cusum" and not self.detectors.events_only:
             logger.warning("cusum_off", reason="no H-step term (credibility.horizon 1, replace mode or an "
                                                "older checkpoint): the WARNING runs on C (detector window)")
         self.envelope = EnvelopeCheck.for_model(model)  # the base model's training envelope, across swaps
@@ -122,7 +122,8 @@ class Twin:
             self.evolver = Evolver(ecfg, self.counters, horizon=self.horizon,
                                    horizon_channels=horizon_state_channels(ccfg, self.n_motors))
         # what the twin tells the operator (twin/alerts.py); the daemon asks it about the link too
-        self.alerts = AlertPolicy(cfg)
+        meta = getattr(model, "meta", None) or {}
+        self.alerts = AlertPolicy(cfg, label=str(meta.get("label") or "") if meta.get("generic") else "")
         self._swaps = 0  # evolved models swapped in so far (StepResult.evolutions)
         # which of the record's optional fields this twin produces (mdk_mav.record: Field.only)
         self.produces = {"horizon": self.horizon > 1, "combined": self.combined, **self.detectors.flags}
@@ -151,6 +152,7 @@ class Twin:
         self._t_prev: float | None = None
         self._ground = False
         self._ground_reason: str | None = None  # the gate's label while on the ground side
+        self._jump_left = 0  # samples until a window holds no position jump (no evolution before)
         # the gate's ground reference survives: a gap does not move the take-off point, but the speed
         # across a gap is unknown
         self.gate.forget_motion()
@@ -193,7 +195,7 @@ class Twin:
         res, below, ground = self._score(t, x, y_hat, y_hat_h, self._prior_pred)
         env = self.envelope.update(t, x[: self.dim], judge=not ground, noise_ratio=self.meter.noise_ratio)
         if not ground:
-            self.swap.score(self.meter, x, y_hat, y_hat_h)
+            self.swap.score(self.meter, *self.gate.masked(x[: self.dim], y_hat, y_hat_h))
         self._rows.push(x)
         triggered, inline = self._maybe_trigger(t, res)
         reverted = self.swap.decide(t, self.meter)
@@ -207,7 +209,7 @@ class Twin:
             triggered=triggered, evolved=evolved or inline, below=below, y_hat_h=y_hat_h,
             error_h=self.meter.last_error_h if scored and self.combined else None, ground=ground,
             reverted=reverted, event=_event(self.counters, before),
-            excluded=self.gate.reason if ground else None, envelope=env, alarm=alarm, cusum=stat,
+            excluded=self.gate.reason if ground else self.gate.partial, envelope=env, alarm=alarm, cusum=stat,
             alarm_level=None if stat is None else stat / float(self.cusum_params["h"]),
             sample_error=self.meter.last_sample_error if scored else None,
             sample_error_h=self.meter.last_sample_error_h if scored and self.horizon > 1 else None,
@@ -219,7 +221,8 @@ class Twin:
         """The step's evolution count and what the operator is told (the alert policy's decision)."""
         self._swaps += bool(r.evolved)
         r.evolutions = self._swaps
-        a = r.alarm if r.alarm is not None else (False if self.cusum is not None else None)
+        a = r.alarm if r.alarm is not None else \
+            (False if self.cusum is not None or self.detectors.events_only else None)
         r.alerts = tuple(self.alerts.update(float(t), r.C, r.event, r.envelope, a, findings))
         return r
 
@@ -261,6 +264,10 @@ class Twin:
             self._source.reset(self._rows)
             self._t_prev = t
             return None, False, False
+        if self.gate.partial is not None:  # a position jump / no x y: attitude only (credibility/ground)
+            x, y_hat, y_hat_h, *prior = self.gate.masked(x, y_hat, y_hat_h, *prior)
+            if self.gate.partial == "position_jump":
+                self._jump_left = self.window + self.history  # no evolution on windows that hold a jump
         if self.horizon == 1 or self.combined:  # combined: the H-step term joins once its predictions exist
             res = self.meter.update(x, y_hat, y_hat_h, *prior) if y_hat is not None else None
         else:  # replace: scored once both predictions exist (the H-step one needs horizon - 1 more samples)
@@ -275,6 +282,9 @@ class Twin:
     def _maybe_trigger(self, t: float, res) -> tuple[bool, bool]:
         """(triggered, evolved inline)."""
         ev = self.evolver
+        if self._jump_left > 0:
+            self._jump_left -= 1
+            return False, False
         if ev is None or res is None or not self.meter.full or not ev.due(t, res[0]):
             return False, False
         if self.swap.probation is not None:  # one evolution on trial at a time
