@@ -422,3 +422,136 @@ def test_parts_in_process_evolution_events_reach_saver_stats_and_gcs(tmp_path):
     assert accepted >= 2 and accepted == d.twin.counters["accepted"]
     assert d.stats.steps == len(samples) and d.stage.step_errors == 0
     assert d.saver.saves >= 2 and sorted((tmp_path / "state").glob("evolved-*.pt"))
+
+
+# ---- no model of this vehicle: the generic twin live (issue 22 items 1, 2, 4) --------------------------------
+
+
+def _motor_stop_flight(path: Path, rate_hz: float = 10.0, stop_s: float = 20.0, duration_s: float = 30.0,
+                       ekf_at_s: float | None = 18.0) -> Path:
+    """mavgen's smooth flight with motor 1's output at 1000 us from ``stop_s`` on (the others ~1500 us: a
+    motor switched off in flight, as ArduPilot SITL's passthrough does) and the autopilot's CRITICAL
+    "EKF variance" STATUSTEXT at ``ekf_at_s``."""
+    recs = mavgen.flight_records(duration_s=duration_s, rate_hz=rate_hz, seed=4)
+    t0 = recs[0][0]
+    for t, m in recs:
+        if m.get_type() == "SERVO_OUTPUT_RAW" and t - t0 >= stop_s:
+            m.servo1_raw = 1000
+    if ekf_at_s is not None:
+        recs.append((t0 + ekf_at_s, mavgen.statustext("EKF variance", mavgen.mav.MAV_SEVERITY_CRITICAL)))
+    return mavgen.write_tlog(path, sorted(recs, key=lambda r: r[0]))
+
+
+def test_stage_runs_the_generic_twin_for_a_vehicle_the_bundled_model_cannot_run():
+    """In process: the bundled model (no --model) and a hexa at link-up -> the generic twin for 6 motors, a
+    NOTICE, samples stepped; the same with a named model stays idle (tests/test_frames.py). The autopilot's
+    STATUSTEXT reaches the twin's alert policy through the health monitor."""
+    import numpy as np
+
+    from mdk_mav import config
+    from mdk_mav.daemon.stage import TwinStage
+    from mdk_mav.model import checkpoint
+    from mdk_mav.state.series import Sample
+
+    path = checkpoint.default_model_path()
+    if not path.exists():
+        pytest.skip("bundled model not generated yet")
+    quad = checkpoint.load(path)
+    alerts = []
+    st = TwinStage(config.Config(), quad, lambda *a: None, model_name=str(path), vehicle_type=lambda: 13,
+                   alert=lambda sev, text: alerts.append((sev, text)))
+    st.on_link_up(0.0, True)
+    assert st.idle is None and st.twin.model.kind == "generic" and st.twin.n_motors == 6
+    assert "6" in st.generic and alerts == [(mavutil.mavlink.MAV_SEVERITY_NOTICE,
+                                             "generic: not a twin of this vehicle")]
+    assert st.twin.evolver is None and st.twin.cusum is None  # no evolution, no CUSUM: clear events only
+    assert st.step(Sample(1.0, np.full(12, 0.5), True), 0.0) is not None
+    st.on_message(mavgen.statustext("EKF variance", mavgen.mav.MAV_SEVERITY_CRITICAL), 0.0)
+    assert [e.text for e in st.twin.alerts.autopilot] == ["EKF variance"]
+    named = TwinStage(config.Config(), quad, lambda *a: None, model_name="base.pt", vehicle_type=lambda: 13)
+    named.on_link_up(0.0, True)
+    assert named.idle and named.twin.model.kind != "generic"
+
+
+def test_daemon_without_a_model_of_this_vehicle_warns_on_a_motor_stop_with_the_autopilots_words(tmp_path):
+    """A 10 Hz vehicle (the bundled model's grid is 30 Hz) whose motor 1 stops at 20 s, 2 s after its
+    autopilot said "EKF variance": the daemon runs the generic twin at the link's rate (a NOTICE says it is
+    not a twin of this vehicle), and the motor stop is a WARNING that cites the autopilot, over real UDP."""
+    from mdk_mav.model import checkpoint
+
+    if not checkpoint.default_model_path().exists():
+        pytest.skip("bundled model not generated yet")
+    tlog = _motor_stop_flight(tmp_path / "stop.tlog")
+    port, gport = free_udp_port(), free_udp_port()
+    cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state", gcs={"extra_output": f"udpout:127.0.0.1:{gport}"})
+    gcs = Gcs(gport)
+    d = daemon(cfg, f"udpin:127.0.0.1:{port}")
+    v = None
+    try:
+        d.wait_event("link_connecting", timeout=30)
+        v = vehicle(tlog, f"udpout:127.0.0.1:{port}", "--speed", 2, "--start-delay", 0.3)
+        d.wait_event("link_up", timeout=15)
+        e = d.wait_event("generic_twin", timeout=20)
+        v.wait_event("done", which="out", timeout=40)
+        time.sleep(1.0)
+        rc = d.stop()
+    finally:
+        d.kill()
+        if v is not None:
+            v.kill()
+        gcs.close()
+    assert rc == 0
+    assert e["rate_hz"] == pytest.approx(10.0, rel=0.02) and "below the bundled model" in e["why"]
+    texts = [(s, t) for _, s, t in gcs.texts()]
+    assert (mavutil.mavlink.MAV_SEVERITY_NOTICE, "MDK: generic: not a twin of this vehicle") in texts
+    warn = [t for s, t in texts if s == WARNING and "motor 1" in t]
+    assert warn and "stopped" in warn[0] and "EKF" in warn[0], texts
+    assert len(warn[0].encode()) <= 50
+    # no other WARNING: the bundled model's, before the rate verdict, was held and dropped (nor a "stall")
+    assert [t for s, t in texts if s <= WARNING] == warn[:1], texts
+    cmds = [c for c in v.events("out") if c["event"] == "command"]
+    assert 512.0 in {c["command"] for c in cmds}  # MAV_CMD_REQUEST_MESSAGE (AUTOPILOT_VERSION)
+
+
+def test_stage_compares_the_linked_vehicle_with_the_models_once_per_link_up():
+    """The facts a link gives (HEARTBEAT, PARAM_VALUE, the firmware's STATUSTEXT) against the model's
+    meta["vehicle"] (what `mdk-mav train` stores): FACTS_WAIT_S after link-up one NOTICE naming what
+    differs; the same vehicle says nothing."""
+    import copy
+
+    from mdk_mav import config
+    from mdk_mav.daemon.stage import FACTS_WAIT_S, TwinStage
+    from mdk_mav.model import checkpoint
+
+    if not checkpoint.default_model_path().exists():
+        pytest.skip("bundled model not generated yet")
+    model = checkpoint.load(checkpoint.default_model_path())
+    model.meta["vehicle"] = {"autopilot": "ArduPilot", "firmware": "ArduCopter V4.1.3 (2fb939a1)",
+                             "frame_class": 1, "frame_type": 1, "motors": 4, "hover_throttle": 0.38}
+    from pymavlink.dialects.v20 import ardupilotmega as v2
+
+    def rx(msg):  # through pymavlink's decoder, as the link delivers it (source ids set)
+        return v2.MAVLink(None).decode(bytearray(mavgen.frame_bytes(msg)))
+
+    for same in (True, False):
+        alerts = []
+        st = TwinStage(config.Config(), copy.deepcopy(model), lambda *a: None, model_name="m.pt",
+                       vehicle_type=lambda: 2, alert=lambda sev, text: alerts.append((sev, text)))
+        st.on_link_up(0.0, True)
+        st.on_message(rx(mavgen.heartbeat()), 0.1)
+        fw = "ArduCopter V4.1.3 (2fb939a1)" if same else "ArduCopter V4.5.5 (142aece2)"
+        st.on_message(rx(mavgen.statustext(fw)), 0.2)
+        params = (("FRAME_CLASS", 1.0), ("FRAME_TYPE", 1.0), ("MOT_THST_HOVER", 0.38 if same else 0.6))
+        for name, value in params:
+            st.on_message(rx(mavgen.mav.MAVLink_param_value_message(name.encode(), value, 9, 100, 0)), 0.3)
+        st.on_tick(FACTS_WAIT_S - 0.1)
+        assert alerts == []  # not before the facts had their time
+        st.on_tick(FACTS_WAIT_S + 0.1)
+        st.on_tick(FACTS_WAIT_S + 9.0)  # once per link-up
+        assert st.facts.params["FRAME_CLASS"] == 1.0 and st.facts.msgs == [fw]
+        if same:
+            assert alerts == [] and st.vehicle_note is None
+        else:
+            assert alerts == [(mavutil.mavlink.MAV_SEVERITY_NOTICE,
+                               "not the model's vehicle: firmware, hover throttle")], alerts
+            assert "hover throttle 0.38 in the model, 0.6 in this vehicle" in st.vehicle_note

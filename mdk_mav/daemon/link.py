@@ -34,6 +34,19 @@ STREAMS = ("ATTITUDE", "LOCAL_POSITION_NED", "SERVO_OUTPUT_RAW", "ATTITUDE_TARGE
 # and GPS_RAW_INT, which the health monitor reads too; ArduCopter GCS_Mavlink.cpp stream tables).
 LEGACY_STREAMS = ("MAV_DATA_STREAM_EXTRA1", "MAV_DATA_STREAM_POSITION", "MAV_DATA_STREAM_RC_CHANNELS",
                   "MAV_DATA_STREAM_EXTENDED_STATUS")
+# What the health monitor reads (state/health_mavlink.py), asked for at a low rate once the state's streams
+# are settled (after the ACK wait, so their ACKs do not count for the state's): ArduCopter sends them in
+# EXTRA3 / EXTENDED_STATUS at the GCS's rates, PX4 (no EKF_STATUS_REPORT) DENIES what it does not have.
+HEALTH_STREAMS = ("EKF_STATUS_REPORT", "VIBRATION", "SYS_STATUS", "BATTERY_STATUS")
+HEALTH_HZ = 1.0
+# The vehicle's facts for state/identity.py (sources/vehicle_facts.py): AUTOPILOT_VERSION through
+# MAV_CMD_REQUEST_MESSAGE, and the few parameters the identity reads (ArduPilot, then PX4 names; an
+# autopilot answers the ones it has), one PARAM_REQUEST_READ each at link-up.
+FACT_PARAMS = ("FRAME_CLASS", "FRAME_TYPE", "MOT_THST_HOVER", "MOT_PWM_MIN", "MOT_PWM_MAX", "RC3_MIN",
+               "RC3_MAX", "BRD_TYPE", "BRD_SERIAL_NUM", "INS_ACCOFFS_X", "INS_ACCOFFS_Y", "INS_ACCOFFS_Z",
+               "INS_ACCSCAL_X", "INS_ACCSCAL_Y", "INS_ACCSCAL_Z", "COMPASS_OFS_X", "COMPASS_OFS_Y",
+               "COMPASS_OFS_Z", "CA_AIRFRAME", "SYS_AUTOSTART", "CA_ROTOR_COUNT", "MAV_TYPE", "MPC_THR_HOVER",
+               "PWM_MAIN_MIN1", "PWM_MAIN_MAX1")
 ACK_WAIT_S = 1.0
 SPOOF_ALERT_EVERY_S = 30.0
 STALE_REQUEST_EVERY_S = 5.0
@@ -272,6 +285,7 @@ class Link(Part):
         if self._ack_deadline is None or now < self._ack_deadline:
             return
         self._ack_deadline = None
+        self._request_health_and_facts()
         why = ("link.stream_hz" if self.request_hz <= self.cfg.link.stream_hz
                else "the model's grid rate (above link.stream_hz)")
         if self._acks >= len(STREAMS):
@@ -284,6 +298,20 @@ class Link(Part):
             self.src.conn.mav.request_data_stream_send(self.vsys, self.vcomp, getattr(mav, sid), rate, 1)
         logger.info("streams_requested", method="REQUEST_DATA_STREAM", hz=rate, acked=self._acks,
                     of=len(STREAMS), because=why)
+
+    def _request_health_and_facts(self) -> None:
+        """The health messages at HEALTH_HZ, AUTOPILOT_VERSION once, and the FACT_PARAMS."""
+        mav = _mavlink()
+        conn = self.src.conn.mav
+        for name in HEALTH_STREAMS:
+            mid = getattr(mav, f"MAVLINK_MSG_ID_{name}")
+            conn.command_long_send(self.vsys, self.vcomp, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 0, mid,
+                                   1e6 / HEALTH_HZ, 0, 0, 0, 0, 0)
+        conn.command_long_send(self.vsys, self.vcomp, mav.MAV_CMD_REQUEST_MESSAGE, 0,
+                               mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0)
+        for name in FACT_PARAMS:
+            conn.param_request_read_send(self.vsys, self.vcomp, name.encode("ascii"), -1)
+        logger.debug("facts_requested", health=list(HEALTH_STREAMS), params=len(FACT_PARAMS))
 
     # --------------------------------------------------------------------------------------- hooks
     def on_message(self, m, now: float) -> None:

@@ -3,6 +3,18 @@
 The assembler puts samples on the autopilot's own clock (anchored to the receive time once, and again
 after a reboot), so link jitter and a faster-than-real-time stream do not distort the dynamics; the twin
 and the alert policy therefore run on the vehicle's clock, the rest of the daemon on its monotonic one.
+
+Beside the assembler, every message of the locked vehicle feeds the autopilot's health monitor
+(state/health_mavlink.py: its STATUSTEXTs, EKF_STATUS_REPORT, VIBRATION, SYS_STATUS, BATTERY_STATUS, mode
+changes), whose events the twin's WARNINGs cite ("...; autopilot: EKF variance 2.1 s earlier"), and the
+vehicle's facts (sources/vehicle_facts.py: HEARTBEAT, AUTOPILOT_VERSION, PARAM_VALUE, STATUSTEXT), which
+are compared once per link-up, FACTS_WAIT_S after it, with the vehicle the model was trained on
+(state/identity.py): a NOTICE when it is another one.
+
+Without a model of this vehicle (the daemon runs the bundled model, no ``--model``) a link whose vehicle
+the bundled model cannot run - another motor count at link-up, streams slower than its grid - gets the
+generic twin (model/generic.py, evolution off, WARNINGs from the clear events only) at the vehicle's frame
+and rate instead of an idle twin; a NOTICE says so. A model given with ``--model`` keeps today's refusal.
 """
 
 from __future__ import annotations
@@ -27,6 +39,8 @@ FRAME_ALERT_EVERY_S = 30.0  # the idle twin's STATUSTEXT again, for a GCS that c
 RATE_SETTLE_S = 2.0  # after link-up the autopilot switches to the requested intervals; judge after this
 RATE_SAMPLES = 60  # autopilot times per stream the live rates are judged on
 SCORING_MIN_S = 5.0  # the scoring watch's limit is never shorter (daemon/watch.py ScoringWatch)
+RATE_JUDGE_MAX_S = 10.0  # without --model, WARNINGs wait at most this long (after the settle) for the rate
+FACTS_WAIT_S = 5.0  # after link-up: AUTOPILOT_VERSION and the PARAM_VALUEs asked for (daemon/link.py) are in
 
 
 class RateWatch:
@@ -104,10 +118,23 @@ class TwinStage(Part):
 
     def __init__(self, cfg, model, emit: Callable[..., None], model_name: str = "",
                  vehicle_type: Callable[[], int | None] = lambda: None,
-                 alert: Callable[[int, str], None] = lambda sev, text: None):
+                 alert: Callable[[int, str], None] = lambda sev, text: None, fallback: bool | None = None):
+        from mdk_mav.model.checkpoint import default_model_path
         from mdk_mav.sources import frame
+        from mdk_mav.sources.vehicle_facts import VehicleFacts
+        from mdk_mav.state.health_mavlink import HealthMonitor
         from mdk_mav.twin.runtime import Twin
 
+        # no model of this vehicle: the bundled one (the daemon's default), which may give way to the generic
+        self.fallback = (str(model_name) == str(default_model_path())) if fallback is None else bool(fallback)
+        self.base_model = model
+        self.generic: str | None = None  # why the generic twin runs, None: the model
+        self.health = HealthMonitor()
+        self.facts = VehicleFacts()
+        self._facts_due: float | None = None
+        self._judge_until: float | None = None  # until the streams' rate is judged, the bundled model's
+        self._held: list = []  # WARNINGs are held here
+        self.vehicle_note: str | None = None  # how this vehicle differs from the model's (state/identity.py)
         self.cfg = cfg
         self.rate_hz = rate_hz(cfg, model)
         self.twin = Twin(model, cfg)
@@ -168,6 +195,11 @@ class TwinStage(Part):
         if info["refusal"]:
             self.idle = info["refusal"]
             self._short = f"vehicle has {declared} rotors, not 4-8: twin off"
+        elif info["motors"] != self.twin.n_motors and self.fallback:
+            self._go_generic(info["motors"], self.rate_hz, f"the bundled model is for "
+                             f"{self.base_model.n_motors} motors, the vehicle has {info['motors']} "
+                             f"({info['from']})")
+            return
         elif info["motors"] != self.twin.n_motors:
             self.idle = self._mismatch(info["motors"], info["from"])
             self._short = f"model {self.twin.n_motors} motors, vehicle has {info['motors']}: twin off"
@@ -186,9 +218,74 @@ class TwinStage(Part):
         """The STATUSTEXT (50 bytes with its prefix): the full line is in the log."""
         return self._short
 
+    # ------------------------------------------------------------------ the generic twin (no model of it)
+    def _go_generic(self, n_motors: int, rate_hz: float, why: str) -> None:
+        """The twin becomes the generic one (model/generic.py) for ``n_motors`` at ``rate_hz``: evolution off,
+        WARNINGs from the clear events only, its error levels from the per-rate table (a live link has no
+        first minute to measure them on before it flies); said in the log and as a NOTICE."""
+        from mdk_mav.model.generic import LABEL, Generic
+        from mdk_mav.sinks.gcs import NOTICE
+        from mdk_mav.sources.frame import channels
+
+        rate = float(min(rate_hz, self.cfg.state.max_rate_hz))
+        cfg = self.cfg.replace("evolution", enabled=False)
+        g = Generic(n_motors=n_motors, rate_hz=rate).at_rate(rate, (int(cfg.credibility.horizon),))
+        self.twin.rebuild(g, cfg)
+        if self._held:
+            logger.info("held_alerts_dropped", n=len(self._held), texts=[t for _, t in self._held])
+        self._held, self._judge_until = [], None
+        self.twin.alerts.note_autopilot(self.health.events)
+        self.generic, self.rate_hz = why, rate
+        self.motor_channels = channels(n_motors)
+        self.asm = self._assembler()
+        self.rates = RateWatch(rate)
+        self.rates.done = True  # the generic twin runs at any rate: nothing to judge
+        logger.warning("generic_twin", why=why, motors=n_motors, rate_hz=round(rate, 3),
+                       message=f"{LABEL}: {why}; it warns on clear events only (tumble, a motor at its "
+                               "limit, the setpoint not followed); --model: a twin of this vehicle")
+        self.alert(NOTICE, LABEL)
+
+    def _back_to_model(self) -> None:
+        """Another vehicle (a relock): the bundled model again, judged afresh."""
+        if self.generic is None:
+            return
+        from mdk_mav.sources.frame import channels
+
+        self.twin.rebuild(self.base_model, self.cfg)
+        self.generic, self.rate_hz = None, rate_hz(self.cfg, self.base_model)
+        self.motor_channels = channels(self.twin.n_motors)
+        self.asm = self._assembler()
+        self.rates = RateWatch(model_rate(self.base_model))
+
+    # ------------------------------------------------------------------ the vehicle against the model's
+    def _compare_vehicle(self) -> None:
+        """Once per link-up: the facts the link gave against the model's ``meta["vehicle"]``; a NOTICE
+        (the full line in the log) when another vehicle, an ERROR when another frame."""
+        from mdk_mav.sinks.gcs import ERROR, NOTICE
+        from mdk_mav.state.identity import compare, identity_of, summary_line
+
+        self._facts_due = None
+        known = (getattr(self.twin.model, "meta", None) or {}).get("vehicle")
+        if self.generic is not None or not known:
+            return
+        diffs = compare(known, identity_of(self.facts))
+        line = summary_line(diffs)
+        self.vehicle_note = line
+        if line is None:
+            logger.info("vehicle_known", sysid=self.facts.sysid)
+            return
+        error = any(d.level == "error" for d in diffs)
+        logger.warning("vehicle_differs", message=line, fields=[d.field for d in diffs])
+        fields = ", ".join(d.field.replace("_", " ") for d in diffs)
+        self.alert(ERROR if error else NOTICE, ("not the model's frame: " if error else
+                                                "not the model's vehicle: ") + fields)
+
     def on_link_up(self, now: float, first: bool) -> None:
         self.check_vehicle(now)
         self.rates.reset(now + RATE_SETTLE_S)
+        self._facts_due = now + FACTS_WAIT_S
+        self._judge_until = now + RATE_SETTLE_S + RATE_JUDGE_MAX_S if self.fallback and not self.generic \
+            else None
 
     def on_tick(self, now: float) -> None:
         if self.idle and now - self._idle_sent >= FRAME_ALERT_EVERY_S:
@@ -196,12 +293,21 @@ class TwinStage(Part):
             from mdk_mav.sinks.gcs import ERROR
 
             self.alert(ERROR, self.short_reason())
+        if self._facts_due is not None and now >= self._facts_due:
+            self._compare_vehicle()
 
     def on_message(self, m, now: float) -> None:
+        self.facts.push(m)  # the locked vehicle's only (the daemon filters): HEARTBEAT, version, params
+        ev = self.health.push(time.time(), m)  # the receive clock the assembler maps samples onto
+        if ev:
+            self.twin.alerts.note_autopilot(ev)
         if self.idle or m.get_type() not in TELEMETRY:
             return
         slow = self.rates.push(m, now)
-        if slow is not None:
+        if slow is not None and self.fallback and self.generic is None:
+            self._go_generic(self.twin.n_motors, slow[0], f"the vehicle streams {slow[1]} at {slow[0]:.3g} "
+                             f"Hz, below the bundled model's {self.rates.model_hz:g} Hz grid")
+        elif slow is not None:
             from mdk_mav.sinks.gcs import WARNING
 
             logger.warning("streams_below_model_rate", stream=slow[1], hz=round(slow[0], 3),
@@ -213,6 +319,13 @@ class TwinStage(Part):
             self.alert(WARNING, f"streams {slow[0]:.0f} Hz < model {self.rates.model_hz:.0f} Hz")
         for s in self.asm.push(time.time(), m):
             self.step(s, now)
+        if self._judge_until is not None and (self.rates.done or now >= self._judge_until):
+            self._judge_until = None  # the verdict kept the bundled model: what it held back is said now
+            held, self._held = self._held, []
+            if held:
+                logger.info("held_alerts_said", n=len(held))
+            for sev, text in held:
+                self.alert(sev, text)
 
     def step(self, s, now: float):
         """One twin step on sample ``s``; its StepResult, or None when the step failed."""
@@ -233,6 +346,9 @@ class TwinStage(Part):
                 logger.error("twin_step_failed", error=f"{type(e).__name__}: {e}", count=self.step_errors)
             self.twin.reset()
             return None
+        if self._judge_until is not None and r.alerts:  # the bundled model before the rate verdict: its
+            self._held += [a for a in r.alerts if a[0] <= 4]  # WARNINGs wait (said if it stays, dropped if
+            r.alerts = tuple(a for a in r.alerts if a[0] > 4)  # the generic twin takes over)
         self.emit("on_step", s, r, (time.perf_counter() - t0) * 1e3, now)
         said = self.scoring.update(s.t, r, {**self.asm.counters,
                                             "rejected": self.twin.counters.get("rejected", 0)})
@@ -261,6 +377,10 @@ class TwinStage(Part):
         self.twin.reset()
         self.asm.reset()  # keeps its counters (nonfinite, out_of_order, ...) for the stats line
         logger.debug("stream_reset", reason=why)
-        if why == "vehicle relocked":  # another vehicle: its own frame and streams
-            self.check_vehicle(time.monotonic())
-            self.rates.reset(time.monotonic() + RATE_SETTLE_S)
+        if why == "vehicle relocked":  # another vehicle: its own frame and streams, its own facts
+            from mdk_mav.sources.vehicle_facts import VehicleFacts
+            from mdk_mav.state.health_mavlink import HealthMonitor
+
+            self._back_to_model()
+            self.health, self.facts = HealthMonitor(), VehicleFacts()
+            self.on_link_up(time.monotonic(), False)

@@ -220,7 +220,8 @@ def _replay(path: Path, name: str, outdir: Path, cfg, opts: FleetOptions, t0: fl
     cfg = runner.replay_config(cfg, opts.gamma, opts.window, opts.no_evolve)
     model, model_path = _model(opts.model)
     outputs.check_outdir(outdir, path, opts.force)
-    prep = runner.prepare(path, cfg, model_path, model=model, force_rate=opts.force_rate)
+    prep = runner.prepare(path, cfg, model_path, model=model, force_rate=opts.force_rate,
+                          fallback=opts.model is None)  # no --model: generic where the bundled refuses
     evo, frozen = runner.run_twins(prep)
     summary = outputs.write_outputs(prep, outdir, evo, frozen, plot=opts.plot)
     ground = np.asarray(evo.ground, dtype=bool) if evo.ground is not None else np.zeros(len(evo.t), bool)

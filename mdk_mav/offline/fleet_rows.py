@@ -20,10 +20,32 @@ from mdk_mav.offline import verdict
 
 FRAMES = {4: "quad", 6: "hexa", 8: "octa"}
 
-COLUMNS = ("rank", "status", "name", "file", "format", "sysid", "motors", "frame", "duration_s", "airborne_s",
-           "verdict", "verdict_score", "finding", "min_c", "below_gamma_s", "below_share", "warnings",
-           "criticals", "alerts_per_h", "evolutions", "kept", "triggers", "excluded_samples", "excluded",
+COLUMNS = ("rank", "status", "name", "file", "format", "sysid", "motors", "frame", "twin", "duration_s",
+           "airborne_s", "verdict", "verdict_score", "finding_kind", "finding", "finding_at_s", "min_c",
+           "below_gamma_s", "below_share", "warnings", "criticals", "alerts_per_h", "autopilot_alerts",
+           "autopilot_worst", "vehicle", "evolutions", "kept", "triggers", "excluded_samples", "excluded",
            "warnings_log", "wall_s", "cpu_s", "outdir", "error")
+# which finding names a flight: what the operator was told first, then what the pass found
+_TOLD = ("motor_limit", "tumble", "setpoint_not_followed", "thrust_asymmetry", "persistent_change",
+         "dynamics_changed")
+
+
+def main_finding(summary: dict) -> dict | None:
+    """The flight's finding for its row (summary.json ``findings``, offline/context.py): the first one the
+    detectors told the operator, else the earliest of the pass (estimator, envelope, gap)."""
+    found = summary.get("findings") or []
+    told = [f for f in found if f.get("kind") in _TOLD]
+    return (told or found or [None])[0]
+
+
+def autopilot_cells(summary: dict) -> tuple[int | None, str | None]:
+    """(the autopilot's WARNING-or-worse records, its worst one as text) from summary.json ``autopilot``."""
+    ap = summary.get("autopilot")
+    if not isinstance(ap, dict):
+        return None, None
+    w = ap.get("worst")
+    return int(ap.get("warnings_or_worse") or 0), (f"{w['severity']}: {w['text']} at {w['t_rel_s']:.1f} s"
+                                                   if isinstance(w, dict) else None)
 
 
 def _f(v) -> float | None:
@@ -54,13 +76,24 @@ def flight_row(path: Path, name: str, fmt: str, summary: dict, airborne_s: float
     excl = excluded_counts(summary)
     v = summary.get("verdict") or {}
     reasons = v.get("reasons") or []
+    f = main_finding(summary)
+    ap_n, ap_worst = autopilot_cells(summary)
+    g = summary.get("generic")
+    veh = summary.get("vehicle") or {}
+    at = None if f is None else (f.get("started_rel_s") if f.get("started_rel_s") is not None
+                                 else f.get("t_rel_s"))
     return {
         "status": "ok", "name": name, "file": str(path), "input_resolved": str(Path(path).resolve()),
         "format": fmt, "sysid": summary.get("vehicle_sysid"), "motors": n_motors,
         "frame": FRAMES.get(n_motors or 0, f"{n_motors} motors" if n_motors else None),
         "duration_s": _f(summary.get("duration_s")), "airborne_s": float(airborne_s),
+        "twin": "generic" if g else (summary.get("model") or {}).get("kind"),
+        "generic_why": g.get("why") if g else None,
         "verdict": v.get("status"), "verdict_score": _f(v.get("score")),
-        "finding": reasons[0]["text"] if reasons else None, "verdict_line": v.get("line"),
+        "finding_kind": f.get("kind") if f else None, "finding_at_s": _f(at),
+        "finding": (f["text"] if f else None) or (reasons[0]["text"] if reasons else None),
+        "verdict_line": v.get("line"), "autopilot_alerts": ap_n, "autopilot_worst": ap_worst,
+        "vehicle": veh.get("line"),
         "min_c": _f(cred.get("min")), "below_gamma_s": below,
         "below_share": below / airborne_s if airborne_s > 0 else None,
         "warnings": warn, "criticals": crit,
@@ -147,9 +180,9 @@ def markdown(rows: list[dict], gamma: float | None) -> str:
              f"the larger evidence ratio first), then share of airborne time with C below gamma{g}, then "
              "operator alerts (WARNING + CRITICAL), then min C; flights where C was never computed, then "
              "failed files, last.", "",
-             "| # | flight | format | vehicle | duration s | airborne s | verdict | min C | below gamma s "
-             "| WARN | CRIT | evolutions | excluded | error |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| # | flight | format | vehicle | twin | duration s | airborne s | verdict | finding | min C "
+             "| below gamma s | WARN | CRIT | autopilot | evolutions | excluded | error |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         name = r.get("name", "")
         if r.get("status") == "ok":
@@ -160,13 +193,14 @@ def markdown(rows: list[dict], gamma: float | None) -> str:
             below = _md(r.get("below_gamma_s"), ".1f") + (f" ({share:.0%})" if share is not None else "")
             note = (r.get("c_reason") or "").replace("|", "/")
             lines.append(f"| {r.get('rank', '')} | {link} | {r.get('format') or '-'} | {veh} | "
-                         f"{_md(r.get('duration_s'), '.0f')} | {_md(r.get('airborne_s'), '.0f')} | "
-                         f"{_verdict(r)} | {_md(r.get('min_c'))} | {below} | {r['warnings']} | "
-                         f"{r['criticals']} | {r['evolutions']} | {_excluded(r)} | {note} |")
+                         f"{_twin(r)} | {_md(r.get('duration_s'), '.0f')} | "
+                         f"{_md(r.get('airborne_s'), '.0f')} | {_verdict(r)} | {_finding(r)} | "
+                         f"{_md(r.get('min_c'))} | {below} | {r['warnings']} | {r['criticals']} | "
+                         f"{_autopilot(r)} | {r['evolutions']} | {_excluded(r)} | {note} |")
         else:
             err = (r.get("error") or "").replace("|", "/")
             lines.append(f"| {r.get('rank', '')} | {name} | {r.get('format') or '-'} | - | - | - | - | - | - "
-                         f"| - | - | - | - | **failed**: {err} |")
+                         f"| - | - | - | - | - | - | - | **failed**: {err} |")
     return "\n".join(lines) + "\n"
 
 
@@ -174,6 +208,31 @@ def _verdict(row: dict) -> str:
     line = (row.get("verdict_line") or row.get("verdict") or "-").replace("|", "/")
     return line if row.get("verdict") != "unknown" else "no healthy reference" + (
         f": {row['finding']}" if row.get("finding") else "")
+
+
+def _twin(row: dict) -> str:
+    return "**generic**" if row.get("twin") == "generic" else (row.get("twin") or "-")
+
+
+def _finding(row: dict) -> str:
+    if not row.get("finding"):
+        return "-"
+    at = f" at {row['finding_at_s']:.1f} s" if row.get("finding_at_s") is not None else ""
+    return f"{_kind_and_text(row)}{at}".replace("|", "/")
+
+
+def _kind_and_text(row: dict) -> str:
+    """"motor_limit: motor 2 stopped", without repeating a kind the text already starts with."""
+    kind, text = row.get("finding_kind") or "", row.get("finding") or ""
+    return text if text.startswith(kind.replace("_", " ")) else f"{kind}: {text}"
+
+
+def _autopilot(row: dict) -> str:
+    n = row.get("autopilot_alerts")
+    if n is None:
+        return "-"
+    worst = row.get("autopilot_worst")
+    return f"{n}" + (f" (worst {worst})".replace("|", "/") if worst else "")
 
 
 def _excluded(row: dict) -> str:
@@ -196,4 +255,7 @@ def console_line(row: dict, done: int, total: int) -> str:
             f"({_md(row.get('airborne_s'), '.0f')} s airborne), min C {_md(mc, '.3f')}, below gamma "
             f"{row['below_gamma_s']:.1f} s, {row['warnings']} WARNING {row['criticals']} CRITICAL, "
             f"{row['evolutions']} evolutions ({row['wall_s']:.1f} s)"
+            + (" [generic twin]" if row.get("twin") == "generic" else "")
+            + (f"; {_kind_and_text(row)}" if row.get("finding_kind") else "")
+            + (f"; autopilot {row['autopilot_alerts']} WARNING+" if row.get("autopilot_alerts") else "")
             + (f"; {row['verdict_line']}" if row.get("verdict_line") else ""))

@@ -59,13 +59,14 @@ class Prepared:
 
 
 def prepare(tlog: str | Path, cfg, model_path: str | Path | None = None, progress: bool = False,
-            model=None, force_rate: bool = False) -> Prepared:
+            model=None, force_rate: bool = False, fallback: bool | None = None) -> Prepared:
     """Check the log, load the model (unless given), choose the grid (``state.checks.grid_rate``: the one
     rule replay and the daemon share - the model's own grid, or refused; ``force_rate`` runs it anyway
     with a loud warning) and assemble the log on it. Without a model (neither ``model_path`` nor
-    ``model``), a log the bundled model refuses (its grid rate or frame) runs the generic twin instead, at
-    the log's own rate and frame (offline/warmup.py; ``Prepared.generic`` says why); a model that was named
-    keeps its refusal."""
+    ``model``; ``fallback`` True says so for a bundled model handed in, as the fleet's workers do), a log
+    the bundled model refuses (its grid rate or frame) runs the generic twin instead, at the log's own rate
+    and frame (offline/warmup.py; ``Prepared.generic`` says why); a model that was named keeps its refusal,
+    and so does ``force_rate`` (it runs the bundled model anyway)."""
     from mdk_mav.credibility.scales import settle
     from mdk_mav.offline.warmup import fallback_reason
     from mdk_mav.sources.inputs import check_file
@@ -73,7 +74,7 @@ def prepare(tlog: str | Path, cfg, model_path: str | Path | None = None, progres
     from mdk_mav.state.logs import plan_log
 
     path = check_file(tlog)
-    bundled = model is None and not model_path and not force_rate
+    bundled = (model is None and not model_path if fallback is None else bool(fallback)) and not force_rate
     if model is None:
         model, model_path = load_model(model_path)
     given = cfg

@@ -38,6 +38,7 @@ from mdk_mav.model import features as ft
 from mdk_mav.model.batches import as_arrays
 from mdk_mav.model.forecaster import Forecaster
 from mdk_mav.model.metrics import compare, versus_baselines
+from mdk_mav.state.identity import identity_of
 from mdk_mav.training import data, dataset, distributed, loop
 from mdk_mav.training.fit import fit, seed_everything, split_by_time
 
@@ -195,6 +196,8 @@ def train_files(paths, cfg: Config, kind: str | None = None, val_paths=None, pro
     if flights.split == "time":
         report.setdefault("notes", []).append(NOTE_TIME_SPLIT)
     model.meta["frame"] = frame_record(n_motors, [getattr(e, "series", e) for e in flights.entries])
+    first = flights.entries[0]  # its vehicle (state/identity.py) is the model's: replay, the daemon compare
+    model.meta["vehicle"] = identity_of(getattr(first, "series", None) or first.meta.get("vehicle") or {})
     _calibrate(model, cfg, flights, parts, limit, report)
     model.meta["validation"] = report["validation"]
     model.meta["excluded"] = report["excluded"]

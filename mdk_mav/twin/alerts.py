@@ -51,12 +51,23 @@ def autopilot_note(events, times, t: float, lookback_s: float = AUTOPILOT_LOOKBA
     return None if best is None else (best, float(t - best.t))
 
 
-def note_texts(ev, dt: float) -> tuple[list[str], str]:
-    """(the short notes, longest first, one of which is appended where it fits; the full note)."""
+def note_texts(ev, dt: float, room: int | None = None) -> tuple[list[str], str]:
+    """(the short notes, longest first, the first that fits is appended; the full note). ``room``: the bytes
+    left after the finding, for a last note of the record's first words."""
     label = _AP_LABEL.get(ev.kind, ev.kind)
     full = f"autopilot: {ev.text} ({ev.source}) {dt:.1f} s earlier"
-    return [f"; autopilot: {ev.text} {dt:.1f} s earlier", f"; autopilot: {label} {dt:.1f} s earlier",
-            f"; AP {label} {dt:.0f}s before", f"; AP {label}"], full
+    notes = [f"; autopilot: {ev.text} {dt:.1f} s earlier", f"; AP: {ev.text} {dt:.0f}s ago",
+             f"; AP: {ev.text}"]
+    if room is not None:
+        words, cut = ev.text.split(), ""
+        for w in words:  # the record's first words that fit ("EKF variance ..." -> "EKF")
+            if len(f"; AP: {cut} {w}".encode()) > room:
+                break
+            cut = f"{cut} {w}".strip()
+        if cut:
+            notes.append(f"; AP: {cut}")
+    notes += [f"; AP {label} {dt:.0f}s ago", f"; AP {label}"]
+    return notes, full
 
 
 @dataclass
@@ -137,7 +148,7 @@ class AlertPolicy:
         sent, full, ap = text, text, None
         if cited is not None:
             ev, dt = cited
-            shorts, note_full = note_texts(ev, dt)
+            shorts, note_full = note_texts(ev, dt, MAX_TEXT_BYTES - len(text.encode("utf-8")))
             full = f"{text}; {note_full}"
             sent = next((text + n for n in shorts if _fits(text + n)), text)
             ap = {"kind": ev.kind, "severity": ev.severity, "text": ev.text, "source": ev.source,

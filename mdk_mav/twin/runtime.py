@@ -159,6 +159,14 @@ class Twin:
         self.envelope.reset()
         self.detectors.reset()  # evidence never joins across a gap or a new segment
 
+    def rebuild(self, model: Any, cfg: Config) -> None:
+        """Start over as the twin of another model (the daemon's switch to the generic twin when the link
+        shows a vehicle its model cannot run): a fresh twin in this object, so every part that holds it
+        keeps a valid reference. A running fine-tune is dropped with the old model."""
+        if self.evolver is not None:
+            self.evolver = None
+        self.__init__(model, cfg)
+
     def close(self, timeout: float | None = None) -> None:
         """Wait for a background fine-tune (and swap it in) - for shutdown."""
         if self.evolver is not None:
