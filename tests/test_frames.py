@@ -317,8 +317,10 @@ def test_frame_trains_and_replays_end_to_end(n_motors, tmp_path, capsys):
     assert header[-2:] == ["yaw_pred", "yaw_true"]
     assert (outdir / "report.png").stat().st_size > 10_000 and (outdir / "annotated.tlog").is_file()
 
-    # the bundled quad model refuses this log with one line, exit 2
-    rc, out, err = _cli(capsys, "replay", tlog, "-c", cfg, "-o", tmp_path / "quad", "--no-plot", "-q")
+    # the bundled quad model given with --model refuses this log with one line, exit 2 (without --model
+    # the generic twin of this frame runs: tests/test_replay.py)
+    rc, out, err = _cli(capsys, "replay", tlog, "-c", cfg, "-o", tmp_path / "quad", "--no-plot", "-q",
+                        "--model", checkpoint.default_model_path())
     assert rc == 2
     lines = err.strip().splitlines()
     assert lines == [f"mdk-mav: error: model {checkpoint.default_model_path()} is for 4 motors, the log "

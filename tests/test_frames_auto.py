@@ -93,7 +93,14 @@ def _cli(capsys, *argv):
 
 
 def test_quad_model_refuses_the_hexa_in_replay_with_one_line(tmp_path, capsys):
-    rc, out, err = _cli(capsys, "replay", HEXA, "-o", tmp_path / "o", "--no-plot", "-q", "--no-evolve")
+    """A quad model named with --model refuses a hexa; without --model the generic twin runs it."""
+    rc, out, err = _cli(capsys, "replay", HEXA, "-o", tmp_path / "g", "--no-plot", "-q", "--no-evolve")
+    assert rc == 0, err
+    s = json.loads((tmp_path / "g" / "summary.json").read_text())
+    assert s["model"]["kind"] == "generic" and s["model"]["n_motors"] == 6
+    assert s["generic"]["why"] == "the bundled model is for 4 motors, this vehicle has 6"
+    rc, out, err = _cli(capsys, "replay", HEXA, "-o", tmp_path / "o", "--no-plot", "-q", "--no-evolve",
+                        "--model", checkpoint.default_model_path())
     assert rc == 2
     assert err.strip().splitlines() == [
         f"mdk-mav: error: model {checkpoint.default_model_path()} is for 4 motors, the log's vehicle "
@@ -133,7 +140,8 @@ def test_summary_input_block(tmp_path, capsys):
 
 
 def test_daemon_refuses_a_hexa_at_link_up_and_stays_up(tmp_path):
-    """auto + the bundled quad model + a fake hexa (HEARTBEAT MAV_TYPE_HEXAROTOR) over UDP: one
+    """auto + the bundled quad model given with --model (without it the generic twin takes over:
+    tests/test_daemon.py) + a fake hexa (HEARTBEAT MAV_TYPE_HEXAROTOR) over UDP: one
     frame_mismatch line, an ERROR STATUSTEXT to the GCS, no twin step, the process alive until SIGTERM
     (exit 0). link.stream_hz 10 is raised to the model's 30.303 Hz in the stream request."""
     from daemonkit import Gcs, daemon, vehicle, write_cfg
@@ -142,7 +150,7 @@ def test_daemon_refuses_a_hexa_at_link_up_and_stays_up(tmp_path):
     cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state", link={"stream_hz": 10.0},
                     gcs={"extra_output": f"udpout:127.0.0.1:{gport}"})
     gcs = Gcs(gport)
-    d = daemon(cfg, f"udpin:127.0.0.1:{port}")
+    d = daemon(cfg, f"udpin:127.0.0.1:{port}", model=checkpoint.default_model_path())
     v = None
     try:
         d.wait_event("link_connecting", timeout=30)

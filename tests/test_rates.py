@@ -36,8 +36,16 @@ def test_bundled_model_rate():
 
 
 def test_slower_streams_are_refused_and_force_rate_warns(tmp_path, capsys):
+    """A model named with --model refuses slower streams; without one (the bundled model) the generic twin
+    runs at the log's rate (offline/warmup.py); --force-rate runs the model anyway."""
     tlog = mavgen.sample_flight(tmp_path / "slow.tlog", 30.0, rate_hz=15.0)
-    rc, _, err = _cli(capsys, "replay", tlog, "-o", tmp_path / "o", "--no-plot", "-q", "--no-evolve")
+    rc, _, err = _cli(capsys, "replay", tlog, "-o", tmp_path / "g", "--no-plot", "-q", "--no-evolve")
+    assert rc == 0, err
+    g = json.loads((tmp_path / "g" / "summary.json").read_text())
+    assert g["generic"]["why"].endswith("the log's streams 14.9 Hz") and g["model"]["kind"] == "generic"
+    assert g["rate_hz"] == pytest.approx(14.925, abs=1e-3)
+    rc, _, err = _cli(capsys, "replay", tlog, "-o", tmp_path / "o", "--no-plot", "-q", "--no-evolve",
+                      "--model", checkpoint.default_model_path())
     assert rc == 2
     assert err.strip().splitlines() == [
         f"mdk-mav: error: {tlog}: streams run at 14.93 Hz, below the model's {MODEL_HZ:g} Hz grid: train a "
@@ -153,8 +161,9 @@ def test_rate_watch_hand_checked():
 
 
 def test_daemon_says_when_the_vehicle_streams_slower_than_the_model(tmp_path):
-    """A vehicle that ignores our interval request and streams at 15 Hz: one warning line and a WARNING
-    STATUSTEXT; the twin keeps running on the model's grid (it is not idle)."""
+    """A vehicle that ignores our interval request and streams at 15 Hz, to a daemon run with --model: one
+    warning line and a WARNING STATUSTEXT; the twin keeps running on the model's grid (it is not idle).
+    (Without --model the generic twin takes over: tests/test_daemon.py.)"""
     from daemonkit import Gcs, daemon, vehicle, write_cfg
 
     tlog = mavgen.sample_flight(tmp_path / "slow.tlog", 24.0, rate_hz=15.0)
@@ -162,7 +171,7 @@ def test_daemon_says_when_the_vehicle_streams_slower_than_the_model(tmp_path):
     cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state",
                     gcs={"extra_output": f"udpout:127.0.0.1:{gport}"})
     gcs = Gcs(gport)
-    d = daemon(cfg, f"udpin:127.0.0.1:{port}")
+    d = daemon(cfg, f"udpin:127.0.0.1:{port}", model=checkpoint.default_model_path())
     v = None
     try:
         d.wait_event("link_connecting", timeout=30)
@@ -190,10 +199,14 @@ def test_fleet_replay_refuses_slow_flights_as_rows_and_force_rate_reaches_the_wo
     (tmp_path / "logs").mkdir()
     slow = mavgen.sample_flight(tmp_path / "logs" / "slow.tlog", 30.0, rate_hz=15.0)
     mavgen.sample_flight(tmp_path / "logs" / "fast.tlog", 30.0, rate_hz=50.0)
-    rc, _, err = _cli(capsys, "replay", slow.parent, "-o", tmp_path / "o", "--no-plot", "--no-evolve")
+    rc, _, err = _cli(capsys, "replay", slow.parent, "-o", tmp_path / "o", "--no-plot", "--no-evolve",
+                      "--model", checkpoint.default_model_path())
     rows = {r["name"]: r for r in map(json.loads, (tmp_path / "o" / "fleet.jsonl").read_text().splitlines())}
     assert rc == 0, err
     assert "below the model's" in rows["slow"]["error"] and not rows["fast"].get("error")
+    rc, _, err = _cli(capsys, "replay", slow.parent, "-o", tmp_path / "g", "--no-plot", "--no-evolve")
+    rows = {r["name"]: r for r in map(json.loads, (tmp_path / "g" / "fleet.jsonl").read_text().splitlines())}
+    assert rc == 0 and rows["slow"]["twin"] == "generic" and rows["fast"]["twin"] != "generic", (err, rows)
     rc, _, err = _cli(capsys, "replay", slow.parent, "-o", tmp_path / "f", "--no-plot", "--no-evolve",
                       "--force-rate")
     rows = {r["name"]: r for r in map(json.loads, (tmp_path / "f" / "fleet.jsonl").read_text().splitlines())}

@@ -71,7 +71,8 @@ class Daemon:
                          alert=lambda sev, text: self.gcs.alert([(sev, text)]))
         self.stage = TwinStage(cfg, model, self.emit, model_name=str(base_path),
                                vehicle_type=lambda: self.link.src.vehicle_type if self.link.src else None,
-                               alert=lambda sev, text: self.gcs.alert([(sev, text)]))
+                               alert=lambda sev, text: self.gcs.alert([(sev, text)]),
+                               fallback=model_path is None)  # no --model: the generic twin may take over
         # the autopilot is asked for at least the model's grid rate (state.checks.grid_rate)
         self.link.request_hz = max(float(cfg.link.stream_hz), self.stage.rate_hz)
         self.saver = Saver(cfg, store, self.stage.twin, base, rate_hz=self.stage.rate_hz)
