@@ -12,6 +12,9 @@ JOBS=${JOBS:-2}
 # the project's own venv (scripts/setup.sh) unless MDK_MAV names another; no venv has to be activated
 MDK_MAV=${MDK_MAV:-$([ -x .venv/bin/mdk-mav ] && echo .venv/bin/mdk-mav || echo mdk-mav)}
 mkdir -p "$OUT"
+# the autopilot's setpoints (ATTITUDE_TARGET 50 Hz, NAV_CONTROLLER_OUTPUT 10 Hz): the bundled model reads
+# them (model.extras, docs/MODEL.md); the other messages are the same bytes as without them
+CTRL="--control-rates 50,10"
 
 declare -A CMD=(
   [train_nominal]="--scenario nominal --duration 660 --seed 101 --trajectory mixed"
@@ -38,7 +41,7 @@ for name in "${ORDER[@]}"; do
   (
     t0=$(date +%s)
     # shellcheck disable=SC2086
-    "$MDK_MAV" simulate ${CMD[$name]} -o "$OUT/$name.tlog" --no-progress 2>"$OUT/.$name.log" \
+    "$MDK_MAV" simulate ${CMD[$name]} $CTRL -o "$OUT/$name.tlog" --no-progress 2>"$OUT/.$name.log" \
       || { cat "$OUT/.$name.log" >&2; exit 1; }
     rm -f "$OUT/.$name.log"
     echo "$name: $(( $(date +%s) - t0 )) s wall"
@@ -62,7 +65,8 @@ for side in sorted(out.glob("*.json")):
         continue
     tlog = out / d["tlog"]
     f = d.get("fault")
-    fault = "-" if not f else (f"{f['kind']} at {f['onset_s']:.1f} s, magnitude {f['magnitude']:.2f}, {f['profile']}"
+    mag = "" if not f or f.get("magnitude") is None else f", magnitude {f['magnitude']:.2f}"
+    fault = "-" if not f else (f"{f['kind']} at {f['onset_s']:.1f} s{mag}, {f['profile']}"
                                + (f", motor {f['rotor']['ardupilot_motor']}" if f.get("rotor") else ""))
     frame = f"{d.get('frame', 'quad')} ({d.get('motors', 4)})"
     rows.append(f"| `{tlog.name}` | {frame} | {d['duration_s']:g} s | {tlog.stat().st_size / 1e6:.2f} MB "
