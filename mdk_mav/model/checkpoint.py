@@ -29,6 +29,10 @@ from mdk_mav.errors import CheckpointError, ConfigError
 
 FORMAT = "mdk-mav-checkpoint"
 FORMAT_VERSION = 1
+# model keys added after the first checkpoints, at the value every model had before they existed: a
+# checkpoint without one was built that way, whatever today's default (the extras and the window rollout
+# became defaults on 2026-12-24, docs/MODEL.md)
+LEGACY_MODEL = {"rollout": "latent", "extras": [], "extras_in": "both", "prior": "last_step"}
 
 
 def kinds() -> dict[str, type]:
@@ -153,13 +157,14 @@ REFERENCE_SCORED = 100  # scored samples per stored window (each also carries th
 
 
 def pick_reference(segments, history: int, n: int = REFERENCE_SAMPLES,
-                   scored: int = REFERENCE_SCORED) -> list[np.ndarray]:
+                   scored: int = REFERENCE_SCORED, dim: int | None = None) -> list[np.ndarray]:
     """About ``n`` samples to score a model on, from ``segments`` (held-out flights: Segment objects or
     (rows, channels) arrays): windows of ``history + scored`` contiguous rows, spread evenly over every
-    segment long enough (deterministic: the same data give the same windows)."""
+    segment long enough (deterministic: the same data give the same windows). ``dim``: the state's columns
+    when the arrays also carry a model's extras (those may be NaN: a missing signal reads its mean)."""
     length = int(history) + int(scored)
     arrays = [np.asarray(getattr(s, "X", s), dtype=np.float64) for s in segments]
-    arrays = [x for x in arrays if x.ndim == 2 and len(x) >= length and np.isfinite(x).all()]
+    arrays = [x for x in arrays if x.ndim == 2 and len(x) >= length and np.isfinite(x[:, :dim]).all()]
     if not arrays:
         return []
     k = max(1, -(-int(n) // int(scored)))
@@ -172,7 +177,22 @@ def store_reference(model, segments, n: int = REFERENCE_SAMPLES) -> int:
     """Put ``n`` held-out samples (``pick_reference``) into ``model.meta["reference"]``: the data the
     daemon's poisoning guard scores an evolution on (daemon/saver.py), trusted because they come from the
     training run, not from a link a spoofer may share. Returns the samples stored (0: none long enough)."""
-    wins = pick_reference(segments, int(getattr(model, "history", 1)), n)
+    dim = int(getattr(model, "dim", int(getattr(model, "n_motors", 4)) + 6))
+    arrays = []
+    for s in segments:
+        x = np.asarray(getattr(s, "X", s), dtype=np.float64)
+        e = getattr(s, "E", None)
+        if e is not None and x.ndim == 2:
+            x = np.hstack([x, np.asarray(e, dtype=np.float64)])
+        if x.ndim != 2:
+            continue
+        if getattr(model, "n_extra", 0):  # a model that reads extras keeps them: its own rows
+            try:
+                x = model.check_states(x)
+            except ValueError:
+                continue
+        arrays.append(x[:, : int(getattr(model, "width", dim))])
+    wins = pick_reference(arrays, int(getattr(model, "history", 1)), n, dim=dim)
     if not wins:
         return 0
     model.meta[REFERENCE_KEY] = {"version": 1, "source": "held-out training samples",
@@ -182,17 +202,19 @@ def store_reference(model, segments, n: int = REFERENCE_SAMPLES) -> int:
 
 
 def stored_reference(model) -> list | None:
-    """The windows ``store_reference`` put in a checkpoint, as float64 arrays of the model's state width;
+    """The windows ``store_reference`` put in a checkpoint, as float64 arrays of the model's width (the
+    state, and the extras of a model that reads them: NaN where the flight had none);
     None when there are none (an older checkpoint) or they do not fit the model."""
     ref = (getattr(model, "meta", None) or {}).get(REFERENCE_KEY)
     if not isinstance(ref, dict) or not isinstance(ref.get("windows"), list):
         return None
-    width = int(getattr(model, "n_motors", 4)) + 6
+    dim = int(getattr(model, "n_motors", 4)) + 6
+    width = int(getattr(model, "width", dim))  # the state, and the extras of a model that reads them
     try:
         wins = [np.asarray(w, dtype=np.float64) for w in ref["windows"]]
     except (TypeError, ValueError):
         return None
-    wins = [w for w in wins if w.ndim == 2 and w.shape[1] == width and np.isfinite(w).all()]
+    wins = [w for w in wins if w.ndim == 2 and w.shape[1] == width and np.isfinite(w[:, :dim]).all()]
     return wins or None
 
 
@@ -316,7 +338,7 @@ def load(path: str | Path):
     if not isinstance(blob.get("model_config"), dict):
         raise CheckpointError(f"checkpoint {path}: model config missing")
     try:
-        mcfg = from_dict({"model": blob["model_config"]}).model
+        mcfg = from_dict({"model": {**LEGACY_MODEL, **blob["model_config"]}}).model
     except ConfigError as e:
         raise CheckpointError(f"checkpoint {path}: bad model config: {e}") from None
     if blob.get("kind") != mcfg.kind:

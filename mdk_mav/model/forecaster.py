@@ -62,6 +62,7 @@ from mdk_mav.config import ModelConfig, TrainConfig
 from mdk_mav.model import batches, metrics
 from mdk_mav.model import features as ft
 from mdk_mav.model.batches import CHUNK
+from mdk_mav.model.extras import note_missing
 from mdk_mav.model.kernel import Kernel
 
 
@@ -137,12 +138,15 @@ class Forecaster(nn.Module):
         extras (n, D + 12, layout.EXTRA_FIELDS) or already this model's (n, width); else a ValueError."""
         X = np.asarray(X, dtype=np.float64)
         if X.ndim == 2 and X.shape[1] == self.width:
-            return X
-        if X.ndim == 2 and X.shape[1] == self.dim + layout.N_EXTRA:
-            return np.ascontiguousarray(X[:, list(range(self.dim)) + [self.dim + c for c in self.extra_cols]])
-        X = check_states(X, self.dim)
-        if self.n_extra:  # no extras in this data: NaN, read as the training mean (the state alone)
-            X = np.hstack([X, np.full((len(X), self.n_extra), np.nan)])
+            pass
+        elif X.ndim == 2 and X.shape[1] == self.dim + layout.N_EXTRA:
+            X = np.ascontiguousarray(X[:, list(range(self.dim)) + [self.dim + c for c in self.extra_cols]])
+        else:
+            X = check_states(X, self.dim)
+            if self.n_extra:  # no extras in this data: NaN, read as the training mean (the state alone)
+                X = np.hstack([X, np.full((len(X), self.n_extra), np.nan)])
+        if self.n_extra and not self.__dict__.get("_extras_noted"):
+            note_missing(self, X)  # once: the one line when this log / link lacks a group the model reads
         return X
 
     # ------------------------------------------------------------------ formulation: frames and units

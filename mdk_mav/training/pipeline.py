@@ -141,6 +141,18 @@ def train_segments(model: Forecaster, train, val, cfg: Config, rate_hz: float, p
     return report
 
 
+def with_data_extras(cfg: Config, flights: data.Flights, say: bool = True) -> Config:
+    """The config with model.extras cut to the groups every training log carries (the model records what
+    it was trained with); one line naming what was left out and what the twin loses."""
+    from mdk_mav.model.extras import train_groups
+
+    keep, line = train_groups(cfg.model.extras, flights.train_entries,
+                              [Path(p).name for p in flights.paths[: flights.n_train]])
+    if line and say:
+        logger.warning("train_extras_missing", text=line)
+    return cfg if keep == list(cfg.model.extras) else cfg.replace("model", extras=keep)
+
+
 def fingerprint(flights: data.Flights, cfg: Config, kind: str, n_motors: int) -> str:
     """What a resume file must match: the data (cache keys), the model and the training config."""
     keys = [e.key for e in flights.entries]
@@ -165,6 +177,7 @@ def train_files(paths, cfg: Config, kind: str | None = None, val_paths=None, pro
     flights = data.load(paths, val_paths, cfg, stream, ctx, progress=show)
     n_motors = flights.n_motors()
     seed_everything(tcfg.seed, tcfg.threads)
+    cfg = with_data_extras(cfg, flights, show or ctx.is_main)
     model = build(cfg, kind, n_motors)
     chunk = tcfg.chunk_samples if stream else 0
     parts = data.pieces(flights, cfg, model.history + tcfg.rollout_steps + 1, chunk)
