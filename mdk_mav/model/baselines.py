@@ -144,7 +144,7 @@ class DMDc(Forecaster):
         return self._phi(F) @ self.A.T + u @ self.B.T + self.c
 
     def _numpy_kernel(self) -> LinearKernel | None:
-        if self.n_extra:  # the numpy kernel knows the state only
+        if self.measured_prior:  # the measured prior's mix is torch-only
             return None
         return LinearKernel(self, self.phi_rows.numpy(), self.A, self.B, self.c)
 

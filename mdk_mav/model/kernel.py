@@ -9,15 +9,21 @@ same object until a parameter or buffer changes in place (an optimizer step, ``c
 Interface (all arrays float64, physical = the state units of mdk_mav.layout; D = N + 6 channels for a
 frame of N motors, 10 for the quad):
 
+Rows are the model's: D state channels, then the extras it reads (``Forecaster.width`` channels in all;
+features.relative_extras and next_extras written out here), so "D" below is that width where rows go in.
+
 * ``Kernel``  (every kernel)
     ``inputs(W) -> (F, u)``     physical window (history, D) -> normalized network input (len(lags), D)
-                                and normalized current motors (N,) - the numpy twin of Forecaster._prep/_u
+                                and normalized control (N motors + the setpoints in u) - the numpy twin of
+                                Forecaster._prep/_u; ``inputs_many(R)`` the same for B windows' lag rows
+    ``next_extras(rec, prev, cur)``  the extras of predicted rows (window-feedback rollouts)
     ``outputs(q, cur, prev) -> x``  normalized targets (B, D) + physical current states (B, D) -> physical
                                 next states (B, D) - the twin of Forecaster._decode_q; ``prev`` (the
                                 states before ``cur``, (B, D)) is read by the kinematic formulation only
     ``core(F, u) -> q``         the network: one sample's input -> its normalized target (D,)
     ``predict_one(W) -> x``     the three above: the next physical state (D,)
-    ``latent``                  False
+    ``latent``                  False (LatentKernel: True, or False for ``model.rollout: window``, whose live
+                                H-step StreamingRollout re-embeds the predicted rows with the same pieces)
 * ``LatentKernel`` (MDK, Koopman AE; ``latent`` True): the pieces ``StreamingRollout`` advances separately
     ``encode(F) -> [z_i]``      F (len(lags), D) -> per layer (latent,); a batch (B, len(lags), D)
                                 -> per layer (B, latent)
@@ -42,14 +48,23 @@ def linear_pairs(linears: list) -> list[Pair]:
     return [(as_numpy(m.weight), as_numpy(m.bias)) for m in linears]
 
 
+def _wrap(a: np.ndarray) -> np.ndarray:
+    return np.arctan2(np.sin(a), np.cos(a))
+
+
 class Kernel:
-    """The formulation's frame and z-scores in numpy, plus a network given by ``core``."""
+    """The formulation's frame and z-scores in numpy, plus a network given by ``core``.
+
+    Rows are the model's (``Forecaster.width``): the state, then the extras it reads (model.extras, in the
+    contract's order; NaN where a signal is missing: it reads its training mean, as on the torch path)."""
 
     latent = False
 
     def __init__(self, model) -> None:
         self.history = int(model.history)
         self.n_motors = m = int(model.n_motors)
+        self.dim = d = m + 6
+        self.width = int(getattr(model, "width", d))
         self._pos = slice(m, m + 3)
         self.relative = bool(model.relative)
         self.kinematic = bool(model.kinematic)
@@ -58,29 +73,85 @@ class Kernel:
         self.state_mean, self.state_std = as_numpy(model.state_mean), as_numpy(model.state_std)
         self.q_mean, self.q_std = as_numpy(model.q_mean), as_numpy(model.q_std)
         self.gate, self.beta = as_numpy(model.gate), as_numpy(model.beta)
+        # the extras (features.relative_extras): column offsets of the setpoint and velocity groups
+        groups = tuple(getattr(model, "extras", ()) or ())
+        self.groups = groups
+        self.n_extra = self.width - d
+        at = {g: d + 3 * i for i, g in enumerate(groups)}
+        self._att, self._vel, self._rates = at.get("att_target"), at.get("velocity"), at.get("rates")
+        self.f_mask = [d + c for c in getattr(model, "f_mask", [])]
+        self.u_cols = [d + c for c in getattr(model, "u_extra", [])]
+        if self.u_cols:
+            self.u_mean, self.u_std = as_numpy(model.u_mean), as_numpy(model.u_std)
+        self.dt = float(model.sample_dt) if hasattr(model, "sample_dt") else 0.05
 
     def inputs(self, W: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        R = W[self.rows].copy()
-        cur = W[-1]
-        if self.relative:  # features.relative_window, written out for one window
-            p, x, y = self._pos, -6, -5  # pose channels from the end (features.X, features.Y), yaw last
-            R[:, p] -= cur[p]
-            R[:, -1] = np.arctan2(np.sin(R[:, -1] - cur[-1]), np.cos(R[:, -1] - cur[-1]))
-            co, si = np.cos(cur[-1]), np.sin(cur[-1])
-            R[:, x], R[:, y] = co * R[:, x] + si * R[:, y], -si * R[:, x] + co * R[:, y]
+        """One physical window (history, width) -> (F (len(lags), width), u (n_u,))."""
+        F, u = self.inputs_many(W[self.rows][None])
+        return F[0], u[0]
+
+    def inputs_many(self, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The network inputs of B windows given as their lag rows R (B, len(lags), width), newest row last
+        (Forecaster._present / _prep / _u, batched): F (B, len(lags), width), u (B, n_u)."""
+        R = R.copy()
+        cur = R[:, -1].copy()  # the newest rows as they are (R is moved into the relative frame in place)
+        d = self.dim
+        if self.n_extra:  # features.relative_extras (before the state rows move into the relative frame)
+            if self._att is not None and self.relative:
+                a = self._att
+                R[..., a : a + 3] -= R[..., d - 3 : d]
+                R[..., a + 2] = _wrap(R[..., a + 2])
+            if self._vel is not None and self.relative:
+                v = self._vel
+                co, si = np.cos(cur[:, None, d - 1]), np.sin(cur[:, None, d - 1])  # the newest row's heading
+                vn, ve = R[..., v].copy(), R[..., v + 1].copy()
+                R[..., v], R[..., v + 1] = co * vn + si * ve, -si * vn + co * ve
+        if self.relative:  # features.relative_window
+            p, x, y = self._pos, d - 6, d - 5
+            R[..., p] -= cur[:, None, p]
+            R[..., d - 1] = _wrap(R[..., d - 1] - cur[:, None, d - 1])
+            co, si = np.cos(cur[:, None, d - 1]), np.sin(cur[:, None, d - 1])
+            R[..., x], R[..., y] = co * R[..., x] + si * R[..., y], -si * R[..., x] + co * R[..., y]
         m = self.n_motors
         F = (R - self.in_mean) / self.in_std
-        u = (cur[:m] - self.state_mean[:m]) / self.state_std[:m]
+        u = (cur[:, :m] - self.state_mean[:m]) / self.state_std[:m]
+        if self.n_extra:  # a missing extra reads its training mean (0); extras_in control: no setpoints
+            F = np.nan_to_num(F, nan=0.0)
+            if self.f_mask:
+                F[..., self.f_mask] = 0.0
+            if self.u_cols:
+                z = np.nan_to_num((cur[:, self.u_cols] - self.u_mean) / self.u_std, nan=0.0)
+                u = np.concatenate([u, z], axis=1)
         return F, u
 
+    def next_extras(self, recorded: np.ndarray, prev: np.ndarray, cur: np.ndarray) -> np.ndarray:
+        """features.next_extras in numpy: the extras (B, n_extra) of predicted rows - the setpoints as
+        recorded, the body rates and velocity of the predicted step prev -> cur (states (B, >= D))."""
+        d, dt = self.dim, self.dt
+        out = recorded.copy()
+        if self._rates is not None:
+            r = self._rates - d
+            dr = (cur[:, d - 3 : d] - prev[:, d - 3 : d]) / dt
+            dr[:, 2] = _wrap(cur[:, d - 1] - prev[:, d - 1]) / dt
+            phi, th = 0.5 * (cur[:, d - 3] + prev[:, d - 3]), 0.5 * (cur[:, d - 2] + prev[:, d - 2])
+            out[:, r] = dr[:, 0] - np.sin(th) * dr[:, 2]
+            out[:, r + 1] = np.cos(phi) * dr[:, 1] + np.sin(phi) * np.cos(th) * dr[:, 2]
+            out[:, r + 2] = -np.sin(phi) * dr[:, 1] + np.cos(phi) * np.cos(th) * dr[:, 2]
+        if self._vel is not None:
+            v = self._vel - d
+            out[:, v : v + 3] = (cur[:, d - 6 : d - 3] - prev[:, d - 6 : d - 3]) / dt
+        return out
+
     def outputs(self, q: np.ndarray, cur: np.ndarray, prev: np.ndarray | None = None) -> np.ndarray:
+        d = self.dim
+        cur = cur[:, :d]
         raw = q * self.q_std + self.q_mean
         if not self.relative:
             return raw
         raw *= self.gate
         co, si = np.cos(cur[:, -1]), np.sin(cur[:, -1])
         if self.kinematic:  # + the (damped) constant-velocity step in the heading frame (features.step_prior)
-            d = cur - prev
+            d = cur - prev[:, : self.dim]
             d[:, : self.n_motors] = 0.0
             d[:, -1] = np.arctan2(np.sin(d[:, -1]), np.cos(d[:, -1]))
             d[:, -6], d[:, -5] = co * d[:, -6] + si * d[:, -5], -si * d[:, -6] + co * d[:, -5]

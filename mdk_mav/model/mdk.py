@@ -6,7 +6,7 @@
         z_i[k+1] = K_x,i z_i[k] + K_u,i u_k                             linear Koopman step with control
     fusion:   z[k] = sum_i w_i z_i[k]   (or the concatenation [z_1 .. z_M])
     decoder:  q[k] = psi(z[k])          64 (or 192) -> 64 -> 10 (ReLU)
-    loss:     a1 L1 + a2 L2 + a3 L3, a = 1/3 each (TrainConfig.loss_weights)
+    loss:     a1 L1 + a2 L2 + a3 L3 (TrainConfig.loss_weights: the paper's 1/3 each; default 0.1 0.1 0.8)
         L1 = ||q[k] - psi(z[k])||^2                               reconstruction
         L2 = mean_i ||phi_i(E_i[k+1]) - (K_x,i z_i[k] + K_u,i u_k)||^2   linearity, per layer
         L3 = ||q[k+1] - psi(fuse_i(K_x,i z_i[k] + K_u,i u_k))||^2        one-step prediction
@@ -59,7 +59,6 @@ import torch
 from torch import nn
 
 from mdk_mav.config import ModelConfig
-from mdk_mav.config import TrainConfig as _TrainConfig
 from mdk_mav.model import features as ft
 from mdk_mav.model.forecaster import Forecaster
 from mdk_mav.model.kernel import LatentKernel, as_numpy, linear_pairs
@@ -189,7 +188,20 @@ class MDK(Forecaster):
         return self.decode(self.fuse(self.advance(self.encode(F), u)))
 
     # --- training: the three paper losses on the batch of samples k (fit.batch)
-    loss_weights: tuple[float, float, float] = tuple(_TrainConfig().loss_weights)
+    @property
+    def loss_weights(self) -> tuple[float, float, float]:
+        """a1, a2, a3: train.loss_weights as configured (``configure_loss``), else - a loaded model's
+        fine-tune - the ones it was trained with (its meta's train config; the paper's 1/3 each for a
+        checkpoint from before the key changed its default)."""
+        w = self.__dict__.get("_loss_a")
+        if w is None:
+            tc = self.meta.get("train_config") or {}
+            w = tuple(float(a) for a in tc.get("loss_weights", (1 / 3, 1 / 3, 1 / 3)))
+        return w
+
+    @loss_weights.setter
+    def loss_weights(self, value) -> None:
+        self.__dict__["_loss_a"] = tuple(float(a) for a in value)
 
     def _train_loss(self, b: dict) -> tuple[torch.Tensor, dict]:
         zk = self.encode(b["F0"])
@@ -215,7 +227,7 @@ class MDK(Forecaster):
 
     # --- the numpy fast path (kernel.py): the same maths on float64 copies of the named weights
     def _numpy_kernel(self) -> LatentKernel | None:
-        if self.n_extra:  # the numpy kernel knows the state only: a model with extras takes the torch path
+        if self.measured_prior:  # the measured prior's mix is torch-only: such a model takes the torch path
             return None
         w = None  # concat
         if self.cfg.fusion == "softmax":  # in float64 like the rest of the kernel
@@ -227,7 +239,7 @@ class MDK(Forecaster):
         kernel = LatentKernel(self, encoders, [as_numpy(layer.Kx.weight) for layer in self.layers],
                               [as_numpy(layer.Ku.weight) for layer in self.layers], w,
                               linear_pairs([m for m in self.decoder if isinstance(m, nn.Linear)]))
-        if getattr(self.mcfg, "rollout", "latent") == "window":  # the live H-step takes the generic path
+        if getattr(self.mcfg, "rollout", "latent") == "window":  # the live H-step re-embeds (rollout.py)
             kernel.latent = False
         return kernel
 
