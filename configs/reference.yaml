@@ -8,10 +8,13 @@
 #   none  = this project's defaults, as below
 #   paper = the paper's method wherever the defaults extend it (docs/CREDIBILITY.md, docs/MODEL.md):
 #           credibility.horizon 1, credibility.ground_gate false, credibility.calibration off,
+#           credibility.detector window, credibility.noise_floor false, credibility.versus_prior off,
 #           evolution.loss mse,
 #           evolution.trigger_after_s 0, evolution.probation_s 0, evolution.guard_horizon false,
-#           model.formulation absolute, train.rollout_steps 1, train.airborne_only false,
-#           train.val_split time, train.gate off (the keys marked "paper:" below).
+#           model.formulation absolute, model.extras [] (the 10-D state), model.rollout latent,
+#           model.dropout 0.2, train.rollout_steps 1, train.airborne_only false, train.val_split time,
+#           train.gate off, train.loss_weights 1/3 each, train.motor_loss_weight 1, train.huber_delta 0,
+#           train.weight_decay 0 (the keys marked "paper:" below).
 # `--preset NAME` on the command line overrides this key.
 preset: none                # none | paper
 
@@ -119,8 +122,9 @@ credibility:
                             # (the checkpoint's envelope; docs/CREDIBILITY.md "Sensor noise"); paper: false
   cusum_k: 2.0              # CUSUM reference: the error it forgets per sample (2 x the validation mean)
   cusum_h: model            # CUSUM threshold; model = chosen by train / calibrate on held-out flights, else 171.5
-  versus_prior: "off"       # off = the paper's C | cap = C <= 1 - (1 - prior_c) rho, rho = the window's one-step
-                            # error / the twin's kinematic prior's (twin/prior.py) | cap_h = also the H-step ratio
+  versus_prior: cap         # cap = C <= 1 - (1 - prior_c) rho, rho = the window's one-step error / the twin's
+                            # kinematic prior's (twin/prior.py): worse than its prior is C < gamma | cap_h = also
+                            # the H-step ratio | off = the paper's C; paper: off
   prior_c: 0.9              # C of a twin exactly as good as its prior (0.9 = gamma: worse than the prior is C < gamma)
 
 model:                      # the twin's model (used by `train`; a checkpoint carries its own copy)
@@ -129,20 +133,21 @@ model:                      # the twin's model (used by `train`; a checkpoint ca
   lengths: [4, 4, 4]        # embedding length N_i of each layer
   latent: 64                # Koopman latent size per layer
   hidden: 64                # encoder/decoder hidden width
-  dropout: 0.2              # paper Table 1
+  dropout: 0.0              # encoder dropout; paper: 0.2 (Table 1; lost on held-out flights, docs/MODEL.md)
   fusion: softmax           # softmax (w_i >= 0, sum 1) | free (unconstrained w_i) | concat (192-wide decoder input)
   rnn_window: 20            # past samples seen by the LSTM/GRU baselines
-  rollout: latent           # MDK/Koopman multi-step: latent = K_x z + K_u u from one encoding | window = re-embed
-  extras: []                # the control loop's signals read beside the state: att_target rates rates_target
-                            # velocity (layout.EXTRA_GROUPS); [] = the 10-D state only (paper)
+  rollout: window           # MDK/Koopman multi-step: window = re-embed each predicted state (the live H-step on the
+                            # numpy kernel, model/rollout.py) | latent = K_x z + K_u u from one encoding; paper: latent
+  extras: [att_target, rates, velocity]   # the control loop's signals read beside the state (layout.EXTRA_GROUPS:
+                            # att_target rates rates_target velocity); `train` keeps those every training log
+                            # carries and the checkpoint records them; [] = the 10-D state only; paper: []
   extras_in: both           # where att_target / rates_target enter: both | embedding (encoder) | control (K_u)
   prior: last_step          # the (damped) prior's step: last_step | measured = damped, mixed per channel with the
                             # step the measured velocity / body rates give (needs those extras)
   # beyond the paper (preset paper switches it back):
-  formulation: relative     # relative (increments, pose relative to the current sample) | kinematic (the relative
-                            # window, target = residual on constant velocity) | damped (kinematic, the prior's
-                            # velocity scaled per channel by a factor fitted on the training data) | absolute;
-                            # paper: absolute
+  formulation: damped       # damped (the relative window, target = residual on constant velocity with the prior's
+                            # velocity scaled per channel by a factor fitted on the training data) | kinematic
+                            # (undamped) | relative (increments: a residual on persistence) | absolute; paper: absolute
 
 train:                      # `mdk-mav train`
   epochs: 30                # maximum epochs (early stopping usually ends sooner)
@@ -151,10 +156,10 @@ train:                      # `mdk-mav train`
   val_fraction: 0.15        # fraction of the flights (val_split flights) or of each flight's end (time) held out
   patience: 5               # early stopping on validation loss
   seed: 0                   # torch/numpy seed: same data + seed -> same model
-  loss_weights: [0.3333333, 0.3333333, 0.3333333]   # reconstruction, linearity, prediction (paper: 1/3 each)
+  loss_weights: [0.1, 0.1, 0.8]   # reconstruction, linearity, prediction; paper: 1/3 each
   threads: 1                # torch threads (1: small nets, no gain from more; 0 = torch default)
   # beyond the paper (preset paper switches it back):
-  rollout_steps: 15         # MDK/Koopman: L3 averaged over this many latent Koopman steps; paper: 1 (one-step)
+  rollout_steps: 5          # MDK/Koopman: L3 averaged over this many latent Koopman steps; paper: 1 (one-step)
   airborne_only: true       # train on nominal airborne samples only (same gate as credibility.ground_gate); paper: false
   exclude_margin_s: 2.0     # ... and not this long before a tip-over or a position jump
   val_split: flights        # flights = whole held-out flights (>= 2 logs) | time = each flight's tail; paper: time
@@ -165,9 +170,9 @@ train:                      # `mdk-mav train`
   chunk_samples: 100000     # samples loaded and shuffled at a time: bounds memory whatever the fleet's size
   gate: rollout             # rollout = shrink each pose channel's learned residual towards the prior (persistence
                             # | constant velocity) by a factor in 0..1 chosen on the validation data | off; paper: off
-  motor_loss_weight: 1.0    # weight of the motor channels in the training loss (pose channels: 1)
-  huber_delta: 0.0          # > 0: Huber loss, linear beyond this many target stds (GPS glitches) | 0 = squared
+  motor_loss_weight: 0.1    # weight of the motor channels in the training loss (pose channels: 1); paper: 1
+  huber_delta: 1.0          # > 0: Huber loss, linear beyond this many target stds (GPS glitches) | 0 = squared; paper: 0
   input_noise: 0.0          # > 0: Gaussian noise (input z-scores) on the training inputs | 0 = off
   select_horizon: 0         # > 0: best epoch on the validation pose MSE of rollouts this long | 0 = one-step
   attitude_loss_weight: 1.0 # weight of roll/pitch/yaw in the training loss relative to the positions
-  weight_decay: 0.0         # > 0: AdamW weight decay (every training mode) | 0 = Adam
+  weight_decay: 0.01        # > 0: AdamW weight decay (every training mode) | 0 = Adam; paper: 0

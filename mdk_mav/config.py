@@ -67,20 +67,23 @@ class StateConfig:
 class ModelConfig:
     kind: str = _f("mdk", choices=("mdk", "koopman", "lstm", "gru", "bilstm", "bigru", "dmdc", "persistence",
                                    "constvel", "generic"))
-    formulation: str = _f("relative", choices=("relative", "absolute", "kinematic", "damped"))
+    # damped: a residual on the per-channel damped constant-velocity prior (docs/MODEL.md "Which is the
+    # default": chosen 2026-12-24 on held-out manoeuvres and the real Erle / CUAV flights); paper: absolute
+    formulation: str = _f("damped", choices=("relative", "absolute", "kinematic", "damped"))
     taus: list[int] = _f([1, 5, 20])
     lengths: list[int] = _f([4, 4, 4])
     latent: int = _f(64, min=1)
     hidden: int = _f(64, min=1)
-    dropout: float = _f(0.2, min=0.0, max=0.95)
+    dropout: float = _f(0.0, min=0.0, max=0.95)  # the paper's 0.2 lost on held-out flights (preset paper)
     fusion: str = _f("softmax", choices=("softmax", "free", "concat"))
     rnn_window: int = _f(20, min=1)
     # MDK/Koopman multi-step predictions: "latent" = encode once, then K_x z + K_u u (the paper); "window" =
     # re-embed each predicted state like the other models (the window-feedback rollout)
-    rollout: str = _f("latent", choices=("latent", "window"))
+    rollout: str = _f("window", choices=("latent", "window"))
     # the control loop's signals the model reads beside the state (layout.EXTRA_GROUPS: att_target, rates,
     # rates_target, velocity; [] = the paper's 10-D input). The state stays what is predicted and scored.
-    extras: list[str] = _f([])
+    # `train` keeps those every training log carries and records them in the checkpoint (model.extras).
+    extras: list[str] = _f(["att_target", "rates", "velocity"])
     # where the setpoint groups (att_target, rates_target) enter the MDK: the encoder's delay embedding, the
     # Koopman control u next to the motors (K_u), or both; rates and velocity are state: the embedding
     extras_in: str = _f("both", choices=("both", "embedding", "control"))
@@ -99,11 +102,11 @@ class TrainConfig:
     val_fraction: float = _f(0.15, min=0.0, max=0.9)
     patience: int = _f(5, min=1)
     seed: int = _f(0)
-    loss_weights: list[float] = _f([1 / 3, 1 / 3, 1 / 3])
+    loss_weights: list[float] = _f([0.1, 0.1, 0.8])  # the paper: 1/3 each (preset paper)
     # 1 by default: these nets are too small to gain from a 2nd thread, and on a busy 2-core board two
     # OpenMP threads made training 28-50x slower (bench/paper.py runs); 0 = torch default
     threads: int = _f(1, min=0)
-    rollout_steps: int = _f(15, min=1)  # MDK/Koopman: prediction loss over this many latent steps (1 = paper)
+    rollout_steps: int = _f(5, min=1)  # MDK/Koopman: prediction loss over this many latent steps (1 = paper)
     # train only on nominal airborne samples (mdk_mav.state.segments), and not within exclude_margin_s
     # before a tip-over or a position jump; False = every assembled sample (the paper)
     airborne_only: bool = _f(True)
@@ -124,10 +127,10 @@ class TrainConfig:
     gate: str = _f("rollout", choices=("rollout", "off"))
     # weight of the motor channels' squared errors in the training loss (the pose channels weigh 1): the
     # next motor output is the autopilot's decision, not the vehicle's dynamics; 1 = every channel alike
-    motor_loss_weight: float = _f(1.0, min=0.0)
+    motor_loss_weight: float = _f(0.1, min=0.0)
     # > 0: Huber loss (squared below this many target stds, linear above) in training and validation,
     # so the few samples of a GPS glitch do not steer the fit; 0 = squared error (the paper)
-    huber_delta: float = _f(0.0, min=0.0)
+    huber_delta: float = _f(1.0, min=0.0)
     # > 0: Gaussian noise of this std (in the network inputs' z-scores) added to every training batch's
     # inputs (augmentation against sensor noise; every training mode); 0 = off (the paper)
     input_noise: float = _f(0.0, min=0.0)
@@ -139,7 +142,7 @@ class TrainConfig:
     # z-scores is nearly all roll/pitch; 1 = every pose channel alike
     attitude_loss_weight: float = _f(1.0, min=0.0)
     # > 0: decoupled weight decay (AdamW) on every parameter, a regularizer for a few flights; 0 = Adam
-    weight_decay: float = _f(0.0, min=0.0)
+    weight_decay: float = _f(0.01, min=0.0)
 
 
 @dataclass
@@ -199,7 +202,7 @@ class CredibilityConfig:
     # 1 - (1 - prior_c) rho, rho = the window's one-step error / its prior's on the same samples (constant
     # velocity, the damped prior or persistence: the formulation's prior; twin/prior.py), so a twin worse
     # than its prior has C < prior_c; "off" = the paper's C (scaled by the validation level only)
-    versus_prior: str = _f("off", choices=("off", "cap", "cap_h"))
+    versus_prior: str = _f("cap", choices=("off", "cap", "cap_h"))
     prior_c: float = _f(0.9, min=0.0, max=1.0)  # C when the twin is exactly as good as its prior (= gamma)
     cusum_k: float = _f(2.0, min=0.0)
     cusum_h: float | str = _f("model")
@@ -283,14 +286,18 @@ class LogConfig:
 
 # The paper's method (Cheng et al. 2025), where this project's defaults extend it: the one-step Error term
 # only, no ground gate, the one-step MSE as the fine-tune objective, an immediate trigger, no probation
-# (docs/CREDIBILITY.md), and for training the absolute formulation with the one-step L3 (docs/MODEL.md).
+# (docs/CREDIBILITY.md), the paper's C (no versus_prior cap), and for training the 10-D state, the absolute
+# formulation, the one-step L3, Table 1's dropout, equal loss weights, Adam and the squared error
+# (docs/MODEL.md).
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "none": {},
     "paper": {
-        "model": {"formulation": "absolute"},
-        "train": {"rollout_steps": 1, "airborne_only": False, "val_split": "time", "gate": "off"},
+        "model": {"formulation": "absolute", "extras": [], "rollout": "latent", "dropout": 0.2},
+        "train": {"rollout_steps": 1, "airborne_only": False, "val_split": "time", "gate": "off",
+                  "loss_weights": [1 / 3, 1 / 3, 1 / 3], "motor_loss_weight": 1.0, "huber_delta": 0.0,
+                  "weight_decay": 0.0},
         "credibility": {"horizon": 1, "ground_gate": False, "calibration": "off", "detector": "window",
-                        "noise_floor": False},
+                        "noise_floor": False, "versus_prior": "off"},
         "evolution": {"loss": "mse", "trigger_after_s": 0.0, "probation_s": 0.0, "guard_horizon": False},
     },
 }

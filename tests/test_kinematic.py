@@ -77,7 +77,8 @@ def test_gate_zero_is_exactly_the_prior(kind, formulation, prior):
 def test_kinematic_history_is_at_least_two():
     p = checkpoint.build(ModelConfig(kind="persistence", formulation="kinematic"))
     assert p.history == 2
-    assert checkpoint.build(ModelConfig(kind="persistence")).history == 1
+    assert checkpoint.build(ModelConfig(kind="persistence", formulation="relative")).history == 1
+    assert checkpoint.build(ModelConfig(kind="persistence")).history == 2  # the default: damped
 
 
 def test_checkpoint_without_gate_loads_as_ungated():

@@ -16,10 +16,12 @@ from tests.test_evolution import synth_flight
 torch.set_num_threads(1)
 
 
-def _model(kind, formulation="relative", fusion="softmax"):
+def _model(kind, formulation="relative", fusion="softmax", rollout="latent", extras=()):
+    """A small trained model; the 10-D state and the latent rollout unless asked (the extras and the
+    window rollout of the defaults have their own tests below)."""
     torch.manual_seed(0)
     mc = ModelConfig(kind=kind, taus=[1, 3], lengths=[2, 3], latent=8, hidden=16, dropout=0.0,
-                     formulation=formulation, fusion=fusion)
+                     formulation=formulation, fusion=fusion, rollout=rollout, extras=list(extras))
     f = build(mc)
     fit(f, [synth_flight(400, seed=s) for s in range(2)], None,
           TrainConfig(epochs=1, batch_size=64, lr=3e-3, threads=1, rollout_steps=3), progress=False,
@@ -171,3 +173,78 @@ def test_a_copy_never_uses_the_originals_kernel():
         want = c._step(torch.from_numpy(w[None]))[0].numpy()
     np.testing.assert_allclose(c.predict_one(w), want, rtol=1e-5, atol=1e-6)
     assert not np.allclose(g.predict_one(w), want, rtol=1e-5, atol=1e-6)
+
+
+# ------------------------------------------------------- the defaults: extras and the window rollout
+def _with_extras(X: np.ndarray, dt: float = 0.02) -> np.ndarray:
+    """States + the 12 contract extras: a setpoint leading the attitude, rates and velocity of the flight,
+    a stretch without the setpoint (a log that lost ATTITUDE_TARGET for a while)."""
+    n = len(X)
+    E = np.full((n, 12), np.nan)
+    E[:-3, 0:3] = X[3:, -3:]
+    E[1:, 3:6] = np.diff(X[:, -3:], axis=0) / dt
+    E[1:, 9:12] = np.diff(X[:, -6:-3], axis=0) / dt
+    E[40:60, 0:3] = np.nan
+    return np.hstack([X, E])
+
+
+@pytest.mark.parametrize("kind,formulation,rollout,extras_in", [
+    ("mdk", "damped", "window", "both"), ("mdk", "damped", "latent", "both"),
+    ("mdk", "relative", "window", "control"), ("koopman", "kinematic", "window", "embedding"),
+])
+def test_streaming_with_extras_equals_batched_rollout(kind, formulation, rollout, extras_in):
+    """The live H-step predictions of a model that reads the extras (the default: setpoints, rates,
+    velocity; window rollout) take the numpy kernel, and equal Forecaster.rollout - a predicted row's rates
+    and velocity are the predicted step's, its setpoints the recorded ones; the one-step = predict."""
+    torch.manual_seed(0)
+    f = build(ModelConfig(kind=kind, formulation=formulation, taus=[1, 3], lengths=[2, 3], latent=8,
+                          hidden=16, dropout=0.0, rollout=rollout, extras=["att_target", "rates", "velocity"],
+                          extras_in=extras_in))
+    X = _with_extras(synth_flight(200, seed=9))
+    f.fit_normalization([X])
+    f.sample_dt.fill_(0.02)
+    f.eval()
+    Xa = f.check_states(X)
+    assert f.numpy_kernel() is not None
+    for horizon in (1, 6):
+        r, Y1, YH = _stream(f, Xa, horizon)
+        assert r.fast == (rollout == "latent") and r.windowed == (rollout == "window")
+        assert np.allclose(Y1, f.predict(Xa), rtol=1e-5, atol=1e-6, equal_nan=True)
+        ref = _reference(f, Xa, horizon)
+        assert np.array_equal(np.isnan(YH[:, 0]), np.isnan(ref[:, 0]))
+        assert np.allclose(YH, ref, rtol=1e-5, atol=1e-5, equal_nan=True)
+    # a rebuild (a swap) gives what the pushes gave; state-only windows read the extras as missing
+    k = 150
+    _, yh = StreamingRollout(f, 6).rebuild(Xa[: k + 1])
+    assert np.allclose(yh, _reference(f, Xa[: k + 2], 6)[k + 1], rtol=1e-5, atol=1e-5)
+    y0, _ = StreamingRollout(f, 1).push(X[k - f.history + 1 : k + 1, :10])
+    assert np.allclose(y0, f.predict_one(X[k - f.history + 1 : k + 1, :10]), rtol=1e-9, atol=1e-12)
+
+
+def test_kernel_with_extras_equals_the_torch_model():
+    """kernel.inputs_many == Forecaster._prep / _u (setpoint errors, heading-frame velocity, the setpoints
+    in u, a missing setpoint read as its mean), and one-step predictions agree, for MDK and DMDc."""
+    for kind in ("mdk", "dmdc"):
+        torch.manual_seed(0)
+        f = build(ModelConfig(kind=kind, formulation="damped", taus=[1, 3], lengths=[2, 3], latent=8,
+                              hidden=16, extras=["att_target", "rates", "velocity"]))
+        X = _with_extras(synth_flight(160, seed=3))
+        f.fit_normalization([X])
+        f.eval()
+        if kind == "dmdc":
+            with torch.no_grad():
+                f.A.copy_(0.01 * torch.randn(f.A.shape))
+                f.B.copy_(0.01 * torch.randn(f.B.shape))
+        Xa = f.check_states(X)
+        k = f.numpy_kernel()
+        ends = np.arange(f.history - 1, 150)
+        W = f._windows(torch.from_numpy(Xa), ends)
+        with torch.no_grad():
+            F, u = f._prep(W).double().numpy(), f._u(W[:, -1]).double().numpy()
+            want = f._step(W).numpy()
+        Fn, un = k.inputs_many(W.numpy()[:, f.input_rows.numpy()])
+        np.testing.assert_allclose(Fn, F, rtol=1e-6, atol=1e-6)  # torch rounds its input to float32
+        np.testing.assert_allclose(un, u, rtol=1e-6, atol=1e-6)
+        assert np.all(Fn[ends[40 - f.history + 1] - ends[0], -1, 10:13] == 0.0)  # missing: the mean
+        got = np.stack([f.predict_one(w) for w in W.numpy()])
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)

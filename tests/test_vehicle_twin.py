@@ -161,8 +161,8 @@ def test_a_model_with_extras_reads_them_and_falls_back_without():
     assert not np.allclose(Y[f.history :], Y0[f.history :])
     R = f.rollout(X, [50, 80], 5)
     assert R.shape == (2, 5, 10) and np.isfinite(R).all()
-    assert f.numpy_kernel() is None  # the numpy fast path knows the state only: torch path
-    assert np.allclose(f.predict_one(X[50 - f.history + 1 : 51]), Y[51])
+    assert f.numpy_kernel() is not None  # the numpy fast path reads the extras too (tests/test_rollout.py)
+    assert np.allclose(f.predict_one(X[50 - f.history + 1 : 51]), Y[51], rtol=1e-5, atol=1e-6)
     f2 = checkpoint.build(ModelConfig(kind="mdk", taus=[1, 2], lengths=[3, 3], extras=["att_target"],
                                       extras_in="embedding"))
     assert f2.n_u == 4

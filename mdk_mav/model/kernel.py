@@ -191,9 +191,31 @@ class LatentKernel(Kernel):
         super().__init__(model)
         self.encoders, self.Kx, self.Ku = encoders, Kx, Ku
         self.weights, self.decoder = weights, decoder
+        # layers of one shape (the default: 3 x 4 lags) run stacked: one matmul per Linear for all layers
+        # (and all B windows), instead of one per layer - these products are small enough that the calls,
+        # not the flops, set the cost (2026-12-24: 15 windows 380 -> 260 us per encode on a loaded box)
+        shapes = {(len(r), tuple(W.shape for W, _ in mlp)) for r, mlp in encoders}
+        self.stacked = len(shapes) == 1
+        if self.stacked:
+            self._rows = np.array([r for r, _ in encoders])
+            self._W = [np.stack([mlp[j][0] for _, mlp in encoders]) for j in range(len(encoders[0][1]))]
+            self._b = [np.stack([mlp[j][1] for _, mlp in encoders])[:, :, None] for j in range(len(self._W))]
+            self._KxT = np.stack([k.T for k in Kx])
+            self._KuT = np.stack([k.T for k in Ku])
 
-    def encode(self, F: np.ndarray) -> list[np.ndarray]:
+    def encode(self, F: np.ndarray):
+        """Per layer the latent of F (len(lags), D) -> (latent,), or of B windows (B, len(lags), D) ->
+        (B, latent); a sequence over the layers (an (M, ...) array when they are stacked)."""
         one = F.ndim == 2
+        if self.stacked:
+            M = len(self._rows)
+            h = F[self._rows].reshape(M, -1, 1) if one else \
+                F[:, self._rows].reshape(len(F), M, -1).transpose(1, 2, 0)  # (M, in, B)
+            for j, (Wt, b) in enumerate(zip(self._W, self._b, strict=True)):
+                h = np.matmul(Wt, h) + b
+                if j + 1 < len(self._W):
+                    np.maximum(h, 0.0, out=h)
+            return h[:, :, 0] if one else h.transpose(0, 2, 1)
         zs = []
         for rows, mlp in self.encoders:
             h = F[rows].reshape(-1) if one else F[:, rows].reshape(len(F), -1).T  # (in,) or (in, B)
@@ -205,12 +227,20 @@ class LatentKernel(Kernel):
             zs.append(h if one else h.T)
         return zs
 
-    def advance(self, zs: list[np.ndarray], u: np.ndarray) -> list[np.ndarray]:
+    def advance(self, zs, u: np.ndarray):
+        """One Koopman step of B latents per layer (zs: per layer (B, latent)), u (B, n_u) or (1, n_u)."""
+        if self.stacked:
+            return np.matmul(np.asarray(zs), self._KxT) + np.matmul(u[None], self._KuT)
         return [z @ Kx.T + u @ Ku.T for z, Kx, Ku in zip(zs, self.Kx, self.Ku, strict=True)]
 
-    def decode(self, zs: list[np.ndarray]) -> np.ndarray:
+    def decode(self, zs) -> np.ndarray:
         w = self.weights
-        h = np.concatenate(zs, axis=1) if w is None else sum(w[i] * z for i, z in enumerate(zs))
+        if w is None:
+            h = np.concatenate(list(zs), axis=1)
+        elif self.stacked:
+            h = np.tensordot(w, np.asarray(zs), axes=1)
+        else:
+            h = sum(w[i] * z for i, z in enumerate(zs))
         for j, (Wt, b) in enumerate(self.decoder):
             h = h @ Wt.T + b
             if j + 1 < len(self.decoder):

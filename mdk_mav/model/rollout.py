@@ -100,6 +100,8 @@ class StreamingRollout:
         next sample, its horizon-step prediction started horizon - 1 samples ago or None while fewer are
         in flight)."""
         W = np.asarray(window, dtype=np.float64)
+        if W.ndim == 2 and W.shape[1] != self.width and hasattr(self.model, "check_states"):
+            W = self.model.check_states(W)  # states alone (the model's extras NaN) or + the 12 extras
         if W.shape != (self.history, self.width):
             raise ValueError(
                 f"StreamingRollout.push needs the last {self.history} samples, got shape {W.shape}"

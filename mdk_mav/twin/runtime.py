@@ -198,7 +198,7 @@ class Twin:
         triggered, inline = self._maybe_trigger(t, res)
         reverted = self.swap.decide(t, self.meter)
         self._predict(t)
-        v = self._detect(t, res, x, e, ground, y_hat, ref)
+        v = self._detect(t, res, x[: self.dim], e, ground, y_hat, ref)  # the detectors read the state
         c, err, s = res if res is not None else (None, None, None)
         scored = res is not None
         alarm, stat = v.cusum_on, v.cusum_s
