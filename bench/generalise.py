@@ -142,6 +142,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cache", default=str(ROOT / "tmp" / "generalise"), help="simulated flights go here")
     p.add_argument("--jobs", type=int, default=2, help="processes at a time: flights, seeds, evaluations "
                    "(default 2)")
+    p.add_argument("--eval-rollout", choices=("latent", "window"), default=None,
+                   help="evaluate the trained checkpoints with model.rollout switched to this (a copy of "
+                        "each beside it; training is the same for both: the multi-step loss is latent)")
     p.add_argument("--out", help="write the markdown table here (and its numbers to OUT .json)")
     p.add_argument("--section", metavar="MD",
                    help="also put the table into MD between the generalise markers (docs/RESULTS.md)")
@@ -202,6 +205,9 @@ def main(argv: list[str] | None = None) -> int:
                     f"({', '.join(flights)}), validation {', '.join(p.name for p in va)}, "
                     f"{epochs} epochs max, "
                     f"grid {args.rate_hz:g} Hz, seeds {seeds[0]}..{seeds[-1]}")
+        if args.eval_rollout:
+            ckpts = [with_rollout(c, args.eval_rollout) for c in ckpts]
+            what += f"; evaluated with model.rollout {args.eval_rollout}"
         results = jobs.eval_all(ckpts, cfg, held, args.jobs, say)
     except MdkError as e:
         print(f"generalise: {e}", file=sys.stderr)
@@ -232,6 +238,18 @@ def main(argv: list[str] | None = None) -> int:
     if args.section:
         put_section(Path(args.section), text)
     return 0
+
+
+def with_rollout(ckpt: Path, mode: str) -> Path:
+    """A copy of ``ckpt`` whose multi-step predictions use ``model.rollout`` ``mode`` (weights unchanged)."""
+    from mdk_mav.model import checkpoint
+
+    out = ckpt.with_name(f"{ckpt.stem}-{mode}.pt")
+    if not out.exists():
+        model = checkpoint.load(ckpt)
+        model.mcfg.rollout = mode
+        checkpoint.save(model, out)
+    return out
 
 
 BEGIN, END = "<!-- generalise:begin (bench/generalise.py --section) -->", "<!-- generalise:end -->"

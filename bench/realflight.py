@@ -80,6 +80,10 @@ RECIPES = {
            "train.weight_decay=0.01", "model.taus=[1,2,7]"],
     "R": ["model.formulation=relative", *LOSS],  # the same with the residual on persistence
     "default": [],  # the product's defaults (30 epochs, patience 5)
+    # the defaults of 2026-12-24 (W's keys, the extras att_target / rates / velocity, versus_prior cap) with
+    # configs/real_10hz.yaml (the 10 Hz delays) and the table's epoch cap; V0 the same on the state alone
+    "V": ["model.taus=[1,2,5]", "train.epochs=8"],
+    "V0": ["model.taus=[1,2,5]", "train.epochs=8", "model.extras=[]"],
 }
 # --motor-mix (a bench experiment, not a config key): the four motor outputs replaced, before training and
 # scoring, by an orthonormal mix: collective and the roll / pitch / yaw differentials of ArduCopter's quad
@@ -121,7 +125,8 @@ def config(sets: list[str]):
 
 
 def load_flights(logs: Path, cfg, cache: Path) -> tuple[float, dict[str, list[np.ndarray]]]:
-    """{flight name: [airborne segment arrays]} for every log in ``logs``, on the first log's grid."""
+    """{flight name: [airborne segment arrays]} for every log in ``logs``, on the first log's grid: each
+    the state and the 12 contract extras side by side (NaN where the log has none; a model reads its own)."""
     from mdk_mav.training import data as trdata
 
     paths = sorted(p for p in logs.iterdir() if p.suffix.lower() == ".bin")
@@ -133,6 +138,7 @@ def load_flights(logs: Path, cfg, cache: Path) -> tuple[float, dict[str, list[np
         h.update(str(p.stat().st_size).encode())
     h.update(repr((cfg.state, cfg.credibility, cfg.train.airborne_only, cfg.train.exclude_margin_s)).encode())
     h.update((ROOT / "mdk_mav/state/segments.py").read_bytes())
+    h.update(b"rows: state + extras")
     f = cache / f"flights-{h.hexdigest()[:16]}.pkl"
     if f.exists():
         return pickle.loads(f.read_bytes())
@@ -143,7 +149,9 @@ def load_flights(logs: Path, cfg, cache: Path) -> tuple[float, dict[str, list[np
     first = assemble_log(paths[0], cfg.state)
     rest = dataclasses.replace(cfg.state, rate_hz=first.rate_hz)
     series = [first] + [assemble_log(p, rest) for p in paths[1:]]
-    out = (first.rate_hz, {p.name: [s.X for s in trdata.airborne_parts(x, cfg)[0]]
+    from mdk_mav.state.cache import rows_of
+
+    out = (first.rate_hz, {p.name: [rows_of(s.X, s.E) for s in trdata.airborne_parts(x, cfg)[0]]
                            for p, x in zip(paths, series, strict=True)})
     tmp = f.with_suffix(".tmp")
     tmp.write_bytes(pickle.dumps(out))
@@ -176,7 +184,7 @@ def errors(model, segs: list[np.ndarray], first: int, horizon: int, ref) -> dict
         starts = np.arange(first - 1, len(X) - horizon)
         R = model.rollout(X, starts, horizon)[:, -1]
         for Xt, Yp, z, p in ((X[first:], Y, e1, p1), (X[starts + horizon], R, eh, ph)):
-            d = Xt - Yp
+            d = Xt[:, : Yp.shape[1]] - Yp  # the state (the rows carry the extras after it)
             d[:, -1] = ft.wrap_angle(d[:, -1])
             z.append(d[:, -6:] / ref.state_std.numpy()[-6:])
             p.append(d[:, -6:])

@@ -15,11 +15,21 @@ Scored: a false alarm is any alarm on a nominal test flight or before a fault's 
 alarm at or after the onset minus the onset (targets: <= 1 s at 30 %, <= 3 s at 10 %); the motor named
 in that alarm's finding against the one the sidecar says failed (confusion table, "?" = cannot tell,
 "-" = no alarm). ``--quick``: the quad, motors 1 and 3, 10 and 30 %.
+
+``--twin``: the product end to end instead of the ridge stand-in (its detectors run inside the twin:
+twin/detectors.py). Per frame ``train_files`` with the default config (or ``--config``) on the circle and
+Lissajous calibration flights, validated on the hover one, then ``mdk-mav calibrate``'s calibration on all
+three (``--calibrate-on`` val: the hover flight alone); every test flight replayed by the frozen twin
+(``twin.batch.run_twin``: the replay's loop) and the GCS WARNINGs read from what it sent the operator
+(``TwinRun.statustexts``). False WARNING = any on a nominal test flight or before a fault's onset; latency =
+the first WARNING at or after the onset; the motor named = the first "motor N (" in a WARNING after it.
+Every flight carries the autopilot's setpoints (``--control-rates 50,10``, the default model's inputs).
 """
 
 from __future__ import annotations
 
 import argparse
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -35,6 +45,7 @@ FRAMES = {"quad": 4, "hexa": 6, "octa": 8}
 MAGNITUDES = (0.1, 0.2, 0.3)
 TARGET_S = {0.1: 3.0, 0.2: 3.0, 0.3: 1.0}  # 20 %: no target of its own; held to the 10 % one
 DURATION_S, ONSET_S = 60, 30
+CTRL = "50,10"  # ATTITUDE_TARGET / NAV_CONTROLLER_OUTPUT Hz: the setpoints the default model reads
 
 
 def plan(frame: str, quick: bool) -> list[tuple[str, list[str], dict]]:
@@ -64,7 +75,7 @@ def make(cache: Path, frame: str, name: str, args: list[str]) -> Path:
     out = cache / f"{name}.tlog"
     if not out.exists():
         cmd = [sys.executable, "-m", "mdk_mav", "simulate", "--frame", frame, "--duration", str(DURATION_S),
-               "--no-progress", "-o", str(out), *args]
+               "--no-progress", "--control-rates", CTRL, "-o", str(out), *args]
         subprocess.run(cmd, check=True, capture_output=True)
     return out
 
@@ -128,13 +139,96 @@ def report(rows: list[dict], frames: list[str]) -> None:
             print(f"| {m} | " + " | ".join(str(cnt[c] or ".") for c in cols) + " |")
 
 
+def twin_rows(frame: str, flights: dict, jobs, cfg, calibrate_on: str, seed: int) -> tuple[list[dict], str]:
+    """--twin: train + calibrate the product's twin for a frame, replay every test flight (rows as
+    ``evaluate`` gives them) and a line saying how the twin was made."""
+    from mdk_mav.offline import runner
+    from mdk_mav.training import calibrate as calibration
+    from mdk_mav.training.pipeline import train_files
+    from mdk_mav.twin.batch import run_twin
+
+    cal = [n for n, _, w in jobs if w["role"] == "cal"]
+    train, val = [str(flights[n]) for n in cal[:-1]], [str(flights[cal[-1]])]
+    model, report = train_files(train, cfg.replace("train", seed=seed), val_paths=val, progress=False)
+    rcfg = runner.replay_config(cfg, no_evolve=True)
+    if calibrate_on == "all":  # what `mdk-mav calibrate MODEL cal*.tlog` does, on the training flights too
+        cfl = [calibration.nominal_flight(model, rcfg, runner.prepare(p, rcfg.replace(
+            "credibility", calibration="off"), model=model).series, Path(p).name) for p in val + train]
+        calibration.calibrate_model(model, rcfg, cfl, "bench: the three calibration flights")
+    one = (report["comparison"]["mdk"]["rmse_pose"] / min(report["comparison"][b]["rmse_pose"]
+                                                          for b in ("persistence", "constvel"))
+           if model.kind == "mdk" else float("nan"))
+    made = (f"{frame}: {model.kind} ({model.mcfg.formulation}, extras {'+'.join(model.extras) or 'none'}) "
+            f"trained on {', '.join(Path(p).stem for p in train)}, validated on {Path(val[0]).stem} (1-step "
+            f"{one:.2f}x the better baseline there), calibrated on {calibrate_on}; thrust test "
+            f"{'on' if (model.meta.get('calibration') or {}).get('detector', {}).get('thrust') else 'off'}")
+    rows = []
+    for name, _, what in jobs:
+        if what["role"] == "cal":
+            continue
+        prep = runner.prepare(flights[name], rcfg, model=model)
+        run = run_twin(model, prep.cfg, prep.series)
+        onset = flight_onset(flights[name])[1] if what["role"] == "fault" else None  # the tlog clock
+        warns = [(t, text) for t, sev, text in run.statustexts() if sev == 4]  # MAV_SEVERITY_WARNING
+        nominal = what["role"] == "nominal"
+        before = warns if nominal else [w for w in warns if w[0] < onset]
+        after = [] if nominal else [w for w in warns if w[0] >= onset]
+        named = None
+        for _, text in after:
+            m = re.search(r"motor (\d+) \(", text)
+            if m:
+                named = int(m.group(1))
+                break
+        rows.append({"frame": frame, "flight": name, **what, "false_alarm": bool(before),
+                     "false_text": before[0][1] if before else "",
+                     "latency": after[0][0] - onset if after else None, "named": named, "named_first": named,
+                     "alarmed": bool(after), "text": after[0][1] if after else None})
+    return rows, made
+
+
+def twin_main(a, cache: Path, frames: list[str]) -> int:
+    from mdk_mav import config
+
+    cfg = config.load(a.config)
+    print(dc.header("bench/rotor_faults.py --twin"))
+    print(f"config {a.config or 'defaults'}; {DURATION_S} s flights, abrupt onset at {ONSET_S} s; the "
+          "product's twin trained on circle + lissajous, validated on hover; tests on figure8 / minsnap\n")
+    rows, made = [], []
+    for fr in frames:
+        jobs = plan(fr, a.quick)
+        flights = {name: make(cache, fr, name, args) for name, args, _ in jobs}
+        r, m = twin_rows(fr, flights, jobs, cfg, a.calibrate_on, a.seed)
+        rows += r
+        made.append(m)
+    print("\n".join(made) + "\n")
+    report(rows, frames)
+    print("\n| flight | first WARNING after the onset (s) | its text |\n|---|---|---|")
+    for r in rows:
+        if r["role"] == "fault":
+            lat = "-" if r["latency"] is None else f"{r['latency']:.2f}"
+            print(f"| {r['flight']} | {lat} | {r['text'] or ''} |")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cache", default="/tmp/mdk-rotor-faults")
+    ap.add_argument("--cache", default="/tmp/mdk-rotor-faults-ctl")
     ap.add_argument("--frames", default="quad,hexa,octa")
     dc.add_args(ap)
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--twin", action="store_true", help="the product's twin instead of the ridge stand-in")
+    ap.add_argument("--config", default=None, help="--twin: the config to train and replay with")
+    ap.add_argument("--calibrate-on", choices=("all", "val"), default="all",
+                    help="--twin: calibrate on the three calibration flights (default) or the hover one")
+    ap.add_argument("--seed", type=int, default=0, help="--twin: training seed")
     a = ap.parse_args(argv)
+    if a.twin:
+        from mdk_mav import process
+
+        process.configure("error", "never")
+        cache = Path(a.cache)
+        cache.mkdir(parents=True, exist_ok=True)
+        return twin_main(a, cache, ["quad"] if a.quick else [f for f in a.frames.split(",") if f])
     settings = dc.settings_of(a)
     cache = Path(a.cache)
     cache.mkdir(parents=True, exist_ok=True)
