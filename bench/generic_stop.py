@@ -132,8 +132,8 @@ def main(argv=None) -> int:
             f"({os.cpu_count()} cores, load {os.getloadavg()[0]:.1f})")
     lines = [head, ""]
     if not a.skip_all:
-        logs = sorted(p for d in ("logs/ardupilot_erle", "logs/ardupilot_cuav", "logs/ardupilot_sitl", "logs/px4",
-                                  "tlogs/real") for p in (SHARED / d).glob("*")
+        dirs = ("logs/ardupilot_erle", "logs/ardupilot_cuav", "logs/ardupilot_sitl", "logs/px4", "tlogs/real")
+        logs = sorted(p for d in dirs for p in (SHARED / d).glob("*")
                       if p.suffix.lower() in (".bin", ".ulg", ".tlog", ".log"))
         lines += ["| log | exit | wall s | labelled generic | rate Hz | motors | WARNINGs | first finding |",
                   "|---|---|---|---|---|---|---|---|"]
@@ -144,7 +144,8 @@ def main(argv=None) -> int:
                              f"{r['error']} |")
             else:
                 lines.append(f"| {p.parent.name}/{p.name} | 0 | {r['wall_s']:.1f} | {r['generic']} | "
-                             f"{r['rate_hz']:.3g} | {r['motors']} | {len(r['warnings'])} | {r['finding'] or '-'} |")
+                             f"{r['rate_hz']:.3g} | {r['motors']} | {len(r['warnings'])} | "
+                             f"{r['finding'] or '-'} |")
             print(lines[-1], flush=True)
         lines.append("")
     lines += ["| motor stop | rate Hz | onset (s, replay clock) | first WARNING after it | latency s | "

@@ -6,7 +6,7 @@ cd "$(dirname "$0")/.."
 MDK_MAV=${MDK_MAV:-.venv/bin/mdk-mav}   # the venv's console script by path: no activated venv needed
 PY=${PY:-.venv/bin/python}
 "$MDK_MAV" train tlogs/train_nominal.tlog --val tlogs/val_nominal.tlog \
-    --model mdk --formulation relative --epochs 20 --seed 0 --threads 1 --no-progress \
-    -o mdk_mav/data/default_model.pt --json > mdk_mav/data/default_model.json
+    --model mdk --epochs 20 --seed 0 --threads 1 --no-progress \
+    -o "${OUT:-mdk_mav/data/default_model.pt}" --json > "${OUT_JSON:-mdk_mav/data/default_model.json}"
 "$PY" -c "import json; r = json.load(open('mdk_mav/data/default_model.json')); \
 from mdk_mav.training.pipeline import format_report; print(format_report(r))"

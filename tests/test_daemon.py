@@ -426,7 +426,7 @@ def test_parts_in_process_evolution_events_reach_saver_stats_and_gcs(tmp_path):
     assert d.saver.saves >= 2 and sorted((tmp_path / "state").glob("evolved-*.pt"))
 
 
-# ---- no model of this vehicle: the generic twin live (issue 22 items 1, 2, 4) --------------------------------
+# ---- no model of this vehicle: the generic twin live (issue 22 items 1, 2, 4) ----------------------------
 
 
 def _motor_stop_flight(path: Path, rate_hz: float = 10.0, stop_s: float = 20.0, duration_s: float = 30.0,
@@ -485,7 +485,8 @@ def test_daemon_without_a_model_of_this_vehicle_warns_on_a_motor_stop_with_the_a
         pytest.skip("bundled model not generated yet")
     tlog = _motor_stop_flight(tmp_path / "stop.tlog")
     port, gport = free_udp_port(), free_udp_port()
-    cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state", gcs={"extra_output": f"udpout:127.0.0.1:{gport}"})
+    cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state",
+                    gcs={"extra_output": f"udpout:127.0.0.1:{gport}"})
     gcs = Gcs(gport)
     d = daemon(cfg, f"udpin:127.0.0.1:{port}")
     v = None
@@ -538,7 +539,7 @@ def test_stage_compares_the_linked_vehicle_with_the_models_once_per_link_up():
     for same in (True, False):
         alerts = []
         st = TwinStage(config.Config(), copy.deepcopy(model), lambda *a: None, model_name="m.pt",
-                       vehicle_type=lambda: 2, alert=lambda sev, text: alerts.append((sev, text)))
+                       vehicle_type=lambda: 2, alert=lambda sev, text, out=alerts: out.append((sev, text)))
         st.on_link_up(0.0, True)
         st.on_message(rx(mavgen.heartbeat()), 0.1)
         fw = "ArduCopter V4.1.3 (2fb939a1)" if same else "ArduCopter V4.5.5 (142aece2)"
