@@ -8,5 +8,5 @@ PY=${PY:-.venv/bin/python}
 "$MDK_MAV" train tlogs/train_nominal.tlog --val tlogs/val_nominal.tlog \
     --model mdk --epochs 20 --seed 0 --threads 1 --no-progress \
     -o "${OUT:-mdk_mav/data/default_model.pt}" --json > "${OUT_JSON:-mdk_mav/data/default_model.json}"
-"$PY" -c "import json; r = json.load(open('mdk_mav/data/default_model.json')); \
-from mdk_mav.training.pipeline import format_report; print(format_report(r))"
+"$PY" -c "import json; import os; r = json.load(open(os.environ.get('OUT_JSON', 'mdk_mav/data/default_model.json'))); \
+from mdk_mav.training.report import format_report; print(format_report(r))"

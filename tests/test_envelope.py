@@ -108,6 +108,8 @@ def test_outside_and_its_words():
     assert out[0].text(short=True) == "h speed 14.2 m/s > 2.5"
     assert ev.describe(out) == "horizontal speed 14.2 m/s > 2.5, motor 1 0.20 < 0.47"
     assert ev.names(out) == "h_speed+m1" and ev.names(None) == ""
+    # a value and a limit equal at the usual digits get one more (not "v speed 1.8 m/s > 1.8")
+    assert ev.Outside("v_speed", 1.83, 1.79).text(short=True) == "v speed 1.83 m/s > 1.79"
     assert ev.outside(env, {"h_speed": 2.0}) == ()
 
 

@@ -104,8 +104,10 @@ class Outside(NamedTuple):
         if short:
             label = SHORT.get(self.name, label)
         sign = ">" if self.value > self.limit else "<"
-        return f"{label} {self.value:.{_digits(unit)}f}{' ' + unit if unit else ''} {sign} " \
-               f"{self.limit:.{_digits(unit)}f}"
+        d = _digits(unit)
+        if f"{self.value:.{d}f}" == f"{self.limit:.{d}f}":
+            d += 1  # "1.8 m/s > 1.8" reads as a bug: one more digit shows the two apart
+        return f"{label} {self.value:.{d}f}{' ' + unit if unit else ''} {sign} {self.limit:.{d}f}"
 
 
 def _digits(unit: str) -> int:
