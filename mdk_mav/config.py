@@ -1,21 +1,38 @@
-"""The one config object.
+"""The one config object: the composition of the sections, the presets, loading and validation.
 
-The dataclasses below are the one source of defaults. configs/reference.yaml lists and explains every key
-(a test checks it equals ``Config()``); configs/default.yaml holds only the keys an operator touches on a
-new vehicle. Any key left out of a file takes its default here, so a file never has to repeat them.
+Each section is a dataclass declared beside the code that reads it (MAVProxy's way: a module declares its
+own settings), with the ``_f`` field helper of mdk_mav/settings_base.py:
 
-Built from YAML, validated once at start. Each section is a dataclass; a value is checked against the
-field's type and, where given, its ``choices`` / ``min`` / ``max`` metadata. Errors name the offending key
-as a dotted path (``credibility.alpha``).
+    state        mdk_mav/state/settings.py        StateConfig
+    model        mdk_mav/model/settings.py        ModelConfig
+    train        mdk_mav/training/settings.py     TrainConfig
+    credibility  mdk_mav/credibility/settings.py  CredibilityConfig
+    evolution    mdk_mav/twin/settings.py         EvolutionConfig
+    link, gcs, persist  mdk_mav/daemon/settings.py  LinkConfig, GcsConfig, PersistConfig
+    log          mdk_mav/log_settings.py          LogConfig
+
+Those modules import only settings_base (a leaf of the Base layer, tests/test_layers.py), so anyone may
+import them; this module re-exports every class (``from mdk_mav.config import ModelConfig`` works). Their
+fields are the one source of defaults. configs/reference.yaml lists and explains every key (a test checks
+it equals ``Config()``); configs/default.yaml holds only the keys an operator touches on a new vehicle.
+Any key left out of a file takes its default, so a file never has to repeat them.
+
+Operator keys and research keys: a field declared ``research=True`` selects a method variant (the paper's
+method or an ablation of docs/MODEL.md / docs/CREDIBILITY.md), not a value set for a vehicle. They are
+tagged ``[research]`` in configs/reference.yaml, never in configs/default.yaml (``research_keys()``,
+tests/test_config_research.py).
+
+Built from YAML, validated once at start. A value is checked against the field's type and, where given,
+its ``choices`` / ``min`` / ``max`` metadata; cross-key rules are ``_cross_check`` below. Errors name the
+offending key as a dotted path (``credibility.alpha``).
 
 ``preset`` (a top-level key, or ``--preset`` on the command line) names a set of values from ``PRESETS``
 that is applied over the defaults and under the file's own keys: ``preset: paper`` switches every
 extension back to the paper's method (docs/CREDIBILITY.md, docs/MODEL.md), and a key the file sets still
 wins over the preset's.
 
-Sections own the keys of one module each (state assembly, model, training, credibility, evolution,
-live link, GCS output, persistence, logging); add a key by adding a field here and a commented line
-in configs/reference.yaml.
+Add a key by adding a field to its section's settings.py and a commented line in configs/reference.yaml
+(with ``[research]`` if it is declared so); add a section by a settings module and a field of ``Config``.
 """
 
 from __future__ import annotations
@@ -31,257 +48,21 @@ from typing import Any
 import yaml
 
 from mdk_mav import yaml_bounds
+from mdk_mav.credibility.settings import CredibilityConfig
+from mdk_mav.daemon.settings import GcsConfig, LinkConfig, PersistConfig
 from mdk_mav.errors import ConfigError
+from mdk_mav.log_settings import LogConfig
+from mdk_mav.model.settings import ModelConfig
+from mdk_mav.settings_base import _f, is_research
+from mdk_mav.state.settings import StateConfig
+from mdk_mav.training.settings import TrainConfig
+from mdk_mav.twin.settings import EvolutionConfig
 
-
-def _f(default: Any, *, choices: tuple | None = None, min: float | None = None, max: float | None = None):
-    meta = {}
-    if choices is not None:
-        meta["choices"] = choices
-    if min is not None:
-        meta["min"] = min
-    if max is not None:
-        meta["max"] = max
-    if isinstance(default, (list, dict)):
-        return field(default_factory=lambda d=default: type(d)(d), metadata=meta)
-    return field(default=default, metadata=meta)
-
-
-@dataclass
-class StateConfig:
-    # "auto" follows the data: the median rate of the slowest of the three streams, capped at max_rate_hz.
-    rate_hz: float | str = _f("auto")
-    max_rate_hz: float = _f(50.0, min=0.1, max=1000.0)
-    max_staleness_s: float = _f(0.5, min=0.0)
-    gap_s: float = _f(1.0, min=0.0)
-    # "auto": N motors on servo channels 1..N, N from the vehicle's frame (tlog / live: HEARTBEAT MAV_TYPE;
-    # DataFlash: FRAME_CLASS; ULog: CA_ROTOR_COUNT / MAV_TYPE; mdk_mav/sources/frame.py); or an explicit list
-    motor_channels: list[int] | str = _f("auto")
-    pwm_min: float = _f(1000.0, min=0.0, max=3000.0)
-    pwm_max: float = _f(2000.0, min=0.0, max=3000.0)
-    position_source: str = _f("auto", choices=("auto", "local", "global"))
-    sysid: int = _f(0, min=0, max=255)  # 0 = first autopilot seen
-
-
-@dataclass
-class ModelConfig:
-    kind: str = _f("mdk", choices=("mdk", "koopman", "lstm", "gru", "bilstm", "bigru", "dmdc", "persistence",
-                                   "constvel", "generic"))
-    # damped: a residual on the per-channel damped constant-velocity prior (docs/MODEL.md "Which is the
-    # default": chosen 2026-12-24 on held-out manoeuvres and the real Erle / CUAV flights); paper: absolute
-    formulation: str = _f("damped", choices=("relative", "absolute", "kinematic", "damped"))
-    taus: list[int] = _f([1, 5, 20])
-    lengths: list[int] = _f([4, 4, 4])
-    latent: int = _f(64, min=1)
-    hidden: int = _f(64, min=1)
-    dropout: float = _f(0.0, min=0.0, max=0.95)  # the paper's 0.2 lost on held-out flights (preset paper)
-    fusion: str = _f("softmax", choices=("softmax", "free", "concat"))
-    rnn_window: int = _f(20, min=1)
-    # MDK/Koopman multi-step predictions: "latent" = encode once, then K_x z + K_u u (the paper); "window" =
-    # re-embed each predicted state like the other models (the window-feedback rollout)
-    rollout: str = _f("window", choices=("latent", "window"))
-    # the control loop's signals the model reads beside the state (layout.EXTRA_GROUPS: att_target, rates,
-    # rates_target, velocity; [] = the paper's 10-D input). The state stays what is predicted and scored.
-    # `train` keeps those every training log carries and records them in the checkpoint (model.extras).
-    extras: list[str] = _f(["att_target", "rates", "velocity"])
-    # where the setpoint groups (att_target, rates_target) enter the MDK: the encoder's delay embedding, the
-    # Koopman control u next to the motors (K_u), or both; rates and velocity are state: the embedding
-    extras_in: str = _f("both", choices=("both", "embedding", "control"))
-    # the kinematic / damped prior's increment: last_step = the last step (x beta for damped) | measured =
-    # for damped, per channel a least-squares mix of the last step and the step the measured rates give
-    # (velocity x dt, body rates x dt; needs the rates / velocity extras), the last step alone where a row
-    # has no measurement (a predicted one)
-    prior: str = _f("last_step", choices=("last_step", "measured"))
-
-
-@dataclass
-class TrainConfig:
-    epochs: int = _f(30, min=1)
-    batch_size: int = _f(32, min=1)
-    lr: float = _f(1e-3, min=0.0)
-    val_fraction: float = _f(0.15, min=0.0, max=0.9)
-    patience: int = _f(5, min=1)
-    seed: int = _f(0)
-    loss_weights: list[float] = _f([0.1, 0.1, 0.8])  # the paper: 1/3 each (preset paper)
-    # 1 by default: these nets are too small to gain from a 2nd thread, and on a busy 2-core board two
-    # OpenMP threads made training 28-50x slower (bench/paper.py runs); 0 = torch default
-    threads: int = _f(1, min=0)
-    rollout_steps: int = _f(5, min=1)  # MDK/Koopman: prediction loss over this many latent steps (1 = paper)
-    # train only on nominal airborne samples (mdk_mav.state.segments), and not within exclude_margin_s
-    # before a tip-over or a position jump; False = every assembled sample (the paper)
-    airborne_only: bool = _f(True)
-    exclude_margin_s: float = _f(2.0, min=0.0)
-    # validation on whole held-out flights ("flights": val_fraction of the logs, at least one, when there
-    # are two or more) or on the last val_fraction of each flight ("time": leaks the flight's conditions)
-    val_split: str = _f("flights", choices=("flights", "time"))
-    # fleet runs (`train --stream`, torchrun; training/data.py, loop.py): the assembled-segment cache
-    # (state/cache.py; "" = $XDG_CACHE_HOME/mdk-mav/segments), the assembly processes (0 = one per core)
-    # and the samples streamed per chunk (bounds the memory: ~0.5 kB per sample for the MDK's inputs)
-    cache: bool = _f(True)
-    cache_dir: str = _f("")
-    jobs: int = _f(0, min=0)
-    chunk_samples: int = _f(100000, min=100)
-    # after training, shrink each pose channel's learned residual towards the formulation's prior
-    # (persistence / constant velocity) by a factor chosen on the validation flights (training/gate.py);
-    # "off" = the network's output as is (the paper)
-    gate: str = _f("rollout", choices=("rollout", "off"))
-    # weight of the motor channels' squared errors in the training loss (the pose channels weigh 1): the
-    # next motor output is the autopilot's decision, not the vehicle's dynamics; 1 = every channel alike
-    motor_loss_weight: float = _f(0.1, min=0.0)
-    # > 0: Huber loss (squared below this many target stds, linear above) in training and validation,
-    # so the few samples of a GPS glitch do not steer the fit; 0 = squared error (the paper)
-    huber_delta: float = _f(1.0, min=0.0)
-    # > 0: Gaussian noise of this std (in the network inputs' z-scores) added to every training batch's
-    # inputs (augmentation against sensor noise; every training mode); 0 = off (the paper)
-    input_noise: float = _f(0.0, min=0.0)
-    # > 0: early stopping / best epoch on the validation pose MSE at the last step of rollouts of this
-    # many steps (MDK/Koopman: the latent rollout) instead of the one-step loss; 0 = one-step (the paper)
-    select_horizon: int = _f(0, min=0)
-    # weight of the attitude channels (roll pitch yaw) in the training loss relative to the positions (the
-    # motor channels keep motor_loss_weight; scaled to mean 1): on 10 Hz real logs the pose error in state
-    # z-scores is nearly all roll/pitch; 1 = every pose channel alike
-    attitude_loss_weight: float = _f(1.0, min=0.0)
-    # > 0: decoupled weight decay (AdamW) on every parameter, a regularizer for a few flights; 0 = Adam
-    weight_decay: float = _f(0.01, min=0.0)
-
-
-@dataclass
-class CredibilityConfig:
-    window: int = _f(80, min=2)
-    alpha: float = _f(0.5, min=0.0, max=1.0)
-    channels: str = _f("pose", choices=("pose", "all"))
-    error_scale: float | str = _f("model")  # "model" = the twin's validation error level stored with it
-    min_motion: float = _f(1e-3, min=0.0)
-    # calibrated on the simulated flights, docs/CREDIBILITY.md
-    error_k: float = _f(12.0, min=1e-6)  # error_scale "model" = error_k * mean validation ||y - y_hat||
-    seq_scale: float | str = _f("model")  # S = 1 - R / seq_scale; "model" = seq_k * validation R level
-    seq_k: float = _f(15.0, min=1e-6)
-    # dy_hat(t) = y_hat(t) - y(t-1) ("increment") or y_hat(t) - y_hat(t-1) ("trend")
-    seq_mode: str = _f("increment", choices=("increment", "trend"))
-    # Horizon term (docs/CREDIBILITY.md, beyond the paper): the H-step rollout prediction made at t-H.
-    # combined = Error term max(one-step / error_scale, H-step / horizon_error_scale); replace = H-step only;
-    # horizon 1 = the paper's one-step Error only.
-    horizon: int = _f(15, min=1, max=1000)
-    horizon_mode: str = _f("combined", choices=("combined", "replace"))
-    horizon_window: int = _f(30, min=0)  # samples the H-step error is averaged over (combined); 0 = window
-    horizon_error_scale: float | str = _f("model")  # "model" = horizon_error_k * meta's H-step val level
-    horizon_error_k: float = _f(25.0, min=1e-6)  # calibrated for horizon 15, position (docs/CREDIBILITY.md)
-    horizon_channels: str = _f("position", choices=("position", "same"))  # H-step Error over x y z | channels
-    # Ground gate: no scoring (and so no evolution) on the ground, at touchdown or take-off, where ground
-    # contact is outside the twin's dynamics. On ground = every motor output <= ground_idle (scaled 0..1:
-    # disarmed or spinning down) or less than ground_height_m above where the motors last were idle.
-    ground_gate: bool = _f(True)
-    # 0.12: above the armed spin of ArduCopter (MOT_SPIN_ARM 0.10 today; 0.06 on the 3.3-era Erle logs) and
-    # the simulator (0.08), so a vehicle armed on the pad counts as idle; hover is 0.3-0.6
-    ground_idle: float = _f(0.12, min=-1.0, max=1.0)
-    ground_height_m: float = _f(0.5, min=0.0)
-    # ... and (mdk_mav.state.segments) tipped past max_tilt_deg with the motors running, until they idle;
-    # or within jump_hold_s of the position moving faster than max_speed_m_s (an EKF reset, a GPS glitch)
-    max_tilt_deg: float = _f(60.0, min=1.0, max=180.0)
-    max_speed_m_s: float = _f(30.0, min=0.1)
-    jump_hold_s: float = _f(1.0, min=0.0)
-    # Calibration (docs/CREDIBILITY.md): `mdk-mav train` replays the twin over its held-out flights and
-    # `mdk-mav calibrate` over more nominal flights, and stores in the checkpoint the scales (error_k,
-    # seq_k, horizon_error_k x one factor) at which the alert policy's false WARNINGs stay within
-    # false_alarms_per_hour of airborne time, times calibration_margin. "model" = use them where a scale
-    # is "model"; "off" = k x the validation level (the paper preset).
-    calibration: str = _f("model", choices=("model", "off"))
-    false_alarms_per_hour: float = _f(1.0, min=1e-3)
-    calibration_margin: float = _f(1.2, min=1.0, max=10.0)
-    # What raises the operator's WARNING (docs/CREDIBILITY.md "Alerts"). cusum = a one-sided CUSUM on the
-    # per-sample H-step error in units of its validation mean: S = max(0, S + z - cusum_k), WARNING at once
-    # when S >= cusum_h ("model" = the h `train` / `calibrate` chose on held-out flights, else
-    # DEFAULT_CUSUM_H of credibility/scales.py); window = C below evolution.gamma for
-    # gcs.alert_after_s (the paper preset). C stays the telemetry the GCS plots and the evolution trigger.
-    detector: str = _f("cusum", choices=("cusum", "window"))
-    # The one-step Error term without the sensor noise beyond the training level (credibility/noise.py; the
-    # checkpoint's meta["envelope"]["noise"]): 4x noisier sensors are not a twin that fits 3.5x worse.
-    # Not part of the calibration's signature: on nominal flights at the training noise it changes nothing.
-    noise_floor: bool = _f(True)
-    # Credible means better than the twin's own kinematic prior (issue 21): "cap" bounds C by
-    # 1 - (1 - prior_c) rho, rho = the window's one-step error / its prior's on the same samples (constant
-    # velocity, the damped prior or persistence: the formulation's prior; twin/prior.py), so a twin worse
-    # than its prior has C < prior_c; "off" = the paper's C (scaled by the validation level only)
-    versus_prior: str = _f("cap", choices=("off", "cap", "cap_h"))
-    prior_c: float = _f(0.9, min=0.0, max=1.0)  # C when the twin is exactly as good as its prior (= gamma)
-    cusum_k: float = _f(2.0, min=0.0)
-    cusum_h: float | str = _f("model")
-
-
-@dataclass
-class EvolutionConfig:
-    enabled: bool = _f(True)
-    gamma: float = _f(0.9, min=0.0, max=1.0)
-    cooldown_s: float = _f(5.0, min=0.0)
-    trigger_after_s: float = _f(1.0, min=0.0)  # C must stay below gamma this long before a trigger
-    lr0: float = _f(1e-3, min=0.0)
-    lr_cap: float = _f(1e-2, min=0.0)
-    eps: float = _f(1e-6, min=0.0)
-    smoothing: float = _f(0.7, min=0.0, max=1.0)
-    steps: int = _f(20, min=1)
-    holdout_fraction: float = _f(0.25, min=0.05, max=0.9)
-    min_gain: float = _f(0.0, min=0.0, max=0.99)  # accept only if the held-out MSE drops by this fraction
-    guard_horizon: bool = _f(True)  # ... and the credibility's H-step error on it does not grow
-    # fine-tune objective: mse = the window's one-step MSE (paper) | train = the model's training loss on
-    # the window (MDK: reconstruction + linearity + multi-step prediction, docs/CREDIBILITY.md)
-    loss: str = _f("train", choices=("mse", "train"))
-    # an accepted evolution runs against the old model for this long (sample time); the worse one goes
-    probation_s: float = _f(5.0, min=0.0)
-    background: bool = _f(True)
-
-
-@dataclass
-class LinkConfig:
-    connect: str = _f("udpin:127.0.0.1:14550")
-    sysid: int = _f(0, min=0, max=255)
-    compid: int = _f(191, min=1, max=255)
-    # with sysid: the vehicle's component (1 = the autopilot), a hard pin - no other component is ever
-    # followed; 0 = the autopilot component of that system whose telemetry streams (sources/lock.py)
-    vehicle_compid: int = _f(0, min=0, max=255)
-    # udpin: the vehicle's (or its router's) address "IPv4:PORT"; only its frames are taken and our output
-    # goes there only; "" = the address the vehicle's telemetry first came from (sources/sameid.py)
-    peer: str = _f("")
-    stream_hz: float = _f(50.0, min=0.1, max=500.0)
-    heartbeat_timeout_s: float = _f(30.0, min=0.1)
-    stale_s: float = _f(2.0, min=0.1)
-    retry_backoff_s: list[float] = _f([1.0, 30.0])
-    # the locked vehicle silent this long while another autopilot streams -> follow that one
-    relock_s: float = _f(2.0, min=0.1)
-    signing_key_file: str = _f("")  # MAVLink 2 signing key (64 hex digits or a passphrase); "" = off
-
-
-@dataclass
-class GcsConfig:
-    send_hz: float = _f(5.0, min=0.1, max=100.0)
-    extra_output: str = _f("")
-    alert_after_s: float = _f(2.0, min=0.0)
-    critical_after_failures: int = _f(3, min=1)
-    statustext_min_interval_s: float = _f(2.0, min=0.0)
-
-
-@dataclass
-class PersistConfig:
-    state_dir: str = _f("~/.local/state/mdk-mav")
-    save_every: int = _f(5, min=1)
-    keep: int = _f(3, min=1)
-    # the poisoning guard (daemon/saver.py): an evolved model is saved only if its one-step error on the
-    # stored reference set (reference_samples nominal samples) is at most (1 + max_drift) x the base's
-    max_drift: float = _f(3.0, min=0.0)
-    # ... and only if a frozen twin with it has at most this much more of the reference set below
-    # evolution.gamma than the base model (a share, 0.05 = 5 points). bench/poison_bound.py (2026-12-23):
-    # the one-step ratio above let evolutions through that put clean flights 43 % below gamma; this one
-    # refused all 13 kept under a spoofer's bias and let 3 motor-fault adaptations through
-    max_below_increase: float = _f(0.05, min=0.0, max=1.0)
-    reference_samples: int = _f(600, min=10)
-    max_saves_per_hour: int = _f(6, min=1)
-    retry_s: float = _f(30.0, min=0.1)  # a failed save (full disk) waits this long, doubling to 16x
-
-
-@dataclass
-class LogConfig:
-    level: str = _f("info", choices=("debug", "info", "warning", "error"))
-    json: str = _f("auto", choices=("auto", "always", "never"))
-    stats_every_s: float = _f(30.0, min=0.0)
+# the sections, each declared beside the code that reads it; re-exported: `from mdk_mav.config import
+# ModelConfig` keeps working
+__all__ = ["Config", "ConfigError", "CredibilityConfig", "EvolutionConfig", "GcsConfig", "LinkConfig",
+           "LogConfig", "ModelConfig", "PRESETS", "PersistConfig", "SECTIONS", "StateConfig", "TrainConfig",
+           "from_dict", "is_research", "load", "research_keys", "to_dict"]
 
 
 # The paper's method (Cheng et al. 2025), where this project's defaults extend it: the one-step Error term
@@ -487,6 +268,12 @@ def _check_path(key: str, path: str) -> None:
 
 
 SECTIONS = tuple(f.name for f in dataclasses.fields(Config) if f.name != "preset")
+
+
+def research_keys() -> list[str]:
+    """The dotted keys declared ``research=True``, in section and field order."""
+    hints = typing.get_type_hints(Config)
+    return [f"{s}.{f.name}" for s in SECTIONS for f in dataclasses.fields(hints[s]) if is_research(f)]
 
 
 def from_dict(data: Any, *, preset: str | None = None) -> Config:

@@ -15,9 +15,13 @@ BOARD = json.loads((ROOT / "docs" / "whiteboard.json").read_text())
 
 
 def _part_of(rel: str) -> str | None:
+    """The part a file is on: a file named on a part wins over a folder (a package's settings.py is Base)."""
+    for name, part in BOARD["parts"].items():
+        if rel in part["is"]:
+            return name
     for name, part in BOARD["parts"].items():
         for place in part["is"]:
-            if rel == place or (place.endswith("/") and rel.startswith(place)):
+            if place.endswith("/") and rel.startswith(place):
                 return name
     return None
 
@@ -95,3 +99,20 @@ def test_no_circle_between_files():
     for n in sorted(graph):
         if n not in state:
             visit(n)
+
+
+def _is_settings(rel: str) -> bool:
+    return rel in ("mdk_mav/settings_base.py", "mdk_mav/log_settings.py") or rel.endswith("/settings.py")
+
+
+def test_settings_modules_are_leaves_on_base():
+    """A section declared beside its code (mdk_mav/*/settings.py) is Base, so any layer may import it - and
+    so it may import nothing but the field helper, or a lower layer would reach a higher one through it."""
+    found = [rel for _, rel in _sources() if _is_settings(rel)]
+    assert "mdk_mav/model/settings.py" in found and "mdk_mav/settings_base.py" in found
+    for path, rel in _sources():
+        if not _is_settings(rel):
+            continue
+        assert _part_of(rel) == "Base", f"{rel} is not on Base in docs/whiteboard.json"
+        imported = {f for _, f in _imports(path)}
+        assert imported <= {"mdk_mav/settings_base.py"}, f"{rel} imports {sorted(imported)}"

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from mdk_mav import layout
-from mdk_mav.config import CredibilityConfig
+from mdk_mav.credibility.settings import CredibilityConfig
 from mdk_mav.errors import ConfigError
 
 # The quad's channels (mdk_mav.layout); the functions below take the frame's n_motors.

@@ -10,11 +10,11 @@ from typing import Any
 
 import numpy as np
 
-from mdk_mav.config import CredibilityConfig
 from mdk_mav.credibility.formulas import SEQ_MODES, combined_error, credibility, seq_from_ratio
 from mdk_mav.credibility.noise import NoiseMeter
 from mdk_mav.credibility.rolling import RollingMean
 from mdk_mav.credibility.scales import calibrated_scales, scales_from_model
+from mdk_mav.credibility.settings import CredibilityConfig
 
 
 class CredibilityMeter:

@@ -13,12 +13,12 @@ from typing import Any
 import numpy as np
 
 from mdk_mav import layout
-from mdk_mav.config import CredibilityConfig
 from mdk_mav.credibility import noise
 from mdk_mav.credibility.formulas import (
     channel_indices,
     horizon_error_channels,
 )
+from mdk_mav.credibility.settings import CredibilityConfig
 from mdk_mav.credibility.terms import horizon_predictions, inverse_std
 from mdk_mav.errors import CheckpointError, ConfigError
 

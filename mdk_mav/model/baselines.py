@@ -13,11 +13,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from mdk_mav.config import ModelConfig
 from mdk_mav.model import features as ft
 from mdk_mav.model.batches import slices
 from mdk_mav.model.forecaster import Forecaster
 from mdk_mav.model.kernel import LinearKernel
+from mdk_mav.model.settings import ModelConfig
 
 
 class _Fixed(Forecaster):

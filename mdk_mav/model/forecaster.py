@@ -58,12 +58,13 @@ import torch
 from torch import nn
 
 from mdk_mav import POSE, layout  # noqa: F401  (POSE: old import path)
-from mdk_mav.config import ModelConfig, TrainConfig
 from mdk_mav.model import batches, metrics
 from mdk_mav.model import features as ft
 from mdk_mav.model.batches import CHUNK
 from mdk_mav.model.extras import note_missing
 from mdk_mav.model.kernel import Kernel
+from mdk_mav.model.settings import ModelConfig
+from mdk_mav.training.settings import TrainConfig
 
 
 def check_states(X, dim: int = 10) -> np.ndarray:

@@ -58,10 +58,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from mdk_mav.config import ModelConfig
 from mdk_mav.model import features as ft
 from mdk_mav.model.forecaster import Forecaster
 from mdk_mav.model.kernel import LatentKernel, as_numpy, linear_pairs
+from mdk_mav.model.settings import ModelConfig
 
 
 @dataclass

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from mdk_mav.config import ModelConfig
 from mdk_mav.model.metrics import BASELINE_LABELS
+from mdk_mav.model.settings import ModelConfig
 
 
 def format_report(report: dict) -> str:
