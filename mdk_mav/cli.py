@@ -63,10 +63,14 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     debug = getattr(args, "debug", False)
     try:
-        from mdk_mav import config, process
+        from mdk_mav import config, log, process
 
         cfg = config.load(getattr(args, "config", None), preset=getattr(args, "preset", None))
         process.configure("debug" if debug else cfg.log.level, cfg.log.json, live=args.command == "run")
+        research = config.research_changes(cfg)
+        if research:  # a method variant, not an operator's setting (configs/reference.yaml [research])
+            log.get(__name__).info("config_research_keys", preset=cfg.preset,
+                                   keys=", ".join(f"{k}={v}" for k, v in research.items()))
         return int(args._run(args, cfg) or 0)
     except MdkError as e:
         print(f"mdk-mav: error: {one_line(str(e))}", file=sys.stderr)

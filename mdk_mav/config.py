@@ -20,7 +20,7 @@ Any key left out of a file takes its default, so a file never has to repeat them
 Operator keys and research keys: a field declared ``research=True`` selects a method variant (the paper's
 method or an ablation of docs/MODEL.md / docs/CREDIBILITY.md), not a value set for a vehicle. They are
 tagged ``[research]`` in configs/reference.yaml, never in configs/default.yaml (``research_keys()``,
-tests/test_config_research.py).
+tests/test_config_research.py); the CLI names those a run changes in one info line (``research_changes``).
 
 Built from YAML, validated once at start. A value is checked against the field's type and, where given,
 its ``choices`` / ``min`` / ``max`` metadata; cross-key rules are ``_cross_check`` below. Errors name the
@@ -62,7 +62,7 @@ from mdk_mav.twin.settings import EvolutionConfig
 # ModelConfig` keeps working
 __all__ = ["Config", "ConfigError", "CredibilityConfig", "EvolutionConfig", "GcsConfig", "LinkConfig",
            "LogConfig", "ModelConfig", "PRESETS", "PersistConfig", "SECTIONS", "StateConfig", "TrainConfig",
-           "from_dict", "is_research", "load", "research_keys", "to_dict"]
+           "from_dict", "is_research", "load", "research_changes", "research_keys", "to_dict"]
 
 
 # The paper's method (Cheng et al. 2025), where this project's defaults extend it: the one-step Error term
@@ -274,6 +274,19 @@ def research_keys() -> list[str]:
     """The dotted keys declared ``research=True``, in section and field order."""
     hints = typing.get_type_hints(Config)
     return [f"{s}.{f.name}" for s in SECTIONS for f in dataclasses.fields(hints[s]) if is_research(f)]
+
+
+def research_changes(cfg: Config) -> dict[str, Any]:
+    """The research keys whose value in ``cfg`` is not the default (set by the file, ``--preset`` or
+    ``replace``): what the CLI names in one info line, so a run on a method variant says so."""
+    default = Config()
+    out = {}
+    for key in research_keys():
+        s, k = key.split(".")
+        value = getattr(getattr(cfg, s), k)
+        if value != getattr(getattr(default, s), k):
+            out[key] = value
+    return out
 
 
 def from_dict(data: Any, *, preset: str | None = None) -> Config:
