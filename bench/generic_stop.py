@@ -88,7 +88,7 @@ def fly_total_loss(out: Path, frame: str, rate: int, seed: int = 3, onset: float
                         fault_magnitude=0.5, fault_rotor=1, fault_profile="abrupt")
     plan = sc.build_plan(req.duration, req.seed, req.trajectory, req.speed_scale)
     dist, _ = sc.draw_disturbances(req, plan)
-    dist.fault = MotorFault(rotor=fr.ap_to_rotorpy[0], magnitude=1.0, onset=onset, ramp_s=0.0,
+    dist.motor = MotorFault(rotor=fr.ap_to_rotorpy[0], magnitude=1.0, onset=onset, ramp_s=0.0,
                             n_rotors=fr.n_rotors)
     rec = sc.fly(plan, dist, seed=seed, physics_hz=req.physics_hz, frame=fr)
     trng = np.random.default_rng([seed, 5])

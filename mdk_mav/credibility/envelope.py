@@ -297,7 +297,9 @@ class EnvelopeCheck:
     def for_model(cls, model) -> EnvelopeCheck:
         """The check of ``model.meta["envelope"]``; an unknown envelope is said once, here."""
         check = cls((getattr(model, "meta", None) or {}).get("envelope"))
-        if not check.known:
+        if not check.known and getattr(model, "kind", None) == "generic":
+            check.why_unknown = "the generic twin has no training envelope (it is not a twin of this vehicle)"
+        elif not check.known:
             logger.info("envelope_unknown", reason=check.why_unknown,
                         effect="no out-of-envelope flag (MDK_ENV, csv, summary); retrain to record one")
         return check

@@ -173,7 +173,8 @@ def plot_report(path: str | Path, t, Y, Y_hat, C, gamma: float, *, dt: float,
         axc.text(0.5, 0.5, note, transform=axc.transAxes, ha="center", va="center", fontsize=9, wrap=True,
                  bbox={"facecolor": "lightyellow", "edgecolor": "tab:gray", "pad": 4})
     if marks:
-        lo = timeline_marks(axc, marks, lo)
+        span = (float(np.nanmin(ts)), float(np.nanmax(ts))) if len(ts) else None
+        lo = timeline_marks(axc, marks, lo, span)
     axc.set_ylim(lo - 0.02, 1.01)
     if len(ts):
         axc.set_xlim(float(np.nanmin(ts)), float(np.nanmax(ts)))
@@ -198,19 +199,24 @@ LABELLED = ("EMERGENCY", "ALERT", "CRITICAL", "ERROR", "WARNING")
 MAX_LABELS = 8  # texts written per lane (the first ones): more only clutter the panel
 
 
-def timeline_marks(ax, marks, lo: float) -> float:
+def timeline_marks(ax, marks, lo: float, span: tuple[float, float] | None = None) -> float:
     """Two lanes below the C curve: the twin's WARNINGs (upper) and the autopilot's records (lower), one
     tick per event coloured by severity, the first WARNING-or-worse texts written; returns the new bottom
-    of the panel."""
+    of the panel. Marks outside ``span`` (the plotted time range) are left out: a record logged before the
+    first sample put its text far outside the axes, and constrained layout then ran for minutes
+    (a PX4 SITL log, 2026-12-23)."""
     step = 0.06
     y = {"twin": lo - step, "autopilot": lo - 2 * step}
     labelled = {"twin": 0, "autopilot": 0}
+    if span is not None:
+        marks = [m for m in marks if np.isfinite(m[0]) and span[0] <= m[0] <= span[1]]
     for t, lane, sev, text in sorted(marks, key=lambda m: m[0]):
         yl = y.get(lane, y["autopilot"])
         ax.plot([t, t], [yl - 0.02, yl + 0.02], color=SEVERITY_COLOR.get(sev, "tab:gray"), lw=1.2)
         if sev in LABELLED and labelled.get(lane, 0) < MAX_LABELS:
             labelled[lane] = labelled.get(lane, 0) + 1
-            ax.text(t, yl + 0.025, text[:40], fontsize=6, rotation=20, color=SEVERITY_COLOR.get(sev, "black"))
+            ax.text(t, yl + 0.025, text[:40], fontsize=6, rotation=20, color=SEVERITY_COLOR.get(sev, "black"),
+                    clip_on=True)  # a label near the right edge must not widen the figure's layout
     for lane, yl in y.items():
         ax.text(0.0, yl, f"{lane} ", transform=ax.get_yaxis_transform(), ha="right", va="center", fontsize=7)
     return lo - 2 * step - 0.03
