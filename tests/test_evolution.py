@@ -10,7 +10,7 @@ import pytest
 import torch
 from torch import nn
 
-from mdk_mav.config import Config, EvolutionConfig, TrainConfig
+from mdk_mav.config import Config, EvolutionConfig, ModelConfig, TrainConfig
 from mdk_mav.model.forecaster import Forecaster
 from mdk_mav.training.fit import fit
 from mdk_mav.twin.evolution import Evolver, adaptive_lr, finetune, smooth_params, split_window
@@ -18,14 +18,21 @@ from mdk_mav.twin.evolution import Evolver, adaptive_lr, finetune, smooth_params
 torch.set_num_threads(1)
 
 
+# What LinearForecaster was written for: the 10-D state alone and the "relative" formulation (a residual on
+# persistence). Explicit since the built-in defaults became damped + extras (2026-12-23): these tests are
+# about the evolution's mechanism, not the default model.
+PLAIN = ModelConfig(formulation="relative", extras=[])
+
+
 class LinearForecaster(Forecaster):
-    """A small real Forecaster: one linear map from the normalized window + motors to the next increment."""
+    """A small real Forecaster: one linear map from the normalized window + control u to the next target."""
 
     kind = "linear-test"
 
-    def __init__(self, history: int = 3):
-        super().__init__(None, history=history)
-        self.lin = nn.Linear(history * 10 + 4, 10)
+    def __init__(self, history: int = 3, mcfg: ModelConfig | None = None):
+        super().__init__(PLAIN if mcfg is None else mcfg, history=history)
+        # the window's rows (width channels each: the state and the extras it reads) and u
+        self.lin = nn.Linear(len(self.lags) * self.width + self.n_u, self.dim)
 
     def _core(self, F, u):
         return self.lin(torch.cat([F.reshape(F.shape[0], -1), u], dim=1))
@@ -54,11 +61,21 @@ def synth_flight(n: int, seed: int = 0, gain: float = 1.0, dt: float = 0.02) -> 
     return X
 
 
-def trained(history: int = 3, seed: int = 0, gain: float = 1.0) -> LinearForecaster:
+def with_extras(X: np.ndarray, dt: float = 0.02) -> np.ndarray:
+    """States + the 12 contract extras (layout.EXTRA_FIELDS) a log carries: an attitude setpoint a little
+    ahead of the attitude, body rates and velocity from the state's steps, the rate setpoint."""
+    rates = np.gradient(X[:, 7:10], dt, axis=0)
+    return np.hstack([X, X[:, 7:10] + 0.1 * rates, rates, 1.1 * rates, np.gradient(X[:, 4:7], dt, axis=0)])
+
+
+def trained(history: int = 3, seed: int = 0, gain: float = 1.0,
+            mcfg: ModelConfig | None = None) -> LinearForecaster:
+    """Fitted on three synthetic flights (with their extras when ``mcfg`` reads some)."""
     torch.manual_seed(seed)
-    f = LinearForecaster(history)
+    f = LinearForecaster(history, mcfg)
     tcfg = TrainConfig(epochs=6, batch_size=64, lr=3e-3, patience=3, threads=1)
-    fit(f, [synth_flight(800, seed=seed + s, gain=gain) for s in range(3)], None, tcfg, progress=False)
+    flights = [synth_flight(800, seed=seed + s, gain=gain) for s in range(3)]
+    fit(f, [with_extras(X) for X in flights] if f.n_extra else flights, None, tcfg, progress=False)
     return f
 
 
@@ -118,6 +135,23 @@ def test_finetune_accepts_on_new_regime_and_leaves_model_untouched(model):
     for k, v in model.state_dict().items():
         assert torch.equal(v, before[k])  # the original is never modified
     assert not torch.equal(r.model.lin.weight, model.lin.weight)
+
+
+def test_finetune_on_the_default_config_with_extras():
+    """The same mechanism on the built-in defaults (damped, extras att_target / rates / velocity): the copy
+    is fine-tuned on rows with extras, a stale extra group (NaN) reads its mean and never reaches the loss."""
+    f = trained(mcfg=ModelConfig())
+    assert f.mcfg.formulation == "damped" and f.n_extra == 9 and f.width == 19 and f.n_u == 6
+    X = with_extras(synth_flight(400, seed=5, gain=1.6))[-(80 + f.history):]
+    before = {k: v.clone() for k, v in f.state_dict().items()}
+    r = finetune(f, X, lr=5e-3, steps=30, smoothing=0.7, holdout_fraction=0.25, c=0.4, t=1.0, objective="mse")
+    assert r.outcome == "accepted", r
+    assert r.loss_after < r.loss_before
+    assert all(torch.equal(v, before[k]) for k, v in f.state_dict().items())
+    X[10:30, 10:13] = np.nan  # the attitude setpoint missing for a second
+    r = finetune(f, X, lr=5e-3, steps=30, smoothing=0.7, holdout_fraction=0.25, c=0.4, t=1.0, objective="mse")
+    assert r.outcome == "accepted", r
+    assert np.isfinite(r.loss_after) and all(torch.isfinite(p).all() for p in r.model.parameters())
 
 
 def test_rollback_when_holdout_is_another_regime(model):

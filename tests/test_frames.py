@@ -58,6 +58,15 @@ def synth(n_motors: int, n: int = 400, seed: int = 0, dt: float = 0.02) -> np.nd
     return X
 
 
+def with_extras(X: np.ndarray, n_motors: int, dt: float = 0.02) -> np.ndarray:
+    """States + the 12 contract extras (layout.EXTRA_FIELDS) a flight log carries: an attitude setpoint a
+    little ahead of the attitude, body rates and velocity from the state's steps, the rate setpoint."""
+    att, pos = X[:, layout.attitude(n_motors)], X[:, layout.position(n_motors)]
+    rates = np.gradient(att, dt, axis=0)
+    E = np.hstack([att + 0.3 * rates * dt * 5, rates, 1.1 * rates, np.gradient(pos, dt, axis=0)])
+    return np.hstack([X, E])
+
+
 def frame_tlog(path: Path, n_motors: int, duration_s: float = 20.0) -> Path:
     """mavgen's sample flight with the frame's MAV_TYPE and N servo channels (the first four as mavgen
     writes them, the others phase-shifted copies)."""
@@ -87,8 +96,8 @@ def _cli(capsys, *argv) -> tuple[int, str, str]:
     return rc, out.out, out.err
 
 
-def fitted(kind: str, n_motors: int, segs=None):
-    f = checkpoint.build(config.ModelConfig(kind=kind, **SMALL), n_motors)
+def fitted(kind: str, n_motors: int, segs=None, **mc):
+    f = checkpoint.build(config.ModelConfig(kind=kind, **{**SMALL, **mc}), n_motors)
     tcfg = config.TrainConfig(epochs=1, batch_size=128, threads=1, patience=1)
     fit(f, segs or [synth(n_motors, 300, seed=s) for s in range(2)], None, tcfg, progress=False, rate_hz=50.0)
     return f
@@ -142,24 +151,41 @@ def test_every_kind_builds_fits_and_saves_for_six_motors(kind, tmp_path):
 
 
 @pytest.mark.parametrize("kind", ("mdk", "dmdc"))
-def test_numpy_kernel_is_torch_for_eight_motors(kind):
-    """The kernel re-implements the relative frame by hand: with 8 motors the pose sits at 8..13."""
-    f = fitted(kind, 8)
+@pytest.mark.parametrize("extras", ("default", "none"))
+def test_numpy_kernel_is_torch_for_eight_motors(kind, extras):
+    """The kernel re-implements the relative frame by hand: with 8 motors the pose sits at 8..13, and with
+    the default extras (att_target, rates, velocity) the extras' frame sits at 14.. of the model's rows.
+    "none": the paper's 10-D-style input (extras []) in the relative formulation, what this was written for.
+    The kernel takes the model's rows (Forecaster.check_states), as predict_one hands them."""
+    mc = {} if extras == "default" else {"extras": [], "formulation": "relative"}
+    segs = [with_extras(synth(8, 300, seed=s), 8) for s in range(2)]
+    f = fitted(kind, 8, segs, **mc)
+    assert f.n_extra == (9 if extras == "default" else 0)
     kernel = f.numpy_kernel()
     assert kernel is not None
     X = synth(8, 120, seed=3)
     X[:, layout.index("yaw", 8)] += np.linspace(0, 3 * math.pi, 120)  # turning: the heading frame matters
-    Y = f.predict(X)
-    for k in (f.history, 70, 119):
-        # float64 kernel vs the float32 torch network: equal to float32 precision
-        assert np.allclose(kernel.predict_one(X[k - f.history : k]), Y[k], rtol=1e-5, atol=1e-6)
+    # with the extras recorded, and without them (a log lacking them: NaN, read as their training mean)
+    for rows in (f.check_states(with_extras(X, 8)), f.check_states(X)):
+        Y = f.predict(rows)
+        assert np.isfinite(Y[f.history :]).all()
+        for k in (f.history, 70, 119):
+            # float64 kernel vs the float32 torch network: equal to float32 precision
+            assert np.allclose(kernel.predict_one(rows[k - f.history : k]), Y[k], rtol=1e-5, atol=1e-6)
+            assert np.allclose(f.predict_one(rows[k - f.history : k]), Y[k], rtol=1e-5, atol=1e-6)
 
 
 def test_checkpoint_without_n_motors_is_a_quad(tmp_path):
-    """Checkpoints from before this change carry no n_motors: they load as quads (the bundled one)."""
+    """Checkpoints from before this change carry no n_motors: they load as quads. The bundled model was one
+    until its retraining on the new defaults (2026-12-23), which stores n_motors 4; the old case is that
+    blob with the key taken out."""
     blob = torch.load(checkpoint.default_model_path(), weights_only=True)
-    assert "n_motors" not in blob
+    assert blob["n_motors"] == 4
     assert checkpoint.load(checkpoint.default_model_path()).n_motors == 4
+    del blob["n_motors"]
+    torch.save(blob, tmp_path / "old_quad.pt")
+    old = checkpoint.load(tmp_path / "old_quad.pt")
+    assert old.n_motors == 4 and old.dim == 10
     f = fitted("dmdc", 6)
     p = checkpoint.save(f, tmp_path / "hexa.pt")
     blob = torch.load(p, weights_only=True)
@@ -370,9 +396,14 @@ def test_evolution_copy_keeps_the_frame():
     """The evolution fine-tunes a deep copy: it stays a hexa model, with hexa-sized weights."""
     import copy
 
-    f = fitted("mdk", 6)
-    g = copy.deepcopy(f)
-    assert g.n_motors == 6 and g.layers[0].Ku.weight.shape[1] == 6 and g.decoder[-1].out_features == 12
+    # Ku reads u: the 6 motors, plus the roll / pitch setpoints with the default extras (extras_in both)
+    for mc, n_u in (({"extras": []}, 6), ({}, 8)):
+        f = fitted("mdk", 6, **mc)
+        g = copy.deepcopy(f)
+        assert g.n_motors == 6 and g.n_u == n_u and g.layers[0].Ku.weight.shape[1] == n_u
+        assert g.decoder[-1].out_features == 12 and g.extras == f.extras and g.width == f.width
+        assert all(torch.equal(a, b) for a, b in zip(f.state_dict().values(), g.state_dict().values(),
+                                                     strict=True))
 
 
 def test_daemon_with_a_quad_model_and_six_channels_exits_2_at_start(tmp_path):

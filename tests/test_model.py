@@ -127,9 +127,18 @@ def test_persistence_and_constvel_hand_checked():
     X[:, 4] = [0.0, 1.0, 3.0, 6.0]
     X[:, 0] = [0.1, 0.2, 0.3, 0.4]
     X[:, 9] = [3.0, 3.1, -3.1, -3.0]  # wrapped telemetry yaw: constvel must turn +0.083, not -6.2
-    p = Persistence()
+    # the rule itself, on a one-sample history (the "relative" formulation this was written for)
+    p = Persistence(ModelConfig(formulation="relative"))
     p.fit_normalization([X])
     np.testing.assert_array_equal(p.predict(X)[1:], X[:-1])
+    # the default (damped) formulation's kinematic prior reads x[k-1]: every model, the baselines too, has
+    # a history of 2, so persistence is scored on the same samples as the others (2026-12-23)
+    p = Persistence()
+    p.fit_normalization([X])
+    assert p.history == 2 and p.n_extra == 0
+    Y = p.predict(X)
+    assert np.isnan(Y[:2]).all()
+    np.testing.assert_array_equal(Y[2:], X[1:-1])
     c = ConstVel()
     c.fit_normalization([X])
     Y = c.predict(X)
@@ -142,30 +151,40 @@ def test_persistence_and_constvel_hand_checked():
 
 def test_mdk_structure_and_loss_bookkeeping():
     X = flight(300)
-    f = fitted("mdk", X, fusion="concat")
+    # the paper's 10-D input (extras []) in the formulation this was written for: Table 1's sizes
+    paper = dict(extras=[], formulation="relative")
+    f = fitted("mdk", X, fusion="concat", **paper)
     assert len(f.layers) == 3 and f.history == 61
     assert f.layers[0].encoder.net[0].in_features == 40  # 10 * N
     assert f.decoder[0].in_features == 192  # Table 1: decoder 192 -> 64 -> 10
     assert f.decoder[-1].out_features == 10
-    f = fitted("mdk", X)
-    assert f.decoder[0].in_features == 64
-    assert float(f.weights().detach().sum()) == pytest.approx(1.0)
+    # the default extras (att_target, rates, velocity: 9 channels) widen the encoder's input per lag and
+    # the roll / pitch setpoints join u (extras_in both); the decoder still predicts the 10-D state
+    g = fitted("mdk", X, fusion="concat")
+    assert g.width == 19 and g.layers[0].encoder.net[0].in_features == 76  # 19 * N
+    assert g.n_u == 6 and g.decoder[-1].out_features == 10
     from mdk_mav.model.batches import batch, cache
 
-    c, ks = cache(f, [X])
-    b = batch(c, torch.from_numpy(ks[:16]))
-    assert b["F0"].shape == (16, len(f.lags), 10) and b["u0"].shape == (16, 4)
-    # the cached inputs are exactly what predict computes from raw windows
-    W = f._windows(torch.from_numpy(X), ks[:16])
-    torch.testing.assert_close(b["F0"], f._prep(W))
-    _, parts = f._train_loss(b)
-    for w, key in (((1, 0, 0), "L1"), ((0, 1, 0), "L2"), ((0, 0, 1), "L3")):
-        f.loss_weights = w
+    # the bookkeeping on the paper's input and on the default one (extras NaN here: read as their mean)
+    for mc, width, n_u in ((paper, 10, 4), ({}, 19, 6)):
+        f = fitted("mdk", X, **mc)
+        assert f.decoder[0].in_features == 64
+        assert float(f.weights().detach().sum()) == pytest.approx(1.0)
+        Xw = f.check_states(X)  # the model's rows (the cache takes them, as fit passes them)
+        c, ks = cache(f, [Xw])
+        b = batch(c, torch.from_numpy(ks[:16]))
+        assert b["F0"].shape == (16, len(f.lags), width) and b["u0"].shape == (16, n_u)
+        # the cached inputs are exactly what predict computes from raw windows
+        W = f._windows(torch.from_numpy(Xw), ks[:16])
+        torch.testing.assert_close(b["F0"], f._prep(W))
+        _, parts = f._train_loss(b)
+        for w, key in (((1, 0, 0), "L1"), ((0, 1, 0), "L2"), ((0, 0, 1), "L3")):
+            f.loss_weights = w
+            loss, _ = f._train_loss(b)
+            assert loss.item() == pytest.approx(parts[key], rel=1e-5)
+        f.loss_weights = (1 / 3, 1 / 3, 1 / 3)
         loss, _ = f._train_loss(b)
-        assert loss.item() == pytest.approx(parts[key], rel=1e-5)
-    f.loss_weights = (1 / 3, 1 / 3, 1 / 3)
-    loss, _ = f._train_loss(b)
-    assert loss.item() == pytest.approx(sum(parts.values()) / 3, rel=1e-5)
+        assert loss.item() == pytest.approx(sum(parts.values()) / 3, rel=1e-5)
 
 
 def test_relative_formulation_is_translation_and_yaw_equivariant():
