@@ -128,27 +128,34 @@ def test_default_model_is_bundled_and_loads():
     assert np.isfinite(Y[f.history :]).all()
 
 
-# Predictions of the bundled model on tlogs/sample_short.tlog, recorded with the code before the issue-9
-# refactor (forecaster.py split into fit/metrics/kernel): the bundled checkpoint must keep loading into
+# Predictions of the bundled model on tlogs/sample_short.tlog: the bundled checkpoint must keep loading into
 # the same model. Exact on the recording machine; atol covers other BLAS builds (float32 network).
+# Re-pinned 2026-12-23 (this 2-core sandbox) when the bundled model was retrained on the new defaults
+# (damped, extras att_target / rates / velocity, window rollout): the values moved because it is another
+# model, and they are taken from the model's rows (the state + the log's extras, as replay feeds it; the
+# state alone reads the extras' training mean). Checked first on that run: airborne (> 1 m up) one-step
+# pose z-RMSE 0.0148 against persistence 0.0203 / constant velocity 0.0334, 15 steps (0.5 s) 0.0246
+# against 0.0960 / 0.300 (val_nominal: 0.0162 / 0.0290 against persistence 0.0276 / 0.278). The start at
+# 60 is on the ground before take-off, where the model was not trained (train.airborne_only): its 15-step
+# z runs 2.3 m below the ground there (the old model's stayed within 0.07 m); 1060 is airborne.
 PINNED_PREDICT = {
-    61: [0.46975149574520514, 0.4705906461193737, 0.4674483720865373, 0.46899159242623095,
-         0.014230463028870108, -0.0029072909209252058, 0.01034501460832004, 0.0007682313043877783,
-         0.0011556124896517197, 1.575872603250682],
-    900: [0.47869652985947053, 0.4796742287627068, 0.4788206282568463, 0.47896092263290146,
-          3.474707033964633, 6.9339065553973676, -3.5831291066170685, -0.013250063966478312,
-          -0.03130976592300455, 3.5482649382277622],
-    1816: [0.0007049684551171972, 0.0005796894375892034, 0.00113470179782873, 0.0009040414590407824,
-           3.695669521246773, -2.17020834736183, -0.009206549968952385, 0.00016145640961713603,
-           0.0008313983395178202, 3.180797886670293],
+    61: [0.4701655104773182, 0.4699466253186431, 0.4690615918370507, 0.4680735209430563,
+         0.06814135405572917, 0.02155411926439656, 0.15709411849609783, -0.04111223431767151,
+         0.00691075787532161, 1.5429573890267487],
+    900: [0.47885241224746544, 0.4796383893554048, 0.4787583947809824, 0.4787185512639477,
+          3.4736871623989827, 6.929528627694016, -3.5757186019651446, -0.011062700828646585,
+          -0.03431696876899582, 3.556282120670334],
+    1816: [0.002541391090656371, 0.002423809682670419, 0.0021555194178195358, 0.0006145449402103242,
+           3.742597949440566, -2.165346045925751, 0.14987301772596928, 0.004004063390664641,
+           0.014900093896375387, 3.1693301468197452],
 }
 PINNED_ROLLOUT_15 = {  # start -> X_hat[start + 15]
-    60: [0.5280798774319024, 0.5279194256311034, 0.5288412745519694, 0.5287959047027132,
-         0.031122636852107977, -0.02999075060855441, -0.11360322215172361, 4.5914850875517865e-05,
-         0.004133330837215477, 1.5806925295701897],
-    1060: [0.468044927580375, 0.46893730495355374, 0.46855067924422633, 0.468618736687484,
-           0.6041452720961897, 5.367485491100349, -5.72840669632007, 0.04176153274567252,
-           -0.02925782073612191, 3.5982425443649206],
+    60: [0.5296707787206261, 0.5308082281912934, 0.5324213618222617, 0.5306189907542684,
+         0.7942170866717323, -0.48709163764236496, 2.336238543802837, -0.011823301547299995,
+         0.011946479875025192, 1.5738400392452612],
+    1060: [0.46804216571294277, 0.46896814407875725, 0.468871337013734, 0.46885369021738454,
+           0.6629380982420848, 5.342271897416924, -5.716923921041002, 0.047002901460934485,
+           -0.01797455052246769, 3.5840769199805345],
 }
 
 
@@ -161,11 +168,15 @@ def test_bundled_model_predictions_are_pinned():
     f = checkpoint.load(checkpoint.default_model_path())
     tlog = Path(__file__).resolve().parents[1] / "tlogs" / "sample_short.tlog"
     (seg,) = assemble_log(tlog, Config().state).segments
-    X = seg.X
+    assert f.extras == ("att_target", "rates", "velocity") and np.isfinite(seg.E).all()
+    X = np.hstack([seg.X, seg.E])  # the model's rows come from these (the state + the 12 contract extras)
     Y = f.predict(X)
     for k, y in PINNED_PREDICT.items():
         np.testing.assert_allclose(Y[k], y, rtol=0, atol=1e-6)
         np.testing.assert_allclose(f.predict_one(X[k - f.history : k]), y, rtol=0, atol=1e-6)  # numpy kernel
+    assert np.abs(f.predict(seg.X)[61] - Y[61]).max() > 1e-3  # it reads the extras: without them it differs
     starts = list(PINNED_ROLLOUT_15)
     R = f.rollout(X, starts, 15)[:, -1]
     np.testing.assert_allclose(R, [PINNED_ROLLOUT_15[s] for s in starts], rtol=0, atol=1e-6)
+    # a re-pin must stay a sane model: airborne, 0.5 s ahead within 0.1 m of the recorded position
+    assert np.abs(R[1, 4:7] - seg.X[1060 + 15, 4:7]).max() < 0.1

@@ -23,8 +23,9 @@ def flight(n=500, seed=0):
     return X
 
 
-def _fit(epochs=3, **tc):
-    f = checkpoint.build(ModelConfig(kind="mdk", taus=[1, 3], lengths=[3, 3], formulation="damped"))
+def _fit(epochs=3, model=None, **tc):
+    f = checkpoint.build(ModelConfig(kind="mdk", taus=[1, 3], lengths=[3, 3], formulation="damped",
+                                     **(model or {})))
     m = fit(f, [flight()], [flight(300, seed=1)], TrainConfig(epochs=epochs, seed=2, rollout_steps=3, **tc),
               progress=False, rate_hz=10.0)
     return f, m
@@ -63,15 +64,20 @@ def test_attitude_loss_weight_reweights_the_loss():
     w = f._loss_w.numpy()
     assert np.isclose(w.mean(), 1.0)
     assert np.allclose(w[-3:] / w[4], 4.0) and np.allclose(w[:4] / w[4], 0.5)
-    f1, _ = _fit(epochs=1)
+    f1, _ = _fit(epochs=1, motor_loss_weight=1.0)  # every channel alike
     assert np.allclose(f1._loss_w.numpy(), 1.0)
+    # the default since 2026-12-23 (recipe W): motors at 0.1 of the pose, attitude like the position
+    f2, _ = _fit(epochs=1)
+    w2 = f2._loss_w.numpy()
+    assert np.isclose(w2.mean(), 1.0) and np.allclose(w2[:4] / w2[4], 0.1) and np.allclose(w2[4:] / w2[4], 1.0)
 
 
 def test_window_rollout_re_embeds_predictions():
     from mdk_mav.model.forecaster import Forecaster
     from mdk_mav.model.rollout import latent_kernel
 
-    f, _ = _fit(epochs=1)
+    # trained and first rolled out latent (the paper's rollout; the default is "window" since 2026-12-23)
+    f, _ = _fit(epochs=1, model={"rollout": "latent"})
     X = flight(120, seed=7)
     starts = np.arange(f.history - 1, 100)
     latent = f.rollout(X, starts, 4)
@@ -80,7 +86,8 @@ def test_window_rollout_re_embeds_predictions():
     f._kernel_cache = None
     win = f.rollout(X, starts, 4)
     with torch.no_grad():
-        ref = Forecaster._rollout_batch(f, torch.from_numpy(X), starts, 4).numpy()
+        # the torch reference reads the model's rows (the state + its extras, NaN here), as rollout does
+        ref = Forecaster._rollout_batch(f, torch.from_numpy(f.check_states(X)), starts, 4).numpy()
     np.testing.assert_allclose(win, ref)
     np.testing.assert_allclose(win[:, 0], latent[:, 0], rtol=1e-6, atol=1e-9)  # the first step is one step
     assert not np.allclose(win[:, -1], latent[:, -1])
@@ -96,8 +103,13 @@ def test_weight_decay_shrinks_the_weights():
 
 
 def test_the_real_10hz_config_is_the_benchs_recipe_w():
-    """configs/real_10hz.yaml (what the README tells an operator to train with) is bench/realflight.py's
-    recipe W, key for key, so the measured numbers are the shipped file's."""
+    """configs/real_10hz.yaml (what the README tells an operator to train with) over the built-in defaults
+    is bench/realflight.py's recipe W, key for key, so the measured numbers are the shipped file's.
+
+    Since the defaults became recipe W's method (2026-12-23) the file keeps only what differs at 10 Hz (the
+    delays): every key it sets is one of W's, and W's keys hold in the loaded config except the bench's
+    epoch cap (train.epochs=8, there so the table fits the 2-core box; the file trains the default 30 with
+    early stopping). Recipe V (the defaults + this file, under the cap) is the file key for key."""
     import ast
     import sys
     from pathlib import Path
@@ -112,15 +124,25 @@ def test_the_real_10hz_config_is_the_benchs_recipe_w():
 
     cfg = config.load(str(root / "configs" / "real_10hz.yaml"))
     data = yaml.safe_load((root / "configs" / "real_10hz.yaml").read_text())
-    assert sum(len(v) for v in data.values()) == len(realflight.RECIPES["W"])
-    for item in realflight.RECIPES["W"]:
+    cap = "train.epochs=8"
+
+    def parse(item):
         key, _, raw = item.partition("=")
-        section, name = key.split(".")
         try:
-            want = ast.literal_eval(raw)
+            return key, ast.literal_eval(raw)
         except (ValueError, SyntaxError):
-            want = raw
-        assert getattr(getattr(cfg, section), name) == want, item
+            return key, raw
+
+    w = dict(parse(i) for i in realflight.RECIPES["W"])
+    file_keys = {f"{section}.{name}" for section, keys in data.items() for name in keys}
+    assert file_keys and file_keys <= set(w), file_keys - set(w)
+    assert cap in realflight.RECIPES["W"] and cfg.train.epochs == config.TrainConfig().epochs
+    for key, want in w.items():
+        section, name = key.split(".")
+        if f"{key}={want}" != cap:
+            assert getattr(getattr(cfg, section), name) == want, key
+    v = dict(parse(i) for i in realflight.RECIPES["V"] if i != cap)
+    assert {f"{s_}.{n}": val for s_, keys in data.items() for n, val in keys.items()} == v
 
 
 def test_train_hints_the_10hz_recipe_only_where_it_applies():
