@@ -92,8 +92,19 @@ def test_non_finite_weights_are_refused_with_a_clear_line(tmp_path, how):
     if how == "all_nan":  # the count says how much of the model is gone
         import re
 
-        bad, total = map(int, re.search(r"(\d+) of (\d+) weights", msg).groups())
-        assert bad > 0.99 * total, msg
+        # "all N weights" when every float tensor was poisoned (the bundled model since 2026-12-23 stores
+        # every buffer); "B of N" when the load filled a buffer an older checkpoint lacks (finite defaults)
+        m = re.search(r"(all|(\d+) of) (\d+) weights", msg)
+        assert m, msg
+        total = int(m.group(3))
+        bad = total if m.group(1) == "all" else int(m.group(2))
+        assert total > 0 and bad > 0.99 * total, msg
+        # the same blob without a buffer older checkpoints lack (kappa): the load's finite default counts
+        _edit(p, lambda blob: blob["state_dict"].pop("kappa"))
+        with pytest.raises(CheckpointError) as e:
+            checkpoint.load(p)
+        m = re.search(r"(\d+) of (\d+) weights", str(e.value))
+        assert m and 0.99 * int(m.group(2)) < int(m.group(1)) < int(m.group(2)), str(e.value)
 
 
 @pytest.mark.parametrize("rate", [0, float("nan"), "fast", -30.0, float("inf"), True])

@@ -57,7 +57,10 @@ def test_runner_is_run_segment_over_every_segment():
     prep = runner.prepare(SAMPLE, cfg)
     run = batch.run_twin(prep.model, prep.cfg, prep.series)
     twin = Twin(checkpoint.load(checkpoint.default_model_path()), prep.cfg)
-    parts = [twin.run_segment(s.t, s.X) for s in prep.series.segments]
+    # each segment with its extras, as run_twin passes them (the bundled model reads att_target, rates and
+    # velocity since 2026-12-23: without E the Twin would predict from the state alone)
+    assert prep.model.n_extra and all(s.E is not None for s in prep.series.segments)
+    parts = [twin.run_segment(s.t, s.X, s.E) for s in prep.series.segments]
     twin.close()
     for key in ("t", "y_hat", "C", "triggered", "evolved", "ground", "reverted"):
         np.testing.assert_array_equal(getattr(run, key), np.concatenate([p[key] for p in parts]), err_msg=key)

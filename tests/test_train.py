@@ -78,15 +78,19 @@ def test_meta_error_levels():
         assert 0 < lv[key]["mean"] <= lv[key]["p95"] <= lv[key]["p99"]
     assert lv["all"]["mean"] >= lv["pose"]["mean"]
     assert f.meta["rate_hz"] == 20.0 and f.meta["kind"] == "koopman"
-    # persistence predicts y(t-1): its error IS the motion ||dy||, sample for sample
-    p = Persistence()
-    fit(p, [flight()], None, TrainConfig(), progress=False)
-    lv = p.meta["val_error_level"]
-    assert lv["pose"] == pytest.approx(lv["dy_pose"]) and lv["all"] == pytest.approx(lv["dy_all"])
+    # persistence predicts y(t-1): its error IS the motion ||dy||, sample for sample, over the samples with
+    # a full history: 1 sample in the "relative" formulation (every step of the validation part), 2 in the
+    # default "damped" one since 2026-12-23 (its prior reads x[k-1]: the first step is not scored)
     _, va = split_by_time([flight()], 0.15)
-    d = np.linalg.norm(np.diff(p.normalize(va[0]), axis=0)[:, 4:], axis=1)
-    assert lv["pose"]["mean"] == pytest.approx(d.mean())
-    assert lv["pose"]["p99"] == pytest.approx(np.percentile(d, 99))
+    for mc, first in (({"formulation": "relative"}, 0), ({}, 1)):
+        p = Persistence(ModelConfig(**mc))
+        fit(p, [flight()], None, TrainConfig(), progress=False)
+        assert p.history == first + 1
+        lv = p.meta["val_error_level"]
+        assert lv["pose"] == pytest.approx(lv["dy_pose"]) and lv["all"] == pytest.approx(lv["dy_all"])
+        d = np.linalg.norm(np.diff(p.normalize(va[0]), axis=0)[first:, 4:], axis=1)
+        assert lv["pose"]["mean"] == pytest.approx(d.mean())
+        assert lv["pose"]["p99"] == pytest.approx(np.percentile(d, 99))
 
 
 def test_report_compares_with_baselines_on_same_rows():
