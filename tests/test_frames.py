@@ -175,6 +175,25 @@ def test_numpy_kernel_is_torch_for_eight_motors(kind, extras):
             assert np.allclose(f.predict_one(rows[k - f.history : k]), Y[k], rtol=1e-5, atol=1e-6)
 
 
+def test_yaw_z_score_is_the_circular_spread_for_every_frame():
+    """normalize() scales yaw by its spread on the circle, not by the std of the unwrapped angle (whole turns
+    would hide any yaw error): for 6 and 8 motors too (it read column 9, the quad's yaw, until 2026-12-23)."""
+    stds = {}
+    for n in (4, 6, 8):
+        f = checkpoint.build(config.ModelConfig(kind="persistence"), n)
+        X = synth(n, 300)
+        yaw = layout.index("yaw", n)
+        X[:, yaw] = np.linspace(0, 20 * math.pi, 300)  # ten steady turns: unwrapped std 18 rad
+        f.fit_normalization([X])
+        s = f.state_std.numpy()
+        c = np.arctan2(np.mean(np.sin(X[:, yaw])), np.mean(np.cos(X[:, yaw])))
+        assert s[yaw] == pytest.approx(np.std(np.arctan2(np.sin(X[:, yaw] - c), np.cos(X[:, yaw] - c))))
+        assert s[yaw] < 2.0  # uniform on the circle: pi / sqrt(3) = 1.81
+        np.testing.assert_allclose(s[:yaw], np.std(X[:, :yaw], axis=0))  # the others: their plain std
+        stds[n] = s[yaw]
+    assert stds[6] == pytest.approx(stds[4]) and stds[8] == pytest.approx(stds[4])
+
+
 def test_checkpoint_without_n_motors_is_a_quad(tmp_path):
     """Checkpoints from before this change carry no n_motors: they load as quads. The bundled model was one
     until its retraining on the new defaults (2026-12-23), which stores n_motors 4; the old case is that

@@ -28,8 +28,11 @@ def fit_normalization(model, segments: list[np.ndarray]) -> None:
     mean, std = allX.mean(0), _std(allX)
     # Unwrapped yaw drifts by whole turns over a flight (std of 30 rad on the sample flight), which
     # would make any yaw error invisible in normalize(); scale yaw by its spread on the circle instead.
-    c = np.arctan2(np.mean(np.sin(allX[:, 9])), np.mean(np.cos(allX[:, 9])))
-    std[9] = _std(ft.wrap_angle(allX[:, 9] - c))
+    # (yaw is the last state channel: column 9 only for the quad; 2026-12-23 a hexa / octa model kept the
+    # unwrapped std here and wrote the circular spread of roll / y over another channel's)
+    yaw = model.dim - 1
+    c = np.arctan2(np.mean(np.sin(allX[:, yaw])), np.mean(np.cos(allX[:, yaw])))
+    std[yaw] = _std(ft.wrap_angle(allX[:, yaw] - c))
     model.state_mean.copy_(torch.from_numpy(mean))
     model.state_std.copy_(torch.from_numpy(std))
     Xs, ends = slices(segs, model.history, extra=1)
