@@ -69,7 +69,8 @@ def test_attitude_loss_weight_reweights_the_loss():
     # the default since 2026-12-23 (recipe W): motors at 0.1 of the pose, attitude like the position
     f2, _ = _fit(epochs=1)
     w2 = f2._loss_w.numpy()
-    assert np.isclose(w2.mean(), 1.0) and np.allclose(w2[:4] / w2[4], 0.1) and np.allclose(w2[4:] / w2[4], 1.0)
+    assert np.isclose(w2.mean(), 1.0)
+    assert np.allclose(w2[:4] / w2[4], 0.1) and np.allclose(w2[4:] / w2[4], 1.0)
 
 
 def test_window_rollout_re_embeds_predictions():

@@ -342,9 +342,16 @@ def test_background_swap_catches_the_prepared_rollouts_up():
     t, X = drifting_flight(900, 300)
     cfg = cfg_for(background=True, steps=40).replace("credibility", horizon=horizon, horizon_error_scale=0.3)
     tw = Twin(mdk, cfg)
-    checked = 0
+    checked, busy_at = 0, None
     for k in range(len(t)):
         r = tw.step(t[k], X[k], new_segment=(k == 0))
+        # once, 10 samples after the first trigger: let the worker finish (its result is left for the
+        # twin's own poll at the next step), so the swap lands inside the flight with samples to catch up
+        # whatever the machine's load (it raced the flight's end on a loaded box, 2026-12-23)
+        if busy_at is None and tw.evolver.busy:
+            busy_at = k
+        if busy_at is not None and k == busy_at + 10 and tw.evolver.busy:
+            tw.evolver._thread.join(60)
         if r.evolved:
             lag = tw._rows.pushed - tw.evolver.last_result.prepared.done  # samples since the trigger
             ref = tw.model.rollout(np.vstack([X[: k + 1], X[k : k + 1]]), [k + 1 - horizon], horizon)[0, -1]

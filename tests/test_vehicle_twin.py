@@ -252,7 +252,11 @@ def test_bundled_model_rolls_right_when_the_left_motors_push():
     model = checkpoint.load(checkpoint.default_model_path())
     cfg = Config().replace("state", rate_hz=float(model.meta["rate_hz"]))
     parts, _ = airborne_parts(assemble_log(ROOT / "tlogs" / "val_nominal.tlog", cfg.state), cfg)
-    X = max((p.X for p in parts), key=len)[:2000]
+    # the model's rows: the state and the extras it reads (the bundled model reads att_target, rates and
+    # velocity since 2026-12-23; the state alone would feed their training mean, not the flight's)
+    p = max(parts, key=lambda p: len(p.X))
+    X = model.check_states(np.hstack([p.X, p.E]) if p.E is not None else p.X)[:2000]
+    assert not model.n_extra or np.isfinite(X[:, model.dim :]).all()
     for axis, direction in ((0, mr.ROLL_RIGHT), (1, mr.NOSE_UP)):
         acc, u = mr.response(model, X, float(model.meta["rate_hz"]), 0.01, direction, axis)
         phys = mr.physical_gain(u.mean(0), direction, axis) * 0.01
