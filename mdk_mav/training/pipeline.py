@@ -31,7 +31,7 @@ import numpy as np
 from mdk_mav import __version__, layout, log
 from mdk_mav.config import Config
 from mdk_mav.credibility import envelope
-from mdk_mav.credibility.thrust import frame_record
+from mdk_mav.credibility.thrust import frame_geometry, frame_record
 from mdk_mav.errors import InputError
 from mdk_mav.model import checkpoint
 from mdk_mav.model import features as ft
@@ -39,7 +39,7 @@ from mdk_mav.model.batches import as_arrays
 from mdk_mav.model.forecaster import Forecaster
 from mdk_mav.model.metrics import compare, versus_baselines
 from mdk_mav.state.identity import identity_of
-from mdk_mav.training import data, dataset, distributed, loop
+from mdk_mav.training import data, dataset, distributed, loop, response
 from mdk_mav.training.fit import fit, seed_everything, split_by_time
 
 logger = log.get(__name__)
@@ -211,6 +211,10 @@ def train_files(paths, cfg: Config, kind: str | None = None, val_paths=None, pro
     model.meta["frame"] = frame_record(n_motors, [getattr(e, "series", e) for e in flights.entries])
     first = flights.entries[0]  # its vehicle (state/identity.py) is the model's: replay, the daemon compare
     model.meta["vehicle"] = identity_of(getattr(first, "series", None) or first.meta.get("vehicle") or {})
+    probe = max((X for X in va_s if len(X) > model.history + 1), key=len, default=None)
+    if probe is not None:  # does it respond to its motors as the vehicle does (training/response.py)
+        resp = response.motor_response(model, probe, frame_geometry(model.meta["frame"], n_motors))
+        report["motor_response"] = model.meta["motor_response"] = resp
     _calibrate(model, cfg, flights, parts, limit, report)
     model.meta["validation"] = report["validation"]
     model.meta["excluded"] = report["excluded"]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from mdk_mav.model.metrics import BASELINE_LABELS
 from mdk_mav.model.settings import ModelConfig
+from mdk_mav.training.response import response_line
 
 
 def format_report(report: dict) -> str:
@@ -74,6 +75,9 @@ def verdict_lines(report: dict) -> list[str]:
         out.append(f"hint: on logs at {report['rate_hz']:g} Hz, `-c configs/real_10hz.yaml` (recipe W: "
                    "delays for 10 Hz, docs/MODEL.md) trained an MDK that beats both baselines on held-out "
                    "real ArduCopter flights where these defaults lose")
+    resp = response_line(report.get("motor_response"))
+    if resp:
+        out.append(resp)
     if v["ok"] and v["checks"]:
         baselines = " and ".join(dict.fromkeys(BASELINE_LABELS[c["baseline"]] for c in v["checks"]))
         at = " and at ".join(dict.fromkeys(c["at"] for c in v["checks"]))
