@@ -14,6 +14,7 @@ from mdk_mav import config, geometry, layout
 from mdk_mav.config import Config
 from mdk_mav.credibility import bias, detector, thrust
 from mdk_mav.credibility.events import EventRules
+from mdk_mav.credibility.terms import inverse_std
 from mdk_mav.offline import fleet_rows, runner, verdict
 from mdk_mav.record import NOTICE, WARNING
 from mdk_mav.twin import batch, scores
@@ -156,7 +157,19 @@ def _injected(prep, what: str, at_s: float = 30.0, for_s: float = 1.5):
                                        ("setpoint", "setpoint not followed: roll 40 deg")])
 def test_clear_events_warn_from_the_uncalibrated_bundled_model(bundled, short, what, text):
     t, X, E, t0 = _injected(short, what)
-    run = batch.run_twin(bundled, short.cfg, [(t, X, E)])
+    cfg = short.cfg
+    if what == "setpoint":
+        # 2026-12-23: the bundled model reads att_target (model.extras), so it predicts the 40 deg roll the
+        # vehicle never makes and its CUSUM says "dynamics changed: H-step error 7.3x" at t0 + 0.46 s, before
+        # the setpoint rule's 1 s hold; the default run must still warn first, within the hold, and the rule
+        # must still see its finding. The rule's own words and timing are tested with the CUSUM out of reach.
+        dflt = batch.run_twin(bundled, cfg, [(t, X, E)])
+        first = [(tt, txt) for tt, sev, txt in dflt.statustexts() if sev == WARNING][0]
+        assert t0 <= first[0] <= t0 + 1.1 and first[1].startswith("dynamics changed: H-step error")
+        seen = [tt for tt, f in zip(dflt.t, dflt.finding) if f and f["text"] == text]
+        assert seen and t0 + 0.95 <= seen[0] <= t0 + 1.1
+        cfg = cfg.replace("credibility", cusum_h=1e9)
+    run = batch.run_twin(bundled, cfg, [(t, X, E)])
     assert run.thrust is None and run.detectors  # uncalibrated: no thrust test, the clear events run
     warns = [(tt, txt) for tt, sev, txt in run.statustexts() if sev == WARNING]
     assert warns and warns[0][1] == text  # first; the H-step error may follow (a stopped motor: 8x)
@@ -222,7 +235,9 @@ def test_calibration_sets_the_thrust_test_and_the_healthy_reference(calibrated, 
     np.testing.assert_allclose(run.thrust_evidence[ok], got[ok], rtol=1e-9, atol=1e-12)
     assert np.all(np.isnan(run.thrust_evidence[~ok]))
     # and the replay of a calibration flight scores what calibration stored: "looks like", at 1.00x
-    s = scores.flight_scores(run, None)
+    # in the z-scores calibration used (offline/summary.py does the same); in physical units the skill ratio
+    # is another number (2026-12-23, the bundled model: the score read 1.063x instead of 1.00x)
+    s = scores.flight_scores(run, inverse_std(m))
     v = verdict.judge(s, ref)
     assert v["status"] == "healthy" and v["score"] == pytest.approx(1.0, rel=1e-6)
     assert v["line"].startswith("looks like your healthy ones (1 held-out flight")

@@ -340,6 +340,8 @@ class Twin:
         twin produces)."""
         t = np.asarray(t, dtype=float)
         X = np.asarray(X, dtype=float)
+        if E is not None and (np.ndim(E) != 2 or len(E) != len(X)):  # before it is stacked beside X
+            raise ValueError(f"run_segment: E must be (n, extras) beside X, got {np.shape(E)}")
         if E is not None and self.width > self.dim and X.ndim == 2 and X.shape[1] == self.dim:
             X = np.hstack([X, np.asarray(E, dtype=float)])  # the model's rows: the state and its extras
         if self._as_row is not None and X.ndim == 2 and X.shape[1] in (self.dim, self.dim + layout.N_EXTRA) \
@@ -347,8 +349,6 @@ class Twin:
             X = self._as_row(X)
         if X.ndim != 2 or X.shape[1] != self.width or len(t) != len(X):
             raise ValueError(f"run_segment: need t (n,) and X (n, {self.dim}), got {t.shape} and {X.shape}")
-        if E is not None and (np.ndim(E) != 2 or len(E) != len(X)):
-            raise ValueError(f"run_segment: E must be (n, extras) beside X, got {np.shape(E)}")
         n = len(X)
         out = record.columns(n, self.dim, self.produces)
         out["t"][:] = t
