@@ -71,7 +71,12 @@ def test_alarm_episodes_is_the_streaming_cusum_and_starts_with_the_plain_one():
 
 def test_cusum_params_where_h_comes_from(bundled):
     cfg = Config()
+    # 2026-12-23: the bundled model carries a calibration (h 70.43 on its held-out flight): it is the source
+    cal = bundled.meta["calibration"]["detector"]["cusum"]
+    assert cusum_params(bundled, cfg.credibility)["h"] == pytest.approx(cal["h"]) and cal["h"] > 0
+    assert cusum_params(bundled, cfg.credibility)["source"] == "calibration"
     m = copy.deepcopy(bundled)
+    m.meta.pop("calibration")  # an uncalibrated model: the built-in h
     p = cusum_params(m, cfg.credibility)
     unit = m.meta["val_horizon_error_level"]["15"]["position"]["mean"]
     assert p == {"k": 2.0, "h": DEFAULT_CUSUM_H, "unit": pytest.approx(unit), "source": "default"}
@@ -134,7 +139,8 @@ def test_replay_warns_within_a_second_of_an_abrupt_motor_loss(tmp_path, mdk_mav_
     assert r.returncode == 0, r.stderr[-2000:]
     s = json.loads((out / "summary.json").read_text())
     a = s["alerts"]
-    assert a["detector"]["source"] == "default" and "GCS alerts:" in r.stdout
+    # 2026-12-23: the bundled model is calibrated now (h 70.43 from its held-out flight, was the default 171.5)
+    assert a["detector"]["source"] == "calibration" and "GCS alerts:" in r.stdout
     assert 0.0 <= a["first_warning_after_onset_s"] < 1.0
     assert not any(x["severity"] == "WARNING" and x["t_rel_s"] + s["evolution"]["events"][0]["t"]
                    - s["evolution"]["events"][0]["t_rel_s"] < s["fault_onset_t"] for x in a["statustexts"])
