@@ -251,6 +251,9 @@ def test_warning_on_fault_flight_not_on_nominal_and_sigterm_saves(tmp_path):
     n_warn = [x for x in ng.texts() if x[1] == WARNING]
     f_warn = [x for x in fg.texts() if x[1] == WARNING]
     assert not n_warn, f"WARNING on the nominal flight: {n_warn}"
+    # the link's ATTITUDE_TARGET reaches the twin (2026-12-23: it did not, and the bundled model, which reads
+    # att_target, warned "H-step error 3.0x" on this nominal flight from the training mean in its place)
+    assert not [e for d in (nd, fd) for e in d.events() if e.get("event") == "extras_missing"]
     assert f_warn, f"no WARNING on the fault flight: {fg.texts()}"
     # the alarm detector's evidence goes out too (credibility.detector cusum): it reaches 1 at the WARNING
     alrm = [m.value for _, m in fg.named("MDK_ALRM")]

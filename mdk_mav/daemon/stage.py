@@ -301,9 +301,11 @@ class TwinStage(Part):
         ev = self.health.push(time.time(), m)  # the receive clock the assembler maps samples onto
         if ev:
             self.twin.alerts.note_autopilot(ev)
-        if self.idle or m.get_type() not in TELEMETRY:
+        if self.idle:
             return
-        slow = self.rates.push(m, now)
+        # the assembler takes the extras' messages too (ATTITUDE_TARGET, NAV_CONTROLLER_OUTPUT: a model that
+        # reads att_target had only their training mean live) and ignores the rest; the rates are the state's
+        slow = self.rates.push(m, now) if m.get_type() in TELEMETRY else None
         if slow is not None and self.fallback and self.generic is None:
             self._go_generic(self.twin.n_motors, slow[0], f"the vehicle streams {slow[1]} at {slow[0]:.3g} "
                              f"Hz, below the bundled model's {self.rates.model_hz:g} Hz grid")
