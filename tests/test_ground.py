@@ -80,11 +80,40 @@ def test_position_jump_scores_the_attitude_and_holds_the_position():
     assert pm[4] == xm[4] and pm[6] == -5.3  # x y held, z scored
 
 
+def _linear_10d():
+    """test_evolution's small linear twin, pinned to what this test was written for: the 10-D state and the
+    relative formulation (2026-12-23: the built-in model.extras [att_target, rates, velocity] gave it an
+    input the synthetic flight has none of; the ground gate does not depend on the model's inputs)."""
+    import torch
+    from torch import nn
+
+    from mdk_mav.config import ModelConfig, TrainConfig
+    from mdk_mav.model.forecaster import Forecaster
+    from mdk_mav.training.fit import fit
+    from tests.test_evolution import synth_flight
+
+    class Linear(Forecaster):
+        kind = "linear-test"
+
+        def __init__(self):
+            super().__init__(ModelConfig(extras=[], formulation="relative"), history=3)
+            self.lin = nn.Linear(3 * 10 + 4, 10)
+
+        def _core(self, F, u):
+            return self.lin(torch.cat([F.reshape(F.shape[0], -1), u], dim=1))
+
+    torch.manual_seed(0)
+    f = Linear()
+    tcfg = TrainConfig(epochs=6, batch_size=64, lr=3e-3, patience=3, threads=1)
+    fit(f, [synth_flight(800, seed=s) for s in range(3)], None, tcfg, progress=False)
+    return f
+
+
 def test_twin_does_not_score_or_evolve_on_ground():
     from mdk_mav.twin.runtime import Twin
-    from tests.test_evolution import synth_flight, trained
+    from tests.test_evolution import synth_flight
 
-    model = trained()
+    model = _linear_10d()
     X = synth_flight(400, seed=3)
     X[:, 6] -= 5.0  # fly 5 m up ...
     X[:60, :4] = 0.0  # ... after 60 disarmed samples at z = -5 (the pad) ...
