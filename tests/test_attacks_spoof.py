@@ -137,9 +137,11 @@ def test_a_twin_that_stops_scoring_says_why(tmp_path):
     steps, the link sees telemetry)."""
     tlog = _reboot_loop(tmp_path / "loop.tlog", every_s=1.5, duration_s=10.0)
     dport, gport = free_udp_port(), free_udp_port()
-    # a short credibility window and horizon: the watch's limit is then its 5 s floor (a test of seconds)
+    # a short credibility window and horizon: the watch's limit is then its 5 s floor (a test of seconds);
+    # calibration off: the bundled model is calibrated under window 80 / horizon 15 since 2026-12-23 and
+    # refuses other values (credibility/scales.settle), which this test of the scoring watch does not need
     cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state", gcs={"extra_output": _udp(gport)},
-                    credibility={"window": 10, "horizon": 5})
+                    credibility={"window": 10, "horizon": 5, "calibration": "off"})
     g = Gcs(gport)
     try:
         with LiveDaemon(cfg, f"udpin:127.0.0.1:{dport}") as d:  # the bundled model

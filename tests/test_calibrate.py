@@ -122,19 +122,32 @@ def test_recomputed_c_is_the_twins(bundled):
     cfg = runner.replay_config(config.load(None), no_evolve=True)
     prep = runner.prepare(SHORT, cfg, model=bundled)
     fl = calibration.nominal_flight(prep.model, prep.cfg, prep.series, "s")
-    run = batch.run_twin(prep.model, prep.cfg, prep.series)
-    b = calibration.base_scales(bundled, cfg)
+    # the paper's C, which credibility_series recomputes: credibility.versus_prior's cap (a default since
+    # 2026-12-23) bounds the twin's C by its error ratio to the kinematic prior, whatever the scales
+    run = batch.run_twin(prep.model, prep.cfg.replace("credibility", versus_prior="off"), prep.series)
+    capped = batch.run_twin(prep.model, prep.cfg, prep.series).C
+    # the twin's own scales: the bundled model's calibrated ones since 2026-12-23 (base x 1.2), not the base
+    b = scales_from_model(prep.model, prep.cfg.credibility)
+    assert CredibilityMeter.from_model(prep.model, prep.cfg.credibility).calibrated
+    assert b["error_scale"] == pytest.approx(1.2 * calibration.base_scales(bundled, cfg)["error_scale"])
     c = ca.credibility_series(fl, cfg.credibility.alpha, b["error_scale"], b["seq_scale"], b["horizon_scale"])
     assert np.array_equal(np.isfinite(c), np.isfinite(run.C)) and np.isfinite(c).sum() > 300
     assert np.nanmax(np.abs(c - run.C)) < 1e-9
+    assert np.array_equal(np.isfinite(capped), np.isfinite(c)) and np.all(capped[np.isfinite(c)] <= c[
+        np.isfinite(c)] + 1e-9) and np.any(capped < c - 1e-6)  # the cap only lowers C, and here it does
 
 
 def test_meter_reads_the_calibration_and_the_paper_preset_does_not(bundled):
     import copy
 
-    m = copy.deepcopy(bundled)
     cfg = Config()
+    # 2026-12-23: the bundled model is calibrated; its meter reads those scales
+    cal = bundled.meta["calibration"]["scales"]
+    assert scales_from_model(bundled, cfg.credibility)["error_scale"] == pytest.approx(cal["error_scale"])
+    m = copy.deepcopy(bundled)
+    m.meta.pop("calibration")  # the k x validation-level scales of an uncalibrated model
     base = scales_from_model(m, cfg.credibility)
+    assert base["error_scale"] != pytest.approx(cal["error_scale"])
     m.meta["calibration"] = {"scales": {"error_scale": 7.0, "seq_scale": 8.0, "horizon_scale": 9.0},
                              "signature": signature(cfg.credibility)}
     sc = scales_from_model(m, cfg.credibility)

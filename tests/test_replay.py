@@ -188,8 +188,14 @@ def test_no_evolve_with_fault_sidecar(flight, model, tmp_path, capsys):
 
 
 def test_gamma_and_window_flags_reach_the_config(flight, model, tmp_path, capsys):
+    # 2026-12-23: the bundled model is calibrated under window 80, a fact of the model: --window 20 is
+    # refused with it (one line, the key and the fix) and reaches the config with calibration off
+    line = _one_line_exit_2(capsys, flight, "--model", model, "-o", tmp_path / "refused", "--window", "20")
+    assert "credibility.window 20" in line and "calibrated with 80" in line
+    off = tmp_path / "off.yaml"
+    off.write_text("credibility:\n  calibration: \"off\"\n")
     rc, _, err = _replay(capsys, flight, "--model", model, "-o", tmp_path, "--gamma", "0.0", "--window",
-                         "20", "--no-plot", "-q")
+                         "20", "--no-plot", "-q", "--config", off)
     assert rc == 0, err
     s = json.loads((tmp_path / "summary.json").read_text())
     assert s["config"]["evolution"]["gamma"] == 0.0 and s["config"]["credibility"]["window"] == 20
