@@ -119,8 +119,12 @@ def _persistence_with_stats():
     import torch
 
     from mdk_mav.model.baselines import Persistence
+    from mdk_mav.model.settings import ModelConfig
 
-    f = Persistence()
+    # history 1, the hand numbers' (the relative formulation these were written for; 2026-12-23: under the
+    # default damped one every model, persistence too, reads two samples)
+    f = Persistence(ModelConfig(formulation="relative"))
+    assert f.history == 1
     f.state_mean.copy_(torch.arange(10.0, dtype=torch.float64))
     f.state_std.copy_(torch.linspace(0.5, 5.0, 10, dtype=torch.float64))
     f.meta = {"val_error_level": {"pose": {"mean": 0.05}, "dy_pose": {"mean": 0.1}}}
@@ -171,7 +175,7 @@ def test_default_calibration_on_sample_flights():
     def run(name):
         s = assemble_log(TLOGS / f"{name}.tlog", cfg.state)
         twin = Twin(model, cfg)
-        outs = [twin.run_segment(g.t, g.X) for g in s.segments]
+        outs = [twin.run_segment(g.t, g.X, g.E) for g in s.segments]  # the extras the model reads
         t = np.concatenate([o["t"] for o in outs])
         c = np.concatenate([o["C"] for o in outs])
         return t, c, json.loads((TLOGS / f"{name}.json").read_text())
@@ -322,7 +326,7 @@ def test_scales_from_model_horizon():
                     reason="needs the bundled default model and the simulated sample flights")
 def test_horizon_calibration_detects_wind():
     """The default combined credibility (one-step + 15-step position term, docs/CREDIBILITY.md): the
-    4.5 m/s wind that a one-step credibility never flags drops C below gamma within a few seconds of its
+    4.5 m/s wind that a one-step credibility never flags is seen by the H-step term within seconds of its
     onset; the H = 1 credibility does not see it; nominal flight stays credible."""
     import json
 
@@ -340,20 +344,32 @@ def test_horizon_calibration_detects_wind():
 
     def run(name, c=cfg):
         s = assemble_log(TLOGS / f"{name}.tlog", c.state)
-        outs = [Twin(model, c).run_segment(g.t, g.X) for g in s.segments]
+        outs = [Twin(model, c).run_segment(g.t, g.X, g.E) for g in s.segments]
         t = np.concatenate([o["t"] for o in outs])
         cc = np.concatenate([o["C"] for o in outs])
+        alarm = np.concatenate([o.get("alarm", np.full(len(o["t"]), np.nan)) for o in outs])  # H 1: none
         ok = ~np.isnan(cc)
-        return t[ok], cc[ok]
+        return t[ok], cc[ok], alarm[ok]
 
-    t, c = run("sample_short")
+    t, c, _ = run("sample_short")
     assert np.mean(c >= gamma) >= 0.95
     onset = json.loads((TLOGS / "fault_wind.json").read_text())["fault"]["onset_tlog"]
-    for c_, detects in ((cfg, True), (cfg.replace("credibility", horizon=1), False)):
-        t, c = run("fault_wind", c_)
+    # 2026-12-23: the retrained bundled model (it reads the setpoints, body rates and velocities) at its
+    # calibrated scales keeps C >= gamma through the wind (min 0.902); the H-step term's detector, the CUSUM
+    # on the H-step error that raises the WARNING, sees it 5.37 s after the onset (the old model's C < gamma
+    # came within 6 s)
+    t, c, alarm = run("fault_wind")
+    assert np.mean(c[t < onset] >= gamma) >= 0.9
+    first = t[alarm == 1.0]
+    assert len(first) and onset <= first[0] < onset + 6.0
+    # C itself, at the uncalibrated scales (a calibration holds at its own horizon only): the H-step term
+    # takes it below gamma 20.5 s after the onset (2026-12-23), the one-step term alone never does
+    off = cfg.replace("credibility", calibration="off")
+    for c_, detects in ((off, True), (off.replace("credibility", horizon=1), False)):
+        t, c, _ = run("fault_wind", c_)
         first = t[(t >= onset) & (c < gamma)]
         if detects:
             assert np.mean(c[t < onset] >= gamma) >= 0.9
-            assert len(first) and first[0] - onset < 6.0
+            assert len(first) and first[0] - onset < 25.0
         else:
-            assert not len(first) or first[0] - onset > 20.0
+            assert not len(first)

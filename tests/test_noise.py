@@ -171,13 +171,13 @@ def test_twin_on_a_noisier_flight_keeps_its_credibility_and_says_why():
     rate = float(model.meta["rate_hz"])
     series = assemble_log(root / "tlogs" / "val_nominal.tlog", dataclasses.replace(cfg.state, rate_hz=rate))
     seg = airborne_parts(series, cfg)[0][0]
-    t, X = seg.t[:1800], seg.X[:1800].copy()
+    t, X, E = seg.t[:1800], seg.X[:1800].copy(), seg.E[:1800]  # E: the extras the bundled model reads
     rng = np.random.default_rng(3)
     X[:, 4:10] += rng.normal(0.0, 1.0, (len(X), 6)) * np.sqrt(15.0 * np.asarray(nz["var"]))  # 4x in std
-    on = run_twin(model, cfg, [(t, X)])
-    off = run_twin(model, cfg.replace("credibility", noise_floor=False), [(t, X)])
+    on = run_twin(model, cfg, [(t, X, E)])
+    off = run_twin(model, cfg.replace("credibility", noise_floor=False), [(t, X, E)])
     ok = np.isfinite(on.C)
     frac_on, frac_off = float(np.mean(on.C[ok] >= 0.9)), float(np.mean(off.C[ok] >= 0.9))
-    assert frac_off < 0.1 and frac_on > 0.75  # 0.0 and 0.87 (2026-12-19)
+    assert frac_off < 0.1 and frac_on > 0.75  # 0.0 and 0.93 (2026-12-23, the retrained model; 0.87 before)
     flagged = [e for e in on.envelope if e and "noise" in ev.names(e)]
     assert len(flagged) > 0.5 * ok.sum()
