@@ -338,9 +338,15 @@ def _in_process(tmp_path, state=None, ref_s: float = 20.0, **persist):
 
 def _odd_flight(path):
     recs = mavgen.flight_records(duration_s=20, seed=2)
-    for _, m in recs:  # a stream the twin has not seen: evolutions, some kept by their probation
+    t0 = recs[0][0]
+    for t, m in recs:  # a stream the twin has not seen: evolutions, some kept by their probation ...
         if m.get_type() == "ATTITUDE":
             m.roll, m.pitch = 0.3 - 3 * m.roll, -3 * m.pitch
+            if (t - t0) % 10.0 >= 5.0:
+                # ... and some reverted: the odd attitude turns over every 5 s, so an evolution fitted just
+                # before loses its probation (2026-12-23: the retrained bundled model kept all 11 decided
+                # on the steady odd stream; with the turns 10 kept, 3 reverted of 14 accepted)
+                m.roll, m.pitch = -m.roll, -m.pitch
         elif m.get_type() == "LOCAL_POSITION_NED":
             m.x, m.y = -2 * m.y, 2 * m.x
     return mavgen.write_tlog(path, recs)
@@ -592,10 +598,13 @@ def test_run_as_an_argument_leaves_other_commands_killable(tmp_path):
     from mdk_mav import cli
 
     before = signal.getsignal(signal.SIGTERM)
+    # SIGINT untouched: Python's Ctrl-C handler, or SIG_IGN when pytest runs in the background (`cmd &`)
+    sigint = signal.getsignal(signal.SIGINT)
+    assert sigint in (signal.default_int_handler, signal.SIG_IGN)
     try:
         assert cli.main(["inspect", str(tmp_path / "run")]) == 2  # "run" is a file name here
         assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
-        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        assert signal.getsignal(signal.SIGINT) is sigint
     finally:
         signal.signal(signal.SIGTERM, before)
 

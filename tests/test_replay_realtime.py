@@ -186,9 +186,12 @@ class Run:
         import queue
 
         self.err = tmp_path / "stderr.txt"
+        # SIGINT as a terminal leaves it: a pytest started in the background (`cmd &`) ignores it, and
+        # Python keeps an inherited SIG_IGN, so the Ctrl-C tests failed there (2026-12-23)
         self.p = subprocess.Popen([sys.executable, "-m", "mdk_mav", "replay", *map(str, argv)], cwd=ROOT,
                                   stdout=subprocess.PIPE, stderr=open(self.err, "w"), text=True,
-                                  env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                                  env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                                  preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
         self.lines: list[str] = []
         self._q: queue.Queue = queue.Queue()
         threading.Thread(target=self._read, daemon=True).start()
