@@ -139,7 +139,7 @@ def test_replay_warns_within_a_second_of_an_abrupt_motor_loss(tmp_path, mdk_mav_
     assert r.returncode == 0, r.stderr[-2000:]
     s = json.loads((out / "summary.json").read_text())
     a = s["alerts"]
-    # 2026-12-23: the bundled model is calibrated now (h 70.43 from its held-out flight, was the default 171.5)
+    # 2026-12-23: the bundled model is calibrated now (h 70.43 from its held-out flight; default h 171.5)
     assert a["detector"]["source"] == "calibration" and "GCS alerts:" in r.stdout
     assert 0.0 <= a["first_warning_after_onset_s"] < 1.0
     assert not any(x["severity"] == "WARNING" and x["t_rel_s"] + s["evolution"]["events"][0]["t"]

@@ -166,7 +166,7 @@ def test_clear_events_warn_from_the_uncalibrated_bundled_model(bundled, short, w
         dflt = batch.run_twin(bundled, cfg, [(t, X, E)])
         first = [(tt, txt) for tt, sev, txt in dflt.statustexts() if sev == WARNING][0]
         assert t0 <= first[0] <= t0 + 1.1 and first[1].startswith("dynamics changed: H-step error")
-        seen = [tt for tt, f in zip(dflt.t, dflt.finding) if f and f["text"] == text]
+        seen = [tt for tt, f in zip(dflt.t, dflt.finding, strict=True) if f and f["text"] == text]
         assert seen and t0 + 0.95 <= seen[0] <= t0 + 1.1
         cfg = cfg.replace("credibility", cusum_h=1e9)
     run = batch.run_twin(bundled, cfg, [(t, X, E)])
