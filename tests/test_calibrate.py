@@ -194,16 +194,30 @@ def test_calibrate_command_end_to_end(tmp_path, mdk_mav_exe):
     assert r.returncode == 2 and "credibility.calibration is off" in r.stderr
 
 
-def test_train_calibrates_on_held_out_flights_same_seed_same_scales(tmp_path, mdk_mav_exe):
+def test_train_calibrates_on_held_out_flights_same_seed_same_scales(tmp_path, capsys, monkeypatch):
     """Two flights: one trained on, one held out whole (train.val_split flights); the calibration is made
-    on the held-out one only, and a second training with the same seed gives the same scales."""
-    logs = [SHORT, TLOGS / "val_nominal.tlog"]
+    on the held-out one only, and a second training with the same seed gives the same scales.
+    What is checked is where the calibration comes from and that it is deterministic, not the model's size
+    nor the flights' length, so (2026-12-23, for the suite's time): in process (the console script's own run
+    is test_calibrate_command_end_to_end's), a small MDK (latent / hidden 16, as test_distributed's) and a
+    40 s synthetic second flight in place of the 4-minute val_nominal.tlog (the calibration replays the
+    twin over the held-out flight: that replay, not the epoch, was most of the test's 67 s)."""
+    import mavgen
+
+    from mdk_mav import cli
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    small = tmp_path / "small.yaml"
+    small.write_text("model:\n  latent: 16\n  hidden: 16\n")
+    logs = [SHORT, mavgen.sample_flight(tmp_path / "other.tlog", duration_s=40, rate_hz=20, seed=5)]
     cals = []
     for name in ("a.pt", "b.pt"):
-        r = _cli(mdk_mav_exe, "train", *logs, "-o", tmp_path / name, "--epochs", "1", "--seed", "4",
-                 "--no-progress", "--json")
-        assert r.returncode == 0, r.stderr
-        rep = json.loads(r.stdout)
+        capsys.readouterr()
+        rc = cli.main(["train", *map(str, logs), "-o", str(tmp_path / name), "--epochs", "1", "--seed", "4",
+                       "--no-progress", "--json", "-c", str(small)])
+        out = capsys.readouterr()
+        assert rc == 0, out.err
+        rep = json.loads(out.out)
         cals.append(checkpoint.load(tmp_path / name).meta["calibration"])
         assert rep["calibration"]["flights"] == rep["validation"]["flights"]
         assert rep["calibration"]["method"] == "held-out flights"
