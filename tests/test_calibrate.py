@@ -170,11 +170,30 @@ def _cli(exe, *args):
     return subprocess.run([str(exe), *map(str, args)], capture_output=True, text=True, timeout=900)
 
 
-def test_calibrate_command_end_to_end(tmp_path, mdk_mav_exe):
-    src = checkpoint.default_model_path()
+@pytest.fixture(scope="module")
+def dmdc_model(tmp_path_factory):
+    """(model, its training flight): a DMDc twin (a ridge fit: no epochs) trained on tlogs/val_nominal.tlog,
+    in process. Read only: a test that writes to it works on a copy. (2026-12-23, for the suite's time:
+    `calibrate` on the bundled MDK spent ~40 s of the test in its H-step rollouts; what the command does
+    with a model - scales, notes, CUSUM, the .bak, the refusals - is the same for any kind. A small 1-epoch
+    MDK on a synthetic flight fitted sample_short.tlog too poorly: its CUSUM could not get to 0 alarms.)"""
+    from mdk_mav import cli
+
+    d = tmp_path_factory.mktemp("dmdc_model")
+    flight = TLOGS / "val_nominal.tlog"
+    model = d / "dmdc.pt"
+    assert cli.main(["train", str(flight), "--model", "dmdc", "-o", str(model), "--no-progress",
+                     "--threads", "1"]) == 0
+    return model, flight
+
+
+def test_calibrate_command_end_to_end(tmp_path, mdk_mav_exe, dmdc_model, capsys):
+    from mdk_mav import cli
+
+    src, trained_on = dmdc_model
     model = tmp_path / "m.pt"
     model.write_bytes(src.read_bytes())
-    r = _cli(mdk_mav_exe, "calibrate", model, SHORT, "--json")
+    r = _cli(mdk_mav_exe, "calibrate", model, SHORT, "--json")  # the console script, as a user runs it
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert out["flights"] == ["sample_short.tlog"] and out["method"].startswith("calibrate")
@@ -184,14 +203,20 @@ def test_calibrate_command_end_to_end(tmp_path, mdk_mav_exe):
     assert any("too few to show a false-alarm rate of 1 per hour" in n for n in cal["notes"])
     cu = cal["detector"]["cusum"]
     assert cu["k"] == 2.0 and cu["h"] > 0 and cu["alarms"] == {"sample_short.tlog": 0}
-    # the model's own training flight is refused, one line, exit 2, nothing written
-    r = _cli(mdk_mav_exe, "calibrate", model, TLOGS / "train_nominal.tlog", "-o", tmp_path / "x.pt")
-    assert r.returncode == 2 and "trained on this flight" in r.stderr and len(r.stderr.splitlines()) == 1
-    assert not (tmp_path / "x.pt").exists()
-    r = _cli(mdk_mav_exe, "calibrate", model, SHORT, "--budget", "0", "-o", tmp_path / "x.pt")
-    assert r.returncode == 2 and "--budget" in r.stderr
-    r = _cli(mdk_mav_exe, "--preset", "paper", "calibrate", model, SHORT, "-o", tmp_path / "x.pt")
-    assert r.returncode == 2 and "credibility.calibration is off" in r.stderr
+
+    # the refusals, in process (cli.main is what the console script runs): one line, exit 2, nothing written
+    def refused(*argv):
+        capsys.readouterr()
+        rc = cli.main([*map(str, argv)])
+        err = [x for x in capsys.readouterr().err.splitlines() if x.strip() and not x.startswith("{")]
+        assert rc == 2 and len(err) == 1 and not (tmp_path / "x.pt").exists(), (rc, err)
+        return err[0]
+
+    # the model's own training flight
+    assert "trained on this flight" in refused("calibrate", model, trained_on, "-o", tmp_path / "x.pt")
+    assert "--budget" in refused("calibrate", model, SHORT, "--budget", "0", "-o", tmp_path / "x.pt")
+    assert "credibility.calibration is off" in refused("--preset", "paper", "calibrate", model, SHORT, "-o",
+                                                       tmp_path / "x.pt")
 
 
 def test_train_calibrates_on_held_out_flights_same_seed_same_scales(tmp_path, capsys, monkeypatch):
