@@ -285,20 +285,23 @@ def segments_pose_mse(f, segs):
     return float(np.mean([pose_mse(f, X) for X in segs]))  # equal-length segments: the pooled MSE
 
 
-@pytest.mark.parametrize(("cls", "flights"), [(MDK, 120), (KoopmanAE, 160)])
-def test_deep_koopman_learns_linear_system(cls, flights):
+@pytest.mark.parametrize(("cls", "flights", "epochs"), [(MDK, 120, 15), (KoopmanAE, 160, 20)])
+def test_deep_koopman_learns_linear_system(cls, flights, epochs):
     """Pose prediction (normalized MSE) on fresh flights of a fully linear system with control must be
     < 1e-3, and the Koopman structure must carry it: persistence is > 20x worse and zeroing K_u
     destroys the fit. One-step L3 (rollout_steps 1, the paper's loss): the metric is one-step error.
-    Measured (1 thread, these seeds): MDK 2.1e-4, Koopman AE 2.4e-4, persistence 4.1e-2, K_u zeroed
-    ~0.1; other seeds 1.6e-4..2.9e-4 and 3.7e-4..4.1e-4 (docs/MODEL.md). Data size matters more than
-    epochs - the gap is generalization to fresh initial states - and the single-layer AE is the one that
-    needs more flights (120: 4.4e-4..7.7e-4); MDK's epochs cost more, so it gets fewer to stay fast."""
+    Epochs cut from 30 for the suite's time (2026-12-23, 1 thread, loaded 2-core box, train.seed 0..3):
+    MDK at 15 epochs 3.5e-4..4.8e-4, Koopman AE at 20 epochs 3.6e-4 (seed 0) / 4.4e-4 (seed 3), at 15
+    5.0e-4..5.3e-4 (too close to the bar to keep); persistence 3.4e-2, K_u zeroed 4.3e-2..5.7e-2: each
+    bound still has a 2x or wider margin and each fails for a model that does not learn the system
+    (30 epochs: MDK 2.1e-4, AE 2.4e-4, docs/MODEL.md). Data size matters more than epochs - the gap is
+    generalization to fresh initial states - and the single-layer AE is the one that needs more flights
+    (120: 4.4e-4..7.7e-4); MDK's epochs cost more, so it gets fewer to stay fast."""
     train, fresh = oscillator_system(flights, 40, 1), oscillator_system(24, 40, 2)
     mc = ModelConfig(kind=cls.kind, formulation="absolute", dropout=0.0, taus=[1, 2], lengths=[2, 2])
     torch.manual_seed(0)
     f = cls(mc)
-    fit(f, train, None, TrainConfig(epochs=30, lr=3e-3, patience=50, rollout_steps=1), progress=False)
+    fit(f, train, None, TrainConfig(epochs=epochs, lr=3e-3, patience=50, rollout_steps=1), progress=False)
     mse = segments_pose_mse(f, fresh)
     p = Persistence()
     p.fit_normalization(train)
