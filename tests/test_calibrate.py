@@ -208,7 +208,8 @@ def test_calibrate_command_end_to_end(tmp_path, mdk_mav_exe, dmdc_model, capsys)
     def refused(*argv):
         capsys.readouterr()
         rc = cli.main([*map(str, argv)])
-        err = [x for x in capsys.readouterr().err.splitlines() if x.strip() and not x.startswith("{")]
+        # the paper preset's info line about its research keys is a log line, not the error
+        err = [x for x in capsys.readouterr().err.splitlines() if "config_research_keys" not in x]
         assert rc == 2 and len(err) == 1 and not (tmp_path / "x.pt").exists(), (rc, err)
         return err[0]
 
@@ -219,14 +220,16 @@ def test_calibrate_command_end_to_end(tmp_path, mdk_mav_exe, dmdc_model, capsys)
                                                        tmp_path / "x.pt")
 
 
-def test_train_calibrates_on_held_out_flights_same_seed_same_scales(tmp_path, capsys, monkeypatch):
+def test_train_calibrates_on_held_out_flights_same_seed_same_scales(tmp_path, capsys, monkeypatch,
+                                                                     mdk_mav_exe):
     """Two flights: one trained on, one held out whole (train.val_split flights); the calibration is made
     on the held-out one only, and a second training with the same seed gives the same scales.
     What is checked is where the calibration comes from and that it is deterministic, not the model's size
-    nor the flights' length, so (2026-12-23, for the suite's time): in process (the console script's own run
-    is test_calibrate_command_end_to_end's), a small MDK (latent / hidden 16, as test_distributed's) and a
-    40 s synthetic second flight in place of the 4-minute val_nominal.tlog (the calibration replays the
-    twin over the held-out flight: that replay, not the epoch, was most of the test's 67 s)."""
+    nor the flights' length, so (2026-12-23, for the suite's time): the first run in process, the second
+    through the console script (determinism across processes, as before), a small MDK (latent / hidden
+    16, as test_distributed's) and a 40 s synthetic second flight in place of the 4-minute
+    val_nominal.tlog (the calibration replays the twin over the held-out flight: that replay, not the
+    epoch, was most of the test's 67 s)."""
     import mavgen
 
     from mdk_mav import cli
@@ -237,12 +240,18 @@ def test_train_calibrates_on_held_out_flights_same_seed_same_scales(tmp_path, ca
     logs = [SHORT, mavgen.sample_flight(tmp_path / "other.tlog", duration_s=40, rate_hz=20, seed=5)]
     cals = []
     for name in ("a.pt", "b.pt"):
-        capsys.readouterr()
-        rc = cli.main(["train", *map(str, logs), "-o", str(tmp_path / name), "--epochs", "1", "--seed", "4",
-                       "--no-progress", "--json", "-c", str(small)])
-        out = capsys.readouterr()
-        assert rc == 0, out.err
-        rep = json.loads(out.out)
+        argv = ["train", *map(str, logs), "-o", str(tmp_path / name), "--epochs", "1", "--seed", "4",
+                "--no-progress", "--json", "-c", str(small)]
+        if name == "a.pt":  # in process
+            capsys.readouterr()
+            rc = cli.main(argv)
+            out = capsys.readouterr()
+            assert rc == 0, out.err
+            rep = json.loads(out.out)
+        else:  # the console script, another process: same seed, same scales across processes too
+            r = _cli(mdk_mav_exe, *argv)
+            assert r.returncode == 0, r.stderr
+            rep = json.loads(r.stdout)
         cals.append(checkpoint.load(tmp_path / name).meta["calibration"])
         assert rep["calibration"]["flights"] == rep["validation"]["flights"]
         assert rep["calibration"]["method"] == "held-out flights"
