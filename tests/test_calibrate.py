@@ -170,11 +170,30 @@ def _cli(exe, *args):
     return subprocess.run([str(exe), *map(str, args)], capture_output=True, text=True, timeout=900)
 
 
-def test_calibrate_command_end_to_end(tmp_path, mdk_mav_exe):
-    src = checkpoint.default_model_path()
+@pytest.fixture(scope="module")
+def dmdc_model(tmp_path_factory):
+    """(model, its training flight): a DMDc twin (a ridge fit: no epochs) trained on tlogs/val_nominal.tlog,
+    in process. Read only: a test that writes to it works on a copy. (2026-12-23, for the suite's time:
+    `calibrate` on the bundled MDK spent ~40 s of the test in its H-step rollouts; what the command does
+    with a model - scales, notes, CUSUM, the .bak, the refusals - is the same for any kind. A small 1-epoch
+    MDK on a synthetic flight fitted sample_short.tlog too poorly: its CUSUM could not get to 0 alarms.)"""
+    from mdk_mav import cli
+
+    d = tmp_path_factory.mktemp("dmdc_model")
+    flight = TLOGS / "val_nominal.tlog"
+    model = d / "dmdc.pt"
+    assert cli.main(["train", str(flight), "--model", "dmdc", "-o", str(model), "--no-progress",
+                     "--threads", "1"]) == 0
+    return model, flight
+
+
+def test_calibrate_command_end_to_end(tmp_path, mdk_mav_exe, dmdc_model, capsys):
+    from mdk_mav import cli
+
+    src, trained_on = dmdc_model
     model = tmp_path / "m.pt"
     model.write_bytes(src.read_bytes())
-    r = _cli(mdk_mav_exe, "calibrate", model, SHORT, "--json")
+    r = _cli(mdk_mav_exe, "calibrate", model, SHORT, "--json")  # the console script, as a user runs it
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert out["flights"] == ["sample_short.tlog"] and out["method"].startswith("calibrate")
@@ -184,26 +203,55 @@ def test_calibrate_command_end_to_end(tmp_path, mdk_mav_exe):
     assert any("too few to show a false-alarm rate of 1 per hour" in n for n in cal["notes"])
     cu = cal["detector"]["cusum"]
     assert cu["k"] == 2.0 and cu["h"] > 0 and cu["alarms"] == {"sample_short.tlog": 0}
-    # the model's own training flight is refused, one line, exit 2, nothing written
-    r = _cli(mdk_mav_exe, "calibrate", model, TLOGS / "train_nominal.tlog", "-o", tmp_path / "x.pt")
-    assert r.returncode == 2 and "trained on this flight" in r.stderr and len(r.stderr.splitlines()) == 1
-    assert not (tmp_path / "x.pt").exists()
-    r = _cli(mdk_mav_exe, "calibrate", model, SHORT, "--budget", "0", "-o", tmp_path / "x.pt")
-    assert r.returncode == 2 and "--budget" in r.stderr
-    r = _cli(mdk_mav_exe, "--preset", "paper", "calibrate", model, SHORT, "-o", tmp_path / "x.pt")
-    assert r.returncode == 2 and "credibility.calibration is off" in r.stderr
+
+    # the refusals, in process (cli.main is what the console script runs): one line, exit 2, nothing written
+    def refused(*argv):
+        capsys.readouterr()
+        rc = cli.main([*map(str, argv)])
+        # the paper preset's info line about its research keys is a log line, not the error
+        err = [x for x in capsys.readouterr().err.splitlines() if "config_research_keys" not in x]
+        assert rc == 2 and len(err) == 1 and not (tmp_path / "x.pt").exists(), (rc, err)
+        return err[0]
+
+    # the model's own training flight
+    assert "trained on this flight" in refused("calibrate", model, trained_on, "-o", tmp_path / "x.pt")
+    assert "--budget" in refused("calibrate", model, SHORT, "--budget", "0", "-o", tmp_path / "x.pt")
+    assert "credibility.calibration is off" in refused("--preset", "paper", "calibrate", model, SHORT, "-o",
+                                                       tmp_path / "x.pt")
 
 
-def test_train_calibrates_on_held_out_flights_same_seed_same_scales(tmp_path, mdk_mav_exe):
+def test_train_calibrates_on_held_out_flights_same_seed_same_scales(tmp_path, capsys, monkeypatch,
+                                                                     mdk_mav_exe):
     """Two flights: one trained on, one held out whole (train.val_split flights); the calibration is made
-    on the held-out one only, and a second training with the same seed gives the same scales."""
-    logs = [SHORT, TLOGS / "val_nominal.tlog"]
+    on the held-out one only, and a second training with the same seed gives the same scales.
+    What is checked is where the calibration comes from and that it is deterministic, not the model's size
+    nor the flights' length, so (2026-12-23, for the suite's time): the first run in process, the second
+    through the console script (determinism across processes, as before), a small MDK (latent / hidden
+    16, as test_distributed's) and a 40 s synthetic second flight in place of the 4-minute
+    val_nominal.tlog (the calibration replays the twin over the held-out flight: that replay, not the
+    epoch, was most of the test's 67 s)."""
+    import mavgen
+
+    from mdk_mav import cli
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    small = tmp_path / "small.yaml"
+    small.write_text("model:\n  latent: 16\n  hidden: 16\n")
+    logs = [SHORT, mavgen.sample_flight(tmp_path / "other.tlog", duration_s=40, rate_hz=20, seed=5)]
     cals = []
     for name in ("a.pt", "b.pt"):
-        r = _cli(mdk_mav_exe, "train", *logs, "-o", tmp_path / name, "--epochs", "1", "--seed", "4",
-                 "--no-progress", "--json")
-        assert r.returncode == 0, r.stderr
-        rep = json.loads(r.stdout)
+        argv = ["train", *map(str, logs), "-o", str(tmp_path / name), "--epochs", "1", "--seed", "4",
+                "--no-progress", "--json", "-c", str(small)]
+        if name == "a.pt":  # in process
+            capsys.readouterr()
+            rc = cli.main(argv)
+            out = capsys.readouterr()
+            assert rc == 0, out.err
+            rep = json.loads(out.out)
+        else:  # the console script, another process: same seed, same scales across processes too
+            r = _cli(mdk_mav_exe, *argv)
+            assert r.returncode == 0, r.stderr
+            rep = json.loads(r.stdout)
         cals.append(checkpoint.load(tmp_path / name).meta["calibration"])
         assert rep["calibration"]["flights"] == rep["validation"]["flights"]
         assert rep["calibration"]["method"] == "held-out flights"
