@@ -284,7 +284,9 @@ def test_the_guard_holds_an_evolution_that_costs_nominal_credibility(tmp_path):
     torch.manual_seed(0)
     with torch.no_grad():
         for p in worse.parameters():
-            p.add_(0.2 * p.abs().mean() * torch.randn_like(p))  # ratio 1.34, 25 % below gamma (base 7 %)
+            # ratio 1.57, 62 % below gamma (base 1.5 %) on the 8-epoch bundled model (2026-12-23; 0.2 x the
+            # mean weight, which gave ratio 1.34 and 25 % on the older model, gives this one 1.04 and 1.7 %)
+            p.add_(0.5 * p.abs().mean() * torch.randn_like(p))
     cfg = Config().replace("persist", state_dir=str(tmp_path / "state"), save_every=1, max_drift=100.0)
     twin = type("T", (), {"model": base, "counters": {"kept": 1, "accepted": 1}})()
     s = Saver(cfg, CheckpointStore(tmp_path / "state"), twin, base, rate_hz=float(base.meta["rate_hz"]))

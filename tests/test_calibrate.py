@@ -126,10 +126,13 @@ def test_recomputed_c_is_the_twins(bundled):
     # 2026-12-23) bounds the twin's C by its error ratio to the kinematic prior, whatever the scales
     run = batch.run_twin(prep.model, prep.cfg.replace("credibility", versus_prior="off"), prep.series)
     capped = batch.run_twin(prep.model, prep.cfg, prep.series).C
-    # the twin's own scales: the bundled model's calibrated ones since 2026-12-23 (base x 1.2), not the base
+    # the twin's own scales: the bundled model's calibrated ones since 2026-12-23 (base x its calibration
+    # factor: 1.2 for the 20-epoch model, 1.1 for the 8-epoch one bundled that evening), not the base
     b = scales_from_model(prep.model, prep.cfg.credibility)
     assert CredibilityMeter.from_model(prep.model, prep.cfg.credibility).calibrated
-    assert b["error_scale"] == pytest.approx(1.2 * calibration.base_scales(bundled, cfg)["error_scale"])
+    factor = float(bundled.meta["calibration"]["factor"])
+    assert factor > 1.0 and b["error_scale"] == pytest.approx(
+        factor * calibration.base_scales(bundled, cfg)["error_scale"])
     c = ca.credibility_series(fl, cfg.credibility.alpha, b["error_scale"], b["seq_scale"], b["horizon_scale"])
     assert np.array_equal(np.isfinite(c), np.isfinite(run.C)) and np.isfinite(c).sum() > 300
     assert np.nanmax(np.abs(c - run.C)) < 1e-9
