@@ -379,9 +379,9 @@ def test_horizon_calibration_detects_wind():
             assert not len(first)
 
 
-@pytest.mark.xfail(strict=True, reason="known (2026-12-23): the 8-epoch bundled model's CUSUM alarms twice on "
-                   "fault_wind's nominal stretch (1.2 s after take-off and at 52 s); the 20-epoch one did not "
-                   "but had the motors' sign wrong (docs/MODEL.md B)")
+@pytest.mark.xfail(strict=True, reason="known (2026-12-23): the 8-epoch bundled model's CUSUM alarms twice "
+                   "on fault_wind's nominal stretch (1.2 s after take-off and at 52 s); the 20-epoch one did "
+                   "not but had the motors' sign wrong (docs/MODEL.md B)")
 def test_no_cusum_alarm_before_the_wind_onset():
     """What an operator is promised: no alarm on the nominal part of a flight (the wind starts at 70 s)."""
     import json
