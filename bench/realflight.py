@@ -98,7 +98,7 @@ ROLLOUT_S = 0.5
 TARGET_1, TARGET_H = 0.85, 0.7
 SOURCES = ("model/forecaster.py", "model/mdk.py", "model/baselines.py", "model/features.py",
            "training/fit.py", "training/pipeline.py", "model/kernel.py", "config.py", "state/segments.py",
-           "model/settings.py", "training/settings.py", "state/settings.py")  # defaults: settings.py
+           "settings/model.py", "settings/train.py", "settings/state.py")  # defaults: settings.py
 
 
 def default_logs() -> Path:

@@ -65,7 +65,7 @@ RECIPES = {
     "W": W,  # bench/realflight.py recipe W without its 10 Hz delays (set model.taus for them)
 }
 SRC = ("model/forecaster.py", "model/mdk.py", "model/baselines.py", "model/features.py", "training/fit.py",
-       "training/pipeline.py", "config.py", "model/settings.py", "training/settings.py", "layout.py")
+       "training/pipeline.py", "config.py", "settings/model.py", "settings/train.py", "layout.py")
 ROLLOUT_S = 0.5
 
 

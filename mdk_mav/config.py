@@ -1,21 +1,24 @@
 """The one config object: the composition of the sections, the presets, loading and validation.
 
-Each section is a dataclass declared beside the code that reads it (MAVProxy's way: a module declares its
-own settings), with the ``_f`` field helper of mdk_mav/settings_base.py:
+Each section is a dataclass in its own file of mdk_mav/settings/, named for the package that reads it
+(MAVProxy's way, a module's settings declared in one place of their own), with the ``_f`` field helper of
+mdk_mav/settings/base.py:
 
-    state        mdk_mav/state/settings.py        StateConfig
-    model        mdk_mav/model/settings.py        ModelConfig
-    train        mdk_mav/training/settings.py     TrainConfig
-    credibility  mdk_mav/credibility/settings.py  CredibilityConfig
-    evolution    mdk_mav/twin/settings.py         EvolutionConfig
-    link, gcs, persist  mdk_mav/daemon/settings.py  LinkConfig, GcsConfig, PersistConfig
-    log          mdk_mav/log_settings.py          LogConfig
+    state               mdk_mav/settings/state.py        StateConfig        (state/)
+    model               mdk_mav/settings/model.py        ModelConfig        (model/)
+    train               mdk_mav/settings/train.py        TrainConfig        (training/, the model's loss)
+    credibility         mdk_mav/settings/credibility.py  CredibilityConfig  (credibility/)
+    evolution           mdk_mav/settings/evolution.py    EvolutionConfig    (twin/)
+    link, gcs, persist  mdk_mav/settings/daemon.py       LinkConfig, GcsConfig, PersistConfig (daemon/)
+    log                 mdk_mav/settings/log.py          LogConfig          (log.py)
 
-Those modules import only settings_base (a leaf of the Base layer, tests/test_layers.py), so anyone may
-import them; this module re-exports every class (``from mdk_mav.config import ModelConfig`` works). Their
-fields are the one source of defaults. configs/reference.yaml lists and explains every key (a test checks
-it equals ``Config()``); configs/default.yaml holds only the keys an operator touches on a new vehicle.
-Any key left out of a file takes its default, so a file never has to repeat them.
+They sit in one folder on the Base floor rather than inside their packages because the model reads
+train.* (its loss) and this module composes them all: inside training/ or daemon/ those imports would run
+back up the floors (farm-studio look, 2026-12-23: 8 such arrows). They import only settings/base.py, so
+anyone may import them; this module re-exports every class (``from mdk_mav.config import ModelConfig``
+works). Their fields are the one source of defaults. configs/reference.yaml lists and explains every key
+(a test checks it equals ``Config()``); configs/default.yaml holds only the keys an operator touches on a
+new vehicle. Any key left out of a file takes its default, so a file never has to repeat them.
 
 Operator keys and research keys: a field declared ``research=True`` selects a method variant (the paper's
 method or an ablation of docs/MODEL.md / docs/CREDIBILITY.md), not a value set for a vehicle. They are
@@ -48,15 +51,15 @@ from typing import Any
 import yaml
 
 from mdk_mav import yaml_bounds
-from mdk_mav.credibility.settings import CredibilityConfig
-from mdk_mav.daemon.settings import GcsConfig, LinkConfig, PersistConfig
 from mdk_mav.errors import ConfigError
-from mdk_mav.log_settings import LogConfig
-from mdk_mav.model.settings import ModelConfig
-from mdk_mav.settings_base import _f, is_research
-from mdk_mav.state.settings import StateConfig
-from mdk_mav.training.settings import TrainConfig
-from mdk_mav.twin.settings import EvolutionConfig
+from mdk_mav.settings.base import _f, is_research
+from mdk_mav.settings.credibility import CredibilityConfig
+from mdk_mav.settings.daemon import GcsConfig, LinkConfig, PersistConfig
+from mdk_mav.settings.evolution import EvolutionConfig
+from mdk_mav.settings.log import LogConfig
+from mdk_mav.settings.model import ModelConfig
+from mdk_mav.settings.state import StateConfig
+from mdk_mav.settings.train import TrainConfig
 
 # the sections, each declared beside the code that reads it; re-exported: `from mdk_mav.config import
 # ModelConfig` keeps working

@@ -11,8 +11,8 @@ from pathlib import Path
 import yaml
 
 from mdk_mav import cli, config
-from mdk_mav.credibility.settings import CredibilityConfig
-from mdk_mav.model.settings import ModelConfig
+from mdk_mav.settings.credibility import CredibilityConfig
+from mdk_mav.settings.model import ModelConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_YAML = ROOT / "configs" / "default.yaml"
@@ -82,14 +82,14 @@ def test_research_changes_names_only_research_keys_off_their_defaults():
 
 
 def test_sections_are_declared_beside_their_code_and_re_exported():
-    assert config.ModelConfig is ModelConfig and ModelConfig.__module__ == "mdk_mav.model.settings"
+    assert config.ModelConfig is ModelConfig and ModelConfig.__module__ == "mdk_mav.settings.model"
     assert config.CredibilityConfig is CredibilityConfig
     owners = {s: typing.get_type_hints(config.Config)[s].__module__ for s in config.SECTIONS}
-    assert owners == {"state": "mdk_mav.state.settings", "model": "mdk_mav.model.settings",
-                      "train": "mdk_mav.training.settings", "credibility": "mdk_mav.credibility.settings",
-                      "evolution": "mdk_mav.twin.settings", "link": "mdk_mav.daemon.settings",
-                      "gcs": "mdk_mav.daemon.settings", "persist": "mdk_mav.daemon.settings",
-                      "log": "mdk_mav.log_settings"}
+    assert owners == {"state": "mdk_mav.settings.state", "model": "mdk_mav.settings.model",
+                      "train": "mdk_mav.settings.train", "credibility": "mdk_mav.settings.credibility",
+                      "evolution": "mdk_mav.settings.evolution", "link": "mdk_mav.settings.daemon",
+                      "gcs": "mdk_mav.settings.daemon", "persist": "mdk_mav.settings.daemon",
+                      "log": "mdk_mav.settings.log"}
     fusion = next(f for f in dataclasses.fields(ModelConfig) if f.name == "fusion")
     assert fusion.metadata["research"] is True and fusion.metadata["choices"] == ("softmax", "free", "concat")
 

@@ -119,7 +119,7 @@ def _persistence_with_stats():
     import torch
 
     from mdk_mav.model.baselines import Persistence
-    from mdk_mav.model.settings import ModelConfig
+    from mdk_mav.settings.model import ModelConfig
 
     # history 1, the hand numbers' (the relative formulation these were written for; 2026-12-23: under the
     # default damped one every model, persistence too, reads two samples)

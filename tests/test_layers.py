@@ -102,17 +102,17 @@ def test_no_circle_between_files():
 
 
 def _is_settings(rel: str) -> bool:
-    return rel in ("mdk_mav/settings_base.py", "mdk_mav/log_settings.py") or rel.endswith("/settings.py")
+    return rel.startswith("mdk_mav/settings/")
 
 
 def test_settings_modules_are_leaves_on_base():
-    """A section declared beside its code (mdk_mav/*/settings.py) is Base, so any layer may import it - and
+    """A section of mdk_mav/settings/ is Base, so any layer may import it - and
     so it may import nothing but the field helper, or a lower layer would reach a higher one through it."""
     found = [rel for _, rel in _sources() if _is_settings(rel)]
-    assert "mdk_mav/model/settings.py" in found and "mdk_mav/settings_base.py" in found
+    assert "mdk_mav/settings/model.py" in found and "mdk_mav/settings/base.py" in found
     for path, rel in _sources():
         if not _is_settings(rel):
             continue
         assert _part_of(rel) == "Base", f"{rel} is not on Base in docs/whiteboard.json"
         imported = {f for _, f in _imports(path)}
-        assert imported <= {"mdk_mav/settings_base.py"}, f"{rel} imports {sorted(imported)}"
+        assert imported <= {"mdk_mav/settings/base.py"}, f"{rel} imports {sorted(imported)}"

@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 
 from mdk_mav import layout
-from mdk_mav.credibility.settings import CredibilityConfig
 from mdk_mav.errors import ConfigError
+from mdk_mav.settings.credibility import CredibilityConfig
 
 # The quad's channels (mdk_mav.layout); the functions below take the frame's n_motors.
 POSE_CHANNELS = (4, 5, 6, 7, 8, 9)

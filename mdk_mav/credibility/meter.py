@@ -14,7 +14,7 @@ from mdk_mav.credibility.formulas import SEQ_MODES, combined_error, credibility,
 from mdk_mav.credibility.noise import NoiseMeter
 from mdk_mav.credibility.rolling import RollingMean
 from mdk_mav.credibility.scales import calibrated_scales, scales_from_model
-from mdk_mav.credibility.settings import CredibilityConfig
+from mdk_mav.settings.credibility import CredibilityConfig
 
 
 class CredibilityMeter:

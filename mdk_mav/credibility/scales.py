@@ -18,9 +18,9 @@ from mdk_mav.credibility.formulas import (
     channel_indices,
     horizon_error_channels,
 )
-from mdk_mav.credibility.settings import CredibilityConfig
 from mdk_mav.credibility.terms import horizon_predictions, inverse_std
 from mdk_mav.errors import CheckpointError, ConfigError
+from mdk_mav.settings.credibility import CredibilityConfig
 
 
 def _mean(stats: Any) -> float | None:

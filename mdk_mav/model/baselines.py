@@ -17,7 +17,7 @@ from mdk_mav.model import features as ft
 from mdk_mav.model.batches import slices
 from mdk_mav.model.forecaster import Forecaster
 from mdk_mav.model.kernel import LinearKernel
-from mdk_mav.model.settings import ModelConfig
+from mdk_mav.settings.model import ModelConfig
 
 
 class _Fixed(Forecaster):

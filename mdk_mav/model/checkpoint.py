@@ -221,7 +221,7 @@ def stored_reference(model) -> list | None:
 # ---- checks at load (issue 23): a damaged or absurd checkpoint is refused with one line ---------------
 
 CHECKSUM_SUFFIX = ".sha256"  # the bundled model's checksum file, next to it (mdk_mav/data/)
-MAX_RATE_HZ = 1000.0  # state.max_rate_hz's own bound (state/settings.py)
+MAX_RATE_HZ = 1000.0  # state.max_rate_hz's own bound (settings/state.py)
 
 
 def bundled_checksum_path() -> Path:

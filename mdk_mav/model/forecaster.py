@@ -63,8 +63,8 @@ from mdk_mav.model import features as ft
 from mdk_mav.model.batches import CHUNK
 from mdk_mav.model.extras import note_missing
 from mdk_mav.model.kernel import Kernel
-from mdk_mav.model.settings import ModelConfig
-from mdk_mav.training.settings import TrainConfig
+from mdk_mav.settings.model import ModelConfig
+from mdk_mav.settings.train import TrainConfig
 
 
 def check_states(X, dim: int = 10) -> np.ndarray:

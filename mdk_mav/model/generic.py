@@ -42,7 +42,7 @@ import torch
 
 from mdk_mav import layout
 from mdk_mav.model.forecaster import Forecaster
-from mdk_mav.model.settings import ModelConfig
+from mdk_mav.settings.model import ModelConfig
 
 LABEL = "generic: not a twin of this vehicle"
 # bench/generic.py --fit (2026-12-23): tau_pos, tau_att on simulated flights at 10/20/30/50 Hz; w_vel,

@@ -61,7 +61,7 @@ from torch import nn
 from mdk_mav.model import features as ft
 from mdk_mav.model.forecaster import Forecaster
 from mdk_mav.model.kernel import LatentKernel, as_numpy, linear_pairs
-from mdk_mav.model.settings import ModelConfig
+from mdk_mav.settings.model import ModelConfig
 
 
 @dataclass

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mdk_mav.settings.state import StateConfig
 from mdk_mav.state.onboard import motor_info, plan_onboard, read
-from mdk_mav.state.settings import StateConfig
 
 
 def mavlink_records(path: str | Path, kind: str, cfg: StateConfig) -> list:

@@ -45,12 +45,12 @@ from collections.abc import Iterable
 import numpy as np
 
 from mdk_mav import log
+from mdk_mav.settings.state import StateConfig
 from mdk_mav.state import geo
 from mdk_mav.state.assembly_inputs import AssemblerInputs, scale_pwm  # noqa: F401  (scale_pwm: re-exported)
 from mdk_mav.state.checks import sample_problem
 from mdk_mav.state.extras import ExtraHold
 from mdk_mav.state.series import Sample
-from mdk_mav.state.settings import StateConfig
 
 logger = log.get(__name__)
 

@@ -30,8 +30,8 @@ from pathlib import Path
 import numpy as np
 
 from mdk_mav import __version__, log
+from mdk_mav.settings.state import StateConfig
 from mdk_mav.state.series import Segment, StateSeries
-from mdk_mav.state.settings import StateConfig
 
 logger = log.get(__name__)
 

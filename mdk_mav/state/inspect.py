@@ -15,10 +15,10 @@ from collections import Counter
 from pathlib import Path
 
 from mdk_mav import STATE_FIELDS
+from mdk_mav.settings.state import StateConfig
 from mdk_mav.sources.tlog import MAV_AUTOPILOT_INVALID, iter_tlog
 from mdk_mav.state.health_log import events as events_from_log
 from mdk_mav.state.inspect_signals import extras_onboard, extras_tlog, format_lines, health_block
-from mdk_mav.state.settings import StateConfig
 
 ARMED_FLAG = 128  # MAV_MODE_FLAG_SAFETY_ARMED
 _STREAMS = ("SERVO_OUTPUT_RAW", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT", "ATTITUDE")

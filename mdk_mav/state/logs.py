@@ -13,10 +13,10 @@ import numpy as np
 
 from mdk_mav import log
 from mdk_mav.errors import InputError
+from mdk_mav.settings.state import StateConfig
 from mdk_mav.state.assembly import StateAssembler, auto_rate, median_rate
 from mdk_mav.state.checks import counter_warnings, require_samples
 from mdk_mav.state.series import Collect, StateSeries
-from mdk_mav.state.settings import StateConfig
 
 logger = log.get(__name__)
 

@@ -18,8 +18,8 @@ import numpy as np
 
 from mdk_mav import log
 from mdk_mav.errors import InputError
+from mdk_mav.settings.state import StateConfig
 from mdk_mav.sources.onboard import OnboardLog
-from mdk_mav.state.settings import StateConfig
 
 logger = log.get(__name__)
 

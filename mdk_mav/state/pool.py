@@ -25,8 +25,8 @@ from pathlib import Path
 
 from mdk_mav import log
 from mdk_mav.errors import MdkError
+from mdk_mav.settings.state import StateConfig
 from mdk_mav.state.cache import Entry, SegmentCache, content_hash, entry_key
-from mdk_mav.state.settings import StateConfig
 
 logger = log.get(__name__)
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mdk_mav.state.settings import StateConfig
+from mdk_mav.settings.state import StateConfig
 
 ATTITUDE_TARGET_ID, NAV_CONTROLLER_OUTPUT_ID = 83, 62
 EXTRA_IDS = (ATTITUDE_TARGET_ID, NAV_CONTROLLER_OUTPUT_ID)

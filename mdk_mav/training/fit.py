@@ -23,9 +23,9 @@ import torch
 
 from mdk_mav import __version__, log
 from mdk_mav.model.batches import as_arrays
+from mdk_mav.settings.train import TrainConfig
 from mdk_mav.training import loop
 from mdk_mav.training.gate import fit_gate
-from mdk_mav.training.settings import TrainConfig
 
 if TYPE_CHECKING:
     from mdk_mav.model.forecaster import Forecaster

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from mdk_mav.model.metrics import BASELINE_LABELS
-from mdk_mav.model.settings import ModelConfig
+from mdk_mav.settings.model import ModelConfig
 from mdk_mav.training.response import response_line
 
 

@@ -19,7 +19,7 @@ The fine-tune runs the copy in eval mode (dropout off): on 80 samples dropout no
 keeps a replay deterministic. ``Evolver`` runs it inline (``trigger(sync=True)``: a replay, or
 evolution.background off) or in one worker thread; meanwhile the twin keeps predicting with the old model,
 and its ModelSwap (mdk_mav.twin.swap) swaps the new one in (one reference assignment) when ``poll()``
-returns it. Every setting comes from the EvolutionConfig section (twin/settings.py declares it and its
+returns it. Every setting comes from the EvolutionConfig section (settings/evolution.py declares it and its
 defaults).
 The fine-tune itself (the formulas, Adam, the guard) is mdk_mav.twin.finetune.
 """
@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from mdk_mav import log
+from mdk_mav.settings.evolution import EvolutionConfig
 from mdk_mav.twin.finetune import (  # noqa: F401  (re-exported: the fine-tune's public names)
     Adam,
     FinetuneResult,
@@ -43,7 +44,6 @@ from mdk_mav.twin.finetune import (  # noqa: F401  (re-exported: the fine-tune's
     smooth_params,
     split_window,
 )
-from mdk_mav.twin.settings import EvolutionConfig
 
 logger = log.get(__name__)
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from mdk_mav.settings_base import _f
+from mdk_mav.settings.base import _f
 
 
 @dataclass

@@ -1,0 +1,1 @@
+"""The config sections, one file per owning package (mdk_mav/config.py composes them into ``Config``)."""
