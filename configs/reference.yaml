@@ -1,14 +1,14 @@
 # mdk-mav configuration reference: every key, with its built-in default and what it does.
 # configs/default.yaml is the short file an operator starts from; any key of this file can be added to it.
-# Every key is optional: a missing key takes the value shown here (each section declares its defaults beside
-# the code that reads it, mdk_mav/<package>/settings.py, and mdk_mav/config.py composes them; a test keeps
-# this file equal to them). Validated once at start: an unknown key or a bad value is a one-line error
+# Every key is optional: a missing key takes the value shown here (each section declares its defaults in
+# mdk_mav/settings/<owner>.py, one file per package that reads it, and mdk_mav/config.py composes them; a
+# test keeps this file equal to them). Validated once at start: an unknown key or a bad value is a one-line error
 # naming it.
 #
 # Operator keys and research keys: a key whose comment starts with [research] selects a method variant -
 # the paper's method (preset paper) or an ablation docs/MODEL.md / docs/CREDIBILITY.md measures - not a
 # value set for a vehicle; the defaults are the variants chosen there. Its field is declared research=True
-# beside the code that reads it (mdk_mav/<package>/settings.py); configs/default.yaml never holds one. A run
+# in its section's file (mdk_mav/settings/<owner>.py); configs/default.yaml never holds one. A run
 # whose research keys differ from these defaults (your file, --preset paper) names them in one info line at
 # start (config_research_keys).
 
