@@ -2,8 +2,8 @@
 # configs/default.yaml is the short file an operator starts from; any key of this file can be added to it.
 # Every key is optional: a missing key takes the value shown here (each section declares its defaults in
 # mdk_mav/settings/<owner>.py, one file per package that reads it, and mdk_mav/config.py composes them; a
-# test keeps this file equal to them). Validated once at start: an unknown key or a bad value is a one-line error
-# naming it.
+# test keeps this file equal to them). Validated once at start: an unknown key or a bad value is a
+# one-line error naming it.
 #
 # Operator keys and research keys: a key whose comment starts with [research] selects a method variant -
 # the paper's method (preset paper) or an ablation docs/MODEL.md / docs/CREDIBILITY.md measures - not a
