@@ -99,6 +99,7 @@ def step_latencies(cfg, ckpt: Path, samples, busy_mode: bool, pace: float = 1.0)
             if r is not None and r.evolved:
                 swaps.append(ms)
     d.twin.close(timeout=30)
+    d.state_lock.release()  # the next run of this bench opens the same state dir (one daemon per dir)
     return np.array(idle), np.array(busy), dict(d.twin.counters) | {"swap_ms": np.array(swaps)}
 
 
