@@ -168,6 +168,10 @@ def test_clear_events_warn_from_the_uncalibrated_bundled_model(bundled, short, w
         assert t0 <= first[0] <= t0 + 1.1 and first[1].startswith("dynamics changed: H-step error")
         seen = [tt for tt, f in zip(dflt.t, dflt.finding, strict=True) if f and f["text"] == text]
         assert seen and t0 + 0.95 <= seen[0] <= t0 + 1.1
+        # and the operator hears it: a clear event has its own rate limit, so it is not held (and lost, the
+        # event being short) behind the CUSUM's WARNING half a second earlier
+        said = [tt for tt, sev, txt in dflt.statustexts() if sev == WARNING and txt == text]
+        assert said and said[0] == seen[0]
         cfg = cfg.replace("credibility", cusum_h=1e9)
     run = batch.run_twin(bundled, cfg, [(t, X, E)])
     assert run.thrust is None and run.detectors  # uncalibrated: no thrust test, the clear events run

@@ -16,6 +16,7 @@ from mdk_mav.credibility.envelope import conditions
 from mdk_mav.credibility.finding import MAX_TEXT_BYTES
 from mdk_mav.record import CRITICAL, INFO, NOTICE, WARNING
 
+CLEAR_EVENTS = ("tumble", "motor_limit", "setpoint_not_followed")  # credibility/events.py's kinds
 ENV_NOTE = " (outside envelope)"  # on a WARNING / CRITICAL while the twin is outside, where it fits
 # the autopilot's own records a WARNING cites (state/health.py): its WARNING or worse within this many
 # seconds before the twin's (issue 22: the autopilot flagged a GPS glitch 27.9 s before an upset)
@@ -269,10 +270,14 @@ class AlertPolicy:
             for kind, text, covers in say:
                 if kind in self._said:
                     continue
-                k = self._kinds.get("warning")
+                # a clear event (tumble, a motor stopped, a setpoint not followed) has its own rate limit:
+                # behind a CUSUM WARNING sent a second earlier it was held for the interval and, being
+                # short, often lost (2026-12-23: "setpoint not followed" gone behind "dynamics changed")
+                lane = "warning_event" if kind in CLEAR_EVENTS else "warning"
+                k = self._kinds.get(lane)
                 if k is not None and t - k.last_sent < float(self.cfg.gcs.statustext_min_interval_s):
                     break  # rate-limited: said later if it still holds
-                sent = self._emit("warning", t, WARNING, self._warning_text(t, kind, text, note))
+                sent = self._emit(lane, t, WARNING, self._warning_text(t, kind, text, note))
                 if sent:
                     self._said.update((kind, *covers))
                     self._warned = True
