@@ -131,6 +131,38 @@ def vehicle(tlog: Path, connect: str, *args) -> Proc:
     return Proc(argv, env=dict(os.environ, PYTHONUNBUFFERED="1", MAVLINK20="1"))
 
 
+def fly(tmp_path: Path, tlog: Path, event: str, *, model: Path | None = None, speed: float = 2,
+        done_timeout: float = 40.0, settle_s: float = 1.0):
+    """One daemon, one fake vehicle streaming ``tlog`` to it over real UDP and a GCS on its extra output:
+    waits for link-up and the daemon's ``event``, lets the flight end, stops the daemon with SIGTERM.
+    Returns a namespace: rc (the daemon's exit code), event (the awaited one), gcs (closed, its messages
+    kept), d and v (the daemon's and the vehicle's Proc, their events readable)."""
+    import types
+
+    from mavgen import free_udp_port
+
+    port, gport = free_udp_port(), free_udp_port()
+    cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state",
+                    gcs={"extra_output": f"udpout:127.0.0.1:{gport}"})
+    gcs = Gcs(gport)
+    d = daemon(cfg, f"udpin:127.0.0.1:{port}", model)
+    v = None
+    try:
+        d.wait_event("link_connecting", timeout=30)
+        v = vehicle(tlog, f"udpout:127.0.0.1:{port}", "--speed", speed, "--start-delay", 0.3)
+        d.wait_event("link_up", timeout=15)
+        e = d.wait_event(event, timeout=20)
+        v.wait_event("done", which="out", timeout=done_timeout)
+        time.sleep(settle_s)
+        rc = d.stop()
+    finally:
+        d.kill()
+        if v is not None:
+            v.kill()
+        gcs.close()
+    return types.SimpleNamespace(rc=rc, event=e, gcs=gcs, d=d, v=v)
+
+
 def seed_reference(state_dir: Path, tlog: Path, cfg) -> Path:
     """The saver's reference set from a nominal flight, as `mdk-mav export-state ... -o x.npz` writes it."""
     import numpy as np

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import mavgen
 import pytest
-from daemonkit import ROOT, TLOGS, Gcs, Proc, daemon, seed_reference, vehicle, write_cfg
+from daemonkit import ROOT, TLOGS, Gcs, Proc, daemon, fly, seed_reference, vehicle, write_cfg
 from mavgen import free_udp_port
 from pymavlink import mavutil  # MAVLink 2: conftest.py configures the process as the CLI does
 
@@ -487,25 +487,8 @@ def test_daemon_without_a_model_of_this_vehicle_warns_on_a_motor_stop_with_the_a
     if not checkpoint.default_model_path().exists():
         pytest.skip("bundled model not generated yet")
     tlog = _motor_stop_flight(tmp_path / "stop.tlog")
-    port, gport = free_udp_port(), free_udp_port()
-    cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state",
-                    gcs={"extra_output": f"udpout:127.0.0.1:{gport}"})
-    gcs = Gcs(gport)
-    d = daemon(cfg, f"udpin:127.0.0.1:{port}")
-    v = None
-    try:
-        d.wait_event("link_connecting", timeout=30)
-        v = vehicle(tlog, f"udpout:127.0.0.1:{port}", "--speed", 2, "--start-delay", 0.3)
-        d.wait_event("link_up", timeout=15)
-        e = d.wait_event("generic_twin", timeout=20)
-        v.wait_event("done", which="out", timeout=40)
-        time.sleep(1.0)
-        rc = d.stop()
-    finally:
-        d.kill()
-        if v is not None:
-            v.kill()
-        gcs.close()
+    run = fly(tmp_path, tlog, "generic_twin")
+    rc, e, gcs, v = run.rc, run.event, run.gcs, run.v
     assert rc == 0
     assert e["rate_hz"] == pytest.approx(10.0, rel=0.02) and "below the bundled model" in e["why"]
     texts = [(s, t) for _, s, t in gcs.texts()]

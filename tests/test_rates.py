@@ -5,7 +5,6 @@ at or before each grid point), slower streams and another state.rate_hz are refu
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
 import mavgen
@@ -164,28 +163,12 @@ def test_daemon_says_when_the_vehicle_streams_slower_than_the_model(tmp_path):
     """A vehicle that ignores our interval request and streams at 15 Hz, to a daemon run with --model: one
     warning line and a WARNING STATUSTEXT; the twin keeps running on the model's grid (it is not idle).
     (Without --model the generic twin takes over: tests/test_daemon.py.)"""
-    from daemonkit import Gcs, daemon, vehicle, write_cfg
+    from daemonkit import fly
 
     tlog = mavgen.sample_flight(tmp_path / "slow.tlog", 24.0, rate_hz=15.0)
-    port, gport = mavgen.free_udp_port(), mavgen.free_udp_port()
-    cfg = write_cfg(tmp_path / "cfg.yaml", tmp_path / "state",
-                    gcs={"extra_output": f"udpout:127.0.0.1:{gport}"})
-    gcs = Gcs(gport)
-    d = daemon(cfg, f"udpin:127.0.0.1:{port}", model=checkpoint.default_model_path())
-    v = None
-    try:
-        d.wait_event("link_connecting", timeout=30)
-        v = vehicle(tlog, f"udpout:127.0.0.1:{port}", "--speed", 2, "--start-delay", 0.3)
-        d.wait_event("link_up", timeout=15)
-        e = d.wait_event("streams_below_model_rate", timeout=20)
-        v.wait_event("done", which="out", timeout=30)
-        time.sleep(0.5)
-        rc = d.stop()
-    finally:
-        d.kill()
-        if v is not None:
-            v.kill()
-        gcs.close()
+    run = fly(tmp_path, tlog, "streams_below_model_rate", model=checkpoint.default_model_path(),
+              done_timeout=30, settle_s=0.5)
+    rc, e, gcs, d = run.rc, run.event, run.gcs, run.d
     assert rc == 0
     assert e["level"] == "warning" and e["model_hz"] == MODEL_HZ
     assert e["hz"] == pytest.approx(15.0, rel=0.01)  # the autopilot clock: --speed 2 does not change it

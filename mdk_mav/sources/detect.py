@@ -18,6 +18,7 @@ from pathlib import Path
 
 from mdk_mav.errors import InputError
 from mdk_mav.sources.inputs import check_file
+from mdk_mav.sources.tlog_bounds import raw_capture
 
 ULOG_MAGIC = b"ULog\x01\x12\x35"
 DF_HEAD = b"\xa3\x95"
@@ -100,7 +101,7 @@ def detect(path: str | Path) -> Detected:
         # Damage at the very start: a tlog resynchronises on its next record, the others cannot.
         if any(_tlog_like(head, i) for i in _candidates(head)) or (by_ext == "tlog" and _frame_within(p)):
             kind = "tlog"
-        elif _raw_mavlink(head):
+        elif raw_capture(head):
             raise InputError(f"{p}: MAVLink frames without a tlog's 8-byte timestamps (a raw stream "
                              "capture); record a .tlog with a GCS or MAVProxy (--logfile) instead")
         elif by_ext == "tlog":
@@ -146,13 +147,3 @@ def _candidates(head: bytes, limit_n: int = 400):
         n += 1
         i = nxt + 1
 
-
-def _raw_mavlink(head: bytes) -> bool:
-    """Three MAVLink frames back to back from the first byte, with no timestamps between them."""
-    i = 0
-    for _ in range(3):
-        if i + 3 > len(head) or head[i] not in (0xFD, 0xFE):
-            return False
-        n = head[i + 1]
-        i += (12 + n + (13 if head[i + 2] & 1 else 0)) if head[i] == 0xFD else 8 + n
-    return True
