@@ -53,19 +53,12 @@ def physical_gain(u_hover: np.ndarray, direction: np.ndarray, axis: int) -> floa
 
 def response(model, X: np.ndarray, rate: float, delta: float, direction: np.ndarray, axis: int):
     """Implied angular accelerations (rad/s^2) of the model's one-step prediction under the differential,
-    per window ending at each sample with a full history (rows airborne)."""
-    import torch
+    per window ending at each sample with a full history (rows airborne): training/response.py's."""
+    from mdk_mav.training.response import accelerations
 
     Xa = model.check_states(X)
-    Xt = torch.from_numpy(Xa)
     ends = np.arange(model.history - 1, len(Xa) - 1)
-    with torch.no_grad():
-        W = model._windows(Xt, ends)
-        Wp = W.clone()
-        Wp[:, -1, :4] += delta * torch.from_numpy(direction)
-        d = (model._step(Wp) - model._step(W)).numpy()[:, model.n_motors + 3 + axis]
-    dt = 1.0 / rate
-    return 2.0 * d / dt**2, Xa[ends, :4]
+    return accelerations(model, Xa, rate, delta, direction, axis, ends), Xa[ends, :4]
 
 
 def main(argv=None) -> int:

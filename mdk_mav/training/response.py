@@ -27,13 +27,30 @@ def directions(geom: FrameGeometry) -> dict[str, np.ndarray]:
     return out
 
 
+def accelerations(model, X: np.ndarray, rate: float, delta: float, direction: np.ndarray, axis: int,
+                  ends: np.ndarray | None = None) -> np.ndarray:
+    """The change of the predicted angular acceleration (rad/s^2, axis 0 roll / 1 pitch) when the newest
+    row's motor outputs move by ``delta`` along ``direction``, per window ending at ``ends`` (default: every
+    sample with a full history). bench/motor_response.py compares it with the simulator's physics."""
+    import torch
+
+    Xa = model.check_states(X)
+    if ends is None:
+        ends = np.arange(model.history - 1, len(Xa) - 1)
+    with torch.no_grad():
+        W = model._windows(torch.from_numpy(Xa), ends)
+        Wp = W.clone()
+        Wp[:, -1, : model.n_motors] += delta * torch.from_numpy(np.asarray(direction, dtype=float))
+        col = model.n_motors + 3 + axis
+        d = model._step(Wp).numpy()[:, col] - model._step(W).numpy()[:, col]
+    return 2.0 * d * float(rate) ** 2
+
+
 def motor_response(model, X: np.ndarray, geom: FrameGeometry, delta: float = 0.01,
                    max_windows: int = 2000) -> dict | None:
     """Per axis (roll, pitch): the share of windows whose predicted angular acceleration rises under the
     differential ``delta`` (output units) on the newest row, and the median implied acceleration (rad/s^2).
     None for a model without a network window (the kinematic baselines)."""
-    import torch
-
     if not hasattr(model, "_windows") or getattr(model, "kind", "") in ("persistence", "constvel", "generic"):
         return None
     Xa = model.check_states(X)
@@ -41,18 +58,11 @@ def motor_response(model, X: np.ndarray, geom: FrameGeometry, delta: float = 0.0
     ends = ends[np.isfinite(Xa[ends, : model.dim]).all(axis=1)][:max_windows]
     if not len(ends) or geom.n_motors != model.n_motors:
         return None
-    rate = float(model.meta.get("rate_hz") or 0.0)
-    dt = 1.0 / rate if rate > 0 else float(getattr(model, "sample_dt", torch.tensor(1.0)).item() or 1.0)
+    rate = float(model.meta.get("rate_hz") or 0.0) or 1.0
     out = {}
-    with torch.no_grad():
-        W = model._windows(torch.from_numpy(Xa), ends)
-        base = model._step(W).numpy()
-        for i, (axis, d) in enumerate(directions(geom).items()):
-            Wp = W.clone()
-            Wp[:, -1, : model.n_motors] += delta * torch.from_numpy(d)
-            diff = model._step(Wp).numpy()[:, model.n_motors + 3 + i] - base[:, model.n_motors + 3 + i]
-            acc = 2.0 * diff / dt**2
-            out[axis] = {"right_sign": float(np.mean(acc > 0)), "median_rad_s2": float(np.median(acc))}
+    for i, (axis, d) in enumerate(directions(geom).items()):
+        acc = accelerations(model, Xa, rate, delta, d, i, ends)
+        out[axis] = {"right_sign": float(np.mean(acc > 0)), "median_rad_s2": float(np.median(acc))}
     out["windows"] = int(len(ends))
     out["ok"] = all(out[a]["right_sign"] >= MIN_SHARE for a in ("roll", "pitch"))
     return out
